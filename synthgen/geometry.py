@@ -123,35 +123,41 @@ def blender_to_opencv_camera(matrix_world: np.ndarray):
 def blender_camera_intrinsics(K: np.ndarray, width: int, height: int) -> dict:
     """Blender camera settings that reproduce OpenCV intrinsics ``K`` exactly.
 
-    Returns a dict with ``sensor_fit``, ``sensor_width`` (mm, arbitrary but fixed), ``lens`` (mm),
-    ``shift_x``, ``shift_y``, ``pixel_aspect_x`` and ``pixel_aspect_y``.
+    Returns a dict with ``sensor_fit`` ("HORIZONTAL"), ``sensor_width`` (mm, arbitrary but fixed),
+    ``lens`` (mm), ``shift_x``, ``shift_y`` and ``y_scale``.
 
     Blender's optical axis with zero shift passes through the image centre, which in OpenCV's
-    pixel-centre convention is ``((W - 1) / 2, (H - 1) / 2)`` — not ``(W / 2, H / 2)``. Shifts are in
-    units of the larger rendered image dimension (after pixel aspect).
+    pixel-centre convention is ``((W - 1) / 2, (H - 1) / 2)`` — not ``(W / 2, H / 2)``. With a
+    horizontal sensor fit, shifts are in units of the image width.
+
+    ``fx != fy`` is not done with Blender's pixel aspect (Blender 5.0 then fails to write multilayer
+    EXR files), but by rendering with ``f = fx`` and square pixels while scaling the scene by
+    ``y_scale = fy / fx`` along the camera's y axis (see :func:`camera_anisotropy_matrix`). That
+    reproduces ``K`` exactly and leaves planar depth unchanged.
 
     Example: ``blender_camera_intrinsics(K, 640, 480)["lens"]``.
     """
     K = np.asarray(K, float).reshape(3, 3)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    # Non-square pixels: Blender stretches x by pixel_aspect_x / pixel_aspect_y.
-    if fx >= fy:
-        pax, pay = 1.0, fx / fy
-    else:
-        pax, pay = fy / fx, 1.0
     sensor_width = 36.0
-    # Horizontal sensor fit: the sensor width spans the image width.
-    lens = fx * sensor_width / width
-    largest = max(width * pax, height * pay)
-    shift_x = ((width - 1) / 2.0 - cx) * pax / largest
-    shift_y = (cy - (height - 1) / 2.0) * pay / largest
-    fit = "HORIZONTAL"
     return {
-        "sensor_fit": fit,
+        "sensor_fit": "HORIZONTAL",
         "sensor_width": sensor_width,
-        "lens": lens,
-        "shift_x": shift_x,
-        "shift_y": shift_y,
-        "pixel_aspect_x": pax,
-        "pixel_aspect_y": pay,
+        "lens": fx * sensor_width / width,
+        "shift_x": ((width - 1) / 2.0 - cx) / width,
+        "shift_y": (cy - (height - 1) / 2.0) / width,
+        "y_scale": fy / fx,
     }
+
+
+def camera_anisotropy_matrix(cam_matrix_world: np.ndarray, y_scale: float) -> np.ndarray:
+    """World-space 4x4 transform that stretches the scene by ``y_scale`` along the camera's y axis.
+
+    Parent every scene object (not the camera) to an empty with this matrix to render ``fy != fx``
+    with square pixels; see :func:`blender_camera_intrinsics`. Identity when ``y_scale == 1``.
+
+    Example: ``root.matrix_world = Matrix(camera_anisotropy_matrix(cam_M, K[1, 1] / K[0, 0]))``.
+    """
+    C = np.asarray(cam_matrix_world, float)
+    S = np.diag([1.0, float(y_scale), 1.0, 1.0])
+    return C @ S @ np.linalg.inv(C)

@@ -1,0 +1,347 @@
+"""Recipes: YAML files validated against a typed schema (OmegaConf structured configs).
+
+A recipe is data. ``load_recipe("linemod", ["num_images=10", "render.samples=16"])`` finds
+``recipes/linemod.yaml``, follows its ``extends:`` chain, merges it over the schema defaults, applies
+dotted overrides, and checks the values. Every problem raises :class:`RecipeError` with a one-line
+message that names the offending key (and the closest valid key for a typo).
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import yaml
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+
+RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
+
+# Keys that change how a dataset is produced but not what it contains.
+NON_CONTENT_KEYS = ("out", "workers", "overwrite", "render.threads", "progress")
+
+
+class RecipeError(ValueError):
+    """A recipe or override is invalid; the message is one line and names the key."""
+
+
+@dataclass
+class CameraConfig:
+    """Pinhole intrinsics in pixels (OpenCV convention) and image size. Defaults: LINEMOD."""
+
+    width: int = 640
+    height: int = 480
+    fx: float = 572.4114
+    fy: float = 573.57043
+    cx: float = 325.2611
+    cy: float = 242.04899
+
+
+@dataclass
+class ViewsConfig:
+    """Camera placement on a shell between two hemispheres around the target (thesis §3.3).
+
+    Distances in mm, angles in degrees. Elevation is measured from the object's xy-plane (z up).
+    ``direction_sampling``: ``uniform_area`` draws directions uniformly over the spherical cap/zone;
+    ``uniform_elevation`` draws elevation uniformly (BlenderProc's shell behaviour, bunches at the pole).
+    ``radius_sampling``: ``uniform`` in distance or ``volume`` (uniform in the shell's volume).
+    """
+
+    r_min: float = 600.0
+    r_max: float = 1100.0
+    radius_sampling: str = "uniform"
+    elevation_min: float = 0.0
+    elevation_max: float = 90.0
+    azimuth_min: float = 0.0
+    azimuth_max: float = 360.0
+    direction_sampling: str = "uniform_area"
+    lookat_jitter_mm: float = 40.0
+    inplane_rot_max: float = 180.0
+    margin_px: int = 8
+    max_tries: int = 200
+
+
+@dataclass
+class ObjectsConfig:
+    """Which models to render: ``builtin``, a BOP ``models`` folder, or one mesh file (PLY/OBJ/GLB)."""
+
+    source: str = "builtin"
+    unit: str = "mm"
+    obj_ids: Optional[List[int]] = None
+
+
+@dataclass
+class LightsConfig:
+    """Random point lights around the target plus a uniform grey world light."""
+
+    count_min: int = 1
+    count_max: int = 3
+    energy_min: float = 30.0
+    energy_max: float = 150.0
+    distance_min: float = 800.0
+    distance_max: float = 2000.0
+    ambient_min: float = 0.3
+    ambient_max: float = 1.0
+
+
+@dataclass
+class BackgroundConfig:
+    """What goes behind the object. ``uniform``: one random colour per image (sRGB in [color_min, color_max])."""
+
+    kind: str = "uniform"
+    color_min: float = 0.0
+    color_max: float = 1.0
+
+
+@dataclass
+class RenderConfig:
+    """Cycles settings. ``region``: render only the object's projected bbox + margin when possible."""
+
+    engine: str = "cycles"
+    device: str = "cpu"
+    samples: int = 64
+    adaptive_threshold: float = 0.01
+    denoise: bool = True
+    region: bool = True
+    region_margin_px: int = 16
+    max_bounces: int = 4
+    threads: int = 0
+
+
+@dataclass
+class OutputConfig:
+    """How BOP files are written."""
+
+    split: str = "train_pbr"
+    jpeg_quality: int = 95
+    depth_scale: float = 0.1
+    visib_delta_mm: float = 15.0
+
+
+@dataclass
+class Recipe:
+    """The full, typed recipe. Top-level names are part of the CLI contract."""
+
+    name: str = MISSING
+    description: str = ""
+    out: str = ""
+    num_images: int = 100
+    frames_per_shard: int = 1000
+    seed: int = 0
+    workers: int = 1
+    overwrite: bool = False
+    progress: bool = True
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    views: ViewsConfig = field(default_factory=ViewsConfig)
+    objects: ObjectsConfig = field(default_factory=ObjectsConfig)
+    lights: LightsConfig = field(default_factory=LightsConfig)
+    background: BackgroundConfig = field(default_factory=BackgroundConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+
+CHOICES = {
+    "views.radius_sampling": ("uniform", "volume"),
+    "views.direction_sampling": ("uniform_area", "uniform_elevation"),
+    "objects.unit": ("mm", "cm", "m"),
+    "background.kind": ("uniform",),
+    "render.engine": ("cycles",),
+    "render.device": ("cpu", "gpu"),
+    "output.split": ("train_pbr", "train", "val", "test"),
+}
+
+
+def all_keys(node=None, prefix: str = "") -> list[str]:
+    """Every dotted key of the schema, leaves and sections, e.g. ``['camera', 'camera.width', ...]``.
+
+    Example: ``"render.samples" in all_keys()``.
+    """
+    node = OmegaConf.structured(Recipe) if node is None else node
+    keys = []
+    for k in node.keys():
+        full = f"{prefix}{k}"
+        keys.append(full)
+        child = node._get_node(k)
+        if isinstance(child, DictConfig):
+            keys.extend(all_keys(child, full + "."))
+    return keys
+
+
+def _suggest(key: str) -> str:
+    close = difflib.get_close_matches(key, all_keys(), n=1, cutoff=0.5)
+    if not close:
+        leaf = key.rsplit(".", 1)[-1]
+        close = [k for k in all_keys() if k.rsplit(".", 1)[-1] == leaf][:1]
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _explain(exc: OmegaConfBaseException, origin: str) -> RecipeError:
+    key = exc.full_key or getattr(exc, "key", "") or "?"
+    if isinstance(exc, ConfigKeyError) or "not in" in str(exc):
+        return RecipeError(f"{origin}: unknown key '{key}'{_suggest(str(key))}")
+    if isinstance(exc, ValidationError):
+        detail = str(exc).splitlines()[0]
+        return RecipeError(f"{origin}: bad value for '{key}': {detail}")
+    return RecipeError(f"{origin}: invalid '{key}': {str(exc).splitlines()[0]}")
+
+
+def find_recipe(name: str) -> Path:
+    """Path of recipe ``name``: a YAML path, or ``recipes/NAME.yaml`` in the working directory or the project.
+
+    Example: ``find_recipe("linemod")``.
+    """
+    as_path = Path(name)
+    if as_path.suffix in (".yaml", ".yml"):
+        if as_path.is_file():
+            return as_path
+        raise RecipeError(f"recipe: file '{name}' not found")
+    folders = (Path.cwd() / "recipes", RECIPES_DIR)
+    for folder in folders:
+        candidate = folder / f"{name}.yaml"
+        if candidate.is_file():
+            return candidate
+    known = sorted({p.stem for folder in folders for p in folder.glob("*.yaml")})
+    hint = difflib.get_close_matches(name, known, n=1)
+    did = f" (did you mean '{hint[0]}'?)" if hint else ""
+    raise RecipeError(f"recipe: unknown recipe '{name}'{did}; known: {', '.join(known)}")
+
+
+def _read_yaml_chain(path: Path, seen: tuple = ()) -> list[tuple[Path, dict]]:
+    if path in seen:
+        raise RecipeError(f"recipe: 'extends' cycle through {path.name}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise RecipeError(f"recipe {path.name}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise RecipeError(f"recipe {path.name}: top level must be a mapping")
+    parent = data.pop("extends", None)
+    chain = _read_yaml_chain(find_recipe(str(parent)), seen + (path,)) if parent else []
+    return chain + [(path, data)]
+
+
+def parse_overrides(overrides: list[str]) -> DictConfig:
+    """Turn ``["render.samples=16", "seed=3"]`` into a config; values are parsed as YAML scalars/lists.
+
+    Example: ``parse_overrides(["views.r_min=500"])``.
+    """
+    for item in overrides:
+        if "=" not in item or item.startswith("="):
+            raise RecipeError(f"override '{item}': expected key=value")
+    try:
+        return OmegaConf.from_dotlist(list(overrides))
+    except OmegaConfBaseException as exc:
+        raise RecipeError(f"override: {str(exc).splitlines()[0]}") from None
+
+
+def _check_override_keys(overrides) -> None:
+    known = set(all_keys())
+    sections = {k.rsplit(".", 1)[0] for k in known if "." in k}
+    for item in overrides:
+        key = item.split("=", 1)[0]
+        if key in sections:
+            raise RecipeError(f"override: '{key}' is a section; set one of its keys, e.g. '{key}.{_first_leaf(key)}'")
+        if key not in known and key.split(".")[0] in sections | {k for k in known if "." not in k}:
+            if not key.startswith("objects.obj_ids"):
+                raise RecipeError(f"override: unknown key '{key}'{_suggest(key)}")
+
+
+def _first_leaf(section: str) -> str:
+    return next(k for k in all_keys() if k.startswith(section + ".")).split(".")[-1]
+
+
+def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
+    """Load, merge, override and validate a recipe; returns a read-only typed config.
+
+    Example: ``cfg = load_recipe("linemod", ["num_images=4", "camera.width=96"])``.
+    """
+    cfg = OmegaConf.structured(Recipe)
+    for path, data in _read_yaml_chain(find_recipe(name)):
+        try:
+            cfg = OmegaConf.merge(cfg, OmegaConf.create(data))
+        except OmegaConfBaseException as exc:
+            raise _explain(exc, f"recipe {path.name}") from None
+    _check_override_keys(overrides)
+    try:
+        cfg = OmegaConf.merge(cfg, parse_overrides(list(overrides)))
+    except OmegaConfBaseException as exc:
+        raise _explain(exc, "override") from None
+    if OmegaConf.is_missing(cfg, "name"):
+        cfg.name = Path(name).stem
+    if not cfg.out:
+        cfg.out = str(Path("out") / cfg.name)
+    check_values(cfg)
+    OmegaConf.set_readonly(cfg, True)
+    return cfg
+
+
+def _require(cond: bool, key: str, message: str) -> None:
+    if not cond:
+        raise RecipeError(f"bad value for '{key}': {message}")
+
+
+def check_values(cfg: DictConfig) -> None:
+    """Semantic checks beyond types: ranges, orderings and choices. Raises :class:`RecipeError`.
+
+    Example: ``check_values(OmegaConf.structured(Recipe(name="x")))``.
+    """
+    for key, choices in CHOICES.items():
+        value = OmegaConf.select(cfg, key)
+        _require(value in choices, key, f"'{value}' is not one of {', '.join(choices)}")
+    for key in ("num_images", "frames_per_shard", "workers", "camera.width", "camera.height",
+                "render.samples", "views.max_tries", "lights.count_max"):
+        _require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
+    for key in ("seed", "views.margin_px", "render.region_margin_px", "render.threads",
+                "render.max_bounces", "lights.count_min", "views.lookat_jitter_mm",
+                "lights.energy_min", "lights.ambient_min", "render.adaptive_threshold"):
+        _require(OmegaConf.select(cfg, key) >= 0, key, "must be >= 0")
+    for key in ("camera.fx", "camera.fy", "views.r_min", "output.depth_scale", "lights.distance_min"):
+        _require(OmegaConf.select(cfg, key) > 0, key, "must be > 0")
+    for low, high in (("views.r_min", "views.r_max"), ("views.elevation_min", "views.elevation_max"),
+                      ("views.azimuth_min", "views.azimuth_max"), ("lights.count_min", "lights.count_max"),
+                      ("lights.energy_min", "lights.energy_max"), ("lights.distance_min", "lights.distance_max"),
+                      ("lights.ambient_min", "lights.ambient_max"),
+                      ("background.color_min", "background.color_max")):
+        _require(OmegaConf.select(cfg, low) <= OmegaConf.select(cfg, high), low,
+                 f"{OmegaConf.select(cfg, low)} > {high} = {OmegaConf.select(cfg, high)}")
+    v = cfg.views
+    _require(-90 <= v.elevation_min and v.elevation_max <= 90, "views.elevation_max", "elevations lie in [-90, 90]")
+    _require(v.azimuth_max - v.azimuth_min <= 360, "views.azimuth_max", "azimuth range exceeds 360 degrees")
+    _require(0 <= v.inplane_rot_max <= 180, "views.inplane_rot_max", "must lie in [0, 180]")
+    _require(0 <= cfg.background.color_min and cfg.background.color_max <= 1, "background.color_max",
+             "colours lie in [0, 1]")
+    _require(1 <= cfg.output.jpeg_quality <= 100, "output.jpeg_quality", "must lie in [1, 100]")
+    _require(cfg.output.visib_delta_mm >= 0, "output.visib_delta_mm", "must be >= 0")
+    _require(cfg.render.adaptive_threshold < 1, "render.adaptive_threshold", "must be < 1 (0 disables)")
+    if cfg.objects.obj_ids is not None:
+        _require(len(cfg.objects.obj_ids) > 0 and min(cfg.objects.obj_ids) >= 1, "objects.obj_ids",
+                 "must be a non-empty list of ids >= 1")
+    if cfg.objects.source != "builtin":
+        _require(Path(cfg.objects.source).exists(), "objects.source", f"path '{cfg.objects.source}' does not exist")
+
+
+def to_yaml(cfg: DictConfig) -> str:
+    """The fully resolved recipe as YAML text (what is saved next to the dataset).
+
+    Example: ``Path("recipe.yaml").write_text(to_yaml(cfg))``.
+    """
+    return OmegaConf.to_yaml(cfg, resolve=True, sort_keys=False)
+
+
+def content_fingerprint(cfg: DictConfig) -> str:
+    """Hash of everything that determines dataset content (ignores out, workers, threads...).
+
+    Example: ``content_fingerprint(cfg)[:12]``.
+    """
+    data = OmegaConf.to_container(cfg, resolve=True)
+    for dotted in NON_CONTENT_KEYS:
+        node = data
+        *parents, leaf = dotted.split(".")
+        for p in parents:
+            node = node[p]
+        node.pop(leaf, None)
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()

@@ -1,0 +1,235 @@
+"""Camera, light and background sampling, and the per-image frame plan (pure numpy, no bpy).
+
+Every image is a pure function of ``(seed, image index)``: :func:`frame_rng` seeds a fresh generator
+from both, so any image can be regenerated alone and the dataset does not depend on how images are
+split across workers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from .geometry import look_at_rotation, project_points, rotation_about_axis
+
+
+class SamplingError(RuntimeError):
+    """The sampler could not satisfy the recipe's constraints (e.g. object never fits in the image)."""
+
+
+def frame_rng(seed: int, index: int, stream: int = 0) -> np.random.Generator:
+    """Independent generator for image ``index`` of a dataset with ``seed`` (``stream`` separates uses).
+
+    Example: ``rng = frame_rng(0, 17)``.
+    """
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(index), int(stream)]))
+
+
+def intrinsics_matrix(camera) -> np.ndarray:
+    """3x3 K from a ``camera`` config section (fx, fy, cx, cy).
+
+    Example: ``K = intrinsics_matrix(cfg.camera)``.
+    """
+    return np.array([[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy], [0.0, 0.0, 1.0]])
+
+
+def sample_directions(rng: np.random.Generator, n: int, elevation_min: float, elevation_max: float,
+                      azimuth_min: float = 0.0, azimuth_max: float = 360.0,
+                      mode: str = "uniform_area") -> np.ndarray:
+    """Unit view directions (object centre to camera), (n, 3), within elevation/azimuth limits in degrees.
+
+    ``uniform_area`` is uniform over the sphere zone (z = sin(elevation) is uniform), so views do not
+    bunch at the pole; ``uniform_elevation`` draws the elevation angle uniformly.
+
+    Example: ``d = sample_directions(np.random.default_rng(0), 1000, 0, 90)``.
+    """
+    az = np.deg2rad(rng.uniform(azimuth_min, azimuth_max, n))
+    el_lo, el_hi = np.deg2rad(elevation_min), np.deg2rad(elevation_max)
+    if mode == "uniform_area":
+        z = rng.uniform(np.sin(el_lo), np.sin(el_hi), n)
+    elif mode == "uniform_elevation":
+        z = np.sin(rng.uniform(el_lo, el_hi, n))
+    else:
+        raise ValueError(f"unknown direction sampling mode '{mode}'")
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    return np.stack([r * np.cos(az), r * np.sin(az), z], axis=1)
+
+
+def sample_radius(rng: np.random.Generator, r_min: float, r_max: float, mode: str = "uniform") -> float:
+    """Camera distance in [r_min, r_max]: uniform in distance, or uniform in shell volume (``volume``).
+
+    Example: ``sample_radius(rng, 600, 1100)``.
+    """
+    u = rng.uniform()
+    if mode == "volume":
+        return float((r_min**3 + u * (r_max**3 - r_min**3)) ** (1.0 / 3.0))
+    return float(r_min + u * (r_max - r_min))
+
+
+def projected_bbox(points: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray):
+    """Axis-aligned bbox ``(xmin, ymin, xmax, ymax)`` in pixels of projected points; None if any is behind.
+
+    Example: ``projected_bbox(hull_pts, K, R_m2c, t_m2c)``.
+    """
+    uv, z = project_points(points, K, R, t)
+    if np.any(z <= 1e-6):
+        return None
+    return (*uv.min(axis=0), *uv.max(axis=0))
+
+
+def fits_in_image(bbox, width: int, height: int, margin: float) -> bool:
+    """True when ``bbox`` lies inside the image shrunk by ``margin`` pixels on each side.
+
+    Example: ``fits_in_image((10, 10, 50, 50), 640, 480, 8)``.
+    """
+    if bbox is None:
+        return False
+    x0, y0, x1, y1 = bbox
+    return x0 >= margin - 0.5 and y0 >= margin - 0.5 and x1 <= width - 0.5 - margin and y1 <= height - 0.5 - margin
+
+
+def sample_camera_pose(rng: np.random.Generator, views, K: np.ndarray, width: int, height: int,
+                       model_points: np.ndarray, target=(0.0, 0.0, 0.0)):
+    """Sample a world-to-camera pose ``(R_w2c, t_w2c, info)`` on the shell around ``target``.
+
+    The camera looks at ``target`` plus a random offset (``views.lookat_jitter_mm``), is rolled by a
+    random in-plane angle (``views.inplane_rot_max``), and is re-drawn until the projection of
+    ``model_points`` (object at ``target``, world = object frame) lies inside the image with
+    ``views.margin_px``. ``info`` records distance, elevation, azimuth, in-plane angle and tries.
+
+    Example: ``R, t, info = sample_camera_pose(rng, cfg.views, K, 640, 480, hull_vertices)``.
+    """
+    target = np.asarray(target, float)
+    for attempt in range(1, views.max_tries + 1):
+        direction = sample_directions(rng, 1, views.elevation_min, views.elevation_max, views.azimuth_min,
+                                      views.azimuth_max, views.direction_sampling)[0]
+        radius = sample_radius(rng, views.r_min, views.r_max, views.radius_sampling)
+        jitter = rng.uniform(-1.0, 1.0, 3) * views.lookat_jitter_mm
+        inplane = rng.uniform(-views.inplane_rot_max, views.inplane_rot_max)
+        cam_pos = target + radius * direction
+        R_w2c = rotation_about_axis([0, 0, 1], np.deg2rad(inplane)) @ look_at_rotation(cam_pos, target + jitter)
+        t_w2c = -R_w2c @ cam_pos
+        bbox = projected_bbox(model_points + target, K, R_w2c, t_w2c)
+        if fits_in_image(bbox, width, height, views.margin_px):
+            info = {
+                "distance": radius,
+                "elevation": float(np.rad2deg(np.arcsin(np.clip(direction[2], -1, 1)))),
+                "azimuth": float(np.rad2deg(np.arctan2(direction[1], direction[0])) % 360.0),
+                "inplane": float(inplane),
+                "tries": attempt,
+            }
+            return R_w2c, t_w2c, info
+    raise SamplingError(
+        f"views.max_tries={views.max_tries}: the object never fitted in the {width}x{height} image with "
+        f"views.margin_px={views.margin_px}; increase views.r_min or reduce views.lookat_jitter_mm")
+
+
+@dataclass
+class LightSpec:
+    """One point light: position in the world frame (mm), energy (W) and linear RGB colour."""
+
+    position: list
+    energy: float
+    color: list
+
+
+@dataclass
+class ObjectPlacement:
+    """One object instance: which model and its model-to-world pose (mm)."""
+
+    obj_id: int
+    R_m2w: list
+    t_m2w: list
+
+
+@dataclass
+class FrameSpec:
+    """Everything a renderer needs for one image; plain lists so it travels as JSON to the worker."""
+
+    index: int
+    shard: int
+    im_id: int
+    K: list
+    width: int
+    height: int
+    R_w2c: list
+    t_w2c: list
+    objects: list = field(default_factory=list)
+    lights: list = field(default_factory=list)
+    ambient: float = 0.5
+    background_rgb: list = field(default_factory=lambda: [0.5, 0.5, 0.5])
+    region: list | None = None
+    render_seed: int = 0
+    view_info: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict. Example: ``json.dumps(spec.to_dict())``."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "FrameSpec":
+        """Inverse of :meth:`to_dict`. Example: ``FrameSpec.from_dict(json.loads(line))``."""
+        data = dict(data)
+        data["objects"] = [ObjectPlacement(**o) if isinstance(o, dict) else o for o in data["objects"]]
+        data["lights"] = [LightSpec(**l) if isinstance(l, dict) else l for l in data["lights"]]
+        return cls(**data)
+
+
+def sample_lights(rng: np.random.Generator, lights, target=(0.0, 0.0, 0.0)) -> list[LightSpec]:
+    """Random point lights on the upper hemisphere around ``target``.
+
+    Example: ``sample_lights(rng, cfg.lights)``.
+    """
+    n = int(rng.integers(lights.count_min, lights.count_max + 1))
+    dirs = sample_directions(rng, n, 10.0, 90.0)
+    out = []
+    for d in dirs:
+        dist = rng.uniform(lights.distance_min, lights.distance_max)
+        tint = 1.0 - 0.25 * rng.uniform(size=3)
+        out.append(LightSpec(position=(np.asarray(target) + dist * d).tolist(),
+                             energy=float(rng.uniform(lights.energy_min, lights.energy_max)),
+                             color=(tint / tint.max()).tolist()))
+    return out
+
+
+def render_region(points: np.ndarray, K, R, t, width: int, height: int, margin: int):
+    """Integer pixel box ``[x0, y0, x1, y1)`` around the projected points plus ``margin``, clipped to the image.
+
+    Example: ``render_region(hull_pts, K, R, t, 640, 480, 16)``.
+    """
+    bbox = projected_bbox(points, K, R, t)
+    if bbox is None:
+        return [0, 0, width, height]
+    x0, y0, x1, y1 = bbox
+    return [int(max(0, np.floor(x0 + 0.5) - margin)), int(max(0, np.floor(y0 + 0.5) - margin)),
+            int(min(width, np.floor(x1 + 0.5) + 1 + margin)), int(min(height, np.floor(y1 + 0.5) + 1 + margin))]
+
+
+def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int) -> FrameSpec:
+    """The full plan of image ``index``: object choice, camera pose, lights, background, render region.
+
+    ``models_by_id`` maps obj_id to models (only their ids are used here); ``hull_points`` maps obj_id to
+    the convex-hull vertices (mm) used for fitting and the render region. Single-object scenes: the
+    object sits at the world origin with identity rotation, so the world frame is the object frame.
+
+    Example: ``spec = plan_frame(cfg, {1: m}, {1: m.vertices}, 0)``.
+    """
+    rng = frame_rng(cfg.seed, index)
+    ids = sorted(models_by_id)
+    obj_id = int(ids[int(rng.integers(len(ids)))])
+    K = intrinsics_matrix(cfg.camera)
+    W, H = cfg.camera.width, cfg.camera.height
+    pts = np.asarray(hull_points[obj_id], float)
+    R_w2c, t_w2c, info = sample_camera_pose(rng, cfg.views, K, W, H, pts)
+    lights = sample_lights(rng, cfg.lights)
+    ambient = float(rng.uniform(cfg.lights.ambient_min, cfg.lights.ambient_max))
+    bg = rng.uniform(cfg.background.color_min, cfg.background.color_max, 3)
+    region = render_region(pts, K, R_w2c, t_w2c, W, H, cfg.render.region_margin_px) if cfg.render.region else None
+    return FrameSpec(
+        index=index, shard=index // cfg.frames_per_shard, im_id=index % cfg.frames_per_shard,
+        K=K.tolist(), width=W, height=H, R_w2c=R_w2c.tolist(), t_w2c=t_w2c.tolist(),
+        objects=[ObjectPlacement(obj_id=obj_id, R_m2w=np.eye(3).tolist(), t_m2w=[0.0, 0.0, 0.0])],
+        lights=lights, ambient=ambient, background_rgb=bg.tolist(), region=region,
+        render_seed=int(rng.integers(0, 2**31 - 1)), view_info=info,
+    )

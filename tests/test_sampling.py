@@ -1,0 +1,66 @@
+"""Shell camera sampler and frame plans (pure numpy)."""
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from synthgen.config import ViewsConfig, load_recipe
+from synthgen.geometry import project_points
+from synthgen.sampling import (SamplingError, frame_rng, intrinsics_matrix, plan_frame, sample_camera_pose,
+                               sample_directions)
+
+
+def test_uniform_area_directions_are_uniform_on_the_cap():
+    d = sample_directions(np.random.default_rng(0), 200_000, 0, 90, mode="uniform_area")
+    assert np.allclose(np.linalg.norm(d, axis=1), 1)
+    # Uniform on the hemisphere <=> z uniform on [0, 1] (Archimedes): check the quartiles.
+    assert np.allclose(np.quantile(d[:, 2], [0.25, 0.5, 0.75]), [0.25, 0.5, 0.75], atol=0.01)
+    e = sample_directions(np.random.default_rng(0), 200_000, 0, 90, mode="uniform_elevation")
+    el = np.arcsin(e[:, 2])
+    assert np.allclose(np.quantile(el, [0.25, 0.5, 0.75]), np.deg2rad([22.5, 45, 67.5]), atol=0.01)
+
+
+def test_direction_limits_respected():
+    d = sample_directions(np.random.default_rng(1), 10_000, 20, 40, 90, 180)
+    el = np.rad2deg(np.arcsin(d[:, 2]))
+    az = np.rad2deg(np.arctan2(d[:, 1], d[:, 0]))
+    assert el.min() >= 20 - 1e-9 and el.max() <= 40 + 1e-9
+    assert az.min() >= 90 - 1e-9 and az.max() <= 180 + 1e-9
+
+
+def test_camera_pose_fits_object_and_distance():
+    cfg = load_recipe("linemod")
+    K = intrinsics_matrix(cfg.camera)
+    pts = np.random.default_rng(0).uniform(-60, 60, (500, 3))
+    for i in range(50):
+        R, t, info = sample_camera_pose(frame_rng(0, i), cfg.views, K, 640, 480, pts)
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-9) and np.linalg.det(R) > 0
+        cam_center = -R.T @ t
+        assert 600 - 1e-6 <= np.linalg.norm(cam_center) <= 1100 + 1e-6
+        assert cam_center[2] >= -1e-6  # upper hemisphere
+        uv, z = project_points(pts, K, R, t)
+        assert (z > 0).all()
+        m = cfg.views.margin_px
+        assert uv[:, 0].min() >= m - 0.5 and uv[:, 0].max() <= 640 - 0.5 - m
+        assert uv[:, 1].min() >= m - 0.5 and uv[:, 1].max() <= 480 - 0.5 - m
+
+
+def test_impossible_fit_raises_clear_error():
+    views = OmegaConf.structured(ViewsConfig(r_min=50, r_max=60, max_tries=5))
+    K = np.array([[572.0, 0, 320], [0, 572, 240], [0, 0, 1]])
+    with pytest.raises(SamplingError, match="views.max_tries"):
+        sample_camera_pose(np.random.default_rng(0), views, K, 640, 480, np.random.default_rng(0).uniform(-100, 100, (50, 3)))
+
+
+def test_plan_is_pure_function_of_seed_and_index():
+    cfg = load_recipe("linemod")
+    models = {1: None, 2: None}
+    hulls = {1: np.random.default_rng(1).uniform(-50, 50, (60, 3)), 2: np.random.default_rng(2).uniform(-80, 80, (60, 3))}
+    a = [plan_frame(cfg, models, hulls, i).to_dict() for i in (5, 1, 3)]
+    b = [plan_frame(cfg, models, hulls, i).to_dict() for i in (5, 1, 3)]
+    assert a == b
+    assert plan_frame(cfg, models, hulls, 1).to_dict() != plan_frame(cfg, models, hulls, 2).to_dict()
+    other_seed = load_recipe("linemod", ["seed=1"])
+    assert plan_frame(other_seed, models, hulls, 1).to_dict() != a[1]
+    spec = plan_frame(cfg, models, hulls, 1234)
+    assert spec.shard == 1 and spec.im_id == 234
