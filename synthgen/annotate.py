@@ -1,0 +1,158 @@
+"""Turn rendered passes into BOP annotations and files (pure numpy; runs inside the render worker).
+
+The renderer hands over linear premultiplied RGBA, planar depth and the object-index pass of one
+frame; everything BOP needs (RGB over the background, uint16 depth, masks, scene_gt, gt_info) is
+derived here from those same pixels, so masks agree with the RGB by construction and no second
+rendering pass is needed for single-object frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import bop_io
+from .geometry import as_rotation, compose
+from .gt_info import embed_in_canvas, gt_info_entry, visib_mask
+from .raster import silhouette
+from .sampling import FrameSpec, fits_in_image, projected_bbox
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] to linear light.
+
+    Example: ``srgb_to_linear(np.array([0.5]))``.
+    """
+    c = np.asarray(c, np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    """Linear light in [0, 1] to sRGB encoding (Blender's "Standard" view transform).
+
+    Example: ``linear_to_srgb(np.array([0.214]))``.
+    """
+    c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
+    return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
+
+
+def composite_over(rgba_premult_linear: np.ndarray, background_linear: np.ndarray) -> np.ndarray:
+    """Composite premultiplied linear RGBA over a linear background (H,W,3 or 3,) and encode 8-bit sRGB.
+
+    Compositing in linear light with premultiplied colour leaves no dark fringe at anti-aliased edges.
+
+    Example: ``rgb = composite_over(rgba, srgb_to_linear(np.array([0.2, 0.4, 0.6])))``.
+    """
+    rgb = rgba_premult_linear[..., :3].astype(np.float64)
+    alpha = np.clip(rgba_premult_linear[..., 3:4].astype(np.float64), 0.0, 1.0)
+    out = rgb + (1.0 - alpha) * np.asarray(background_linear, np.float64)
+    return np.round(linear_to_srgb(out) * 255.0).astype(np.uint8)
+
+
+@dataclass
+class FrameAnnotations:
+    """BOP content of one frame: images plus the JSON entries for each scene_* file."""
+
+    rgb: np.ndarray
+    depth_mm: np.ndarray
+    masks: list
+    masks_visib: list
+    scene_camera: dict
+    scene_gt: list
+    scene_gt_info: list
+    labels: dict = field(default_factory=dict)
+
+
+def instance_poses(spec: FrameSpec):
+    """Model-to-camera poses ``[(obj_id, R_m2c, t_m2c)]`` of the frame's instances, in gt order.
+
+    Example: ``instance_poses(spec)[0][1]``.
+    """
+    out = []
+    for placement in spec.objects:
+        R, t = compose(placement.R_m2w, placement.t_m2w, spec.R_w2c, spec.t_w2c)
+        out.append((placement.obj_id, R, t))
+    return out
+
+
+def full_silhouette_canvas(mask_in_image: np.ndarray, vertices: np.ndarray, faces: np.ndarray, K, R, t):
+    """Occlusion-free silhouette on BOP's 3x canvas (image at its centre), for ``px_count_all``/``bbox_obj``.
+
+    Inside the image the rendered mask is used as is; only when the object's projection leaves the image
+    is the part outside rasterised from the mesh (bop_toolkit renders the whole 3x canvas instead).
+
+    Example: ``canvas = full_silhouette_canvas(mask, m.vertices, m.faces, K, R, t)``.
+    """
+    H, W = mask_in_image.shape
+    canvas = embed_in_canvas(mask_in_image)
+    bbox = projected_bbox(vertices, K, R, t)
+    if fits_in_image(bbox, W, H, 0):
+        return canvas
+    K3 = np.asarray(K, float).copy()
+    K3[0, 2] += W
+    K3[1, 2] += H
+    outside = silhouette(vertices, faces, K3, R, t, 3 * W, 3 * H)
+    outside[H:2 * H, W:2 * W] = False
+    return canvas | outside
+
+
+def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass: np.ndarray,
+             models_by_id: dict, depth_scale: float, visib_delta_mm: float) -> FrameAnnotations:
+    """BOP annotations of one rendered frame.
+
+    ``rgba``: (H,W,4) linear premultiplied; ``depth_m``: (H,W) planar depth in metres (background
+    >= 1e9); ``index_pass``: (H,W) object pass index, ``gt_id + 1`` for instance ``gt_id``.
+
+    Example: ``ann = annotate(spec, rgba, z, idx, {1: model}, 0.1, 15.0)``.
+    """
+    hit = index_pass > 0.5
+    depth_mm = np.where(hit & (depth_m < 1e9), depth_m * 1000.0, 0.0)
+    # What the depth PNG will hold: pixels whose quantised depth is 0 are invalid for BOP.
+    depth_valid = np.round(depth_mm / depth_scale) > 0
+    rgb = composite_over(rgba, srgb_to_linear(np.asarray(spec.background_rgb)))
+    poses = instance_poses(spec)
+    if len(poses) != 1:
+        raise ValueError("annotate: frames with several instances need per-instance model depth passes")
+    gts, infos, masks, masks_visib = [], [], [], []
+    for gt_id, (obj_id, R, t) in enumerate(poses):
+        model = models_by_id[obj_id]
+        mask = np.rint(index_pass) == gt_id + 1
+        # Alone in the frame, the instance's own depth is the scene depth on its silhouette.
+        model_depth = np.where(mask, depth_mm, 0.0)
+        mask_v = visib_mask(model_depth, depth_mm, visib_delta_mm, K=spec.K) & mask
+        canvas = full_silhouette_canvas(mask, model.vertices, model.faces, spec.K, R, t)
+        infos.append(gt_info_entry(canvas, mask_v, depth_valid))
+        gts.append({"cam_R_m2c": as_rotation(R).reshape(-1).tolist(), "cam_t_m2c": t.tolist(), "obj_id": int(obj_id)})
+        masks.append(mask)
+        masks_visib.append(mask_v)
+    camera = {
+        "cam_K": np.asarray(spec.K, float).reshape(-1).tolist(),
+        "depth_scale": float(depth_scale),
+        "cam_R_w2c": np.asarray(spec.R_w2c, float).reshape(-1).tolist(),
+        "cam_t_w2c": np.asarray(spec.t_w2c, float).reshape(-1).tolist(),
+    }
+    labels = {"view": spec.view_info, "background_rgb": spec.background_rgb, "ambient": spec.ambient,
+              "lights": [vars(l) if not isinstance(l, dict) else l for l in spec.lights]}
+    return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels)
+
+
+def write_frame(shard_dir: Path, im_id: int, ann: FrameAnnotations, jpeg_quality: int, depth_scale: float) -> dict:
+    """Write the frame's image files into ``shard_dir`` and return its JSON fragment.
+
+    The caller stores the fragment last (atomically), so a frame counts as done only when all of its
+    files exist.
+
+    Example: ``frag = write_frame(tmp_shard, 0, ann, 95, 0.1)``.
+    """
+    shard_dir = Path(shard_dir)
+    for sub in ("rgb", "depth", "mask", "mask_visib"):
+        (shard_dir / sub).mkdir(parents=True, exist_ok=True)
+    bop_io.save_rgb(bop_io.rgb_path(shard_dir, im_id), ann.rgb, jpeg_quality=jpeg_quality)
+    bop_io.save_depth(bop_io.depth_path(shard_dir, im_id), ann.depth_mm, depth_scale)
+    for gt_id, (m, mv) in enumerate(zip(ann.masks, ann.masks_visib)):
+        bop_io.save_mask(bop_io.mask_path(shard_dir, im_id, gt_id), m)
+        bop_io.save_mask(bop_io.mask_visib_path(shard_dir, im_id, gt_id), mv)
+    return {"scene_camera": ann.scene_camera, "scene_gt": ann.scene_gt, "scene_gt_info": ann.scene_gt_info,
+            "labels": ann.labels}

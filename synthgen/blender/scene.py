@@ -1,0 +1,270 @@
+"""Build a Blender scene once and re-pose it per frame (the only bpy user, with ``worker``).
+
+Blender units are metres; synthgen's mm values are converted here. Every scene object is parented
+to a root empty that carries the fy/fx anisotropy (see ``geometry.blender_camera_intrinsics``).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import bpy
+import numpy as np
+import OpenEXR
+from mathutils import Matrix
+
+from ..annotate import srgb_to_linear
+from ..geometry import blender_camera_intrinsics, camera_anisotropy_matrix, opencv_to_blender_camera
+from ..sampling import FrameSpec
+
+MM = 0.001
+GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
+
+
+class RenderSetupError(RuntimeError):
+    """The renderer cannot be configured as the recipe asks (e.g. no GPU for render.device=gpu)."""
+
+
+def _pose_matrix(R, t_mm) -> Matrix:
+    M = np.eye(4)
+    M[:3, :3] = np.asarray(R, float).reshape(3, 3)
+    M[:3, 3] = np.asarray(t_mm, float).reshape(3) * MM
+    return Matrix(M.tolist())
+
+
+def enable_gpu() -> str:
+    """Switch Cycles to the first GPU backend that has a device; returns the backend name.
+
+    Example: ``enable_gpu()  # 'OPTIX' on an NVIDIA machine``.
+    """
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    for backend in GPU_BACKENDS:
+        try:
+            prefs.compute_device_type = backend
+        except TypeError:
+            continue
+        prefs.get_devices()
+        gpus = [d for d in prefs.devices if d.type == backend]
+        if gpus:
+            for d in prefs.devices:
+                d.use = d.type == backend
+            return backend
+    raise RenderSetupError("render.device=gpu: Cycles found no GPU (tried " + ", ".join(GPU_BACKENDS) + ")")
+
+
+class BlenderScene:
+    """A reusable scene: models loaded once, camera/objects/lights/region updated per frame.
+
+    Example::
+
+        scene = BlenderScene(cfg, models, threads=2)
+        rgba, depth_m, index = scene.render(spec)
+    """
+
+    def __init__(self, cfg, models: list, threads: int, max_lights: int | None = None):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        self.cfg = cfg
+        self.scene = bpy.context.scene
+        self.exr_path = Path(tempfile.mkdtemp(prefix="synthgen-exr-")) / "frame.exr"
+        self._configure_render(threads)
+        self.root = bpy.data.objects.new("synthgen_root", None)
+        self.scene.collection.objects.link(self.root)
+        self._build_camera()
+        self._build_world()
+        self.objects = {m.obj_id: self._add_model(m) for m in models}
+        self.lights = [self._add_light(i) for i in range(max_lights or cfg.lights.count_max)]
+
+    # -- one-time setup -------------------------------------------------------------------------
+    def _configure_render(self, threads: int) -> None:
+        sc, r = self.scene, self.cfg.render
+        sc.render.engine = "CYCLES"
+        sc.cycles.device = "CPU"
+        if r.device == "gpu":
+            enable_gpu()
+            sc.cycles.device = "GPU"
+        sc.cycles.samples = r.samples
+        sc.cycles.use_adaptive_sampling = r.adaptive_threshold > 0
+        if r.adaptive_threshold > 0:
+            sc.cycles.adaptive_threshold = r.adaptive_threshold
+        sc.cycles.use_denoising = r.denoise
+        if r.denoise:
+            sc.cycles.denoiser = "OPENIMAGEDENOISE"
+        sc.cycles.max_bounces = r.max_bounces
+        sc.render.threads_mode = "FIXED"
+        sc.render.threads = max(1, threads)
+        sc.render.use_persistent_data = True
+        sc.render.film_transparent = True
+        sc.render.resolution_x = self.cfg.camera.width
+        sc.render.resolution_y = self.cfg.camera.height
+        sc.render.resolution_percentage = 100
+        sc.render.pixel_aspect_x = sc.render.pixel_aspect_y = 1.0
+        sc.render.use_crop_to_border = False
+        sc.view_settings.view_transform = "Standard"
+        layer = sc.view_layers[0]
+        layer.use_pass_z = True
+        layer.use_pass_object_index = True
+        im = sc.render.image_settings
+        im.media_type = "MULTI_LAYER_IMAGE"
+        im.file_format = "OPEN_EXR_MULTILAYER"
+        im.color_depth = "32"
+        im.exr_codec = "ZIP"
+        sc.render.filepath = str(self.exr_path)
+
+    def _build_camera(self) -> None:
+        cam_data = bpy.data.cameras.new("synthgen_camera")
+        self.camera = bpy.data.objects.new("synthgen_camera", cam_data)
+        self.scene.collection.objects.link(self.camera)
+        self.scene.camera = self.camera
+        cam_data.clip_start = 0.01
+        cam_data.clip_end = 1000.0
+
+    def _build_world(self) -> None:
+        world = bpy.data.worlds.new("synthgen_world")
+        world.use_nodes = True
+        self.scene.world = world
+        self.world_bg = world.node_tree.nodes["Background"]
+
+    def _add_model(self, model):
+        mesh = bpy.data.meshes.new(f"obj_{model.obj_id:06d}")
+        mesh.from_pydata((np.asarray(model.vertices) * MM).tolist(), [], np.asarray(model.faces).tolist())
+        mesh.update()
+        if hasattr(mesh, "shade_smooth"):
+            mesh.shade_smooth()
+        mat = bpy.data.materials.new(f"mat_{model.obj_id:06d}")
+        mat.use_nodes = True
+        nodes, links = mat.node_tree.nodes, mat.node_tree.links
+        bsdf = nodes["Principled BSDF"]
+        bsdf.inputs["Roughness"].default_value = 0.6
+        if model.uv is not None and model.texture is not None:
+            self._attach_texture(mesh, model, nodes, links, bsdf)
+        elif model.vertex_colors is not None:
+            attr = mesh.color_attributes.new(name="Col", type="FLOAT_COLOR", domain="POINT")
+            lin = srgb_to_linear(np.asarray(model.vertex_colors, float)[:, :3] / 255.0)
+            rgba = np.concatenate([lin, np.ones((len(lin), 1))], axis=1).astype(np.float32)
+            attr.data.foreach_set("color", rgba.ravel())
+            node = nodes.new("ShaderNodeAttribute")
+            node.attribute_name = "Col"
+            links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
+        mesh.materials.append(mat)
+        obj = bpy.data.objects.new(f"obj_{model.obj_id:06d}", mesh)
+        self.scene.collection.objects.link(obj)
+        obj.parent = self.root
+        obj.hide_render = True
+        return obj
+
+    @staticmethod
+    def _attach_texture(mesh, model, nodes, links, bsdf) -> None:
+        uv_layer = mesh.uv_layers.new(name="UVMap")
+        loop_vertex = np.empty(len(mesh.loops), dtype=np.int32)
+        mesh.loops.foreach_get("vertex_index", loop_vertex)
+        uv_layer.data.foreach_set("uv", np.asarray(model.uv, np.float32)[loop_vertex].ravel())
+        tex = np.asarray(model.texture)
+        h, w = tex.shape[:2]
+        image = bpy.data.images.new(f"tex_{model.obj_id:06d}", width=w, height=h, alpha=True)
+        rgba = np.concatenate([tex[..., :3] / 255.0, np.ones((h, w, 1))], axis=2)
+        # Blender images store rows bottom-up.
+        image.pixels.foreach_set(np.ascontiguousarray(rgba[::-1]).astype(np.float32).ravel())
+        image.pack()
+        node = nodes.new("ShaderNodeTexImage")
+        node.image = image
+        links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
+
+    def _add_light(self, i: int):
+        data = bpy.data.lights.new(f"synthgen_light_{i}", type="POINT")
+        data.shadow_soft_size = 0.05
+        obj = bpy.data.objects.new(f"synthgen_light_{i}", data)
+        self.scene.collection.objects.link(obj)
+        obj.parent = self.root
+        obj.hide_render = True
+        return obj
+
+    # -- per frame -------------------------------------------------------------------------------
+    def apply(self, spec: FrameSpec) -> None:
+        """Pose camera, objects and lights, and set region and seed for ``spec``.
+
+        Example: ``scene.apply(spec)``.
+        """
+        K = np.asarray(spec.K, float)
+        params = blender_camera_intrinsics(K, spec.width, spec.height)
+        cam = self.camera.data
+        cam.sensor_fit = params["sensor_fit"]
+        cam.sensor_width = params["sensor_width"]
+        cam.lens = params["lens"]
+        cam.shift_x = params["shift_x"]
+        cam.shift_y = params["shift_y"]
+        cam_matrix = opencv_to_blender_camera(np.asarray(spec.R_w2c), np.asarray(spec.t_w2c) * MM)
+        self.camera.matrix_world = Matrix(cam_matrix.tolist())
+        self.root.matrix_world = Matrix(camera_anisotropy_matrix(cam_matrix, params["y_scale"]).tolist())
+        for obj in self.objects.values():
+            obj.hide_render = True
+        for gt_id, placement in enumerate(spec.objects):
+            obj = self.objects[placement.obj_id]
+            obj.hide_render = False
+            obj.matrix_parent_inverse = Matrix.Identity(4)
+            obj.matrix_basis = _pose_matrix(placement.R_m2w, placement.t_m2w)
+            obj.pass_index = gt_id + 1
+        for light, spec_light in zip(self.lights, spec.lights + [None] * len(self.lights)):
+            light.hide_render = spec_light is None
+            if spec_light is not None:
+                light.matrix_parent_inverse = Matrix.Identity(4)
+                light.matrix_basis = _pose_matrix(np.eye(3), spec_light.position)
+                light.data.energy = spec_light.energy
+                light.data.color = spec_light.color
+        self.world_bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+        self.world_bg.inputs["Strength"].default_value = spec.ambient
+        self._set_region(spec)
+        self.scene.cycles.seed = spec.render_seed
+
+    def _set_region(self, spec: FrameSpec) -> None:
+        r = self.scene.render
+        if spec.region is None:
+            r.use_border = False
+            return
+        x0, y0, x1, y1 = spec.region
+        r.use_border = True
+        r.border_min_x, r.border_max_x = x0 / spec.width, x1 / spec.width
+        # Blender's border y runs bottom-up.
+        r.border_min_y, r.border_max_y = 1.0 - y1 / spec.height, 1.0 - y0 / spec.height
+
+    def render(self, spec: FrameSpec):
+        """Render ``spec``; returns ``(rgba (H,W,4) linear premultiplied, depth_m (H,W), index (H,W))``.
+
+        Example: ``rgba, depth_m, index = scene.render(spec)``.
+        """
+        self.apply(spec)
+        bpy.ops.render.render(write_still=True)
+        return read_passes(self.exr_path, spec.width, spec.height)
+
+    def close(self) -> None:
+        """Remove the temporary EXR folder. Example: ``scene.close()``."""
+        if self.exr_path.exists():
+            os.remove(self.exr_path)
+        os.rmdir(self.exr_path.parent)
+
+
+def read_passes(path: Path, width: int, height: int):
+    """Read Combined RGBA, Depth and Object Index from Blender's multilayer EXR (one part per pass).
+
+    Example: ``rgba, z, idx = read_passes(Path("frame.exr"), 640, 480)``.
+    """
+    channels = {}
+    with OpenEXR.File(str(path), separate_channels=False) as f:
+        for part in f.parts:
+            for name, ch in part.channels.items():
+                channels[name] = ch.pixels
+    rgba = _find(channels, "Combined")
+    depth = _find(channels, "Depth")
+    index = _find(channels, "Object Index")
+    if rgba.shape[:2] != (height, width):
+        raise RuntimeError(f"EXR {path} has size {rgba.shape[1]}x{rgba.shape[0]}, expected {width}x{height}")
+    return np.asarray(rgba, np.float32), np.asarray(depth, np.float32).reshape(height, width), \
+        np.asarray(index, np.float32).reshape(height, width)
+
+
+def _find(channels: dict, pass_name: str) -> np.ndarray:
+    for name, pixels in channels.items():
+        if pass_name in name and "Noisy" not in name:
+            return pixels
+    raise RuntimeError(f"render pass '{pass_name}' missing from EXR (have {sorted(channels)})")

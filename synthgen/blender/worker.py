@@ -1,0 +1,98 @@
+"""Render worker process: ``python -m synthgen.blender.worker``, driven by JSON lines on stdin.
+
+Protocol (one JSON object per line):
+
+* in  ``{"type": "setup", "recipe": YAML, "models_dir": PATH, "threads": N}``  -> out ``{"event": "ready"}``
+* in  ``{"type": "render", "shard_dir": PATH, "frames": [FrameSpec dicts]}``
+  -> out ``{"event": "frame", "index": I}`` per frame, then ``{"event": "done"}``
+* in  ``{"type": "exit"}``
+* on failure: out ``{"event": "error", "message": "..."}`` and exit code 1.
+
+Blender prints to the process's stdout from C; the protocol therefore uses a duplicate of the
+original stdout, and fd 1 is pointed at the log file named by ``SYNTHGEN_WORKER_LOG``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import traceback
+from pathlib import Path
+
+
+def _open_protocol_channel():
+    proto = os.fdopen(os.dup(1), "w", buffering=1)
+    log = os.environ.get("SYNTHGEN_WORKER_LOG") or os.devnull
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    os.dup2(fd, 1)
+    os.close(fd)
+    sys.stdout = os.fdopen(1, "w", buffering=1)
+    return proto
+
+
+def write_fragment(shard_dir: Path, im_id: int, fragment: dict) -> None:
+    """Store a frame's JSON fragment atomically; its presence marks the frame complete.
+
+    Example: ``write_fragment(tmp_shard, 3, frag)``.
+    """
+    frag_dir = Path(shard_dir) / "frag"
+    frag_dir.mkdir(parents=True, exist_ok=True)
+    tmp = frag_dir / f".{im_id:06d}.json.tmp"
+    tmp.write_text(json.dumps(fragment))
+    os.replace(tmp, frag_dir / f"{im_id:06d}.json")
+
+
+def serve(proto, stdin) -> int:
+    """Answer protocol messages until ``exit`` or end of input. Example: ``serve(proto, sys.stdin)``."""
+    from omegaconf import OmegaConf
+
+    from ..annotate import annotate, write_frame
+    from ..models import load_models
+    from ..sampling import FrameSpec
+    from .scene import BlenderScene
+
+    def send(**event):
+        proto.write(json.dumps(event) + "\n")
+        proto.flush()
+
+    scene = models = cfg = None
+    for line in stdin:
+        msg = json.loads(line)
+        if msg["type"] == "setup":
+            cfg = OmegaConf.create(msg["recipe"])
+            models = {m.obj_id: m for m in load_models(msg["models_dir"])}
+            scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"])
+            send(event="ready")
+        elif msg["type"] == "render":
+            shard_dir = Path(msg["shard_dir"])
+            for frame in msg["frames"]:
+                spec = FrameSpec.from_dict(frame)
+                rgba, depth_m, index = scene.render(spec)
+                ann = annotate(spec, rgba, depth_m, index, models, cfg.output.depth_scale, cfg.output.visib_delta_mm)
+                frag = write_frame(shard_dir, spec.im_id, ann, cfg.output.jpeg_quality, cfg.output.depth_scale)
+                write_fragment(shard_dir, spec.im_id, frag)
+                send(event="frame", index=spec.index)
+            send(event="done")
+        elif msg["type"] == "exit":
+            break
+    if scene is not None:
+        scene.close()
+    return 0
+
+
+def main() -> int:
+    """Entry point of the worker process. Example: ``python -m synthgen.blender.worker``."""
+    proto = _open_protocol_channel()
+    try:
+        return serve(proto, sys.stdin)
+    except Exception as exc:  # report any failure to the parent in one line, full trace in the log
+        traceback.print_exc(file=sys.stdout)
+        message = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        proto.write(json.dumps({"event": "error", "message": message}) + "\n")
+        proto.flush()
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

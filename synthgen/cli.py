@@ -1,0 +1,95 @@
+"""The ``synthgen`` command line.
+
+    synthgen render recipe=linemod out=DIR num_images=N frames_per_shard=F seed=S workers=W key.sub=value ...
+    synthgen validate DIR
+    synthgen aspects --mesh ape.ply [--out DIR] ...
+
+Bad input prints one line ``synthgen: error: ...`` on stderr and exits with 2, before anything is written.
+"""
+
+from __future__ import annotations
+
+import sys
+
+USAGE = """usage: synthgen <command> [args]
+
+commands:
+  render   recipe=NAME [key=value ...]   render a BOP dataset (see README for keys)
+  validate DIR                           check a dataset against the BOP layout and semantics
+  aspects  --mesh PATH [...]             viewpoint aspects and keypoints of a mesh
+"""
+
+
+def _error(message: str, code: int = 2) -> int:
+    print(f"synthgen: error: {message}", file=sys.stderr)
+    return code
+
+
+def cmd_render(args: list[str]) -> int:
+    """``synthgen render``: parse key=value arguments, validate the recipe, render. Returns the exit code."""
+    from .config import RecipeError, load_recipe
+    from .executor import WorkerError
+    from .models import ModelError
+    from .sampling import SamplingError
+    from .shards import OutputError
+
+    if any(a in ("-h", "--help") for a in args):
+        print(USAGE)
+        return 0
+    recipe = "linemod"
+    overrides = []
+    for a in args:
+        if a.startswith("recipe="):
+            recipe = a.split("=", 1)[1]
+        else:
+            overrides.append(a)
+    try:
+        cfg = load_recipe(recipe, overrides)
+        from .render import render_dataset
+
+        summary = render_dataset(cfg)
+    except (RecipeError, OutputError, ModelError, SamplingError) as exc:
+        return _error(str(exc))
+    except WorkerError as exc:
+        return _error(str(exc), 1)
+    except KeyboardInterrupt:
+        return _error("interrupted; complete shards are kept, re-run the same command to resume", 130)
+    print(f"dataset: {summary.out.resolve()}")
+    print(f"images: {summary.images_total} in {summary.shards_total} shard(s), {summary.images_rendered} rendered now")
+    print(f"time: {summary.seconds:.1f} s, {summary.images_per_second:.2f} images/s")
+    return 0
+
+
+def cmd_validate(args: list[str]) -> int:
+    """``synthgen validate DIR``: exit 0 when valid, 1 listing every problem, 2 on usage errors."""
+    from . import validate
+
+    if len(args) != 1 or args[0].startswith("-"):
+        return _error("usage: synthgen validate DIR")
+    return validate.main(args)
+
+
+def cmd_aspects(args: list[str]) -> int:
+    """``synthgen aspects``: delegated to :func:`synthgen.aspects.main`."""
+    from . import aspects
+
+    return aspects.main(args)
+
+
+COMMANDS = {"render": cmd_render, "validate": cmd_validate, "aspects": cmd_aspects}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Dispatch ``synthgen <command>``. Example: ``main(["render", "recipe=linemod", "num_images=2"])``."""
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    command = COMMANDS.get(argv[0])
+    if command is None:
+        return _error(f"unknown command '{argv[0]}' (commands: {', '.join(COMMANDS)})")
+    return command(argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,158 @@
+"""Local executor: W long-lived Blender worker processes fed with chunks of frames.
+
+Each worker builds its scene once and renders every chunk it is given; chunks come from a shared
+queue so fast workers take more. Output does not depend on W, because every frame is a pure
+function of (seed, index) and is written to its own files.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+
+class WorkerError(RuntimeError):
+    """A render worker failed; the message carries the worker's one-line reason and its log path."""
+
+
+@dataclass
+class Chunk:
+    """Frames of one shard for one worker call."""
+
+    shard: int
+    shard_dir: str
+    frames: list
+
+
+class WorkerProcess:
+    """One ``python -m synthgen.blender.worker`` subprocess speaking the JSON-lines protocol.
+
+    Example::
+
+        w = WorkerProcess(log_path, setup_msg)
+        w.render(chunk, on_frame=print)
+        w.close()
+    """
+
+    def __init__(self, log_path: Path, setup: dict):
+        self.log_path = Path(log_path)
+        env = dict(os.environ, SYNTHGEN_WORKER_LOG=str(self.log_path))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "synthgen.blender.worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=open(self.log_path, "ab"), env=env, text=True, bufsize=1)
+        self._send(setup)
+        self._expect("ready")
+
+    def _send(self, msg: dict) -> None:
+        try:
+            self.proc.stdin.write(json.dumps(msg) + "\n")
+            self.proc.stdin.flush()
+        except BrokenPipeError:
+            self._fail("worker exited unexpectedly")
+
+    def _next_event(self) -> dict:
+        line = self.proc.stdout.readline()
+        if not line:
+            code = self.proc.wait()
+            self._fail(f"worker exited with code {code}")
+        event = json.loads(line)
+        if event.get("event") == "error":
+            self._fail(event.get("message", "unknown error"))
+        return event
+
+    def _expect(self, name: str) -> None:
+        event = self._next_event()
+        if event.get("event") != name:
+            self._fail(f"protocol error: expected {name}, got {event}")
+
+    def _fail(self, reason: str):
+        raise WorkerError(f"render worker failed: {reason} (log: {self.log_path})")
+
+    def render(self, chunk: Chunk, on_frame: Callable[[int], None]) -> None:
+        """Render a chunk, calling ``on_frame(index)`` as each frame completes."""
+        self._send({"type": "render", "shard_dir": chunk.shard_dir, "frames": chunk.frames})
+        while True:
+            event = self._next_event()
+            if event["event"] == "frame":
+                on_frame(event["index"])
+            elif event["event"] == "done":
+                return
+
+    def close(self) -> None:
+        """Ask the worker to exit, killing it if it does not within a few seconds."""
+        if self.proc.poll() is None:
+            try:
+                self._send({"type": "exit"})
+                self.proc.wait(timeout=10)
+            except (WorkerError, subprocess.TimeoutExpired, OSError):
+                self.kill()
+
+    def kill(self) -> None:
+        """Kill the worker process at once."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def run_local(chunks: list[Chunk], workers: int, setup: dict, log_dir: Path,
+              on_frame: Callable[[int, int], None]) -> None:
+    """Render ``chunks`` on ``workers`` processes; ``on_frame(shard, index)`` runs under a lock.
+
+    The first failure stops every worker and is re-raised; KeyboardInterrupt kills the workers.
+
+    Example: ``run_local(chunks, 2, setup_msg, Path("out/.synthgen_tmp/logs"), on_frame)``.
+    """
+    log_dir.mkdir(parents=True, exist_ok=True)
+    todo: queue.Queue = queue.Queue()
+    for c in chunks:
+        todo.put(c)
+    lock = threading.Lock()
+    errors: list[BaseException] = []
+    procs: list[WorkerProcess] = []
+    stop = threading.Event()
+
+    def loop(slot: int) -> None:
+        try:
+            proc = WorkerProcess(log_dir / f"worker-{slot}.log", setup)
+            with lock:
+                procs.append(proc)
+            while not stop.is_set():
+                try:
+                    chunk = todo.get_nowait()
+                except queue.Empty:
+                    break
+
+                def frame_done(index: int, shard=chunk.shard) -> None:
+                    with lock:
+                        on_frame(shard, index)
+
+                proc.render(chunk, frame_done)
+            proc.close()
+        except BaseException as exc:  # collected and re-raised in the calling thread
+            with lock:
+                errors.append(exc)
+            stop.set()
+
+    threads = [threading.Thread(target=loop, args=(i,), daemon=True) for i in range(min(workers, len(chunks)))]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            while t.is_alive():
+                t.join(timeout=0.2)
+    except KeyboardInterrupt:
+        stop.set()
+        for p in procs:
+            p.kill()
+        raise
+    if errors:
+        for p in procs:
+            p.kill()
+        raise errors[0]

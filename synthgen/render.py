@@ -1,0 +1,118 @@
+"""``synthgen render``: plan frames, run Blender workers, complete shards atomically.
+
+Example::
+
+    from synthgen.config import load_recipe
+    from synthgen.render import render_dataset
+    summary = render_dataset(load_recipe("linemod", ["num_images=10", "out=/tmp/lm"]))
+    print(summary.images_per_second)
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from tqdm import tqdm
+
+from . import shards
+from .config import to_yaml
+from .executor import Chunk, run_local
+from .models import load_models, write_bop_models
+from .sampling import plan_frame
+
+MAX_CHUNK = 25
+
+
+@dataclass
+class RenderSummary:
+    """What a render run did."""
+
+    out: Path
+    images_total: int
+    images_rendered: int
+    shards_total: int
+    seconds: float
+
+    @property
+    def images_per_second(self) -> float:
+        """Rendered images per wall-clock second of this run."""
+        return self.images_rendered / self.seconds if self.seconds > 0 else 0.0
+
+
+def hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    """Convex-hull vertices of a point set (what bounds the silhouette), mm.
+
+    Example: ``hull_vertices(model.vertices).shape``.
+    """
+    try:
+        return np.asarray(trimesh.convex.convex_hull(vertices).vertices)
+    except Exception:  # degenerate (flat) models: all vertices bound the silhouette just as well
+        return np.asarray(vertices)
+
+
+def make_chunks(cfg, plans, root: Path, models_by_id: dict, hulls: dict, workers: int) -> list[Chunk]:
+    """Split pending frames of every shard into chunks sized to keep ``workers`` busy.
+
+    Example: ``make_chunks(cfg, shards.plan_shards(root, cfg), root, models, hulls, 2)``.
+    """
+    pending = sum(len(p.pending) for p in plans)
+    size = max(1, min(MAX_CHUNK, -(-pending // max(1, workers))))
+    chunks = []
+    for plan in plans:
+        tmp = shards.tmp_shard_dir(root, cfg.output.split, plan.shard)
+        for start in range(0, len(plan.pending), size):
+            frames = [plan_frame(cfg, models_by_id, hulls, i).to_dict() for i in plan.pending[start:start + size]]
+            chunks.append(Chunk(plan.shard, str(tmp), frames))
+    return chunks
+
+
+def render_dataset(cfg) -> RenderSummary:
+    """Render (or resume) the dataset described by ``cfg``; returns a :class:`RenderSummary`."""
+    start = time.perf_counter()
+    root = Path(cfg.out)
+    models = load_models(cfg.objects.source, unit=cfg.objects.unit,
+                         obj_ids=list(cfg.objects.obj_ids) if cfg.objects.obj_ids is not None else None)
+    models_by_id = {m.obj_id: m for m in models}
+    hulls = {m.obj_id: hull_vertices(m.vertices) for m in models}
+    # Plan the first frame before touching the disk: impossible view settings fail here, nothing written.
+    plan_frame(cfg, models_by_id, hulls, 0)
+    shards.prepare_output(root, cfg)
+    models_dir = root / "models"
+    if not (models_dir / "models_info.json").is_file():
+        write_bop_models(models, models_dir)
+    shards.write_camera_json(root, cfg)
+    plans = shards.plan_shards(root, cfg)
+    total = cfg.num_images
+    remaining = {p.shard: len(p.pending) for p in plans}
+    for plan in plans:  # frames all rendered by an interrupted run, shard never moved into place
+        if not shards.final_shard_dir(root, cfg.output.split, plan.shard).is_dir() and not plan.pending:
+            shards.finalize_shard(root, cfg.output.split, plan.shard, [i % cfg.frames_per_shard for i in plan.indices])
+    workers = cfg.workers
+    threads = cfg.render.threads or max(1, (os.cpu_count() or 1) // workers)
+    chunks = make_chunks(cfg, plans, root, models_by_id, hulls, workers)
+    to_render = sum(len(c.frames) for c in chunks)
+    setup = {"type": "setup", "recipe": to_yaml(cfg), "models_dir": str(models_dir), "threads": threads}
+    bar = tqdm(total=total, initial=total - to_render, unit="img", desc=f"render {cfg.name}",
+               disable=not cfg.progress, dynamic_ncols=True)
+    by_shard = {p.shard: p for p in plans}
+
+    def on_frame(shard: int, index: int) -> None:
+        bar.update(1)
+        remaining[shard] -= 1
+        if remaining[shard] == 0:
+            plan = by_shard[shard]
+            shards.finalize_shard(root, cfg.output.split, shard, [i % cfg.frames_per_shard for i in plan.indices])
+
+    try:
+        if chunks:
+            run_local(chunks, workers, setup, root / shards.TMP_DIR / "logs", on_frame)
+    finally:
+        bar.close()
+    shards.cleanup_tmp(root)
+    return RenderSummary(root, total, to_render, len(plans), time.perf_counter() - start)
+

@@ -1,0 +1,151 @@
+"""Output folder ownership, shard planning, and atomic shard completion (pure Python, no bpy).
+
+A shard is rendered in ``DIR/.synthgen_tmp/<split>/<shard:06d>/`` — outside ``<split>/`` so BOP tools
+never see it — one frame at a time; each frame's JSON fragment is written last, so a frame is done
+exactly when its fragment exists. When every frame is done the scene_*.json files are assembled and
+the folder is renamed into ``DIR/<split>/<shard:06d>`` in one ``os.rename``: a shard is whole or absent.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from . import __version__, bop_io
+from .config import content_fingerprint, to_yaml
+
+META_FILE = "synthgen_dataset.json"
+RECIPE_FILE = "synthgen_recipe.yaml"
+LABELS_FILE = "synthgen_labels.json"
+TMP_DIR = ".synthgen_tmp"
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot be used as asked (foreign content, different recipe...)."""
+
+
+@dataclass
+class ShardPlan:
+    """One shard: its id, the global image indices it holds, and which of them still need rendering."""
+
+    shard: int
+    indices: list
+    pending: list
+
+    @property
+    def complete(self) -> bool:
+        """True when the shard needs no rendering. Example: ``plan.complete``."""
+        return not self.pending
+
+
+def shard_count(num_images: int, frames_per_shard: int) -> int:
+    """Number of shards for ``num_images``. Example: ``shard_count(2500, 1000) == 3``."""
+    return -(-num_images // frames_per_shard)
+
+
+def final_shard_dir(root: Path, split: str, shard: int) -> Path:
+    """Where a finished shard lives. Example: ``final_shard_dir(Path("out"), "train_pbr", 0)``."""
+    return bop_io.shard_dir(root, split, shard)
+
+
+def tmp_shard_dir(root: Path, split: str, shard: int) -> Path:
+    """Where a shard is built before it is moved into place. Example: ``tmp_shard_dir(root, "train_pbr", 0)``."""
+    return Path(root) / TMP_DIR / split / f"{shard:06d}"
+
+
+def done_frames(tmp_dir: Path) -> set:
+    """im_ids whose fragment exists in a shard's temporary folder. Example: ``done_frames(tmp)``."""
+    frag = Path(tmp_dir) / "frag"
+    return {int(p.stem) for p in frag.glob("[0-9]*.json")} if frag.is_dir() else set()
+
+
+def plan_shards(root: Path, cfg) -> list[ShardPlan]:
+    """Shard plans for the dataset at ``root``: complete shards have no pending frames.
+
+    Example: ``[p.shard for p in plan_shards(Path(cfg.out), cfg) if not p.complete]``.
+    """
+    plans = []
+    fps, split = cfg.frames_per_shard, cfg.output.split
+    for shard in range(shard_count(cfg.num_images, fps)):
+        indices = list(range(shard * fps, min(cfg.num_images, (shard + 1) * fps)))
+        if final_shard_dir(root, split, shard).is_dir():
+            plans.append(ShardPlan(shard, indices, []))
+            continue
+        done = done_frames(tmp_shard_dir(root, split, shard))
+        plans.append(ShardPlan(shard, indices, [i for i in indices if i % fps not in done]))
+    return plans
+
+
+def read_meta(root: Path) -> dict | None:
+    """The dataset's ``synthgen_dataset.json``, or None. Example: ``read_meta(Path("out/linemod"))``."""
+    path = Path(root) / META_FILE
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def prepare_output(root: Path, cfg) -> str:
+    """Claim ``root`` for ``cfg``; returns "new" or "resume".
+
+    Refuses a non-empty folder that is not a synthgen dataset, and a dataset of a different recipe
+    unless ``overwrite=true`` (which deletes only synthgen datasets, never foreign folders).
+
+    Example: ``prepare_output(Path(cfg.out), cfg)``.
+    """
+    root = Path(root)
+    fingerprint = content_fingerprint(cfg)
+    meta = read_meta(root)
+    if root.exists() and not root.is_dir():
+        raise OutputError(f"out={root}: exists and is not a folder")
+    if meta is None and root.is_dir() and any(root.iterdir()):
+        raise OutputError(f"out={root}: folder is not empty and holds no synthgen dataset; choose another out=")
+    if meta is not None and meta.get("fingerprint") != fingerprint:
+        if not cfg.overwrite:
+            raise OutputError(
+                f"out={root}: holds a dataset of a different recipe ('{meta.get('recipe')}', seed "
+                f"{meta.get('seed')}); choose another out= or pass overwrite=true to replace it")
+        shutil.rmtree(root)
+        meta = None
+    if meta is not None:
+        return "resume"
+    root.mkdir(parents=True, exist_ok=True)
+    (root / RECIPE_FILE).write_text(to_yaml(cfg))
+    info = {"synthgen_version": __version__, "recipe": cfg.name, "seed": cfg.seed,
+            "num_images": cfg.num_images, "frames_per_shard": cfg.frames_per_shard,
+            "split": cfg.output.split, "fingerprint": fingerprint}
+    tmp = root / (META_FILE + ".tmp")
+    tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
+    tmp.rename(root / META_FILE)
+    return "new"
+
+
+def write_camera_json(root: Path, cfg) -> None:
+    """Write BOP ``camera.json`` from the recipe's camera. Example: ``write_camera_json(root, cfg)``."""
+    c = cfg.camera
+    bop_io.save_json(Path(root) / "camera.json", {
+        "cx": float(c.cx), "cy": float(c.cy), "depth_scale": float(cfg.output.depth_scale),
+        "fx": float(c.fx), "fy": float(c.fy), "height": int(c.height), "width": int(c.width)})
+
+
+def finalize_shard(root: Path, split: str, shard: int, im_ids: list) -> Path:
+    """Assemble scene_*.json and the labels sidecar from fragments and move the shard into place.
+
+    Example: ``finalize_shard(root, "train_pbr", 0, list(range(1000)))``.
+    """
+    tmp = tmp_shard_dir(root, split, shard)
+    frags = {i: json.loads((tmp / "frag" / f"{i:06d}.json").read_text()) for i in im_ids}
+    for name in ("scene_camera", "scene_gt", "scene_gt_info"):
+        bop_io.save_json(tmp / f"{name}.json", {str(i): frags[i][name] for i in im_ids})
+    bop_io.save_json(tmp / LABELS_FILE, {str(i): frags[i]["labels"] for i in im_ids})
+    shutil.rmtree(tmp / "frag")
+    final = final_shard_dir(root, split, shard)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp.rename(final)
+    return final
+
+
+def cleanup_tmp(root: Path) -> None:
+    """Remove the temporary tree once every shard is complete. Example: ``cleanup_tmp(root)``."""
+    tmp = Path(root) / TMP_DIR
+    if tmp.is_dir():
+        shutil.rmtree(tmp)

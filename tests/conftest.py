@@ -1,0 +1,40 @@
+"""Shared fixtures: tiny datasets rendered once per test session with real Blender."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+# Small images keep the suite fast; K is LINEMOD's scaled to 160x120 and the camera moves closer so
+# objects still cover a few thousand pixels.
+TINY = [
+    "camera.width=160", "camera.height=120", "camera.fx=143.1", "camera.fy=143.4", "camera.cx=81.2",
+    "camera.cy=60.3", "views.r_min=330", "views.r_max=450", "views.lookat_jitter_mm=10", "views.margin_px=2",
+    "render.samples=8", "render.denoise=false", "progress=false",
+]
+
+
+def tiny_overrides(out: Path, *extra: str) -> list[str]:
+    """Overrides for a tiny linemod dataset in ``out``."""
+    return [f"out={out}", *TINY, *extra]
+
+
+def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``synthgen`` in a subprocess and capture its output."""
+    return subprocess.run([sys.executable, "-m", "synthgen.cli", *args], capture_output=True, text=True,
+                          cwd=cwd or ROOT, timeout=timeout, env=dict(os.environ))
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tmp_path_factory) -> Path:
+    """6 images in shards of 4 (so 2 shards), all builtin objects, rendered with workers=1."""
+    out = tmp_path_factory.mktemp("tiny") / "ds"
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=6", "frames_per_shard=4", "workers=1"))
+    assert result.returncode == 0, result.stderr
+    return out

@@ -1,0 +1,149 @@
+"""Rendered ground truth against independent geometry (real Blender renders, tiny images)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from synthgen import bop_io
+from synthgen.geometry import as_rotation, invert, project_points, transform_points
+from synthgen.models import load_models, sample_texture
+from synthgen.raster import rasterize
+from synthgen.validate import validate_dataset
+
+from .conftest import run_cli, tiny_overrides
+
+pytestmark = pytest.mark.bpy
+
+
+def frames(root: Path):
+    """Yield (shard_dir, im_id, K, gt, gt_info) for every annotation of a dataset."""
+    for shard in sorted((root / "train_pbr").iterdir()):
+        cams = bop_io.load_json(shard / "scene_camera.json")
+        gts = bop_io.load_json(shard / "scene_gt.json")
+        infos = bop_io.load_json(shard / "scene_gt_info.json")
+        for im_id in sorted(gts, key=int):
+            K = np.asarray(cams[im_id]["cam_K"]).reshape(3, 3)
+            for gt_id, (gt, info) in enumerate(zip(gts[im_id], infos[im_id])):
+                yield shard, int(im_id), gt_id, K, gt, info
+
+
+def load(root: Path):
+    models = {m.obj_id: m for m in load_models(root / "models")}
+    cam = json.loads((root / "camera.json").read_text())
+    return models, cam
+
+
+def test_layout_and_validate(tiny_dataset):
+    assert sorted(p.name for p in (tiny_dataset / "train_pbr").iterdir()) == ["000000", "000001"]
+    assert not (tiny_dataset / ".synthgen_tmp").exists()
+    assert validate_dataset(tiny_dataset) == []
+    result = run_cli("validate", str(tiny_dataset))
+    assert result.returncode == 0, result.stdout + result.stderr
+    shard0 = bop_io.load_json(tiny_dataset / "train_pbr" / "000000" / "scene_gt.json")
+    assert sorted(shard0, key=int) == ["0", "1", "2", "3"]
+    shard1 = bop_io.load_json(tiny_dataset / "train_pbr" / "000001" / "scene_gt.json")
+    assert sorted(shard1, key=int) == ["0", "1"]
+    meta = json.loads((tiny_dataset / "synthgen_dataset.json").read_text())
+    assert meta["seed"] == 0 and meta["synthgen_version"]
+    assert (tiny_dataset / "synthgen_recipe.yaml").read_text().startswith("name: linemod")
+
+
+def test_masks_match_independent_zbuffer(tiny_dataset):
+    models, cam = load(tiny_dataset)
+    W, H = cam["width"], cam["height"]
+    for shard, im_id, gt_id, K, gt, info in frames(tiny_dataset):
+        m = models[gt["obj_id"]]
+        R, t = as_rotation(gt["cam_R_m2c"]), np.asarray(gt["cam_t_m2c"])
+        mask = bop_io.load_mask(bop_io.mask_path(shard, im_id, gt_id))
+        ras = rasterize(m.vertices, m.faces, K, R, t, W, H)
+        sil = ras.depth > 0
+        iou = (mask & sil).sum() / (mask | sil).sum()
+        assert iou >= 0.95, (shard.name, im_id, iou)
+        # Visible vertices (on the z-buffer surface) must project inside the rendered mask.
+        uv, z = project_points(m.vertices, K, R, t)
+        px = np.rint(uv).astype(int)
+        inside = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
+        px, z = px[inside], z[inside]
+        zbuf = ras.depth[px[:, 1], px[:, 0]]
+        visible = (zbuf > 0) & (np.abs(z - zbuf) < 1.0)
+        hit = mask[px[visible, 1], px[visible, 0]]
+        assert visible.sum() > 50 and hit.mean() >= 0.99, (shard.name, im_id, hit.mean())
+
+
+def test_depth_lies_on_mesh_surface(tiny_dataset):
+    models, cam = load(tiny_dataset)
+    for shard, im_id, gt_id, K, gt, info in frames(tiny_dataset):
+        m = models[gt["obj_id"]]
+        depth = bop_io.load_depth(bop_io.depth_path(shard, im_id), cam["depth_scale"])
+        mask = bop_io.load_mask(bop_io.mask_path(shard, im_id, gt_id))
+        assert ((depth > 0) == mask).all()
+        v, u = np.nonzero(depth > 0)
+        d = depth[v, u]
+        pts_cam = np.stack([(u - K[0, 2]) / K[0, 0] * d, (v - K[1, 2]) / K[1, 1] * d, d], axis=1)
+        R, t = as_rotation(gt["cam_R_m2c"]), np.asarray(gt["cam_t_m2c"])
+        pts_model = transform_points(pts_cam, *invert(R, t))
+        mesh = trimesh.Trimesh(m.vertices, m.faces, process=False)
+        _, dist, _ = trimesh.proximity.closest_point(mesh, pts_model)
+        tol = 1.0 + 0.01 * d
+        assert (dist <= tol).mean() == 1.0, (shard.name, im_id, dist.max())
+
+
+def test_gt_info_recomputed_from_masks(tiny_dataset):
+    _, cam = load(tiny_dataset)
+    for shard, im_id, gt_id, K, gt, info in frames(tiny_dataset):
+        mask = bop_io.load_mask(bop_io.mask_path(shard, im_id, gt_id))
+        visib = bop_io.load_mask(bop_io.mask_visib_path(shard, im_id, gt_id))
+        depth = bop_io.load_depth(bop_io.depth_path(shard, im_id), cam["depth_scale"])
+        ys, xs = np.nonzero(visib)
+        assert info["bbox_visib"] == [xs.min(), ys.min(), xs.max() - xs.min(), ys.max() - ys.min()]
+        ys, xs = np.nonzero(mask)  # the sampler keeps objects inside the image: nothing truncated
+        assert info["bbox_obj"] == [xs.min(), ys.min(), xs.max() - xs.min(), ys.max() - ys.min()]
+        assert info["px_count_all"] == mask.sum()
+        assert info["px_count_visib"] == visib.sum()
+        assert info["px_count_valid"] == (mask & (depth > 0)).sum()
+        assert info["visib_fract"] == pytest.approx(visib.sum() / mask.sum())
+
+
+def test_centroid_matches_opencv_projection_to_a_tenth_of_a_pixel(tmp_path):
+    """The half-pixel trap: a large object's rendered mask centroid must equal the OpenCV raster's."""
+    out = tmp_path / "big"
+    result = run_cli("render", "recipe=linemod", f"out={out}", "camera.width=240", "camera.height=180",
+                     "camera.fx=430.1", "camera.fy=431.3", "camera.cx=117.3", "camera.cy=92.6",
+                     "views.r_min=300", "views.r_max=330", "views.lookat_jitter_mm=0", "views.margin_px=0",
+                     "render.samples=4", "render.denoise=false", "num_images=2", "progress=false",
+                     "objects.obj_ids=[1,2]")
+    assert result.returncode == 0, result.stderr
+    models, cam = load(out)
+    for shard, im_id, gt_id, K, gt, info in frames(out):
+        m = models[gt["obj_id"]]
+        mask = bop_io.load_mask(bop_io.mask_path(shard, im_id, gt_id))
+        sil = rasterize(m.vertices, m.faces, K, as_rotation(gt["cam_R_m2c"]), np.asarray(gt["cam_t_m2c"]),
+                        cam["width"], cam["height"]).depth > 0
+        assert mask.sum() > 3000
+        c_render = np.array(np.nonzero(mask)).mean(axis=1)
+        c_raster = np.array(np.nonzero(sil)).mean(axis=1)
+        assert np.abs(c_render - c_raster).max() < 0.1, (c_render, c_raster)
+
+
+def test_object_colours_show_in_render(tiny_dataset):
+    """Vertex colours (and the textured model's texture) reach the render: rendered pixel colours
+    correlate with the model's albedo rasterised independently at the GT pose."""
+    models, cam = load(tiny_dataset)
+    for shard, im_id, gt_id, K, gt, info in frames(tiny_dataset):
+        m = models[gt["obj_id"]]
+        colors = m.vertex_colors if m.vertex_colors is not None else sample_texture(m.texture, m.uv)
+        ras = rasterize(m.vertices, m.faces, K, as_rotation(gt["cam_R_m2c"]), np.asarray(gt["cam_t_m2c"]),
+                        cam["width"], cam["height"], vertex_colors=colors, shade=False)
+        rgb = bop_io.load_rgb(bop_io.rgb_path(shard, im_id)).astype(float)
+        mask = bop_io.load_mask(bop_io.mask_path(shard, im_id, gt_id))
+        import cv2
+        inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & (ras.depth > 0)
+        rendered = rgb[inner].ravel()
+        albedo = ras.rgb[inner].astype(float).ravel()
+        corr = np.corrcoef(rendered, albedo)[0, 1]
+        assert corr > 0.5, (gt["obj_id"], corr)
