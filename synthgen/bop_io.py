@@ -1,0 +1,340 @@
+"""BOP dataset file I/O: JSON in bop_toolkit's layout, depth/mask/RGB images and scenewise paths.
+
+All writers create missing parent folders and write atomically (a temporary file in the same
+folder, then ``os.replace``), so a crashed or killed writer never leaves a truncated file behind
+under the final name.
+
+Image conventions:
+
+* depth: uint16 PNG holding ``round(depth_mm / depth_scale)``; ``depth_mm = value * depth_scale``;
+  0 means "no depth".
+* masks: uint8 PNG with values 0 / 255, read back as ``value > 0``.
+* RGB: arrays are RGB in memory (OpenCV's BGR order is handled here), JPEG or PNG by extension.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "save_json",
+    "load_json",
+    "save_depth",
+    "load_depth",
+    "save_mask",
+    "load_mask",
+    "save_rgb",
+    "load_rgb",
+    "shard_dir",
+    "rgb_path",
+    "depth_path",
+    "mask_path",
+    "mask_visib_path",
+    "scene_camera_path",
+    "scene_gt_path",
+    "scene_gt_info_path",
+    "camera_path",
+    "models_info_path",
+    "model_path",
+]
+
+UINT16_MAX = 65535
+
+
+# ----------------------------------------------------------------------------------------- atomic
+
+
+def _atomic_write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+# ------------------------------------------------------------------------------------------- JSON
+
+
+def _json_default(obj):
+    """Make numpy scalars/arrays JSON serialisable."""
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
+
+
+def _dumps(value) -> str:
+    return json.dumps(value, sort_keys=True, default=_json_default, allow_nan=False)
+
+
+def _key_order(key):
+    """Sort integer-like keys numerically before any other keys (sorted as strings)."""
+    s = str(key)
+    try:
+        return (0, int(s), "")
+    except ValueError:
+        return (1, 0, s)
+
+
+def _format_json(data) -> str:
+    """bop_toolkit ``inout.save_json`` text: one top-level entry per line, compact values."""
+    if isinstance(data, dict):
+        items = sorted(((str(k), v) for k, v in data.items()), key=lambda kv: _key_order(kv[0]))
+        lines = [f"  {json.dumps(k)}: {_dumps(v)}" for k, v in items]
+        return "{\n" + ",\n".join(lines) + ("\n" if lines else "") + "}"
+    if isinstance(data, (list, tuple)):
+        lines = [f"  {_dumps(v)}" for v in data]
+        return "[\n" + ",\n".join(lines) + ("\n" if lines else "") + "]"
+    return _dumps(data)
+
+
+def save_json(path, data) -> None:
+    """Save ``data`` as JSON in the BOP layout (as bop_toolkit's ``inout.save_json``).
+
+    A top-level dict is written with its keys sorted (numerically for integer keys / integer
+    strings), one ``"key": value`` entry per line, each value on one line with sorted nested keys;
+    a top-level list gets one element per line. Numpy scalars and arrays are converted; NaN/inf
+    raise ``ValueError``. The write is atomic.
+
+    Example: ``save_json(shard / "scene_gt.json", {0: [{"obj_id": 1, "cam_R_m2c": R9, "cam_t_m2c": t3}]})``.
+    """
+    _atomic_write_bytes(path, _format_json(data).encode("utf-8"))
+
+
+def _keys_to_int(pairs):
+    return {(int(k) if k.lstrip("-").isdigit() else k): v for k, v in pairs}
+
+
+def load_json(path, keys_to_int: bool = False):
+    """Load a JSON file; with ``keys_to_int`` integer-string dict keys (at any depth) become ints.
+
+    Example: ``scene_gt = load_json(shard / "scene_gt.json", keys_to_int=True)[0]``.
+    """
+    with open(path, "r", encoding="utf-8") as f:
+        if keys_to_int:
+            return json.load(f, object_pairs_hook=_keys_to_int)
+        return json.load(f)
+
+
+# ----------------------------------------------------------------------------------------- images
+
+
+def _encode(path, im: np.ndarray, params=()) -> bytes:
+    ext = Path(path).suffix.lower()
+    if not ext:
+        raise ValueError(f"{path}: no file extension to choose an image format")
+    ok, buf = cv2.imencode(ext, im, list(params))
+    if not ok:
+        raise ValueError(f"{path}: OpenCV could not encode a {im.dtype} {im.shape} image as {ext}")
+    return buf.tobytes()
+
+
+def _read(path, flags) -> np.ndarray:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such image")
+    im = cv2.imread(str(path), flags)
+    if im is None:
+        raise ValueError(f"{path}: OpenCV could not decode the image")
+    return im
+
+
+def save_depth(path, depth_mm: np.ndarray, depth_scale: float) -> None:
+    """Save a depth map in mm as a uint16 PNG of ``round(depth_mm / depth_scale)`` (0 stays 0).
+
+    Raises ``ValueError`` for a non-positive ``depth_scale``, negative or non-finite depths, or a
+    maximum depth that would overflow 65535 (the message names the max depth and the limit).
+
+    Example: ``save_depth(depth_path(shard, 0), depth_mm, depth_scale=0.1)``.
+    """
+    depth_scale = float(depth_scale)
+    if not (depth_scale > 0 and np.isfinite(depth_scale)):
+        raise ValueError(f"{path}: depth_scale must be a positive number, got {depth_scale}")
+    d = np.asarray(depth_mm, dtype=np.float64)
+    if d.ndim != 2:
+        raise ValueError(f"{path}: depth must be a 2-D (H, W) array, got shape {d.shape}")
+    if not np.all(np.isfinite(d)):
+        raise ValueError(f"{path}: depth contains NaN or inf; set missing depth to 0")
+    if d.size and d.min() < 0:
+        raise ValueError(f"{path}: depth contains negative values (min {d.min()} mm)")
+    q = np.round(d / depth_scale)
+    if q.size and q.max() > UINT16_MAX:
+        raise ValueError(
+            f"{path}: max depth {d.max():.3f} mm overflows uint16 at depth_scale {depth_scale} "
+            f"(largest storable depth {UINT16_MAX * depth_scale:.3f} mm); use a larger depth_scale"
+        )
+    _atomic_write_bytes(path, _encode(path, q.astype(np.uint16)))
+
+
+def load_depth(path, depth_scale: float) -> np.ndarray:
+    """Load a BOP depth PNG as float64 millimetres (``value * depth_scale``; 0 = no depth).
+
+    Example: ``depth_mm = load_depth(depth_path(shard, 0), scene_camera[0]["depth_scale"])``.
+    """
+    im = _read(path, cv2.IMREAD_UNCHANGED)
+    if im.ndim != 2:
+        raise ValueError(f"{path}: depth image has {im.shape[2]} channels, expected 1")
+    return im.astype(np.float64) * float(depth_scale)
+
+
+def save_mask(path, mask: np.ndarray) -> None:
+    """Save a boolean mask as a 0/255 uint8 PNG.
+
+    Example: ``save_mask(mask_visib_path(shard, im_id, gt_id), visib)``.
+    """
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"{path}: mask must be 2-D (H, W), got shape {m.shape}")
+    _atomic_write_bytes(path, _encode(path, np.where(m > 0, 255, 0).astype(np.uint8)))
+
+
+def load_mask(path) -> np.ndarray:
+    """Load a mask PNG as a bool (H, W) array (``value > 0``).
+
+    Example: ``visib = load_mask(mask_visib_path(shard, 0, 0))``.
+    """
+    im = _read(path, cv2.IMREAD_UNCHANGED)
+    if im.ndim == 3:
+        im = im.max(axis=2)
+    return im > 0
+
+
+def save_rgb(path, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
+    """Save an RGB uint8 (H, W, 3) image (or a gray (H, W) one) as JPEG or PNG by extension.
+
+    Example: ``save_rgb(rgb_path(shard, 0), image_rgb, jpeg_quality=95)``.
+    """
+    im = np.asarray(rgb)
+    if im.dtype != np.uint8:
+        raise ValueError(f"{path}: RGB image must be uint8, got {im.dtype}")
+    if im.ndim == 3 and im.shape[2] == 3:
+        im = cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGB2BGR)
+    elif im.ndim != 2:
+        raise ValueError(f"{path}: RGB image must be (H, W, 3) or (H, W), got shape {im.shape}")
+    ext = Path(path).suffix.lower()
+    if ext in (".jpg", ".jpeg"):
+        params = (cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality))
+    elif ext == ".png":
+        params = ()
+    else:
+        raise ValueError(f"{path}: unsupported RGB extension {ext!r} (use .jpg, .jpeg or .png)")
+    _atomic_write_bytes(path, _encode(path, im, params))
+
+
+def load_rgb(path) -> np.ndarray:
+    """Load an image as RGB uint8 (H, W, 3).
+
+    Example: ``rgb = load_rgb(rgb_path(shard, 0))``.
+    """
+    return cv2.cvtColor(_read(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+# ------------------------------------------------------------------------------------------ paths
+
+
+def shard_dir(root, split: str, shard_id: int) -> Path:
+    """Folder of one scenewise shard: ``root/split/{shard_id:06d}``.
+
+    Example: ``shard_dir("out/lm", "train_pbr", 3)  # out/lm/train_pbr/000003``.
+    """
+    return Path(root) / split / f"{int(shard_id):06d}"
+
+
+def rgb_path(shard_dir, im_id: int, ext: str = "jpg") -> Path:
+    """``shard_dir/rgb/{im_id:06d}.{ext}`` (``ext`` with or without the dot).
+
+    Example: ``rgb_path(shard, 7)  # .../rgb/000007.jpg``.
+    """
+    return Path(shard_dir) / "rgb" / f"{int(im_id):06d}.{ext.lstrip('.')}"
+
+
+def depth_path(shard_dir, im_id: int) -> Path:
+    """``shard_dir/depth/{im_id:06d}.png``.
+
+    Example: ``depth_path(shard, 7)  # .../depth/000007.png``.
+    """
+    return Path(shard_dir) / "depth" / f"{int(im_id):06d}.png"
+
+
+def mask_path(shard_dir, im_id: int, gt_id: int) -> Path:
+    """``shard_dir/mask/{im_id:06d}_{gt_id:06d}.png`` (full silhouette).
+
+    Example: ``mask_path(shard, 7, 0)  # .../mask/000007_000000.png``.
+    """
+    return Path(shard_dir) / "mask" / f"{int(im_id):06d}_{int(gt_id):06d}.png"
+
+
+def mask_visib_path(shard_dir, im_id: int, gt_id: int) -> Path:
+    """``shard_dir/mask_visib/{im_id:06d}_{gt_id:06d}.png`` (visible part).
+
+    Example: ``mask_visib_path(shard, 7, 1)  # .../mask_visib/000007_000001.png``.
+    """
+    return Path(shard_dir) / "mask_visib" / f"{int(im_id):06d}_{int(gt_id):06d}.png"
+
+
+def scene_camera_path(shard_dir) -> Path:
+    """``shard_dir/scene_camera.json``.
+
+    Example: ``load_json(scene_camera_path(shard), keys_to_int=True)``.
+    """
+    return Path(shard_dir) / "scene_camera.json"
+
+
+def scene_gt_path(shard_dir) -> Path:
+    """``shard_dir/scene_gt.json``.
+
+    Example: ``load_json(scene_gt_path(shard), keys_to_int=True)``.
+    """
+    return Path(shard_dir) / "scene_gt.json"
+
+
+def scene_gt_info_path(shard_dir) -> Path:
+    """``shard_dir/scene_gt_info.json``.
+
+    Example: ``load_json(scene_gt_info_path(shard), keys_to_int=True)``.
+    """
+    return Path(shard_dir) / "scene_gt_info.json"
+
+
+def camera_path(root) -> Path:
+    """``root/camera.json``.
+
+    Example: ``cam = load_json(camera_path("out/lm"))``.
+    """
+    return Path(root) / "camera.json"
+
+
+def models_info_path(root) -> Path:
+    """``root/models/models_info.json``.
+
+    Example: ``info = load_json(models_info_path("out/lm"), keys_to_int=True)``.
+    """
+    return Path(root) / "models" / "models_info.json"
+
+
+def model_path(root, obj_id: int) -> Path:
+    """``root/models/obj_{obj_id:06d}.ply``.
+
+    Example: ``model_path("out/lm", 1)  # out/lm/models/obj_000001.ply``.
+    """
+    return Path(root) / "models" / f"obj_{int(obj_id):06d}.ply"

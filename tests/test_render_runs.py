@@ -1,0 +1,110 @@
+"""Whole-run behaviour of ``synthgen render``: determinism, resume after a kill, bad input."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from synthgen.validate import validate_dataset
+
+from .conftest import ROOT, run_cli, tiny_overrides
+
+pytestmark = pytest.mark.bpy
+
+SAME_AS_TINY = ("num_images=6", "frames_per_shard=4")
+RUN_ONLY_KEYS = ("out:", "workers:")
+
+
+def dataset_digest(root: Path) -> dict:
+    """sha256 of every file under ``root``; the saved recipe is compared without run-only keys."""
+    digest = {}
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        data = path.read_bytes()
+        if path.name == "synthgen_recipe.yaml":
+            data = b"\n".join(l for l in data.splitlines() if not l.decode().startswith(RUN_ONLY_KEYS))
+        digest[str(path.relative_to(root))] = hashlib.sha256(data).hexdigest()
+    return digest
+
+
+def test_two_workers_give_identical_dataset(tiny_dataset, tmp_path):
+    out = tmp_path / "w2"
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY, "workers=2"))
+    assert result.returncode == 0, result.stderr
+    assert dataset_digest(out) == dataset_digest(tiny_dataset)
+
+
+def test_rerun_of_complete_dataset_renders_nothing(tiny_dataset):
+    before = dataset_digest(tiny_dataset)
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(tiny_dataset, *SAME_AS_TINY))
+    assert result.returncode == 0, result.stderr
+    assert "0 rendered now" in result.stdout
+    assert dataset_digest(tiny_dataset) == before
+
+
+def test_kill_mid_run_then_resume_is_identical(tiny_dataset, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "synthgen.cli", "render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    partial = out / ".synthgen_tmp" / "train_pbr" / "000001" / "frag" / "000000.json"
+    deadline = time.time() + 300
+    while not partial.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its Blender workers, mid-way through shard 1
+    proc.wait()
+    visible = sorted(p.name for p in (out / "train_pbr").iterdir())
+    assert visible in (["000000"], ["000000", "000001"])
+    if visible == ["000000"]:
+        assert partial.exists()  # half of shard 1 exists, but only in the hidden temporary tree
+    assert validate_dataset(out) == []
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY))
+    assert result.returncode == 0, result.stderr
+    assert dataset_digest(out) == dataset_digest(tiny_dataset)
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("render.sampels=4", "render.samples"),
+    ("render.samples=lots", "render.samples"),
+    ("render.samples=-3", "render.samples"),
+    ("views.r_min=900 views.r_max=700", "views.r_min"),
+    ("objects.source=/no/such/folder", "objects.source"),
+    ("recipe=linemd", "linemod"),
+    ("views.r_min=1 views.r_max=2 views.max_tries=3", "views.max_tries"),
+    ("objects.obj_ids=[99]", "99"),
+])
+def test_bad_input_one_line_exit_2_nothing_written(tmp_path, override, needle):
+    out = tmp_path / "never"
+    result = run_cli("render", *([] if override.startswith("recipe=") else ["recipe=linemod"]),
+                     *override.split(), f"out={out}", "progress=false")
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("synthgen: error:") and needle in lines[0], result.stderr
+    assert not out.exists()
+
+
+def test_refuses_other_recipe_and_foreign_folders(tiny_dataset, tmp_path):
+    before = dataset_digest(tiny_dataset)
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(tiny_dataset, *SAME_AS_TINY, "seed=5"))
+    assert result.returncode == 2 and "different recipe" in result.stderr and "overwrite=true" in result.stderr
+    assert dataset_digest(tiny_dataset) == before
+    foreign = tmp_path / "photos"
+    foreign.mkdir()
+    (foreign / "holiday.jpg").write_bytes(b"not ours")
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(foreign, "num_images=1", "overwrite=true"))
+    assert result.returncode == 2 and "not empty" in result.stderr
+    assert (foreign / "holiday.jpg").read_bytes() == b"not ours"
+
+
+def test_overwrite_replaces_a_synthgen_dataset(tmp_path):
+    out = tmp_path / "ds"
+    assert run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=1")).returncode == 0
+    first = dataset_digest(out)
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=1", "seed=3", "overwrite=true"))
+    assert result.returncode == 0, result.stderr
+    assert dataset_digest(out) != first and validate_dataset(out) == []
