@@ -56,7 +56,8 @@ def cmd_render(args: list[str]) -> int:
         return _error("interrupted; complete shards are kept, re-run the same command to resume", 130)
     print(f"dataset: {summary.out.resolve()}")
     print(f"images: {summary.images_total} in {summary.shards_total} shard(s), {summary.images_rendered} rendered now")
-    print(f"time: {summary.seconds:.1f} s, {summary.images_per_second:.2f} images/s")
+    print(f"time: {summary.seconds:.1f} s, {summary.images_per_second:.2f} images/s, "
+          f"peak worker RSS {summary.peak_worker_rss_mb:.0f} MiB")
     return 0
 
 

@@ -43,6 +43,7 @@ class WorkerProcess:
 
     def __init__(self, log_path: Path, setup: dict):
         self.log_path = Path(log_path)
+        self.rss_mb: list[float] = []  # worker RSS after each frame, for memory benchmarks
         env = dict(os.environ, SYNTHGEN_WORKER_LOG=str(self.log_path))
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "synthgen.blender.worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -81,6 +82,7 @@ class WorkerProcess:
         while True:
             event = self._next_event()
             if event["event"] == "frame":
+                self.rss_mb.append(event.get("rss_mb", 0.0))
                 on_frame(event["index"])
             elif event["event"] == "done":
                 return
@@ -102,10 +104,11 @@ class WorkerProcess:
 
 
 def run_local(chunks: list[Chunk], workers: int, setup: dict, log_dir: Path,
-              on_frame: Callable[[int, int], None]) -> None:
+              on_frame: Callable[[int, int], None]) -> list[list[float]]:
     """Render ``chunks`` on ``workers`` processes; ``on_frame(shard, index)`` runs under a lock.
 
-    The first failure stops every worker and is re-raised; KeyboardInterrupt kills the workers.
+    Returns each worker's RSS (MiB) after every frame it rendered. The first failure stops every
+    worker and is re-raised; KeyboardInterrupt kills the workers.
 
     Example: ``run_local(chunks, 2, setup_msg, Path("out/.synthgen_tmp/logs"), on_frame)``.
     """
@@ -156,3 +159,4 @@ def run_local(chunks: list[Chunk], workers: int, setup: dict, log_dir: Path,
         for p in procs:
             p.kill()
         raise errors[0]
+    return [p.rss_mb for p in procs]

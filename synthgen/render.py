@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +37,12 @@ class RenderSummary:
     images_rendered: int
     shards_total: int
     seconds: float
+    worker_rss_mb: list = field(default_factory=list)
+
+    @property
+    def peak_worker_rss_mb(self) -> float:
+        """Largest RSS any worker reached after a frame (MiB); 0 when nothing was rendered."""
+        return max((max(r) for r in self.worker_rss_mb if r), default=0.0)
 
     @property
     def images_per_second(self) -> float:
@@ -108,11 +114,12 @@ def render_dataset(cfg) -> RenderSummary:
             plan = by_shard[shard]
             shards.finalize_shard(root, cfg.output.split, shard, [i % cfg.frames_per_shard for i in plan.indices])
 
+    rss = []
     try:
         if chunks:
-            run_local(chunks, workers, setup, root / shards.TMP_DIR / "logs", on_frame)
+            rss = run_local(chunks, workers, setup, root / shards.TMP_DIR / "logs", on_frame)
     finally:
         bar.close()
     shards.cleanup_tmp(root)
-    return RenderSummary(root, total, to_render, len(plans), time.perf_counter() - start)
+    return RenderSummary(root, total, to_render, len(plans), time.perf_counter() - start, rss)
 

@@ -43,6 +43,18 @@ def write_fragment(shard_dir: Path, im_id: int, fragment: dict) -> None:
     os.replace(tmp, frag_dir / f"{im_id:06d}.json")
 
 
+def current_rss_mb() -> float:
+    """Resident set size of this process in MiB (Linux /proc; 0 where unavailable).
+
+    Example: ``current_rss_mb()``.
+    """
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, ValueError, IndexError):
+        return 0.0
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
 def serve(proto, stdin) -> int:
     """Answer protocol messages until ``exit`` or end of input. Example: ``serve(proto, sys.stdin)``."""
     from omegaconf import OmegaConf
@@ -72,7 +84,7 @@ def serve(proto, stdin) -> int:
                 ann = annotate(spec, rgba, depth_m, index, models, cfg.output.depth_scale, cfg.output.visib_delta_mm)
                 frag = write_frame(shard_dir, spec.im_id, ann, cfg.output.jpeg_quality, cfg.output.depth_scale)
                 write_fragment(shard_dir, spec.im_id, frag)
-                send(event="frame", index=spec.index)
+                send(event="frame", index=spec.index, rss_mb=current_rss_mb())
             send(event="done")
         elif msg["type"] == "exit":
             break
