@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -130,20 +131,28 @@ def test_centroid_matches_opencv_projection_to_a_tenth_of_a_pixel(tmp_path):
         assert np.abs(c_render - c_raster).max() < 0.1, (c_render, c_raster)
 
 
-def test_object_colours_show_in_render(tiny_dataset):
-    """Vertex colours (and the textured model's texture) reach the render: rendered pixel colours
-    correlate with the model's albedo rasterised independently at the GT pose."""
-    models, cam = load(tiny_dataset)
-    for shard, im_id, gt_id, K, gt, info in frames(tiny_dataset):
+@pytest.fixture(scope="module")
+def textured_dataset(tmp_path_factory):
+    """Two images of the builtin textured model only (obj 4, the can)."""
+    out = tmp_path_factory.mktemp("tex") / "ds"
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=2", "objects.obj_ids=[4]"))
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.mark.parametrize("which", ["tiny_dataset", "textured_dataset"])
+def test_object_colours_show_in_render(which, request):
+    """Vertex colours and UV textures reach the render: rendered pixel colours correlate with the
+    model's albedo rasterised independently at the GT pose."""
+    root = request.getfixturevalue(which)
+    models, cam = load(root)
+    for shard, im_id, gt_id, K, gt, info in frames(root):
         m = models[gt["obj_id"]]
         colors = m.vertex_colors if m.vertex_colors is not None else sample_texture(m.texture, m.uv)
         ras = rasterize(m.vertices, m.faces, K, as_rotation(gt["cam_R_m2c"]), np.asarray(gt["cam_t_m2c"]),
                         cam["width"], cam["height"], vertex_colors=colors, shade=False)
         rgb = bop_io.load_rgb(bop_io.rgb_path(shard, im_id)).astype(float)
         mask = bop_io.load_mask(bop_io.mask_path(shard, im_id, gt_id))
-        import cv2
         inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & (ras.depth > 0)
-        rendered = rgb[inner].ravel()
-        albedo = ras.rgb[inner].astype(float).ravel()
-        corr = np.corrcoef(rendered, albedo)[0, 1]
+        corr = np.corrcoef(rgb[inner].ravel(), ras.rgb[inner].astype(float).ravel())[0, 1]
         assert corr > 0.5, (gt["obj_id"], corr)
