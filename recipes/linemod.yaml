@@ -12,6 +12,6 @@ views:
   elevation_max: 90
   direction_sampling: uniform_area
 objects: {source: builtin, unit: mm}
-background: {kind: uniform}
+backgrounds: {kind: uniform}
 render: {samples: 64, denoise: true, region: true}
 output: {depth_scale: 0.1, jpeg_quality: 95, visib_delta_mm: 15}

@@ -14,41 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from . import bop_io
+from .backgrounds import object_rgba, render_over_background
 from .geometry import as_rotation, compose
 from .gt_info import embed_in_canvas, gt_info_entry, visib_mask
 from .raster import silhouette
 from .sampling import FrameSpec, fits_in_image, projected_bbox
-
-
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    """sRGB-encoded values in [0, 1] to linear light.
-
-    Example: ``srgb_to_linear(np.array([0.5]))``.
-    """
-    c = np.asarray(c, np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(c: np.ndarray) -> np.ndarray:
-    """Linear light in [0, 1] to sRGB encoding (Blender's "Standard" view transform).
-
-    Example: ``linear_to_srgb(np.array([0.214]))``.
-    """
-    c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
-    return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(c, 1.0 / 2.4) - 0.055)
-
-
-def composite_over(rgba_premult_linear: np.ndarray, background_linear: np.ndarray) -> np.ndarray:
-    """Composite premultiplied linear RGBA over a linear background (H,W,3 or 3,) and encode 8-bit sRGB.
-
-    Compositing in linear light with premultiplied colour leaves no dark fringe at anti-aliased edges.
-
-    Example: ``rgb = composite_over(rgba, srgb_to_linear(np.array([0.2, 0.4, 0.6])))``.
-    """
-    rgb = rgba_premult_linear[..., :3].astype(np.float64)
-    alpha = np.clip(rgba_premult_linear[..., 3:4].astype(np.float64), 0.0, 1.0)
-    out = rgb + (1.0 - alpha) * np.asarray(background_linear, np.float64)
-    return np.round(linear_to_srgb(out) * 255.0).astype(np.uint8)
 
 
 @dataclass
@@ -63,6 +33,7 @@ class FrameAnnotations:
     scene_gt: list
     scene_gt_info: list
     labels: dict = field(default_factory=dict)
+    object_rgba: np.ndarray | None = None
 
 
 def instance_poses(spec: FrameSpec):
@@ -99,19 +70,21 @@ def full_silhouette_canvas(mask_in_image: np.ndarray, vertices: np.ndarray, face
 
 
 def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass: np.ndarray,
-             models_by_id: dict, depth_scale: float, visib_delta_mm: float) -> FrameAnnotations:
+             models_by_id: dict, depth_scale: float, visib_delta_mm: float, background: np.ndarray,
+             color_match: float = 0.0, keep_object_rgba: bool = False) -> FrameAnnotations:
     """BOP annotations of one rendered frame.
 
     ``rgba``: (H,W,4) linear premultiplied; ``depth_m``: (H,W) planar depth in metres (background
-    >= 1e9); ``index_pass``: (H,W) object pass index, ``gt_id + 1`` for instance ``gt_id``.
+    >= 1e9); ``index_pass``: (H,W) object pass index, ``gt_id + 1`` for instance ``gt_id``;
+    ``background``: (H,W,3) uint8 sRGB image the render is composited over.
 
-    Example: ``ann = annotate(spec, rgba, z, idx, {1: model}, 0.1, 15.0)``.
+    Example: ``ann = annotate(spec, rgba, z, idx, {1: model}, 0.1, 15.0, bg)``.
     """
     hit = index_pass > 0.5
     depth_mm = np.where(hit & (depth_m < 1e9), depth_m * 1000.0, 0.0)
     # What the depth PNG will hold: pixels whose quantised depth is 0 are invalid for BOP.
     depth_valid = np.round(depth_mm / depth_scale) > 0
-    rgb = composite_over(rgba, srgb_to_linear(np.asarray(spec.background_rgb)))
+    rgb = render_over_background(rgba, background, color_match)
     poses = instance_poses(spec)
     if len(poses) != 1:
         raise ValueError("annotate: frames with several instances need per-instance model depth passes")
@@ -135,7 +108,8 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
     }
     labels = {"view": spec.view_info, "background_rgb": spec.background_rgb, "ambient": spec.ambient,
               "lights": [vars(l) if not isinstance(l, dict) else l for l in spec.lights]}
-    return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels)
+    return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels,
+                            object_rgba(rgba) if keep_object_rgba else None)
 
 
 def write_frame(shard_dir: Path, im_id: int, ann: FrameAnnotations, jpeg_quality: int, depth_scale: float) -> dict:
@@ -149,6 +123,8 @@ def write_frame(shard_dir: Path, im_id: int, ann: FrameAnnotations, jpeg_quality
     shard_dir = Path(shard_dir)
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (shard_dir / sub).mkdir(parents=True, exist_ok=True)
+    if ann.object_rgba is not None:
+        bop_io.save_rgba(shard_dir / "rgba" / f"{im_id:06d}.png", ann.object_rgba)
     bop_io.save_rgb(bop_io.rgb_path(shard_dir, im_id), ann.rgb, jpeg_quality=jpeg_quality)
     bop_io.save_depth(bop_io.depth_path(shard_dir, im_id), ann.depth_mm, depth_scale)
     for gt_id, (m, mv) in enumerate(zip(ann.masks, ann.masks_visib)):

@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .annotate import composite_over, linear_to_srgb, srgb_to_linear
+from .color import composite_over, linear_to_srgb, srgb_to_linear
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
@@ -683,3 +683,41 @@ def match_colors(fg_rgb: np.ndarray, alpha: np.ndarray, bg_rgb: np.ndarray, stre
     if fg.dtype == np.uint8:
         return np.round(out * 255.0).astype(np.uint8)
     return out.astype(fg.dtype)
+
+
+BACKGROUND_STREAM = 1  # frame_rng stream reserved for background choice (stream 0 plans the frame)
+
+
+def frame_background(backgrounds_cfg, seed: int, index: int, width: int, height: int, uniform_rgb,
+                     photos: "PhotoBackgrounds | None" = None) -> np.ndarray:
+    """The 8-bit sRGB background of image ``index``, a pure function of (seed, index) and the recipe.
+
+    ``uniform`` fills with ``uniform_rgb`` (the frame plan's colour in [0, 1]); ``photos`` crops from
+    ``photos`` (or uses the procedural generator when ``photos`` is None); ``procedural`` always
+    uses the generator.
+
+    Example: ``bg = frame_background(cfg.backgrounds, cfg.seed, 7, 640, 480, spec.background_rgb, photos)``.
+    """
+    kind = backgrounds_cfg.kind
+    if kind == "uniform":
+        color = np.round(np.clip(np.asarray(uniform_rgb, np.float64), 0, 1) * 255.0).astype(np.uint8)
+        return np.broadcast_to(color, (height, width, 3)).copy()
+    from .sampling import frame_rng
+
+    rng = frame_rng(seed, index, BACKGROUND_STREAM)
+    if kind == "photos" and photos is not None:
+        return photos.background(rng, width, height)
+    return procedural_background(rng, width, height)
+
+
+def render_over_background(rgba_premult_linear: np.ndarray, background_rgb_uint8: np.ndarray,
+                           color_match: float = 0.0) -> np.ndarray:
+    """Final 8-bit sRGB image: the render over its background, with optional colour matching.
+
+    Example: ``rgb = render_over_background(rgba, bg, color_match=0.3)``.
+    """
+    if color_match <= 0:
+        return composite(rgba_premult_linear, background_rgb_uint8)
+    fg = object_rgba(rgba_premult_linear)
+    fg[..., :3] = match_colors(fg[..., :3], fg[..., 3], background_rgb_uint8, color_match)
+    return paste_object(fg, background_rgb_uint8)

@@ -241,6 +241,22 @@ def save_rgb(path, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
     _atomic_write_bytes(path, _encode(path, im, params))
 
 
+def save_rgba(path, rgba: np.ndarray) -> None:
+    """Save a straight-alpha RGBA uint8 (H, W, 4) image as PNG (e.g. the object alone for re-pasting).
+
+    Example: ``save_rgba(shard / "rgba" / "000000.png", object_rgba(render))``.
+    """
+    im = np.asarray(rgba)
+    if im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] != 4:
+        raise ValueError(f"{path}: RGBA image must be uint8 (H, W, 4), got {im.dtype} {im.shape}")
+    _atomic_write_bytes(path, _encode(path, cv2.cvtColor(np.ascontiguousarray(im), cv2.COLOR_RGBA2BGRA)))
+
+
+def load_rgba(path) -> np.ndarray:
+    """Load an RGBA PNG written by :func:`save_rgba` as RGBA uint8. Example: ``load_rgba(p)[..., 3]``."""
+    return cv2.cvtColor(_read(path, cv2.IMREAD_UNCHANGED), cv2.COLOR_BGRA2RGBA)
+
+
 def load_rgb(path) -> np.ndarray:
     """Load an image as RGB uint8 (H, W, 3).
 

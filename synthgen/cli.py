@@ -10,6 +10,7 @@ Bad input prints one line ``synthgen: error: ...`` on stderr and exits with 2, b
 from __future__ import annotations
 
 import sys
+import warnings
 
 USAGE = """usage: synthgen <command> [args]
 
@@ -27,6 +28,7 @@ def _error(message: str, code: int = 2) -> int:
 
 def cmd_render(args: list[str]) -> int:
     """``synthgen render``: parse key=value arguments, validate the recipe, render. Returns the exit code."""
+    from .backgrounds import BackgroundError
     from .config import RecipeError, load_recipe
     from .executor import WorkerError
     from .models import ModelError
@@ -48,7 +50,7 @@ def cmd_render(args: list[str]) -> int:
         from .render import render_dataset
 
         summary = render_dataset(cfg)
-    except (RecipeError, OutputError, ModelError, SamplingError) as exc:
+    except (RecipeError, OutputError, ModelError, SamplingError, BackgroundError) as exc:
         return _error(str(exc))
     except WorkerError as exc:
         return _error(str(exc), 1)
@@ -83,6 +85,7 @@ COMMANDS = {"render": cmd_render, "validate": cmd_validate, "aspects": cmd_aspec
 def main(argv: list[str] | None = None) -> int:
     """Dispatch ``synthgen <command>``. Example: ``main(["render", "recipe=linemod", "num_images=2"])``."""
     argv = sys.argv[1:] if argv is None else argv
+    warnings.formatwarning = lambda message, *args, **kwargs: f"synthgen: warning: {message}\n"
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE)
         return 0 if argv else 2

@@ -89,12 +89,23 @@ class LightsConfig:
 
 
 @dataclass
-class BackgroundConfig:
-    """What goes behind the object. ``uniform``: one random colour per image (sRGB in [color_min, color_max])."""
+class BackgroundsConfig:
+    """What goes behind the object (composited in linear light over the transparent-film render).
+
+    ``uniform``: one random sRGB colour per image in [color_min, color_max]. ``photos``: a random
+    crop of a random image from ``dir`` (any COCO/VOC-like folder, searched recursively), or, when
+    ``dir`` is empty, the embedded procedural clutter generator. ``procedural``: always the generator.
+    ``color_match`` in [0, 1] pulls the object's colour statistics towards the background's.
+    ``save_object_rgba`` also writes ``rgba/{im_id:06d}.png`` (the object alone, straight alpha)
+    so trainers can paste a new background per sample.
+    """
 
     kind: str = "uniform"
+    dir: str = ""
     color_min: float = 0.0
     color_max: float = 1.0
+    color_match: float = 0.0
+    save_object_rgba: bool = False
 
 
 @dataclass
@@ -139,7 +150,7 @@ class Recipe:
     views: ViewsConfig = field(default_factory=ViewsConfig)
     objects: ObjectsConfig = field(default_factory=ObjectsConfig)
     lights: LightsConfig = field(default_factory=LightsConfig)
-    background: BackgroundConfig = field(default_factory=BackgroundConfig)
+    backgrounds: BackgroundsConfig = field(default_factory=BackgroundsConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
@@ -148,7 +159,7 @@ CHOICES = {
     "views.radius_sampling": ("uniform", "volume"),
     "views.direction_sampling": ("uniform_area", "uniform_elevation"),
     "objects.unit": ("mm", "cm", "m"),
-    "background.kind": ("uniform",),
+    "backgrounds.kind": ("uniform", "photos", "procedural"),
     "render.engine": ("cycles",),
     "render.device": ("cpu", "gpu"),
     "output.split": ("train_pbr", "train", "val", "test"),
@@ -305,15 +316,19 @@ def check_values(cfg: DictConfig) -> None:
                       ("views.azimuth_min", "views.azimuth_max"), ("lights.count_min", "lights.count_max"),
                       ("lights.energy_min", "lights.energy_max"), ("lights.distance_min", "lights.distance_max"),
                       ("lights.ambient_min", "lights.ambient_max"),
-                      ("background.color_min", "background.color_max")):
+                      ("backgrounds.color_min", "backgrounds.color_max")):
         _require(OmegaConf.select(cfg, low) <= OmegaConf.select(cfg, high), low,
                  f"{OmegaConf.select(cfg, low)} > {high} = {OmegaConf.select(cfg, high)}")
     v = cfg.views
     _require(-90 <= v.elevation_min and v.elevation_max <= 90, "views.elevation_max", "elevations lie in [-90, 90]")
     _require(v.azimuth_max - v.azimuth_min <= 360, "views.azimuth_max", "azimuth range exceeds 360 degrees")
     _require(0 <= v.inplane_rot_max <= 180, "views.inplane_rot_max", "must lie in [0, 180]")
-    _require(0 <= cfg.background.color_min and cfg.background.color_max <= 1, "background.color_max",
+    _require(0 <= cfg.backgrounds.color_min and cfg.backgrounds.color_max <= 1, "backgrounds.color_max",
              "colours lie in [0, 1]")
+    _require(0 <= cfg.backgrounds.color_match <= 1, "backgrounds.color_match", "must lie in [0, 1]")
+    if cfg.backgrounds.dir:
+        _require(cfg.backgrounds.kind == "photos", "backgrounds.dir", "needs backgrounds.kind=photos")
+        _require(Path(cfg.backgrounds.dir).is_dir(), "backgrounds.dir", f"folder '{cfg.backgrounds.dir}' does not exist")
     _require(1 <= cfg.output.jpeg_quality <= 100, "output.jpeg_quality", "must lie in [1, 100]")
     _require(cfg.output.visib_delta_mm >= 0, "output.visib_delta_mm", "must be >= 0")
     _require(cfg.render.adaptive_threshold < 1, "render.adaptive_threshold", "must be < 1 (0 disables)")

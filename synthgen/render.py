@@ -21,11 +21,13 @@ from tqdm import tqdm
 
 from . import shards
 from .config import to_yaml
+from .backgrounds import PhotoBackgrounds
 from .executor import Chunk, run_local
 from .models import load_models, write_bop_models
 from .sampling import plan_frame
 
 MAX_CHUNK = 25
+MAX_PHOTO_CHECK = 200  # photos decoded up front to fail early on a folder of unreadable files
 
 
 @dataclass
@@ -85,8 +87,11 @@ def render_dataset(cfg) -> RenderSummary:
                          obj_ids=list(cfg.objects.obj_ids) if cfg.objects.obj_ids is not None else None)
     models_by_id = {m.obj_id: m for m in models}
     hulls = {m.obj_id: hull_vertices(m.vertices) for m in models}
-    # Plan the first frame before touching the disk: impossible view settings fail here, nothing written.
+    # Plan the first frame and open the photo folder before touching the disk: impossible settings fail
+    # here and nothing is written.
     plan_frame(cfg, models_by_id, hulls, 0)
+    if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
+        PhotoBackgrounds(cfg.backgrounds.dir).check(sample=MAX_PHOTO_CHECK)
     shards.prepare_output(root, cfg)
     models_dir = root / "models"
     if not (models_dir / "models_info.json").is_file():

@@ -224,7 +224,7 @@ def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int) -> FrameS
     R_w2c, t_w2c, info = sample_camera_pose(rng, cfg.views, K, W, H, pts)
     lights = sample_lights(rng, cfg.lights)
     ambient = float(rng.uniform(cfg.lights.ambient_min, cfg.lights.ambient_max))
-    bg = rng.uniform(cfg.background.color_min, cfg.background.color_max, 3)
+    bg = rng.uniform(cfg.backgrounds.color_min, cfg.backgrounds.color_max, 3)
     region = render_region(pts, K, R_w2c, t_w2c, W, H, cfg.render.region_margin_px) if cfg.render.region else None
     return FrameSpec(
         index=index, shard=index // cfg.frames_per_shard, im_id=index % cfg.frames_per_shard,

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from synthgen.annotate import composite_over, linear_to_srgb, srgb_to_linear
+from synthgen.color import composite_over, linear_to_srgb, srgb_to_linear
 from synthgen.backgrounds import (
     BackgroundError,
     PhotoBackgrounds,

@@ -15,7 +15,7 @@ import numpy as np
 import OpenEXR
 from mathutils import Matrix
 
-from ..annotate import srgb_to_linear
+from ..color import srgb_to_linear
 from ..geometry import blender_camera_intrinsics, camera_anisotropy_matrix, opencv_to_blender_camera
 from ..sampling import FrameSpec
 

@@ -60,6 +60,7 @@ def serve(proto, stdin) -> int:
     from omegaconf import OmegaConf
 
     from ..annotate import annotate, write_frame
+    from ..backgrounds import PhotoBackgrounds, frame_background
     from ..models import load_models
     from ..sampling import FrameSpec
     from .scene import BlenderScene
@@ -68,20 +69,25 @@ def serve(proto, stdin) -> int:
         proto.write(json.dumps(event) + "\n")
         proto.flush()
 
-    scene = models = cfg = None
+    scene = models = cfg = photos = None
     for line in stdin:
         msg = json.loads(line)
         if msg["type"] == "setup":
             cfg = OmegaConf.create(msg["recipe"])
             models = {m.obj_id: m for m in load_models(msg["models_dir"])}
             scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"])
+            if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
+                photos = PhotoBackgrounds(cfg.backgrounds.dir)
             send(event="ready")
         elif msg["type"] == "render":
             shard_dir = Path(msg["shard_dir"])
             for frame in msg["frames"]:
                 spec = FrameSpec.from_dict(frame)
                 rgba, depth_m, index = scene.render(spec)
-                ann = annotate(spec, rgba, depth_m, index, models, cfg.output.depth_scale, cfg.output.visib_delta_mm)
+                bg = frame_background(cfg.backgrounds, cfg.seed, spec.index, spec.width, spec.height,
+                                      spec.background_rgb, photos)
+                ann = annotate(spec, rgba, depth_m, index, models, cfg.output.depth_scale, cfg.output.visib_delta_mm,
+                               bg, cfg.backgrounds.color_match, cfg.backgrounds.save_object_rgba)
                 frag = write_frame(shard_dir, spec.im_id, ann, cfg.output.jpeg_quality, cfg.output.depth_scale)
                 write_fragment(shard_dir, spec.im_id, frag)
                 send(event="frame", index=spec.index, rss_mb=current_rss_mb())
