@@ -108,6 +108,8 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
     }
     labels = {"view": spec.view_info, "background_rgb": spec.background_rgb, "ambient": spec.ambient,
               "lights": [vars(l) if not isinstance(l, dict) else l for l in spec.lights]}
+    if spec.pose_group:
+        labels["pose_group"] = spec.pose_group
     return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels,
                             object_rgba(rgba) if keep_object_rgba else None)
 

@@ -109,6 +109,17 @@ class BackgroundsConfig:
 
 
 @dataclass
+class PoseGroupsConfig:
+    """Pose groups (thesis §5.3.2): each sampled view is rendered ``size`` times, the first as sampled
+    and the others with the object rotated by at most ``max_rotation_deg`` (random axis) and moved by
+    at most ``max_translation_mm``; camera, lights and background stay the same within a group."""
+
+    size: int = 1
+    max_rotation_deg: float = 3.0
+    max_translation_mm: float = 30.0
+
+
+@dataclass
 class RenderConfig:
     """Cycles settings. ``region``: render only the object's projected bbox + margin when possible."""
 
@@ -151,6 +162,7 @@ class Recipe:
     objects: ObjectsConfig = field(default_factory=ObjectsConfig)
     lights: LightsConfig = field(default_factory=LightsConfig)
     backgrounds: BackgroundsConfig = field(default_factory=BackgroundsConfig)
+    pose_groups: PoseGroupsConfig = field(default_factory=PoseGroupsConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
@@ -303,10 +315,10 @@ def check_values(cfg: DictConfig) -> None:
     for key, choices in CHOICES.items():
         value = OmegaConf.select(cfg, key)
         _require(value in choices, key, f"'{value}' is not one of {', '.join(choices)}")
-    for key in ("num_images", "frames_per_shard", "workers", "camera.width", "camera.height",
+    for key in ("num_images", "frames_per_shard", "workers", "camera.width", "camera.height", "pose_groups.size",
                 "render.samples", "views.max_tries", "lights.count_max"):
         _require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
-    for key in ("seed", "views.margin_px", "render.region_margin_px", "render.threads",
+    for key in ("seed", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
                 "render.max_bounces", "lights.count_min", "views.lookat_jitter_mm",
                 "lights.energy_min", "lights.ambient_min", "render.adaptive_threshold"):
         _require(OmegaConf.select(cfg, key) >= 0, key, "must be >= 0")

@@ -162,6 +162,8 @@ class FrameSpec:
     region: list | None = None
     render_seed: int = 0
     view_info: dict = field(default_factory=dict)
+    background_index: int = -1
+    pose_group: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """JSON-ready dict. Example: ``json.dumps(spec.to_dict())``."""
@@ -206,16 +208,51 @@ def render_region(points: np.ndarray, K, R, t, width: int, height: int, margin: 
             int(min(width, np.floor(x1 + 0.5) + 1 + margin)), int(min(height, np.floor(y1 + 0.5) + 1 + margin))]
 
 
+PERTURB_STREAM = 2  # frame_rng stream of pose-group perturbations
+
+
+def random_small_motion(rng: np.random.Generator, max_rotation_deg: float, max_translation_mm: float):
+    """Rotation about a uniformly random axis by an angle in [0, max] and a translation uniform in a ball.
+
+    Returns ``(R, t, angle_deg)``. Example: ``R, t, a = random_small_motion(rng, 3.0, 30.0)``.
+    """
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = float(rng.uniform(0.0, max_rotation_deg))
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    t = direction * max_translation_mm * rng.uniform() ** (1.0 / 3.0)
+    return rotation_about_axis(axis, np.deg2rad(angle)), t, angle
+
+
+def perturb_in_view(rng: np.random.Generator, groups, views, K, width: int, height: int, pts, R_w2c, t_w2c):
+    """A pose-group perturbation ``(R_m2w, t_m2w, info)`` of an object at the world origin that keeps
+    its projection inside the image with ``views.margin_px`` (re-drawn up to ``views.max_tries``).
+
+    Example: ``R, t, info = perturb_in_view(rng, cfg.pose_groups, cfg.views, K, 640, 480, hull, R_w2c, t_w2c)``.
+    """
+    for _ in range(views.max_tries):
+        R, t, angle = random_small_motion(rng, groups.max_rotation_deg, groups.max_translation_mm)
+        R_m2c, t_m2c = R_w2c @ R, R_w2c @ t + t_w2c
+        if fits_in_image(projected_bbox(pts, K, R_m2c, t_m2c), width, height, views.margin_px):
+            return R, t, {"rotation_deg": angle, "translation_mm": t.tolist()}
+    raise SamplingError(f"pose_groups: no perturbation within pose_groups.max_translation_mm="
+                        f"{groups.max_translation_mm} kept the object inside the image; raise views.margin_px")
+
+
 def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int) -> FrameSpec:
     """The full plan of image ``index``: object choice, camera pose, lights, background, render region.
 
     ``models_by_id`` maps obj_id to models (only their ids are used here); ``hull_points`` maps obj_id to
     the convex-hull vertices (mm) used for fitting and the render region. Single-object scenes: the
-    object sits at the world origin with identity rotation, so the world frame is the object frame.
+    object sits at the world origin (identity rotation, world frame = object frame) except for
+    pose-group members, whose object is perturbed while everything else repeats the group's first image.
 
     Example: ``spec = plan_frame(cfg, {1: m}, {1: m.vertices}, 0)``.
     """
-    rng = frame_rng(cfg.seed, index)
+    group_size = cfg.pose_groups.size
+    group, member = divmod(index, group_size)
+    rng = frame_rng(cfg.seed, group)
     ids = sorted(models_by_id)
     obj_id = int(ids[int(rng.integers(len(ids)))])
     K = intrinsics_matrix(cfg.camera)
@@ -225,11 +262,22 @@ def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int) -> FrameS
     lights = sample_lights(rng, cfg.lights)
     ambient = float(rng.uniform(cfg.lights.ambient_min, cfg.lights.ambient_max))
     bg = rng.uniform(cfg.backgrounds.color_min, cfg.backgrounds.color_max, 3)
-    region = render_region(pts, K, R_w2c, t_w2c, W, H, cfg.render.region_margin_px) if cfg.render.region else None
+    render_seed = int(rng.integers(0, 2**31 - 1))
+    R_m2w, t_m2w = np.eye(3), np.zeros(3)
+    group_info = {}
+    if group_size > 1:
+        group_info = {"id": group, "member": member, "size": group_size, "rotation_deg": 0.0,
+                      "translation_mm": [0.0, 0.0, 0.0]}
+        if member > 0:
+            R_m2w, t_m2w, motion = perturb_in_view(frame_rng(cfg.seed, index, PERTURB_STREAM), cfg.pose_groups,
+                                                   cfg.views, K, W, H, pts, R_w2c, t_w2c)
+            group_info.update(motion)
+    R_m2c, t_m2c = R_w2c @ R_m2w, R_w2c @ t_m2w + t_w2c
+    region = render_region(pts, K, R_m2c, t_m2c, W, H, cfg.render.region_margin_px) if cfg.render.region else None
     return FrameSpec(
         index=index, shard=index // cfg.frames_per_shard, im_id=index % cfg.frames_per_shard,
         K=K.tolist(), width=W, height=H, R_w2c=R_w2c.tolist(), t_w2c=t_w2c.tolist(),
-        objects=[ObjectPlacement(obj_id=obj_id, R_m2w=np.eye(3).tolist(), t_m2w=[0.0, 0.0, 0.0])],
+        objects=[ObjectPlacement(obj_id=obj_id, R_m2w=R_m2w.tolist(), t_m2w=t_m2w.tolist())],
         lights=lights, ambient=ambient, background_rgb=bg.tolist(), region=region,
-        render_seed=int(rng.integers(0, 2**31 - 1)), view_info=info,
+        render_seed=render_seed, view_info=info, background_index=group * group_size, pose_group=group_info,
     )

@@ -156,3 +156,27 @@ def test_object_colours_show_in_render(which, request):
         inner = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & (ras.depth > 0)
         corr = np.corrcoef(rgb[inner].ravel(), ras.rgb[inner].astype(float).ravel())[0, 1]
         assert corr > 0.5, (gt["obj_id"], corr)
+
+
+def test_pose_group_members_differ_by_bounded_motion(tmp_path):
+    out = tmp_path / "groups"
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=6", "pose_groups.size=3"))
+    assert result.returncode == 0, result.stderr
+    shard = out / "train_pbr" / "000000"
+    gts = bop_io.load_json(shard / "scene_gt.json")
+    cams = bop_io.load_json(shard / "scene_camera.json")
+    labels = bop_io.load_json(shard / "synthgen_labels.json")
+    for group in range(2):
+        ids = [str(3 * group + m) for m in range(3)]
+        assert [labels[i]["pose_group"]["member"] for i in ids] == [0, 1, 2]
+        assert {labels[i]["pose_group"]["id"] for i in ids} == {group}
+        base = gts[ids[0]][0]
+        for i in ids[1:]:
+            assert cams[i]["cam_R_w2c"] == cams[ids[0]]["cam_R_w2c"]  # the camera does not move
+            R_w2c = as_rotation(cams[i]["cam_R_w2c"])
+            # Object motion in the world frame, recovered from the two GT poses.
+            dR = R_w2c.T @ as_rotation(gts[i][0]["cam_R_m2c"]) @ as_rotation(base["cam_R_m2c"]).T @ R_w2c
+            angle = np.rad2deg(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+            dt = R_w2c.T @ (np.asarray(gts[i][0]["cam_t_m2c"]) - np.asarray(base["cam_t_m2c"]))
+            assert 0 < angle <= 3 + 1e-6 and 0 < np.linalg.norm(dt) <= 30 + 1e-6
+    assert validate_dataset(out) == []

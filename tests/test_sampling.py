@@ -64,3 +64,36 @@ def test_plan_is_pure_function_of_seed_and_index():
     assert plan_frame(other_seed, models, hulls, 1).to_dict() != a[1]
     spec = plan_frame(cfg, models, hulls, 1234)
     assert spec.shard == 1 and spec.im_id == 234
+
+
+def test_pose_groups_perturb_only_the_object_within_bounds():
+    cfg = load_recipe("linemod", ["pose_groups.size=3", "pose_groups.max_rotation_deg=3",
+                                  "pose_groups.max_translation_mm=30"])
+    models = {1: None}
+    hulls = {1: np.random.default_rng(1).uniform(-50, 50, (60, 3))}
+    K = intrinsics_matrix(cfg.camera)
+    for group in range(20):
+        specs = [plan_frame(cfg, models, hulls, 3 * group + m) for m in range(3)]
+        base = specs[0]
+        assert base.pose_group == {"id": group, "member": 0, "size": 3, "rotation_deg": 0.0,
+                                   "translation_mm": [0.0, 0.0, 0.0]}
+        assert np.allclose(base.objects[0].R_m2w, np.eye(3)) and np.allclose(base.objects[0].t_m2w, 0)
+        for m, spec in enumerate(specs[1:], start=1):
+            assert spec.pose_group["id"] == group and spec.pose_group["member"] == m
+            for key in ("R_w2c", "t_w2c", "lights", "ambient", "background_rgb", "render_seed", "background_index"):
+                assert getattr(spec, key) == getattr(base, key), key
+            R = np.asarray(spec.objects[0].R_m2w)
+            angle = np.rad2deg(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+            assert angle <= 3 + 1e-9 and np.isclose(angle, spec.pose_group["rotation_deg"])
+            assert np.linalg.norm(spec.objects[0].t_m2w) <= 30 + 1e-9
+            uv, z = project_points(hulls[1], K, *(
+                np.asarray(spec.R_w2c) @ R, np.asarray(spec.R_w2c) @ np.asarray(spec.objects[0].t_m2w) + spec.t_w2c))
+            assert (z > 0).all() and uv.min() >= 0
+        assert specs[1].objects[0].R_m2w != specs[2].objects[0].R_m2w
+
+
+def test_group_size_one_changes_nothing():
+    cfg = load_recipe("linemod")
+    hulls = {1: np.random.default_rng(1).uniform(-50, 50, (60, 3))}
+    spec = plan_frame(cfg, {1: None}, hulls, 4)
+    assert spec.pose_group == {} and spec.background_index == 4

@@ -84,7 +84,7 @@ def serve(proto, stdin) -> int:
             for frame in msg["frames"]:
                 spec = FrameSpec.from_dict(frame)
                 rgba, depth_m, index = scene.render(spec)
-                bg = frame_background(cfg.backgrounds, cfg.seed, spec.index, spec.width, spec.height,
+                bg = frame_background(cfg.backgrounds, cfg.seed, spec.background_index, spec.width, spec.height,
                                       spec.background_rgb, photos)
                 ann = annotate(spec, rgba, depth_m, index, models, cfg.output.depth_scale, cfg.output.visib_delta_mm,
                                bg, cfg.backgrounds.color_match, cfg.backgrounds.save_object_rgba)
