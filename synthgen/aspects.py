@@ -201,18 +201,23 @@ def visibility_sets(poly_vertices, poly_faces, directions, theta: float = 0.2, d
 # Convex-hull delegate (§4.8.1): ray visibility of hull vertices.
 
 
-RES_FACTOR = 3.0
+RES_FACTOR = 4.0
 
 
 class _SegmentOccluder:
     """Any-hit segment queries against a triangle mesh, pure numpy (uniform grid + cell marching).
 
+    trimesh's ray engines need rtree or embree, which synthgen does not depend on, hence this.
     Triangles are binned into a uniform grid by their bounding boxes inflated by half a cell; a
     segment is sampled every cell length, so every triangle it touches is listed in the cell of one of
-    its samples (exact candidate set, no misses). For a watertight mesh, empty cells are labelled
-    inside/outside (connected components + one parity ray each); a segment with a sample in an empty
-    *inside* cell (farther than ``eps`` from its end) is blocked without triangle tests.
+    its samples (exact candidate set, no misses). Segments are marched from their start in windows
+    of ``WINDOW`` samples and dropped as soon as a hit is found. For a watertight mesh, empty cells
+    are labelled inside/outside (connected components + majority parity of three rays), and up to
+    32 big balls of inside cells are kept: a segment through such a ball, or with a sample in an
+    empty inside cell (farther than ``eps`` from its end), is blocked without triangle tests.
     """
+
+    WINDOW = 8  # fine samples per marching step
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, watertight: bool, res=None):
         V = np.asarray(vertices, np.float64)
@@ -230,7 +235,8 @@ class _SegmentOccluder:
         self.shape = (np.ceil((hi - self.lo) / self.h).astype(np.int64) + 2)
         self.n_cells = int(np.prod(self.shape))
         self.bbox_lo, self.bbox_hi = self.lo, self.lo + self.shape * self.h
-        # Bin triangles by inflated AABB.
+        # Bin triangles by inflated AABB. Triangles whose box spans many cells (long slivers, big CAD
+        # faces) keep only the cells that reach the slab around their plane, so memory stays bounded.
         T = V[F]
         tlo = np.floor((T.min(axis=1) - 0.5 * self.h - self.lo) / self.h).astype(np.int64)
         thi = np.floor((T.max(axis=1) + 0.5 * self.h - self.lo) / self.h).astype(np.int64)
@@ -238,13 +244,34 @@ class _SegmentOccluder:
         thi = np.clip(thi, 0, self.shape - 1)
         ext3 = thi - tlo + 1
         cnt = np.prod(ext3, axis=1)
-        tri = np.repeat(np.arange(len(F)), cnt)
-        k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-        ex = ext3[tri]
-        ix = tlo[tri, 0] + k % ex[:, 0]
-        iy = tlo[tri, 1] + (k // ex[:, 0]) % ex[:, 1]
-        iz = tlo[tri, 2] + k // (ex[:, 0] * ex[:, 1])
-        cell = self._cell_id(ix, iy, iz)
+        nrm = np.cross(self.E1, self.E2)
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+        slab = (0.5 + 0.5 * 3.0**0.5) * self.h  # inflation + half cell diagonal
+        cells, tris = [], []
+        big = cnt > 64
+        groups = [np.nonzero(~big)[0]]
+        if big.any():
+            bi = np.nonzero(big)[0]
+            cs = np.cumsum(cnt[bi])
+            groups += np.split(bi, np.searchsorted(cs, np.arange(4_000_000, int(cs[-1]), 4_000_000)))
+        for g in groups:
+            if len(g) == 0:
+                continue
+            c = cnt[g]
+            tri = np.repeat(g, c)
+            k = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
+            ex = ext3[tri]
+            ix = tlo[tri, 0] + k % ex[:, 0]
+            iy = tlo[tri, 1] + (k // ex[:, 0]) % ex[:, 1]
+            iz = tlo[tri, 2] + k // (ex[:, 0] * ex[:, 1])
+            if g is not groups[0]:
+                ctr = self.lo + (np.stack([ix, iy, iz], axis=1) + 0.5) * self.h
+                near = np.abs(np.einsum("ij,ij->i", ctr - self.A[tri], nrm[tri])) <= slab
+                tri, ix, iy, iz = tri[near], ix[near], iy[near], iz[near]
+            cells.append(self._cell_id(ix, iy, iz))
+            tris.append(tri)
+        cell = np.concatenate(cells)
+        tri = np.concatenate(tris)
         order = np.argsort(cell, kind="stable")
         self.cell_tris = tri[order]
         counts = np.bincount(cell, minlength=self.n_cells)
@@ -276,7 +303,14 @@ class _SegmentOccluder:
         cand = np.setdiff1d(np.arange(1, n + 1), border)
         if len(cand) == 0:
             return
-        # One representative cell centre per enclosed component; parity of a ray towards +x-ish.
+        # Only sizeable enclosed components are worth labelling (at most 64, largest first); each is
+        # tested by the majority parity of three rays from one of its cell centres (robust to a ray
+        # grazing an edge). Unlabelled components stay "not inside", which is always safe.
+        sizes = np.bincount(flat, minlength=n + 1)
+        cand = cand[sizes[cand] >= 8]
+        cand = cand[np.argsort(-sizes[cand], kind="stable")][:64]
+        if len(cand) == 0:
+            return
         first = np.full(n + 1, -1, dtype=np.int64)
         idx = np.nonzero(flat)[0]
         first[flat[idx[::-1]]] = idx[::-1]
@@ -285,30 +319,36 @@ class _SegmentOccluder:
         iy = (reps // self.shape[0]) % self.shape[1]
         iz = reps // (self.shape[0] * self.shape[1])
         pts = self.lo + (np.stack([ix, iy, iz], axis=1) + 0.5) * self.h
-        ray = _unit(np.array([1.0, 2.0**0.5 * 1e-3, 3.0**0.5 * 1e-3]))
-        inside = np.zeros(len(cand), dtype=bool)
         far = 4.0 * float(np.max(self.shape)) * self.h
-        for s in range(0, len(pts), 16):
-            p = pts[s : s + 16]
-            P = np.repeat(p, len(self.A), axis=0)
-            Tidx = np.tile(np.arange(len(self.A)), len(p))
-            hit, _ = self._mt(P, np.broadcast_to(ray * far, P.shape), Tidx, tol=0.0)
-            cnt = np.bincount(np.repeat(np.arange(len(p)), len(self.A))[hit], minlength=len(p))
-            inside[s : s + 16] = cnt % 2 == 1
+        rays = _unit(np.array([[1.0, 2.0**0.5 * 1e-3, 3.0**0.5 * 1e-3], [-3.0**0.5 * 1e-3, 1.0, 5.0**0.5 * 1e-3], [7.0**0.5 * 1e-3, -2.0**0.5 * 1e-3, 1.0]]))
+        votes = np.zeros(len(cand), dtype=np.int64)
+        nT = len(self.A)
+        step = max(1, 4_000_000 // max(nT, 1))
+        for ray in rays:
+            for s in range(0, len(pts), step):
+                p = pts[s : s + step]
+                P = np.repeat(p, nT, axis=0)
+                hit, _ = self._mt(P, np.broadcast_to(ray * far, P.shape), np.tile(np.arange(nT), len(p)), tol=0.0)
+                c = np.bincount(np.repeat(np.arange(len(p)), nT)[hit], minlength=len(p))
+                votes[s : s + step] += c % 2
+        inside = votes >= 2
         self.inside = np.isin(flat, cand[inside])
 
-    def _inside_balls(self, k: int = 64):
+    def _inside_balls(self, k: int = 32, min_ratio: float = 0.25):
         """Up to ``k`` large balls made only of inside cells (greedy on the distance transform)."""
         from scipy import ndimage
 
         if not self.inside.any():
             return
         grid = self.inside.reshape(self.shape[::-1])
-        edt = ndimage.distance_transform_edt(grid).ravel()
-        rad = (edt - 0.5 * 3.0**0.5) * self.h  # ball about a cell centre that misses every non-inside cell
-        cand = np.nonzero(rad > 2.0 * self.h)[0]
+        edt = ndimage.distance_transform_edt(grid)
+        rad = ((edt - 0.5 * 3.0**0.5) * self.h).ravel()  # ball about a cell centre missing every non-inside cell
+        r_max = float(rad.max())
+        cand = np.nonzero(rad >= max(min_ratio * r_max, 2.0 * self.h))[0]
         if len(cand) == 0:
             return
+        if len(cand) > 200_000:  # thin out: the greedy cover does not need every cell
+            cand = cand[np.argsort(-rad[cand], kind="stable")[:200_000]]
         ix = cand % self.shape[0]
         iy = (cand // self.shape[0]) % self.shape[1]
         iz = cand // (self.shape[0] * self.shape[1])
@@ -322,8 +362,9 @@ class _SegmentOccluder:
             i = int(np.argmax(np.where(alive, r, -1.0)))
             cs.append(P[i])
             rs.append(r[i])
-            # Drop candidates whose ball is mostly inside the chosen one.
-            alive &= np.linalg.norm(P - P[i], axis=1) + 0.5 * r > r[i]
+            # Drop candidates whose centre lies in the chosen ball.
+            d2 = np.einsum("ij,ij->i", P - P[i], P - P[i])
+            alive &= d2 > r[i] * r[i]
         self.ball_c = np.array(cs)
         self.ball_r = np.array(rs)
 
@@ -407,42 +448,43 @@ class _SegmentOccluder:
             seg = todo[seg]
             far_from_end = (1.0 - frac) * Lc[seg] > eps
             out[seg[self.inside[cell] & far_from_end]] = True
+        # Fine march from the start in windows of WINDOW samples (one per cell length): test the
+        # triangles listed in the window's cells, drop decided segments, go on with the rest. Blocked
+        # segments are mostly decided at their first surface crossing, so few windows are needed.
         todo = np.nonzero(~out)[0]
-        if len(todo) == 0:
-            return out
-        seg, frac, cell = self._sample(O[todo], Dc[todo], Lc[todo], self.h)
-        seg = todo[seg]
-        far_from_end = (1.0 - frac) * Lc[seg] > eps
-        out[seg[self.inside[cell] & far_from_end]] = True
-        # Non-empty cells along each undecided segment, in order from the start; a straight segment
-        # visits a cell in one run of samples, so dropping repeats of the previous sample dedupes.
-        keep = ~out[seg] & (self.cell_count[cell] > 0)
-        keep[1:] &= ~((seg[1:] == seg[:-1]) & (cell[1:] == cell[:-1]))
-        ps, pc = seg[keep], cell[keep]
-        if len(ps) == 0:
-            return out
-        first = np.ones(len(ps), dtype=bool)
-        first[1:] = ps[1:] != ps[:-1]
-        idx = np.arange(len(ps))
-        rank = idx - np.maximum.accumulate(np.where(first, idx, 0))
-        # Rounds: the r-th occupied cell of every still-undecided segment; most blocked segments are
-        # decided at their first surface crossing, so later cells are rarely tested.
-        n_tri = len(self.A)
-        order = np.argsort(rank, kind="stable")
-        bounds = np.searchsorted(rank[order], np.arange(int(rank.max()) + 2))
-        for r in range(int(rank.max()) + 1):
-            sel = order[bounds[r] : bounds[r + 1]]
-            sel = sel[~out[ps[sel]]]
-            if len(sel) == 0:
-                continue
-            a_seg, a_cell = ps[sel], pc[sel]
-            cnt = self.cell_count[a_cell]
-            s2 = np.repeat(a_seg, cnt)
-            k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-            tri = self.cell_tris[np.repeat(self.cell_start[a_cell], cnt) + k]
-            hit, t = self._mt(S0, D, tri, seg=s2)
-            hit &= (1.0 - t) * L[s2] > eps
-            out[s2[hit]] = True
+        ns_all = np.ceil(Lc / self.h).astype(np.int64) + 1
+        k0 = 0
+        while len(todo):
+            ns = ns_all[todo]
+            cnt = np.clip(ns - k0, 0, self.WINDOW)
+            live = cnt > 0
+            todo, ns, cnt = todo[live], ns[live], cnt[live]
+            if len(todo) == 0:
+                break
+            seg = np.repeat(todo, cnt)
+            k = k0 + np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            frac = k / np.maximum(np.repeat(ns, cnt) - 1, 1)
+            cell = np.zeros(len(seg), dtype=np.int64)
+            for ax in (2, 1, 0):
+                i = np.floor((O[seg, ax] - self.lo[ax] + frac * Dc[seg, ax]) / self.h).astype(np.int64)
+                np.clip(i, 0, self.shape[ax] - 1, out=i)
+                cell = cell * self.shape[ax] + i
+            out[seg[self.inside[cell] & ((1.0 - frac) * Lc[seg] > eps)]] = True
+            keep = ~out[seg] & (self.cell_count[cell] > 0)
+            keep[1:] &= ~((seg[1:] == seg[:-1]) & (cell[1:] == cell[:-1]))
+            ps, pc = seg[keep], cell[keep]
+            if len(ps):
+                c = self.cell_count[pc]
+                s2 = np.repeat(ps, c)
+                kk = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
+                tri = self.cell_tris[np.repeat(self.cell_start[pc], c) + kk]
+                key = np.unique(s2 * len(self.A) + tri)  # a cell can recur across windows / neighbours share triangles
+                s2, tri = key // len(self.A), key % len(self.A)
+                hit, t = self._mt(S0, D, tri, seg=s2)
+                hit &= (1.0 - t) * L[s2] > eps
+                out[s2[hit]] = True
+            todo = todo[~out[todo]]
+            k0 += self.WINDOW
         return out
 
 
@@ -455,10 +497,10 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
 
     The delegate polyhedron is the convex hull of the mesh (trimesh/qhull). From viewpoint ``d`` (camera
     at ``center + distance * d``, ``center`` defaulting to the model origin, default distance
-    ``DEFAULT_DISTANCE_FACTOR`` times the hull radius about the centre) a hull vertex is *reachable* when the segment from the camera centre to it
-    hits no mesh triangle farther than ``eps`` (default 1e-4 times the hull radius) from the vertex; a
-    hull face is visible when at least two of its three vertices are reachable. As the thesis notes this
-    is crude: besides the front-facing hull faces it also marks the ring of back faces that share a
+    ``DEFAULT_DISTANCE_FACTOR`` times the hull radius about the centre) a hull vertex is *reachable*
+    when the segment from the camera centre to it hits no mesh triangle farther than ``eps`` (default
+    1e-4 times the hull radius) from the vertex; a hull face is visible when at least two of its three
+    vertices are reachable. As the thesis notes this is crude: besides the front-facing hull faces it also marks the ring of back faces that share a
     silhouette edge (their two silhouette vertices are reachable), and faces seen through concavities.
 
     The rays are not cast one by one (trimesh's ray engines need rtree/embree, which synthgen does not
@@ -470,7 +512,11 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
       has no front-facing hull face is blocked (the segment reaches it from inside the solid);
     * faces already decided by two reachable or two blocked vertices need no more tests.
 
-    The remaining segments are tested exactly against the mesh with :class:`_SegmentOccluder`.
+    The remaining segments are tested exactly against the mesh with :class:`_SegmentOccluder`. The
+    shortcuts assume a watertight mesh has no self-intersections; grazing rays that re-enter the
+    solid within ``eps`` of a flush vertex count as blocked. Cost grows with the number of hull
+    vertices that are not flush with the mesh (rough scans, concavities): on one CPU core about 16 s
+    for a 100k-face torus and about 60 s for an 82k-face noisy sphere, with 5000 viewpoints.
 
     Returns a bool array (n_views, n_hull_faces), or ``(visibility, hull_vertices, hull_faces)`` when
     ``return_hull`` is true.
@@ -577,14 +623,20 @@ def neighbor_edges(directions, k: int = DEFAULT_NEIGHBORS) -> np.ndarray:
     return np.unique(e, axis=0)
 
 
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
+
+
 class _Groups:
-    """Merge state: sizes, majority-set counts and adjacency of view groups."""
+    """Merge state: sizes, majority sets (bit-packed), member counts per face and adjacency of view groups."""
 
     def __init__(self, vis_rows: np.ndarray, row_of: np.ndarray, sizes: np.ndarray):
         self.rows = vis_rows  # (U, F) bool unique visibility rows
+        self.packed_rows = np.packbits(vis_rows, axis=1)
+        self.row_sizes = vis_rows.sum(axis=1)
         self.row_of = row_of  # group -> row (initial groups)
         self.size = sizes.astype(np.int64).copy()
         self.counts: dict[int, np.ndarray] = {}
+        self.maj: dict[int, tuple] = {}  # merged group -> (packed majority set, its size)
         self.version = np.zeros(len(sizes), dtype=np.int64)
         self.alive = np.ones(len(sizes), dtype=bool)
         self.nb: list[set] = [set() for _ in range(len(sizes))]
@@ -596,23 +648,30 @@ class _Groups:
             return self.counts[g]
         return self.rows[self.row_of[g]].astype(self._dtype) * self._dtype(self.size[g])
 
-    def majority(self, g: int) -> np.ndarray:
+    def majority(self, g: int):
+        """(packed majority set, its size): faces visible from at least half of the members."""
         if g not in self.counts:
-            return self.rows[self.row_of[g]]
-        return 2 * self.counts[g].astype(np.int64) >= self.size[g]
+            r = self.row_of[g]
+            return self.packed_rows[r], int(self.row_sizes[r])
+        if g not in self.maj:
+            m = 2 * self.counts[g].astype(np.int64) >= self.size[g]
+            self.maj[g] = (np.packbits(m), int(m.sum()))
+        return self.maj[g]
 
     def score(self, a: int, b: int, overlap: float):
-        A, B = self.majority(a), self.majority(b)
-        m = min(int(A.sum()), int(B.sum()))
+        (A, na), (B, nb) = self.majority(a), self.majority(b)
+        m = min(na, nb)
         if m == 0:
             return 0.0, False
-        inter = int(np.count_nonzero(A & B))
+        inter = int(_POPCOUNT[np.bitwise_and(A, B)].sum())
         return inter / m, inter >= overlap * m - 1e-9
 
     def merge(self, a: int, b: int) -> int:
         keep, gone = min(a, b), max(a, b)
         self.counts[keep] = self.get_counts(keep) + self.get_counts(gone)
         self.counts.pop(gone, None)
+        self.maj.pop(keep, None)
+        self.maj.pop(gone, None)
         self.size[keep] += self.size[gone]
         self.alive[gone] = False
         self.parent[gone] = keep
@@ -664,8 +723,9 @@ def group_aspects(visibility, directions, n_aspects: int = 64, overlap: float = 
     if n_aspects < 1:
         raise ValueError("n_aspects must be >= 1")
     edges = neighbor_edges(D, k)
-    rows, row_id = np.unique(vis, axis=0, return_inverse=True)
+    _, first_of_row, row_id = np.unique(np.packbits(vis, axis=1), axis=0, return_index=True, return_inverse=True)
     row_id = row_id.ravel()
+    rows = vis[first_of_row]
     same = row_id[edges[:, 0]] == row_id[edges[:, 1]]
     e = edges[same]
     adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
@@ -1164,35 +1224,34 @@ class _Parser(argparse.ArgumentParser):
 
 
 def load_mesh_mm(path, unit: str = "mm"):
-    """Load a mesh file as ``(vertices mm, faces, vertex_colors or None)``.
+    """Load a mesh file as ``(vertices mm, faces, vertex_colors (N, 3) uint8 or None)``.
 
-    Uses ``synthgen.models.load_mesh(path, unit)`` when that module provides it, else
-    ``trimesh.load(path, force="mesh")`` scaled by ``unit`` (mm, cm or m). Vertex colours are returned
-    only for per-vertex coloured meshes (textured models give None: keypoints then use grey shading).
+    Uses :func:`synthgen.models.load_mesh` (PLY/OBJ/GLB/GLTF, ``unit`` = mm, cm or m of the file).
+    Textured models get per-vertex colours sampled from the texture at the vertex uv
+    (:func:`synthgen.models.sample_texture`): an approximation that keeps only texture detail at
+    vertex density, used for the SIFT keypoints. Falls back to ``trimesh.load(path, force="mesh")``
+    when ``synthgen.models`` is unavailable.
 
     Example: ``V, F, C = load_mesh_mm("models/obj_000001.ply")``.
     """
-    mesh = None
     try:
-        from . import models  # type: ignore[attr-defined]
+        from . import models
+    except ImportError:  # pragma: no cover - models.py ships with synthgen
+        models = None
+    if models is not None and hasattr(models, "load_mesh"):
+        m = models.load_mesh(path, unit)
+        colors = m.vertex_colors
+        if colors is None and getattr(m, "is_textured", False):
+            colors = models.sample_texture(m.texture, m.uv)
+        return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64), colors
+    import trimesh
 
-        if hasattr(models, "load_mesh"):
-            mesh = models.load_mesh(path, unit)
-            scale = 1.0
-    except ImportError:
-        pass
-    if mesh is None:
-        import trimesh
-
-        mesh = trimesh.load(str(path), force="mesh")
-        scale = _UNITS[unit]
-    V = np.asarray(mesh.vertices, float) * scale
-    F = np.asarray(mesh.faces, np.int64)
+    mesh = trimesh.load(str(path), force="mesh")
     colors = None
     vis = getattr(mesh, "visual", None)
     if vis is not None and getattr(vis, "kind", None) == "vertex":
         colors = np.asarray(vis.vertex_colors)[:, :3]
-    return V, F, colors
+    return np.asarray(mesh.vertices, float) * _UNITS[unit], np.asarray(mesh.faces, np.int64), colors
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,81 @@
+"""Benchmark aspect construction on a ~100k-face mesh with 5k viewpoints, both delegate polyhedra.
+
+Run: ``python bench/bench_aspects.py [--views 5000] [--mesh torus|bumpy|sphere] [--keypoints]``.
+
+* ``torus``: 100,000 faces (500 x 100 sections), concave (the hull bridges the hole), watertight.
+* ``bumpy``: icosphere (81,920 faces) with 2 % radial vertex noise: the hard case for the hull
+  variant (most hull vertices are not flush with the mesh, so many rays must be cast exactly).
+* ``sphere``: the same icosphere without noise (every hull ray is decided without casting).
+
+Prints seconds per stage: visibility sets, merging (group_aspects), and compute_aspects in total.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from synthgen import aspects as A  # noqa: E402
+
+
+def make_mesh(name: str) -> trimesh.Trimesh:
+    if name == "torus":
+        return trimesh.creation.torus(100.0, 35.0, major_sections=500, minor_sections=100)
+    m = trimesh.creation.icosphere(6, radius=100.0)
+    if name == "bumpy":
+        rng = np.random.default_rng(0)
+        m.vertices *= (1 + 0.02 * rng.random(len(m.vertices)))[:, None]
+    return m
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--views", type=int, default=5000)
+    p.add_argument("--mesh", choices=("torus", "bumpy", "sphere"), action="append")
+    p.add_argument("--aspects", type=int, default=64)
+    p.add_argument("--keypoints", action="store_true", help="also time thesis keypoints of all aspects (icosahedron)")
+    a = p.parse_args(argv)
+    meshes = a.mesh or ["torus"]
+    D = A.view_directions(a.views)
+    for name in meshes:
+        m = make_mesh(name)
+        V, F = np.asarray(m.vertices), np.asarray(m.faces)
+        print(f"mesh {name}: {len(F)} faces, {len(V)} vertices; {a.views} viewpoints, {a.aspects} aspects")
+
+        t0 = time.perf_counter()
+        P, PF = A.enclosing_icosahedron(V)
+        vis = A.visibility_sets(P, PF, D, theta=0.2, center=np.zeros(3))
+        t1 = time.perf_counter()
+        A.group_aspects(vis, D, n_aspects=a.aspects)
+        t2 = time.perf_counter()
+        print(f"  icosahedron: visibility {t1 - t0:7.2f} s  merge {t2 - t1:6.2f} s  ({len(np.unique(vis, axis=0))} distinct sets)")
+
+        t0 = time.perf_counter()
+        vis, HV, HF = A.hull_visibility_sets(V, F, D, return_hull=True)
+        t1 = time.perf_counter()
+        A.group_aspects(vis, D, n_aspects=a.aspects)
+        t2 = time.perf_counter()
+        print(f"  hull ({len(HF)} faces): visibility {t1 - t0:7.2f} s  merge {t2 - t1:6.2f} s  ({len(np.unique(vis, axis=0))} distinct sets)")
+
+        t0 = time.perf_counter()
+        asp = A.compute_aspects(V, F, n_aspects=a.aspects, n_views=a.views, polyhedron="icosahedron")
+        t1 = time.perf_counter()
+        print(f"  compute_aspects(icosahedron) total {t1 - t0:7.2f} s")
+        if a.keypoints:
+            from synthgen import keypoints as KP
+
+            t0 = time.perf_counter()
+            KP.compute_keypoints(V, F, None, asp)
+            print(f"  compute_keypoints ({asp.n_aspects} aspects) {time.perf_counter() - t0:7.2f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
