@@ -17,6 +17,7 @@ from . import bop_io
 from .backgrounds import object_rgba, render_over_background
 from .geometry import as_rotation, compose
 from .gt_info import embed_in_canvas, gt_info_entry, visib_mask
+from .labels import instance_labels
 from .raster import silhouette
 from .sampling import FrameSpec, fits_in_image, projected_bbox
 
@@ -71,12 +72,14 @@ def full_silhouette_canvas(mask_in_image: np.ndarray, vertices: np.ndarray, face
 
 def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass: np.ndarray,
              models_by_id: dict, depth_scale: float, visib_delta_mm: float, background: np.ndarray,
-             color_match: float = 0.0, keep_object_rgba: bool = False) -> FrameAnnotations:
+             color_match: float = 0.0, keep_object_rgba: bool = False,
+             object_labels: dict | None = None) -> FrameAnnotations:
     """BOP annotations of one rendered frame.
 
     ``rgba``: (H,W,4) linear premultiplied; ``depth_m``: (H,W) planar depth in metres (background
     >= 1e9); ``index_pass``: (H,W) object pass index, ``gt_id + 1`` for instance ``gt_id``;
-    ``background``: (H,W,3) uint8 sRGB image the render is composited over.
+    ``background``: (H,W,3) uint8 sRGB image the render is composited over; ``object_labels``:
+    ``{obj_id: (Aspects, keypoint sets)}`` for the sidecar's per-instance aspect and keypoint labels.
 
     Example: ``ann = annotate(spec, rgba, z, idx, {1: model}, 0.1, 15.0, bg)``.
     """
@@ -88,7 +91,7 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
     poses = instance_poses(spec)
     if len(poses) != 1:
         raise ValueError("annotate: frames with several instances need per-instance model depth passes")
-    gts, infos, masks, masks_visib = [], [], [], []
+    gts, infos, masks, masks_visib, instances = [], [], [], [], []
     for gt_id, (obj_id, R, t) in enumerate(poses):
         model = models_by_id[obj_id]
         mask = np.rint(index_pass) == gt_id + 1
@@ -100,6 +103,10 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
         gts.append({"cam_R_m2c": as_rotation(R).reshape(-1).tolist(), "cam_t_m2c": t.tolist(), "obj_id": int(obj_id)})
         masks.append(mask)
         masks_visib.append(mask_v)
+        if object_labels is not None:
+            aspects, keypoint_sets = object_labels[obj_id]
+            instances.append({"gt_id": gt_id, "obj_id": int(obj_id),
+                              **instance_labels(aspects, keypoint_sets, spec.K, R, t, mask_v)})
     camera = {
         "cam_K": np.asarray(spec.K, float).reshape(-1).tolist(),
         "depth_scale": float(depth_scale),
@@ -110,6 +117,8 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
               "lights": [vars(l) if not isinstance(l, dict) else l for l in spec.lights]}
     if spec.pose_group:
         labels["pose_group"] = spec.pose_group
+    if instances:
+        labels["instances"] = instances
     return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels,
                             object_rgba(rgba) if keep_object_rgba else None)
 

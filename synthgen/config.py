@@ -120,6 +120,22 @@ class PoseGroupsConfig:
 
 
 @dataclass
+class LabelsConfig:
+    """Our sidecar labels (thesis §4.4, §4.5.1): viewpoint aspects and keypoint projections per annotation.
+
+    ``n_aspects`` classes from ``views`` viewpoints with visibility threshold ``theta`` on the
+    ``icosahedron`` or the convex ``hull``; keypoint views are rendered at ``image_size`` pixels.
+    """
+
+    enabled: bool = True
+    n_aspects: int = 64
+    theta: float = 0.2
+    views: int = 2562
+    polyhedron: str = "icosahedron"
+    image_size: int = 256
+
+
+@dataclass
 class RenderConfig:
     """Cycles settings. ``region``: render only the object's projected bbox + margin when possible."""
 
@@ -163,6 +179,7 @@ class Recipe:
     lights: LightsConfig = field(default_factory=LightsConfig)
     backgrounds: BackgroundsConfig = field(default_factory=BackgroundsConfig)
     pose_groups: PoseGroupsConfig = field(default_factory=PoseGroupsConfig)
+    labels: LabelsConfig = field(default_factory=LabelsConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
@@ -173,6 +190,7 @@ CHOICES = {
     "objects.unit": ("mm", "cm", "m"),
     "backgrounds.kind": ("uniform", "photos", "procedural"),
     "render.engine": ("cycles",),
+    "labels.polyhedron": ("icosahedron", "hull"),
     "render.device": ("cpu", "gpu"),
     "output.split": ("train_pbr", "train", "val", "test"),
 }
@@ -316,7 +334,7 @@ def check_values(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         _require(value in choices, key, f"'{value}' is not one of {', '.join(choices)}")
     for key in ("num_images", "frames_per_shard", "workers", "camera.width", "camera.height", "pose_groups.size",
-                "render.samples", "views.max_tries", "lights.count_max"):
+                "render.samples", "views.max_tries", "lights.count_max", "labels.n_aspects"):
         _require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
     for key in ("seed", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
                 "render.max_bounces", "lights.count_min", "views.lookat_jitter_mm",
@@ -342,6 +360,9 @@ def check_values(cfg: DictConfig) -> None:
         _require(cfg.backgrounds.kind == "photos", "backgrounds.dir", "needs backgrounds.kind=photos")
         _require(Path(cfg.backgrounds.dir).is_dir(), "backgrounds.dir", f"folder '{cfg.backgrounds.dir}' does not exist")
     _require(1 <= cfg.output.jpeg_quality <= 100, "output.jpeg_quality", "must lie in [1, 100]")
+    _require(0 < cfg.labels.theta <= 1, "labels.theta", "must lie in (0, 1]")
+    _require(cfg.labels.views >= cfg.labels.n_aspects, "labels.views", "must be >= labels.n_aspects")
+    _require(cfg.labels.image_size >= 32, "labels.image_size", "must be >= 32")
     _require(cfg.output.visib_delta_mm >= 0, "output.visib_delta_mm", "must be >= 0")
     _require(cfg.render.adaptive_threshold < 1, "render.adaptive_threshold", "must be < 1 (0 disables)")
     if cfg.objects.obj_ids is not None:

@@ -345,7 +345,8 @@ def random_vertex_keypoints(vertices, n: int = 18, seed: int = 0) -> np.ndarray:
     return np.concatenate([U[idx], bbox_center(V)[None]])
 
 
-def compute_keypoints(vertices, faces, vertex_colors=None, aspects=None, n_ray_alpha: float = 60, n_sift: int = 6, seed: int = 0) -> dict:
+def compute_keypoints(vertices, faces, vertex_colors=None, aspects=None, n_ray_alpha: float = 60, n_sift: int = 6,
+                      seed: int = 0, image_size: int = 512) -> dict:
     """All named keypoint sets: ``{"thesis": {aspect_id: (13, 3)}, "fps8": (9, 3), "random18": (19, 3), "bbox8": (8, 3)}``.
 
     ``thesis`` is only present when ``aspects`` is given. Model frame, mm.
@@ -354,7 +355,7 @@ def compute_keypoints(vertices, faces, vertex_colors=None, aspects=None, n_ray_a
     """
     out = {}
     if aspects is not None:
-        out["thesis"] = thesis_keypoints(vertices, faces, vertex_colors, aspects, n_ray_alpha, n_sift)
+        out["thesis"] = thesis_keypoints(vertices, faces, vertex_colors, aspects, n_ray_alpha, n_sift, image_size)
     out["fps8"] = farthest_point_keypoints(vertices, faces, 8, seed)
     out["random18"] = random_vertex_keypoints(vertices, 18, seed)
     out["bbox8"] = bbox_corners(vertices)

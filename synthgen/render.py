@@ -23,6 +23,7 @@ from . import shards
 from .config import to_yaml
 from .backgrounds import PhotoBackgrounds
 from .executor import Chunk, run_local
+from .labels import prepare_labels
 from .models import load_models, write_bop_models
 from .sampling import plan_frame
 
@@ -97,6 +98,8 @@ def render_dataset(cfg) -> RenderSummary:
     if not (models_dir / "models_info.json").is_file():
         write_bop_models(models, models_dir)
     shards.write_camera_json(root, cfg)
+    if cfg.labels.enabled:
+        prepare_labels(models, cfg.labels, root / "labels", processes=os.cpu_count() or 1)
     plans = shards.plan_shards(root, cfg)
     total = cfg.num_images
     remaining = {p.shard: len(p.pending) for p in plans}
@@ -107,7 +110,8 @@ def render_dataset(cfg) -> RenderSummary:
     threads = cfg.render.threads or max(1, (os.cpu_count() or 1) // workers)
     chunks = make_chunks(cfg, plans, root, models_by_id, hulls, workers)
     to_render = sum(len(c.frames) for c in chunks)
-    setup = {"type": "setup", "recipe": to_yaml(cfg), "models_dir": str(models_dir), "threads": threads}
+    setup = {"type": "setup", "recipe": to_yaml(cfg), "models_dir": str(models_dir), "threads": threads,
+             "labels_dir": str(root / "labels") if cfg.labels.enabled else None}
     bar = tqdm(total=total, initial=total - to_render, unit="img", desc=f"render {cfg.name}",
                disable=not cfg.progress, dynamic_ncols=True)
     by_shard = {p.shard: p for p in plans}

@@ -5,18 +5,21 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+# A per-session label cache: tests neither read nor pollute the user's ~/.cache/synthgen.
+os.environ["SYNTHGEN_CACHE"] = tempfile.mkdtemp(prefix="synthgen-test-cache-")
 
 # Small images keep the suite fast; K is LINEMOD's scaled to 160x120 and the camera moves closer so
 # objects still cover a few thousand pixels.
 TINY = [
     "camera.width=160", "camera.height=120", "camera.fx=143.1", "camera.fy=143.4", "camera.cx=81.2",
     "camera.cy=60.3", "views.r_min=330", "views.r_max=450", "views.lookat_jitter_mm=10", "views.margin_px=2",
-    "render.samples=8", "render.denoise=false", "progress=false",
+    "render.samples=8", "render.denoise=false", "progress=false", "labels.n_aspects=16", "labels.views=600",
 ]
 
 

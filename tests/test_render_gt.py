@@ -116,7 +116,7 @@ def test_centroid_matches_opencv_projection_to_a_tenth_of_a_pixel(tmp_path):
     result = run_cli("render", "recipe=linemod", f"out={out}", "camera.width=240", "camera.height=180",
                      "camera.fx=430.1", "camera.fy=431.3", "camera.cx=117.3", "camera.cy=92.6",
                      "views.r_min=300", "views.r_max=330", "views.lookat_jitter_mm=0", "views.margin_px=0",
-                     "render.samples=4", "render.denoise=false", "num_images=2", "progress=false",
+                     "render.samples=4", "render.denoise=false", "num_images=2", "progress=false", "labels.enabled=false",
                      "objects.obj_ids=[1,2]")
     assert result.returncode == 0, result.stderr
     models, cam = load(out)
@@ -180,3 +180,33 @@ def test_pose_group_members_differ_by_bounded_motion(tmp_path):
             dt = R_w2c.T @ (np.asarray(gts[i][0]["cam_t_m2c"]) - np.asarray(base["cam_t_m2c"]))
             assert 0 < angle <= 3 + 1e-6 and 0 < np.linalg.norm(dt) <= 30 + 1e-6
     assert validate_dataset(out) == []
+
+
+def test_sidecar_labels_match_scene_gt(tiny_dataset):
+    from synthgen.aspects import Aspects, aspect_of
+    from synthgen.keypoints import load_keypoints
+
+    n = 0
+    for shard, im_id, gt_id, K, gt, info in frames(tiny_dataset):
+        labels = bop_io.load_json(shard / "synthgen_labels.json")[str(im_id)]
+        inst = labels["instances"][gt_id]
+        assert inst["gt_id"] == gt_id and inst["obj_id"] == gt["obj_id"]
+        folder = tiny_dataset / "labels" / f"obj_{gt['obj_id']:06d}"
+        aspects = Aspects.from_json(folder / "aspects.json")
+        kps = load_keypoints(folder / "keypoints.json")
+        R, t = as_rotation(gt["cam_R_m2c"]), np.asarray(gt["cam_t_m2c"])
+        assert inst["aspect"] == aspect_of(aspects, R, t)
+        visib = bop_io.load_mask(bop_io.mask_visib_path(shard, im_id, gt_id))
+        assert set(inst["keypoints"]) == {"thesis", "fps8", "random18", "bbox8"}
+        for name, entry in inst["keypoints"].items():
+            pts = kps[name][inst["aspect"]] if name == "thesis" else kps[name]
+            uv, _ = project_points(pts, K, R, t)
+            assert np.abs(np.asarray(entry["uv"]) - uv).max() < 2e-3
+            px = np.rint(uv).astype(int)
+            expected = [bool(visib[y, x]) if 0 <= x < visib.shape[1] and 0 <= y < visib.shape[0] else False
+                        for x, y in px]
+            assert entry["visible"] == expected
+        assert len(inst["keypoints"]["thesis"]["uv"]) == 13
+        n += 1
+    assert n == 6
+    assert (tiny_dataset / "labels" / "obj_000001" / "aspects.png").is_file()

@@ -61,6 +61,7 @@ def serve(proto, stdin) -> int:
 
     from ..annotate import annotate, write_frame
     from ..backgrounds import PhotoBackgrounds, frame_background
+    from ..labels import load_labels
     from ..models import load_models
     from ..sampling import FrameSpec
     from .scene import BlenderScene
@@ -69,13 +70,15 @@ def serve(proto, stdin) -> int:
         proto.write(json.dumps(event) + "\n")
         proto.flush()
 
-    scene = models = cfg = photos = None
+    scene = models = cfg = photos = object_labels = None
     for line in stdin:
         msg = json.loads(line)
         if msg["type"] == "setup":
             cfg = OmegaConf.create(msg["recipe"])
             models = {m.obj_id: m for m in load_models(msg["models_dir"])}
             scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"])
+            if msg.get("labels_dir"):
+                object_labels = load_labels(Path(msg["labels_dir"]), list(models))
             if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
                 photos = PhotoBackgrounds(cfg.backgrounds.dir)
             send(event="ready")
@@ -87,7 +90,7 @@ def serve(proto, stdin) -> int:
                 bg = frame_background(cfg.backgrounds, cfg.seed, spec.background_index, spec.width, spec.height,
                                       spec.background_rgb, photos)
                 ann = annotate(spec, rgba, depth_m, index, models, cfg.output.depth_scale, cfg.output.visib_delta_mm,
-                               bg, cfg.backgrounds.color_match, cfg.backgrounds.save_object_rgba)
+                               bg, cfg.backgrounds.color_match, cfg.backgrounds.save_object_rgba, object_labels)
                 frag = write_frame(shard_dir, spec.im_id, ann, cfg.output.jpeg_quality, cfg.output.depth_scale)
                 write_fragment(shard_dir, spec.im_id, frag)
                 send(event="frame", index=spec.index, rss_mb=current_rss_mb())
