@@ -47,10 +47,10 @@ def cmd_render(args: list[str]) -> int:
             overrides.append(a)
     try:
         cfg = load_recipe(recipe, overrides)
-        from .render import render_dataset
+        from .render import DeviceError, render_dataset
 
         summary = render_dataset(cfg)
-    except (RecipeError, OutputError, ModelError, SamplingError, BackgroundError) as exc:
+    except (RecipeError, OutputError, ModelError, SamplingError, BackgroundError, DeviceError) as exc:
         return _error(str(exc))
     except WorkerError as exc:
         return _error(str(exc), 1)

@@ -11,6 +11,8 @@ Example::
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,6 +66,22 @@ def hull_vertices(vertices: np.ndarray) -> np.ndarray:
         return np.asarray(vertices)
 
 
+class DeviceError(RuntimeError):
+    """The render device the recipe asks for is not available."""
+
+
+def check_gpu() -> str:
+    """Ask Blender, in a subprocess, which GPU backend Cycles would use; raise :class:`DeviceError` if none.
+
+    Example: ``check_gpu()  # 'OPTIX'``.
+    """
+    result = subprocess.run([sys.executable, "-m", "synthgen.blender.gpu_check"], capture_output=True, text=True)
+    if result.returncode != 0:
+        lines = result.stderr.strip().splitlines()
+        raise DeviceError(lines[-1] if lines else "render.device=gpu: GPU check failed")
+    return result.stdout.strip().splitlines()[-1]
+
+
 def make_chunks(cfg, plans, root: Path, models_by_id: dict, hulls: dict, workers: int) -> list[Chunk]:
     """Split pending frames of every shard into chunks sized to keep ``workers`` busy.
 
@@ -93,6 +111,8 @@ def render_dataset(cfg) -> RenderSummary:
     plan_frame(cfg, models_by_id, hulls, 0)
     if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
         PhotoBackgrounds(cfg.backgrounds.dir).check(sample=MAX_PHOTO_CHECK)
+    if cfg.render.device == "gpu":
+        check_gpu()
     shards.prepare_output(root, cfg)
     models_dir = root / "models"
     if not (models_dir / "models_info.json").is_file():

@@ -108,3 +108,18 @@ def test_overwrite_replaces_a_synthgen_dataset(tmp_path):
     result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=1", "seed=3", "overwrite=true"))
     assert result.returncode == 0, result.stderr
     assert dataset_digest(out) != first and validate_dataset(out) == []
+
+
+def test_gpu_request_without_gpu_fails_before_writing(tmp_path):
+    from synthgen.render import DeviceError, check_gpu
+
+    try:
+        backend = check_gpu()
+    except DeviceError:
+        backend = None
+    if backend:
+        pytest.skip(f"this machine has a GPU ({backend})")
+    out = tmp_path / "never"
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=1", "render.device=gpu"))
+    assert result.returncode == 2 and "render.device=gpu" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not out.exists()
