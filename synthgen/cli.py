@@ -54,6 +54,9 @@ def cmd_render(args: list[str]) -> int:
         return _error(str(exc))
     except WorkerError as exc:
         return _error(str(exc), 1)
+    except OSError as exc:  # disk full, permissions: complete shards stay intact, re-run to resume
+        where = f" ({exc.filename})" if exc.filename else ""
+        return _error(f"{exc.strerror or exc}{where}; complete shards are kept, re-run to resume", 1)
     except KeyboardInterrupt:
         return _error("interrupted; complete shards are kept, re-run the same command to resume", 130)
     print(f"dataset: {summary.out.resolve()}")

@@ -123,3 +123,51 @@ def test_gpu_request_without_gpu_fails_before_writing(tmp_path):
     result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=1", "render.device=gpu"))
     assert result.returncode == 2 and "render.device=gpu" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and not out.exists()
+
+
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
+    deadline = time.time() + timeout
+    while not path.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+
+
+def test_ctrl_c_stops_cleanly_and_resumes(tiny_dataset, tmp_path):
+    out = tmp_path / "interrupted"
+    cmd = [sys.executable, "-m", "synthgen.cli", "render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    wait_for(out / ".synthgen_tmp" / "train_pbr" / "000000" / "frag" / "000000.json", proc)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C sends to the terminal's foreground group
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the interrupt arrived")
+    assert proc.returncode == 130 and "re-run the same command to resume" in err
+    assert err.strip().splitlines()[-1].startswith("synthgen: error:")
+    assert not (out / "train_pbr").exists() or validate_dataset(out) == []
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY))
+    assert result.returncode == 0, result.stderr
+    assert dataset_digest(out) == dataset_digest(tiny_dataset)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 2 MiB tmpfs (root only); skipped where mounting is not allowed."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_disk_full_gives_clear_error_and_keeps_complete_shards(small_disk):
+    out = small_disk / "ds"
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=60", "frames_per_shard=2",
+                                                                  "labels.enabled=false"))
+    assert result.returncode == 1, result.stdout
+    last = result.stderr.strip().splitlines()[-1]
+    assert last.startswith("synthgen: error:") and "No space left on device" in last, result.stderr
+    assert "Traceback" not in result.stderr
+    shards = sorted((out / "train_pbr").iterdir()) if (out / "train_pbr").exists() else []
+    assert len(shards) < 30
+    assert validate_dataset(out) == [] or not shards
