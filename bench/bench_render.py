@@ -32,25 +32,30 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--samples", type=int, default=64)
     ap.add_argument("--denoise", default="true")
+    ap.add_argument("--rss-samples", type=int, default=None, help="samples for the long RSS run (default: --samples)")
+    ap.add_argument("--skip-compare", action="store_true", help="only the long RSS run")
     args = ap.parse_args()
     common = [f"workers={args.workers}", f"render.samples={args.samples}", f"render.denoise={args.denoise}"]
     with tempfile.TemporaryDirectory() as tmp:
         print(f"linemod 640x480, {args.samples} spp, denoise={args.denoise}, workers={args.workers}")
         results = {}
-        for name, region in (("full-frame", "false"), ("region", "true")):
+        for name, region in (() if args.skip_compare else (("full-frame", "false"), ("region", "true"))):
             s = run(Path(tmp) / name, args.frames, common + [f"render.region={region}"])
             results[name] = s
             print(f"{name:>10}: {s.images_rendered} images in {s.seconds:.1f} s -> "
                   f"{s.images_per_second:.2f} images/s, {s.seconds / s.images_rendered:.3f} s/image, "
                   f"peak worker RSS {s.peak_worker_rss_mb:.0f} MiB")
-        speedup = results["region"].images_per_second / results["full-frame"].images_per_second
-        print(f"region speed-up: {speedup:.1f}x")
+        if results:
+            speedup = results["region"].images_per_second / results["full-frame"].images_per_second
+            print(f"region speed-up: {speedup:.1f}x")
         if args.rss_frames:
-            s = run(Path(tmp) / "long", args.rss_frames, common + ["workers=1", "render.region=true"])
+            samples = args.rss_samples or args.samples
+            s = run(Path(tmp) / "long", args.rss_frames, common + ["workers=1", "render.region=true",
+                                                                   f"render.samples={samples}"])
             rss = s.worker_rss_mb[0]
             marks = [0, len(rss) // 10, len(rss) // 2, len(rss) - 1]
             trail = ", ".join(f"frame {i + 1}: {rss[i]:.0f}" for i in marks)
-            print(f"worker RSS over {len(rss)} frames (MiB): {trail}; peak {max(rss):.0f}; "
+            print(f"worker RSS over {len(rss)} frames at {samples} spp (MiB): {trail}; peak {max(rss):.0f}; "
                   f"{s.images_per_second:.2f} images/s")
     return 0
 
