@@ -10,13 +10,17 @@ and scene build are included in the wall time, as a user sees them.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from synthgen.config import load_recipe  # noqa: E402
+from synthgen.labels import prepare_labels  # noqa: E402
+from synthgen.models import load_models  # noqa: E402
 from synthgen.render import render_dataset  # noqa: E402
 
 
@@ -33,10 +37,21 @@ def main() -> int:
     ap.add_argument("--samples", type=int, default=64)
     ap.add_argument("--denoise", default="true")
     ap.add_argument("--rss-samples", type=int, default=None, help="samples for the long RSS run (default: --samples)")
+    ap.add_argument("--labels", action="store_true", help="also time the one-time aspect/keypoint labels")
     ap.add_argument("--skip-compare", action="store_true", help="only the long RSS run")
     args = ap.parse_args()
-    common = [f"workers={args.workers}", f"render.samples={args.samples}", f"render.denoise={args.denoise}"]
+    # Labels are a one-time, cached cost per object: timed on their own below, off for throughput.
+    common = [f"workers={args.workers}", f"render.samples={args.samples}", f"render.denoise={args.denoise}",
+              "labels.enabled=false"]
     with tempfile.TemporaryDirectory() as tmp:
+        if args.labels:
+            os.environ["SYNTHGEN_CACHE"] = str(Path(tmp) / "cache")
+            cfg = load_recipe("linemod", [f"out={tmp}/labels"])
+            models = load_models(cfg.objects.source)
+            t0 = time.perf_counter()
+            prepare_labels(models, cfg.labels, Path(tmp) / "labels", processes=os.cpu_count() or 1)
+            print(f"labels (64 aspects + keypoint sets) for {len(models)} builtin objects: "
+                  f"{time.perf_counter() - t0:.1f} s, once per object (cached)")
         print(f"linemod 640x480, {args.samples} spp, denoise={args.denoise}, workers={args.workers}")
         results = {}
         for name, region in (() if args.skip_compare else (("full-frame", "false"), ("region", "true"))):
