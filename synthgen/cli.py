@@ -18,6 +18,8 @@ commands:
   render   recipe=NAME [key=value ...]   render a BOP dataset (see README for keys)
   validate DIR                           check a dataset against the BOP layout and semantics
   aspects  --mesh PATH [...]             viewpoint aspects and keypoints of a mesh
+  export-wds DIR OUT [--per-shard N]     BOP imagewise webdataset shards (+ our labels)
+  inspect  DIR [--out DIR] [--images N]  contact sheet, distribution plots and summary
 """
 
 
@@ -82,7 +84,22 @@ def cmd_aspects(args: list[str]) -> int:
     return aspects.main(args)
 
 
-COMMANDS = {"render": cmd_render, "validate": cmd_validate, "aspects": cmd_aspects}
+def cmd_export_wds(args: list[str]) -> int:
+    """``synthgen export-wds DIR OUT``: delegated to :func:`synthgen.wds.main`."""
+    from . import wds
+
+    return wds.main(args)
+
+
+def cmd_inspect(args: list[str]) -> int:
+    """``synthgen inspect DIR``: delegated to :func:`synthgen.inspection.main`."""
+    from . import inspection
+
+    return inspection.main(args)
+
+
+COMMANDS = {"render": cmd_render, "validate": cmd_validate, "aspects": cmd_aspects,
+            "export-wds": cmd_export_wds, "inspect": cmd_inspect}
 
 
 def main(argv: list[str] | None = None) -> int:
