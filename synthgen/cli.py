@@ -34,6 +34,7 @@ def cmd_render(args: list[str]) -> int:
     from .config import RecipeError, load_recipe
     from .executor import WorkerError
     from .models import ModelError
+    from .render import DeviceError, render_dataset
     from .sampling import SamplingError
     from .shards import OutputError
 
@@ -49,8 +50,6 @@ def cmd_render(args: list[str]) -> int:
             overrides.append(a)
     try:
         cfg = load_recipe(recipe, overrides)
-        from .render import DeviceError, render_dataset
-
         summary = render_dataset(cfg)
     except (RecipeError, OutputError, ModelError, SamplingError, BackgroundError, DeviceError) as exc:
         return _error(str(exc))
