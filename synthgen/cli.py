@@ -34,6 +34,7 @@ def cmd_render(args: list[str]) -> int:
     from .config import RecipeError, load_recipe
     from .executor import WorkerError
     from .models import ModelError
+    from .ray_executor import RayNotInstalled
     from .render import DeviceError, render_dataset
     from .sampling import SamplingError
     from .shards import OutputError
@@ -51,7 +52,7 @@ def cmd_render(args: list[str]) -> int:
     try:
         cfg = load_recipe(recipe, overrides)
         summary = render_dataset(cfg)
-    except (RecipeError, OutputError, ModelError, SamplingError, BackgroundError, DeviceError) as exc:
+    except (RecipeError, OutputError, ModelError, SamplingError, BackgroundError, DeviceError, RayNotInstalled) as exc:
         return _error(str(exc))
     except WorkerError as exc:
         return _error(str(exc), 1)

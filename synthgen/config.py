@@ -22,7 +22,7 @@ from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationE
 RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
 
 # Keys that change how a dataset is produced but not what it contains.
-NON_CONTENT_KEYS = ("out", "workers", "overwrite", "render.threads", "progress")
+NON_CONTENT_KEYS = ("out", "workers", "executor", "ray", "overwrite", "render.threads", "progress")
 
 
 class RecipeError(ValueError):
@@ -161,6 +161,21 @@ class OutputConfig:
 
 
 @dataclass
+class RayConfig:
+    """``executor=ray``: the cluster and what each chunk task reserves.
+
+    ``address``: ``local`` starts a private one-node Ray; ``auto`` or ``HOST:PORT`` joins a cluster.
+    The output folder must be on storage every node mounts at the same absolute path.
+    """
+
+    address: str = "local"
+    num_cpus_per_task: float = 2
+    num_gpus_per_task: float = 0
+    max_retries: int = 3
+    local_num_cpus: Optional[int] = None
+
+
+@dataclass
 class Recipe:
     """The full, typed recipe. Top-level names are part of the CLI contract."""
 
@@ -171,6 +186,8 @@ class Recipe:
     frames_per_shard: int = 1000
     seed: int = 0
     workers: int = 1
+    executor: str = "local"
+    ray: RayConfig = field(default_factory=RayConfig)
     overwrite: bool = False
     progress: bool = True
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -185,6 +202,7 @@ class Recipe:
 
 
 CHOICES = {
+    "executor": ("local", "ray"),
     "views.radius_sampling": ("uniform", "volume"),
     "views.direction_sampling": ("uniform_area", "uniform_elevation"),
     "objects.unit": ("mm", "cm", "m"),
@@ -361,6 +379,10 @@ def check_values(cfg: DictConfig) -> None:
         _require(Path(cfg.backgrounds.dir).is_dir(), "backgrounds.dir", f"folder '{cfg.backgrounds.dir}' does not exist")
     _require(1 <= cfg.output.jpeg_quality <= 100, "output.jpeg_quality", "must lie in [1, 100]")
     _require(0 < cfg.labels.theta <= 1, "labels.theta", "must lie in (0, 1]")
+    _require(cfg.ray.num_cpus_per_task > 0, "ray.num_cpus_per_task", "must be > 0")
+    _require(cfg.ray.num_gpus_per_task >= 0, "ray.num_gpus_per_task", "must be >= 0")
+    _require(cfg.ray.max_retries >= 0, "ray.max_retries", "must be >= 0")
+    _require(cfg.ray.local_num_cpus is None or cfg.ray.local_num_cpus >= 1, "ray.local_num_cpus", "must be >= 1")
     _require(cfg.labels.views >= cfg.labels.n_aspects, "labels.views", "must be >= labels.n_aspects")
     _require(cfg.labels.image_size >= 32, "labels.image_size", "must be >= 32")
     _require(cfg.output.visib_delta_mm >= 0, "output.visib_delta_mm", "must be >= 0")

@@ -98,6 +98,21 @@ def make_chunks(cfg, plans, root: Path, models_by_id: dict, hulls: dict, workers
     return chunks
 
 
+def execute(cfg, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame) -> list:
+    """Run chunks on the recipe's executor (local processes or Ray tasks); returns per-worker RSS lists.
+
+    Example: ``execute(cfg, chunks, setup, root / ".synthgen_tmp" / "logs", on_frame)``.
+    """
+    if cfg.executor == "ray":
+        from .ray_executor import run_ray
+
+        r = cfg.ray
+        return run_ray(chunks, setup, log_dir, on_frame, address=r.address, num_cpus_per_task=r.num_cpus_per_task,
+                       num_gpus_per_task=r.num_gpus_per_task, max_retries=r.max_retries,
+                       local_num_cpus=r.local_num_cpus)
+    return run_local(chunks, cfg.workers, setup, log_dir, on_frame)
+
+
 def render_dataset(cfg) -> RenderSummary:
     """Render (or resume) the dataset described by ``cfg``; returns a :class:`RenderSummary`."""
     start = time.perf_counter()
@@ -127,7 +142,10 @@ def render_dataset(cfg) -> RenderSummary:
         if not shards.final_shard_dir(root, cfg.output.split, plan.shard).is_dir() and not plan.pending:
             shards.finalize_shard(root, cfg.output.split, plan.shard, [i % cfg.frames_per_shard for i in plan.indices])
     workers = cfg.workers
-    threads = cfg.render.threads or max(1, (os.cpu_count() or 1) // workers)
+    if cfg.executor == "ray":  # workers = chunks in flight; each task reserves ray.num_cpus_per_task
+        threads = cfg.render.threads or max(1, int(cfg.ray.num_cpus_per_task))
+    else:
+        threads = cfg.render.threads or max(1, (os.cpu_count() or 1) // workers)
     chunks = make_chunks(cfg, plans, root, models_by_id, hulls, workers)
     to_render = sum(len(c.frames) for c in chunks)
     setup = {"type": "setup", "recipe": to_yaml(cfg), "models_dir": str(models_dir), "threads": threads,
@@ -146,7 +164,7 @@ def render_dataset(cfg) -> RenderSummary:
     rss = []
     try:
         if chunks:
-            rss = run_local(chunks, workers, setup, root / shards.TMP_DIR / "logs", on_frame)
+            rss = execute(cfg, chunks, setup, root / shards.TMP_DIR / "logs", on_frame)
     finally:
         bar.close()
     shards.cleanup_tmp(root)

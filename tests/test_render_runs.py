@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
@@ -11,7 +12,9 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
+from synthgen.config import NON_CONTENT_KEYS
 from synthgen.validate import validate_dataset
 
 from .conftest import ROOT, run_cli, tiny_overrides
@@ -19,7 +22,6 @@ from .conftest import ROOT, run_cli, tiny_overrides
 pytestmark = pytest.mark.bpy
 
 SAME_AS_TINY = ("num_images=6", "frames_per_shard=4")
-RUN_ONLY_KEYS = ("out:", "workers:")
 
 
 def dataset_digest(root: Path) -> dict:
@@ -28,7 +30,14 @@ def dataset_digest(root: Path) -> dict:
     for path in sorted(p for p in root.rglob("*") if p.is_file()):
         data = path.read_bytes()
         if path.name == "synthgen_recipe.yaml":
-            data = b"\n".join(l for l in data.splitlines() if not l.decode().startswith(RUN_ONLY_KEYS))
+            recipe = yaml.safe_load(data)
+            for key in NON_CONTENT_KEYS:
+                *parents, leaf = key.split(".")
+                node = recipe
+                for p in parents:
+                    node = node[p]
+                node.pop(leaf, None)
+            data = json.dumps(recipe, sort_keys=True).encode()
         digest[str(path.relative_to(root))] = hashlib.sha256(data).hexdigest()
     return digest
 

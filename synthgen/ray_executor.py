@@ -1,0 +1,241 @@
+"""Ray executor (``executor=ray``): every chunk is one Ray task rendered by a Blender worker on some node.
+
+Same contract as :func:`synthgen.executor.run_local`; install with ``pip install 'synthgen[ray]'``.
+
+Why tasks, not one actor per worker slot: a task is the unit Ray retries. When a node, a Ray worker
+or the Blender process under it dies, Ray re-runs the task elsewhere; an actor would need restart
+logic and per-slot bookkeeping of which chunk it held. Blender start-up (~1.7 s: imports, models,
+scene build) is still paid once per Ray worker process, not per chunk: the task leaves its Blender
+worker running in the Ray worker process (see :class:`_WarmWorker`) and the next task with the same
+setup reuses it. (GPU tasks: Ray's default ``max_calls=1`` restarts the Ray worker after each one,
+so there Blender starts once per chunk.)
+
+Retries are safe because output never depends on which process rendered a frame: a frame writes its
+own files and then its JSON fragment atomically, so a retried chunk skips frames whose fragment
+exists and re-renders only the rest. Only a Blender process killed by a signal (OOM killer, lost node,
+``kill -9``) is retried as :class:`WorkerLost`; an error reported by the worker itself (a bad mesh,
+a Python exception) is deterministic and fails at once with its one-line :class:`WorkerError`.
+
+Cluster requirements (``address`` other than ``"local"``): every node runs the same Python with
+synthgen installed (``python -m synthgen.blender.worker`` must work there), and the output folder
+(``chunk.shard_dir``, ``log_dir``, the dataset's ``models/``, a photo ``backgrounds.dir``) lies on
+a filesystem every node mounts at the same absolute path (NFS, Lustre, a shared volume); relative
+``shard_dir``/``models_dir``/``log_dir`` are made absolute against the driver's working directory. ``on_frame`` only ever runs in
+the driver, in the calling thread, as task results arrive; frames of one chunk are reported together
+when the chunk is done.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import threading
+from pathlib import Path
+from typing import Callable
+
+from .executor import Chunk, WorkerError, WorkerProcess
+
+WAIT_S = 0.5  # ray.wait timeout: how often the driver loop wakes (and notices Ctrl-C)
+IDLE_CLOSE_S = 30.0  # a warm Blender worker with no chunk for this long is closed
+
+
+class RayNotInstalled(ImportError):
+    """``executor=ray`` was asked for but Ray cannot be imported."""
+
+
+class WorkerLost(WorkerError):
+    """The Blender worker was killed by a signal (OOM, lost node...): the chunk is worth retrying."""
+
+
+def import_ray():
+    """Import and return the ``ray`` module, or raise :class:`RayNotInstalled` with the fix.
+
+    Example: ``ray = import_ray()``.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise RayNotInstalled("executor=ray needs Ray: pip install 'synthgen[ray]'") from None
+    return ray
+
+
+def frame_done(shard_dir: str | Path, im_id: int) -> bool:
+    """True when frame ``im_id`` of a shard's temporary folder is complete (its fragment exists).
+
+    Example: ``frame_done(chunk.shard_dir, frame["im_id"])``.
+    """
+    return (Path(shard_dir) / "frag" / f"{im_id:06d}.json").is_file()
+
+
+class _TaskWorker(WorkerProcess):
+    """A :class:`WorkerProcess` whose failures say whether Blender was killed (retry) or reported an error."""
+
+    def _fail(self, reason: str):
+        try:
+            code = self.proc.wait(timeout=5)
+        except Exception:  # still running after a reported error: not a loss
+            code = None
+        if code is not None and code < 0:  # killed by a signal (OOM killer, kill -9, lost node)
+            raise WorkerLost(f"render worker lost: {reason} (log: {self.log_path})")
+        super()._fail(reason)
+
+
+class _WarmWorker:
+    """The Blender worker kept alive between tasks in one Ray worker process.
+
+    Starting Blender and building the scene costs ~1.7 s, 25x a tiny frame; Ray reuses its worker
+    processes for later tasks, so the next chunk with the same setup renders at once. The worker is
+    closed after ``IDLE_CLOSE_S`` without a chunk, and dies with its Ray worker (stdin EOF) anyway.
+    """
+
+    lock = threading.Lock()
+    proc: _TaskWorker | None = None
+    key: tuple | None = None
+    generation = 0
+
+    @classmethod
+    def acquire(cls, setup: dict, log_dir: str) -> _TaskWorker:
+        key = (json.dumps(setup, sort_keys=True), str(log_dir), os.environ.get("CUDA_VISIBLE_DEVICES"))
+        with cls.lock:
+            cls.generation += 1  # disarms a pending idle close
+            if cls.proc is not None and (cls.key != key or cls.proc.proc.poll() is not None):
+                cls.proc.close()
+                cls.proc = None
+            if cls.proc is None:
+                log = Path(log_dir) / f"ray-{socket.gethostname()}-{os.getpid()}.log"
+                cls.proc, cls.key = _TaskWorker(log, setup), key
+            return cls.proc
+
+    @classmethod
+    def release(cls, ok: bool) -> None:
+        with cls.lock:
+            if cls.proc is None:
+                return
+            if not ok:
+                cls.proc.kill()
+                cls.proc = None
+                return
+            cls.generation += 1
+            timer = threading.Timer(IDLE_CLOSE_S, cls._close_if_idle, args=(cls.generation,))
+            timer.daemon = True
+            timer.start()
+
+    @classmethod
+    def _close_if_idle(cls, generation: int) -> None:
+        with cls.lock:
+            if cls.proc is not None and cls.generation == generation:
+                cls.proc.close()
+                cls.proc = None
+
+
+def render_chunk(chunk: Chunk, setup: dict, log_dir: str) -> dict:
+    """Render the frames of ``chunk`` that are not done yet; the body of one Ray task.
+
+    Uses this process's warm Blender worker when its setup matches, else starts one logging to
+    ``log_dir/ray-HOST-PID.log``. Returns ``{"indices": [...], "rss_mb": [...]}``: every global frame
+    index of the chunk (skipped ones included, in chunk order) and the worker's RSS after each frame
+    it rendered now. A Blender process killed by a signal raises :class:`WorkerLost` (retried by
+    Ray), any other failure the plain :class:`WorkerError`. Needs no Ray: it runs in any process.
+
+    Example: ``render_chunk(Chunk(0, "/shared/out/.synthgen_tmp/train_pbr/000000", frames), setup, "/shared/logs")``.
+    """
+    todo = [f for f in chunk.frames if not frame_done(chunk.shard_dir, f["im_id"])]
+    rss: list[float] = []
+    if todo:
+        Path(log_dir).mkdir(parents=True, exist_ok=True)
+        ok = False
+        try:
+            proc = _WarmWorker.acquire(setup, log_dir)
+            start = len(proc.rss_mb)
+            proc.render(Chunk(chunk.shard, chunk.shard_dir, todo), on_frame=lambda index: None)
+            rss = proc.rss_mb[start:]
+            ok = True
+        except WorkerLost as exc:  # re-raised here so Ray's "will be retried" notice stays short
+            raise WorkerLost(str(exc)) from None
+        finally:
+            _WarmWorker.release(ok)
+    return {"indices": [f["index"] for f in chunk.frames], "rss_mb": rss}
+
+
+def _init_ray(ray, address: str, local_num_cpus: int | None) -> bool:
+    """Connect to (or start) Ray; True when this call started it and must shut it down."""
+    if ray.is_initialized():
+        return False
+    if address == "local":
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        ray.init(num_cpus=local_num_cpus, include_dashboard=False, ignore_reinit_error=True,
+                 log_to_driver=False, logging_level=logging.WARNING)
+    else:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, logging_level=logging.WARNING)
+    return True
+
+
+def _unwrap(ray, exc: BaseException) -> BaseException:
+    """The task's own exception (a one-line WorkerError) instead of Ray's wrapper with a traceback."""
+    cause = getattr(exc, "cause", None)
+    if isinstance(exc, ray.exceptions.RayTaskError) and isinstance(cause, Exception):
+        return cause
+    if isinstance(exc, ray.exceptions.RayError):  # worker or node died more often than max_retries
+        return WorkerError(f"render task failed: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+    return exc
+
+
+def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: Callable[[int, int], None],
+            address: str = "local", num_cpus_per_task: float = 2, num_gpus_per_task: float = 0,
+            max_retries: int = 3, local_num_cpus: int | None = None) -> list[list[float]]:
+    """Render ``chunks`` as Ray tasks; ``on_frame(shard, index)`` runs in the calling thread.
+
+    ``address="local"`` starts a private single-node Ray (``local_num_cpus`` CPUs, default all; no
+    dashboard, no usage stats) and shuts it down at the end; any other address (``"auto"``,
+    ``"HOST:6379"``) joins an existing cluster. A Ray session already open in this process is used as
+    is and left open. Each task reserves ``num_cpus_per_task`` CPUs and ``num_gpus_per_task`` GPUs
+    (pass the same number as the setup's ``threads``) and is retried up to ``max_retries`` times when
+    its Blender worker, Ray worker or node is lost. Returns each task's worker RSS (MiB) after every
+    frame it rendered, in chunk order. The first failure cancels every task and is re-raised (a
+    :class:`WorkerError`); KeyboardInterrupt force-cancels the tasks and is re-raised.
+
+    Example: ``run_ray(chunks, setup_msg, Path("/shared/out/.synthgen_tmp/logs"), on_frame, address="auto")``.
+    """
+    ray = import_ray()
+    if not chunks:
+        return []
+    log_dir = Path(log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    started = _init_ray(ray, address, local_num_cpus)
+    try:
+        task = ray.remote(render_chunk).options(
+            num_cpus=num_cpus_per_task, num_gpus=num_gpus_per_task, max_retries=max_retries,
+            retry_exceptions=[WorkerLost], name="synthgen-render-chunk")
+        # Tasks may run in another working directory (always so on another node): absolute paths only.
+        if "models_dir" in setup:
+            setup = dict(setup, models_dir=str(Path(setup["models_dir"]).resolve()))
+        log = str(log_dir.resolve())
+        refs = {task.remote(Chunk(c.shard, str(Path(c.shard_dir).resolve()), c.frames), setup, log): i
+                for i, c in enumerate(chunks)}
+        rss: list[list[float] | None] = [None] * len(chunks)
+        pending = list(refs)
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1, timeout=WAIT_S)
+                for ref in ready:
+                    i = refs[ref]
+                    try:
+                        result = ray.get(ref)
+                    except ray.exceptions.RayError as exc:
+                        raise _unwrap(ray, exc) from None
+                    rss[i] = result["rss_mb"]
+                    for index in result["indices"]:
+                        on_frame(chunks[i].shard, index)
+        except BaseException:  # first failure or Ctrl-C: stop the rest before re-raising
+            for ref in pending:
+                try:
+                    ray.cancel(ref, force=True)
+                except Exception:
+                    pass
+            raise
+        return [r for r in rss if r is not None]
+    finally:
+        if started:
+            ray.shutdown()

@@ -1,0 +1,136 @@
+"""``executor=ray``: the same dataset as the local executor, also when a Blender worker is killed mid-chunk.
+
+Each test renders the tiny dataset of ``tiny_dataset`` in this process through
+:func:`synthgen.render.render_dataset` with ``run_local`` swapped for :func:`run_ray` on a private
+local Ray instance (2 CPUs, tasks of 1 CPU), so no CLI wiring is needed.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from synthgen import render
+from synthgen.config import load_recipe
+from synthgen.ray_executor import RayNotInstalled, run_ray
+
+from .conftest import run_cli, tiny_overrides
+from .test_render_runs import SAME_AS_TINY, dataset_digest
+
+
+@pytest.fixture(scope="session")
+def ray_module():
+    """The ray module; skips (before the tiny dataset is rendered) when Ray is not installed."""
+    return pytest.importorskip("ray")
+
+
+def render_with_ray(monkeypatch, out: Path, *extra: str) -> tuple[render.RenderSummary, list]:
+    """Render the tiny dataset into ``out`` with run_ray; returns the summary and the chunks used."""
+    used = []
+
+    def via_ray(chunks, workers, setup, log_dir, on_frame):
+        used.extend(chunks)
+        return run_ray(chunks, setup, log_dir, on_frame, local_num_cpus=2, num_cpus_per_task=1)
+
+    monkeypatch.setattr(render, "run_local", via_ray)
+    summary = render.render_dataset(load_recipe("linemod", tiny_overrides(out, *SAME_AS_TINY, *extra)))
+    return summary, used
+
+
+def worker_pids(log_dir: Path) -> list[int]:
+    """Blender worker processes logging into ``log_dir``: this test's only, never another run's."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            if b"synthgen.blender.worker" not in (proc / "cmdline").read_bytes():
+                continue
+            env = dict(kv.split(b"=", 1) for kv in (proc / "environ").read_bytes().split(b"\0") if b"=" in kv)
+        except OSError:
+            continue
+        if env.get(b"SYNTHGEN_WORKER_LOG", b"").decode().startswith(str(log_dir) + os.sep):
+            pids.append(int(proc.name))
+    return pids
+
+
+def wait_dead(pid: int, timeout: float = 5.0) -> None:
+    """Until ``pid`` has exited (a zombie counts): then it writes nothing more."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
+                return
+        except (OSError, IndexError):
+            return
+        time.sleep(0.005)
+
+
+@pytest.mark.bpy
+def test_ray_gives_identical_dataset(ray_module, tiny_dataset, tmp_path, monkeypatch):
+    out = tmp_path / "ray"
+    summary, chunks = render_with_ray(monkeypatch, out, "workers=2")
+    assert len(chunks) == 3  # [0, 1, 2], [3] of shard 0 and [4, 5] of shard 1: two tasks at a time
+    assert summary.images_rendered == 6 and sum(len(r) for r in summary.worker_rss_mb) == 6
+    assert dataset_digest(out) == dataset_digest(tiny_dataset)
+    assert "bpy" not in sys.modules
+    assert not ray_module.is_initialized()  # the local instance it started is shut down
+
+
+@pytest.mark.bpy
+def test_killed_worker_is_retried_and_dataset_identical(ray_module, tiny_dataset, tmp_path, monkeypatch):
+    if not Path("/proc/self/environ").exists():
+        pytest.skip("needs Linux /proc to find the Blender worker")
+    out = tmp_path / "killed"
+    log_dir = (out / ".synthgen_tmp" / "logs").resolve()
+    first = out / ".synthgen_tmp" / "train_pbr" / "000000" / "frag" / "000000.json"
+    killed: list[int] = []
+    frags_at_kill: list[int] = []
+    stop = threading.Event()
+
+    def kill_after_first_frame() -> None:  # once, so only the first attempts die
+        while not stop.is_set() and not first.exists():
+            time.sleep(0.001)
+        for pid in worker_pids(log_dir):  # shard 0's worker mid-chunk, and shard 1's busy or warm one
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+        for pid in killed:
+            wait_dead(pid)
+        frags_at_kill.append(len(list(first.parent.glob("[0-9]*.json"))))
+
+    killer = threading.Thread(target=kill_after_first_frame, daemon=True)
+    killer.start()
+    try:
+        summary, chunks = render_with_ray(monkeypatch, out, "workers=1")
+    finally:
+        stop.set()
+        killer.join()
+    assert [len(c.frames) for c in chunks] == [4, 2]
+    assert killed, "no Blender worker was found to kill"
+    assert frags_at_kill[0] < 4, "shard 0 finished before the kill; nothing was retried"
+    # The retry rendered only the frames whose fragment did not exist yet.
+    assert len(summary.worker_rss_mb[0]) == 4 - frags_at_kill[0]
+    assert dataset_digest(out) == dataset_digest(tiny_dataset)
+
+
+def test_missing_ray_is_one_line_import_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` raise ImportError
+    with pytest.raises(ImportError) as info:
+        run_ray([], {}, Path("unused"), lambda shard, index: None)
+    assert isinstance(info.value, RayNotInstalled)
+    assert str(info.value) == "executor=ray needs Ray: pip install 'synthgen[ray]'"
+
+
+@pytest.mark.bpy
+def test_executor_ray_from_the_command_line(ray_module, tiny_dataset, tmp_path):
+    out = tmp_path / "cli"
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY, "executor=ray", "workers=2",
+                                                                  "ray.local_num_cpus=2", "ray.num_cpus_per_task=1"))
+    assert result.returncode == 0, result.stderr
+    assert dataset_digest(out) == dataset_digest(tiny_dataset)
