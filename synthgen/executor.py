@@ -24,11 +24,19 @@ class WorkerError(RuntimeError):
 
 @dataclass
 class Chunk:
-    """Frames of one shard for one worker call."""
+    """Frames of one shard for one worker call: their global indices, and their plans once made.
+
+    Plans are made only when a chunk is dispatched (see the ``planner`` arguments), so memory stays
+    flat however many images a run has.
+    """
 
     shard: int
     shard_dir: str
-    frames: list
+    indices: list
+    frames: list | None = None
+
+
+Planner = Callable[[Chunk], Chunk]
 
 
 class WorkerProcess:
@@ -104,13 +112,15 @@ class WorkerProcess:
 
 
 def run_local(chunks: list[Chunk], workers: int, setup: dict, log_dir: Path,
-              on_frame: Callable[[int, int], None]) -> list[list[float]]:
+              on_frame: Callable[[int, int], None], planner: Planner) -> list[list[float]]:
     """Render ``chunks`` on ``workers`` processes; ``on_frame(shard, index)`` runs under a lock.
+
+    ``planner(chunk)`` returns the chunk with its frame plans; it is called as each chunk is taken.
 
     Returns each worker's RSS (MiB) after every frame it rendered. The first failure stops every
     worker and is re-raised; KeyboardInterrupt kills the workers.
 
-    Example: ``run_local(chunks, 2, setup_msg, Path("out/.synthgen_tmp/logs"), on_frame)``.
+    Example: ``run_local(chunks, 2, setup_msg, Path("out/.synthgen_tmp/logs"), on_frame, planner)``.
     """
     log_dir.mkdir(parents=True, exist_ok=True)
     todo: queue.Queue = queue.Queue()
@@ -136,7 +146,7 @@ def run_local(chunks: list[Chunk], workers: int, setup: dict, log_dir: Path,
                     with lock:
                         on_frame(shard, index)
 
-                proc.render(chunk, frame_done)
+                proc.render(planner(chunk), frame_done)
             proc.close()
         except BaseException as exc:  # collected and re-raised in the calling thread
             with lock:

@@ -139,7 +139,7 @@ def render_chunk(chunk: Chunk, setup: dict, log_dir: str) -> dict:
     it rendered now. A Blender process killed by a signal raises :class:`WorkerLost` (retried by
     Ray), any other failure the plain :class:`WorkerError`. Needs no Ray: it runs in any process.
 
-    Example: ``render_chunk(Chunk(0, "/shared/out/.synthgen_tmp/train_pbr/000000", frames), setup, "/shared/logs")``.
+    Example: ``render_chunk(Chunk(0, "/shared/out/.synthgen_tmp/train_pbr/000000", [0, 1], frames), setup, "/shared/logs")``.
     """
     todo = [f for f in chunk.frames if not frame_done(chunk.shard_dir, f["im_id"])]
     rss: list[float] = []
@@ -149,7 +149,8 @@ def render_chunk(chunk: Chunk, setup: dict, log_dir: str) -> dict:
         try:
             proc = _WarmWorker.acquire(setup, log_dir)
             start = len(proc.rss_mb)
-            proc.render(Chunk(chunk.shard, chunk.shard_dir, todo), on_frame=lambda index: None)
+            proc.render(Chunk(chunk.shard, chunk.shard_dir, [f["index"] for f in todo], todo),
+                        on_frame=lambda index: None)
             rss = proc.rss_mb[start:]
             ok = True
         except WorkerLost as exc:  # re-raised here so Ray's "will be retried" notice stays short
@@ -183,8 +184,9 @@ def _unwrap(ray, exc: BaseException) -> BaseException:
 
 
 def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: Callable[[int, int], None],
-            address: str = "local", num_cpus_per_task: float = 2, num_gpus_per_task: float = 0,
-            max_retries: int = 3, local_num_cpus: int | None = None) -> list[list[float]]:
+            planner: Callable[[Chunk], Chunk], address: str = "local", num_cpus_per_task: float = 2,
+            num_gpus_per_task: float = 0, max_retries: int = 3, local_num_cpus: int | None = None,
+            max_in_flight: int = 2) -> list[list[float]]:
     """Render ``chunks`` as Ray tasks; ``on_frame(shard, index)`` runs in the calling thread.
 
     ``address="local"`` starts a private single-node Ray (``local_num_cpus`` CPUs, default all; no
@@ -193,10 +195,12 @@ def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: Callable[
     is and left open. Each task reserves ``num_cpus_per_task`` CPUs and ``num_gpus_per_task`` GPUs
     (pass the same number as the setup's ``threads``) and is retried up to ``max_retries`` times when
     its Blender worker, Ray worker or node is lost. Returns each task's worker RSS (MiB) after every
-    frame it rendered, in chunk order. The first failure cancels every task and is re-raised (a
+    frame it rendered, in chunk order. At most ``max_in_flight`` tasks are submitted at a time and
+    ``planner(chunk)`` makes a chunk's frame plans just before it is submitted, so the driver's memory
+    does not grow with the dataset. The first failure cancels every task and is re-raised (a
     :class:`WorkerError`); KeyboardInterrupt force-cancels the tasks and is re-raised.
 
-    Example: ``run_ray(chunks, setup_msg, Path("/shared/out/.synthgen_tmp/logs"), on_frame, address="auto")``.
+    Example: ``run_ray(chunks, setup_msg, Path("/shared/out/.synthgen_tmp/logs"), on_frame, planner, address="auto")``.
     """
     ray = import_ray()
     if not chunks:
@@ -209,17 +213,29 @@ def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: Callable[
             num_cpus=num_cpus_per_task, num_gpus=num_gpus_per_task, max_retries=max_retries,
             retry_exceptions=[WorkerLost], name="synthgen-render-chunk")
         # Tasks may run in another working directory (always so on another node): absolute paths only.
-        if "models_dir" in setup:
-            setup = dict(setup, models_dir=str(Path(setup["models_dir"]).resolve()))
+        setup = dict(setup, **{k: str(Path(setup[k]).resolve()) for k in ("models_dir", "labels_dir") if setup.get(k)})
         log = str(log_dir.resolve())
-        refs = {task.remote(Chunk(c.shard, str(Path(c.shard_dir).resolve()), c.frames), setup, log): i
-                for i, c in enumerate(chunks)}
+        refs: dict = {}
+        queue = iter(enumerate(chunks))
+
+        def submit_next() -> None:
+            for i, c in queue:
+                planned = planner(c)
+                refs[task.remote(Chunk(c.shard, str(Path(c.shard_dir).resolve()), c.indices, planned.frames),
+                                 setup, log)] = i
+                return
+
+        for _ in range(max(1, max_in_flight)):
+            submit_next()
         rss: list[list[float] | None] = [None] * len(chunks)
         pending = list(refs)
         try:
             while pending:
                 ready, pending = ray.wait(pending, num_returns=1, timeout=WAIT_S)
                 for ref in ready:
+                    before = len(refs)
+                    submit_next()
+                    pending.extend(list(refs)[before:])
                     i = refs[ref]
                     try:
                         result = ray.get(ref)

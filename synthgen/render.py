@@ -82,10 +82,10 @@ def check_gpu() -> str:
     return result.stdout.strip().splitlines()[-1]
 
 
-def make_chunks(cfg, plans, root: Path, models_by_id: dict, hulls: dict, workers: int) -> list[Chunk]:
-    """Split pending frames of every shard into chunks sized to keep ``workers`` busy.
+def make_chunks(cfg, plans, root: Path, workers: int) -> list[Chunk]:
+    """Split pending frames of every shard into chunks (indices only) sized to keep ``workers`` busy.
 
-    Example: ``make_chunks(cfg, shards.plan_shards(root, cfg), root, models, hulls, 2)``.
+    Example: ``make_chunks(cfg, shards.plan_shards(root, cfg), root, 2)``.
     """
     pending = sum(len(p.pending) for p in plans)
     size = max(1, min(MAX_CHUNK, -(-pending // max(1, workers))))
@@ -93,24 +93,23 @@ def make_chunks(cfg, plans, root: Path, models_by_id: dict, hulls: dict, workers
     for plan in plans:
         tmp = shards.tmp_shard_dir(root, cfg.output.split, plan.shard)
         for start in range(0, len(plan.pending), size):
-            frames = [plan_frame(cfg, models_by_id, hulls, i).to_dict() for i in plan.pending[start:start + size]]
-            chunks.append(Chunk(plan.shard, str(tmp), frames))
+            chunks.append(Chunk(plan.shard, str(tmp), plan.pending[start:start + size]))
     return chunks
 
 
-def execute(cfg, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame) -> list:
+def execute(cfg, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame, planner) -> list:
     """Run chunks on the recipe's executor (local processes or Ray tasks); returns per-worker RSS lists.
 
-    Example: ``execute(cfg, chunks, setup, root / ".synthgen_tmp" / "logs", on_frame)``.
+    Example: ``execute(cfg, chunks, setup, root / ".synthgen_tmp" / "logs", on_frame, planner)``.
     """
     if cfg.executor == "ray":
         from .ray_executor import run_ray
 
         r = cfg.ray
-        return run_ray(chunks, setup, log_dir, on_frame, address=r.address, num_cpus_per_task=r.num_cpus_per_task,
-                       num_gpus_per_task=r.num_gpus_per_task, max_retries=r.max_retries,
-                       local_num_cpus=r.local_num_cpus)
-    return run_local(chunks, cfg.workers, setup, log_dir, on_frame)
+        return run_ray(chunks, setup, log_dir, on_frame, planner, address=r.address,
+                       num_cpus_per_task=r.num_cpus_per_task, num_gpus_per_task=r.num_gpus_per_task,
+                       max_retries=r.max_retries, local_num_cpus=r.local_num_cpus, max_in_flight=cfg.workers)
+    return run_local(chunks, cfg.workers, setup, log_dir, on_frame, planner)
 
 
 def render_dataset(cfg) -> RenderSummary:
@@ -146,8 +145,13 @@ def render_dataset(cfg) -> RenderSummary:
         threads = cfg.render.threads or max(1, int(cfg.ray.num_cpus_per_task))
     else:
         threads = cfg.render.threads or max(1, (os.cpu_count() or 1) // workers)
-    chunks = make_chunks(cfg, plans, root, models_by_id, hulls, workers)
-    to_render = sum(len(c.frames) for c in chunks)
+    chunks = make_chunks(cfg, plans, root, workers)
+    to_render = sum(len(c.indices) for c in chunks)
+
+    def planner(chunk: Chunk) -> Chunk:
+        frames = [plan_frame(cfg, models_by_id, hulls, i).to_dict() for i in chunk.indices]
+        return Chunk(chunk.shard, chunk.shard_dir, chunk.indices, frames)
+
     setup = {"type": "setup", "recipe": to_yaml(cfg), "models_dir": str(models_dir), "threads": threads,
              "labels_dir": str(root / "labels") if cfg.labels.enabled else None}
     bar = tqdm(total=total, initial=total - to_render, unit="img", desc=f"render {cfg.name}",
@@ -164,7 +168,7 @@ def render_dataset(cfg) -> RenderSummary:
     rss = []
     try:
         if chunks:
-            rss = execute(cfg, chunks, setup, root / shards.TMP_DIR / "logs", on_frame)
+            rss = execute(cfg, chunks, setup, root / shards.TMP_DIR / "logs", on_frame, planner)
     finally:
         bar.close()
     shards.cleanup_tmp(root)

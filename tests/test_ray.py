@@ -34,9 +34,10 @@ def render_with_ray(monkeypatch, out: Path, *extra: str) -> tuple[render.RenderS
     """Render the tiny dataset into ``out`` with run_ray; returns the summary and the chunks used."""
     used = []
 
-    def via_ray(chunks, workers, setup, log_dir, on_frame):
+    def via_ray(chunks, workers, setup, log_dir, on_frame, planner):
         used.extend(chunks)
-        return run_ray(chunks, setup, log_dir, on_frame, local_num_cpus=2, num_cpus_per_task=1)
+        return run_ray(chunks, setup, log_dir, on_frame, planner, local_num_cpus=2, num_cpus_per_task=1,
+                       max_in_flight=workers)
 
     monkeypatch.setattr(render, "run_local", via_ray)
     summary = render.render_dataset(load_recipe("linemod", tiny_overrides(out, *SAME_AS_TINY, *extra)))
@@ -111,7 +112,7 @@ def test_killed_worker_is_retried_and_dataset_identical(ray_module, tiny_dataset
     finally:
         stop.set()
         killer.join()
-    assert [len(c.frames) for c in chunks] == [4, 2]
+    assert [len(c.indices) for c in chunks] == [4, 2]
     assert killed, "no Blender worker was found to kill"
     assert frags_at_kill[0] < 4, "shard 0 finished before the kill; nothing was retried"
     # The retry rendered only the frames whose fragment did not exist yet.
@@ -122,7 +123,7 @@ def test_killed_worker_is_retried_and_dataset_identical(ray_module, tiny_dataset
 def test_missing_ray_is_one_line_import_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # makes `import ray` raise ImportError
     with pytest.raises(ImportError) as info:
-        run_ray([], {}, Path("unused"), lambda shard, index: None)
+        run_ray([], {}, Path("unused"), lambda shard, index: None, lambda chunk: chunk)
     assert isinstance(info.value, RayNotInstalled)
     assert str(info.value) == "executor=ray needs Ray: pip install 'synthgen[ray]'"
 
