@@ -22,7 +22,8 @@ from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationE
 RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
 
 # Keys that change how a dataset is produced but not what it contains.
-NON_CONTENT_KEYS = ("out", "workers", "executor", "ray", "overwrite", "render.threads", "progress")
+NON_CONTENT_KEYS = ("out", "workers", "executor", "ray", "overwrite", "render.threads", "render.recycle_after",
+                    "progress")
 
 
 class RecipeError(ValueError):
@@ -137,7 +138,8 @@ class LabelsConfig:
 
 @dataclass
 class RenderConfig:
-    """Cycles settings. ``region``: render only the object's projected bbox + margin when possible."""
+    """Cycles settings. ``region``: render only the object's projected bbox + margin when possible.
+    ``recycle_after``: restart each Blender worker after this many frames (0: never) to keep memory flat."""
 
     engine: str = "cycles"
     device: str = "cpu"
@@ -148,6 +150,7 @@ class RenderConfig:
     region_margin_px: int = 16
     max_bounces: int = 4
     threads: int = 0
+    recycle_after: int = 500
 
 
 @dataclass
@@ -354,7 +357,7 @@ def check_values(cfg: DictConfig) -> None:
     for key in ("num_images", "frames_per_shard", "workers", "camera.width", "camera.height", "pose_groups.size",
                 "render.samples", "views.max_tries", "lights.count_max", "labels.n_aspects"):
         _require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
-    for key in ("seed", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
+    for key in ("seed", "render.recycle_after", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
                 "render.max_bounces", "lights.count_min", "views.lookat_jitter_mm",
                 "lights.energy_min", "lights.ambient_min", "render.adaptive_threshold"):
         _require(OmegaConf.select(cfg, key) >= 0, key, "must be >= 0")

@@ -51,12 +51,20 @@ class WorkerProcess:
 
     def __init__(self, log_path: Path, setup: dict):
         self.log_path = Path(log_path)
+        self.setup = setup
         self.rss_mb: list[float] = []  # worker RSS after each frame, for memory benchmarks
+        # Blender's memory creeps up over long runs; a fresh process every N frames keeps it flat.
+        self.recycle_after = int(setup.get("recycle_after") or 0)
+        self._start()
+
+    def _start(self) -> None:
         env = dict(os.environ, SYNTHGEN_WORKER_LOG=str(self.log_path))
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "synthgen.blender.worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=open(self.log_path, "ab"), env=env, text=True, bufsize=1)
-        self._send(setup)
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "synthgen.blender.worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                stderr=log, env=env, text=True, bufsize=1)
+        self.frames_since_start = 0
+        self._send(self.setup)
         self._expect("ready")
 
     def _send(self, msg: dict) -> None:
@@ -91,8 +99,12 @@ class WorkerProcess:
             event = self._next_event()
             if event["event"] == "frame":
                 self.rss_mb.append(event.get("rss_mb", 0.0))
+                self.frames_since_start += 1
                 on_frame(event["index"])
             elif event["event"] == "done":
+                if self.recycle_after and self.frames_since_start >= self.recycle_after:
+                    self.close()
+                    self._start()
                 return
 
     def close(self) -> None:

@@ -153,7 +153,8 @@ def render_dataset(cfg) -> RenderSummary:
         return Chunk(chunk.shard, chunk.shard_dir, chunk.indices, frames)
 
     setup = {"type": "setup", "recipe": to_yaml(cfg), "models_dir": str(models_dir), "threads": threads,
-             "labels_dir": str(root / "labels") if cfg.labels.enabled else None}
+             "labels_dir": str(root / "labels") if cfg.labels.enabled else None,
+             "recycle_after": cfg.render.recycle_after}
     bar = tqdm(total=total, initial=total - to_render, unit="img", desc=f"render {cfg.name}",
                disable=not cfg.progress, dynamic_ncols=True)
     by_shard = {p.shard: p for p in plans}

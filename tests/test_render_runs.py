@@ -180,3 +180,22 @@ def test_disk_full_gives_clear_error_and_keeps_complete_shards(small_disk):
     shards = sorted((out / "train_pbr").iterdir()) if (out / "train_pbr").exists() else []
     assert len(shards) < 30
     assert validate_dataset(out) == [] or not shards
+
+
+def test_recycled_workers_give_identical_dataset(tiny_dataset, tmp_path, monkeypatch):
+    from synthgen import executor
+    from synthgen.config import load_recipe
+    from synthgen.render import render_dataset
+
+    starts = []
+    original = executor.WorkerProcess._start
+
+    def counting_start(self):
+        starts.append(1)
+        original(self)
+
+    monkeypatch.setattr(executor.WorkerProcess, "_start", counting_start)
+    out = tmp_path / "recycled"
+    render_dataset(load_recipe("linemod", tiny_overrides(out, *SAME_AS_TINY, "render.recycle_after=2")))
+    assert len(starts) >= 3  # 6 frames in chunks of <= 4, a fresh Blender after every 2 frames
+    assert dataset_digest(out) == dataset_digest(tiny_dataset)
