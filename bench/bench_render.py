@@ -38,6 +38,7 @@ def main() -> int:
     ap.add_argument("--denoise", default="true")
     ap.add_argument("--rss-samples", type=int, default=None, help="samples for the long RSS run (default: --samples)")
     ap.add_argument("--labels", action="store_true", help="also time the one-time aspect/keypoint labels")
+    ap.add_argument("--recycle-after", type=int, default=None, help="render.recycle_after for the long run")
     ap.add_argument("--skip-compare", action="store_true", help="only the long RSS run")
     args = ap.parse_args()
     # Labels are a one-time, cached cost per object: timed on their own below, off for throughput.
@@ -65,10 +66,11 @@ def main() -> int:
             print(f"region speed-up: {speedup:.1f}x")
         if args.rss_frames:
             samples = args.rss_samples or args.samples
+            extra = [] if args.recycle_after is None else [f"render.recycle_after={args.recycle_after}"]
             s = run(Path(tmp) / "long", args.rss_frames, common + ["workers=1", "render.region=true",
-                                                                   f"render.samples={samples}"])
+                                                                   f"render.samples={samples}", *extra])
             rss = s.worker_rss_mb[0]
-            marks = [0, len(rss) // 10, len(rss) // 2, len(rss) - 1]
+            marks = sorted({0, len(rss) // 10, len(rss) // 4, len(rss) // 2, 3 * len(rss) // 4, len(rss) - 1})
             trail = ", ".join(f"frame {i + 1}: {rss[i]:.0f}" for i in marks)
             print(f"worker RSS over {len(rss)} frames at {samples} spp (MiB): {trail}; peak {max(rss):.0f}; "
                   f"{s.images_per_second:.2f} images/s")
