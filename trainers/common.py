@@ -1,0 +1,500 @@
+"""Shared trainer plumbing: recipe-style configs, device choice, checkpoints, CSV logs, shard splits, seeding.
+
+Configs follow synthgen's recipe style (``synthgen/config.py``): a typed OmegaConf structured
+schema (a dataclass), optionally a YAML file, then dotted ``key=value`` overrides from the command
+line. Mistakes stop with one line and exit code 2 before any training starts::
+
+    $ python -m trainers.direct train.lrr=0.1
+    error: unknown key 'train.lrr' (did you mean 'train.lr'?)
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import difflib
+import os
+import random
+import sys
+import tempfile
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import torch
+import yaml
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+from tqdm.auto import tqdm
+
+__all__ = [
+    "load_train_config",
+    "config_keys",
+    "select_device",
+    "Checkpointer",
+    "CsvLog",
+    "progress",
+    "split_shards",
+    "list_shards",
+    "seed_everything",
+]
+
+
+# --------------------------------------------------------------------------------------------- config
+
+
+def config_keys(node, prefix: str = "", leaves_only: bool = False) -> list[str]:
+    """Every dotted key of a config node (sections and leaves, or only leaves), in schema order.
+
+    Example: ``config_keys(OmegaConf.structured(MySchema), leaves_only=True)  # ['data.root', 'lr', ...]``.
+    """
+    keys = []
+    for k in node.keys():
+        full = f"{prefix}{k}"
+        child = node._get_node(k)
+        if isinstance(child, DictConfig):
+            if not leaves_only:
+                keys.append(full)
+            keys.extend(config_keys(child, full + ".", leaves_only))
+        else:
+            keys.append(full)
+    return keys
+
+
+class _ConfigError(Exception):
+    pass
+
+
+def _suggest(key: str, known: list[str]) -> str:
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.5)
+    if not close:
+        leaf = key.rsplit(".", 1)[-1]
+        close = difflib.get_close_matches(leaf, known, n=1, cutoff=0.6)
+        if not close:
+            close = [k for k in known if k.rsplit(".", 1)[-1] == leaf][:1]
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def _explain(exc: OmegaConfBaseException, known: list[str], where: str) -> _ConfigError:
+    key = str(exc.full_key or getattr(exc, "key", "") or "?")
+    suffix = f" in {where}" if where else ""
+    if isinstance(exc, ConfigKeyError) or "not in" in str(exc):
+        return _ConfigError(f"unknown key '{key}'{_suggest(key, known)}{suffix}")
+    detail = str(exc).splitlines()[0]
+    if isinstance(exc, ValidationError):
+        return _ConfigError(f"bad value for '{key}': {detail}{suffix}")
+    return _ConfigError(f"invalid '{key}': {detail}{suffix}")
+
+
+def _field_help(schema) -> dict[str, str]:
+    """Dotted key -> ``field(metadata={"help": ...})`` text of a dataclass schema (recursively)."""
+    out = {}
+
+    def walk(cls, prefix):
+        if not dataclasses.is_dataclass(cls):
+            return
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("help"):
+                out[prefix + f.name] = str(f.metadata["help"])
+            typ = f.type if not isinstance(f.type, str) else None
+            if typ is None and f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+                try:
+                    typ = type(f.default_factory())  # type: ignore[misc]
+                except Exception:  # noqa: BLE001
+                    typ = None
+            walk(typ, prefix + f.name + ".")
+
+    walk(schema if isinstance(schema, type) else type(schema), "")
+    return out
+
+
+def _format_default(node, key: str) -> str:
+    if OmegaConf.is_missing(node, key):
+        return "??? (required)"
+    value = OmegaConf.select(node, key)
+    if isinstance(value, (DictConfig,)) or OmegaConf.is_config(value):
+        value = OmegaConf.to_container(value)
+    text = yaml.safe_dump(value, default_flow_style=True, width=1 << 20).strip()
+    return text[:-4].strip() if text.endswith("...") else text
+
+
+def _usage(schema, base, prog: str) -> str:
+    doc = (getattr(schema, "__doc__", "") or "").strip().splitlines()
+    lines = [f"usage: {prog} [config=PATH.yaml] [key=value ...] [-h|--help]"]
+    if doc and not doc[0].startswith(getattr(schema, "__name__", "?") + "("):
+        lines += ["", doc[0]]
+    lines += ["", "keys (default):"]
+    helps = _field_help(schema)
+    keys = config_keys(base, leaves_only=True)
+    width = max((len(k) for k in keys), default=0)
+    for key in keys:
+        line = f"  {key.ljust(width)} = {_format_default(base, key)}"
+        if key in helps:
+            line += f"    # {helps[key]}"
+        lines.append(line)
+    lines += ["", "config=PATH.yaml merges a YAML file over the defaults; key=value overrides (dotted keys, "
+              "YAML values, e.g. data.shards=[0,1]) are applied last."]
+    return "\n".join(lines)
+
+
+def _read_yaml(source, what: str):
+    if isinstance(source, (dict, DictConfig)):
+        return OmegaConf.create(source if isinstance(source, DictConfig) else dict(source)), what
+    path = Path(source)
+    text = None
+    if path.is_file():
+        text, what = path.read_text(), str(path)
+    elif isinstance(source, str) and ("\n" in source or ":" in source) and not source.endswith((".yaml", ".yml")):
+        text = source  # inline YAML text
+    if text is None:
+        raise _ConfigError(f"{what} file not found: {source}")
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as exc:
+        raise _ConfigError(f"{what}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise _ConfigError(f"{what}: top level must be a mapping")
+    return OmegaConf.create(data), what
+
+
+def _merge(cfg, other, known, where):
+    try:
+        return OmegaConf.merge(cfg, other)
+    except OmegaConfBaseException as exc:
+        raise _explain(exc, known, where) from None
+
+
+def load_train_config(schema_dataclass, argv: Iterable[str] | None, defaults_yaml=None, prog: str | None = None) -> DictConfig:
+    """Typed trainer config: schema defaults, then ``defaults_yaml``, then ``config=PATH``, then ``key=value``.
+
+    ``schema_dataclass`` is a dataclass (class or instance; nested dataclasses become sections;
+    ``field(metadata={"help": "..."})`` adds a help text). ``argv`` is ``sys.argv[1:]``-like
+    (``None`` → ``sys.argv[1:]``); items are ``key=value`` with dotted keys and YAML-parsed values
+    (a leading ``--`` is accepted), ``config=PATH`` names a YAML file merged before the overrides,
+    and ``-h``/``--help`` prints the usage and every key with its default, then exits 0.
+    ``defaults_yaml`` is a trainer's own defaults: a YAML path, a dict, or inline YAML text.
+
+    An unknown key, a bad type, a missing required value (``???``) or a malformed item prints one
+    line to stderr, e.g. ``error: unknown key 'train.lrr' (did you mean 'train.lr'?)``, and raises
+    ``SystemExit(2)``. The result is a struct-mode (no new keys), writable ``DictConfig``.
+
+    Example::
+
+        @dataclass
+        class Train:
+            lr: float = 5e-4
+            epochs: int = 100
+        cfg = load_train_config(Train, ["lr=0.001"])   # cfg.lr == 0.001
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    prog = prog or Path(sys.argv[0] or "train").name
+    try:
+        base = OmegaConf.structured(schema_dataclass)
+    except OmegaConfBaseException as exc:
+        raise TypeError(f"load_train_config: bad schema {schema_dataclass!r}: {exc}") from None
+    if any(a in ("-h", "--help") for a in argv):
+        print(_usage(schema_dataclass, base, prog))
+        raise SystemExit(0)
+    known = config_keys(base)
+    leaves = set(config_keys(base, leaves_only=True))
+    sections = set(known) - leaves
+    try:
+        cfg = base
+        if defaults_yaml is not None:
+            data, where = _read_yaml(defaults_yaml, "defaults")
+            cfg = _merge(cfg, data, known, where)
+        overrides = []
+        for item in argv:
+            item = item[2:] if item.startswith("--") else item
+            if "=" not in item or item.startswith("="):
+                raise _ConfigError(f"argument '{item}': expected key=value (or --help)")
+            key, value = item.split("=", 1)
+            if key == "config" and "config" not in leaves:
+                data, where = _read_yaml(value, "config")
+                cfg = _merge(cfg, data, known, where)
+                continue
+            if key in sections:
+                first = next(k for k in config_keys(base, leaves_only=True) if k.startswith(key + "."))
+                raise _ConfigError(f"'{key}' is a section; set one of its keys, e.g. '{first}'")
+            if key not in leaves and not any(key.startswith(leaf + ".") or key.startswith(leaf + "[")
+                                             for leaf in leaves):
+                raise _ConfigError(f"unknown key '{key}'{_suggest(key, known)}")
+            overrides.append(f"{key}={value}")
+        try:
+            dot = OmegaConf.from_dotlist(overrides)
+        except OmegaConfBaseException as exc:
+            raise _ConfigError(f"override: {str(exc).splitlines()[0]}") from None
+        cfg = _merge(cfg, dot, known, "")
+        missing = sorted(k for k in leaves if OmegaConf.is_missing(cfg, k))
+        if missing:
+            raise _ConfigError(f"missing required value for '{missing[0]}' (set {missing[0]}=...)")
+    except _ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    OmegaConf.set_struct(cfg, True)
+    return cfg
+
+
+# --------------------------------------------------------------------------------------------- device
+
+
+def select_device(name: str = "auto") -> torch.device:
+    """``"auto"`` → CUDA when available, else CPU; other names (``"cpu"``, ``"cuda"``, ``"cuda:1"``) as given.
+
+    Asking for CUDA on a machine without it raises ``RuntimeError`` naming the device.
+
+    Example: ``device = select_device(cfg.device); model.to(device)``.
+    """
+    name = str(name or "auto").strip().lower()
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as exc:
+        raise ValueError(f"unknown device '{name}' (use auto, cpu, cuda or cuda:N)") from exc
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise RuntimeError(f"device '{name}' requested but CUDA is not available (use device=auto or cpu)")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise RuntimeError(f"device '{name}' requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return device
+
+
+# ---------------------------------------------------------------------------------------- checkpoints
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+class Checkpointer:
+    """Atomic training checkpoints in ``folder``: ``epoch_XXXX.pt`` per save plus ``last.pt`` for resuming.
+
+    :meth:`save` adds ``"epoch"`` to the state and writes each file through a temporary file and
+    ``os.replace``, so a kill never leaves a truncated checkpoint under a final name. ``keep``
+    (``None`` = all) bounds how many ``epoch_XXXX.pt`` files are kept. :meth:`load_latest` returns
+    the state of ``last.pt`` (falling back to the newest readable ``epoch_XXXX.pt``) or ``None``.
+
+    Example::
+
+        ckpt = Checkpointer("runs/direct/checkpoints")
+        state = ckpt.load_latest()
+        start = 0 if state is None else state["epoch"] + 1
+        ...
+        ckpt.save({"model": model.state_dict(), "optim": opt.state_dict()}, epoch)
+    """
+
+    def __init__(self, folder, keep: int | None = None):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        if keep is not None and int(keep) < 1:
+            raise ValueError(f"keep must be >= 1 or None, got {keep}")
+        self.keep = None if keep is None else int(keep)
+
+    @property
+    def last_path(self) -> Path:
+        """``folder/last.pt``. Example: ``ckpt.last_path.exists()``."""
+        return self.folder / "last.pt"
+
+    def epoch_path(self, epoch: int) -> Path:
+        """``folder/epoch_XXXX.pt``. Example: ``ckpt.epoch_path(3)  # .../epoch_0003.pt``."""
+        return self.folder / f"epoch_{int(epoch):04d}.pt"
+
+    def epochs(self) -> list[int]:
+        """Epochs with an ``epoch_XXXX.pt`` file, ascending. Example: ``ckpt.epochs()  # [0, 1, 2]``."""
+        out = []
+        for p in self.folder.glob("epoch_*.pt"):
+            tail = p.stem[len("epoch_"):]
+            if tail.isdigit():
+                out.append(int(tail))
+        return sorted(out)
+
+    def save(self, state: dict, epoch: int) -> Path:
+        """Write ``state`` (plus ``"epoch": epoch``) as ``epoch_XXXX.pt`` and ``last.pt``; returns the epoch file.
+
+        Example: ``ckpt.save({"model": net.state_dict()}, epoch=4)``.
+        """
+        state = dict(state)
+        state["epoch"] = int(epoch)
+        path = self.epoch_path(epoch)
+        _atomic_torch_save(state, path)
+        _atomic_torch_save(state, self.last_path)
+        if self.keep is not None:
+            for old in self.epochs()[:-self.keep]:
+                try:
+                    self.epoch_path(old).unlink()
+                except FileNotFoundError:
+                    pass
+        return path
+
+    @staticmethod
+    def _load(path: Path):
+        return torch.load(path, map_location="cpu", weights_only=False)
+
+    def load(self, epoch: int) -> dict:
+        """State saved for ``epoch`` (``FileNotFoundError`` when absent). Example: ``ckpt.load(3)["model"]``."""
+        path = self.epoch_path(epoch)
+        if not path.is_file():
+            raise FileNotFoundError(f"no checkpoint for epoch {epoch}: {path}")
+        return self._load(path)
+
+    def load_latest(self) -> dict | None:
+        """The newest state (``last.pt``, else the newest readable epoch file), on CPU; ``None`` when there is none.
+
+        Example: ``state = ckpt.load_latest(); net.load_state_dict(state["model"]) if state else None``.
+        """
+        candidates = []
+        if self.last_path.is_file():
+            candidates.append(self.last_path)
+        candidates += [self.epoch_path(e) for e in reversed(self.epochs())]
+        for path in candidates:
+            try:
+                return self._load(path)
+            except Exception as exc:  # noqa: BLE001 - a damaged file: try the next one
+                print(f"warning: cannot read checkpoint {path} ({exc}); trying an older one", file=sys.stderr)
+        return None
+
+
+# ------------------------------------------------------------------------------------------ CSV log
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header: one row per epoch, flushed at once, resumable.
+
+    The header is written when the file is new or empty; an existing file is appended to (after a
+    resume), and a header that differs from ``fields`` raises ``ValueError``. Unknown keys in a row
+    raise ``ValueError``; missing ones are left empty. :meth:`drop_after` removes rows logged after
+    the epoch a run resumes from (e.g. logged just before a crash, without a checkpoint).
+
+    Example::
+
+        log = CsvLog("runs/direct/log.csv", ["epoch", "loss", "val_add"])
+        log.log({"epoch": 0, "loss": 0.42, "val_add": 0.1})
+    """
+
+    def __init__(self, path, fields):
+        self.path = Path(path)
+        self.fields = [str(f) for f in fields]
+        if not self.fields:
+            raise ValueError("CsvLog needs at least one field")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if self.path.is_file() and self.path.stat().st_size > 0:
+            with open(self.path, newline="") as f:
+                header = next(csv.reader(f), [])
+            if header != self.fields:
+                raise ValueError(f"{self.path}: existing header {header} differs from fields {self.fields}; "
+                                 "use another path or the same fields")
+        else:
+            with open(self.path, "w", newline="") as f:
+                csv.writer(f).writerow(self.fields)
+
+    def log(self, row: dict | None = None, **values) -> None:
+        """Append one row (a dict and/or keyword values). Example: ``log.log(epoch=3, loss=0.1)``."""
+        row = {**(row or {}), **values}
+        unknown = [k for k in row if k not in self.fields]
+        if unknown:
+            raise ValueError(f"{self.path}: unknown column(s) {unknown}; fields are {self.fields}")
+        with open(self.path, "a", newline="") as f:
+            csv.DictWriter(f, self.fields).writerow({k: _csv_value(v) for k, v in row.items()})
+            f.flush()
+
+    append = log
+
+    def rows(self) -> list[dict]:
+        """All rows as dicts of strings. Example: ``[r["loss"] for r in log.rows()]``."""
+        with open(self.path, newline="") as f:
+            return list(csv.DictReader(f))
+
+    def drop_after(self, epoch: int, key: str = "epoch") -> int:
+        """Remove rows whose ``key`` column is an integer > ``epoch``; returns how many were removed.
+
+        Example: ``log.drop_after(state["epoch"])`` right after resuming.
+        """
+        rows = self.rows()
+        keep = [r for r in rows if not (str(r.get(key, "")).lstrip("-").isdigit() and int(r[key]) > epoch)]
+        if len(keep) != len(rows):
+            fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
+            with os.fdopen(fd, "w", newline="") as f:
+                w = csv.DictWriter(f, self.fields)
+                w.writeheader()
+                w.writerows(keep)
+            os.replace(tmp, self.path)
+        return len(rows) - len(keep)
+
+
+def _csv_value(v):
+    if isinstance(v, torch.Tensor):
+        v = v.item() if v.numel() == 1 else v.tolist()
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return v
+
+
+# ------------------------------------------------------------------------------------ misc helpers
+
+
+def progress(iterable, desc: str, total: int | None = None, **kwargs):
+    """A tqdm progress bar over ``iterable`` (``total`` taken from ``len`` when omitted).
+
+    Example: ``for batch in progress(loader, f"epoch {e}"): ...``.
+    """
+    return tqdm(iterable, desc=desc, total=total, dynamic_ncols=True, **kwargs)
+
+
+def list_shards(root, split: str = "train_pbr") -> list[int]:
+    """Shard (scene) ids of ``root/split``: its 6-digit numeric sub-folders, ascending.
+
+    Example: ``list_shards("out/lm")  # [0, 1, 2]``.
+    """
+    folder = Path(root) / split
+    if not folder.is_dir():
+        raise FileNotFoundError(f"no {split} folder in {root}")
+    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and len(p.name) == 6)
+
+
+def split_shards(root, holdout: int = 1, split: str = "train_pbr") -> tuple[list[int], list[int]]:
+    """``(train_shards, heldout_shards)``: the last ``holdout`` shard ids of ``root/split`` are held out.
+
+    The held-out shards are for the final evaluation only. Raises ``ValueError`` with fewer than 2
+    shards or when ``holdout`` would leave no training shard.
+
+    Example: ``train, test = split_shards("out/lm", holdout=1)  # ([0, 1, 2], [3])``.
+    """
+    shards = list_shards(root, split)
+    holdout = int(holdout)
+    if len(shards) < 2:
+        raise ValueError(f"{Path(root) / split}: {len(shards)} shard(s); need at least 2 to hold one out "
+                         "(render with a smaller frames_per_shard)")
+    if not 1 <= holdout < len(shards):
+        raise ValueError(f"holdout must be between 1 and {len(shards) - 1} for {len(shards)} shards, got {holdout}")
+    return shards[:-holdout], shards[-holdout:]
+
+
+def seed_everything(seed: int, deterministic: bool = False) -> None:
+    """Seed Python's ``random``, NumPy's global generator and torch (CPU and every CUDA device).
+
+    ``deterministic=True`` also asks cuDNN for deterministic kernels (slower).
+
+    Example: ``seed_everything(cfg.seed)``.
+    """
+    seed = int(seed)
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    if torch.cuda.is_available():
+        torch.cuda.manual_seed_all(seed)
+    if deterministic:
+        torch.backends.cudnn.deterministic = True
+        torch.backends.cudnn.benchmark = False

@@ -1,0 +1,705 @@
+"""PyTorch dataset over synthgen/BOP shards: object crops, poses, keypoints, pose groups and augmentation.
+
+:class:`BopShards` reads one or several scenewise BOP datasets (``DIR/train_pbr/{shard:06d}``, see
+``shared/BOP_FORMAT.md``) and yields **one item per annotation**: the image cropped around the
+instance (or the whole image) resized to ``image_size``, its visible mask, the intrinsics of that
+crop, the GT pose, and the keypoints of one of synthgen's sets (``labels/obj_XXXXXX/keypoints.json``)
+projected into the crop. Per-annotation aspect ids, keypoint visibility and pose groups come from
+synthgen's sidecar ``synthgen_labels.json`` when present.
+
+Crop geometry (OpenCV pixel convention: integer coordinates are pixel centres). The crop is the
+affine map ``A = S @ T`` from source pixels to crop pixels and the crop's intrinsics are
+``K' = A @ K``, so projecting any model point with ``(R, t, K')`` lands exactly where the point is
+in the crop image. ``crop="bbox"``: a square of side ``max(w, h) * bbox_pad`` centred on the
+instance's ``bbox_obj`` centre ``(x + w/2, y + h/2)``; ``T`` moves its left/top edge to 0 and
+``S = [[W/s, 0, -0.5], [0, H/s, -0.5], [0, 0, 1]]`` scales it onto the ``W x H`` output grid. Parts
+of the crop outside the source image are black (mask 0). ``crop="full"``: the whole image,
+``S = [[W/w, 0, (W/w - 1)/2], [0, H/h, (H/h - 1)/2], [0, 0, 1]]``. Images are warped bilinearly
+(Gaussian pre-blur when shrinking by more than 1.25x, against aliasing), masks with nearest
+neighbour.
+
+Augmentation (:class:`AugmentConfig`, thesis §3.4.3, §4.5.2, §5.3–5.4) is a pure function of
+``(seed, epoch, index)``: call :meth:`BopShards.set_epoch` before iterating the loader of each
+epoch (the epoch lives in shared memory, so persistent DataLoader workers see it). Order: new
+background behind the object (from ``rgba/``, voc recipe) → random geometric occluder → hue /
+saturation / exposure jitter → ImageNet normalisation. Occluders change the image only: ``mask``
+stays the rendered visible mask and ``keypoints_visible`` the sidecar flags; the occluded pixels
+are returned as ``occluder_mask`` for trainers that want to account for them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from synthgen import bop_io
+from synthgen.backgrounds import PhotoBackgrounds, paste_object, procedural_background
+from synthgen.keypoints import load_keypoints
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "KEYPOINT_SETS",
+    "AugmentConfig",
+    "BopShards",
+    "make_loader",
+    "crop_affine",
+    "project",
+    "denormalize",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+KEYPOINT_SETS = ("thesis", "fps8", "random18", "bbox8")
+LABELS_FILE = "synthgen_labels.json"
+
+_MEAN = np.asarray(IMAGENET_MEAN, np.float32)
+_STD = np.asarray(IMAGENET_STD, np.float32)
+
+
+# ------------------------------------------------------------------------------------- augmentation
+
+
+@dataclass
+class AugmentConfig:
+    """Training-time augmentation; sizes are in pixels of the output (crop) image.
+
+    * ``background_prob``: probability of re-pasting the object (``rgba/{im_id:06d}.png``, straight
+      alpha, written by the voc recipe) over a new background: a random crop of a photo under
+      ``backgrounds_dir`` or, when ``""``, ``synthgen.backgrounds.procedural_background``. Images
+      without an rgba file are left as rendered.
+    * ``occlusion_prob``: probability of one random occluder (rectangle with sides, circle with
+      radius, or triangle within radius, uniform in ``[occlusion_min_px, occlusion_max_px]``),
+      filled with a random uniform colour or, with ``occlusion_patch_prob``, with the background
+      patch at the same place (the new background when one was pasted, else a freshly drawn one).
+      It is centred on a random visible object pixel; with ``occlusion_around_keypoints``
+      (curriculum chapter 1) on a random keypoint (visible ones preferred) jittered by a quarter of
+      its size, with sizes multiplied by ``occlusion_keypoint_scale``. The GT ``mask`` is NOT
+      changed; the occluded pixels are returned as ``occluder_mask``.
+    * ``hue``: shift in fractions of the hue circle, uniform in ``[-hue, hue]``; ``saturation`` and
+      ``exposure``: factors uniform in ``[1 - x, 1 + x]`` on HSV saturation and value.
+
+    Example: ``BopShards("out/voc", augment=AugmentConfig(background_prob=0.5, occlusion_prob=0.2))``.
+    """
+
+    background_prob: float = 0.0
+    backgrounds_dir: str = ""
+    occlusion_prob: float = 0.2
+    occlusion_min_px: float = 10.0
+    occlusion_max_px: float = 40.0
+    occlusion_patch_prob: float = 0.5
+    occlusion_around_keypoints: bool = False
+    occlusion_keypoint_scale: float = 1.0
+    hue: float = 0.05
+    saturation: float = 0.3
+    exposure: float = 0.3
+
+    def __post_init__(self):
+        for name in ("background_prob", "occlusion_prob", "occlusion_patch_prob"):
+            v = float(getattr(self, name))
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"AugmentConfig.{name} must be in [0, 1], got {v}")
+        if not 0 < float(self.occlusion_min_px) <= float(self.occlusion_max_px):
+            raise ValueError(f"AugmentConfig: need 0 < occlusion_min_px <= occlusion_max_px, got "
+                             f"{self.occlusion_min_px}, {self.occlusion_max_px}")
+        for name in ("occlusion_keypoint_scale", "hue", "saturation", "exposure"):
+            if float(getattr(self, name)) < 0:
+                raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+    @classmethod
+    def from_any(cls, value) -> "AugmentConfig | None":
+        """``None``, an AugmentConfig, a dict or an OmegaConf node → AugmentConfig (or None).
+
+        Example: ``AugmentConfig.from_any(cfg.augment)``.
+        """
+        if value is None or isinstance(value, cls):
+            return value
+        try:
+            from omegaconf import OmegaConf
+
+            if OmegaConf.is_config(value):
+                value = OmegaConf.to_container(value, resolve=True)
+        except ImportError:  # pragma: no cover
+            pass
+        if isinstance(value, dict):
+            names = {f.name for f in dataclasses.fields(cls)}
+            unknown = sorted(set(value) - names)
+            if unknown:
+                raise ValueError(f"AugmentConfig: unknown key(s) {unknown}; known: {sorted(names)}")
+            return cls(**value)
+        raise TypeError(f"augment must be None, AugmentConfig or a mapping, got {type(value).__name__}")
+
+
+# ---------------------------------------------------------------------------------------- geometry
+
+
+def crop_affine(bbox, src_size, out_size, crop: str = "bbox", pad: float = 1.3) -> np.ndarray:
+    """3x3 affine map from source pixels to output pixels (OpenCV pixel-centre convention).
+
+    ``bbox``: BOP ``[x, y, w, h]`` (used for ``crop="bbox"``); ``src_size`` ``(H, W)`` of the source
+    image; ``out_size`` ``(H, W)`` of the output. The crop's intrinsics are ``A @ K``.
+
+    Example: ``A = crop_affine([40, 51, 80, 29], (120, 160), (128, 128)); K_crop = A @ K``.
+    """
+    Ho, Wo = int(out_size[0]), int(out_size[1])
+    if crop == "full":
+        Hs, Ws = int(src_size[0]), int(src_size[1])
+        sx, sy = Wo / Ws, Ho / Hs
+        return np.array([[sx, 0.0, (sx - 1.0) / 2.0], [0.0, sy, (sy - 1.0) / 2.0], [0.0, 0.0, 1.0]])
+    if crop != "bbox":
+        raise ValueError(f"crop must be 'bbox' or 'full', got {crop!r}")
+    x, y, w, h = (float(v) for v in bbox)
+    cx, cy = x + w / 2.0, y + h / 2.0
+    side = max(max(w, h) * float(pad), 1.0)
+    T = np.array([[1.0, 0.0, -(cx - side / 2.0)], [0.0, 1.0, -(cy - side / 2.0)], [0.0, 0.0, 1.0]])
+    S = np.array([[Wo / side, 0.0, -0.5], [0.0, Ho / side, -0.5], [0.0, 0.0, 1.0]])
+    return S @ T
+
+
+def project(points, K, R, t) -> np.ndarray:
+    """Pinhole projection of (N, 3) model points with pose ``(R, t)`` (model→camera, mm): (N, 2) pixels.
+
+    Example: ``uv = project(item["keypoints_3d"], item["K"], item["R"], item["t"])``.
+    """
+    P = np.asarray(points, np.float64).reshape(-1, 3) @ np.asarray(R, np.float64).reshape(3, 3).T
+    P = P + np.asarray(t, np.float64).reshape(1, 3)
+    hom = P @ np.asarray(K, np.float64).reshape(3, 3).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return hom[:, :2] / hom[:, 2:3]
+
+
+def denormalize(image: torch.Tensor) -> np.ndarray:
+    """Undo the ImageNet normalisation of an item's ``image`` (3, H, W): uint8 RGB (H, W, 3), for display.
+
+    Example: ``cv2.imwrite("x.png", denormalize(item["image"])[..., ::-1])``.
+    """
+    x = image.detach().cpu().numpy().transpose(1, 2, 0) * _STD + _MEAN
+    return np.clip(np.round(x * 255.0), 0, 255).astype(np.uint8)
+
+
+def _warp(img: np.ndarray, A: np.ndarray, out_size, nearest: bool = False) -> np.ndarray:
+    """Warp ``img`` with the 3x3 affine ``A`` (source → output) onto ``out_size`` (H, W)."""
+    Ho, Wo = int(out_size[0]), int(out_size[1])
+    if not nearest:
+        shrink = 1.0 / max(min(abs(A[0, 0]), abs(A[1, 1])), 1e-9)
+        if shrink > 1.25:
+            # Blur only the source region that the crop covers (plus a margin), then warp.
+            sigma = (shrink - 1.0) / 2.0
+            inv = np.linalg.inv(A)
+            corners = np.array([[-0.5, -0.5, 1], [Wo - 0.5, -0.5, 1], [-0.5, Ho - 0.5, 1], [Wo - 0.5, Ho - 0.5, 1]]) @ inv.T
+            m = int(math.ceil(3 * sigma)) + 2
+            H, W = img.shape[:2]
+            x0 = int(np.clip(math.floor(corners[:, 0].min()) - m, 0, W))
+            x1 = int(np.clip(math.ceil(corners[:, 0].max()) + m + 1, 0, W))
+            y0 = int(np.clip(math.floor(corners[:, 1].min()) - m, 0, H))
+            y1 = int(np.clip(math.ceil(corners[:, 1].max()) + m + 1, 0, H))
+            if x1 > x0 and y1 > y0:
+                roi = cv2.GaussianBlur(np.ascontiguousarray(img[y0:y1, x0:x1]), (0, 0), sigma)
+                A = A @ np.array([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
+                img = roi
+    flags = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    return cv2.warpAffine(img, np.ascontiguousarray(A[:2]).astype(np.float64), (Wo, Ho), flags=flags,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def _warp_rgba(rgba: np.ndarray, A: np.ndarray, out_size) -> np.ndarray:
+    """Warp straight-alpha RGBA uint8 via premultiplied colour, so edges get no dark fringe."""
+    f = rgba.astype(np.float32)
+    a = f[..., 3:4] / 255.0
+    pre = np.concatenate([f[..., :3] * a, f[..., 3:4]], axis=-1)
+    w = _warp(pre, A, out_size)
+    alpha = w[..., 3:4]
+    rgb = np.divide(w[..., :3] * 255.0, alpha, out=np.zeros_like(w[..., :3]), where=alpha > 1e-3)
+    out = np.concatenate([rgb, alpha], axis=-1)
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+# ------------------------------------------------------------------------------------------ dataset
+
+
+def _shard_ids(folder: Path) -> list[int]:
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and len(p.name) == 6)
+
+
+def _files_by_id(folder: Path, suffixes) -> dict[int, Path]:
+    out = {}
+    if folder.is_dir():
+        for p in folder.iterdir():
+            if p.suffix.lower() in suffixes and p.stem.isdigit():
+                out.setdefault(int(p.stem), p)
+    return out
+
+
+class BopShards(Dataset):
+    """One item per annotation of one or several BOP datasets (see the module docstring for the geometry).
+
+    Arguments: ``roots`` a dataset folder or a list of them (mixed in order; obj_ids must mean the
+    same model in every root); ``split`` the split folder; ``shards`` ``None`` (all) or shard ids
+    used in every root (an id missing from every root is an error); ``obj_ids`` ``None`` or the
+    objects to keep; ``image_size`` ``(H, W)`` or an int; ``crop`` ``"bbox"`` or ``"full"``;
+    ``bbox_pad`` side of the square crop relative to ``max(w, h)`` of ``bbox_obj``;
+    ``keypoint_set`` one of ``thesis`` (the 13 points of the instance's aspect), ``fps8`` (9),
+    ``random18`` (19), ``bbox8`` (8), or ``None`` (no keypoints: empty arrays);
+    ``augment`` ``None`` (no augmentation) or an :class:`AugmentConfig` (or a mapping of its
+    fields); ``seed`` of the augmentation; ``min_visib_fract`` drops annotations below it.
+    Annotations with nothing visible (``bbox_obj`` of ``-1``) are always dropped for ``crop="bbox"``.
+
+    Item (torch tensors): ``image`` float32 (3, H, W) ImageNet-normalised RGB; ``mask`` float32
+    (H, W) visible mask (0/1); ``occluder_mask`` float32 (H, W) pixels covered by the augmentation's
+    occluder; ``K`` float32 (3, 3) of the crop; ``R`` float32 (3, 3), ``t`` float32 (3,) mm
+    (model→camera); ``obj_id``, ``scene_id``, ``im_id``, ``gt_id``, ``aspect`` (-1 when absent),
+    ``pose_group`` (dataset-wide id, -1 when none), ``group_member`` (0 when none), ``index``: int64;
+    ``keypoints_2d`` float32 (N, 2) crop pixels, projected from ``keypoints_3d`` with ``R, t, K``;
+    ``keypoints_visible`` bool (N,) from the sidecar (inside the rendered ``mask_visib``; False when
+    absent); ``keypoints_3d`` float32 (N, 3) mm, model frame; ``diameter`` float32 (mm).
+
+    ``records[i]`` holds item i's metadata (paths, ids, ``bbox_obj``, ``visib_fract``, pose, sidecar
+    uv, ...). Pose groups: synthgen numbers groups per dataset (frame index // group size), so a
+    group is identified by ``(root, sidecar id)`` — it stays whole even when it straddles two
+    shards — and gets a compact dataset-wide id; :meth:`group_indices` maps it to item indices.
+
+    Example::
+
+        ds = BopShards("out/lm", shards=[0, 1], image_size=(128, 128), keypoint_set="random18",
+                       augment=AugmentConfig())
+        ds.set_epoch(0)
+        item = ds[0]; item["image"].shape  # (3, 128, 128)
+    """
+
+    def __init__(self, roots, split: str = "train_pbr", shards=None, obj_ids=None, image_size=(128, 128),
+                 crop: str = "bbox", bbox_pad: float = 1.3, keypoint_set: str | None = "thesis", augment=None,
+                 seed: int = 0, min_visib_fract: float = 0.0):
+        super().__init__()
+        if isinstance(roots, (str, os.PathLike)):
+            roots = [roots]
+        self.roots = [Path(r) for r in roots]
+        if not self.roots:
+            raise ValueError("BopShards: no dataset roots given")
+        if crop not in ("bbox", "full"):
+            raise ValueError(f"BopShards: crop must be 'bbox' or 'full', got {crop!r}")
+        if keypoint_set is not None and keypoint_set not in KEYPOINT_SETS:
+            raise ValueError(f"BopShards: keypoint_set must be one of {KEYPOINT_SETS} or None, got {keypoint_set!r}")
+        if isinstance(image_size, int):
+            image_size = (image_size, image_size)
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        if min(self.image_size) < 1:
+            raise ValueError(f"BopShards: image_size must be positive, got {image_size}")
+        if bbox_pad <= 0:
+            raise ValueError(f"BopShards: bbox_pad must be positive, got {bbox_pad}")
+        self.split = split
+        self.crop = crop
+        self.bbox_pad = float(bbox_pad)
+        self.keypoint_set = keypoint_set
+        self.augment = AugmentConfig.from_any(augment)
+        self.seed = int(seed)
+        self.min_visib_fract = float(min_visib_fract)
+        self.obj_ids = None if obj_ids is None else sorted({int(i) for i in obj_ids})
+        self._epoch = torch.zeros(1, dtype=torch.int64).share_memory_()
+        self._photos = None
+        if self.augment is not None and self.augment.backgrounds_dir:
+            self._photos = PhotoBackgrounds(self.augment.backgrounds_dir)
+
+        self._root_info: list[dict[int, dict]] = []
+        self.models_info: dict[int, dict] = {}
+        for root in self.roots:
+            if not (root / split).is_dir():
+                raise FileNotFoundError(f"BopShards: no '{split}' folder in {root}")
+            info_path = bop_io.models_info_path(root)
+            info = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
+            self._root_info.append(info)
+            for oid, entry in info.items():
+                if oid in self.models_info:
+                    d0, d1 = float(self.models_info[oid]["diameter"]), float(entry["diameter"])
+                    if abs(d0 - d1) > 1e-3 * max(d0, d1, 1.0):
+                        raise ValueError(f"BopShards: obj_id {oid} has diameter {d0:.3f} in {self.roots[0]} but "
+                                         f"{d1:.3f} in {root}; mixed datasets must use the same models")
+                else:
+                    self.models_info[oid] = entry
+
+        self._kp_cache: dict[tuple[int, int], dict] = {}
+        self._points_cache: dict[tuple[int, int], np.ndarray] = {}
+        self.records: list[dict] = []
+        self._groups: dict[int, list[int]] = {}
+        group_ids: dict[tuple[int, int], int] = {}
+        wanted = None if shards is None else sorted({int(s) for s in shards})
+        found_any = set()
+        for ri, root in enumerate(self.roots):
+            available = _shard_ids(root / split)
+            use = available if wanted is None else [s for s in wanted if s in available]
+            found_any.update(use)
+            for sid in use:
+                self._index_shard(ri, sid, group_ids)
+        if wanted is not None:
+            missing = [s for s in wanted if s not in found_any]
+            if missing:
+                raise FileNotFoundError(f"BopShards: shard(s) {missing} not found in {[str(r) for r in self.roots]}/{split}")
+        if not self.records:
+            raise ValueError(f"BopShards: no annotations selected in {[str(r) for r in self.roots]} (split {split}, "
+                             f"shards {wanted}, obj_ids {self.obj_ids}, min_visib_fract {self.min_visib_fract})")
+        for i, rec in enumerate(self.records):
+            if rec["pose_group"] >= 0:
+                self._groups.setdefault(rec["pose_group"], []).append(i)
+
+    # ------------------------------------------------------------------------------------ indexing
+
+    def _keypoints(self, ri: int, obj_id: int) -> dict:
+        key = (ri, obj_id)
+        if key not in self._kp_cache:
+            path = self.roots[ri] / "labels" / f"obj_{obj_id:06d}" / "keypoints.json"
+            if not path.is_file():
+                raise FileNotFoundError(f"BopShards: keypoint_set={self.keypoint_set!r} needs {path} (render with "
+                                        "labels.enabled=true, or use keypoint_set=None)")
+            self._kp_cache[key] = load_keypoints(path)
+        return self._kp_cache[key]
+
+    def _keypoints_3d(self, ri: int, obj_id: int, aspect: int) -> np.ndarray:
+        if self.keypoint_set is None:
+            return np.zeros((0, 3), np.float32)
+        kps = self._keypoints(ri, obj_id)
+        if self.keypoint_set not in kps:
+            raise KeyError(f"BopShards: keypoint set {self.keypoint_set!r} missing for obj {obj_id} in "
+                           f"{self.roots[ri]}/labels (has {sorted(kps)})")
+        pts = kps[self.keypoint_set]
+        if self.keypoint_set == "thesis":
+            if aspect not in pts:
+                raise KeyError(f"BopShards: obj {obj_id} in {self.roots[ri]} has no thesis keypoints for aspect "
+                               f"{aspect} (the sidecar must give every annotation an aspect)")
+            pts = pts[aspect]
+        return np.asarray(pts, np.float32).reshape(-1, 3)
+
+    def _index_shard(self, ri: int, sid: int, group_ids: dict) -> None:
+        root = self.roots[ri]
+        shard = bop_io.shard_dir(root, self.split, sid)
+        scene_gt = bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True)
+        gt_info = bop_io.load_json(bop_io.scene_gt_info_path(shard), keys_to_int=True)
+        cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
+        labels_path = shard / LABELS_FILE
+        labels = bop_io.load_json(labels_path, keys_to_int=True) if labels_path.is_file() else {}
+        rgb_files = _files_by_id(shard / "rgb", (".jpg", ".jpeg", ".png"))
+        rgba_files = _files_by_id(shard / "rgba", (".png",))
+        for im_id in sorted(scene_gt):
+            if im_id not in rgb_files:
+                raise FileNotFoundError(f"BopShards: no rgb image for im_id {im_id} in {shard / 'rgb'}")
+            K = np.asarray(cams[im_id]["cam_K"], np.float64).reshape(3, 3)
+            entry = labels.get(im_id, {}) or {}
+            instances = {int(inst.get("gt_id", i)): inst for i, inst in enumerate(entry.get("instances", []) or [])}
+            group = entry.get("pose_group") or {}
+            if group and "id" in group:
+                gkey = (ri, int(group["id"]))
+                gid = group_ids.setdefault(gkey, len(group_ids))
+                member, gsize = int(group.get("member", 0)), int(group.get("size", 1))
+            else:
+                gid, member, gsize = -1, 0, 1
+            infos = gt_info.get(im_id, [])
+            for gt_id, gt in enumerate(scene_gt[im_id]):
+                obj_id = int(gt["obj_id"])
+                if self.obj_ids is not None and obj_id not in self.obj_ids:
+                    continue
+                info = infos[gt_id] if gt_id < len(infos) else {}
+                visib = float(info.get("visib_fract", 1.0))
+                if visib < self.min_visib_fract:
+                    continue
+                bbox = [float(v) for v in info.get("bbox_obj", [-1, -1, -1, -1])]
+                if self.crop == "bbox" and (bbox[2] <= 0 or bbox[3] <= 0):
+                    continue
+                inst = instances.get(gt_id, {})
+                aspect = int(inst["aspect"]) if inst.get("aspect") is not None else -1
+                kp3d = self._keypoints_3d(ri, obj_id, aspect)
+                n = len(kp3d)
+                kp_lab = (inst.get("keypoints") or {}).get(self.keypoint_set) if self.keypoint_set else None
+                if kp_lab:
+                    uv = np.asarray(kp_lab["uv"], np.float64).reshape(-1, 2)
+                    vis = np.asarray(kp_lab["visible"], bool).reshape(-1)
+                    if len(uv) != n or len(vis) != n:
+                        raise ValueError(f"BopShards: {labels_path} im {im_id} gt {gt_id}: {len(uv)} sidecar "
+                                         f"{self.keypoint_set} keypoints but {n} in labels/obj_{obj_id:06d}")
+                else:
+                    uv, vis = None, np.zeros(n, bool)
+                self.records.append({
+                    "root": str(root), "root_index": ri, "scene_id": sid, "im_id": int(im_id), "gt_id": gt_id,
+                    "obj_id": obj_id, "visib_fract": visib, "bbox_obj": bbox,
+                    "bbox_visib": [float(v) for v in info.get("bbox_visib", bbox)],
+                    "K": K, "R": np.asarray(gt["cam_R_m2c"], np.float64).reshape(3, 3),
+                    "t": np.asarray(gt["cam_t_m2c"], np.float64).reshape(3),
+                    "aspect": aspect, "pose_group": gid, "pose_group_raw": int(group["id"]) if gid >= 0 else -1,
+                    "group_member": member, "group_size": gsize,
+                    "keypoints_uv": uv, "keypoints_visible": vis,
+                    "rgb": str(rgb_files[im_id]), "mask_visib": str(bop_io.mask_visib_path(shard, im_id, gt_id)),
+                    "rgba": str(rgba_files[im_id]) if im_id in rgba_files else None,
+                })
+
+    # ------------------------------------------------------------------------------------ queries
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Set the epoch that, with ``seed`` and the index, determines the augmentation (shared with workers).
+
+        Call it before iterating the loader of that epoch. Example: ``ds.set_epoch(e); for b in loader: ...``.
+        """
+        self._epoch.fill_(int(epoch))
+
+    @property
+    def epoch(self) -> int:
+        """The current augmentation epoch. Example: ``ds.epoch``."""
+        return int(self._epoch.item())
+
+    def group_indices(self) -> dict[int, list[int]]:
+        """Pose group id → item indices (ascending), only for items in a pose group.
+
+        Example: ``for gid, idx in ds.group_indices().items(): batch = [ds[i] for i in idx]``.
+        """
+        return {g: list(v) for g, v in self._groups.items()}
+
+    def _root_for(self, obj_id: int) -> int:
+        for ri, info in enumerate(self._root_info):
+            if obj_id in info or bop_io.model_path(self.roots[ri], obj_id).is_file():
+                return ri
+        raise KeyError(f"BopShards: obj_id {obj_id} not in any root's models")
+
+    def diameter(self, obj_id: int) -> float:
+        """Model diameter in mm from ``models_info.json``. Example: ``ds.diameter(1)``."""
+        obj_id = int(obj_id)
+        if obj_id not in self.models_info:
+            raise KeyError(f"BopShards: obj_id {obj_id} not in models_info.json of {[str(r) for r in self.roots]}")
+        return float(self.models_info[obj_id]["diameter"])
+
+    def symmetric(self, obj_id: int) -> bool:
+        """Whether models_info lists discrete or continuous symmetries (use ADD-S). Example: ``ds.symmetric(10)``."""
+        info = self.models_info.get(int(obj_id), {})
+        return bool(info.get("symmetries_discrete") or info.get("symmetries_continuous"))
+
+    def model_points(self, obj_id: int, n: int = 1000) -> np.ndarray:
+        """(n, 3) float32 model points in mm for metrics (ADD): a fixed random subset of the PLY's vertices.
+
+        Meshes with fewer than ``n`` vertices are completed with area-weighted surface samples.
+        Deterministic per obj_id; cached.
+
+        Example: ``pts = ds.model_points(1, n=500)``.
+        """
+        obj_id, n = int(obj_id), int(n)
+        key = (obj_id, n)
+        if key not in self._points_cache:
+            from synthgen.models import load_models
+
+            ri = self._root_for(obj_id)
+            model = load_models(self.roots[ri] / "models", obj_ids=[obj_id])[0]
+            V = np.asarray(model.vertices, np.float64)
+            rng = np.random.default_rng(obj_id)
+            if len(V) >= n:
+                pts = V[np.sort(rng.choice(len(V), n, replace=False))]
+            else:
+                F = np.asarray(model.faces, np.int64)
+                tri = V[F]
+                area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+                k = n - len(V)
+                if len(F) and area.sum() > 0:
+                    f = rng.choice(len(F), k, p=area / area.sum())
+                    r1, r2 = np.sqrt(rng.random(k)), rng.random(k)
+                    w = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+                    extra = np.einsum("kj,kjd->kd", w, tri[f])
+                else:
+                    extra = V[rng.integers(0, len(V), k)]
+                pts = np.concatenate([V, extra])
+            self._points_cache[key] = pts.astype(np.float32)
+        return self._points_cache[key].copy()
+
+    # -------------------------------------------------------------------------------------- items
+
+    def _rngs(self, index: int):
+        ss = np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, int(index)])
+        return [np.random.default_rng(s) for s in ss.spawn(3)]
+
+    def _background(self, rng: np.random.Generator, W: int, H: int) -> np.ndarray:
+        if self._photos is not None:
+            return self._photos.background(rng, W, H)
+        return procedural_background(rng, W, H)
+
+    def _occlude(self, rng, image, mask, kp2d, kp_vis, bg):
+        aug = self.augment
+        H, W = mask.shape
+        shape = int(rng.integers(3))  # 0 rectangle, 1 circle, 2 triangle
+        scale = aug.occlusion_keypoint_scale if aug.occlusion_around_keypoints else 1.0
+        lo, hi = aug.occlusion_min_px * scale, aug.occlusion_max_px * scale
+        size = rng.uniform(lo, hi, 2)
+        u_centre = rng.random(3)
+        if aug.occlusion_around_keypoints and len(kp2d):
+            inside = (kp2d[:, 0] >= 0) & (kp2d[:, 0] <= W - 1) & (kp2d[:, 1] >= 0) & (kp2d[:, 1] <= H - 1)
+            pool = np.flatnonzero(kp_vis & inside)
+            if not len(pool):
+                pool = np.flatnonzero(inside) if inside.any() else np.arange(len(kp2d))
+            k = pool[min(int(u_centre[0] * len(pool)), len(pool) - 1)]
+            jitter = (u_centre[1:] - 0.5) * 0.5 * size.mean()
+            centre = kp2d[k] + jitter
+        else:
+            ys, xs = np.nonzero(mask)
+            if len(xs):
+                k = min(int(u_centre[0] * len(xs)), len(xs) - 1)
+                centre = np.array([xs[k], ys[k]], float)
+            else:
+                centre = u_centre[1:] * [W - 1, H - 1]
+        occ = np.zeros((H, W), np.uint8)
+        c = tuple(int(round(v)) for v in centre)
+        if shape == 0:
+            w, h = size
+            p0 = (int(round(centre[0] - w / 2)), int(round(centre[1] - h / 2)))
+            p1 = (int(round(centre[0] + w / 2)), int(round(centre[1] + h / 2)))
+            cv2.rectangle(occ, p0, p1, 1, thickness=-1)
+        elif shape == 1:
+            cv2.circle(occ, c, max(1, int(round(size[0]))), 1, thickness=-1)
+        else:
+            ang = rng.uniform(0, 2 * np.pi, 3)
+            rad = size[0] * rng.uniform(0.5, 1.0, 3)
+            pts = np.stack([centre[0] + rad * np.cos(ang), centre[1] + rad * np.sin(ang)], 1)
+            cv2.fillPoly(occ, [np.round(pts).astype(np.int32)], 1)
+        use_patch = rng.random() < aug.occlusion_patch_prob
+        colour = rng.integers(0, 256, 3)
+        sel = occ.astype(bool)
+        if use_patch:
+            patch = bg if bg is not None else self._background(rng, W, H)
+            image[sel] = patch[sel]
+        else:
+            image[sel] = colour.astype(np.uint8)
+        return sel
+
+    @staticmethod
+    def _jitter(rng, image: np.ndarray, aug: AugmentConfig) -> np.ndarray:
+        dh = rng.uniform(-aug.hue, aug.hue)
+        fs = rng.uniform(1 - aug.saturation, 1 + aug.saturation)
+        fv = rng.uniform(1 - aug.exposure, 1 + aug.exposure)
+        hsv = cv2.cvtColor(image.astype(np.float32) / 255.0, cv2.COLOR_RGB2HSV)
+        hsv[..., 0] = np.mod(hsv[..., 0] + dh * 360.0, 360.0)
+        hsv[..., 1] = np.clip(hsv[..., 1] * fs, 0.0, 1.0)
+        hsv[..., 2] = np.clip(hsv[..., 2] * fv, 0.0, 1.0)
+        return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+
+    def crop_transform(self, index: int) -> np.ndarray:
+        """3x3 affine from the source image's pixels to item ``index``'s image pixels (``K_item = A @ K``).
+
+        Example: ``uv_crop = (ds.crop_transform(i) @ np.r_[uv, 1])[:2]``.
+        """
+        rec = self.records[index]
+        if self.crop == "full":
+            src = self._image_size(rec)
+            return crop_affine(None, src, self.image_size, "full")
+        return crop_affine(rec["bbox_obj"], None, self.image_size, "bbox", self.bbox_pad)
+
+    def _image_size(self, rec) -> tuple[int, int]:
+        if "image_hw" not in rec:
+            rec["image_hw"] = tuple(bop_io.load_rgb(rec["rgb"]).shape[:2])
+        return rec["image_hw"]
+
+    def __getitem__(self, index: int) -> dict:
+        index = int(index)
+        if index < 0:
+            index += len(self)
+        rec = self.records[index]
+        H, W = self.image_size
+        rgb = bop_io.load_rgb(rec["rgb"])
+        rec["image_hw"] = tuple(rgb.shape[:2])
+        if self.crop == "full":
+            A = crop_affine(None, rgb.shape[:2], self.image_size, "full")
+        else:
+            A = crop_affine(rec["bbox_obj"], None, self.image_size, "bbox", self.bbox_pad)
+        image = _warp(rgb, A, self.image_size)
+        mask = _warp(bop_io.load_mask(rec["mask_visib"]).astype(np.uint8), A, self.image_size, nearest=True) > 0
+
+        K = A @ rec["K"]
+        R, t = rec["R"], rec["t"]
+        kp3d = self._keypoints_3d(rec["root_index"], rec["obj_id"], rec["aspect"])
+        kp2d = project(kp3d, K, R, t) if len(kp3d) else np.zeros((0, 2))
+        occluder = np.zeros((H, W), bool)
+
+        aug = self.augment
+        if aug is not None:
+            rng_bg, rng_occ, rng_col = self._rngs(index)
+            bg = None
+            if rng_bg.random() < aug.background_prob and rec["rgba"] is not None:
+                rgba = _warp_rgba(bop_io.load_rgba(rec["rgba"]), A, self.image_size)
+                bg = self._background(rng_bg, W, H)
+                image = paste_object(rgba, bg)
+            if rng_occ.random() < aug.occlusion_prob:
+                image = np.ascontiguousarray(image)
+                occluder = self._occlude(rng_occ, image, mask, kp2d, rec["keypoints_visible"], bg)
+            imf = self._jitter(rng_col, image, aug)
+        else:
+            imf = image.astype(np.float32) / 255.0
+        imf = (imf - _MEAN) / _STD
+
+        diameter = float(self.models_info.get(rec["obj_id"], {}).get("diameter", float("nan")))
+        return {
+            "image": torch.from_numpy(np.ascontiguousarray(imf.transpose(2, 0, 1), dtype=np.float32)),
+            "mask": torch.from_numpy(mask.astype(np.float32)),
+            "occluder_mask": torch.from_numpy(occluder.astype(np.float32)),
+            "K": torch.from_numpy(K.astype(np.float32)),
+            "R": torch.from_numpy(R.astype(np.float32)),
+            "t": torch.from_numpy(t.astype(np.float32)),
+            "obj_id": torch.tensor(rec["obj_id"], dtype=torch.int64),
+            "scene_id": torch.tensor(rec["scene_id"], dtype=torch.int64),
+            "im_id": torch.tensor(rec["im_id"], dtype=torch.int64),
+            "gt_id": torch.tensor(rec["gt_id"], dtype=torch.int64),
+            "aspect": torch.tensor(rec["aspect"], dtype=torch.int64),
+            "keypoints_2d": torch.from_numpy(np.asarray(kp2d, np.float32).reshape(-1, 2)),
+            "keypoints_visible": torch.from_numpy(np.asarray(rec["keypoints_visible"], bool).copy()),
+            "keypoints_3d": torch.from_numpy(np.asarray(kp3d, np.float32).reshape(-1, 3)),
+            "pose_group": torch.tensor(rec["pose_group"], dtype=torch.int64),
+            "group_member": torch.tensor(rec["group_member"], dtype=torch.int64),
+            "diameter": torch.tensor(diameter, dtype=torch.float32),
+            "index": torch.tensor(index, dtype=torch.int64),
+        }
+
+
+# ------------------------------------------------------------------------------------------- loader
+
+
+def _worker_init(worker_id: int) -> None:
+    """Seed NumPy and ``random`` from torch's per-worker seed.
+
+    (OpenCV's thread pool is left alone: resizing it in a forked worker can deadlock.)
+    """
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    import random
+
+    random.seed(seed)
+
+
+def make_loader(dataset, batch_size: int, shuffle: bool = True, num_workers: int | None = None, seed: int = 0,
+                drop_last: bool = False, **kwargs) -> DataLoader:
+    """A DataLoader with a seeded shuffle, persistent workers and per-worker NumPy seeding.
+
+    ``num_workers`` defaults to ``min(2, os.cpu_count())``; workers persist across epochs (so call
+    ``dataset.set_epoch(e)`` before each epoch's iteration — the epoch is in shared memory), and seed
+    NumPy/``random`` from torch's per-worker seed. The shuffle order is drawn from a
+    ``torch.Generator`` seeded with ``seed`` (a new permutation per epoch, the same sequence for
+    the same seed). Extra keyword arguments go to ``DataLoader`` (e.g. ``sampler``, ``pin_memory``).
+
+    Example: ``loader = make_loader(ds, batch_size=8, seed=cfg.seed)``.
+    """
+    if num_workers is None:
+        num_workers = min(2, os.cpu_count() or 1)
+    gen = torch.Generator()
+    gen.manual_seed(int(seed))
+    if "sampler" in kwargs or "batch_sampler" in kwargs:
+        shuffle = False
+    opts = dict(batch_size=int(batch_size), shuffle=shuffle, num_workers=int(num_workers), generator=gen,
+                worker_init_fn=_worker_init, drop_last=drop_last)
+    if "batch_sampler" in kwargs:
+        opts.pop("batch_size")
+        opts.pop("shuffle")
+        opts.pop("drop_last")
+    if num_workers > 0:
+        opts["persistent_workers"] = True
+    opts.update(kwargs)
+    return DataLoader(dataset, **opts)
