@@ -1,0 +1,933 @@
+"""Direct 6-DoF pose regression from the whole image (thesis chapter 3, §3.2-§3.4).
+
+A small CNN regresses the object pose ``theta = [t, q]`` (translation, quaternion) straight from an
+image, trained with the combined loss of Eq. 3.7::
+
+    J = alpha * L_t + beta * L_r + gamma * L_p + lambda * reg(q)
+
+* ``L_t = ||t_hat - t||`` (Eq. 3.2): Euclidean, in normalised units (the net predicts ``t / t_scale``,
+  ``t_scale`` = 1000 mm by default).
+* ``L_r = min(||q_hat - q||, ||q_hat + q||)`` (Eq. 3.3): the raw (unnormalised) prediction against
+  the GT unit quaternion; ``q`` and ``-q`` are the same rotation, so the closer one counts.
+* ``L_p`` (Eq. 3.4): mean reprojection error of ``n = 4`` random model points per sample, projected
+  with the (crop) intrinsics and the predicted pose (``q_hat`` normalised) against the GT pose,
+  in pixels divided by ``loss.pixel_scale`` (the image width by default).
+* ``reg(q)`` (Eq. 3.5/3.6): the unit-hypersphere constraint, :func:`quaternion_regularizer` with
+  ``loss.regularizer`` = ``none`` | ``quadratic`` ``(||q||^2 - 1)^2`` | ``exponential``
+  ``exp((||q||^2 - 1)^2)`` (the thesis' choice, Fig. 3.11).
+
+Defaults ``alpha, beta, gamma, lambda = 3, 10, 20, 8`` (§3.4.2), Adam with lr 5e-4 halved every 40
+epochs (§3.4.1), 20 % random occluders (§3.4.3). The network (:class:`DirectPoseNet`, §3.2,
+Fig. 3.2): three 5x5 stride-2 convolutions with BatchNorm + ReLU; three blocks of three densely
+connected 3x3 convolutions with 1x1 bottlenecks (DenseNet-BC), each followed by 2x2 average pooling
+and BatchNorm; global average pooling; two fully connected layers of 1024; a 7-vector output
+(3 translation + 4 quaternion). With the default widths it has ~2.4 M parameters (Table 3.5).
+
+When a dataset holds several objects the output layer has one 7-vector per object
+(``model.per_object_head``) and the annotation's ``obj_id`` selects it (BOP's localisation task
+gives the identity of the target); with one object this is exactly the thesis' 7-output head.
+Every annotation is one sample: with ``crop=full`` (default, the thesis' setting: the whole image
+resized, 224 px in the thesis, 128 here for CPUs) the image shows one object in synthgen's linemod
+and voc recipes.
+
+At inference ``q_hat`` is normalised (§3.4.4). The final evaluation, on the held-out shard(s) of
+:func:`trainers.common.split_shards`, reports median translation / rotation errors, ADD(-S) at
+0.1 d and the silhouette-IoU table of Table 3.5 (``synthgen.metrics``), and writes
+``out/results_bop.csv`` (BOP results format) and ``out/summary.json``.
+
+Usage::
+
+    python -m trainers.direct_pose data=out/linemod out=runs/direct epochs=170
+    python -m trainers.direct_pose eval data=out/linemod checkpoint=runs/direct/checkpoints/last.pt
+    python -m trainers.direct_pose --help
+
+Example:
+    >>> net = DirectPoseNet()
+    >>> out = net(torch.zeros(2, 3, 128, 128))   # (2, 7): t / t_scale (3), raw quaternion (4)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+from torch import nn
+from torch.nn import functional as F
+
+__all__ = [
+    "REGULARIZERS",
+    "DirectPoseConfig",
+    "DirectPoseNet",
+    "count_parameters",
+    "quaternion_to_matrix",
+    "matrix_to_quaternion",
+    "quaternion_regularizer",
+    "project_points_torch",
+    "direct_pose_loss",
+    "load_config",
+    "build_model",
+    "PointPool",
+    "train_step",
+    "predict",
+    "evaluate",
+    "summary_line",
+    "train",
+    "run_eval",
+    "main",
+]
+
+REGULARIZERS = ("none", "quadratic", "exponential")
+METHOD = "direct_pose"
+
+
+# ============================================================================== quaternions
+
+
+def quaternion_to_matrix(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Rotation matrices (..., 3, 3) from quaternions (..., 4) ``(w, x, y, z)``, scalar first; differentiable.
+
+    ``q`` is normalised first (``q / sqrt(max(|q|^2, eps))``), so any non-zero 4-vector gives a
+    proper rotation; ``q`` and ``-q`` give the same matrix.
+
+    Example:
+        >>> quaternion_to_matrix(torch.tensor([0.0, 0.0, 0.0, 1.0]))   # 180 deg about z
+        tensor([[-1.,  0.,  0.],
+                [ 0., -1.,  0.],
+                [ 0.,  0.,  1.]])
+    """
+    q = q / torch.sqrt((q * q).sum(-1, keepdim=True).clamp_min(eps))
+    w, x, y, z = q.unbind(-1)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    rows = (
+        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
+    )
+    return torch.stack(rows, -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def _nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """Closest proper rotation (Frobenius) of each (..., 3, 3) matrix, via SVD."""
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0, 1.0, d)
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def matrix_to_quaternion(R) -> np.ndarray:
+    """Unit quaternions (..., 4) ``(w, x, y, z)`` with ``w >= 0`` from rotation matrices (..., 3, 3); numpy.
+
+    Robust: the input is first projected onto the nearest rotation (SVD, so slightly
+    non-orthonormal float32 matrices are fine), then Shepperd's method picks, per matrix, the
+    largest of ``|w|, |x|, |y|, |z|`` to divide by, which is accurate at every angle (180 deg
+    included). The sign is fixed so that ``w >= 0`` (for ``w == 0`` the first non-zero component
+    is positive).
+
+    Example:
+        >>> matrix_to_quaternion(np.diag([-1.0, -1.0, 1.0]))   # 180 deg about z
+        array([0., 0., 0., 1.])
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"matrix_to_quaternion: expected (..., 3, 3), got {R.shape}")
+    shape = R.shape[:-2]
+    R = _nearest_rotation(R.reshape(-1, 3, 3))
+    m00, m01, m02 = R[:, 0, 0], R[:, 0, 1], R[:, 0, 2]
+    m10, m11, m12 = R[:, 1, 0], R[:, 1, 1], R[:, 1, 2]
+    m20, m21, m22 = R[:, 2, 0], R[:, 2, 1], R[:, 2, 2]
+    # 4 * (component)^2 for w, x, y, z.
+    sq = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], 1)
+    best = np.argmax(sq, axis=1)
+    s = 2.0 * np.sqrt(np.maximum(sq[np.arange(len(R)), best], 1e-300))  # 4 * |largest component|
+    cand = np.stack([
+        np.stack([s / 4, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s], 1),
+        np.stack([(m21 - m12) / s, s / 4, (m01 + m10) / s, (m02 + m20) / s], 1),
+        np.stack([(m02 - m20) / s, (m01 + m10) / s, s / 4, (m12 + m21) / s], 1),
+        np.stack([(m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, s / 4], 1),
+    ], 1)
+    q = cand[np.arange(len(R)), best]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    # Canonical sign: first component with |.| > tiny is positive (w >= 0 in the usual case).
+    lead = np.argmax(np.abs(q) > 1e-12, axis=1)
+    sign = np.where(q[np.arange(len(q)), lead] < 0, -1.0, 1.0)
+    q *= sign[:, None]
+    return q.reshape(shape + (4,))
+
+
+def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.Tensor:
+    """Unit-hypersphere regulariser of raw quaternion predictions (thesis Eq. 3.5/3.6), per sample (...,).
+
+    With ``x = |q|^2 - 1``: ``"none"`` → 0, ``"quadratic"`` → ``x^2``, ``"exponential"`` →
+    ``exp(x^2)`` (the thesis' Q-hat; its minimum is 1 at ``|q| = 1``, its gradient
+    ``exp(x^2) * 2x * 2q``).
+
+    Example:
+        >>> quaternion_regularizer(torch.tensor([1.0, 1.0, 0.0, 0.0]), "exponential")   # x = 1 → e
+        tensor(2.7183)
+    """
+    x = (q * q).sum(-1) - 1.0
+    if kind == "none":
+        return x * 0.0  # zero, but still part of the graph (zero gradient)
+    if kind == "quadratic":
+        return x * x
+    if kind == "exponential":
+        return torch.exp(x * x)
+    raise ValueError(f"quaternion_regularizer: kind must be one of {REGULARIZERS}, got {kind!r}")
+
+
+# ============================================================================== network
+
+
+class _DenseLayer(nn.Module):
+    """DenseNet-BC layer: BN-ReLU-1x1 conv (bottleneck) then BN-ReLU-3x3 conv; returns the new features."""
+
+    def __init__(self, in_ch: int, growth: int, bottleneck: int):
+        super().__init__()
+        mid = bottleneck * growth
+        self.norm1 = nn.BatchNorm2d(in_ch)
+        self.conv1 = nn.Conv2d(in_ch, mid, 1, bias=False)
+        self.norm2 = nn.BatchNorm2d(mid)
+        self.conv2 = nn.Conv2d(mid, growth, 3, padding=1, bias=False)
+
+    def forward(self, x):
+        x = self.conv1(F.relu(self.norm1(x)))
+        return self.conv2(F.relu(self.norm2(x)))
+
+
+class _DenseBlock(nn.Module):
+    """``layers`` densely connected layers (each sees the concatenation of the input and all earlier
+    outputs), then 2x2 stride-2 average pooling and BatchNorm (the thesis' block, Fig. 3.2)."""
+
+    def __init__(self, in_ch: int, layers: int, growth: int, bottleneck: int):
+        super().__init__()
+        self.layers = nn.ModuleList(_DenseLayer(in_ch + i * growth, growth, bottleneck) for i in range(layers))
+        self.out_channels = in_ch + layers * growth
+        self.pool = nn.AvgPool2d(2, stride=2, ceil_mode=True)
+        self.norm = nn.BatchNorm2d(self.out_channels)
+
+    def forward(self, x):
+        feats = [x]
+        for layer in self.layers:
+            feats.append(layer(torch.cat(feats, 1)))
+        return self.norm(self.pool(torch.cat(feats, 1)))
+
+
+class DirectPoseNet(nn.Module):
+    """The thesis' direct pose regressor (§3.2, Fig. 3.2); output (B, 7) = ``t / t_scale`` (3) + raw ``q`` (4).
+
+    ``stem`` channels of the three 5x5 stride-2 Conv-BN-ReLU; ``blocks`` dense blocks of ``layers``
+    layers with growth rate ``growth`` and a 1x1 bottleneck of ``bottleneck * growth`` channels;
+    ``fc`` units of the two hidden fully connected layers (ReLU, ``dropout``); ``num_objects`` > 1
+    makes one 7-vector per object, selected by ``obj_index`` (B,) in :meth:`forward` (index into
+    the object list, not the obj_id). Defaults give 2.38 M parameters (one object).
+
+    Example:
+        >>> net = DirectPoseNet(num_objects=3)
+        >>> net(torch.zeros(4, 3, 128, 128), obj_index=torch.tensor([0, 2, 1, 0])).shape
+        torch.Size([4, 7])
+    """
+
+    def __init__(self, stem=(32, 64, 128), blocks: int = 3, layers: int = 3, growth: int = 32, bottleneck: int = 4,
+                 fc: int = 1024, dropout: float = 0.2, num_objects: int = 1):
+        super().__init__()
+        stem = [int(c) for c in stem]
+        if len(stem) != 3:
+            raise ValueError(f"DirectPoseNet: stem needs 3 channel counts (three 5x5 convs), got {stem}")
+        mods, c = [], 3
+        for s in stem:
+            mods += [nn.Conv2d(c, s, 5, stride=2, padding=2, bias=False), nn.BatchNorm2d(s), nn.ReLU(inplace=True)]
+            c = s
+        self.stem = nn.Sequential(*mods)
+        dense = []
+        for _ in range(int(blocks)):
+            block = _DenseBlock(c, int(layers), int(growth), int(bottleneck))
+            dense.append(block)
+            c = block.out_channels
+        self.blocks = nn.Sequential(*dense)
+        self.feature_channels = c
+        self.num_objects = max(1, int(num_objects))
+        self.fc = nn.Sequential(
+            nn.Linear(c, fc), nn.ReLU(inplace=True), nn.Dropout(float(dropout)),
+            nn.Linear(fc, fc), nn.ReLU(inplace=True), nn.Dropout(float(dropout)),
+        )
+        self.head = nn.Linear(fc, 7 * self.num_objects)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm2d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+        nn.init.normal_(self.head.weight, std=1e-3)
+        nn.init.zeros_(self.head.bias)
+
+    def init_output_bias(self, t_mean, q_mean=(1.0, 0.0, 0.0, 0.0), q_scale: float = 0.0) -> None:
+        """Start every object's translation output at ``t_mean`` (normalised, (3,) or (num_objects, 3)) and q at
+        ``q_scale * q_mean``. Example: ``net.init_output_bias(mean_t_mm / 1000)``."""
+        with torch.no_grad():
+            b = self.head.bias.view(self.num_objects, 7)
+            b[:, :3] = torch.as_tensor(np.asarray(t_mean, np.float32)).reshape(-1, 3).expand(self.num_objects, 3)
+            b[:, 3:] = q_scale * torch.as_tensor(q_mean, dtype=torch.float32)
+
+    def forward(self, x: torch.Tensor, obj_index: torch.Tensor | None = None) -> torch.Tensor:
+        x = F.relu(self.blocks(self.stem(x)))
+        x = self.fc(torch.flatten(F.adaptive_avg_pool2d(x, 1), 1))
+        out = self.head(x)
+        if self.num_objects == 1:
+            return out
+        out = out.view(len(out), self.num_objects, 7)
+        if obj_index is None:
+            raise ValueError("DirectPoseNet: num_objects > 1 needs obj_index")
+        return out[torch.arange(len(out), device=out.device), obj_index.to(out.device).long()]
+
+
+def count_parameters(model: nn.Module) -> int:
+    """Number of trainable parameters. Example: ``count_parameters(DirectPoseNet())  # 2378151``."""
+    return int(sum(p.numel() for p in model.parameters() if p.requires_grad))
+
+
+# ============================================================================== loss
+
+
+def project_points_torch(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                         min_depth: float = 1e-6) -> torch.Tensor:
+    """Pinhole projection (B, N, 2) of model points (B, N, 3) with K (B, 3, 3), R (B, 3, 3), t (B, 3) (mm).
+
+    Camera depths are clamped to ``min_depth`` (so a prediction behind the camera gives a large,
+    finite error instead of a division by ~0). Example: ``uv = project_points_torch(P, K, R, t)``.
+    """
+    cam = points @ R.transpose(1, 2) + t[:, None, :]
+    z = cam[..., 2:3].clamp(min=min_depth)
+    hom = (cam[..., :2] / z)
+    return hom @ K[:, :2, :2].transpose(1, 2) + K[:, None, :2, 2]
+
+
+def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: float = 1000.0,
+                     pixel_scale: float = 128.0, alpha: float = 3.0, beta: float = 10.0, gamma: float = 20.0,
+                     lam: float = 8.0, regularizer: str = "exponential", min_depth_mm: float = 10.0) -> dict:
+    """The thesis loss J (Eq. 3.7) and its terms, each a scalar averaged over the batch.
+
+    ``t_pred`` (B, 3) normalised translation (``t / t_scale``); ``q_pred`` (B, 4) raw quaternion;
+    ``t_gt`` (B, 3) mm; ``q_gt`` (B, 4) unit quaternion of ``R_gt`` (B, 3, 3); ``K`` (B, 3, 3) of the
+    network's input image; ``points`` (B, n, 3) model points (mm) for the reprojection term.
+    Returns ``{"loss": J, "t": L_t, "r": L_r, "p": L_p, "q": mean reg(q)}`` with
+    ``L_t = |t_pred - t_gt / t_scale|``, ``L_r = min(|q_pred - q_gt|, |q_pred + q_gt|)``,
+    ``L_p`` = mean pixel distance between the points projected with ``(R(q_pred / |q_pred|),
+    t_pred * t_scale)`` and with the GT pose, divided by ``pixel_scale``.
+
+    Example: ``terms = direct_pose_loss(out[:, :3], out[:, 3:], t, q, R, K, pts); terms["loss"].backward()``.
+    """
+    L_t = torch.linalg.norm(t_pred - t_gt / t_scale, dim=-1).mean()
+    L_r = torch.minimum(torch.linalg.norm(q_pred - q_gt, dim=-1), torch.linalg.norm(q_pred + q_gt, dim=-1)).mean()
+    uv_gt = project_points_torch(points, K, R_gt, t_gt, min_depth_mm)
+    uv_est = project_points_torch(points, K, quaternion_to_matrix(q_pred), t_pred * t_scale, min_depth_mm)
+    L_p = torch.linalg.norm(uv_est - uv_gt, dim=-1).mean() / pixel_scale
+    L_q = quaternion_regularizer(q_pred, regularizer).mean()
+    J = alpha * L_t + beta * L_r + gamma * L_p + lam * L_q
+    return {"loss": J, "t": L_t, "r": L_r, "p": L_p, "q": L_q}
+
+
+# ============================================================================== config
+
+
+def _augment_section():
+    """A config section with ``enabled`` plus every field of ``trainers.data.AugmentConfig`` (same defaults)."""
+    from trainers.data import AugmentConfig
+
+    fields = [("enabled", bool, field(default=True, metadata={"help": "augment training images (thesis §3.4.3)"}))]
+    for f in dataclasses.fields(AugmentConfig):
+        default = f.default
+        fields.append((f.name, type(default), field(default=default)))
+    return dataclasses.make_dataclass("AugmentSection", fields)
+
+
+AugmentSection = _augment_section()
+
+
+@dataclass
+class ModelSection:
+    """Network widths (§3.2)."""
+
+    stem: List[int] = field(default_factory=lambda: [32, 64, 128], metadata={"help": "channels of the three 5x5 stride-2 convs"})
+    blocks: int = 3
+    layers: int = field(default=3, metadata={"help": "densely connected 3x3 convs per block"})
+    growth: int = field(default=32, metadata={"help": "dense growth rate (channels per 3x3 conv)"})
+    bottleneck: int = field(default=4, metadata={"help": "1x1 bottleneck width = bottleneck * growth"})
+    fc: int = 1024
+    dropout: float = 0.2
+    per_object_head: bool = field(default=True, metadata={"help": "one 7-vector per object, picked by obj_id"})
+    t_scale: float = field(default=1000.0, metadata={"help": "mm per unit of the predicted translation"})
+
+
+@dataclass
+class LossSection:
+    """J = alpha L_t + beta L_r + gamma L_p + lam reg(q) (Eq. 3.7, §3.4.2)."""
+
+    alpha: float = 3.0
+    beta: float = 10.0
+    gamma: float = 20.0
+    lam: float = 8.0
+    regularizer: str = field(default="exponential", metadata={"help": "none | quadratic | exponential"})
+    n_points: int = field(default=4, metadata={"help": "random model points per sample for L_p"})
+    point_pool: int = field(default=1000, metadata={"help": "model points per object to draw them from"})
+    pixel_scale: float = field(default=0.0, metadata={"help": "L_p divisor in px (0: the input image width)"})
+    min_depth_mm: float = 10.0
+
+
+@dataclass
+class OptimSection:
+    """Adam, lr halved every 40 epochs (§3.4.1)."""
+
+    lr: float = 5e-4
+    lr_step: int = 40
+    lr_gamma: float = 0.5
+    weight_decay: float = 0.0
+    grad_clip: float = field(default=0.0, metadata={"help": "max gradient norm (0: off)"})
+
+
+@dataclass
+class DirectPoseConfig:
+    """Direct pose regression (thesis ch. 3): python -m trainers.direct_pose [train|eval] data=DIR [key=value ...]"""
+
+    data: str = field(default="???", metadata={"help": "synthgen/BOP dataset folder (required)"})
+    out: str = field(default="runs/direct_pose", metadata={"help": "output folder"})
+    mode: str = field(default="train", metadata={"help": "train | eval (or the first word on the command line)"})
+    checkpoint: str = field(default="", metadata={"help": "eval: checkpoint file (default out/checkpoints/last.pt)"})
+    epochs: int = 170
+    batch_size: int = 8
+    image_size: int = field(default=128, metadata={"help": "network input side in px (thesis: 224)"})
+    crop: str = field(default="full", metadata={"help": "full (whole image, thesis) | bbox"})
+    bbox_pad: float = 1.3
+    holdout: int = field(default=1, metadata={"help": "last N shards held out for evaluation"})
+    eval_shards: Optional[List[int]] = field(default=None, metadata={"help": "evaluate these shards instead"})
+    obj_ids: Optional[List[int]] = None
+    min_visib_fract: float = 0.0
+    split: str = "train_pbr"
+    resume: bool = field(default=True, metadata={"help": "continue from out/checkpoints when one exists"})
+    keep_checkpoints: int = field(default=3, metadata={"help": "epoch_XXXX.pt files kept (last.pt always)"})
+    val_every: int = field(default=1, metadata={"help": "held-out median errors every N epochs (0: never)"})
+    max_steps_per_epoch: int = field(default=0, metadata={"help": "0: whole epoch"})
+    final_eval: bool = True
+    iou: bool = field(default=True, metadata={"help": "silhouette IoU table (Table 3.5) in the final evaluation"})
+    device: str = "auto"
+    workers: int = field(default=-1, metadata={"help": "DataLoader workers (-1: min(2, cpus))"})
+    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
+    seed: int = 0
+    progress: bool = True
+    model: ModelSection = field(default_factory=ModelSection)
+    loss: LossSection = field(default_factory=LossSection)
+    optim: OptimSection = field(default_factory=OptimSection)
+    augment: AugmentSection = field(default_factory=AugmentSection)  # type: ignore[valid-type]
+
+
+def load_config(argv=None):
+    """Parse ``[train|eval] key=value ...`` into a DictConfig (exit 2 on a bad key, 0 after ``--help``).
+
+    Example: ``cfg = load_config(["eval", "data=out/lm", "checkpoint=runs/dp/checkpoints/last.pt"])``.
+    """
+    from trainers.common import load_train_config
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in ("train", "eval"):
+        argv = argv[1:] + [f"mode={argv[0]}"]
+    cfg = load_train_config(DirectPoseConfig, argv, prog="python -m trainers.direct_pose")
+    errors = []
+    if cfg.mode not in ("train", "eval"):
+        errors.append(f"mode must be train or eval, got {cfg.mode!r}")
+    if cfg.loss.regularizer not in REGULARIZERS:
+        errors.append(f"loss.regularizer must be one of {', '.join(REGULARIZERS)}, got {cfg.loss.regularizer!r}")
+    if cfg.crop not in ("full", "bbox"):
+        errors.append(f"crop must be full or bbox, got {cfg.crop!r}")
+    for key in ("epochs", "batch_size", "image_size", "holdout", "keep_checkpoints", "loss.n_points", "loss.point_pool"):
+        if OmegaConf.select(cfg, key) < 1:
+            errors.append(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}")
+    if cfg.model.t_scale <= 0:
+        errors.append(f"model.t_scale must be > 0, got {cfg.model.t_scale}")
+    if errors:
+        print(f"error: {errors[0]}", file=sys.stderr)
+        raise SystemExit(2)
+    return cfg
+
+
+# ============================================================================== data helpers
+
+
+class PointPool:
+    """Per-object model points (mm) from which the reprojection loss draws ``n`` random points per sample.
+
+    Example: ``pool = PointPool(ds, [1, 5], 1000); pts = pool.sample(obj_index, 4, gen)  # (B, 4, 3)``.
+    """
+
+    def __init__(self, dataset, obj_ids, n: int = 1000):
+        self.points = torch.stack([torch.from_numpy(dataset.model_points(o, n)) for o in obj_ids])  # (O, P, 3)
+
+    def to(self, device) -> "PointPool":
+        """Move the points to ``device``. Example: ``pool = PointPool(ds, objs).to("cuda")``."""
+        self.points = self.points.to(device)
+        return self
+
+    def sample(self, obj_index: torch.Tensor, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, n, 3) points drawn uniformly (with replacement) from each sample's object (index into the list).
+
+        Example: ``pts = pool.sample(torch.tensor([0, 0, 1]), 4)``.
+        """
+        P = self.points.shape[1]
+        idx = torch.randint(P, (len(obj_index), n), generator=generator).to(self.points.device)
+        return self.points[obj_index.to(self.points.device).long()[:, None], idx]
+
+
+def _targets(batch: dict, lut: dict, device) -> dict:
+    """Move a BopShards batch to ``device`` and add the GT quaternion and object index."""
+    R = batch["R"]
+    q = torch.from_numpy(matrix_to_quaternion(R.numpy()).astype(np.float32))
+    obj_index = torch.tensor([lut[int(o)] for o in batch["obj_id"]], dtype=torch.int64)
+    nb = device.type == "cuda"
+    return {
+        "image": batch["image"].to(device, non_blocking=nb),
+        "K": batch["K"].to(device, non_blocking=nb),
+        "R": R.to(device, non_blocking=nb),
+        "t": batch["t"].to(device, non_blocking=nb),
+        "q": q.to(device, non_blocking=nb),
+        "obj_index": obj_index.to(device),
+    }
+
+
+def _loss_kwargs(cfg, image_size: int) -> dict:
+    L = cfg.loss
+    return dict(t_scale=float(cfg.model.t_scale), pixel_scale=float(L.pixel_scale or image_size), alpha=float(L.alpha),
+                beta=float(L.beta), gamma=float(L.gamma), lam=float(L.lam), regularizer=str(L.regularizer),
+                min_depth_mm=float(L.min_depth_mm))
+
+
+def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, device, generator=None) -> dict:
+    """One optimisation step on a BopShards batch; returns the loss terms as floats.
+
+    Example: ``terms = train_step(net, next(iter(loader)), pool, opt, cfg, lut, torch.device("cpu"))``.
+    """
+    model.train()
+    tg = _targets(batch, lut, device)
+    out = model(tg["image"], tg["obj_index"])
+    pts = pool.sample(tg["obj_index"], int(cfg.loss.n_points), generator)
+    terms = direct_pose_loss(out[:, :3], out[:, 3:], tg["t"], tg["q"], tg["R"], tg["K"], pts,
+                             **_loss_kwargs(cfg, int(tg["image"].shape[-1])))
+    optimizer.zero_grad(set_to_none=True)
+    terms["loss"].backward()
+    if cfg.optim.grad_clip and cfg.optim.grad_clip > 0:
+        nn.utils.clip_grad_norm_(model.parameters(), float(cfg.optim.grad_clip))
+    optimizer.step()
+    return {k: float(v.detach()) for k, v in terms.items()}
+
+
+@torch.no_grad()
+def predict(model, loader, lut: dict, device, t_scale: float = 1000.0, progress_desc: str | None = None) -> list[dict]:
+    """Poses for every item of ``loader`` (q normalised, t in mm) with the GT and ids, one dict per item.
+
+    Each dict: ``scene_id, im_id, obj_id, gt_id, index, R_est, t_est, R_gt, t_gt, time`` (forward
+    seconds per item). Example: ``recs = predict(net, val_loader, lut, device)``.
+    """
+    from trainers.common import progress
+
+    model.eval()
+    out = []
+    it = loader if progress_desc is None else progress(loader, progress_desc)
+    for batch in it:
+        tg = _targets(batch, lut, device)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        t0 = time.perf_counter()
+        pred = model(tg["image"], tg["obj_index"])
+        R_est = quaternion_to_matrix(pred[:, 3:])
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        dt = (time.perf_counter() - t0) / len(pred)
+        R_est = R_est.double().cpu().numpy()
+        t_est = pred[:, :3].double().cpu().numpy() * t_scale
+        for i in range(len(pred)):
+            out.append({
+                "scene_id": int(batch["scene_id"][i]), "im_id": int(batch["im_id"][i]),
+                "obj_id": int(batch["obj_id"][i]), "gt_id": int(batch["gt_id"][i]), "index": int(batch["index"][i]),
+                "R_est": R_est[i], "t_est": t_est[i],
+                "R_gt": batch["R"][i].double().numpy(), "t_gt": batch["t"][i].double().numpy(),
+                "time": dt, "score": 1.0,
+            })
+    return out
+
+
+def _median_errors(recs: list[dict]) -> tuple[float, float]:
+    from synthgen.metrics import re, te
+
+    if not recs:
+        return float("nan"), float("nan")
+    return (float(np.median([te(r["t_est"], r["t_gt"]) for r in recs])),
+            float(np.median([re(r["R_est"], r["R_gt"]) for r in recs])))
+
+
+def _image_hw(dataset, rec: dict, cache: dict) -> tuple[int, int]:
+    """Source image (H, W) of a BopShards record: camera.json of its root, else the image itself."""
+    root = rec["root"]
+    if root not in cache:
+        from synthgen import bop_io
+
+        hw = None
+        cam = bop_io.camera_path(root)
+        if cam.is_file():
+            c = bop_io.load_json(cam)
+            if "width" in c and "height" in c:
+                hw = (int(c["height"]), int(c["width"]))
+        cache[root] = hw
+    if cache[root] is not None:
+        return cache[root]
+    from synthgen import bop_io
+
+    return tuple(bop_io.load_rgb(rec["rgb"]).shape[:2])
+
+
+def evaluate(recs: list[dict], dataset, data_root, iou: bool = True) -> dict:
+    """Metrics of ``predict`` output on a BopShards dataset: ``synthgen.metrics.evaluate_poses`` plus a summary.
+
+    Poses are scored in the source image (its K and size, so the silhouette IoU of Table 3.5 is on
+    the rendered image, with the mesh from ``data_root/models``). Returns ``{"summary": {...},
+    "metrics": evaluate_poses(...)}``; the summary has ``n``, ``median_te_mm``, ``median_re_deg``,
+    ``add_s_0.10`` (ADD for asymmetric, ADD-S for symmetric objects), ``median_iou``,
+    ``iou_counts`` and ``iou_fractions`` (IoU >0.9, >0.8, >0.7, <0.2, <0.1).
+
+    Example: ``res = evaluate(predict(net, loader, lut, dev), test_ds, "out/lm")``.
+    """
+    from synthgen.metrics import evaluate_poses
+    from synthgen.models import load_models
+
+    obj_ids = sorted({r["obj_id"] for r in recs})
+    meshes = {}
+    if iou and obj_ids:
+        for m in load_models(Path(data_root) / "models", obj_ids=obj_ids):
+            meshes[m.obj_id] = m
+    models = {}
+    for o in obj_ids:
+        entry = {"pts": dataset.model_points(o, 1000), "diameter": dataset.diameter(o), "symmetric": dataset.symmetric(o)}
+        if o in meshes:
+            entry["vertices"] = np.asarray(meshes[o].vertices, np.float64)
+            entry["faces"] = np.asarray(meshes[o].faces, np.int64)
+        models[o] = entry
+    hw_cache: dict = {}
+    full = []
+    for r in recs:
+        src = dataset.records[r["index"]]
+        H, W = _image_hw(dataset, src, hw_cache)
+        full.append({**r, "K": src["K"], "width": W, "height": H})
+    metrics = evaluate_poses(full, models) if full else {"overall": {"n": 0}}
+    ov = metrics["overall"]
+    summary = {
+        "n": int(ov.get("n", 0)),
+        "median_te_mm": ov.get("median_te_mm", float("nan")),
+        "median_re_deg": ov.get("median_re_deg", float("nan")),
+        "add_s_0.10": ov.get("add_s_0.10", float("nan")),
+        "add_s_0.05": ov.get("add_s_0.05", float("nan")),
+        "add_s_0.15": ov.get("add_s_0.15", float("nan")),
+        "proj_5px": ov.get("proj_5px", float("nan")),
+        "cm5_deg5": ov.get("cm5_deg5", float("nan")),
+        "mean_time_s": ov.get("mean_time_s", float("nan")),
+    }
+    if "iou_counts" in ov:
+        n_iou = max(1, int(ov["iou_n"]))
+        summary["median_iou"] = ov["median_iou"]
+        summary["iou_n"] = int(ov["iou_n"])
+        summary["iou_counts"] = dict(ov["iou_counts"])
+        summary["iou_fractions"] = {k: v / n_iou for k, v in ov["iou_counts"].items()}
+    return {"summary": summary, "metrics": metrics}
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    return x
+
+
+def summary_line(summary: dict) -> str:
+    """The one-line result. Example: ``direct_pose: 812 test instances, median te 41.2 mm, re 12.3 deg, ...``."""
+    line = (f"{METHOD}: {summary['n']} test instances, median te {summary['median_te_mm']:.1f} mm, "
+            f"re {summary['median_re_deg']:.1f} deg, ADD(-S)@0.1d {summary['add_s_0.10']:.2f}")
+    if "iou_fractions" in summary:
+        line += f", IoU>0.7 {summary['iou_fractions']['>0.7']:.2f}"
+    return line
+
+
+# ============================================================================== train / eval
+
+
+def _setup(cfg):
+    from trainers.common import seed_everything, select_device
+
+    if cfg.threads and cfg.threads > 0:
+        torch.set_num_threads(int(cfg.threads))
+    seed_everything(int(cfg.seed))
+    return select_device(cfg.device)
+
+
+def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: bool):
+    """(train dataset or None, held-out dataset, train shards, held-out shards)."""
+    from trainers.common import list_shards, split_shards
+    from trainers.data import AugmentConfig, BopShards
+
+    common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
+                  keypoint_set=None, seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
+    if cfg.eval_shards is not None:
+        held = [int(s) for s in cfg.eval_shards]
+        train_shards = [s for s in list_shards(cfg.data, cfg.split) if s not in held]
+    elif train:
+        train_shards, held = split_shards(cfg.data, int(cfg.holdout), cfg.split)
+    else:
+        try:
+            train_shards, held = split_shards(cfg.data, int(cfg.holdout), cfg.split)
+        except ValueError:  # one shard: evaluate on it
+            train_shards, held = [], list_shards(cfg.data, cfg.split)
+    train_ds = None
+    if train:
+        if not train_shards:
+            raise ValueError(f"{cfg.data}: no training shards left (eval_shards={list(held)})")
+        aug = None
+        if cfg.augment.enabled:
+            a = OmegaConf.to_container(cfg.augment, resolve=True)
+            a.pop("enabled")
+            aug = AugmentConfig(**a)
+        train_ds = BopShards(cfg.data, shards=train_shards, augment=aug, **common)
+    held_ds = BopShards(cfg.data, shards=held, augment=None, **common)
+    return train_ds, held_ds, list(train_shards), list(held)
+
+
+def _object_list(cfg, datasets) -> list[int]:
+    """Objects the head knows: cfg.obj_ids, else every object of models_info / the annotations."""
+    if cfg.obj_ids is not None:
+        return sorted({int(o) for o in cfg.obj_ids})
+    ids = set()
+    for ds in datasets:
+        if ds is not None:
+            ids.update(int(o) for o in ds.models_info)
+            ids.update(int(r["obj_id"]) for r in ds.records)
+    return sorted(ids)
+
+
+def build_model(model_cfg: dict, num_objects: int) -> DirectPoseNet:
+    """A DirectPoseNet from a ``model`` config section (dict or DictConfig).
+
+    Example: ``net = build_model({"growth": 32}, num_objects=1)``.
+    """
+    m = dict(OmegaConf.to_container(model_cfg, resolve=True) if OmegaConf.is_config(model_cfg) else model_cfg)
+    n = num_objects if m.get("per_object_head", True) else 1
+    kw = {k: m[k] for k in ("stem", "blocks", "layers", "growth", "bottleneck", "fc", "dropout") if k in m}
+    return DirectPoseNet(num_objects=n, **kw)
+
+
+def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
+    from trainers.data import make_loader
+
+    workers = None if cfg.workers is None or cfg.workers < 0 else int(cfg.workers)
+    return make_loader(ds, int(cfg.batch_size), shuffle=shuffle, num_workers=workers, seed=int(cfg.seed),
+                       drop_last=drop_last, pin_memory=device.type == "cuda")
+
+
+LOG_FIELDS = ["epoch", "loss", "loss_t", "loss_r", "loss_p", "loss_q", "val_median_te_mm", "val_median_re_deg",
+              "lr", "steps", "seconds"]
+
+
+def _final(cfg, model, held_ds, lut, device, out: Path, t_scale: float, extra: dict) -> dict:
+    """Predict on the held-out set, write results_bop.csv and summary.json, print the one-line summary."""
+    from synthgen.metrics import write_bop_results_csv
+
+    loader = _loader(held_ds, cfg, False, device)
+    recs = predict(model, loader, lut, device, t_scale, progress_desc="eval" if cfg.progress else None)
+    res = evaluate(recs, held_ds, cfg.data, iou=bool(cfg.iou))
+    out.mkdir(parents=True, exist_ok=True)
+    write_bop_results_csv(out / "results_bop.csv", recs)
+    summary = {"method": METHOD, **res["summary"], **extra,
+               "per_object": {str(k): v for k, v in res["metrics"].get("per_object", {}).items()}}
+    (out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2, sort_keys=False) + "\n")
+    print(summary_line(res["summary"]), flush=True)
+    return summary
+
+
+def train(cfg) -> dict:
+    """Train (resuming from ``out/checkpoints`` when ``resume``), then evaluate on the held-out shards.
+
+    Returns the summary dict (also in ``out/summary.json``; empty when ``final_eval=false``).
+    Example: ``train(load_config(["data=out/lm", "out=runs/dp", "epochs=2"]))``.
+    """
+    from trainers.common import Checkpointer, CsvLog, progress
+
+    device = _setup(cfg)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = Checkpointer(out / "checkpoints", keep=int(cfg.keep_checkpoints))
+    state = ckpt.load_latest() if cfg.resume else None
+
+    image_size, crop, bbox_pad = int(cfg.image_size), str(cfg.crop), float(cfg.bbox_pad)
+    model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
+    if state is not None:
+        saved = state.get("setup", {})
+        for key, cur in (("image_size", image_size), ("crop", crop), ("model", model_cfg)):
+            if key in saved and saved[key] != cur:
+                print(f"note: resuming with the checkpoint's {key} = {saved[key]} (config has {cur})", file=sys.stderr)
+        image_size = int(saved.get("image_size", image_size))
+        crop = str(saved.get("crop", crop))
+        bbox_pad = float(saved.get("bbox_pad", bbox_pad))
+        model_cfg = saved.get("model", model_cfg)
+
+    train_ds, held_ds, train_shards, held_shards = _datasets(cfg, image_size, crop, bbox_pad, cfg.obj_ids, train=True)
+    obj_list = state["setup"]["obj_ids"] if state is not None else _object_list(cfg, [train_ds, held_ds])
+    lut = {o: i for i, o in enumerate(obj_list)}
+    t_scale = float(model_cfg["t_scale"])
+    model = build_model(model_cfg, len(obj_list))
+    n_params = count_parameters(model)
+    print(f"params: {n_params / 1e6:.2f}M ({n_params:,}; {len(obj_list)} object(s), head {model.num_objects}x7)", flush=True)
+    print(f"data: {len(train_ds)} training instances (shards {train_shards}), {len(held_ds)} held out "
+          f"(shards {held_shards}); image {image_size}px crop={crop}; device {device}", flush=True)
+
+    if state is None:  # start t at the mean training translation of each object
+        t_all = np.stack([r["t"] for r in train_ds.records]) / t_scale
+        means = np.tile(t_all.mean(0), (model.num_objects, 1))
+        if model.num_objects > 1:
+            ids = np.array([r["obj_id"] for r in train_ds.records])
+            for o, i in lut.items():
+                if (ids == o).any():
+                    means[i] = t_all[ids == o].mean(0)
+        model.init_output_bias(means)
+    model.to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay))
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=int(cfg.optim.lr_step), gamma=float(cfg.optim.lr_gamma))
+    start = 0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optim"])
+        sched.load_state_dict(state["sched"])
+        start = int(state["epoch"]) + 1
+        print(f"resumed from {ckpt.last_path} (epoch {state['epoch']})", flush=True)
+
+    log = CsvLog(out / "log.csv", LOG_FIELDS)
+    log.drop_after(start - 1)
+    pool = PointPool(train_ds, obj_list, int(cfg.loss.point_pool)).to(device)
+    drop_last = len(train_ds) > int(cfg.batch_size)  # a lone last sample would break BatchNorm
+    train_loader = _loader(train_ds, cfg, True, device, drop_last=drop_last)
+    val_loader = _loader(held_ds, cfg, False, device) if cfg.val_every > 0 else None
+    setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg, "obj_ids": obj_list,
+             "t_scale": t_scale, "n_params": n_params, "holdout": int(cfg.holdout), "train_shards": train_shards,
+             "heldout_shards": held_shards}
+    gen = torch.Generator()
+    for epoch in range(start, int(cfg.epochs)):
+        t0 = time.perf_counter()
+        train_ds.set_epoch(epoch)
+        train_loader.generator.manual_seed(int(cfg.seed) * 1_000_003 + epoch)  # same order after a resume
+        gen.manual_seed(int(cfg.seed) * 7_919 + epoch)
+        lr = opt.param_groups[0]["lr"]
+        sums = {k: 0.0 for k in ("loss", "t", "r", "p", "q")}
+        steps = 0
+        total = len(train_loader) if not cfg.max_steps_per_epoch else min(len(train_loader), int(cfg.max_steps_per_epoch))
+        bar = progress(train_loader, f"epoch {epoch + 1}/{cfg.epochs}", total=total, disable=not cfg.progress)
+        for batch in bar:
+            terms = train_step(model, batch, pool, opt, cfg, lut, device, gen)
+            if not math.isfinite(terms["loss"]):
+                raise FloatingPointError(f"non-finite loss at epoch {epoch} step {steps}: {terms}")
+            for k in sums:
+                sums[k] += terms[k]
+            steps += 1
+            if cfg.progress:
+                bar.set_postfix(loss=f"{sums['loss'] / steps:.3f}")
+            if cfg.max_steps_per_epoch and steps >= cfg.max_steps_per_epoch:
+                break
+        if cfg.progress:
+            bar.close()
+        sched.step()
+        val_te = val_re = float("nan")
+        if val_loader is not None and ((epoch + 1) % int(cfg.val_every) == 0 or epoch + 1 == cfg.epochs):
+            val_te, val_re = _median_errors(predict(model, val_loader, lut, device, t_scale))
+        n = max(steps, 1)
+        row = {"epoch": epoch, "loss": sums["loss"] / n, "loss_t": sums["t"] / n, "loss_r": sums["r"] / n,
+               "loss_p": sums["p"] / n, "loss_q": sums["q"] / n, "val_median_te_mm": val_te,
+               "val_median_re_deg": val_re, "lr": lr, "steps": steps, "seconds": time.perf_counter() - t0}
+        ckpt.save({"model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
+                   "setup": setup, "config": OmegaConf.to_container(cfg, resolve=True)}, epoch)
+        log.log(row)
+        print(f"epoch {epoch}: loss {row['loss']:.4f} (t {row['loss_t']:.4f} r {row['loss_r']:.4f} "
+              f"p {row['loss_p']:.4f} q {row['loss_q']:.4f}) val te {val_te:.1f} mm re {val_re:.1f} deg "
+              f"lr {lr:.2e} {row['seconds']:.1f}s", flush=True)
+    if not cfg.final_eval:
+        return {}
+    last = ckpt.load_latest()
+    return _final(cfg, model, held_ds, lut, device, out, t_scale,
+                  {"checkpoint": str(ckpt.last_path), "epoch": None if last is None else int(last["epoch"]),
+                   "params": n_params, "shards": held_shards, "image_size": image_size, "crop": crop})
+
+
+def run_eval(cfg) -> dict:
+    """Evaluate a checkpoint (``checkpoint=`` or ``out/checkpoints/last.pt``) on the held-out shards.
+
+    The held-out shards are the last ``holdout`` shards of ``data``, with the ``holdout`` the
+    checkpoint was trained with (``eval_shards=[...]`` picks other shards; a one-shard dataset is
+    evaluated whole). Image size, crop and the network come from the checkpoint.
+
+    Writes ``out/results_bop.csv`` and ``out/summary.json``, prints the one-line summary, returns
+    the summary. Example: ``run_eval(load_config(["eval", "data=out/lm", "checkpoint=runs/dp/checkpoints/last.pt"]))``.
+    """
+    device = _setup(cfg)
+    path = Path(cfg.checkpoint) if cfg.checkpoint else Path(cfg.out) / "checkpoints" / "last.pt"
+    if not path.is_file():
+        print(f"error: checkpoint not found: {path}", file=sys.stderr)
+        raise SystemExit(2)
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    setup = state["setup"]
+    obj_list = [int(o) for o in setup["obj_ids"]]
+    obj_ids = obj_list if cfg.obj_ids is None else sorted(set(obj_list) & {int(o) for o in cfg.obj_ids})
+    if cfg.eval_shards is None and "holdout" in setup:  # the split the checkpoint was trained with
+        cfg.holdout = int(setup["holdout"])
+    _, held_ds, _, held_shards = _datasets(cfg, int(setup["image_size"]), str(setup["crop"]), float(setup["bbox_pad"]),
+                                           obj_ids, train=False)
+    model = build_model(setup["model"], len(obj_list))
+    model.load_state_dict(state["model"])
+    model.to(device)
+    n_params = count_parameters(model)
+    print(f"params: {n_params / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
+          f"{len(held_ds)} instances in shards {held_shards}", flush=True)
+    lut = {o: i for i, o in enumerate(obj_list)}
+    return _final(cfg, model, held_ds, lut, device, Path(cfg.out), float(setup["t_scale"]),
+                  {"checkpoint": str(path), "epoch": state.get("epoch"), "params": n_params, "shards": held_shards,
+                   "image_size": int(setup["image_size"]), "crop": str(setup["crop"])})
+
+
+def main(argv=None) -> int:
+    """Command line entry: ``python -m trainers.direct_pose [train|eval] data=DIR [key=value ...]``.
+
+    Example: ``main(["data=out/lm", "out=runs/dp", "epochs=1"])``.
+    """
+    cfg = load_config(argv)
+    try:
+        if cfg.mode == "eval":
+            run_eval(cfg)
+        else:
+            train(cfg)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
