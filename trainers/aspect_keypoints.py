@@ -1,0 +1,1088 @@
+"""Aspect-driven keypoint pose estimation (Dede 2022, thesis chapter 4): network, losses, inference, trainer.
+
+Run it as a module::
+
+    python -m trainers.aspect_keypoints data=out/lm [out=runs/ak] [epochs=100] [aspect=true|false] \\
+        [pnp.method=epnp|sqpnp|iterative|lambdatwist] [backbone.weights=mobilenet_v2.pth] ...
+    python -m trainers.aspect_keypoints eval data=out/lm checkpoint=runs/ak/checkpoints/last.pt
+    python -m trainers.aspect_keypoints --help          # every key with its default
+
+**Network** (§4.5, :class:`AspectKeypointNet`). A MobileNetV2 backbone (:mod:`trainers.mobilenetv2`)
+at output stride 8: once the map is H/8 x W/8 it is not downsampled any more and the later
+convolutions are dilated. The decoder repeats skip connection, convolution and upsampling until
+H x W, PVNet style: block 1 at stride 8 (1x1 + 3x3 conv on the backbone output), upsample, concat
+the stride-4 features, 3x3 conv; upsample, concat the stride-2 features, 3x3 conv; upsample, concat
+the input image, 3x3 conv (channels ``decoder.channels``, default 128/64/32/32); a 1x1 conv gives the segmentation logits (1 channel for BCE, 2 for
+2-class CE) and the unit-vector field, ``2 x K`` channels ordered ``(x0, y0, x1, y1, ...)`` (K = 13
+thesis keypoints, 9 without aspects). The aspect classifier runs "on a parallel stream ... at the
+end of the first convolution block of the decoder": global average pooling of block 1, a hidden
+layer, then two linear heads, ``omega`` softmax logits and ``omega`` per-class confidence scores
+(sigmoid). With several objects in one network the heads have ``omega`` outputs per object and the
+crop's (known) object selects its slice; objects with fewer aspects than the largest get their
+extra classes masked out. ``omega`` comes from ``DIR/labels/obj_XXXXXX/aspects.json``.
+
+**Losses** (eq. 4.2-4.6, :func:`aspect_keypoint_losses`). Our reading of the thesis:
+
+* ``L_p`` (eq. 4.5): smooth-L1 (Girshick 2015, ``beta`` = 1) between the predicted and the GT unit
+  vectors, summed over the x and y components of every keypoint and over the *object* pixels only
+  (the GT visible mask, minus pixels covered by an augmentation occluder); we divide the sum by
+  (object pixels x 2K), as PVNet does, so the weight does not depend on the crop size.
+* Segmentation: BCE on one logit channel (default) or 2-class softmax CE, mean over all pixels
+  (the thesis names the segmentation predictor but not its loss; PVNet uses 2-class CE).
+* ``L_cls`` (eq. 4.3): softmax cross-entropy of the aspect class, mean over the batch.
+* ``L_conf`` (eq. 4.4): "regular L2 loss with sigmoid activation on aspect confidence scores",
+  ``1/N sum_i ||C_hat_i - C_i||^2`` where ``C_i`` are the sigmoid scores of *all* ``omega``
+  aspects of sample ``i`` (we use the squared norm, the usual "L2 loss"). Target ``C_hat``:
+  ``loss.conf_target=onehot`` (default) 1 for the GT aspect and 0 for "the rest of the aspects";
+  ``view`` gives the rest a graded score ``exp(-angle^2 / 2 sigma^2)`` from the angle between the
+  sample's viewing direction and each aspect's canonical direction (GT aspect 1).
+* ``L_total = w_vec L_p + w_seg L_seg + w_cls L_cls + w_conf L_conf`` (eq. 4.6 with the
+  segmentation term added and every weight configurable, 1 by default).
+
+**Inference** (§4.4.1, §4.4.2, §4.5.3, :func:`estimate_pose`). The predicted mask selects the
+pixels; :func:`synthgen.voting.vote_keypoints` recovers every keypoint by RANSAC voting with the
+confidence ``C(p) = delta(p1) / (delta(p1) + delta(p2))`` (eq. 4.1); keypoints below
+``voting.min_confidence`` (0.95) are omitted. The predicted aspect selects the 3D keypoints (the
+13 points of that aspect in ``keypoints.json``) and :func:`synthgen.pnp.solve_pnp` (EPnP in RANSAC
+by default) gives the pose, directly with the crop's intrinsics (``K_crop = A @ K``, so ``R, t``
+are the pose in the original camera). When fewer confident keypoints remain than the solver needs,
+the most confident ones are used (``pnp.fallback_top``); when no PnP is possible at all, a coarse
+pose (the aspect's canonical rotation, the depth from the crop size) with score 0 is written so
+that every instance has a row (``pnp.coarse_fallback``). ``aspect=false`` is the ablation of
+Table 4.4 ("Ours w/o aspect"): no aspect head, one fixed keypoint set (``fps8``: 8 farthest
+surface points + centre) for every view.
+
+**Training** (§4.5.2): Adam (lr 1e-3), batch 8 doubled at epochs 40 and 80, data from
+:class:`trainers.data.BopShards` bbox crops with the thesis augmentation (hue/saturation/exposure
+jitter, random geometric occluders of random colour), checkpoints each epoch and resume
+(``out/checkpoints``), a per-epoch CSV log (``out/log.csv``), tqdm bars, CUDA when present. The last
+``eval.holdout`` shard(s) (:func:`trainers.common.split_shards`) are held out; the final evaluation
+writes ``out/results_bop.csv`` (BOP format), ``out/eval_instances.csv`` and ``out/summary.json``:
+ADD(-S) accuracy at 0.05/0.10/0.15 of the diameter (Table 4.4), 2D projection < 5 px (in the
+original image), median errors, aspect classification accuracy and the per-image runtime split
+network / voting / PnP in ms (§4.8.2), and prints a one-line summary.
+
+Example::
+
+    net = AspectKeypointNet(n_keypoints=13, n_aspects=[64], width_mult=1.0)
+    out = net(torch.zeros(2, 3, 128, 128), torch.zeros(2, dtype=torch.long))
+    out["vec"].shape, out["aspect_logits"].shape  # (2, 26, 128, 128), (2, 64)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from synthgen.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
+from synthgen.pnp import PNP_METHODS, solve_pnp
+from synthgen.voting import vote_keypoints
+
+from .common import Checkpointer, CsvLog, load_train_config, progress, select_device, seed_everything, split_shards
+from .data import AugmentConfig, BopShards, make_loader
+from .mobilenetv2 import MobileNetV2, load_torchvision_weights
+
+__all__ = [
+    "AspectKeypointsConfig",
+    "LossConfig",
+    "VotingConfig",
+    "PnPConfig",
+    "AspectKeypointNet",
+    "build_model",
+    "object_tables",
+    "vector_field_target",
+    "vector_field_loss",
+    "segmentation_loss",
+    "aspect_classification_loss",
+    "aspect_confidence_loss",
+    "onehot_confidence_target",
+    "view_confidence_target",
+    "aspect_keypoint_losses",
+    "predict",
+    "estimate_pose",
+    "coarse_pose",
+    "infer_instance",
+    "train_step",
+    "train",
+    "evaluate",
+    "run_eval",
+    "main",
+]
+
+PROG = "python -m trainers.aspect_keypoints"
+KEYPOINT_SET = {True: "thesis", False: "fps8"}
+LOG_FIELDS = ["epoch", "batch_size", "lr", "steps", "loss", "loss_vec", "loss_seg", "loss_cls", "loss_conf",
+              "train_aspect_acc", "train_seg_iou", "time_s", "s_per_step"]
+
+
+# ============================================================================================ config
+
+
+@dataclass
+class BackboneConfig:
+    width_mult: float = field(default=1.0, metadata={"help": "MobileNetV2 width multiplier"})
+    weights: str = field(default="", metadata={"help": "torchvision mobilenet_v2 state-dict file (never downloaded); empty: random init"})
+    output_stride: int = field(default=8, metadata={"help": "8 (thesis: dilated after H/8), 16 or 32"})
+
+
+@dataclass
+class DecoderConfig:
+    channels: List[int] = field(default_factory=lambda: [128, 64, 32, 32],
+                                metadata={"help": "channels of the decoder blocks at stride 8, 4, 2, 1"})
+    aspect_hidden: int = field(default=256, metadata={"help": "hidden units of the aspect stream"})
+
+
+@dataclass
+class LossConfig:
+    segmentation: str = field(default="bce", metadata={"help": "bce (1 channel) or ce (2-class softmax)"})
+    vector_weight: float = 1.0
+    seg_weight: float = 1.0
+    cls_weight: float = 1.0
+    conf_weight: float = 1.0
+    smooth_l1_beta: float = 1.0
+    conf_target: str = field(default="onehot", metadata={"help": "onehot, or view: graded by angle to each aspect's canonical view"})
+    conf_sigma_deg: float = field(default=20.0, metadata={"help": "angular width of conf_target=view"})
+    occluder_as_background: bool = field(default=True, metadata={"help": "pixels under an augmentation occluder are not object pixels"})
+
+
+@dataclass
+class VotingConfig:
+    n_hypotheses: int = 128
+    inlier_cos: float = 0.99
+    min_confidence: float = field(default=0.95, metadata={"help": "keypoints with C(p) below this are dropped (thesis 0.95)"})
+    max_pixels: int = field(default=0, metadata={"help": "vote with at most this many mask pixels (0: all)"})
+    merge_px: float = 2.0
+    weighted: bool = field(default=False, metadata={"help": "weight votes by the segmentation probability"})
+    mask_threshold: float = 0.5
+
+
+@dataclass
+class PnPConfig:
+    method: str = field(default="epnp", metadata={"help": "epnp, sqpnp, iterative or lambdatwist (needs poselib)"})
+    ransac: bool = True
+    reprojection_error: float = field(default=3.0, metadata={"help": "RANSAC threshold in crop pixels"})
+    iterations: int = 500
+    fallback_top: bool = field(default=True, metadata={"help": "too few confident keypoints: use the most confident ones"})
+    coarse_fallback: bool = field(default=True, metadata={"help": "no PnP possible: write a coarse pose with score 0"})
+
+
+def _aug_field(name):
+    default = AugmentConfig.__dataclass_fields__[name].default
+    return field(default=default)
+
+
+@dataclass
+class AugmentSection:
+    """:class:`trainers.data.AugmentConfig` fields plus ``enabled``; thesis §4.5.2 defaults (random-colour occluders)."""
+
+    enabled: bool = True
+    background_prob: float = _aug_field("background_prob")
+    backgrounds_dir: str = _aug_field("backgrounds_dir")
+    occlusion_prob: float = _aug_field("occlusion_prob")
+    occlusion_min_px: float = _aug_field("occlusion_min_px")
+    occlusion_max_px: float = _aug_field("occlusion_max_px")
+    occlusion_patch_prob: float = 0.0  # thesis: "a random geometric-shape ... with random color"
+    occlusion_around_keypoints: bool = _aug_field("occlusion_around_keypoints")
+    occlusion_keypoint_scale: float = _aug_field("occlusion_keypoint_scale")
+    hue: float = _aug_field("hue")
+    saturation: float = _aug_field("saturation")
+    exposure: float = _aug_field("exposure")
+
+
+@dataclass
+class EvalConfig:
+    holdout: int = field(default=1, metadata={"help": "last N shards held out for the final evaluation (0: train on all, no eval)"})
+    shards: Optional[List[int]] = field(default=None, metadata={"help": "eval mode: shards to evaluate (default: the held-out ones)"})
+    batch_size: int = field(default=1, metadata={"help": "images per forward pass when evaluating (1: per-image latency)"})
+    model_points: int = field(default=1000, metadata={"help": "model points for ADD(-S)"})
+
+
+@dataclass
+class AspectKeypointsConfig:
+    """Train (default) or `eval` the aspect-keypoint pose network of thesis ch. 4: `[eval] data=DIR [checkpoint=PATH] key=value ...`."""
+
+    data: str = field(default="???", metadata={"help": "BOP dataset rendered by synthgen (with labels)"})
+    out: str = field(default="", metadata={"help": "run folder (train default runs/aspect_keypoints; eval default: the checkpoint's run)"})
+    checkpoint: str = field(default="", metadata={"help": "eval mode: checkpoint file (e.g. RUN/checkpoints/last.pt)"})
+    aspect: bool = field(default=True, metadata={"help": "false: no aspect head, fixed fps8 keypoints (Table 4.4 ablation)"})
+    epochs: int = 100
+    batch_size: int = 8
+    batch_double_at: List[int] = field(default_factory=lambda: [40, 80], metadata={"help": "epochs at which the batch size doubles"})
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    image_size: int = field(default=128, metadata={"help": "square crop side in pixels"})
+    bbox_pad: float = 1.3
+    obj_ids: Optional[List[int]] = None
+    min_visib_fract: float = 0.0
+    steps_per_epoch: int = field(default=0, metadata={"help": "cap on steps per epoch (0: whole epoch)"})
+    workers: int = 2
+    device: str = "auto"
+    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch default)"})
+    seed: int = 0
+    resume: bool = True
+    keep_checkpoints: int = 3
+    progress: bool = True
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    voting: VotingConfig = field(default_factory=VotingConfig)
+    pnp: PnPConfig = field(default_factory=PnPConfig)
+    augment: AugmentSection = field(default_factory=AugmentSection)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _validate(cfg, mode: str) -> None:
+    def need(ok, msg):
+        if not ok:
+            raise _UsageError(msg)
+
+    need(Path(cfg.data).is_dir(), f"data folder not found: {cfg.data}")
+    need(cfg.loss.segmentation in ("bce", "ce"), f"loss.segmentation must be bce or ce, got '{cfg.loss.segmentation}'")
+    need(cfg.loss.conf_target in ("onehot", "view"), f"loss.conf_target must be onehot or view, got '{cfg.loss.conf_target}'")
+    need(cfg.pnp.method in PNP_METHODS, f"pnp.method must be one of {sorted(PNP_METHODS)}, got '{cfg.pnp.method}'")
+    if cfg.pnp.method == "lambdatwist":
+        try:
+            import poselib  # noqa: F401
+        except ImportError:
+            raise _UsageError("pnp.method=lambdatwist needs the optional poselib package (pip install poselib)") from None
+    need(0.0 < cfg.voting.inlier_cos < 1.0, f"voting.inlier_cos must be in (0, 1), got {cfg.voting.inlier_cos}")
+    need(0.0 <= cfg.voting.min_confidence <= 1.0, f"voting.min_confidence must be in [0, 1], got {cfg.voting.min_confidence}")
+    need(cfg.eval.batch_size >= 1, f"eval.batch_size must be >= 1, got {cfg.eval.batch_size}")
+    try:
+        select_device(cfg.device)
+    except (RuntimeError, ValueError) as exc:
+        raise _UsageError(str(exc)) from None
+    if mode == "eval":
+        need(bool(cfg.checkpoint), "eval needs checkpoint=PATH")
+        need(Path(cfg.checkpoint).is_file(), f"checkpoint not found: {cfg.checkpoint}")
+        return
+    need(cfg.epochs >= 0 and cfg.batch_size >= 1 and cfg.lr > 0, "epochs must be >= 0, batch_size >= 1, lr > 0")
+    need(cfg.image_size >= 8, f"image_size must be >= 8, got {cfg.image_size}")
+    need(len(cfg.decoder.channels) == 4 and min(cfg.decoder.channels) >= 1,
+         f"decoder.channels needs 4 positive values (stride 8, 4, 2, 1), got {list(cfg.decoder.channels)}")
+    need(cfg.backbone.output_stride in (8, 16, 32), f"backbone.output_stride must be 8, 16 or 32, got {cfg.backbone.output_stride}")
+    need(not cfg.backbone.weights or Path(cfg.backbone.weights).is_file(), f"backbone.weights not found: {cfg.backbone.weights}")
+    need(cfg.eval.holdout >= 0, f"eval.holdout must be >= 0, got {cfg.eval.holdout}")
+    if cfg.eval.holdout > 0:
+        try:
+            split_shards(cfg.data, int(cfg.eval.holdout))
+        except (ValueError, FileNotFoundError) as exc:
+            raise _UsageError(f"{exc} (or eval.holdout=0 to train on every shard without a final evaluation)") from None
+    need((Path(cfg.data) / "labels").is_dir(), f"{Path(cfg.data) / 'labels'} missing: render with labels.enabled=true")
+
+
+def _augment_config(section) -> AugmentConfig | None:
+    from omegaconf import OmegaConf
+
+    d = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
+    if not d.pop("enabled", True):
+        return None
+    return AugmentConfig(**d)
+
+
+# ====================================================================================== object tables
+
+
+def object_tables(data, obj_ids, aspect: bool = True) -> dict:
+    """Per-object keypoints (and aspect data) from ``DATA/labels/obj_XXXXXX/``, as plain lists (stored in checkpoints).
+
+    Returns ``{"aspect", "keypoint_set", "n_keypoints", "obj_ids", "n_aspects", "keypoints", "aspect_dirs",
+    "aspect_R", "centers"}``: with ``aspect`` the ``thesis`` set (``keypoints[obj][a]`` = the 13 points of
+    aspect ``a``), the aspects' canonical directions / rotations and view centres; without it the
+    fixed ``fps8`` set (``keypoints[obj]`` = 9 points) and ``n_aspects`` None.
+
+    Example: ``tab = object_tables("out/lm", [1, 5]); np.array(tab["keypoints"][1][0]).shape  # (13, 3)``.
+    """
+    from synthgen.aspects import Aspects
+    from synthgen.keypoints import load_keypoints
+
+    data = Path(data)
+    obj_ids = sorted(int(o) for o in obj_ids)
+    tab = {"aspect": bool(aspect), "keypoint_set": KEYPOINT_SET[bool(aspect)], "obj_ids": obj_ids,
+           "n_aspects": [] if aspect else None, "keypoints": {}, "aspect_dirs": {}, "aspect_R": {}, "centers": {}}
+    n_kp = None
+    for oid in obj_ids:
+        folder = data / "labels" / f"obj_{oid:06d}"
+        kp_path = folder / "keypoints.json"
+        if not kp_path.is_file():
+            raise FileNotFoundError(f"{kp_path} missing: render the dataset with labels.enabled=true")
+        kps = load_keypoints(kp_path)
+        if aspect:
+            asp = Aspects.from_json(folder / "aspects.json")
+            thesis = kps.get("thesis", {})
+            missing = [a for a in range(asp.n_aspects) if a not in thesis]
+            if missing:
+                raise ValueError(f"{kp_path}: no thesis keypoints for aspect(s) {missing[:5]} of obj {oid}")
+            pts = [np.asarray(thesis[a], float).reshape(-1, 3) for a in range(asp.n_aspects)]
+            tab["n_aspects"].append(asp.n_aspects)
+            tab["keypoints"][oid] = [p.tolist() for p in pts]
+            tab["aspect_dirs"][oid] = [np.asarray(a.canonical_direction, float).tolist() for a in asp.aspects]
+            tab["aspect_R"][oid] = [np.asarray(a.R_m2c, float).reshape(9).tolist() for a in asp.aspects]
+            tab["centers"][oid] = np.asarray(asp.center, float).tolist()
+            counts = {len(p) for p in pts}
+        else:
+            pts = np.asarray(kps["fps8"], float).reshape(-1, 3)
+            tab["keypoints"][oid] = pts.tolist()
+            counts = {len(pts)}
+        if len(counts) != 1 or (n_kp is not None and counts != {n_kp}):
+            raise ValueError(f"{kp_path}: keypoint counts {sorted(counts)} differ from {n_kp}: one network needs one count")
+        n_kp = counts.pop()
+    tab["n_keypoints"] = int(n_kp or 0)
+    return tab
+
+
+def _keypoints_3d(tab: dict, obj_id: int, aspect_id: int | None) -> np.ndarray:
+    pts = tab["keypoints"][int(obj_id)]
+    if tab["aspect"]:
+        pts = pts[int(aspect_id)]
+    return np.asarray(pts, np.float64).reshape(-1, 3)
+
+
+# ============================================================================================ network
+
+
+def _cba(cin: int, cout: int, k: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, k, 1, k // 2, bias=False), nn.BatchNorm2d(cout),
+                         nn.LeakyReLU(0.1, inplace=True))
+
+
+class AspectKeypointNet(nn.Module):
+    """MobileNetV2 (dilated, stride 8) + skip/upsampling decoder; heads: segmentation, vector field, aspects.
+
+    ``n_keypoints`` K (vector field has 2K channels, ``(x0, y0, x1, y1, ...)``); ``n_aspects`` a list of
+    aspect counts, one per object (``None``: no aspect head, the ``aspect=false`` ablation);
+    ``seg_classes`` 1 (BCE logit) or 2 (CE logits). :meth:`forward` takes images (B, 3, H, W) and
+    the per-sample object index (B,) into the object list (ignored without aspect head) and
+    returns ``{"seg": (B, seg_classes, H, W), "vec": (B, 2K, H, W)}`` plus, with the aspect head,
+    ``"aspect_logits"`` (B, omega_max) (classes beyond the object's omega at -1e4), ``"aspect_conf"``
+    (B, omega_max) confidence logits (apply a sigmoid) and ``"aspect_valid"`` (B, omega_max) bool.
+
+    Example: ``AspectKeypointNet(13, [16], width_mult=0.35)(torch.zeros(1, 3, 64, 64))["seg"].shape  # (1, 1, 64, 64)``.
+    """
+
+    def __init__(self, n_keypoints: int = 13, n_aspects=None, width_mult: float = 1.0,
+                 decoder_channels=(128, 64, 32, 32), aspect_hidden: int = 256, seg_classes: int = 1,
+                 output_stride: int = 8):
+        super().__init__()
+        if seg_classes not in (1, 2):
+            raise ValueError(f"seg_classes must be 1 or 2, got {seg_classes}")
+        self.n_keypoints = int(n_keypoints)
+        self.seg_classes = int(seg_classes)
+        self.backbone = MobileNetV2(width_mult=width_mult, output_stride=output_stride)
+        ch = self.backbone.out_channels
+        c8, c4, c2, c1 = (int(c) for c in decoder_channels)
+        self.block8 = nn.Sequential(_cba(ch["out"], c8, 1), _cba(c8, c8, 3))
+        self.block4 = _cba(c8 + ch["s4"], c4)
+        self.block2 = _cba(c4 + ch["s2"], c2)
+        self.block1 = _cba(c2 + 3, c1)
+        self.head = nn.Conv2d(c1, self.seg_classes + 2 * self.n_keypoints, 1)
+        self.n_aspects = None if n_aspects is None else [int(n) for n in n_aspects]
+        if self.n_aspects is not None:
+            if not self.n_aspects or min(self.n_aspects) < 1:
+                raise ValueError(f"n_aspects must list >= 1 aspects per object, got {n_aspects}")
+            n_obj, w = len(self.n_aspects), max(self.n_aspects)
+            self.max_aspects = w
+            self.aspect_stream = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Linear(c8, aspect_hidden),
+                                               nn.ReLU(inplace=True), nn.Dropout(0.2))
+            self.aspect_cls = nn.Linear(aspect_hidden, n_obj * w)
+            self.aspect_conf = nn.Linear(aspect_hidden, n_obj * w)
+            valid = torch.arange(w)[None, :] < torch.tensor(self.n_aspects)[:, None]
+            self.register_buffer("aspect_valid_table", valid, persistent=False)
+
+    @property
+    def has_aspect(self) -> bool:
+        """Whether the network has the aspect classifier. Example: ``net.has_aspect``."""
+        return self.n_aspects is not None
+
+    def forward(self, x: torch.Tensor, obj_index: torch.Tensor | None = None) -> dict:
+        f = self.backbone.forward_features(x)
+        d8 = self.block8(f["out"])
+        y = F.interpolate(d8, size=f["s4"].shape[-2:], mode="bilinear", align_corners=False)
+        y = self.block4(torch.cat([y, f["s4"]], 1))
+        y = F.interpolate(y, size=f["s2"].shape[-2:], mode="bilinear", align_corners=False)
+        y = self.block2(torch.cat([y, f["s2"]], 1))
+        y = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        y = self.head(self.block1(torch.cat([y, x], 1)))
+        out = {"seg": y[:, :self.seg_classes], "vec": y[:, self.seg_classes:]}
+        if self.has_aspect:
+            B = x.shape[0]
+            if obj_index is None:
+                obj_index = torch.zeros(B, dtype=torch.long, device=x.device)
+            obj_index = obj_index.to(device=x.device, dtype=torch.long)
+            h = self.aspect_stream(d8)
+            n_obj, w = len(self.n_aspects), self.max_aspects
+            rows = torch.arange(B, device=x.device)
+            logits = self.aspect_cls(h).view(B, n_obj, w)[rows, obj_index]
+            conf = self.aspect_conf(h).view(B, n_obj, w)[rows, obj_index]
+            valid = self.aspect_valid_table[obj_index]
+            out["aspect_logits"] = logits.masked_fill(~valid, -1e4)
+            out["aspect_conf"] = conf
+            out["aspect_valid"] = valid
+        return out
+
+
+def build_model(meta: dict) -> AspectKeypointNet:
+    """The network described by a checkpoint's ``meta`` (see :func:`train`). Example: ``net = build_model(state["meta"])``."""
+    return AspectKeypointNet(
+        n_keypoints=meta["tables"]["n_keypoints"],
+        n_aspects=meta["tables"]["n_aspects"] if meta["tables"]["aspect"] else None,
+        width_mult=meta["width_mult"], decoder_channels=meta["decoder_channels"],
+        aspect_hidden=meta["aspect_hidden"], seg_classes=2 if meta["segmentation"] == "ce" else 1,
+        output_stride=meta["output_stride"])
+
+
+# ============================================================================================= losses
+
+
+def vector_field_target(keypoints_2d: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """GT unit vectors (B, 2K, H, W) from each mask pixel to each keypoint, channels ``(x0, y0, x1, y1, ...)``.
+
+    The torch twin of :func:`synthgen.voting.keypoint_vector_field` (zero outside ``mask`` and on a
+    pixel centre that is the keypoint). ``keypoints_2d`` (B, K, 2) crop pixels, ``mask`` (B, H, W).
+
+    Example: ``target = vector_field_target(batch["keypoints_2d"], batch["mask"])``.
+    """
+    B, H, W = mask.shape
+    kp = keypoints_2d.to(torch.float32)
+    ys = torch.arange(H, device=mask.device, dtype=torch.float32).view(1, 1, H, 1)
+    xs = torch.arange(W, device=mask.device, dtype=torch.float32).view(1, 1, 1, W)
+    dx = kp[..., 0].view(B, -1, 1, 1) - xs
+    dy = kp[..., 1].view(B, -1, 1, 1) - ys
+    n = torch.sqrt(dx * dx + dy * dy)
+    ok = n > 1e-9
+    n = torch.where(ok, n, torch.ones_like(n))
+    m = (mask > 0.5).unsqueeze(1) & ok
+    ux = torch.where(m, dx / n, torch.zeros_like(dx))
+    uy = torch.where(m, dy / n, torch.zeros_like(dy))
+    return torch.stack([ux, uy], 2).view(B, -1, H, W)
+
+
+def vector_field_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, beta: float = 1.0) -> torch.Tensor:
+    """Smooth-L1 (eq. 4.5) over object pixels only: sum over pixels in ``mask`` and channels / (pixels x channels).
+
+    ``pred``, ``target`` (B, C, H, W); ``mask`` (B, H, W) 0/1. Zero when the mask is empty.
+
+    Example: ``l = vector_field_loss(out["vec"], vector_field_target(kp, m), m)``.
+    """
+    m = (mask > 0.5).unsqueeze(1).to(pred.dtype)
+    total = F.smooth_l1_loss(pred * m, target * m, reduction="sum", beta=float(beta))
+    return total / (m.sum() * pred.shape[1]).clamp_min(1.0)
+
+
+def segmentation_loss(logits: torch.Tensor, mask: torch.Tensor, kind: str = "bce") -> torch.Tensor:
+    """Mean per-pixel segmentation loss: BCE on a (B, 1, H, W) logit or 2-class CE on (B, 2, H, W).
+
+    Example: ``segmentation_loss(out["seg"], batch["mask"], "bce")``.
+    """
+    if kind == "bce":
+        return F.binary_cross_entropy_with_logits(logits[:, 0], mask.to(logits.dtype))
+    if kind == "ce":
+        return F.cross_entropy(logits, (mask > 0.5).long())
+    raise ValueError(f"segmentation loss must be bce or ce, got {kind!r}")
+
+
+def aspect_classification_loss(logits: torch.Tensor, aspect: torch.Tensor) -> torch.Tensor:
+    """Softmax cross-entropy (eq. 4.3), mean over samples with a GT aspect (``aspect >= 0``); 0 when none.
+
+    Example: ``aspect_classification_loss(out["aspect_logits"], batch["aspect"])``.
+    """
+    has = aspect >= 0
+    if not bool(has.any()):
+        return logits.sum() * 0.0
+    return F.cross_entropy(logits[has], aspect[has])
+
+
+def onehot_confidence_target(aspect: torch.Tensor, n_classes: int) -> torch.Tensor:
+    """Confidence target (B, n_classes): 1 for the GT aspect, 0 for the rest (all 0 when ``aspect < 0``).
+
+    Example: ``onehot_confidence_target(torch.tensor([2]), 4)  # [[0, 0, 1, 0]]``.
+    """
+    t = torch.zeros(aspect.shape[0], n_classes, device=aspect.device)
+    has = aspect >= 0
+    t[has, aspect[has]] = 1.0
+    return t
+
+
+def view_confidence_target(R: torch.Tensor, t: torch.Tensor, aspect: torch.Tensor, directions: torch.Tensor,
+                           center: torch.Tensor, sigma_deg: float = 20.0) -> torch.Tensor:
+    """Graded confidence target (B, omega): ``exp(-angle^2 / (2 sigma^2))`` between each sample's viewing
+    direction and every aspect's canonical direction, 1 for the GT aspect.
+
+    ``R`` (B, 3, 3), ``t`` (B, 3) model-to-camera; ``directions`` (B, omega, 3) unit canonical
+    directions (model frame, centre to camera); ``center`` (B, 3) the point the aspect views look at.
+
+    Example: ``view_confidence_target(R, t, aspect, dirs[obj_index], centers[obj_index])``.
+    """
+    cam = -(R.transpose(1, 2) @ t.unsqueeze(-1)).squeeze(-1)  # camera centre in the model frame
+    d = F.normalize(cam - center, dim=-1)
+    cos = (directions @ d.unsqueeze(-1)).squeeze(-1).clamp(-1.0, 1.0)
+    ang = torch.rad2deg(torch.acos(cos))
+    target = torch.exp(-0.5 * (ang / float(sigma_deg)) ** 2)
+    has = aspect >= 0
+    target[has, aspect[has]] = 1.0
+    return target
+
+
+def aspect_confidence_loss(conf_logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None,
+                           aspect: torch.Tensor | None = None) -> torch.Tensor:
+    """L2 loss on sigmoid confidence scores (eq. 4.4): ``1/N sum_i ||C_hat_i - sigmoid(z_i)||^2`` over valid classes.
+
+    ``valid`` (B, omega) bool masks the padded classes; samples with ``aspect < 0`` are skipped.
+
+    Example: ``aspect_confidence_loss(out["aspect_conf"], onehot_confidence_target(a, 16))``.
+    """
+    err = (torch.sigmoid(conf_logits) - target) ** 2
+    if valid is not None:
+        err = err * valid.to(err.dtype)
+    per_sample = err.sum(1)
+    if aspect is not None:
+        has = aspect >= 0
+        if not bool(has.any()):
+            return per_sample.sum() * 0.0
+        per_sample = per_sample[has]
+    return per_sample.mean()
+
+
+def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables: dict | None = None) -> dict:
+    """All loss terms of eq. 4.6 for a network output and a batch (tensors on the output's device).
+
+    ``batch`` needs ``mask`` (B, H, W), ``keypoints_2d`` (B, K, 2) and, with the aspect head,
+    ``aspect`` (B,) (plus ``R``, ``t``, ``obj_index`` for ``conf_target=view``, with
+    ``aspect_tables = {"dirs": (n_obj, omega_max, 3), "centers": (n_obj, 3)}`` tensors).
+    ``occluder_mask`` (optional) is removed from the object pixels when
+    ``loss_cfg.occluder_as_background``. Returns ``{"total", "vec", "seg", "cls", "conf"}`` (0-dim
+    tensors; ``cls``/``conf`` are 0 without aspect head).
+
+    Example: ``parts = aspect_keypoint_losses(net(x, oi), batch, LossConfig()); parts["total"].backward()``.
+    """
+    lc = loss_cfg if loss_cfg is not None else LossConfig()
+    mask = batch["mask"].float()
+    if getattr(lc, "occluder_as_background", True) and "occluder_mask" in batch:
+        mask = mask * (1.0 - batch["occluder_mask"].float())
+    target = vector_field_target(batch["keypoints_2d"], mask)
+    parts = {"vec": vector_field_loss(out["vec"], target, mask, lc.smooth_l1_beta),
+             "seg": segmentation_loss(out["seg"], mask, lc.segmentation)}
+    zero = out["vec"].sum() * 0.0
+    if "aspect_logits" in out:
+        aspect = batch["aspect"].long()
+        parts["cls"] = aspect_classification_loss(out["aspect_logits"], aspect)
+        w = out["aspect_conf"].shape[1]
+        if lc.conf_target == "view":
+            if aspect_tables is None:
+                raise ValueError("conf_target=view needs aspect_tables (canonical directions and centres)")
+            oi = batch["obj_index"].long()
+            tgt = view_confidence_target(batch["R"].float(), batch["t"].float(), aspect,
+                                         aspect_tables["dirs"][oi], aspect_tables["centers"][oi], lc.conf_sigma_deg)
+        else:
+            tgt = onehot_confidence_target(aspect, w)
+        parts["conf"] = aspect_confidence_loss(out["aspect_conf"], tgt, out["aspect_valid"], aspect)
+    else:
+        parts["cls"] = zero
+        parts["conf"] = zero
+    parts["total"] = (lc.vector_weight * parts["vec"] + lc.seg_weight * parts["seg"]
+                      + lc.cls_weight * parts["cls"] + lc.conf_weight * parts["conf"])
+    return parts
+
+
+# ========================================================================================== inference
+
+
+@torch.no_grad()
+def predict(model: AspectKeypointNet, images: torch.Tensor, obj_index: torch.Tensor | None = None) -> dict:
+    """Network outputs as numpy: ``prob`` (B, H, W) object probability, ``field`` (B, H, W, K, 2), and with the
+    aspect head ``aspect_prob`` (B, omega_max) softmax and ``aspect_conf`` (B, omega_max) sigmoid scores.
+
+    Example: ``p = predict(net.eval(), batch["image"]); mask = p["prob"][0] > 0.5``.
+    """
+    out = model(images, obj_index)
+    if out["seg"].shape[1] == 1:
+        prob = torch.sigmoid(out["seg"][:, 0])
+    else:
+        prob = torch.softmax(out["seg"], 1)[:, 1]
+    B, C, H, W = out["vec"].shape
+    field = out["vec"].permute(0, 2, 3, 1).reshape(B, H, W, C // 2, 2)
+    res = {"prob": prob.float().cpu().numpy(), "field": field.float().cpu().numpy()}
+    if "aspect_logits" in out:
+        res["aspect_prob"] = torch.softmax(out["aspect_logits"].float(), 1).cpu().numpy()
+        res["aspect_conf"] = (torch.sigmoid(out["aspect_conf"].float()) * out["aspect_valid"]).cpu().numpy()
+    return res
+
+
+def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95, n_hypotheses: int = 128,
+                  inlier_cos: float = 0.99, max_pixels: int | None = None, merge_px: float = 2.0, weights=None,
+                  method: str = "epnp", ransac: bool = True, reprojection_error: float = 3.0, iterations: int = 500,
+                  fallback_top: bool = True, seed: int = 0) -> dict:
+    """Vote keypoints in ``mask`` from ``field``, drop the unconfident ones, solve PnP against ``keypoints_3d``.
+
+    ``mask`` (H, W) bool, ``field`` (H, W, K, 2) (or (H, W, 2K)), ``K`` the crop's 3x3 intrinsics,
+    ``keypoints_3d`` (K, 3) mm (the selected aspect's points). Keypoints with confidence below
+    ``min_confidence`` (thesis 0.95) or without a vote are dropped; with ``fallback_top`` and fewer
+    than the solver's minimum left, the most confident voted ones are used instead.
+
+    Returns ``{"R", "t"}`` (None when no pose), ``keypoints_2d`` (K, 2), ``confidence`` (K,),
+    ``votes`` (K,), ``used`` (indices given to PnP), ``inliers`` (indices into the K keypoints),
+    ``voting_ms``, ``pnp_ms``.
+
+    Example: ``est = estimate_pose(prob > 0.5, field, K_crop, kp3d[aspect]); est["R"], est["t"]``.
+    """
+    t0 = time.perf_counter()
+    kp, conf, votes = vote_keypoints(mask, field, n_hypotheses=n_hypotheses, inlier_cos=inlier_cos, seed=seed,
+                                     max_pixels=max_pixels, merge_px=merge_px, weights=weights)
+    t1 = time.perf_counter()
+    P = np.asarray(keypoints_3d, np.float64).reshape(-1, 3)
+    if len(P) != len(kp):
+        raise ValueError(f"estimate_pose: {len(kp)} voted keypoints but {len(P)} 3D keypoints")
+    finite = np.all(np.isfinite(kp), axis=1) & (votes > 0)
+    used = np.flatnonzero(finite & (conf >= float(min_confidence)))
+    n_min = PNP_METHODS[method]
+    if len(used) < n_min and fallback_top:
+        cand = np.flatnonzero(finite)
+        order = cand[np.argsort(-conf[cand], kind="stable")]
+        used = np.sort(order[:n_min])
+    R = t = None
+    inliers = np.zeros(0, np.int64)
+    if len(used) >= n_min:
+        try:
+            R, t, inl = solve_pnp(P[used], kp[used], K, method=method, ransac=ransac,
+                                  reprojection_error=reprojection_error, iterations=iterations, seed=seed)
+            inliers = used[inl]
+            if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0):
+                R = t = None
+        except Exception:  # noqa: BLE001 - a degenerate configuration is a failed estimate, not a crash
+            R = t = None
+    t2 = time.perf_counter()
+    return {"R": R, "t": t, "keypoints_2d": kp, "confidence": conf, "votes": votes, "used": used,
+            "inliers": inliers, "voting_ms": (t1 - t0) * 1e3, "pnp_ms": (t2 - t1) * 1e3}
+
+
+def coarse_pose(K, image_size, bbox_pad: float, diameter: float, R=None):
+    """A coarse pose from the crop alone: rotation ``R`` (e.g. the aspect's canonical one; identity when None),
+    the object centre on the crop centre at the depth where ``diameter`` spans the bbox (``side / bbox_pad``).
+
+    Example: ``R, t = coarse_pose(K_crop, (128, 128), 1.3, 102.1, aspect_R)``.
+    """
+    K = np.asarray(K, np.float64).reshape(3, 3)
+    H, W = (int(image_size), int(image_size)) if np.isscalar(image_size) else (int(image_size[0]), int(image_size[1]))
+    extent_px = max(W, H) / float(bbox_pad)
+    z = 0.5 * (K[0, 0] + K[1, 1]) * float(diameter) / max(extent_px, 1e-6)
+    ray = np.linalg.solve(K, np.array([(W - 1) / 2.0, (H - 1) / 2.0, 1.0]))
+    t = ray / ray[2] * z
+    R = np.eye(3) if R is None else np.asarray(R, np.float64).reshape(3, 3)
+    return R, t
+
+
+def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, aspect_conf=None, voting=None,
+                   pnp=None, seed: int = 0, bbox_pad: float = 1.3, diameter: float | None = None) -> dict:
+    """One instance from network outputs to a pose: mask, voting, aspect-selected 3D keypoints, PnP, fallback.
+
+    ``prob`` (H, W) object probability, ``field`` (H, W, K, 2), ``K`` the crop intrinsics, ``tables``
+    from :func:`object_tables` (needs ``aspect``, ``obj_ids``, ``keypoints``, with aspects also
+    ``n_aspects`` and, for the coarse fallback, ``aspect_R``), ``aspect_prob`` / ``aspect_conf``
+    (omega_max,) softmax and sigmoid scores (ignored without aspects). ``voting`` / ``pnp`` are
+    :class:`VotingConfig` / :class:`PnPConfig` (or config nodes; defaults when None). The coarse
+    fallback (``pnp.coarse_fallback``) needs ``diameter``.
+
+    Returns :func:`estimate_pose`'s dict with ``R``, ``t`` (None only without fallback), ``aspect``
+    (predicted id or None), ``score`` (mean confidence of the used keypoints times the aspect's
+    confidence score; 0 for a coarse pose) and ``coarse``.
+
+    Example: ``est = infer_instance(p["prob"][0], p["field"][0], K_crop, tab, 1, p["aspect_prob"][0], p["aspect_conf"][0])``.
+    """
+    v = voting if voting is not None else VotingConfig()
+    p = pnp if pnp is not None else PnPConfig()
+    prob = np.asarray(prob, np.float32)
+    obj_id = int(obj_id)
+    aspect_pred, aspect_score = None, 1.0
+    if tables["aspect"]:
+        n_a = int(tables["n_aspects"][list(tables["obj_ids"]).index(obj_id)])
+        aspect_pred = int(np.argmax(np.asarray(aspect_prob)[:n_a]))
+        if aspect_conf is not None:
+            aspect_score = float(np.asarray(aspect_conf)[aspect_pred])
+    kp3d = _keypoints_3d(tables, obj_id, aspect_pred)
+    est = estimate_pose(prob > float(v.mask_threshold), field, K, kp3d, min_confidence=float(v.min_confidence),
+                        n_hypotheses=int(v.n_hypotheses), inlier_cos=float(v.inlier_cos),
+                        max_pixels=int(v.max_pixels) or None, merge_px=float(v.merge_px),
+                        weights=prob if v.weighted else None, method=str(p.method), ransac=bool(p.ransac),
+                        reprojection_error=float(p.reprojection_error), iterations=int(p.iterations),
+                        fallback_top=bool(p.fallback_top), seed=int(seed))
+    coarse = False
+    score = float(np.mean(est["confidence"][est["used"]])) * aspect_score if est["R"] is not None else 0.0
+    if est["R"] is None and p.coarse_fallback and diameter is not None:
+        R_a = tables["aspect_R"][obj_id][aspect_pred] if tables["aspect"] else None
+        est["R"], est["t"] = coarse_pose(K, prob.shape, bbox_pad, float(diameter), R_a)
+        coarse, score = True, 0.0
+    est.update(aspect=aspect_pred, score=score, coarse=coarse)
+    return est
+
+
+# =========================================================================================== training
+
+
+def _obj_index_lookup(obj_ids) -> torch.Tensor:
+    lut = torch.full((max(obj_ids) + 1,), -1, dtype=torch.long)
+    for i, o in enumerate(obj_ids):
+        lut[o] = i
+    return lut
+
+
+def _aspect_tensors(tab: dict, device) -> dict | None:
+    if not tab["aspect"]:
+        return None
+    w = max(tab["n_aspects"])
+    dirs = torch.zeros(len(tab["obj_ids"]), w, 3)
+    centers = torch.zeros(len(tab["obj_ids"]), 3)
+    for i, o in enumerate(tab["obj_ids"]):
+        d = torch.tensor(tab["aspect_dirs"][o], dtype=torch.float32)
+        dirs[i, :len(d)] = d
+        centers[i] = torch.tensor(tab["centers"][o], dtype=torch.float32)
+    return {"dirs": dirs.to(device), "centers": centers.to(device)}
+
+
+def _to_device(batch: dict, device, lut: torch.Tensor) -> dict:
+    keys = ("image", "mask", "occluder_mask", "keypoints_2d", "aspect", "R", "t", "obj_id")
+    out = {k: batch[k].to(device, non_blocking=True) for k in keys if k in batch}
+    oi = lut[batch["obj_id"].long().clamp(0, len(lut) - 1)]
+    if bool((oi < 0).any()) or bool((batch["obj_id"] >= len(lut)).any()):
+        raise ValueError(f"batch has obj_ids {sorted(set(batch['obj_id'].tolist()))} outside the network's objects")
+    out["obj_index"] = oi.to(device)
+    return out
+
+
+def train_step(model, optimizer, batch: dict, loss_cfg=None, aspect_tables=None) -> dict:
+    """One optimisation step on a device batch (with ``obj_index``); returns float loss parts and stats.
+
+    Example: ``parts = train_step(net, opt, batch, LossConfig())  # {"total": 1.9, "vec": ..., ...}``.
+    """
+    model.train()
+    out = model(batch["image"], batch["obj_index"])
+    parts = aspect_keypoint_losses(out, batch, loss_cfg, aspect_tables)
+    optimizer.zero_grad(set_to_none=True)
+    parts["total"].backward()
+    optimizer.step()
+    res = {k: float(v.detach()) for k, v in parts.items()}
+    with torch.no_grad():
+        seg = out["seg"].detach()
+        pred = (seg[:, 0] > 0) if seg.shape[1] == 1 else (seg[:, 1] > seg[:, 0])
+        gt = batch["mask"] > 0.5
+        res["seg_inter"] = float((pred & gt).sum())
+        res["seg_union"] = float((pred | gt).sum())
+        if "aspect_logits" in out:
+            has = batch["aspect"] >= 0
+            res["aspect_correct"] = float((out["aspect_logits"].argmax(1) == batch["aspect"])[has].sum())
+            res["aspect_n"] = float(has.sum())
+    return res
+
+
+def _batch_size_for(cfg, epoch: int) -> int:
+    return int(cfg.batch_size) * 2 ** sum(1 for e in cfg.batch_double_at if epoch >= int(e))
+
+
+def _meta_from_cfg(cfg, tables: dict) -> dict:
+    return {"tables": tables, "width_mult": float(cfg.backbone.width_mult),
+            "decoder_channels": [int(c) for c in cfg.decoder.channels], "aspect_hidden": int(cfg.decoder.aspect_hidden),
+            "segmentation": str(cfg.loss.segmentation), "output_stride": int(cfg.backbone.output_stride),
+            "image_size": int(cfg.image_size), "bbox_pad": float(cfg.bbox_pad)}
+
+
+def _same_architecture(a: dict, b: dict) -> bool:
+    keys = ("width_mult", "decoder_channels", "aspect_hidden", "segmentation", "output_stride")
+    ta, tb = a["tables"], b["tables"]
+    return (all(a[k] == b[k] for k in keys) and ta["aspect"] == tb["aspect"] and ta["obj_ids"] == tb["obj_ids"]
+            and ta["n_aspects"] == tb["n_aspects"] and ta["n_keypoints"] == tb["n_keypoints"])
+
+
+def train(cfg) -> dict:
+    """Train with config ``cfg`` (an :class:`AspectKeypointsConfig` DictConfig), then evaluate on the held-out shards.
+
+    Returns the evaluation summary (see :func:`evaluate`), or ``{"epochs": n}`` when ``eval.holdout=0``.
+
+    Example: ``train(load_train_config(AspectKeypointsConfig, ["data=out/lm", "epochs=2"]))``.
+    """
+    from omegaconf import OmegaConf
+
+    seed_everything(int(cfg.seed))
+    if int(cfg.threads) > 0:
+        torch.set_num_threads(int(cfg.threads))
+    device = select_device(cfg.device)
+    data = Path(cfg.data)
+    out_dir = Path(cfg.out or "runs/aspect_keypoints")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if int(cfg.eval.holdout) > 0:
+        train_shards, test_shards = split_shards(data, int(cfg.eval.holdout))
+    else:
+        train_shards, test_shards = None, []
+    aspect = bool(cfg.aspect)
+    ds = BopShards(data, shards=train_shards, obj_ids=cfg.obj_ids, image_size=int(cfg.image_size), crop="bbox",
+                   bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
+                   augment=_augment_config(cfg.augment), seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
+    # Default: every object of the dataset (models_info), so objects only in held-out shards are covered too.
+    obj_ids = (sorted(set(ds.models_info) | {r["obj_id"] for r in ds.records}) if cfg.obj_ids is None
+               else sorted(int(o) for o in cfg.obj_ids))
+    meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
+    model = build_model(meta).to(device)
+    if cfg.backbone.weights:
+        missing, unexpected = load_torchvision_weights(model.backbone, cfg.backbone.weights)
+        print(f"backbone: loaded {cfg.backbone.weights} ({len(missing)} missing, {len(unexpected)} unexpected keys)")
+    optimizer = torch.optim.Adam(model.parameters(), lr=float(cfg.lr), weight_decay=float(cfg.weight_decay))
+    ckpt = Checkpointer(out_dir / "checkpoints", keep=int(cfg.keep_checkpoints))
+    log = CsvLog(out_dir / "log.csv", LOG_FIELDS)
+    start = 0
+    state = ckpt.load_latest() if cfg.resume else None
+    if state is not None:
+        if not _same_architecture(state["meta"], meta):
+            raise SystemExit(f"error: {ckpt.folder} holds a checkpoint of another network (aspect, objects or "
+                             "architecture differ); use another out= or resume=false")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optim"])
+        start = int(state["epoch"]) + 1
+        log.drop_after(int(state["epoch"]))
+        print(f"resuming from {ckpt.last_path} (epoch {state['epoch']} done)")
+    lut = _obj_index_lookup(obj_ids)
+    tabs = _aspect_tensors(meta["tables"], device)
+    cfg_dict = OmegaConf.to_container(cfg, resolve=True)
+    loader, loader_bs = None, None
+    for epoch in range(start, int(cfg.epochs)):
+        bs = _batch_size_for(cfg, epoch)
+        if loader is None or bs != loader_bs:
+            loader = make_loader(ds, bs, shuffle=True, num_workers=int(cfg.workers), seed=int(cfg.seed) + 7919 * epoch)
+            loader_bs = bs
+        ds.set_epoch(epoch)
+        sums: dict = {}
+        steps, t0 = 0, time.perf_counter()
+        n_steps = len(loader) if int(cfg.steps_per_epoch) <= 0 else min(len(loader), int(cfg.steps_per_epoch))
+        bar = progress(loader, f"epoch {epoch}", total=n_steps, disable=not cfg.progress, leave=False)
+        for batch in bar:
+            if steps >= n_steps:
+                break
+            res = train_step(model, optimizer, _to_device(batch, device, lut), cfg.loss, tabs)
+            for k, v in res.items():
+                sums[k] = sums.get(k, 0.0) + v
+            steps += 1
+            if cfg.progress:
+                bar.set_postfix(loss=f"{sums['total'] / steps:.4f}")
+        if hasattr(bar, "close"):
+            bar.close()
+        elapsed = time.perf_counter() - t0
+        mean = {k: v / max(steps, 1) for k, v in sums.items()}
+        row = {"epoch": epoch, "batch_size": bs, "lr": float(cfg.lr), "steps": steps, "loss": mean.get("total"),
+               "loss_vec": mean.get("vec"), "loss_seg": mean.get("seg"), "loss_cls": mean.get("cls"),
+               "loss_conf": mean.get("conf"), "time_s": elapsed, "s_per_step": elapsed / max(steps, 1),
+               "train_seg_iou": sums.get("seg_inter", 0.0) / max(sums.get("seg_union", 0.0), 1.0)}
+        if "aspect_n" in sums:
+            row["train_aspect_acc"] = sums["aspect_correct"] / max(sums["aspect_n"], 1.0)
+        log.log(row)
+        ckpt.save({"model": model.state_dict(), "optim": optimizer.state_dict(), "meta": meta, "config": cfg_dict},
+                  epoch)
+        print(f"epoch {epoch}: loss {row['loss']:.4f} (vec {row['loss_vec']:.4f} seg {row['loss_seg']:.4f} "
+              f"cls {row['loss_cls']:.4f} conf {row['loss_conf']:.4f}) {row['s_per_step']:.3f} s/step", flush=True)
+    loader = None
+    if not test_shards:
+        return {"epochs": int(cfg.epochs)}
+    test_ds = BopShards(data, shards=test_shards, obj_ids=obj_ids, image_size=int(cfg.image_size), crop="bbox",
+                        bbox_pad=float(cfg.bbox_pad), keypoint_set=None)
+    summary = evaluate(model, meta, test_ds, cfg, device, out_dir)
+    print(summary["line"])
+    return summary
+
+
+# ========================================================================================= evaluation
+
+
+def _sync(device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def evaluate(model, meta: dict, dataset: BopShards, cfg, device, out_dir) -> dict:
+    """Estimate every instance of ``dataset`` and write ``results_bop.csv``, ``eval_instances.csv``, ``summary.json``.
+
+    The summary holds ``synthgen.metrics.evaluate_poses``'s ``overall`` / ``object_average`` /
+    ``per_object`` (ADD(-S) at 0.05/0.10/0.15 of the diameter, proj < 5 px in the original image,
+    medians), ``median_add_s_mm``, ``median_proj_px``, ``aspect_accuracy`` (None without aspect head),
+    ``runtime_ms`` ``{"network", "voting", "pnp", "total"}`` (mean per image; network time is the
+    batched forward divided by the batch), ``n_instances``, ``n_coarse``, ``device`` and ``line``
+    (the one-line summary).
+
+    Example: ``s = evaluate(net, state["meta"], BopShards(d, shards=[9], keypoint_set=None), cfg, dev, "runs/x")``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tab = meta["tables"]
+    lut = _obj_index_lookup(tab["obj_ids"])
+    model.eval()
+    v, p = cfg.voting, cfg.pnp
+    loader = make_loader(dataset, int(cfg.eval.batch_size), shuffle=False, num_workers=int(cfg.workers))
+    S = meta["image_size"]
+    with torch.no_grad():  # warm-up (lazy init, cuDNN autotune) outside the timed region
+        model(torch.zeros(1, 3, S, S, device=device), torch.zeros(1, dtype=torch.long, device=device))
+        _sync(device)
+    records, rows = [], []
+    for batch in progress(loader, "eval", disable=not cfg.progress, leave=False):
+        oi = lut[batch["obj_id"].long()]
+        images = batch["image"].to(device)
+        _sync(device)
+        t0 = time.perf_counter()
+        pred = predict(model, images, oi.to(device))
+        _sync(device)
+        net_ms = (time.perf_counter() - t0) * 1e3 / len(images)
+        for b in range(len(images)):
+            idx = int(batch["index"][b])
+            rec = dataset.records[idx]
+            obj_id = int(batch["obj_id"][b])
+            K_crop = batch["K"][b].double().numpy()
+            est = infer_instance(pred["prob"][b], pred["field"][b], K_crop, tab, obj_id,
+                                 aspect_prob=pred["aspect_prob"][b] if tab["aspect"] else None,
+                                 aspect_conf=pred["aspect_conf"][b] if tab["aspect"] else None,
+                                 voting=v, pnp=p, seed=idx, bbox_pad=meta["bbox_pad"],
+                                 diameter=float(batch["diameter"][b]))
+            R, t, coarse, score, aspect_pred = est["R"], est["t"], est["coarse"], est["score"], est["aspect"]
+            total_ms = net_ms + est["voting_ms"] + est["pnp_ms"]
+            records.append({"scene_id": rec["scene_id"], "im_id": rec["im_id"], "obj_id": obj_id, "R_est": R,
+                            "t_est": t, "R_gt": rec["R"], "t_gt": rec["t"], "K": rec["K"], "score": score,
+                            "time": total_ms / 1e3})
+            rows.append({"scene_id": rec["scene_id"], "im_id": rec["im_id"], "gt_id": rec["gt_id"], "obj_id": obj_id,
+                         "aspect_gt": rec["aspect"], "aspect_pred": -1 if aspect_pred is None else aspect_pred,
+                         "n_voted": int(np.count_nonzero(np.isfinite(est["keypoints_2d"][:, 0]))),
+                         "n_used": len(est["used"]), "n_inliers": len(est["inliers"]), "coarse": int(coarse),
+                         "score": score, "network_ms": net_ms, "voting_ms": est["voting_ms"], "pnp_ms": est["pnp_ms"]})
+    models = {}
+    for o in tab["obj_ids"]:
+        if any(r["obj_id"] == o for r in records):
+            models[o] = {"pts": dataset.model_points(o, int(cfg.eval.model_points)), "diameter": dataset.diameter(o),
+                         "symmetric": dataset.symmetric(o)}
+    ev = evaluate_poses(records, models) if records else {"overall": {"n": 0}, "object_average": {}, "per_object": {},
+                                                          "per_record": []}
+    for row, err in zip(rows, ev["per_record"]):
+        row.update(add_s_mm=err["add_s"], proj_px=err["proj"], re_deg=err["re"], te_mm=err["te"])
+    # BOP: "time" is the run time of the whole image (all its estimates), the same on each of its rows.
+    per_image: dict = {}
+    for r in records:
+        key = (r["scene_id"], r["im_id"])
+        per_image[key] = per_image.get(key, 0.0) + r["time"]
+    write_bop_results_csv(out_dir / "results_bop.csv",
+                          [{**r, "time": per_image[(r["scene_id"], r["im_id"])]} for r in records])
+    fields = ["scene_id", "im_id", "gt_id", "obj_id", "aspect_gt", "aspect_pred", "n_voted", "n_used", "n_inliers",
+              "coarse", "score", "add_s_mm", "proj_px", "re_deg", "te_mm", "network_ms", "voting_ms", "pnp_ms"]
+    with open(out_dir / "eval_instances.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fields)
+        w.writeheader()
+        w.writerows(rows)
+
+    def med(key):
+        vals = np.array([r[key] for r in rows], float)
+        vals = vals[np.isfinite(vals)]
+        return float(np.median(vals)) if len(vals) else None
+
+    with_gt = [r for r in rows if r["aspect_gt"] >= 0]
+    aspect_acc = (float(np.mean([r["aspect_pred"] == r["aspect_gt"] for r in with_gt]))
+                  if tab["aspect"] and with_gt else None)
+    runtime = {k: float(np.mean([r[f"{k}_ms"] for r in rows])) if rows else None for k in ("network", "voting", "pnp")}
+    runtime["total"] = sum(x for x in runtime.values() if x is not None) if rows else None
+    overall = ev["overall"]
+    summary = {
+        "n_instances": len(rows), "n_coarse": int(sum(r["coarse"] for r in rows)), "aspect": bool(tab["aspect"]),
+        "keypoint_set": tab["keypoint_set"], "pnp_method": str(p.method), "min_confidence": float(v.min_confidence),
+        "overall": overall, "object_average": ev["object_average"],
+        "per_object": {str(k): s for k, s in ev["per_object"].items()},
+        "median_add_s_mm": med("add_s_mm"), "median_proj_px": med("proj_px"), "aspect_accuracy": aspect_acc,
+        "runtime_ms": runtime, "device": str(device), "eval_batch_size": int(cfg.eval.batch_size),
+        "results_csv": str(out_dir / "results_bop.csv"),
+    }
+
+    def f(x, fmt="{:.3f}"):
+        return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
+
+    adds = " / ".join(f(overall.get(f"add_s_{th:.2f}")) for th in ADD_THRESHOLDS)
+    summary["line"] = (
+        f"aspect_keypoints: {len(rows)} instances, ADD(-S)@0.05/0.10/0.15 {adds}, proj5px {f(overall.get('proj_5px'))}, "
+        f"median ADD(-S) {f(summary['median_add_s_mm'], '{:.1f}')} mm, median re {f(overall.get('median_re_deg'), '{:.1f}')} deg, "
+        f"aspect acc {f(aspect_acc)}, runtime network {f(runtime['network'], '{:.1f}')} / voting "
+        f"{f(runtime['voting'], '{:.1f}')} / PnP {f(runtime['pnp'], '{:.1f}')} ms per image ({device}); "
+        f"{out_dir / 'results_bop.csv'}")
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=_json_default))
+    return summary
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o).__name__)
+
+
+def run_eval(cfg) -> dict:
+    """The ``eval`` sub-mode: load ``cfg.checkpoint`` and evaluate it on ``eval.shards`` (default: the held-out ones).
+
+    Architecture, objects, keypoint tables, crop size and padding come from the checkpoint; voting and
+    PnP settings from ``cfg``. Output goes to ``cfg.out`` or the checkpoint's run folder.
+
+    Example: ``run_eval(load_train_config(AspectKeypointsConfig, ["data=out/lm", "checkpoint=runs/ak/checkpoints/last.pt"]))``.
+    """
+    if int(cfg.threads) > 0:
+        torch.set_num_threads(int(cfg.threads))
+    device = select_device(cfg.device)
+    ckpt_path = Path(cfg.checkpoint)
+    state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    if not isinstance(state, dict) or "meta" not in state or "model" not in state:
+        raise SystemExit(f"error: {ckpt_path} is not an aspect_keypoints checkpoint")
+    meta = state["meta"]
+    model = build_model(meta)
+    model.load_state_dict(state["model"])
+    model.to(device)
+    data = Path(cfg.data)
+    if cfg.eval.shards is not None:
+        shards = [int(s) for s in cfg.eval.shards]
+    else:
+        try:
+            shards = split_shards(data, max(1, int(cfg.eval.holdout)))[1]
+        except ValueError:
+            shards = None  # a single shard: evaluate all of it
+    out_dir = Path(cfg.out) if cfg.out else (ckpt_path.parent.parent if ckpt_path.parent.name == "checkpoints"
+                                             else ckpt_path.parent)
+    ds = BopShards(data, shards=shards, obj_ids=meta["tables"]["obj_ids"], image_size=meta["image_size"], crop="bbox",
+                   bbox_pad=meta["bbox_pad"], keypoint_set=None)
+    summary = evaluate(model, meta, ds, cfg, device, out_dir)
+    print(summary["line"])
+    return summary
+
+
+def main(argv=None) -> int:
+    """Command line: ``[train|eval] key=value ...`` (see the module docstring and ``--help``).
+
+    Example: ``main(["data=out/lm", "epochs=1", "out=runs/ak"])``.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    mode = "train"
+    if argv and argv[0] in ("train", "eval"):
+        mode = argv.pop(0)
+    cfg = load_train_config(AspectKeypointsConfig, argv, prog=f"{PROG} {mode}" if mode == "eval" else PROG)
+    try:
+        _validate(cfg, mode)
+    except _UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if mode == "eval":
+        run_eval(cfg)
+    else:
+        train(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1436 @@
+"""Curriculum training of a direct keypoint regressor (thesis ch. 5: MobileNetV2 + 19 keypoints + EPnP).
+
+Usage::
+
+    python -m trainers.curriculum data=DIR [data_ch2=DIR] [out=DIR] [curriculum=chapters|mixed] \
+        [chapters.ch1.epochs=60 ...] [key=value ...]
+    python -m trainers.curriculum eval data=DIR checkpoint=PATH [out=DIR]
+    python -m trainers.curriculum --help
+
+Model (thesis §5.3.3). A MobileNetV2 backbone (:mod:`trainers.mobilenetv2`), global average
+pooling and one linear layer regress the **normalised image coordinates** of the 19 ``random18``
+keypoints (18 random model vertices + the centre) in the object crop: ``x = (u + 0.5) / W - 0.5``,
+``y = (v + 0.5) / H - 0.5`` for a crop pixel ``(u, v)`` (OpenCV convention, pixel centres at
+integers), so the crop spans ``[-0.5, 0.5]`` and its centre is 0. With several objects the head has
+one 19x2 output per object and the instance's ``obj_id`` picks it (the thesis trains one model per
+object: ``obj_ids=[k]``). The loss is ``l1_weight * |d| + l2_weight * d**2`` averaged over the
+(weighted) keypoint coordinates (:func:`keypoint_loss`). The pose is EPnP inside RANSAC
+(:func:`synthgen.pnp.solve_pnp`) from the predicted keypoints in crop pixels with the crop's ``K``.
+
+Curriculum (thesis §5.3.2, §5.4.1), as configuration (:func:`curriculum_plan`):
+
+* ``ch1`` (60 epochs, lr 0.001, batch 16): chapter-1 data (``data`` roots: uniform and photo
+  backgrounds) with procedural occluders centred on keypoints (``AugmentConfig.
+  occlusion_around_keypoints``) whose size factor ``occlusion_keypoint_scale`` ramps linearly from
+  ``occlusion_scale_start`` (first epoch) to ``occlusion_scale_end`` (last epoch).
+* ``ch2`` (80 epochs, lr 0.006, batch 32): half of each batch from chapter-1 data, the other half
+  from ``data_ch2`` (junkshop renders with 3D occluders). Without ``data_ch2`` the second half comes
+  from the chapter-1 data with stronger keypoint occlusion (``augment.fallback_*``) and the log says so.
+* ``ch3`` (60 epochs, lr 0.001, batch 32): sources as in ch2, each batch split in thirds: random
+  keypoint masking, saliency-guided occlusion, inconsistent pose groups (see below).
+* ``curriculum=mixed`` (Table 5.4 ablation): one chapter of ``ch1+ch2+ch3`` epochs in which every
+  batch mixes both sources and all hardness types (quarters: plain, keypoint masking, saliency,
+  pose groups) from the start, occluder scale fixed at ``mixed.occlusion_scale_start``.
+
+Learning rate (:func:`chapter_lr`), per step, restarted in every chapter: one warm-up epoch rising
+linearly from ``0.1 * lr`` to ``lr``, then exponential decay reaching ``lr / 2`` at the chapter's end.
+Adam; its moments are kept across chapters.
+
+Hard samples of chapter 3 (roles are positions in the batch, :func:`batch_layout`):
+
+* ``mask``: ``hard.mask_mode=patch`` (default) covers ``hard.mask_keypoints`` random keypoints
+  (inside the crop) with random-colour squares of side ``hard.mask_size_frac`` times the keypoints'
+  2D box (the loss still asks for every keypoint); ``loss`` instead zeroes the loss of that many
+  random keypoints (target dropout).
+* ``saliency``: the gradient of the loss of ``hard.saliency_keypoints`` random keypoints w.r.t. the
+  input image (model in eval mode, weights untouched), its absolute value summed over channels
+  and box-blurred (``hard.saliency_blur_px``), gives a peak; a random-colour rectangle of
+  ``hard.saliency_size_frac`` times the keypoints' 2D box is centred there (:func:`saliency_occlude`).
+* ``group``: at the start of each chapter-3 epoch up to ``hard.mine_groups`` random pose groups
+  are predicted (no augmentation) and posed by EPnP. Each member's estimate is moved into the
+  first member's frame through the known GT relation of the two members (the rendered
+  perturbation: ``T_est_k @ inv(T_gt_k) @ T_gt_0``); the group's disagreement is the mean (or max,
+  ``hard.group_reduce``) pairwise rotation / translation error of these transferred poses, and
+  groups above ``hard.group_max_re_deg`` (4) or ``hard.group_max_te_mm`` (40) are selected
+  (:func:`select_inconsistent_groups`; ``hard.group_criterion=error`` uses each member's error
+  against its GT instead). A group slot takes a random member of a random selected group; when no
+  group is selected, of a random evaluated group (the thesis' early-training behaviour); data
+  without pose groups fill the slots with ordinary samples (logged).
+
+Output in ``out`` (default ``runs/curriculum``): ``checkpoints/`` (``last.pt`` + recent epochs;
+re-running the same command resumes, chapter included), ``log.csv`` (epoch, chapter,
+chapter_epoch, lr, lr_end, loss, held-out median re/te and ADD(-S)), ``train.log``, and after the
+last epoch the evaluation on the held-out shard(s) of every root (``common.split_shards``, the last
+``holdout`` shards; crops from the GT ``bbox_obj``, i.e. a perfect detector): ``results_bop.csv``
+(BOP results format), ``eval_summary.json`` (ADD(-S) at 0.05/0.1/0.15 d, 2D projection < 5 px in
+the original image, 5cm5deg, median errors, per object) and one summary line on stdout.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, List, Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from omegaconf import MISSING, OmegaConf
+from torch import nn
+from torch.utils.data import ConcatDataset, Dataset, Sampler, Subset
+
+from synthgen.metrics import evaluate_poses, re as rot_error, te as trans_error, write_bop_results_csv
+from synthgen.pnp import solve_pnp
+
+from .common import (
+    Checkpointer,
+    CsvLog,
+    list_shards,
+    load_train_config,
+    progress,
+    seed_everything,
+    select_device,
+    split_shards,
+)
+from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader
+from .mobilenetv2 import MobileNetV2, load_torchvision_weights
+
+__all__ = [
+    "CurriculumConfig",
+    "ChapterConfig",
+    "KeypointRegressor",
+    "BatchLayout",
+    "ChapterBatchSampler",
+    "Source",
+    "batch_layout",
+    "chapter_lr",
+    "curriculum_plan",
+    "locate_epoch",
+    "keypoint_loss",
+    "pixels_to_normalized",
+    "normalized_to_pixels",
+    "mask_keypoint_patches",
+    "random_keypoint_weights",
+    "saliency_occlude",
+    "group_disagreement",
+    "select_inconsistent_groups",
+    "poses_from_keypoints",
+    "train_step",
+    "check_config",
+    "train",
+    "evaluate",
+    "main",
+]
+
+ROLES = ("mask", "saliency", "plain", "group")
+LOG_FIELDS = ["epoch", "chapter", "chapter_epoch", "lr", "lr_end", "loss", "val_median_re_deg",
+              "val_median_te_mm", "val_add_s_0.10", "n_mined", "seconds"]
+PROG = "python -m trainers.curriculum [train|eval]"
+
+
+# ============================================================================================ config
+
+
+def _h(default, text: str):
+    """A dataclass field with a default and a ``--help`` text."""
+    return field(default=default, metadata={"help": text})
+
+
+@dataclass
+class ChapterConfig:
+    """One curriculum chapter.
+
+    Example: ``ChapterConfig(epochs=60, lr=0.001, batch_size=16)``.
+    """
+
+    epochs: int = 60
+    lr: float = 0.001
+    batch_size: int = 16
+    ch1_fraction: float = _h(1.0, "share of the non-group slots from chapter-1 data (rest: data_ch2)")
+    mask_fraction: float = _h(0.0, "share of each batch with random keypoint masking")
+    saliency_fraction: float = _h(0.0, "share with saliency-guided occlusion")
+    group_fraction: float = _h(0.0, "share from inconsistent pose groups")
+    occlusion_scale_start: float = _h(1.0, "keypoint-occluder size factor (chapter-1 data) at the first epoch")
+    occlusion_scale_end: float = _h(1.0, "... at the last epoch (linear ramp)")
+
+
+def _ch1() -> ChapterConfig:
+    return ChapterConfig(epochs=60, lr=0.001, batch_size=16, occlusion_scale_start=0.5, occlusion_scale_end=1.5)
+
+
+def _ch2() -> ChapterConfig:
+    return ChapterConfig(epochs=80, lr=0.006, batch_size=32, ch1_fraction=0.5, occlusion_scale_start=1.5,
+                         occlusion_scale_end=1.5)
+
+
+def _ch3() -> ChapterConfig:
+    third = 1.0 / 3.0
+    return ChapterConfig(epochs=60, lr=0.001, batch_size=32, ch1_fraction=0.5, mask_fraction=third,
+                         saliency_fraction=third, group_fraction=third, occlusion_scale_start=1.5,
+                         occlusion_scale_end=1.5)
+
+
+def _mixed() -> ChapterConfig:
+    return ChapterConfig(epochs=0, lr=0.001, batch_size=32, ch1_fraction=0.5, mask_fraction=0.25,
+                         saliency_fraction=0.25, group_fraction=0.25, occlusion_scale_start=1.0,
+                         occlusion_scale_end=1.0)
+
+
+@dataclass
+class ChaptersConfig:
+    """The three chapters (thesis §5.4.1). Example: ``cfg.chapters.ch2.lr  # 0.006``."""
+
+    ch1: ChapterConfig = field(default_factory=_ch1)
+    ch2: ChapterConfig = field(default_factory=_ch2)
+    ch3: ChapterConfig = field(default_factory=_ch3)
+
+
+@dataclass
+class ModelConfig:
+    """Backbone width, optional local torchvision weights, head dropout. Example: ``model.width_mult=0.35``."""
+
+    width_mult: float = 1.0
+    pretrained: str = _h("", "local torchvision mobilenet_v2 state dict (never downloaded)")
+    dropout: float = 0.2
+
+
+@dataclass
+class LossConfig:
+    """Weights of the L1 and L2 terms of :func:`keypoint_loss`. Example: ``loss.l2_weight=0``."""
+
+    l1_weight: float = 1.0
+    l2_weight: float = 1.0
+
+
+@dataclass
+class ScheduleConfig:
+    """Per-chapter lr schedule of :func:`chapter_lr`. Example: ``schedule.end_factor=0.5``."""
+
+    warmup_epochs: float = 1.0
+    warmup_start: float = _h(0.1, "warm-up starts at this fraction of the chapter lr")
+    end_factor: float = _h(0.5, "lr at the chapter end relative to its lr (exponential decay)")
+
+
+@dataclass
+class AugmentSection:
+    """Online augmentation (:class:`trainers.data.AugmentConfig`; sizes as fractions of image_size).
+
+    Example: ``augment.backgrounds_dir=/data/VOC2012/JPEGImages augment.occlusion_prob=0.7``.
+    """
+
+    background_prob: float = 0.5
+    backgrounds_dir: str = ""
+    occlusion_prob: float = 0.5
+    occlusion_min_frac: float = _h(0.08, "occluder size range, fraction of image_size (x scale)")
+    occlusion_max_frac: float = 0.25
+    occlusion_patch_prob: float = 0.5
+    hue: float = 0.05
+    saturation: float = 0.3
+    exposure: float = 0.3
+    ch2_occlusion_prob: float = _h(0.2, "procedural occluders on data_ch2 (it has 3D occluders)")
+    fallback_occlusion_prob: float = _h(0.9, "without data_ch2: occlusion prob of the stand-in half")
+    fallback_occlusion_scale: float = _h(2.0, "without data_ch2: keypoint-occluder size factor")
+
+
+@dataclass
+class HardConfig:
+    """Hard samples of chapter 3: keypoint masking, saliency occlusion, pose-group mining.
+
+    Example: ``hard.mask_mode=loss hard.group_max_te_mm=40 hard.group_max_re_deg=4``.
+    """
+
+    mask_mode: str = _h("patch", "patch (cover keypoints in the image) or loss (zero their loss)")
+    mask_keypoints: int = 3
+    mask_size_frac: float = 0.15
+    saliency_keypoints: int = _h(4, "random keypoints whose loss gives the saliency (0: all)")
+    saliency_size_frac: float = 0.3
+    saliency_blur_px: int = 5
+    group_max_re_deg: float = 4.0
+    group_max_te_mm: float = 40.0
+    group_reduce: str = "mean"
+    group_criterion: str = _h("consistency", "consistency (members disagree) or error (vs GT)")
+    mine_groups: int = 64
+    mine_every: int = 1
+
+
+@dataclass
+class PnpConfig:
+    """Pose from the predicted keypoints (:func:`synthgen.pnp.solve_pnp`). Example: ``pnp.method=sqpnp``."""
+
+    method: str = "epnp"
+    ransac: bool = True
+    reprojection_error: float = _h(4.0, "RANSAC inlier threshold, crop pixels")
+    iterations: int = 200
+
+
+@dataclass
+class TrainSection:
+    """Loop settings: epoch length, validation, checkpoints, progress bars. Example: ``train.val_every=5``."""
+
+    steps_per_epoch: int = _h(0, "0: one pass over the largest source share")
+    val_every: int = 1
+    val_max_items: int = 64
+    keep_checkpoints: int = 2
+    resume: bool = True
+    progress: bool = True
+    eval_batch_size: int = 32
+
+
+@dataclass
+class CurriculumConfig:
+    """Curriculum training of a MobileNetV2 keypoint regressor (thesis ch. 5); 'eval' evaluates a checkpoint."""
+
+    data: Any = _h(MISSING, "chapter-1 dataset root(s): uniform / photo backgrounds")
+    data_ch2: Any = _h(None, "chapter-2 root(s): junkshop renders with 3D occluders")
+    out: str = _h("", "run folder (train: runs/curriculum; eval: the checkpoint's run)")
+    curriculum: str = _h("chapters", "chapters or mixed (Table 5.4 ablation)")
+    checkpoint: str = _h("", "eval: checkpoint file")
+    device: str = "auto"
+    seed: int = 0
+    workers: int = 2
+    threads: int = _h(0, "torch CPU threads (0: torch default; 1 is fastest on small shared CPUs)")
+    image_size: int = 128
+    crop: str = "bbox"
+    bbox_pad: float = 1.3
+    keypoint_set: str = "random18"
+    obj_ids: Optional[List[int]] = None
+    min_visib_fract: float = 0.0
+    holdout: int = _h(1, "last shards of every root held out for evaluation")
+    eval_all_shards: bool = _h(False, "eval: use every shard (a separate test set)")
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    augment: AugmentSection = field(default_factory=AugmentSection)
+    chapters: ChaptersConfig = field(default_factory=ChaptersConfig)
+    mixed: ChapterConfig = field(default_factory=_mixed)
+    hard: HardConfig = field(default_factory=HardConfig)
+    pnp: PnpConfig = field(default_factory=PnpConfig)
+    train: TrainSection = field(default_factory=TrainSection)
+
+
+# ============================================================================================ model
+
+
+def pixels_to_normalized(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Crop pixels (..., 2) → normalised coordinates centred at 0: ``((u + 0.5) / W - 0.5, (v + 0.5) / H - 0.5)``.
+
+    Example: ``pixels_to_normalized(torch.tensor([[63.5, -0.5]]), 128, 128)  # [[0.0, -0.5]]``.
+    """
+    scale = uv.new_tensor([float(width), float(height)])
+    return (uv + 0.5) / scale - 0.5
+
+
+def normalized_to_pixels(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Inverse of :func:`pixels_to_normalized`. Example: ``normalized_to_pixels(torch.zeros(1, 2), 64, 64)  # 31.5``."""
+    scale = xy.new_tensor([float(width), float(height)])
+    return (xy + 0.5) * scale - 0.5
+
+
+class KeypointRegressor(nn.Module):
+    """MobileNetV2 + global average pooling + a linear head: (B, N, 2) normalised keypoint coordinates.
+
+    ``obj_ids`` lists the objects the head has an output block for; :meth:`slots` maps a tensor of
+    obj_ids to block indices and :meth:`forward` picks each sample's block (all zeros = the first).
+
+    Example::
+
+        net = KeypointRegressor([1], n_keypoints=19, width_mult=0.35)
+        net(torch.zeros(2, 3, 64, 64)).shape  # (2, 19, 2)
+    """
+
+    def __init__(self, obj_ids, n_keypoints: int = 19, width_mult: float = 1.0, dropout: float = 0.2):
+        super().__init__()
+        self.obj_ids = [int(o) for o in obj_ids]
+        if not self.obj_ids:
+            raise ValueError("KeypointRegressor: no obj_ids")
+        self.n_keypoints = int(n_keypoints)
+        self.width_mult = float(width_mult)
+        self.backbone = MobileNetV2(width_mult=width_mult)
+        self.dropout = nn.Dropout(p=float(dropout))
+        self.head = nn.Linear(self.backbone.last_channel, len(self.obj_ids) * self.n_keypoints * 2)
+        nn.init.normal_(self.head.weight, 0.0, 0.001)
+        nn.init.zeros_(self.head.bias)
+        self._slot = {o: i for i, o in enumerate(self.obj_ids)}
+
+    def slots(self, obj_ids) -> torch.Tensor:
+        """Head block index of each obj_id (KeyError for an unknown object). Example: ``net.slots(batch["obj_id"])``."""
+        ids = torch.as_tensor(obj_ids).reshape(-1).tolist()
+        try:
+            return torch.tensor([self._slot[int(o)] for o in ids], dtype=torch.int64)
+        except KeyError as exc:
+            raise KeyError(f"KeypointRegressor: obj_id {exc.args[0]} has no head "
+                           f"(model objects {self.obj_ids})") from None
+
+    def forward(self, images: torch.Tensor, slots: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N, 2) normalised keypoints of each sample's object block. Example: ``net(x, net.slots(obj_ids))``."""
+        f = self.backbone(images)
+        f = F.adaptive_avg_pool2d(f, 1).flatten(1)
+        out = self.head(self.dropout(f)).view(len(images), len(self.obj_ids), self.n_keypoints, 2)
+        if slots is None:
+            slots = torch.zeros(len(images), dtype=torch.int64)
+        slots = slots.to(out.device)
+        return out[torch.arange(len(images), device=out.device), slots]
+
+
+def keypoint_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor | None = None,
+                  l1_weight: float = 1.0, l2_weight: float = 1.0) -> torch.Tensor:
+    """Combined L1 + L2 loss on (B, N, 2) keypoint coordinates, optionally weighted per keypoint (B, N).
+
+    ``loss = sum_{b,k,c} w_bk (l1 |d_bkc| + l2 d_bkc^2) / (2 sum_{b,k} w_bk)`` with ``d = pred - target``
+    (a plain mean over coordinates when ``weight`` is None); 0 when every weight is 0.
+
+    Example: ``keypoint_loss(torch.tensor([[[1., 0.]]]), torch.zeros(1, 1, 2))  # (1 + 1) / 2 = 1.0``.
+    """
+    d = pred - target
+    per = l1_weight * d.abs() + l2_weight * d * d
+    if weight is None:
+        return per.mean()
+    w = weight.to(per.dtype).unsqueeze(-1)
+    return (per * w).sum() / (w.sum() * per.shape[-1]).clamp_min(1e-12)
+
+
+# ========================================================================================= schedule
+
+
+def chapter_lr(base_lr: float, epochs: float, position: float, warmup_epochs: float = 1.0,
+               warmup_start: float = 0.1, end_factor: float = 0.5) -> float:
+    """Learning rate at ``position`` (epochs since the chapter start, fractional) of a chapter of ``epochs``.
+
+    Warm-up: linear from ``warmup_start * base_lr`` at 0 to ``base_lr`` at ``warmup_epochs``; then
+    exponential decay ``base_lr * end_factor ** ((position - warmup) / (epochs - warmup))``, reaching
+    ``end_factor * base_lr`` at the chapter's end (clamped there).
+
+    Example: ``chapter_lr(0.001, 60, 0.0)  # 1e-4``; ``chapter_lr(0.001, 60, 60)  # 5e-4``.
+    """
+    position = max(0.0, float(position))
+    if warmup_epochs > 0 and position < warmup_epochs:
+        return base_lr * (warmup_start + (1.0 - warmup_start) * position / warmup_epochs)
+    span = float(epochs) - float(warmup_epochs)
+    if span <= 0:
+        return base_lr
+    frac = min(1.0, (position - warmup_epochs) / span)
+    return base_lr * end_factor ** frac
+
+
+@dataclass
+class Chapter:
+    """A chapter of the plan: name, its settings, first global epoch, number of epochs.
+
+    Example: ``Chapter("ch2", cfg.chapters.ch2, start=60, epochs=80).end  # 140``.
+    """
+
+    name: str
+    cfg: Any
+    start: int
+    epochs: int
+
+    @property
+    def end(self) -> int:
+        """First global epoch after the chapter. Example: ``plan[0].end  # 60``."""
+        return self.start + self.epochs
+
+
+def curriculum_plan(cfg) -> list[Chapter]:
+    """The chapters of ``cfg.curriculum``: ``chapters`` → ch1, ch2, ch3 (those with epochs > 0) in
+    order; ``mixed`` → one chapter of ``mixed.epochs`` (0: ch1 + ch2 + ch3 epochs).
+
+    Example: ``[(c.name, c.start, c.epochs) for c in curriculum_plan(cfg)]``
+    → ``[('ch1', 0, 60), ('ch2', 60, 80), ('ch3', 140, 60)]``.
+    """
+    mode = str(cfg.curriculum)
+    chs = [("ch1", cfg.chapters.ch1), ("ch2", cfg.chapters.ch2), ("ch3", cfg.chapters.ch3)]
+    plan, start = [], 0
+    if mode == "chapters":
+        for name, c in chs:
+            if int(c.epochs) > 0:
+                plan.append(Chapter(name, c, start, int(c.epochs)))
+                start += int(c.epochs)
+    elif mode == "mixed":
+        n = int(cfg.mixed.epochs) or sum(int(c.epochs) for _, c in chs)
+        if n > 0:
+            plan.append(Chapter("mixed", cfg.mixed, 0, n))
+    else:
+        raise ValueError(f"curriculum must be 'chapters' or 'mixed', got {mode!r}")
+    if not plan:
+        raise ValueError("curriculum: every chapter has 0 epochs")
+    return plan
+
+
+def locate_epoch(plan: list[Chapter], epoch: int) -> tuple[Chapter, int]:
+    """``(chapter, epoch within it)`` of global ``epoch``. Example: ``locate_epoch(plan, 61)  # (ch2, 1)``."""
+    for ch in plan:
+        if ch.start <= epoch < ch.end:
+            return ch, epoch - ch.start
+    raise IndexError(f"epoch {epoch} is past the curriculum ({plan[-1].end} epochs)")
+
+
+# ================================================================================ batch composition
+
+
+def _apportion(total: int, weights) -> list[int]:
+    """Split ``total`` into integers proportional to ``weights`` (largest remainder, ties to the first)."""
+    w = np.clip(np.asarray(weights, float), 0.0, None)
+    if total <= 0 or w.sum() <= 0:
+        return [0] * len(w)
+    exact = total * w / w.sum()
+    out = np.floor(exact + 1e-9).astype(int)
+    rest = total - int(out.sum())
+    order = sorted(range(len(w)), key=lambda i: (-(exact[i] - out[i]), i))
+    for i in order[:rest]:
+        out[i] += 1
+    return [int(v) for v in out]
+
+
+@dataclass
+class BatchLayout:
+    """Positional roles of one batch and how many non-group slots come from each source.
+
+    ``roles``: a list of ``"mask"``, ``"saliency"``, ``"plain"``, ``"group"`` (in that order);
+    ``n_ch1`` / ``n_ch2``: how many of the non-group positions are drawn from chapter-1 / chapter-2
+    data (randomly spread over those positions); ``n_group``: group positions.
+
+    Example: ``lay = batch_layout(32, 0.5, 1/3, 1/3, 1/3); lay.count("group"), lay.n_ch1  # (10, 11)``.
+    """
+
+    roles: list
+    n_ch1: int
+    n_ch2: int
+
+    @property
+    def batch_size(self) -> int:
+        """Example: ``batch_layout(16).batch_size  # 16``."""
+        return len(self.roles)
+
+    @property
+    def n_group(self) -> int:
+        """Group positions. Example: ``batch_layout(30, 0.5, 0, 0, 1/3).n_group  # 10``."""
+        return self.roles.count("group")
+
+    def count(self, role: str) -> int:
+        """Positions with ``role``. Example: ``lay.count("saliency")``."""
+        return self.roles.count(role)
+
+    def without_groups(self, ch1_fraction: float) -> "BatchLayout":
+        """The same layout with group slots turned into plain ones (no pose groups available).
+
+        Example: ``lay.without_groups(0.5).n_group  # 0``.
+        """
+        roles = ["plain" if r == "group" else r for r in self.roles]
+        n1, n2 = _apportion(len(roles), [ch1_fraction, 1.0 - ch1_fraction])
+        return BatchLayout(roles, n1, n2)
+
+
+def batch_layout(batch_size: int, ch1_fraction: float = 1.0, mask_fraction: float = 0.0,
+                 saliency_fraction: float = 0.0, group_fraction: float = 0.0) -> BatchLayout:
+    """Batch composition: role counts by largest remainder, then the sources of the non-group slots.
+
+    Example: ``batch_layout(32, 0.5)  # 32 plain, n_ch1=16, n_ch2=16``;
+    ``batch_layout(30, 0.5, 1/3, 1/3, 1/3)  # 10 mask, 10 saliency, 10 group; n_ch1=n_ch2=10``.
+    """
+    B = int(batch_size)
+    if B < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    fr = [float(mask_fraction), float(saliency_fraction), float(group_fraction)]
+    if any(f < 0 for f in fr) or sum(fr) > 1 + 1e-9:
+        raise ValueError(f"role fractions must be >= 0 and sum to <= 1, got {fr}")
+    if not 0.0 <= float(ch1_fraction) <= 1.0:
+        raise ValueError(f"ch1_fraction must be in [0, 1], got {ch1_fraction}")
+    n_mask, n_sal, n_plain, n_group = _apportion(B, [fr[0], fr[1], max(0.0, 1.0 - sum(fr)), fr[2]])
+    roles = ["mask"] * n_mask + ["saliency"] * n_sal + ["plain"] * n_plain + ["group"] * n_group
+    n1, n2 = _apportion(B - n_group, [float(ch1_fraction), 1.0 - float(ch1_fraction)])
+    return BatchLayout(roles, n1, n2)
+
+
+class _Cycler:
+    """Endless sampling without replacement from ``range(n)``: a new permutation after each pass."""
+
+    def __init__(self, rng: np.random.Generator, n: int):
+        self.rng, self.n, self.perm, self.pos = rng, int(n), None, 0
+
+    def next(self) -> int:
+        if self.perm is None or self.pos >= self.n:
+            self.perm, self.pos = self.rng.permutation(self.n), 0
+        v = int(self.perm[self.pos])
+        self.pos += 1
+        return v
+
+
+class ChapterBatchSampler(Sampler):
+    """Batches of indices into ``ConcatDataset([chapter-1 data, chapter-2 data])`` following a :class:`BatchLayout`.
+
+    Position ``i`` of every batch has role ``layout.roles[i]``. Non-group positions take exactly
+    ``n_ch1`` chapter-1 indices (``0 .. sizes[0]-1``) and ``n_ch2`` chapter-2 indices
+    (``sizes[0] + 0 .. sizes[1]-1``), spread randomly over those positions; each source is sampled
+    without replacement, one fresh permutation per pass. Group positions take a random member of a
+    random group of ``group_pool`` (lists of concatenated-dataset indices). ``n_batches`` 0 means
+    one pass over the source with the most batches at its share. Deterministic in ``(seed, epoch)``.
+
+    Example::
+
+        layout = batch_layout(32, ch1_fraction=0.5)
+        sampler = ChapterBatchSampler(layout, sizes=(len(ds1), len(ds2)), seed=0, epoch=3)
+        loader = make_loader(ConcatDataset([ds1, ds2]), 32, batch_sampler=sampler)
+    """
+
+    def __init__(self, layout: BatchLayout, sizes, n_batches: int = 0, seed: int = 0, epoch: int = 0,
+                 group_pool=None):
+        self.layout = layout
+        self.sizes = (int(sizes[0]), int(sizes[1]) if len(sizes) > 1 else 0)
+        self.seed, self.epoch = int(seed), int(epoch)
+        self.group_pool = [list(g) for g in (group_pool or []) if len(g)]
+        for need, have, name in ((layout.n_ch1, self.sizes[0], "chapter-1"),
+                                 (layout.n_ch2, self.sizes[1], "chapter-2")):
+            if need and not have:
+                raise ValueError(f"ChapterBatchSampler: the layout takes {need} {name} samples per batch "
+                                 "but that source is empty")
+        if layout.n_group and not self.group_pool:
+            raise ValueError("ChapterBatchSampler: group slots but an empty group_pool (use layout.without_groups)")
+        if int(n_batches) <= 0:
+            counts = [math.ceil(s / n) for s, n in zip(self.sizes, (layout.n_ch1, layout.n_ch2)) if n > 0]
+            n_pool = sum(len(g) for g in self.group_pool)
+            n_batches = max(counts) if counts else max(1, math.ceil(n_pool / max(1, layout.n_group)))
+        self.n_batches = int(n_batches)
+
+    def __len__(self) -> int:
+        return self.n_batches
+
+    def __iter__(self):
+        rng = np.random.default_rng([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, 0xC0FFEE])
+        streams = [_Cycler(rng, n) if n else None for n in self.sizes]
+        offsets = (0, self.sizes[0])
+        lay = self.layout
+        for _ in range(self.n_batches):
+            srcs = np.array([0] * lay.n_ch1 + [1] * lay.n_ch2)
+            rng.shuffle(srcs)
+            it = iter(srcs.tolist())
+            batch = []
+            for role in lay.roles:
+                if role == "group":
+                    g = self.group_pool[int(rng.integers(len(self.group_pool)))]
+                    batch.append(int(g[int(rng.integers(len(g)))]))
+                else:
+                    s = next(it)
+                    batch.append(offsets[s] + streams[s].next())
+            yield batch
+
+
+# ====================================================================================== hard samples
+
+
+def _fill_colour(n: int, generator: torch.Generator | None, device, dtype) -> torch.Tensor:
+    """``n`` random RGB colours, ImageNet-normalised: (n, 3, 1, 1)."""
+    c = torch.rand(n, 3, generator=generator)
+    c = (c - torch.tensor(IMAGENET_MEAN)) / torch.tensor(IMAGENET_STD)
+    return c.to(device=device, dtype=dtype).view(n, 3, 1, 1)
+
+
+def _kp_box_size(kp_px: torch.Tensor) -> torch.Tensor:
+    """(B, 2) width / height of each sample's keypoint 2D bounding box."""
+    return (kp_px.max(dim=1).values - kp_px.min(dim=1).values).clamp_min(1.0)
+
+
+def _paint_rect(img: torch.Tensor, cx: float, cy: float, w: float, h: float, colour: torch.Tensor):
+    """Fill the rectangle centred at ``(cx, cy)`` (pixels) of size ``w x h`` in ``img`` (3, H, W); returns the box."""
+    H, W = img.shape[-2:]
+    x0 = int(max(0, math.floor(cx - w / 2 + 0.5)))
+    x1 = int(min(W, math.floor(cx + w / 2 + 0.5)))
+    y0 = int(max(0, math.floor(cy - h / 2 + 0.5)))
+    y1 = int(min(H, math.floor(cy + h / 2 + 0.5)))
+    if x1 > x0 and y1 > y0:
+        img[:, y0:y1, x0:x1] = colour.view(3, 1, 1)
+    return (x0, y0, x1, y1)
+
+
+def mask_keypoint_patches(images: torch.Tensor, kp_px: torch.Tensor, n_keypoints: int = 3,
+                          size_frac: float = 0.15, generator: torch.Generator | None = None):
+    """Cover ``n_keypoints`` random keypoints (inside the image when possible) of every sample with a square.
+
+    The square's side is ``size_frac * max(w, h)`` of the sample's keypoint 2D box (at least 2 px);
+    it is filled with a random colour. Returns ``(images_copy, chosen)`` with ``chosen[b]`` the
+    keypoint indices covered in sample ``b``.
+
+    Example: ``img, kps = mask_keypoint_patches(batch_images, batch_kp_px, 3, 0.15, torch.Generator().manual_seed(0))``.
+    """
+    out = images.clone()
+    B, _, H, W = images.shape
+    kp = kp_px.detach().float().cpu()
+    sizes = _kp_box_size(kp).max(dim=1).values * float(size_frac)
+    colours = _fill_colour(B * max(1, n_keypoints), generator, images.device, images.dtype)
+    chosen = []
+    for b in range(B):
+        inside = ((kp[b, :, 0] >= 0) & (kp[b, :, 0] <= W - 1) & (kp[b, :, 1] >= 0) & (kp[b, :, 1] <= H - 1))
+        pool = torch.nonzero(inside).flatten()
+        if len(pool) == 0:
+            pool = torch.arange(kp.shape[1])
+        pick = pool[torch.randperm(len(pool), generator=generator)[: int(n_keypoints)]]
+        side = max(2.0, float(sizes[b]))
+        for j, k in enumerate(pick.tolist()):
+            colour = colours[b * max(1, n_keypoints) + j]
+            _paint_rect(out[b], float(kp[b, k, 0]), float(kp[b, k, 1]), side, side, colour)
+        chosen.append(pick.tolist())
+    return out, chosen
+
+
+def random_keypoint_weights(batch: int, n: int, n_masked: int,
+                            generator: torch.Generator | None = None) -> torch.Tensor:
+    """(batch, n) loss weights: 1, with 0 at ``n_masked`` random keypoints per sample (``mask_mode=loss``).
+
+    Example: ``w = random_keypoint_weights(4, 19, 3); (w == 0).sum(1)  # [3, 3, 3, 3]``.
+    """
+    w = torch.ones(batch, n)
+    for b in range(batch):
+        w[b, torch.randperm(n, generator=generator)[: min(int(n_masked), n - 1)]] = 0.0
+    return w
+
+
+def saliency_occlude(forward: Callable[[torch.Tensor], torch.Tensor], images: torch.Tensor, target: torch.Tensor,
+                     kp_px: torch.Tensor, n_keypoints: int = 4, size_frac: float = 0.3, blur_px: int = 5,
+                     l1_weight: float = 1.0, l2_weight: float = 1.0, generator: torch.Generator | None = None):
+    """Occlude each image where the loss is most sensitive to the input (saliency-guided hard samples).
+
+    For every sample the keypoint loss of ``n_keypoints`` random keypoints (0: all) is
+    back-propagated to the input; ``|grad|`` summed over channels and box-blurred with
+    ``blur_px`` gives a saliency map whose argmax is the occluder centre. The occluder is a
+    random-colour rectangle of ``size_frac`` times the sample's keypoint 2D box (``kp_px``, crop
+    pixels), clipped to the image. ``forward`` maps images (B, 3, H, W) to predictions (B, N, 2);
+    put the model in eval mode around the call if BatchNorm statistics must not move. Only the
+    input gets a gradient (``torch.autograd.grad``), so parameter ``.grad`` are untouched.
+
+    Returns ``(occluded_images, centres (B, 2) as (x, y) pixels, boxes [(x0, y0, x1, y1)])``.
+
+    Example: ``img, centres, boxes = saliency_occlude(lambda x: net(x, slots), images, target, kp_px)``.
+    """
+    B, _, H, W = images.shape
+    x = images.detach().clone().requires_grad_(True)
+    N = target.shape[1]
+    weight = torch.ones(B, N, device=images.device)
+    if n_keypoints and n_keypoints < N:
+        weight = torch.zeros(B, N, device=images.device)
+        for b in range(B):
+            weight[b, torch.randperm(N, generator=generator)[: int(n_keypoints)].to(images.device)] = 1.0
+    with torch.enable_grad():
+        pred = forward(x)
+        d = pred - target.detach()
+        per = (l1_weight * d.abs() + l2_weight * d * d).sum(-1)  # (B, N)
+        loss = (per * weight).sum()
+        (grad,) = torch.autograd.grad(loss, x)
+    sal = grad.abs().sum(1, keepdim=True)
+    k = max(1, int(blur_px))
+    if k > 1:
+        k += 1 - k % 2  # odd kernel keeps the map centred
+        sal = F.avg_pool2d(sal, k, stride=1, padding=k // 2, count_include_pad=False)
+    flat = sal.view(B, -1).argmax(dim=1).cpu()
+    centres = torch.stack([flat % W, flat // W], dim=1).float()
+    sizes = _kp_box_size(kp_px.detach().float().cpu()) * float(size_frac)
+    colours = _fill_colour(B, generator, images.device, images.dtype)
+    out = images.detach().clone()
+    boxes = []
+    for b in range(B):
+        boxes.append(_paint_rect(out[b], float(centres[b, 0]), float(centres[b, 1]), max(1.0, float(sizes[b, 0])),
+                                 max(1.0, float(sizes[b, 1])), colours[b]))
+    return out, centres, boxes
+
+
+# ======================================================================================== pose groups
+
+
+def _relative_into_reference(R_est, t_est, R_gt, t_gt, R_ref, t_ref):
+    """Move an estimate of a member into the reference member's frame via the GT relation:
+    ``T_est @ inv(T_gt) @ T_ref`` (equals ``T_ref`` when the estimate is exact)."""
+    R_est, R_gt, R_ref = (np.asarray(m, float).reshape(3, 3) for m in (R_est, R_gt, R_ref))
+    t_est, t_gt, t_ref = (np.asarray(v, float).reshape(3) for v in (t_est, t_gt, t_ref))
+    M = R_est @ R_gt.T
+    return M @ R_ref, M @ (t_ref - t_gt) + t_est
+
+
+def group_disagreement(members, reduce: str = "mean", criterion: str = "consistency") -> tuple[float, float]:
+    """``(rotation deg, translation mm)`` disagreement of one pose group's estimates.
+
+    ``members``: dicts ``{R_est, t_est, R_gt, t_gt}`` (``R_est`` None = PnP failed → ``inf``).
+    ``criterion="consistency"``: every estimate is moved into the first member's frame through the
+    members' GT relation (see :func:`_relative_into_reference`) and the pairwise ``re``/``te`` of
+    these poses are reduced (``"mean"`` or ``"max"`` over pairs). ``criterion="error"``: each
+    member's ``re``/``te`` against its own GT, reduced over members.
+
+    Example: ``group_disagreement([{"R_est": R, "t_est": t, "R_gt": R, "t_gt": t}] * 3)  # (0.0, 0.0)``.
+    """
+    if reduce not in ("mean", "max"):
+        raise ValueError(f"reduce must be 'mean' or 'max', got {reduce!r}")
+    if any(m.get("R_est") is None or m.get("t_est") is None for m in members):
+        return math.inf, math.inf
+    red = np.mean if reduce == "mean" else np.max
+    if criterion == "error":
+        rs = [rot_error(m["R_est"], m["R_gt"]) for m in members]
+        ts = [trans_error(m["t_est"], m["t_gt"]) for m in members]
+        return float(red(rs)), float(red(ts))
+    if criterion != "consistency":
+        raise ValueError(f"criterion must be 'consistency' or 'error', got {criterion!r}")
+    if len(members) < 2:
+        return 0.0, 0.0
+    ref = members[0]
+    poses = [_relative_into_reference(m["R_est"], m["t_est"], m["R_gt"], m["t_gt"], ref["R_gt"], ref["t_gt"])
+             for m in members]
+    rs, ts = [], []
+    for i in range(len(poses)):
+        for j in range(i + 1, len(poses)):
+            rs.append(rot_error(poses[i][0], poses[j][0]))
+            ts.append(trans_error(poses[i][1], poses[j][1]))
+    return float(red(rs)), float(red(ts))
+
+
+def select_inconsistent_groups(groups: dict, max_re_deg: float = 4.0, max_te_mm: float = 40.0,
+                               reduce: str = "mean", criterion: str = "consistency"):
+    """Pose groups whose disagreement exceeds ``max_re_deg`` degrees or ``max_te_mm`` mm (strictly).
+
+    ``groups``: ``{group_id: [member dicts]}`` as for :func:`group_disagreement`. Returns
+    ``(sorted selected ids, {group_id: (re_deg, te_mm)})``.
+
+    Example: ``selected, d = select_inconsistent_groups({0: members0, 1: members1})  # ([1], {...})``.
+    """
+    dis = {g: group_disagreement(m, reduce, criterion) for g, m in groups.items()}
+    sel = [g for g, (r, t) in dis.items() if r > max_re_deg or t > max_te_mm]
+    try:
+        sel = sorted(sel)
+    except TypeError:
+        sel = sorted(sel, key=str)
+    return sel, dis
+
+
+# ================================================================================================ PnP
+
+
+def poses_from_keypoints(kp_px, kp3d, K, method: str = "epnp", ransac: bool = True, reprojection_error: float = 4.0,
+                         iterations: int = 200, seed: int = 0):
+    """One pose per sample from (B, N, 2) crop-pixel keypoints, (B, N, 3) model keypoints (mm), (B, 3, 3) crop K.
+
+    Returns a list of ``(R (3, 3), t (3,))`` or ``None`` where the solver failed or gave a non-finite pose.
+
+    Example: ``poses = poses_from_keypoints(normalized_to_pixels(pred, 128, 128), batch["keypoints_3d"], batch["K"])``.
+    """
+    kp_px = np.asarray(torch.as_tensor(kp_px).detach().cpu(), np.float64)
+    kp3d = np.asarray(torch.as_tensor(kp3d).detach().cpu(), np.float64)
+    K = np.asarray(torch.as_tensor(K).detach().cpu(), np.float64)
+    out = []
+    for b in range(len(kp_px)):
+        try:
+            R, t, _ = solve_pnp(kp3d[b], kp_px[b], K[b], method=method, ransac=ransac,
+                                reprojection_error=reprojection_error, iterations=iterations, seed=seed)
+            out.append((R, t) if np.all(np.isfinite(R)) and np.all(np.isfinite(t)) else None)
+        except Exception:  # noqa: BLE001 - ValueError, cv2.error, ...: a miss
+            out.append(None)
+    return out
+
+
+# ============================================================================================= data
+
+
+def _roots(value) -> list[str]:
+    if value is None or value == "":
+        return []
+    if OmegaConf.is_config(value):
+        value = OmegaConf.to_container(value)
+    if isinstance(value, (list, tuple)):
+        return [str(v) for v in value]
+    return [str(value)]
+
+
+class Source(Dataset):
+    """One data source (e.g. chapter-1 data): the concatenation of one :class:`BopShards` per root.
+
+    Indices are flat over the roots in order. :meth:`with_augment` gives a shallow copy (shared
+    records, another augmentation / seed); :meth:`without_augment` one for prediction.
+
+    Example: ``src = Source([BopShards("out/lm", shards=[0, 1])]); len(src), src.group_indices()``.
+    """
+
+    def __init__(self, datasets: list):
+        self.datasets = list(datasets)
+        self.offsets = np.cumsum([0] + [len(d) for d in self.datasets]).tolist()
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def _locate(self, index: int):
+        index = int(index)
+        j = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        if not 0 <= j < len(self.datasets):
+            raise IndexError(index)
+        return self.datasets[j], index - self.offsets[j]
+
+    def __getitem__(self, index: int) -> dict:
+        ds, i = self._locate(index)
+        return ds[i]
+
+    def record(self, index: int) -> dict:
+        """The BopShards metadata record of flat ``index``. Example: ``src.record(0)["K"]``."""
+        ds, i = self._locate(index)
+        return ds.records[i]
+
+    def set_epoch(self, epoch: int) -> None:
+        """Set the augmentation epoch of every root. Example: ``src.set_epoch(3)``."""
+        for d in self.datasets:
+            d.set_epoch(epoch)
+
+    def group_indices(self) -> dict:
+        """``{(dataset number, group id): [flat indices]}``. Example: ``list(src.group_indices().values())``."""
+        out = {}
+        for j, d in enumerate(self.datasets):
+            for g, idx in d.group_indices().items():
+                out[(j, g)] = [self.offsets[j] + i for i in idx]
+        return out
+
+    def obj_ids(self) -> set:
+        """Objects with at least one annotation. Example: ``src.obj_ids()  # {1, 5}``."""
+        return {int(r["obj_id"]) for d in self.datasets for r in d.records}
+
+    def _first_with(self, obj_id):
+        for d in self.datasets:
+            if int(obj_id) in d.models_info:
+                return d
+        return self.datasets[0]
+
+    def model_entry(self, obj_id: int, n: int = 1000) -> dict:
+        """``{"pts", "diameter", "symmetric"}`` for :func:`synthgen.metrics.evaluate_poses`.
+
+        Example: ``src.model_entry(1)["diameter"]``.
+        """
+        d = self._first_with(obj_id)
+        return {"pts": d.model_points(obj_id, n=n), "diameter": d.diameter(obj_id), "symmetric": d.symmetric(obj_id)}
+
+    def with_augment(self, augment, seed: int | None = None) -> "Source":
+        """Shallow copy with another augmentation (and seed). Example: ``src.with_augment(AugmentConfig(), seed=1)``."""
+        dss = []
+        for d in self.datasets:
+            c = copy.copy(d)
+            c.augment = AugmentConfig.from_any(augment)
+            if seed is not None:
+                c.seed = int(seed)
+            dss.append(c)
+        return Source(dss)
+
+    def without_augment(self) -> "Source":
+        """Shallow copy without augmentation (prediction). Example: ``src.without_augment()[0]``."""
+        return self.with_augment(None)
+
+    def set_augment(self, augment) -> None:
+        """Replace the augmentation in place. Example: ``src.set_augment(None)``."""
+        for d in self.datasets:
+            d.augment = AugmentConfig.from_any(augment)
+
+
+def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[Source | None, dict]:
+    """``which``: ``train`` or ``heldout`` shards (``all`` when eval_all_shards); returns (source, {root: shards})."""
+    dss, used = [], {}
+    for root in roots:
+        if which == "all":
+            shards = list_shards(root)
+        elif int(cfg.holdout) <= 0:
+            shards = list_shards(root) if which == "train" else []
+        else:
+            tr, ho = split_shards(root, holdout=int(cfg.holdout))
+            shards = tr if which == "train" else ho
+        if not shards:
+            continue
+        used[str(root)] = shards
+        dss.append(BopShards(root, shards=shards, obj_ids=None if cfg.obj_ids is None else list(cfg.obj_ids),
+                             image_size=(int(cfg.image_size), int(cfg.image_size)), crop=str(cfg.crop),
+                             bbox_pad=float(cfg.bbox_pad), keypoint_set=str(cfg.keypoint_set), augment=augment,
+                             seed=seed, min_visib_fract=float(cfg.min_visib_fract)))
+    return (Source(dss) if dss else None), used
+
+
+def _augment_for(cfg, scale: float, around_keypoints: bool = True, prob: float | None = None) -> AugmentConfig:
+    a = cfg.augment
+    size = float(cfg.image_size)
+    return AugmentConfig(
+        background_prob=float(a.background_prob), backgrounds_dir=str(a.backgrounds_dir),
+        occlusion_prob=float(a.occlusion_prob if prob is None else prob),
+        occlusion_min_px=max(1.0, float(a.occlusion_min_frac) * size),
+        occlusion_max_px=max(1.0, float(a.occlusion_max_frac) * size),
+        occlusion_patch_prob=float(a.occlusion_patch_prob), occlusion_around_keypoints=bool(around_keypoints),
+        occlusion_keypoint_scale=float(scale), hue=float(a.hue), saturation=float(a.saturation),
+        exposure=float(a.exposure))
+
+
+def _ramp(ch: Chapter, chapter_epoch: int) -> float:
+    c = ch.cfg
+    s0, s1 = float(c.occlusion_scale_start), float(c.occlusion_scale_end)
+    return s0 + (s1 - s0) * chapter_epoch / max(1, ch.epochs - 1)
+
+
+# ============================================================================================ training
+
+
+def _to(batch: dict, device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if k in ("image", "keypoints_2d") else v) for k, v in batch.items()}
+
+
+def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, device, generator=None) -> float:
+    """One optimisation step on a collated batch whose positions have the given ``roles``.
+
+    ``mask`` positions get keypoint masking (``cfg.hard.mask_mode``), ``saliency`` positions a
+    saliency-guided occluder (model in eval mode for that pass); then the L1+L2 keypoint loss of
+    the whole batch is minimised. Returns the loss value.
+
+    Example: ``loss = train_step(net, opt, next(iter(loader)), ["plain"] * 16, cfg, torch.device("cpu"))``.
+    """
+    batch = _to(batch, device)
+    images = batch["image"]
+    B, _, H, W = images.shape
+    kp_px = batch["keypoints_2d"]
+    target = pixels_to_normalized(kp_px, H, W)
+    slots = model.slots(batch["obj_id"]).to(device)
+    roles = list(roles)[:B] + ["plain"] * max(0, B - len(roles))
+    weight = torch.ones(B, target.shape[1], device=device)
+    hard, lc = cfg.hard, cfg.loss
+    sel_mask = [i for i, r in enumerate(roles) if r == "mask"]
+    sel_sal = [i for i, r in enumerate(roles) if r == "saliency"]
+    if sel_mask or sel_sal:
+        images = images.clone()
+    if sel_mask:
+        if str(hard.mask_mode) == "loss":
+            weight[sel_mask] = random_keypoint_weights(len(sel_mask), target.shape[1], int(hard.mask_keypoints),
+                                                       generator).to(device)
+        elif str(hard.mask_mode) == "patch":
+            images[sel_mask], _ = mask_keypoint_patches(images[sel_mask], kp_px[sel_mask], int(hard.mask_keypoints),
+                                                        float(hard.mask_size_frac), generator)
+        else:
+            raise ValueError(f"hard.mask_mode must be 'patch' or 'loss', got {hard.mask_mode!r}")
+    if sel_sal:
+        was = model.training
+        model.eval()
+        s = torch.tensor(sel_sal, device=device)
+        images[sel_sal], _, _ = saliency_occlude(
+            lambda x: model(x, slots[s]), images[sel_sal], target[sel_sal], kp_px[sel_sal],
+            int(hard.saliency_keypoints), float(hard.saliency_size_frac), int(hard.saliency_blur_px),
+            float(lc.l1_weight), float(lc.l2_weight), generator)
+        model.train(was)
+    pred = model(images, slots)
+    loss = keypoint_loss(pred, target, weight, float(lc.l1_weight), float(lc.l2_weight))
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return float(loss.detach())
+
+
+@torch.no_grad()
+def _predict(model: KeypointRegressor, dataset, indices, device, batch_size: int, workers: int, pnp, seed: int = 0,
+             desc: str | None = None, show: bool = False):
+    """Predict keypoints and EPnP poses for ``dataset[indices]``: list of dicts (one per index)."""
+    model.eval()
+    indices = list(indices)
+    sub = Subset(dataset, indices)
+    loader = make_loader(sub, batch_size=max(1, int(batch_size)), shuffle=False, num_workers=int(workers), seed=seed,
+                         persistent_workers=False)
+    it = progress(loader, desc) if (show and desc) else loader
+    out = []
+    known = set(model.obj_ids)
+    for batch in it:
+        t0 = time.perf_counter()
+        img = batch["image"].to(device)
+        B, _, H, W = img.shape
+        ok = [int(o) in known for o in batch["obj_id"].tolist()]
+        slots = torch.tensor([model._slot.get(int(o), 0) for o in batch["obj_id"].tolist()], dtype=torch.int64)
+        pred = model(img, slots.to(device)).float().cpu()
+        px = normalized_to_pixels(pred, H, W)
+        t_net = (time.perf_counter() - t0) / B
+        for b in range(B):
+            t1 = time.perf_counter()
+            pose = poses_from_keypoints(px[b:b + 1], batch["keypoints_3d"][b:b + 1], batch["K"][b:b + 1],
+                                        str(pnp.method), bool(pnp.ransac), float(pnp.reprojection_error),
+                                        int(pnp.iterations), seed)[0] if ok[b] else None
+            out.append({"pose": pose, "R_gt": batch["R"][b].double().numpy(), "t_gt": batch["t"][b].double().numpy(),
+                        "obj_id": int(batch["obj_id"][b]), "time": t_net + time.perf_counter() - t1,
+                        "pred_px": px[b].numpy(), "known": ok[b]})
+    for i, o in zip(indices, out):
+        o["index"] = i
+    return out
+
+
+def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Generator):
+    """Evaluate up to ``hard.mine_groups`` random groups; returns (selected lists, evaluated lists)."""
+    hard = cfg.hard
+    n = min(len(group_lists), max(1, int(hard.mine_groups)))
+    pick = sorted(rng.choice(len(group_lists), n, replace=False).tolist())
+    chosen = [group_lists[i] for i in pick]
+    flat = [i for g in chosen for i in g]
+    preds = _predict(model, pred_data, flat, device, int(cfg.train.eval_batch_size), 0, cfg.pnp)
+    preds = {p["index"]: p for p in preds}
+    groups = {}
+    for gi, g in enumerate(chosen):
+        members = []
+        for i in g:
+            p = preds[i]
+            R, t = p["pose"] if p["pose"] is not None else (None, None)
+            members.append({"R_est": R, "t_est": t, "R_gt": p["R_gt"], "t_gt": p["t_gt"]})
+        groups[gi] = members
+    sel, _ = select_inconsistent_groups(groups, float(hard.group_max_re_deg), float(hard.group_max_te_mm),
+                                        str(hard.group_reduce), str(hard.group_criterion))
+    return [chosen[i] for i in sel], chosen
+
+
+def _validate(model, source: Source | None, cfg, device, models_cache: dict) -> dict:
+    if source is None or int(cfg.train.val_max_items) <= 0:
+        return {}
+    n = len(source)
+    k = min(n, int(cfg.train.val_max_items))
+    idx = np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
+    preds = _predict(model, source, idx, device, int(cfg.train.eval_batch_size), 0, cfg.pnp)
+    summary = _summarise(preds, source, models_cache)["overall"]
+    return {"val_median_re_deg": summary["median_re_deg"], "val_median_te_mm": summary["median_te_mm"],
+            "val_add_s_0.10": summary["add_s_0.10"]}
+
+
+def _records(preds, source: Source) -> list[dict]:
+    recs = []
+    for p in preds:
+        r = source.record(p["index"])
+        R, t = p["pose"] if p["pose"] is not None else (None, None)
+        recs.append({"scene_id": r["scene_id"], "im_id": r["im_id"], "obj_id": p["obj_id"], "R_est": R, "t_est": t,
+                     "R_gt": p["R_gt"], "t_gt": p["t_gt"], "K": r["K"], "time": p["time"], "score": 1.0})
+    return recs
+
+
+def _summarise(preds, source: Source, models_cache: dict) -> dict:
+    recs = _records(preds, source)
+    for o in {r["obj_id"] for r in recs}:
+        if o not in models_cache:
+            models_cache[o] = source.model_entry(o, n=1000)
+    return evaluate_poses(recs, models_cache)
+
+
+class _Logger:
+    def __init__(self, path: Path | None, quiet: bool = False):
+        self.path, self.quiet = path, quiet
+
+    def __call__(self, msg: str) -> None:
+        if not self.quiet:
+            print(msg, flush=True)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.path, "a") as f:
+                f.write(time.strftime("%Y-%m-%d %H:%M:%S ") + msg + "\n")
+
+
+def _model_meta(model: KeypointRegressor, cfg) -> dict:
+    return {"obj_ids": model.obj_ids, "n_keypoints": model.n_keypoints, "width_mult": model.width_mult,
+            "dropout": float(cfg.model.dropout), "image_size": int(cfg.image_size), "crop": str(cfg.crop),
+            "bbox_pad": float(cfg.bbox_pad), "keypoint_set": str(cfg.keypoint_set)}
+
+
+def _set_lr(optimizer, lr: float) -> None:
+    for g in optimizer.param_groups:
+        g["lr"] = lr
+
+
+def check_config(cfg) -> None:
+    """Reject impossible settings before any data is read (``ValueError`` naming the key).
+
+    Example: ``check_config(load_train_config(CurriculumConfig, ["data=out/lm"]))``.
+    """
+    choices = {"curriculum": ("chapters", "mixed"), "crop": ("bbox", "full"), "hard.mask_mode": ("patch", "loss"),
+               "hard.group_reduce": ("mean", "max"), "hard.group_criterion": ("consistency", "error"),
+               "pnp.method": ("epnp", "sqpnp", "iterative", "lambdatwist")}
+    for key, allowed in choices.items():
+        value = OmegaConf.select(cfg, key)
+        if value not in allowed:
+            raise ValueError(f"{key} must be one of {list(allowed)}, got {value!r}")
+    if int(cfg.image_size) < 32:
+        raise ValueError(f"image_size must be >= 32, got {cfg.image_size}")
+    for ch in curriculum_plan(cfg):
+        c = ch.cfg
+        batch_layout(int(c.batch_size), float(c.ch1_fraction), float(c.mask_fraction), float(c.saliency_fraction),
+                     float(c.group_fraction))
+        if float(c.lr) <= 0:
+            raise ValueError(f"{ch.name}: lr must be > 0, got {c.lr}")
+
+
+def train(cfg) -> dict:
+    """Run the curriculum of ``cfg`` (a :class:`CurriculumConfig` DictConfig), resuming from ``out``.
+
+    Returns the final evaluation summary (empty without held-out shards).
+
+    Example: ``train(load_train_config(CurriculumConfig, ["data=out/lm", "chapters.ch1.epochs=2"]))``.
+    """
+    check_config(cfg)
+    out = Path(cfg.out or "runs/curriculum")
+    out.mkdir(parents=True, exist_ok=True)
+    log = _Logger(out / "train.log")
+    seed_everything(int(cfg.seed))
+    if int(cfg.threads) > 0:
+        torch.set_num_threads(int(cfg.threads))
+    device = select_device(str(cfg.device))
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
+    plan = curriculum_plan(cfg)
+    total = plan[-1].end
+    roots1, roots2 = _roots(cfg.data), _roots(cfg.data_ch2)
+    if not roots1:
+        raise ValueError("data: no chapter-1 dataset root given")
+    OmegaConf.save(cfg, out / "config.yaml")
+
+    src1, used1 = _make_source(cfg, roots1, "train", _augment_for(cfg, 1.0), int(cfg.seed))
+    if src1 is None:
+        raise ValueError(f"no training shards in {roots1}")
+    src2, used2 = (None, {})
+    if roots2:
+        src2, used2 = _make_source(cfg, roots2, "train", _augment_for(cfg, 1.0, False, cfg.augment.ch2_occlusion_prob),
+                                   int(cfg.seed) + 1)
+    held1, h1 = _make_source(cfg, roots1, "heldout", None, 0)
+    held2, h2 = _make_source(cfg, roots2, "heldout", None, 0) if roots2 else (None, {})
+    val_sources = [s for s in (held1, held2) if s is not None]
+    val_source = Source([d for s in val_sources for d in s.datasets]) if val_sources else None
+    log(f"curriculum={cfg.curriculum}: " + ", ".join(f"{c.name} epochs {c.start}-{c.end - 1} (lr {c.cfg.lr}, batch "
+                                                      f"{c.cfg.batch_size})" for c in plan) + f"; device {device}")
+    log(f"chapter-1 data: {used1} ({len(src1)} annotations); chapter-2 data: {used2 or 'none'}"
+        f"{f' ({len(src2)} annotations)' if src2 else ''}; held out: {dict(h1, **h2) or 'none'}")
+
+    obj_ids = sorted(int(o) for o in cfg.obj_ids) if cfg.obj_ids is not None else sorted(
+        set().union(*(s.obj_ids() for s in (src1, src2, held1, held2) if s is not None)))
+    n_kp = int(src1[0]["keypoints_2d"].shape[0])
+    model = KeypointRegressor(obj_ids, n_kp, float(cfg.model.width_mult), float(cfg.model.dropout))
+    if cfg.model.pretrained:
+        missing, _ = load_torchvision_weights(model.backbone, cfg.model.pretrained)
+        log(f"loaded backbone weights {cfg.model.pretrained} ({len(missing)} missing keys)")
+    model.to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=float(plan[0].cfg.lr))
+    ckpt = Checkpointer(out / "checkpoints", keep=int(cfg.train.keep_checkpoints))
+    csv_log = CsvLog(out / "log.csv", LOG_FIELDS)
+    start = 0
+    state = ckpt.load_latest() if cfg.train.resume else None
+    if state is not None:
+        meta = _model_meta(model, cfg)
+        if state.get("model_meta") != meta:
+            raise ValueError(f"{ckpt.last_path}: checkpoint model {state.get('model_meta')} differs from this "
+                             f"run's {meta}; use another out= or train.resume=false")
+        if state.get("curriculum") != str(cfg.curriculum):
+            raise ValueError(f"{ckpt.last_path}: checkpoint of curriculum={state.get('curriculum')}, "
+                             f"not {cfg.curriculum}")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optim"])
+        start = int(state["epoch"]) + 1
+        csv_log.drop_after(int(state["epoch"]))
+        where = (f"{state.get('chapter')} epoch {state.get('chapter_epoch')}")
+        if start < total:
+            ch, ce = locate_epoch(plan, start)
+            log(f"resuming after epoch {state['epoch']} ({where}): continuing with {ch.name} epoch {ce} of {ch.epochs}")
+        else:
+            log(f"resuming after epoch {state['epoch']} ({where}): training already complete")
+
+    pred1 = src1.without_augment()
+    pred2 = src2.without_augment() if src2 is not None else None
+    models_cache: dict = {}
+    fallback_said = set()
+    pool_cache = None
+    for epoch in range(start, total):
+        t_epoch = time.perf_counter()
+        ch, ce = locate_epoch(plan, epoch)
+        c = ch.cfg
+        scale = _ramp(ch, ce)
+        s1 = src1.with_augment(_augment_for(cfg, scale), int(cfg.seed))
+        layout = batch_layout(int(c.batch_size), float(c.ch1_fraction), float(c.mask_fraction),
+                              float(c.saliency_fraction), float(c.group_fraction))
+        s2, p2 = src2, pred2
+        if layout.n_ch2 or layout.n_group:
+            if src2 is None:
+                a = cfg.augment
+                s2 = src1.with_augment(_augment_for(cfg, float(a.fallback_occlusion_scale), True,
+                                                    float(a.fallback_occlusion_prob)), int(cfg.seed) + 1)
+                p2 = None
+                if ch.name not in fallback_said and layout.n_ch2:
+                    fallback_said.add(ch.name)
+                    log(f"{ch.name}: data_ch2 not given - the chapter-2 share of each batch ({layout.n_ch2}/"
+                        f"{layout.batch_size}) is chapter-1 data with stronger keypoint occlusion (prob "
+                        f"{a.fallback_occlusion_prob}, size x{a.fallback_occlusion_scale}) instead of junkshop "
+                        "renders with 3D occluders")
+        sources = [s1] + ([s2] if s2 is not None else [])
+        concat = ConcatDataset(sources)
+        pred_parts = [pred1]
+        if s2 is not None:
+            pred_parts.append(p2 if p2 is not None else s2.without_augment())
+        pred_concat = ConcatDataset(pred_parts)
+        n_mined = ""
+        pool = []
+        if layout.n_group:
+            group_lists = list(src1.group_indices().values())
+            if s2 is not None and src2 is not None:
+                group_lists += [[len(s1) + i for i in g] for g in src2.group_indices().values()]
+            if not group_lists:
+                if "nogroups" not in fallback_said:
+                    fallback_said.add("nogroups")
+                    log(f"{ch.name}: the data has no pose groups (render with pose_groups.size>1): the group share "
+                        "of each batch is filled with ordinary samples")
+                layout = layout.without_groups(float(c.ch1_fraction))
+            else:
+                mine_every = max(1, int(cfg.hard.mine_every))
+                if ce % mine_every == 0 or pool_cache is None:
+                    rng = np.random.default_rng([int(cfg.seed), epoch, 7])
+                    sel, evaluated = _mine(model, pred_concat, group_lists, cfg, device, rng)
+                    pool_cache = sel if sel else evaluated
+                    n_mined = f"{len(sel)}/{len(evaluated)}"
+                    log(f"{ch.name} epoch {ce}: {len(sel)} of {len(evaluated)} evaluated pose groups disagree by > "
+                        f"{cfg.hard.group_max_te_mm} mm or {cfg.hard.group_max_re_deg} deg"
+                        + ("" if sel else " (none: group slots take random groups)"))
+                pool = pool_cache
+        if layout.n_ch2 == 0 and len(sources) > 1 and not layout.n_group:
+            sources = sources[:1]
+            concat = ConcatDataset(sources)
+        for s in sources:
+            s.set_epoch(epoch)
+        sizes = (len(s1), len(s2) if (s2 is not None and len(sources) > 1) else 0)
+        sampler = ChapterBatchSampler(layout, sizes, int(cfg.train.steps_per_epoch), int(cfg.seed), epoch, pool)
+        loader = make_loader(concat, batch_size=layout.batch_size, batch_sampler=sampler, num_workers=int(cfg.workers),
+                             seed=int(cfg.seed) + epoch, persistent_workers=False)
+        n_steps = len(sampler)
+        gen = torch.Generator().manual_seed(int(cfg.seed) * 1000003 + epoch)
+        model.train()
+        losses = []
+        lr0 = lr = chapter_lr(float(c.lr), ch.epochs, ce, float(cfg.schedule.warmup_epochs),
+                              float(cfg.schedule.warmup_start), float(cfg.schedule.end_factor))
+        it = progress(loader, f"{ch.name} {ce + 1}/{ch.epochs}", total=n_steps) if cfg.train.progress else loader
+        for step, batch in enumerate(it):
+            lr = chapter_lr(float(c.lr), ch.epochs, ce + step / n_steps, float(cfg.schedule.warmup_epochs),
+                            float(cfg.schedule.warmup_start), float(cfg.schedule.end_factor))
+            _set_lr(optimizer, lr)
+            losses.append(train_step(model, optimizer, batch, layout.roles, cfg, device, gen))
+            if cfg.train.progress:
+                it.set_postfix(loss=f"{losses[-1]:.4f}", lr=f"{lr:.2e}")
+        row = {"epoch": epoch, "chapter": ch.name, "chapter_epoch": ce, "lr": lr0, "lr_end": lr,
+               "loss": float(np.mean(losses)) if losses else float("nan"), "n_mined": n_mined}
+        if int(cfg.train.val_every) > 0 and ((epoch + 1) % int(cfg.train.val_every) == 0 or epoch == total - 1):
+            row.update(_validate(model, val_source, cfg, device, models_cache))
+        row["seconds"] = time.perf_counter() - t_epoch
+        csv_log.log(row)
+        log(f"epoch {epoch} ({ch.name} {ce}): loss {row['loss']:.5f} lr {lr0:.2e}->{lr:.2e}"
+            + (f" val median re {row['val_median_re_deg']:.2f} deg te {row['val_median_te_mm']:.1f} mm"
+               if "val_median_re_deg" in row else "") + f" ({row['seconds']:.1f} s)")
+        ckpt.save({"model": model.state_dict(), "optim": optimizer.state_dict(), "chapter": ch.name,
+                   "chapter_epoch": ce, "curriculum": str(cfg.curriculum), "model_meta": _model_meta(model, cfg),
+                   "plan": [(p.name, p.start, p.epochs) for p in plan],
+                   "config": OmegaConf.to_container(cfg, resolve=True)}, epoch)
+    if val_source is None:
+        log("no held-out shards (holdout=0): skipping the final evaluation")
+        return {}
+    return _evaluate_model(model, cfg, device, out, [s for s in (held1, held2) if s is not None],
+                           {"checkpoint": str(ckpt.last_path), "epoch": total - 1, "curriculum": str(cfg.curriculum),
+                            "heldout_shards": dict(h1, **h2)}, log)
+
+
+def _json_safe(v):
+    if isinstance(v, dict):
+        return {str(k): _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_safe(x) for x in v]
+    if isinstance(v, (np.generic,)):
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, log) -> dict:
+    t0 = time.perf_counter()
+    preds, src_all = [], Source([d for s in sources for d in s.datasets])
+    preds = _predict(model, src_all, range(len(src_all)), device, int(cfg.train.eval_batch_size), int(cfg.workers),
+                     cfg.pnp, desc="eval", show=bool(cfg.train.progress))
+    unknown = sum(1 for p in preds if not p["known"])
+    if unknown:
+        log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
+    models: dict = {}
+    summary = _summarise(preds, src_all, models)
+    recs = _records(preds, src_all)
+    csv_path = write_bop_results_csv(out / "results_bop.csv", recs)
+    o = summary["overall"]
+    result = {**info, "n": o["n"], "add_s_0.05": o["add_s_0.05"], "add_s_0.10": o["add_s_0.10"],
+              "add_s_0.15": o["add_s_0.15"], "proj_5px": o["proj_5px"], "cm5_deg5": o["cm5_deg5"],
+              "median_re_deg": o["median_re_deg"], "median_te_mm": o["median_te_mm"],
+              "mean_add_s_mm": o["mean_add_s_mm"], "n_missing": o["n_missing"], "mean_time_s": o.get("mean_time_s"),
+              "object_average": summary["object_average"], "per_object": summary["per_object"],
+              "results_csv": str(csv_path), "seconds": time.perf_counter() - t0}
+    (out / "eval_summary.json").write_text(json.dumps(_json_safe(result), indent=2) + "\n")
+    line = (f"curriculum eval: {o['n']} held-out instances, ADD(-S)<0.1d {100 * o['add_s_0.10']:.1f}%, "
+            f"2D proj<5px {100 * o['proj_5px']:.1f}%, median re {o['median_re_deg']:.2f} deg, "
+            f"te {o['median_te_mm']:.1f} mm -> {csv_path}")
+    log(line)
+    return result
+
+
+def evaluate(cfg) -> dict:
+    """``eval`` sub-mode: evaluate ``cfg.checkpoint`` on the held-out shards of ``data`` / ``data_ch2``.
+
+    ``eval_all_shards=true`` evaluates every shard instead (a separate test set).
+
+    Model settings (objects, width, image size, crop, keypoint set) come from the checkpoint.
+    Writes ``results_bop.csv`` and ``eval_summary.json`` into ``out`` (default: the checkpoint's
+    run folder) and returns the summary.
+
+    Example: ``evaluate(load_train_config(CurriculumConfig, ["data=out/lm", "checkpoint=runs/c/checkpoints/last.pt"]))``
+    (the same as ``python -m trainers.curriculum eval data=out/lm checkpoint=runs/c/checkpoints/last.pt``).
+    """
+    if not cfg.checkpoint:
+        print("error: eval needs checkpoint=PATH", file=sys.stderr)
+        raise SystemExit(2)
+    path = Path(cfg.checkpoint)
+    if not path.is_file():
+        print(f"error: checkpoint not found: {path}", file=sys.stderr)
+        raise SystemExit(2)
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    meta = state.get("model_meta")
+    if not meta:
+        print(f"error: {path} is not a trainers.curriculum checkpoint", file=sys.stderr)
+        raise SystemExit(2)
+    out = Path(cfg.out) if cfg.out else (path.parent.parent if path.parent.name == "checkpoints" else path.parent)
+    out.mkdir(parents=True, exist_ok=True)
+    log = _Logger(out / "eval.log")
+    for key in ("image_size", "crop", "bbox_pad", "keypoint_set"):
+        cfg[key] = meta[key]
+    if int(cfg.threads) > 0:
+        torch.set_num_threads(int(cfg.threads))
+    device = select_device(str(cfg.device))
+    model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
+    model.load_state_dict(state["model"])
+    model.to(device)
+    which = "all" if cfg.eval_all_shards else "heldout"
+    sources, shards = [], {}
+    for roots in (_roots(cfg.data), _roots(cfg.data_ch2)):
+        if roots:
+            s, used = _make_source(cfg, roots, which, None, 0)
+            if s is not None:
+                sources.append(s)
+                shards.update(used)
+    if not sources:
+        print("error: no shards to evaluate (holdout=0? use eval_all_shards=true)", file=sys.stderr)
+        raise SystemExit(2)
+    return _evaluate_model(model, cfg, device, out, sources,
+                           {"checkpoint": str(path), "epoch": state.get("epoch"), "chapter": state.get("chapter"),
+                            "curriculum": state.get("curriculum"), "shards": shards}, log)
+
+
+def main(argv=None) -> int:
+    """CLI: ``[train|eval] key=value ...`` (see the module docstring); returns the exit code.
+
+    Example: ``main(["data=out/lm", "out=runs/c", "chapters.ch1.epochs=2"])``.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    mode = "train"
+    if argv and argv[0] in ("train", "eval"):
+        mode = argv.pop(0)
+    cfg = load_train_config(CurriculumConfig, argv, prog=PROG)
+    try:
+        if mode == "eval":
+            evaluate(cfg)
+        else:
+            train(cfg)
+    except (ValueError, FileNotFoundError, KeyError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
