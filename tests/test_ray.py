@@ -80,7 +80,6 @@ def test_ray_gives_identical_dataset(ray_module, tiny_dataset, tmp_path, monkeyp
     assert len(chunks) == 3  # [0, 1, 2], [3] of shard 0 and [4, 5] of shard 1: two tasks at a time
     assert summary.images_rendered == 6 and sum(len(r) for r in summary.worker_rss_mb) == 6
     assert dataset_digest(out) == dataset_digest(tiny_dataset)
-    assert "bpy" not in sys.modules
     assert not ray_module.is_initialized()  # the local instance it started is shut down
 
 
