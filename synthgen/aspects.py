@@ -18,7 +18,6 @@ depend on the mesh. The convex-hull delegate makes the aspects object specific.
 
 from __future__ import annotations
 
-import argparse
 import heapq
 import json
 import sys
@@ -31,6 +30,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .cli_args import ArgError, OneLineParser
 from .geometry import look_at_rotation
 
 __all__ = [
@@ -1214,13 +1214,6 @@ def save_aspect_figure(aspects: Aspects, poly_vertices=None, poly_faces=None, pa
 _UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
 
-class _ArgError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump
-        raise _ArgError(message)
 
 
 def load_mesh_mm(path, unit: str = "mm"):
@@ -1267,7 +1260,7 @@ def main(argv=None) -> int:
     """
     from . import keypoints as kp
 
-    p = _Parser(prog="synthgen aspects", description="Viewpoint aspects and keypoints of a mesh (thesis §4.4-4.5).")
+    p = OneLineParser(prog="synthgen aspects", description="Viewpoint aspects and keypoints of a mesh (thesis §4.4-4.5).")
     p.add_argument("--mesh", required=True, help="mesh file (ply, obj, ...)")
     p.add_argument("--out", default=None, help="output folder (default: <mesh dir>/<stem>_aspects)")
     p.add_argument("--aspects", type=int, default=64, help="number of aspect classes (default 64)")
@@ -1277,7 +1270,7 @@ def main(argv=None) -> int:
     p.add_argument("--unit", choices=tuple(_UNITS), default="mm", help="unit of the mesh file (default mm)")
     try:
         args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
-    except _ArgError as e:
+    except ArgError as e:
         print(f"synthgen aspects: error: {e}", file=sys.stderr)
         return 2
     except SystemExit as e:  # --help

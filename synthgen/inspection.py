@@ -19,7 +19,6 @@ pyplot, no global backend switch). Per-instance sidecar labels are optional and 
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -28,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .cli_args import ArgError, OneLineParser
 from . import bop_io
 from .geometry import project_points
 from .wds import list_samples
@@ -695,13 +695,6 @@ def inspect_dataset(dataset_dir, out_dir=None, n_images: int = 16, seed: int = 0
 # ------------------------------------------------------------------------------------------ CLI
 
 
-class _ArgError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump; main() turns it into exit code 2
-        raise _ArgError(message)
 
 
 def main(argv=None) -> int:
@@ -714,7 +707,7 @@ def main(argv=None) -> int:
 
     Example: ``main(["out/lm", "--images", "25"])``.
     """
-    parser = _Parser(prog="synthgen inspect",
+    parser = OneLineParser(prog="synthgen inspect",
                      description="Contact sheet, pose histograms and summary of a BOP dataset.")
     parser.add_argument("dataset", metavar="DIR")
     parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default DIR/inspect)")
@@ -727,7 +720,7 @@ def main(argv=None) -> int:
         args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
-    except _ArgError as exc:
+    except ArgError as exc:
         print(f"synthgen: error: inspect: {exc}", file=sys.stderr)
         return 2
     try:

@@ -25,7 +25,6 @@ alternating run lengths starting with a run of zeros (0 when pixel (0, 0) is for
 
 from __future__ import annotations
 
-import argparse
 import io
 import itertools
 import json
@@ -40,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli_args import ArgError, OneLineParser
 from . import bop_io
 
 __all__ = ["rle_encode", "rle_decode", "list_samples", "export_wds", "main"]
@@ -363,13 +363,6 @@ def export_wds(dataset_dir, out_dir, split: str = "train_pbr", max_samples_per_s
 # ---------------------------------------------------------------------------------------------- CLI
 
 
-class _ArgError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump; main() turns it into exit code 2
-        raise _ArgError(message)
 
 
 def main(argv=None) -> int:
@@ -377,7 +370,7 @@ def main(argv=None) -> int:
 
     Example: ``main(["out/lm", "out/lm_wds", "--per-shard", "500"])``.
     """
-    parser = _Parser(prog="synthgen export-wds", description="Export a BOP split as webdataset tar shards.")
+    parser = OneLineParser(prog="synthgen export-wds", description="Export a BOP split as webdataset tar shards.")
     parser.add_argument("dataset", metavar="DIR")
     parser.add_argument("out", metavar="OUT")
     parser.add_argument("--split", default="train_pbr")
@@ -386,7 +379,7 @@ def main(argv=None) -> int:
         args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     except SystemExit as exc:  # --help
         return int(exc.code or 0)
-    except _ArgError as exc:
+    except ArgError as exc:
         print(f"synthgen: error: export-wds: {exc}", file=sys.stderr)
         return 2
     try:

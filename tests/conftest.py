@@ -41,3 +41,17 @@ def tiny_dataset(tmp_path_factory) -> Path:
     result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=6", "frames_per_shard=4", "workers=1"))
     assert result.returncode == 0, result.stderr
     return out
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Trainer tests: one intra-op thread. On a small shared CPU, OpenMP spinning makes small convs
+    many times slower. Does nothing for tests whose modules do not import torch."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

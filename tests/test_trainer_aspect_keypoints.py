@@ -37,15 +37,6 @@ from trainers.aspect_keypoints import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One intra-op thread: on a small shared CPU, OpenMP spinning makes tiny convs much slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _rotation(seed):
     rng = np.random.default_rng(seed)
     q = rng.normal(size=4)

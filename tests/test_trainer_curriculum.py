@@ -44,15 +44,6 @@ FAST = ["image_size=64", "model.width_mult=0.35", "workers=0", "threads=1", "tra
         "mixed.batch_size=6", "train.val_max_items=8", "hard.mine_groups=4"]
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One intra-op thread: on a small, shared CPU OpenMP spinning makes tiny convs many times slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _cfg(*overrides):
     return load_train_config(CurriculumConfig, ["data=unused", *overrides])
 

@@ -26,15 +26,6 @@ from trainers.direct_pose import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One intra-op thread: on a small shared CPU, OpenMP spinning makes small convs much slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 # ================================================================================ quaternions
 
 

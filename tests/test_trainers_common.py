@@ -36,16 +36,6 @@ from trainers.data import (
 from trainers.mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One intra-op thread: on a small, shared CPU OpenMP spinning makes tiny convs 50x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 # ============================================================================ MobileNetV2 (no bpy)
 
 # Paper Table 2 (Sandler et al. 2018): expansion t, channels c, repeats n, first stride s.
