@@ -2,7 +2,7 @@
 # (distance 600-1100 mm, elevation 0-90 deg, see ../shared/BOP_FORMAT.md).
 name: linemod
 description: LINEMOD-style objects on uniform random-colour backgrounds, LINEMOD intrinsics and pose range
-num_images: 200
+num_images: 100
 frames_per_shard: 1000
 camera: {width: 640, height: 480, fx: 572.4114, fy: 573.57043, cx: 325.2611, cy: 242.04899}
 views:
