@@ -113,9 +113,8 @@ def prepare_output(root: Path, cfg) -> str:
     info = {"synthgen_version": __version__, "recipe": cfg.name, "seed": cfg.seed,
             "num_images": cfg.num_images, "frames_per_shard": cfg.frames_per_shard,
             "split": cfg.output.split, "fingerprint": fingerprint}
-    tmp = root / (META_FILE + ".tmp")
-    tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
-    tmp.rename(root / META_FILE)
+    with bop_io.atomic_path(root / META_FILE) as tmp:
+        tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
     return "new"
 
 

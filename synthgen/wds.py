@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .bop_io import atomic_path
 from .cli_args import ArgError, OneLineParser
 from . import bop_io
 
@@ -51,7 +52,6 @@ TAR_MTIME = 0
 TAR_MODE = 0o644
 _SCENE_RE = re.compile(r"^\d{6}$")
 _SHARD_RE = re.compile(r"^shard-\d{6}\.tar$")
-_TMP_PREFIX = ".shard-"
 
 
 # ---------------------------------------------------------------------------------------------- RLE
@@ -236,43 +236,27 @@ def _ordered_map(pool: ThreadPoolExecutor, fn, items: list, window: int):
         yield result
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f"{_TMP_PREFIX}{path.name}.{os.getpid()}.tmp")
-
-
 def _write_shard(path: Path, samples: list[dict], pool: ThreadPoolExecutor, window: int) -> None:
     """Stream ``samples`` (sorted by key) into a deterministic USTAR tar at ``path`` (temp + rename).
 
     Keys have a fixed width, so sorting each sample's members and writing samples in key order gives
     the members in globally sorted order, each sample's members contiguous (as webdataset needs).
     """
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            with tarfile.open(fileobj=f, mode="w", format=tarfile.USTAR_FORMAT) as tar:
-                for members in _ordered_map(pool, _sample_members, samples, window):
-                    for name in sorted(members):
-                        data = members[name]
-                        tar.addfile(_tar_info(name, len(data)), io.BytesIO(data))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        with tarfile.open(fileobj=f, mode="w", format=tarfile.USTAR_FORMAT) as tar:
+            for members in _ordered_map(pool, _sample_members, samples, window):
+                for name in sorted(members):
+                    data = members[name]
+                    tar.addfile(_tar_info(name, len(data)), io.BytesIO(data))
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _identity(dataset_dir: Path, split: str) -> dict:
@@ -337,7 +321,7 @@ def export_wds(dataset_dir, out_dir, split: str = "train_pbr", max_samples_per_s
         raise ValueError(f"{out_dir}: must not lie inside the split folder it exports")
     samples = list_samples(dataset_dir, split)
     _claim_out_dir(out_dir, _identity(dataset_dir, split))
-    for p in out_dir.glob(f"{_TMP_PREFIX}*.tmp"):
+    for p in out_dir.glob(".*.tmp"):  # temporaries left by an interrupted export (bop_io.atomic_path)
         p.unlink(missing_ok=True)
 
     n = int(max_samples_per_shard)

@@ -13,10 +13,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import difflib
-import os
 import random
 import sys
-import tempfile
 from pathlib import Path
 from typing import Iterable
 
@@ -26,6 +24,8 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 from tqdm.auto import tqdm
+
+from synthgen.bop_io import atomic_path
 
 __all__ = [
     "load_train_config",
@@ -263,20 +263,6 @@ def select_device(name: str = "auto") -> torch.device:
 # ---------------------------------------------------------------------------------------- checkpoints
 
 
-def _atomic_torch_save(obj, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 class Checkpointer:
     """Atomic training checkpoints in ``folder``: ``epoch_XXXX.pt`` per save plus ``last.pt`` for resuming.
 
@@ -327,8 +313,9 @@ class Checkpointer:
         state = dict(state)
         state["epoch"] = int(epoch)
         path = self.epoch_path(epoch)
-        _atomic_torch_save(state, path)
-        _atomic_torch_save(state, self.last_path)
+        for target in (path, self.last_path):
+            with atomic_path(target) as tmp:
+                torch.save(state, tmp)
         if self.keep is not None:
             for old in self.epochs()[:-self.keep]:
                 try:
@@ -423,12 +410,10 @@ class CsvLog:
         rows = self.rows()
         keep = [r for r in rows if not (str(r.get(key, "")).lstrip("-").isdigit() and int(r[key]) > epoch)]
         if len(keep) != len(rows):
-            fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
-            with os.fdopen(fd, "w", newline="") as f:
+            with atomic_path(self.path) as tmp, open(tmp, "w", newline="") as f:
                 w = csv.DictWriter(f, self.fields)
                 w.writeheader()
                 w.writerows(keep)
-            os.replace(tmp, self.path)
         return len(rows) - len(keep)
 
 

@@ -36,11 +36,10 @@ def write_fragment(shard_dir: Path, im_id: int, fragment: dict) -> None:
 
     Example: ``write_fragment(tmp_shard, 3, frag)``.
     """
-    frag_dir = Path(shard_dir) / "frag"
-    frag_dir.mkdir(parents=True, exist_ok=True)
-    tmp = frag_dir / f".{im_id:06d}.json.tmp"
-    tmp.write_text(json.dumps(fragment))
-    os.replace(tmp, frag_dir / f"{im_id:06d}.json")
+    from ..bop_io import atomic_path
+
+    with atomic_path(Path(shard_dir) / "frag" / f"{im_id:06d}.json") as tmp:
+        tmp.write_text(json.dumps(fragment))
 
 
 def current_rss_mb() -> float:
