@@ -2,8 +2,8 @@
 
 The renderer hands over linear premultiplied RGBA, planar depth and the object-index pass of one
 frame; everything BOP needs (RGB over the background, uint16 depth, masks, scene_gt, gt_info) is
-derived here from those same pixels, so masks agree with the RGB by construction and no second
-rendering pass is needed for single-object frames.
+derived here from those same pixels, so visible masks agree with the RGB by construction. Frames with
+several instances or props get each instance's occlusion-free silhouette and depth from our z-buffer.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from .backgrounds import object_rgba, render_over_background
 from .geometry import as_rotation, compose
 from .gt_info import embed_in_canvas, gt_info_entry, visib_mask
 from .labels import instance_labels
-from .raster import silhouette
+from .raster import rasterize, silhouette
 from .sampling import FrameSpec, fits_in_image, projected_bbox
 
 
@@ -70,6 +70,22 @@ def full_silhouette_canvas(mask_in_image: np.ndarray, vertices: np.ndarray, face
     return canvas | outside
 
 
+def instance_mask_and_depth(seen: np.ndarray, depth_mm: np.ndarray, model, spec: FrameSpec, R, t, alone: bool):
+    """BOP ``mask`` (silhouette ignoring occlusion) and model-only depth of one instance.
+
+    Alone in the frame, the rendered pixels are the silhouette and the scene depth is the model's.
+    Otherwise the model is z-buffered alone (:mod:`synthgen.raster`, same pixel-centre coverage as
+    Cycles) and joined with the pixels the renderer saw of it, where the rendered depth is used as is.
+
+    Example: ``mask, zm = instance_mask_and_depth(idx == 1, depth_mm, model, spec, R, t, False)``.
+    """
+    if alone:
+        return seen, np.where(seen, depth_mm, 0.0)
+    own = rasterize(model.vertices, model.faces, spec.K, R, t, spec.width, spec.height).depth
+    model_depth = np.where(seen & (depth_mm > 0), depth_mm, own)
+    return seen | (own > 0), model_depth
+
+
 def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass: np.ndarray,
              models_by_id: dict, depth_scale: float, visib_delta_mm: float, background: np.ndarray,
              color_match: float = 0.0, keep_object_rgba: bool = False,
@@ -84,19 +100,18 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
     Example: ``ann = annotate(spec, rgba, z, idx, {1: model}, 0.1, 15.0, bg)``.
     """
     hit = index_pass > 0.5
-    depth_mm = np.where(hit & (depth_m < 1e9), depth_m * 1000.0, 0.0)
+    # Single floating object: depth only on the object; 3D scenes and props: the whole rendered depth.
+    alone = len(spec.objects) == 1 and not spec.props
+    depth_mm = np.where((hit if alone else np.ones_like(hit)) & (depth_m < 1e9), depth_m * 1000.0, 0.0)
     # What the depth PNG will hold: pixels whose quantised depth is 0 are invalid for BOP.
     depth_valid = np.round(depth_mm / depth_scale) > 0
     rgb = render_over_background(rgba, background, color_match)
     poses = instance_poses(spec)
-    if len(poses) != 1:
-        raise ValueError("annotate: frames with several instances need per-instance model depth passes")
     gts, infos, masks, masks_visib, instances = [], [], [], [], []
     for gt_id, (obj_id, R, t) in enumerate(poses):
         model = models_by_id[obj_id]
-        mask = np.rint(index_pass) == gt_id + 1
-        # Alone in the frame, the instance's own depth is the scene depth on its silhouette.
-        model_depth = np.where(mask, depth_mm, 0.0)
+        seen = np.rint(index_pass) == gt_id + 1
+        mask, model_depth = instance_mask_and_depth(seen, depth_mm, model, spec, R, t, alone)
         mask_v = visib_mask(model_depth, depth_mm, visib_delta_mm, K=spec.K) & mask
         canvas = full_silhouette_canvas(mask, model.vertices, model.faces, spec.K, R, t)
         infos.append(gt_info_entry(canvas, mask_v, depth_valid))
@@ -105,7 +120,7 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
         masks_visib.append(mask_v)
         if object_labels is not None:
             aspects, keypoint_sets = object_labels[obj_id]
-            instances.append({"gt_id": gt_id, "obj_id": int(obj_id),
+            instances.append({"gt_id": gt_id, "obj_id": int(obj_id), "material": spec.objects[gt_id].material,
                               **instance_labels(aspects, keypoint_sets, spec.K, R, t, mask_v)})
     camera = {
         "cam_K": np.asarray(spec.K, float).reshape(-1).tolist(),
@@ -117,6 +132,9 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
               "lights": [vars(l) if not isinstance(l, dict) else l for l in spec.lights]}
     if spec.pose_group:
         labels["pose_group"] = spec.pose_group
+    if spec.props:
+        labels["props"] = [{k: p[k] for k in ("shape", "obj_id", "scale", "R", "t", "role")} for p in spec.props
+                           if p["role"] != "scene"]
     if instances:
         labels["instances"] = instances
     return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels,

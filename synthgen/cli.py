@@ -31,6 +31,7 @@ def _error(message: str, code: int = 2) -> int:
 def cmd_render(args: list[str]) -> int:
     """``synthgen render``: parse key=value arguments, validate the recipe, render. Returns the exit code."""
     from .backgrounds import BackgroundError
+    from .blend_scene import SceneError
     from .config import RecipeError, load_recipe
     from .executor import WorkerError
     from .models import ModelError
@@ -52,7 +53,8 @@ def cmd_render(args: list[str]) -> int:
     try:
         cfg = load_recipe(recipe, overrides)
         summary = render_dataset(cfg)
-    except (RecipeError, OutputError, ModelError, SamplingError, BackgroundError, DeviceError, RayNotInstalled) as exc:
+    except (RecipeError, OutputError, ModelError, SamplingError, BackgroundError, DeviceError, RayNotInstalled,
+            SceneError) as exc:
         return _error(str(exc))
     except WorkerError as exc:
         return _error(str(exc), 1)

@@ -11,9 +11,10 @@ from __future__ import annotations
 import difflib
 import hashlib
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import Dict, List, Optional
 
 import yaml
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -50,6 +51,8 @@ class ViewsConfig:
     ``direction_sampling``: ``uniform_area`` draws directions uniformly over the spherical cap/zone;
     ``uniform_elevation`` draws elevation uniformly (BlenderProc's shell behaviour, bunches at the pole).
     ``radius_sampling``: ``uniform`` in distance or ``volume`` (uniform in the shell's volume).
+    ``quadrant_weights`` (four weights, usually set per split): views are drawn from the x/y quadrants of
+    the hemisphere (azimuth 0-90, 90-180, 180-270, 270-360) in exactly these proportions.
     """
 
     r_min: float = 600.0
@@ -64,29 +67,122 @@ class ViewsConfig:
     inplane_rot_max: float = 180.0
     margin_px: int = 8
     max_tries: int = 200
+    quadrant_weights: List[float] = field(default_factory=list)
 
 
 @dataclass
 class ObjectsConfig:
-    """Which models to render: ``builtin``, a BOP ``models`` folder, or one mesh file (PLY/OBJ/GLB)."""
+    """Which models to render: ``builtin``, a BOP ``models`` folder, or one mesh file (PLY/OBJ/GLB).
+
+    ``diameter_mm`` > 0 rescales every model to that diameter (e.g. a toy car to a real car's 4.5 m for
+    ``recipe=cars``); the rescaled models are what ``models/`` holds. ``selection``: ``random`` picks the
+    target of each view at random, ``cycle`` takes the models in turn (equal counts per object).
+    """
 
     source: str = "builtin"
     unit: str = "mm"
     obj_ids: Optional[List[int]] = None
+    diameter_mm: float = 0.0
+    selection: str = "random"
 
 
 @dataclass
 class LightsConfig:
-    """Random point lights around the target plus a uniform grey world light."""
+    """Random lights around the target plus a uniform grey world light.
+
+    ``types``: the kinds drawn from (point, spot, area); spot and area lights face the target. ``tint``:
+    how far each light's colour may leave white (0 white, 1 any hue). ``size_min``/``size_max``: soft
+    shadow radius of point/spot lights, side of area lights (mm). With a 3D scene the scene's own lamps
+    are kept and these lights are added to them.
+    """
 
     count_min: int = 1
     count_max: int = 3
+    types: List[str] = field(default_factory=lambda: ["point"])
     energy_min: float = 30.0
     energy_max: float = 150.0
     distance_min: float = 800.0
     distance_max: float = 2000.0
+    tint: float = 0.25
+    size_min: float = 50.0
+    size_max: float = 50.0
     ambient_min: float = 0.3
     ambient_max: float = 1.0
+
+
+@dataclass
+class MaterialsConfig:
+    """Per-instance jitter of the targets' materials that keeps their own colours and texture:
+    hue shift up to ``hue_jitter`` (fraction of the colour wheel), saturation and value scaled by
+    1 +- ``saturation_jitter``/``value_jitter``, roughness and specular (IOR level) drawn in their ranges."""
+
+    hue_jitter: float = 0.0
+    saturation_jitter: float = 0.0
+    value_jitter: float = 0.0
+    roughness_min: float = 0.6
+    roughness_max: float = 0.6
+    specular_min: float = 0.5
+    specular_max: float = 0.5
+
+
+@dataclass
+class DistractorsConfig:
+    """Untracked objects scattered around the targets: other models (``models``) and random primitives
+    with random materials, ``size_min``..``size_max`` mm, within ``radius_mm`` of the first target."""
+
+    count_min: int = 0
+    count_max: int = 0
+    models: bool = True
+    size_min: float = 40.0
+    size_max: float = 200.0
+    radius_mm: float = 350.0
+
+
+@dataclass
+class OccludersConfig:
+    """Objects placed between the camera and a target, re-drawn (up to ``max_tries``) until every
+    target's visib_fract lies in [``visib_min``, ``visib_max``]. Sizes are fractions of the target's
+    diameter; ``position_min``/``position_max``: where on the camera-target segment they sit (0 camera)."""
+
+    count_min: int = 0
+    count_max: int = 0
+    size_min: float = 0.3
+    size_max: float = 0.8
+    position_min: float = 0.3
+    position_max: float = 0.8
+    visib_min: float = 0.0
+    visib_max: float = 1.0
+    max_tries: int = 100
+
+
+@dataclass
+class SceneConfig:
+    """Where targets live. ``none``: floating at the origin over a 2D background. ``tabletop``: several
+    targets and distractors dropped by Blender rigid-body simulation onto a textured table in a room.
+    ``junkshop``: the procedural shop interior (``blender_scenes.junkshop``), targets on support surfaces
+    found by ray casting, cameras with a free line of sight. ``blend`` (or ``blend=PATH``, which implies
+    it): the same on the user's own .blend file. ``targets_min``..``targets_max`` annotated objects per
+    image (distinct models), ``physics_frames`` simulation steps at 24 fps."""
+
+    kind: str = "none"
+    blend: str = ""
+    layout_seed: int = 0
+    targets_min: int = 1
+    targets_max: int = 1
+    drop_radius_mm: float = 200.0
+    physics_frames: int = 90
+    support_min_normal_z: float = 0.95
+
+
+@dataclass
+class SplitConfig:
+    """One named output split (a folder beside ``train_pbr``): its size, its view quadrant weights
+    (x/y quadrants of the view hemisphere, thesis §3.3: counts are allotted exactly by largest
+    remainder) and recipe overrides that apply to it only (``key=value`` strings)."""
+
+    num_images: int = 0
+    quadrant_weights: List[float] = field(default_factory=list)
+    overrides: List[str] = field(default_factory=list)
 
 
 @dataclass
@@ -199,6 +295,11 @@ class Recipe:
     lights: LightsConfig = field(default_factory=LightsConfig)
     backgrounds: BackgroundsConfig = field(default_factory=BackgroundsConfig)
     pose_groups: PoseGroupsConfig = field(default_factory=PoseGroupsConfig)
+    materials: MaterialsConfig = field(default_factory=MaterialsConfig)
+    distractors: DistractorsConfig = field(default_factory=DistractorsConfig)
+    occluders: OccludersConfig = field(default_factory=OccludersConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    splits: Dict[str, SplitConfig] = field(default_factory=dict)
     labels: LabelsConfig = field(default_factory=LabelsConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
@@ -213,8 +314,10 @@ CHOICES = {
     "render.engine": ("cycles",),
     "labels.polyhedron": ("icosahedron", "hull"),
     "render.device": ("cpu", "gpu"),
-    "output.split": ("train_pbr", "train", "val", "test"),
+    "objects.selection": ("random", "cycle"),
+    "scene.kind": ("none", "tabletop", "junkshop", "blend"),
 }
+LIGHT_TYPES = ("point", "spot", "area")
 
 
 def all_keys(node=None, prefix: str = "") -> list[str]:
@@ -336,7 +439,11 @@ def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
         cfg.name = Path(name).stem
     if not cfg.out:
         cfg.out = str(Path("out") / cfg.name)
+    if cfg.scene.blend and cfg.scene.kind == "none":
+        cfg.scene.kind = "blend"
     check_values(cfg)
+    for split in cfg.splits:
+        split_recipe(cfg, split)
     OmegaConf.set_readonly(cfg, True)
     return cfg
 
@@ -393,8 +500,88 @@ def check_values(cfg: DictConfig) -> None:
     if cfg.objects.obj_ids is not None:
         _require(len(cfg.objects.obj_ids) > 0 and min(cfg.objects.obj_ids) >= 1, "objects.obj_ids",
                  "must be a non-empty list of ids >= 1")
+    _check_scene_values(cfg)
     if cfg.objects.source != "builtin":
         _require(Path(cfg.objects.source).exists(), "objects.source", f"path '{cfg.objects.source}' does not exist")
+
+
+SPLIT_FIXED_SECTIONS = ("objects", "camera", "splits", "out", "workers", "executor", "ray", "overwrite", "progress")
+
+
+def _check_scene_values(cfg: DictConfig) -> None:
+    """Checks of the clutter, occlusion, material, light-type, scene and split sections."""
+    for kind in cfg.lights.types:
+        _require(kind in LIGHT_TYPES, "lights.types", f"'{kind}' is not one of {', '.join(LIGHT_TYPES)}")
+    _require(len(cfg.lights.types) > 0, "lights.types", "needs at least one light type")
+    _require(0 <= cfg.lights.tint <= 1, "lights.tint", "must lie in [0, 1]")
+    m = cfg.materials
+    _require(0 <= m.hue_jitter <= 0.5, "materials.hue_jitter", "must lie in [0, 0.5]")
+    for key in ("saturation_jitter", "value_jitter"):
+        _require(0 <= m[key] < 1, f"materials.{key}", "must lie in [0, 1)")
+    for low, high, lo_ok, hi_ok in (("roughness_min", "roughness_max", 0, 1), ("specular_min", "specular_max", 0, 1)):
+        _require(lo_ok <= m[low] <= m[high] <= hi_ok, f"materials.{low}",
+                 f"needs {lo_ok} <= materials.{low} <= materials.{high} <= {hi_ok}")
+    for section in ("distractors", "occluders"):
+        c = cfg[section]
+        _require(0 <= c.count_min <= c.count_max, f"{section}.count_min", f"needs 0 <= count_min <= count_max")
+        _require(0 < c.size_min <= c.size_max, f"{section}.size_min", "needs 0 < size_min <= size_max")
+    o = cfg.occluders
+    _require(0 <= o.visib_min <= o.visib_max <= 1, "occluders.visib_min", "needs 0 <= visib_min <= visib_max <= 1")
+    _require(0 < o.position_min <= o.position_max < 1, "occluders.position_min",
+             "needs 0 < position_min <= position_max < 1")
+    _require(o.max_tries >= 1, "occluders.max_tries", "must be >= 1")
+    sc = cfg.scene
+    if sc.blend:
+        _require(sc.kind in ("none", "blend"), "scene.blend", f"needs scene.kind=blend, not '{sc.kind}'")
+        _require(Path(sc.blend).is_file() and sc.blend.endswith(".blend"), "scene.blend",
+                 f"'{sc.blend}' is not a .blend file")
+    _require(sc.kind != "blend" or bool(sc.blend), "scene.kind", "blend needs scene.blend=PATH")
+    _require(1 <= sc.targets_min <= sc.targets_max, "scene.targets_min", "needs 1 <= targets_min <= targets_max")
+    _require(sc.kind != "none" or sc.targets_max == 1, "scene.targets_max",
+             "several targets per image need a 3D scene (scene.kind=tabletop, junkshop or blend)")
+    _require(sc.physics_frames >= 1, "scene.physics_frames", "must be >= 1")
+    _require(0 < sc.support_min_normal_z <= 1, "scene.support_min_normal_z", "must lie in (0, 1]")
+    _require(cfg.objects.diameter_mm >= 0, "objects.diameter_mm", "must be >= 0 (0 keeps the models' size)")
+    for name, split in cfg.splits.items():
+        key = f"splits.{name}"
+        _require(re.fullmatch(r"[a-z][a-z0-9_]*", name) is not None and name != "models", key,
+                 "split names are lowercase letters, digits and _ (like train_pbr)")
+        _require(split.num_images >= 1, f"{key}.num_images", "must be >= 1")
+        w = list(split.quadrant_weights)
+        _require(not w or (len(w) == 4 and min(w) >= 0 and sum(w) > 0), f"{key}.quadrant_weights",
+                 "needs four weights >= 0 (x+y+, x-y+, x-y-, x+y- quadrants) with a positive sum")
+        for item in split.overrides:
+            head = item.split("=", 1)[0].split(".")[0]
+            _require(head not in SPLIT_FIXED_SECTIONS, f"{key}.overrides",
+                     f"'{item}': {head} is shared by all splits and cannot be overridden per split")
+
+
+def split_recipe(cfg: DictConfig, name: str) -> DictConfig:
+    """The recipe of split ``name`` of ``cfg``: its overrides applied, its size, its own seed and folder.
+
+    The split's seed is derived from the recipe seed and the split name, so each split is reproducible
+    alone and adding a split does not change the others.
+
+    Example: ``val_cfg = split_recipe(load_recipe("cars"), "val")``.
+    """
+    split = cfg.splits[name]
+    base = OmegaConf.to_container(cfg, resolve=True)
+    base["splits"] = {}
+    sub = OmegaConf.merge(OmegaConf.structured(Recipe), base)
+    _check_override_keys(split.overrides)
+    try:
+        sub = OmegaConf.merge(sub, parse_overrides(list(split.overrides)))
+    except OmegaConfBaseException as exc:
+        raise _explain(exc, f"splits.{name}.overrides") from None
+    sub.num_images = split.num_images
+    sub.output.split = name
+    sub.seed = int(hashlib.sha256(f"{cfg.seed}/{name}".encode()).hexdigest()[:8], 16) % (2**31)
+    sub.views.quadrant_weights = list(split.quadrant_weights)
+    if sub.scene.blend and sub.scene.kind == "none":
+        sub.scene.kind = "blend"
+    check_values(sub)
+    OmegaConf.set_readonly(sub, True)
+    return sub
 
 
 def to_yaml(cfg: DictConfig) -> str:

@@ -115,6 +115,11 @@ class ObjectModel:
         return np.asarray(mesh.vertex_normals, dtype=np.float64)
 
     @property
+    def diameter(self) -> float:
+        """Model diameter in mm (largest vertex distance, from ``info``)."""
+        return float(self.info["diameter"])
+
+    @property
     def extents(self) -> np.ndarray:
         """(3,) axis-aligned bounding-box size in mm.
 
@@ -754,6 +759,21 @@ def load_mesh(path, unit: str = "mm", obj_id: int = 1, name: str | None = None) 
 # --------------------------------------------------------------------------------------------------
 # BOP models folders
 # --------------------------------------------------------------------------------------------------
+
+
+def rescale_to_diameter(models: Sequence[ObjectModel], diameter_mm: float) -> list[ObjectModel]:
+    """Copies of ``models`` scaled about their origin so each has diameter ``diameter_mm`` (0: unchanged).
+
+    Example: ``cars = rescale_to_diameter(load_models("builtin", obj_ids=[3]), 4500.0)``.
+    """
+    if diameter_mm <= 0:
+        return list(models)
+    out = []
+    for m in models:
+        s = diameter_mm / m.diameter
+        out.append(ObjectModel(m.obj_id, m.name, m.vertices * s, m.faces, m.vertex_colors, m.uv, m.texture,
+                               _scale_info(m.info, s)))
+    return out
 
 
 def _select(models: list[ObjectModel], obj_ids, source) -> list[ObjectModel]:

@@ -22,12 +22,12 @@ import trimesh
 from tqdm import tqdm
 
 from . import shards
-from .config import to_yaml
+from .config import split_recipe, to_yaml
 from .backgrounds import PhotoBackgrounds
 from .executor import Chunk, run_local
 from .labels import prepare_labels
-from .models import load_models, write_bop_models
-from .sampling import plan_frame
+from .models import load_models, rescale_to_diameter, write_bop_models
+from .planning import FramePlanner
 
 MAX_CHUNK = 25
 MAX_PHOTO_CHECK = 200  # photos decoded up front to fail early on a folder of unreadable files
@@ -112,19 +112,72 @@ def execute(cfg, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame, plan
     return run_local(chunks, cfg.workers, setup, log_dir, on_frame, planner)
 
 
+def scene_environment(cfg, models_by_id: dict):
+    """The planning view (:class:`~synthgen.planning.Environment`) of the recipe's 3D scene, or None.
+
+    ``junkshop`` builds the procedural layout; ``blend`` exports the .blend's triangles once (cached by
+    file content) through a Blender subprocess.
+
+    Example: ``env = scene_environment(load_recipe("junkshop"), models_by_id)``.
+    """
+    from .planning import make_environment
+
+    kind = cfg.scene.kind
+    if kind == "junkshop":
+        from blender_scenes.junkshop import junkshop_layout
+
+        layout = junkshop_layout(cfg.scene.layout_seed)
+        return make_environment(layout, cfg.scene.layout_seed, cfg.scene.support_min_normal_z)
+    if kind == "blend":
+        from .blend_scene import blend_layout
+
+        layout, V, F = blend_layout(Path(cfg.scene.blend))
+        return make_environment(layout, cfg.scene.layout_seed, cfg.scene.support_min_normal_z, vertices=V, faces=F)
+    return None
+
+
+@dataclass
+class SplitJob:
+    """One split to render: its recipe, its planner and its shard plans (filled once the folder is claimed)."""
+
+    cfg: object
+    planner: object
+    plans: list = field(default_factory=list)
+
+
+def split_jobs(cfg, models: list, hulls: dict) -> list[SplitJob]:
+    """One job per split (just the recipe itself when it has no ``splits``), each checked by planning its first frame.
+
+    Example: ``[j.cfg.output.split for j in split_jobs(load_recipe("cars"), models, hulls)]``.
+    """
+    models_by_id = {m.obj_id: m for m in models}
+    recipes = [split_recipe(cfg, name) for name in cfg.splits] if cfg.splits else [cfg]
+    environments, jobs = {}, []
+    for sub in recipes:
+        key = (sub.scene.kind, sub.scene.layout_seed, sub.scene.blend, sub.scene.support_min_normal_z)
+        if key not in environments:
+            environments[key] = scene_environment(sub, models_by_id)
+        planner = FramePlanner(sub, models, hulls, environments[key])
+        planner.plan(0)  # impossible settings fail here, before anything is written
+        jobs.append(SplitJob(sub, planner))
+    return jobs
+
+
 def render_dataset(cfg) -> RenderSummary:
-    """Render (or resume) the dataset described by ``cfg``; returns a :class:`RenderSummary`."""
+    """Render (or resume) the dataset described by ``cfg`` (all of its splits); returns a :class:`RenderSummary`."""
     start = time.perf_counter()
     root = Path(cfg.out)
     models = load_models(cfg.objects.source, unit=cfg.objects.unit,
                          obj_ids=list(cfg.objects.obj_ids) if cfg.objects.obj_ids is not None else None)
-    models_by_id = {m.obj_id: m for m in models}
+    models = rescale_to_diameter(models, cfg.objects.diameter_mm)
     hulls = {m.obj_id: hull_vertices(m.vertices) for m in models}
-    # Plan the first frame and open the photo folder before touching the disk: impossible settings fail
-    # here and nothing is written.
-    plan_frame(cfg, models_by_id, hulls, 0)
-    if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
-        PhotoBackgrounds(cfg.backgrounds.dir).check(sample=MAX_PHOTO_CHECK)
+    # Plan the first frame of every split and open the photo folders before touching the disk: impossible
+    # settings fail here and nothing is written.
+    jobs = split_jobs(cfg, models, hulls)
+    for job in jobs:
+        b = job.cfg.backgrounds
+        if b.kind == "photos" and b.dir:
+            PhotoBackgrounds(b.dir).check(sample=MAX_PHOTO_CHECK)
     if cfg.render.device == "gpu":
         check_gpu()
     shards.prepare_output(root, cfg)
@@ -134,29 +187,53 @@ def render_dataset(cfg) -> RenderSummary:
     shards.write_camera_json(root, cfg)
     if cfg.labels.enabled:
         prepare_labels(models, cfg.labels, root / "labels", processes=os.cpu_count() or 1)
-    plans = shards.plan_shards(root, cfg)
-    total = cfg.num_images
-    remaining = {p.shard: len(p.pending) for p in plans}
-    for plan in plans:  # frames all rendered by an interrupted run, shard never moved into place
+    for job in jobs:
+        job.plans = shards.plan_shards(root, job.cfg)
+        finish_rendered_shards(root, job.cfg, job.plans)
+    pending = sum(len(p.pending) for job in jobs for p in job.plans)
+    total = sum(job.cfg.num_images for job in jobs)
+    bar = tqdm(total=total, initial=total - pending, unit="img", desc=f"render {cfg.name}",
+               disable=not cfg.progress, dynamic_ncols=True)
+    rss = []
+    try:
+        for job in jobs:
+            rss += render_split(job, root, models_dir, bar)
+    finally:
+        bar.close()
+    shards.cleanup_tmp(root)
+    return RenderSummary(root, total, pending, sum(len(j.plans) for j in jobs), time.perf_counter() - start, rss)
+
+
+def finish_rendered_shards(root: Path, cfg, plans: list) -> None:
+    """Move into place shards whose frames were all rendered by an interrupted run. Example: see render_dataset."""
+    for plan in plans:
         if not shards.final_shard_dir(root, cfg.output.split, plan.shard).is_dir() and not plan.pending:
             shards.finalize_shard(root, cfg.output.split, plan.shard, [i % cfg.frames_per_shard for i in plan.indices])
+
+
+def render_split(job: SplitJob, root: Path, models_dir: Path, bar) -> list:
+    """Render the pending frames of one split with the recipe's executor; returns per-worker RSS lists.
+
+    Example: see :func:`render_dataset`.
+    """
+    cfg, plans = job.cfg, job.plans
     workers = cfg.workers
     if cfg.executor == "ray":  # workers = chunks in flight; each task reserves ray.num_cpus_per_task
         threads = cfg.render.threads or max(1, int(cfg.ray.num_cpus_per_task))
     else:
         threads = cfg.render.threads or max(1, (os.cpu_count() or 1) // workers)
     chunks = make_chunks(cfg, plans, root, workers)
-    to_render = sum(len(c.indices) for c in chunks)
+    if not chunks:
+        return []
+    remaining = {p.shard: len(p.pending) for p in plans}
 
     def planner(chunk: Chunk) -> Chunk:
-        frames = [plan_frame(cfg, models_by_id, hulls, i).to_dict() for i in chunk.indices]
+        frames = [job.planner.plan(i).to_dict() for i in chunk.indices]
         return Chunk(chunk.shard, chunk.shard_dir, chunk.indices, frames)
 
     setup = {"type": "setup", "recipe": to_yaml(cfg), "models_dir": str(models_dir), "threads": threads,
              "labels_dir": str(root / "labels") if cfg.labels.enabled else None,
              "recycle_after": cfg.render.recycle_after}
-    bar = tqdm(total=total, initial=total - to_render, unit="img", desc=f"render {cfg.name}",
-               disable=not cfg.progress, dynamic_ncols=True)
     by_shard = {p.shard: p for p in plans}
 
     def on_frame(shard: int, index: int) -> None:
@@ -166,12 +243,4 @@ def render_dataset(cfg) -> RenderSummary:
             plan = by_shard[shard]
             shards.finalize_shard(root, cfg.output.split, shard, [i % cfg.frames_per_shard for i in plan.indices])
 
-    rss = []
-    try:
-        if chunks:
-            rss = execute(cfg, chunks, setup, root / shards.TMP_DIR / "logs", on_frame, planner)
-    finally:
-        bar.close()
-    shards.cleanup_tmp(root)
-    return RenderSummary(root, total, to_render, len(plans), time.perf_counter() - start, rss)
-
+    return execute(cfg, chunks, setup, root / shards.TMP_DIR / "logs", on_frame, planner)

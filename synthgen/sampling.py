@@ -90,7 +90,7 @@ def fits_in_image(bbox, width: int, height: int, margin: float) -> bool:
 
 
 def sample_camera_pose(rng: np.random.Generator, views, K: np.ndarray, width: int, height: int,
-                       model_points: np.ndarray, target=(0.0, 0.0, 0.0)):
+                       model_points: np.ndarray, target=(0.0, 0.0, 0.0), azimuth_range=None):
     """Sample a world-to-camera pose ``(R_w2c, t_w2c, info)`` on the shell around ``target``.
 
     The camera looks at ``target`` plus a random offset (``views.lookat_jitter_mm``), is rolled by a
@@ -101,9 +101,10 @@ def sample_camera_pose(rng: np.random.Generator, views, K: np.ndarray, width: in
     Example: ``R, t, info = sample_camera_pose(rng, cfg.views, K, 640, 480, hull_vertices)``.
     """
     target = np.asarray(target, float)
+    az_lo, az_hi = azimuth_range or (views.azimuth_min, views.azimuth_max)
     for attempt in range(1, views.max_tries + 1):
-        direction = sample_directions(rng, 1, views.elevation_min, views.elevation_max, views.azimuth_min,
-                                      views.azimuth_max, views.direction_sampling)[0]
+        direction = sample_directions(rng, 1, views.elevation_min, views.elevation_max, az_lo, az_hi,
+                                      views.direction_sampling)[0]
         radius = sample_radius(rng, views.r_min, views.r_max, views.radius_sampling)
         jitter = rng.uniform(-1.0, 1.0, 3) * views.lookat_jitter_mm
         inplane = rng.uniform(-views.inplane_rot_max, views.inplane_rot_max)
@@ -127,20 +128,25 @@ def sample_camera_pose(rng: np.random.Generator, views, K: np.ndarray, width: in
 
 @dataclass
 class LightSpec:
-    """One point light: position in the world frame (mm), energy (W) and linear RGB colour."""
+    """One light: ``kind`` point, spot or area, position in the world frame (mm), energy (W), linear RGB
+    colour, ``size`` (mm: soft-shadow radius, area side) and ``aim`` (world point spot/area lights face)."""
 
     position: list
     energy: float
     color: list
+    kind: str = "point"
+    size: float = 50.0
+    aim: list | None = None
 
 
 @dataclass
 class ObjectPlacement:
-    """One object instance: which model and its model-to-world pose (mm)."""
+    """One annotated object instance: which model, its model-to-world pose (mm) and its material jitter."""
 
     obj_id: int
     R_m2w: list
     t_m2w: list
+    material: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -164,6 +170,8 @@ class FrameSpec:
     view_info: dict = field(default_factory=dict)
     background_index: int = -1
     pose_group: dict = field(default_factory=dict)
+    props: list = field(default_factory=list)
+    physics: bool = False
 
     def to_dict(self) -> dict:
         """JSON-ready dict. Example: ``json.dumps(spec.to_dict())``."""
@@ -179,19 +187,23 @@ class FrameSpec:
 
 
 def sample_lights(rng: np.random.Generator, lights, target=(0.0, 0.0, 0.0)) -> list[LightSpec]:
-    """Random point lights on the upper hemisphere around ``target``.
+    """Random lights (kinds from ``lights.types``) on the upper hemisphere around ``target``, facing it.
 
     Example: ``sample_lights(rng, cfg.lights)``.
     """
     n = int(rng.integers(lights.count_min, lights.count_max + 1))
     dirs = sample_directions(rng, n, 10.0, 90.0)
+    types = list(lights.types)
     out = []
     for d in dirs:
         dist = rng.uniform(lights.distance_min, lights.distance_max)
-        tint = 1.0 - 0.25 * rng.uniform(size=3)
+        tint = 1.0 - lights.tint * rng.uniform(size=3)
+        kind = types[int(rng.integers(len(types)))] if len(types) > 1 else types[0]
         out.append(LightSpec(position=(np.asarray(target) + dist * d).tolist(),
                              energy=float(rng.uniform(lights.energy_min, lights.energy_max)),
-                             color=(tint / tint.max()).tolist()))
+                             color=(tint / tint.max()).tolist(), kind=kind,
+                             size=float(rng.uniform(lights.size_min, lights.size_max)),
+                             aim=np.asarray(target, float).tolist()))
     return out
 
 
@@ -240,13 +252,16 @@ def perturb_in_view(rng: np.random.Generator, groups, views, K, width: int, heig
                         f"{groups.max_translation_mm} kept the object inside the image; raise views.margin_px")
 
 
-def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int) -> FrameSpec:
+def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int, obj_id: int | None = None,
+               quadrant: int | None = None) -> FrameSpec:
     """The full plan of image ``index``: object choice, camera pose, lights, background, render region.
 
     ``models_by_id`` maps obj_id to models (only their ids are used here); ``hull_points`` maps obj_id to
     the convex-hull vertices (mm) used for fitting and the render region. Single-object scenes: the
     object sits at the world origin (identity rotation, world frame = object frame) except for
     pose-group members, whose object is perturbed while everything else repeats the group's first image.
+    ``obj_id`` fixes the object (else drawn at random); ``quadrant`` (0..3) restricts the azimuth to
+    ``[90 q, 90 q + 90)`` degrees.
 
     Example: ``spec = plan_frame(cfg, {1: m}, {1: m.vertices}, 0)``.
     """
@@ -254,11 +269,15 @@ def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int) -> FrameS
     group, member = divmod(index, group_size)
     rng = frame_rng(cfg.seed, group)
     ids = sorted(models_by_id)
-    obj_id = int(ids[int(rng.integers(len(ids)))])
+    drawn = int(ids[int(rng.integers(len(ids)))])
+    obj_id = drawn if obj_id is None else int(obj_id)
     K = intrinsics_matrix(cfg.camera)
     W, H = cfg.camera.width, cfg.camera.height
     pts = np.asarray(hull_points[obj_id], float)
-    R_w2c, t_w2c, info = sample_camera_pose(rng, cfg.views, K, W, H, pts)
+    azimuths = None if quadrant is None else (90.0 * quadrant, 90.0 * quadrant + 90.0)
+    R_w2c, t_w2c, info = sample_camera_pose(rng, cfg.views, K, W, H, pts, azimuth_range=azimuths)
+    if quadrant is not None:
+        info["quadrant"] = int(quadrant)
     lights = sample_lights(rng, cfg.lights)
     ambient = float(rng.uniform(cfg.lights.ambient_min, cfg.lights.ambient_max))
     bg = rng.uniform(cfg.backgrounds.color_min, cfg.backgrounds.color_max, 3)

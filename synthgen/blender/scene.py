@@ -16,8 +16,11 @@ import OpenEXR
 from mathutils import Matrix
 
 from ..color import srgb_to_linear
-from ..geometry import blender_camera_intrinsics, camera_anisotropy_matrix, opencv_to_blender_camera
-from ..sampling import FrameSpec
+from ..geometry import blender_camera_intrinsics, camera_anisotropy_matrix, look_at_rotation, opencv_to_blender_camera
+from ..props import Prop
+from ..sampling import FrameSpec, LightSpec
+from .physics import settle
+from .props import PropBuilder
 
 MM = 0.001
 GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
@@ -63,18 +66,33 @@ class BlenderScene:
         rgba, depth_m, index = scene.render(spec)
     """
 
-    def __init__(self, cfg, models: list, threads: int, max_lights: int | None = None):
-        bpy.ops.wm.read_factory_settings(use_empty=True)
+    def __init__(self, cfg, models: list, threads: int, max_lights: int | None = None, layout=None):
+        kind = cfg.scene.kind
+        if kind == "blend":
+            bpy.ops.wm.open_mainfile(filepath=str(Path(cfg.scene.blend).resolve()))
+            for obj in bpy.data.objects:  # the user's objects are never annotated
+                obj.pass_index = 0
+        else:
+            bpy.ops.wm.read_factory_settings(use_empty=True)
         self.cfg = cfg
         self.scene = bpy.context.scene
         self.exr_path = Path(tempfile.mkdtemp(prefix="synthgen-exr-")) / "frame.exr"
         self._configure_render(threads)
+        self.scene.render.film_transparent = kind == "none"
         self.root = bpy.data.objects.new("synthgen_root", None)
         self.scene.collection.objects.link(self.root)
         self._build_camera()
-        self._build_world()
+        self.world_bg = None
+        if kind != "blend" or self.scene.world is None:
+            self._build_world()
         self.objects = {m.obj_id: self._add_model(m) for m in models}
         self.lights = [self._add_light(i) for i in range(max_lights or cfg.lights.count_max)]
+        self.props = PropBuilder(self.scene, self.root, self.objects)
+        self.layout = layout
+        if layout is not None:
+            self.props.build_static([Prop.from_dict(p) if isinstance(p, dict) else p for p in layout.props])
+            for i, light in enumerate(layout.lights):
+                self._pose_light(self._add_light(f"layout_{i}"), LightSpec(**light))
 
     # -- one-time setup -------------------------------------------------------------------------
     def _configure_render(self, threads: int) -> None:
@@ -137,8 +155,13 @@ class BlenderScene:
         nodes, links = mat.node_tree.nodes, mat.node_tree.links
         bsdf = nodes["Principled BSDF"]
         bsdf.inputs["Roughness"].default_value = 0.6
+        # Material jitter (hue/saturation/value, roughness, specular) acts on the model's own colours.
+        hsv = nodes.new("ShaderNodeHueSaturation")
+        hsv.name = "synthgen_jitter"
+        hsv.inputs["Color"].default_value = (0.8, 0.8, 0.8, 1.0)
+        links.new(hsv.outputs["Color"], bsdf.inputs["Base Color"])
         if model.uv is not None and model.texture is not None:
-            self._attach_texture(mesh, model, nodes, links, bsdf)
+            self._attach_texture(mesh, model, nodes, links, hsv)
         elif model.vertex_colors is not None:
             attr = mesh.color_attributes.new(name="Col", type="FLOAT_COLOR", domain="POINT")
             lin = srgb_to_linear(np.asarray(model.vertex_colors, float)[:, :3] / 255.0)
@@ -146,7 +169,7 @@ class BlenderScene:
             attr.data.foreach_set("color", rgba.ravel())
             node = nodes.new("ShaderNodeAttribute")
             node.attribute_name = "Col"
-            links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
+            links.new(node.outputs["Color"], hsv.inputs["Color"])
         mesh.materials.append(mat)
         obj = bpy.data.objects.new(f"obj_{model.obj_id:06d}", mesh)
         self.scene.collection.objects.link(obj)
@@ -155,7 +178,7 @@ class BlenderScene:
         return obj
 
     @staticmethod
-    def _attach_texture(mesh, model, nodes, links, bsdf) -> None:
+    def _attach_texture(mesh, model, nodes, links, color_in) -> None:
         uv_layer = mesh.uv_layers.new(name="UVMap")
         loop_vertex = np.empty(len(mesh.loops), dtype=np.int32)
         mesh.loops.foreach_get("vertex_index", loop_vertex)
@@ -169,9 +192,9 @@ class BlenderScene:
         image.pack()
         node = nodes.new("ShaderNodeTexImage")
         node.image = image
-        links.new(node.outputs["Color"], bsdf.inputs["Base Color"])
+        links.new(node.outputs["Color"], color_in.inputs["Color"])
 
-    def _add_light(self, i: int):
+    def _add_light(self, i):
         data = bpy.data.lights.new(f"synthgen_light_{i}", type="POINT")
         data.shadow_soft_size = 0.05
         obj = bpy.data.objects.new(f"synthgen_light_{i}", data)
@@ -179,6 +202,28 @@ class BlenderScene:
         obj.parent = self.root
         obj.hide_render = True
         return obj
+
+    @staticmethod
+    def _pose_light(light, spec_light: LightSpec) -> None:
+        """Type, pose (facing ``aim``), energy, colour and size of one light."""
+        data = light.data
+        kind = spec_light.kind.upper()
+        if data.type != kind:
+            data.type = kind
+            data = light.data  # the RNA type (PointLight, AreaLight...) changes with the light type
+        R = np.eye(3)
+        if spec_light.aim is not None:  # Blender lights shine along their local -z
+            R = opencv_to_blender_camera(look_at_rotation(np.asarray(spec_light.position, float),
+                                                          np.asarray(spec_light.aim, float)), np.zeros(3))[:3, :3]
+        light.matrix_parent_inverse = Matrix.Identity(4)
+        light.matrix_basis = _pose_matrix(R, spec_light.position)
+        light.hide_render = False
+        data.energy = spec_light.energy
+        data.color = spec_light.color
+        if kind == "AREA":
+            data.size = spec_light.size * MM
+        else:
+            data.shadow_soft_size = spec_light.size * MM
 
     # -- per frame -------------------------------------------------------------------------------
     def apply(self, spec: FrameSpec) -> None:
@@ -205,17 +250,56 @@ class BlenderScene:
             obj.matrix_parent_inverse = Matrix.Identity(4)
             obj.matrix_basis = _pose_matrix(placement.R_m2w, placement.t_m2w)
             obj.pass_index = gt_id + 1
+            self._jitter_material(obj, placement.material)
+        self.props.place([Prop.from_dict(p) for p in spec.props])
         for light, spec_light in zip(self.lights, spec.lights + [None] * len(self.lights)):
             light.hide_render = spec_light is None
             if spec_light is not None:
-                light.matrix_parent_inverse = Matrix.Identity(4)
-                light.matrix_basis = _pose_matrix(np.eye(3), spec_light.position)
-                light.data.energy = spec_light.energy
-                light.data.color = spec_light.color
-        self.world_bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-        self.world_bg.inputs["Strength"].default_value = spec.ambient
+                self._pose_light(light, spec_light)
+        if self.world_bg is not None:
+            self.world_bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
+            strength = spec.ambient if self.layout is None else self.layout.world_strength * spec.ambient
+            self.world_bg.inputs["Strength"].default_value = strength
         self._set_region(spec)
         self.scene.cycles.seed = spec.render_seed
+
+    @staticmethod
+    def _jitter_material(obj, material: dict) -> None:
+        nodes = obj.data.materials[0].node_tree.nodes
+        hsv, bsdf = nodes["synthgen_jitter"], nodes["Principled BSDF"]
+        hsv.inputs["Hue"].default_value = 0.5 + material.get("hue_shift", 0.0)
+        hsv.inputs["Saturation"].default_value = material.get("saturation", 1.0)
+        hsv.inputs["Value"].default_value = material.get("value", 1.0)
+        bsdf.inputs["Roughness"].default_value = material.get("roughness", 0.6)
+        bsdf.inputs["Specular IOR Level"].default_value = material.get("specular", 0.5)
+
+    def simulate(self, spec: FrameSpec) -> None:
+        """Drop the frame's targets and distractors onto its static props (rigid bodies) and store where
+        they come to rest in ``spec`` (targets' ``R_m2w``/``t_m2w``, props' ``R``/``t``).
+
+        Example: ``scene.simulate(spec); scene.render(spec)``.
+        """
+        self.root.matrix_world = Matrix.Identity(4)  # simulate in the world frame, no camera anisotropy
+        for obj in self.objects.values():
+            obj.hide_render = True
+        props = [Prop.from_dict(p) for p in spec.props]
+        prop_objects = self.props.place(props)
+        active, passive = [], []
+        for placement in spec.objects:
+            obj = self.objects[placement.obj_id]
+            obj.matrix_parent_inverse = Matrix.Identity(4)
+            obj.matrix_basis = _pose_matrix(placement.R_m2w, placement.t_m2w)
+            active.append(obj)
+        for prop, obj in zip(props, prop_objects):
+            (passive if prop.role == "scene" else active).append(obj)
+        rest = settle(self.scene, active, passive, self.cfg.scene.physics_frames)
+        for placement, M in zip(spec.objects, rest[:len(spec.objects)]):
+            placement.R_m2w, placement.t_m2w = M[:3, :3].tolist(), (M[:3, 3] / MM).tolist()
+        dynamic = [p for p in props if p.role != "scene"]
+        for prop, M in zip(dynamic, rest[len(spec.objects):]):
+            prop.R = (M[:3, :3] / np.asarray(prop.scale)).tolist() if prop.shape != "model" else M[:3, :3].tolist()
+            prop.t = (M[:3, 3] / MM).tolist()
+        spec.props = [p.to_dict() for p in props]
 
     def _set_region(self, spec: FrameSpec) -> None:
         r = self.scene.render
@@ -233,6 +317,8 @@ class BlenderScene:
 
         Example: ``rgba, depth_m, index = scene.render(spec)``.
         """
+        if spec.physics:
+            self.simulate(spec)
         self.apply(spec)
         bpy.ops.render.render(write_still=True)
         return read_passes(self.exr_path, spec.width, spec.height)
