@@ -408,11 +408,30 @@ def _check_override_keys(overrides) -> None:
     sections = {k.rsplit(".", 1)[0] for k in known if "." in k}
     for item in overrides:
         key = item.split("=", 1)[0]
+        if key.startswith("splits."):
+            continue  # checked against the recipe's split names in load_recipe
         if key in sections:
             raise RecipeError(f"override: '{key}' is a section; set one of its keys, e.g. '{key}.{_first_leaf(key)}'")
         if key not in known and key.split(".")[0] in sections | {k for k in known if "." not in k}:
             if not key.startswith("objects.obj_ids"):
                 raise RecipeError(f"override: unknown key '{key}'{_suggest(key)}")
+
+
+def _check_split_overrides(overrides, split_names: list) -> None:
+    fields = set(all_keys(OmegaConf.structured(SplitConfig)))
+    for item in overrides:
+        key = item.split("=", 1)[0]
+        if not key.startswith("splits."):
+            continue
+        parts = key.split(".")
+        if len(parts) != 3 or parts[1] not in split_names:
+            known = ", ".join(split_names) or "none"
+            raise RecipeError(f"override: unknown split key '{key}' (the recipe's splits: {known}; set "
+                              f"splits.NAME.num_images, .quadrant_weights or .overrides)")
+        if parts[2] not in fields:
+            hint = difflib.get_close_matches(parts[2], sorted(fields), n=1)
+            did = f" (did you mean 'splits.{parts[1]}.{hint[0]}'?)" if hint else ""
+            raise RecipeError(f"override: unknown key '{key}'{did}")
 
 
 def _first_leaf(section: str) -> str:
@@ -431,6 +450,7 @@ def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
         except OmegaConfBaseException as exc:
             raise _explain(exc, f"recipe {path.name}") from None
     _check_override_keys(overrides)
+    _check_split_overrides(overrides, list(cfg.splits))
     try:
         cfg = OmegaConf.merge(cfg, parse_overrides(list(overrides)))
     except OmegaConfBaseException as exc:
@@ -539,6 +559,8 @@ def _check_scene_values(cfg: DictConfig) -> None:
     _require(1 <= sc.targets_min <= sc.targets_max, "scene.targets_min", "needs 1 <= targets_min <= targets_max")
     _require(sc.kind != "none" or sc.targets_max == 1, "scene.targets_max",
              "several targets per image need a 3D scene (scene.kind=tabletop, junkshop or blend)")
+    _require(sc.kind != "tabletop" or cfg.pose_groups.size == 1, "pose_groups.size",
+             "pose groups need a scene without physics (scene.kind=none, junkshop or blend)")
     _require(sc.physics_frames >= 1, "scene.physics_frames", "must be >= 1")
     _require(0 < sc.support_min_normal_z <= 1, "scene.support_min_normal_z", "must lie in (0, 1]")
     _require(cfg.objects.diameter_mm >= 0, "objects.diameter_mm", "must be >= 0 (0 keeps the models' size)")

@@ -22,11 +22,11 @@ import numpy as np
 
 from .geometry import compose, look_at_rotation, project_points, rotation_about_axis
 from .gt_info import visib_mask
-from .props import Prop, SceneLayout, bounding_radius, prop_local_mesh, props_mesh, random_material, \
-    random_primitive, random_rotation, random_yaw
+from .props import Prop, SceneLayout, bounding_radius, muted_material, prop_local_mesh, props_mesh, \
+    random_material, random_primitive, random_rotation, random_yaw
 from .raster import rasterize
-from .sampling import FrameSpec, LightSpec, ObjectPlacement, SamplingError, fits_in_image, frame_rng, \
-    intrinsics_matrix, plan_frame, projected_bbox, render_region, sample_directions, sample_lights, sample_radius
+from .sampling import PERTURB_STREAM, FrameSpec, LightSpec, ObjectPlacement, SamplingError, fits_in_image, frame_rng, \
+    intrinsics_matrix, plan_frame, projected_bbox, render_region, random_small_motion, sample_directions, sample_lights, sample_radius
 
 PROPS_STREAM = 3
 OCCLUDER_STREAM = 4
@@ -293,7 +293,7 @@ class FramePlanner:
         elif kind == "tabletop":
             spec = self._plan_tabletop(index)
         else:
-            spec = self._plan_interior(index)
+            spec = self._perturbed(self._plan_interior(index), index)
         for placement, material in zip(spec.objects, self._materials(index, len(spec.objects))):
             placement.material = material
         return spec
@@ -408,6 +408,26 @@ class FramePlanner:
         return self._camera_spec(index, rng, center, placements, distractors, [], fit=True,
                                  R_w2c=R_w2c, t_w2c=t_w2c, info=info)
 
+    def _perturbed(self, spec: FrameSpec, index: int) -> FrameSpec:
+        """Pose-group member: the first target moved by a small motion about its centre, all else kept."""
+        size = self.cfg.pose_groups.size
+        if size == 1:
+            return spec
+        group, member = divmod(index, size)
+        spec.pose_group = {"id": group, "member": member, "size": size, "rotation_deg": 0.0,
+                           "translation_mm": [0.0, 0.0, 0.0]}
+        if member > 0:
+            g = self.cfg.pose_groups
+            R, t, angle = random_small_motion(frame_rng(self.cfg.seed, index, PERTURB_STREAM), g.max_rotation_deg,
+                                              g.max_translation_mm)
+            first = spec.objects[0]
+            V = np.asarray(self.models[first.obj_id].vertices) @ np.asarray(first.R_m2w).T + first.t_m2w
+            c = 0.5 * (V.min(0) + V.max(0))
+            first.R_m2w = (R @ np.asarray(first.R_m2w)).tolist()
+            first.t_m2w = (R @ (np.asarray(first.t_m2w) - c) + c + t).tolist()
+            spec.pose_group.update(rotation_deg=angle, translation_mm=t.tolist())
+        return spec
+
     def _place_on_supports(self, rng: np.random.Generator, ids: list) -> list:
         env, placements, taken = self.env, [], []
         for obj_id in ids:
@@ -504,7 +524,7 @@ def tabletop_props(rng: np.random.Generator) -> list[Prop]:
     top = Prop("box", scale=[1400.0, 900.0, 40.0], t=[0.0, 0.0, -20.0], role="scene", **wood)
     legs = [Prop("box", scale=[50.0, 50.0, 720.0], t=[sx * 650.0, sy * 400.0, -400.0], role="scene", **wood)
             for sx in (-1, 1) for sy in (-1, 1)]
-    floor = Prop("box", scale=[8000.0, 8000.0, 20.0], t=[0.0, 0.0, -770.0], role="scene", **random_material(rng))
-    walls = [Prop("box", scale=[8000.0, 20.0, 3000.0], t=[0.0, 2500.0, 740.0], role="scene", **random_material(rng)),
-             Prop("box", scale=[20.0, 8000.0, 3000.0], t=[-2500.0, 0.0, 740.0], role="scene", **random_material(rng))]
+    floor = Prop("box", scale=[8000.0, 8000.0, 20.0], t=[0.0, 0.0, -770.0], role="scene", **muted_material(rng))
+    walls = [Prop("box", scale=[8000.0, 20.0, 3000.0], t=[0.0, 2500.0, 740.0], role="scene", **muted_material(rng)),
+             Prop("box", scale=[20.0, 8000.0, 3000.0], t=[-2500.0, 0.0, 740.0], role="scene", **muted_material(rng))]
     return [top, *legs, floor, *walls]

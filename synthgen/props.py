@@ -146,6 +146,19 @@ def random_material(rng: np.random.Generator, pattern_prob: float = 0.5) -> dict
             "metallic": float(rng.uniform() < 0.15)}
 
 
+def muted_material(rng: np.random.Generator) -> dict:
+    """A plausible wall/floor finish: a desaturated light colour, a subtle pattern, matte.
+
+    Example: ``Prop("box", role="scene", **muted_material(rng))``.
+    """
+    grey = rng.uniform(0.35, 0.85)
+    color = np.clip(grey + rng.uniform(-0.08, 0.08, 3), 0, 1)
+    return {"color": color.tolist(), "color2": np.clip(color * rng.uniform(0.75, 0.95), 0, 1).tolist(),
+            "pattern": ("plain", "noise", "checker", "stripes")[int(rng.integers(4))],
+            "pattern_scale": float(rng.uniform(1.0, 6.0)), "roughness": float(rng.uniform(0.5, 0.95)),
+            "metallic": 0.0}
+
+
 def random_primitive(rng: np.random.Generator, size_mm: float, role: str) -> Prop:
     """A random primitive of about ``size_mm`` (largest extent), random proportions and material, at the origin.
 

@@ -112,7 +112,8 @@ def prepare_output(root: Path, cfg) -> str:
     (root / RECIPE_FILE).write_text(to_yaml(cfg))
     info = {"synthgen_version": __version__, "recipe": cfg.name, "seed": cfg.seed,
             "num_images": cfg.num_images, "frames_per_shard": cfg.frames_per_shard,
-            "split": cfg.output.split, "fingerprint": fingerprint}
+            "split": cfg.output.split, "splits": list(cfg.splits) or [cfg.output.split],
+            "fingerprint": fingerprint}
     with bop_io.atomic_path(root / META_FILE) as tmp:
         tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
     return "new"

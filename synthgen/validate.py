@@ -26,6 +26,7 @@ Each PNG is read once; images are checked in a thread pool (OpenCV decodes witho
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import re
@@ -425,6 +426,20 @@ def _validate(root, split: str = "train_pbr", workers: int | None = None):
     return rep.problems, stats
 
 
+def dataset_splits(root) -> list[str]:
+    """The split folders a synthgen dataset declares (``synthgen_dataset.json``), else ``["train_pbr"]``.
+
+    Example: ``dataset_splits("out/cars")  # ['train_pbr', 'val', 'test']``.
+    """
+    meta = Path(root) / "synthgen_dataset.json"
+    if meta.is_file():
+        try:
+            return list(json.loads(meta.read_text()).get("splits") or ["train_pbr"])
+        except (OSError, ValueError):
+            pass
+    return ["train_pbr"]
+
+
 def validate_dataset(root, split: str = "train_pbr") -> list[str]:
     """Every problem found in the BOP dataset at ``root`` (one line each); empty list = valid.
 
@@ -440,9 +455,14 @@ def main(argv=None) -> int:
     """
     ap = argparse.ArgumentParser(prog="synthgen validate", description="Check a scenewise BOP dataset.")
     ap.add_argument("root", help="dataset folder (holds camera.json, models/, <split>/)")
-    ap.add_argument("--split", default="train_pbr", help="split folder to check (default: train_pbr)")
+    ap.add_argument("--split", default=None,
+                    help="split folder to check (default: every split of a synthgen dataset, else train_pbr)")
     args = ap.parse_args(argv)
-    problems, stats = _validate(args.root, args.split)
+    problems, stats = [], {"shards": 0, "images": 0, "annotations": 0}
+    for split in [args.split] if args.split else dataset_splits(args.root):
+        found, counts = _validate(args.root, split)
+        problems += found
+        stats = {k: stats[k] + counts[k] for k in stats}
     for line in problems:
         print(line)
     summary = f"{stats['shards']} shard(s), {stats['images']} image(s), {stats['annotations']} annotation(s)"

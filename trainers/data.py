@@ -240,6 +240,18 @@ def _files_by_id(folder: Path, suffixes) -> dict[int, Path]:
     return out
 
 
+def split_root(path: Path, split: str) -> tuple[Path, str]:
+    """``(dataset root, split)`` for a root argument: a dataset folder (uses ``split``) or one of its split
+    folders (``out/curriculum/train_junkshop`` -> ``(out/curriculum, "train_junkshop")``).
+
+    Example: ``split_root(Path("out/cars/val"), "train_pbr")  # (Path("out/cars"), "val")``.
+    """
+    path = Path(path)
+    if not (path / split).is_dir() and (path.parent / "models").is_dir() and _shard_ids(path):
+        return path.parent, path.name
+    return path, split
+
+
 class BopShards(Dataset):
     """One item per annotation of one or several BOP datasets (see the module docstring for the geometry).
 
@@ -282,7 +294,11 @@ class BopShards(Dataset):
         super().__init__()
         if isinstance(roots, (str, os.PathLike)):
             roots = [roots]
-        self.roots = [Path(r) for r in roots]
+        self.roots, self.splits = [], []
+        for r in roots:
+            root, root_split = split_root(Path(r), split)
+            self.roots.append(root)
+            self.splits.append(root_split)
         if not self.roots:
             raise ValueError("BopShards: no dataset roots given")
         if crop not in ("bbox", "full"):
@@ -311,9 +327,9 @@ class BopShards(Dataset):
 
         self._root_info: list[dict[int, dict]] = []
         self.models_info: dict[int, dict] = {}
-        for root in self.roots:
-            if not (root / split).is_dir():
-                raise FileNotFoundError(f"BopShards: no '{split}' folder in {root}")
+        for root, root_split in zip(self.roots, self.splits):
+            if not (root / root_split).is_dir():
+                raise FileNotFoundError(f"BopShards: no '{root_split}' folder in {root}")
             info_path = bop_io.models_info_path(root)
             info = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
             self._root_info.append(info)
@@ -334,7 +350,7 @@ class BopShards(Dataset):
         wanted = None if shards is None else sorted({int(s) for s in shards})
         found_any = set()
         for ri, root in enumerate(self.roots):
-            available = _shard_ids(root / split)
+            available = _shard_ids(root / self.splits[ri])
             use = available if wanted is None else [s for s in wanted if s in available]
             found_any.update(use)
             for sid in use:
@@ -379,7 +395,7 @@ class BopShards(Dataset):
 
     def _index_shard(self, ri: int, sid: int, group_ids: dict) -> None:
         root = self.roots[ri]
-        shard = bop_io.shard_dir(root, self.split, sid)
+        shard = bop_io.shard_dir(root, self.splits[ri], sid)
         scene_gt = bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True)
         gt_info = bop_io.load_json(bop_io.scene_gt_info_path(shard), keys_to_int=True)
         cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
