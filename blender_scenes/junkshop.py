@@ -112,7 +112,10 @@ class _Surface:
 
 
 def _surface_from_box(prop: Prop, max_h: float, kind: str, density: float, keepout=None) -> _Surface:
-    """The top face of an axis-aligned box prop as a support surface. Example: ``_surface_from_box(top, 300, "table", 0.7)``."""
+    """The top face of an axis-aligned box prop as a support surface.
+
+    Example: ``_surface_from_box(top, 300, "table", 0.7)``.
+    """
     b = _aabb(prop)
     half = (b[3:5] - b[:2]) / 2
     return _Surface(center=(b[:2] + b[3:5]) / 2, half=half, z=float(b[5]), max_h=max_h, kind=kind,
@@ -169,7 +172,10 @@ def _junk(rng: np.random.Generator) -> dict:
 
 
 def _room_shell(rng: np.random.Generator, W: float, D: float, H: float) -> list:
-    """Floor, four walls and ceiling as thin boxes just outside the interior. Example: ``_room_shell(rng, 6e3, 5e3, 3e3)``."""
+    """Floor, four walls and ceiling as thin boxes just outside the interior.
+
+    Example: ``_room_shell(rng, 6e3, 5e3, 3e3)``.
+    """
     T, wall, floor = WALL_MM, _plaster(rng), _wood(rng, tone=rng.uniform(0.6, 1.0))
     floor.update(pattern="stripes", pattern_scale=float(W / rng.uniform(120, 220)))
     ceiling = dict(_plaster(rng), color=[0.8, 0.78, 0.74])
@@ -226,14 +232,14 @@ def _board_surface(rng: np.random.Generator, board: Prop, max_h: float, inner: f
     """
     density = rng.choice([0.15, 1.0, 3.0], p=[0.25, 0.35, 0.4])
     surf = _surface_from_box(board, max_h, "shelf", density)
-    surf.yaw = 0.0 if board.scale[0] >= board.scale[1] else np.pi / 2
+    along = 0 if board.scale[0] >= board.scale[1] else 1
     if rng.uniform() < 0.6 and inner > 600:
-        along = 0 if board.scale[0] >= board.scale[1] else 1
-        c = surf.center.copy()
+        c, h = surf.center.copy(), surf.half.copy()
         c[along] += rng.uniform(-1, 1) * (inner / 2 - 190)
-        h = surf.half.copy()
         h[along] = 190.0
         surf.keepout = np.concatenate([c - h, c + h])
+    if along == 1:  # the surface frame's x runs along the board (books line up along it)
+        surf.yaw, surf.half = np.pi / 2, surf.half[::-1].copy()
     return surf
 
 
@@ -351,7 +357,7 @@ def _tables(rng: np.random.Generator, W: float, D: float, occ: _Occupancy):
         clearance = (650.0, 450.0, 250.0)[min(attempt // 150, 2)]
         L, Wd, rotated = rng.uniform(1000, 1600), rng.uniform(650, 900), bool(rng.uniform() < 0.5)
         hx, hy = (Wd / 2, L / 2) if rotated else (L / 2, Wd / 2)
-        x, y = rng.uniform(-W / 2 + hx, W / 2 - hx), rng.uniform(-D / 2 + hy, D / 2 - hy)
+        x, y = rng.uniform(-W / 2 + hx + 300, W / 2 - hx - 300), rng.uniform(-D / 2 + hy + 300, D / 2 - hy - 300)
         if occ.hits(np.array([x - hx, y - hy, 0, x + hx, y + hy, 1000]), clearance):
             continue
         t_props, surf = _table(rng, x, y, L, Wd, rotated)
@@ -371,7 +377,7 @@ def _crates(rng: np.random.Generator, W: float, D: float, occ: _Occupancy):
         if len(surfaces) >= want:
             break
         size = rng.uniform([300, 300, 250], [600, 600, 450])
-        x, y = rng.uniform(-W / 2 + size[0] / 2, W / 2 - size[0] / 2), rng.uniform(-D / 2 + size[1] / 2, D / 2 - size[1] / 2)
+        x, y = rng.uniform(-(np.array([W, D]) - size[:2]) / 2, (np.array([W, D]) - size[:2]) / 2)
         crate = _box([x, y, size[2] / 2], size, "furniture", _wood(rng, tone=rng.uniform(0.9, 1.5)))
         if occ.hits(_aabb(crate), 120.0):
             continue
@@ -538,7 +544,10 @@ def _clutter_item(rng: np.random.Generator, surf: _Surface) -> tuple[list, str]:
 
 
 def _pose_item(parts: list, yaw: float, xyz) -> list:
-    """Copies of ``parts`` rotated by ``yaw`` about z and translated by ``xyz``. Example: ``_pose_item(parts, 0.3, [0, 0, 750])``."""
+    """Copies of ``parts`` rotated by ``yaw`` about z and translated by ``xyz``.
+
+    Example: ``_pose_item(parts, 0.3, [0, 0, 750])``.
+    """
     Rz, out = _yaw(yaw), []
     for p in parts:
         q = Prop.from_dict(p.to_dict())
@@ -571,7 +580,10 @@ def _try_place(rng: np.random.Generator, surf: _Surface, parts: list, yaw: float
 
 
 def _item_yaw(rng: np.random.Generator, surf: _Surface, kind: str) -> float:
-    """Yaw of a new item: books and half the rest square to the surface, the others at random. Example: ``_item_yaw(rng, s, "books")``."""
+    """Yaw of a new item: books and half the rest square to the surface, the others at random.
+
+    Example: ``_item_yaw(rng, surface, "books")``.
+    """
     square = surf.yaw + np.pi / 2 * int(rng.integers(4))
     if kind == "books":
         return surf.yaw + np.pi * int(rng.integers(2))
@@ -656,6 +668,10 @@ def junkshop_layout(seed: int, room_size_mm=(6000.0, 5000.0, 3000.0), clutter: i
     surfaces += table_surfaces + crate_surfaces + _floor_surfaces(W, D)
     junk = _clutter(rng, surfaces, occ, int(clutter))
     inset = 50.0
-    return SceneLayout(props=shell + wall_props + table_props + crate_props + lamp_props + junk, lights=lights,
-                       room_min=[-W / 2 + inset, -D / 2 + inset, inset], room_max=[W / 2 - inset, D / 2 - inset, H - inset],
+    props = shell + wall_props + table_props + crate_props + lamp_props + junk
+    for prop in props:  # patterns above are repeats across a prop's longest side; Prop wants repeats per metre
+        prop.pattern_scale = float(prop.pattern_scale / (max(prop.scale) / 1000.0))
+    return SceneLayout(props=props, lights=lights,
+                       room_min=[-W / 2 + inset, -D / 2 + inset, inset],
+                       room_max=[W / 2 - inset, D / 2 - inset, H - inset],
                        world_strength=float(rng.uniform(0.05, 0.15)))

@@ -14,7 +14,7 @@ occluders: {count_min: 1, count_max: 2, size_min: 0.15, size_max: 0.45, visib_mi
 lights: {count_min: 1, count_max: 3, distance_min: 8000, distance_max: 20000, energy_min: 20000, energy_max: 80000}
 backgrounds: {kind: uniform, save_object_rgba: true}
 splits:
-  train_pbr: {num_images: 600, quadrant_weights: [9, 9, 9, 1]}
+  train_pbr: {num_images: 600, quadrant_weights: [3, 3, 3, 1]}
   val: {num_images: 300, quadrant_weights: [1, 1, 1, 1]}
   test: {num_images: 1000, quadrant_weights: [1, 1, 1, 1], overrides: [occluders.count_min=0, occluders.count_max=0]}
 output: {depth_scale: 1.0}

@@ -202,29 +202,41 @@ def find_supports(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Genera
     tri = mesh.triangles[face]
     pts = tri[:, 0] + u[:, None] * (tri[:, 1] - tri[:, 0]) + v[:, None] * (tri[:, 2] - tri[:, 0])
     caster = mesh.ray
-    clearance = _first_hit_distance(caster, pts + [0, 0, 0.5], np.tile([0.0, 0.0, 1.0], (n, 1)))
+    normals = mesh.face_normals
+    up_dist, up_front = _first_hit(caster, normals, pts + [0, 0, 0.5], np.tile([0.0, 0.0, 1.0], (n, 1)))
+    # A ray that leaves through a face's back is inside a solid: that point is covered, not a support.
+    clearance = np.where(up_front, up_dist, 0.0)
     free_radius = np.zeros(n)
-    still = np.ones(n, bool)
+    still = clearance > 0
     for radius in ring_mm:
         flat = np.ones(n, bool)
         for angle in np.linspace(0, 2 * np.pi, 8, endpoint=False):
             probe = pts + [radius * np.cos(angle), radius * np.sin(angle), 0.0]
-            down = _first_hit_distance(caster, probe + [0, 0, 5.0], np.tile([0.0, 0.0, -1.0], (n, 1)))
-            flat &= np.abs(down - 5.0) < 1.5
+            down, front = _first_hit(caster, normals, probe + [0, 0, 5.0], np.tile([0.0, 0.0, -1.0], (n, 1)))
+            # The probe must also be in free space: an upward ray from it must not leave a solid.
+            _, free = _first_hit(caster, normals, probe + [0, 0, 5.0], np.tile([0.0, 0.0, 1.0], (n, 1)))
+            flat &= front & free & (np.abs(down - 5.0) < 1.5)
         still &= flat
         free_radius[still] = radius
     keep = free_radius > 0
     return pts[keep], free_radius[keep], clearance[keep]
 
 
-def _first_hit_distance(caster, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Distance to the first hit along each ray (inf where the ray escapes)."""
-    locations, ray_ids, _ = caster.intersects_location(origins, directions, multiple_hits=False)
-    out = np.full(len(origins), np.inf)
+def _first_hit(caster, normals: np.ndarray, origins: np.ndarray, directions: np.ndarray):
+    """Distance to the first hit along each ray (inf where it escapes) and whether that face was hit from
+    its front (outside a closed solid); escaping rays count as front."""
+    locations, ray_ids, tri_ids = caster.intersects_location(origins, directions, multiple_hits=True)
+    dist = np.full(len(origins), np.inf)
+    front = np.ones(len(origins), bool)
     if len(ray_ids):
         d = np.einsum("ij,ij->i", locations - origins[ray_ids], directions[ray_ids])
-        np.minimum.at(out, ray_ids, d)
-    return out
+        np.minimum.at(dist, ray_ids, d)
+        # Faces hit from behind at the first distance (ties included: an object resting on a table has a
+        # face coplanar with the table top) mean the ray starts inside or on a covered spot.
+        back = np.einsum("ij,ij->i", normals[tri_ids], directions[ray_ids]) >= 0
+        at_first = d <= dist[ray_ids] + 0.01
+        front[ray_ids[back & at_first]] = False
+    return dist, front
 
 
 def make_environment(layout: SceneLayout, seed: int, min_normal_z: float, models_by_id=None,
@@ -312,7 +324,8 @@ class FramePlanner:
             return spec
         rng = frame_rng(cfg.seed, group, PROPS_STREAM)
         diameter = float(self.models[obj_id].diameter)
-        distractors = sample_distractors(rng, cfg.distractors, self.models, [obj_id], [0, 0, 0], 0.5 * diameter)
+        reach = float(np.linalg.norm(self.hulls[obj_id], axis=1).max())  # target's bounding sphere about the origin
+        distractors = sample_distractors(rng, cfg.distractors, self.models, [obj_id], [0, 0, 0], reach)
         R_w2c, t_w2c = np.asarray(spec.R_w2c), np.asarray(spec.t_w2c)
         cam_pos = -R_w2c.T @ t_w2c
         target = self._target_geometry(spec.objects)
