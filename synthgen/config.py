@@ -459,7 +459,7 @@ def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
         cfg.name = Path(name).stem
     if not cfg.out:
         cfg.out = str(Path("out") / cfg.name)
-    if cfg.scene.blend and cfg.scene.kind == "none":
+    if cfg.scene.blend and cfg.scene.kind in ("none", "junkshop"):  # the user's scene replaces ours
         cfg.scene.kind = "blend"
     check_values(cfg)
     for split in cfg.splits:
@@ -599,7 +599,7 @@ def split_recipe(cfg: DictConfig, name: str) -> DictConfig:
     sub.output.split = name
     sub.seed = int(hashlib.sha256(f"{cfg.seed}/{name}".encode()).hexdigest()[:8], 16) % (2**31)
     sub.views.quadrant_weights = list(split.quadrant_weights)
-    if sub.scene.blend and sub.scene.kind == "none":
+    if sub.scene.blend and sub.scene.kind in ("none", "junkshop"):
         sub.scene.kind = "blend"
     check_values(sub)
     OmegaConf.set_readonly(sub, True)

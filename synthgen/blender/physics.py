@@ -33,6 +33,9 @@ def settle(scene, active: list, passive: list, frames: int) -> list[np.ndarray]:
         obj.rigid_body.type = "PASSIVE"
         obj.rigid_body.collision_shape = "MESH"
         obj.rigid_body.friction = 0.8
+        # Blender's default margin is 4 cm: bodies would hover that high above every support.
+        obj.rigid_body.use_margin = True
+        obj.rigid_body.collision_margin = 0.0005
     for obj in active:
         rb = obj.rigid_body
         rb.type = "ACTIVE"

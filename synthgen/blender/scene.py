@@ -297,7 +297,8 @@ class BlenderScene:
             placement.R_m2w, placement.t_m2w = M[:3, :3].tolist(), (M[:3, 3] / MM).tolist()
         dynamic = [p for p in props if p.role != "scene"]
         for prop, M in zip(dynamic, rest[len(spec.objects):]):
-            prop.R = (M[:3, :3] / np.asarray(prop.scale)).tolist() if prop.shape != "model" else M[:3, :3].tolist()
+            scale = np.ones(3) if prop.shape == "model" else np.asarray(prop.scale, float) * MM
+            prop.R = (M[:3, :3] / scale).tolist()  # columns carry the object's scale
             prop.t = (M[:3, 3] / MM).tolist()
         spec.props = [p.to_dict() for p in props]
 
