@@ -418,7 +418,7 @@ def _lamps(rng: np.random.Generator, W: float, D: float, H: float):
             props.append(_box_z(x, y, H - 25, H, side, side, "lamp",
                                 dict(_plaster(rng), color=warm.tolist(), emission=float(rng.uniform(8, 15)))))
             pos, kind, size = [float(x), float(y), float(H - 40)], "area", float(side)
-        lights.append(asdict(LightSpec(position=pos, energy=float(rng.uniform(250, 550)), color=warm.tolist(),
+        lights.append(asdict(LightSpec(position=pos, energy=float(rng.uniform(150, 350)), color=warm.tolist(),
                                        kind=kind, size=size, aim=[pos[0], pos[1], 0.0] if kind == "area" else None)))
     return props, lights
 

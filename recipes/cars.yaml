@@ -11,7 +11,7 @@ objects: {source: builtin, obj_ids: [3], diameter_mm: 4500}
 views: {r_min: 5000, r_max: 15000, elevation_min: 0, elevation_max: 90, inplane_rot_max: 0, lookat_jitter_mm: 300,
         margin_px: 4}
 occluders: {count_min: 1, count_max: 2, size_min: 0.15, size_max: 0.45, visib_min: 0.6, visib_max: 1.0}
-lights: {count_min: 1, count_max: 3, distance_min: 8000, distance_max: 20000, energy_min: 20000, energy_max: 80000}
+lights: {count_min: 1, count_max: 3, distance_min: 8000, distance_max: 20000, energy_min: 8000, energy_max: 40000}
 backgrounds: {kind: uniform, save_object_rgba: true}
 splits:
   train_pbr: {num_images: 600, quadrant_weights: [3, 3, 3, 1]}

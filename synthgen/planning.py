@@ -24,7 +24,7 @@ from .geometry import compose, look_at_rotation, project_points, rotation_about_
 from .gt_info import visib_mask
 from .props import Prop, SceneLayout, bounding_radius, muted_material, prop_local_mesh, props_mesh, \
     random_material, random_primitive, random_rotation, random_yaw
-from .raster import rasterize
+from .raster import clip_near, rasterize
 from .sampling import PERTURB_STREAM, FrameSpec, LightSpec, ObjectPlacement, SamplingError, fits_in_image, frame_rng, \
     intrinsics_matrix, plan_frame, projected_bbox, render_region, random_small_motion, sample_directions, sample_lights, sample_radius
 
@@ -33,6 +33,7 @@ OCCLUDER_STREAM = 4
 MATERIAL_STREAM = 5
 SCENE_STREAM = 6
 QUADRANT_STREAM = 7
+NEAR_MM = 10.0  # Blender's clip_start (camera.clip_start = 0.01 m)
 CHECK_SCALE = 4  # visibility checks of 3D scenes run at 1/CHECK_SCALE resolution
 
 
@@ -138,15 +139,19 @@ def visib_fractions(K, width: int, height: int, R_w2c, t_w2c, targets: list, oth
     everything = list(targets) + list(others)
     if not others and len(targets) == 1:
         return [1.0]
+    R, t = np.asarray(R_w2c, float), np.asarray(t_w2c, float)
+    I, zero = np.eye(3), np.zeros(3)
     offset, Vs, Fs = 0, [], []
     for V, F in everything:
-        Vs.append(V)
+        Vs.append(np.asarray(V, float) @ R.T + t)
         Fs.append(np.asarray(F) + offset)
         offset += len(V)
-    scene = rasterize(np.concatenate(Vs), np.concatenate(Fs), K, R_w2c, t_w2c, width, height).depth
+    # Scene parts next to the camera reach behind it: clip them instead of letting the raster drop them.
+    V_all, F_all = clip_near(np.concatenate(Vs), np.concatenate(Fs), NEAR_MM)
+    scene = rasterize(V_all, F_all, K, I, zero, width, height).depth
     out = []
     for V, F in targets:
-        own = rasterize(V, F, K, R_w2c, t_w2c, width, height).depth
+        own = rasterize(np.asarray(V, float) @ R.T + t, F, K, I, zero, width, height).depth
         total = int((own > 0).sum())
         visible = visib_mask(own, scene, delta_mm, K=K) & (own > 0)
         out.append(float(visible.sum()) / total if total else 0.0)
@@ -179,8 +184,8 @@ class Environment:
     clearance: np.ndarray
 
 
-def find_supports(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, n: int = 4000,
-                  min_normal_z: float = 0.95, ring_mm: tuple = (40.0, 80.0, 120.0, 160.0)) -> tuple:
+def find_supports(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, n: int = 12000,
+                  min_normal_z: float = 0.95, ring_mm: tuple = (40.0, 80.0, 120.0, 160.0, 200.0)) -> tuple:
     """Support points of a scene by ray casting: points on upward-facing triangles (area weighted) that a
     downward ray reaches first, with the radius of flat free surface around them and the free height above.
 
@@ -413,12 +418,11 @@ class FramePlanner:
         n = int(rng.integers(cfg.scene.targets_min, min(cfg.scene.targets_max, len(self.models)) + 1))
         ids = self._target_ids(rng, index, n)
         placements = self._place_on_supports(rng, ids)
-        distractors = []
         targets = self._target_geometry(placements)
         first = targets[0][0]
         center = 0.5 * (first.min(axis=0) + first.max(axis=0))
-        R_w2c, t_w2c, info = self._interior_camera(rng, index, center, placements, targets)
-        return self._camera_spec(index, rng, center, placements, distractors, [], fit=True,
+        R_w2c, t_w2c, info, occluders = self._interior_camera(rng, index, center, placements, targets)
+        return self._camera_spec(index, rng, center, placements, occluders, [], fit=True,
                                  R_w2c=R_w2c, t_w2c=t_w2c, info=info)
 
     def _perturbed(self, spec: FrameSpec, index: int) -> FrameSpec:
@@ -436,9 +440,17 @@ class FramePlanner:
             first = spec.objects[0]
             V = np.asarray(self.models[first.obj_id].vertices) @ np.asarray(first.R_m2w).T + first.t_m2w
             c = 0.5 * (V.min(0) + V.max(0))
-            first.R_m2w = (R @ np.asarray(first.R_m2w)).tolist()
-            first.t_m2w = (R @ (np.asarray(first.t_m2w) - c) + c + t).tolist()
-            spec.pose_group.update(rotation_deg=angle, translation_mm=t.tolist())
+            R_new = R @ np.asarray(first.R_m2w)
+            t_new = R @ (np.asarray(first.t_m2w) - c) + c
+            # The object stays on its support: it slides and tilts, its lowest point stays at the support.
+            lift = V[:, 2].min() - (np.asarray(self.models[first.obj_id].vertices) @ R_new.T + t_new)[:, 2].min()
+            slide = np.array([t[0], t[1], 0.0])
+            room = max(g.max_translation_mm**2 - lift**2, 0.0) ** 0.5
+            if np.linalg.norm(slide) > room:
+                slide *= room / np.linalg.norm(slide)
+            move = slide + [0.0, 0.0, lift]
+            first.R_m2w, first.t_m2w = R_new.tolist(), (t_new + move).tolist()
+            spec.pose_group.update(rotation_deg=angle, translation_mm=move.tolist())
         return spec
 
     def _place_on_supports(self, rng: np.random.Generator, ids: list) -> list:
@@ -465,7 +477,9 @@ class FramePlanner:
                     taken.append((p, foot))
                     break
             else:
-                raise SamplingError(f"scene: no support surface is large enough for object {obj_id}")
+                if not placements:
+                    raise SamplingError(f"scene: no support surface is large enough for object {obj_id}")
+                # A further target that finds no room near the first is left out of this frame.
         return placements
 
     def _interior_camera(self, rng, index, center, placements, targets):
@@ -482,14 +496,36 @@ class FramePlanner:
             V0, F0 = targets[0]
             if not fits_in_image(projected_bbox(V0, self.K, R_w2c, t_w2c), self.W, self.H, cfg.views.margin_px):
                 continue
-            others = [(env.vertices, env.faces)] + targets[1:]
-            visib = visib_fractions(Ks, w, h, R_w2c, t_w2c, [targets[0]], _near_part(others, R_w2c, t_w2c, V0),
-                                    cfg.output.visib_delta_mm)
-            if visib[0] >= need:
+            others = _near_part([(env.vertices, env.faces)] + targets[1:], R_w2c, t_w2c, V0)
+            visib = visib_fractions(Ks, w, h, R_w2c, t_w2c, [targets[0]], others, cfg.output.visib_delta_mm)
+            if visib[0] < need:
+                continue
+            occluders, visib = self._interior_occluders(rng, cam, R_w2c, t_w2c, targets[0], others, visib)
+            if occluders is not None:
                 info.update(tries=attempt, planned_visib_fract=visib)
-                return R_w2c, t_w2c, info
+                return R_w2c, t_w2c, info, occluders
         raise SamplingError(f"views.max_tries={cfg.views.max_tries}: no camera inside the scene saw the target "
-                            f"(visib_fract >= {need}); widen views.r_min/r_max or the elevation range")
+                            f"with visib_fract in [{need}, occluders.visib_max={cfg.occluders.visib_max}]; widen "
+                            f"views.r_min/r_max, the elevation range or the occluders' visib range")
+
+    def _interior_occluders(self, rng, cam, R_w2c, t_w2c, target, others, visib):
+        """Occluders between a chosen interior camera and the target, re-drawn until the target's visib_fract
+        (scene and occluders together) is in range; ``(None, visib)`` when no draw fits."""
+        o = self.cfg.occluders
+        if o.count_max == 0:
+            return ([], visib) if visib[0] <= o.visib_max else (None, visib)
+        V0 = target[0]
+        center = 0.5 * (V0.min(0) + V0.max(0))
+        diameter = float(np.linalg.norm(V0.max(0) - V0.min(0)))
+        Ks = _scaled_K(self.K, CHECK_SCALE)
+        w, h = self.W // CHECK_SCALE, self.H // CHECK_SCALE
+        for _ in range(o.max_tries):
+            occluders = sample_occluders(rng, o, cam, center, diameter, self.K, R_w2c)
+            v = visib_fractions(Ks, w, h, R_w2c, t_w2c, [target], others + self._prop_geometry(occluders),
+                                self.cfg.output.visib_delta_mm)
+            if _in_range(v, max(o.visib_min, 0.05), o.visib_max):
+                return occluders, v
+        return None, visib
 
 
 def _near_part(meshes: list, R_w2c, t_w2c, target_vertices) -> list:

@@ -305,3 +305,44 @@ def silhouette(vertices, faces, K, R, t, width: int, height: int) -> np.ndarray:
         _, px, py, _ = S.candidates(start, stop)
         mask[py * W + px] = True
     return mask.reshape(H, W)
+
+
+def clip_near(vertices_cam: np.ndarray, faces: np.ndarray, z_near: float):
+    """Clip a camera-frame mesh to ``z >= z_near`` (new vertices where edges cross; winding kept).
+
+    :func:`rasterize` drops any triangle that reaches behind the camera; a wall or shelf panel next to
+    the camera would then vanish from a visibility check. Clip first to keep its visible part.
+
+    Example: ``V, F = clip_near(V_cam, faces, 1.0); rasterize(V, F, K, np.eye(3), np.zeros(3), W, H)``.
+    """
+    V = np.asarray(vertices_cam, np.float64)
+    F = np.asarray(faces, np.int64)
+    inside = V[:, 2] >= z_near
+    n_in = inside[F].sum(axis=1)
+    out_V, out_F = [V], [F[n_in == 3]]
+    for count in (1, 2):
+        sel = F[n_in == count]
+        if not len(sel):
+            continue
+        # Rotate each triangle (cyclically, keeping its winding) so the odd vertex comes first.
+        odd = inside[sel] if count == 1 else ~inside[sel]
+        first = np.argmax(odd, axis=1)
+        idx = (first[:, None] + np.arange(3)[None, :]) % 3
+        a, b, c = np.take_along_axis(sel, idx, axis=1).T
+        p_ab = _crossing(V[a], V[b], z_near)
+        p_ac = _crossing(V[a], V[c], z_near)
+        base = sum(len(v) for v in out_V)
+        m = len(sel)
+        out_V += [p_ab, p_ac]
+        i_ab, i_ac = base + np.arange(m), base + m + np.arange(m)
+        if count == 1:  # a inside: the small triangle (a, ab, ac)
+            out_F.append(np.stack([a, i_ab, i_ac], axis=1))
+        else:  # a outside: the quad (ab, b, c, ac) as two triangles
+            out_F += [np.stack([i_ab, b, c], axis=1), np.stack([i_ab, c, i_ac], axis=1)]
+    return np.concatenate(out_V), np.concatenate(out_F)
+
+
+def _crossing(p: np.ndarray, q: np.ndarray, z: float) -> np.ndarray:
+    """Points where segments p->q cross the plane at depth ``z``."""
+    s = (z - p[:, 2]) / (q[:, 2] - p[:, 2])
+    return p + s[:, None] * (q - p)

@@ -180,3 +180,14 @@ def test_rescale_to_diameter(models):
     for m, b in zip(models[:2], big):
         assert abs(b.diameter - 4500.0) < 1e-6
         np.testing.assert_allclose(b.vertices, m.vertices * 4500.0 / m.diameter)
+
+
+def test_interior_occluders_keep_visib_fract_in_range(models):
+    env, _ = table_environment()
+    planner = planner_for(models, "junkshop", "occluders.count_min=1", "occluders.count_max=1",
+                          "occluders.visib_min=0.3", "occluders.visib_max=0.7", "views.r_min=500",
+                          "views.r_max=900", environment=env)
+    for i in range(3):
+        spec = planner.plan(i)
+        assert 0.3 <= spec.view_info["planned_visib_fract"][0] <= 0.7
+        assert [p["role"] for p in spec.props] == ["occluder"]

@@ -147,3 +147,40 @@ def test_triangles_behind_camera_dropped_and_empty_mesh():
     assert not (r.depth > 0).any() and (r.face_index == -1).all()
     r = rasterize(np.zeros((0, 3)), np.zeros((0, 3), int), K_SIMPLE, I3, ZERO, 40, 30)
     assert r.depth.shape == (30, 40) and not r.depth.any()
+
+
+def test_clip_near_keeps_the_visible_part_of_a_triangle_reaching_behind_the_camera():
+    from synthgen.raster import clip_near
+
+    K = np.array([[100.0, 0, 49.5], [0, 100.0, 39.5], [0, 0, 1]])
+    V = np.array([[-4000.0, -3000.0, -500.0], [4000.0, -3000.0, -500.0], [0.0, 3000.0, 3000.0]])
+    F = np.array([[0, 1, 2]])
+    I, zero = np.eye(3), np.zeros(3)
+    assert not (rasterize(V, F, K, I, zero, 100, 80).depth > 0).any()  # dropped whole without clipping
+    Vc, Fc = clip_near(V, F, 10.0)
+    assert (Vc[np.unique(Fc)][:, 2] >= 10.0 - 1e-9).all()
+    depth = rasterize(Vc, Fc, K, I, zero, 100, 80).depth
+    # Independent: intersect each pixel's ray with the triangle's plane, keep hits inside it and in front.
+    u, v = np.meshgrid(np.arange(100.0), np.arange(80.0))
+    rays = np.stack([(u - 49.5) / 100.0, (v - 39.5) / 100.0, np.ones_like(u)], axis=-1)
+    n = np.cross(V[1] - V[0], V[2] - V[0])
+    s = (V[0] @ n) / (rays @ n)
+    P = rays * s[..., None]
+    bary_ok = np.ones(u.shape, bool)
+    for i in range(3):
+        e = V[(i + 1) % 3] - V[i]
+        bary_ok &= (np.cross(e, P - V[i]) @ n) >= 0
+    expected = bary_ok & (P[..., 2] >= 10.0)
+    covered = depth > 0
+    assert (covered == expected).mean() > 0.99 and covered.sum() > 1000
+    both = covered & expected
+    np.testing.assert_allclose(depth[both], P[..., 2][both], rtol=1e-6)
+
+
+def test_clip_near_leaves_meshes_in_front_unchanged():
+    from synthgen.raster import clip_near
+
+    V = np.array([[0.0, 0, 100], [10, 0, 100], [0, 10, 120], [5, 5, -1]])
+    F = np.array([[0, 1, 2], [0, 1, 3]])
+    Vc, Fc = clip_near(V, F, 1.0)
+    assert Fc[0].tolist() == [0, 1, 2] and len(Fc) == 3  # second face: two inside -> two triangles
