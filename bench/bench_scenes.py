@@ -50,7 +50,7 @@ def main() -> int:
                 f"splits.train_pbr.num_images={args.frames}", "splits.val.num_images=4", "splits.test.num_images=4"]
             cfg = load_recipe(recipe, [f"out={tmp}/ds", f"num_images={args.frames}", f"render.samples={args.samples}",
                                        "progress=false", "labels.enabled=false", *size, *extra])
-            models = rescale_to_diameter(load_models("builtin", obj_ids=cfg.objects.obj_ids), cfg.objects.diameter_mm)
+            models = rescale_to_diameter(load_models(cfg.objects.source, obj_ids=cfg.objects.obj_ids), cfg.objects.diameter_mm)
             hulls = {m.obj_id: hull_vertices(m.vertices) for m in models}
             t0 = time.perf_counter()
             job = split_jobs(cfg, models, hulls)[0]

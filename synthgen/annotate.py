@@ -120,7 +120,7 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
         masks_visib.append(mask_v)
         if object_labels is not None:
             aspects, keypoint_sets = object_labels[obj_id]
-            instances.append({"gt_id": gt_id, "obj_id": int(obj_id), "material": spec.objects[gt_id].material,
+            instances.append({"gt_id": gt_id, "obj_id": int(obj_id),
                               **instance_labels(aspects, keypoint_sets, spec.K, R, t, mask_v)})
     camera = {
         "cam_K": np.asarray(spec.K, float).reshape(-1).tolist(),
@@ -130,6 +130,7 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
     }
     labels = {"view": spec.view_info, "background_rgb": spec.background_rgb, "ambient": spec.ambient,
               "lights": [vars(l) if not isinstance(l, dict) else l for l in spec.lights]}
+    labels["materials"] = [o.material for o in spec.objects]  # per gt_id: hue/saturation/value/roughness/specular
     if spec.pose_group:
         labels["pose_group"] = spec.pose_group
     if spec.props:

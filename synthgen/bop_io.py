@@ -282,6 +282,19 @@ def load_rgb(path) -> np.ndarray:
 # ------------------------------------------------------------------------------------------ paths
 
 
+def split_root(path, split: str = "train_pbr") -> tuple[Path, str]:
+    """``(dataset root, split)`` for a path that is a dataset folder (``split`` is used) or one of its
+    split folders (``out/curriculum/train_junkshop`` -> ``(out/curriculum, "train_junkshop")``).
+
+    Example: ``split_root("out/cars/val")  # (Path("out/cars"), "val")``.
+    """
+    path = Path(path)
+    if not (path / split).is_dir() and (path.parent / "models").is_dir() and path.is_dir() and any(
+            p.is_dir() and p.name.isdigit() and len(p.name) == 6 for p in path.iterdir()):
+        return path.parent, path.name
+    return path, split
+
+
 def shard_dir(root, split: str, shard_id: int) -> Path:
     """Folder of one scenewise shard: ``root/split/{shard_id:06d}``.
 

@@ -449,7 +449,38 @@ def _bowl():
     )
 
 
+def _car():
+    """A toy car (front along +x): body, cabin set back, four wheels, headlights and tail lights."""
+    body = _grid_box((420.0, 180.0, 70.0), 14.0, (0.0, 0.0, 70.0))
+    cabin = _grid_box((210.0, 160.0, 65.0), 14.0, (-30.0, 0.0, 137.5))
+    wheels = [_cylinder(38.0, 30.0, 32, _place((0.0, 1.0, 0.0), (x, y, 38.0)), step=8.0)
+              for x in (135.0, -135.0) for y in (-90.0, 90.0)]
+    lights = [_grid_box((8.0, 34.0, 18.0), 6.0, (x, y, 85.0)) for x in (212.0, -212.0) for y in (-60.0, 60.0)]
+    palette = np.array([[185, 30, 35], [60, 90, 120], *[[25, 25, 28]] * 4, [240, 235, 200], [240, 235, 200],
+                        [200, 20, 20], [200, 20, 20]])
+
+    def colour(v, pid):
+        x, y, z = v.T
+        factor = 0.85 + 0.15 * np.cos(z / 20.0)
+        factor = np.where(pid == 1, _stripes(x, 70.0, 0.55, 1.0), factor)  # window frames
+        factor = np.where((pid >= 2) & (pid <= 5), _stripes(np.arctan2(z - 38.0, x) * 40.0, 25.0, 0.5, 1.0), factor)
+        return np.concatenate([_shade(palette[i], factor[pid == i]) for i in range(len(palette))])
+
+    return _finish(1, "car", [body, cabin, *wheels, *lights], colour)
+
+
 _BUILDERS = (_duck, _mug, _driller, _can, _lamp, _eggbox, _glue, _bowl)
+EXTRA_BUILDERS = {"car": _car}
+
+
+def builtin_extra(name: str) -> ObjectModel:
+    """An extra built-in object outside the LINEMOD-style set (``objects.source=builtin:car``), obj_id 1.
+
+    Example: ``builtin_extra("car").name  # 'car'``.
+    """
+    if name not in EXTRA_BUILDERS:
+        raise ValueError(f"unknown built-in object '{name}' (have: {', '.join(sorted(EXTRA_BUILDERS))})")
+    return ObjectModel(**EXTRA_BUILDERS[name]())
 
 
 @functools.lru_cache(maxsize=1)

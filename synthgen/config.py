@@ -521,7 +521,13 @@ def check_values(cfg: DictConfig) -> None:
         _require(len(cfg.objects.obj_ids) > 0 and min(cfg.objects.obj_ids) >= 1, "objects.obj_ids",
                  "must be a non-empty list of ids >= 1")
     _check_scene_values(cfg)
-    if cfg.objects.source != "builtin":
+    if cfg.objects.source.startswith("builtin:"):
+        from .builtin_objects import EXTRA_BUILDERS
+
+        _require(cfg.objects.source.split(":", 1)[1] in EXTRA_BUILDERS, "objects.source",
+                 f"'{cfg.objects.source}' is not a built-in object (have: "
+                 + ", ".join(f"builtin:{n}" for n in sorted(EXTRA_BUILDERS)) + ")")
+    elif cfg.objects.source != "builtin":
         _require(Path(cfg.objects.source).exists(), "objects.source", f"path '{cfg.objects.source}' does not exist")
 
 

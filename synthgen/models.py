@@ -801,7 +801,7 @@ def _bop_model_files(folder: Path) -> dict[int, Path]:
 
 
 def load_models(source, unit: str = "mm", obj_ids: Iterable[int] | None = None) -> list[ObjectModel]:
-    """Load object models from ``"builtin"``, a BOP ``models/`` folder or a single mesh file.
+    """Load object models from ``"builtin"``, ``"builtin:car"``, a BOP ``models/`` folder or a single mesh file.
 
     A folder must hold ``obj_XXXXXX.ply`` files (obj_id from the name); its ``models_info.json``
     entries are kept (symmetries included, lengths scaled by ``unit``) and any missing key is
@@ -815,6 +815,13 @@ def load_models(source, unit: str = "mm", obj_ids: Iterable[int] | None = None) 
         from .builtin_objects import builtin_models
 
         return _select(builtin_models(), obj_ids, "builtin models")
+    if isinstance(source, str) and source.startswith("builtin:"):
+        from .builtin_objects import builtin_extra
+
+        try:
+            return _select([builtin_extra(source.split(":", 1)[1])], obj_ids, source)
+        except ValueError as exc:
+            raise ModelError(str(exc)) from None
     path = Path(source)
     if not path.exists():
         raise ModelError(f"model source not found: {path}")

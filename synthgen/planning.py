@@ -34,6 +34,7 @@ MATERIAL_STREAM = 5
 SCENE_STREAM = 6
 QUADRANT_STREAM = 7
 NEAR_MM = 10.0  # Blender's clip_start (camera.clip_start = 0.01 m)
+COARSE_SLACK = 0.15  # how far a 1/CHECK_SCALE estimate of visib_fract may be off before it is trusted
 CHECK_SCALE = 4  # visibility checks of 3D scenes run at 1/CHECK_SCALE resolution
 
 
@@ -337,16 +338,21 @@ class FramePlanner:
         base = self._prop_geometry(distractors)
         occ_rng = frame_rng(cfg.seed, group, OCCLUDER_STREAM)
         o = cfg.occluders
+        Ks, w, h = _scaled_K(self.K, CHECK_SCALE), self.W // CHECK_SCALE, self.H // CHECK_SCALE
         for attempt in range(1, o.max_tries + 1):
             occluders = sample_occluders(occ_rng, o, cam_pos, [0, 0, 0], diameter, self.K, R_w2c)
-            visib = visib_fractions(self.K, self.W, self.H, R_w2c, t_w2c, target,
-                                    base + self._prop_geometry(occluders), cfg.output.visib_delta_mm)
+            others = base + self._prop_geometry(occluders)
+            # A coarse look rejects most draws cheaply; the decision itself is taken at full resolution.
+            coarse = visib_fractions(Ks, w, h, R_w2c, t_w2c, target, others, cfg.output.visib_delta_mm)
+            if not _in_range(coarse, o.visib_min - COARSE_SLACK, o.visib_max + COARSE_SLACK):
+                continue
+            visib = visib_fractions(self.K, self.W, self.H, R_w2c, t_w2c, target, others, cfg.output.visib_delta_mm)
             if _in_range(visib, o.visib_min, o.visib_max):
                 break
         else:
             raise SamplingError(f"occluders.max_tries={o.max_tries}: no occluder placement gave a visib_fract in "
                                 f"[occluders.visib_min={o.visib_min}, occluders.visib_max={o.visib_max}] "
-                                f"(last {visib[0]:.2f}); widen the range or change occluders.size_min/max")
+                                f"(last {coarse[0]:.2f}); widen the range or change occluders.size_min/max")
         spec.props = [p.to_dict() for p in distractors + occluders]
         spec.view_info["planned_visib_fract"] = visib
         spec.view_info["occluder_tries"] = attempt

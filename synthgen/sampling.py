@@ -186,6 +186,12 @@ class FrameSpec:
         return cls(**data)
 
 
+def _uniform_or_fixed(rng: np.random.Generator, low: float, high: float) -> float:
+    """A uniform draw, or ``low`` without touching ``rng`` when the range is a single value (so recipes
+    that do not randomise a quantity keep the random stream, and their datasets, of earlier versions)."""
+    return float(low) if low == high else float(rng.uniform(low, high))
+
+
 def sample_lights(rng: np.random.Generator, lights, target=(0.0, 0.0, 0.0)) -> list[LightSpec]:
     """Random lights (kinds from ``lights.types``) on the upper hemisphere around ``target``, facing it.
 
@@ -202,7 +208,7 @@ def sample_lights(rng: np.random.Generator, lights, target=(0.0, 0.0, 0.0)) -> l
         out.append(LightSpec(position=(np.asarray(target) + dist * d).tolist(),
                              energy=float(rng.uniform(lights.energy_min, lights.energy_max)),
                              color=(tint / tint.max()).tolist(), kind=kind,
-                             size=float(rng.uniform(lights.size_min, lights.size_max)),
+                             size=_uniform_or_fixed(rng, lights.size_min, lights.size_max),
                              aim=np.asarray(target, float).tolist()))
     return out
 

@@ -116,3 +116,15 @@ def test_paths():
     assert bop_io.model_path("root", 5) == Path("root/models/obj_000005.ply")
     assert bop_io.models_info_path("root") == Path("root/models/models_info.json")
     assert bop_io.camera_path("root") == Path("root/camera.json")
+
+
+def test_split_root_accepts_a_dataset_or_one_of_its_split_folders(tmp_path):
+    from synthgen.bop_io import split_root
+
+    (tmp_path / "models").mkdir()
+    (tmp_path / "train_pbr" / "000000").mkdir(parents=True)
+    (tmp_path / "val" / "000003").mkdir(parents=True)
+    assert split_root(tmp_path) == (tmp_path, "train_pbr")
+    assert split_root(tmp_path / "val") == (tmp_path, "val")
+    assert split_root(tmp_path / "val", "val") == (tmp_path, "val")
+    assert split_root(tmp_path / "nothing") == (tmp_path / "nothing", "train_pbr")  # left for the caller's error

@@ -547,3 +547,18 @@ def test_trimesh_exported_textured_files_with_pillow(builtins, tmp_path, ext):
     assert m.is_textured
     np.testing.assert_array_equal(m.texture, can.texture)
     _assert_same_uv_vertices(m, can, 1e-2)
+
+
+def test_builtin_car_is_an_extra_object_with_front_and_back():
+    from synthgen.models import ModelError
+
+    car = load_models("builtin:car")
+    assert [m.obj_id for m in car] == [1] and car[0].name == "car"
+    again = load_models("builtin:car")[0]
+    np.testing.assert_array_equal(car[0].vertices, again.vertices)
+    V = car[0].vertices
+    # The cabin is set back: more volume above the body towards -x than +x (front and back differ).
+    top = V[V[:, 2] > V[:, 2].min() + 150]
+    assert top[:, 0].mean() < -10
+    with pytest.raises(ModelError, match="unknown built-in object 'bus'"):
+        load_models("builtin:bus")

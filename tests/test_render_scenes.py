@@ -121,7 +121,7 @@ def test_cars_splits_have_the_requested_quadrant_counts(tmp_path):
     assert counts["train_pbr"] == [(0, 3), (1, 3), (2, 3), (3, 1)]
     assert counts["val"] == counts["test"] == [(0, 1), (1, 1), (2, 1), (3, 1)]
     info = json.loads((out / "models" / "models_info.json").read_text())
-    assert abs(info["3"]["diameter"] - 4500) < 1e-3
+    assert list(info) == ["1"] and abs(info["1"]["diameter"] - 4500) < 1e-3
     assert (out / "test" / "000000" / "rgba").is_dir()
 
 
@@ -174,3 +174,23 @@ def test_curriculum_writes_named_splits_of_pose_groups(tmp_path):
             assert g["rotation_deg"] <= 3.0 and np.linalg.norm(g["translation_mm"]) <= 30.0
     meta = json.loads((out / "synthgen_dataset.json").read_text())
     assert meta["splits"] == ["train_uniform", "train_photos", "train_junkshop"]
+
+
+def test_material_jitter_changes_colours_but_not_ground_truth(tmp_path):
+    plain = render(tmp_path / "a", "linemod", *TINY, "num_images=2", "labels.enabled=false")
+    jittered = render(tmp_path / "b", "linemod", *TINY, "num_images=2", "labels.enabled=false",
+                      "materials.hue_jitter=0.5", "materials.value_jitter=0.6", "materials.roughness_min=0.1",
+                      "materials.roughness_max=0.9")
+    for im in (0, 1):
+        name = f"{im:06d}_000000.png"
+        a = cv2.imread(str(plain / "train_pbr/000000/mask" / name), 0)
+        b = cv2.imread(str(jittered / "train_pbr/000000/mask" / name), 0)
+        np.testing.assert_array_equal(a, b)
+        rgb_a = cv2.imread(str(plain / "train_pbr/000000/rgb" / f"{im:06d}.jpg")).astype(float)
+        rgb_b = cv2.imread(str(jittered / "train_pbr/000000/rgb" / f"{im:06d}.jpg")).astype(float)
+        inside = a > 0
+        assert np.abs(rgb_a[inside] - rgb_b[inside]).mean() > 8.0  # the object's colours moved
+        assert np.abs(rgb_a[~inside] - rgb_b[~inside]).mean() < 1.0  # the background did not
+    materials = [shard_json(d, "train_pbr", "synthgen_labels.json")["0"]["materials"][0] for d in (plain, jittered)]
+    assert materials[0]["hue_shift"] == 0.0 and materials[0]["value"] == 1.0
+    assert abs(materials[1]["hue_shift"]) > 0 and materials[1]["value"] != 1.0

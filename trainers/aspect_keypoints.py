@@ -85,6 +85,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from synthgen.bop_io import split_root
 from synthgen.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
 from synthgen.pnp import PNP_METHODS, solve_pnp
 from synthgen.voting import vote_keypoints
@@ -283,7 +284,8 @@ def _validate(cfg, mode: str) -> None:
             split_shards(cfg.data, int(cfg.eval.holdout))
         except (ValueError, FileNotFoundError) as exc:
             raise _UsageError(f"{exc} (or eval.holdout=0 to train on every shard without a final evaluation)") from None
-    need((Path(cfg.data) / "labels").is_dir(), f"{Path(cfg.data) / 'labels'} missing: render with labels.enabled=true")
+    labels = split_root(cfg.data)[0] / "labels"
+    need(labels.is_dir(), f"{labels} missing: render with labels.enabled=true")
 
 
 def _augment_config(section) -> AugmentConfig | None:
@@ -311,7 +313,7 @@ def object_tables(data, obj_ids, aspect: bool = True) -> dict:
     from synthgen.aspects import Aspects
     from synthgen.keypoints import load_keypoints
 
-    data = Path(data)
+    data = split_root(data)[0]  # a split folder (out/cars/val) reads its dataset's labels
     obj_ids = sorted(int(o) for o in obj_ids)
     tab = {"aspect": bool(aspect), "keypoint_set": KEYPOINT_SET[bool(aspect)], "obj_ids": obj_ids,
            "n_aspects": [] if aspect else None, "keypoints": {}, "aspect_dirs": {}, "aspect_R": {}, "centers": {}}

@@ -25,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 from tqdm.auto import tqdm
 
-from synthgen.bop_io import atomic_path
+from synthgen.bop_io import atomic_path, split_root
 
 __all__ = [
     "load_train_config",
@@ -443,6 +443,7 @@ def list_shards(root, split: str = "train_pbr") -> list[int]:
 
     Example: ``list_shards("out/lm")  # [0, 1, 2]``.
     """
+    root, split = split_root(root, split)  # a split folder (out/curriculum/train_photos) works as a root
     folder = Path(root) / split
     if not folder.is_dir():
         raise FileNotFoundError(f"no {split} folder in {root}")
@@ -458,6 +459,7 @@ def split_shards(root, holdout: int = 1, split: str = "train_pbr") -> tuple[list
     Example: ``train, test = split_shards("out/lm", holdout=1)  # ([0, 1, 2], [3])``.
     """
     shards = list_shards(root, split)
+    root, split = split_root(root, split)
     holdout = int(holdout)
     if len(shards) < 2:
         raise ValueError(f"{Path(root) / split}: {len(shards)} shard(s); need at least 2 to hold one out "

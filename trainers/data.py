@@ -41,6 +41,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from synthgen import bop_io
+from synthgen.bop_io import split_root
 from synthgen.backgrounds import PhotoBackgrounds, paste_object, procedural_background
 from synthgen.keypoints import load_keypoints
 
@@ -238,18 +239,6 @@ def _files_by_id(folder: Path, suffixes) -> dict[int, Path]:
             if p.suffix.lower() in suffixes and p.stem.isdigit():
                 out.setdefault(int(p.stem), p)
     return out
-
-
-def split_root(path: Path, split: str) -> tuple[Path, str]:
-    """``(dataset root, split)`` for a root argument: a dataset folder (uses ``split``) or one of its split
-    folders (``out/curriculum/train_junkshop`` -> ``(out/curriculum, "train_junkshop")``).
-
-    Example: ``split_root(Path("out/cars/val"), "train_pbr")  # (Path("out/cars"), "val")``.
-    """
-    path = Path(path)
-    if not (path / split).is_dir() and (path.parent / "models").is_dir() and _shard_ids(path):
-        return path.parent, path.name
-    return path, split
 
 
 class BopShards(Dataset):

@@ -605,13 +605,14 @@ def evaluate(recs: list[dict], dataset, data_root, iou: bool = True) -> dict:
 
     Example: ``res = evaluate(predict(net, loader, lut, dev), test_ds, "out/lm")``.
     """
+    from synthgen.bop_io import split_root
     from synthgen.metrics import evaluate_poses
     from synthgen.models import load_models
 
     obj_ids = sorted({r["obj_id"] for r in recs})
     meshes = {}
     if iou and obj_ids:
-        for m in load_models(Path(data_root) / "models", obj_ids=obj_ids):
+        for m in load_models(split_root(data_root)[0] / "models", obj_ids=obj_ids):
             meshes[m.obj_id] = m
     models = {}
     for o in obj_ids:
