@@ -334,7 +334,10 @@ class FramePlanner:
         distractors = sample_distractors(rng, cfg.distractors, self.models, [obj_id], [0, 0, 0], reach)
         R_w2c, t_w2c = np.asarray(spec.R_w2c), np.asarray(spec.t_w2c)
         cam_pos = -R_w2c.T @ t_w2c
-        target = self._target_geometry(spec.objects)
+        # Occluders are chosen for the group's first pose, so every member of a pose group has the same ones.
+        first = spec if index % cfg.pose_groups.size == 0 else plan_frame(
+            cfg, self.models, self.hulls, group * cfg.pose_groups.size, obj_id=chosen, quadrant=quadrant)
+        target = self._target_geometry(first.objects)
         base = self._prop_geometry(distractors)
         occ_rng = frame_rng(cfg.seed, group, OCCLUDER_STREAM)
         o = cfg.occluders
@@ -396,12 +399,13 @@ class FramePlanner:
                 item.R, item.t = R.tolist(), t.tolist()
                 props.append(item)
         support = tabletop_props(rng)
-        spec = self._camera_spec(index, rng, [0.0, 0.0, 0.0], placements, props, static=support, fit=False)
+        spec = self._camera_spec(index, rng, [0.0, 0.0, 0.0], placements, props, static=support)
         spec.physics = True
         return spec
 
-    def _camera_spec(self, index, rng, look_at, placements, props, static, fit: bool,
-                     R_w2c=None, t_w2c=None, info=None) -> FrameSpec:
+    def _camera_spec(self, index, rng, look_at, placements, props, static, R_w2c=None, t_w2c=None,
+                     info=None) -> FrameSpec:
+        """The frame's spec around a chosen (or, without ``R_w2c``, a fresh shell) camera."""
         cfg = self.cfg
         if R_w2c is None:
             R_w2c, t_w2c, info = shell_camera(rng, cfg.views, look_at, self._quadrant(index))
@@ -428,8 +432,7 @@ class FramePlanner:
         first = targets[0][0]
         center = 0.5 * (first.min(axis=0) + first.max(axis=0))
         R_w2c, t_w2c, info, occluders = self._interior_camera(rng, index, center, placements, targets)
-        return self._camera_spec(index, rng, center, placements, occluders, [], fit=True,
-                                 R_w2c=R_w2c, t_w2c=t_w2c, info=info)
+        return self._camera_spec(index, rng, center, placements, occluders, [], R_w2c=R_w2c, t_w2c=t_w2c, info=info)
 
     def _perturbed(self, spec: FrameSpec, index: int) -> FrameSpec:
         """Pose-group member: the first target moved by a small motion about its centre, all else kept."""

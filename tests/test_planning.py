@@ -191,3 +191,11 @@ def test_interior_occluders_keep_visib_fract_in_range(models):
         spec = planner.plan(i)
         assert 0.3 <= spec.view_info["planned_visib_fract"][0] <= 0.7
         assert [p["role"] for p in spec.props] == ["occluder"]
+
+
+def test_pose_group_members_share_their_occluders(models):
+    planner = planner_for(models, "linemod", "pose_groups.size=3", "occluders.count_min=1", "occluders.count_max=2",
+                          "occluders.visib_min=0.3", "occluders.visib_max=0.8", "distractors.count_max=2")
+    specs = [planner.plan(i) for i in range(3)]
+    assert specs[1].props == specs[0].props == specs[2].props
+    assert specs[1].objects[0].R_m2w != specs[0].objects[0].R_m2w

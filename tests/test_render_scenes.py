@@ -194,3 +194,14 @@ def test_material_jitter_changes_colours_but_not_ground_truth(tmp_path):
     materials = [shard_json(d, "train_pbr", "synthgen_labels.json")["0"]["materials"][0] for d in (plain, jittered)]
     assert materials[0]["hue_shift"] == 0.0 and materials[0]["value"] == 1.0
     assert abs(materials[1]["hue_shift"]) > 0 and materials[1]["value"] != 1.0
+
+
+def test_physics_is_deterministic_whatever_the_number_of_workers(tmp_path):
+    """Frame 2 is rendered after frames 0-1 by one worker, and first by a fresh worker with workers=2."""
+    one = render(tmp_path / "w1", "clutter", *SMALL_3D, "num_images=3", "workers=1")
+    two = render(tmp_path / "w2", "clutter", *SMALL_3D, "num_images=3", "workers=2")
+    for name in ("scene_gt.json", "scene_gt_info.json", "synthgen_labels.json"):
+        assert shard_json(one, "train_pbr", name) == shard_json(two, "train_pbr", name), name
+    for im in range(3):
+        a = (one / "train_pbr/000000/depth" / f"{im:06d}.png").read_bytes()
+        assert a == (two / "train_pbr/000000/depth" / f"{im:06d}.png").read_bytes()
