@@ -31,6 +31,7 @@ from .cli_args import ArgError, OneLineParser
 from . import bop_io
 from .geometry import project_points
 from .wds import list_samples
+from .shards import declared_splits
 
 __all__ = ["pose_statistics", "inplane_from_pose", "instance_labels", "draw_instance", "contact_sheet",
            "distributions_figure", "inspect_dataset", "main"]
@@ -713,7 +714,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default DIR/inspect)")
     parser.add_argument("--images", type=int, default=16, metavar="N", help="images on the contact sheet")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed for picking the images")
-    parser.add_argument("--split", default=DEFAULT_SPLIT, metavar="S")
+    parser.add_argument("--split", default=None, metavar="S",
+                        help="split folder (default: the dataset's first split, usually train_pbr)")
     parser.add_argument("--keypoints", default=None, metavar="SET",
                         help="sidecar keypoint set to draw (default: thesis when present)")
     try:
@@ -724,7 +726,8 @@ def main(argv=None) -> int:
         print(f"synthgen: error: inspect: {exc}", file=sys.stderr)
         return 2
     try:
-        res = inspect_dataset(args.dataset, args.out, n_images=args.images, seed=args.seed, split=args.split,
+        split = args.split or declared_splits(args.dataset)[0]
+        res = inspect_dataset(args.dataset, args.out, n_images=args.images, seed=args.seed, split=split,
                               keypoint_set=args.keypoints)
     except (ValueError, OSError) as exc:
         print(f"synthgen: error: inspect: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",

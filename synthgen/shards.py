@@ -84,6 +84,18 @@ def read_meta(root: Path) -> dict | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
+def declared_splits(root) -> list[str]:
+    """The split folders a synthgen dataset declares in its meta file, else ``["train_pbr"]``.
+
+    Example: ``declared_splits("out/cars")  # ['train_pbr', 'val', 'test']``.
+    """
+    try:
+        meta = read_meta(Path(root))
+    except (OSError, ValueError):
+        meta = None
+    return list((meta or {}).get("splits") or ["train_pbr"])
+
+
 def prepare_output(root: Path, cfg) -> str:
     """Claim ``root`` for ``cfg``; returns "new" or "resume".
 

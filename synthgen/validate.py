@@ -52,6 +52,7 @@ from .bop_io import (
 )
 from .geometry import as_rotation
 from .gt_info import EMPTY_BBOX, GT_INFO_KEYS, bbox_from_mask
+from .shards import declared_splits
 
 __all__ = ["validate_dataset", "main"]
 
@@ -426,20 +427,6 @@ def _validate(root, split: str = "train_pbr", workers: int | None = None):
     return rep.problems, stats
 
 
-def dataset_splits(root) -> list[str]:
-    """The split folders a synthgen dataset declares (``synthgen_dataset.json``), else ``["train_pbr"]``.
-
-    Example: ``dataset_splits("out/cars")  # ['train_pbr', 'val', 'test']``.
-    """
-    meta = Path(root) / "synthgen_dataset.json"
-    if meta.is_file():
-        try:
-            return list(json.loads(meta.read_text()).get("splits") or ["train_pbr"])
-        except (OSError, ValueError):
-            pass
-    return ["train_pbr"]
-
-
 def validate_dataset(root, split: str = "train_pbr") -> list[str]:
     """Every problem found in the BOP dataset at ``root`` (one line each); empty list = valid.
 
@@ -459,7 +446,7 @@ def main(argv=None) -> int:
                     help="split folder to check (default: every split of a synthgen dataset, else train_pbr)")
     args = ap.parse_args(argv)
     problems, stats = [], {"shards": 0, "images": 0, "annotations": 0}
-    for split in [args.split] if args.split else dataset_splits(args.root):
+    for split in [args.split] if args.split else declared_splits(args.root):
         found, counts = _validate(args.root, split)
         problems += found
         stats = {k: stats[k] + counts[k] for k in stats}

@@ -42,6 +42,7 @@ import numpy as np
 from .bop_io import atomic_path
 from .cli_args import ArgError, OneLineParser
 from . import bop_io
+from .shards import declared_splits
 
 __all__ = ["rle_encode", "rle_decode", "list_samples", "export_wds", "main"]
 
@@ -357,7 +358,7 @@ def main(argv=None) -> int:
     parser = OneLineParser(prog="synthgen export-wds", description="Export a BOP split as webdataset tar shards.")
     parser.add_argument("dataset", metavar="DIR")
     parser.add_argument("out", metavar="OUT")
-    parser.add_argument("--split", default="train_pbr")
+    parser.add_argument("--split", default=None, help="split folder (default: the dataset's first split)")
     parser.add_argument("--per-shard", type=int, default=1000, dest="per_shard", metavar="N")
     try:
         args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
@@ -367,7 +368,8 @@ def main(argv=None) -> int:
         print(f"synthgen: error: export-wds: {exc}", file=sys.stderr)
         return 2
     try:
-        summary = export_wds(args.dataset, args.out, split=args.split, max_samples_per_shard=args.per_shard)
+        split = args.split or declared_splits(args.dataset)[0]
+        summary = export_wds(args.dataset, args.out, split=split, max_samples_per_shard=args.per_shard)
     except ValueError as exc:
         print(f"synthgen: error: export-wds: {exc}", file=sys.stderr)
         return 2
