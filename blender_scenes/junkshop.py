@@ -20,7 +20,7 @@ Prop roles:
 Example::
 
     layout = junkshop_layout(seed=3)
-    mesh = props_mesh(layout.props)      # ~100k triangles in world mm
+    mesh = props_mesh(layout.props)      # ~40-55k triangles in world mm
 """
 
 from __future__ import annotations

@@ -194,7 +194,7 @@ class BackgroundsConfig:
     ``dir`` is empty, the embedded procedural clutter generator. ``procedural``: always the generator.
     ``color_match`` in [0, 1] pulls the object's colour statistics towards the background's.
     ``save_object_rgba`` also writes ``rgba/{im_id:06d}.png`` (the object alone, straight alpha)
-    so trainers can paste a new background per sample.
+    so trainers can paste a new background per sample (2D backgrounds only: ignored inside 3D scenes).
     """
 
     kind: str = "uniform"

@@ -70,6 +70,7 @@ def serve(proto, stdin) -> int:
         proto.flush()
 
     scene = models = cfg = photos = object_labels = None
+    keep_rgba = False
     for line in stdin:
         msg = json.loads(line)
         if msg["type"] == "setup":
@@ -85,6 +86,8 @@ def serve(proto, stdin) -> int:
                 object_labels = load_labels(Path(msg["labels_dir"]), list(models))
             if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
                 photos = PhotoBackgrounds(cfg.backgrounds.dir)
+            # An object-only RGBA for re-pasting exists only over a 2D background, not inside a 3D scene.
+            keep_rgba = cfg.backgrounds.save_object_rgba and cfg.scene.kind == "none"
             send(event="ready")
         elif msg["type"] == "render":
             shard_dir = Path(msg["shard_dir"])
@@ -94,7 +97,7 @@ def serve(proto, stdin) -> int:
                 bg = frame_background(cfg.backgrounds, cfg.seed, spec.background_index, spec.width, spec.height,
                                       spec.background_rgb, photos)
                 ann = annotate(spec, rgba, depth_m, index, models, cfg.output.depth_scale, cfg.output.visib_delta_mm,
-                               bg, cfg.backgrounds.color_match, cfg.backgrounds.save_object_rgba, object_labels)
+                               bg, cfg.backgrounds.color_match, keep_rgba, object_labels)
                 frag = write_frame(shard_dir, spec.im_id, ann, cfg.output.jpeg_quality, cfg.output.depth_scale)
                 write_fragment(shard_dir, spec.im_id, frag)
                 send(event="frame", index=spec.index, rss_mb=current_rss_mb())
