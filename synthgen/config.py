@@ -505,7 +505,9 @@ def check_values(cfg: DictConfig) -> None:
              "colours lie in [0, 1]")
     _require(0 <= cfg.backgrounds.color_match <= 1, "backgrounds.color_match", "must lie in [0, 1]")
     if cfg.backgrounds.dir:
-        _require(cfg.backgrounds.kind == "photos", "backgrounds.dir", "needs backgrounds.kind=photos")
+        # With splits, the photo folder serves the splits that use photos (see split_recipe).
+        _require(cfg.backgrounds.kind == "photos" or bool(cfg.splits), "backgrounds.dir",
+                 "needs backgrounds.kind=photos")
         _require(Path(cfg.backgrounds.dir).is_dir(), "backgrounds.dir", f"folder '{cfg.backgrounds.dir}' does not exist")
     _require(1 <= cfg.output.jpeg_quality <= 100, "output.jpeg_quality", "must lie in [1, 100]")
     _require(0 < cfg.labels.theta <= 1, "labels.theta", "must lie in (0, 1]")
@@ -603,6 +605,8 @@ def split_recipe(cfg: DictConfig, name: str) -> DictConfig:
         raise _explain(exc, f"splits.{name}.overrides") from None
     sub.num_images = split.num_images
     sub.output.split = name
+    if sub.backgrounds.kind != "photos":
+        sub.backgrounds.dir = ""  # a recipe-wide photo folder is for the photo splits only
     sub.seed = int(hashlib.sha256(f"{cfg.seed}/{name}".encode()).hexdigest()[:8], 16) % (2**31)
     sub.views.quadrant_weights = list(split.quadrant_weights)
     if sub.scene.blend and sub.scene.kind in ("none", "junkshop"):

@@ -199,3 +199,13 @@ def test_pose_group_members_share_their_occluders(models):
     specs = [planner.plan(i) for i in range(3)]
     assert specs[1].props == specs[0].props == specs[2].props
     assert specs[1].objects[0].R_m2w != specs[0].objects[0].R_m2w
+
+
+def test_a_recipe_wide_photo_folder_serves_the_photo_split_only(tmp_path):
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    cfg = load_recipe("curriculum", [f"backgrounds.dir={photos}"])
+    assert split_recipe(cfg, "train_photos").backgrounds.dir == str(photos)
+    assert split_recipe(cfg, "train_uniform").backgrounds.dir == ""
+    with pytest.raises(RecipeError, match="backgrounds.dir"):
+        load_recipe("linemod", [f"backgrounds.dir={photos}"])  # no splits: uniform + a folder is a mistake
