@@ -111,6 +111,13 @@ def prepare_output(root: Path, cfg) -> str:
         raise OutputError(f"out={root}: exists and is not a folder")
     if meta is None and root.is_dir() and any(root.iterdir()):
         raise OutputError(f"out={root}: folder is not empty and holds no synthgen dataset; choose another out=")
+    if meta is not None and meta.get("fingerprint") == fingerprint and meta.get("synthgen_version") != __version__:
+        if not cfg.overwrite:
+            raise OutputError(
+                f"out={root}: was rendered by synthgen {meta.get('synthgen_version')} (this is {__version__}); "
+                "resuming would mix frames of two renderer versions; choose another out= or pass overwrite=true")
+        shutil.rmtree(root)
+        meta = None
     if meta is not None and meta.get("fingerprint") != fingerprint:
         if not cfg.overwrite:
             raise OutputError(
