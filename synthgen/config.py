@@ -235,6 +235,9 @@ class LabelsConfig:
 @dataclass
 class RenderConfig:
     """Cycles settings. ``region``: render only the object's projected bbox + margin when possible.
+    ``denoise_quality`` (high, balanced, fast) and ``denoise_prefilter`` (accurate, fast, none) tune
+    OpenImageDenoise: balanced + fast prefilter measured 40 % faster per frame than Blender's high +
+    accurate defaults (bench/bench_render.py) with no visible difference at training resolutions.
     ``recycle_after``: restart each Blender worker after this many frames (0: never) to keep memory flat."""
 
     engine: str = "cycles"
@@ -242,6 +245,8 @@ class RenderConfig:
     samples: int = 64
     adaptive_threshold: float = 0.01
     denoise: bool = True
+    denoise_quality: str = "balanced"
+    denoise_prefilter: str = "fast"
     region: bool = True
     region_margin_px: int = 16
     max_bounces: int = 4
@@ -314,6 +319,8 @@ CHOICES = {
     "render.engine": ("cycles",),
     "labels.polyhedron": ("icosahedron", "hull"),
     "render.device": ("cpu", "gpu"),
+    "render.denoise_quality": ("high", "balanced", "fast"),
+    "render.denoise_prefilter": ("accurate", "fast", "none"),
     "objects.selection": ("random", "cycle"),
     "scene.kind": ("none", "tabletop", "junkshop", "blend"),
 }

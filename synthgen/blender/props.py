@@ -12,7 +12,7 @@ import numpy as np
 from mathutils import Matrix
 
 from ..color import srgb_to_linear
-from ..props import PATTERNS, Prop, unit_mesh
+from ..props import Prop, unit_mesh
 
 MM = 0.001
 
@@ -24,75 +24,58 @@ def _attr(nodes, name: str):
     return node
 
 
-def _compare(nodes, links, value_socket, k: int):
-    node = nodes.new("ShaderNodeMath")
-    node.operation = "COMPARE"
-    links.new(value_socket, node.inputs[0])
-    node.inputs[1].default_value = float(k)
-    node.inputs[2].default_value = 0.5
-    return node.outputs[0]
-
-
-def _multiply(nodes, links, a, b):
-    node = nodes.new("ShaderNodeMath")
-    node.operation = "MULTIPLY"
-    links.new(a, node.inputs[0])
-    links.new(b, node.inputs[1])
-    return node.outputs[0]
-
-
-def _add(nodes, links, a, b):
-    node = nodes.new("ShaderNodeMath")
-    node.operation = "ADD"
-    links.new(a, node.inputs[0])
-    links.new(b, node.inputs[1])
-    return node.outputs[0]
-
-
-def prop_material():
-    """The shared material: base colour mixed with a second colour by a checker, noise or stripe pattern
-    (object custom properties ``sg_*`` pick colours, pattern, scale, roughness, metallic, emission).
-
-    Example: ``mat = prop_material()``.
-    """
-    mat = bpy.data.materials.new("synthgen_prop")
-    mat.use_nodes = True
-    nodes, links = mat.node_tree.nodes, mat.node_tree.links
-    bsdf = nodes["Principled BSDF"]
+def _pattern_factor(nodes, links, pattern: str):
+    """Mix factor of ``pattern`` on the prop's own coordinates (repeats per metre), None for plain."""
+    if pattern == "plain":
+        return None
     coords = nodes.new("ShaderNodeTexCoord")
-    size = _attr(nodes, "sg_size_m")
     scaled = nodes.new("ShaderNodeVectorMath")
     scaled.operation = "MULTIPLY"
     links.new(coords.outputs["Object"], scaled.inputs[0])
-    links.new(size.outputs["Vector"], scaled.inputs[1])
+    links.new(_attr(nodes, "sg_size_m").outputs["Vector"], scaled.inputs[1])
     freq = nodes.new("ShaderNodeVectorMath")
     freq.operation = "SCALE"
     links.new(scaled.outputs["Vector"], freq.inputs[0])
     links.new(_attr(nodes, "sg_pattern_scale").outputs["Fac"], freq.inputs["Scale"])
-    checker = nodes.new("ShaderNodeTexChecker")
-    checker.inputs["Scale"].default_value = 1.0
-    noise = nodes.new("ShaderNodeTexNoise")
-    noise.inputs["Scale"].default_value = 1.0
-    wave = nodes.new("ShaderNodeTexWave")
-    wave.inputs["Scale"].default_value = 1.0
-    wave.inputs["Distortion"].default_value = 4.0
-    for tex in (checker, noise, wave):
-        links.new(freq.outputs["Vector"], tex.inputs["Vector"])
-    pattern = _attr(nodes, "sg_pattern").outputs["Fac"]
-    factor = None
-    for k, tex in ((1, checker), (2, noise), (3, wave)):
-        term = _multiply(nodes, links, _compare(nodes, links, pattern, k), tex.outputs["Fac"])
-        factor = term if factor is None else _add(nodes, links, factor, term)
-    mix = nodes.new("ShaderNodeMix")
-    mix.data_type = "RGBA"
-    links.new(factor, mix.inputs["Factor"])
-    links.new(_attr(nodes, "sg_color").outputs["Color"], mix.inputs["A"])
-    links.new(_attr(nodes, "sg_color2").outputs["Color"], mix.inputs["B"])
-    links.new(mix.outputs["Result"], bsdf.inputs["Base Color"])
+    kind = {"checker": "ShaderNodeTexChecker", "noise": "ShaderNodeTexNoise", "stripes": "ShaderNodeTexWave"}[pattern]
+    tex = nodes.new(kind)
+    tex.inputs["Scale"].default_value = 1.0
+    if pattern == "stripes":
+        tex.inputs["Distortion"].default_value = 4.0
+    links.new(freq.outputs["Vector"], tex.inputs["Vector"])
+    return tex.outputs["Fac"]
+
+
+def prop_material(pattern: str = "plain", emissive: bool = False):
+    """A prop material: base colour mixed with a second colour by ``pattern`` (plain, checker, noise,
+    stripes); object custom properties ``sg_*`` give colours, scale, roughness, metallic, emission.
+
+    One material per pattern, so a shading point evaluates only its own texture (all three in one
+    material cost every surface of a room the price of three procedural textures). Only ``emissive``
+    materials link the emission strength: Cycles treats any surface with a linked emission as a possible
+    light, and 50k such triangles made a shop frame 3x slower.
+
+    Example: ``mat = prop_material("stripes")``.
+    """
+    mat = bpy.data.materials.new(f"synthgen_prop_{pattern}" + ("_emissive" if emissive else ""))
+    mat.use_nodes = True
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    bsdf = nodes["Principled BSDF"]
+    color = _attr(nodes, "sg_color").outputs["Color"]
+    factor = _pattern_factor(nodes, links, pattern)
+    if factor is not None:
+        mix = nodes.new("ShaderNodeMix")
+        mix.data_type = "RGBA"
+        links.new(factor, mix.inputs["Factor"])
+        links.new(color, mix.inputs["A"])
+        links.new(_attr(nodes, "sg_color2").outputs["Color"], mix.inputs["B"])
+        color = mix.outputs["Result"]
+    links.new(color, bsdf.inputs["Base Color"])
     links.new(_attr(nodes, "sg_roughness").outputs["Fac"], bsdf.inputs["Roughness"])
     links.new(_attr(nodes, "sg_metallic").outputs["Fac"], bsdf.inputs["Metallic"])
-    links.new(mix.outputs["Result"], bsdf.inputs["Emission Color"])
-    links.new(_attr(nodes, "sg_emission").outputs["Fac"], bsdf.inputs["Emission Strength"])
+    if emissive:
+        links.new(color, bsdf.inputs["Emission Color"])
+        links.new(_attr(nodes, "sg_emission").outputs["Fac"], bsdf.inputs["Emission Strength"])
     return mat
 
 
@@ -113,7 +96,7 @@ class PropBuilder:
 
     def __init__(self, scene, root, model_objects: dict):
         self.scene, self.root, self.model_objects = scene, root, model_objects
-        self.material = None
+        self.materials = {}
         self.meshes = {}
         self.pool: dict[str, list] = {}
         self.static = []
@@ -126,11 +109,15 @@ class PropBuilder:
             mesh.update()
             if shape in ("sphere", "torus") and hasattr(mesh, "shade_smooth"):
                 mesh.shade_smooth()
-            if self.material is None:
-                self.material = prop_material()
-            mesh.materials.append(self.material)
+            mesh.materials.append(self._material("plain", False))
             self.meshes[shape] = mesh
         return self.meshes[shape]
+
+    def _material(self, pattern: str, emissive: bool):
+        key = (pattern, emissive)
+        if key not in self.materials:
+            self.materials[key] = prop_material(pattern, emissive)
+        return self.materials[key]
 
     def _new_object(self, prop: Prop, name: str):
         data = self.model_objects[prop.obj_id].data if prop.shape == "model" else self._mesh(prop.shape)
@@ -141,18 +128,21 @@ class PropBuilder:
         obj.pass_index = 0
         return obj
 
-    @staticmethod
-    def _set(obj, prop: Prop) -> None:
+    def _set(self, obj, prop: Prop) -> None:
         obj.matrix_basis = prop_matrix(prop)
         obj.hide_render = False
         obj.pass_index = 0
         if prop.shape == "model":
             return
+        slot = obj.material_slots[0]
+        slot.link = "OBJECT"
+        material = self._material(prop.pattern, prop.emission > 0)
+        if slot.material != material:
+            slot.material = material
         obj["sg_color"] = [*srgb_to_linear(np.asarray(prop.color, float)).tolist(), 1.0]
         obj["sg_color2"] = [*srgb_to_linear(np.asarray(prop.color2, float)).tolist(), 1.0]
         obj["sg_size_m"] = (np.asarray(prop.scale, float) * MM).tolist()
         obj["sg_pattern_scale"] = float(prop.pattern_scale)
-        obj["sg_pattern"] = float(PATTERNS.index(prop.pattern))
         obj["sg_roughness"] = float(prop.roughness)
         obj["sg_metallic"] = float(prop.metallic)
         obj["sg_emission"] = float(prop.emission)

@@ -109,6 +109,8 @@ class BlenderScene:
         sc.cycles.use_denoising = r.denoise
         if r.denoise:
             sc.cycles.denoiser = "OPENIMAGEDENOISE"
+            sc.cycles.denoising_quality = r.denoise_quality.upper()
+            sc.cycles.denoising_prefilter = r.denoise_prefilter.upper()
         sc.cycles.max_bounces = r.max_bounces
         sc.render.threads_mode = "FIXED"
         sc.render.threads = max(1, threads)
