@@ -513,3 +513,13 @@ def test_make_loader_workers_follow_set_epoch(tiny_dataset):
         orders.append(seen)
     again = make_loader(ds, batch_size=4, num_workers=0, seed=1)
     assert [i for b in again for i in b["index"].tolist()] == orders[0]
+
+
+@pytest.mark.bpy
+def test_a_split_folder_is_accepted_as_a_dataset_root(tiny_dataset):
+    whole = BopShards(tiny_dataset, keypoint_set="thesis")
+    by_split = BopShards(tiny_dataset / "train_pbr", keypoint_set="thesis")
+    assert by_split.roots == [tiny_dataset] and by_split.splits == ["train_pbr"]
+    assert [(r["scene_id"], r["im_id"], r["gt_id"]) for r in by_split.records] == \
+        [(r["scene_id"], r["im_id"], r["gt_id"]) for r in whole.records]
+    assert split_shards(tiny_dataset / "train_pbr") == split_shards(tiny_dataset)
