@@ -10,5 +10,5 @@ occluders: {visib_min: 0.3}
 lights: {count_min: 0, count_max: 2, types: [point, spot, area], energy_min: 20, energy_max: 150, tint: 0.3,
          size_min: 20, size_max: 300, ambient_min: 0.5, ambient_max: 1.5}
 materials: {hue_jitter: 0.02, saturation_jitter: 0.1, value_jitter: 0.1, roughness_min: 0.3, roughness_max: 0.9}
-render: {region: false}
+render: {region: false, auto_exposure: true}
 output: {depth_scale: 0.25}

@@ -38,3 +38,22 @@ def composite_over(rgba_premult_linear: np.ndarray, background_linear: np.ndarra
     alpha = np.clip(rgba_premult_linear[..., 3:4].astype(np.float64), 0.0, 1.0)
     out = rgb + (1.0 - alpha) * np.asarray(background_linear, np.float64)
     return np.round(linear_to_srgb(out) * 255.0).astype(np.uint8)
+
+
+def auto_exposure(rgba_premult_linear: np.ndarray, percentile: float = 97.0, target: float = 0.8,
+                  limits: tuple = (0.25, 4.0)) -> float:
+    """Exposure factor a camera's auto-exposure would pick: the ``percentile`` of linear luminance over
+    the covered pixels is brought to ``target`` (so highlights stop clipping and dim rooms brighten),
+    clamped to ``limits``.
+
+    Example: ``rgba[..., :3] *= auto_exposure(rgba)``.
+    """
+    rgba = np.asarray(rgba_premult_linear)
+    covered = rgba[..., 3] > 0.5
+    if not covered.any():
+        return 1.0
+    luminance = rgba[..., :3][covered].astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722])
+    level = float(np.percentile(luminance, percentile))
+    if level <= 0:
+        return float(limits[1])
+    return float(np.clip(target / level, *limits))

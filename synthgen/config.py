@@ -238,6 +238,9 @@ class RenderConfig:
     ``denoise_quality`` (high, balanced, fast) and ``denoise_prefilter`` (accurate, fast, none) tune
     OpenImageDenoise: balanced + fast prefilter measured 40 % faster per frame than Blender's high +
     accurate defaults (bench/bench_render.py) with no visible difference at training resolutions.
+    ``exposure`` scales the linear render; ``auto_exposure`` also brings the 97th percentile of the
+    rendered pixels' luminance to 0.8 (factor clamped to [0.25, 4], written to the sidecar), as a
+    camera's auto-exposure would: for 3D scenes, whose lamps make some frames blown and others dim.
     ``recycle_after``: restart each Blender worker after this many frames (0: never) to keep memory flat."""
 
     engine: str = "cycles"
@@ -249,6 +252,8 @@ class RenderConfig:
     denoise_prefilter: str = "fast"
     region: bool = True
     region_margin_px: int = 16
+    exposure: float = 1.0
+    auto_exposure: bool = False
     max_bounces: int = 4
     threads: int = 0
     recycle_after: int = 500
@@ -525,6 +530,7 @@ def check_values(cfg: DictConfig) -> None:
     _require(cfg.labels.views >= cfg.labels.n_aspects, "labels.views", "must be >= labels.n_aspects")
     _require(cfg.labels.image_size >= 32, "labels.image_size", "must be >= 32")
     _require(cfg.output.visib_delta_mm >= 0, "output.visib_delta_mm", "must be >= 0")
+    _require(cfg.render.exposure > 0, "render.exposure", "must be > 0")
     _require(cfg.render.adaptive_threshold < 1, "render.adaptive_threshold", "must be < 1 (0 disables)")
     if cfg.objects.obj_ids is not None:
         _require(len(cfg.objects.obj_ids) > 0 and min(cfg.objects.obj_ids) >= 1, "objects.obj_ids",

@@ -335,3 +335,23 @@ def test_match_colors_identity_and_moves_towards_background():
     assert np.array_equal(moved[a == 0], fg[a == 0])  # untouched outside the object
     as_float = match_colors(fg / 255.0, a8, bg, 1.0)
     assert as_float.dtype == np.float64 and np.abs(as_float * 255 - moved).max() <= 3
+
+
+def test_auto_exposure_brings_the_bright_end_to_the_target():
+    from synthgen.color import auto_exposure
+
+    def frame(level, covered=1.0):
+        rgba = np.zeros((40, 50, 4), np.float32)
+        rgba[..., :3] = level
+        rgba[:, : int(50 * covered), 3] = 1.0
+        return rgba
+
+    assert abs(auto_exposure(frame(0.4)) - 2.0) < 1e-6       # dim room: brightened
+    assert abs(auto_exposure(frame(3.2)) - 0.25) < 1e-6      # blown lamp-lit frame: darkened (clamped)
+    assert abs(auto_exposure(frame(1.6)) - 0.5) < 1e-6
+    assert auto_exposure(frame(0.001)) == 4.0                # never more than 4x
+    assert auto_exposure(frame(1.0, covered=0.0)) == 1.0     # nothing rendered: unchanged
+    ramp = frame(0.0)
+    ramp[..., :3] = np.linspace(0, 1, 50)[None, :, None]
+    level = np.percentile(np.tile(np.linspace(0, 1, 50, dtype=np.float32), 40).astype(float), 97)
+    assert abs(auto_exposure(ramp) - 0.8 / level) < 1e-6

@@ -60,6 +60,7 @@ def serve(proto, stdin) -> int:
 
     from ..annotate import annotate, write_frame
     from ..backgrounds import PhotoBackgrounds, frame_background
+    from ..color import auto_exposure
     from ..labels import load_labels
     from ..models import load_models
     from ..sampling import FrameSpec
@@ -94,10 +95,15 @@ def serve(proto, stdin) -> int:
             for frame in msg["frames"]:
                 spec = FrameSpec.from_dict(frame)
                 rgba, depth_m, index = scene.render(spec)
+                exposure = cfg.render.exposure
+                if cfg.render.auto_exposure:
+                    exposure *= auto_exposure(rgba)
+                rgba[..., :3] *= exposure
                 bg = frame_background(cfg.backgrounds, cfg.seed, spec.background_index, spec.width, spec.height,
                                       spec.background_rgb, photos)
                 ann = annotate(spec, rgba, depth_m, index, models, cfg.output.depth_scale, cfg.output.visib_delta_mm,
                                bg, cfg.backgrounds.color_match, keep_rgba, object_labels)
+                ann.labels["exposure"] = float(exposure)
                 frag = write_frame(shard_dir, spec.im_id, ann, cfg.output.jpeg_quality, cfg.output.depth_scale)
                 write_fragment(shard_dir, spec.im_id, frag)
                 send(event="frame", index=spec.index, rss_mb=current_rss_mb())
