@@ -162,7 +162,9 @@ class SceneConfig:
     ``junkshop``: the procedural shop interior (``blender_scenes.junkshop``), targets on support surfaces
     found by ray casting, cameras with a free line of sight. ``blend`` (or ``blend=PATH``, which implies
     it): the same on the user's own .blend file. ``targets_min``..``targets_max`` annotated objects per
-    image (distinct models), ``physics_frames`` simulation steps at 24 fps."""
+    image (distinct models), ``physics_frames`` simulation steps at 24 fps. ``resting_pose``: how targets
+    stand on a support in junkshop/blend scenes: ``upright`` (the model's z up, random yaw) or ``stable``
+    (a stable resting pose on a plane drawn by its probability, e.g. a mug on its side, random yaw)."""
 
     kind: str = "none"
     blend: str = ""
@@ -172,6 +174,7 @@ class SceneConfig:
     drop_radius_mm: float = 200.0
     physics_frames: int = 90
     support_min_normal_z: float = 0.95
+    resting_pose: str = "upright"
 
 
 @dataclass
@@ -328,6 +331,7 @@ CHOICES = {
     "render.denoise_prefilter": ("accurate", "fast", "none"),
     "objects.selection": ("random", "cycle"),
     "scene.kind": ("none", "tabletop", "junkshop", "blend"),
+    "scene.resting_pose": ("upright", "stable"),
 }
 LIGHT_TYPES = ("point", "spot", "area")
 

@@ -273,6 +273,7 @@ class FramePlanner:
         self.K = intrinsics_matrix(cfg.camera)
         self.W, self.H = cfg.camera.width, cfg.camera.height
         self.quadrants = None
+        self._stable = {}
         if len(cfg.views.quadrant_weights):
             groups = -(-cfg.num_images // cfg.pose_groups.size)
             self.quadrants = quadrant_schedule(cfg.seed, list(cfg.views.quadrant_weights), groups)
@@ -462,12 +463,31 @@ class FramePlanner:
             spec.pose_group.update(rotation_deg=angle, translation_mm=move.tolist())
         return spec
 
+    def _resting_rotation(self, rng: np.random.Generator, obj_id: int) -> np.ndarray:
+        """Identity (``scene.resting_pose=upright``: the model's own z up) or a stable resting pose of the
+        model on a plane drawn by its probability (``stable``, trimesh's quasi-static estimate)."""
+        if self.cfg.scene.resting_pose == "upright":
+            return np.eye(3)
+        if obj_id not in self._stable:
+            import trimesh
+
+            model = self.models[obj_id]
+            with np.errstate(invalid="ignore"):  # trimesh takes sqrt of tiny negative numbers on flat hulls
+                transforms, probs = trimesh.poses.compute_stable_poses(
+                    trimesh.Trimesh(model.vertices, model.faces, process=False), n_samples=1, threshold=0.02)
+            probs = np.nan_to_num(np.asarray(probs, float))
+            if not len(transforms) or probs.sum() <= 0:
+                transforms, probs = [np.eye(4)], np.ones(1)
+            self._stable[obj_id] = (np.asarray(transforms)[:, :3, :3], probs / probs.sum())
+        rotations, probs = self._stable[obj_id]
+        return rotations[int(rng.choice(len(probs), p=probs))]
+
     def _place_on_supports(self, rng: np.random.Generator, ids: list) -> list:
         env, placements, taken = self.env, [], []
         for obj_id in ids:
             model = self.models[obj_id]
             for _ in range(200):
-                R = random_yaw(rng)
+                R = random_yaw(rng) @ self._resting_rotation(rng, obj_id)
                 V = np.asarray(model.vertices) @ R.T
                 foot = float(np.linalg.norm(V[:, :2] - 0.5 * (V[:, :2].min(0) + V[:, :2].max(0)), axis=1).max())
                 height = float(V[:, 2].max() - V[:, 2].min())

@@ -209,3 +209,22 @@ def test_a_recipe_wide_photo_folder_serves_the_photo_split_only(tmp_path):
     assert split_recipe(cfg, "train_uniform").backgrounds.dir == ""
     with pytest.raises(RecipeError, match="backgrounds.dir"):
         load_recipe("linemod", [f"backgrounds.dir={photos}"])  # no splits: uniform + a folder is a mistake
+
+
+def test_stable_resting_poses_lie_flat_on_the_support(models):
+    env, _ = table_environment()
+    planner = planner_for(models, "junkshop", "scene.resting_pose=stable", "views.r_min=500", "views.r_max=900",
+                          environment=env)
+    by_id = {m.obj_id: m for m in models}
+    tilted = 0
+    for i in range(12):
+        spec = planner.plan(i)
+        o = spec.objects[0]
+        R = np.asarray(o.R_m2w)
+        V = by_id[o.obj_id].vertices @ R.T + o.t_m2w
+        assert min(abs(V[:, 2].min() - z) for z in (0.0, 700.0, 1000.0)) < 1e-6
+        # Resting, not balanced on a corner: several vertices touch the support.
+        contact = V[V[:, 2] < V[:, 2].min() + 1.0]
+        assert len(contact) >= 3
+        tilted += abs(R[2, 2]) < 0.9  # the model's z axis is not vertical
+    assert tilted >= 1  # some objects lie on their side
