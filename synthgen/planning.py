@@ -34,6 +34,7 @@ MATERIAL_STREAM = 5
 SCENE_STREAM = 6
 QUADRANT_STREAM = 7
 NEAR_MM = 10.0  # Blender's clip_start (camera.clip_start = 0.01 m)
+SECONDARY_MIN_VISIB = 0.1  # further targets of a 3D-scene frame must be at least this visible
 COARSE_SLACK = 0.15  # how far a 1/CHECK_SCALE estimate of visib_fract may be off before it is trusted
 CHECK_SCALE = 4  # visibility checks of 3D scenes run at 1/CHECK_SCALE resolution
 
@@ -433,7 +434,19 @@ class FramePlanner:
         first = targets[0][0]
         center = 0.5 * (first.min(axis=0) + first.max(axis=0))
         R_w2c, t_w2c, info, occluders = self._interior_camera(rng, index, center, placements, targets)
+        placements = self._seen_targets(placements, targets, occluders, R_w2c, t_w2c)
         return self._camera_spec(index, rng, center, placements, occluders, [], R_w2c=R_w2c, t_w2c=t_w2c, info=info)
+
+    def _seen_targets(self, placements, targets, occluders, R_w2c, t_w2c):
+        """The first target and those further targets the camera sees at least ``SECONDARY_MIN_VISIB`` of
+        (a target hidden behind furniture is left out of the frame rather than annotated unseen)."""
+        if len(placements) == 1:
+            return placements
+        others = [(self.env.vertices, self.env.faces)] + self._prop_geometry(occluders)
+        visib = visib_fractions(_scaled_K(self.K, CHECK_SCALE), self.W // CHECK_SCALE, self.H // CHECK_SCALE,
+                                R_w2c, t_w2c, targets, _near_part(others, R_w2c, t_w2c, np.concatenate(
+                                    [V for V, _ in targets])), self.cfg.output.visib_delta_mm)
+        return [placements[0]] + [p for p, v in zip(placements[1:], visib[1:]) if v >= SECONDARY_MIN_VISIB]
 
     def _perturbed(self, spec: FrameSpec, index: int) -> FrameSpec:
         """Pose-group member: the first target moved by a small motion about its centre, all else kept."""

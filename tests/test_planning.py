@@ -228,3 +228,17 @@ def test_stable_resting_poses_lie_flat_on_the_support(models):
         assert len(contact) >= 3
         tilted += abs(R[2, 2]) < 0.9  # the model's z axis is not vertical
     assert tilted >= 1  # some objects lie on their side
+
+
+def test_hidden_secondary_targets_are_left_out(models):
+    env, _ = table_environment()
+    planner = planner_for(models, "junkshop", "scene.targets_min=3", "scene.targets_max=3", "views.r_min=500",
+                          "views.r_max=900", environment=env)
+    from synthgen.planning import CHECK_SCALE, SECONDARY_MIN_VISIB, _scaled_K
+
+    for i in range(6):
+        spec = planner.plan(i)
+        targets = planner._target_geometry(spec.objects)
+        visib = visib_fractions(_scaled_K(planner.K, CHECK_SCALE), planner.W // CHECK_SCALE, planner.H // CHECK_SCALE,
+                                spec.R_w2c, spec.t_w2c, targets, [(env.vertices, env.faces)], 15.0)
+        assert all(v >= SECONDARY_MIN_VISIB - 1e-9 for v in visib[1:]), visib
