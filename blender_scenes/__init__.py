@@ -1,6 +1,8 @@
-"""Scene builders for recipes (Python run inside the Blender worker).
+"""Scene builders for recipes: pure-Python layouts of :class:`synthgen.props.Prop` (no bpy).
 
-The single-object recipes (``linemod``, ``voc``) need no builder: ``synthgen.blender.scene`` poses
-the object, camera and lights itself. The cluttered-scene builders of the scenes issue (tabletop
-physics clutter, the procedural ``junkshop`` interior, user ``.blend`` files) will live here.
+A builder returns a :class:`synthgen.props.SceneLayout` (props, lamps, free room box); the Blender layer
+(``synthgen.blender.props``) builds exactly those triangles and the planner ray casts and z-buffers the
+same geometry. ``junkshop.junkshop_layout`` is the procedural shop interior of ``recipe=junkshop``; the
+tabletop of ``recipe=clutter`` is small enough to live in ``synthgen.planning.tabletop_props``; a user's
+``.blend`` (``scene.blend=PATH``) needs no builder.
 """
