@@ -14,7 +14,7 @@ splits:
   train_photos: {num_images: 99, overrides: [backgrounds.kind=photos]}
   train_junkshop:
     num_images: 99
-    overrides: [scene.kind=junkshop, scene.resting_pose=stable, render.region=false, views.r_min=450, views.r_max=1200, views.elevation_min=5,
+    overrides: [scene.kind=junkshop, scene.resting_pose=stable, scene.layouts=3, render.region=false, views.r_min=450, views.r_max=1200, views.elevation_min=5,
                 views.elevation_max=60, views.inplane_rot_max=15, occluders.count_max=1, occluders.visib_min=0.3,
                 lights.count_min=0, lights.ambient_min=0.5, lights.ambient_max=1.5,
                 output.depth_scale=0.25, render.auto_exposure=true]

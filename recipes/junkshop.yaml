@@ -4,7 +4,7 @@
 extends: linemod
 name: junkshop
 description: LINEMOD-style objects on shelves and tables of a cluttered shop interior (procedural, or scene.blend=PATH)
-scene: {kind: junkshop, targets_min: 1, targets_max: 3, resting_pose: stable}
+scene: {kind: junkshop, targets_min: 1, targets_max: 3, resting_pose: stable, layouts: 3}
 views: {r_min: 450, r_max: 1200, elevation_min: 5, elevation_max: 60, inplane_rot_max: 15, lookat_jitter_mm: 40}
 occluders: {visib_min: 0.3}
 lights: {count_min: 0, count_max: 2, types: [point, spot, area], energy_min: 20, energy_max: 150, tint: 0.3,

@@ -130,7 +130,8 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
     }
     labels = {"view": spec.view_info, "background_rgb": spec.background_rgb, "ambient": spec.ambient,
               "lights": [vars(l) if not isinstance(l, dict) else l for l in spec.lights]}
-    labels["materials"] = [o.material for o in spec.objects]  # per gt_id: hue/saturation/value/roughness/specular
+    labels["materials"] = [o.material for o in spec.objects]
+    labels["layout"] = spec.layout  # which procedural interior (scene.layouts) the frame is in; 0 otherwise  # per gt_id: hue/saturation/value/roughness/specular
     if spec.pose_group:
         labels["pose_group"] = spec.pose_group
     if spec.props:

@@ -162,13 +162,16 @@ class SceneConfig:
     ``junkshop``: the procedural shop interior (``blender_scenes.junkshop``), targets on support surfaces
     found by ray casting, cameras with a free line of sight. ``blend`` (or ``blend=PATH``, which implies
     it): the same on the user's own .blend file. ``targets_min``..``targets_max`` annotated objects per
-    image (distinct models), ``physics_frames`` simulation steps at 24 fps. ``resting_pose``: how targets
+    image (distinct models), ``physics_frames`` simulation steps at 24 fps. ``layouts``: how many
+    procedural interiors (seeds ``layout_seed``, ``layout_seed + 1``...) the frames cycle through, one per
+    pose group in turn, so a network does not learn one room. ``resting_pose``: how targets
     stand on a support in junkshop/blend scenes: ``upright`` (the model's z up, random yaw) or ``stable``
     (a stable resting pose on a plane drawn by its probability, e.g. a mug on its side, random yaw)."""
 
     kind: str = "none"
     blend: str = ""
     layout_seed: int = 0
+    layouts: int = 1
     targets_min: int = 1
     targets_max: int = 1
     drop_radius_mm: float = 200.0
@@ -586,6 +589,7 @@ def _check_scene_values(cfg: DictConfig) -> None:
              "several targets per image need a 3D scene (scene.kind=tabletop, junkshop or blend)")
     _require(sc.kind != "tabletop" or cfg.pose_groups.size == 1, "pose_groups.size",
              "pose groups need a scene without physics (scene.kind=none, junkshop or blend)")
+    _require(sc.layouts >= 1, "scene.layouts", "must be >= 1")
     _require(sc.physics_frames >= 1, "scene.physics_frames", "must be >= 1")
     _require(0 < sc.support_min_normal_z <= 1, "scene.support_min_normal_z", "must lie in (0, 1]")
     _require(cfg.objects.diameter_mm >= 0, "objects.diameter_mm", "must be >= 0 (0 keeps the models' size)")

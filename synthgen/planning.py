@@ -270,7 +270,9 @@ class FramePlanner:
         self.cfg = cfg
         self.models = {m.obj_id: m for m in models}
         self.hulls = hulls
-        self.env = environment
+        # One environment, or several (procedural interiors the pose groups cycle through).
+        self.envs = environment if isinstance(environment, (list, tuple)) else [environment]
+        self.env = self.envs[0]
         self.K = intrinsics_matrix(cfg.camera)
         self.W, self.H = cfg.camera.width, cfg.camera.height
         self.quadrants = None
@@ -424,8 +426,10 @@ class FramePlanner:
 
     # -- targets on the support surfaces of a 3D interior ------------------------------------------------
     def _plan_interior(self, index: int) -> FrameSpec:
-        cfg, env = self.cfg, self.env
         group = self._group(index)
+        layout = group % len(self.envs)
+        self.env = self.envs[layout]  # the helpers below plan inside this frame's interior
+        cfg = self.cfg
         rng = frame_rng(cfg.seed, group, PROPS_STREAM)
         n = int(rng.integers(cfg.scene.targets_min, min(cfg.scene.targets_max, len(self.models)) + 1))
         ids = self._target_ids(rng, index, n)
@@ -435,7 +439,9 @@ class FramePlanner:
         center = 0.5 * (first.min(axis=0) + first.max(axis=0))
         R_w2c, t_w2c, info, occluders = self._interior_camera(rng, index, center, placements, targets)
         placements = self._seen_targets(placements, targets, occluders, R_w2c, t_w2c)
-        return self._camera_spec(index, rng, center, placements, occluders, [], R_w2c=R_w2c, t_w2c=t_w2c, info=info)
+        spec = self._camera_spec(index, rng, center, placements, occluders, [], R_w2c=R_w2c, t_w2c=t_w2c, info=info)
+        spec.layout = layout
+        return spec
 
     def _seen_targets(self, placements, targets, occluders, R_w2c, t_w2c):
         """The first target and those further targets the camera sees at least ``SECONDARY_MIN_VISIB`` of

@@ -113,10 +113,10 @@ def execute(cfg, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame, plan
 
 
 def scene_environment(cfg, models_by_id: dict):
-    """The planning view (:class:`~synthgen.planning.Environment`) of the recipe's 3D scene, or None.
+    """The planning views (:class:`~synthgen.planning.Environment`) of the recipe's 3D scene, or None.
 
-    ``junkshop`` builds the procedural layout; ``blend`` exports the .blend's triangles once (cached by
-    file content) through a Blender subprocess.
+    ``junkshop`` builds ``scene.layouts`` procedural layouts (a list); ``blend`` exports the .blend's
+    triangles once (cached by file content) through a Blender subprocess.
 
     Example: ``env = scene_environment(load_recipe("junkshop"), models_by_id)``.
     """
@@ -126,8 +126,8 @@ def scene_environment(cfg, models_by_id: dict):
     if kind == "junkshop":
         from blender_scenes.junkshop import junkshop_layout
 
-        layout = junkshop_layout(cfg.scene.layout_seed)
-        return make_environment(layout, cfg.scene.layout_seed, cfg.scene.support_min_normal_z)
+        seeds = [cfg.scene.layout_seed + k for k in range(cfg.scene.layouts)]
+        return [make_environment(junkshop_layout(seed), seed, cfg.scene.support_min_normal_z) for seed in seeds]
     if kind == "blend":
         from .blend_scene import blend_layout
 
@@ -154,7 +154,8 @@ def split_jobs(cfg, models: list, hulls: dict) -> list[SplitJob]:
     recipes = [split_recipe(cfg, name) for name in cfg.splits] if cfg.splits else [cfg]
     environments, jobs = {}, []
     for sub in recipes:
-        key = (sub.scene.kind, sub.scene.layout_seed, sub.scene.blend, sub.scene.support_min_normal_z)
+        key = (sub.scene.kind, sub.scene.layout_seed, sub.scene.layouts, sub.scene.blend,
+               sub.scene.support_min_normal_z)
         if key not in environments:
             environments[key] = scene_environment(sub, models_by_id)
         planner = FramePlanner(sub, models, hulls, environments[key])

@@ -172,6 +172,7 @@ class FrameSpec:
     pose_group: dict = field(default_factory=dict)
     props: list = field(default_factory=list)
     physics: bool = False
+    layout: int = 0
 
     def to_dict(self) -> dict:
         """JSON-ready dict. Example: ``json.dumps(spec.to_dict())``."""

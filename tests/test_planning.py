@@ -242,3 +242,19 @@ def test_hidden_secondary_targets_are_left_out(models):
         visib = visib_fractions(_scaled_K(planner.K, CHECK_SCALE), planner.W // CHECK_SCALE, planner.H // CHECK_SCALE,
                                 spec.R_w2c, spec.t_w2c, targets, [(env.vertices, env.faces)], 15.0)
         assert all(v >= SECONDARY_MIN_VISIB - 1e-9 for v in visib[1:]), visib
+
+
+def test_pose_groups_cycle_through_the_interiors(models):
+    env_a, _ = table_environment()
+    env_b, (pts, radius, clearance) = table_environment()
+    floor = np.abs(pts[:, 2]) < 1e-6  # the second interior offers only its floor as support
+    env_b.support_points, env_b.free_radius, env_b.clearance = pts[floor], radius[floor], clearance[floor]
+    planner = planner_for(models, "junkshop", "pose_groups.size=2", "views.r_min=500", "views.r_max=900",
+                          environment=[env_a, env_b])
+    specs = [planner.plan(i) for i in range(8)]
+    assert [s.layout for s in specs] == [0, 0, 1, 1, 0, 0, 1, 1]
+    for s in specs:
+        if s.layout == 1:  # planned in the second interior: on its (floor-only) supports
+            o = s.objects[0]
+            V = {m.obj_id: m for m in models}[o.obj_id].vertices @ np.asarray(o.R_m2w).T + o.t_m2w
+            assert abs(V[:, 2].min()) < 1e-6

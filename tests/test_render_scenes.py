@@ -132,6 +132,8 @@ def test_junkshop_targets_sit_in_the_interior_and_are_visible(tmp_path):
         assert entries[0]["visib_fract"] >= 0.2 and entries[0]["px_count_visib"] > 50
     depth = cv2.imread(str(out / "train_pbr/000000/depth/000000.png"), cv2.IMREAD_UNCHANGED)
     assert (depth > 0).mean() > 0.95  # the interior fills the frame: depth everywhere
+    labels = shard_json(out, "train_pbr", "synthgen_labels.json")
+    assert [labels[str(i)]["layout"] for i in range(2)] == [0, 1]  # recipe: scene.layouts=3, one per frame
 
 
 def test_user_blend_scene(tmp_path):

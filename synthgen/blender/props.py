@@ -148,12 +148,17 @@ class PropBuilder:
         obj["sg_emission"] = float(prop.emission)
 
     def build_static(self, props: list) -> list:
-        """Create objects for a static scene (built once). Example: ``builder.build_static(layout.props)``."""
-        for i, prop in enumerate(props):
-            obj = self._new_object(prop, f"synthgen_static_{i}")
+        """Create the objects of a static scene (built once) and return them.
+
+        Example: ``room = builder.build_static(layout.props)``.
+        """
+        created = []
+        for prop in props:
+            obj = self._new_object(prop, f"synthgen_static_{len(self.static)}")
             self._set(obj, prop)
             self.static.append(obj)
-        return self.static
+            created.append(obj)
+        return created
 
     def place(self, props: list) -> list:
         """Show exactly ``props`` this frame (pooled objects, grown on demand); returns their objects in order.

@@ -66,7 +66,7 @@ class BlenderScene:
         rgba, depth_m, index = scene.render(spec)
     """
 
-    def __init__(self, cfg, models: list, threads: int, max_lights: int | None = None, layout=None):
+    def __init__(self, cfg, models: list, threads: int, max_lights: int | None = None, layouts=()):
         kind = cfg.scene.kind
         if kind == "blend":
             bpy.ops.wm.open_mainfile(filepath=str(Path(cfg.scene.blend).resolve()))
@@ -88,11 +88,16 @@ class BlenderScene:
         self.objects = {m.obj_id: self._add_model(m) for m in models}
         self.lights = [self._add_light(i) for i in range(max_lights or cfg.lights.count_max)]
         self.props = PropBuilder(self.scene, self.root, self.objects)
-        self.layout = layout
-        if layout is not None:
-            self.props.build_static([Prop.from_dict(p) if isinstance(p, dict) else p for p in layout.props])
+        # Static interiors, all built once; each frame shows one (``spec.layout``) and hides the others.
+        self.layouts = list(layouts)
+        self.layout_objects = []
+        for k, layout in enumerate(self.layouts):
+            objects = self.props.build_static([Prop.from_dict(p) if isinstance(p, dict) else p for p in layout.props])
             for i, light in enumerate(layout.lights):
-                self._pose_light(self._add_light(f"layout_{i}"), LightSpec(**light))
+                lamp = self._add_light(f"layout_{k}_{i}")
+                self._pose_light(lamp, LightSpec(**light))
+                objects.append(lamp)
+            self.layout_objects.append(objects)
 
     # -- one-time setup -------------------------------------------------------------------------
     def _configure_render(self, threads: int) -> None:
@@ -254,13 +259,16 @@ class BlenderScene:
             obj.pass_index = gt_id + 1
             self._jitter_material(obj, placement.material)
         self.props.place([Prop.from_dict(p) for p in spec.props])
+        for k, objects in enumerate(self.layout_objects):
+            for obj in objects:
+                obj.hide_render = k != spec.layout
         for light, spec_light in zip(self.lights, spec.lights + [None] * len(self.lights)):
             light.hide_render = spec_light is None
             if spec_light is not None:
                 self._pose_light(light, spec_light)
         if self.world_bg is not None:
             self.world_bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-            strength = spec.ambient if self.layout is None else self.layout.world_strength * spec.ambient
+            strength = spec.ambient if not self.layouts else self.layouts[spec.layout].world_strength * spec.ambient
             self.world_bg.inputs["Strength"].default_value = strength
         self._set_region(spec)
         self.scene.cycles.seed = spec.render_seed

@@ -77,12 +77,12 @@ def serve(proto, stdin) -> int:
         if msg["type"] == "setup":
             cfg = OmegaConf.create(msg["recipe"])
             models = {m.obj_id: m for m in load_models(msg["models_dir"])}
-            layout = None
+            layouts = []
             if cfg.scene.kind == "junkshop":
                 from blender_scenes.junkshop import junkshop_layout
 
-                layout = junkshop_layout(cfg.scene.layout_seed)
-            scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"], layout=layout)
+                layouts = [junkshop_layout(cfg.scene.layout_seed + k) for k in range(cfg.scene.layouts)]
+            scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"], layouts=layouts)
             if msg.get("labels_dir"):
                 object_labels = load_labels(Path(msg["labels_dir"]), list(models))
             if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
