@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from synthgen.config import load_recipe, split_recipe  # noqa: E402
+from synthgen.config import load_recipe  # noqa: E402
 from synthgen.models import load_models, rescale_to_diameter  # noqa: E402
 from synthgen.render import hull_vertices, render_dataset, split_jobs  # noqa: E402
 

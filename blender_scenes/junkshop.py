@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from synthgen.geometry import rotation_about_axis
-from synthgen.props import Prop, SceneLayout, random_material, unit_mesh
+from synthgen.props import Prop, SceneLayout, prop_local_mesh, random_material
 from synthgen.sampling import LightSpec
 
 WALL_MM = 100.0  # thickness of the floor, walls and ceiling boxes
@@ -50,7 +50,7 @@ def _yaw(angle: float) -> np.ndarray:
 
 def _vertices(prop: Prop) -> np.ndarray:
     """World-frame vertices of a primitive prop. Example: ``_vertices(p).min(0)``."""
-    V = np.asarray(unit_mesh(prop.shape).vertices, float) * np.asarray(prop.scale, float)
+    V, _ = prop_local_mesh(prop)
     return V @ np.asarray(prop.R, float).T + np.asarray(prop.t, float)
 
 

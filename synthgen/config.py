@@ -457,6 +457,23 @@ def _first_leaf(section: str) -> str:
     return next(k for k in all_keys() if k.startswith(section + ".")).split(".")[-1]
 
 
+def _merge_overrides(cfg: DictConfig, overrides, origin: str) -> DictConfig:
+    """``cfg`` with dotted ``key=value`` overrides merged in; bad keys (``splits.NAME.*`` checked against
+    ``cfg``'s splits) or values raise :class:`RecipeError`."""
+    _check_override_keys(overrides)
+    _check_split_overrides(overrides, list(cfg.splits))
+    try:
+        return OmegaConf.merge(cfg, parse_overrides(list(overrides)))
+    except OmegaConfBaseException as exc:
+        raise _explain(exc, origin) from None
+
+
+def _imply_scene_kind(cfg: DictConfig) -> None:
+    """``scene.blend=PATH`` means the user's scene replaces ours (none or the procedural junk shop)."""
+    if cfg.scene.blend and cfg.scene.kind in ("none", "junkshop"):
+        cfg.scene.kind = "blend"
+
+
 def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
     """Load, merge, override and validate a recipe; returns a read-only typed config.
 
@@ -468,18 +485,12 @@ def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
             cfg = OmegaConf.merge(cfg, OmegaConf.create(data))
         except OmegaConfBaseException as exc:
             raise _explain(exc, f"recipe {path.name}") from None
-    _check_override_keys(overrides)
-    _check_split_overrides(overrides, list(cfg.splits))
-    try:
-        cfg = OmegaConf.merge(cfg, parse_overrides(list(overrides)))
-    except OmegaConfBaseException as exc:
-        raise _explain(exc, "override") from None
+    cfg = _merge_overrides(cfg, overrides, "override")
     if OmegaConf.is_missing(cfg, "name"):
         cfg.name = Path(name).stem
     if not cfg.out:
         cfg.out = str(Path("out") / cfg.name)
-    if cfg.scene.blend and cfg.scene.kind in ("none", "junkshop"):  # the user's scene replaces ours
-        cfg.scene.kind = "blend"
+    _imply_scene_kind(cfg)
     check_values(cfg)
     for split in cfg.splits:
         split_recipe(cfg, split)
@@ -571,7 +582,7 @@ def _check_scene_values(cfg: DictConfig) -> None:
                  f"needs {lo_ok} <= materials.{low} <= materials.{high} <= {hi_ok}")
     for section in ("distractors", "occluders"):
         c = cfg[section]
-        _require(0 <= c.count_min <= c.count_max, f"{section}.count_min", f"needs 0 <= count_min <= count_max")
+        _require(0 <= c.count_min <= c.count_max, f"{section}.count_min", "needs 0 <= count_min <= count_max")
         _require(0 < c.size_min <= c.size_max, f"{section}.size_min", "needs 0 < size_min <= size_max")
     o = cfg.occluders
     _require(0 <= o.visib_min <= o.visib_max <= 1, "occluders.visib_min", "needs 0 <= visib_min <= visib_max <= 1")
@@ -618,20 +629,15 @@ def split_recipe(cfg: DictConfig, name: str) -> DictConfig:
     split = cfg.splits[name]
     base = OmegaConf.to_container(cfg, resolve=True)
     base["splits"] = {}
-    sub = OmegaConf.merge(OmegaConf.structured(Recipe), base)
-    _check_override_keys(split.overrides)
-    try:
-        sub = OmegaConf.merge(sub, parse_overrides(list(split.overrides)))
-    except OmegaConfBaseException as exc:
-        raise _explain(exc, f"splits.{name}.overrides") from None
+    sub = _merge_overrides(OmegaConf.merge(OmegaConf.structured(Recipe), base), split.overrides,
+                           f"splits.{name}.overrides")
     sub.num_images = split.num_images
     sub.output.split = name
     if sub.backgrounds.kind != "photos":
         sub.backgrounds.dir = ""  # a recipe-wide photo folder is for the photo splits only
     sub.seed = int(hashlib.sha256(f"{cfg.seed}/{name}".encode()).hexdigest()[:8], 16) % (2**31)
     sub.views.quadrant_weights = list(split.quadrant_weights)
-    if sub.scene.blend and sub.scene.kind in ("none", "junkshop"):
-        sub.scene.kind = "blend"
+    _imply_scene_kind(sub)
     check_values(sub)
     OmegaConf.set_readonly(sub, True)
     return sub

@@ -20,13 +20,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import compose, look_at_rotation, project_points, rotation_about_axis
+from .geometry import project_points
 from .gt_info import visib_mask
 from .props import Prop, SceneLayout, bounding_radius, muted_material, prop_local_mesh, props_mesh, \
     random_material, random_primitive, random_rotation, random_yaw
 from .raster import clip_near, rasterize
-from .sampling import PERTURB_STREAM, FrameSpec, LightSpec, ObjectPlacement, SamplingError, fits_in_image, frame_rng, \
-    intrinsics_matrix, plan_frame, projected_bbox, render_region, random_small_motion, sample_directions, sample_lights, sample_radius
+from .sampling import PERTURB_STREAM, FrameSpec, ObjectPlacement, SamplingError, fits_in_image, frame_rng, \
+    intrinsics_matrix, plan_frame, projected_bbox, quadrant_azimuths, random_small_motion, render_region, \
+    sample_lights, shell_camera
 
 PROPS_STREAM = 3
 OCCLUDER_STREAM = 4
@@ -104,10 +105,10 @@ def sample_distractors(rng: np.random.Generator, distractors, models_by_id: dict
 
 
 def sample_occluders(rng: np.random.Generator, occluders, cam_pos, target_center, target_diameter: float,
-                     K, R_w2c) -> list[Prop]:
+                     R_w2c) -> list[Prop]:
     """Occluders on the camera-target segment, offset sideways so they cover part of the target.
 
-    Example: ``sample_occluders(rng, cfg.occluders, cam, [0, 0, 0], 150.0, K, R_w2c)``.
+    Example: ``sample_occluders(rng, cfg.occluders, cam, [0, 0, 0], 150.0, R_w2c)``.
     """
     cam_pos, target_center = np.asarray(cam_pos, float), np.asarray(target_center, float)
     n = int(rng.integers(occluders.count_min, occluders.count_max + 1))
@@ -275,6 +276,8 @@ class FramePlanner:
         self.env = self.envs[0]
         self.K = intrinsics_matrix(cfg.camera)
         self.W, self.H = cfg.camera.width, cfg.camera.height
+        # Camera of the 1/CHECK_SCALE visibility checks: (K, width, height).
+        self.coarse = (_scaled_K(self.K, CHECK_SCALE), self.W // CHECK_SCALE, self.H // CHECK_SCALE)
         self.quadrants = None
         self._stable = {}
         if len(cfg.views.quadrant_weights):
@@ -295,6 +298,14 @@ class FramePlanner:
             rest = [i for i in ids if i != ids[first]]
             return [ids[first]] + [int(i) for i in rng.permutation(rest)[: n - 1]]
         return [int(i) for i in rng.permutation(ids)[:n]]
+
+    def _shell_camera(self, rng: np.random.Generator, index: int, look_at):
+        """A shell camera around ``look_at`` in the image's quadrant (recorded in ``info``), no fit check."""
+        quadrant = self._quadrant(index)
+        R_w2c, t_w2c, info = shell_camera(rng, self.cfg.views, look_at, quadrant_azimuths(quadrant))
+        if quadrant is not None:
+            info["quadrant"] = quadrant
+        return R_w2c, t_w2c, info
 
     def _materials(self, index: int, n: int) -> list[dict]:
         rng = frame_rng(self.cfg.seed, self._group(index), MATERIAL_STREAM)
@@ -345,9 +356,9 @@ class FramePlanner:
         base = self._prop_geometry(distractors)
         occ_rng = frame_rng(cfg.seed, group, OCCLUDER_STREAM)
         o = cfg.occluders
-        Ks, w, h = _scaled_K(self.K, CHECK_SCALE), self.W // CHECK_SCALE, self.H // CHECK_SCALE
+        Ks, w, h = self.coarse
         for attempt in range(1, o.max_tries + 1):
-            occluders = sample_occluders(occ_rng, o, cam_pos, [0, 0, 0], diameter, self.K, R_w2c)
+            occluders = sample_occluders(occ_rng, o, cam_pos, [0, 0, 0], diameter, R_w2c)
             others = base + self._prop_geometry(occluders)
             # A coarse look rejects most draws cheaply; the decision itself is taken at full resolution.
             coarse = visib_fractions(Ks, w, h, R_w2c, t_w2c, target, others, cfg.output.visib_delta_mm)
@@ -412,7 +423,7 @@ class FramePlanner:
         """The frame's spec around a chosen (or, without ``R_w2c``, a fresh shell) camera."""
         cfg = self.cfg
         if R_w2c is None:
-            R_w2c, t_w2c, info = shell_camera(rng, cfg.views, look_at, self._quadrant(index))
+            R_w2c, t_w2c, info = self._shell_camera(rng, index, look_at)
         lights = sample_lights(rng, cfg.lights, look_at)
         return FrameSpec(
             index=index, shard=index // cfg.frames_per_shard, im_id=index % cfg.frames_per_shard,
@@ -449,8 +460,7 @@ class FramePlanner:
         if len(placements) == 1:
             return placements
         others = [(self.env.vertices, self.env.faces)] + self._prop_geometry(occluders)
-        visib = visib_fractions(_scaled_K(self.K, CHECK_SCALE), self.W // CHECK_SCALE, self.H // CHECK_SCALE,
-                                R_w2c, t_w2c, targets, _near_part(others, R_w2c, t_w2c, np.concatenate(
+        visib = visib_fractions(*self.coarse, R_w2c, t_w2c, targets, _near_part(others, R_w2c, t_w2c, np.concatenate(
                                     [V for V, _ in targets])), self.cfg.output.visib_delta_mm)
         return [placements[0]] + [p for p, v in zip(placements[1:], visib[1:]) if v >= SECONDARY_MIN_VISIB]
 
@@ -533,11 +543,10 @@ class FramePlanner:
     def _interior_camera(self, rng, index, center, placements, targets):
         cfg, env = self.cfg, self.env
         lo, hi = np.asarray(env.layout.room_min) + 100.0, np.asarray(env.layout.room_max) - 100.0
-        Ks = _scaled_K(self.K, CHECK_SCALE)
-        w, h = self.W // CHECK_SCALE, self.H // CHECK_SCALE
+        Ks, w, h = self.coarse
         need = max(cfg.occluders.visib_min, 0.3)
         for attempt in range(1, cfg.views.max_tries + 1):
-            R_w2c, t_w2c, info = shell_camera(rng, cfg.views, center, self._quadrant(index))
+            R_w2c, t_w2c, info = self._shell_camera(rng, index, center)
             cam = -R_w2c.T @ t_w2c
             if np.any(cam < lo) or np.any(cam > hi):
                 continue
@@ -565,10 +574,9 @@ class FramePlanner:
         V0 = target[0]
         center = 0.5 * (V0.min(0) + V0.max(0))
         diameter = float(np.linalg.norm(V0.max(0) - V0.min(0)))
-        Ks = _scaled_K(self.K, CHECK_SCALE)
-        w, h = self.W // CHECK_SCALE, self.H // CHECK_SCALE
+        Ks, w, h = self.coarse
         for _ in range(o.max_tries):
-            occluders = sample_occluders(rng, o, cam, center, diameter, self.K, R_w2c)
+            occluders = sample_occluders(rng, o, cam, center, diameter, R_w2c)
             v = visib_fractions(Ks, w, h, R_w2c, t_w2c, [target], others + self._prop_geometry(occluders),
                                 self.cfg.output.visib_delta_mm)
             if _in_range(v, max(o.visib_min, 0.05), o.visib_max):
@@ -586,27 +594,6 @@ def _near_part(meshes: list, R_w2c, t_w2c, target_vertices) -> list:
         if keep.any():
             out.append((V, F[keep]))
     return out
-
-
-def shell_camera(rng: np.random.Generator, views, look_at, quadrant=None):
-    """A camera on the shell around ``look_at`` (no fit check): ``(R_w2c, t_w2c, info)``.
-
-    Example: ``R, t, info = shell_camera(rng, cfg.views, [0, 0, 0])``.
-    """
-    az_lo, az_hi = (views.azimuth_min, views.azimuth_max) if quadrant is None else (90.0 * quadrant, 90.0 * quadrant + 90.0)
-    direction = sample_directions(rng, 1, views.elevation_min, views.elevation_max, az_lo, az_hi,
-                                  views.direction_sampling)[0]
-    radius = sample_radius(rng, views.r_min, views.r_max, views.radius_sampling)
-    look_at = np.asarray(look_at, float)
-    jitter = rng.uniform(-1.0, 1.0, 3) * views.lookat_jitter_mm
-    inplane = rng.uniform(-views.inplane_rot_max, views.inplane_rot_max)
-    cam = look_at + radius * direction
-    R_w2c = rotation_about_axis([0, 0, 1], np.deg2rad(inplane)) @ look_at_rotation(cam, look_at + jitter)
-    info = {"distance": radius, "elevation": float(np.rad2deg(np.arcsin(np.clip(direction[2], -1, 1)))),
-            "azimuth": float(np.rad2deg(np.arctan2(direction[1], direction[0])) % 360.0), "inplane": float(inplane)}
-    if quadrant is not None:
-        info["quadrant"] = quadrant
-    return R_w2c, -R_w2c @ cam, info
 
 
 def tabletop_props(rng: np.random.Generator) -> list[Prop]:

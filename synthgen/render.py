@@ -205,11 +205,16 @@ def render_dataset(cfg) -> RenderSummary:
     return RenderSummary(root, total, pending, sum(len(j.plans) for j in jobs), time.perf_counter() - start, rss)
 
 
+def finalize_planned_shard(root: Path, cfg, plan) -> None:
+    """Assemble and move into place the shard of ``plan`` (all its frames rendered). Example: see render_split."""
+    shards.finalize_shard(root, cfg.output.split, plan.shard, [i % cfg.frames_per_shard for i in plan.indices])
+
+
 def finish_rendered_shards(root: Path, cfg, plans: list) -> None:
     """Move into place shards whose frames were all rendered by an interrupted run. Example: see render_dataset."""
     for plan in plans:
         if not shards.final_shard_dir(root, cfg.output.split, plan.shard).is_dir() and not plan.pending:
-            shards.finalize_shard(root, cfg.output.split, plan.shard, [i % cfg.frames_per_shard for i in plan.indices])
+            finalize_planned_shard(root, cfg, plan)
 
 
 def render_split(job: SplitJob, root: Path, models_dir: Path, bar) -> list:
@@ -241,7 +246,6 @@ def render_split(job: SplitJob, root: Path, models_dir: Path, bar) -> list:
         bar.update(1)
         remaining[shard] -= 1
         if remaining[shard] == 0:
-            plan = by_shard[shard]
-            shards.finalize_shard(root, cfg.output.split, shard, [i % cfg.frames_per_shard for i in plan.indices])
+            finalize_planned_shard(root, cfg, by_shard[shard])
 
     return execute(cfg, chunks, setup, root / shards.TMP_DIR / "logs", on_frame, planner)

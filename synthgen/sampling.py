@@ -89,37 +89,57 @@ def fits_in_image(bbox, width: int, height: int, margin: float) -> bool:
     return x0 >= margin - 0.5 and y0 >= margin - 0.5 and x1 <= width - 0.5 - margin and y1 <= height - 0.5 - margin
 
 
+def quadrant_azimuths(quadrant: int | None):
+    """Azimuth range ``(lo, hi)`` in degrees of x/y quadrant 0..3 (x+y+, x-y+, x-y-, x+y-), None for no quadrant.
+
+    Example: ``quadrant_azimuths(1)  # (90.0, 180.0)``.
+    """
+    return None if quadrant is None else (90.0 * quadrant, 90.0 * quadrant + 90.0)
+
+
+def shell_camera(rng: np.random.Generator, views, target=(0.0, 0.0, 0.0), azimuth_range=None):
+    """One camera drawn on the shell around ``target`` (no fit check): ``(R_w2c, t_w2c, info)``.
+
+    The camera looks at ``target`` plus a random offset (``views.lookat_jitter_mm``) and is rolled by a
+    random in-plane angle (``views.inplane_rot_max``); ``azimuth_range`` overrides the views' azimuths.
+    ``info`` records distance, elevation, azimuth and in-plane angle.
+
+    Example: ``R, t, info = shell_camera(rng, cfg.views, [0, 0, 0])``.
+    """
+    target = np.asarray(target, float)
+    az_lo, az_hi = azimuth_range or (views.azimuth_min, views.azimuth_max)
+    direction = sample_directions(rng, 1, views.elevation_min, views.elevation_max, az_lo, az_hi,
+                                  views.direction_sampling)[0]
+    radius = sample_radius(rng, views.r_min, views.r_max, views.radius_sampling)
+    jitter = rng.uniform(-1.0, 1.0, 3) * views.lookat_jitter_mm
+    inplane = rng.uniform(-views.inplane_rot_max, views.inplane_rot_max)
+    cam_pos = target + radius * direction
+    R_w2c = rotation_about_axis([0, 0, 1], np.deg2rad(inplane)) @ look_at_rotation(cam_pos, target + jitter)
+    info = {
+        "distance": radius,
+        "elevation": float(np.rad2deg(np.arcsin(np.clip(direction[2], -1, 1)))),
+        "azimuth": float(np.rad2deg(np.arctan2(direction[1], direction[0])) % 360.0),
+        "inplane": float(inplane),
+    }
+    return R_w2c, -R_w2c @ cam_pos, info
+
+
 def sample_camera_pose(rng: np.random.Generator, views, K: np.ndarray, width: int, height: int,
                        model_points: np.ndarray, target=(0.0, 0.0, 0.0), azimuth_range=None):
     """Sample a world-to-camera pose ``(R_w2c, t_w2c, info)`` on the shell around ``target``.
 
-    The camera looks at ``target`` plus a random offset (``views.lookat_jitter_mm``), is rolled by a
-    random in-plane angle (``views.inplane_rot_max``), and is re-drawn until the projection of
-    ``model_points`` (object at ``target``, world = object frame) lies inside the image with
-    ``views.margin_px``. ``info`` records distance, elevation, azimuth, in-plane angle and tries.
+    Cameras are drawn with :func:`shell_camera` until the projection of ``model_points`` (object at
+    ``target``, world = object frame) lies inside the image with ``views.margin_px``. ``info`` also
+    records the number of tries.
 
     Example: ``R, t, info = sample_camera_pose(rng, cfg.views, K, 640, 480, hull_vertices)``.
     """
     target = np.asarray(target, float)
-    az_lo, az_hi = azimuth_range or (views.azimuth_min, views.azimuth_max)
     for attempt in range(1, views.max_tries + 1):
-        direction = sample_directions(rng, 1, views.elevation_min, views.elevation_max, az_lo, az_hi,
-                                      views.direction_sampling)[0]
-        radius = sample_radius(rng, views.r_min, views.r_max, views.radius_sampling)
-        jitter = rng.uniform(-1.0, 1.0, 3) * views.lookat_jitter_mm
-        inplane = rng.uniform(-views.inplane_rot_max, views.inplane_rot_max)
-        cam_pos = target + radius * direction
-        R_w2c = rotation_about_axis([0, 0, 1], np.deg2rad(inplane)) @ look_at_rotation(cam_pos, target + jitter)
-        t_w2c = -R_w2c @ cam_pos
+        R_w2c, t_w2c, info = shell_camera(rng, views, target, azimuth_range)
         bbox = projected_bbox(model_points + target, K, R_w2c, t_w2c)
         if fits_in_image(bbox, width, height, views.margin_px):
-            info = {
-                "distance": radius,
-                "elevation": float(np.rad2deg(np.arcsin(np.clip(direction[2], -1, 1)))),
-                "azimuth": float(np.rad2deg(np.arctan2(direction[1], direction[0])) % 360.0),
-                "inplane": float(inplane),
-                "tries": attempt,
-            }
+            info["tries"] = attempt
             return R_w2c, t_w2c, info
     raise SamplingError(
         f"views.max_tries={views.max_tries}: the object never fitted in the {width}x{height} image with "
@@ -281,8 +301,7 @@ def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int, obj_id: i
     K = intrinsics_matrix(cfg.camera)
     W, H = cfg.camera.width, cfg.camera.height
     pts = np.asarray(hull_points[obj_id], float)
-    azimuths = None if quadrant is None else (90.0 * quadrant, 90.0 * quadrant + 90.0)
-    R_w2c, t_w2c, info = sample_camera_pose(rng, cfg.views, K, W, H, pts, azimuth_range=azimuths)
+    R_w2c, t_w2c, info = sample_camera_pose(rng, cfg.views, K, W, H, pts, azimuth_range=quadrant_azimuths(quadrant))
     if quadrant is not None:
         info["quadrant"] = int(quadrant)
     lights = sample_lights(rng, cfg.lights)

@@ -26,7 +26,6 @@ Each PNG is read once; images are checked in a thread pool (OpenCV decodes witho
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import re

@@ -39,6 +39,14 @@ def shard_json(out: Path, split: str, name: str) -> dict:
     return json.loads((out / split / "000000" / name).read_text())
 
 
+def world_vertices(model, gt: dict, cam: dict) -> np.ndarray:
+    """The model's vertices in the world frame, from its GT pose (model to camera) and the camera pose."""
+    R_w2c = np.asarray(cam["cam_R_w2c"]).reshape(3, 3)
+    R = R_w2c.T @ np.asarray(gt["cam_R_m2c"]).reshape(3, 3)
+    t = R_w2c.T @ (np.asarray(gt["cam_t_m2c"]) - np.asarray(cam["cam_t_w2c"]))
+    return model.vertices @ R.T + t
+
+
 def test_occluded_targets_keep_visib_fract_in_range_and_masks_match_geometry(tmp_path):
     out = render(tmp_path, "linemod", *TINY, "num_images=3", "labels.enabled=false", "occluders.count_min=1",
                  "occluders.count_max=2", "occluders.visib_min=0.35", "occluders.visib_max=0.75",
@@ -74,15 +82,9 @@ def test_clutter_rests_on_the_table_without_interpenetration(tmp_path):
     labels = shard_json(out, "train_pbr", "synthgen_labels.json")
     models = {m.obj_id: m for m in load_models(out / "models")}
     for im in gts:
-        R_w2c = np.asarray(cams[im]["cam_R_w2c"]).reshape(3, 3)
-        t_w2c = np.asarray(cams[im]["cam_t_w2c"])
-        meshes = []
         assert len(gts[im]) >= 3
-        for gt in gts[im]:  # model-to-world from the GT pose and the camera pose
-            R = R_w2c.T @ np.asarray(gt["cam_R_m2c"]).reshape(3, 3)
-            t = R_w2c.T @ (np.asarray(gt["cam_t_m2c"]) - t_w2c)
-            meshes.append(trimesh.Trimesh(models[gt["obj_id"]].vertices @ R.T + t, models[gt["obj_id"]].faces,
-                                          process=False))
+        meshes = [trimesh.Trimesh(world_vertices(models[gt["obj_id"]], gt, cams[im]), models[gt["obj_id"]].faces,
+                                  process=False) for gt in gts[im]]
         meshes += [prop_mesh(Prop(**p), models) for p in labels[im]["props"]]
         manager = trimesh.collision.CollisionManager()
         for k, mesh in enumerate(meshes):
@@ -158,10 +160,7 @@ def test_user_blend_scene(tmp_path):
     models = {m.obj_id: m for m in load_models(out / "models")}
     for im in gts:
         gt = gts[im][0]
-        R_w2c = np.asarray(cams[im]["cam_R_w2c"]).reshape(3, 3)
-        R = R_w2c.T @ np.asarray(gt["cam_R_m2c"]).reshape(3, 3)
-        t = R_w2c.T @ (np.asarray(gt["cam_t_m2c"]) - np.asarray(cams[im]["cam_t_w2c"]))
-        z = (models[gt["obj_id"]].vertices @ R.T + t)[:, 2].min()
+        z = world_vertices(models[gt["obj_id"]], gt, cams[im])[:, 2].min()
         assert min(abs(z - 0.0), abs(z - 720.0)) < 1.0  # standing on the floor or on the table top
 
 

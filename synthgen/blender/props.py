@@ -79,14 +79,21 @@ def prop_material(pattern: str = "plain", emissive: bool = False):
     return mat
 
 
+def object_scale(prop: Prop) -> np.ndarray:
+    """Per-axis scale of a prop's Blender object: its size in metres (unit meshes), 1 for models (metre meshes).
+
+    Example: ``R = matrix_world[:3, :3] / object_scale(prop)``.
+    """
+    return np.ones(3) if prop.shape == "model" else np.asarray(prop.scale, float) * MM
+
+
 def prop_matrix(prop: Prop) -> Matrix:
     """Object matrix (metres) of a prop: pose times per-axis scale (models are not scaled).
 
     Example: ``obj.matrix_basis = prop_matrix(prop)``.
     """
     M = np.eye(4)
-    scale = np.ones(3) if prop.shape == "model" else np.asarray(prop.scale, float) * MM
-    M[:3, :3] = np.asarray(prop.R, float).reshape(3, 3) * scale
+    M[:3, :3] = np.asarray(prop.R, float).reshape(3, 3) * object_scale(prop)
     M[:3, 3] = np.asarray(prop.t, float) * MM
     return Matrix(M.tolist())
 

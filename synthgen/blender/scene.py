@@ -20,7 +20,7 @@ from ..geometry import blender_camera_intrinsics, camera_anisotropy_matrix, look
 from ..props import Prop
 from ..sampling import FrameSpec, LightSpec
 from .physics import settle
-from .props import PropBuilder
+from .props import PropBuilder, object_scale
 
 MM = 0.001
 GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
@@ -307,8 +307,7 @@ class BlenderScene:
             placement.R_m2w, placement.t_m2w = M[:3, :3].tolist(), (M[:3, 3] / MM).tolist()
         dynamic = [p for p in props if p.role != "scene"]
         for prop, M in zip(dynamic, rest[len(spec.objects):]):
-            scale = np.ones(3) if prop.shape == "model" else np.asarray(prop.scale, float) * MM
-            prop.R = (M[:3, :3] / scale).tolist()  # columns carry the object's scale
+            prop.R = (M[:3, :3] / object_scale(prop)).tolist()  # columns carry the object's scale
             prop.t = (M[:3, 3] / MM).tolist()
         spec.props = [p.to_dict() for p in props]
 
