@@ -2,6 +2,10 @@
 
 Blender units are metres; synthgen's mm values are converted here. Every scene object is parented
 to a root empty that carries the fy/fx anisotropy (see ``geometry.blender_camera_intrinsics``).
+That stretch along the camera's y axis is a shear in world coordinates, which an object's own
+loc/rot/scale cannot hold (Blender drops it: millimetres of error a few metres from the origin), so
+the root hangs under a second empty: the outer one holds ``camera @ scale``, the root's parent
+inverse holds the camera's inverse, and their product is the exact stretch.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import OpenEXR
 from mathutils import Matrix
 
 from ..color import srgb_to_linear
-from ..geometry import blender_camera_intrinsics, camera_anisotropy_matrix, look_at_rotation, opencv_to_blender_camera
+from ..geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
 from ..props import Prop
 from ..sampling import FrameSpec, LightSpec
 from .physics import settle
@@ -79,8 +83,11 @@ class BlenderScene:
         self.exr_path = Path(tempfile.mkdtemp(prefix="synthgen-exr-")) / "frame.exr"
         self._configure_render(threads)
         self.scene.render.film_transparent = kind == "none"
+        self.stretch = bpy.data.objects.new("synthgen_stretch", None)
         self.root = bpy.data.objects.new("synthgen_root", None)
+        self.scene.collection.objects.link(self.stretch)
         self.scene.collection.objects.link(self.root)
+        self.root.parent = self.stretch
         self._build_camera()
         self.world_bg = None
         if kind != "blend" or self.scene.world is None:
@@ -248,7 +255,7 @@ class BlenderScene:
         cam.shift_y = params["shift_y"]
         cam_matrix = opencv_to_blender_camera(np.asarray(spec.R_w2c), np.asarray(spec.t_w2c) * MM)
         self.camera.matrix_world = Matrix(cam_matrix.tolist())
-        self.root.matrix_world = Matrix(camera_anisotropy_matrix(cam_matrix, params["y_scale"]).tolist())
+        self._set_stretch(cam_matrix, params["y_scale"])
         for obj in self.objects.values():
             obj.hide_render = True
         for gt_id, placement in enumerate(spec.objects):
@@ -273,6 +280,13 @@ class BlenderScene:
         self._set_region(spec)
         self.scene.cycles.seed = spec.render_seed
 
+    def _set_stretch(self, cam_matrix: np.ndarray, y_scale: float) -> None:
+        """World matrix of the root = ``camera_anisotropy_matrix(cam_matrix, y_scale)``, shear included."""
+        outer = np.asarray(cam_matrix, float) @ np.diag([1.0, float(y_scale), 1.0, 1.0])
+        self.stretch.matrix_world = Matrix(outer.tolist())  # rotation times axis scale: no shear
+        self.root.matrix_parent_inverse = Matrix(np.linalg.inv(cam_matrix).tolist())
+        self.root.matrix_basis = Matrix.Identity(4)
+
     @staticmethod
     def _jitter_material(obj, material: dict) -> None:
         nodes = obj.data.materials[0].node_tree.nodes
@@ -289,7 +303,7 @@ class BlenderScene:
 
         Example: ``scene.simulate(spec); scene.render(spec)``.
         """
-        self.root.matrix_world = Matrix.Identity(4)  # simulate in the world frame, no camera anisotropy
+        self._set_stretch(np.eye(4), 1.0)  # simulate in the world frame, no camera anisotropy
         for obj in self.objects.values():
             obj.hide_render = True
         props = [Prop.from_dict(p) for p in spec.props]
