@@ -1,7 +1,7 @@
 """The ``synthgen`` command line.
 
     synthgen render recipe=linemod out=DIR num_images=N frames_per_shard=F seed=S workers=W key.sub=value ...
-    synthgen validate DIR
+    synthgen validate DIR [--split NAME] [--geometry]
     synthgen aspects --mesh ape.ply [--out DIR] ...
 
 Bad input prints one line ``synthgen: error: ...`` on stderr and exits with 2, before anything is written.
@@ -16,7 +16,8 @@ USAGE = """usage: synthgen <command> [args]
 
 commands:
   render   recipe=NAME [key=value ...]   render a BOP dataset (see README for keys)
-  validate DIR                           check a dataset against the BOP layout and semantics
+  validate DIR [--split S] [--geometry]  check a dataset against the BOP layout and semantics (--geometry:
+                                         masks and depth against its models/ posed by scene_gt)
   aspects  --mesh PATH [...]             viewpoint aspects and keypoints of a mesh
   export-wds DIR OUT [--per-shard N]     BOP imagewise webdataset shards (+ our labels)
   inspect  DIR [--out DIR] [--images N]  contact sheet, distribution plots and summary
@@ -71,11 +72,9 @@ def cmd_render(args: list[str]) -> int:
 
 
 def cmd_validate(args: list[str]) -> int:
-    """``synthgen validate DIR``: exit 0 when valid, 1 listing every problem, 2 on usage errors."""
+    """``synthgen validate DIR [--split S] [--geometry]``: exit 0 when valid, 1 listing every problem, 2 on usage errors."""
     from . import validate
 
-    if len(args) != 1 or args[0].startswith("-"):
-        return _error("usage: synthgen validate DIR")
     return validate.main(args)
 
 

@@ -43,9 +43,12 @@ class InstanceCheck:
     centroid_px: float
     depth_mm: float
 
-    def problem(self) -> str | None:
-        """Why this instance fails the limits, or None. Example: ``check.problem()``."""
-        if self.pixels < MIN_PIXELS:
+    def problem(self, min_pixels: int = MIN_PIXELS) -> str | None:
+        """Why this instance (if at least ``min_pixels`` large) fails the limits, or None.
+
+        Example: ``check.problem()``.
+        """
+        if self.pixels < min_pixels:
             return None
         where = f"{self.shard}/mask/{self.im_id:06d}_{self.gt_id:06d}.png (obj {self.obj_id}, {self.pixels} px)"
         if self.iou < MIN_IOU:
@@ -63,18 +66,26 @@ class GeometryReport:
 
     checks: list = field(default_factory=list)
 
-    def failures(self) -> list[str]:
-        """One line per instance that fails. Example: ``for line in report.failures(): print(line)``."""
-        return [p for p in (c.problem() for c in self.checks) if p]
+    def failures(self, min_pixels: int = MIN_PIXELS) -> list[str]:
+        """One line per instance of ``min_pixels`` or more that fails.
 
-    def summary(self) -> str:
+        Example: ``for line in report.failures(): print(line)``.
+        """
+        return [p for p in (c.problem(min_pixels) for c in self.checks) if p]
+
+    def large(self, min_pixels: int = MIN_PIXELS) -> list:
+        """The checks of instances with at least ``min_pixels`` mask pixels. Example: ``report.large(500)``."""
+        return [c for c in self.checks if c.pixels >= min_pixels]
+
+    def summary(self, min_pixels: int = MIN_PIXELS) -> str:
         """Counts and the worst large instance. Example: ``print(report.summary())``."""
-        big = [c for c in self.checks if c.pixels >= MIN_PIXELS]
+        big = self.large(min_pixels)
         if not big:
-            return f"{len(self.checks)} instance(s), none of {MIN_PIXELS}+ px"
-        worst = min(big, key=lambda c: c.iou)
-        return (f"{len(self.checks)} instance(s), {len(big)} of {MIN_PIXELS}+ px: min IoU {worst.iou:.4f}, "
-                f"max centroid offset {max(c.centroid_px for c in big):.3f} px")
+            return f"{len(self.checks)} instance(s), none of {min_pixels}+ px"
+        depth = [c.depth_mm for c in big if np.isfinite(c.depth_mm)]
+        return (f"{len(self.checks)} instance(s), {len(big)} of {min_pixels}+ px: min IoU "
+                f"{min(c.iou for c in big):.4f}, max centroid offset {max(c.centroid_px for c in big):.3f} px"
+                + (f", max median depth error {max(depth):.2f} mm" if depth else ""))
 
 
 def mask_agreement(mask: np.ndarray, silhouette: np.ndarray) -> tuple[float, float]:

@@ -25,7 +25,6 @@ Each PNG is read once; images are checked in a thread pool (OpenCV decodes witho
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import re
@@ -49,7 +48,9 @@ from .bop_io import (
     scene_gt_info_path,
     scene_gt_path,
 )
+from .cli_args import ArgError, OneLineParser
 from .geometry import as_rotation
+from .geometry_check import MIN_PIXELS, check_geometry
 from .gt_info import EMPTY_BBOX, GT_INFO_KEYS, bbox_from_mask
 from .shards import declared_splits
 
@@ -435,20 +436,36 @@ def validate_dataset(root, split: str = "train_pbr") -> list[str]:
 
 
 def main(argv=None) -> int:
-    """CLI: ``validate DIR [--split train_pbr]``; prints problems and a summary, returns 0 if valid else 1.
+    """CLI: ``validate DIR [--split train_pbr] [--geometry]``; prints problems and a summary, returns 0 if valid else 1.
 
     Example: ``sys.exit(main(["out/lm_pbr"]))``.
     """
-    ap = argparse.ArgumentParser(prog="synthgen validate", description="Check a scenewise BOP dataset.")
+    ap = OneLineParser(prog="synthgen validate", description="Check a scenewise BOP dataset.")
     ap.add_argument("root", help="dataset folder (holds camera.json, models/, <split>/)")
     ap.add_argument("--split", default=None,
                     help="split folder to check (default: every split of a synthgen dataset, else train_pbr)")
-    args = ap.parse_args(argv)
+    ap.add_argument("--geometry", action="store_true",
+                    help="also compare every instance's mask/ (and depth) with the silhouette its scene_gt pose "
+                         "gives the models/ mesh (IoU, centroid offset, depth error)")
+    ap.add_argument("--min-pixels", type=int, default=MIN_PIXELS,
+                    help=f"--geometry holds instances of at least this many mask pixels to the limits "
+                         f"(default {MIN_PIXELS})")
+    try:
+        args = ap.parse_args(sys.argv[1:] if argv is None else list(argv))
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+    except ArgError as exc:
+        print(f"synthgen: error: validate: {exc}", file=sys.stderr)
+        return 2
     problems, stats = [], {"shards": 0, "images": 0, "annotations": 0}
     for split in [args.split] if args.split else declared_splits(args.root):
         found, counts = _validate(args.root, split)
         problems += found
         stats = {k: stats[k] + counts[k] for k in stats}
+        if args.geometry and not found:
+            report = check_geometry(args.root, split)
+            problems += [f"{split}/{line}" for line in report.failures(args.min_pixels)]
+            print(f"geometry {split}: {report.summary(args.min_pixels)}")
     for line in problems:
         print(line)
     summary = f"{stats['shards']} shard(s), {stats['images']} image(s), {stats['annotations']} annotation(s)"

@@ -258,6 +258,9 @@ class BlenderScene:
         self._set_stretch(cam_matrix, params["y_scale"])
         for obj in self.objects.values():
             obj.hide_render = True
+            # Distractor copies of a model share its mesh and material: a jitter left from a frame where
+            # it was a target would otherwise colour them (frames would depend on the worker's history).
+            self._jitter_material(obj, {})
         for gt_id, placement in enumerate(spec.objects):
             obj = self.objects[placement.obj_id]
             obj.hide_render = False
