@@ -166,7 +166,10 @@ class SceneConfig:
     procedural interiors (seeds ``layout_seed``, ``layout_seed + 1``...) the frames cycle through, one per
     pose group in turn, so a network does not learn one room. ``resting_pose``: how targets
     stand on a support in junkshop/blend scenes: ``upright`` (the model's z up, random yaw) or ``stable``
-    (a stable resting pose on a plane drawn by its probability, e.g. a mug on its side, random yaw)."""
+    (a stable resting pose on a plane drawn by its probability, e.g. a mug on its side, random yaw).
+    ``instances_per_object``: at most this many instances of one model per image (each its own ``scene_gt``
+    entry, as in T-LESS or ITODD); 0 = as many as ``targets_max`` needs with the models given (1 with
+    enough models, so one CAD model alone fills a table)."""
 
     kind: str = "none"
     blend: str = ""
@@ -174,6 +177,7 @@ class SceneConfig:
     layouts: int = 1
     targets_min: int = 1
     targets_max: int = 1
+    instances_per_object: int = 0
     drop_radius_mm: float = 200.0
     physics_frames: int = 90
     support_min_normal_z: float = 0.95
@@ -596,6 +600,7 @@ def _check_scene_values(cfg: DictConfig) -> None:
                  f"'{sc.blend}' is not a .blend file")
     _require(sc.kind != "blend" or bool(sc.blend), "scene.kind", "blend needs scene.blend=PATH")
     _require(1 <= sc.targets_min <= sc.targets_max, "scene.targets_min", "needs 1 <= targets_min <= targets_max")
+    _require(sc.instances_per_object >= 0, "scene.instances_per_object", "needs >= 0 (0: as many as targets_max needs)")
     _require(sc.kind != "none" or sc.targets_max == 1, "scene.targets_max",
              "several targets per image need a 3D scene (scene.kind=tabletop, junkshop or blend)")
     _require(sc.kind != "tabletop" or cfg.pose_groups.size == 1, "pose_groups.size",

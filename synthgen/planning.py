@@ -280,6 +280,7 @@ class FramePlanner:
         self.coarse = (_scaled_K(self.K, CHECK_SCALE), self.W // CHECK_SCALE, self.H // CHECK_SCALE)
         self.quadrants = None
         self._stable = {}
+        self.target_pool = self._instance_pool()
         if len(cfg.views.quadrant_weights):
             groups = -(-cfg.num_images // cfg.pose_groups.size)
             self.quadrants = quadrant_schedule(cfg.seed, list(cfg.views.quadrant_weights), groups)
@@ -291,13 +292,30 @@ class FramePlanner:
     def _quadrant(self, index: int):
         return None if self.quadrants is None else int(self.quadrants[self._group(index)])
 
+    def _instance_pool(self) -> list[int]:
+        """Every model's obj_id repeated ``scene.instances_per_object`` times (0: as often as
+        ``targets_max`` needs); targets are drawn from it without replacement."""
+        sc, ids = self.cfg.scene, sorted(self.models)
+        per_object = sc.instances_per_object or max(1, -(-sc.targets_max // len(ids)))
+        if sc.kind != "none" and sc.targets_min > per_object * len(ids):
+            raise SamplingError(f"scene.targets_min={sc.targets_min} needs {sc.targets_min} instances, but the "
+                                f"{len(ids)} model(s) allow {per_object * len(ids)} with scene.instances_per_object="
+                                f"{per_object}; raise scene.instances_per_object or lower scene.targets_min")
+        return [i for i in ids for _ in range(per_object)]
+
+    def _target_count(self, rng: np.random.Generator) -> int:
+        sc = self.cfg.scene
+        return int(rng.integers(sc.targets_min, min(sc.targets_max, len(self.target_pool)) + 1))
+
     def _target_ids(self, rng: np.random.Generator, index: int, n: int) -> list[int]:
-        ids = sorted(self.models)
+        pool = self.target_pool
         if self.cfg.objects.selection == "cycle":
-            first = self._group(index) % len(ids)
-            rest = [i for i in ids if i != ids[first]]
-            return [ids[first]] + [int(i) for i in rng.permutation(rest)[: n - 1]]
-        return [int(i) for i in rng.permutation(ids)[:n]]
+            ids = sorted(self.models)
+            first = ids[self._group(index) % len(ids)]
+            rest = list(pool)
+            rest.remove(first)
+            return [first] + [int(i) for i in rng.permutation(rest)[: n - 1]]
+        return [int(i) for i in rng.permutation(pool)[:n]]
 
     def _shell_camera(self, rng: np.random.Generator, index: int, look_at):
         """A shell camera around ``look_at`` in the image's quadrant (recorded in ``info``), no fit check."""
@@ -393,7 +411,7 @@ class FramePlanner:
         cfg = self.cfg
         group = self._group(index)
         rng = frame_rng(cfg.seed, group, PROPS_STREAM)
-        n = int(rng.integers(cfg.scene.targets_min, min(cfg.scene.targets_max, len(self.models)) + 1))
+        n = self._target_count(rng)
         ids = self._target_ids(rng, index, n)
         distractors = sample_distractors(rng, cfg.distractors, self.models, ids, [0, 0, 0], 0.0)
         bodies = [("target", i) for i in ids] + [("prop", p) for p in distractors]
@@ -442,7 +460,7 @@ class FramePlanner:
         self.env = self.envs[layout]  # the helpers below plan inside this frame's interior
         cfg = self.cfg
         rng = frame_rng(cfg.seed, group, PROPS_STREAM)
-        n = int(rng.integers(cfg.scene.targets_min, min(cfg.scene.targets_max, len(self.models)) + 1))
+        n = self._target_count(rng)
         ids = self._target_ids(rng, index, n)
         placements = self._place_on_supports(rng, ids)
         targets = self._target_geometry(placements)

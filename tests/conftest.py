@@ -34,6 +34,23 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subpro
                           cwd=cwd or ROOT, timeout=timeout, env=dict(os.environ))
 
 
+def write_room_blend(path: Path) -> Path:
+    """Write, with a Blender subprocess, a .blend holding a floor, a table at 0.72 m, a wall and a lamp."""
+    code = (
+        "import bpy\n"
+        "bpy.ops.wm.read_factory_settings(use_empty=True)\n"
+        "bpy.ops.mesh.primitive_plane_add(size=8, location=(0, 0, 0))\n"
+        "bpy.ops.mesh.primitive_cube_add(size=1, location=(0, 0, 0.7))\n"
+        "bpy.context.object.scale = (1.2, 0.8, 0.04)\n"
+        "bpy.ops.mesh.primitive_cube_add(size=1, location=(0, 2.0, 1.5))\n"
+        "bpy.context.object.scale = (8, 0.1, 3)\n"
+        "bpy.ops.object.light_add(type='POINT', location=(0.5, -0.5, 2.5))\n"
+        "bpy.context.object.data.energy = 300\n"
+        f"bpy.ops.wm.save_as_mainfile(filepath={str(path)!r})\n")
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+    return path
+
+
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory) -> Path:
     """6 images in shards of 4 (so 2 shards), all builtin objects, rendered with workers=1."""

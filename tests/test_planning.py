@@ -258,3 +258,21 @@ def test_pose_groups_cycle_through_the_interiors(models):
             o = s.objects[0]
             V = {m.obj_id: m for m in models}[o.obj_id].vertices @ np.asarray(o.R_m2w).T + o.t_m2w
             assert abs(V[:, 2].min()) < 1e-6
+
+
+def test_one_model_fills_a_table_with_several_instances(models):
+    one = [m for m in models if m.obj_id == 3]
+    planner = planner_for(one, "clutter")
+    counts = [len(planner.plan(i).objects) for i in range(6)]
+    assert min(counts) >= 3 and all({p.obj_id for p in planner.plan(i).objects} == {3} for i in range(6))
+    capped = planner_for(models, "clutter", "scene.instances_per_object=2", "scene.targets_min=12",
+                         "scene.targets_max=12")
+    ids = [p.obj_id for p in capped.plan(0).objects]
+    assert len(ids) == 12 and max(ids.count(i) for i in set(ids)) == 2
+
+
+def test_more_targets_than_instances_is_one_line_error_naming_the_key(models):
+    one = [m for m in models if m.obj_id == 3]
+    with pytest.raises(SamplingError, match="scene.instances_per_object") as err:
+        planner_for(one, "clutter", "scene.instances_per_object=1")
+    assert "\n" not in str(err.value)

@@ -19,7 +19,7 @@ from synthgen.props import Prop, prop_mesh
 from synthgen.raster import silhouette
 from synthgen.validate import main as validate_main
 
-from .conftest import TINY, run_cli
+from .conftest import TINY, run_cli, write_room_blend
 
 pytestmark = pytest.mark.bpy
 
@@ -140,19 +140,7 @@ def test_junkshop_targets_sit_in_the_interior_and_are_visible(tmp_path):
 
 def test_user_blend_scene(tmp_path):
     """A .blend written by Blender (floor, table, a wall, a lamp) is used as the scene."""
-    blend = tmp_path / "room.blend"
-    code = (
-        "import bpy\n"
-        "bpy.ops.wm.read_factory_settings(use_empty=True)\n"
-        "bpy.ops.mesh.primitive_plane_add(size=8, location=(0, 0, 0))\n"
-        "bpy.ops.mesh.primitive_cube_add(size=1, location=(0, 0, 0.7))\n"
-        "bpy.context.object.scale = (1.2, 0.8, 0.04)\n"
-        "bpy.ops.mesh.primitive_cube_add(size=1, location=(0, 2.0, 1.5))\n"
-        "bpy.context.object.scale = (8, 0.1, 3)\n"
-        "bpy.ops.object.light_add(type='POINT', location=(0.5, -0.5, 2.5))\n"
-        "bpy.context.object.data.energy = 300\n"
-        f"bpy.ops.wm.save_as_mainfile(filepath={str(blend)!r})\n")
-    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+    blend = write_room_blend(tmp_path / "room.blend")
     out = render(tmp_path, "junkshop", *SMALL_3D, f"scene.blend={blend}", "num_images=2", "views.r_min=500",
                  "views.r_max=900", "output.depth_scale=0.25")
     gts = shard_json(out, "train_pbr", "scene_gt.json")
@@ -195,14 +183,3 @@ def test_material_jitter_changes_colours_but_not_ground_truth(tmp_path):
     materials = [shard_json(d, "train_pbr", "synthgen_labels.json")["0"]["materials"][0] for d in (plain, jittered)]
     assert materials[0]["hue_shift"] == 0.0 and materials[0]["value"] == 1.0
     assert abs(materials[1]["hue_shift"]) > 0 and materials[1]["value"] != 1.0
-
-
-def test_physics_is_deterministic_whatever_the_number_of_workers(tmp_path):
-    """Frame 2 is rendered after frames 0-1 by one worker, and first by a fresh worker with workers=2."""
-    one = render(tmp_path / "w1", "clutter", *SMALL_3D, "num_images=3", "workers=1")
-    two = render(tmp_path / "w2", "clutter", *SMALL_3D, "num_images=3", "workers=2")
-    for name in ("scene_gt.json", "scene_gt_info.json", "synthgen_labels.json"):
-        assert shard_json(one, "train_pbr", name) == shard_json(two, "train_pbr", name), name
-    for im in range(3):
-        a = (one / "train_pbr/000000/depth" / f"{im:06d}.png").read_bytes()
-        assert a == (two / "train_pbr/000000/depth" / f"{im:06d}.png").read_bytes()

@@ -93,6 +93,7 @@ class BlenderScene:
         if kind != "blend" or self.scene.world is None:
             self._build_world()
         self.objects = {m.obj_id: self._add_model(m) for m in models}
+        self.instances = {obj_id: [obj] for obj_id, obj in self.objects.items()}  # grown per frame on demand
         self.lights = [self._add_light(i) for i in range(max_lights or cfg.lights.count_max)]
         self.props = PropBuilder(self.scene, self.root, self.objects)
         # Static interiors, all built once; each frame shows one (``spec.layout``) and hides the others.
@@ -256,13 +257,14 @@ class BlenderScene:
         cam_matrix = opencv_to_blender_camera(np.asarray(spec.R_w2c), np.asarray(spec.t_w2c) * MM)
         self.camera.matrix_world = Matrix(cam_matrix.tolist())
         self._set_stretch(cam_matrix, params["y_scale"])
-        for obj in self.objects.values():
-            obj.hide_render = True
-            # Distractor copies of a model share its mesh and material: a jitter left from a frame where
-            # it was a target would otherwise colour them (frames would depend on the worker's history).
-            self._jitter_material(obj, {})
-        for gt_id, placement in enumerate(spec.objects):
-            obj = self.objects[placement.obj_id]
+        targets = self._target_objects(spec)
+        for objs in self.instances.values():
+            for obj in objs:
+                obj.hide_render = True
+                # Distractor copies of a model share its mesh and material: a jitter left from a frame where
+                # it was a target would otherwise colour them (frames would depend on the worker's history).
+                self._jitter_material(obj, {})
+        for gt_id, (placement, obj) in enumerate(zip(spec.objects, targets)):
             obj.hide_render = False
             obj.matrix_parent_inverse = Matrix.Identity(4)
             obj.matrix_basis = _pose_matrix(placement.R_m2w, placement.t_m2w)
@@ -290,9 +292,30 @@ class BlenderScene:
         self.root.matrix_parent_inverse = Matrix(np.linalg.inv(cam_matrix).tolist())
         self.root.matrix_basis = Matrix.Identity(4)
 
+    def _target_objects(self, spec: FrameSpec) -> list:
+        """One Blender object per annotated instance, in gt order: the k-th instance of a model in the frame
+        is the model's k-th object (created on first need, sharing the mesh, with its own material so each
+        instance has its own jitter)."""
+        out, used = [], {}
+        for placement in spec.objects:
+            k = used.get(placement.obj_id, 0)
+            used[placement.obj_id] = k + 1
+            objs = self.instances[placement.obj_id]
+            if k == len(objs):
+                first = objs[0]
+                obj = bpy.data.objects.new(f"{first.name}_instance_{k}", first.data)
+                self.scene.collection.objects.link(obj)
+                obj.parent = self.root
+                slot = obj.material_slots[0]
+                slot.link = "OBJECT"
+                slot.material = first.data.materials[0].copy()
+                objs.append(obj)
+            out.append(objs[k])
+        return out
+
     @staticmethod
     def _jitter_material(obj, material: dict) -> None:
-        nodes = obj.data.materials[0].node_tree.nodes
+        nodes = obj.material_slots[0].material.node_tree.nodes
         hsv, bsdf = nodes["synthgen_jitter"], nodes["Principled BSDF"]
         hsv.inputs["Hue"].default_value = 0.5 + material.get("hue_shift", 0.0)
         hsv.inputs["Saturation"].default_value = material.get("saturation", 1.0)
@@ -307,13 +330,10 @@ class BlenderScene:
         Example: ``scene.simulate(spec); scene.render(spec)``.
         """
         self._set_stretch(np.eye(4), 1.0)  # simulate in the world frame, no camera anisotropy
-        for obj in self.objects.values():
-            obj.hide_render = True
         props = [Prop.from_dict(p) for p in spec.props]
         prop_objects = self.props.place(props)
         active, passive = [], []
-        for placement in spec.objects:
-            obj = self.objects[placement.obj_id]
+        for placement, obj in zip(spec.objects, self._target_objects(spec)):
             obj.matrix_parent_inverse = Matrix.Identity(4)
             obj.matrix_basis = _pose_matrix(placement.R_m2w, placement.t_m2w)
             active.append(obj)

@@ -1,0 +1,114 @@
+"""Ground truth of every recipe and split against independent geometry, and every frame a pure function of
+(recipe, seed, index): the same bytes whatever the number of workers and after kill -9 + resume.
+
+Each render uses two workers and two frames per shard, so the checked frames include the first frame of
+each worker, of each shard and (junkshop: ``scene.layouts=3``) of each layout.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from synthgen.geometry_check import check_geometry
+from synthgen.shards import declared_splits
+from synthgen.validate import validate_dataset
+
+from .conftest import ROOT, TINY, run_cli, write_room_blend
+from .test_render_runs import dataset_digest
+from .test_render_scenes import SMALL_3D
+
+pytestmark = pytest.mark.bpy
+
+# At 160x120 an instance of a few hundred pixels already has a meaningful centroid; the limits are the
+# full-size ones (IoU >= 0.98, centroid offset < 0.3 px), which the sub-pixel offset of a wrong pose breaks.
+MIN_PIXELS = 400
+FEW = ["workers=2", "frames_per_shard=2"]
+RECIPES = {
+    "linemod": [*TINY, "num_images=4", "labels.enabled=false"],
+    "voc": [*TINY, "num_images=4", "labels.enabled=false"],
+    "clutter": [*SMALL_3D, "num_images=4"],
+    "junkshop": [*SMALL_3D, "num_images=4", "views.r_min=350", "views.r_max=600"],
+    "cars": ["camera.width=160", "camera.height=160", "camera.fx=140", "camera.fy=140.3", "camera.cx=79.6",
+             "camera.cy=80.2", "render.samples=4", "render.denoise=false", "progress=false", "labels.enabled=false",
+             "splits.train_pbr.num_images=4", "splits.val.num_images=2", "splits.test.num_images=2"],
+    "curriculum": [*SMALL_3D, "views.r_min=350", "views.r_max=600", "splits.train_uniform.num_images=3",
+                   "splits.train_photos.num_images=3", "splits.train_junkshop.num_images=4"],
+}
+
+
+@pytest.mark.parametrize("recipe", sorted(RECIPES))
+def test_every_split_matches_the_mesh_posed_by_its_ground_truth(tmp_path, recipe):
+    out = tmp_path / recipe
+    result = run_cli("render", f"recipe={recipe}", f"out={out}", *RECIPES[recipe], *FEW)
+    assert result.returncode == 0, result.stderr
+    for split in declared_splits(out):
+        assert validate_dataset(out, split) == []
+        report = check_geometry(out, split)
+        assert report.large(MIN_PIXELS), f"{split}: no instance of {MIN_PIXELS}+ px to check"
+        assert report.failures(MIN_PIXELS) == [], report.summary(MIN_PIXELS)
+
+
+def _render_killed_then_resumed(out: Path, recipe_args: list[str]) -> None:
+    """Start a two-worker render, kill -9 it once shard 1 has a finished frame, then resume it."""
+    cmd = [sys.executable, "-m", "synthgen.cli", "render", f"out={out}", *recipe_args, "workers=2"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    partial = out / ".synthgen_tmp" / "train_pbr" / "000001" / "frag" / "000000.json"
+    deadline = time.time() + 400
+    while not partial.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.01)
+    os.killpg(proc.pid, signal.SIGKILL)  # the CLI and both Blender workers
+    proc.wait()
+    result = run_cli("render", f"out={out}", *recipe_args, "workers=2")
+    assert result.returncode == 0, result.stderr
+
+
+@pytest.mark.parametrize("scene", ["clutter", "junkshop", "blend"])
+def test_scene_frames_are_identical_across_workers_and_resume(tmp_path, scene):
+    args = [*SMALL_3D, "num_images=6", "frames_per_shard=2"]
+    if scene == "blend":
+        blend = write_room_blend(tmp_path / "room.blend")
+        args = ["recipe=junkshop", f"scene.blend={blend}", "views.r_min=500", "views.r_max=900", *args]
+    else:
+        args = [f"recipe={scene}", *args]
+    one = tmp_path / "one"
+    result = run_cli("render", f"out={one}", *args, "workers=1")
+    assert result.returncode == 0, result.stderr
+    resumed = tmp_path / "resumed"
+    _render_killed_then_resumed(resumed, args)
+    assert dataset_digest(resumed) == dataset_digest(one)
+    assert check_geometry(one).failures(MIN_PIXELS) == []
+
+
+def test_one_cad_model_gives_several_instances_with_their_own_ground_truth(tmp_path):
+    import json
+
+    import numpy as np
+    import trimesh
+
+    from synthgen.bop_io import load_mask, mask_visib_path
+    from synthgen.models import load_models
+
+    part = tmp_path / "part.ply"
+    model = load_models("builtin", obj_ids=[3])[0]
+    trimesh.Trimesh(model.vertices, model.faces, process=False).export(part)
+    out = tmp_path / "bin"
+    result = run_cli("render", "recipe=clutter", f"out={out}", f"objects.source={part}", *SMALL_3D, "num_images=2",
+                     "scene.targets_min=4", "scene.targets_max=4")
+    assert result.returncode == 0, result.stderr
+    assert validate_dataset(out) == []
+    gts = json.loads((out / "train_pbr/000000/scene_gt.json").read_text())
+    shard = out / "train_pbr/000000"
+    for im, entries in gts.items():
+        assert [g["obj_id"] for g in entries] == [1, 1, 1, 1]
+        visible = np.stack([load_mask(mask_visib_path(shard, int(im), k)) > 0 for k in range(4)])
+        assert visible.sum(axis=0).max() <= 1  # mutual occlusion: a pixel shows one instance at most
+    assert check_geometry(out).failures(MIN_PIXELS) == []
+    labels = json.loads((shard / "synthgen_labels.json").read_text())
+    assert all(len(entry["materials"]) == 4 for entry in labels.values())
