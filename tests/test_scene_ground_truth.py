@@ -26,9 +26,9 @@ from .test_render_scenes import SMALL_3D
 
 pytestmark = pytest.mark.bpy
 
-# At 160x120 an instance of a few hundred pixels already has a meaningful centroid; the limits are the
+# At 160x120 an instance of 150+ pixels already has a meaningful centroid; the limits are the
 # full-size ones (IoU >= 0.98, centroid offset < 0.3 px), which the sub-pixel offset of a wrong pose breaks.
-MIN_PIXELS = 400
+MIN_PIXELS = 150
 FEW = ["workers=2", "frames_per_shard=2"]
 RECIPES = {
     "linemod": [*TINY, "num_images=4", "labels.enabled=false"],
