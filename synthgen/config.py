@@ -169,7 +169,10 @@ class SceneConfig:
     (a stable resting pose on a plane drawn by its probability, e.g. a mug on its side, random yaw).
     ``instances_per_object``: at most this many instances of one model per image (each its own ``scene_gt``
     entry, as in T-LESS or ITODD); 0 = as many as ``targets_max`` needs with the models given (1 with
-    enough models, so one CAD model alone fills a table)."""
+    enough models, so one CAD model alone fills a table). ``views_per_scene``: camera views of each
+    arrangement (tabletop, junkshop, blend; BOP PBR renders ~25): targets, distractors, physics, lights and
+    occluders are drawn once per arrangement, each view gets its own camera (same view rules and visibility
+    checks); one BOP scene folder per arrangement, so ``frames_per_shard`` must equal it."""
 
     kind: str = "none"
     blend: str = ""
@@ -178,6 +181,7 @@ class SceneConfig:
     targets_min: int = 1
     targets_max: int = 1
     instances_per_object: int = 0
+    views_per_scene: int = 1
     drop_radius_mm: float = 200.0
     physics_frames: int = 90
     support_min_normal_z: float = 0.95
@@ -605,6 +609,13 @@ def _check_scene_values(cfg: DictConfig) -> None:
              "several targets per image need a 3D scene (scene.kind=tabletop, junkshop or blend)")
     _require(sc.kind != "tabletop" or cfg.pose_groups.size == 1, "pose_groups.size",
              "pose groups need a scene without physics (scene.kind=none, junkshop or blend)")
+    _require(sc.views_per_scene >= 1, "scene.views_per_scene", "must be >= 1")
+    if sc.views_per_scene > 1:
+        _require(sc.kind != "none", "scene.views_per_scene",
+                 "several views of one arrangement need a 3D scene (scene.kind=tabletop, junkshop or blend)")
+        _require(cfg.pose_groups.size == 1, "scene.views_per_scene", "cannot be combined with pose_groups.size > 1")
+        _require(cfg.frames_per_shard == sc.views_per_scene, "frames_per_shard",
+                 f"must equal scene.views_per_scene={sc.views_per_scene} (one BOP scene folder per arrangement)")
     _require(sc.layouts >= 1, "scene.layouts", "must be >= 1")
     _require(sc.physics_frames >= 1, "scene.physics_frames", "must be >= 1")
     _require(0 < sc.support_min_normal_z <= 1, "scene.support_min_normal_z", "must lie in (0, 1]")

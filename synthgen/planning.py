@@ -34,6 +34,7 @@ OCCLUDER_STREAM = 4
 MATERIAL_STREAM = 5
 SCENE_STREAM = 6
 QUADRANT_STREAM = 7
+VIEW_STREAM = 9
 NEAR_MM = 10.0  # Blender's clip_start (camera.clip_start = 0.01 m)
 SECONDARY_MIN_VISIB = 0.1  # further targets of a 3D-scene frame must be at least this visible
 COARSE_SLACK = 0.15  # how far a 1/CHECK_SCALE estimate of visib_fract may be off before it is trusted
@@ -289,6 +290,23 @@ class FramePlanner:
     def _group(self, index: int) -> int:
         return index // self.cfg.pose_groups.size
 
+    def _views(self) -> int:
+        return self.cfg.scene.views_per_scene
+
+    def _arrangement(self, index: int) -> int:
+        """What a frame's scene content is drawn for: its arrangement (views_per_scene > 1) or pose group."""
+        return index // self._views() if self._views() > 1 else self._group(index)
+
+    def _view_rng(self, rng: np.random.Generator, index: int) -> np.random.Generator:
+        """The camera's draws: the arrangement's own stream with one view per scene (as before views existed),
+        else the image's view stream, so views of one arrangement differ only in their camera."""
+        return rng if self._views() == 1 else frame_rng(self.cfg.seed, index, VIEW_STREAM)
+
+    def _view_info(self, index: int, info: dict) -> dict:
+        if self._views() > 1:
+            info.update(arrangement=self._arrangement(index), view=index % self._views())
+        return info
+
     def _quadrant(self, index: int):
         return None if self.quadrants is None else int(self.quadrants[self._group(index)])
 
@@ -326,7 +344,7 @@ class FramePlanner:
         return R_w2c, t_w2c, info
 
     def _materials(self, index: int, n: int) -> list[dict]:
-        rng = frame_rng(self.cfg.seed, self._group(index), MATERIAL_STREAM)
+        rng = frame_rng(self.cfg.seed, self._arrangement(index), MATERIAL_STREAM)
         return [sample_target_material(rng, self.cfg.materials) for _ in range(n)]
 
     def _prop_geometry(self, props: list) -> list:
@@ -409,8 +427,7 @@ class FramePlanner:
     # -- tabletop clutter settled by physics ---------------------------------------------------------
     def _plan_tabletop(self, index: int) -> FrameSpec:
         cfg = self.cfg
-        group = self._group(index)
-        rng = frame_rng(cfg.seed, group, PROPS_STREAM)
+        rng = frame_rng(cfg.seed, self._arrangement(index), PROPS_STREAM)
         n = self._target_count(rng)
         ids = self._target_ids(rng, index, n)
         distractors = sample_distractors(rng, cfg.distractors, self.models, ids, [0, 0, 0], 0.0)
@@ -432,16 +449,19 @@ class FramePlanner:
                 item.R, item.t = R.tolist(), t.tolist()
                 props.append(item)
         support = tabletop_props(rng)
-        spec = self._camera_spec(index, rng, [0.0, 0.0, 0.0], placements, props, static=support)
+        spec = self._camera_spec(index, rng, [0.0, 0.0, 0.0], placements, props, static=support,
+                                 view_rng=self._view_rng(rng, index))
         spec.physics = True
         return spec
 
     def _camera_spec(self, index, rng, look_at, placements, props, static, R_w2c=None, t_w2c=None,
-                     info=None) -> FrameSpec:
-        """The frame's spec around a chosen (or, without ``R_w2c``, a fresh shell) camera."""
+                     info=None, view_rng=None) -> FrameSpec:
+        """The frame's spec around a chosen (or, without ``R_w2c``, a fresh shell) camera: lights, ambient and
+        background from the arrangement's ``rng``, camera and render seed from ``view_rng`` (default ``rng``)."""
         cfg = self.cfg
+        view_rng = rng if view_rng is None else view_rng
         if R_w2c is None:
-            R_w2c, t_w2c, info = self._shell_camera(rng, index, look_at)
+            R_w2c, t_w2c, info = self._shell_camera(view_rng, index, look_at)
         lights = sample_lights(rng, cfg.lights, look_at)
         return FrameSpec(
             index=index, shard=index // cfg.frames_per_shard, im_id=index % cfg.frames_per_shard,
@@ -449,26 +469,34 @@ class FramePlanner:
             t_w2c=np.asarray(t_w2c).tolist(), objects=placements, lights=lights,
             ambient=float(rng.uniform(cfg.lights.ambient_min, cfg.lights.ambient_max)),
             background_rgb=rng.uniform(cfg.backgrounds.color_min, cfg.backgrounds.color_max, 3).tolist(),
-            region=None, render_seed=int(rng.integers(0, 2**31 - 1)), view_info=info,
+            region=None, render_seed=int(view_rng.integers(0, 2**31 - 1)), view_info=self._view_info(index, info),
             background_index=self._group(index) * cfg.pose_groups.size,
             props=[p.to_dict() for p in static + props])
 
     # -- targets on the support surfaces of a 3D interior ------------------------------------------------
     def _plan_interior(self, index: int) -> FrameSpec:
-        group = self._group(index)
-        layout = group % len(self.envs)
+        arrangement = self._arrangement(index)
+        layout = arrangement % len(self.envs)
         self.env = self.envs[layout]  # the helpers below plan inside this frame's interior
         cfg = self.cfg
-        rng = frame_rng(cfg.seed, group, PROPS_STREAM)
+        rng = frame_rng(cfg.seed, arrangement, PROPS_STREAM)
         n = self._target_count(rng)
         ids = self._target_ids(rng, index, n)
         placements = self._place_on_supports(rng, ids)
         targets = self._target_geometry(placements)
         first = targets[0][0]
         center = 0.5 * (first.min(axis=0) + first.max(axis=0))
-        R_w2c, t_w2c, info, occluders = self._interior_camera(rng, index, center, placements, targets)
-        placements = self._seen_targets(placements, targets, occluders, R_w2c, t_w2c)
-        spec = self._camera_spec(index, rng, center, placements, occluders, [], R_w2c=R_w2c, t_w2c=t_w2c, info=info)
+        fixed = None
+        if self._views() > 1 and cfg.occluders.count_max > 0 and index % self._views():
+            # The arrangement's occluders are drawn for its first view and stay where they are in the others.
+            first_view = arrangement * self._views()
+            fixed = self._interior_camera(self._view_rng(rng, first_view), first_view, center, placements, targets)[3]
+        view_rng = self._view_rng(rng, index)
+        R_w2c, t_w2c, info, occluders = self._interior_camera(view_rng, index, center, placements, targets, fixed)
+        if self._views() == 1:  # the views of an arrangement all hold its objects, seen or not (as BOP PBR)
+            placements = self._seen_targets(placements, targets, occluders, R_w2c, t_w2c)
+        spec = self._camera_spec(index, rng, center, placements, occluders, [], R_w2c=R_w2c, t_w2c=t_w2c, info=info,
+                                 view_rng=view_rng)
         spec.layout = layout
         return spec
 
@@ -558,7 +586,7 @@ class FramePlanner:
                 # A further target that finds no room near the first is left out of this frame.
         return placements
 
-    def _interior_camera(self, rng, index, center, placements, targets):
+    def _interior_camera(self, rng, index, center, placements, targets, fixed_occluders=None):
         cfg, env = self.cfg, self.env
         lo, hi = np.asarray(env.layout.room_min) + 100.0, np.asarray(env.layout.room_max) - 100.0
         Ks, w, h = self.coarse
@@ -575,7 +603,8 @@ class FramePlanner:
             visib = visib_fractions(Ks, w, h, R_w2c, t_w2c, [targets[0]], others, cfg.output.visib_delta_mm)
             if visib[0] < need:
                 continue
-            occluders, visib = self._interior_occluders(rng, cam, R_w2c, t_w2c, targets[0], others, visib)
+            occluders, visib = self._interior_occluders(rng, cam, R_w2c, t_w2c, targets[0], others, visib,
+                                                        fixed_occluders)
             if occluders is not None:
                 info.update(tries=attempt, planned_visib_fract=visib)
                 return R_w2c, t_w2c, info, occluders
@@ -583,16 +612,21 @@ class FramePlanner:
                             f"with visib_fract in [{need}, occluders.visib_max={cfg.occluders.visib_max}]; widen "
                             f"views.r_min/r_max, the elevation range or the occluders' visib range")
 
-    def _interior_occluders(self, rng, cam, R_w2c, t_w2c, target, others, visib):
+    def _interior_occluders(self, rng, cam, R_w2c, t_w2c, target, others, visib, fixed=None):
         """Occluders between a chosen interior camera and the target, re-drawn until the target's visib_fract
-        (scene and occluders together) is in range; ``(None, visib)`` when no draw fits."""
+        (scene and occluders together) is in range; ``(None, visib)`` when no draw fits. ``fixed``: occluders
+        that stay (another view of the arrangement), only checked."""
         o = self.cfg.occluders
         if o.count_max == 0:
             return ([], visib) if visib[0] <= o.visib_max else (None, visib)
+        Ks, w, h = self.coarse
+        if fixed is not None:
+            v = visib_fractions(Ks, w, h, R_w2c, t_w2c, [target], others + self._prop_geometry(fixed),
+                                self.cfg.output.visib_delta_mm)
+            return (fixed, v) if _in_range(v, max(o.visib_min, 0.05), o.visib_max) else (None, v)
         V0 = target[0]
         center = 0.5 * (V0.min(0) + V0.max(0))
         diameter = float(np.linalg.norm(V0.max(0) - V0.min(0)))
-        Ks, w, h = self.coarse
         for _ in range(o.max_tries):
             occluders = sample_occluders(rng, o, cam, center, diameter, R_w2c)
             v = visib_fractions(Ks, w, h, R_w2c, t_w2c, [target], others + self._prop_geometry(occluders),

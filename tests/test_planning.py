@@ -276,3 +276,24 @@ def test_more_targets_than_instances_is_one_line_error_naming_the_key(models):
     with pytest.raises(SamplingError, match="scene.instances_per_object") as err:
         planner_for(one, "clutter", "scene.instances_per_object=1")
     assert "\n" not in str(err.value)
+
+
+def test_views_of_one_arrangement_share_everything_but_the_camera(models):
+    planner = planner_for(models, "clutter", "scene.views_per_scene=3", "frames_per_shard=3")
+    specs = [planner.plan(i) for i in range(4)]
+    for spec in specs[1:3]:
+        assert spec.objects == specs[0].objects and spec.props == specs[0].props and spec.lights == specs[0].lights
+        assert spec.R_w2c != specs[0].R_w2c and spec.render_seed != specs[0].render_seed
+    assert [s.view_info["view"] for s in specs] == [0, 1, 2, 0]
+    assert [s.view_info["arrangement"] for s in specs] == [0, 0, 0, 1]
+    assert specs[3].objects != specs[0].objects
+
+
+@pytest.mark.parametrize("overrides, key", [
+    (["scene.views_per_scene=3"], "frames_per_shard"),
+    (["scene.views_per_scene=0"], "scene.views_per_scene"),
+    (["scene.views_per_scene=2", "frames_per_shard=2", "pose_groups.size=2"], "scene.views_per_scene"),
+])
+def test_bad_views_per_scene_is_one_line_error_naming_the_key(overrides, key):
+    with pytest.raises(RecipeError, match=key.replace(".", r"\.")):
+        load_recipe("junkshop", overrides)

@@ -112,3 +112,38 @@ def test_one_cad_model_gives_several_instances_with_their_own_ground_truth(tmp_p
     assert check_geometry(out).failures(MIN_PIXELS) == []
     labels = json.loads((shard / "synthgen_labels.json").read_text())
     assert all(len(entry["materials"]) == 4 for entry in labels.values())
+
+
+@pytest.mark.parametrize("recipe, extra", [
+    ("clutter", []),
+    ("junkshop", ["views.r_min=350", "views.r_max=600", "occluders.count_min=1", "occluders.count_max=1",
+                  "occluders.visib_min=0.3"]),
+])
+def test_views_per_scene_render_one_arrangement_per_bop_scene(tmp_path, recipe, extra):
+    import json
+
+    import numpy as np
+
+    out = tmp_path / recipe
+    result = run_cli("render", f"recipe={recipe}", f"out={out}", *SMALL_3D, *extra, "num_images=6",
+                     "scene.views_per_scene=3", "frames_per_shard=3", "workers=2")
+    assert result.returncode == 0, result.stderr
+    assert validate_dataset(out) == []
+    assert check_geometry(out).failures(MIN_PIXELS) == []
+    for shard in ("000000", "000001"):
+        folder = out / "train_pbr" / shard
+        gts = json.loads((folder / "scene_gt.json").read_text())
+        cams = json.loads((folder / "scene_camera.json").read_text())
+        labels = json.loads((folder / "synthgen_labels.json").read_text())
+        world = []
+        for im in ("0", "1", "2"):
+            R_w2c = np.asarray(cams[im]["cam_R_w2c"]).reshape(3, 3)
+            t_w2c = np.asarray(cams[im]["cam_t_w2c"])
+            poses = [np.concatenate([(R_w2c.T @ np.asarray(g["cam_R_m2c"]).reshape(3, 3)).ravel(),
+                                     R_w2c.T @ (np.asarray(g["cam_t_m2c"]) - t_w2c)]) for g in gts[im]]
+            world.append(np.stack(poses))
+        assert world[0].shape == world[1].shape == world[2].shape  # the same instances in every view
+        np.testing.assert_allclose(world[1], world[0], atol=1e-3)  # the same arrangement (mm, rotation)
+        np.testing.assert_allclose(world[2], world[0], atol=1e-3)
+        assert cams["0"]["cam_t_w2c"] != cams["1"]["cam_t_w2c"]
+        assert labels["0"]["props"] == labels["1"]["props"] == labels["2"]["props"]

@@ -10,8 +10,10 @@ inverse holds the camera's inverse, and their product is the exact stretch.
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
+from dataclasses import asdict
 from pathlib import Path
 
 import bpy
@@ -90,6 +92,7 @@ class BlenderScene:
         self.root.parent = self.stretch
         self._build_camera()
         self.world_bg = None
+        self._settled = None  # (start of the last simulation, its rest poses, its props)
         if kind != "blend" or self.scene.world is None:
             self._build_world()
         self.objects = {m.obj_id: self._add_model(m) for m in models}
@@ -348,6 +351,17 @@ class BlenderScene:
             prop.t = (M[:3, 3] / MM).tolist()
         spec.props = [p.to_dict() for p in props]
 
+    def _settle_once(self, spec: FrameSpec) -> None:
+        """:meth:`simulate`, or the rest poses of the last simulation when it started from the same bodies (the
+        next view of an arrangement): settling is a pure function of the start, so reuse changes no pixel."""
+        start = json.dumps([[asdict(p) for p in spec.objects], spec.props], sort_keys=True)
+        if self._settled is None or self._settled[0] != start:
+            self.simulate(spec)
+            self._settled = (start, [(p.R_m2w, p.t_m2w) for p in spec.objects], spec.props)
+        for placement, (R, t) in zip(spec.objects, self._settled[1]):
+            placement.R_m2w, placement.t_m2w = R, t
+        spec.props = self._settled[2]
+
     def _set_region(self, spec: FrameSpec) -> None:
         r = self.scene.render
         if spec.region is None:
@@ -365,7 +379,7 @@ class BlenderScene:
         Example: ``rgba, depth_m, index = scene.render(spec)``.
         """
         if spec.physics:
-            self.simulate(spec)
+            self._settle_once(spec)
         self.apply(spec)
         bpy.ops.render.render(write_still=True)
         return read_passes(self.exr_path, spec.width, spec.height)
