@@ -10,9 +10,17 @@ pointing from ``p`` to the keypoint. :func:`vote_keypoints` recovers each keypoi
 2. **Scoring.** A pixel is an inlier of hypothesis ``h`` when its vector agrees with the direction
    to ``h``: ``cos(v_k(p), h - p) >= inlier_cos``. ``delta(h)`` = number of inliers (sum of
    ``weights`` when given). The best hypothesis wins.
-3. **Refinement.** The keypoint is the weighted least-squares intersection of the winner's inlier
-   rays: ``argmin_x sum_p w_p |(I - v v^T)(x - p)|^2`` (the squared perpendicular distances of ``x``
-   to the rays), iterated ``refine_iters`` times with the inliers re-selected at the new point.
+3. **Refinement.** Start from the least-squares intersection of the winner's inlier rays,
+   ``argmin_x sum_p w_p |(I - v v^T)(x - p)|^2``, then iterate Gauss-Newton steps of the maximum
+   likelihood under angular noise, ``argmin_x sum_p w_p phi_p(x)^2`` with ``phi_p`` the angle between
+   ``v(p)`` and ``x - p`` (``refine_iters`` steps in all). The perpendicular-distance least squares
+   alone is biased: a ray's perpendicular error grows with its distance ``d`` to the keypoint, and
+   its normal equations at the true point are pulled towards the pixels by ``E[sin^2(noise)] sum_p
+   d_p v_p`` (0.3-1.2 px inwards on a 64 px crop at 8 degrees of noise, which PnP reads as depth).
+   The angular residual's score is zero-mean at the true point. The pixels of the angular steps are
+   those within ``max(acos(inlier_cos), 3 sigma)`` of the current point, ``sigma`` a robust (median)
+   scale of their angles: cutting at the scoring threshold alone truncates the noise distribution
+   when the noise is as wide as the threshold, which biases the estimate again.
 4. **Confidence** (thesis eq. 4.1): ``C = delta(p1) / (delta(p1) + delta(p2))`` where ``p1`` is the
    highest-voted and ``p2`` the second-highest-voted keypoint *location*. To make "votes each point
    received" well defined, votes are exclusive: each pixel casts one vote, for the hypothesis its
@@ -104,6 +112,45 @@ def _ray_intersection(pc, v, w, fallback):
     return np.linalg.solve(A, b)
 
 
+def _angles(pc, v, x):
+    """Signed angles (N,) from each pixel's unit vector ``v`` to the direction ``x - pc``, and ``x - pc``."""
+    u = x[None, :] - pc
+    return np.arctan2(v[:, 0] * u[:, 1] - v[:, 1] * u[:, 0], np.einsum("ij,ij->i", v, u)), u
+
+
+def _refine_inliers(phi, min_angle):
+    """Pixels used by the angular refinement: ``|phi| <= max(min_angle, 3 sigma)``.
+
+    ``sigma = 1.4826 * median |phi|`` over the pixels within 45 degrees (a robust scale of the
+    angular noise). A cut at the scoring threshold alone would truncate the noise distribution when
+    the noise is about as wide as the threshold, and a truncated sample biases the estimate.
+    """
+    a = np.abs(phi)
+    near = a[a < np.pi / 4]
+    sigma = 1.4826 * float(np.median(near)) if len(near) else 0.0
+    return a <= max(float(min_angle), min(3.0 * sigma, np.pi / 4))
+
+
+def _angular_step(pc, v, w, x):
+    """One Gauss-Newton step of ``min_x sum_p w_p phi_p(x)^2`` (``phi_p`` = angle from ``v_p`` to ``x - p``).
+
+    The maximum-likelihood estimate under Gaussian angular noise: the residual of pixel ``p`` is the
+    signed angle between its vector and the direction to ``x``, its gradient ``(-u_y, u_x) / |u|^2``
+    with ``u = x - p`` (distances clamped at 1 px). The score is zero-mean at the true point, so the
+    estimate is unbiased to first order, unlike the perpendicular-distance least squares whose
+    normal equations are pulled towards the pixels by ``E[sin^2] * sum_p d_p v_p``. Returns the new
+    point, or ``x`` when the normal matrix is singular.
+    """
+    phi, u = _angles(pc, v, x)
+    J = np.stack([-u[:, 1], u[:, 0]], axis=1) / np.maximum(np.einsum("ij,ij->i", u, u), 1.0)[:, None]
+    Jw = J * w[:, None]
+    A = Jw.T @ J
+    det = np.linalg.det(A)
+    if not np.isfinite(det) or det <= 1e-12 * max(np.trace(A) ** 2, 1e-300):
+        return x
+    return x - np.linalg.solve(A, Jw.T @ phi)
+
+
 def vote_keypoints(
     mask,
     vector_field,
@@ -113,7 +160,7 @@ def vote_keypoints(
     max_pixels: int | None = None,
     merge_px: float = 2.0,
     weights=None,
-    refine_iters: int = 2,
+    refine_iters: int = 8,
     min_sin: float = 1e-2,
 ):
     """RANSAC voting of K keypoints from a dense unit-vector field (see the module docstring).
@@ -131,7 +178,9 @@ def vote_keypoints(
         merge_px: hypotheses closer than this (px) are the same point for the confidence.
         weights: optional (H, W) non-negative per-pixel weights (e.g. segmentation probabilities)
             used for inlier counts and the least-squares refinement (default 1).
-        refine_iters: re-select inliers and re-solve the least squares this many times.
+        refine_iters: refinement steps: one least-squares ray intersection, then ``refine_iters - 1``
+            angular maximum-likelihood (Gauss-Newton) steps, each on re-selected pixels; 0: the
+            winning hypothesis as it is.
         min_sin: pairs whose rays make an angle with ``|sin| < min_sin`` are skipped.
 
     Returns:
@@ -151,6 +200,7 @@ def vote_keypoints(
     if not 0.0 < float(inlier_cos) < 1.0:
         raise ValueError(f"vote_keypoints: inlier_cos must be in (0, 1), got {inlier_cos}")
     thr2 = float(inlier_cos) ** 2
+    min_angle = float(np.arccos(float(inlier_cos)))
     n_kp = field.shape[2]
     rng = np.random.default_rng(seed)
     keypoints = np.full((n_kp, 2), np.nan)
@@ -206,17 +256,27 @@ def vote_keypoints(
         score = np.count_nonzero(inl, axis=1).astype(np.float64) if weights is None else inl @ w
         best = int(np.argmax(score))
 
-        # 3. Refinement: weighted least-squares intersection of the inlier rays.
+        # 3. Refinement: least-squares ray intersection of the inliers, then maximum likelihood under
+        #    angular noise (Gauss-Newton on the angles) over a noise-adaptive inlier cone.
         x = hyp[best]
         x_inl = _agreement(x[None], pc, v)[0] >= thr2
-        for _ in range(max(0, int(refine_iters))):
-            if x_inl.sum() < 2:
-                break
+        if x_inl.sum() >= 2 and int(refine_iters) > 0:
             x_new = _ray_intersection(pc[x_inl], v[x_inl], w[x_inl], x)
+            new_inl = _agreement(x_new[None], pc, v)[0] >= thr2
+            if (new_inl.astype(np.float64) @ w) >= 0.5 * (x_inl.astype(np.float64) @ w):
+                x, x_inl = x_new, new_inl
+        for _ in range(max(0, int(refine_iters) - 1)):
+            sel = _refine_inliers(_angles(pc, v, x)[0], min_angle)
+            if sel.sum() < 2:
+                break
+            x_new = _angular_step(pc[sel], v[sel], w[sel], x)
             new_inl = _agreement(x_new[None], pc, v)[0] >= thr2
             if (new_inl.astype(np.float64) @ w) < 0.5 * (x_inl.astype(np.float64) @ w):
                 break  # the refinement ran away (degenerate geometry): keep the previous point
+            step = float(np.linalg.norm(x_new - x))
             x, x_inl = x_new, new_inl
+            if step < 1e-4:
+                break
         keypoints[k] = x + origin
         votes[k] = float(x_inl.astype(np.float64) @ w)
 

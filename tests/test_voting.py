@@ -99,3 +99,41 @@ def test_layouts_subsampling_determinism_and_degenerate_input():
         vote_keypoints(mask, f[:, :, :, :1])
     with pytest.raises(ValueError):
         vote_keypoints(mask, f, inlier_cos=1.5)
+
+
+def angular_noise_field(kp, mask, deg, rng):
+    """GT field with every vector rotated by an independent N(0, deg^2) angle (unbiased angular noise)."""
+    f = keypoint_vector_field(kp, mask).astype(np.float64)
+    a = np.radians(deg) * rng.standard_normal(f.shape[:3])
+    c, s = np.cos(a), np.sin(a)
+    return np.stack([c * f[..., 0] - s * f[..., 1], s * f[..., 0] + c * f[..., 1]], -1).astype(np.float32)
+
+
+def crop_trials(deg, n_trials, max_radius, seed=100):
+    """Vote 13 keypoints (up to ``max_radius`` px from the centre) on noisy 64 px crops.
+
+    Returns (radial error (T*13,) px, positive = outwards, Euclidean error (T*13,), confidence (T*13,)).
+    """
+    S = 64
+    yy, xx = np.mgrid[0:S, 0:S]
+    mask = (xx - 31.5) ** 2 + (yy - 31.5) ** 2 <= 24 ** 2
+    centre = np.array([31.5, 31.5])
+    radial, err, conf = [], [], []
+    for trial in range(n_trials):
+        rng = np.random.default_rng(seed + trial)
+        r, th = rng.uniform(0, max_radius, 13), rng.uniform(0, 2 * np.pi, 13)
+        kp = centre + np.stack([r * np.cos(th), r * np.sin(th)], 1)
+        est, c, _ = vote_keypoints(mask, angular_noise_field(kp, mask, deg, rng), seed=trial)
+        u = (kp - centre) / np.linalg.norm(kp - centre, axis=1, keepdims=True)
+        radial.append(((est - kp) * u).sum(1))
+        err.append(np.linalg.norm(est - kp, axis=1))
+        conf.append(c)
+    return np.concatenate(radial), np.concatenate(err), np.concatenate(conf)
+
+
+@pytest.mark.parametrize("max_radius", [22.0, 40.0])  # keypoints inside the object / up to 16 px outside it
+def test_refinement_is_unbiased_under_angular_noise(max_radius):
+    radial, err, _ = crop_trials(deg=8.0, n_trials=10, max_radius=max_radius)
+    # Perpendicular-distance least squares moved them 0.32 px (inside) / 1.18 px (outside) inwards.
+    assert abs(radial.mean()) < 0.1
+    assert err.mean() < 0.3
