@@ -22,13 +22,25 @@ pointing from ``p`` to the keypoint. :func:`vote_keypoints` recovers each keypoi
    scale of their angles: cutting at the scoring threshold alone truncates the noise distribution
    when the noise is as wide as the threshold, which biases the estimate again.
 4. **Confidence** (thesis eq. 4.1): ``C = delta(p1) / (delta(p1) + delta(p2))`` where ``p1`` is the
-   highest-voted and ``p2`` the second-highest-voted keypoint *location*. To make "votes each point
-   received" well defined, votes are exclusive: each pixel casts one vote, for the hypothesis its
-   vector agrees with best (if that agreement reaches ``inlier_cos``). Hypotheses closer than
-   ``merge_px`` to the winner are the same point ``p1`` and pool their votes; ``p2`` is the location
-   with the most votes (pooled within ``merge_px``) among the remaining hypotheses. ``C = 1`` when
-   every hypothesis is ``p1`` (a clean field); two equally supported keypoints give ``C ~ 0.5``.
-   The thesis keeps keypoints with ``C >= 0.95``.
+   highest-voted and ``p2`` the second-highest-voted keypoint *location*. The thesis does not say
+   what makes ``p2`` a location other than ``p1``; ``confidence_rule`` picks the reading:
+
+   * ``"distinct"`` (default): ``p2`` is a location supported by *other pixels*. ``delta(p1)`` is
+     the weight of the pixels the refined keypoint explains (within the refinement's
+     noise-adaptive cone, step 3); ``delta(p2)`` is the largest weight any hypothesis gets from the
+     pixels ``p1`` does not explain. Noise that scatters the hypotheses around ``p1`` does not
+     count against it; two keypoints supported by two halves of the object give ``C ~ 0.5``. On
+     a 64 px crop with 5 degrees of noise all 13 keypoints keep ``C > 0.99``.
+   * ``"thesis"``: exclusive votes pooled by distance. Each pixel casts one vote, for the
+     hypothesis its vector agrees with best (if that agreement reaches ``inlier_cos``);
+     hypotheses closer than ``merge_px`` to the winner are ``p1`` and pool their votes; ``p2`` is
+     the location with the most votes (pooled within ``merge_px``) among the remaining
+     hypotheses. ``C = 1`` on a clean field, but angular noise spreads the hypotheses over more
+     than ``merge_px`` and splits the votes: at 5 degrees ``C`` is about 0.8 and the thesis
+     threshold 0.95 keeps no keypoint although they are located to a few tenths of a pixel.
+
+   Either way two equally supported keypoints give ``C ~ 0.5``; the thesis keeps keypoints with
+   ``C >= 0.95``.
 
 Everything is vectorized over pixels and hypotheses: one (hypotheses x pixels) float32 matrix of
 signed squared cosines per keypoint, built in cache-sized blocks of hypotheses from pixel
@@ -40,7 +52,10 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["keypoint_vector_field", "vote_keypoints"]
+__all__ = ["CONFIDENCE_RULES", "keypoint_vector_field", "vote_keypoints"]
+
+# Readings of the confidence C = delta1 / (delta1 + delta2) (module docstring, step 4); the first is the default.
+CONFIDENCE_RULES = ("distinct", "thesis")
 
 
 def keypoint_vector_field(keypoints_2d, mask) -> np.ndarray:
@@ -151,6 +166,36 @@ def _angular_step(pc, v, w, x):
     return x - np.linalg.solve(A, Jw.T @ phi)
 
 
+def _exclusive_votes(agree, w, thr2, hyp, best, x, merge_px):
+    """``(delta1, delta2)`` of the ``"thesis"`` rule: exclusive votes pooled within ``merge_px``."""
+    n = agree.shape[1]
+    top = np.argmax(agree, axis=0)  # each pixel's best-agreeing hypothesis
+    voter = agree[top, np.arange(n)] >= thr2
+    vote = np.bincount(top[voter], weights=w[voter], minlength=len(hyp))
+    d_best = np.linalg.norm(hyp - hyp[best], axis=1)
+    same = (d_best < merge_px) | (np.linalg.norm(hyp - x, axis=1) < merge_px)
+    delta1 = float(vote[same].sum())
+    rest = np.nonzero(~same)[0]
+    delta2 = 0.0
+    if len(rest):
+        hr = hyp[rest]
+        near = np.linalg.norm(hr[:, None, :] - hr[None, :, :], axis=2) < merge_px
+        delta2 = float((near.astype(np.float64) @ vote[rest]).max())
+    return delta1, delta2
+
+
+def _distinct_votes(inl, w, unweighted, phi, min_angle):
+    """``(delta1, delta2)`` of the ``"distinct"`` rule.
+
+    ``delta1``: weight of the pixels the keypoint explains (``phi`` within the refinement's
+    noise-adaptive cone); ``delta2``: the most that any hypothesis gets from the other pixels.
+    """
+    explained = _refine_inliers(phi, min_angle)
+    own = inl & ~explained[None, :]
+    d2 = own.sum(axis=1).astype(np.float64) if unweighted else own @ w
+    return float(explained.astype(np.float64) @ w), float(d2.max()) if len(d2) else 0.0
+
+
 def vote_keypoints(
     mask,
     vector_field,
@@ -162,6 +207,7 @@ def vote_keypoints(
     weights=None,
     refine_iters: int = 8,
     min_sin: float = 1e-2,
+    confidence_rule: str = "distinct",
 ):
     """RANSAC voting of K keypoints from a dense unit-vector field (see the module docstring).
 
@@ -175,13 +221,15 @@ def vote_keypoints(
             to the hypothesis is at least this (0.99 ~ 8.1 degrees).
         seed: seed of the pair sampling (results are deterministic for a seed).
         max_pixels: use at most this many randomly chosen object pixels (None: all).
-        merge_px: hypotheses closer than this (px) are the same point for the confidence.
+        merge_px: hypotheses closer than this (px) are the same point for the ``"thesis"`` confidence.
         weights: optional (H, W) non-negative per-pixel weights (e.g. segmentation probabilities)
             used for inlier counts and the least-squares refinement (default 1).
         refine_iters: refinement steps: one least-squares ray intersection, then ``refine_iters - 1``
             angular maximum-likelihood (Gauss-Newton) steps, each on re-selected pixels; 0: the
             winning hypothesis as it is.
         min_sin: pairs whose rays make an angle with ``|sin| < min_sin`` are skipped.
+        confidence_rule: ``"distinct"`` (default) or ``"thesis"``: how ``delta(p2)`` of eq. 4.1 is
+            counted (see the module docstring, step 4; :data:`CONFIDENCE_RULES`).
 
     Returns:
         ``(keypoints (K, 2) float64 (x, y) px, confidence (K,) in [0, 1], votes (K,))`` where
@@ -197,6 +245,8 @@ def vote_keypoints(
         field = field.reshape(H, W, -1, 2)
     if field.ndim != 4 or field.shape[:2] != (H, W) or field.shape[3] != 2:
         raise ValueError(f"vote_keypoints: vector_field must be (H, W, K, 2) matching mask {mask.shape}, got {field.shape}")
+    if confidence_rule not in CONFIDENCE_RULES:
+        raise ValueError(f"vote_keypoints: confidence_rule must be one of {CONFIDENCE_RULES}, got {confidence_rule!r}")
     if not 0.0 < float(inlier_cos) < 1.0:
         raise ValueError(f"vote_keypoints: inlier_cos must be in (0, 1), got {inlier_cos}")
     thr2 = float(inlier_cos) ** 2
@@ -280,7 +330,92 @@ def vote_keypoints(
         keypoints[k] = x + origin
         votes[k] = float(x_inl.astype(np.float64) @ w)
 
-        # 4. Confidence from exclusive votes pooled within merge_px.
+        # 4. Confidence C = delta1 / (delta1 + delta2) (eq. 4.1), with the chosen reading of delta.
+        if confidence_rule == "distinct":
+            delta1, delta2 = _distinct_votes(inl, w, weights is None, _angles(pc, v, x)[0], min_angle)
+        else:
+            delta1, delta2 = _exclusive_votes(agree, w, thr2, hyp, best, x, merge_px)
+        total = delta1 + delta2
+        confidence[k] = delta1 / total if total > 0 else 0.0
+    return keypoints, confidence, votes
+    p = np.stack([cols, rows], axis=1).astype(np.float64)
+    origin = p.mean(axis=0)
+    pc_all = p - origin  # centred coordinates keep the quadratic forms well conditioned
+    vec_all = field[rows, cols].astype(np.float64)  # (N, K, 2)
+    nrm = np.linalg.norm(vec_all, axis=2)
+    w_all = np.ones(len(rows)) if weights is None else np.asarray(weights, dtype=np.float64)[rows, cols]
+    n_hyp = max(1, int(n_hypotheses))
+    n_draw = 4 * n_hyp
+
+    for k in range(n_kp):
+        ok_pix = (nrm[:, k] > 1e-12) & np.isfinite(nrm[:, k]) & (w_all > 0)
+        idx = np.nonzero(ok_pix)[0]
+        if len(idx) < 2:
+            continue
+        pc = pc_all[idx]
+        v = vec_all[idx, k] / nrm[idx, k, None]
+        w = w_all[idx]
+        pc32, v32 = pc.astype(np.float32), v.astype(np.float32)
+
+        # 1. Hypotheses from random pairs of distinct pixels.
+        n = len(idx)
+        i = rng.integers(0, n, n_draw)
+        j = (i + rng.integers(1, n, n_draw)) % n
+        va, vb = v[i], v[j]
+        det = va[:, 0] * vb[:, 1] - va[:, 1] * vb[:, 0]
+        ba = pc[j] - pc[i]
+        valid = np.abs(det) >= min_sin
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = (ba[:, 0] * vb[:, 1] - ba[:, 1] * vb[:, 0]) / det
+            hyp = pc[i] + s[:, None] * va
+        valid &= np.all(np.isfinite(hyp), axis=1)
+        order = np.argsort(~valid, kind="stable")[:n_hyp]
+        order = order[valid[order]]
+        if len(order) == 0:
+            continue
+        hyp = hyp[order]
+
+        # 2. Scoring.
+        agree = _agreement(hyp.astype(np.float32), pc32, v32)  # (Hn, N) signed cos^2
+        inl = agree >= thr2
+        score = np.count_nonzero(inl, axis=1).astype(np.float64) if weights is None else inl @ w
+        best = int(np.argmax(score))
+
+        # 3. Refinement: least-squares ray intersection of the inliers, then maximum likelihood under
+        #    angular noise (Gauss-Newton on the angles) over a noise-adaptive inlier cone.
+        x = hyp[best]
+        x_inl = _agreement(x[None], pc, v)[0] >= thr2
+        if x_inl.sum() >= 2 and int(refine_iters) > 0:
+            x_new = _ray_intersection(pc[x_inl], v[x_inl], w[x_inl], x)
+            new_inl = _agreement(x_new[None], pc, v)[0] >= thr2
+            if (new_inl.astype(np.float64) @ w) >= 0.5 * (x_inl.astype(np.float64) @ w):
+                x, x_inl = x_new, new_inl
+        for _ in range(max(0, int(refine_iters) - 1)):
+            sel = _refine_inliers(_angles(pc, v, x)[0], min_angle)
+            if sel.sum() < 2:
+                break
+            x_new = _angular_step(pc[sel], v[sel], w[sel], x)
+            new_inl = _agreement(x_new[None], pc, v)[0] >= thr2
+            if (new_inl.astype(np.float64) @ w) < 0.5 * (x_inl.astype(np.float64) @ w):
+                break  # the refinement ran away (degenerate geometry): keep the previous point
+            step = float(np.linalg.norm(x_new - x))
+            x, x_inl = x_new, new_inl
+            if step < 1e-4:
+                break
+        keypoints[k] = x + origin
+        votes[k] = float(x_inl.astype(np.float64) @ w)
+
+        # 4. Confidence.
+        if confidence_rule == "distinct":
+            if not np.any(inl[best]):
+                continue
+            explained = _refine_inliers(_angles(pc, v, x)[0], min_angle)
+            own = inl & ~explained[None, :]  # votes each hypothesis gets from pixels that x does not explain
+            d2 = own.sum(axis=1).astype(np.float64) if weights is None else own @ w
+            delta1 = float(explained.astype(np.float64) @ w)
+            delta2 = float(d2.max())
+            confidence[k] = delta1 / (delta1 + delta2) if delta1 + delta2 > 0 else 0.0
+            continue
         top = np.argmax(agree, axis=0)  # each pixel's best-agreeing hypothesis
         voter = agree[top, np.arange(n)] >= thr2
         vote = np.bincount(top[voter], weights=w[voter], minlength=len(hyp))

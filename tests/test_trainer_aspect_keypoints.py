@@ -15,6 +15,7 @@ import torch
 from synthgen.geometry import project_points
 from synthgen.metrics import add
 from synthgen.voting import keypoint_vector_field
+from tests.test_voting import angular_noise_field
 from trainers.aspect_keypoints import (
     AspectKeypointNet,
     LossConfig,
@@ -245,6 +246,22 @@ def test_low_confidence_keypoints_are_dropped():
     assert len(strict["used"]) == 4 and 3 not in strict["used"] and strict["R"] is not None
     none = estimate_pose(mask, field, K_CROP, kp3d, min_confidence=1.01, fallback_top=False)
     assert none["R"] is None and len(none["used"]) == 0
+
+
+def test_default_confidence_rule_keeps_keypoints_of_a_noisy_field():
+    # 5 degrees of unbiased angular noise per pixel: the keypoints are voted to a few tenths of a
+    # pixel. The thesis reading of C (exclusive votes pooled within merge_px) keeps none of them and
+    # the fallback hands exactly 4 to EPnP; the default keeps them, so RANSAC has points to spare.
+    kp3d, R, t, uv, mask, pts = _scene(3)
+    field = angular_noise_field(uv, mask, 5.0, np.random.default_rng(7))
+    est = estimate_pose(mask, field, K_CROP, kp3d)
+    assert np.linalg.norm(est["keypoints_2d"] - uv, axis=1).max() < 0.5
+    assert len(est["used"]) >= 10 and len(est["inliers"]) >= 6
+    assert add(est["R"], est["t"], R, t, pts) < 5.0
+    thesis = estimate_pose(mask, field, K_CROP, kp3d, confidence_rule="thesis")
+    assert np.count_nonzero(thesis["confidence"] >= 0.95) < 4 and len(thesis["used"]) == 4
+    v = VotingConfig()
+    assert v.confidence_rule == "distinct" and v.min_confidence == 0.95
 
 
 def test_aspect_false_ablation_uses_the_fixed_keypoint_set():

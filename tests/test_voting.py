@@ -109,7 +109,7 @@ def angular_noise_field(kp, mask, deg, rng):
     return np.stack([c * f[..., 0] - s * f[..., 1], s * f[..., 0] + c * f[..., 1]], -1).astype(np.float32)
 
 
-def crop_trials(deg, n_trials, max_radius, seed=100):
+def crop_trials(deg, n_trials, max_radius, seed=100, **kwargs):
     """Vote 13 keypoints (up to ``max_radius`` px from the centre) on noisy 64 px crops.
 
     Returns (radial error (T*13,) px, positive = outwards, Euclidean error (T*13,), confidence (T*13,)).
@@ -123,7 +123,7 @@ def crop_trials(deg, n_trials, max_radius, seed=100):
         rng = np.random.default_rng(seed + trial)
         r, th = rng.uniform(0, max_radius, 13), rng.uniform(0, 2 * np.pi, 13)
         kp = centre + np.stack([r * np.cos(th), r * np.sin(th)], 1)
-        est, c, _ = vote_keypoints(mask, angular_noise_field(kp, mask, deg, rng), seed=trial)
+        est, c, _ = vote_keypoints(mask, angular_noise_field(kp, mask, deg, rng), seed=trial, **kwargs)
         u = (kp - centre) / np.linalg.norm(kp - centre, axis=1, keepdims=True)
         radial.append(((est - kp) * u).sum(1))
         err.append(np.linalg.norm(est - kp, axis=1))
@@ -137,3 +137,16 @@ def test_refinement_is_unbiased_under_angular_noise(max_radius):
     # Perpendicular-distance least squares moved them 0.32 px (inside) / 1.18 px (outside) inwards.
     assert abs(radial.mean()) < 0.1
     assert err.mean() < 0.3
+
+
+def test_default_confidence_keeps_well_located_keypoints_of_a_noisy_field():
+    _, err, conf = crop_trials(deg=5.0, n_trials=6, max_radius=22.0)
+    assert err.mean() < 0.1
+    kept = (conf >= 0.95).reshape(6, 13).sum(axis=1)
+    assert kept.min() >= 10  # before: 0 of 13 in every trial
+    # The thesis reading (exclusive votes pooled within merge_px) splits the votes of the scattered
+    # hypotheses: C ~ 0.8 and the 0.95 rule keeps none of these keypoints.
+    _, err_t, conf_t = crop_trials(deg=5.0, n_trials=6, max_radius=22.0, confidence_rule="thesis")
+    assert np.allclose(err_t, err) and np.count_nonzero(conf_t >= 0.95) == 0
+    with pytest.raises(ValueError):
+        vote_keypoints(disc_mask(), keypoint_vector_field([[70.0, 60.0]], disc_mask()), confidence_rule="pvnet")

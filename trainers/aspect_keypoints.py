@@ -42,7 +42,10 @@ extra classes masked out. ``omega`` comes from ``DIR/labels/obj_XXXXXX/aspects.j
 **Inference** (§4.4.1, §4.4.2, §4.5.3, :func:`estimate_pose`). The predicted mask selects the
 pixels; :func:`synthgen.voting.vote_keypoints` recovers every keypoint by RANSAC voting with the
 confidence ``C(p) = delta(p1) / (delta(p1) + delta(p2))`` (eq. 4.1); keypoints below
-``voting.min_confidence`` (0.95) are omitted. The predicted aspect selects the 3D keypoints (the
+``voting.min_confidence`` (0.95) are omitted. ``voting.confidence_rule`` says how ``delta(p2)`` is
+counted: ``distinct`` (default: the votes of the pixels ``p1`` does not explain) or ``thesis``
+(exclusive votes pooled within ``voting.merge_px``, which under a few degrees of angular noise
+drops every keypoint and leaves PnP the ``pnp.fallback_top`` minimum). The predicted aspect selects the 3D keypoints (the
 13 points of that aspect in ``keypoints.json``) and :func:`synthgen.pnp.solve_pnp` (EPnP in RANSAC
 by default) gives the pose, directly with the crop's intrinsics (``K_crop = A @ K``, so ``R, t``
 are the pose in the original camera). When fewer confident keypoints remain than the solver needs,
@@ -88,7 +91,7 @@ from torch import nn
 from synthgen.bop_io import split_root
 from synthgen.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
 from synthgen.pnp import PNP_METHODS, solve_pnp
-from synthgen.voting import vote_keypoints
+from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
 
 from .common import Checkpointer, CsvLog, load_train_config, progress, select_device, seed_everything, split_shards
 from .data import AugmentConfig, BopShards, make_loader
@@ -162,8 +165,11 @@ class VotingConfig:
     n_hypotheses: int = 128
     inlier_cos: float = 0.99
     min_confidence: float = field(default=0.95, metadata={"help": "keypoints with C(p) below this are dropped (thesis 0.95)"})
+    confidence_rule: str = field(default="distinct", metadata={
+        "help": "C(p) = d1/(d1+d2) with d2 from pixels p1 does not explain (distinct) or from exclusive votes "
+                "pooled within merge_px (thesis; keeps no keypoint under a few degrees of noise)"})
     max_pixels: int = field(default=0, metadata={"help": "vote with at most this many mask pixels (0: all)"})
-    merge_px: float = 2.0
+    merge_px: float = field(default=2.0, metadata={"help": "confidence_rule=thesis: hypotheses this close (px) are one point"})
     weighted: bool = field(default=False, metadata={"help": "weight votes by the segmentation probability"})
     mask_threshold: float = 0.5
 
@@ -262,6 +268,8 @@ def _validate(cfg, mode: str) -> None:
         except ImportError:
             raise _UsageError("pnp.method=lambdatwist needs the optional poselib package (pip install poselib)") from None
     need(0.0 < cfg.voting.inlier_cos < 1.0, f"voting.inlier_cos must be in (0, 1), got {cfg.voting.inlier_cos}")
+    need(cfg.voting.confidence_rule in CONFIDENCE_RULES,
+         f"voting.confidence_rule must be one of {list(CONFIDENCE_RULES)}, got '{cfg.voting.confidence_rule}'")
     need(0.0 <= cfg.voting.min_confidence <= 1.0, f"voting.min_confidence must be in [0, 1], got {cfg.voting.min_confidence}")
     need(cfg.eval.batch_size >= 1, f"eval.batch_size must be >= 1, got {cfg.eval.batch_size}")
     try:
@@ -628,12 +636,13 @@ def predict(model: AspectKeypointNet, images: torch.Tensor, obj_index: torch.Ten
 def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95, n_hypotheses: int = 128,
                   inlier_cos: float = 0.99, max_pixels: int | None = None, merge_px: float = 2.0, weights=None,
                   method: str = "epnp", ransac: bool = True, reprojection_error: float = 3.0, iterations: int = 500,
-                  fallback_top: bool = True, seed: int = 0) -> dict:
+                  fallback_top: bool = True, seed: int = 0, confidence_rule: str = "distinct") -> dict:
     """Vote keypoints in ``mask`` from ``field``, drop the unconfident ones, solve PnP against ``keypoints_3d``.
 
     ``mask`` (H, W) bool, ``field`` (H, W, K, 2) (or (H, W, 2K)), ``K`` the crop's 3x3 intrinsics,
     ``keypoints_3d`` (K, 3) mm (the selected aspect's points). Keypoints with confidence below
-    ``min_confidence`` (thesis 0.95) or without a vote are dropped; with ``fallback_top`` and fewer
+    ``min_confidence`` (thesis 0.95; the confidence read by ``confidence_rule``, see
+    :mod:`synthgen.voting`) or without a vote are dropped; with ``fallback_top`` and fewer
     than the solver's minimum left, the most confident voted ones are used instead.
 
     Returns ``{"R", "t"}`` (None when no pose), ``keypoints_2d`` (K, 2), ``confidence`` (K,),
@@ -644,7 +653,8 @@ def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95,
     """
     t0 = time.perf_counter()
     kp, conf, votes = vote_keypoints(mask, field, n_hypotheses=n_hypotheses, inlier_cos=inlier_cos, seed=seed,
-                                     max_pixels=max_pixels, merge_px=merge_px, weights=weights)
+                                     max_pixels=max_pixels, merge_px=merge_px, weights=weights,
+                                     confidence_rule=confidence_rule)
     t1 = time.perf_counter()
     P = np.asarray(keypoints_3d, np.float64).reshape(-1, 3)
     if len(P) != len(kp):
@@ -721,7 +731,8 @@ def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, 
                         max_pixels=int(v.max_pixels) or None, merge_px=float(v.merge_px),
                         weights=prob if v.weighted else None, method=str(p.method), ransac=bool(p.ransac),
                         reprojection_error=float(p.reprojection_error), iterations=int(p.iterations),
-                        fallback_top=bool(p.fallback_top), seed=int(seed))
+                        fallback_top=bool(p.fallback_top), seed=int(seed),
+                        confidence_rule=str(v.confidence_rule))
     coarse = False
     score = float(np.mean(est["confidence"][est["used"]])) * aspect_score if est["R"] is not None else 0.0
     if est["R"] is None and p.coarse_fallback and diameter is not None:
@@ -999,6 +1010,7 @@ def evaluate(model, meta: dict, dataset: BopShards, cfg, device, out_dir) -> dic
     summary = {
         "n_instances": len(rows), "n_coarse": int(sum(r["coarse"] for r in rows)), "aspect": bool(tab["aspect"]),
         "keypoint_set": tab["keypoint_set"], "pnp_method": str(p.method), "min_confidence": float(v.min_confidence),
+        "confidence_rule": str(v.confidence_rule),
         "overall": overall, "object_average": ev["object_average"],
         "per_object": {str(k): s for k, s in ev["per_object"].items()},
         "median_add_s_mm": med("add_s_mm"), "median_proj_px": med("proj_px"), "aspect_accuracy": aspect_acc,
