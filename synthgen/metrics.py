@@ -17,7 +17,9 @@ Metrics (thesis §4.6, Table 4.4, Table 3.5; BOP_FORMAT.md "Evaluation conventio
 * :func:`adi` - ADD-S, mean distance to the closest point, used for symmetric objects. The
   "ADD(-S)" of the LINEMOD tables is ADD for asymmetric and ADD-S for symmetric objects.
 * :func:`proj` - mean 2D distance of projected model points; correct if ``< 5 px``.
-* :func:`re` / :func:`te` - rotation error in degrees, translation error in mm ("5cm 5deg").
+* :func:`re` / :func:`te` - rotation error in degrees, translation error in mm ("5cm 5deg");
+  :func:`re_te_sym` - both minimised over the object's symmetries (what :func:`evaluate_poses`
+  reports when a model has ``syms``).
 * :func:`mssd` / :func:`mspd` - maximum 3D / 2D distance minimised over the symmetries (BOP 19+).
 * :func:`silhouette_iou` - IoU of the silhouettes under the two poses (thesis Table 3.5).
 """
@@ -25,7 +27,6 @@ Metrics (thesis §4.6, Table 4.4, Table 3.5; BOP_FORMAT.md "Evaluation conventio
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 
 import numpy as np
@@ -46,6 +47,7 @@ __all__ = [
     "mssd",
     "proj",
     "re",
+    "re_te_sym",
     "read_bop_results_csv",
     "silhouette_iou",
     "symmetry_transformations",
@@ -121,11 +123,36 @@ def re(R_est, R_gt) -> float:
 
     Example: ``re(rotation_about_axis([0, 0, 1], np.radians(3)), np.eye(3))  # 3.0``.
     """
-    dR = as_rotation(R_est) @ as_rotation(R_gt).T
-    cos = 0.5 * (np.trace(dR) - 1.0)
-    skew = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
-    sin = 0.5 * np.linalg.norm(skew)
-    return float(np.degrees(math.atan2(sin, min(1.0, max(-1.0, cos)))))
+    return float(_rotation_angles_deg(as_rotation(R_est) @ as_rotation(R_gt).T)[()])
+
+
+def _rotation_angles_deg(dR) -> np.ndarray:
+    """Angles in degrees of rotation matrices (..., 3, 3), by ``atan2(sin, cos)`` (see :func:`re`)."""
+    cos = np.clip(0.5 * (np.trace(dR, axis1=-2, axis2=-1) - 1.0), -1.0, 1.0)
+    skew = np.stack([dR[..., 2, 1] - dR[..., 1, 2], dR[..., 0, 2] - dR[..., 2, 0], dR[..., 1, 0] - dR[..., 0, 1]], -1)
+    return np.degrees(np.arctan2(0.5 * np.linalg.norm(skew, axis=-1), cos))
+
+
+def re_te_sym(R_est, t_est, R_gt, t_gt, syms) -> tuple[float, float]:
+    """Symmetry-aware rotation error (deg) and translation error (mm): ``(re, te)`` against the GT
+    pose composed with the symmetry ``S = (R_s, t_s)`` that minimises the rotation error.
+
+    A symmetry maps the model onto itself, so ``(R_gt R_s, R_gt t_s + t_gt)`` shows the same image
+    as the GT pose; ``te`` is taken at the same ``S`` as ``re`` (ties: the smaller ``te``), so both
+    criteria of "5cm 5deg" judge one consistent GT. ``syms`` as for :func:`mssd` (from
+    :func:`symmetry_transformations`, continuous symmetries discretised); ``None`` or empty: the
+    plain :func:`re` and :func:`te`.
+
+    Example: ``re_te_sym(R_gt @ R_z180, t_gt, R_gt, t_gt, symmetry_transformations(eggbox_info))  # (0.0, 0.0)``.
+    """
+    Rs, ts = _sym_arrays(syms)
+    R_gt, t_gt = as_rotation(R_gt), _t(t_gt)
+    R_sym = np.einsum("ij,sjk->sik", R_gt, Rs)  # (S, 3, 3)
+    t_sym = ts @ R_gt.T + t_gt  # (S, 3)
+    angles = _rotation_angles_deg(np.einsum("ij,skj->sik", as_rotation(R_est), R_sym))
+    dists = np.linalg.norm(t_sym - _t(t_est), axis=1)
+    best = np.lexsort((dists, np.round(angles, 9)))[0]
+    return float(angles[best]), float(dists[best])
 
 
 def te(t_est, t_gt) -> float:
@@ -244,14 +271,16 @@ def silhouette_iou(vertices, faces, K, R_est, t_est, R_gt, t_gt, width: int, hei
     return float(np.count_nonzero(a & b) / union)
 
 
-def cm_deg_correct(R_est, t_est, R_gt, t_gt, cm: float = 5, deg: float = 5) -> bool:
+def cm_deg_correct(R_est, t_est, R_gt, t_gt, cm: float = 5, deg: float = 5, syms=None) -> bool:
     """The "n cm n deg" criterion: translation error below ``cm`` centimetres and rotation error below ``deg``.
 
-    Translations are in millimetres, so the translation threshold is ``10 * cm`` mm.
+    Translations are in millimetres, so the translation threshold is ``10 * cm`` mm. With ``syms``
+    the errors are those of :func:`re_te_sym` (a pose rotated by a symmetry of the object is correct).
 
-    Example: ``cm_deg_correct(R_est, t_est, R_gt, t_gt)  # 5cm 5deg``.
+    Example: ``cm_deg_correct(R_est, t_est, R_gt, t_gt, syms=symmetry_transformations(info))  # 5cm 5deg``.
     """
-    return bool(te(t_est, t_gt) < 10.0 * cm and re(R_est, R_gt) < deg)
+    r, t = re_te_sym(R_est, t_est, R_gt, t_gt, syms)
+    return bool(t < 10.0 * cm and r < deg)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -283,8 +312,7 @@ def _record_errors(rec: dict, model: dict, K_default) -> dict:
     fn = adi if symmetric else add
     out["add_s"] = fn(R_est, t_est, R_gt, t_gt, pts)
     out["proj"] = proj(R_est, t_est, R_gt, t_gt, K, pts) if K is not None else np.nan
-    out["re"] = re(R_est, R_gt)
-    out["te"] = te(t_est, t_gt)
+    out["re"], out["te"] = re_te_sym(R_est, t_est, R_gt, t_gt, model.get("syms"))
     out["iou"] = np.nan
     faces = model.get("faces")
     width = model.get("width", rec.get("width"))
@@ -336,10 +364,12 @@ def evaluate_poses(records, models: dict, K_default=None) -> dict:
             score}``; ``K`` may be missing (then ``K_default``), ``time`` (s) and ``score`` are
             optional. ``R_est``/``t_est`` = None marks a missed detection: it counts as incorrect for
             every criterion and is left out of the mean ADD(-S).
-        models: ``{obj_id: {"pts": (N, 3) mm, "diameter": mm, "symmetric": bool, "faces": (M, 3)
-            optional, "vertices": (V, 3) optional (for the IoU, defaults to pts), "width"/"height":
+        models: ``{obj_id: {"pts": (N, 3) mm, "diameter": mm, "symmetric": bool, "syms": list
+            optional, "faces": (M, 3) optional, "vertices": (V, 3) optional (for the IoU, defaults to pts), "width"/"height":
             image size, optional}}``. The silhouette IoU is computed when faces, the image size and K
-            are known.
+            are known. ``syms`` (:func:`symmetry_transformations` of the object's ``models_info``
+            entry) makes the rotation / translation errors, "5cm 5deg" and their medians
+            symmetry-aware (:func:`re_te_sym`); without it they compare with the GT pose alone.
         K_default: intrinsics used for records without ``K``; without any K, proj is NaN.
 
     Returns:

@@ -5,7 +5,7 @@ import pytest
 
 from synthgen.geometry import rotation_about_axis
 from synthgen.metrics import (BOP_RESULTS_HEADER, add, adi, cm_deg_correct, evaluate_poses, mspd, mssd, proj, re,
-                              read_bop_results_csv, silhouette_iou, symmetry_transformations, te,
+                              re_te_sym, read_bop_results_csv, silhouette_iou, symmetry_transformations, te,
                               write_bop_results_csv)
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -114,6 +114,47 @@ def test_cm_deg():
     R_6 = rotation_about_axis([0, 1, 0], np.radians(5.1)) @ R0
     assert cm_deg_correct(R_4, T0, R0, T0) and not cm_deg_correct(R_6, T0, R0, T0)
     assert cm_deg_correct(R_6, T0, R0, T0, cm=2, deg=10)
+
+
+# Symmetries of two builtin objects: eggbox (discrete, 180 deg about z) and bowl (continuous about z),
+# plus a discrete one about an axis that misses the origin (so its translation part is not zero).
+EGGBOX = {"symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}
+BOWL = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+OFFSET = {"symmetries_discrete": [[-1, 0, 0, 20, 0, -1, 0, -10, 0, 0, 1, 0, 0, 0, 0, 1]]}  # about x=10, y=-5
+
+
+@pytest.mark.parametrize("info,angle", [(EGGBOX, np.pi), (BOWL, 1.234), (OFFSET, np.pi)])
+def test_rotation_and_translation_errors_are_zero_for_a_pose_moved_by_a_symmetry(info, angle):
+    syms = symmetry_transformations(info)
+    M = np.eye(4)
+    if info is BOWL:
+        M[:3, :3] = rotation_about_axis([0, 0, 1], angle)  # between two discretisation steps
+    else:
+        M = np.asarray(info["symmetries_discrete"][0], float).reshape(4, 4)
+    R_est, t_est = R0 @ M[:3, :3], R0 @ M[:3, 3] + T0  # the GT pose composed with the symmetry
+    assert add(R_est, t_est, R0, T0, box_points()) > 10  # a different pose of the model frame ...
+    r, t = re_te_sym(R_est, t_est, R0, T0, syms)  # ... that looks the same
+    tol = 0.6 if info is BOWL else 1e-6  # bowl: half a discretisation step (360 / 315 / 2 deg)
+    assert r < tol and t < 1e-6
+    assert re(R_est, R0) == pytest.approx(np.degrees(angle))
+    assert cm_deg_correct(R_est, t_est, R0, T0, syms=syms) and not cm_deg_correct(R_est, t_est, R0, T0)
+    # A real error on top of the symmetry is still measured, and no symmetry means the plain errors.
+    R_off = R_est @ rotation_about_axis([1, 0, 0], np.radians(7))  # tilts the symmetry axis by 7 deg
+    assert re_te_sym(R_off, t_est + [0, 0, 30], R0, T0, syms) == pytest.approx((7.0, 30.0), abs=tol)
+    assert re_te_sym(R_est, t_est, R0, T0, None) == pytest.approx((re(R_est, R0), te(t_est, T0)))
+
+
+def test_evaluate_poses_uses_symmetries_for_re_te_and_5cm5deg():
+    syms = symmetry_transformations(EGGBOX)
+    flip = rotation_about_axis([0, 0, 1], np.pi)
+    recs = [{"scene_id": 0, "im_id": i, "obj_id": 6, "R_est": R0 @ flip, "t_est": T0, "R_gt": R0, "t_gt": T0, "K": K}
+            for i in range(3)]
+    model = {"pts": box_points(), "diameter": 100.0, "symmetric": True}
+    plain = evaluate_poses(recs, {6: model})["overall"]
+    assert plain["median_re_deg"] == pytest.approx(180.0) and plain["cm5_deg5"] == 0.0
+    aware = evaluate_poses(recs, {6: {**model, "syms": syms}})
+    assert aware["overall"]["median_re_deg"] < 1e-6 and aware["overall"]["cm5_deg5"] == 1.0
+    assert aware["per_record"][0]["re"] < 1e-6 and aware["overall"]["median_te_mm"] < 1e-9
 
 
 def test_silhouette_iou_identical_and_disjoint():

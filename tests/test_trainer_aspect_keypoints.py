@@ -31,6 +31,7 @@ from trainers.aspect_keypoints import (
     onehot_confidence_target,
     predict,
     segmentation_loss,
+    symmetric_vector_field_loss,
     train_step,
     vector_field_loss,
     vector_field_target,
@@ -79,6 +80,31 @@ def test_vector_field_target_matches_numpy_field():
         ref = keypoint_vector_field(kp[b], mask[b])  # (H, W, K, 2)
         np.testing.assert_allclose(got[b], ref.reshape(9, 11, 8).transpose(2, 0, 1), atol=1e-6)
     assert np.all(got[0, 0:2, 4, 3] == 0)
+
+
+def test_vector_loss_takes_the_closest_symmetric_keypoints():
+    # An eggbox-like object (180 deg about z): the network predicts the field of the keypoints moved
+    # by the symmetry, which the image cannot tell from the GT ones.
+    kp3d, R, t, uv, mask, _ = _scene(4)
+    flip = np.diag([-1.0, -1.0, 1.0])
+    uv_sym, _ = project_points(kp3d @ flip.T, K_CROP, R, t)
+    m = torch.from_numpy(mask.astype(np.float32))[None]
+    pred = vector_field_target(torch.tensor(uv_sym)[None].float(), m)
+    batch = {"keypoints_3d": torch.tensor(kp3d)[None].float(), "keypoints_2d": torch.tensor(uv)[None].float(),
+             "K": torch.tensor(K_CROP)[None].float(), "R": torch.tensor(R)[None].float(),
+             "t": torch.tensor(t)[None].float(), "obj_index": torch.tensor([0])}
+    syms = torch.eye(4).repeat(1, 2, 1, 1)
+    syms[0, 1, :3, :3] = torch.tensor(flip)
+    plain = vector_field_loss(pred, vector_field_target(batch["keypoints_2d"], m), m)
+    aware = symmetric_vector_field_loss(pred, batch, m, syms)
+    assert plain.item() > 0.05 and aware.item() < 1e-6
+    # Only the identity: the plain loss; through the total loss with the option on / off.
+    assert symmetric_vector_field_loss(pred, batch, m, syms[:, :1]).item() == pytest.approx(plain.item())
+    full = {**batch, "mask": m}
+    out = {"vec": pred, "seg": torch.zeros(1, 1, 64, 64)}
+    assert aspect_keypoint_losses(out, full, LossConfig(), symmetries=syms)["vec"].item() < 1e-6
+    off = aspect_keypoint_losses(out, full, LossConfig(symmetric=False), symmetries=syms)["vec"]
+    assert off.item() == pytest.approx(plain.item())
 
 
 def test_segmentation_losses_bce_and_ce():

@@ -22,6 +22,7 @@ from trainers.direct_pose import (
     matrix_to_quaternion,
     quaternion_regularizer,
     quaternion_to_matrix,
+    symmetric_targets,
     train_step,
 )
 
@@ -172,6 +173,24 @@ def test_loss_rotation_reprojection_and_batch_mean():
     # A prediction behind the camera gives a finite (clamped-depth) loss.
     bad = _tiny_case(t_pred=(0.0, 0.0, -0.5))
     assert torch.isfinite(direct_pose_loss(**bad)["loss"])
+
+
+def test_loss_takes_the_closest_symmetric_gt_pose():
+    # Eggbox-like object (180 deg about z); the prediction is the GT pose composed with that symmetry.
+    c = _tiny_case(t_pred=(0.0, 0.0, 0.5), q_pred=(0.0, 0.0, 0.0, 1.0))
+    flip = torch.tensor(np.diag([-1.0, -1.0, 1.0, 1.0]))
+    sym = torch.stack([torch.eye(4, dtype=torch.float64), flip])[None]  # (B=1, S=2, 4, 4), identity first
+    tg = symmetric_targets(c["R_gt"], c["t_gt"], sym)
+    assert tg["R"].shape == (1, 2, 3, 3) and tg["q"].shape == (1, 2, 4)
+    assert torch.allclose(tg["q"][0, 1].abs(), torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64))
+    plain = direct_pose_loss(**c, pixel_scale=100.0, regularizer="none")
+    assert plain["r"].item() == pytest.approx(math.sqrt(2)) and plain["p"].item() == pytest.approx(0.2 * 2 / 2)
+    aware = direct_pose_loss(**{**c, "t_gt": tg["t"], "q_gt": tg["q"], "R_gt": tg["R"]}, pixel_scale=100.0,
+                             regularizer="none")
+    assert aware["loss"].item() == pytest.approx(0.0, abs=1e-9)
+    # With one candidate per sample the stacked form is the plain loss.
+    one = {**c, "t_gt": tg["t"][:, :1], "q_gt": tg["q"][:, :1], "R_gt": tg["R"][:, :1]}
+    assert direct_pose_loss(**one)["loss"].item() == pytest.approx(direct_pose_loss(**c)["loss"].item())
 
 
 # ================================================================================ network

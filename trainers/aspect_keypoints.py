@@ -26,7 +26,10 @@ extra classes masked out. ``omega`` comes from ``DIR/labels/obj_XXXXXX/aspects.j
 * ``L_p`` (eq. 4.5): smooth-L1 (Girshick 2015, ``beta`` = 1) between the predicted and the GT unit
   vectors, summed over the x and y components of every keypoint and over the *object* pixels only
   (the GT visible mask, minus pixels covered by an augmentation occluder); we divide the sum by
-  (object pixels x 2K), as PVNet does, so the weight does not depend on the crop size.
+  (object pixels x 2K), as PVNet does, so the weight does not depend on the crop size. For an
+  object with discrete symmetries (``models_info.json``) each sample's ``L_p`` is the smallest over
+  the keypoints moved by each symmetry (``loss.symmetric``, :func:`symmetric_vector_field_loss`):
+  the image cannot tell them apart. Continuous symmetries are not used in the loss.
 * Segmentation: BCE on one logit channel (default) or 2-class softmax CE, mean over all pixels
   (the thesis names the segmentation predictor but not its loss; PVNet uses 2-class CE).
 * ``L_cls`` (eq. 4.3): softmax cross-entropy of the aspect class, mean over the batch.
@@ -107,6 +110,7 @@ __all__ = [
     "object_tables",
     "vector_field_target",
     "vector_field_loss",
+    "symmetric_vector_field_loss",
     "segmentation_loss",
     "aspect_classification_loss",
     "aspect_confidence_loss",
@@ -158,6 +162,7 @@ class LossConfig:
     conf_target: str = field(default="onehot", metadata={"help": "onehot, or view: graded by angle to each aspect's canonical view"})
     conf_sigma_deg: float = field(default=20.0, metadata={"help": "angular width of conf_target=view"})
     occluder_as_background: bool = field(default=True, metadata={"help": "pixels under an augmentation occluder are not object pixels"})
+    symmetric: bool = field(default=True, metadata={"help": "vector loss: min over the object's discrete symmetries (models_info)"})
 
 
 @dataclass
@@ -490,8 +495,40 @@ def vector_field_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tens
     Example: ``l = vector_field_loss(out["vec"], vector_field_target(kp, m), m)``.
     """
     m = (mask > 0.5).unsqueeze(1).to(pred.dtype)
-    total = F.smooth_l1_loss(pred * m, target * m, reduction="sum", beta=float(beta))
-    return total / (m.sum() * pred.shape[1]).clamp_min(1.0)
+    return _vector_sums(pred, target, m, beta).sum() / (m.sum() * pred.shape[1]).clamp_min(1.0)
+
+
+def _vector_sums(pred, target, m, beta) -> torch.Tensor:
+    """Per-sample (B,) smooth-L1 sums of :func:`vector_field_loss` (``m`` (B, 1, H, W) object pixels)."""
+    return F.smooth_l1_loss(pred * m, target * m, reduction="none", beta=float(beta)).sum((1, 2, 3))
+
+
+def symmetric_vector_field_loss(pred: torch.Tensor, batch: dict, mask: torch.Tensor, symmetries: torch.Tensor,
+                                beta: float = 1.0) -> torch.Tensor:
+    """:func:`vector_field_loss` minimised, per sample, over the object's discrete symmetries.
+
+    A symmetry ``S = (R_s, t_s)`` maps the model onto itself, so the image is also explained by the
+    keypoints ``S(X)`` under the GT pose, i.e. by the GT pose composed with ``S``; PnP on ``X``
+    against those 2D points returns that equivalent pose. Each sample's loss is the smallest over
+    its candidates ``project(K, R, t, R_s X + t_s)``. ``batch`` needs ``keypoints_3d`` (B, N, 3),
+    ``keypoints_2d`` (B, N, 2), ``K``, ``R``, ``t`` and ``obj_index``; ``symmetries`` is
+    (n_obj, S, 4, 4) with the identity first (:meth:`trainers.data.BopShards.symmetry_tensor`).
+    With ``S = 1`` it equals :func:`vector_field_loss` of the GT keypoints.
+
+    Example: ``l = symmetric_vector_field_loss(out["vec"], batch, batch["mask"], ds.symmetry_tensor(obj_ids))``.
+    """
+    from .direct_pose import project_points_torch
+
+    m = (mask > 0.5).unsqueeze(1).to(pred.dtype)
+    sym = symmetries.to(pred.device)[batch["obj_index"].long()]  # (B, S, 4, 4)
+    P = batch["keypoints_3d"].to(pred.dtype)
+    B, S, N = P.shape[0], sym.shape[1], P.shape[1]
+    Ps = P[:, None] @ sym[..., :3, :3].transpose(-1, -2) + sym[:, :, None, :3, 3]  # (B, S, N, 3)
+    uv = project_points_torch(Ps.reshape(B, S * N, 3), batch["K"].to(pred.dtype), batch["R"].to(pred.dtype),
+                              batch["t"].to(pred.dtype)).view(B, S, N, 2)
+    uv = torch.cat([batch["keypoints_2d"].to(pred.dtype)[:, None], uv[:, 1:]], 1)  # the identity: the GT exactly
+    sums = torch.stack([_vector_sums(pred, vector_field_target(uv[:, s], mask), m, beta) for s in range(S)], 1)
+    return sums.min(1).values.sum() / (m.sum() * pred.shape[1]).clamp_min(1.0)
 
 
 def segmentation_loss(logits: torch.Tensor, mask: torch.Tensor, kind: str = "bce") -> torch.Tensor:
@@ -568,14 +605,17 @@ def aspect_confidence_loss(conf_logits: torch.Tensor, target: torch.Tensor, vali
     return per_sample.mean()
 
 
-def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables: dict | None = None) -> dict:
+def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables: dict | None = None,
+                           symmetries: torch.Tensor | None = None) -> dict:
     """All loss terms of eq. 4.6 for a network output and a batch (tensors on the output's device).
 
     ``batch`` needs ``mask`` (B, H, W), ``keypoints_2d`` (B, K, 2) and, with the aspect head,
     ``aspect`` (B,) (plus ``R``, ``t``, ``obj_index`` for ``conf_target=view``, with
     ``aspect_tables = {"dirs": (n_obj, omega_max, 3), "centers": (n_obj, 3)}`` tensors).
     ``occluder_mask`` (optional) is removed from the object pixels when
-    ``loss_cfg.occluder_as_background``. Returns ``{"total", "vec", "seg", "cls", "conf"}`` (0-dim
+    ``loss_cfg.occluder_as_background``. With ``symmetries`` (n_obj, S, 4, 4) and ``loss_cfg.symmetric``
+    the vector term is :func:`symmetric_vector_field_loss` (the batch then also needs
+    ``keypoints_3d``, ``K``, ``R``, ``t``, ``obj_index``). Returns ``{"total", "vec", "seg", "cls", "conf"}`` (0-dim
     tensors; ``cls``/``conf`` are 0 without aspect head).
 
     Example: ``parts = aspect_keypoint_losses(net(x, oi), batch, LossConfig()); parts["total"].backward()``.
@@ -584,9 +624,11 @@ def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables:
     mask = batch["mask"].float()
     if getattr(lc, "occluder_as_background", True) and "occluder_mask" in batch:
         mask = mask * (1.0 - batch["occluder_mask"].float())
-    target = vector_field_target(batch["keypoints_2d"], mask)
-    parts = {"vec": vector_field_loss(out["vec"], target, mask, lc.smooth_l1_beta),
-             "seg": segmentation_loss(out["seg"], mask, lc.segmentation)}
+    if symmetries is not None and getattr(lc, "symmetric", True) and symmetries.shape[1] > 1:
+        vec = symmetric_vector_field_loss(out["vec"], batch, mask, symmetries, lc.smooth_l1_beta)
+    else:
+        vec = vector_field_loss(out["vec"], vector_field_target(batch["keypoints_2d"], mask), mask, lc.smooth_l1_beta)
+    parts = {"vec": vec, "seg": segmentation_loss(out["seg"], mask, lc.segmentation)}
     zero = out["vec"].sum() * 0.0
     if "aspect_logits" in out:
         aspect = batch["aspect"].long()
@@ -767,7 +809,7 @@ def _aspect_tensors(tab: dict, device) -> dict | None:
 
 
 def _to_device(batch: dict, device, lut: torch.Tensor) -> dict:
-    keys = ("image", "mask", "occluder_mask", "keypoints_2d", "aspect", "R", "t", "obj_id")
+    keys = ("image", "mask", "occluder_mask", "keypoints_2d", "keypoints_3d", "K", "aspect", "R", "t", "obj_id")
     out = {k: batch[k].to(device, non_blocking=True) for k in keys if k in batch}
     oi = lut[batch["obj_id"].long().clamp(0, len(lut) - 1)]
     if bool((oi < 0).any()) or bool((batch["obj_id"] >= len(lut)).any()):
@@ -776,14 +818,16 @@ def _to_device(batch: dict, device, lut: torch.Tensor) -> dict:
     return out
 
 
-def train_step(model, optimizer, batch: dict, loss_cfg=None, aspect_tables=None) -> dict:
+def train_step(model, optimizer, batch: dict, loss_cfg=None, aspect_tables=None, symmetries=None) -> dict:
     """One optimisation step on a device batch (with ``obj_index``); returns float loss parts and stats.
+
+    ``symmetries``: (n_obj, S, 4, 4) discrete symmetries for the symmetry-aware vector loss (or None).
 
     Example: ``parts = train_step(net, opt, batch, LossConfig())  # {"total": 1.9, "vec": ..., ...}``.
     """
     model.train()
     out = model(batch["image"], batch["obj_index"])
-    parts = aspect_keypoint_losses(out, batch, loss_cfg, aspect_tables)
+    parts = aspect_keypoint_losses(out, batch, loss_cfg, aspect_tables, symmetries)
     optimizer.zero_grad(set_to_none=True)
     parts["total"].backward()
     optimizer.step()
@@ -867,6 +911,7 @@ def train(cfg) -> dict:
         print(f"resuming from {ckpt.last_path} (epoch {state['epoch']} done)")
     lut = _obj_index_lookup(obj_ids)
     tabs = _aspect_tensors(meta["tables"], device)
+    syms = ds.symmetry_tensor(obj_ids).to(device)
     cfg_dict = OmegaConf.to_container(cfg, resolve=True)
     loader, loader_bs = None, None
     for epoch in range(start, int(cfg.epochs)):
@@ -882,7 +927,7 @@ def train(cfg) -> dict:
         for batch in bar:
             if steps >= n_steps:
                 break
-            res = train_step(model, optimizer, _to_device(batch, device, lut), cfg.loss, tabs)
+            res = train_step(model, optimizer, _to_device(batch, device, lut), cfg.loss, tabs, syms)
             for k, v in res.items():
                 sums[k] = sums.get(k, 0.0) + v
             steps += 1
@@ -976,8 +1021,7 @@ def evaluate(model, meta: dict, dataset: BopShards, cfg, device, out_dir) -> dic
     models = {}
     for o in tab["obj_ids"]:
         if any(r["obj_id"] == o for r in records):
-            models[o] = {"pts": dataset.model_points(o, int(cfg.eval.model_points)), "diameter": dataset.diameter(o),
-                         "symmetric": dataset.symmetric(o)}
+            models[o] = dataset.metric_model(o, int(cfg.eval.model_points))
     ev = evaluate_poses(records, models) if records else {"overall": {"n": 0}, "object_average": {}, "per_object": {},
                                                           "per_record": []}
     for row, err in zip(rows, ev["per_record"]):

@@ -895,12 +895,11 @@ class Source(Dataset):
         return self.datasets[0]
 
     def model_entry(self, obj_id: int, n: int = 1000) -> dict:
-        """``{"pts", "diameter", "symmetric"}`` for :func:`synthgen.metrics.evaluate_poses`.
+        """``{"pts", "diameter", "symmetric", "syms"}`` for :func:`synthgen.metrics.evaluate_poses`.
 
         Example: ``src.model_entry(1)["diameter"]``.
         """
-        d = self._first_with(obj_id)
-        return {"pts": d.model_points(obj_id, n=n), "diameter": d.diameter(obj_id), "symmetric": d.symmetric(obj_id)}
+        return self._first_with(obj_id).metric_model(obj_id, n)
 
     def with_augment(self, augment, seed: int | None = None) -> "Source":
         """Shallow copy with another augmentation (and seed). Example: ``src.with_augment(AugmentConfig(), seed=1)``."""

@@ -485,6 +485,52 @@ class BopShards(Dataset):
         info = self.models_info.get(int(obj_id), {})
         return bool(info.get("symmetries_discrete") or info.get("symmetries_continuous"))
 
+    def symmetries(self, obj_id: int, discrete_only: bool = False) -> list[dict]:
+        """The object's symmetry transformations ``[{"R", "t"}, ...]`` (identity first), from models_info.
+
+        :func:`synthgen.metrics.symmetry_transformations` (continuous symmetries discretised as for
+        MSSD); ``discrete_only`` leaves the continuous ones out. An object without symmetries (or
+        without models_info) gives the identity alone.
+
+        Example: ``len(ds.symmetries(6))  # eggbox: 2 (identity, 180 deg about z)``.
+        """
+        from synthgen.metrics import symmetry_transformations
+
+        info = dict(self.models_info.get(int(obj_id), {}))
+        if discrete_only:
+            info.pop("symmetries_continuous", None)
+        return symmetry_transformations(info)
+
+    def symmetry_tensor(self, obj_ids) -> torch.Tensor:
+        """Discrete symmetries of ``obj_ids`` as a float32 tensor (n_obj, S, 4, 4), for symmetry-aware losses.
+
+        Row ``i`` holds the 4x4 model-frame transformations of ``obj_ids[i]`` (:meth:`symmetries` with
+        ``discrete_only``), identity first, padded with identities to the largest count ``S``, so a
+        minimum over the ``S`` candidates is the minimum over that object's symmetries.
+
+        Example: ``sym = ds.symmetry_tensor([1, 6]); sym.shape  # (2, 2, 4, 4): eggbox has 2``.
+        """
+        rows = []
+        for o in obj_ids:
+            syms = self.symmetries(o, discrete_only=True)
+            M = np.tile(np.eye(4), (len(syms), 1, 1))
+            M[:, :3, :3] = np.stack([s["R"] for s in syms])
+            M[:, :3, 3] = np.stack([s["t"] for s in syms])
+            rows.append(M)
+        n = max((len(r) for r in rows), default=1)
+        out = np.tile(np.eye(4), (len(rows), n, 1, 1))
+        for i, r in enumerate(rows):
+            out[i, :len(r)] = r
+        return torch.from_numpy(out.astype(np.float32))
+
+    def metric_model(self, obj_id: int, n: int = 1000) -> dict:
+        """``{"pts", "diameter", "symmetric", "syms"}`` of an object for :func:`synthgen.metrics.evaluate_poses`.
+
+        Example: ``models = {o: ds.metric_model(o) for o in (1, 6)}; evaluate_poses(records, models)``.
+        """
+        return {"pts": self.model_points(obj_id, n), "diameter": self.diameter(obj_id),
+                "symmetric": self.symmetric(obj_id), "syms": self.symmetries(obj_id)}
+
     def model_points(self, obj_id: int, n: int = 1000) -> np.ndarray:
         """(n, 3) float32 model points in mm for metrics (ADD): a fixed random subset of the PLY's vertices.
 

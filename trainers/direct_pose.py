@@ -16,6 +16,12 @@ image, trained with the combined loss of Eq. 3.7::
   ``loss.regularizer`` = ``none`` | ``quadratic`` ``(||q||^2 - 1)^2`` | ``exponential``
   ``exp((||q||^2 - 1)^2)`` (the thesis' choice, Fig. 3.11).
 
+For an object with discrete symmetries in ``models_info.json`` (eggbox, glue) every symmetric
+copy of the GT pose ``(R R_s, R t_s + t)`` shows the same image, so each sample's ``alpha L_t +
+beta L_r + gamma L_p`` is the smallest over those copies (``loss.symmetric``, on by default;
+:func:`symmetric_targets`); continuous symmetries are not used in the loss. Evaluation errors are
+symmetry-aware too (:func:`synthgen.metrics.re_te_sym`).
+
 Defaults ``alpha, beta, gamma, lambda = 3, 10, 20, 8`` (§3.4.2), Adam with lr 5e-4 halved every 40
 epochs (§3.4.1), 20 % random occluders (§3.4.3). The network (:class:`DirectPoseNet`, §3.2,
 Fig. 3.2): three 5x5 stride-2 convolutions with BatchNorm + ReLU; three blocks of three densely
@@ -73,6 +79,7 @@ __all__ = [
     "quaternion_regularizer",
     "project_points_torch",
     "direct_pose_loss",
+    "symmetric_targets",
     "load_config",
     "build_model",
     "PointPool",
@@ -322,6 +329,10 @@ def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: fl
     ``t_pred`` (B, 3) normalised translation (``t / t_scale``); ``q_pred`` (B, 4) raw quaternion;
     ``t_gt`` (B, 3) mm; ``q_gt`` (B, 4) unit quaternion of ``R_gt`` (B, 3, 3); ``K`` (B, 3, 3) of the
     network's input image; ``points`` (B, n, 3) model points (mm) for the reprojection term.
+    Symmetric objects: ``t_gt`` (B, S, 3), ``q_gt`` (B, S, 4), ``R_gt`` (B, S, 3, 3) give S
+    equivalent GT poses per sample (the GT composed with each discrete symmetry,
+    :func:`symmetric_targets`); each sample's ``alpha L_t + beta L_r + gamma L_p`` is the smallest
+    over its candidates and the reported terms are those of that candidate.
     Returns ``{"loss": J, "t": L_t, "r": L_r, "p": L_p, "q": mean reg(q)}`` with
     ``L_t = |t_pred - t_gt / t_scale|``, ``L_r = min(|q_pred - q_gt|, |q_pred + q_gt|)``,
     ``L_p`` = mean pixel distance between the points projected with ``(R(q_pred / |q_pred|),
@@ -329,14 +340,38 @@ def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: fl
 
     Example: ``terms = direct_pose_loss(out[:, :3], out[:, 3:], t, q, R, K, pts); terms["loss"].backward()``.
     """
-    L_t = torch.linalg.norm(t_pred - t_gt / t_scale, dim=-1).mean()
-    L_r = torch.minimum(torch.linalg.norm(q_pred - q_gt, dim=-1), torch.linalg.norm(q_pred + q_gt, dim=-1)).mean()
-    uv_gt = project_points_torch(points, K, R_gt, t_gt, min_depth_mm)
+    if q_gt.dim() == 2:  # one GT pose per sample
+        t_gt, q_gt, R_gt = t_gt[:, None], q_gt[:, None], R_gt[:, None]
+    B, S = q_gt.shape[:2]
+    L_t = torch.linalg.norm(t_pred[:, None] - t_gt / t_scale, dim=-1)  # (B, S)
+    L_r = torch.minimum(torch.linalg.norm(q_pred[:, None] - q_gt, dim=-1),
+                        torch.linalg.norm(q_pred[:, None] + q_gt, dim=-1))
+    n = points.shape[1]
+    uv_gt = project_points_torch(points.repeat_interleave(S, 0), K.repeat_interleave(S, 0), R_gt.reshape(B * S, 3, 3),
+                                 t_gt.reshape(B * S, 3), min_depth_mm).view(B, S, n, 2)
     uv_est = project_points_torch(points, K, quaternion_to_matrix(q_pred), t_pred * t_scale, min_depth_mm)
-    L_p = torch.linalg.norm(uv_est - uv_gt, dim=-1).mean() / pixel_scale
+    L_p = torch.linalg.norm(uv_est[:, None] - uv_gt, dim=-1).mean(-1) / pixel_scale  # (B, S)
+    best = (alpha * L_t + beta * L_r + gamma * L_p).argmin(1, keepdim=True)
+    L_t, L_r, L_p = (x.gather(1, best).mean() for x in (L_t, L_r, L_p))
     L_q = quaternion_regularizer(q_pred, regularizer).mean()
     J = alpha * L_t + beta * L_r + gamma * L_p + lam * L_q
     return {"loss": J, "t": L_t, "r": L_r, "p": L_p, "q": L_q}
+
+
+def symmetric_targets(R: torch.Tensor, t: torch.Tensor, symmetries: torch.Tensor) -> dict:
+    """The GT pose composed with each discrete symmetry: ``{"R": (B, S, 3, 3), "t": (B, S, 3), "q": (B, S, 4)}``.
+
+    ``R`` (B, 3, 3), ``t`` (B, 3) mm, ``symmetries`` (B, S, 4, 4) model-frame transformations
+    ``(R_s, t_s)`` (identity first, :meth:`trainers.data.BopShards.symmetry_tensor` indexed by the
+    objects): ``(R R_s, R t_s + t)`` shows the same image as ``(R, t)``. ``q`` from
+    :func:`matrix_to_quaternion`.
+
+    Example: ``tg = symmetric_targets(batch["R"], batch["t"], sym[obj_index]); direct_pose_loss(..., tg["t"], tg["q"], tg["R"], K, pts)``.
+    """
+    R_s = R[:, None].to(symmetries.dtype) @ symmetries[..., :3, :3]
+    t_s = (R[:, None].to(symmetries.dtype) @ symmetries[..., :3, 3:4])[..., 0] + t[:, None].to(symmetries.dtype)
+    q = torch.from_numpy(matrix_to_quaternion(R_s.detach().cpu().numpy())).to(R_s)
+    return {"R": R_s, "t": t_s, "q": q}
 
 
 # ============================================================================== config
@@ -384,6 +419,7 @@ class LossSection:
     point_pool: int = field(default=1000, metadata={"help": "model points per object to draw them from"})
     pixel_scale: float = field(default=0.0, metadata={"help": "L_p divisor in px (0: the input image width)"})
     min_depth_mm: float = 10.0
+    symmetric: bool = field(default=True, metadata={"help": "min of J over the object's discrete symmetries (models_info)"})
 
 
 @dataclass
@@ -511,8 +547,12 @@ def _loss_kwargs(cfg, image_size: int) -> dict:
                 min_depth_mm=float(L.min_depth_mm))
 
 
-def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, device, generator=None) -> dict:
+def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, device, generator=None,
+               symmetries: torch.Tensor | None = None) -> dict:
     """One optimisation step on a BopShards batch; returns the loss terms as floats.
+
+    ``symmetries`` (n_obj, S, 4, 4) (:meth:`trainers.data.BopShards.symmetry_tensor` of the head's
+    objects): with ``loss.symmetric`` the loss takes the closest of the symmetric GT poses.
 
     Example: ``terms = train_step(net, next(iter(loader)), pool, opt, cfg, lut, torch.device("cpu"))``.
     """
@@ -520,7 +560,11 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
     tg = _targets(batch, lut, device)
     out = model(tg["image"], tg["obj_index"])
     pts = pool.sample(tg["obj_index"], int(cfg.loss.n_points), generator)
-    terms = direct_pose_loss(out[:, :3], out[:, 3:], tg["t"], tg["q"], tg["R"], tg["K"], pts,
+    t_gt, q_gt, R_gt = tg["t"], tg["q"], tg["R"]
+    if symmetries is not None and symmetries.shape[1] > 1 and bool(cfg.loss.symmetric):
+        sym = symmetric_targets(R_gt, t_gt, symmetries.to(device)[tg["obj_index"]])
+        t_gt, q_gt, R_gt = sym["t"], sym["q"], sym["R"]
+    terms = direct_pose_loss(out[:, :3], out[:, 3:], t_gt, q_gt, R_gt, tg["K"], pts,
                              **_loss_kwargs(cfg, int(tg["image"].shape[-1])))
     optimizer.zero_grad(set_to_none=True)
     terms["loss"].backward()
@@ -565,13 +609,15 @@ def predict(model, loader, lut: dict, device, t_scale: float = 1000.0, progress_
     return out
 
 
-def _median_errors(recs: list[dict]) -> tuple[float, float]:
-    from synthgen.metrics import re, te
+def _median_errors(recs: list[dict], dataset) -> tuple[float, float]:
+    """Median (te mm, re deg) of ``predict`` output, minimised over each object's symmetries."""
+    from synthgen.metrics import re_te_sym
 
     if not recs:
         return float("nan"), float("nan")
-    return (float(np.median([te(r["t_est"], r["t_gt"]) for r in recs])),
-            float(np.median([re(r["R_est"], r["R_gt"]) for r in recs])))
+    syms = {o: dataset.symmetries(o) for o in {r["obj_id"] for r in recs}}
+    err = np.array([re_te_sym(r["R_est"], r["t_est"], r["R_gt"], r["t_gt"], syms[r["obj_id"]]) for r in recs])
+    return float(np.median(err[:, 1])), float(np.median(err[:, 0]))
 
 
 def _image_hw(dataset, rec: dict, cache: dict) -> tuple[int, int]:
@@ -616,7 +662,7 @@ def evaluate(recs: list[dict], dataset, data_root, iou: bool = True) -> dict:
             meshes[m.obj_id] = m
     models = {}
     for o in obj_ids:
-        entry = {"pts": dataset.model_points(o, 1000), "diameter": dataset.diameter(o), "symmetric": dataset.symmetric(o)}
+        entry = dataset.metric_model(o, 1000)
         if o in meshes:
             entry["vertices"] = np.asarray(meshes[o].vertices, np.float64)
             entry["faces"] = np.asarray(meshes[o].faces, np.int64)
@@ -826,6 +872,7 @@ def train(cfg) -> dict:
     log = CsvLog(out / "log.csv", LOG_FIELDS)
     log.drop_after(start - 1)
     pool = PointPool(train_ds, obj_list, int(cfg.loss.point_pool)).to(device)
+    syms = train_ds.symmetry_tensor(obj_list).to(device)
     drop_last = len(train_ds) > int(cfg.batch_size)  # a lone last sample would break BatchNorm
     train_loader = _loader(train_ds, cfg, True, device, drop_last=drop_last)
     val_loader = _loader(held_ds, cfg, False, device) if cfg.val_every > 0 else None
@@ -844,7 +891,7 @@ def train(cfg) -> dict:
         total = len(train_loader) if not cfg.max_steps_per_epoch else min(len(train_loader), int(cfg.max_steps_per_epoch))
         bar = progress(train_loader, f"epoch {epoch + 1}/{cfg.epochs}", total=total, disable=not cfg.progress)
         for batch in bar:
-            terms = train_step(model, batch, pool, opt, cfg, lut, device, gen)
+            terms = train_step(model, batch, pool, opt, cfg, lut, device, gen, syms)
             if not math.isfinite(terms["loss"]):
                 raise FloatingPointError(f"non-finite loss at epoch {epoch} step {steps}: {terms}")
             for k in sums:
@@ -859,7 +906,7 @@ def train(cfg) -> dict:
         sched.step()
         val_te = val_re = float("nan")
         if val_loader is not None and ((epoch + 1) % int(cfg.val_every) == 0 or epoch + 1 == cfg.epochs):
-            val_te, val_re = _median_errors(predict(model, val_loader, lut, device, t_scale))
+            val_te, val_re = _median_errors(predict(model, val_loader, lut, device, t_scale), val_loader.dataset)
         n = max(steps, 1)
         row = {"epoch": epoch, "loss": sums["loss"] / n, "loss_t": sums["t"] / n, "loss_r": sums["r"] / n,
                "loss_p": sums["p"] / n, "loss_q": sums["q"] / n, "val_median_te_mm": val_te,
