@@ -421,7 +421,7 @@ def test_cli_aspect_false_ablation_end_to_end(tiny_dataset, tmp_path, capsys):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["aspect"] is False and summary["keypoint_set"] == "fps8" and summary["aspect_accuracy"] is None
     assert len(_rows(run / "results_bop.csv")) == summary["n_instances"] == 2
-    state = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+    state = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
     assert state["meta"]["tables"]["n_keypoints"] == 9
     assert not any(k.startswith("aspect") for k in state["model"])
     assert all(r["aspect_pred"] == "-1" for r in _rows(run / "eval_instances.csv"))

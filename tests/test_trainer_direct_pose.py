@@ -316,7 +316,7 @@ def test_cli_train_resume_and_eval(tiny_dataset, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "(epoch 1)" in text and "epoch 2:" in text and "epoch 0:" not in text
     assert [r["epoch"] for r in _rows(out / "log.csv")] == ["0", "1", "2"]
-    state = torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+    state = torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
     assert state["epoch"] == 2
 
     # Eval mode from a checkpoint, into another folder.

@@ -18,6 +18,8 @@ from synthgen import bop_io
 from trainers.common import (
     Checkpointer,
     CsvLog,
+    checkpoint_safe,
+    load_checkpoint,
     load_train_config,
     seed_everything,
     select_device,
@@ -247,6 +249,49 @@ def test_checkpointer_save_and_resume(tmp_path):
     for epoch in range(4):
         keep.save({"x": epoch}, epoch)
     assert keep.epochs() == [2, 3] and keep.load_latest()["x"] == 3
+
+
+def test_checkpoints_load_with_weights_only_and_resume_exactly(tmp_path):
+    from omegaconf import OmegaConf
+
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(net.parameters(), lr=0.01)
+    x, y = torch.randn(8, 3), torch.randn(8, 2)
+
+    def step():
+        opt.zero_grad()
+        torch.nn.functional.mse_loss(net(x), y).backward()
+        opt.step()
+
+    for _ in range(2):
+        step()
+    meta = {"K": np.eye(3), "diameter": np.float32(102.5), "n": np.int64(13), "aug": AugmentConfig(),
+            "cfg": OmegaConf.create({"lr": 0.01, "ids": [1, 6]}), "root": tmp_path, "objs": {6, 1},
+            "tables": {1: [[0.0, 1.0, 2.0]]}}
+    ckpt = Checkpointer(tmp_path / "ck")
+    ckpt.save({"model": net.state_dict(), "optim": opt.state_dict(), "meta": meta}, 1)
+    # Before: numpy arrays / dataclasses / OmegaConf nodes made torch.load(weights_only=True) refuse the file.
+    state = torch.load(ckpt.last_path, map_location="cpu", weights_only=True)
+    m = state["meta"]
+    assert torch.equal(m["K"], torch.eye(3, dtype=torch.float64)) and m["diameter"] == 102.5 and m["n"] == 13
+    assert m["aug"]["occlusion_prob"] == AugmentConfig().occlusion_prob and m["cfg"] == {"lr": 0.01, "ids": [1, 6]}
+    assert m["root"] == str(tmp_path) and m["objs"] == [1, 6] and m["tables"] == {1: [[0.0, 1.0, 2.0]]}
+    assert load_checkpoint(ckpt.last_path)["epoch"] == 1 and ckpt.load_latest()["epoch"] == 1
+    # Resume: two more steps from the checkpoint equal four uninterrupted steps.
+    for _ in range(2):
+        step()
+    expected = [p.detach().clone() for p in net.parameters()]
+    net2 = torch.nn.Linear(3, 2)
+    net2.load_state_dict(state["model"])
+    opt2 = torch.optim.Adam(net2.parameters(), lr=0.01)
+    opt2.load_state_dict(state["optim"])
+    net, opt = net2, opt2
+    for _ in range(2):
+        step()
+    assert all(torch.allclose(a, b, atol=1e-7) for a, b in zip(net2.parameters(), expected))
+    with pytest.raises(TypeError, match="object"):
+        checkpoint_safe({"bad": object()})
 
 
 def test_csvlog_appends_and_resumes(tmp_path):

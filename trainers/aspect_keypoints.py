@@ -96,7 +96,8 @@ from synthgen.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_c
 from synthgen.pnp import PNP_METHODS, solve_pnp
 from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
 
-from .common import Checkpointer, CsvLog, load_train_config, progress, select_device, seed_everything, split_shards
+from .common import (Checkpointer, CsvLog, load_checkpoint, load_train_config, progress, select_device, seed_everything,
+                     split_shards)
 from .data import AugmentConfig, BopShards, make_loader
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
@@ -1096,7 +1097,7 @@ def run_eval(cfg) -> dict:
         torch.set_num_threads(int(cfg.threads))
     device = select_device(cfg.device)
     ckpt_path = Path(cfg.checkpoint)
-    state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    state = load_checkpoint(ckpt_path)
     if not isinstance(state, dict) or "meta" not in state or "model" not in state:
         raise SystemExit(f"error: {ckpt_path} is not an aspect_keypoints checkpoint")
     meta = state["meta"]

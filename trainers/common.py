@@ -32,6 +32,8 @@ __all__ = [
     "config_keys",
     "select_device",
     "Checkpointer",
+    "checkpoint_safe",
+    "load_checkpoint",
     "CsvLog",
     "progress",
     "split_shards",
@@ -263,10 +265,53 @@ def select_device(name: str = "auto") -> torch.device:
 # ---------------------------------------------------------------------------------------- checkpoints
 
 
+def checkpoint_safe(obj):
+    """``obj`` with everything but tensors, numbers, strings, bools and None turned into lists / dicts of them.
+
+    What ``torch.load(..., weights_only=True)`` reads back without running arbitrary pickled code:
+    numpy arrays become tensors, numpy scalars Python numbers, dataclasses and OmegaConf nodes
+    dicts (or lists), paths strings, sets sorted lists; dicts (keys too), lists and tuples
+    (optimizer state keeps its tuples, e.g. Adam's ``betas``) are converted recursively. Anything
+    else raises ``TypeError`` naming its type, so a checkpoint never stores an object it cannot load.
+
+    Example: ``torch.save(checkpoint_safe({"meta": {"K": np.eye(3)}, "config": cfg}), path)``.
+    """
+    if obj is None or isinstance(obj, (bool, int, float, str, torch.Tensor)):
+        return obj
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if OmegaConf.is_config(obj):
+        return checkpoint_safe(OmegaConf.to_container(obj, resolve=True))
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return checkpoint_safe(dataclasses.asdict(obj))
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, dict):
+        return {checkpoint_safe(k): checkpoint_safe(v) for k, v in obj.items()}
+    if isinstance(obj, tuple):
+        return tuple(checkpoint_safe(v) for v in obj)
+    if isinstance(obj, list):
+        return [checkpoint_safe(v) for v in obj]
+    if isinstance(obj, (set, frozenset)):
+        return sorted(checkpoint_safe(v) for v in obj)
+    raise TypeError(f"checkpoint_safe: cannot store a {type(obj).__name__} in a weights_only checkpoint")
+
+
+def load_checkpoint(path) -> dict:
+    """Read a checkpoint on the CPU with ``torch.load(..., weights_only=True)`` (no arbitrary unpickling).
+
+    Example: ``state = load_checkpoint("runs/ak/checkpoints/last.pt"); net.load_state_dict(state["model"])``.
+    """
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
 class Checkpointer:
     """Atomic training checkpoints in ``folder``: ``epoch_XXXX.pt`` per save plus ``last.pt`` for resuming.
 
-    :meth:`save` adds ``"epoch"`` to the state and writes each file through a temporary file and
+    :meth:`save` adds ``"epoch"`` to the state, makes it :func:`checkpoint_safe` (so it loads with
+    ``weights_only=True``, :func:`load_checkpoint`) and writes each file through a temporary file and
     ``os.replace``, so a kill never leaves a truncated checkpoint under a final name. ``keep``
     (``None`` = all) bounds how many ``epoch_XXXX.pt`` files are kept. :meth:`load_latest` returns
     the state of ``last.pt`` (falling back to the newest readable ``epoch_XXXX.pt``) or ``None``.
@@ -310,7 +355,7 @@ class Checkpointer:
 
         Example: ``ckpt.save({"model": net.state_dict()}, epoch=4)``.
         """
-        state = dict(state)
+        state = checkpoint_safe(dict(state))
         state["epoch"] = int(epoch)
         path = self.epoch_path(epoch)
         for target in (path, self.last_path):
@@ -324,16 +369,12 @@ class Checkpointer:
                     pass
         return path
 
-    @staticmethod
-    def _load(path: Path):
-        return torch.load(path, map_location="cpu", weights_only=False)
-
     def load(self, epoch: int) -> dict:
         """State saved for ``epoch`` (``FileNotFoundError`` when absent). Example: ``ckpt.load(3)["model"]``."""
         path = self.epoch_path(epoch)
         if not path.is_file():
             raise FileNotFoundError(f"no checkpoint for epoch {epoch}: {path}")
-        return self._load(path)
+        return load_checkpoint(path)
 
     def load_latest(self) -> dict | None:
         """The newest state (``last.pt``, else the newest readable epoch file), on CPU; ``None`` when there is none.
@@ -346,7 +387,7 @@ class Checkpointer:
         candidates += [self.epoch_path(e) for e in reversed(self.epochs())]
         for path in candidates:
             try:
-                return self._load(path)
+                return load_checkpoint(path)
             except Exception as exc:  # noqa: BLE001 - a damaged file: try the next one
                 print(f"warning: cannot read checkpoint {path} ({exc}); trying an older one", file=sys.stderr)
         return None

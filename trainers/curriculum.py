@@ -91,6 +91,7 @@ from .common import (
     Checkpointer,
     CsvLog,
     list_shards,
+    load_checkpoint,
     load_train_config,
     progress,
     seed_everything,
@@ -1378,7 +1379,7 @@ def evaluate(cfg) -> dict:
     if not path.is_file():
         print(f"error: checkpoint not found: {path}", file=sys.stderr)
         raise SystemExit(2)
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = load_checkpoint(path)
     meta = state.get("model_meta")
     if not meta:
         print(f"error: {path} is not a trainers.curriculum checkpoint", file=sys.stderr)

@@ -940,7 +940,9 @@ def run_eval(cfg) -> dict:
     if not path.is_file():
         print(f"error: checkpoint not found: {path}", file=sys.stderr)
         raise SystemExit(2)
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    from trainers.common import load_checkpoint
+
+    state = load_checkpoint(path)
     setup = state["setup"]
     obj_list = [int(o) for o in setup["obj_ids"]]
     obj_ids = obj_list if cfg.obj_ids is None else sorted(set(obj_list) & {int(o) for o in cfg.obj_ids})
