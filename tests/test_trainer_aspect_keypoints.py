@@ -314,6 +314,20 @@ def test_empty_mask_gives_a_coarse_pose_or_none():
     assert est2["R"] is None and not est2["coarse"]
 
 
+@pytest.mark.parametrize("size", [64, 128])
+def test_occluders_scale_with_the_input_size(size):
+    from trainers.aspect_keypoints import AspectKeypointsConfig
+    from trainers.common import load_train_config
+    from trainers.data import AugmentConfig, occluder_sizes_px
+
+    cfg = load_train_config(AspectKeypointsConfig, ["data=x", f"image_size={size}"])
+    aug = AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
+    # Before: 10-40 px at every size, so at 64 px one occluder could hide the whole object.
+    assert (aug.occlusion_min_px, aug.occlusion_max_px) == pytest.approx((10.0 * size / 224, 40.0 * size / 224))
+    assert aug.occlusion_patch_prob == 0.0  # thesis ch. 4: random-colour shapes
+    assert occluder_sizes_px(0.1, 0.5, (48, 64)) == (6.4, 32.0) and occluder_sizes_px(0.001, 0.01, 64) == (1.0, 1.0)
+
+
 def test_cli_help_and_config_errors(capsys, tmp_path):
     with pytest.raises(SystemExit) as exc:
         main(["--help"])

@@ -217,6 +217,22 @@ def test_network_size_and_outputs():
         multi(x)
 
 
+@pytest.mark.parametrize("size", [64, 128, 224])
+def test_occluders_scale_with_the_input_size(size):
+    from trainers.data import AugmentConfig
+
+    cfg = load_config(["data=x", f"image_size={size}"])
+    aug = AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
+    # Thesis §3.4.3: 10-40 px at 224 px. Before: 10-40 px at every size (at 64 px up to 63 % of the side).
+    assert aug.occlusion_min_px == pytest.approx(10.0 * size / 224) and aug.occlusion_max_px == pytest.approx(40.0 * size / 224)
+    assert AugmentConfig.from_section(load_config(["data=x", "augment.enabled=false"]).augment, size) is None
+    from trainers.common import load_train_config
+    from trainers.direct_pose import DirectPoseConfig
+
+    yaml_cfg = load_train_config(DirectPoseConfig, ["config=trainers/configs/direct_pose.yaml", "data=x"])
+    assert AugmentConfig.from_section(yaml_cfg.augment, 224).occlusion_max_px == pytest.approx(40.0, abs=1e-6)
+
+
 def test_config_cli(capsys):
     with pytest.raises(SystemExit) as e:
         load_config(["--help"])

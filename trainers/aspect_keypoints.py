@@ -60,7 +60,8 @@ surface points + centre) for every view.
 
 **Training** (§4.5.2): Adam (lr 1e-3), batch 8 doubled at epochs 40 and 80, data from
 :class:`trainers.data.BopShards` bbox crops with the thesis augmentation (hue/saturation/exposure
-jitter, random geometric occluders of random colour), checkpoints each epoch and resume
+jitter, random geometric occluders of random colour, sized as fractions of the input,
+``augment.occlusion_min_frac`` / ``occlusion_max_frac``: the thesis' 10-40 px at 224 px), checkpoints each epoch and resume
 (``out/checkpoints``), a per-epoch CSV log (``out/log.csv``), tqdm bars, CUDA when present. The last
 ``eval.holdout`` shard(s) (:func:`trainers.common.split_shards`) are held out; the final evaluation
 writes ``out/results_bop.csv`` (BOP format), ``out/eval_instances.csv`` and ``out/summary.json``:
@@ -98,7 +99,7 @@ from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
 
 from .common import (Checkpointer, CsvLog, load_checkpoint, load_train_config, progress, select_device, seed_everything,
                      split_shards)
-from .data import AugmentConfig, BopShards, make_loader
+from .data import THESIS_OCCLUDER_FRAC, AugmentConfig, BopShards, make_loader
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -203,8 +204,9 @@ class AugmentSection:
     background_prob: float = _aug_field("background_prob")
     backgrounds_dir: str = _aug_field("backgrounds_dir")
     occlusion_prob: float = _aug_field("occlusion_prob")
-    occlusion_min_px: float = _aug_field("occlusion_min_px")
-    occlusion_max_px: float = _aug_field("occlusion_max_px")
+    occlusion_min_frac: float = field(default=THESIS_OCCLUDER_FRAC[0], metadata={
+        "help": "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)"})
+    occlusion_max_frac: float = THESIS_OCCLUDER_FRAC[1]
     occlusion_patch_prob: float = 0.0  # thesis: "a random geometric-shape ... with random color"
     occlusion_around_keypoints: bool = _aug_field("occlusion_around_keypoints")
     occlusion_keypoint_scale: float = _aug_field("occlusion_keypoint_scale")
@@ -300,15 +302,6 @@ def _validate(cfg, mode: str) -> None:
             raise _UsageError(f"{exc} (or eval.holdout=0 to train on every shard without a final evaluation)") from None
     labels = split_root(cfg.data)[0] / "labels"
     need(labels.is_dir(), f"{labels} missing: render with labels.enabled=true")
-
-
-def _augment_config(section) -> AugmentConfig | None:
-    from omegaconf import OmegaConf
-
-    d = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
-    if not d.pop("enabled", True):
-        return None
-    return AugmentConfig(**d)
 
 
 # ====================================================================================== object tables
@@ -887,7 +880,7 @@ def train(cfg) -> dict:
     aspect = bool(cfg.aspect)
     ds = BopShards(data, shards=train_shards, obj_ids=cfg.obj_ids, image_size=int(cfg.image_size), crop="bbox",
                    bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
-                   augment=_augment_config(cfg.augment), seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
+                   augment=AugmentConfig.from_section(cfg.augment, int(cfg.image_size)), seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
     # Default: every object of the dataset (models_info), so objects only in held-out shards are covered too.
     obj_ids = (sorted(set(ds.models_info) | {r["obj_id"] for r in ds.records}) if cfg.obj_ids is None
                else sorted(int(o) for o in cfg.obj_ids))

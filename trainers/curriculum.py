@@ -98,7 +98,7 @@ from .common import (
     select_device,
     split_shards,
 )
-from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader
+from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -946,12 +946,11 @@ def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[Source | N
 
 def _augment_for(cfg, scale: float, around_keypoints: bool = True, prob: float | None = None) -> AugmentConfig:
     a = cfg.augment
-    size = float(cfg.image_size)
+    lo, hi = occluder_sizes_px(a.occlusion_min_frac, a.occlusion_max_frac, int(cfg.image_size))
     return AugmentConfig(
         background_prob=float(a.background_prob), backgrounds_dir=str(a.backgrounds_dir),
         occlusion_prob=float(a.occlusion_prob if prob is None else prob),
-        occlusion_min_px=max(1.0, float(a.occlusion_min_frac) * size),
-        occlusion_max_px=max(1.0, float(a.occlusion_max_frac) * size),
+        occlusion_min_px=lo, occlusion_max_px=hi,
         occlusion_patch_prob=float(a.occlusion_patch_prob), occlusion_around_keypoints=bool(around_keypoints),
         occlusion_keypoint_scale=float(scale), hue=float(a.hue), saturation=float(a.saturation),
         exposure=float(a.exposure))

@@ -50,6 +50,8 @@ __all__ = [
     "IMAGENET_STD",
     "KEYPOINT_SETS",
     "AugmentConfig",
+    "THESIS_OCCLUDER_FRAC",
+    "occluder_sizes_px",
     "BopShards",
     "make_loader",
     "crop_affine",
@@ -137,6 +139,42 @@ class AugmentConfig:
                 raise ValueError(f"AugmentConfig: unknown key(s) {unknown}; known: {sorted(names)}")
             return cls(**value)
         raise TypeError(f"augment must be None, AugmentConfig or a mapping, got {type(value).__name__}")
+
+    @classmethod
+    def from_section(cls, section, image_size: int) -> "AugmentConfig | None":
+        """A trainer's ``augment`` section → AugmentConfig for ``image_size`` px inputs (None when not ``enabled``).
+
+        The section has AugmentConfig's fields, except that the occluder sizes are fractions of the
+        input side, ``occlusion_min_frac`` / ``occlusion_max_frac`` (:func:`occluder_sizes_px`), so
+        an occluder covers the same share of the object at every input size; plus ``enabled``.
+
+        Example: ``AugmentConfig.from_section({"occlusion_min_frac": 0.05, "occlusion_max_frac": 0.2}, 64)``.
+        """
+        try:
+            from omegaconf import OmegaConf
+
+            d = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
+        except ImportError:  # pragma: no cover
+            d = dict(section)
+        if not d.pop("enabled", True):
+            return None
+        lo, hi = occluder_sizes_px(d.pop("occlusion_min_frac"), d.pop("occlusion_max_frac"), image_size)
+        return cls.from_any({**d, "occlusion_min_px": lo, "occlusion_max_px": hi})
+
+
+# Thesis §3.4.3: occluders of 10 to 40 px on the 224 px network input, as fractions of the input side.
+THESIS_OCCLUDER_FRAC = (10.0 / 224.0, 40.0 / 224.0)
+
+
+def occluder_sizes_px(min_frac: float, max_frac: float, image_size) -> tuple[float, float]:
+    """Occluder size range ``(min_px, max_px)`` for inputs of ``image_size`` px (an int or ``(H, W)``).
+
+    Sizes are fractions of the input side (the larger one for a non-square input), at least 1 px.
+
+    Example: ``occluder_sizes_px(*THESIS_OCCLUDER_FRAC, 224)  # (10.0, 40.0); at 64 px (2.86, 11.4)``.
+    """
+    side = float(image_size if np.isscalar(image_size) else max(image_size))
+    return max(1.0, float(min_frac) * side), max(1.0, float(max_frac) * side)
 
 
 # ---------------------------------------------------------------------------------------- geometry

@@ -23,7 +23,8 @@ beta L_r + gamma L_p`` is the smallest over those copies (``loss.symmetric``, on
 symmetry-aware too (:func:`synthgen.metrics.re_te_sym`).
 
 Defaults ``alpha, beta, gamma, lambda = 3, 10, 20, 8`` (§3.4.2), Adam with lr 5e-4 halved every 40
-epochs (§3.4.1), 20 % random occluders (§3.4.3). The network (:class:`DirectPoseNet`, §3.2,
+epochs (§3.4.1), 20 % random occluders (§3.4.3) of 10-40 px at the thesis' 224 px input, scaled
+with ``image_size`` (``augment.occlusion_min_frac`` / ``occlusion_max_frac``). The network (:class:`DirectPoseNet`, §3.2,
 Fig. 3.2): three 5x5 stride-2 convolutions with BatchNorm + ReLU; three blocks of three densely
 connected 3x3 convolutions with 1x1 bottlenecks (DenseNet-BC), each followed by 2x2 average pooling
 and BatchNorm; global average pooling; two fully connected layers of 1024; a 7-vector output
@@ -378,13 +379,20 @@ def symmetric_targets(R: torch.Tensor, t: torch.Tensor, symmetries: torch.Tensor
 
 
 def _augment_section():
-    """A config section with ``enabled`` plus every field of ``trainers.data.AugmentConfig`` (same defaults)."""
-    from trainers.data import AugmentConfig
+    """A config section with ``enabled`` plus the fields of ``trainers.data.AugmentConfig`` (same defaults), the
+    occluder sizes as fractions of ``image_size`` (``occlusion_min_frac`` / ``occlusion_max_frac``, thesis 10-40 px
+    at 224 px) instead of pixels (:meth:`trainers.data.AugmentConfig.from_section`)."""
+    from trainers.data import THESIS_OCCLUDER_FRAC, AugmentConfig
 
     fields = [("enabled", bool, field(default=True, metadata={"help": "augment training images (thesis §3.4.3)"}))]
     for f in dataclasses.fields(AugmentConfig):
-        default = f.default
-        fields.append((f.name, type(default), field(default=default)))
+        if f.name == "occlusion_min_px":
+            fields.append(("occlusion_min_frac", float, field(default=THESIS_OCCLUDER_FRAC[0], metadata={
+                "help": "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)"})))
+        elif f.name == "occlusion_max_px":
+            fields.append(("occlusion_max_frac", float, field(default=THESIS_OCCLUDER_FRAC[1])))
+        else:
+            fields.append((f.name, type(f.default), field(default=f.default)))
     return dataclasses.make_dataclass("AugmentSection", fields)
 
 
@@ -752,11 +760,7 @@ def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: 
     if train:
         if not train_shards:
             raise ValueError(f"{cfg.data}: no training shards left (eval_shards={list(held)})")
-        aug = None
-        if cfg.augment.enabled:
-            a = OmegaConf.to_container(cfg.augment, resolve=True)
-            a.pop("enabled")
-            aug = AugmentConfig(**a)
+        aug = AugmentConfig.from_section(cfg.augment, image_size)
         train_ds = BopShards(cfg.data, shards=train_shards, augment=aug, **common)
     held_ds = BopShards(cfg.data, shards=held, augment=None, **common)
     return train_ds, held_ds, list(train_shards), list(held)

@@ -1,6 +1,6 @@
 # Thesis chapter 3 settings for trainers.direct_pose (§3.3-§3.4): 224 px whole-image input, batch 8,
 # 170 epochs, Adam 5e-4 halved every 40 epochs, J = 3 L_t + 10 L_r + 20 L_p + 8 exp((|q|^2 - 1)^2),
-# 20 % random occluders of 10-40 px. Use: python -m trainers.direct_pose config=trainers/configs/direct_pose.yaml data=DIR
+# 20 % random occluders of 10-40 px (fractions of the 224 px input, so they scale with image_size). Use: python -m trainers.direct_pose config=trainers/configs/direct_pose.yaml data=DIR
 epochs: 170
 batch_size: 8
 image_size: 224
@@ -26,5 +26,5 @@ optim:
 augment:
   enabled: true
   occlusion_prob: 0.2
-  occlusion_min_px: 10.0
-  occlusion_max_px: 40.0
+  occlusion_min_frac: 0.044642857  # 10 / 224
+  occlusion_max_frac: 0.178571429  # 40 / 224
