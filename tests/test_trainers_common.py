@@ -23,6 +23,7 @@ from trainers.common import (
     load_train_config,
     seed_everything,
     select_device,
+    split_frames,
     split_shards,
 )
 from trainers.data import (
@@ -325,6 +326,36 @@ def test_split_shards(tmp_path):
         split_shards(tmp_path / "one")
 
 
+def _fake_grouped_dataset(root: Path, n_frames=10, per_shard=4, group_size=3) -> Path:
+    """Only the files split_frames reads: scene_gt.json and the sidecar's pose groups (synthgen numbering)."""
+    for index in range(n_frames):
+        shard = root / "train_pbr" / f"{index // per_shard:06d}"
+        shard.mkdir(parents=True, exist_ok=True)
+        for name, entry in (("scene_gt.json", [{"obj_id": 1}]),
+                            ("synthgen_labels.json", {"pose_group": {"id": index // group_size,
+                                                                     "member": index % group_size,
+                                                                     "size": group_size}})):
+            path = shard / name
+            data = json.loads(path.read_text()) if path.is_file() else {}
+            data[str(index % per_shard)] = entry
+            path.write_text(json.dumps(data))
+    return root
+
+
+def test_split_frames_holds_out_whole_pose_groups(tmp_path):
+    # Frames 0-9 in shards of 4, groups of 3: group 2 = frames 6, 7 (shard 1) and 8 (shard 2).
+    root = _fake_grouped_dataset(tmp_path / "ds")
+    assert split_shards(root) == ([0, 1], [2])  # by shards alone group 2 straddles the boundary
+    train, held = split_frames(root)
+    assert train == {0: [0, 1, 2, 3], 1: [0, 1]} and held == {1: [2, 3], 2: [0, 1]}
+    train2, held2 = split_frames(root, holdout=2)  # groups 1 (frames 3-5) and 2 reach into shards 1-2
+    assert train2 == {0: [0, 1, 2]} and held2 == {0: [3], 1: [0, 1, 2, 3], 2: [0, 1]}
+    # Without pose groups: exactly the shard split, every frame.
+    for labels in (root / "train_pbr").glob("*/synthgen_labels.json"):
+        labels.unlink()
+    assert split_frames(root) == ({0: [0, 1, 2, 3], 1: [0, 1, 2, 3]}, {2: [0, 1]})
+
+
 def test_crop_affine_pixel_convention():
     A = crop_affine([40, 50, 20, 10], None, (64, 64), "bbox", pad=1.5)  # side 30, centre (50, 55)
     c = A @ [50, 55, 1]
@@ -449,6 +480,12 @@ def test_selection_shards_objects_and_model_queries(tiny_dataset):
     assert np.array_equal(pts, all_ds.model_points(oid, n=500))
     for obj_id, entry in all_ds.models_info.items():
         assert all_ds.symmetric(obj_id) == bool(entry.get("symmetries_discrete") or entry.get("symmetries_continuous"))
+        n_disc = 1 + len(entry.get("symmetries_discrete") or [])
+        assert len(all_ds.symmetries(obj_id, discrete_only=True)) == n_disc
+        assert len(all_ds.metric_model(obj_id, 50)["syms"]) == (n_disc * 315 if entry.get("symmetries_continuous")
+                                                               else n_disc)
+    sym = all_ds.symmetry_tensor(sorted(all_ds.models_info))
+    assert sym.shape[1] == 2 and torch.equal(sym[:, 0], torch.eye(4).expand(len(sym), 4, 4))
     assert any(all_ds.symmetric(o) for o in all_ds.models_info) and not all(all_ds.symmetric(o) for o in all_ds.models_info)
 
 
@@ -503,6 +540,19 @@ def _make_voc_like_copy(src: Path, dst: Path, group_size: int = 3) -> Path:
             frame += 1
         labels_path.write_text(json.dumps(labels))
     return dst
+
+
+@pytest.mark.bpy
+def test_held_out_frames_keep_pose_groups_whole(tiny_dataset, tmp_path):
+    # 6 frames in shards of 4, groups of 3: group 1 = frame 3 (shard 0) + frames 4, 5 (shard 1).
+    voc = _make_voc_like_copy(tiny_dataset, tmp_path / "grouped")
+    train, held = split_frames(voc)
+    assert train == {0: [0, 1, 2]} and held == {0: [3], 1: [0, 1]}
+    groups = [{r["pose_group_raw"] for r in BopShards(voc, shards=s, keypoint_set=None).records} for s in (train, held)]
+    assert groups == [{0}, {1}]
+    by_shard = [{r["pose_group_raw"] for r in BopShards(voc, shards=s, keypoint_set=None).records}
+                for s in split_shards(voc)]
+    assert by_shard[0] & by_shard[1] == {1}  # what the shard split did
 
 
 @pytest.mark.bpy

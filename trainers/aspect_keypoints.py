@@ -63,7 +63,8 @@ surface points + centre) for every view.
 jitter, random geometric occluders of random colour, sized as fractions of the input,
 ``augment.occlusion_min_frac`` / ``occlusion_max_frac``: the thesis' 10-40 px at 224 px), checkpoints each epoch and resume
 (``out/checkpoints``), a per-epoch CSV log (``out/log.csv``), tqdm bars, CUDA when present. The last
-``eval.holdout`` shard(s) (:func:`trainers.common.split_shards`) are held out; the final evaluation
+``eval.holdout`` shard(s) are held out, with every frame of a pose group that reaches into them
+(:func:`trainers.common.split_frames`); the final evaluation
 writes ``out/results_bop.csv`` (BOP format), ``out/eval_instances.csv`` and ``out/summary.json``:
 ADD(-S) accuracy at 0.05/0.10/0.15 of the diameter (Table 4.4), 2D projection < 5 px (in the
 original image), median errors, aspect classification accuracy and the per-image runtime split
@@ -98,7 +99,7 @@ from synthgen.pnp import PNP_METHODS, solve_pnp
 from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
 
 from .common import (Checkpointer, CsvLog, load_checkpoint, load_train_config, progress, select_device, seed_everything,
-                     split_shards)
+                     split_frames, split_shards)
 from .data import THESIS_OCCLUDER_FRAC, AugmentConfig, BopShards, make_loader
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
@@ -874,7 +875,7 @@ def train(cfg) -> dict:
     out_dir = Path(cfg.out or "runs/aspect_keypoints")
     out_dir.mkdir(parents=True, exist_ok=True)
     if int(cfg.eval.holdout) > 0:
-        train_shards, test_shards = split_shards(data, int(cfg.eval.holdout))
+        train_shards, test_shards = split_frames(data, int(cfg.eval.holdout))
     else:
         train_shards, test_shards = None, []
     aspect = bool(cfg.aspect)
@@ -1102,7 +1103,7 @@ def run_eval(cfg) -> dict:
         shards = [int(s) for s in cfg.eval.shards]
     else:
         try:
-            shards = split_shards(data, max(1, int(cfg.eval.holdout)))[1]
+            shards = split_frames(data, max(1, int(cfg.eval.holdout)))[1]
         except ValueError:
             shards = None  # a single shard: evaluate all of it
     out_dir = Path(cfg.out) if cfg.out else (ckpt_path.parent.parent if ckpt_path.parent.name == "checkpoints"

@@ -25,6 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 from tqdm.auto import tqdm
 
+from synthgen import bop_io
 from synthgen.bop_io import atomic_path, split_root
 
 __all__ = [
@@ -37,6 +38,7 @@ __all__ = [
     "CsvLog",
     "progress",
     "split_shards",
+    "split_frames",
     "list_shards",
     "seed_everything",
 ]
@@ -508,6 +510,39 @@ def split_shards(root, holdout: int = 1, split: str = "train_pbr") -> tuple[list
     if not 1 <= holdout < len(shards):
         raise ValueError(f"holdout must be between 1 and {len(shards) - 1} for {len(shards)} shards, got {holdout}")
     return shards[:-holdout], shards[-holdout:]
+
+
+def split_frames(root, holdout: int = 1, split: str = "train_pbr") -> tuple[dict[int, list[int]], dict[int, list[int]]]:
+    """``(train, heldout)`` frames ``{shard_id: [im_id, ...]}``: :func:`split_shards`, with whole pose groups held out.
+
+    A pose group (frames sharing ``pose_group.id`` in a shard's ``synthgen_labels.json``) is numbered
+    per dataset (frame index // group size), so it can straddle the last training shard and the
+    first held-out one. Every frame of a group with a member in the held-out shards is held out,
+    wherever it lies; the training frames are the rest (shards left empty are omitted). Without
+    pose groups this is exactly :func:`split_shards`, every frame of each shard. Both mappings can be
+    passed as ``shards=`` to :class:`trainers.data.BopShards`.
+
+    Example: ``train, test = split_frames("out/voc", 1)  # ({0: [0, 1, 2, 3], 1: [0]}, {1: [1, 2, 3], 2: [...]})``.
+    """
+    from .data import LABELS_FILE
+
+    train_ids, held_ids = split_shards(root, holdout, split)
+    root, split = split_root(root, split)
+    frames, groups = {}, {}
+    for sid in train_ids + held_ids:
+        shard = bop_io.shard_dir(root, split, sid)
+        frames[sid] = sorted(bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True))
+        labels_path = shard / LABELS_FILE
+        labels = bop_io.load_json(labels_path, keys_to_int=True) if labels_path.is_file() else {}
+        groups[sid] = {im: int(e["pose_group"]["id"]) for im, e in labels.items()
+                       if isinstance(e, dict) and (e.get("pose_group") or {}).get("id") is not None}
+    held_groups = {g for sid in held_ids for g in groups[sid].values()}
+    train, held = {}, {}
+    for sid in train_ids + held_ids:
+        for im in frames[sid]:
+            out = held if sid in held_ids or groups[sid].get(im, -1) in held_groups else train
+            out.setdefault(sid, []).append(im)
+    return train, held
 
 
 def seed_everything(seed: int, deterministic: bool = False) -> None:

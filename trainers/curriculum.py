@@ -60,8 +60,8 @@ Hard samples of chapter 3 (roles are positions in the batch, :func:`batch_layout
 Output in ``out`` (default ``runs/curriculum``): ``checkpoints/`` (``last.pt`` + recent epochs;
 re-running the same command resumes, chapter included), ``log.csv`` (epoch, chapter,
 chapter_epoch, lr, lr_end, loss, held-out median re/te and ADD(-S)), ``train.log``, and after the
-last epoch the evaluation on the held-out shard(s) of every root (``common.split_shards``, the last
-``holdout`` shards; crops from the GT ``bbox_obj``, i.e. a perfect detector): ``results_bop.csv``
+last epoch the evaluation on the held-out shard(s) of every root (``common.split_frames``, the last
+``holdout`` shards plus every frame of a pose group that reaches into them; crops from the GT ``bbox_obj``, i.e. a perfect detector): ``results_bop.csv``
 (BOP results format), ``eval_summary.json`` (ADD(-S) at 0.05/0.1/0.15 d, 2D projection < 5 px in
 the original image, 5cm5deg, median errors, per object) and one summary line on stdout.
 """
@@ -96,7 +96,7 @@ from .common import (
     progress,
     seed_everything,
     select_device,
-    split_shards,
+    split_frames,
 )
 from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
@@ -932,11 +932,11 @@ def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[Source | N
         elif int(cfg.holdout) <= 0:
             shards = list_shards(root) if which == "train" else []
         else:
-            tr, ho = split_shards(root, holdout=int(cfg.holdout))
+            tr, ho = split_frames(root, holdout=int(cfg.holdout))  # whole pose groups held out
             shards = tr if which == "train" else ho
         if not shards:
             continue
-        used[str(root)] = shards
+        used[str(root)] = sorted(int(s) for s in shards)
         dss.append(BopShards(root, shards=shards, obj_ids=None if cfg.obj_ids is None else list(cfg.obj_ids),
                              image_size=(int(cfg.image_size), int(cfg.image_size)), crop=str(cfg.crop),
                              bbox_pad=float(cfg.bbox_pad), keypoint_set=str(cfg.keypoint_set), augment=augment,

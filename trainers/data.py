@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -284,7 +285,8 @@ class BopShards(Dataset):
 
     Arguments: ``roots`` a dataset folder or a list of them (mixed in order; obj_ids must mean the
     same model in every root); ``split`` the split folder; ``shards`` ``None`` (all) or shard ids
-    used in every root (an id missing from every root is an error); ``obj_ids`` ``None`` or the
+    used in every root (an id missing from every root is an error), or a mapping ``{shard_id: [im_id,
+    ...]}`` that also keeps only those frames (:func:`trainers.common.split_frames`); ``obj_ids`` ``None`` or the
     objects to keep; ``image_size`` ``(H, W)`` or an int; ``crop`` ``"bbox"`` or ``"full"``;
     ``bbox_pad`` side of the square crop relative to ``max(w, h)`` of ``bbox_obj``;
     ``keypoint_set`` one of ``thesis`` (the 13 points of the instance's aspect), ``fps8`` (9),
@@ -374,6 +376,9 @@ class BopShards(Dataset):
         self.records: list[dict] = []
         self._groups: dict[int, list[int]] = {}
         group_ids: dict[tuple[int, int], int] = {}
+        frames = None
+        if isinstance(shards, Mapping):
+            frames = {int(s): {int(i) for i in ims} for s, ims in shards.items()}
         wanted = None if shards is None else sorted({int(s) for s in shards})
         found_any = set()
         for ri, root in enumerate(self.roots):
@@ -381,7 +386,7 @@ class BopShards(Dataset):
             use = available if wanted is None else [s for s in wanted if s in available]
             found_any.update(use)
             for sid in use:
-                self._index_shard(ri, sid, group_ids)
+                self._index_shard(ri, sid, group_ids, None if frames is None else frames.get(sid, set()))
         if wanted is not None:
             missing = [s for s in wanted if s not in found_any]
             if missing:
@@ -420,7 +425,7 @@ class BopShards(Dataset):
             pts = pts[aspect]
         return np.asarray(pts, np.float32).reshape(-1, 3)
 
-    def _index_shard(self, ri: int, sid: int, group_ids: dict) -> None:
+    def _index_shard(self, ri: int, sid: int, group_ids: dict, keep=None) -> None:
         root = self.roots[ri]
         shard = bop_io.shard_dir(root, self.splits[ri], sid)
         scene_gt = bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True)
@@ -431,6 +436,8 @@ class BopShards(Dataset):
         rgb_files = _files_by_id(shard / "rgb", (".jpg", ".jpeg", ".png"))
         rgba_files = _files_by_id(shard / "rgba", (".png",))
         for im_id in sorted(scene_gt):
+            if keep is not None and im_id not in keep:
+                continue
             if im_id not in rgb_files:
                 raise FileNotFoundError(f"BopShards: no rgb image for im_id {im_id} in {shard / 'rgb'}")
             K = np.asarray(cams[im_id]["cam_K"], np.float64).reshape(3, 3)

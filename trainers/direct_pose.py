@@ -38,7 +38,7 @@ resized, 224 px in the thesis, 128 here for CPUs) the image shows one object in 
 and voc recipes.
 
 At inference ``q_hat`` is normalised (§3.4.4). The final evaluation, on the held-out shard(s) of
-:func:`trainers.common.split_shards`, reports median translation / rotation errors, ADD(-S) at
+:func:`trainers.common.split_frames` (whole pose groups held out), reports median translation / rotation errors, ADD(-S) at
 0.1 d and the silhouette-IoU table of Table 3.5 (``synthgen.metrics``), and writes
 ``out/results_bop.csv`` (BOP results format) and ``out/summary.json``.
 
@@ -740,8 +740,11 @@ def _setup(cfg):
 
 
 def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: bool):
-    """(train dataset or None, held-out dataset, train shards, held-out shards)."""
-    from trainers.common import list_shards, split_shards
+    """(train dataset or None, held-out dataset, train shards, held-out shards).
+
+    Held out: the last ``holdout`` shards plus every frame of a pose group that reaches into them
+    (:func:`trainers.common.split_frames`), unless ``eval_shards`` names the shards."""
+    from trainers.common import list_shards, split_frames
     from trainers.data import AugmentConfig, BopShards
 
     common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
@@ -750,10 +753,10 @@ def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: 
         held = [int(s) for s in cfg.eval_shards]
         train_shards = [s for s in list_shards(cfg.data, cfg.split) if s not in held]
     elif train:
-        train_shards, held = split_shards(cfg.data, int(cfg.holdout), cfg.split)
+        train_shards, held = split_frames(cfg.data, int(cfg.holdout), cfg.split)
     else:
         try:
-            train_shards, held = split_shards(cfg.data, int(cfg.holdout), cfg.split)
+            train_shards, held = split_frames(cfg.data, int(cfg.holdout), cfg.split)
         except ValueError:  # one shard: evaluate on it
             train_shards, held = [], list_shards(cfg.data, cfg.split)
     train_ds = None
