@@ -72,6 +72,31 @@ def test_keypoint_loss_l1_plus_l2_hand_computed():
     assert keypoint_loss(pred, target, torch.zeros(1, 2)).item() == 0.0
 
 
+def test_keypoint_loss_takes_each_samples_closest_symmetric_target():
+    from trainers.data import symmetric_keypoints_2d
+
+    # An eggbox-like object (180 deg about z) seen by a 64 px crop camera.
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-40, 40, (2, 7, 3))
+    K = np.array([[90.0, 0, 31.5], [0, 90.0, 31.5], [0, 0, 1]])
+    R = np.stack([rotation_about_axis([0.3, 1, 0.2], 0.7), rotation_about_axis([1, 0, 0], 2.0)])
+    t = np.array([[3.0, -2.0, 400.0], [0.0, 5.0, 450.0]])
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    uv = np.stack([project(X[b], K, R[b], t[b]) for b in range(2)])
+    uv_flip = np.stack([project(X[b] @ flip[:3, :3].T, K, R[b], t[b]) for b in range(2)])
+    sym = torch.tensor(np.stack([np.eye(4), flip]))[None].repeat(2, 1, 1, 1)  # (B, S=2, 4, 4)
+    f64 = lambda a: torch.tensor(a, dtype=torch.float64)  # noqa: E731
+    cand = symmetric_keypoints_2d(f64(X), f64(uv), f64(K)[None].repeat(2, 1, 1), f64(R), f64(t), sym)
+    assert cand.shape == (2, 2, 7, 2)
+    assert torch.equal(cand[:, 0], f64(uv)) and torch.allclose(cand[:, 1], f64(uv_flip), atol=1e-9)
+    # Sample 0 predicts the GT keypoints, sample 1 the flipped ones: both are right.
+    pred = pixels_to_normalized(torch.stack([f64(uv[0]), f64(uv_flip[1])]), 64, 64)
+    target = pixels_to_normalized(cand, 64, 64)
+    assert keypoint_loss(pred, target).item() == pytest.approx(0.0, abs=1e-12)
+    assert keypoint_loss(pred, target[:, 0]).item() > 0.01  # against the GT alone sample 1 is wrong
+    assert keypoint_loss(pred, target[:, :1]).item() == pytest.approx(keypoint_loss(pred, target[:, 0]).item())
+
+
 def test_normalised_coordinates_span_the_crop():
     uv = torch.tensor([[-0.5, -0.5], [63.5, 31.5], [127.5, 63.5]])
     xy = pixels_to_normalized(uv, 64, 128)

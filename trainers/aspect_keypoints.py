@@ -100,7 +100,7 @@ from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
 
 from .common import (Checkpointer, CsvLog, load_checkpoint, load_train_config, progress, select_device, seed_everything,
                      split_frames, split_shards)
-from .data import THESIS_OCCLUDER_FRAC, AugmentConfig, BopShards, make_loader
+from .data import THESIS_OCCLUDER_FRAC, AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -503,26 +503,19 @@ def symmetric_vector_field_loss(pred: torch.Tensor, batch: dict, mask: torch.Ten
     """:func:`vector_field_loss` minimised, per sample, over the object's discrete symmetries.
 
     A symmetry ``S = (R_s, t_s)`` maps the model onto itself, so the image is also explained by the
-    keypoints ``S(X)`` under the GT pose, i.e. by the GT pose composed with ``S``; PnP on ``X``
-    against those 2D points returns that equivalent pose. Each sample's loss is the smallest over
-    its candidates ``project(K, R, t, R_s X + t_s)``. ``batch`` needs ``keypoints_3d`` (B, N, 3),
+    keypoints ``S(X)`` under the GT pose (:func:`trainers.data.symmetric_keypoints_2d`). Each
+    sample's loss is the smallest over its candidates. ``batch`` needs ``keypoints_3d`` (B, N, 3),
     ``keypoints_2d`` (B, N, 2), ``K``, ``R``, ``t`` and ``obj_index``; ``symmetries`` is
     (n_obj, S, 4, 4) with the identity first (:meth:`trainers.data.BopShards.symmetry_tensor`).
     With ``S = 1`` it equals :func:`vector_field_loss` of the GT keypoints.
 
     Example: ``l = symmetric_vector_field_loss(out["vec"], batch, batch["mask"], ds.symmetry_tensor(obj_ids))``.
     """
-    from .direct_pose import project_points_torch
-
     m = (mask > 0.5).unsqueeze(1).to(pred.dtype)
     sym = symmetries.to(pred.device)[batch["obj_index"].long()]  # (B, S, 4, 4)
-    P = batch["keypoints_3d"].to(pred.dtype)
-    B, S, N = P.shape[0], sym.shape[1], P.shape[1]
-    Ps = P[:, None] @ sym[..., :3, :3].transpose(-1, -2) + sym[:, :, None, :3, 3]  # (B, S, N, 3)
-    uv = project_points_torch(Ps.reshape(B, S * N, 3), batch["K"].to(pred.dtype), batch["R"].to(pred.dtype),
-                              batch["t"].to(pred.dtype)).view(B, S, N, 2)
-    uv = torch.cat([batch["keypoints_2d"].to(pred.dtype)[:, None], uv[:, 1:]], 1)  # the identity: the GT exactly
-    sums = torch.stack([_vector_sums(pred, vector_field_target(uv[:, s], mask), m, beta) for s in range(S)], 1)
+    uv = symmetric_keypoints_2d(batch["keypoints_3d"], batch["keypoints_2d"].to(pred.dtype), batch["K"], batch["R"],
+                                batch["t"], sym)
+    sums = torch.stack([_vector_sums(pred, vector_field_target(uv[:, s], mask), m, beta) for s in range(uv.shape[1])], 1)
     return sums.min(1).values.sum() / (m.sum() * pred.shape[1]).clamp_min(1.0)
 
 

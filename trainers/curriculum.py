@@ -14,7 +14,9 @@ keypoints (18 random model vertices + the centre) in the object crop: ``x = (u +
 integers), so the crop spans ``[-0.5, 0.5]`` and its centre is 0. With several objects the head has
 one 19x2 output per object and the instance's ``obj_id`` picks it (the thesis trains one model per
 object: ``obj_ids=[k]``). The loss is ``l1_weight * |d| + l2_weight * d**2`` averaged over the
-(weighted) keypoint coordinates (:func:`keypoint_loss`). The pose is EPnP inside RANSAC
+(weighted) keypoint coordinates (:func:`keypoint_loss`); for an object with discrete symmetries
+(``models_info.json``) each sample counts against the closest of its keypoints moved by each
+symmetry (``loss.symmetric``). The pose is EPnP inside RANSAC
 (:func:`synthgen.pnp.solve_pnp`) from the predicted keypoints in crop pixels with the crop's ``K``.
 
 Curriculum (thesis §5.3.2, §5.4.1), as configuration (:func:`curriculum_plan`):
@@ -98,7 +100,8 @@ from .common import (
     select_device,
     split_frames,
 )
-from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px
+from .data import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px,
+                   symmetric_keypoints_2d)
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -206,6 +209,7 @@ class LossConfig:
 
     l1_weight: float = 1.0
     l2_weight: float = 1.0
+    symmetric: bool = _h(True, "min of the loss over the object's discrete symmetries (models_info)")
 
 
 @dataclass
@@ -383,16 +387,19 @@ def keypoint_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor
     """Combined L1 + L2 loss on (B, N, 2) keypoint coordinates, optionally weighted per keypoint (B, N).
 
     ``loss = sum_{b,k,c} w_bk (l1 |d_bkc| + l2 d_bkc^2) / (2 sum_{b,k} w_bk)`` with ``d = pred - target``
-    (a plain mean over coordinates when ``weight`` is None); 0 when every weight is 0.
+    (a plain mean over coordinates when ``weight`` is None); 0 when every weight is 0. A ``target``
+    of (B, S, N, 2) gives S candidates per sample (the keypoints under each symmetric copy of the
+    GT pose, :func:`trainers.data.symmetric_keypoints_2d`): each sample counts with its closest one.
 
     Example: ``keypoint_loss(torch.tensor([[[1., 0.]]]), torch.zeros(1, 1, 2))  # (1 + 1) / 2 = 1.0``.
     """
-    d = pred - target
+    if target.dim() == pred.dim():
+        target = target[:, None]
+    d = pred[:, None] - target  # (B, S, N, 2)
     per = l1_weight * d.abs() + l2_weight * d * d
-    if weight is None:
-        return per.mean()
-    w = weight.to(per.dtype).unsqueeze(-1)
-    return (per * w).sum() / (w.sum() * per.shape[-1]).clamp_min(1e-12)
+    w = torch.ones(pred.shape[:2], dtype=per.dtype, device=per.device) if weight is None else weight.to(per.dtype)
+    per_sample = (per * w[:, None, :, None]).sum((2, 3)).min(1).values  # closest candidate of each sample
+    return per_sample.sum() / (w.sum() * per.shape[-1]).clamp_min(1e-12)
 
 
 # ========================================================================================= schedule
@@ -902,6 +909,17 @@ class Source(Dataset):
         """
         return self._first_with(obj_id).metric_model(obj_id, n)
 
+    def symmetry_tensor(self, obj_ids) -> torch.Tensor:
+        """Discrete symmetries (n_obj, S, 4, 4) of ``obj_ids``, each from the first dataset that knows the object.
+
+        Example: ``src.symmetry_tensor(net.obj_ids).shape  # (n_obj, S, 4, 4)``.
+        """
+        rows = [self._first_with(o).symmetry_tensor([o])[0] for o in obj_ids]
+        out = torch.eye(4).repeat(len(rows), max(len(r) for r in rows), 1, 1)
+        for i, r in enumerate(rows):
+            out[i, :len(r)] = r
+        return out
+
     def with_augment(self, augment, seed: int | None = None) -> "Source":
         """Shallow copy with another augmentation (and seed). Example: ``src.with_augment(AugmentConfig(), seed=1)``."""
         dss = []
@@ -969,12 +987,14 @@ def _to(batch: dict, device) -> dict:
     return {k: (v.to(device, non_blocking=True) if k in ("image", "keypoints_2d") else v) for k, v in batch.items()}
 
 
-def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, device, generator=None) -> float:
+def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, device, generator=None,
+               symmetries: torch.Tensor | None = None) -> float:
     """One optimisation step on a collated batch whose positions have the given ``roles``.
 
     ``mask`` positions get keypoint masking (``cfg.hard.mask_mode``), ``saliency`` positions a
     saliency-guided occluder (model in eval mode for that pass); then the L1+L2 keypoint loss of
-    the whole batch is minimised. Returns the loss value.
+    the whole batch is minimised (with ``symmetries`` (n_model_objects, S, 4, 4) and ``loss.symmetric``
+    each sample against the closest of its symmetric keypoint targets). Returns the loss value.
 
     Example: ``loss = train_step(net, opt, next(iter(loader)), ["plain"] * 16, cfg, torch.device("cpu"))``.
     """
@@ -1010,6 +1030,10 @@ def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, dev
             float(lc.l1_weight), float(lc.l2_weight), generator)
         model.train(was)
     pred = model(images, slots)
+    if symmetries is not None and symmetries.shape[1] > 1 and bool(lc.symmetric):
+        uv = symmetric_keypoints_2d(batch["keypoints_3d"], kp_px, batch["K"], batch["R"], batch["t"],
+                                    symmetries.to(device)[slots])
+        target = pixels_to_normalized(uv, H, W)
     loss = keypoint_loss(pred, target, weight, float(lc.l1_weight), float(lc.l2_weight))
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -1193,6 +1217,7 @@ def train(cfg) -> dict:
         set().union(*(s.obj_ids() for s in (src1, src2, held1, held2) if s is not None)))
     n_kp = int(src1[0]["keypoints_2d"].shape[0])
     model = KeypointRegressor(obj_ids, n_kp, float(cfg.model.width_mult), float(cfg.model.dropout))
+    syms = src1.symmetry_tensor(obj_ids).to(device)
     if cfg.model.pretrained:
         missing, _ = load_torchvision_weights(model.backbone, cfg.model.pretrained)
         log(f"loaded backbone weights {cfg.model.pretrained} ({len(missing)} missing keys)")
@@ -1296,7 +1321,7 @@ def train(cfg) -> dict:
             lr = chapter_lr(float(c.lr), ch.epochs, ce + step / n_steps, float(cfg.schedule.warmup_epochs),
                             float(cfg.schedule.warmup_start), float(cfg.schedule.end_factor))
             _set_lr(optimizer, lr)
-            losses.append(train_step(model, optimizer, batch, layout.roles, cfg, device, gen))
+            losses.append(train_step(model, optimizer, batch, layout.roles, cfg, device, gen, syms))
             if cfg.train.progress:
                 it.set_postfix(loss=f"{losses[-1]:.4f}", lr=f"{lr:.2e}")
         row = {"epoch": epoch, "chapter": ch.name, "chapter_epoch": ce, "lr": lr0, "lr_end": lr,

@@ -55,6 +55,7 @@ __all__ = [
     "occluder_sizes_px",
     "BopShards",
     "make_loader",
+    "symmetric_keypoints_2d",
     "crop_affine",
     "project",
     "denormalize",
@@ -179,6 +180,31 @@ def occluder_sizes_px(min_frac: float, max_frac: float, image_size) -> tuple[flo
 
 
 # ---------------------------------------------------------------------------------------- geometry
+
+
+def symmetric_keypoints_2d(keypoints_3d: torch.Tensor, keypoints_2d: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
+                           t: torch.Tensor, symmetries: torch.Tensor) -> torch.Tensor:
+    """Keypoint targets (B, S, N, 2) under each symmetric copy of the GT pose; candidate 0 is ``keypoints_2d``.
+
+    A symmetry ``(R_s, t_s)`` maps the model onto itself, so the image is also explained by the model
+    points ``R_s X + t_s`` under the GT pose ``(R, t)`` (the GT composed with the symmetry); PnP of
+    ``X`` against those 2D points returns that equivalent pose. ``keypoints_3d`` (B, N, 3) mm,
+    ``keypoints_2d`` (B, N, 2) their GT projection, ``K`` (B, 3, 3), ``R`` (B, 3, 3), ``t`` (B, 3),
+    ``symmetries`` (B, S, 4, 4) per sample, identity first (:meth:`BopShards.symmetry_tensor`
+    indexed by object).
+
+    Example: ``uv = symmetric_keypoints_2d(b["keypoints_3d"], b["keypoints_2d"], b["K"], b["R"], b["t"], sym[oi])``.
+    """
+    from .direct_pose import project_points_torch
+
+    dt = keypoints_2d.dtype
+    sym = symmetries.to(device=keypoints_2d.device, dtype=dt)
+    P = keypoints_3d.to(device=keypoints_2d.device, dtype=dt)
+    B, S, N = P.shape[0], sym.shape[1], P.shape[1]
+    Ps = P[:, None] @ sym[..., :3, :3].transpose(-1, -2) + sym[:, :, None, :3, 3]  # (B, S, N, 3)
+    uv = project_points_torch(Ps.reshape(B, S * N, 3), K.to(Ps), R.to(Ps), t.to(Ps)).view(B, S, N, 2)
+    return torch.cat([keypoints_2d[:, None], uv[:, 1:]], 1)  # the identity: the GT exactly
+
 
 
 def crop_affine(bbox, src_size, out_size, crop: str = "bbox", pad: float = 1.3) -> np.ndarray:
