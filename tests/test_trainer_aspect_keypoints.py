@@ -15,6 +15,7 @@ import torch
 from synthgen.geometry import project_points
 from synthgen.metrics import add
 from synthgen.voting import keypoint_vector_field
+from tests.test_voting import angular_noise_field
 from trainers.aspect_keypoints import (
     AspectKeypointNet,
     LossConfig,
@@ -30,6 +31,7 @@ from trainers.aspect_keypoints import (
     onehot_confidence_target,
     predict,
     segmentation_loss,
+    symmetric_vector_field_loss,
     train_step,
     vector_field_loss,
     vector_field_target,
@@ -78,6 +80,31 @@ def test_vector_field_target_matches_numpy_field():
         ref = keypoint_vector_field(kp[b], mask[b])  # (H, W, K, 2)
         np.testing.assert_allclose(got[b], ref.reshape(9, 11, 8).transpose(2, 0, 1), atol=1e-6)
     assert np.all(got[0, 0:2, 4, 3] == 0)
+
+
+def test_vector_loss_takes_the_closest_symmetric_keypoints():
+    # An eggbox-like object (180 deg about z): the network predicts the field of the keypoints moved
+    # by the symmetry, which the image cannot tell from the GT ones.
+    kp3d, R, t, uv, mask, _ = _scene(4)
+    flip = np.diag([-1.0, -1.0, 1.0])
+    uv_sym, _ = project_points(kp3d @ flip.T, K_CROP, R, t)
+    m = torch.from_numpy(mask.astype(np.float32))[None]
+    pred = vector_field_target(torch.tensor(uv_sym)[None].float(), m)
+    batch = {"keypoints_3d": torch.tensor(kp3d)[None].float(), "keypoints_2d": torch.tensor(uv)[None].float(),
+             "K": torch.tensor(K_CROP)[None].float(), "R": torch.tensor(R)[None].float(),
+             "t": torch.tensor(t)[None].float(), "obj_index": torch.tensor([0])}
+    syms = torch.eye(4).repeat(1, 2, 1, 1)
+    syms[0, 1, :3, :3] = torch.tensor(flip)
+    plain = vector_field_loss(pred, vector_field_target(batch["keypoints_2d"], m), m)
+    aware = symmetric_vector_field_loss(pred, batch, m, syms)
+    assert plain.item() > 0.05 and aware.item() < 1e-6
+    # Only the identity: the plain loss; through the total loss with the option on / off.
+    assert symmetric_vector_field_loss(pred, batch, m, syms[:, :1]).item() == pytest.approx(plain.item())
+    full = {**batch, "mask": m}
+    out = {"vec": pred, "seg": torch.zeros(1, 1, 64, 64)}
+    assert aspect_keypoint_losses(out, full, LossConfig(), symmetries=syms)["vec"].item() < 1e-6
+    off = aspect_keypoint_losses(out, full, LossConfig(symmetric=False), symmetries=syms)["vec"]
+    assert off.item() == pytest.approx(plain.item())
 
 
 def test_segmentation_losses_bce_and_ce():
@@ -247,6 +274,22 @@ def test_low_confidence_keypoints_are_dropped():
     assert none["R"] is None and len(none["used"]) == 0
 
 
+def test_default_confidence_rule_keeps_keypoints_of_a_noisy_field():
+    # 5 degrees of unbiased angular noise per pixel: the keypoints are voted to a few tenths of a
+    # pixel. The thesis reading of C (exclusive votes pooled within merge_px) keeps none of them and
+    # the fallback hands exactly 4 to EPnP; the default keeps them, so RANSAC has points to spare.
+    kp3d, R, t, uv, mask, pts = _scene(3)
+    field = angular_noise_field(uv, mask, 5.0, np.random.default_rng(7))
+    est = estimate_pose(mask, field, K_CROP, kp3d)
+    assert np.linalg.norm(est["keypoints_2d"] - uv, axis=1).max() < 0.5
+    assert len(est["used"]) >= 10 and len(est["inliers"]) >= 6
+    assert add(est["R"], est["t"], R, t, pts) < 5.0
+    thesis = estimate_pose(mask, field, K_CROP, kp3d, confidence_rule="thesis")
+    assert np.count_nonzero(thesis["confidence"] >= 0.95) < 4 and len(thesis["used"]) == 4
+    v = VotingConfig()
+    assert v.confidence_rule == "distinct" and v.min_confidence == 0.95
+
+
 def test_aspect_false_ablation_uses_the_fixed_keypoint_set():
     kp3d, R, t, uv, mask, pts = _scene(2, n=9)  # fps8: 8 surface points + centre
     field = keypoint_vector_field(uv, mask)
@@ -269,6 +312,20 @@ def test_empty_mask_gives_a_coarse_pose_or_none():
     est2 = infer_instance(prob, field, K_CROP, tab, 1, aspect_prob=np.array([0.2, 0.8]),
                           pnp=PnPConfig(coarse_fallback=False), diameter=100.0)
     assert est2["R"] is None and not est2["coarse"]
+
+
+@pytest.mark.parametrize("size", [64, 128])
+def test_occluders_scale_with_the_input_size(size):
+    from trainers.aspect_keypoints import AspectKeypointsConfig
+    from trainers.common import load_train_config
+    from trainers.data import AugmentConfig, occluder_sizes_px
+
+    cfg = load_train_config(AspectKeypointsConfig, ["data=x", f"image_size={size}"])
+    aug = AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
+    # Before: 10-40 px at every size, so at 64 px one occluder could hide the whole object.
+    assert (aug.occlusion_min_px, aug.occlusion_max_px) == pytest.approx((10.0 * size / 224, 40.0 * size / 224))
+    assert aug.occlusion_patch_prob == 0.0  # thesis ch. 4: random-colour shapes
+    assert occluder_sizes_px(0.1, 0.5, (48, 64)) == (6.4, 32.0) and occluder_sizes_px(0.001, 0.01, 64) == (1.0, 1.0)
 
 
 def test_cli_help_and_config_errors(capsys, tmp_path):
@@ -378,7 +435,7 @@ def test_cli_aspect_false_ablation_end_to_end(tiny_dataset, tmp_path, capsys):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["aspect"] is False and summary["keypoint_set"] == "fps8" and summary["aspect_accuracy"] is None
     assert len(_rows(run / "results_bop.csv")) == summary["n_instances"] == 2
-    state = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+    state = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
     assert state["meta"]["tables"]["n_keypoints"] == 9
     assert not any(k.startswith("aspect") for k in state["model"])
     assert all(r["aspect_pred"] == "-1" for r in _rows(run / "eval_instances.csv"))

@@ -22,6 +22,7 @@ from trainers.direct_pose import (
     matrix_to_quaternion,
     quaternion_regularizer,
     quaternion_to_matrix,
+    symmetric_targets,
     train_step,
 )
 
@@ -174,6 +175,24 @@ def test_loss_rotation_reprojection_and_batch_mean():
     assert torch.isfinite(direct_pose_loss(**bad)["loss"])
 
 
+def test_loss_takes_the_closest_symmetric_gt_pose():
+    # Eggbox-like object (180 deg about z); the prediction is the GT pose composed with that symmetry.
+    c = _tiny_case(t_pred=(0.0, 0.0, 0.5), q_pred=(0.0, 0.0, 0.0, 1.0))
+    flip = torch.tensor(np.diag([-1.0, -1.0, 1.0, 1.0]))
+    sym = torch.stack([torch.eye(4, dtype=torch.float64), flip])[None]  # (B=1, S=2, 4, 4), identity first
+    tg = symmetric_targets(c["R_gt"], c["t_gt"], sym)
+    assert tg["R"].shape == (1, 2, 3, 3) and tg["q"].shape == (1, 2, 4)
+    assert torch.allclose(tg["q"][0, 1].abs(), torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64))
+    plain = direct_pose_loss(**c, pixel_scale=100.0, regularizer="none")
+    assert plain["r"].item() == pytest.approx(math.sqrt(2)) and plain["p"].item() == pytest.approx(0.2 * 2 / 2)
+    aware = direct_pose_loss(**{**c, "t_gt": tg["t"], "q_gt": tg["q"], "R_gt": tg["R"]}, pixel_scale=100.0,
+                             regularizer="none")
+    assert aware["loss"].item() == pytest.approx(0.0, abs=1e-9)
+    # With one candidate per sample the stacked form is the plain loss.
+    one = {**c, "t_gt": tg["t"][:, :1], "q_gt": tg["q"][:, :1], "R_gt": tg["R"][:, :1]}
+    assert direct_pose_loss(**one)["loss"].item() == pytest.approx(direct_pose_loss(**c)["loss"].item())
+
+
 # ================================================================================ network
 
 
@@ -196,6 +215,22 @@ def test_network_size_and_outputs():
     assert multi.head.bias.view(3, 7)[:, 2].tolist() == pytest.approx([0.4] * 3)
     with pytest.raises(ValueError):
         multi(x)
+
+
+@pytest.mark.parametrize("size", [64, 128, 224])
+def test_occluders_scale_with_the_input_size(size):
+    from trainers.data import AugmentConfig
+
+    cfg = load_config(["data=x", f"image_size={size}"])
+    aug = AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
+    # Thesis §3.4.3: 10-40 px at 224 px. Before: 10-40 px at every size (at 64 px up to 63 % of the side).
+    assert aug.occlusion_min_px == pytest.approx(10.0 * size / 224) and aug.occlusion_max_px == pytest.approx(40.0 * size / 224)
+    assert AugmentConfig.from_section(load_config(["data=x", "augment.enabled=false"]).augment, size) is None
+    from trainers.common import load_train_config
+    from trainers.direct_pose import DirectPoseConfig
+
+    yaml_cfg = load_train_config(DirectPoseConfig, ["config=trainers/configs/direct_pose.yaml", "data=x"])
+    assert AugmentConfig.from_section(yaml_cfg.augment, 224).occlusion_max_px == pytest.approx(40.0, abs=1e-6)
 
 
 def test_config_cli(capsys):
@@ -297,7 +332,7 @@ def test_cli_train_resume_and_eval(tiny_dataset, tmp_path, capsys):
     text = capsys.readouterr().out
     assert "(epoch 1)" in text and "epoch 2:" in text and "epoch 0:" not in text
     assert [r["epoch"] for r in _rows(out / "log.csv")] == ["0", "1", "2"]
-    state = torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+    state = torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
     assert state["epoch"] == 2
 
     # Eval mode from a checkpoint, into another folder.

@@ -18,9 +18,12 @@ from synthgen import bop_io
 from trainers.common import (
     Checkpointer,
     CsvLog,
+    checkpoint_safe,
+    load_checkpoint,
     load_train_config,
     seed_everything,
     select_device,
+    split_frames,
     split_shards,
 )
 from trainers.data import (
@@ -249,6 +252,49 @@ def test_checkpointer_save_and_resume(tmp_path):
     assert keep.epochs() == [2, 3] and keep.load_latest()["x"] == 3
 
 
+def test_checkpoints_load_with_weights_only_and_resume_exactly(tmp_path):
+    from omegaconf import OmegaConf
+
+    torch.manual_seed(0)
+    net = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(net.parameters(), lr=0.01)
+    x, y = torch.randn(8, 3), torch.randn(8, 2)
+
+    def step():
+        opt.zero_grad()
+        torch.nn.functional.mse_loss(net(x), y).backward()
+        opt.step()
+
+    for _ in range(2):
+        step()
+    meta = {"K": np.eye(3), "diameter": np.float32(102.5), "n": np.int64(13), "aug": AugmentConfig(),
+            "cfg": OmegaConf.create({"lr": 0.01, "ids": [1, 6]}), "root": tmp_path, "objs": {6, 1},
+            "tables": {1: [[0.0, 1.0, 2.0]]}}
+    ckpt = Checkpointer(tmp_path / "ck")
+    ckpt.save({"model": net.state_dict(), "optim": opt.state_dict(), "meta": meta}, 1)
+    # Before: numpy arrays / dataclasses / OmegaConf nodes made torch.load(weights_only=True) refuse the file.
+    state = torch.load(ckpt.last_path, map_location="cpu", weights_only=True)
+    m = state["meta"]
+    assert torch.equal(m["K"], torch.eye(3, dtype=torch.float64)) and m["diameter"] == 102.5 and m["n"] == 13
+    assert m["aug"]["occlusion_prob"] == AugmentConfig().occlusion_prob and m["cfg"] == {"lr": 0.01, "ids": [1, 6]}
+    assert m["root"] == str(tmp_path) and m["objs"] == [1, 6] and m["tables"] == {1: [[0.0, 1.0, 2.0]]}
+    assert load_checkpoint(ckpt.last_path)["epoch"] == 1 and ckpt.load_latest()["epoch"] == 1
+    # Resume: two more steps from the checkpoint equal four uninterrupted steps.
+    for _ in range(2):
+        step()
+    expected = [p.detach().clone() for p in net.parameters()]
+    net2 = torch.nn.Linear(3, 2)
+    net2.load_state_dict(state["model"])
+    opt2 = torch.optim.Adam(net2.parameters(), lr=0.01)
+    opt2.load_state_dict(state["optim"])
+    net, opt = net2, opt2
+    for _ in range(2):
+        step()
+    assert all(torch.allclose(a, b, atol=1e-7) for a, b in zip(net2.parameters(), expected))
+    with pytest.raises(TypeError, match="object"):
+        checkpoint_safe({"bad": object()})
+
+
 def test_csvlog_appends_and_resumes(tmp_path):
     path = tmp_path / "logs" / "log.csv"
     log = CsvLog(path, ["epoch", "loss", "acc"])
@@ -278,6 +324,36 @@ def test_split_shards(tmp_path):
     (tmp_path / "one" / "train_pbr" / "000000").mkdir(parents=True)
     with pytest.raises(ValueError, match="at least 2"):
         split_shards(tmp_path / "one")
+
+
+def _fake_grouped_dataset(root: Path, n_frames=10, per_shard=4, group_size=3) -> Path:
+    """Only the files split_frames reads: scene_gt.json and the sidecar's pose groups (synthgen numbering)."""
+    for index in range(n_frames):
+        shard = root / "train_pbr" / f"{index // per_shard:06d}"
+        shard.mkdir(parents=True, exist_ok=True)
+        for name, entry in (("scene_gt.json", [{"obj_id": 1}]),
+                            ("synthgen_labels.json", {"pose_group": {"id": index // group_size,
+                                                                     "member": index % group_size,
+                                                                     "size": group_size}})):
+            path = shard / name
+            data = json.loads(path.read_text()) if path.is_file() else {}
+            data[str(index % per_shard)] = entry
+            path.write_text(json.dumps(data))
+    return root
+
+
+def test_split_frames_holds_out_whole_pose_groups(tmp_path):
+    # Frames 0-9 in shards of 4, groups of 3: group 2 = frames 6, 7 (shard 1) and 8 (shard 2).
+    root = _fake_grouped_dataset(tmp_path / "ds")
+    assert split_shards(root) == ([0, 1], [2])  # by shards alone group 2 straddles the boundary
+    train, held = split_frames(root)
+    assert train == {0: [0, 1, 2, 3], 1: [0, 1]} and held == {1: [2, 3], 2: [0, 1]}
+    train2, held2 = split_frames(root, holdout=2)  # groups 1 (frames 3-5) and 2 reach into shards 1-2
+    assert train2 == {0: [0, 1, 2]} and held2 == {0: [3], 1: [0, 1, 2, 3], 2: [0, 1]}
+    # Without pose groups: exactly the shard split, every frame.
+    for labels in (root / "train_pbr").glob("*/synthgen_labels.json"):
+        labels.unlink()
+    assert split_frames(root) == ({0: [0, 1, 2, 3], 1: [0, 1, 2, 3]}, {2: [0, 1]})
 
 
 def test_crop_affine_pixel_convention():
@@ -404,6 +480,12 @@ def test_selection_shards_objects_and_model_queries(tiny_dataset):
     assert np.array_equal(pts, all_ds.model_points(oid, n=500))
     for obj_id, entry in all_ds.models_info.items():
         assert all_ds.symmetric(obj_id) == bool(entry.get("symmetries_discrete") or entry.get("symmetries_continuous"))
+        n_disc = 1 + len(entry.get("symmetries_discrete") or [])
+        assert len(all_ds.symmetries(obj_id, discrete_only=True)) == n_disc
+        assert len(all_ds.metric_model(obj_id, 50)["syms"]) == (n_disc * 315 if entry.get("symmetries_continuous")
+                                                               else n_disc)
+    sym = all_ds.symmetry_tensor(sorted(all_ds.models_info))
+    assert sym.shape[1] == 2 and torch.equal(sym[:, 0], torch.eye(4).expand(len(sym), 4, 4))
     assert any(all_ds.symmetric(o) for o in all_ds.models_info) and not all(all_ds.symmetric(o) for o in all_ds.models_info)
 
 
@@ -458,6 +540,19 @@ def _make_voc_like_copy(src: Path, dst: Path, group_size: int = 3) -> Path:
             frame += 1
         labels_path.write_text(json.dumps(labels))
     return dst
+
+
+@pytest.mark.bpy
+def test_held_out_frames_keep_pose_groups_whole(tiny_dataset, tmp_path):
+    # 6 frames in shards of 4, groups of 3: group 1 = frame 3 (shard 0) + frames 4, 5 (shard 1).
+    voc = _make_voc_like_copy(tiny_dataset, tmp_path / "grouped")
+    train, held = split_frames(voc)
+    assert train == {0: [0, 1, 2]} and held == {0: [3], 1: [0, 1]}
+    groups = [{r["pose_group_raw"] for r in BopShards(voc, shards=s, keypoint_set=None).records} for s in (train, held)]
+    assert groups == [{0}, {1}]
+    by_shard = [{r["pose_group_raw"] for r in BopShards(voc, shards=s, keypoint_set=None).records}
+                for s in split_shards(voc)]
+    assert by_shard[0] & by_shard[1] == {1}  # what the shard split did
 
 
 @pytest.mark.bpy

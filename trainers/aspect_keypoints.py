@@ -26,7 +26,10 @@ extra classes masked out. ``omega`` comes from ``DIR/labels/obj_XXXXXX/aspects.j
 * ``L_p`` (eq. 4.5): smooth-L1 (Girshick 2015, ``beta`` = 1) between the predicted and the GT unit
   vectors, summed over the x and y components of every keypoint and over the *object* pixels only
   (the GT visible mask, minus pixels covered by an augmentation occluder); we divide the sum by
-  (object pixels x 2K), as PVNet does, so the weight does not depend on the crop size.
+  (object pixels x 2K), as PVNet does, so the weight does not depend on the crop size. For an
+  object with discrete symmetries (``models_info.json``) each sample's ``L_p`` is the smallest over
+  the keypoints moved by each symmetry (``loss.symmetric``, :func:`symmetric_vector_field_loss`):
+  the image cannot tell them apart. Continuous symmetries are not used in the loss.
 * Segmentation: BCE on one logit channel (default) or 2-class softmax CE, mean over all pixels
   (the thesis names the segmentation predictor but not its loss; PVNet uses 2-class CE).
 * ``L_cls`` (eq. 4.3): softmax cross-entropy of the aspect class, mean over the batch.
@@ -42,7 +45,10 @@ extra classes masked out. ``omega`` comes from ``DIR/labels/obj_XXXXXX/aspects.j
 **Inference** (§4.4.1, §4.4.2, §4.5.3, :func:`estimate_pose`). The predicted mask selects the
 pixels; :func:`synthgen.voting.vote_keypoints` recovers every keypoint by RANSAC voting with the
 confidence ``C(p) = delta(p1) / (delta(p1) + delta(p2))`` (eq. 4.1); keypoints below
-``voting.min_confidence`` (0.95) are omitted. The predicted aspect selects the 3D keypoints (the
+``voting.min_confidence`` (0.95) are omitted. ``voting.confidence_rule`` says how ``delta(p2)`` is
+counted: ``distinct`` (default: the votes of the pixels ``p1`` does not explain) or ``thesis``
+(exclusive votes pooled within ``voting.merge_px``, which under a few degrees of angular noise
+drops every keypoint and leaves PnP the ``pnp.fallback_top`` minimum). The predicted aspect selects the 3D keypoints (the
 13 points of that aspect in ``keypoints.json``) and :func:`synthgen.pnp.solve_pnp` (EPnP in RANSAC
 by default) gives the pose, directly with the crop's intrinsics (``K_crop = A @ K``, so ``R, t``
 are the pose in the original camera). When fewer confident keypoints remain than the solver needs,
@@ -54,9 +60,11 @@ surface points + centre) for every view.
 
 **Training** (§4.5.2): Adam (lr 1e-3), batch 8 doubled at epochs 40 and 80, data from
 :class:`trainers.data.BopShards` bbox crops with the thesis augmentation (hue/saturation/exposure
-jitter, random geometric occluders of random colour), checkpoints each epoch and resume
+jitter, random geometric occluders of random colour, sized as fractions of the input,
+``augment.occlusion_min_frac`` / ``occlusion_max_frac``: the thesis' 10-40 px at 224 px), checkpoints each epoch and resume
 (``out/checkpoints``), a per-epoch CSV log (``out/log.csv``), tqdm bars, CUDA when present. The last
-``eval.holdout`` shard(s) (:func:`trainers.common.split_shards`) are held out; the final evaluation
+``eval.holdout`` shard(s) are held out, with every frame of a pose group that reaches into them
+(:func:`trainers.common.split_frames`); the final evaluation
 writes ``out/results_bop.csv`` (BOP format), ``out/eval_instances.csv`` and ``out/summary.json``:
 ADD(-S) accuracy at 0.05/0.10/0.15 of the diameter (Table 4.4), 2D projection < 5 px (in the
 original image), median errors, aspect classification accuracy and the per-image runtime split
@@ -88,10 +96,11 @@ from torch import nn
 from synthgen.bop_io import split_root
 from synthgen.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
 from synthgen.pnp import PNP_METHODS, solve_pnp
-from synthgen.voting import vote_keypoints
+from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
 
-from .common import Checkpointer, CsvLog, load_train_config, progress, select_device, seed_everything, split_shards
-from .data import AugmentConfig, BopShards, make_loader
+from .common import (Checkpointer, CsvLog, load_checkpoint, load_train_config, progress, select_device, seed_everything,
+                     split_frames, split_shards)
+from .data import THESIS_OCCLUDER_FRAC, AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -104,6 +113,7 @@ __all__ = [
     "object_tables",
     "vector_field_target",
     "vector_field_loss",
+    "symmetric_vector_field_loss",
     "segmentation_loss",
     "aspect_classification_loss",
     "aspect_confidence_loss",
@@ -155,6 +165,7 @@ class LossConfig:
     conf_target: str = field(default="onehot", metadata={"help": "onehot, or view: graded by angle to each aspect's canonical view"})
     conf_sigma_deg: float = field(default=20.0, metadata={"help": "angular width of conf_target=view"})
     occluder_as_background: bool = field(default=True, metadata={"help": "pixels under an augmentation occluder are not object pixels"})
+    symmetric: bool = field(default=True, metadata={"help": "vector loss: min over the object's discrete symmetries (models_info)"})
 
 
 @dataclass
@@ -162,8 +173,11 @@ class VotingConfig:
     n_hypotheses: int = 128
     inlier_cos: float = 0.99
     min_confidence: float = field(default=0.95, metadata={"help": "keypoints with C(p) below this are dropped (thesis 0.95)"})
+    confidence_rule: str = field(default="distinct", metadata={
+        "help": "C(p) = d1/(d1+d2) with d2 from pixels p1 does not explain (distinct) or from exclusive votes "
+                "pooled within merge_px (thesis; keeps no keypoint under a few degrees of noise)"})
     max_pixels: int = field(default=0, metadata={"help": "vote with at most this many mask pixels (0: all)"})
-    merge_px: float = 2.0
+    merge_px: float = field(default=2.0, metadata={"help": "confidence_rule=thesis: hypotheses this close (px) are one point"})
     weighted: bool = field(default=False, metadata={"help": "weight votes by the segmentation probability"})
     mask_threshold: float = 0.5
 
@@ -191,8 +205,9 @@ class AugmentSection:
     background_prob: float = _aug_field("background_prob")
     backgrounds_dir: str = _aug_field("backgrounds_dir")
     occlusion_prob: float = _aug_field("occlusion_prob")
-    occlusion_min_px: float = _aug_field("occlusion_min_px")
-    occlusion_max_px: float = _aug_field("occlusion_max_px")
+    occlusion_min_frac: float = field(default=THESIS_OCCLUDER_FRAC[0], metadata={
+        "help": "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)"})
+    occlusion_max_frac: float = THESIS_OCCLUDER_FRAC[1]
     occlusion_patch_prob: float = 0.0  # thesis: "a random geometric-shape ... with random color"
     occlusion_around_keypoints: bool = _aug_field("occlusion_around_keypoints")
     occlusion_keypoint_scale: float = _aug_field("occlusion_keypoint_scale")
@@ -262,6 +277,8 @@ def _validate(cfg, mode: str) -> None:
         except ImportError:
             raise _UsageError("pnp.method=lambdatwist needs the optional poselib package (pip install poselib)") from None
     need(0.0 < cfg.voting.inlier_cos < 1.0, f"voting.inlier_cos must be in (0, 1), got {cfg.voting.inlier_cos}")
+    need(cfg.voting.confidence_rule in CONFIDENCE_RULES,
+         f"voting.confidence_rule must be one of {list(CONFIDENCE_RULES)}, got '{cfg.voting.confidence_rule}'")
     need(0.0 <= cfg.voting.min_confidence <= 1.0, f"voting.min_confidence must be in [0, 1], got {cfg.voting.min_confidence}")
     need(cfg.eval.batch_size >= 1, f"eval.batch_size must be >= 1, got {cfg.eval.batch_size}")
     try:
@@ -286,15 +303,6 @@ def _validate(cfg, mode: str) -> None:
             raise _UsageError(f"{exc} (or eval.holdout=0 to train on every shard without a final evaluation)") from None
     labels = split_root(cfg.data)[0] / "labels"
     need(labels.is_dir(), f"{labels} missing: render with labels.enabled=true")
-
-
-def _augment_config(section) -> AugmentConfig | None:
-    from omegaconf import OmegaConf
-
-    d = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
-    if not d.pop("enabled", True):
-        return None
-    return AugmentConfig(**d)
 
 
 # ====================================================================================== object tables
@@ -482,8 +490,33 @@ def vector_field_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tens
     Example: ``l = vector_field_loss(out["vec"], vector_field_target(kp, m), m)``.
     """
     m = (mask > 0.5).unsqueeze(1).to(pred.dtype)
-    total = F.smooth_l1_loss(pred * m, target * m, reduction="sum", beta=float(beta))
-    return total / (m.sum() * pred.shape[1]).clamp_min(1.0)
+    return _vector_sums(pred, target, m, beta).sum() / (m.sum() * pred.shape[1]).clamp_min(1.0)
+
+
+def _vector_sums(pred, target, m, beta) -> torch.Tensor:
+    """Per-sample (B,) smooth-L1 sums of :func:`vector_field_loss` (``m`` (B, 1, H, W) object pixels)."""
+    return F.smooth_l1_loss(pred * m, target * m, reduction="none", beta=float(beta)).sum((1, 2, 3))
+
+
+def symmetric_vector_field_loss(pred: torch.Tensor, batch: dict, mask: torch.Tensor, symmetries: torch.Tensor,
+                                beta: float = 1.0) -> torch.Tensor:
+    """:func:`vector_field_loss` minimised, per sample, over the object's discrete symmetries.
+
+    A symmetry ``S = (R_s, t_s)`` maps the model onto itself, so the image is also explained by the
+    keypoints ``S(X)`` under the GT pose (:func:`trainers.data.symmetric_keypoints_2d`). Each
+    sample's loss is the smallest over its candidates. ``batch`` needs ``keypoints_3d`` (B, N, 3),
+    ``keypoints_2d`` (B, N, 2), ``K``, ``R``, ``t`` and ``obj_index``; ``symmetries`` is
+    (n_obj, S, 4, 4) with the identity first (:meth:`trainers.data.BopShards.symmetry_tensor`).
+    With ``S = 1`` it equals :func:`vector_field_loss` of the GT keypoints.
+
+    Example: ``l = symmetric_vector_field_loss(out["vec"], batch, batch["mask"], ds.symmetry_tensor(obj_ids))``.
+    """
+    m = (mask > 0.5).unsqueeze(1).to(pred.dtype)
+    sym = symmetries.to(pred.device)[batch["obj_index"].long()]  # (B, S, 4, 4)
+    uv = symmetric_keypoints_2d(batch["keypoints_3d"], batch["keypoints_2d"].to(pred.dtype), batch["K"], batch["R"],
+                                batch["t"], sym)
+    sums = torch.stack([_vector_sums(pred, vector_field_target(uv[:, s], mask), m, beta) for s in range(uv.shape[1])], 1)
+    return sums.min(1).values.sum() / (m.sum() * pred.shape[1]).clamp_min(1.0)
 
 
 def segmentation_loss(logits: torch.Tensor, mask: torch.Tensor, kind: str = "bce") -> torch.Tensor:
@@ -560,14 +593,17 @@ def aspect_confidence_loss(conf_logits: torch.Tensor, target: torch.Tensor, vali
     return per_sample.mean()
 
 
-def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables: dict | None = None) -> dict:
+def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables: dict | None = None,
+                           symmetries: torch.Tensor | None = None) -> dict:
     """All loss terms of eq. 4.6 for a network output and a batch (tensors on the output's device).
 
     ``batch`` needs ``mask`` (B, H, W), ``keypoints_2d`` (B, K, 2) and, with the aspect head,
     ``aspect`` (B,) (plus ``R``, ``t``, ``obj_index`` for ``conf_target=view``, with
     ``aspect_tables = {"dirs": (n_obj, omega_max, 3), "centers": (n_obj, 3)}`` tensors).
     ``occluder_mask`` (optional) is removed from the object pixels when
-    ``loss_cfg.occluder_as_background``. Returns ``{"total", "vec", "seg", "cls", "conf"}`` (0-dim
+    ``loss_cfg.occluder_as_background``. With ``symmetries`` (n_obj, S, 4, 4) and ``loss_cfg.symmetric``
+    the vector term is :func:`symmetric_vector_field_loss` (the batch then also needs
+    ``keypoints_3d``, ``K``, ``R``, ``t``, ``obj_index``). Returns ``{"total", "vec", "seg", "cls", "conf"}`` (0-dim
     tensors; ``cls``/``conf`` are 0 without aspect head).
 
     Example: ``parts = aspect_keypoint_losses(net(x, oi), batch, LossConfig()); parts["total"].backward()``.
@@ -576,9 +612,11 @@ def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables:
     mask = batch["mask"].float()
     if getattr(lc, "occluder_as_background", True) and "occluder_mask" in batch:
         mask = mask * (1.0 - batch["occluder_mask"].float())
-    target = vector_field_target(batch["keypoints_2d"], mask)
-    parts = {"vec": vector_field_loss(out["vec"], target, mask, lc.smooth_l1_beta),
-             "seg": segmentation_loss(out["seg"], mask, lc.segmentation)}
+    if symmetries is not None and getattr(lc, "symmetric", True) and symmetries.shape[1] > 1:
+        vec = symmetric_vector_field_loss(out["vec"], batch, mask, symmetries, lc.smooth_l1_beta)
+    else:
+        vec = vector_field_loss(out["vec"], vector_field_target(batch["keypoints_2d"], mask), mask, lc.smooth_l1_beta)
+    parts = {"vec": vec, "seg": segmentation_loss(out["seg"], mask, lc.segmentation)}
     zero = out["vec"].sum() * 0.0
     if "aspect_logits" in out:
         aspect = batch["aspect"].long()
@@ -628,12 +666,13 @@ def predict(model: AspectKeypointNet, images: torch.Tensor, obj_index: torch.Ten
 def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95, n_hypotheses: int = 128,
                   inlier_cos: float = 0.99, max_pixels: int | None = None, merge_px: float = 2.0, weights=None,
                   method: str = "epnp", ransac: bool = True, reprojection_error: float = 3.0, iterations: int = 500,
-                  fallback_top: bool = True, seed: int = 0) -> dict:
+                  fallback_top: bool = True, seed: int = 0, confidence_rule: str = "distinct") -> dict:
     """Vote keypoints in ``mask`` from ``field``, drop the unconfident ones, solve PnP against ``keypoints_3d``.
 
     ``mask`` (H, W) bool, ``field`` (H, W, K, 2) (or (H, W, 2K)), ``K`` the crop's 3x3 intrinsics,
     ``keypoints_3d`` (K, 3) mm (the selected aspect's points). Keypoints with confidence below
-    ``min_confidence`` (thesis 0.95) or without a vote are dropped; with ``fallback_top`` and fewer
+    ``min_confidence`` (thesis 0.95; the confidence read by ``confidence_rule``, see
+    :mod:`synthgen.voting`) or without a vote are dropped; with ``fallback_top`` and fewer
     than the solver's minimum left, the most confident voted ones are used instead.
 
     Returns ``{"R", "t"}`` (None when no pose), ``keypoints_2d`` (K, 2), ``confidence`` (K,),
@@ -644,7 +683,8 @@ def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95,
     """
     t0 = time.perf_counter()
     kp, conf, votes = vote_keypoints(mask, field, n_hypotheses=n_hypotheses, inlier_cos=inlier_cos, seed=seed,
-                                     max_pixels=max_pixels, merge_px=merge_px, weights=weights)
+                                     max_pixels=max_pixels, merge_px=merge_px, weights=weights,
+                                     confidence_rule=confidence_rule)
     t1 = time.perf_counter()
     P = np.asarray(keypoints_3d, np.float64).reshape(-1, 3)
     if len(P) != len(kp):
@@ -721,7 +761,8 @@ def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, 
                         max_pixels=int(v.max_pixels) or None, merge_px=float(v.merge_px),
                         weights=prob if v.weighted else None, method=str(p.method), ransac=bool(p.ransac),
                         reprojection_error=float(p.reprojection_error), iterations=int(p.iterations),
-                        fallback_top=bool(p.fallback_top), seed=int(seed))
+                        fallback_top=bool(p.fallback_top), seed=int(seed),
+                        confidence_rule=str(v.confidence_rule))
     coarse = False
     score = float(np.mean(est["confidence"][est["used"]])) * aspect_score if est["R"] is not None else 0.0
     if est["R"] is None and p.coarse_fallback and diameter is not None:
@@ -756,7 +797,7 @@ def _aspect_tensors(tab: dict, device) -> dict | None:
 
 
 def _to_device(batch: dict, device, lut: torch.Tensor) -> dict:
-    keys = ("image", "mask", "occluder_mask", "keypoints_2d", "aspect", "R", "t", "obj_id")
+    keys = ("image", "mask", "occluder_mask", "keypoints_2d", "keypoints_3d", "K", "aspect", "R", "t", "obj_id")
     out = {k: batch[k].to(device, non_blocking=True) for k in keys if k in batch}
     oi = lut[batch["obj_id"].long().clamp(0, len(lut) - 1)]
     if bool((oi < 0).any()) or bool((batch["obj_id"] >= len(lut)).any()):
@@ -765,14 +806,16 @@ def _to_device(batch: dict, device, lut: torch.Tensor) -> dict:
     return out
 
 
-def train_step(model, optimizer, batch: dict, loss_cfg=None, aspect_tables=None) -> dict:
+def train_step(model, optimizer, batch: dict, loss_cfg=None, aspect_tables=None, symmetries=None) -> dict:
     """One optimisation step on a device batch (with ``obj_index``); returns float loss parts and stats.
+
+    ``symmetries``: (n_obj, S, 4, 4) discrete symmetries for the symmetry-aware vector loss (or None).
 
     Example: ``parts = train_step(net, opt, batch, LossConfig())  # {"total": 1.9, "vec": ..., ...}``.
     """
     model.train()
     out = model(batch["image"], batch["obj_index"])
-    parts = aspect_keypoint_losses(out, batch, loss_cfg, aspect_tables)
+    parts = aspect_keypoint_losses(out, batch, loss_cfg, aspect_tables, symmetries)
     optimizer.zero_grad(set_to_none=True)
     parts["total"].backward()
     optimizer.step()
@@ -825,13 +868,13 @@ def train(cfg) -> dict:
     out_dir = Path(cfg.out or "runs/aspect_keypoints")
     out_dir.mkdir(parents=True, exist_ok=True)
     if int(cfg.eval.holdout) > 0:
-        train_shards, test_shards = split_shards(data, int(cfg.eval.holdout))
+        train_shards, test_shards = split_frames(data, int(cfg.eval.holdout))
     else:
         train_shards, test_shards = None, []
     aspect = bool(cfg.aspect)
     ds = BopShards(data, shards=train_shards, obj_ids=cfg.obj_ids, image_size=int(cfg.image_size), crop="bbox",
                    bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
-                   augment=_augment_config(cfg.augment), seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
+                   augment=AugmentConfig.from_section(cfg.augment, int(cfg.image_size)), seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
     # Default: every object of the dataset (models_info), so objects only in held-out shards are covered too.
     obj_ids = (sorted(set(ds.models_info) | {r["obj_id"] for r in ds.records}) if cfg.obj_ids is None
                else sorted(int(o) for o in cfg.obj_ids))
@@ -856,6 +899,7 @@ def train(cfg) -> dict:
         print(f"resuming from {ckpt.last_path} (epoch {state['epoch']} done)")
     lut = _obj_index_lookup(obj_ids)
     tabs = _aspect_tensors(meta["tables"], device)
+    syms = ds.symmetry_tensor(obj_ids).to(device)
     cfg_dict = OmegaConf.to_container(cfg, resolve=True)
     loader, loader_bs = None, None
     for epoch in range(start, int(cfg.epochs)):
@@ -871,7 +915,7 @@ def train(cfg) -> dict:
         for batch in bar:
             if steps >= n_steps:
                 break
-            res = train_step(model, optimizer, _to_device(batch, device, lut), cfg.loss, tabs)
+            res = train_step(model, optimizer, _to_device(batch, device, lut), cfg.loss, tabs, syms)
             for k, v in res.items():
                 sums[k] = sums.get(k, 0.0) + v
             steps += 1
@@ -965,8 +1009,7 @@ def evaluate(model, meta: dict, dataset: BopShards, cfg, device, out_dir) -> dic
     models = {}
     for o in tab["obj_ids"]:
         if any(r["obj_id"] == o for r in records):
-            models[o] = {"pts": dataset.model_points(o, int(cfg.eval.model_points)), "diameter": dataset.diameter(o),
-                         "symmetric": dataset.symmetric(o)}
+            models[o] = dataset.metric_model(o, int(cfg.eval.model_points))
     ev = evaluate_poses(records, models) if records else {"overall": {"n": 0}, "object_average": {}, "per_object": {},
                                                           "per_record": []}
     for row, err in zip(rows, ev["per_record"]):
@@ -999,6 +1042,7 @@ def evaluate(model, meta: dict, dataset: BopShards, cfg, device, out_dir) -> dic
     summary = {
         "n_instances": len(rows), "n_coarse": int(sum(r["coarse"] for r in rows)), "aspect": bool(tab["aspect"]),
         "keypoint_set": tab["keypoint_set"], "pnp_method": str(p.method), "min_confidence": float(v.min_confidence),
+        "confidence_rule": str(v.confidence_rule),
         "overall": overall, "object_average": ev["object_average"],
         "per_object": {str(k): s for k, s in ev["per_object"].items()},
         "median_add_s_mm": med("add_s_mm"), "median_proj_px": med("proj_px"), "aspect_accuracy": aspect_acc,
@@ -1040,7 +1084,7 @@ def run_eval(cfg) -> dict:
         torch.set_num_threads(int(cfg.threads))
     device = select_device(cfg.device)
     ckpt_path = Path(cfg.checkpoint)
-    state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    state = load_checkpoint(ckpt_path)
     if not isinstance(state, dict) or "meta" not in state or "model" not in state:
         raise SystemExit(f"error: {ckpt_path} is not an aspect_keypoints checkpoint")
     meta = state["meta"]
@@ -1052,7 +1096,7 @@ def run_eval(cfg) -> dict:
         shards = [int(s) for s in cfg.eval.shards]
     else:
         try:
-            shards = split_shards(data, max(1, int(cfg.eval.holdout)))[1]
+            shards = split_frames(data, max(1, int(cfg.eval.holdout)))[1]
         except ValueError:
             shards = None  # a single shard: evaluate all of it
     out_dir = Path(cfg.out) if cfg.out else (ckpt_path.parent.parent if ckpt_path.parent.name == "checkpoints"

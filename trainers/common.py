@@ -25,6 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 from tqdm.auto import tqdm
 
+from synthgen import bop_io
 from synthgen.bop_io import atomic_path, split_root
 
 __all__ = [
@@ -32,9 +33,12 @@ __all__ = [
     "config_keys",
     "select_device",
     "Checkpointer",
+    "checkpoint_safe",
+    "load_checkpoint",
     "CsvLog",
     "progress",
     "split_shards",
+    "split_frames",
     "list_shards",
     "seed_everything",
 ]
@@ -263,10 +267,53 @@ def select_device(name: str = "auto") -> torch.device:
 # ---------------------------------------------------------------------------------------- checkpoints
 
 
+def checkpoint_safe(obj):
+    """``obj`` with everything but tensors, numbers, strings, bools and None turned into lists / dicts of them.
+
+    What ``torch.load(..., weights_only=True)`` reads back without running arbitrary pickled code:
+    numpy arrays become tensors, numpy scalars Python numbers, dataclasses and OmegaConf nodes
+    dicts (or lists), paths strings, sets sorted lists; dicts (keys too), lists and tuples
+    (optimizer state keeps its tuples, e.g. Adam's ``betas``) are converted recursively. Anything
+    else raises ``TypeError`` naming its type, so a checkpoint never stores an object it cannot load.
+
+    Example: ``torch.save(checkpoint_safe({"meta": {"K": np.eye(3)}, "config": cfg}), path)``.
+    """
+    if obj is None or isinstance(obj, (bool, int, float, str, torch.Tensor)):
+        return obj
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(obj))
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if OmegaConf.is_config(obj):
+        return checkpoint_safe(OmegaConf.to_container(obj, resolve=True))
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return checkpoint_safe(dataclasses.asdict(obj))
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, dict):
+        return {checkpoint_safe(k): checkpoint_safe(v) for k, v in obj.items()}
+    if isinstance(obj, tuple):
+        return tuple(checkpoint_safe(v) for v in obj)
+    if isinstance(obj, list):
+        return [checkpoint_safe(v) for v in obj]
+    if isinstance(obj, (set, frozenset)):
+        return sorted(checkpoint_safe(v) for v in obj)
+    raise TypeError(f"checkpoint_safe: cannot store a {type(obj).__name__} in a weights_only checkpoint")
+
+
+def load_checkpoint(path) -> dict:
+    """Read a checkpoint on the CPU with ``torch.load(..., weights_only=True)`` (no arbitrary unpickling).
+
+    Example: ``state = load_checkpoint("runs/ak/checkpoints/last.pt"); net.load_state_dict(state["model"])``.
+    """
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
 class Checkpointer:
     """Atomic training checkpoints in ``folder``: ``epoch_XXXX.pt`` per save plus ``last.pt`` for resuming.
 
-    :meth:`save` adds ``"epoch"`` to the state and writes each file through a temporary file and
+    :meth:`save` adds ``"epoch"`` to the state, makes it :func:`checkpoint_safe` (so it loads with
+    ``weights_only=True``, :func:`load_checkpoint`) and writes each file through a temporary file and
     ``os.replace``, so a kill never leaves a truncated checkpoint under a final name. ``keep``
     (``None`` = all) bounds how many ``epoch_XXXX.pt`` files are kept. :meth:`load_latest` returns
     the state of ``last.pt`` (falling back to the newest readable ``epoch_XXXX.pt``) or ``None``.
@@ -310,7 +357,7 @@ class Checkpointer:
 
         Example: ``ckpt.save({"model": net.state_dict()}, epoch=4)``.
         """
-        state = dict(state)
+        state = checkpoint_safe(dict(state))
         state["epoch"] = int(epoch)
         path = self.epoch_path(epoch)
         for target in (path, self.last_path):
@@ -324,16 +371,12 @@ class Checkpointer:
                     pass
         return path
 
-    @staticmethod
-    def _load(path: Path):
-        return torch.load(path, map_location="cpu", weights_only=False)
-
     def load(self, epoch: int) -> dict:
         """State saved for ``epoch`` (``FileNotFoundError`` when absent). Example: ``ckpt.load(3)["model"]``."""
         path = self.epoch_path(epoch)
         if not path.is_file():
             raise FileNotFoundError(f"no checkpoint for epoch {epoch}: {path}")
-        return self._load(path)
+        return load_checkpoint(path)
 
     def load_latest(self) -> dict | None:
         """The newest state (``last.pt``, else the newest readable epoch file), on CPU; ``None`` when there is none.
@@ -346,7 +389,7 @@ class Checkpointer:
         candidates += [self.epoch_path(e) for e in reversed(self.epochs())]
         for path in candidates:
             try:
-                return self._load(path)
+                return load_checkpoint(path)
             except Exception as exc:  # noqa: BLE001 - a damaged file: try the next one
                 print(f"warning: cannot read checkpoint {path} ({exc}); trying an older one", file=sys.stderr)
         return None
@@ -467,6 +510,39 @@ def split_shards(root, holdout: int = 1, split: str = "train_pbr") -> tuple[list
     if not 1 <= holdout < len(shards):
         raise ValueError(f"holdout must be between 1 and {len(shards) - 1} for {len(shards)} shards, got {holdout}")
     return shards[:-holdout], shards[-holdout:]
+
+
+def split_frames(root, holdout: int = 1, split: str = "train_pbr") -> tuple[dict[int, list[int]], dict[int, list[int]]]:
+    """``(train, heldout)`` frames ``{shard_id: [im_id, ...]}``: :func:`split_shards`, with whole pose groups held out.
+
+    A pose group (frames sharing ``pose_group.id`` in a shard's ``synthgen_labels.json``) is numbered
+    per dataset (frame index // group size), so it can straddle the last training shard and the
+    first held-out one. Every frame of a group with a member in the held-out shards is held out,
+    wherever it lies; the training frames are the rest (shards left empty are omitted). Without
+    pose groups this is exactly :func:`split_shards`, every frame of each shard. Both mappings can be
+    passed as ``shards=`` to :class:`trainers.data.BopShards`.
+
+    Example: ``train, test = split_frames("out/voc", 1)  # ({0: [0, 1, 2, 3], 1: [0]}, {1: [1, 2, 3], 2: [...]})``.
+    """
+    from .data import LABELS_FILE
+
+    train_ids, held_ids = split_shards(root, holdout, split)
+    root, split = split_root(root, split)
+    frames, groups = {}, {}
+    for sid in train_ids + held_ids:
+        shard = bop_io.shard_dir(root, split, sid)
+        frames[sid] = sorted(bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True))
+        labels_path = shard / LABELS_FILE
+        labels = bop_io.load_json(labels_path, keys_to_int=True) if labels_path.is_file() else {}
+        groups[sid] = {im: int(e["pose_group"]["id"]) for im, e in labels.items()
+                       if isinstance(e, dict) and (e.get("pose_group") or {}).get("id") is not None}
+    held_groups = {g for sid in held_ids for g in groups[sid].values()}
+    train, held = {}, {}
+    for sid in train_ids + held_ids:
+        for im in frames[sid]:
+            out = held if sid in held_ids or groups[sid].get(im, -1) in held_groups else train
+            out.setdefault(sid, []).append(im)
+    return train, held
 
 
 def seed_everything(seed: int, deterministic: bool = False) -> None:

@@ -14,7 +14,9 @@ keypoints (18 random model vertices + the centre) in the object crop: ``x = (u +
 integers), so the crop spans ``[-0.5, 0.5]`` and its centre is 0. With several objects the head has
 one 19x2 output per object and the instance's ``obj_id`` picks it (the thesis trains one model per
 object: ``obj_ids=[k]``). The loss is ``l1_weight * |d| + l2_weight * d**2`` averaged over the
-(weighted) keypoint coordinates (:func:`keypoint_loss`). The pose is EPnP inside RANSAC
+(weighted) keypoint coordinates (:func:`keypoint_loss`); for an object with discrete symmetries
+(``models_info.json``) each sample counts against the closest of its keypoints moved by each
+symmetry (``loss.symmetric``). The pose is EPnP inside RANSAC
 (:func:`synthgen.pnp.solve_pnp`) from the predicted keypoints in crop pixels with the crop's ``K``.
 
 Curriculum (thesis §5.3.2, §5.4.1), as configuration (:func:`curriculum_plan`):
@@ -60,8 +62,8 @@ Hard samples of chapter 3 (roles are positions in the batch, :func:`batch_layout
 Output in ``out`` (default ``runs/curriculum``): ``checkpoints/`` (``last.pt`` + recent epochs;
 re-running the same command resumes, chapter included), ``log.csv`` (epoch, chapter,
 chapter_epoch, lr, lr_end, loss, held-out median re/te and ADD(-S)), ``train.log``, and after the
-last epoch the evaluation on the held-out shard(s) of every root (``common.split_shards``, the last
-``holdout`` shards; crops from the GT ``bbox_obj``, i.e. a perfect detector): ``results_bop.csv``
+last epoch the evaluation on the held-out shard(s) of every root (``common.split_frames``, the last
+``holdout`` shards plus every frame of a pose group that reaches into them; crops from the GT ``bbox_obj``, i.e. a perfect detector): ``results_bop.csv``
 (BOP results format), ``eval_summary.json`` (ADD(-S) at 0.05/0.1/0.15 d, 2D projection < 5 px in
 the original image, 5cm5deg, median errors, per object) and one summary line on stdout.
 """
@@ -91,13 +93,15 @@ from .common import (
     Checkpointer,
     CsvLog,
     list_shards,
+    load_checkpoint,
     load_train_config,
     progress,
     seed_everything,
     select_device,
-    split_shards,
+    split_frames,
 )
-from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader
+from .data import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px,
+                   symmetric_keypoints_2d)
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -205,6 +209,7 @@ class LossConfig:
 
     l1_weight: float = 1.0
     l2_weight: float = 1.0
+    symmetric: bool = _h(True, "min of the loss over the object's discrete symmetries (models_info)")
 
 
 @dataclass
@@ -382,16 +387,19 @@ def keypoint_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor
     """Combined L1 + L2 loss on (B, N, 2) keypoint coordinates, optionally weighted per keypoint (B, N).
 
     ``loss = sum_{b,k,c} w_bk (l1 |d_bkc| + l2 d_bkc^2) / (2 sum_{b,k} w_bk)`` with ``d = pred - target``
-    (a plain mean over coordinates when ``weight`` is None); 0 when every weight is 0.
+    (a plain mean over coordinates when ``weight`` is None); 0 when every weight is 0. A ``target``
+    of (B, S, N, 2) gives S candidates per sample (the keypoints under each symmetric copy of the
+    GT pose, :func:`trainers.data.symmetric_keypoints_2d`): each sample counts with its closest one.
 
     Example: ``keypoint_loss(torch.tensor([[[1., 0.]]]), torch.zeros(1, 1, 2))  # (1 + 1) / 2 = 1.0``.
     """
-    d = pred - target
+    if target.dim() == pred.dim():
+        target = target[:, None]
+    d = pred[:, None] - target  # (B, S, N, 2)
     per = l1_weight * d.abs() + l2_weight * d * d
-    if weight is None:
-        return per.mean()
-    w = weight.to(per.dtype).unsqueeze(-1)
-    return (per * w).sum() / (w.sum() * per.shape[-1]).clamp_min(1e-12)
+    w = torch.ones(pred.shape[:2], dtype=per.dtype, device=per.device) if weight is None else weight.to(per.dtype)
+    per_sample = (per * w[:, None, :, None]).sum((2, 3)).min(1).values  # closest candidate of each sample
+    return per_sample.sum() / (w.sum() * per.shape[-1]).clamp_min(1e-12)
 
 
 # ========================================================================================= schedule
@@ -895,12 +903,22 @@ class Source(Dataset):
         return self.datasets[0]
 
     def model_entry(self, obj_id: int, n: int = 1000) -> dict:
-        """``{"pts", "diameter", "symmetric"}`` for :func:`synthgen.metrics.evaluate_poses`.
+        """``{"pts", "diameter", "symmetric", "syms"}`` for :func:`synthgen.metrics.evaluate_poses`.
 
         Example: ``src.model_entry(1)["diameter"]``.
         """
-        d = self._first_with(obj_id)
-        return {"pts": d.model_points(obj_id, n=n), "diameter": d.diameter(obj_id), "symmetric": d.symmetric(obj_id)}
+        return self._first_with(obj_id).metric_model(obj_id, n)
+
+    def symmetry_tensor(self, obj_ids) -> torch.Tensor:
+        """Discrete symmetries (n_obj, S, 4, 4) of ``obj_ids``, each from the first dataset that knows the object.
+
+        Example: ``src.symmetry_tensor(net.obj_ids).shape  # (n_obj, S, 4, 4)``.
+        """
+        rows = [self._first_with(o).symmetry_tensor([o])[0] for o in obj_ids]
+        out = torch.eye(4).repeat(len(rows), max(len(r) for r in rows), 1, 1)
+        for i, r in enumerate(rows):
+            out[i, :len(r)] = r
+        return out
 
     def with_augment(self, augment, seed: int | None = None) -> "Source":
         """Shallow copy with another augmentation (and seed). Example: ``src.with_augment(AugmentConfig(), seed=1)``."""
@@ -932,11 +950,11 @@ def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[Source | N
         elif int(cfg.holdout) <= 0:
             shards = list_shards(root) if which == "train" else []
         else:
-            tr, ho = split_shards(root, holdout=int(cfg.holdout))
+            tr, ho = split_frames(root, holdout=int(cfg.holdout))  # whole pose groups held out
             shards = tr if which == "train" else ho
         if not shards:
             continue
-        used[str(root)] = shards
+        used[str(root)] = sorted(int(s) for s in shards)
         dss.append(BopShards(root, shards=shards, obj_ids=None if cfg.obj_ids is None else list(cfg.obj_ids),
                              image_size=(int(cfg.image_size), int(cfg.image_size)), crop=str(cfg.crop),
                              bbox_pad=float(cfg.bbox_pad), keypoint_set=str(cfg.keypoint_set), augment=augment,
@@ -946,12 +964,11 @@ def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[Source | N
 
 def _augment_for(cfg, scale: float, around_keypoints: bool = True, prob: float | None = None) -> AugmentConfig:
     a = cfg.augment
-    size = float(cfg.image_size)
+    lo, hi = occluder_sizes_px(a.occlusion_min_frac, a.occlusion_max_frac, int(cfg.image_size))
     return AugmentConfig(
         background_prob=float(a.background_prob), backgrounds_dir=str(a.backgrounds_dir),
         occlusion_prob=float(a.occlusion_prob if prob is None else prob),
-        occlusion_min_px=max(1.0, float(a.occlusion_min_frac) * size),
-        occlusion_max_px=max(1.0, float(a.occlusion_max_frac) * size),
+        occlusion_min_px=lo, occlusion_max_px=hi,
         occlusion_patch_prob=float(a.occlusion_patch_prob), occlusion_around_keypoints=bool(around_keypoints),
         occlusion_keypoint_scale=float(scale), hue=float(a.hue), saturation=float(a.saturation),
         exposure=float(a.exposure))
@@ -970,12 +987,14 @@ def _to(batch: dict, device) -> dict:
     return {k: (v.to(device, non_blocking=True) if k in ("image", "keypoints_2d") else v) for k, v in batch.items()}
 
 
-def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, device, generator=None) -> float:
+def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, device, generator=None,
+               symmetries: torch.Tensor | None = None) -> float:
     """One optimisation step on a collated batch whose positions have the given ``roles``.
 
     ``mask`` positions get keypoint masking (``cfg.hard.mask_mode``), ``saliency`` positions a
     saliency-guided occluder (model in eval mode for that pass); then the L1+L2 keypoint loss of
-    the whole batch is minimised. Returns the loss value.
+    the whole batch is minimised (with ``symmetries`` (n_model_objects, S, 4, 4) and ``loss.symmetric``
+    each sample against the closest of its symmetric keypoint targets). Returns the loss value.
 
     Example: ``loss = train_step(net, opt, next(iter(loader)), ["plain"] * 16, cfg, torch.device("cpu"))``.
     """
@@ -1011,6 +1030,10 @@ def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, dev
             float(lc.l1_weight), float(lc.l2_weight), generator)
         model.train(was)
     pred = model(images, slots)
+    if symmetries is not None and symmetries.shape[1] > 1 and bool(lc.symmetric):
+        uv = symmetric_keypoints_2d(batch["keypoints_3d"], kp_px, batch["K"], batch["R"], batch["t"],
+                                    symmetries.to(device)[slots])
+        target = pixels_to_normalized(uv, H, W)
     loss = keypoint_loss(pred, target, weight, float(lc.l1_weight), float(lc.l2_weight))
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
@@ -1194,6 +1217,7 @@ def train(cfg) -> dict:
         set().union(*(s.obj_ids() for s in (src1, src2, held1, held2) if s is not None)))
     n_kp = int(src1[0]["keypoints_2d"].shape[0])
     model = KeypointRegressor(obj_ids, n_kp, float(cfg.model.width_mult), float(cfg.model.dropout))
+    syms = src1.symmetry_tensor(obj_ids).to(device)
     if cfg.model.pretrained:
         missing, _ = load_torchvision_weights(model.backbone, cfg.model.pretrained)
         log(f"loaded backbone weights {cfg.model.pretrained} ({len(missing)} missing keys)")
@@ -1297,7 +1321,7 @@ def train(cfg) -> dict:
             lr = chapter_lr(float(c.lr), ch.epochs, ce + step / n_steps, float(cfg.schedule.warmup_epochs),
                             float(cfg.schedule.warmup_start), float(cfg.schedule.end_factor))
             _set_lr(optimizer, lr)
-            losses.append(train_step(model, optimizer, batch, layout.roles, cfg, device, gen))
+            losses.append(train_step(model, optimizer, batch, layout.roles, cfg, device, gen, syms))
             if cfg.train.progress:
                 it.set_postfix(loss=f"{losses[-1]:.4f}", lr=f"{lr:.2e}")
         row = {"epoch": epoch, "chapter": ch.name, "chapter_epoch": ce, "lr": lr0, "lr_end": lr,
@@ -1379,7 +1403,7 @@ def evaluate(cfg) -> dict:
     if not path.is_file():
         print(f"error: checkpoint not found: {path}", file=sys.stderr)
         raise SystemExit(2)
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = load_checkpoint(path)
     meta = state.get("model_meta")
     if not meta:
         print(f"error: {path} is not a trainers.curriculum checkpoint", file=sys.stderr)

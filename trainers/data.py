@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,8 +51,11 @@ __all__ = [
     "IMAGENET_STD",
     "KEYPOINT_SETS",
     "AugmentConfig",
+    "THESIS_OCCLUDER_FRAC",
+    "occluder_sizes_px",
     "BopShards",
     "make_loader",
+    "symmetric_keypoints_2d",
     "crop_affine",
     "project",
     "denormalize",
@@ -138,8 +142,69 @@ class AugmentConfig:
             return cls(**value)
         raise TypeError(f"augment must be None, AugmentConfig or a mapping, got {type(value).__name__}")
 
+    @classmethod
+    def from_section(cls, section, image_size: int) -> "AugmentConfig | None":
+        """A trainer's ``augment`` section → AugmentConfig for ``image_size`` px inputs (None when not ``enabled``).
+
+        The section has AugmentConfig's fields, except that the occluder sizes are fractions of the
+        input side, ``occlusion_min_frac`` / ``occlusion_max_frac`` (:func:`occluder_sizes_px`), so
+        an occluder covers the same share of the object at every input size; plus ``enabled``.
+
+        Example: ``AugmentConfig.from_section({"occlusion_min_frac": 0.05, "occlusion_max_frac": 0.2}, 64)``.
+        """
+        try:
+            from omegaconf import OmegaConf
+
+            d = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
+        except ImportError:  # pragma: no cover
+            d = dict(section)
+        if not d.pop("enabled", True):
+            return None
+        lo, hi = occluder_sizes_px(d.pop("occlusion_min_frac"), d.pop("occlusion_max_frac"), image_size)
+        return cls.from_any({**d, "occlusion_min_px": lo, "occlusion_max_px": hi})
+
+
+# Thesis §3.4.3: occluders of 10 to 40 px on the 224 px network input, as fractions of the input side.
+THESIS_OCCLUDER_FRAC = (10.0 / 224.0, 40.0 / 224.0)
+
+
+def occluder_sizes_px(min_frac: float, max_frac: float, image_size) -> tuple[float, float]:
+    """Occluder size range ``(min_px, max_px)`` for inputs of ``image_size`` px (an int or ``(H, W)``).
+
+    Sizes are fractions of the input side (the larger one for a non-square input), at least 1 px.
+
+    Example: ``occluder_sizes_px(*THESIS_OCCLUDER_FRAC, 224)  # (10.0, 40.0); at 64 px (2.86, 11.4)``.
+    """
+    side = float(image_size if np.isscalar(image_size) else max(image_size))
+    return max(1.0, float(min_frac) * side), max(1.0, float(max_frac) * side)
+
 
 # ---------------------------------------------------------------------------------------- geometry
+
+
+def symmetric_keypoints_2d(keypoints_3d: torch.Tensor, keypoints_2d: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
+                           t: torch.Tensor, symmetries: torch.Tensor) -> torch.Tensor:
+    """Keypoint targets (B, S, N, 2) under each symmetric copy of the GT pose; candidate 0 is ``keypoints_2d``.
+
+    A symmetry ``(R_s, t_s)`` maps the model onto itself, so the image is also explained by the model
+    points ``R_s X + t_s`` under the GT pose ``(R, t)`` (the GT composed with the symmetry); PnP of
+    ``X`` against those 2D points returns that equivalent pose. ``keypoints_3d`` (B, N, 3) mm,
+    ``keypoints_2d`` (B, N, 2) their GT projection, ``K`` (B, 3, 3), ``R`` (B, 3, 3), ``t`` (B, 3),
+    ``symmetries`` (B, S, 4, 4) per sample, identity first (:meth:`BopShards.symmetry_tensor`
+    indexed by object).
+
+    Example: ``uv = symmetric_keypoints_2d(b["keypoints_3d"], b["keypoints_2d"], b["K"], b["R"], b["t"], sym[oi])``.
+    """
+    from .direct_pose import project_points_torch
+
+    dt = keypoints_2d.dtype
+    sym = symmetries.to(device=keypoints_2d.device, dtype=dt)
+    P = keypoints_3d.to(device=keypoints_2d.device, dtype=dt)
+    B, S, N = P.shape[0], sym.shape[1], P.shape[1]
+    Ps = P[:, None] @ sym[..., :3, :3].transpose(-1, -2) + sym[:, :, None, :3, 3]  # (B, S, N, 3)
+    uv = project_points_torch(Ps.reshape(B, S * N, 3), K.to(Ps), R.to(Ps), t.to(Ps)).view(B, S, N, 2)
+    return torch.cat([keypoints_2d[:, None], uv[:, 1:]], 1)  # the identity: the GT exactly
+
 
 
 def crop_affine(bbox, src_size, out_size, crop: str = "bbox", pad: float = 1.3) -> np.ndarray:
@@ -246,7 +311,8 @@ class BopShards(Dataset):
 
     Arguments: ``roots`` a dataset folder or a list of them (mixed in order; obj_ids must mean the
     same model in every root); ``split`` the split folder; ``shards`` ``None`` (all) or shard ids
-    used in every root (an id missing from every root is an error); ``obj_ids`` ``None`` or the
+    used in every root (an id missing from every root is an error), or a mapping ``{shard_id: [im_id,
+    ...]}`` that also keeps only those frames (:func:`trainers.common.split_frames`); ``obj_ids`` ``None`` or the
     objects to keep; ``image_size`` ``(H, W)`` or an int; ``crop`` ``"bbox"`` or ``"full"``;
     ``bbox_pad`` side of the square crop relative to ``max(w, h)`` of ``bbox_obj``;
     ``keypoint_set`` one of ``thesis`` (the 13 points of the instance's aspect), ``fps8`` (9),
@@ -336,6 +402,9 @@ class BopShards(Dataset):
         self.records: list[dict] = []
         self._groups: dict[int, list[int]] = {}
         group_ids: dict[tuple[int, int], int] = {}
+        frames = None
+        if isinstance(shards, Mapping):
+            frames = {int(s): {int(i) for i in ims} for s, ims in shards.items()}
         wanted = None if shards is None else sorted({int(s) for s in shards})
         found_any = set()
         for ri, root in enumerate(self.roots):
@@ -343,7 +412,7 @@ class BopShards(Dataset):
             use = available if wanted is None else [s for s in wanted if s in available]
             found_any.update(use)
             for sid in use:
-                self._index_shard(ri, sid, group_ids)
+                self._index_shard(ri, sid, group_ids, None if frames is None else frames.get(sid, set()))
         if wanted is not None:
             missing = [s for s in wanted if s not in found_any]
             if missing:
@@ -382,7 +451,7 @@ class BopShards(Dataset):
             pts = pts[aspect]
         return np.asarray(pts, np.float32).reshape(-1, 3)
 
-    def _index_shard(self, ri: int, sid: int, group_ids: dict) -> None:
+    def _index_shard(self, ri: int, sid: int, group_ids: dict, keep=None) -> None:
         root = self.roots[ri]
         shard = bop_io.shard_dir(root, self.splits[ri], sid)
         scene_gt = bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True)
@@ -393,6 +462,8 @@ class BopShards(Dataset):
         rgb_files = _files_by_id(shard / "rgb", (".jpg", ".jpeg", ".png"))
         rgba_files = _files_by_id(shard / "rgba", (".png",))
         for im_id in sorted(scene_gt):
+            if keep is not None and im_id not in keep:
+                continue
             if im_id not in rgb_files:
                 raise FileNotFoundError(f"BopShards: no rgb image for im_id {im_id} in {shard / 'rgb'}")
             K = np.asarray(cams[im_id]["cam_K"], np.float64).reshape(3, 3)
@@ -484,6 +555,52 @@ class BopShards(Dataset):
         """Whether models_info lists discrete or continuous symmetries (use ADD-S). Example: ``ds.symmetric(10)``."""
         info = self.models_info.get(int(obj_id), {})
         return bool(info.get("symmetries_discrete") or info.get("symmetries_continuous"))
+
+    def symmetries(self, obj_id: int, discrete_only: bool = False) -> list[dict]:
+        """The object's symmetry transformations ``[{"R", "t"}, ...]`` (identity first), from models_info.
+
+        :func:`synthgen.metrics.symmetry_transformations` (continuous symmetries discretised as for
+        MSSD); ``discrete_only`` leaves the continuous ones out. An object without symmetries (or
+        without models_info) gives the identity alone.
+
+        Example: ``len(ds.symmetries(6))  # eggbox: 2 (identity, 180 deg about z)``.
+        """
+        from synthgen.metrics import symmetry_transformations
+
+        info = dict(self.models_info.get(int(obj_id), {}))
+        if discrete_only:
+            info.pop("symmetries_continuous", None)
+        return symmetry_transformations(info)
+
+    def symmetry_tensor(self, obj_ids) -> torch.Tensor:
+        """Discrete symmetries of ``obj_ids`` as a float32 tensor (n_obj, S, 4, 4), for symmetry-aware losses.
+
+        Row ``i`` holds the 4x4 model-frame transformations of ``obj_ids[i]`` (:meth:`symmetries` with
+        ``discrete_only``), identity first, padded with identities to the largest count ``S``, so a
+        minimum over the ``S`` candidates is the minimum over that object's symmetries.
+
+        Example: ``sym = ds.symmetry_tensor([1, 6]); sym.shape  # (2, 2, 4, 4): eggbox has 2``.
+        """
+        rows = []
+        for o in obj_ids:
+            syms = self.symmetries(o, discrete_only=True)
+            M = np.tile(np.eye(4), (len(syms), 1, 1))
+            M[:, :3, :3] = np.stack([s["R"] for s in syms])
+            M[:, :3, 3] = np.stack([s["t"] for s in syms])
+            rows.append(M)
+        n = max((len(r) for r in rows), default=1)
+        out = np.tile(np.eye(4), (len(rows), n, 1, 1))
+        for i, r in enumerate(rows):
+            out[i, :len(r)] = r
+        return torch.from_numpy(out.astype(np.float32))
+
+    def metric_model(self, obj_id: int, n: int = 1000) -> dict:
+        """``{"pts", "diameter", "symmetric", "syms"}`` of an object for :func:`synthgen.metrics.evaluate_poses`.
+
+        Example: ``models = {o: ds.metric_model(o) for o in (1, 6)}; evaluate_poses(records, models)``.
+        """
+        return {"pts": self.model_points(obj_id, n), "diameter": self.diameter(obj_id),
+                "symmetric": self.symmetric(obj_id), "syms": self.symmetries(obj_id)}
 
     def model_points(self, obj_id: int, n: int = 1000) -> np.ndarray:
         """(n, 3) float32 model points in mm for metrics (ADD): a fixed random subset of the PLY's vertices.

@@ -16,8 +16,15 @@ image, trained with the combined loss of Eq. 3.7::
   ``loss.regularizer`` = ``none`` | ``quadratic`` ``(||q||^2 - 1)^2`` | ``exponential``
   ``exp((||q||^2 - 1)^2)`` (the thesis' choice, Fig. 3.11).
 
+For an object with discrete symmetries in ``models_info.json`` (eggbox, glue) every symmetric
+copy of the GT pose ``(R R_s, R t_s + t)`` shows the same image, so each sample's ``alpha L_t +
+beta L_r + gamma L_p`` is the smallest over those copies (``loss.symmetric``, on by default;
+:func:`symmetric_targets`); continuous symmetries are not used in the loss. Evaluation errors are
+symmetry-aware too (:func:`synthgen.metrics.re_te_sym`).
+
 Defaults ``alpha, beta, gamma, lambda = 3, 10, 20, 8`` (§3.4.2), Adam with lr 5e-4 halved every 40
-epochs (§3.4.1), 20 % random occluders (§3.4.3). The network (:class:`DirectPoseNet`, §3.2,
+epochs (§3.4.1), 20 % random occluders (§3.4.3) of 10-40 px at the thesis' 224 px input, scaled
+with ``image_size`` (``augment.occlusion_min_frac`` / ``occlusion_max_frac``). The network (:class:`DirectPoseNet`, §3.2,
 Fig. 3.2): three 5x5 stride-2 convolutions with BatchNorm + ReLU; three blocks of three densely
 connected 3x3 convolutions with 1x1 bottlenecks (DenseNet-BC), each followed by 2x2 average pooling
 and BatchNorm; global average pooling; two fully connected layers of 1024; a 7-vector output
@@ -31,7 +38,7 @@ resized, 224 px in the thesis, 128 here for CPUs) the image shows one object in 
 and voc recipes.
 
 At inference ``q_hat`` is normalised (§3.4.4). The final evaluation, on the held-out shard(s) of
-:func:`trainers.common.split_shards`, reports median translation / rotation errors, ADD(-S) at
+:func:`trainers.common.split_frames` (whole pose groups held out), reports median translation / rotation errors, ADD(-S) at
 0.1 d and the silhouette-IoU table of Table 3.5 (``synthgen.metrics``), and writes
 ``out/results_bop.csv`` (BOP results format) and ``out/summary.json``.
 
@@ -73,6 +80,7 @@ __all__ = [
     "quaternion_regularizer",
     "project_points_torch",
     "direct_pose_loss",
+    "symmetric_targets",
     "load_config",
     "build_model",
     "PointPool",
@@ -322,6 +330,10 @@ def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: fl
     ``t_pred`` (B, 3) normalised translation (``t / t_scale``); ``q_pred`` (B, 4) raw quaternion;
     ``t_gt`` (B, 3) mm; ``q_gt`` (B, 4) unit quaternion of ``R_gt`` (B, 3, 3); ``K`` (B, 3, 3) of the
     network's input image; ``points`` (B, n, 3) model points (mm) for the reprojection term.
+    Symmetric objects: ``t_gt`` (B, S, 3), ``q_gt`` (B, S, 4), ``R_gt`` (B, S, 3, 3) give S
+    equivalent GT poses per sample (the GT composed with each discrete symmetry,
+    :func:`symmetric_targets`); each sample's ``alpha L_t + beta L_r + gamma L_p`` is the smallest
+    over its candidates and the reported terms are those of that candidate.
     Returns ``{"loss": J, "t": L_t, "r": L_r, "p": L_p, "q": mean reg(q)}`` with
     ``L_t = |t_pred - t_gt / t_scale|``, ``L_r = min(|q_pred - q_gt|, |q_pred + q_gt|)``,
     ``L_p`` = mean pixel distance between the points projected with ``(R(q_pred / |q_pred|),
@@ -329,27 +341,58 @@ def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: fl
 
     Example: ``terms = direct_pose_loss(out[:, :3], out[:, 3:], t, q, R, K, pts); terms["loss"].backward()``.
     """
-    L_t = torch.linalg.norm(t_pred - t_gt / t_scale, dim=-1).mean()
-    L_r = torch.minimum(torch.linalg.norm(q_pred - q_gt, dim=-1), torch.linalg.norm(q_pred + q_gt, dim=-1)).mean()
-    uv_gt = project_points_torch(points, K, R_gt, t_gt, min_depth_mm)
+    if q_gt.dim() == 2:  # one GT pose per sample
+        t_gt, q_gt, R_gt = t_gt[:, None], q_gt[:, None], R_gt[:, None]
+    B, S = q_gt.shape[:2]
+    L_t = torch.linalg.norm(t_pred[:, None] - t_gt / t_scale, dim=-1)  # (B, S)
+    L_r = torch.minimum(torch.linalg.norm(q_pred[:, None] - q_gt, dim=-1),
+                        torch.linalg.norm(q_pred[:, None] + q_gt, dim=-1))
+    n = points.shape[1]
+    uv_gt = project_points_torch(points.repeat_interleave(S, 0), K.repeat_interleave(S, 0), R_gt.reshape(B * S, 3, 3),
+                                 t_gt.reshape(B * S, 3), min_depth_mm).view(B, S, n, 2)
     uv_est = project_points_torch(points, K, quaternion_to_matrix(q_pred), t_pred * t_scale, min_depth_mm)
-    L_p = torch.linalg.norm(uv_est - uv_gt, dim=-1).mean() / pixel_scale
+    L_p = torch.linalg.norm(uv_est[:, None] - uv_gt, dim=-1).mean(-1) / pixel_scale  # (B, S)
+    best = (alpha * L_t + beta * L_r + gamma * L_p).argmin(1, keepdim=True)
+    L_t, L_r, L_p = (x.gather(1, best).mean() for x in (L_t, L_r, L_p))
     L_q = quaternion_regularizer(q_pred, regularizer).mean()
     J = alpha * L_t + beta * L_r + gamma * L_p + lam * L_q
     return {"loss": J, "t": L_t, "r": L_r, "p": L_p, "q": L_q}
+
+
+def symmetric_targets(R: torch.Tensor, t: torch.Tensor, symmetries: torch.Tensor) -> dict:
+    """The GT pose composed with each discrete symmetry: ``{"R": (B, S, 3, 3), "t": (B, S, 3), "q": (B, S, 4)}``.
+
+    ``R`` (B, 3, 3), ``t`` (B, 3) mm, ``symmetries`` (B, S, 4, 4) model-frame transformations
+    ``(R_s, t_s)`` (identity first, :meth:`trainers.data.BopShards.symmetry_tensor` indexed by the
+    objects): ``(R R_s, R t_s + t)`` shows the same image as ``(R, t)``. ``q`` from
+    :func:`matrix_to_quaternion`.
+
+    Example: ``tg = symmetric_targets(batch["R"], batch["t"], sym[obj_index]); direct_pose_loss(..., tg["t"], tg["q"], tg["R"], K, pts)``.
+    """
+    R_s = R[:, None].to(symmetries.dtype) @ symmetries[..., :3, :3]
+    t_s = (R[:, None].to(symmetries.dtype) @ symmetries[..., :3, 3:4])[..., 0] + t[:, None].to(symmetries.dtype)
+    q = torch.from_numpy(matrix_to_quaternion(R_s.detach().cpu().numpy())).to(R_s)
+    return {"R": R_s, "t": t_s, "q": q}
 
 
 # ============================================================================== config
 
 
 def _augment_section():
-    """A config section with ``enabled`` plus every field of ``trainers.data.AugmentConfig`` (same defaults)."""
-    from trainers.data import AugmentConfig
+    """A config section with ``enabled`` plus the fields of ``trainers.data.AugmentConfig`` (same defaults), the
+    occluder sizes as fractions of ``image_size`` (``occlusion_min_frac`` / ``occlusion_max_frac``, thesis 10-40 px
+    at 224 px) instead of pixels (:meth:`trainers.data.AugmentConfig.from_section`)."""
+    from trainers.data import THESIS_OCCLUDER_FRAC, AugmentConfig
 
     fields = [("enabled", bool, field(default=True, metadata={"help": "augment training images (thesis §3.4.3)"}))]
     for f in dataclasses.fields(AugmentConfig):
-        default = f.default
-        fields.append((f.name, type(default), field(default=default)))
+        if f.name == "occlusion_min_px":
+            fields.append(("occlusion_min_frac", float, field(default=THESIS_OCCLUDER_FRAC[0], metadata={
+                "help": "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)"})))
+        elif f.name == "occlusion_max_px":
+            fields.append(("occlusion_max_frac", float, field(default=THESIS_OCCLUDER_FRAC[1])))
+        else:
+            fields.append((f.name, type(f.default), field(default=f.default)))
     return dataclasses.make_dataclass("AugmentSection", fields)
 
 
@@ -384,6 +427,7 @@ class LossSection:
     point_pool: int = field(default=1000, metadata={"help": "model points per object to draw them from"})
     pixel_scale: float = field(default=0.0, metadata={"help": "L_p divisor in px (0: the input image width)"})
     min_depth_mm: float = 10.0
+    symmetric: bool = field(default=True, metadata={"help": "min of J over the object's discrete symmetries (models_info)"})
 
 
 @dataclass
@@ -511,8 +555,12 @@ def _loss_kwargs(cfg, image_size: int) -> dict:
                 min_depth_mm=float(L.min_depth_mm))
 
 
-def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, device, generator=None) -> dict:
+def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, device, generator=None,
+               symmetries: torch.Tensor | None = None) -> dict:
     """One optimisation step on a BopShards batch; returns the loss terms as floats.
+
+    ``symmetries`` (n_obj, S, 4, 4) (:meth:`trainers.data.BopShards.symmetry_tensor` of the head's
+    objects): with ``loss.symmetric`` the loss takes the closest of the symmetric GT poses.
 
     Example: ``terms = train_step(net, next(iter(loader)), pool, opt, cfg, lut, torch.device("cpu"))``.
     """
@@ -520,7 +568,11 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
     tg = _targets(batch, lut, device)
     out = model(tg["image"], tg["obj_index"])
     pts = pool.sample(tg["obj_index"], int(cfg.loss.n_points), generator)
-    terms = direct_pose_loss(out[:, :3], out[:, 3:], tg["t"], tg["q"], tg["R"], tg["K"], pts,
+    t_gt, q_gt, R_gt = tg["t"], tg["q"], tg["R"]
+    if symmetries is not None and symmetries.shape[1] > 1 and bool(cfg.loss.symmetric):
+        sym = symmetric_targets(R_gt, t_gt, symmetries.to(device)[tg["obj_index"]])
+        t_gt, q_gt, R_gt = sym["t"], sym["q"], sym["R"]
+    terms = direct_pose_loss(out[:, :3], out[:, 3:], t_gt, q_gt, R_gt, tg["K"], pts,
                              **_loss_kwargs(cfg, int(tg["image"].shape[-1])))
     optimizer.zero_grad(set_to_none=True)
     terms["loss"].backward()
@@ -565,13 +617,15 @@ def predict(model, loader, lut: dict, device, t_scale: float = 1000.0, progress_
     return out
 
 
-def _median_errors(recs: list[dict]) -> tuple[float, float]:
-    from synthgen.metrics import re, te
+def _median_errors(recs: list[dict], dataset) -> tuple[float, float]:
+    """Median (te mm, re deg) of ``predict`` output, minimised over each object's symmetries."""
+    from synthgen.metrics import re_te_sym
 
     if not recs:
         return float("nan"), float("nan")
-    return (float(np.median([te(r["t_est"], r["t_gt"]) for r in recs])),
-            float(np.median([re(r["R_est"], r["R_gt"]) for r in recs])))
+    syms = {o: dataset.symmetries(o) for o in {r["obj_id"] for r in recs}}
+    err = np.array([re_te_sym(r["R_est"], r["t_est"], r["R_gt"], r["t_gt"], syms[r["obj_id"]]) for r in recs])
+    return float(np.median(err[:, 1])), float(np.median(err[:, 0]))
 
 
 def _image_hw(dataset, rec: dict, cache: dict) -> tuple[int, int]:
@@ -616,7 +670,7 @@ def evaluate(recs: list[dict], dataset, data_root, iou: bool = True) -> dict:
             meshes[m.obj_id] = m
     models = {}
     for o in obj_ids:
-        entry = {"pts": dataset.model_points(o, 1000), "diameter": dataset.diameter(o), "symmetric": dataset.symmetric(o)}
+        entry = dataset.metric_model(o, 1000)
         if o in meshes:
             entry["vertices"] = np.asarray(meshes[o].vertices, np.float64)
             entry["faces"] = np.asarray(meshes[o].faces, np.int64)
@@ -686,8 +740,11 @@ def _setup(cfg):
 
 
 def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: bool):
-    """(train dataset or None, held-out dataset, train shards, held-out shards)."""
-    from trainers.common import list_shards, split_shards
+    """(train dataset or None, held-out dataset, train shards, held-out shards).
+
+    Held out: the last ``holdout`` shards plus every frame of a pose group that reaches into them
+    (:func:`trainers.common.split_frames`), unless ``eval_shards`` names the shards."""
+    from trainers.common import list_shards, split_frames
     from trainers.data import AugmentConfig, BopShards
 
     common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
@@ -696,21 +753,17 @@ def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: 
         held = [int(s) for s in cfg.eval_shards]
         train_shards = [s for s in list_shards(cfg.data, cfg.split) if s not in held]
     elif train:
-        train_shards, held = split_shards(cfg.data, int(cfg.holdout), cfg.split)
+        train_shards, held = split_frames(cfg.data, int(cfg.holdout), cfg.split)
     else:
         try:
-            train_shards, held = split_shards(cfg.data, int(cfg.holdout), cfg.split)
+            train_shards, held = split_frames(cfg.data, int(cfg.holdout), cfg.split)
         except ValueError:  # one shard: evaluate on it
             train_shards, held = [], list_shards(cfg.data, cfg.split)
     train_ds = None
     if train:
         if not train_shards:
             raise ValueError(f"{cfg.data}: no training shards left (eval_shards={list(held)})")
-        aug = None
-        if cfg.augment.enabled:
-            a = OmegaConf.to_container(cfg.augment, resolve=True)
-            a.pop("enabled")
-            aug = AugmentConfig(**a)
+        aug = AugmentConfig.from_section(cfg.augment, image_size)
         train_ds = BopShards(cfg.data, shards=train_shards, augment=aug, **common)
     held_ds = BopShards(cfg.data, shards=held, augment=None, **common)
     return train_ds, held_ds, list(train_shards), list(held)
@@ -826,6 +879,7 @@ def train(cfg) -> dict:
     log = CsvLog(out / "log.csv", LOG_FIELDS)
     log.drop_after(start - 1)
     pool = PointPool(train_ds, obj_list, int(cfg.loss.point_pool)).to(device)
+    syms = train_ds.symmetry_tensor(obj_list).to(device)
     drop_last = len(train_ds) > int(cfg.batch_size)  # a lone last sample would break BatchNorm
     train_loader = _loader(train_ds, cfg, True, device, drop_last=drop_last)
     val_loader = _loader(held_ds, cfg, False, device) if cfg.val_every > 0 else None
@@ -844,7 +898,7 @@ def train(cfg) -> dict:
         total = len(train_loader) if not cfg.max_steps_per_epoch else min(len(train_loader), int(cfg.max_steps_per_epoch))
         bar = progress(train_loader, f"epoch {epoch + 1}/{cfg.epochs}", total=total, disable=not cfg.progress)
         for batch in bar:
-            terms = train_step(model, batch, pool, opt, cfg, lut, device, gen)
+            terms = train_step(model, batch, pool, opt, cfg, lut, device, gen, syms)
             if not math.isfinite(terms["loss"]):
                 raise FloatingPointError(f"non-finite loss at epoch {epoch} step {steps}: {terms}")
             for k in sums:
@@ -859,7 +913,7 @@ def train(cfg) -> dict:
         sched.step()
         val_te = val_re = float("nan")
         if val_loader is not None and ((epoch + 1) % int(cfg.val_every) == 0 or epoch + 1 == cfg.epochs):
-            val_te, val_re = _median_errors(predict(model, val_loader, lut, device, t_scale))
+            val_te, val_re = _median_errors(predict(model, val_loader, lut, device, t_scale), val_loader.dataset)
         n = max(steps, 1)
         row = {"epoch": epoch, "loss": sums["loss"] / n, "loss_t": sums["t"] / n, "loss_r": sums["r"] / n,
                "loss_p": sums["p"] / n, "loss_q": sums["q"] / n, "val_median_te_mm": val_te,
@@ -893,7 +947,9 @@ def run_eval(cfg) -> dict:
     if not path.is_file():
         print(f"error: checkpoint not found: {path}", file=sys.stderr)
         raise SystemExit(2)
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    from trainers.common import load_checkpoint
+
+    state = load_checkpoint(path)
     setup = state["setup"]
     obj_list = [int(o) for o in setup["obj_ids"]]
     obj_ids = obj_list if cfg.obj_ids is None else sorted(set(obj_list) & {int(o) for o in cfg.obj_ids})
