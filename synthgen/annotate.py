@@ -137,6 +137,10 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
     if spec.props:
         labels["props"] = [{k: p[k] for k in ("shape", "obj_id", "scale", "R", "t", "role")} for p in spec.props
                            if p["role"] != "scene"]
+    if any(p.get("texture") for p in spec.props) or spec.layout_textures:  # materials.textures_dir sets
+        labels["textures"] = {"props": [p.get("texture", "") for p in spec.props], "layout": spec.layout_textures}
+    if spec.world:  # lights.hdri_dir: which HDRI, rotated how far, how strong
+        labels["world"] = spec.world
     if instances:
         labels["instances"] = instances
     return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels,

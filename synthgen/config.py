@@ -93,7 +93,9 @@ class LightsConfig:
     ``types``: the kinds drawn from (point, spot, area); spot and area lights face the target. ``tint``:
     how far each light's colour may leave white (0 white, 1 any hue). ``size_min``/``size_max``: soft
     shadow radius of point/spot lights, side of area lights (mm). With a 3D scene the scene's own lamps
-    are kept and these lights are added to them.
+    are kept and these lights are added to them. ``hdri_dir``: a folder of equirectangular .hdr/.exr maps;
+    when set, each image's world light is one of them (random map and rotation about z, strength drawn in
+    [ambient_min, ambient_max]) instead of the uniform grey, and the lamps stay.
     """
 
     count_min: int = 1
@@ -108,13 +110,18 @@ class LightsConfig:
     size_max: float = 50.0
     ambient_min: float = 0.3
     ambient_max: float = 1.0
+    hdri_dir: str = ""
 
 
 @dataclass
 class MaterialsConfig:
     """Per-instance jitter of the targets' materials that keeps their own colours and texture:
     hue shift up to ``hue_jitter`` (fraction of the colour wheel), saturation and value scaled by
-    1 +- ``saturation_jitter``/``value_jitter``, roughness and specular (IOR level) drawn in their ranges."""
+    1 +- ``saturation_jitter``/``value_jitter``, roughness and specular (IOR level) drawn in their ranges.
+    ``textures_dir``: a folder of PBR texture sets (``*_Color``, ``*_Roughness``, ``*_NormalGL``/``*_Normal``,
+    optional ``*_Displacement``, JPG/PNG, see :mod:`synthgen.textures`); when set, every primitive prop
+    (table, floor, walls, furniture, distractors, occluders; not glowing lamp shades) gets a random set per
+    image instead of its procedural pattern."""
 
     hue_jitter: float = 0.0
     saturation_jitter: float = 0.0
@@ -123,6 +130,7 @@ class MaterialsConfig:
     roughness_max: float = 0.6
     specular_min: float = 0.5
     specular_max: float = 0.5
+    textures_dir: str = ""
 
 
 @dataclass

@@ -28,12 +28,14 @@ from .raster import clip_near, rasterize
 from .sampling import PERTURB_STREAM, FrameSpec, ObjectPlacement, SamplingError, fits_in_image, frame_rng, \
     intrinsics_matrix, plan_frame, projected_bbox, quadrant_azimuths, random_small_motion, render_region, \
     sample_lights, shell_camera
+from .textures import draw_textures, draw_world, find_hdris, find_texture_sets, textured
 
 PROPS_STREAM = 3
 OCCLUDER_STREAM = 4
 MATERIAL_STREAM = 5
 SCENE_STREAM = 6
 QUADRANT_STREAM = 7
+TEXTURE_STREAM = 8  # texture sets and HDRI world: its own stream, so recipes without them keep their frames
 NEAR_MM = 10.0  # Blender's clip_start (camera.clip_start = 0.01 m)
 SECONDARY_MIN_VISIB = 0.1  # further targets of a 3D-scene frame must be at least this visible
 COARSE_SLACK = 0.15  # how far a 1/CHECK_SCALE estimate of visib_fract may be off before it is trusted
@@ -281,6 +283,10 @@ class FramePlanner:
         self.quadrants = None
         self._stable = {}
         self.target_pool = self._instance_pool()
+        # Texture sets and HDRIs, scanned once (a bad folder fails here, before anything is written).
+        self.texture_sets = find_texture_sets(cfg.materials.textures_dir) if cfg.materials.textures_dir else []
+        self.hdris = find_hdris(cfg.lights.hdri_dir) if cfg.lights.hdri_dir else []
+        self._layout_props = {}
         if len(cfg.views.quadrant_weights):
             groups = -(-cfg.num_images // cfg.pose_groups.size)
             self.quadrants = quadrant_schedule(cfg.seed, list(cfg.views.quadrant_weights), groups)
@@ -347,7 +353,22 @@ class FramePlanner:
             spec = self._perturbed(self._plan_interior(index), index)
         for placement, material in zip(spec.objects, self._materials(index, len(spec.objects))):
             placement.material = material
+        self._dress(spec, index)
         return spec
+
+    def _dress(self, spec: FrameSpec, index: int) -> None:
+        """Texture sets of the frame's primitive props (and of its junkshop interior's) and its HDRI world."""
+        if not self.texture_sets and not self.hdris:
+            return
+        rng = frame_rng(self.cfg.seed, self._group(index), TEXTURE_STREAM)
+        if self.texture_sets:
+            spec.props = textured(spec.props, draw_textures(rng, spec.props, self.texture_sets))
+            if self.cfg.scene.kind == "junkshop":
+                if spec.layout not in self._layout_props:
+                    self._layout_props[spec.layout] = [p.to_dict() for p in self.envs[spec.layout].layout.props]
+                spec.layout_textures = draw_textures(rng, self._layout_props[spec.layout], self.texture_sets)
+        if self.hdris:
+            spec.world = draw_world(rng, self.hdris, spec.ambient)
 
     # -- floating target over a 2D background ---------------------------------------------------------
     def _plan_floating(self, index: int) -> FrameSpec:

@@ -35,6 +35,7 @@ class Prop:
     material. Other props have a base colour (sRGB 0..1), an optional second colour mixed in by
     ``pattern`` with ``pattern_scale`` repeats per metre of the prop's own size, ``roughness``,
     ``metallic`` and ``emission`` (strength of a glow in the base colour, for lamp shades and screens).
+    ``texture``: name of a PBR set of ``materials.textures_dir`` that replaces the procedural material ("": none).
     """
 
     shape: str
@@ -50,6 +51,7 @@ class Prop:
     metallic: float = 0.0
     emission: float = 0.0
     role: str = "distractor"
+    texture: str = ""
 
     def to_dict(self) -> dict:
         """JSON-ready dict. Example: ``json.dumps(prop.to_dict())``."""

@@ -193,6 +193,8 @@ class FrameSpec:
     props: list = field(default_factory=list)
     physics: bool = False
     layout: int = 0
+    layout_textures: list = field(default_factory=list)  # texture set per prop of the layout ("" none)
+    world: dict = field(default_factory=dict)  # HDRI world light: hdri, rotation_deg, strength ({}: uniform)
 
     def to_dict(self) -> dict:
         """JSON-ready dict. Example: ``json.dumps(spec.to_dict())``."""
