@@ -1,14 +1,16 @@
 """PBR texture sets (materials.textures_dir) and HDRI world light (lights.hdri_dir): folder scanning, one-line
-errors naming the key, per-frame draws on their own stream."""
+errors naming the key, per-frame draws on their own stream, and (bpy) the texture and the HDRI reach the render."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from synthgen import bop_io
 from synthgen.config import RecipeError
 from synthgen.models import load_models
 from synthgen.planning import tabletop_props
@@ -17,6 +19,7 @@ from synthgen.textures import draw_textures, find_hdris, find_texture_sets
 
 from .conftest import run_cli
 from .test_planning import planner_for, table_environment
+from .test_render_scenes import SMALL_3D, render
 
 
 def checker(size: int = 64, cell: int = 8, a=(0, 0, 255), b=(0, 255, 0)) -> np.ndarray:
@@ -166,3 +169,39 @@ def test_cli_bad_texture_or_hdri_folder_is_one_line_exit_2_nothing_written(tmp_p
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and key in lines[0] and str(empty) in lines[0], lines
         assert not out.exists()
+
+
+def rgb_frames(out: Path) -> np.ndarray:
+    return np.stack([bop_io.load_rgb(bop_io.rgb_path(out / "train_pbr" / "000000", i)).astype(float)
+                     for i in range(2)])
+
+
+def green_fraction(rgb: np.ndarray) -> float:
+    """Fraction of pixels that are clearly green (the checker's green cells; nothing else in clutter is)."""
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    return float(((g > 40) & (g > 2 * r) & (g > 2 * b)).mean())
+
+
+@pytest.mark.bpy
+def test_texture_sets_and_hdri_reach_the_clutter_render(tmp_path, assets):
+    textures, hdris = assets
+    common = [*SMALL_3D, "num_images=2", "scene.targets_min=1", "scene.targets_max=2", "distractors.count_min=1",
+              "distractors.count_max=2", "lights.ambient_min=1.0", "lights.ambient_max=1.0"]
+    base = rgb_frames(render(tmp_path / "base", "clutter", *common))
+    tex_out = render(tmp_path / "tex", "clutter", *common, f"materials.textures_dir={textures}")
+    hdri_out = render(tmp_path / "hdri", "clutter", *common, f"lights.hdri_dir={hdris}")
+    tex, hdri = rgb_frames(tex_out), rgb_frames(hdri_out)
+    for i in range(2):
+        assert green_fraction(base[i]) < 0.01
+        assert green_fraction(tex[i]) > 0.1, green_fraction(tex[i])  # the table, floor, walls wear the checker
+    labels = json.loads((tex_out / "train_pbr/000000/synthgen_labels.json").read_text())
+    names = {s.name for s in find_texture_sets(textures)}
+    for entry in labels.values():
+        assert entry["textures"]["props"][0] in names  # the table top's set is recorded
+        assert "world" not in entry
+    # A pure blue world light tints the whole room blue against the white one of the same frames.
+    for i in range(2):
+        ratio_hdri, ratio_base = (rgb[i, ..., 2].mean() / rgb[i, ..., 0].mean() for rgb in (hdri, base))
+        assert ratio_hdri > 1.3 * ratio_base, (ratio_hdri, ratio_base)
+    labels = json.loads((hdri_out / "train_pbr/000000/synthgen_labels.json").read_text())
+    assert all(e["world"]["hdri"] == "blue.hdr" and "textures" not in e for e in labels.values())

@@ -7,12 +7,16 @@ live in object custom properties read by Attribute nodes, so one material serves
 
 from __future__ import annotations
 
+from dataclasses import replace
+from pathlib import Path
+
 import bpy
 import numpy as np
 from mathutils import Matrix
 
 from ..color import srgb_to_linear
 from ..props import Prop, unit_mesh
+from .pbr import add_box_uvs, textured_material
 
 MM = 0.001
 
@@ -99,10 +103,15 @@ def prop_matrix(prop: Prop) -> Matrix:
 
 
 class PropBuilder:
-    """Creates, pools and poses prop objects under ``root``. Example: ``PropBuilder(scene, root, models).place(props)``."""
+    """Creates, pools and poses prop objects under ``root``. Example: ``PropBuilder(scene, root, models).place(props)``.
 
-    def __init__(self, scene, root, model_objects: dict):
+    ``textures``: the :class:`~synthgen.textures.TextureSet` list of ``texture_root`` that props' ``texture``
+    names refer to (one material per set, built on first use).
+    """
+
+    def __init__(self, scene, root, model_objects: dict, textures=(), texture_root: str = ""):
         self.scene, self.root, self.model_objects = scene, root, model_objects
+        self.textures, self.texture_root = {t.name: t for t in textures}, Path(texture_root)
         self.materials = {}
         self.meshes = {}
         self.pool: dict[str, list] = {}
@@ -117,13 +126,16 @@ class PropBuilder:
             if shape in ("sphere", "torus") and hasattr(mesh, "shade_smooth"):
                 mesh.shade_smooth()
             mesh.materials.append(self._material("plain", False))
+            if self.textures:  # tangents for the texture sets' normal maps
+                add_box_uvs(mesh)
             self.meshes[shape] = mesh
         return self.meshes[shape]
 
-    def _material(self, pattern: str, emissive: bool):
-        key = (pattern, emissive)
+    def _material(self, pattern: str, emissive: bool, texture: str = ""):
+        key = ("texture", texture) if texture else (pattern, emissive)
         if key not in self.materials:
-            self.materials[key] = prop_material(pattern, emissive)
+            self.materials[key] = textured_material(self.textures[texture], self.texture_root) if texture \
+                else prop_material(pattern, emissive)
         return self.materials[key]
 
     def _new_object(self, prop: Prop, name: str):
@@ -139,11 +151,13 @@ class PropBuilder:
         obj.matrix_basis = prop_matrix(prop)
         obj.hide_render = False
         obj.pass_index = 0
-        if prop.shape == "model":
-            return
+        if prop.shape != "model":
+            self._set_material(obj, prop)
+
+    def _set_material(self, obj, prop: Prop) -> None:
         slot = obj.material_slots[0]
         slot.link = "OBJECT"
-        material = self._material(prop.pattern, prop.emission > 0)
+        material = self._material(prop.pattern, prop.emission > 0, prop.texture)
         if slot.material != material:
             slot.material = material
         obj["sg_color"] = [*srgb_to_linear(np.asarray(prop.color, float)).tolist(), 1.0]
@@ -166,6 +180,15 @@ class PropBuilder:
             self.static.append(obj)
             created.append(obj)
         return created
+
+    def retexture(self, objects: list, props: list, textures: list) -> None:
+        """Give the static ``objects`` of ``props`` this frame's texture sets (``textures``, "" procedural).
+
+        Example: ``builder.retexture(room, layout.props, spec.layout_textures)``.
+        """
+        for obj, prop, texture in zip(objects, props, textures):
+            if prop.shape != "model":
+                self._set_material(obj, replace(prop, texture=texture))
 
     def place(self, props: list) -> list:
         """Show exactly ``props`` this frame (pooled objects, grown on demand); returns their objects in order.

@@ -23,6 +23,8 @@ from ..color import srgb_to_linear
 from ..geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
 from ..props import Prop
 from ..sampling import FrameSpec, LightSpec
+from ..textures import find_texture_sets
+from .pbr import HdriWorld
 from .physics import settle
 from .props import PropBuilder, object_scale
 
@@ -95,12 +97,18 @@ class BlenderScene:
         self.objects = {m.obj_id: self._add_model(m) for m in models}
         self.instances = {obj_id: [obj] for obj_id, obj in self.objects.items()}  # grown per frame on demand
         self.lights = [self._add_light(i) for i in range(max_lights or cfg.lights.count_max)]
-        self.props = PropBuilder(self.scene, self.root, self.objects)
+        textures_dir = cfg.materials.textures_dir
+        self.props = PropBuilder(self.scene, self.root, self.objects,
+                                 find_texture_sets(textures_dir) if textures_dir else [], textures_dir)
+        self.hdri = HdriWorld(self.scene.world, self.world_bg, cfg.lights.hdri_dir) \
+            if cfg.lights.hdri_dir and self.world_bg is not None else None
         # Static interiors, all built once; each frame shows one (``spec.layout``) and hides the others.
         self.layouts = list(layouts)
-        self.layout_objects = []
+        self.layout_objects, self.layout_props = [], []
         for k, layout in enumerate(self.layouts):
-            objects = self.props.build_static([Prop.from_dict(p) if isinstance(p, dict) else p for p in layout.props])
+            props = [Prop.from_dict(p) if isinstance(p, dict) else p for p in layout.props]
+            self.layout_props.append(props)
+            objects = self.props.build_static(props)
             for i, light in enumerate(layout.lights):
                 lamp = self._add_light(f"layout_{k}_{i}")
                 self._pose_light(lamp, LightSpec(**light))
@@ -274,14 +282,19 @@ class BlenderScene:
         for k, objects in enumerate(self.layout_objects):
             for obj in objects:
                 obj.hide_render = k != spec.layout
+        if spec.layout_textures:
+            self.props.retexture(self.layout_objects[spec.layout], self.layout_props[spec.layout], spec.layout_textures)
         for light, spec_light in zip(self.lights, spec.lights + [None] * len(self.lights)):
             light.hide_render = spec_light is None
             if spec_light is not None:
                 self._pose_light(light, spec_light)
         if self.world_bg is not None:
             self.world_bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-            strength = spec.ambient if not self.layouts else self.layouts[spec.layout].world_strength * spec.ambient
+            ambient = spec.world.get("strength", spec.ambient)
+            strength = ambient if not self.layouts else self.layouts[spec.layout].world_strength * ambient
             self.world_bg.inputs["Strength"].default_value = strength
+        if self.hdri is not None:
+            self.hdri.apply(spec.world)
         self._set_region(spec)
         self.scene.cycles.seed = spec.render_seed
 
