@@ -1,7 +1,7 @@
 """Recipes: YAML files validated against a typed schema (OmegaConf structured configs).
 
 A recipe is data. ``load_recipe("linemod", ["num_images=10", "render.samples=16"])`` finds
-``recipes/linemod.yaml``, follows its ``extends:`` chain, merges it over the schema defaults, applies
+``linemod.yaml`` (in ``./recipes/`` or among the shipped recipes, :func:`shipped_recipes_dir`), follows its ``extends:`` chain, merges it over the schema defaults, applies
 dotted overrides, and checks the values. Every problem raises :class:`RecipeError` with a one-line
 message that names the offending key (and the closest valid key for a typo).
 """
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import difflib
 import hashlib
+import importlib.resources
 import json
 import re
 from dataclasses import dataclass, field
@@ -19,8 +20,6 @@ from typing import Dict, List, Optional
 import yaml
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
-
-RECIPES_DIR = Path(__file__).resolve().parent.parent / "recipes"
 
 # Keys that change how a dataset is produced but not what it contains.
 NON_CONTENT_KEYS = ("out", "workers", "executor", "ray", "overwrite", "render.threads", "render.recycle_after",
@@ -159,7 +158,7 @@ class OccludersConfig:
 class SceneConfig:
     """Where targets live. ``none``: floating at the origin over a 2D background. ``tabletop``: several
     targets and distractors dropped by Blender rigid-body simulation onto a textured table in a room.
-    ``junkshop``: the procedural shop interior (``blender_scenes.junkshop``), targets on support surfaces
+    ``junkshop``: the procedural shop interior (``synthgen.blender_scenes.junkshop``), targets on support surfaces
     found by ray casting, cameras with a free line of sight. ``blend`` (or ``blend=PATH``, which implies
     it): the same on the user's own .blend file. ``targets_min``..``targets_max`` annotated objects per
     image (distinct models), ``physics_frames`` simulation steps at 24 fps. ``layouts``: how many
@@ -373,17 +372,29 @@ def _explain(exc: OmegaConfBaseException, origin: str) -> RecipeError:
     return RecipeError(f"{origin}: invalid '{key}': {str(exc).splitlines()[0]}")
 
 
-def find_recipe(name: str) -> Path:
-    """Path of recipe ``name``: a YAML path, or ``recipes/NAME.yaml`` in the working directory or the project.
+def shipped_recipes_dir() -> Path:
+    """The folder of the recipes that ship with synthgen: package data of ``synthgen.recipes``.
 
-    Example: ``find_recipe("linemod")``.
+    In a checkout that is the repository's ``recipes/``; in an installed wheel, ``site-packages/synthgen/recipes``.
+
+    Example: ``sorted(p.stem for p in shipped_recipes_dir().glob("*.yaml"))  # ['cars', 'clutter', ...]``.
+    """
+    return Path(str(importlib.resources.files("synthgen.recipes")))
+
+
+def find_recipe(name: str) -> Path:
+    """Path of recipe ``name``: a YAML path, else ``NAME.yaml`` in ``./recipes/`` or among the shipped recipes.
+
+    A YAML path is the user's own recipe; its ``extends: linemod`` finds the shipped one by name.
+
+    Example: ``find_recipe("linemod")``, ``find_recipe("mine/small.yaml")``.
     """
     as_path = Path(name)
     if as_path.suffix in (".yaml", ".yml"):
         if as_path.is_file():
             return as_path
         raise RecipeError(f"recipe: file '{name}' not found")
-    folders = (Path.cwd() / "recipes", RECIPES_DIR)
+    folders = (Path.cwd() / "recipes", shipped_recipes_dir())
     for folder in folders:
         candidate = folder / f"{name}.yaml"
         if candidate.is_file():

@@ -124,7 +124,7 @@ def scene_environment(cfg, models_by_id: dict):
 
     kind = cfg.scene.kind
     if kind == "junkshop":
-        from blender_scenes.junkshop import junkshop_layout
+        from .blender_scenes.junkshop import junkshop_layout
 
         seeds = [cfg.scene.layout_seed + k for k in range(cfg.scene.layouts)]
         return [make_environment(junkshop_layout(seed), seed, cfg.scene.support_min_normal_z) for seed in seeds]

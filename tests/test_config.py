@@ -62,6 +62,18 @@ def test_recipe_extends_and_unknown_recipe(tmp_path, monkeypatch):
         load_recipe("bad")
 
 
+def test_own_recipe_file_extends_a_shipped_one_from_any_folder(tmp_path, monkeypatch):
+    mine = tmp_path / "mine" / "small.yaml"
+    mine.parent.mkdir()
+    mine.write_text("extends: junkshop\nname: mine\nnum_images: 3\nrender: {samples: 8}\n")
+    monkeypatch.chdir(tmp_path)  # outside the checkout: no ./recipes folder
+    cfg = load_recipe("mine/small.yaml", ["seed=4"])
+    assert (cfg.name, cfg.num_images, cfg.render.samples, cfg.seed) == ("mine", 3, 8, 4)
+    assert cfg.scene.kind == load_recipe("junkshop").scene.kind == "junkshop"
+    with pytest.raises(RecipeError, match="file 'mine/other.yaml' not found"):
+        load_recipe("mine/other.yaml")
+
+
 def test_fingerprint_ignores_workers_and_out_only():
     a = load_recipe("linemod", ["workers=1", "out=/tmp/a"])
     b = load_recipe("linemod", ["workers=2", "out=/tmp/b", "render.threads=1"])

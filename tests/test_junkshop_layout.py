@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from blender_scenes.junkshop import junkshop_layout
+from synthgen.blender_scenes.junkshop import junkshop_layout
 from synthgen.props import prop_mesh, props_mesh
 
 ROOM = (6000.0, 5000.0, 3000.0)

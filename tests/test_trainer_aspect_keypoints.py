@@ -15,7 +15,7 @@ import torch
 from synthgen.geometry import project_points
 from synthgen.metrics import add
 from synthgen.voting import keypoint_vector_field
-from trainers.aspect_keypoints import (
+from synthgen.trainers.aspect_keypoints import (
     AspectKeypointNet,
     LossConfig,
     PnPConfig,
@@ -295,9 +295,9 @@ SMALL = ["image_size=64", "backbone.width_mult=0.35", "decoder.channels=[32,16,1
 
 @pytest.mark.bpy
 def test_training_steps_reduce_the_loss_and_overfit_four_images(tiny_dataset):
-    from trainers.aspect_keypoints import _aspect_tensors, _obj_index_lookup, _to_device, object_tables
-    from trainers.common import split_shards
-    from trainers.data import BopShards
+    from synthgen.trainers.aspect_keypoints import _aspect_tensors, _obj_index_lookup, _to_device, object_tables
+    from synthgen.trainers.common import split_shards
+    from synthgen.trainers.data import BopShards
 
     train_shards, _ = split_shards(tiny_dataset)
     ds = BopShards(tiny_dataset, shards=train_shards, image_size=64, keypoint_set="thesis")
@@ -328,8 +328,8 @@ def _rows(path):
 
 @pytest.mark.bpy
 def test_cli_train_resume_and_eval_write_results(tiny_dataset, tmp_path, capsys):
-    from trainers.common import split_shards
-    from trainers.data import BopShards
+    from synthgen.trainers.common import split_shards
+    from synthgen.trainers.data import BopShards
 
     _, held = split_shards(tiny_dataset)
     n_held = len(BopShards(tiny_dataset, shards=held, keypoint_set=None))

@@ -13,8 +13,8 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from synthgen.geometry import rotation_about_axis
-from trainers.common import load_train_config
-from trainers.curriculum import (
+from synthgen.trainers.common import load_train_config
+from synthgen.trainers.curriculum import (
     ChapterBatchSampler,
     CurriculumConfig,
     KeypointRegressor,
@@ -34,7 +34,7 @@ from trainers.curriculum import (
     select_inconsistent_groups,
     train_step,
 )
-from trainers.data import BopShards, project
+from synthgen.trainers.data import BopShards, project
 
 from .conftest import run_cli, tiny_overrides
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainers.direct_pose import (
+from synthgen.trainers.direct_pose import (
     DirectPoseNet,
     PointPool,
     build_model,
@@ -220,8 +220,8 @@ def test_config_cli(capsys):
 
 
 def _fixed_batch(tiny_dataset, size=64):
-    from trainers.common import split_shards
-    from trainers.data import BopShards
+    from synthgen.trainers.common import split_shards
+    from synthgen.trainers.data import BopShards
 
     train_shards, _ = split_shards(tiny_dataset)
     ds = BopShards(tiny_dataset, shards=train_shards, image_size=(size, size), crop="full", keypoint_set=None)
@@ -260,8 +260,8 @@ def _rows(path):
 
 @pytest.mark.bpy
 def test_cli_train_resume_and_eval(tiny_dataset, tmp_path, capsys):
-    from trainers.common import split_shards
-    from trainers.data import BopShards
+    from synthgen.trainers.common import split_shards
+    from synthgen.trainers.data import BopShards
 
     out = tmp_path / "run"
     base = [f"data={tiny_dataset}", f"out={out}", "batch_size=4", "image_size=64", "workers=0", "progress=false",
@@ -308,3 +308,19 @@ def test_cli_train_resume_and_eval(tiny_dataset, tmp_path, capsys):
     lines = (ev / "results_bop.csv").read_text().splitlines()
     assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time" and len(lines) == 1 + len(expected)
     assert json.loads((ev / "summary.json").read_text())["epoch"] == 2
+
+
+def test_shipped_config_by_name_is_the_packaged_yaml(capsys):
+    import yaml
+    from omegaconf import OmegaConf
+
+    from synthgen.trainers.configs import shipped_config
+
+    path = shipped_config("direct_pose")
+    by_name = load_config(["config=direct_pose", "data=x"])
+    assert by_name == load_config([f"config={path}", "data=x"])
+    shipped = yaml.safe_load(path.read_text())
+    assert shipped and OmegaConf.merge(by_name, shipped) == by_name
+    with pytest.raises(SystemExit) as exc:
+        load_config(["config=direct_pos", "data=x"])
+    assert exc.value.code == 2 and "direct_pos" in capsys.readouterr().err

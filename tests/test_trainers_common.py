@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from synthgen import bop_io
-from trainers.common import (
+from synthgen.trainers.common import (
     Checkpointer,
     CsvLog,
     load_train_config,
@@ -23,7 +23,7 @@ from trainers.common import (
     select_device,
     split_shards,
 )
-from trainers.data import (
+from synthgen.trainers.data import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     AugmentConfig,
@@ -33,7 +33,7 @@ from trainers.data import (
     make_loader,
     project,
 )
-from trainers.mobilenetv2 import MobileNetV2, load_torchvision_weights
+from synthgen.trainers.mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 
 # ============================================================================ MobileNetV2 (no bpy)

@@ -2,10 +2,10 @@
 
 Run it as a module::
 
-    python -m trainers.aspect_keypoints data=out/lm [out=runs/ak] [epochs=100] [aspect=true|false] \\
+    python -m synthgen.trainers.aspect_keypoints data=out/lm [out=runs/ak] [epochs=100] [aspect=true|false] \\
         [pnp.method=epnp|sqpnp|iterative|lambdatwist] [backbone.weights=mobilenet_v2.pth] ...
-    python -m trainers.aspect_keypoints eval data=out/lm checkpoint=runs/ak/checkpoints/last.pt
-    python -m trainers.aspect_keypoints --help          # every key with its default
+    python -m synthgen.trainers.aspect_keypoints eval data=out/lm checkpoint=runs/ak/checkpoints/last.pt
+    python -m synthgen.trainers.aspect_keypoints --help          # every key with its default
 
 **Network** (§4.5, :class:`AspectKeypointNet`). A MobileNetV2 backbone (:mod:`trainers.mobilenetv2`)
 at output stride 8: once the map is H/8 x W/8 it is not downsampled any more and the later
@@ -121,7 +121,7 @@ __all__ = [
     "main",
 ]
 
-PROG = "python -m trainers.aspect_keypoints"
+PROG = "python -m synthgen.trainers.aspect_keypoints"
 KEYPOINT_SET = {True: "thesis", False: "fps8"}
 LOG_FIELDS = ["epoch", "batch_size", "lr", "steps", "loss", "loss_vec", "loss_seg", "loss_cls", "loss_conf",
               "train_aspect_acc", "train_seg_iou", "time_s", "s_per_step"]

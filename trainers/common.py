@@ -4,7 +4,7 @@ Configs follow synthgen's recipe style (``synthgen/config.py``): a typed OmegaCo
 schema (a dataclass), optionally a YAML file, then dotted ``key=value`` overrides from the command
 line. Mistakes stop with one line and exit code 2 before any training starts::
 
-    $ python -m trainers.direct train.lrr=0.1
+    $ python -m synthgen.trainers.direct_pose train.lrr=0.1
     error: unknown key 'train.lrr' (did you mean 'train.lr'?)
 """
 
@@ -26,6 +26,8 @@ from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationE
 from tqdm.auto import tqdm
 
 from synthgen.bop_io import atomic_path, split_root
+
+from .configs import shipped_config, shipped_configs
 
 __all__ = [
     "load_train_config",
@@ -120,7 +122,7 @@ def _format_default(node, key: str) -> str:
 
 def _usage(schema, base, prog: str) -> str:
     doc = (getattr(schema, "__doc__", "") or "").strip().splitlines()
-    lines = [f"usage: {prog} [config=PATH.yaml] [key=value ...] [-h|--help]"]
+    lines = [f"usage: {prog} [config=PATH.yaml|NAME] [key=value ...] [-h|--help]"]
     if doc and not doc[0].startswith(getattr(schema, "__name__", "?") + "("):
         lines += ["", doc[0]]
     lines += ["", "keys (default):"]
@@ -132,7 +134,8 @@ def _usage(schema, base, prog: str) -> str:
         if key in helps:
             line += f"    # {helps[key]}"
         lines.append(line)
-    lines += ["", "config=PATH.yaml merges a YAML file over the defaults; key=value overrides (dotted keys, "
+    lines += ["", f"config=PATH.yaml merges a YAML file over the defaults (config=NAME a shipped one: "
+              f"{', '.join(shipped_configs())}); key=value overrides (dotted keys, "
               "YAML values, e.g. data.shards=[0,1]) are applied last."]
     return "\n".join(lines)
 
@@ -210,7 +213,7 @@ def load_train_config(schema_dataclass, argv: Iterable[str] | None, defaults_yam
                 raise _ConfigError(f"argument '{item}': expected key=value (or --help)")
             key, value = item.split("=", 1)
             if key == "config" and "config" not in leaves:
-                data, where = _read_yaml(value, "config")
+                data, where = _read_yaml(shipped_config(value) or value, "config")
                 cfg = _merge(cfg, data, known, where)
                 continue
             if key in sections:

@@ -2,10 +2,10 @@
 
 Usage::
 
-    python -m trainers.curriculum data=DIR [data_ch2=DIR] [out=DIR] [curriculum=chapters|mixed] \
+    python -m synthgen.trainers.curriculum data=DIR [data_ch2=DIR] [out=DIR] [curriculum=chapters|mixed] \
         [chapters.ch1.epochs=60 ...] [key=value ...]
-    python -m trainers.curriculum eval data=DIR checkpoint=PATH [out=DIR]
-    python -m trainers.curriculum --help
+    python -m synthgen.trainers.curriculum eval data=DIR checkpoint=PATH [out=DIR]
+    python -m synthgen.trainers.curriculum --help
 
 Model (thesis §5.3.3). A MobileNetV2 backbone (:mod:`trainers.mobilenetv2`), global average
 pooling and one linear layer regress the **normalised image coordinates** of the 19 ``random18``
@@ -130,7 +130,7 @@ __all__ = [
 ROLES = ("mask", "saliency", "plain", "group")
 LOG_FIELDS = ["epoch", "chapter", "chapter_epoch", "lr", "lr_end", "loss", "val_median_re_deg",
               "val_median_te_mm", "val_add_s_0.10", "n_mined", "seconds"]
-PROG = "python -m trainers.curriculum [train|eval]"
+PROG = "python -m synthgen.trainers.curriculum [train|eval]"
 
 
 # ============================================================================================ config
@@ -1370,7 +1370,7 @@ def evaluate(cfg) -> dict:
     run folder) and returns the summary.
 
     Example: ``evaluate(load_train_config(CurriculumConfig, ["data=out/lm", "checkpoint=runs/c/checkpoints/last.pt"]))``
-    (the same as ``python -m trainers.curriculum eval data=out/lm checkpoint=runs/c/checkpoints/last.pt``).
+    (the same as ``python -m synthgen.trainers.curriculum eval data=out/lm checkpoint=runs/c/checkpoints/last.pt``).
     """
     if not cfg.checkpoint:
         print("error: eval needs checkpoint=PATH", file=sys.stderr)

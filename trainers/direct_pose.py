@@ -37,9 +37,9 @@ At inference ``q_hat`` is normalised (§3.4.4). The final evaluation, on the hel
 
 Usage::
 
-    python -m trainers.direct_pose data=out/linemod out=runs/direct epochs=170
-    python -m trainers.direct_pose eval data=out/linemod checkpoint=runs/direct/checkpoints/last.pt
-    python -m trainers.direct_pose --help
+    python -m synthgen.trainers.direct_pose data=out/linemod out=runs/direct epochs=170
+    python -m synthgen.trainers.direct_pose eval data=out/linemod checkpoint=runs/direct/checkpoints/last.pt
+    python -m synthgen.trainers.direct_pose --help
 
 Example:
     >>> net = DirectPoseNet()
@@ -344,7 +344,7 @@ def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: fl
 
 def _augment_section():
     """A config section with ``enabled`` plus every field of ``trainers.data.AugmentConfig`` (same defaults)."""
-    from trainers.data import AugmentConfig
+    from .data import AugmentConfig
 
     fields = [("enabled", bool, field(default=True, metadata={"help": "augment training images (thesis §3.4.3)"}))]
     for f in dataclasses.fields(AugmentConfig):
@@ -399,7 +399,7 @@ class OptimSection:
 
 @dataclass
 class DirectPoseConfig:
-    """Direct pose regression (thesis ch. 3): python -m trainers.direct_pose [train|eval] data=DIR [key=value ...]"""
+    """Direct pose regression (thesis ch. 3): python -m synthgen.trainers.direct_pose [train|eval] data=DIR [key=value ...]"""
 
     data: str = field(default="???", metadata={"help": "synthgen/BOP dataset folder (required)"})
     out: str = field(default="runs/direct_pose", metadata={"help": "output folder"})
@@ -437,12 +437,12 @@ def load_config(argv=None):
 
     Example: ``cfg = load_config(["eval", "data=out/lm", "checkpoint=runs/dp/checkpoints/last.pt"])``.
     """
-    from trainers.common import load_train_config
+    from .common import load_train_config
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in ("train", "eval"):
         argv = argv[1:] + [f"mode={argv[0]}"]
-    cfg = load_train_config(DirectPoseConfig, argv, prog="python -m trainers.direct_pose")
+    cfg = load_train_config(DirectPoseConfig, argv, prog="python -m synthgen.trainers.direct_pose")
     errors = []
     if cfg.mode not in ("train", "eval"):
         errors.append(f"mode must be train or eval, got {cfg.mode!r}")
@@ -537,7 +537,7 @@ def predict(model, loader, lut: dict, device, t_scale: float = 1000.0, progress_
     Each dict: ``scene_id, im_id, obj_id, gt_id, index, R_est, t_est, R_gt, t_gt, time`` (forward
     seconds per item). Example: ``recs = predict(net, val_loader, lut, device)``.
     """
-    from trainers.common import progress
+    from .common import progress
 
     model.eval()
     out = []
@@ -677,7 +677,7 @@ def summary_line(summary: dict) -> str:
 
 
 def _setup(cfg):
-    from trainers.common import seed_everything, select_device
+    from .common import seed_everything, select_device
 
     if cfg.threads and cfg.threads > 0:
         torch.set_num_threads(int(cfg.threads))
@@ -687,8 +687,8 @@ def _setup(cfg):
 
 def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: bool):
     """(train dataset or None, held-out dataset, train shards, held-out shards)."""
-    from trainers.common import list_shards, split_shards
-    from trainers.data import AugmentConfig, BopShards
+    from .common import list_shards, split_shards
+    from .data import AugmentConfig, BopShards
 
     common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
                   keypoint_set=None, seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
@@ -740,7 +740,7 @@ def build_model(model_cfg: dict, num_objects: int) -> DirectPoseNet:
 
 
 def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
-    from trainers.data import make_loader
+    from .data import make_loader
 
     workers = None if cfg.workers is None or cfg.workers < 0 else int(cfg.workers)
     return make_loader(ds, int(cfg.batch_size), shuffle=shuffle, num_workers=workers, seed=int(cfg.seed),
@@ -773,7 +773,7 @@ def train(cfg) -> dict:
     Returns the summary dict (also in ``out/summary.json``; empty when ``final_eval=false``).
     Example: ``train(load_config(["data=out/lm", "out=runs/dp", "epochs=2"]))``.
     """
-    from trainers.common import Checkpointer, CsvLog, progress
+    from .common import Checkpointer, CsvLog, progress
 
     device = _setup(cfg)
     out = Path(cfg.out)
@@ -914,7 +914,7 @@ def run_eval(cfg) -> dict:
 
 
 def main(argv=None) -> int:
-    """Command line entry: ``python -m trainers.direct_pose [train|eval] data=DIR [key=value ...]``.
+    """Command line entry: ``python -m synthgen.trainers.direct_pose [train|eval] data=DIR [key=value ...]``.
 
     Example: ``main(["data=out/lm", "out=runs/dp", "epochs=1"])``.
     """

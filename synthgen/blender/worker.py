@@ -79,7 +79,7 @@ def serve(proto, stdin) -> int:
             models = {m.obj_id: m for m in load_models(msg["models_dir"])}
             layouts = []
             if cfg.scene.kind == "junkshop":
-                from blender_scenes.junkshop import junkshop_layout
+                from ..blender_scenes.junkshop import junkshop_layout
 
                 layouts = [junkshop_layout(cfg.scene.layout_seed + k) for k in range(cfg.scene.layouts)]
             scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"], layouts=layouts)

@@ -1,6 +1,6 @@
 # Thesis chapter 3 settings for trainers.direct_pose (§3.3-§3.4): 224 px whole-image input, batch 8,
 # 170 epochs, Adam 5e-4 halved every 40 epochs, J = 3 L_t + 10 L_r + 20 L_p + 8 exp((|q|^2 - 1)^2),
-# 20 % random occluders of 10-40 px. Use: python -m trainers.direct_pose config=trainers/configs/direct_pose.yaml data=DIR
+# 20 % random occluders of 10-40 px. Use: python -m synthgen.trainers.direct_pose config=direct_pose data=DIR
 epochs: 170
 batch_size: 8
 image_size: 224
