@@ -181,6 +181,15 @@ def render_dataset(cfg) -> RenderSummary:
             PhotoBackgrounds(b.dir).check(sample=MAX_PHOTO_CHECK)
     if cfg.render.device == "gpu":
         check_gpu()
+    with shards.output_lock(root):  # one run per folder; a Ray run's driver holds it
+        return write_dataset(cfg, root, models, jobs, start)
+
+
+def write_dataset(cfg, root: Path, models: list, jobs: list[SplitJob], start: float) -> RenderSummary:
+    """Render (or resume) the planned ``jobs`` into ``root``; the caller holds :func:`shards.output_lock`.
+
+    Example: ``with shards.output_lock(root): write_dataset(cfg, root, models, split_jobs(cfg, models, hulls), 0.0)``.
+    """
     shards.prepare_output(root, cfg)
     models_dir = root / "models"
     if not (models_dir / "models_info.json").is_file():

@@ -4,14 +4,21 @@ A shard is rendered in ``DIR/.synthgen_tmp/<split>/<shard:06d>/`` — outside ``
 never see it — one frame at a time; each frame's JSON fragment is written last, so a frame is done
 exactly when its fragment exists. When every frame is done the scene_*.json files are assembled and
 the folder is renamed into ``DIR/<split>/<shard:06d>`` in one ``os.rename``: a shard is whole or absent.
+
+One run writes a folder at a time: :func:`output_lock` holds an OS file lock (``flock``) on
+``DIR/.synthgen_tmp/lock`` for the whole run, which the kernel drops when the process dies.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 from . import __version__, bop_io
 from .config import content_fingerprint, to_yaml
@@ -20,10 +27,15 @@ META_FILE = "synthgen_dataset.json"
 RECIPE_FILE = "synthgen_recipe.yaml"
 LABELS_FILE = "synthgen_labels.json"
 TMP_DIR = ".synthgen_tmp"
+LOCK_FILE = "lock"  # inside TMP_DIR, where BOP tools, validate and resume never look
 
 
 class OutputError(RuntimeError):
     """The output folder cannot be used as asked (foreign content, different recipe...)."""
+
+
+class OutputLocked(OutputError):
+    """Another process is rendering into the output folder (it holds the folder's lock)."""
 
 
 @dataclass
@@ -96,8 +108,87 @@ def declared_splits(root) -> list[str]:
     return list((meta or {}).get("splits") or ["train_pbr"])
 
 
+def lock_path(root: Path) -> Path:
+    """The render lock file of the dataset folder ``root``. Example: ``lock_path(Path("out/lm"))``."""
+    return Path(root) / TMP_DIR / LOCK_FILE
+
+
+def _refuse_unusable(root: Path, meta: dict | None) -> None:
+    """Raise OutputError for a path that is a file, or a non-empty folder that holds no synthgen dataset."""
+    if root.exists() and not root.is_dir():
+        raise OutputError(f"out={root}: exists and is not a folder")
+    if meta is None and root.is_dir() and any(p.name != TMP_DIR for p in root.iterdir()):
+        raise OutputError(f"out={root}: folder is not empty and holds no synthgen dataset; choose another out=")
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        return os.path.samestat(os.fstat(fd), os.stat(path))
+    except FileNotFoundError:
+        return False
+
+
+@contextmanager
+def output_lock(root: Path) -> Iterator[None]:
+    """Hold the exclusive render lock of the dataset folder ``root`` for the ``with`` block.
+
+    The lock is ``flock`` on :func:`lock_path`; the kernel releases it when the process dies, so a
+    ``kill -9`` leaves no stale lock (a left-over lock file is simply locked again). Raises
+    :class:`OutputError` for a folder no run may use (a file, foreign content) before creating
+    anything, and :class:`OutputLocked` naming the folder and the holder's pid when another run holds
+    the lock; nothing is written then. On exit the lock file (and an empty ``.synthgen_tmp``) is removed.
+
+    Example::
+
+        with output_lock(Path(cfg.out)):
+            prepare_output(Path(cfg.out), cfg)
+    """
+    root = Path(root)
+    _refuse_unusable(root, read_meta(root) if root.is_dir() else None)
+    path = lock_path(root)
+    while True:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+            os.close(fd)
+            pid = holder if holder.isdigit() else "unknown"
+            raise OutputLocked(f"out={root}: another synthgen render (pid {pid}) is writing this folder; "
+                               "wait for it to finish or choose another out=") from None
+        if _same_file(fd, path):
+            break
+        os.close(fd)  # the holder removed this file as it let go: lock the one that stands there now
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+        yield
+    finally:
+        if _same_file(fd, path):
+            path.unlink()
+            try:
+                path.parent.rmdir()
+            except OSError:  # it still holds an interrupted run's frames
+                pass
+        os.close(fd)
+
+
+def _remove_keeping_lock(path: Path, lock: Path) -> None:
+    """Delete ``path`` (a file or a whole tree) except ``lock`` and the folders that lead to it."""
+    if path == lock:
+        return
+    if path in lock.parents:
+        for child in path.iterdir():
+            _remove_keeping_lock(child, lock)
+    elif path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink()
+
+
 def prepare_output(root: Path, cfg) -> str:
-    """Claim ``root`` for ``cfg``; returns "new" or "resume".
+    """Claim ``root`` for ``cfg``; returns "new" or "resume". Call it holding :func:`output_lock`.
 
     Refuses a non-empty folder that is not a synthgen dataset, and a dataset of a different recipe
     unless ``overwrite=true`` (which deletes only synthgen datasets, never foreign folders).
@@ -107,23 +198,20 @@ def prepare_output(root: Path, cfg) -> str:
     root = Path(root)
     fingerprint = content_fingerprint(cfg)
     meta = read_meta(root)
-    if root.exists() and not root.is_dir():
-        raise OutputError(f"out={root}: exists and is not a folder")
-    if meta is None and root.is_dir() and any(root.iterdir()):
-        raise OutputError(f"out={root}: folder is not empty and holds no synthgen dataset; choose another out=")
+    _refuse_unusable(root, meta)
     if meta is not None and meta.get("fingerprint") == fingerprint and meta.get("synthgen_version") != __version__:
         if not cfg.overwrite:
             raise OutputError(
                 f"out={root}: was rendered by synthgen {meta.get('synthgen_version')} (this is {__version__}); "
                 "resuming would mix frames of two renderer versions; choose another out= or pass overwrite=true")
-        shutil.rmtree(root)
+        _remove_keeping_lock(root, lock_path(root))
         meta = None
     if meta is not None and meta.get("fingerprint") != fingerprint:
         if not cfg.overwrite:
             raise OutputError(
                 f"out={root}: holds a dataset of a different recipe ('{meta.get('recipe')}', seed "
                 f"{meta.get('seed')}); choose another out= or pass overwrite=true to replace it")
-        shutil.rmtree(root)
+        _remove_keeping_lock(root, lock_path(root))
         meta = None
     if meta is not None:
         return "resume"
@@ -164,7 +252,12 @@ def finalize_shard(root: Path, split: str, shard: int, im_ids: list) -> Path:
 
 
 def cleanup_tmp(root: Path) -> None:
-    """Remove the temporary tree once every shard is complete. Example: ``cleanup_tmp(root)``."""
+    """Remove the temporary tree once every shard is complete (the render lock goes when it is released).
+
+    Example: ``cleanup_tmp(root)``.
+    """
     tmp = Path(root) / TMP_DIR
     if tmp.is_dir():
-        shutil.rmtree(tmp)
+        _remove_keeping_lock(tmp, lock_path(root))
+        if not any(tmp.iterdir()):
+            tmp.rmdir()

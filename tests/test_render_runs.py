@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from synthgen.config import NON_CONTENT_KEYS
+from synthgen.shards import lock_path
 from synthgen.validate import validate_dataset
 
 from .conftest import ROOT, run_cli, tiny_overrides
@@ -71,6 +72,7 @@ def test_kill_mid_run_then_resume_is_identical(tiny_dataset, tmp_path):
     assert visible in (["000000"], ["000000", "000001"])
     if visible == ["000000"]:
         assert partial.exists()  # half of shard 1 exists, but only in the hidden temporary tree
+    assert lock_path(out).is_file()  # a dead run's lock file: no lock is held on it, the re-run takes it
     assert validate_dataset(out) == []
     result = run_cli("render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY))
     assert result.returncode == 0, result.stderr

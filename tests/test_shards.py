@@ -1,14 +1,22 @@
-"""Output-folder ownership rules of ``shards.prepare_output`` (pure: no rendering)."""
+"""Output-folder ownership rules of ``shards.prepare_output`` and the render lock (pure: no rendering)."""
 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 from synthgen import __version__
 from synthgen.config import load_recipe
-from synthgen.shards import META_FILE, OutputError, declared_splits, prepare_output
+from synthgen.shards import (META_FILE, TMP_DIR, OutputError, OutputLocked, cleanup_tmp, declared_splits, lock_path,
+                             output_lock, prepare_output)
+
+from .conftest import ROOT, run_cli, tiny_overrides
 
 
 def test_resume_refuses_another_recipe_and_another_synthgen_version(tmp_path):
@@ -30,3 +38,89 @@ def test_declared_splits(tmp_path):
     prepare_output(out, load_recipe("cars", [f"out={out}"]))
     assert declared_splits(out) == ["train_pbr", "val", "test"]
     assert declared_splits(tmp_path / "nothing") == ["train_pbr"]
+
+
+def folder_state(root: Path) -> dict:
+    """Every entry under ``root`` with its size, mtime and content: what "nothing touched" compares."""
+    state = {}
+    for p in sorted(root.rglob("*")):
+        st = p.stat()
+        state[str(p.relative_to(root))] = (st.st_mtime_ns, st.st_size, p.read_bytes() if p.is_file() else None)
+    return state
+
+
+@pytest.fixture
+def lock_holder():
+    """Start a process that takes ``output_lock(folder)`` and sleeps; yields a starter returning the Popen."""
+    procs = []
+
+    def start(folder: Path) -> subprocess.Popen:
+        code = ("import sys, time\nfrom synthgen.shards import output_lock\n"
+                f"with output_lock({str(folder)!r}):\n    print('locked', flush=True)\n    time.sleep(600)\n")
+        proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        procs.append(proc)
+        assert proc.stdout.readline().strip() == "locked"
+        return proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+
+
+def test_second_render_on_a_locked_folder_exits_2_and_touches_nothing(tmp_path, lock_holder):
+    out = tmp_path / "ds"
+    prepare_output(out, load_recipe("linemod", tiny_overrides(out, "num_images=2")))
+    holder = lock_holder(out)
+    before = folder_state(out)
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "num_images=2"))
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        f"synthgen: error: out={out}: another synthgen render (pid {holder.pid}) is writing this folder; "
+        "wait for it to finish or choose another out="]
+    assert folder_state(out) == before
+    with pytest.raises(OutputLocked, match=f"pid {holder.pid}"):
+        with output_lock(out):
+            pass
+    assert folder_state(out) == before
+
+
+def test_kill_9_of_the_holder_leaves_no_stale_lock(tmp_path, lock_holder):
+    out = tmp_path / "ds"
+    holder = lock_holder(out)
+    os.kill(holder.pid, signal.SIGKILL)
+    holder.wait()
+    assert lock_path(out).is_file()  # the file stays behind; the kernel dropped the lock with the process
+    with output_lock(out):
+        assert lock_path(out).read_text() == f"{os.getpid()}\n"
+        assert prepare_output(out, load_recipe("linemod", [f"out={out}", "num_images=2"])) == "new"
+    assert not (out / TMP_DIR).exists()
+    assert sorted(p.name for p in out.iterdir()) == [META_FILE, "synthgen_recipe.yaml"]
+
+
+def test_overwrite_and_cleanup_keep_the_held_lock(tmp_path, lock_holder):
+    out = tmp_path / "ds"
+    prepare_output(out, load_recipe("linemod", [f"out={out}", "num_images=2"]))
+    with output_lock(out):
+        inode = lock_path(out).stat().st_ino
+        (out / TMP_DIR / "train_pbr" / "000000" / "frag").mkdir(parents=True)
+        assert prepare_output(out, load_recipe("linemod", [f"out={out}", "num_images=3", "overwrite=true"])) == "new"
+        assert not (out / TMP_DIR / "train_pbr").exists() and lock_path(out).stat().st_ino == inode
+        cleanup_tmp(out)
+        assert lock_path(out).stat().st_ino == inode
+        with pytest.raises(OutputLocked, match=f"pid {os.getpid()}"):
+            with output_lock(out):
+                pass
+    holder = lock_holder(out)  # released: another process gets it at once
+    assert lock_path(out).read_text() == f"{holder.pid}\n"
+
+
+def test_lock_refuses_foreign_folders_before_creating_anything(tmp_path):
+    foreign = tmp_path / "photos"
+    foreign.mkdir()
+    (foreign / "holiday.jpg").write_bytes(b"not ours")
+    with pytest.raises(OutputError, match="not empty"):
+        with output_lock(foreign):
+            pass
+    assert [p.name for p in foreign.iterdir()] == ["holiday.jpg"]
