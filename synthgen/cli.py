@@ -19,6 +19,7 @@ commands:
   validate DIR                           check a dataset against the BOP layout and semantics
   aspects  --mesh PATH [...]             viewpoint aspects and keypoints of a mesh
   export-wds DIR OUT [--per-shard N]     BOP imagewise webdataset shards (+ our labels)
+  export-coco DIR OUT.json [--split S]   COCO instance annotations (boxes, mask RLE) for 2D detectors
   inspect  DIR [--out DIR] [--images N]  contact sheet, distribution plots and summary
 """
 
@@ -93,6 +94,13 @@ def cmd_export_wds(args: list[str]) -> int:
     return wds.main(args)
 
 
+def cmd_export_coco(args: list[str]) -> int:
+    """``synthgen export-coco DIR OUT.json``: delegated to :func:`synthgen.coco.main`."""
+    from . import coco
+
+    return coco.main(args)
+
+
 def cmd_inspect(args: list[str]) -> int:
     """``synthgen inspect DIR``: delegated to :func:`synthgen.inspection.main`."""
     from . import inspection
@@ -101,7 +109,7 @@ def cmd_inspect(args: list[str]) -> int:
 
 
 COMMANDS = {"render": cmd_render, "validate": cmd_validate, "aspects": cmd_aspects,
-            "export-wds": cmd_export_wds, "inspect": cmd_inspect}
+            "export-wds": cmd_export_wds, "export-coco": cmd_export_coco, "inspect": cmd_inspect}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -436,6 +436,20 @@ def _ply_header(path: Path) -> list[str]:
     return lines
 
 
+def _ply_comments(path: Path) -> tuple[str | None, str | None]:
+    """The ``TextureFile`` and ``object_name`` comments of a PLY file's header (None where absent)."""
+    texture_name = None
+    object_name = None
+    for line in _ply_header(path):
+        parts = line.strip().split(None, 2)
+        if len(parts) >= 3 and parts[0] == "comment":
+            if parts[1].lower() == "texturefile":
+                texture_name = parts[2].strip()
+            elif parts[1] == _PLY_NAME_COMMENT:
+                object_name = parts[2].strip()
+    return texture_name, object_name
+
+
 def _ply_field(data, props, names, n):
     """Column-stack the first set of ``names`` fully present in a PLY element, else None."""
     for group in names:
@@ -449,16 +463,7 @@ def _ply_field(data, props, names, n):
 def _read_ply(path: Path) -> tuple[_Part, str | None]:
     from trimesh.exchange.ply import load_ply
 
-    header = _ply_header(path)
-    texture_name = None
-    object_name = None
-    for line in header:
-        parts = line.strip().split(None, 2)
-        if len(parts) >= 3 and parts[0] == "comment":
-            if parts[1].lower() == "texturefile":
-                texture_name = parts[2].strip()
-            elif parts[1] == _PLY_NAME_COMMENT:
-                object_name = parts[2].strip()
+    texture_name, object_name = _ply_comments(path)
     with open(path, "rb") as f:
         kw = load_ply(f, resolver=None, fix_texture=False, skip_materials=True)
     raw = kw.get("metadata", {}).get("_ply_raw", {})
@@ -798,6 +803,20 @@ def _bop_model_files(folder: Path) -> dict[int, Path]:
                 raise ModelError(f"two model files for obj_id {oid} in {folder}: {files[oid].name}, {p.name}")
             files[oid] = p
     return files
+
+
+def model_names(models_dir) -> dict[int, str]:
+    """``{obj_id: name}`` of a BOP models folder, read from the PLY headers only (no mesh is loaded).
+
+    The name is the ``object_name`` comment synthgen writes (what :func:`load_mesh` calls the model),
+    else the file's stem (``obj_000001``). A missing folder gives ``{}``.
+
+    Example: ``model_names("out/lm/models")  # {1: 'ape', 2: 'benchvise', ...}``.
+    """
+    folder = Path(models_dir)
+    if not folder.is_dir():
+        return {}
+    return {oid: _ply_comments(p)[1] or p.stem for oid, p in _bop_model_files(folder).items()}
 
 
 def load_models(source, unit: str = "mm", obj_ids: Iterable[int] | None = None) -> list[ObjectModel]:

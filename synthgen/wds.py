@@ -44,7 +44,7 @@ from .cli_args import ArgError, OneLineParser
 from . import bop_io
 from .shards import declared_splits
 
-__all__ = ["rle_encode", "rle_decode", "list_samples", "export_wds", "main"]
+__all__ = ["rle_encode", "rle_decode", "list_samples", "rgb_file", "export_wds", "main"]
 
 MARKER_FILE = "synthgen_wds.json"
 KEY_TO_SHARD_FILE = "key_to_shard.json"
@@ -135,7 +135,11 @@ def _load_scene_json(scene: Path, name: str, required: bool = True) -> dict:
     return data
 
 
-def _rgb_file(scene: Path, im_id: int) -> Path:
+def rgb_file(scene: Path, im_id: int) -> Path:
+    """The RGB image of ``im_id`` in a scene folder, ``.jpg`` or ``.png``; ``ValueError`` when neither exists.
+
+    Example: ``rgb_file(Path("out/lm/train_pbr/000000"), 0)  # .../rgb/000000.jpg``.
+    """
     for ext in ("jpg", "png", "jpeg"):
         p = bop_io.rgb_path(scene, im_id, ext)
         if p.is_file():
@@ -185,7 +189,7 @@ def _sample_members(sample: dict) -> dict[str, bytes]:
     """``{member suffix: bytes}`` of one sample (rgb and depth copied, masks RLE-encoded)."""
     scene, im_id, key = sample["scene_dir"], sample["im_id"], sample["key"]
     n_gt = len(sample["gt"])
-    rgb = _rgb_file(scene, im_id)
+    rgb = rgb_file(scene, im_id)
     ext = "jpg" if rgb.suffix.lower() in (".jpg", ".jpeg") else "png"
     members = {f"rgb.{ext}": rgb.read_bytes(), "camera.json": _json_bytes(sample["camera"]),
                "gt.json": _json_bytes(sample["gt"])}
