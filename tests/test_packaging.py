@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import fnmatch
+import os
+import shutil
+import subprocess
+import sys
 import tomllib
 from pathlib import Path
 
@@ -53,3 +57,16 @@ def test_shipped_recipes_and_configs_resolve_by_name_from_any_folder(tmp_path, m
     for path in configs:
         assert shipped_config(path.stem).resolve() == path.resolve()
     assert shipped_config("nope") is None and shipped_config("configs/direct_pose") is None
+
+
+def test_a_checkout_on_pythonpath_maps_its_own_folders(tmp_path):
+    """PYTHONPATH=other-checkout imports that checkout's trainers/, not the installed (editable) one's."""
+    other = tmp_path / "other"
+    for rel in ("pyproject.toml", "synthgen/__init__.py", *(f"{d}/__init__.py" for d in SETUPTOOLS["package-dir"].values())):
+        (other / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / rel, other / rel)
+    code = "import synthgen.trainers, synthgen.recipes; print(synthgen.trainers.__file__); print(synthgen.recipes.__file__)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                            env={**os.environ, "PYTHONPATH": str(other)})
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == [str(other / "trainers" / "__init__.py"), str(other / "recipes" / "__init__.py")]
