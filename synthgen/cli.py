@@ -20,6 +20,7 @@ commands:
                                          masks and depth against its models/ posed by scene_gt)
   aspects  --mesh PATH [...]             viewpoint aspects and keypoints of a mesh
   export-wds DIR OUT [--per-shard N]     BOP imagewise webdataset shards (+ our labels)
+  export-coco DIR OUT.json [--split S]   COCO instance annotations (boxes, mask RLE) for 2D detectors
   inspect  DIR [--out DIR] [--images N]  contact sheet, distribution plots and summary
 """
 
@@ -92,6 +93,13 @@ def cmd_export_wds(args: list[str]) -> int:
     return wds.main(args)
 
 
+def cmd_export_coco(args: list[str]) -> int:
+    """``synthgen export-coco DIR OUT.json``: delegated to :func:`synthgen.coco.main`."""
+    from . import coco
+
+    return coco.main(args)
+
+
 def cmd_inspect(args: list[str]) -> int:
     """``synthgen inspect DIR``: delegated to :func:`synthgen.inspection.main`."""
     from . import inspection
@@ -100,7 +108,7 @@ def cmd_inspect(args: list[str]) -> int:
 
 
 COMMANDS = {"render": cmd_render, "validate": cmd_validate, "aspects": cmd_aspects,
-            "export-wds": cmd_export_wds, "inspect": cmd_inspect}
+            "export-wds": cmd_export_wds, "export-coco": cmd_export_coco, "inspect": cmd_inspect}
 
 
 def main(argv: list[str] | None = None) -> int:

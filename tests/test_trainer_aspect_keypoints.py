@@ -16,7 +16,7 @@ from synthgen.geometry import project_points
 from synthgen.metrics import add
 from synthgen.voting import keypoint_vector_field
 from tests.test_voting import angular_noise_field
-from trainers.aspect_keypoints import (
+from synthgen.trainers.aspect_keypoints import (
     AspectKeypointNet,
     LossConfig,
     PnPConfig,
@@ -316,9 +316,9 @@ def test_empty_mask_gives_a_coarse_pose_or_none():
 
 @pytest.mark.parametrize("size", [64, 128])
 def test_occluders_scale_with_the_input_size(size):
-    from trainers.aspect_keypoints import AspectKeypointsConfig
-    from trainers.common import load_train_config
-    from trainers.data import AugmentConfig, occluder_sizes_px
+    from synthgen.trainers.aspect_keypoints import AspectKeypointsConfig
+    from synthgen.trainers.common import load_train_config
+    from synthgen.trainers.data import AugmentConfig, occluder_sizes_px
 
     cfg = load_train_config(AspectKeypointsConfig, ["data=x", f"image_size={size}"])
     aug = AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
@@ -352,9 +352,9 @@ SMALL = ["image_size=64", "backbone.width_mult=0.35", "decoder.channels=[32,16,1
 
 @pytest.mark.bpy
 def test_training_steps_reduce_the_loss_and_overfit_four_images(tiny_dataset):
-    from trainers.aspect_keypoints import _aspect_tensors, _obj_index_lookup, _to_device, object_tables
-    from trainers.common import split_shards
-    from trainers.data import BopShards
+    from synthgen.trainers.aspect_keypoints import _aspect_tensors, _obj_index_lookup, _to_device, object_tables
+    from synthgen.trainers.common import split_shards
+    from synthgen.trainers.data import BopShards
 
     train_shards, _ = split_shards(tiny_dataset)
     ds = BopShards(tiny_dataset, shards=train_shards, image_size=64, keypoint_set="thesis")
@@ -385,8 +385,8 @@ def _rows(path):
 
 @pytest.mark.bpy
 def test_cli_train_resume_and_eval_write_results(tiny_dataset, tmp_path, capsys):
-    from trainers.common import split_shards
-    from trainers.data import BopShards
+    from synthgen.trainers.common import split_shards
+    from synthgen.trainers.data import BopShards
 
     _, held = split_shards(tiny_dataset)
     n_held = len(BopShards(tiny_dataset, shards=held, keypoint_set=None))

@@ -13,8 +13,8 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from synthgen.geometry import rotation_about_axis
-from trainers.common import load_train_config
-from trainers.curriculum import (
+from synthgen.trainers.common import load_train_config
+from synthgen.trainers.curriculum import (
     ChapterBatchSampler,
     CurriculumConfig,
     KeypointRegressor,
@@ -34,7 +34,7 @@ from trainers.curriculum import (
     select_inconsistent_groups,
     train_step,
 )
-from trainers.data import BopShards, project
+from synthgen.trainers.data import BopShards, project
 
 from .conftest import run_cli, tiny_overrides
 
@@ -73,7 +73,7 @@ def test_keypoint_loss_l1_plus_l2_hand_computed():
 
 
 def test_keypoint_loss_takes_each_samples_closest_symmetric_target():
-    from trainers.data import symmetric_keypoints_2d
+    from synthgen.trainers.data import symmetric_keypoints_2d
 
     # An eggbox-like object (180 deg about z) seen by a 64 px crop camera.
     rng = np.random.default_rng(0)

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from synthgen import bop_io
-from trainers.common import (
+from synthgen.trainers.common import (
     Checkpointer,
     CsvLog,
     checkpoint_safe,
@@ -26,7 +26,7 @@ from trainers.common import (
     split_frames,
     split_shards,
 )
-from trainers.data import (
+from synthgen.trainers.data import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     AugmentConfig,
@@ -36,7 +36,7 @@ from trainers.data import (
     make_loader,
     project,
 )
-from trainers.mobilenetv2 import MobileNetV2, load_torchvision_weights
+from synthgen.trainers.mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 
 # ============================================================================ MobileNetV2 (no bpy)
