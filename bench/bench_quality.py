@@ -1,20 +1,25 @@
 """Image quality at a recipe's render settings: PSNR on the object pixels against a high-sample reference.
 
     python bench/bench_quality.py [--recipes linemod,clutter,junkshop] [--frames 3] [--width 640]
-                                  [--ref-samples 1024] [key=value ...]
+        [--ref-samples 1024] [--arm "NAME: key=value ..."] ...
 
-For each recipe, the first ``--frames`` frames are planned as the renderer plans them and rendered in one
-Blender scene twice: at the recipe's settings (plus any ``key=value`` overrides: what a dataset gets; the
-wall time of that render is the s/image printed) and as a reference at ``--ref-samples`` spp without
-denoising or adaptive sampling, restricted to the targets' box (Cycles samples a pixel the same way
-inside a render border, so the reference costs the box, not the frame). PSNR is computed on the
-annotated targets' pixels (object-index pass), after the frame's exposure, in display sRGB in [0, 1].
+For each recipe, the first ``--frames`` frames are planned as the renderer plans them. Each ``--arm``
+(default: one arm, the recipe's own settings) renders them in its own Blender scene at the recipe's settings
+plus the arm's overrides: what a dataset gets; the wall time of that render is the s/image printed (the
+first frame, with Cycles' first scene sync, is printed apart). The reference is rendered once per frame
+and cached: ``--ref-samples`` spp, no denoising, no adaptive sampling, generous light transport (8 bounces
+of every kind, caustics, light tree), restricted to the targets' box (Cycles samples a pixel the same way
+inside a render border, so the reference costs the box, not the frame). PSNR is computed on the annotated
+targets' pixels (object-index pass), after the frame's exposure, in display sRGB in [0, 1].
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import hashlib
+import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -29,6 +34,10 @@ from synthgen.models import load_models, rescale_to_diameter  # noqa: E402
 from synthgen.render import hull_vertices, split_jobs  # noqa: E402
 
 REFERENCE_MARGIN_PX = 4
+REFERENCE_TRANSPORT = ["render.max_bounces=8", "render.diffuse_bounces=8", "render.glossy_bounces=8",
+                       "render.transmission_bounces=8", "render.caustics=true", "render.light_tree=true",
+                       "render.denoise=false", "render.adaptive_threshold=0"]
+CACHE = Path(os.environ.get("SYNTHGEN_CACHE", Path.home() / ".cache" / "synthgen")) / "bench_quality"
 
 
 def camera(width: int) -> list[str]:
@@ -57,61 +66,96 @@ def reference_region(index: np.ndarray, width: int, height: int) -> list[int]:
             min(height, int(ys.max()) + 1 + m)]
 
 
-def reference_settings(scene, samples: int) -> dict:
-    """Switch ``scene`` (a BlenderScene) to reference sampling; returns the settings to restore."""
-    c = scene.scene.cycles
-    saved = {"samples": c.samples, "use_adaptive_sampling": c.use_adaptive_sampling, "use_denoising": c.use_denoising}
-    c.samples, c.use_adaptive_sampling, c.use_denoising = samples, False, False
-    return saved
-
-
-def measure(recipe: str, frames: int, width: int, ref_samples: int, overrides: list[str]) -> dict:
-    """Render ``frames`` frames of ``recipe`` at its settings and at the reference; per-frame s and PSNR."""
-    from synthgen.blender.scene import BlenderScene
-
+def _planned(recipe: str, frames: int, width: int, overrides: list[str]):
     cfg = load_recipe(recipe, [f"num_images={frames}", "progress=false", "labels.enabled=false", *camera(width),
                                *overrides])
     models = rescale_to_diameter(load_models(cfg.objects.source, obj_ids=cfg.objects.obj_ids), cfg.objects.diameter_mm)
     job = split_jobs(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models})[0]
-    layouts = [env.layout for env in job.planner.envs] if job.planner.envs[0] is not None else []
-    scene = BlenderScene(cfg, models, threads=cfg.render.threads or 2, layouts=layouts)
-    seconds, scores = [], []
+    return cfg, models, job.planner
+
+
+def _scene(cfg, models, planner):
+    from synthgen.blender.scene import BlenderScene
+
+    layouts = [env.layout for env in planner.envs] if planner.envs[0] is not None else []
+    return BlenderScene(cfg, models, threads=cfg.render.threads or 2, layouts=layouts)
+
+
+def render_arm(recipe: str, frames: int, width: int, overrides: list[str]) -> list[dict]:
+    """Render the frames at the recipe's settings plus ``overrides``: per frame ``spec``, seconds, rgba, index
+    and exposure. Example: ``render_arm("linemod", 2, 320, ["render.samples=128"])``."""
+    cfg, models, planner = _planned(recipe, frames, width, overrides)
+    scene = _scene(cfg, models, planner)
+    out = []
     for i in range(frames):
-        spec = job.planner.plan(i)
-        ref_spec = copy.deepcopy(spec)  # before rendering: physics settles ``spec`` in place
+        spec = planner.plan(i)
+        planned = copy.deepcopy(spec)  # before rendering: physics settles ``spec`` in place
         t0 = time.perf_counter()
         rgba, _, index = scene.render(spec)
-        seconds.append(time.perf_counter() - t0)
+        seconds = time.perf_counter() - t0
         exposure = cfg.render.exposure * (auto_exposure(rgba) if cfg.render.auto_exposure else 1.0)
-        ref_spec.region = reference_region(index, spec.width, spec.height)
-        saved = reference_settings(scene, ref_samples)
-        ref, _, ref_index = scene.render(ref_spec)
-        for key, value in saved.items():
-            setattr(scene.scene.cycles, key, value)
-        mask = (np.rint(index) > 0) & (np.rint(ref_index) > 0)
-        scores.append(psnr(display(rgba, exposure), display(ref, exposure), mask))
-        print(f"  {recipe} frame {i}: {seconds[-1]:.2f} s, PSNR {scores[-1]:.2f} dB on {int(mask.sum())} px",
-              flush=True)
+        out.append({"spec": planned, "seconds": seconds, "rgba": rgba, "index": index, "exposure": exposure})
     scene.close()
-    return {"seconds": seconds, "psnr": scores}
+    return out
+
+
+def references(recipe: str, frames: list[dict], width: int, samples: int, common: list[str]) -> list[tuple]:
+    """``(rgba, index)`` of each frame's reference over its targets' box, cached by plan and samples.
+
+    ``common``: the overrides the frames were planned with (scene kind, light count...).
+
+    Example: ``references("linemod", render_arm("linemod", 2, 320, []), 320, 1024, [])``.
+    """
+    cfg, models, planner = _planned(recipe, len(frames), width,
+                                    [*common, *REFERENCE_TRANSPORT, f"render.samples={samples}"])
+    scene, out = None, []
+    for frame in frames:
+        spec = copy.deepcopy(frame["spec"])
+        spec.region = reference_region(frame["index"], spec.width, spec.height)
+        key = hashlib.sha256(json.dumps([spec.to_dict(), samples, REFERENCE_TRANSPORT], sort_keys=True).encode())
+        path = CACHE / f"{recipe}-{key.hexdigest()[:20]}.npz"
+        if not path.exists():
+            scene = scene or _scene(cfg, models, planner)
+            rgba, _, index = scene.render(spec)
+            CACHE.mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(path, rgba=rgba, index=index)
+        data = np.load(path)
+        out.append((data["rgba"], data["index"]))
+    if scene is not None:
+        scene.close()
+    return out
+
+
+def arm(text: str) -> tuple[str, list[str]]:
+    """``"NAME: key=value ..."`` -> ``(NAME, [key=value, ...])``. Example: ``arm("spp128: render.samples=128")``."""
+    name, _, rest = text.partition(":")
+    return name.strip(), rest.split()
 
 
 def main() -> int:
-    """Print s/image and object-pixel PSNR per recipe. Example: ``python bench/bench_quality.py --frames 2``."""
+    """Print s/image and object-pixel PSNR per recipe and arm. Example: ``python bench/bench_quality.py --frames 2``."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--recipes", default="linemod,clutter,junkshop")
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--ref-samples", type=int, default=1024)
-    ap.add_argument("overrides", nargs="*", help="recipe overrides key=value for the settings under test")
+    ap.add_argument("--arm", action="append", default=[], help='"NAME: key=value ..." settings under test')
+    ap.add_argument("--common", default="", help="overrides for every arm (e.g. a BOP-shaped scene)")
     args = ap.parse_args()
+    arms = [arm(a) for a in args.arm] or [("recipe", [])]
     for recipe in args.recipes.split(","):
-        r = measure(recipe, args.frames, args.width, args.ref_samples, args.overrides)
-        # The first frame includes Cycles' first scene sync; the mean over the others is the steady cost.
-        steady = r["seconds"][1:] or r["seconds"]
-        print(f"{recipe} {' '.join(args.overrides)}: {np.mean(steady):.2f} s/image (first {r['seconds'][0]:.2f}), "
-              f"PSNR mean {np.mean(r['psnr']):.2f} dB (min {np.min(r['psnr']):.2f}) vs {args.ref_samples} spp",
-              flush=True)
+        for name, overrides in arms:
+            frames = render_arm(recipe, args.frames, args.width, args.common.split() + overrides)
+            refs = references(recipe, frames, args.width, args.ref_samples, args.common.split())
+            scores = []
+            for frame, (ref, ref_index) in zip(frames, refs):
+                mask = (np.rint(frame["index"]) > 0) & (np.rint(ref_index) > 0)
+                scores.append(psnr(display(frame["rgba"], frame["exposure"]), display(ref, frame["exposure"]), mask))
+            seconds = [f["seconds"] for f in frames]
+            steady = seconds[1:] or seconds
+            print(f"RESULT {recipe} [{name}] {args.width}px: {np.mean(steady):.2f} s/image (first frame "
+                  f"{seconds[0]:.2f} s), PSNR {np.mean(scores):.2f} dB (per frame "
+                  f"{' '.join(f'{v:.1f}' for v in scores)}) vs {args.ref_samples} spp", flush=True)
     return 0
 
 

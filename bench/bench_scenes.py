@@ -1,10 +1,13 @@
 """Planning and rendering throughput of the scene recipes (occluded linemod, clutter, junkshop, cars).
 
-    python bench/bench_scenes.py [--frames 8] [--width 320] [--samples 16] [--recipes clutter,junkshop]
+    python bench/bench_scenes.py [--frames 8] [--width 640] [--samples N] [--recipes clutter,bop_shaped,junkshop]
 
 For each recipe prints the planning time per frame (pure numpy: occluder re-draws on our z-buffer,
 support ray casting, line-of-sight checks), then images/s, s/image and the peak worker RSS of a render
-of ``--frames`` images at ``--width`` x 3/4 width (process start and scene build included).
+of ``--frames`` images at ``--width`` x 3/4 width (process start and scene build included), at the
+recipe's own sample count unless ``--samples`` is given. ``bop_shaped`` is ``clutter`` shaped like
+BlenderProc's BOP-challenge PBR scripts (six targets, no distractors, one point light), the scene of
+``../shared/peers/blenderproc/bench_bop_pbr.py``.
 """
 
 from __future__ import annotations
@@ -23,8 +26,10 @@ from synthgen.render import hull_vertices, render_dataset, split_jobs  # noqa: E
 
 OCCLUDED = ["occluders.count_min=1", "occluders.count_max=2", "occluders.visib_min=0.4", "occluders.visib_max=0.8",
             "distractors.count_max=3"]
-RECIPES = {"occluded": ("linemod", OCCLUDED), "clutter": ("clutter", []), "junkshop": ("junkshop", []),
-           "cars": ("cars", [])}
+BOP_SHAPED = ["scene.targets_min=6", "scene.targets_max=6", "distractors.count_min=0", "distractors.count_max=0",
+              "lights.count_min=1", "lights.count_max=1", "lights.types=[point]"]
+RECIPES = {"occluded": ("linemod", OCCLUDED), "clutter": ("clutter", []), "bop_shaped": ("clutter", BOP_SHAPED),
+           "junkshop": ("junkshop", []), "cars": ("cars", [])}
 
 
 def camera(width: int) -> list[str]:
@@ -37,8 +42,8 @@ def camera(width: int) -> list[str]:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=8)
-    ap.add_argument("--width", type=int, default=320)
-    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--samples", type=int, default=None, help="default: the recipe's own")
     ap.add_argument("--recipes", default=",".join(RECIPES))
     args = ap.parse_args()
     for name in args.recipes.split(","):
@@ -48,7 +53,8 @@ def main() -> int:
                 f"camera.width={args.width}", f"camera.height={args.width}", f"camera.fx={0.875 * args.width}",
                 f"camera.fy={0.875 * args.width}", f"camera.cx={args.width / 2 - 0.5}", f"camera.cy={args.width / 2 - 0.5}",
                 f"splits.train_pbr.num_images={args.frames}", "splits.val.num_images=4", "splits.test.num_images=4"]
-            cfg = load_recipe(recipe, [f"out={tmp}/ds", f"num_images={args.frames}", f"render.samples={args.samples}",
+            samples = [f"render.samples={args.samples}"] if args.samples else []
+            cfg = load_recipe(recipe, [f"out={tmp}/ds", f"num_images={args.frames}", *samples,
                                        "progress=false", "labels.enabled=false", *size, *extra])
             models = rescale_to_diameter(load_models(cfg.objects.source, obj_ids=cfg.objects.obj_ids), cfg.objects.diameter_mm)
             hulls = {m.obj_id: hull_vertices(m.vertices) for m in models}
@@ -60,7 +66,7 @@ def main() -> int:
             t2 = time.perf_counter()
             summary = render_dataset(cfg)
             print(f"{name}: environment {t1 - t0:.2f} s, planning {(t2 - t1) / args.frames:.3f} s/frame; "
-                  f"render {summary.images_rendered} images {args.width}px {args.samples} spp in {summary.seconds:.1f} s "
+                  f"render {summary.images_rendered} images {args.width}px {cfg.render.samples} spp in {summary.seconds:.1f} s "
                   f"-> {summary.images_per_second:.2f} images/s, {summary.seconds / max(1, summary.images_rendered):.2f} "
                   f"s/image, peak worker RSS {summary.peak_worker_rss_mb:.0f} MiB", flush=True)
     return 0

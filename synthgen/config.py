@@ -262,7 +262,13 @@ class RenderConfig:
     ``exposure`` scales the linear render; ``auto_exposure`` also brings the 97th percentile of the
     rendered pixels' luminance to 0.8 (factor clamped to [0.25, 4], written to the sidecar), as a
     camera's auto-exposure would: for 3D scenes, whose lamps make some frames blown and others dim.
-    ``recycle_after``: restart each Blender worker after this many frames (0: never) to keep memory flat."""
+    ``recycle_after``: restart each Blender worker after this many frames (0: never) to keep memory flat.
+    Light transport: ``max_bounces`` caps every path, ``diffuse_bounces`` / ``glossy_bounces`` /
+    ``transmission_bounces`` / ``transparent_bounces`` cap each kind (BlenderProc: diffuse 3, glossy 0,
+    max 3); ``caustics`` keeps reflective/refractive caustics; ``filter_glossy`` blurs glossy paths after a
+    diffuse bounce (Cycles' default 1, less noise); ``light_tree`` is Cycles' many-light sampling (helps rooms full of lamps,
+    costs a little with a handful of lights); ``adaptive_min_samples`` (0: Cycles' automatic choice) before
+    adaptive sampling may stop a pixel; ``denoise_guides`` feeds OIDN the albedo and normal passes."""
 
     engine: str = "cycles"
     device: str = "cpu"
@@ -276,6 +282,15 @@ class RenderConfig:
     exposure: float = 1.0
     auto_exposure: bool = False
     max_bounces: int = 4
+    diffuse_bounces: int = 4
+    glossy_bounces: int = 4
+    transmission_bounces: int = 12
+    transparent_bounces: int = 8
+    caustics: bool = True
+    filter_glossy: float = 1.0
+    light_tree: bool = True
+    adaptive_min_samples: int = 0
+    denoise_guides: bool = True
     threads: int = 0
     recycle_after: int = 500
 
@@ -542,7 +557,8 @@ def check_values(cfg: DictConfig) -> None:
                 "render.samples", "views.max_tries", "lights.count_max", "labels.n_aspects"):
         _require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
     for key in ("seed", "render.recycle_after", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
-                "render.max_bounces", "lights.count_min", "views.lookat_jitter_mm",
+                "render.max_bounces", "render.diffuse_bounces", "render.glossy_bounces", "render.transmission_bounces",
+                "render.transparent_bounces", "render.adaptive_min_samples", "render.filter_glossy", "lights.count_min", "views.lookat_jitter_mm",
                 "lights.energy_min", "lights.ambient_min", "render.adaptive_threshold"):
         _require(OmegaConf.select(cfg, key) >= 0, key, "must be >= 0")
     for key in ("camera.fx", "camera.fy", "views.r_min", "output.depth_scale", "lights.distance_min"):

@@ -15,7 +15,6 @@ import torch
 from synthgen.geometry import project_points
 from synthgen.metrics import add
 from synthgen.voting import keypoint_vector_field
-from tests.test_voting import angular_noise_field
 from synthgen.trainers.aspect_keypoints import (
     AspectKeypointNet,
     LossConfig,
@@ -37,6 +36,7 @@ from synthgen.trainers.aspect_keypoints import (
     vector_field_target,
     view_confidence_target,
 )
+from tests.test_voting import angular_noise_field
 
 
 def _rotation(seed):

@@ -135,7 +135,16 @@ class BlenderScene:
             sc.cycles.denoiser = "OPENIMAGEDENOISE"
             sc.cycles.denoising_quality = r.denoise_quality.upper()
             sc.cycles.denoising_prefilter = r.denoise_prefilter.upper()
-        sc.cycles.max_bounces = r.max_bounces
+        c = sc.cycles
+        c.max_bounces = r.max_bounces
+        c.diffuse_bounces, c.glossy_bounces = r.diffuse_bounces, r.glossy_bounces
+        c.transmission_bounces, c.transparent_max_bounces = r.transmission_bounces, r.transparent_bounces
+        c.caustics_reflective = c.caustics_refractive = r.caustics
+        c.blur_glossy = r.filter_glossy
+        c.use_light_tree = r.light_tree
+        c.adaptive_min_samples = r.adaptive_min_samples
+        if r.denoise:
+            c.denoising_input_passes = "RGB_ALBEDO_NORMAL" if r.denoise_guides else "RGB"
         sc.render.threads_mode = "FIXED"
         sc.render.threads = max(1, threads)
         sc.render.use_persistent_data = True
