@@ -395,18 +395,19 @@ def test_cli_train_resume_and_eval_write_results(tiny_dataset, tmp_path, capsys)
     assert main([*args, "epochs=2"]) == 0
     out = capsys.readouterr().out
     line = out.strip().splitlines()[-1]
-    assert line.startswith("aspect_keypoints:") and "ADD(-S)@0.05/0.10/0.15" in line and "PnP" in line
+    assert line.startswith("aspect_keypoints (detected crops):") and "ADD(-S)@0.05/0.10/0.15" in line and "PnP" in line
     log = _rows(run / "log.csv")
     assert [r["epoch"] for r in log] == ["0", "1"] and all(float(r["loss"]) > 0 for r in log)
     assert (run / "checkpoints" / "last.pt").is_file()
-    results = _rows(run / "results_bop.csv")
-    assert len(results) == n_held
-    assert {(int(r["scene_id"]), int(r["obj_id"])) for r in results} == {(held[0], rec["obj_id"]) for rec in
-                                                                          BopShards(tiny_dataset, shards=held, keypoint_set=None).records}
     summary = json.loads((run / "summary.json").read_text())
+    assert summary["crops"] == "detected" and summary["results_csv"].endswith("aspectkeypoints-detected_ds-train-pbr.csv")
+    results = _rows(summary["results_csv"])
+    assert len(results) == summary["n_estimates"] <= n_held
+    assert {(int(r["scene_id"]), int(r["obj_id"])) for r in results} <= {(held[0], rec["obj_id"]) for rec in
+                                                                          BopShards(tiny_dataset, shards=held, keypoint_set=None).records}
     assert summary["n_instances"] == n_held and summary["aspect"] is True
-    assert set(summary["runtime_ms"]) == {"network", "voting", "pnp", "total"}
-    assert all(summary["runtime_ms"][k] > 0 for k in ("network", "voting", "pnp"))
+    assert set(summary["runtime_ms"]) == {"detect", "network", "voting", "pnp", "total"}
+    assert all(summary["runtime_ms"][k] > 0 for k in ("detect", "network"))
     for key in ("add_s_0.05", "add_s_0.10", "add_s_0.15", "proj_5px", "median_re_deg", "median_te_mm"):
         assert key in summary["overall"]
     assert 0.0 <= summary["aspect_accuracy"] <= 1.0
@@ -416,16 +417,16 @@ def test_cli_train_resume_and_eval_write_results(tiny_dataset, tmp_path, capsys)
     assert "resuming" in capsys.readouterr().out
     assert [r["epoch"] for r in _rows(run / "log.csv")] == ["0", "1", "2"]
 
-    # The eval sub-mode on the held-out shard.
+    # The eval sub-mode on the held-out shard, with the GT-oracle crops named as such.
     ev = tmp_path / "eval"
     assert main(["eval", f"data={tiny_dataset}", f"checkpoint={run / 'checkpoints' / 'last.pt'}", f"out={ev}",
-                 "workers=0", "progress=false", "pnp.method=sqpnp"]) == 0
-    assert capsys.readouterr().out.strip().splitlines()[-1].startswith("aspect_keypoints:")
-    assert len(_rows(ev / "results_bop.csv")) == n_held
+                 "workers=0", "progress=false", "pnp.method=sqpnp", "eval.crops=gt_oracle"]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith("aspect_keypoints (GT-oracle crops):")
+    assert len(_rows(ev / "aspectkeypoints-gt-oracle_ds-train-pbr.csv")) == n_held
     inst = _rows(ev / "eval_instances.csv")
-    assert len(inst) == n_held and all(float(r["network_ms"]) > 0 for r in inst)
+    assert len(inst) == n_held and all(float(r["network_ms"]) > 0 and r["crops"] == "gt_oracle" for r in inst)
     s2 = json.loads((ev / "summary.json").read_text())
-    assert s2["pnp_method"] == "sqpnp" and set(s2["runtime_ms"]) == {"network", "voting", "pnp", "total"}
+    assert s2["pnp_method"] == "sqpnp" and s2["crops"] == "gt_oracle" and s2["runtime_ms"]["detect"] == 0.0
 
 
 @pytest.mark.bpy
@@ -434,7 +435,7 @@ def test_cli_aspect_false_ablation_end_to_end(tiny_dataset, tmp_path, capsys):
     assert main([f"data={tiny_dataset}", f"out={run}", "aspect=false", "epochs=1", "batch_size=4", *SMALL]) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["aspect"] is False and summary["keypoint_set"] == "fps8" and summary["aspect_accuracy"] is None
-    assert len(_rows(run / "results_bop.csv")) == summary["n_instances"] == 2
+    assert summary["n_instances"] == 2 and len(_rows(summary["results_csv"])) == summary["n_estimates"]
     state = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
     assert state["meta"]["tables"]["n_keypoints"] == 9
     assert not any(k.startswith("aspect") for k in state["model"])

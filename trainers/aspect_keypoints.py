@@ -86,7 +86,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import Callable, List, Optional
 
 import numpy as np
 import torch
@@ -101,6 +101,8 @@ from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
 from .common import (Checkpointer, CsvLog, load_checkpoint, load_train_config, progress, select_device, seed_everything,
                      split_frames, split_shards)
 from .data import THESIS_OCCLUDER_FRAC, AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
+from .inference import (CROPS, DetectConfig, bop_images, bop_results_name, crops_note, infer_images, match_estimates,
+                        metric_models, object_models)
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -124,6 +126,8 @@ __all__ = [
     "estimate_pose",
     "coarse_pose",
     "infer_instance",
+    "make_segmenter",
+    "make_estimator",
     "train_step",
     "train",
     "evaluate",
@@ -220,6 +224,11 @@ class AugmentSection:
 class EvalConfig:
     holdout: int = field(default=1, metadata={"help": "last N shards held out for the final evaluation (0: train on all, no eval)"})
     shards: Optional[List[int]] = field(default=None, metadata={"help": "eval mode: shards to evaluate (default: the held-out ones)"})
+    crops: str = field(default="detected", metadata={
+        "help": "detected (found by the segmentation head on the full image) or gt_oracle (GT box: a perfect detector)"})
+    split: str = field(default="", metadata={
+        "help": "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed); empty: held-out train_pbr"})
+    targets: str = field(default="", metadata={"help": "eval mode: BOP targets file (test_targets_bop19.json) picking the instances"})
     batch_size: int = field(default=1, metadata={"help": "images per forward pass when evaluating (1: per-image latency)"})
     model_points: int = field(default=1000, metadata={"help": "model points for ADD(-S)"})
 
@@ -256,6 +265,7 @@ class AspectKeypointsConfig:
     pnp: PnPConfig = field(default_factory=PnPConfig)
     augment: AugmentSection = field(default_factory=AugmentSection)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
 
 
 class _UsageError(Exception):
@@ -281,6 +291,10 @@ def _validate(cfg, mode: str) -> None:
          f"voting.confidence_rule must be one of {list(CONFIDENCE_RULES)}, got '{cfg.voting.confidence_rule}'")
     need(0.0 <= cfg.voting.min_confidence <= 1.0, f"voting.min_confidence must be in [0, 1], got {cfg.voting.min_confidence}")
     need(cfg.eval.batch_size >= 1, f"eval.batch_size must be >= 1, got {cfg.eval.batch_size}")
+    need(cfg.eval.crops in CROPS, f"eval.crops must be one of {list(CROPS)}, got '{cfg.eval.crops}'")
+    need(cfg.detect.size >= 0 and 0.0 < cfg.detect.threshold < 1.0,
+         f"detect.size must be >= 0 and detect.threshold in (0, 1), got {cfg.detect.size}, {cfg.detect.threshold}")
+    need(not cfg.eval.targets or Path(cfg.eval.targets).is_file(), f"eval.targets not found: {cfg.eval.targets}")
     try:
         select_device(cfg.device)
     except (RuntimeError, ValueError) as exc:
@@ -288,6 +302,9 @@ def _validate(cfg, mode: str) -> None:
     if mode == "eval":
         need(bool(cfg.checkpoint), "eval needs checkpoint=PATH")
         need(Path(cfg.checkpoint).is_file(), f"checkpoint not found: {cfg.checkpoint}")
+        if cfg.eval.split:
+            need((split_root(cfg.data, cfg.eval.split)[0] / split_root(cfg.data, cfg.eval.split)[1]).is_dir(),
+                 f"no split folder '{cfg.eval.split}' in {cfg.data}")
         return
     need(cfg.epochs >= 0 and cfg.batch_size >= 1 and cfg.lr > 0, "epochs must be >= 0, batch_size >= 1, lr > 0")
     need(cfg.image_size >= 8, f"image_size must be >= 8, got {cfg.image_size}")
@@ -879,6 +896,7 @@ def train(cfg) -> dict:
     obj_ids = (sorted(set(ds.models_info) | {r["obj_id"] for r in ds.records}) if cfg.obj_ids is None
                else sorted(int(o) for o in cfg.obj_ids))
     meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
+    meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files
     model = build_model(meta).to(device)
     if cfg.backbone.weights:
         missing, unexpected = load_torchvision_weights(model.backbone, cfg.backbone.weights)
@@ -939,9 +957,7 @@ def train(cfg) -> dict:
     loader = None
     if not test_shards:
         return {"epochs": int(cfg.epochs)}
-    test_ds = BopShards(data, shards=test_shards, obj_ids=obj_ids, image_size=int(cfg.image_size), crop="bbox",
-                        bbox_pad=float(cfg.bbox_pad), keypoint_set=None)
-    summary = evaluate(model, meta, test_ds, cfg, device, out_dir)
+    summary = evaluate(model, meta, cfg, device, out_dir, data=data, frames=test_shards)
     print(summary["line"])
     return summary
 
@@ -954,30 +970,71 @@ def _sync(device) -> None:
         torch.cuda.synchronize(device)
 
 
-def evaluate(model, meta: dict, dataset: BopShards, cfg, device, out_dir) -> dict:
-    """Estimate every instance of ``dataset`` and write ``results_bop.csv``, ``eval_instances.csv``, ``summary.json``.
+def make_segmenter(model: AspectKeypointNet, tables: dict, device) -> Callable[[torch.Tensor, int], np.ndarray]:
+    """``segment(x, obj_id)``: the object probability (s, s) of the network's segmentation head on a (1, 3, s, s) image.
 
-    The summary holds ``synthgen.metrics.evaluate_poses``'s ``overall`` / ``object_average`` /
-    ``per_object`` (ADD(-S) at 0.05/0.10/0.15 of the diameter, proj < 5 px in the original image,
-    medians), ``median_add_s_mm``, ``median_proj_px``, ``aspect_accuracy`` (None without aspect head),
-    ``runtime_ms`` ``{"network", "voting", "pnp", "total"}`` (mean per image; network time is the
-    batched forward divided by the batch), ``n_instances``, ``n_coarse``, ``device`` and ``line``
-    (the one-line summary).
+    The full-image pass of :func:`trainers.inference.detect_crops` (ch. 4 finds its own crops; ch. 5
+    uses a ch. 4 checkpoint as its detector). The segmentation head has one channel for all of
+    the network's objects: a network of several objects finds "an object of its training set".
 
-    Example: ``s = evaluate(net, state["meta"], BopShards(d, shards=[9], keypoint_set=None), cfg, dev, "runs/x")``.
+    Example: ``prob = make_segmenter(net.eval(), meta["tables"], "cpu")(x, 1)``.
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    lut = _obj_index_lookup(tables["obj_ids"])
+
+    def segment(x: torch.Tensor, obj_id: int) -> np.ndarray:
+        if int(obj_id) >= len(lut) or int(lut[int(obj_id)]) < 0:
+            raise KeyError(f"obj_id {obj_id} is not one of the network's objects {tables['obj_ids']}")
+        oi = lut[torch.tensor([int(obj_id)])].to(device)
+        t0 = time.perf_counter()
+        prob = predict(model, x.to(device), oi)["prob"][0]
+        segment.network_ms += (time.perf_counter() - t0) * 1e3
+        return prob
+
+    segment.network_ms = 0.0
+    return segment
+
+
+def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
+    """``estimate(crop, obj_id, seed)``: network on ``crop["image"]``, voting and PnP with ``crop["K"]`` (:func:`infer_instance`).
+
+    Returns ``{"R", "t", "score", "aspect_pred", "coarse", "n_voted", "n_used", "n_inliers", "network_ms",
+    "voting_ms", "pnp_ms"}``; the estimator of :func:`trainers.inference.infer_images`.
+
+    Example: ``est = make_estimator(net.eval(), meta, cfg, "cpu")({"image": x, "K": K_crop}, 1, 0)``.
+    """
     tab = meta["tables"]
     lut = _obj_index_lookup(tab["obj_ids"])
-    model.eval()
-    v, p = cfg.voting, cfg.pnp
+    diam = {int(o): float(e["diameter"]) for o, e in (meta.get("objects") or {}).items()}
+
+    def estimate(crop: dict, obj_id: int, seed: int) -> dict:
+        t0 = time.perf_counter()
+        pred = predict(model, crop["image"][None].to(device), lut[torch.tensor([int(obj_id)])].to(device))
+        net_ms = (time.perf_counter() - t0) * 1e3
+        est = infer_instance(pred["prob"][0], pred["field"][0], crop["K"], tab, obj_id,
+                             aspect_prob=pred["aspect_prob"][0] if tab["aspect"] else None,
+                             aspect_conf=pred["aspect_conf"][0] if tab["aspect"] else None,
+                             voting=cfg.voting, pnp=cfg.pnp, seed=seed, bbox_pad=meta["bbox_pad"],
+                             diameter=diam.get(int(obj_id)))
+        return _estimate_row(est, net_ms)
+
+    return estimate
+
+
+def _estimate_row(est: dict, net_ms: float) -> dict:
+    return {"R": est["R"], "t": est["t"], "score": est["score"], "coarse": int(est["coarse"]),
+            "aspect_pred": -1 if est["aspect"] is None else est["aspect"],
+            "n_voted": int(np.count_nonzero(np.isfinite(est["keypoints_2d"][:, 0]))), "n_used": len(est["used"]),
+            "n_inliers": len(est["inliers"]), "network_ms": net_ms, "voting_ms": est["voting_ms"],
+            "pnp_ms": est["pnp_ms"]}
+
+
+def _oracle_estimates(model, meta: dict, dataset: BopShards, cfg, device) -> tuple[list, list]:
+    """GT-box crops (``eval.crops=gt_oracle``): one metrics record per annotation, and per-image timings."""
+    tab = meta["tables"]
+    lut = _obj_index_lookup(tab["obj_ids"])
+    diam = {int(o): float(e["diameter"]) for o, e in (meta.get("objects") or {}).items()}
     loader = make_loader(dataset, int(cfg.eval.batch_size), shuffle=False, num_workers=int(cfg.workers))
-    S = meta["image_size"]
-    with torch.no_grad():  # warm-up (lazy init, cuDNN autotune) outside the timed region
-        model(torch.zeros(1, 3, S, S, device=device), torch.zeros(1, dtype=torch.long, device=device))
-        _sync(device)
-    records, rows = [], []
+    records = []
     for batch in progress(loader, "eval", disable=not cfg.progress, leave=False):
         oi = lut[batch["obj_id"].long()]
         images = batch["image"].to(device)
@@ -990,39 +1047,88 @@ def evaluate(model, meta: dict, dataset: BopShards, cfg, device, out_dir) -> dic
             idx = int(batch["index"][b])
             rec = dataset.records[idx]
             obj_id = int(batch["obj_id"][b])
-            K_crop = batch["K"][b].double().numpy()
-            est = infer_instance(pred["prob"][b], pred["field"][b], K_crop, tab, obj_id,
+            est = infer_instance(pred["prob"][b], pred["field"][b], batch["K"][b].double().numpy(), tab, obj_id,
                                  aspect_prob=pred["aspect_prob"][b] if tab["aspect"] else None,
                                  aspect_conf=pred["aspect_conf"][b] if tab["aspect"] else None,
-                                 voting=v, pnp=p, seed=idx, bbox_pad=meta["bbox_pad"],
-                                 diameter=float(batch["diameter"][b]))
-            R, t, coarse, score, aspect_pred = est["R"], est["t"], est["coarse"], est["score"], est["aspect"]
-            total_ms = net_ms + est["voting_ms"] + est["pnp_ms"]
-            records.append({"scene_id": rec["scene_id"], "im_id": rec["im_id"], "obj_id": obj_id, "R_est": R,
-                            "t_est": t, "R_gt": rec["R"], "t_gt": rec["t"], "K": rec["K"], "score": score,
-                            "time": total_ms / 1e3})
-            rows.append({"scene_id": rec["scene_id"], "im_id": rec["im_id"], "gt_id": rec["gt_id"], "obj_id": obj_id,
-                         "aspect_gt": rec["aspect"], "aspect_pred": -1 if aspect_pred is None else aspect_pred,
-                         "n_voted": int(np.count_nonzero(np.isfinite(est["keypoints_2d"][:, 0]))),
-                         "n_used": len(est["used"]), "n_inliers": len(est["inliers"]), "coarse": int(coarse),
-                         "score": score, "network_ms": net_ms, "voting_ms": est["voting_ms"], "pnp_ms": est["pnp_ms"]})
-    models = {}
-    for o in tab["obj_ids"]:
-        if any(r["obj_id"] == o for r in records):
-            models[o] = dataset.metric_model(o, int(cfg.eval.model_points))
-    ev = evaluate_poses(records, models) if records else {"overall": {"n": 0}, "object_average": {}, "per_object": {},
-                                                          "per_record": []}
-    for row, err in zip(rows, ev["per_record"]):
-        row.update(add_s_mm=err["add_s"], proj_px=err["proj"], re_deg=err["re"], te_mm=err["te"])
+                                 voting=cfg.voting, pnp=cfg.pnp, seed=idx, bbox_pad=meta["bbox_pad"],
+                                 diameter=diam.get(obj_id, float(batch["diameter"][b])))
+            row = _estimate_row(est, net_ms)
+            R, t = row.pop("R"), row.pop("t")
+            records.append({**row, "scene_id": rec["scene_id"], "im_id": rec["im_id"], "gt_id": rec["gt_id"],
+                            "obj_id": obj_id, "aspect_gt": rec["aspect"], "R_est": R, "t_est": t, "R_gt": rec["R"],
+                            "t_gt": rec["t"], "K": rec["K"], "seg_ms": 0.0,
+                            "time": (net_ms + row["voting_ms"] + row["pnp_ms"]) / 1e3})
     # BOP: "time" is the run time of the whole image (all its estimates), the same on each of its rows.
     per_image: dict = {}
     for r in records:
-        key = (r["scene_id"], r["im_id"])
-        per_image[key] = per_image.get(key, 0.0) + r["time"]
-    write_bop_results_csv(out_dir / "results_bop.csv",
-                          [{**r, "time": per_image[(r["scene_id"], r["im_id"])]} for r in records])
-    fields = ["scene_id", "im_id", "gt_id", "obj_id", "aspect_gt", "aspect_pred", "n_voted", "n_used", "n_inliers",
-              "coarse", "score", "add_s_mm", "proj_px", "re_deg", "te_mm", "network_ms", "voting_ms", "pnp_ms"]
+        per_image[(r["scene_id"], r["im_id"])] = per_image.get((r["scene_id"], r["im_id"]), 0.0) + r["time"]
+    for r in records:
+        r["time"] = per_image[(r["scene_id"], r["im_id"])]
+    images = [{"scene_id": k[0], "im_id": k[1], "seg_ms": 0.0} for k in per_image]
+    return records, images
+
+
+def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None,
+             targets: str | None = None) -> dict:
+    """Estimate every target of ``data``/``split`` and write the BOP results CSV, ``eval_instances.csv``, ``summary.json``.
+
+    ``cfg.eval.crops``: ``detected`` (default; :mod:`trainers.inference`: the segmentation head on
+    the letterboxed full image, crops around its largest components, ``cfg.detect``) or
+    ``gt_oracle`` (crops from the GT ``bbox_obj``, a perfect detector). ``frames`` ``{scene: [im_id]}``
+    (or shard ids, or None: all) and ``targets`` (a BOP targets file) pick the images. Works on any
+    scenewise BOP split: keypoints, aspects and object models come from ``meta``.
+
+    The results CSV is named :func:`trainers.inference.bop_results_name` (``aspectkeypoints-detected_DATASET-SPLIT.csv``);
+    every GT target instance is one row of ``eval_instances.csv`` (``crops`` column; a missed
+    detection has ``detected`` 0 and infinite errors). The summary holds ``crops``, ``synthgen.metrics.evaluate_poses``'s ``overall`` / ``object_average`` /
+    ``per_object`` (ADD(-S) at 0.05/0.10/0.15 of the diameter, proj < 5 px in the original image,
+    medians), ``median_add_s_mm``, ``median_proj_px``, ``aspect_accuracy`` (None without aspect head
+    or GT aspects), ``runtime_ms`` ``{"detect", "network", "voting", "pnp", "total"}`` (mean per image;
+    ``detect`` is the full-image pass), ``n_instances``, ``n_detected``, ``n_estimates``, ``n_coarse``,
+    ``device`` and ``line`` (the one-line summary, starting with the crops used).
+
+    Example: ``s = evaluate(net, state["meta"], cfg, dev, "runs/x", data="/data/lm", split="test")``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tab = meta["tables"]
+    crops = str(cfg.eval.crops)
+    model.eval()
+    S = meta["image_size"]
+    with torch.no_grad():  # warm-up (lazy init, cuDNN autotune) outside the timed region
+        model(torch.zeros(1, 3, S, S, device=device), torch.zeros(1, dtype=torch.long, device=device))
+        _sync(device)
+    if crops == "gt_oracle":
+        ds = BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S, crop="bbox",
+                       bbox_pad=meta["bbox_pad"], keypoint_set=None)
+        records, images = _oracle_estimates(model, meta, ds, cfg, device)
+        estimates = records
+        models = (metric_models(meta["objects"]) if meta.get("objects") else
+                  {o: ds.metric_model(o, int(cfg.eval.model_points)) for o in {r["obj_id"] for r in records}})
+    else:
+        if not meta.get("objects"):
+            raise SystemExit("error: this checkpoint has no object models (trained before detector-free eval); "
+                             "use eval.crops=gt_oracle or retrain")
+        ims = bop_images(data, split, targets=targets or None, frames=frames, obj_ids=tab["obj_ids"],
+                         min_visib_fract=0.0)
+        segment = make_segmenter(model, tab, device)
+        res = infer_images(ims, segment, make_estimator(model, meta, cfg, device), S, meta["bbox_pad"], cfg.detect,
+                           show_progress=bool(cfg.progress))
+        estimates, images = res["estimates"], res["images"]
+        records = match_estimates(ims, estimates)
+        models = metric_models(meta["objects"])
+    ev = (evaluate_poses(records, models) if records else
+          {"overall": {"n": 0}, "object_average": {}, "per_object": {}, "per_record": []})
+    fields = ["crops", "scene_id", "im_id", "gt_id", "obj_id", "detected", "aspect_gt", "aspect_pred", "n_voted",
+              "n_used", "n_inliers", "coarse", "score", "add_s_mm", "proj_px", "re_deg", "te_mm", "network_ms",
+              "voting_ms", "pnp_ms"]
+    rows = []
+    for r, err in zip(records, ev["per_record"]):
+        row = {k: r.get(k, -1 if k in ("aspect_pred", "aspect_gt") else 0) for k in fields}
+        row.update(crops=crops, detected=int(r["R_est"] is not None), add_s_mm=err["add_s"], proj_px=err["proj"],
+                   re_deg=err["re"], te_mm=err["te"])
+        rows.append(row)
+    csv_path = write_bop_results_csv(out_dir / bop_results_name("aspectkeypoints", data, split, crops), estimates)
     with open(out_dir / "eval_instances.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fields)
         w.writeheader()
@@ -1033,21 +1139,31 @@ def evaluate(model, meta: dict, dataset: BopShards, cfg, device, out_dir) -> dic
         vals = vals[np.isfinite(vals)]
         return float(np.median(vals)) if len(vals) else None
 
-    with_gt = [r for r in rows if r["aspect_gt"] >= 0]
+    with_gt = [r for r in rows if r["aspect_gt"] >= 0 and r["detected"]]
     aspect_acc = (float(np.mean([r["aspect_pred"] == r["aspect_gt"] for r in with_gt]))
                   if tab["aspect"] and with_gt else None)
-    runtime = {k: float(np.mean([r[f"{k}_ms"] for r in rows])) if rows else None for k in ("network", "voting", "pnp")}
-    runtime["total"] = sum(x for x in runtime.values() if x is not None) if rows else None
+    runtime = {"detect": None, "network": None, "voting": None, "pnp": None, "total": None}
+    if images:
+        per = {(i["scene_id"], i["im_id"]): {"detect": i["seg_ms"], "network": 0.0, "voting": 0.0, "pnp": 0.0}
+               for i in images}
+        for e in estimates:
+            p = per[(e["scene_id"], e["im_id"])]
+            for k in ("network", "voting", "pnp"):
+                p[k] += float(e.get(f"{k}_ms", 0.0))
+        for k in ("detect", "network", "voting", "pnp"):
+            runtime[k] = float(np.mean([p[k] for p in per.values()]))
+        runtime["total"] = sum(runtime[k] for k in ("detect", "network", "voting", "pnp"))
     overall = ev["overall"]
     summary = {
-        "n_instances": len(rows), "n_coarse": int(sum(r["coarse"] for r in rows)), "aspect": bool(tab["aspect"]),
-        "keypoint_set": tab["keypoint_set"], "pnp_method": str(p.method), "min_confidence": float(v.min_confidence),
-        "confidence_rule": str(v.confidence_rule),
+        "crops": crops, "split": split, "n_instances": len(rows), "n_detected": int(sum(r["detected"] for r in rows)),
+        "n_estimates": len(estimates), "n_coarse": int(sum(r["coarse"] for r in rows)), "aspect": bool(tab["aspect"]),
+        "keypoint_set": tab["keypoint_set"], "pnp_method": str(cfg.pnp.method),
+        "min_confidence": float(cfg.voting.min_confidence), "confidence_rule": str(cfg.voting.confidence_rule),
         "overall": overall, "object_average": ev["object_average"],
         "per_object": {str(k): s for k, s in ev["per_object"].items()},
         "median_add_s_mm": med("add_s_mm"), "median_proj_px": med("proj_px"), "aspect_accuracy": aspect_acc,
         "runtime_ms": runtime, "device": str(device), "eval_batch_size": int(cfg.eval.batch_size),
-        "results_csv": str(out_dir / "results_bop.csv"),
+        "results_csv": str(csv_path),
     }
 
     def f(x, fmt="{:.3f}"):
@@ -1055,11 +1171,12 @@ def evaluate(model, meta: dict, dataset: BopShards, cfg, device, out_dir) -> dic
 
     adds = " / ".join(f(overall.get(f"add_s_{th:.2f}")) for th in ADD_THRESHOLDS)
     summary["line"] = (
-        f"aspect_keypoints: {len(rows)} instances, ADD(-S)@0.05/0.10/0.15 {adds}, proj5px {f(overall.get('proj_5px'))}, "
+        f"aspect_keypoints ({crops_note(crops)}): {len(rows)} instances ({summary['n_detected']} found), "
+        f"ADD(-S)@0.05/0.10/0.15 {adds}, proj5px {f(overall.get('proj_5px'))}, "
         f"median ADD(-S) {f(summary['median_add_s_mm'], '{:.1f}')} mm, median re {f(overall.get('median_re_deg'), '{:.1f}')} deg, "
-        f"aspect acc {f(aspect_acc)}, runtime network {f(runtime['network'], '{:.1f}')} / voting "
-        f"{f(runtime['voting'], '{:.1f}')} / PnP {f(runtime['pnp'], '{:.1f}')} ms per image ({device}); "
-        f"{out_dir / 'results_bop.csv'}")
+        f"aspect acc {f(aspect_acc)}, runtime detect {f(runtime['detect'], '{:.1f}')} / network "
+        f"{f(runtime['network'], '{:.1f}')} / voting {f(runtime['voting'], '{:.1f}')} / PnP {f(runtime['pnp'], '{:.1f}')} "
+        f"ms per image ({device}); {csv_path}")
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=_json_default))
     return summary
 
@@ -1092,18 +1209,20 @@ def run_eval(cfg) -> dict:
     model.load_state_dict(state["model"])
     model.to(device)
     data = Path(cfg.data)
-    if cfg.eval.shards is not None:
-        shards = [int(s) for s in cfg.eval.shards]
-    else:
-        try:
-            shards = split_frames(data, max(1, int(cfg.eval.holdout)))[1]
-        except ValueError:
-            shards = None  # a single shard: evaluate all of it
     out_dir = Path(cfg.out) if cfg.out else (ckpt_path.parent.parent if ckpt_path.parent.name == "checkpoints"
                                              else ckpt_path.parent)
-    ds = BopShards(data, shards=shards, obj_ids=meta["tables"]["obj_ids"], image_size=meta["image_size"], crop="bbox",
-                   bbox_pad=meta["bbox_pad"], keypoint_set=None)
-    summary = evaluate(model, meta, ds, cfg, device, out_dir)
+    split = str(cfg.eval.split) or "train_pbr"
+    if cfg.eval.shards is not None:
+        frames = [int(s) for s in cfg.eval.shards]
+    elif cfg.eval.split:
+        frames = None  # a whole BOP split (e.g. test)
+    else:
+        try:
+            frames = split_frames(data, max(1, int(cfg.eval.holdout)))[1]
+        except ValueError:
+            frames = None  # a single shard: evaluate all of it
+    summary = evaluate(model, meta, cfg, device, out_dir, data=data, split=split, frames=frames,
+                       targets=str(cfg.eval.targets) or None)
     print(summary["line"])
     return summary
 

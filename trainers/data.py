@@ -57,6 +57,7 @@ __all__ = [
     "make_loader",
     "symmetric_keypoints_2d",
     "crop_affine",
+    "warp_image",
     "project",
     "denormalize",
 ]
@@ -251,8 +252,14 @@ def denormalize(image: torch.Tensor) -> np.ndarray:
     return np.clip(np.round(x * 255.0), 0, 255).astype(np.uint8)
 
 
-def _warp(img: np.ndarray, A: np.ndarray, out_size, nearest: bool = False) -> np.ndarray:
-    """Warp ``img`` with the 3x3 affine ``A`` (source → output) onto ``out_size`` (H, W)."""
+def warp_image(img: np.ndarray, A: np.ndarray, out_size, nearest: bool = False) -> np.ndarray:
+    """Warp ``img`` with the 3x3 affine ``A`` (source → output) onto ``out_size`` (H, W), black outside the source.
+
+    Bilinear with a Gaussian pre-blur when shrinking by more than 1.25x (against aliasing), or
+    nearest neighbour (masks).
+
+    Example: ``crop = warp_image(rgb, crop_affine(bbox, None, (128, 128)), (128, 128))``.
+    """
     Ho, Wo = int(out_size[0]), int(out_size[1])
     if not nearest:
         shrink = 1.0 / max(min(abs(A[0, 0]), abs(A[1, 1])), 1e-9)
@@ -281,7 +288,7 @@ def _warp_rgba(rgba: np.ndarray, A: np.ndarray, out_size) -> np.ndarray:
     f = rgba.astype(np.float32)
     a = f[..., 3:4] / 255.0
     pre = np.concatenate([f[..., :3] * a, f[..., 3:4]], axis=-1)
-    w = _warp(pre, A, out_size)
+    w = warp_image(pre, A, out_size)
     alpha = w[..., 3:4]
     rgb = np.divide(w[..., :3] * 255.0, alpha, out=np.zeros_like(w[..., :3]), where=alpha > 1e-3)
     out = np.concatenate([rgb, alpha], axis=-1)
@@ -594,6 +601,13 @@ class BopShards(Dataset):
             out[i, :len(r)] = r
         return torch.from_numpy(out.astype(np.float32))
 
+    def keypoints_3d(self, obj_id: int, aspect: int = -1) -> np.ndarray:
+        """(N, 3) mm model keypoints of this dataset's ``keypoint_set`` for ``obj_id`` (``aspect`` for ``thesis``).
+
+        Read from the first root whose models hold the object. Example: ``ds.keypoints_3d(1).shape  # (19, 3)``.
+        """
+        return self._keypoints_3d(self._root_for(int(obj_id)), int(obj_id), int(aspect))
+
     def metric_model(self, obj_id: int, n: int = 1000) -> dict:
         """``{"pts", "diameter", "symmetric", "syms"}`` of an object for :func:`synthgen.metrics.evaluate_poses`.
 
@@ -734,8 +748,8 @@ class BopShards(Dataset):
             A = crop_affine(None, rgb.shape[:2], self.image_size, "full")
         else:
             A = crop_affine(rec["bbox_obj"], None, self.image_size, "bbox", self.bbox_pad)
-        image = _warp(rgb, A, self.image_size)
-        mask = _warp(bop_io.load_mask(rec["mask_visib"]).astype(np.uint8), A, self.image_size, nearest=True) > 0
+        image = warp_image(rgb, A, self.image_size)
+        mask = warp_image(bop_io.load_mask(rec["mask_visib"]).astype(np.uint8), A, self.image_size, nearest=True) > 0
 
         K = A @ rec["K"]
         R, t = rec["R"], rec["t"]

@@ -1,0 +1,404 @@
+"""Detector-free inference and evaluation on any BOP split, shared by the keypoint trainers (thesis ch. 4 and ch. 5).
+
+**Crops.** A network trained on object crops (``BopShards(crop="bbox")``: a square of side
+``max(w, h) * bbox_pad`` around the GT ``bbox_obj``) needs a crop at test time too. Taking it from
+the GT box is a perfect detector that gives away the object's position and scale, so it is only
+the explicitly named oracle, ``eval.crops=gt_oracle``. The default, ``eval.crops=detected``, finds
+the object without GT (:func:`detect_crops`):
+
+1. the whole image, letterboxed (aspect ratio kept, black bars) to ``detect.size`` pixels
+   (:func:`letterbox_affine`; 0 = the network's crop size), goes through a segmentation network once
+   (thesis ch. 4: its own segmentation head; ch. 5: the segmentation head of a ch. 4 checkpoint,
+   ``detector=PATH``);
+2. the object probability is thresholded (``detect.threshold``) and the largest connected
+   component(s) kept (as many as the target's ``inst_count``, each with at least
+   ``detect.min_pixels`` pixels; :func:`mask_regions`);
+3. each component's box, mapped back to the source image, is cropped like a training crop
+   (:func:`trainers.data.crop_affine` with the training ``bbox_pad``) and handed to the method's
+   estimator with the crop's intrinsics ``K_crop = A @ K``, so the pose is in the original camera.
+
+**BOP splits.** :func:`bop_images` indexes any scenewise BOP split (``test``, ``train_pbr``, ...)
+with no synthgen file: images, ``cam_K``, the targets (from a BOP targets file such as
+``test_targets_bop19.json``, ``[{"im_id", "inst_count", "obj_id", "scene_id"}]``, or else from
+``scene_gt.json``) and the GT poses when the split has them. :func:`match_estimates` pairs each GT
+instance with at most one estimate of its object (closest translation first) for the metrics; the
+estimates themselves all go to the BOP results CSV (:func:`synthgen.metrics.write_bop_results_csv`),
+named by :func:`bop_results_name` so that bop_toolkit's scripts parse it and the name says which
+crops were used. Everything a network needs at test time (keypoints, aspects, object models with
+diameter, symmetries and metric points) is stored in its checkpoint (:func:`object_models`).
+
+Example::
+
+    images = bop_images("/data/lm", "test", targets="/data/lm/test_targets_bop19.json", obj_ids=[1])
+    res = infer_images(images, segment, estimate, crop_size=128, bbox_pad=1.3, detect=DetectConfig())
+    recs = match_estimates(images, res["estimates"])
+"""
+
+from __future__ import annotations
+
+import re as _re
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import cv2
+import numpy as np
+import torch
+
+from synthgen import bop_io
+from synthgen.bop_io import split_root
+
+from .data import IMAGENET_MEAN, IMAGENET_STD, LABELS_FILE, crop_affine, warp_image
+
+__all__ = [
+    "CROPS",
+    "DetectConfig",
+    "letterbox_affine",
+    "normalize_image",
+    "mask_regions",
+    "detect_crops",
+    "bop_images",
+    "infer_images",
+    "match_estimates",
+    "object_models",
+    "metric_models",
+    "bop_results_name",
+    "crops_note",
+]
+
+#: ``eval.crops`` choices: found without GT (default) or from the GT box (a perfect detector).
+CROPS = ("detected", "gt_oracle")
+
+_MEAN = np.asarray(IMAGENET_MEAN, np.float32)
+_STD = np.asarray(IMAGENET_STD, np.float32)
+
+
+@dataclass
+class DetectConfig:
+    """The full-image segmentation pass of ``eval.crops=detected`` (see the module docstring).
+
+    Example: ``DetectConfig(size=160, threshold=0.5)``.
+    """
+
+    size: int = field(default=0, metadata={"help": "side of the letterboxed full-image pass in px (0: the crop size)"})
+    threshold: float = field(default=0.5, metadata={"help": "object probability threshold of the full-image mask"})
+    min_pixels: int = field(default=4, metadata={"help": "smallest component (pixels of the full-image pass) kept"})
+
+
+def crops_note(crops: str) -> str:
+    """The label every reported number carries: ``"detected crops"`` or ``"GT-oracle crops"``.
+
+    Example: ``crops_note("gt_oracle")  # 'GT-oracle crops'``.
+    """
+    if crops not in CROPS:
+        raise ValueError(f"eval.crops must be one of {list(CROPS)}, got {crops!r}")
+    return "detected crops" if crops == "detected" else "GT-oracle crops"
+
+
+# ------------------------------------------------------------------------------------------ geometry
+
+
+def letterbox_affine(src_hw, side: int) -> np.ndarray:
+    """3x3 affine from source pixels to a ``side x side`` letterbox (scale ``side / max(H, W)``, centred bars).
+
+    OpenCV pixel-centre convention, as :func:`trainers.data.crop_affine`: the source span
+    ``[-0.5, W - 0.5]`` maps onto ``[ox - 0.5, ox + s W - 0.5]`` with the bar ``ox = (side - s W) / 2``.
+
+    Example: ``A = letterbox_affine((480, 640), 128); A @ [319.5, 239.5, 1]  # [63.5, 63.5, 1]``.
+    """
+    H, W = int(src_hw[0]), int(src_hw[1])
+    s = float(side) / max(H, W)
+    ox, oy = (side - s * W) / 2.0, (side - s * H) / 2.0
+    return np.array([[s, 0.0, s * 0.5 - 0.5 + ox], [0.0, s, s * 0.5 - 0.5 + oy], [0.0, 0.0, 1.0]])
+
+
+def normalize_image(rgb: np.ndarray) -> torch.Tensor:
+    """uint8 RGB (H, W, 3) → ImageNet-normalised float32 tensor (3, H, W), as :class:`trainers.data.BopShards` items.
+
+    Example: ``x = normalize_image(warp_image(rgb, A, (128, 128)))[None]``.
+    """
+    f = (np.asarray(rgb, np.float32) / 255.0 - _MEAN) / _STD
+    return torch.from_numpy(np.ascontiguousarray(f.transpose(2, 0, 1)))
+
+
+def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1, min_pixels: int = 4) -> list[dict]:
+    """The largest 8-connected components of ``prob > threshold``, largest first.
+
+    Returns up to ``max_regions`` dicts ``{"box": [x0, y0, x1, y1]`` (pixel extents, i.e. from
+    ``xmin - 0.5`` to ``xmax + 0.5``), ``"pixels"``, ``"score"`` (mean probability)``}``; components
+    smaller than ``min_pixels`` are dropped.
+
+    Example: ``mask_regions(np.pad(np.ones((3, 4)), 2), 0.5)[0]["box"]  # [1.5, 1.5, 5.5, 4.5]``.
+    """
+    prob = np.asarray(prob, np.float32)
+    fg = (prob > float(threshold)).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+    if n <= 1:
+        return []
+    area = stats[1:, cv2.CC_STAT_AREA]
+    order = np.argsort(-area, kind="stable")
+    keep = order[area[order] >= int(min_pixels)][:max(0, int(max_regions))] + 1
+    sums = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n)
+    out = []
+    for c in keep:
+        x, y, w, h, a = (int(v) for v in stats[c])
+        out.append({"box": [x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], "pixels": a, "score": float(sums[c] / a)})
+    return out
+
+
+def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray], crop_size: int, bbox_pad: float,
+                 detect: Optional[DetectConfig] = None, max_instances: int = 1) -> dict:
+    """Find up to ``max_instances`` objects in the full image and cut a training-style crop around each.
+
+    ``segment`` maps a (1, 3, s, s) normalised letterboxed image to an (s, s) object probability.
+    Returns ``{"crops": [{"bbox": [x, y, w, h]`` (source pixels), ``"A"`` (source → crop affine),
+    ``"image"`` (3, S, S) tensor, ``"score"``, ``"pixels"``}], ``"seg_ms"``, ``"letterbox"`` (its A)}``.
+
+    Example: ``found = detect_crops(rgb, lambda x: predict(net, x)["prob"][0], 128, 1.3)["crops"]``.
+    """
+    d = detect if detect is not None else DetectConfig()
+    side = int(d.size) or int(crop_size)
+    A_lb = letterbox_affine(rgb.shape[:2], side)
+    x = normalize_image(warp_image(rgb, A_lb, (side, side)))[None]
+    t0 = time.perf_counter()
+    prob = np.asarray(segment(x), np.float32).reshape(side, side)
+    seg_ms = (time.perf_counter() - t0) * 1e3
+    inv = np.linalg.inv(A_lb)
+    crops = []
+    for r in mask_regions(prob, float(d.threshold), int(max_instances), int(d.min_pixels)):
+        x0, y0, x1, y1 = r["box"]
+        (sx0, sy0, _), (sx1, sy1, _) = inv @ [x0, y0, 1.0], inv @ [x1, y1, 1.0]
+        bbox = [sx0, sy0, sx1 - sx0, sy1 - sy0]
+        A = crop_affine(bbox, None, (crop_size, crop_size), "bbox", float(bbox_pad))
+        crops.append({"bbox": bbox, "A": A, "image": normalize_image(warp_image(rgb, A, (crop_size, crop_size))),
+                      "score": r["score"], "pixels": r["pixels"]})
+    return {"crops": crops, "seg_ms": seg_ms, "letterbox": A_lb}
+
+
+# ------------------------------------------------------------------------------------------ BOP splits
+
+
+def _load_targets(path) -> dict:
+    """``{(scene_id, im_id): {obj_id: inst_count}}`` from a BOP targets file."""
+    out: dict = {}
+    for e in bop_io.load_json(path):
+        key = (int(e["scene_id"]), int(e["im_id"]))
+        objs = out.setdefault(key, {})
+        objs[int(e["obj_id"])] = objs.get(int(e["obj_id"]), 0) + int(e.get("inst_count", 1))
+    return out
+
+
+def bop_images(root, split: str = "test", targets=None, frames=None, obj_ids=None,
+               min_visib_fract: float = 0.0) -> list[dict]:
+    """The images of a scenewise BOP split with their targets and (when the split has them) GT poses.
+
+    ``root`` a dataset folder (or one of its split folders, :func:`synthgen.bop_io.split_root`);
+    ``targets`` a BOP targets file (``test_targets_bop19.json``): only its images, with its
+    ``inst_count`` per object; without it every image with a ``scene_gt.json`` entry, one target per
+    GT instance whose ``visib_fract`` (``scene_gt_info.json``, when present) is above
+    ``min_visib_fract`` (or >= it when that is > 0). ``frames`` ``{scene_id: [im_id, ...]}`` keeps
+    only those frames (a list of scene ids: those scenes whole); ``obj_ids`` only those objects (the network's). No synthgen file is read,
+    except the aspect of each GT instance from ``synthgen_labels.json`` when a shard has one.
+
+    Returns ``[{"scene_id", "im_id", "rgb" (path), "K" (3, 3), "targets" {obj_id: n}, "gt": [{"gt_id",
+    "obj_id", "R", "t", "visib_fract", "aspect"}]}]`` sorted by scene and image.
+
+    Example: ``ims = bop_images("/data/lmo", "test", targets="/data/lmo/test_targets_bop19.json")``.
+    """
+    root, split = split_root(Path(root), split)
+    folder = Path(root) / split
+    if not folder.is_dir():
+        raise FileNotFoundError(f"no split folder {folder}")
+    wanted = _load_targets(targets) if targets else None
+    keep_objs = None if obj_ids is None else {int(o) for o in obj_ids}
+    scenes = sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
+    if frames is not None:
+        frames = ({int(s): {int(i) for i in ims} for s, ims in frames.items()} if isinstance(frames, Mapping)
+                  else {int(s): None for s in frames})
+        missing = sorted(set(frames) - set(scenes))
+        if missing:
+            raise FileNotFoundError(f"scene(s) {missing} not found in {folder}")
+        scenes = [s for s in scenes if s in frames]
+    if wanted is not None:
+        scenes = [s for s in scenes if any(k[0] == s for k in wanted)]
+    out = []
+    for sid in scenes:
+        shard = bop_io.shard_dir(root, split, sid)
+        cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
+        gt_path, info_path = bop_io.scene_gt_path(shard), bop_io.scene_gt_info_path(shard)
+        scene_gt = bop_io.load_json(gt_path, keys_to_int=True) if gt_path.is_file() else {}
+        gt_info = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
+        labels_path = shard / LABELS_FILE
+        labels = bop_io.load_json(labels_path, keys_to_int=True) if labels_path.is_file() else {}
+        rgb_files = {int(p.stem): p for p in (shard / "rgb").iterdir()
+                     if p.stem.isdigit() and p.suffix.lower() in (".png", ".jpg", ".jpeg")} if (shard / "rgb").is_dir() else {}
+        im_ids = sorted(set(cams) & set(rgb_files))
+        if frames is not None and frames[sid] is not None:
+            im_ids = [i for i in im_ids if i in frames[sid]]
+        for im_id in im_ids:
+            aspects = {int(inst.get("gt_id", k)): int(inst["aspect"]) if inst.get("aspect") is not None else -1
+                       for k, inst in enumerate((labels.get(im_id) or {}).get("instances", []) or [])}
+            gts = []
+            for gt_id, g in enumerate(scene_gt.get(im_id, [])):
+                infos = gt_info.get(im_id, [])
+                visib = float(infos[gt_id].get("visib_fract", 1.0)) if gt_id < len(infos) else 1.0
+                gts.append({"gt_id": gt_id, "obj_id": int(g["obj_id"]), "visib_fract": visib,
+                            "R": np.asarray(g["cam_R_m2c"], np.float64).reshape(3, 3),
+                            "t": np.asarray(g["cam_t_m2c"], np.float64).reshape(3), "aspect": aspects.get(gt_id, -1)})
+            if keep_objs is not None:
+                gts = [g for g in gts if g["obj_id"] in keep_objs]
+            if wanted is not None:
+                if (sid, im_id) not in wanted:
+                    continue
+                tg = {o: n for o, n in wanted[(sid, im_id)].items() if keep_objs is None or o in keep_objs}
+            else:
+                if gt_path.is_file() is False:
+                    raise FileNotFoundError(f"{gt_path} missing: without GT give the targets file (eval.targets=PATH)")
+                tg = {}
+                for g in gts:
+                    v = g["visib_fract"]
+                    if (v >= min_visib_fract if min_visib_fract > 0 else v > 0):
+                        tg[g["obj_id"]] = tg.get(g["obj_id"], 0) + 1
+            if not tg:
+                continue
+            out.append({"scene_id": sid, "im_id": im_id, "rgb": str(rgb_files[im_id]),
+                        "K": np.asarray(cams[im_id]["cam_K"], np.float64).reshape(3, 3), "targets": tg, "gt": gts})
+    if not out:
+        raise ValueError(f"no images with targets in {folder} (targets {targets}, obj_ids {obj_ids})")
+    return out
+
+
+def infer_images(images: list[dict], segment: Callable[[torch.Tensor, int], np.ndarray],
+                 estimate: Callable[[dict, int, int], dict], crop_size: int, bbox_pad: float,
+                 detect: Optional[DetectConfig] = None, show_progress: bool = False) -> dict:
+    """Detector-free estimates for every target of ``images`` (:func:`bop_images`).
+
+    Per image and target object: :func:`detect_crops` with ``segment(x, obj_id)`` (up to the
+    target's ``inst_count`` crops), then ``estimate(crop, obj_id, seed)`` on each crop, where
+    ``crop`` is :func:`detect_crops`'s crop dict plus ``"K"`` = ``A @ K``. ``estimate`` returns a
+    dict with ``R``, ``t`` (None: no pose) and ``score``, plus anything to keep (e.g. timings).
+    Returns ``{"estimates": [...], "images": [...]}``: one dict per estimate with ``scene_id``,
+    ``im_id``, ``obj_id``, ``R_est``, ``t_est``, ``score``, ``bbox``, ``det_score``, ``time`` (the
+    image's wall time in seconds, the same on all its estimates, as BOP wants) and the estimator's
+    keys; one per image with ``scene_id``, ``im_id``, ``seg_ms`` (its full-image passes), ``time``
+    and ``n_found``.
+
+    Example: ``ests = infer_images(bop_images(d, "test"), seg, est, 128, 1.3)["estimates"]``.
+    """
+    from .common import progress
+
+    out, per_image = [], []
+    it = progress(images, "eval", leave=False) if show_progress else images
+    for n_im, im in enumerate(it):
+        t0 = time.perf_counter()
+        rgb = bop_io.load_rgb(im["rgb"])
+        mine, seg_ms = [], 0.0
+        for obj_id, n in sorted(im["targets"].items()):
+            found = detect_crops(rgb, lambda x, o=obj_id: segment(x, o), crop_size, bbox_pad, detect, int(n))
+            seg_ms += found["seg_ms"]
+            for k, crop in enumerate(found["crops"]):
+                crop = {**crop, "K": crop["A"] @ im["K"]}
+                est = dict(estimate(crop, int(obj_id), n_im * 1000 + k))
+                R, t = est.pop("R", None), est.pop("t", None)
+                mine.append({**est, "scene_id": im["scene_id"], "im_id": im["im_id"], "obj_id": int(obj_id),
+                             "R_est": R, "t_est": t, "score": float(est.get("score", 1.0)), "bbox": crop["bbox"],
+                             "det_score": crop["score"]})
+        wall = time.perf_counter() - t0
+        for e in mine:
+            e["time"] = wall
+        out.extend(mine)
+        per_image.append({"scene_id": im["scene_id"], "im_id": im["im_id"], "seg_ms": seg_ms, "time": wall,
+                          "n_found": len(mine)})
+    return {"estimates": out, "images": per_image}
+
+
+def match_estimates(images: list[dict], estimates: list[dict]) -> list[dict]:
+    """One metrics record per GT target instance of ``images``, paired with at most one estimate.
+
+    Within an image and object, GT instances and estimates are paired greedily by translation
+    distance (closest first); a GT instance without an estimate gets ``R_est = t_est = None`` (a
+    miss for :func:`synthgen.metrics.evaluate_poses`). Only GT instances that are targets count
+    (``bop_images``' visibility rule); estimates left over are not scored. Each record carries the
+    estimate's keys plus ``R_gt``, ``t_gt``, ``K``, ``gt_id``, ``aspect_gt`` and ``matched``.
+
+    Example: ``ev = evaluate_poses(match_estimates(ims, ests), models)``.
+    """
+    by_key: dict = {}
+    for e in estimates:
+        by_key.setdefault((e["scene_id"], e["im_id"], e["obj_id"]), []).append(e)
+    out = []
+    for im in images:
+        for obj_id, n in sorted(im["targets"].items()):
+            gts = [g for g in im["gt"] if g["obj_id"] == obj_id]
+            if not gts:
+                continue
+            ests = [e for e in by_key.get((im["scene_id"], im["im_id"], obj_id), []) if e["R_est"] is not None]
+            if len(gts) > 1:  # more GT than targets: the most visible ones are the targets
+                gts = sorted(gts, key=lambda g: -g["visib_fract"])[:max(int(n), 1)]
+            pairs = sorted((float(np.linalg.norm(np.asarray(e["t_est"]) - g["t"])), gi, ei)
+                           for gi, g in enumerate(gts) for ei, e in enumerate(ests))
+            used_g, used_e, match = set(), set(), {}
+            for _, gi, ei in pairs:
+                if gi not in used_g and ei not in used_e:
+                    used_g.add(gi)
+                    used_e.add(ei)
+                    match[gi] = ests[ei]
+            for gi, g in enumerate(gts):
+                e = match.get(gi, {"R_est": None, "t_est": None, "score": 0.0, "time": None})
+                out.append({**e, "scene_id": im["scene_id"], "im_id": im["im_id"], "obj_id": obj_id,
+                            "R_gt": g["R"], "t_gt": g["t"], "K": im["K"], "gt_id": g["gt_id"],
+                            "aspect_gt": g["aspect"], "matched": gi in match})
+    return out
+
+
+# ------------------------------------------------------------------------------------ object models
+
+
+def object_models(dataset, obj_ids, n_points: int = 1000) -> dict:
+    """What evaluation needs of each object, checkpoint-safe: ``{obj_id: {"diameter", "symmetries_discrete",
+    "symmetries_continuous", "points" (n, 3) float32 tensor}}`` from a :class:`trainers.data.BopShards`-like
+    ``dataset`` (``models_info`` and ``model_points``).
+
+    Example: ``state["objects"] = object_models(ds, [1, 5])``.
+    """
+    out = {}
+    for o in obj_ids:
+        info = dataset.models_info.get(int(o), {})
+        out[int(o)] = {"diameter": float(info["diameter"]),
+                       "symmetries_discrete": [list(map(float, np.ravel(s))) for s in info.get("symmetries_discrete", [])],
+                       "symmetries_continuous": [{"axis": list(map(float, s["axis"])), "offset": list(map(float, s.get("offset", [0, 0, 0])))}
+                                                 for s in info.get("symmetries_continuous", [])],
+                       "points": torch.from_numpy(np.asarray(dataset.model_points(int(o), int(n_points)), np.float32))}
+    return out
+
+
+def metric_models(objects: dict) -> dict:
+    """:func:`object_models`' entries → :func:`synthgen.metrics.evaluate_poses` models ``{obj_id: {"pts", "diameter",
+    "symmetric", "syms"}}`` (symmetries discretised as for MSSD).
+
+    Example: ``models = metric_models(state["objects"])``.
+    """
+    from synthgen.metrics import symmetry_transformations
+
+    out = {}
+    for o, e in objects.items():
+        info = {"diameter": e["diameter"], "symmetries_discrete": e["symmetries_discrete"],
+                "symmetries_continuous": e["symmetries_continuous"]}
+        out[int(o)] = {"pts": np.asarray(e["points"], np.float64), "diameter": float(e["diameter"]),
+                       "symmetric": bool(e["symmetries_discrete"] or e["symmetries_continuous"]),
+                       "syms": symmetry_transformations(info)}
+    return out
+
+
+def bop_results_name(method: str, root, split: str, crops: str) -> str:
+    """BOP results file name ``METHOD-CROPS_DATASET-SPLIT.csv`` that bop_toolkit parses (no ``_`` inside a part).
+
+    Example: ``bop_results_name("aspectkeypoints", "/data/lm", "test", "detected")  # 'aspectkeypoints-detected_lm-test.csv'``.
+    """
+    def part(s):
+        return _re.sub(r"[^A-Za-z0-9]+", "-", str(s)).strip("-") or "x"
+
+    dataset = Path(split_root(Path(root), split)[0]).resolve().name
+    return f"{part(method)}-{part(crops)}_{part(dataset)}-{part(split)}.csv"
