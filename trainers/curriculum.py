@@ -102,6 +102,8 @@ from .common import (
 )
 from .data import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px,
                    symmetric_keypoints_2d)
+from .inference import (CROPS, DetectConfig, bop_images, bop_results_name, crops_note, infer_images, match_estimates,
+                        metric_models, object_models)
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -287,6 +289,15 @@ class TrainSection:
 
 
 @dataclass
+class EvalSection:
+    """Crops of the evaluation and the BOP split it reads. Example: ``eval.crops=gt_oracle eval.split=test``."""
+
+    crops: str = _h("detected", "detected (from detector=PATH's segmentation, no GT) or gt_oracle (GT box: a perfect detector)")
+    split: str = _h("", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed)")
+    targets: str = _h("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
+
+
+@dataclass
 class CurriculumConfig:
     """Curriculum training of a MobileNetV2 keypoint regressor (thesis ch. 5); 'eval' evaluates a checkpoint."""
 
@@ -316,6 +327,9 @@ class CurriculumConfig:
     hard: HardConfig = field(default_factory=HardConfig)
     pnp: PnpConfig = field(default_factory=PnpConfig)
     train: TrainSection = field(default_factory=TrainSection)
+    detector: str = _h("", "eval.crops=detected: an aspect_keypoints checkpoint whose segmentation head finds the object")
+    eval: EvalSection = field(default_factory=lambda: EvalSection())
+    detect: DetectConfig = field(default_factory=DetectConfig)
 
 
 # ============================================================================================ model
@@ -1165,6 +1179,13 @@ def check_config(cfg) -> None:
             raise ValueError(f"{key} must be one of {list(allowed)}, got {value!r}")
     if int(cfg.image_size) < 32:
         raise ValueError(f"image_size must be >= 32, got {cfg.image_size}")
+    if cfg.eval.crops not in CROPS:
+        raise ValueError(f"eval.crops must be one of {list(CROPS)}, got {cfg.eval.crops!r}")
+    if cfg.eval.crops == "detected" and not cfg.detector:
+        raise ValueError("eval.crops=detected needs detector=PATH (an aspect_keypoints checkpoint whose segmentation "
+                         "finds the object without GT), or name the oracle: eval.crops=gt_oracle")
+    if cfg.detector and not Path(cfg.detector).is_file():
+        raise ValueError(f"detector not found: {cfg.detector}")
     for ch in curriculum_plan(cfg):
         c = ch.cfg
         batch_layout(int(c.batch_size), float(c.ch1_fraction), float(c.mask_fraction), float(c.saliency_fraction),
@@ -1217,6 +1238,9 @@ def train(cfg) -> dict:
         set().union(*(s.obj_ids() for s in (src1, src2, held1, held2) if s is not None)))
     n_kp = int(src1[0]["keypoints_2d"].shape[0])
     model = KeypointRegressor(obj_ids, n_kp, float(cfg.model.width_mult), float(cfg.model.dropout))
+    # What evaluation on any BOP split needs, stored in every checkpoint: object models and keypoints.
+    objects = {o: object_models(src1._first_with(o), [o])[o] for o in obj_ids}
+    keypoints = {o: torch.from_numpy(src1._first_with(o).keypoints_3d(o)) for o in obj_ids}
     syms = src1.symmetry_tensor(obj_ids).to(device)
     if cfg.model.pretrained:
         missing, _ = load_torchvision_weights(model.backbone, cfg.model.pretrained)
@@ -1335,14 +1359,16 @@ def train(cfg) -> dict:
                if "val_median_re_deg" in row else "") + f" ({row['seconds']:.1f} s)")
         ckpt.save({"model": model.state_dict(), "optim": optimizer.state_dict(), "chapter": ch.name,
                    "chapter_epoch": ce, "curriculum": str(cfg.curriculum), "model_meta": _model_meta(model, cfg),
-                   "plan": [(p.name, p.start, p.epochs) for p in plan],
+                   "plan": [(p.name, p.start, p.epochs) for p in plan], "objects": objects, "keypoints": keypoints,
                    "config": OmegaConf.to_container(cfg, resolve=True)}, epoch)
     if val_source is None:
         log("no held-out shards (holdout=0): skipping the final evaluation")
         return {}
-    return _evaluate_model(model, cfg, device, out, [s for s in (held1, held2) if s is not None],
+    held = [s for s in (held1, held2) if s is not None]
+    image_sets = [(d.roots[0], d.splits[0], _frames_of(d)) for s in held for d in s.datasets]
+    return _evaluate_model(model, cfg, device, out, held,
                            {"checkpoint": str(ckpt.last_path), "epoch": total - 1, "curriculum": str(cfg.curriculum),
-                            "heldout_shards": dict(h1, **h2)}, log)
+                            "heldout_shards": dict(h1, **h2)}, log, objects, keypoints, image_sets)
 
 
 def _json_safe(v):
@@ -1357,27 +1383,94 @@ def _json_safe(v):
     return v
 
 
-def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, log) -> dict:
+def _frames_of(ds: BopShards) -> dict:
+    """``{scene_id: [im_id, ...]}`` of a dataset's annotations (the frames it selected)."""
+    out: dict = {}
+    for r in ds.records:
+        out.setdefault(int(r["scene_id"]), set()).add(int(r["im_id"]))
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def _load_detector(path, device):
+    """The segmenter of an aspect_keypoints checkpoint (:func:`trainers.aspect_keypoints.make_segmenter`) and its meta."""
+    from . import aspect_keypoints as ak
+
+    state = load_checkpoint(path)
+    if not isinstance(state, dict) or "meta" not in state:
+        raise ValueError(f"detector {path} is not an aspect_keypoints checkpoint")
+    net = ak.build_model(state["meta"])
+    net.load_state_dict(state["model"])
+    net.to(device).eval()
+    return ak.make_segmenter(net, state["meta"]["tables"], device), state["meta"]
+
+
+def _make_estimator(model: KeypointRegressor, keypoints: dict, pnp, device):
+    """``estimate(crop, obj_id, seed)`` for :func:`trainers.inference.infer_images`: regress, then EPnP with the crop's K."""
+    model.eval()
+
+    @torch.no_grad()
+    def estimate(crop: dict, obj_id: int, seed: int) -> dict:
+        x = crop["image"][None].to(device)
+        S = x.shape[-1]
+        px = normalized_to_pixels(model(x, model.slots([obj_id]).to(device)).float().cpu(), S, S)
+        kp3d = torch.as_tensor(np.asarray(keypoints[int(obj_id)], np.float64))[None]
+        pose = poses_from_keypoints(px, kp3d, torch.as_tensor(crop["K"])[None], str(pnp.method), bool(pnp.ransac),
+                                    float(pnp.reprojection_error), int(pnp.iterations), seed)[0]
+        return {"R": None if pose is None else pose[0], "t": None if pose is None else pose[1],
+                "score": 0.0 if pose is None else 1.0}
+
+    return estimate
+
+
+def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, log, objects: dict | None = None,
+                    keypoints: dict | None = None, image_sets: list | None = None) -> dict:
+    """Final / eval-mode evaluation with ``cfg.eval.crops``: GT-box crops of ``sources`` (``gt_oracle``) or
+    crops found by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]``."""
     t0 = time.perf_counter()
-    preds, src_all = [], Source([d for s in sources for d in s.datasets])
-    preds = _predict(model, src_all, range(len(src_all)), device, int(cfg.train.eval_batch_size), int(cfg.workers),
-                     cfg.pnp, desc="eval", show=bool(cfg.train.progress))
-    unknown = sum(1 for p in preds if not p["known"])
-    if unknown:
-        log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
-    models: dict = {}
-    summary = _summarise(preds, src_all, models)
-    recs = _records(preds, src_all)
-    csv_path = write_bop_results_csv(out / "results_bop.csv", recs)
+    crops = str(cfg.eval.crops)
+    if crops == "detected":
+        if not objects or not keypoints:
+            raise ValueError("this checkpoint stores no object models / keypoints (trained before detector-free "
+                             "eval): use eval.crops=gt_oracle or retrain")
+        segment, det_meta = _load_detector(cfg.detector, device)
+        detect = DetectConfig(**{**OmegaConf.to_container(cfg.detect, resolve=True)})
+        detect.size = int(detect.size) or int(det_meta["image_size"])  # the detector's own input size
+        estimate = _make_estimator(model, keypoints, cfg.pnp, device)
+        estimates, recs = [], []
+        for root, split, frames in image_sets:
+            ims = bop_images(root, split, targets=str(cfg.eval.targets) or None, frames=frames, obj_ids=model.obj_ids)
+            res = infer_images(ims, segment, estimate, int(cfg.image_size), float(cfg.bbox_pad), detect,
+                               show_progress=bool(cfg.train.progress))
+            estimates += res["estimates"]
+            recs += match_estimates(ims, res["estimates"])
+        models = metric_models(objects)
+        summary = evaluate_poses(recs, models) if recs else {"overall": {"n": 0}, "object_average": {},
+                                                             "per_object": {}}
+        first = image_sets[0]
+    else:
+        src_all = Source([d for s in sources for d in s.datasets])
+        preds = _predict(model, src_all, range(len(src_all)), device, int(cfg.train.eval_batch_size),
+                         int(cfg.workers), cfg.pnp, desc="eval", show=bool(cfg.train.progress))
+        unknown = sum(1 for p in preds if not p["known"])
+        if unknown:
+            log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
+        models: dict = metric_models(objects) if objects else {}
+        summary = _summarise(preds, src_all, models)
+        estimates = recs = _records(preds, src_all)
+        first = (src_all.datasets[0].roots[0], src_all.datasets[0].splits[0], None)
+    csv_path = write_bop_results_csv(out / bop_results_name("curriculum", first[0], first[1], crops), estimates)
     o = summary["overall"]
-    result = {**info, "n": o["n"], "add_s_0.05": o["add_s_0.05"], "add_s_0.10": o["add_s_0.10"],
+    o = {"add_s_0.05": float("nan"), "add_s_0.10": float("nan"), "add_s_0.15": float("nan"), "proj_5px": float("nan"),
+         "cm5_deg5": float("nan"), "median_re_deg": float("nan"), "median_te_mm": float("nan"),
+         "mean_add_s_mm": float("nan"), "n_missing": 0, **o}
+    result = {**info, "crops": crops, "n": o["n"], "add_s_0.05": o["add_s_0.05"], "add_s_0.10": o["add_s_0.10"],
               "add_s_0.15": o["add_s_0.15"], "proj_5px": o["proj_5px"], "cm5_deg5": o["cm5_deg5"],
               "median_re_deg": o["median_re_deg"], "median_te_mm": o["median_te_mm"],
               "mean_add_s_mm": o["mean_add_s_mm"], "n_missing": o["n_missing"], "mean_time_s": o.get("mean_time_s"),
               "object_average": summary["object_average"], "per_object": summary["per_object"],
               "results_csv": str(csv_path), "seconds": time.perf_counter() - t0}
     (out / "eval_summary.json").write_text(json.dumps(_json_safe(result), indent=2) + "\n")
-    line = (f"curriculum eval: {o['n']} held-out instances, ADD(-S)<0.1d {100 * o['add_s_0.10']:.1f}%, "
+    line = (f"curriculum eval ({crops_note(crops)}): {o['n']} instances, {len(estimates)} estimates, ADD(-S)<0.1d {100 * o['add_s_0.10']:.1f}%, "
             f"2D proj<5px {100 * o['proj_5px']:.1f}%, median re {o['median_re_deg']:.2f} deg, "
             f"te {o['median_te_mm']:.1f} mm -> {csv_path}")
     log(line)
@@ -1387,7 +1480,11 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
 def evaluate(cfg) -> dict:
     """``eval`` sub-mode: evaluate ``cfg.checkpoint`` on the held-out shards of ``data`` / ``data_ch2``.
 
-    ``eval_all_shards=true`` evaluates every shard instead (a separate test set).
+    ``eval_all_shards=true`` evaluates every shard instead (a separate test set); ``eval.split=test``
+    evaluates every image of that BOP split (with ``eval.targets``: the targets file's instances),
+    which needs no synthgen file (keypoints and object models come from the checkpoint). Crops:
+    ``eval.crops=detected`` (default: found by ``detector=PATH``, an aspect_keypoints checkpoint) or
+    ``gt_oracle`` (GT boxes, named as such in every output).
 
     Model settings (objects, width, image size, crop, keypoint set) come from the checkpoint.
     Writes ``results_bop.csv`` and ``eval_summary.json`` into ``out`` (default: the checkpoint's
@@ -1419,6 +1516,17 @@ def evaluate(cfg) -> dict:
     model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
     model.load_state_dict(state["model"])
     model.to(device)
+    check_config(cfg)
+    info = {"checkpoint": str(path), "epoch": state.get("epoch"), "chapter": state.get("chapter"),
+            "curriculum": state.get("curriculum")}
+    objects, keypoints = state.get("objects"), state.get("keypoints")
+    if cfg.eval.split:  # a whole BOP split (e.g. test): no synthgen file is read in detected mode
+        if cfg.eval.crops != "detected":
+            raise ValueError("eval.split reads BOP splits without synthgen labels: it needs eval.crops=detected")
+        image_sets = [(root, str(cfg.eval.split), None) for roots in (_roots(cfg.data), _roots(cfg.data_ch2))
+                      for root in roots]
+        return _evaluate_model(model, cfg, device, out, [], {**info, "split": str(cfg.eval.split)}, log, objects,
+                               keypoints, image_sets)
     which = "all" if cfg.eval_all_shards else "heldout"
     sources, shards = [], {}
     for roots in (_roots(cfg.data), _roots(cfg.data_ch2)):
@@ -1430,9 +1538,9 @@ def evaluate(cfg) -> dict:
     if not sources:
         print("error: no shards to evaluate (holdout=0? use eval_all_shards=true)", file=sys.stderr)
         raise SystemExit(2)
-    return _evaluate_model(model, cfg, device, out, sources,
-                           {"checkpoint": str(path), "epoch": state.get("epoch"), "chapter": state.get("chapter"),
-                            "curriculum": state.get("curriculum"), "shards": shards}, log)
+    image_sets = [(d.roots[0], d.splits[0], _frames_of(d)) for src in sources for d in src.datasets]
+    return _evaluate_model(model, cfg, device, out, sources, {**info, "shards": shards}, log, objects, keypoints,
+                           image_sets)
 
 
 def main(argv=None) -> int:
