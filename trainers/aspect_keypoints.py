@@ -64,8 +64,11 @@ jitter, random geometric occluders of random colour, sized as fractions of the i
 ``augment.occlusion_min_frac`` / ``occlusion_max_frac``: the thesis' 10-40 px at 224 px), checkpoints each epoch and resume
 (``out/checkpoints``), a per-epoch CSV log (``out/log.csv``), tqdm bars, CUDA when present. The last
 ``eval.holdout`` shard(s) are held out, with every frame of a pose group that reaches into them
-(:func:`trainers.common.split_frames`); the final evaluation
-writes ``out/results_bop.csv`` (BOP format), ``out/eval_instances.csv`` and ``out/summary.json``:
+(:func:`trainers.common.split_frames`); the final evaluation and ``eval`` find the crops without GT
+by default (``eval.crops=detected``, :mod:`trainers.inference`: the segmentation head on the letterboxed full
+image, a crop at ``bbox_pad`` around the largest mask component, then the steps above; ``eval.crops=gt_oracle``
+crops at the GT box, a perfect detector; ``eval.split=test eval.targets=FILE`` reads any BOP split) and
+write ``out/aspectkeypoints-CROPS_DATASET-SPLIT.csv`` (BOP format), ``out/eval_instances.csv`` and ``out/summary.json``:
 ADD(-S) accuracy at 0.05/0.10/0.15 of the diameter (Table 4.4), 2D projection < 5 px (in the
 original image), median errors, aspect classification accuracy and the per-image runtime split
 network / voting / PnP in ms (§4.8.2), and prints a one-line summary.

@@ -63,8 +63,10 @@ Output in ``out`` (default ``runs/curriculum``): ``checkpoints/`` (``last.pt`` +
 re-running the same command resumes, chapter included), ``log.csv`` (epoch, chapter,
 chapter_epoch, lr, lr_end, loss, held-out median re/te and ADD(-S)), ``train.log``, and after the
 last epoch the evaluation on the held-out shard(s) of every root (``common.split_frames``, the last
-``holdout`` shards plus every frame of a pose group that reaches into them; crops from the GT ``bbox_obj``, i.e. a perfect detector): ``results_bop.csv``
-(BOP results format), ``eval_summary.json`` (ADD(-S) at 0.05/0.1/0.15 d, 2D projection < 5 px in
+``holdout`` shards plus every frame of a pose group that reaches into them), with crops found without GT by
+default (``eval.crops=detected``: the segmentation head of the aspect_keypoints checkpoint ``detector=PATH`` on the
+full image, :mod:`trainers.inference`; ``eval.crops=gt_oracle`` crops at the GT ``bbox_obj``, a perfect detector):
+``curriculum-CROPS_DATASET-SPLIT.csv`` (BOP results format), ``eval_summary.json`` (with ``crops``) (ADD(-S) at 0.05/0.1/0.15 d, 2D projection < 5 px in
 the original image, 5cm5deg, median errors, per object) and one summary line on stdout.
 """
 
