@@ -10,7 +10,8 @@ first frame, with Cycles' first scene sync, is printed apart). The reference is 
 and cached: ``--ref-samples`` spp, no denoising, no adaptive sampling, generous light transport (8 bounces
 of every kind, caustics, light tree), restricted to the targets' box (Cycles samples a pixel the same way
 inside a render border, so the reference costs the box, not the frame). PSNR is computed on the annotated
-targets' pixels (object-index pass), after the frame's exposure, in display sRGB in [0, 1].
+targets' opaque pixels (object-index pass, alpha ~1), after the frame's exposure, in display sRGB in [0, 1]
+(BlenderProc's side, ``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels).
 """
 
 from __future__ import annotations
@@ -51,6 +52,14 @@ def psnr(test: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> float:
     """PSNR (dB) of two images in [0, 1] over the ``mask`` pixels. Example: ``psnr(a, b, index > 0)``."""
     mse = float(np.mean((test[mask] - reference[mask]) ** 2))
     return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+
+
+def target_pixels(rgba: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """Opaque pixels of annotated targets (object index > 0, alpha ~1: edge pixels blend with the film).
+
+    Example: ``mask = target_pixels(rgba, index)``.
+    """
+    return (np.rint(index) > 0) & (rgba[..., 3] >= 0.999)
 
 
 def display(rgba: np.ndarray, exposure: float) -> np.ndarray:
@@ -149,7 +158,7 @@ def main() -> int:
             refs = references(recipe, frames, args.width, args.ref_samples, args.common.split())
             scores = []
             for frame, (ref, ref_index) in zip(frames, refs):
-                mask = (np.rint(frame["index"]) > 0) & (np.rint(ref_index) > 0)
+                mask = target_pixels(frame["rgba"], frame["index"]) & target_pixels(ref, ref_index)
                 scores.append(psnr(display(frame["rgba"], frame["exposure"]), display(ref, frame["exposure"]), mask))
             seconds = [f["seconds"] for f in frames]
             steady = seconds[1:] or seconds

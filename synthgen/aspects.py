@@ -30,7 +30,7 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .cli_args import ArgError, OneLineParser
+from .cli_args import OneLineParser
 from .geometry import look_at_rotation
 
 __all__ = [
@@ -1268,13 +1268,9 @@ def main(argv=None) -> int:
     p.add_argument("--views", type=int, default=2562, help="number of viewpoints (default 2562)")
     p.add_argument("--polyhedron", choices=("icosahedron", "hull"), default="icosahedron")
     p.add_argument("--unit", choices=tuple(_UNITS), default="mm", help="unit of the mesh file (default mm)")
-    try:
-        args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
-    except ArgError as e:
-        print(f"synthgen aspects: error: {e}", file=sys.stderr)
-        return 2
-    except SystemExit as e:  # --help
-        return int(e.code or 0)
+    args = p.parse_or_exit_code(argv, "aspects")
+    if isinstance(args, int):
+        return args
     mesh_path = Path(args.mesh)
     problems = []
     if not mesh_path.is_file():
@@ -1286,15 +1282,15 @@ def main(argv=None) -> int:
     if args.views < max(1, args.aspects):
         problems.append(f"--views must be >= --aspects (got {args.views})")
     if problems:
-        print(f"synthgen aspects: error: {problems[0]}", file=sys.stderr)
+        print(f"synthgen: error: aspects: {problems[0]}", file=sys.stderr)
         return 2
     try:
         V, F, colors = load_mesh_mm(mesh_path, args.unit)
     except Exception as e:  # unreadable mesh
-        print(f"synthgen aspects: error: cannot load {mesh_path}: {e}".replace("\n", " "), file=sys.stderr)
+        print(f"synthgen: error: aspects: cannot load {mesh_path}: {e}".replace("\n", " "), file=sys.stderr)
         return 2
     if len(V) == 0 or len(F) == 0:
-        print(f"synthgen aspects: error: empty mesh: {mesh_path}", file=sys.stderr)
+        print(f"synthgen: error: aspects: empty mesh: {mesh_path}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else mesh_path.parent / f"{mesh_path.stem}_aspects"
     out.mkdir(parents=True, exist_ok=True)

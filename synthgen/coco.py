@@ -32,7 +32,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from . import __version__, bop_io
-from .cli_args import ArgError, OneLineParser
+from .cli_args import OneLineParser
 from .models import model_names
 from .shards import declared_splits
 from .wds import list_samples, rgb_file, rle_encode
@@ -155,13 +155,9 @@ def main(argv=None) -> int:
     parser.add_argument("dataset", metavar="DIR")
     parser.add_argument("out", metavar="OUT.json")
     parser.add_argument("--split", default=None, help="split folder (default: the dataset's first split)")
-    try:
-        args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
-    except ArgError as exc:
-        print(f"synthgen: error: export-coco: {exc}", file=sys.stderr)
-        return 2
+    args = parser.parse_or_exit_code(argv, "export-coco")
+    if isinstance(args, int):
+        return args
     try:
         split = args.split or declared_splits(args.dataset)[0]
         summary = export_coco(args.dataset, args.out, split=split)

@@ -268,7 +268,9 @@ class RenderConfig:
     max 3); ``caustics`` keeps reflective/refractive caustics; ``filter_glossy`` blurs glossy paths after a
     diffuse bounce (Cycles' default 1, less noise); ``light_tree`` is Cycles' many-light sampling (helps rooms full of lamps,
     costs a little with a handful of lights); ``adaptive_min_samples`` (0: Cycles' automatic choice) before
-    adaptive sampling may stop a pixel; ``denoise_guides`` feeds OIDN the albedo and normal passes."""
+    adaptive sampling may stop a pixel; ``denoise_guides`` feeds OIDN the albedo and normal passes; ``path_guiding``: Cycles' learnt path
+    guiding (CPU only), fewer samples for the same noise where indirect light dominates (interiors); ``clamp_indirect``: the
+    largest value an indirect sample may add (Cycles' default 10; lower removes fireflies at a small bias)."""
 
     engine: str = "cycles"
     device: str = "cpu"
@@ -291,6 +293,8 @@ class RenderConfig:
     light_tree: bool = True
     adaptive_min_samples: int = 0
     denoise_guides: bool = True
+    path_guiding: bool = False
+    clamp_indirect: float = 10.0
     threads: int = 0
     recycle_after: int = 500
 
@@ -558,7 +562,7 @@ def check_values(cfg: DictConfig) -> None:
         _require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
     for key in ("seed", "render.recycle_after", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
                 "render.max_bounces", "render.diffuse_bounces", "render.glossy_bounces", "render.transmission_bounces",
-                "render.transparent_bounces", "render.adaptive_min_samples", "render.filter_glossy", "lights.count_min", "views.lookat_jitter_mm",
+                "render.transparent_bounces", "render.adaptive_min_samples", "render.filter_glossy", "render.clamp_indirect", "lights.count_min", "views.lookat_jitter_mm",
                 "lights.energy_min", "lights.ambient_min", "render.adaptive_threshold"):
         _require(OmegaConf.select(cfg, key) >= 0, key, "must be >= 0")
     for key in ("camera.fx", "camera.fy", "views.r_min", "output.depth_scale", "lights.distance_min"):

@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .cli_args import ArgError, OneLineParser
+from .cli_args import OneLineParser
 from . import bop_io
 from .geometry import project_points
 from .wds import list_samples
@@ -718,13 +718,9 @@ def main(argv=None) -> int:
                         help="split folder (default: the dataset's first split, usually train_pbr)")
     parser.add_argument("--keypoints", default=None, metavar="SET",
                         help="sidecar keypoint set to draw (default: thesis when present)")
-    try:
-        args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
-    except ArgError as exc:
-        print(f"synthgen: error: inspect: {exc}", file=sys.stderr)
-        return 2
+    args = parser.parse_or_exit_code(argv, "inspect")
+    if isinstance(args, int):
+        return args
     try:
         split = args.split or declared_splits(args.dataset)[0]
         res = inspect_dataset(args.dataset, args.out, n_images=args.images, seed=args.seed, split=split,

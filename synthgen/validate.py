@@ -48,7 +48,7 @@ from .bop_io import (
     scene_gt_info_path,
     scene_gt_path,
 )
-from .cli_args import ArgError, OneLineParser
+from .cli_args import OneLineParser
 from .geometry import as_rotation
 from .geometry_check import MIN_PIXELS, check_geometry
 from .gt_info import EMPTY_BBOX, GT_INFO_KEYS, bbox_from_mask
@@ -450,13 +450,9 @@ def main(argv=None) -> int:
     ap.add_argument("--min-pixels", type=int, default=MIN_PIXELS,
                     help=f"--geometry holds instances of at least this many mask pixels to the limits "
                          f"(default {MIN_PIXELS})")
-    try:
-        args = ap.parse_args(sys.argv[1:] if argv is None else list(argv))
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
-    except ArgError as exc:
-        print(f"synthgen: error: validate: {exc}", file=sys.stderr)
-        return 2
+    args = ap.parse_or_exit_code(argv, "validate")
+    if isinstance(args, int):
+        return args
     problems, stats = [], {"shards": 0, "images": 0, "annotations": 0}
     for split in [args.split] if args.split else declared_splits(args.root):
         found, counts = _validate(args.root, split)

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from .bop_io import atomic_path
-from .cli_args import ArgError, OneLineParser
+from .cli_args import OneLineParser
 from . import bop_io
 from .shards import declared_splits
 
@@ -364,13 +364,9 @@ def main(argv=None) -> int:
     parser.add_argument("out", metavar="OUT")
     parser.add_argument("--split", default=None, help="split folder (default: the dataset's first split)")
     parser.add_argument("--per-shard", type=int, default=1000, dest="per_shard", metavar="N")
-    try:
-        args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
-    except ArgError as exc:
-        print(f"synthgen: error: export-wds: {exc}", file=sys.stderr)
-        return 2
+    args = parser.parse_or_exit_code(argv, "export-wds")
+    if isinstance(args, int):
+        return args
     try:
         split = args.split or declared_splits(args.dataset)[0]
         summary = export_wds(args.dataset, args.out, split=split, max_samples_per_shard=args.per_shard)

@@ -303,7 +303,7 @@ def test_main_errors(tmp_path, capsys):
     for bad in (["--aspects", "0"], ["--theta", "0"], ["--theta", "1.5"], ["--polyhedron", "cube"]):
         assert A.main(["--mesh", str(box)] + bad) == 2
         err = capsys.readouterr().err.strip()
-        assert err.startswith("synthgen aspects: error:") and err.count("\n") == 0
+        assert err.startswith("synthgen: error: aspects:") and err.count("\n") == 0
 
 
 def test_main_writes_outputs(tmp_path):

@@ -143,6 +143,8 @@ class BlenderScene:
         c.blur_glossy = r.filter_glossy
         c.use_light_tree = r.light_tree
         c.adaptive_min_samples = r.adaptive_min_samples
+        c.use_guiding = r.path_guiding and r.device == "cpu"
+        c.sample_clamp_indirect = r.clamp_indirect
         if r.denoise:
             c.denoising_input_passes = "RGB_ALBEDO_NORMAL" if r.denoise_guides else "RGB"
         sc.render.threads_mode = "FIXED"
