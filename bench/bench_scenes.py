@@ -45,6 +45,7 @@ def main() -> int:
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--samples", type=int, default=None, help="default: the recipe's own")
     ap.add_argument("--recipes", default=",".join(RECIPES))
+    ap.add_argument("overrides", nargs="*", help="recipe overrides key=value for every recipe")
     args = ap.parse_args()
     for name in args.recipes.split(","):
         recipe, extra = RECIPES[name]
@@ -55,7 +56,7 @@ def main() -> int:
                 f"splits.train_pbr.num_images={args.frames}", "splits.val.num_images=4", "splits.test.num_images=4"]
             samples = [f"render.samples={args.samples}"] if args.samples else []
             cfg = load_recipe(recipe, [f"out={tmp}/ds", f"num_images={args.frames}", *samples,
-                                       "progress=false", "labels.enabled=false", *size, *extra])
+                                       "progress=false", "labels.enabled=false", *size, *extra, *args.overrides])
             models = rescale_to_diameter(load_models(cfg.objects.source, obj_ids=cfg.objects.obj_ids), cfg.objects.diameter_mm)
             hulls = {m.obj_id: hull_vertices(m.vertices) for m in models}
             t0 = time.perf_counter()
@@ -65,7 +66,7 @@ def main() -> int:
                 job.planner.plan(i)
             t2 = time.perf_counter()
             summary = render_dataset(cfg)
-            print(f"{name}: environment {t1 - t0:.2f} s, planning {(t2 - t1) / args.frames:.3f} s/frame; "
+            print(f"{name} {' '.join(args.overrides)}: environment {t1 - t0:.2f} s, planning {(t2 - t1) / args.frames:.3f} s/frame; "
                   f"render {summary.images_rendered} images {args.width}px {cfg.render.samples} spp in {summary.seconds:.1f} s "
                   f"-> {summary.images_per_second:.2f} images/s, {summary.seconds / max(1, summary.images_rendered):.2f} "
                   f"s/image, peak worker RSS {summary.peak_worker_rss_mb:.0f} MiB", flush=True)

@@ -1,6 +1,8 @@
 # Physically plausible tabletop clutter (like BOP PBR): several LINEMOD-style targets and distractors
 # (other models, random primitives) dropped onto a textured table by Blender rigid-body simulation,
 # random light types and colours, material jitter. Targets may occlude each other and be truncated.
+# Light tree off and 2 glossy bounces: same PSNR against a 1024-spp reference, ~20 % less time with a
+# handful of lights (bench/bench_quality.py).
 extends: linemod
 name: clutter
 description: Several targets and distractors dropped onto a table with rigid-body physics, randomised lights and materials
@@ -11,5 +13,5 @@ lights: {count_min: 1, count_max: 4, types: [point, spot, area], energy_min: 15,
          size_min: 20, size_max: 400, ambient_min: 0.1, ambient_max: 0.5}
 materials: {hue_jitter: 0.03, saturation_jitter: 0.15, value_jitter: 0.15, roughness_min: 0.3, roughness_max: 0.9,
             specular_min: 0.2, specular_max: 0.8}
-render: {region: false, auto_exposure: true}
+render: {region: false, auto_exposure: true, light_tree: false, glossy_bounces: 2}
 output: {depth_scale: 0.25}
