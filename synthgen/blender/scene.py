@@ -31,6 +31,7 @@ from .physics import settle
 from .props import PropBuilder, object_scale
 
 MM = 0.001
+DEFAULT_LIGHT_RADIUS_M = 0.05
 GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
 
 
@@ -149,7 +150,10 @@ class BlenderScene:
             c.denoising_input_passes = "RGB_ALBEDO_NORMAL" if r.denoise_guides else "RGB"
         sc.render.threads_mode = "FIXED"
         sc.render.threads = max(1, threads)
-        sc.render.use_persistent_data = True
+        # Persistent data keeps the synced scene between frames; without the light tree, Cycles 5.0 then keeps
+        # a stale light distribution and a frame depends on what the worker rendered before it (measured:
+        # whole-frame differences vs a fresh worker), so that combination re-syncs every frame.
+        sc.render.use_persistent_data = r.light_tree
         sc.render.film_transparent = True
         sc.render.resolution_x = self.cfg.camera.width
         sc.render.resolution_y = self.cfg.camera.height
@@ -233,7 +237,7 @@ class BlenderScene:
 
     def _add_light(self, i):
         data = bpy.data.lights.new(f"synthgen_light_{i}", type="POINT")
-        data.shadow_soft_size = 0.05
+        data.shadow_soft_size = DEFAULT_LIGHT_RADIUS_M
         obj = bpy.data.objects.new(f"synthgen_light_{i}", data)
         self.scene.collection.objects.link(obj)
         obj.parent = self.root
@@ -257,8 +261,12 @@ class BlenderScene:
         light.hide_render = False
         data.energy = spec_light.energy
         data.color = spec_light.color
+        # Every size a light type keeps is set each frame: a pooled light that was a point light before
+        # would otherwise carry that radius into its area-light frames (frames would depend on history).
         if kind == "AREA":
+            data.shape = "SQUARE"
             data.size = spec_light.size * MM
+            data.shadow_soft_size = DEFAULT_LIGHT_RADIUS_M
         else:
             data.shadow_soft_size = spec_light.size * MM
 
