@@ -290,9 +290,27 @@ def split_root(path, split: str = "train_pbr") -> tuple[Path, str]:
     """
     path = Path(path)
     if not (path / split).is_dir() and (path.parent / "models").is_dir() and path.is_dir() and any(
-            p.is_dir() and p.name.isdigit() and len(p.name) == 6 for p in path.iterdir()):
+            is_shard_dir(p) for p in path.iterdir()):
         return path.parent, path.name
     return path, split
+
+
+def is_shard_dir(path) -> bool:
+    """Whether ``path`` is a scenewise shard folder: a directory named with 6 digits.
+
+    Example: ``is_shard_dir("out/lm/train_pbr/000000")  # True``.
+    """
+    path = Path(path)
+    return path.is_dir() and path.name.isdigit() and len(path.name) == 6
+
+
+def shard_ids(folder) -> list[int]:
+    """Shard ids of a split folder (its 6-digit sub-folders), ascending; [] when the folder is missing.
+
+    Example: ``shard_ids("out/lm/train_pbr")  # [0, 1]``.
+    """
+    folder = Path(folder)
+    return sorted(int(p.name) for p in folder.iterdir() if is_shard_dir(p)) if folder.is_dir() else []
 
 
 def shard_dir(root, split: str, shard_id: int) -> Path:

@@ -19,14 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from .bop_io import (camera_path, depth_path, load_depth, load_json, load_mask, mask_path, mask_visib_path,
-                     model_path, scene_camera_path, scene_gt_path)
+                     model_path, scene_camera_path, scene_gt_path, shard_dir, shard_ids)
 from .raster import rasterize
 
 MIN_PIXELS = 2000  # instances at least this large are held to the IoU / centroid limits
 MIN_IOU = 0.98
 MAX_CENTROID_PX = 0.3
 MAX_DEPTH_MM = 2.0  # median |rendered depth - raster depth| over the visible pixels
-SHARD_DIGITS = 6
 
 
 @dataclass
@@ -123,10 +122,6 @@ def check_instance(vertices, faces, K, R_m2c, t_m2c, mask: np.ndarray, depth_mm:
     return int(mask.sum()), iou, offset, dz
 
 
-def _shards(split_dir: Path) -> list[Path]:
-    return sorted(p for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit() and len(p.name) == SHARD_DIGITS)
-
-
 def check_geometry(root, split: str = "train_pbr", max_images: int | None = None) -> GeometryReport:
     """Check every instance of ``root/split`` against its GT pose and the dataset's ``models/``.
 
@@ -140,7 +135,7 @@ def check_geometry(root, split: str = "train_pbr", max_images: int | None = None
     depth_scale_default = float(load_json(camera_path(root)).get("depth_scale", 1.0))
     meshes: dict[int, tuple] = {}
     report = GeometryReport()
-    for shard in _shards(root / split):
+    for shard in (shard_dir(root, split, i) for i in shard_ids(root / split)):
         cams = load_json(scene_camera_path(shard), keys_to_int=True)
         gts = load_json(scene_gt_path(shard), keys_to_int=True)
         for im_id in sorted(gts)[:max_images]:

@@ -26,7 +26,7 @@ from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationE
 from tqdm.auto import tqdm
 
 from synthgen import bop_io
-from synthgen.bop_io import atomic_path, split_root
+from synthgen.bop_io import atomic_path, shard_ids, split_root
 
 from .configs import shipped_config, shipped_configs
 
@@ -493,7 +493,7 @@ def list_shards(root, split: str = "train_pbr") -> list[int]:
     folder = Path(root) / split
     if not folder.is_dir():
         raise FileNotFoundError(f"no {split} folder in {root}")
-    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and len(p.name) == 6)
+    return shard_ids(folder)
 
 
 def split_shards(root, holdout: int = 1, split: str = "train_pbr") -> tuple[list[int], list[int]]:

@@ -42,7 +42,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from synthgen import bop_io
-from synthgen.bop_io import split_root
+from synthgen.bop_io import shard_ids, split_root
 from synthgen.backgrounds import PhotoBackgrounds, paste_object, procedural_background
 from synthgen.keypoints import load_keypoints
 
@@ -298,12 +298,6 @@ def _warp_rgba(rgba: np.ndarray, A: np.ndarray, out_size) -> np.ndarray:
 # ------------------------------------------------------------------------------------------ dataset
 
 
-def _shard_ids(folder: Path) -> list[int]:
-    if not folder.is_dir():
-        return []
-    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit() and len(p.name) == 6)
-
-
 def _files_by_id(folder: Path, suffixes) -> dict[int, Path]:
     out = {}
     if folder.is_dir():
@@ -415,7 +409,7 @@ class BopShards(Dataset):
         wanted = None if shards is None else sorted({int(s) for s in shards})
         found_any = set()
         for ri, root in enumerate(self.roots):
-            available = _shard_ids(root / self.splits[ri])
+            available = shard_ids(root / self.splits[ri])
             use = available if wanted is None else [s for s in wanted if s in available]
             found_any.update(use)
             for sid in use:
