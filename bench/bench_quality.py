@@ -34,18 +34,13 @@ from synthgen.config import load_recipe  # noqa: E402
 from synthgen.models import load_models, rescale_to_diameter  # noqa: E402
 from synthgen.render import hull_vertices, split_jobs  # noqa: E402
 
+from bench_scenes import camera  # noqa: E402  (LINEMOD intrinsics scaled to a width: one home, bench_scenes)
+
 REFERENCE_MARGIN_PX = 4
 REFERENCE_TRANSPORT = ["render.max_bounces=8", "render.diffuse_bounces=8", "render.glossy_bounces=8",
                        "render.transmission_bounces=8", "render.caustics=true", "render.light_tree=true",
                        "render.denoise=false", "render.adaptive_threshold=0"]
 CACHE = Path(os.environ.get("SYNTHGEN_CACHE", Path.home() / ".cache" / "synthgen")) / "bench_quality"
-
-
-def camera(width: int) -> list[str]:
-    """LINEMOD intrinsics scaled to ``width`` (4:3 images)."""
-    s = width / 640.0
-    return [f"camera.width={width}", f"camera.height={int(width * 3 / 4)}", f"camera.fx={572.4114 * s}",
-            f"camera.fy={573.57043 * s}", f"camera.cx={325.2611 * s}", f"camera.cy={242.04899 * s}"]
 
 
 def psnr(test: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> float:

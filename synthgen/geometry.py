@@ -153,10 +153,13 @@ def blender_camera_intrinsics(K: np.ndarray, width: int, height: int) -> dict:
 def camera_anisotropy_matrix(cam_matrix_world: np.ndarray, y_scale: float) -> np.ndarray:
     """World-space 4x4 transform that stretches the scene by ``y_scale`` along the camera's y axis.
 
-    Parent every scene object (not the camera) to an empty with this matrix to render ``fy != fx``
-    with square pixels; see :func:`blender_camera_intrinsics`. Identity when ``y_scale == 1``.
+    Every scene object (not the camera) must be rendered under this matrix to get ``fy != fx`` with
+    square pixels; see :func:`blender_camera_intrinsics`. Identity when ``y_scale == 1``. It is a shear
+    in world coordinates, so it cannot be set as one Blender object's ``matrix_world`` (loc/rot/scale
+    drops the shear); ``synthgen.blender.scene`` splits it into ``C @ S`` on an outer empty and ``C^-1``
+    as the inner empty's parent inverse.
 
-    Example: ``root.matrix_world = Matrix(camera_anisotropy_matrix(cam_M, K[1, 1] / K[0, 0]))``.
+    Example: ``np.allclose(camera_anisotropy_matrix(cam_M, 1.0), np.eye(4))``.
     """
     C = np.asarray(cam_matrix_world, float)
     S = np.diag([1.0, float(y_scale), 1.0, 1.0])
