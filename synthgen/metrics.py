@@ -43,6 +43,7 @@ __all__ = [
     "adi",
     "cm_deg_correct",
     "evaluate_poses",
+    "mean_pose",
     "mspd",
     "mssd",
     "proj",
@@ -430,6 +431,20 @@ def evaluate_poses(records, models: dict, K_default=None) -> dict:
 def _fmt(values) -> str:
     # repr of a Python float is the shortest string that round-trips exactly.
     return " ".join(repr(float(v)) for v in np.asarray(values, dtype=np.float64).ravel())
+
+
+def mean_pose(Rs, ts) -> tuple[np.ndarray, np.ndarray]:
+    """The constant-prediction baseline of a training set: chordal mean rotation and mean translation.
+
+    The rotation is the one closest (Frobenius norm) to the mean of ``Rs`` (N, 3, 3); ``ts`` (N, 3)
+    are averaged. Predicting it for every test image is what a network that learned nothing but the
+    pose distribution scores.
+
+    Example: ``R0, t0 = mean_pose([r["R_gt"] for r in train], [r["t_gt"] for r in train])``.
+    """
+    U, _, Vt = np.linalg.svd(np.mean(np.asarray(Rs, np.float64).reshape(-1, 3, 3), axis=0))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    return R, np.mean(np.asarray(ts, np.float64).reshape(-1, 3), axis=0)
 
 
 def write_bop_results_csv(path, records) -> Path:

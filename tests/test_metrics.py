@@ -240,3 +240,14 @@ def test_bop_results_csv_round_trip_and_format(tmp_path):
     with pytest.raises(ValueError, match="BOP results"):
         read_bop_results_csv(bad)
 
+
+
+def test_mean_pose_is_the_chordal_mean_and_a_rotation():
+    from synthgen.metrics import mean_pose
+
+    Rs = [rotation_about_axis([0, 0, 1], np.radians(a)) for a in (-20.0, 0.0, 20.0)]
+    R, t = mean_pose(Rs, [[0, 0, 500.0], [0, 0, 700.0], [30.0, 0, 600.0]])
+    assert np.allclose(R, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1.0)
+    assert np.allclose(t, [10.0, 0.0, 600.0])
+    R2, _ = mean_pose([rotation_about_axis([1, 0, 0], np.radians(a)) for a in (10.0, 30.0)], [[0, 0, 1]] * 2)
+    assert np.allclose(R2, rotation_about_axis([1, 0, 0], np.radians(20.0)), atol=1e-12)
