@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from .color import composite_over, linear_to_srgb, srgb_to_linear
+from .errors import SynthgenError
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
@@ -33,7 +34,7 @@ _SRGB8_TO_LINEAR = srgb_to_linear(np.arange(256, dtype=np.float64) / 255.0)
 _NORMAL_QUANTILES = np.array([NormalDist().inv_cdf((k + 0.5) / 256.0) for k in range(256)])
 
 
-class BackgroundError(ValueError):
+class BackgroundError(SynthgenError, ValueError):
     """A background source cannot be used (missing folder, no images, none readable); a ValueError.
 
     Example: ``except BackgroundError as e: sys.exit(f"error: {e}")``.

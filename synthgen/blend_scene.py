@@ -15,11 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import SynthgenError
 from .labels import cache_root
 from .props import SceneLayout
 
 
-class SceneError(RuntimeError):
+class SceneError(SynthgenError, RuntimeError):
     """A scene file cannot be used (unreadable, no geometry)."""
 
 

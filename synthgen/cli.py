@@ -12,6 +12,8 @@ from __future__ import annotations
 import sys
 import warnings
 
+from .errors import SynthgenError
+
 USAGE = """usage: synthgen <command> [args]
 
 commands:
@@ -32,15 +34,8 @@ def _error(message: str, code: int = 2) -> int:
 
 def cmd_render(args: list[str]) -> int:
     """``synthgen render``: parse key=value arguments, validate the recipe, render. Returns the exit code."""
-    from .backgrounds import BackgroundError
-    from .blend_scene import SceneError
-    from .config import RecipeError, load_recipe
-    from .executor import WorkerError
-    from .models import ModelError
-    from .ray_executor import RayNotInstalled
-    from .render import DeviceError, render_dataset
-    from .sampling import SamplingError
-    from .shards import OutputError
+    from .config import load_recipe
+    from .render import render_dataset
 
     if any(a in ("-h", "--help") for a in args):
         print(USAGE)
@@ -55,11 +50,8 @@ def cmd_render(args: list[str]) -> int:
     try:
         cfg = load_recipe(recipe, overrides)
         summary = render_dataset(cfg)
-    except (RecipeError, OutputError, ModelError, SamplingError, BackgroundError, DeviceError, RayNotInstalled,
-            SceneError) as exc:
-        return _error(str(exc))
-    except WorkerError as exc:
-        return _error(str(exc), 1)
+    except SynthgenError as exc:  # bad input exits 2 before anything is written; a failed worker exits 1
+        return _error(str(exc), exc.exit_code)
     except OSError as exc:  # disk full, permissions: complete shards stay intact, re-run to resume
         where = f" ({exc.filename})" if exc.filename else ""
         return _error(f"{exc.strerror or exc}{where}; complete shards are kept, re-run to resume", 1)

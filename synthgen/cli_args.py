@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .errors import SynthgenError
 
-class ArgError(Exception):
+
+class ArgError(SynthgenError):
     """A command-line argument is wrong; the message is one line."""
 
 

@@ -21,12 +21,14 @@ import yaml
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
+from .errors import SynthgenError
+
 # Keys that change how a dataset is produced but not what it contains.
 NON_CONTENT_KEYS = ("out", "workers", "executor", "ray", "overwrite", "render.threads", "render.recycle_after",
                     "progress")
 
 
-class RecipeError(ValueError):
+class RecipeError(SynthgenError, ValueError):
     """A recipe or override is invalid; the message is one line and names the key."""
 
 

@@ -17,9 +17,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from .errors import SynthgenError
 
-class WorkerError(RuntimeError):
-    """A render worker failed; the message carries the worker's one-line reason and its log path."""
+
+class WorkerError(SynthgenError, RuntimeError):
+    """A render worker failed; the message carries the worker's one-line reason and its log path.
+
+    The run had started, so the CLI exits with 1 (not 2, which means bad input).
+    """
+
+    exit_code = 1
 
 
 @dataclass

@@ -27,6 +27,8 @@ from typing import Iterable, Sequence
 import numpy as np
 import trimesh
 
+from .errors import SynthgenError
+
 log = logging.getLogger(__name__)
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -37,7 +39,7 @@ _PLY_NAME_COMMENT = "object_name"
 _BOP_PLY_RE = re.compile(r"^obj_(\d+)\.ply$")
 
 
-class ModelError(ValueError):
+class ModelError(SynthgenError, ValueError):
     """A mesh or models folder that cannot be used; the message names the offending path.
 
     Example: ``try: load_mesh("x.ply") except ModelError as e: print(e)``.

@@ -35,13 +35,14 @@ import threading
 from pathlib import Path
 from typing import Callable
 
+from .errors import SynthgenError
 from .executor import Chunk, WorkerError, WorkerProcess
 
 WAIT_S = 0.5  # ray.wait timeout: how often the driver loop wakes (and notices Ctrl-C)
 IDLE_CLOSE_S = 30.0  # a warm Blender worker with no chunk for this long is closed
 
 
-class RayNotInstalled(ImportError):
+class RayNotInstalled(SynthgenError, ImportError):
     """``executor=ray`` was asked for but Ray cannot be imported."""
 
 

@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from . import shards
 from .config import split_recipe, to_yaml
+from .errors import SynthgenError
 from .backgrounds import PhotoBackgrounds
 from .executor import Chunk, run_local
 from .labels import prepare_labels
@@ -66,7 +67,7 @@ def hull_vertices(vertices: np.ndarray) -> np.ndarray:
         return np.asarray(vertices)
 
 
-class DeviceError(RuntimeError):
+class DeviceError(SynthgenError, RuntimeError):
     """The render device the recipe asks for is not available."""
 
 

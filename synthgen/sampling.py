@@ -11,10 +11,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .errors import SynthgenError
 from .geometry import look_at_rotation, project_points, rotation_about_axis
 
 
-class SamplingError(RuntimeError):
+class SamplingError(SynthgenError, RuntimeError):
     """The sampler could not satisfy the recipe's constraints (e.g. object never fits in the image)."""
 
 

@@ -22,6 +22,7 @@ from typing import Iterator
 
 from . import __version__, bop_io
 from .config import content_fingerprint, to_yaml
+from .errors import SynthgenError
 
 META_FILE = "synthgen_dataset.json"
 RECIPE_FILE = "synthgen_recipe.yaml"
@@ -30,7 +31,7 @@ TMP_DIR = ".synthgen_tmp"
 LOCK_FILE = "lock"  # inside TMP_DIR, where BOP tools, validate and resume never look
 
 
-class OutputError(RuntimeError):
+class OutputError(SynthgenError, RuntimeError):
     """The output folder cannot be used as asked (foreign content, different recipe...)."""
 
 

@@ -22,6 +22,7 @@ import OpenEXR
 from mathutils import Matrix
 
 from ..color import srgb_to_linear
+from ..errors import SynthgenError
 from ..geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
 from ..props import Prop
 from ..sampling import FrameSpec, LightSpec
@@ -35,7 +36,7 @@ DEFAULT_LIGHT_RADIUS_M = 0.05
 GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
 
 
-class RenderSetupError(RuntimeError):
+class RenderSetupError(SynthgenError, RuntimeError):
     """The renderer cannot be configured as the recipe asks (e.g. no GPU for render.device=gpu)."""
 
 
