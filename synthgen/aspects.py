@@ -32,6 +32,7 @@ from scipy.spatial import cKDTree
 
 from .cli_args import OneLineParser
 from .geometry import look_at_rotation
+from .models import UNIT_TO_MM, ModelError, load_mesh
 
 __all__ = [
     "Aspect",
@@ -1211,41 +1212,6 @@ def save_aspect_figure(aspects: Aspects, poly_vertices=None, poly_faces=None, pa
 # --------------------------------------------------------------------------------------------------
 # Command line.
 
-_UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
-
-
-
-
-def load_mesh_mm(path, unit: str = "mm"):
-    """Load a mesh file as ``(vertices mm, faces, vertex_colors (N, 3) uint8 or None)``.
-
-    Uses :func:`synthgen.models.load_mesh` (PLY/OBJ/GLB/GLTF, ``unit`` = mm, cm or m of the file).
-    Textured models get per-vertex colours sampled from the texture at the vertex uv
-    (:func:`synthgen.models.sample_texture`): an approximation that keeps only texture detail at
-    vertex density, used for the SIFT keypoints. Falls back to ``trimesh.load(path, force="mesh")``
-    when ``synthgen.models`` is unavailable.
-
-    Example: ``V, F, C = load_mesh_mm("models/obj_000001.ply")``.
-    """
-    try:
-        from . import models
-    except ImportError:  # pragma: no cover - models.py ships with synthgen
-        models = None
-    if models is not None and hasattr(models, "load_mesh"):
-        m = models.load_mesh(path, unit)
-        colors = m.vertex_colors
-        if colors is None and getattr(m, "is_textured", False):
-            colors = models.sample_texture(m.texture, m.uv)
-        return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64), colors
-    import trimesh
-
-    mesh = trimesh.load(str(path), force="mesh")
-    colors = None
-    vis = getattr(mesh, "visual", None)
-    if vis is not None and getattr(vis, "kind", None) == "vertex":
-        colors = np.asarray(vis.vertex_colors)[:, :3]
-    return np.asarray(mesh.vertices, float) * _UNITS[unit], np.asarray(mesh.faces, np.int64), colors
-
 
 def main(argv=None) -> int:
     """``synthgen aspects``: compute aspects *and* keypoints of a mesh; writes aspects.json, aspects.png, keypoints.json.
@@ -1267,7 +1233,7 @@ def main(argv=None) -> int:
     p.add_argument("--theta", type=float, default=0.2, help="visibility threshold in (0, 1] (default 0.2)")
     p.add_argument("--views", type=int, default=2562, help="number of viewpoints (default 2562)")
     p.add_argument("--polyhedron", choices=("icosahedron", "hull"), default="icosahedron")
-    p.add_argument("--unit", choices=tuple(_UNITS), default="mm", help="unit of the mesh file (default mm)")
+    p.add_argument("--unit", choices=tuple(UNIT_TO_MM), default="mm", help="unit of the mesh file (default mm)")
     args = p.parse_or_exit_code(argv, "aspects")
     if isinstance(args, int):
         return args
@@ -1285,13 +1251,11 @@ def main(argv=None) -> int:
         print(f"synthgen: error: aspects: {problems[0]}", file=sys.stderr)
         return 2
     try:
-        V, F, colors = load_mesh_mm(mesh_path, args.unit)
-    except Exception as e:  # unreadable mesh
+        model = load_mesh(mesh_path, args.unit)
+    except ModelError as e:  # unreadable or empty mesh
         print(f"synthgen: error: aspects: cannot load {mesh_path}: {e}".replace("\n", " "), file=sys.stderr)
         return 2
-    if len(V) == 0 or len(F) == 0:
-        print(f"synthgen: error: aspects: empty mesh: {mesh_path}", file=sys.stderr)
-        return 2
+    V, F, colors = model.vertices, model.faces, model.surface_colors()
     out = Path(args.out) if args.out else mesh_path.parent / f"{mesh_path.stem}_aspects"
     out.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings(record=True) as caught:

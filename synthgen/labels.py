@@ -22,7 +22,7 @@ import numpy as np
 
 from .aspects import Aspects, aspect_of, compute_aspects, save_aspect_figure
 from .keypoints import compute_keypoints, keypoint_labels, load_keypoints, save_keypoints
-from .models import ObjectModel, model_fingerprint, sample_texture
+from .models import ObjectModel, model_fingerprint
 
 LABEL_FILES = ("aspects.json", "aspects.png", "keypoints.json")
 
@@ -38,14 +38,6 @@ def label_params(labels_cfg) -> dict:
             "polyhedron": str(labels_cfg.polyhedron), "image_size": int(labels_cfg.image_size)}
 
 
-def _colors(model: ObjectModel):
-    if model.vertex_colors is not None:
-        return model.vertex_colors
-    if model.texture is not None and model.uv is not None:
-        return sample_texture(model.texture, model.uv)
-    return None
-
-
 def compute_object_labels(model: ObjectModel, params: dict, folder: Path) -> Path:
     """Compute aspects (+ figure) and keypoints of ``model`` into ``folder``; returns ``folder``.
 
@@ -58,7 +50,7 @@ def compute_object_labels(model: ObjectModel, params: dict, folder: Path) -> Pat
                           n_views=params["views"], polyhedron=params["polyhedron"])
     asp.to_json(tmp / "aspects.json")
     save_aspect_figure(asp, None, None, tmp / "aspects.png")
-    kps = compute_keypoints(model.vertices, model.faces, _colors(model), asp, image_size=params["image_size"])
+    kps = compute_keypoints(model.vertices, model.faces, model.surface_colors(), asp, image_size=params["image_size"])
     save_keypoints(tmp / "keypoints.json", kps)
     if folder.exists():
         shutil.rmtree(folder)

@@ -107,6 +107,18 @@ class ObjectModel:
         """
         return self.uv is not None and self.texture is not None
 
+    def surface_colors(self) -> np.ndarray | None:
+        """(N, 3) uint8 colour of each vertex: the vertex colours, else the texture sampled at each vertex's uv
+        (:func:`sample_texture`, texture detail at vertex density only), else None. What the keypoint detector sees.
+
+        Example: ``compute_keypoints(model.vertices, model.faces, model.surface_colors(), aspects)``.
+        """
+        if self.vertex_colors is not None:
+            return self.vertex_colors
+        if self.is_textured:
+            return sample_texture(self.texture, self.uv)
+        return None
+
     @property
     def vertex_normals(self) -> np.ndarray:
         """(N, 3) unit vertex normals (area-weighted face normals, via trimesh).

@@ -388,6 +388,15 @@ def test_load_textured_obj_with_mtl(builtins, tmp_path):
     assert len(m.faces) == len(can.faces)
 
 
+def test_surface_colors_are_vertex_colours_else_the_texture_at_each_uv(builtins):
+    can = next(m for m in builtins if m.is_textured)
+    np.testing.assert_array_equal(can.surface_colors(), sample_texture(can.texture, can.uv))
+    coloured = next(m for m in builtins if m.vertex_colors is not None)
+    assert coloured.surface_colors() is coloured.vertex_colors
+    plain = ObjectModel(1, "plain", coloured.vertices, coloured.faces)
+    assert plain.surface_colors() is None
+
+
 def test_obj_base_colour_material_is_baked(tmp_path):
     box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
     text = trimesh.exchange.obj.export_obj(box)
