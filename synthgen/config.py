@@ -22,6 +22,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
 from .errors import SynthgenError
+from .schema_help import config_keys, documented, key_rows
 
 # Keys that change how a dataset is produced but not what it contains.
 NON_CONTENT_KEYS = ("out", "workers", "executor", "ray", "overwrite", "render.threads", "render.recycle_after",
@@ -36,12 +37,12 @@ class RecipeError(SynthgenError, ValueError):
 class CameraConfig:
     """Pinhole intrinsics in pixels (OpenCV convention) and image size. Defaults: LINEMOD."""
 
-    width: int = 640
-    height: int = 480
-    fx: float = 572.4114
-    fy: float = 573.57043
-    cx: float = 325.2611
-    cy: float = 242.04899
+    width: int = documented(640, "image width (px)")
+    height: int = documented(480, "image height (px)")
+    fx: float = documented(572.4114, "focal length along x (px)")
+    fy: float = documented(573.57043, "focal length along y (px)")
+    cx: float = documented(325.2611, "principal point x (px)")
+    cy: float = documented(242.04899, "principal point y (px)")
 
 
 @dataclass
@@ -56,19 +57,19 @@ class ViewsConfig:
     the hemisphere (azimuth 0-90, 90-180, 180-270, 270-360) in exactly these proportions.
     """
 
-    r_min: float = 600.0
-    r_max: float = 1100.0
-    radius_sampling: str = "uniform"
-    elevation_min: float = 0.0
-    elevation_max: float = 90.0
-    azimuth_min: float = 0.0
-    azimuth_max: float = 360.0
-    direction_sampling: str = "uniform_area"
-    lookat_jitter_mm: float = 40.0
-    inplane_rot_max: float = 180.0
-    margin_px: int = 8
-    max_tries: int = 200
-    quadrant_weights: List[float] = field(default_factory=list)
+    r_min: float = documented(600.0, "nearest camera distance from the target (mm)")
+    r_max: float = documented(1100.0, "farthest camera distance from the target (mm)")
+    radius_sampling: str = documented("uniform", "uniform in distance, or volume (uniform in the shell's volume)")
+    elevation_min: float = documented(0.0, "lowest camera elevation above the object's xy-plane (deg)")
+    elevation_max: float = documented(90.0, "highest camera elevation (deg; 90: straight above)")
+    azimuth_min: float = documented(0.0, "start of the camera azimuth range (deg)")
+    azimuth_max: float = documented(360.0, "end of the camera azimuth range (deg)")
+    direction_sampling: str = documented("uniform_area", "uniform_area (uniform over the zone) or uniform_elevation")
+    lookat_jitter_mm: float = documented(40.0, "largest offset of the look-at point from the target, per axis (mm)")
+    inplane_rot_max: float = documented(180.0, "largest camera roll about its optical axis (deg)")
+    margin_px: int = documented(8, "the target's projected bbox stays this far inside the image (px)")
+    max_tries: int = documented(200, "camera draws per image before giving up")
+    quadrant_weights: List[float] = documented([], "x/y view quadrant weights (usually per split; empty: any)")
 
 
 @dataclass
@@ -80,11 +81,11 @@ class ObjectsConfig:
     target of each view at random, ``cycle`` takes the models in turn (equal counts per object).
     """
 
-    source: str = "builtin"
-    unit: str = "mm"
-    obj_ids: Optional[List[int]] = None
-    diameter_mm: float = 0.0
-    selection: str = "random"
+    source: str = documented("builtin", "builtin, builtin:NAME, a BOP models/ folder, or one mesh file (PLY/OBJ/GLB)")
+    unit: str = documented("mm", "unit of the model files: mm, cm or m")
+    obj_ids: Optional[List[int]] = documented(None, "render only these obj_ids (null: all)")
+    diameter_mm: float = documented(0.0, "rescale every model to this diameter (mm; 0 keeps their size)")
+    selection: str = documented("random", "random target per view, or cycle (the models in turn)")
 
 
 @dataclass
@@ -99,19 +100,19 @@ class LightsConfig:
     [ambient_min, ambient_max]) instead of the uniform grey, and the lamps stay.
     """
 
-    count_min: int = 1
-    count_max: int = 3
-    types: List[str] = field(default_factory=lambda: ["point"])
-    energy_min: float = 30.0
-    energy_max: float = 150.0
-    distance_min: float = 800.0
-    distance_max: float = 2000.0
-    tint: float = 0.25
-    size_min: float = 50.0
-    size_max: float = 50.0
-    ambient_min: float = 0.3
-    ambient_max: float = 1.0
-    hdri_dir: str = ""
+    count_min: int = documented(1, "fewest random lights per image")
+    count_max: int = documented(3, "most random lights per image")
+    types: List[str] = documented(["point"], "kinds of light drawn from: point, spot, area")
+    energy_min: float = documented(30.0, "lowest light power (Blender W)")
+    energy_max: float = documented(150.0, "highest light power (Blender W)")
+    distance_min: float = documented(800.0, "nearest light distance from the target (mm)")
+    distance_max: float = documented(2000.0, "farthest light distance from the target (mm)")
+    tint: float = documented(0.25, "how far a light's colour may leave white (0 white, 1 any hue)")
+    size_min: float = documented(50.0, "smallest light size: shadow radius of point/spot, side of area lights (mm)")
+    size_max: float = documented(50.0, "largest light size (mm)")
+    ambient_min: float = documented(0.3, "lowest world light strength (uniform grey, or the HDRI's)")
+    ambient_max: float = documented(1.0, "highest world light strength")
+    hdri_dir: str = documented("", "folder of .hdr/.exr maps for the world light (empty: uniform grey)")
 
 
 @dataclass
@@ -124,14 +125,14 @@ class MaterialsConfig:
     (table, floor, walls, furniture, distractors, occluders; not glowing lamp shades) gets a random set per
     image instead of its procedural pattern."""
 
-    hue_jitter: float = 0.0
-    saturation_jitter: float = 0.0
-    value_jitter: float = 0.0
-    roughness_min: float = 0.6
-    roughness_max: float = 0.6
-    specular_min: float = 0.5
-    specular_max: float = 0.5
-    textures_dir: str = ""
+    hue_jitter: float = documented(0.0, "largest hue shift of a target's material (fraction of the colour wheel)")
+    saturation_jitter: float = documented(0.0, "saturation scaled by 1 +- this")
+    value_jitter: float = documented(0.0, "value (brightness) scaled by 1 +- this")
+    roughness_min: float = documented(0.6, "lowest roughness drawn")
+    roughness_max: float = documented(0.6, "highest roughness drawn")
+    specular_min: float = documented(0.5, "lowest specular (IOR level) drawn")
+    specular_max: float = documented(0.5, "highest specular (IOR level) drawn")
+    textures_dir: str = documented("", "folder of PBR texture sets for the props (empty: procedural)")
 
 
 @dataclass
@@ -139,12 +140,12 @@ class DistractorsConfig:
     """Untracked objects scattered around the targets: other models (``models``) and random primitives
     with random materials, ``size_min``..``size_max`` mm, within ``radius_mm`` of the first target."""
 
-    count_min: int = 0
-    count_max: int = 0
-    models: bool = True
-    size_min: float = 40.0
-    size_max: float = 200.0
-    radius_mm: float = 350.0
+    count_min: int = documented(0, "fewest distractors per image")
+    count_max: int = documented(0, "most distractors per image")
+    models: bool = documented(True, "other models may be distractors too (not only random primitives)")
+    size_min: float = documented(40.0, "smallest primitive distractor (mm)")
+    size_max: float = documented(200.0, "largest primitive distractor (mm)")
+    radius_mm: float = documented(350.0, "distractors lie within this distance of the first target (mm)")
 
 
 @dataclass
@@ -153,15 +154,15 @@ class OccludersConfig:
     target's visib_fract lies in [``visib_min``, ``visib_max``]. Sizes are fractions of the target's
     diameter; ``position_min``/``position_max``: where on the camera-target segment they sit (0 camera)."""
 
-    count_min: int = 0
-    count_max: int = 0
-    size_min: float = 0.3
-    size_max: float = 0.8
-    position_min: float = 0.3
-    position_max: float = 0.8
-    visib_min: float = 0.0
-    visib_max: float = 1.0
-    max_tries: int = 100
+    count_min: int = documented(0, "fewest occluders per image")
+    count_max: int = documented(0, "most occluders per image")
+    size_min: float = documented(0.3, "smallest occluder (fraction of the target's diameter)")
+    size_max: float = documented(0.8, "largest occluder (fraction of the target's diameter)")
+    position_min: float = documented(0.3, "nearest place on the camera-target segment (0 camera, 1 target)")
+    position_max: float = documented(0.8, "farthest place on the camera-target segment")
+    visib_min: float = documented(0.0, "lowest visib_fract a target may keep")
+    visib_max: float = documented(1.0, "highest visib_fract a target may keep")
+    max_tries: int = documented(100, "occluder placements drawn per image before giving up")
 
 
 @dataclass
@@ -183,18 +184,18 @@ class SceneConfig:
     occluders are drawn once per arrangement, each view gets its own camera (same view rules and visibility
     checks); one BOP scene folder per arrangement, so ``frames_per_shard`` must equal it."""
 
-    kind: str = "none"
-    blend: str = ""
-    layout_seed: int = 0
-    layouts: int = 1
-    targets_min: int = 1
-    targets_max: int = 1
-    instances_per_object: int = 0
-    views_per_scene: int = 1
-    drop_radius_mm: float = 200.0
-    physics_frames: int = 90
-    support_min_normal_z: float = 0.95
-    resting_pose: str = "upright"
+    kind: str = documented("none", "none (2D background), tabletop (physics), junkshop (procedural interior) or blend")
+    blend: str = documented("", "your own .blend file (implies scene.kind=blend)")
+    layout_seed: int = documented(0, "seed of the first procedural interior")
+    layouts: int = documented(1, "procedural interiors the frames cycle through (seeds layout_seed, +1, ...)")
+    targets_min: int = documented(1, "fewest annotated objects per image")
+    targets_max: int = documented(1, "most annotated objects per image")
+    instances_per_object: int = documented(0, "most instances of one model per image (0: as many as targets_max needs)")
+    views_per_scene: int = documented(1, "camera views of each arrangement (frames_per_shard must equal it)")
+    drop_radius_mm: float = documented(200.0, "tabletop: objects drop within this radius of the table centre (mm)")
+    physics_frames: int = documented(90, "tabletop: rigid-body simulation steps at 24 fps")
+    support_min_normal_z: float = documented(0.95, "a surface holds targets when its normal's z is at least this")
+    resting_pose: str = documented("upright", "upright (z up, random yaw) or stable (a stable pose by its probability)")
 
 
 @dataclass
@@ -203,9 +204,9 @@ class SplitConfig:
     (x/y quadrants of the view hemisphere, thesis §3.3: counts are allotted exactly by largest
     remainder) and recipe overrides that apply to it only (``key=value`` strings)."""
 
-    num_images: int = 0
-    quadrant_weights: List[float] = field(default_factory=list)
-    overrides: List[str] = field(default_factory=list)
+    num_images: int = documented(0, "images of this split")
+    quadrant_weights: List[float] = documented([], "this split's x/y view quadrant weights (empty: any azimuth)")
+    overrides: List[str] = documented([], "key=value overrides that apply to this split only")
 
 
 @dataclass
@@ -220,12 +221,12 @@ class BackgroundsConfig:
     so trainers can paste a new background per sample (2D backgrounds only: ignored inside 3D scenes).
     """
 
-    kind: str = "uniform"
-    dir: str = ""
-    color_min: float = 0.0
-    color_max: float = 1.0
-    color_match: float = 0.0
-    save_object_rgba: bool = False
+    kind: str = documented("uniform", "uniform (random colour), photos (from dir) or procedural")
+    dir: str = documented("", "folder of photos, searched recursively (empty: procedural clutter)")
+    color_min: float = documented(0.0, "lowest sRGB channel value of a uniform background (0-1)")
+    color_max: float = documented(1.0, "highest sRGB channel value of a uniform background (0-1)")
+    color_match: float = documented(0.0, "pull of the object's colour statistics towards the background's (0-1)")
+    save_object_rgba: bool = documented(False, "also write rgba/: the object alone, straight alpha (2D backgrounds)")
 
 
 @dataclass
@@ -234,9 +235,9 @@ class PoseGroupsConfig:
     and the others with the object rotated by at most ``max_rotation_deg`` (random axis) and moved by
     at most ``max_translation_mm``; camera, lights and background stay the same within a group."""
 
-    size: int = 1
-    max_rotation_deg: float = 3.0
-    max_translation_mm: float = 30.0
+    size: int = documented(1, "renders of each sampled view: the first as sampled, the others perturbed")
+    max_rotation_deg: float = documented(3.0, "largest rotation of a perturbed copy, random axis (deg)")
+    max_translation_mm: float = documented(30.0, "largest move of a perturbed copy (mm)")
 
 
 @dataclass
@@ -247,12 +248,12 @@ class LabelsConfig:
     ``icosahedron`` or the convex ``hull``; keypoint views are rendered at ``image_size`` pixels.
     """
 
-    enabled: bool = True
-    n_aspects: int = 64
-    theta: float = 0.2
-    views: int = 2562
-    polyhedron: str = "icosahedron"
-    image_size: int = 256
+    enabled: bool = documented(True, "write viewpoint aspects and keypoints per annotation (synthgen_labels.json)")
+    n_aspects: int = documented(64, "aspect classes per object")
+    theta: float = documented(0.2, "visibility threshold of the aspects, in (0, 1]")
+    views: int = documented(2562, "viewpoints the aspects are computed from")
+    polyhedron: str = documented("icosahedron", "viewpoint sphere: icosahedron, or the object's convex hull")
+    image_size: int = documented(256, "size of the renders keypoints are detected in (px)")
 
 
 @dataclass
@@ -275,41 +276,41 @@ class RenderConfig:
     guiding (CPU only), fewer samples for the same noise where indirect light dominates (interiors); ``clamp_indirect``: the
     largest value an indirect sample may add (Cycles' default 10; lower removes fireflies at a small bias)."""
 
-    engine: str = "cycles"
-    device: str = "cpu"
-    samples: int = 64
-    adaptive_threshold: float = 0.01
-    denoise: bool = True
-    denoise_quality: str = "balanced"
-    denoise_prefilter: str = "fast"
-    region: bool = True
-    region_margin_px: int = 16
-    exposure: float = 1.0
-    auto_exposure: bool = False
-    max_bounces: int = 4
-    diffuse_bounces: int = 4
-    glossy_bounces: int = 4
-    transmission_bounces: int = 12
-    transparent_bounces: int = 8
-    caustics: bool = True
-    filter_glossy: float = 1.0
-    light_tree: bool = True
-    adaptive_min_samples: int = 0
-    denoise_guides: bool = True
-    path_guiding: bool = False
-    clamp_indirect: float = 10.0
-    threads: int = 0
-    recycle_after: int = 500
+    engine: str = documented("cycles", "render engine (cycles)")
+    device: str = documented("cpu", "cpu, or gpu (OptiX/CUDA/HIP/oneAPI/Metal)")
+    samples: int = documented(64, "Cycles samples per pixel (at most, with adaptive sampling)")
+    adaptive_threshold: float = documented(0.01, "adaptive sampling noise threshold (0 disables)")
+    denoise: bool = documented(True, "denoise with OpenImageDenoise")
+    denoise_quality: str = documented("balanced", "OIDN quality: high, balanced or fast")
+    denoise_prefilter: str = documented("fast", "OIDN guide prefilter: accurate, fast or none")
+    region: bool = documented(True, "render only the object's projected bbox plus a margin when possible")
+    region_margin_px: int = documented(16, "margin around the bbox of a region render (px)")
+    exposure: float = documented(1.0, "scale of the linear render")
+    auto_exposure: bool = documented(False, "bring the 97th-percentile luminance to 0.8 (factor within [0.25, 4])")
+    max_bounces: int = documented(4, "light bounces of any path")
+    diffuse_bounces: int = documented(4, "diffuse bounces of a path")
+    glossy_bounces: int = documented(4, "glossy bounces of a path")
+    transmission_bounces: int = documented(12, "transmission bounces of a path")
+    transparent_bounces: int = documented(8, "transparent bounces of a path")
+    caustics: bool = documented(True, "keep reflective and refractive caustics")
+    filter_glossy: float = documented(1.0, "blur of glossy paths after a diffuse bounce (0: none)")
+    light_tree: bool = documented(True, "Cycles' many-light sampling (off also turns persistent data off)")
+    adaptive_min_samples: int = documented(0, "samples before adaptive sampling may stop a pixel (0: Cycles' choice)")
+    denoise_guides: bool = documented(True, "feed OIDN the albedo and normal passes")
+    path_guiding: bool = documented(False, "Cycles' learnt path guiding (CPU only)")
+    clamp_indirect: float = documented(10.0, "largest value an indirect sample may add (0: no clamp)")
+    threads: int = documented(0, "render threads per worker (0: CPU cores / workers)")
+    recycle_after: int = documented(500, "restart each Blender worker after this many frames (0: never)")
 
 
 @dataclass
 class OutputConfig:
     """How BOP files are written."""
 
-    split: str = "train_pbr"
-    jpeg_quality: int = 95
-    depth_scale: float = 0.1
-    visib_delta_mm: float = 15.0
+    split: str = documented("train_pbr", "name of the split folder (recipes without splits)")
+    jpeg_quality: int = documented(95, "JPEG quality of rgb/ (1-100)")
+    depth_scale: float = documented(0.1, "mm per unit of the depth PNGs (BOP's depth_scale)")
+    visib_delta_mm: float = documented(15.0, "BOP visibility tolerance for mask_visib and visib_fract (mm)")
 
 
 @dataclass
@@ -320,28 +321,28 @@ class RayConfig:
     The output folder must be on storage every node mounts at the same absolute path.
     """
 
-    address: str = "local"
-    num_cpus_per_task: float = 2
-    num_gpus_per_task: float = 0
-    max_retries: int = 3
-    local_num_cpus: Optional[int] = None
+    address: str = documented("local", "local (a private one-node Ray), auto, or HOST:PORT of a cluster")
+    num_cpus_per_task: float = documented(2, "CPUs each chunk task reserves")
+    num_gpus_per_task: float = documented(0, "GPUs each chunk task reserves")
+    max_retries: int = documented(3, "retries of a chunk whose worker was lost")
+    local_num_cpus: Optional[int] = documented(None, "CPUs of a local Ray (null: all)")
 
 
 @dataclass
 class Recipe:
     """The full, typed recipe. Top-level names are part of the CLI contract."""
 
-    name: str = MISSING
-    description: str = ""
-    out: str = ""
-    num_images: int = 100
-    frames_per_shard: int = 1000
-    seed: int = 0
-    workers: int = 1
-    executor: str = "local"
+    name: str = documented(MISSING, "the recipe's name (default: its file's stem)")
+    description: str = documented("", "one line, listed by synthgen recipes")
+    out: str = documented("", "output folder (empty: out/NAME)")
+    num_images: int = documented(100, "images to render (recipes with splits: splits.NAME.num_images)")
+    frames_per_shard: int = documented(1000, "images per shard folder (BOP uses 1000)")
+    seed: int = documented(0, "seed of every random draw (each image depends on it and its index only)")
+    workers: int = documented(1, "parallel Blender processes")
+    executor: str = documented("local", "local (Blender subprocesses here) or ray (a Ray cluster, see ray.*)")
     ray: RayConfig = field(default_factory=RayConfig)
-    overwrite: bool = False
-    progress: bool = True
+    overwrite: bool = documented(False, "replace an existing synthgen dataset of another recipe in out")
+    progress: bool = documented(True, "show a progress bar")
     camera: CameraConfig = field(default_factory=CameraConfig)
     views: ViewsConfig = field(default_factory=ViewsConfig)
     objects: ObjectsConfig = field(default_factory=ObjectsConfig)
@@ -381,15 +382,7 @@ def all_keys(node=None, prefix: str = "") -> list[str]:
 
     Example: ``"render.samples" in all_keys()``.
     """
-    node = OmegaConf.structured(Recipe) if node is None else node
-    keys = []
-    for k in node.keys():
-        full = f"{prefix}{k}"
-        keys.append(full)
-        child = node._get_node(k)
-        if isinstance(child, DictConfig):
-            keys.extend(all_keys(child, full + "."))
-    return keys
+    return config_keys(OmegaConf.structured(Recipe) if node is None else node, prefix)
 
 
 def _suggest(key: str) -> str:
@@ -418,6 +411,32 @@ def shipped_recipes_dir() -> Path:
     Example: ``sorted(p.stem for p in shipped_recipes_dir().glob("*.yaml"))  # ['cars', 'clutter', ...]``.
     """
     return Path(str(importlib.resources.files("synthgen.recipes")))
+
+
+def shipped_recipes() -> dict[str, str]:
+    """``{name: description}`` of the shipped recipes (:func:`shipped_recipes_dir`), sorted by name; a recipe
+    without its own ``description:`` has the one of the recipe it ``extends``.
+
+    Example: ``shipped_recipes()["clutter"]  # 'Several targets and distractors dropped onto a table ...'``.
+    """
+    descriptions = {}
+    for path in sorted(shipped_recipes_dir().glob("*.yaml")):
+        chain = _read_yaml_chain(path)
+        descriptions[path.stem] = next((str(data["description"]) for _, data in reversed(chain)
+                                        if data.get("description")), "")
+    return descriptions
+
+
+def recipe_key_rows() -> list[tuple[str, str, str]]:
+    """``(key, schema default, one-line doc)`` of every recipe key, in schema order; a split's keys are
+    shown as ``splits.NAME.*``. For ``synthgen render --help``.
+
+    Example: ``dict((k, d) for k, d, _ in recipe_key_rows())["render.samples"]  # '64'``.
+    """
+    recipe = OmegaConf.structured(Recipe(name="<recipe file stem>"))
+    split = OmegaConf.structured(SplitConfig)
+    rows = key_rows(Recipe, recipe, config_keys(recipe, leaves_only=True))
+    return rows + key_rows(SplitConfig, split, config_keys(split, leaves_only=True), prefix="splits.NAME.")
 
 
 def find_recipe(name: str) -> Path:

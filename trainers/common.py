@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 
 from synthgen import bop_io
 from synthgen.bop_io import atomic_path, shard_ids, split_root
+from synthgen.schema_help import config_keys, key_rows, key_table
 
 from .configs import shipped_config, shipped_configs
 
@@ -47,24 +48,6 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------------------------- config
-
-
-def config_keys(node, prefix: str = "", leaves_only: bool = False) -> list[str]:
-    """Every dotted key of a config node (sections and leaves, or only leaves), in schema order.
-
-    Example: ``config_keys(OmegaConf.structured(MySchema), leaves_only=True)  # ['data.root', 'lr', ...]``.
-    """
-    keys = []
-    for k in node.keys():
-        full = f"{prefix}{k}"
-        child = node._get_node(k)
-        if isinstance(child, DictConfig):
-            if not leaves_only:
-                keys.append(full)
-            keys.extend(config_keys(child, full + ".", leaves_only))
-        else:
-            keys.append(full)
-    return keys
 
 
 class _ConfigError(Exception):
@@ -92,52 +75,13 @@ def _explain(exc: OmegaConfBaseException, known: list[str], where: str) -> _Conf
     return _ConfigError(f"invalid '{key}': {detail}{suffix}")
 
 
-def _field_help(schema) -> dict[str, str]:
-    """Dotted key -> ``field(metadata={"help": ...})`` text of a dataclass schema (recursively)."""
-    out = {}
-
-    def walk(cls, prefix):
-        if not dataclasses.is_dataclass(cls):
-            return
-        for f in dataclasses.fields(cls):
-            if f.metadata.get("help"):
-                out[prefix + f.name] = str(f.metadata["help"])
-            typ = f.type if not isinstance(f.type, str) else None
-            if typ is None and f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-                try:
-                    typ = type(f.default_factory())  # type: ignore[misc]
-                except Exception:  # noqa: BLE001
-                    typ = None
-            walk(typ, prefix + f.name + ".")
-
-    walk(schema if isinstance(schema, type) else type(schema), "")
-    return out
-
-
-def _format_default(node, key: str) -> str:
-    if OmegaConf.is_missing(node, key):
-        return "??? (required)"
-    value = OmegaConf.select(node, key)
-    if isinstance(value, (DictConfig,)) or OmegaConf.is_config(value):
-        value = OmegaConf.to_container(value)
-    text = yaml.safe_dump(value, default_flow_style=True, width=1 << 20).strip()
-    return text[:-4].strip() if text.endswith("...") else text
-
-
 def _usage(schema, base, prog: str) -> str:
     doc = (getattr(schema, "__doc__", "") or "").strip().splitlines()
     lines = [f"usage: {prog} [config=PATH.yaml|NAME] [key=value ...] [-h|--help]"]
     if doc and not doc[0].startswith(getattr(schema, "__name__", "?") + "("):
         lines += ["", doc[0]]
     lines += ["", "keys (default):"]
-    helps = _field_help(schema)
-    keys = config_keys(base, leaves_only=True)
-    width = max((len(k) for k in keys), default=0)
-    for key in keys:
-        line = f"  {key.ljust(width)} = {_format_default(base, key)}"
-        if key in helps:
-            line += f"    # {helps[key]}"
-        lines.append(line)
+    lines += key_table(key_rows(schema, base, config_keys(base, leaves_only=True)))
     lines += ["", f"config=PATH.yaml merges a YAML file over the defaults (config=NAME a shipped one: "
               f"{', '.join(shipped_configs())}); key=value overrides (dotted keys, "
               "YAML values, e.g. data.shards=[0,1]) are applied last."]
