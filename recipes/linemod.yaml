@@ -1,5 +1,6 @@
 # LINEMOD-style objects over a uniform random colour, LINEMOD camera and pose range
-# (distance 600-1100 mm, elevation 0-90 deg, see ../shared/BOP_FORMAT.md).
+# (distance 600-1100 mm, elevation 0-90 deg: the ranges of the LM test images listed on the BOP datasets page,
+# https://bop.felk.cvut.cz/datasets/; the file layout is bop_toolkit's docs/bop_datasets_format.md).
 name: linemod
 description: LINEMOD-style objects on uniform random-colour backgrounds, LINEMOD intrinsics and pose range
 num_images: 100

@@ -8,9 +8,10 @@ Occlusion control works on our own z-buffer (:mod:`synthgen.raster`): the target
 alone and together with every prop, and BOP's visibility test (depth difference <= delta) gives each
 target's visib_fract before anything is rendered; occluders are re-drawn until it is in range.
 
-Example::
+Example (a recipe without a 3D interior; see :func:`synthgen.render.split_jobs` for one with)::
 
-    planner = FramePlanner(cfg, models)
+    hulls = {m.obj_id: hull_vertices(m.vertices) for m in models}  # synthgen.render.hull_vertices
+    planner = FramePlanner(cfg, models, hulls)
     spec = planner.plan(0)
 """
 
@@ -268,7 +269,16 @@ def make_environment(layout: SceneLayout, seed: int, min_normal_z: float, models
 
 
 class FramePlanner:
-    """Plans every image of a recipe. Example: ``FramePlanner(cfg, models).plan(7).objects``."""
+    """Plans every image of a recipe.
+
+    ``models``: the :class:`synthgen.models.ObjectModel` list; ``hulls``: ``{obj_id: convex-hull vertices (mm,
+    model frame)}`` (:func:`synthgen.render.hull_vertices`), which bound each silhouette for the fits-in-image
+    and render-region checks;
+    ``environment``: the :class:`Environment` of a junkshop or blend scene (:func:`make_environment`), a list
+    of them for several procedural interiors, or None for ``scene.kind`` none and tabletop.
+
+    Example: ``FramePlanner(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models}).plan(7).objects``.
+    """
 
     def __init__(self, cfg, models: list, hulls: dict, environment: Environment | None = None):
         self.cfg = cfg

@@ -1,10 +1,16 @@
 """Render worker process: ``python -m synthgen.blender.worker``, driven by JSON lines on stdin.
 
-Protocol (one JSON object per line):
+Protocol (one JSON object per line; the setup message is built by :func:`synthgen.render.write_dataset`):
 
-* in  ``{"type": "setup", "recipe": YAML, "models_dir": PATH, "threads": N}``  -> out ``{"event": "ready"}``
+* in  ``{"type": "setup", "recipe": YAML, "models_dir": PATH, "threads": N, "labels_dir": PATH or null,
+  "recycle_after": N}`` -> out ``{"event": "ready"}``. ``recipe``: the resolved recipe (of one split);
+  ``models_dir``: the dataset's BOP ``models/``; ``threads``: Cycles render threads; ``labels_dir``: the
+  dataset's ``labels/`` whose aspects and keypoints go into each frame's sidecar labels (null:
+  ``labels.enabled=false``); ``recycle_after``: read by the parent only
+  (:class:`synthgen.executor.WorkerProcess` restarts the worker after that many frames, 0: never).
 * in  ``{"type": "render", "shard_dir": PATH, "frames": [FrameSpec dicts]}``
-  -> out ``{"event": "frame", "index": I}`` per frame, then ``{"event": "done"}``
+  -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (its files and JSON fragment written
+  under ``shard_dir``; ``rss_mb``: this process's resident memory after it), then ``{"event": "done"}``
 * in  ``{"type": "exit"}``
 * on failure: out ``{"event": "error", "message": "..."}`` and exit code 1.
 
