@@ -27,6 +27,8 @@ from typing import Iterable, Sequence
 import numpy as np
 import trimesh
 
+from .errors import SynthgenError
+
 log = logging.getLogger(__name__)
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -37,7 +39,7 @@ _PLY_NAME_COMMENT = "object_name"
 _BOP_PLY_RE = re.compile(r"^obj_(\d+)\.ply$")
 
 
-class ModelError(ValueError):
+class ModelError(SynthgenError, ValueError):
     """A mesh or models folder that cannot be used; the message names the offending path.
 
     Example: ``try: load_mesh("x.ply") except ModelError as e: print(e)``.
@@ -104,6 +106,18 @@ class ObjectModel:
         Example: ``if model.is_textured: save_png(model.texture)``.
         """
         return self.uv is not None and self.texture is not None
+
+    def surface_colors(self) -> np.ndarray | None:
+        """(N, 3) uint8 colour of each vertex: the vertex colours, else the texture sampled at each vertex's uv
+        (:func:`sample_texture`, texture detail at vertex density only), else None. What the keypoint detector sees.
+
+        Example: ``compute_keypoints(model.vertices, model.faces, model.surface_colors(), aspects)``.
+        """
+        if self.vertex_colors is not None:
+            return self.vertex_colors
+        if self.is_textured:
+            return sample_texture(self.texture, self.uv)
+        return None
 
     @property
     def vertex_normals(self) -> np.ndarray:
