@@ -557,7 +557,8 @@ def _loss_kwargs(cfg, image_size: int) -> dict:
 
 def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, device, generator=None,
                symmetries: torch.Tensor | None = None) -> dict:
-    """One optimisation step on a BopShards batch; returns the loss terms as floats.
+    """One optimisation step on a BopShards batch; returns the loss terms as floats, plus ``q_norm`` and
+    ``q_dev``: the batch mean of ``|q|`` and of ``||q| - 1|`` of the raw predicted quaternions (Fig. 3.11).
 
     ``symmetries`` (n_obj, S, 4, 4) (:meth:`trainers.data.BopShards.symmetry_tensor` of the head's
     objects): with ``loss.symmetric`` the loss takes the closest of the symmetric GT poses.
@@ -579,6 +580,8 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
     if cfg.optim.grad_clip and cfg.optim.grad_clip > 0:
         nn.utils.clip_grad_norm_(model.parameters(), float(cfg.optim.grad_clip))
     optimizer.step()
+    norms = out[:, 3:].detach().norm(dim=1)
+    terms.update(q_norm=norms.mean(), q_dev=(norms - 1.0).abs().mean())
     return {k: float(v.detach()) for k, v in terms.items()}
 
 
@@ -800,8 +803,8 @@ def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
                        drop_last=drop_last, pin_memory=device.type == "cuda")
 
 
-LOG_FIELDS = ["epoch", "loss", "loss_t", "loss_r", "loss_p", "loss_q", "val_median_te_mm", "val_median_re_deg",
-              "lr", "steps", "seconds"]
+LOG_FIELDS = ["epoch", "loss", "loss_t", "loss_r", "loss_p", "loss_q", "q_norm", "q_dev", "val_median_te_mm",
+              "val_median_re_deg", "lr", "steps", "seconds"]
 
 
 def _final(cfg, model, held_ds, lut, device, out: Path, t_scale: float, extra: dict) -> dict:
@@ -893,7 +896,7 @@ def train(cfg) -> dict:
         train_loader.generator.manual_seed(int(cfg.seed) * 1_000_003 + epoch)  # same order after a resume
         gen.manual_seed(int(cfg.seed) * 7_919 + epoch)
         lr = opt.param_groups[0]["lr"]
-        sums = {k: 0.0 for k in ("loss", "t", "r", "p", "q")}
+        sums = {k: 0.0 for k in ("loss", "t", "r", "p", "q", "q_norm", "q_dev")}
         steps = 0
         total = len(train_loader) if not cfg.max_steps_per_epoch else min(len(train_loader), int(cfg.max_steps_per_epoch))
         bar = progress(train_loader, f"epoch {epoch + 1}/{cfg.epochs}", total=total, disable=not cfg.progress)
@@ -916,7 +919,8 @@ def train(cfg) -> dict:
             val_te, val_re = _median_errors(predict(model, val_loader, lut, device, t_scale), val_loader.dataset)
         n = max(steps, 1)
         row = {"epoch": epoch, "loss": sums["loss"] / n, "loss_t": sums["t"] / n, "loss_r": sums["r"] / n,
-               "loss_p": sums["p"] / n, "loss_q": sums["q"] / n, "val_median_te_mm": val_te,
+               "loss_p": sums["p"] / n, "loss_q": sums["q"] / n, "q_norm": sums["q_norm"] / n,
+               "q_dev": sums["q_dev"] / n, "val_median_te_mm": val_te,
                "val_median_re_deg": val_re, "lr": lr, "steps": steps, "seconds": time.perf_counter() - t0}
         ckpt.save({"model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
                    "setup": setup, "config": OmegaConf.to_container(cfg, resolve=True)}, epoch)
