@@ -80,9 +80,9 @@ def _planned(recipe: str, frames: int, width: int, overrides: list[str]):
 
 def _scene(cfg, models, planner):
     from synthgen.blender.scene import BlenderScene
+    from synthgen.blender.scene_builders import scene_builder
 
-    layouts = [env.layout for env in planner.envs] if planner.envs[0] is not None else []
-    return BlenderScene(cfg, models, threads=cfg.render.threads or 2, layouts=layouts)
+    return BlenderScene(cfg, models, threads=cfg.render.threads or 2, builder=scene_builder(cfg, planner.blender_setup()))
 
 
 def render_arm(recipe: str, frames: int, width: int, overrides: list[str]) -> list[dict]:

@@ -1,4 +1,10 @@
-"""Procedural "Junk Shop" interior: a cluttered shop room of shelves, tables, crates and small junk.
+"""Scene kind ``junkshop``: targets on the shelves and tables of procedural "Junk Shop" interiors.
+
+The interior is a cluttered shop room of shelves, tables, crates and small junk (:func:`junkshop_layout`);
+``scene.layouts`` of them (seeds ``layout_seed``, ``layout_seed + 1``...) are built once, in the parent,
+for planning (:class:`Junkshop`), and travel to the workers in their setup message, which build them in
+Blender once each (builder ``layouts``). Frames are planned by
+:class:`synthgen.blender_scenes.interior.ProceduralInteriorPlanner`.
 
 A deterministic stand-in for Blender's "Junk Shop" demo scene (thesis §5.4), built as a
 :class:`synthgen.props.SceneLayout`. Pure Python/numpy (no bpy): the Blender layer builds the props'
@@ -29,9 +35,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from synthgen.geometry import rotation_about_axis
-from synthgen.props import Prop, SceneLayout, prop_local_mesh, random_material
-from synthgen.sampling import LightSpec
+from ..geometry import rotation_about_axis
+from ..planning import make_environment
+from ..props import Prop, SceneLayout, prop_local_mesh, random_material
+from ..sampling import LightSpec
+from .interior import ProceduralInteriorPlanner
+from .kind import SceneKind
 
 WALL_MM = 100.0  # thickness of the floor, walls and ceiling boxes
 GAP_MM = 3.0  # minimum horizontal gap between a clutter object and anything else
@@ -675,3 +684,31 @@ def junkshop_layout(seed: int, room_size_mm=(6000.0, 5000.0, 3000.0), clutter: i
                        room_min=[-W / 2 + inset, -D / 2 + inset, inset],
                        room_max=[W / 2 - inset, D / 2 - inset, H - inset],
                        world_strength=float(rng.uniform(0.05, 0.15)))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The scene kind
+
+
+class Junkshop(SceneKind):
+    """``scene.kind=junkshop``: ``scene.layouts`` procedural interiors, one per arrangement in turn."""
+
+    name = "junkshop"
+    planner = ProceduralInteriorPlanner
+    builder = "layouts"
+    replaced_by_blend_file = True
+
+    def environment_key(self, cfg) -> tuple:
+        """The interiors' seeds and the supports' flatness. Example: ``JUNKSHOP.environment_key(cfg)  # (0, 3, 0.95)``."""
+        return cfg.scene.layout_seed, cfg.scene.layouts, cfg.scene.support_min_normal_z
+
+    def environment(self, cfg, models_by_id: dict) -> list:
+        """One planning environment per interior (seeds ``layout_seed``, ``layout_seed + 1``...).
+
+        Example: ``[env.layout.world_strength for env in JUNKSHOP.environment(cfg, models_by_id)]``.
+        """
+        seeds = [cfg.scene.layout_seed + k for k in range(cfg.scene.layouts)]
+        return [make_environment(junkshop_layout(seed), seed, cfg.scene.support_min_normal_z) for seed in seeds]
+
+
+JUNKSHOP = Junkshop()

@@ -184,7 +184,8 @@ class SceneConfig:
     occluders are drawn once per arrangement, each view gets its own camera (same view rules and visibility
     checks); one BOP scene folder per arrangement, so ``frames_per_shard`` must equal it."""
 
-    kind: str = documented("none", "none (2D background), tabletop (physics), junkshop (procedural interior) or blend")
+    kind: str = documented("none", "none (2D background), tabletop (physics), junkshop (procedural interior) or blend "
+                                   "(the kinds of synthgen.blender_scenes)")
     blend: str = documented("", "your own .blend file (implies scene.kind=blend)")
     layout_seed: int = documented(0, "seed of the first procedural interior")
     layouts: int = documented(1, "procedural interiors the frames cycle through (seeds layout_seed, +1, ...)")
@@ -371,7 +372,6 @@ CHOICES = {
     "render.denoise_quality": ("high", "balanced", "fast"),
     "render.denoise_prefilter": ("accurate", "fast", "none"),
     "objects.selection": ("random", "cycle"),
-    "scene.kind": ("none", "tabletop", "junkshop", "blend"),
     "scene.resting_pose": ("upright", "stable"),
 }
 LIGHT_TYPES = ("point", "spot", "area")
@@ -537,9 +537,10 @@ def _merge_overrides(cfg: DictConfig, overrides, origin: str) -> DictConfig:
 
 
 def _imply_scene_kind(cfg: DictConfig) -> None:
-    """``scene.blend=PATH`` means the user's scene replaces ours (none or the procedural junk shop)."""
-    if cfg.scene.blend and cfg.scene.kind in ("none", "junkshop"):
-        cfg.scene.kind = "blend"
+    """``scene.blend=PATH`` means the user's scene replaces ours (:func:`synthgen.blender_scenes.implied_kind`)."""
+    from .blender_scenes import implied_kind  # the scene kinds' planners import this module
+
+    cfg.scene.kind = implied_kind(cfg.scene)
 
 
 def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
@@ -566,7 +567,11 @@ def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
     return cfg
 
 
-def _require(cond: bool, key: str, message: str) -> None:
+def require(cond: bool, key: str, message: str) -> None:
+    """Raise :class:`RecipeError` naming ``key`` unless ``cond`` holds.
+
+    Example: ``require(cfg.scene.layouts >= 1, "scene.layouts", "must be >= 1")``.
+    """
     if not cond:
         raise RecipeError(f"bad value for '{key}': {message}")
 
@@ -578,59 +583,59 @@ def check_values(cfg: DictConfig) -> None:
     """
     for key, choices in CHOICES.items():
         value = OmegaConf.select(cfg, key)
-        _require(value in choices, key, f"'{value}' is not one of {', '.join(choices)}")
+        require(value in choices, key, f"'{value}' is not one of {', '.join(choices)}")
     for key in ("num_images", "frames_per_shard", "workers", "camera.width", "camera.height", "pose_groups.size",
                 "render.samples", "views.max_tries", "lights.count_max", "labels.n_aspects"):
-        _require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
+        require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
     for key in ("seed", "render.recycle_after", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
                 "render.max_bounces", "render.diffuse_bounces", "render.glossy_bounces", "render.transmission_bounces",
                 "render.transparent_bounces", "render.adaptive_min_samples", "render.filter_glossy", "render.clamp_indirect", "lights.count_min", "views.lookat_jitter_mm",
                 "lights.energy_min", "lights.ambient_min", "render.adaptive_threshold"):
-        _require(OmegaConf.select(cfg, key) >= 0, key, "must be >= 0")
+        require(OmegaConf.select(cfg, key) >= 0, key, "must be >= 0")
     for key in ("camera.fx", "camera.fy", "views.r_min", "output.depth_scale", "lights.distance_min"):
-        _require(OmegaConf.select(cfg, key) > 0, key, "must be > 0")
+        require(OmegaConf.select(cfg, key) > 0, key, "must be > 0")
     for low, high in (("views.r_min", "views.r_max"), ("views.elevation_min", "views.elevation_max"),
                       ("views.azimuth_min", "views.azimuth_max"), ("lights.count_min", "lights.count_max"),
                       ("lights.energy_min", "lights.energy_max"), ("lights.distance_min", "lights.distance_max"),
                       ("lights.ambient_min", "lights.ambient_max"),
                       ("backgrounds.color_min", "backgrounds.color_max")):
-        _require(OmegaConf.select(cfg, low) <= OmegaConf.select(cfg, high), low,
+        require(OmegaConf.select(cfg, low) <= OmegaConf.select(cfg, high), low,
                  f"{OmegaConf.select(cfg, low)} > {high} = {OmegaConf.select(cfg, high)}")
     v = cfg.views
-    _require(-90 <= v.elevation_min and v.elevation_max <= 90, "views.elevation_max", "elevations lie in [-90, 90]")
-    _require(v.azimuth_max - v.azimuth_min <= 360, "views.azimuth_max", "azimuth range exceeds 360 degrees")
-    _require(0 <= v.inplane_rot_max <= 180, "views.inplane_rot_max", "must lie in [0, 180]")
-    _require(0 <= cfg.backgrounds.color_min and cfg.backgrounds.color_max <= 1, "backgrounds.color_max",
+    require(-90 <= v.elevation_min and v.elevation_max <= 90, "views.elevation_max", "elevations lie in [-90, 90]")
+    require(v.azimuth_max - v.azimuth_min <= 360, "views.azimuth_max", "azimuth range exceeds 360 degrees")
+    require(0 <= v.inplane_rot_max <= 180, "views.inplane_rot_max", "must lie in [0, 180]")
+    require(0 <= cfg.backgrounds.color_min and cfg.backgrounds.color_max <= 1, "backgrounds.color_max",
              "colours lie in [0, 1]")
-    _require(0 <= cfg.backgrounds.color_match <= 1, "backgrounds.color_match", "must lie in [0, 1]")
+    require(0 <= cfg.backgrounds.color_match <= 1, "backgrounds.color_match", "must lie in [0, 1]")
     if cfg.backgrounds.dir:
         # With splits, the photo folder serves the splits that use photos (see split_recipe).
-        _require(cfg.backgrounds.kind == "photos" or bool(cfg.splits), "backgrounds.dir",
+        require(cfg.backgrounds.kind == "photos" or bool(cfg.splits), "backgrounds.dir",
                  "needs backgrounds.kind=photos")
-        _require(Path(cfg.backgrounds.dir).is_dir(), "backgrounds.dir", f"folder '{cfg.backgrounds.dir}' does not exist")
-    _require(1 <= cfg.output.jpeg_quality <= 100, "output.jpeg_quality", "must lie in [1, 100]")
-    _require(0 < cfg.labels.theta <= 1, "labels.theta", "must lie in (0, 1]")
-    _require(cfg.ray.num_cpus_per_task > 0, "ray.num_cpus_per_task", "must be > 0")
-    _require(cfg.ray.num_gpus_per_task >= 0, "ray.num_gpus_per_task", "must be >= 0")
-    _require(cfg.ray.max_retries >= 0, "ray.max_retries", "must be >= 0")
-    _require(cfg.ray.local_num_cpus is None or cfg.ray.local_num_cpus >= 1, "ray.local_num_cpus", "must be >= 1")
-    _require(cfg.labels.views >= cfg.labels.n_aspects, "labels.views", "must be >= labels.n_aspects")
-    _require(cfg.labels.image_size >= 32, "labels.image_size", "must be >= 32")
-    _require(cfg.output.visib_delta_mm >= 0, "output.visib_delta_mm", "must be >= 0")
-    _require(cfg.render.exposure > 0, "render.exposure", "must be > 0")
-    _require(cfg.render.adaptive_threshold < 1, "render.adaptive_threshold", "must be < 1 (0 disables)")
+        require(Path(cfg.backgrounds.dir).is_dir(), "backgrounds.dir", f"folder '{cfg.backgrounds.dir}' does not exist")
+    require(1 <= cfg.output.jpeg_quality <= 100, "output.jpeg_quality", "must lie in [1, 100]")
+    require(0 < cfg.labels.theta <= 1, "labels.theta", "must lie in (0, 1]")
+    require(cfg.ray.num_cpus_per_task > 0, "ray.num_cpus_per_task", "must be > 0")
+    require(cfg.ray.num_gpus_per_task >= 0, "ray.num_gpus_per_task", "must be >= 0")
+    require(cfg.ray.max_retries >= 0, "ray.max_retries", "must be >= 0")
+    require(cfg.ray.local_num_cpus is None or cfg.ray.local_num_cpus >= 1, "ray.local_num_cpus", "must be >= 1")
+    require(cfg.labels.views >= cfg.labels.n_aspects, "labels.views", "must be >= labels.n_aspects")
+    require(cfg.labels.image_size >= 32, "labels.image_size", "must be >= 32")
+    require(cfg.output.visib_delta_mm >= 0, "output.visib_delta_mm", "must be >= 0")
+    require(cfg.render.exposure > 0, "render.exposure", "must be > 0")
+    require(cfg.render.adaptive_threshold < 1, "render.adaptive_threshold", "must be < 1 (0 disables)")
     if cfg.objects.obj_ids is not None:
-        _require(len(cfg.objects.obj_ids) > 0 and min(cfg.objects.obj_ids) >= 1, "objects.obj_ids",
+        require(len(cfg.objects.obj_ids) > 0 and min(cfg.objects.obj_ids) >= 1, "objects.obj_ids",
                  "must be a non-empty list of ids >= 1")
     _check_scene_values(cfg)
     if cfg.objects.source.startswith("builtin:"):
         from .builtin_objects import EXTRA_BUILDERS
 
-        _require(cfg.objects.source.split(":", 1)[1] in EXTRA_BUILDERS, "objects.source",
+        require(cfg.objects.source.split(":", 1)[1] in EXTRA_BUILDERS, "objects.source",
                  f"'{cfg.objects.source}' is not a built-in object (have: "
                  + ", ".join(f"builtin:{n}" for n in sorted(EXTRA_BUILDERS)) + ")")
     elif cfg.objects.source != "builtin":
-        _require(Path(cfg.objects.source).exists(), "objects.source", f"path '{cfg.objects.source}' does not exist")
+        require(Path(cfg.objects.source).exists(), "objects.source", f"path '{cfg.objects.source}' does not exist")
 
 
 SPLIT_FIXED_SECTIONS = ("objects", "camera", "splits", "out", "workers", "executor", "ray", "overwrite", "progress")
@@ -638,60 +643,53 @@ SPLIT_FIXED_SECTIONS = ("objects", "camera", "splits", "out", "workers", "execut
 
 def _check_scene_values(cfg: DictConfig) -> None:
     """Checks of the clutter, occlusion, material, light-type, scene and split sections."""
-    for kind in cfg.lights.types:
-        _require(kind in LIGHT_TYPES, "lights.types", f"'{kind}' is not one of {', '.join(LIGHT_TYPES)}")
-    _require(len(cfg.lights.types) > 0, "lights.types", "needs at least one light type")
-    _require(0 <= cfg.lights.tint <= 1, "lights.tint", "must lie in [0, 1]")
+    from .blender_scenes import scene_kind  # the scene kinds' planners import this module
+
+    kind = scene_kind(cfg.scene.kind)
+    for light in cfg.lights.types:
+        require(light in LIGHT_TYPES, "lights.types", f"'{light}' is not one of {', '.join(LIGHT_TYPES)}")
+    require(len(cfg.lights.types) > 0, "lights.types", "needs at least one light type")
+    require(0 <= cfg.lights.tint <= 1, "lights.tint", "must lie in [0, 1]")
     m = cfg.materials
-    _require(0 <= m.hue_jitter <= 0.5, "materials.hue_jitter", "must lie in [0, 0.5]")
+    require(0 <= m.hue_jitter <= 0.5, "materials.hue_jitter", "must lie in [0, 0.5]")
     for key in ("saturation_jitter", "value_jitter"):
-        _require(0 <= m[key] < 1, f"materials.{key}", "must lie in [0, 1)")
+        require(0 <= m[key] < 1, f"materials.{key}", "must lie in [0, 1)")
     for low, high, lo_ok, hi_ok in (("roughness_min", "roughness_max", 0, 1), ("specular_min", "specular_max", 0, 1)):
-        _require(lo_ok <= m[low] <= m[high] <= hi_ok, f"materials.{low}",
+        require(lo_ok <= m[low] <= m[high] <= hi_ok, f"materials.{low}",
                  f"needs {lo_ok} <= materials.{low} <= materials.{high} <= {hi_ok}")
     for section in ("distractors", "occluders"):
         c = cfg[section]
-        _require(0 <= c.count_min <= c.count_max, f"{section}.count_min", "needs 0 <= count_min <= count_max")
-        _require(0 < c.size_min <= c.size_max, f"{section}.size_min", "needs 0 < size_min <= size_max")
+        require(0 <= c.count_min <= c.count_max, f"{section}.count_min", "needs 0 <= count_min <= count_max")
+        require(0 < c.size_min <= c.size_max, f"{section}.size_min", "needs 0 < size_min <= size_max")
     o = cfg.occluders
-    _require(0 <= o.visib_min <= o.visib_max <= 1, "occluders.visib_min", "needs 0 <= visib_min <= visib_max <= 1")
-    _require(0 < o.position_min <= o.position_max < 1, "occluders.position_min",
+    require(0 <= o.visib_min <= o.visib_max <= 1, "occluders.visib_min", "needs 0 <= visib_min <= visib_max <= 1")
+    require(0 < o.position_min <= o.position_max < 1, "occluders.position_min",
              "needs 0 < position_min <= position_max < 1")
-    _require(o.max_tries >= 1, "occluders.max_tries", "must be >= 1")
+    require(o.max_tries >= 1, "occluders.max_tries", "must be >= 1")
     sc = cfg.scene
-    if sc.blend:
-        _require(sc.kind in ("none", "blend"), "scene.blend", f"needs scene.kind=blend, not '{sc.kind}'")
-        _require(Path(sc.blend).is_file() and sc.blend.endswith(".blend"), "scene.blend",
-                 f"'{sc.blend}' is not a .blend file")
-    _require(sc.kind != "blend" or bool(sc.blend), "scene.kind", "blend needs scene.blend=PATH")
-    _require(1 <= sc.targets_min <= sc.targets_max, "scene.targets_min", "needs 1 <= targets_min <= targets_max")
-    _require(sc.instances_per_object >= 0, "scene.instances_per_object", "needs >= 0 (0: as many as targets_max needs)")
-    _require(sc.kind != "none" or sc.targets_max == 1, "scene.targets_max",
-             "several targets per image need a 3D scene (scene.kind=tabletop, junkshop or blend)")
-    _require(sc.kind != "tabletop" or cfg.pose_groups.size == 1, "pose_groups.size",
-             "pose groups need a scene without physics (scene.kind=none, junkshop or blend)")
-    _require(sc.views_per_scene >= 1, "scene.views_per_scene", "must be >= 1")
+    require(1 <= sc.targets_min <= sc.targets_max, "scene.targets_min", "needs 1 <= targets_min <= targets_max")
+    require(sc.instances_per_object >= 0, "scene.instances_per_object", "needs >= 0 (0: as many as targets_max needs)")
+    require(sc.views_per_scene >= 1, "scene.views_per_scene", "must be >= 1")
     if sc.views_per_scene > 1:
-        _require(sc.kind != "none", "scene.views_per_scene",
-                 "several views of one arrangement need a 3D scene (scene.kind=tabletop, junkshop or blend)")
-        _require(cfg.pose_groups.size == 1, "scene.views_per_scene", "cannot be combined with pose_groups.size > 1")
-        _require(cfg.frames_per_shard == sc.views_per_scene, "frames_per_shard",
+        require(cfg.pose_groups.size == 1, "scene.views_per_scene", "cannot be combined with pose_groups.size > 1")
+        require(cfg.frames_per_shard == sc.views_per_scene, "frames_per_shard",
                  f"must equal scene.views_per_scene={sc.views_per_scene} (one BOP scene folder per arrangement)")
-    _require(sc.layouts >= 1, "scene.layouts", "must be >= 1")
-    _require(sc.physics_frames >= 1, "scene.physics_frames", "must be >= 1")
-    _require(0 < sc.support_min_normal_z <= 1, "scene.support_min_normal_z", "must lie in (0, 1]")
-    _require(cfg.objects.diameter_mm >= 0, "objects.diameter_mm", "must be >= 0 (0 keeps the models' size)")
+    require(sc.layouts >= 1, "scene.layouts", "must be >= 1")
+    require(sc.physics_frames >= 1, "scene.physics_frames", "must be >= 1")
+    require(0 < sc.support_min_normal_z <= 1, "scene.support_min_normal_z", "must lie in (0, 1]")
+    kind.validate(cfg)
+    require(cfg.objects.diameter_mm >= 0, "objects.diameter_mm", "must be >= 0 (0 keeps the models' size)")
     for name, split in cfg.splits.items():
         key = f"splits.{name}"
-        _require(re.fullmatch(r"[a-z][a-z0-9_]*", name) is not None and name != "models", key,
+        require(re.fullmatch(r"[a-z][a-z0-9_]*", name) is not None and name != "models", key,
                  "split names are lowercase letters, digits and _ (like train_pbr)")
-        _require(split.num_images >= 1, f"{key}.num_images", "must be >= 1")
+        require(split.num_images >= 1, f"{key}.num_images", "must be >= 1")
         w = list(split.quadrant_weights)
-        _require(not w or (len(w) == 4 and min(w) >= 0 and sum(w) > 0), f"{key}.quadrant_weights",
+        require(not w or (len(w) == 4 and min(w) >= 0 and sum(w) > 0), f"{key}.quadrant_weights",
                  "needs four weights >= 0 (x+y+, x-y+, x-y-, x+y- quadrants) with a positive sum")
         for item in split.overrides:
             head = item.split("=", 1)[0].split(".")[0]
-            _require(head not in SPLIT_FIXED_SECTIONS, f"{key}.overrides",
+            require(head not in SPLIT_FIXED_SECTIONS, f"{key}.overrides",
                      f"'{item}': {head} is shared by all splits and cannot be overridden per split")
 
 

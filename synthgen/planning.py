@@ -1,8 +1,10 @@
-"""Frame planning beyond the single floating object: clutter, occluders, materials, quadrants, 3D scenes.
+"""Frame planning that every scene kind shares: clutter, occluders, materials, quadrants, 3D supports.
 
-Pure numpy/trimesh. :class:`FramePlanner` turns ``(recipe, index)`` into a :class:`FrameSpec`; every
+Pure numpy/trimesh. :class:`ScenePlanner` turns ``(recipe, index)`` into a :class:`FrameSpec`; each scene
+kind of :mod:`synthgen.blender_scenes` subclasses it with its own :meth:`ScenePlanner.plan_scene`. Every
 random draw comes from :func:`frame_rng` streams of the image (or of its pose group), so the plan of
-an image never depends on which worker renders it or on the other images.
+an image never depends on which worker renders it or on the other images; the streams are numbered here,
+one table for all kinds.
 
 Occlusion control works on our own z-buffer (:mod:`synthgen.raster`): the targets are rasterised
 alone and together with every prop, and BOP's visibility test (depth difference <= delta) gives each
@@ -11,24 +13,23 @@ target's visib_fract before anything is rendered; occluders are re-drawn until i
 Example (a recipe without a 3D interior; see :func:`synthgen.render.split_jobs` for one with)::
 
     hulls = {m.obj_id: hull_vertices(m.vertices) for m in models}  # synthgen.render.hull_vertices
-    planner = FramePlanner(cfg, models, hulls)
+    planner = frame_planner(cfg, models, hulls)                   # synthgen.blender_scenes.frame_planner
     spec = planner.plan(0)
 """
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import project_points
 from .gt_info import visib_mask
-from .props import Prop, SceneLayout, bounding_radius, muted_material, prop_local_mesh, props_mesh, \
-    random_material, random_primitive, random_rotation, random_yaw
+from .props import Prop, SceneLayout, bounding_radius, prop_local_mesh, props_mesh, random_material, \
+    random_primitive, random_rotation
 from .raster import clip_near, rasterize
-from .sampling import PERTURB_STREAM, FrameSpec, ObjectPlacement, SamplingError, fits_in_image, frame_rng, \
-    intrinsics_matrix, plan_frame, projected_bbox, quadrant_azimuths, random_small_motion, render_region, \
-    sample_lights, shell_camera
+from .sampling import FrameSpec, SamplingError, frame_rng, intrinsics_matrix, quadrant_azimuths, sample_lights, \
+    shell_camera
 from .textures import draw_textures, draw_world, find_hdris, find_texture_sets, textured
 
 PROPS_STREAM = 3
@@ -39,8 +40,6 @@ QUADRANT_STREAM = 7
 TEXTURE_STREAM = 8  # texture sets and HDRI world: its own stream, so recipes without them keep their frames
 VIEW_STREAM = 9
 NEAR_MM = 10.0  # Blender's clip_start (camera.clip_start = 0.01 m)
-SECONDARY_MIN_VISIB = 0.1  # further targets of a 3D-scene frame must be at least this visible
-COARSE_SLACK = 0.15  # how far a 1/CHECK_SCALE estimate of visib_fract may be off before it is trusted
 CHECK_SCALE = 4  # visibility checks of 3D scenes run at 1/CHECK_SCALE resolution
 
 
@@ -173,7 +172,8 @@ def _scaled_K(K, scale: int):
     return Ks
 
 
-def _in_range(values, lo: float, hi: float) -> bool:
+def all_in_range(values, lo: float, hi: float) -> bool:
+    """Whether every value lies in ``[lo, hi]``. Example: ``all_in_range([0.4, 0.6], 0.3, 0.7)``."""
     return all(lo <= v <= hi for v in values)
 
 
@@ -268,39 +268,50 @@ def make_environment(layout: SceneLayout, seed: int, min_normal_z: float, models
     return Environment(layout, vertices, faces, pts[inside], radius[inside], clearance[inside])
 
 
-class FramePlanner:
-    """Plans every image of a recipe.
+class ScenePlanner(ABC):
+    """Plans every image of a recipe: the pieces all scene kinds share, and :meth:`plan`, which dresses
+    the frame a kind's :meth:`plan_scene` lays out (target materials, texture sets, HDRI world).
 
-    ``models``: the :class:`synthgen.models.ObjectModel` list; ``hulls``: ``{obj_id: convex-hull vertices (mm,
-    model frame)}`` (:func:`synthgen.render.hull_vertices`), which bound each silhouette for the fits-in-image
-    and render-region checks;
-    ``environment``: the :class:`Environment` of a junkshop or blend scene (:func:`make_environment`), a list
-    of them for several procedural interiors, or None for ``scene.kind`` none and tabletop.
+    Each kind of :mod:`synthgen.blender_scenes` subclasses it. ``models``: the
+    :class:`synthgen.models.ObjectModel` list; ``hulls``: ``{obj_id: convex-hull vertices (mm, model frame)}``
+    (:func:`synthgen.render.hull_vertices`), which bound each silhouette for the fits-in-image and
+    render-region checks; ``environment``: what the kind's ``environment`` built (an :class:`Environment`, a
+    list of them, or None).
 
-    Example: ``FramePlanner(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models}).plan(7).objects``.
+    Example: ``frame_planner(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models}).plan(7).objects``
+    (:func:`synthgen.blender_scenes.frame_planner` picks the recipe's kind).
     """
 
-    def __init__(self, cfg, models: list, hulls: dict, environment: Environment | None = None):
+    def __init__(self, cfg, models: list, hulls: dict, environment=None):
         self.cfg = cfg
         self.models = {m.obj_id: m for m in models}
         self.hulls = hulls
-        # One environment, or several (procedural interiors the pose groups cycle through).
-        self.envs = environment if isinstance(environment, (list, tuple)) else [environment]
-        self.env = self.envs[0]
         self.K = intrinsics_matrix(cfg.camera)
         self.W, self.H = cfg.camera.width, cfg.camera.height
         # Camera of the 1/CHECK_SCALE visibility checks: (K, width, height).
         self.coarse = (_scaled_K(self.K, CHECK_SCALE), self.W // CHECK_SCALE, self.H // CHECK_SCALE)
         self.quadrants = None
-        self._stable = {}
         self.target_pool = self._instance_pool()
         # Texture sets and HDRIs, scanned once (a bad folder fails here, before anything is written).
         self.texture_sets = find_texture_sets(cfg.materials.textures_dir) if cfg.materials.textures_dir else []
         self.hdris = find_hdris(cfg.lights.hdri_dir) if cfg.lights.hdri_dir else []
-        self._layout_props = {}
         if len(cfg.views.quadrant_weights):
             groups = -(-cfg.num_images // cfg.pose_groups.size)
             self.quadrants = quadrant_schedule(cfg.seed, list(cfg.views.quadrant_weights), groups)
+
+    @abstractmethod
+    def plan_scene(self, index: int) -> FrameSpec:
+        """The kind's layout of image ``index``: targets, props, camera and lights, before :meth:`plan`
+        dresses it. Example: ``planner.plan_scene(0).objects``."""
+
+    def blender_setup(self) -> dict:
+        """What the kind's Blender builder needs to build the scene these frames are planned in, as JSON
+        (the worker's ``setup["scene"]``); nothing by default. Example: ``json.dumps(planner.blender_setup())``."""
+        return {}
+
+    def _texture_static(self, spec: FrameSpec, rng: np.random.Generator) -> None:
+        """Texture sets of the kind's static scene props, drawn from the frame's texture ``rng`` after the
+        frame's own props (default: a kind without static textured props draws nothing)."""
 
     # -- shared pieces ------------------------------------------------------------------------------
     def _group(self, index: int) -> int:
@@ -331,7 +342,7 @@ class FramePlanner:
         ``targets_max`` needs); targets are drawn from it without replacement."""
         sc, ids = self.cfg.scene, sorted(self.models)
         per_object = sc.instances_per_object or max(1, -(-sc.targets_max // len(ids)))
-        if sc.kind != "none" and sc.targets_min > per_object * len(ids):
+        if sc.targets_min > per_object * len(ids):
             raise SamplingError(f"scene.targets_min={sc.targets_min} needs {sc.targets_min} instances, but the "
                                 f"{len(ids)} model(s) allow {per_object * len(ids)} with scene.instances_per_object="
                                 f"{per_object}; raise scene.instances_per_object or lower scene.targets_min")
@@ -372,118 +383,22 @@ class FramePlanner:
 
     def plan(self, index: int) -> FrameSpec:
         """The complete plan of image ``index``. Example: ``planner.plan(0).to_dict()``."""
-        kind = self.cfg.scene.kind
-        if kind == "none":
-            spec = self._plan_floating(index)
-        elif kind == "tabletop":
-            spec = self._plan_tabletop(index)
-        else:
-            spec = self._perturbed(self._plan_interior(index), index)
+        spec = self.plan_scene(index)
         for placement, material in zip(spec.objects, self._materials(index, len(spec.objects))):
             placement.material = material
         self._dress(spec, index)
         return spec
 
     def _dress(self, spec: FrameSpec, index: int) -> None:
-        """Texture sets of the frame's primitive props (and of its junkshop interior's) and its HDRI world."""
+        """Texture sets of the frame's primitive props (and of the kind's static scene) and its HDRI world."""
         if not self.texture_sets and not self.hdris:
             return
         rng = frame_rng(self.cfg.seed, self._arrangement(index), TEXTURE_STREAM)
         if self.texture_sets:
             spec.props = textured(spec.props, draw_textures(rng, spec.props, self.texture_sets))
-            if self.cfg.scene.kind == "junkshop":
-                if spec.layout not in self._layout_props:
-                    self._layout_props[spec.layout] = [p.to_dict() for p in self.envs[spec.layout].layout.props]
-                spec.layout_textures = draw_textures(rng, self._layout_props[spec.layout], self.texture_sets)
+            self._texture_static(spec, rng)
         if self.hdris:
             spec.world = draw_world(rng, self.hdris, spec.ambient)
-
-    # -- floating target over a 2D background ---------------------------------------------------------
-    def _plan_floating(self, index: int) -> FrameSpec:
-        cfg = self.cfg
-        group = self._group(index)
-        quadrant = self._quadrant(index)
-        chosen = None
-        if cfg.objects.selection == "cycle":
-            chosen = self._target_ids(frame_rng(cfg.seed, group, PROPS_STREAM), index, 1)[0]
-        spec = plan_frame(cfg, self.models, self.hulls, index, obj_id=chosen, quadrant=quadrant)
-        obj_id = spec.objects[0].obj_id
-        if cfg.distractors.count_max == 0 and cfg.occluders.count_max == 0:
-            return spec
-        rng = frame_rng(cfg.seed, group, PROPS_STREAM)
-        diameter = float(self.models[obj_id].diameter)
-        reach = float(np.linalg.norm(self.hulls[obj_id], axis=1).max())  # target's bounding sphere about the origin
-        distractors = sample_distractors(rng, cfg.distractors, self.models, [obj_id], [0, 0, 0], reach)
-        R_w2c, t_w2c = np.asarray(spec.R_w2c), np.asarray(spec.t_w2c)
-        cam_pos = -R_w2c.T @ t_w2c
-        # Occluders are chosen for the group's first pose, so every member of a pose group has the same ones.
-        first = spec if index % cfg.pose_groups.size == 0 else plan_frame(
-            cfg, self.models, self.hulls, group * cfg.pose_groups.size, obj_id=chosen, quadrant=quadrant)
-        target = self._target_geometry(first.objects)
-        base = self._prop_geometry(distractors)
-        occ_rng = frame_rng(cfg.seed, group, OCCLUDER_STREAM)
-        o = cfg.occluders
-        Ks, w, h = self.coarse
-        for attempt in range(1, o.max_tries + 1):
-            occluders = sample_occluders(occ_rng, o, cam_pos, [0, 0, 0], diameter, R_w2c)
-            others = base + self._prop_geometry(occluders)
-            # A coarse look rejects most draws cheaply; the decision itself is taken at full resolution.
-            coarse = visib_fractions(Ks, w, h, R_w2c, t_w2c, target, others, cfg.output.visib_delta_mm)
-            if not _in_range(coarse, o.visib_min - COARSE_SLACK, o.visib_max + COARSE_SLACK):
-                continue
-            visib = visib_fractions(self.K, self.W, self.H, R_w2c, t_w2c, target, others, cfg.output.visib_delta_mm)
-            if _in_range(visib, o.visib_min, o.visib_max):
-                break
-        else:
-            raise SamplingError(f"occluders.max_tries={o.max_tries}: no occluder placement gave a visib_fract in "
-                                f"[occluders.visib_min={o.visib_min}, occluders.visib_max={o.visib_max}] "
-                                f"(last {coarse[0]:.2f}); widen the range or change occluders.size_min/max")
-        spec.props = [p.to_dict() for p in distractors + occluders]
-        spec.view_info["planned_visib_fract"] = visib
-        spec.view_info["occluder_tries"] = attempt
-        if spec.region is not None:
-            spec.region = self._region(spec, distractors + occluders)
-        return spec
-
-    def _region(self, spec: FrameSpec, props: list):
-        R_w2c, t_w2c = np.asarray(spec.R_w2c), np.asarray(spec.t_w2c)
-        pts = [np.asarray(self.hulls[p.obj_id]) @ np.asarray(p.R_m2w).T + p.t_m2w for p in spec.objects]
-        pts += [V for V, _ in self._prop_geometry(props)]
-        pts = np.concatenate(pts)
-        uv, z = project_points(pts, self.K, R_w2c, t_w2c)
-        if np.any(z <= 1e-6):
-            return None
-        return render_region(pts, self.K, R_w2c, t_w2c, self.W, self.H, self.cfg.render.region_margin_px)
-
-    # -- tabletop clutter settled by physics ---------------------------------------------------------
-    def _plan_tabletop(self, index: int) -> FrameSpec:
-        cfg = self.cfg
-        rng = frame_rng(cfg.seed, self._arrangement(index), PROPS_STREAM)
-        n = self._target_count(rng)
-        ids = self._target_ids(rng, index, n)
-        distractors = sample_distractors(rng, cfg.distractors, self.models, ids, [0, 0, 0], 0.0)
-        bodies = [("target", i) for i in ids] + [("prop", p) for p in distractors]
-        order = rng.permutation(len(bodies))
-        height = 30.0
-        placements, props = [None] * len(ids), []
-        for k in order:
-            what, item = bodies[k]
-            radius = float(self.models[item].diameter) / 2 if what == "target" else bounding_radius(item, self.models)
-            r = cfg.scene.drop_radius_mm * np.sqrt(rng.uniform())
-            a = rng.uniform(0, 2 * np.pi)
-            t = np.array([r * np.cos(a), r * np.sin(a), height + radius])
-            height += 2 * radius + 10.0
-            R = random_rotation(rng)
-            if what == "target":
-                placements[k] = ObjectPlacement(obj_id=item, R_m2w=R.tolist(), t_m2w=t.tolist())
-            else:
-                item.R, item.t = R.tolist(), t.tolist()
-                props.append(item)
-        support = tabletop_props(rng)
-        spec = self._camera_spec(index, rng, [0.0, 0.0, 0.0], placements, props, static=support,
-                                 view_rng=self._view_rng(rng, index))
-        spec.physics = True
-        return spec
 
     def _camera_spec(self, index, rng, look_at, placements, props, static, R_w2c=None, t_w2c=None,
                      info=None, view_rng=None) -> FrameSpec:
@@ -503,195 +418,3 @@ class FramePlanner:
             region=None, render_seed=int(view_rng.integers(0, 2**31 - 1)), view_info=self._view_info(index, info),
             background_index=self._group(index) * cfg.pose_groups.size,
             props=[p.to_dict() for p in static + props])
-
-    # -- targets on the support surfaces of a 3D interior ------------------------------------------------
-    def _plan_interior(self, index: int) -> FrameSpec:
-        arrangement = self._arrangement(index)
-        layout = arrangement % len(self.envs)
-        self.env = self.envs[layout]  # the helpers below plan inside this frame's interior
-        cfg = self.cfg
-        rng = frame_rng(cfg.seed, arrangement, PROPS_STREAM)
-        n = self._target_count(rng)
-        ids = self._target_ids(rng, index, n)
-        placements = self._place_on_supports(rng, ids)
-        targets = self._target_geometry(placements)
-        first = targets[0][0]
-        center = 0.5 * (first.min(axis=0) + first.max(axis=0))
-        fixed = None
-        if self._views() > 1 and cfg.occluders.count_max > 0 and index % self._views():
-            # The arrangement's occluders are drawn for its first view and stay where they are in the others.
-            first_view = arrangement * self._views()
-            fixed = self._interior_camera(self._view_rng(rng, first_view), first_view, center, placements, targets)[3]
-        view_rng = self._view_rng(rng, index)
-        R_w2c, t_w2c, info, occluders = self._interior_camera(view_rng, index, center, placements, targets, fixed)
-        if self._views() == 1:  # the views of an arrangement all hold its objects, seen or not (as BOP PBR)
-            placements = self._seen_targets(placements, targets, occluders, R_w2c, t_w2c)
-        spec = self._camera_spec(index, rng, center, placements, occluders, [], R_w2c=R_w2c, t_w2c=t_w2c, info=info,
-                                 view_rng=view_rng)
-        spec.layout = layout
-        return spec
-
-    def _seen_targets(self, placements, targets, occluders, R_w2c, t_w2c):
-        """The first target and those further targets the camera sees at least ``SECONDARY_MIN_VISIB`` of
-        (a target hidden behind furniture is left out of the frame rather than annotated unseen)."""
-        if len(placements) == 1:
-            return placements
-        others = [(self.env.vertices, self.env.faces)] + self._prop_geometry(occluders)
-        visib = visib_fractions(*self.coarse, R_w2c, t_w2c, targets, _near_part(others, R_w2c, t_w2c, np.concatenate(
-                                    [V for V, _ in targets])), self.cfg.output.visib_delta_mm)
-        return [placements[0]] + [p for p, v in zip(placements[1:], visib[1:]) if v >= SECONDARY_MIN_VISIB]
-
-    def _perturbed(self, spec: FrameSpec, index: int) -> FrameSpec:
-        """Pose-group member: the first target moved by a small motion about its centre, all else kept."""
-        size = self.cfg.pose_groups.size
-        if size == 1:
-            return spec
-        group, member = divmod(index, size)
-        spec.pose_group = {"id": group, "member": member, "size": size, "rotation_deg": 0.0,
-                           "translation_mm": [0.0, 0.0, 0.0]}
-        if member > 0:
-            g = self.cfg.pose_groups
-            R, t, angle = random_small_motion(frame_rng(self.cfg.seed, index, PERTURB_STREAM), g.max_rotation_deg,
-                                              g.max_translation_mm)
-            first = spec.objects[0]
-            V = np.asarray(self.models[first.obj_id].vertices) @ np.asarray(first.R_m2w).T + first.t_m2w
-            c = 0.5 * (V.min(0) + V.max(0))
-            R_new = R @ np.asarray(first.R_m2w)
-            t_new = R @ (np.asarray(first.t_m2w) - c) + c
-            # The object stays on its support: it slides and tilts, its lowest point stays at the support.
-            lift = V[:, 2].min() - (np.asarray(self.models[first.obj_id].vertices) @ R_new.T + t_new)[:, 2].min()
-            slide = np.array([t[0], t[1], 0.0])
-            room = max(g.max_translation_mm**2 - lift**2, 0.0) ** 0.5
-            if np.linalg.norm(slide) > room:
-                slide *= room / np.linalg.norm(slide)
-            move = slide + [0.0, 0.0, lift]
-            first.R_m2w, first.t_m2w = R_new.tolist(), (t_new + move).tolist()
-            spec.pose_group.update(rotation_deg=angle, translation_mm=move.tolist())
-        return spec
-
-    def _resting_rotation(self, rng: np.random.Generator, obj_id: int) -> np.ndarray:
-        """Identity (``scene.resting_pose=upright``: the model's own z up) or a stable resting pose of the
-        model on a plane drawn by its probability (``stable``, trimesh's quasi-static estimate)."""
-        if self.cfg.scene.resting_pose == "upright":
-            return np.eye(3)
-        if obj_id not in self._stable:
-            import trimesh
-
-            model = self.models[obj_id]
-            with np.errstate(invalid="ignore"):  # trimesh takes sqrt of tiny negative numbers on flat hulls
-                transforms, probs = trimesh.poses.compute_stable_poses(
-                    trimesh.Trimesh(model.vertices, model.faces, process=False), n_samples=1, threshold=0.02)
-            probs = np.nan_to_num(np.asarray(probs, float))
-            if not len(transforms) or probs.sum() <= 0:
-                transforms, probs = [np.eye(4)], np.ones(1)
-            self._stable[obj_id] = (np.asarray(transforms)[:, :3, :3], probs / probs.sum())
-        rotations, probs = self._stable[obj_id]
-        return rotations[int(rng.choice(len(probs), p=probs))]
-
-    def _place_on_supports(self, rng: np.random.Generator, ids: list) -> list:
-        env, placements, taken = self.env, [], []
-        for obj_id in ids:
-            model = self.models[obj_id]
-            for _ in range(200):
-                R = random_yaw(rng) @ self._resting_rotation(rng, obj_id)
-                V = np.asarray(model.vertices) @ R.T
-                foot = float(np.linalg.norm(V[:, :2] - 0.5 * (V[:, :2].min(0) + V[:, :2].max(0)), axis=1).max())
-                height = float(V[:, 2].max() - V[:, 2].min())
-                ok = (env.free_radius >= min(foot, env.free_radius.max())) & (env.clearance > height + 10.0)
-                if taken:  # later targets near the first, footprints apart
-                    d = np.linalg.norm(env.support_points[:, :2] - taken[0][0][:2], axis=1)
-                    ok &= d < 600.0
-                    for p, r in taken:
-                        ok &= np.linalg.norm(env.support_points[:, :2] - p[:2], axis=1) > r + foot + 10.0
-                cand = np.nonzero(ok)[0]
-                if len(cand):
-                    p = env.support_points[cand[int(rng.integers(len(cand)))]]
-                    centre = 0.5 * (V.min(0) + V.max(0))
-                    t = np.array([p[0] - centre[0], p[1] - centre[1], p[2] - V[:, 2].min()])
-                    placements.append(ObjectPlacement(obj_id=obj_id, R_m2w=R.tolist(), t_m2w=t.tolist()))
-                    taken.append((p, foot))
-                    break
-            else:
-                if not placements:
-                    raise SamplingError(f"scene: no support surface is large enough for object {obj_id}")
-                # A further target that finds no room near the first is left out of this frame.
-        return placements
-
-    def _interior_camera(self, rng, index, center, placements, targets, fixed_occluders=None):
-        cfg, env = self.cfg, self.env
-        lo, hi = np.asarray(env.layout.room_min) + 100.0, np.asarray(env.layout.room_max) - 100.0
-        Ks, w, h = self.coarse
-        need = max(cfg.occluders.visib_min, 0.3)
-        for attempt in range(1, cfg.views.max_tries + 1):
-            R_w2c, t_w2c, info = self._shell_camera(rng, index, center)
-            cam = -R_w2c.T @ t_w2c
-            if np.any(cam < lo) or np.any(cam > hi):
-                continue
-            V0, F0 = targets[0]
-            if not fits_in_image(projected_bbox(V0, self.K, R_w2c, t_w2c), self.W, self.H, cfg.views.margin_px):
-                continue
-            others = _near_part([(env.vertices, env.faces)] + targets[1:], R_w2c, t_w2c, V0)
-            visib = visib_fractions(Ks, w, h, R_w2c, t_w2c, [targets[0]], others, cfg.output.visib_delta_mm)
-            if visib[0] < need:
-                continue
-            occluders, visib = self._interior_occluders(rng, cam, R_w2c, t_w2c, targets[0], others, visib,
-                                                        fixed_occluders)
-            if occluders is not None:
-                info.update(tries=attempt, planned_visib_fract=visib)
-                return R_w2c, t_w2c, info, occluders
-        raise SamplingError(f"views.max_tries={cfg.views.max_tries}: no camera inside the scene saw the target "
-                            f"with visib_fract in [{need}, occluders.visib_max={cfg.occluders.visib_max}]; widen "
-                            f"views.r_min/r_max, the elevation range or the occluders' visib range")
-
-    def _interior_occluders(self, rng, cam, R_w2c, t_w2c, target, others, visib, fixed=None):
-        """Occluders between a chosen interior camera and the target, re-drawn until the target's visib_fract
-        (scene and occluders together) is in range; ``(None, visib)`` when no draw fits. ``fixed``: occluders
-        that stay (another view of the arrangement), only checked."""
-        o = self.cfg.occluders
-        if o.count_max == 0:
-            return ([], visib) if visib[0] <= o.visib_max else (None, visib)
-        Ks, w, h = self.coarse
-        if fixed is not None:
-            v = visib_fractions(Ks, w, h, R_w2c, t_w2c, [target], others + self._prop_geometry(fixed),
-                                self.cfg.output.visib_delta_mm)
-            return (fixed, v) if _in_range(v, max(o.visib_min, 0.05), o.visib_max) else (None, v)
-        V0 = target[0]
-        center = 0.5 * (V0.min(0) + V0.max(0))
-        diameter = float(np.linalg.norm(V0.max(0) - V0.min(0)))
-        for _ in range(o.max_tries):
-            occluders = sample_occluders(rng, o, cam, center, diameter, R_w2c)
-            v = visib_fractions(Ks, w, h, R_w2c, t_w2c, [target], others + self._prop_geometry(occluders),
-                                self.cfg.output.visib_delta_mm)
-            if _in_range(v, max(o.visib_min, 0.05), o.visib_max):
-                return occluders, v
-        return None, visib
-
-
-def _near_part(meshes: list, R_w2c, t_w2c, target_vertices) -> list:
-    """The triangles that can hide the target: in front of its farthest point (culls most of a room)."""
-    far = float((target_vertices @ np.asarray(R_w2c).T + t_w2c)[:, 2].max())
-    out = []
-    for V, F in meshes:
-        z = (V @ np.asarray(R_w2c).T + t_w2c)[:, 2]
-        keep = np.any(z[F] < far, axis=1)
-        if keep.any():
-            out.append((V, F[keep]))
-    return out
-
-
-def tabletop_props(rng: np.random.Generator) -> list[Prop]:
-    """The static part of a tabletop scene: a table top at z = 0 on legs, a floor and two walls.
-
-    Example: ``[p.role for p in tabletop_props(np.random.default_rng(0))]``.
-    """
-    wood = {"color": rng.uniform([0.35, 0.2, 0.08], [0.75, 0.55, 0.35]).tolist(),
-            "color2": rng.uniform([0.2, 0.1, 0.03], [0.45, 0.3, 0.15]).tolist(),
-            "pattern": ["stripes", "noise", "plain", "checker"][int(rng.integers(4))],
-            "pattern_scale": float(rng.uniform(4, 20)), "roughness": float(rng.uniform(0.3, 0.8))}
-    top = Prop("box", scale=[1400.0, 900.0, 40.0], t=[0.0, 0.0, -20.0], role="scene", **wood)
-    legs = [Prop("box", scale=[50.0, 50.0, 720.0], t=[sx * 650.0, sy * 400.0, -400.0], role="scene", **wood)
-            for sx in (-1, 1) for sy in (-1, 1)]
-    floor = Prop("box", scale=[8000.0, 8000.0, 20.0], t=[0.0, 0.0, -770.0], role="scene", **muted_material(rng))
-    walls = [Prop("box", scale=[8000.0, 20.0, 3000.0], t=[0.0, 2500.0, 740.0], role="scene", **muted_material(rng)),
-             Prop("box", scale=[20.0, 8000.0, 3000.0], t=[-2500.0, 0.0, 740.0], role="scene", **muted_material(rng))]
-    return [top, *legs, floor, *walls]

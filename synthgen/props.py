@@ -199,3 +199,12 @@ class SceneLayout:
     room_min: list = field(default_factory=lambda: [-1e9, -1e9, -1e9])
     room_max: list = field(default_factory=lambda: [1e9, 1e9, 1e9])
     world_strength: float = 0.2
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (props as :meth:`Prop.to_dict`). Example: ``json.dumps(layout.to_dict())``."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "SceneLayout":
+        """Inverse of :meth:`to_dict`. Example: ``SceneLayout.from_dict(json.loads(text)).props[0].shape``."""
+        return cls(**{**data, "props": [Prop.from_dict(p) for p in data["props"]]})

@@ -22,13 +22,13 @@ import trimesh
 from tqdm import tqdm
 
 from . import shards
+from .blender_scenes import scene_kind
 from .config import split_recipe, to_yaml
 from .errors import SynthgenError
 from .backgrounds import PhotoBackgrounds
 from .executor import Chunk, run_local
 from .labels import prepare_labels
 from .models import load_models, rescale_to_diameter, write_bop_models
-from .planning import FramePlanner
 
 MAX_CHUNK = 25
 MAX_PHOTO_CHECK = 200  # photos decoded up front to fail early on a folder of unreadable files
@@ -113,30 +113,6 @@ def execute(cfg, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame, plan
     return run_local(chunks, cfg.workers, setup, log_dir, on_frame, planner)
 
 
-def scene_environment(cfg, models_by_id: dict):
-    """The planning views (:class:`~synthgen.planning.Environment`) of the recipe's 3D scene, or None.
-
-    ``junkshop`` builds ``scene.layouts`` procedural layouts (a list); ``blend`` exports the .blend's
-    triangles once (cached by file content) through a Blender subprocess.
-
-    Example: ``env = scene_environment(load_recipe("junkshop"), models_by_id)``.
-    """
-    from .planning import make_environment
-
-    kind = cfg.scene.kind
-    if kind == "junkshop":
-        from .blender_scenes.junkshop import junkshop_layout
-
-        seeds = [cfg.scene.layout_seed + k for k in range(cfg.scene.layouts)]
-        return [make_environment(junkshop_layout(seed), seed, cfg.scene.support_min_normal_z) for seed in seeds]
-    if kind == "blend":
-        from .blend_scene import blend_layout
-
-        layout, V, F = blend_layout(Path(cfg.scene.blend))
-        return make_environment(layout, cfg.scene.layout_seed, cfg.scene.support_min_normal_z, vertices=V, faces=F)
-    return None
-
-
 @dataclass
 class SplitJob:
     """One split to render: its recipe, its planner and its shard plans (filled once the folder is claimed)."""
@@ -149,17 +125,20 @@ class SplitJob:
 def split_jobs(cfg, models: list, hulls: dict) -> list[SplitJob]:
     """One job per split (just the recipe itself when it has no ``splits``), each checked by planning its first frame.
 
+    Each split's scene kind (:func:`synthgen.blender_scenes.scene_kind`) builds its planning environment once
+    here, in the parent; the workers get what they need of it from ``job.planner.blender_setup()``.
+
     Example: ``[j.cfg.output.split for j in split_jobs(load_recipe("cars"), models, hulls)]``.
     """
     models_by_id = {m.obj_id: m for m in models}
     recipes = [split_recipe(cfg, name) for name in cfg.splits] if cfg.splits else [cfg]
     environments, jobs = {}, []
     for sub in recipes:
-        key = (sub.scene.kind, sub.scene.layout_seed, sub.scene.layouts, sub.scene.blend,
-               sub.scene.support_min_normal_z)
-        if key not in environments:
-            environments[key] = scene_environment(sub, models_by_id)
-        planner = FramePlanner(sub, models, hulls, environments[key])
+        kind = scene_kind(sub.scene.kind)
+        key = (kind.name, kind.environment_key(sub))
+        if key not in environments:  # splits in the same scene share it (a junk shop's layouts are built once)
+            environments[key] = kind.environment(sub, models_by_id)
+        planner = kind.planner(sub, models, hulls, environments[key])
         planner.plan(0)  # impossible settings fail here, before anything is written
         jobs.append(SplitJob(sub, planner))
     return jobs
@@ -249,7 +228,7 @@ def render_split(job: SplitJob, root: Path, models_dir: Path, bar) -> list:
 
     setup = {"type": "setup", "recipe": to_yaml(cfg), "models_dir": str(models_dir), "threads": threads,
              "labels_dir": str(root / "labels") if cfg.labels.enabled else None,
-             "recycle_after": cfg.render.recycle_after}
+             "recycle_after": cfg.render.recycle_after, "scene": job.planner.blender_setup()}
     by_shard = {p.shard: p for p in plans}
 
     def on_frame(shard: int, index: int) -> None:

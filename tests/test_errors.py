@@ -4,7 +4,7 @@ import pytest
 
 from synthgen import cli
 from synthgen.backgrounds import BackgroundError
-from synthgen.blend_scene import SceneError
+from synthgen.blender_scenes.blend import SceneError
 from synthgen.cli_args import ArgError
 from synthgen.config import RecipeError
 from synthgen.errors import SynthgenError

@@ -10,7 +10,9 @@ import trimesh
 from synthgen.config import RecipeError, load_recipe, split_recipe
 from synthgen.geometry import as_rotation
 from synthgen.models import load_models, rescale_to_diameter
-from synthgen.planning import (Environment, FramePlanner, find_supports, quadrant_counts, quadrant_schedule,
+from synthgen.blender_scenes import frame_planner
+from synthgen.blender_scenes.interior import SECONDARY_MIN_VISIB
+from synthgen.planning import (CHECK_SCALE, Environment, _scaled_K, find_supports, quadrant_counts, quadrant_schedule,
                                visib_fractions)
 from synthgen.props import Prop, SceneLayout, prop_mesh
 from synthgen.render import hull_vertices
@@ -27,7 +29,7 @@ def models():
 
 def planner_for(models, recipe="linemod", *overrides, environment=None):
     cfg = load_recipe(recipe, [*SMALL, *overrides])
-    return FramePlanner(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models}, environment)
+    return frame_planner(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models}, environment)
 
 
 def test_quadrant_counts_are_exact_and_follow_the_thesis_split():
@@ -234,8 +236,6 @@ def test_hidden_secondary_targets_are_left_out(models):
     env, _ = table_environment()
     planner = planner_for(models, "junkshop", "scene.targets_min=3", "scene.targets_max=3", "views.r_min=500",
                           "views.r_max=900", environment=env)
-    from synthgen.planning import CHECK_SCALE, SECONDARY_MIN_VISIB, _scaled_K
-
     for i in range(6):
         spec = planner.plan(i)
         targets = planner._target_geometry(spec.objects)

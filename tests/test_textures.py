@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from synthgen import bop_io
+from synthgen.blender_scenes.tabletop import tabletop_props
 from synthgen.config import RecipeError
 from synthgen.models import load_models
-from synthgen.planning import tabletop_props
 from synthgen.props import Prop
 from synthgen.textures import draw_textures, find_hdris, find_texture_sets
 

@@ -21,6 +21,7 @@ import numpy as np
 import OpenEXR
 from mathutils import Matrix
 
+from ..blender_scenes import scene_kind
 from ..color import srgb_to_linear
 from ..errors import SynthgenError
 from ..geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
@@ -30,6 +31,7 @@ from ..textures import find_texture_sets
 from .pbr import HdriWorld
 from .physics import settle
 from .props import PropBuilder, object_scale
+from .scene_builders import scene_builder
 
 MM = 0.001
 DEFAULT_LIGHT_RADIUS_M = 0.05
@@ -70,25 +72,23 @@ def enable_gpu() -> str:
 class BlenderScene:
     """A reusable scene: models loaded once, camera/objects/lights/region updated per frame.
 
+    ``builder``: the scene kind's :mod:`synthgen.blender.scene_builders` builder, which adds the static scene
+    (default: :func:`~synthgen.blender.scene_builders.scene_builder` of ``cfg`` with an empty setup).
+
     Example::
 
         scene = BlenderScene(cfg, models, threads=2)
         rgba, depth_m, index = scene.render(spec)
     """
 
-    def __init__(self, cfg, models: list, threads: int, max_lights: int | None = None, layouts=()):
-        kind = cfg.scene.kind
-        if kind == "blend":
-            bpy.ops.wm.open_mainfile(filepath=str(Path(cfg.scene.blend).resolve()))
-            for obj in bpy.data.objects:  # the user's objects are never annotated
-                obj.pass_index = 0
-        else:
-            bpy.ops.wm.read_factory_settings(use_empty=True)
+    def __init__(self, cfg, models: list, threads: int, max_lights: int | None = None, builder=None):
+        self.builder = builder or scene_builder(cfg)
+        self.builder.open()
         self.cfg = cfg
         self.scene = bpy.context.scene
         self.exr_path = Path(tempfile.mkdtemp(prefix="synthgen-exr-")) / "frame.exr"
         self._configure_render(threads)
-        self.scene.render.film_transparent = kind == "none"
+        self.scene.render.film_transparent = scene_kind(cfg.scene.kind).background_2d
         self.stretch = bpy.data.objects.new("synthgen_stretch", None)
         self.root = bpy.data.objects.new("synthgen_root", None)
         self.scene.collection.objects.link(self.stretch)
@@ -97,28 +97,17 @@ class BlenderScene:
         self._build_camera()
         self.world_bg = None
         self._settled = None  # (start of the last simulation, its rest poses, its props)
-        if kind != "blend" or self.scene.world is None:
+        if self.builder.needs_world(self.scene):
             self._build_world()
         self.objects = {m.obj_id: self._add_model(m) for m in models}
         self.instances = {obj_id: [obj] for obj_id, obj in self.objects.items()}  # grown per frame on demand
-        self.lights = [self._add_light(i) for i in range(max_lights or cfg.lights.count_max)]
+        self.lights = [self.add_light(i) for i in range(max_lights or cfg.lights.count_max)]
         textures_dir = cfg.materials.textures_dir
         self.props = PropBuilder(self.scene, self.root, self.objects,
                                  find_texture_sets(textures_dir) if textures_dir else [], textures_dir)
         self.hdri = HdriWorld(self.scene.world, self.world_bg, cfg.lights.hdri_dir) \
             if cfg.lights.hdri_dir and self.world_bg is not None else None
-        # Static interiors, all built once; each frame shows one (``spec.layout``) and hides the others.
-        self.layouts = list(layouts)
-        self.layout_objects, self.layout_props = [], []
-        for k, layout in enumerate(self.layouts):
-            props = [Prop.from_dict(p) if isinstance(p, dict) else p for p in layout.props]
-            self.layout_props.append(props)
-            objects = self.props.build_static(props)
-            for i, light in enumerate(layout.lights):
-                lamp = self._add_light(f"layout_{k}_{i}")
-                self._pose_light(lamp, LightSpec(**light))
-                objects.append(lamp)
-            self.layout_objects.append(objects)
+        self.builder.build(self)
 
     # -- one-time setup -------------------------------------------------------------------------
     def _configure_render(self, threads: int) -> None:
@@ -236,7 +225,11 @@ class BlenderScene:
         node.image = image
         links.new(node.outputs["Color"], color_in.inputs["Color"])
 
-    def _add_light(self, i):
+    def add_light(self, i):
+        """A hidden point light ``synthgen_light_{i}`` under the root, posed by :meth:`pose_light`.
+
+        Example: ``lamp = scene.add_light("layout_0_1")``.
+        """
         data = bpy.data.lights.new(f"synthgen_light_{i}", type="POINT")
         data.shadow_soft_size = DEFAULT_LIGHT_RADIUS_M
         obj = bpy.data.objects.new(f"synthgen_light_{i}", data)
@@ -246,8 +239,11 @@ class BlenderScene:
         return obj
 
     @staticmethod
-    def _pose_light(light, spec_light: LightSpec) -> None:
-        """Type, pose (facing ``aim``), energy, colour and size of one light."""
+    def pose_light(light, spec_light: LightSpec) -> None:
+        """Type, pose (facing ``aim``), energy, colour and size of one light.
+
+        Example: ``scene.pose_light(lamp, LightSpec(position=[0, 0, 2000]))``.
+        """
         data = light.data
         kind = spec_light.kind.upper()
         if data.type != kind:
@@ -302,20 +298,15 @@ class BlenderScene:
             obj.pass_index = gt_id + 1
             self._jitter_material(obj, placement.material)
         self.props.place([Prop.from_dict(p) for p in spec.props])
-        for k, objects in enumerate(self.layout_objects):
-            for obj in objects:
-                obj.hide_render = k != spec.layout
-        if spec.layout_textures:
-            self.props.retexture(self.layout_objects[spec.layout], self.layout_props[spec.layout], spec.layout_textures)
+        self.builder.show(self, spec)
         for light, spec_light in zip(self.lights, spec.lights + [None] * len(self.lights)):
             light.hide_render = spec_light is None
             if spec_light is not None:
-                self._pose_light(light, spec_light)
+                self.pose_light(light, spec_light)
         if self.world_bg is not None:
             self.world_bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
             ambient = spec.world.get("strength", spec.ambient)
-            strength = ambient if not self.layouts else self.layouts[spec.layout].world_strength * ambient
-            self.world_bg.inputs["Strength"].default_value = strength
+            self.world_bg.inputs["Strength"].default_value = self.builder.world_strength(spec, ambient)
         if self.hdri is not None:
             self.hdri.apply(spec.world)
         self._set_region(spec)

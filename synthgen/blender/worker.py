@@ -3,11 +3,13 @@
 Protocol (one JSON object per line; the setup message is built by :func:`synthgen.render.write_dataset`):
 
 * in  ``{"type": "setup", "recipe": YAML, "models_dir": PATH, "threads": N, "labels_dir": PATH or null,
-  "recycle_after": N}`` -> out ``{"event": "ready"}``. ``recipe``: the resolved recipe (of one split);
-  ``models_dir``: the dataset's BOP ``models/``; ``threads``: Cycles render threads; ``labels_dir``: the
-  dataset's ``labels/`` whose aspects and keypoints go into each frame's sidecar labels (null:
-  ``labels.enabled=false``); ``recycle_after``: read by the parent only
-  (:class:`synthgen.executor.WorkerProcess` restarts the worker after that many frames, 0: never).
+  "recycle_after": N, "scene": {...}}`` -> out ``{"event": "ready"}``. ``recipe``: the resolved recipe (of
+  one split); ``models_dir``: the dataset's BOP ``models/``; ``threads``: Cycles render threads;
+  ``labels_dir``: the dataset's ``labels/`` whose aspects and keypoints go into each frame's sidecar labels
+  (null: ``labels.enabled=false``); ``recycle_after``: read by the parent only
+  (:class:`synthgen.executor.WorkerProcess` restarts the worker after that many frames, 0: never);
+  ``scene``: what the scene kind's Blender builder needs (the planner's ``blender_setup()``, e.g. the junk
+  shop's layouts, built once in the parent; :mod:`synthgen.blender.scene_builders`).
 * in  ``{"type": "render", "shard_dir": PATH, "frames": [FrameSpec dicts]}``
   -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (its files and JSON fragment written
   under ``shard_dir``; ``rss_mb``: this process's resident memory after it), then ``{"event": "done"}``
@@ -66,11 +68,13 @@ def serve(proto, stdin) -> int:
 
     from ..annotate import annotate, write_frame
     from ..backgrounds import PhotoBackgrounds, frame_background
+    from ..blender_scenes import scene_kind
     from ..color import auto_exposure
     from ..labels import load_labels
     from ..models import load_models
     from ..sampling import FrameSpec
     from .scene import BlenderScene
+    from .scene_builders import scene_builder
 
     def send(**event):
         proto.write(json.dumps(event) + "\n")
@@ -83,18 +87,14 @@ def serve(proto, stdin) -> int:
         if msg["type"] == "setup":
             cfg = OmegaConf.create(msg["recipe"])
             models = {m.obj_id: m for m in load_models(msg["models_dir"])}
-            layouts = []
-            if cfg.scene.kind == "junkshop":
-                from ..blender_scenes.junkshop import junkshop_layout
-
-                layouts = [junkshop_layout(cfg.scene.layout_seed + k) for k in range(cfg.scene.layouts)]
-            scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"], layouts=layouts)
+            scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"],
+                                 builder=scene_builder(cfg, msg["scene"]))
             if msg.get("labels_dir"):
                 object_labels = load_labels(Path(msg["labels_dir"]), list(models))
             if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
                 photos = PhotoBackgrounds(cfg.backgrounds.dir)
             # An object-only RGBA for re-pasting exists only over a 2D background, not inside a 3D scene.
-            keep_rgba = cfg.backgrounds.save_object_rgba and cfg.scene.kind == "none"
+            keep_rgba = cfg.backgrounds.save_object_rgba and scene_kind(cfg.scene.kind).background_2d
             send(event="ready")
         elif msg["type"] == "render":
             shard_dir = Path(msg["shard_dir"])
