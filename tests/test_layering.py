@@ -5,11 +5,14 @@ import subprocess
 import sys
 
 import synthgen
+import synthgen.blender_scenes
 
 
 def test_no_module_outside_synthgen_blender_imports_bpy():
-    names = [m.name for m in pkgutil.walk_packages(synthgen.__path__, "synthgen.")
-             if not m.name.startswith("synthgen.blender")]
+    """The scene kinds (``blender_scenes/``, a checkout folder of its own) included."""
+    names = [m.name for package in (synthgen, synthgen.blender_scenes)
+             for m in pkgutil.walk_packages(package.__path__, package.__name__ + ".")
+             if not m.name.startswith("synthgen.blender.") and m.name != "synthgen.blender"]
     code = ("import importlib, sys\n"
             f"for name in {names!r}:\n"
             "    importlib.import_module(name)\n"
@@ -17,4 +20,4 @@ def test_no_module_outside_synthgen_blender_imports_bpy():
             "print(len(sys.modules))\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
-    assert "synthgen.render" in names and "synthgen.aspects" in names
+    assert "synthgen.render" in names and "synthgen.aspects" in names and "synthgen.blender_scenes.junkshop" in names
