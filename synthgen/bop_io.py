@@ -15,6 +15,7 @@ Image conventions:
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from contextlib import contextmanager
@@ -25,6 +26,7 @@ import numpy as np
 
 __all__ = [
     "save_json",
+    "json_safe",
     "load_json",
     "save_depth",
     "load_depth",
@@ -84,21 +86,32 @@ def _atomic_write_bytes(path, data: bytes) -> None:
 # ------------------------------------------------------------------------------------------- JSON
 
 
-def _json_default(obj):
-    """Make numpy scalars/arrays JSON serialisable."""
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating):
-        return float(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
+def json_safe(obj, nan_to_null: bool = True):
+    """``obj`` with numpy scalars and arrays turned into Python numbers and lists, recursively, for ``json.dumps``.
+
+    Dicts and lists (tuples become lists) are converted item by item; a numpy dict key becomes its
+    Python value. ``nan_to_null`` writes NaN and infinities as ``None`` (``null``: valid JSON, as in
+    the trainers' summaries); ``False`` leaves them, for ``json.dumps(..., allow_nan=False)`` to refuse.
+    Anything else is returned as it is.
+
+    Example: ``json.dumps(json_safe({"re": np.float32(1.5), "te": float("nan"), "t": np.zeros(3)}))``
+    ``# '{"re": 1.5, "te": null, "t": [0.0, 0.0, 0.0]}'``.
+    """
+    if isinstance(obj, dict):
+        return {(k.item() if isinstance(k, np.generic) else k): json_safe(v, nan_to_null) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v, nan_to_null) for v in obj]
     if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
+        return json_safe(obj.tolist(), nan_to_null)
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if nan_to_null and isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 def _dumps(value) -> str:
-    return json.dumps(value, sort_keys=True, default=_json_default, allow_nan=False)
+    return json.dumps(json_safe(value, nan_to_null=False), sort_keys=True, allow_nan=False)
 
 
 def _key_order(key):

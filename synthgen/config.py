@@ -19,10 +19,10 @@ from typing import Dict, List, Optional
 
 import yaml
 from omegaconf import MISSING, DictConfig, OmegaConf
-from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+from omegaconf.errors import OmegaConfBaseException
 
 from .errors import SynthgenError
-from .schema_help import config_keys, documented, key_rows
+from .schema_help import config_error_message, config_keys, did_you_mean, documented, key_rows
 
 # Keys that change how a dataset is produced but not what it contains.
 NON_CONTENT_KEYS = ("out", "workers", "executor", "ray", "overwrite", "render.threads", "render.recycle_after",
@@ -385,24 +385,6 @@ def all_keys(node=None, prefix: str = "") -> list[str]:
     return config_keys(OmegaConf.structured(Recipe) if node is None else node, prefix)
 
 
-def _suggest(key: str) -> str:
-    close = difflib.get_close_matches(key, all_keys(), n=1, cutoff=0.5)
-    if not close:
-        leaf = key.rsplit(".", 1)[-1]
-        close = [k for k in all_keys() if k.rsplit(".", 1)[-1] == leaf][:1]
-    return f" (did you mean '{close[0]}'?)" if close else ""
-
-
-def _explain(exc: OmegaConfBaseException, origin: str) -> RecipeError:
-    key = exc.full_key or getattr(exc, "key", "") or "?"
-    if isinstance(exc, ConfigKeyError) or "not in" in str(exc):
-        return RecipeError(f"{origin}: unknown key '{key}'{_suggest(str(key))}")
-    if isinstance(exc, ValidationError):
-        detail = str(exc).splitlines()[0]
-        return RecipeError(f"{origin}: bad value for '{key}': {detail}")
-    return RecipeError(f"{origin}: invalid '{key}': {str(exc).splitlines()[0]}")
-
-
 def shipped_recipes_dir() -> Path:
     """The folder of the recipes that ship with synthgen: package data of ``synthgen.recipes``.
 
@@ -501,7 +483,7 @@ def _check_override_keys(overrides) -> None:
             raise RecipeError(f"override: '{key}' is a section; set one of its keys, e.g. '{key}.{_first_leaf(key)}'")
         if key not in known and key.split(".")[0] in sections | {k for k in known if "." not in k}:
             if not key.startswith("objects.obj_ids"):
-                raise RecipeError(f"override: unknown key '{key}'{_suggest(key)}")
+                raise RecipeError(f"override: unknown key '{key}'{did_you_mean(key, all_keys())}")
 
 
 def _check_split_overrides(overrides, split_names: list) -> None:
@@ -533,7 +515,7 @@ def _merge_overrides(cfg: DictConfig, overrides, origin: str) -> DictConfig:
     try:
         return OmegaConf.merge(cfg, parse_overrides(list(overrides)))
     except OmegaConfBaseException as exc:
-        raise _explain(exc, origin) from None
+        raise RecipeError(f"{origin}: {config_error_message(exc, all_keys())}") from None
 
 
 def _imply_scene_kind(cfg: DictConfig) -> None:
@@ -552,7 +534,7 @@ def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.create(data))
         except OmegaConfBaseException as exc:
-            raise _explain(exc, f"recipe {path.name}") from None
+            raise RecipeError(f"recipe {path.name}: {config_error_message(exc, all_keys())}") from None
     cfg = _merge_overrides(cfg, overrides, "override")
     if OmegaConf.is_missing(cfg, "name"):
         cfg.name = Path(name).stem

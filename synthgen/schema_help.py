@@ -5,15 +5,20 @@ key where they declare it, ``field(metadata={"help": ...})`` (:func:`documented`
 print the same table from it::
 
     camera.width = 640    # image width (px)
+
+Both also word their config mistakes here (:func:`did_you_mean`, :func:`config_error_message`), so a recipe
+and a trainer name a bad key and suggest the closest one the same way.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 
 import yaml
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
 
 def config_keys(node, prefix: str = "", leaves_only: bool = False) -> list[str]:
@@ -101,3 +106,35 @@ def key_table(rows: list[tuple[str, str, str]]) -> list[str]:
     """
     width = max((len(key) for key, _, _ in rows), default=0)
     return [f"  {key.ljust(width)} = {default}" + (f"    # {text}" if text else "") for key, default, text in rows]
+
+
+def did_you_mean(key: str, known: list[str]) -> str:
+    """`` (did you mean 'KEY'?)`` naming the key of ``known`` closest to the mistyped ``key``, or ``""``.
+
+    The closest dotted key (difflib, cutoff 0.5); else a key with the same last part (``lr`` for
+    ``optim.lr``); else the key closest to that last part (cutoff 0.6).
+
+    Example: ``did_you_mean("render.sampels", ["render.samples", "seed"])  # " (did you mean 'render.samples'?)"``.
+    """
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.5)
+    leaf = key.rsplit(".", 1)[-1]
+    if not close:
+        close = [k for k in known if k.rsplit(".", 1)[-1] == leaf][:1]
+    if not close:
+        close = difflib.get_close_matches(leaf, known, n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+def config_error_message(exc: OmegaConfBaseException, known: list[str]) -> str:
+    """One line for an OmegaConf merge error: ``unknown key 'K' (did you mean ...)``, ``bad value for 'K': ...``
+    or ``invalid 'K': ...``; ``known`` are the schema's dotted keys (:func:`config_keys`).
+
+    Example: ``config_error_message(exc, config_keys(base))  # "unknown key 'train.lrr' (did you mean 'train.lr'?)"``.
+    """
+    key = str(exc.full_key or getattr(exc, "key", "") or "?")
+    if isinstance(exc, ConfigKeyError) or "not in" in str(exc):
+        return f"unknown key '{key}'{did_you_mean(key, known)}"
+    detail = str(exc).splitlines()[0]
+    if isinstance(exc, ValidationError):
+        return f"bad value for '{key}': {detail}"
+    return f"invalid '{key}': {detail}"

@@ -183,8 +183,8 @@ def test_curriculum_eval_on_a_stripped_bop_split_with_a_ch4_detector(ak_checkpoi
 
     run = tmp_path / "cur"
     assert main([f"data={tiny_dataset}", f"out={run}", "image_size=64", "model.width_mult=0.35", "workers=0",
-                 "threads=1", "train.progress=false", "chapters.ch1.batch_size=4", "chapters.ch1.epochs=1",
-                 "chapters.ch2.epochs=0", "chapters.ch3.epochs=0", "train.val_max_items=2",
+                 "threads=1", "progress=false", "chapters.ch1.batch_size=4", "chapters.ch1.epochs=1",
+                 "chapters.ch2.epochs=0", "chapters.ch3.epochs=0", "val_max_items=2",
                  f"detector={ak_checkpoint}"]) == 0
     assert "curriculum eval (detected crops): 2 instances" in capsys.readouterr().out
     ckpt = run / "checkpoints" / "last.pt"
@@ -193,8 +193,8 @@ def test_curriculum_eval_on_a_stripped_bop_split_with_a_ch4_detector(ak_checkpoi
     out = tmp_path / "ev"
     targets = stripped_bop / "test_targets_bop19.json"
     assert main(["eval", f"data={stripped_bop}", f"checkpoint={ckpt}", f"out={out}", "eval.split=test",
-                 f"eval.targets={targets}", f"detector={ak_checkpoint}", "workers=0", "train.progress=false"]) == 0
+                 f"eval.targets={targets}", f"detector={ak_checkpoint}", "workers=0", "progress=false"]) == 0
     assert "curriculum eval (detected crops): 6 instances" in capsys.readouterr().out
-    summary = json.loads((out / "eval_summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["crops"] == "detected" and summary["n"] == 6
     _check_bop_csv(out / "curriculum-detected_lm-test.csv", bop_images(stripped_bop, "test", targets=targets))

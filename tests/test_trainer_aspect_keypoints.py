@@ -333,7 +333,7 @@ def test_cli_help_and_config_errors(capsys, tmp_path):
         main(["--help"])
     assert exc.value.code == 0
     text = capsys.readouterr().out
-    for key in ("pnp.method", "backbone.weights", "aspect", "voting.min_confidence", "loss.conf_target", "eval.holdout"):
+    for key in ("pnp.method", "backbone.weights", "aspect", "voting.min_confidence", "loss.conf_target", "holdout"):
         assert key in text
     assert main([f"data={tmp_path / 'missing'}"]) == 2
     assert main([f"data={tmp_path}", "pnp.method=p3p"]) == 2

@@ -39,9 +39,9 @@ from synthgen.trainers.data import BopShards, project
 from .conftest import run_cli, tiny_overrides
 
 # Small and fast: 64 px crops, a 0.35-wide MobileNetV2, no loader workers, one torch thread.
-FAST = ["image_size=64", "model.width_mult=0.35", "workers=0", "threads=1", "train.progress=false",
+FAST = ["image_size=64", "model.width_mult=0.35", "workers=0", "threads=1", "progress=false",
         "chapters.ch1.batch_size=4", "chapters.ch2.batch_size=6", "chapters.ch3.batch_size=6",
-        "mixed.batch_size=6", "train.val_max_items=8", "hard.mine_groups=4", "eval.crops=gt_oracle"]
+        "mixed.batch_size=6", "val_max_items=8", "hard.mine_groups=4", "eval.crops=gt_oracle"]
 
 
 def _cfg(*overrides):
@@ -409,7 +409,7 @@ def test_chapters_1_2_3_run_and_resume(group_dataset, tiny_dataset, tmp_path, ca
     assert all(math.isfinite(float(r["loss"])) and r["val_median_re_deg"] != "" for r in rows)
     header = (out / "curriculum-gt-oracle_ds-train-pbr.csv").read_text().splitlines()
     assert header[0] == "scene_id,im_id,obj_id,score,R,t,time" and len(header) <= 1 + 5
-    summary = json.loads((out / "eval_summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["n"] == 5  # held out: 3 (group shard 1) + 2 (tiny shard 1)
     for key in ("add_s_0.10", "proj_5px", "median_re_deg", "median_te_mm", "per_object"):
         assert key in summary
@@ -463,19 +463,19 @@ def test_eval_submode_writes_results(trained_run, tiny_dataset, tmp_path, capsys
     assert ckpt.is_file()
     out = tmp_path / "eval"
     assert main(["eval", f"data={tiny_dataset}", f"checkpoint={ckpt}", f"out={out}", "workers=0",
-                 "train.progress=false"]) == 2  # the default, detected crops, needs detector=PATH
+                 "progress=false"]) == 2  # the default, detected crops, needs detector=PATH
     assert "detector=PATH" in capsys.readouterr().err
     assert main(["eval", f"data={tiny_dataset}", f"checkpoint={ckpt}", f"out={out}", "workers=0",
-                 "train.progress=false", "eval.crops=gt_oracle"]) == 0
+                 "progress=false", "eval.crops=gt_oracle"]) == 0
     lines = (out / "curriculum-gt-oracle_ds-train-pbr.csv").read_text().splitlines()
     assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time"
     for line in lines[1:]:
         scene, im, obj, score, R, t, tm = line.split(",")
         assert int(scene) == 1 and len(R.split()) == 9 and len(t.split()) == 3 and float(tm) > 0
-    summary = json.loads((out / "eval_summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["n"] == 2 and summary["shards"] == {str(tiny_dataset): [1]} and summary["epoch"] == 0
     assert "curriculum eval (GT-oracle crops): 2 instances" in capsys.readouterr().out
     # Every shard of a separate test set.
-    assert main(["eval", f"data={tiny_dataset}", f"checkpoint={ckpt}", f"out={out}", "eval_all_shards=true",
-                 "workers=0", "train.progress=false", "eval.crops=gt_oracle"]) == 0
-    assert json.loads((out / "eval_summary.json").read_text())["n"] == 6
+    assert main(["eval", f"data={tiny_dataset}", f"checkpoint={ckpt}", f"out={out}", "eval.shards=[0,1]",
+                 "workers=0", "progress=false", "eval.crops=gt_oracle"]) == 0
+    assert json.loads((out / "summary.json").read_text())["n"] == 6

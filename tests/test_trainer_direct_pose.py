@@ -25,6 +25,7 @@ from synthgen.trainers.direct_pose import (
     symmetric_targets,
     train_step,
 )
+from synthgen.trainers.inference import bop_results_name
 
 
 # ================================================================================ quaternions
@@ -314,7 +315,7 @@ def test_cli_train_resume_and_eval(tiny_dataset, tmp_path, capsys):
                   "seconds"):
             assert math.isfinite(float(r[k])), (k, r)
     assert (out / "checkpoints" / "last.pt").is_file()
-    lines = (out / "results_bop.csv").read_text().splitlines()
+    lines = (out / bop_results_name("directpose", tiny_dataset, "train_pbr", "full")).read_text().splitlines()
     assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time"
     rows = [ln.split(",") for ln in lines[1:]]
     assert sorted((int(a), int(b), int(c)) for a, b, c, *_ in rows) == expected
@@ -340,7 +341,7 @@ def test_cli_train_resume_and_eval(tiny_dataset, tmp_path, capsys):
     assert main(["eval", f"data={tiny_dataset}", f"checkpoint={out / 'checkpoints' / 'last.pt'}", f"out={ev}",
                  "workers=0", "progress=false", "iou=false"]) == 0
     assert f"direct_pose: {len(expected)} test instances" in capsys.readouterr().out
-    lines = (ev / "results_bop.csv").read_text().splitlines()
+    lines = (ev / bop_results_name("directpose", tiny_dataset, "train_pbr", "full")).read_text().splitlines()
     assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time" and len(lines) == 1 + len(expected)
     assert json.loads((ev / "summary.json").read_text())["epoch"] == 2
 

@@ -61,9 +61,10 @@ surface points + centre) for every view.
 **Training** (§4.5.2): Adam (lr 1e-3), batch 8 doubled at epochs 40 and 80, data from
 :class:`trainers.data.BopShards` bbox crops with the thesis augmentation (hue/saturation/exposure
 jitter, random geometric occluders of random colour, sized as fractions of the input,
-``augment.occlusion_min_frac`` / ``occlusion_max_frac``: the thesis' 10-40 px at 224 px), checkpoints each epoch and resume
-(``out/checkpoints``), a per-epoch CSV log (``out/log.csv``), tqdm bars, CUDA when present. The last
-``eval.holdout`` shard(s) are held out, with every frame of a pose group that reaches into them
+``augment.occlusion_min_frac`` / ``occlusion_max_frac``: the thesis' 10-40 px at 224 px), CUDA when present;
+:class:`AspectKeypointsMethod` in :mod:`trainers.loop` (checkpoints each epoch and resume in ``out/checkpoints``,
+a per-epoch CSV log ``out/log.csv``, ``out/train.log``, tqdm bars). The last
+``holdout`` shard(s) are held out, with every frame of a pose group that reaches into them
 (:func:`trainers.common.split_frames`); the final evaluation and ``eval`` find the crops without GT
 by default (``eval.crops=detected``, :mod:`trainers.inference`: the segmentation head on the letterboxed full
 image, a crop at ``bbox_pad`` around the largest mask component, then the steps above; ``eval.crops=gt_oracle``
@@ -83,7 +84,6 @@ Example::
 from __future__ import annotations
 
 import csv
-import json
 import math
 import sys
 import time
@@ -94,6 +94,7 @@ from typing import Callable, List, Optional
 import numpy as np
 import torch
 import torch.nn.functional as F
+from omegaconf import OmegaConf
 from torch import nn
 
 from synthgen.bop_io import split_root
@@ -101,11 +102,11 @@ from synthgen.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_c
 from synthgen.pnp import PNP_METHODS, solve_pnp
 from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
 
-from .common import (Checkpointer, CsvLog, load_checkpoint, load_train_config, progress, select_device, seed_everything,
-                     split_frames, split_shards)
+from .common import load_checkpoint, load_train_config, progress, select_device, split_frames, split_shards, write_summary
 from .data import THESIS_OCCLUDER_FRAC, AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
 from .inference import (CROPS, DetectConfig, bop_images, bop_results_name, crops_note, infer_images, match_estimates,
                         metric_models, object_models)
+from .loop import EpochBatches, LoopSettings, Transcript, eval_folder, prepare_run, run_training
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -225,7 +226,6 @@ class AugmentSection:
 
 @dataclass
 class EvalConfig:
-    holdout: int = field(default=1, metadata={"help": "last N shards held out for the final evaluation (0: train on all, no eval)"})
     shards: Optional[List[int]] = field(default=None, metadata={"help": "eval mode: shards to evaluate (default: the held-out ones)"})
     crops: str = field(default="detected", metadata={
         "help": "detected (found by the segmentation head on the full image) or gt_oracle (GT box: a perfect detector)"})
@@ -253,6 +253,7 @@ class AspectKeypointsConfig:
     bbox_pad: float = 1.3
     obj_ids: Optional[List[int]] = None
     min_visib_fract: float = 0.0
+    holdout: int = field(default=1, metadata={"help": "last N shards held out for the final evaluation (0: train on all, no eval)"})
     steps_per_epoch: int = field(default=0, metadata={"help": "cap on steps per epoch (0: whole epoch)"})
     workers: int = 2
     device: str = "auto"
@@ -315,12 +316,12 @@ def _validate(cfg, mode: str) -> None:
          f"decoder.channels needs 4 positive values (stride 8, 4, 2, 1), got {list(cfg.decoder.channels)}")
     need(cfg.backbone.output_stride in (8, 16, 32), f"backbone.output_stride must be 8, 16 or 32, got {cfg.backbone.output_stride}")
     need(not cfg.backbone.weights or Path(cfg.backbone.weights).is_file(), f"backbone.weights not found: {cfg.backbone.weights}")
-    need(cfg.eval.holdout >= 0, f"eval.holdout must be >= 0, got {cfg.eval.holdout}")
-    if cfg.eval.holdout > 0:
+    need(cfg.holdout >= 0, f"holdout must be >= 0, got {cfg.holdout}")
+    if cfg.holdout > 0:
         try:
-            split_shards(cfg.data, int(cfg.eval.holdout))
+            split_shards(cfg.data, int(cfg.holdout))
         except (ValueError, FileNotFoundError) as exc:
-            raise _UsageError(f"{exc} (or eval.holdout=0 to train on every shard without a final evaluation)") from None
+            raise _UsageError(f"{exc} (or holdout=0 to train on every shard without a final evaluation)") from None
     labels = split_root(cfg.data)[0] / "labels"
     need(labels.is_dir(), f"{labels} missing: render with labels.enabled=true")
 
@@ -871,98 +872,128 @@ def _same_architecture(a: dict, b: dict) -> bool:
             and ta["n_aspects"] == tb["n_aspects"] and ta["n_keypoints"] == tb["n_keypoints"])
 
 
-def train(cfg) -> dict:
-    """Train with config ``cfg`` (an :class:`AspectKeypointsConfig` DictConfig), then evaluate on the held-out shards.
+class AspectKeypointsMethod:
+    """The thesis ch. 4 network as a :class:`trainers.loop.TrainingMethod`: bbox crops, the losses of
+    :func:`aspect_keypoint_losses`, Adam, the batch size doubled at ``batch_double_at``.
 
-    Returns the evaluation summary (see :func:`evaluate`), or ``{"epochs": n}`` when ``eval.holdout=0``.
+    :meth:`build` holds out the last ``holdout`` shards (0: trains on every shard, no final evaluation)
+    and refuses a checkpoint of another network (aspect, objects or architecture).
 
-    Example: ``train(load_train_config(AspectKeypointsConfig, ["data=out/lm", "epochs=2"]))``.
+    Example: ``run_training(AspectKeypointsMethod(cfg, torch.device("cpu"), Path("runs/ak")), LoopSettings.from_config(cfg, 2))``.
     """
-    from omegaconf import OmegaConf
 
-    seed_everything(int(cfg.seed))
-    if int(cfg.threads) > 0:
-        torch.set_num_threads(int(cfg.threads))
-    device = select_device(cfg.device)
-    data = Path(cfg.data)
-    out_dir = Path(cfg.out or "runs/aspect_keypoints")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if int(cfg.eval.holdout) > 0:
-        train_shards, test_shards = split_frames(data, int(cfg.eval.holdout))
-    else:
-        train_shards, test_shards = None, []
-    aspect = bool(cfg.aspect)
-    ds = BopShards(data, shards=train_shards, obj_ids=cfg.obj_ids, image_size=int(cfg.image_size), crop="bbox",
-                   bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
-                   augment=AugmentConfig.from_section(cfg.augment, int(cfg.image_size)), seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
-    # Default: every object of the dataset (models_info), so objects only in held-out shards are covered too.
-    obj_ids = (sorted(set(ds.models_info) | {r["obj_id"] for r in ds.records}) if cfg.obj_ids is None
-               else sorted(int(o) for o in cfg.obj_ids))
-    meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
-    meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files
-    model = build_model(meta).to(device)
-    if cfg.backbone.weights:
-        missing, unexpected = load_torchvision_weights(model.backbone, cfg.backbone.weights)
-        print(f"backbone: loaded {cfg.backbone.weights} ({len(missing)} missing, {len(unexpected)} unexpected keys)")
-    optimizer = torch.optim.Adam(model.parameters(), lr=float(cfg.lr), weight_decay=float(cfg.weight_decay))
-    ckpt = Checkpointer(out_dir / "checkpoints", keep=int(cfg.keep_checkpoints))
-    log = CsvLog(out_dir / "log.csv", LOG_FIELDS)
-    start = 0
-    state = ckpt.load_latest() if cfg.resume else None
-    if state is not None:
-        if not _same_architecture(state["meta"], meta):
-            raise SystemExit(f"error: {ckpt.folder} holds a checkpoint of another network (aspect, objects or "
-                             "architecture differ); use another out= or resume=false")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optim"])
-        start = int(state["epoch"]) + 1
-        log.drop_after(int(state["epoch"]))
-        print(f"resuming from {ckpt.last_path} (epoch {state['epoch']} done)")
-    lut = _obj_index_lookup(obj_ids)
-    tabs = _aspect_tensors(meta["tables"], device)
-    syms = ds.symmetry_tensor(obj_ids).to(device)
-    cfg_dict = OmegaConf.to_container(cfg, resolve=True)
-    loader, loader_bs = None, None
-    for epoch in range(start, int(cfg.epochs)):
-        bs = _batch_size_for(cfg, epoch)
-        if loader is None or bs != loader_bs:
-            loader = make_loader(ds, bs, shuffle=True, num_workers=int(cfg.workers), seed=int(cfg.seed) + 7919 * epoch)
-            loader_bs = bs
-        ds.set_epoch(epoch)
-        sums: dict = {}
-        steps, t0 = 0, time.perf_counter()
-        n_steps = len(loader) if int(cfg.steps_per_epoch) <= 0 else min(len(loader), int(cfg.steps_per_epoch))
-        bar = progress(loader, f"epoch {epoch}", total=n_steps, disable=not cfg.progress, leave=False)
-        for batch in bar:
-            if steps >= n_steps:
-                break
-            res = train_step(model, optimizer, _to_device(batch, device, lut), cfg.loss, tabs, syms)
-            for k, v in res.items():
-                sums[k] = sums.get(k, 0.0) + v
-            steps += 1
-            if cfg.progress:
-                bar.set_postfix(loss=f"{sums['total'] / steps:.4f}")
-        if hasattr(bar, "close"):
-            bar.close()
-        elapsed = time.perf_counter() - t0
+    log_fields = ("batch_size", "lr", "loss", "loss_vec", "loss_seg", "loss_cls", "loss_conf", "train_aspect_acc",
+                  "train_seg_iou")
+
+    def __init__(self, cfg, device, out: Path, say=print):
+        self.cfg, self.device, self.out, self.say = cfg, device, Path(out), say
+        self.loader, self.loader_bs = None, None
+
+    def build(self, state) -> None:
+        """Training crops, object tables, network (restored from ``state`` when not None) and optimiser.
+
+        Example: ``method.build(None); method.meta["tables"]["n_keypoints"]  # 13``.
+        """
+        cfg, device = self.cfg, self.device
+        data = Path(cfg.data)
+        if int(cfg.holdout) > 0:
+            train_shards, self.test_shards = split_frames(data, int(cfg.holdout))
+        else:
+            train_shards, self.test_shards = None, []
+        aspect = bool(cfg.aspect)
+        self.ds = ds = BopShards(data, shards=train_shards, obj_ids=cfg.obj_ids, image_size=int(cfg.image_size),
+                                 crop="bbox", bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
+                                 augment=AugmentConfig.from_section(cfg.augment, int(cfg.image_size)),
+                                 seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
+        # Default: every object of the dataset (models_info), so objects only in held-out shards are covered too.
+        obj_ids = (sorted(set(ds.models_info) | {r["obj_id"] for r in ds.records}) if cfg.obj_ids is None
+                   else sorted(int(o) for o in cfg.obj_ids))
+        self.meta = meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
+        meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files
+        self.model = build_model(meta).to(device)
+        if cfg.backbone.weights:
+            missing, unexpected = load_torchvision_weights(self.model.backbone, cfg.backbone.weights)
+            self.say(f"backbone: loaded {cfg.backbone.weights} ({len(missing)} missing, {len(unexpected)} unexpected keys)")
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=float(cfg.lr), weight_decay=float(cfg.weight_decay))
+        if state is not None:
+            if not _same_architecture(state["meta"], meta):
+                raise SystemExit(f"error: {self.out / 'checkpoints'} holds a checkpoint of another network (aspect, "
+                                 "objects or architecture differ); use another out= or resume=false")
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optim"])
+        self.lut = _obj_index_lookup(obj_ids)
+        self.tabs = _aspect_tensors(meta["tables"], device)
+        self.syms = ds.symmetry_tensor(obj_ids).to(device)
+
+    def epoch_batches(self, epoch: int) -> EpochBatches:
+        """The shuffled crops at this epoch's batch size (a new loader when it doubles).
+
+        Example: ``method.epoch_batches(40).batches.batch_size  # 16``.
+        """
+        bs = _batch_size_for(self.cfg, epoch)
+        if self.loader is None or bs != self.loader_bs:
+            self.loader = make_loader(self.ds, bs, shuffle=True, num_workers=int(self.cfg.workers),
+                                      seed=int(self.cfg.seed) + 7919 * epoch)
+            self.loader_bs = bs
+        self.ds.set_epoch(epoch)
+        return EpochBatches(self.loader, len(self.loader), f"epoch {epoch}")
+
+    def step(self, batch) -> dict:
+        """:func:`train_step` on ``batch`` (its ``total`` as ``loss``). Example: ``method.step(batch)["loss"]``."""
+        res = train_step(self.model, self.optimizer, _to_device(batch, self.device, self.lut), self.cfg.loss,
+                         self.tabs, self.syms)
+        res["loss"] = res.pop("total")
+        return res
+
+    def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
+        """Mean losses, training segmentation IoU and aspect accuracy. Example: ``method.end_epoch(0, sums, 2)``."""
         mean = {k: v / max(steps, 1) for k, v in sums.items()}
-        row = {"epoch": epoch, "batch_size": bs, "lr": float(cfg.lr), "steps": steps, "loss": mean.get("total"),
+        row = {"batch_size": self.loader_bs, "lr": float(self.cfg.lr), "loss": mean.get("loss"),
                "loss_vec": mean.get("vec"), "loss_seg": mean.get("seg"), "loss_cls": mean.get("cls"),
-               "loss_conf": mean.get("conf"), "time_s": elapsed, "s_per_step": elapsed / max(steps, 1),
+               "loss_conf": mean.get("conf"),
                "train_seg_iou": sums.get("seg_inter", 0.0) / max(sums.get("seg_union", 0.0), 1.0)}
         if "aspect_n" in sums:
             row["train_aspect_acc"] = sums["aspect_correct"] / max(sums["aspect_n"], 1.0)
-        log.log(row)
-        ckpt.save({"model": model.state_dict(), "optim": optimizer.state_dict(), "meta": meta, "config": cfg_dict},
-                  epoch)
-        print(f"epoch {epoch}: loss {row['loss']:.4f} (vec {row['loss_vec']:.4f} seg {row['loss_seg']:.4f} "
-              f"cls {row['loss_cls']:.4f} conf {row['loss_conf']:.4f}) {row['s_per_step']:.3f} s/step", flush=True)
-    loader = None
-    if not test_shards:
-        return {"epochs": int(cfg.epochs)}
-    summary = evaluate(model, meta, cfg, device, out_dir, data=data, frames=test_shards)
-    print(summary["line"])
-    return summary
+        return row
+
+    def validate(self) -> dict:
+        """No per-epoch validation (the final evaluation is the held-out one). Example: ``method.validate()  # {}``."""
+        return {}
+
+    def epoch_line(self, row: dict) -> str:
+        """Example: ``'epoch 0: loss 7.0978 (vec 0.2940 seg 0.5354 cls 2.7122 conf 3.5562) 0.412 s/step'``."""
+        return (f"epoch {row['epoch']}: loss {row['loss']:.4f} (vec {row['loss_vec']:.4f} seg {row['loss_seg']:.4f} "
+                f"cls {row['loss_cls']:.4f} conf {row['loss_conf']:.4f}) "
+                f"{row['seconds'] / max(row['steps'], 1):.3f} s/step")
+
+    def state(self) -> dict:
+        """Network, optimiser, meta (tables, object models, architecture) and config. Example: ``method.state()["meta"]``."""
+        return {"model": self.model.state_dict(), "optim": self.optimizer.state_dict(), "meta": self.meta,
+                "config": OmegaConf.to_container(self.cfg, resolve=True)}
+
+    def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
+        """:func:`evaluate` on the held-out frames; ``{"epochs": n}`` with ``holdout=0``. Example: see :func:`train`."""
+        self.loader = None
+        if not self.test_shards:
+            return {"epochs": int(self.cfg.epochs)}
+        summary = evaluate(self.model, self.meta, self.cfg, self.device, self.out, data=Path(self.cfg.data),
+                           frames=self.test_shards)
+        self.say(summary["line"])
+        return summary
+
+
+def train(cfg) -> dict:
+    """Train with config ``cfg`` (an :class:`AspectKeypointsConfig` DictConfig) in :func:`trainers.loop.run_training`,
+    then evaluate on the held-out shards.
+
+    Returns the evaluation summary (see :func:`evaluate`), or ``{"epochs": n}`` when ``holdout=0``.
+
+    Example: ``train(load_train_config(AspectKeypointsConfig, ["data=out/lm", "epochs=2"]))``.
+    """
+    device = prepare_run(cfg)
+    settings = LoopSettings.from_config(cfg, int(cfg.epochs), default_out="runs/aspect_keypoints")
+    say = Transcript(settings.out / "train.log")
+    return run_training(AspectKeypointsMethod(cfg, device, settings.out, say), settings, say)
 
 
 # ========================================================================================= evaluation
@@ -1180,16 +1211,8 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
         f"aspect acc {f(aspect_acc)}, runtime detect {f(runtime['detect'], '{:.1f}')} / network "
         f"{f(runtime['network'], '{:.1f}')} / voting {f(runtime['voting'], '{:.1f}')} / PnP {f(runtime['pnp'], '{:.1f}')} "
         f"ms per image ({device}); {csv_path}")
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=_json_default))
+    write_summary(out_dir / "summary.json", summary)
     return summary
-
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
 
 
 def run_eval(cfg) -> dict:
@@ -1200,9 +1223,7 @@ def run_eval(cfg) -> dict:
 
     Example: ``run_eval(load_train_config(AspectKeypointsConfig, ["data=out/lm", "checkpoint=runs/ak/checkpoints/last.pt"]))``.
     """
-    if int(cfg.threads) > 0:
-        torch.set_num_threads(int(cfg.threads))
-    device = select_device(cfg.device)
+    device = prepare_run(cfg)
     ckpt_path = Path(cfg.checkpoint)
     state = load_checkpoint(ckpt_path)
     if not isinstance(state, dict) or "meta" not in state or "model" not in state:
@@ -1212,8 +1233,7 @@ def run_eval(cfg) -> dict:
     model.load_state_dict(state["model"])
     model.to(device)
     data = Path(cfg.data)
-    out_dir = Path(cfg.out) if cfg.out else (ckpt_path.parent.parent if ckpt_path.parent.name == "checkpoints"
-                                             else ckpt_path.parent)
+    out_dir = eval_folder(cfg.out, ckpt_path)
     split = str(cfg.eval.split) or "train_pbr"
     if cfg.eval.shards is not None:
         frames = [int(s) for s in cfg.eval.shards]
@@ -1221,7 +1241,7 @@ def run_eval(cfg) -> dict:
         frames = None  # a whole BOP split (e.g. test)
     else:
         try:
-            frames = split_frames(data, max(1, int(cfg.eval.holdout)))[1]
+            frames = split_frames(data, max(1, int(cfg.holdout)))[1]
         except ValueError:
             frames = None  # a single shard: evaluate all of it
     summary = evaluate(model, meta, cfg, device, out_dir, data=data, split=split, frames=frames,

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import difflib
+import json
 import random
 import sys
 from pathlib import Path
@@ -22,12 +22,12 @@ import numpy as np
 import torch
 import yaml
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+from omegaconf.errors import OmegaConfBaseException
 from tqdm.auto import tqdm
 
 from synthgen import bop_io
-from synthgen.bop_io import atomic_path, shard_ids, split_root
-from synthgen.schema_help import config_keys, key_rows, key_table
+from synthgen.bop_io import atomic_path, json_safe, shard_ids, split_root
+from synthgen.schema_help import config_error_message, config_keys, did_you_mean, key_rows, key_table
 
 from .configs import shipped_config, shipped_configs
 
@@ -40,6 +40,7 @@ __all__ = [
     "load_checkpoint",
     "CsvLog",
     "progress",
+    "write_summary",
     "split_shards",
     "split_frames",
     "list_shards",
@@ -52,27 +53,6 @@ __all__ = [
 
 class _ConfigError(Exception):
     pass
-
-
-def _suggest(key: str, known: list[str]) -> str:
-    close = difflib.get_close_matches(key, known, n=1, cutoff=0.5)
-    if not close:
-        leaf = key.rsplit(".", 1)[-1]
-        close = difflib.get_close_matches(leaf, known, n=1, cutoff=0.6)
-        if not close:
-            close = [k for k in known if k.rsplit(".", 1)[-1] == leaf][:1]
-    return f" (did you mean '{close[0]}'?)" if close else ""
-
-
-def _explain(exc: OmegaConfBaseException, known: list[str], where: str) -> _ConfigError:
-    key = str(exc.full_key or getattr(exc, "key", "") or "?")
-    suffix = f" in {where}" if where else ""
-    if isinstance(exc, ConfigKeyError) or "not in" in str(exc):
-        return _ConfigError(f"unknown key '{key}'{_suggest(key, known)}{suffix}")
-    detail = str(exc).splitlines()[0]
-    if isinstance(exc, ValidationError):
-        return _ConfigError(f"bad value for '{key}': {detail}{suffix}")
-    return _ConfigError(f"invalid '{key}': {detail}{suffix}")
 
 
 def _usage(schema, base, prog: str) -> str:
@@ -112,7 +92,7 @@ def _merge(cfg, other, known, where):
     try:
         return OmegaConf.merge(cfg, other)
     except OmegaConfBaseException as exc:
-        raise _explain(exc, known, where) from None
+        raise _ConfigError(config_error_message(exc, known) + (f" in {where}" if where else "")) from None
 
 
 def load_train_config(schema_dataclass, argv: Iterable[str] | None, defaults_yaml=None, prog: str | None = None) -> DictConfig:
@@ -169,7 +149,7 @@ def load_train_config(schema_dataclass, argv: Iterable[str] | None, defaults_yam
                 raise _ConfigError(f"'{key}' is a section; set one of its keys, e.g. '{first}'")
             if key not in leaves and not any(key.startswith(leaf + ".") or key.startswith(leaf + "[")
                                              for leaf in leaves):
-                raise _ConfigError(f"unknown key '{key}'{_suggest(key, known)}")
+                raise _ConfigError(f"unknown key '{key}'{did_you_mean(key, known)}")
             overrides.append(f"{key}={value}")
         try:
             dot = OmegaConf.from_dotlist(overrides)
@@ -426,6 +406,16 @@ def progress(iterable, desc: str, total: int | None = None, **kwargs):
     Example: ``for batch in progress(loader, f"epoch {e}"): ...``.
     """
     return tqdm(iterable, desc=desc, total=total, dynamic_ncols=True, **kwargs)
+
+
+def write_summary(path, summary: dict) -> Path:
+    """Write an evaluation summary as indented JSON (numpy values converted, NaN as ``null``: :func:`synthgen.bop_io.json_safe`).
+
+    Example: ``write_summary(Path("runs/dp/summary.json"), {"n": 8, "median_re_deg": np.float32(12.5)})``.
+    """
+    path = Path(path)
+    path.write_text(json.dumps(json_safe(summary), indent=2) + "\n")
+    return path
 
 
 def list_shards(root, split: str = "train_pbr") -> list[int]:

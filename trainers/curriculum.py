@@ -73,7 +73,6 @@ the original image, 5cm5deg, median errors, per object) and one summary line on 
 from __future__ import annotations
 
 import copy
-import json
 import math
 import sys
 import time
@@ -91,21 +90,12 @@ from torch.utils.data import ConcatDataset, Dataset, Sampler, Subset
 from synthgen.metrics import evaluate_poses, re as rot_error, te as trans_error, write_bop_results_csv
 from synthgen.pnp import solve_pnp
 
-from .common import (
-    Checkpointer,
-    CsvLog,
-    list_shards,
-    load_checkpoint,
-    load_train_config,
-    progress,
-    seed_everything,
-    select_device,
-    split_frames,
-)
+from .common import list_shards, load_checkpoint, load_train_config, progress, split_frames, write_summary
 from .data import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px,
                    symmetric_keypoints_2d)
 from .inference import (CROPS, DetectConfig, bop_images, bop_results_name, crops_note, infer_images, match_estimates,
                         metric_models, object_models)
+from .loop import EpochBatches, LoopSettings, Transcript, eval_folder, prepare_run, run_training
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 
 __all__ = [
@@ -278,25 +268,14 @@ class PnpConfig:
 
 
 @dataclass
-class TrainSection:
-    """Loop settings: epoch length, validation, checkpoints, progress bars. Example: ``train.val_every=5``."""
-
-    steps_per_epoch: int = _h(0, "0: one pass over the largest source share")
-    val_every: int = 1
-    val_max_items: int = 64
-    keep_checkpoints: int = 2
-    resume: bool = True
-    progress: bool = True
-    eval_batch_size: int = 32
-
-
-@dataclass
 class EvalSection:
     """Crops of the evaluation and the BOP split it reads. Example: ``eval.crops=gt_oracle eval.split=test``."""
 
     crops: str = _h("detected", "detected (from detector=PATH's segmentation, no GT) or gt_oracle (GT box: a perfect detector)")
     split: str = _h("", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed)")
     targets: str = _h("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
+    shards: Optional[List[int]] = _h(None, "eval mode: evaluate these shards of every root instead of the held-out ones")
+    batch_size: int = _h(32, "crops per forward pass when evaluating, validating and mining")
 
 
 @dataclass
@@ -319,7 +298,12 @@ class CurriculumConfig:
     obj_ids: Optional[List[int]] = None
     min_visib_fract: float = 0.0
     holdout: int = _h(1, "last shards of every root held out for evaluation")
-    eval_all_shards: bool = _h(False, "eval: use every shard (a separate test set)")
+    steps_per_epoch: int = _h(0, "steps per epoch (0: one pass over the largest source share)")
+    val_every: int = _h(1, "held-out validation every N epochs (0: never)")
+    val_max_items: int = _h(64, "held-out items per validation")
+    resume: bool = _h(True, "continue from out/checkpoints when one exists")
+    keep_checkpoints: int = _h(2, "epoch_XXXX.pt files kept (last.pt always)")
+    progress: bool = True
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
@@ -328,7 +312,6 @@ class CurriculumConfig:
     mixed: ChapterConfig = field(default_factory=_mixed)
     hard: HardConfig = field(default_factory=HardConfig)
     pnp: PnpConfig = field(default_factory=PnpConfig)
-    train: TrainSection = field(default_factory=TrainSection)
     detector: str = _h("", "eval.crops=detected: an aspect_keypoints checkpoint whose segmentation head finds the object")
     eval: EvalSection = field(default_factory=lambda: EvalSection())
     detect: DetectConfig = field(default_factory=DetectConfig)
@@ -958,11 +941,12 @@ class Source(Dataset):
 
 
 def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[Source | None, dict]:
-    """``which``: ``train`` or ``heldout`` shards (``all`` when eval_all_shards); returns (source, {root: shards})."""
+    """``which``: ``train`` or ``heldout`` shards, or ``chosen`` (those of ``eval.shards`` that each root has);
+    returns (source, {root: shards})."""
     dss, used = [], {}
     for root in roots:
-        if which == "all":
-            shards = list_shards(root)
+        if which == "chosen":
+            shards = [s for s in list_shards(root) if s in {int(c) for c in cfg.eval.shards}]
         elif int(cfg.holdout) <= 0:
             shards = list_shards(root) if which == "train" else []
         else:
@@ -1098,7 +1082,7 @@ def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Gener
     pick = sorted(rng.choice(len(group_lists), n, replace=False).tolist())
     chosen = [group_lists[i] for i in pick]
     flat = [i for g in chosen for i in g]
-    preds = _predict(model, pred_data, flat, device, int(cfg.train.eval_batch_size), 0, cfg.pnp)
+    preds = _predict(model, pred_data, flat, device, int(cfg.eval.batch_size), 0, cfg.pnp)
     preds = {p["index"]: p for p in preds}
     groups = {}
     for gi, g in enumerate(chosen):
@@ -1114,12 +1098,12 @@ def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Gener
 
 
 def _validate(model, source: Source | None, cfg, device, models_cache: dict) -> dict:
-    if source is None or int(cfg.train.val_max_items) <= 0:
+    if source is None or int(cfg.val_max_items) <= 0:
         return {}
     n = len(source)
-    k = min(n, int(cfg.train.val_max_items))
+    k = min(n, int(cfg.val_max_items))
     idx = np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
-    preds = _predict(model, source, idx, device, int(cfg.train.eval_batch_size), 0, cfg.pnp)
+    preds = _predict(model, source, idx, device, int(cfg.eval.batch_size), 0, cfg.pnp)
     summary = _summarise(preds, source, models_cache)["overall"]
     return {"val_median_re_deg": summary["median_re_deg"], "val_median_te_mm": summary["median_te_mm"],
             "val_add_s_0.10": summary["add_s_0.10"]}
@@ -1141,19 +1125,6 @@ def _summarise(preds, source: Source, models_cache: dict) -> dict:
         if o not in models_cache:
             models_cache[o] = source.model_entry(o, n=1000)
     return evaluate_poses(recs, models_cache)
-
-
-class _Logger:
-    def __init__(self, path: Path | None, quiet: bool = False):
-        self.path, self.quiet = path, quiet
-
-    def __call__(self, msg: str) -> None:
-        if not self.quiet:
-            print(msg, flush=True)
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            with open(self.path, "a") as f:
-                f.write(time.strftime("%Y-%m-%d %H:%M:%S ") + msg + "\n")
 
 
 def _model_meta(model: KeypointRegressor, cfg) -> dict:
@@ -1196,193 +1167,244 @@ def check_config(cfg) -> None:
             raise ValueError(f"{ch.name}: lr must be > 0, got {c.lr}")
 
 
+class CurriculumMethod:
+    """The thesis ch. 5 curriculum as a :class:`trainers.loop.TrainingMethod`: one loop epoch is one epoch of
+    :func:`curriculum_plan`, whose chapter sets the batch layout, the sources, the occluder ramp and the
+    per-step lr (:func:`chapter_lr`); pose groups are mined at the start of chapter-3 epochs.
+
+    :meth:`build` refuses a checkpoint of another model or curriculum and says where training continues.
+
+    Example: ``run_training(CurriculumMethod(cfg, torch.device("cpu"), Path("runs/c")), LoopSettings.from_config(cfg, 3))``.
+    """
+
+    log_fields = ("chapter", "chapter_epoch", "lr", "lr_end", "loss", "val_median_re_deg", "val_median_te_mm",
+                  "val_add_s_0.10", "n_mined")
+
+    def __init__(self, cfg, device, out: Path, say=print):
+        self.cfg, self.device, self.out, self.say = cfg, device, Path(out), say
+        self.plan = curriculum_plan(cfg)
+        self.models_cache: dict = {}
+        self.said: set = set()
+        self.pool_cache = None
+
+    def build(self, state) -> None:
+        """Sources of both chapters' data and the held-out shards, the regressor (restored from ``state``) and Adam.
+
+        Example: ``method.build(None); len(method.src1)``.
+        """
+        cfg, device = self.cfg, self.device
+        if device.type == "cuda":
+            torch.backends.cudnn.benchmark = True
+        OmegaConf.save(cfg, self.out / "config.yaml")
+        self._build_sources()
+        srcs = [s for s in (self.src1, self.src2, self.held1, self.held2) if s is not None]
+        obj_ids = sorted(int(o) for o in cfg.obj_ids) if cfg.obj_ids is not None else sorted(
+            set().union(*(s.obj_ids() for s in srcs)))
+        n_kp = int(self.src1[0]["keypoints_2d"].shape[0])
+        self.model = model = KeypointRegressor(obj_ids, n_kp, float(cfg.model.width_mult), float(cfg.model.dropout))
+        # What evaluation on any BOP split needs, stored in every checkpoint: object models and keypoints.
+        self.objects = {o: object_models(self.src1._first_with(o), [o])[o] for o in obj_ids}
+        self.keypoints = {o: torch.from_numpy(self.src1._first_with(o).keypoints_3d(o)) for o in obj_ids}
+        self.syms = self.src1.symmetry_tensor(obj_ids).to(device)
+        if cfg.model.pretrained:
+            missing, _ = load_torchvision_weights(model.backbone, cfg.model.pretrained)
+            self.say(f"loaded backbone weights {cfg.model.pretrained} ({len(missing)} missing keys)")
+        model.to(device)
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=float(self.plan[0].cfg.lr))
+        if state is not None:
+            self._restore(state)
+
+    def _build_sources(self) -> None:
+        """Training and held-out sources of ``data`` and ``data_ch2``; says what each chapter reads."""
+        cfg, plan = self.cfg, self.plan
+        roots1, roots2 = _roots(cfg.data), _roots(cfg.data_ch2)
+        if not roots1:
+            raise ValueError("data: no chapter-1 dataset root given")
+        self.src1, used1 = _make_source(cfg, roots1, "train", _augment_for(cfg, 1.0), int(cfg.seed))
+        if self.src1 is None:
+            raise ValueError(f"no training shards in {roots1}")
+        self.src2, used2 = (None, {})
+        if roots2:
+            self.src2, used2 = _make_source(cfg, roots2, "train",
+                                            _augment_for(cfg, 1.0, False, cfg.augment.ch2_occlusion_prob),
+                                            int(cfg.seed) + 1)
+        self.held1, h1 = _make_source(cfg, roots1, "heldout", None, 0)
+        self.held2, h2 = _make_source(cfg, roots2, "heldout", None, 0) if roots2 else (None, {})
+        self.heldout_shards = dict(h1, **h2)
+        val_sources = [s for s in (self.held1, self.held2) if s is not None]
+        self.val_source = Source([d for s in val_sources for d in s.datasets]) if val_sources else None
+        self.say(f"curriculum={cfg.curriculum}: " + ", ".join(
+            f"{c.name} epochs {c.start}-{c.end - 1} (lr {c.cfg.lr}, batch {c.cfg.batch_size})" for c in plan)
+            + f"; device {self.device}")
+        self.say(f"chapter-1 data: {used1} ({len(self.src1)} annotations); chapter-2 data: {used2 or 'none'}"
+                 f"{f' ({len(self.src2)} annotations)' if self.src2 else ''}; held out: {self.heldout_shards or 'none'}")
+        self.pred1 = self.src1.without_augment()
+        self.pred2 = self.src2.without_augment() if self.src2 is not None else None
+
+    def _restore(self, state: dict) -> None:
+        """Load ``state`` after checking it is this model and curriculum; say where training continues."""
+        cfg, where = self.cfg, self.out / "checkpoints"
+        meta = _model_meta(self.model, cfg)
+        if state.get("model_meta") != meta:
+            raise ValueError(f"{where}: checkpoint model {state.get('model_meta')} differs from this "
+                             f"run's {meta}; use another out= or resume=false")
+        if state.get("curriculum") != str(cfg.curriculum):
+            raise ValueError(f"{where}: checkpoint of curriculum={state.get('curriculum')}, not {cfg.curriculum}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optim"])
+        done = f"resuming after epoch {state['epoch']} ({state.get('chapter')} epoch {state.get('chapter_epoch')})"
+        start = int(state["epoch"]) + 1
+        if start < self.plan[-1].end:
+            ch, ce = locate_epoch(self.plan, start)
+            self.say(f"{done}: continuing with {ch.name} epoch {ce} of {ch.epochs}")
+        else:
+            self.say(f"{done}: training already complete")
+
+    def _say_once(self, key: str, msg: str) -> None:
+        if key not in self.said:
+            self.said.add(key)
+            self.say(msg)
+
+    def _chapter_sources(self, ch: Chapter, ce: int, layout: BatchLayout):
+        """(chapter-1 source with this epoch's occluder ramp, second source or None, their un-augmented concat)."""
+        cfg, src1 = self.cfg, self.src1
+        s1 = src1.with_augment(_augment_for(cfg, _ramp(ch, ce)), int(cfg.seed))
+        s2, p2 = self.src2, self.pred2
+        if (layout.n_ch2 or layout.n_group) and self.src2 is None:
+            a = cfg.augment
+            s2 = src1.with_augment(_augment_for(cfg, float(a.fallback_occlusion_scale), True,
+                                                float(a.fallback_occlusion_prob)), int(cfg.seed) + 1)
+            p2 = None
+            if layout.n_ch2:
+                self._say_once(ch.name, f"{ch.name}: data_ch2 not given - the chapter-2 share of each batch "
+                               f"({layout.n_ch2}/{layout.batch_size}) is chapter-1 data with stronger keypoint "
+                               f"occlusion (prob {a.fallback_occlusion_prob}, size x{a.fallback_occlusion_scale}) "
+                               "instead of junkshop renders with 3D occluders")
+        pred_parts = [self.pred1]
+        if s2 is not None:
+            pred_parts.append(p2 if p2 is not None else s2.without_augment())
+        return s1, s2, ConcatDataset(pred_parts)
+
+    def _group_pool(self, ch: Chapter, ce: int, epoch: int, layout: BatchLayout, s1, s2, pred_concat):
+        """(layout, pool of mined pose groups, "selected/evaluated" or ""): mining at chapter-3 epoch starts."""
+        cfg = self.cfg
+        group_lists = list(self.src1.group_indices().values())
+        if s2 is not None and self.src2 is not None:
+            group_lists += [[len(s1) + i for i in g] for g in self.src2.group_indices().values()]
+        if not group_lists:
+            self._say_once("nogroups", f"{ch.name}: the data has no pose groups (render with pose_groups.size>1): "
+                           "the group share of each batch is filled with ordinary samples")
+            return layout.without_groups(float(ch.cfg.ch1_fraction)), [], ""
+        n_mined = ""
+        if ce % max(1, int(cfg.hard.mine_every)) == 0 or self.pool_cache is None:
+            rng = np.random.default_rng([int(cfg.seed), epoch, 7])
+            sel, evaluated = _mine(self.model, pred_concat, group_lists, cfg, self.device, rng)
+            self.pool_cache = sel if sel else evaluated
+            n_mined = f"{len(sel)}/{len(evaluated)}"
+            self.say(f"{ch.name} epoch {ce}: {len(sel)} of {len(evaluated)} evaluated pose groups disagree by > "
+                     f"{cfg.hard.group_max_te_mm} mm or {cfg.hard.group_max_re_deg} deg"
+                     + ("" if sel else " (none: group slots take random groups)"))
+        return layout, self.pool_cache, n_mined
+
+    def _lr(self, position: float) -> float:
+        """The lr at ``position`` (chapter epochs, fractional) of the current chapter (:func:`chapter_lr`)."""
+        sc = self.cfg.schedule
+        return chapter_lr(float(self.chapter.cfg.lr), self.chapter.epochs, position, float(sc.warmup_epochs),
+                          float(sc.warmup_start), float(sc.end_factor))
+
+    def epoch_batches(self, epoch: int) -> EpochBatches:
+        """This epoch's chapter: batch layout, sources, mined groups, and a :class:`ChapterBatchSampler` loader.
+
+        Example: ``method.epoch_batches(0).label  # 'ch1 1/60'``.
+        """
+        cfg = self.cfg
+        ch, ce = locate_epoch(self.plan, epoch)
+        c = ch.cfg
+        layout = batch_layout(int(c.batch_size), float(c.ch1_fraction), float(c.mask_fraction),
+                              float(c.saliency_fraction), float(c.group_fraction))
+        s1, s2, pred_concat = self._chapter_sources(ch, ce, layout)
+        sources = [s1] + ([s2] if s2 is not None else [])
+        pool, self.n_mined = [], ""
+        if layout.n_group:
+            layout, pool, self.n_mined = self._group_pool(ch, ce, epoch, layout, s1, s2, pred_concat)
+        if layout.n_ch2 == 0 and len(sources) > 1 and not layout.n_group:
+            sources = sources[:1]
+        for src in sources:
+            src.set_epoch(epoch)
+        sizes = (len(s1), len(s2) if (s2 is not None and len(sources) > 1) else 0)
+        sampler = ChapterBatchSampler(layout, sizes, int(cfg.steps_per_epoch), int(cfg.seed), epoch, pool)
+        loader = make_loader(ConcatDataset(sources), batch_size=layout.batch_size, batch_sampler=sampler,
+                             num_workers=int(cfg.workers), seed=int(cfg.seed) + epoch, persistent_workers=False)
+        self.gen = torch.Generator().manual_seed(int(cfg.seed) * 1000003 + epoch)
+        self.model.train()
+        self.chapter, self.chapter_epoch, self.roles = ch, ce, layout.roles
+        self.n_steps, self.step_index = len(sampler), 0
+        self.lr_start = self.lr_now = self._lr(ce)
+        return EpochBatches(loader, len(sampler), f"{ch.name} {ce + 1}/{ch.epochs}")
+
+    def step(self, batch) -> dict:
+        """:func:`train_step` at the step's lr (:func:`chapter_lr`). Example: ``method.step(batch)["loss"]``."""
+        self.lr_now = self._lr(self.chapter_epoch + self.step_index / self.n_steps)
+        self.step_index += 1
+        _set_lr(self.optimizer, self.lr_now)
+        return {"loss": train_step(self.model, self.optimizer, batch, self.roles, self.cfg, self.device, self.gen,
+                                   self.syms)}
+
+    def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
+        """Chapter, lr at the epoch's start and end, mean loss, mined groups. Example: ``method.end_epoch(0, sums, 4)``."""
+        return {"chapter": self.chapter.name, "chapter_epoch": self.chapter_epoch, "lr": self.lr_start,
+                "lr_end": self.lr_now, "loss": sums["loss"] / steps if steps else float("nan"),
+                "n_mined": self.n_mined}
+
+    def validate(self) -> dict:
+        """Held-out median errors and ADD(-S)@0.1d on ``val_max_items`` items. Example: ``method.validate()``."""
+        return _validate(self.model, self.val_source, self.cfg, self.device, self.models_cache)
+
+    def epoch_line(self, row: dict) -> str:
+        """Example: ``'epoch 2 (ch3 0): loss 0.23351 lr 1.00e-04->1.00e-04 val median re 140.73 deg te 5247.5 mm (0.7 s)'``."""
+        val = (f" val median re {row['val_median_re_deg']:.2f} deg te {row['val_median_te_mm']:.1f} mm"
+               if "val_median_re_deg" in row else "")
+        return (f"epoch {row['epoch']} ({row['chapter']} {row['chapter_epoch']}): loss {row['loss']:.5f} "
+                f"lr {row['lr']:.2e}->{row['lr_end']:.2e}{val} ({row['seconds']:.1f} s)")
+
+    def state(self) -> dict:
+        """Network, optimiser, chapter position, model meta, object models and keypoints, config.
+
+        Example: ``method.state()["chapter"]  # 'ch2'``.
+        """
+        return {"model": self.model.state_dict(), "optim": self.optimizer.state_dict(), "chapter": self.chapter.name,
+                "chapter_epoch": self.chapter_epoch, "curriculum": str(self.cfg.curriculum),
+                "model_meta": _model_meta(self.model, self.cfg),
+                "plan": [(p.name, p.start, p.epochs) for p in self.plan], "objects": self.objects,
+                "keypoints": self.keypoints, "config": OmegaConf.to_container(self.cfg, resolve=True)}
+
+    def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
+        """:func:`_evaluate_model` on the held-out shards of every root; ``{}`` without any. Example: see :func:`train`."""
+        if self.val_source is None:
+            self.say("no held-out shards (holdout=0): skipping the final evaluation")
+            return {}
+        held = [s for s in (self.held1, self.held2) if s is not None]
+        image_sets = [(d.roots[0], d.splits[0], _frames_of(d)) for s in held for d in s.datasets]
+        info = {"checkpoint": str(checkpoint), "epoch": self.plan[-1].end - 1, "curriculum": str(self.cfg.curriculum),
+                "heldout_shards": self.heldout_shards}
+        return _evaluate_model(self.model, self.cfg, self.device, self.out, held, info, self.say, self.objects,
+                               self.keypoints, image_sets)
+
+
 def train(cfg) -> dict:
-    """Run the curriculum of ``cfg`` (a :class:`CurriculumConfig` DictConfig), resuming from ``out``.
+    """Run the curriculum of ``cfg`` (a :class:`CurriculumConfig` DictConfig) in :func:`trainers.loop.run_training`,
+    resuming from ``out``.
 
     Returns the final evaluation summary (empty without held-out shards).
 
     Example: ``train(load_train_config(CurriculumConfig, ["data=out/lm", "chapters.ch1.epochs=2"]))``.
     """
     check_config(cfg)
-    out = Path(cfg.out or "runs/curriculum")
-    out.mkdir(parents=True, exist_ok=True)
-    log = _Logger(out / "train.log")
-    seed_everything(int(cfg.seed))
-    if int(cfg.threads) > 0:
-        torch.set_num_threads(int(cfg.threads))
-    device = select_device(str(cfg.device))
-    if device.type == "cuda":
-        torch.backends.cudnn.benchmark = True
-    plan = curriculum_plan(cfg)
-    total = plan[-1].end
-    roots1, roots2 = _roots(cfg.data), _roots(cfg.data_ch2)
-    if not roots1:
-        raise ValueError("data: no chapter-1 dataset root given")
-    OmegaConf.save(cfg, out / "config.yaml")
-
-    src1, used1 = _make_source(cfg, roots1, "train", _augment_for(cfg, 1.0), int(cfg.seed))
-    if src1 is None:
-        raise ValueError(f"no training shards in {roots1}")
-    src2, used2 = (None, {})
-    if roots2:
-        src2, used2 = _make_source(cfg, roots2, "train", _augment_for(cfg, 1.0, False, cfg.augment.ch2_occlusion_prob),
-                                   int(cfg.seed) + 1)
-    held1, h1 = _make_source(cfg, roots1, "heldout", None, 0)
-    held2, h2 = _make_source(cfg, roots2, "heldout", None, 0) if roots2 else (None, {})
-    val_sources = [s for s in (held1, held2) if s is not None]
-    val_source = Source([d for s in val_sources for d in s.datasets]) if val_sources else None
-    log(f"curriculum={cfg.curriculum}: " + ", ".join(f"{c.name} epochs {c.start}-{c.end - 1} (lr {c.cfg.lr}, batch "
-                                                      f"{c.cfg.batch_size})" for c in plan) + f"; device {device}")
-    log(f"chapter-1 data: {used1} ({len(src1)} annotations); chapter-2 data: {used2 or 'none'}"
-        f"{f' ({len(src2)} annotations)' if src2 else ''}; held out: {dict(h1, **h2) or 'none'}")
-
-    obj_ids = sorted(int(o) for o in cfg.obj_ids) if cfg.obj_ids is not None else sorted(
-        set().union(*(s.obj_ids() for s in (src1, src2, held1, held2) if s is not None)))
-    n_kp = int(src1[0]["keypoints_2d"].shape[0])
-    model = KeypointRegressor(obj_ids, n_kp, float(cfg.model.width_mult), float(cfg.model.dropout))
-    # What evaluation on any BOP split needs, stored in every checkpoint: object models and keypoints.
-    objects = {o: object_models(src1._first_with(o), [o])[o] for o in obj_ids}
-    keypoints = {o: torch.from_numpy(src1._first_with(o).keypoints_3d(o)) for o in obj_ids}
-    syms = src1.symmetry_tensor(obj_ids).to(device)
-    if cfg.model.pretrained:
-        missing, _ = load_torchvision_weights(model.backbone, cfg.model.pretrained)
-        log(f"loaded backbone weights {cfg.model.pretrained} ({len(missing)} missing keys)")
-    model.to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=float(plan[0].cfg.lr))
-    ckpt = Checkpointer(out / "checkpoints", keep=int(cfg.train.keep_checkpoints))
-    csv_log = CsvLog(out / "log.csv", LOG_FIELDS)
-    start = 0
-    state = ckpt.load_latest() if cfg.train.resume else None
-    if state is not None:
-        meta = _model_meta(model, cfg)
-        if state.get("model_meta") != meta:
-            raise ValueError(f"{ckpt.last_path}: checkpoint model {state.get('model_meta')} differs from this "
-                             f"run's {meta}; use another out= or train.resume=false")
-        if state.get("curriculum") != str(cfg.curriculum):
-            raise ValueError(f"{ckpt.last_path}: checkpoint of curriculum={state.get('curriculum')}, "
-                             f"not {cfg.curriculum}")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optim"])
-        start = int(state["epoch"]) + 1
-        csv_log.drop_after(int(state["epoch"]))
-        where = (f"{state.get('chapter')} epoch {state.get('chapter_epoch')}")
-        if start < total:
-            ch, ce = locate_epoch(plan, start)
-            log(f"resuming after epoch {state['epoch']} ({where}): continuing with {ch.name} epoch {ce} of {ch.epochs}")
-        else:
-            log(f"resuming after epoch {state['epoch']} ({where}): training already complete")
-
-    pred1 = src1.without_augment()
-    pred2 = src2.without_augment() if src2 is not None else None
-    models_cache: dict = {}
-    fallback_said = set()
-    pool_cache = None
-    for epoch in range(start, total):
-        t_epoch = time.perf_counter()
-        ch, ce = locate_epoch(plan, epoch)
-        c = ch.cfg
-        scale = _ramp(ch, ce)
-        s1 = src1.with_augment(_augment_for(cfg, scale), int(cfg.seed))
-        layout = batch_layout(int(c.batch_size), float(c.ch1_fraction), float(c.mask_fraction),
-                              float(c.saliency_fraction), float(c.group_fraction))
-        s2, p2 = src2, pred2
-        if layout.n_ch2 or layout.n_group:
-            if src2 is None:
-                a = cfg.augment
-                s2 = src1.with_augment(_augment_for(cfg, float(a.fallback_occlusion_scale), True,
-                                                    float(a.fallback_occlusion_prob)), int(cfg.seed) + 1)
-                p2 = None
-                if ch.name not in fallback_said and layout.n_ch2:
-                    fallback_said.add(ch.name)
-                    log(f"{ch.name}: data_ch2 not given - the chapter-2 share of each batch ({layout.n_ch2}/"
-                        f"{layout.batch_size}) is chapter-1 data with stronger keypoint occlusion (prob "
-                        f"{a.fallback_occlusion_prob}, size x{a.fallback_occlusion_scale}) instead of junkshop "
-                        "renders with 3D occluders")
-        sources = [s1] + ([s2] if s2 is not None else [])
-        concat = ConcatDataset(sources)
-        pred_parts = [pred1]
-        if s2 is not None:
-            pred_parts.append(p2 if p2 is not None else s2.without_augment())
-        pred_concat = ConcatDataset(pred_parts)
-        n_mined = ""
-        pool = []
-        if layout.n_group:
-            group_lists = list(src1.group_indices().values())
-            if s2 is not None and src2 is not None:
-                group_lists += [[len(s1) + i for i in g] for g in src2.group_indices().values()]
-            if not group_lists:
-                if "nogroups" not in fallback_said:
-                    fallback_said.add("nogroups")
-                    log(f"{ch.name}: the data has no pose groups (render with pose_groups.size>1): the group share "
-                        "of each batch is filled with ordinary samples")
-                layout = layout.without_groups(float(c.ch1_fraction))
-            else:
-                mine_every = max(1, int(cfg.hard.mine_every))
-                if ce % mine_every == 0 or pool_cache is None:
-                    rng = np.random.default_rng([int(cfg.seed), epoch, 7])
-                    sel, evaluated = _mine(model, pred_concat, group_lists, cfg, device, rng)
-                    pool_cache = sel if sel else evaluated
-                    n_mined = f"{len(sel)}/{len(evaluated)}"
-                    log(f"{ch.name} epoch {ce}: {len(sel)} of {len(evaluated)} evaluated pose groups disagree by > "
-                        f"{cfg.hard.group_max_te_mm} mm or {cfg.hard.group_max_re_deg} deg"
-                        + ("" if sel else " (none: group slots take random groups)"))
-                pool = pool_cache
-        if layout.n_ch2 == 0 and len(sources) > 1 and not layout.n_group:
-            sources = sources[:1]
-            concat = ConcatDataset(sources)
-        for s in sources:
-            s.set_epoch(epoch)
-        sizes = (len(s1), len(s2) if (s2 is not None and len(sources) > 1) else 0)
-        sampler = ChapterBatchSampler(layout, sizes, int(cfg.train.steps_per_epoch), int(cfg.seed), epoch, pool)
-        loader = make_loader(concat, batch_size=layout.batch_size, batch_sampler=sampler, num_workers=int(cfg.workers),
-                             seed=int(cfg.seed) + epoch, persistent_workers=False)
-        n_steps = len(sampler)
-        gen = torch.Generator().manual_seed(int(cfg.seed) * 1000003 + epoch)
-        model.train()
-        losses = []
-        lr0 = lr = chapter_lr(float(c.lr), ch.epochs, ce, float(cfg.schedule.warmup_epochs),
-                              float(cfg.schedule.warmup_start), float(cfg.schedule.end_factor))
-        it = progress(loader, f"{ch.name} {ce + 1}/{ch.epochs}", total=n_steps) if cfg.train.progress else loader
-        for step, batch in enumerate(it):
-            lr = chapter_lr(float(c.lr), ch.epochs, ce + step / n_steps, float(cfg.schedule.warmup_epochs),
-                            float(cfg.schedule.warmup_start), float(cfg.schedule.end_factor))
-            _set_lr(optimizer, lr)
-            losses.append(train_step(model, optimizer, batch, layout.roles, cfg, device, gen, syms))
-            if cfg.train.progress:
-                it.set_postfix(loss=f"{losses[-1]:.4f}", lr=f"{lr:.2e}")
-        row = {"epoch": epoch, "chapter": ch.name, "chapter_epoch": ce, "lr": lr0, "lr_end": lr,
-               "loss": float(np.mean(losses)) if losses else float("nan"), "n_mined": n_mined}
-        if int(cfg.train.val_every) > 0 and ((epoch + 1) % int(cfg.train.val_every) == 0 or epoch == total - 1):
-            row.update(_validate(model, val_source, cfg, device, models_cache))
-        row["seconds"] = time.perf_counter() - t_epoch
-        csv_log.log(row)
-        log(f"epoch {epoch} ({ch.name} {ce}): loss {row['loss']:.5f} lr {lr0:.2e}->{lr:.2e}"
-            + (f" val median re {row['val_median_re_deg']:.2f} deg te {row['val_median_te_mm']:.1f} mm"
-               if "val_median_re_deg" in row else "") + f" ({row['seconds']:.1f} s)")
-        ckpt.save({"model": model.state_dict(), "optim": optimizer.state_dict(), "chapter": ch.name,
-                   "chapter_epoch": ce, "curriculum": str(cfg.curriculum), "model_meta": _model_meta(model, cfg),
-                   "plan": [(p.name, p.start, p.epochs) for p in plan], "objects": objects, "keypoints": keypoints,
-                   "config": OmegaConf.to_container(cfg, resolve=True)}, epoch)
-    if val_source is None:
-        log("no held-out shards (holdout=0): skipping the final evaluation")
-        return {}
-    held = [s for s in (held1, held2) if s is not None]
-    image_sets = [(d.roots[0], d.splits[0], _frames_of(d)) for s in held for d in s.datasets]
-    return _evaluate_model(model, cfg, device, out, held,
-                           {"checkpoint": str(ckpt.last_path), "epoch": total - 1, "curriculum": str(cfg.curriculum),
-                            "heldout_shards": dict(h1, **h2)}, log, objects, keypoints, image_sets)
-
-
-def _json_safe(v):
-    if isinstance(v, dict):
-        return {str(k): _json_safe(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_json_safe(x) for x in v]
-    if isinstance(v, (np.generic,)):
-        v = v.item()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    return v
+    settings = LoopSettings.from_config(cfg, curriculum_plan(cfg)[-1].end, default_out="runs/curriculum")
+    settings.out.mkdir(parents=True, exist_ok=True)
+    say = Transcript(settings.out / "train.log")
+    device = prepare_run(cfg)
+    return run_training(CurriculumMethod(cfg, device, settings.out, say), settings, say)
 
 
 def _frames_of(ds: BopShards) -> dict:
@@ -1442,7 +1464,7 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
         for root, split, frames in image_sets:
             ims = bop_images(root, split, targets=str(cfg.eval.targets) or None, frames=frames, obj_ids=model.obj_ids)
             res = infer_images(ims, segment, estimate, int(cfg.image_size), float(cfg.bbox_pad), detect,
-                               show_progress=bool(cfg.train.progress))
+                               show_progress=bool(cfg.progress))
             estimates += res["estimates"]
             recs += match_estimates(ims, res["estimates"])
         models = metric_models(objects)
@@ -1451,8 +1473,8 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
         first = image_sets[0]
     else:
         src_all = Source([d for s in sources for d in s.datasets])
-        preds = _predict(model, src_all, range(len(src_all)), device, int(cfg.train.eval_batch_size),
-                         int(cfg.workers), cfg.pnp, desc="eval", show=bool(cfg.train.progress))
+        preds = _predict(model, src_all, range(len(src_all)), device, int(cfg.eval.batch_size),
+                         int(cfg.workers), cfg.pnp, desc="eval", show=bool(cfg.progress))
         unknown = sum(1 for p in preds if not p["known"])
         if unknown:
             log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
@@ -1471,7 +1493,7 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
               "mean_add_s_mm": o["mean_add_s_mm"], "n_missing": o["n_missing"], "mean_time_s": o.get("mean_time_s"),
               "object_average": summary["object_average"], "per_object": summary["per_object"],
               "results_csv": str(csv_path), "seconds": time.perf_counter() - t0}
-    (out / "eval_summary.json").write_text(json.dumps(_json_safe(result), indent=2) + "\n")
+    write_summary(out / "summary.json", result)
     line = (f"curriculum eval ({crops_note(crops)}): {o['n']} instances, {len(estimates)} estimates, ADD(-S)<0.1d {100 * o['add_s_0.10']:.1f}%, "
             f"2D proj<5px {100 * o['proj_5px']:.1f}%, median re {o['median_re_deg']:.2f} deg, "
             f"te {o['median_te_mm']:.1f} mm -> {csv_path}")
@@ -1482,14 +1504,14 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
 def evaluate(cfg) -> dict:
     """``eval`` sub-mode: evaluate ``cfg.checkpoint`` on the held-out shards of ``data`` / ``data_ch2``.
 
-    ``eval_all_shards=true`` evaluates every shard instead (a separate test set); ``eval.split=test``
+    ``eval.shards=[0, 1]`` evaluates those shards of every root instead (e.g. a separate test set); ``eval.split=test``
     evaluates every image of that BOP split (with ``eval.targets``: the targets file's instances),
     which needs no synthgen file (keypoints and object models come from the checkpoint). Crops:
     ``eval.crops=detected`` (default: found by ``detector=PATH``, an aspect_keypoints checkpoint) or
     ``gt_oracle`` (GT boxes, named as such in every output).
 
     Model settings (objects, width, image size, crop, keypoint set) come from the checkpoint.
-    Writes ``results_bop.csv`` and ``eval_summary.json`` into ``out`` (default: the checkpoint's
+    Writes the BOP results CSV (``curriculum-CROPS_DATASET-SPLIT.csv``), ``summary.json`` and ``eval.log`` into ``out`` (default: the checkpoint's
     run folder) and returns the summary.
 
     Example: ``evaluate(load_train_config(CurriculumConfig, ["data=out/lm", "checkpoint=runs/c/checkpoints/last.pt"]))``
@@ -1507,14 +1529,12 @@ def evaluate(cfg) -> dict:
     if not meta:
         print(f"error: {path} is not a synthgen.trainers.curriculum checkpoint", file=sys.stderr)
         raise SystemExit(2)
-    out = Path(cfg.out) if cfg.out else (path.parent.parent if path.parent.name == "checkpoints" else path.parent)
+    out = eval_folder(cfg.out, path)
     out.mkdir(parents=True, exist_ok=True)
-    log = _Logger(out / "eval.log")
+    log = Transcript(out / "eval.log")
     for key in ("image_size", "crop", "bbox_pad", "keypoint_set"):
         cfg[key] = meta[key]
-    if int(cfg.threads) > 0:
-        torch.set_num_threads(int(cfg.threads))
-    device = select_device(str(cfg.device))
+    device = prepare_run(cfg)
     model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
     model.load_state_dict(state["model"])
     model.to(device)
@@ -1529,7 +1549,7 @@ def evaluate(cfg) -> dict:
                       for root in roots]
         return _evaluate_model(model, cfg, device, out, [], {**info, "split": str(cfg.eval.split)}, log, objects,
                                keypoints, image_sets)
-    which = "all" if cfg.eval_all_shards else "heldout"
+    which = "heldout" if cfg.eval.shards is None else "chosen"
     sources, shards = [], {}
     for roots in (_roots(cfg.data), _roots(cfg.data_ch2)):
         if roots:
@@ -1538,7 +1558,7 @@ def evaluate(cfg) -> dict:
                 sources.append(s)
                 shards.update(used)
     if not sources:
-        print("error: no shards to evaluate (holdout=0? use eval_all_shards=true)", file=sys.stderr)
+        print("error: no shards to evaluate (holdout=0? name them: eval.shards=[0,1])", file=sys.stderr)
         raise SystemExit(2)
     image_sets = [(d.roots[0], d.splits[0], _frames_of(d)) for src in sources for d in src.datasets]
     return _evaluate_model(model, cfg, device, out, sources, {**info, "shards": shards}, log, objects, keypoints,

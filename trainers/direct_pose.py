@@ -40,7 +40,8 @@ and voc recipes.
 At inference ``q_hat`` is normalised (§3.4.4). The final evaluation, on the held-out shard(s) of
 :func:`trainers.common.split_frames` (whole pose groups held out), reports median translation / rotation errors, ADD(-S) at
 0.1 d and the silhouette-IoU table of Table 3.5 (``synthgen.metrics``), and writes
-``out/results_bop.csv`` (BOP results format) and ``out/summary.json``.
+``out/directpose-CROP_DATASET-SPLIT.csv`` (BOP results format), ``out/summary.json`` and ``out/train.log``.
+The epochs, resume, checkpoints and ``log.csv`` are :mod:`trainers.loop`'s (:class:`DirectPoseMethod`).
 
 Usage::
 
@@ -56,8 +57,6 @@ Example:
 from __future__ import annotations
 
 import dataclasses
-import json
-import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -69,6 +68,10 @@ import torch
 from omegaconf import OmegaConf
 from torch import nn
 from torch.nn import functional as F
+
+from .common import write_summary
+from .inference import bop_results_name
+from .loop import EpochBatches, LoopSettings, Transcript, prepare_run, run_training
 
 __all__ = [
     "REGULARIZERS",
@@ -442,6 +445,14 @@ class OptimSection:
 
 
 @dataclass
+class EvalSection:
+    """Which shards the evaluation uses (default: the held-out ones)."""
+
+    shards: Optional[List[int]] = field(default=None, metadata={
+        "help": "evaluate these shards instead of the held-out ones (training leaves them out)"})
+
+
+@dataclass
 class DirectPoseConfig:
     """Direct pose regression (thesis ch. 3): python -m synthgen.trainers.direct_pose [train|eval] data=DIR [key=value ...]"""
 
@@ -455,14 +466,13 @@ class DirectPoseConfig:
     crop: str = field(default="full", metadata={"help": "full (whole image, thesis) | bbox"})
     bbox_pad: float = 1.3
     holdout: int = field(default=1, metadata={"help": "last N shards held out for evaluation"})
-    eval_shards: Optional[List[int]] = field(default=None, metadata={"help": "evaluate these shards instead"})
     obj_ids: Optional[List[int]] = None
     min_visib_fract: float = 0.0
     split: str = "train_pbr"
     resume: bool = field(default=True, metadata={"help": "continue from out/checkpoints when one exists"})
     keep_checkpoints: int = field(default=3, metadata={"help": "epoch_XXXX.pt files kept (last.pt always)"})
     val_every: int = field(default=1, metadata={"help": "held-out median errors every N epochs (0: never)"})
-    max_steps_per_epoch: int = field(default=0, metadata={"help": "0: whole epoch"})
+    steps_per_epoch: int = field(default=0, metadata={"help": "cap on steps per epoch (0: whole epoch)"})
     final_eval: bool = True
     iou: bool = field(default=True, metadata={"help": "silhouette IoU table (Table 3.5) in the final evaluation"})
     device: str = "auto"
@@ -474,6 +484,7 @@ class DirectPoseConfig:
     loss: LossSection = field(default_factory=LossSection)
     optim: OptimSection = field(default_factory=OptimSection)
     augment: AugmentSection = field(default_factory=AugmentSection)  # type: ignore[valid-type]
+    eval: EvalSection = field(default_factory=EvalSection)
 
 
 def load_config(argv=None):
@@ -706,21 +717,6 @@ def evaluate(recs: list[dict], dataset, data_root, iou: bool = True) -> dict:
     return {"summary": summary, "metrics": metrics}
 
 
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    return x
-
-
 def summary_line(summary: dict) -> str:
     """The one-line result. Example: ``direct_pose: 812 test instances, median te 41.2 mm, re 12.3 deg, ...``."""
     line = (f"{METHOD}: {summary['n']} test instances, median te {summary['median_te_mm']:.1f} mm, "
@@ -733,27 +729,18 @@ def summary_line(summary: dict) -> str:
 # ============================================================================== train / eval
 
 
-def _setup(cfg):
-    from .common import seed_everything, select_device
-
-    if cfg.threads and cfg.threads > 0:
-        torch.set_num_threads(int(cfg.threads))
-    seed_everything(int(cfg.seed))
-    return select_device(cfg.device)
-
-
 def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: bool):
     """(train dataset or None, held-out dataset, train shards, held-out shards).
 
     Held out: the last ``holdout`` shards plus every frame of a pose group that reaches into them
-    (:func:`trainers.common.split_frames`), unless ``eval_shards`` names the shards."""
+    (:func:`trainers.common.split_frames`), unless ``eval.shards`` names the shards."""
     from .common import list_shards, split_frames
     from .data import AugmentConfig, BopShards
 
     common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
                   keypoint_set=None, seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
-    if cfg.eval_shards is not None:
-        held = [int(s) for s in cfg.eval_shards]
+    if cfg.eval.shards is not None:
+        held = [int(s) for s in cfg.eval.shards]
         train_shards = [s for s in list_shards(cfg.data, cfg.split) if s not in held]
     elif train:
         train_shards, held = split_frames(cfg.data, int(cfg.holdout), cfg.split)
@@ -765,7 +752,7 @@ def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: 
     train_ds = None
     if train:
         if not train_shards:
-            raise ValueError(f"{cfg.data}: no training shards left (eval_shards={list(held)})")
+            raise ValueError(f"{cfg.data}: no training shards left (eval.shards={list(held)})")
         aug = AugmentConfig.from_section(cfg.augment, image_size)
         train_ds = BopShards(cfg.data, shards=train_shards, augment=aug, **common)
     held_ds = BopShards(cfg.data, shards=held, augment=None, **common)
@@ -803,150 +790,178 @@ def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
                        drop_last=drop_last, pin_memory=device.type == "cuda")
 
 
-LOG_FIELDS = ["epoch", "loss", "loss_t", "loss_r", "loss_p", "loss_q", "q_norm", "q_dev", "val_median_te_mm",
-              "val_median_re_deg", "lr", "steps", "seconds"]
-
-
-def _final(cfg, model, held_ds, lut, device, out: Path, t_scale: float, extra: dict) -> dict:
-    """Predict on the held-out set, write results_bop.csv and summary.json, print the one-line summary."""
+def _final(cfg, model, held_ds, lut, device, out: Path, t_scale: float, extra: dict, say=print) -> dict:
+    """Predict on the held-out set, write the BOP results CSV and summary.json, say the one-line summary."""
     from synthgen.metrics import write_bop_results_csv
 
     loader = _loader(held_ds, cfg, False, device)
     recs = predict(model, loader, lut, device, t_scale, progress_desc="eval" if cfg.progress else None)
     res = evaluate(recs, held_ds, cfg.data, iou=bool(cfg.iou))
     out.mkdir(parents=True, exist_ok=True)
-    write_bop_results_csv(out / "results_bop.csv", recs)
-    summary = {"method": METHOD, **res["summary"], **extra,
+    crop = str(extra["crop"])
+    csv_path = write_bop_results_csv(out / bop_results_name("directpose", cfg.data, cfg.split, crop), recs)
+    summary = {"method": METHOD, **res["summary"], **extra, "results_csv": str(csv_path),
                "per_object": {str(k): v for k, v in res["metrics"].get("per_object", {}).items()}}
-    (out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=2, sort_keys=False) + "\n")
-    print(summary_line(res["summary"]), flush=True)
+    write_summary(out / "summary.json", summary)
+    say(summary_line(res["summary"]))
     return summary
 
 
+class DirectPoseMethod:
+    """The thesis ch. 3 regressor as a :class:`trainers.loop.TrainingMethod`: datasets, network, loss J, Adam.
+
+    :meth:`build` holds out the last ``holdout`` shards (``eval.shards`` names them instead), starts the
+    translation output at each object's mean training translation and, on resume, takes image size,
+    crop and network from the checkpoint. The lr is halved every ``optim.lr_step`` epochs.
+
+    Example: ``run_training(DirectPoseMethod(cfg, torch.device("cpu"), Path("runs/dp")), LoopSettings.from_config(cfg, cfg.epochs))``.
+    """
+
+    log_fields = ("loss", "loss_t", "loss_r", "loss_p", "loss_q", "q_norm", "q_dev", "val_median_te_mm",
+                  "val_median_re_deg", "lr")
+
+    def __init__(self, cfg, device, out: Path, say=print):
+        self.cfg, self.device, self.out, self.say = cfg, device, Path(out), say
+
+    def _geometry(self, state) -> tuple[int, str, float, dict]:
+        """(image_size, crop, bbox_pad, model section): the config's, or the checkpoint's on resume."""
+        cfg = self.cfg
+        current = {"image_size": int(cfg.image_size), "crop": str(cfg.crop), "bbox_pad": float(cfg.bbox_pad),
+                   "model": OmegaConf.to_container(cfg.model, resolve=True)}
+        saved = {} if state is None else state.get("setup", {})
+        for key in ("image_size", "crop", "model"):
+            if key in saved and saved[key] != current[key]:
+                print(f"note: resuming with the checkpoint's {key} = {saved[key]} (config has {current[key]})",
+                      file=sys.stderr)
+        merged = {**current, **{k: saved[k] for k in current if k in saved}}
+        return int(merged["image_size"]), str(merged["crop"]), float(merged["bbox_pad"]), merged["model"]
+
+    def build(self, state) -> None:
+        """Datasets, network (restored from ``state`` when not None), optimiser, schedule, point pool.
+
+        Example: ``method.build(None); method.model``.
+        """
+        cfg, device = self.cfg, self.device
+        image_size, crop, bbox_pad, model_cfg = self._geometry(state)
+        self.train_ds, self.held_ds, train_shards, self.held_shards = _datasets(cfg, image_size, crop, bbox_pad,
+                                                                                cfg.obj_ids, train=True)
+        obj_list = state["setup"]["obj_ids"] if state is not None else _object_list(cfg, [self.train_ds, self.held_ds])
+        self.lut = {o: i for i, o in enumerate(obj_list)}
+        self.t_scale = float(model_cfg["t_scale"])
+        self.model = model = build_model(model_cfg, len(obj_list))
+        self.n_params = count_parameters(model)
+        self.say(f"params: {self.n_params / 1e6:.2f}M ({self.n_params:,}; {len(obj_list)} object(s), head "
+                 f"{model.num_objects}x7)")
+        self.say(f"data: {len(self.train_ds)} training instances (shards {train_shards}), {len(self.held_ds)} held "
+                 f"out (shards {self.held_shards}); image {image_size}px crop={crop}; device {device}")
+        if state is None:
+            model.init_output_bias(self._mean_translations(obj_list))
+        model.to(device)
+        self.opt = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay))
+        self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=int(cfg.optim.lr_step),
+                                                     gamma=float(cfg.optim.lr_gamma))
+        if state is not None:
+            model.load_state_dict(state["model"])
+            self.opt.load_state_dict(state["optim"])
+            self.sched.load_state_dict(state["sched"])
+        self.pool = PointPool(self.train_ds, obj_list, int(cfg.loss.point_pool)).to(device)
+        self.syms = self.train_ds.symmetry_tensor(obj_list).to(device)
+        drop_last = len(self.train_ds) > int(cfg.batch_size)  # a lone last sample would break BatchNorm
+        self.train_loader = _loader(self.train_ds, cfg, True, device, drop_last=drop_last)
+        self.val_loader = _loader(self.held_ds, cfg, False, device) if cfg.val_every > 0 else None
+        self.setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg,
+                      "obj_ids": obj_list, "t_scale": self.t_scale, "n_params": self.n_params,
+                      "holdout": int(cfg.holdout), "train_shards": train_shards, "heldout_shards": self.held_shards}
+        self.gen = torch.Generator()
+
+    def _mean_translations(self, obj_list) -> np.ndarray:
+        """(head objects, 3) mean training translation / t_scale of each object (the overall mean for a shared head)."""
+        records = self.train_ds.records
+        t_all = np.stack([r["t"] for r in records]) / self.t_scale
+        means = np.tile(t_all.mean(0), (self.model.num_objects, 1))
+        if self.model.num_objects > 1:
+            ids = np.array([r["obj_id"] for r in records])
+            for o, i in self.lut.items():
+                if (ids == o).any():
+                    means[i] = t_all[ids == o].mean(0)
+        return means
+
+    def epoch_batches(self, epoch: int) -> EpochBatches:
+        """The shuffled training loader, seeded for ``epoch`` (the same order after a resume).
+
+        Example: ``method.epoch_batches(0).steps  # len(train_loader)``.
+        """
+        seed = int(self.cfg.seed)
+        self.train_ds.set_epoch(epoch)
+        self.train_loader.generator.manual_seed(seed * 1_000_003 + epoch)
+        self.gen.manual_seed(seed * 7_919 + epoch)
+        self.lr = self.opt.param_groups[0]["lr"]
+        return EpochBatches(self.train_loader, len(self.train_loader), f"epoch {epoch + 1}/{self.cfg.epochs}")
+
+    def step(self, batch) -> dict:
+        """:func:`train_step` on ``batch``. Example: ``method.step(batch)["loss"]``."""
+        return train_step(self.model, batch, self.pool, self.opt, self.cfg, self.lut, self.device, self.gen, self.syms)
+
+    def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
+        """Mean loss terms and the epoch's lr; steps the lr schedule. Example: ``method.end_epoch(0, sums, 10)``."""
+        self.sched.step()
+        n = max(steps, 1)
+        row = {f"loss_{k}": sums.get(k, 0.0) / n for k in ("t", "r", "p", "q")}
+        return {"loss": sums.get("loss", 0.0) / n, **row, "q_norm": sums.get("q_norm", 0.0) / n,
+                "q_dev": sums.get("q_dev", 0.0) / n, "lr": self.lr}
+
+    def validate(self) -> dict:
+        """Held-out median translation / rotation errors. Example: ``method.validate()["val_median_re_deg"]``."""
+        te, re_deg = _median_errors(predict(self.model, self.val_loader, self.lut, self.device, self.t_scale),
+                                    self.val_loader.dataset)
+        return {"val_median_te_mm": te, "val_median_re_deg": re_deg}
+
+    def epoch_line(self, row: dict) -> str:
+        """Example: ``'epoch 0: loss 37.1 (t 0.04 r 0.99 p 0.27 q 2.72) val te 60.3 mm re 134.7 deg lr 5.00e-04 1.2s'``."""
+        val = (f" val te {row['val_median_te_mm']:.1f} mm re {row['val_median_re_deg']:.1f} deg"
+               if "val_median_te_mm" in row else "")
+        return (f"epoch {row['epoch']}: loss {row['loss']:.4f} (t {row['loss_t']:.4f} r {row['loss_r']:.4f} "
+                f"p {row['loss_p']:.4f} q {row['loss_q']:.4f}){val} lr {row['lr']:.2e} {row['seconds']:.1f}s")
+
+    def state(self) -> dict:
+        """Network, optimiser, schedule, setup and config. Example: ``method.state()["setup"]["obj_ids"]``."""
+        return {"model": self.model.state_dict(), "optim": self.opt.state_dict(), "sched": self.sched.state_dict(),
+                "setup": self.setup, "config": OmegaConf.to_container(self.cfg, resolve=True)}
+
+    def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
+        """The held-out evaluation (:func:`evaluate`); ``{}`` with ``final_eval=false``. Example: see :func:`train`."""
+        if not self.cfg.final_eval:
+            return {}
+        return _final(self.cfg, self.model, self.held_ds, self.lut, self.device, self.out, self.t_scale,
+                      {"checkpoint": str(checkpoint), "epoch": epoch, "params": self.n_params,
+                       "shards": self.held_shards, "image_size": self.setup["image_size"],
+                       "crop": self.setup["crop"]}, self.say)
+
+
 def train(cfg) -> dict:
-    """Train (resuming from ``out/checkpoints`` when ``resume``), then evaluate on the held-out shards.
+    """Train (resuming from ``out/checkpoints`` when ``resume``) in :func:`trainers.loop.run_training`, then
+    evaluate on the held-out shards.
 
     Returns the summary dict (also in ``out/summary.json``; empty when ``final_eval=false``).
     Example: ``train(load_config(["data=out/lm", "out=runs/dp", "epochs=2"]))``.
     """
-    from .common import Checkpointer, CsvLog, progress
-
-    device = _setup(cfg)
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
-    ckpt = Checkpointer(out / "checkpoints", keep=int(cfg.keep_checkpoints))
-    state = ckpt.load_latest() if cfg.resume else None
-
-    image_size, crop, bbox_pad = int(cfg.image_size), str(cfg.crop), float(cfg.bbox_pad)
-    model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
-    if state is not None:
-        saved = state.get("setup", {})
-        for key, cur in (("image_size", image_size), ("crop", crop), ("model", model_cfg)):
-            if key in saved and saved[key] != cur:
-                print(f"note: resuming with the checkpoint's {key} = {saved[key]} (config has {cur})", file=sys.stderr)
-        image_size = int(saved.get("image_size", image_size))
-        crop = str(saved.get("crop", crop))
-        bbox_pad = float(saved.get("bbox_pad", bbox_pad))
-        model_cfg = saved.get("model", model_cfg)
-
-    train_ds, held_ds, train_shards, held_shards = _datasets(cfg, image_size, crop, bbox_pad, cfg.obj_ids, train=True)
-    obj_list = state["setup"]["obj_ids"] if state is not None else _object_list(cfg, [train_ds, held_ds])
-    lut = {o: i for i, o in enumerate(obj_list)}
-    t_scale = float(model_cfg["t_scale"])
-    model = build_model(model_cfg, len(obj_list))
-    n_params = count_parameters(model)
-    print(f"params: {n_params / 1e6:.2f}M ({n_params:,}; {len(obj_list)} object(s), head {model.num_objects}x7)", flush=True)
-    print(f"data: {len(train_ds)} training instances (shards {train_shards}), {len(held_ds)} held out "
-          f"(shards {held_shards}); image {image_size}px crop={crop}; device {device}", flush=True)
-
-    if state is None:  # start t at the mean training translation of each object
-        t_all = np.stack([r["t"] for r in train_ds.records]) / t_scale
-        means = np.tile(t_all.mean(0), (model.num_objects, 1))
-        if model.num_objects > 1:
-            ids = np.array([r["obj_id"] for r in train_ds.records])
-            for o, i in lut.items():
-                if (ids == o).any():
-                    means[i] = t_all[ids == o].mean(0)
-        model.init_output_bias(means)
-    model.to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay))
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=int(cfg.optim.lr_step), gamma=float(cfg.optim.lr_gamma))
-    start = 0
-    if state is not None:
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optim"])
-        sched.load_state_dict(state["sched"])
-        start = int(state["epoch"]) + 1
-        print(f"resumed from {ckpt.last_path} (epoch {state['epoch']})", flush=True)
-
-    log = CsvLog(out / "log.csv", LOG_FIELDS)
-    log.drop_after(start - 1)
-    pool = PointPool(train_ds, obj_list, int(cfg.loss.point_pool)).to(device)
-    syms = train_ds.symmetry_tensor(obj_list).to(device)
-    drop_last = len(train_ds) > int(cfg.batch_size)  # a lone last sample would break BatchNorm
-    train_loader = _loader(train_ds, cfg, True, device, drop_last=drop_last)
-    val_loader = _loader(held_ds, cfg, False, device) if cfg.val_every > 0 else None
-    setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg, "obj_ids": obj_list,
-             "t_scale": t_scale, "n_params": n_params, "holdout": int(cfg.holdout), "train_shards": train_shards,
-             "heldout_shards": held_shards}
-    gen = torch.Generator()
-    for epoch in range(start, int(cfg.epochs)):
-        t0 = time.perf_counter()
-        train_ds.set_epoch(epoch)
-        train_loader.generator.manual_seed(int(cfg.seed) * 1_000_003 + epoch)  # same order after a resume
-        gen.manual_seed(int(cfg.seed) * 7_919 + epoch)
-        lr = opt.param_groups[0]["lr"]
-        sums = {k: 0.0 for k in ("loss", "t", "r", "p", "q", "q_norm", "q_dev")}
-        steps = 0
-        total = len(train_loader) if not cfg.max_steps_per_epoch else min(len(train_loader), int(cfg.max_steps_per_epoch))
-        bar = progress(train_loader, f"epoch {epoch + 1}/{cfg.epochs}", total=total, disable=not cfg.progress)
-        for batch in bar:
-            terms = train_step(model, batch, pool, opt, cfg, lut, device, gen, syms)
-            if not math.isfinite(terms["loss"]):
-                raise FloatingPointError(f"non-finite loss at epoch {epoch} step {steps}: {terms}")
-            for k in sums:
-                sums[k] += terms[k]
-            steps += 1
-            if cfg.progress:
-                bar.set_postfix(loss=f"{sums['loss'] / steps:.3f}")
-            if cfg.max_steps_per_epoch and steps >= cfg.max_steps_per_epoch:
-                break
-        if cfg.progress:
-            bar.close()
-        sched.step()
-        val_te = val_re = float("nan")
-        if val_loader is not None and ((epoch + 1) % int(cfg.val_every) == 0 or epoch + 1 == cfg.epochs):
-            val_te, val_re = _median_errors(predict(model, val_loader, lut, device, t_scale), val_loader.dataset)
-        n = max(steps, 1)
-        row = {"epoch": epoch, "loss": sums["loss"] / n, "loss_t": sums["t"] / n, "loss_r": sums["r"] / n,
-               "loss_p": sums["p"] / n, "loss_q": sums["q"] / n, "q_norm": sums["q_norm"] / n,
-               "q_dev": sums["q_dev"] / n, "val_median_te_mm": val_te,
-               "val_median_re_deg": val_re, "lr": lr, "steps": steps, "seconds": time.perf_counter() - t0}
-        ckpt.save({"model": model.state_dict(), "optim": opt.state_dict(), "sched": sched.state_dict(),
-                   "setup": setup, "config": OmegaConf.to_container(cfg, resolve=True)}, epoch)
-        log.log(row)
-        print(f"epoch {epoch}: loss {row['loss']:.4f} (t {row['loss_t']:.4f} r {row['loss_r']:.4f} "
-              f"p {row['loss_p']:.4f} q {row['loss_q']:.4f}) val te {val_te:.1f} mm re {val_re:.1f} deg "
-              f"lr {lr:.2e} {row['seconds']:.1f}s", flush=True)
-    if not cfg.final_eval:
-        return {}
-    last = ckpt.load_latest()
-    return _final(cfg, model, held_ds, lut, device, out, t_scale,
-                  {"checkpoint": str(ckpt.last_path), "epoch": None if last is None else int(last["epoch"]),
-                   "params": n_params, "shards": held_shards, "image_size": image_size, "crop": crop})
+    device = prepare_run(cfg)
+    settings = LoopSettings.from_config(cfg, int(cfg.epochs))
+    say = Transcript(settings.out / "train.log")
+    return run_training(DirectPoseMethod(cfg, device, settings.out, say), settings, say)
 
 
 def run_eval(cfg) -> dict:
     """Evaluate a checkpoint (``checkpoint=`` or ``out/checkpoints/last.pt``) on the held-out shards.
 
     The held-out shards are the last ``holdout`` shards of ``data``, with the ``holdout`` the
-    checkpoint was trained with (``eval_shards=[...]`` picks other shards; a one-shard dataset is
+    checkpoint was trained with (``eval.shards=[...]`` picks other shards; a one-shard dataset is
     evaluated whole). Image size, crop and the network come from the checkpoint.
 
-    Writes ``out/results_bop.csv`` and ``out/summary.json``, prints the one-line summary, returns
+    Writes the BOP results CSV (``directpose-CROP_DATASET-SPLIT.csv``) and ``out/summary.json``, prints the one-line summary, returns
     the summary. Example: ``run_eval(load_config(["eval", "data=out/lm", "checkpoint=runs/dp/checkpoints/last.pt"]))``.
     """
-    device = _setup(cfg)
+    device = prepare_run(cfg)
     path = Path(cfg.checkpoint) if cfg.checkpoint else Path(cfg.out) / "checkpoints" / "last.pt"
     if not path.is_file():
         print(f"error: checkpoint not found: {path}", file=sys.stderr)
@@ -957,7 +972,7 @@ def run_eval(cfg) -> dict:
     setup = state["setup"]
     obj_list = [int(o) for o in setup["obj_ids"]]
     obj_ids = obj_list if cfg.obj_ids is None else sorted(set(obj_list) & {int(o) for o in cfg.obj_ids})
-    if cfg.eval_shards is None and "holdout" in setup:  # the split the checkpoint was trained with
+    if cfg.eval.shards is None and "holdout" in setup:  # the split the checkpoint was trained with
         cfg.holdout = int(setup["holdout"])
     _, held_ds, _, held_shards = _datasets(cfg, int(setup["image_size"]), str(setup["crop"]), float(setup["bbox_pad"]),
                                            obj_ids, train=False)

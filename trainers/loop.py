@@ -1,0 +1,227 @@
+"""The training loop of every trainer: run folder, resume, epochs, steps, CSV log, checkpoints, evaluation.
+
+A method module (``direct_pose``, ``aspect_keypoints``, ``curriculum``) holds its network, loss,
+batch composition and inference in a class that follows :class:`TrainingMethod`; :func:`run_training`
+does the rest, the same way for all three:
+
+* ``out/checkpoints`` (:class:`trainers.common.Checkpointer`): with ``resume`` the latest checkpoint
+  is handed to :meth:`TrainingMethod.build` (which restores it, or refuses one of another network)
+  and training continues after its epoch; rows of ``out/log.csv`` logged after that epoch are
+  dropped (a fresh start drops them all).
+* each epoch: :meth:`TrainingMethod.epoch_batches` (the method's loader, seeded for that epoch, and
+  its number of steps, capped by ``steps_per_epoch``), one :meth:`TrainingMethod.step` per batch under
+  a progress bar showing the running mean loss (a non-finite loss stops the run with
+  ``FloatingPointError``), :meth:`TrainingMethod.end_epoch` (the method's log columns from the summed
+  step values), :meth:`TrainingMethod.validate` every ``val_every`` epochs and after the last one,
+  then a checkpoint (:meth:`TrainingMethod.state`), one row of ``log.csv`` (``epoch``, the method's
+  columns, ``steps``, ``seconds``) and one printed line (:meth:`TrainingMethod.epoch_line`).
+* after the last epoch :meth:`TrainingMethod.final_eval` (on the held-out data) gives the result.
+
+Every line is printed and appended to ``out/train.log`` (:class:`Transcript`). The loop's keys are
+the same in every trainer's config, at the top level: ``out``, ``resume``, ``keep_checkpoints``,
+``progress``, ``steps_per_epoch``, ``val_every`` (:meth:`LoopSettings.from_config`).
+
+Example::
+
+    settings = LoopSettings.from_config(cfg, epochs=int(cfg.epochs))
+    summary = run_training(MyMethod(cfg, device, Transcript(settings.out / "train.log")), settings)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Protocol
+
+import torch
+
+from .common import Checkpointer, CsvLog, progress, seed_everything, select_device
+
+__all__ = ["EpochBatches", "LoopSettings", "TrainingMethod", "Transcript", "prepare_run", "eval_folder", "run_epoch",
+           "run_training"]
+
+
+@dataclass
+class EpochBatches:
+    """One epoch of a method: its ``batches`` (an iterable, e.g. a DataLoader), how many ``steps`` it
+    makes at most, and the progress bar's ``label``.
+
+    Example: ``EpochBatches(loader, len(loader), f"epoch {epoch + 1}/{epochs}")``.
+    """
+
+    batches: Iterable
+    steps: int
+    label: str
+
+
+@dataclass
+class LoopSettings:
+    """What :func:`run_training` needs besides the method: the run folder and the loop's config keys.
+
+    ``steps_per_epoch`` caps every epoch (0: the method's whole epoch); ``val_every`` runs
+    :meth:`TrainingMethod.validate` every N epochs and after the last one (0: never).
+
+    Example: ``LoopSettings(out=Path("runs/dp"), epochs=2, progress=False)``.
+    """
+
+    out: Path
+    epochs: int
+    resume: bool = True
+    keep_checkpoints: int = 3
+    progress: bool = True
+    steps_per_epoch: int = 0
+    val_every: int = 0
+
+    @classmethod
+    def from_config(cls, cfg, epochs: int, default_out: str = "runs/train") -> "LoopSettings":
+        """The loop's keys of a trainer config (``val_every`` 0 when the config has none); ``out`` empty:
+        ``default_out``.
+
+        Example: ``LoopSettings.from_config(cfg, epochs=int(cfg.epochs), default_out="runs/aspect_keypoints")``.
+        """
+        return cls(out=Path(cfg.out or default_out), epochs=int(epochs), resume=bool(cfg.resume),
+                   keep_checkpoints=int(cfg.keep_checkpoints), progress=bool(cfg.progress),
+                   steps_per_epoch=int(cfg.steps_per_epoch), val_every=int(cfg.get("val_every", 0)))
+
+
+class TrainingMethod(Protocol):
+    """What a method supplies to :func:`run_training` (the loop calls these in this order).
+
+    ``log_fields`` are the method's columns of ``log.csv``, between ``epoch`` and ``steps, seconds``.
+
+    Example: ``class DirectPose: log_fields = ("loss", "lr"); def build(self, state): ...`` (see
+    :class:`trainers.direct_pose.DirectPoseMethod`).
+    """
+
+    log_fields: tuple
+
+    def build(self, state: dict | None) -> None:
+        """Make datasets, network and optimiser; restore ``state`` (a checkpoint) when not None, or raise
+        when it belongs to another network. Example: ``method.build(None)``."""
+
+    def epoch_batches(self, epoch: int) -> EpochBatches:
+        """Seed the data for ``epoch`` and return its batches. Example: ``method.epoch_batches(0).steps``."""
+
+    def step(self, batch) -> dict:
+        """One optimisation step; float values to sum over the epoch, ``"loss"`` among them.
+        Example: ``method.step(batch)["loss"]``."""
+
+    def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
+        """The method's ``log.csv`` columns from the epoch's summed step values (lr schedules step here).
+        Example: ``method.end_epoch(0, {"loss": 4.2}, 2)  # {"loss": 2.1, ...}``."""
+
+    def validate(self) -> dict:
+        """Held-out numbers for the log row (``{}`` when the method has none). Example: ``method.validate()``."""
+
+    def epoch_line(self, row: dict) -> str:
+        """The line printed after an epoch. Example: ``method.epoch_line(row)  # 'epoch 0: loss 2.1000 ...'``."""
+
+    def state(self) -> dict:
+        """What a checkpoint stores (tensors, numbers, strings and lists / dicts of them).
+        Example: ``method.state()["model"]``."""
+
+    def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
+        """Evaluate after training (``checkpoint`` holds the last ``epoch``); returns the summary.
+        Example: ``method.final_eval(Path("runs/dp/checkpoints/last.pt"), 9)``."""
+
+
+class Transcript:
+    """Print a line and append it, time-stamped, to ``path`` (e.g. ``out/train.log``); ``path`` None only prints.
+
+    Example: ``say = Transcript(Path("runs/dp/train.log")); say("epoch 0: loss 1.0")``.
+    """
+
+    def __init__(self, path: Path | None, quiet: bool = False):
+        self.path, self.quiet = path, quiet
+
+    def __call__(self, msg: str) -> None:
+        if not self.quiet:
+            print(msg, flush=True)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.path, "a") as f:
+                f.write(time.strftime("%Y-%m-%d %H:%M:%S ") + msg + "\n")
+
+
+def prepare_run(cfg) -> torch.device:
+    """Seed everything with ``cfg.seed``, set ``cfg.threads`` torch CPU threads (0: torch's default) and
+    return the device of ``cfg.device`` (:func:`trainers.common.select_device`).
+
+    Example: ``device = prepare_run(cfg)``.
+    """
+    seed_everything(int(cfg.seed))
+    if int(cfg.threads) > 0:
+        torch.set_num_threads(int(cfg.threads))
+    return select_device(str(cfg.device))
+
+
+def eval_folder(out: str, checkpoint) -> Path:
+    """Where ``eval`` writes: ``out`` when given, else the run folder of ``checkpoint`` (``RUN/checkpoints/x.pt``
+    → ``RUN``; any other file → its folder).
+
+    Example: ``eval_folder("", "runs/ak/checkpoints/last.pt")  # PosixPath('runs/ak')``.
+    """
+    if out:
+        return Path(out)
+    path = Path(checkpoint)
+    return path.parent.parent if path.parent.name == "checkpoints" else path.parent
+
+
+def run_epoch(method: TrainingMethod, epoch: int, settings: LoopSettings) -> dict:
+    """Train ``method`` for one epoch and return its ``log.csv`` row (validation included when due).
+
+    Example: ``row = run_epoch(method, 0, LoopSettings(out=Path("runs/x"), epochs=1))``.
+    """
+    t0 = time.perf_counter()
+    plan = method.epoch_batches(epoch)
+    n = plan.steps if settings.steps_per_epoch <= 0 else min(plan.steps, settings.steps_per_epoch)
+    sums: dict = {}
+    steps = 0
+    # The bar wraps the loader itself and an uncapped epoch runs the loader to its end: both draw from the
+    # loader's generator, so the shuffle of later epochs depends on them.
+    bar = progress(plan.batches, plan.label, total=n, disable=not settings.progress, leave=False)
+    for batch in bar:
+        terms = method.step(batch)
+        if not math.isfinite(terms["loss"]):
+            raise FloatingPointError(f"non-finite loss at epoch {epoch} step {steps}: {terms}")
+        for key, value in terms.items():
+            sums[key] = sums.get(key, 0.0) + value
+        steps += 1
+        if settings.progress:
+            bar.set_postfix(loss=f"{sums['loss'] / steps:.4f}")
+        if steps >= n and n < plan.steps:
+            break
+    bar.close()
+    row = {"epoch": epoch, **method.end_epoch(epoch, sums, steps)}
+    if settings.val_every > 0 and ((epoch + 1) % settings.val_every == 0 or epoch + 1 == settings.epochs):
+        row.update(method.validate())
+    row.update(steps=steps, seconds=time.perf_counter() - t0)
+    return row
+
+
+def run_training(method: TrainingMethod, settings: LoopSettings, say=print) -> dict:
+    """Build ``method`` (resumed from ``settings.out/checkpoints`` when ``settings.resume``), train it to
+    ``settings.epochs`` with a checkpoint, a ``log.csv`` row and a ``say`` line per epoch, then return its
+    :meth:`TrainingMethod.final_eval`.
+
+    Example: ``summary = run_training(DirectPoseMethod(cfg, device, say), LoopSettings.from_config(cfg, 2), say)``.
+    """
+    settings.out.mkdir(parents=True, exist_ok=True)
+    ckpt = Checkpointer(settings.out / "checkpoints", keep=settings.keep_checkpoints)
+    state = ckpt.load_latest() if settings.resume else None
+    method.build(state)
+    last_epoch = None if state is None else int(state["epoch"])
+    start = 0 if last_epoch is None else last_epoch + 1
+    log = CsvLog(settings.out / "log.csv", ["epoch", *method.log_fields, "steps", "seconds"])
+    log.drop_after(start - 1)
+    if state is not None:
+        say(f"resuming from {ckpt.folder} (epoch {last_epoch})")
+    for epoch in range(start, settings.epochs):
+        row = run_epoch(method, epoch, settings)
+        ckpt.save(method.state(), epoch)
+        log.log(row)
+        say(method.epoch_line(row))
+        last_epoch = epoch
+    return method.final_eval(ckpt.last_path, last_epoch)
