@@ -141,8 +141,6 @@ __all__ = [
 
 PROG = "python -m synthgen.trainers.aspect_keypoints"
 KEYPOINT_SET = {True: "thesis", False: "fps8"}
-LOG_FIELDS = ["epoch", "batch_size", "lr", "steps", "loss", "loss_vec", "loss_seg", "loss_cls", "loss_conf",
-              "train_aspect_acc", "train_seg_iou", "time_s", "s_per_step"]
 
 
 # ============================================================================================ config

@@ -59,14 +59,16 @@ Hard samples of chapter 3 (roles are positions in the batch, :func:`batch_layout
   group is selected, of a random evaluated group (the thesis' early-training behaviour); data
   without pose groups fill the slots with ordinary samples (logged).
 
-Output in ``out`` (default ``runs/curriculum``): ``checkpoints/`` (``last.pt`` + recent epochs;
+Training runs in :mod:`trainers.loop` (:class:`CurriculumMethod` expresses the chapters through its
+hooks). Output in ``out`` (default ``runs/curriculum``): ``checkpoints/`` (``last.pt`` + recent epochs;
 re-running the same command resumes, chapter included), ``log.csv`` (epoch, chapter,
-chapter_epoch, lr, lr_end, loss, held-out median re/te and ADD(-S)), ``train.log``, and after the
+chapter_epoch, lr, lr_end, loss, held-out median re/te and ADD(-S) every ``val_every`` epochs, mined
+groups, steps, seconds), ``train.log``, and after the
 last epoch the evaluation on the held-out shard(s) of every root (``common.split_frames``, the last
 ``holdout`` shards plus every frame of a pose group that reaches into them), with crops found without GT by
 default (``eval.crops=detected``: the segmentation head of the aspect_keypoints checkpoint ``detector=PATH`` on the
 full image, :mod:`trainers.inference`; ``eval.crops=gt_oracle`` crops at the GT ``bbox_obj``, a perfect detector):
-``curriculum-CROPS_DATASET-SPLIT.csv`` (BOP results format), ``eval_summary.json`` (with ``crops``) (ADD(-S) at 0.05/0.1/0.15 d, 2D projection < 5 px in
+``curriculum-CROPS_DATASET-SPLIT.csv`` (BOP results format), ``summary.json`` (with ``crops``) (ADD(-S) at 0.05/0.1/0.15 d, 2D projection < 5 px in
 the original image, 5cm5deg, median errors, per object) and one summary line on stdout.
 """
 
@@ -126,8 +128,6 @@ __all__ = [
 ]
 
 ROLES = ("mask", "saliency", "plain", "group")
-LOG_FIELDS = ["epoch", "chapter", "chapter_epoch", "lr", "lr_end", "loss", "val_median_re_deg",
-              "val_median_te_mm", "val_add_s_0.10", "n_mined", "seconds"]
 PROG = "python -m synthgen.trainers.curriculum [train|eval]"
 
 
