@@ -2,7 +2,8 @@
 
 Configs follow synthgen's recipe style (``synthgen/config.py``): a typed OmegaConf structured
 schema (a dataclass), optionally a YAML file, then dotted ``key=value`` overrides from the command
-line. Mistakes stop with one line and exit code 2 before any training starts::
+line. Mistakes stop with one line and exit code 2 before any training starts, worded as recipe mistakes
+are (:func:`synthgen.schema_help.config_error_message`, :func:`synthgen.schema_help.did_you_mean`)::
 
     $ python -m synthgen.trainers.direct_pose train.lrr=0.1
     error: unknown key 'train.lrr' (did you mean 'train.lr'?)
