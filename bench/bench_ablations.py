@@ -1,0 +1,195 @@
+"""The thesis ablations at CPU scale, several seeds per arm: does each direction reproduce?
+
+    python bench/bench_ablations.py [--ablations regularizer,aspect,curriculum] [--seeds 0,1,2]
+        [--data DIR] [--runs DIR] [--docs docs/learning] [--threads 1]
+
+Every arm trains on ``bench_learning``'s dataset (object 3, 1000 training images, shard 5 held out) with
+the same budget per arm and is scored on the held-out shard; ``docs/learning/ablations.md`` gets mean
+± std over the seeds and ``ablation_regularizer.png`` the held-out error and ``||q| - 1|`` against epochs.
+
+* ``regularizer`` (thesis Fig. 3.11): direct_pose with ``loss.regularizer=exponential|quadratic|none``
+  on GT-box crops of 64 px with a narrow network (the loss is the subject, not the detection; from the
+  whole image the CPU budget does not get past the constant prediction, see README.md); speed of convergence = the held-out median rotation error per epoch, and the distribution of ``|q|``
+  during training (per-epoch mean of ``||q| - 1|`` of the raw predictions).
+* ``aspect`` (Table 4.4): aspect_keypoints with ``aspect=true|false``, ADD(-S)@0.05d / 0.10d with
+  detected crops.
+* ``curriculum`` (Table 5.4): curriculum with ``curriculum=chapters|mixed`` and real chapter-2 data: the
+  ``curriculum`` recipe's ``train_junkshop`` split (object 3, rendered at 320x240, 16 spp to fit the CPU;
+  its last shard is held out too), detected crops from ``bench_learning``'s aspect_keypoints network.
+
+The budgets are far below the thesis' (minutes of two CPU cores, not GPU-days), so an arm's lead here is
+a statement about early training at small data; the document says so next to each verdict.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_learning as bl  # noqa: E402  (dataset, commands, evaluation: one home)
+
+JUNKSHOP = ["recipe=curriculum", "objects.obj_ids=[3]", "splits.train_uniform.num_images=1",
+            "splits.train_photos.num_images=1", "splits.train_junkshop.num_images=90", "frames_per_shard=30",
+            "camera.width=320", "camera.height=240", "camera.fx=286.2057", "camera.fy=286.7852", "camera.cx=162.6306",
+            "camera.cy=121.0245", "render.samples=16", "seed=0"]
+ABLATIONS = {
+    "regularizer": {"method": "direct_pose", "key": "loss.regularizer", "arms": ["exponential", "quadratic", "none"],
+                    "budget": ["crop=bbox", "image_size=64", "epochs=10", "batch_size=16", "workers=1", "optim.lr=2e-3",
+                               "optim.lr_step=8", "model.stem=[16,32,48]", "model.blocks=2", "model.layers=2",
+                               "model.growth=16", "model.fc=128", "model.dropout=0.0", "val_every=1", "iou=false"],
+                    "metrics": ["median_re_deg", "median_te_mm", "add_s_0.10"]},
+    "aspect": {"method": "aspect_keypoints", "key": "aspect", "arms": ["true", "false"],
+               "budget": ["epochs=8", "image_size=96", "batch_size=16", "batch_double_at=[]", "workers=1",
+                          "backbone.width_mult=0.35", "backbone.output_stride=16", bl.DETECT],
+               "metrics": ["add_s_0.05", "add_s_0.10", "proj_5px", "median_re_deg"]},
+    "curriculum": {"method": "curriculum", "key": "curriculum", "arms": ["chapters", "mixed"],
+                   "budget": ["workers=1", "image_size=96", "model.width_mult=0.35", "chapters.ch1.epochs=3",
+                              "chapters.ch2.epochs=3", "chapters.ch3.epochs=2", "hard.mine_groups=16", bl.DETECT],
+                   "metrics": ["add_s_0.10", "proj_5px", "median_re_deg", "median_te_mm"]},
+}
+DIRECTION = {  # what the thesis reports: (metric, the arm expected best, comparison)
+    "regularizer": ("median_re_deg", "exponential", "lowest"),
+    "aspect": ("add_s_0.05", "true", "highest"),
+    "curriculum": ("add_s_0.10", "chapters", "highest"),
+}
+
+
+def junkshop_data(runs: Path) -> Path:
+    """Render (once) the curriculum recipe's junk-shop split for object 3; returns that split's root."""
+    out = runs / "curriculum_ch2"
+    bl.run([sys.executable, "-m", "synthgen.cli", "render", *JUNKSHOP, f"out={out}", "workers=2", "progress=false"],
+           runs / "render_ch2.log")
+    return out / "train_junkshop"
+
+
+def arm_run(name: str, arm: str, seed: int, data: Path, runs: Path, extra: list[str]) -> dict:
+    """Train one arm with one seed (the trainer's own final evaluation on the held-out shard); its summary."""
+    spec = ABLATIONS[name]
+    run_dir = runs / f"ablation-{name}-{arm}-seed{seed}"
+    argv = bl.train_argv(spec["method"], data, run_dir, seed, [f"threads={bl.THREADS}", *spec["budget"],
+                                                                f"{spec['key']}={arm}", *extra])
+    seconds = bl.run(argv, run_dir / "bench.log")
+    overall, _, summary = bl.read_eval(run_dir)
+    row = {k: overall.get(k) for k in spec["metrics"]}
+    row.update(seconds=seconds, crops=summary.get("crops") or f"GT box (crop={summary.get('crop')})",
+               log=bl.read_log(run_dir / "log.csv"))
+    return row
+
+
+def mean_std(rows: list[dict], key: str) -> tuple[float, float]:
+    """Mean and (population) std of ``key`` over seeds."""
+    v = np.array([r[key] for r in rows], dtype=float)
+    return float(v.mean()), float(v.std())
+
+
+def verdict(name: str, table: dict) -> str:
+    """Whether the thesis' direction reproduces: the expected arm leads by more than the seeds' spread."""
+    metric, best, how = DIRECTION[name]
+    means = {arm: mean_std(rows, metric) for arm, rows in table.items()}
+    pick = (min if how == "lowest" else max)(means, key=lambda a: means[a][0])
+    others = [a for a in means if a != best]
+    gap = min(abs(means[best][0] - means[o][0]) for o in others)
+    spread = max(s for _, s in means.values())
+    if pick == best and gap > spread:
+        return f"reproduces: `{best}` has the {how} {metric}, ahead by more than the seeds' spread"
+    if pick == best:
+        return f"same direction but within the seeds' spread: `{best}` has the {how} {metric} by {gap:.3g} (std up to {spread:.3g})"
+    return f"does not reproduce at this budget: `{pick}` has the {how} {metric}, not `{best}`"
+
+
+def plot_regularizer(table: dict, path: Path) -> None:
+    """Held-out median rotation error and mean ||q| - 1| against epochs, mean over seeds per arm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for arm, rows in table.items():
+        epochs = [r["epoch"] for r in rows[0]["log"]]
+        for ax, key in zip(axes, ("val_median_re_deg", "q_dev")):
+            vals = np.array([[e.get(key, np.nan) for e in r["log"]] for r in rows], dtype=float)
+            ax.errorbar(epochs, vals.mean(0), yerr=vals.std(0), label=arm, capsize=2, marker="o", ms=3)
+    axes[0].set(title="held-out median rotation error (deg)", xlabel="epoch")
+    axes[1].set(title="training mean of ||q| - 1| (raw quaternion)", xlabel="epoch", yscale="log")
+    axes[0].legend(title="loss.regularizer")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def section(name: str, table: dict, seeds: list[int]) -> list[str]:
+    """The markdown of one ablation: settings, mean ± std table, verdict."""
+    spec = ABLATIONS[name]
+    head = "| " + spec["key"] + " | " + " | ".join(spec["metrics"]) + " | min/run |"
+    lines = [f"## {name}: `{spec['method']}` with `{spec['key']}=" + "|".join(spec["arms"]) + "`", "",
+             f"Budget per arm and seed: `{' '.join(spec['budget'])}`; seeds {seeds}; crops: "
+             f"{next(iter(table.values()))[0]['crops']}.", "", head, "|" + "---|" * (len(spec["metrics"]) + 2)]
+    for arm, rows in table.items():
+        cells = [f"{m:.3f} ± {s:.3f}" if abs(m) < 10 else f"{m:.1f} ± {s:.1f}"
+                 for m, s in (mean_std(rows, k) for k in spec["metrics"])]
+        lines.append(f"| {arm} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in rows]) / 60:.1f} |")
+    lines += ["", "Verdict: " + verdict(name, table) + ".", ""]
+    if name == "regularizer":
+        lines += ["![regularizer](ablation_regularizer.png)", ""]
+    return lines
+
+
+def write_doc(results: dict, docs: Path, seeds: list[int]) -> None:
+    """``docs/ablations.md`` from every ablation in ``results``."""
+    lines = ["# Thesis ablations at CPU scale", "",
+             "Written by `python bench/bench_ablations.py` (do not edit by hand): mean ± std over seeds, the same "
+             "budget for every arm, scored on the held-out shard of `bench_learning`'s dataset (object 3, 1000 "
+             "training images; random init). The budgets are minutes of two CPU cores, far from the thesis' "
+             "schedules, so a verdict is about early training on small data.", ""]
+    for name in ABLATIONS:
+        if name in results:
+            lines += section(name, results[name], seeds)
+    (docs / "ablations.md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ablations", default=",".join(ABLATIONS))
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--data", type=Path, default=bl.CACHE / "lm3")
+    ap.add_argument("--runs", type=Path, default=bl.CACHE / "runs")
+    ap.add_argument("--docs", type=Path, default=bl.ROOT / "docs" / "learning")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    bl.THREADS = args.threads
+    names = [n for n in args.ablations.split(",") if n]
+    bad = sorted(set(names) - set(ABLATIONS))
+    if bad:
+        ap.error(f"unknown ablation(s) {bad}; choose from {sorted(ABLATIONS)}")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    bl.render(args.data, args.runs / "render.log")
+    path = args.docs / "ablations.json"
+    for name in names:
+        extra = []
+        if name == "curriculum":
+            detector = args.runs / "aspect_keypoints-seed0" / "checkpoints" / "last.pt"
+            if not detector.is_file():
+                raise SystemExit("bench_ablations: curriculum needs bench_learning's aspect_keypoints run as detector")
+            extra = [f"data_ch2={junkshop_data(args.runs)}", f"detector={detector}"]
+        table = {arm: [arm_run(name, arm, s, args.data, args.runs, extra) for s in seeds]
+                 for arm in ABLATIONS[name]["arms"]}
+        results = json.loads(path.read_text()) if path.is_file() else {}
+        results[name] = table
+        args.docs.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(results, indent=1, default=float) + "\n")
+        if name == "regularizer":
+            plot_regularizer(table, args.docs / "ablation_regularizer.png")
+        write_doc(results, args.docs, seeds)
+        print(f"{name}: {verdict(name, table)}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,377 @@
+"""Learning benchmark: do networks trained on synthgen data estimate poses on images they never saw?
+
+    python bench/bench_learning.py [--data DIR] [--runs DIR] [--methods direct_pose,aspect_keypoints,curriculum]
+        [--seed 0] [--docs docs/learning]
+
+1. Renders (once; a re-run finds the complete shards and skips them) one fixed dataset: builtin
+   object 3 alone, LINEMOD camera and distances, elevation 20-70 deg, in-plane roll <= 15 deg,
+   1200 images in 6 shards of 200. The last shard (200 images) is held out; the trainers train on
+   the other 1000 (``common.split_frames``: no pose group straddles the split).
+2. Scores the constant-prediction baseline on the held-out images: the chordal mean rotation and
+   the mean translation of the training poses, predicted for every image.
+3. Trains each method with its CPU preset (``PRESETS``: random init, narrow networks, 96-128 px
+   crops, a fixed number of epochs; the wall time is reported), keeping every epoch's checkpoint.
+4. Evaluates with detector-free inference (``eval.crops=detected``; direct_pose regresses from the
+   whole image) the final network on the held-out shard **and** on training shard 0, and a few
+   intermediate checkpoints on the held-out shard for the learning curve. Every number also gets the
+   BOP19 score (:func:`synthgen.bop19.evaluate_bop19`: AR over VSD, MSSD, MSPD).
+5. Writes ``DOCS/README.md`` (table, commands, machine), ``DOCS/METHOD.png`` (training loss and
+   held-out metrics against epochs) and ``DOCS/results.json``.
+
+``--methods`` runs a subset (curriculum's detector is aspect_keypoints' final checkpoint, so that one
+must have run first); the README is written from every ``results.json`` entry present.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from synthgen import bop_io  # noqa: E402
+from synthgen.bop19 import evaluate_bop19  # noqa: E402
+from synthgen.metrics import evaluate_poses, mean_pose, symmetry_transformations, write_bop_results_csv  # noqa: E402
+from synthgen.models import load_models  # noqa: E402
+
+DATASET = ["recipe=linemod", "num_images=1200", "frames_per_shard=200", "objects.obj_ids=[3]",
+           "views.elevation_min=20", "views.elevation_max=70", "views.inplane_rot_max=15", "seed=0"]
+HELD_OUT_SHARD = 5
+TRAIN_EVAL_SHARD = 0
+CURVE_POINTS = 6
+THREADS = 2  # torch threads of every trainer run; --threads
+CACHE = Path(os.environ.get("SYNTHGEN_CACHE", Path.home() / ".cache" / "synthgen")) / "bench_learning"
+
+# The detection pass letterboxes the 640x480 image to 320 px: the object then has about the size the
+# segmentation head saw in its 96 px training crops (at the default, the crop size, it is 3-4x smaller).
+DETECT = "detect.size=320"
+# CPU presets: what fits about 20 minutes of 2 cores per method (see docs/learning/README.md).
+COMMON = ["progress=false", "keep_checkpoints=1000", "resume=true"]
+PRESETS = {
+    "direct_pose": ["epochs=12", "image_size=128", "batch_size=16", "workers=1", "optim.lr_step=12"],
+    "aspect_keypoints": ["epochs=12", "image_size=96", "batch_size=16", "batch_double_at=[]", "workers=1",
+                         "backbone.width_mult=0.35", "backbone.output_stride=16", DETECT],
+    "curriculum": ["workers=1", "image_size=96", "model.width_mult=0.35", "chapters.ch1.epochs=8",
+                   "chapters.ch2.epochs=8", "chapters.ch3.epochs=6", "hard.mine_groups=0", DETECT],
+}
+TARGETS = {  # issue 10's held-out targets, as (metric, comparison, value)
+    "direct_pose": [("median_re_deg", "<=", 20.0), ("median_te_mm", "<=", 30.0)],
+    "aspect_keypoints": [("add_s_0.10", ">=", 0.30)],
+    "curriculum": [("median_re_deg", "<=", 15.0), ("proj_5px", ">=", 0.50)],
+}
+
+
+def run(argv: list[str], log_path: Path) -> float:
+    """Run a command with its output appended to ``log_path``; returns the wall seconds (raises on failure)."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with open(log_path, "a") as log:
+        log.write("$ " + " ".join(argv) + "\n")
+        log.flush()
+        proc = subprocess.run(argv, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+    if proc.returncode != 0:
+        raise SystemExit(f"bench_learning: {' '.join(argv[:4])} ... failed (exit {proc.returncode}); see {log_path}")
+    return time.perf_counter() - t0
+
+
+def trainer(method: str, *args: str) -> list[str]:
+    """The command line of a trainer: ``python -m synthgen.trainers.METHOD args``."""
+    return [sys.executable, "-m", f"synthgen.trainers.{method}", *args]
+
+
+def render(data: Path, log_path: Path) -> None:
+    """Render the benchmark dataset into ``data`` (complete shards are kept, so a second call is cheap)."""
+    run([sys.executable, "-m", "synthgen.cli", "render", *DATASET, f"out={data}", "workers=2", "progress=false"],
+        log_path)
+
+
+def gt_records(data: Path, shards: list[int]) -> list[dict]:
+    """GT instances of ``shards``: ``[{scene_id, im_id, obj_id, R_gt, t_gt, K}]``."""
+    out = []
+    for sid in shards:
+        shard = bop_io.shard_dir(data, "train_pbr", sid)
+        gts = bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True)
+        cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
+        for im_id, insts in sorted(gts.items()):
+            for g in insts:
+                out.append({"scene_id": sid, "im_id": im_id, "obj_id": int(g["obj_id"]),
+                            "R_gt": np.asarray(g["cam_R_m2c"], float).reshape(3, 3),
+                            "t_gt": np.asarray(g["cam_t_m2c"], float), "K": np.asarray(cams[im_id]["cam_K"]).reshape(3, 3)})
+    return out
+
+
+def metric_models(data: Path) -> dict:
+    """``evaluate_poses`` models of the dataset's objects (1000 vertices, symmetries from models_info)."""
+    out = {}
+    for m in load_models(data / "models"):
+        pick = np.linspace(0, len(m.vertices) - 1, min(1000, len(m.vertices))).astype(int)
+        syms = symmetry_transformations(m.info)
+        out[m.obj_id] = {"pts": m.vertices[pick], "diameter": float(m.info["diameter"]), "syms": syms,
+                         "symmetric": len(syms) > 1}
+    return out
+
+
+def constant_baseline(data: Path, out: Path) -> dict:
+    """Score the constant prediction (mean training pose) on the held-out shard; writes its results CSV."""
+    train = gt_records(data, [s for s in bop_io.shard_ids(data / "train_pbr") if s != HELD_OUT_SHARD])
+    R, t = mean_pose([r["R_gt"] for r in train], [r["t_gt"] for r in train])
+    held = [dict(r, R_est=R, t_est=t, score=1.0) for r in gt_records(data, [HELD_OUT_SHARD])]
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = write_bop_results_csv(out / "constant_lm3-train_pbr.csv", held)
+    return score(data, evaluate_poses(held, metric_models(data))["overall"], csv_path, HELD_OUT_SHARD)
+
+
+def score(data: Path, overall: dict, csv_path: Path, shard: int) -> dict:
+    """The benchmark's numbers of one evaluation: pose metrics plus the BOP19 ARs of its results CSV."""
+    keys = ("n", "median_re_deg", "median_te_mm", "add_s_0.05", "add_s_0.10", "add_s_0.15", "proj_5px", "cm5_deg5")
+    row = {k: overall.get(k) for k in keys}
+    row.update(evaluate_bop19(data, "train_pbr", csv_path, scenes=[shard]))
+    return row
+
+
+def read_eval(out: Path) -> tuple[dict, Path, dict]:
+    """(overall metrics, results CSV, whole summary) of a trainer's eval folder (``summary.json``)."""
+    path = out / "summary.json"
+    if not path.is_file():
+        raise SystemExit(f"bench_learning: no summary in {out}")
+    summary = json.loads(path.read_text())
+    return summary.get("overall", summary), Path(summary["results_csv"]), summary
+
+
+def eval_argv(method: str, data: Path, ckpt: Path, out: Path, shard: int, detector: Path | None) -> list[str]:
+    """The eval command of ``method`` for one shard of the benchmark dataset, detector-free."""
+    argv = ["eval", f"data={data}", f"checkpoint={ckpt}", f"out={out}", f"eval.shards=[{shard}]",
+            f"threads={THREADS}", "progress=false"]
+    if method != "direct_pose":  # direct_pose regresses from the whole image: nothing to detect
+        argv += ["eval.crops=detected", DETECT]
+    if method == "curriculum":
+        argv.append(f"detector={detector}")
+    return trainer(method, *argv)
+
+
+def evaluate(method: str, data: Path, ckpt: Path, out: Path, shard: int, detector: Path | None, log: Path) -> dict:
+    """Evaluate one checkpoint on one shard; returns :func:`score`'s row plus the method's extra numbers."""
+    seconds = run(eval_argv(method, data, ckpt, out, shard, detector), log)
+    overall, csv_path, summary = read_eval(out)
+    row = score(data, overall, csv_path, shard)
+    row.update(crops=summary.get("crops") or f"whole image (crop={summary.get('crop', 'full')})", eval_seconds=seconds)
+    if "aspect_accuracy" in summary:
+        row["aspect_accuracy"] = summary["aspect_accuracy"]
+    return row
+
+
+def train_argv(method: str, data: Path, run_dir: Path, seed: int, extra: list[str]) -> list[str]:
+    """The training command of ``method`` with its CPU preset (``extra``, e.g. ``threads=1``, appended last)."""
+    return trainer(method, f"data={data}", f"out={run_dir}", f"seed={seed}", *COMMON, *PRESETS[method], *extra)
+
+
+def checkpoint_epochs(run_dir: Path) -> list[int]:
+    """Epochs with a kept checkpoint in ``run_dir/checkpoints``."""
+    return sorted(int(p.stem.split("_")[1]) for p in (run_dir / "checkpoints").glob("epoch_*.pt"))
+
+
+def curve_epochs(epochs: list[int], points: int = CURVE_POINTS) -> list[int]:
+    """About ``points`` epochs spread over ``epochs``, the last one included."""
+    if len(epochs) <= points:
+        return epochs
+    pick = np.unique(np.round(np.linspace(0, len(epochs) - 1, points)).astype(int))
+    return [epochs[i] for i in pick]
+
+
+def bench_method(method: str, data: Path, runs: Path, seed: int, detector: Path | None, extra: list[str]) -> dict:
+    """Train ``method``, evaluate it on held-out and training images, and its learning curve."""
+    run_dir = runs / f"{method}-seed{seed}"
+    log = run_dir / "bench.log"
+    t_train = run(train_argv(method, data, run_dir, seed, extra), log)
+    last = run_dir / "checkpoints" / "last.pt"
+    result = {"method": method, "seed": seed, "train_seconds": t_train, "preset": PRESETS[method] + extra,
+              "held_out": evaluate(method, data, last, run_dir / "eval_held", HELD_OUT_SHARD, detector, log),
+              "train_images": evaluate(method, data, last, run_dir / "eval_train", TRAIN_EVAL_SHARD, detector, log)}
+    curve = []
+    for epoch in curve_epochs(checkpoint_epochs(run_dir)):
+        ckpt = run_dir / "checkpoints" / f"epoch_{epoch:04d}.pt"
+        curve.append({"epoch": epoch, **evaluate(method, data, ckpt, run_dir / f"eval_epoch{epoch}", HELD_OUT_SHARD,
+                                                  detector, log)})
+    result["curve"] = curve
+    result["log"] = read_log(run_dir / "log.csv")
+    return result
+
+
+def read_log(path: Path) -> list[dict]:
+    """The trainer's per-epoch CSV as rows of floats (empty cells dropped)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return [{k: _number(v) for k, v in r.items() if v not in ("", None)} for r in rows]
+
+
+def _number(v: str):
+    try:
+        return float(v)
+    except ValueError:
+        return v
+
+
+def plot(result: dict, baseline: dict, path: Path) -> None:
+    """Training loss and held-out metrics against epochs, the constant baseline dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    log = result["log"]
+    axes[0].plot([r["epoch"] for r in log], [r["loss"] for r in log], "-o", ms=3)
+    axes[0].set(title="training loss", xlabel="epoch", yscale="log")
+    ep = [c["epoch"] for c in result["curve"]]
+    for key, label in (("median_re_deg", "median rotation error (deg)"), ("median_te_mm", "median translation error (mm)")):
+        axes[1].plot(ep, [c[key] for c in result["curve"]], "-o", ms=4, label=label)
+        axes[1].axhline(baseline[key], ls="--", lw=1, color=axes[1].lines[-1].get_color())
+    axes[1].set(title="held-out errors (dashed: constant prediction)", xlabel="epoch", yscale="log")
+    axes[1].legend(fontsize=7)
+    for key, label in (("add_s_0.10", "ADD(-S)@0.1d"), ("proj_5px", "2D proj < 5 px"), ("ar", "BOP19 AR")):
+        axes[2].plot(ep, [c[key] for c in result["curve"]], "-o", ms=4, label=label)
+    axes[2].set(title="held-out accuracy", xlabel="epoch", ylim=(0, 1))
+    axes[2].legend(fontsize=7)
+    fig.suptitle(f"{result['method']} (seed {result['seed']}, crops: {result['held_out']['crops']})")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def target_met(method: str, row: dict) -> str:
+    """``yes``/``no`` per issue-10 target of ``method`` on a held-out row."""
+    verdicts = []
+    for key, op, value in TARGETS[method]:
+        ok = row[key] <= value if op == "<=" else row[key] >= value
+        verdicts.append(f"{key} {op} {value:g}: {'yes' if ok else 'no'}")
+    return "; ".join(verdicts)
+
+
+def _cell(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}"
+    return str(v)
+
+
+TABLE_KEYS = ("median_re_deg", "median_te_mm", "add_s_0.10", "proj_5px", "cm5_deg5", "ar", "ar_vsd", "ar_mssd", "ar_mspd")
+
+
+def table(results: dict) -> str:
+    """The markdown table: constant baseline, then each method on held-out and training images."""
+    head = "| method | images | crops | " + " | ".join(TABLE_KEYS) + " |"
+    lines = [head, "|" + "---|" * (3 + len(TABLE_KEYS))]
+    base = results["constant"]
+    lines.append("| constant prediction | held-out | - | " + " | ".join(_cell(base.get(k)) for k in TABLE_KEYS) + " |")
+    for method in PRESETS:
+        r = results.get(method)
+        if not r:
+            continue
+        for which, label in (("held_out", "held-out"), ("train_images", "training shard 0")):
+            row = r[which]
+            lines.append(f"| {method} | {label} | {row['crops']} | " + " | ".join(_cell(row.get(k)) for k in TABLE_KEYS) + " |")
+    return "\n".join(lines)
+
+
+def write_readme(results: dict, docs: Path, data: Path) -> None:
+    """``docs/README.md`` from the results gathered so far."""
+    lines = [
+        "# Learning benchmark: held-out numbers of the three trainers on synthgen data",
+        "",
+        "Written by `python bench/bench_learning.py` (do not edit by hand). Dataset: `synthgen render "
+        + " ".join(DATASET) + "` (1200 images in 6 shards; shard 5, 200 images, held out; the trainers see shards 0-4)."
+        " Networks start from random weights (no ImageNet weights can be downloaded here).",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, torch CPU; "
+        f"python {platform.python_version()}.",
+        "",
+        "Crops: `detected` = found without ground truth (aspect_keypoints' segmentation head on the whole image; "
+        "curriculum uses the aspect_keypoints network below as its detector); direct_pose regresses from the whole "
+        "image. BOP19 AR = mean of AR_VSD, AR_MSSD, AR_MSPD over the BOP thresholds (`synthgen/bop19.py`, as "
+        "bop_toolkit's `eval_bop19_pose.py`). Fractions are in [0, 1].",
+        "",
+        table(results),
+        "",
+    ]
+    for method in PRESETS:
+        r = results.get(method)
+        if not r:
+            continue
+        lines += [f"## {method}", "",
+                  f"![{method}]({method}.png)", "",
+                  f"- Command: `python -m synthgen.trainers.{method} data=DATA seed={r['seed']} "
+                  + " ".join(COMMON + r["preset"]) + "`",
+                  f"- Training wall time: {r['train_seconds'] / 60:.1f} min; evaluation of the final network on 200 "
+                  f"held-out images: {r['held_out']['eval_seconds']:.0f} s.",
+                  f"- Issue 10 targets on held-out images: {target_met(method, r['held_out'])}.", ""]
+        if r.get("aspect_accuracy") or r["held_out"].get("aspect_accuracy") is not None:
+            lines.insert(-1, f"- Aspect accuracy (held-out): {r['held_out']['aspect_accuracy']:.3f}.")
+    notes = docs / "NOTES.md"
+    if notes.is_file():
+        lines += [notes.read_text()]
+    (docs / "README.md").write_text("\n".join(lines) + "\n")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=CACHE / "lm3", help="dataset folder (rendered there when incomplete)")
+    ap.add_argument("--runs", type=Path, default=CACHE / "runs", help="training runs")
+    ap.add_argument("--methods", default=",".join(PRESETS))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--docs", type=Path, default=ROOT / "docs" / "learning")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads per trainer (1 when running two benches at once)")
+    ap.add_argument("--extra", action="append", default=[], help="METHOD:key=value added to that method's preset")
+    args = ap.parse_args()
+    methods = [m for m in args.methods.split(",") if m]
+    unknown = sorted(set(methods) - set(PRESETS))
+    if unknown:
+        ap.error(f"unknown method(s) {unknown}; choose from {sorted(PRESETS)}")
+    render(args.data, args.runs / "render.log")
+    global THREADS
+    THREADS = args.threads
+    results = {"constant": constant_baseline(args.data, args.runs / "constant")}
+    print(f"constant prediction (held-out): {results['constant']}", flush=True)
+    save(results, args.docs, args.data)
+    for method in methods:
+        detector = (args.runs / f"aspect_keypoints-seed{args.seed}" / "checkpoints" / "last.pt"
+                    if method == "curriculum" else None)
+        if detector is not None and not detector.is_file():
+            raise SystemExit("bench_learning: curriculum needs aspect_keypoints' checkpoint as detector; run it first")
+        extra = [f"threads={THREADS}"] + [e.split(":", 1)[1] for e in args.extra if e.startswith(method + ":")]
+        results[method] = bench_method(method, args.data, args.runs, args.seed, detector, extra)
+        print(f"{method}: held-out {results[method]['held_out']}", flush=True)
+        plot(results[method], results["constant"], args.docs / f"{method}.png")
+        save({method: results[method]}, args.docs, args.data)
+    return 0
+
+
+def save(update: dict, docs: Path, data: Path) -> None:
+    """Merge ``update`` into ``docs/results.json`` (re-read first: benches of other methods may run beside) and rewrite the README."""
+    import fcntl
+
+    docs.mkdir(parents=True, exist_ok=True)
+    path = docs / "results.json"
+    with open(docs / ".results.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        results = json.loads(path.read_text()) if path.is_file() else {}
+        results.update(update)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(results, indent=1, default=float) + "\n")
+        tmp.replace(path)
+        write_readme(results, docs, data)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
