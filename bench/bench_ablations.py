@@ -11,11 +11,12 @@ the same budget per arm and is scored on the held-out shard; ``docs/learning/abl
   on GT-box crops of 64 px with a narrow network (the loss is the subject, not the detection; from the
   whole image the CPU budget does not get past the constant prediction, see README.md); speed of convergence = the held-out median rotation error per epoch, and the distribution of ``|q|``
   during training (per-epoch mean of ``||q| - 1|`` of the raw predictions).
-* ``aspect`` (Table 4.4): aspect_keypoints with ``aspect=true|false``, ADD(-S)@0.05d / 0.10d with
-  detected crops.
+* ``aspect`` (Table 4.4): aspect_keypoints with ``aspect=true|false``, ADD(-S)@0.05d / 0.10d, 2D
+  projection and rotation error on GT-oracle crops (both arms get the same perfect box, so the
+  difference is the aspect head and its keypoints, not the detection of a briefly trained network).
 * ``curriculum`` (Table 5.4): curriculum with ``curriculum=chapters|mixed`` and real chapter-2 data: the
   ``curriculum`` recipe's ``train_junkshop`` split (object 3, rendered at 320x240, 16 spp to fit the CPU;
-  its last shard is held out too), detected crops from ``bench_learning``'s aspect_keypoints network.
+  its last shard is held out and evaluated too), GT-oracle crops.
 
 The budgets are far below the thesis' (minutes of two CPU cores, not GPU-days), so an arm's lead here is
 a statement about early training at small data; the document says so next to each verdict.
@@ -43,15 +44,23 @@ ABLATIONS = {
                     "budget": ["crop=bbox", "image_size=64", "epochs=10", "batch_size=16", "workers=1", "optim.lr=2e-3",
                                "optim.lr_step=8", "model.stem=[16,32,48]", "model.blocks=2", "model.layers=2",
                                "model.growth=16", "model.fc=128", "model.dropout=0.0", "val_every=1", "iou=false"],
-                    "metrics": ["median_re_deg", "median_te_mm", "add_s_0.10"]},
+                    "metrics": ["median_re_deg", "median_te_mm", "add_s_0.10"],
+                    "note": "Translation stays at the constant prediction's level in every arm by construction: a GT-box "
+                            "crop hides where the object is and how large, and Fig. 3.11 is about the quaternion. Read "
+                            "the speed of convergence off the plot (held-out error per epoch, mean ± std over seeds)."},
     "aspect": {"method": "aspect_keypoints", "key": "aspect", "arms": ["true", "false"],
-               "budget": ["epochs=8", "image_size=96", "batch_size=16", "batch_double_at=[]", "workers=1",
-                          "backbone.width_mult=0.35", "backbone.output_stride=16", bl.DETECT],
-               "metrics": ["add_s_0.05", "add_s_0.10", "proj_5px", "median_re_deg"]},
+               "budget": ["epochs=4", "steps_per_epoch=40", "image_size=64", "batch_size=16", "batch_double_at=[]",
+                          "workers=1", "backbone.width_mult=0.35", "backbone.output_stride=16", "eval.crops=gt_oracle"],
+               "metrics": ["add_s_0.05", "add_s_0.10", "proj_5px", "median_re_deg"],
+               "note": "Four short epochs at 64 px: far below the ADD(-S)@0.05d the thesis reaches, so the rotation "
+                       "error and the 2D projection carry the comparison."},
     "curriculum": {"method": "curriculum", "key": "curriculum", "arms": ["chapters", "mixed"],
-                   "budget": ["workers=1", "image_size=96", "model.width_mult=0.35", "chapters.ch1.epochs=3",
-                              "chapters.ch2.epochs=3", "chapters.ch3.epochs=2", "hard.mine_groups=16", bl.DETECT],
-                   "metrics": ["add_s_0.10", "proj_5px", "median_re_deg", "median_te_mm"]},
+                   "budget": ["workers=1", "image_size=64", "model.width_mult=0.35", "steps_per_epoch=30",
+                              "chapters.ch1.epochs=2", "chapters.ch2.epochs=2", "chapters.ch3.epochs=1",
+                              "hard.mine_groups=8", "val_every=0", "eval.crops=gt_oracle"],
+                   "metrics": ["add_s_0.10", "proj_5px", "median_re_deg", "median_te_mm"],
+                   "note": "Scored on the held-out shards of both roots (200 uniform-background images of object 3 and "
+                           "30 junk-shop images)."},
 }
 DIRECTION = {  # what the thesis reports: (metric, the arm expected best, comparison)
     "regularizer": ("median_re_deg", "exponential", "lowest"),
@@ -127,15 +136,15 @@ def plot_regularizer(table: dict, path: Path) -> None:
 def section(name: str, table: dict, seeds: list[int]) -> list[str]:
     """The markdown of one ablation: settings, mean ± std table, verdict."""
     spec = ABLATIONS[name]
-    head = "| " + spec["key"] + " | " + " | ".join(spec["metrics"]) + " | min/run |"
+    head = "| " + spec["key"] + " | " + " | ".join(spec["metrics"]) + " | training min |"
     lines = [f"## {name}: `{spec['method']}` with `{spec['key']}=" + "|".join(spec["arms"]) + "`", "",
              f"Budget per arm and seed: `{' '.join(spec['budget'])}`; seeds {seeds}; crops: "
              f"{next(iter(table.values()))[0]['crops']}.", "", head, "|" + "---|" * (len(spec["metrics"]) + 2)]
     for arm, rows in table.items():
         cells = [f"{m:.3f} ± {s:.3f}" if abs(m) < 10 else f"{m:.1f} ± {s:.1f}"
                  for m, s in (mean_std(rows, k) for k in spec["metrics"])]
-        lines.append(f"| {arm} | " + " | ".join(cells) + f" | {np.mean([r['seconds'] for r in rows]) / 60:.1f} |")
-    lines += ["", "Verdict: " + verdict(name, table) + ".", ""]
+        lines.append(f"| {arm} | " + " | ".join(cells) + f" | {np.mean([bl.train_minutes(r['log']) for r in rows]):.1f} |")
+    lines += ["", spec["note"], "", "Verdict: " + verdict(name, table) + ".", ""]
     if name == "regularizer":
         lines += ["![regularizer](ablation_regularizer.png)", ""]
     return lines
@@ -162,6 +171,7 @@ def main() -> int:
     ap.add_argument("--runs", type=Path, default=bl.CACHE / "runs")
     ap.add_argument("--docs", type=Path, default=bl.ROOT / "docs" / "learning")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--doc-only", action="store_true", help="rewrite ablations.md and the plot from ablations.json")
     args = ap.parse_args()
     bl.THREADS = args.threads
     names = [n for n in args.ablations.split(",") if n]
@@ -169,15 +179,16 @@ def main() -> int:
     if bad:
         ap.error(f"unknown ablation(s) {bad}; choose from {sorted(ABLATIONS)}")
     seeds = [int(s) for s in args.seeds.split(",")]
-    bl.render(args.data, args.runs / "render.log")
     path = args.docs / "ablations.json"
+    if args.doc_only:
+        results = json.loads(path.read_text())
+        if "regularizer" in results:
+            plot_regularizer(results["regularizer"], args.docs / "ablation_regularizer.png")
+        write_doc(results, args.docs, seeds)
+        return 0
+    bl.render(args.data, args.runs / "render.log")
     for name in names:
-        extra = []
-        if name == "curriculum":
-            detector = args.runs / "aspect_keypoints-seed0" / "checkpoints" / "last.pt"
-            if not detector.is_file():
-                raise SystemExit("bench_ablations: curriculum needs bench_learning's aspect_keypoints run as detector")
-            extra = [f"data_ch2={junkshop_data(args.runs)}", f"detector={detector}"]
+        extra = [f"data_ch2={junkshop_data(args.runs)}"] if name == "curriculum" else []
         table = {arm: [arm_run(name, arm, s, args.data, args.runs, extra) for s in seeds]
                  for arm in ABLATIONS[name]["arms"]}
         results = json.loads(path.read_text()) if path.is_file() else {}

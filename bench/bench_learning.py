@@ -207,6 +207,11 @@ def bench_method(method: str, data: Path, runs: Path, seed: int, detector: Path 
     return result
 
 
+def train_minutes(log: list[dict]) -> float:
+    """Training time of a run from its per-epoch log rows (a resumed run keeps the time of its first part)."""
+    return sum(float(e.get("seconds", 0.0)) for e in log) / 60.0
+
+
 def read_log(path: Path) -> list[dict]:
     """The trainer's per-epoch CSV as rows of floats (empty cells dropped)."""
     with open(path, newline="") as fh:
@@ -313,7 +318,8 @@ def write_readme(results: dict, docs: Path, data: Path) -> None:
                   f"![{method}]({method}.png)", "",
                   f"- Command: `python -m synthgen.trainers.{method} data=DATA seed={r['seed']} "
                   + " ".join(COMMON + r["preset"]) + "`",
-                  f"- Training wall time: {r['train_seconds'] / 60:.1f} min; evaluation of the final network on 200 "
+                  f"- Training time: {train_minutes(r['log']):.1f} min (sum of the logged epochs; {len(r['log'])} "
+                  f"epochs); evaluation of the final network on 200 "
                   f"held-out images: {r['held_out']['eval_seconds']:.0f} s.",
                   f"- Issue 10 targets on held-out images: {target_met(method, r['held_out'])}.", ""]
         if r.get("aspect_accuracy") or r["held_out"].get("aspect_accuracy") is not None:
@@ -332,12 +338,20 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--docs", type=Path, default=ROOT / "docs" / "learning")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per trainer (1 when running two benches at once)")
+    ap.add_argument("--readme-only", action="store_true", help="rewrite README.md and the PNGs from results.json")
     ap.add_argument("--extra", action="append", default=[], help="METHOD:key=value added to that method's preset")
     args = ap.parse_args()
     methods = [m for m in args.methods.split(",") if m]
     unknown = sorted(set(methods) - set(PRESETS))
     if unknown:
         ap.error(f"unknown method(s) {unknown}; choose from {sorted(PRESETS)}")
+    if args.readme_only:
+        results = json.loads((args.docs / "results.json").read_text())
+        for method in PRESETS:
+            if method in results:
+                plot(results[method], results["constant"], args.docs / f"{method}.png")
+        write_readme(results, args.docs, args.data)
+        return 0
     render(args.data, args.runs / "render.log")
     global THREADS
     THREADS = args.threads
@@ -349,7 +363,8 @@ def main() -> int:
                     if method == "curriculum" else None)
         if detector is not None and not detector.is_file():
             raise SystemExit("bench_learning: curriculum needs aspect_keypoints' checkpoint as detector; run it first")
-        extra = [f"threads={THREADS}"] + [e.split(":", 1)[1] for e in args.extra if e.startswith(method + ":")]
+        extra = [f"threads={THREADS}"] + ([f"detector={detector}"] if detector else [])
+        extra += [e.split(":", 1)[1] for e in args.extra if e.startswith(method + ":")]
         results[method] = bench_method(method, args.data, args.runs, args.seed, detector, extra)
         print(f"{method}: held-out {results[method]['held_out']}", flush=True)
         plot(results[method], results["constant"], args.docs / f"{method}.png")
