@@ -30,6 +30,7 @@ from .props import Prop, SceneLayout, bounding_radius, prop_local_mesh, props_me
 from .raster import clip_near, rasterize
 from .sampling import FrameSpec, SamplingError, frame_rng, intrinsics_matrix, quadrant_azimuths, sample_lights, \
     shell_camera
+from .shards import frame_position
 from .textures import draw_textures, draw_world, find_hdris, find_texture_sets, textured
 
 PROPS_STREAM = 3
@@ -409,8 +410,9 @@ class ScenePlanner(ABC):
         if R_w2c is None:
             R_w2c, t_w2c, info = self._shell_camera(view_rng, index, look_at)
         lights = sample_lights(rng, cfg.lights, look_at)
+        shard, im_id = frame_position(index, cfg.frames_per_shard)
         return FrameSpec(
-            index=index, shard=index // cfg.frames_per_shard, im_id=index % cfg.frames_per_shard,
+            index=index, shard=shard, im_id=im_id,
             K=self.K.tolist(), width=self.W, height=self.H, R_w2c=np.asarray(R_w2c).tolist(),
             t_w2c=np.asarray(t_w2c).tolist(), objects=placements, lights=lights,
             ambient=float(rng.uniform(cfg.lights.ambient_min, cfg.lights.ambient_max)),

@@ -37,6 +37,7 @@ from typing import Callable
 
 from .errors import SynthgenError
 from .executor import Chunk, WorkerError, WorkerProcess
+from .shards import frame_done
 
 WAIT_S = 0.5  # ray.wait timeout: how often the driver loop wakes (and notices Ctrl-C)
 IDLE_CLOSE_S = 30.0  # a warm Blender worker with no chunk for this long is closed
@@ -60,14 +61,6 @@ def import_ray():
     except ImportError:
         raise RayNotInstalled("executor=ray needs Ray: pip install 'synthgen[ray]'") from None
     return ray
-
-
-def frame_done(shard_dir: str | Path, im_id: int) -> bool:
-    """True when frame ``im_id`` of a shard's temporary folder is complete (its fragment exists).
-
-    Example: ``frame_done(chunk.shard_dir, frame["im_id"])``.
-    """
-    return (Path(shard_dir) / "frag" / f"{im_id:06d}.json").is_file()
 
 
 class _TaskWorker(WorkerProcess):

@@ -101,7 +101,7 @@ def make_chunks(cfg, plans, root: Path, workers: int) -> list[Chunk]:
 def execute(cfg, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame, planner) -> list:
     """Run chunks on the recipe's executor (local processes or Ray tasks); returns per-worker RSS lists.
 
-    Example: ``execute(cfg, chunks, setup, root / ".synthgen_tmp" / "logs", on_frame, planner)``.
+    Example: ``execute(cfg, chunks, setup, shards.logs_dir(root), on_frame, planner)``.
     """
     if cfg.executor == "ray":
         from .ray_executor import run_ray
@@ -196,7 +196,8 @@ def write_dataset(cfg, root: Path, models: list, jobs: list[SplitJob], start: fl
 
 def finalize_planned_shard(root: Path, cfg, plan) -> None:
     """Assemble and move into place the shard of ``plan`` (all its frames rendered). Example: see render_split."""
-    shards.finalize_shard(root, cfg.output.split, plan.shard, [i % cfg.frames_per_shard for i in plan.indices])
+    im_ids = [shards.frame_position(i, cfg.frames_per_shard)[1] for i in plan.indices]
+    shards.finalize_shard(root, cfg.output.split, plan.shard, im_ids)
 
 
 def finish_rendered_shards(root: Path, cfg, plans: list) -> None:
@@ -237,4 +238,4 @@ def render_split(job: SplitJob, root: Path, models_dir: Path, bar) -> list:
         if remaining[shard] == 0:
             finalize_planned_shard(root, cfg, by_shard[shard])
 
-    return execute(cfg, chunks, setup, root / shards.TMP_DIR / "logs", on_frame, planner)
+    return execute(cfg, chunks, setup, shards.logs_dir(root), on_frame, planner)

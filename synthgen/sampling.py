@@ -13,6 +13,7 @@ import numpy as np
 
 from .errors import SynthgenError
 from .geometry import look_at_rotation, project_points, rotation_about_axis
+from .shards import frame_position
 
 
 class SamplingError(SynthgenError, RuntimeError):
@@ -322,8 +323,9 @@ def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int, obj_id: i
             group_info.update(motion)
     R_m2c, t_m2c = R_w2c @ R_m2w, R_w2c @ t_m2w + t_w2c
     region = render_region(pts, K, R_m2c, t_m2c, W, H, cfg.render.region_margin_px) if cfg.render.region else None
+    shard, im_id = frame_position(index, cfg.frames_per_shard)
     return FrameSpec(
-        index=index, shard=index // cfg.frames_per_shard, im_id=index % cfg.frames_per_shard,
+        index=index, shard=shard, im_id=im_id,
         K=K.tolist(), width=W, height=H, R_w2c=R_w2c.tolist(), t_w2c=t_w2c.tolist(),
         objects=[ObjectPlacement(obj_id=obj_id, R_m2w=R_m2w.tolist(), t_m2w=t_m2w.tolist())],
         lights=lights, ambient=ambient, background_rgb=bg.tolist(), region=region,

@@ -1,9 +1,17 @@
-"""Output folder ownership, shard planning, and atomic shard completion (pure Python, no bpy).
+"""The shard layout of a render, output folder ownership, and atomic shard completion (pure Python, no bpy).
 
-A shard is rendered in ``DIR/.synthgen_tmp/<split>/<shard:06d>/`` — outside ``<split>/`` so BOP tools
-never see it — one frame at a time; each frame's JSON fragment is written last, so a frame is done
-exactly when its fragment exists. When every frame is done the scene_*.json files are assembled and
-the folder is renamed into ``DIR/<split>/<shard:06d>`` in one ``os.rename``: a shard is whole or absent.
+This module is the one owner of where a render puts things:
+
+* image ``index`` (0 .. num_images-1) is frame ``im_id = index % frames_per_shard`` of shard
+  ``index // frames_per_shard`` (:func:`frame_position`, :func:`shard_indices`);
+* a shard is rendered in ``DIR/.synthgen_tmp/<split>/<shard:06d>/`` (:func:`tmp_shard_dir`) — outside
+  ``<split>/`` so BOP tools never see it — one frame at a time; each frame's JSON fragment
+  (``frag/<im_id:06d>.json``, :func:`fragment_path`) is written last, so a frame is done exactly when
+  its fragment exists (:func:`frame_done`). When every frame is done the scene_*.json files and the
+  sidecar labels (:data:`LABELS_FILE`, :func:`sidecar_path`) are assembled and the folder is renamed
+  into ``DIR/<split>/<shard:06d>`` (:func:`final_shard_dir`) in one ``os.rename``: a shard is whole or
+  absent;
+* worker logs go to ``DIR/.synthgen_tmp/logs/`` (:func:`logs_dir`).
 
 One run writes a folder at a time: :func:`output_lock` holds an OS file lock (``flock``) on
 ``DIR/.synthgen_tmp/lock`` for the whole run, which the kernel drops when the process dies.
@@ -29,6 +37,8 @@ RECIPE_FILE = "synthgen_recipe.yaml"
 LABELS_FILE = "synthgen_labels.json"
 TMP_DIR = ".synthgen_tmp"
 LOCK_FILE = "lock"  # inside TMP_DIR, where BOP tools, validate and resume never look
+LOGS_DIR = "logs"  # inside TMP_DIR
+FRAGMENTS_DIR = "frag"  # inside a shard's temporary folder
 
 
 class OutputError(SynthgenError, RuntimeError):
@@ -58,6 +68,16 @@ def shard_count(num_images: int, frames_per_shard: int) -> int:
     return -(-num_images // frames_per_shard)
 
 
+def frame_position(index: int, frames_per_shard: int) -> tuple[int, int]:
+    """``(shard, im_id)`` of global image ``index``. Example: ``frame_position(2503, 1000) == (2, 503)``."""
+    return index // frames_per_shard, index % frames_per_shard
+
+
+def shard_indices(shard: int, num_images: int, frames_per_shard: int) -> list[int]:
+    """Global image indices of ``shard``, in im_id order. Example: ``shard_indices(2, 2500, 1000)[0] == 2000``."""
+    return list(range(shard * frames_per_shard, min(num_images, (shard + 1) * frames_per_shard)))
+
+
 def final_shard_dir(root: Path, split: str, shard: int) -> Path:
     """Where a finished shard lives. Example: ``final_shard_dir(Path("out"), "train_pbr", 0)``."""
     return bop_io.shard_dir(root, split, shard)
@@ -68,10 +88,42 @@ def tmp_shard_dir(root: Path, split: str, shard: int) -> Path:
     return Path(root) / TMP_DIR / split / f"{shard:06d}"
 
 
+def logs_dir(root: Path) -> Path:
+    """Where the render workers of the dataset at ``root`` log. Example: ``logs_dir(Path("out/lm"))``."""
+    return Path(root) / TMP_DIR / LOGS_DIR
+
+
+def sidecar_path(shard_dir: Path) -> Path:
+    """The synthgen labels sidecar of a shard folder. Example: ``sidecar_path(final_shard_dir(root, "train_pbr", 0))``."""
+    return Path(shard_dir) / LABELS_FILE
+
+
+def fragment_path(tmp_dir: Path, im_id: int) -> Path:
+    """The JSON fragment of frame ``im_id`` in a shard's temporary folder. Example: ``fragment_path(tmp, 3)``."""
+    return Path(tmp_dir) / FRAGMENTS_DIR / f"{int(im_id):06d}.json"
+
+
+def write_fragment(tmp_dir: Path, im_id: int, fragment: dict) -> None:
+    """Store a frame's JSON fragment atomically; its presence marks the frame complete.
+
+    Example: ``write_fragment(tmp_shard_dir(root, "train_pbr", 0), 3, frag)``.
+    """
+    with bop_io.atomic_path(fragment_path(tmp_dir, im_id)) as tmp:
+        tmp.write_text(json.dumps(fragment))
+
+
+def frame_done(tmp_dir: Path, im_id: int) -> bool:
+    """True when frame ``im_id`` of a shard's temporary folder is complete (its fragment exists).
+
+    Example: ``frame_done(chunk.shard_dir, frame["im_id"])``.
+    """
+    return fragment_path(tmp_dir, im_id).is_file()
+
+
 def done_frames(tmp_dir: Path) -> set:
     """im_ids whose fragment exists in a shard's temporary folder. Example: ``done_frames(tmp)``."""
-    frag = Path(tmp_dir) / "frag"
-    return {int(p.stem) for p in frag.glob("[0-9]*.json")} if frag.is_dir() else set()
+    folder = Path(tmp_dir) / FRAGMENTS_DIR
+    return {int(p.stem) for p in folder.glob("[0-9]*.json")} if folder.is_dir() else set()
 
 
 def plan_shards(root: Path, cfg) -> list[ShardPlan]:
@@ -82,12 +134,12 @@ def plan_shards(root: Path, cfg) -> list[ShardPlan]:
     plans = []
     fps, split = cfg.frames_per_shard, cfg.output.split
     for shard in range(shard_count(cfg.num_images, fps)):
-        indices = list(range(shard * fps, min(cfg.num_images, (shard + 1) * fps)))
+        indices = shard_indices(shard, cfg.num_images, fps)
         if final_shard_dir(root, split, shard).is_dir():
             plans.append(ShardPlan(shard, indices, []))
             continue
         done = done_frames(tmp_shard_dir(root, split, shard))
-        plans.append(ShardPlan(shard, indices, [i for i in indices if i % fps not in done]))
+        plans.append(ShardPlan(shard, indices, [i for i in indices if frame_position(i, fps)[1] not in done]))
     return plans
 
 
@@ -241,11 +293,11 @@ def finalize_shard(root: Path, split: str, shard: int, im_ids: list) -> Path:
     Example: ``finalize_shard(root, "train_pbr", 0, list(range(1000)))``.
     """
     tmp = tmp_shard_dir(root, split, shard)
-    frags = {i: json.loads((tmp / "frag" / f"{i:06d}.json").read_text()) for i in im_ids}
+    frags = {i: json.loads(fragment_path(tmp, i).read_text()) for i in im_ids}
     for name in ("scene_camera", "scene_gt", "scene_gt_info"):
         bop_io.save_json(tmp / f"{name}.json", {str(i): frags[i][name] for i in im_ids})
-    bop_io.save_json(tmp / LABELS_FILE, {str(i): frags[i]["labels"] for i in im_ids})
-    shutil.rmtree(tmp / "frag")
+    bop_io.save_json(sidecar_path(tmp), {str(i): frags[i]["labels"] for i in im_ids})
+    shutil.rmtree(tmp / FRAGMENTS_DIR)
     final = final_shard_dir(root, split, shard)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp.rename(final)

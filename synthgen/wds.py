@@ -42,13 +42,12 @@ import numpy as np
 from .bop_io import atomic_path
 from .cli_args import OneLineParser
 from . import bop_io
-from .shards import declared_splits
+from .shards import LABELS_FILE, declared_splits
 
 __all__ = ["rle_encode", "rle_decode", "list_samples", "rgb_file", "export_wds", "main"]
 
 MARKER_FILE = "synthgen_wds.json"
 KEY_TO_SHARD_FILE = "key_to_shard.json"
-LABELS_FILE = "synthgen_labels.json"
 TAR_MTIME = 0
 TAR_MODE = 0o644
 _SCENE_RE = re.compile(r"^\d{6}$")

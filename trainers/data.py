@@ -45,6 +45,7 @@ from synthgen import bop_io
 from synthgen.bop_io import shard_ids, split_root
 from synthgen.backgrounds import PhotoBackgrounds, paste_object, procedural_background
 from synthgen.keypoints import load_keypoints
+from synthgen.shards import sidecar_path
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -65,7 +66,6 @@ __all__ = [
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 KEYPOINT_SETS = ("thesis", "fps8", "random18", "bbox8")
-LABELS_FILE = "synthgen_labels.json"
 
 _MEAN = np.asarray(IMAGENET_MEAN, np.float32)
 _STD = np.asarray(IMAGENET_STD, np.float32)
@@ -458,7 +458,7 @@ class BopShards(Dataset):
         scene_gt = bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True)
         gt_info = bop_io.load_json(bop_io.scene_gt_info_path(shard), keys_to_int=True)
         cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
-        labels_path = shard / LABELS_FILE
+        labels_path = sidecar_path(shard)
         labels = bop_io.load_json(labels_path, keys_to_int=True) if labels_path.is_file() else {}
         rgb_files = _files_by_id(shard / "rgb", (".jpg", ".jpeg", ".png"))
         rgba_files = _files_by_id(shard / "rgba", (".png",))

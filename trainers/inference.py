@@ -49,8 +49,9 @@ import torch
 
 from synthgen import bop_io
 from synthgen.bop_io import split_root
+from synthgen.shards import sidecar_path
 
-from .data import IMAGENET_MEAN, IMAGENET_STD, LABELS_FILE, crop_affine, warp_image
+from .data import IMAGENET_MEAN, IMAGENET_STD, crop_affine, warp_image
 
 __all__ = [
     "CROPS",
@@ -230,7 +231,7 @@ def bop_images(root, split: str = "test", targets=None, frames=None, obj_ids=Non
         gt_path, info_path = bop_io.scene_gt_path(shard), bop_io.scene_gt_info_path(shard)
         scene_gt = bop_io.load_json(gt_path, keys_to_int=True) if gt_path.is_file() else {}
         gt_info = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
-        labels_path = shard / LABELS_FILE
+        labels_path = sidecar_path(shard)
         labels = bop_io.load_json(labels_path, keys_to_int=True) if labels_path.is_file() else {}
         rgb_files = {int(p.stem): p for p in (shard / "rgb").iterdir()
                      if p.stem.isdigit() and p.suffix.lower() in (".png", ".jpg", ".jpeg")} if (shard / "rgb").is_dir() else {}

@@ -39,17 +39,6 @@ def _open_protocol_channel():
     return proto
 
 
-def write_fragment(shard_dir: Path, im_id: int, fragment: dict) -> None:
-    """Store a frame's JSON fragment atomically; its presence marks the frame complete.
-
-    Example: ``write_fragment(tmp_shard, 3, frag)``.
-    """
-    from ..bop_io import atomic_path
-
-    with atomic_path(Path(shard_dir) / "frag" / f"{im_id:06d}.json") as tmp:
-        tmp.write_text(json.dumps(fragment))
-
-
 def current_rss_mb() -> float:
     """Resident set size of this process in MiB (Linux /proc; 0 where unavailable).
 
@@ -73,6 +62,7 @@ def serve(proto, stdin) -> int:
     from ..labels import load_labels
     from ..models import load_models
     from ..sampling import FrameSpec
+    from ..shards import write_fragment
     from .scene import BlenderScene
     from .scene_builders import scene_builder
 
