@@ -20,6 +20,7 @@ from .gt_info import embed_in_canvas, gt_info_entry, visib_mask
 from .labels import instance_labels
 from .raster import rasterize, silhouette
 from .sampling import FrameSpec, fits_in_image, projected_bbox
+from .sidecar import FrameLabels, InstanceLabels
 
 
 @dataclass
@@ -33,7 +34,7 @@ class FrameAnnotations:
     scene_camera: dict
     scene_gt: list
     scene_gt_info: list
-    labels: dict = field(default_factory=dict)
+    labels: FrameLabels = field(default_factory=dict)  # the image's sidecar entry
     object_rgba: np.ndarray | None = None
 
 
@@ -120,18 +121,17 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
         masks_visib.append(mask_v)
         if object_labels is not None:
             aspects, keypoint_sets = object_labels[obj_id]
-            instances.append({"gt_id": gt_id, "obj_id": int(obj_id),
-                              **instance_labels(aspects, keypoint_sets, spec.K, R, t, mask_v)})
+            instances.append(InstanceLabels(gt_id=gt_id, obj_id=int(obj_id),
+                                            **instance_labels(aspects, keypoint_sets, spec.K, R, t, mask_v)))
     camera = {
         "cam_K": np.asarray(spec.K, float).reshape(-1).tolist(),
         "depth_scale": float(depth_scale),
         "cam_R_w2c": np.asarray(spec.R_w2c, float).reshape(-1).tolist(),
         "cam_t_w2c": np.asarray(spec.t_w2c, float).reshape(-1).tolist(),
     }
-    labels = {"view": spec.view_info, "background_rgb": spec.background_rgb, "ambient": spec.ambient,
-              "lights": [vars(l) if not isinstance(l, dict) else l for l in spec.lights]}
-    labels["materials"] = [o.material for o in spec.objects]
-    labels["layout"] = spec.layout  # which procedural interior (scene.layouts) the frame is in; 0 otherwise  # per gt_id: hue/saturation/value/roughness/specular
+    labels = FrameLabels(view=spec.view_info, background_rgb=spec.background_rgb, ambient=spec.ambient,
+                         lights=[vars(l) if not isinstance(l, dict) else l for l in spec.lights],
+                         materials=[o.material for o in spec.objects], layout=spec.layout)
     if spec.pose_group:
         labels["pose_group"] = spec.pose_group
     if spec.props:

@@ -13,8 +13,8 @@
 * ``summary.txt``: images, instances, objects (ids and counts), shards, image size and ranges.
 
 Everything is read with :mod:`synthgen.bop_io`; plots use matplotlib's Agg canvas directly (no
-pyplot, no global backend switch). Per-instance sidecar labels are optional and read tolerantly by
-:func:`instance_labels`; unknown or malformed keys are ignored.
+pyplot, no global backend switch). Per-instance sidecar labels (:mod:`synthgen.sidecar`) are optional
+and read by :func:`instance_labels`; malformed values are ignored.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from .cli_args import OneLineParser
-from . import bop_io
+from . import bop_io, sidecar
 from .geometry import project_points
 from .wds import list_samples
 from .shards import declared_splits
@@ -80,145 +80,48 @@ def _as_int(x):
         return None
     if isinstance(x, (int, np.integer)):
         return int(x)
-    if isinstance(x, float) and x.is_integer():
-        return int(x)
     return None
 
 
-def _pick(d: dict, names):
-    for n in names:
-        if n in d:
-            return d[n]
-    return None
-
-
-_ASPECT_KEYS = ("aspect", "aspect_id")
-_GROUP_KEYS = ("pose_group", "pose_group_id", "group_id")
-_KP_KEYS = ("keypoints", "keypoints_2d", "keypoints_uv", "kp_uv")
-_KP3D_KEYS = ("keypoints_3d", "keypoints_model")
-_KPVIS_KEYS = ("keypoints_visible", "keypoints_visib", "kp_visible", "visible")
-_LIST_KEYS = {"aspect_ids": "aspect", "aspects": "aspect", "pose_groups": "pose_group",
-              "pose_group_ids": "pose_group"}
 #: Keypoint set drawn when the sidecar has several named sets and none is asked for.
 KEYPOINT_SET_ORDER = ("thesis", "fps8", "bbox8", "random18")
 
 
-def _group(value):
-    """``(id, member)`` of a pose-group label: an int id or ``{"id": .., "member": ..}``."""
-    if isinstance(value, dict):
-        return _as_int(value.get("id")), _as_int(value.get("member"))
-    return _as_int(value), None
+def _keypoint_arrays(kps: dict) -> tuple:
+    """``(uv (K, 2), visible (K,) bool or None)`` of one sidecar keypoint set; ``(None, None)`` when malformed."""
+    try:
+        uv = np.asarray(kps.get("uv"), dtype=np.float64)
+        if uv.ndim != 2 or uv.shape[1] != 2 or not np.isfinite(uv).all():
+            return None, None
+        vis = kps.get("visible")
+        vis = None if vis is None else np.asarray(vis).astype(bool).reshape(-1)
+    except (TypeError, ValueError):
+        return None, None
+    return uv, (vis if vis is not None and len(vis) == len(uv) else None)
 
 
-def _points(value, n_cols):
-    a = np.asarray(value, dtype=np.float64)
-    if a.ndim == 2 and a.shape[1] == n_cols and np.isfinite(a).all():
-        return a
-    return None
-
-
-def _keypoints(value, keypoint_set):
-    """``(uv, visible, points_3d, set name, set names)`` from one instance's keypoint entry."""
-    names: list = []
-    name = None
-    vis = None
-    if isinstance(value, dict):  # named sets: {"thesis": {"uv": [[u, v], ..], "visible": [..]}, ..}
-        names = sorted(k for k, v in value.items() if isinstance(v, dict) or isinstance(v, list))
-        if keypoint_set is not None:
-            name = keypoint_set if keypoint_set in value else None
-        else:
-            name = next((n for n in KEYPOINT_SET_ORDER if n in value), names[0] if names else None)
-        if name is None:
-            return None, None, None, None, names
-        value = value[name]
-        if isinstance(value, dict):
-            vis = _pick(value, ("visible", "visib", "vis"))
-            value = _pick(value, ("uv", "keypoints_uv", "points"))
-    if value is None:
-        return None, None, None, name, names
-    a = np.asarray(value, dtype=np.float64)
-    uv = pts3 = None
-    if a.ndim == 2 and a.shape[1] == 2:
-        uv = a
-    elif a.ndim == 2 and a.shape[1] == 3:
-        if np.isin(a[:, 2], (0, 1, 2)).all():  # COCO-style u, v, flag (2 = visible)
-            uv, vis = a[:, :2], a[:, 2] == 2
-        else:
-            pts3 = a
-    if vis is not None and uv is not None:
-        vis = np.asarray(vis).astype(bool).reshape(-1)
-        if len(vis) != len(uv):
-            vis = None
-    return uv, (vis if uv is not None else None), pts3, name, names
-
-
-def instance_labels(entry, gt_idx: int, n_gt: int, keypoint_set: str | None = None) -> dict:
-    """Per-instance labels of one image's sidecar entry, normalised; missing or malformed keys -> None.
+def instance_labels(entry, gt_idx: int, keypoint_set: str | None = None) -> dict:
+    """Per-instance labels of one image's sidecar entry (:mod:`synthgen.sidecar`); missing or malformed -> None.
 
     Returns ``{"aspect_id", "pose_group", "pose_group_member": int|None, "keypoints_uv": (K, 2)|None,
-    "keypoints_visible": (K,) bool|None, "keypoints_3d": (K, 3)|None, "keypoint_set": str|None,
-    "keypoint_sets": [names]}``.
+    "keypoints_visible": (K,) bool|None, "keypoint_set": str|None, "keypoint_sets": [names]}``: the
+    instance of ``entry["instances"]`` whose ``gt_id`` is ``gt_idx``, its ``aspect`` and the keypoint set
+    ``keypoint_set`` (else the first of :data:`KEYPOINT_SET_ORDER` present), and the image's pose group.
 
-    synthgen's layout is ``entry["instances"]``: dicts with ``gt_id``, ``aspect`` and ``keypoints``
-    ``{set name: {"uv": [[u, v], ...], "visible": [...]}}`` (the set drawn is ``keypoint_set``, else
-    the first of :data:`KEYPOINT_SET_ORDER` present), plus a per-image ``entry["pose_group"]``
-    ``{"id", "member", ...}``. Also accepted: instances matched by list position when they carry no
-    ``gt_id``; ``aspect_id``; ``pose_group`` as an int (or ``pose_group_id`` / ``group_id``);
-    keypoints as a bare (K, 2) list with ``keypoints_visible``, COCO-style (K, 3) ``u, v, flag``
-    (visible when 2), or model-frame ``keypoints_3d``; per-image lists in gt order (``aspect_ids``,
-    ``pose_groups``); and, for single-instance images, instance keys directly in ``entry``.
-
-    Example: ``instance_labels(labels["3"], 0, 1)["aspect_id"]``.
+    Example: ``instance_labels(labels[3], 0)["aspect_id"]``.
     """
-    out = {"aspect_id": None, "pose_group": None, "pose_group_member": None, "keypoints_uv": None,
-           "keypoints_visible": None, "keypoints_3d": None, "keypoint_set": None, "keypoint_sets": []}
-    if not isinstance(entry, dict):
-        return out
-    inst = None
-    for key in ("instances", "objects"):
-        lst = entry.get(key)
-        if not isinstance(lst, list):
-            continue
-        by_id = [d for d in lst if isinstance(d, dict) and _as_int(d.get("gt_id")) == gt_idx]
-        if by_id:
-            inst = dict(by_id[0])
-        elif len(lst) == n_gt and isinstance(lst[gt_idx], dict) and "gt_id" not in lst[gt_idx]:
-            inst = dict(lst[gt_idx])
-        if inst is not None:
-            break
-    if inst is None:
-        inst = {}
-        for key, name in _LIST_KEYS.items():
-            lst = entry.get(key)
-            if isinstance(lst, list) and len(lst) == n_gt:
-                inst.setdefault(name, lst[gt_idx])
-        if n_gt == 1:
-            for k in (*_ASPECT_KEYS, *_KP_KEYS, *_KP3D_KEYS, *_KPVIS_KEYS):
-                if k in entry and k not in inst:
-                    inst[k] = entry[k]
-    out["aspect_id"] = _as_int(_pick(inst, _ASPECT_KEYS))
-    group = _pick(inst, _GROUP_KEYS)
-    if group is None:  # pose groups are per image: the same for every instance
-        group = _pick(entry, _GROUP_KEYS)
-    out["pose_group"], out["pose_group_member"] = _group(group)
-    try:
-        kp3 = _pick(inst, _KP3D_KEYS)
-        if kp3 is not None:
-            out["keypoints_3d"] = _points(kp3, 3)
-        kp = _pick(inst, _KP_KEYS)
-        if kp is not None:
-            uv, vis, pts3, name, names = _keypoints(kp, keypoint_set)
-            out.update(keypoints_uv=uv, keypoints_visible=vis, keypoint_set=name, keypoint_sets=names)
-            if pts3 is not None and out["keypoints_3d"] is None:
-                out["keypoints_3d"] = pts3
-        vis = _pick(inst, _KPVIS_KEYS)
-        if vis is not None and out["keypoints_uv"] is not None and out["keypoints_visible"] is None:
-            v = np.asarray(vis).astype(bool).reshape(-1)
-            if len(v) == len(out["keypoints_uv"]):
-                out["keypoints_visible"] = v
-    except (TypeError, ValueError):
-        pass
-    return out
+    inst = sidecar.instances_by_gt_id(entry).get(gt_idx)
+    group = sidecar.pose_group(entry) or {}
+    sets = sidecar.keypoint_sets(inst)
+    names = sorted(sets)
+    if keypoint_set is not None:
+        name = keypoint_set if keypoint_set in sets else None
+    else:
+        name = next((n for n in KEYPOINT_SET_ORDER if n in sets), names[0] if names else None)
+    uv, vis = _keypoint_arrays(sets[name]) if name is not None else (None, None)
+    return {"aspect_id": _as_int((inst or {}).get("aspect")), "pose_group": _as_int(group.get("id")),
+            "pose_group_member": _as_int(group.get("member")), "keypoints_uv": uv, "keypoints_visible": vis,
+            "keypoint_set": name, "keypoint_sets": names}
 
 
 def _pose_arrays(gts: list) -> tuple[np.ndarray, np.ndarray]:
@@ -275,7 +178,7 @@ def _statistics(samples: list[dict]) -> dict:
                     and _view_is_instance_view(s, R[i], t[i])):
                 inplane[i] = float(view["inplane"])
                 source[i] = True
-            lab = instance_labels(labels, g, len(s["gt"]))
+            lab = instance_labels(labels, g)
             aspect[i] = -1 if lab["aspect_id"] is None else lab["aspect_id"]
             group[i] = -1 if lab["pose_group"] is None else lab["pose_group"]
     return {
@@ -391,11 +294,6 @@ def draw_instance(img, scale: float, gt: dict, K, model_info: dict | None, mask_
             _segments(img, p[[0]], p[[k + 1]], [z[0] > 0 and z[k + 1] > 0], _AXIS_BGR[k], 2)
     labels = labels or {}
     kp_uv, kp_vis = labels.get("keypoints_uv"), labels.get("keypoints_visible")
-    if kp_uv is None and labels.get("keypoints_3d") is not None:
-        from .keypoints import keypoint_labels
-
-        mv = mask_visib if mask_visib is not None else np.zeros((int(round(h / scale)), int(round(w / scale))), bool)
-        kp_uv, kp_vis = keypoint_labels(labels["keypoints_3d"], K, R, t, mv)
     if kp_uv is not None:
         if kp_vis is None:
             kp_vis = np.ones(len(kp_uv), bool)
@@ -436,12 +334,11 @@ def _tile(sample: dict, models_info: dict, tile_width: int, keypoint_set: str | 
     interp = cv2.INTER_LINEAR if scale >= 1 else cv2.INTER_AREA
     img = cv2.resize(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), (tile_width, th), interpolation=interp)
     K = sample["camera"]["cam_K"]
-    n_gt = len(sample["gt"])
     for g, gt in enumerate(sample["gt"]):
         mp = bop_io.mask_visib_path(scene, im_id, g)
         mask = bop_io.load_mask(mp) if mp.is_file() else None
         info = sample["gt_info"][g] if sample["gt_info"] is not None and g < len(sample["gt_info"]) else None
-        labels = instance_labels(sample["labels"], g, n_gt, keypoint_set) if sample["labels"] is not None else None
+        labels = instance_labels(sample["labels"], g, keypoint_set) if sample["labels"] is not None else None
         draw_instance(img, scale, gt, K, models_info.get(int(gt["obj_id"])), mask, info, labels,
                       _PALETTE[g % len(_PALETTE)])
     cv2.putText(img, f"{sample['scene_id']:06d}/{im_id:06d}", (4, th - 6), _FONT, 0.42, (0, 0, 0), 3, cv2.LINE_AA)
@@ -602,11 +499,9 @@ def _range(a) -> str:
 def _keypoint_note(samples: list[dict], keypoint_set: str | None) -> str | None:
     for s in samples:
         for g in range(len(s["gt"])):
-            lab = instance_labels(s["labels"], g, len(s["gt"]), keypoint_set)
-            if lab["keypoint_sets"] or lab["keypoints_uv"] is not None or lab["keypoints_3d"] is not None:
-                drawn = lab["keypoint_set"] or ("none" if lab["keypoint_sets"] else "unnamed")
-                sets = ", ".join(lab["keypoint_sets"]) or "unnamed"
-                return f"keypoint sets: {sets} (drawn: {drawn})"
+            lab = instance_labels(s["labels"], g, keypoint_set)
+            if lab["keypoint_sets"]:
+                return f"keypoint sets: {', '.join(lab['keypoint_sets'])} (drawn: {lab['keypoint_set'] or 'none'})"
     return None
 
 

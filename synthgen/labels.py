@@ -23,6 +23,7 @@ import numpy as np
 from .aspects import Aspects, aspect_of, compute_aspects, save_aspect_figure
 from .keypoints import compute_keypoints, keypoint_labels, load_keypoints, save_keypoints
 from .models import ObjectModel, model_fingerprint
+from .sidecar import KeypointLabels
 
 LABEL_FILES = ("aspects.json", "aspects.png", "keypoints.json")
 
@@ -114,5 +115,5 @@ def instance_labels(aspects: Aspects, keypoint_sets: dict, K, R, t, mask_visib: 
     for name, pts in keypoint_sets.items():
         pts3d = np.asarray(pts[aspect] if name == "thesis" else pts, float)
         uv, visible = keypoint_labels(pts3d, K, R, t, mask_visib)
-        sets[name] = {"uv": np.round(uv, 3).tolist(), "visible": [bool(v) for v in visible]}
+        sets[name] = KeypointLabels(uv=np.round(uv, 3).tolist(), visible=[bool(v) for v in visible])
     return {"aspect": aspect, "keypoints": sets}

@@ -42,7 +42,8 @@ import numpy as np
 from .bop_io import atomic_path
 from .cli_args import OneLineParser
 from . import bop_io
-from .shards import LABELS_FILE, declared_splits
+from .shards import declared_splits
+from .sidecar import read_sidecar
 
 __all__ = ["rle_encode", "rle_decode", "list_samples", "rgb_file", "export_wds", "main"]
 
@@ -160,7 +161,7 @@ def list_samples(dataset_dir, split: str = "train_pbr") -> list[dict]:
         cams = _load_scene_json(scene, "scene_camera.json")
         gts = _load_scene_json(scene, "scene_gt.json")
         infos = _load_scene_json(scene, "scene_gt_info.json", required=False)
-        labels = _load_scene_json(scene, LABELS_FILE, required=False)
+        labels = read_sidecar(scene)
         if infos and set(infos) != set(gts):
             raise ValueError(f"{scene / 'scene_gt_info.json'}: im_ids differ from scene_gt.json")
         for k in sorted(gts, key=int):
@@ -170,7 +171,7 @@ def list_samples(dataset_dir, split: str = "train_pbr") -> list[dict]:
             samples.append({
                 "key": f"{int(scene.name):06d}_{im_id:06d}", "scene_dir": scene, "scene_id": int(scene.name),
                 "im_id": im_id, "camera": cams[k], "gt": gts[k], "gt_info": infos.get(k) if infos else None,
-                "labels": labels.get(k) if labels else None,
+                "labels": labels.get(im_id),
             })
     return samples
 

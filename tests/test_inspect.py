@@ -49,36 +49,31 @@ def test_instance_labels_synthgen_layout():
                             "keypoints": {"fps8": {"uv": [[1, 2], [3, 4]], "visible": [True, False]},
                                           "thesis": {"uv": [[5, 6]], "visible": [False]}}},
                            {"gt_id": 0, "obj_id": 2, "aspect": 7, "keypoints": {}}]}
-    a = instance_labels(entry, 1, 2)
+    a = instance_labels(entry, 1)
     assert (a["aspect_id"], a["pose_group"], a["pose_group_member"]) == (11, 4, 2)
     assert a["keypoint_set"] == "thesis" and a["keypoint_sets"] == ["fps8", "thesis"]
     assert a["keypoints_uv"].tolist() == [[5, 6]] and a["keypoints_visible"].tolist() == [False]
-    f = instance_labels(entry, 1, 2, keypoint_set="fps8")
+    f = instance_labels(entry, 1, keypoint_set="fps8")
     assert f["keypoints_uv"].shape == (2, 2) and f["keypoints_visible"].tolist() == [True, False]
-    assert instance_labels(entry, 1, 2, keypoint_set="nope")["keypoints_uv"] is None
-    b = instance_labels(entry, 0, 2)  # matched by gt_id, not by list position
+    assert instance_labels(entry, 1, keypoint_set="nope")["keypoints_uv"] is None
+    b = instance_labels(entry, 0)  # matched by gt_id, not by list position
     assert b["aspect_id"] == 7 and b["keypoints_uv"] is None and b["pose_group"] == 4
 
 
-def test_instance_labels_other_layouts():
-    assert instance_labels(None, 0, 1)["aspect_id"] is None
-    empty = instance_labels({"view": {}}, 0, 1)
-    assert all(v is None for k, v in empty.items() if k != "keypoint_sets") and empty["keypoint_sets"] == []
-    e = {"instances": [{"aspect_id": 3, "pose_group": 1, "keypoints_2d": [[1, 2], [3, 4]],
-                        "keypoints_visible": [True, False]}, {"aspect": 7}]}
-    a = instance_labels(e, 0, 2)
-    assert a["aspect_id"] == 3 and a["pose_group"] == 1
-    assert a["keypoints_uv"].shape == (2, 2) and a["keypoints_visible"].tolist() == [True, False]
-    assert instance_labels(e, 1, 2)["aspect_id"] == 7
-    assert instance_labels({"aspect_ids": [4, 5]}, 1, 2)["aspect_id"] == 5
-    assert instance_labels({"aspect_id": 9, "pose_group_id": 2}, 0, 1)["pose_group"] == 2
-    assert instance_labels({"aspect_id": 9}, 0, 2)["aspect_id"] is None  # ambiguous with 2 instances
-    coco = instance_labels({"keypoints": [[1, 2, 2], [3, 4, 1]]}, 0, 1)
-    assert coco["keypoints_visible"].tolist() == [True, False]
-    k3 = instance_labels({"keypoints": [[1.5, 2.0, 30.0], [3, 4, -7.0]]}, 0, 1)
-    assert k3["keypoints_3d"].shape == (2, 3) and k3["keypoints_uv"] is None
-    junk = instance_labels({"instances": "x", "aspect_id": "a", "keypoints": [[1, "b"]]}, 0, 1)
-    assert junk["aspect_id"] is None and junk["keypoints_uv"] is None
+def test_instance_labels_read_only_the_sidecar_schema():
+    nothing = {"aspect_id": None, "pose_group": None, "pose_group_member": None, "keypoints_uv": None,
+               "keypoints_visible": None, "keypoint_set": None, "keypoint_sets": []}
+    assert instance_labels(None, 0) == nothing
+    assert instance_labels({"view": {}}, 0) == nothing
+    # Keys that synthgen never writes are not read as labels.
+    others = [{"instances": [{"aspect_id": 3, "pose_group": 1, "keypoints_2d": [[1, 2]], "keypoints_visible": [1]}]},
+              {"instances": [{"aspect": 7}]},  # no gt_id: not matched by list position
+              {"aspect_ids": [4, 5]}, {"aspect_id": 9, "pose_group_id": 2}, {"keypoints": [[1, 2, 2]]},
+              {"pose_group": 3}]
+    for entry in others:
+        assert instance_labels(entry, 0) == nothing, entry
+    junk = instance_labels({"instances": [{"gt_id": 0, "aspect": "a", "keypoints": {"fps8": {"uv": [[1, "b"]]}}}]}, 0)
+    assert junk["aspect_id"] is None and junk["keypoints_uv"] is None and junk["keypoint_set"] == "fps8"
 
 
 def test_draw_instance_box_hugs_a_cube():

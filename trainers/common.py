@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 from synthgen import bop_io
 from synthgen.bop_io import atomic_path, json_safe, shard_ids, split_root
 from synthgen.schema_help import config_error_message, config_keys, did_you_mean, key_rows, key_table
-from synthgen.shards import sidecar_path
+from synthgen.sidecar import pose_group, read_sidecar
 
 from .configs import shipped_config, shipped_configs
 
@@ -469,10 +469,8 @@ def split_frames(root, holdout: int = 1, split: str = "train_pbr") -> tuple[dict
     for sid in train_ids + held_ids:
         shard = bop_io.shard_dir(root, split, sid)
         frames[sid] = sorted(bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True))
-        labels_path = sidecar_path(shard)
-        labels = bop_io.load_json(labels_path, keys_to_int=True) if labels_path.is_file() else {}
-        groups[sid] = {im: int(e["pose_group"]["id"]) for im, e in labels.items()
-                       if isinstance(e, dict) and (e.get("pose_group") or {}).get("id") is not None}
+        groups[sid] = {im: group["id"] for im, entry in read_sidecar(shard).items()
+                       if (group := pose_group(entry)) is not None}
     held_groups = {g for sid in held_ids for g in groups[sid].values()}
     train, held = {}, {}
     for sid in train_ids + held_ids:

@@ -46,6 +46,7 @@ from synthgen.bop_io import shard_ids, split_root
 from synthgen.backgrounds import PhotoBackgrounds, paste_object, procedural_background
 from synthgen.keypoints import load_keypoints
 from synthgen.shards import sidecar_path
+from synthgen.sidecar import instance_aspect, instances_by_gt_id, keypoint_sets, pose_group, read_sidecar
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -459,7 +460,7 @@ class BopShards(Dataset):
         gt_info = bop_io.load_json(bop_io.scene_gt_info_path(shard), keys_to_int=True)
         cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
         labels_path = sidecar_path(shard)
-        labels = bop_io.load_json(labels_path, keys_to_int=True) if labels_path.is_file() else {}
+        labels = read_sidecar(shard)
         rgb_files = _files_by_id(shard / "rgb", (".jpg", ".jpeg", ".png"))
         rgba_files = _files_by_id(shard / "rgba", (".png",))
         for im_id in sorted(scene_gt):
@@ -468,10 +469,10 @@ class BopShards(Dataset):
             if im_id not in rgb_files:
                 raise FileNotFoundError(f"BopShards: no rgb image for im_id {im_id} in {shard / 'rgb'}")
             K = np.asarray(cams[im_id]["cam_K"], np.float64).reshape(3, 3)
-            entry = labels.get(im_id, {}) or {}
-            instances = {int(inst.get("gt_id", i)): inst for i, inst in enumerate(entry.get("instances", []) or [])}
-            group = entry.get("pose_group") or {}
-            if group and "id" in group:
+            entry = labels.get(im_id)
+            instances = instances_by_gt_id(entry)
+            group = pose_group(entry)
+            if group is not None:
                 gkey = (ri, int(group["id"]))
                 gid = group_ids.setdefault(gkey, len(group_ids))
                 member, gsize = int(group.get("member", 0)), int(group.get("size", 1))
@@ -489,11 +490,11 @@ class BopShards(Dataset):
                 bbox = [float(v) for v in info.get("bbox_obj", [-1, -1, -1, -1])]
                 if self.crop == "bbox" and (bbox[2] <= 0 or bbox[3] <= 0):
                     continue
-                inst = instances.get(gt_id, {})
-                aspect = int(inst["aspect"]) if inst.get("aspect") is not None else -1
+                inst = instances.get(gt_id)
+                aspect = instance_aspect(inst)
                 kp3d = self._keypoints_3d(ri, obj_id, aspect)
                 n = len(kp3d)
-                kp_lab = (inst.get("keypoints") or {}).get(self.keypoint_set) if self.keypoint_set else None
+                kp_lab = keypoint_sets(inst).get(self.keypoint_set) if self.keypoint_set else None
                 if kp_lab:
                     uv = np.asarray(kp_lab["uv"], np.float64).reshape(-1, 2)
                     vis = np.asarray(kp_lab["visible"], bool).reshape(-1)

@@ -49,7 +49,7 @@ import torch
 
 from synthgen import bop_io
 from synthgen.bop_io import split_root
-from synthgen.shards import sidecar_path
+from synthgen.sidecar import instance_aspect, instances_by_gt_id, read_sidecar
 
 from .data import IMAGENET_MEAN, IMAGENET_STD, crop_affine, warp_image
 
@@ -231,16 +231,14 @@ def bop_images(root, split: str = "test", targets=None, frames=None, obj_ids=Non
         gt_path, info_path = bop_io.scene_gt_path(shard), bop_io.scene_gt_info_path(shard)
         scene_gt = bop_io.load_json(gt_path, keys_to_int=True) if gt_path.is_file() else {}
         gt_info = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
-        labels_path = sidecar_path(shard)
-        labels = bop_io.load_json(labels_path, keys_to_int=True) if labels_path.is_file() else {}
+        labels = read_sidecar(shard)
         rgb_files = {int(p.stem): p for p in (shard / "rgb").iterdir()
                      if p.stem.isdigit() and p.suffix.lower() in (".png", ".jpg", ".jpeg")} if (shard / "rgb").is_dir() else {}
         im_ids = sorted(set(cams) & set(rgb_files))
         if frames is not None and frames[sid] is not None:
             im_ids = [i for i in im_ids if i in frames[sid]]
         for im_id in im_ids:
-            aspects = {int(inst.get("gt_id", k)): int(inst["aspect"]) if inst.get("aspect") is not None else -1
-                       for k, inst in enumerate((labels.get(im_id) or {}).get("instances", []) or [])}
+            aspects = {gt_id: instance_aspect(inst) for gt_id, inst in instances_by_gt_id(labels.get(im_id)).items()}
             gts = []
             for gt_id, g in enumerate(scene_gt.get(im_id, [])):
                 infos = gt_info.get(im_id, [])
