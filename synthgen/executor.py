@@ -1,8 +1,16 @@
-"""Local executor: W long-lived Blender worker processes fed with chunks of frames.
+"""Executors: who renders the chunks of frames. One interface, chosen in one place (:func:`executor_for`).
 
-Each worker builds its scene once and renders every chunk it is given; chunks come from a shared
-queue so fast workers take more. Output does not depend on W, because every frame is a pure
-function of (seed, index) and is written to its own files.
+An :class:`Executor` renders a list of :class:`Chunk` and calls ``on_frame(shard, index)`` in the
+calling thread (under a lock) as frames complete, which is where :mod:`synthgen.render` updates its one
+progress bar and completes shards; it returns each worker's RSS (MiB) after every frame. Two exist:
+
+* :class:`LocalExecutor` (``executor=local``, :func:`run_local`): W long-lived Blender worker processes
+  here. Each worker builds its scene once and renders every chunk it is given; chunks come from a shared
+  queue so fast workers take more.
+* :class:`synthgen.ray_executor.RayExecutor` (``executor=ray``): every chunk a Ray task on some node.
+
+Output does not depend on the executor or on W, because every frame is a pure function of (seed,
+index) and is written to its own files.
 """
 
 from __future__ import annotations
@@ -15,7 +23,7 @@ import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Protocol
 
 from .errors import SynthgenError
 
@@ -44,6 +52,53 @@ class Chunk:
 
 
 Planner = Callable[[Chunk], Chunk]
+OnFrame = Callable[[int, int], None]
+
+
+class Executor(Protocol):
+    """Renders chunks of frames; ``render_threads`` is each Blender worker's Cycles thread count when the
+    recipe leaves ``render.threads`` at 0."""
+
+    render_threads: int
+
+    def run(self, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
+            planner: Planner) -> list[list[float]]:
+        """Render ``chunks`` (planned by ``planner`` as they are taken); returns per-worker RSS lists."""
+
+
+@dataclass
+class LocalExecutor:
+    """``executor=local``: ``workers`` Blender processes on this machine, sharing its CPUs.
+
+    Example: ``LocalExecutor(2).run(chunks, setup_msg, shards.logs_dir(root), on_frame, planner)``.
+    """
+
+    workers: int
+
+    @property
+    def render_threads(self) -> int:
+        """This machine's CPUs split among the workers. Example: ``LocalExecutor(4).render_threads``."""
+        return max(1, (os.cpu_count() or 1) // self.workers)
+
+    def run(self, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
+            planner: Planner) -> list[list[float]]:
+        """:func:`run_local` on ``workers`` processes. Example: see the class."""
+        return run_local(chunks, self.workers, setup, log_dir, on_frame, planner)
+
+
+def executor_for(cfg) -> Executor:
+    """The executor the recipe's ``executor`` key names (``local`` or ``ray``, with its ``ray.*`` keys).
+
+    Example: ``executor_for(load_recipe("linemod", ["executor=ray"])).render_threads  # 2``.
+    """
+    if cfg.executor == "ray":
+        from .ray_executor import RayExecutor
+
+        r = cfg.ray
+        return RayExecutor(address=r.address, num_cpus_per_task=r.num_cpus_per_task,
+                           num_gpus_per_task=r.num_gpus_per_task, max_retries=r.max_retries,
+                           local_num_cpus=r.local_num_cpus, max_in_flight=cfg.workers)
+    return LocalExecutor(cfg.workers)
 
 
 class WorkerProcess:
@@ -131,7 +186,7 @@ class WorkerProcess:
 
 
 def run_local(chunks: list[Chunk], workers: int, setup: dict, log_dir: Path,
-              on_frame: Callable[[int, int], None], planner: Planner) -> list[list[float]]:
+              on_frame: OnFrame, planner: Planner) -> list[list[float]]:
     """Render ``chunks`` on ``workers`` processes; ``on_frame(shard, index)`` runs under a lock.
 
     ``planner(chunk)`` returns the chunk with its frame plans; it is called as each chunk is taken.

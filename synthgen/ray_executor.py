@@ -1,6 +1,10 @@
 """Ray executor (``executor=ray``): every chunk is one Ray task rendered by a Blender worker on some node.
 
-Same contract as :func:`synthgen.executor.run_local`; install with ``pip install 'synthgen[ray]'``.
+:class:`RayExecutor` is the :class:`synthgen.executor.Executor` of ``executor=ray`` (same contract as the
+local one; :func:`synthgen.executor.executor_for` chooses); install with ``pip install 'synthgen[ray]'``.
+When the run starts, :func:`check_task_fits` stops it with one line naming ``ray.num_cpus_per_task``
+(or ``ray.num_gpus_per_task``) when no node of the cluster could ever run a chunk task, which Ray would
+otherwise keep pending forever.
 
 Why tasks, not one actor per worker slot: a task is the unit Ray retries. When a node, a Ray worker
 or the Blender process under it dies, Ray re-runs the task elsewhere; an actor would need restart
@@ -32,11 +36,11 @@ import logging
 import os
 import socket
 import threading
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from .errors import SynthgenError
-from .executor import Chunk, WorkerError, WorkerProcess
+from .executor import Chunk, OnFrame, Planner, WorkerError, WorkerProcess
 from .shards import frame_done
 
 WAIT_S = 0.5  # ray.wait timeout: how often the driver loop wakes (and notices Ctrl-C)
@@ -49,6 +53,35 @@ class RayNotInstalled(SynthgenError, ImportError):
 
 class WorkerLost(WorkerError):
     """The Blender worker was killed by a signal (OOM, lost node...): the chunk is worth retrying."""
+
+
+class ClusterTooSmall(SynthgenError, RuntimeError):
+    """No node of the Ray cluster has the CPUs (or GPUs) one chunk task reserves: the tasks would never start."""
+
+
+def _largest(nodes: list[dict], resource: str) -> float:
+    return max((float(n.get("Resources", {}).get(resource, 0)) for n in nodes), default=0.0)
+
+
+def check_task_fits(nodes: list[dict], num_cpus_per_task: float, num_gpus_per_task: float) -> None:
+    """Raise :class:`ClusterTooSmall` unless some live node of ``nodes`` (``ray.nodes()``) can run one task.
+
+    The message is one line naming the recipe key to change.
+
+    Example: ``check_task_fits([{"Alive": True, "Resources": {"CPU": 1.0}}], 2, 0)  # raises: ray.num_cpus_per_task``.
+    """
+    alive = [n for n in nodes if n.get("Alive", True)]
+    need = {"CPU": float(num_cpus_per_task), "GPU": float(num_gpus_per_task)}
+    if any(all(float(n.get("Resources", {}).get(r, 0)) >= v for r, v in need.items()) for n in alive):
+        return
+    keys = {"CPU": "ray.num_cpus_per_task", "GPU": "ray.num_gpus_per_task"}
+    short = [r for r, v in need.items() if _largest(alive, r) < v]
+    if not short:
+        raise ClusterTooSmall(f"ray: no node of the Ray cluster has {need['CPU']:g} CPU and {need['GPU']:g} GPU "
+                              "at once; lower ray.num_cpus_per_task or ray.num_gpus_per_task, or add larger nodes")
+    parts = [f"{keys[r]}={need[r]:g}, the largest node has {_largest(alive, r):g} {r}" for r in short]
+    raise ClusterTooSmall(f"ray: no node of the Ray cluster can run a chunk task ({'; '.join(parts)}); "
+                          f"lower {' and '.join(keys[r] for r in short)}, or add larger nodes")
 
 
 def import_ray():
@@ -177,8 +210,8 @@ def _unwrap(ray, exc: BaseException) -> BaseException:
     return exc
 
 
-def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: Callable[[int, int], None],
-            planner: Callable[[Chunk], Chunk], address: str = "local", num_cpus_per_task: float = 2,
+def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
+            planner: Planner, address: str = "local", num_cpus_per_task: float = 2,
             num_gpus_per_task: float = 0, max_retries: int = 3, local_num_cpus: int | None = None,
             max_in_flight: int = 2) -> list[list[float]]:
     """Render ``chunks`` as Ray tasks; ``on_frame(shard, index)`` runs in the calling thread.
@@ -187,7 +220,8 @@ def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: Callable[
     dashboard, no usage stats) and shuts it down at the end; any other address (``"auto"``,
     ``"HOST:6379"``) joins an existing cluster. A Ray session already open in this process is used as
     is and left open. Each task reserves ``num_cpus_per_task`` CPUs and ``num_gpus_per_task`` GPUs
-    (pass the same number as the setup's ``threads``) and is retried up to ``max_retries`` times when
+    (pass the same number as the setup's ``threads``); when no node has that much,
+    :class:`ClusterTooSmall` is raised before any task is submitted. A task is retried up to ``max_retries`` times when
     its Blender worker, Ray worker or node is lost. Returns each task's worker RSS (MiB) after every
     frame it rendered, in chunk order. At most ``max_in_flight`` tasks are submitted at a time and
     ``planner(chunk)`` makes a chunk's frame plans just before it is submitted, so the driver's memory
@@ -203,6 +237,7 @@ def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: Callable[
     log_dir.mkdir(parents=True, exist_ok=True)
     started = _init_ray(ray, address, local_num_cpus)
     try:
+        check_task_fits(ray.nodes(), num_cpus_per_task, num_gpus_per_task)
         task = ray.remote(render_chunk).options(
             num_cpus=num_cpus_per_task, num_gpus=num_gpus_per_task, max_retries=max_retries,
             retry_exceptions=[WorkerLost], name="synthgen-render-chunk")
@@ -249,3 +284,31 @@ def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: Callable[
     finally:
         if started:
             ray.shutdown()
+
+
+@dataclass
+class RayExecutor:
+    """``executor=ray``: chunks as Ray tasks (see :func:`run_ray` for the arguments).
+
+    Example: ``RayExecutor(address="auto", num_cpus_per_task=4).run(chunks, setup_msg, log_dir, on_frame, planner)``.
+    """
+
+    address: str = "local"
+    num_cpus_per_task: float = 2
+    num_gpus_per_task: float = 0
+    max_retries: int = 3
+    local_num_cpus: int | None = None
+    max_in_flight: int = 2
+
+    @property
+    def render_threads(self) -> int:
+        """The CPUs each task reserves. Example: ``RayExecutor(num_cpus_per_task=4).render_threads  # 4``."""
+        return max(1, int(self.num_cpus_per_task))
+
+    def run(self, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
+            planner: Planner) -> list[list[float]]:
+        """:func:`run_ray` with this executor's settings. Example: see the class."""
+        return run_ray(chunks, setup, log_dir, on_frame, planner, address=self.address,
+                       num_cpus_per_task=self.num_cpus_per_task, num_gpus_per_task=self.num_gpus_per_task,
+                       max_retries=self.max_retries, local_num_cpus=self.local_num_cpus,
+                       max_in_flight=self.max_in_flight)

@@ -26,7 +26,7 @@ from .blender_scenes import scene_kind
 from .config import split_recipe, to_yaml
 from .errors import SynthgenError
 from .backgrounds import PhotoBackgrounds
-from .executor import Chunk, run_local
+from .executor import Chunk, executor_for
 from .labels import prepare_labels
 from .models import load_models, rescale_to_diameter, write_bop_models
 
@@ -96,21 +96,6 @@ def make_chunks(cfg, plans, root: Path, workers: int) -> list[Chunk]:
         for start in range(0, len(plan.pending), size):
             chunks.append(Chunk(plan.shard, str(tmp), plan.pending[start:start + size]))
     return chunks
-
-
-def execute(cfg, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame, planner) -> list:
-    """Run chunks on the recipe's executor (local processes or Ray tasks); returns per-worker RSS lists.
-
-    Example: ``execute(cfg, chunks, setup, shards.logs_dir(root), on_frame, planner)``.
-    """
-    if cfg.executor == "ray":
-        from .ray_executor import run_ray
-
-        r = cfg.ray
-        return run_ray(chunks, setup, log_dir, on_frame, planner, address=r.address,
-                       num_cpus_per_task=r.num_cpus_per_task, num_gpus_per_task=r.num_gpus_per_task,
-                       max_retries=r.max_retries, local_num_cpus=r.local_num_cpus, max_in_flight=cfg.workers)
-    return run_local(chunks, cfg.workers, setup, log_dir, on_frame, planner)
 
 
 @dataclass
@@ -213,12 +198,9 @@ def render_split(job: SplitJob, root: Path, models_dir: Path, bar) -> list:
     Example: see :func:`render_dataset`.
     """
     cfg, plans = job.cfg, job.plans
-    workers = cfg.workers
-    if cfg.executor == "ray":  # workers = chunks in flight; each task reserves ray.num_cpus_per_task
-        threads = cfg.render.threads or max(1, int(cfg.ray.num_cpus_per_task))
-    else:
-        threads = cfg.render.threads or max(1, (os.cpu_count() or 1) // workers)
-    chunks = make_chunks(cfg, plans, root, workers)
+    executor = executor_for(cfg)
+    threads = cfg.render.threads or executor.render_threads
+    chunks = make_chunks(cfg, plans, root, cfg.workers)
     if not chunks:
         return []
     remaining = {p.shard: len(p.pending) for p in plans}
@@ -238,4 +220,4 @@ def render_split(job: SplitJob, root: Path, models_dir: Path, bar) -> list:
         if remaining[shard] == 0:
             finalize_planned_shard(root, cfg, by_shard[shard])
 
-    return execute(cfg, chunks, setup, shards.logs_dir(root), on_frame, planner)
+    return executor.run(chunks, setup, shards.logs_dir(root), on_frame, planner)

@@ -1,8 +1,8 @@
 """``executor=ray``: the same dataset as the local executor, also when a Blender worker is killed mid-chunk.
 
 Each test renders the tiny dataset of ``tiny_dataset`` in this process through
-:func:`synthgen.render.render_dataset` with ``run_local`` swapped for :func:`run_ray` on a private
-local Ray instance (2 CPUs, tasks of 1 CPU), so no CLI wiring is needed.
+:func:`synthgen.render.render_dataset` with the recipe's executor swapped for a :class:`RayExecutor` on a
+private local Ray instance (2 CPUs, tasks of 1 CPU), so no CLI wiring is needed.
 """
 
 from __future__ import annotations
@@ -18,7 +18,8 @@ import pytest
 
 from synthgen import render
 from synthgen.config import load_recipe
-from synthgen.ray_executor import RayNotInstalled, run_ray
+from synthgen.executor import Chunk, LocalExecutor, executor_for
+from synthgen.ray_executor import ClusterTooSmall, RayExecutor, RayNotInstalled, check_task_fits, run_ray
 
 from .conftest import run_cli, tiny_overrides
 from .test_render_runs import SAME_AS_TINY, dataset_digest
@@ -34,12 +35,13 @@ def render_with_ray(monkeypatch, out: Path, *extra: str) -> tuple[render.RenderS
     """Render the tiny dataset into ``out`` with run_ray; returns the summary and the chunks used."""
     used = []
 
-    def via_ray(chunks, workers, setup, log_dir, on_frame, planner):
-        used.extend(chunks)
-        return run_ray(chunks, setup, log_dir, on_frame, planner, local_num_cpus=2, num_cpus_per_task=1,
-                       max_in_flight=workers)
+    class RecordingRay(RayExecutor):
+        def run(self, chunks, *args):
+            used.extend(chunks)
+            return super().run(chunks, *args)
 
-    monkeypatch.setattr(render, "run_local", via_ray)
+    monkeypatch.setattr(render, "executor_for",
+                        lambda cfg: RecordingRay(local_num_cpus=2, num_cpus_per_task=1, max_in_flight=cfg.workers))
     summary = render.render_dataset(load_recipe("linemod", tiny_overrides(out, *SAME_AS_TINY, *extra)))
     return summary, used
 
@@ -134,3 +136,38 @@ def test_executor_ray_from_the_command_line(ray_module, tiny_dataset, tmp_path):
                                                                   "ray.local_num_cpus=2", "ray.num_cpus_per_task=1"))
     assert result.returncode == 0, result.stderr
     assert dataset_digest(out) == dataset_digest(tiny_dataset)
+
+
+def test_executor_is_chosen_by_the_recipe():
+    local = executor_for(load_recipe("linemod", ["workers=3"]))
+    assert local == LocalExecutor(3)
+    ray = executor_for(load_recipe("linemod", ["executor=ray", "workers=5", "ray.num_cpus_per_task=4",
+                                               "ray.address=auto"]))
+    assert ray == RayExecutor(address="auto", num_cpus_per_task=4, max_in_flight=5) and ray.render_threads == 4
+
+
+def node(cpus: float, gpus: float = 0, alive: bool = True) -> dict:
+    """One entry of ``ray.nodes()``."""
+    return {"Alive": alive, "Resources": {"CPU": cpus, **({"GPU": gpus} if gpus else {})}}
+
+
+def test_task_that_fits_no_node_names_the_key_to_change():
+    check_task_fits([node(1), node(2)], 2, 0)
+    check_task_fits([node(8, 1)], 8, 1)
+    cases = [([node(1), node(1)], 2, 0, "ray.num_cpus_per_task=2, the largest node has 1 CPU"),
+             ([node(8), node(4, alive=False)], 4, 1, "ray.num_gpus_per_task=1, the largest node has 0 GPU"),
+             ([node(8, 0), node(1, 1)], 2, 1, "has 2 CPU and 1 GPU at once"),
+             ([node(16, alive=False)], 2, 0, "the largest node has 0 CPU")]
+    for nodes, cpus, gpus, words in cases:
+        with pytest.raises(ClusterTooSmall, match=words) as info:
+            check_task_fits(nodes, cpus, gpus)
+        assert len(str(info.value).splitlines()) == 1 and info.value.exit_code == 2
+
+
+def test_run_ray_stops_at_once_when_no_node_has_the_cpus(ray_module, tmp_path):
+    planned = []
+    with pytest.raises(ClusterTooSmall, match="ray.num_cpus_per_task=2, the largest node has 1 CPU"):
+        run_ray([Chunk(0, str(tmp_path / "000000"), [0])], {}, tmp_path / "logs", lambda shard, index: None,
+                planned.append, local_num_cpus=1, num_cpus_per_task=2)
+    assert not planned  # nothing was planned or submitted
+    assert not ray_module.is_initialized()  # the local instance it started is shut down
