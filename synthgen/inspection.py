@@ -31,7 +31,7 @@ from .cli_args import OneLineParser
 from . import bop_io, sidecar
 from .geometry import project_points
 from .wds import list_samples
-from .shards import declared_splits
+from .shards import LABELS_FILE, declared_splits
 
 __all__ = ["pose_statistics", "inplane_from_pose", "instance_labels", "draw_instance", "contact_sheet",
            "distributions_figure", "inspect_dataset", "main"]
@@ -448,7 +448,7 @@ def distributions_figure(stats: dict, path) -> Path:
         ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     else:
         ax.set_axis_off()
-        ax.text(0.5, 0.5, "no aspect ids in synthgen_labels.json", ha="center", va="center",
+        ax.text(0.5, 0.5, f"no aspect ids in {LABELS_FILE}", ha="center", va="center",
                 transform=ax.transAxes, color="grey")
     fig.suptitle(f"Pose distributions: {n} instances", fontsize=14)
     path = Path(path)
