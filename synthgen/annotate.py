@@ -1,4 +1,4 @@
-"""Turn rendered passes into BOP annotations and files (pure numpy; runs inside the render worker).
+"""Turn rendered passes into BOP annotations (pure numpy; :mod:`synthgen.frame_pipeline` runs it per frame).
 
 The renderer hands over linear premultiplied RGBA, planar depth and the object-index pass of one
 frame; everything BOP needs (RGB over the background, uint16 depth, masks, scene_gt, gt_info) is
@@ -9,11 +9,9 @@ several instances or props get each instance's occlusion-free silhouette and dep
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from . import bop_io
 from .backgrounds import object_rgba, render_over_background
 from .geometry import as_rotation, compose
 from .gt_info import embed_in_canvas, gt_info_entry, visib_mask
@@ -146,24 +144,3 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
     return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels,
                             object_rgba(rgba) if keep_object_rgba else None)
 
-
-def write_frame(shard_dir: Path, im_id: int, ann: FrameAnnotations, jpeg_quality: int, depth_scale: float) -> dict:
-    """Write the frame's image files into ``shard_dir`` and return its JSON fragment.
-
-    The caller stores the fragment last (atomically), so a frame counts as done only when all of its
-    files exist.
-
-    Example: ``frag = write_frame(tmp_shard, 0, ann, 95, 0.1)``.
-    """
-    shard_dir = Path(shard_dir)
-    for sub in ("rgb", "depth", "mask", "mask_visib"):
-        (shard_dir / sub).mkdir(parents=True, exist_ok=True)
-    if ann.object_rgba is not None:
-        bop_io.save_rgba(shard_dir / "rgba" / f"{im_id:06d}.png", ann.object_rgba)
-    bop_io.save_rgb(bop_io.rgb_path(shard_dir, im_id), ann.rgb, jpeg_quality=jpeg_quality)
-    bop_io.save_depth(bop_io.depth_path(shard_dir, im_id), ann.depth_mm, depth_scale)
-    for gt_id, (m, mv) in enumerate(zip(ann.masks, ann.masks_visib)):
-        bop_io.save_mask(bop_io.mask_path(shard_dir, im_id, gt_id), m)
-        bop_io.save_mask(bop_io.mask_visib_path(shard_dir, im_id, gt_id), mv)
-    return {"scene_camera": ann.scene_camera, "scene_gt": ann.scene_gt, "scene_gt_info": ann.scene_gt_info,
-            "labels": ann.labels}

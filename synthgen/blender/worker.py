@@ -11,8 +11,9 @@ Protocol (one JSON object per line; the setup message is built by :func:`synthge
   ``scene``: what the scene kind's Blender builder needs (the planner's ``blender_setup()``, e.g. the junk
   shop's layouts, built once in the parent; :mod:`synthgen.blender.scene_builders`).
 * in  ``{"type": "render", "shard_dir": PATH, "frames": [FrameSpec dicts]}``
-  -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (its files and JSON fragment written
-  under ``shard_dir``; ``rss_mb``: this process's resident memory after it), then ``{"event": "done"}``
+  -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (rendered here, turned into its files
+  and JSON fragment under ``shard_dir`` by :mod:`synthgen.frame_pipeline`; ``rss_mb``: this process's
+  resident memory after it), then ``{"event": "done"}``
 * in  ``{"type": "exit"}``
 * on failure: out ``{"event": "error", "message": "..."}`` and exit code 1.
 
@@ -55,14 +56,11 @@ def serve(proto, stdin) -> int:
     """Answer protocol messages until ``exit`` or end of input. Example: ``serve(proto, sys.stdin)``."""
     from omegaconf import OmegaConf
 
-    from ..annotate import annotate, write_frame
-    from ..backgrounds import PhotoBackgrounds, frame_background
-    from ..blender_scenes import scene_kind
-    from ..color import auto_exposure
+    from ..backgrounds import PhotoBackgrounds
+    from ..frame_pipeline import FrameSettings, RenderedPasses, process_frame, write_frame
     from ..labels import load_labels
     from ..models import load_models
     from ..sampling import FrameSpec
-    from ..shards import write_fragment
     from .scene import BlenderScene
     from .scene_builders import scene_builder
 
@@ -70,12 +68,12 @@ def serve(proto, stdin) -> int:
         proto.write(json.dumps(event) + "\n")
         proto.flush()
 
-    scene = models = cfg = photos = object_labels = None
-    keep_rgba = False
+    scene = models = settings = photos = object_labels = None
     for line in stdin:
         msg = json.loads(line)
         if msg["type"] == "setup":
             cfg = OmegaConf.create(msg["recipe"])
+            settings = FrameSettings.from_recipe(cfg)
             models = {m.obj_id: m for m in load_models(msg["models_dir"])}
             scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"],
                                  builder=scene_builder(cfg, msg["scene"]))
@@ -83,25 +81,14 @@ def serve(proto, stdin) -> int:
                 object_labels = load_labels(Path(msg["labels_dir"]), list(models))
             if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
                 photos = PhotoBackgrounds(cfg.backgrounds.dir)
-            # An object-only RGBA for re-pasting exists only over a 2D background, not inside a 3D scene.
-            keep_rgba = cfg.backgrounds.save_object_rgba and scene_kind(cfg.scene.kind).background_2d
             send(event="ready")
         elif msg["type"] == "render":
             shard_dir = Path(msg["shard_dir"])
             for frame in msg["frames"]:
                 spec = FrameSpec.from_dict(frame)
-                rgba, depth_m, index = scene.render(spec)
-                exposure = cfg.render.exposure
-                if cfg.render.auto_exposure:
-                    exposure *= auto_exposure(rgba)
-                rgba[..., :3] *= exposure
-                bg = frame_background(cfg.backgrounds, cfg.seed, spec.background_index, spec.width, spec.height,
-                                      spec.background_rgb, photos)
-                ann = annotate(spec, rgba, depth_m, index, models, cfg.output.depth_scale, cfg.output.visib_delta_mm,
-                               bg, cfg.backgrounds.color_match, keep_rgba, object_labels)
-                ann.labels["exposure"] = float(exposure)
-                frag = write_frame(shard_dir, spec.im_id, ann, cfg.output.jpeg_quality, cfg.output.depth_scale)
-                write_fragment(shard_dir, spec.im_id, frag)
+                passes = RenderedPasses(*scene.render(spec))
+                ann = process_frame(passes, spec, settings, models, photos, object_labels)
+                write_frame(shard_dir, spec.im_id, ann, settings)
                 send(event="frame", index=spec.index, rss_mb=current_rss_mb())
             send(event="done")
         elif msg["type"] == "exit":
