@@ -53,19 +53,27 @@ ABLATIONS = {
                           "workers=1", "backbone.width_mult=0.35", "backbone.output_stride=16", "eval.crops=gt_oracle"],
                "metrics": ["add_s_0.05", "add_s_0.10", "proj_5px", "median_re_deg"],
                "note": "Four short epochs at 64 px: far below the ADD(-S)@0.05d the thesis reaches, so the rotation "
-                       "error and the 2D projection carry the comparison."},
+                       "error carries the comparison. With aspects the pose is solved from the keypoints of the "
+                       "predicted aspect, and after 160 steps the aspect classifier is near chance (training accuracy "
+                       "8-11 %, held-out 8.5 % for seed 0): a wrong keypoint set costs more than aspect-specific "
+                       "keypoints gain. The comparison the thesis makes needs a trained classifier (the 12-epoch "
+                       "network of README.md reaches 45 % held-out aspect accuracy on GT crops)."},
     "curriculum": {"method": "curriculum", "key": "curriculum", "arms": ["chapters", "mixed"],
                    "budget": ["workers=1", "image_size=64", "model.width_mult=0.35", "steps_per_epoch=30",
                               "chapters.ch1.epochs=2", "chapters.ch2.epochs=2", "chapters.ch3.epochs=1",
                               "hard.mine_groups=8", "val_every=0", "eval.crops=gt_oracle"],
                    "metrics": ["add_s_0.10", "proj_5px", "median_re_deg", "median_te_mm"],
                    "note": "Scored on the held-out shards of both roots (200 uniform-background images of object 3 and "
-                           "30 junk-shop images)."},
+                           "30 junk-shop images). 150 steps of 64 px crops are far too few: the 22-epoch run of "
+                           "README.md was still at 58 deg after 4 epochs of 63 steps. Checking Table 5.4 needs about "
+                           "that run's budget per arm and seed (15 min of one core each here, 90 min for the six "
+                           "runs), which this session could not spend."},
 }
-DIRECTION = {  # what the thesis reports: (metric, the arm expected best, comparison)
-    "regularizer": ("median_re_deg", "exponential", "lowest"),
-    "aspect": ("add_s_0.05", "true", "highest"),
-    "curriculum": ("add_s_0.10", "chapters", "highest"),
+CHANCE_RE_DEG = 90.0  # median rotation errors above this are chance level on this pose range
+DIRECTION = {  # what the thesis reports: (metric, the arm expected best, comparison), the first that differs decides
+    "regularizer": [("median_re_deg", "exponential", "lowest")],
+    "aspect": [("add_s_0.05", "true", "highest"), ("median_re_deg", "true", "lowest")],
+    "curriculum": [("add_s_0.10", "chapters", "highest"), ("median_re_deg", "chapters", "lowest")],
 }
 
 
@@ -98,12 +106,25 @@ def mean_std(rows: list[dict], key: str) -> tuple[float, float]:
 
 
 def verdict(name: str, table: dict) -> str:
-    """Whether the thesis' direction reproduces: the expected arm leads by more than the seeds' spread."""
-    metric, best, how = DIRECTION[name]
-    means = {arm: mean_std(rows, metric) for arm, rows in table.items()}
+    """Whether the thesis' direction reproduces: the expected arm leads by more than the seeds' spread.
+
+    The first metric of ``DIRECTION[name]`` on which the arms' means differ decides (a metric at the
+    same value in every arm, e.g. an accuracy of 0 after a short budget, says nothing); when every arm
+    is still at chance level (``CHANCE_RE_DEG``) there is nothing to compare.
+    """
+    rotation = {arm: mean_std(rows, "median_re_deg")[0] for arm, rows in table.items()
+                if rows[0].get("median_re_deg") is not None}
+    if rotation and min(rotation.values()) > CHANCE_RE_DEG:
+        return (f"no conclusion: no arm left chance level at this budget (median rotation error above "
+                f"{CHANCE_RE_DEG:g} deg in every arm, the constant prediction scores 96 deg)")
+    for metric, best, how in DIRECTION[name]:
+        means = {arm: mean_std(rows, metric) for arm, rows in table.items()}
+        if len({m for m, _ in means.values()}) > 1:
+            break
+    else:
+        return "no difference on any metric at this budget"
     pick = (min if how == "lowest" else max)(means, key=lambda a: means[a][0])
-    others = [a for a in means if a != best]
-    gap = min(abs(means[best][0] - means[o][0]) for o in others)
+    gap = min(abs(means[best][0] - means[o][0]) for o in means if o != best)
     spread = max(s for _, s in means.values())
     if pick == best and gap > spread:
         return f"reproduces: `{best}` has the {how} {metric}, ahead by more than the seeds' spread"
