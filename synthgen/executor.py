@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Callable, Protocol
 
 from .errors import SynthgenError
+from .worker_setup import WorkerSetup
 
 
 class WorkerError(SynthgenError, RuntimeError):
@@ -61,7 +62,7 @@ class Executor(Protocol):
 
     render_threads: int
 
-    def run(self, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
+    def run(self, chunks: list[Chunk], setup: WorkerSetup, log_dir: Path, on_frame: OnFrame,
             planner: Planner) -> list[list[float]]:
         """Render ``chunks`` (planned by ``planner`` as they are taken); returns per-worker RSS lists."""
 
@@ -70,7 +71,7 @@ class Executor(Protocol):
 class LocalExecutor:
     """``executor=local``: ``workers`` Blender processes on this machine, sharing its CPUs.
 
-    Example: ``LocalExecutor(2).run(chunks, setup_msg, shards.logs_dir(root), on_frame, planner)``.
+    Example: ``LocalExecutor(2).run(chunks, setup, shards.logs_dir(root), on_frame, planner)``.
     """
 
     workers: int
@@ -80,7 +81,7 @@ class LocalExecutor:
         """This machine's CPUs split among the workers. Example: ``LocalExecutor(4).render_threads``."""
         return max(1, (os.cpu_count() or 1) // self.workers)
 
-    def run(self, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
+    def run(self, chunks: list[Chunk], setup: WorkerSetup, log_dir: Path, on_frame: OnFrame,
             planner: Planner) -> list[list[float]]:
         """:func:`run_local` on ``workers`` processes. Example: see the class."""
         return run_local(chunks, self.workers, setup, log_dir, on_frame, planner)
@@ -106,17 +107,17 @@ class WorkerProcess:
 
     Example::
 
-        w = WorkerProcess(log_path, setup_msg)
+        w = WorkerProcess(log_path, setup)
         w.render(chunk, on_frame=print)
         w.close()
     """
 
-    def __init__(self, log_path: Path, setup: dict):
+    def __init__(self, log_path: Path, setup: WorkerSetup):
         self.log_path = Path(log_path)
         self.setup = setup
         self.rss_mb: list[float] = []  # worker RSS after each frame, for memory benchmarks
         # Blender's memory creeps up over long runs; a fresh process every N frames keeps it flat.
-        self.recycle_after = int(setup.get("recycle_after") or 0)
+        self.recycle_after = int(setup.render.recycle_after or 0)
         self._start()
 
     def _start(self) -> None:
@@ -126,7 +127,7 @@ class WorkerProcess:
                 [sys.executable, "-m", "synthgen.blender.worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                 stderr=log, env=env, text=True, bufsize=1)
         self.frames_since_start = 0
-        self._send(self.setup)
+        self._send(self.setup.to_message())
         self._expect("ready")
 
     def _send(self, msg: dict) -> None:
@@ -185,7 +186,7 @@ class WorkerProcess:
             self.proc.wait()
 
 
-def run_local(chunks: list[Chunk], workers: int, setup: dict, log_dir: Path,
+def run_local(chunks: list[Chunk], workers: int, setup: WorkerSetup, log_dir: Path,
               on_frame: OnFrame, planner: Planner) -> list[list[float]]:
     """Render ``chunks`` on ``workers`` processes; ``on_frame(shard, index)`` runs under a lock.
 
@@ -194,7 +195,7 @@ def run_local(chunks: list[Chunk], workers: int, setup: dict, log_dir: Path,
     Returns each worker's RSS (MiB) after every frame it rendered. The first failure stops every
     worker and is re-raised; KeyboardInterrupt kills the workers.
 
-    Example: ``run_local(chunks, 2, setup_msg, Path("out/.synthgen_tmp/logs"), on_frame, planner)``.
+    Example: ``run_local(chunks, 2, setup, Path("out/.synthgen_tmp/logs"), on_frame, planner)``.
     """
     log_dir.mkdir(parents=True, exist_ok=True)
     todo: queue.Queue = queue.Queue()

@@ -57,7 +57,7 @@ class FrameSettings:
 
     @classmethod
     def from_recipe(cls, cfg) -> "FrameSettings":
-        """The settings of a resolved recipe (of one split).
+        """The settings of a resolved recipe (of one split), or of a worker's :class:`~synthgen.worker_setup.WorkerSetup`.
 
         An object-only RGBA for re-pasting is kept only over a 2D background, not inside a 3D scene.
 

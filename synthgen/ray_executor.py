@@ -42,6 +42,7 @@ from pathlib import Path
 from .errors import SynthgenError
 from .executor import Chunk, OnFrame, Planner, WorkerError, WorkerProcess
 from .shards import frame_done
+from .worker_setup import WorkerSetup
 
 WAIT_S = 0.5  # ray.wait timeout: how often the driver loop wakes (and notices Ctrl-C)
 IDLE_CLOSE_S = 30.0  # a warm Blender worker with no chunk for this long is closed
@@ -123,8 +124,8 @@ class _WarmWorker:
     generation = 0
 
     @classmethod
-    def acquire(cls, setup: dict, log_dir: str) -> _TaskWorker:
-        key = (json.dumps(setup, sort_keys=True), str(log_dir), os.environ.get("CUDA_VISIBLE_DEVICES"))
+    def acquire(cls, setup: WorkerSetup, log_dir: str) -> _TaskWorker:
+        key = (json.dumps(setup.to_message(), sort_keys=True), str(log_dir), os.environ.get("CUDA_VISIBLE_DEVICES"))
         with cls.lock:
             cls.generation += 1  # disarms a pending idle close
             if cls.proc is not None and (cls.key != key or cls.proc.proc.poll() is not None):
@@ -157,7 +158,7 @@ class _WarmWorker:
                 cls.proc = None
 
 
-def render_chunk(chunk: Chunk, setup: dict, log_dir: str) -> dict:
+def render_chunk(chunk: Chunk, setup: WorkerSetup, log_dir: str) -> dict:
     """Render the frames of ``chunk`` that are not done yet; the body of one Ray task.
 
     Uses this process's warm Blender worker when its setup matches, else starts one logging to
@@ -210,7 +211,7 @@ def _unwrap(ray, exc: BaseException) -> BaseException:
     return exc
 
 
-def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
+def run_ray(chunks: list[Chunk], setup: WorkerSetup, log_dir: Path, on_frame: OnFrame,
             planner: Planner, address: str = "local", num_cpus_per_task: float = 2,
             num_gpus_per_task: float = 0, max_retries: int = 3, local_num_cpus: int | None = None,
             max_in_flight: int = 2) -> list[list[float]]:
@@ -228,7 +229,7 @@ def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
     does not grow with the dataset. The first failure cancels every task and is re-raised (a
     :class:`WorkerError`); KeyboardInterrupt force-cancels the tasks and is re-raised.
 
-    Example: ``run_ray(chunks, setup_msg, Path("/shared/out/.synthgen_tmp/logs"), on_frame, planner, address="auto")``.
+    Example: ``run_ray(chunks, setup, Path("/shared/out/.synthgen_tmp/logs"), on_frame, planner, address="auto")``.
     """
     ray = import_ray()
     if not chunks:
@@ -242,7 +243,7 @@ def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
             num_cpus=num_cpus_per_task, num_gpus=num_gpus_per_task, max_retries=max_retries,
             retry_exceptions=[WorkerLost], name="synthgen-render-chunk")
         # Tasks may run in another working directory (always so on another node): absolute paths only.
-        setup = dict(setup, **{k: str(Path(setup[k]).resolve()) for k in ("models_dir", "labels_dir") if setup.get(k)})
+        setup = setup.with_absolute_paths()
         log = str(log_dir.resolve())
         refs: dict = {}
         queue = iter(enumerate(chunks))
@@ -290,7 +291,7 @@ def run_ray(chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
 class RayExecutor:
     """``executor=ray``: chunks as Ray tasks (see :func:`run_ray` for the arguments).
 
-    Example: ``RayExecutor(address="auto", num_cpus_per_task=4).run(chunks, setup_msg, log_dir, on_frame, planner)``.
+    Example: ``RayExecutor(address="auto", num_cpus_per_task=4).run(chunks, setup, log_dir, on_frame, planner)``.
     """
 
     address: str = "local"
@@ -305,7 +306,7 @@ class RayExecutor:
         """The CPUs each task reserves. Example: ``RayExecutor(num_cpus_per_task=4).render_threads  # 4``."""
         return max(1, int(self.num_cpus_per_task))
 
-    def run(self, chunks: list[Chunk], setup: dict, log_dir: Path, on_frame: OnFrame,
+    def run(self, chunks: list[Chunk], setup: WorkerSetup, log_dir: Path, on_frame: OnFrame,
             planner: Planner) -> list[list[float]]:
         """:func:`run_ray` with this executor's settings. Example: see the class."""
         return run_ray(chunks, setup, log_dir, on_frame, planner, address=self.address,

@@ -23,12 +23,13 @@ from tqdm import tqdm
 
 from . import shards
 from .blender_scenes import scene_kind
-from .config import split_recipe, to_yaml
+from .config import split_recipe
 from .errors import SynthgenError
 from .backgrounds import PhotoBackgrounds
 from .executor import Chunk, executor_for
 from .labels import prepare_labels
 from .models import load_models, rescale_to_diameter, write_bop_models
+from .worker_setup import WorkerSetup
 
 MAX_CHUNK = 25
 MAX_PHOTO_CHECK = 200  # photos decoded up front to fail early on a folder of unreadable files
@@ -209,9 +210,8 @@ def render_split(job: SplitJob, root: Path, models_dir: Path, bar) -> list:
         frames = [job.planner.plan(i).to_dict() for i in chunk.indices]
         return Chunk(chunk.shard, chunk.shard_dir, chunk.indices, frames)
 
-    setup = {"type": "setup", "recipe": to_yaml(cfg), "models_dir": str(models_dir), "threads": threads,
-             "labels_dir": str(root / "labels") if cfg.labels.enabled else None,
-             "recycle_after": cfg.render.recycle_after, "scene": job.planner.blender_setup()}
+    setup = WorkerSetup.for_split(cfg, models_dir, threads, root / "labels" if cfg.labels.enabled else None,
+                                  job.planner.blender_setup())
     by_shard = {p.shard: p for p in plans}
 
     def on_frame(shard: int, index: int) -> None:

@@ -1,15 +1,18 @@
 """Render worker process: ``python -m synthgen.blender.worker``, driven by JSON lines on stdin.
 
-Protocol (one JSON object per line; the setup message is built by :func:`synthgen.render.write_dataset`):
+Protocol (one JSON object per line; the setup message is built by :func:`synthgen.render.render_split`):
 
-* in  ``{"type": "setup", "recipe": YAML, "models_dir": PATH, "threads": N, "labels_dir": PATH or null,
-  "recycle_after": N, "scene": {...}}`` -> out ``{"event": "ready"}``. ``recipe``: the resolved recipe (of
-  one split); ``models_dir``: the dataset's BOP ``models/``; ``threads``: Cycles render threads;
-  ``labels_dir``: the dataset's ``labels/`` whose aspects and keypoints go into each frame's sidecar labels
-  (null: ``labels.enabled=false``); ``recycle_after``: read by the parent only
-  (:class:`synthgen.executor.WorkerProcess` restarts the worker after that many frames, 0: never);
-  ``scene``: what the scene kind's Blender builder needs (the planner's ``blender_setup()``, e.g. the junk
-  shop's layouts, built once in the parent; :mod:`synthgen.blender.scene_builders`).
+* in  ``{"type": "setup", "camera": {...}, "render": {...}, "lights": {...}, "materials": {...},
+  "backgrounds": {...}, "scene": {...}, "output": {...}, "seed": N, "models_dir": PATH, "threads": N,
+  "labels_dir": PATH or null, "builder_setup": {...}}`` -> out ``{"event": "ready"}``: a
+  :class:`synthgen.worker_setup.WorkerSetup` (:meth:`~synthgen.worker_setup.WorkerSetup.to_message`), the
+  recipe sections the worker reads (of one split, typed by the schema again here) and its own inputs.
+  ``models_dir``: the dataset's BOP ``models/``; ``threads``: Cycles render threads; ``labels_dir``: the
+  dataset's ``labels/`` whose aspects and keypoints go into each frame's sidecar labels (null:
+  ``labels.enabled=false``); ``builder_setup``: what the scene kind's Blender builder needs (the planner's
+  ``blender_setup()``, e.g. the junk shop's layouts, built once in the parent;
+  :mod:`synthgen.blender.scene_builders`). ``render.recycle_after`` is read by the parent only
+  (:class:`synthgen.executor.WorkerProcess` restarts the worker after that many frames, 0: never).
 * in  ``{"type": "render", "shard_dir": PATH, "frames": [FrameSpec dicts]}``
   -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (rendered here, turned into its files
   and JSON fragment under ``shard_dir`` by :mod:`synthgen.frame_pipeline`; ``rss_mb``: this process's
@@ -54,13 +57,12 @@ def current_rss_mb() -> float:
 
 def serve(proto, stdin) -> int:
     """Answer protocol messages until ``exit`` or end of input. Example: ``serve(proto, sys.stdin)``."""
-    from omegaconf import OmegaConf
-
     from ..backgrounds import PhotoBackgrounds
     from ..frame_pipeline import FrameSettings, RenderedPasses, process_frame, write_frame
     from ..labels import load_labels
     from ..models import load_models
     from ..sampling import FrameSpec
+    from ..worker_setup import WorkerSetup
     from .scene import BlenderScene
     from .scene_builders import scene_builder
 
@@ -72,15 +74,15 @@ def serve(proto, stdin) -> int:
     for line in stdin:
         msg = json.loads(line)
         if msg["type"] == "setup":
-            cfg = OmegaConf.create(msg["recipe"])
-            settings = FrameSettings.from_recipe(cfg)
-            models = {m.obj_id: m for m in load_models(msg["models_dir"])}
-            scene = BlenderScene(cfg, list(models.values()), threads=msg["threads"],
-                                 builder=scene_builder(cfg, msg["scene"]))
-            if msg.get("labels_dir"):
-                object_labels = load_labels(Path(msg["labels_dir"]), list(models))
-            if cfg.backgrounds.kind == "photos" and cfg.backgrounds.dir:
-                photos = PhotoBackgrounds(cfg.backgrounds.dir)
+            setup = WorkerSetup.from_message(msg)
+            settings = FrameSettings.from_recipe(setup)
+            models = {m.obj_id: m for m in load_models(setup.models_dir)}
+            scene = BlenderScene(setup, list(models.values()), threads=setup.threads,
+                                 builder=scene_builder(setup, setup.builder_setup))
+            if setup.labels_dir:
+                object_labels = load_labels(Path(setup.labels_dir), list(models))
+            if setup.backgrounds.kind == "photos" and setup.backgrounds.dir:
+                photos = PhotoBackgrounds(setup.backgrounds.dir)
             send(event="ready")
         elif msg["type"] == "render":
             shard_dir = Path(msg["shard_dir"])
