@@ -59,15 +59,14 @@ ABLATIONS = {
                        "keypoints gain. The comparison the thesis makes needs a trained classifier (the 12-epoch "
                        "network of README.md reaches 45 % held-out aspect accuracy on GT crops)."},
     "curriculum": {"method": "curriculum", "key": "curriculum", "arms": ["chapters", "mixed"],
-                   "budget": ["workers=1", "image_size=64", "model.width_mult=0.35", "steps_per_epoch=30",
-                              "chapters.ch1.epochs=2", "chapters.ch2.epochs=2", "chapters.ch3.epochs=1",
+                   "budget": ["workers=1", "image_size=64", "model.width_mult=0.35", "steps_per_epoch=40",
+                              "chapters.ch1.epochs=4", "chapters.ch2.epochs=5", "chapters.ch3.epochs=2",
                               "hard.mine_groups=8", "val_every=0", "eval.crops=gt_oracle"],
                    "metrics": ["add_s_0.10", "proj_5px", "median_re_deg", "median_te_mm"],
                    "note": "Scored on the held-out shards of both roots (200 uniform-background images of object 3 and "
-                           "30 junk-shop images). 150 steps of 64 px crops are far too few: the 22-epoch run of "
-                           "README.md was still at 58 deg after 4 epochs of 63 steps. Checking Table 5.4 needs about "
-                           "that run's budget per arm and seed (15 min of one core each here, 90 min for the six "
-                           "runs), which this session could not spend."},
+                           "30 junk-shop images). 11 epochs of 40 steps at 64 px (440 steps; batch 16 in chapter 1, "
+                           "32 after) is early training: the 22-epoch, 96 px run of README.md reaches 17.6 deg with "
+                           "detected crops."},
 }
 CHANCE_RE_DEG = 90.0  # median rotation errors above this are chance level on this pose range
 DIRECTION = {  # what the thesis reports: (metric, the arm expected best, comparison), the first that differs decides
