@@ -49,15 +49,14 @@ ABLATIONS = {
                             "crop hides where the object is and how large, and Fig. 3.11 is about the quaternion. Read "
                             "the speed of convergence off the plot (held-out error per epoch, mean ± std over seeds)."},
     "aspect": {"method": "aspect_keypoints", "key": "aspect", "arms": ["true", "false"],
-               "budget": ["epochs=4", "steps_per_epoch=40", "image_size=64", "batch_size=16", "batch_double_at=[]",
+               "budget": ["epochs=8", "image_size=64", "batch_size=16", "batch_double_at=[]",
                           "workers=1", "backbone.width_mult=0.35", "backbone.output_stride=16", "eval.crops=gt_oracle"],
                "metrics": ["add_s_0.05", "add_s_0.10", "proj_5px", "median_re_deg"],
-               "note": "Four short epochs at 64 px: far below the ADD(-S)@0.05d the thesis reaches, so the rotation "
-                       "error carries the comparison. With aspects the pose is solved from the keypoints of the "
-                       "predicted aspect, and after 160 steps the aspect classifier is near chance (training accuracy "
-                       "8-11 %, held-out 8.5 % for seed 0): a wrong keypoint set costs more than aspect-specific "
-                       "keypoints gain. The comparison the thesis makes needs a trained classifier (the 12-epoch "
-                       "network of README.md reaches 45 % held-out aspect accuracy on GT crops)."},
+               "note": "Eight epochs at 64 px (504 steps). With aspects the pose is solved from the keypoints of "
+                       "the predicted aspect, and the aspect classifier is still weak at this budget (training "
+                       "accuracy 29 %, held-out 20-27 %): a wrong keypoint set costs more than aspect-specific "
+                       "keypoints gain, so the fixed fps8 keypoints of aspect=false win clearly. The thesis' "
+                       "comparison assumes a trained classifier (Table 4.4, 100 epochs)."},
     "curriculum": {"method": "curriculum", "key": "curriculum", "arms": ["chapters", "mixed"],
                    "budget": ["workers=1", "image_size=64", "model.width_mult=0.35", "steps_per_epoch=40",
                               "chapters.ch1.epochs=4", "chapters.ch2.epochs=5", "chapters.ch3.epochs=2",
