@@ -91,6 +91,7 @@ from torch.utils.data import ConcatDataset, Dataset, Sampler, Subset
 
 from synthgen.metrics import evaluate_poses, re as rot_error, te as trans_error, write_bop_results_csv
 from synthgen.pnp import solve_pnp
+from synthgen.schema_help import documented
 
 from .common import list_shards, load_checkpoint, load_train_config, progress, split_frames, write_summary
 from .data import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px,
@@ -134,11 +135,6 @@ PROG = "python -m synthgen.trainers.curriculum [train|eval]"
 # ============================================================================================ config
 
 
-def _h(default, text: str):
-    """A dataclass field with a default and a ``--help`` text."""
-    return field(default=default, metadata={"help": text})
-
-
 @dataclass
 class ChapterConfig:
     """One curriculum chapter.
@@ -149,12 +145,12 @@ class ChapterConfig:
     epochs: int = 60
     lr: float = 0.001
     batch_size: int = 16
-    ch1_fraction: float = _h(1.0, "share of the non-group slots from chapter-1 data (rest: data_ch2)")
-    mask_fraction: float = _h(0.0, "share of each batch with random keypoint masking")
-    saliency_fraction: float = _h(0.0, "share with saliency-guided occlusion")
-    group_fraction: float = _h(0.0, "share from inconsistent pose groups")
-    occlusion_scale_start: float = _h(1.0, "keypoint-occluder size factor (chapter-1 data) at the first epoch")
-    occlusion_scale_end: float = _h(1.0, "... at the last epoch (linear ramp)")
+    ch1_fraction: float = documented(1.0, "share of the non-group slots from chapter-1 data (rest: data_ch2)")
+    mask_fraction: float = documented(0.0, "share of each batch with random keypoint masking")
+    saliency_fraction: float = documented(0.0, "share with saliency-guided occlusion")
+    group_fraction: float = documented(0.0, "share from inconsistent pose groups")
+    occlusion_scale_start: float = documented(1.0, "keypoint-occluder size factor (chapter-1 data) at the first epoch")
+    occlusion_scale_end: float = documented(1.0, "... at the last epoch (linear ramp)")
 
 
 def _ch1() -> ChapterConfig:
@@ -193,7 +189,7 @@ class ModelConfig:
     """Backbone width, optional local torchvision weights, head dropout. Example: ``model.width_mult=0.35``."""
 
     width_mult: float = 1.0
-    pretrained: str = _h("", "local torchvision mobilenet_v2 state dict (never downloaded)")
+    pretrained: str = documented("", "local torchvision mobilenet_v2 state dict (never downloaded)")
     dropout: float = 0.2
 
 
@@ -203,7 +199,7 @@ class LossConfig:
 
     l1_weight: float = 1.0
     l2_weight: float = 1.0
-    symmetric: bool = _h(True, "min of the loss over the object's discrete symmetries (models_info)")
+    symmetric: bool = documented(True, "min of the loss over the object's discrete symmetries (models_info)")
 
 
 @dataclass
@@ -211,8 +207,8 @@ class ScheduleConfig:
     """Per-chapter lr schedule of :func:`chapter_lr`. Example: ``schedule.end_factor=0.5``."""
 
     warmup_epochs: float = 1.0
-    warmup_start: float = _h(0.1, "warm-up starts at this fraction of the chapter lr")
-    end_factor: float = _h(0.5, "lr at the chapter end relative to its lr (exponential decay)")
+    warmup_start: float = documented(0.1, "warm-up starts at this fraction of the chapter lr")
+    end_factor: float = documented(0.5, "lr at the chapter end relative to its lr (exponential decay)")
 
 
 @dataclass
@@ -225,15 +221,15 @@ class AugmentSection:
     background_prob: float = 0.5
     backgrounds_dir: str = ""
     occlusion_prob: float = 0.5
-    occlusion_min_frac: float = _h(0.08, "occluder size range, fraction of image_size (x scale)")
+    occlusion_min_frac: float = documented(0.08, "occluder size range, fraction of image_size (x scale)")
     occlusion_max_frac: float = 0.25
     occlusion_patch_prob: float = 0.5
     hue: float = 0.05
     saturation: float = 0.3
     exposure: float = 0.3
-    ch2_occlusion_prob: float = _h(0.2, "procedural occluders on data_ch2 (it has 3D occluders)")
-    fallback_occlusion_prob: float = _h(0.9, "without data_ch2: occlusion prob of the stand-in half")
-    fallback_occlusion_scale: float = _h(2.0, "without data_ch2: keypoint-occluder size factor")
+    ch2_occlusion_prob: float = documented(0.2, "procedural occluders on data_ch2 (it has 3D occluders)")
+    fallback_occlusion_prob: float = documented(0.9, "without data_ch2: occlusion prob of the stand-in half")
+    fallback_occlusion_scale: float = documented(2.0, "without data_ch2: keypoint-occluder size factor")
 
 
 @dataclass
@@ -243,16 +239,16 @@ class HardConfig:
     Example: ``hard.mask_mode=loss hard.group_max_te_mm=40 hard.group_max_re_deg=4``.
     """
 
-    mask_mode: str = _h("patch", "patch (cover keypoints in the image) or loss (zero their loss)")
+    mask_mode: str = documented("patch", "patch (cover keypoints in the image) or loss (zero their loss)")
     mask_keypoints: int = 3
     mask_size_frac: float = 0.15
-    saliency_keypoints: int = _h(4, "random keypoints whose loss gives the saliency (0: all)")
+    saliency_keypoints: int = documented(4, "random keypoints whose loss gives the saliency (0: all)")
     saliency_size_frac: float = 0.3
     saliency_blur_px: int = 5
     group_max_re_deg: float = 4.0
     group_max_te_mm: float = 40.0
     group_reduce: str = "mean"
-    group_criterion: str = _h("consistency", "consistency (members disagree) or error (vs GT)")
+    group_criterion: str = documented("consistency", "consistency (members disagree) or error (vs GT)")
     mine_groups: int = 64
     mine_every: int = 1
 
@@ -263,7 +259,7 @@ class PnpConfig:
 
     method: str = "epnp"
     ransac: bool = True
-    reprojection_error: float = _h(4.0, "RANSAC inlier threshold, crop pixels")
+    reprojection_error: float = documented(4.0, "RANSAC inlier threshold, crop pixels")
     iterations: int = 200
 
 
@@ -271,38 +267,38 @@ class PnpConfig:
 class EvalSection:
     """Crops of the evaluation and the BOP split it reads. Example: ``eval.crops=gt_oracle eval.split=test``."""
 
-    crops: str = _h("detected", "detected (from detector=PATH's segmentation, no GT) or gt_oracle (GT box: a perfect detector)")
-    split: str = _h("", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed)")
-    targets: str = _h("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
-    shards: Optional[List[int]] = _h(None, "eval mode: evaluate these shards of every root instead of the held-out ones")
-    batch_size: int = _h(32, "crops per forward pass when evaluating, validating and mining")
+    crops: str = documented("detected", "detected (from detector=PATH's segmentation, no GT) or gt_oracle (GT box: a perfect detector)")
+    split: str = documented("", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed)")
+    targets: str = documented("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
+    shards: Optional[List[int]] = documented(None, "eval mode: evaluate these shards of every root instead of the held-out ones")
+    batch_size: int = documented(32, "crops per forward pass when evaluating, validating and mining")
 
 
 @dataclass
 class CurriculumConfig:
     """Curriculum training of a MobileNetV2 keypoint regressor (thesis ch. 5); 'eval' evaluates a checkpoint."""
 
-    data: Any = _h(MISSING, "chapter-1 dataset root(s): uniform / photo backgrounds")
-    data_ch2: Any = _h(None, "chapter-2 root(s): junkshop renders with 3D occluders")
-    out: str = _h("", "run folder (train: runs/curriculum; eval: the checkpoint's run)")
-    curriculum: str = _h("chapters", "chapters or mixed (Table 5.4 ablation)")
-    checkpoint: str = _h("", "eval: checkpoint file")
+    data: Any = documented(MISSING, "chapter-1 dataset root(s): uniform / photo backgrounds")
+    data_ch2: Any = documented(None, "chapter-2 root(s): junkshop renders with 3D occluders")
+    out: str = documented("", "run folder (train: runs/curriculum; eval: the checkpoint's run)")
+    curriculum: str = documented("chapters", "chapters or mixed (Table 5.4 ablation)")
+    checkpoint: str = documented("", "eval: checkpoint file")
     device: str = "auto"
     seed: int = 0
     workers: int = 2
-    threads: int = _h(0, "torch CPU threads (0: torch default; 1 is fastest on small shared CPUs)")
+    threads: int = documented(0, "torch CPU threads (0: torch default; 1 is fastest on small shared CPUs)")
     image_size: int = 128
     crop: str = "bbox"
     bbox_pad: float = 1.3
     keypoint_set: str = "random18"
     obj_ids: Optional[List[int]] = None
     min_visib_fract: float = 0.0
-    holdout: int = _h(1, "last shards of every root held out for evaluation")
-    steps_per_epoch: int = _h(0, "steps per epoch (0: one pass over the largest source share)")
-    val_every: int = _h(1, "held-out validation every N epochs (0: never)")
-    val_max_items: int = _h(64, "held-out items per validation")
-    resume: bool = _h(True, "continue from out/checkpoints when one exists")
-    keep_checkpoints: int = _h(2, "epoch_XXXX.pt files kept (last.pt always)")
+    holdout: int = documented(1, "last shards of every root held out for evaluation")
+    steps_per_epoch: int = documented(0, "steps per epoch (0: one pass over the largest source share)")
+    val_every: int = documented(1, "held-out validation every N epochs (0: never)")
+    val_max_items: int = documented(64, "held-out items per validation")
+    resume: bool = documented(True, "continue from out/checkpoints when one exists")
+    keep_checkpoints: int = documented(2, "epoch_XXXX.pt files kept (last.pt always)")
     progress: bool = True
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -312,7 +308,7 @@ class CurriculumConfig:
     mixed: ChapterConfig = field(default_factory=_mixed)
     hard: HardConfig = field(default_factory=HardConfig)
     pnp: PnpConfig = field(default_factory=PnpConfig)
-    detector: str = _h("", "eval.crops=detected: an aspect_keypoints checkpoint whose segmentation head finds the object")
+    detector: str = documented("", "eval.crops=detected: an aspect_keypoints checkpoint whose segmentation head finds the object")
     eval: EvalSection = field(default_factory=lambda: EvalSection())
     detect: DetectConfig = field(default_factory=DetectConfig)
 
