@@ -67,7 +67,7 @@ def atomic_path(path):
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")  # ATOMIC_TEMPORARY_GLOB
     os.close(fd)
     try:
         yield Path(tmp)
@@ -75,6 +75,26 @@ def atomic_path(path):
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+ATOMIC_TEMPORARY_GLOB = ".*.tmp"  # what atomic_path names its temporary: ".<name>.<random>.tmp"
+
+
+def remove_atomic_temporaries(folder, recursive: bool = False) -> int:
+    """Delete the temporaries a killed :func:`atomic_path` left in ``folder`` (in its subfolders too when ``recursive``).
+
+    Only call this where no writer can be active (the caller owns the folder). Returns how many were removed.
+
+    Example: ``remove_atomic_temporaries(tmp_shard_dir(root, "train_pbr", 0), recursive=True)``.
+    """
+    folder = Path(folder)
+    found = folder.rglob(ATOMIC_TEMPORARY_GLOB) if recursive else folder.glob(ATOMIC_TEMPORARY_GLOB)
+    removed = 0
+    for path in list(found):
+        if path.is_file():
+            path.unlink(missing_ok=True)
+            removed += 1
+    return removed
 
 
 def _atomic_write_bytes(path, data: bytes) -> None:

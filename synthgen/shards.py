@@ -293,6 +293,9 @@ def finalize_shard(root: Path, split: str, shard: int, im_ids: list) -> Path:
     Example: ``finalize_shard(root, "train_pbr", 0, list(range(1000)))``.
     """
     tmp = tmp_shard_dir(root, split, shard)
+    # A worker killed mid-write leaves an atomic temporary; its frame was rendered again on resume,
+    # so the temporary is garbage that must not be published with the shard.
+    bop_io.remove_atomic_temporaries(tmp, recursive=True)
     frags = {i: json.loads(fragment_path(tmp, i).read_text()) for i in im_ids}
     for name in ("scene_camera", "scene_gt", "scene_gt_info"):
         bop_io.save_json(tmp / f"{name}.json", {str(i): frags[i][name] for i in im_ids})

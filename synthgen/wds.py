@@ -326,8 +326,7 @@ def export_wds(dataset_dir, out_dir, split: str = "train_pbr", max_samples_per_s
         raise ValueError(f"{out_dir}: must not lie inside the split folder it exports")
     samples = list_samples(dataset_dir, split)
     _claim_out_dir(out_dir, _identity(dataset_dir, split))
-    for p in out_dir.glob(".*.tmp"):  # temporaries left by an interrupted export (bop_io.atomic_path)
-        p.unlink(missing_ok=True)
+    bop_io.remove_atomic_temporaries(out_dir)  # left by an interrupted export
 
     n = int(max_samples_per_shard)
     chunks = [samples[i:i + n] for i in range(0, len(samples), n)]

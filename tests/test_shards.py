@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from synthgen import __version__
@@ -124,3 +125,35 @@ def test_lock_refuses_foreign_folders_before_creating_anything(tmp_path):
         with output_lock(foreign):
             pass
     assert [p.name for p in foreign.iterdir()] == ["holiday.jpg"]
+
+
+def test_a_shard_killed_mid_write_is_published_without_the_dead_writers_temporary(tmp_path):
+    from synthgen import bop_io
+    from synthgen.shards import final_shard_dir, finalize_shard, tmp_shard_dir, write_fragment
+
+    tmp = tmp_shard_dir(tmp_path, "train_pbr", 0)
+    (tmp / "mask_visib").mkdir(parents=True)
+    # what a kill -9 inside bop_io.atomic_path leaves behind, named as atomic_path names it
+    (tmp / "mask_visib" / ".000000_000004.png.i1gqe7o4.tmp").write_bytes(b"half a png")
+    bop_io.save_mask(tmp / "mask_visib" / "000000_000000.png", np.ones((4, 4), bool))
+    fragment = {"scene_camera": {}, "scene_gt": [], "scene_gt_info": [], "labels": {}}
+    write_fragment(tmp, 0, fragment)
+    final = finalize_shard(tmp_path, "train_pbr", 0, [0])
+    assert final == final_shard_dir(tmp_path, "train_pbr", 0)
+    published = sorted(p.relative_to(final).as_posix() for p in final.rglob("*") if p.is_file())
+    assert published == ["mask_visib/000000_000000.png", "scene_camera.json", "scene_gt.json",
+                         "scene_gt_info.json", "synthgen_labels.json"]
+
+
+def test_remove_atomic_temporaries_keeps_everything_else(tmp_path):
+    from synthgen import bop_io
+
+    with bop_io.atomic_path(tmp_path / "a.json") as t:
+        t.write_text("{}")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / ".b.json.x1.tmp").write_text("dead")
+    (tmp_path / ".c.png.x2.tmp").write_text("dead")
+    (tmp_path / "d.tmp").write_text("a user's file")
+    assert bop_io.remove_atomic_temporaries(tmp_path) == 1
+    assert bop_io.remove_atomic_temporaries(tmp_path, recursive=True) == 1
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == ["a.json", "d.tmp"]
