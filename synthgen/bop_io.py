@@ -35,7 +35,10 @@ __all__ = [
     "save_rgb",
     "load_rgb",
     "shard_dir",
+    "IMAGE_FOLDERS",
+    "image_folder",
     "rgb_path",
+    "rgba_path",
     "depth_path",
     "mask_path",
     "mask_visib_path",
@@ -291,7 +294,7 @@ def save_rgb(path, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
 def save_rgba(path, rgba: np.ndarray) -> None:
     """Save a straight-alpha RGBA uint8 (H, W, 4) image as PNG (e.g. the object alone for re-pasting).
 
-    Example: ``save_rgba(shard / "rgba" / "000000.png", object_rgba(render))``.
+    Example: ``save_rgba(rgba_path(shard, 0), object_rgba(render))``.
     """
     im = np.asarray(rgba)
     if im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] != 4:
@@ -354,12 +357,34 @@ def shard_dir(root, split: str, shard_id: int) -> Path:
     return Path(root) / split / f"{int(shard_id):06d}"
 
 
+#: The image folders of a shard: BOP's four and synthgen's ``rgba`` (the object alone, for re-pasting).
+IMAGE_FOLDERS = ("rgb", "depth", "mask", "mask_visib", "rgba")
+
+
+def image_folder(shard_dir, kind: str) -> Path:
+    """``shard_dir/kind`` for one of :data:`IMAGE_FOLDERS`; ``ValueError`` for another name.
+
+    Example: ``image_folder(shard, "mask_visib").is_dir()``.
+    """
+    if kind not in IMAGE_FOLDERS:
+        raise ValueError(f"image folder must be one of {IMAGE_FOLDERS}, got {kind!r}")
+    return Path(shard_dir) / kind
+
+
 def rgb_path(shard_dir, im_id: int, ext: str = "jpg") -> Path:
     """``shard_dir/rgb/{im_id:06d}.{ext}`` (``ext`` with or without the dot).
 
     Example: ``rgb_path(shard, 7)  # .../rgb/000007.jpg``.
     """
-    return Path(shard_dir) / "rgb" / f"{int(im_id):06d}.{ext.lstrip('.')}"
+    return image_folder(shard_dir, "rgb") / f"{int(im_id):06d}.{ext.lstrip('.')}"
+
+
+def rgba_path(shard_dir, im_id: int) -> Path:
+    """``shard_dir/rgba/{im_id:06d}.png``: the object alone, straight alpha (:func:`save_rgba`).
+
+    Example: ``rgba_path(shard, 7)  # .../rgba/000007.png``.
+    """
+    return image_folder(shard_dir, "rgba") / f"{int(im_id):06d}.png"
 
 
 def depth_path(shard_dir, im_id: int) -> Path:
@@ -367,7 +392,7 @@ def depth_path(shard_dir, im_id: int) -> Path:
 
     Example: ``depth_path(shard, 7)  # .../depth/000007.png``.
     """
-    return Path(shard_dir) / "depth" / f"{int(im_id):06d}.png"
+    return image_folder(shard_dir, "depth") / f"{int(im_id):06d}.png"
 
 
 def mask_path(shard_dir, im_id: int, gt_id: int) -> Path:
@@ -375,7 +400,7 @@ def mask_path(shard_dir, im_id: int, gt_id: int) -> Path:
 
     Example: ``mask_path(shard, 7, 0)  # .../mask/000007_000000.png``.
     """
-    return Path(shard_dir) / "mask" / f"{int(im_id):06d}_{int(gt_id):06d}.png"
+    return image_folder(shard_dir, "mask") / f"{int(im_id):06d}_{int(gt_id):06d}.png"
 
 
 def mask_visib_path(shard_dir, im_id: int, gt_id: int) -> Path:
@@ -383,7 +408,7 @@ def mask_visib_path(shard_dir, im_id: int, gt_id: int) -> Path:
 
     Example: ``mask_visib_path(shard, 7, 1)  # .../mask_visib/000007_000001.png``.
     """
-    return Path(shard_dir) / "mask_visib" / f"{int(im_id):06d}_{int(gt_id):06d}.png"
+    return image_folder(shard_dir, "mask_visib") / f"{int(im_id):06d}_{int(gt_id):06d}.png"
 
 
 def scene_camera_path(shard_dir) -> Path:

@@ -120,9 +120,9 @@ def write_frame(shard_dir: Path, im_id: int, ann: FrameAnnotations, settings: Fr
     """
     shard_dir = Path(shard_dir)
     for sub in ("rgb", "depth", "mask", "mask_visib"):
-        (shard_dir / sub).mkdir(parents=True, exist_ok=True)
+        bop_io.image_folder(shard_dir, sub).mkdir(parents=True, exist_ok=True)
     if ann.object_rgba is not None:
-        bop_io.save_rgba(shard_dir / "rgba" / f"{im_id:06d}.png", ann.object_rgba)
+        bop_io.save_rgba(bop_io.rgba_path(shard_dir, im_id), ann.object_rgba)
     bop_io.save_rgb(bop_io.rgb_path(shard_dir, im_id), ann.rgb, jpeg_quality=settings.jpeg_quality)
     bop_io.save_depth(bop_io.depth_path(shard_dir, im_id), ann.depth_mm, settings.depth_scale)
     for gt_id, (mask, mask_visib) in enumerate(zip(ann.masks, ann.masks_visib)):
