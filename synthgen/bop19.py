@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from . import bop_io
+from .bop_reader import Frame, GtInstance, load_targets, read_shard
 from .metrics import mspd, mssd, read_bop_results_csv, symmetry_transformations
 from .raster import rasterize
 
@@ -133,20 +134,12 @@ def average_recall(groups: list[tuple[np.ndarray, np.ndarray]], thresholds, n_ta
     return float(np.mean(recalls))
 
 
-def _targets(scene_gt: dict, gt_info: dict, im_id: int, obj_id: int, wanted: dict | None, scene_id: int) -> list[int]:
-    """GT ids of image ``im_id``'s targets of ``obj_id``: listed in the targets file, or visible enough."""
-    gts = [k for k, g in enumerate(scene_gt.get(im_id, [])) if int(g["obj_id"]) == obj_id]
-    infos = gt_info.get(im_id, [])
-    visib = [k for k in gts if k >= len(infos) or float(infos[k].get("visib_fract", 1.0)) >= VISIB_GT_MIN]
+def _targets(frame: Frame, instances: list[GtInstance], obj_id: int, wanted: dict | None) -> list[GtInstance]:
+    """The frame's target instances of ``obj_id``: visible enough, and as many as the targets file lists."""
+    visib = [g for g in instances if g.obj_id == obj_id and g.visib_fract() >= VISIB_GT_MIN]
     if wanted is None:
         return visib
-    return visib[: wanted.get((scene_id, im_id, obj_id), 0)]
-
-
-def _load_targets(path) -> dict:
-    """``{(scene_id, im_id, obj_id): inst_count}`` of a BOP targets file."""
-    return {(int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"])): int(e.get("inst_count", 1))
-            for e in bop_io.load_json(path)}
+    return visib[: wanted.get((frame.scene_id, frame.im_id, obj_id), 0)]
 
 
 def _model_tables(root: Path, obj_ids) -> dict:
@@ -158,11 +151,10 @@ def _model_tables(root: Path, obj_ids) -> dict:
             for m in load_models(root / "models", obj_ids=sorted(obj_ids))}
 
 
-def _instance_errors(est: dict, gt: dict, model: dict, K, depth, width: int, vsd_taus) -> dict:
+def _instance_errors(est: dict, gt: GtInstance, model: dict, K, depth, width: int, vsd_taus) -> dict:
     """VSD (per tau), MSSD / diameter and MSPD * 640 / width of one estimate against one GT instance."""
     R_e, t_e = est["R_est"], est["t_est"]
-    R_g = np.asarray(gt["cam_R_m2c"], np.float64).reshape(3, 3)
-    t_g = np.asarray(gt["cam_t_m2c"], np.float64).reshape(3)
+    R_g, t_g = gt.R, gt.t
     v, d = model["vertices"], model["diameter"]
     return {
         "vsd": vsd(R_e, t_e, R_g, t_g, depth, K, v, model["faces"], d, vsd_taus),
@@ -188,13 +180,11 @@ def evaluate_bop19(root, split: str, results, scenes=None, targets=None, obj_ids
     """
     root, split = bop_io.split_root(Path(root), split)
     records = read_bop_results_csv(results) if isinstance(results, (str, Path)) else list(results)
-    wanted = _load_targets(targets) if targets else None
+    wanted = load_targets(targets) if targets else None
     scene_ids = sorted(set(scenes) if scenes is not None else {int(r["scene_id"]) for r in records})
-    scene_gts = {sid: bop_io.load_json(bop_io.scene_gt_path(bop_io.shard_dir(root, split, sid)), keys_to_int=True)
-                 for sid in scene_ids}
+    frames = [f for sid in scene_ids for f in read_shard(bop_io.shard_dir(root, split, sid))]
     if obj_ids is None:
-        obj_ids = ({k[2] for k in wanted} if wanted else
-                   {int(g["obj_id"]) for gt in scene_gts.values() for gts in gt.values() for g in gts})
+        obj_ids = {k[2] for k in wanted} if wanted else {int(o) for f in frames for o in f.obj_ids}
     obj_ids = {int(o) for o in obj_ids}
     models = _model_tables(root, obj_ids)
     by_image: dict = {}
@@ -202,29 +192,23 @@ def evaluate_bop19(root, split: str, results, scenes=None, targets=None, obj_ids
         by_image.setdefault((int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"])), []).append(r)
     groups: dict = {"vsd": [], "mssd": [], "mspd": []}
     n_targets = 0
-    for sid in scene_ids:
-        shard = bop_io.shard_dir(root, split, sid)
-        scene_gt = scene_gts[sid]
-        info_path = bop_io.scene_gt_info_path(shard)
-        gt_info = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
-        cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
-        for im_id in sorted(scene_gt):
-            for obj_id in sorted(obj_ids):
-                tgt = _targets(scene_gt, gt_info, im_id, obj_id, wanted, sid)
-                n_targets += len(tgt)
-                ests = by_image.get((sid, im_id, obj_id), [])
-                if not tgt or not ests:
-                    continue
-                cam = cams[im_id]
-                K = np.asarray(cam["cam_K"], np.float64).reshape(3, 3)
-                depth = bop_io.load_depth(bop_io.depth_path(shard, im_id), float(cam.get("depth_scale", 1.0)))
-                errs = [[_instance_errors(e, scene_gt[im_id][g], models[obj_id], K, depth, depth.shape[1], vsd_taus)
-                         for g in tgt] for e in ests]
-                scores = np.array([float(e.get("score", 1.0)) for e in ests])
-                for kind in ("mssd", "mspd"):
-                    groups[kind].append((np.array([[x[kind] for x in row] for row in errs]), scores))
-                vsd_all = np.array([[x["vsd"] for x in row] for row in errs])  # (est, tgt, tau)
-                groups["vsd"].append((vsd_all, scores))
+    for frame in frames:
+        instances = frame.instances()
+        for obj_id in sorted(obj_ids):
+            tgt = _targets(frame, instances, obj_id, wanted)
+            n_targets += len(tgt)
+            ests = by_image.get((frame.scene_id, frame.im_id, obj_id), [])
+            if not tgt or not ests:
+                continue
+            K = frame.K
+            depth = bop_io.load_depth(frame.depth_path(), float(frame.camera.get("depth_scale", 1.0)))
+            errs = [[_instance_errors(e, g, models[obj_id], K, depth, depth.shape[1], vsd_taus)
+                     for g in tgt] for e in ests]
+            scores = np.array([float(e.get("score", 1.0)) for e in ests])
+            for kind in ("mssd", "mspd"):
+                groups[kind].append((np.array([[x[kind] for x in row] for row in errs]), scores))
+            vsd_all = np.array([[x["vsd"] for x in row] for row in errs])  # (est, tgt, tau)
+            groups["vsd"].append((vsd_all, scores))
     ar_vsd = float(np.mean([average_recall([(e[:, :, i], s) for e, s in groups["vsd"]], VSD_THRESHOLDS, n_targets)
                             for i in range(len(vsd_taus))]))
     ar_mssd = average_recall(groups["mssd"], MSSD_THRESHOLDS, n_targets)

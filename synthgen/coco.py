@@ -18,7 +18,7 @@ Boxes are ``[x, y, w, h]`` in COCO's convention, where ``w`` and ``h`` count pix
 pycocotools' ``toBbox`` gives for the mask): BOP's gt_info boxes have ``w = xmax - xmin``, so both
 are written with ``w + 1`` and ``h + 1`` (:func:`coco_box`).
 
-The images and annotations are read with the BOP reader of :mod:`synthgen.wds`; the same dataset
+The images and annotations are read with :func:`synthgen.bop_reader.read_split`; the same dataset
 gives a byte-identical file, written under a temporary name and renamed when complete.
 """
 
@@ -35,7 +35,8 @@ from . import __version__, bop_io
 from .cli_args import OneLineParser
 from .models import model_names
 from .shards import declared_splits
-from .wds import list_samples, rgb_file, rle_encode
+from .bop_reader import Frame, read_split
+from .wds import rle_encode
 
 __all__ = ["coco_box", "coco_annotations", "export_coco", "main"]
 
@@ -60,15 +61,15 @@ def _image_size(dataset_dir: Path) -> tuple[int, int]:
         raise ValueError(f"{path}: no width/height ({type(exc).__name__}: {exc})") from None
 
 
-def _instances(sample: dict, width: int, height: int) -> list[dict]:
+def _instances(frame: Frame, width: int, height: int) -> list[dict]:
     """The visible instances of one image, without ids: category, boxes, RLE of mask_visib, area."""
-    scene, im_id = sample["scene_dir"], sample["im_id"]
-    infos = sample["gt_info"]
-    if infos is None or len(infos) != len(sample["gt"]):
-        raise ValueError(f"{bop_io.scene_gt_info_path(scene)}: im_id {im_id} needs one entry per scene_gt instance")
+    infos = frame.gt_info
+    if infos is None or len(infos) != len(frame.gt):
+        raise ValueError(f"{bop_io.scene_gt_info_path(frame.shard_dir)}: im_id {frame.im_id} needs one entry "
+                         "per scene_gt instance")
     out = []
-    for gt_id, (gt, info) in enumerate(zip(sample["gt"], infos)):
-        path = bop_io.mask_visib_path(scene, im_id, gt_id)
+    for gt_id, (gt, info) in enumerate(zip(frame.gt, infos)):
+        path = frame.mask_visib_path(gt_id)
         try:
             rle = rle_encode(bop_io.load_mask(path))
         except FileNotFoundError:
@@ -83,7 +84,7 @@ def _instances(sample: dict, width: int, height: int) -> list[dict]:
                         "bbox": coco_box(info["bbox_visib"]), "bbox_obj": coco_box(info["bbox_obj"]),
                         "visib_fract": float(info["visib_fract"]), "segmentation": rle, "area": area, "iscrowd": 0})
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{bop_io.scene_gt_info_path(scene)}: im_id {im_id} gt {gt_id}: "
+            raise ValueError(f"{bop_io.scene_gt_info_path(frame.shard_dir)}: im_id {frame.im_id} gt {gt_id}: "
                              f"bad or missing {exc}") from None
     return out
 
@@ -103,24 +104,24 @@ def _annotations_and_instance_count(dataset_dir: Path, split: str) -> tuple[dict
     if not dataset_dir.is_dir():
         raise ValueError(f"{dataset_dir}: no such dataset folder")
     width, height = _image_size(dataset_dir)
-    samples = list_samples(dataset_dir, split)
+    samples = read_split(dataset_dir, split)
     with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:  # OpenCV decodes without the GIL
         per_image = list(pool.map(lambda s: _instances(s, width, height), samples))
     images, annotations = [], []
     for image_id, (sample, instances) in enumerate(zip(samples, per_image), start=1):
-        file_name = rgb_file(sample["scene_dir"], sample["im_id"]).relative_to(dataset_dir).as_posix()
+        file_name = sample.rgb_file().relative_to(dataset_dir).as_posix()
         images.append({"id": image_id, "file_name": file_name, "width": width, "height": height,
-                       "scene_id": sample["scene_id"], "im_id": sample["im_id"]})
+                       "scene_id": sample.scene_id, "im_id": sample.im_id})
         for inst in instances:
             annotations.append({"id": len(annotations) + 1, "image_id": image_id, **inst})
     names = model_names(dataset_dir / "models")
-    obj_ids = sorted(set(names) | {int(gt["obj_id"]) for s in samples for gt in s["gt"]})
+    obj_ids = sorted(set(names) | {int(o) for s in samples for o in s.obj_ids})
     categories = [{"id": oid, "name": names.get(oid, f"obj_{oid:06d}"), "supercategory": "object"}
                   for oid in obj_ids]
     info = {"description": f"split {split} of the BOP dataset {dataset_dir.name}",
             "version": f"synthgen {__version__}"}
     coco = {"info": info, "images": images, "annotations": annotations, "categories": categories}
-    return coco, sum(len(s["gt"]) for s in samples)
+    return coco, sum(len(s.gt) for s in samples)
 
 
 def export_coco(dataset_dir, out_json, split: str = "train_pbr") -> dict:

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .bop_io import (camera_path, depth_path, load_depth, load_json, load_mask, mask_path, mask_visib_path,
-                     model_path, scene_camera_path, scene_gt_path, shard_dir, shard_ids)
+from .bop_io import camera_path, load_depth, load_json, load_mask, mask_path, model_path, shard_dir, shard_ids
+from .bop_reader import read_shard
 from .raster import rasterize
 
 MIN_PIXELS = 2000  # instances at least this large are held to the IoU / centroid limits
@@ -49,7 +49,7 @@ class InstanceCheck:
         """
         if self.pixels < min_pixels:
             return None
-        where = f"{self.shard}/mask/{self.im_id:06d}_{self.gt_id:06d}.png (obj {self.obj_id}, {self.pixels} px)"
+        where = f"{mask_path(self.shard, self.im_id, self.gt_id).as_posix()} (obj {self.obj_id}, {self.pixels} px)"
         if self.iou < MIN_IOU:
             return f"{where}: IoU with the GT-pose silhouette {self.iou:.4f} < {MIN_IOU}"
         if self.centroid_px >= MAX_CENTROID_PX:
@@ -135,23 +135,19 @@ def check_geometry(root, split: str = "train_pbr", max_images: int | None = None
     depth_scale_default = float(load_json(camera_path(root)).get("depth_scale", 1.0))
     meshes: dict[int, tuple] = {}
     report = GeometryReport()
-    for shard in (shard_dir(root, split, i) for i in shard_ids(root / split)):
-        cams = load_json(scene_camera_path(shard), keys_to_int=True)
-        gts = load_json(scene_gt_path(shard), keys_to_int=True)
-        for im_id in sorted(gts)[:max_images]:
-            cam = cams[im_id]
-            K = np.asarray(cam["cam_K"], float).reshape(3, 3)
-            dpath = depth_path(shard, im_id)
-            depth = load_depth(dpath, float(cam.get("depth_scale", depth_scale_default))) if dpath.exists() else None
-            for gt_id, gt in enumerate(gts[im_id]):
-                obj_id = int(gt["obj_id"])
-                if obj_id not in meshes:
-                    m = load_mesh(model_path(root, obj_id), obj_id=obj_id)
-                    meshes[obj_id] = (m.vertices, m.faces)
-                mask = load_mask(mask_path(shard, im_id, gt_id)) > 0
-                vpath = mask_visib_path(shard, im_id, gt_id)
+    for sid in shard_ids(root / split):
+        for frame in read_shard(shard_dir(root, split, sid))[:max_images]:
+            dpath = frame.depth_path()
+            depth_scale = float(frame.camera.get("depth_scale", depth_scale_default))
+            depth = load_depth(dpath, depth_scale) if dpath.exists() else None
+            for g in frame.instances():
+                if g.obj_id not in meshes:
+                    m = load_mesh(model_path(root, g.obj_id), obj_id=g.obj_id)
+                    meshes[g.obj_id] = (m.vertices, m.faces)
+                mask = load_mask(frame.mask_path(g.gt_id)) > 0
+                vpath = frame.mask_visib_path(g.gt_id)
                 visible = load_mask(vpath) > 0 if vpath.exists() else None
-                n, iou, off, dz = check_instance(*meshes[obj_id], K, np.asarray(gt["cam_R_m2c"], float).reshape(3, 3),
-                                                 np.asarray(gt["cam_t_m2c"], float).reshape(3), mask, depth, visible)
-                report.checks.append(InstanceCheck(shard.name, im_id, gt_id, obj_id, n, iou, off, dz))
+                n, iou, off, dz = check_instance(*meshes[g.obj_id], frame.K, g.R, g.t, mask, depth, visible)
+                report.checks.append(InstanceCheck(frame.shard_dir.name, frame.im_id, g.gt_id, g.obj_id, n, iou, off,
+                                                   dz))
     return report

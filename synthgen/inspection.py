@@ -30,7 +30,7 @@ import numpy as np
 from .cli_args import OneLineParser
 from . import bop_io, sidecar
 from .geometry import project_points
-from .wds import list_samples
+from .bop_reader import Frame, read_split
 from .shards import LABELS_FILE, declared_splits
 
 __all__ = ["pose_statistics", "inplane_from_pose", "instance_labels", "draw_instance", "contact_sheet",
@@ -124,22 +124,16 @@ def instance_labels(entry, gt_idx: int, keypoint_set: str | None = None) -> dict
             "keypoint_set": name, "keypoint_sets": names}
 
 
-def _pose_arrays(gts: list) -> tuple[np.ndarray, np.ndarray]:
-    R = np.array([np.asarray(g["cam_R_m2c"], float).reshape(3, 3) for g in gts]).reshape(-1, 3, 3)
-    t = np.array([np.asarray(g["cam_t_m2c"], float).reshape(3) for g in gts]).reshape(-1, 3)
-    return R, t
-
-
-def _view_is_instance_view(sample: dict, R: np.ndarray, t: np.ndarray) -> bool:
+def _view_is_instance_view(sample: Frame, R: np.ndarray, t: np.ndarray) -> bool:
     """True when the sidecar's camera ``view`` (sampled around the world origin) is this instance's view.
 
     That holds when the instance is alone in the image and its model frame is the world frame
     (``cam_R_m2c, cam_t_m2c == cam_R_w2c, cam_t_w2c``; pose-group members are moved, so their roll
     is computed from the pose). Without ``cam_*_w2c`` a lone instance is trusted.
     """
-    if len(sample["gt"]) != 1:
+    if len(sample.gt) != 1:
         return False
-    cam = sample["camera"]
+    cam = sample.camera
     if not isinstance(cam, dict) or "cam_R_w2c" not in cam or "cam_t_w2c" not in cam:
         return True
     try:
@@ -150,10 +144,11 @@ def _view_is_instance_view(sample: dict, R: np.ndarray, t: np.ndarray) -> bool:
     return bool(np.allclose(Rw, R, atol=1e-6) and np.allclose(tw, t, atol=1e-3))
 
 
-def _statistics(samples: list[dict]) -> dict:
-    rows = [(s, g, gt) for s in samples for g, gt in enumerate(s["gt"])]
+def _statistics(samples: list[Frame]) -> dict:
+    rows = [(s, inst) for s in samples for inst in s.instances()]
     n = len(rows)
-    R, t = _pose_arrays([gt for _, _, gt in rows])
+    R = np.array([inst.R for _, inst in rows]).reshape(-1, 3, 3)
+    t = np.array([inst.t for _, inst in rows]).reshape(-1, 3)
     C = -np.einsum("nji,nj->ni", R, t)  # camera centre in the model frame: -R^T t
     dist = np.linalg.norm(C, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -161,31 +156,26 @@ def _statistics(samples: list[dict]) -> dict:
     azim = np.degrees(np.arctan2(C[:, 1], C[:, 0])) % 360.0
     inplane_pose = inplane_from_pose(R) if n else np.zeros(0)
     inplane = inplane_pose.copy()
-    visib = np.full(n, np.nan)
+    visib = np.array([inst.visib_fract(np.nan) for _, inst in rows], dtype=float)
     aspect = np.full(n, -1, dtype=np.int64)
     group = np.full(n, -1, dtype=np.int64)
     source = np.zeros(n, dtype=bool)
-    for i, (s, g, _) in enumerate(rows):
-        info = s["gt_info"]
-        if info is not None and g < len(info) and isinstance(info[g], dict):
-            v = info[g].get("visib_fract")
-            if isinstance(v, (int, float)) and not isinstance(v, bool):
-                visib[i] = float(v)
-        labels = s["labels"]
+    for i, (s, inst) in enumerate(rows):
+        labels = s.labels
         if isinstance(labels, dict):
             view = labels.get("view")
             if (isinstance(view, dict) and isinstance(view.get("inplane"), (int, float))
                     and _view_is_instance_view(s, R[i], t[i])):
                 inplane[i] = float(view["inplane"])
                 source[i] = True
-            lab = instance_labels(labels, g)
+            lab = instance_labels(labels, inst.gt_id)
             aspect[i] = -1 if lab["aspect_id"] is None else lab["aspect_id"]
             group[i] = -1 if lab["pose_group"] is None else lab["pose_group"]
     return {
-        "scene_id": np.array([s["scene_id"] for s, _, _ in rows], dtype=np.int64),
-        "im_id": np.array([s["im_id"] for s, _, _ in rows], dtype=np.int64),
-        "gt_idx": np.array([g for _, g, _ in rows], dtype=np.int64),
-        "obj_id": np.array([int(gt["obj_id"]) for _, _, gt in rows], dtype=np.int64),
+        "scene_id": np.array([s.scene_id for s, _ in rows], dtype=np.int64),
+        "im_id": np.array([s.im_id for s, _ in rows], dtype=np.int64),
+        "gt_idx": np.array([inst.gt_id for _, inst in rows], dtype=np.int64),
+        "obj_id": np.array([inst.obj_id for _, inst in rows], dtype=np.int64),
         "camera_center": C, "distance": dist, "elevation": elev, "azimuth": azim,
         "inplane": inplane, "inplane_pose": inplane_pose, "inplane_from_sidecar": source,
         "visib_fract": visib, "aspect_id": aspect, "pose_group": group,
@@ -206,7 +196,7 @@ def pose_statistics(dataset_dir, split: str = DEFAULT_SPLIT) -> dict:
 
     Example: ``st = pose_statistics("out/lm"); np.histogram(st["elevation"], bins=18, range=(0, 90))``.
     """
-    return _statistics(list_samples(dataset_dir, split))
+    return _statistics(read_split(dataset_dir, split))
 
 
 # -------------------------------------------------------------------------------------- drawing
@@ -321,41 +311,37 @@ def draw_instance(img, scale: float, gt: dict, K, model_info: dict | None, mask_
     _label(img, text, (int(anchor[0]), int(anchor[1])), color)
 
 
-def _tile(sample: dict, models_info: dict, tile_width: int, keypoint_set: str | None = None) -> np.ndarray:
-    scene, im_id = sample["scene_dir"], sample["im_id"]
-    rgb_file = next((p for p in (bop_io.rgb_path(scene, im_id, e) for e in ("jpg", "png", "jpeg")) if p.is_file()),
-                    None)
-    if rgb_file is None:
-        raise ValueError(f"{bop_io.rgb_path(scene, im_id)}: missing (no .jpg or .png)")
-    rgb = bop_io.load_rgb(rgb_file)
+def _tile(sample: Frame, models_info: dict, tile_width: int, keypoint_set: str | None = None) -> np.ndarray:
+    im_id = sample.im_id
+    rgb = bop_io.load_rgb(sample.rgb_file())
     H, W = rgb.shape[:2]
     scale = tile_width / W
     th = int(round(H * scale))
     interp = cv2.INTER_LINEAR if scale >= 1 else cv2.INTER_AREA
     img = cv2.resize(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), (tile_width, th), interpolation=interp)
-    K = sample["camera"]["cam_K"]
-    for g, gt in enumerate(sample["gt"]):
-        mp = bop_io.mask_visib_path(scene, im_id, g)
+    K = sample.camera["cam_K"]
+    for g, gt in enumerate(sample.gt):
+        mp = sample.mask_visib_path(g)
         mask = bop_io.load_mask(mp) if mp.is_file() else None
-        info = sample["gt_info"][g] if sample["gt_info"] is not None and g < len(sample["gt_info"]) else None
-        labels = instance_labels(sample["labels"], g, keypoint_set) if sample["labels"] is not None else None
+        info = sample.gt_info[g] if sample.gt_info is not None and g < len(sample.gt_info) else None
+        labels = instance_labels(sample.labels, g, keypoint_set) if sample.labels is not None else None
         draw_instance(img, scale, gt, K, models_info.get(int(gt["obj_id"])), mask, info, labels,
                       _PALETTE[g % len(_PALETTE)])
-    cv2.putText(img, f"{sample['scene_id']:06d}/{im_id:06d}", (4, th - 6), _FONT, 0.42, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(img, f"{sample['scene_id']:06d}/{im_id:06d}", (4, th - 6), _FONT, 0.42, (255, 255, 255), 1,
+    cv2.putText(img, f"{sample.scene_id:06d}/{im_id:06d}", (4, th - 6), _FONT, 0.42, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, f"{sample.scene_id:06d}/{im_id:06d}", (4, th - 6), _FONT, 0.42, (255, 255, 255), 1,
                 cv2.LINE_AA)
     return img
 
 
-def contact_sheet(samples: list[dict], models_info: dict, title: str = "", tile_width: int = TILE_WIDTH,
+def contact_sheet(samples: list[Frame], models_info: dict, title: str = "", tile_width: int = TILE_WIDTH,
                   keypoint_set: str | None = None) -> np.ndarray:
-    """A BGR uint8 grid of the ``samples`` (from :func:`synthgen.wds.list_samples`) with GT overlays.
+    """A BGR uint8 grid of the ``samples`` (:class:`synthgen.bop_reader.Frame`, from :func:`~synthgen.bop_reader.read_split`) with GT overlays.
 
     Tiles are ``tile_width`` wide (aspect kept), about square-grid arranged, under a title bar that
     also explains the overlays. ``models_info`` maps obj_id (int) to its ``models_info.json`` entry;
     ``keypoint_set`` picks the sidecar keypoint set to draw (see :func:`instance_labels`).
 
-    Example: ``cv2.imwrite("sheet.png", contact_sheet(list_samples("out/lm")[:9], info, "lm"))``.
+    Example: ``cv2.imwrite("sheet.png", contact_sheet(read_split("out/lm")[:9], info, "lm"))``.
     """
     if not samples:
         raise ValueError("contact_sheet: no images to show")
@@ -473,7 +459,7 @@ def _models_info(dataset_dir: Path) -> dict:
     return {}
 
 
-def _image_size(dataset_dir: Path, samples: list[dict]):
+def _image_size(dataset_dir: Path, samples: list[Frame]):
     p = bop_io.camera_path(dataset_dir)
     if p.is_file():
         try:
@@ -481,13 +467,10 @@ def _image_size(dataset_dir: Path, samples: list[dict]):
             return int(cam["width"]), int(cam["height"])
         except (OSError, ValueError, KeyError, TypeError):
             pass
-    s = samples[0]
-    for ext in ("jpg", "png"):
-        f = bop_io.rgb_path(s["scene_dir"], s["im_id"], ext)
-        if f.is_file():
-            h, w = bop_io.load_rgb(f).shape[:2]
-            return w, h
-    return None
+    if samples[0].rgb is None:
+        return None
+    h, w = bop_io.load_rgb(samples[0].rgb).shape[:2]
+    return w, h
 
 
 def _range(a) -> str:
@@ -496,18 +479,18 @@ def _range(a) -> str:
     return f"{a.min():.1f} .. {a.max():.1f} (mean {a.mean():.1f})" if a.size else "n/a"
 
 
-def _keypoint_note(samples: list[dict], keypoint_set: str | None) -> str | None:
+def _keypoint_note(samples: list[Frame], keypoint_set: str | None) -> str | None:
     for s in samples:
-        for g in range(len(s["gt"])):
-            lab = instance_labels(s["labels"], g, keypoint_set)
+        for g in range(len(s.gt)):
+            lab = instance_labels(s.labels, g, keypoint_set)
             if lab["keypoint_sets"]:
                 return f"keypoint sets: {', '.join(lab['keypoint_sets'])} (drawn: {lab['keypoint_set'] or 'none'})"
     return None
 
 
-def _summary_text(dataset_dir: Path, split: str, samples: list[dict], stats: dict, size, shown,
+def _summary_text(dataset_dir: Path, split: str, samples: list[Frame], stats: dict, size, shown,
                   keypoint_note: str | None = None) -> str:
-    scenes = sorted({s["scene_id"] for s in samples})
+    scenes = sorted({s.scene_id for s in samples})
     ids, counts = np.unique(stats["obj_id"], return_counts=True)
     lines = [
         f"dataset: {dataset_dir.resolve()}",
@@ -557,7 +540,7 @@ def inspect_dataset(dataset_dir, out_dir=None, n_images: int = 16, seed: int = 0
         raise ValueError(f"{dataset_dir}: no such dataset folder")
     if isinstance(n_images, bool) or not isinstance(n_images, (int, np.integer)) or n_images < 1:
         raise ValueError(f"n_images must be a positive integer, got {n_images!r}")
-    samples = list_samples(dataset_dir, split)
+    samples = read_split(dataset_dir, split)
     if not samples:
         raise ValueError(f"{dataset_dir / split}: holds no annotated images")
     out_dir = Path(out_dir) if out_dir is not None else dataset_dir / "inspect"
@@ -576,7 +559,7 @@ def inspect_dataset(dataset_dir, out_dir=None, n_images: int = 16, seed: int = 0
     if not cv2.imwrite(str(sheet_path), sheet):
         raise ValueError(f"{sheet_path}: could not write")
     dist_path = distributions_figure(stats, out_dir / "distributions.png")
-    text = _summary_text(dataset_dir, split, samples, stats, size, [(s["scene_id"], s["im_id"]) for s in shown],
+    text = _summary_text(dataset_dir, split, samples, stats, size, [(s.scene_id, s.im_id) for s in shown],
                          _keypoint_note(shown, keypoint_set))
     summary_path = out_dir / "summary.txt"
     summary_path.write_text(text)
@@ -584,8 +567,8 @@ def inspect_dataset(dataset_dir, out_dir=None, n_images: int = 16, seed: int = 0
     return {"contact_sheet": sheet_path, "distributions": dist_path, "summary": summary_path,
             "summary_text": text, "images": len(samples), "instances": int(len(stats["obj_id"])),
             "objects": {int(i): int(c) for i, c in zip(ids, counts)},
-            "shards": len({s["scene_id"] for s in samples}), "image_size": size,
-            "shown": [(s["scene_id"], s["im_id"]) for s in shown], "seconds": time.perf_counter() - t0}
+            "shards": len({s.scene_id for s in samples}), "image_size": size,
+            "shown": [(s.scene_id, s.im_id) for s in shown], "seconds": time.perf_counter() - t0}
 
 
 # ------------------------------------------------------------------------------------------ CLI

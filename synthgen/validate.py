@@ -38,7 +38,7 @@ import numpy as np
 from .bop_io import (
     camera_path,
     depth_path,
-    load_json,
+    image_folder,
     mask_path,
     mask_visib_path,
     model_path,
@@ -48,6 +48,7 @@ from .bop_io import (
     scene_gt_info_path,
     scene_gt_path,
 )
+from .bop_reader import BopFileError, load_json_object
 from .cli_args import OneLineParser
 from .geometry import as_rotation
 from .geometry_check import MIN_PIXELS, check_geometry
@@ -103,20 +104,17 @@ class _Report:
         self.problems.append(self.line(path, msg))
 
 
-def _load(rep: _Report, path: Path, what=dict):
-    """Load a JSON file with int keys; report and return None when missing or malformed."""
-    if not path.is_file():
-        rep.add(path, "missing")
-        return None
+#: How validate words each kind of :class:`synthgen.bop_reader.BopFileError` of a JSON object file.
+_LOAD_PROBLEMS = {"missing": "missing", "json": "invalid JSON ({})", "type": "top level is {}, expected dict"}
+
+
+def _load(rep: _Report, path: Path):
+    """Load a JSON object file as written (the reader's raw layer); report and return None when missing or malformed."""
     try:
-        data = load_json(path)
-    except (OSError, ValueError) as e:
-        rep.add(path, f"invalid JSON ({e})")
+        return load_json_object(path)
+    except BopFileError as e:
+        rep.add(path, _LOAD_PROBLEMS[e.kind].format(e.detail))
         return None
-    if not isinstance(data, what):
-        rep.add(path, f"top level is {type(data).__name__}, expected {what.__name__}")
-        return None
-    return data
 
 
 def _int_keys(rep: _Report, path: Path, data: dict) -> dict:
@@ -344,7 +342,7 @@ def _check_image(rep: _Report, shard: Path, im_id: int, gts, infos, size):
 def _check_orphans(rep: _Report, shard: Path, gts_by_im: dict, im_ids: set):
     """Image files whose im_id / gt_id has no annotation."""
     for sub, rx in (("rgb", _IMAGE_RE), ("depth", _IMAGE_RE), ("mask", _MASK_RE), ("mask_visib", _MASK_RE)):
-        d = shard / sub
+        d = image_folder(shard, sub)
         if not d.is_dir():
             continue
         for name in sorted(os.listdir(d)):
@@ -387,11 +385,9 @@ def _validate(root, split: str = "train_pbr", workers: int | None = None):
     with ThreadPoolExecutor(max_workers=workers) as pool:
         for shard in shards:
             stats["shards"] += 1
-            raw = [_load(rep, p) for p in (scene_camera_path(shard), scene_gt_path(shard), scene_gt_info_path(shard))]
-            cams, gts, infos = (
-                None if d is None else _int_keys(rep, p, d)
-                for d, p in zip(raw, (scene_camera_path(shard), scene_gt_path(shard), scene_gt_info_path(shard)))
-            )
+            paths = (scene_camera_path(shard), scene_gt_path(shard), scene_gt_info_path(shard))
+            raw = [_load(rep, p) for p in paths]
+            cams, gts, infos = (None if d is None else _int_keys(rep, p, d) for d, p in zip(raw, paths))
             good_gts, good_infos = _check_scene_json(rep, shard, cams, gts, infos, obj_uses)
             im_ids = set().union(*(set(d) for d in (cams, gts, infos) if d is not None))
             stats["images"] += len(im_ids)

@@ -42,16 +42,15 @@ import numpy as np
 from .bop_io import atomic_path
 from .cli_args import OneLineParser
 from . import bop_io
+from .bop_reader import Frame, read_split
 from .shards import declared_splits
-from .sidecar import read_sidecar
 
-__all__ = ["rle_encode", "rle_decode", "list_samples", "rgb_file", "export_wds", "main"]
+__all__ = ["rle_encode", "rle_decode", "export_wds", "main"]
 
 MARKER_FILE = "synthgen_wds.json"
 KEY_TO_SHARD_FILE = "key_to_shard.json"
 TAR_MTIME = 0
 TAR_MODE = 0o644
-_SCENE_RE = re.compile(r"^\d{6}$")
 _SHARD_RE = re.compile(r"^shard-\d{6}\.tar$")
 
 
@@ -110,108 +109,41 @@ def rle_decode(rle: dict) -> np.ndarray:
 # ------------------------------------------------------------------------------------------ reading
 
 
-def _scene_dirs(dataset_dir: Path, split: str) -> list[Path]:
-    split_dir = Path(dataset_dir) / split
-    if not split_dir.is_dir():
-        raise ValueError(f"{dataset_dir}: no '{split}' split folder (is it a BOP dataset?)")
-    scenes = sorted(p for p in split_dir.iterdir() if p.is_dir() and _SCENE_RE.match(p.name))
-    if not scenes:
-        raise ValueError(f"{split_dir}: holds no scene folders (000000, 000001, ...)")
-    return scenes
-
-
-def _load_scene_json(scene: Path, name: str, required: bool = True) -> dict:
-    path = scene / name
-    if not path.is_file():
-        if required:
-            raise ValueError(f"{path}: missing")
-        return {}
-    try:
-        data = bop_io.load_json(path)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: cannot parse JSON: {exc}") from exc
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object keyed by im_id")
-    return data
-
-
-def rgb_file(scene: Path, im_id: int) -> Path:
-    """The RGB image of ``im_id`` in a scene folder, ``.jpg`` or ``.png``; ``ValueError`` when neither exists.
-
-    Example: ``rgb_file(Path("out/lm/train_pbr/000000"), 0)  # .../rgb/000000.jpg``.
-    """
-    for ext in ("jpg", "png", "jpeg"):
-        p = bop_io.rgb_path(scene, im_id, ext)
-        if p.is_file():
-            return p
-    raise ValueError(f"{bop_io.rgb_path(scene, im_id)}: missing (no .jpg or .png)")
-
-
-def list_samples(dataset_dir, split: str = "train_pbr") -> list[dict]:
-    """All images of a scenewise split, sorted by key, with their annotations (no pixels loaded).
-
-    Each item: ``{"key", "scene_dir", "scene_id", "im_id", "camera", "gt", "gt_info", "labels"}``;
-    ``labels`` is the image's ``synthgen_labels.json`` entry or ``None``. Raises ``ValueError`` (one
-    line) when the split, a scene JSON file or an image's annotations are missing.
-
-    Example: ``[s["key"] for s in list_samples("out/lm")]  # ['000000_000000', ...]``.
-    """
-    samples = []
-    for scene in _scene_dirs(Path(dataset_dir), split):
-        cams = _load_scene_json(scene, "scene_camera.json")
-        gts = _load_scene_json(scene, "scene_gt.json")
-        infos = _load_scene_json(scene, "scene_gt_info.json", required=False)
-        labels = read_sidecar(scene)
-        if infos and set(infos) != set(gts):
-            raise ValueError(f"{scene / 'scene_gt_info.json'}: im_ids differ from scene_gt.json")
-        for k in sorted(gts, key=int):
-            if k not in cams:
-                raise ValueError(f"{scene / 'scene_camera.json'}: no entry for im_id {k}")
-            im_id = int(k)
-            samples.append({
-                "key": f"{int(scene.name):06d}_{im_id:06d}", "scene_dir": scene, "scene_id": int(scene.name),
-                "im_id": im_id, "camera": cams[k], "gt": gts[k], "gt_info": infos.get(k) if infos else None,
-                "labels": labels.get(im_id),
-            })
-    return samples
-
-
 def _json_bytes(value) -> bytes:
     return json.dumps(value, sort_keys=True, allow_nan=False).encode("utf-8")
 
 
-def _masks_json(scene: Path, sub: str, im_id: int, n_gt: int) -> bytes:
-    path_fn = bop_io.mask_path if sub == "mask" else bop_io.mask_visib_path
-    return _json_bytes({str(g): rle_encode(bop_io.load_mask(path_fn(scene, im_id, g))) for g in range(n_gt)})
+def _masks_json(frame: Frame, sub: str) -> bytes:
+    path_fn = frame.mask_path if sub == "mask" else frame.mask_visib_path
+    return _json_bytes({str(g): rle_encode(bop_io.load_mask(path_fn(g))) for g in range(len(frame.gt))})
 
 
-def _sample_members(sample: dict) -> dict[str, bytes]:
-    """``{member suffix: bytes}`` of one sample (rgb and depth copied, masks RLE-encoded)."""
-    scene, im_id, key = sample["scene_dir"], sample["im_id"], sample["key"]
-    n_gt = len(sample["gt"])
-    rgb = rgb_file(scene, im_id)
+def _sample_members(frame: Frame) -> dict[str, bytes]:
+    """``{member name: bytes}`` of one sample (rgb and depth copied, masks RLE-encoded)."""
+    scene, im_id, n_gt = frame.shard_dir, frame.im_id, len(frame.gt)
+    rgb = frame.rgb_file()
     ext = "jpg" if rgb.suffix.lower() in (".jpg", ".jpeg") else "png"
-    members = {f"rgb.{ext}": rgb.read_bytes(), "camera.json": _json_bytes(sample["camera"]),
-               "gt.json": _json_bytes(sample["gt"])}
-    if sample["gt_info"] is not None:
-        if len(sample["gt_info"]) != n_gt:
-            raise ValueError(f"{scene / 'scene_gt_info.json'}: im_id {im_id} has {len(sample['gt_info'])} "
+    members = {f"rgb.{ext}": rgb.read_bytes(), "camera.json": _json_bytes(frame.camera),
+               "gt.json": _json_bytes(frame.gt)}
+    if frame.gt_info is not None:
+        if len(frame.gt_info) != n_gt:
+            raise ValueError(f"{bop_io.scene_gt_info_path(scene)}: im_id {im_id} has {len(frame.gt_info)} "
                              f"entries, scene_gt.json {n_gt}")
-        members["gt_info.json"] = _json_bytes(sample["gt_info"])
-    depth = bop_io.depth_path(scene, im_id)
+        members["gt_info.json"] = _json_bytes(frame.gt_info)
+    depth = frame.depth_path()
     if depth.is_file():
         members["depth.png"] = depth.read_bytes()
-    elif (scene / "depth").is_dir():
+    elif bop_io.image_folder(scene, "depth").is_dir():
         raise ValueError(f"{depth}: missing")
     for sub in ("mask", "mask_visib"):
-        if (scene / sub).is_dir():
+        if bop_io.image_folder(scene, sub).is_dir():
             try:
-                members[f"{sub}.json"] = _masks_json(scene, sub, im_id, n_gt)
+                members[f"{sub}.json"] = _masks_json(frame, sub)
             except FileNotFoundError as exc:
                 raise ValueError(str(exc)) from exc
-    if sample["labels"] is not None:
-        members["synthgen.json"] = _json_bytes(sample["labels"])
-    return {f"{key}.{name}": data for name, data in members.items()}
+    if frame.labels is not None:
+        members["synthgen.json"] = _json_bytes(frame.labels)
+    return {f"{frame.key}.{name}": data for name, data in members.items()}
 
 
 # ------------------------------------------------------------------------------------------ writing
@@ -241,7 +173,7 @@ def _ordered_map(pool: ThreadPoolExecutor, fn, items: list, window: int):
         yield result
 
 
-def _write_shard(path: Path, samples: list[dict], pool: ThreadPoolExecutor, window: int) -> None:
+def _write_shard(path: Path, samples: list[Frame], pool: ThreadPoolExecutor, window: int) -> None:
     """Stream ``samples`` (sorted by key) into a deterministic USTAR tar at ``path`` (temp + rename).
 
     Keys have a fixed width, so sorting each sample's members and writing samples in key order gives
@@ -324,7 +256,7 @@ def export_wds(dataset_dir, out_dir, split: str = "train_pbr", max_samples_per_s
     split_dir = (dataset_dir / split).resolve()
     if out_dir.resolve() == split_dir or split_dir in out_dir.resolve().parents:
         raise ValueError(f"{out_dir}: must not lie inside the split folder it exports")
-    samples = list_samples(dataset_dir, split)
+    samples = read_split(dataset_dir, split)
     _claim_out_dir(out_dir, _identity(dataset_dir, split))
     bop_io.remove_atomic_temporaries(out_dir)  # left by an interrupted export
 
@@ -337,7 +269,7 @@ def export_wds(dataset_dir, out_dir, split: str = "train_pbr", max_samples_per_s
             path = out_dir / f"shard-{shard_idx:06d}.tar"
             _write_shard(path, chunk, pool, window=4 * workers)
             shard_paths.append(path)
-            key_to_shard.update({s["key"]: shard_idx for s in chunk})
+            key_to_shard.update({s.key: shard_idx for s in chunk})
     keep = {p.name for p in shard_paths}
     for p in out_dir.iterdir():
         if _SHARD_RE.match(p.name) and p.name not in keep:

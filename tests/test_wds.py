@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from synthgen import bop_io
-from synthgen.wds import export_wds, list_samples, main, rle_decode, rle_encode
+from synthgen.bop_reader import read_split
+from synthgen.wds import export_wds, main, rle_decode, rle_encode
 
 MEMBERS = {"rgb.jpg", "depth.png", "camera.json", "gt.json", "gt_info.json", "mask.json", "mask_visib.json",
            "synthgen.json"}
@@ -135,11 +136,11 @@ def _tar_members(path: Path) -> dict[str, bytes]:
 
 def _check_export(ds: Path, out: Path, per_shard: int) -> None:
     """Everything in ``out`` agrees with the scenewise files of ``ds``."""
-    samples = list_samples(ds)
+    samples = read_split(ds)
     shards = sorted(out.glob("shard-*.tar"))
     assert len(shards) == -(-len(samples) // per_shard)
     key_to_shard = json.loads((out / "key_to_shard.json").read_text())
-    assert sorted(key_to_shard) == [s["key"] for s in samples]
+    assert sorted(key_to_shard) == [s.key for s in samples]
     seen = {}
     for shard in shards:
         idx = int(shard.stem.split("-")[1])
@@ -151,7 +152,7 @@ def _check_export(ds: Path, out: Path, per_shard: int) -> None:
             assert key_to_shard[name.split(".", 1)[0]] == idx
     assert sorted(seen) == sorted(key_to_shard)
     for s in samples:
-        sample, sd, im = seen[s["key"]], s["scene_dir"], s["im_id"]
+        sample, sd, im = seen[s.key], s.shard_dir, s.im_id
         rgb_ext = "png" if bop_io.rgb_path(sd, im, "png").is_file() else "jpg"
         assert set(sample) == (MEMBERS - {"rgb.jpg"}) | {f"rgb.{rgb_ext}"}
         assert sample[f"rgb.{rgb_ext}"] == bop_io.rgb_path(sd, im, rgb_ext).read_bytes()
@@ -162,7 +163,7 @@ def _check_export(ds: Path, out: Path, per_shard: int) -> None:
         assert json.loads(sample["synthgen.json"]) == bop_io.load_json(sd / "synthgen_labels.json")[str(im)]
         for sub, path_fn in (("mask", bop_io.mask_path), ("mask_visib", bop_io.mask_visib_path)):
             rles = json.loads(sample[f"{sub}.json"])
-            assert sorted(rles, key=int) == [str(g) for g in range(len(s["gt"]))]
+            assert sorted(rles, key=int) == [str(g) for g in range(len(s.gt))]
             for g, rle in rles.items():
                 assert np.array_equal(rle_decode(rle), bop_io.load_mask(path_fn(sd, im, int(g))))
 
