@@ -327,11 +327,13 @@ def test_split_shards(tmp_path):
 
 
 def _fake_grouped_dataset(root: Path, n_frames=10, per_shard=4, group_size=3) -> Path:
-    """Only the files split_frames reads: scene_gt.json and the sidecar's pose groups (synthgen numbering)."""
+    """Only the files split_frames reads (with bop_reader.read_shard): scene_camera.json, scene_gt.json and
+    the sidecar's pose groups (synthgen numbering)."""
     for index in range(n_frames):
         shard = root / "train_pbr" / f"{index // per_shard:06d}"
         shard.mkdir(parents=True, exist_ok=True)
-        for name, entry in (("scene_gt.json", [{"obj_id": 1}]),
+        for name, entry in (("scene_camera.json", {"cam_K": [1, 0, 0, 0, 1, 0, 0, 0, 1]}),
+                            ("scene_gt.json", [{"obj_id": 1}]),
                             ("synthgen_labels.json", {"pose_group": {"id": index // group_size,
                                                                      "member": index % group_size,
                                                                      "size": group_size}})):

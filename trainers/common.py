@@ -29,7 +29,8 @@ from tqdm.auto import tqdm
 from synthgen import bop_io
 from synthgen.bop_io import atomic_path, json_safe, shard_ids, split_root
 from synthgen.schema_help import config_error_message, config_keys, did_you_mean, key_rows, key_table
-from synthgen.sidecar import pose_group, read_sidecar
+from synthgen.bop_reader import read_shard
+from synthgen.sidecar import pose_group
 
 from .configs import shipped_config, shipped_configs
 
@@ -467,10 +468,9 @@ def split_frames(root, holdout: int = 1, split: str = "train_pbr") -> tuple[dict
     root, split = split_root(root, split)
     frames, groups = {}, {}
     for sid in train_ids + held_ids:
-        shard = bop_io.shard_dir(root, split, sid)
-        frames[sid] = sorted(bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True))
-        groups[sid] = {im: group["id"] for im, entry in read_sidecar(shard).items()
-                       if (group := pose_group(entry)) is not None}
+        shard = read_shard(bop_io.shard_dir(root, split, sid))
+        frames[sid] = [f.im_id for f in shard]
+        groups[sid] = {f.im_id: group["id"] for f in shard if (group := pose_group(f.labels)) is not None}
     held_groups = {g for sid in held_ids for g in groups[sid].values()}
     train, held = {}, {}
     for sid in train_ids + held_ids:

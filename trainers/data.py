@@ -1,10 +1,11 @@
 """PyTorch dataset over synthgen/BOP shards: object crops, poses, keypoints, pose groups and augmentation.
 
-:class:`BopShards` reads one or several scenewise BOP datasets (``DIR/train_pbr/{shard:06d}``, see
-``shared/BOP_FORMAT.md``) and yields **one item per annotation**: the image cropped around the
-instance (or the whole image) resized to ``image_size``, its visible mask, the intrinsics of that
-crop, the GT pose, and the keypoints of one of synthgen's sets (``labels/obj_XXXXXX/keypoints.json``)
-projected into the crop. Per-annotation aspect ids, keypoint visibility and pose groups come from
+:class:`BopShards` reads one or several scenewise BOP datasets (``DIR/train_pbr/{shard:06d}``, read with
+:func:`synthgen.bop_reader.read_shard`; the format is bop_toolkit's
+https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md) and yields **one item
+per annotation**: the image cropped around the instance (or the whole image) resized to
+``image_size``, its visible mask, the intrinsics of that crop, the GT pose, and the keypoints of one
+of synthgen's sets (``labels/obj_XXXXXX/keypoints.json``) projected into the crop. Per-annotation aspect ids, keypoint visibility and pose groups come from
 synthgen's sidecar ``synthgen_labels.json`` when present.
 
 Crop geometry (OpenCV pixel convention: integer coordinates are pixel centres). The crop is the
@@ -44,9 +45,10 @@ from torch.utils.data import DataLoader, Dataset
 from synthgen import bop_io
 from synthgen.bop_io import shard_ids, split_root
 from synthgen.backgrounds import PhotoBackgrounds, paste_object, procedural_background
+from synthgen.bop_reader import Frame, read_shard
 from synthgen.keypoints import load_keypoints
 from synthgen.shards import sidecar_path
-from synthgen.sidecar import instance_aspect, instances_by_gt_id, keypoint_sets, pose_group, read_sidecar
+from synthgen.sidecar import instance_aspect, keypoint_sets, pose_group
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -299,15 +301,6 @@ def _warp_rgba(rgba: np.ndarray, A: np.ndarray, out_size) -> np.ndarray:
 # ------------------------------------------------------------------------------------------ dataset
 
 
-def _files_by_id(folder: Path, suffixes) -> dict[int, Path]:
-    out = {}
-    if folder.is_dir():
-        for p in folder.iterdir():
-            if p.suffix.lower() in suffixes and p.stem.isdigit():
-                out.setdefault(int(p.stem), p)
-    return out
-
-
 class BopShards(Dataset):
     """One item per annotation of one or several BOP datasets (see the module docstring for the geometry).
 
@@ -454,67 +447,59 @@ class BopShards(Dataset):
         return np.asarray(pts, np.float32).reshape(-1, 3)
 
     def _index_shard(self, ri: int, sid: int, group_ids: dict, keep=None) -> None:
-        root = self.roots[ri]
-        shard = bop_io.shard_dir(root, self.splits[ri], sid)
-        scene_gt = bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True)
-        gt_info = bop_io.load_json(bop_io.scene_gt_info_path(shard), keys_to_int=True)
-        cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
-        labels_path = sidecar_path(shard)
-        labels = read_sidecar(shard)
-        rgb_files = _files_by_id(shard / "rgb", (".jpg", ".jpeg", ".png"))
-        rgba_files = _files_by_id(shard / "rgba", (".png",))
-        for im_id in sorted(scene_gt):
-            if keep is not None and im_id not in keep:
+        shard = bop_io.shard_dir(self.roots[ri], self.splits[ri], sid)
+        for frame in read_shard(shard, require_gt_info=True):
+            if keep is not None and frame.im_id not in keep:
                 continue
-            if im_id not in rgb_files:
-                raise FileNotFoundError(f"BopShards: no rgb image for im_id {im_id} in {shard / 'rgb'}")
-            K = np.asarray(cams[im_id]["cam_K"], np.float64).reshape(3, 3)
-            entry = labels.get(im_id)
-            instances = instances_by_gt_id(entry)
-            group = pose_group(entry)
-            if group is not None:
-                gkey = (ri, int(group["id"]))
-                gid = group_ids.setdefault(gkey, len(group_ids))
-                member, gsize = int(group.get("member", 0)), int(group.get("size", 1))
-            else:
-                gid, member, gsize = -1, 0, 1
-            infos = gt_info.get(im_id, [])
-            for gt_id, gt in enumerate(scene_gt[im_id]):
-                obj_id = int(gt["obj_id"])
-                if self.obj_ids is not None and obj_id not in self.obj_ids:
-                    continue
-                info = infos[gt_id] if gt_id < len(infos) else {}
-                visib = float(info.get("visib_fract", 1.0))
-                if visib < self.min_visib_fract:
-                    continue
-                bbox = [float(v) for v in info.get("bbox_obj", [-1, -1, -1, -1])]
-                if self.crop == "bbox" and (bbox[2] <= 0 or bbox[3] <= 0):
-                    continue
-                inst = instances.get(gt_id)
-                aspect = instance_aspect(inst)
-                kp3d = self._keypoints_3d(ri, obj_id, aspect)
-                n = len(kp3d)
-                kp_lab = keypoint_sets(inst).get(self.keypoint_set) if self.keypoint_set else None
-                if kp_lab:
-                    uv = np.asarray(kp_lab["uv"], np.float64).reshape(-1, 2)
-                    vis = np.asarray(kp_lab["visible"], bool).reshape(-1)
-                    if len(uv) != n or len(vis) != n:
-                        raise ValueError(f"BopShards: {labels_path} im {im_id} gt {gt_id}: {len(uv)} sidecar "
-                                         f"{self.keypoint_set} keypoints but {n} in labels/obj_{obj_id:06d}")
-                else:
-                    uv, vis = None, np.zeros(n, bool)
-                self.records.append({
-                    "root": str(root), "root_index": ri, "scene_id": sid, "im_id": int(im_id), "gt_id": gt_id,
-                    "obj_id": obj_id, "visib_fract": visib, "bbox_obj": bbox,
-                    "bbox_visib": [float(v) for v in info.get("bbox_visib", bbox)],
-                    "K": K, "R": np.asarray(gt["cam_R_m2c"], np.float64).reshape(3, 3),
-                    "t": np.asarray(gt["cam_t_m2c"], np.float64).reshape(3),
-                    "aspect": aspect, "pose_group": gid, "pose_group_raw": int(group["id"]) if gid >= 0 else -1,
-                    "group_member": member, "group_size": gsize,
-                    "keypoints_uv": uv, "keypoints_visible": vis,
-                    "rgb": str(rgb_files[im_id]), "mask_visib": str(bop_io.mask_visib_path(shard, im_id, gt_id)),
-                    "rgba": str(rgba_files[im_id]) if im_id in rgba_files else None,
-                })
+            if frame.rgb is None:
+                raise FileNotFoundError(f"BopShards: no rgb image for im_id {frame.im_id} in "
+                                        f"{bop_io.image_folder(shard, 'rgb')}")
+            self._index_frame(ri, frame, group_ids)
+
+    def _index_frame(self, ri: int, frame: Frame, group_ids: dict) -> None:
+        group = pose_group(frame.labels)
+        if group is not None:
+            gid = group_ids.setdefault((ri, int(group["id"])), len(group_ids))
+            member, gsize = int(group.get("member", 0)), int(group.get("size", 1))
+        else:
+            gid, member, gsize = -1, 0, 1
+        K = frame.K
+        for inst in frame.instances():
+            if self.obj_ids is not None and inst.obj_id not in self.obj_ids:
+                continue
+            info = inst.info or {}
+            visib = inst.visib_fract()
+            if visib < self.min_visib_fract:
+                continue
+            bbox = [float(v) for v in info.get("bbox_obj", [-1, -1, -1, -1])]
+            if self.crop == "bbox" and (bbox[2] <= 0 or bbox[3] <= 0):
+                continue
+            aspect = instance_aspect(inst.labels)
+            uv, vis = self._sidecar_keypoints(ri, frame, inst, aspect)
+            self.records.append({
+                "root": str(self.roots[ri]), "root_index": ri, "scene_id": frame.scene_id, "im_id": frame.im_id,
+                "gt_id": inst.gt_id, "obj_id": inst.obj_id, "visib_fract": visib, "bbox_obj": bbox,
+                "bbox_visib": [float(v) for v in info.get("bbox_visib", bbox)],
+                "K": K, "R": inst.R, "t": inst.t,
+                "aspect": aspect, "pose_group": gid, "pose_group_raw": int(group["id"]) if gid >= 0 else -1,
+                "group_member": member, "group_size": gsize,
+                "keypoints_uv": uv, "keypoints_visible": vis,
+                "rgb": str(frame.rgb), "mask_visib": str(frame.mask_visib_path(inst.gt_id)),
+                "rgba": str(frame.rgba) if frame.rgba is not None else None,
+            })
+
+    def _sidecar_keypoints(self, ri: int, frame: Frame, inst, aspect: int):
+        """``(uv (N, 2) or None, visible (N,))`` of the instance's sidecar keypoints of ``keypoint_set``."""
+        n = len(self._keypoints_3d(ri, inst.obj_id, aspect))
+        kp_lab = keypoint_sets(inst.labels).get(self.keypoint_set) if self.keypoint_set else None
+        if not kp_lab:
+            return None, np.zeros(n, bool)
+        uv = np.asarray(kp_lab["uv"], np.float64).reshape(-1, 2)
+        vis = np.asarray(kp_lab["visible"], bool).reshape(-1)
+        if len(uv) != n or len(vis) != n:
+            raise ValueError(f"BopShards: {sidecar_path(frame.shard_dir)} im {frame.im_id} gt {inst.gt_id}: "
+                             f"{len(uv)} sidecar {self.keypoint_set} keypoints but {n} in labels/obj_{inst.obj_id:06d}")
+        return uv, vis
 
     # ------------------------------------------------------------------------------------ queries
 

@@ -49,7 +49,8 @@ import torch
 
 from synthgen import bop_io
 from synthgen.bop_io import split_root
-from synthgen.sidecar import instance_aspect, instances_by_gt_id, read_sidecar
+from synthgen.bop_reader import Frame, load_targets, read_shard
+from synthgen.sidecar import instance_aspect
 
 from .data import IMAGENET_MEAN, IMAGENET_STD, crop_affine, warp_image
 
@@ -181,14 +182,44 @@ def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray],
 # ------------------------------------------------------------------------------------------ BOP splits
 
 
-def _load_targets(path) -> dict:
-    """``{(scene_id, im_id): {obj_id: inst_count}}`` from a BOP targets file."""
+def _targets_by_image(path) -> dict:
+    """``{(scene_id, im_id): {obj_id: inst_count}}`` from a BOP targets file (:func:`synthgen.bop_reader.load_targets`)."""
     out: dict = {}
-    for e in bop_io.load_json(path):
-        key = (int(e["scene_id"]), int(e["im_id"]))
-        objs = out.setdefault(key, {})
-        objs[int(e["obj_id"])] = objs.get(int(e["obj_id"]), 0) + int(e.get("inst_count", 1))
+    for (sid, im_id, obj_id), n in load_targets(path).items():
+        out.setdefault((sid, im_id), {})[obj_id] = n
     return out
+
+
+def _selected_scenes(folder: Path, frames, wanted) -> tuple[list[int], dict | None]:
+    """The scene ids of ``folder`` that ``frames`` and the targets keep, and ``frames`` as ``{scene: set or None}``."""
+    scenes = bop_io.shard_ids(folder)
+    if frames is not None:
+        frames = ({int(s): {int(i) for i in ims} for s, ims in frames.items()} if isinstance(frames, Mapping)
+                  else {int(s): None for s in frames})
+        missing = sorted(set(frames) - set(scenes))
+        if missing:
+            raise FileNotFoundError(f"scene(s) {missing} not found in {folder}")
+        scenes = [s for s in scenes if s in frames]
+    if wanted is not None:
+        scenes = [s for s in scenes if any(k[0] == s for k in wanted)]
+    return scenes, frames
+
+
+def _gt_instances(frame: Frame, keep_objs) -> list[dict]:
+    """The frame's GT instances as :func:`bop_images` gives them (``keep_objs`` only, when not None)."""
+    return [{"gt_id": g.gt_id, "obj_id": g.obj_id, "visib_fract": g.visib_fract(), "R": g.R, "t": g.t,
+             "aspect": instance_aspect(g.labels)}
+            for g in frame.instances() if keep_objs is None or g.obj_id in keep_objs]
+
+
+def _gt_targets(gts: list[dict], min_visib_fract: float) -> dict:
+    """``{obj_id: n}`` of the GT instances visible enough to be targets (see :func:`bop_images`)."""
+    tg: dict = {}
+    for g in gts:
+        v = g["visib_fract"]
+        if (v >= min_visib_fract if min_visib_fract > 0 else v > 0):
+            tg[g["obj_id"]] = tg.get(g["obj_id"], 0) + 1
+    return tg
 
 
 def bop_images(root, split: str = "test", targets=None, frames=None, obj_ids=None,
@@ -202,6 +233,7 @@ def bop_images(root, split: str = "test", targets=None, frames=None, obj_ids=Non
     ``min_visib_fract`` (or >= it when that is > 0). ``frames`` ``{scene_id: [im_id, ...]}`` keeps
     only those frames (a list of scene ids: those scenes whole); ``obj_ids`` only those objects (the network's). No synthgen file is read,
     except the aspect of each GT instance from ``synthgen_labels.json`` when a shard has one.
+    The split is read with :func:`synthgen.bop_reader.read_shard`; images without an RGB file are skipped.
 
     Returns ``[{"scene_id", "im_id", "rgb" (path), "K" (3, 3), "targets" {obj_id: n}, "gt": [{"gt_id",
     "obj_id", "R", "t", "visib_fract", "aspect"}]}]`` sorted by scene and image.
@@ -212,58 +244,26 @@ def bop_images(root, split: str = "test", targets=None, frames=None, obj_ids=Non
     folder = Path(root) / split
     if not folder.is_dir():
         raise FileNotFoundError(f"no split folder {folder}")
-    wanted = _load_targets(targets) if targets else None
+    wanted = _targets_by_image(targets) if targets else None
     keep_objs = None if obj_ids is None else {int(o) for o in obj_ids}
-    scenes = sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
-    if frames is not None:
-        frames = ({int(s): {int(i) for i in ims} for s, ims in frames.items()} if isinstance(frames, Mapping)
-                  else {int(s): None for s in frames})
-        missing = sorted(set(frames) - set(scenes))
-        if missing:
-            raise FileNotFoundError(f"scene(s) {missing} not found in {folder}")
-        scenes = [s for s in scenes if s in frames]
-    if wanted is not None:
-        scenes = [s for s in scenes if any(k[0] == s for k in wanted)]
+    scenes, frames = _selected_scenes(folder, frames, wanted)
     out = []
     for sid in scenes:
         shard = bop_io.shard_dir(root, split, sid)
-        cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
-        gt_path, info_path = bop_io.scene_gt_path(shard), bop_io.scene_gt_info_path(shard)
-        scene_gt = bop_io.load_json(gt_path, keys_to_int=True) if gt_path.is_file() else {}
-        gt_info = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
-        labels = read_sidecar(shard)
-        rgb_files = {int(p.stem): p for p in (shard / "rgb").iterdir()
-                     if p.stem.isdigit() and p.suffix.lower() in (".png", ".jpg", ".jpeg")} if (shard / "rgb").is_dir() else {}
-        im_ids = sorted(set(cams) & set(rgb_files))
-        if frames is not None and frames[sid] is not None:
-            im_ids = [i for i in im_ids if i in frames[sid]]
-        for im_id in im_ids:
-            aspects = {gt_id: instance_aspect(inst) for gt_id, inst in instances_by_gt_id(labels.get(im_id)).items()}
-            gts = []
-            for gt_id, g in enumerate(scene_gt.get(im_id, [])):
-                infos = gt_info.get(im_id, [])
-                visib = float(infos[gt_id].get("visib_fract", 1.0)) if gt_id < len(infos) else 1.0
-                gts.append({"gt_id": gt_id, "obj_id": int(g["obj_id"]), "visib_fract": visib,
-                            "R": np.asarray(g["cam_R_m2c"], np.float64).reshape(3, 3),
-                            "t": np.asarray(g["cam_t_m2c"], np.float64).reshape(3), "aspect": aspects.get(gt_id, -1)})
-            if keep_objs is not None:
-                gts = [g for g in gts if g["obj_id"] in keep_objs]
-            if wanted is not None:
-                if (sid, im_id) not in wanted:
-                    continue
-                tg = {o: n for o, n in wanted[(sid, im_id)].items() if keep_objs is None or o in keep_objs}
-            else:
-                if gt_path.is_file() is False:
-                    raise FileNotFoundError(f"{gt_path} missing: without GT give the targets file (eval.targets=PATH)")
-                tg = {}
-                for g in gts:
-                    v = g["visib_fract"]
-                    if (v >= min_visib_fract if min_visib_fract > 0 else v > 0):
-                        tg[g["obj_id"]] = tg.get(g["obj_id"], 0) + 1
-            if not tg:
+        for frame in read_shard(shard, require_gt=False):
+            if frame.rgb is None or (frames is not None and frames[sid] is not None and frame.im_id not in frames[sid]):
                 continue
-            out.append({"scene_id": sid, "im_id": im_id, "rgb": str(rgb_files[im_id]),
-                        "K": np.asarray(cams[im_id]["cam_K"], np.float64).reshape(3, 3), "targets": tg, "gt": gts})
+            gts = _gt_instances(frame, keep_objs)
+            if wanted is not None:
+                tg = {o: n for o, n in wanted.get((sid, frame.im_id), {}).items() if keep_objs is None or o in keep_objs}
+            elif not bop_io.scene_gt_path(shard).is_file():
+                raise FileNotFoundError(f"{bop_io.scene_gt_path(shard)} missing: without GT give the targets file "
+                                        "(eval.targets=PATH)")
+            else:
+                tg = _gt_targets(gts, min_visib_fract)
+            if tg:
+                out.append({"scene_id": sid, "im_id": frame.im_id, "rgb": str(frame.rgb), "K": frame.K,
+                            "targets": tg, "gt": gts})
     if not out:
         raise ValueError(f"no images with targets in {folder} (targets {targets}, obj_ids {obj_ids})")
     return out
