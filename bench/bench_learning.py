@@ -41,7 +41,8 @@ sys.path.insert(0, str(ROOT))
 
 from synthgen import bop_io  # noqa: E402
 from synthgen.bop19 import evaluate_bop19  # noqa: E402
-from synthgen.metrics import evaluate_poses, mean_pose, symmetry_transformations, write_bop_results_csv  # noqa: E402
+from synthgen.bop_reader import read_shard  # noqa: E402
+from synthgen.metrics import evaluate_poses, mean_pose, metric_model, metric_points, write_bop_results_csv  # noqa: E402
 from synthgen.models import load_models  # noqa: E402
 
 DATASET = ["recipe=linemod", "num_images=1200", "frames_per_shard=200", "objects.obj_ids=[3]",
@@ -97,28 +98,16 @@ def render(data: Path, log_path: Path) -> None:
 
 def gt_records(data: Path, shards: list[int]) -> list[dict]:
     """GT instances of ``shards``: ``[{scene_id, im_id, obj_id, R_gt, t_gt, K}]``."""
-    out = []
-    for sid in shards:
-        shard = bop_io.shard_dir(data, "train_pbr", sid)
-        gts = bop_io.load_json(bop_io.scene_gt_path(shard), keys_to_int=True)
-        cams = bop_io.load_json(bop_io.scene_camera_path(shard), keys_to_int=True)
-        for im_id, insts in sorted(gts.items()):
-            for g in insts:
-                out.append({"scene_id": sid, "im_id": im_id, "obj_id": int(g["obj_id"]),
-                            "R_gt": np.asarray(g["cam_R_m2c"], float).reshape(3, 3),
-                            "t_gt": np.asarray(g["cam_t_m2c"], float), "K": np.asarray(cams[im_id]["cam_K"]).reshape(3, 3)})
-    return out
+    frames = [f for sid in shards for f in read_shard(bop_io.shard_dir(data, "train_pbr", sid))]
+    return [{"scene_id": f.scene_id, "im_id": f.im_id, "obj_id": g.obj_id, "R_gt": g.R, "t_gt": g.t, "K": f.K}
+            for f in frames for g in f.instances()]
 
 
 def metric_models(data: Path) -> dict:
-    """``evaluate_poses`` models of the dataset's objects (1000 vertices, symmetries from models_info)."""
-    out = {}
-    for m in load_models(data / "models"):
-        pick = np.linspace(0, len(m.vertices) - 1, min(1000, len(m.vertices))).astype(int)
-        syms = symmetry_transformations(m.info)
-        out[m.obj_id] = {"pts": m.vertices[pick], "diameter": float(m.info["diameter"]), "syms": syms,
-                         "symmetric": len(syms) > 1}
-    return out
+    """``evaluate_poses`` models of the dataset's objects: the trainers' 1000 metric points (the same
+    :func:`synthgen.metrics.metric_points` their checkpoints store) and models_info's symmetries."""
+    return {m.obj_id: metric_model(metric_points(m.vertices, m.faces, 1000, seed=m.obj_id), m.info)
+            for m in load_models(data / "models")}
 
 
 def constant_baseline(data: Path, out: Path) -> dict:

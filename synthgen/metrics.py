@@ -257,6 +257,48 @@ def symmetry_transformations(model_info: dict, max_sym_disc_step: float = 0.01) 
     return out
 
 
+def metric_points(vertices, faces, n: int = 1000, seed: int = 0) -> np.ndarray:
+    """(n, 3) float32 model points (mm) for the metrics: a fixed random subset of ``vertices``.
+
+    A mesh with fewer than ``n`` vertices keeps them all and is completed with area-weighted surface
+    samples of ``faces`` (vertices drawn again without faces). Deterministic for a ``seed`` (the
+    trainers use the obj_id).
+
+    Example: ``pts = metric_points(model.vertices, model.faces, 1000, seed=model.obj_id)``.
+    """
+    V = np.asarray(vertices, np.float64)
+    n = int(n)
+    rng = np.random.default_rng(seed)
+    if len(V) >= n:
+        return V[np.sort(rng.choice(len(V), n, replace=False))].astype(np.float32)
+    F = np.asarray(faces, np.int64).reshape(-1, 3)
+    tri = V[F]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    k = n - len(V)
+    if len(F) and area.sum() > 0:
+        f = rng.choice(len(F), k, p=area / area.sum())
+        r1, r2 = np.sqrt(rng.random(k)), rng.random(k)
+        w = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
+        extra = np.einsum("kj,kjd->kd", w, tri[f])
+    else:
+        extra = V[rng.integers(0, len(V), k)]
+    return np.concatenate([V, extra]).astype(np.float32)
+
+
+def metric_model(points, model_info: dict) -> dict:
+    """An :func:`evaluate_poses` model ``{"pts", "diameter", "symmetric", "syms"}`` from model points and a
+    ``models_info`` entry (``diameter`` and optional ``symmetries_discrete`` / ``symmetries_continuous``).
+
+    ``symmetric`` (ADD-S instead of ADD) when the entry lists any symmetry; ``syms`` from
+    :func:`symmetry_transformations`. ``points`` are kept as given (array-like, (N, 3) mm).
+
+    Example: ``models = {m.obj_id: metric_model(metric_points(m.vertices, m.faces, seed=m.obj_id), m.info)}``.
+    """
+    return {"pts": np.asarray(points), "diameter": float(model_info["diameter"]),
+            "symmetric": bool(model_info.get("symmetries_discrete") or model_info.get("symmetries_continuous")),
+            "syms": symmetry_transformations(model_info)}
+
+
 def silhouette_iou(vertices, faces, K, R_est, t_est, R_gt, t_gt, width: int, height: int) -> float:
     """Intersection over union of the object silhouettes rendered with both poses (in the image).
 

@@ -593,42 +593,27 @@ class BopShards(Dataset):
 
         Example: ``models = {o: ds.metric_model(o) for o in (1, 6)}; evaluate_poses(records, models)``.
         """
-        return {"pts": self.model_points(obj_id, n), "diameter": self.diameter(obj_id),
-                "symmetric": self.symmetric(obj_id), "syms": self.symmetries(obj_id)}
+        from synthgen.metrics import metric_model
+
+        obj_id = int(obj_id)
+        return metric_model(self.model_points(obj_id, n), {**self.models_info.get(obj_id, {}),
+                                                           "diameter": self.diameter(obj_id)})
 
     def model_points(self, obj_id: int, n: int = 1000) -> np.ndarray:
-        """(n, 3) float32 model points in mm for metrics (ADD): a fixed random subset of the PLY's vertices.
-
-        Meshes with fewer than ``n`` vertices are completed with area-weighted surface samples.
-        Deterministic per obj_id; cached.
+        """(n, 3) float32 model points in mm for metrics (ADD): :func:`synthgen.metrics.metric_points` of the
+        object's PLY with the obj_id as seed (a fixed random subset of its vertices, completed with
+        area-weighted surface samples on a mesh with fewer). Cached.
 
         Example: ``pts = ds.model_points(1, n=500)``.
         """
         obj_id, n = int(obj_id), int(n)
         key = (obj_id, n)
         if key not in self._points_cache:
+            from synthgen.metrics import metric_points
             from synthgen.models import load_models
 
-            ri = self._root_for(obj_id)
-            model = load_models(self.roots[ri] / "models", obj_ids=[obj_id])[0]
-            V = np.asarray(model.vertices, np.float64)
-            rng = np.random.default_rng(obj_id)
-            if len(V) >= n:
-                pts = V[np.sort(rng.choice(len(V), n, replace=False))]
-            else:
-                F = np.asarray(model.faces, np.int64)
-                tri = V[F]
-                area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-                k = n - len(V)
-                if len(F) and area.sum() > 0:
-                    f = rng.choice(len(F), k, p=area / area.sum())
-                    r1, r2 = np.sqrt(rng.random(k)), rng.random(k)
-                    w = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], axis=1)
-                    extra = np.einsum("kj,kjd->kd", w, tri[f])
-                else:
-                    extra = V[rng.integers(0, len(V), k)]
-                pts = np.concatenate([V, extra])
-            self._points_cache[key] = pts.astype(np.float32)
+            model = load_models(self.roots[self._root_for(obj_id)] / "models", obj_ids=[obj_id])[0]
+            self._points_cache[key] = metric_points(model.vertices, model.faces, n, seed=obj_id)
         return self._points_cache[key].copy()
 
     # -------------------------------------------------------------------------------------- items

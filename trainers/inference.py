@@ -379,16 +379,9 @@ def metric_models(objects: dict) -> dict:
 
     Example: ``models = metric_models(state["objects"])``.
     """
-    from synthgen.metrics import symmetry_transformations
+    from synthgen.metrics import metric_model
 
-    out = {}
-    for o, e in objects.items():
-        info = {"diameter": e["diameter"], "symmetries_discrete": e["symmetries_discrete"],
-                "symmetries_continuous": e["symmetries_continuous"]}
-        out[int(o)] = {"pts": np.asarray(e["points"], np.float64), "diameter": float(e["diameter"]),
-                       "symmetric": bool(e["symmetries_discrete"] or e["symmetries_continuous"]),
-                       "syms": symmetry_transformations(info)}
-    return out
+    return {int(o): metric_model(np.asarray(e["points"], np.float64), e) for o, e in objects.items()}
 
 
 def bop_results_name(method: str, root, split: str, crops: str) -> str:
