@@ -10,7 +10,8 @@ Conventions (the same as bop_toolkit and :mod:`synthgen.geometry`):
 * ``syms`` is a list of ``{"R": (3, 3), "t": (3,)}`` symmetry transformations of the model, the
   identity included (see :func:`symmetry_transformations`).
 
-Metrics (thesis §4.6, Table 4.4, Table 3.5; BOP_FORMAT.md "Evaluation conventions"):
+Metrics (thesis §4.6, Table 4.4, Table 3.5; bop_toolkit's ``pose_error.py``, on datasets in the BOP format:
+https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md):
 
 * :func:`add` - ADD, mean distance between corresponding model points; correct if
   ``< 0.1 * diameter`` (also reported at 0.05 and 0.15 as in thesis Table 4.4 / DeepIM).

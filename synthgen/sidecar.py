@@ -3,7 +3,8 @@
 :func:`synthgen.annotate.annotate` builds one :class:`FrameLabels` per image (the worker adds its
 ``exposure``), :func:`synthgen.shards.finalize_shard` stores them keyed by im_id in the shard's sidecar
 (:func:`synthgen.shards.sidecar_path`), and every reader (``synthgen inspect``, ``synthgen export-wds``,
-the trainers' datasets and evaluation) reads them with :func:`read_sidecar` and the accessors below.
+the trainers' datasets and evaluation) gets them with :func:`read_sidecar` (through
+:mod:`synthgen.bop_reader`, as each frame's ``labels``) and reads them with the accessors below.
 An entry holds only what the :class:`FrameLabels` keys name; the types are plain JSON values (dicts
 and lists), so an entry is exported exactly as it was written.
 
