@@ -100,6 +100,7 @@ from torch import nn
 from synthgen.bop_io import split_root
 from synthgen.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
 from synthgen.pnp import PNP_METHODS, solve_pnp
+from synthgen.schema_help import documented
 from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
 
 from .common import load_checkpoint, load_train_config, progress, select_device, split_frames, split_shards, write_summary
@@ -148,54 +149,53 @@ KEYPOINT_SET = {True: "thesis", False: "fps8"}
 
 @dataclass
 class BackboneConfig:
-    width_mult: float = field(default=1.0, metadata={"help": "MobileNetV2 width multiplier"})
-    weights: str = field(default="", metadata={"help": "torchvision mobilenet_v2 state-dict file (never downloaded); empty: random init"})
-    output_stride: int = field(default=8, metadata={"help": "8 (thesis: dilated after H/8), 16 or 32"})
+    width_mult: float = documented(1.0, "MobileNetV2 width multiplier")
+    weights: str = documented("", "torchvision mobilenet_v2 state-dict file (never downloaded); empty: random init")
+    output_stride: int = documented(8, "8 (thesis: dilated after H/8), 16 or 32")
 
 
 @dataclass
 class DecoderConfig:
-    channels: List[int] = field(default_factory=lambda: [128, 64, 32, 32],
-                                metadata={"help": "channels of the decoder blocks at stride 8, 4, 2, 1"})
-    aspect_hidden: int = field(default=256, metadata={"help": "hidden units of the aspect stream"})
+    channels: List[int] = documented([128, 64, 32, 32], "channels of the decoder blocks at stride 8, 4, 2, 1")
+    aspect_hidden: int = documented(256, "hidden units of the aspect stream")
 
 
 @dataclass
 class LossConfig:
-    segmentation: str = field(default="bce", metadata={"help": "bce (1 channel) or ce (2-class softmax)"})
+    segmentation: str = documented("bce", "bce (1 channel) or ce (2-class softmax)")
     vector_weight: float = 1.0
     seg_weight: float = 1.0
     cls_weight: float = 1.0
     conf_weight: float = 1.0
     smooth_l1_beta: float = 1.0
-    conf_target: str = field(default="onehot", metadata={"help": "onehot, or view: graded by angle to each aspect's canonical view"})
-    conf_sigma_deg: float = field(default=20.0, metadata={"help": "angular width of conf_target=view"})
-    occluder_as_background: bool = field(default=True, metadata={"help": "pixels under an augmentation occluder are not object pixels"})
-    symmetric: bool = field(default=True, metadata={"help": "vector loss: min over the object's discrete symmetries (models_info)"})
+    conf_target: str = documented("onehot", "onehot, or view: graded by angle to each aspect's canonical view")
+    conf_sigma_deg: float = documented(20.0, "angular width of conf_target=view")
+    occluder_as_background: bool = documented(True, "pixels under an augmentation occluder are not object pixels")
+    symmetric: bool = documented(True, "vector loss: min over the object's discrete symmetries (models_info)")
 
 
 @dataclass
 class VotingConfig:
     n_hypotheses: int = 128
     inlier_cos: float = 0.99
-    min_confidence: float = field(default=0.95, metadata={"help": "keypoints with C(p) below this are dropped (thesis 0.95)"})
-    confidence_rule: str = field(default="distinct", metadata={
-        "help": "C(p) = d1/(d1+d2) with d2 from pixels p1 does not explain (distinct) or from exclusive votes "
-                "pooled within merge_px (thesis; keeps no keypoint under a few degrees of noise)"})
-    max_pixels: int = field(default=0, metadata={"help": "vote with at most this many mask pixels (0: all)"})
-    merge_px: float = field(default=2.0, metadata={"help": "confidence_rule=thesis: hypotheses this close (px) are one point"})
-    weighted: bool = field(default=False, metadata={"help": "weight votes by the segmentation probability"})
+    min_confidence: float = documented(0.95, "keypoints with C(p) below this are dropped (thesis 0.95)")
+    confidence_rule: str = documented(
+        "distinct", "C(p) = d1/(d1+d2) with d2 from pixels p1 does not explain (distinct) or from exclusive votes "
+                    "pooled within merge_px (thesis; keeps no keypoint under a few degrees of noise)")
+    max_pixels: int = documented(0, "vote with at most this many mask pixels (0: all)")
+    merge_px: float = documented(2.0, "confidence_rule=thesis: hypotheses this close (px) are one point")
+    weighted: bool = documented(False, "weight votes by the segmentation probability")
     mask_threshold: float = 0.5
 
 
 @dataclass
 class PnPConfig:
-    method: str = field(default="epnp", metadata={"help": "epnp, sqpnp, iterative or lambdatwist (needs poselib)"})
+    method: str = documented("epnp", "epnp, sqpnp, iterative or lambdatwist (needs poselib)")
     ransac: bool = True
-    reprojection_error: float = field(default=3.0, metadata={"help": "RANSAC threshold in crop pixels"})
+    reprojection_error: float = documented(3.0, "RANSAC threshold in crop pixels")
     iterations: int = 500
-    fallback_top: bool = field(default=True, metadata={"help": "too few confident keypoints: use the most confident ones"})
-    coarse_fallback: bool = field(default=True, metadata={"help": "no PnP possible: write a coarse pose with score 0"})
+    fallback_top: bool = documented(True, "too few confident keypoints: use the most confident ones")
+    coarse_fallback: bool = documented(True, "no PnP possible: write a coarse pose with score 0")
 
 
 def _aug_field(name):
@@ -211,8 +211,8 @@ class AugmentSection:
     background_prob: float = _aug_field("background_prob")
     backgrounds_dir: str = _aug_field("backgrounds_dir")
     occlusion_prob: float = _aug_field("occlusion_prob")
-    occlusion_min_frac: float = field(default=THESIS_OCCLUDER_FRAC[0], metadata={
-        "help": "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)"})
+    occlusion_min_frac: float = documented(
+        THESIS_OCCLUDER_FRAC[0], "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)")
     occlusion_max_frac: float = THESIS_OCCLUDER_FRAC[1]
     occlusion_patch_prob: float = 0.0  # thesis: "a random geometric-shape ... with random color"
     occlusion_around_keypoints: bool = _aug_field("occlusion_around_keypoints")
@@ -224,38 +224,38 @@ class AugmentSection:
 
 @dataclass
 class EvalConfig:
-    shards: Optional[List[int]] = field(default=None, metadata={"help": "eval mode: shards to evaluate (default: the held-out ones)"})
-    crops: str = field(default="detected", metadata={
-        "help": "detected (found by the segmentation head on the full image) or gt_oracle (GT box: a perfect detector)"})
-    split: str = field(default="", metadata={
-        "help": "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed); empty: held-out train_pbr"})
-    targets: str = field(default="", metadata={"help": "eval mode: BOP targets file (test_targets_bop19.json) picking the instances"})
-    batch_size: int = field(default=1, metadata={"help": "images per forward pass when evaluating (1: per-image latency)"})
-    model_points: int = field(default=1000, metadata={"help": "model points for ADD(-S)"})
+    shards: Optional[List[int]] = documented(None, "eval mode: shards to evaluate (default: the held-out ones)")
+    crops: str = documented(
+        "detected", "detected (found by the segmentation head on the full image) or gt_oracle (GT box: a perfect detector)")
+    split: str = documented(
+        "", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed); empty: held-out train_pbr")
+    targets: str = documented("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
+    batch_size: int = documented(1, "images per forward pass when evaluating (1: per-image latency)")
+    model_points: int = documented(1000, "model points for ADD(-S)")
 
 
 @dataclass
 class AspectKeypointsConfig:
     """Train (default) or `eval` the aspect-keypoint pose network of thesis ch. 4: `[eval] data=DIR [checkpoint=PATH] key=value ...`."""
 
-    data: str = field(default="???", metadata={"help": "BOP dataset rendered by synthgen (with labels)"})
-    out: str = field(default="", metadata={"help": "run folder (train default runs/aspect_keypoints; eval default: the checkpoint's run)"})
-    checkpoint: str = field(default="", metadata={"help": "eval mode: checkpoint file (e.g. RUN/checkpoints/last.pt)"})
-    aspect: bool = field(default=True, metadata={"help": "false: no aspect head, fixed fps8 keypoints (Table 4.4 ablation)"})
+    data: str = documented("???", "BOP dataset rendered by synthgen (with labels)")
+    out: str = documented("", "run folder (train default runs/aspect_keypoints; eval default: the checkpoint's run)")
+    checkpoint: str = documented("", "eval mode: checkpoint file (e.g. RUN/checkpoints/last.pt)")
+    aspect: bool = documented(True, "false: no aspect head, fixed fps8 keypoints (Table 4.4 ablation)")
     epochs: int = 100
     batch_size: int = 8
-    batch_double_at: List[int] = field(default_factory=lambda: [40, 80], metadata={"help": "epochs at which the batch size doubles"})
+    batch_double_at: List[int] = documented([40, 80], "epochs at which the batch size doubles")
     lr: float = 1e-3
     weight_decay: float = 0.0
-    image_size: int = field(default=128, metadata={"help": "square crop side in pixels"})
+    image_size: int = documented(128, "square crop side in pixels")
     bbox_pad: float = 1.3
     obj_ids: Optional[List[int]] = None
     min_visib_fract: float = 0.0
-    holdout: int = field(default=1, metadata={"help": "last N shards held out for the final evaluation (0: train on all, no eval)"})
-    steps_per_epoch: int = field(default=0, metadata={"help": "cap on steps per epoch (0: whole epoch)"})
+    holdout: int = documented(1, "last N shards held out for the final evaluation (0: train on all, no eval)")
+    steps_per_epoch: int = documented(0, "cap on steps per epoch (0: whole epoch)")
     workers: int = 2
     device: str = "auto"
-    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch default)"})
+    threads: int = documented(0, "torch CPU threads (0: torch default)")
     seed: int = 0
     resume: bool = True
     keep_checkpoints: int = 3

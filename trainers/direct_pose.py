@@ -69,6 +69,8 @@ from omegaconf import OmegaConf
 from torch import nn
 from torch.nn import functional as F
 
+from synthgen.schema_help import documented
+
 from .common import write_summary
 from .inference import bop_results_name
 from .loop import EpochBatches, LoopSettings, Transcript, prepare_run, run_training
@@ -387,11 +389,11 @@ def _augment_section():
     at 224 px) instead of pixels (:meth:`trainers.data.AugmentConfig.from_section`)."""
     from .data import THESIS_OCCLUDER_FRAC, AugmentConfig
 
-    fields = [("enabled", bool, field(default=True, metadata={"help": "augment training images (thesis §3.4.3)"}))]
+    fields = [("enabled", bool, documented(True, "augment training images (thesis §3.4.3)"))]
     for f in dataclasses.fields(AugmentConfig):
         if f.name == "occlusion_min_px":
-            fields.append(("occlusion_min_frac", float, field(default=THESIS_OCCLUDER_FRAC[0], metadata={
-                "help": "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)"})))
+            fields.append(("occlusion_min_frac", float, documented(
+                THESIS_OCCLUDER_FRAC[0], "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)")))
         elif f.name == "occlusion_max_px":
             fields.append(("occlusion_max_frac", float, field(default=THESIS_OCCLUDER_FRAC[1])))
         else:
@@ -406,15 +408,15 @@ AugmentSection = _augment_section()
 class ModelSection:
     """Network widths (§3.2)."""
 
-    stem: List[int] = field(default_factory=lambda: [32, 64, 128], metadata={"help": "channels of the three 5x5 stride-2 convs"})
+    stem: List[int] = documented([32, 64, 128], "channels of the three 5x5 stride-2 convs")
     blocks: int = 3
-    layers: int = field(default=3, metadata={"help": "densely connected 3x3 convs per block"})
-    growth: int = field(default=32, metadata={"help": "dense growth rate (channels per 3x3 conv)"})
-    bottleneck: int = field(default=4, metadata={"help": "1x1 bottleneck width = bottleneck * growth"})
+    layers: int = documented(3, "densely connected 3x3 convs per block")
+    growth: int = documented(32, "dense growth rate (channels per 3x3 conv)")
+    bottleneck: int = documented(4, "1x1 bottleneck width = bottleneck * growth")
     fc: int = 1024
     dropout: float = 0.2
-    per_object_head: bool = field(default=True, metadata={"help": "one 7-vector per object, picked by obj_id"})
-    t_scale: float = field(default=1000.0, metadata={"help": "mm per unit of the predicted translation"})
+    per_object_head: bool = documented(True, "one 7-vector per object, picked by obj_id")
+    t_scale: float = documented(1000.0, "mm per unit of the predicted translation")
 
 
 @dataclass
@@ -425,12 +427,12 @@ class LossSection:
     beta: float = 10.0
     gamma: float = 20.0
     lam: float = 8.0
-    regularizer: str = field(default="exponential", metadata={"help": "none | quadratic | exponential"})
-    n_points: int = field(default=4, metadata={"help": "random model points per sample for L_p"})
-    point_pool: int = field(default=1000, metadata={"help": "model points per object to draw them from"})
-    pixel_scale: float = field(default=0.0, metadata={"help": "L_p divisor in px (0: the input image width)"})
+    regularizer: str = documented("exponential", "none | quadratic | exponential")
+    n_points: int = documented(4, "random model points per sample for L_p")
+    point_pool: int = documented(1000, "model points per object to draw them from")
+    pixel_scale: float = documented(0.0, "L_p divisor in px (0: the input image width)")
     min_depth_mm: float = 10.0
-    symmetric: bool = field(default=True, metadata={"help": "min of J over the object's discrete symmetries (models_info)"})
+    symmetric: bool = documented(True, "min of J over the object's discrete symmetries (models_info)")
 
 
 @dataclass
@@ -441,43 +443,43 @@ class OptimSection:
     lr_step: int = 40
     lr_gamma: float = 0.5
     weight_decay: float = 0.0
-    grad_clip: float = field(default=0.0, metadata={"help": "max gradient norm (0: off)"})
+    grad_clip: float = documented(0.0, "max gradient norm (0: off)")
 
 
 @dataclass
 class EvalSection:
     """Which shards the evaluation uses (default: the held-out ones)."""
 
-    shards: Optional[List[int]] = field(default=None, metadata={
-        "help": "evaluate these shards instead of the held-out ones (training leaves them out)"})
+    shards: Optional[List[int]] = documented(
+        None, "evaluate these shards instead of the held-out ones (training leaves them out)")
 
 
 @dataclass
 class DirectPoseConfig:
     """Direct pose regression (thesis ch. 3): python -m synthgen.trainers.direct_pose [train|eval] data=DIR [key=value ...]"""
 
-    data: str = field(default="???", metadata={"help": "synthgen/BOP dataset folder (required)"})
-    out: str = field(default="runs/direct_pose", metadata={"help": "output folder"})
-    mode: str = field(default="train", metadata={"help": "train | eval (or the first word on the command line)"})
-    checkpoint: str = field(default="", metadata={"help": "eval: checkpoint file (default out/checkpoints/last.pt)"})
+    data: str = documented("???", "synthgen/BOP dataset folder (required)")
+    out: str = documented("runs/direct_pose", "output folder")
+    mode: str = documented("train", "train | eval (or the first word on the command line)")
+    checkpoint: str = documented("", "eval: checkpoint file (default out/checkpoints/last.pt)")
     epochs: int = 170
     batch_size: int = 8
-    image_size: int = field(default=128, metadata={"help": "network input side in px (thesis: 224)"})
-    crop: str = field(default="full", metadata={"help": "full (whole image, thesis) | bbox"})
+    image_size: int = documented(128, "network input side in px (thesis: 224)")
+    crop: str = documented("full", "full (whole image, thesis) | bbox")
     bbox_pad: float = 1.3
-    holdout: int = field(default=1, metadata={"help": "last N shards held out for evaluation"})
+    holdout: int = documented(1, "last N shards held out for evaluation")
     obj_ids: Optional[List[int]] = None
     min_visib_fract: float = 0.0
     split: str = "train_pbr"
-    resume: bool = field(default=True, metadata={"help": "continue from out/checkpoints when one exists"})
-    keep_checkpoints: int = field(default=3, metadata={"help": "epoch_XXXX.pt files kept (last.pt always)"})
-    val_every: int = field(default=1, metadata={"help": "held-out median errors every N epochs (0: never)"})
-    steps_per_epoch: int = field(default=0, metadata={"help": "cap on steps per epoch (0: whole epoch)"})
+    resume: bool = documented(True, "continue from out/checkpoints when one exists")
+    keep_checkpoints: int = documented(3, "epoch_XXXX.pt files kept (last.pt always)")
+    val_every: int = documented(1, "held-out median errors every N epochs (0: never)")
+    steps_per_epoch: int = documented(0, "cap on steps per epoch (0: whole epoch)")
     final_eval: bool = True
-    iou: bool = field(default=True, metadata={"help": "silhouette IoU table (Table 3.5) in the final evaluation"})
+    iou: bool = documented(True, "silhouette IoU table (Table 3.5) in the final evaluation")
     device: str = "auto"
-    workers: int = field(default=-1, metadata={"help": "DataLoader workers (-1: min(2, cpus))"})
-    threads: int = field(default=0, metadata={"help": "torch CPU threads (0: torch's default)"})
+    workers: int = documented(-1, "DataLoader workers (-1: min(2, cpus))")
+    threads: int = documented(0, "torch CPU threads (0: torch's default)")
     seed: int = 0
     progress: bool = True
     model: ModelSection = field(default_factory=ModelSection)
