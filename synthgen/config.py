@@ -203,10 +203,22 @@ class SceneConfig:
 class SplitConfig:
     """One named output split (a folder beside ``train_pbr``): its size, its view quadrant weights
     (x/y quadrants of the view hemisphere, thesis §3.3: counts are allotted exactly by largest
-    remainder) and recipe overrides that apply to it only (``key=value`` strings)."""
+    remainder), the recipe it composes and recipe overrides that apply to it only (``key=value`` strings).
+
+    A split's recipe is the recipe's own settings (command-line overrides included), then, with
+    ``recipe: R``, the settings recipe R adds to the recipe its ``extends:`` chain starts from (for the
+    shipped ones: what ``R.yaml`` sets over ``linemod``; a recipe that extends nothing adds all it sets),
+    then the split's ``overrides``. R is found like ``extends:`` (``./recipes/``, shipped, or a YAML path)
+    and must have no splits of its own; the keys all splits share (:data:`SPLIT_FIXED_SECTIONS`:
+    objects, camera, out, workers...), the name and the description stay this recipe's.
+    E.g. ``train_junkshop: {num_images: 99, recipe: junkshop, overrides: [occluders.count_max=1]}``
+    renders junkshop's scene, views, lights, materials and render settings with this recipe's
+    objects, camera and pose groups, plus one occluder."""
 
     num_images: int = documented(0, "images of this split")
     quadrant_weights: List[float] = documented([], "this split's x/y view quadrant weights (empty: any azimuth)")
+    recipe: str = documented("", "compose recipe NAME (or a YAML path): the settings it adds to its extends: base "
+                                 "go over this recipe's, before the overrides (empty: none)")
     overrides: List[str] = documented([], "key=value overrides that apply to this split only")
 
 
@@ -421,10 +433,11 @@ def recipe_key_rows() -> list[tuple[str, str, str]]:
     return rows + key_rows(SplitConfig, split, config_keys(split, leaves_only=True), prefix="splits.NAME.")
 
 
-def find_recipe(name: str) -> Path:
+def find_recipe(name: str, key: str = "recipe") -> Path:
     """Path of recipe ``name``: a YAML path, else ``NAME.yaml`` in ``./recipes/`` or among the shipped recipes.
 
-    A YAML path is the user's own recipe; its ``extends: linemod`` finds the shipped one by name.
+    A YAML path is the user's own recipe; its ``extends: linemod`` finds the shipped one by name. An
+    unknown recipe raises :class:`RecipeError` naming ``key``, where the name was given.
 
     Example: ``find_recipe("linemod")``, ``find_recipe("mine/small.yaml")``.
     """
@@ -432,7 +445,7 @@ def find_recipe(name: str) -> Path:
     if as_path.suffix in (".yaml", ".yml"):
         if as_path.is_file():
             return as_path
-        raise RecipeError(f"recipe: file '{name}' not found")
+        raise RecipeError(f"{key}: file '{name}' not found")
     folders = (Path.cwd() / "recipes", shipped_recipes_dir())
     for folder in folders:
         candidate = folder / f"{name}.yaml"
@@ -441,7 +454,7 @@ def find_recipe(name: str) -> Path:
     known = sorted({p.stem for folder in folders for p in folder.glob("*.yaml")})
     hint = difflib.get_close_matches(name, known, n=1)
     did = f" (did you mean '{hint[0]}'?)" if hint else ""
-    raise RecipeError(f"recipe: unknown recipe '{name}'{did}; known: {', '.join(known)}")
+    raise RecipeError(f"{key}: unknown recipe '{name}'{did}; known: {', '.join(known)}")
 
 
 def _read_yaml_chain(path: Path, seen: tuple = ()) -> list[tuple[Path, dict]]:
@@ -496,7 +509,7 @@ def _check_split_overrides(overrides, split_names: list) -> None:
         if len(parts) != 3 or parts[1] not in split_names:
             known = ", ".join(split_names) or "none"
             raise RecipeError(f"override: unknown split key '{key}' (the recipe's splits: {known}; set "
-                              f"splits.NAME.num_images, .quadrant_weights or .overrides)")
+                              f"splits.NAME.num_images, .quadrant_weights, .recipe or .overrides)")
         if parts[2] not in fields:
             hint = difflib.get_close_matches(parts[2], sorted(fields), n=1)
             did = f" (did you mean 'splits.{parts[1]}.{hint[0]}'?)" if hint else ""
@@ -518,6 +531,15 @@ def _merge_overrides(cfg: DictConfig, overrides, origin: str) -> DictConfig:
         raise RecipeError(f"{origin}: {config_error_message(exc, all_keys())}") from None
 
 
+def _merge_data(cfg: DictConfig, data: dict, origin: str) -> DictConfig:
+    """``cfg`` with the nested settings ``data`` (a recipe file's) merged in; a bad key or value raises
+    :class:`RecipeError` starting with ``origin``."""
+    try:
+        return OmegaConf.merge(cfg, OmegaConf.create(data))
+    except OmegaConfBaseException as exc:
+        raise RecipeError(f"{origin}: {config_error_message(exc, all_keys())}") from None
+
+
 def _imply_scene_kind(cfg: DictConfig) -> None:
     """``scene.blend=PATH`` means the user's scene replaces ours (:func:`synthgen.blender_scenes.implied_kind`)."""
     from .blender_scenes import implied_kind  # the scene kinds' planners import this module
@@ -532,10 +554,7 @@ def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
     """
     cfg = OmegaConf.structured(Recipe)
     for path, data in _read_yaml_chain(find_recipe(name)):
-        try:
-            cfg = OmegaConf.merge(cfg, OmegaConf.create(data))
-        except OmegaConfBaseException as exc:
-            raise RecipeError(f"recipe {path.name}: {config_error_message(exc, all_keys())}") from None
+        cfg = _merge_data(cfg, data, f"recipe {path.name}")
     cfg = _merge_overrides(cfg, overrides, "override")
     if OmegaConf.is_missing(cfg, "name"):
         cfg.name = Path(name).stem
@@ -675,8 +694,26 @@ def _check_scene_values(cfg: DictConfig) -> None:
                      f"'{item}': {head} is shared by all splits and cannot be overridden per split")
 
 
+def composed_settings(ref: str, key: str = "recipe") -> dict:
+    """What ``splits.NAME.recipe: ref`` puts over a split's recipe: the settings recipe ``ref`` adds to the
+    recipe its ``extends:`` chain starts from (all it sets when it extends nothing), less its name,
+    description and the keys all splits share (:data:`SPLIT_FIXED_SECTIONS`). Errors name ``key``.
+
+    Example: ``composed_settings("junkshop")["scene"]["kind"]  # 'junkshop'``.
+    """
+    chain = _read_yaml_chain(find_recipe(ref, key))
+    if any(data.get("splits") for _, data in chain):
+        raise RecipeError(f"{key}: recipe '{ref}' has splits of its own; a split composes only a recipe without splits")
+    added = OmegaConf.merge(*(OmegaConf.create(data) for _, data in chain[1:] or chain))
+    settings = OmegaConf.to_container(added)
+    for shared in ("name", "description", *SPLIT_FIXED_SECTIONS):
+        settings.pop(shared, None)
+    return settings
+
+
 def split_recipe(cfg: DictConfig, name: str) -> DictConfig:
-    """The recipe of split ``name`` of ``cfg``: its overrides applied, its size, its own seed and folder.
+    """The recipe of split ``name`` of ``cfg``: the recipe it composes (``recipe:``, see :func:`composed_settings`)
+    and its overrides applied, its size, its own seed and folder.
 
     The split's seed is derived from the recipe seed and the split name, so each split is reproducible
     alone and adding a split does not change the others.
@@ -686,8 +723,11 @@ def split_recipe(cfg: DictConfig, name: str) -> DictConfig:
     split = cfg.splits[name]
     base = OmegaConf.to_container(cfg, resolve=True)
     base["splits"] = {}
-    sub = _merge_overrides(OmegaConf.merge(OmegaConf.structured(Recipe), base), split.overrides,
-                           f"splits.{name}.overrides")
+    sub = OmegaConf.merge(OmegaConf.structured(Recipe), base)
+    if split.recipe:
+        key = f"splits.{name}.recipe"
+        sub = _merge_data(sub, composed_settings(split.recipe, key), f"{key} ({split.recipe})")
+    sub = _merge_overrides(sub, split.overrides, f"splits.{name}.overrides")
     sub.num_images = split.num_images
     sub.output.split = name
     if sub.backgrounds.kind != "photos":
@@ -700,20 +740,36 @@ def split_recipe(cfg: DictConfig, name: str) -> DictConfig:
     return sub
 
 
+def _saved_container(cfg: DictConfig) -> dict:
+    """``cfg`` resolved to plain data, without the ``recipe`` of splits that compose none (so a recipe
+    that composes nothing saves and fingerprints as it did before splits could compose)."""
+    data = OmegaConf.to_container(cfg, resolve=True)
+    for split in data.get("splits", {}).values():
+        if not split["recipe"]:
+            del split["recipe"]
+    return data
+
+
 def to_yaml(cfg: DictConfig) -> str:
-    """The fully resolved recipe as YAML text (what is saved next to the dataset).
+    """The fully resolved recipe as YAML text (what is saved next to the dataset); a split's ``recipe`` is
+    written by name, and only where it is set.
 
     Example: ``Path("recipe.yaml").write_text(to_yaml(cfg))``.
     """
-    return OmegaConf.to_yaml(cfg, resolve=True, sort_keys=False)
+    return OmegaConf.to_yaml(OmegaConf.create(_saved_container(cfg)), sort_keys=False)
 
 
 def content_fingerprint(cfg: DictConfig) -> str:
-    """Hash of everything that determines dataset content (ignores out, workers, threads...).
+    """Hash of everything that determines dataset content (ignores out, workers, threads...); a split that
+    composes a recipe counts with that recipe's settings (:func:`composed_settings`), so editing it counts too.
 
     Example: ``content_fingerprint(cfg)[:12]``.
     """
-    data = OmegaConf.to_container(cfg, resolve=True)
+    data = _saved_container(cfg)
+    for name, split in data.get("splits", {}).items():
+        if "recipe" in split:
+            split["recipe"] = {"name": split["recipe"],
+                               "settings": composed_settings(split["recipe"], f"splits.{name}.recipe")}
     for dotted in NON_CONTENT_KEYS:
         node = data
         *parents, leaf = dotted.split(".")

@@ -2,7 +2,9 @@
 
 import pytest
 
-from synthgen.config import RecipeError, all_keys, content_fingerprint, load_recipe
+from omegaconf import OmegaConf
+
+from synthgen.config import RecipeError, all_keys, content_fingerprint, load_recipe, split_recipe, to_yaml
 
 
 def test_linemod_defaults_match_bop_lm():
@@ -85,3 +87,54 @@ def test_schema_lists_top_level_cli_keys():
     keys = all_keys()
     for k in ("out", "num_images", "frames_per_shard", "seed", "workers"):
         assert k in keys
+
+
+def _plain(node):
+    return OmegaConf.to_container(node)
+
+
+@pytest.mark.parametrize("override, words", [
+    ("splits.train_junkshop.recipe=junksop",
+     "splits.train_junkshop.recipe: unknown recipe 'junksop' (did you mean 'junkshop'?)"),
+    ("splits.train_junkshop.recipe=cars", "splits.train_junkshop.recipe: recipe 'cars' has splits of its own"),
+    ("splits.train_junkshop.recipe=mine/shop.yaml", "splits.train_junkshop.recipe: file 'mine/shop.yaml' not found"),
+    ("splits.train_junkshop.recipee=junkshop", "did you mean 'splits.train_junkshop.recipe'"),
+])
+def test_a_bad_split_recipe_is_one_line_naming_the_key(override, words):
+    with pytest.raises(RecipeError) as err:
+        load_recipe("curriculum", [override])
+    assert words in str(err.value) and "\n" not in str(err.value)
+
+
+def test_a_user_recipe_composes_shipped_and_own_recipes(tmp_path, monkeypatch):
+    (tmp_path / "recipes").mkdir()
+    (tmp_path / "recipes" / "dim_shop.yaml").write_text(
+        "extends: junkshop\nname: dim_shop\ncamera: {width: 64}\nlights: {count_max: 5, ambient_max: 0.6}\n")
+    (tmp_path / "mine.yaml").write_text(
+        "extends: linemod\npose_groups: {size: 2}\nsplits:\n  plain: {num_images: 2}\n"
+        "  shop: {num_images: 2, recipe: junkshop}\n  dim: {num_images: 2, recipe: dim_shop}\n")
+    monkeypatch.chdir(tmp_path)
+    cfg = load_recipe("mine.yaml")
+    plain, shop, dim = (split_recipe(cfg, n) for n in ("plain", "shop", "dim"))
+    assert plain.scene.kind == "none" and shop.scene.kind == dim.scene.kind == "junkshop"
+    assert _plain(shop.lights) == _plain(load_recipe("junkshop").lights) and shop.pose_groups.size == 2
+    assert (dim.lights.count_max, dim.lights.ambient_max, dim.lights.tint) == (5, 0.6, 0.3)
+    assert dim.camera.width == 640  # the camera is shared by all splits: the dataset's, not dim_shop's
+    (tmp_path / "recipes" / "bad_shop.yaml").write_text("extends: junkshop\nlights: {count_mx: 5}\n")
+    with pytest.raises(RecipeError, match=r"splits.shop.recipe \(bad_shop\): unknown key 'lights.count_mx'"):
+        load_recipe("mine.yaml", ["splits.shop.recipe=bad_shop"])
+
+
+def test_a_composed_recipe_counts_in_the_fingerprint_and_is_saved_by_name(tmp_path, monkeypatch):
+    (tmp_path / "recipes").mkdir()
+    shop = tmp_path / "recipes" / "shop.yaml"
+    shop.write_text("extends: junkshop\nlights: {count_max: 5}\n")
+    (tmp_path / "recipes" / "mine.yaml").write_text(
+        "extends: linemod\nsplits:\n  a: {num_images: 2, recipe: shop}\n  b: {num_images: 2}\n")
+    monkeypatch.chdir(tmp_path)
+    before = content_fingerprint(load_recipe("mine"))
+    shop.write_text("extends: junkshop\nlights: {count_max: 4}\n")
+    assert content_fingerprint(load_recipe("mine")) != before
+    saved = to_yaml(load_recipe("mine"))
+    assert "recipe: shop" in saved and saved.count("recipe:") == 1  # written where set only
+    assert "recipe:" not in to_yaml(load_recipe("cars"))
