@@ -3,6 +3,10 @@
 # backgrounds, one third on photos (procedural clutter without backgrounds.dir), one third in the junk-shop
 # interior with occluders. Chapter 1 trains on train_uniform + train_photos, chapters 2 and 3 add
 # train_junkshop (trainers/curriculum.py selects splits by chapter).
+# train_junkshop composes the junkshop recipe (its scene, views, lights, materials, render and output
+# settings, with this recipe's objects, camera and pose groups); the chapter adds the one procedural
+# occluder between objects and camera (§5.4.1: "a procedural placement of 3D objects between the objects
+# and the camera"); the other dataset models in the shop (junkshop's 1-3 targets) are its clutter.
 extends: linemod
 name: curriculum
 description: Chapter-5 curriculum set - pose groups split into uniform, photo and junk-shop thirds
@@ -12,9 +16,4 @@ backgrounds: {save_object_rgba: true}
 splits:
   train_uniform: {num_images: 99, overrides: [backgrounds.kind=uniform]}
   train_photos: {num_images: 99, overrides: [backgrounds.kind=photos]}
-  train_junkshop:
-    num_images: 99
-    overrides: [scene.kind=junkshop, scene.resting_pose=stable, scene.layouts=3, render.region=false, views.r_min=450, views.r_max=1200, views.elevation_min=5,
-                views.elevation_max=60, views.inplane_rot_max=15, occluders.count_max=1, occluders.visib_min=0.3,
-                lights.count_min=0, lights.ambient_min=0.5, lights.ambient_max=1.5,
-                output.depth_scale=0.25, render.auto_exposure=true]
+  train_junkshop: {num_images: 99, recipe: junkshop, overrides: [occluders.count_max=1]}

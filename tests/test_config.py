@@ -93,6 +93,21 @@ def _plain(node):
     return OmegaConf.to_container(node)
 
 
+def test_a_split_composes_a_recipe_with_the_recipes_own_settings_kept():
+    cfg = load_recipe("curriculum", ["render.samples=8", "camera.width=320"])
+    shop, junkshop = split_recipe(cfg, "train_junkshop"), load_recipe("junkshop")
+    for section in ("scene", "views", "lights", "materials", "output"):
+        expected = _plain(junkshop[section]) | ({"split": "train_junkshop"} if section == "output" else {})
+        assert _plain(shop[section]) == expected, section
+    assert list(shop.lights.types) == ["point", "spot", "area"] and shop.materials.hue_jitter == 0.02
+    assert (shop.render.region, shop.render.auto_exposure, shop.render.glossy_bounces) == (False, True, 2)
+    assert shop.render.samples == 8 and shop.camera.width == 320  # the command line reaches the split
+    assert _plain(shop.objects) == _plain(cfg.objects) and _plain(shop.pose_groups) == _plain(cfg.pose_groups)
+    assert shop.backgrounds.save_object_rgba and shop.name == "curriculum"
+    assert shop.occluders.count_max == 1 and shop.occluders.visib_min == junkshop.occluders.visib_min
+    assert split_recipe(cfg, "train_uniform").scene.kind == "none"
+
+
 @pytest.mark.parametrize("override, words", [
     ("splits.train_junkshop.recipe=junksop",
      "splits.train_junkshop.recipe: unknown recipe 'junksop' (did you mean 'junkshop'?)"),
