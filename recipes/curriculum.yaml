@@ -6,7 +6,7 @@
 # train_junkshop composes the junkshop recipe (its scene, views, lights, materials, render and output
 # settings, with this recipe's objects, camera and pose groups); the chapter adds the one procedural
 # occluder between objects and camera (§5.4.1: "a procedural placement of 3D objects between the objects
-# and the camera"); the other dataset models in the shop (junkshop's 1-3 targets) are its clutter.
+# and the camera") and keeps one annotated object per image, so each pose group is one object's poses.
 extends: linemod
 name: curriculum
 description: Chapter-5 curriculum set - pose groups split into uniform, photo and junk-shop thirds
@@ -16,4 +16,4 @@ backgrounds: {save_object_rgba: true}
 splits:
   train_uniform: {num_images: 99, overrides: [backgrounds.kind=uniform]}
   train_photos: {num_images: 99, overrides: [backgrounds.kind=photos]}
-  train_junkshop: {num_images: 99, recipe: junkshop, overrides: [occluders.count_max=1]}
+  train_junkshop: {num_images: 99, recipe: junkshop, overrides: [occluders.count_max=1, scene.targets_max=1]}

@@ -97,7 +97,8 @@ def test_a_split_composes_a_recipe_with_the_recipes_own_settings_kept():
     cfg = load_recipe("curriculum", ["render.samples=8", "camera.width=320"])
     shop, junkshop = split_recipe(cfg, "train_junkshop"), load_recipe("junkshop")
     for section in ("scene", "views", "lights", "materials", "output"):
-        expected = _plain(junkshop[section]) | ({"split": "train_junkshop"} if section == "output" else {})
+        expected = _plain(junkshop[section]) | ({"split": "train_junkshop"} if section == "output" else {}) | (
+            {"targets_max": 1} if section == "scene" else {})  # one object per image: a pose group is one object
         assert _plain(shop[section]) == expected, section
     assert list(shop.lights.types) == ["point", "spot", "area"] and shop.materials.hue_jitter == 0.02
     assert (shop.render.region, shop.render.auto_exposure, shop.render.glossy_bounces) == (False, True, 2)
