@@ -18,8 +18,8 @@ import numpy as np
 
 from ..planning import PROPS_STREAM, Environment, ScenePlanner, all_in_range, sample_occluders, visib_fractions
 from ..props import random_yaw
-from ..sampling import PERTURB_STREAM, FrameSpec, ObjectPlacement, SamplingError, fits_in_image, frame_rng, \
-    projected_bbox, random_small_motion
+from ..sampling import PERTURB_STREAM, FrameSpec, ObjectPlacement, PoseGroupInfo, SamplingError, fits_in_image, \
+    frame_rng, projected_bbox, random_small_motion
 from ..textures import draw_textures
 
 SECONDARY_MIN_VISIB = 0.1  # further targets of a 3D-scene frame must be at least this visible
@@ -84,8 +84,7 @@ class InteriorPlanner(ScenePlanner):
         if size == 1:
             return spec
         group, member = divmod(index, size)
-        spec.pose_group = {"id": group, "member": member, "size": size, "rotation_deg": 0.0,
-                           "translation_mm": [0.0, 0.0, 0.0]}
+        spec.pose_group = PoseGroupInfo(id=group, member=member, size=size)
         if member > 0:
             g = self.cfg.pose_groups
             R, t, angle = random_small_motion(frame_rng(self.cfg.seed, index, PERTURB_STREAM), g.max_rotation_deg,
@@ -103,7 +102,7 @@ class InteriorPlanner(ScenePlanner):
                 slide *= room / np.linalg.norm(slide)
             move = slide + [0.0, 0.0, lift]
             first.R_m2w, first.t_m2w = R_new.tolist(), (t_new + move).tolist()
-            spec.pose_group.update(rotation_deg=angle, translation_mm=move.tolist())
+            spec.pose_group.rotation_deg, spec.pose_group.translation_mm = angle, move.tolist()
         return spec
 
     def _resting_rotation(self, rng: np.random.Generator, obj_id: int) -> np.ndarray:
@@ -174,7 +173,7 @@ class InteriorPlanner(ScenePlanner):
             occluders, visib = self._interior_occluders(rng, cam, R_w2c, t_w2c, targets[0], others, visib,
                                                         fixed_occluders)
             if occluders is not None:
-                info.update(tries=attempt, planned_visib_fract=visib)
+                info.tries, info.planned_visib_fract = attempt, visib
                 return R_w2c, t_w2c, info, occluders
         raise SamplingError(f"views.max_tries={cfg.views.max_tries}: no camera inside the scene saw the target "
                             f"with visib_fract in [{need}, occluders.visib_max={cfg.occluders.visib_max}]; widen "
@@ -212,18 +211,12 @@ class ProceduralInteriorPlanner(InteriorPlanner):
     Example: ``ProceduralInteriorPlanner(cfg, models, hulls, JUNKSHOP.environment(cfg, models_by_id)).plan(0).layout``.
     """
 
-    def __init__(self, cfg, models: list, hulls: dict, environment=None):
-        super().__init__(cfg, models, hulls, environment)
-        self._layout_props = {}
-
     def blender_setup(self) -> dict:
         """The interiors' layouts, which the worker builds once each. Example: ``planner.blender_setup()["layouts"]``."""
         return {"layouts": [env.layout.to_dict() for env in self.envs]}
 
     def _texture_static(self, spec: FrameSpec, rng: np.random.Generator) -> None:
-        if spec.layout not in self._layout_props:
-            self._layout_props[spec.layout] = [p.to_dict() for p in self.envs[spec.layout].layout.props]
-        spec.layout_textures = draw_textures(rng, self._layout_props[spec.layout], self.texture_sets)
+        spec.layout_textures = draw_textures(rng, self.envs[spec.layout].layout.props, self.texture_sets)
 
 
 def _near_part(meshes: list, R_w2c, t_w2c, target_vertices) -> list:

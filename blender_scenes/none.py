@@ -68,9 +68,8 @@ class FloatingPlanner(ScenePlanner):
             raise SamplingError(f"occluders.max_tries={o.max_tries}: no occluder placement gave a visib_fract in "
                                 f"[occluders.visib_min={o.visib_min}, occluders.visib_max={o.visib_max}] "
                                 f"(last {coarse[0]:.2f}); widen the range or change occluders.size_min/max")
-        spec.props = [p.to_dict() for p in distractors + occluders]
-        spec.view_info["planned_visib_fract"] = visib
-        spec.view_info["occluder_tries"] = attempt
+        spec.props = distractors + occluders
+        spec.view_info.planned_visib_fract, spec.view_info.occluder_tries = visib, attempt
         if spec.region is not None:
             spec.region = self._region(spec, distractors + occluders)
         return spec

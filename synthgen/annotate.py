@@ -8,7 +8,7 @@ several instances or props get each instance's occlusion-free silhouette and dep
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -17,7 +17,7 @@ from .geometry import as_rotation, compose
 from .gt_info import embed_in_canvas, gt_info_entry, visib_mask
 from .labels import instance_labels
 from .raster import rasterize, silhouette
-from .sampling import FrameSpec, fits_in_image, projected_bbox
+from .sampling import FrameSpec, fits_in_image, projected_bbox, record_dict
 from .sidecar import FrameLabels, InstanceLabels
 
 
@@ -127,18 +127,18 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
         "cam_R_w2c": np.asarray(spec.R_w2c, float).reshape(-1).tolist(),
         "cam_t_w2c": np.asarray(spec.t_w2c, float).reshape(-1).tolist(),
     }
-    labels = FrameLabels(view=spec.view_info, background_rgb=spec.background_rgb, ambient=spec.ambient,
-                         lights=[vars(l) if not isinstance(l, dict) else l for l in spec.lights],
-                         materials=[o.material for o in spec.objects], layout=spec.layout)
-    if spec.pose_group:
-        labels["pose_group"] = spec.pose_group
+    labels = FrameLabels(view=record_dict(spec.view_info), background_rgb=spec.background_rgb, ambient=spec.ambient,
+                         lights=[asdict(l) for l in spec.lights],
+                         materials=[record_dict(o.material) for o in spec.objects], layout=spec.layout)
+    if spec.pose_group is not None:
+        labels["pose_group"] = record_dict(spec.pose_group)
     if spec.props:
-        labels["props"] = [{k: p[k] for k in ("shape", "obj_id", "scale", "R", "t", "role")} for p in spec.props
-                           if p["role"] != "scene"]
-    if any(p.get("texture") for p in spec.props) or spec.layout_textures:  # materials.textures_dir sets
-        labels["textures"] = {"props": [p.get("texture", "") for p in spec.props], "layout": spec.layout_textures}
-    if spec.world:  # lights.hdri_dir: which HDRI, rotated how far, how strong
-        labels["world"] = spec.world
+        labels["props"] = [{k: getattr(p, k) for k in ("shape", "obj_id", "scale", "R", "t", "role")}
+                           for p in spec.props if p.role != "scene"]
+    if any(p.texture for p in spec.props) or spec.layout_textures:  # materials.textures_dir sets
+        labels["textures"] = {"props": [p.texture for p in spec.props], "layout": spec.layout_textures}
+    if spec.world is not None:  # lights.hdri_dir: which HDRI, rotated how far, how strong
+        labels["world"] = record_dict(spec.world)
     if instances:
         labels["instances"] = instances
     return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels,

@@ -28,8 +28,8 @@ from .gt_info import visib_mask
 from .props import Prop, SceneLayout, bounding_radius, prop_local_mesh, props_mesh, random_material, \
     random_primitive, random_rotation
 from .raster import clip_near, rasterize
-from .sampling import FrameSpec, SamplingError, frame_rng, intrinsics_matrix, quadrant_azimuths, sample_lights, \
-    shell_camera
+from .sampling import FrameSpec, MaterialJitter, SamplingError, ViewInfo, frame_rng, intrinsics_matrix, \
+    quadrant_azimuths, sample_lights, shell_camera
 from .shards import frame_position
 from .textures import draw_textures, draw_world, find_hdris, find_texture_sets, textured
 
@@ -66,17 +66,17 @@ def quadrant_schedule(seed: int, weights, n: int) -> np.ndarray:
     return frame_rng(seed, 0, QUADRANT_STREAM).permutation(labels)
 
 
-def sample_target_material(rng: np.random.Generator, materials) -> dict:
+def sample_target_material(rng: np.random.Generator, materials) -> MaterialJitter:
     """Per-instance material jitter (hue shift, saturation/value factors, roughness, specular).
 
     Example: ``sample_target_material(rng, cfg.materials)``.
     """
     m = materials
-    return {"hue_shift": float(rng.uniform(-m.hue_jitter, m.hue_jitter)),
-            "saturation": float(1.0 + rng.uniform(-m.saturation_jitter, m.saturation_jitter)),
-            "value": float(1.0 + rng.uniform(-m.value_jitter, m.value_jitter)),
-            "roughness": float(rng.uniform(m.roughness_min, m.roughness_max)),
-            "specular": float(rng.uniform(m.specular_min, m.specular_max))}
+    return MaterialJitter(hue_shift=float(rng.uniform(-m.hue_jitter, m.hue_jitter)),
+                          saturation=float(1.0 + rng.uniform(-m.saturation_jitter, m.saturation_jitter)),
+                          value=float(1.0 + rng.uniform(-m.value_jitter, m.value_jitter)),
+                          roughness=float(rng.uniform(m.roughness_min, m.roughness_max)),
+                          specular=float(rng.uniform(m.specular_min, m.specular_max)))
 
 
 def _model_prop(rng: np.random.Generator, obj_id: int, role: str) -> Prop:
@@ -330,9 +330,9 @@ class ScenePlanner(ABC):
         else the image's view stream, so views of one arrangement differ only in their camera."""
         return rng if self._views() == 1 else frame_rng(self.cfg.seed, index, VIEW_STREAM)
 
-    def _view_info(self, index: int, info: dict) -> dict:
+    def _view_info(self, index: int, info: ViewInfo) -> ViewInfo:
         if self._views() > 1:
-            info.update(arrangement=self._arrangement(index), view=index % self._views())
+            info.arrangement, info.view = self._arrangement(index), index % self._views()
         return info
 
     def _quadrant(self, index: int):
@@ -368,10 +368,10 @@ class ScenePlanner(ABC):
         quadrant = self._quadrant(index)
         R_w2c, t_w2c, info = shell_camera(rng, self.cfg.views, look_at, quadrant_azimuths(quadrant))
         if quadrant is not None:
-            info["quadrant"] = quadrant
+            info.quadrant = quadrant
         return R_w2c, t_w2c, info
 
-    def _materials(self, index: int, n: int) -> list[dict]:
+    def _materials(self, index: int, n: int) -> list[MaterialJitter]:
         rng = frame_rng(self.cfg.seed, self._arrangement(index), MATERIAL_STREAM)
         return [sample_target_material(rng, self.cfg.materials) for _ in range(n)]
 
@@ -419,4 +419,4 @@ class ScenePlanner(ABC):
             background_rgb=rng.uniform(cfg.backgrounds.color_min, cfg.backgrounds.color_max, 3).tolist(),
             region=None, render_seed=int(view_rng.integers(0, 2**31 - 1)), view_info=self._view_info(index, info),
             background_index=self._group(index) * cfg.pose_groups.size,
-            props=[p.to_dict() for p in static + props])
+            props=static + props)

@@ -13,6 +13,7 @@ import numpy as np
 
 from .errors import SynthgenError
 from .geometry import look_at_rotation, project_points, rotation_about_axis
+from .props import Prop
 from .shards import frame_position
 
 
@@ -99,12 +100,52 @@ def quadrant_azimuths(quadrant: int | None):
     return None if quadrant is None else (90.0 * quadrant, 90.0 * quadrant + 90.0)
 
 
+@dataclass
+class ViewInfo:
+    """How a frame's camera was drawn: shell distance (mm), elevation/azimuth/in-plane angles (deg), and what
+    the planner recorded about it (None: not recorded, left out of the frame's JSON and sidecar ``view``).
+
+    ``tries``: cameras drawn until one fitted; ``quadrant``: the x/y quadrant the azimuth was drawn in;
+    ``planned_visib_fract``/``occluder_tries``: the targets' visib_fract the occluders were drawn for and how
+    many draws that took; ``arrangement``/``view``: which arrangement it shows and its view of it
+    (``scene.views_per_scene`` > 1).
+    """
+
+    distance: float
+    elevation: float
+    azimuth: float
+    inplane: float
+    tries: int | None = None
+    quadrant: int | None = None
+    planned_visib_fract: list[float] | None = None
+    occluder_tries: int | None = None
+    arrangement: int | None = None
+    view: int | None = None
+
+
+def record_dict(record) -> dict:
+    """A nested record of a :class:`FrameSpec` (:class:`ViewInfo`, :class:`PoseGroupInfo`, :class:`WorldLight`,
+    :class:`MaterialJitter`) as a JSON-ready dict of its fields that are set (not None); ``{}`` for None (unset).
+
+    Example: ``record_dict(spec.world)  # {} without lights.hdri_dir``.
+    """
+    return {} if record is None else {k: v for k, v in asdict(record).items() if v is not None}
+
+
+def from_record_dict(cls, data: dict | None):
+    """Inverse of :func:`record_dict`: a ``cls`` from its dict, None for ``{}`` (or None).
+
+    Example: ``from_record_dict(WorldLight, {})  # None``.
+    """
+    return cls(**data) if data else None
+
+
 def shell_camera(rng: np.random.Generator, views, target=(0.0, 0.0, 0.0), azimuth_range=None):
     """One camera drawn on the shell around ``target`` (no fit check): ``(R_w2c, t_w2c, info)``.
 
     The camera looks at ``target`` plus a random offset (``views.lookat_jitter_mm``) and is rolled by a
     random in-plane angle (``views.inplane_rot_max``); ``azimuth_range`` overrides the views' azimuths.
-    ``info`` records distance, elevation, azimuth and in-plane angle.
+    ``info`` is the :class:`ViewInfo` of distance, elevation, azimuth and in-plane angle.
 
     Example: ``R, t, info = shell_camera(rng, cfg.views, [0, 0, 0])``.
     """
@@ -117,12 +158,8 @@ def shell_camera(rng: np.random.Generator, views, target=(0.0, 0.0, 0.0), azimut
     inplane = rng.uniform(-views.inplane_rot_max, views.inplane_rot_max)
     cam_pos = target + radius * direction
     R_w2c = rotation_about_axis([0, 0, 1], np.deg2rad(inplane)) @ look_at_rotation(cam_pos, target + jitter)
-    info = {
-        "distance": radius,
-        "elevation": float(np.rad2deg(np.arcsin(np.clip(direction[2], -1, 1)))),
-        "azimuth": float(np.rad2deg(np.arctan2(direction[1], direction[0])) % 360.0),
-        "inplane": float(inplane),
-    }
+    info = ViewInfo(distance=radius, elevation=float(np.rad2deg(np.arcsin(np.clip(direction[2], -1, 1)))),
+                    azimuth=float(np.rad2deg(np.arctan2(direction[1], direction[0])) % 360.0), inplane=float(inplane))
     return R_w2c, -R_w2c @ cam_pos, info
 
 
@@ -131,8 +168,8 @@ def sample_camera_pose(rng: np.random.Generator, views, K: np.ndarray, width: in
     """Sample a world-to-camera pose ``(R_w2c, t_w2c, info)`` on the shell around ``target``.
 
     Cameras are drawn with :func:`shell_camera` until the projection of ``model_points`` (object at
-    ``target``, world = object frame) lies inside the image with ``views.margin_px``. ``info`` also
-    records the number of tries.
+    ``target``, world = object frame) lies inside the image with ``views.margin_px``. ``info`` (a
+    :class:`ViewInfo`) also records the number of tries.
 
     Example: ``R, t, info = sample_camera_pose(rng, cfg.views, K, 640, 480, hull_vertices)``.
     """
@@ -141,7 +178,7 @@ def sample_camera_pose(rng: np.random.Generator, views, K: np.ndarray, width: in
         R_w2c, t_w2c, info = shell_camera(rng, views, target, azimuth_range)
         bbox = projected_bbox(model_points + target, K, R_w2c, t_w2c)
         if fits_in_image(bbox, width, height, views.margin_px):
-            info["tries"] = attempt
+            info.tries = attempt
             return R_w2c, t_w2c, info
     raise SamplingError(
         f"views.max_tries={views.max_tries}: the object never fitted in the {width}x{height} image with "
@@ -162,18 +199,61 @@ class LightSpec:
 
 
 @dataclass
+class MaterialJitter:
+    """Per-instance material jitter of a target: hue shift, saturation/value factors, roughness and specular."""
+
+    hue_shift: float = 0.0
+    saturation: float = 1.0
+    value: float = 1.0
+    roughness: float = 0.6
+    specular: float = 0.5
+
+
+@dataclass
 class ObjectPlacement:
-    """One annotated object instance: which model, its model-to-world pose (mm) and its material jitter."""
+    """One annotated object instance: which model, its model-to-world pose (mm) and its material jitter (None: none)."""
 
     obj_id: int
     R_m2w: list
     t_m2w: list
-    material: dict = field(default_factory=dict)
+    material: MaterialJitter | None = None
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (no jitter: ``"material": {}``). Example: ``json.dumps(placement.to_dict())``."""
+        return {**asdict(self), "material": record_dict(self.material)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ObjectPlacement":
+        """Inverse of :meth:`to_dict`. Example: ``ObjectPlacement.from_dict({"obj_id": 1, "R_m2w": R, "t_m2w": t})``."""
+        return cls(**{**data, "material": from_record_dict(MaterialJitter, data.get("material"))})
+
+
+@dataclass
+class PoseGroupInfo:
+    """A frame's place in its pose group (``id``, ``member`` 0 the reference view, ``size``) and the member's motion."""
+
+    id: int
+    member: int
+    size: int
+    rotation_deg: float = 0.0
+    translation_mm: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+
+@dataclass
+class WorldLight:
+    """The frame's HDRI world light (``lights.hdri_dir``): the map (relative to the folder), its z rotation, strength."""
+
+    hdri: str
+    rotation_deg: float
+    strength: float
 
 
 @dataclass
 class FrameSpec:
-    """Everything a renderer needs for one image; plain lists so it travels as JSON to the worker."""
+    """Everything a renderer needs for one image; plain lists and dataclasses, so it travels as JSON to the worker.
+
+    ``pose_group`` is None outside pose groups, ``world`` None for the uniform world (no ``lights.hdri_dir``).
+    """
 
     index: int
     shard: int
@@ -183,31 +263,38 @@ class FrameSpec:
     height: int
     R_w2c: list
     t_w2c: list
-    objects: list = field(default_factory=list)
-    lights: list = field(default_factory=list)
+    objects: list[ObjectPlacement] = field(default_factory=list)
+    lights: list[LightSpec] = field(default_factory=list)
     ambient: float = 0.5
     background_rgb: list = field(default_factory=lambda: [0.5, 0.5, 0.5])
     region: list | None = None
     render_seed: int = 0
-    view_info: dict = field(default_factory=dict)
+    view_info: ViewInfo | None = None
     background_index: int = -1
-    pose_group: dict = field(default_factory=dict)
-    props: list = field(default_factory=list)
+    pose_group: PoseGroupInfo | None = None
+    props: list[Prop] = field(default_factory=list)
     physics: bool = False
     layout: int = 0
-    layout_textures: list = field(default_factory=list)  # texture set per prop of the layout ("" none)
-    world: dict = field(default_factory=dict)  # HDRI world light: hdri, rotation_deg, strength ({}: uniform)
+    layout_textures: list[str] = field(default_factory=list)  # texture set per prop of the layout ("" none)
+    world: WorldLight | None = None
 
     def to_dict(self) -> dict:
-        """JSON-ready dict. Example: ``json.dumps(spec.to_dict())``."""
-        return asdict(self)
+        """JSON-ready dict; an unset ``view_info``, ``pose_group``, ``world`` or ``material`` is ``{}``, and
+        ``view_info`` holds only what was recorded. Example: ``json.dumps(spec.to_dict())``."""
+        data = asdict(self)
+        data.update(objects=[o.to_dict() for o in self.objects], view_info=record_dict(self.view_info),
+                    pose_group=record_dict(self.pose_group), world=record_dict(self.world))
+        return data
 
     @classmethod
     def from_dict(cls, data: dict) -> "FrameSpec":
-        """Inverse of :meth:`to_dict`. Example: ``FrameSpec.from_dict(json.loads(line))``."""
+        """Inverse of :meth:`to_dict`, nested dataclasses rebuilt. Example: ``FrameSpec.from_dict(json.loads(line))``."""
         data = dict(data)
-        data["objects"] = [ObjectPlacement(**o) if isinstance(o, dict) else o for o in data["objects"]]
-        data["lights"] = [LightSpec(**l) if isinstance(l, dict) else l for l in data["lights"]]
+        data["objects"] = [ObjectPlacement.from_dict(o) for o in data.get("objects", [])]
+        data["lights"] = [LightSpec(**l) for l in data.get("lights", [])]
+        data["props"] = [Prop.from_dict(p) for p in data.get("props", [])]
+        for key, record in (("view_info", ViewInfo), ("pose_group", PoseGroupInfo), ("world", WorldLight)):
+            data[key] = from_record_dict(record, data.get(key))
         return cls(**data)
 
 
@@ -269,16 +356,16 @@ def random_small_motion(rng: np.random.Generator, max_rotation_deg: float, max_t
 
 
 def perturb_in_view(rng: np.random.Generator, groups, views, K, width: int, height: int, pts, R_w2c, t_w2c):
-    """A pose-group perturbation ``(R_m2w, t_m2w, info)`` of an object at the world origin that keeps
+    """A pose-group perturbation ``(R_m2w, t_m2w, angle_deg)`` of an object at the world origin that keeps
     its projection inside the image with ``views.margin_px`` (re-drawn up to ``views.max_tries``).
 
-    Example: ``R, t, info = perturb_in_view(rng, cfg.pose_groups, cfg.views, K, 640, 480, hull, R_w2c, t_w2c)``.
+    Example: ``R, t, angle = perturb_in_view(rng, cfg.pose_groups, cfg.views, K, 640, 480, hull, R_w2c, t_w2c)``.
     """
     for _ in range(views.max_tries):
         R, t, angle = random_small_motion(rng, groups.max_rotation_deg, groups.max_translation_mm)
         R_m2c, t_m2c = R_w2c @ R, R_w2c @ t + t_w2c
         if fits_in_image(projected_bbox(pts, K, R_m2c, t_m2c), width, height, views.margin_px):
-            return R, t, {"rotation_deg": angle, "translation_mm": t.tolist()}
+            return R, t, angle
     raise SamplingError(f"pose_groups: no perturbation within pose_groups.max_translation_mm="
                         f"{groups.max_translation_mm} kept the object inside the image; raise views.margin_px")
 
@@ -307,20 +394,19 @@ def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int, obj_id: i
     pts = np.asarray(hull_points[obj_id], float)
     R_w2c, t_w2c, info = sample_camera_pose(rng, cfg.views, K, W, H, pts, azimuth_range=quadrant_azimuths(quadrant))
     if quadrant is not None:
-        info["quadrant"] = int(quadrant)
+        info.quadrant = int(quadrant)
     lights = sample_lights(rng, cfg.lights)
     ambient = float(rng.uniform(cfg.lights.ambient_min, cfg.lights.ambient_max))
     bg = rng.uniform(cfg.backgrounds.color_min, cfg.backgrounds.color_max, 3)
     render_seed = int(rng.integers(0, 2**31 - 1))
     R_m2w, t_m2w = np.eye(3), np.zeros(3)
-    group_info = {}
+    group_info = None
     if group_size > 1:
-        group_info = {"id": group, "member": member, "size": group_size, "rotation_deg": 0.0,
-                      "translation_mm": [0.0, 0.0, 0.0]}
+        group_info = PoseGroupInfo(id=group, member=member, size=group_size)
         if member > 0:
-            R_m2w, t_m2w, motion = perturb_in_view(frame_rng(cfg.seed, index, PERTURB_STREAM), cfg.pose_groups,
-                                                   cfg.views, K, W, H, pts, R_w2c, t_w2c)
-            group_info.update(motion)
+            R_m2w, t_m2w, angle = perturb_in_view(frame_rng(cfg.seed, index, PERTURB_STREAM), cfg.pose_groups,
+                                                  cfg.views, K, W, H, pts, R_w2c, t_w2c)
+            group_info.rotation_deg, group_info.translation_mm = angle, t_m2w.tolist()
     R_m2c, t_m2c = R_w2c @ R_m2w, R_w2c @ t_m2w + t_w2c
     region = render_region(pts, K, R_m2c, t_m2c, W, H, cfg.render.region_margin_px) if cfg.render.region else None
     shard, im_id = frame_position(index, cfg.frames_per_shard)

@@ -20,13 +20,15 @@ from __future__ import annotations
 
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from .backgrounds import image_size
 from .config import RecipeError
+from .props import Prop
+from .sampling import WorldLight
 
 TEXTURES_KEY = "materials.textures_dir"
 HDRI_KEY = "lights.hdri_dir"
@@ -125,19 +127,19 @@ def find_hdris(folder, key: str = HDRI_KEY) -> list[str]:
     return sorted(found)
 
 
-def texturable(prop: dict) -> bool:
-    """Whether a prop (as a dict) gets a texture set: a primitive that does not glow (lamp shades keep theirs).
+def texturable(prop: Prop) -> bool:
+    """Whether a prop gets a texture set: a primitive that does not glow (lamp shades keep theirs).
 
-    Example: ``texturable(Prop("box").to_dict())  # True``.
+    Example: ``texturable(Prop("box"))  # True``.
     """
-    return prop["shape"] in TEXTURED_SHAPES and prop["emission"] <= 0
+    return prop.shape in TEXTURED_SHAPES and prop.emission <= 0
 
 
 def draw_textures(rng: np.random.Generator, props: list, sets: list) -> list[str]:
-    """A texture set name per prop dict ("" for those not :func:`texturable`): one draw per material, so
+    """A texture set name per :class:`Prop` ("" for those not :func:`texturable`): one draw per material, so
     props that share a material (a table top and its legs, the boards of a shelf) share the set.
 
-    Example: ``draw_textures(np.random.default_rng(0), [Prop("box").to_dict()], sets)  # ['Wood_1K']``.
+    Example: ``draw_textures(np.random.default_rng(0), [Prop("box")], sets)  # ['Wood_1K']``.
     """
     chosen: dict[tuple, str] = {}
     out = []
@@ -145,26 +147,26 @@ def draw_textures(rng: np.random.Generator, props: list, sets: list) -> list[str
         if not texturable(p):
             out.append("")
             continue
-        key = (tuple(p["color"]), tuple(p["color2"]), p["pattern"], p["role"])
+        key = (tuple(p.color), tuple(p.color2), p.pattern, p.role)
         if key not in chosen:
             chosen[key] = sets[int(rng.integers(len(sets)))].name
         out.append(chosen[key])
     return out
 
 
-def draw_world(rng: np.random.Generator, hdris: list, strength: float) -> dict:
+def draw_world(rng: np.random.Generator, hdris: list, strength: float) -> WorldLight:
     """The frame's environment light: an HDRI, its rotation about world z (degrees) and its strength.
 
-    Example: ``draw_world(np.random.default_rng(0), ["sky.hdr"], 0.8)  # {'hdri': 'sky.hdr', ...}``.
+    Example: ``draw_world(np.random.default_rng(0), ["sky.hdr"], 0.8)  # WorldLight(hdri='sky.hdr', ...)``.
     """
-    return {"hdri": hdris[int(rng.integers(len(hdris)))], "rotation_deg": float(rng.uniform(0.0, 360.0)),
-            "strength": float(strength)}
+    return WorldLight(hdri=hdris[int(rng.integers(len(hdris)))], rotation_deg=float(rng.uniform(0.0, 360.0)),
+                      strength=float(strength))
 
 
-def textured(props: list, names: list) -> list[dict]:
-    """``props`` (dicts) with their ``texture`` set to ``names`` (the same order).
+def textured(props: list, names: list) -> list[Prop]:
+    """Copies of ``props`` with their ``texture`` set to ``names`` (the same order).
 
     Example: ``spec.props = textured(spec.props, draw_textures(rng, spec.props, sets))``.
     """
-    return [dict(p, texture=n) for p, n in zip(props, names)]
+    return [replace(p, texture=n) for p, n in zip(props, names)]
 

@@ -47,7 +47,7 @@ def test_planned_views_lie_in_their_quadrant(models):
     for i in range(20):
         spec = planner.plan(i)
         cam = -np.asarray(spec.R_w2c).T @ np.asarray(spec.t_w2c)
-        q = spec.view_info["quadrant"]
+        q = spec.view_info.quadrant
         sx, sy = [(1, 1), (-1, 1), (-1, -1), (1, -1)][q]
         assert cam[0] * sx >= -1e-6 and cam[1] * sy >= -1e-6, (q, cam)
 
@@ -104,8 +104,8 @@ def test_occluders_keep_visib_fract_in_range_and_are_deterministic(models):
                           "occluders.visib_min=0.4", "occluders.visib_max=0.7", "distractors.count_max=2")
     for i in range(4):
         spec = planner.plan(i)
-        assert 0.4 <= spec.view_info["planned_visib_fract"][0] <= 0.7
-        assert any(p["role"] == "occluder" for p in spec.props)
+        assert 0.4 <= spec.view_info.planned_visib_fract[0] <= 0.7
+        assert any(p.role == "occluder" for p in spec.props)
         assert spec.to_dict() == planner.plan(i).to_dict()
     impossible = planner_for(models, "linemod", "occluders.count_min=1", "occluders.count_max=1",
                              "occluders.size_min=0.05", "occluders.size_max=0.06", "occluders.visib_max=0.2",
@@ -122,8 +122,8 @@ def test_distractors_never_touch_the_target(models):
         radius = float(np.linalg.norm(target.vertices, axis=1).max())
         assert len(spec.props) == 4
         for p in spec.props:
-            assert p["obj_id"] != spec.objects[0].obj_id
-            nearest = np.linalg.norm(np.asarray(prop_mesh(Prop(**p), {m.obj_id: m for m in models}).vertices), axis=1).min()
+            assert p.obj_id != spec.objects[0].obj_id
+            nearest = np.linalg.norm(np.asarray(prop_mesh(p, {m.obj_id: m for m in models}).vertices), axis=1).min()
             assert nearest >= radius - 1e-6  # outside the target's bounding sphere: no contact
 
 
@@ -174,7 +174,7 @@ def test_interior_targets_rest_on_supports_and_pose_groups_stay_within_bounds(mo
             c0 = 0.5 * (V.min(0) + V.max(0))
             V1 = np.asarray(by_id[o.obj_id].vertices) @ np.asarray(o.R_m2w).T + o.t_m2w
             assert np.linalg.norm(0.5 * (V1.min(0) + V1.max(0)) - c0) <= 30.0 + 1.0
-            assert member.pose_group["member"] in (1, 2)
+            assert member.pose_group.member in (1, 2)
 
 
 def test_rescale_to_diameter(models):
@@ -191,8 +191,8 @@ def test_interior_occluders_keep_visib_fract_in_range(models):
                           "views.r_max=900", environment=env)
     for i in range(3):
         spec = planner.plan(i)
-        assert 0.3 <= spec.view_info["planned_visib_fract"][0] <= 0.7
-        assert [p["role"] for p in spec.props] == ["occluder"]
+        assert 0.3 <= spec.view_info.planned_visib_fract[0] <= 0.7
+        assert [p.role for p in spec.props] == ["occluder"]
 
 
 def test_pose_group_members_share_their_occluders(models):
@@ -284,8 +284,8 @@ def test_views_of_one_arrangement_share_everything_but_the_camera(models):
     for spec in specs[1:3]:
         assert spec.objects == specs[0].objects and spec.props == specs[0].props and spec.lights == specs[0].lights
         assert spec.R_w2c != specs[0].R_w2c and spec.render_seed != specs[0].render_seed
-    assert [s.view_info["view"] for s in specs] == [0, 1, 2, 0]
-    assert [s.view_info["arrangement"] for s in specs] == [0, 0, 0, 1]
+    assert [s.view_info.view for s in specs] == [0, 1, 2, 0]
+    assert [s.view_info.arrangement for s in specs] == [0, 0, 0, 1]
     assert specs[3].objects != specs[0].objects
 
 

@@ -6,8 +6,8 @@ from omegaconf import OmegaConf
 
 from synthgen.config import ViewsConfig, load_recipe
 from synthgen.geometry import project_points
-from synthgen.sampling import (SamplingError, frame_rng, intrinsics_matrix, plan_frame, sample_camera_pose,
-                               sample_directions)
+from synthgen.sampling import (PoseGroupInfo, SamplingError, frame_rng, intrinsics_matrix, plan_frame,
+                               sample_camera_pose, sample_directions)
 
 
 def test_uniform_area_directions_are_uniform_on_the_cap():
@@ -75,16 +75,16 @@ def test_pose_groups_perturb_only_the_object_within_bounds():
     for group in range(20):
         specs = [plan_frame(cfg, models, hulls, 3 * group + m) for m in range(3)]
         base = specs[0]
-        assert base.pose_group == {"id": group, "member": 0, "size": 3, "rotation_deg": 0.0,
-                                   "translation_mm": [0.0, 0.0, 0.0]}
+        assert base.pose_group == PoseGroupInfo(id=group, member=0, size=3, rotation_deg=0.0,
+                                                translation_mm=[0.0, 0.0, 0.0])
         assert np.allclose(base.objects[0].R_m2w, np.eye(3)) and np.allclose(base.objects[0].t_m2w, 0)
         for m, spec in enumerate(specs[1:], start=1):
-            assert spec.pose_group["id"] == group and spec.pose_group["member"] == m
+            assert spec.pose_group.id == group and spec.pose_group.member == m
             for key in ("R_w2c", "t_w2c", "lights", "ambient", "background_rgb", "render_seed", "background_index"):
                 assert getattr(spec, key) == getattr(base, key), key
             R = np.asarray(spec.objects[0].R_m2w)
             angle = np.rad2deg(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-            assert angle <= 3 + 1e-9 and np.isclose(angle, spec.pose_group["rotation_deg"])
+            assert angle <= 3 + 1e-9 and np.isclose(angle, spec.pose_group.rotation_deg)
             assert np.linalg.norm(spec.objects[0].t_m2w) <= 30 + 1e-9
             uv, z = project_points(hulls[1], K, *(
                 np.asarray(spec.R_w2c) @ R, np.asarray(spec.R_w2c) @ np.asarray(spec.objects[0].t_m2w) + spec.t_w2c))
@@ -96,4 +96,4 @@ def test_group_size_one_changes_nothing():
     cfg = load_recipe("linemod")
     hulls = {1: np.random.default_rng(1).uniform(-50, 50, (60, 3))}
     spec = plan_frame(cfg, {1: None}, hulls, 4)
-    assert spec.pose_group == {} and spec.background_index == 4
+    assert spec.pose_group is None and spec.background_index == 4

@@ -113,8 +113,7 @@ def test_hdris_are_found_recursively_and_sorted(tmp_path):
 
 def test_props_sharing_a_material_share_a_set_and_lamps_models_keep_theirs(assets):
     sets = find_texture_sets(assets[0])
-    props = [p.to_dict() for p in tabletop_props(np.random.default_rng(3))]
-    props += [Prop("box", emission=4.0).to_dict(), Prop("model", obj_id=1).to_dict()]
+    props = tabletop_props(np.random.default_rng(3)) + [Prop("box", emission=4.0), Prop("model", obj_id=1)]
     names = draw_textures(np.random.default_rng(0), props, sets)
     assert len(set(names[:5])) == 1 and names[0] in {s.name for s in sets}  # table top and its four legs
     assert all(names[5:8]) and names[-2:] == ["", ""]  # floor, walls textured; lamp shade and model not
@@ -140,10 +139,10 @@ def test_textures_and_hdris_draw_from_their_own_stream(models, assets, recipe, o
     for i in range(3):
         a, b = plain.plan(i), dressed.plan(i)
         assert strip_dressing(a) == strip_dressing(b)  # nothing else of the frame moves
-        assert a.world == {} and not any(p["texture"] for p in a.props)
-        assert b.world["hdri"] == "blue.hdr" and 0 <= b.world["rotation_deg"] < 360
-        assert b.world["strength"] == b.ambient
-        assert all(p["texture"] for p in b.props if p["shape"] != "model")
+        assert a.world is None and not any(p.texture for p in a.props)
+        assert b.world.hdri == "blue.hdr" and 0 <= b.world.rotation_deg < 360
+        assert b.world.strength == b.ambient
+        assert all(p.texture for p in b.props if p.shape != "model")
     assert fresh.plan(2).to_dict() == dressed.plan(2).to_dict()  # a frame does not depend on those before it
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from ..sampling import WorldLight
 from ..textures import TextureSet
 
 TILES_PER_M = 1.0  # texture repeats per metre: scanned PBR sets cover about 1-2 m
@@ -125,7 +126,7 @@ def textured_material(texture: TextureSet, root: Path):
 class HdriWorld:
     """An Environment Texture (equirectangular HDRI, rotated about z) feeding the world's Background node.
 
-    Example: ``hdri = HdriWorld(world, background, Path(d)); hdri.apply({"hdri": "sky.hdr", "rotation_deg": 90})``.
+    Example: ``hdri = HdriWorld(world, background, Path(d)); hdri.apply(WorldLight("sky.hdr", 90.0, 1.0))``.
     """
 
     def __init__(self, world, background, root: Path):
@@ -136,16 +137,16 @@ class HdriWorld:
         self.links.new(nodes.new("ShaderNodeTexCoord").outputs["Generated"], self.mapping.inputs["Vector"])
         self.links.new(self.mapping.outputs["Vector"], self.env.inputs["Vector"])
 
-    def apply(self, world: dict) -> None:
-        """Light the world with ``world`` (``hdri`` relative to the folder, ``rotation_deg``); {} unlinks the map.
+    def apply(self, world: WorldLight | None) -> None:
+        """Light the world with ``world`` (``hdri`` relative to the folder, ``rotation_deg``); None unlinks the map.
 
         Example: ``hdri.apply(spec.world)``.
         """
         color = self.background.inputs["Color"]
         for link in list(color.links):
             self.links.remove(link)
-        if not world:
+        if world is None:
             return
-        self.env.image = load_image(self.root / world["hdri"])
-        self.mapping.inputs["Rotation"].default_value = (0.0, 0.0, math.radians(world["rotation_deg"]))
+        self.env.image = load_image(self.root / world.hdri)
+        self.mapping.inputs["Rotation"].default_value = (0.0, 0.0, math.radians(world.rotation_deg))
         self.links.new(self.env.outputs["Color"], color)

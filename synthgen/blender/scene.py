@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import asdict
+from dataclasses import replace
 from pathlib import Path
 
 import bpy
@@ -25,8 +25,7 @@ from ..blender_scenes import scene_kind
 from ..color import srgb_to_linear
 from ..errors import SynthgenError
 from ..geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
-from ..props import Prop
-from ..sampling import FrameSpec, LightSpec
+from ..sampling import FrameSpec, LightSpec, MaterialJitter
 from ..textures import find_texture_sets
 from .pbr import HdriWorld
 from .physics import settle
@@ -290,14 +289,14 @@ class BlenderScene:
                 obj.hide_render = True
                 # Distractor copies of a model share its mesh and material: a jitter left from a frame where
                 # it was a target would otherwise colour them (frames would depend on the worker's history).
-                self._jitter_material(obj, {})
+                self._jitter_material(obj, None)
         for gt_id, (placement, obj) in enumerate(zip(spec.objects, targets)):
             obj.hide_render = False
             obj.matrix_parent_inverse = Matrix.Identity(4)
             obj.matrix_basis = _pose_matrix(placement.R_m2w, placement.t_m2w)
             obj.pass_index = gt_id + 1
             self._jitter_material(obj, placement.material)
-        self.props.place([Prop.from_dict(p) for p in spec.props])
+        self.props.place(spec.props)
         self.builder.show(self, spec)
         for light, spec_light in zip(self.lights, spec.lights + [None] * len(self.lights)):
             light.hide_render = spec_light is None
@@ -305,7 +304,7 @@ class BlenderScene:
                 self.pose_light(light, spec_light)
         if self.world_bg is not None:
             self.world_bg.inputs["Color"].default_value = (1.0, 1.0, 1.0, 1.0)
-            ambient = spec.world.get("strength", spec.ambient)
+            ambient = spec.ambient if spec.world is None else spec.world.strength
             self.world_bg.inputs["Strength"].default_value = self.builder.world_strength(spec, ambient)
         if self.hdri is not None:
             self.hdri.apply(spec.world)
@@ -341,14 +340,16 @@ class BlenderScene:
         return out
 
     @staticmethod
-    def _jitter_material(obj, material: dict) -> None:
+    def _jitter_material(obj, material: MaterialJitter | None) -> None:
+        """Set ``obj``'s jitter nodes to ``material`` (None: :class:`MaterialJitter`'s defaults, no jitter)."""
+        material = MaterialJitter() if material is None else material
         nodes = obj.material_slots[0].material.node_tree.nodes
         hsv, bsdf = nodes["synthgen_jitter"], nodes["Principled BSDF"]
-        hsv.inputs["Hue"].default_value = 0.5 + material.get("hue_shift", 0.0)
-        hsv.inputs["Saturation"].default_value = material.get("saturation", 1.0)
-        hsv.inputs["Value"].default_value = material.get("value", 1.0)
-        bsdf.inputs["Roughness"].default_value = material.get("roughness", 0.6)
-        bsdf.inputs["Specular IOR Level"].default_value = material.get("specular", 0.5)
+        hsv.inputs["Hue"].default_value = 0.5 + material.hue_shift
+        hsv.inputs["Saturation"].default_value = material.saturation
+        hsv.inputs["Value"].default_value = material.value
+        bsdf.inputs["Roughness"].default_value = material.roughness
+        bsdf.inputs["Specular IOR Level"].default_value = material.specular
 
     def simulate(self, spec: FrameSpec) -> None:
         """Drop the frame's targets and distractors onto its static props (rigid bodies) and store where
@@ -357,7 +358,7 @@ class BlenderScene:
         Example: ``scene.simulate(spec); scene.render(spec)``.
         """
         self._set_stretch(np.eye(4), 1.0)  # simulate in the world frame, no camera anisotropy
-        props = [Prop.from_dict(p) for p in spec.props]
+        props = [replace(p) for p in spec.props]  # rest poses go into copies: the spec's list is replaced
         prop_objects = self.props.place(props)
         active, passive = [], []
         for placement, obj in zip(spec.objects, self._target_objects(spec)):
@@ -373,12 +374,12 @@ class BlenderScene:
         for prop, M in zip(dynamic, rest[len(spec.objects):]):
             prop.R = (M[:3, :3] / object_scale(prop)).tolist()  # columns carry the object's scale
             prop.t = (M[:3, 3] / MM).tolist()
-        spec.props = [p.to_dict() for p in props]
+        spec.props = props
 
     def _settle_once(self, spec: FrameSpec) -> None:
         """:meth:`simulate`, or the rest poses of the last simulation when it started from the same bodies (the
         next view of an arrangement): settling is a pure function of the start, so reuse changes no pixel."""
-        start = json.dumps([[asdict(p) for p in spec.objects], spec.props], sort_keys=True)
+        start = json.dumps([[p.to_dict() for p in spec.objects], [p.to_dict() for p in spec.props]], sort_keys=True)
         if self._settled is None or self._settled[0] != start:
             self.simulate(spec)
             self._settled = (start, [(p.R_m2w, p.t_m2w) for p in spec.objects], spec.props)
