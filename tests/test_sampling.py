@@ -1,4 +1,6 @@
-"""Shell camera sampler and frame plans (pure numpy)."""
+"""Shell camera sampler and frame plans (pure numpy), and the frame spec's JSON round trip."""
+
+import json
 
 import numpy as np
 import pytest
@@ -6,8 +8,14 @@ from omegaconf import OmegaConf
 
 from synthgen.config import ViewsConfig, load_recipe
 from synthgen.geometry import project_points
-from synthgen.sampling import (PoseGroupInfo, SamplingError, frame_rng, intrinsics_matrix, plan_frame,
-                               sample_camera_pose, sample_directions)
+from synthgen.models import load_models
+from synthgen.props import Prop
+from synthgen.sampling import (FrameSpec, LightSpec, MaterialJitter, ObjectPlacement, PoseGroupInfo, SamplingError,
+                               ViewInfo, WorldLight, frame_rng, intrinsics_matrix, plan_frame, sample_camera_pose,
+                               sample_directions)
+
+from .test_planning import planner_for, table_environment
+from .test_textures import write_hdri, write_set
 
 
 def test_uniform_area_directions_are_uniform_on_the_cap():
@@ -97,3 +105,40 @@ def test_group_size_one_changes_nothing():
     hulls = {1: np.random.default_rng(1).uniform(-50, 50, (60, 3))}
     spec = plan_frame(cfg, {1: None}, hulls, 4)
     assert spec.pose_group is None and spec.background_index == 4
+
+
+def test_frame_specs_survive_their_json_round_trip_as_dataclasses(tmp_path):
+    """What the worker gets (``FrameSpec.from_dict`` of the JSON message) equals the plan, every nested field
+    rebuilt as its dataclass; unset pose group and world stay None and travel as ``{}``."""
+    write_set(tmp_path / "textures" / "Checker01_1K-PNG", "Checker01_1K")
+    hdris = write_hdri(tmp_path / "hdris" / "blue.hdr").parent
+    dress = [f"materials.textures_dir={tmp_path / 'textures'}", f"lights.hdri_dir={hdris}"]
+    occluders = ["occluders.count_min=1", "occluders.count_max=1", "occluders.visib_min=0.3", "occluders.visib_max=0.8"]
+    models = load_models("builtin")
+    env, _ = table_environment()
+    planners = {
+        "interior": planner_for(models, "junkshop", "pose_groups.size=2", "views.r_min=500", "views.r_max=900",
+                                *occluders, *dress, environment=env),
+        "floating": planner_for(models, "linemod", "pose_groups.size=2", "distractors.count_min=1",
+                                "distractors.count_max=2", *occluders, *dress),
+        "plain": planner_for(models, "clutter"),
+    }
+    for name, planner in planners.items():
+        for index in (0, 1):
+            spec = planner.plan(index)
+            message = json.loads(json.dumps(spec.to_dict()))
+            back = FrameSpec.from_dict(message)
+            assert back == spec and back.to_dict() == message, (name, index)
+            assert all(isinstance(o, ObjectPlacement) and isinstance(o.material, MaterialJitter) for o in back.objects)
+            assert all(isinstance(light, LightSpec) for light in back.lights)
+            assert back.props and all(isinstance(p, Prop) for p in back.props)
+            assert isinstance(back.view_info, ViewInfo)
+            if name == "plain":
+                assert back.pose_group is None and back.world is None
+                assert message["pose_group"] == message["world"] == {}
+            else:
+                assert isinstance(back.pose_group, PoseGroupInfo) and back.pose_group.member == index
+                assert isinstance(back.world, WorldLight) and back.world.hdri == "blue.hdr"
+                assert back.view_info.planned_visib_fract is not None
+                assert all(p.texture for p in back.props if p.shape != "model")
+            assert set(message["view_info"]) == {k for k, v in vars(spec.view_info).items() if v is not None}
