@@ -22,7 +22,7 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from synthgen import aspects as A  # noqa: E402
+from synthgen.labels import aspects as A  # noqa: E402
 
 
 def make_mesh(name: str) -> trimesh.Trimesh:
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         print(f"  compute_aspects(icosahedron) total {t1 - t0:7.2f} s")
         if a.keypoints:
-            from synthgen import keypoints as KP
+            from synthgen.labels import keypoints as KP
 
             t0 = time.perf_counter()
             KP.compute_keypoints(V, F, None, asp)

@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from synthgen.backgrounds import (  # noqa: E402
+from synthgen.generate.backgrounds import (  # noqa: E402
     PhotoBackgrounds,
     composite,
     object_rgba,

@@ -14,7 +14,7 @@
 4. Evaluates with detector-free inference (``eval.crops=detected``; direct_pose regresses from the
    whole image) the final network on the held-out shard **and** on training shard 0, and a few
    intermediate checkpoints on the held-out shard for the learning curve. Every number also gets the
-   BOP19 score (:func:`synthgen.bop19.evaluate_bop19`: AR over VSD, MSSD, MSPD).
+   BOP19 score (:func:`synthgen.pose.bop19.evaluate_bop19`: AR over VSD, MSSD, MSPD).
 5. Writes ``DOCS/README.md`` (table, commands, machine), ``DOCS/METHOD.png`` (training loss and
    held-out metrics against epochs) and ``DOCS/results.json``.
 
@@ -39,10 +39,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from synthgen import bop_io  # noqa: E402
-from synthgen.bop19 import evaluate_bop19  # noqa: E402
-from synthgen.bop_reader import read_shard  # noqa: E402
-from synthgen.metrics import evaluate_poses, mean_pose, metric_model, metric_points, write_bop_results_csv  # noqa: E402
+from synthgen.dataset import bop_io  # noqa: E402
+from synthgen.pose.bop19 import evaluate_bop19  # noqa: E402
+from synthgen.dataset.bop_reader import read_shard  # noqa: E402
+from synthgen.pose.metrics import evaluate_poses, mean_pose, metric_model, metric_points, write_bop_results_csv  # noqa: E402
 from synthgen.models import load_models  # noqa: E402
 
 DATASET = ["recipe=linemod", "num_images=1200", "frames_per_shard=200", "objects.obj_ids=[3]",
@@ -105,7 +105,7 @@ def gt_records(data: Path, shards: list[int]) -> list[dict]:
 
 def metric_models(data: Path) -> dict:
     """``evaluate_poses`` models of the dataset's objects: the trainers' 1000 metric points (the same
-    :func:`synthgen.metrics.metric_points` their checkpoints store) and models_info's symmetries."""
+    :func:`synthgen.pose.metrics.metric_points` their checkpoints store) and models_info's symmetries."""
     return {m.obj_id: metric_model(metric_points(m.vertices, m.faces, 1000, seed=m.obj_id), m.info)
             for m in load_models(data / "models")}
 
@@ -293,7 +293,7 @@ def write_readme(results: dict, docs: Path, data: Path) -> None:
         "",
         "Crops: `detected` = found without ground truth (aspect_keypoints' segmentation head on the whole image; "
         "curriculum uses the aspect_keypoints network below as its detector); direct_pose regresses from the whole "
-        "image. BOP19 AR = mean of AR_VSD, AR_MSSD, AR_MSPD over the BOP thresholds (`synthgen/bop19.py`, as "
+        "image. BOP19 AR = mean of AR_VSD, AR_MSSD, AR_MSPD over the BOP thresholds (`synthgen/pose/bop19.py`, as "
         "bop_toolkit's `eval_bop19_pose.py`). Fractions are in [0, 1].",
         "",
         table(results),

@@ -29,10 +29,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from synthgen.color import auto_exposure, linear_to_srgb  # noqa: E402
-from synthgen.config import load_recipe  # noqa: E402
+from synthgen.generate.color import auto_exposure, linear_to_srgb  # noqa: E402
+from synthgen.generate.config import load_recipe  # noqa: E402
 from synthgen.models import load_models, rescale_to_diameter  # noqa: E402
-from synthgen.render import hull_vertices, split_jobs  # noqa: E402
+from synthgen.generate.render import hull_vertices, split_jobs  # noqa: E402
 
 from bench_scenes import camera  # noqa: E402  (LINEMOD intrinsics scaled to a width: one home, bench_scenes)
 

@@ -18,10 +18,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from synthgen.config import load_recipe  # noqa: E402
-from synthgen.labels import prepare_labels  # noqa: E402
+from synthgen.generate.config import load_recipe  # noqa: E402
+from synthgen.labels.prepare import prepare_labels  # noqa: E402
 from synthgen.models import load_models  # noqa: E402
-from synthgen.render import render_dataset  # noqa: E402
+from synthgen.generate.render import render_dataset  # noqa: E402
 
 
 def run(out: Path, frames: int, extra: list[str]):

@@ -20,9 +20,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from synthgen.config import load_recipe  # noqa: E402
+from synthgen.generate.config import load_recipe  # noqa: E402
 from synthgen.models import load_models, rescale_to_diameter  # noqa: E402
-from synthgen.render import hull_vertices, render_dataset, split_jobs  # noqa: E402
+from synthgen.generate.render import hull_vertices, render_dataset, split_jobs  # noqa: E402
 
 OCCLUDED = ["occluders.count_min=1", "occluders.count_max=2", "occluders.visib_min=0.4", "occluders.visib_max=0.8",
             "distractors.count_max=3"]

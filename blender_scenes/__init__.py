@@ -2,7 +2,7 @@
 
 Every kind is a :class:`~synthgen.blender_scenes.kind.SceneKind` that owns what differs between kinds:
 its recipe checks (``validate``), the planning environment built once per run in the parent
-(``environment``), the planner of its frames (``planner``, a :class:`synthgen.planning.ScenePlanner`
+(``environment``), the planner of its frames (``planner``, a :class:`synthgen.generate.planning.ScenePlanner`
 subclass) and the Blender builder that sets up the worker's scene (``builder``, a name that
 ``synthgen.blender.scene_builders`` resolves, fed with the planner's ``blender_setup()``). Everything here is
 pure Python (no bpy); the rest of synthgen reaches kinds only through :func:`scene_kind`.
@@ -13,7 +13,7 @@ pure Python (no bpy); the rest of synthgen reaches kinds only through :func:`sce
 * ``blend`` (``blend.py``): the user's own .blend file, planned by ``interior.py``; builder ``blend_file``.
 
 Adding a kind, e.g. a procedural kitchen, touches this folder only: write ``kitchen.py`` with a layout
-function (a :class:`synthgen.props.SceneLayout` of props) and the kind, and list it in :data:`SCENE_KINDS`::
+function (a :class:`synthgen.generate.props.SceneLayout` of props) and the kind, and list it in :data:`SCENE_KINDS`::
 
     class Kitchen(SceneKind):
         name, planner, builder = "kitchen", ProceduralInteriorPlanner, "layouts"   # as the junk shop
@@ -30,7 +30,7 @@ something no builder does yet adds a builder to ``synthgen/blender/scene_builder
 
 from __future__ import annotations
 
-from ..config import RecipeError
+from synthgen.generate.config import RecipeError
 from .blend import BLEND
 from .junkshop import JUNKSHOP
 from .kind import SceneKind
@@ -41,7 +41,7 @@ SCENE_KINDS: dict[str, SceneKind] = {kind.name: kind for kind in (FLOATING, TABL
 
 
 def scene_kind(name: str) -> SceneKind:
-    """The registered kind called ``name``; :class:`synthgen.config.RecipeError` for any other name.
+    """The registered kind called ``name``; :class:`synthgen.generate.config.RecipeError` for any other name.
 
     Example: ``scene_kind("junkshop").builder  # 'layouts'``.
     """

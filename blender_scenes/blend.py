@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import require
+from synthgen.generate.config import require
 from ..errors import SynthgenError
-from ..labels import cache_root
-from ..planning import make_environment
-from ..props import SceneLayout
+from synthgen.labels.prepare import cache_root
+from synthgen.generate.planning import make_environment
+from synthgen.generate.props import SceneLayout
 from .interior import InteriorPlanner
 from .kind import SceneKind
 

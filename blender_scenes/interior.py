@@ -1,6 +1,6 @@
 """Targets on the support surfaces of a static 3D interior: the planner of the junkshop and blend kinds.
 
-The interior is a :class:`synthgen.planning.Environment` (its triangles and the ray-cast support points),
+The interior is a :class:`synthgen.generate.planning.Environment` (its triangles and the ray-cast support points),
 or a list of them that the arrangements cycle through (``spec.layout``). Targets stand on supports (upright
 or in a stable resting pose), the camera is drawn on the view shell inside the room until it sees the first
 target with a visib_fract in range, occluders go between them, and further targets the camera hardly sees are
@@ -8,7 +8,7 @@ left out (one view per arrangement).
 
 Example::
 
-    env = make_environment(junkshop_layout(0), 0, 0.95)        # synthgen.planning.make_environment
+    env = make_environment(junkshop_layout(0), 0, 0.95)        # synthgen.generate.planning.make_environment
     spec = InteriorPlanner(cfg, models, hulls, env).plan(0)
 """
 
@@ -16,17 +16,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..planning import PROPS_STREAM, Environment, ScenePlanner, all_in_range, sample_occluders, visib_fractions
-from ..props import random_yaw
-from ..sampling import PERTURB_STREAM, FrameSpec, ObjectPlacement, PoseGroupInfo, SamplingError, fits_in_image, \
+from synthgen.generate.planning import PROPS_STREAM, Environment, ScenePlanner, all_in_range, sample_occluders, visib_fractions
+from synthgen.generate.props import random_yaw
+from synthgen.generate.sampling import PERTURB_STREAM, FrameSpec, ObjectPlacement, PoseGroupInfo, SamplingError, fits_in_image, \
     frame_rng, projected_bbox, random_small_motion
-from ..textures import draw_textures
+from synthgen.generate.textures import draw_textures
 
 SECONDARY_MIN_VISIB = 0.1  # further targets of a 3D-scene frame must be at least this visible
 
 
 class InteriorPlanner(ScenePlanner):
-    """Plans frames inside ``environment``: one :class:`~synthgen.planning.Environment`, or a list of them
+    """Plans frames inside ``environment``: one :class:`~synthgen.generate.planning.Environment`, or a list of them
     (procedural interiors the arrangements cycle through).
 
     Example: ``InteriorPlanner(cfg, models, hulls, [env_a, env_b]).plan(1).layout``.
@@ -204,7 +204,7 @@ class InteriorPlanner(ScenePlanner):
 
 
 class ProceduralInteriorPlanner(InteriorPlanner):
-    """Plans frames in interiors built of props (:class:`synthgen.props.SceneLayout`, e.g. the junk shop's):
+    """Plans frames in interiors built of props (:class:`synthgen.generate.props.SceneLayout`, e.g. the junk shop's):
     their props get texture sets like the frame's own, and their layouts travel to the Blender builder
     ``layouts``.
 

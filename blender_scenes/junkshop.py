@@ -7,7 +7,7 @@ Blender once each (builder ``layouts``). Frames are planned by
 :class:`synthgen.blender_scenes.interior.ProceduralInteriorPlanner`.
 
 A deterministic stand-in for Blender's "Junk Shop" demo scene (thesis §5.4), built as a
-:class:`synthgen.props.SceneLayout`. Pure Python/numpy (no bpy): the Blender layer builds the props'
+:class:`synthgen.generate.props.SceneLayout`. Pure Python/numpy (no bpy): the Blender layer builds the props'
 triangles like any other props, and the planner can ray cast the same geometry to find upward-facing
 support surfaces for the targets.
 
@@ -36,9 +36,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ..geometry import rotation_about_axis
-from ..planning import make_environment
-from ..props import Prop, SceneLayout, prop_local_mesh, random_material
-from ..sampling import LightSpec
+from synthgen.generate.planning import make_environment
+from synthgen.generate.props import Prop, SceneLayout, prop_local_mesh, random_material
+from synthgen.generate.sampling import LightSpec
 from .interior import ProceduralInteriorPlanner
 from .kind import SceneKind
 

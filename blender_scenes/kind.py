@@ -5,17 +5,17 @@ Example: see :mod:`synthgen.blender_scenes` (the registry, and how to add a kind
 
 from __future__ import annotations
 
-from ..config import require
-from ..planning import ScenePlanner
+from synthgen.generate.config import require
+from synthgen.generate.planning import ScenePlanner
 
 
 class SceneKind:
     """One value of ``scene.kind``, which owns everything that differs between kinds.
 
-    * ``name``: the ``scene.kind`` value; ``planner``: its :class:`synthgen.planning.ScenePlanner` subclass,
+    * ``name``: the ``scene.kind`` value; ``planner``: its :class:`synthgen.generate.planning.ScenePlanner` subclass,
       built by :func:`synthgen.blender_scenes.frame_planner` with what :meth:`environment` returned;
     * ``builder``: the name of the Blender builder (``synthgen.blender.scene_builders.BUILDERS``) that sets up
-      the worker's scene from :meth:`synthgen.planning.ScenePlanner.blender_setup`;
+      the worker's scene from :meth:`synthgen.generate.planning.ScenePlanner.blender_setup`;
     * ``background_2d``: targets float over a 2D background (a transparent film, composited afterwards,
       so an object-only RGBA can be kept); ``replaced_by_blend_file``: ``scene.blend=PATH`` turns this kind
       into ``blend`` (the user's scene stands in for ours).
@@ -30,7 +30,7 @@ class SceneKind:
     replaced_by_blend_file = False
 
     def validate(self, cfg) -> None:
-        """The kind's checks of a recipe, beyond the schema's (raises :class:`synthgen.config.RecipeError`);
+        """The kind's checks of a recipe, beyond the schema's (raises :class:`synthgen.generate.config.RecipeError`);
         only ``blend`` takes a ``scene.blend`` file. Example: ``scene_kind("tabletop").validate(cfg)``."""
         require(not cfg.scene.blend, "scene.blend", f"needs scene.kind=blend, not '{cfg.scene.kind}'")
 

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..config import require
+from synthgen.generate.config import require
 from ..geometry import project_points
-from ..planning import OCCLUDER_STREAM, PROPS_STREAM, ScenePlanner, all_in_range, sample_distractors, \
+from synthgen.generate.planning import OCCLUDER_STREAM, PROPS_STREAM, ScenePlanner, all_in_range, sample_distractors, \
     sample_occluders, visib_fractions
-from ..sampling import FrameSpec, SamplingError, frame_rng, plan_frame, render_region
+from synthgen.generate.sampling import FrameSpec, SamplingError, frame_rng, plan_frame, render_region
 from .kind import SceneKind
 
 COARSE_SLACK = 0.15  # how far a 1/CHECK_SCALE estimate of visib_fract may be off before it is trusted
@@ -28,7 +28,7 @@ class FloatingPlanner(ScenePlanner):
     """Plans frames of one floating target. Example: ``FloatingPlanner(cfg, models, hulls).plan(3).objects``."""
 
     def plan_scene(self, index: int) -> FrameSpec:
-        """The target at the origin (:func:`synthgen.sampling.plan_frame`), with distractors around it and
+        """The target at the origin (:func:`synthgen.generate.sampling.plan_frame`), with distractors around it and
         occluders drawn until its visib_fract is in range. Example: ``planner.plan_scene(0).props``."""
         cfg = self.cfg
         group = self._group(index)

@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..config import require
-from ..planning import PROPS_STREAM, ScenePlanner, sample_distractors
-from ..props import Prop, bounding_radius, muted_material, random_rotation
-from ..sampling import FrameSpec, ObjectPlacement, frame_rng
+from synthgen.generate.config import require
+from synthgen.generate.planning import PROPS_STREAM, ScenePlanner, sample_distractors
+from synthgen.generate.props import Prop, bounding_radius, muted_material, random_rotation
+from synthgen.generate.sampling import FrameSpec, ObjectPlacement, frame_rng
 from .kind import SceneKind
 
 

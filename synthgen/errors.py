@@ -3,7 +3,7 @@
 Every error that ``synthgen`` turns into one line ``synthgen: error: ...`` on stderr derives from
 :class:`SynthgenError` (a bad recipe, model, background or output folder, a failed worker...), so the
 command line catches one class. Each class keeps its old home and its builtin base (``RecipeError`` is
-still a ``ValueError``), so ``except ValueError`` around :func:`synthgen.config.load_recipe` still works.
+still a ``ValueError``), so ``except ValueError`` around :func:`synthgen.generate.config.load_recipe` still works.
 """
 
 from __future__ import annotations

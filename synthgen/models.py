@@ -919,7 +919,7 @@ def _jsonable(x):
 
 def _save_models_info(path: Path, info_by_id: dict[int, dict]) -> None:
     try:
-        from .bop_io import save_json  # written concurrently; optional
+        from synthgen.dataset.bop_io import save_json  # written concurrently; optional
     except ImportError:
         save_json = None
     if save_json is not None:

@@ -1,6 +1,6 @@
 """``--help`` text from a typed config schema: every dotted key with its default and its one-line doc.
 
-The recipe schema (:mod:`synthgen.config`) and the trainers' schemas (``synthgen.trainers``) document each
+The recipe schema (:mod:`synthgen.generate.config`) and the trainers' schemas (``synthgen.trainers``) document each
 key where they declare it, ``field(metadata={"help": ...})`` (:func:`documented` spells that shortly), and
 print the same table from it::
 

@@ -1,4 +1,4 @@
-"""Tests of synthgen.aspects (pure numpy; no Blender)."""
+"""Tests of synthgen.labels.aspects (pure numpy; no Blender)."""
 
 import json
 import warnings
@@ -10,7 +10,7 @@ import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from synthgen import aspects as A
+from synthgen.labels import aspects as A
 from synthgen.geometry import look_at_rotation, rotation_about_axis
 
 
@@ -314,7 +314,7 @@ def test_main_writes_outputs(tmp_path):
     asp = A.Aspects.from_json(out / "aspects.json")
     assert asp.n_aspects == 6
     assert cv2.imread(str(out / "aspects.png")) is not None
-    from synthgen.keypoints import load_keypoints
+    from synthgen.labels.keypoints import load_keypoints
 
     kp = load_keypoints(out / "keypoints.json")
     assert set(kp) == {"thesis", "fps8", "random18", "bbox8"}

@@ -1,4 +1,4 @@
-"""Tests of synthgen.backgrounds: photo folders, procedural/uniform backgrounds, linear-light compositing."""
+"""Tests of synthgen.generate.backgrounds: photo folders, procedural/uniform backgrounds, linear-light compositing."""
 
 import warnings
 from pathlib import Path
@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from synthgen.color import composite_over, linear_to_srgb, srgb_to_linear
-from synthgen.backgrounds import (
+from synthgen.generate.color import composite_over, linear_to_srgb, srgb_to_linear
+from synthgen.generate.backgrounds import (
     BackgroundError,
     PhotoBackgrounds,
     composite,
@@ -338,7 +338,7 @@ def test_match_colors_identity_and_moves_towards_background():
 
 
 def test_auto_exposure_brings_the_bright_end_to_the_target():
-    from synthgen.color import auto_exposure
+    from synthgen.generate.color import auto_exposure
 
     def frame(level, covered=1.0):
         rgba = np.zeros((40, 50, 4), np.float32)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from synthgen import bop_io
-from synthgen.bop19 import (MSSD_THRESHOLDS, average_recall, depth_to_distance, evaluate_bop19, match_estimates,
+from synthgen.dataset import bop_io
+from synthgen.pose.bop19 import (MSSD_THRESHOLDS, average_recall, depth_to_distance, evaluate_bop19, match_estimates,
                             vsd)
 from synthgen.geometry import rotation_about_axis
 from synthgen.raster import rasterize

@@ -1,4 +1,4 @@
-"""Tests of synthgen.bop_io (BOP JSON / image I/O and scenewise paths)."""
+"""Tests of synthgen.dataset.bop_io (BOP JSON / image I/O and scenewise paths)."""
 
 import json
 from pathlib import Path
@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from synthgen import bop_io
+from synthgen.dataset import bop_io
 
 
 def test_json_roundtrip_and_bop_layout(tmp_path):
@@ -119,7 +119,7 @@ def test_paths():
 
 
 def test_split_root_accepts_a_dataset_or_one_of_its_split_folders(tmp_path):
-    from synthgen.bop_io import split_root
+    from synthgen.dataset.bop_io import split_root
 
     (tmp_path / "models").mkdir()
     (tmp_path / "train_pbr" / "000000").mkdir(parents=True)

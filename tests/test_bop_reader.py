@@ -1,14 +1,14 @@
-"""The BOP reader (synthgen.bop_reader) on a hand-written scenewise split."""
+"""The BOP reader (synthgen.dataset.bop_reader) on a hand-written scenewise split."""
 
 import json
 
 import numpy as np
 import pytest
 
-from synthgen import bop_io
-from synthgen.bop_reader import (BopFileError, BopFileMissing, Frame, load_json_object, load_targets, read_shard,
+from synthgen.dataset import bop_io
+from synthgen.dataset.bop_reader import (BopFileError, BopFileMissing, Frame, load_json_object, load_targets, read_shard,
                                  read_split, split_scene_ids)
-from synthgen.shards import sidecar_path
+from synthgen.dataset.shards import sidecar_path
 
 
 def _rot_z(deg):

@@ -6,7 +6,7 @@ import yaml
 from omegaconf import OmegaConf
 
 from synthgen import cli
-from synthgen.config import SplitConfig, load_recipe, shipped_recipes_dir
+from synthgen.generate.config import SplitConfig, load_recipe, shipped_recipes_dir
 from synthgen.schema_help import config_keys, field_help
 
 

@@ -10,8 +10,8 @@ import pytest
 from pycocotools import mask as mask_utils
 from pycocotools.coco import COCO
 
-from synthgen import bop_io
-from synthgen.coco import coco_box, export_coco, main
+from synthgen.dataset import bop_io
+from synthgen.dataset.coco import coco_box, export_coco, main
 from synthgen.models import load_models, model_names
 
 from .conftest import run_cli

@@ -4,7 +4,7 @@ import pytest
 
 from omegaconf import OmegaConf
 
-from synthgen.config import RecipeError, all_keys, content_fingerprint, load_recipe, split_recipe, to_yaml
+from synthgen.generate.config import RecipeError, all_keys, content_fingerprint, load_recipe, split_recipe, to_yaml
 
 
 def test_linemod_defaults_match_bop_lm():

@@ -3,17 +3,17 @@
 import pytest
 
 from synthgen import cli
-from synthgen.backgrounds import BackgroundError
+from synthgen.generate.backgrounds import BackgroundError
 from synthgen.blender_scenes.blend import SceneError
-from synthgen.cli_args import ArgError
-from synthgen.config import RecipeError
+from synthgen.cli.args import ArgError
+from synthgen.generate.config import RecipeError
 from synthgen.errors import SynthgenError
-from synthgen.executor import WorkerError
+from synthgen.generate.executor import WorkerError
 from synthgen.models import ModelError
-from synthgen.ray_executor import RayNotInstalled, WorkerLost
-from synthgen.render import DeviceError
-from synthgen.sampling import SamplingError
-from synthgen.shards import OutputError, OutputLocked
+from synthgen.generate.ray_executor import RayNotInstalled, WorkerLost
+from synthgen.generate.render import DeviceError
+from synthgen.generate.sampling import SamplingError
+from synthgen.dataset.shards import OutputError, OutputLocked
 
 USER_ERRORS = {RecipeError: ValueError, ModelError: ValueError, BackgroundError: ValueError,
                SamplingError: RuntimeError, DeviceError: RuntimeError, SceneError: RuntimeError,
@@ -36,6 +36,6 @@ def test_render_prints_one_line_and_exits_with_the_error_code(monkeypatch, capsy
     def fail(cfg):
         raise error
 
-    monkeypatch.setattr("synthgen.render.render_dataset", fail)
+    monkeypatch.setattr("synthgen.generate.render.render_dataset", fail)
     assert cli.main(["render", "recipe=linemod", "num_images=1"]) == code
     assert capsys.readouterr().err == f"synthgen: error: {error}\n"

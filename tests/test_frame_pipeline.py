@@ -8,13 +8,13 @@ import pytest
 import trimesh
 from omegaconf import OmegaConf
 
-from synthgen import bop_io
-from synthgen.config import load_recipe
-from synthgen.frame_pipeline import FrameSettings, RenderedPasses, frame_exposure, process_frame, write_frame
+from synthgen.dataset import bop_io
+from synthgen.generate.config import load_recipe
+from synthgen.generate.frame_pipeline import FrameSettings, RenderedPasses, frame_exposure, process_frame, write_frame
 from synthgen.models import ObjectModel
 from synthgen.raster import rasterize
-from synthgen.sampling import FrameSpec, ObjectPlacement
-from synthgen.shards import fragment_path, frame_done
+from synthgen.generate.sampling import FrameSpec, ObjectPlacement
+from synthgen.dataset.shards import fragment_path, frame_done
 
 W, H = 64, 48
 K = [[80.0, 0.0, 32.0], [0.0, 80.0, 24.0], [0.0, 0.0, 1.0]]

@@ -1,11 +1,11 @@
-"""Tests of synthgen.gt_info against hand-computed bop_toolkit semantics."""
+"""Tests of synthgen.dataset.gt_info against hand-computed bop_toolkit semantics."""
 
 import json
 
 import numpy as np
 import pytest
 
-from synthgen.gt_info import (
+from synthgen.dataset.gt_info import (
     bbox_from_mask,
     crop_canvas,
     depth_to_distance,

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 
-from synthgen import bop_io
-from synthgen.metrics import BOP_RESULTS_HEADER, evaluate_poses, re as rot_error, read_bop_results_csv
-from synthgen.voting import keypoint_vector_field
+from synthgen.dataset import bop_io
+from synthgen.pose.metrics import BOP_RESULTS_HEADER, evaluate_poses, re as rot_error, read_bop_results_csv
+from synthgen.pose.voting import keypoint_vector_field
 from synthgen.trainers.aspect_keypoints import infer_instance
 from synthgen.trainers.data import BopShards, project, warp_image
 from synthgen.trainers.inference import (DetectConfig, bop_images, bop_results_name, infer_images, letterbox_affine,

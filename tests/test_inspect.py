@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from synthgen.geometry import look_at_rotation, rotation_about_axis
-from synthgen.inspection import (
+from synthgen.dataset.inspection import (
     draw_instance,
     inplane_from_pose,
     inspect_dataset,
@@ -198,7 +198,7 @@ def test_pose_statistics_match_sidecar_views(tiny_dataset):
 
 def _json_only_dataset(root):
     """Two single-instance images of one camera view (no pixels): image 0 unmoved, image 1 moved."""
-    from synthgen import bop_io
+    from synthgen.dataset import bop_io
 
     cam = np.array([0.0, -500.0, 500.0])
     R_w2c = rotation_about_axis([0, 0, 1], np.deg2rad(30.0)) @ look_at_rotation(cam, np.zeros(3))
@@ -245,7 +245,7 @@ def test_inspect_fake_dataset_without_blender(tmp_path):
 @pytest.mark.bpy
 def test_models_info_box_hugs_the_rendered_object(tiny_dataset):
     """What the contact sheet draws: the projected models_info box contains the mask and is tight."""
-    from synthgen import bop_io
+    from synthgen.dataset import bop_io
     from synthgen.geometry import project_points
     from synthgen.models import load_models
 

@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from synthgen.blender_scenes.junkshop import junkshop_layout
-from synthgen.props import prop_mesh, props_mesh
+from synthgen.generate.props import prop_mesh, props_mesh
 
 ROOM = (6000.0, 5000.0, 3000.0)
 FREE_PATCH = (300.0, 250.0)

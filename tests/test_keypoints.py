@@ -1,12 +1,12 @@
-"""Tests of synthgen.keypoints (pure numpy; no Blender)."""
+"""Tests of synthgen.labels.keypoints (pure numpy; no Blender)."""
 
 import numpy as np
 import pytest
 import trimesh
 from scipy import ndimage
 
-from synthgen import aspects as A
-from synthgen import keypoints as KP
+from synthgen.labels import aspects as A
+from synthgen.labels import keypoints as KP
 from synthgen.geometry import look_at_rotation, project_points
 from synthgen.raster import rasterize
 

@@ -20,4 +20,4 @@ def test_no_module_outside_synthgen_blender_imports_bpy():
             "print(len(sys.modules))\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
-    assert "synthgen.render" in names and "synthgen.aspects" in names and "synthgen.blender_scenes.junkshop" in names
+    assert "synthgen.generate.render" in names and "synthgen.labels.aspects" in names and "synthgen.blender_scenes.junkshop" in names

@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from synthgen import bop_io
-from synthgen.metrics import mean_pose, re_te_sym, symmetry_transformations
+from synthgen.dataset import bop_io
+from synthgen.pose.metrics import mean_pose, re_te_sym, symmetry_transformations
 from synthgen.models import load_models
 
 from .conftest import run_cli, tiny_overrides

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from synthgen.geometry import rotation_about_axis
-from synthgen.metrics import (BOP_RESULTS_HEADER, add, adi, cm_deg_correct, evaluate_poses, mspd, mssd, proj, re,
+from synthgen.pose.metrics import (BOP_RESULTS_HEADER, add, adi, cm_deg_correct, evaluate_poses, mspd, mssd, proj, re,
                               re_te_sym, read_bop_results_csv, silhouette_iou, symmetry_transformations, te,
                               write_bop_results_csv)
 
@@ -243,7 +243,7 @@ def test_bop_results_csv_round_trip_and_format(tmp_path):
 
 
 def test_mean_pose_is_the_chordal_mean_and_a_rotation():
-    from synthgen.metrics import mean_pose
+    from synthgen.pose.metrics import mean_pose
 
     Rs = [rotation_about_axis([0, 0, 1], np.radians(a)) for a in (-20.0, 0.0, 20.0)]
     R, t = mean_pose(Rs, [[0, 0, 500.0], [0, 0, 700.0], [30.0, 0, 600.0]])

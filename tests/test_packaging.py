@@ -10,7 +10,7 @@ import sys
 import tomllib
 from pathlib import Path
 
-from synthgen.config import find_recipe, shipped_recipes_dir
+from synthgen.generate.config import find_recipe, shipped_recipes_dir
 from synthgen.trainers.configs import shipped_config, shipped_configs
 
 from .conftest import ROOT

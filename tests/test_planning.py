@@ -7,16 +7,16 @@ import numpy as np
 import pytest
 import trimesh
 
-from synthgen.config import RecipeError, load_recipe, split_recipe
+from synthgen.generate.config import RecipeError, load_recipe, split_recipe
 from synthgen.geometry import as_rotation
 from synthgen.models import load_models, rescale_to_diameter
 from synthgen.blender_scenes import frame_planner
 from synthgen.blender_scenes.interior import SECONDARY_MIN_VISIB
-from synthgen.planning import (CHECK_SCALE, Environment, _scaled_K, find_supports, quadrant_counts, quadrant_schedule,
+from synthgen.generate.planning import (CHECK_SCALE, Environment, _scaled_K, find_supports, quadrant_counts, quadrant_schedule,
                                visib_fractions)
-from synthgen.props import Prop, SceneLayout, prop_mesh
-from synthgen.render import hull_vertices
-from synthgen.sampling import SamplingError
+from synthgen.generate.props import Prop, SceneLayout, prop_mesh
+from synthgen.generate.render import hull_vertices
+from synthgen.generate.sampling import SamplingError
 
 SMALL = ["camera.width=160", "camera.height=120", "camera.fx=143.1", "camera.fy=143.4", "camera.cx=81.2",
          "camera.cy=60.3", "views.r_min=330", "views.r_max=450", "views.margin_px=2"]

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from synthgen.geometry import project_points, rotation_about_axis
-from synthgen.metrics import re, te
-from synthgen.pnp import reprojection_errors, solve_pnp
+from synthgen.pose.metrics import re, te
+from synthgen.pose.pnp import reprojection_errors, solve_pnp
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 R_GT = rotation_about_axis([0.3, -1.0, 0.5], 0.8)

@@ -1,7 +1,7 @@
 """``executor=ray``: the same dataset as the local executor, also when a Blender worker is killed mid-chunk.
 
 Each test renders the tiny dataset of ``tiny_dataset`` in this process through
-:func:`synthgen.render.render_dataset` with the recipe's executor swapped for a :class:`RayExecutor` on a
+:func:`synthgen.generate.render.render_dataset` with the recipe's executor swapped for a :class:`RayExecutor` on a
 private local Ray instance (2 CPUs, tasks of 1 CPU), so no CLI wiring is needed.
 """
 
@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 
-from synthgen import render
-from synthgen.config import load_recipe
-from synthgen.executor import Chunk, LocalExecutor, executor_for
-from synthgen.ray_executor import ClusterTooSmall, RayExecutor, RayNotInstalled, check_task_fits, run_ray
+from synthgen.generate import render
+from synthgen.generate.config import load_recipe
+from synthgen.generate.executor import Chunk, LocalExecutor, executor_for
+from synthgen.generate.ray_executor import ClusterTooSmall, RayExecutor, RayNotInstalled, check_task_fits, run_ray
 
 from .conftest import run_cli, tiny_overrides
 from .test_render_runs import SAME_AS_TINY, dataset_digest

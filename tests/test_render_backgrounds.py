@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from synthgen import bop_io
-from synthgen.backgrounds import PhotoBackgrounds, frame_background, paste_object
-from synthgen.config import load_recipe
-from synthgen.validate import validate_dataset
+from synthgen.dataset import bop_io
+from synthgen.generate.backgrounds import PhotoBackgrounds, frame_background, paste_object
+from synthgen.generate.config import load_recipe
+from synthgen.dataset.validate import validate_dataset
 
 from .conftest import run_cli, tiny_overrides
 

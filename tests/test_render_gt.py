@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from synthgen import bop_io
+from synthgen.dataset import bop_io
 from synthgen.geometry import as_rotation, invert, project_points, transform_points
 from synthgen.models import load_models, sample_texture
 from synthgen.raster import rasterize
-from synthgen.validate import validate_dataset
+from synthgen.dataset.validate import validate_dataset
 
 from .conftest import run_cli, tiny_overrides
 
@@ -183,8 +183,8 @@ def test_pose_group_members_differ_by_bounded_motion(tmp_path):
 
 
 def test_sidecar_labels_match_scene_gt(tiny_dataset):
-    from synthgen.aspects import Aspects, aspect_of
-    from synthgen.keypoints import load_keypoints
+    from synthgen.labels.aspects import Aspects, aspect_of
+    from synthgen.labels.keypoints import load_keypoints
 
     n = 0
     for shard, im_id, gt_id, K, gt, info in frames(tiny_dataset):

@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from synthgen.config import NON_CONTENT_KEYS
-from synthgen.shards import lock_path
-from synthgen.validate import validate_dataset
+from synthgen.generate.config import NON_CONTENT_KEYS
+from synthgen.dataset.shards import lock_path
+from synthgen.dataset.validate import validate_dataset
 
 from .conftest import ROOT, run_cli, tiny_overrides
 
@@ -122,7 +122,7 @@ def test_overwrite_replaces_a_synthgen_dataset(tmp_path):
 
 
 def test_gpu_request_without_gpu_fails_before_writing(tmp_path):
-    from synthgen.render import DeviceError, check_gpu
+    from synthgen.generate.render import DeviceError, check_gpu
 
     try:
         backend = check_gpu()
@@ -185,9 +185,9 @@ def test_disk_full_gives_clear_error_and_keeps_complete_shards(small_disk):
 
 
 def test_recycled_workers_give_identical_dataset(tiny_dataset, tmp_path, monkeypatch):
-    from synthgen import executor
-    from synthgen.config import load_recipe
-    from synthgen.render import render_dataset
+    from synthgen.generate import executor
+    from synthgen.generate.config import load_recipe
+    from synthgen.generate.render import render_dataset
 
     starts = []
     original = executor.WorkerProcess._start

@@ -15,9 +15,9 @@ import pytest
 import trimesh
 
 from synthgen.models import load_models
-from synthgen.props import Prop, prop_mesh
+from synthgen.generate.props import Prop, prop_mesh
 from synthgen.raster import silhouette
-from synthgen.validate import main as validate_main
+from synthgen.dataset.validate import main as validate_main
 
 from .conftest import TINY, run_cli, write_room_blend
 

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from synthgen.config import ViewsConfig, load_recipe
+from synthgen.generate.config import ViewsConfig, load_recipe
 from synthgen.geometry import project_points
 from synthgen.models import load_models
-from synthgen.props import Prop
-from synthgen.sampling import (FrameSpec, LightSpec, MaterialJitter, ObjectPlacement, PoseGroupInfo, SamplingError,
+from synthgen.generate.props import Prop
+from synthgen.generate.sampling import (FrameSpec, LightSpec, MaterialJitter, ObjectPlacement, PoseGroupInfo, SamplingError,
                                ViewInfo, WorldLight, frame_rng, intrinsics_matrix, plan_frame, sample_camera_pose,
                                sample_directions)
 

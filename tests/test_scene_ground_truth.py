@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from synthgen.geometry_check import check_geometry
-from synthgen.shards import declared_splits
-from synthgen.validate import validate_dataset
+from synthgen.dataset.geometry_check import check_geometry
+from synthgen.dataset.shards import declared_splits
+from synthgen.dataset.validate import validate_dataset
 
 from .conftest import ROOT, TINY, run_cli, write_room_blend
 from .test_render_runs import dataset_digest
@@ -92,7 +92,7 @@ def test_one_cad_model_gives_several_instances_with_their_own_ground_truth(tmp_p
     import numpy as np
     import trimesh
 
-    from synthgen.bop_io import load_mask, mask_visib_path
+    from synthgen.dataset.bop_io import load_mask, mask_visib_path
     from synthgen.models import load_models
 
     part = tmp_path / "part.ply"

@@ -14,11 +14,11 @@ from synthgen.blender_scenes import SCENE_KINDS, frame_planner, implied_kind, sc
 from synthgen.blender_scenes.interior import ProceduralInteriorPlanner
 from synthgen.blender_scenes.junkshop import junkshop_layout
 from synthgen.blender_scenes.kind import SceneKind
-from synthgen.config import RecipeError, load_recipe
+from synthgen.generate.config import RecipeError, load_recipe
 from synthgen.models import load_models
-from synthgen.planning import make_environment
-from synthgen.props import Prop, SceneLayout
-from synthgen.render import hull_vertices, split_jobs
+from synthgen.generate.planning import make_environment
+from synthgen.generate.props import Prop, SceneLayout
+from synthgen.generate.render import hull_vertices, split_jobs
 
 SMALL = ["camera.width=160", "camera.height=120", "camera.fx=143.1", "camera.fy=143.4", "camera.cx=81.2",
          "camera.cy=60.3", "views.r_min=500", "views.r_max=900", "views.margin_px=2"]

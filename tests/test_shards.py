@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from synthgen import __version__
-from synthgen.config import load_recipe
-from synthgen.shards import (META_FILE, TMP_DIR, OutputError, OutputLocked, cleanup_tmp, declared_splits, lock_path,
+from synthgen.generate.config import load_recipe
+from synthgen.dataset.shards import (META_FILE, TMP_DIR, OutputError, OutputLocked, cleanup_tmp, declared_splits, lock_path,
                              output_lock, prepare_output)
 
 from .conftest import ROOT, run_cli, tiny_overrides
@@ -56,7 +56,7 @@ def lock_holder():
     procs = []
 
     def start(folder: Path) -> subprocess.Popen:
-        code = ("import sys, time\nfrom synthgen.shards import output_lock\n"
+        code = ("import sys, time\nfrom synthgen.dataset.shards import output_lock\n"
                 f"with output_lock({str(folder)!r}):\n    print('locked', flush=True)\n    time.sleep(600)\n")
         proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, text=True)
         procs.append(proc)
@@ -128,8 +128,8 @@ def test_lock_refuses_foreign_folders_before_creating_anything(tmp_path):
 
 
 def test_a_shard_killed_mid_write_is_published_without_the_dead_writers_temporary(tmp_path):
-    from synthgen import bop_io
-    from synthgen.shards import final_shard_dir, finalize_shard, tmp_shard_dir, write_fragment
+    from synthgen.dataset import bop_io
+    from synthgen.dataset.shards import final_shard_dir, finalize_shard, tmp_shard_dir, write_fragment
 
     tmp = tmp_shard_dir(tmp_path, "train_pbr", 0)
     (tmp / "mask_visib").mkdir(parents=True)
@@ -146,7 +146,7 @@ def test_a_shard_killed_mid_write_is_published_without_the_dead_writers_temporar
 
 
 def test_remove_atomic_temporaries_keeps_everything_else(tmp_path):
-    from synthgen import bop_io
+    from synthgen.dataset import bop_io
 
     with bop_io.atomic_path(tmp_path / "a.json") as t:
         t.write_text("{}")

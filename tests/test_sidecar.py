@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from synthgen import bop_io
-from synthgen.shards import sidecar_path
-from synthgen.sidecar import NO_ASPECT, instance_aspect, instances_by_gt_id, keypoint_sets, pose_group, read_sidecar
+from synthgen.dataset import bop_io
+from synthgen.dataset.shards import sidecar_path
+from synthgen.dataset.sidecar import NO_ASPECT, instance_aspect, instances_by_gt_id, keypoint_sets, pose_group, read_sidecar
 
 ENTRY = {"view": {"azimuth": 10.0}, "pose_group": {"id": 2, "member": 1, "size": 3},
          "instances": [{"gt_id": 1, "obj_id": 5, "aspect": 11,

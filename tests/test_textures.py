@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
-from synthgen import bop_io
+from synthgen.dataset import bop_io
 from synthgen.blender_scenes.tabletop import tabletop_props
-from synthgen.config import RecipeError
+from synthgen.generate.config import RecipeError
 from synthgen.models import load_models
-from synthgen.props import Prop
-from synthgen.textures import draw_textures, find_hdris, find_texture_sets
+from synthgen.generate.props import Prop
+from synthgen.generate.textures import draw_textures, find_hdris, find_texture_sets
 
 from .conftest import run_cli
 from .test_planning import planner_for, table_environment

@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from synthgen.geometry import project_points
-from synthgen.metrics import add
-from synthgen.voting import keypoint_vector_field
+from synthgen.pose.metrics import add
+from synthgen.pose.voting import keypoint_vector_field
 from synthgen.trainers.aspect_keypoints import (
     AspectKeypointNet,
     LossConfig,

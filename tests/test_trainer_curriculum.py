@@ -352,7 +352,7 @@ def test_epnp_from_perfect_predicted_keypoints_recovers_the_pose():
     poses = poses_from_keypoints(torch.cat([px, bad]), torch.tensor(np.stack([kp3d, kp3d])),
                                  torch.tensor(np.stack([K, K])), method="epnp", ransac=True)
     R_est, t_est = poses[0]
-    from synthgen.metrics import re, te
+    from synthgen.pose.metrics import re, te
 
     assert re(R_est, R) < 0.01 and te(t_est, t) < 0.1
     assert poses[1] is None

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from synthgen import bop_io
+from synthgen.dataset import bop_io
 from synthgen.trainers.common import (
     Checkpointer,
     CsvLog,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from synthgen.bop_io import json_safe
+from synthgen.dataset.bop_io import json_safe
 from synthgen.schema_help import did_you_mean
 from synthgen.trainers.loop import EpochBatches, LoopSettings, eval_folder, run_training
 

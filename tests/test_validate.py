@@ -1,4 +1,4 @@
-"""Tests of synthgen.validate on a tiny hand-built BOP dataset."""
+"""Tests of synthgen.dataset.validate on a tiny hand-built BOP dataset."""
 
 import shutil
 
@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from synthgen import bop_io
-from synthgen.gt_info import gt_info_entry
-from synthgen.validate import main, validate_dataset
+from synthgen.dataset import bop_io
+from synthgen.dataset.gt_info import gt_info_entry
+from synthgen.dataset.validate import main, validate_dataset
 
 W, H = 32, 24
 K9 = [30.0, 0.0, 15.5, 0.0, 30.0, 11.5, 0.0, 0.0, 1.0]

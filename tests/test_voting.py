@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from synthgen.voting import keypoint_vector_field, vote_keypoints
+from synthgen.pose.voting import keypoint_vector_field, vote_keypoints
 
 H, W = 140, 150
 

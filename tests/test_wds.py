@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from synthgen import bop_io
-from synthgen.bop_reader import read_split
-from synthgen.wds import export_wds, main, rle_decode, rle_encode
+from synthgen.dataset import bop_io
+from synthgen.dataset.bop_reader import read_split
+from synthgen.dataset.wds import export_wds, main, rle_decode, rle_encode
 
 MEMBERS = {"rgb.jpg", "depth.png", "camera.json", "gt.json", "gt_info.json", "mask.json", "mask_visib.json",
            "synthgen.json"}

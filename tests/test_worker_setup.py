@@ -5,11 +5,11 @@ import json
 from pathlib import Path
 
 import synthgen
-from synthgen.config import RenderConfig, load_recipe
-from synthgen.worker_setup import WorkerSetup
+from synthgen.generate.config import RenderConfig, load_recipe
+from synthgen.generate.worker_setup import WorkerSetup
 
 # The worker and what it hands the setup to (as ``setup``, ``cfg`` or ``self.cfg``).
-WORKER_SIDE = ["blender/worker.py", "blender/scene.py", "blender/scene_builders.py", "frame_pipeline.py"]
+WORKER_SIDE = ["blender/worker.py", "blender/scene.py", "blender/scene_builders.py", "generate/frame_pipeline.py"]
 
 
 def junkshop_setup() -> WorkerSetup:

@@ -43,13 +43,13 @@ extra classes masked out. ``omega`` comes from ``DIR/labels/obj_XXXXXX/aspects.j
   segmentation term added and every weight configurable, 1 by default).
 
 **Inference** (§4.4.1, §4.4.2, §4.5.3, :func:`estimate_pose`). The predicted mask selects the
-pixels; :func:`synthgen.voting.vote_keypoints` recovers every keypoint by RANSAC voting with the
+pixels; :func:`synthgen.pose.voting.vote_keypoints` recovers every keypoint by RANSAC voting with the
 confidence ``C(p) = delta(p1) / (delta(p1) + delta(p2))`` (eq. 4.1); keypoints below
 ``voting.min_confidence`` (0.95) are omitted. ``voting.confidence_rule`` says how ``delta(p2)`` is
 counted: ``distinct`` (default: the votes of the pixels ``p1`` does not explain) or ``thesis``
 (exclusive votes pooled within ``voting.merge_px``, which under a few degrees of angular noise
 drops every keypoint and leaves PnP the ``pnp.fallback_top`` minimum). The predicted aspect selects the 3D keypoints (the
-13 points of that aspect in ``keypoints.json``) and :func:`synthgen.pnp.solve_pnp` (EPnP in RANSAC
+13 points of that aspect in ``keypoints.json``) and :func:`synthgen.pose.pnp.solve_pnp` (EPnP in RANSAC
 by default) gives the pose, directly with the crop's intrinsics (``K_crop = A @ K``, so ``R, t``
 are the pose in the original camera). When fewer confident keypoints remain than the solver needs,
 the most confident ones are used (``pnp.fallback_top``); when no PnP is possible at all, a coarse
@@ -97,11 +97,11 @@ import torch.nn.functional as F
 from omegaconf import OmegaConf
 from torch import nn
 
-from synthgen.bop_io import split_root
-from synthgen.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
-from synthgen.pnp import PNP_METHODS, solve_pnp
+from synthgen.dataset.bop_io import split_root
+from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
+from synthgen.pose.pnp import PNP_METHODS, solve_pnp
 from synthgen.schema_help import documented
-from synthgen.voting import CONFIDENCE_RULES, vote_keypoints
+from synthgen.pose.voting import CONFIDENCE_RULES, vote_keypoints
 
 from .common import load_checkpoint, load_train_config, progress, select_device, split_frames, split_shards, write_summary
 from .data import THESIS_OCCLUDER_FRAC, AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
@@ -337,8 +337,8 @@ def object_tables(data, obj_ids, aspect: bool = True) -> dict:
 
     Example: ``tab = object_tables("out/lm", [1, 5]); np.array(tab["keypoints"][1][0]).shape  # (13, 3)``.
     """
-    from synthgen.aspects import Aspects
-    from synthgen.keypoints import load_keypoints
+    from synthgen.labels.aspects import Aspects
+    from synthgen.labels.keypoints import load_keypoints
 
     data = split_root(data)[0]  # a split folder (out/cars/val) reads its dataset's labels
     obj_ids = sorted(int(o) for o in obj_ids)
@@ -481,7 +481,7 @@ def build_model(meta: dict) -> AspectKeypointNet:
 def vector_field_target(keypoints_2d: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """GT unit vectors (B, 2K, H, W) from each mask pixel to each keypoint, channels ``(x0, y0, x1, y1, ...)``.
 
-    The torch twin of :func:`synthgen.voting.keypoint_vector_field` (zero outside ``mask`` and on a
+    The torch twin of :func:`synthgen.pose.voting.keypoint_vector_field` (zero outside ``mask`` and on a
     pixel centre that is the keypoint). ``keypoints_2d`` (B, K, 2) crop pixels, ``mask`` (B, H, W).
 
     Example: ``target = vector_field_target(batch["keypoints_2d"], batch["mask"])``.
@@ -691,7 +691,7 @@ def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95,
     ``mask`` (H, W) bool, ``field`` (H, W, K, 2) (or (H, W, 2K)), ``K`` the crop's 3x3 intrinsics,
     ``keypoints_3d`` (K, 3) mm (the selected aspect's points). Keypoints with confidence below
     ``min_confidence`` (thesis 0.95; the confidence read by ``confidence_rule``, see
-    :mod:`synthgen.voting`) or without a vote are dropped; with ``fallback_top`` and fewer
+    :mod:`synthgen.pose.voting`) or without a vote are dropped; with ``fallback_top`` and fewer
     than the solver's minimum left, the most confident voted ones are used instead.
 
     Returns ``{"R", "t"}`` (None when no pose), ``keypoints_2d`` (K, 2), ``confidence`` (K,),
@@ -1112,7 +1112,7 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
 
     The results CSV is named :func:`trainers.inference.bop_results_name` (``aspectkeypoints-detected_DATASET-SPLIT.csv``);
     every GT target instance is one row of ``eval_instances.csv`` (``crops`` column; a missed
-    detection has ``detected`` 0 and infinite errors). The summary holds ``crops``, ``synthgen.metrics.evaluate_poses``'s ``overall`` / ``object_average`` /
+    detection has ``detected`` 0 and infinite errors). The summary holds ``crops``, ``synthgen.pose.metrics.evaluate_poses``'s ``overall`` / ``object_average`` /
     ``per_object`` (ADD(-S) at 0.05/0.10/0.15 of the diameter, proj < 5 px in the original image,
     medians), ``median_add_s_mm``, ``median_proj_px``, ``aspect_accuracy`` (None without aspect head
     or GT aspects), ``runtime_ms`` ``{"detect", "network", "voting", "pnp", "total"}`` (mean per image;

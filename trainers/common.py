@@ -1,6 +1,6 @@
 """Shared trainer plumbing: recipe-style configs, device choice, checkpoints, CSV logs, shard splits, seeding.
 
-Configs follow synthgen's recipe style (``synthgen/config.py``): a typed OmegaConf structured
+Configs follow synthgen's recipe style (``synthgen/generate/config.py``): a typed OmegaConf structured
 schema (a dataclass), optionally a YAML file, then dotted ``key=value`` overrides from the command
 line. Mistakes stop with one line and exit code 2 before any training starts, worded as recipe mistakes
 are (:func:`synthgen.schema_help.config_error_message`, :func:`synthgen.schema_help.did_you_mean`)::
@@ -26,11 +26,11 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from tqdm.auto import tqdm
 
-from synthgen import bop_io
-from synthgen.bop_io import atomic_path, json_safe, shard_ids, split_root
+from synthgen.dataset import bop_io
+from synthgen.dataset.bop_io import atomic_path, json_safe, shard_ids, split_root
 from synthgen.schema_help import config_error_message, config_keys, did_you_mean, key_rows, key_table
-from synthgen.bop_reader import read_shard
-from synthgen.sidecar import pose_group
+from synthgen.dataset.bop_reader import read_shard
+from synthgen.dataset.sidecar import pose_group
 
 from .configs import shipped_config, shipped_configs
 
@@ -412,7 +412,7 @@ def progress(iterable, desc: str, total: int | None = None, **kwargs):
 
 
 def write_summary(path, summary: dict) -> Path:
-    """Write an evaluation summary as indented JSON (numpy values converted, NaN as ``null``: :func:`synthgen.bop_io.json_safe`).
+    """Write an evaluation summary as indented JSON (numpy values converted, NaN as ``null``: :func:`synthgen.dataset.bop_io.json_safe`).
 
     Example: ``write_summary(Path("runs/dp/summary.json"), {"n": 8, "median_re_deg": np.float32(12.5)})``.
     """

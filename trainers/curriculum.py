@@ -17,7 +17,7 @@ object: ``obj_ids=[k]``). The loss is ``l1_weight * |d| + l2_weight * d**2`` ave
 (weighted) keypoint coordinates (:func:`keypoint_loss`); for an object with discrete symmetries
 (``models_info.json``) each sample counts against the closest of its keypoints moved by each
 symmetry (``loss.symmetric``). The pose is EPnP inside RANSAC
-(:func:`synthgen.pnp.solve_pnp`) from the predicted keypoints in crop pixels with the crop's ``K``.
+(:func:`synthgen.pose.pnp.solve_pnp`) from the predicted keypoints in crop pixels with the crop's ``K``.
 
 Curriculum (thesis §5.3.2, §5.4.1), as configuration (:func:`curriculum_plan`):
 
@@ -89,8 +89,8 @@ from omegaconf import MISSING, OmegaConf
 from torch import nn
 from torch.utils.data import ConcatDataset, Dataset, Sampler, Subset
 
-from synthgen.metrics import evaluate_poses, re as rot_error, te as trans_error, write_bop_results_csv
-from synthgen.pnp import solve_pnp
+from synthgen.pose.metrics import evaluate_poses, re as rot_error, te as trans_error, write_bop_results_csv
+from synthgen.pose.pnp import solve_pnp
 from synthgen.schema_help import documented
 
 from .common import list_shards, load_checkpoint, load_train_config, progress, split_frames, write_summary
@@ -255,7 +255,7 @@ class HardConfig:
 
 @dataclass
 class PnpConfig:
-    """Pose from the predicted keypoints (:func:`synthgen.pnp.solve_pnp`). Example: ``pnp.method=sqpnp``."""
+    """Pose from the predicted keypoints (:func:`synthgen.pose.pnp.solve_pnp`). Example: ``pnp.method=sqpnp``."""
 
     method: str = "epnp"
     ransac: bool = True
@@ -898,7 +898,7 @@ class Source(Dataset):
         return self.datasets[0]
 
     def model_entry(self, obj_id: int, n: int = 1000) -> dict:
-        """``{"pts", "diameter", "symmetric", "syms"}`` for :func:`synthgen.metrics.evaluate_poses`.
+        """``{"pts", "diameter", "symmetric", "syms"}`` for :func:`synthgen.pose.metrics.evaluate_poses`.
 
         Example: ``src.model_entry(1)["diameter"]``.
         """

@@ -1,7 +1,7 @@
 """PyTorch dataset over synthgen/BOP shards: object crops, poses, keypoints, pose groups and augmentation.
 
 :class:`BopShards` reads one or several scenewise BOP datasets (``DIR/train_pbr/{shard:06d}``, read with
-:func:`synthgen.bop_reader.read_shard`; the format is bop_toolkit's
+:func:`synthgen.dataset.bop_reader.read_shard`; the format is bop_toolkit's
 https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md) and yields **one item
 per annotation**: the image cropped around the instance (or the whole image) resized to
 ``image_size``, its visible mask, the intrinsics of that crop, the GT pose, and the keypoints of one
@@ -42,13 +42,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from synthgen import bop_io
-from synthgen.bop_io import shard_ids, split_root
-from synthgen.backgrounds import PhotoBackgrounds, paste_object, procedural_background
-from synthgen.bop_reader import Frame, read_shard
-from synthgen.keypoints import load_keypoints
-from synthgen.shards import sidecar_path
-from synthgen.sidecar import instance_aspect, keypoint_sets, pose_group
+from synthgen.dataset import bop_io
+from synthgen.dataset.bop_io import shard_ids, split_root
+from synthgen.generate.backgrounds import PhotoBackgrounds, paste_object, procedural_background
+from synthgen.dataset.bop_reader import Frame, read_shard
+from synthgen.labels.keypoints import load_keypoints
+from synthgen.dataset.shards import sidecar_path
+from synthgen.dataset.sidecar import instance_aspect, keypoint_sets, pose_group
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -83,7 +83,7 @@ class AugmentConfig:
 
     * ``background_prob``: probability of re-pasting the object (``rgba/{im_id:06d}.png``, straight
       alpha, written by the voc recipe) over a new background: a random crop of a photo under
-      ``backgrounds_dir`` or, when ``""``, ``synthgen.backgrounds.procedural_background``. Images
+      ``backgrounds_dir`` or, when ``""``, ``synthgen.generate.backgrounds.procedural_background``. Images
       without an rgba file are left as rendered.
     * ``occlusion_prob``: probability of one random occluder (rectangle with sides, circle with
       radius, or triangle within radius, uniform in ``[occlusion_min_px, occlusion_max_px]``),
@@ -546,13 +546,13 @@ class BopShards(Dataset):
     def symmetries(self, obj_id: int, discrete_only: bool = False) -> list[dict]:
         """The object's symmetry transformations ``[{"R", "t"}, ...]`` (identity first), from models_info.
 
-        :func:`synthgen.metrics.symmetry_transformations` (continuous symmetries discretised as for
+        :func:`synthgen.pose.metrics.symmetry_transformations` (continuous symmetries discretised as for
         MSSD); ``discrete_only`` leaves the continuous ones out. An object without symmetries (or
         without models_info) gives the identity alone.
 
         Example: ``len(ds.symmetries(6))  # eggbox: 2 (identity, 180 deg about z)``.
         """
-        from synthgen.metrics import symmetry_transformations
+        from synthgen.pose.metrics import symmetry_transformations
 
         info = dict(self.models_info.get(int(obj_id), {}))
         if discrete_only:
@@ -589,18 +589,18 @@ class BopShards(Dataset):
         return self._keypoints_3d(self._root_for(int(obj_id)), int(obj_id), int(aspect))
 
     def metric_model(self, obj_id: int, n: int = 1000) -> dict:
-        """``{"pts", "diameter", "symmetric", "syms"}`` of an object for :func:`synthgen.metrics.evaluate_poses`.
+        """``{"pts", "diameter", "symmetric", "syms"}`` of an object for :func:`synthgen.pose.metrics.evaluate_poses`.
 
         Example: ``models = {o: ds.metric_model(o) for o in (1, 6)}; evaluate_poses(records, models)``.
         """
-        from synthgen.metrics import metric_model
+        from synthgen.pose.metrics import metric_model
 
         obj_id = int(obj_id)
         return metric_model(self.model_points(obj_id, n), {**self.models_info.get(obj_id, {}),
                                                            "diameter": self.diameter(obj_id)})
 
     def model_points(self, obj_id: int, n: int = 1000) -> np.ndarray:
-        """(n, 3) float32 model points in mm for metrics (ADD): :func:`synthgen.metrics.metric_points` of the
+        """(n, 3) float32 model points in mm for metrics (ADD): :func:`synthgen.pose.metrics.metric_points` of the
         object's PLY with the obj_id as seed (a fixed random subset of its vertices, completed with
         area-weighted surface samples on a mesh with fewer). Cached.
 
@@ -609,7 +609,7 @@ class BopShards(Dataset):
         obj_id, n = int(obj_id), int(n)
         key = (obj_id, n)
         if key not in self._points_cache:
-            from synthgen.metrics import metric_points
+            from synthgen.pose.metrics import metric_points
             from synthgen.models import load_models
 
             model = load_models(self.roots[self._root_for(obj_id)] / "models", obj_ids=[obj_id])[0]

@@ -20,7 +20,7 @@ For an object with discrete symmetries in ``models_info.json`` (eggbox, glue) ev
 copy of the GT pose ``(R R_s, R t_s + t)`` shows the same image, so each sample's ``alpha L_t +
 beta L_r + gamma L_p`` is the smallest over those copies (``loss.symmetric``, on by default;
 :func:`symmetric_targets`); continuous symmetries are not used in the loss. Evaluation errors are
-symmetry-aware too (:func:`synthgen.metrics.re_te_sym`).
+symmetry-aware too (:func:`synthgen.pose.metrics.re_te_sym`).
 
 Defaults ``alpha, beta, gamma, lambda = 3, 10, 20, 8`` (§3.4.2), Adam with lr 5e-4 halved every 40
 epochs (§3.4.1), 20 % random occluders (§3.4.3) of 10-40 px at the thesis' 224 px input, scaled
@@ -39,7 +39,7 @@ and voc recipes.
 
 At inference ``q_hat`` is normalised (§3.4.4). The final evaluation, on the held-out shard(s) of
 :func:`trainers.common.split_frames` (whole pose groups held out), reports median translation / rotation errors, ADD(-S) at
-0.1 d and the silhouette-IoU table of Table 3.5 (``synthgen.metrics``), and writes
+0.1 d and the silhouette-IoU table of Table 3.5 (``synthgen.pose.metrics``), and writes
 ``out/directpose-CROP_DATASET-SPLIT.csv`` (BOP results format), ``out/summary.json`` and ``out/train.log``.
 The epochs, resume, checkpoints and ``log.csv`` are :mod:`trainers.loop`'s (:class:`DirectPoseMethod`).
 
@@ -635,7 +635,7 @@ def predict(model, loader, lut: dict, device, t_scale: float = 1000.0, progress_
 
 def _median_errors(recs: list[dict], dataset) -> tuple[float, float]:
     """Median (te mm, re deg) of ``predict`` output, minimised over each object's symmetries."""
-    from synthgen.metrics import re_te_sym
+    from synthgen.pose.metrics import re_te_sym
 
     if not recs:
         return float("nan"), float("nan")
@@ -648,7 +648,7 @@ def _image_hw(dataset, rec: dict, cache: dict) -> tuple[int, int]:
     """Source image (H, W) of a BopShards record: camera.json of its root, else the image itself."""
     root = rec["root"]
     if root not in cache:
-        from synthgen import bop_io
+        from synthgen.dataset import bop_io
 
         hw = None
         cam = bop_io.camera_path(root)
@@ -659,13 +659,13 @@ def _image_hw(dataset, rec: dict, cache: dict) -> tuple[int, int]:
         cache[root] = hw
     if cache[root] is not None:
         return cache[root]
-    from synthgen import bop_io
+    from synthgen.dataset import bop_io
 
     return tuple(bop_io.load_rgb(rec["rgb"]).shape[:2])
 
 
 def evaluate(recs: list[dict], dataset, data_root, iou: bool = True) -> dict:
-    """Metrics of ``predict`` output on a BopShards dataset: ``synthgen.metrics.evaluate_poses`` plus a summary.
+    """Metrics of ``predict`` output on a BopShards dataset: ``synthgen.pose.metrics.evaluate_poses`` plus a summary.
 
     Poses are scored in the source image (its K and size, so the silhouette IoU of Table 3.5 is on
     the rendered image, with the mesh from ``data_root/models``). Returns ``{"summary": {...},
@@ -675,8 +675,8 @@ def evaluate(recs: list[dict], dataset, data_root, iou: bool = True) -> dict:
 
     Example: ``res = evaluate(predict(net, loader, lut, dev), test_ds, "out/lm")``.
     """
-    from synthgen.bop_io import split_root
-    from synthgen.metrics import evaluate_poses
+    from synthgen.dataset.bop_io import split_root
+    from synthgen.pose.metrics import evaluate_poses
     from synthgen.models import load_models
 
     obj_ids = sorted({r["obj_id"] for r in recs})
@@ -794,7 +794,7 @@ def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
 
 def _final(cfg, model, held_ds, lut, device, out: Path, t_scale: float, extra: dict, say=print) -> dict:
     """Predict on the held-out set, write the BOP results CSV and summary.json, say the one-line summary."""
-    from synthgen.metrics import write_bop_results_csv
+    from synthgen.pose.metrics import write_bop_results_csv
 
     loader = _loader(held_ds, cfg, False, device)
     recs = predict(model, loader, lut, device, t_scale, progress_desc="eval" if cfg.progress else None)

@@ -22,7 +22,7 @@ with no synthgen file: images, ``cam_K``, the targets (from a BOP targets file s
 ``test_targets_bop19.json``, ``[{"im_id", "inst_count", "obj_id", "scene_id"}]``, or else from
 ``scene_gt.json``) and the GT poses when the split has them. :func:`match_estimates` pairs each GT
 instance with at most one estimate of its object (closest translation first) for the metrics; the
-estimates themselves all go to the BOP results CSV (:func:`synthgen.metrics.write_bop_results_csv`),
+estimates themselves all go to the BOP results CSV (:func:`synthgen.pose.metrics.write_bop_results_csv`),
 named by :func:`bop_results_name` so that bop_toolkit's scripts parse it and the name says which
 crops were used. Everything a network needs at test time (keypoints, aspects, object models with
 diameter, symmetries and metric points) is stored in its checkpoint (:func:`object_models`).
@@ -47,10 +47,10 @@ import cv2
 import numpy as np
 import torch
 
-from synthgen import bop_io
-from synthgen.bop_io import split_root
-from synthgen.bop_reader import Frame, load_targets, read_shard
-from synthgen.sidecar import instance_aspect
+from synthgen.dataset import bop_io
+from synthgen.dataset.bop_io import split_root
+from synthgen.dataset.bop_reader import Frame, load_targets, read_shard
+from synthgen.dataset.sidecar import instance_aspect
 
 from .data import IMAGENET_MEAN, IMAGENET_STD, crop_affine, warp_image
 
@@ -183,7 +183,7 @@ def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray],
 
 
 def _targets_by_image(path) -> dict:
-    """``{(scene_id, im_id): {obj_id: inst_count}}`` from a BOP targets file (:func:`synthgen.bop_reader.load_targets`)."""
+    """``{(scene_id, im_id): {obj_id: inst_count}}`` from a BOP targets file (:func:`synthgen.dataset.bop_reader.load_targets`)."""
     out: dict = {}
     for (sid, im_id, obj_id), n in load_targets(path).items():
         out.setdefault((sid, im_id), {})[obj_id] = n
@@ -226,14 +226,14 @@ def bop_images(root, split: str = "test", targets=None, frames=None, obj_ids=Non
                min_visib_fract: float = 0.0) -> list[dict]:
     """The images of a scenewise BOP split with their targets and (when the split has them) GT poses.
 
-    ``root`` a dataset folder (or one of its split folders, :func:`synthgen.bop_io.split_root`);
+    ``root`` a dataset folder (or one of its split folders, :func:`synthgen.dataset.bop_io.split_root`);
     ``targets`` a BOP targets file (``test_targets_bop19.json``): only its images, with its
     ``inst_count`` per object; without it every image with a ``scene_gt.json`` entry, one target per
     GT instance whose ``visib_fract`` (``scene_gt_info.json``, when present) is above
     ``min_visib_fract`` (or >= it when that is > 0). ``frames`` ``{scene_id: [im_id, ...]}`` keeps
     only those frames (a list of scene ids: those scenes whole); ``obj_ids`` only those objects (the network's). No synthgen file is read,
     except the aspect of each GT instance from ``synthgen_labels.json`` when a shard has one.
-    The split is read with :func:`synthgen.bop_reader.read_shard`; images without an RGB file are skipped.
+    The split is read with :func:`synthgen.dataset.bop_reader.read_shard`; images without an RGB file are skipped.
 
     Returns ``[{"scene_id", "im_id", "rgb" (path), "K" (3, 3), "targets" {obj_id: n}, "gt": [{"gt_id",
     "obj_id", "R", "t", "visib_fract", "aspect"}]}]`` sorted by scene and image.
@@ -318,7 +318,7 @@ def match_estimates(images: list[dict], estimates: list[dict]) -> list[dict]:
 
     Within an image and object, GT instances and estimates are paired greedily by translation
     distance (closest first); a GT instance without an estimate gets ``R_est = t_est = None`` (a
-    miss for :func:`synthgen.metrics.evaluate_poses`). Only GT instances that are targets count
+    miss for :func:`synthgen.pose.metrics.evaluate_poses`). Only GT instances that are targets count
     (``bop_images``' visibility rule); estimates left over are not scored. Each record carries the
     estimate's keys plus ``R_gt``, ``t_gt``, ``K``, ``gt_id``, ``aspect_gt`` and ``matched``.
 
@@ -374,12 +374,12 @@ def object_models(dataset, obj_ids, n_points: int = 1000) -> dict:
 
 
 def metric_models(objects: dict) -> dict:
-    """:func:`object_models`' entries → :func:`synthgen.metrics.evaluate_poses` models ``{obj_id: {"pts", "diameter",
+    """:func:`object_models`' entries → :func:`synthgen.pose.metrics.evaluate_poses` models ``{obj_id: {"pts", "diameter",
     "symmetric", "syms"}}`` (symmetries discretised as for MSSD).
 
     Example: ``models = metric_models(state["objects"])``.
     """
-    from synthgen.metrics import metric_model
+    from synthgen.pose.metrics import metric_model
 
     return {int(o): metric_model(np.asarray(e["points"], np.float64), e) for o, e in objects.items()}
 

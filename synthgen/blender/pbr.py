@@ -1,4 +1,4 @@
-"""PBR texture-set materials and the HDRI world light in Blender (sets and maps found by :mod:`synthgen.textures`).
+"""PBR texture-set materials and the HDRI world light in Blender (sets and maps found by :mod:`synthgen.generate.textures`).
 
 Our unit primitives have no UVs, so the image maps are box-projected on the object's own coordinates
 scaled by its size in metres (``sg_size_m``), ``TILES_PER_M`` repeats per metre whatever the prop's size.
@@ -14,8 +14,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..sampling import WorldLight
-from ..textures import TextureSet
+from synthgen.generate.sampling import WorldLight
+from synthgen.generate.textures import TextureSet
 
 TILES_PER_M = 1.0  # texture repeats per metre: scanned PBR sets cover about 1-2 m
 BOX_BLEND = 0.2  # blend between the sides of the box projection

@@ -14,8 +14,8 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from ..color import srgb_to_linear
-from ..props import Prop, unit_mesh
+from synthgen.generate.color import srgb_to_linear
+from synthgen.generate.props import Prop, unit_mesh
 from .pbr import add_box_uvs, textured_material
 
 MM = 0.001
@@ -105,7 +105,7 @@ def prop_matrix(prop: Prop) -> Matrix:
 class PropBuilder:
     """Creates, pools and poses prop objects under ``root``. Example: ``PropBuilder(scene, root, models).place(props)``.
 
-    ``textures``: the :class:`~synthgen.textures.TextureSet` list of ``texture_root`` that props' ``texture``
+    ``textures``: the :class:`~synthgen.generate.textures.TextureSet` list of ``texture_root`` that props' ``texture``
     names refer to (one material per set, built on first use).
     """
 

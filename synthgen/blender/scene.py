@@ -22,11 +22,11 @@ import OpenEXR
 from mathutils import Matrix
 
 from ..blender_scenes import scene_kind
-from ..color import srgb_to_linear
+from synthgen.generate.color import srgb_to_linear
 from ..errors import SynthgenError
 from ..geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
-from ..sampling import FrameSpec, LightSpec, MaterialJitter
-from ..textures import find_texture_sets
+from synthgen.generate.sampling import FrameSpec, LightSpec, MaterialJitter
+from synthgen.generate.textures import find_texture_sets
 from .pbr import HdriWorld
 from .physics import settle
 from .props import PropBuilder, object_scale

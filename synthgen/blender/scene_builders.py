@@ -23,8 +23,8 @@ from pathlib import Path
 import bpy
 
 from ..blender_scenes import scene_kind
-from ..props import SceneLayout
-from ..sampling import FrameSpec, LightSpec
+from synthgen.generate.props import SceneLayout
+from synthgen.generate.sampling import FrameSpec, LightSpec
 
 
 class EmptyScene:
@@ -56,7 +56,7 @@ class EmptyScene:
 
 
 class LayoutScene(EmptyScene):
-    """Builder ``layouts``: the setup's ``"layouts"`` (:meth:`synthgen.props.SceneLayout.to_dict`), each built
+    """Builder ``layouts``: the setup's ``"layouts"`` (:meth:`synthgen.generate.props.SceneLayout.to_dict`), each built
     once (props and lamps); a frame shows the layout ``spec.layout``, hides the others, and lights it with that
     layout's ``world_strength``.
 

@@ -1,21 +1,21 @@
 """Render worker process: ``python -m synthgen.blender.worker``, driven by JSON lines on stdin.
 
-Protocol (one JSON object per line; the setup message is built by :func:`synthgen.render.render_split`):
+Protocol (one JSON object per line; the setup message is built by :func:`synthgen.generate.render.render_split`):
 
 * in  ``{"type": "setup", "camera": {...}, "render": {...}, "lights": {...}, "materials": {...},
   "backgrounds": {...}, "scene": {...}, "output": {...}, "seed": N, "models_dir": PATH, "threads": N,
   "labels_dir": PATH or null, "builder_setup": {...}}`` -> out ``{"event": "ready"}``: a
-  :class:`synthgen.worker_setup.WorkerSetup` (:meth:`~synthgen.worker_setup.WorkerSetup.to_message`), the
+  :class:`synthgen.generate.worker_setup.WorkerSetup` (:meth:`~synthgen.generate.worker_setup.WorkerSetup.to_message`), the
   recipe sections the worker reads (of one split, typed by the schema again here) and its own inputs.
   ``models_dir``: the dataset's BOP ``models/``; ``threads``: Cycles render threads; ``labels_dir``: the
   dataset's ``labels/`` whose aspects and keypoints go into each frame's sidecar labels (null:
   ``labels.enabled=false``); ``builder_setup``: what the scene kind's Blender builder needs (the planner's
   ``blender_setup()``, e.g. the junk shop's layouts, built once in the parent;
   :mod:`synthgen.blender.scene_builders`). ``render.recycle_after`` is read by the parent only
-  (:class:`synthgen.executor.WorkerProcess` restarts the worker after that many frames, 0: never).
+  (:class:`synthgen.generate.executor.WorkerProcess` restarts the worker after that many frames, 0: never).
 * in  ``{"type": "render", "shard_dir": PATH, "frames": [FrameSpec dicts]}``
   -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (rendered here, turned into its files
-  and JSON fragment under ``shard_dir`` by :mod:`synthgen.frame_pipeline`; ``rss_mb``: this process's
+  and JSON fragment under ``shard_dir`` by :mod:`synthgen.generate.frame_pipeline`; ``rss_mb``: this process's
   resident memory after it), then ``{"event": "done"}``
 * in  ``{"type": "exit"}``
 * on failure: out ``{"event": "error", "message": "..."}`` and exit code 1.
@@ -57,12 +57,12 @@ def current_rss_mb() -> float:
 
 def serve(proto, stdin) -> int:
     """Answer protocol messages until ``exit`` or end of input. Example: ``serve(proto, sys.stdin)``."""
-    from ..backgrounds import PhotoBackgrounds
-    from ..frame_pipeline import FrameSettings, RenderedPasses, process_frame, write_frame
-    from ..labels import load_labels
+    from synthgen.generate.backgrounds import PhotoBackgrounds
+    from synthgen.generate.frame_pipeline import FrameSettings, RenderedPasses, process_frame, write_frame
+    from synthgen.labels.prepare import load_labels
     from ..models import load_models
-    from ..sampling import FrameSpec
-    from ..worker_setup import WorkerSetup
+    from synthgen.generate.sampling import FrameSpec
+    from synthgen.generate.worker_setup import WorkerSetup
     from .scene import BlenderScene
     from .scene_builders import scene_builder
 
