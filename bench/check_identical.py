@@ -61,7 +61,8 @@ def render_recipe(source: Path, recipe: str, out: Path, cache: Path) -> float:
     command = [sys.executable, "-m", "synthgen.cli", "render", f"recipe={recipe}", f"out={out}",
                *COMMON, *RECIPE_OVERRIDES[recipe]]
     start = time.perf_counter()
-    result = subprocess.run(command, env=env, capture_output=True, text=True)
+    # cwd=source: ``python -m`` puts the working folder ahead of PYTHONPATH, so run from the checkout that renders
+    result = subprocess.run(command, env=env, cwd=source, capture_output=True, text=True)
     if result.returncode != 0:
         raise SystemExit(f"check_identical: rendering {recipe} failed:\n{result.stderr}")
     return time.perf_counter() - start

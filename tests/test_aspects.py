@@ -10,6 +10,7 @@ import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from synthgen.cli import aspects as aspects_cli
 from synthgen.labels import aspects as A
 from synthgen.geometry import look_at_rotation, rotation_about_axis
 
@@ -295,13 +296,13 @@ def test_save_aspect_figure(sphere_aspects, tmp_path):
 
 
 def test_main_errors(tmp_path, capsys):
-    assert A.main(["--mesh", str(tmp_path / "missing.ply")]) == 2
+    assert aspects_cli.main(["--mesh", str(tmp_path / "missing.ply")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "missing.ply" in err
     box = tmp_path / "box.ply"
     trimesh.creation.box((10, 20, 30)).export(box)
     for bad in (["--aspects", "0"], ["--theta", "0"], ["--theta", "1.5"], ["--polyhedron", "cube"]):
-        assert A.main(["--mesh", str(box)] + bad) == 2
+        assert aspects_cli.main(["--mesh", str(box)] + bad) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("synthgen: error: aspects:") and err.count("\n") == 0
 
@@ -309,7 +310,7 @@ def test_main_errors(tmp_path, capsys):
 def test_main_writes_outputs(tmp_path):
     box = tmp_path / "box.ply"
     trimesh.creation.box((40, 60, 80)).export(box)
-    assert A.main(["--mesh", str(box), "--aspects", "6", "--views", "300"]) == 0
+    assert aspects_cli.main(["--mesh", str(box), "--aspects", "6", "--views", "300"]) == 0
     out = tmp_path / "box_aspects"
     asp = A.Aspects.from_json(out / "aspects.json")
     assert asp.n_aspects == 6

@@ -11,7 +11,8 @@ from pycocotools import mask as mask_utils
 from pycocotools.coco import COCO
 
 from synthgen.dataset import bop_io
-from synthgen.dataset.coco import coco_box, export_coco, main
+from synthgen.dataset.coco import coco_box, export_coco
+from synthgen.cli.export_coco import main
 from synthgen.models import load_models, model_names
 
 from .conftest import run_cli

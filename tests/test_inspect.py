@@ -16,9 +16,9 @@ from synthgen.dataset.inspection import (
     inplane_from_pose,
     inspect_dataset,
     instance_labels,
-    main,
     pose_statistics,
 )
+from synthgen.cli.inspect import main
 
 
 def test_inplane_from_pose_inverts_the_sampler_construction():

@@ -17,7 +17,7 @@ import trimesh
 from synthgen.models import load_models
 from synthgen.generate.props import Prop, prop_mesh
 from synthgen.raster import silhouette
-from synthgen.dataset.validate import main as validate_main
+from synthgen.cli.validate import main as validate_main
 
 from .conftest import TINY, run_cli, write_room_blend
 

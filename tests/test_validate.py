@@ -8,7 +8,8 @@ import pytest
 
 from synthgen.dataset import bop_io
 from synthgen.dataset.gt_info import gt_info_entry
-from synthgen.dataset.validate import main, validate_dataset
+from synthgen.dataset.validate import validate_dataset
+from synthgen.cli.validate import main
 
 W, H = 32, 24
 K9 = [30.0, 0.0, 15.5, 0.0, 30.0, 11.5, 0.0, 0.0, 1.0]

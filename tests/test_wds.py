@@ -13,7 +13,8 @@ import pytest
 
 from synthgen.dataset import bop_io
 from synthgen.dataset.bop_reader import read_split
-from synthgen.dataset.wds import export_wds, main, rle_decode, rle_encode
+from synthgen.dataset.wds import export_wds, rle_decode, rle_encode
+from synthgen.cli.export_wds import main
 
 MEMBERS = {"rgb.jpg", "depth.png", "camera.json", "gt.json", "gt_info.json", "mask.json", "mask_visib.json",
            "synthgen.json"}

@@ -128,37 +128,37 @@ def cmd_recipes(args: list[str]) -> int:
 
 def cmd_validate(args: list[str]) -> int:
     """``synthgen validate DIR [--split S] [--geometry]``: exit 0 when valid, 1 listing every problem, 2 on usage errors."""
-    from synthgen.dataset import validate
+    from synthgen.cli import validate
 
     return validate.main(args)
 
 
 def cmd_aspects(args: list[str]) -> int:
-    """``synthgen aspects``: delegated to :func:`synthgen.labels.aspects.main`."""
-    from synthgen.labels import aspects
+    """``synthgen aspects``: delegated to :func:`synthgen.cli.aspects.main`."""
+    from synthgen.cli import aspects
 
     return aspects.main(args)
 
 
 def cmd_export_wds(args: list[str]) -> int:
-    """``synthgen export-wds DIR OUT``: delegated to :func:`synthgen.dataset.wds.main`."""
-    from synthgen.dataset import wds
+    """``synthgen export-wds DIR OUT``: delegated to :func:`synthgen.cli.export_wds.main`."""
+    from synthgen.cli import export_wds
 
-    return wds.main(args)
+    return export_wds.main(args)
 
 
 def cmd_export_coco(args: list[str]) -> int:
-    """``synthgen export-coco DIR OUT.json``: delegated to :func:`synthgen.dataset.coco.main`."""
-    from synthgen.dataset import coco
+    """``synthgen export-coco DIR OUT.json``: delegated to :func:`synthgen.cli.export_coco.main`."""
+    from synthgen.cli import export_coco
 
-    return coco.main(args)
+    return export_coco.main(args)
 
 
 def cmd_inspect(args: list[str]) -> int:
-    """``synthgen inspect DIR``: delegated to :func:`synthgen.dataset.inspection.main`."""
-    from synthgen.dataset import inspection
+    """``synthgen inspect DIR``: delegated to :func:`synthgen.cli.inspect.main`."""
+    from synthgen.cli import inspect
 
-    return inspection.main(args)
+    return inspect.main(args)
 
 
 COMMANDS = {"render": cmd_render, "recipes": cmd_recipes, "validate": cmd_validate, "aspects": cmd_aspects,

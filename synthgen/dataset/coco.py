@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -34,13 +33,11 @@ from pathlib import Path
 from synthgen import __version__
 
 from synthgen.dataset import bop_io
-from synthgen.cli.args import OneLineParser
 from synthgen.models import model_names
-from synthgen.dataset.shards import declared_splits
 from synthgen.dataset.bop_reader import Frame, read_split
 from synthgen.dataset.wds import rle_encode
 
-__all__ = ["coco_box", "coco_annotations", "export_coco", "main"]
+__all__ = ["coco_box", "coco_annotations", "export_coco"]
 
 
 def coco_box(bop_box) -> list[int]:
@@ -146,33 +143,3 @@ def export_coco(dataset_dir, out_json, split: str = "train_pbr") -> dict:
     return {"out": out, "split": split, "num_images": len(coco["images"]),
             "num_annotations": len(coco["annotations"]), "num_categories": len(coco["categories"]),
             "left_out": n_instances - len(coco["annotations"]), "seconds": time.perf_counter() - t0}
-
-
-def main(argv=None) -> int:
-    """``synthgen export-coco DIR OUT.json [--split NAME]``; returns the exit code (2 on bad input).
-
-    Example: ``main(["out/lm", "out/lm_coco.json", "--split", "train_pbr"])``.
-    """
-    parser = OneLineParser(prog="synthgen export-coco",
-                           description="Export a BOP split as COCO instance annotations (for 2D detectors).")
-    parser.add_argument("dataset", metavar="DIR")
-    parser.add_argument("out", metavar="OUT.json")
-    parser.add_argument("--split", default=None, help="split folder (default: the dataset's first split)")
-    args = parser.parse_or_exit_code(argv, "export-coco")
-    if isinstance(args, int):
-        return args
-    try:
-        split = args.split or declared_splits(args.dataset)[0]
-        summary = export_coco(args.dataset, args.out, split=split)
-    except ValueError as exc:
-        print(f"synthgen: error: export-coco: {exc}", file=sys.stderr)
-        return 2
-    print(f"coco: {Path(summary['out']).resolve()} (images relative to {Path(args.dataset).resolve()})")
-    print(f"images: {summary['num_images']}, annotations: {summary['num_annotations']}, "
-          f"categories: {summary['num_categories']}, instances with nothing visible left out: {summary['left_out']}")
-    print(f"time: {summary['seconds']:.2f} s")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

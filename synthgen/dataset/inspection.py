@@ -20,22 +20,20 @@ and read by :func:`instance_labels`; malformed values are ignored.
 from __future__ import annotations
 
 import math
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from synthgen.cli.args import OneLineParser
 from synthgen.dataset import bop_io
 from synthgen.dataset import sidecar
 from synthgen.geometry import project_points
 from synthgen.dataset.bop_reader import Frame, read_split
-from synthgen.dataset.shards import LABELS_FILE, declared_splits
+from synthgen.dataset.shards import LABELS_FILE
 
 __all__ = ["pose_statistics", "inplane_from_pose", "instance_labels", "draw_instance", "contact_sheet",
-           "distributions_figure", "inspect_dataset", "main"]
+           "distributions_figure", "inspect_dataset"]
 
 DEFAULT_SPLIT = "train_pbr"
 TILE_WIDTH = 400  # contact-sheet tiles are scaled to this width (small renders are enlarged)
@@ -570,50 +568,3 @@ def inspect_dataset(dataset_dir, out_dir=None, n_images: int = 16, seed: int = 0
             "objects": {int(i): int(c) for i, c in zip(ids, counts)},
             "shards": len({s.scene_id for s in samples}), "image_size": size,
             "shown": [(s.scene_id, s.im_id) for s in shown], "seconds": time.perf_counter() - t0}
-
-
-# ------------------------------------------------------------------------------------------ CLI
-
-
-
-
-def main(argv=None) -> int:
-    """``synthgen inspect DIR [--out DIR] [--images N] [--seed S] [--split S] [--keypoints SET]``.
-
-    Returns the exit code.
-
-    Prints the summary and the paths written; a missing or invalid dataset prints one line
-    ``synthgen: error: inspect: ...`` on stderr and returns 2.
-
-    Example: ``main(["out/lm", "--images", "25"])``.
-    """
-    parser = OneLineParser(prog="synthgen inspect",
-                     description="Contact sheet, pose histograms and summary of a BOP dataset.")
-    parser.add_argument("dataset", metavar="DIR")
-    parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default DIR/inspect)")
-    parser.add_argument("--images", type=int, default=16, metavar="N", help="images on the contact sheet")
-    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed for picking the images")
-    parser.add_argument("--split", default=None, metavar="S",
-                        help="split folder (default: the dataset's first split, usually train_pbr)")
-    parser.add_argument("--keypoints", default=None, metavar="SET",
-                        help="sidecar keypoint set to draw (default: thesis when present)")
-    args = parser.parse_or_exit_code(argv, "inspect")
-    if isinstance(args, int):
-        return args
-    try:
-        split = args.split or declared_splits(args.dataset)[0]
-        res = inspect_dataset(args.dataset, args.out, n_images=args.images, seed=args.seed, split=split,
-                              keypoint_set=args.keypoints)
-    except (ValueError, OSError) as exc:
-        print(f"synthgen: error: inspect: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
-              file=sys.stderr)
-        return 2
-    print(res["summary_text"], end="")
-    print(f"contact sheet: {res['contact_sheet']}")
-    print(f"distributions: {res['distributions']}")
-    print(f"summary: {res['summary']}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

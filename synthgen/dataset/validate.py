@@ -28,7 +28,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -49,13 +48,10 @@ from synthgen.dataset.bop_io import (
     scene_gt_path,
 )
 from synthgen.dataset.bop_reader import BopFileError, load_json_object
-from synthgen.cli.args import OneLineParser
 from synthgen.geometry import as_rotation
-from synthgen.dataset.geometry_check import MIN_PIXELS, check_geometry
 from synthgen.dataset.gt_info import EMPTY_BBOX, GT_INFO_KEYS, bbox_from_mask
-from synthgen.dataset.shards import declared_splits
 
-__all__ = ["validate_dataset", "main"]
+__all__ = ["validate_dataset"]
 
 CAMERA_KEYS = ("cx", "cy", "depth_scale", "fx", "fy", "height", "width")
 MODEL_INFO_KEYS = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
@@ -357,7 +353,12 @@ def _check_orphans(rep: _Report, shard: Path, gts_by_im: dict, im_ids: set):
                 rep.add(d / name, f"gt_id {int(m.group(2))} has no annotation in scene_gt.json")
 
 
-def _validate(root, split: str = "train_pbr", workers: int | None = None):
+def validate_split(root, split: str = "train_pbr", workers: int | None = None):
+    """``(problems, counts)`` of one split: every problem found, one line each (as
+    :func:`validate_dataset`), and the ``{"shards", "images", "annotations"}`` it counted.
+
+    Example: ``problems, counts = validate_split("out/lm", "train_pbr")``.
+    """
     root = Path(root)
     rep = _Report(root)
     stats = {"shards": 0, "images": 0, "annotations": 0}
@@ -428,45 +429,4 @@ def validate_dataset(root, split: str = "train_pbr") -> list[str]:
 
     Example: ``assert validate_dataset("out/lm_pbr") == []``.
     """
-    return _validate(root, split)[0]
-
-
-def main(argv=None) -> int:
-    """CLI: ``validate DIR [--split train_pbr] [--geometry]``; prints problems and a summary, returns 0 if valid else 1.
-
-    Example: ``sys.exit(main(["out/lm_pbr"]))``.
-    """
-    ap = OneLineParser(prog="synthgen validate", description="Check a scenewise BOP dataset.")
-    ap.add_argument("root", help="dataset folder (holds camera.json, models/, <split>/)")
-    ap.add_argument("--split", default=None,
-                    help="split folder to check (default: every split of a synthgen dataset, else train_pbr)")
-    ap.add_argument("--geometry", action="store_true",
-                    help="also compare every instance's mask/ (and depth) with the silhouette its scene_gt pose "
-                         "gives the models/ mesh (IoU, centroid offset, depth error)")
-    ap.add_argument("--min-pixels", type=int, default=MIN_PIXELS,
-                    help=f"--geometry holds instances of at least this many mask pixels to the limits "
-                         f"(default {MIN_PIXELS})")
-    args = ap.parse_or_exit_code(argv, "validate")
-    if isinstance(args, int):
-        return args
-    problems, stats = [], {"shards": 0, "images": 0, "annotations": 0}
-    for split in [args.split] if args.split else declared_splits(args.root):
-        found, counts = _validate(args.root, split)
-        problems += found
-        stats = {k: stats[k] + counts[k] for k in stats}
-        if args.geometry and not found:
-            report = check_geometry(args.root, split)
-            problems += [f"{split}/{line}" for line in report.failures(args.min_pixels)]
-            print(f"geometry {split}: {report.summary(args.min_pixels)}")
-    for line in problems:
-        print(line)
-    summary = f"{stats['shards']} shard(s), {stats['images']} image(s), {stats['annotations']} annotation(s)"
-    if problems:
-        print(f"INVALID: {len(problems)} problem(s) in {args.root} ({summary})", file=sys.stdout)
-        return 1
-    print(f"OK: {args.root} is a valid BOP dataset ({summary})")
-    return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    return validate_split(root, split)[0]

@@ -30,7 +30,6 @@ import itertools
 import json
 import os
 import re
-import sys
 import tarfile
 import time
 from collections import deque
@@ -40,12 +39,10 @@ from pathlib import Path
 import numpy as np
 
 from synthgen.dataset.bop_io import atomic_path
-from synthgen.cli.args import OneLineParser
 from synthgen.dataset import bop_io
 from synthgen.dataset.bop_reader import Frame, read_split
-from synthgen.dataset.shards import declared_splits
 
-__all__ = ["rle_encode", "rle_decode", "export_wds", "main"]
+__all__ = ["rle_encode", "rle_decode", "export_wds"]
 
 MARKER_FILE = "synthgen_wds.json"
 KEY_TO_SHARD_FILE = "key_to_shard.json"
@@ -278,38 +275,3 @@ def export_wds(dataset_dir, out_dir, split: str = "train_pbr", max_samples_per_s
     _write_atomic(k2s_path, json.dumps(key_to_shard, sort_keys=True).encode() + b"\n")
     return {"out_dir": out_dir, "split": split, "num_samples": len(samples), "num_shards": len(shard_paths),
             "shards": shard_paths, "key_to_shard": k2s_path, "seconds": time.perf_counter() - t0}
-
-
-# ---------------------------------------------------------------------------------------------- CLI
-
-
-
-
-def main(argv=None) -> int:
-    """``synthgen export-wds DIR OUT [--split S] [--per-shard N]``; returns the exit code (2 on bad input).
-
-    Example: ``main(["out/lm", "out/lm_wds", "--per-shard", "500"])``.
-    """
-    parser = OneLineParser(prog="synthgen export-wds", description="Export a BOP split as webdataset tar shards.")
-    parser.add_argument("dataset", metavar="DIR")
-    parser.add_argument("out", metavar="OUT")
-    parser.add_argument("--split", default=None, help="split folder (default: the dataset's first split)")
-    parser.add_argument("--per-shard", type=int, default=1000, dest="per_shard", metavar="N")
-    args = parser.parse_or_exit_code(argv, "export-wds")
-    if isinstance(args, int):
-        return args
-    try:
-        split = args.split or declared_splits(args.dataset)[0]
-        summary = export_wds(args.dataset, args.out, split=split, max_samples_per_shard=args.per_shard)
-    except ValueError as exc:
-        print(f"synthgen: error: export-wds: {exc}", file=sys.stderr)
-        return 2
-    print(f"webdataset: {Path(summary['out_dir']).resolve()}")
-    print(f"samples: {summary['num_samples']} in {summary['num_shards']} shard(s) of up to {args.per_shard}")
-    print(f"key_to_shard: {summary['key_to_shard']}")
-    print(f"time: {summary['seconds']:.2f} s")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
