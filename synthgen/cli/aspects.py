@@ -1,4 +1,7 @@
-"""``synthgen aspects``: viewpoint aspects and keypoints of a mesh (the library is :mod:`synthgen.labels.aspects`)."""
+"""``synthgen aspects``: viewpoint aspects and keypoints of a mesh.
+
+The command line only: the work is done by :mod:`synthgen.labels.aspects`.
+"""
 
 from __future__ import annotations
 
@@ -7,11 +10,8 @@ import warnings
 
 from pathlib import Path
 from synthgen.cli.args import OneLineParser
-from synthgen.labels.aspects import compute_aspects
-from synthgen.labels.aspects import save_aspect_figure
-from synthgen.models import ModelError
-from synthgen.models import UNIT_TO_MM
-from synthgen.models import load_mesh
+from synthgen.labels.aspects import compute_aspects, save_aspect_figure
+from synthgen.models import ModelError, UNIT_TO_MM, load_mesh
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,7 @@
-"""``synthgen export-coco``: COCO instance annotations of a BOP split (the library is :mod:`synthgen.dataset.coco`)."""
+"""``synthgen export-coco``: COCO instance annotations of a BOP split.
+
+The command line only: the work is done by :mod:`synthgen.dataset.coco`.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""``synthgen export-wds``: a BOP split as imagewise webdataset shards (the library is :mod:`synthgen.dataset.wds`)."""
+"""``synthgen export-wds``: a BOP split as imagewise webdataset shards.
+
+The command line only: the work is done by :mod:`synthgen.dataset.wds`.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""``synthgen inspect``: contact sheet, pose histograms and summary of a dataset (the library is :mod:`synthgen.dataset.inspection`)."""
+"""``synthgen inspect``: contact sheet, pose histograms and summary of a dataset.
+
+The command line only: the work is done by :mod:`synthgen.dataset.inspection`.
+"""
 
 from __future__ import annotations
 

@@ -1,12 +1,14 @@
-"""``synthgen validate``: check a dataset against the BOP layout and semantics (the library is :mod:`synthgen.dataset.validate`)."""
+"""``synthgen validate``: check a dataset against the BOP layout and semantics.
+
+The command line only: the work is done by :mod:`synthgen.dataset.validate`.
+"""
 
 from __future__ import annotations
 
 import sys
 
 from synthgen.cli.args import OneLineParser
-from synthgen.dataset.geometry_check import MIN_PIXELS
-from synthgen.dataset.geometry_check import check_geometry
+from synthgen.dataset.geometry_check import MIN_PIXELS, check_geometry
 from synthgen.dataset.shards import declared_splits
 from synthgen.dataset.validate import validate_split
 
