@@ -1,6 +1,19 @@
 """synthgen: synthetic BOP-format training data for 6-DoF pose estimation, rendered with headless Blender.
 
 Everything under ``synthgen`` except ``synthgen.blender`` is plain Python/numpy and imports without bpy.
+Subpackages by concern: ``synthgen.generate`` (the dataset generator: recipe schema, planning, the per-frame
+pipeline, executors), ``synthgen.dataset`` (BOP datasets on disk: I/O, the reader, shard layout, sidecar, checks,
+exports), ``synthgen.labels`` (viewpoint aspects and keypoints), ``synthgen.pose`` (metrics, PnP, voting, BOP19
+for the trainers), ``synthgen.cli`` (the ``synthgen`` command) and ``synthgen.blender`` (the bpy layer). The
+modules at this level (``geometry``, ``raster``, ``models``, ``builtin_objects``, ``errors``, ``schema_help``)
+are what they all share.
+
+Example::
+
+    from synthgen.generate.config import load_recipe
+    from synthgen.generate.render import render_dataset
+
+    render_dataset(load_recipe("linemod", ["out=out/lm", "num_images=4"]))
 
 The repository's top-level ``recipes/``, ``trainers/`` and ``blender_scenes/`` are the subpackages
 ``synthgen.recipes``, ``synthgen.trainers`` and ``synthgen.blender_scenes`` (pyproject's ``package-dir``).
