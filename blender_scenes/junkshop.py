@@ -31,14 +31,14 @@ Example::
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..geometry import rotation_about_axis
 from synthgen.generate.planning import make_environment
 from synthgen.generate.props import Prop, SceneLayout, prop_local_mesh, random_material
-from synthgen.generate.sampling import LightSpec
+from synthgen.generate.lights import LightSpec
 from .interior import ProceduralInteriorPlanner
 from .kind import SceneKind
 
@@ -406,7 +406,7 @@ def _crates(rng: np.random.Generator, W: float, D: float, occ: _Occupancy):
 def _lamps(rng: np.random.Generator, W: float, D: float, H: float):
     """2-4 ceiling lamps (pendant cone shades with point lights, or light panels with area lights).
 
-    Returns (props, light dicts). Example: ``props, lights = _lamps(rng, 6000, 5000, 3000)``.
+    Returns (props, lights). Example: ``props, lights = _lamps(rng, 6000, 5000, 3000)``.
     """
     n = int(rng.integers(2, 5))
     xs = (np.arange(n) + 0.5) / n * (W - 1600) - (W - 1600) / 2 + rng.uniform(-200, 200, n)
@@ -427,8 +427,8 @@ def _lamps(rng: np.random.Generator, W: float, D: float, H: float):
             props.append(_box_z(x, y, H - 25, H, side, side, "lamp",
                                 dict(_plaster(rng), color=warm.tolist(), emission=float(rng.uniform(8, 15)))))
             pos, kind, size = [float(x), float(y), float(H - 40)], "area", float(side)
-        lights.append(asdict(LightSpec(position=pos, energy=float(rng.uniform(150, 350)), color=warm.tolist(),
-                                       kind=kind, size=size, aim=[pos[0], pos[1], 0.0] if kind == "area" else None)))
+        lights.append(LightSpec(position=pos, energy=float(rng.uniform(150, 350)), color=warm.tolist(),
+                                kind=kind, size=size, aim=[pos[0], pos[1], 0.0] if kind == "area" else None))
     return props, lights
 
 

@@ -54,9 +54,9 @@ def test_contents_lights_and_budget(layout):
     assert 2 <= len(_table_tops(layout)) <= 4
     assert 2 <= len(layout.lights) <= 4 and (roles == "lamp").sum() >= len(layout.lights)
     for light in layout.lights:
-        assert light["kind"] in ("point", "area") and 100 <= light["energy"] <= 1000
-        assert light["color"][0] >= light["color"][1] >= light["color"][2]  # warm
-        assert 0 < light["position"][2] < ROOM[2]
+        assert light.kind in ("point", "area") and 100 <= light.energy <= 1000
+        assert light.color[0] >= light.color[1] >= light.color[2]  # warm
+        assert 0 < light.position[2] < ROOM[2]
     assert 0.05 <= layout.world_strength <= 0.2
     assert any(p.emission > 0 for p in layout.props if p.role == "lamp")
     assert len(props_mesh(layout.props).faces) < 300_000

@@ -10,7 +10,8 @@ from synthgen.generate.config import ViewsConfig, load_recipe
 from synthgen.geometry import project_points
 from synthgen.models import load_models
 from synthgen.generate.props import Prop
-from synthgen.generate.sampling import (FrameSpec, LightSpec, MaterialJitter, ObjectPlacement, PoseGroupInfo, SamplingError,
+from synthgen.generate.lights import LightSpec
+from synthgen.generate.sampling import (FrameSpec, MaterialJitter, ObjectPlacement, PoseGroupInfo, SamplingError,
                                ViewInfo, WorldLight, frame_rng, intrinsics_matrix, plan_frame, sample_camera_pose,
                                sample_directions)
 

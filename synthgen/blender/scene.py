@@ -25,7 +25,8 @@ from ..blender_scenes import scene_kind
 from synthgen.generate.color import srgb_to_linear
 from ..errors import SynthgenError
 from ..geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
-from synthgen.generate.sampling import FrameSpec, LightSpec, MaterialJitter
+from synthgen.generate.lights import LightSpec
+from synthgen.generate.sampling import FrameSpec, MaterialJitter
 from synthgen.generate.textures import find_texture_sets
 from .pbr import HdriWorld
 from .physics import settle

@@ -24,7 +24,7 @@ import bpy
 
 from ..blender_scenes import scene_kind
 from synthgen.generate.props import SceneLayout
-from synthgen.generate.sampling import FrameSpec, LightSpec
+from synthgen.generate.sampling import FrameSpec
 
 
 class EmptyScene:
@@ -74,7 +74,7 @@ class LayoutScene(EmptyScene):
             objects = blender_scene.props.build_static(layout.props)
             for i, light in enumerate(layout.lights):
                 lamp = blender_scene.add_light(f"layout_{k}_{i}")
-                blender_scene.pose_light(lamp, LightSpec(**light))
+                blender_scene.pose_light(lamp, light)
                 objects.append(lamp)
             self.layout_objects.append(objects)
 

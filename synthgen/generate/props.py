@@ -19,6 +19,7 @@ from functools import lru_cache
 import numpy as np
 import trimesh
 
+from synthgen.generate.lights import LightSpec
 from synthgen.geometry import rotation_about_axis
 
 # Unit primitives: boxes and cylinders span [-0.5, 0.5] along each axis before scaling, spheres
@@ -190,12 +191,12 @@ class SceneLayout:
     """A static 3D environment (an interior, a tabletop): props, its own lights and the free box.
 
     ``room_min``/``room_max`` bound the interior (mm, world frame, z up); cameras are kept inside it.
-    ``lights`` are :class:`synthgen.generate.sampling.LightSpec` dicts (practical lamps); ``world_strength`` is the
+    ``lights`` are :class:`synthgen.generate.lights.LightSpec` (practical lamps); ``world_strength`` is the
     uniform world light that stands in for light from outside.
     """
 
     props: list = field(default_factory=list)
-    lights: list = field(default_factory=list)
+    lights: list[LightSpec] = field(default_factory=list)
     room_min: list = field(default_factory=lambda: [-1e9, -1e9, -1e9])
     room_max: list = field(default_factory=lambda: [1e9, 1e9, 1e9])
     world_strength: float = 0.2
@@ -207,4 +208,5 @@ class SceneLayout:
     @classmethod
     def from_dict(cls, data: dict) -> "SceneLayout":
         """Inverse of :meth:`to_dict`. Example: ``SceneLayout.from_dict(json.loads(text)).props[0].shape``."""
-        return cls(**{**data, "props": [Prop.from_dict(p) for p in data["props"]]})
+        return cls(**{**data, "props": [Prop.from_dict(p) for p in data["props"]],
+                      "lights": [LightSpec(**light) for light in data.get("lights", [])]})

@@ -13,6 +13,7 @@ import numpy as np
 
 from synthgen.errors import SynthgenError
 from synthgen.geometry import look_at_rotation, project_points, rotation_about_axis
+from synthgen.generate.lights import LightSpec
 from synthgen.generate.props import Prop
 from synthgen.dataset.shards import frame_position
 
@@ -183,19 +184,6 @@ def sample_camera_pose(rng: np.random.Generator, views, K: np.ndarray, width: in
     raise SamplingError(
         f"views.max_tries={views.max_tries}: the object never fitted in the {width}x{height} image with "
         f"views.margin_px={views.margin_px}; increase views.r_min or reduce views.lookat_jitter_mm")
-
-
-@dataclass
-class LightSpec:
-    """One light: ``kind`` point, spot or area, position in the world frame (mm), energy (W), linear RGB
-    colour, ``size`` (mm: soft-shadow radius, area side) and ``aim`` (world point spot/area lights face)."""
-
-    position: list
-    energy: float
-    color: list
-    kind: str = "point"
-    size: float = 50.0
-    aim: list | None = None
 
 
 @dataclass
