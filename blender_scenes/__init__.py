@@ -31,11 +31,11 @@ something no builder does yet adds a builder to ``synthgen/blender/scene_builder
 from __future__ import annotations
 
 from synthgen.generate.config import RecipeError
-from .blend import BLEND
-from .junkshop import JUNKSHOP
-from .kind import SceneKind
-from .none import FLOATING
-from .tabletop import TABLETOP
+from synthgen.blender_scenes.blend import BLEND
+from synthgen.blender_scenes.junkshop import JUNKSHOP
+from synthgen.blender_scenes.kind import SceneKind
+from synthgen.blender_scenes.none import FLOATING
+from synthgen.blender_scenes.tabletop import TABLETOP
 
 SCENE_KINDS: dict[str, SceneKind] = {kind.name: kind for kind in (FLOATING, TABLETOP, JUNKSHOP, BLEND)}
 

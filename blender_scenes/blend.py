@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from synthgen.generate.config import require
-from ..errors import SynthgenError
+from synthgen.errors import SynthgenError
 from synthgen.labels.prepare import cache_root
 from synthgen.generate.planning import make_environment
 from synthgen.generate.props import SceneLayout
-from .interior import InteriorPlanner
-from .kind import SceneKind
+from synthgen.blender_scenes.interior import InteriorPlanner
+from synthgen.blender_scenes.kind import SceneKind
 
 
 class SceneError(SynthgenError, RuntimeError):

@@ -35,12 +35,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import rotation_about_axis
+from synthgen.geometry import rotation_about_axis
 from synthgen.generate.planning import make_environment
 from synthgen.generate.props import Prop, SceneLayout, prop_local_mesh, random_material
 from synthgen.generate.lights import LightSpec
-from .interior import ProceduralInteriorPlanner
-from .kind import SceneKind
+from synthgen.blender_scenes.interior import ProceduralInteriorPlanner
+from synthgen.blender_scenes.kind import SceneKind
 
 WALL_MM = 100.0  # thickness of the floor, walls and ceiling boxes
 GAP_MM = 3.0  # minimum horizontal gap between a clutter object and anything else

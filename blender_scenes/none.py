@@ -15,11 +15,11 @@ from __future__ import annotations
 import numpy as np
 
 from synthgen.generate.config import require
-from ..geometry import project_points
+from synthgen.geometry import project_points
 from synthgen.generate.planning import OCCLUDER_STREAM, PROPS_STREAM, ScenePlanner, all_in_range, sample_distractors, \
     sample_occluders, visib_fractions
 from synthgen.generate.sampling import FrameSpec, SamplingError, frame_rng, plan_frame, render_region
-from .kind import SceneKind
+from synthgen.blender_scenes.kind import SceneKind
 
 COARSE_SLACK = 0.15  # how far a 1/CHECK_SCALE estimate of visib_fract may be off before it is trusted
 

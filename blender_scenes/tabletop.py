@@ -17,7 +17,7 @@ from synthgen.generate.config import require
 from synthgen.generate.planning import PROPS_STREAM, ScenePlanner, sample_distractors
 from synthgen.generate.props import Prop, bounding_radius, muted_material, random_rotation
 from synthgen.generate.sampling import FrameSpec, ObjectPlacement, frame_rng
-from .kind import SceneKind
+from synthgen.blender_scenes.kind import SceneKind
 
 
 class TabletopPlanner(ScenePlanner):

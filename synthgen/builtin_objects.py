@@ -29,7 +29,7 @@ import numpy as np
 import trimesh
 from trimesh.transformations import rotation_matrix, translation_matrix
 
-from .models import ObjectModel, compute_model_info
+from synthgen.models import ObjectModel, compute_model_info
 
 # 180 degrees about z (BOP row-major 4x4, translation in mm).
 ROT_Z_180 = [-1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]

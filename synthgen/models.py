@@ -18,7 +18,6 @@ import base64
 import hashlib
 import json
 import logging
-import re
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +26,9 @@ from typing import Iterable, Sequence
 import numpy as np
 import trimesh
 
-from .errors import SynthgenError
+from synthgen.dataset import bop_io
+
+from synthgen.errors import SynthgenError
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +37,6 @@ UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 # models_info.json keys that carry a length (scaled when a folder is loaded with unit != "mm").
 _LENGTH_KEYS = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
 _PLY_NAME_COMMENT = "object_name"
-_BOP_PLY_RE = re.compile(r"^obj_(\d+)\.ply$")
 
 
 class ModelError(SynthgenError, ValueError):
@@ -810,7 +810,7 @@ def _select(models: list[ObjectModel], obj_ids, source) -> list[ObjectModel]:
 def _bop_model_files(folder: Path) -> dict[int, Path]:
     files: dict[int, Path] = {}
     for p in sorted(folder.iterdir()):
-        m = _BOP_PLY_RE.match(p.name)
+        m = bop_io.MODEL_NAME_RE.match(p.name)
         if m and p.is_file():
             oid = int(m.group(1))
             if oid in files:
@@ -845,11 +845,11 @@ def load_models(source, unit: str = "mm", obj_ids: Iterable[int] | None = None) 
     """
     _unit_scale(unit)
     if isinstance(source, str) and source == "builtin":
-        from .builtin_objects import builtin_models
+        from synthgen.builtin_objects import builtin_models
 
         return _select(builtin_models(), obj_ids, "builtin models")
     if isinstance(source, str) and source.startswith("builtin:"):
-        from .builtin_objects import builtin_extra
+        from synthgen.builtin_objects import builtin_extra
 
         try:
             return _select([builtin_extra(source.split(":", 1)[1])], obj_ids, source)
@@ -965,7 +965,7 @@ def write_bop_models(models: Sequence[ObjectModel], models_dir) -> Path:
         raise ModelError(f"duplicate obj_ids in models to write to {models_dir}: {sorted(ids)}")
     info_by_id = {}
     for m in models:
-        stem = f"obj_{m.obj_id:06d}"
+        stem = bop_io.model_stem(m.obj_id)
         texture_file = None
         if m.is_textured:
             texture_file = f"{stem}.png"

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import project_points, transform_points
+from synthgen.geometry import project_points, transform_points
 
 __all__ = ["Raster", "rasterize", "silhouette"]
 

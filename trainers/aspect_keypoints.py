@@ -98,6 +98,7 @@ from omegaconf import OmegaConf
 from torch import nn
 
 from synthgen.dataset.bop_io import split_root
+from synthgen.labels.prepare import KEYPOINTS_FILE, dataset_labels_dir, object_labels_dir
 from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
 from synthgen.pose.pnp import PNP_METHODS, solve_pnp
 from synthgen.schema_help import documented
@@ -320,7 +321,7 @@ def _validate(cfg, mode: str) -> None:
             split_shards(cfg.data, int(cfg.holdout))
         except (ValueError, FileNotFoundError) as exc:
             raise _UsageError(f"{exc} (or holdout=0 to train on every shard without a final evaluation)") from None
-    labels = split_root(cfg.data)[0] / "labels"
+    labels = dataset_labels_dir(split_root(cfg.data)[0])
     need(labels.is_dir(), f"{labels} missing: render with labels.enabled=true")
 
 
@@ -346,8 +347,8 @@ def object_tables(data, obj_ids, aspect: bool = True) -> dict:
            "n_aspects": [] if aspect else None, "keypoints": {}, "aspect_dirs": {}, "aspect_R": {}, "centers": {}}
     n_kp = None
     for oid in obj_ids:
-        folder = data / "labels" / f"obj_{oid:06d}"
-        kp_path = folder / "keypoints.json"
+        folder = object_labels_dir(dataset_labels_dir(data), oid)
+        kp_path = folder / KEYPOINTS_FILE
         if not kp_path.is_file():
             raise FileNotFoundError(f"{kp_path} missing: render the dataset with labels.enabled=true")
         kps = load_keypoints(kp_path)

@@ -47,6 +47,7 @@ from synthgen.dataset.bop_io import shard_ids, split_root
 from synthgen.generate.backgrounds import PhotoBackgrounds, paste_object, procedural_background
 from synthgen.dataset.bop_reader import Frame, read_shard
 from synthgen.labels.keypoints import load_keypoints
+from synthgen.labels.prepare import KEYPOINTS_FILE, dataset_labels_dir, object_labels_dir
 from synthgen.dataset.shards import sidecar_path
 from synthgen.dataset.sidecar import instance_aspect, keypoint_sets, pose_group
 
@@ -424,7 +425,7 @@ class BopShards(Dataset):
     def _keypoints(self, ri: int, obj_id: int) -> dict:
         key = (ri, obj_id)
         if key not in self._kp_cache:
-            path = self.roots[ri] / "labels" / f"obj_{obj_id:06d}" / "keypoints.json"
+            path = object_labels_dir(dataset_labels_dir(self.roots[ri]), obj_id) / KEYPOINTS_FILE
             if not path.is_file():
                 raise FileNotFoundError(f"BopShards: keypoint_set={self.keypoint_set!r} needs {path} (render with "
                                         "labels.enabled=true, or use keypoint_set=None)")

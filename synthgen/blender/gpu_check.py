@@ -10,7 +10,7 @@ import sys
 
 def main() -> int:
     """Print the GPU backend Cycles would use, or the reason there is none. Example: see module doc."""
-    from .scene import RenderSetupError, enable_gpu
+    from synthgen.blender.scene import RenderSetupError, enable_gpu
 
     try:
         print(enable_gpu())

@@ -16,7 +16,7 @@ from mathutils import Matrix
 
 from synthgen.generate.color import srgb_to_linear
 from synthgen.generate.props import Prop, unit_mesh
-from .pbr import add_box_uvs, textured_material
+from synthgen.blender.pbr import add_box_uvs, textured_material
 
 MM = 0.001
 

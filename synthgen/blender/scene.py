@@ -21,17 +21,17 @@ import numpy as np
 import OpenEXR
 from mathutils import Matrix
 
-from ..blender_scenes import scene_kind
+from synthgen.blender_scenes import scene_kind
 from synthgen.generate.color import srgb_to_linear
-from ..errors import SynthgenError
-from ..geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
+from synthgen.errors import SynthgenError
+from synthgen.geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
 from synthgen.generate.lights import LightSpec
 from synthgen.generate.sampling import FrameSpec, MaterialJitter
 from synthgen.generate.textures import find_texture_sets
-from .pbr import HdriWorld
-from .physics import settle
-from .props import PropBuilder, object_scale
-from .scene_builders import scene_builder
+from synthgen.blender.pbr import HdriWorld
+from synthgen.blender.physics import settle
+from synthgen.blender.props import PropBuilder, object_scale
+from synthgen.blender.scene_builders import scene_builder
 
 MM = 0.001
 DEFAULT_LIGHT_RADIUS_M = 0.05

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import bpy
 
-from ..blender_scenes import scene_kind
+from synthgen.blender_scenes import scene_kind
 from synthgen.generate.props import SceneLayout
 from synthgen.generate.sampling import FrameSpec
 

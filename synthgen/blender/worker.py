@@ -60,11 +60,11 @@ def serve(proto, stdin) -> int:
     from synthgen.generate.backgrounds import PhotoBackgrounds
     from synthgen.generate.frame_pipeline import FrameSettings, RenderedPasses, process_frame, write_frame
     from synthgen.labels.prepare import load_labels
-    from ..models import load_models
+    from synthgen.models import load_models
     from synthgen.generate.sampling import FrameSpec
     from synthgen.generate.worker_setup import WorkerSetup
-    from .scene import BlenderScene
-    from .scene_builders import scene_builder
+    from synthgen.blender.scene import BlenderScene
+    from synthgen.blender.scene_builders import scene_builder
 
     def send(**event):
         proto.write(json.dumps(event) + "\n")

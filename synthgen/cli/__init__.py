@@ -6,12 +6,19 @@
     synthgen recipes                         # the shipped recipes and their descriptions
     synthgen validate DIR [--split NAME] [--geometry]
     synthgen aspects --mesh ape.ply [--out DIR] ...
+    synthgen export-wds DIR OUT [--split NAME] [--per-shard N]
+    synthgen export-coco DIR OUT.json [--split NAME]
+    synthgen inspect DIR [--out DIR] [--images N]
+
+Each flag-taking command's parsing lives in its module here (``synthgen.cli.validate`` ...); ``render`` and
+``recipes`` are below.
 
 Bad input prints one line ``synthgen: error: ...`` on stderr and exits with 2, before anything is written.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import warnings
 
@@ -39,8 +46,8 @@ def _error(message: str, code: int = 2) -> int:
 RENDER_USAGE = """usage: synthgen render [recipe=NAME|recipe=PATH.yaml] [key=value ...] [-h|--help]
 
 Render a BOP dataset. recipe=NAME (default linemod) is ./recipes/NAME.yaml or a shipped recipe (synthgen
-recipes lists them); key=value overrides (dotted keys, YAML values, e.g. objects.obj_ids=[1,5,6]) are applied
-last. synthgen render recipe=NAME [key=value ...] --help prints the values they resolve to.
+recipes lists them), recipe=PATH.yaml your own (its extends: NAME starts it from a shipped one); key=value
+overrides (dotted keys, YAML values, e.g. objects.obj_ids=[1,5,6]) are applied last. synthgen render recipe=NAME [key=value ...] --help prints the values they resolve to.
 
 keys (schema default; each recipe sets its own, see recipe=NAME --help):"""
 
@@ -175,7 +182,11 @@ def main(argv: list[str] | None = None) -> int:
     command = COMMANDS.get(argv[0])
     if command is None:
         return _error(f"unknown command '{argv[0]}' (commands: {', '.join(COMMANDS)})")
-    return command(argv[1:])
+    try:
+        return command(argv[1:])
+    except BrokenPipeError:  # the reader went away (synthgen render --help | head): no traceback
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -451,9 +452,22 @@ def models_info_path(root) -> Path:
     return Path(root) / "models" / "models_info.json"
 
 
+IMAGE_NAME_RE = re.compile(r"^(\d{6})\.(jpg|png)$")  # an rgb/ or depth/ file: im_id, extension
+MASK_NAME_RE = re.compile(r"^(\d{6})_(\d{6})\.png$")  # a mask/ or mask_visib/ file: im_id, gt_id
+MODEL_NAME_RE = re.compile(r"^obj_(\d+)\.ply$")  # a models/ mesh: obj_id
+
+
+def model_stem(obj_id: int) -> str:
+    """The file stem of object ``obj_id`` in ``models/`` (its mesh ``.ply``, its texture ``.png``).
+
+    Example: ``model_stem(1)  # 'obj_000001'``.
+    """
+    return f"obj_{int(obj_id):06d}"
+
+
 def model_path(root, obj_id: int) -> Path:
     """``root/models/obj_{obj_id:06d}.ply``.
 
     Example: ``model_path("out/lm", 1)  # out/lm/models/obj_000001.ply``.
     """
-    return Path(root) / "models" / f"obj_{int(obj_id):06d}.ply"
+    return Path(root) / "models" / f"{model_stem(obj_id)}.ply"

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -35,9 +34,12 @@ import cv2
 import numpy as np
 
 from synthgen.dataset.bop_io import (
+    IMAGE_NAME_RE,
+    MASK_NAME_RE,
     camera_path,
     depth_path,
     image_folder,
+    is_shard_dir,
     mask_path,
     mask_visib_path,
     model_path,
@@ -57,9 +59,6 @@ CAMERA_KEYS = ("cx", "cy", "depth_scale", "fx", "fy", "height", "width")
 MODEL_INFO_KEYS = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
 ROT_TOL = 1e-4
 FRACT_TOL = 1e-6
-_SHARD_RE = re.compile(r"^\d{6}$")
-_IMAGE_RE = re.compile(r"^(\d{6})\.(jpg|png)$")
-_MASK_RE = re.compile(r"^(\d{6})_(\d{6})\.png$")
 
 
 def _is_num(x) -> bool:
@@ -337,7 +336,8 @@ def _check_image(rep: _Report, shard: Path, im_id: int, gts, infos, size):
 
 def _check_orphans(rep: _Report, shard: Path, gts_by_im: dict, im_ids: set):
     """Image files whose im_id / gt_id has no annotation."""
-    for sub, rx in (("rgb", _IMAGE_RE), ("depth", _IMAGE_RE), ("mask", _MASK_RE), ("mask_visib", _MASK_RE)):
+    for sub, rx in (("rgb", IMAGE_NAME_RE), ("depth", IMAGE_NAME_RE), ("mask", MASK_NAME_RE),
+                    ("mask_visib", MASK_NAME_RE)):
         d = image_folder(shard, sub)
         if not d.is_dir():
             continue
@@ -349,7 +349,7 @@ def _check_orphans(rep: _Report, shard: Path, gts_by_im: dict, im_ids: set):
             im_id = int(m.group(1))
             if im_id not in im_ids:
                 rep.add(d / name, f"im_id {im_id} is not in the scene JSON files")
-            elif rx is _MASK_RE and im_id in gts_by_im and int(m.group(2)) >= len(gts_by_im[im_id]):
+            elif rx is MASK_NAME_RE and im_id in gts_by_im and int(m.group(2)) >= len(gts_by_im[im_id]):
                 rep.add(d / name, f"gt_id {int(m.group(2))} has no annotation in scene_gt.json")
 
 
@@ -376,7 +376,7 @@ def validate_split(root, split: str = "train_pbr", workers: int | None = None):
         shards = []
         for name in sorted(os.listdir(split_dir)):
             p = split_dir / name
-            if _SHARD_RE.match(name) and p.is_dir():
+            if is_shard_dir(p):
                 shards.append(p)
             else:
                 rep.add(p, "unexpected entry (shard folders are named with 6 digits)")

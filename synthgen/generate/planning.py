@@ -307,7 +307,9 @@ class ScenePlanner(ABC):
 
     def blender_setup(self) -> dict:
         """What the kind's Blender builder needs to build the scene these frames are planned in, as JSON
-        (the worker's ``setup["scene"]``); nothing by default. Example: ``json.dumps(planner.blender_setup())``."""
+        (it travels as :attr:`synthgen.generate.worker_setup.WorkerSetup.builder_setup`); nothing by default.
+
+        Example: ``json.dumps(planner.blender_setup())``."""
         return {}
 
     def _texture_static(self, spec: FrameSpec, rng: np.random.Generator) -> None:

@@ -27,7 +27,7 @@ from synthgen.generate.config import split_recipe
 from synthgen.errors import SynthgenError
 from synthgen.generate.backgrounds import PhotoBackgrounds
 from synthgen.generate.executor import Chunk, executor_for
-from synthgen.labels.prepare import prepare_labels
+from synthgen.labels.prepare import dataset_labels_dir, prepare_labels
 from synthgen.models import load_models, rescale_to_diameter, write_bop_models
 from synthgen.generate.worker_setup import WorkerSetup
 
@@ -162,7 +162,7 @@ def write_dataset(cfg, root: Path, models: list, jobs: list[SplitJob], start: fl
         write_bop_models(models, models_dir)
     shards.write_camera_json(root, cfg)
     if cfg.labels.enabled:
-        prepare_labels(models, cfg.labels, root / "labels", processes=os.cpu_count() or 1)
+        prepare_labels(models, cfg.labels, dataset_labels_dir(root), processes=os.cpu_count() or 1)
     for job in jobs:
         job.plans = shards.plan_shards(root, job.cfg)
         finish_rendered_shards(root, job.cfg, job.plans)
@@ -210,7 +210,7 @@ def render_split(job: SplitJob, root: Path, models_dir: Path, bar) -> list:
         frames = [job.planner.plan(i).to_dict() for i in chunk.indices]
         return Chunk(chunk.shard, chunk.shard_dir, chunk.indices, frames)
 
-    setup = WorkerSetup.for_split(cfg, models_dir, threads, root / "labels" if cfg.labels.enabled else None,
+    setup = WorkerSetup.for_split(cfg, models_dir, threads, dataset_labels_dir(root) if cfg.labels.enabled else None,
                                   job.planner.blender_setup())
     by_shard = {p.shard: p for p in plans}
 

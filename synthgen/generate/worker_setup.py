@@ -53,7 +53,7 @@ class WorkerSetup:
                   builder_setup: dict) -> "WorkerSetup":
         """The setup of the workers rendering the resolved recipe ``cfg`` (of one split).
 
-        Example: ``WorkerSetup.for_split(cfg, root / "models", 4, root / "labels", planner.blender_setup())``.
+        Example: ``WorkerSetup.for_split(cfg, root / "models", 4, dataset_labels_dir(root), planner.blender_setup())``.
         """
         sections = {name: section(**OmegaConf.to_container(cfg[name], resolve=True))
                     for name, section in recipe_sections().items()}

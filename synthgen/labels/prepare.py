@@ -22,10 +22,25 @@ import numpy as np
 
 from synthgen.labels.aspects import Aspects, aspect_of, compute_aspects, save_aspect_figure
 from synthgen.labels.keypoints import compute_keypoints, keypoint_labels, load_keypoints, save_keypoints
+from synthgen.dataset import bop_io
 from synthgen.models import ObjectModel, model_fingerprint
 from synthgen.dataset.sidecar import KeypointLabels
 
-LABEL_FILES = ("aspects.json", "aspects.png", "keypoints.json")
+KEYPOINTS_FILE = "keypoints.json"
+LABEL_FILES = ("aspects.json", "aspects.png", KEYPOINTS_FILE)
+
+
+def dataset_labels_dir(root) -> Path:
+    """A dataset's per-object label folders: ``root/labels``. Example: ``dataset_labels_dir("out/lm")``."""
+    return Path(root) / "labels"
+
+
+def object_labels_dir(labels_dir, obj_id: int) -> Path:
+    """Object ``obj_id``'s labels in ``labels_dir``: ``labels_dir/obj_XXXXXX`` (:data:`LABEL_FILES`).
+
+    Example: ``object_labels_dir(dataset_labels_dir("out/lm"), 1) / KEYPOINTS_FILE``.
+    """
+    return Path(labels_dir) / bop_io.model_stem(obj_id)
 
 
 def cache_root() -> Path:
@@ -52,7 +67,7 @@ def compute_object_labels(model: ObjectModel, params: dict, folder: Path) -> Pat
     asp.to_json(tmp / "aspects.json")
     save_aspect_figure(asp, None, None, tmp / "aspects.png")
     kps = compute_keypoints(model.vertices, model.faces, model.surface_colors(), asp, image_size=params["image_size"])
-    save_keypoints(tmp / "keypoints.json", kps)
+    save_keypoints(tmp / KEYPOINTS_FILE, kps)
     if folder.exists():
         shutil.rmtree(folder)
     tmp.rename(folder)
@@ -72,10 +87,10 @@ def prepare_labels(models: list, labels_cfg, labels_dir: Path, processes: int = 
 
     Objects are processed in parallel over ``processes`` processes.
 
-    Example: ``prepare_labels(models, cfg.labels, Path(cfg.out) / "labels", processes=2)``.
+    Example: ``prepare_labels(models, cfg.labels, dataset_labels_dir(cfg.out), processes=2)``.
     """
     params = label_params(labels_cfg)
-    todo = [m for m in models if not all((labels_dir / f"obj_{m.obj_id:06d}" / f).is_file() for f in LABEL_FILES)]
+    todo = [m for m in models if not all((object_labels_dir(labels_dir, m.obj_id) / f).is_file() for f in LABEL_FILES)]
     if not todo:
         return
     if processes > 1 and len(todo) > 1:
@@ -84,7 +99,7 @@ def prepare_labels(models: list, labels_cfg, labels_dir: Path, processes: int = 
     else:
         folders = [_cached(m, params) for m in todo]
     for model, folder in zip(todo, folders):
-        dst = labels_dir / f"obj_{model.obj_id:06d}"
+        dst = object_labels_dir(labels_dir, model.obj_id)
         tmp = dst.with_name(dst.name + ".tmp")
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -95,11 +110,11 @@ def prepare_labels(models: list, labels_cfg, labels_dir: Path, processes: int = 
 
 
 def load_labels(labels_dir: Path, obj_ids) -> dict:
-    """``{obj_id: (Aspects, keypoint sets)}`` from ``labels_dir``. Example: ``load_labels(root / "labels", [1, 2])``."""
+    """``{obj_id: (Aspects, keypoint sets)}`` from ``labels_dir``. Example: ``load_labels(dataset_labels_dir(root), [1, 2])``."""
     out = {}
     for obj_id in obj_ids:
-        folder = Path(labels_dir) / f"obj_{obj_id:06d}"
-        out[obj_id] = (Aspects.from_json(folder / "aspects.json"), load_keypoints(folder / "keypoints.json"))
+        folder = object_labels_dir(labels_dir, obj_id)
+        out[obj_id] = (Aspects.from_json(folder / "aspects.json"), load_keypoints(folder / KEYPOINTS_FILE))
     return out
 
 
