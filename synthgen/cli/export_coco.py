@@ -9,6 +9,7 @@ import sys
 
 from pathlib import Path
 from synthgen.cli.args import OneLineParser
+from synthgen.errors import SynthgenError
 from synthgen.dataset.coco import export_coco
 from synthgen.dataset.shards import declared_splits
 
@@ -29,7 +30,7 @@ def main(argv=None) -> int:
     try:
         split = args.split or declared_splits(args.dataset)[0]
         summary = export_coco(args.dataset, args.out, split=split)
-    except ValueError as exc:
+    except SynthgenError as exc:
         print(f"synthgen: error: export-coco: {exc}", file=sys.stderr)
         return 2
     print(f"coco: {Path(summary['out']).resolve()} (images relative to {Path(args.dataset).resolve()})")

@@ -9,6 +9,7 @@ import sys
 
 from pathlib import Path
 from synthgen.cli.args import OneLineParser
+from synthgen.errors import SynthgenError
 from synthgen.dataset.shards import declared_splits
 from synthgen.dataset.wds import export_wds
 
@@ -29,7 +30,7 @@ def main(argv=None) -> int:
     try:
         split = args.split or declared_splits(args.dataset)[0]
         summary = export_wds(args.dataset, args.out, split=split, max_samples_per_shard=args.per_shard)
-    except ValueError as exc:
+    except SynthgenError as exc:
         print(f"synthgen: error: export-wds: {exc}", file=sys.stderr)
         return 2
     print(f"webdataset: {Path(summary['out_dir']).resolve()}")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import sys
 
 from synthgen.cli.args import OneLineParser
+from synthgen.errors import SynthgenError
 from synthgen.dataset.inspection import inspect_dataset
 from synthgen.dataset.shards import declared_splits
 
@@ -39,7 +40,7 @@ def main(argv=None) -> int:
         split = args.split or declared_splits(args.dataset)[0]
         res = inspect_dataset(args.dataset, args.out, n_images=args.images, seed=args.seed, split=split,
                               keypoint_set=args.keypoints)
-    except (ValueError, OSError) as exc:
+    except (SynthgenError, OSError) as exc:  # OSError: the output folder cannot be written
         print(f"synthgen: error: inspect: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}",
               file=sys.stderr)
         return 2

@@ -25,7 +25,18 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from synthgen.errors import SynthgenError
+
+class DatasetError(SynthgenError, ValueError):
+    """A dataset on disk (or a reader's or exporter's argument) is not usable; the message is one line naming the
+    file or folder. Still a ``ValueError``.
+
+    Example: ``raise DatasetError(f"{root}: no such dataset folder")``.
+    """
+
+
 __all__ = [
+    "DatasetError",
     "save_json",
     "json_safe",
     "load_json",

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from synthgen.dataset import bop_io
-from synthgen.errors import SynthgenError
+from synthgen.dataset.bop_io import DatasetError
 from synthgen.dataset.sidecar import FrameLabels, InstanceLabels, instances_by_gt_id, read_sidecar
 
 __all__ = ["RGB_EXTENSIONS", "BopFileError", "BopFileMissing", "load_json_object", "GtInstance", "Frame",
@@ -45,7 +45,7 @@ RGB_EXTENSIONS = ("jpg", "png", "jpeg")
 # ------------------------------------------------------------------------------------------- errors
 
 
-class BopFileError(SynthgenError, ValueError):
+class BopFileError(DatasetError):
     """A BOP file is missing or malformed; the message is one line ``"<path>: <what>"``.
 
     ``path`` the file, ``kind`` ``"missing"``, ``"json"`` (not JSON; ``detail`` the parser's message),

@@ -55,16 +55,16 @@ def _image_size(dataset_dir: Path) -> tuple[int, int]:
         cam = bop_io.load_json(path)
         return int(cam["width"]), int(cam["height"])
     except FileNotFoundError:
-        raise ValueError(f"{path}: missing (is {dataset_dir} a BOP dataset?)") from None
+        raise bop_io.DatasetError(f"{path}: missing (is {dataset_dir} a BOP dataset?)") from None
     except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{path}: no width/height ({type(exc).__name__}: {exc})") from None
+        raise bop_io.DatasetError(f"{path}: no width/height ({type(exc).__name__}: {exc})") from None
 
 
 def _instances(frame: Frame, width: int, height: int) -> list[dict]:
     """The visible instances of one image, without ids: category, boxes, RLE of mask_visib, area."""
     infos = frame.gt_info
     if infos is None or len(infos) != len(frame.gt):
-        raise ValueError(f"{bop_io.scene_gt_info_path(frame.shard_dir)}: im_id {frame.im_id} needs one entry "
+        raise bop_io.DatasetError(f"{bop_io.scene_gt_info_path(frame.shard_dir)}: im_id {frame.im_id} needs one entry "
                          "per scene_gt instance")
     out = []
     for gt_id, (gt, info) in enumerate(zip(frame.gt, infos)):
@@ -72,9 +72,9 @@ def _instances(frame: Frame, width: int, height: int) -> list[dict]:
         try:
             rle = rle_encode(bop_io.load_mask(path))
         except FileNotFoundError:
-            raise ValueError(f"{path}: missing") from None
+            raise bop_io.DatasetError(f"{path}: missing") from None
         if rle["size"] != [height, width]:
-            raise ValueError(f"{path}: {rle['size'][1]}x{rle['size'][0]} px, camera.json says {width}x{height}")
+            raise bop_io.DatasetError(f"{path}: {rle['size'][1]}x{rle['size'][0]} px, camera.json says {width}x{height}")
         area = int(sum(rle["counts"][1::2]))
         if area == 0:
             continue
@@ -83,7 +83,7 @@ def _instances(frame: Frame, width: int, height: int) -> list[dict]:
                         "bbox": coco_box(info["bbox_visib"]), "bbox_obj": coco_box(info["bbox_obj"]),
                         "visib_fract": float(info["visib_fract"]), "segmentation": rle, "area": area, "iscrowd": 0})
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"{bop_io.scene_gt_info_path(frame.shard_dir)}: im_id {frame.im_id} gt {gt_id}: "
+            raise bop_io.DatasetError(f"{bop_io.scene_gt_info_path(frame.shard_dir)}: im_id {frame.im_id} gt {gt_id}: "
                              f"bad or missing {exc}") from None
     return out
 
@@ -101,7 +101,7 @@ def coco_annotations(dataset_dir, split: str = "train_pbr") -> dict:
 
 def _annotations_and_instance_count(dataset_dir: Path, split: str) -> tuple[dict, int]:
     if not dataset_dir.is_dir():
-        raise ValueError(f"{dataset_dir}: no such dataset folder")
+        raise bop_io.DatasetError(f"{dataset_dir}: no such dataset folder")
     width, height = _image_size(dataset_dir)
     samples = read_split(dataset_dir, split)
     with ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as pool:  # OpenCV decodes without the GIL
@@ -135,7 +135,7 @@ def export_coco(dataset_dir, out_json, split: str = "train_pbr") -> dict:
     t0 = time.perf_counter()
     out = Path(out_json)
     if out.is_dir():
-        raise ValueError(f"{out}: is a folder; name the JSON file to write, e.g. {out / 'coco.json'}")
+        raise bop_io.DatasetError(f"{out}: is a folder; name the JSON file to write, e.g. {out / 'coco.json'}")
     coco, n_instances = _annotations_and_instance_count(Path(dataset_dir), split)
     out.parent.mkdir(parents=True, exist_ok=True)
     with bop_io.atomic_path(out) as tmp:

@@ -343,7 +343,7 @@ def contact_sheet(samples: list[Frame], models_info: dict, title: str = "", tile
     Example: ``cv2.imwrite("sheet.png", contact_sheet(read_split("out/lm")[:9], info, "lm"))``.
     """
     if not samples:
-        raise ValueError("contact_sheet: no images to show")
+        raise bop_io.DatasetError("contact_sheet: no images to show")
     tiles = [_tile(s, models_info, tile_width, keypoint_set) for s in samples]
     th = max(t.shape[0] for t in tiles)
     cols = int(math.ceil(math.sqrt(len(tiles))))
@@ -450,7 +450,7 @@ def _models_info(dataset_dir: Path) -> dict:
         try:
             return {int(k): v for k, v in bop_io.load_json(p).items()}
         except (OSError, ValueError, AttributeError) as exc:
-            raise ValueError(f"{p}: cannot parse: {exc}") from exc
+            raise bop_io.DatasetError(f"{p}: cannot parse: {exc}") from exc
     if (dataset_dir / "models").is_dir():
         from synthgen.models import load_models
 
@@ -536,15 +536,15 @@ def inspect_dataset(dataset_dir, out_dir=None, n_images: int = 16, seed: int = 0
     t0 = time.perf_counter()
     dataset_dir = Path(dataset_dir)
     if not dataset_dir.is_dir():
-        raise ValueError(f"{dataset_dir}: no such dataset folder")
+        raise bop_io.DatasetError(f"{dataset_dir}: no such dataset folder")
     if isinstance(n_images, bool) or not isinstance(n_images, (int, np.integer)) or n_images < 1:
-        raise ValueError(f"n_images must be a positive integer, got {n_images!r}")
+        raise bop_io.DatasetError(f"n_images must be a positive integer, got {n_images!r}")
     samples = read_split(dataset_dir, split)
     if not samples:
-        raise ValueError(f"{dataset_dir / split}: holds no annotated images")
+        raise bop_io.DatasetError(f"{dataset_dir / split}: holds no annotated images")
     out_dir = Path(out_dir) if out_dir is not None else dataset_dir / "inspect"
     if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"{out_dir}: exists and is not a folder")
+        raise bop_io.DatasetError(f"{out_dir}: exists and is not a folder")
     stats = _statistics(samples)
     models_info = _models_info(dataset_dir)
     rng = np.random.default_rng(seed)
@@ -556,7 +556,7 @@ def inspect_dataset(dataset_dir, out_dir=None, n_images: int = 16, seed: int = 0
     out_dir.mkdir(parents=True, exist_ok=True)
     sheet_path = out_dir / "contact_sheet.png"
     if not cv2.imwrite(str(sheet_path), sheet):
-        raise ValueError(f"{sheet_path}: could not write")
+        raise bop_io.DatasetError(f"{sheet_path}: could not write")
     dist_path = distributions_figure(stats, out_dir / "distributions.png")
     text = _summary_text(dataset_dir, split, samples, stats, size, [(s.scene_id, s.im_id) for s in shown],
                          _keypoint_note(shown, keypoint_set))

@@ -84,9 +84,9 @@ def read_sidecar(shard_dir) -> dict[int, FrameLabels]:
     try:
         data = bop_io.load_json(path)
     except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: cannot parse JSON: {exc}") from exc
+        raise bop_io.DatasetError(f"{path}: cannot parse JSON: {exc}") from exc
     if not isinstance(data, dict) or not all(k.isdigit() for k in data):
-        raise ValueError(f"{path}: expected a JSON object keyed by im_id")
+        raise bop_io.DatasetError(f"{path}: expected a JSON object keyed by im_id")
     return {int(k): v for k, v in data.items()}
 
 

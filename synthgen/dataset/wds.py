@@ -65,7 +65,7 @@ def rle_encode(mask_bool) -> dict:
     """
     m = np.asarray(mask_bool)
     if m.ndim != 2:
-        raise ValueError(f"rle_encode: mask must be 2-D (H, W), got shape {m.shape}")
+        raise bop_io.DatasetError(f"rle_encode: mask must be 2-D (H, W), got shape {m.shape}")
     h, w = (int(s) for s in m.shape)
     flat = (m != 0).ravel(order="F")
     if flat.size == 0:
@@ -90,15 +90,15 @@ def rle_decode(rle: dict) -> np.ndarray:
         h, w = (int(s) for s in rle["size"])
         counts = rle["counts"]
     except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"rle_decode: expected {{'counts': [...], 'size': [H, W]}}, got {rle!r:.80}") from exc
+        raise bop_io.DatasetError(f"rle_decode: expected {{'counts': [...], 'size': [H, W]}}, got {rle!r:.80}") from exc
     if isinstance(counts, (str, bytes)):
-        raise ValueError("rle_decode: compressed COCO RLE (string counts) is not supported; "
+        raise bop_io.DatasetError("rle_decode: compressed COCO RLE (string counts) is not supported; "
                          "decode it with pycocotools.mask.decode")
     counts = np.asarray(counts, dtype=np.int64).reshape(-1)
     if counts.size and counts.min() < 0:
-        raise ValueError("rle_decode: negative run length")
+        raise bop_io.DatasetError("rle_decode: negative run length")
     if int(counts.sum()) != h * w:
-        raise ValueError(f"rle_decode: run lengths sum to {int(counts.sum())}, expected {h}*{w}={h * w}")
+        raise bop_io.DatasetError(f"rle_decode: run lengths sum to {int(counts.sum())}, expected {h}*{w}={h * w}")
     values = (np.arange(counts.size) % 2).astype(bool)
     return np.repeat(values, counts).reshape((h, w), order="F")
 
@@ -124,20 +124,20 @@ def _sample_members(frame: Frame) -> dict[str, bytes]:
                "gt.json": _json_bytes(frame.gt)}
     if frame.gt_info is not None:
         if len(frame.gt_info) != n_gt:
-            raise ValueError(f"{bop_io.scene_gt_info_path(scene)}: im_id {im_id} has {len(frame.gt_info)} "
+            raise bop_io.DatasetError(f"{bop_io.scene_gt_info_path(scene)}: im_id {im_id} has {len(frame.gt_info)} "
                              f"entries, scene_gt.json {n_gt}")
         members["gt_info.json"] = _json_bytes(frame.gt_info)
     depth = frame.depth_path()
     if depth.is_file():
         members["depth.png"] = depth.read_bytes()
     elif bop_io.image_folder(scene, "depth").is_dir():
-        raise ValueError(f"{depth}: missing")
+        raise bop_io.DatasetError(f"{depth}: missing")
     for sub in ("mask", "mask_visib"):
         if bop_io.image_folder(scene, sub).is_dir():
             try:
                 members[f"{sub}.json"] = _masks_json(frame, sub)
             except FileNotFoundError as exc:
-                raise ValueError(str(exc)) from exc
+                raise bop_io.DatasetError(str(exc)) from exc
     if frame.labels is not None:
         members["synthgen.json"] = _json_bytes(frame.labels)
     return {f"{frame.key}.{name}": data for name, data in members.items()}
@@ -214,7 +214,7 @@ def _same_export(marker: dict, ident: dict) -> bool:
 
 def _claim_out_dir(out_dir: Path, ident: dict) -> None:
     if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"{out_dir}: exists and is not a folder")
+        raise bop_io.DatasetError(f"{out_dir}: exists and is not a folder")
     if out_dir.is_dir() and any(out_dir.iterdir()):
         marker_path = out_dir / MARKER_FILE
         try:
@@ -222,10 +222,10 @@ def _claim_out_dir(out_dir: Path, ident: dict) -> None:
         except (OSError, ValueError):
             marker = None
         if marker is None:
-            raise ValueError(f"{out_dir}: folder is not empty and is not a synthgen webdataset export; "
+            raise bop_io.DatasetError(f"{out_dir}: folder is not empty and is not a synthgen webdataset export; "
                              "choose an empty or new folder")
         if not _same_export(marker, ident):
-            raise ValueError(f"{out_dir}: holds an export of another dataset ({marker.get('dataset')}, split "
+            raise bop_io.DatasetError(f"{out_dir}: holds an export of another dataset ({marker.get('dataset')}, split "
                              f"{marker.get('split')}); choose another folder")
     out_dir.mkdir(parents=True, exist_ok=True)
     # The marker goes first, so an interrupted export is still recognised and can be redone.
@@ -247,12 +247,12 @@ def export_wds(dataset_dir, out_dir, split: str = "train_pbr", max_samples_per_s
     dataset_dir, out_dir = Path(dataset_dir), Path(out_dir)
     if isinstance(max_samples_per_shard, bool) or not isinstance(max_samples_per_shard, (int, np.integer)) \
             or max_samples_per_shard < 1:
-        raise ValueError(f"max_samples_per_shard must be a positive integer, got {max_samples_per_shard!r}")
+        raise bop_io.DatasetError(f"max_samples_per_shard must be a positive integer, got {max_samples_per_shard!r}")
     if not dataset_dir.is_dir():
-        raise ValueError(f"{dataset_dir}: no such dataset folder")
+        raise bop_io.DatasetError(f"{dataset_dir}: no such dataset folder")
     split_dir = (dataset_dir / split).resolve()
     if out_dir.resolve() == split_dir or split_dir in out_dir.resolve().parents:
-        raise ValueError(f"{out_dir}: must not lie inside the split folder it exports")
+        raise bop_io.DatasetError(f"{out_dir}: must not lie inside the split folder it exports")
     samples = read_split(dataset_dir, split)
     _claim_out_dir(out_dir, _identity(dataset_dir, split))
     bop_io.remove_atomic_temporaries(out_dir)  # left by an interrupted export
