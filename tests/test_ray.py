@@ -138,6 +138,16 @@ def test_executor_ray_from_the_command_line(ray_module, tiny_dataset, tmp_path):
     assert dataset_digest(out) == dataset_digest(tiny_dataset)
 
 
+def test_a_cluster_too_small_stops_the_render_before_the_output_folder_exists(tmp_path):
+    out = tmp_path / "small"
+    result = run_cli("render", "recipe=linemod", *tiny_overrides(out, "executor=ray", "ray.local_num_cpus=1",
+                                                                  "ray.num_cpus_per_task=2"))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("synthgen: error: ") and "ray.num_cpus_per_task=2" in lines[0]
+    assert not out.exists()  # no lock, no models, no labels: nothing was written
+
+
 def test_executor_is_chosen_by_the_recipe():
     local = executor_for(load_recipe("linemod", ["workers=3"]))
     assert local == LocalExecutor(3)

@@ -62,6 +62,10 @@ class Executor(Protocol):
 
     render_threads: int
 
+    def check(self) -> None:
+        """Raise a :class:`synthgen.errors.SynthgenError` now when this executor could never run a chunk;
+        called before the output folder is touched."""
+
     def run(self, chunks: list[Chunk], setup: WorkerSetup, log_dir: Path, on_frame: OnFrame,
             planner: Planner) -> list[list[float]]:
         """Render ``chunks`` (planned by ``planner`` as they are taken); returns per-worker RSS lists."""
@@ -80,6 +84,9 @@ class LocalExecutor:
     def render_threads(self) -> int:
         """This machine's CPUs split among the workers. Example: ``LocalExecutor(4).render_threads``."""
         return max(1, (os.cpu_count() or 1) // self.workers)
+
+    def check(self) -> None:
+        """Nothing to check: local workers share this machine's CPUs. Example: ``LocalExecutor(2).check()``."""
 
     def run(self, chunks: list[Chunk], setup: WorkerSetup, log_dir: Path, on_frame: OnFrame,
             planner: Planner) -> list[list[float]]:

@@ -306,6 +306,25 @@ class RayExecutor:
         """The CPUs each task reserves. Example: ``RayExecutor(num_cpus_per_task=4).render_threads  # 4``."""
         return max(1, int(self.num_cpus_per_task))
 
+    def check(self) -> None:
+        """Raise :class:`ClusterTooSmall` (or :class:`RayNotInstalled`) before anything is written when no node can
+        run a task. A private local Ray without GPUs is checked against this machine's CPUs without starting it;
+        otherwise Ray is joined (or started and shut down again) to read ``ray.nodes()``.
+
+        Example: ``RayExecutor(num_cpus_per_task=2, local_num_cpus=1).check()  # raises: ray.num_cpus_per_task``.
+        """
+        ray = import_ray()
+        if self.address == "local" and not self.num_gpus_per_task and not ray.is_initialized():
+            cpus = self.local_num_cpus or os.cpu_count() or 1
+            check_task_fits([{"Alive": True, "Resources": {"CPU": float(cpus)}}], self.num_cpus_per_task, 0)
+            return
+        started = _init_ray(ray, self.address, self.local_num_cpus)
+        try:
+            check_task_fits(ray.nodes(), self.num_cpus_per_task, self.num_gpus_per_task)
+        finally:
+            if started:
+                ray.shutdown()
+
     def run(self, chunks: list[Chunk], setup: WorkerSetup, log_dir: Path, on_frame: OnFrame,
             planner: Planner) -> list[list[float]]:
         """:func:`run_ray` with this executor's settings. Example: see the class."""

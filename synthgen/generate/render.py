@@ -147,6 +147,7 @@ def render_dataset(cfg) -> RenderSummary:
             PhotoBackgrounds(b.dir).check(sample=MAX_PHOTO_CHECK)
     if cfg.render.device == "gpu":
         check_gpu()
+    executor_for(cfg).check()  # a Ray cluster too small for one task stops here, not after the labels
     with shards.output_lock(root):  # one run per folder; a Ray run's driver holds it
         return write_dataset(cfg, root, models, jobs, start)
 
