@@ -321,6 +321,7 @@ class BopShards(Dataset):
     occluder; ``K`` float32 (3, 3) of the crop; ``R`` float32 (3, 3), ``t`` float32 (3,) mm
     (model→camera); ``obj_id``, ``scene_id``, ``im_id``, ``gt_id``, ``aspect`` (-1 when absent),
     ``pose_group`` (dataset-wide id, -1 when none), ``group_member`` (0 when none), ``index``: int64;
+    ``A`` float32 (3, 3) the source → item pixel affine (:func:`crop_affine`; ``K = A @ K_source``);
     ``keypoints_2d`` float32 (N, 2) crop pixels, projected from ``keypoints_3d`` with ``R, t, K``;
     ``keypoints_visible`` bool (N,) from the sidecar (inside the rendered ``mask_visib``; False when
     absent); ``keypoints_3d`` float32 (N, 3) mm, model frame; ``diameter`` float32 (mm).
@@ -744,6 +745,7 @@ class BopShards(Dataset):
             "mask": torch.from_numpy(mask.astype(np.float32)),
             "occluder_mask": torch.from_numpy(occluder.astype(np.float32)),
             "K": torch.from_numpy(K.astype(np.float32)),
+            "A": torch.from_numpy(A.astype(np.float32)),
             "R": torch.from_numpy(R.astype(np.float32)),
             "t": torch.from_numpy(t.astype(np.float32)),
             "obj_id": torch.tensor(rec["obj_id"], dtype=torch.int64),

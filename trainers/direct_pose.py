@@ -1,4 +1,4 @@
-"""Direct 6-DoF pose regression from the whole image (thesis chapter 3, §3.2-§3.4).
+"""Direct 6-DoF pose regression from the whole image or an object crop (thesis chapter 3, §3.2-§3.4).
 
 A small CNN regresses the object pose ``theta = [t, q]`` (translation, quaternion) straight from an
 image, trained with the combined loss of Eq. 3.7::
@@ -37,16 +37,41 @@ Every annotation is one sample: with ``crop=full`` (default, the thesis' setting
 resized, 224 px in the thesis, 128 here for CPUs) the image shows one object in synthgen's linemod
 and voc recipes.
 
+**Crops** (``crop=bbox``, not in the thesis): the input is a square crop of side ``max(w, h) *
+bbox_pad`` around the object's box (:func:`trainers.data.crop_affine`), and the outputs are read
+relative to it, since a crop alone does not say where in the image it was or how much it was zoomed:
+
+* translation (:class:`PoseCoding` ``site``, CDPN / GDR-Net's scale-invariant translation,
+  :func:`site_encode` / :func:`site_decode`): ``(dx, dy, dz) / t_scale`` with ``dx = (u_c - box_cx) /
+  box_side``, ``dy = (v_c - box_cy) / box_side`` (``(u_c, v_c)`` the projection of the object origin,
+  the box being the crop window) and ``dz = t_z / r``, ``r`` = crop side in px / window side in
+  source px. Decoding back-projects the centre with the crop's ``K = A @ K_source``.
+* rotation (``rotation=auto`` → allocentric for crops): the quaternion relative to the ray to the
+  object, ``R = R_ray(t) R_allo`` (:func:`allocentric_to_egocentric`), as a crop shows the object
+  looking along that ray; the decode uses the decoded ``t``.
+
+L_t and L_r compare the outputs with the GT encoded the same way; L_p uses the decoded camera-frame
+pose. A light segmentation head on the stem's stride-8 features (``model.seg_head``, BCE on the
+crop's ``mask_visib`` weighted ``loss.seg_weight``, as thesis ch. 4's) finds the crop at test time:
+the final evaluation and ``eval`` use ``eval.crops=detected`` (default: the head on the letterboxed full
+image, ``detect.size`` px, a crop at ``bbox_pad`` around the largest component, exactly as a training
+crop; :func:`trainers.inference.detect_crops`) or ``eval.crops=gt_oracle`` (GT boxes, a perfect
+detector); every reported number and the results CSV name say which. The per-epoch validation uses
+GT-oracle crops. With ``crop=full`` nothing of this applies: outputs, loss and evaluation are the thesis'.
+
 At inference ``q_hat`` is normalised (§3.4.4). The final evaluation, on the held-out shard(s) of
 :func:`trainers.common.split_frames` (whole pose groups held out), reports median translation / rotation errors, ADD(-S) at
 0.1 d and the silhouette-IoU table of Table 3.5 (``synthgen.pose.metrics``), and writes
-``out/directpose-CROP_DATASET-SPLIT.csv`` (BOP results format), ``out/summary.json`` and ``out/train.log``.
+``out/directpose-CROPS_DATASET-SPLIT.csv`` (BOP results format; CROPS ``full``, ``detected`` or
+``gt-oracle``), ``out/summary.json`` and ``out/train.log``. Checkpoints hold what inference needs
+(image size, crop, bbox_pad, translation and rotation coding, seg head, network) and load with ``weights_only=True``.
 The epochs, resume, checkpoints and ``log.csv`` are :mod:`trainers.loop`'s (:class:`DirectPoseMethod`).
 
 Usage::
 
     python -m synthgen.trainers.direct_pose data=out/linemod out=runs/direct epochs=170
     python -m synthgen.trainers.direct_pose eval data=out/linemod checkpoint=runs/direct/checkpoints/last.pt
+    python -m synthgen.trainers.direct_pose data=out/linemod out=runs/crops crop=bbox image_size=96 detect.size=320
     python -m synthgen.trainers.direct_pose --help
 
 Example:
@@ -72,17 +97,28 @@ from torch.nn import functional as F
 from synthgen.schema_help import documented
 
 from .common import write_summary
-from .inference import bop_results_name
+from .inference import CROPS, DetectConfig, bop_results_name, crops_note
 from .loop import EpochBatches, LoopSettings, Transcript, prepare_run, run_training
 
 __all__ = [
     "REGULARIZERS",
+    "ROTATIONS",
+    "TRANSLATIONS",
     "DirectPoseConfig",
     "DirectPoseNet",
     "count_parameters",
     "quaternion_to_matrix",
     "matrix_to_quaternion",
     "quaternion_regularizer",
+    "quaternion_multiply",
+    "ray_quaternion",
+    "allocentric_to_egocentric",
+    "egocentric_to_allocentric",
+    "site_encode",
+    "site_decode",
+    "PoseCoding",
+    "pose_coding",
+    "detected_records",
     "project_points_torch",
     "direct_pose_loss",
     "symmetric_targets",
@@ -99,6 +135,7 @@ __all__ = [
 ]
 
 REGULARIZERS = ("none", "quadratic", "exponential")
+ROTATIONS = ("auto", "allocentric", "egocentric")
 METHOD = "direct_pose"
 
 
@@ -201,6 +238,136 @@ def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.
     raise ValueError(f"quaternion_regularizer: kind must be one of {REGULARIZERS}, got {kind!r}")
 
 
+def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product ``a ⊗ b`` of quaternions (..., 4) ``(w, x, y, z)`` (broadcast): the rotation ``R(a) @ R(b)``.
+
+    Example:
+        >>> quaternion_multiply(torch.tensor([0.0, 1.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 1.0, 0.0]))   # i j = k
+        tensor([0., 0., 0., 1.])
+    """
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def ray_quaternion(t: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Unit quaternion (..., 4) of the shortest rotation taking the optical axis ``(0, 0, 1)`` onto the ray to ``t`` (..., 3).
+
+    ``q = normalise(1 + z.d, z x d)`` with ``d = t / |t|`` (undefined only for ``t`` straight behind the camera).
+
+    Example:
+        >>> ray_quaternion(torch.tensor([0.0, 0.0, 700.0]))   # on the axis: the identity
+        tensor([1., 0., 0., 0.])
+    """
+    d = t / torch.linalg.norm(t, dim=-1, keepdim=True).clamp_min(eps)
+    q = torch.stack([1.0 + d[..., 2], 0.0 - d[..., 1], d[..., 0], torch.zeros_like(d[..., 0])], -1)
+    return q / torch.linalg.norm(q, dim=-1, keepdim=True).clamp_min(eps)
+
+
+def allocentric_to_egocentric(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Egocentric (camera-frame) quaternion ``q_ray(t) ⊗ q`` from the allocentric ``q`` (..., 4) of an object at ``t`` (..., 3).
+
+    Allocentric: the rotation as seen looking straight at the object (relative to the ray to ``t``),
+    which is what a crop centred on the object shows; ``R_ego = R_ray(t) @ R_allo``. ``|q|`` is kept
+    (``q_ray`` is unit), so a raw network output can be converted before the regulariser.
+
+    Example: ``R = quaternion_to_matrix(allocentric_to_egocentric(q_allo, t))``.
+    """
+    return quaternion_multiply(ray_quaternion(t), q)
+
+
+def egocentric_to_allocentric(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Allocentric quaternion ``conj(q_ray(t)) ⊗ q`` of the egocentric ``q`` (..., 4) at ``t`` (..., 3); inverts
+    :func:`allocentric_to_egocentric`.
+
+    Example: ``q_allo = egocentric_to_allocentric(q_gt, t_gt)``.
+    """
+    conj = ray_quaternion(t) * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=t.dtype, device=t.device)
+    return quaternion_multiply(conj, q)
+
+
+# ============================================================================== crop-relative translation
+
+
+def site_encode(t: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int) -> torch.Tensor:
+    """Scale-invariant translation (SITE, CDPN / GDR-Net) (..., 3) of ``t`` (..., 3) mm in a square crop.
+
+    ``K`` (..., 3, 3) the crop's intrinsics (``A @ K_source``), ``zoom`` (...,) its scale ``r`` = crop
+    side in px / crop window side in source px (``A[0, 0]``), ``size`` the crop side in px. The box
+    is the crop window (a square of ``max(w, h) * bbox_pad`` source px around the box centre):
+    ``dx = (u_c - box_cx) / box_side``, ``dy = (v_c - box_cy) / box_side`` with ``(u_c, v_c)`` the
+    projection of the object origin, ``dz = t_z / r`` (mm), so every component can be read from the
+    crop alone. In crop pixels (OpenCV centres) the window spans ``[-0.5, size - 0.5]``.
+
+    Example:
+        >>> K = torch.tensor([[500.0, 0.0, 63.5], [0.0, 500.0, 63.5], [0.0, 0.0, 1.0]])
+        >>> site_encode(torch.tensor([0.0, 0.0, 800.0]), K, torch.tensor(0.5), 128)   # centred, zoom 0.5
+        tensor([   0.,    0., 1600.])
+    """
+    uvw = (K @ t[..., None])[..., 0]
+    uv = uvw[..., :2] / uvw[..., 2:3]
+    return torch.cat([(uv + 0.5) / size - 0.5, (t[..., 2] / zoom)[..., None]], -1)
+
+
+def site_decode(d: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int) -> torch.Tensor:
+    """Camera-frame translation (..., 3) mm from SITE ``d`` (..., 3) (:func:`site_encode`'s inverse; differentiable).
+
+    ``t_z = dz * r``, the centre ``(u, v) = ((dx, dy) + 0.5) * size - 0.5`` crop px, back-projected
+    with ``K`` (..., 3, 3): ``t = t_z K^-1 (u, v, 1)``.
+
+    Example: ``t = site_decode(out[:, :3] * t_scale, K_crop, A[:, 0, 0], 128)``.
+    """
+    tz = d[..., 2] * zoom
+    uv1 = torch.cat([(d[..., :2] + 0.5) * size - 0.5, torch.ones_like(d[..., :1])], -1)
+    ray = (torch.linalg.inv(K) @ uv1[..., None])[..., 0]
+    return ray / ray[..., 2:3] * tz[..., None]
+
+
+TRANSLATIONS = ("camera", "site")
+
+
+@dataclass(frozen=True)
+class PoseCoding:
+    """What the network's 7 outputs mean: ``translation`` ``camera`` (``t / t_scale``, the thesis) or ``site``
+    (:func:`site_encode` ``/ t_scale``, crops), quaternion egocentric or ``allocentric`` (relative to the ray to ``t``).
+
+    :meth:`targets` turns a GT pose into the outputs' targets, :meth:`decode` the outputs into a camera-frame
+    pose; ``K`` (B, 3, 3) is the network input's intrinsics, ``zoom`` (B,) its crop scale (``A[:, 0, 0]``;
+    unused by ``camera``), ``size`` its side in px.
+
+    Example: ``q, t = PoseCoding("site", True).decode(out, batch["K"], batch["A"][:, 0, 0], 128)``.
+    """
+
+    translation: str = "camera"
+    allocentric: bool = False
+    t_scale: float = 1000.0
+
+    def targets(self, t: torch.Tensor, q: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(t target, q target) of GT ``t`` (B, [S,] 3) mm and unit ``q`` (B, [S,] 4) (extra dims broadcast).
+
+        Example: ``t_tg, q_tg = coding.targets(batch["t"], q_gt, batch["K"], zoom, 128)``.
+        """
+        if self.translation == "site":
+            extra = t.dim() - 2
+            Kb, zb = K.reshape(K.shape[:1] + (1,) * extra + (3, 3)), zoom.reshape(zoom.shape[:1] + (1,) * extra)
+            t_tg = site_encode(t, Kb, zb, size) / self.t_scale
+        else:
+            t_tg = t / self.t_scale
+        return t_tg, (egocentric_to_allocentric(q, t) if self.allocentric else q)
+
+    def decode(self, out: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(egocentric raw quaternion (B, 4), t (B, 3) mm) from network outputs (B, 7).
+
+        Example: ``q, t = coding.decode(net(x), K, zoom, 128); R = quaternion_to_matrix(q)``.
+        """
+        t = out[:, :3] * self.t_scale
+        if self.translation == "site":
+            t = site_decode(t, K, zoom, size)
+        q = out[:, 3:]
+        return (allocentric_to_egocentric(q, t) if self.allocentric else q), t
+
+
 # ============================================================================== network
 
 
@@ -246,6 +413,10 @@ class DirectPoseNet(nn.Module):
     ``fc`` units of the two hidden fully connected layers (ReLU, ``dropout``); ``num_objects`` > 1
     makes one 7-vector per object, selected by ``obj_index`` (B,) in :meth:`forward` (index into
     the object list, not the obj_id). Defaults give 2.38 M parameters (one object).
+    ``seg_channels`` > 0 adds a light segmentation head on the stem's stride-8 features (1x1 conv to
+    ``seg_channels``, BN-ReLU, 3x3 conv, BN-ReLU, 1x1 conv to one logit, bilinear upsampling to the
+    input size): ``forward(..., seg=True)`` returns ``(pose, seg logits (B, 1, H, W))`` and
+    :meth:`segment` runs only the stem and that head (the full-image pass of ``eval.crops=detected``).
 
     Example:
         >>> net = DirectPoseNet(num_objects=3)
@@ -254,7 +425,7 @@ class DirectPoseNet(nn.Module):
     """
 
     def __init__(self, stem=(32, 64, 128), blocks: int = 3, layers: int = 3, growth: int = 32, bottleneck: int = 4,
-                 fc: int = 1024, dropout: float = 0.2, num_objects: int = 1):
+                 fc: int = 1024, dropout: float = 0.2, num_objects: int = 1, seg_channels: int = 0):
         super().__init__()
         stem = [int(c) for c in stem]
         if len(stem) != 3:
@@ -277,6 +448,7 @@ class DirectPoseNet(nn.Module):
             nn.Linear(fc, fc), nn.ReLU(inplace=True), nn.Dropout(float(dropout)),
         )
         self.head = nn.Linear(fc, 7 * self.num_objects)
+        self.seg_head = _seg_head(stem[-1], int(seg_channels)) if int(seg_channels) > 0 else None
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
@@ -294,16 +466,35 @@ class DirectPoseNet(nn.Module):
             b[:, :3] = torch.as_tensor(np.asarray(t_mean, np.float32)).reshape(-1, 3).expand(self.num_objects, 3)
             b[:, 3:] = q_scale * torch.as_tensor(q_mean, dtype=torch.float32)
 
-    def forward(self, x: torch.Tensor, obj_index: torch.Tensor | None = None) -> torch.Tensor:
-        x = F.relu(self.blocks(self.stem(x)))
-        x = self.fc(torch.flatten(F.adaptive_avg_pool2d(x, 1), 1))
-        out = self.head(x)
-        if self.num_objects == 1:
-            return out
-        out = out.view(len(out), self.num_objects, 7)
-        if obj_index is None:
-            raise ValueError("DirectPoseNet: num_objects > 1 needs obj_index")
-        return out[torch.arange(len(out), device=out.device), obj_index.to(out.device).long()]
+    def _seg_logits(self, feats: torch.Tensor, hw) -> torch.Tensor:
+        if self.seg_head is None:
+            raise ValueError("DirectPoseNet: built without a segmentation head (seg_channels=0)")
+        return F.interpolate(self.seg_head(feats), size=tuple(hw), mode="bilinear", align_corners=False)
+
+    def segment(self, x: torch.Tensor) -> torch.Tensor:
+        """Segmentation logits (B, 1, H, W) of images (B, 3, H, W) of any size (stem and seg head only).
+
+        Example: ``prob = torch.sigmoid(DirectPoseNet(seg_channels=16).eval().segment(torch.zeros(1, 3, 320, 320)))``.
+        """
+        return self._seg_logits(self.stem(x), x.shape[-2:])
+
+    def forward(self, x: torch.Tensor, obj_index: torch.Tensor | None = None, seg: bool = False):
+        feats = self.stem(x)
+        h = F.relu(self.blocks(feats))
+        out = self.head(self.fc(torch.flatten(F.adaptive_avg_pool2d(h, 1), 1)))
+        if self.num_objects > 1:
+            out = out.view(len(out), self.num_objects, 7)
+            if obj_index is None:
+                raise ValueError("DirectPoseNet: num_objects > 1 needs obj_index")
+            out = out[torch.arange(len(out), device=out.device), obj_index.to(out.device).long()]
+        return (out, self._seg_logits(feats, x.shape[-2:])) if seg else out
+
+
+def _seg_head(in_ch: int, ch: int) -> nn.Sequential:
+    """The light segmentation decoder of :class:`DirectPoseNet` (one logit channel, at the features' stride)."""
+    return nn.Sequential(nn.Conv2d(in_ch, ch, 1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True),
+                         nn.Conv2d(ch, ch, 3, padding=1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True),
+                         nn.Conv2d(ch, 1, 1))
 
 
 def count_parameters(model: nn.Module) -> int:
@@ -329,7 +520,9 @@ def project_points_torch(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
 
 def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: float = 1000.0,
                      pixel_scale: float = 128.0, alpha: float = 3.0, beta: float = 10.0, gamma: float = 20.0,
-                     lam: float = 8.0, regularizer: str = "exponential", min_depth_mm: float = 10.0) -> dict:
+                     lam: float = 8.0, regularizer: str = "exponential", min_depth_mm: float = 10.0,
+                     coding: PoseCoding | None = None, zoom: torch.Tensor | None = None,
+                     size: int = 0) -> dict:
     """The thesis loss J (Eq. 3.7) and its terms, each a scalar averaged over the batch.
 
     ``t_pred`` (B, 3) normalised translation (``t / t_scale``); ``q_pred`` (B, 4) raw quaternion;
@@ -343,19 +536,26 @@ def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: fl
     ``L_t = |t_pred - t_gt / t_scale|``, ``L_r = min(|q_pred - q_gt|, |q_pred + q_gt|)``,
     ``L_p`` = mean pixel distance between the points projected with ``(R(q_pred / |q_pred|),
     t_pred * t_scale)`` and with the GT pose, divided by ``pixel_scale``.
+    ``coding`` (:class:`PoseCoding`; default ``camera``, egocentric, ``t_scale``: the thesis) says what
+    ``t_pred`` / ``q_pred`` are: with ``site`` / ``allocentric`` L_t and L_r compare them with the GT
+    encoded the same way (:meth:`PoseCoding.targets`, ``zoom`` (B,) the crops' scale, ``size`` their side in px) and L_p uses the
+    decoded camera-frame pose (:meth:`PoseCoding.decode`). ``t_gt``, ``q_gt``, ``R_gt`` are always camera-frame.
 
     Example: ``terms = direct_pose_loss(out[:, :3], out[:, 3:], t, q, R, K, pts); terms["loss"].backward()``.
     """
     if q_gt.dim() == 2:  # one GT pose per sample
         t_gt, q_gt, R_gt = t_gt[:, None], q_gt[:, None], R_gt[:, None]
     B, S = q_gt.shape[:2]
-    L_t = torch.linalg.norm(t_pred[:, None] - t_gt / t_scale, dim=-1)  # (B, S)
-    L_r = torch.minimum(torch.linalg.norm(q_pred[:, None] - q_gt, dim=-1),
-                        torch.linalg.norm(q_pred[:, None] + q_gt, dim=-1))
+    coding = coding if coding is not None else PoseCoding(t_scale=t_scale)
+    t_tg, q_tg = coding.targets(t_gt, q_gt, K, zoom, size)
+    L_t = torch.linalg.norm(t_pred[:, None] - t_tg, dim=-1)  # (B, S)
+    L_r = torch.minimum(torch.linalg.norm(q_pred[:, None] - q_tg, dim=-1),
+                        torch.linalg.norm(q_pred[:, None] + q_tg, dim=-1))
     n = points.shape[1]
     uv_gt = project_points_torch(points.repeat_interleave(S, 0), K.repeat_interleave(S, 0), R_gt.reshape(B * S, 3, 3),
                                  t_gt.reshape(B * S, 3), min_depth_mm).view(B, S, n, 2)
-    uv_est = project_points_torch(points, K, quaternion_to_matrix(q_pred), t_pred * t_scale, min_depth_mm)
+    q_est, t_est = coding.decode(torch.cat([t_pred, q_pred], 1), K, zoom, size)
+    uv_est = project_points_torch(points, K, quaternion_to_matrix(q_est), t_est, min_depth_mm)
     L_p = torch.linalg.norm(uv_est[:, None] - uv_gt, dim=-1).mean(-1) / pixel_scale  # (B, S)
     best = (alpha * L_t + beta * L_r + gamma * L_p).argmin(1, keepdim=True)
     L_t, L_r, L_p = (x.gather(1, best).mean() for x in (L_t, L_r, L_p))
@@ -417,6 +617,8 @@ class ModelSection:
     dropout: float = 0.2
     per_object_head: bool = documented(True, "one 7-vector per object, picked by obj_id")
     t_scale: float = documented(1000.0, "mm per unit of the predicted translation")
+    seg_head: bool = documented(True, "crop=bbox: segmentation head on the stem features (finds the crop at eval)")
+    seg_channels: int = documented(32, "width of the segmentation head")
 
 
 @dataclass
@@ -433,6 +635,7 @@ class LossSection:
     pixel_scale: float = documented(0.0, "L_p divisor in px (0: the input image width)")
     min_depth_mm: float = 10.0
     symmetric: bool = documented(True, "min of J over the object's discrete symmetries (models_info)")
+    seg_weight: float = documented(1.0, "weight of the segmentation head's BCE on the crop's mask_visib (crop=bbox)")
 
 
 @dataclass
@@ -452,6 +655,8 @@ class EvalSection:
 
     shards: Optional[List[int]] = documented(
         None, "evaluate these shards instead of the held-out ones (training leaves them out)")
+    crops: str = documented(
+        "detected", "crop=bbox: detected (the seg head on the full image finds the crop) or gt_oracle (GT box)")
 
 
 @dataclass
@@ -465,7 +670,8 @@ class DirectPoseConfig:
     epochs: int = 170
     batch_size: int = 8
     image_size: int = documented(128, "network input side in px (thesis: 224)")
-    crop: str = documented("full", "full (whole image, thesis) | bbox")
+    crop: str = documented("full", "full (whole image, thesis) | bbox (crop-relative SITE translation)")
+    rotation: str = documented("auto", "auto (allocentric for crop=bbox, else egocentric) | allocentric | egocentric")
     bbox_pad: float = 1.3
     holdout: int = documented(1, "last N shards held out for evaluation")
     obj_ids: Optional[List[int]] = None
@@ -487,6 +693,7 @@ class DirectPoseConfig:
     optim: OptimSection = field(default_factory=OptimSection)
     augment: AugmentSection = field(default_factory=AugmentSection)  # type: ignore[valid-type]
     eval: EvalSection = field(default_factory=EvalSection)
+    detect: DetectConfig = field(default_factory=DetectConfig)
 
 
 def load_config(argv=None):
@@ -507,6 +714,13 @@ def load_config(argv=None):
         errors.append(f"loss.regularizer must be one of {', '.join(REGULARIZERS)}, got {cfg.loss.regularizer!r}")
     if cfg.crop not in ("full", "bbox"):
         errors.append(f"crop must be full or bbox, got {cfg.crop!r}")
+    if cfg.rotation not in ROTATIONS:
+        errors.append(f"rotation must be one of {', '.join(ROTATIONS)}, got {cfg.rotation!r}")
+    if cfg.eval.crops not in CROPS:
+        errors.append(f"eval.crops must be one of {', '.join(CROPS)}, got {cfg.eval.crops!r}")
+    if cfg.detect.size < 0 or not 0.0 < cfg.detect.threshold < 1.0:
+        errors.append(f"detect.size must be >= 0 and detect.threshold in (0, 1), got {cfg.detect.size}, "
+                      f"{cfg.detect.threshold}")
     for key in ("epochs", "batch_size", "image_size", "holdout", "keep_checkpoints", "loss.n_points", "loss.point_pool"):
         if OmegaConf.select(cfg, key) < 1:
             errors.append(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}")
@@ -546,7 +760,7 @@ class PointPool:
 
 
 def _targets(batch: dict, lut: dict, device) -> dict:
-    """Move a BopShards batch to ``device`` and add the GT quaternion and object index."""
+    """Move a BopShards batch to ``device`` and add the GT quaternion, object index and crop zoom (``A[0, 0]``)."""
     R = batch["R"]
     q = torch.from_numpy(matrix_to_quaternion(R.numpy()).astype(np.float32))
     obj_index = torch.tensor([lut[int(o)] for o in batch["obj_id"]], dtype=torch.int64)
@@ -558,6 +772,8 @@ def _targets(batch: dict, lut: dict, device) -> dict:
         "t": batch["t"].to(device, non_blocking=nb),
         "q": q.to(device, non_blocking=nb),
         "obj_index": obj_index.to(device),
+        "zoom": batch["A"][:, 0, 0].to(device, non_blocking=nb),
+        "mask": batch["mask"].to(device, non_blocking=nb),
     }
 
 
@@ -569,25 +785,35 @@ def _loss_kwargs(cfg, image_size: int) -> dict:
 
 
 def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, device, generator=None,
-               symmetries: torch.Tensor | None = None) -> dict:
+               symmetries: torch.Tensor | None = None, coding: PoseCoding | None = None) -> dict:
     """One optimisation step on a BopShards batch; returns the loss terms as floats, plus ``q_norm`` and
     ``q_dev``: the batch mean of ``|q|`` and of ``||q| - 1|`` of the raw predicted quaternions (Fig. 3.11).
 
     ``symmetries`` (n_obj, S, 4, 4) (:meth:`trainers.data.BopShards.symmetry_tensor` of the head's
-    objects): with ``loss.symmetric`` the loss takes the closest of the symmetric GT poses.
+    objects): with ``loss.symmetric`` the loss takes the closest of the symmetric GT poses. ``coding``
+    (:class:`PoseCoding`, default: the thesis' camera-frame outputs) says what the outputs mean. A network
+    with a segmentation head adds ``loss.seg_weight`` times its BCE on the crops' ``mask`` (term ``seg``).
 
     Example: ``terms = train_step(net, next(iter(loader)), pool, opt, cfg, lut, torch.device("cpu"))``.
     """
     model.train()
     tg = _targets(batch, lut, device)
-    out = model(tg["image"], tg["obj_index"])
+    with_seg = getattr(model, "seg_head", None) is not None
+    out = model(tg["image"], tg["obj_index"], seg=with_seg)
+    out, seg_logits = out if with_seg else (out, None)
     pts = pool.sample(tg["obj_index"], int(cfg.loss.n_points), generator)
     t_gt, q_gt, R_gt = tg["t"], tg["q"], tg["R"]
     if symmetries is not None and symmetries.shape[1] > 1 and bool(cfg.loss.symmetric):
         sym = symmetric_targets(R_gt, t_gt, symmetries.to(device)[tg["obj_index"]])
         t_gt, q_gt, R_gt = sym["t"], sym["q"], sym["R"]
-    terms = direct_pose_loss(out[:, :3], out[:, 3:], t_gt, q_gt, R_gt, tg["K"], pts,
-                             **_loss_kwargs(cfg, int(tg["image"].shape[-1])))
+    size = int(tg["image"].shape[-1])
+    terms = direct_pose_loss(out[:, :3], out[:, 3:], t_gt, q_gt, R_gt, tg["K"], pts, **_loss_kwargs(cfg, size),
+                             coding=coding, zoom=tg["zoom"], size=size)
+    if with_seg:
+        from .aspect_keypoints import segmentation_loss
+
+        terms["seg"] = segmentation_loss(seg_logits, tg["mask"], "bce")
+        terms["loss"] = terms["loss"] + float(cfg.loss.seg_weight) * terms["seg"]
     optimizer.zero_grad(set_to_none=True)
     terms["loss"].backward()
     if cfg.optim.grad_clip and cfg.optim.grad_clip > 0:
@@ -599,15 +825,18 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
 
 
 @torch.no_grad()
-def predict(model, loader, lut: dict, device, t_scale: float = 1000.0, progress_desc: str | None = None) -> list[dict]:
+def predict(model, loader, lut: dict, device, t_scale: float = 1000.0, progress_desc: str | None = None,
+            coding: PoseCoding | None = None) -> list[dict]:
     """Poses for every item of ``loader`` (q normalised, t in mm) with the GT and ids, one dict per item.
 
-    Each dict: ``scene_id, im_id, obj_id, gt_id, index, R_est, t_est, R_gt, t_gt, time`` (forward
-    seconds per item). Example: ``recs = predict(net, val_loader, lut, device)``.
+    The outputs are decoded with ``coding`` (default: camera-frame ``t / t_scale``, egocentric q) and
+    each item's crop. Each dict: ``scene_id, im_id, obj_id, gt_id, index, R_est, t_est, R_gt, t_gt,
+    time`` (forward seconds per item). Example: ``recs = predict(net, val_loader, lut, device)``.
     """
     from .common import progress
 
     model.eval()
+    coding = coding if coding is not None else PoseCoding(t_scale=t_scale)
     out = []
     it = loader if progress_desc is None else progress(loader, progress_desc)
     for batch in it:
@@ -616,12 +845,13 @@ def predict(model, loader, lut: dict, device, t_scale: float = 1000.0, progress_
             torch.cuda.synchronize(device)
         t0 = time.perf_counter()
         pred = model(tg["image"], tg["obj_index"])
-        R_est = quaternion_to_matrix(pred[:, 3:])
+        q_est, t_est = coding.decode(pred, tg["K"], tg["zoom"], int(tg["image"].shape[-1]))
+        R_est = quaternion_to_matrix(q_est)
         if device.type == "cuda":
             torch.cuda.synchronize(device)
         dt = (time.perf_counter() - t0) / len(pred)
         R_est = R_est.double().cpu().numpy()
-        t_est = pred[:, :3].double().cpu().numpy() * t_scale
+        t_est = t_est.double().cpu().numpy()
         for i in range(len(pred)):
             out.append({
                 "scene_id": int(batch["scene_id"][i]), "im_id": int(batch["im_id"][i]),
@@ -720,8 +950,14 @@ def evaluate(recs: list[dict], dataset, data_root, iou: bool = True) -> dict:
 
 
 def summary_line(summary: dict) -> str:
-    """The one-line result. Example: ``direct_pose: 812 test instances, median te 41.2 mm, re 12.3 deg, ...``."""
-    line = (f"{METHOD}: {summary['n']} test instances, median te {summary['median_te_mm']:.1f} mm, "
+    """The one-line result, naming the crops when there are any (``crops`` in ``summary``, crop=bbox).
+
+    Example: ``direct_pose (detected crops): 812 test instances (809 found), median te 41.2 mm, re 12.3 deg, ...``.
+    """
+    crops = summary.get("crops")
+    head = f"{METHOD} ({crops_note(crops)})" if crops else METHOD
+    found = f" ({summary['n_detected']} found)" if "n_detected" in summary else ""
+    line = (f"{head}: {summary['n']} test instances{found}, median te {summary['median_te_mm']:.1f} mm, "
             f"re {summary['median_re_deg']:.1f} deg, ADD(-S)@0.1d {summary['add_s_0.10']:.2f}")
     if "iou_fractions" in summary:
         line += f", IoU>0.7 {summary['iou_fractions']['>0.7']:.2f}"
@@ -773,15 +1009,86 @@ def _object_list(cfg, datasets) -> list[int]:
     return sorted(ids)
 
 
-def build_model(model_cfg: dict, num_objects: int) -> DirectPoseNet:
-    """A DirectPoseNet from a ``model`` config section (dict or DictConfig).
+def build_model(model_cfg: dict, num_objects: int, seg_head: bool = False) -> DirectPoseNet:
+    """A DirectPoseNet from a ``model`` config section (dict or DictConfig); ``seg_head`` adds the segmentation
+    head (``model.seg_channels`` wide).
 
     Example: ``net = build_model({"growth": 32}, num_objects=1)``.
     """
     m = dict(OmegaConf.to_container(model_cfg, resolve=True) if OmegaConf.is_config(model_cfg) else model_cfg)
     n = num_objects if m.get("per_object_head", True) else 1
     kw = {k: m[k] for k in ("stem", "blocks", "layers", "growth", "bottleneck", "fc", "dropout") if k in m}
-    return DirectPoseNet(num_objects=n, **kw)
+    return DirectPoseNet(num_objects=n, seg_channels=int(m.get("seg_channels", 32)) if seg_head else 0, **kw)
+
+
+def pose_coding(crop: str, rotation: str = "auto", t_scale: float = 1000.0) -> PoseCoding:
+    """The :class:`PoseCoding` of a config: SITE translation for ``crop=bbox`` (camera-frame for ``full``), allocentric
+    rotation for ``rotation=allocentric`` or ``auto`` with bbox crops.
+
+    Example: ``pose_coding("bbox")  # PoseCoding(translation='site', allocentric=True, t_scale=1000.0)``.
+    """
+    allo = rotation == "allocentric" or (rotation == "auto" and crop == "bbox")
+    return PoseCoding("site" if crop == "bbox" else "camera", allo, float(t_scale))
+
+
+def _setup_coding(setup: dict) -> PoseCoding:
+    """A checkpoint's :class:`PoseCoding` (checkpoints from before SITE: camera-frame, egocentric)."""
+    return PoseCoding(str(setup.get("translation", "camera")), setup.get("rotation", "egocentric") == "allocentric",
+                      float(setup["t_scale"]))
+
+
+def _segmenter(model: DirectPoseNet, device):
+    """``segment(x, obj_id)`` for :func:`trainers.inference.infer_images`: the seg head's probability (s, s)."""
+    @torch.no_grad()
+    def segment(x: torch.Tensor, obj_id: int) -> np.ndarray:
+        return torch.sigmoid(model.segment(x.to(device)))[0, 0].float().cpu().numpy()
+
+    return segment
+
+
+def _estimator(model: DirectPoseNet, coding: PoseCoding, lut: dict, device):
+    """``estimate(crop, obj_id, seed)`` for :func:`trainers.inference.infer_images`: the pose decoded in the crop."""
+    @torch.no_grad()
+    def estimate(crop: dict, obj_id: int, seed: int) -> dict:
+        x = crop["image"][None].to(device)
+        K = torch.as_tensor(crop["K"], dtype=torch.float32, device=device)[None]
+        zoom = torch.tensor([float(crop["A"][0, 0])], device=device)
+        t0 = time.perf_counter()
+        q, t = coding.decode(model(x, torch.tensor([lut[int(obj_id)]], device=device)), K, zoom, x.shape[-1])
+        R = quaternion_to_matrix(q)[0].double().cpu().numpy()
+        return {"R": R, "t": t[0].double().cpu().numpy(), "score": float(crop["score"]),
+                "network_ms": (time.perf_counter() - t0) * 1e3}
+
+    return estimate
+
+
+def detected_records(model, coding: PoseCoding, held_ds, lut: dict, device, cfg, image_size: int,
+                     bbox_pad: float) -> tuple[list[dict], list[dict]]:
+    """``eval.crops=detected``: (metrics records, estimates) for the frames of ``held_ds`` found without GT.
+
+    :func:`trainers.inference.infer_images` runs the segmentation head on each letterboxed full image
+    (``cfg.detect``), crops around the largest component as in training (``bbox_pad``) and decodes the
+    pose from that crop; :func:`trainers.inference.match_estimates` pairs them with the GT instances of
+    ``held_ds`` (a missed instance keeps ``R_est = None``). Records carry ``index`` into ``held_ds``.
+
+    Example: ``recs, ests = detected_records(net, coding, held_ds, lut, "cpu", cfg, 128, 1.3)``.
+    """
+    from .inference import bop_images, infer_images, match_estimates
+
+    if model.seg_head is None:
+        raise ValueError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
+    index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
+    frames: dict = {}
+    for sid, im, _ in index:
+        frames.setdefault(int(sid), set()).add(int(im))
+    ims = bop_images(cfg.data, cfg.split, frames={s: sorted(v) for s, v in frames.items()}, obj_ids=sorted(lut),
+                     min_visib_fract=float(cfg.min_visib_fract))
+    model.eval()
+    res = infer_images(ims, _segmenter(model, device), _estimator(model, coding, lut, device), image_size, bbox_pad,
+                       DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True)), bool(cfg.progress))
+    recs = [{**r, "index": index[(r["scene_id"], r["im_id"], r["gt_id"])]}
+            for r in match_estimates(ims, res["estimates"]) if (r["scene_id"], r["im_id"], r["gt_id"]) in index]
+    return recs, res["estimates"]
 
 
 def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
@@ -792,20 +1099,31 @@ def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
                        drop_last=drop_last, pin_memory=device.type == "cuda")
 
 
-def _final(cfg, model, held_ds, lut, device, out: Path, t_scale: float, extra: dict, say=print) -> dict:
-    """Predict on the held-out set, write the BOP results CSV and summary.json, say the one-line summary."""
+def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extra: dict, say=print) -> dict:
+    """Predict on the held-out set, write the BOP results CSV and summary.json, say the one-line summary.
+
+    ``crop=full``: the whole images; ``crop=bbox``: crops per ``eval.crops`` (:func:`detected_records` or the
+    GT boxes), named in the summary (``crops``), its line and the CSV name."""
     from synthgen.pose.metrics import write_bop_results_csv
 
-    loader = _loader(held_ds, cfg, False, device)
-    recs = predict(model, loader, lut, device, t_scale, progress_desc="eval" if cfg.progress else None)
+    crop = str(extra["crop"])
+    crops = str(cfg.eval.crops) if crop == "bbox" else None
+    if crops == "detected":
+        recs, rows = detected_records(model, coding, held_ds, lut, device, cfg, int(extra["image_size"]),
+                                      float(extra["bbox_pad"]))
+        found = {"crops": crops, "n_detected": int(sum(r["R_est"] is not None for r in recs))}
+    else:
+        loader = _loader(held_ds, cfg, False, device)
+        recs = rows = predict(model, loader, lut, device, progress_desc="eval" if cfg.progress else None,
+                              coding=coding)
+        found = {} if crops is None else {"crops": crops}
     res = evaluate(recs, held_ds, cfg.data, iou=bool(cfg.iou))
     out.mkdir(parents=True, exist_ok=True)
-    crop = str(extra["crop"])
-    csv_path = write_bop_results_csv(out / bop_results_name("directpose", cfg.data, cfg.split, crop), recs)
-    summary = {"method": METHOD, **res["summary"], **extra, "results_csv": str(csv_path),
+    csv_path = write_bop_results_csv(out / bop_results_name("directpose", cfg.data, cfg.split, crops or crop), rows)
+    summary = {"method": METHOD, **res["summary"], **found, **extra, "results_csv": str(csv_path),
                "per_object": {str(k): v for k, v in res["metrics"].get("per_object", {}).items()}}
     write_summary(out / "summary.json", summary)
-    say(summary_line(res["summary"]))
+    say(summary_line(summary))
     return summary
 
 
@@ -819,7 +1137,7 @@ class DirectPoseMethod:
     Example: ``run_training(DirectPoseMethod(cfg, torch.device("cpu"), Path("runs/dp")), LoopSettings.from_config(cfg, cfg.epochs))``.
     """
 
-    log_fields = ("loss", "loss_t", "loss_r", "loss_p", "loss_q", "q_norm", "q_dev", "val_median_te_mm",
+    log_fields = ("loss", "loss_t", "loss_r", "loss_p", "loss_q", "loss_seg", "q_norm", "q_dev", "val_median_te_mm",
                   "val_median_re_deg", "lr")
 
     def __init__(self, cfg, device, out: Path, say=print):
@@ -850,10 +1168,16 @@ class DirectPoseMethod:
         obj_list = state["setup"]["obj_ids"] if state is not None else _object_list(cfg, [self.train_ds, self.held_ds])
         self.lut = {o: i for i, o in enumerate(obj_list)}
         self.t_scale = float(model_cfg["t_scale"])
-        self.model = model = build_model(model_cfg, len(obj_list))
+        if state is not None:
+            self.coding, seg = _setup_coding(state["setup"]), bool(state["setup"].get("seg_head", False))
+        else:
+            self.coding = pose_coding(crop, str(cfg.rotation), self.t_scale)
+            seg = crop == "bbox" and bool(model_cfg.get("seg_head", False))
+        self.model = model = build_model(model_cfg, len(obj_list), seg)
         self.n_params = count_parameters(model)
         self.say(f"params: {self.n_params / 1e6:.2f}M ({self.n_params:,}; {len(obj_list)} object(s), head "
-                 f"{model.num_objects}x7)")
+                 f"{model.num_objects}x7{', seg head' if seg else ''}); translation {self.coding.translation}, "
+                 f"rotation {'allocentric' if self.coding.allocentric else 'egocentric'}")
         self.say(f"data: {len(self.train_ds)} training instances (shards {train_shards}), {len(self.held_ds)} held "
                  f"out (shards {self.held_shards}); image {image_size}px crop={crop}; device {device}")
         if state is None:
@@ -871,15 +1195,24 @@ class DirectPoseMethod:
         drop_last = len(self.train_ds) > int(cfg.batch_size)  # a lone last sample would break BatchNorm
         self.train_loader = _loader(self.train_ds, cfg, True, device, drop_last=drop_last)
         self.val_loader = _loader(self.held_ds, cfg, False, device) if cfg.val_every > 0 else None
-        self.setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg,
+        self.setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg, "seg_head": seg,
+                      "translation": self.coding.translation,
+                      "rotation": "allocentric" if self.coding.allocentric else "egocentric",
                       "obj_ids": obj_list, "t_scale": self.t_scale, "n_params": self.n_params,
                       "holdout": int(cfg.holdout), "train_shards": train_shards, "heldout_shards": self.held_shards}
         self.gen = torch.Generator()
 
     def _mean_translations(self, obj_list) -> np.ndarray:
-        """(head objects, 3) mean training translation / t_scale of each object (the overall mean for a shared head)."""
-        records = self.train_ds.records
-        t_all = np.stack([r["t"] for r in records]) / self.t_scale
+        """(head objects, 3) mean training translation target (``t / t_scale``, or its SITE) of each object (the
+        overall mean for a shared head)."""
+        ds = self.train_ds
+        records = ds.records
+        t_all = torch.from_numpy(np.stack([r["t"] for r in records]))
+        if self.coding.translation == "site":
+            A = torch.from_numpy(np.stack([ds.crop_transform(i) for i in range(len(records))]))
+            K = A @ torch.from_numpy(np.stack([r["K"] for r in records]))
+            t_all = site_encode(t_all, K, A[:, 0, 0], int(ds.image_size[1]))
+        t_all = t_all.numpy() / self.t_scale
         means = np.tile(t_all.mean(0), (self.model.num_objects, 1))
         if self.model.num_objects > 1:
             ids = np.array([r["obj_id"] for r in records])
@@ -902,28 +1235,34 @@ class DirectPoseMethod:
 
     def step(self, batch) -> dict:
         """:func:`train_step` on ``batch``. Example: ``method.step(batch)["loss"]``."""
-        return train_step(self.model, batch, self.pool, self.opt, self.cfg, self.lut, self.device, self.gen, self.syms)
+        return train_step(self.model, batch, self.pool, self.opt, self.cfg, self.lut, self.device, self.gen, self.syms,
+                          self.coding)
 
     def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
         """Mean loss terms and the epoch's lr; steps the lr schedule. Example: ``method.end_epoch(0, sums, 10)``."""
         self.sched.step()
         n = max(steps, 1)
-        row = {f"loss_{k}": sums.get(k, 0.0) / n for k in ("t", "r", "p", "q")}
+        row = {f"loss_{k}": sums.get(k, 0.0) / n for k in ("t", "r", "p", "q", "seg")}
         return {"loss": sums.get("loss", 0.0) / n, **row, "q_norm": sums.get("q_norm", 0.0) / n,
                 "q_dev": sums.get("q_dev", 0.0) / n, "lr": self.lr}
 
     def validate(self) -> dict:
-        """Held-out median translation / rotation errors. Example: ``method.validate()["val_median_re_deg"]``."""
-        te, re_deg = _median_errors(predict(self.model, self.val_loader, self.lut, self.device, self.t_scale),
+        """Held-out median translation / rotation errors (crop=bbox: on GT-oracle crops).
+
+        Example: ``method.validate()["val_median_re_deg"]``.
+        """
+        te, re_deg = _median_errors(predict(self.model, self.val_loader, self.lut, self.device, coding=self.coding),
                                     self.val_loader.dataset)
         return {"val_median_te_mm": te, "val_median_re_deg": re_deg}
 
     def epoch_line(self, row: dict) -> str:
         """Example: ``'epoch 0: loss 37.1 (t 0.04 r 0.99 p 0.27 q 2.72) val te 60.3 mm re 134.7 deg lr 5.00e-04 1.2s'``."""
-        val = (f" val te {row['val_median_te_mm']:.1f} mm re {row['val_median_re_deg']:.1f} deg"
+        note = f" ({crops_note('gt_oracle')})" if self.setup["crop"] == "bbox" else ""
+        val = (f" val{note} te {row['val_median_te_mm']:.1f} mm re {row['val_median_re_deg']:.1f} deg"
                if "val_median_te_mm" in row else "")
+        seg = f" seg {row['loss_seg']:.4f}" if self.setup["seg_head"] else ""
         return (f"epoch {row['epoch']}: loss {row['loss']:.4f} (t {row['loss_t']:.4f} r {row['loss_r']:.4f} "
-                f"p {row['loss_p']:.4f} q {row['loss_q']:.4f}){val} lr {row['lr']:.2e} {row['seconds']:.1f}s")
+                f"p {row['loss_p']:.4f} q {row['loss_q']:.4f}{seg}){val} lr {row['lr']:.2e} {row['seconds']:.1f}s")
 
     def state(self) -> dict:
         """Network, optimiser, schedule, setup and config. Example: ``method.state()["setup"]["obj_ids"]``."""
@@ -934,10 +1273,17 @@ class DirectPoseMethod:
         """The held-out evaluation (:func:`evaluate`); ``{}`` with ``final_eval=false``. Example: see :func:`train`."""
         if not self.cfg.final_eval:
             return {}
-        return _final(self.cfg, self.model, self.held_ds, self.lut, self.device, self.out, self.t_scale,
+        return _final(self.cfg, self.model, self.held_ds, self.lut, self.device, self.out, self.coding,
                       {"checkpoint": str(checkpoint), "epoch": epoch, "params": self.n_params,
-                       "shards": self.held_shards, "image_size": self.setup["image_size"],
-                       "crop": self.setup["crop"]}, self.say)
+                       "shards": self.held_shards, **_setup_summary(self.setup)}, self.say)
+
+
+def _setup_summary(setup: dict) -> dict:
+    """What summary.json says of a checkpoint's input and outputs (image size, crop, pad, coding, seg head)."""
+    coding = _setup_coding(setup)
+    return {"image_size": int(setup["image_size"]), "crop": str(setup["crop"]), "bbox_pad": float(setup["bbox_pad"]),
+            "translation": coding.translation, "rotation": "allocentric" if coding.allocentric else "egocentric",
+            "seg_head": bool(setup.get("seg_head", False))}
 
 
 def train(cfg) -> dict:
@@ -960,7 +1306,8 @@ def run_eval(cfg) -> dict:
     checkpoint was trained with (``eval.shards=[...]`` picks other shards; a one-shard dataset is
     evaluated whole). Image size, crop and the network come from the checkpoint.
 
-    Writes the BOP results CSV (``directpose-CROP_DATASET-SPLIT.csv``) and ``out/summary.json``, prints the one-line summary, returns
+    ``crop=bbox`` checkpoints are evaluated on ``eval.crops`` (detected or GT-oracle crops). Writes the
+    BOP results CSV (``directpose-CROPS_DATASET-SPLIT.csv``) and ``out/summary.json``, prints the one-line summary, returns
     the summary. Example: ``run_eval(load_config(["eval", "data=out/lm", "checkpoint=runs/dp/checkpoints/last.pt"]))``.
     """
     device = prepare_run(cfg)
@@ -978,16 +1325,16 @@ def run_eval(cfg) -> dict:
         cfg.holdout = int(setup["holdout"])
     _, held_ds, _, held_shards = _datasets(cfg, int(setup["image_size"]), str(setup["crop"]), float(setup["bbox_pad"]),
                                            obj_ids, train=False)
-    model = build_model(setup["model"], len(obj_list))
+    model = build_model(setup["model"], len(obj_list), bool(setup.get("seg_head", False)))
     model.load_state_dict(state["model"])
     model.to(device)
     n_params = count_parameters(model)
     print(f"params: {n_params / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
           f"{len(held_ds)} instances in shards {held_shards}", flush=True)
     lut = {o: i for i, o in enumerate(obj_list)}
-    return _final(cfg, model, held_ds, lut, device, Path(cfg.out), float(setup["t_scale"]),
+    return _final(cfg, model, held_ds, lut, device, Path(cfg.out), _setup_coding(setup),
                   {"checkpoint": str(path), "epoch": state.get("epoch"), "params": n_params, "shards": held_shards,
-                   "image_size": int(setup["image_size"]), "crop": str(setup["crop"])})
+                   **_setup_summary(setup)})
 
 
 def main(argv=None) -> int:
