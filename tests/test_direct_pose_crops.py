@@ -101,9 +101,15 @@ def test_encoded_gt_is_a_zero_loss_prediction_in_every_coding():
         q_dec, t_dec = coding.decode(torch.cat([t_tg, q_tg], 1), K, zoom, size)
         np.testing.assert_allclose(t_dec.numpy(), t.numpy(), rtol=1e-9)
         np.testing.assert_allclose(quaternion_to_matrix(q_dec).numpy(), R.numpy(), atol=1e-9)
+    # Allocentric targets lie in one hemisphere (w >= 0), or a network starting at q = 0 cannot learn them.
+    _, q_allo = PoseCoding("site", True).targets(t, torch.where(q[:, :1] < 0, -q, q), K, zoom, size)
+    assert (q_allo[:, 0] >= 0).all()
     # The thesis' camera-frame targets: t / t_scale and the egocentric q.
     t_tg, q_tg = PoseCoding(t_scale=500.0).targets(t, q, K, zoom, size)
     assert torch.allclose(t_tg, t / 500.0) and torch.equal(q_tg, q)
+    # SITE: dx, dy in crop-window sides as they are, only dz in t_scale units.
+    t_tg, _ = PoseCoding("site", t_scale=500.0).targets(t, q, K, zoom, size)
+    assert torch.allclose(t_tg, site_encode(t, K, zoom, size) / torch.tensor([1.0, 1.0, 500.0], dtype=t.dtype))
     assert pose_coding("full") == PoseCoding("camera", False)
     assert pose_coding("bbox") == PoseCoding("site", True)
     assert pose_coding("bbox", "egocentric") == PoseCoding("site", False)

@@ -42,7 +42,7 @@ bbox_pad`` around the object's box (:func:`trainers.data.crop_affine`), and the 
 relative to it, since a crop alone does not say where in the image it was or how much it was zoomed:
 
 * translation (:class:`PoseCoding` ``site``, CDPN / GDR-Net's scale-invariant translation,
-  :func:`site_encode` / :func:`site_decode`): ``(dx, dy, dz) / t_scale`` with ``dx = (u_c - box_cx) /
+  :func:`site_encode` / :func:`site_decode`): ``(dx, dy, dz / t_scale)`` with ``dx = (u_c - box_cx) /
   box_side``, ``dy = (v_c - box_cy) / box_side`` (``(u_c, v_c)`` the projection of the object origin,
   the box being the crop window) and ``dz = t_z / r``, ``r`` = crop side in px / window side in
   source px. Decoding back-projects the centre with the crop's ``K = A @ K_source``.
@@ -330,7 +330,7 @@ TRANSLATIONS = ("camera", "site")
 @dataclass(frozen=True)
 class PoseCoding:
     """What the network's 7 outputs mean: ``translation`` ``camera`` (``t / t_scale``, the thesis) or ``site``
-    (:func:`site_encode` ``/ t_scale``, crops), quaternion egocentric or ``allocentric`` (relative to the ray to ``t``).
+    (:func:`site_encode` with ``dz / t_scale``, crops), quaternion egocentric or ``allocentric`` (relative to the ray to ``t``).
 
     :meth:`targets` turns a GT pose into the outputs' targets, :meth:`decode` the outputs into a camera-frame
     pose; ``K`` (B, 3, 3) is the network input's intrinsics, ``zoom`` (B,) its crop scale (``A[:, 0, 0]``;
@@ -346,22 +346,34 @@ class PoseCoding:
     def targets(self, t: torch.Tensor, q: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(t target, q target) of GT ``t`` (B, [S,] 3) mm and unit ``q`` (B, [S,] 4) (extra dims broadcast).
 
+        An allocentric target gets the sign with ``w >= 0``, as :func:`matrix_to_quaternion` gives the egocentric
+        one: targets of one hemisphere (``q`` and ``-q`` are the same rotation, but a network starting at
+        ``q = 0`` learns nothing when the batch's targets point both ways).
+
         Example: ``t_tg, q_tg = coding.targets(batch["t"], q_gt, batch["K"], zoom, 128)``.
         """
         if self.translation == "site":
             extra = t.dim() - 2
             Kb, zb = K.reshape(K.shape[:1] + (1,) * extra + (3, 3)), zoom.reshape(zoom.shape[:1] + (1,) * extra)
-            t_tg = site_encode(t, Kb, zb, size) / self.t_scale
+            t_tg = site_encode(t, Kb, zb, size) / self._units(t)
         else:
             t_tg = t / self.t_scale
-        return t_tg, (egocentric_to_allocentric(q, t) if self.allocentric else q)
+        if not self.allocentric:
+            return t_tg, q
+        q = egocentric_to_allocentric(q, t)
+        return t_tg, torch.where(q[..., :1] < 0, -q, q)
+
+    def _units(self, like: torch.Tensor) -> torch.Tensor:
+        """Per-component unit of the translation outputs: ``t_scale`` (mm), SITE ``(1, 1, t_scale)`` (dz only in mm)."""
+        s = [1.0, 1.0, self.t_scale] if self.translation == "site" else [self.t_scale] * 3
+        return torch.tensor(s, dtype=like.dtype, device=like.device)
 
     def decode(self, out: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(egocentric raw quaternion (B, 4), t (B, 3) mm) from network outputs (B, 7).
 
         Example: ``q, t = coding.decode(net(x), K, zoom, 128); R = quaternion_to_matrix(q)``.
         """
-        t = out[:, :3] * self.t_scale
+        t = out[:, :3] * self._units(out)
         if self.translation == "site":
             t = site_decode(t, K, zoom, size)
         q = out[:, 3:]
@@ -1212,7 +1224,7 @@ class DirectPoseMethod:
             A = torch.from_numpy(np.stack([ds.crop_transform(i) for i in range(len(records))]))
             K = A @ torch.from_numpy(np.stack([r["K"] for r in records]))
             t_all = site_encode(t_all, K, A[:, 0, 0], int(ds.image_size[1]))
-        t_all = t_all.numpy() / self.t_scale
+        t_all = (t_all / self.coding._units(t_all)).numpy()
         means = np.tile(t_all.mean(0), (self.model.num_objects, 1))
         if self.model.num_objects > 1:
             ids = np.array([r["obj_id"] for r in records])
