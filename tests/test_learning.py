@@ -4,8 +4,10 @@ The fixture is one asymmetric builtin object (obj 3) rendered at 160x120 from ev
 20-50 deg, no roll), 4 shards of 40 images; the last shard is held out. ``direct_pose`` (GT-box crops of
 64 px, a narrow network, 450 steps of batch 8) must bring the held-out median rotation error well below
 that of predicting the mean training pose for every image (the constant baseline, about 60 deg on this
-pose range). Measured: 20.3 / 21.8 / 19.3 deg for seeds 0 / 1 / 2; the threshold is 0.6 x baseline,
-about 35 deg. A broken data path (crop, K, labels, augmentation), loss or optimiser leaves the network
+pose range), scored on GT-oracle crops (``eval.crops=gt_oracle``: the rotation, not the tiny budget's
+segmentation head, is under test). Measured before SITE / allocentric outputs: 20.3 / 21.8 / 19.3 deg
+for seeds 0 / 1 / 2; with them (seed 0) 21.8 deg, and 30.6 deg on detected crops. The threshold is
+0.6 x baseline, about 35 deg. A broken data path (crop, K, labels, augmentation), loss or optimiser leaves the network
 at the baseline. (The thesis' exponential quaternion regulariser reaches 28-34 deg in this budget, so
 the test trains without it; the regulariser has its own unit tests.)
 """
@@ -61,7 +63,7 @@ def test_direct_pose_beats_the_constant_prediction_on_held_out_images(azimuth_da
                        "epochs=30", "batch_size=8", "workers=0", "threads=1", "progress=false", "seed=0",
                        "val_every=0", "iou=false", "model.stem=[16,32,48]", "model.blocks=2", "model.layers=2",
                        "model.growth=16", "model.fc=128", "model.dropout=0.0", "optim.lr=2e-3", "optim.lr_step=20",
-                       "augment.occlusion_prob=0", "loss.regularizer=none"])
+                       "augment.occlusion_prob=0", "loss.regularizer=none", "eval.crops=gt_oracle"])
     summary = train(cfg)
     assert summary["n"] == PER_SHARD
     assert summary["median_re_deg"] < 0.6 * baseline, (summary["median_re_deg"], baseline)
