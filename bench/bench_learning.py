@@ -11,8 +11,8 @@
    the mean translation of the training poses, predicted for every image.
 3. Trains each method with its CPU preset (``PRESETS``: random init, narrow networks, 96-128 px
    crops, a fixed number of epochs; the wall time is reported), keeping every epoch's checkpoint.
-4. Evaluates with detector-free inference (``eval.crops=detected``; direct_pose regresses from the
-   whole image) the final network on the held-out shard **and** on training shard 0, and a few
+4. Evaluates with detector-free inference (``eval.crops=detected``: each method's own segmentation
+   head finds the crop; curriculum's is aspect_keypoints') the final network on the held-out shard **and** on training shard 0, and a few
    intermediate checkpoints on the held-out shard for the learning curve. Every number also gets the
    BOP19 score (:func:`synthgen.pose.bop19.evaluate_bop19`: AR over VSD, MSSD, MSPD).
 5. Writes ``DOCS/README.md`` (table, commands, machine), ``DOCS/METHOD.png`` (training loss and
@@ -59,7 +59,12 @@ DETECT = "detect.size=320"
 # CPU presets: what fits about 20 minutes of 2 cores per method (see docs/learning/README.md).
 COMMON = ["progress=false", "keep_checkpoints=1000", "resume=true"]
 PRESETS = {
-    "direct_pose": ["epochs=12", "image_size=128", "batch_size=16", "workers=1", "optim.lr_step=12"],
+    # GT-box crops for training (SITE translation, allocentric rotation), its own seg head finds the crops at eval;
+    # a narrow network (0.5 s per step of 16 at 96 px on one thread) gets 1500 steps; no quaternion regulariser
+    # (tests/test_learning.py: it slows the rotation down in short budgets).
+    "direct_pose": ["crop=bbox", "image_size=96", "epochs=24", "batch_size=16", "workers=1", "optim.lr=1e-3",
+                    "optim.lr_step=10", "loss.regularizer=none", "model.stem=[16,32,64]", "model.growth=16",
+                    "model.fc=256", DETECT],
     "aspect_keypoints": ["epochs=12", "image_size=96", "batch_size=16", "batch_double_at=[]", "workers=1",
                          "backbone.width_mult=0.35", "backbone.output_stride=16", DETECT],
     "curriculum": ["workers=1", "image_size=96", "model.width_mult=0.35", "chapters.ch1.epochs=8",
@@ -141,8 +146,7 @@ def eval_argv(method: str, data: Path, ckpt: Path, out: Path, shard: int, detect
     """The eval command of ``method`` for one shard of the benchmark dataset, detector-free."""
     argv = ["eval", f"data={data}", f"checkpoint={ckpt}", f"out={out}", f"eval.shards=[{shard}]",
             f"threads={THREADS}", "progress=false"]
-    if method != "direct_pose":  # direct_pose regresses from the whole image: nothing to detect
-        argv += ["eval.crops=detected", DETECT]
+    argv += ["eval.crops=detected", DETECT]  # a crop=full direct_pose checkpoint ignores both
     if method == "curriculum":
         argv.append(f"detector={detector}")
     return trainer(method, *argv)
@@ -291,9 +295,8 @@ def write_readme(results: dict, docs: Path, data: Path) -> None:
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, torch CPU; "
         f"python {platform.python_version()}.",
         "",
-        "Crops: `detected` = found without ground truth (aspect_keypoints' segmentation head on the whole image; "
-        "curriculum uses the aspect_keypoints network below as its detector); direct_pose regresses from the whole "
-        "image. BOP19 AR = mean of AR_VSD, AR_MSSD, AR_MSPD over the BOP thresholds (`synthgen/pose/bop19.py`, as "
+        "Crops: `detected` = found without ground truth (the method's segmentation head on the whole image; "
+        "curriculum uses the aspect_keypoints network below as its detector). BOP19 AR = mean of AR_VSD, AR_MSSD, AR_MSPD over the BOP thresholds (`synthgen/pose/bop19.py`, as "
         "bop_toolkit's `eval_bop19_pose.py`). Fractions are in [0, 1].",
         "",
         table(results),
