@@ -33,6 +33,7 @@ from synthgen.trainers.data import (
     BopShards,
     crop_affine,
     denormalize,
+    jitter_box,
     make_loader,
     project,
 )
@@ -620,3 +621,31 @@ def test_a_split_folder_is_accepted_as_a_dataset_root(tiny_dataset):
     assert [(r["scene_id"], r["im_id"], r["gt_id"]) for r in by_split.records] == \
         [(r["scene_id"], r["im_id"], r["gt_id"]) for r in whole.records]
     assert split_shards(tiny_dataset / "train_pbr") == split_shards(tiny_dataset)
+
+
+def test_jitter_box_moves_and_scales_within_its_ranges():
+    rng = np.random.default_rng(0)
+    boxes = np.array([jitter_box(rng, [40, 50, 80, 30], 0.1, 0.2) for _ in range(500)])
+    centre = boxes[:, :2] + boxes[:, 2:] / 2
+    assert np.all(np.abs(centre - [80, 65]) <= [8 + 1e-9, 3 + 1e-9]) and np.abs(centre - [80, 65]).max() > 2
+    scale = boxes[:, 2] / 80
+    assert np.allclose(boxes[:, 3] / 30, scale) and 0.8 <= scale.min() < 0.85 and 1.15 < scale.max() <= 1.2
+    assert jitter_box(rng, [40, 50, 80, 30], 0.0, 0.0) == [40, 50, 80, 30]
+
+
+@pytest.mark.bpy
+def test_box_jitter_crops_are_consistent_with_their_own_intrinsics(tiny_dataset):
+    H = W = 80
+    aug = AugmentConfig(occlusion_prob=0.0, hue=0.0, saturation=0.0, exposure=0.0, box_shift=0.15, box_scale=0.2)
+    plain, jittered = BopShards(tiny_dataset, image_size=(H, W)), BopShards(tiny_dataset, image_size=(H, W), augment=aug)
+    moved = 0
+    for i in range(len(jittered)):
+        item, rec = jittered[i], jittered.records[i]
+        A = item["A"].numpy().astype(float)
+        moved += not np.allclose(A, plain.crop_transform(i), atol=1e-4)
+        assert np.allclose(item["K"].numpy(), A @ rec["K"], atol=1e-3)
+        shard = bop_io.shard_dir(tiny_dataset, "train_pbr", rec["scene_id"])
+        full = bop_io.load_mask(bop_io.mask_visib_path(shard, rec["im_id"], rec["gt_id"]))
+        assert ((item["mask"].numpy() > 0.5) != _mask_nearest(full, A, H, W)).mean() < 0.005
+    assert moved == len(jittered)  # every crop moved, each with its own A (and K)
+    assert np.allclose(jittered[0]["A"].numpy(), jittered[0]["A"].numpy())  # deterministic per item and epoch

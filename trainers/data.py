@@ -62,6 +62,7 @@ __all__ = [
     "make_loader",
     "symmetric_keypoints_2d",
     "crop_affine",
+    "jitter_box",
     "warp_image",
     "project",
     "denormalize",
@@ -96,6 +97,10 @@ class AugmentConfig:
       changed; the occluded pixels are returned as ``occluder_mask``.
     * ``hue``: shift in fractions of the hue circle, uniform in ``[-hue, hue]``; ``saturation`` and
       ``exposure``: factors uniform in ``[1 - x, 1 + x]`` on HSV saturation and value.
+    * ``box_shift`` / ``box_scale`` (``crop="bbox"`` only; 0 by default): the crop's box is moved by up to
+      ``box_shift`` of its width and height and its side scaled by a factor uniform in ``[1 - box_scale,
+      1 + box_scale]`` (:func:`jitter_box`; CDPN's "dynamic zoom-in"), so a network trained on GT boxes also
+      sees the off-centre, mis-sized crops a detector gives. The item's ``A`` and ``K`` are the jittered crop's.
 
     Example: ``BopShards("out/voc", augment=AugmentConfig(background_prob=0.5, occlusion_prob=0.2))``.
     """
@@ -111,6 +116,8 @@ class AugmentConfig:
     hue: float = 0.05
     saturation: float = 0.3
     exposure: float = 0.3
+    box_shift: float = 0.0
+    box_scale: float = 0.0
 
     def __post_init__(self):
         for name in ("background_prob", "occlusion_prob", "occlusion_patch_prob"):
@@ -120,9 +127,11 @@ class AugmentConfig:
         if not 0 < float(self.occlusion_min_px) <= float(self.occlusion_max_px):
             raise ValueError(f"AugmentConfig: need 0 < occlusion_min_px <= occlusion_max_px, got "
                              f"{self.occlusion_min_px}, {self.occlusion_max_px}")
-        for name in ("occlusion_keypoint_scale", "hue", "saturation", "exposure"):
+        for name in ("occlusion_keypoint_scale", "hue", "saturation", "exposure", "box_shift"):
             if float(getattr(self, name)) < 0:
                 raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= float(self.box_scale) < 1.0:
+            raise ValueError(f"AugmentConfig.box_scale must be in [0, 1), got {self.box_scale}")
 
     @classmethod
     def from_any(cls, value) -> "AugmentConfig | None":
@@ -210,6 +219,19 @@ def symmetric_keypoints_2d(keypoints_3d: torch.Tensor, keypoints_2d: torch.Tenso
     uv = project_points_torch(Ps.reshape(B, S * N, 3), K.to(Ps), R.to(Ps), t.to(Ps)).view(B, S, N, 2)
     return torch.cat([keypoints_2d[:, None], uv[:, 1:]], 1)  # the identity: the GT exactly
 
+
+
+def jitter_box(rng: np.random.Generator, bbox, shift: float, scale: float) -> list[float]:
+    """``bbox`` ``[x, y, w, h]`` with its centre moved by uniform ``[-shift, shift]`` of ``w`` and ``h`` and both
+    sides multiplied by one factor uniform in ``[1 - scale, 1 + scale]``.
+
+    Example: ``jitter_box(np.random.default_rng(0), [40, 50, 80, 30], 0.1, 0.15)``.
+    """
+    x, y, w, h = (float(v) for v in bbox)
+    dx, dy = rng.uniform(-shift, shift, 2) if shift else (0.0, 0.0)
+    s = float(rng.uniform(1.0 - scale, 1.0 + scale)) if scale else 1.0
+    cx, cy = x + w / 2.0 + dx * w, y + h / 2.0 + dy * h
+    return [cx - s * w / 2.0, cy - s * h / 2.0, s * w, s * h]
 
 
 def crop_affine(bbox, src_size, out_size, crop: str = "bbox", pad: float = 1.3) -> np.ndarray:
@@ -624,6 +646,11 @@ class BopShards(Dataset):
         ss = np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, int(index)])
         return [np.random.default_rng(s) for s in ss.spawn(3)]
 
+    def _box_rng(self, index: int) -> np.random.Generator:
+        """The crop-box jitter's own stream (the other augmentations keep theirs, so datasets without it are unchanged)."""
+        return np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF,
+                                                             int(index), 4]))
+
     def _background(self, rng: np.random.Generator, W: int, H: int) -> np.ndarray:
         if self._photos is not None:
             return self._photos.background(rng, W, H)
@@ -711,10 +738,14 @@ class BopShards(Dataset):
         H, W = self.image_size
         rgb = bop_io.load_rgb(rec["rgb"])
         rec["image_hw"] = tuple(rgb.shape[:2])
+        aug = self.augment
         if self.crop == "full":
             A = crop_affine(None, rgb.shape[:2], self.image_size, "full")
         else:
-            A = crop_affine(rec["bbox_obj"], None, self.image_size, "bbox", self.bbox_pad)
+            box = rec["bbox_obj"]
+            if aug is not None and (aug.box_shift or aug.box_scale):
+                box = jitter_box(self._box_rng(index), box, float(aug.box_shift), float(aug.box_scale))
+            A = crop_affine(box, None, self.image_size, "bbox", self.bbox_pad)
         image = warp_image(rgb, A, self.image_size)
         mask = warp_image(bop_io.load_mask(rec["mask_visib"]).astype(np.uint8), A, self.image_size, nearest=True) > 0
 
@@ -724,7 +755,6 @@ class BopShards(Dataset):
         kp2d = project(kp3d, K, R, t) if len(kp3d) else np.zeros((0, 2))
         occluder = np.zeros((H, W), bool)
 
-        aug = self.augment
         if aug is not None:
             rng_bg, rng_occ, rng_col = self._rngs(index)
             bg = None

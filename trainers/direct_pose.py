@@ -609,8 +609,23 @@ def _augment_section():
         elif f.name == "occlusion_max_px":
             fields.append(("occlusion_max_frac", float, field(default=THESIS_OCCLUDER_FRAC[1])))
         else:
-            fields.append((f.name, type(f.default), field(default=f.default)))
+            fields.append((f.name, type(f.default), documented(f.default, AUGMENT_HELP[f.name])))
     return dataclasses.make_dataclass("AugmentSection", fields)
+
+
+AUGMENT_HELP = {  # one line per trainers.data.AugmentConfig field (its docstring has the details)
+    "background_prob": "probability of re-pasting the object (rgba/) over a new background",
+    "backgrounds_dir": "photo folder for those backgrounds ('': procedural ones)",
+    "occlusion_prob": "probability of one random occluder (thesis: 0.2)",
+    "occlusion_patch_prob": "probability that an occluder is a background patch instead of a uniform colour",
+    "occlusion_around_keypoints": "centre occluders on keypoints instead of random object pixels",
+    "occlusion_keypoint_scale": "occluder size factor when centred on keypoints",
+    "hue": "hue shift, uniform in [-hue, hue] of the hue circle",
+    "saturation": "saturation factor, uniform in [1 - x, 1 + x]",
+    "exposure": "value (brightness) factor, uniform in [1 - x, 1 + x]",
+    "box_shift": "crop=bbox: move the crop box by up to this fraction of its width / height (detector-like crops)",
+    "box_scale": "crop=bbox: scale the crop box by a factor uniform in [1 - x, 1 + x]",
+}
 
 
 AugmentSection = _augment_section()
