@@ -135,7 +135,7 @@ def test_bbox_training_and_detector_free_eval(tiny_dataset, tmp_path, capsys):
     base = [f"data={tiny_dataset}", f"out={out}", "batch_size=4", "image_size=64", "workers=0", "progress=false",
             "threads=1", "crop=bbox", "iou=false", "model.stem=[8,16,24]", "model.blocks=1", "model.layers=1",
             "model.growth=8", "model.fc=32", "detect.size=128"]
-    assert main(base + ["epochs=1"]) == 0
+    assert main(base + ["epochs=1", "loss.seg_context=96"]) == 0  # the head also learns on whole images
     text = capsys.readouterr().out
     assert "translation site, rotation allocentric" in text and "seg head" in text
     assert "val (GT-oracle crops) te" in text and "direct_pose (detected crops):" in text

@@ -34,6 +34,7 @@ from synthgen.trainers.data import (
     crop_affine,
     denormalize,
     jitter_box,
+    letterbox_affine,
     make_loader,
     project,
 )
@@ -649,3 +650,16 @@ def test_box_jitter_crops_are_consistent_with_their_own_intrinsics(tiny_dataset)
         assert ((item["mask"].numpy() > 0.5) != _mask_nearest(full, A, H, W)).mean() < 0.005
     assert moved == len(jittered)  # every crop moved, each with its own A (and K)
     assert np.allclose(jittered[0]["A"].numpy(), jittered[0]["A"].numpy())  # deterministic per item and epoch
+
+
+@pytest.mark.bpy
+def test_context_items_are_the_letterboxed_image_and_its_mask(tiny_dataset):
+    side = 64
+    ds = BopShards(tiny_dataset, image_size=(48, 48), context_size=side)
+    item, rec = ds[0], ds.records[0]
+    assert item["context_image"].shape == (3, side, side) and item["context_mask"].shape == (side, side)
+    shard = bop_io.shard_dir(tiny_dataset, "train_pbr", rec["scene_id"])
+    full = bop_io.load_mask(bop_io.mask_visib_path(shard, rec["im_id"], rec["gt_id"]))
+    A = letterbox_affine(full.shape, side)
+    assert ((item["context_mask"].numpy() > 0.5) != _mask_nearest(full, A, side, side)).mean() < 0.01
+    assert item["context_mask"].sum() > 0 and "context_image" not in BopShards(tiny_dataset, image_size=(48, 48))[0]

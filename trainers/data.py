@@ -63,6 +63,7 @@ __all__ = [
     "symmetric_keypoints_2d",
     "crop_affine",
     "jitter_box",
+    "letterbox_affine",
     "warp_image",
     "project",
     "denormalize",
@@ -234,6 +235,20 @@ def jitter_box(rng: np.random.Generator, bbox, shift: float, scale: float) -> li
     return [cx - s * w / 2.0, cy - s * h / 2.0, s * w, s * h]
 
 
+def letterbox_affine(src_hw, side: int) -> np.ndarray:
+    """3x3 affine from source pixels to a ``side x side`` letterbox (scale ``side / max(H, W)``, centred bars).
+
+    OpenCV pixel-centre convention, as :func:`crop_affine`: the source span
+    ``[-0.5, W - 0.5]`` maps onto ``[ox - 0.5, ox + s W - 0.5]`` with the bar ``ox = (side - s W) / 2``.
+
+    Example: ``A = letterbox_affine((480, 640), 128); A @ [319.5, 239.5, 1]  # [63.5, 63.5, 1]``.
+    """
+    H, W = int(src_hw[0]), int(src_hw[1])
+    s = float(side) / max(H, W)
+    ox, oy = (side - s * W) / 2.0, (side - s * H) / 2.0
+    return np.array([[s, 0.0, s * 0.5 - 0.5 + ox], [0.0, s, s * 0.5 - 0.5 + oy], [0.0, 0.0, 1.0]])
+
+
 def crop_affine(bbox, src_size, out_size, crop: str = "bbox", pad: float = 1.3) -> np.ndarray:
     """3x3 affine map from source pixels to output pixels (OpenCV pixel-centre convention).
 
@@ -336,7 +351,9 @@ class BopShards(Dataset):
     ``keypoint_set`` one of ``thesis`` (the 13 points of the instance's aspect), ``fps8`` (9),
     ``random18`` (19), ``bbox8`` (8), or ``None`` (no keypoints: empty arrays);
     ``augment`` ``None`` (no augmentation) or an :class:`AugmentConfig` (or a mapping of its
-    fields); ``seed`` of the augmentation; ``min_visib_fract`` drops annotations below it.
+    fields); ``seed`` of the augmentation; ``min_visib_fract`` drops annotations below it; ``context_size``
+    > 0 adds the whole image letterboxed to that side (:func:`letterbox_affine`), as a detector's full-image
+    pass sees it, with its visible mask: ``context_image`` float32 (3, S, S), ``context_mask`` float32 (S, S).
     Annotations with nothing visible (``bbox_obj`` of ``-1``) are always dropped for ``crop="bbox"``.
 
     Item (torch tensors): ``image`` float32 (3, H, W) ImageNet-normalised RGB; ``mask`` float32
@@ -364,7 +381,7 @@ class BopShards(Dataset):
 
     def __init__(self, roots, split: str = "train_pbr", shards=None, obj_ids=None, image_size=(128, 128),
                  crop: str = "bbox", bbox_pad: float = 1.3, keypoint_set: str | None = "thesis", augment=None,
-                 seed: int = 0, min_visib_fract: float = 0.0):
+                 seed: int = 0, min_visib_fract: float = 0.0, context_size: int = 0):
         super().__init__()
         if isinstance(roots, (str, os.PathLike)):
             roots = [roots]
@@ -393,6 +410,7 @@ class BopShards(Dataset):
         self.augment = AugmentConfig.from_any(augment)
         self.seed = int(seed)
         self.min_visib_fract = float(min_visib_fract)
+        self.context_size = int(context_size)
         self.obj_ids = None if obj_ids is None else sorted({int(i) for i in obj_ids})
         self._epoch = torch.zeros(1, dtype=torch.int64).share_memory_()
         self._photos = None
@@ -791,7 +809,19 @@ class BopShards(Dataset):
             "group_member": torch.tensor(rec["group_member"], dtype=torch.int64),
             "diameter": torch.tensor(diameter, dtype=torch.float32),
             "index": torch.tensor(index, dtype=torch.int64),
+            **self._context(rgb, rec),
         }
+
+    def _context(self, rgb: np.ndarray, rec: dict) -> dict:
+        """The whole image letterboxed to ``context_size`` and its visible mask (``{}`` when ``context_size`` is 0)."""
+        if self.context_size <= 0:
+            return {}
+        side = self.context_size
+        A = letterbox_affine(rgb.shape[:2], side)
+        image = (warp_image(rgb, A, (side, side)).astype(np.float32) / 255.0 - _MEAN) / _STD
+        mask = warp_image(bop_io.load_mask(rec["mask_visib"]).astype(np.uint8), A, (side, side), nearest=True) > 0
+        return {"context_image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32)),
+                "context_mask": torch.from_numpy(mask.astype(np.float32))}
 
 
 # ------------------------------------------------------------------------------------------- loader

@@ -52,7 +52,8 @@ relative to it, since a crop alone does not say where in the image it was or how
 
 L_t and L_r compare the outputs with the GT encoded the same way; L_p uses the decoded camera-frame
 pose. A light segmentation head on the stem's stride-8 features (``model.seg_head``, BCE on the
-crop's ``mask_visib`` weighted ``loss.seg_weight``, as thesis ch. 4's) finds the crop at test time:
+crop's ``mask_visib`` weighted ``loss.seg_weight``, as thesis ch. 4's; with ``loss.seg_context`` also on the
+whole image letterboxed to that side, as the detection pass sees it) finds the crop at test time:
 the final evaluation and ``eval`` use ``eval.crops=detected`` (default: the head on the letterboxed full
 image, ``detect.size`` px, a crop at ``bbox_pad`` around the largest component, exactly as a training
 crop; :func:`trainers.inference.detect_crops`) or ``eval.crops=gt_oracle`` (GT boxes, a perfect
@@ -663,6 +664,9 @@ class LossSection:
     min_depth_mm: float = 10.0
     symmetric: bool = documented(True, "min of J over the object's discrete symmetries (models_info)")
     seg_weight: float = documented(1.0, "weight of the segmentation head's BCE on the crop's mask_visib (crop=bbox)")
+    seg_context: int = documented(
+        0, "crop=bbox: also train the segmentation head on the whole image letterboxed to this side in px, as "
+           "the detection pass sees it (0: crops only; use the same detect.size)")
 
 
 @dataclass
@@ -819,7 +823,8 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
     ``symmetries`` (n_obj, S, 4, 4) (:meth:`trainers.data.BopShards.symmetry_tensor` of the head's
     objects): with ``loss.symmetric`` the loss takes the closest of the symmetric GT poses. ``coding``
     (:class:`PoseCoding`, default: the thesis' camera-frame outputs) says what the outputs mean. A network
-    with a segmentation head adds ``loss.seg_weight`` times its BCE on the crops' ``mask`` (term ``seg``).
+    with a segmentation head adds ``loss.seg_weight`` times its BCE on the crops' ``mask`` (term ``seg``), and
+    plus its BCE on the whole letterboxed images when the batch has them (``loss.seg_context``).
 
     Example: ``terms = train_step(net, next(iter(loader)), pool, opt, cfg, lut, torch.device("cpu"))``.
     """
@@ -840,6 +845,9 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
         from .aspect_keypoints import segmentation_loss
 
         terms["seg"] = segmentation_loss(seg_logits, tg["mask"], "bce")
+        if "context_image" in batch:
+            context_logits = model.segment(batch["context_image"].to(device))
+            terms["seg"] = terms["seg"] + segmentation_loss(context_logits, batch["context_mask"].to(device), "bce")
         terms["loss"] = terms["loss"] + float(cfg.loss.seg_weight) * terms["seg"]
     optimizer.zero_grad(set_to_none=True)
     terms["loss"].backward()
@@ -1019,7 +1027,8 @@ def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: 
         if not train_shards:
             raise ValueError(f"{cfg.data}: no training shards left (eval.shards={list(held)})")
         aug = AugmentConfig.from_section(cfg.augment, image_size)
-        train_ds = BopShards(cfg.data, shards=train_shards, augment=aug, **common)
+        context = int(cfg.loss.seg_context) if crop == "bbox" else 0
+        train_ds = BopShards(cfg.data, shards=train_shards, augment=aug, context_size=context, **common)
     held_ds = BopShards(cfg.data, shards=held, augment=None, **common)
     return train_ds, held_ds, list(train_shards), list(held)
 

@@ -52,7 +52,7 @@ from synthgen.dataset.bop_io import split_root
 from synthgen.dataset.bop_reader import Frame, load_targets, read_shard
 from synthgen.dataset.sidecar import instance_aspect
 
-from .data import IMAGENET_MEAN, IMAGENET_STD, crop_affine, warp_image
+from .data import IMAGENET_MEAN, IMAGENET_STD, crop_affine, letterbox_affine, warp_image
 
 __all__ = [
     "CROPS",
@@ -100,20 +100,6 @@ def crops_note(crops: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------ geometry
-
-
-def letterbox_affine(src_hw, side: int) -> np.ndarray:
-    """3x3 affine from source pixels to a ``side x side`` letterbox (scale ``side / max(H, W)``, centred bars).
-
-    OpenCV pixel-centre convention, as :func:`trainers.data.crop_affine`: the source span
-    ``[-0.5, W - 0.5]`` maps onto ``[ox - 0.5, ox + s W - 0.5]`` with the bar ``ox = (side - s W) / 2``.
-
-    Example: ``A = letterbox_affine((480, 640), 128); A @ [319.5, 239.5, 1]  # [63.5, 63.5, 1]``.
-    """
-    H, W = int(src_hw[0]), int(src_hw[1])
-    s = float(side) / max(H, W)
-    ox, oy = (side - s * W) / 2.0, (side - s * H) / 2.0
-    return np.array([[s, 0.0, s * 0.5 - 0.5 + ox], [0.0, s, s * 0.5 - 0.5 + oy], [0.0, 0.0, 1.0]])
 
 
 def normalize_image(rgb: np.ndarray) -> torch.Tensor:
