@@ -765,7 +765,8 @@ class BopShards(Dataset):
                 box = jitter_box(self._box_rng(index), box, float(aug.box_shift), float(aug.box_scale))
             A = crop_affine(box, None, self.image_size, "bbox", self.bbox_pad)
         image = warp_image(rgb, A, self.image_size)
-        mask = warp_image(bop_io.load_mask(rec["mask_visib"]).astype(np.uint8), A, self.image_size, nearest=True) > 0
+        visible = bop_io.load_mask(rec["mask_visib"]).astype(np.uint8)
+        mask = warp_image(visible, A, self.image_size, nearest=True) > 0
 
         K = A @ rec["K"]
         R, t = rec["R"], rec["t"]
@@ -809,17 +810,18 @@ class BopShards(Dataset):
             "group_member": torch.tensor(rec["group_member"], dtype=torch.int64),
             "diameter": torch.tensor(diameter, dtype=torch.float32),
             "index": torch.tensor(index, dtype=torch.int64),
-            **self._context(rgb, rec),
+            **self._context(rgb, visible),
         }
 
-    def _context(self, rgb: np.ndarray, rec: dict) -> dict:
-        """The whole image letterboxed to ``context_size`` and its visible mask (``{}`` when ``context_size`` is 0)."""
+    def _context(self, rgb: np.ndarray, visible: np.ndarray) -> dict:
+        """The whole image ``rgb`` and its visible mask ``visible`` (uint8, source pixels) letterboxed to
+        ``context_size`` (``{}`` when ``context_size`` is 0)."""
         if self.context_size <= 0:
             return {}
         side = self.context_size
         A = letterbox_affine(rgb.shape[:2], side)
         image = (warp_image(rgb, A, (side, side)).astype(np.float32) / 255.0 - _MEAN) / _STD
-        mask = warp_image(bop_io.load_mask(rec["mask_visib"]).astype(np.uint8), A, (side, side), nearest=True) > 0
+        mask = warp_image(visible, A, (side, side), nearest=True) > 0
         return {"context_image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32)),
                 "context_mask": torch.from_numpy(mask.astype(np.float32))}
 
