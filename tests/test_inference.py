@@ -18,7 +18,7 @@ from synthgen.pose.voting import keypoint_vector_field
 from synthgen.trainers.aspect_keypoints import infer_instance
 from synthgen.trainers.data import BopShards, project, warp_image
 from synthgen.trainers.inference import (DetectConfig, bop_images, bop_results_name, infer_images, letterbox_affine,
-                                          mask_regions, match_estimates, metric_models, object_models)
+                                          load_detector, mask_regions, match_estimates, metric_models, object_models)
 
 
 # ==================================================================================== pure geometry
@@ -198,3 +198,33 @@ def test_curriculum_eval_on_a_stripped_bop_split_with_a_ch4_detector(ak_checkpoi
     summary = json.loads((out / "summary.json").read_text())
     assert summary["crops"] == "detected" and summary["n"] == 6
     _check_bop_csv(out / "curriculum-detected_lm-test.csv", bop_images(stripped_bop, "test", targets=targets))
+
+    # A direct_pose network trained with a segmentation head is a detector too (a small network's segmentation).
+    from synthgen.trainers.direct_pose import main as direct_pose_main
+
+    dp_run = tmp_path / "dp"
+    assert direct_pose_main([f"data={tiny_dataset}", f"out={dp_run}", "epochs=1", "batch_size=4", "image_size=64",
+                             "workers=0", "progress=false", "threads=1", "crop=bbox", "iou=false",
+                             "model.stem=[8,16,24]", "model.blocks=1", "model.layers=1", "model.growth=8",
+                             "model.fc=32", "final_eval=false"]) == 0
+    dp_ckpt = dp_run / "checkpoints" / "last.pt"
+    segment, size = load_detector(dp_ckpt, "cpu")
+    assert size == 64 and segment(torch.zeros(1, 3, 80, 80), state["model_meta"]["obj_ids"][0]).shape == (80, 80)
+    capsys.readouterr()
+    out_dp = tmp_path / "ev_dp"
+    assert main(["eval", f"data={stripped_bop}", f"checkpoint={ckpt}", f"out={out_dp}", "eval.split=test",
+                 f"eval.targets={targets}", f"detector={dp_ckpt}", "detect.size=128", "workers=0",
+                 "progress=false"]) == 0
+    assert "curriculum eval (detected crops): 6 instances" in capsys.readouterr().out
+    assert json.loads((out_dp / "summary.json").read_text())["crops"] == "detected"
+
+
+def test_load_detector_names_what_a_checkpoint_lacks(tmp_path):
+    other = tmp_path / "other.pt"
+    torch.save({"model": {}, "model_meta": {"obj_ids": [1]}}, other)  # e.g. a curriculum checkpoint: no seg head
+    with pytest.raises(ValueError, match="is not an aspect_keypoints or direct_pose checkpoint"):
+        load_detector(other, "cpu")
+    no_head = tmp_path / "no_head.pt"
+    torch.save({"model": {}, "setup": {"seg_head": False, "obj_ids": [1], "image_size": 64}}, no_head)
+    with pytest.raises(ValueError, match="no segmentation head"):
+        load_detector(no_head, "cpu")

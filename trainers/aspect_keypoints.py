@@ -1027,6 +1027,20 @@ def make_segmenter(model: AspectKeypointNet, tables: dict, device) -> Callable[[
     return segment
 
 
+def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int] | None:
+    """``(segment, image_size)`` of an aspect_keypoints checkpoint's state (:func:`make_segmenter`); None for
+    another method's. Used by :func:`trainers.inference.load_detector`.
+
+    Example: ``segment, size = segmenter_from_state(load_checkpoint(path), "cpu")``.
+    """
+    if not isinstance(state, dict) or "meta" not in state:
+        return None
+    net = build_model(state["meta"])
+    net.load_state_dict(state["model"])
+    net.to(device).eval()
+    return make_segmenter(net, state["meta"]["tables"], device), int(state["meta"]["image_size"])
+
+
 def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
     """``estimate(crop, obj_id, seed)``: network on ``crop["image"]``, voting and PnP with ``crop["K"]`` (:func:`infer_instance`).
 

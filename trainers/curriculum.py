@@ -66,7 +66,8 @@ chapter_epoch, lr, lr_end, loss, held-out median re/te and ADD(-S) every ``val_e
 groups, steps, seconds), ``train.log``, and after the
 last epoch the evaluation on the held-out shard(s) of every root (``common.split_frames``, the last
 ``holdout`` shards plus every frame of a pose group that reaches into them), with crops found without GT by
-default (``eval.crops=detected``: the segmentation head of the aspect_keypoints checkpoint ``detector=PATH`` on the
+default (``eval.crops=detected``: the segmentation head of the checkpoint ``detector=PATH`` (aspect_keypoints, or
+direct_pose trained with a segmentation head; :func:`trainers.inference.load_detector`) on the
 full image, :mod:`trainers.inference`; ``eval.crops=gt_oracle`` crops at the GT ``bbox_obj``, a perfect detector):
 ``curriculum-CROPS_DATASET-SPLIT.csv`` (BOP results format), ``summary.json`` (with ``crops``) (ADD(-S) at 0.05/0.1/0.15 d, 2D projection < 5 px in
 the original image, 5cm5deg, median errors, per object) and one summary line on stdout.
@@ -96,7 +97,8 @@ from synthgen.schema_help import documented
 from .common import list_shards, load_checkpoint, load_train_config, progress, split_frames, write_summary
 from .data import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px,
                    symmetric_keypoints_2d)
-from .inference import (CROPS, DetectConfig, bop_images, bop_results_name, crops_note, infer_images, match_estimates,
+from .inference import (CROPS, DetectConfig, bop_images, bop_results_name, crops_note, infer_images, load_detector,
+                        match_estimates,
                         metric_models, object_models)
 from .loop import EpochBatches, LoopSettings, Transcript, eval_folder, prepare_run, run_training
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
@@ -308,7 +310,8 @@ class CurriculumConfig:
     mixed: ChapterConfig = field(default_factory=_mixed)
     hard: HardConfig = field(default_factory=HardConfig)
     pnp: PnpConfig = field(default_factory=PnpConfig)
-    detector: str = documented("", "eval.crops=detected: an aspect_keypoints checkpoint whose segmentation head finds the object")
+    detector: str = documented("", "eval.crops=detected: a checkpoint whose segmentation head finds the object "
+                                   "(aspect_keypoints, or direct_pose trained with one)")
     eval: EvalSection = field(default_factory=lambda: EvalSection())
     detect: DetectConfig = field(default_factory=DetectConfig)
 
@@ -1151,8 +1154,8 @@ def check_config(cfg) -> None:
     if cfg.eval.crops not in CROPS:
         raise ValueError(f"eval.crops must be one of {list(CROPS)}, got {cfg.eval.crops!r}")
     if cfg.eval.crops == "detected" and not cfg.detector:
-        raise ValueError("eval.crops=detected needs detector=PATH (an aspect_keypoints checkpoint whose segmentation "
-                         "finds the object without GT), or name the oracle: eval.crops=gt_oracle")
+        raise ValueError("eval.crops=detected needs detector=PATH (an aspect_keypoints or direct_pose checkpoint "
+                         "whose segmentation finds the object without GT), or name the oracle: eval.crops=gt_oracle")
     if cfg.detector and not Path(cfg.detector).is_file():
         raise ValueError(f"detector not found: {cfg.detector}")
     for ch in curriculum_plan(cfg):
@@ -1411,19 +1414,6 @@ def _frames_of(ds: BopShards) -> dict:
     return {k: sorted(v) for k, v in out.items()}
 
 
-def _load_detector(path, device):
-    """The segmenter of an aspect_keypoints checkpoint (:func:`trainers.aspect_keypoints.make_segmenter`) and its meta."""
-    from . import aspect_keypoints as ak
-
-    state = load_checkpoint(path)
-    if not isinstance(state, dict) or "meta" not in state:
-        raise ValueError(f"detector {path} is not an aspect_keypoints checkpoint")
-    net = ak.build_model(state["meta"])
-    net.load_state_dict(state["model"])
-    net.to(device).eval()
-    return ak.make_segmenter(net, state["meta"]["tables"], device), state["meta"]
-
-
 def _make_estimator(model: KeypointRegressor, keypoints: dict, pnp, device):
     """``estimate(crop, obj_id, seed)`` for :func:`trainers.inference.infer_images`: regress, then EPnP with the crop's K."""
     model.eval()
@@ -1452,9 +1442,9 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
         if not objects or not keypoints:
             raise ValueError("this checkpoint stores no object models / keypoints (trained before detector-free "
                              "eval): use eval.crops=gt_oracle or retrain")
-        segment, det_meta = _load_detector(cfg.detector, device)
+        segment, det_size = load_detector(cfg.detector, device)
         detect = DetectConfig(**{**OmegaConf.to_container(cfg.detect, resolve=True)})
-        detect.size = int(detect.size) or int(det_meta["image_size"])  # the detector's own input size
+        detect.size = int(detect.size) or det_size  # the detector's own input size
         estimate = _make_estimator(model, keypoints, cfg.pnp, device)
         estimates, recs = [], []
         for root, split, frames in image_sets:

@@ -87,7 +87,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import Callable, List, Optional
 
 import numpy as np
 import torch
@@ -1080,6 +1080,24 @@ def _segmenter(model: DirectPoseNet, device):
         return torch.sigmoid(model.segment(x.to(device)))[0, 0].float().cpu().numpy()
 
     return segment
+
+
+def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int] | None:
+    """``(segment, image_size)`` of a direct_pose checkpoint's state (its segmentation head on any image, for
+    every object: the head has one channel); None for another method's. Used by
+    :func:`trainers.inference.load_detector` (e.g. as curriculum's ``detector=``).
+
+    Example: ``segment, size = segmenter_from_state(load_checkpoint(path), "cpu")``.
+    """
+    if not isinstance(state, dict) or "setup" not in state:
+        return None
+    setup = state["setup"]
+    if not setup.get("seg_head", False):
+        raise ValueError("this direct_pose checkpoint has no segmentation head (train it with crop=bbox)")
+    model = build_model(setup["model"], len(setup["obj_ids"]), True)
+    model.load_state_dict(state["model"])
+    model.to(device).eval()
+    return _segmenter(model, device), int(setup["image_size"])
 
 
 def _estimator(model: DirectPoseNet, coding: PoseCoding, lut: dict, device):

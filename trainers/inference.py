@@ -61,6 +61,7 @@ __all__ = [
     "normalize_image",
     "mask_regions",
     "detect_crops",
+    "load_detector",
     "bop_images",
     "infer_images",
     "match_estimates",
@@ -134,6 +135,26 @@ def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1,
         x, y, w, h, a = (int(v) for v in stats[c])
         out.append({"box": [x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], "pixels": a, "score": float(sums[c] / a)})
     return out
+
+
+def load_detector(path, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
+    """``(segment, image_size)`` of a checkpoint with a segmentation head, for :func:`infer_images`.
+
+    Each method that can detect says whether a checkpoint is its own (``segmenter_from_state``):
+    aspect_keypoints (thesis ch. 4) and direct_pose trained with a segmentation head. ``image_size``
+    is the network's training input size (the default ``detect.size`` of its detection pass).
+
+    Example: ``segment, size = load_detector("runs/ak/checkpoints/last.pt", "cpu")``.
+    """
+    from . import aspect_keypoints, direct_pose
+    from .common import load_checkpoint
+
+    state = load_checkpoint(path)
+    for method in (aspect_keypoints, direct_pose):
+        found = method.segmenter_from_state(state, device)
+        if found is not None:
+            return found
+    raise ValueError(f"detector {path} is not an aspect_keypoints or direct_pose checkpoint")
 
 
 def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray], crop_size: int, bbox_pad: float,
