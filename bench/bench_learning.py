@@ -56,8 +56,10 @@ CACHE = Path(os.environ.get("SYNTHGEN_CACHE", Path.home() / ".cache" / "synthgen
 # The detection pass letterboxes the 640x480 image to 320 px: the object then has about the size the
 # segmentation head saw in its 96 px training crops (at the default, the crop size, it is 3-4x smaller).
 # direct_pose's lighter segmentation head is also trained on whole images letterboxed to 256 px
-# (loss.seg_context) and detects at that size. Trained on crops only it found a box with IoU > 0.7 for
-# 41 % of the held-out objects at best (at 640 px; 26 % at 448, 10 % at 320, 1 % at 224).
+# (loss.seg_context). Trained on crops only it found a box with IoU > 0.7 for 41 % of the held-out
+# objects at best (at 640 px; 26 % at 448, 10 % at 320, 1 % at 224). It detects at 512 px, the best of
+# 256 / 512 / 640 on training shard 0 (median translation error 37.8 / 30.6 / 31.3 mm): its translation
+# reads depth from the crop's zoom, and a 256 px pass quantises the box to 2.5 source pixels.
 DETECT = "detect.size=320"
 # CPU presets: what fits about 20 minutes of 2 cores per method (see docs/learning/README.md).
 COMMON = ["progress=false", "keep_checkpoints=1000", "resume=true"]
@@ -67,7 +69,7 @@ PRESETS = {
     # (tests/test_learning.py: it slows the rotation down in short budgets).
     "direct_pose": ["crop=bbox", "image_size=96", "epochs=24", "batch_size=16", "workers=1", "optim.lr=1e-3",
                     "optim.lr_step=10", "loss.regularizer=none", "model.stem=[16,32,64]", "model.growth=16",
-                    "model.fc=256", "loss.seg_context=256", "detect.size=256"],
+                    "model.fc=256", "loss.seg_context=256", "detect.size=512"],
     "aspect_keypoints": ["epochs=12", "image_size=96", "batch_size=16", "batch_double_at=[]", "workers=1",
                          "backbone.width_mult=0.35", "backbone.output_stride=16", DETECT],
     "curriculum": ["workers=1", "image_size=96", "model.width_mult=0.35", "chapters.ch1.epochs=8",
