@@ -12,13 +12,13 @@
 3. Trains each method with its CPU preset (``PRESETS``: random init, narrow networks, 96-128 px
    crops, a fixed number of epochs; the wall time is reported), keeping every epoch's checkpoint.
 4. Evaluates with detector-free inference (``eval.crops=detected``: each method's own segmentation
-   head finds the crop; curriculum's is aspect_keypoints') the final network on the held-out shard **and** on training shard 0, and a few
+   head finds the crop; curriculum's is direct_pose's, ``DETECTOR``) the final network on the held-out shard **and** on training shard 0, and a few
    intermediate checkpoints on the held-out shard for the learning curve. Every number also gets the
    BOP19 score (:func:`synthgen.pose.bop19.evaluate_bop19`: AR over VSD, MSSD, MSPD).
 5. Writes ``DOCS/README.md`` (table, commands, machine), ``DOCS/METHOD.png`` (training loss and
    held-out metrics against epochs) and ``DOCS/results.json``.
 
-``--methods`` runs a subset (curriculum's detector is aspect_keypoints' final checkpoint, so that one
+``--methods`` runs a subset (curriculum's detector is direct_pose's final checkpoint, so that one
 must have run first); the README is written from every ``results.json`` entry present.
 """
 
@@ -53,14 +53,19 @@ CURVE_POINTS = 6
 THREADS = 2  # torch threads of every trainer run; --threads
 CACHE = Path(os.environ.get("SYNTHGEN_CACHE", Path.home() / ".cache" / "synthgen")) / "bench_learning"
 
-# The detection pass letterboxes the 640x480 image to 320 px: the object then has about the size the
-# segmentation head saw in its 96 px training crops (at the default, the crop size, it is 3-4x smaller).
+# aspect_keypoints' detection pass letterboxes the 640x480 image to 320 px: the object then has about the size
+# its segmentation head saw in its 96 px training crops (at the default, the crop size, it is 3-4x smaller).
+DETECT = "detect.size=320"
 # direct_pose's lighter segmentation head is also trained on whole images letterboxed to 256 px
 # (loss.seg_context). Trained on crops only it found a box with IoU > 0.7 for 41 % of the held-out
 # objects at best (at 640 px; 26 % at 448, 10 % at 320, 1 % at 224). It detects at 512 px, the best of
 # 256 / 512 / 640 on training shard 0 (median translation error 37.8 / 30.6 / 31.3 mm): its translation
 # reads depth from the crop's zoom, and a 256 px pass quantises the box to 2.5 source pixels.
-DETECT = "detect.size=320"
+# Curriculum (ch. 5) finds its crops with that head too, at the same size. On training shard 0 it gave
+# 9.4 deg and 38.5 mm (9.8 / 10.1 deg at 320 / 640 px), aspect_keypoints' head at 320 px 78.4 deg and
+# 496 mm (that preset's 12 epochs leave the head weak on whole images; issue 10 allows either detector).
+DETECTOR = "direct_pose"
+DETECTOR_SIZE = "detect.size=512"
 # CPU presets: what fits about 20 minutes of 2 cores per method (see docs/learning/README.md).
 COMMON = ["progress=false", "keep_checkpoints=1000", "resume=true"]
 PRESETS = {
@@ -69,11 +74,11 @@ PRESETS = {
     # (tests/test_learning.py: it slows the rotation down in short budgets).
     "direct_pose": ["crop=bbox", "image_size=96", "epochs=24", "batch_size=16", "workers=1", "optim.lr=1e-3",
                     "optim.lr_step=10", "loss.regularizer=none", "model.stem=[16,32,64]", "model.growth=16",
-                    "model.fc=256", "loss.seg_context=256", "detect.size=512"],
+                    "model.fc=256", "loss.seg_context=256", DETECTOR_SIZE],
     "aspect_keypoints": ["epochs=12", "image_size=96", "batch_size=16", "batch_double_at=[]", "workers=1",
                          "backbone.width_mult=0.35", "backbone.output_stride=16", DETECT],
     "curriculum": ["workers=1", "image_size=96", "model.width_mult=0.35", "chapters.ch1.epochs=8",
-                   "chapters.ch2.epochs=8", "chapters.ch3.epochs=6", "hard.mine_groups=0", DETECT],
+                   "chapters.ch2.epochs=8", "chapters.ch3.epochs=6", "hard.mine_groups=0", DETECTOR_SIZE],
 }
 TARGETS = {  # issue 10's held-out targets, as (metric, comparison, value)
     "direct_pose": [("median_re_deg", "<=", 20.0), ("median_te_mm", "<=", 30.0)],
@@ -266,11 +271,11 @@ def target_met(method: str, row: dict) -> str:
     return "; ".join(verdicts)
 
 
-def _cell(v) -> str:
+def _cell(v, key: str = "") -> str:
     if v is None:
         return "-"
     if isinstance(v, float):
-        return f"{v:.3f}" if abs(v) < 10 else f"{v:.1f}"
+        return f"{v:.1f}" if key.endswith(("_deg", "_mm")) or abs(v) >= 10 else f"{v:.3f}"
     return str(v)
 
 
@@ -282,14 +287,14 @@ def table(results: dict) -> str:
     head = "| method | images | crops | " + " | ".join(TABLE_KEYS) + " |"
     lines = [head, "|" + "---|" * (3 + len(TABLE_KEYS))]
     base = results["constant"]
-    lines.append("| constant prediction | held-out | - | " + " | ".join(_cell(base.get(k)) for k in TABLE_KEYS) + " |")
+    lines.append("| constant prediction | held-out | - | " + " | ".join(_cell(base.get(k), k) for k in TABLE_KEYS) + " |")
     for method in PRESETS:
         r = results.get(method)
         if not r:
             continue
         for which, label in (("held_out", "held-out"), ("train_images", "training shard 0")):
             row = r[which]
-            lines.append(f"| {method} | {label} | {row['crops']} | " + " | ".join(_cell(row.get(k)) for k in TABLE_KEYS) + " |")
+            lines.append(f"| {method} | {label} | {row['crops']} | " + " | ".join(_cell(row.get(k), k) for k in TABLE_KEYS) + " |")
     return "\n".join(lines)
 
 
@@ -306,7 +311,8 @@ def write_readme(results: dict, docs: Path, data: Path) -> None:
         f"python {platform.python_version()}.",
         "",
         "Crops: `detected` = found without ground truth (the method's segmentation head on the whole image; "
-        "curriculum uses the aspect_keypoints network below as its detector). BOP19 AR = mean of AR_VSD, AR_MSSD, AR_MSPD over the BOP thresholds (`synthgen/pose/bop19.py`, as "
+        f"curriculum uses the {DETECTOR} network's segmentation head as its detector). BOP19 AR = mean of AR_VSD, AR_MSSD, AR_MSPD over "
+        "the BOP thresholds (`synthgen/pose/bop19.py`, as "
         "bop_toolkit's `eval_bop19_pose.py`). Fractions are in [0, 1].",
         "",
         table(results),
@@ -361,10 +367,10 @@ def main() -> int:
     print(f"constant prediction (held-out): {results['constant']}", flush=True)
     save(results, args.docs, args.data)
     for method in methods:
-        detector = (args.runs / f"aspect_keypoints-seed{args.seed}" / "checkpoints" / "last.pt"
+        detector = (args.runs / f"{DETECTOR}-seed{args.seed}" / "checkpoints" / "last.pt"
                     if method == "curriculum" else None)
         if detector is not None and not detector.is_file():
-            raise SystemExit("bench_learning: curriculum needs aspect_keypoints' checkpoint as detector; run it first")
+            raise SystemExit(f"bench_learning: curriculum needs {DETECTOR}'s checkpoint as detector; run it first")
         extra = [f"threads={THREADS}"] + ([f"detector={detector}"] if detector else [])
         extra += [e.split(":", 1)[1] for e in args.extra if e.startswith(method + ":")]
         results[method] = bench_method(method, args.data, args.runs, args.seed, detector, extra)

@@ -479,3 +479,12 @@ def test_eval_submode_writes_results(trained_run, tiny_dataset, tmp_path, capsys
     assert main(["eval", f"data={tiny_dataset}", f"checkpoint={ckpt}", f"out={out}", "eval.shards=[0,1]",
                  "workers=0", "progress=false", "eval.crops=gt_oracle"]) == 0
     assert json.loads((out / "summary.json").read_text())["n"] == 6
+
+
+def test_box_jitter_keys_reach_the_crop_augmentation():
+    from synthgen.trainers.curriculum import _augment_for
+
+    plain = _augment_for(_cfg(), 1.0)
+    assert (plain.box_shift, plain.box_scale) == (0.0, 0.0)  # GT-box crops unless asked for
+    jittered = _augment_for(_cfg("augment.box_shift=0.05", "augment.box_scale=0.1"), 1.0)
+    assert (jittered.box_shift, jittered.box_scale) == (0.05, 0.1)

@@ -229,6 +229,9 @@ class AugmentSection:
     hue: float = 0.05
     saturation: float = 0.3
     exposure: float = 0.3
+    box_shift: float = documented(0.0, "move the crop box by up to this fraction of its width / height (detector-like "
+                                       "crops; the keypoint targets follow the crop)")
+    box_scale: float = documented(0.0, "scale the crop box by a factor uniform in [1 - x, 1 + x]")
     ch2_occlusion_prob: float = documented(0.2, "procedural occluders on data_ch2 (it has 3D occluders)")
     fallback_occlusion_prob: float = documented(0.9, "without data_ch2: occlusion prob of the stand-in half")
     fallback_occlusion_scale: float = documented(2.0, "without data_ch2: keypoint-occluder size factor")
@@ -970,7 +973,7 @@ def _augment_for(cfg, scale: float, around_keypoints: bool = True, prob: float |
         occlusion_min_px=lo, occlusion_max_px=hi,
         occlusion_patch_prob=float(a.occlusion_patch_prob), occlusion_around_keypoints=bool(around_keypoints),
         occlusion_keypoint_scale=float(scale), hue=float(a.hue), saturation=float(a.saturation),
-        exposure=float(a.exposure))
+        exposure=float(a.exposure), box_shift=float(a.box_shift), box_scale=float(a.box_scale))
 
 
 def _ramp(ch: Chapter, chapter_epoch: int) -> float:
