@@ -75,7 +75,9 @@ PRESETS = {
     "direct_pose": ["crop=bbox", "image_size=96", "epochs=24", "batch_size=16", "workers=1", "optim.lr=1e-3",
                     "optim.lr_step=10", "loss.regularizer=none", "model.stem=[16,32,64]", "model.growth=16",
                     "model.fc=256", "loss.seg_context=256", DETECTOR_SIZE],
-    "aspect_keypoints": ["epochs=12", "image_size=96", "batch_size=16", "batch_double_at=[]", "workers=1",
+    # 36 epochs, past the 20 minutes: at 12 (and 24) epochs its segmentation head does not yet find the
+    # object in the whole image (held-out 91.8 deg / 80.7 deg with detected crops, 34.9 deg with GT boxes at 12).
+    "aspect_keypoints": ["epochs=36", "image_size=96", "batch_size=16", "batch_double_at=[]", "workers=1",
                          "backbone.width_mult=0.35", "backbone.output_stride=16", DETECT],
     "curriculum": ["workers=1", "image_size=96", "model.width_mult=0.35", "chapters.ch1.epochs=8",
                    "chapters.ch2.epochs=8", "chapters.ch3.epochs=6", "hard.mine_groups=0", DETECTOR_SIZE],
