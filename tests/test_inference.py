@@ -228,3 +228,7 @@ def test_load_detector_names_what_a_checkpoint_lacks(tmp_path):
     torch.save({"model": {}, "setup": {"seg_head": False, "obj_ids": [1], "image_size": 64}}, no_head)
     with pytest.raises(ValueError, match="no segmentation head"):
         load_detector(no_head, "cpu")
+    text = tmp_path / "notes.txt"
+    text.write_text("not a checkpoint")
+    with pytest.raises(ValueError, match="is not a readable checkpoint"):
+        load_detector(text, "cpu")

@@ -36,6 +36,7 @@ Example::
 
 from __future__ import annotations
 
+import pickle
 import re as _re
 import time
 from collections.abc import Mapping
@@ -149,7 +150,10 @@ def load_detector(path, device) -> tuple[Callable[[torch.Tensor, int], np.ndarra
     from . import aspect_keypoints, direct_pose
     from .common import load_checkpoint
 
-    state = load_checkpoint(path)
+    try:
+        state = load_checkpoint(path)
+    except (RuntimeError, OSError, EOFError, pickle.UnpicklingError) as exc:
+        raise ValueError(f"detector {path} is not a readable checkpoint ({type(exc).__name__})") from None
     for method in (aspect_keypoints, direct_pose):
         found = method.segmenter_from_state(state, device)
         if found is not None:
