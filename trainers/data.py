@@ -64,6 +64,7 @@ __all__ = [
     "crop_affine",
     "jitter_box",
     "letterbox_affine",
+    "normalize_image",
     "warp_image",
     "project",
     "denormalize",
@@ -233,6 +234,15 @@ def jitter_box(rng: np.random.Generator, bbox, shift: float, scale: float) -> li
     s = float(rng.uniform(1.0 - scale, 1.0 + scale)) if scale else 1.0
     cx, cy = x + w / 2.0 + dx * w, y + h / 2.0 + dy * h
     return [cx - s * w / 2.0, cy - s * h / 2.0, s * w, s * h]
+
+
+def normalize_image(rgb: np.ndarray) -> torch.Tensor:
+    """uint8 RGB (H, W, 3) → ImageNet-normalised float32 tensor (3, H, W), as :class:`BopShards` items.
+
+    Example: ``x = normalize_image(warp_image(rgb, A, (128, 128)))[None]``.
+    """
+    f = (np.asarray(rgb, np.float32) / 255.0 - _MEAN) / _STD
+    return torch.from_numpy(np.ascontiguousarray(f.transpose(2, 0, 1)))
 
 
 def letterbox_affine(src_hw, side: int) -> np.ndarray:
@@ -820,9 +830,8 @@ class BopShards(Dataset):
             return {}
         side = self.context_size
         A = letterbox_affine(rgb.shape[:2], side)
-        image = (warp_image(rgb, A, (side, side)).astype(np.float32) / 255.0 - _MEAN) / _STD
         mask = warp_image(visible, A, (side, side), nearest=True) > 0
-        return {"context_image": torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1), dtype=np.float32)),
+        return {"context_image": normalize_image(warp_image(rgb, A, (side, side))),
                 "context_mask": torch.from_numpy(mask.astype(np.float32))}
 
 

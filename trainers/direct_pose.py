@@ -353,16 +353,27 @@ class PoseCoding:
 
         Example: ``t_tg, q_tg = coding.targets(batch["t"], q_gt, batch["K"], zoom, 128)``.
         """
-        if self.translation == "site":
-            extra = t.dim() - 2
-            Kb, zb = K.reshape(K.shape[:1] + (1,) * extra + (3, 3)), zoom.reshape(zoom.shape[:1] + (1,) * extra)
-            t_tg = site_encode(t, Kb, zb, size) / self._units(t)
-        else:
-            t_tg = t / self.t_scale
+        t_tg = self.translation_targets(t, K, zoom, size)
         if not self.allocentric:
             return t_tg, q
         q = egocentric_to_allocentric(q, t)
         return t_tg, torch.where(q[..., :1] < 0, -q, q)
+
+    def translation_targets(self, t: torch.Tensor, K, zoom, size: int) -> torch.Tensor:
+        """The translation outputs' target (B, [S,] 3) of GT ``t`` (B, [S,] 3) mm (``K``, ``zoom``: ``site`` only).
+
+        Example: ``t_tg = PoseCoding("site").translation_targets(batch["t"], batch["K"], batch["A"][:, 0, 0], 96)``.
+        """
+        if self.translation != "site":
+            return t / self.t_scale
+        extra = t.dim() - 2
+        Kb, zb = K.reshape(K.shape[:1] + (1,) * extra + (3, 3)), zoom.reshape(zoom.shape[:1] + (1,) * extra)
+        return site_encode(t, Kb, zb, size) / self._units(t)
+
+    @property
+    def rotation(self) -> str:
+        """``"allocentric"`` or ``"egocentric"``, as configs, checkpoints and summaries spell it."""
+        return "allocentric" if self.allocentric else "egocentric"
 
     def _units(self, like: torch.Tensor) -> torch.Tensor:
         """Per-component unit of the translation outputs: ``t_scale`` (mm), SITE ``(1, 1, t_scale)`` (dz only in mm)."""
@@ -666,7 +677,7 @@ class LossSection:
     seg_weight: float = documented(1.0, "weight of the segmentation head's BCE on the crop's mask_visib (crop=bbox)")
     seg_context: int = documented(
         0, "crop=bbox: also train the segmentation head on the whole image letterboxed to this side in px, as "
-           "the detection pass sees it (0: crops only; use the same detect.size)")
+           "the detection pass sees it (0: crops only; detecting at a larger detect.size sharpens the box)")
 
 
 @dataclass
@@ -1231,7 +1242,7 @@ class DirectPoseMethod:
         self.n_params = count_parameters(model)
         self.say(f"params: {self.n_params / 1e6:.2f}M ({self.n_params:,}; {len(obj_list)} object(s), head "
                  f"{model.num_objects}x7{', seg head' if seg else ''}); translation {self.coding.translation}, "
-                 f"rotation {'allocentric' if self.coding.allocentric else 'egocentric'}")
+                 f"rotation {self.coding.rotation}")
         self.say(f"data: {len(self.train_ds)} training instances (shards {train_shards}), {len(self.held_ds)} held "
                  f"out (shards {self.held_shards}); image {image_size}px crop={crop}; device {device}")
         if state is None:
@@ -1251,7 +1262,7 @@ class DirectPoseMethod:
         self.val_loader = _loader(self.held_ds, cfg, False, device) if cfg.val_every > 0 else None
         self.setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg, "seg_head": seg,
                       "translation": self.coding.translation,
-                      "rotation": "allocentric" if self.coding.allocentric else "egocentric",
+                      "rotation": self.coding.rotation,
                       "obj_ids": obj_list, "t_scale": self.t_scale, "n_params": self.n_params,
                       "holdout": int(cfg.holdout), "train_shards": train_shards, "heldout_shards": self.held_shards}
         self.gen = torch.Generator()
@@ -1262,11 +1273,11 @@ class DirectPoseMethod:
         ds = self.train_ds
         records = ds.records
         t_all = torch.from_numpy(np.stack([r["t"] for r in records]))
+        K = zoom = None
         if self.coding.translation == "site":
             A = torch.from_numpy(np.stack([ds.crop_transform(i) for i in range(len(records))]))
-            K = A @ torch.from_numpy(np.stack([r["K"] for r in records]))
-            t_all = site_encode(t_all, K, A[:, 0, 0], int(ds.image_size[1]))
-        t_all = (t_all / self.coding._units(t_all)).numpy()
+            K, zoom = A @ torch.from_numpy(np.stack([r["K"] for r in records])), A[:, 0, 0]
+        t_all = self.coding.translation_targets(t_all, K, zoom, int(ds.image_size[1])).numpy()
         means = np.tile(t_all.mean(0), (self.model.num_objects, 1))
         if self.model.num_objects > 1:
             ids = np.array([r["obj_id"] for r in records])
@@ -1336,7 +1347,7 @@ def _setup_summary(setup: dict) -> dict:
     """What summary.json says of a checkpoint's input and outputs (image size, crop, pad, coding, seg head)."""
     coding = _setup_coding(setup)
     return {"image_size": int(setup["image_size"]), "crop": str(setup["crop"]), "bbox_pad": float(setup["bbox_pad"]),
-            "translation": coding.translation, "rotation": "allocentric" if coding.allocentric else "egocentric",
+            "translation": coding.translation, "rotation": coding.rotation,
             "seg_head": bool(setup.get("seg_head", False))}
 
 

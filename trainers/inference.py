@@ -53,7 +53,7 @@ from synthgen.dataset.bop_io import split_root
 from synthgen.dataset.bop_reader import Frame, load_targets, read_shard
 from synthgen.dataset.sidecar import instance_aspect
 
-from .data import IMAGENET_MEAN, IMAGENET_STD, crop_affine, letterbox_affine, warp_image
+from .data import crop_affine, letterbox_affine, normalize_image, warp_image
 
 __all__ = [
     "CROPS",
@@ -75,8 +75,6 @@ __all__ = [
 #: ``eval.crops`` choices: found without GT (default) or from the GT box (a perfect detector).
 CROPS = ("detected", "gt_oracle")
 
-_MEAN = np.asarray(IMAGENET_MEAN, np.float32)
-_STD = np.asarray(IMAGENET_STD, np.float32)
 
 
 @dataclass
@@ -102,15 +100,6 @@ def crops_note(crops: str) -> str:
 
 
 # ------------------------------------------------------------------------------------------ geometry
-
-
-def normalize_image(rgb: np.ndarray) -> torch.Tensor:
-    """uint8 RGB (H, W, 3) → ImageNet-normalised float32 tensor (3, H, W), as :class:`trainers.data.BopShards` items.
-
-    Example: ``x = normalize_image(warp_image(rgb, A, (128, 128)))[None]``.
-    """
-    f = (np.asarray(rgb, np.float32) / 255.0 - _MEAN) / _STD
-    return torch.from_numpy(np.ascontiguousarray(f.transpose(2, 0, 1)))
 
 
 def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1, min_pixels: int = 4) -> list[dict]:
