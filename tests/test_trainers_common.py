@@ -663,3 +663,21 @@ def test_context_items_are_the_letterboxed_image_and_its_mask(tiny_dataset):
     A = letterbox_affine(full.shape, side)
     assert ((item["context_mask"].numpy() > 0.5) != _mask_nearest(full, A, side, side)).mean() < 0.01
     assert item["context_mask"].sum() > 0 and "context_image" not in BopShards(tiny_dataset, image_size=(48, 48))[0]
+
+
+@pytest.mark.parametrize("trainer", ["direct_pose", "curriculum"])
+def test_bad_crop_jitter_is_one_line_before_the_run_folder_exists(trainer, capsys, tmp_path):
+    import importlib
+
+    main = importlib.import_module(f"synthgen.trainers.{trainer}").main
+    out = tmp_path / "run"
+    argv = [f"data={tmp_path}", f"out={out}", "augment.box_scale=1.5", "progress=false"]
+    argv += ["crop=bbox"] if trainer == "direct_pose" else ["eval.crops=gt_oracle"]
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # direct_pose's config check exits, curriculum's main returns
+        code = exc.code
+    assert code == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "error: AugmentConfig.box_scale must be in [0, 1), got 1.5"
+    assert not out.exists()

@@ -1161,6 +1161,7 @@ def check_config(cfg) -> None:
                          "whose segmentation finds the object without GT), or name the oracle: eval.crops=gt_oracle")
     if cfg.detector and not Path(cfg.detector).is_file():
         raise ValueError(f"detector not found: {cfg.detector}")
+    _augment_for(cfg, 1.0)  # AugmentConfig checks its own bounds, before the run folder exists
     for ch in curriculum_plan(cfg):
         c = ch.cfg
         batch_layout(int(c.batch_size), float(c.ch1_fraction), float(c.mask_fraction), float(c.saliency_fraction),

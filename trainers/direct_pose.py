@@ -768,6 +768,12 @@ def load_config(argv=None):
             errors.append(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}")
     if cfg.model.t_scale <= 0:
         errors.append(f"model.t_scale must be > 0, got {cfg.model.t_scale}")
+    from .data import AugmentConfig
+
+    try:  # AugmentConfig checks its own bounds, before the run folder exists
+        AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
+    except ValueError as exc:
+        errors.append(str(exc))
     if errors:
         print(f"error: {errors[0]}", file=sys.stderr)
         raise SystemExit(2)
