@@ -665,19 +665,20 @@ def test_context_items_are_the_letterboxed_image_and_its_mask(tiny_dataset):
     assert item["context_mask"].sum() > 0 and "context_image" not in BopShards(tiny_dataset, image_size=(48, 48))[0]
 
 
-@pytest.mark.parametrize("trainer", ["direct_pose", "curriculum"])
-def test_bad_crop_jitter_is_one_line_before_the_run_folder_exists(trainer, capsys, tmp_path):
+@pytest.mark.parametrize("trainer, bad, line", [
+    ("direct_pose", ["crop=bbox", "augment.box_scale=1.5"], "AugmentConfig.box_scale must be in [0, 1), got 1.5"),
+    ("curriculum", ["eval.crops=gt_oracle", "augment.box_scale=1.5"], "AugmentConfig.box_scale must be in [0, 1), got 1.5"),
+    ("aspect_keypoints", ["augment.hue=-1"], "AugmentConfig.hue must be >= 0, got -1.0"),
+])
+def test_bad_augmentation_is_one_line_before_the_run_folder_exists(trainer, bad, line, capsys, tmp_path):
     import importlib
 
     main = importlib.import_module(f"synthgen.trainers.{trainer}").main
     out = tmp_path / "run"
-    argv = [f"data={tmp_path}", f"out={out}", "augment.box_scale=1.5", "progress=false"]
-    argv += ["crop=bbox"] if trainer == "direct_pose" else ["eval.crops=gt_oracle"]
     try:
-        code = main(argv)
-    except SystemExit as exc:  # direct_pose's config check exits, curriculum's main returns
+        code = main([f"data={tmp_path}", f"out={out}", "progress=false", *bad])
+    except SystemExit as exc:  # direct_pose's config check exits, the others' main returns
         code = exc.code
     assert code == 2
-    err = capsys.readouterr().err.strip()
-    assert err == "error: AugmentConfig.box_scale must be in [0, 1), got 1.5"
+    assert capsys.readouterr().err.strip() == f"error: {line}"
     assert not out.exists()

@@ -316,6 +316,10 @@ def _validate(cfg, mode: str) -> None:
     need(cfg.backbone.output_stride in (8, 16, 32), f"backbone.output_stride must be 8, 16 or 32, got {cfg.backbone.output_stride}")
     need(not cfg.backbone.weights or Path(cfg.backbone.weights).is_file(), f"backbone.weights not found: {cfg.backbone.weights}")
     need(cfg.holdout >= 0, f"holdout must be >= 0, got {cfg.holdout}")
+    try:  # AugmentConfig checks its own bounds, before the run folder exists
+        AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
+    except ValueError as exc:
+        raise _UsageError(str(exc)) from None
     if cfg.holdout > 0:
         try:
             split_shards(cfg.data, int(cfg.holdout))
