@@ -433,20 +433,25 @@ def recipe_key_rows() -> list[tuple[str, str, str]]:
     return rows + key_rows(SplitConfig, split, config_keys(split, leaves_only=True), prefix="splits.NAME.")
 
 
-def find_recipe(name: str, key: str = "recipe") -> Path:
+def find_recipe(name: str, key: str = "recipe", near: Path | None = None) -> Path:
     """Path of recipe ``name``: a YAML path, else ``NAME.yaml`` in ``./recipes/`` or among the shipped recipes.
 
-    A YAML path is the user's own recipe; its ``extends: linemod`` finds the shipped one by name. An
-    unknown recipe raises :class:`RecipeError` naming ``key``, where the name was given.
+    A YAML path is the user's own recipe; its ``extends: linemod`` finds the shipped one by name. ``near`` is
+    the folder of the recipe file that names ``name`` (in its ``extends:`` or a split's ``recipe:``): a
+    relative YAML path or a name is looked for there first, so a folder of recipes that refer to each other
+    works from any working folder (and a shipped recipe's ``extends:`` finds the shipped one). An unknown
+    recipe raises :class:`RecipeError` naming ``key``, where the name was given.
 
-    Example: ``find_recipe("linemod")``, ``find_recipe("mine/small.yaml")``.
+    Example: ``find_recipe("linemod")``, ``find_recipe("mine/small.yaml")``, ``find_recipe("base.yaml", near=Path("mine"))``.
     """
     as_path = Path(name)
     if as_path.suffix in (".yaml", ".yml"):
-        if as_path.is_file():
-            return as_path
+        anchored = [near / as_path] if near is not None and not as_path.is_absolute() else []
+        for candidate in [*anchored, as_path]:
+            if candidate.is_file():
+                return candidate
         raise RecipeError(f"{key}: file '{name}' not found")
-    folders = (Path.cwd() / "recipes", shipped_recipes_dir())
+    folders = ((near,) if near is not None else ()) + (Path.cwd() / "recipes", shipped_recipes_dir())
     for folder in folders:
         candidate = folder / f"{name}.yaml"
         if candidate.is_file():
@@ -455,6 +460,26 @@ def find_recipe(name: str, key: str = "recipe") -> Path:
     hint = difflib.get_close_matches(name, known, n=1)
     did = f" (did you mean '{hint[0]}'?)" if hint else ""
     raise RecipeError(f"{key}: unknown recipe '{name}'{did}; known: {', '.join(known)}")
+
+
+def _anchor_split_recipes(data: dict, folder: Path) -> None:
+    """Make each split ``recipe:`` of a recipe file in ``folder`` that :func:`find_recipe` finds beside the file,
+    not where a bare lookup would, an absolute path (splits are composed after loading, far from the file)."""
+    splits = data.get("splits")
+    for name, split in (splits.items() if isinstance(splits, dict) else ()):
+        ref = split.get("recipe") if isinstance(split, dict) else None
+        if not ref:
+            continue
+        try:
+            anchored = find_recipe(str(ref), near=folder).resolve()
+        except RecipeError:
+            continue  # reported with its key when the split is composed
+        try:
+            bare = find_recipe(str(ref)).resolve()
+        except RecipeError:
+            bare = None
+        if anchored != bare:
+            split["recipe"] = str(anchored)
 
 
 def _read_yaml_chain(path: Path, seen: tuple = ()) -> list[tuple[Path, dict]]:
@@ -467,7 +492,8 @@ def _read_yaml_chain(path: Path, seen: tuple = ()) -> list[tuple[Path, dict]]:
     if not isinstance(data, dict):
         raise RecipeError(f"recipe {path.name}: top level must be a mapping")
     parent = data.pop("extends", None)
-    chain = _read_yaml_chain(find_recipe(str(parent)), seen + (path,)) if parent else []
+    _anchor_split_recipes(data, path.parent)
+    chain = _read_yaml_chain(find_recipe(str(parent), "extends", near=path.parent), seen + (path,)) if parent else []
     return chain + [(path, data)]
 
 
