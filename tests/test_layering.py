@@ -6,11 +6,12 @@ import sys
 
 import synthgen
 import synthgen.blender_scenes
+import synthgen.trainers
 
 
 def test_no_module_outside_synthgen_blender_imports_bpy():
-    """The scene kinds (``blender_scenes/``, a checkout folder of its own) included."""
-    names = [m.name for package in (synthgen, synthgen.blender_scenes)
+    """The scene kinds (``blender_scenes/``) and the trainers (``trainers/``), checkout folders of their own, included."""
+    names = [m.name for package in (synthgen, synthgen.blender_scenes, synthgen.trainers)
              for m in pkgutil.walk_packages(package.__path__, package.__name__ + ".")
              if not m.name.startswith("synthgen.blender.") and m.name != "synthgen.blender"]
     code = ("import importlib, sys\n"
@@ -20,4 +21,5 @@ def test_no_module_outside_synthgen_blender_imports_bpy():
             "print(len(sys.modules))\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr
-    assert "synthgen.generate.render" in names and "synthgen.labels.aspects" in names and "synthgen.blender_scenes.junkshop" in names
+    assert "synthgen.generate.render" in names and "synthgen.labels.aspects" in names and "synthgen.blender_scenes.junkshop" in names \
+        and "synthgen.trainers.aspect_keypoints" in names
