@@ -12,6 +12,12 @@ of every kind, caustics, light tree), restricted to the targets' box (Cycles sam
 inside a render border, so the reference costs the box, not the frame). PSNR is computed on the annotated
 targets' opaque pixels (object-index pass, alpha ~1), after the frame's exposure, in display sRGB in [0, 1]
 (BlenderProc's side, ``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels).
+
+A reference is itself noisy, and its noise caps every PSNR measured against it (a 1024-spp junk-shop
+reference understated the default's PSNR by 1.7 dB). So it is rendered as two halves of ``--ref-samples / 2``
+spp with seeds independent of each other and of the tested frame's, averaged: the halves' difference estimates the reference's own noise (the
+variance of the average is a quarter of the halves' mean squared difference), printed as its noise floor,
+and the PSNR with that noise taken out is printed beside the raw one.
 """
 
 from __future__ import annotations
@@ -43,10 +49,18 @@ REFERENCE_TRANSPORT = ["render.max_bounces=8", "render.diffuse_bounces=8", "rend
 CACHE = Path(os.environ.get("SYNTHGEN_CACHE", Path.home() / ".cache" / "synthgen")) / "bench_quality"
 
 
-def psnr(test: np.ndarray, reference: np.ndarray, mask: np.ndarray) -> float:
-    """PSNR (dB) of two images in [0, 1] over the ``mask`` pixels. Example: ``psnr(a, b, index > 0)``."""
-    mse = float(np.mean((test[mask] - reference[mask]) ** 2))
+def psnr(test: np.ndarray, reference: np.ndarray, mask: np.ndarray, reference_noise: float = 0.0) -> float:
+    """PSNR (dB) of two images in [0, 1] over the ``mask`` pixels; ``reference_noise``: the reference's own mean
+    squared noise there, taken out of the error (floored at 1 % of it). Example: ``psnr(a, b, index > 0)``."""
+    mse = float(np.mean((test[mask] - reference[mask]) ** 2)) - reference_noise
+    mse = max(mse, 0.01 * reference_noise)
     return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+
+
+def reference_noise(half_a: np.ndarray, half_b: np.ndarray, mask: np.ndarray) -> float:
+    """Mean squared noise over ``mask`` of the average of two independent half-sample renders: a quarter of
+    their mean squared difference. Example: ``reference_noise(display(a, e), display(b, e), mask)``."""
+    return float(np.mean((half_a[mask] - half_b[mask]) ** 2)) / 4.0
 
 
 def target_pixels(rgba: np.ndarray, index: np.ndarray) -> np.ndarray:
@@ -104,27 +118,36 @@ def render_arm(recipe: str, frames: int, width: int, overrides: list[str]) -> li
 
 
 def references(recipe: str, frames: list[dict], width: int, samples: int, common: list[str]) -> list[tuple]:
-    """``(rgba, index)`` of each frame's reference over its targets' box, cached by plan and samples.
+    """``(half_a, half_b, index)`` of each frame's reference over its targets' box: two renders of ``samples / 2``
+    spp with independent seeds (their mean is the reference), cached by plan and samples.
 
     ``common``: the overrides the frames were planned with (scene kind, light count...).
 
     Example: ``references("linemod", render_arm("linemod", 2, 320, []), 320, 1024, [])``.
     """
+    half = max(1, samples // 2)
     cfg, models, planner = _planned(recipe, len(frames), width,
-                                    [*common, *REFERENCE_TRANSPORT, f"render.samples={samples}"])
+                                    [*common, *REFERENCE_TRANSPORT, f"render.samples={half}"])
     scene, out = None, []
     for frame in frames:
         spec = copy.deepcopy(frame["spec"])
         spec.region = reference_region(frame["index"], spec.width, spec.height)
-        key = hashlib.sha256(json.dumps([spec.to_dict(), samples, REFERENCE_TRANSPORT], sort_keys=True).encode())
+        key = hashlib.sha256(json.dumps([spec.to_dict(), samples, REFERENCE_TRANSPORT, "halves"],
+                                        sort_keys=True).encode())
         path = CACHE / f"{recipe}-{key.hexdigest()[:20]}.npz"
         if not path.exists():
             scene = scene or _scene(cfg, models, planner)
-            rgba, _, index = scene.render(spec)
+            seed = spec.render_seed
+            # Seeds other than the frame's: with the frame's own seed the reference's first samples are the tested
+            # render's, and their shared noise would read as quality.
+            spec.render_seed = (seed + 1) % (2**31 - 1)
+            rgba_a, _, index = scene.render(spec)
+            spec.render_seed = (seed + 2) % (2**31 - 1)
+            rgba_b, _, _ = scene.render(spec)
             CACHE.mkdir(parents=True, exist_ok=True)
-            np.savez_compressed(path, rgba=rgba, index=index)
+            np.savez_compressed(path, rgba_a=rgba_a, rgba_b=rgba_b, index=index)
         data = np.load(path)
-        out.append((data["rgba"], data["index"]))
+        out.append((data["rgba_a"], data["rgba_b"], data["index"]))
     if scene is not None:
         scene.close()
     return out
@@ -151,15 +174,22 @@ def main() -> int:
         for name, overrides in arms:
             frames = render_arm(recipe, args.frames, args.width, args.common.split() + overrides)
             refs = references(recipe, frames, args.width, args.ref_samples, args.common.split())
-            scores = []
-            for frame, (ref, ref_index) in zip(frames, refs):
+            raw, corrected, floors = [], [], []
+            for frame, (half_a, half_b, ref_index) in zip(frames, refs):
+                ref = 0.5 * (half_a + half_b)
                 mask = target_pixels(frame["rgba"], frame["index"]) & target_pixels(ref, ref_index)
-                scores.append(psnr(display(frame["rgba"], frame["exposure"]), display(ref, frame["exposure"]), mask))
+                test, a, b = (display(x, frame["exposure"]) for x in (frame["rgba"], half_a, half_b))
+                noise = reference_noise(a, b, mask)
+                reference = display(ref, frame["exposure"])
+                raw.append(psnr(test, reference, mask))
+                corrected.append(psnr(test, reference, mask, noise))
+                floors.append(10.0 * np.log10(1.0 / noise) if noise > 0 else float("inf"))
             seconds = [f["seconds"] for f in frames]
             steady = seconds[1:] or seconds
             print(f"RESULT {recipe} [{name}] {args.width}px: {np.mean(steady):.2f} s/image (first frame "
-                  f"{seconds[0]:.2f} s), PSNR {np.mean(scores):.2f} dB (per frame "
-                  f"{' '.join(f'{v:.1f}' for v in scores)}) vs {args.ref_samples} spp", flush=True)
+                  f"{seconds[0]:.2f} s), PSNR {np.mean(raw):.2f} dB (per frame {' '.join(f'{v:.1f}' for v in raw)}) "
+                  f"vs {args.ref_samples} spp, whose noise floor is {np.mean(floors):.1f} dB; without the reference's "
+                  f"noise {np.mean(corrected):.2f} dB", flush=True)
     return 0
 
 
