@@ -130,20 +130,23 @@ def references(recipe: str, frames: list[dict], width: int, samples: int, common
                                     [*common, *REFERENCE_TRANSPORT, f"render.samples={half}"])
     scene, out = None, []
     for frame in frames:
-        spec = copy.deepcopy(frame["spec"])
-        spec.region = reference_region(frame["index"], spec.width, spec.height)
-        key = hashlib.sha256(json.dumps([spec.to_dict(), samples, REFERENCE_TRANSPORT, "halves"],
+        region = reference_region(frame["index"], frame["spec"].width, frame["spec"].height)
+        halves = []
+        # Seeds other than the frame's: with the frame's own seed the reference's first samples are the tested
+        # render's, and their shared noise would read as quality. Each half starts from the planned frame:
+        # rendering settles a frame's physics in place, and a second settling would move the objects.
+        for offset in (1, 2):
+            half = copy.deepcopy(frame["spec"])
+            half.region = region
+            half.render_seed = (half.render_seed + offset) % (2**31 - 1)
+            halves.append(half)
+        key = hashlib.sha256(json.dumps([halves[0].to_dict(), samples, REFERENCE_TRANSPORT, "halves"],
                                         sort_keys=True).encode())
         path = CACHE / f"{recipe}-{key.hexdigest()[:20]}.npz"
         if not path.exists():
             scene = scene or _scene(cfg, models, planner)
-            seed = spec.render_seed
-            # Seeds other than the frame's: with the frame's own seed the reference's first samples are the tested
-            # render's, and their shared noise would read as quality.
-            spec.render_seed = (seed + 1) % (2**31 - 1)
-            rgba_a, _, index = scene.render(spec)
-            spec.render_seed = (seed + 2) % (2**31 - 1)
-            rgba_b, _, _ = scene.render(spec)
+            rgba_a, _, index = scene.render(halves[0])
+            rgba_b, _, _ = scene.render(halves[1])
             CACHE.mkdir(parents=True, exist_ok=True)
             np.savez_compressed(path, rgba_a=rgba_a, rgba_b=rgba_b, index=index)
         data = np.load(path)
