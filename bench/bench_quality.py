@@ -43,6 +43,7 @@ from synthgen.generate.render import hull_vertices, split_jobs  # noqa: E402
 from bench_scenes import camera  # noqa: E402  (LINEMOD intrinsics scaled to a width: one home, bench_scenes)
 
 REFERENCE_MARGIN_PX = 4
+FLOOR_MARGIN_DB = 3.0  # a frame whose reference noise floor is closer than this to its PSNR is not judged
 REFERENCE_TRANSPORT = ["render.max_bounces=8", "render.diffuse_bounces=8", "render.glossy_bounces=8",
                        "render.transmission_bounces=8", "render.caustics=true", "render.light_tree=true",
                        "render.denoise=false", "render.adaptive_threshold=0"]
@@ -193,6 +194,10 @@ def main() -> int:
                   f"{seconds[0]:.2f} s), PSNR {np.mean(raw):.2f} dB (per frame {' '.join(f'{v:.1f}' for v in raw)}) "
                   f"vs {args.ref_samples} spp, whose noise floor is {np.mean(floors):.1f} dB; without the reference's "
                   f"noise {np.mean(corrected):.2f} dB", flush=True)
+            for k, (floor, value) in enumerate(zip(floors, raw)):
+                if floor < value + FLOOR_MARGIN_DB:
+                    print(f"  frame {k}: the reference's noise floor ({floor:.1f} dB) is within {FLOOR_MARGIN_DB:.0f} dB "
+                          f"of its PSNR ({value:.1f} dB), so the reference cannot judge it: raise --ref-samples")
     return 0
 
 
