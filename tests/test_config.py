@@ -76,27 +76,33 @@ def test_own_recipe_file_extends_a_shipped_one_from_any_folder(tmp_path, monkeyp
         load_recipe("mine/other.yaml")
 
 
-def test_a_recipe_folder_refers_to_itself_from_any_working_folder(tmp_path, monkeypatch):
+def test_a_recipe_folder_extends_itself_from_any_working_folder(tmp_path, monkeypatch):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "base.yaml").write_text("extends: linemod\nrender: {samples: 8}\n")
     (mine / "small.yaml").write_text("extends: base\nname: small\nnum_images: 3\n")
     (mine / "by_path.yaml").write_text("extends: base.yaml\nnum_images: 4\n")
-    (mine / "shop.yaml").write_text("extends: junkshop\nlights: {count_max: 5}\n")
-    (mine / "main.yaml").write_text("extends: base\nsplits:\n  a: {num_images: 2, recipe: shop}\n"
-                                   "  b: {num_images: 2, recipe: shop.yaml}\n")
     elsewhere = tmp_path / "elsewhere"
     (elsewhere / "recipes").mkdir(parents=True)
     (elsewhere / "recipes" / "base.yaml").write_text("extends: linemod\nrender: {samples: 2}\n")  # not the sibling
     monkeypatch.chdir(elsewhere)
     small, by_path = load_recipe(str(mine / "small.yaml")), load_recipe(str(mine / "by_path.yaml"))
     assert (small.render.samples, small.num_images, by_path.render.samples, by_path.num_images) == (8, 3, 8, 4)
-    cfg = load_recipe(str(mine / "main.yaml"))
-    assert [split_recipe(cfg, n).lights.count_max for n in ("a", "b")] == [5, 5]
     assert load_recipe("base").render.samples == 2  # a bare name still finds ./recipes/ first
     (mine / "broken.yaml").write_text("extends: nothere\n")
     with pytest.raises(RecipeError, match="^extends: unknown recipe 'nothere'"):
         load_recipe(str(mine / "broken.yaml"))
+    (mine / "a.yaml").write_text("extends: ../mine/b.yaml\n")  # the same files under growing relative paths
+    (mine / "b.yaml").write_text("extends: ../mine/a.yaml\n")
+    with pytest.raises(RecipeError, match="'extends' cycle"):
+        load_recipe(str(mine / "a.yaml"))
+
+
+def test_a_shipped_recipe_extends_what_the_working_folder_shadows(tmp_path, monkeypatch):
+    (tmp_path / "recipes").mkdir()
+    (tmp_path / "recipes" / "linemod.yaml").write_text("name: linemod\nrender: {samples: 7}\n")
+    monkeypatch.chdir(tmp_path)
+    assert load_recipe("clutter").render.samples == 7
 
 
 def test_fingerprint_ignores_workers_and_out_only():

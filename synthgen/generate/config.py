@@ -439,9 +439,8 @@ def find_recipe(name: str, key: str = "recipe", near: Path | None = None) -> Pat
     """Path of recipe ``name``: a YAML path, else ``NAME.yaml`` in ``./recipes/`` or among the shipped recipes.
 
     A YAML path is the user's own recipe; its ``extends: linemod`` finds the shipped one by name. ``near`` is
-    the folder of the recipe file that names ``name`` (in its ``extends:`` or a split's ``recipe:``): a
-    relative YAML path or a name is looked for there first, so a folder of recipes that refer to each other
-    works from any working folder (and a shipped recipe's ``extends:`` finds the shipped one). An unknown
+    the folder of the recipe file whose ``extends:`` names ``name``: a relative YAML path or a name is looked
+    for there first, so a folder of recipes that extend each other works from any working folder. An unknown
     recipe raises :class:`RecipeError` naming ``key``, where the name was given.
 
     Example: ``find_recipe("linemod")``, ``find_recipe("mine/small.yaml")``, ``find_recipe("base.yaml", near=Path("mine"))``.
@@ -464,28 +463,9 @@ def find_recipe(name: str, key: str = "recipe", near: Path | None = None) -> Pat
     raise RecipeError(f"{key}: unknown recipe '{name}'{did}; known: {', '.join(known)}")
 
 
-def _anchor_split_recipes(data: dict, folder: Path) -> None:
-    """Make each split ``recipe:`` of a recipe file in ``folder`` that :func:`find_recipe` finds beside the file,
-    not where a bare lookup would, an absolute path (splits are composed after loading, far from the file)."""
-    splits = data.get("splits")
-    for name, split in (splits.items() if isinstance(splits, dict) else ()):
-        ref = split.get("recipe") if isinstance(split, dict) else None
-        if not ref:
-            continue
-        try:
-            anchored = find_recipe(str(ref), near=folder).resolve()
-        except RecipeError:
-            continue  # reported with its key when the split is composed
-        try:
-            bare = find_recipe(str(ref)).resolve()
-        except RecipeError:
-            bare = None
-        if anchored != bare:
-            split["recipe"] = str(anchored)
-
-
 def _read_yaml_chain(path: Path, seen: tuple = ()) -> list[tuple[Path, dict]]:
-    if path in seen:
+    here = path.resolve()
+    if here in seen:
         raise RecipeError(f"recipe: 'extends' cycle through {path.name}")
     try:
         data = yaml.safe_load(path.read_text()) or {}
@@ -494,8 +474,9 @@ def _read_yaml_chain(path: Path, seen: tuple = ()) -> list[tuple[Path, dict]]:
     if not isinstance(data, dict):
         raise RecipeError(f"recipe {path.name}: top level must be a mapping")
     parent = data.pop("extends", None)
-    _anchor_split_recipes(data, path.parent)
-    chain = _read_yaml_chain(find_recipe(str(parent), "extends", near=path.parent), seen + (path,)) if parent else []
+    # A shipped recipe's parent is looked up as before (./recipes/ may shadow it); a user's file looks beside itself.
+    near = None if here.parent == shipped_recipes_dir().resolve() else here.parent
+    chain = _read_yaml_chain(find_recipe(str(parent), "extends", near=near), seen + (here,)) if parent else []
     return chain + [(path, data)]
 
 
