@@ -14,10 +14,12 @@ targets' opaque pixels (object-index pass, alpha ~1), after the frame's exposure
 (BlenderProc's side, ``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels).
 
 A reference is itself noisy, and its noise caps every PSNR measured against it (a 1024-spp junk-shop
-reference understated the default's PSNR by 1.7 dB). So it is rendered as two halves of ``--ref-samples / 2``
-spp with seeds independent of each other and of the tested frame's, averaged: the halves' difference estimates the reference's own noise (the
-variance of the average is a quarter of the halves' mean squared difference), printed as its noise floor,
-and the PSNR with that noise taken out is printed beside the raw one.
+reference hid 2.4 dB of the default's PSNR). So it is rendered as two halves of ``--ref-samples / 2`` spp with
+seeds independent of each other and of the tested frame's; the reference is the mean of the two displayed halves,
+whose noise is a quarter of their mean squared difference. That noise is printed as the reference's noise floor
+and taken out of the error for the corrected PSNR. A frame whose floor is within ``FLOOR_MARGIN_DB`` of its raw
+PSNR is not judged (its corrected PSNR would be mostly the noise estimate's own error): it is left out of the
+corrected mean, with a warning to raise ``--ref-samples``.
 """
 
 from __future__ import annotations
@@ -52,10 +54,11 @@ CACHE = Path(os.environ.get("SYNTHGEN_CACHE", Path.home() / ".cache" / "synthgen
 
 def psnr(test: np.ndarray, reference: np.ndarray, mask: np.ndarray, reference_noise: float = 0.0) -> float:
     """PSNR (dB) of two images in [0, 1] over the ``mask`` pixels; ``reference_noise``: the reference's own mean
-    squared noise there, taken out of the error (floored at 1 % of it). Example: ``psnr(a, b, index > 0)``."""
+    squared noise there, taken out of the error (nan when nothing is left). Example: ``psnr(a, b, index > 0)``."""
     mse = float(np.mean((test[mask] - reference[mask]) ** 2)) - reference_noise
-    mse = max(mse, 0.01 * reference_noise)
-    return float("inf") if mse == 0 else 10.0 * np.log10(1.0 / mse)
+    if mse <= 0:
+        return float("inf") if reference_noise == 0 else float("nan")
+    return 10.0 * np.log10(1.0 / mse)
 
 
 def reference_noise(half_a: np.ndarray, half_b: np.ndarray, mask: np.ndarray) -> float:
@@ -126,9 +129,9 @@ def references(recipe: str, frames: list[dict], width: int, samples: int, common
 
     Example: ``references("linemod", render_arm("linemod", 2, 320, []), 320, 1024, [])``.
     """
-    half = max(1, samples // 2)
+    half_samples = max(1, samples // 2)
     cfg, models, planner = _planned(recipe, len(frames), width,
-                                    [*common, *REFERENCE_TRANSPORT, f"render.samples={half}"])
+                                    [*common, *REFERENCE_TRANSPORT, f"render.samples={half_samples}"])
     scene, out = None, []
     for frame in frames:
         region = reference_region(frame["index"], frame["spec"].width, frame["spec"].height)
@@ -137,10 +140,10 @@ def references(recipe: str, frames: list[dict], width: int, samples: int, common
         # render's, and their shared noise would read as quality. Each half starts from the planned frame:
         # rendering settles a frame's physics in place, and a second settling would move the objects.
         for offset in (1, 2):
-            half = copy.deepcopy(frame["spec"])
-            half.region = region
-            half.render_seed = (half.render_seed + offset) % (2**31 - 1)
-            halves.append(half)
+            half_spec = copy.deepcopy(frame["spec"])
+            half_spec.region = region
+            half_spec.render_seed = (half_spec.render_seed + offset) % (2**31 - 1)
+            halves.append(half_spec)
         key = hashlib.sha256(json.dumps([halves[0].to_dict(), samples, REFERENCE_TRANSPORT, "halves"],
                                         sort_keys=True).encode())
         path = CACHE / f"{recipe}-{key.hexdigest()[:20]}.npz"
@@ -163,6 +166,19 @@ def arm(text: str) -> tuple[str, list[str]]:
     return name.strip(), rest.split()
 
 
+def score_frame(frame: dict, half_a: np.ndarray, half_b: np.ndarray, ref_index: np.ndarray) -> tuple[float, float, float]:
+    """``(raw PSNR, corrected PSNR or nan when not judged, reference noise floor)`` of a rendered ``frame`` (from
+    :func:`render_arm`) against its reference halves. Example: ``score_frame(frames[0], *references(...)[0])``."""
+    mask = target_pixels(frame["rgba"], frame["index"]) & target_pixels(0.5 * (half_a + half_b), ref_index)
+    test, a, b = (display(x, frame["exposure"]) for x in (frame["rgba"], half_a, half_b))
+    reference = 0.5 * (a + b)
+    noise = reference_noise(a, b, mask)
+    raw = psnr(test, reference, mask)
+    floor = 10.0 * np.log10(1.0 / noise) if noise > 0 else float("inf")
+    corrected = psnr(test, reference, mask, noise) if floor >= raw + FLOOR_MARGIN_DB else float("nan")
+    return raw, corrected, floor
+
+
 def main() -> int:
     """Print s/image and object-pixel PSNR per recipe and arm. Example: ``python bench/bench_quality.py --frames 2``."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -178,26 +194,19 @@ def main() -> int:
         for name, overrides in arms:
             frames = render_arm(recipe, args.frames, args.width, args.common.split() + overrides)
             refs = references(recipe, frames, args.width, args.ref_samples, args.common.split())
-            raw, corrected, floors = [], [], []
-            for frame, (half_a, half_b, ref_index) in zip(frames, refs):
-                ref = 0.5 * (half_a + half_b)
-                mask = target_pixels(frame["rgba"], frame["index"]) & target_pixels(ref, ref_index)
-                test, a, b = (display(x, frame["exposure"]) for x in (frame["rgba"], half_a, half_b))
-                noise = reference_noise(a, b, mask)
-                reference = display(ref, frame["exposure"])
-                raw.append(psnr(test, reference, mask))
-                corrected.append(psnr(test, reference, mask, noise))
-                floors.append(10.0 * np.log10(1.0 / noise) if noise > 0 else float("inf"))
+            scores = [score_frame(frame, *ref) for frame, ref in zip(frames, refs)]
+            raw, corrected, floors = (np.array(v) for v in zip(*scores))
+            judged = np.isfinite(corrected)
             seconds = [f["seconds"] for f in frames]
             steady = seconds[1:] or seconds
             print(f"RESULT {recipe} [{name}] {args.width}px: {np.mean(steady):.2f} s/image (first frame "
                   f"{seconds[0]:.2f} s), PSNR {np.mean(raw):.2f} dB (per frame {' '.join(f'{v:.1f}' for v in raw)}) "
-                  f"vs {args.ref_samples} spp, whose noise floor is {np.mean(floors):.1f} dB; without the reference's "
-                  f"noise {np.mean(corrected):.2f} dB", flush=True)
-            for k, (floor, value) in enumerate(zip(floors, raw)):
-                if floor < value + FLOOR_MARGIN_DB:
-                    print(f"  frame {k}: the reference's noise floor ({floor:.1f} dB) is within {FLOOR_MARGIN_DB:.0f} dB "
-                          f"of its PSNR ({value:.1f} dB), so the reference cannot judge it: raise --ref-samples")
+                  f"vs {2 * max(1, args.ref_samples // 2)} spp, whose noise floor is {np.mean(floors):.1f} dB; without "
+                  f"the reference's noise {np.mean(corrected[judged]) if judged.any() else float('nan'):.2f} dB "
+                  f"({judged.sum()} of {len(judged)} frames judged)", flush=True)
+            for k in np.flatnonzero(~judged):
+                print(f"  frame {k}: the reference's noise floor ({floors[k]:.1f} dB) is within {FLOOR_MARGIN_DB:.0f} dB "
+                      f"of its PSNR ({raw[k]:.1f} dB), so the reference cannot judge it: raise --ref-samples")
     return 0
 
 
