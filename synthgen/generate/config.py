@@ -274,9 +274,9 @@ class RenderConfig:
     """Cycles settings. ``region``: render only the object's projected bbox + margin when possible.
     ``denoise_quality`` (high, balanced, fast) and ``denoise_prefilter`` (accurate, fast, none) tune
     OpenImageDenoise: balanced + fast prefilter measured 40 % faster per frame than Blender's high +
-    accurate defaults (bench/bench_render.py) with no visible difference at training resolutions. On the CPU,
-    bpy 5.0.1's OIDN gives balanced and high the same pixels (measured: mean difference 0.0), so the 40 % is
-    the prefilter's; fast differs.
+    accurate defaults (bench/bench_render.py) with no visible difference at training resolutions. On the CPU
+    with the fast prefilter, bpy 5.0.1's OIDN gives balanced and high the same pixels (measured: mean difference
+    0.0); with the accurate prefilter or none they differ.
     ``exposure`` scales the linear render; ``auto_exposure`` also brings the 97th percentile of the
     rendered pixels' luminance to 0.8 (factor clamped to [0.25, 4], written to the sidecar), as a
     camera's auto-exposure would: for 3D scenes, whose lamps make some frames blown and others dim.
@@ -296,7 +296,7 @@ class RenderConfig:
     samples: int = documented(64, "Cycles samples per pixel (at most, with adaptive sampling)")
     adaptive_threshold: float = documented(0.01, "adaptive sampling noise threshold (0 disables)")
     denoise: bool = documented(True, "denoise with OpenImageDenoise")
-    denoise_quality: str = documented("balanced", "OIDN quality: high, balanced or fast (CPU: balanced = high)")
+    denoise_quality: str = documented("balanced", "OIDN quality: high, balanced or fast (CPU, fast prefilter: balanced = high)")
     denoise_prefilter: str = documented("fast", "OIDN guide prefilter: accurate, fast or none")
     region: bool = documented(True, "render only the object's projected bbox plus a margin when possible")
     region_margin_px: int = documented(16, "margin around the bbox of a region render (px)")
