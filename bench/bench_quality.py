@@ -14,7 +14,7 @@ targets' opaque pixels (object-index pass, alpha ~1), after the frame's exposure
 (BlenderProc's side, ``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels).
 
 A reference is itself noisy, and its noise caps every PSNR measured against it (a 1024-spp junk-shop
-reference hid 2.4 dB of the default's PSNR). So it is rendered as two halves of ``--ref-samples / 2`` spp with
+reference hid 1.7 dB of the default's PSNR on the frames it could judge). So it is rendered as two halves of ``--ref-samples / 2`` spp with
 seeds independent of each other and of the tested frame's; the reference is the mean of the two displayed halves,
 whose noise is a quarter of their mean squared difference. That noise is printed as the reference's noise floor
 and taken out of the error for the corrected PSNR. A frame whose floor is within ``FLOOR_MARGIN_DB`` of its raw
