@@ -1,25 +1,27 @@
 """Image quality at a recipe's render settings: PSNR on the object pixels against a high-sample reference.
 
     python bench/bench_quality.py [--recipes linemod,clutter,junkshop] [--frames 3] [--width 640]
-        [--ref-samples 1024] [--arm "NAME: key=value ..."] ...
+        [--ref-samples N] [--arm "NAME: key=value ..."] ...
 
 For each recipe, the first ``--frames`` frames are planned as the renderer plans them. Each ``--arm``
 (default: one arm, the recipe's own settings) renders them in its own Blender scene at the recipe's settings
 plus the arm's overrides: what a dataset gets; the wall time of that render is the s/image printed (the
 first frame, with Cycles' first scene sync, is printed apart). The reference is rendered once per frame
-and cached: ``--ref-samples`` spp, no denoising, no adaptive sampling, generous light transport (8 bounces
-of every kind, caustics, light tree), restricted to the targets' box (Cycles samples a pixel the same way
-inside a render border, so the reference costs the box, not the frame). PSNR is computed on the annotated
-targets' opaque pixels (object-index pass, alpha ~1), after the frame's exposure, in display sRGB in [0, 1]
-(BlenderProc's side, ``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels).
+and cached: ``--ref-samples`` spp (default 1024, junkshop 4096: :data:`REFERENCE_SAMPLES`), no denoising, no
+adaptive sampling, generous light transport (8 bounces of every kind, caustics, light tree), restricted to
+the targets' box (Cycles samples a pixel the same way inside a render border, so the reference costs the box,
+not the frame). PSNR is computed on the annotated targets' opaque pixels (object-index pass, alpha ~1),
+after the frame's exposure, in display sRGB in [0, 1] (BlenderProc's side,
+``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels).
 
 A reference is itself noisy, and its noise caps every PSNR measured against it (a 1024-spp junk-shop
-reference hid 1.7 dB of the default's PSNR on the frames it could judge). So it is rendered as two halves of ``--ref-samples / 2`` spp with
-seeds independent of each other and of the tested frame's; the reference is the mean of the two displayed halves,
-whose noise is a quarter of their mean squared difference. That noise is printed as the reference's noise floor
-and taken out of the error for the corrected PSNR. A frame whose floor is within ``FLOOR_MARGIN_DB`` of its raw
-PSNR is not judged (its corrected PSNR would be mostly the noise estimate's own error): it is left out of the
-corrected mean, with a warning to raise ``--ref-samples``.
+reference hid 1.7 dB of the default's PSNR on the frames it could judge). So it is rendered as two halves
+of ``--ref-samples / 2`` spp with seeds independent of each other and of the tested frame's; the reference
+is the mean of the two displayed halves, whose noise is a quarter of their mean squared difference. That
+noise is printed as the reference's noise floor and taken out of the error for the corrected PSNR. A frame
+whose floor is within ``FLOOR_MARGIN_DB`` of its raw PSNR is not judged (its corrected PSNR would be mostly
+the noise estimate's own error): it is left out of the corrected mean, with a warning to raise
+``--ref-samples``.
 """
 
 from __future__ import annotations
@@ -45,6 +47,10 @@ from synthgen.generate.render import hull_vertices, split_jobs  # noqa: E402
 from bench_scenes import camera  # noqa: E402  (LINEMOD intrinsics scaled to a width: one home, bench_scenes)
 
 REFERENCE_MARGIN_PX = 4
+# The junk shop's lamps and enclosed bounces need 4x the samples for a reference that judges every frame
+# (at 1024 spp one of its first three frames had a 31.8 dB floor; at 4096 all three are judged, mean floor 44.1 dB).
+REFERENCE_SAMPLES = {"junkshop": 4096}
+DEFAULT_REFERENCE_SAMPLES = 1024
 FLOOR_MARGIN_DB = 3.0  # a frame whose reference noise floor is closer than this to its PSNR is not judged
 REFERENCE_TRANSPORT = ["render.max_bounces=8", "render.diffuse_bounces=8", "render.glossy_bounces=8",
                        "render.transmission_bounces=8", "render.caustics=true", "render.light_tree=true",
@@ -185,7 +191,7 @@ def main() -> int:
     ap.add_argument("--recipes", default="linemod,clutter,junkshop")
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--width", type=int, default=640)
-    ap.add_argument("--ref-samples", type=int, default=1024)
+    ap.add_argument("--ref-samples", type=int, default=None, help="reference spp (default: 1024; junkshop 4096)")
     ap.add_argument("--arm", action="append", default=[], help='"NAME: key=value ..." settings under test')
     ap.add_argument("--common", default="", help="overrides for every arm (e.g. a BOP-shaped scene)")
     args = ap.parse_args()
@@ -193,7 +199,8 @@ def main() -> int:
     for recipe in args.recipes.split(","):
         for name, overrides in arms:
             frames = render_arm(recipe, args.frames, args.width, args.common.split() + overrides)
-            refs = references(recipe, frames, args.width, args.ref_samples, args.common.split())
+            ref_samples = args.ref_samples or REFERENCE_SAMPLES.get(recipe, DEFAULT_REFERENCE_SAMPLES)
+            refs = references(recipe, frames, args.width, ref_samples, args.common.split())
             scores = [score_frame(frame, *ref) for frame, ref in zip(frames, refs)]
             raw, corrected, floors = (np.array(v) for v in zip(*scores))
             judged = np.isfinite(corrected)
@@ -201,7 +208,7 @@ def main() -> int:
             steady = seconds[1:] or seconds
             print(f"RESULT {recipe} [{name}] {args.width}px: {np.mean(steady):.2f} s/image (first frame "
                   f"{seconds[0]:.2f} s), PSNR {np.mean(raw):.2f} dB (per frame {' '.join(f'{v:.1f}' for v in raw)}) "
-                  f"vs {2 * max(1, args.ref_samples // 2)} spp, whose noise floor is {np.mean(floors):.1f} dB; without "
+                  f"vs {2 * max(1, ref_samples // 2)} spp, whose noise floor is {np.mean(floors):.1f} dB; without "
                   f"the reference's noise {np.mean(corrected[judged]) if judged.any() else float('nan'):.2f} dB "
                   f"({judged.sum()} of {len(judged)} frames judged)", flush=True)
             for k in np.flatnonzero(~judged):
