@@ -2,6 +2,7 @@
 
     python bench/bench_quality.py [--recipes linemod,clutter,junkshop] [--frames 3] [--width 640]
         [--ref-samples N] [--arm "NAME: key=value ..."] ...
+    python bench/bench_quality.py --peer TEST_DIR REF_A_DIR REF_B_DIR     # a peer's PNGs, scored the same way
 
 For each recipe, the first ``--frames`` frames are planned as the renderer plans them. Each ``--arm``
 (default: one arm, the recipe's own settings) renders them in its own Blender scene at the recipe's settings
@@ -22,6 +23,11 @@ noise is printed as the reference's noise floor and taken out of the error for t
 whose floor is within ``FLOOR_MARGIN_DB`` of its raw PSNR is not judged (its corrected PSNR would be mostly
 the noise estimate's own error): it is left out of the corrected mean, with a warning to raise
 ``--ref-samples``.
+
+``--peer`` scores BlenderProc's side the same way: its frames from ``../shared/peers/blenderproc/bench_quality.py
+MESH TEST N 64 1`` and two ``N 512 0`` halves. That script leaves Cycles' seed at 0, which would give both halves
+(and the tested frames) the same samples, so the halves come from a copy that sets
+``bpy.context.scene.cycles.seed`` (1 and 2) before its render call.
 """
 
 from __future__ import annotations
@@ -177,12 +183,57 @@ def score_frame(frame: dict, half_a: np.ndarray, half_b: np.ndarray, ref_index: 
     :func:`render_arm`) against its reference halves. Example: ``score_frame(frames[0], *references(...)[0])``."""
     mask = target_pixels(frame["rgba"], frame["index"]) & target_pixels(0.5 * (half_a + half_b), ref_index)
     test, a, b = (display(x, frame["exposure"]) for x in (frame["rgba"], half_a, half_b))
+    return score_display(test, a, b, mask)
+
+
+def score_display(test: np.ndarray, a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> tuple[float, float, float]:
+    """:func:`score_frame` on images already in display space: ``test`` against the mean of the reference halves
+    ``a`` and ``b`` over ``mask``. Example: ``score_display(test, a, b, alpha == 1)``."""
     reference = 0.5 * (a + b)
     noise = reference_noise(a, b, mask)
     raw = psnr(test, reference, mask)
     floor = 10.0 * np.log10(1.0 / noise) if noise > 0 else float("inf")
     corrected = psnr(test, reference, mask, noise) if floor >= raw + FLOOR_MARGIN_DB else float("nan")
     return raw, corrected, floor
+
+
+def score_peer(test_dir: Path, half_a_dir: Path, half_b_dir: Path) -> list[tuple[float, float, float]]:
+    """:func:`score_frame` for a peer's frames saved as display-sRGB RGBA PNGs (the BlenderProc side,
+    ``../shared/peers/blenderproc/bench_quality.py``): each PNG of ``test_dir`` against the same-named PNGs of the
+    two reference-half folders, over the pixels opaque in all three (its one object on transparent film).
+    Example: ``score_peer(Path("bp/test"), Path("bp/ref_a"), Path("bp/ref_b"))``."""
+    import cv2  # only the peer side reads PNGs
+
+    def read(path: Path) -> np.ndarray:
+        bgra = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if bgra is None or bgra.ndim != 3 or bgra.shape[2] != 4:
+            raise SystemExit(f"bench_quality: {path} is not an RGBA PNG")
+        return cv2.cvtColor(bgra, cv2.COLOR_BGRA2RGBA).astype(np.float64) / 255.0
+
+    scores = []
+    for path in sorted(test_dir.glob("*.png")):
+        test, a, b = (read(d / path.name) for d in (test_dir, half_a_dir, half_b_dir))
+        mask = (test[..., 3] >= 0.999) & (a[..., 3] >= 0.999) & (b[..., 3] >= 0.999)
+        scores.append(score_display(test[..., :3], a[..., :3], b[..., :3], mask))
+    if not scores:
+        raise SystemExit(f"bench_quality: no PNG in {test_dir}")
+    return scores
+
+
+def report(label: str, scores: list[tuple[float, float, float]], ref_samples: int, seconds: list[float]) -> None:
+    """Print one RESULT line (s/image when ``seconds`` are known, raw and corrected PSNR, the reference's floor) and
+    a warning per frame the reference cannot judge. Example: ``report("linemod [recipe] 640px", scores, 1024, [])``."""
+    raw, corrected, floors = (np.array(v) for v in zip(*scores))
+    judged = np.isfinite(corrected)
+    steady = seconds[1:] or seconds
+    timing = f"{np.mean(steady):.2f} s/image (first frame {seconds[0]:.2f} s), " if seconds else ""
+    print(f"RESULT {label}: {timing}PSNR {np.mean(raw):.2f} dB (per frame {' '.join(f'{v:.1f}' for v in raw)}) "
+          f"vs {ref_samples} spp, whose noise floor is {np.mean(floors):.1f} dB; without "
+          f"the reference's noise {np.mean(corrected[judged]) if judged.any() else float('nan'):.2f} dB "
+          f"({judged.sum()} of {len(judged)} frames judged)", flush=True)
+    for k in np.flatnonzero(~judged):
+        print(f"  frame {k}: the reference's noise floor ({floors[k]:.1f} dB) is within {FLOOR_MARGIN_DB:.0f} dB "
+              f"of its PSNR ({raw[k]:.1f} dB), so the reference cannot judge it: raise --ref-samples")
 
 
 def main() -> int:
@@ -194,7 +245,12 @@ def main() -> int:
     ap.add_argument("--ref-samples", type=int, default=None, help="reference spp (default: 1024; junkshop 4096)")
     ap.add_argument("--arm", action="append", default=[], help='"NAME: key=value ..." settings under test')
     ap.add_argument("--common", default="", help="overrides for every arm (e.g. a BOP-shaped scene)")
+    ap.add_argument("--peer", nargs=3, type=Path, metavar=("TEST", "REF_A", "REF_B"),
+                    help="score a peer's PNG folders instead: its frames and its two reference halves (own seeds)")
     args = ap.parse_args()
+    if args.peer:
+        report(f"peer {args.peer[0]}", score_peer(*args.peer), args.ref_samples or DEFAULT_REFERENCE_SAMPLES, [])
+        return 0
     arms = [arm(a) for a in args.arm] or [("recipe", [])]
     for recipe in args.recipes.split(","):
         for name, overrides in arms:
@@ -202,18 +258,8 @@ def main() -> int:
             ref_samples = args.ref_samples or REFERENCE_SAMPLES.get(recipe, DEFAULT_REFERENCE_SAMPLES)
             refs = references(recipe, frames, args.width, ref_samples, args.common.split())
             scores = [score_frame(frame, *ref) for frame, ref in zip(frames, refs)]
-            raw, corrected, floors = (np.array(v) for v in zip(*scores))
-            judged = np.isfinite(corrected)
-            seconds = [f["seconds"] for f in frames]
-            steady = seconds[1:] or seconds
-            print(f"RESULT {recipe} [{name}] {args.width}px: {np.mean(steady):.2f} s/image (first frame "
-                  f"{seconds[0]:.2f} s), PSNR {np.mean(raw):.2f} dB (per frame {' '.join(f'{v:.1f}' for v in raw)}) "
-                  f"vs {2 * max(1, ref_samples // 2)} spp, whose noise floor is {np.mean(floors):.1f} dB; without "
-                  f"the reference's noise {np.mean(corrected[judged]) if judged.any() else float('nan'):.2f} dB "
-                  f"({judged.sum()} of {len(judged)} frames judged)", flush=True)
-            for k in np.flatnonzero(~judged):
-                print(f"  frame {k}: the reference's noise floor ({floors[k]:.1f} dB) is within {FLOOR_MARGIN_DB:.0f} dB "
-                      f"of its PSNR ({raw[k]:.1f} dB), so the reference cannot judge it: raise --ref-samples")
+            report(f"{recipe} [{name}] {args.width}px", scores, 2 * max(1, ref_samples // 2),
+                   [f["seconds"] for f in frames])
     return 0
 
 
