@@ -84,7 +84,12 @@ def target_pixels(rgba: np.ndarray, index: np.ndarray) -> np.ndarray:
 
     Example: ``mask = target_pixels(rgba, index)``.
     """
-    return (np.rint(index) > 0) & (rgba[..., 3] >= 0.999)
+    return (np.rint(index) > 0) & opaque(rgba)
+
+
+def opaque(rgba: np.ndarray) -> np.ndarray:
+    """Pixels with alpha ~1 (edge pixels blend with the transparent film). Example: ``opaque(rgba).sum()``."""
+    return rgba[..., 3] >= 0.999
 
 
 def display(rgba: np.ndarray, exposure: float) -> np.ndarray:
@@ -133,6 +138,11 @@ def render_arm(recipe: str, frames: int, width: int, overrides: list[str]) -> li
     return out
 
 
+def half_samples(samples: int) -> int:
+    """spp of each of a ``samples``-spp reference's two halves (so ``2 * half_samples(n)`` is what is rendered)."""
+    return max(1, samples // 2)
+
+
 def references(recipe: str, frames: list[dict], width: int, samples: int, common: list[str]) -> list[tuple]:
     """``(half_a, half_b, index)`` of each frame's reference over its targets' box: two renders of ``samples / 2``
     spp with independent seeds (their mean is the reference), cached by plan and samples.
@@ -141,9 +151,8 @@ def references(recipe: str, frames: list[dict], width: int, samples: int, common
 
     Example: ``references("linemod", render_arm("linemod", 2, 320, []), 320, 1024, [])``.
     """
-    half_samples = max(1, samples // 2)
     cfg, models, planner = _planned(recipe, len(frames), width,
-                                    [*common, *REFERENCE_TRANSPORT, f"render.samples={half_samples}"])
+                                    [*common, *REFERENCE_TRANSPORT, f"render.samples={half_samples(samples)}"])
     scene, out = None, []
     for frame in frames:
         region = reference_region(frame["index"], frame["spec"].width, frame["spec"].height)
@@ -213,7 +222,7 @@ def score_peer(test_dir: Path, half_a_dir: Path, half_b_dir: Path) -> list[tuple
     scores = []
     for path in sorted(test_dir.glob("*.png")):
         test, a, b = (read(d / path.name) for d in (test_dir, half_a_dir, half_b_dir))
-        mask = (test[..., 3] >= 0.999) & (a[..., 3] >= 0.999) & (b[..., 3] >= 0.999)
+        mask = opaque(test) & opaque(a) & opaque(b)
         scores.append(score_display(test[..., :3], a[..., :3], b[..., :3], mask))
     if not scores:
         raise SystemExit(f"bench_quality: no PNG in {test_dir}")
@@ -258,7 +267,7 @@ def main() -> int:
             ref_samples = args.ref_samples or REFERENCE_SAMPLES.get(recipe, DEFAULT_REFERENCE_SAMPLES)
             refs = references(recipe, frames, args.width, ref_samples, args.common.split())
             scores = [score_frame(frame, *ref) for frame, ref in zip(frames, refs)]
-            report(f"{recipe} [{name}] {args.width}px", scores, 2 * max(1, ref_samples // 2),
+            report(f"{recipe} [{name}] {args.width}px", scores, 2 * half_samples(ref_samples),
                    [f["seconds"] for f in frames])
     return 0
 
