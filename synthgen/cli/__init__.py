@@ -8,6 +8,7 @@
     synthgen aspects --mesh ape.ply [--out DIR] ...
     synthgen export-wds DIR OUT [--split NAME] [--per-shard N]
     synthgen export-coco DIR OUT.json [--split NAME]
+    synthgen export-targets DIR [--split NAME] [--min-visib-fract F] [--out PATH]
     synthgen inspect DIR [--out DIR] [--images N]
 
 Each flag-taking command's parsing lives in its module here (``synthgen.cli.validate`` ...); ``render`` and
@@ -34,6 +35,7 @@ commands:
   aspects  --mesh PATH [...]             viewpoint aspects and keypoints of a mesh
   export-wds DIR OUT [--per-shard N]     BOP imagewise webdataset shards (+ our labels)
   export-coco DIR OUT.json [--split S]   COCO instance annotations (boxes, mask RLE) for 2D detectors
+  export-targets DIR [--split S]         BOP test targets of a split (objects per image) for BOP evaluation
   inspect  DIR [--out DIR] [--images N]  contact sheet, distribution plots and summary
 """
 
@@ -161,6 +163,13 @@ def cmd_export_coco(args: list[str]) -> int:
     return export_coco.main(args)
 
 
+def cmd_export_targets(args: list[str]) -> int:
+    """``synthgen export-targets DIR``: delegated to :func:`synthgen.cli.export_targets.main`."""
+    from synthgen.cli import export_targets
+
+    return export_targets.main(args)
+
+
 def cmd_inspect(args: list[str]) -> int:
     """``synthgen inspect DIR``: delegated to :func:`synthgen.cli.inspect.main`."""
     from synthgen.cli import inspect
@@ -169,7 +178,8 @@ def cmd_inspect(args: list[str]) -> int:
 
 
 COMMANDS = {"render": cmd_render, "recipes": cmd_recipes, "validate": cmd_validate, "aspects": cmd_aspects,
-            "export-wds": cmd_export_wds, "export-coco": cmd_export_coco, "inspect": cmd_inspect}
+            "export-wds": cmd_export_wds, "export-coco": cmd_export_coco, "export-targets": cmd_export_targets,
+            "inspect": cmd_inspect}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,6 +12,15 @@ class ArgError(SynthgenError):
     """A command-line argument is wrong; the message is one line."""
 
 
+def usage_error(command: str, message) -> int:
+    """Print the one-line ``synthgen: error: COMMAND: MESSAGE`` on stderr; returns 2, the exit code of bad input.
+
+    Example: ``except SynthgenError as exc: return usage_error("export-targets", exc)``.
+    """
+    print(f"synthgen: error: {command}: {message}", file=sys.stderr)
+    return 2
+
+
 class OneLineParser(argparse.ArgumentParser):
     """An ``ArgumentParser`` that raises :class:`ArgError` instead of printing usage and exiting.
 
@@ -42,5 +51,4 @@ class OneLineParser(argparse.ArgumentParser):
         except SystemExit as exc:  # --help
             return int(exc.code or 0)
         except ArgError as exc:
-            print(f"synthgen: error: {command}: {exc}", file=sys.stderr)
-            return 2
+            return usage_error(command, exc)

@@ -58,8 +58,14 @@ __all__ = [
     "scene_gt_path",
     "scene_gt_info_path",
     "camera_path",
+    "MODELS_DIR",
+    "MODELS_EVAL_DIR",
+    "models_dir",
+    "models_eval_dir",
     "models_info_path",
     "model_path",
+    "TARGETS_FILE",
+    "targets_path",
 ]
 
 UINT16_MAX = 65535
@@ -455,12 +461,42 @@ def camera_path(root) -> Path:
     return Path(root) / "camera.json"
 
 
+MODELS_DIR = "models"  # the meshes the images were rendered from (mm)
+MODELS_EVAL_DIR = "models_eval"  # the meshes bop_toolkit's evaluation reads (same layout as models/)
+TARGETS_FILE = "test_targets_bop19.json"  # bop_toolkit's targets_filename, at the dataset root
+
+
+def models_dir(root) -> Path:
+    """``root/models``: ``obj_{obj_id:06d}.ply`` and ``models_info.json``.
+
+    Example: ``write_bop_models(models, models_dir("out/lm"))``.
+    """
+    return Path(root) / MODELS_DIR
+
+
+def models_eval_dir(root) -> Path:
+    """``root/models_eval``: the models bop_toolkit evaluates with (its ``get_model_params(..., "eval")``),
+    laid out as ``models/``.
+
+    Example: ``models_eval_dir("out/lm") / "models_info.json"``.
+    """
+    return Path(root) / MODELS_EVAL_DIR
+
+
 def models_info_path(root) -> Path:
     """``root/models/models_info.json``.
 
     Example: ``info = load_json(models_info_path("out/lm"), keys_to_int=True)``.
     """
-    return Path(root) / "models" / "models_info.json"
+    return models_dir(root) / "models_info.json"
+
+
+def targets_path(root) -> Path:
+    """``root/test_targets_bop19.json``: the BOP test targets, ``[{"im_id", "inst_count", "obj_id", "scene_id"}]``.
+
+    Example: ``load_targets(targets_path("out/lm"))``.
+    """
+    return Path(root) / TARGETS_FILE
 
 
 IMAGE_NAME_RE = re.compile(r"^(\d{6})\.(jpg|png)$")  # an rgb/ or depth/ file: im_id, extension
@@ -481,4 +517,4 @@ def model_path(root, obj_id: int) -> Path:
 
     Example: ``model_path("out/lm", 1)  # out/lm/models/obj_000001.ply``.
     """
-    return Path(root) / "models" / f"{model_stem(obj_id)}.ply"
+    return models_dir(root) / f"{model_stem(obj_id)}.ply"

@@ -77,15 +77,20 @@ def load_json_object(path) -> dict:
     Example: ``load_json_object(camera_path("out/lm"))["width"]``.
     """
     path = Path(path)
-    if not path.is_file():
-        raise BopFileMissing(path, "missing")
-    try:
-        data = bop_io.load_json(path)
-    except (OSError, ValueError) as exc:
-        raise BopFileError(path, "json", str(exc)) from exc
+    data = _load_json_file(path)
     if not isinstance(data, dict):
         raise BopFileError(path, "type", type(data).__name__)
     return data
+
+
+def _load_json_file(path: Path):
+    """The JSON value of ``path``; :class:`BopFileMissing` without the file, :class:`BopFileError` when not JSON."""
+    if not path.is_file():
+        raise BopFileMissing(path, "missing")
+    try:
+        return bop_io.load_json(path)
+    except (OSError, ValueError) as exc:
+        raise BopFileError(path, "json", str(exc)) from exc
 
 
 def _by_im_id(path: Path, data: dict) -> dict[int, object]:
@@ -281,14 +286,26 @@ def read_split(root, split: str = "train_pbr", scene_ids=None, require_gt: bool 
 
 
 def load_targets(path) -> dict[tuple[int, int, int], int]:
-    """``{(scene_id, im_id, obj_id): inst_count}`` of a BOP targets file (``test_targets_bop19.json``).
+    """``{(scene_id, im_id, obj_id): inst_count}`` of a BOP targets file (``test_targets_bop19.json``, a list of
+    ``{"im_id", "inst_count", "obj_id", "scene_id"}``); ``path`` the file or a dataset folder (its
+    :func:`synthgen.dataset.bop_io.targets_path`).
 
-    Entries of the same image and object add up; ``inst_count`` defaults to 1.
+    Entries of the same image and object add up; ``inst_count`` defaults to 1. Raises :class:`BopFileMissing`
+    for a missing file and :class:`BopFileError` (one line) for one that is not such a list.
 
     Example: ``load_targets("/data/lm/test_targets_bop19.json")[(2, 0, 2)]  # 1``.
     """
+    path = Path(path)
+    path = bop_io.targets_path(path) if path.is_dir() else path
+    data = _load_json_file(path)
+    if not isinstance(data, list):
+        raise BopFileError(path, "content", f"expected a JSON list of targets, got {type(data).__name__}")
     out: dict[tuple[int, int, int], int] = {}
-    for e in bop_io.load_json(path):
-        key = (int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"]))
-        out[key] = out.get(key, 0) + int(e.get("inst_count", 1))
+    for i, e in enumerate(data):
+        try:
+            key = (int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"]))
+            out[key] = out.get(key, 0) + int(e.get("inst_count", 1))
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise BopFileError(path, "content", f"entry {i} is not an object with integer scene_id, im_id, "
+                                                "obj_id and inst_count") from None
     return out

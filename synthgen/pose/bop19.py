@@ -35,6 +35,7 @@ import numpy as np
 
 from synthgen.dataset import bop_io
 from synthgen.dataset.bop_reader import Frame, GtInstance, load_targets, read_shard
+from synthgen.dataset.targets import VISIB_GT_MIN, visible_instances  # noqa: F401  (VISIB_GT_MIN re-exported)
 from synthgen.pose.metrics import mspd, mssd, read_bop_results_csv, symmetry_transformations
 from synthgen.raster import rasterize
 
@@ -57,7 +58,6 @@ VSD_THRESHOLDS = tuple(np.round(np.arange(0.05, 0.51, 0.05), 2))  # correctness 
 VSD_DELTA_MM = 15.0  # visibility tolerance (bop_toolkit vsd_deltas, 15 mm for every dataset but ITODD)
 MSSD_THRESHOLDS = tuple(np.round(np.arange(0.05, 0.51, 0.05), 2))  # fractions of the diameter
 MSPD_THRESHOLDS_PX = tuple(float(v) for v in np.arange(5, 51, 5))  # px at 640 px image width
-VISIB_GT_MIN = 0.1  # a GT instance is a target from this visible fraction on
 
 
 def depth_to_distance(depth: np.ndarray, K) -> np.ndarray:
@@ -136,7 +136,7 @@ def average_recall(groups: list[tuple[np.ndarray, np.ndarray]], thresholds, n_ta
 
 def _targets(frame: Frame, instances: list[GtInstance], obj_id: int, wanted: dict | None) -> list[GtInstance]:
     """The frame's target instances of ``obj_id``: visible enough, and as many as the targets file lists."""
-    visib = [g for g in instances if g.obj_id == obj_id and g.visib_fract() >= VISIB_GT_MIN]
+    visib = [g for g in visible_instances(instances, VISIB_GT_MIN) if g.obj_id == obj_id]
     if wanted is None:
         return visib
     return visib[: wanted.get((frame.scene_id, frame.im_id, obj_id), 0)]
