@@ -689,10 +689,13 @@ def _check_scene_values(cfg: DictConfig) -> None:
     require(0 < sc.support_min_normal_z <= 1, "scene.support_min_normal_z", "must lie in (0, 1]")
     kind.validate(cfg)
     require(cfg.objects.diameter_mm >= 0, "objects.diameter_mm", "must be >= 0 (0 keeps the models' size)")
+    if cfg.splits:  # imported here: bop_io loads OpenCV, which render --help and recipes do without
+        from synthgen.dataset.bop_io import MODELS_DIR, MODELS_EVAL_DIR
     for name, split in cfg.splits.items():
         key = f"splits.{name}"
-        require(re.fullmatch(r"[a-z][a-z0-9_]*", name) is not None and name != "models", key,
-                 "split names are lowercase letters, digits and _ (like train_pbr)")
+        require(re.fullmatch(r"[a-z][a-z0-9_]*", name) is not None and name not in (MODELS_DIR, MODELS_EVAL_DIR),
+                 key, f"split names are lowercase letters, digits and _ (like train_pbr), not {MODELS_DIR} or "
+                      f"{MODELS_EVAL_DIR}")
         require(split.num_images >= 1, f"{key}.num_images", "must be >= 1")
         w = list(split.quadrant_weights)
         require(not w or (len(w) == 4 and min(w) >= 0 and sum(w) > 0), f"{key}.quadrant_weights",

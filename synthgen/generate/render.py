@@ -21,7 +21,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from synthgen.dataset import shards
+from synthgen.dataset import bop_io, shards
 from synthgen.blender_scenes import scene_kind
 from synthgen.generate.config import split_recipe
 from synthgen.errors import SynthgenError
@@ -158,9 +158,10 @@ def write_dataset(cfg, root: Path, models: list, jobs: list[SplitJob], start: fl
     Example: ``with shards.output_lock(root): write_dataset(cfg, root, models, split_jobs(cfg, models, hulls), 0.0)``.
     """
     shards.prepare_output(root, cfg)
-    models_dir = root / "models"
-    if not (models_dir / "models_info.json").is_file():
-        write_bop_models(models, models_dir)
+    models_dir = bop_io.models_dir(root)
+    for folder in (models_dir, bop_io.models_eval_dir(root)):  # BOP evaluation reads models_eval/: the same meshes
+        if not (folder / "models_info.json").is_file():
+            write_bop_models(models, folder)
     shards.write_camera_json(root, cfg)
     if cfg.labels.enabled:
         prepare_labels(models, cfg.labels, dataset_labels_dir(root), processes=os.cpu_count() or 1)
