@@ -64,8 +64,9 @@ ABLATIONS = {
                    "metrics": ["add_s_0.10", "proj_5px", "median_re_deg", "median_te_mm"],
                    "note": "Scored on the held-out shards of both roots (200 uniform-background images of object 3 and "
                            "30 junk-shop images). 11 epochs of 40 steps at 64 px (440 steps; batch 16 in chapter 1, "
-                           "32 after) is early training: the 22-epoch, 96 px run of README.md reaches 17.6 deg with "
-                           "detected crops."},
+                           "32 after) is early training.",
+                   "learning_note": " The {epochs}-epoch, 96 px run of [the learning benchmark](README.md) reaches "
+                                    "{median_re_deg:.1f}° with detected crops."},
 }
 CHANCE_RE_DEG = 90.0  # median rotation errors above this are chance level on this pose range
 DIRECTION = {  # what the thesis reports: (metric, the arm expected best, comparison), the first that differs decides
@@ -152,8 +153,19 @@ def plot_regularizer(table: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def section(name: str, table: dict, seeds: list[int]) -> list[str]:
-    """The markdown of one ablation: settings, mean ± std table, verdict."""
+def note(spec: dict, learning: dict) -> str:
+    """An ablation's note, plus its ``learning_note`` with the learning benchmark's curriculum numbers
+    (``{epochs}``, ``{median_re_deg}``, read from ``docs/learning/results.json`` so the pages agree) when
+    that benchmark has a curriculum result."""
+    run = learning.get("curriculum")
+    if "learning_note" not in spec or not run:
+        return spec["note"]
+    return spec["note"] + spec["learning_note"].format(epochs=len(run["log"]),
+                                                       median_re_deg=run["held_out"]["median_re_deg"])
+
+
+def section(name: str, table: dict, seeds: list[int], learning: dict) -> list[str]:
+    """The markdown of one ablation: settings, mean ± std table, verdict (``learning``: bench_learning's results)."""
     spec = ABLATIONS[name]
     head = "| " + spec["key"] + " | " + " | ".join(spec["metrics"]) + " | training min |"
     lines = [f"## {name}: `{spec['method']}` with `{spec['key']}=" + "|".join(spec["arms"]) + "`", "",
@@ -163,7 +175,7 @@ def section(name: str, table: dict, seeds: list[int]) -> list[str]:
         cells = [f"{m:.3f} ± {s:.3f}" if abs(m) < 10 else f"{m:.1f} ± {s:.1f}"
                  for m, s in (mean_std(rows, k) for k in spec["metrics"])]
         lines.append(f"| {arm} | " + " | ".join(cells) + f" | {np.mean([bl.train_minutes(r['log']) for r in rows]):.1f} |")
-    lines += ["", spec["note"], "", "Verdict: " + verdict(name, table) + ".", ""]
+    lines += ["", note(spec, learning), "", "Verdict: " + verdict(name, table) + ".", ""]
     if name == "regularizer":
         lines += ["![regularizer](ablation_regularizer.png)", ""]
     return lines
@@ -171,6 +183,8 @@ def section(name: str, table: dict, seeds: list[int]) -> list[str]:
 
 def write_doc(results: dict, docs: Path, seeds: list[int]) -> None:
     """``docs/ablations.md`` from every ablation in ``results``."""
+    learning_path = docs / "results.json"
+    learning = json.loads(learning_path.read_text()) if learning_path.is_file() else {}
     lines = ["# Thesis ablations at CPU scale", "",
              "Written by `python bench/bench_ablations.py` (do not edit by hand): mean ± std over seeds, the same "
              "budget for every arm, scored on the held-out shard of `bench_learning`'s dataset (object 3, 1000 "
@@ -178,7 +192,7 @@ def write_doc(results: dict, docs: Path, seeds: list[int]) -> None:
              "schedules, so a verdict is about early training on small data.", ""]
     for name in ABLATIONS:
         if name in results:
-            lines += section(name, results[name], seeds)
+            lines += section(name, results[name], seeds, learning)
     (docs / "ablations.md").write_text("\n".join(lines) + "\n")
 
 

@@ -15,7 +15,7 @@
    head finds the crop; curriculum's is direct_pose's, ``DETECTOR``) the final network on the held-out shard **and** on training shard 0, and a few
    intermediate checkpoints on the held-out shard for the learning curve. Every number also gets the
    BOP19 score (:func:`synthgen.pose.bop19.evaluate_bop19`: AR over VSD, MSSD, MSPD).
-5. Writes ``DOCS/README.md`` (table, commands, machine), ``DOCS/METHOD.png`` (training loss and
+5. Writes ``DOCS/README.md`` (table, commands, the machine in words), ``DOCS/METHOD.png`` (training loss and
    held-out metrics against epochs) and ``DOCS/results.json``.
 
 ``--methods`` runs a subset (curriculum's detector is direct_pose's final checkpoint, so that one
@@ -82,7 +82,7 @@ PRESETS = {
     "curriculum": ["workers=1", "image_size=96", "model.width_mult=0.35", "chapters.ch1.epochs=8",
                    "chapters.ch2.epochs=8", "chapters.ch3.epochs=6", "hard.mine_groups=0", DETECTOR_SIZE],
 }
-TARGETS = {  # issue 10's held-out targets, as (metric, comparison, value)
+TARGETS = {  # the held-out targets each preset is meant to reach, as (metric, comparison, value)
     "direct_pose": [("median_re_deg", "<=", 20.0), ("median_te_mm", "<=", 30.0)],
     "aspect_keypoints": [("add_s_0.10", ">=", 0.30)],
     "curriculum": [("median_re_deg", "<=", 15.0), ("proj_5px", ">=", 0.50)],
@@ -265,12 +265,24 @@ def plot(result: dict, baseline: dict, path: Path) -> None:
 
 
 def target_met(method: str, row: dict) -> str:
-    """``yes``/``no`` per issue-10 target of ``method`` on a held-out row."""
+    """``met``/``missed`` per held-out target of ``method`` (``TARGETS``) on a held-out row."""
     verdicts = []
     for key, op, value in TARGETS[method]:
         ok = row[key] <= value if op == "<=" else row[key] >= value
-        verdicts.append(f"{key} {op} {value:g}: {'yes' if ok else 'no'}")
+        verdicts.append(f"{key} {op} {value:g}: {'met' if ok else 'missed'}")
     return "; ".join(verdicts)
+
+
+def machine() -> str:
+    """The machine the benchmark runs on, in words (saved in ``results.json`` beside the numbers)."""
+    return (f"a {os.cpu_count()}-core {platform.machine()} machine, CPU only (torch CPU), "
+            f"Python {platform.python_version()}")
+
+
+def shown_args(args: list[str], seed: int) -> list[str]:
+    """``args`` as the page shows them: the detector checkpoint as a path under the ``--runs`` folder."""
+    return [f"detector=RUNS/{DETECTOR}-seed{seed}/checkpoints/last.pt" if a.startswith("detector=") else a
+            for a in args]
 
 
 def _cell(v, key: str = "") -> str:
@@ -301,16 +313,16 @@ def table(results: dict) -> str:
 
 
 def write_readme(results: dict, docs: Path, data: Path) -> None:
-    """``docs/README.md`` from the results gathered so far."""
+    """``docs/README.md`` from the results gathered so far (and ``docs/NOTES.md``, appended)."""
     lines = [
         "# Learning benchmark: held-out numbers of the three trainers on synthgen data",
         "",
-        "Written by `python bench/bench_learning.py` (do not edit by hand). Dataset: `synthgen render "
+        "Written by `python bench/bench_learning.py` from `results.json` (do not edit by hand; the notes at the end are "
+        "`NOTES.md`). Dataset: `synthgen render "
         + " ".join(DATASET) + "` (1200 images in 6 shards; shard 5, 200 images, held out; the trainers see shards 0-4)."
-        " Networks start from random weights (no ImageNet weights can be downloaded here).",
+        " Networks start from random weights (no pretrained backbone).",
         "",
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, torch CPU; "
-        f"python {platform.python_version()}.",
+        f"Measured on {results.get('machine') or machine()}.",
         "",
         "Crops: `detected` = found without ground truth (the method's segmentation head on the whole image; "
         f"curriculum uses the {DETECTOR} network's segmentation head as its detector). BOP19 AR = mean of AR_VSD, AR_MSSD, AR_MSPD over "
@@ -326,12 +338,15 @@ def write_readme(results: dict, docs: Path, data: Path) -> None:
             continue
         lines += [f"## {method}", "",
                   f"![{method}]({method}.png)", "",
-                  f"- Command: `python -m synthgen.trainers.{method} data=DATA seed={r['seed']} "
-                  + " ".join(COMMON + r["preset"]) + "`",
+                  "Command (`DATA`: the dataset above; `RUNS`: the `--runs` folder):", "",
+                  "```bash",
+                  f"python -m synthgen.trainers.{method} data=DATA seed={r['seed']} "
+                  + " ".join(shown_args(COMMON + r["preset"], r["seed"])),
+                  "```", "",
                   f"- Training time: {train_minutes(r['log']):.1f} min (sum of the logged epochs; {len(r['log'])} "
                   f"epochs); evaluation of the final network on 200 "
                   f"held-out images: {r['held_out']['eval_seconds']:.0f} s.",
-                  f"- Issue 10 targets on held-out images: {target_met(method, r['held_out'])}.", ""]
+                  f"- Targets on held-out images: {target_met(method, r['held_out'])}.", ""]
         if r.get("aspect_accuracy") or r["held_out"].get("aspect_accuracy") is not None:
             lines.insert(-1, f"- Aspect accuracy (held-out): {r['held_out']['aspect_accuracy']:.3f}.")
     notes = docs / "NOTES.md"
@@ -365,7 +380,7 @@ def main() -> int:
     render(args.data, args.runs / "render.log")
     global THREADS
     THREADS = args.threads
-    results = {"constant": constant_baseline(args.data, args.runs / "constant")}
+    results = {"constant": constant_baseline(args.data, args.runs / "constant"), "machine": machine()}
     print(f"constant prediction (held-out): {results['constant']}", flush=True)
     save(results, args.docs, args.data)
     for method in methods:
