@@ -1,4 +1,4 @@
-"""README.md and docs/ agree with the code (no Blender, a few seconds).
+"""README.md and docs/ agree with the code (no Blender: nothing is rendered or trained).
 
 * Every command in a shell code block is checked: ``synthgen render ...`` resolves with ``--help``
   appended (its recipe, keys and values are validated, nothing is rendered); the other ``synthgen``
@@ -363,3 +363,8 @@ def test_readme_holds_the_ci_test_command_verbatim():
     assert test_command in (ROOT / "README.md").read_text().splitlines()
     main_job = "python3.11 -m venv .venv && .venv/bin/pip install -c constraints.txt -e . && .venv/bin/synthgen render recipe=linemod"
     assert main_job in (ROOT / "README.md").read_text().splitlines()
+
+
+def test_readme_fits_on_a_page():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 170, f"README.md has {len(lines)} lines; move detail to a page under docs/"
