@@ -69,14 +69,17 @@ def _render_killed_then_resumed(out: Path, recipe_args: list[str]) -> None:
     assert result.returncode == 0, result.stderr
 
 
-@pytest.mark.parametrize("scene", ["clutter", "junkshop", "blend"])
-def test_scene_frames_are_identical_across_workers_and_resume(tmp_path, scene):
-    args = [*SMALL_3D, "num_images=6", "frames_per_shard=2"]
+def _scene_args(tmp_path: Path, scene: str) -> list[str]:
+    """Recipe overrides of a small render of ``scene`` (``blend``: the junk shop recipe in a written room .blend)."""
     if scene == "blend":
         blend = write_room_blend(tmp_path / "room.blend")
-        args = ["recipe=junkshop", f"scene.blend={blend}", "views.r_min=500", "views.r_max=900", *args]
-    else:
-        args = [f"recipe={scene}", *args]
+        return ["recipe=junkshop", f"scene.blend={blend}", "views.r_min=500", "views.r_max=900", *SMALL_3D]
+    return [f"recipe={scene}", *SMALL_3D]
+
+
+@pytest.mark.parametrize("scene", ["clutter", "junkshop", "blend"])
+def test_scene_frames_are_identical_across_workers_and_resume(tmp_path, scene):
+    args = [*_scene_args(tmp_path, scene), "num_images=6", "frames_per_shard=2"]
     one = tmp_path / "one"
     result = run_cli("render", f"out={one}", *args, "workers=1")
     assert result.returncode == 0, result.stderr
@@ -84,6 +87,22 @@ def test_scene_frames_are_identical_across_workers_and_resume(tmp_path, scene):
     _render_killed_then_resumed(resumed, args)
     assert dataset_digest(resumed) == dataset_digest(one)
     assert check_geometry(one).failures(MIN_PIXELS) == []
+
+
+# The junk shop shows a different one of its 3 layouts in consecutive frames, so every frame after a worker's
+# first follows a frame of another layout: what a renderer keeping state between frames gets wrong.
+@pytest.mark.parametrize("scene, seed", [("junkshop", 1), ("junkshop", 9), ("blend", 1), ("blend", 9)])
+def test_same_command_twice_and_other_worker_counts_give_the_same_bytes(tmp_path, scene, seed):
+    args = [*_scene_args(tmp_path, scene), "num_images=4", "frames_per_shard=2", f"seed={seed}"]
+    digests = []
+    for name in ("first", "again"):
+        result = run_cli("render", f"out={tmp_path / name}", *args, "workers=1")
+        assert result.returncode == 0, result.stderr
+        digests.append(dataset_digest(tmp_path / name))
+    assert digests[1] == digests[0]
+    resumed = tmp_path / "resumed"  # two workers, killed with -9 and resumed
+    _render_killed_then_resumed(resumed, args)
+    assert dataset_digest(resumed) == digests[0]
 
 
 def test_one_cad_model_gives_several_instances_with_their_own_ground_truth(tmp_path):

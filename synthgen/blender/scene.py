@@ -49,6 +49,23 @@ def _pose_matrix(R, t_mm) -> Matrix:
     return Matrix(M.tolist())
 
 
+def keeps_synced_scene(light_tree: bool, background_2d: bool) -> bool:
+    """Whether Cycles keeps its synced scene between a worker's frames (``render.use_persistent_data``).
+
+    Only where that leaves every frame a pure function of its own plan: targets over a 2D background with
+    the light tree on. Cycles 5.0 keeps the scene by deleting the objects a frame hides and appending those
+    it shows again, so its object order, and the lights and light tree built over it, follow the frames
+    rendered before; in a 3D scene, where many objects change between frames (the junk shop shows another
+    layout each frame), that moved which lamp a light-tree sample picks: noise-like differences over the
+    whole frame between a fresh worker, a worker that rendered other frames first, and even two runs of the
+    same command. Without the light tree, a kept scene also keeps the previous frame's light distribution.
+    A 3D frame is a full-frame render, so syncing it afresh costs little of its time.
+
+    Example: ``keeps_synced_scene(cfg.render.light_tree, scene_kind(cfg.scene.kind).background_2d)``.
+    """
+    return light_tree and background_2d
+
+
 def enable_gpu() -> str:
     """Switch Cycles to the first GPU backend that has a device; returns the backend name.
 
@@ -140,10 +157,7 @@ class BlenderScene:
             c.denoising_input_passes = "RGB_ALBEDO_NORMAL" if r.denoise_guides else "RGB"
         sc.render.threads_mode = "FIXED"
         sc.render.threads = max(1, threads)
-        # Persistent data keeps the synced scene between frames; without the light tree, Cycles 5.0 then keeps
-        # a stale light distribution and a frame depends on what the worker rendered before it (measured:
-        # whole-frame differences vs a fresh worker), so that combination re-syncs every frame.
-        sc.render.use_persistent_data = r.light_tree
+        sc.render.use_persistent_data = keeps_synced_scene(r.light_tree, scene_kind(self.cfg.scene.kind).background_2d)
         sc.render.film_transparent = True
         sc.render.resolution_x = self.cfg.camera.width
         sc.render.resolution_y = self.cfg.camera.height

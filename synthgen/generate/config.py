@@ -285,8 +285,9 @@ class RenderConfig:
     ``transmission_bounces`` / ``transparent_bounces`` cap each kind (BlenderProc: diffuse 3, glossy 0,
     max 3); ``caustics`` keeps reflective/refractive caustics; ``filter_glossy`` blurs glossy paths after a
     diffuse bounce (Cycles' default 1, less noise); ``light_tree`` is Cycles' many-light sampling (helps rooms full of lamps,
-    costs a little with a handful of lights; off also turns persistent data off, as Cycles 5.0 would
-    otherwise carry a light distribution over from the previous frame); ``adaptive_min_samples`` (0: Cycles' automatic choice) before
+    costs a little with a handful of lights); a worker keeps Cycles' synced scene between frames (persistent
+    data) only for targets over a 2D background with the light tree on, where each frame stays a function of
+    its own plan; 3D scenes are synced afresh every frame; ``adaptive_min_samples`` (0: Cycles' automatic choice) before
     adaptive sampling may stop a pixel; ``denoise_guides`` feeds OIDN the albedo and normal passes; ``path_guiding``: Cycles' learnt path
     guiding (CPU only), fewer samples for the same noise where indirect light dominates (interiors); ``clamp_indirect``: the
     largest value an indirect sample may add (Cycles' default 10; lower removes fireflies at a small bias)."""
