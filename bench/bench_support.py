@@ -13,7 +13,8 @@ Views of one arrangement share its settled poses, so an arrangement is settled o
 Configurations: ``default`` (the recipe as shipped), ``one_model`` (only model ``--obj-id``: every target an
 instance of one CAD model, as in a bin or table of one part), ``one_model_views`` (the same with four views per
 arrangement). Printed per configuration: targets off the support / all targets, the arrangements that needed
-re-drops and the physics seconds per arrangement (wall time, on a shared machine: noisy).
+re-drops and the physics seconds per arrangement (wall time, on a shared machine: noisy). ``scene.max_drops=1``
+as an override measures the planned drops alone (no re-drops).
 """
 
 from __future__ import annotations
@@ -95,8 +96,7 @@ def measure(frames: int, overrides: list[str]) -> dict:
         flags = off_support(spec, models_by_id)
         off += n_views * sum(flags)
         total += n_views * len(flags)
-        support = getattr(spec, "support", None)  # the support rule, where this version of synthgen has one
-        redropped += int(support is not None and support.drops > 1)
+        redropped += int(spec.support.drops > 1)
     scene.close()
     return {"off": off, "total": total, "arrangements": len(seconds), "redropped": redropped,
             "seconds": float(np.mean(seconds))}

@@ -5,6 +5,8 @@ Example: see :mod:`synthgen.blender_scenes` (the registry, and how to add a kind
 
 from __future__ import annotations
 
+from typing import Callable
+
 from synthgen.generate.config import require
 from synthgen.generate.planning import ScenePlanner
 
@@ -38,6 +40,12 @@ class SceneKind:
         """The recipe values :meth:`environment` depends on: splits with equal keys share one environment
         (default: the whole ``scene`` section). Example: ``scene_kind("junkshop").environment_key(cfg)  # (0, 3, 0.95)``."""
         return tuple(cfg.scene.values())
+
+    def settle(self, spec, drop: Callable, models_by_id: dict) -> None:
+        """Settle a physics frame (``spec.physics``) in place; ``drop(spec)`` runs the rigid-body simulation once
+        and stores the rest poses in ``spec``. Default: one drop (tabletop re-drops until its targets stay on
+        the table). Example: ``scene_kind("tabletop").settle(spec, blender_scene.drop_once, models_by_id)``."""
+        drop(spec)
 
     def environment(self, cfg, models_by_id: dict):
         """The planning view of the kind's static scene, built once per run in the parent (None: no static

@@ -26,7 +26,7 @@ from synthgen.generate.color import srgb_to_linear
 from synthgen.errors import SynthgenError
 from synthgen.geometry import blender_camera_intrinsics, look_at_rotation, opencv_to_blender_camera
 from synthgen.generate.lights import LightSpec
-from synthgen.generate.sampling import FrameSpec, MaterialJitter
+from synthgen.generate.sampling import FrameSpec, MaterialJitter, record_dict
 from synthgen.generate.textures import find_texture_sets
 from synthgen.blender.pbr import HdriWorld
 from synthgen.blender.physics import settle
@@ -96,9 +96,10 @@ class BlenderScene:
         self.root.parent = self.stretch
         self._build_camera()
         self.world_bg = None
-        self._settled = None  # (start of the last simulation, its rest poses, its props)
+        self._settled = None  # (start of the last simulation, its rest poses, its props, its support)
         if self.builder.needs_world(self.scene):
             self._build_world()
+        self.models_by_id = {m.obj_id: m for m in models}
         self.objects = {m.obj_id: self._add_model(m) for m in models}
         self.instances = {obj_id: [obj] for obj_id, obj in self.objects.items()}  # grown per frame on demand
         self.lights = [self.add_light(i) for i in range(max_lights or cfg.lights.count_max)]
@@ -353,10 +354,17 @@ class BlenderScene:
         bsdf.inputs["Specular IOR Level"].default_value = material.specular
 
     def simulate(self, spec: FrameSpec) -> None:
-        """Drop the frame's targets and distractors onto its static props (rigid bodies) and store where
-        they come to rest in ``spec`` (targets' ``R_m2w``/``t_m2w``, props' ``R``/``t``).
+        """Settle the frame's targets and distractors on its static props as its scene kind settles them
+        (tabletop: re-dropped until the targets stay on the table, ``spec.support``) and store where they come
+        to rest in ``spec`` (targets' ``R_m2w``/``t_m2w``, props' ``R``/``t``).
 
         Example: ``scene.simulate(spec); scene.render(spec)``.
+        """
+        scene_kind(self.cfg.scene.kind).settle(spec, self.drop_once, self.models_by_id)
+
+    def drop_once(self, spec: FrameSpec) -> None:
+        """Drop the frame's targets and distractors onto its static props (rigid bodies) once and store where
+        they come to rest in ``spec``. Example: ``scene.drop_once(spec)``.
         """
         self._set_stretch(np.eye(4), 1.0)  # simulate in the world frame, no camera anisotropy
         props = [replace(p) for p in spec.props]  # rest poses go into copies: the spec's list is replaced
@@ -380,13 +388,14 @@ class BlenderScene:
     def _settle_once(self, spec: FrameSpec) -> None:
         """:meth:`simulate`, or the rest poses of the last simulation when it started from the same bodies (the
         next view of an arrangement): settling is a pure function of the start, so reuse changes no pixel."""
-        start = json.dumps([[p.to_dict() for p in spec.objects], [p.to_dict() for p in spec.props]], sort_keys=True)
+        start = json.dumps([[p.to_dict() for p in spec.objects], [p.to_dict() for p in spec.props],
+                            record_dict(spec.support)], sort_keys=True)
         if self._settled is None or self._settled[0] != start:
             self.simulate(spec)
-            self._settled = (start, [(p.R_m2w, p.t_m2w) for p in spec.objects], spec.props)
+            self._settled = (start, [(p.R_m2w, p.t_m2w) for p in spec.objects], spec.props, spec.support)
         for placement, (R, t) in zip(spec.objects, self._settled[1]):
             placement.R_m2w, placement.t_m2w = R, t
-        spec.props = self._settled[2]
+        spec.props, spec.support = self._settled[2], self._settled[3]
 
     def _set_region(self, spec: FrameSpec) -> None:
         r = self.scene.render

@@ -22,8 +22,8 @@ from typing import TypedDict
 from synthgen.dataset import bop_io
 from synthgen.dataset.shards import sidecar_path
 
-__all__ = ["KeypointLabels", "InstanceLabels", "PoseGroup", "FrameLabels", "NO_ASPECT", "read_sidecar",
-           "instances_by_gt_id", "instance_aspect", "keypoint_sets", "pose_group"]
+__all__ = ["KeypointLabels", "InstanceLabels", "PoseGroup", "SupportLabels", "FrameLabels", "NO_ASPECT",
+           "read_sidecar", "instances_by_gt_id", "instance_aspect", "keypoint_sets", "pose_group", "support"]
 
 NO_ASPECT = -1  # what instance_aspect gives an instance without an aspect label
 
@@ -54,8 +54,29 @@ class PoseGroup(TypedDict, total=False):
     translation_mm: list
 
 
+class SupportLabels(TypedDict):
+    """The support a physics frame's targets had to stay on, and what settling them took (tabletop).
+
+    Rule: a target is on the support when the centre of its posed bounding box is above ``z_mm`` and inside
+    ``top``. Bodies are dropped at most ``drop_radius_mm`` from the top's centre and at least ``margin_mm`` plus
+    their own radius inside its edge. While a drop leaves a target off the support, the same bodies are
+    re-dropped from fresh start poses drawn from ``seed`` (the arrangement's own random stream), at most
+    ``max_drops`` drops in all, and the first drop with the fewest targets off is kept.
+    """
+
+    top: list  # [x_min, y_min, x_max, y_max] of the table top, mm, world frame
+    z_mm: float  # height of the top
+    margin_mm: float  # least distance of a dropped body (plus its radius) from the top's edge
+    drop_radius_mm: float  # largest distance of a dropped body from the top's centre (scene.drop_radius_mm)
+    max_drops: int  # the planned drop and its re-drops, in all (scene.max_drops)
+    seed: int  # of the re-drops' start poses
+    drops: int  # drops settled: 1 when the planned drop kept every target on the support
+    off_support: int  # targets that left the support in the drop kept: 0 unless every drop lost one
+
+
 class FrameLabels(TypedDict, total=False):
-    """One image's sidecar entry; ``pose_group``, ``props``, ``textures``, ``world`` and ``instances`` are optional."""
+    """One image's sidecar entry; ``pose_group``, ``props``, ``textures``, ``world``, ``support`` and ``instances``
+    are optional."""
 
     view: dict  # camera view sampled for the frame (distance, elevation, azimuth, inplane, ...)
     background_rgb: list
@@ -67,6 +88,7 @@ class FrameLabels(TypedDict, total=False):
     props: list  # shape, obj_id, scale, R, t, role of every prop that is not the scene itself
     textures: dict  # {"props": [texture per prop], "layout": ...} with materials.textures_dir
     world: dict  # the HDRI, its rotation and strength with lights.hdri_dir
+    support: SupportLabels  # physics scenes (tabletop): the support rule and what settling took
     instances: list  # InstanceLabels, with labels.enabled
     exposure: float
 
@@ -123,6 +145,15 @@ def keypoint_sets(instance: InstanceLabels | None) -> dict[str, KeypointLabels]:
     if not isinstance(sets, dict):
         return {}
     return {name: kps for name, kps in sets.items() if isinstance(kps, dict)}
+
+
+def support(entry: FrameLabels | None) -> SupportLabels | None:
+    """The support rule of one entry and what settling its physics took, or None (no physics, or no entry).
+
+    Example: ``support(read_sidecar(shard).get(0))["drops"]  # 1: the planned drop kept every target on the table``.
+    """
+    rule = entry.get("support") if isinstance(entry, dict) else None
+    return rule if isinstance(rule, dict) and _is_int(rule.get("drops")) else None
 
 
 def pose_group(entry: FrameLabels | None) -> PoseGroup | None:

@@ -139,6 +139,8 @@ def annotate(spec: FrameSpec, rgba: np.ndarray, depth_m: np.ndarray, index_pass:
         labels["textures"] = {"props": [p.texture for p in spec.props], "layout": spec.layout_textures}
     if spec.world is not None:  # lights.hdri_dir: which HDRI, rotated how far, how strong
         labels["world"] = record_dict(spec.world)
+    if spec.support is not None:  # physics: the support the targets had to stay on, and the drops it took
+        labels["support"] = record_dict(spec.support)
     if instances:
         labels["instances"] = instances
     return FrameAnnotations(rgb, depth_mm, masks, masks_visib, camera, gts, infos, labels,

@@ -172,7 +172,11 @@ class SceneConfig:
     ``junkshop``: the procedural shop interior (``synthgen.blender_scenes.junkshop``), targets on support surfaces
     found by ray casting, cameras with a free line of sight. ``blend`` (or ``blend=PATH``, which implies
     it): the same on the user's own .blend file. ``targets_min``..``targets_max`` annotated objects per
-    image (distinct models), ``physics_frames`` simulation steps at 24 fps. ``layouts``: how many
+    image (distinct models), ``physics_frames`` simulation steps at 24 fps. ``drop_radius_mm``: tabletop
+    bodies drop within this radius of the table's centre and at least a margin plus their own radius inside
+    its edge; ``max_drops``: an arrangement whose targets do not all come to rest on the table top is
+    re-dropped from fresh start poses (drawn from its own random stream), up to this many drops in all (the
+    sidecar's ``support`` says how many it took). ``layouts``: how many
     procedural interiors (seeds ``layout_seed``, ``layout_seed + 1``...) the frames cycle through, one per
     pose group in turn, so a network does not learn one room. ``resting_pose``: how targets
     stand on a support in junkshop/blend scenes: ``upright`` (the model's z up, random yaw) or ``stable``
@@ -195,6 +199,7 @@ class SceneConfig:
     views_per_scene: int = documented(1, "camera views of each arrangement (frames_per_shard must equal it)")
     drop_radius_mm: float = documented(200.0, "tabletop: objects drop within this radius of the table centre (mm)")
     physics_frames: int = documented(90, "tabletop: rigid-body simulation steps at 24 fps")
+    max_drops: int = documented(8, "tabletop: drops of an arrangement tried until every target rests on the table top")
     support_min_normal_z: float = documented(0.95, "a surface holds targets when its normal's z is at least this")
     resting_pose: str = documented("upright", "upright (z up, random yaw) or stable (a stable pose by its probability)")
 
@@ -686,6 +691,7 @@ def _check_scene_values(cfg: DictConfig) -> None:
                  f"must equal scene.views_per_scene={sc.views_per_scene} (one BOP scene folder per arrangement)")
     require(sc.layouts >= 1, "scene.layouts", "must be >= 1")
     require(sc.physics_frames >= 1, "scene.physics_frames", "must be >= 1")
+    require(sc.max_drops >= 1, "scene.max_drops", "must be >= 1 (1: no re-drops)")
     require(0 < sc.support_min_normal_z <= 1, "scene.support_min_normal_z", "must lie in (0, 1]")
     kind.validate(cfg)
     require(cfg.objects.diameter_mm >= 0, "objects.diameter_mm", "must be >= 0 (0 keeps the models' size)")

@@ -40,6 +40,7 @@ SCENE_STREAM = 6
 QUADRANT_STREAM = 7
 TEXTURE_STREAM = 8  # texture sets and HDRI world: its own stream, so recipes without them keep their frames
 VIEW_STREAM = 9
+DROP_STREAM = 10  # seed of a physics arrangement's re-drops (its targets left the support)
 NEAR_MM = 10.0  # Blender's clip_start (camera.clip_start = 0.01 m)
 CHECK_SCALE = 4  # visibility checks of 3D scenes run at 1/CHECK_SCALE resolution
 

@@ -126,7 +126,8 @@ class ViewInfo:
 
 def record_dict(record) -> dict:
     """A nested record of a :class:`FrameSpec` (:class:`ViewInfo`, :class:`PoseGroupInfo`, :class:`WorldLight`,
-    :class:`MaterialJitter`) as a JSON-ready dict of its fields that are set (not None); ``{}`` for None (unset).
+    :class:`SupportRule`, :class:`MaterialJitter`) as a JSON-ready dict of its fields that are set (not None);
+    ``{}`` for None (unset).
 
     Example: ``record_dict(spec.world)  # {} without lights.hdri_dir``.
     """
@@ -228,6 +229,23 @@ class PoseGroupInfo:
 
 
 @dataclass
+class SupportRule:
+    """Where a physics frame's targets must come to rest, and what settling them took: the frame's sidecar
+    ``support`` (:class:`synthgen.dataset.sidecar.SupportLabels` gives the rule and what each field means).
+    The planner sets the rule; the worker that settles the frame records ``drops`` and ``off_support``.
+    """
+
+    top: list
+    z_mm: float
+    margin_mm: float
+    drop_radius_mm: float
+    max_drops: int
+    seed: int
+    drops: int = 0
+    off_support: int = 0
+
+
+@dataclass
 class WorldLight:
     """The frame's HDRI world light (``lights.hdri_dir``): the map (relative to the folder), its z rotation, strength."""
 
@@ -265,13 +283,15 @@ class FrameSpec:
     layout: int = 0
     layout_textures: list[str] = field(default_factory=list)  # texture set per prop of the layout ("" none)
     world: WorldLight | None = None
+    support: SupportRule | None = None  # physics frames: the support the targets must stay on
 
     def to_dict(self) -> dict:
-        """JSON-ready dict; an unset ``view_info``, ``pose_group``, ``world`` or ``material`` is ``{}``, and
-        ``view_info`` holds only what was recorded. Example: ``json.dumps(spec.to_dict())``."""
+        """JSON-ready dict; an unset ``view_info``, ``pose_group``, ``world``, ``support`` or ``material`` is ``{}``,
+        and ``view_info`` holds only what was recorded. Example: ``json.dumps(spec.to_dict())``."""
         data = asdict(self)
         data.update(objects=[o.to_dict() for o in self.objects], view_info=record_dict(self.view_info),
-                    pose_group=record_dict(self.pose_group), world=record_dict(self.world))
+                    pose_group=record_dict(self.pose_group), world=record_dict(self.world),
+                    support=record_dict(self.support))
         return data
 
     @classmethod
@@ -281,7 +301,8 @@ class FrameSpec:
         data["objects"] = [ObjectPlacement.from_dict(o) for o in data.get("objects", [])]
         data["lights"] = [LightSpec(**l) for l in data.get("lights", [])]
         data["props"] = [Prop.from_dict(p) for p in data.get("props", [])]
-        for key, record in (("view_info", ViewInfo), ("pose_group", PoseGroupInfo), ("world", WorldLight)):
+        for key, record in (("view_info", ViewInfo), ("pose_group", PoseGroupInfo), ("world", WorldLight),
+                            ("support", SupportRule)):
             data[key] = from_record_dict(record, data.get(key))
         return cls(**data)
 
