@@ -1,6 +1,6 @@
-"""How many targets leave the support they were dropped on: tabletop physics settled without rendering.
+"""How many targets leave the support they rest on: tabletop drops settled without rendering, junk-shop placements.
 
-    python bench/bench_support.py [--frames 24] [--configs default,one_model,one_model_views] [--obj-id 1]
+    python bench/bench_support.py [--frames 24] [--configs default,one_model,one_model_views,junkshop] [--obj-id 1]
         [key=value ...]
 
 For each configuration the first ``--frames`` images of ``recipe=clutter`` are planned as the renderer plans
@@ -15,6 +15,11 @@ instance of one CAD model, as in a bin or table of one part), ``one_model_views`
 arrangement). Printed per configuration: targets off the support / all targets, the arrangements that needed
 re-drops and the physics seconds per arrangement (wall time, on a shared machine: noisy). ``scene.max_drops=1``
 as an override measures the planned drops alone (no re-drops).
+
+``junkshop`` and ``junkshop_stable`` (``scene.resting_pose=stable``) measure the junk shop's resting targets,
+which are placed on ray-cast supports without physics: a target counts as off its support when a ray cast down
+from its bounding-box centre, from just above its lowest point, does not meet the interior within 1 mm of
+that point (the overrides given apply to these too).
 """
 
 from __future__ import annotations
@@ -34,6 +39,9 @@ from synthgen.generate.render import hull_vertices, split_jobs  # noqa: E402
 
 SMALL = ["camera.width=160", "camera.height=120", "camera.fx=143.1", "camera.fy=143.4", "camera.cx=81.2",
          "camera.cy=60.3", "render.samples=4", "render.denoise=false", "progress=false", "labels.enabled=false"]
+
+
+JUNKSHOP = {"junkshop": [], "junkshop_stable": ["scene.resting_pose=stable"]}
 
 
 def configurations(obj_id: int) -> dict[str, list[str]]:
@@ -69,6 +77,37 @@ def off_support(spec, models_by_id: dict) -> list[bool]:
         c = np.asarray(placement.R_m2w, float) @ (0.5 * (V.min(0) + V.max(0))) + np.asarray(placement.t_m2w, float)
         out.append(bool(c[2] < z_top or np.any(c[:2] < lo) or np.any(c[:2] > hi)))
     return out
+
+
+def support_gap(mesh, vertices: np.ndarray) -> float:
+    """Distance (mm) from a posed body's lowest point down to the interior ``mesh`` under its bounding-box centre
+    (inf: nothing below). Example: ``support_gap(trimesh.Trimesh(env.vertices, env.faces), V)``."""
+    c = 0.5 * (vertices.min(0) + vertices.max(0))
+    origin = np.array([[c[0], c[1], vertices[:, 2].min() + 5.0]])
+    hits, _, _ = mesh.ray.intersects_location(origin, np.array([[0.0, 0.0, -1.0]]), multiple_hits=True)
+    return float((origin[0, 2] - hits[:, 2]).min() - 5.0) if len(hits) else float("inf")
+
+
+def measure_junkshop(frames: int, overrides: list[str]) -> dict:
+    """Plan the first ``frames`` junkshop images; counts of targets without a support under their centre.
+
+    Example: ``measure_junkshop(8, ["scene.resting_pose=stable"])["off"]``.
+    """
+    import trimesh
+
+    cfg = load_recipe("junkshop", [f"num_images={frames}", *SMALL, *overrides])
+    models = rescale_to_diameter(load_models(cfg.objects.source, obj_ids=cfg.objects.obj_ids), cfg.objects.diameter_mm)
+    models_by_id = {m.obj_id: m for m in models}
+    planner = split_jobs(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models})[0].planner
+    meshes = [trimesh.Trimesh(env.vertices, env.faces, process=False) for env in planner.envs]
+    off = total = 0
+    for index in range(frames):
+        spec = planner.plan(index)
+        for p in spec.objects:
+            V = np.asarray(models_by_id[p.obj_id].vertices) @ np.asarray(p.R_m2w).T + p.t_m2w
+            off += abs(support_gap(meshes[spec.layout], V)) > 1.0
+            total += 1
+    return {"off": off, "total": total}
 
 
 def measure(frames: int, overrides: list[str]) -> dict:
@@ -107,16 +146,21 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=24, help="images per configuration (default 24)")
     ap.add_argument("--configs", default="default,one_model,one_model_views",
-                    help="comma-separated: default, one_model, one_model_views")
+                    help="comma-separated: default, one_model, one_model_views, junkshop, junkshop_stable")
     ap.add_argument("--obj-id", type=int, default=1, help="the model of the one-model configurations (default 1)")
     ap.add_argument("overrides", nargs="*", help="recipe overrides key=value for every configuration")
     args = ap.parse_args()
     configs = configurations(args.obj_id)
     for name in args.configs.split(","):
-        r = measure(args.frames, [*configs[name], *args.overrides])
-        print(f"{name:16s} off support {r['off']:3d} / {r['total']:3d} targets ({100.0 * r['off'] / r['total']:4.1f} %), "
-              f"{r['redropped']} / {r['arrangements']} arrangements re-dropped, "
-              f"physics {r['seconds']:.2f} s/arrangement", flush=True)
+        if name in JUNKSHOP:
+            r = measure_junkshop(args.frames, [*JUNKSHOP[name], *args.overrides])
+            how = "placed on supports (no physics)"
+        else:
+            r = measure(args.frames, [*configs[name], *args.overrides])
+            how = (f"{r['redropped']} / {r['arrangements']} arrangements re-dropped, "
+                   f"physics {r['seconds']:.2f} s/arrangement")
+        share = 100.0 * r["off"] / r["total"]
+        print(f"{name:16s} off support {r['off']:3d} / {r['total']:3d} targets ({share:4.1f} %), {how}", flush=True)
     return 0
 
 

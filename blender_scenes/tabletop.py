@@ -45,7 +45,8 @@ class TabletopPlanner(ScenePlanner):
         ids = self._target_ids(rng, index, n)
         distractors = sample_distractors(rng, cfg.distractors, self.models, ids, [0, 0, 0], 0.0)
         support = support_rule(cfg, arrangement)
-        radii = [float(self.models[i].diameter) / 2 for i in ids] + [bounding_radius(p, self.models) for p in distractors]
+        radii = [float(self.models[i].diameter) / 2 for i in ids] + \
+            [bounding_radius(p, self.models) for p in distractors]
         placements, props = [None] * len(ids), []
         for k, R, t in drop_poses(rng, radii, support):
             if k < len(ids):

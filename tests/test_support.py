@@ -121,6 +121,35 @@ def test_when_every_drop_loses_a_target_the_first_fewest_is_kept(models):
     assert spec.objects == seen[counts.index(min(counts))].objects
 
 
+def test_junkshop_targets_rest_on_a_support_under_their_centre(models):
+    """Junk-shop targets stand on ray-cast supports (no physics): under each target's bounding-box centre, the
+    interior's surface is at the target's lowest point, for upright and stable resting poses."""
+    import trimesh
+
+    from synthgen.blender_scenes import JUNKSHOP, frame_planner
+    from synthgen.generate.render import hull_vertices
+
+    by_id = {m.obj_id: m for m in models}
+    hulls = {m.obj_id: hull_vertices(m.vertices) for m in models}
+    cfg = load_recipe("junkshop", ["scene.layouts=1", "scene.targets_max=4", "views.r_min=350", "views.r_max=600"])
+    envs = JUNKSHOP.environment(cfg, by_id)
+    mesh = trimesh.Trimesh(envs[0].vertices, envs[0].faces, process=False)
+    count = 0
+    for pose in ("upright", "stable"):
+        planner = frame_planner(load_recipe("junkshop", ["scene.layouts=1", "scene.targets_max=4", "views.r_min=350",
+                                                         "views.r_max=600", f"scene.resting_pose={pose}"]),
+                                models, hulls, envs)
+        for index in range(6):
+            for p in planner.plan(index).objects:
+                V = by_id[p.obj_id].vertices @ np.asarray(p.R_m2w).T + p.t_m2w
+                c, bottom = 0.5 * (V.min(0) + V.max(0)), V[:, 2].min()
+                hits, _, _ = mesh.ray.intersects_location([[c[0], c[1], bottom + 5.0]], [[0.0, 0.0, -1.0]],
+                                                          multiple_hits=True)
+                assert len(hits) and abs(bottom - hits[:, 2].max()) < 1.0, (pose, index, p.obj_id)
+                count += 1
+    assert count >= 12
+
+
 def test_max_drops_below_one_is_one_line_naming_the_key():
     with pytest.raises(RecipeError, match=r"scene\.max_drops") as err:
         load_recipe("clutter", ["scene.max_drops=0"])
