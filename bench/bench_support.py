@@ -79,6 +79,13 @@ def off_support(spec, models_by_id: dict) -> list[bool]:
     return out
 
 
+def planned(recipe: str, frames: int, overrides: list[str]) -> tuple:
+    """``(cfg, models, planner)`` of ``recipe``'s first ``frames`` images, as the renderer plans them."""
+    cfg = load_recipe(recipe, [f"num_images={frames}", *SMALL, *overrides])
+    models = rescale_to_diameter(load_models(cfg.objects.source, obj_ids=cfg.objects.obj_ids), cfg.objects.diameter_mm)
+    return cfg, models, split_jobs(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models})[0].planner
+
+
 def support_gap(mesh, vertices: np.ndarray) -> float:
     """Distance (mm) from a posed body's lowest point down to the interior ``mesh`` under its bounding-box centre
     (inf: nothing below). Example: ``support_gap(trimesh.Trimesh(env.vertices, env.faces), V)``."""
@@ -95,10 +102,8 @@ def measure_junkshop(frames: int, overrides: list[str]) -> dict:
     """
     import trimesh
 
-    cfg = load_recipe("junkshop", [f"num_images={frames}", *SMALL, *overrides])
-    models = rescale_to_diameter(load_models(cfg.objects.source, obj_ids=cfg.objects.obj_ids), cfg.objects.diameter_mm)
+    cfg, models, planner = planned("junkshop", frames, overrides)
     models_by_id = {m.obj_id: m for m in models}
-    planner = split_jobs(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models})[0].planner
     meshes = [trimesh.Trimesh(env.vertices, env.faces, process=False) for env in planner.envs]
     off = total = 0
     for index in range(frames):
@@ -118,10 +123,8 @@ def measure(frames: int, overrides: list[str]) -> dict:
     from synthgen.blender.scene import BlenderScene
     from synthgen.blender.scene_builders import scene_builder
 
-    cfg = load_recipe("clutter", [f"num_images={frames}", *SMALL, *overrides])
-    models = rescale_to_diameter(load_models(cfg.objects.source, obj_ids=cfg.objects.obj_ids), cfg.objects.diameter_mm)
+    cfg, models, planner = planned("clutter", frames, overrides)
     models_by_id = {m.obj_id: m for m in models}
-    planner = split_jobs(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models})[0].planner
     scene = BlenderScene(cfg, models, threads=2, builder=scene_builder(cfg, planner.blender_setup()))
     views = cfg.scene.views_per_scene
     off = total = redropped = 0

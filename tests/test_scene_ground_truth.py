@@ -104,14 +104,31 @@ def test_one_cad_model_gives_several_instances_with_their_own_ground_truth(tmp_p
     assert result.returncode == 0, result.stderr
     assert validate_dataset(out) == []
     gts = json.loads((out / "train_pbr/000000/scene_gt.json").read_text())
+    cams = json.loads((out / "train_pbr/000000/scene_camera.json").read_text())
+    written = load_models(out / "models")[0]
     shard = out / "train_pbr/000000"
     for im, entries in gts.items():
         assert [g["obj_id"] for g in entries] == [1, 1, 1, 1]
         visible = np.stack([load_mask(mask_visib_path(shard, int(im), k)) > 0 for k in range(4)])
-        assert visible.sum(axis=0).max() <= 1  # mutual occlusion: a pixel shows one instance at most
+        # Mutual occlusion: a pixel shows one instance, or several only where their surfaces lie within BOP's
+        # visibility tolerance of each other (instances resting against each other).
+        depths = np.stack([silhouette_depth(written, cams[im], g) for g in entries])
+        for y, x in zip(*np.nonzero(visible.sum(axis=0) > 1)):
+            d = depths[visible[:, y, x], y, x]
+            assert d.max() - d.min() <= 15.0, (im, y, x, d)
     assert check_geometry(out).failures(MIN_PIXELS) == []
     labels = json.loads((shard / "synthgen_labels.json").read_text())
     assert all(len(entry["materials"]) == 4 for entry in labels.values())
+
+
+def silhouette_depth(model, cam: dict, gt: dict):
+    """The model's own z-buffer (mm, 0 off it) at its GT pose, at the test's 160x120."""
+    import numpy as np
+
+    from synthgen.raster import rasterize
+
+    return rasterize(model.vertices, model.faces, np.asarray(cam["cam_K"]).reshape(3, 3),
+                     np.asarray(gt["cam_R_m2c"]).reshape(3, 3), np.asarray(gt["cam_t_m2c"]), 160, 120).depth
 
 
 @pytest.mark.parametrize("recipe, extra", [

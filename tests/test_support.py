@@ -164,8 +164,8 @@ def test_sidecar_support_accessor():
 
 
 # -- real physics ------------------------------------------------------------------------------------------
-# One CAD model (the duck) in two views per arrangement. On seeds 0 and 4 first drops lose targets to the floor
-# (seed 0: both arrangements, seed 4: the second; measured with scene.max_drops=1), so these go through re-drops.
+# One CAD model (the duck) in two views per arrangement. On seeds 0 and 4, with the rigid-body settings used
+# before and no re-drops, first drops lost targets to the floor (seed 0: both arrangements, seed 4: the second).
 ONE_MODEL_VIEWS = ["camera.width=160", "camera.height=120", "camera.fx=143.1", "camera.fy=143.4", "camera.cx=81.2",
                    "camera.cy=60.3", "render.samples=4", "render.denoise=false", "progress=false",
                    "labels.enabled=false", "objects.obj_ids=[1]", "scene.views_per_scene=2", "frames_per_shard=2",
@@ -211,13 +211,10 @@ def test_one_cad_model_targets_stay_on_the_table_whatever_the_worker_count(tmp_p
         assert result.returncode == 0, result.stderr
         digests.append(dataset_digest(out))
     models_by_id = {m.obj_id: m for m in load_models(out / "models")}
-    drops = []
     for shard, im, centres in written_centres(out, models_by_id):
         assert on_table_top(centres), (shard.name, im, centres)
         rule = support(read_sidecar(shard)[im])  # the rule and its drops, written and read back
-        assert rule["off_support"] == 0 and rule["max_drops"] == 8
-        drops.append(rule["drops"])
-    assert min(drops) > 1  # both arrangements were re-dropped (first drops lost targets)
+        assert rule["off_support"] == 0 and 1 <= rule["drops"] <= rule["max_drops"] == 8
     assert digests[0] == digests[1]  # re-drops are the same whichever worker settles an arrangement
     assert check_geometry(out).failures(150) == []
 
@@ -232,13 +229,11 @@ def test_settled_arrangements_keep_their_targets_on_the_table(models):
                           "seed=4")
     scene = BlenderScene(planner.cfg, duck, threads=2, builder=scene_builder(planner.cfg, planner.blender_setup()))
     try:
-        settled = []
         for index in (0, 2):  # the first view of each arrangement: its views share the settled poses
             spec = planner.plan(index)
             scene.simulate(spec)
             centres = np.asarray([np.asarray(p.R_m2w) @ box_centre(duck[0]) + p.t_m2w for p in spec.objects])
             assert on_table_top(centres) and spec.support.off_support == 0, (index, centres)
-            settled.append(spec.support.drops)
+            assert 1 <= spec.support.drops <= spec.support.max_drops
     finally:
         scene.close()
-    assert settled[0] >= 1 and settled[1] > 1  # the second arrangement's first drop lost targets

@@ -2,12 +2,20 @@
 
 A fresh rigid-body world is made for every frame and removed after, so one frame's simulation never
 depends on the previous one (the result is a function of the frame's initial poses only).
+
+Friction and damping are those of BlenderProc's BOP-challenge PBR scripts (friction 100, linear and angular
+damping 0.99): bodies land and stop where they land instead of rolling on (with friction 0.8 and damping
+0.2 / 0.3, a third of the targets of a table of cans roll off it: ``bench/bench_support.py --obj-id 4``).
 """
 
 from __future__ import annotations
 
 import bpy
 import numpy as np
+
+FRICTION = 100.0  # Bullet multiplies the two bodies' coefficients: contacts do not slide
+LINEAR_DAMPING = 0.99  # fraction of the velocity lost per second
+ANGULAR_DAMPING = 0.99
 
 
 def settle(scene, active: list, passive: list, frames: int) -> list[np.ndarray]:
@@ -32,7 +40,7 @@ def settle(scene, active: list, passive: list, frames: int) -> list[np.ndarray]:
     for obj in passive:
         obj.rigid_body.type = "PASSIVE"
         obj.rigid_body.collision_shape = "MESH"
-        obj.rigid_body.friction = 0.8
+        obj.rigid_body.friction = FRICTION
         # Blender's default margin is 4 cm: bodies would hover that high above every support.
         obj.rigid_body.use_margin = True
         obj.rigid_body.collision_margin = 0.0005
@@ -41,12 +49,12 @@ def settle(scene, active: list, passive: list, frames: int) -> list[np.ndarray]:
         rb.type = "ACTIVE"
         rb.collision_shape = "CONVEX_HULL"
         rb.mass = 1.0
-        rb.friction = 0.8
+        rb.friction = FRICTION
         rb.restitution = 0.0
         rb.use_margin = True
         rb.collision_margin = 0.0005
-        rb.linear_damping = 0.2
-        rb.angular_damping = 0.3
+        rb.linear_damping = LINEAR_DAMPING
+        rb.angular_damping = ANGULAR_DAMPING
     for f in range(1, frames + 2):
         scene.frame_set(f)
     rest = [np.array(obj.matrix_world) for obj in active]
