@@ -58,9 +58,11 @@ class InteriorPlanner(ScenePlanner):
         if self._views() > 1 and cfg.occluders.count_max > 0 and index % self._views():
             # The arrangement's occluders are drawn for its first view and stay where they are in the others.
             first_view = arrangement * self._views()
-            fixed = self._interior_camera(env, self._view_rng(rng, first_view), first_view, center, targets)[3]
+            fixed = self._interior_camera(env, self._view_rng(rng, first_view), first_view, center, targets,
+                                          first=placements[0])[3]
         view_rng = self._view_rng(rng, index)
-        R_w2c, t_w2c, info, occluders = self._interior_camera(env, view_rng, index, center, targets, fixed)
+        R_w2c, t_w2c, info, occluders = self._interior_camera(env, view_rng, index, center, targets, fixed,
+                                                              first=placements[0])
         if self._views() == 1:  # the views of an arrangement all hold its objects, seen or not (as BOP PBR)
             placements = self._seen_targets(env, placements, targets, occluders, R_w2c, t_w2c)
         spec = self._camera_spec(index, rng, center, placements, occluders, [], R_w2c=R_w2c, t_w2c=t_w2c, info=info,
@@ -153,13 +155,15 @@ class InteriorPlanner(ScenePlanner):
                 # A further target that finds no room near the first is left out of this frame.
         return placements
 
-    def _interior_camera(self, env: Environment, rng, index, center, targets, fixed_occluders=None):
+    def _interior_camera(self, env: Environment, rng, index, center, targets, fixed_occluders=None, first=None):
+        """A camera inside the room that sees the first target (placement ``first``, whose real views
+        ``views.source`` draws from) well enough, and its occluders: ``(R_w2c, t_w2c, info, occluders)``."""
         cfg = self.cfg
         lo, hi = np.asarray(env.layout.room_min) + 100.0, np.asarray(env.layout.room_max) - 100.0
         Ks, w, h = self.coarse
         need = max(cfg.occluders.visib_min, 0.3)
         for attempt in range(1, cfg.views.max_tries + 1):
-            R_w2c, t_w2c, info = self._shell_camera(rng, index, center)
+            R_w2c, t_w2c, info = self._shell_camera(rng, index, center, first)
             cam = -R_w2c.T @ t_w2c
             if np.any(cam < lo) or np.any(cam > hi):
                 continue

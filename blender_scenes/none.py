@@ -36,7 +36,7 @@ class FloatingPlanner(ScenePlanner):
         chosen = None
         if cfg.objects.selection == "cycle":
             chosen = self._target_ids(frame_rng(cfg.seed, group, PROPS_STREAM), index, 1)[0]
-        spec = plan_frame(cfg, self.models, self.hulls, index, obj_id=chosen, quadrant=quadrant)
+        spec = plan_frame(cfg, self.models, self.hulls, index, obj_id=chosen, quadrant=quadrant, source=self.view_source)
         obj_id = spec.objects[0].obj_id
         if cfg.distractors.count_max == 0 and cfg.occluders.count_max == 0:
             return spec
@@ -48,7 +48,8 @@ class FloatingPlanner(ScenePlanner):
         cam_pos = -R_w2c.T @ t_w2c
         # Occluders are chosen for the group's first pose, so every member of a pose group has the same ones.
         first = spec if index % cfg.pose_groups.size == 0 else plan_frame(
-            cfg, self.models, self.hulls, group * cfg.pose_groups.size, obj_id=chosen, quadrant=quadrant)
+            cfg, self.models, self.hulls, group * cfg.pose_groups.size, obj_id=chosen, quadrant=quadrant,
+            source=self.view_source)
         target = self._target_geometry(first.objects)
         base = self._prop_geometry(distractors)
         occ_rng = frame_rng(cfg.seed, group, OCCLUDER_STREAM)

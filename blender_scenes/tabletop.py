@@ -23,6 +23,8 @@ from synthgen.blender_scenes.kind import SceneKind
 class TabletopPlanner(ScenePlanner):
     """Plans frames of physics clutter on a table. Example: ``TabletopPlanner(cfg, models, hulls).plan(0).props``."""
 
+    views_in_target_frame = False  # the targets settle after the camera is chosen: views around the table centre
+
     def plan_scene(self, index: int) -> FrameSpec:
         """Targets and distractors stacked above the table for Blender's rigid-body simulation to drop
         (``spec.physics``), the table and room as static props. Example: ``planner.plan_scene(0).physics``."""

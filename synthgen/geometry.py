@@ -96,6 +96,76 @@ def rotation_about_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle_rad) * k + (1 - np.cos(angle_rad)) * (k @ k)
 
 
+def view_direction(elevation_deg, azimuth_deg) -> np.ndarray:
+    """Unit direction(s) from the target to the camera, (..., 3), at ``elevation_deg`` above the xy-plane
+    (z up) and ``azimuth_deg`` from +x towards +y: the direction part of a view (:func:`view_pose`).
+
+    Example: ``view_direction(90.0, 0.0)  # array([0., 0., 1.]) up to rounding``.
+    """
+    el, az = np.deg2rad(np.asarray(elevation_deg, float)), np.deg2rad(np.asarray(azimuth_deg, float))
+    return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1)
+
+
+def view_pose(distance: float, direction, inplane_deg: float, target, look_at):
+    """World-to-camera pose ``(R_w2c, t_w2c)`` of a view: the camera at ``target + distance * direction``
+    (``direction`` a unit vector, e.g. :func:`view_direction`) looks at ``look_at`` (the target, or the
+    target plus a jitter) and is rolled by ``inplane_deg`` about its optical axis. :func:`pose_view` inverts it.
+
+    Example: ``R, t = view_pose(800.0, view_direction(30.0, 45.0), 10.0, np.zeros(3), np.zeros(3))``.
+    """
+    cam_pos = np.asarray(target, float) + distance * np.asarray(direction, float)
+    R_w2c = rotation_about_axis([0, 0, 1], np.deg2rad(inplane_deg)) @ look_at_rotation(cam_pos, look_at)
+    return R_w2c, -R_w2c @ cam_pos
+
+
+def inplane_from_pose(R_m2c) -> np.ndarray:
+    """In-plane rotation (degrees, in [-180, 180]) of cameras about their optical axis, model z up.
+
+    ``R_m2c`` is (3, 3) or (N, 3, 3). The reference is the un-rolled look-at camera along the same
+    optical axis whose image "up" (-y) is as close as possible to the model's +z (the model's +y when
+    looking straight along z, as :func:`look_at_rotation`); the angle ``a`` solves
+    ``R_m2c = Rz(a) @ R_ref``, the convention of :func:`view_pose` (synthgen's sampler), so it reproduces
+    the sidecar's ``view.inplane``.
+
+    Example: ``inplane_from_pose(as_rotation(gt["cam_R_m2c"]))  # e.g. array(82.6)``.
+    """
+    R = np.asarray(R_m2c, dtype=np.float64)
+    single = R.ndim == 2
+    R = R.reshape(-1, 3, 3)
+    z = R[:, 2, :]  # optical axis in the model frame
+    up = np.broadcast_to(np.array([0.0, 0.0, 1.0]), z.shape).copy()
+    up[np.abs(z[:, 2]) > 1 - 1e-9] = [0.0, 1.0, 0.0]
+    x0 = np.cross(z, up)
+    x0 /= np.linalg.norm(x0, axis=1, keepdims=True)
+    # Rz(a) = R @ R_ref^T; its first column is (R[0].x0, R[1].x0, 0) = (cos a, sin a, 0).
+    a = np.degrees(np.arctan2(np.einsum("ni,ni->n", R[:, 1, :], x0), np.einsum("ni,ni->n", R[:, 0, :], x0)))
+    return a[0] if single else a
+
+
+def pose_view(R_m2c, t_m2c) -> dict:
+    """The view of model-to-camera poses, the inverse of :func:`view_pose` with the model frame as world
+    and the model origin as target: ``distance`` (mm), ``elevation`` (deg, above the model's xy-plane),
+    ``azimuth`` (deg in [0, 360), +x towards +y) and ``inplane`` (deg in [-180, 180],
+    :func:`inplane_from_pose`) of the camera centre ``C = -R^T t``, plus ``camera_center``. Exactly the
+    quantities the sampler records in the sidecar's ``view`` for a target at the world origin.
+
+    ``R_m2c`` (3, 3) or (N, 3, 3), ``t_m2c`` (3,) or (N, 3); the values are arrays of shape (N,) (scalars
+    for one pose).
+
+    Example: ``pose_view(as_rotation(gt["cam_R_m2c"]), gt["cam_t_m2c"])["elevation"]``.
+    """
+    R = np.asarray(R_m2c, np.float64)
+    single = R.ndim == 2
+    R, t = R.reshape(-1, 3, 3), np.asarray(t_m2c, np.float64).reshape(-1, 3)
+    C = -np.einsum("nji,nj->ni", R, t)
+    dist = np.linalg.norm(C, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        elev = np.degrees(np.arcsin(np.clip(C[:, 2] / dist, -1.0, 1.0)))
+    view = {"distance": dist, "elevation": elev, "azimuth": np.degrees(np.arctan2(C[:, 1], C[:, 0])) % 360.0,
+            "inplane": inplane_from_pose(R) if len(R) else np.zeros(0), "camera_center": C}
+    return {k: v[0] for k, v in view.items()} if single else view
+
+
 def opencv_to_blender_camera(R_w2c: np.ndarray, t_w2c: np.ndarray) -> np.ndarray:
     """Blender camera ``matrix_world`` (4x4, camera-to-world, Blender camera axes) from an OpenCV w2c pose.
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from synthgen.dataset import bop_io
 from synthgen.dataset import sidecar
-from synthgen.geometry import project_points
+from synthgen.geometry import inplane_from_pose, pose_view, project_points
 from synthgen.dataset.bop_reader import Frame, read_split
 from synthgen.dataset.shards import LABELS_FILE
 
@@ -48,30 +48,6 @@ _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
 # ------------------------------------------------------------------------------------ statistics
-
-
-def inplane_from_pose(R_m2c) -> np.ndarray:
-    """In-plane rotation (degrees, in [-180, 180]) of cameras about their optical axis, model z up.
-
-    ``R_m2c`` is (3, 3) or (N, 3, 3). The reference is the un-rolled look-at camera along the same
-    optical axis whose image "up" (-y) is as close as possible to the model's +z (the model's +y when
-    looking straight along z, as :func:`synthgen.geometry.look_at_rotation`); the angle ``a`` solves
-    ``R_m2c = Rz(a) @ R_ref``, the convention of synthgen's sampler, so it reproduces the sidecar's
-    ``view.inplane``.
-
-    Example: ``inplane_from_pose(as_rotation(gt["cam_R_m2c"]))  # e.g. array(82.6)``.
-    """
-    R = np.asarray(R_m2c, dtype=np.float64)
-    single = R.ndim == 2
-    R = R.reshape(-1, 3, 3)
-    z = R[:, 2, :]  # optical axis in the model frame
-    up = np.broadcast_to(np.array([0.0, 0.0, 1.0]), z.shape).copy()
-    up[np.abs(z[:, 2]) > 1 - 1e-9] = [0.0, 1.0, 0.0]
-    x0 = np.cross(z, up)
-    x0 /= np.linalg.norm(x0, axis=1, keepdims=True)
-    # Rz(a) = R @ R_ref^T; its first column is (R[0].x0, R[1].x0, 0) = (cos a, sin a, 0).
-    a = np.degrees(np.arctan2(np.einsum("ni,ni->n", R[:, 1, :], x0), np.einsum("ni,ni->n", R[:, 0, :], x0)))
-    return a[0] if single else a
 
 
 def _as_int(x):
@@ -148,12 +124,9 @@ def _statistics(samples: list[Frame]) -> dict:
     n = len(rows)
     R = np.array([inst.R for _, inst in rows]).reshape(-1, 3, 3)
     t = np.array([inst.t for _, inst in rows]).reshape(-1, 3)
-    C = -np.einsum("nji,nj->ni", R, t)  # camera centre in the model frame: -R^T t
-    dist = np.linalg.norm(C, axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        elev = np.degrees(np.arcsin(np.clip(C[:, 2] / dist, -1.0, 1.0)))
-    azim = np.degrees(np.arctan2(C[:, 1], C[:, 0])) % 360.0
-    inplane_pose = inplane_from_pose(R) if n else np.zeros(0)
+    view = pose_view(R, t)  # camera centre in the model frame, C = -R^T t, and its view
+    C, dist, elev, azim, inplane_pose = (view[k] for k in ("camera_center", "distance", "elevation", "azimuth",
+                                                           "inplane"))
     inplane = inplane_pose.copy()
     visib = np.array([inst.visib_fract(np.nan) for _, inst in rows], dtype=float)
     aspect = np.full(n, -1, dtype=np.int64)

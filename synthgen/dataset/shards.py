@@ -246,7 +246,8 @@ def prepare_output(root: Path, cfg) -> str:
     """Claim ``root`` for ``cfg``; returns "new" or "resume". Call it holding :func:`output_lock`.
 
     Refuses a non-empty folder that is not a synthgen dataset, and a dataset of a different recipe
-    unless ``overwrite=true`` (which deletes only synthgen datasets, never foreign folders).
+    unless ``overwrite=true`` (which deletes only synthgen datasets, never foreign folders). A new dataset's
+    ``synthgen_dataset.json`` also records its ``views.source`` (``views_source``: split, path, sha256).
 
     Example: ``prepare_output(Path(cfg.out), cfg)``.
     """
@@ -276,6 +277,11 @@ def prepare_output(root: Path, cfg) -> str:
             "num_images": cfg.num_images, "frames_per_shard": cfg.frames_per_shard,
             "split": cfg.output.split, "splits": list(cfg.splits) or [cfg.output.split],
             "fingerprint": fingerprint}
+    from synthgen.generate.view_source import recipe_view_sources  # it reads datasets through this module
+
+    sources = recipe_view_sources(cfg)
+    if sources:  # the real poses the views follow: path and sha256 of their GT files, per split
+        info["views_source"] = sources
     with bop_io.atomic_path(root / META_FILE) as tmp:
         tmp.write_text(json.dumps(info, indent=2, sort_keys=True))
     return "new"

@@ -55,6 +55,15 @@ class ViewsConfig:
     ``radius_sampling``: ``uniform`` in distance or ``volume`` (uniform in the shell's volume).
     ``quadrant_weights`` (four weights, usually set per split): views are drawn from the x/y quadrants of
     the hemisphere (azimuth 0-90, 90-180, 180-270, 270-360) in exactly these proportions.
+    ``source``: a real BOP split folder (scene folders with ``scene_gt.json`` and ``scene_camera.json``), one
+    scene folder, or one ``scene_gt.json``; each frame's camera distance, elevation, azimuth and in-plane angle
+    around its (first) target are then drawn from a kernel density estimate of that object's GT poses
+    (:mod:`synthgen.generate.view_source`), in the target's model frame, instead of the shell ranges above
+    (r_min/r_max, elevation, azimuth, inplane_rot_max and the two samplings are unused; quadrant_weights,
+    lookat_jitter_mm, margin_px and max_tries still apply). ``source_bandwidth`` scales the kernels' width
+    as a factor on Scott's rule (n^(-1/8) times the spread of the object's n views): Scott's rule is made for
+    one bell-shaped cluster and blurs the several clusters of a real test set (its recording sequences)
+    together, so the default takes half of it; smaller follows the source's poses more closely.
     """
 
     r_min: float = documented(600.0, "nearest camera distance from the target (mm)")
@@ -70,6 +79,10 @@ class ViewsConfig:
     margin_px: int = documented(8, "the target's projected bbox stays this far inside the image (px)")
     max_tries: int = documented(200, "camera draws per image before giving up")
     quadrant_weights: List[float] = documented([], "x/y view quadrant weights (usually per split; empty: any)")
+    source: str = documented("", "a real BOP split (or scene folder, or scene_gt.json) whose GT poses the views "
+                                 "follow, per object (empty: the shell ranges above)")
+    source_bandwidth: float = documented(0.5, "kernel width of views.source's density estimate, a factor on "
+                                              "Scott's rule (1: Scott's; smaller: closer to the source's poses)")
 
 
 @dataclass
@@ -615,6 +628,11 @@ def check_values(cfg: DictConfig) -> None:
     require(-90 <= v.elevation_min and v.elevation_max <= 90, "views.elevation_max", "elevations lie in [-90, 90]")
     require(v.azimuth_max - v.azimuth_min <= 360, "views.azimuth_max", "azimuth range exceeds 360 degrees")
     require(0 <= v.inplane_rot_max <= 180, "views.inplane_rot_max", "must lie in [0, 180]")
+    require(v.source_bandwidth > 0, "views.source_bandwidth", "must be > 0")
+    if v.source:
+        from synthgen.generate.view_source import source_scenes  # it reads datasets, which import this module
+
+        source_scenes(v.source)  # a path that does not exist or holds no GT fails here
     require(0 <= cfg.backgrounds.color_min and cfg.backgrounds.color_max <= 1, "backgrounds.color_max",
              "colours lie in [0, 1]")
     require(0 <= cfg.backgrounds.color_match <= 1, "backgrounds.color_match", "must lie in [0, 1]")
@@ -750,12 +768,16 @@ def split_recipe(cfg: DictConfig, name: str) -> DictConfig:
 
 
 def _saved_container(cfg: DictConfig) -> dict:
-    """``cfg`` resolved to plain data, without the ``recipe`` of splits that compose none (so a recipe
-    that composes nothing saves and fingerprints as it did before splits could compose)."""
+    """``cfg`` resolved to plain data, without the ``recipe`` of splits that compose none and without
+    ``views.source``/``views.source_bandwidth`` when there is no source (so a recipe that uses neither saves
+    and fingerprints as it did before either existed)."""
     data = OmegaConf.to_container(cfg, resolve=True)
     for split in data.get("splits", {}).values():
         if not split["recipe"]:
             del split["recipe"]
+    if not data["views"]["source"]:
+        for key in ("source", "source_bandwidth"):
+            del data["views"][key]
     return data
 
 
@@ -770,11 +792,18 @@ def to_yaml(cfg: DictConfig) -> str:
 
 def content_fingerprint(cfg: DictConfig) -> str:
     """Hash of everything that determines dataset content (ignores out, workers, threads...); a split that
-    composes a recipe counts with that recipe's settings (:func:`composed_settings`), so editing it counts too.
+    composes a recipe counts with that recipe's settings (:func:`composed_settings`), so editing it counts too,
+    and a ``views.source`` with the hash of its GT files
+    (:func:`synthgen.generate.view_source.recipe_view_sources`), so editing them does too.
 
     Example: ``content_fingerprint(cfg)[:12]``.
     """
+    from synthgen.generate.view_source import recipe_view_sources  # it reads datasets, which import this module
+
     data = _saved_container(cfg)
+    sources = recipe_view_sources(cfg)
+    if sources:
+        data["views_source"] = sources
     for name, split in data.get("splits", {}).items():
         if "recipe" in split:
             split["recipe"] = {"name": split["recipe"],

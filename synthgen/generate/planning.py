@@ -32,6 +32,7 @@ from synthgen.generate.sampling import FrameSpec, MaterialJitter, SamplingError,
     quadrant_azimuths, sample_lights, shell_camera
 from synthgen.dataset.shards import frame_position
 from synthgen.generate.textures import draw_textures, draw_world, find_hdris, find_texture_sets, textured
+from synthgen.generate.view_source import load_view_source
 
 PROPS_STREAM = 3
 OCCLUDER_STREAM = 4
@@ -281,7 +282,13 @@ class ScenePlanner(ABC):
 
     Example: ``frame_planner(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models}).plan(7).objects``
     (:func:`synthgen.blender_scenes.frame_planner` picks the recipe's kind).
+
+    ``views_in_target_frame``: with ``views.source``, views are drawn in the first target's model frame, as
+    its pose is when the camera is chosen; a kind whose targets move afterwards (physics) sets it False and
+    its views are drawn in the world frame around the look-at point.
     """
+
+    views_in_target_frame = True
 
     def __init__(self, cfg, models: list, hulls: dict, environment=None):
         self.cfg = cfg
@@ -296,6 +303,8 @@ class ScenePlanner(ABC):
         # Texture sets and HDRIs, scanned once (a bad folder fails here, before anything is written).
         self.texture_sets = find_texture_sets(cfg.materials.textures_dir) if cfg.materials.textures_dir else []
         self.hdris = find_hdris(cfg.lights.hdri_dir) if cfg.lights.hdri_dir else []
+        # Per-object view densities of views.source (a bad source fails here, before anything is written).
+        self.view_source = load_view_source(cfg.views, sorted(self.models))
         if len(cfg.views.quadrant_weights):
             groups = -(-cfg.num_images // cfg.pose_groups.size)
             self.quadrants = quadrant_schedule(cfg.seed, list(cfg.views.quadrant_weights), groups)
@@ -365,10 +374,20 @@ class ScenePlanner(ABC):
             return [first] + [int(i) for i in rng.permutation(rest)[: n - 1]]
         return [int(i) for i in rng.permutation(pool)[:n]]
 
-    def _shell_camera(self, rng: np.random.Generator, index: int, look_at):
-        """A shell camera around ``look_at`` in the image's quadrant (recorded in ``info``), no fit check."""
+    def _target_views(self, first, look_at):
+        """The views of ``views.source`` for the frame's first target (an ObjectPlacement); None without one."""
+        if self.view_source is None or first is None:
+            return None
+        if self.views_in_target_frame:
+            return self.view_source.of(first.obj_id, first.R_m2w, first.t_m2w)
+        return self.view_source.of(first.obj_id, np.eye(3), look_at)
+
+    def _shell_camera(self, rng: np.random.Generator, index: int, look_at, first=None):
+        """A shell camera around ``look_at`` in the image's quadrant (recorded in ``info``), no fit check;
+        with ``views.source``, a view drawn from the real poses of ``first`` (the first target's placement)."""
         quadrant = self._quadrant(index)
-        R_w2c, t_w2c, info = shell_camera(rng, self.cfg.views, look_at, quadrant_azimuths(quadrant))
+        R_w2c, t_w2c, info = shell_camera(rng, self.cfg.views, look_at, quadrant_azimuths(quadrant),
+                                          self._target_views(first, look_at))
         if quadrant is not None:
             info.quadrant = quadrant
         return R_w2c, t_w2c, info
@@ -410,7 +429,7 @@ class ScenePlanner(ABC):
         cfg = self.cfg
         view_rng = rng if view_rng is None else view_rng
         if R_w2c is None:
-            R_w2c, t_w2c, info = self._shell_camera(view_rng, index, look_at)
+            R_w2c, t_w2c, info = self._shell_camera(view_rng, index, look_at, placements[0] if placements else None)
         lights = sample_lights(rng, cfg.lights, look_at)
         shard, im_id = frame_position(index, cfg.frames_per_shard)
         return FrameSpec(

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from synthgen.errors import SynthgenError
-from synthgen.geometry import look_at_rotation, project_points, rotation_about_axis
+from synthgen.geometry import project_points, rotation_about_axis, view_pose
 from synthgen.generate.lights import LightSpec
 from synthgen.generate.props import Prop
 from synthgen.dataset.shards import frame_position
@@ -107,6 +107,8 @@ class ViewInfo:
     the planner recorded about it (None: not recorded, left out of the frame's JSON and sidecar ``view``).
 
     ``tries``: cameras drawn until one fitted; ``quadrant``: the x/y quadrant the azimuth was drawn in;
+    ``source_obj_id``: the object whose real poses (``views.source``) distance, elevation, azimuth and
+    in-plane angle were drawn from (then they are the camera's view in that target's model frame);
     ``planned_visib_fract``/``occluder_tries``: the targets' visib_fract the occluders were drawn for and how
     many draws that took; ``arrangement``/``view``: which arrangement it shows and its view of it
     (``scene.views_per_scene`` > 1).
@@ -122,6 +124,7 @@ class ViewInfo:
     occluder_tries: int | None = None
     arrangement: int | None = None
     view: int | None = None
+    source_obj_id: int | None = None
 
 
 def record_dict(record) -> dict:
@@ -141,15 +144,20 @@ def from_record_dict(cls, data: dict | None):
     return cls(**data) if data else None
 
 
-def shell_camera(rng: np.random.Generator, views, target=(0.0, 0.0, 0.0), azimuth_range=None):
+def shell_camera(rng: np.random.Generator, views, target=(0.0, 0.0, 0.0), azimuth_range=None, source=None):
     """One camera drawn on the shell around ``target`` (no fit check): ``(R_w2c, t_w2c, info)``.
 
     The camera looks at ``target`` plus a random offset (``views.lookat_jitter_mm``) and is rolled by a
     random in-plane angle (``views.inplane_rot_max``); ``azimuth_range`` overrides the views' azimuths.
-    ``info`` is the :class:`ViewInfo` of distance, elevation, azimuth and in-plane angle.
+    ``info`` is the :class:`ViewInfo` of distance, elevation, azimuth and in-plane angle. With ``source``
+    (a :class:`synthgen.generate.view_source.TargetViews`, from ``views.source``) the view is drawn from a
+    real split's poses of one target instead, around that target's model origin
+    (:meth:`~synthgen.generate.view_source.TargetViews.camera`).
 
     Example: ``R, t, info = shell_camera(rng, cfg.views, [0, 0, 0])``.
     """
+    if source is not None:
+        return source.camera(rng, views, azimuth_range)
     target = np.asarray(target, float)
     az_lo, az_hi = azimuth_range or (views.azimuth_min, views.azimuth_max)
     direction = sample_directions(rng, 1, views.elevation_min, views.elevation_max, az_lo, az_hi,
@@ -157,26 +165,25 @@ def shell_camera(rng: np.random.Generator, views, target=(0.0, 0.0, 0.0), azimut
     radius = sample_radius(rng, views.r_min, views.r_max, views.radius_sampling)
     jitter = rng.uniform(-1.0, 1.0, 3) * views.lookat_jitter_mm
     inplane = rng.uniform(-views.inplane_rot_max, views.inplane_rot_max)
-    cam_pos = target + radius * direction
-    R_w2c = rotation_about_axis([0, 0, 1], np.deg2rad(inplane)) @ look_at_rotation(cam_pos, target + jitter)
+    R_w2c, t_w2c = view_pose(radius, direction, inplane, target, target + jitter)
     info = ViewInfo(distance=radius, elevation=float(np.rad2deg(np.arcsin(np.clip(direction[2], -1, 1)))),
                     azimuth=float(np.rad2deg(np.arctan2(direction[1], direction[0])) % 360.0), inplane=float(inplane))
-    return R_w2c, -R_w2c @ cam_pos, info
+    return R_w2c, t_w2c, info
 
 
 def sample_camera_pose(rng: np.random.Generator, views, K: np.ndarray, width: int, height: int,
-                       model_points: np.ndarray, target=(0.0, 0.0, 0.0), azimuth_range=None):
+                       model_points: np.ndarray, target=(0.0, 0.0, 0.0), azimuth_range=None, source=None):
     """Sample a world-to-camera pose ``(R_w2c, t_w2c, info)`` on the shell around ``target``.
 
-    Cameras are drawn with :func:`shell_camera` until the projection of ``model_points`` (object at
-    ``target``, world = object frame) lies inside the image with ``views.margin_px``. ``info`` (a
-    :class:`ViewInfo`) also records the number of tries.
+    Cameras are drawn with :func:`shell_camera` (``source``: from a real split's poses) until the
+    projection of ``model_points`` (object at ``target``, world = object frame) lies inside the image
+    with ``views.margin_px``. ``info`` (a :class:`ViewInfo`) also records the number of tries.
 
     Example: ``R, t, info = sample_camera_pose(rng, cfg.views, K, 640, 480, hull_vertices)``.
     """
     target = np.asarray(target, float)
     for attempt in range(1, views.max_tries + 1):
-        R_w2c, t_w2c, info = shell_camera(rng, views, target, azimuth_range)
+        R_w2c, t_w2c, info = shell_camera(rng, views, target, azimuth_range, source)
         bbox = projected_bbox(model_points + target, K, R_w2c, t_w2c)
         if fits_in_image(bbox, width, height, views.margin_px):
             info.tries = attempt
@@ -359,7 +366,7 @@ def perturb_in_view(rng: np.random.Generator, groups, views, K, width: int, heig
 
 
 def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int, obj_id: int | None = None,
-               quadrant: int | None = None) -> FrameSpec:
+               quadrant: int | None = None, source=None) -> FrameSpec:
     """The full plan of image ``index``: object choice, camera pose, lights, background, render region.
 
     ``models_by_id`` maps obj_id to models (only their ids are used here); ``hull_points`` maps obj_id to
@@ -367,7 +374,8 @@ def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int, obj_id: i
     object sits at the world origin (identity rotation, world frame = object frame) except for
     pose-group members, whose object is perturbed while everything else repeats the group's first image.
     ``obj_id`` fixes the object (else drawn at random); ``quadrant`` (0..3) restricts the azimuth to
-    ``[90 q, 90 q + 90)`` degrees.
+    ``[90 q, 90 q + 90)`` degrees. ``source`` (a :class:`synthgen.generate.view_source.ViewSource`, from
+    ``views.source``): the camera's view is drawn from the real poses of the chosen object.
 
     Example: ``spec = plan_frame(cfg, {1: m}, {1: m.vertices}, 0)``.
     """
@@ -380,7 +388,8 @@ def plan_frame(cfg, models_by_id: dict, hull_points: dict, index: int, obj_id: i
     K = intrinsics_matrix(cfg.camera)
     W, H = cfg.camera.width, cfg.camera.height
     pts = np.asarray(hull_points[obj_id], float)
-    R_w2c, t_w2c, info = sample_camera_pose(rng, cfg.views, K, W, H, pts, azimuth_range=quadrant_azimuths(quadrant))
+    R_w2c, t_w2c, info = sample_camera_pose(rng, cfg.views, K, W, H, pts, azimuth_range=quadrant_azimuths(quadrant),
+                                            source=None if source is None else source.of(obj_id))
     if quadrant is not None:
         info.quadrant = int(quadrant)
     lights = sample_lights(rng, cfg.lights)
