@@ -261,11 +261,9 @@ def test_source_content_counts_in_the_fingerprint_and_metadata(source, tmp_path)
         shards.prepare_output(tmp_path / "out", cfg)
 
 
-def test_recipes_without_a_source_save_no_source_keys():
-    from synthgen.generate.config import to_yaml
-
-    text = to_yaml(load_recipe("linemod"))
-    assert "source_bandwidth" not in text and "source: builtin" in text
+def test_without_a_source_its_bandwidth_is_not_content():
+    assert content_fingerprint(load_recipe("linemod")) == content_fingerprint(
+        load_recipe("linemod", ["views.source_bandwidth=0.2"]))
 
 
 # -------------------------------------------------------------------------------------------- Blender

@@ -768,16 +768,12 @@ def split_recipe(cfg: DictConfig, name: str) -> DictConfig:
 
 
 def _saved_container(cfg: DictConfig) -> dict:
-    """``cfg`` resolved to plain data, without the ``recipe`` of splits that compose none and without
-    ``views.source``/``views.source_bandwidth`` when there is no source (so a recipe that uses neither saves
-    and fingerprints as it did before either existed)."""
+    """``cfg`` resolved to plain data, without the ``recipe`` of splits that compose none (so a recipe
+    that composes nothing saves and fingerprints as it did before splits could compose)."""
     data = OmegaConf.to_container(cfg, resolve=True)
     for split in data.get("splits", {}).values():
         if not split["recipe"]:
             del split["recipe"]
-    if not data["views"]["source"]:
-        for key in ("source", "source_bandwidth"):
-            del data["views"][key]
     return data
 
 
@@ -804,6 +800,9 @@ def content_fingerprint(cfg: DictConfig) -> str:
     sources = recipe_view_sources(cfg)
     if sources:
         data["views_source"] = sources
+    else:  # without a source its keys change nothing: such a recipe fingerprints as before they existed
+        for key in ("source", "source_bandwidth"):
+            del data["views"][key]
     for name, split in data.get("splits", {}).items():
         if "recipe" in split:
             split["recipe"] = {"name": split["recipe"],
