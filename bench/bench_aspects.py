@@ -4,10 +4,13 @@ Run: ``python bench/bench_aspects.py [--views 5000] [--mesh torus|bumpy|sphere] 
 
 * ``torus``: 100,000 faces (500 x 100 sections), concave (the hull bridges the hole), watertight.
 * ``bumpy``: icosphere (81,920 faces) with 2 % radial vertex noise: the hard case for the hull
-  variant (most hull vertices are not flush with the mesh, so many rays must be cast exactly).
-* ``sphere``: the same icosphere without noise (every hull ray is decided without casting).
+  variant (most hull vertices are not flush with the mesh, so many rays graze the surface and are cast).
+* ``sphere``: the same icosphere without noise (every hull ray is decided without casting; the
+  largest bit tables).
 
-Prints seconds per stage: visibility sets, merging (group_aspects), and compute_aspects in total.
+Prints seconds per stage: visibility sets (the hull's includes building the hull), merging
+(group_aspects), and compute_aspects in total; the hull pass also as CPU seconds of this process,
+the steadier figure on a shared machine.
 """
 
 from __future__ import annotations
@@ -57,12 +60,15 @@ def main(argv=None) -> int:
         t2 = time.perf_counter()
         print(f"  icosahedron: visibility {t1 - t0:7.2f} s  merge {t2 - t1:6.2f} s  ({len(np.unique(vis, axis=0))} distinct sets)")
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         vis, HV, HF = A.hull_visibility_sets(V, F, D, return_hull=True)
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         A.group_aspects(vis, D, n_aspects=a.aspects)
         t2 = time.perf_counter()
-        print(f"  hull ({len(HF)} faces): visibility {t1 - t0:7.2f} s  merge {t2 - t1:6.2f} s  ({len(np.unique(vis, axis=0))} distinct sets)")
+        print(
+            f"  hull ({len(HF)} faces): visibility {t1 - t0:7.2f} s (cpu {c1 - c0:.2f} s)  merge {t2 - t1:6.2f} s"
+            f"  ({len(np.unique(vis, axis=0))} distinct sets)"
+        )
 
         t0 = time.perf_counter()
         asp = A.compute_aspects(V, F, n_aspects=a.aspects, n_views=a.views, polyhedron="icosahedron")

@@ -267,6 +267,48 @@ def test_hull_visibility_matches_brute_force(shape):
     assert np.array_equal(vis, ref)
 
 
+@pytest.mark.parametrize("shape", ["bumpy", "torus", "open"])
+def test_hull_visibility_and_aspects_match_reference(shape):
+    """The bit-table + Embree implementation gives exactly the visibility sets and aspects of the
+    first (grid-marching) implementation, kept in tests/hull_reference.py."""
+    from tests.hull_reference import reference_hull_visibility_sets
+
+    if shape == "bumpy":  # rough: most hull vertices are not flush, many rays graze
+        m = trimesh.creation.icosphere(3, radius=60.0)
+        m.vertices *= (1 + 0.03 * np.random.default_rng(5).random(len(m.vertices)))[:, None]
+    elif shape == "torus":  # concave: rays through the hole
+        m = trimesh.creation.torus(50.0, 18.0, major_sections=48, minor_sections=16)
+    else:  # open cup: not watertight, no solid shortcuts
+        m = trimesh.creation.cylinder(20.0, 40.0, sections=24)
+        m = trimesh.Trimesh(m.vertices, np.delete(m.faces, np.nonzero(np.all(m.vertices[m.faces][:, :, 2] > 19.0, axis=1))[0], axis=0))
+    D = A.view_directions(600)
+    vis, HV, HF = A.hull_visibility_sets(m.vertices, m.faces, D, return_hull=True)
+    ref, RV, RF = reference_hull_visibility_sets(m.vertices, m.faces, D, return_hull=True)
+    assert np.array_equal(HV, RV) and np.array_equal(HF, RF)
+    assert vis.dtype == bool and vis.shape == (600, len(HF)) and vis.flags.c_contiguous
+    assert np.array_equal(vis, ref)
+    assert 0 < vis.mean() < 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        labels = A.group_aspects(vis, D, n_aspects=16)
+        assert np.array_equal(labels, A.group_aspects(ref, D, n_aspects=16))
+        asp = A.compute_aspects(m.vertices, m.faces, n_aspects=16, n_views=600, polyhedron="hull")
+    assert np.array_equal(asp.labels, labels)
+
+
+def test_bit_table_helpers_match_dense():
+    rng = np.random.default_rng(6)
+    for rows, cols in [(1, 1), (5, 9), (300, 1000), (64 * 3 + 5, 77)]:
+        n, o, p = rng.normal(size=(rows, 3)), rng.normal(size=rows) * 100, rng.normal(size=(cols, 3)) * 300
+        p = p[A._byte_order(p)]
+        dense = n @ p.T > o[:, None]
+        assert np.array_equal(A._above_bits(n, o, p), np.packbits(dense, axis=1))
+        perm = rng.permutation(cols)
+        table = A._bits_to_table(np.packbits(dense, axis=1), perm)
+        assert table.flags.c_contiguous and np.array_equal(table[perm], dense.T)
+    assert sorted(A._byte_order(rng.normal(size=(101, 3)))) == list(range(101))
+
+
 def test_hull_visibility_convex_front_faces_visible():
     m = trimesh.creation.icosphere(2, radius=40.0)
     D = A.view_directions(40)

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -38,6 +38,8 @@ __all__ = [
     "compute_aspects",
     "enclosing_icosahedron",
     "group_aspects",
+    "HullProblem",
+    "hull_problem",
     "hull_visibility_sets",
     "neighbor_edges",
     "save_aspect_figure",
@@ -196,297 +198,499 @@ def visibility_sets(poly_vertices, poly_faces, directions, theta: float = 0.2, d
 
 # --------------------------------------------------------------------------------------------------
 # Convex-hull delegate (§4.8.1): ray visibility of hull vertices.
+#
+# The per-view flags are bit-packed tables (rows x views, np.packbits order along the views), so
+# unions over incident faces and the "two of three vertices" rule are byte operations on whole rows.
+
+#: Triangles of the float32 ray-casting scene are grown in their planes by this fraction of the hull
+#: radius, so the scene reports every triangle that the exact float64 segment test could hit.
+GROW = 1e-4
+#: Casts per segment before it is tested against every triangle instead (near misses, grazing rays).
+MAX_CASTS = 8
+#: Float32 results within this fraction of the largest term of the true value are recomputed in float64.
+FLOAT32_MARGIN = 3e-6
+_BLOCK = 1 << 18  # elements per block of the dense (rows x views) products
+ROW_BLOCK = 64  # rows per block of similar planes in _above_bits
 
 
-RES_FACTOR = 4.0
+def _groups(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR of ``keys`` (values in 0..n-1): ``(order, ptr)``, group g is ``order[ptr[g]:ptr[g + 1]]`` (positions into keys)."""
+    order = np.argsort(keys, kind="stable")
+    return order, np.searchsorted(keys[order], np.arange(n + 1))
 
 
-class _SegmentOccluder:
-    """Any-hit segment queries against a triangle mesh, pure numpy (uniform grid + cell marching).
+def _byte_order(points: np.ndarray) -> np.ndarray:
+    """Permutation putting ``points`` in runs of 8 close ones (recursive halving along the widest axis).
 
-    trimesh's ray engines need rtree or embree, which synthgen does not depend on, hence this.
-    Triangles are binned into a uniform grid by their bounding boxes inflated by half a cell; a
-    segment is sampled every cell length, so every triangle it touches is listed in the cell of one of
-    its samples (exact candidate set, no misses). Segments are marched from their start in windows
-    of ``WINDOW`` samples and dropped as soon as a hit is found. For a watertight mesh, empty cells
-    are labelled inside/outside (connected components + majority parity of three rays), and up to
-    32 big balls of inside cells are kept: a segment through such a ball, or with a sample in an
-    empty inside cell (farther than ``eps`` from its end), is blocked without triangle tests.
+    Example: ``perm = _byte_order(view_directions(5000))``.
+    """
+    order, stack = [], [np.arange(len(points))]
+    while stack:
+        idx = stack.pop()
+        if len(idx) <= 8:
+            order.append(idx)
+            continue
+        X = points[idx]
+        srt = idx[np.argsort(X[:, int(np.argmax(X.max(axis=0) - X.min(axis=0)))], kind="stable")]
+        k = max(8, 8 * (len(idx) // 16))  # the first part a multiple of 8
+        stack += [srt[k:], srt[:k]]
+    return np.concatenate(order)
+
+
+def _dense_above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray, beta: float) -> np.ndarray:
+    """Bit-packed ``normals @ points.T > offsets[:, None]``: float32, and float64 for rows with an entry within ``beta``."""
+    G = normals.astype(np.float32) @ points.T.astype(np.float32)
+    out = np.packbits(G > (offsets + beta).astype(np.float32)[:, None], axis=1)
+    unsure = np.nonzero((out != np.packbits(G > (offsets - beta).astype(np.float32)[:, None], axis=1)).any(axis=1))[0]
+    if len(unsure):
+        out[unsure] = np.packbits((normals[unsure] @ points.T) > offsets[unsure, None], axis=1)
+    return out
+
+
+def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Bit-packed ``normals @ points.T > offsets[:, None]`` (rows x points), exactly as float64 decides it.
+
+    Points go 8 to a byte (callers order them so that consecutive points are close) and rows in
+    blocks of similar normal and offset; a (block, byte) whose bounds decide it is filled at once,
+    the others are computed (:func:`_dense_above_bits`; its float32 is trusted ``beta`` =
+    ``FLOAT32_MARGIN`` times the largest term away from the threshold, far above its error).
+    """
+    n_rows, n_pts = len(normals), len(points)
+    nb = (n_pts + 7) // 8
+    out = np.zeros((n_rows, nb), np.uint8)
+    if n_rows == 0 or n_pts == 0:
+        return out
+    P = np.concatenate([points, np.repeat(points[-1:], 8 * nb - n_pts, axis=0)]).reshape(nb, 8, 3)
+    pc = P.mean(axis=1)  # byte centres, radii and largest |p|
+    pr = np.linalg.norm(P - pc[:, None], axis=2).max(axis=1)
+    pm = np.linalg.norm(P, axis=2).max(axis=1)
+    beta = FLOAT32_MARGIN * (float(np.abs(normals).sum(axis=1).max()) * float(pm.max()) + float(np.abs(offsets).max()))
+    order = cKDTree(np.column_stack([normals, offsets / max(float(pm.max()), 1e-300)])).indices
+    for s in range(0, n_rows, ROW_BLOCK):
+        r = order[s : s + ROW_BLOCK]
+        n, o = normals[r], offsets[r]
+        nm = n.mean(axis=0)
+        c = pc @ nm  # n . p = nm . pc + nm . (p - pc) + (n - nm) . p
+        w = float(np.linalg.norm(nm)) * pr + float(np.linalg.norm(n - nm, axis=1).max()) * pm + beta
+        full = np.nonzero(c - w > o.max())[0]
+        mixed = np.nonzero((c - w <= o.max()) & (c + w >= o.min()))[0]
+        if len(full):
+            out[np.ix_(r, full)] = 0xFF
+        if len(mixed):
+            out[np.ix_(r, mixed)] = _dense_above_bits(n, o, P[mixed].reshape(-1, 3), beta)
+    out[:, -1] &= (0xFF << (8 * nb - n_pts)) & 0xFF  # bits past the last point stay 0
+    return out
+
+
+def _reduce_groups(op: np.ufunc, bits: np.ndarray, rows: np.ndarray, ptr: np.ndarray) -> np.ndarray:
+    """Per group g, ``op`` (bitwise or/and) over the rows ``bits[rows[ptr[g]:ptr[g + 1]]]``; empty groups give 0.
+
+    Runs over the j-th member of every group with more than j members (``ufunc.reduceat`` along
+    rows is far slower).
+    """
+    out = np.zeros((len(ptr) - 1, bits.shape[1]), np.uint8)
+    size = np.diff(ptr)
+    for j in range(int(size.max()) if len(size) else 0):
+        g = np.nonzero(size > j)[0]
+        vals = bits[rows[ptr[g] + j]]
+        if j == 0:
+            out[g] = vals
+        elif len(g) == len(out):
+            op(out, vals, out=out)
+        else:
+            out[g] = op(out[g], vals)
+    return out
+
+
+def _two_of_three(bits: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Bit-packed "at least two of ``bits[tri[i, 0]]``, ``bits[tri[i, 1]]``, ``bits[tri[i, 2]]``" per row i."""
+    out = np.empty((len(tri), bits.shape[1]), np.uint8)
+    step = max(1, (_BLOCK * 8) // max(1, bits.shape[1]))
+    for s in range(0, len(tri), step):
+        a, b, c = (bits[tri[s : s + step, k]] for k in range(3))
+        out[s : s + step] = (a & b) | (c & (a | b))
+    return out
+
+
+def _segment_hits(O: np.ndarray, D: np.ndarray, A: np.ndarray, E1: np.ndarray, E2: np.ndarray, eps: float, tol: float = 1e-9) -> np.ndarray:
+    """Moller-Trumbore in float64 for pairs (segment ``O[i] -> O[i] + D[i]``, triangle ``A[i] + (E1[i], E2[i])``).
+
+    A pair hits when ``0 <= t <= 1``, the barycentrics are within ``tol`` of the triangle (a small
+    positive tol makes rays through shared edges count, i.e. blocking is conservative) and the hit
+    lies farther than ``eps`` from the segment's end.
+    """
+    ax, ay, az = A.T
+    e1x, e1y, e1z = E1.T
+    e2x, e2y, e2z = E2.T
+    dx, dy, dz = D.T
+    px, py, pz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    ok = np.abs(det) > 1e-30
+    inv = 1.0 / np.where(ok, det, 1.0)
+    sx, sy, sz = O[:, 0] - ax, O[:, 1] - ay, O[:, 2] - az
+    u = (sx * px + sy * py + sz * pz) * inv
+    qx, qy, qz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
+    v = (dx * qx + dy * qy + dz * qz) * inv
+    t = (e2x * qx + e2y * qy + e2z * qz) * inv
+    hit = ok & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & (t >= 0) & (t <= 1)
+    return hit & ((1.0 - t) * np.linalg.norm(D, axis=1) > eps)
+
+
+class _Occluder:
+    """Any-hit segment queries against a triangle mesh: float32 Embree finds, float64 decides.
+
+    Embree casts against the triangles grown in their planes by ``grow``, so it reports (at least
+    the nearest of) every triangle the exact float64 test :func:`_segment_hits` could hit. Every
+    reported triangle is checked exactly, together with the triangles sharing a vertex with it (a
+    ray through a shared edge may be reported on the wrong side); an unconfirmed report is stepped
+    past and the segment cast again. A segment with no report is unblocked; one still open after
+    ``MAX_CASTS`` casts is tested against every triangle.
     """
 
-    WINDOW = 8  # fine samples per marching step
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, grow: float):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, watertight: bool, res=None):
-        V = np.asarray(vertices, np.float64)
-        F = np.asarray(faces, np.int64)
-        self.A = V[F[:, 0]]
-        self.E1 = V[F[:, 1]] - self.A
-        self.E2 = V[F[:, 2]] - self.A
-        self.Tcols = np.ascontiguousarray(np.concatenate([self.A, self.E1, self.E2], axis=1).T)  # (9, F)
-        lo, hi = V.min(axis=0), V.max(axis=0)
-        ext = float(np.max(hi - lo))
-        if res is None:
-            res = int(np.clip(np.ceil(RES_FACTOR * len(F) ** (1.0 / 3.0)), 8, 256))
-        self.h = ext / res * (1 + 1e-9) + 1e-12
-        self.lo = lo - 1.01 * self.h  # one padding layer of empty cells all around
-        self.shape = (np.ceil((hi - self.lo) / self.h).astype(np.int64) + 2)
-        self.n_cells = int(np.prod(self.shape))
-        self.bbox_lo, self.bbox_hi = self.lo, self.lo + self.shape * self.h
-        # Bin triangles by inflated AABB. Triangles whose box spans many cells (long slivers, big CAD
-        # faces) keep only the cells that reach the slab around their plane, so memory stays bounded.
-        T = V[F]
-        tlo = np.floor((T.min(axis=1) - 0.5 * self.h - self.lo) / self.h).astype(np.int64)
-        thi = np.floor((T.max(axis=1) + 0.5 * self.h - self.lo) / self.h).astype(np.int64)
-        tlo = np.clip(tlo, 0, self.shape - 1)
-        thi = np.clip(thi, 0, self.shape - 1)
-        ext3 = thi - tlo + 1
-        cnt = np.prod(ext3, axis=1)
-        nrm = np.cross(self.E1, self.E2)
-        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-        slab = (0.5 + 0.5 * 3.0**0.5) * self.h  # inflation + half cell diagonal
-        cells, tris = [], []
-        big = cnt > 64
-        groups = [np.nonzero(~big)[0]]
-        if big.any():
-            bi = np.nonzero(big)[0]
-            cs = np.cumsum(cnt[bi])
-            groups += np.split(bi, np.searchsorted(cs, np.arange(4_000_000, int(cs[-1]), 4_000_000)))
-        for g in groups:
-            if len(g) == 0:
-                continue
-            c = cnt[g]
-            tri = np.repeat(g, c)
-            k = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
-            ex = ext3[tri]
-            ix = tlo[tri, 0] + k % ex[:, 0]
-            iy = tlo[tri, 1] + (k // ex[:, 0]) % ex[:, 1]
-            iz = tlo[tri, 2] + k // (ex[:, 0] * ex[:, 1])
-            if g is not groups[0]:
-                ctr = self.lo + (np.stack([ix, iy, iz], axis=1) + 0.5) * self.h
-                near = np.abs(np.einsum("ij,ij->i", ctr - self.A[tri], nrm[tri])) <= slab
-                tri, ix, iy, iz = tri[near], ix[near], iy[near], iz[near]
-            cells.append(self._cell_id(ix, iy, iz))
-            tris.append(tri)
-        cell = np.concatenate(cells)
-        tri = np.concatenate(tris)
-        order = np.argsort(cell, kind="stable")
-        self.cell_tris = tri[order]
-        counts = np.bincount(cell, minlength=self.n_cells)
-        self.cell_start = np.concatenate([[0], np.cumsum(counts)])
-        self.cell_count = counts
-        self.inside = np.zeros(self.n_cells, dtype=bool)
-        self.ball_c = np.zeros((0, 3))
-        self.ball_r = np.zeros(0)
-        if watertight:
-            self._label_inside(counts == 0)
-            self._inside_balls()
+        self.V, self.F = vertices, faces
+        self.A = vertices[faces[:, 0]]
+        self.E1 = vertices[faces[:, 1]] - self.A
+        self.E2 = vertices[faces[:, 2]] - self.A
+        self.origin = vertices.mean(axis=0)  # float32 coordinates about the middle of the mesh
+        T = vertices[faces] - self.origin
+        la, lb, lc = (np.linalg.norm(T[:, (k + 1) % 3] - T[:, (k + 2) % 3], axis=1) for k in range(3))
+        area2 = np.linalg.norm(np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0]), axis=1)
+        per = la + lb + lc
+        incenter = (la[:, None] * T[:, 0] + lb[:, None] * T[:, 1] + lc[:, None] * T[:, 2]) / np.maximum(per, 1e-300)[:, None]
+        inradius = area2 / np.maximum(per, 1e-300)
+        # Scaling about the incentre by 1 + grow / inradius moves every edge outward by ``grow``.
+        scale = 1.0 + grow / np.maximum(inradius, grow * 1e-6)
+        G = incenter[:, None] + scale[:, None, None] * (T - incenter[:, None])
+        self.scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(self.scene, G.astype(np.float32))
+        order, ptr = _groups(faces.ravel(), len(vertices))
+        self.vf_faces, self.vf_ptr = order // 3, ptr  # mesh vertex -> incident faces
+        self.step = 1e-2 * grow
+        # Original barycentrics of a hit are (1 - scale) * incentre's + scale * grown triangle's.
+        self.scale = scale
+        self.mu = np.stack([la, lb, lc], axis=1) / np.maximum(per, 1e-300)[:, None]
+        self.h_min = area2 / np.maximum(np.max([la, lb, lc], axis=0), 1e-300)  # smallest altitude
+        self.normal = np.cross(self.E1, self.E2) / np.maximum(area2, 1e-300)[:, None]
 
-    def _cell_id(self, ix, iy, iz):
-        return (iz * self.shape[1] + iy) * self.shape[0] + ix
+    def _near(self, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs (index into ``tri``, triangle sharing a vertex with ``tri[i]``)."""
+        corner, near = _incident(self.vf_ptr, self.vf_faces, self.F[tri].ravel())
+        return corner // 3, near
 
-    def _label_inside(self, empty: np.ndarray):
-        from scipy import ndimage
+    def _sure(self, tri, u, v, t, U, t_max, slack) -> np.ndarray:
+        """Hits that the exact test confirms for certain: inside the original triangle and before ``t_max`` by more than the float32 error.
 
-        grid = empty.reshape(self.shape[::-1])  # (z, y, x)
-        lab, n = ndimage.label(grid)
-        if n <= 1:
-            return
-        border = np.unique(
-            np.concatenate(
-                [lab[0].ravel(), lab[-1].ravel(), lab[:, 0].ravel(), lab[:, -1].ravel(), lab[:, :, 0].ravel(), lab[:, :, -1].ravel()]
-            )
-        )
-        flat = lab.ravel()
-        cand = np.setdiff1d(np.arange(1, n + 1), border)
-        if len(cand) == 0:
-            return
-        # Only sizeable enclosed components are worth labelling (at most 64, largest first); each is
-        # tested by the majority parity of three rays from one of its cell centres (robust to a ray
-        # grazing an edge). Unlabelled components stay "not inside", which is always safe.
-        sizes = np.bincount(flat, minlength=n + 1)
-        cand = cand[sizes[cand] >= 8]
-        cand = cand[np.argsort(-sizes[cand], kind="stable")][:64]
-        if len(cand) == 0:
-            return
-        first = np.full(n + 1, -1, dtype=np.int64)
-        idx = np.nonzero(flat)[0]
-        first[flat[idx[::-1]]] = idx[::-1]
-        reps = first[cand]
-        ix = reps % self.shape[0]
-        iy = (reps // self.shape[0]) % self.shape[1]
-        iz = reps // (self.shape[0] * self.shape[1])
-        pts = self.lo + (np.stack([ix, iy, iz], axis=1) + 0.5) * self.h
-        far = 4.0 * float(np.max(self.shape)) * self.h
-        rays = _unit(np.array([[1.0, 2.0**0.5 * 1e-3, 3.0**0.5 * 1e-3], [-3.0**0.5 * 1e-3, 1.0, 5.0**0.5 * 1e-3], [7.0**0.5 * 1e-3, -2.0**0.5 * 1e-3, 1.0]]))
-        votes = np.zeros(len(cand), dtype=np.int64)
-        nT = len(self.A)
-        step = max(1, 4_000_000 // max(nT, 1))
-        for ray in rays:
-            for s in range(0, len(pts), step):
-                p = pts[s : s + step]
-                P = np.repeat(p, nT, axis=0)
-                hit, _ = self._mt(P, np.broadcast_to(ray * far, P.shape), np.tile(np.arange(nT), len(p)), tol=0.0)
-                c = np.bincount(np.repeat(np.arange(len(p)), nT)[hit], minlength=len(p))
-                votes[s : s + step] += c % 2
-        inside = votes >= 2
-        self.inside = np.isin(flat, cand[inside])
-
-    def _inside_balls(self, k: int = 32, min_ratio: float = 0.25):
-        """Up to ``k`` large balls made only of inside cells (greedy on the distance transform)."""
-        from scipy import ndimage
-
-        if not self.inside.any():
-            return
-        grid = self.inside.reshape(self.shape[::-1])
-        edt = ndimage.distance_transform_edt(grid)
-        rad = ((edt - 0.5 * 3.0**0.5) * self.h).ravel()  # ball about a cell centre missing every non-inside cell
-        r_max = float(rad.max())
-        cand = np.nonzero(rad >= max(min_ratio * r_max, 2.0 * self.h))[0]
-        if len(cand) == 0:
-            return
-        if len(cand) > 200_000:  # thin out: the greedy cover does not need every cell
-            cand = cand[np.argsort(-rad[cand], kind="stable")[:200_000]]
-        ix = cand % self.shape[0]
-        iy = (cand // self.shape[0]) % self.shape[1]
-        iz = cand // (self.shape[0] * self.shape[1])
-        P = self.lo + (np.stack([ix, iy, iz], axis=1) + 0.5) * self.h
-        r = rad[cand]
-        alive = np.ones(len(cand), dtype=bool)
-        cs, rs = [], []
-        for _ in range(k):
-            if not alive.any():
-                break
-            i = int(np.argmax(np.where(alive, r, -1.0)))
-            cs.append(P[i])
-            rs.append(r[i])
-            # Drop candidates whose centre lies in the chosen ball.
-            d2 = np.einsum("ij,ij->i", P - P[i], P - P[i])
-            alive &= d2 > r[i] * r[i]
-        self.ball_c = np.array(cs)
-        self.ball_r = np.array(rs)
-
-    def _mt(self, O, D, tri, tol=1e-9, seg=None):
-        """Moller-Trumbore for pairs (segment ``seg[i]`` or row i of O/D, triangle ``tri[i]``).
-
-        Returns ``(hit, t)``: hit when ``0 <= t <= 1`` and the barycentrics are within ``tol`` of the
-        triangle (a small positive tol makes rays through shared edges count, i.e. blocking is conservative).
+        The error of a float32 hit point grows as 1 / sin(angle between ray and triangle plane).
         """
-        Tc = self.Tcols[:, tri]  # (9, P): A, E1, E2
-        if seg is None:
-            Oc, Dc = O.T, D.T
-        else:
-            Oc, Dc = O.T[:, seg], D.T[:, seg]
-        ax, ay, az, e1x, e1y, e1z, e2x, e2y, e2z = Tc
-        dx, dy, dz = Dc
-        px, py, pz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
-        det = e1x * px + e1y * py + e1z * pz
-        ok = np.abs(det) > 1e-30
-        inv = 1.0 / np.where(ok, det, 1.0)
-        sx, sy, sz = Oc[0] - ax, Oc[1] - ay, Oc[2] - az
-        u = (sx * px + sy * py + sz * pz) * inv
-        qx, qy, qz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
-        v = (dx * qx + dy * qy + dz * qz) * inv
-        t = (e2x * qx + e2y * qy + e2z * qz) * inv
-        hit = ok & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & (t >= 0) & (t <= 1)
-        return hit, t
+        lam = (1.0 - self.scale[tri, None]) * self.mu[tri] + self.scale[tri, None] * np.stack([1.0 - u - v, u, v], axis=1)
+        m = slack / np.maximum(np.abs(np.einsum("ij,ij->i", self.normal[tri], U)), 1e-12)
+        return (lam.min(axis=1) * self.h_min[tri] >= m) & (t + m < t_max)
 
-    def blocked(self, starts: np.ndarray, ends: np.ndarray, eps: float, chunk: int = 100_000) -> np.ndarray:
-        """Whether each segment ``start -> end`` hits a triangle farther than ``eps`` from ``end``."""
-        out = np.zeros(len(starts), dtype=bool)
-        for s in range(0, len(starts), chunk):
-            out[s : s + chunk] = self._blocked(starts[s : s + chunk], ends[s : s + chunk], eps)
+    def _exact(self, S0: np.ndarray, D: np.ndarray, tri: np.ndarray, eps: float) -> np.ndarray:
+        return _segment_hits(S0, D, self.A[tri], self.E1[tri], self.E2[tri], eps)
+
+    def _brute(self, S0: np.ndarray, D: np.ndarray, eps: float) -> np.ndarray:
+        out = np.zeros(len(S0), dtype=bool)
+        allt = np.arange(len(self.F))
+        for i in range(len(S0)):
+            out[i] = self._exact(np.broadcast_to(S0[i], (len(allt), 3)), np.broadcast_to(D[i], (len(allt), 3)), allt, eps).any()
         return out
 
-    def _sample(self, O: np.ndarray, Dc: np.ndarray, Lc: np.ndarray, step: float):
-        """Samples every ``step`` from ``O`` to ``O + Dc`` (both ends included): (segment, fraction, cell)."""
-        ns = np.ceil(Lc / step).astype(np.int64) + 1
-        seg = np.repeat(np.arange(len(O)), ns)
-        k = np.arange(int(ns.sum())) - np.repeat(np.cumsum(ns) - ns, ns)
-        frac = k / np.maximum(ns - 1, 1)[seg]
-        a = (O - self.lo) / self.h
-        b = Dc / self.h
-        cell = np.zeros(len(seg), dtype=np.int64)
-        for ax in (2, 1, 0):
-            i = np.floor(a[seg, ax] + frac * b[seg, ax]).astype(np.int64)
-            np.clip(i, 0, self.shape[ax] - 1, out=i)
-            cell = cell * self.shape[ax] + i
-        return seg, frac, cell
+    def blocked(self, starts: np.ndarray, ends: np.ndarray, eps: float) -> np.ndarray:
+        """Whether each segment ``start -> end`` hits a triangle farther than ``eps`` from ``end``.
 
-    def _blocked(self, S0: np.ndarray, S1: np.ndarray, eps: float) -> np.ndarray:
-        n = len(S0)
-        D = S1 - S0
+        Example: ``_Occluder(V, F, 0.01).blocked(cams, targets, 1e-2)``.
+        """
+        D = ends - starts
         L = np.linalg.norm(D, axis=1)
-        # Clip to the grid box (slab test); outside it there is nothing to hit.
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / D
-            t0 = (self.bbox_lo - S0) * inv
-            t1 = (self.bbox_hi - S0) * inv
-        tmin = np.nanmax(np.where(np.isnan(t0), -np.inf, np.minimum(t0, t1)), axis=1)
-        tmin = np.clip(np.where(np.isfinite(tmin), tmin, 0.0), 0.0, 1.0)
-        O = S0 + tmin[:, None] * D
-        Dc = S1 - O
-        Lc = np.linalg.norm(Dc, axis=1)
-        out = np.zeros(n, dtype=bool)
-        # Balls of inside cells, biggest first: a segment through one is blocked (most back rays).
-        todo = np.arange(n)
-        for bc, br in zip(self.ball_c, self.ball_r):
-            if len(todo) == 0:
+        U = D / np.maximum(L, 1e-300)[:, None]
+        t_end = L - eps + 0.1 * eps  # farthest distance from the start a hit can count at, plus float32 slack
+        slack = 1e-5 * float(np.abs(starts - self.origin).max() + L.max())  # far above float32 ray and hit errors
+        out = np.zeros(len(starts), dtype=bool)
+        active = np.nonzero(t_end > 0)[0]
+        t0 = np.zeros(len(starts))
+        for _ in range(MAX_CASTS):
+            if len(active) == 0:
                 return out
-            o, d = O[todo], Dc[todo]
-            dd = np.einsum("ij,ij->i", d, d)
-            s_ = np.clip(np.einsum("ij,ij->i", bc - o, d) / np.maximum(dd, 1e-300), 0.0, 1.0)
-            q = o + s_[:, None] * d
-            hitb = (np.einsum("ij,ij->i", q - bc, q - bc) < br * br) & ((1.0 - s_) * Lc[todo] > eps)
-            out[todo[hitb]] = True
-            todo = todo[~hitb]
-        if self.inside.any() and len(todo):
-            # Coarse pass: any sample in an empty inside cell blocks (valid at any sampling step).
-            seg, frac, cell = self._sample(O[todo], Dc[todo], Lc[todo], 4.0 * self.h)
-            seg = todo[seg]
-            far_from_end = (1.0 - frac) * Lc[seg] > eps
-            out[seg[self.inside[cell] & far_from_end]] = True
-        # Fine march from the start in windows of WINDOW samples (one per cell length): test the
-        # triangles listed in the window's cells, drop decided segments, go on with the rest. Blocked
-        # segments are mostly decided at their first surface crossing, so few windows are needed.
-        todo = np.nonzero(~out)[0]
-        ns_all = np.ceil(Lc / self.h).astype(np.int64) + 1
-        k0 = 0
-        while len(todo):
-            ns = ns_all[todo]
-            cnt = np.clip(ns - k0, 0, self.WINDOW)
-            live = cnt > 0
-            todo, ns, cnt = todo[live], ns[live], cnt[live]
-            if len(todo) == 0:
-                break
-            seg = np.repeat(todo, cnt)
-            k = k0 + np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-            frac = k / np.maximum(np.repeat(ns, cnt) - 1, 1)
-            cell = np.zeros(len(seg), dtype=np.int64)
-            for ax in (2, 1, 0):
-                i = np.floor((O[seg, ax] - self.lo[ax] + frac * Dc[seg, ax]) / self.h).astype(np.int64)
-                np.clip(i, 0, self.shape[ax] - 1, out=i)
-                cell = cell * self.shape[ax] + i
-            out[seg[self.inside[cell] & ((1.0 - frac) * Lc[seg] > eps)]] = True
-            keep = ~out[seg] & (self.cell_count[cell] > 0)
-            keep[1:] &= ~((seg[1:] == seg[:-1]) & (cell[1:] == cell[:-1]))
-            ps, pc = seg[keep], cell[keep]
-            if len(ps):
-                c = self.cell_count[pc]
-                s2 = np.repeat(ps, c)
-                kk = np.arange(int(c.sum())) - np.repeat(np.cumsum(c) - c, c)
-                tri = self.cell_tris[np.repeat(self.cell_start[pc], c) + kk]
-                key = np.unique(s2 * len(self.A) + tri)  # a cell can recur across windows / neighbours share triangles
-                s2, tri = key // len(self.A), key % len(self.A)
-                hit, t = self._mt(S0, D, tri, seg=s2)
-                hit &= (1.0 - t) * L[s2] > eps
-                out[s2[hit]] = True
-            todo = todo[~out[todo]]
-            k0 += self.WINDOW
+            O = starts[active] + t0[active, None] * U[active] - self.origin
+            res = self.scene.run(O.astype(np.float32), U[active].astype(np.float32), dists=(t_end[active] - t0[active]).astype(np.float32), output=1)
+            prim = np.asarray(res["primID"])
+            got = prim >= 0
+            seg, tri = active[got], prim[got].astype(np.int64)
+            t_hit = np.asarray(res["tfar"], np.float64)[got]
+            hit = self._sure(tri, np.asarray(res["u"])[got], np.asarray(res["v"])[got], t0[seg] + t_hit, U[seg], L[seg] - eps, slack)
+            if not hit.all():
+                hit[~hit] = self._exact(starts[seg[~hit]], D[seg[~hit]], tri[~hit], eps)
+            if not hit.all():
+                miss = np.nonzero(~hit)[0]
+                owner, near = self._near(tri[miss])
+                ok = self._exact(starts[seg[miss[owner]]], D[seg[miss[owner]]], near, eps)
+                hit[miss[np.unique(owner[ok])]] = True
+            out[seg[hit]] = True
+            active = seg[~hit]
+            t0[active] += t_hit[~hit] + self.step
+            active = active[t0[active] < t_end[active]]
+        if len(active):
+            out[active] = self._brute(starts[active], D[active], eps)
         return out
 
 
-def _csr_incidence(rows: np.ndarray, cols: np.ndarray, n_rows: int, n_cols: int) -> csr_matrix:
-    return coo_matrix((np.ones(len(rows), np.int32), (rows, cols)), shape=(n_rows, n_cols)).tocsr()
+def _face_normals_outward(V: np.ndarray, F: np.ndarray) -> np.ndarray | None:
+    """Unit face normals pointing out of a closed, consistently wound mesh (None if it has no volume)."""
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    vol = float(np.einsum("ij,ij->", V[F[:, 0]], n)) / 6.0
+    if not np.isfinite(vol) or abs(vol) < 1e-300:
+        return None
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return n if vol > 0 else -n
+
+
+def _point_triangle_dist2(p: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Squared distances from points ``p`` ((3,) or (M, 3)) to triangles ``(A, B, C)`` (M, 3) (Ericson's closest point)."""
+    ab, ac = B - A, C - A
+    ap, bp, cp = p - A, p - B, p - C
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = va + vb + vc
+        q = A + (vb / den)[:, None] * ab + (vc / den)[:, None] * ac
+        cases = [
+            ((vc <= 0) & (d1 >= 0) & (d3 <= 0), A + (d1 / (d1 - d3))[:, None] * ab),
+            ((vb <= 0) & (d2 >= 0) & (d6 <= 0), A + (d2 / (d2 - d6))[:, None] * ac),
+            ((va <= 0) & (d4 >= d3) & (d5 >= d6), B + ((d4 - d3) / ((d4 - d3) + (d5 - d6)))[:, None] * (C - B)),
+            ((d1 <= 0) & (d2 <= 0), A),
+            ((d3 >= 0) & (d4 <= d3), B),
+            ((d6 >= 0) & (d5 <= d6), C),
+        ]
+    for m, x in cases:
+        q = np.where(m[:, None], x, q)
+    r = q - p
+    return np.einsum("ij,ij->i", r, r)
+
+
+def _winding_number(p: np.ndarray, A: np.ndarray, B: np.ndarray, C: np.ndarray) -> float:
+    """Generalised winding number of point ``p`` with respect to the triangles (1 inside a closed outward mesh, 0 outside)."""
+    a, b, c = A - p, B - p, C - p
+    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+    num = np.einsum("ij,ij->i", a, np.cross(b, c))
+    den = la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", a, c) * lb + np.einsum("ij,ij->i", b, c) * la
+    return float(np.sum(np.arctan2(num, den))) / (2.0 * np.pi)
+
+
+def _apart_from_others(V: np.ndarray, F: np.ndarray, verts: np.ndarray, eps: float) -> np.ndarray:
+    """Whether every mesh triangle not incident to vertex ``verts[i]`` lies farther than ``eps`` from it."""
+    A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    cen = (A + B + C) / 3.0
+    rad = np.sqrt(np.max([np.einsum("ij,ij->i", X - cen, X - cen) for X in (A, B, C)], axis=0))
+    big = rad > 4.0 * np.median(rad)
+    small = np.nonzero(~big)[0]
+    P = V[verts]
+    pv, pt = [], []
+    if len(small):
+        lists = cKDTree(cen[small]).query_ball_point(P, eps + float(rad[small].max()))
+        cnt = np.array([len(x) for x in lists], dtype=np.int64)
+        pv.append(np.repeat(np.arange(len(verts)), cnt))
+        pt.append(small[np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])] if cnt.sum() else np.zeros(0, np.int64))
+    bigi = np.nonzero(big)[0]
+    if len(bigi):
+        pv.append(np.repeat(np.arange(len(verts)), len(bigi)))
+        pt.append(np.tile(bigi, len(verts)))
+    pv, pt = np.concatenate(pv), np.concatenate(pt)
+    other = np.all(F[pt] != verts[pv][:, None], axis=1)
+    pv, pt = pv[other], pt[other]
+    close = _point_triangle_dist2(P[pv], A[pt], B[pt], C[pt]) <= eps * eps
+    ok = np.ones(len(verts), dtype=bool)
+    ok[pv[close]] = False
+    return ok
+
+
+def _incident(ptr: np.ndarray, members: np.ndarray, keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i, member) for every member of CSR group ``keys[i]`` (``members[ptr[g]:ptr[g + 1]]``)."""
+    cnt = ptr[keys + 1] - ptr[keys]
+    k = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    return np.repeat(np.arange(len(keys)), cnt), members[np.repeat(ptr[keys], cnt) + k]
+
+
+def _flush_vertices(V, F, HV, HF, hv2mv, n_h, d_h, tol) -> np.ndarray:
+    """Hull vertices whose incident mesh faces all lie in planes of incident hull faces.
+
+    A mesh face with the vertices of a hull face is in its plane; the others are tested vertex by vertex.
+    """
+    nH = len(HV)
+    order, ptr = _groups(F.ravel(), len(V))
+    pv, pg = _incident(ptr, order // 3, hv2mv)  # pairs (hull vertex, incident mesh face)
+    if len(V) < 2**21:  # sorted vertex triples as one int64
+        key = [(T[:, 0] * len(V) + T[:, 1]) * len(V) + T[:, 2] for T in (np.sort(F[pg], axis=1), np.sort(hv2mv[HF], axis=1))]
+        pair_on = np.isin(key[0], key[1])
+    else:
+        pair_on = np.zeros(len(pv), dtype=bool)
+    rest = np.nonzero(~pair_on)[0]
+    horder, hptr = _groups(HF.ravel(), nH)
+    rep, ph = _incident(hptr, horder // 3, pv[rest])  # (pair, incident hull face)
+    g = F[pg[rest[rep]]]
+    on = np.ones(len(rep), dtype=bool)
+    for j in range(3):
+        on &= np.abs(np.einsum("ij,ij->i", V[g[:, j]], n_h[ph]) - d_h[ph]) <= 1e3 * tol
+    pair_on[rest[rep[on]]] = True
+    not_flush = np.zeros(nH, dtype=bool)
+    not_flush[pv[~pair_on]] = True
+    return ~not_flush & (np.bincount(pv, minlength=nH) > 0)
+
+
+class _Solid:
+    """Exact shortcuts for a closed mesh: "the segment passes through the inside, farther than eps from its end".
+
+    * Into the solid at the end (any vertex): if the camera is strictly behind the planes of all
+      mesh faces at a vertex, the segment arrives from inside the solid's tangent cone there (a
+      direction below every face plane of a vertex star lies inside it), so it crossed the surface
+      farther from the vertex than the nearest non-incident triangle; valid where that distance
+      exceeds ``eps`` (checked).
+    * Through the inner ball: the largest ball about the view centre free of the surface, when the
+      centre is inside the solid.
+    """
+
+    def __init__(self, V, F, normals, center, hv2mv, HV, eps, radius):
+        self.V, self.F, self.N, self.c, self.hv2mv, self.HV, self.eps = V, F, normals, center, hv2mv, HV, eps
+        self.tol = 1e-9 * radius
+        order, ptr = _groups(F.ravel(), len(V))
+        self.vf_faces, self.vf_ptr = order // 3, ptr
+        A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+        inside = abs(_winding_number(center, A, B, C)) > 0.5
+        self.ball = float(np.sqrt(_point_triangle_dist2(center, A, B, C).min())) * (1 - 1e-9) if inside else 0.0
+
+    def behind_all(self, rows: np.ndarray, cams: np.ndarray) -> np.ndarray:
+        """Bit-packed (len(rows), views): camera strictly behind every mesh face plane at hull vertex ``rows[i]``."""
+        mv = self.hv2mv[rows]
+        owner, fj = _incident(self.vf_ptr, self.vf_faces, mv)
+        n = self.N[fj]
+        bits = _above_bits(-n, -np.einsum("ij,ij->i", n, self.HV[rows][owner]) + self.tol, cams)
+        out = _reduce_groups(np.bitwise_and, bits, np.arange(len(fj)), np.searchsorted(owner, np.arange(len(rows) + 1)))
+        out[~_apart_from_others(self.V, self.F, mv, self.eps)] = 0
+        return out
+
+    def through_ball(self, rows: np.ndarray, cams: np.ndarray) -> np.ndarray:
+        """Bit-packed (len(rows), views): segment camera -> hull vertex passes through the inner ball, farther than eps from the vertex.
+
+        Computed in float32 with margins far above its error (it only ever decides "blocked").
+        """
+        out = np.zeros((len(rows), (len(cams) + 7) // 8), np.uint8)
+        if self.ball <= 0:
+            return out
+        H = (self.HV[rows] - self.c).astype(np.float32)
+        Cr = (cams - self.c).astype(np.float32)
+        cc = np.einsum("ij,ij->i", Cr, Cr)[None]
+        hh = np.einsum("ij,ij->i", H, H)[:, None]
+        r2 = np.float32(self.ball**2 * (1 - 1e-4))
+        slack = np.float32(self.eps + 1e-4 * float(np.sqrt(cc.max())))
+        step = max(1, _BLOCK // max(1, len(cams)))
+        for s in range(0, len(rows), step):
+            g = H[s : s + step] @ Cr.T  # h . C
+            dd = hh[s : s + step] - 2 * g + cc  # |h - C|^2
+            t = np.clip((cc - g) / dd, 0, 1)  # closest point C + t (h - C) to the centre
+            q2 = cc + 2 * t * (g - cc) + t * t * dd
+            out[s : s + step] = np.packbits((q2 < r2) & ((1 - t) * np.sqrt(dd) > slack), axis=1)
+        return out
+
+
+def _bits_to_table(bits: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Bool (len(cols), rows) table ``out[cols[j], i]`` = bit j of row i of a bit-packed (rows, bytes) one.
+
+    The bytes are transposed in cache-sized blocks; then one shift and mask of 64-bit words sets 8
+    bools (8 rows) at a time, written straight to their output rows.
+    """
+    n_rows, n_bytes = bits.shape
+    r8 = -(-n_rows // 8) * 8
+    T = np.zeros((n_bytes, r8), np.uint8)
+    for s in range(0, n_rows, 256):
+        e = min(n_rows, s + 256)
+        T[:, s:e] = bits[s:e].T
+    words = T.view("<u8")  # 8 rows per word, row 8g + k in byte k
+    lane = np.empty_like(words)
+    out = np.empty((len(cols), n_rows), bool)
+    for j in range(8):  # column 8b + j is bit 7 - j of byte b (np.packbits order)
+        np.right_shift(words, np.uint64(7 - j), out=lane)
+        np.bitwise_and(lane, np.uint64(0x0101010101010101), out=lane)
+        dst = cols[j::8]
+        out[dst] = lane.view(bool)[: len(dst), :n_rows]
+    return out
+
+
+def _unpack_pairs(bits: np.ndarray, n_views: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row, view) indices of the set bits of a bit-packed table."""
+    rows = np.nonzero(bits.any(axis=1))[0]
+    r, v = np.nonzero(np.unpackbits(bits[rows], axis=1, count=n_views))
+    return rows[r], v
+
+
+@dataclass
+class HullProblem:
+    """A mesh (duplicate vertices merged), its convex hull and the settings of :func:`hull_visibility_sets`.
+
+    Attributes: ``mesh`` (trimesh), ``V``/``F`` its vertices and faces, ``HV``/``HF`` the hull's,
+    ``D`` unit view directions, ``c`` centre, ``radius`` hull radius about it, ``dist`` camera
+    distance, ``eps`` end tolerance of the segments, ``tol`` coincidence tolerance, ``hv2mv`` hull
+    vertex -> mesh vertex, ``watertight``, ``n_h``/``d_h`` outward hull face planes.
+
+    Example: ``p = hull_problem(V, F, view_directions(500)); p.HF.shape``.
+    """
+
+    mesh: object
+    V: np.ndarray
+    F: np.ndarray
+    HV: np.ndarray
+    HF: np.ndarray
+    D: np.ndarray
+    c: np.ndarray
+    radius: float
+    dist: float
+    eps: float
+    tol: float
+    hv2mv: np.ndarray
+    watertight: bool
+    n_h: np.ndarray
+    d_h: np.ndarray
+
+
+def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None) -> HullProblem:
+    """Set up :class:`HullProblem` (arguments as :func:`hull_visibility_sets`).
+
+    Example: ``p = hull_problem(mesh.vertices, mesh.faces, view_directions(500))``.
+    """
+    import trimesh
+
+    mesh = trimesh.Trimesh(np.asarray(mesh_vertices, np.float64), np.asarray(mesh_faces, np.int64), process=True)
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    hull = mesh.convex_hull
+    HV, HF = np.asarray(hull.vertices, np.float64), np.asarray(hull.faces, np.int64)
+    c = np.zeros(3) if center is None else np.asarray(center, np.float64).reshape(3)
+    radius = float(np.max(np.linalg.norm(HV - c, axis=1)))
+    tol = 1e-7 * radius
+    # Hull vertex -> mesh vertex (qhull picks input points; merged mesh has unique positions).
+    dmin, hv2mv = cKDTree(V).query(HV)
+    n_h, d_h = _face_planes(HV, HF, _poly_center(HV))  # orient by an interior point
+    return HullProblem(
+        mesh=mesh,
+        V=V,
+        F=F,
+        HV=HV,
+        HF=HF,
+        D=_unit(np.asarray(directions, np.float64).reshape(-1, 3)),
+        c=c,
+        radius=radius,
+        dist=_default_distance(HV, c) if distance is None else float(distance),
+        eps=1e-4 * radius if eps is None else float(eps),
+        tol=tol,
+        hv2mv=hv2mv,
+        watertight=bool(mesh.is_watertight) and bool(np.all(dmin <= tol)),
+        n_h=n_h,
+        d_h=d_h,
+    )
 
 
 def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None, return_hull=False):
@@ -500,98 +704,60 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     vertices are reachable. As the thesis notes this is crude: besides the front-facing hull faces it also marks the ring of back faces that share a
     silhouette edge (their two silhouette vertices are reachable), and faces seen through concavities.
 
-    The rays are not cast one by one (trimesh's ray engines need rtree/embree, which synthgen does not
-    depend on); exact shortcuts decide most (view, vertex) pairs first:
+    Exact shortcuts decide most (view, vertex) pairs on bit-packed tables, all views at once:
 
     * a vertex of a front-facing hull face is reachable (the segment stays outside the hull, which
       contains the mesh);
     * for a watertight mesh, a vertex whose incident mesh faces all lie on the hull boundary and that
       has no front-facing hull face is blocked (the segment reaches it from inside the solid);
-    * faces already decided by two reachable or two blocked vertices need no more tests.
+    * faces already decided by two reachable or two blocked vertices need no more tests;
+    * for a watertight mesh, a segment that arrives at its vertex from inside the solid (the camera
+      behind every mesh face plane at the vertex) or passes through the largest surface-free ball
+      about the centre is blocked (:class:`_Solid`).
 
-    The remaining segments are tested exactly against the mesh with :class:`_SegmentOccluder`. The
-    shortcuts assume a watertight mesh has no self-intersections; grazing rays that re-enter the
-    solid within ``eps`` of a flush vertex count as blocked. Cost grows with the number of hull
-    vertices that are not flush with the mesh (rough scans, concavities): on one CPU core about 16 s
-    for a 100k-face torus and about 60 s for an 82k-face noisy sphere, with 5000 viewpoints.
+    The remaining segments are cast with Embree against slightly grown triangles and every reported
+    hit is confirmed with an exact float64 segment-triangle test (:class:`_Occluder`), so the result
+    is that of the exact test on every segment. The shortcuts assume a watertight mesh has no
+    self-intersections; grazing rays that re-enter the solid within ``eps`` of a flush vertex count
+    as blocked.
 
     Returns a bool array (n_views, n_hull_faces), or ``(visibility, hull_vertices, hull_faces)`` when
     ``return_hull`` is true.
 
     Example: ``vis, HV, HF = hull_visibility_sets(mesh.vertices, mesh.faces, view_directions(2562), return_hull=True)``.
     """
-    import trimesh
+    p = hull_problem(mesh_vertices, mesh_faces, directions, distance, eps, center)
+    V, F, HV, HF, c, eps, hv2mv, watertight, n_h, d_h = p.V, p.F, p.HV, p.HF, p.c, p.eps, p.hv2mv, p.watertight, p.n_h, p.d_h
+    nH, nV = len(HV), len(p.D)
+    perm = _byte_order(p.D)  # views reordered so that each byte of the bit tables holds 8 neighbours
+    cams = c + p.dist * p.D[perm]
+    flush = _flush_vertices(V, F, HV, HF, hv2mv, n_h, d_h, p.tol) if watertight else np.zeros(nH, dtype=bool)
+    order, ptr = _groups(HF.ravel(), nH)
+    vf_faces = order // 3  # hull vertex -> incident hull faces
 
-    mesh = trimesh.Trimesh(np.asarray(mesh_vertices, np.float64), np.asarray(mesh_faces, np.int64), process=True)
-    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    hull = mesh.convex_hull
-    HV, HF = np.asarray(hull.vertices, np.float64), np.asarray(hull.faces, np.int64)
-    D = _unit(np.asarray(directions, np.float64).reshape(-1, 3))
-    c = np.zeros(3) if center is None else np.asarray(center, np.float64).reshape(3)
-    radius = float(np.max(np.linalg.norm(HV - c, axis=1)))
-    dist = _default_distance(HV, c) if distance is None else float(distance)
-    eps = 1e-4 * radius if eps is None else float(eps)
-    tol = 1e-7 * radius
-    nH, nF = len(HV), len(HF)
-
-    # Hull vertex -> mesh vertex (qhull picks input points; merged mesh has unique positions).
-    dmin, hv2mv = cKDTree(V).query(HV)
-    watertight = bool(mesh.is_watertight) and bool(np.all(dmin <= tol))
-    n_h, d_h = _face_planes(HV, HF, _poly_center(HV))  # orient by an interior point
-
-    # Flush hull vertices: all incident mesh faces lie in a plane of an incident hull face.
-    flush = np.zeros(nH, dtype=bool)
-    if watertight:
-        vf = _csr_incidence(F.ravel(), np.repeat(np.arange(len(F)), 3), len(V), len(F))  # mesh vertex -> faces
-        hvf = _csr_incidence(HF.ravel(), np.repeat(np.arange(nF), 3), nH, nF)  # hull vertex -> hull faces
-        sub = vf[hv2mv]  # (nH, mesh faces)
-        pv, pg = sub.nonzero()  # pairs (hull vertex, incident mesh face)
-        hc = np.diff(hvf.indptr)
-        rep = np.repeat(np.arange(len(pv)), hc[pv])
-        k = np.arange(len(rep)) - np.repeat(np.cumsum(hc[pv]) - hc[pv], hc[pv])
-        ph = hvf.indices[hvf.indptr[pv[rep]] + k]
-        g = F[pg[rep]]
-        on = np.ones(len(rep), dtype=bool)
-        for j in range(3):
-            on &= np.abs(np.einsum("ij,ij->i", V[g[:, j]], n_h[ph]) - d_h[ph]) <= 1e3 * tol
-        pair_on = np.zeros(len(pv), dtype=bool)
-        pair_on[rep[on]] = True
-        not_flush = np.zeros(nH, dtype=bool)
-        not_flush[pv[~pair_on]] = True
-        flush = ~not_flush & (np.bincount(pv, minlength=nH) > 0)
-
-    # Hull vertex -> incident hull faces (CSR), to turn per-face flags into per-vertex "any" flags.
-    vf_order = np.argsort(HF.ravel(), kind="stable")
-    vf_faces = vf_order // 3
-    vf_ptr = np.searchsorted(HF.ravel()[vf_order], np.arange(nH + 1))
-    has_face = np.diff(vf_ptr) > 0
-
-    # Per-chunk flags are laid out (faces or vertices, views) so reductions run over contiguous rows.
-    def any_incident(M: np.ndarray) -> np.ndarray:
-        bits = np.packbits(M, axis=1)  # 8 views per byte: reduceat on bytes is much faster than on bools
-        r = np.bitwise_or.reduceat(bits[vf_faces], np.minimum(vf_ptr[:-1], len(vf_faces) - 1), axis=0)
-        return np.unpackbits(r, axis=1, count=M.shape[1]).view(bool) & has_face[:, None]
-
-    def count(M: np.ndarray) -> np.ndarray:
-        Mi = M.view(np.uint8)
-        return Mi[HF[:, 0]] + Mi[HF[:, 1]] + Mi[HF[:, 2]]
-
-    occ = None
-    out = np.zeros((len(D), nF), dtype=bool)
-    chunk = max(1, 4_000_000 // max(nF, nH))
-    for s in range(0, len(D), chunk):
-        cams = c + dist * D[s : s + chunk]
-        reach = any_incident((n_h @ cams.T) > d_h[:, None])  # (nH, n): vertices of front-facing hull faces
-        blocked = ~reach & flush[:, None]
-        undecided_f = (count(reach) < 2) & (count(blocked) < 2)
-        if undecided_f.any():
-            hi, vi = np.nonzero(any_incident(undecided_f) & ~reach & ~blocked)
-            if len(vi):
-                if occ is None:
-                    occ = _SegmentOccluder(V, F, watertight)
-                hit = occ.blocked(cams[vi], HV[hi], eps)
-                reach[hi[~hit], vi[~hit]] = True
-        out[s : s + chunk] = (count(reach) >= 2).T
+    pad = np.full((1, (nV + 7) // 8), 0xFF, np.uint8)  # masks the real views (packbits pads the last byte)
+    pad[0, -1] = (0xFF << (8 * pad.shape[1] - nV)) & 0xFF
+    reach = _reduce_groups(np.bitwise_or, _above_bits(n_h, d_h, cams), vf_faces, ptr)  # vertices of front-facing faces
+    todo = np.zeros_like(reach)  # (vertex, view) pairs still to decide
+    mixed = np.nonzero(~flush[HF].all(axis=1))[0]  # faces of flush vertices only are decided either way
+    if len(mixed):
+        blocked = ~reach & np.where(flush[:, None], pad, np.uint8(0))
+        open_f = np.zeros((len(HF), pad.shape[1]), np.uint8)
+        open_f[mixed] = ~_two_of_three(reach, HF[mixed]) & ~_two_of_three(blocked, HF[mixed])
+        todo = _reduce_groups(np.bitwise_or, open_f, vf_faces, ptr) & ~reach & ~blocked & pad
+    normals = _face_normals_outward(V, F) if watertight and p.mesh.is_winding_consistent else None
+    if normals is not None and todo.any():
+        solid = _Solid(V, F, normals, c, hv2mv, HV, eps, p.radius)
+        rows = np.nonzero(todo.any(axis=1))[0]
+        todo[rows] &= ~solid.behind_all(rows, cams)
+        rows = rows[todo[rows].any(axis=1)]
+        todo[rows] &= ~solid.through_ball(rows, cams)
+    hi, vi = _unpack_pairs(todo, nV)
+    if len(hi):
+        occ = _Occluder(V, F, GROW * p.radius)
+        free = ~occ.blocked(cams[vi], HV[hi], eps)
+        np.bitwise_or.at(reach, (hi[free], vi[free] >> 3), (0x80 >> (vi[free] & 7)).astype(np.uint8))
+    out = _bits_to_table(_two_of_three(reach, HF), perm)
     if return_hull:
         return out, HV, HF
     return out
