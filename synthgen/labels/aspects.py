@@ -497,11 +497,16 @@ def _apart_from_others(V: np.ndarray, F: np.ndarray, verts: np.ndarray, eps: flo
         cnt = np.array([len(x) for x in lists], dtype=np.int64)
         pv.append(np.repeat(np.arange(len(verts)), cnt))
         pt.append(small[np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])] if cnt.sum() else np.zeros(0, np.int64))
-    bigi = np.nonzero(big)[0]
-    if len(bigi):
-        pv.append(np.repeat(np.arange(len(verts)), len(bigi)))
-        pt.append(np.tile(bigi, len(verts)))
-    pv, pt = np.concatenate(pv), np.concatenate(pt)
+    bigi = np.nonzero(big)[0]  # large triangles: (vertex, triangle) pairs whose eps-inflated box holds the vertex
+    lo = np.minimum(np.minimum(A[bigi], B[bigi]), C[bigi]) - eps
+    hi = np.maximum(np.maximum(A[bigi], B[bigi]), C[bigi]) + eps
+    step = max(1, _BLOCK // max(1, len(verts)))
+    for s in range(0, len(bigi), step):
+        inbox = np.all((P[:, None] >= lo[None, s : s + step]) & (P[:, None] <= hi[None, s : s + step]), axis=2)
+        i, j = np.nonzero(inbox)
+        pv.append(i)
+        pt.append(bigi[s + j])
+    pv, pt = np.concatenate(pv).astype(np.int64), np.concatenate(pt).astype(np.int64)
     other = np.all(F[pt] != verts[pv][:, None], axis=1)
     pv, pt = pv[other], pt[other]
     close = _point_triangle_dist2(P[pv], A[pt], B[pt], C[pt]) <= eps * eps
