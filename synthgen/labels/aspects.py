@@ -724,7 +724,9 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     hit is confirmed with an exact float64 segment-triangle test (:class:`_Occluder`), so the result
     is that of the exact test on every segment. The shortcuts assume a watertight mesh has no
     self-intersections; grazing rays that re-enter the solid within ``eps`` of a flush vertex count
-    as blocked.
+    as blocked. Cost with 5000 viewpoints on one CPU core: a few seconds for a 100k-face torus or an
+    82k-face sphere, smooth or noisy; the hull itself (qhull) and the (views x faces) output table are
+    about a third of it, rays cast for grazing (view, vertex) pairs most of the rest on rough surfaces.
 
     Returns a bool array (n_views, n_hull_faces), or ``(visibility, hull_vertices, hull_faces)`` when
     ``return_hull`` is true.
