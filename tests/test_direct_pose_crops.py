@@ -13,18 +13,16 @@ from synthgen.trainers.data import crop_affine
 from synthgen.trainers.direct_pose import (
     DirectPoseNet,
     PoseCoding,
-    allocentric_to_egocentric,
     build_model,
-    count_parameters,
     direct_pose_loss,
-    egocentric_to_allocentric,
     main,
     pose_coding,
-    quaternion_to_matrix,
-    ray_quaternion,
     site_decode,
     site_encode,
 )
+from synthgen.trainers.geometry import (allocentric_to_egocentric, egocentric_to_allocentric, quaternion_to_matrix,
+                                        ray_quaternion)
+from synthgen.trainers.nets import count_parameters
 from synthgen.trainers.inference import bop_results_name
 
 K_SRC = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
@@ -154,7 +152,7 @@ def test_bbox_training_and_detector_free_eval(tiny_dataset, tmp_path, capsys):
         assert main(["eval", f"data={tiny_dataset}", f"checkpoint={out / 'checkpoints' / 'last.pt'}", f"out={ev}",
                      "workers=0", "progress=false", "iou=false", "threads=1", f"eval.crops={crops}",
                      "detect.size=128"]) == 0
-        assert f"direct_pose ({note}): {summary['n']} test instances" in capsys.readouterr().out
+        assert f"direct_pose ({note}): {summary['n']} instances" in capsys.readouterr().out
         s = json.loads((ev / "summary.json").read_text())
         assert s["crops"] == crops and s["n"] == summary["n"]
         lines = (ev / bop_results_name("directpose", tiny_dataset, "train_pbr", crops)).read_text().splitlines()

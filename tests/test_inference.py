@@ -153,7 +153,8 @@ def test_aspect_keypoints_eval_on_a_stripped_bop_split(ak_checkpoint, stripped_b
     from synthgen.trainers.aspect_keypoints import main
 
     state = torch.load(ak_checkpoint, map_location="cpu", weights_only=True)
-    assert set(state["meta"]["objects"]) == set(state["meta"]["tables"]["obj_ids"])
+    assert state["method"] == "aspect_keypoints"
+    assert set(state["setup"]["objects"]) == set(state["setup"]["tables"]["obj_ids"])
     out = tmp_path / "ev"
     targets = stripped_bop / "test_targets_bop19.json"
     assert main(["eval", f"data={stripped_bop}", f"checkpoint={ak_checkpoint}", f"out={out}", "eval.split=test",
@@ -161,7 +162,7 @@ def test_aspect_keypoints_eval_on_a_stripped_bop_split(ak_checkpoint, stripped_b
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith("aspect_keypoints (detected crops): 6 instances")
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["crops"] == "detected" and summary["split"] == "test" and summary["n_instances"] == 6
+    assert summary["crops"] == "detected" and summary["split"] == "test" and summary["n"] == 6
     csv_path = out / bop_results_name("aspectkeypoints", stripped_bop, "test", "detected")
     assert csv_path.name == "aspectkeypoints-detected_lm-test.csv" and summary["results_csv"] == str(csv_path)
     parsed = _check_bop_csv(csv_path, bop_images(stripped_bop, "test", targets=targets))
@@ -186,15 +187,15 @@ def test_curriculum_eval_on_a_stripped_bop_split_with_a_ch4_detector(ak_checkpoi
                  "threads=1", "progress=false", "chapters.ch1.batch_size=4", "chapters.ch1.epochs=1",
                  "chapters.ch2.epochs=0", "chapters.ch3.epochs=0", "val_max_items=2",
                  f"detector={ak_checkpoint}"]) == 0
-    assert "curriculum eval (detected crops): 2 instances" in capsys.readouterr().out
+    assert "curriculum (detected crops): 2 instances" in capsys.readouterr().out
     ckpt = run / "checkpoints" / "last.pt"
     state = torch.load(ckpt, map_location="cpu", weights_only=True)
-    assert state["keypoints"][state["model_meta"]["obj_ids"][0]].shape == (19, 3)
+    assert state["keypoints"][state["setup"]["obj_ids"][0]].shape == (19, 3)
     out = tmp_path / "ev"
     targets = stripped_bop / "test_targets_bop19.json"
     assert main(["eval", f"data={stripped_bop}", f"checkpoint={ckpt}", f"out={out}", "eval.split=test",
                  f"eval.targets={targets}", f"detector={ak_checkpoint}", "workers=0", "progress=false"]) == 0
-    assert "curriculum eval (detected crops): 6 instances" in capsys.readouterr().out
+    assert "curriculum (detected crops): 6 instances" in capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
     assert summary["crops"] == "detected" and summary["n"] == 6
     _check_bop_csv(out / "curriculum-detected_lm-test.csv", bop_images(stripped_bop, "test", targets=targets))
@@ -209,20 +210,20 @@ def test_curriculum_eval_on_a_stripped_bop_split_with_a_ch4_detector(ak_checkpoi
                              "model.fc=32", "final_eval=false"]) == 0
     dp_ckpt = dp_run / "checkpoints" / "last.pt"
     segment, size = load_detector(dp_ckpt, "cpu")
-    assert size == 64 and segment(torch.zeros(1, 3, 80, 80), state["model_meta"]["obj_ids"][0]).shape == (80, 80)
+    assert size == 64 and segment(torch.zeros(1, 3, 80, 80), state["setup"]["obj_ids"][0]).shape == (80, 80)
     capsys.readouterr()
     out_dp = tmp_path / "ev_dp"
     assert main(["eval", f"data={stripped_bop}", f"checkpoint={ckpt}", f"out={out_dp}", "eval.split=test",
                  f"eval.targets={targets}", f"detector={dp_ckpt}", "detect.size=128", "workers=0",
                  "progress=false"]) == 0
-    assert "curriculum eval (detected crops): 6 instances" in capsys.readouterr().out
+    assert "curriculum (detected crops): 6 instances" in capsys.readouterr().out
     assert json.loads((out_dp / "summary.json").read_text())["crops"] == "detected"
 
 
 def test_load_detector_names_what_a_checkpoint_lacks(tmp_path):
     other = tmp_path / "other.pt"
     torch.save({"model": {}, "model_meta": {"obj_ids": [1]}}, other)  # e.g. a curriculum checkpoint: no seg head
-    with pytest.raises(ValueError, match="is not an aspect_keypoints or direct_pose checkpoint"):
+    with pytest.raises(ValueError, match="is a curriculum checkpoint, which has no segmentation head"):
         load_detector(other, "cpu")
     no_head = tmp_path / "no_head.pt"
     torch.save({"model": {}, "setup": {"seg_head": False, "obj_ids": [1], "image_size": 64}}, no_head)
@@ -230,5 +231,5 @@ def test_load_detector_names_what_a_checkpoint_lacks(tmp_path):
         load_detector(no_head, "cpu")
     text = tmp_path / "notes.txt"
     text.write_text("not a checkpoint")
-    with pytest.raises(ValueError, match="is not a readable checkpoint"):
+    with pytest.raises(ValueError, match="is not a trainer checkpoint"):
         load_detector(text, "cpu")

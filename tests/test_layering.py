@@ -23,3 +23,35 @@ def test_no_module_outside_synthgen_blender_imports_bpy():
     assert result.returncode == 0, result.stderr
     assert "synthgen.generate.render" in names and "synthgen.labels.aspects" in names and "synthgen.blender_scenes.junkshop" in names \
         and "synthgen.trainers.aspect_keypoints" in names
+
+
+def _relative_imports(path) -> set[str]:
+    """The ``synthgen.trainers`` modules a trainers/ file imports (``from .x import``, ``from . import x``,
+    ``synthgen.trainers.x``), at any depth of the file (function-level imports too)."""
+    import ast
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            if node.level == 1:
+                found |= {node.module.split(".")[0]} if node.module else {a.name for a in node.names}
+            elif node.module and node.module.startswith("synthgen.trainers."):
+                found.add(node.module.split(".")[2])
+        elif isinstance(node, ast.Import):
+            found |= {a.name.split(".")[2] for a in node.names if a.name.startswith("synthgen.trainers.")}
+    return found
+
+
+def test_trainer_methods_are_leaves_of_one_core():
+    """No method module imports another, and no core module imports a method: the registry picks one by name."""
+    from pathlib import Path
+
+    from synthgen.trainers.registry import METHODS
+
+    folder = Path(synthgen.trainers.__path__[0])
+    files = {p.stem: p for p in folder.glob("*.py") if p.stem != "__init__"}
+    assert set(METHODS) <= set(files), METHODS
+    for name, path in files.items():
+        imported = _relative_imports(path) & set(METHODS) - {name}
+        role = "method" if name in METHODS else "core module"
+        assert not imported, f"{role} {name} imports method(s) {sorted(imported)}"

@@ -317,7 +317,7 @@ def test_empty_mask_gives_a_coarse_pose_or_none():
 @pytest.mark.parametrize("size", [64, 128])
 def test_occluders_scale_with_the_input_size(size):
     from synthgen.trainers.aspect_keypoints import AspectKeypointsConfig
-    from synthgen.trainers.common import load_train_config
+    from synthgen.trainers.config import load_train_config
     from synthgen.trainers.data import AugmentConfig, occluder_sizes_px
 
     cfg = load_train_config(AspectKeypointsConfig, ["data=x", f"image_size={size}"])
@@ -352,7 +352,8 @@ SMALL = ["image_size=64", "backbone.width_mult=0.35", "decoder.channels=[32,16,1
 
 @pytest.mark.bpy
 def test_training_steps_reduce_the_loss_and_overfit_four_images(tiny_dataset):
-    from synthgen.trainers.aspect_keypoints import _aspect_tensors, _obj_index_lookup, _to_device, object_tables
+    from synthgen.trainers.aspect_keypoints import _aspect_tensors, _to_device, object_tables
+    from synthgen.trainers.nets import object_index_lookup
     from synthgen.trainers.common import split_shards
     from synthgen.trainers.data import BopShards
 
@@ -366,7 +367,7 @@ def test_training_steps_reduce_the_loss_and_overfit_four_images(tiny_dataset):
     net = AspectKeypointNet(13, tab["n_aspects"], width_mult=0.35, decoder_channels=(32, 16, 16, 16), aspect_hidden=32)
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     batch = _to_device(torch.utils.data.default_collate([ds[i] for i in range(4)]), torch.device("cpu"),
-                       _obj_index_lookup(obj_ids))
+                       object_index_lookup(obj_ids))
     lc = LossConfig(conf_target="view")
     tabs = _aspect_tensors(tab, "cpu")
     hist = [train_step(net, opt, batch, lc, tabs) for _ in range(35)]
@@ -405,7 +406,7 @@ def test_cli_train_resume_and_eval_write_results(tiny_dataset, tmp_path, capsys)
     assert len(results) == summary["n_estimates"] <= n_held
     assert {(int(r["scene_id"]), int(r["obj_id"])) for r in results} <= {(held[0], rec["obj_id"]) for rec in
                                                                           BopShards(tiny_dataset, shards=held, keypoint_set=None).records}
-    assert summary["n_instances"] == n_held and summary["aspect"] is True
+    assert summary["n"] == n_held and summary["aspect"] is True
     assert set(summary["runtime_ms"]) == {"detect", "network", "voting", "pnp", "total"}
     assert all(summary["runtime_ms"][k] > 0 for k in ("detect", "network"))
     for key in ("add_s_0.05", "add_s_0.10", "add_s_0.15", "proj_5px", "median_re_deg", "median_te_mm"):
@@ -435,8 +436,8 @@ def test_cli_aspect_false_ablation_end_to_end(tiny_dataset, tmp_path, capsys):
     assert main([f"data={tiny_dataset}", f"out={run}", "aspect=false", "epochs=1", "batch_size=4", *SMALL]) == 0
     summary = json.loads((run / "summary.json").read_text())
     assert summary["aspect"] is False and summary["keypoint_set"] == "fps8" and summary["aspect_accuracy"] is None
-    assert summary["n_instances"] == 2 and len(_rows(summary["results_csv"])) == summary["n_estimates"]
+    assert summary["n"] == 2 and len(_rows(summary["results_csv"])) == summary["n_estimates"]
     state = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
-    assert state["meta"]["tables"]["n_keypoints"] == 9
+    assert state["setup"]["tables"]["n_keypoints"] == 9
     assert not any(k.startswith("aspect") for k in state["model"])
     assert all(r["aspect_pred"] == "-1" for r in _rows(run / "eval_instances.csv"))

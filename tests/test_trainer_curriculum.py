@@ -13,7 +13,7 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from synthgen.geometry import rotation_about_axis
-from synthgen.trainers.common import load_train_config
+from synthgen.trainers.config import PnPSection, load_train_config
 from synthgen.trainers.curriculum import (
     ChapterBatchSampler,
     CurriculumConfig,
@@ -350,7 +350,7 @@ def test_epnp_from_perfect_predicted_keypoints_recovers_the_pose():
     px = normalized_to_pixels(xy, 64, 64)[None]
     bad = torch.full_like(px, float("nan"))
     poses = poses_from_keypoints(torch.cat([px, bad]), torch.tensor(np.stack([kp3d, kp3d])),
-                                 torch.tensor(np.stack([K, K])), method="epnp", ransac=True)
+                                 torch.tensor(np.stack([K, K])), PnPSection(method="epnp", ransac=True))
     R_est, t_est = poses[0]
     from synthgen.pose.metrics import re, te
 
@@ -371,9 +371,8 @@ def test_help_and_config_errors(capsys):
         main(["data=x", "chapters.ch1.epoch=3"])
     assert exc.value.code == 2
     assert "chapters.ch1.epochs" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        main(["eval", "data=x"])
-    assert exc.value.code == 2
+    assert main(["eval", "data=x"]) == 2  # eval.crops=detected needs detector=PATH
+    assert "detector=PATH" in capsys.readouterr().err
     assert main(["data=x", "eval.crops=gt_box"]) == 2
     assert "eval.crops must be one of ['detected', 'gt_oracle']" in capsys.readouterr().err
 
@@ -413,7 +412,7 @@ def test_chapters_1_2_3_run_and_resume(group_dataset, tiny_dataset, tmp_path, ca
     assert summary["n"] == 5  # held out: 3 (group shard 1) + 2 (tiny shard 1)
     for key in ("add_s_0.10", "proj_5px", "median_re_deg", "median_te_mm", "per_object"):
         assert key in summary
-    assert "curriculum eval (GT-oracle crops): 5 instances" in capsys.readouterr().out
+    assert "curriculum (GT-oracle crops): 5 instances" in capsys.readouterr().out
     log = (out / "train.log").read_text()
     assert "data_ch2 not given" not in log
     # Resume: one more chapter-3 epoch continues from the checkpoint, chapter included.
@@ -474,7 +473,7 @@ def test_eval_submode_writes_results(trained_run, tiny_dataset, tmp_path, capsys
         assert int(scene) == 1 and len(R.split()) == 9 and len(t.split()) == 3 and float(tm) > 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n"] == 2 and summary["shards"] == {str(tiny_dataset): [1]} and summary["epoch"] == 0
-    assert "curriculum eval (GT-oracle crops): 2 instances" in capsys.readouterr().out
+    assert "curriculum (GT-oracle crops): 2 instances" in capsys.readouterr().out
     # Every shard of a separate test set.
     assert main(["eval", f"data={tiny_dataset}", f"checkpoint={ckpt}", f"out={out}", "eval.shards=[0,1]",
                  "workers=0", "progress=false", "eval.crops=gt_oracle"]) == 0

@@ -15,16 +15,15 @@ from synthgen.trainers.direct_pose import (
     DirectPoseNet,
     PointPool,
     build_model,
-    count_parameters,
     direct_pose_loss,
     load_config,
     main,
-    matrix_to_quaternion,
     quaternion_regularizer,
-    quaternion_to_matrix,
     symmetric_targets,
     train_step,
 )
+from synthgen.trainers.geometry import matrix_to_quaternion, quaternion_to_matrix
+from synthgen.trainers.nets import count_parameters
 from synthgen.trainers.inference import bop_results_name
 
 
@@ -227,7 +226,7 @@ def test_occluders_scale_with_the_input_size(size):
     # Thesis §3.4.3: 10-40 px at 224 px. Before: 10-40 px at every size (at 64 px up to 63 % of the side).
     assert aug.occlusion_min_px == pytest.approx(10.0 * size / 224) and aug.occlusion_max_px == pytest.approx(40.0 * size / 224)
     assert AugmentConfig.from_section(load_config(["data=x", "augment.enabled=false"]).augment, size) is None
-    from synthgen.trainers.common import load_train_config
+    from synthgen.trainers.config import load_train_config
     from synthgen.trainers.direct_pose import DirectPoseConfig
 
     yaml_cfg = load_train_config(DirectPoseConfig, ["config=trainers/configs/direct_pose.yaml", "data=x"])
@@ -307,7 +306,7 @@ def test_cli_train_resume_and_eval(tiny_dataset, tmp_path, capsys):
     expected = sorted((r["scene_id"], r["im_id"], r["obj_id"]) for r in held_ds.records)
     assert main(base + ["epochs=2"]) == 0
     text = capsys.readouterr().out
-    assert "params: 2.4" in text and f"direct_pose: {len(expected)} test instances, median te" in text
+    assert "params: 2.4" in text and f"direct_pose: {len(expected)} instances ({len(expected)} found), {len(expected)} estimates, median re" in text
     log = _rows(out / "log.csv")
     assert [r["epoch"] for r in log] == ["0", "1"]
     for r in log:
@@ -340,7 +339,7 @@ def test_cli_train_resume_and_eval(tiny_dataset, tmp_path, capsys):
     ev = tmp_path / "eval"
     assert main(["eval", f"data={tiny_dataset}", f"checkpoint={out / 'checkpoints' / 'last.pt'}", f"out={ev}",
                  "workers=0", "progress=false", "iou=false"]) == 0
-    assert f"direct_pose: {len(expected)} test instances" in capsys.readouterr().out
+    assert f"direct_pose: {len(expected)} instances ({len(expected)} found)" in capsys.readouterr().out
     lines = (ev / bop_results_name("directpose", tiny_dataset, "train_pbr", "full")).read_text().splitlines()
     assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time" and len(lines) == 1 + len(expected)
     assert json.loads((ev / "summary.json").read_text())["epoch"] == 2

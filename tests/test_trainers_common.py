@@ -20,12 +20,12 @@ from synthgen.trainers.common import (
     CsvLog,
     checkpoint_safe,
     load_checkpoint,
-    load_train_config,
     seed_everything,
     select_device,
     split_frames,
     split_shards,
 )
+from synthgen.trainers.config import load_train_config
 from synthgen.trainers.data import (
     IMAGENET_MEAN,
     IMAGENET_STD,
@@ -682,3 +682,67 @@ def test_bad_augmentation_is_one_line_before_the_run_folder_exists(trainer, bad,
     assert code == 2
     assert capsys.readouterr().err.strip() == f"error: {line}"
     assert not out.exists()
+
+
+# The extra keys each trainer needs to reach its path checks (curriculum's default crops need detector=PATH).
+TRAINER_ARGS = {"direct_pose": [], "aspect_keypoints": [], "curriculum": ["eval.crops=gt_oracle"]}
+
+
+def _one_line_exit_2(trainer, argv, capsys) -> str:
+    import importlib
+
+    assert importlib.import_module(f"synthgen.trainers.{trainer}").main([*argv, *TRAINER_ARGS[trainer]]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    return err[0]
+
+
+@pytest.mark.parametrize("trainer", sorted(TRAINER_ARGS))
+def test_a_file_that_is_no_checkpoint_is_one_line_and_nothing_written(trainer, capsys, tmp_path):
+    mesh = tmp_path / "some_mesh.ply"
+    mesh.write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    out = tmp_path / "eval"
+    line = _one_line_exit_2(trainer, ["eval", f"data={tmp_path}", f"checkpoint={mesh}", f"out={out}"], capsys)
+    assert line == f"error: checkpoint {mesh} is not a trainer checkpoint (torch.load cannot read it)"
+    assert not out.exists()
+    other = tmp_path / "other.pt"  # a checkpoint of another method
+    theirs = "curriculum" if trainer != "curriculum" else "direct_pose"
+    torch.save({"method": theirs, "model": {}}, other)
+    line = _one_line_exit_2(trainer, ["eval", f"data={tmp_path}", f"checkpoint={other}", f"out={out}"], capsys)
+    assert line == f"error: checkpoint {other} is a {theirs} checkpoint, not a {trainer} one"
+    assert _one_line_exit_2(trainer, ["eval", f"data={tmp_path}", f"checkpoint={tmp_path / 'absent.pt'}"],
+                            capsys) == f"error: checkpoint not found: {tmp_path / 'absent.pt'}"
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("trainer", sorted(TRAINER_ARGS))
+def test_a_missing_data_folder_is_one_line_and_leaves_no_run_folder(trainer, capsys, tmp_path):
+    out = tmp_path / "run"
+    missing = tmp_path / "missing_dir"
+    for mode in ([], ["eval", f"checkpoint={tmp_path / 'c.pt'}"]):
+        line = _one_line_exit_2(trainer, [*mode, f"data={missing}", f"out={out}", "progress=false"], capsys)
+        assert line == f"error: data folder not found: {missing}"
+        assert not out.exists()
+
+
+def test_trainer_config_files_extend_a_shipped_one(tmp_path):
+    from synthgen.trainers.direct_pose import DirectPoseConfig
+
+    (tmp_path / "base.yaml").write_text("extends: direct_pose\nbatch_size: 4\n")
+    (tmp_path / "mine.yaml").write_text("extends: base.yaml\nepochs: 3\n")
+    cfg = load_train_config(DirectPoseConfig, [f"config={tmp_path / 'mine.yaml'}", "data=x"])
+    assert (cfg.epochs, cfg.batch_size, cfg.image_size, cfg.model.fc) == (3, 4, 224, 1024)  # image_size from direct_pose
+
+
+def test_trainer_config_extends_errors_are_the_recipe_engines(capsys, tmp_path):
+    from synthgen.trainers.direct_pose import DirectPoseConfig
+
+    (tmp_path / "a.yaml").write_text("extends: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("extends: a.yaml\n")
+    (tmp_path / "c.yaml").write_text("extends: direct_poze\n")
+    for name, message in (("a.yaml", "error: config: 'extends' cycle through a.yaml"),
+                          ("c.yaml", "error: extends: unknown config 'direct_poze' (did you mean 'direct_pose'?)")):
+        with pytest.raises(SystemExit) as exc:
+            load_train_config(DirectPoseConfig, [f"config={tmp_path / name}", "data=x"])
+        assert exc.value.code == 2
+        assert capsys.readouterr().err.strip().startswith(message)

@@ -84,12 +84,11 @@ Example::
 from __future__ import annotations
 
 import csv
-import math
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, List, Optional
+from typing import Callable, List
 
 import numpy as np
 import torch
@@ -99,17 +98,22 @@ from torch import nn
 
 from synthgen.dataset.bop_io import split_root
 from synthgen.labels.prepare import KEYPOINTS_FILE, dataset_labels_dir, object_labels_dir
-from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
-from synthgen.pose.pnp import PNP_METHODS, solve_pnp
+from synthgen.pose.pnp import PNP_METHODS
 from synthgen.schema_help import documented
 from synthgen.pose.voting import CONFIDENCE_RULES, vote_keypoints
 
-from .common import load_checkpoint, load_train_config, progress, select_device, split_frames, split_shards, write_summary
-from .data import THESIS_OCCLUDER_FRAC, AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
-from .inference import (CROPS, DetectConfig, bop_images, bop_results_name, crops_note, infer_images, match_estimates,
-                        metric_models, object_models)
+from . import cli
+from .common import heldout_split, split_shards, write_summary
+from .config import AugmentSection as BaseAugment
+from .config import EvalSection, PnPSection, TrainerConfig, augment_fields, loader_workers
+from .data import AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
+from .geometry import solve_pose
+from .evaluation import fmt_number, dataset_estimates, detected_estimates, write_evaluation
+from .inference import metric_models, object_models
 from .loop import EpochBatches, LoopSettings, Transcript, eval_folder, prepare_run, run_training
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
+from .nets import object_index_lookup, seg_probability, segmentation_loss
+from .registry import TrainerUsageError, checkpoint_method, checkpoint_setup
 
 __all__ = [
     "AspectKeypointsConfig",
@@ -141,7 +145,7 @@ __all__ = [
     "main",
 ]
 
-PROG = "python -m synthgen.trainers.aspect_keypoints"
+METHOD = "aspect_keypoints"
 KEYPOINT_SET = {True: "thesis", False: "fps8"}
 
 
@@ -190,44 +194,24 @@ class VotingConfig:
 
 
 @dataclass
-class PnPConfig:
-    method: str = documented("epnp", "epnp, sqpnp, iterative or lambdatwist (needs poselib)")
-    ransac: bool = True
-    reprojection_error: float = documented(3.0, "RANSAC threshold in crop pixels")
-    iterations: int = 500
+class PnPConfig(PnPSection):
+    """:class:`trainers.config.PnPSection` plus what ch. 4 does when too few keypoints are confident."""
+
     fallback_top: bool = documented(True, "too few confident keypoints: use the most confident ones")
     coarse_fallback: bool = documented(True, "no PnP possible: write a coarse pose with score 0")
 
 
-def _aug_field(name):
-    default = AugmentConfig.__dataclass_fields__[name].default
-    return field(default=default)
+@dataclass
+class AugmentSection(BaseAugment):
+    """Thesis §4.5.2 defaults: random-colour occluders ("a random geometric-shape ... with random color")."""
+
+    occlusion_patch_prob: float = 0.0
 
 
 @dataclass
-class AugmentSection:
-    """:class:`trainers.data.AugmentConfig` fields plus ``enabled``; thesis §4.5.2 defaults (random-colour occluders)."""
+class EvalConfig(EvalSection):
+    """:class:`trainers.config.EvalSection` plus any BOP split and its targets, the batch and ADD(-S)'s points."""
 
-    enabled: bool = True
-    background_prob: float = _aug_field("background_prob")
-    backgrounds_dir: str = _aug_field("backgrounds_dir")
-    occlusion_prob: float = _aug_field("occlusion_prob")
-    occlusion_min_frac: float = documented(
-        THESIS_OCCLUDER_FRAC[0], "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)")
-    occlusion_max_frac: float = THESIS_OCCLUDER_FRAC[1]
-    occlusion_patch_prob: float = 0.0  # thesis: "a random geometric-shape ... with random color"
-    occlusion_around_keypoints: bool = _aug_field("occlusion_around_keypoints")
-    occlusion_keypoint_scale: float = _aug_field("occlusion_keypoint_scale")
-    hue: float = _aug_field("hue")
-    saturation: float = _aug_field("saturation")
-    exposure: float = _aug_field("exposure")
-
-
-@dataclass
-class EvalConfig:
-    shards: Optional[List[int]] = documented(None, "eval mode: shards to evaluate (default: the held-out ones)")
-    crops: str = documented(
-        "detected", "detected (found by the segmentation head on the full image) or gt_oracle (GT box: a perfect detector)")
     split: str = documented(
         "", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed); empty: held-out train_pbr")
     targets: str = documented("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
@@ -236,31 +220,15 @@ class EvalConfig:
 
 
 @dataclass
-class AspectKeypointsConfig:
+class AspectKeypointsConfig(TrainerConfig):
     """Train (default) or `eval` the aspect-keypoint pose network of thesis ch. 4: `[eval] data=DIR [checkpoint=PATH] key=value ...`."""
 
-    data: str = documented("???", "BOP dataset rendered by synthgen (with labels)")
-    out: str = documented("", "run folder (train default runs/aspect_keypoints; eval default: the checkpoint's run)")
-    checkpoint: str = documented("", "eval mode: checkpoint file (e.g. RUN/checkpoints/last.pt)")
     aspect: bool = documented(True, "false: no aspect head, fixed fps8 keypoints (Table 4.4 ablation)")
     epochs: int = 100
     batch_size: int = 8
     batch_double_at: List[int] = documented([40, 80], "epochs at which the batch size doubles")
     lr: float = 1e-3
     weight_decay: float = 0.0
-    image_size: int = documented(128, "square crop side in pixels")
-    bbox_pad: float = 1.3
-    obj_ids: Optional[List[int]] = None
-    min_visib_fract: float = 0.0
-    holdout: int = documented(1, "last N shards held out for the final evaluation (0: train on all, no eval)")
-    steps_per_epoch: int = documented(0, "cap on steps per epoch (0: whole epoch)")
-    workers: int = 2
-    device: str = "auto"
-    threads: int = documented(0, "torch CPU threads (0: torch default)")
-    seed: int = 0
-    resume: bool = True
-    keep_checkpoints: int = 3
-    progress: bool = True
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -268,63 +236,60 @@ class AspectKeypointsConfig:
     pnp: PnPConfig = field(default_factory=PnPConfig)
     augment: AugmentSection = field(default_factory=AugmentSection)
     eval: EvalConfig = field(default_factory=EvalConfig)
-    detect: DetectConfig = field(default_factory=DetectConfig)
 
 
-class _UsageError(Exception):
-    pass
+CONFIG = AspectKeypointsConfig
 
 
-def _validate(cfg, mode: str) -> None:
+def check_config(cfg) -> list[str]:
+    """Mistakes in aspect_keypoints' own keys (values only), one line each. Example: ``check_config(cfg)  # []``."""
+    checks = [
+        (cfg.loss.segmentation in ("bce", "ce"), f"loss.segmentation must be bce or ce, got '{cfg.loss.segmentation}'"),
+        (cfg.loss.conf_target in ("onehot", "view"),
+         f"loss.conf_target must be onehot or view, got '{cfg.loss.conf_target}'"),
+        (0.0 < cfg.voting.inlier_cos < 1.0, f"voting.inlier_cos must be in (0, 1), got {cfg.voting.inlier_cos}"),
+        (cfg.voting.confidence_rule in CONFIDENCE_RULES,
+         f"voting.confidence_rule must be one of {list(CONFIDENCE_RULES)}, got '{cfg.voting.confidence_rule}'"),
+        (0.0 <= cfg.voting.min_confidence <= 1.0,
+         f"voting.min_confidence must be in [0, 1], got {cfg.voting.min_confidence}"),
+        (cfg.eval.batch_size >= 1, f"eval.batch_size must be >= 1, got {cfg.eval.batch_size}"),
+        (cfg.epochs >= 0 and cfg.batch_size >= 1 and cfg.lr > 0, "epochs must be >= 0, batch_size >= 1, lr > 0"),
+        (cfg.image_size >= 8, f"image_size must be >= 8, got {cfg.image_size}"),
+        (len(cfg.decoder.channels) == 4 and min(cfg.decoder.channels) >= 1,
+         f"decoder.channels needs 4 positive values (stride 8, 4, 2, 1), got {list(cfg.decoder.channels)}"),
+        (cfg.backbone.output_stride in (8, 16, 32),
+         f"backbone.output_stride must be 8, 16 or 32, got {cfg.backbone.output_stride}"),
+        (isinstance(cfg.data, str), f"data must be one dataset folder, got {cfg.data}"),
+    ]
+    return [msg for ok, msg in checks if not ok]
+
+
+def check_paths(cfg) -> None:
+    """The files a run reads: poselib for lambdatwist, eval targets / split, backbone weights, shards and labels.
+
+    Raises :class:`trainers.registry.TrainerUsageError` naming the key. Example: ``check_paths(cfg)``.
+    """
     def need(ok, msg):
         if not ok:
-            raise _UsageError(msg)
+            raise TrainerUsageError(msg)
 
-    need(Path(cfg.data).is_dir(), f"data folder not found: {cfg.data}")
-    need(cfg.loss.segmentation in ("bce", "ce"), f"loss.segmentation must be bce or ce, got '{cfg.loss.segmentation}'")
-    need(cfg.loss.conf_target in ("onehot", "view"), f"loss.conf_target must be onehot or view, got '{cfg.loss.conf_target}'")
-    need(cfg.pnp.method in PNP_METHODS, f"pnp.method must be one of {sorted(PNP_METHODS)}, got '{cfg.pnp.method}'")
     if cfg.pnp.method == "lambdatwist":
         try:
             import poselib  # noqa: F401
         except ImportError:
-            raise _UsageError("pnp.method=lambdatwist needs the optional poselib package (pip install poselib)") from None
-    need(0.0 < cfg.voting.inlier_cos < 1.0, f"voting.inlier_cos must be in (0, 1), got {cfg.voting.inlier_cos}")
-    need(cfg.voting.confidence_rule in CONFIDENCE_RULES,
-         f"voting.confidence_rule must be one of {list(CONFIDENCE_RULES)}, got '{cfg.voting.confidence_rule}'")
-    need(0.0 <= cfg.voting.min_confidence <= 1.0, f"voting.min_confidence must be in [0, 1], got {cfg.voting.min_confidence}")
-    need(cfg.eval.batch_size >= 1, f"eval.batch_size must be >= 1, got {cfg.eval.batch_size}")
-    need(cfg.eval.crops in CROPS, f"eval.crops must be one of {list(CROPS)}, got '{cfg.eval.crops}'")
-    need(cfg.detect.size >= 0 and 0.0 < cfg.detect.threshold < 1.0,
-         f"detect.size must be >= 0 and detect.threshold in (0, 1), got {cfg.detect.size}, {cfg.detect.threshold}")
+            raise TrainerUsageError("pnp.method=lambdatwist needs the optional poselib package (pip install poselib)") from None
     need(not cfg.eval.targets or Path(cfg.eval.targets).is_file(), f"eval.targets not found: {cfg.eval.targets}")
-    try:
-        select_device(cfg.device)
-    except (RuntimeError, ValueError) as exc:
-        raise _UsageError(str(exc)) from None
-    if mode == "eval":
-        need(bool(cfg.checkpoint), "eval needs checkpoint=PATH")
-        need(Path(cfg.checkpoint).is_file(), f"checkpoint not found: {cfg.checkpoint}")
+    if cfg.mode == "eval":
         if cfg.eval.split:
-            need((split_root(cfg.data, cfg.eval.split)[0] / split_root(cfg.data, cfg.eval.split)[1]).is_dir(),
-                 f"no split folder '{cfg.eval.split}' in {cfg.data}")
+            root, split = split_root(cfg.data, cfg.eval.split)
+            need((root / split).is_dir(), f"no split folder '{cfg.eval.split}' in {cfg.data}")
         return
-    need(cfg.epochs >= 0 and cfg.batch_size >= 1 and cfg.lr > 0, "epochs must be >= 0, batch_size >= 1, lr > 0")
-    need(cfg.image_size >= 8, f"image_size must be >= 8, got {cfg.image_size}")
-    need(len(cfg.decoder.channels) == 4 and min(cfg.decoder.channels) >= 1,
-         f"decoder.channels needs 4 positive values (stride 8, 4, 2, 1), got {list(cfg.decoder.channels)}")
-    need(cfg.backbone.output_stride in (8, 16, 32), f"backbone.output_stride must be 8, 16 or 32, got {cfg.backbone.output_stride}")
     need(not cfg.backbone.weights or Path(cfg.backbone.weights).is_file(), f"backbone.weights not found: {cfg.backbone.weights}")
-    need(cfg.holdout >= 0, f"holdout must be >= 0, got {cfg.holdout}")
-    try:  # AugmentConfig checks its own bounds, before the run folder exists
-        AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
-    except ValueError as exc:
-        raise _UsageError(str(exc)) from None
     if cfg.holdout > 0:
         try:
             split_shards(cfg.data, int(cfg.holdout))
         except (ValueError, FileNotFoundError) as exc:
-            raise _UsageError(f"{exc} (or holdout=0 to train on every shard without a final evaluation)") from None
+            raise TrainerUsageError(f"{exc} (or holdout=0 to train on every shard without a final evaluation)") from None
     labels = dataset_labels_dir(split_root(cfg.data)[0])
     need(labels.is_dir(), f"{labels} missing: render with labels.enabled=true")
 
@@ -471,7 +436,7 @@ class AspectKeypointNet(nn.Module):
 
 
 def build_model(meta: dict) -> AspectKeypointNet:
-    """The network described by a checkpoint's ``meta`` (see :func:`train`). Example: ``net = build_model(state["meta"])``."""
+    """The network described by a checkpoint's setup (see :func:`train`). Example: ``net = build_model(state["setup"])``."""
     return AspectKeypointNet(
         n_keypoints=meta["tables"]["n_keypoints"],
         n_aspects=meta["tables"]["n_aspects"] if meta["tables"]["aspect"] else None,
@@ -541,18 +506,6 @@ def symmetric_vector_field_loss(pred: torch.Tensor, batch: dict, mask: torch.Ten
                                 batch["t"], sym)
     sums = torch.stack([_vector_sums(pred, vector_field_target(uv[:, s], mask), m, beta) for s in range(uv.shape[1])], 1)
     return sums.min(1).values.sum() / (m.sum() * pred.shape[1]).clamp_min(1.0)
-
-
-def segmentation_loss(logits: torch.Tensor, mask: torch.Tensor, kind: str = "bce") -> torch.Tensor:
-    """Mean per-pixel segmentation loss: BCE on a (B, 1, H, W) logit or 2-class CE on (B, 2, H, W).
-
-    Example: ``segmentation_loss(out["seg"], batch["mask"], "bce")``.
-    """
-    if kind == "bce":
-        return F.binary_cross_entropy_with_logits(logits[:, 0], mask.to(logits.dtype))
-    if kind == "ce":
-        return F.cross_entropy(logits, (mask > 0.5).long())
-    raise ValueError(f"segmentation loss must be bce or ce, got {kind!r}")
 
 
 def aspect_classification_loss(logits: torch.Tensor, aspect: torch.Tensor) -> torch.Tensor:
@@ -674,10 +627,7 @@ def predict(model: AspectKeypointNet, images: torch.Tensor, obj_index: torch.Ten
     Example: ``p = predict(net.eval(), batch["image"]); mask = p["prob"][0] > 0.5``.
     """
     out = model(images, obj_index)
-    if out["seg"].shape[1] == 1:
-        prob = torch.sigmoid(out["seg"][:, 0])
-    else:
-        prob = torch.softmax(out["seg"], 1)[:, 1]
+    prob = seg_probability(out["seg"])
     B, C, H, W = out["vec"].shape
     field = out["vec"].permute(0, 2, 3, 1).reshape(B, H, W, C // 2, 2)
     res = {"prob": prob.float().cpu().numpy(), "field": field.float().cpu().numpy()}
@@ -723,14 +673,10 @@ def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95,
     R = t = None
     inliers = np.zeros(0, np.int64)
     if len(used) >= n_min:
-        try:
-            R, t, inl = solve_pnp(P[used], kp[used], K, method=method, ransac=ransac,
-                                  reprojection_error=reprojection_error, iterations=iterations, seed=seed)
+        found = solve_pose(P[used], kp[used], K, PnPSection(method, ransac, reprojection_error, iterations), seed)
+        if found is not None:
+            R, t, inl = found
             inliers = used[inl]
-            if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0):
-                R = t = None
-        except Exception:  # noqa: BLE001 - a degenerate configuration is a failed estimate, not a crash
-            R = t = None
     t2 = time.perf_counter()
     return {"R": R, "t": t, "keypoints_2d": kp, "confidence": conf, "votes": votes, "used": used,
             "inliers": inliers, "voting_ms": (t1 - t0) * 1e3, "pnp_ms": (t2 - t1) * 1e3}
@@ -798,13 +744,6 @@ def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, 
 
 
 # =========================================================================================== training
-
-
-def _obj_index_lookup(obj_ids) -> torch.Tensor:
-    lut = torch.full((max(obj_ids) + 1,), -1, dtype=torch.long)
-    for i, o in enumerate(obj_ids):
-        lut[o] = i
-    return lut
 
 
 def _aspect_tensors(tab: dict, device) -> dict | None:
@@ -899,14 +838,11 @@ class AspectKeypointsMethod:
         """
         cfg, device = self.cfg, self.device
         data = Path(cfg.data)
-        if int(cfg.holdout) > 0:
-            train_shards, self.test_shards = split_frames(data, int(cfg.holdout))
-        else:
-            train_shards, self.test_shards = None, []
+        train_shards, self.test_shards = heldout_split(data, int(cfg.holdout))
         aspect = bool(cfg.aspect)
         self.ds = ds = BopShards(data, shards=train_shards, obj_ids=cfg.obj_ids, image_size=int(cfg.image_size),
                                  crop="bbox", bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
-                                 augment=AugmentConfig.from_section(cfg.augment, int(cfg.image_size)),
+                                 augment=AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size)),
                                  seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
         # Default: every object of the dataset (models_info), so objects only in held-out shards are covered too.
         obj_ids = (sorted(set(ds.models_info) | {r["obj_id"] for r in ds.records}) if cfg.obj_ids is None
@@ -919,12 +855,12 @@ class AspectKeypointsMethod:
             self.say(f"backbone: loaded {cfg.backbone.weights} ({len(missing)} missing, {len(unexpected)} unexpected keys)")
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=float(cfg.lr), weight_decay=float(cfg.weight_decay))
         if state is not None:
-            if not _same_architecture(state["meta"], meta):
-                raise SystemExit(f"error: {self.out / 'checkpoints'} holds a checkpoint of another network (aspect, "
-                                 "objects or architecture differ); use another out= or resume=false")
+            if not _same_architecture(checkpoint_setup(state), meta):
+                raise TrainerUsageError(f"{self.out / 'checkpoints'} holds a checkpoint of another network (aspect, "
+                                        "objects or architecture differ); use another out= or resume=false")
             self.model.load_state_dict(state["model"])
             self.optimizer.load_state_dict(state["optim"])
-        self.lut = _obj_index_lookup(obj_ids)
+        self.lut = object_index_lookup(obj_ids)
         self.tabs = _aspect_tensors(meta["tables"], device)
         self.syms = ds.symmetry_tensor(obj_ids).to(device)
 
@@ -935,7 +871,7 @@ class AspectKeypointsMethod:
         """
         bs = _batch_size_for(self.cfg, epoch)
         if self.loader is None or bs != self.loader_bs:
-            self.loader = make_loader(self.ds, bs, shuffle=True, num_workers=int(self.cfg.workers),
+            self.loader = make_loader(self.ds, bs, shuffle=True, num_workers=loader_workers(self.cfg),
                                       seed=int(self.cfg.seed) + 7919 * epoch)
             self.loader_bs = bs
         self.ds.set_epoch(epoch)
@@ -970,8 +906,8 @@ class AspectKeypointsMethod:
                 f"{row['seconds'] / max(row['steps'], 1):.3f} s/step")
 
     def state(self) -> dict:
-        """Network, optimiser, meta (tables, object models, architecture) and config. Example: ``method.state()["meta"]``."""
-        return {"model": self.model.state_dict(), "optim": self.optimizer.state_dict(), "meta": self.meta,
+        """Network, optimiser, meta (tables, object models, architecture) and config. Example: ``method.state()["setup"]``."""
+        return {"method": METHOD, "model": self.model.state_dict(), "optim": self.optimizer.state_dict(), "setup": self.meta,
                 "config": OmegaConf.to_container(self.cfg, resolve=True)}
 
     def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
@@ -991,10 +927,10 @@ def train(cfg) -> dict:
 
     Returns the evaluation summary (see :func:`evaluate`), or ``{"epochs": n}`` when ``holdout=0``.
 
-    Example: ``train(load_train_config(AspectKeypointsConfig, ["data=out/lm", "epochs=2"]))``.
+    Example: ``train(cli.load_config(sys.modules[__name__], ["data=out/lm", "epochs=2"]))``.
     """
     device = prepare_run(cfg)
-    settings = LoopSettings.from_config(cfg, int(cfg.epochs), default_out="runs/aspect_keypoints")
+    settings = LoopSettings.from_config(cfg, int(cfg.epochs), default_out=f"runs/{METHOD}")
     say = Transcript(settings.out / "train.log")
     return run_training(AspectKeypointsMethod(cfg, device, settings.out, say), settings, say)
 
@@ -1016,7 +952,7 @@ def make_segmenter(model: AspectKeypointNet, tables: dict, device) -> Callable[[
 
     Example: ``prob = make_segmenter(net.eval(), meta["tables"], "cpu")(x, 1)``.
     """
-    lut = _obj_index_lookup(tables["obj_ids"])
+    lut = object_index_lookup(tables["obj_ids"])
 
     def segment(x: torch.Tensor, obj_id: int) -> np.ndarray:
         if int(obj_id) >= len(lut) or int(lut[int(obj_id)]) < 0:
@@ -1037,162 +973,71 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
 
     Example: ``segment, size = segmenter_from_state(load_checkpoint(path), "cpu")``.
     """
-    if not isinstance(state, dict) or "meta" not in state:
+    if checkpoint_method(state) != METHOD:
         return None
-    net = build_model(state["meta"])
+    meta = checkpoint_setup(state)
+    net = build_model(meta)
     net.load_state_dict(state["model"])
     net.to(device).eval()
-    return make_segmenter(net, state["meta"]["tables"], device), int(state["meta"]["image_size"])
+    return make_segmenter(net, meta["tables"], device), int(meta["image_size"])
 
 
 def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
-    """``estimate(crop, obj_id, seed)``: network on ``crop["image"]``, voting and PnP with ``crop["K"]`` (:func:`infer_instance`).
+    """``estimate(batch)`` for :mod:`trainers.evaluation`: the network on the crops, then voting and PnP with each
+    crop's ``K`` (:func:`infer_instance`, seeded with the batch's ``seed``).
 
-    Returns ``{"R", "t", "score", "aspect_pred", "coarse", "n_voted", "n_used", "n_inliers", "network_ms",
-    "voting_ms", "pnp_ms"}``; the estimator of :func:`trainers.inference.infer_images`.
+    Each estimate: ``{"R", "t", "score", "aspect_pred", "coarse", "n_voted", "n_used", "n_inliers", "network_ms",
+    "voting_ms", "pnp_ms"}``.
 
-    Example: ``est = make_estimator(net.eval(), meta, cfg, "cpu")({"image": x, "K": K_crop}, 1, 0)``.
+    Example: ``est = make_estimator(net.eval(), meta, cfg, "cpu")(one_crop_batch(crop, 1, 0))[0]``.
     """
     tab = meta["tables"]
-    lut = _obj_index_lookup(tab["obj_ids"])
+    lut = object_index_lookup(tab["obj_ids"])
     diam = {int(o): float(e["diameter"]) for o, e in (meta.get("objects") or {}).items()}
 
-    def estimate(crop: dict, obj_id: int, seed: int) -> dict:
-        t0 = time.perf_counter()
-        pred = predict(model, crop["image"][None].to(device), lut[torch.tensor([int(obj_id)])].to(device))
-        net_ms = (time.perf_counter() - t0) * 1e3
-        est = infer_instance(pred["prob"][0], pred["field"][0], crop["K"], tab, obj_id,
-                             aspect_prob=pred["aspect_prob"][0] if tab["aspect"] else None,
-                             aspect_conf=pred["aspect_conf"][0] if tab["aspect"] else None,
-                             voting=cfg.voting, pnp=cfg.pnp, seed=seed, bbox_pad=meta["bbox_pad"],
-                             diameter=diam.get(int(obj_id)))
-        return _estimate_row(est, net_ms)
-
-    return estimate
-
-
-def _estimate_row(est: dict, net_ms: float) -> dict:
-    return {"R": est["R"], "t": est["t"], "score": est["score"], "coarse": int(est["coarse"]),
-            "aspect_pred": -1 if est["aspect"] is None else est["aspect"],
-            "n_voted": int(np.count_nonzero(np.isfinite(est["keypoints_2d"][:, 0]))), "n_used": len(est["used"]),
-            "n_inliers": len(est["inliers"]), "network_ms": net_ms, "voting_ms": est["voting_ms"],
-            "pnp_ms": est["pnp_ms"]}
-
-
-def _oracle_estimates(model, meta: dict, dataset: BopShards, cfg, device) -> tuple[list, list]:
-    """GT-box crops (``eval.crops=gt_oracle``): one metrics record per annotation, and per-image timings."""
-    tab = meta["tables"]
-    lut = _obj_index_lookup(tab["obj_ids"])
-    diam = {int(o): float(e["diameter"]) for o, e in (meta.get("objects") or {}).items()}
-    loader = make_loader(dataset, int(cfg.eval.batch_size), shuffle=False, num_workers=int(cfg.workers))
-    records = []
-    for batch in progress(loader, "eval", disable=not cfg.progress, leave=False):
-        oi = lut[batch["obj_id"].long()]
+    def estimate(batch: dict) -> list[dict]:
         images = batch["image"].to(device)
         _sync(device)
         t0 = time.perf_counter()
-        pred = predict(model, images, oi.to(device))
+        pred = predict(model, images, lut[batch["obj_id"].long()].to(device))
         _sync(device)
         net_ms = (time.perf_counter() - t0) * 1e3 / len(images)
+        out = []
         for b in range(len(images)):
-            idx = int(batch["index"][b])
-            rec = dataset.records[idx]
             obj_id = int(batch["obj_id"][b])
             est = infer_instance(pred["prob"][b], pred["field"][b], batch["K"][b].double().numpy(), tab, obj_id,
                                  aspect_prob=pred["aspect_prob"][b] if tab["aspect"] else None,
                                  aspect_conf=pred["aspect_conf"][b] if tab["aspect"] else None,
-                                 voting=cfg.voting, pnp=cfg.pnp, seed=idx, bbox_pad=meta["bbox_pad"],
-                                 diameter=diam.get(obj_id, float(batch["diameter"][b])))
-            row = _estimate_row(est, net_ms)
-            R, t = row.pop("R"), row.pop("t")
-            records.append({**row, "scene_id": rec["scene_id"], "im_id": rec["im_id"], "gt_id": rec["gt_id"],
-                            "obj_id": obj_id, "aspect_gt": rec["aspect"], "R_est": R, "t_est": t, "R_gt": rec["R"],
-                            "t_gt": rec["t"], "K": rec["K"], "seg_ms": 0.0,
-                            "time": (net_ms + row["voting_ms"] + row["pnp_ms"]) / 1e3})
-    # BOP: "time" is the run time of the whole image (all its estimates), the same on each of its rows.
-    per_image: dict = {}
-    for r in records:
-        per_image[(r["scene_id"], r["im_id"])] = per_image.get((r["scene_id"], r["im_id"]), 0.0) + r["time"]
-    for r in records:
-        r["time"] = per_image[(r["scene_id"], r["im_id"])]
-    images = [{"scene_id": k[0], "im_id": k[1], "seg_ms": 0.0} for k in per_image]
-    return records, images
+                                 voting=cfg.voting, pnp=cfg.pnp, seed=int(batch["seed"][b]), bbox_pad=meta["bbox_pad"],
+                                 diameter=diam.get(obj_id, float(batch["diameter"][b]) if "diameter" in batch else None))
+            out.append({"R": est["R"], "t": est["t"], "score": est["score"], "coarse": int(est["coarse"]),
+                        "aspect_pred": -1 if est["aspect"] is None else est["aspect"],
+                        "n_voted": int(np.count_nonzero(np.isfinite(est["keypoints_2d"][:, 0]))),
+                        "n_used": len(est["used"]), "n_inliers": len(est["inliers"]), "network_ms": net_ms,
+                        "voting_ms": est["voting_ms"], "pnp_ms": est["pnp_ms"]})
+        return out
+
+    return estimate
 
 
-def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None,
-             targets: str | None = None) -> dict:
-    """Estimate every target of ``data``/``split`` and write the BOP results CSV, ``eval_instances.csv``, ``summary.json``.
+INSTANCE_FIELDS = ("crops", "scene_id", "im_id", "gt_id", "obj_id", "detected", "aspect_gt", "aspect_pred", "n_voted",
+                   "n_used", "n_inliers", "coarse", "score", "add_s_mm", "proj_px", "re_deg", "te_mm", "network_ms",
+                   "voting_ms", "pnp_ms")
 
-    ``cfg.eval.crops``: ``detected`` (default; :mod:`trainers.inference`: the segmentation head on
-    the letterboxed full image, crops around its largest components, ``cfg.detect``) or
-    ``gt_oracle`` (crops from the GT ``bbox_obj``, a perfect detector). ``frames`` ``{scene: [im_id]}``
-    (or shard ids, or None: all) and ``targets`` (a BOP targets file) pick the images. Works on any
-    scenewise BOP split: keypoints, aspects and object models come from ``meta``.
 
-    The results CSV is named :func:`trainers.inference.bop_results_name` (``aspectkeypoints-detected_DATASET-SPLIT.csv``);
-    every GT target instance is one row of ``eval_instances.csv`` (``crops`` column; a missed
-    detection has ``detected`` 0 and infinite errors). The summary holds ``crops``, ``synthgen.pose.metrics.evaluate_poses``'s ``overall`` / ``object_average`` /
-    ``per_object`` (ADD(-S) at 0.05/0.10/0.15 of the diameter, proj < 5 px in the original image,
-    medians), ``median_add_s_mm``, ``median_proj_px``, ``aspect_accuracy`` (None without aspect head
-    or GT aspects), ``runtime_ms`` ``{"detect", "network", "voting", "pnp", "total"}`` (mean per image;
-    ``detect`` is the full-image pass), ``n_instances``, ``n_detected``, ``n_estimates``, ``n_coarse``,
-    ``device`` and ``line`` (the one-line summary, starting with the crops used).
-
-    Example: ``s = evaluate(net, state["meta"], cfg, dev, "runs/x", data="/data/lm", split="test")``.
-    """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tab = meta["tables"]
-    crops = str(cfg.eval.crops)
-    model.eval()
-    S = meta["image_size"]
-    with torch.no_grad():  # warm-up (lazy init, cuDNN autotune) outside the timed region
-        model(torch.zeros(1, 3, S, S, device=device), torch.zeros(1, dtype=torch.long, device=device))
-        _sync(device)
-    if crops == "gt_oracle":
-        ds = BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S, crop="bbox",
-                       bbox_pad=meta["bbox_pad"], keypoint_set=None)
-        records, images = _oracle_estimates(model, meta, ds, cfg, device)
-        estimates = records
-        models = (metric_models(meta["objects"]) if meta.get("objects") else
-                  {o: ds.metric_model(o, int(cfg.eval.model_points)) for o in {r["obj_id"] for r in records}})
-    else:
-        if not meta.get("objects"):
-            raise SystemExit("error: this checkpoint has no object models (trained before detector-free eval); "
-                             "use eval.crops=gt_oracle or retrain")
-        ims = bop_images(data, split, targets=targets or None, frames=frames, obj_ids=tab["obj_ids"],
-                         min_visib_fract=0.0)
-        segment = make_segmenter(model, tab, device)
-        res = infer_images(ims, segment, make_estimator(model, meta, cfg, device), S, meta["bbox_pad"], cfg.detect,
-                           show_progress=bool(cfg.progress))
-        estimates, images = res["estimates"], res["images"]
-        records = match_estimates(ims, estimates)
-        models = metric_models(meta["objects"])
-    ev = (evaluate_poses(records, models) if records else
-          {"overall": {"n": 0}, "object_average": {}, "per_object": {}, "per_record": []})
-    fields = ["crops", "scene_id", "im_id", "gt_id", "obj_id", "detected", "aspect_gt", "aspect_pred", "n_voted",
-              "n_used", "n_inliers", "coarse", "score", "add_s_mm", "proj_px", "re_deg", "te_mm", "network_ms",
-              "voting_ms", "pnp_ms"]
+def _instance_rows(records: list, per_record: list, crops: str) -> list[dict]:
+    """One ``eval_instances.csv`` row per GT target instance (a missed detection: ``detected`` 0, infinite errors)."""
     rows = []
-    for r, err in zip(records, ev["per_record"]):
-        row = {k: r.get(k, -1 if k in ("aspect_pred", "aspect_gt") else 0) for k in fields}
+    for r, err in zip(records, per_record):
+        row = {k: r.get(k, -1 if k in ("aspect_pred", "aspect_gt") else 0) for k in INSTANCE_FIELDS}
         row.update(crops=crops, detected=int(r["R_est"] is not None), add_s_mm=err["add_s"], proj_px=err["proj"],
                    re_deg=err["re"], te_mm=err["te"])
         rows.append(row)
-    csv_path = write_bop_results_csv(out_dir / bop_results_name("aspectkeypoints", data, split, crops), estimates)
-    with open(out_dir / "eval_instances.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fields)
-        w.writeheader()
-        w.writerows(rows)
+    return rows
 
-    def med(key):
-        vals = np.array([r[key] for r in rows], float)
-        vals = vals[np.isfinite(vals)]
-        return float(np.median(vals)) if len(vals) else None
 
-    with_gt = [r for r in rows if r["aspect_gt"] >= 0 and r["detected"]]
-    aspect_acc = (float(np.mean([r["aspect_pred"] == r["aspect_gt"] for r in with_gt]))
-                  if tab["aspect"] and with_gt else None)
+def _runtime(estimates: list, images: list) -> dict:
+    """Mean per-image ms of the detection pass, the network, voting and PnP, and their total (None: no image)."""
     runtime = {"detect": None, "network": None, "voting": None, "pnp": None, "total": None}
     if images:
         per = {(i["scene_id"], i["im_id"]): {"detect": i["seg_ms"], "network": 0.0, "voting": 0.0, "pnp": 0.0}
@@ -1204,64 +1049,96 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
         for k in ("detect", "network", "voting", "pnp"):
             runtime[k] = float(np.mean([p[k] for p in per.values()]))
         runtime["total"] = sum(runtime[k] for k in ("detect", "network", "voting", "pnp"))
-    overall = ev["overall"]
-    summary = {
-        "crops": crops, "split": split, "n_instances": len(rows), "n_detected": int(sum(r["detected"] for r in rows)),
-        "n_estimates": len(estimates), "n_coarse": int(sum(r["coarse"] for r in rows)), "aspect": bool(tab["aspect"]),
-        "keypoint_set": tab["keypoint_set"], "pnp_method": str(cfg.pnp.method),
-        "min_confidence": float(cfg.voting.min_confidence), "confidence_rule": str(cfg.voting.confidence_rule),
-        "overall": overall, "object_average": ev["object_average"],
-        "per_object": {str(k): s for k, s in ev["per_object"].items()},
-        "median_add_s_mm": med("add_s_mm"), "median_proj_px": med("proj_px"), "aspect_accuracy": aspect_acc,
-        "runtime_ms": runtime, "device": str(device), "eval_batch_size": int(cfg.eval.batch_size),
-        "results_csv": str(csv_path),
-    }
+    return runtime
 
-    def f(x, fmt="{:.3f}"):
-        return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
 
-    adds = " / ".join(f(overall.get(f"add_s_{th:.2f}")) for th in ADD_THRESHOLDS)
-    summary["line"] = (
-        f"aspect_keypoints ({crops_note(crops)}): {len(rows)} instances ({summary['n_detected']} found), "
-        f"ADD(-S)@0.05/0.10/0.15 {adds}, proj5px {f(overall.get('proj_5px'))}, "
-        f"median ADD(-S) {f(summary['median_add_s_mm'], '{:.1f}')} mm, median re {f(overall.get('median_re_deg'), '{:.1f}')} deg, "
-        f"aspect acc {f(aspect_acc)}, runtime detect {f(runtime['detect'], '{:.1f}')} / network "
-        f"{f(runtime['network'], '{:.1f}')} / voting {f(runtime['voting'], '{:.1f}')} / PnP {f(runtime['pnp'], '{:.1f}')} "
-        f"ms per image ({device}); {csv_path}")
-    write_summary(out_dir / "summary.json", summary)
+def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None,
+             targets: str | None = None) -> dict:
+    """Estimate every target of ``data``/``split``; write the BOP results CSV, ``eval_instances.csv``, ``summary.json``.
+
+    ``cfg.eval.crops``: ``detected`` (default; the segmentation head on the letterboxed full image,
+    :func:`trainers.evaluation.detected_estimates`) or ``gt_oracle`` (crops from the GT ``bbox_obj``, a perfect
+    detector, :func:`trainers.evaluation.dataset_estimates`). ``frames`` ``{scene: [im_id]}`` (or shard ids, or
+    None: all) and ``targets`` (a BOP targets file) pick the images. Works on any scenewise BOP split: keypoints,
+    aspects and object models come from ``meta``. The summary is :func:`trainers.evaluation.write_evaluation`'s
+    plus ``aspect``, ``keypoint_set``, the voting / PnP settings, ``median_add_s_mm``, ``median_proj_px``,
+    ``aspect_accuracy`` (None without aspect head or GT aspects), ``runtime_ms`` ``{"detect", "network",
+    "voting", "pnp", "total"}`` (mean per image), ``n_coarse`` and ``device``.
+
+    Example: ``s = evaluate(net, state["setup"], cfg, dev, "runs/x", data="/data/lm", split="test")``.
+    """
+    tab, crops, S = meta["tables"], str(cfg.eval.crops), meta["image_size"]
+    model.eval()
+    with torch.no_grad():  # warm-up (lazy init, cuDNN autotune) outside the timed region
+        model(torch.zeros(1, 3, S, S, device=device), torch.zeros(1, dtype=torch.long, device=device))
+        _sync(device)
+    estimate = make_estimator(model, meta, cfg, device)
+    if crops == "gt_oracle":
+        ds = BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S, crop="bbox",
+                       bbox_pad=meta["bbox_pad"], keypoint_set=None)
+        estimates = records = dataset_estimates(ds, estimate, int(cfg.eval.batch_size), loader_workers(cfg),
+                                                desc="eval", show=bool(cfg.progress), device=device)
+        images = [{"scene_id": k[0], "im_id": k[1], "seg_ms": 0.0} for k in {(r["scene_id"], r["im_id"]): 0
+                                                                             for r in records}]
+        models = (metric_models(meta["objects"]) if meta.get("objects") else
+                  {o: ds.metric_model(o, int(cfg.eval.model_points)) for o in {r["obj_id"] for r in records}})
+    else:
+        if not meta.get("objects"):
+            raise TrainerUsageError("this checkpoint has no object models (trained before detector-free eval); "
+                                    "use eval.crops=gt_oracle or retrain")
+        estimates, records, images = detected_estimates(
+            [(data, split, frames)], make_segmenter(model, tab, device), estimate, S, meta["bbox_pad"], cfg.detect,
+            tab["obj_ids"], bool(cfg.progress), targets=targets or None)
+        models = metric_models(meta["objects"])
+    summary, ev = write_evaluation(out_dir, METHOD, crops, data, split, estimates, records, models)
+    rows = _instance_rows(records, ev["per_record"], crops)
+    with open(Path(out_dir) / "eval_instances.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, INSTANCE_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+
+    def med(key):
+        vals = np.array([r[key] for r in rows], float)
+        vals = vals[np.isfinite(vals)]
+        return float(np.median(vals)) if len(vals) else None
+
+    with_gt = [r for r in rows if r["aspect_gt"] >= 0 and r["detected"]]
+    runtime = _runtime(estimates, images)
+    summary.update(
+        aspect=bool(tab["aspect"]), keypoint_set=tab["keypoint_set"], pnp_method=str(cfg.pnp.method),
+        min_confidence=float(cfg.voting.min_confidence), confidence_rule=str(cfg.voting.confidence_rule),
+        median_add_s_mm=med("add_s_mm"), median_proj_px=med("proj_px"), n_coarse=int(sum(r["coarse"] for r in rows)),
+        aspect_accuracy=(float(np.mean([r["aspect_pred"] == r["aspect_gt"] for r in with_gt]))
+                         if tab["aspect"] and with_gt else None),
+        runtime_ms=runtime, device=str(device), eval_batch_size=int(cfg.eval.batch_size))
+    summary["line"] += (f", aspect acc {fmt_number(summary['aspect_accuracy'])}, runtime detect "
+                        f"{fmt_number(runtime['detect'], '{:.1f}')} / network {fmt_number(runtime['network'], '{:.1f}')} / voting "
+                        f"{fmt_number(runtime['voting'], '{:.1f}')} / PnP {fmt_number(runtime['pnp'], '{:.1f}')} ms per image "
+                        f"({device}); {summary['results_csv']}")
+    write_summary(Path(out_dir) / "summary.json", summary)
     return summary
 
 
-def run_eval(cfg) -> dict:
-    """The ``eval`` sub-mode: load ``cfg.checkpoint`` and evaluate it on ``eval.shards`` (default: the held-out ones).
+def run_eval(cfg, state: dict, path: Path) -> dict:
+    """The ``eval`` sub-mode: evaluate the checkpoint ``state`` (read from ``path``) on ``eval.shards`` (default:
+    the held-out ones).
 
     Architecture, objects, keypoint tables, crop size and padding come from the checkpoint; voting and
     PnP settings from ``cfg``. Output goes to ``cfg.out`` or the checkpoint's run folder.
 
-    Example: ``run_eval(load_train_config(AspectKeypointsConfig, ["data=out/lm", "checkpoint=runs/ak/checkpoints/last.pt"]))``.
+    Example: ``run_eval(cfg, read_checkpoint(path), path)`` (``python -m synthgen.trainers.aspect_keypoints eval ...``).
     """
     device = prepare_run(cfg)
-    ckpt_path = Path(cfg.checkpoint)
-    state = load_checkpoint(ckpt_path)
-    if not isinstance(state, dict) or "meta" not in state or "model" not in state:
-        raise SystemExit(f"error: {ckpt_path} is not an aspect_keypoints checkpoint")
-    meta = state["meta"]
+    meta = checkpoint_setup(state)
     model = build_model(meta)
     model.load_state_dict(state["model"])
     model.to(device)
     data = Path(cfg.data)
-    out_dir = eval_folder(cfg.out, ckpt_path)
     split = str(cfg.eval.split) or "train_pbr"
-    if cfg.eval.shards is not None:
-        frames = [int(s) for s in cfg.eval.shards]
-    elif cfg.eval.split:
-        frames = None  # a whole BOP split (e.g. test)
-    else:
-        try:
-            frames = split_frames(data, max(1, int(cfg.holdout)))[1]
-        except ValueError:
-            frames = None  # a single shard: evaluate all of it
-    summary = evaluate(model, meta, cfg, device, out_dir, data=data, split=split, frames=frames,
+    # A whole BOP split (e.g. test), or the held-out frames (eval.shards: those shards).
+    frames = None if cfg.eval.split else heldout_split(data, max(1, int(cfg.holdout)), shards=cfg.eval.shards,
+                                                       mode="eval")[1]
+    summary = evaluate(model, meta, cfg, device, eval_folder(cfg.out, path), data=data, split=split, frames=frames,
                        targets=str(cfg.eval.targets) or None)
     print(summary["line"])
     return summary
@@ -1272,21 +1149,7 @@ def main(argv=None) -> int:
 
     Example: ``main(["data=out/lm", "epochs=1", "out=runs/ak"])``.
     """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    mode = "train"
-    if argv and argv[0] in ("train", "eval"):
-        mode = argv.pop(0)
-    cfg = load_train_config(AspectKeypointsConfig, argv, prog=f"{PROG} {mode}" if mode == "eval" else PROG)
-    try:
-        _validate(cfg, mode)
-    except _UsageError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    if mode == "eval":
-        run_eval(cfg)
-    else:
-        train(cfg)
-    return 0
+    return cli.main(sys.modules[__name__], argv)
 
 
 if __name__ == "__main__":

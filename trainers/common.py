@@ -1,12 +1,8 @@
-"""Shared trainer plumbing: recipe-style configs, device choice, checkpoints, CSV logs, shard splits, seeding.
+"""Shared trainer plumbing: device choice, checkpoints, CSV logs, shard splits, seeding.
 
-Configs follow synthgen's recipe style (``synthgen/generate/config.py``): a typed OmegaConf structured
-schema (a dataclass), optionally a YAML file, then dotted ``key=value`` overrides from the command
-line. Mistakes stop with one line and exit code 2 before any training starts, worded as recipe mistakes
-are (:func:`synthgen.schema_help.config_error_message`, :func:`synthgen.schema_help.did_you_mean`)::
+The trainer configs are :mod:`trainers.config`'s; a checkpoint's method is :mod:`trainers.registry`'s.
 
-    $ python -m synthgen.trainers.direct_pose train.lrr=0.1
-    error: unknown key 'train.lrr' (did you mean 'train.lr'?)
+Example: ``train, held = split_shards("out/lm", holdout=1); seed_everything(0)``.
 """
 
 from __future__ import annotations
@@ -17,26 +13,18 @@ import json
 import random
 import sys
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 import torch
-import yaml
-from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from omegaconf import OmegaConf
 from tqdm.auto import tqdm
 
 from synthgen.dataset import bop_io
 from synthgen.dataset.bop_io import atomic_path, json_safe, shard_ids, split_root
-from synthgen.schema_help import config_error_message, config_keys, did_you_mean, key_rows, key_table
 from synthgen.dataset.bop_reader import read_shard
 from synthgen.dataset.sidecar import pose_group
 
-from .configs import shipped_config, shipped_configs
-
 __all__ = [
-    "load_train_config",
-    "config_keys",
     "select_device",
     "Checkpointer",
     "checkpoint_safe",
@@ -46,127 +34,10 @@ __all__ = [
     "write_summary",
     "split_shards",
     "split_frames",
+    "heldout_split",
     "list_shards",
     "seed_everything",
 ]
-
-
-# --------------------------------------------------------------------------------------------- config
-
-
-class _ConfigError(Exception):
-    pass
-
-
-def _usage(schema, base, prog: str) -> str:
-    doc = (getattr(schema, "__doc__", "") or "").strip().splitlines()
-    lines = [f"usage: {prog} [config=PATH.yaml|NAME] [key=value ...] [-h|--help]"]
-    if doc and not doc[0].startswith(getattr(schema, "__name__", "?") + "("):
-        lines += ["", doc[0]]
-    lines += ["", "keys (default):"]
-    lines += key_table(key_rows(schema, base, config_keys(base, leaves_only=True)))
-    lines += ["", f"config=PATH.yaml merges a YAML file over the defaults (config=NAME a shipped one: "
-              f"{', '.join(shipped_configs())}); key=value overrides (dotted keys, "
-              "YAML values, e.g. data.shards=[0,1]) are applied last."]
-    return "\n".join(lines)
-
-
-def _read_yaml(source, what: str):
-    if isinstance(source, (dict, DictConfig)):
-        return OmegaConf.create(source if isinstance(source, DictConfig) else dict(source)), what
-    path = Path(source)
-    text = None
-    if path.is_file():
-        text, what = path.read_text(), str(path)
-    elif isinstance(source, str) and ("\n" in source or ":" in source) and not source.endswith((".yaml", ".yml")):
-        text = source  # inline YAML text
-    if text is None:
-        raise _ConfigError(f"{what} file not found: {source}")
-    try:
-        data = yaml.safe_load(text) or {}
-    except yaml.YAMLError as exc:
-        raise _ConfigError(f"{what}: not valid YAML ({str(exc).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise _ConfigError(f"{what}: top level must be a mapping")
-    return OmegaConf.create(data), what
-
-
-def _merge(cfg, other, known, where):
-    try:
-        return OmegaConf.merge(cfg, other)
-    except OmegaConfBaseException as exc:
-        raise _ConfigError(config_error_message(exc, known) + (f" in {where}" if where else "")) from None
-
-
-def load_train_config(schema_dataclass, argv: Iterable[str] | None, defaults_yaml=None, prog: str | None = None) -> DictConfig:
-    """Typed trainer config: schema defaults, then ``defaults_yaml``, then ``config=PATH``, then ``key=value``.
-
-    ``schema_dataclass`` is a dataclass (class or instance; nested dataclasses become sections;
-    ``field(metadata={"help": "..."})`` adds a help text). ``argv`` is ``sys.argv[1:]``-like
-    (``None`` → ``sys.argv[1:]``); items are ``key=value`` with dotted keys and YAML-parsed values
-    (a leading ``--`` is accepted), ``config=PATH`` names a YAML file merged before the overrides,
-    and ``-h``/``--help`` prints the usage and every key with its default, then exits 0.
-    ``defaults_yaml`` is a trainer's own defaults: a YAML path, a dict, or inline YAML text.
-
-    An unknown key, a bad type, a missing required value (``???``) or a malformed item prints one
-    line to stderr, e.g. ``error: unknown key 'train.lrr' (did you mean 'train.lr'?)``, and raises
-    ``SystemExit(2)``. The result is a struct-mode (no new keys), writable ``DictConfig``.
-
-    Example::
-
-        @dataclass
-        class Train:
-            lr: float = 5e-4
-            epochs: int = 100
-        cfg = load_train_config(Train, ["lr=0.001"])   # cfg.lr == 0.001
-    """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    prog = prog or Path(sys.argv[0] or "train").name
-    try:
-        base = OmegaConf.structured(schema_dataclass)
-    except OmegaConfBaseException as exc:
-        raise TypeError(f"load_train_config: bad schema {schema_dataclass!r}: {exc}") from None
-    if any(a in ("-h", "--help") for a in argv):
-        print(_usage(schema_dataclass, base, prog))
-        raise SystemExit(0)
-    known = config_keys(base)
-    leaves = set(config_keys(base, leaves_only=True))
-    sections = set(known) - leaves
-    try:
-        cfg = base
-        if defaults_yaml is not None:
-            data, where = _read_yaml(defaults_yaml, "defaults")
-            cfg = _merge(cfg, data, known, where)
-        overrides = []
-        for item in argv:
-            item = item[2:] if item.startswith("--") else item
-            if "=" not in item or item.startswith("="):
-                raise _ConfigError(f"argument '{item}': expected key=value (or --help)")
-            key, value = item.split("=", 1)
-            if key == "config" and "config" not in leaves:
-                data, where = _read_yaml(shipped_config(value) or value, "config")
-                cfg = _merge(cfg, data, known, where)
-                continue
-            if key in sections:
-                first = next(k for k in config_keys(base, leaves_only=True) if k.startswith(key + "."))
-                raise _ConfigError(f"'{key}' is a section; set one of its keys, e.g. '{first}'")
-            if key not in leaves and not any(key.startswith(leaf + ".") or key.startswith(leaf + "[")
-                                             for leaf in leaves):
-                raise _ConfigError(f"unknown key '{key}'{did_you_mean(key, known)}")
-            overrides.append(f"{key}={value}")
-        try:
-            dot = OmegaConf.from_dotlist(overrides)
-        except OmegaConfBaseException as exc:
-            raise _ConfigError(f"override: {str(exc).splitlines()[0]}") from None
-        cfg = _merge(cfg, dot, known, "")
-        missing = sorted(k for k in leaves if OmegaConf.is_missing(cfg, k))
-        if missing:
-            raise _ConfigError(f"missing required value for '{missing[0]}' (set {missing[0]}=...)")
-    except _ConfigError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
-    OmegaConf.set_struct(cfg, True)
-    return cfg
 
 
 # --------------------------------------------------------------------------------------------- device
@@ -478,6 +349,30 @@ def split_frames(root, holdout: int = 1, split: str = "train_pbr") -> tuple[dict
             out = held if sid in held_ids or groups[sid].get(im, -1) in held_groups else train
             out.setdefault(sid, []).append(im)
     return train, held
+
+
+def heldout_split(root, holdout: int = 1, split: str = "train_pbr", shards=None, mode: str = "train"):
+    """``(train, held)`` of one dataset root, the one held-out split of every trainer.
+
+    ``shards`` (``eval.shards``) named: those shards of ``root`` are held out, the others train; else
+    ``holdout`` 0: every shard trains, none is held out; else :func:`split_frames` (the last ``holdout``
+    shards with whole pose groups, frames ``{shard: [im_id]}``). In ``mode="eval"`` a dataset too small to
+    hold a shard out is evaluated whole.
+
+    Example: ``train, held = heldout_split("out/lm", 1)  # ({0: [...]}, {1: [...]})``.
+    """
+    if shards is not None:
+        named = {int(s) for s in shards}
+        every = list_shards(root, split)
+        return [s for s in every if s not in named], [s for s in every if s in named]
+    if int(holdout) <= 0:
+        return list_shards(root, split), []
+    try:
+        return split_frames(root, int(holdout), split)
+    except ValueError:
+        if mode != "eval":
+            raise
+        return [], list_shards(root, split)  # one shard: evaluate all of it
 
 
 def seed_everything(seed: int, deterministic: bool = False) -> None:

@@ -75,33 +75,36 @@ the original image, 5cm5deg, median errors, per object) and one summary line on 
 
 from __future__ import annotations
 
-import copy
 import math
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, List, Optional
+from typing import Any, Callable
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from omegaconf import MISSING, OmegaConf
 from torch import nn
-from torch.utils.data import ConcatDataset, Dataset, Sampler, Subset
+from torch.utils.data import ConcatDataset, Sampler
 
-from synthgen.pose.metrics import evaluate_poses, re as rot_error, te as trans_error, write_bop_results_csv
-from synthgen.pose.pnp import solve_pnp
+from synthgen.pose.metrics import evaluate_poses, re as rot_error, te as trans_error
 from synthgen.schema_help import documented
 
-from .common import list_shards, load_checkpoint, load_train_config, progress, split_frames, write_summary
-from .data import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, make_loader, occluder_sizes_px,
-                   symmetric_keypoints_2d)
-from .inference import (CROPS, DetectConfig, bop_images, bop_results_name, crops_note, infer_images, load_detector,
-                        match_estimates,
-                        metric_models, object_models)
+from . import cli
+from .cli import data_roots
+from .common import heldout_split
+from .config import AugmentSection as BaseAugment
+from .config import EvalSection as BaseEval
+from .config import PnPSection, TrainerConfig, augment_fields, loader_workers
+from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSet, make_loader, symmetric_keypoints_2d
+from .evaluation import dataset_estimates, detected_estimates, write_evaluation
+from .geometry import solve_pose
+from .inference import DetectConfig, load_detector, metric_models, object_models
 from .loop import EpochBatches, LoopSettings, Transcript, eval_folder, prepare_run, run_training
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
+from .registry import TrainerUsageError, checkpoint_setup
 
 __all__ = [
     "CurriculumConfig",
@@ -109,7 +112,6 @@ __all__ = [
     "KeypointRegressor",
     "BatchLayout",
     "ChapterBatchSampler",
-    "Source",
     "batch_layout",
     "chapter_lr",
     "curriculum_plan",
@@ -126,12 +128,13 @@ __all__ = [
     "train_step",
     "check_config",
     "train",
-    "evaluate",
+    "run_eval",
+    "make_estimator",
     "main",
 ]
 
 ROLES = ("mask", "saliency", "plain", "group")
-PROG = "python -m synthgen.trainers.curriculum [train|eval]"
+METHOD = "curriculum"
 
 
 # ============================================================================================ config
@@ -214,24 +217,18 @@ class ScheduleConfig:
 
 
 @dataclass
-class AugmentSection:
-    """Online augmentation (:class:`trainers.data.AugmentConfig`; sizes as fractions of image_size).
+class AugmentSection(BaseAugment):
+    """Online augmentation (:class:`trainers.config.AugmentSection`): the chapters centre occluders on keypoints and
+    ramp their size (``chapters.chN.occlusion_scale_*``), so ``occlusion_around_keypoints`` and
+    ``occlusion_keypoint_scale`` are theirs; plus the second source's occluders.
 
     Example: ``augment.backgrounds_dir=/data/VOC2012/JPEGImages augment.occlusion_prob=0.7``.
     """
 
     background_prob: float = 0.5
-    backgrounds_dir: str = ""
     occlusion_prob: float = 0.5
     occlusion_min_frac: float = documented(0.08, "occluder size range, fraction of image_size (x scale)")
     occlusion_max_frac: float = 0.25
-    occlusion_patch_prob: float = 0.5
-    hue: float = 0.05
-    saturation: float = 0.3
-    exposure: float = 0.3
-    box_shift: float = documented(0.0, "move the crop box by up to this fraction of its width / height (detector-like "
-                                       "crops; the keypoint targets follow the crop)")
-    box_scale: float = documented(0.0, "scale the crop box by a factor uniform in [1 - x, 1 + x]")
     ch2_occlusion_prob: float = documented(0.2, "procedural occluders on data_ch2 (it has 3D occluders)")
     fallback_occlusion_prob: float = documented(0.9, "without data_ch2: occlusion prob of the stand-in half")
     fallback_occlusion_scale: float = documented(2.0, "without data_ch2: keypoint-occluder size factor")
@@ -259,52 +256,25 @@ class HardConfig:
 
 
 @dataclass
-class PnpConfig:
-    """Pose from the predicted keypoints (:func:`synthgen.pose.pnp.solve_pnp`). Example: ``pnp.method=sqpnp``."""
-
-    method: str = "epnp"
-    ransac: bool = True
-    reprojection_error: float = documented(4.0, "RANSAC inlier threshold, crop pixels")
-    iterations: int = 200
-
-
-@dataclass
-class EvalSection:
+class EvalSection(BaseEval):
     """Crops of the evaluation and the BOP split it reads. Example: ``eval.crops=gt_oracle eval.split=test``."""
 
-    crops: str = documented("detected", "detected (from detector=PATH's segmentation, no GT) or gt_oracle (GT box: a perfect detector)")
     split: str = documented("", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed)")
     targets: str = documented("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
-    shards: Optional[List[int]] = documented(None, "eval mode: evaluate these shards of every root instead of the held-out ones")
     batch_size: int = documented(32, "crops per forward pass when evaluating, validating and mining")
 
 
 @dataclass
-class CurriculumConfig:
+class CurriculumConfig(TrainerConfig):
     """Curriculum training of a MobileNetV2 keypoint regressor (thesis ch. 5); 'eval' evaluates a checkpoint."""
 
     data: Any = documented(MISSING, "chapter-1 dataset root(s): uniform / photo backgrounds")
     data_ch2: Any = documented(None, "chapter-2 root(s): junkshop renders with 3D occluders")
-    out: str = documented("", "run folder (train: runs/curriculum; eval: the checkpoint's run)")
     curriculum: str = documented("chapters", "chapters or mixed (Table 5.4 ablation)")
-    checkpoint: str = documented("", "eval: checkpoint file")
-    device: str = "auto"
-    seed: int = 0
-    workers: int = 2
-    threads: int = documented(0, "torch CPU threads (0: torch default; 1 is fastest on small shared CPUs)")
-    image_size: int = 128
     crop: str = "bbox"
-    bbox_pad: float = 1.3
     keypoint_set: str = "random18"
-    obj_ids: Optional[List[int]] = None
-    min_visib_fract: float = 0.0
-    holdout: int = documented(1, "last shards of every root held out for evaluation")
-    steps_per_epoch: int = documented(0, "steps per epoch (0: one pass over the largest source share)")
     val_every: int = documented(1, "held-out validation every N epochs (0: never)")
     val_max_items: int = documented(64, "held-out items per validation")
-    resume: bool = documented(True, "continue from out/checkpoints when one exists")
-    keep_checkpoints: int = documented(2, "epoch_XXXX.pt files kept (last.pt always)")
-    progress: bool = True
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
@@ -312,11 +282,13 @@ class CurriculumConfig:
     chapters: ChaptersConfig = field(default_factory=ChaptersConfig)
     mixed: ChapterConfig = field(default_factory=_mixed)
     hard: HardConfig = field(default_factory=HardConfig)
-    pnp: PnpConfig = field(default_factory=PnpConfig)
+    pnp: PnPSection = field(default_factory=PnPSection)
     detector: str = documented("", "eval.crops=detected: a checkpoint whose segmentation head finds the object "
                                    "(aspect_keypoints, or direct_pose trained with one)")
-    eval: EvalSection = field(default_factory=lambda: EvalSection())
-    detect: DetectConfig = field(default_factory=DetectConfig)
+    eval: EvalSection = field(default_factory=EvalSection)
+
+
+CONFIG = CurriculumConfig
 
 
 # ============================================================================================ model
@@ -813,147 +785,30 @@ def select_inconsistent_groups(groups: dict, max_re_deg: float = 4.0, max_te_mm:
 # ================================================================================================ PnP
 
 
-def poses_from_keypoints(kp_px, kp3d, K, method: str = "epnp", ransac: bool = True, reprojection_error: float = 4.0,
-                         iterations: int = 200, seed: int = 0):
+def poses_from_keypoints(kp_px, kp3d, K, pnp=None, seed: int = 0):
     """One pose per sample from (B, N, 2) crop-pixel keypoints, (B, N, 3) model keypoints (mm), (B, 3, 3) crop K.
 
-    Returns a list of ``(R (3, 3), t (3,))`` or ``None`` where the solver failed or gave a non-finite pose.
+    ``pnp``: the ``pnp`` section (:class:`trainers.config.PnPSection`; its defaults when None). Returns a list of
+    ``(R (3, 3), t (3,))`` or ``None`` where the solver failed (:func:`trainers.geometry.solve_pose`).
 
     Example: ``poses = poses_from_keypoints(normalized_to_pixels(pred, 128, 128), batch["keypoints_3d"], batch["K"])``.
     """
-    kp_px = np.asarray(torch.as_tensor(kp_px).detach().cpu(), np.float64)
-    kp3d = np.asarray(torch.as_tensor(kp3d).detach().cpu(), np.float64)
-    K = np.asarray(torch.as_tensor(K).detach().cpu(), np.float64)
-    out = []
-    for b in range(len(kp_px)):
-        try:
-            R, t, _ = solve_pnp(kp3d[b], kp_px[b], K[b], method=method, ransac=ransac,
-                                reprojection_error=reprojection_error, iterations=iterations, seed=seed)
-            out.append((R, t) if np.all(np.isfinite(R)) and np.all(np.isfinite(t)) else None)
-        except Exception:  # noqa: BLE001 - ValueError, cv2.error, ...: a miss
-            out.append(None)
-    return out
+    pnp = PnPSection() if pnp is None else pnp
+    kp_px, kp3d, K = (np.asarray(torch.as_tensor(x).detach().cpu(), np.float64) for x in (kp_px, kp3d, K))
+    found = [solve_pose(kp3d[b], kp_px[b], K[b], pnp, seed) for b in range(len(kp_px))]
+    return [None if f is None else f[:2] for f in found]
 
 
 # ============================================================================================= data
 
 
-def _roots(value) -> list[str]:
-    if value is None or value == "":
-        return []
-    if OmegaConf.is_config(value):
-        value = OmegaConf.to_container(value)
-    if isinstance(value, (list, tuple)):
-        return [str(v) for v in value]
-    return [str(value)]
-
-
-class Source(Dataset):
-    """One data source (e.g. chapter-1 data): the concatenation of one :class:`BopShards` per root.
-
-    Indices are flat over the roots in order. :meth:`with_augment` gives a shallow copy (shared
-    records, another augmentation / seed); :meth:`without_augment` one for prediction.
-
-    Example: ``src = Source([BopShards("out/lm", shards=[0, 1])]); len(src), src.group_indices()``.
-    """
-
-    def __init__(self, datasets: list):
-        self.datasets = list(datasets)
-        self.offsets = np.cumsum([0] + [len(d) for d in self.datasets]).tolist()
-
-    def __len__(self) -> int:
-        return int(self.offsets[-1])
-
-    def _locate(self, index: int):
-        index = int(index)
-        j = int(np.searchsorted(self.offsets, index, side="right") - 1)
-        if not 0 <= j < len(self.datasets):
-            raise IndexError(index)
-        return self.datasets[j], index - self.offsets[j]
-
-    def __getitem__(self, index: int) -> dict:
-        ds, i = self._locate(index)
-        return ds[i]
-
-    def record(self, index: int) -> dict:
-        """The BopShards metadata record of flat ``index``. Example: ``src.record(0)["K"]``."""
-        ds, i = self._locate(index)
-        return ds.records[i]
-
-    def set_epoch(self, epoch: int) -> None:
-        """Set the augmentation epoch of every root. Example: ``src.set_epoch(3)``."""
-        for d in self.datasets:
-            d.set_epoch(epoch)
-
-    def group_indices(self) -> dict:
-        """``{(dataset number, group id): [flat indices]}``. Example: ``list(src.group_indices().values())``."""
-        out = {}
-        for j, d in enumerate(self.datasets):
-            for g, idx in d.group_indices().items():
-                out[(j, g)] = [self.offsets[j] + i for i in idx]
-        return out
-
-    def obj_ids(self) -> set:
-        """Objects with at least one annotation. Example: ``src.obj_ids()  # {1, 5}``."""
-        return {int(r["obj_id"]) for d in self.datasets for r in d.records}
-
-    def _first_with(self, obj_id):
-        for d in self.datasets:
-            if int(obj_id) in d.models_info:
-                return d
-        return self.datasets[0]
-
-    def model_entry(self, obj_id: int, n: int = 1000) -> dict:
-        """``{"pts", "diameter", "symmetric", "syms"}`` for :func:`synthgen.pose.metrics.evaluate_poses`.
-
-        Example: ``src.model_entry(1)["diameter"]``.
-        """
-        return self._first_with(obj_id).metric_model(obj_id, n)
-
-    def symmetry_tensor(self, obj_ids) -> torch.Tensor:
-        """Discrete symmetries (n_obj, S, 4, 4) of ``obj_ids``, each from the first dataset that knows the object.
-
-        Example: ``src.symmetry_tensor(net.obj_ids).shape  # (n_obj, S, 4, 4)``.
-        """
-        rows = [self._first_with(o).symmetry_tensor([o])[0] for o in obj_ids]
-        out = torch.eye(4).repeat(len(rows), max(len(r) for r in rows), 1, 1)
-        for i, r in enumerate(rows):
-            out[i, :len(r)] = r
-        return out
-
-    def with_augment(self, augment, seed: int | None = None) -> "Source":
-        """Shallow copy with another augmentation (and seed). Example: ``src.with_augment(AugmentConfig(), seed=1)``."""
-        dss = []
-        for d in self.datasets:
-            c = copy.copy(d)
-            c.augment = AugmentConfig.from_any(augment)
-            if seed is not None:
-                c.seed = int(seed)
-            dss.append(c)
-        return Source(dss)
-
-    def without_augment(self) -> "Source":
-        """Shallow copy without augmentation (prediction). Example: ``src.without_augment()[0]``."""
-        return self.with_augment(None)
-
-    def set_augment(self, augment) -> None:
-        """Replace the augmentation in place. Example: ``src.set_augment(None)``."""
-        for d in self.datasets:
-            d.augment = AugmentConfig.from_any(augment)
-
-
-def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[Source | None, dict]:
+def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[ShardSet | None, dict]:
     """``which``: ``train`` or ``heldout`` shards, or ``chosen`` (those of ``eval.shards`` that each root has);
     returns (source, {root: shards})."""
     dss, used = [], {}
     for root in roots:
-        if which == "chosen":
-            shards = [s for s in list_shards(root) if s in {int(c) for c in cfg.eval.shards}]
-        elif int(cfg.holdout) <= 0:
-            shards = list_shards(root) if which == "train" else []
-        else:
-            tr, ho = split_frames(root, holdout=int(cfg.holdout))  # whole pose groups held out
-            shards = tr if which == "train" else ho
+        tr, ho = heldout_split(root, int(cfg.holdout), shards=cfg.eval.shards if which == "chosen" else None)
+        shards = tr if which == "train" else ho
         if not shards:
             continue
         used[str(root)] = sorted(int(s) for s in shards)
@@ -961,19 +816,16 @@ def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[Source | N
                              image_size=(int(cfg.image_size), int(cfg.image_size)), crop=str(cfg.crop),
                              bbox_pad=float(cfg.bbox_pad), keypoint_set=str(cfg.keypoint_set), augment=augment,
                              seed=seed, min_visib_fract=float(cfg.min_visib_fract)))
-    return (Source(dss) if dss else None), used
+    return (ShardSet(dss) if dss else None), used
 
 
-def _augment_for(cfg, scale: float, around_keypoints: bool = True, prob: float | None = None) -> AugmentConfig:
-    a = cfg.augment
-    lo, hi = occluder_sizes_px(a.occlusion_min_frac, a.occlusion_max_frac, int(cfg.image_size))
-    return AugmentConfig(
-        background_prob=float(a.background_prob), backgrounds_dir=str(a.backgrounds_dir),
-        occlusion_prob=float(a.occlusion_prob if prob is None else prob),
-        occlusion_min_px=lo, occlusion_max_px=hi,
-        occlusion_patch_prob=float(a.occlusion_patch_prob), occlusion_around_keypoints=bool(around_keypoints),
-        occlusion_keypoint_scale=float(scale), hue=float(a.hue), saturation=float(a.saturation),
-        exposure=float(a.exposure), box_shift=float(a.box_shift), box_scale=float(a.box_scale))
+def _augment_for(cfg, scale: float, around_keypoints: bool = True, prob: float | None = None) -> AugmentConfig | None:
+    """The augmentation of a source: the ``augment`` section with the chapter's keypoint occluders (None: off)."""
+    d = {**augment_fields(cfg.augment), "occlusion_around_keypoints": bool(around_keypoints),
+         "occlusion_keypoint_scale": float(scale)}
+    if prob is not None:
+        d["occlusion_prob"] = float(prob)
+    return AugmentConfig.from_section(d, int(cfg.image_size))
 
 
 def _ramp(ch: Chapter, chapter_epoch: int) -> float:
@@ -1043,38 +895,39 @@ def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, dev
     return float(loss.detach())
 
 
-@torch.no_grad()
-def _predict(model: KeypointRegressor, dataset, indices, device, batch_size: int, workers: int, pnp, seed: int = 0,
-             desc: str | None = None, show: bool = False):
-    """Predict keypoints and EPnP poses for ``dataset[indices]``: list of dicts (one per index)."""
-    model.eval()
-    indices = list(indices)
-    sub = Subset(dataset, indices)
-    loader = make_loader(sub, batch_size=max(1, int(batch_size)), shuffle=False, num_workers=int(workers), seed=seed,
-                         persistent_workers=False)
-    it = progress(loader, desc) if (show and desc) else loader
-    out = []
-    known = set(model.obj_ids)
-    for batch in it:
-        t0 = time.perf_counter()
+def make_estimator(model: KeypointRegressor, pnp, keypoints: dict | None = None, device=None):
+    """``estimate(batch)`` for :mod:`trainers.evaluation`: regress the keypoints, then PnP with each input's ``K``
+    against the batch's ``keypoints_3d`` (or ``keypoints[obj_id]``, a checkpoint's table). An object without a head
+    is a miss (``known`` False).
+
+    Example: ``ests = make_estimator(net, cfg.pnp, device="cpu")(batch)  # [{"R", "t", "score", "pred_px", "known"}]``.
+    """
+    @torch.no_grad()
+    def estimate(batch: dict) -> list[dict]:
+        model.eval()
         img = batch["image"].to(device)
-        B, _, H, W = img.shape
-        ok = [int(o) in known for o in batch["obj_id"].tolist()]
-        slots = torch.tensor([model._slot.get(int(o), 0) for o in batch["obj_id"].tolist()], dtype=torch.int64)
-        pred = model(img, slots.to(device)).float().cpu()
-        px = normalized_to_pixels(pred, H, W)
-        t_net = (time.perf_counter() - t0) / B
-        for b in range(B):
-            t1 = time.perf_counter()
-            pose = poses_from_keypoints(px[b:b + 1], batch["keypoints_3d"][b:b + 1], batch["K"][b:b + 1],
-                                        str(pnp.method), bool(pnp.ransac), float(pnp.reprojection_error),
-                                        int(pnp.iterations), seed)[0] if ok[b] else None
-            out.append({"pose": pose, "R_gt": batch["R"][b].double().numpy(), "t_gt": batch["t"][b].double().numpy(),
-                        "obj_id": int(batch["obj_id"][b]), "time": t_net + time.perf_counter() - t1,
-                        "pred_px": px[b].numpy(), "known": ok[b]})
-    for i, o in zip(indices, out):
-        o["index"] = i
-    return out
+        obj_ids = [int(o) for o in batch["obj_id"]]
+        slots = torch.tensor([model._slot.get(o, 0) for o in obj_ids], dtype=torch.int64, device=device)
+        px = normalized_to_pixels(model(img, slots).float().cpu(), img.shape[-2], img.shape[-1])
+        kp3d = (batch["keypoints_3d"] if "keypoints_3d" in batch else
+                torch.as_tensor(np.stack([np.asarray(keypoints[o], np.float64) for o in obj_ids])))
+        out = []
+        for b, o in enumerate(obj_ids):
+            known = o in model._slot
+            pose = poses_from_keypoints(px[b:b + 1], kp3d[b:b + 1], batch["K"][b:b + 1], pnp,
+                                        int(batch["seed"][b]))[0] if known else None
+            out.append({"R": None if pose is None else pose[0], "t": None if pose is None else pose[1],
+                        "score": 0.0 if pose is None else 1.0, "pred_px": px[b].numpy(), "known": known})
+        return out
+
+    return estimate
+
+
+def _predict(model, dataset, indices, cfg, device, desc: str | None = None) -> list[dict]:
+    """:func:`trainers.evaluation.dataset_estimates` of ``dataset[indices]`` (PnP seeded 0, as validation and mining)."""
+    return dataset_estimates(dataset, make_estimator(model, cfg.pnp, device=device), int(cfg.eval.batch_size),
+                             loader_workers(cfg) if desc else 0, indices=indices, desc=desc,
+                             show=bool(cfg.progress) and desc is not None, device=device, seed=0)
 
 
 def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Generator):
@@ -1084,49 +937,27 @@ def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Gener
     pick = sorted(rng.choice(len(group_lists), n, replace=False).tolist())
     chosen = [group_lists[i] for i in pick]
     flat = [i for g in chosen for i in g]
-    preds = _predict(model, pred_data, flat, device, int(cfg.eval.batch_size), 0, cfg.pnp)
-    preds = {p["index"]: p for p in preds}
-    groups = {}
-    for gi, g in enumerate(chosen):
-        members = []
-        for i in g:
-            p = preds[i]
-            R, t = p["pose"] if p["pose"] is not None else (None, None)
-            members.append({"R_est": R, "t_est": t, "R_gt": p["R_gt"], "t_gt": p["t_gt"]})
-        groups[gi] = members
+    preds = {p["index"]: p for p in _predict(model, pred_data, flat, cfg, device)}
+    groups = {gi: [{k: preds[i][k] for k in ("R_est", "t_est", "R_gt", "t_gt")} for i in g]
+              for gi, g in enumerate(chosen)}
     sel, _ = select_inconsistent_groups(groups, float(hard.group_max_re_deg), float(hard.group_max_te_mm),
                                         str(hard.group_reduce), str(hard.group_criterion))
     return [chosen[i] for i in sel], chosen
 
 
-def _validate(model, source: Source | None, cfg, device, models_cache: dict) -> dict:
+def _validate(model, source: ShardSet | None, cfg, device, models_cache: dict) -> dict:
     if source is None or int(cfg.val_max_items) <= 0:
         return {}
     n = len(source)
     k = min(n, int(cfg.val_max_items))
     idx = np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
-    preds = _predict(model, source, idx, device, int(cfg.eval.batch_size), 0, cfg.pnp)
-    summary = _summarise(preds, source, models_cache)["overall"]
-    return {"val_median_re_deg": summary["median_re_deg"], "val_median_te_mm": summary["median_te_mm"],
-            "val_add_s_0.10": summary["add_s_0.10"]}
-
-
-def _records(preds, source: Source) -> list[dict]:
-    recs = []
-    for p in preds:
-        r = source.record(p["index"])
-        R, t = p["pose"] if p["pose"] is not None else (None, None)
-        recs.append({"scene_id": r["scene_id"], "im_id": r["im_id"], "obj_id": p["obj_id"], "R_est": R, "t_est": t,
-                     "R_gt": p["R_gt"], "t_gt": p["t_gt"], "K": r["K"], "time": p["time"], "score": 1.0})
-    return recs
-
-
-def _summarise(preds, source: Source, models_cache: dict) -> dict:
-    recs = _records(preds, source)
+    recs = _predict(model, source, idx, cfg, device)
     for o in {r["obj_id"] for r in recs}:
         if o not in models_cache:
             models_cache[o] = source.model_entry(o, n=1000)
-    return evaluate_poses(recs, models_cache)
+    summary = evaluate_poses(recs, models_cache)["overall"]
+    return {"val_median_re_deg": summary["median_re_deg"], "val_median_te_mm": summary["median_te_mm"],
+            "val_add_s_0.10": summary["add_s_0.10"]}
 
 
 def _model_meta(model: KeypointRegressor, cfg) -> dict:
@@ -1140,34 +971,44 @@ def _set_lr(optimizer, lr: float) -> None:
         g["lr"] = lr
 
 
-def check_config(cfg) -> None:
-    """Reject impossible settings before any data is read (``ValueError`` naming the key).
+def check_config(cfg) -> list[str]:
+    """Impossible settings of curriculum's own keys (values only; nothing is read), one line each.
 
-    Example: ``check_config(load_train_config(CurriculumConfig, ["data=out/lm"]))``.
+    Example: ``check_config(cli.load_config(curriculum, ["data=out/lm"]))  # []``.
     """
     choices = {"curriculum": ("chapters", "mixed"), "crop": ("bbox", "full"), "hard.mask_mode": ("patch", "loss"),
-               "hard.group_reduce": ("mean", "max"), "hard.group_criterion": ("consistency", "error"),
-               "pnp.method": ("epnp", "sqpnp", "iterative", "lambdatwist")}
-    for key, allowed in choices.items():
-        value = OmegaConf.select(cfg, key)
-        if value not in allowed:
-            raise ValueError(f"{key} must be one of {list(allowed)}, got {value!r}")
+               "hard.group_reduce": ("mean", "max"), "hard.group_criterion": ("consistency", "error")}
+    errors = [f"{key} must be one of {list(allowed)}, got {OmegaConf.select(cfg, key)!r}"
+              for key, allowed in choices.items() if OmegaConf.select(cfg, key) not in allowed]
     if int(cfg.image_size) < 32:
-        raise ValueError(f"image_size must be >= 32, got {cfg.image_size}")
-    if cfg.eval.crops not in CROPS:
-        raise ValueError(f"eval.crops must be one of {list(CROPS)}, got {cfg.eval.crops!r}")
+        errors.append(f"image_size must be >= 32, got {cfg.image_size}")
     if cfg.eval.crops == "detected" and not cfg.detector:
-        raise ValueError("eval.crops=detected needs detector=PATH (an aspect_keypoints or direct_pose checkpoint "
-                         "whose segmentation finds the object without GT), or name the oracle: eval.crops=gt_oracle")
+        errors.append("eval.crops=detected needs detector=PATH (an aspect_keypoints or direct_pose checkpoint "
+                      "whose segmentation finds the object without GT), or name the oracle: eval.crops=gt_oracle")
+    if cfg.mode == "eval" and cfg.eval.split and cfg.eval.crops != "detected":
+        errors.append("eval.split reads BOP splits without synthgen labels: it needs eval.crops=detected")
+    for key in ("occlusion_around_keypoints", "occlusion_keypoint_scale"):
+        if cfg.augment[key] != BaseAugment.__dataclass_fields__[key].default:
+            errors.append(f"augment.{key} is set by the chapters (chapters.chN.occlusion_scale_start / _end)")
+    try:
+        for ch in curriculum_plan(cfg):
+            c = ch.cfg
+            batch_layout(int(c.batch_size), float(c.ch1_fraction), float(c.mask_fraction),
+                         float(c.saliency_fraction), float(c.group_fraction))
+            if float(c.lr) <= 0:
+                errors.append(f"{ch.name}: lr must be > 0, got {c.lr}")
+    except ValueError as exc:
+        errors.append(str(exc))
+    return errors
+
+
+def check_paths(cfg) -> None:
+    """``data_ch2`` and ``detector`` exist (raises :class:`trainers.registry.TrainerUsageError`). Example: ``check_paths(cfg)``."""
+    for root in data_roots(cfg.data_ch2):
+        if not Path(root).is_dir():
+            raise TrainerUsageError(f"data_ch2 folder not found: {root}")
     if cfg.detector and not Path(cfg.detector).is_file():
-        raise ValueError(f"detector not found: {cfg.detector}")
-    _augment_for(cfg, 1.0)  # AugmentConfig checks its own bounds, before the run folder exists
-    for ch in curriculum_plan(cfg):
-        c = ch.cfg
-        batch_layout(int(c.batch_size), float(c.ch1_fraction), float(c.mask_fraction), float(c.saliency_fraction),
-                     float(c.group_fraction))
-        if float(c.lr) <= 0:
-            raise ValueError(f"{ch.name}: lr must be > 0, got {c.lr}")
+        raise TrainerUsageError(f"detector not found: {cfg.detector}")
 
 
 class CurriculumMethod:
@@ -1220,7 +1061,7 @@ class CurriculumMethod:
     def _build_sources(self) -> None:
         """Training and held-out sources of ``data`` and ``data_ch2``; says what each chapter reads."""
         cfg, plan = self.cfg, self.plan
-        roots1, roots2 = _roots(cfg.data), _roots(cfg.data_ch2)
+        roots1, roots2 = data_roots(cfg.data), data_roots(cfg.data_ch2)
         if not roots1:
             raise ValueError("data: no chapter-1 dataset root given")
         self.src1, used1 = _make_source(cfg, roots1, "train", _augment_for(cfg, 1.0), int(cfg.seed))
@@ -1235,7 +1076,7 @@ class CurriculumMethod:
         self.held2, h2 = _make_source(cfg, roots2, "heldout", None, 0) if roots2 else (None, {})
         self.heldout_shards = dict(h1, **h2)
         val_sources = [s for s in (self.held1, self.held2) if s is not None]
-        self.val_source = Source([d for s in val_sources for d in s.datasets]) if val_sources else None
+        self.val_source = ShardSet([d for s in val_sources for d in s.datasets]) if val_sources else None
         self.say(f"curriculum={cfg.curriculum}: " + ", ".join(
             f"{c.name} epochs {c.start}-{c.end - 1} (lr {c.cfg.lr}, batch {c.cfg.batch_size})" for c in plan)
             + f"; device {self.device}")
@@ -1248,8 +1089,8 @@ class CurriculumMethod:
         """Load ``state`` after checking it is this model and curriculum; say where training continues."""
         cfg, where = self.cfg, self.out / "checkpoints"
         meta = _model_meta(self.model, cfg)
-        if state.get("model_meta") != meta:
-            raise ValueError(f"{where}: checkpoint model {state.get('model_meta')} differs from this "
+        if checkpoint_setup(state) != meta:
+            raise ValueError(f"{where}: checkpoint model {checkpoint_setup(state)} differs from this "
                              f"run's {meta}; use another out= or resume=false")
         if state.get("curriculum") != str(cfg.curriculum):
             raise ValueError(f"{where}: checkpoint of curriculum={state.get('curriculum')}, not {cfg.curriculum}")
@@ -1269,7 +1110,7 @@ class CurriculumMethod:
             self.say(msg)
 
     def _chapter_sources(self, ch: Chapter, ce: int, layout: BatchLayout):
-        """(chapter-1 source with this epoch's occluder ramp, second source or None, their un-augmented concat)."""
+        """(chapter-1 source with this epoch's occluder ramp, second source or None, both un-augmented in one set)."""
         cfg, src1 = self.cfg, self.src1
         s1 = src1.with_augment(_augment_for(cfg, _ramp(ch, ce)), int(cfg.seed))
         s2, p2 = self.src2, self.pred2
@@ -1286,7 +1127,7 @@ class CurriculumMethod:
         pred_parts = [self.pred1]
         if s2 is not None:
             pred_parts.append(p2 if p2 is not None else s2.without_augment())
-        return s1, s2, ConcatDataset(pred_parts)
+        return s1, s2, ShardSet([d for part in pred_parts for d in part.datasets])
 
     def _group_pool(self, ch: Chapter, ce: int, epoch: int, layout: BatchLayout, s1, s2, pred_concat):
         """(layout, pool of mined pose groups, "selected/evaluated" or ""): mining at chapter-3 epoch starts."""
@@ -1337,7 +1178,7 @@ class CurriculumMethod:
         sizes = (len(s1), len(s2) if (s2 is not None and len(sources) > 1) else 0)
         sampler = ChapterBatchSampler(layout, sizes, int(cfg.steps_per_epoch), int(cfg.seed), epoch, pool)
         loader = make_loader(ConcatDataset(sources), batch_size=layout.batch_size, batch_sampler=sampler,
-                             num_workers=int(cfg.workers), seed=int(cfg.seed) + epoch, persistent_workers=False)
+                             num_workers=loader_workers(cfg), seed=int(cfg.seed) + epoch, persistent_workers=False)
         self.gen = torch.Generator().manual_seed(int(cfg.seed) * 1000003 + epoch)
         self.model.train()
         self.chapter, self.chapter_epoch, self.roles = ch, ce, layout.roles
@@ -1375,9 +1216,10 @@ class CurriculumMethod:
 
         Example: ``method.state()["chapter"]  # 'ch2'``.
         """
-        return {"model": self.model.state_dict(), "optim": self.optimizer.state_dict(), "chapter": self.chapter.name,
+        return {"method": METHOD, "model": self.model.state_dict(), "optim": self.optimizer.state_dict(),
+                "chapter": self.chapter.name,
                 "chapter_epoch": self.chapter_epoch, "curriculum": str(self.cfg.curriculum),
-                "model_meta": _model_meta(self.model, self.cfg),
+                "setup": _model_meta(self.model, self.cfg),
                 "plan": [(p.name, p.start, p.epochs) for p in self.plan], "objects": self.objects,
                 "keypoints": self.keypoints, "config": OmegaConf.to_container(self.cfg, resolve=True)}
 
@@ -1400,10 +1242,9 @@ def train(cfg) -> dict:
 
     Returns the final evaluation summary (empty without held-out shards).
 
-    Example: ``train(load_train_config(CurriculumConfig, ["data=out/lm", "chapters.ch1.epochs=2"]))``.
+    Example: ``train(cli.load_config(sys.modules[__name__], ["data=out/lm", "chapters.ch1.epochs=2"]))``.
     """
-    check_config(cfg)
-    settings = LoopSettings.from_config(cfg, curriculum_plan(cfg)[-1].end, default_out="runs/curriculum")
+    settings = LoopSettings.from_config(cfg, curriculum_plan(cfg)[-1].end, default_out=f"runs/{METHOD}")
     settings.out.mkdir(parents=True, exist_ok=True)
     say = Transcript(settings.out / "train.log")
     device = prepare_run(cfg)
@@ -1418,24 +1259,6 @@ def _frames_of(ds: BopShards) -> dict:
     return {k: sorted(v) for k, v in out.items()}
 
 
-def _make_estimator(model: KeypointRegressor, keypoints: dict, pnp, device):
-    """``estimate(crop, obj_id, seed)`` for :func:`trainers.inference.infer_images`: regress, then EPnP with the crop's K."""
-    model.eval()
-
-    @torch.no_grad()
-    def estimate(crop: dict, obj_id: int, seed: int) -> dict:
-        x = crop["image"][None].to(device)
-        S = x.shape[-1]
-        px = normalized_to_pixels(model(x, model.slots([obj_id]).to(device)).float().cpu(), S, S)
-        kp3d = torch.as_tensor(np.asarray(keypoints[int(obj_id)], np.float64))[None]
-        pose = poses_from_keypoints(px, kp3d, torch.as_tensor(crop["K"])[None], str(pnp.method), bool(pnp.ransac),
-                                    float(pnp.reprojection_error), int(pnp.iterations), seed)[0]
-        return {"R": None if pose is None else pose[0], "t": None if pose is None else pose[1],
-                "score": 0.0 if pose is None else 1.0}
-
-    return estimate
-
-
 def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, log, objects: dict | None = None,
                     keypoints: dict | None = None, image_sets: list | None = None) -> dict:
     """Final / eval-mode evaluation with ``cfg.eval.crops``: GT-box crops of ``sources`` (``gt_oracle``) or
@@ -1444,55 +1267,33 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
     crops = str(cfg.eval.crops)
     if crops == "detected":
         if not objects or not keypoints:
-            raise ValueError("this checkpoint stores no object models / keypoints (trained before detector-free "
-                             "eval): use eval.crops=gt_oracle or retrain")
+            raise TrainerUsageError("this checkpoint stores no object models / keypoints (trained before "
+                                    "detector-free eval): use eval.crops=gt_oracle or retrain")
         segment, det_size = load_detector(cfg.detector, device)
-        detect = DetectConfig(**{**OmegaConf.to_container(cfg.detect, resolve=True)})
+        detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
         detect.size = int(detect.size) or det_size  # the detector's own input size
-        estimate = _make_estimator(model, keypoints, cfg.pnp, device)
-        estimates, recs = [], []
-        for root, split, frames in image_sets:
-            ims = bop_images(root, split, targets=str(cfg.eval.targets) or None, frames=frames, obj_ids=model.obj_ids)
-            res = infer_images(ims, segment, estimate, int(cfg.image_size), float(cfg.bbox_pad), detect,
-                               show_progress=bool(cfg.progress))
-            estimates += res["estimates"]
-            recs += match_estimates(ims, res["estimates"])
-        models = metric_models(objects)
-        summary = evaluate_poses(recs, models) if recs else {"overall": {"n": 0}, "object_average": {},
-                                                             "per_object": {}}
-        first = image_sets[0]
+        estimates, recs, _ = detected_estimates(image_sets, segment, make_estimator(model, cfg.pnp, keypoints, device),
+                                                int(cfg.image_size), float(cfg.bbox_pad), detect, model.obj_ids,
+                                                bool(cfg.progress), targets=str(cfg.eval.targets) or None)
+        models, first = metric_models(objects), image_sets[0]
     else:
-        src_all = Source([d for s in sources for d in s.datasets])
-        preds = _predict(model, src_all, range(len(src_all)), device, int(cfg.eval.batch_size),
-                         int(cfg.workers), cfg.pnp, desc="eval", show=bool(cfg.progress))
-        unknown = sum(1 for p in preds if not p["known"])
+        src_all = ShardSet([d for s in sources for d in s.datasets])
+        estimates = recs = _predict(model, src_all, None, cfg, device, desc="eval")
+        unknown = sum(1 for p in recs if not p["known"])
         if unknown:
             log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
-        models: dict = metric_models(objects) if objects else {}
-        summary = _summarise(preds, src_all, models)
-        estimates = recs = _records(preds, src_all)
+        models = metric_models(objects) if objects else {}
+        for o in {r["obj_id"] for r in recs} - set(models):
+            models[o] = src_all.model_entry(o, n=1000)
         first = (src_all.datasets[0].roots[0], src_all.datasets[0].splits[0], None)
-    csv_path = write_bop_results_csv(out / bop_results_name("curriculum", first[0], first[1], crops), estimates)
-    o = summary["overall"]
-    o = {"add_s_0.05": float("nan"), "add_s_0.10": float("nan"), "add_s_0.15": float("nan"), "proj_5px": float("nan"),
-         "cm5_deg5": float("nan"), "median_re_deg": float("nan"), "median_te_mm": float("nan"),
-         "mean_add_s_mm": float("nan"), "n_missing": 0, **o}
-    result = {**info, "crops": crops, "n": o["n"], "add_s_0.05": o["add_s_0.05"], "add_s_0.10": o["add_s_0.10"],
-              "add_s_0.15": o["add_s_0.15"], "proj_5px": o["proj_5px"], "cm5_deg5": o["cm5_deg5"],
-              "median_re_deg": o["median_re_deg"], "median_te_mm": o["median_te_mm"],
-              "mean_add_s_mm": o["mean_add_s_mm"], "n_missing": o["n_missing"], "mean_time_s": o.get("mean_time_s"),
-              "object_average": summary["object_average"], "per_object": summary["per_object"],
-              "results_csv": str(csv_path), "seconds": time.perf_counter() - t0}
-    write_summary(out / "summary.json", result)
-    line = (f"curriculum eval ({crops_note(crops)}): {o['n']} instances, {len(estimates)} estimates, ADD(-S)<0.1d {100 * o['add_s_0.10']:.1f}%, "
-            f"2D proj<5px {100 * o['proj_5px']:.1f}%, median re {o['median_re_deg']:.2f} deg, "
-            f"te {o['median_te_mm']:.1f} mm -> {csv_path}")
-    log(line)
-    return result
+    summary, _ = write_evaluation(out, METHOD, crops, first[0], first[1], estimates, recs, models,
+                                  {**info, "seconds": time.perf_counter() - t0})
+    log(summary["line"])
+    return summary
 
 
-def evaluate(cfg) -> dict:
-    """``eval`` sub-mode: evaluate ``cfg.checkpoint`` on the held-out shards of ``data`` / ``data_ch2``.
+def run_eval(cfg, state: dict, path: Path) -> dict:
+    """``eval`` sub-mode: evaluate the checkpoint ``state`` (read from ``path``) on the held-out shards of ``data`` / ``data_ch2``.
 
     ``eval.shards=[0, 1]`` evaluates those shards of every root instead (e.g. a separate test set); ``eval.split=test``
     evaluates every image of that BOP split (with ``eval.targets``: the targets file's instances),
@@ -1504,21 +1305,9 @@ def evaluate(cfg) -> dict:
     Writes the BOP results CSV (``curriculum-CROPS_DATASET-SPLIT.csv``), ``summary.json`` and ``eval.log`` into ``out`` (default: the checkpoint's
     run folder) and returns the summary.
 
-    Example: ``evaluate(load_train_config(CurriculumConfig, ["data=out/lm", "checkpoint=runs/c/checkpoints/last.pt"]))``
-    (the same as ``python -m synthgen.trainers.curriculum eval data=out/lm checkpoint=runs/c/checkpoints/last.pt``).
+    Example: ``run_eval(cfg, read_checkpoint(path), path)`` (the same as ``python -m synthgen.trainers.curriculum eval data=out/lm checkpoint=runs/c/checkpoints/last.pt``).
     """
-    if not cfg.checkpoint:
-        print("error: eval needs checkpoint=PATH", file=sys.stderr)
-        raise SystemExit(2)
-    path = Path(cfg.checkpoint)
-    if not path.is_file():
-        print(f"error: checkpoint not found: {path}", file=sys.stderr)
-        raise SystemExit(2)
-    state = load_checkpoint(path)
-    meta = state.get("model_meta")
-    if not meta:
-        print(f"error: {path} is not a synthgen.trainers.curriculum checkpoint", file=sys.stderr)
-        raise SystemExit(2)
+    meta = checkpoint_setup(state)
     out = eval_folder(cfg.out, path)
     out.mkdir(parents=True, exist_ok=True)
     log = Transcript(out / "eval.log")
@@ -1528,28 +1317,24 @@ def evaluate(cfg) -> dict:
     model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
     model.load_state_dict(state["model"])
     model.to(device)
-    check_config(cfg)
     info = {"checkpoint": str(path), "epoch": state.get("epoch"), "chapter": state.get("chapter"),
             "curriculum": state.get("curriculum")}
     objects, keypoints = state.get("objects"), state.get("keypoints")
     if cfg.eval.split:  # a whole BOP split (e.g. test): no synthgen file is read in detected mode
-        if cfg.eval.crops != "detected":
-            raise ValueError("eval.split reads BOP splits without synthgen labels: it needs eval.crops=detected")
-        image_sets = [(root, str(cfg.eval.split), None) for roots in (_roots(cfg.data), _roots(cfg.data_ch2))
+        image_sets = [(root, str(cfg.eval.split), None) for roots in (data_roots(cfg.data), data_roots(cfg.data_ch2))
                       for root in roots]
         return _evaluate_model(model, cfg, device, out, [], {**info, "split": str(cfg.eval.split)}, log, objects,
                                keypoints, image_sets)
     which = "heldout" if cfg.eval.shards is None else "chosen"
     sources, shards = [], {}
-    for roots in (_roots(cfg.data), _roots(cfg.data_ch2)):
+    for roots in (data_roots(cfg.data), data_roots(cfg.data_ch2)):
         if roots:
             s, used = _make_source(cfg, roots, which, None, 0)
             if s is not None:
                 sources.append(s)
                 shards.update(used)
     if not sources:
-        print("error: no shards to evaluate (holdout=0? name them: eval.shards=[0,1])", file=sys.stderr)
-        raise SystemExit(2)
+        raise TrainerUsageError("no shards to evaluate (holdout=0? name them: eval.shards=[0,1])")
     image_sets = [(d.roots[0], d.splits[0], _frames_of(d)) for src in sources for d in src.datasets]
     return _evaluate_model(model, cfg, device, out, sources, {**info, "shards": shards}, log, objects, keypoints,
                            image_sets)
@@ -1560,20 +1345,7 @@ def main(argv=None) -> int:
 
     Example: ``main(["data=out/lm", "out=runs/c", "chapters.ch1.epochs=2"])``.
     """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    mode = "train"
-    if argv and argv[0] in ("train", "eval"):
-        mode = argv.pop(0)
-    cfg = load_train_config(CurriculumConfig, argv, prog=PROG)
-    try:
-        if mode == "eval":
-            evaluate(cfg)
-        else:
-            train(cfg)
-    except (ValueError, FileNotFoundError, KeyError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return cli.main(sys.modules[__name__], argv)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ are returned as ``occluder_mask`` for trainers that want to account for them.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -59,6 +60,7 @@ __all__ = [
     "THESIS_OCCLUDER_FRAC",
     "occluder_sizes_px",
     "BopShards",
+    "ShardSet",
     "make_loader",
     "symmetric_keypoints_2d",
     "crop_affine",
@@ -211,7 +213,7 @@ def symmetric_keypoints_2d(keypoints_3d: torch.Tensor, keypoints_2d: torch.Tenso
 
     Example: ``uv = symmetric_keypoints_2d(b["keypoints_3d"], b["keypoints_2d"], b["K"], b["R"], b["t"], sym[oi])``.
     """
-    from .direct_pose import project_points_torch
+    from .geometry import project_points_torch
 
     dt = keypoints_2d.dtype
     sym = symmetries.to(device=keypoints_2d.device, dtype=dt)
@@ -758,6 +760,13 @@ class BopShards(Dataset):
             rec["image_hw"] = tuple(bop_io.load_rgb(rec["rgb"]).shape[:2])
         return rec["image_hw"]
 
+    def record(self, index: int) -> dict:
+        """The annotation record of item ``index`` (``scene_id``, ``im_id``, ``gt_id``, ``obj_id``, ``R``, ``t``, ``K``...).
+
+        Example: ``ds.record(0)["obj_id"]``.
+        """
+        return self.records[int(index)]
+
     def __getitem__(self, index: int) -> dict:
         index = int(index)
         if index < 0:
@@ -836,6 +845,100 @@ class BopShards(Dataset):
 
 
 # ------------------------------------------------------------------------------------------- loader
+
+
+class ShardSet(Dataset):
+    """One data source over several roots (e.g. curriculum's chapter-1 data): one :class:`BopShards` per root.
+
+    Indices are flat over the roots in order. :meth:`with_augment` gives a shallow copy (shared
+    records, another augmentation / seed); :meth:`without_augment` one for prediction.
+
+    Example: ``src = ShardSet([BopShards("out/lm", shards=[0, 1])]); len(src), src.group_indices()``.
+    """
+
+    def __init__(self, datasets: list):
+        self.datasets = list(datasets)
+        self.offsets = np.cumsum([0] + [len(d) for d in self.datasets]).tolist()
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def _locate(self, index: int):
+        index = int(index)
+        j = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        if not 0 <= j < len(self.datasets):
+            raise IndexError(index)
+        return self.datasets[j], index - self.offsets[j]
+
+    def __getitem__(self, index: int) -> dict:
+        ds, i = self._locate(index)
+        return {**ds[i], "index": torch.tensor(int(index), dtype=torch.int64)}  # the flat index, as record() takes
+
+    def record(self, index: int) -> dict:
+        """The BopShards metadata record of flat ``index``. Example: ``src.record(0)["K"]``."""
+        ds, i = self._locate(index)
+        return ds.records[i]
+
+    def set_epoch(self, epoch: int) -> None:
+        """Set the augmentation epoch of every root. Example: ``src.set_epoch(3)``."""
+        for d in self.datasets:
+            d.set_epoch(epoch)
+
+    def group_indices(self) -> dict:
+        """``{(dataset number, group id): [flat indices]}``. Example: ``list(src.group_indices().values())``."""
+        out = {}
+        for j, d in enumerate(self.datasets):
+            for g, idx in d.group_indices().items():
+                out[(j, g)] = [self.offsets[j] + i for i in idx]
+        return out
+
+    def obj_ids(self) -> set:
+        """Objects with at least one annotation. Example: ``src.obj_ids()  # {1, 5}``."""
+        return {int(r["obj_id"]) for d in self.datasets for r in d.records}
+
+    def _first_with(self, obj_id):
+        for d in self.datasets:
+            if int(obj_id) in d.models_info:
+                return d
+        return self.datasets[0]
+
+    def model_entry(self, obj_id: int, n: int = 1000) -> dict:
+        """``{"pts", "diameter", "symmetric", "syms"}`` for :func:`synthgen.pose.metrics.evaluate_poses`.
+
+        Example: ``src.model_entry(1)["diameter"]``.
+        """
+        return self._first_with(obj_id).metric_model(obj_id, n)
+
+    def symmetry_tensor(self, obj_ids) -> torch.Tensor:
+        """Discrete symmetries (n_obj, S, 4, 4) of ``obj_ids``, each from the first dataset that knows the object.
+
+        Example: ``src.symmetry_tensor(net.obj_ids).shape  # (n_obj, S, 4, 4)``.
+        """
+        rows = [self._first_with(o).symmetry_tensor([o])[0] for o in obj_ids]
+        out = torch.eye(4).repeat(len(rows), max(len(r) for r in rows), 1, 1)
+        for i, r in enumerate(rows):
+            out[i, :len(r)] = r
+        return out
+
+    def with_augment(self, augment, seed: int | None = None) -> "ShardSet":
+        """Shallow copy with another augmentation (and seed). Example: ``src.with_augment(AugmentConfig(), seed=1)``."""
+        dss = []
+        for d in self.datasets:
+            c = copy.copy(d)
+            c.augment = AugmentConfig.from_any(augment)
+            if seed is not None:
+                c.seed = int(seed)
+            dss.append(c)
+        return ShardSet(dss)
+
+    def without_augment(self) -> "ShardSet":
+        """Shallow copy without augmentation (prediction). Example: ``src.without_augment()[0]``."""
+        return self.with_augment(None)
+
+    def set_augment(self, augment) -> None:
+        """Replace the augmentation in place. Example: ``src.set_augment(None)``."""
+        for d in self.datasets:
+            d.augment = AugmentConfig.from_any(augment)
 
 
 def _worker_init(worker_id: int) -> None:

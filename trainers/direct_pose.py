@@ -82,12 +82,10 @@ Example:
 
 from __future__ import annotations
 
-import dataclasses
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, List, Optional
+from typing import Callable, List
 
 import numpy as np
 import torch
@@ -97,9 +95,15 @@ from torch.nn import functional as F
 
 from synthgen.schema_help import documented
 
-from .common import write_summary
-from .inference import CROPS, DetectConfig, bop_results_name, crops_note
+from . import cli
+from .config import TrainerConfig, loader_workers
+from .evaluation import dataset_estimates, detected_estimates, with_silhouettes, write_evaluation
+from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
+                       project_points_torch, quaternion_to_matrix)
+from .inference import DetectConfig, crops_note
 from .loop import EpochBatches, LoopSettings, Transcript, prepare_run, run_training
+from .nets import count_parameters, seg_head, segmentation_loss
+from .registry import TrainerUsageError, checkpoint_method
 
 __all__ = [
     "REGULARIZERS",
@@ -107,29 +111,18 @@ __all__ = [
     "TRANSLATIONS",
     "DirectPoseConfig",
     "DirectPoseNet",
-    "count_parameters",
-    "quaternion_to_matrix",
-    "matrix_to_quaternion",
     "quaternion_regularizer",
-    "quaternion_multiply",
-    "ray_quaternion",
-    "allocentric_to_egocentric",
-    "egocentric_to_allocentric",
     "site_encode",
     "site_decode",
     "PoseCoding",
     "pose_coding",
-    "detected_records",
-    "project_points_torch",
     "direct_pose_loss",
     "symmetric_targets",
     "load_config",
     "build_model",
     "PointPool",
     "train_step",
-    "predict",
-    "evaluate",
-    "summary_line",
+    "make_estimator",
     "train",
     "run_eval",
     "main",
@@ -141,81 +134,6 @@ METHOD = "direct_pose"
 
 
 # ============================================================================== quaternions
-
-
-def quaternion_to_matrix(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
-    """Rotation matrices (..., 3, 3) from quaternions (..., 4) ``(w, x, y, z)``, scalar first; differentiable.
-
-    ``q`` is normalised first (``q / sqrt(max(|q|^2, eps))``), so any non-zero 4-vector gives a
-    proper rotation; ``q`` and ``-q`` give the same matrix.
-
-    Example:
-        >>> quaternion_to_matrix(torch.tensor([0.0, 0.0, 0.0, 1.0]))   # 180 deg about z
-        tensor([[-1.,  0.,  0.],
-                [ 0., -1.,  0.],
-                [ 0.,  0.,  1.]])
-    """
-    q = q / torch.sqrt((q * q).sum(-1, keepdim=True).clamp_min(eps))
-    w, x, y, z = q.unbind(-1)
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    rows = (
-        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
-        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
-        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
-    )
-    return torch.stack(rows, -1).reshape(q.shape[:-1] + (3, 3))
-
-
-def _nearest_rotation(R: np.ndarray) -> np.ndarray:
-    """Closest proper rotation (Frobenius) of each (..., 3, 3) matrix, via SVD."""
-    U, _, Vt = np.linalg.svd(R)
-    d = np.sign(np.linalg.det(U @ Vt))
-    d = np.where(d == 0, 1.0, d)
-    U = U.copy()
-    U[..., :, 2] *= d[..., None]
-    return U @ Vt
-
-
-def matrix_to_quaternion(R) -> np.ndarray:
-    """Unit quaternions (..., 4) ``(w, x, y, z)`` with ``w >= 0`` from rotation matrices (..., 3, 3); numpy.
-
-    Robust: the input is first projected onto the nearest rotation (SVD, so slightly
-    non-orthonormal float32 matrices are fine), then Shepperd's method picks, per matrix, the
-    largest of ``|w|, |x|, |y|, |z|`` to divide by, which is accurate at every angle (180 deg
-    included). The sign is fixed so that ``w >= 0`` (for ``w == 0`` the first non-zero component
-    is positive).
-
-    Example:
-        >>> matrix_to_quaternion(np.diag([-1.0, -1.0, 1.0]))   # 180 deg about z
-        array([0., 0., 0., 1.])
-    """
-    R = np.asarray(R, dtype=np.float64)
-    if R.shape[-2:] != (3, 3):
-        raise ValueError(f"matrix_to_quaternion: expected (..., 3, 3), got {R.shape}")
-    shape = R.shape[:-2]
-    R = _nearest_rotation(R.reshape(-1, 3, 3))
-    m00, m01, m02 = R[:, 0, 0], R[:, 0, 1], R[:, 0, 2]
-    m10, m11, m12 = R[:, 1, 0], R[:, 1, 1], R[:, 1, 2]
-    m20, m21, m22 = R[:, 2, 0], R[:, 2, 1], R[:, 2, 2]
-    # 4 * (component)^2 for w, x, y, z.
-    sq = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], 1)
-    best = np.argmax(sq, axis=1)
-    s = 2.0 * np.sqrt(np.maximum(sq[np.arange(len(R)), best], 1e-300))  # 4 * |largest component|
-    cand = np.stack([
-        np.stack([s / 4, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s], 1),
-        np.stack([(m21 - m12) / s, s / 4, (m01 + m10) / s, (m02 + m20) / s], 1),
-        np.stack([(m02 - m20) / s, (m01 + m10) / s, s / 4, (m12 + m21) / s], 1),
-        np.stack([(m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, s / 4], 1),
-    ], 1)
-    q = cand[np.arange(len(R)), best]
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    # Canonical sign: first component with |.| > tiny is positive (w >= 0 in the usual case).
-    lead = np.argmax(np.abs(q) > 1e-12, axis=1)
-    sign = np.where(q[np.arange(len(q)), lead] < 0, -1.0, 1.0)
-    q *= sign[:, None]
-    return q.reshape(shape + (4,))
 
 
 def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.Tensor:
@@ -237,55 +155,6 @@ def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.
     if kind == "exponential":
         return torch.exp(x * x)
     raise ValueError(f"quaternion_regularizer: kind must be one of {REGULARIZERS}, got {kind!r}")
-
-
-def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product ``a ⊗ b`` of quaternions (..., 4) ``(w, x, y, z)`` (broadcast): the rotation ``R(a) @ R(b)``.
-
-    Example:
-        >>> quaternion_multiply(torch.tensor([0.0, 1.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 1.0, 0.0]))   # i j = k
-        tensor([0., 0., 0., 1.])
-    """
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
-
-
-def ray_quaternion(t: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
-    """Unit quaternion (..., 4) of the shortest rotation taking the optical axis ``(0, 0, 1)`` onto the ray to ``t`` (..., 3).
-
-    ``q = normalise(1 + z.d, z x d)`` with ``d = t / |t|`` (undefined only for ``t`` straight behind the camera).
-
-    Example:
-        >>> ray_quaternion(torch.tensor([0.0, 0.0, 700.0]))   # on the axis: the identity
-        tensor([1., 0., 0., 0.])
-    """
-    d = t / torch.linalg.norm(t, dim=-1, keepdim=True).clamp_min(eps)
-    q = torch.stack([1.0 + d[..., 2], 0.0 - d[..., 1], d[..., 0], torch.zeros_like(d[..., 0])], -1)
-    return q / torch.linalg.norm(q, dim=-1, keepdim=True).clamp_min(eps)
-
-
-def allocentric_to_egocentric(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """Egocentric (camera-frame) quaternion ``q_ray(t) ⊗ q`` from the allocentric ``q`` (..., 4) of an object at ``t`` (..., 3).
-
-    Allocentric: the rotation as seen looking straight at the object (relative to the ray to ``t``),
-    which is what a crop centred on the object shows; ``R_ego = R_ray(t) @ R_allo``. ``|q|`` is kept
-    (``q_ray`` is unit), so a raw network output can be converted before the regulariser.
-
-    Example: ``R = quaternion_to_matrix(allocentric_to_egocentric(q_allo, t))``.
-    """
-    return quaternion_multiply(ray_quaternion(t), q)
-
-
-def egocentric_to_allocentric(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """Allocentric quaternion ``conj(q_ray(t)) ⊗ q`` of the egocentric ``q`` (..., 4) at ``t`` (..., 3); inverts
-    :func:`allocentric_to_egocentric`.
-
-    Example: ``q_allo = egocentric_to_allocentric(q_gt, t_gt)``.
-    """
-    conj = ray_quaternion(t) * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=t.dtype, device=t.device)
-    return quaternion_multiply(conj, q)
 
 
 # ============================================================================== crop-relative translation
@@ -472,7 +341,7 @@ class DirectPoseNet(nn.Module):
             nn.Linear(fc, fc), nn.ReLU(inplace=True), nn.Dropout(float(dropout)),
         )
         self.head = nn.Linear(fc, 7 * self.num_objects)
-        self.seg_head = _seg_head(stem[-1], int(seg_channels)) if int(seg_channels) > 0 else None
+        self.seg_head = seg_head(stem[-1], int(seg_channels)) if int(seg_channels) > 0 else None
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
@@ -514,32 +383,8 @@ class DirectPoseNet(nn.Module):
         return (out, self._seg_logits(feats, x.shape[-2:])) if seg else out
 
 
-def _seg_head(in_ch: int, ch: int) -> nn.Sequential:
-    """The light segmentation decoder of :class:`DirectPoseNet` (one logit channel, at the features' stride)."""
-    return nn.Sequential(nn.Conv2d(in_ch, ch, 1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True),
-                         nn.Conv2d(ch, ch, 3, padding=1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True),
-                         nn.Conv2d(ch, 1, 1))
-
-
-def count_parameters(model: nn.Module) -> int:
-    """Number of trainable parameters. Example: ``count_parameters(DirectPoseNet())  # 2378151``."""
-    return int(sum(p.numel() for p in model.parameters() if p.requires_grad))
-
-
 # ============================================================================== loss
 
-
-def project_points_torch(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
-                         min_depth: float = 1e-6) -> torch.Tensor:
-    """Pinhole projection (B, N, 2) of model points (B, N, 3) with K (B, 3, 3), R (B, 3, 3), t (B, 3) (mm).
-
-    Camera depths are clamped to ``min_depth`` (so a prediction behind the camera gives a large,
-    finite error instead of a division by ~0). Example: ``uv = project_points_torch(P, K, R, t)``.
-    """
-    cam = points @ R.transpose(1, 2) + t[:, None, :]
-    z = cam[..., 2:3].clamp(min=min_depth)
-    hom = (cam[..., :2] / z)
-    return hom @ K[:, :2, :2].transpose(1, 2) + K[:, None, :2, 2]
 
 
 def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: float = 1000.0,
@@ -607,42 +452,6 @@ def symmetric_targets(R: torch.Tensor, t: torch.Tensor, symmetries: torch.Tensor
 # ============================================================================== config
 
 
-def _augment_section():
-    """A config section with ``enabled`` plus the fields of ``trainers.data.AugmentConfig`` (same defaults), the
-    occluder sizes as fractions of ``image_size`` (``occlusion_min_frac`` / ``occlusion_max_frac``, thesis 10-40 px
-    at 224 px) instead of pixels (:meth:`trainers.data.AugmentConfig.from_section`)."""
-    from .data import THESIS_OCCLUDER_FRAC, AugmentConfig
-
-    fields = [("enabled", bool, documented(True, "augment training images (thesis §3.4.3)"))]
-    for f in dataclasses.fields(AugmentConfig):
-        if f.name == "occlusion_min_px":
-            fields.append(("occlusion_min_frac", float, documented(
-                THESIS_OCCLUDER_FRAC[0], "occluder size range, fraction of image_size (thesis 10-40 px at 224 px)")))
-        elif f.name == "occlusion_max_px":
-            fields.append(("occlusion_max_frac", float, field(default=THESIS_OCCLUDER_FRAC[1])))
-        else:
-            fields.append((f.name, type(f.default), documented(f.default, AUGMENT_HELP[f.name])))
-    return dataclasses.make_dataclass("AugmentSection", fields)
-
-
-AUGMENT_HELP = {  # one line per trainers.data.AugmentConfig field (its docstring has the details)
-    "background_prob": "probability of re-pasting the object (rgba/) over a new background",
-    "backgrounds_dir": "photo folder for those backgrounds ('': procedural ones)",
-    "occlusion_prob": "probability of one random occluder (thesis: 0.2)",
-    "occlusion_patch_prob": "probability that an occluder is a background patch instead of a uniform colour",
-    "occlusion_around_keypoints": "centre occluders on keypoints instead of random object pixels",
-    "occlusion_keypoint_scale": "occluder size factor when centred on keypoints",
-    "hue": "hue shift, uniform in [-hue, hue] of the hue circle",
-    "saturation": "saturation factor, uniform in [1 - x, 1 + x]",
-    "exposure": "value (brightness) factor, uniform in [1 - x, 1 + x]",
-    "box_shift": "crop=bbox: move the crop box by up to this fraction of its width / height (detector-like crops)",
-    "box_scale": "crop=bbox: scale the crop box by a factor uniform in [1 - x, 1 + x]",
-}
-
-
-AugmentSection = _augment_section()
-
-
 @dataclass
 class ModelSection:
     """Network widths (§3.2)."""
@@ -692,92 +501,50 @@ class OptimSection:
 
 
 @dataclass
-class EvalSection:
-    """Which shards the evaluation uses (default: the held-out ones)."""
-
-    shards: Optional[List[int]] = documented(
-        None, "evaluate these shards instead of the held-out ones (training leaves them out)")
-    crops: str = documented(
-        "detected", "crop=bbox: detected (the seg head on the full image finds the crop) or gt_oracle (GT box)")
-
-
-@dataclass
-class DirectPoseConfig:
+class DirectPoseConfig(TrainerConfig):
     """Direct pose regression (thesis ch. 3): python -m synthgen.trainers.direct_pose [train|eval] data=DIR [key=value ...]"""
 
-    data: str = documented("???", "synthgen/BOP dataset folder (required)")
-    out: str = documented("runs/direct_pose", "output folder")
-    mode: str = documented("train", "train | eval (or the first word on the command line)")
-    checkpoint: str = documented("", "eval: checkpoint file (default out/checkpoints/last.pt)")
     epochs: int = 170
     batch_size: int = 8
-    image_size: int = documented(128, "network input side in px (thesis: 224)")
     crop: str = documented("full", "full (whole image, thesis) | bbox (crop-relative SITE translation)")
     rotation: str = documented("auto", "auto (allocentric for crop=bbox, else egocentric) | allocentric | egocentric")
-    bbox_pad: float = 1.3
-    holdout: int = documented(1, "last N shards held out for evaluation")
-    obj_ids: Optional[List[int]] = None
-    min_visib_fract: float = 0.0
     split: str = "train_pbr"
-    resume: bool = documented(True, "continue from out/checkpoints when one exists")
-    keep_checkpoints: int = documented(3, "epoch_XXXX.pt files kept (last.pt always)")
     val_every: int = documented(1, "held-out median errors every N epochs (0: never)")
-    steps_per_epoch: int = documented(0, "cap on steps per epoch (0: whole epoch)")
     final_eval: bool = True
     iou: bool = documented(True, "silhouette IoU table (Table 3.5) in the final evaluation")
-    device: str = "auto"
-    workers: int = documented(-1, "DataLoader workers (-1: min(2, cpus))")
-    threads: int = documented(0, "torch CPU threads (0: torch's default)")
-    seed: int = 0
-    progress: bool = True
     model: ModelSection = field(default_factory=ModelSection)
     loss: LossSection = field(default_factory=LossSection)
     optim: OptimSection = field(default_factory=OptimSection)
-    augment: AugmentSection = field(default_factory=AugmentSection)  # type: ignore[valid-type]
-    eval: EvalSection = field(default_factory=EvalSection)
-    detect: DetectConfig = field(default_factory=DetectConfig)
+
+
+CONFIG = DirectPoseConfig
 
 
 def load_config(argv=None):
-    """Parse ``[train|eval] key=value ...`` into a DictConfig (exit 2 on a bad key, 0 after ``--help``).
+    """Parse ``[train|eval] key=value ...`` into a DictConfig (exit 2 on a bad key or value, 0 after ``--help``).
 
     Example: ``cfg = load_config(["eval", "data=out/lm", "checkpoint=runs/dp/checkpoints/last.pt"])``.
     """
-    from .common import load_train_config
+    return cli.load_config(sys.modules[__name__], argv)
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("train", "eval"):
-        argv = argv[1:] + [f"mode={argv[0]}"]
-    cfg = load_train_config(DirectPoseConfig, argv, prog="python -m synthgen.trainers.direct_pose")
+
+def check_config(cfg) -> list[str]:
+    """Mistakes in direct_pose's own keys, one line each. Example: ``check_config(cfg)  # []``."""
     errors = []
-    if cfg.mode not in ("train", "eval"):
-        errors.append(f"mode must be train or eval, got {cfg.mode!r}")
     if cfg.loss.regularizer not in REGULARIZERS:
         errors.append(f"loss.regularizer must be one of {', '.join(REGULARIZERS)}, got {cfg.loss.regularizer!r}")
     if cfg.crop not in ("full", "bbox"):
         errors.append(f"crop must be full or bbox, got {cfg.crop!r}")
     if cfg.rotation not in ROTATIONS:
         errors.append(f"rotation must be one of {', '.join(ROTATIONS)}, got {cfg.rotation!r}")
-    if cfg.eval.crops not in CROPS:
-        errors.append(f"eval.crops must be one of {', '.join(CROPS)}, got {cfg.eval.crops!r}")
-    if cfg.detect.size < 0 or not 0.0 < cfg.detect.threshold < 1.0:
-        errors.append(f"detect.size must be >= 0 and detect.threshold in (0, 1), got {cfg.detect.size}, "
-                      f"{cfg.detect.threshold}")
-    for key in ("epochs", "batch_size", "image_size", "holdout", "keep_checkpoints", "loss.n_points", "loss.point_pool"):
+    if isinstance(cfg.data, (list, tuple)) or OmegaConf.is_list(cfg.data):
+        errors.append(f"data must be one dataset folder, got {list(cfg.data)}")
+    for key in ("epochs", "batch_size", "holdout", "loss.n_points", "loss.point_pool"):
         if OmegaConf.select(cfg, key) < 1:
             errors.append(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}")
     if cfg.model.t_scale <= 0:
         errors.append(f"model.t_scale must be > 0, got {cfg.model.t_scale}")
-    from .data import AugmentConfig
-
-    try:  # AugmentConfig checks its own bounds, before the run folder exists
-        AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
-    except ValueError as exc:
-        errors.append(str(exc))
-    if errors:
-        print(f"error: {errors[0]}", file=sys.stderr)
-        raise SystemExit(2)
-    return cfg
+    return errors
 
 
 # ============================================================================== data helpers
@@ -859,8 +626,6 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
     terms = direct_pose_loss(out[:, :3], out[:, 3:], t_gt, q_gt, R_gt, tg["K"], pts, **_loss_kwargs(cfg, size),
                              coding=coding, zoom=tg["zoom"], size=size)
     if with_seg:
-        from .aspect_keypoints import segmentation_loss
-
         terms["seg"] = segmentation_loss(seg_logits, tg["mask"], "bce")
         if "context_image" in batch:
             context_logits = model.segment(batch["context_image"].to(device))
@@ -876,47 +641,26 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
     return {k: float(v.detach()) for k, v in terms.items()}
 
 
-@torch.no_grad()
-def predict(model, loader, lut: dict, device, t_scale: float = 1000.0, progress_desc: str | None = None,
-            coding: PoseCoding | None = None) -> list[dict]:
-    """Poses for every item of ``loader`` (q normalised, t in mm) with the GT and ids, one dict per item.
+def make_estimator(model: DirectPoseNet, coding: PoseCoding, lut: dict, device):
+    """``estimate(batch)`` for :mod:`trainers.evaluation`: the poses decoded from the network in each input's frame.
 
-    The outputs are decoded with ``coding`` (default: camera-frame ``t / t_scale``, egocentric q) and
-    each item's crop. Each dict: ``scene_id, im_id, obj_id, gt_id, index, R_est, t_est, R_gt, t_gt,
-    time`` (forward seconds per item). Example: ``recs = predict(net, val_loader, lut, device)``.
+    Example: ``ests = make_estimator(net, pose_coding("bbox"), {1: 0}, "cpu")(batch)  # [{"R", "t"}, ...]``.
     """
-    from .common import progress
+    @torch.no_grad()
+    def estimate(batch: dict) -> list[dict]:
+        model.eval()
+        x = batch["image"].to(device)
+        obj_index = torch.tensor([lut[int(o)] for o in batch["obj_id"]], dtype=torch.int64, device=device)
+        K, zoom = batch["K"].to(device, torch.float32), batch["A"][:, 0, 0].to(device, torch.float32)
+        q, t = coding.decode(model(x, obj_index), K, zoom, x.shape[-1])
+        R, t = quaternion_to_matrix(q).double().cpu().numpy(), t.double().cpu().numpy()
+        return [{"R": R[i], "t": t[i]} for i in range(len(x))]
 
-    model.eval()
-    coding = coding if coding is not None else PoseCoding(t_scale=t_scale)
-    out = []
-    it = loader if progress_desc is None else progress(loader, progress_desc)
-    for batch in it:
-        tg = _targets(batch, lut, device)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        t0 = time.perf_counter()
-        pred = model(tg["image"], tg["obj_index"])
-        q_est, t_est = coding.decode(pred, tg["K"], tg["zoom"], int(tg["image"].shape[-1]))
-        R_est = quaternion_to_matrix(q_est)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-        dt = (time.perf_counter() - t0) / len(pred)
-        R_est = R_est.double().cpu().numpy()
-        t_est = t_est.double().cpu().numpy()
-        for i in range(len(pred)):
-            out.append({
-                "scene_id": int(batch["scene_id"][i]), "im_id": int(batch["im_id"][i]),
-                "obj_id": int(batch["obj_id"][i]), "gt_id": int(batch["gt_id"][i]), "index": int(batch["index"][i]),
-                "R_est": R_est[i], "t_est": t_est[i],
-                "R_gt": batch["R"][i].double().numpy(), "t_gt": batch["t"][i].double().numpy(),
-                "time": dt, "score": 1.0,
-            })
-    return out
+    return estimate
 
 
 def _median_errors(recs: list[dict], dataset) -> tuple[float, float]:
-    """Median (te mm, re deg) of ``predict`` output, minimised over each object's symmetries."""
+    """Median (te mm, re deg) of estimate records (:func:`trainers.evaluation.dataset_estimates`), minimised over each object's symmetries."""
     from synthgen.pose.metrics import re_te_sym
 
     if not recs:
@@ -924,96 +668,6 @@ def _median_errors(recs: list[dict], dataset) -> tuple[float, float]:
     syms = {o: dataset.symmetries(o) for o in {r["obj_id"] for r in recs}}
     err = np.array([re_te_sym(r["R_est"], r["t_est"], r["R_gt"], r["t_gt"], syms[r["obj_id"]]) for r in recs])
     return float(np.median(err[:, 1])), float(np.median(err[:, 0]))
-
-
-def _image_hw(dataset, rec: dict, cache: dict) -> tuple[int, int]:
-    """Source image (H, W) of a BopShards record: camera.json of its root, else the image itself."""
-    root = rec["root"]
-    if root not in cache:
-        from synthgen.dataset import bop_io
-
-        hw = None
-        cam = bop_io.camera_path(root)
-        if cam.is_file():
-            c = bop_io.load_json(cam)
-            if "width" in c and "height" in c:
-                hw = (int(c["height"]), int(c["width"]))
-        cache[root] = hw
-    if cache[root] is not None:
-        return cache[root]
-    from synthgen.dataset import bop_io
-
-    return tuple(bop_io.load_rgb(rec["rgb"]).shape[:2])
-
-
-def evaluate(recs: list[dict], dataset, data_root, iou: bool = True) -> dict:
-    """Metrics of ``predict`` output on a BopShards dataset: ``synthgen.pose.metrics.evaluate_poses`` plus a summary.
-
-    Poses are scored in the source image (its K and size, so the silhouette IoU of Table 3.5 is on
-    the rendered image, with the mesh from ``data_root/models``). Returns ``{"summary": {...},
-    "metrics": evaluate_poses(...)}``; the summary has ``n``, ``median_te_mm``, ``median_re_deg``,
-    ``add_s_0.10`` (ADD for asymmetric, ADD-S for symmetric objects), ``median_iou``,
-    ``iou_counts`` and ``iou_fractions`` (IoU >0.9, >0.8, >0.7, <0.2, <0.1).
-
-    Example: ``res = evaluate(predict(net, loader, lut, dev), test_ds, "out/lm")``.
-    """
-    from synthgen.dataset.bop_io import split_root
-    from synthgen.pose.metrics import evaluate_poses
-    from synthgen.models import load_models
-
-    obj_ids = sorted({r["obj_id"] for r in recs})
-    meshes = {}
-    if iou and obj_ids:
-        for m in load_models(split_root(data_root)[0] / "models", obj_ids=obj_ids):
-            meshes[m.obj_id] = m
-    models = {}
-    for o in obj_ids:
-        entry = dataset.metric_model(o, 1000)
-        if o in meshes:
-            entry["vertices"] = np.asarray(meshes[o].vertices, np.float64)
-            entry["faces"] = np.asarray(meshes[o].faces, np.int64)
-        models[o] = entry
-    hw_cache: dict = {}
-    full = []
-    for r in recs:
-        src = dataset.records[r["index"]]
-        H, W = _image_hw(dataset, src, hw_cache)
-        full.append({**r, "K": src["K"], "width": W, "height": H})
-    metrics = evaluate_poses(full, models) if full else {"overall": {"n": 0}}
-    ov = metrics["overall"]
-    summary = {
-        "n": int(ov.get("n", 0)),
-        "median_te_mm": ov.get("median_te_mm", float("nan")),
-        "median_re_deg": ov.get("median_re_deg", float("nan")),
-        "add_s_0.10": ov.get("add_s_0.10", float("nan")),
-        "add_s_0.05": ov.get("add_s_0.05", float("nan")),
-        "add_s_0.15": ov.get("add_s_0.15", float("nan")),
-        "proj_5px": ov.get("proj_5px", float("nan")),
-        "cm5_deg5": ov.get("cm5_deg5", float("nan")),
-        "mean_time_s": ov.get("mean_time_s", float("nan")),
-    }
-    if "iou_counts" in ov:
-        n_iou = max(1, int(ov["iou_n"]))
-        summary["median_iou"] = ov["median_iou"]
-        summary["iou_n"] = int(ov["iou_n"])
-        summary["iou_counts"] = dict(ov["iou_counts"])
-        summary["iou_fractions"] = {k: v / n_iou for k, v in ov["iou_counts"].items()}
-    return {"summary": summary, "metrics": metrics}
-
-
-def summary_line(summary: dict) -> str:
-    """The one-line result, naming the crops when there are any (``crops`` in ``summary``, crop=bbox).
-
-    Example: ``direct_pose (detected crops): 812 test instances (809 found), median te 41.2 mm, re 12.3 deg, ...``.
-    """
-    crops = summary.get("crops")
-    head = f"{METHOD} ({crops_note(crops)})" if crops else METHOD
-    found = f" ({summary['n_detected']} found)" if "n_detected" in summary else ""
-    line = (f"{head}: {summary['n']} test instances{found}, median te {summary['median_te_mm']:.1f} mm, "
-            f"re {summary['median_re_deg']:.1f} deg, ADD(-S)@0.1d {summary['add_s_0.10']:.2f}")
-    if "iou_fractions" in summary:
-        line += f", IoU>0.7 {summary['iou_fractions']['>0.7']:.2f}"
-    return line
 
 
 # ============================================================================== train / eval
@@ -1024,21 +678,13 @@ def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: 
 
     Held out: the last ``holdout`` shards plus every frame of a pose group that reaches into them
     (:func:`trainers.common.split_frames`), unless ``eval.shards`` names the shards."""
-    from .common import list_shards, split_frames
+    from .common import heldout_split
     from .data import AugmentConfig, BopShards
 
     common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
                   keypoint_set=None, seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
-    if cfg.eval.shards is not None:
-        held = [int(s) for s in cfg.eval.shards]
-        train_shards = [s for s in list_shards(cfg.data, cfg.split) if s not in held]
-    elif train:
-        train_shards, held = split_frames(cfg.data, int(cfg.holdout), cfg.split)
-    else:
-        try:
-            train_shards, held = split_frames(cfg.data, int(cfg.holdout), cfg.split)
-        except ValueError:  # one shard: evaluate on it
-            train_shards, held = [], list_shards(cfg.data, cfg.split)
+    train_shards, held = heldout_split(cfg.data, max(1, int(cfg.holdout)), cfg.split, cfg.eval.shards,
+                                       "train" if train else "eval")
     train_ds = None
     if train:
         if not train_shards:
@@ -1092,6 +738,8 @@ def _setup_coding(setup: dict) -> PoseCoding:
 
 def _segmenter(model: DirectPoseNet, device):
     """``segment(x, obj_id)`` for :func:`trainers.inference.infer_images`: the seg head's probability (s, s)."""
+    model.eval()
+
     @torch.no_grad()
     def segment(x: torch.Tensor, obj_id: int) -> np.ndarray:
         return torch.sigmoid(model.segment(x.to(device)))[0, 0].float().cpu().numpy()
@@ -1106,7 +754,7 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
 
     Example: ``segment, size = segmenter_from_state(load_checkpoint(path), "cpu")``.
     """
-    if not isinstance(state, dict) or "setup" not in state:
+    if checkpoint_method(state) != METHOD:
         return None
     setup = state["setup"]
     if not setup.get("seg_head", False):
@@ -1117,84 +765,38 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     return _segmenter(model, device), int(setup["image_size"])
 
 
-def _estimator(model: DirectPoseNet, coding: PoseCoding, lut: dict, device):
-    """``estimate(crop, obj_id, seed)`` for :func:`trainers.inference.infer_images`: the pose decoded in the crop."""
-    @torch.no_grad()
-    def estimate(crop: dict, obj_id: int, seed: int) -> dict:
-        x = crop["image"][None].to(device)
-        K = torch.as_tensor(crop["K"], dtype=torch.float32, device=device)[None]
-        zoom = torch.tensor([float(crop["A"][0, 0])], device=device)
-        t0 = time.perf_counter()
-        q, t = coding.decode(model(x, torch.tensor([lut[int(obj_id)]], device=device)), K, zoom, x.shape[-1])
-        R = quaternion_to_matrix(q)[0].double().cpu().numpy()
-        return {"R": R, "t": t[0].double().cpu().numpy(), "score": float(crop["score"]),
-                "network_ms": (time.perf_counter() - t0) * 1e3}
-
-    return estimate
-
-
-def detected_records(model, coding: PoseCoding, held_ds, lut: dict, device, cfg, image_size: int,
-                     bbox_pad: float) -> tuple[list[dict], list[dict]]:
-    """``eval.crops=detected``: (metrics records, estimates) for the frames of ``held_ds`` found without GT.
-
-    :func:`trainers.inference.infer_images` runs the segmentation head on each letterboxed full image
-    (``cfg.detect``), crops around the largest component as in training (``bbox_pad``) and decodes the
-    pose from that crop; :func:`trainers.inference.match_estimates` pairs them with the GT instances of
-    ``held_ds`` (a missed instance keeps ``R_est = None``). Records carry ``index`` into ``held_ds``.
-
-    Example: ``recs, ests = detected_records(net, coding, held_ds, lut, "cpu", cfg, 128, 1.3)``.
-    """
-    from .inference import bop_images, infer_images, match_estimates
-
-    if model.seg_head is None:
-        raise ValueError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
-    index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
-    frames: dict = {}
-    for sid, im, _ in index:
-        frames.setdefault(int(sid), set()).add(int(im))
-    ims = bop_images(cfg.data, cfg.split, frames={s: sorted(v) for s, v in frames.items()}, obj_ids=sorted(lut),
-                     min_visib_fract=float(cfg.min_visib_fract))
-    model.eval()
-    res = infer_images(ims, _segmenter(model, device), _estimator(model, coding, lut, device), image_size, bbox_pad,
-                       DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True)), bool(cfg.progress))
-    recs = [{**r, "index": index[(r["scene_id"], r["im_id"], r["gt_id"])]}
-            for r in match_estimates(ims, res["estimates"]) if (r["scene_id"], r["im_id"], r["gt_id"]) in index]
-    return recs, res["estimates"]
-
-
 def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
     from .data import make_loader
 
-    workers = None if cfg.workers is None or cfg.workers < 0 else int(cfg.workers)
-    return make_loader(ds, int(cfg.batch_size), shuffle=shuffle, num_workers=workers, seed=int(cfg.seed),
+    return make_loader(ds, int(cfg.batch_size), shuffle=shuffle, num_workers=loader_workers(cfg), seed=int(cfg.seed),
                        drop_last=drop_last, pin_memory=device.type == "cuda")
 
 
 def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extra: dict, say=print) -> dict:
-    """Predict on the held-out set, write the BOP results CSV and summary.json, say the one-line summary.
+    """Estimate on the held-out set, write the BOP results CSV and summary.json, say the one-line summary.
 
-    ``crop=full``: the whole images; ``crop=bbox``: crops per ``eval.crops`` (:func:`detected_records` or the
-    GT boxes), named in the summary (``crops``), its line and the CSV name."""
-    from synthgen.pose.metrics import write_bop_results_csv
-
-    crop = str(extra["crop"])
-    crops = str(cfg.eval.crops) if crop == "bbox" else None
+    ``crop=full``: the whole images; ``crop=bbox``: crops per ``eval.crops`` (found by the segmentation head, or
+    the GT boxes), named in the summary (``crops``), its line and the CSV name."""
+    crops = str(cfg.eval.crops) if extra["crop"] == "bbox" else "full"
+    estimate = make_estimator(model, coding, lut, device)
     if crops == "detected":
-        recs, rows = detected_records(model, coding, held_ds, lut, device, cfg, int(extra["image_size"]),
-                                      float(extra["bbox_pad"]))
-        found = {"crops": crops, "n_detected": int(sum(r["R_est"] is not None for r in recs))}
+        if model.seg_head is None:
+            raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
+        index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
+        frames: dict = {}
+        for sid, im, _ in index:
+            frames.setdefault(int(sid), set()).add(int(im))
+        estimates, recs, _ = detected_estimates(
+            [(cfg.data, cfg.split, {s: sorted(v) for s, v in frames.items()})], _segmenter(model, device), estimate,
+            int(extra["image_size"]), float(extra["bbox_pad"]), DetectConfig(**OmegaConf.to_container(cfg.detect)),
+            sorted(lut), bool(cfg.progress), min_visib_fract=float(cfg.min_visib_fract))
+        recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
     else:
-        loader = _loader(held_ds, cfg, False, device)
-        recs = rows = predict(model, loader, lut, device, progress_desc="eval" if cfg.progress else None,
-                              coding=coding)
-        found = {} if crops is None else {"crops": crops}
-    res = evaluate(recs, held_ds, cfg.data, iou=bool(cfg.iou))
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path = write_bop_results_csv(out / bop_results_name("directpose", cfg.data, cfg.split, crops or crop), rows)
-    summary = {"method": METHOD, **res["summary"], **found, **extra, "results_csv": str(csv_path),
-               "per_object": {str(k): v for k, v in res["metrics"].get("per_object", {}).items()}}
-    write_summary(out / "summary.json", summary)
-    say(summary_line(summary))
+        estimates = recs = dataset_estimates(held_ds, estimate, int(cfg.batch_size), loader_workers(cfg), desc="eval",
+                                             show=bool(cfg.progress), device=device)
+    recs, models = with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
+    summary, _ = write_evaluation(out, METHOD, crops, cfg.data, cfg.split, estimates, recs, models, extra)
+    say(summary["line"])
     return summary
 
 
@@ -1265,7 +867,6 @@ class DirectPoseMethod:
         self.syms = self.train_ds.symmetry_tensor(obj_list).to(device)
         drop_last = len(self.train_ds) > int(cfg.batch_size)  # a lone last sample would break BatchNorm
         self.train_loader = _loader(self.train_ds, cfg, True, device, drop_last=drop_last)
-        self.val_loader = _loader(self.held_ds, cfg, False, device) if cfg.val_every > 0 else None
         self.setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg, "seg_head": seg,
                       "translation": self.coding.translation,
                       "rotation": self.coding.rotation,
@@ -1322,8 +923,9 @@ class DirectPoseMethod:
 
         Example: ``method.validate()["val_median_re_deg"]``.
         """
-        te, re_deg = _median_errors(predict(self.model, self.val_loader, self.lut, self.device, coding=self.coding),
-                                    self.val_loader.dataset)
+        recs = dataset_estimates(self.held_ds, make_estimator(self.model, self.coding, self.lut, self.device),
+                                 int(self.cfg.batch_size), loader_workers(self.cfg), device=self.device)
+        te, re_deg = _median_errors(recs, self.held_ds)
         return {"val_median_te_mm": te, "val_median_re_deg": re_deg}
 
     def epoch_line(self, row: dict) -> str:
@@ -1337,11 +939,11 @@ class DirectPoseMethod:
 
     def state(self) -> dict:
         """Network, optimiser, schedule, setup and config. Example: ``method.state()["setup"]["obj_ids"]``."""
-        return {"model": self.model.state_dict(), "optim": self.opt.state_dict(), "sched": self.sched.state_dict(),
-                "setup": self.setup, "config": OmegaConf.to_container(self.cfg, resolve=True)}
+        return {"method": METHOD, "model": self.model.state_dict(), "optim": self.opt.state_dict(),
+                "sched": self.sched.state_dict(), "setup": self.setup, "config": OmegaConf.to_container(self.cfg, resolve=True)}
 
     def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
-        """The held-out evaluation (:func:`evaluate`); ``{}`` with ``final_eval=false``. Example: see :func:`train`."""
+        """The held-out evaluation (:func:`trainers.evaluation.write_evaluation`); ``{}`` with ``final_eval=false``. Example: see :func:`train`."""
         if not self.cfg.final_eval:
             return {}
         return _final(self.cfg, self.model, self.held_ds, self.lut, self.device, self.out, self.coding,
@@ -1365,12 +967,12 @@ def train(cfg) -> dict:
     Example: ``train(load_config(["data=out/lm", "out=runs/dp", "epochs=2"]))``.
     """
     device = prepare_run(cfg)
-    settings = LoopSettings.from_config(cfg, int(cfg.epochs))
+    settings = LoopSettings.from_config(cfg, int(cfg.epochs), default_out=f"runs/{METHOD}")
     say = Transcript(settings.out / "train.log")
     return run_training(DirectPoseMethod(cfg, device, settings.out, say), settings, say)
 
 
-def run_eval(cfg) -> dict:
+def run_eval(cfg, state: dict, path: Path) -> dict:
     """Evaluate a checkpoint (``checkpoint=`` or ``out/checkpoints/last.pt``) on the held-out shards.
 
     The held-out shards are the last ``holdout`` shards of ``data``, with the ``holdout`` the
@@ -1382,13 +984,6 @@ def run_eval(cfg) -> dict:
     the summary. Example: ``run_eval(load_config(["eval", "data=out/lm", "checkpoint=runs/dp/checkpoints/last.pt"]))``.
     """
     device = prepare_run(cfg)
-    path = Path(cfg.checkpoint) if cfg.checkpoint else Path(cfg.out) / "checkpoints" / "last.pt"
-    if not path.is_file():
-        print(f"error: checkpoint not found: {path}", file=sys.stderr)
-        raise SystemExit(2)
-    from .common import load_checkpoint
-
-    state = load_checkpoint(path)
     setup = state["setup"]
     obj_list = [int(o) for o in setup["obj_ids"]]
     obj_ids = obj_list if cfg.obj_ids is None else sorted(set(obj_list) & {int(o) for o in cfg.obj_ids})
@@ -1403,7 +998,7 @@ def run_eval(cfg) -> dict:
     print(f"params: {n_params / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
           f"{len(held_ds)} instances in shards {held_shards}", flush=True)
     lut = {o: i for i, o in enumerate(obj_list)}
-    return _final(cfg, model, held_ds, lut, device, Path(cfg.out), _setup_coding(setup),
+    return _final(cfg, model, held_ds, lut, device, cli.run_folder(cfg, METHOD), _setup_coding(setup),
                   {"checkpoint": str(path), "epoch": state.get("epoch"), "params": n_params, "shards": held_shards,
                    **_setup_summary(setup)})
 
@@ -1413,16 +1008,7 @@ def main(argv=None) -> int:
 
     Example: ``main(["data=out/lm", "out=runs/dp", "epochs=1"])``.
     """
-    cfg = load_config(argv)
-    try:
-        if cfg.mode == "eval":
-            run_eval(cfg)
-        else:
-            train(cfg)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return cli.main(sys.modules[__name__], argv)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,6 @@ Example::
 
 from __future__ import annotations
 
-import pickle
 import re as _re
 import time
 from collections.abc import Mapping
@@ -130,24 +129,21 @@ def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1,
 def load_detector(path, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
     """``(segment, image_size)`` of a checkpoint with a segmentation head, for :func:`infer_images`.
 
-    Each method that can detect says whether a checkpoint is its own (``segmenter_from_state``):
-    aspect_keypoints (thesis ch. 4) and direct_pose trained with a segmentation head. ``image_size``
-    is the network's training input size (the default ``detect.size`` of its detection pass).
+    The checkpoint's method (:func:`trainers.registry.read_checkpoint`) says whether it can detect
+    (``segmenter_from_state``): aspect_keypoints (thesis ch. 4) and direct_pose trained with a segmentation
+    head. ``image_size`` is the network's training input size (the default ``detect.size`` of its detection pass).
 
     Example: ``segment, size = load_detector("runs/ak/checkpoints/last.pt", "cpu")``.
     """
-    from . import aspect_keypoints, direct_pose
-    from .common import load_checkpoint
+    from .registry import TrainerUsageError, checkpoint_method, method_module, read_checkpoint
 
-    try:
-        state = load_checkpoint(path)
-    except (RuntimeError, OSError, EOFError, pickle.UnpicklingError) as exc:
-        raise ValueError(f"detector {path} is not a readable checkpoint ({type(exc).__name__})") from None
-    for method in (aspect_keypoints, direct_pose):
-        found = method.segmenter_from_state(state, device)
-        if found is not None:
-            return found
-    raise ValueError(f"detector {path} is not an aspect_keypoints or direct_pose checkpoint")
+    state = read_checkpoint(path, "detector")
+    module = method_module(checkpoint_method(state))
+    found = module.segmenter_from_state(state, device) if hasattr(module, "segmenter_from_state") else None
+    if found is None:
+        raise TrainerUsageError(f"detector {path} is a {module.METHOD} checkpoint, which has no segmentation head "
+                                "(use an aspect_keypoints or direct_pose one)")
+    return found
 
 
 def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray], crop_size: int, bbox_pad: float,

@@ -417,7 +417,7 @@ def shipped_recipes() -> dict[str, str]:
     """
     descriptions = {}
     for path in sorted(shipped_recipes_dir().glob("*.yaml")):
-        chain = _read_yaml_chain(path)
+        chain = read_yaml_chain(path)
         descriptions[path.stem] = next((str(data["description"]) for _, data in reversed(chain)
                                         if data.get("description")), "")
     return descriptions
@@ -463,20 +463,33 @@ def find_recipe(name: str, key: str = "recipe", near: Path | None = None) -> Pat
     raise RecipeError(f"{key}: unknown recipe '{name}'{did}; known: {', '.join(known)}")
 
 
-def _read_yaml_chain(path: Path, seen: tuple = ()) -> list[tuple[Path, dict]]:
+def read_yaml_chain(path: Path, find=None, shipped: Path | None = None, what: str = "recipe",
+                    seen: tuple = ()) -> list[tuple[Path, dict]]:
+    """``[(path, settings), ...]`` of a YAML file and the files its ``extends:`` names, the farthest parent first.
+
+    ``find(name, key, near)`` locates a parent (default :func:`find_recipe`); a parent of a file in ``shipped``
+    (default: the shipped recipes) is looked up by name only, a user's file's parent beside it first. A cycle,
+    invalid YAML or a top level that is not a mapping raises :class:`RecipeError` starting with ``what``.
+    The trainers read their configs with it too (``find=`` their config finder).
+
+    Example: ``[p.name for p, _ in read_yaml_chain(find_recipe("linemod"))]  # ['linemod.yaml']``.
+    """
+    find = find or find_recipe
+    shipped = shipped_recipes_dir() if shipped is None else shipped
     here = path.resolve()
     if here in seen:
-        raise RecipeError(f"recipe: 'extends' cycle through {path.name}")
+        raise RecipeError(f"{what}: 'extends' cycle through {path.name}")
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
-        raise RecipeError(f"recipe {path.name}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        raise RecipeError(f"{what} {path.name}: not valid YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(data, dict):
-        raise RecipeError(f"recipe {path.name}: top level must be a mapping")
+        raise RecipeError(f"{what} {path.name}: top level must be a mapping")
     parent = data.pop("extends", None)
-    # A shipped recipe's parent is looked up as before (./recipes/ may shadow it); a user's file looks beside itself.
-    near = None if here.parent == shipped_recipes_dir().resolve() else here.parent
-    chain = _read_yaml_chain(find_recipe(str(parent), "extends", near=near), seen + (here,)) if parent else []
+    # A shipped file's parent is looked up as before (./recipes/ may shadow it); a user's file looks beside itself.
+    near = None if here.parent == Path(shipped).resolve() else here.parent
+    chain = (read_yaml_chain(find(str(parent), "extends", near), find, shipped, what, seen + (here,))
+             if parent else [])
     return chain + [(path, data)]
 
 
@@ -562,7 +575,7 @@ def load_recipe(name: str, overrides: list[str] = ()) -> DictConfig:
     Example: ``cfg = load_recipe("linemod", ["num_images=4", "camera.width=96"])``.
     """
     cfg = OmegaConf.structured(Recipe)
-    for path, data in _read_yaml_chain(find_recipe(name)):
+    for path, data in read_yaml_chain(find_recipe(name)):
         cfg = _merge_data(cfg, data, f"recipe {path.name}")
     cfg = _merge_overrides(cfg, overrides, "override")
     if OmegaConf.is_missing(cfg, "name"):
@@ -710,7 +723,7 @@ def composed_settings(ref: str, key: str = "recipe") -> dict:
 
     Example: ``composed_settings("junkshop")["scene"]["kind"]  # 'junkshop'``.
     """
-    chain = _read_yaml_chain(find_recipe(ref, key))
+    chain = read_yaml_chain(find_recipe(ref, key))
     if any(data.get("splits") for _, data in chain):
         raise RecipeError(f"{key}: recipe '{ref}' has splits of its own; a split composes only a recipe without splits")
     added = OmegaConf.merge(*(OmegaConf.create(data) for _, data in chain[1:] or chain))

@@ -10,6 +10,11 @@ import importlib.resources
 from pathlib import Path
 
 
+def shipped_dir() -> Path:
+    """The folder of the shipped trainer configs. Example: ``shipped_dir() / "direct_pose.yaml"``."""
+    return Path(str(importlib.resources.files(__name__)))
+
+
 def shipped_config(name: str) -> Path | None:
     """Path of the shipped trainer config ``name`` (``NAME.yaml`` in this package), or None.
 
@@ -19,7 +24,7 @@ def shipped_config(name: str) -> Path | None:
     """
     if not name or Path(name).is_file() or Path(name).name != name or name.endswith((".yaml", ".yml")):
         return None
-    path = Path(str(importlib.resources.files(__name__))) / f"{name}.yaml"
+    path = shipped_dir() / f"{name}.yaml"
     return path if path.is_file() else None
 
 
@@ -28,4 +33,4 @@ def shipped_configs() -> list[str]:
 
     Example: ``shipped_configs()  # ['direct_pose']``.
     """
-    return sorted(p.stem for p in Path(str(importlib.resources.files(__name__))).glob("*.yaml"))
+    return sorted(p.stem for p in shipped_dir().glob("*.yaml"))

@@ -1,0 +1,288 @@
+"""Trainer configs: one base of the keys every method shares, one Augment, Eval, Detect and PnP section each.
+
+A method's config is a dataclass that extends :class:`TrainerConfig` (its own keys and sections added, a
+section's defaults changed by extending the section). It loads as recipes do (``synthgen/generate/config.py``:
+the same YAML reader, ``extends:`` included, and the same one-line errors): the schema's defaults, then a
+method's ``defaults_yaml``, then ``config=PATH.yaml`` or ``config=NAME`` (a shipped config,
+:mod:`trainers.configs`), then dotted ``key=value`` overrides. A mistake prints one line and exits 2 before
+anything is read or written::
+
+    $ python -m synthgen.trainers.direct_pose optim.lrr=0.1
+    error: unknown key 'optim.lrr' (did you mean 'optim.lr'?)
+
+Example::
+
+    @dataclass
+    class Train:
+        lr: float = 5e-4
+    cfg = load_train_config(Train, ["lr=0.001"])   # cfg.lr == 0.001
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, List, Optional
+
+import yaml
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from synthgen.generate.config import RecipeError, read_yaml_chain
+from synthgen.schema_help import config_error_message, config_keys, did_you_mean, documented, key_rows, key_table
+
+from .configs import shipped_config, shipped_configs, shipped_dir
+from .data import THESIS_OCCLUDER_FRAC, AugmentConfig
+from .inference import CROPS, DetectConfig
+
+__all__ = ["TrainerConfig", "AugmentSection", "EvalSection", "PnPSection", "DetectConfig", "load_train_config",
+           "config_keys", "find_config", "loader_workers", "check_shared", "augment_fields"]
+
+
+# ------------------------------------------------------------------------------------------- sections
+
+
+@dataclass
+class AugmentSection:
+    """Online augmentation of the training images (:class:`trainers.data.AugmentConfig`), occluder sizes as
+    fractions of ``image_size`` (thesis: 10-40 px at 224 px). A method changes a default by extending it."""
+
+    enabled: bool = documented(True, "augment training images (thesis §3.4.3, §4.5.2)")
+    background_prob: float = documented(0.0, "probability of re-pasting the object (rgba/) over a new background")
+    backgrounds_dir: str = documented("", "photo folder for those backgrounds ('': procedural ones)")
+    occlusion_prob: float = documented(0.2, "probability of one random occluder (thesis: 0.2)")
+    occlusion_min_frac: float = documented(THESIS_OCCLUDER_FRAC[0], "occluder size range, fraction of image_size")
+    occlusion_max_frac: float = THESIS_OCCLUDER_FRAC[1]
+    occlusion_patch_prob: float = documented(0.5, "probability that an occluder is a background patch, not a colour")
+    occlusion_around_keypoints: bool = documented(False, "centre occluders on keypoints, not random object pixels")
+    occlusion_keypoint_scale: float = documented(1.0, "occluder size factor when centred on keypoints")
+    hue: float = documented(0.05, "hue shift, uniform in [-hue, hue] of the hue circle")
+    saturation: float = documented(0.3, "saturation factor, uniform in [1 - x, 1 + x]")
+    exposure: float = documented(0.3, "value (brightness) factor, uniform in [1 - x, 1 + x]")
+    box_shift: float = documented(0.0, "crops: move the crop box by up to this fraction of its size (detector-like)")
+    box_scale: float = documented(0.0, "crops: scale the crop box by a factor uniform in [1 - x, 1 + x]")
+
+
+@dataclass
+class EvalSection:
+    """What the final evaluation and ``eval`` read, and how they find the crops."""
+
+    crops: str = documented(
+        "detected", "detected (a segmentation head on the full image finds the crop) or gt_oracle (GT box: a "
+                    "perfect detector)")
+    shards: Optional[List[int]] = documented(None, "evaluate these shards instead of the held-out ones")
+
+
+@dataclass
+class PnPSection:
+    """The pose from 2D-3D keypoints (:func:`trainers.geometry.solve_pose`, one set of defaults for every method)."""
+
+    method: str = documented("epnp", "epnp, sqpnp, iterative or lambdatwist (needs poselib)")
+    ransac: bool = True
+    reprojection_error: float = documented(3.0, "RANSAC inlier threshold in crop pixels")
+    iterations: int = 500
+
+
+@dataclass
+class TrainerConfig:
+    """The keys every trainer has. A method's config extends it (``python -m synthgen.trainers.METHOD --help``)."""
+
+    data: Any = documented(MISSING, "synthgen/BOP dataset folder (required)")
+    out: str = documented("", "run folder (train: runs/METHOD; eval: the checkpoint's run folder)")
+    mode: str = documented("train", "train | eval (or the first word on the command line)")
+    checkpoint: str = documented("", "eval: checkpoint file (default OUT/checkpoints/last.pt)")
+    image_size: int = documented(128, "network input side in px")
+    bbox_pad: float = documented(1.3, "crop side = this times the larger side of the object's box")
+    obj_ids: Optional[List[int]] = None
+    min_visib_fract: float = 0.0
+    holdout: int = documented(1, "last N shards held out for the final evaluation")
+    steps_per_epoch: int = documented(0, "cap on steps per epoch (0: whole epoch)")
+    workers: int = documented(-1, "DataLoader workers (-1: min(2, cpus))")
+    device: str = documented("auto", "auto (CUDA when available), cpu, cuda or cuda:N")
+    threads: int = documented(0, "torch CPU threads (0: torch's default; 1 is fastest on small shared CPUs)")
+    seed: int = 0
+    resume: bool = documented(True, "continue from OUT/checkpoints when one exists")
+    keep_checkpoints: int = documented(3, "epoch_XXXX.pt files kept (last.pt always)")
+    progress: bool = True
+    augment: AugmentSection = field(default_factory=AugmentSection)
+    eval: EvalSection = field(default_factory=EvalSection)
+    detect: DetectConfig = field(default_factory=DetectConfig)
+
+
+def loader_workers(cfg) -> int | None:
+    """DataLoader workers of ``cfg.workers`` (-1 → None: :func:`trainers.data.make_loader`'s ``min(2, cpus)``).
+
+    Example: ``make_loader(ds, 8, num_workers=loader_workers(cfg))``.
+    """
+    return None if cfg.workers is None or int(cfg.workers) < 0 else int(cfg.workers)
+
+
+def check_shared(cfg) -> list[str]:
+    """Mistakes in the shared keys and sections (values only; nothing is read), each a line naming its key.
+
+    Example: ``check_shared(cfg)  # ["eval.crops must be one of detected, gt_oracle, got 'gt'"]``.
+    """
+    errors = []
+    if cfg.mode not in ("train", "eval"):
+        errors.append(f"mode must be train or eval, got {cfg.mode!r}")
+    if cfg.eval.crops not in CROPS:
+        errors.append(f"eval.crops must be one of {list(CROPS)}, got {cfg.eval.crops!r}")
+    if cfg.detect.size < 0 or not 0.0 < cfg.detect.threshold < 1.0:
+        errors.append(f"detect.size must be >= 0 and detect.threshold in (0, 1), got {cfg.detect.size}, "
+                      f"{cfg.detect.threshold}")
+    for key in ("image_size", "keep_checkpoints"):
+        if OmegaConf.select(cfg, key) < 1:
+            errors.append(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}")
+    if cfg.holdout < 0:
+        errors.append(f"holdout must be >= 0, got {cfg.holdout}")
+    if "pnp" in cfg:
+        from synthgen.pose.pnp import PNP_METHODS
+
+        if cfg.pnp.method not in PNP_METHODS:
+            errors.append(f"pnp.method must be one of {', '.join(sorted(PNP_METHODS))}, got {cfg.pnp.method!r}")
+    try:  # AugmentConfig checks its own bounds
+        AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size))
+    except ValueError as exc:
+        errors.append(str(exc))
+    return errors
+
+
+def augment_fields(section) -> dict:
+    """The :class:`AugmentSection` keys of an ``augment`` section (a method's own keys left out), as a dict.
+
+    Example: ``AugmentConfig.from_section(augment_fields(cfg.augment), 128)``.
+    """
+    d = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
+    return {k: d[k] for k in AugmentSection.__dataclass_fields__ if k in d}
+
+
+# --------------------------------------------------------------------------------------------- loading
+
+
+class _ConfigError(Exception):
+    pass
+
+
+def find_config(name: str, key: str = "config", near: Path | None = None) -> Path:
+    """Path of a trainer config: a YAML file (beside ``near`` first), else a shipped one by name.
+
+    An ``extends:`` in a trainer config finds its parent here. Raises :class:`RecipeError` naming ``key``.
+
+    Example: ``find_config("direct_pose")  # .../synthgen/trainers/configs/direct_pose.yaml``.
+    """
+    as_path = Path(name)
+    if as_path.suffix in (".yaml", ".yml") or as_path.is_file():
+        for candidate in ([near / as_path] if near is not None and not as_path.is_absolute() else []) + [as_path]:
+            if candidate.is_file():
+                return candidate
+        raise RecipeError(f"{key}: file '{name}' not found")
+    found = shipped_config(name)
+    if found is None:
+        known = shipped_configs()
+        raise RecipeError(f"{key}: unknown config '{name}'{did_you_mean(name, known)}; known: {', '.join(known)}")
+    return found
+
+
+def _usage(schema, base, prog: str) -> str:
+    doc = (getattr(schema, "__doc__", "") or "").strip().splitlines()
+    lines = [f"usage: {prog} [config=PATH.yaml|NAME] [key=value ...] [-h|--help]"]
+    if doc and not doc[0].startswith(getattr(schema, "__name__", "?") + "("):
+        lines += ["", doc[0]]
+    lines += ["", "keys (default):"]
+    lines += key_table(key_rows(schema, base, config_keys(base, leaves_only=True)))
+    lines += ["", f"config=PATH.yaml merges a YAML file over the defaults (config=NAME a shipped one: "
+              f"{', '.join(shipped_configs())}; 'extends: NAME' in a file merges its parent first); key=value "
+              "overrides (dotted keys, YAML values, e.g. data.shards=[0,1]) are applied last."]
+    return "\n".join(lines)
+
+
+def _defaults(source):
+    """A method's own defaults: a dict, a DictConfig, a YAML path or inline YAML text."""
+    if isinstance(source, (dict, DictConfig)):
+        return [("defaults", OmegaConf.create(source if isinstance(source, DictConfig) else dict(source)))]
+    path = Path(source)
+    if path.is_file():
+        return [(str(p), OmegaConf.create(d)) for p, d in read_yaml_chain(path, find_config, shipped_dir(), "config")]
+    if isinstance(source, str) and ("\n" in source or ":" in source) and not source.endswith((".yaml", ".yml")):
+        try:
+            data = yaml.safe_load(source) or {}
+        except yaml.YAMLError as exc:
+            raise _ConfigError(f"defaults: not valid YAML ({str(exc).splitlines()[0]})") from None
+        if isinstance(data, dict):
+            return [("defaults", OmegaConf.create(data))]
+    raise _ConfigError(f"defaults file not found: {source}")
+
+
+def _merge(cfg, other, known, where):
+    try:
+        return OmegaConf.merge(cfg, other)
+    except OmegaConfBaseException as exc:
+        raise _ConfigError(config_error_message(exc, known) + (f" in {where}" if where else "")) from None
+
+
+def _check_key(key: str, leaves: set, sections: set, base) -> None:
+    if key in sections:
+        first = next(k for k in config_keys(base, leaves_only=True) if k.startswith(key + "."))
+        raise _ConfigError(f"'{key}' is a section; set one of its keys, e.g. '{first}'")
+    if key not in leaves and not any(key.startswith(leaf + ".") or key.startswith(leaf + "[") for leaf in leaves):
+        raise _ConfigError(f"unknown key '{key}'{did_you_mean(key, config_keys(base))}")
+
+
+def load_train_config(schema_dataclass, argv: Iterable[str] | None, defaults_yaml=None, prog: str | None = None) -> DictConfig:
+    """Typed trainer config: schema defaults, then ``defaults_yaml``, then ``config=PATH|NAME``, then ``key=value``.
+
+    ``schema_dataclass`` is a dataclass (class or instance; nested dataclasses become sections;
+    ``documented(default, "help")`` adds a help text). ``argv`` is ``sys.argv[1:]``-like
+    (``None`` → ``sys.argv[1:]``); items are ``key=value`` with dotted keys and YAML-parsed values
+    (a leading ``--`` is accepted), ``config=PATH`` names a YAML file (its ``extends:`` chain merged first,
+    :func:`synthgen.generate.config.read_yaml_chain`) merged before the overrides,
+    and ``-h``/``--help`` prints the usage and every key with its default, then exits 0.
+
+    An unknown key, a bad type, a missing required value (``???``) or a malformed item prints one
+    line to stderr, e.g. ``error: unknown key 'train.lrr' (did you mean 'train.lr'?)``, and raises
+    ``SystemExit(2)``. The result is a struct-mode (no new keys), writable ``DictConfig``.
+
+    Example: ``cfg = load_train_config(Train, ["lr=0.001"])   # cfg.lr == 0.001``.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    prog = prog or Path(sys.argv[0] or "train").name
+    try:
+        base = OmegaConf.structured(schema_dataclass)
+    except OmegaConfBaseException as exc:
+        raise TypeError(f"load_train_config: bad schema {schema_dataclass!r}: {exc}") from None
+    if any(a in ("-h", "--help") for a in argv):
+        print(_usage(schema_dataclass, base, prog))
+        raise SystemExit(0)
+    known = config_keys(base)
+    leaves = set(config_keys(base, leaves_only=True))
+    try:
+        cfg = base
+        for where, data in ([] if defaults_yaml is None else _defaults(defaults_yaml)):
+            cfg = _merge(cfg, data, known, where)
+        overrides = []
+        for item in argv:
+            item = item[2:] if item.startswith("--") else item
+            if "=" not in item or item.startswith("="):
+                raise _ConfigError(f"argument '{item}': expected key=value (or --help)")
+            key, value = item.split("=", 1)
+            if key == "config" and "config" not in leaves:
+                chain = read_yaml_chain(find_config(value), find_config, shipped_dir(), "config")
+                for path, data in chain:
+                    cfg = _merge(cfg, OmegaConf.create(data), known, str(path))
+                continue
+            _check_key(key, leaves, set(known) - leaves, base)
+            overrides.append(f"{key}={value}")
+        try:
+            dot = OmegaConf.from_dotlist(overrides)
+        except OmegaConfBaseException as exc:
+            raise _ConfigError(f"override: {str(exc).splitlines()[0]}") from None
+        cfg = _merge(cfg, dot, known, "")
+        missing = sorted(k for k in leaves if OmegaConf.is_missing(cfg, k))
+        if missing:
+            raise _ConfigError(f"missing required value for '{missing[0]}' (set {missing[0]}=...)")
+    except (_ConfigError, RecipeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+    OmegaConf.set_struct(cfg, True)
+    return cfg

@@ -1,0 +1,211 @@
+"""Evaluation every trainer shares: one GT-box (dataset) loop, one detected-crop loop, one results writer.
+
+A method supplies one estimator, ``estimate(batch) -> [dict, ...]``: for a batch of network inputs
+(``image`` (B, 3, S, S), ``K`` (B, 3, 3) the inputs' intrinsics, ``A`` (B, 3, 3) their crop transforms,
+``obj_id`` (B,), ``seed`` (B,)) one dict per item with ``R``, ``t`` (None: no pose), optionally ``score``
+and anything else to keep (timings, the predicted aspect...).
+
+* :func:`dataset_estimates` runs it over a :class:`trainers.data.BopShards`-like dataset (GT-box crops, or
+  whole images with ``crop=full``): one record per annotation, with the GT.
+* :func:`detected_estimates` finds the crops without GT (:func:`trainers.inference.infer_images`) in the images
+  of one or more BOP splits and pairs the estimates with the GT instances (:func:`trainers.inference.match_estimates`).
+* :func:`write_evaluation` scores the records (:func:`synthgen.pose.metrics.evaluate_poses`), writes the BOP
+  results CSV (:func:`trainers.inference.bop_results_name`) and ``summary.json`` in one schema for every method
+  (:func:`summary_line` is its one line).
+
+Example::
+
+    recs = dataset_estimates(held_ds, estimate, batch_size=8)
+    summary = write_evaluation(out, "direct_pose", "gt_oracle", "out/lm", "train_pbr", recs, recs, models)
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from torch.utils.data import Subset
+
+from synthgen.dataset import bop_io
+from synthgen.dataset.bop_io import split_root
+from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
+
+from .common import progress, write_summary
+from .data import make_loader
+from .inference import CROPS, bop_images, bop_results_name, crops_note, infer_images, match_estimates
+
+__all__ = ["HEADLINE", "dataset_estimates", "detected_estimates", "write_evaluation", "summary_line", "one_crop_batch", "with_silhouettes",
+           "fmt_number"]
+
+# The numbers at the top level of every summary.json (the full ``overall`` block is nested beside them).
+HEADLINE = ("median_re_deg", "median_te_mm", "add_s_0.05", "add_s_0.10", "add_s_0.15", "proj_5px", "cm5_deg5",
+            "mean_add_s_mm", "mean_time_s")
+
+Estimator = Callable[[dict], list]
+
+
+def _sync(device) -> None:
+    if device is not None and torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def dataset_estimates(dataset, estimate: Estimator, batch_size: int, workers: int | None = 0, indices=None,
+                      desc: str | None = None, show: bool = False, device=None, seed: int | None = None) -> list[dict]:
+    """One record per item of ``dataset`` (``indices``: those only): the estimate and its GT, ready to score.
+
+    ``dataset`` yields :class:`trainers.data.BopShards` items and has ``record(i)``; each
+    batch gets ``seed``: the items' indices (``seed`` None) or ``seed`` for every item. A record holds the estimator's keys plus ``scene_id``,
+    ``im_id``, ``gt_id``, ``obj_id``, ``index``, ``R_est``, ``t_est``, ``score`` (1 unless the estimator
+    says), ``R_gt``, ``t_gt``, ``K`` (the source image's), ``aspect_gt`` and ``time``: the seconds of its
+    image (every estimate of an image carries the image's sum, as BOP wants).
+
+    Example: ``recs = dataset_estimates(held_ds, estimate, 8, desc="eval", show=True)``.
+    """
+    record = dataset.record
+    sub = dataset if indices is None else Subset(dataset, list(indices))
+    loader = make_loader(sub, max(1, int(batch_size)), shuffle=False, num_workers=workers, persistent_workers=False)
+    out = []
+    for batch in (progress(loader, desc, leave=False) if show and desc else loader):
+        batch = {**batch, "seed": batch["index"] if seed is None else torch.full_like(batch["index"], int(seed))}
+        _sync(device)
+        t0 = time.perf_counter()
+        ests = estimate(batch)
+        _sync(device)
+        dt = (time.perf_counter() - t0) / max(len(ests), 1)
+        for b, est in enumerate(ests):
+            est = dict(est)
+            rec = record(int(batch["index"][b]))
+            R, t = est.pop("R", None), est.pop("t", None)
+            out.append({**est, "scene_id": int(rec["scene_id"]), "im_id": int(rec["im_id"]), "gt_id": int(rec["gt_id"]),
+                        "obj_id": int(batch["obj_id"][b]), "index": int(batch["index"][b]), "R_est": R, "t_est": t,
+                        "score": float(est.get("score", 1.0)), "R_gt": np.asarray(rec["R"], np.float64),
+                        "t_gt": np.asarray(rec["t"], np.float64), "K": rec["K"], "aspect_gt": rec.get("aspect", -1),
+                        "time": dt})
+    per_image: dict = {}
+    for r in out:
+        per_image[(r["scene_id"], r["im_id"])] = per_image.get((r["scene_id"], r["im_id"]), 0.0) + r["time"]
+    for r in out:
+        r["time"] = per_image[(r["scene_id"], r["im_id"])]
+    return out
+
+
+def with_silhouettes(recs: list[dict], dataset, data_root, iou: bool = True) -> tuple[list[dict], dict]:
+    """(records with their source image's size, metric models of ``dataset``'s objects with their meshes from
+    ``data_root/models`` when ``iou``): :func:`evaluate_poses` then adds the silhouette IoU (thesis Table 3.5),
+    on the rendered image.
+
+    Example: ``recs, models = with_silhouettes(recs, held_ds, "out/lm"); write_evaluation(..., recs, models)``."""
+    from synthgen.models import load_models
+
+    obj_ids = sorted({r["obj_id"] for r in recs})
+    meshes = {m.obj_id: m for m in load_models(split_root(data_root)[0] / "models", obj_ids=obj_ids)} if iou and obj_ids else {}
+    models = {}
+    for o in obj_ids:
+        models[o] = dataset.metric_model(o, 1000)
+        if o in meshes:
+            models[o].update(vertices=np.asarray(meshes[o].vertices, np.float64), faces=np.asarray(meshes[o].faces, np.int64))
+    hw: dict = {}
+    for r in recs:
+        root = dataset.records[r["index"]]["root"]
+        if root not in hw:
+            cam = bop_io.load_json(bop_io.camera_path(root)) if bop_io.camera_path(root).is_file() else {}
+            hw[root] = ((int(cam["height"]), int(cam["width"])) if "width" in cam and "height" in cam else
+                        tuple(bop_io.load_rgb(dataset.records[r["index"]]["rgb"]).shape[:2]))
+        r["height"], r["width"] = hw[root]
+    return recs, models
+
+
+def one_crop_batch(crop: dict, obj_id: int, seed: int) -> dict:
+    """The one-item estimator batch of a detected crop (:func:`trainers.inference.infer_images`' ``crop``).
+
+    Example: ``estimate(one_crop_batch(crop, 1, 0))[0]["R"]``.
+    """
+    return {"image": crop["image"][None], "K": torch.as_tensor(np.asarray(crop["K"], np.float64))[None],
+            "A": torch.as_tensor(np.asarray(crop["A"], np.float64))[None],
+            "obj_id": torch.tensor([int(obj_id)]), "seed": torch.tensor([int(seed)])}
+
+
+def detected_estimates(image_sets, segment, estimate: Estimator, crop_size: int, bbox_pad: float, detect,
+                       obj_ids, show: bool = False, targets: str | None = None,
+                       min_visib_fract: float = 0.0) -> tuple[list[dict], list[dict], list[dict]]:
+    """``(estimates, records, images)`` of the crops found without GT in ``image_sets`` ``[(root, split, frames), ...]``.
+
+    Per image set :func:`trainers.inference.bop_images` (``frames`` ``{scene: [im_id]}`` or shard ids or None:
+    all; ``targets`` a BOP targets file), :func:`trainers.inference.infer_images` with ``segment`` and
+    ``estimate`` on one crop at a time (score: the estimator's, else the detection's), and
+    :func:`trainers.inference.match_estimates` (a missed GT instance is a record with ``R_est = None``).
+
+    Example: ``ests, recs, ims = detected_estimates([("out/lm", "test", None)], seg, est, 128, 1.3, cfg.detect, [1])``.
+    """
+    def one(crop, obj_id, seed):
+        est = dict(estimate(one_crop_batch(crop, obj_id, seed))[0])
+        est.setdefault("score", float(crop["score"]))
+        return est
+
+    estimates, records, images = [], [], []
+    for root, split, frames in image_sets:
+        ims = bop_images(root, split, targets=targets, frames=frames, obj_ids=obj_ids, min_visib_fract=min_visib_fract)
+        res = infer_images(ims, segment, one, int(crop_size), float(bbox_pad), detect, show_progress=show)
+        estimates += res["estimates"]
+        records += match_estimates(ims, res["estimates"])
+        images += res["images"]
+    return estimates, records, images
+
+
+def write_evaluation(out, method: str, crops: str, root, split: str, estimates: list, records: list, models: dict,
+                     extra: dict | None = None, note: str = "") -> tuple[dict, dict]:
+    """Score ``records``, write the BOP results CSV and ``out/summary.json``; returns ``(summary, evaluation)``.
+
+    The summary (one schema for every method): ``method``, ``crops`` (``detected``, ``gt_oracle`` or ``full``),
+    ``split``, ``n`` (GT instances), ``n_detected`` (with an estimate), ``n_estimates`` (rows of the CSV), the
+    :data:`HEADLINE` numbers, ``overall`` / ``object_average`` / ``per_object`` (:func:`evaluate_poses`), the
+    silhouette IoU (``median_iou``, ``iou_counts``, ``iou_fractions``) when the models have meshes, ``results_csv``,
+    ``extra`` (the method's keys) and ``line`` (:func:`summary_line` plus ``note``). ``evaluation`` is
+    :func:`evaluate_poses`' result (``per_record`` for a per-instance table).
+
+    Example: ``summary, ev = write_evaluation("runs/dp", "direct_pose", "full", "out/lm", "train_pbr", recs, recs, models)``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ev = (evaluate_poses(records, models) if records else
+          {"overall": {"n": 0}, "object_average": {}, "per_object": {}, "per_record": []})
+    ov = ev["overall"]
+    csv_path = write_bop_results_csv(out / bop_results_name(method.replace("_", ""), root, split, crops), estimates)
+    summary = {"method": method, "crops": crops, "split": split, "n": len(records),
+               "n_detected": int(sum(r.get("R_est") is not None for r in records)), "n_estimates": len(estimates),
+               **{k: ov.get(k, float("nan")) for k in HEADLINE}}
+    if "iou_counts" in ov:
+        n_iou = max(1, int(ov["iou_n"]))
+        summary.update(median_iou=ov["median_iou"], iou_n=int(ov["iou_n"]), iou_counts=dict(ov["iou_counts"]),
+                       iou_fractions={k: v / n_iou for k, v in ov["iou_counts"].items()})
+    summary.update(overall=ov, object_average=ev["object_average"],
+                   per_object={str(k): v for k, v in ev["per_object"].items()}, results_csv=str(csv_path),
+                   **(extra or {}))
+    summary["line"] = summary_line(summary) + note
+    write_summary(out / "summary.json", summary)
+    return summary, ev
+
+
+def fmt_number(x, fmt: str = "{:.3f}") -> str:
+    """``x`` formatted, or ``n/a`` for None / NaN. Example: ``fmt_number(0.5)  # '0.500'``."""
+    return "n/a" if x is None or (isinstance(x, float) and not math.isfinite(x)) else fmt.format(x)
+
+
+def summary_line(summary: dict) -> str:
+    """The one-line result of a summary, naming the crops (``crops`` ``full``: whole images, no crops).
+
+    Example: ``direct_pose (detected crops): 812 instances (809 found), 809 estimates, median re 12.3 deg, ...``.
+    """
+    crops = summary["crops"]
+    head = f"{summary['method']} ({crops_note(crops)})" if crops in CROPS else summary["method"]
+    adds = " / ".join(fmt_number(summary.get(f"add_s_{th:.2f}")) for th in ADD_THRESHOLDS)
+    line = (f"{head}: {summary['n']} instances ({summary['n_detected']} found), {summary['n_estimates']} estimates, "
+            f"median re {fmt_number(summary['median_re_deg'], '{:.1f}')} deg, te {fmt_number(summary['median_te_mm'], '{:.1f}')} mm, "
+            f"ADD(-S)@0.05/0.10/0.15 {adds}, proj5px {fmt_number(summary['proj_5px'])}")
+    if "iou_fractions" in summary:
+        line += f", IoU>0.7 {summary['iou_fractions']['>0.7']:.2f}"
+    return line

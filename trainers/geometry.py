@@ -1,0 +1,177 @@
+"""Geometry every trainer shares: rotation conversions, quaternion frames, pinhole projection, one PnP call.
+
+Quaternions are ``(w, x, y, z)``, scalar first. :func:`solve_pose` is the one PnP call of the trainers
+(:func:`synthgen.pose.pnp.solve_pnp` with the :class:`trainers.config.PnPSection` settings), returning
+``None`` for a failed or non-finite pose instead of raising.
+
+Example:
+    >>> R = quaternion_to_matrix(torch.tensor([1.0, 0.0, 0.0, 0.0]))   # identity
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from synthgen.pose.pnp import PNP_METHODS, solve_pnp
+
+__all__ = ["quaternion_to_matrix", "matrix_to_quaternion", "quaternion_multiply", "ray_quaternion",
+           "allocentric_to_egocentric", "egocentric_to_allocentric", "project_points_torch", "solve_pose",
+           "PNP_METHODS"]
+
+def quaternion_to_matrix(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Rotation matrices (..., 3, 3) from quaternions (..., 4) ``(w, x, y, z)``, scalar first; differentiable.
+
+    ``q`` is normalised first (``q / sqrt(max(|q|^2, eps))``), so any non-zero 4-vector gives a
+    proper rotation; ``q`` and ``-q`` give the same matrix.
+
+    Example:
+        >>> quaternion_to_matrix(torch.tensor([0.0, 0.0, 0.0, 1.0]))   # 180 deg about z
+        tensor([[-1.,  0.,  0.],
+                [ 0., -1.,  0.],
+                [ 0.,  0.,  1.]])
+    """
+    q = q / torch.sqrt((q * q).sum(-1, keepdim=True).clamp_min(eps))
+    w, x, y, z = q.unbind(-1)
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz = x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    rows = (
+        1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy),
+        2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx),
+        2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy),
+    )
+    return torch.stack(rows, -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def _nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """Closest proper rotation (Frobenius) of each (..., 3, 3) matrix, via SVD."""
+    U, _, Vt = np.linalg.svd(R)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0, 1.0, d)
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def matrix_to_quaternion(R) -> np.ndarray:
+    """Unit quaternions (..., 4) ``(w, x, y, z)`` with ``w >= 0`` from rotation matrices (..., 3, 3); numpy.
+
+    Robust: the input is first projected onto the nearest rotation (SVD, so slightly
+    non-orthonormal float32 matrices are fine), then Shepperd's method picks, per matrix, the
+    largest of ``|w|, |x|, |y|, |z|`` to divide by, which is accurate at every angle (180 deg
+    included). The sign is fixed so that ``w >= 0`` (for ``w == 0`` the first non-zero component
+    is positive).
+
+    Example:
+        >>> matrix_to_quaternion(np.diag([-1.0, -1.0, 1.0]))   # 180 deg about z
+        array([0., 0., 0., 1.])
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape[-2:] != (3, 3):
+        raise ValueError(f"matrix_to_quaternion: expected (..., 3, 3), got {R.shape}")
+    shape = R.shape[:-2]
+    R = _nearest_rotation(R.reshape(-1, 3, 3))
+    m00, m01, m02 = R[:, 0, 0], R[:, 0, 1], R[:, 0, 2]
+    m10, m11, m12 = R[:, 1, 0], R[:, 1, 1], R[:, 1, 2]
+    m20, m21, m22 = R[:, 2, 0], R[:, 2, 1], R[:, 2, 2]
+    # 4 * (component)^2 for w, x, y, z.
+    sq = np.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], 1)
+    best = np.argmax(sq, axis=1)
+    s = 2.0 * np.sqrt(np.maximum(sq[np.arange(len(R)), best], 1e-300))  # 4 * |largest component|
+    cand = np.stack([
+        np.stack([s / 4, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s], 1),
+        np.stack([(m21 - m12) / s, s / 4, (m01 + m10) / s, (m02 + m20) / s], 1),
+        np.stack([(m02 - m20) / s, (m01 + m10) / s, s / 4, (m12 + m21) / s], 1),
+        np.stack([(m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, s / 4], 1),
+    ], 1)
+    q = cand[np.arange(len(R)), best]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    # Canonical sign: first component with |.| > tiny is positive (w >= 0 in the usual case).
+    lead = np.argmax(np.abs(q) > 1e-12, axis=1)
+    sign = np.where(q[np.arange(len(q)), lead] < 0, -1.0, 1.0)
+    q *= sign[:, None]
+    return q.reshape(shape + (4,))
+
+
+
+
+def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product ``a ⊗ b`` of quaternions (..., 4) ``(w, x, y, z)`` (broadcast): the rotation ``R(a) @ R(b)``.
+
+    Example:
+        >>> quaternion_multiply(torch.tensor([0.0, 1.0, 0.0, 0.0]), torch.tensor([0.0, 0.0, 1.0, 0.0]))   # i j = k
+        tensor([0., 0., 0., 1.])
+    """
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def ray_quaternion(t: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Unit quaternion (..., 4) of the shortest rotation taking the optical axis ``(0, 0, 1)`` onto the ray to ``t`` (..., 3).
+
+    ``q = normalise(1 + z.d, z x d)`` with ``d = t / |t|`` (undefined only for ``t`` straight behind the camera).
+
+    Example:
+        >>> ray_quaternion(torch.tensor([0.0, 0.0, 700.0]))   # on the axis: the identity
+        tensor([1., 0., 0., 0.])
+    """
+    d = t / torch.linalg.norm(t, dim=-1, keepdim=True).clamp_min(eps)
+    q = torch.stack([1.0 + d[..., 2], 0.0 - d[..., 1], d[..., 0], torch.zeros_like(d[..., 0])], -1)
+    return q / torch.linalg.norm(q, dim=-1, keepdim=True).clamp_min(eps)
+
+
+def allocentric_to_egocentric(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Egocentric (camera-frame) quaternion ``q_ray(t) ⊗ q`` from the allocentric ``q`` (..., 4) of an object at ``t`` (..., 3).
+
+    Allocentric: the rotation as seen looking straight at the object (relative to the ray to ``t``),
+    which is what a crop centred on the object shows; ``R_ego = R_ray(t) @ R_allo``. ``|q|`` is kept
+    (``q_ray`` is unit), so a raw network output can be converted before the regulariser.
+
+    Example: ``R = quaternion_to_matrix(allocentric_to_egocentric(q_allo, t))``.
+    """
+    return quaternion_multiply(ray_quaternion(t), q)
+
+
+def egocentric_to_allocentric(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Allocentric quaternion ``conj(q_ray(t)) ⊗ q`` of the egocentric ``q`` (..., 4) at ``t`` (..., 3); inverts
+    :func:`allocentric_to_egocentric`.
+
+    Example: ``q_allo = egocentric_to_allocentric(q_gt, t_gt)``.
+    """
+    conj = ray_quaternion(t) * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=t.dtype, device=t.device)
+    return quaternion_multiply(conj, q)
+
+
+def project_points_torch(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                         min_depth: float = 1e-6) -> torch.Tensor:
+    """Pinhole projection (B, N, 2) of model points (B, N, 3) with K (B, 3, 3), R (B, 3, 3), t (B, 3) (mm).
+
+    Camera depths are clamped to ``min_depth`` (so a prediction behind the camera gives a large,
+    finite error instead of a division by ~0). Example: ``uv = project_points_torch(P, K, R, t)``.
+    """
+    cam = points @ R.transpose(1, 2) + t[:, None, :]
+    z = cam[..., 2:3].clamp(min=min_depth)
+    hom = (cam[..., :2] / z)
+    return hom @ K[:, :2, :2].transpose(1, 2) + K[:, None, :2, 2]
+
+
+
+def solve_pose(points_3d, points_2d, K, pnp, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(R, t, inliers)`` of :func:`synthgen.pose.pnp.solve_pnp` with the ``pnp`` section's method, RANSAC,
+    threshold and iterations (:class:`trainers.config.PnPSection`, or a config node); ``None`` when the solver
+    fails (a degenerate configuration is a miss, not a crash) or gives a non-finite pose or one behind the camera.
+
+    Example: ``found = solve_pose(kp3d, kp2d, K_crop, cfg.pnp, seed=3); R, t, inl = found or (None, None, None)``.
+    """
+    try:
+        R, t, inliers = solve_pnp(points_3d, points_2d, K, method=str(pnp.method), ransac=bool(pnp.ransac),
+                                  reprojection_error=float(pnp.reprojection_error), iterations=int(pnp.iterations),
+                                  seed=int(seed))
+    except Exception:  # noqa: BLE001 - ValueError, cv2.error, ...: a miss
+        return None
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0):
+        return None
+    return R, t, inliers
