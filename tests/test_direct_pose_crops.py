@@ -17,11 +17,9 @@ from synthgen.trainers.direct_pose import (
     direct_pose_loss,
     main,
     pose_coding,
-    site_decode,
-    site_encode,
 )
 from synthgen.trainers.geometry import (allocentric_to_egocentric, egocentric_to_allocentric, quaternion_to_matrix,
-                                        ray_quaternion)
+                                        ray_quaternion, site_decode, site_encode)
 from synthgen.trainers.nets import count_parameters
 from synthgen.trainers.inference import bop_results_name
 

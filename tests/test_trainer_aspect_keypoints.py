@@ -23,7 +23,6 @@ from synthgen.trainers.aspect_keypoints import (
     aspect_classification_loss,
     aspect_confidence_loss,
     aspect_keypoint_losses,
-    coarse_pose,
     estimate_pose,
     infer_instance,
     main,
@@ -36,6 +35,7 @@ from synthgen.trainers.aspect_keypoints import (
     vector_field_target,
     view_confidence_target,
 )
+from synthgen.trainers.geometry import coarse_pose
 from tests.test_voting import angular_noise_field
 
 

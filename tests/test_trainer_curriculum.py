@@ -26,8 +26,6 @@ from synthgen.trainers.curriculum import (
     locate_epoch,
     main,
     mask_keypoint_patches,
-    normalized_to_pixels,
-    pixels_to_normalized,
     poses_from_keypoints,
     random_keypoint_weights,
     saliency_occlude,
@@ -35,6 +33,7 @@ from synthgen.trainers.curriculum import (
     train_step,
 )
 from synthgen.trainers.data import BopShards, project
+from synthgen.trainers.geometry import normalized_to_pixels, pixels_to_normalized
 
 from .conftest import run_cli, tiny_overrides
 

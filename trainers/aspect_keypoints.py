@@ -83,7 +83,6 @@ Example::
 
 from __future__ import annotations
 
-import csv
 import sys
 import time
 from dataclasses import dataclass, field
@@ -105,44 +104,23 @@ from synthgen.pose.voting import CONFIDENCE_RULES, vote_keypoints
 from . import cli
 from .common import heldout_split, split_shards, write_summary
 from .config import AugmentSection as BaseAugment
-from .config import EvalSection, PnPSection, TrainerConfig, augment_fields, loader_workers
+from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, loader_workers
 from .data import AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
-from .geometry import solve_pose
-from .evaluation import fmt_number, dataset_estimates, detected_estimates, write_evaluation
+from .geometry import coarse_pose, solve_pose
+from .evaluation import (dataset_estimates, detected_estimates, finite_median, fmt_number, runtime_per_image,
+                         sync_device, write_evaluation, write_table)
 from .inference import metric_models, object_models
-from .loop import EpochBatches, LoopSettings, Transcript, eval_folder, prepare_run, run_training
+from .loop import EpochBatches, eval_folder, prepare_run, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
 from .registry import TrainerUsageError, checkpoint_method, checkpoint_setup
 
 __all__ = [
-    "AspectKeypointsConfig",
-    "LossConfig",
-    "VotingConfig",
-    "PnPConfig",
-    "AspectKeypointNet",
-    "build_model",
-    "object_tables",
-    "vector_field_target",
-    "vector_field_loss",
-    "symmetric_vector_field_loss",
-    "segmentation_loss",
-    "aspect_classification_loss",
-    "aspect_confidence_loss",
-    "onehot_confidence_target",
-    "view_confidence_target",
-    "aspect_keypoint_losses",
-    "predict",
-    "estimate_pose",
-    "coarse_pose",
-    "infer_instance",
-    "make_segmenter",
-    "make_estimator",
-    "train_step",
-    "train",
-    "evaluate",
-    "run_eval",
-    "main",
+    "AspectKeypointsConfig", "LossConfig", "VotingConfig", "PnPConfig", "AspectKeypointNet", "build_model",
+    "object_tables", "vector_field_target", "vector_field_loss", "symmetric_vector_field_loss",
+    "segmentation_loss", "aspect_classification_loss", "aspect_confidence_loss", "onehot_confidence_target",
+    "view_confidence_target", "aspect_keypoint_losses", "predict", "estimate_pose", "infer_instance",
+    "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "run_eval", "main"
 ]
 
 METHOD = "aspect_keypoints"
@@ -209,12 +187,9 @@ class AugmentSection(BaseAugment):
 
 
 @dataclass
-class EvalConfig(EvalSection):
-    """:class:`trainers.config.EvalSection` plus any BOP split and its targets, the batch and ADD(-S)'s points."""
+class EvalConfig(SplitEvalSection):
+    """:class:`trainers.config.SplitEvalSection` plus the batch and ADD(-S)'s points."""
 
-    split: str = documented(
-        "", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed); empty: held-out train_pbr")
-    targets: str = documented("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
     batch_size: int = documented(1, "images per forward pass when evaluating (1: per-image latency)")
     model_points: int = documented(1000, "model points for ADD(-S)")
 
@@ -682,22 +657,6 @@ def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95,
             "inliers": inliers, "voting_ms": (t1 - t0) * 1e3, "pnp_ms": (t2 - t1) * 1e3}
 
 
-def coarse_pose(K, image_size, bbox_pad: float, diameter: float, R=None):
-    """A coarse pose from the crop alone: rotation ``R`` (e.g. the aspect's canonical one; identity when None),
-    the object centre on the crop centre at the depth where ``diameter`` spans the bbox (``side / bbox_pad``).
-
-    Example: ``R, t = coarse_pose(K_crop, (128, 128), 1.3, 102.1, aspect_R)``.
-    """
-    K = np.asarray(K, np.float64).reshape(3, 3)
-    H, W = (int(image_size), int(image_size)) if np.isscalar(image_size) else (int(image_size[0]), int(image_size[1]))
-    extent_px = max(W, H) / float(bbox_pad)
-    z = 0.5 * (K[0, 0] + K[1, 1]) * float(diameter) / max(extent_px, 1e-6)
-    ray = np.linalg.solve(K, np.array([(W - 1) / 2.0, (H - 1) / 2.0, 1.0]))
-    t = ray / ray[2] * z
-    R = np.eye(3) if R is None else np.asarray(R, np.float64).reshape(3, 3)
-    return R, t
-
-
 def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, aspect_conf=None, voting=None,
                    pnp=None, seed: int = 0, bbox_pad: float = 1.3, diameter: float | None = None) -> dict:
     """One instance from network outputs to a pose: mask, voting, aspect-selected 3D keypoints, PnP, fallback.
@@ -929,18 +888,10 @@ def train(cfg) -> dict:
 
     Example: ``train(cli.load_config(sys.modules[__name__], ["data=out/lm", "epochs=2"]))``.
     """
-    device = prepare_run(cfg)
-    settings = LoopSettings.from_config(cfg, int(cfg.epochs), default_out=f"runs/{METHOD}")
-    say = Transcript(settings.out / "train.log")
-    return run_training(AspectKeypointsMethod(cfg, device, settings.out, say), settings, say)
+    return train_method(AspectKeypointsMethod, cfg, int(cfg.epochs), METHOD)
 
 
 # ========================================================================================= evaluation
-
-
-def _sync(device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def make_segmenter(model: AspectKeypointNet, tables: dict, device) -> Callable[[torch.Tensor, int], np.ndarray]:
@@ -997,10 +948,10 @@ def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
 
     def estimate(batch: dict) -> list[dict]:
         images = batch["image"].to(device)
-        _sync(device)
+        sync_device(device)
         t0 = time.perf_counter()
         pred = predict(model, images, lut[batch["obj_id"].long()].to(device))
-        _sync(device)
+        sync_device(device)
         net_ms = (time.perf_counter() - t0) * 1e3 / len(images)
         out = []
         for b in range(len(images)):
@@ -1036,22 +987,6 @@ def _instance_rows(records: list, per_record: list, crops: str) -> list[dict]:
     return rows
 
 
-def _runtime(estimates: list, images: list) -> dict:
-    """Mean per-image ms of the detection pass, the network, voting and PnP, and their total (None: no image)."""
-    runtime = {"detect": None, "network": None, "voting": None, "pnp": None, "total": None}
-    if images:
-        per = {(i["scene_id"], i["im_id"]): {"detect": i["seg_ms"], "network": 0.0, "voting": 0.0, "pnp": 0.0}
-               for i in images}
-        for e in estimates:
-            p = per[(e["scene_id"], e["im_id"])]
-            for k in ("network", "voting", "pnp"):
-                p[k] += float(e.get(f"{k}_ms", 0.0))
-        for k in ("detect", "network", "voting", "pnp"):
-            runtime[k] = float(np.mean([p[k] for p in per.values()]))
-        runtime["total"] = sum(runtime[k] for k in ("detect", "network", "voting", "pnp"))
-    return runtime
-
-
 def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None,
              targets: str | None = None) -> dict:
     """Estimate every target of ``data``/``split``; write the BOP results CSV, ``eval_instances.csv``, ``summary.json``.
@@ -1071,7 +1006,7 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
     model.eval()
     with torch.no_grad():  # warm-up (lazy init, cuDNN autotune) outside the timed region
         model(torch.zeros(1, 3, S, S, device=device), torch.zeros(1, dtype=torch.long, device=device))
-        _sync(device)
+        sync_device(device)
     estimate = make_estimator(model, meta, cfg, device)
     if crops == "gt_oracle":
         ds = BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S, crop="bbox",
@@ -1092,22 +1027,14 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
         models = metric_models(meta["objects"])
     summary, ev = write_evaluation(out_dir, METHOD, crops, data, split, estimates, records, models)
     rows = _instance_rows(records, ev["per_record"], crops)
-    with open(Path(out_dir) / "eval_instances.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, INSTANCE_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-
-    def med(key):
-        vals = np.array([r[key] for r in rows], float)
-        vals = vals[np.isfinite(vals)]
-        return float(np.median(vals)) if len(vals) else None
-
+    write_table(Path(out_dir) / "eval_instances.csv", INSTANCE_FIELDS, rows)
     with_gt = [r for r in rows if r["aspect_gt"] >= 0 and r["detected"]]
-    runtime = _runtime(estimates, images)
+    runtime = runtime_per_image(estimates, images)
     summary.update(
         aspect=bool(tab["aspect"]), keypoint_set=tab["keypoint_set"], pnp_method=str(cfg.pnp.method),
         min_confidence=float(cfg.voting.min_confidence), confidence_rule=str(cfg.voting.confidence_rule),
-        median_add_s_mm=med("add_s_mm"), median_proj_px=med("proj_px"), n_coarse=int(sum(r["coarse"] for r in rows)),
+        median_add_s_mm=finite_median(r["add_s_mm"] for r in rows),
+        median_proj_px=finite_median(r["proj_px"] for r in rows), n_coarse=int(sum(r["coarse"] for r in rows)),
         aspect_accuracy=(float(np.mean([r["aspect_pred"] == r["aspect_gt"] for r in with_gt]))
                          if tab["aspect"] and with_gt else None),
         runtime_ms=runtime, device=str(device), eval_batch_size=int(cfg.eval.batch_size))

@@ -37,7 +37,7 @@ from .data import THESIS_OCCLUDER_FRAC, AugmentConfig
 from .inference import CROPS, DetectConfig
 
 __all__ = ["TrainerConfig", "AugmentSection", "EvalSection", "PnPSection", "DetectConfig", "load_train_config",
-           "config_keys", "find_config", "loader_workers", "check_shared", "augment_fields"]
+           "SplitEvalSection", "config_keys", "find_config", "loader_workers", "check_shared", "augment_fields"]
 
 
 # ------------------------------------------------------------------------------------------- sections
@@ -72,6 +72,16 @@ class EvalSection:
         "detected", "detected (a segmentation head on the full image finds the crop) or gt_oracle (GT box: a "
                     "perfect detector)")
     shards: Optional[List[int]] = documented(None, "evaluate these shards instead of the held-out ones")
+
+
+@dataclass
+class SplitEvalSection(EvalSection):
+    """:class:`EvalSection` plus any BOP split (no synthgen files needed) and a BOP targets file picking its instances."""
+
+    split: str = documented(
+        "", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed); empty: the "
+            "held-out shards")
+    targets: str = documented("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
 
 
 @dataclass

@@ -96,41 +96,20 @@ from . import cli
 from .cli import data_roots
 from .common import heldout_split
 from .config import AugmentSection as BaseAugment
-from .config import EvalSection as BaseEval
-from .config import PnPSection, TrainerConfig, augment_fields, loader_workers
+from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, loader_workers
 from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSet, make_loader, symmetric_keypoints_2d
-from .evaluation import dataset_estimates, detected_estimates, write_evaluation
-from .geometry import solve_pose
+from .evaluation import dataset_estimates, detected_estimates, frames_of, write_evaluation
+from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
 from .inference import DetectConfig, load_detector, metric_models, object_models
-from .loop import EpochBatches, LoopSettings, Transcript, eval_folder, prepare_run, run_training
+from .loop import EpochBatches, Transcript, eval_folder, prepare_run, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .registry import TrainerUsageError, checkpoint_setup
 
 __all__ = [
-    "CurriculumConfig",
-    "ChapterConfig",
-    "KeypointRegressor",
-    "BatchLayout",
-    "ChapterBatchSampler",
-    "batch_layout",
-    "chapter_lr",
-    "curriculum_plan",
-    "locate_epoch",
-    "keypoint_loss",
-    "pixels_to_normalized",
-    "normalized_to_pixels",
-    "mask_keypoint_patches",
-    "random_keypoint_weights",
-    "saliency_occlude",
-    "group_disagreement",
-    "select_inconsistent_groups",
-    "poses_from_keypoints",
-    "train_step",
-    "check_config",
-    "train",
-    "run_eval",
-    "make_estimator",
-    "main",
+    "CurriculumConfig", "ChapterConfig", "KeypointRegressor", "BatchLayout", "ChapterBatchSampler",
+    "batch_layout", "chapter_lr", "curriculum_plan", "locate_epoch", "keypoint_loss", "mask_keypoint_patches",
+    "random_keypoint_weights", "saliency_occlude", "group_disagreement", "select_inconsistent_groups",
+    "poses_from_keypoints", "train_step", "check_config", "train", "run_eval", "make_estimator", "main"
 ]
 
 ROLES = ("mask", "saliency", "plain", "group")
@@ -256,11 +235,9 @@ class HardConfig:
 
 
 @dataclass
-class EvalSection(BaseEval):
+class EvalSection(SplitEvalSection):
     """Crops of the evaluation and the BOP split it reads. Example: ``eval.crops=gt_oracle eval.split=test``."""
 
-    split: str = documented("", "eval mode: a BOP split of data to evaluate whole (e.g. test; no synthgen files needed)")
-    targets: str = documented("", "eval mode: BOP targets file (test_targets_bop19.json) picking the instances")
     batch_size: int = documented(32, "crops per forward pass when evaluating, validating and mining")
 
 
@@ -292,21 +269,6 @@ CONFIG = CurriculumConfig
 
 
 # ============================================================================================ model
-
-
-def pixels_to_normalized(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Crop pixels (..., 2) → normalised coordinates centred at 0: ``((u + 0.5) / W - 0.5, (v + 0.5) / H - 0.5)``.
-
-    Example: ``pixels_to_normalized(torch.tensor([[63.5, -0.5]]), 128, 128)  # [[0.0, -0.5]]``.
-    """
-    scale = uv.new_tensor([float(width), float(height)])
-    return (uv + 0.5) / scale - 0.5
-
-
-def normalized_to_pixels(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Inverse of :func:`pixels_to_normalized`. Example: ``normalized_to_pixels(torch.zeros(1, 2), 64, 64)  # 31.5``."""
-    scale = xy.new_tensor([float(width), float(height)])
-    return (xy + 0.5) * scale - 0.5
 
 
 class KeypointRegressor(nn.Module):
@@ -1229,7 +1191,7 @@ class CurriculumMethod:
             self.say("no held-out shards (holdout=0): skipping the final evaluation")
             return {}
         held = [s for s in (self.held1, self.held2) if s is not None]
-        image_sets = [(d.roots[0], d.splits[0], _frames_of(d)) for s in held for d in s.datasets]
+        image_sets = [(d.roots[0], d.splits[0], frames_of(d.records)) for s in held for d in s.datasets]
         info = {"checkpoint": str(checkpoint), "epoch": self.plan[-1].end - 1, "curriculum": str(self.cfg.curriculum),
                 "heldout_shards": self.heldout_shards}
         return _evaluate_model(self.model, self.cfg, self.device, self.out, held, info, self.say, self.objects,
@@ -1244,19 +1206,7 @@ def train(cfg) -> dict:
 
     Example: ``train(cli.load_config(sys.modules[__name__], ["data=out/lm", "chapters.ch1.epochs=2"]))``.
     """
-    settings = LoopSettings.from_config(cfg, curriculum_plan(cfg)[-1].end, default_out=f"runs/{METHOD}")
-    settings.out.mkdir(parents=True, exist_ok=True)
-    say = Transcript(settings.out / "train.log")
-    device = prepare_run(cfg)
-    return run_training(CurriculumMethod(cfg, device, settings.out, say), settings, say)
-
-
-def _frames_of(ds: BopShards) -> dict:
-    """``{scene_id: [im_id, ...]}`` of a dataset's annotations (the frames it selected)."""
-    out: dict = {}
-    for r in ds.records:
-        out.setdefault(int(r["scene_id"]), set()).add(int(r["im_id"]))
-    return {k: sorted(v) for k, v in out.items()}
+    return train_method(CurriculumMethod, cfg, curriculum_plan(cfg)[-1].end, METHOD)
 
 
 def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, log, objects: dict | None = None,
@@ -1335,7 +1285,7 @@ def run_eval(cfg, state: dict, path: Path) -> dict:
                 shards.update(used)
     if not sources:
         raise TrainerUsageError("no shards to evaluate (holdout=0? name them: eval.shards=[0,1])")
-    image_sets = [(d.roots[0], d.splits[0], _frames_of(d)) for src in sources for d in src.datasets]
+    image_sets = [(d.roots[0], d.splits[0], frames_of(d.records)) for src in sources for d in src.datasets]
     return _evaluate_model(model, cfg, device, out, sources, {**info, "shards": shards}, log, objects, keypoints,
                            image_sets)
 

@@ -97,35 +97,19 @@ from synthgen.schema_help import documented
 
 from . import cli
 from .config import TrainerConfig, loader_workers
-from .evaluation import dataset_estimates, detected_estimates, with_silhouettes, write_evaluation
+from .evaluation import (dataset_estimates, detected_estimates, frames_of, median_errors, with_silhouettes,
+                         write_evaluation)
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
-                       project_points_torch, quaternion_to_matrix)
+                       project_points_torch, quaternion_to_matrix, site_decode, site_encode)
 from .inference import DetectConfig, crops_note
-from .loop import EpochBatches, LoopSettings, Transcript, prepare_run, run_training
+from .loop import EpochBatches, prepare_run, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, checkpoint_method
 
 __all__ = [
-    "REGULARIZERS",
-    "ROTATIONS",
-    "TRANSLATIONS",
-    "DirectPoseConfig",
-    "DirectPoseNet",
-    "quaternion_regularizer",
-    "site_encode",
-    "site_decode",
-    "PoseCoding",
-    "pose_coding",
-    "direct_pose_loss",
-    "symmetric_targets",
-    "load_config",
-    "build_model",
-    "PointPool",
-    "train_step",
-    "make_estimator",
-    "train",
-    "run_eval",
-    "main",
+    "REGULARIZERS", "ROTATIONS", "TRANSLATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
+    "PoseCoding", "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
+    "PointPool", "train_step", "make_estimator", "train", "run_eval", "main"
 ]
 
 REGULARIZERS = ("none", "quadratic", "exponential")
@@ -155,43 +139,6 @@ def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.
     if kind == "exponential":
         return torch.exp(x * x)
     raise ValueError(f"quaternion_regularizer: kind must be one of {REGULARIZERS}, got {kind!r}")
-
-
-# ============================================================================== crop-relative translation
-
-
-def site_encode(t: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int) -> torch.Tensor:
-    """Scale-invariant translation (SITE, CDPN / GDR-Net) (..., 3) of ``t`` (..., 3) mm in a square crop.
-
-    ``K`` (..., 3, 3) the crop's intrinsics (``A @ K_source``), ``zoom`` (...,) its scale ``r`` = crop
-    side in px / crop window side in source px (``A[0, 0]``), ``size`` the crop side in px. The box
-    is the crop window (a square of ``max(w, h) * bbox_pad`` source px around the box centre):
-    ``dx = (u_c - box_cx) / box_side``, ``dy = (v_c - box_cy) / box_side`` with ``(u_c, v_c)`` the
-    projection of the object origin, ``dz = t_z / r`` (mm), so every component can be read from the
-    crop alone. In crop pixels (OpenCV centres) the window spans ``[-0.5, size - 0.5]``.
-
-    Example:
-        >>> K = torch.tensor([[500.0, 0.0, 63.5], [0.0, 500.0, 63.5], [0.0, 0.0, 1.0]])
-        >>> site_encode(torch.tensor([0.0, 0.0, 800.0]), K, torch.tensor(0.5), 128)   # centred, zoom 0.5
-        tensor([   0.,    0., 1600.])
-    """
-    uvw = (K @ t[..., None])[..., 0]
-    uv = uvw[..., :2] / uvw[..., 2:3]
-    return torch.cat([(uv + 0.5) / size - 0.5, (t[..., 2] / zoom)[..., None]], -1)
-
-
-def site_decode(d: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int) -> torch.Tensor:
-    """Camera-frame translation (..., 3) mm from SITE ``d`` (..., 3) (:func:`site_encode`'s inverse; differentiable).
-
-    ``t_z = dz * r``, the centre ``(u, v) = ((dx, dy) + 0.5) * size - 0.5`` crop px, back-projected
-    with ``K`` (..., 3, 3): ``t = t_z K^-1 (u, v, 1)``.
-
-    Example: ``t = site_decode(out[:, :3] * t_scale, K_crop, A[:, 0, 0], 128)``.
-    """
-    tz = d[..., 2] * zoom
-    uv1 = torch.cat([(d[..., :2] + 0.5) * size - 0.5, torch.ones_like(d[..., :1])], -1)
-    ray = (torch.linalg.inv(K) @ uv1[..., None])[..., 0]
-    return ray / ray[..., 2:3] * tz[..., None]
 
 
 TRANSLATIONS = ("camera", "site")
@@ -659,17 +606,6 @@ def make_estimator(model: DirectPoseNet, coding: PoseCoding, lut: dict, device):
     return estimate
 
 
-def _median_errors(recs: list[dict], dataset) -> tuple[float, float]:
-    """Median (te mm, re deg) of estimate records (:func:`trainers.evaluation.dataset_estimates`), minimised over each object's symmetries."""
-    from synthgen.pose.metrics import re_te_sym
-
-    if not recs:
-        return float("nan"), float("nan")
-    syms = {o: dataset.symmetries(o) for o in {r["obj_id"] for r in recs}}
-    err = np.array([re_te_sym(r["R_est"], r["t_est"], r["R_gt"], r["t_gt"], syms[r["obj_id"]]) for r in recs])
-    return float(np.median(err[:, 1])), float(np.median(err[:, 0]))
-
-
 # ============================================================================== train / eval
 
 
@@ -783,11 +719,8 @@ def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extr
         if model.seg_head is None:
             raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
         index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
-        frames: dict = {}
-        for sid, im, _ in index:
-            frames.setdefault(int(sid), set()).add(int(im))
         estimates, recs, _ = detected_estimates(
-            [(cfg.data, cfg.split, {s: sorted(v) for s, v in frames.items()})], _segmenter(model, device), estimate,
+            [(cfg.data, cfg.split, frames_of(held_ds.records))], _segmenter(model, device), estimate,
             int(extra["image_size"]), float(extra["bbox_pad"]), DetectConfig(**OmegaConf.to_container(cfg.detect)),
             sorted(lut), bool(cfg.progress), min_visib_fract=float(cfg.min_visib_fract))
         recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
@@ -925,7 +858,7 @@ class DirectPoseMethod:
         """
         recs = dataset_estimates(self.held_ds, make_estimator(self.model, self.coding, self.lut, self.device),
                                  int(self.cfg.batch_size), loader_workers(self.cfg), device=self.device)
-        te, re_deg = _median_errors(recs, self.held_ds)
+        te, re_deg = median_errors(recs, self.held_ds)
         return {"val_median_te_mm": te, "val_median_re_deg": re_deg}
 
     def epoch_line(self, row: dict) -> str:
@@ -966,10 +899,7 @@ def train(cfg) -> dict:
     Returns the summary dict (also in ``out/summary.json``; empty when ``final_eval=false``).
     Example: ``train(load_config(["data=out/lm", "out=runs/dp", "epochs=2"]))``.
     """
-    device = prepare_run(cfg)
-    settings = LoopSettings.from_config(cfg, int(cfg.epochs), default_out=f"runs/{METHOD}")
-    say = Transcript(settings.out / "train.log")
-    return run_training(DirectPoseMethod(cfg, device, settings.out, say), settings, say)
+    return train_method(DirectPoseMethod, cfg, int(cfg.epochs), METHOD)
 
 
 def run_eval(cfg, state: dict, path: Path) -> dict:

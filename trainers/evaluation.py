@@ -21,6 +21,7 @@ Example::
 
 from __future__ import annotations
 
+import csv
 import math
 import time
 from pathlib import Path
@@ -32,14 +33,15 @@ from torch.utils.data import Subset
 
 from synthgen.dataset import bop_io
 from synthgen.dataset.bop_io import split_root
-from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
+from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, re_te_sym, write_bop_results_csv
 
 from .common import progress, write_summary
 from .data import make_loader
 from .inference import CROPS, bop_images, bop_results_name, crops_note, infer_images, match_estimates
 
-__all__ = ["HEADLINE", "dataset_estimates", "detected_estimates", "write_evaluation", "summary_line", "one_crop_batch", "with_silhouettes",
-           "fmt_number"]
+__all__ = ["HEADLINE", "dataset_estimates", "detected_estimates", "write_evaluation", "summary_line", "one_crop_batch",
+           "with_silhouettes", "fmt_number", "sync_device", "frames_of", "median_errors", "finite_median",
+           "runtime_per_image", "write_table"]
 
 # The numbers at the top level of every summary.json (the full ``overall`` block is nested beside them).
 HEADLINE = ("median_re_deg", "median_te_mm", "add_s_0.05", "add_s_0.10", "add_s_0.15", "proj_5px", "cm5_deg5",
@@ -48,7 +50,11 @@ HEADLINE = ("median_re_deg", "median_te_mm", "add_s_0.05", "add_s_0.10", "add_s_
 Estimator = Callable[[dict], list]
 
 
-def _sync(device) -> None:
+def sync_device(device) -> None:
+    """Wait for the device's queued work (CUDA only), so that a timer reads the work done.
+
+    Example: ``sync_device(torch.device("cuda")); t0 = time.perf_counter()``.
+    """
     if device is not None and torch.device(device).type == "cuda":
         torch.cuda.synchronize(device)
 
@@ -71,10 +77,10 @@ def dataset_estimates(dataset, estimate: Estimator, batch_size: int, workers: in
     out = []
     for batch in (progress(loader, desc, leave=False) if show and desc else loader):
         batch = {**batch, "seed": batch["index"] if seed is None else torch.full_like(batch["index"], int(seed))}
-        _sync(device)
+        sync_device(device)
         t0 = time.perf_counter()
         ests = estimate(batch)
-        _sync(device)
+        sync_device(device)
         dt = (time.perf_counter() - t0) / max(len(ests), 1)
         for b, est in enumerate(ests):
             est = dict(est)
@@ -209,3 +215,69 @@ def summary_line(summary: dict) -> str:
     if "iou_fractions" in summary:
         line += f", IoU>0.7 {summary['iou_fractions']['>0.7']:.2f}"
     return line
+
+
+def frames_of(records) -> dict[int, list[int]]:
+    """``{scene_id: [im_id, ...]}`` (sorted, unique) of annotation records: the frames a dataset selected.
+
+    Example: ``frames_of([{"scene_id": 0, "im_id": 3}, {"scene_id": 0, "im_id": 1}])  # {0: [1, 3]}``.
+    """
+    out: dict = {}
+    for r in records:
+        out.setdefault(int(r["scene_id"]), set()).add(int(r["im_id"]))
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def median_errors(recs: list[dict], dataset) -> tuple[float, float]:
+    """Median (te mm, re deg) of estimate records (:func:`dataset_estimates`), minimised over each object's
+    symmetries (``dataset.symmetries(obj_id)``); NaN for no record.
+
+    Example: ``te, re_deg = median_errors(dataset_estimates(held_ds, estimate, 8), held_ds)``.
+    """
+    if not recs:
+        return float("nan"), float("nan")
+    syms = {o: dataset.symmetries(o) for o in {r["obj_id"] for r in recs}}
+    err = np.array([re_te_sym(r["R_est"], r["t_est"], r["R_gt"], r["t_gt"], syms[r["obj_id"]]) for r in recs])
+    return float(np.median(err[:, 1])), float(np.median(err[:, 0]))
+
+
+def finite_median(values) -> float | None:
+    """The median of the finite values (None when there is none). Example: ``finite_median([1, 3, inf])  # 2.0``."""
+    vals = np.array(list(values), float)
+    vals = vals[np.isfinite(vals)]
+    return float(np.median(vals)) if len(vals) else None
+
+
+RUNTIME_STAGES = ("detect", "network", "voting", "pnp")
+
+
+def runtime_per_image(estimates: list, images: list) -> dict:
+    """Mean per-image ms of the detection pass (``images``' ``seg_ms``) and of the estimates' ``network_ms``,
+    ``voting_ms`` and ``pnp_ms``, and their ``total`` (all None without an image).
+
+    Example: ``runtime_per_image(estimates, images)["total"]  # 1015.8``.
+    """
+    runtime = dict.fromkeys(RUNTIME_STAGES + ("total",))
+    if images:
+        per = {(i["scene_id"], i["im_id"]): {"detect": i["seg_ms"], "network": 0.0, "voting": 0.0, "pnp": 0.0}
+               for i in images}
+        for e in estimates:
+            p = per[(e["scene_id"], e["im_id"])]
+            for k in RUNTIME_STAGES[1:]:
+                p[k] += float(e.get(f"{k}_ms", 0.0))
+        for k in RUNTIME_STAGES:
+            runtime[k] = float(np.mean([p[k] for p in per.values()]))
+        runtime["total"] = sum(runtime[k] for k in RUNTIME_STAGES)
+    return runtime
+
+
+def write_table(path, fields, rows: list[dict]) -> Path:
+    """Write ``rows`` as a CSV with the columns ``fields``; returns the path.
+
+    Example: ``write_table("runs/ak/eval_instances.csv", ("scene_id", "im_id"), rows)``.
+    """
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fields)
+        w.writeheader()
+        w.writerows(rows)
+    return Path(path)

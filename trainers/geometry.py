@@ -1,4 +1,5 @@
-"""Geometry every trainer shares: rotation conversions, quaternion frames, pinhole projection, one PnP call.
+"""Geometry every trainer shares: rotation conversions, quaternion frames, pinhole projection, one PnP call,
+crop coordinates (SITE translation, normalised keypoints) and a coarse pose from a crop alone.
 
 Quaternions are ``(w, x, y, z)``, scalar first. :func:`solve_pose` is the one PnP call of the trainers
 (:func:`synthgen.pose.pnp.solve_pnp` with the :class:`trainers.config.PnPSection` settings), returning
@@ -17,7 +18,7 @@ from synthgen.pose.pnp import PNP_METHODS, solve_pnp
 
 __all__ = ["quaternion_to_matrix", "matrix_to_quaternion", "quaternion_multiply", "ray_quaternion",
            "allocentric_to_egocentric", "egocentric_to_allocentric", "project_points_torch", "solve_pose",
-           "PNP_METHODS"]
+           "PNP_METHODS", "site_encode", "site_decode", "coarse_pose", "pixels_to_normalized", "normalized_to_pixels"]
 
 def quaternion_to_matrix(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Rotation matrices (..., 3, 3) from quaternions (..., 4) ``(w, x, y, z)``, scalar first; differentiable.
@@ -175,3 +176,68 @@ def solve_pose(points_3d, points_2d, K, pnp, seed: int = 0) -> tuple[np.ndarray,
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0):
         return None
     return R, t, inliers
+
+
+def site_encode(t: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int) -> torch.Tensor:
+    """Scale-invariant translation (SITE, CDPN / GDR-Net) (..., 3) of ``t`` (..., 3) mm in a square crop.
+
+    ``K`` (..., 3, 3) the crop's intrinsics (``A @ K_source``), ``zoom`` (...,) its scale ``r`` = crop
+    side in px / crop window side in source px (``A[0, 0]``), ``size`` the crop side in px. The box
+    is the crop window (a square of ``max(w, h) * bbox_pad`` source px around the box centre):
+    ``dx = (u_c - box_cx) / box_side``, ``dy = (v_c - box_cy) / box_side`` with ``(u_c, v_c)`` the
+    projection of the object origin, ``dz = t_z / r`` (mm), so every component can be read from the
+    crop alone. In crop pixels (OpenCV centres) the window spans ``[-0.5, size - 0.5]``.
+
+    Example:
+        >>> K = torch.tensor([[500.0, 0.0, 63.5], [0.0, 500.0, 63.5], [0.0, 0.0, 1.0]])
+        >>> site_encode(torch.tensor([0.0, 0.0, 800.0]), K, torch.tensor(0.5), 128)   # centred, zoom 0.5
+        tensor([   0.,    0., 1600.])
+    """
+    uvw = (K @ t[..., None])[..., 0]
+    uv = uvw[..., :2] / uvw[..., 2:3]
+    return torch.cat([(uv + 0.5) / size - 0.5, (t[..., 2] / zoom)[..., None]], -1)
+
+
+def site_decode(d: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int) -> torch.Tensor:
+    """Camera-frame translation (..., 3) mm from SITE ``d`` (..., 3) (:func:`site_encode`'s inverse; differentiable).
+
+    ``t_z = dz * r``, the centre ``(u, v) = ((dx, dy) + 0.5) * size - 0.5`` crop px, back-projected
+    with ``K`` (..., 3, 3): ``t = t_z K^-1 (u, v, 1)``.
+
+    Example: ``t = site_decode(out[:, :3] * t_scale, K_crop, A[:, 0, 0], 128)``.
+    """
+    tz = d[..., 2] * zoom
+    uv1 = torch.cat([(d[..., :2] + 0.5) * size - 0.5, torch.ones_like(d[..., :1])], -1)
+    ray = (torch.linalg.inv(K) @ uv1[..., None])[..., 0]
+    return ray / ray[..., 2:3] * tz[..., None]
+
+
+def coarse_pose(K, image_size, bbox_pad: float, diameter: float, R=None):
+    """A coarse pose from the crop alone: rotation ``R`` (e.g. the aspect's canonical one; identity when None),
+    the object centre on the crop centre at the depth where ``diameter`` spans the bbox (``side / bbox_pad``).
+
+    Example: ``R, t = coarse_pose(K_crop, (128, 128), 1.3, 102.1, aspect_R)``.
+    """
+    K = np.asarray(K, np.float64).reshape(3, 3)
+    H, W = (int(image_size), int(image_size)) if np.isscalar(image_size) else (int(image_size[0]), int(image_size[1]))
+    extent_px = max(W, H) / float(bbox_pad)
+    z = 0.5 * (K[0, 0] + K[1, 1]) * float(diameter) / max(extent_px, 1e-6)
+    ray = np.linalg.solve(K, np.array([(W - 1) / 2.0, (H - 1) / 2.0, 1.0]))
+    t = ray / ray[2] * z
+    R = np.eye(3) if R is None else np.asarray(R, np.float64).reshape(3, 3)
+    return R, t
+
+
+def pixels_to_normalized(uv: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Crop pixels (..., 2) → normalised coordinates centred at 0: ``((u + 0.5) / W - 0.5, (v + 0.5) / H - 0.5)``.
+
+    Example: ``pixels_to_normalized(torch.tensor([[63.5, -0.5]]), 128, 128)  # [[0.0, -0.5]]``.
+    """
+    scale = uv.new_tensor([float(width), float(height)])
+    return (uv + 0.5) / scale - 0.5
+
+
+def normalized_to_pixels(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Inverse of :func:`pixels_to_normalized`. Example: ``normalized_to_pixels(torch.zeros(1, 2), 64, 64)  # 31.5``."""
+    scale = xy.new_tensor([float(width), float(height)])
+    return (xy + 0.5) * scale - 0.5

@@ -225,3 +225,15 @@ def run_training(method: TrainingMethod, settings: LoopSettings, say=print) -> d
         say(method.epoch_line(row))
         last_epoch = epoch
     return method.final_eval(ckpt.last_path, last_epoch)
+
+
+def train_method(method_class, cfg, epochs: int, name: str) -> dict:
+    """Seed (:func:`prepare_run`), then :func:`run_training` of ``method_class(cfg, device, out, say)`` for
+    ``epochs`` epochs in ``cfg.out`` (default ``runs/NAME``), its lines also in ``out/train.log``.
+
+    Example: ``train_method(DirectPoseMethod, cfg, int(cfg.epochs), "direct_pose")``.
+    """
+    device = prepare_run(cfg)
+    settings = LoopSettings.from_config(cfg, int(epochs), default_out=f"runs/{name}")
+    say = Transcript(settings.out / "train.log")
+    return run_training(method_class(cfg, device, settings.out, say), settings, say)
