@@ -42,7 +42,7 @@ bbox_pad`` around the object's box (:func:`trainers.data.crop_affine`), and the 
 relative to it, since a crop alone does not say where in the image it was or how much it was zoomed:
 
 * translation (:class:`PoseCoding` ``site``, CDPN / GDR-Net's scale-invariant translation,
-  :func:`site_encode` / :func:`site_decode`): ``(dx, dy, dz / t_scale)`` with ``dx = (u_c - box_cx) /
+  :func:`trainers.geometry.site_encode` / ``site_decode``): ``(dx, dy, dz / t_scale)`` with ``dx = (u_c - box_cx) /
   box_side``, ``dy = (v_c - box_cy) / box_side`` (``(u_c, v_c)`` the projection of the object origin,
   the box being the crop window) and ``dz = t_z / r``, ``r`` = crop side in px / window side in
   source px. Decoding back-projects the centre with the crop's ``K = A @ K_source``.
@@ -96,7 +96,9 @@ from torch.nn import functional as F
 from synthgen.schema_help import documented
 
 from . import cli
+from .common import heldout_split
 from .config import TrainerConfig, loader_workers
+from .data import AugmentConfig, BopShards, make_loader
 from .evaluation import (dataset_estimates, detected_estimates, frames_of, median_errors, with_silhouettes,
                          write_evaluation)
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
@@ -147,7 +149,8 @@ TRANSLATIONS = ("camera", "site")
 @dataclass(frozen=True)
 class PoseCoding:
     """What the network's 7 outputs mean: ``translation`` ``camera`` (``t / t_scale``, the thesis) or ``site``
-    (:func:`site_encode` with ``dz / t_scale``, crops), quaternion egocentric or ``allocentric`` (relative to the ray to ``t``).
+    (:func:`trainers.geometry.site_encode` with ``dz / t_scale``, crops), quaternion egocentric or ``allocentric``
+    (relative to the ray to ``t``).
 
     :meth:`targets` turns a GT pose into the outputs' targets, :meth:`decode` the outputs into a camera-frame
     pose; ``K`` (B, 3, 3) is the network input's intrinsics, ``zoom`` (B,) its crop scale (``A[:, 0, 0]``;
@@ -614,9 +617,6 @@ def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: 
 
     Held out: the last ``holdout`` shards plus every frame of a pose group that reaches into them
     (:func:`trainers.common.split_frames`), unless ``eval.shards`` names the shards."""
-    from .common import heldout_split
-    from .data import AugmentConfig, BopShards
-
     common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
                   keypoint_set=None, seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
     train_shards, held = heldout_split(cfg.data, max(1, int(cfg.holdout)), cfg.split, cfg.eval.shards,
@@ -702,8 +702,6 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
 
 
 def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
-    from .data import make_loader
-
     return make_loader(ds, int(cfg.batch_size), shuffle=shuffle, num_workers=loader_workers(cfg), seed=int(cfg.seed),
                        drop_last=drop_last, pin_memory=device.type == "cuda")
 
