@@ -224,18 +224,19 @@ def test_synthgen_commands_resolve(shown, workdir, stop_after_parsing, capsys):
 def trainer_parse(module: str, args: list[str], monkeypatch) -> tuple[object, int | None]:
     """``(schema dataclass, None)`` once ``python -m MODULE ARGS`` has parsed its config, or ``(None, exit code)``
     when parsing stopped (``--help``: 0, a bad key: 2)."""
-    from synthgen.trainers import common
+    from synthgen.trainers import cli as trainer_cli
+    from synthgen.trainers import config as trainer_config
 
     mod = importlib.import_module(module)
-    real = common.load_train_config
+    real = trainer_config.load_train_config
 
     def parse(schema, argv, *a, **k):
         real(schema, argv, *a, **k)
         raise Parsed(schema)
 
-    monkeypatch.setattr(common, "load_train_config", parse)
-    if hasattr(mod, "load_train_config"):
-        monkeypatch.setattr(mod, "load_train_config", parse)
+    for owner in (trainer_config, trainer_cli, mod):
+        if hasattr(owner, "load_train_config"):
+            monkeypatch.setattr(owner, "load_train_config", parse)
     try:
         mod.main(list(args))
     except Parsed as done:
@@ -368,3 +369,23 @@ def test_readme_holds_the_ci_test_command_verbatim():
 def test_readme_fits_on_a_page():
     lines = (ROOT / "README.md").read_text().splitlines()
     assert len(lines) <= 170, f"README.md has {len(lines)} lines; move detail to a page under docs/"
+
+
+LINK = re.compile(r"\]\(([^)\s#]+)(?:#[^)]*)?\)")
+
+
+def local_links(page: Path) -> list[str]:
+    """Relative link targets (images included) of a page's markdown links, anchors dropped."""
+    return [t for t in LINK.findall(page.read_text()) if not re.match(r"[a-z][a-z0-9+.-]*:", t)]
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_relative_links_resolve(page):
+    broken = [t for t in local_links(page) if not (page.parent / t).exists()]
+    assert not broken, f"{page.relative_to(ROOT)} links to missing files: {broken}"
+
+
+def test_link_check_sees_a_broken_link(tmp_path):
+    page = tmp_path / "p.md"
+    page.write_text("[ok](p.md) ![pic](missing.png) [web](https://example.org/x) [here](#top)")
+    assert local_links(page) == ["p.md", "missing.png"]
