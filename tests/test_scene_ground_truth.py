@@ -89,8 +89,9 @@ def test_scene_frames_are_identical_across_workers_and_resume(tmp_path, scene):
     assert check_geometry(one).failures(MIN_PIXELS) == []
 
 
-# The junk shop shows a different one of its 3 layouts in consecutive frames, so every frame after a worker's
-# first follows a frame of another layout: what a renderer keeping state between frames gets wrong.
+# 3D scenes on several seeds: the same command twice, and two workers killed with -9 and resumed, give the bytes
+# of one worker (the junk shop shows another of its 3 layouts in consecutive frames, so a worker's frames follow
+# frames of other layouts).
 @pytest.mark.parametrize("scene, seed", [("junkshop", 1), ("junkshop", 9), ("blend", 1), ("blend", 9)])
 def test_same_command_twice_and_other_worker_counts_give_the_same_bytes(tmp_path, scene, seed):
     args = [*_scene_args(tmp_path, scene), "num_images=4", "frames_per_shard=2", f"seed={seed}"]
