@@ -54,11 +54,11 @@ def keeps_synced_scene(light_tree: bool, background_2d: bool) -> bool:
 
     Only where that leaves every frame a pure function of its own plan: targets over a 2D background with
     the light tree on. Cycles 5.0 keeps the scene by deleting the objects a frame hides and appending those
-    it shows again, so its object order, and the lights and light tree built over it, follow the frames
-    rendered before; in a 3D scene, where many objects change between frames (the junk shop shows another
-    layout each frame), that moved which lamp a light-tree sample picks: noise-like differences over the
-    whole frame between a fresh worker, a worker that rendered other frames first, and even two runs of the
-    same command. Without the light tree, a kept scene also keeps the previous frame's light distribution.
+    it shows again, so its object order, and the light tree built over it, follow the frames rendered
+    before. In the junk shop, which shows another layout each frame, whole frames then came out with other
+    noise: a fresh worker, a worker that had rendered other frames first, and two runs of the same command
+    differed (with the layouts' lamp lights, or their emissive shades, left out, they did not). Without the
+    light tree, a kept scene also keeps the previous frame's light distribution.
     A 3D frame is a full-frame render, so syncing it afresh costs little of its time.
 
     Example: ``keeps_synced_scene(cfg.render.light_tree, scene_kind(cfg.scene.kind).background_2d)``.
