@@ -184,3 +184,18 @@ def test_views_per_scene_render_one_arrangement_per_bop_scene(tmp_path, recipe, 
         np.testing.assert_allclose(world[2], world[0], atol=1e-3)
         assert cams["0"]["cam_t_w2c"] != cams["1"]["cam_t_w2c"]
         assert labels["0"]["props"] == labels["1"]["props"] == labels["2"]["props"]
+
+
+def test_junkshop_frames_after_other_layouts_do_not_depend_on_the_worker_count(tmp_path):
+    """A user's report, verbatim: 12 junk shop images in shards of 4, seed 9. With one worker, frames follow
+    frames of the other layouts; with two, other frames do. Both must give the same bytes."""
+    args = ["recipe=junkshop", "num_images=12", "frames_per_shard=4", "camera.width=160", "camera.height=120",
+            "camera.fx=143", "camera.fy=143", "camera.cx=79.5", "camera.cy=59.5", "render.samples=4", "seed=9",
+            "progress=false"]
+    digests = []
+    for workers in (1, 2):
+        out = tmp_path / f"workers{workers}"
+        result = run_cli("render", f"out={out}", *args, f"workers={workers}")
+        assert result.returncode == 0, result.stderr
+        digests.append(dataset_digest(out))
+    assert digests[1] == digests[0]
