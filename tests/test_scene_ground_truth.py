@@ -92,7 +92,8 @@ def test_scene_frames_are_identical_across_workers_and_resume(tmp_path, scene):
 # 3D scenes on several seeds: the same command twice, and two workers killed with -9 and resumed, give the bytes
 # of one worker (the junk shop shows another of its 3 layouts in consecutive frames, so a worker's frames follow
 # frames of other layouts).
-@pytest.mark.parametrize("scene, seed", [("junkshop", 1), ("junkshop", 9), ("blend", 1), ("blend", 9)])
+# (junkshop on seed 9 is the longer user-report test below; the older test above uses the default seed.)
+@pytest.mark.parametrize("scene, seed", [("junkshop", 1), ("blend", 9)])
 def test_same_command_twice_and_other_worker_counts_give_the_same_bytes(tmp_path, scene, seed):
     args = [*_scene_args(tmp_path, scene), "num_images=4", "frames_per_shard=2", f"seed={seed}"]
     digests = []
