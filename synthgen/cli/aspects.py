@@ -9,7 +9,7 @@ import sys
 import warnings
 
 from pathlib import Path
-from synthgen.cli.args import OneLineParser
+from synthgen.cli.args import OneLineParser, usage_error
 from synthgen.labels.aspects import compute_aspects, save_aspect_figure
 from synthgen.models import ModelError, UNIT_TO_MM, load_mesh
 
@@ -49,13 +49,11 @@ def main(argv=None) -> int:
     if args.views < max(1, args.aspects):
         problems.append(f"--views must be >= --aspects (got {args.views})")
     if problems:
-        print(f"synthgen: error: aspects: {problems[0]}", file=sys.stderr)
-        return 2
+        return usage_error("aspects", problems[0])
     try:
         model = load_mesh(mesh_path, args.unit)
     except ModelError as e:  # unreadable or empty mesh
-        print(f"synthgen: error: aspects: cannot load {mesh_path}: {e}".replace("\n", " "), file=sys.stderr)
-        return 2
+        return usage_error("aspects", f"cannot load {mesh_path}: {e}".replace("\n", " "))
     V, F, colors = model.vertices, model.faces, model.surface_colors()
     out = Path(args.out) if args.out else mesh_path.parent / f"{mesh_path.stem}_aspects"
     out.mkdir(parents=True, exist_ok=True)

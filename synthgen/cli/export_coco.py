@@ -5,10 +5,9 @@ The command line only: the work is done by :mod:`synthgen.dataset.coco`.
 
 from __future__ import annotations
 
-import sys
 
 from pathlib import Path
-from synthgen.cli.args import OneLineParser
+from synthgen.cli.args import OneLineParser, usage_error
 from synthgen.errors import SynthgenError
 from synthgen.dataset.coco import export_coco
 from synthgen.dataset.shards import declared_splits
@@ -31,8 +30,7 @@ def main(argv=None) -> int:
         split = args.split or declared_splits(args.dataset)[0]
         summary = export_coco(args.dataset, args.out, split=split)
     except SynthgenError as exc:
-        print(f"synthgen: error: export-coco: {exc}", file=sys.stderr)
-        return 2
+        return usage_error("export-coco", exc)
     print(f"coco: {Path(summary['out']).resolve()} (images relative to {Path(args.dataset).resolve()})")
     print(f"images: {summary['num_images']}, annotations: {summary['num_annotations']}, "
           f"categories: {summary['num_categories']}, instances with nothing visible left out: {summary['left_out']}")

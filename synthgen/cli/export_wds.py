@@ -5,10 +5,9 @@ The command line only: the work is done by :mod:`synthgen.dataset.wds`.
 
 from __future__ import annotations
 
-import sys
 
 from pathlib import Path
-from synthgen.cli.args import OneLineParser
+from synthgen.cli.args import OneLineParser, usage_error
 from synthgen.errors import SynthgenError
 from synthgen.dataset.shards import declared_splits
 from synthgen.dataset.wds import export_wds
@@ -31,8 +30,7 @@ def main(argv=None) -> int:
         split = args.split or declared_splits(args.dataset)[0]
         summary = export_wds(args.dataset, args.out, split=split, max_samples_per_shard=args.per_shard)
     except SynthgenError as exc:
-        print(f"synthgen: error: export-wds: {exc}", file=sys.stderr)
-        return 2
+        return usage_error("export-wds", exc)
     print(f"webdataset: {Path(summary['out_dir']).resolve()}")
     print(f"samples: {summary['num_samples']} in {summary['num_shards']} shard(s) of up to {args.per_shard}")
     print(f"key_to_shard: {summary['key_to_shard']}")
