@@ -1,84 +1,9 @@
-"""Aspect-driven keypoint pose estimation (Dede 2022, thesis chapter 4): network, losses, inference, trainer.
+"""Aspect-driven keypoint pose estimation (thesis chapter 4): network, losses, voting + PnP decoding.
 
-Run it as a module::
+The method is described in docs/trainers.md. Usage::
 
-    python -m synthgen.trainers.aspect_keypoints data=out/lm [out=runs/ak] [epochs=100] [aspect=true|false] \\
-        [pnp.method=epnp|sqpnp|iterative|lambdatwist] [backbone.weights=mobilenet_v2.pth] ...
+    python -m synthgen.trainers.aspect_keypoints data=out/lm out=runs/ak epochs=100 aspect=true
     python -m synthgen.trainers.aspect_keypoints eval data=out/lm checkpoint=runs/ak/checkpoints/last.pt
-    python -m synthgen.trainers.aspect_keypoints --help          # every key with its default
-
-**Network** (§4.5, :class:`AspectKeypointNet`). A MobileNetV2 backbone (:mod:`trainers.mobilenetv2`)
-at output stride 8: once the map is H/8 x W/8 it is not downsampled any more and the later
-convolutions are dilated. The decoder repeats skip connection, convolution and upsampling until
-H x W, PVNet style: block 1 at stride 8 (1x1 + 3x3 conv on the backbone output), upsample, concat
-the stride-4 features, 3x3 conv; upsample, concat the stride-2 features, 3x3 conv; upsample, concat
-the input image, 3x3 conv (channels ``decoder.channels``, default 128/64/32/32); a 1x1 conv gives the segmentation logits (1 channel for BCE, 2 for
-2-class CE) and the unit-vector field, ``2 x K`` channels ordered ``(x0, y0, x1, y1, ...)`` (K = 13
-thesis keypoints, 9 without aspects). The aspect classifier runs "on a parallel stream ... at the
-end of the first convolution block of the decoder": global average pooling of block 1, a hidden
-layer, then two linear heads, ``omega`` softmax logits and ``omega`` per-class confidence scores
-(sigmoid). With several objects in one network the heads have ``omega`` outputs per object and the
-crop's (known) object selects its slice; objects with fewer aspects than the largest get their
-extra classes masked out. ``omega`` comes from ``DIR/labels/obj_XXXXXX/aspects.json``.
-
-**Losses** (eq. 4.2-4.6, :func:`aspect_keypoint_losses`). Our reading of the thesis:
-
-* ``L_p`` (eq. 4.5): smooth-L1 (Girshick 2015, ``beta`` = 1) between the predicted and the GT unit
-  vectors, summed over the x and y components of every keypoint and over the *object* pixels only
-  (the GT visible mask, minus pixels covered by an augmentation occluder); we divide the sum by
-  (object pixels x 2K), as PVNet does, so the weight does not depend on the crop size. For an
-  object with discrete symmetries (``models_info.json``) each sample's ``L_p`` is the smallest over
-  the keypoints moved by each symmetry (``loss.symmetric``, :func:`symmetric_vector_field_loss`):
-  the image cannot tell them apart. Continuous symmetries are not used in the loss.
-* Segmentation: BCE on one logit channel (default) or 2-class softmax CE, mean over all pixels
-  (the thesis names the segmentation predictor but not its loss; PVNet uses 2-class CE).
-* ``L_cls`` (eq. 4.3): softmax cross-entropy of the aspect class, mean over the batch.
-* ``L_conf`` (eq. 4.4): "regular L2 loss with sigmoid activation on aspect confidence scores",
-  ``1/N sum_i ||C_hat_i - C_i||^2`` where ``C_i`` are the sigmoid scores of *all* ``omega``
-  aspects of sample ``i`` (we use the squared norm, the usual "L2 loss"). Target ``C_hat``:
-  ``loss.conf_target=onehot`` (default) 1 for the GT aspect and 0 for "the rest of the aspects";
-  ``view`` gives the rest a graded score ``exp(-angle^2 / 2 sigma^2)`` from the angle between the
-  sample's viewing direction and each aspect's canonical direction (GT aspect 1).
-* ``L_total = w_vec L_p + w_seg L_seg + w_cls L_cls + w_conf L_conf`` (eq. 4.6 with the
-  segmentation term added and every weight configurable, 1 by default).
-
-**Inference** (§4.4.1, §4.4.2, §4.5.3, :func:`estimate_pose`). The predicted mask selects the
-pixels; :func:`synthgen.pose.voting.vote_keypoints` recovers every keypoint by RANSAC voting with the
-confidence ``C(p) = delta(p1) / (delta(p1) + delta(p2))`` (eq. 4.1); keypoints below
-``voting.min_confidence`` (0.95) are omitted. ``voting.confidence_rule`` says how ``delta(p2)`` is
-counted: ``distinct`` (default: the votes of the pixels ``p1`` does not explain) or ``thesis``
-(exclusive votes pooled within ``voting.merge_px``, which under a few degrees of angular noise
-drops every keypoint and leaves PnP the ``pnp.fallback_top`` minimum). The predicted aspect selects the 3D keypoints (the
-13 points of that aspect in ``keypoints.json``) and :func:`synthgen.pose.pnp.solve_pnp` (EPnP in RANSAC
-by default) gives the pose, directly with the crop's intrinsics (``K_crop = A @ K``, so ``R, t``
-are the pose in the original camera). When fewer confident keypoints remain than the solver needs,
-the most confident ones are used (``pnp.fallback_top``); when no PnP is possible at all, a coarse
-pose (the aspect's canonical rotation, the depth from the crop size) with score 0 is written so
-that every instance has a row (``pnp.coarse_fallback``). ``aspect=false`` is the ablation of
-Table 4.4 ("Ours w/o aspect"): no aspect head, one fixed keypoint set (``fps8``: 8 farthest
-surface points + centre) for every view.
-
-**Training** (§4.5.2): Adam (lr 1e-3), batch 8 doubled at epochs 40 and 80, data from
-:class:`trainers.data.BopShards` bbox crops with the thesis augmentation (hue/saturation/exposure
-jitter, random geometric occluders of random colour, sized as fractions of the input,
-``augment.occlusion_min_frac`` / ``occlusion_max_frac``: the thesis' 10-40 px at 224 px), CUDA when present;
-:class:`AspectKeypointsMethod` in :mod:`trainers.loop` (checkpoints each epoch and resume in ``out/checkpoints``,
-a per-epoch CSV log ``out/log.csv``, ``out/train.log``, tqdm bars). The last
-``holdout`` shard(s) are held out, with every frame of a pose group that reaches into them
-(:func:`trainers.common.split_frames`); the final evaluation and ``eval`` find the crops without GT
-by default (``eval.crops=detected``, :mod:`trainers.inference`: the segmentation head on the letterboxed full
-image, a crop at ``bbox_pad`` around the largest mask component, then the steps above; ``eval.crops=gt_oracle``
-crops at the GT box, a perfect detector; ``eval.split=test eval.targets=FILE`` reads any BOP split) and
-write ``out/aspectkeypoints-CROPS_DATASET-SPLIT.csv`` (BOP format), ``out/eval_instances.csv`` and ``out/summary.json``:
-ADD(-S) accuracy at 0.05/0.10/0.15 of the diameter (Table 4.4), 2D projection < 5 px (in the
-original image), median errors, aspect classification accuracy and the per-image runtime split
-network / voting / PnP in ms (§4.8.2), and prints a one-line summary.
-
-Example::
-
-    net = AspectKeypointNet(n_keypoints=13, n_aspects=[64], width_mult=1.0)
-    out = net(torch.zeros(2, 3, 128, 128), torch.zeros(2, dtype=torch.long))
-    out["vec"].shape, out["aspect_logits"].shape  # (2, 26, 128, 128), (2, 64)
 """
 
 from __future__ import annotations
@@ -125,9 +50,6 @@ __all__ = [
 
 METHOD = "aspect_keypoints"
 KEYPOINT_SET = {True: "thesis", False: "fps8"}
-
-
-# ============================================================================================ config
 
 
 @dataclass
@@ -240,10 +162,7 @@ def check_config(cfg) -> list[str]:
 
 
 def check_paths(cfg) -> None:
-    """The files a run reads: poselib for lambdatwist, eval targets / split, backbone weights, shards and labels.
-
-    Raises :class:`trainers.registry.TrainerUsageError` naming the key. Example: ``check_paths(cfg)``.
-    """
+    """The files a run reads: poselib for lambdatwist, eval targets / split, backbone weights, shards and labels."""
     def need(ok, msg):
         if not ok:
             raise TrainerUsageError(msg)
@@ -269,16 +188,8 @@ def check_paths(cfg) -> None:
     need(labels.is_dir(), f"{labels} missing: render with labels.enabled=true")
 
 
-# ====================================================================================== object tables
-
-
 def object_tables(data, obj_ids, aspect: bool = True) -> dict:
     """Per-object keypoints (and aspect data) from ``DATA/labels/obj_XXXXXX/``, as plain lists (stored in checkpoints).
-
-    Returns ``{"aspect", "keypoint_set", "n_keypoints", "obj_ids", "n_aspects", "keypoints", "aspect_dirs",
-    "aspect_R", "centers"}``: with ``aspect`` the ``thesis`` set (``keypoints[obj][a]`` = the 13 points of
-    aspect ``a``), the aspects' canonical directions / rotations and view centres; without it the
-    fixed ``fps8`` set (``keypoints[obj]`` = 9 points) and ``n_aspects`` None.
 
     Example: ``tab = object_tables("out/lm", [1, 5]); np.array(tab["keypoints"][1][0]).shape  # (13, 3)``.
     """
@@ -327,9 +238,6 @@ def _keypoints_3d(tab: dict, obj_id: int, aspect_id: int | None) -> np.ndarray:
     return np.asarray(pts, np.float64).reshape(-1, 3)
 
 
-# ============================================================================================ network
-
-
 def _cba(cin: int, cout: int, k: int = 3) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(cin, cout, k, 1, k // 2, bias=False), nn.BatchNorm2d(cout),
                          nn.LeakyReLU(0.1, inplace=True))
@@ -337,14 +245,6 @@ def _cba(cin: int, cout: int, k: int = 3) -> nn.Sequential:
 
 class AspectKeypointNet(nn.Module):
     """MobileNetV2 (dilated, stride 8) + skip/upsampling decoder; heads: segmentation, vector field, aspects.
-
-    ``n_keypoints`` K (vector field has 2K channels, ``(x0, y0, x1, y1, ...)``); ``n_aspects`` a list of
-    aspect counts, one per object (``None``: no aspect head, the ``aspect=false`` ablation);
-    ``seg_classes`` 1 (BCE logit) or 2 (CE logits). :meth:`forward` takes images (B, 3, H, W) and
-    the per-sample object index (B,) into the object list (ignored without aspect head) and
-    returns ``{"seg": (B, seg_classes, H, W), "vec": (B, 2K, H, W)}`` plus, with the aspect head,
-    ``"aspect_logits"`` (B, omega_max) (classes beyond the object's omega at -1e4), ``"aspect_conf"``
-    (B, omega_max) confidence logits (apply a sigmoid) and ``"aspect_valid"`` (B, omega_max) bool.
 
     Example: ``AspectKeypointNet(13, [16], width_mult=0.35)(torch.zeros(1, 3, 64, 64))["seg"].shape  # (1, 1, 64, 64)``.
     """
@@ -420,14 +320,8 @@ def build_model(meta: dict) -> AspectKeypointNet:
         output_stride=meta["output_stride"])
 
 
-# ============================================================================================= losses
-
-
 def vector_field_target(keypoints_2d: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """GT unit vectors (B, 2K, H, W) from each mask pixel to each keypoint, channels ``(x0, y0, x1, y1, ...)``.
-
-    The torch twin of :func:`synthgen.pose.voting.keypoint_vector_field` (zero outside ``mask`` and on a
-    pixel centre that is the keypoint). ``keypoints_2d`` (B, K, 2) crop pixels, ``mask`` (B, H, W).
 
     Example: ``target = vector_field_target(batch["keypoints_2d"], batch["mask"])``.
     """
@@ -449,8 +343,6 @@ def vector_field_target(keypoints_2d: torch.Tensor, mask: torch.Tensor) -> torch
 def vector_field_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, beta: float = 1.0) -> torch.Tensor:
     """Smooth-L1 (eq. 4.5) over object pixels only: sum over pixels in ``mask`` and channels / (pixels x channels).
 
-    ``pred``, ``target`` (B, C, H, W); ``mask`` (B, H, W) 0/1. Zero when the mask is empty.
-
     Example: ``l = vector_field_loss(out["vec"], vector_field_target(kp, m), m)``.
     """
     m = (mask > 0.5).unsqueeze(1).to(pred.dtype)
@@ -465,13 +357,6 @@ def _vector_sums(pred, target, m, beta) -> torch.Tensor:
 def symmetric_vector_field_loss(pred: torch.Tensor, batch: dict, mask: torch.Tensor, symmetries: torch.Tensor,
                                 beta: float = 1.0) -> torch.Tensor:
     """:func:`vector_field_loss` minimised, per sample, over the object's discrete symmetries.
-
-    A symmetry ``S = (R_s, t_s)`` maps the model onto itself, so the image is also explained by the
-    keypoints ``S(X)`` under the GT pose (:func:`trainers.data.symmetric_keypoints_2d`). Each
-    sample's loss is the smallest over its candidates. ``batch`` needs ``keypoints_3d`` (B, N, 3),
-    ``keypoints_2d`` (B, N, 2), ``K``, ``R``, ``t`` and ``obj_index``; ``symmetries`` is
-    (n_obj, S, 4, 4) with the identity first (:meth:`trainers.data.BopShards.symmetry_tensor`).
-    With ``S = 1`` it equals :func:`vector_field_loss` of the GT keypoints.
 
     Example: ``l = symmetric_vector_field_loss(out["vec"], batch, batch["mask"], ds.symmetry_tensor(obj_ids))``.
     """
@@ -510,9 +395,6 @@ def view_confidence_target(R: torch.Tensor, t: torch.Tensor, aspect: torch.Tenso
     """Graded confidence target (B, omega): ``exp(-angle^2 / (2 sigma^2))`` between each sample's viewing
     direction and every aspect's canonical direction, 1 for the GT aspect.
 
-    ``R`` (B, 3, 3), ``t`` (B, 3) model-to-camera; ``directions`` (B, omega, 3) unit canonical
-    directions (model frame, centre to camera); ``center`` (B, 3) the point the aspect views look at.
-
     Example: ``view_confidence_target(R, t, aspect, dirs[obj_index], centers[obj_index])``.
     """
     cam = -(R.transpose(1, 2) @ t.unsqueeze(-1)).squeeze(-1)  # camera centre in the model frame
@@ -528,8 +410,6 @@ def view_confidence_target(R: torch.Tensor, t: torch.Tensor, aspect: torch.Tenso
 def aspect_confidence_loss(conf_logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None,
                            aspect: torch.Tensor | None = None) -> torch.Tensor:
     """L2 loss on sigmoid confidence scores (eq. 4.4): ``1/N sum_i ||C_hat_i - sigmoid(z_i)||^2`` over valid classes.
-
-    ``valid`` (B, omega) bool masks the padded classes; samples with ``aspect < 0`` are skipped.
 
     Example: ``aspect_confidence_loss(out["aspect_conf"], onehot_confidence_target(a, 16))``.
     """
@@ -548,15 +428,6 @@ def aspect_confidence_loss(conf_logits: torch.Tensor, target: torch.Tensor, vali
 def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables: dict | None = None,
                            symmetries: torch.Tensor | None = None) -> dict:
     """All loss terms of eq. 4.6 for a network output and a batch (tensors on the output's device).
-
-    ``batch`` needs ``mask`` (B, H, W), ``keypoints_2d`` (B, K, 2) and, with the aspect head,
-    ``aspect`` (B,) (plus ``R``, ``t``, ``obj_index`` for ``conf_target=view``, with
-    ``aspect_tables = {"dirs": (n_obj, omega_max, 3), "centers": (n_obj, 3)}`` tensors).
-    ``occluder_mask`` (optional) is removed from the object pixels when
-    ``loss_cfg.occluder_as_background``. With ``symmetries`` (n_obj, S, 4, 4) and ``loss_cfg.symmetric``
-    the vector term is :func:`symmetric_vector_field_loss` (the batch then also needs
-    ``keypoints_3d``, ``K``, ``R``, ``t``, ``obj_index``). Returns ``{"total", "vec", "seg", "cls", "conf"}`` (0-dim
-    tensors; ``cls``/``conf`` are 0 without aspect head).
 
     Example: ``parts = aspect_keypoint_losses(net(x, oi), batch, LossConfig()); parts["total"].backward()``.
     """
@@ -591,9 +462,6 @@ def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables:
     return parts
 
 
-# ========================================================================================== inference
-
-
 @torch.no_grad()
 def predict(model: AspectKeypointNet, images: torch.Tensor, obj_index: torch.Tensor | None = None) -> dict:
     """Network outputs as numpy: ``prob`` (B, H, W) object probability, ``field`` (B, H, W, K, 2), and with the
@@ -617,16 +485,6 @@ def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95,
                   method: str = "epnp", ransac: bool = True, reprojection_error: float = 3.0, iterations: int = 500,
                   fallback_top: bool = True, seed: int = 0, confidence_rule: str = "distinct") -> dict:
     """Vote keypoints in ``mask`` from ``field``, drop the unconfident ones, solve PnP against ``keypoints_3d``.
-
-    ``mask`` (H, W) bool, ``field`` (H, W, K, 2) (or (H, W, 2K)), ``K`` the crop's 3x3 intrinsics,
-    ``keypoints_3d`` (K, 3) mm (the selected aspect's points). Keypoints with confidence below
-    ``min_confidence`` (thesis 0.95; the confidence read by ``confidence_rule``, see
-    :mod:`synthgen.pose.voting`) or without a vote are dropped; with ``fallback_top`` and fewer
-    than the solver's minimum left, the most confident voted ones are used instead.
-
-    Returns ``{"R", "t"}`` (None when no pose), ``keypoints_2d`` (K, 2), ``confidence`` (K,),
-    ``votes`` (K,), ``used`` (indices given to PnP), ``inliers`` (indices into the K keypoints),
-    ``voting_ms``, ``pnp_ms``.
 
     Example: ``est = estimate_pose(prob > 0.5, field, K_crop, kp3d[aspect]); est["R"], est["t"]``.
     """
@@ -661,17 +519,6 @@ def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, 
                    pnp=None, seed: int = 0, bbox_pad: float = 1.3, diameter: float | None = None) -> dict:
     """One instance from network outputs to a pose: mask, voting, aspect-selected 3D keypoints, PnP, fallback.
 
-    ``prob`` (H, W) object probability, ``field`` (H, W, K, 2), ``K`` the crop intrinsics, ``tables``
-    from :func:`object_tables` (needs ``aspect``, ``obj_ids``, ``keypoints``, with aspects also
-    ``n_aspects`` and, for the coarse fallback, ``aspect_R``), ``aspect_prob`` / ``aspect_conf``
-    (omega_max,) softmax and sigmoid scores (ignored without aspects). ``voting`` / ``pnp`` are
-    :class:`VotingConfig` / :class:`PnPConfig` (or config nodes; defaults when None). The coarse
-    fallback (``pnp.coarse_fallback``) needs ``diameter``.
-
-    Returns :func:`estimate_pose`'s dict with ``R``, ``t`` (None only without fallback), ``aspect``
-    (predicted id or None), ``score`` (mean confidence of the used keypoints times the aspect's
-    confidence score; 0 for a coarse pose) and ``coarse``.
-
     Example: ``est = infer_instance(p["prob"][0], p["field"][0], K_crop, tab, 1, p["aspect_prob"][0], p["aspect_conf"][0])``.
     """
     v = voting if voting is not None else VotingConfig()
@@ -702,9 +549,6 @@ def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, 
     return est
 
 
-# =========================================================================================== training
-
-
 def _aspect_tensors(tab: dict, device) -> dict | None:
     if not tab["aspect"]:
         return None
@@ -730,8 +574,6 @@ def _to_device(batch: dict, device, lut: torch.Tensor) -> dict:
 
 def train_step(model, optimizer, batch: dict, loss_cfg=None, aspect_tables=None, symmetries=None) -> dict:
     """One optimisation step on a device batch (with ``obj_index``); returns float loss parts and stats.
-
-    ``symmetries``: (n_obj, S, 4, 4) discrete symmetries for the symmetry-aware vector loss (or None).
 
     Example: ``parts = train_step(net, opt, batch, LossConfig())  # {"total": 1.9, "vec": ..., ...}``.
     """
@@ -776,9 +618,6 @@ def _same_architecture(a: dict, b: dict) -> bool:
 class AspectKeypointsMethod:
     """The thesis ch. 4 network as a :class:`trainers.loop.TrainingMethod`: bbox crops, the losses of
     :func:`aspect_keypoint_losses`, Adam, the batch size doubled at ``batch_double_at``.
-
-    :meth:`build` holds out the last ``holdout`` shards (0: trains on every shard, no final evaluation)
-    and refuses a checkpoint of another network (aspect, objects or architecture).
 
     Example: ``run_training(AspectKeypointsMethod(cfg, torch.device("cpu"), Path("runs/ak")), LoopSettings.from_config(cfg, 2))``.
     """
@@ -884,22 +723,13 @@ def train(cfg) -> dict:
     """Train with config ``cfg`` (an :class:`AspectKeypointsConfig` DictConfig) in :func:`trainers.loop.run_training`,
     then evaluate on the held-out shards.
 
-    Returns the evaluation summary (see :func:`evaluate`), or ``{"epochs": n}`` when ``holdout=0``.
-
     Example: ``train(cli.load_config(sys.modules[__name__], ["data=out/lm", "epochs=2"]))``.
     """
     return train_method(AspectKeypointsMethod, cfg, int(cfg.epochs), METHOD)
 
 
-# ========================================================================================= evaluation
-
-
 def make_segmenter(model: AspectKeypointNet, tables: dict, device) -> Callable[[torch.Tensor, int], np.ndarray]:
     """``segment(x, obj_id)``: the object probability (s, s) of the network's segmentation head on a (1, 3, s, s) image.
-
-    The full-image pass of :func:`trainers.inference.detect_crops` (ch. 4 finds its own crops; ch. 5
-    uses a ch. 4 checkpoint as its detector). The segmentation head has one channel for all of
-    the network's objects: a network of several objects finds "an object of its training set".
 
     Example: ``prob = make_segmenter(net.eval(), meta["tables"], "cpu")(x, 1)``.
     """
@@ -936,9 +766,6 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
 def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
     """``estimate(batch)`` for :mod:`trainers.evaluation`: the network on the crops, then voting and PnP with each
     crop's ``K`` (:func:`infer_instance`, seeded with the batch's ``seed``).
-
-    Each estimate: ``{"R", "t", "score", "aspect_pred", "coarse", "n_voted", "n_used", "n_inliers", "network_ms",
-    "voting_ms", "pnp_ms"}``.
 
     Example: ``est = make_estimator(net.eval(), meta, cfg, "cpu")(one_crop_batch(crop, 1, 0))[0]``.
     """
@@ -991,15 +818,6 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
              targets: str | None = None) -> dict:
     """Estimate every target of ``data``/``split``; write the BOP results CSV, ``eval_instances.csv``, ``summary.json``.
 
-    ``cfg.eval.crops``: ``detected`` (default; the segmentation head on the letterboxed full image,
-    :func:`trainers.evaluation.detected_estimates`) or ``gt_oracle`` (crops from the GT ``bbox_obj``, a perfect
-    detector, :func:`trainers.evaluation.dataset_estimates`). ``frames`` ``{scene: [im_id]}`` (or shard ids, or
-    None: all) and ``targets`` (a BOP targets file) pick the images. Works on any scenewise BOP split: keypoints,
-    aspects and object models come from ``meta``. The summary is :func:`trainers.evaluation.write_evaluation`'s
-    plus ``aspect``, ``keypoint_set``, the voting / PnP settings, ``median_add_s_mm``, ``median_proj_px``,
-    ``aspect_accuracy`` (None without aspect head or GT aspects), ``runtime_ms`` ``{"detect", "network",
-    "voting", "pnp", "total"}`` (mean per image), ``n_coarse`` and ``device``.
-
     Example: ``s = evaluate(net, state["setup"], cfg, dev, "runs/x", data="/data/lm", split="test")``.
     """
     tab, crops, S = meta["tables"], str(cfg.eval.crops), meta["image_size"]
@@ -1049,9 +867,6 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
 def run_eval(cfg, state: dict, path: Path) -> dict:
     """The ``eval`` sub-mode: evaluate the checkpoint ``state`` (read from ``path``) on ``eval.shards`` (default:
     the held-out ones).
-
-    Architecture, objects, keypoint tables, crop size and padding come from the checkpoint; voting and
-    PnP settings from ``cfg``. Output goes to ``cfg.out`` or the checkpoint's run folder.
 
     Example: ``run_eval(cfg, read_checkpoint(path), path)`` (``python -m synthgen.trainers.aspect_keypoints eval ...``).
     """

@@ -40,13 +40,8 @@ __all__ = [
 ]
 
 
-# --------------------------------------------------------------------------------------------- device
-
-
 def select_device(name: str = "auto") -> torch.device:
     """``"auto"`` → CUDA when available, else CPU; other names (``"cpu"``, ``"cuda"``, ``"cuda:1"``) as given.
-
-    Asking for CUDA on a machine without it raises ``RuntimeError`` naming the device.
 
     Example: ``device = select_device(cfg.device); model.to(device)``.
     """
@@ -65,17 +60,8 @@ def select_device(name: str = "auto") -> torch.device:
     return device
 
 
-# ---------------------------------------------------------------------------------------- checkpoints
-
-
 def checkpoint_safe(obj):
     """``obj`` with everything but tensors, numbers, strings, bools and None turned into lists / dicts of them.
-
-    What ``torch.load(..., weights_only=True)`` reads back without running arbitrary pickled code:
-    numpy arrays become tensors, numpy scalars Python numbers, dataclasses and OmegaConf nodes
-    dicts (or lists), paths strings, sets sorted lists; dicts (keys too), lists and tuples
-    (optimizer state keeps its tuples, e.g. Adam's ``betas``) are converted recursively. Anything
-    else raises ``TypeError`` naming its type, so a checkpoint never stores an object it cannot load.
 
     Example: ``torch.save(checkpoint_safe({"meta": {"K": np.eye(3)}, "config": cfg}), path)``.
     """
@@ -112,12 +98,6 @@ def load_checkpoint(path) -> dict:
 
 class Checkpointer:
     """Atomic training checkpoints in ``folder``: ``epoch_XXXX.pt`` per save plus ``last.pt`` for resuming.
-
-    :meth:`save` adds ``"epoch"`` to the state, makes it :func:`checkpoint_safe` (so it loads with
-    ``weights_only=True``, :func:`load_checkpoint`) and writes each file through a temporary file and
-    ``os.replace``, so a kill never leaves a truncated checkpoint under a final name. ``keep``
-    (``None`` = all) bounds how many ``epoch_XXXX.pt`` files are kept. :meth:`load_latest` returns
-    the state of ``last.pt`` (falling back to the newest readable ``epoch_XXXX.pt``) or ``None``.
 
     Example::
 
@@ -196,16 +176,8 @@ class Checkpointer:
         return None
 
 
-# ------------------------------------------------------------------------------------------ CSV log
-
-
 class CsvLog:
     """Append-only CSV with a fixed header: one row per epoch, flushed at once, resumable.
-
-    The header is written when the file is new or empty; an existing file is appended to (after a
-    resume), and a header that differs from ``fields`` raises ``ValueError``. Unknown keys in a row
-    raise ``ValueError``; missing ones are left empty. :meth:`drop_after` removes rows logged after
-    the epoch a run resumes from (e.g. logged just before a crash, without a checkpoint).
 
     Example::
 
@@ -271,9 +243,6 @@ def _csv_value(v):
     return v
 
 
-# ------------------------------------------------------------------------------------ misc helpers
-
-
 def progress(iterable, desc: str, total: int | None = None, **kwargs):
     """A tqdm progress bar over ``iterable`` (``total`` taken from ``len`` when omitted).
 
@@ -307,9 +276,6 @@ def list_shards(root, split: str = "train_pbr") -> list[int]:
 def split_shards(root, holdout: int = 1, split: str = "train_pbr") -> tuple[list[int], list[int]]:
     """``(train_shards, heldout_shards)``: the last ``holdout`` shard ids of ``root/split`` are held out.
 
-    The held-out shards are for the final evaluation only. Raises ``ValueError`` with fewer than 2
-    shards or when ``holdout`` would leave no training shard.
-
     Example: ``train, test = split_shards("out/lm", holdout=1)  # ([0, 1, 2], [3])``.
     """
     shards = list_shards(root, split)
@@ -325,13 +291,6 @@ def split_shards(root, holdout: int = 1, split: str = "train_pbr") -> tuple[list
 
 def split_frames(root, holdout: int = 1, split: str = "train_pbr") -> tuple[dict[int, list[int]], dict[int, list[int]]]:
     """``(train, heldout)`` frames ``{shard_id: [im_id, ...]}``: :func:`split_shards`, with whole pose groups held out.
-
-    A pose group (frames sharing ``pose_group.id`` in a shard's ``synthgen_labels.json``) is numbered
-    per dataset (frame index // group size), so it can straddle the last training shard and the
-    first held-out one. Every frame of a group with a member in the held-out shards is held out,
-    wherever it lies; the training frames are the rest (shards left empty are omitted). Without
-    pose groups this is exactly :func:`split_shards`, every frame of each shard. Both mappings can be
-    passed as ``shards=`` to :class:`trainers.data.BopShards`.
 
     Example: ``train, test = split_frames("out/voc", 1)  # ({0: [0, 1, 2, 3], 1: [0]}, {1: [1, 2, 3], 2: [...]})``.
     """
@@ -354,11 +313,6 @@ def split_frames(root, holdout: int = 1, split: str = "train_pbr") -> tuple[dict
 def heldout_split(root, holdout: int = 1, split: str = "train_pbr", shards=None, mode: str = "train"):
     """``(train, held)`` of one dataset root, the one held-out split of every trainer.
 
-    ``shards`` (``eval.shards``) named: those shards of ``root`` are held out, the others train; else
-    ``holdout`` 0: every shard trains, none is held out; else :func:`split_frames` (the last ``holdout``
-    shards with whole pose groups, frames ``{shard: [im_id]}``). In ``mode="eval"`` a dataset too small to
-    hold a shard out is evaluated whole.
-
     Example: ``train, held = heldout_split("out/lm", 1)  # ({0: [...]}, {1: [...]})``.
     """
     if shards is not None:
@@ -377,8 +331,6 @@ def heldout_split(root, holdout: int = 1, split: str = "train_pbr", shards=None,
 
 def seed_everything(seed: int, deterministic: bool = False) -> None:
     """Seed Python's ``random``, NumPy's global generator and torch (CPU and every CUDA device).
-
-    ``deterministic=True`` also asks cuDNN for deterministic kernels (slower).
 
     Example: ``seed_everything(cfg.seed)``.
     """

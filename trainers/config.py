@@ -40,13 +40,11 @@ __all__ = ["TrainerConfig", "AugmentSection", "EvalSection", "PnPSection", "Dete
            "SplitEvalSection", "config_keys", "find_config", "loader_workers", "check_shared", "augment_fields"]
 
 
-# ------------------------------------------------------------------------------------------- sections
-
-
 @dataclass
 class AugmentSection:
     """Online augmentation of the training images (:class:`trainers.data.AugmentConfig`), occluder sizes as
-    fractions of ``image_size`` (thesis: 10-40 px at 224 px). A method changes a default by extending it."""
+    fractions of ``image_size`` (thesis: 10-40 px at 224 px). A method changes a default by extending it.
+    """
 
     enabled: bool = documented(True, "augment training images (thesis §3.4.3, §4.5.2)")
     background_prob: float = documented(0.0, "probability of re-pasting the object (rgba/) over a new background")
@@ -167,17 +165,12 @@ def augment_fields(section) -> dict:
     return {k: d[k] for k in AugmentSection.__dataclass_fields__ if k in d}
 
 
-# --------------------------------------------------------------------------------------------- loading
-
-
 class _ConfigError(Exception):
     pass
 
 
 def find_config(name: str, key: str = "config", near: Path | None = None) -> Path:
     """Path of a trainer config: a YAML file (beside ``near`` first), else a shipped one by name.
-
-    An ``extends:`` in a trainer config finds its parent here. Raises :class:`RecipeError` naming ``key``.
 
     Example: ``find_config("direct_pose")  # .../synthgen/trainers/configs/direct_pose.yaml``.
     """
@@ -241,17 +234,6 @@ def _check_key(key: str, leaves: set, sections: set, base) -> None:
 
 def load_train_config(schema_dataclass, argv: Iterable[str] | None, defaults_yaml=None, prog: str | None = None) -> DictConfig:
     """Typed trainer config: schema defaults, then ``defaults_yaml``, then ``config=PATH|NAME``, then ``key=value``.
-
-    ``schema_dataclass`` is a dataclass (class or instance; nested dataclasses become sections;
-    ``documented(default, "help")`` adds a help text). ``argv`` is ``sys.argv[1:]``-like
-    (``None`` → ``sys.argv[1:]``); items are ``key=value`` with dotted keys and YAML-parsed values
-    (a leading ``--`` is accepted), ``config=PATH`` names a YAML file (its ``extends:`` chain merged first,
-    :func:`synthgen.generate.config.read_yaml_chain`) merged before the overrides,
-    and ``-h``/``--help`` prints the usage and every key with its default, then exits 0.
-
-    An unknown key, a bad type, a missing required value (``???``) or a malformed item prints one
-    line to stderr, e.g. ``error: unknown key 'train.lrr' (did you mean 'train.lr'?)``, and raises
-    ``SystemExit(2)``. The result is a struct-mode (no new keys), writable ``DictConfig``.
 
     Example: ``cfg = load_train_config(Train, ["lr=0.001"])   # cfg.lr == 0.001``.
     """

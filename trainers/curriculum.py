@@ -1,76 +1,9 @@
-"""Curriculum training of a direct keypoint regressor (thesis ch. 5: MobileNetV2 + 19 keypoints + EPnP).
+"""Curriculum training of a direct keypoint regressor (thesis chapter 5: MobileNetV2, 19 keypoints, EPnP).
 
-Usage::
+Network, loss, chapters and hard-sample batch composition; the method is described in docs/trainers.md::
 
-    python -m synthgen.trainers.curriculum data=DIR [data_ch2=DIR] [out=DIR] [curriculum=chapters|mixed] \
-        [chapters.ch1.epochs=60 ...] [key=value ...]
-    python -m synthgen.trainers.curriculum eval data=DIR checkpoint=PATH [out=DIR]
-    python -m synthgen.trainers.curriculum --help
-
-Model (thesis §5.3.3). A MobileNetV2 backbone (:mod:`trainers.mobilenetv2`), global average
-pooling and one linear layer regress the **normalised image coordinates** of the 19 ``random18``
-keypoints (18 random model vertices + the centre) in the object crop: ``x = (u + 0.5) / W - 0.5``,
-``y = (v + 0.5) / H - 0.5`` for a crop pixel ``(u, v)`` (OpenCV convention, pixel centres at
-integers), so the crop spans ``[-0.5, 0.5]`` and its centre is 0. With several objects the head has
-one 19x2 output per object and the instance's ``obj_id`` picks it (the thesis trains one model per
-object: ``obj_ids=[k]``). The loss is ``l1_weight * |d| + l2_weight * d**2`` averaged over the
-(weighted) keypoint coordinates (:func:`keypoint_loss`); for an object with discrete symmetries
-(``models_info.json``) each sample counts against the closest of its keypoints moved by each
-symmetry (``loss.symmetric``). The pose is EPnP inside RANSAC
-(:func:`synthgen.pose.pnp.solve_pnp`) from the predicted keypoints in crop pixels with the crop's ``K``.
-
-Curriculum (thesis §5.3.2, §5.4.1), as configuration (:func:`curriculum_plan`):
-
-* ``ch1`` (60 epochs, lr 0.001, batch 16): chapter-1 data (``data`` roots: uniform and photo
-  backgrounds) with procedural occluders centred on keypoints (``AugmentConfig.
-  occlusion_around_keypoints``) whose size factor ``occlusion_keypoint_scale`` ramps linearly from
-  ``occlusion_scale_start`` (first epoch) to ``occlusion_scale_end`` (last epoch).
-* ``ch2`` (80 epochs, lr 0.006, batch 32): half of each batch from chapter-1 data, the other half
-  from ``data_ch2`` (junkshop renders with 3D occluders). Without ``data_ch2`` the second half comes
-  from the chapter-1 data with stronger keypoint occlusion (``augment.fallback_*``) and the log says so.
-* ``ch3`` (60 epochs, lr 0.001, batch 32): sources as in ch2, each batch split in thirds: random
-  keypoint masking, saliency-guided occlusion, inconsistent pose groups (see below).
-* ``curriculum=mixed`` (Table 5.4 ablation): one chapter of ``ch1+ch2+ch3`` epochs in which every
-  batch mixes both sources and all hardness types (quarters: plain, keypoint masking, saliency,
-  pose groups) from the start, occluder scale fixed at ``mixed.occlusion_scale_start``.
-
-Learning rate (:func:`chapter_lr`), per step, restarted in every chapter: one warm-up epoch rising
-linearly from ``0.1 * lr`` to ``lr``, then exponential decay reaching ``lr / 2`` at the chapter's end.
-Adam; its moments are kept across chapters.
-
-Hard samples of chapter 3 (roles are positions in the batch, :func:`batch_layout`):
-
-* ``mask``: ``hard.mask_mode=patch`` (default) covers ``hard.mask_keypoints`` random keypoints
-  (inside the crop) with random-colour squares of side ``hard.mask_size_frac`` times the keypoints'
-  2D box (the loss still asks for every keypoint); ``loss`` instead zeroes the loss of that many
-  random keypoints (target dropout).
-* ``saliency``: the gradient of the loss of ``hard.saliency_keypoints`` random keypoints w.r.t. the
-  input image (model in eval mode, weights untouched), its absolute value summed over channels
-  and box-blurred (``hard.saliency_blur_px``), gives a peak; a random-colour rectangle of
-  ``hard.saliency_size_frac`` times the keypoints' 2D box is centred there (:func:`saliency_occlude`).
-* ``group``: at the start of each chapter-3 epoch up to ``hard.mine_groups`` random pose groups
-  are predicted (no augmentation) and posed by EPnP. Each member's estimate is moved into the
-  first member's frame through the known GT relation of the two members (the rendered
-  perturbation: ``T_est_k @ inv(T_gt_k) @ T_gt_0``); the group's disagreement is the mean (or max,
-  ``hard.group_reduce``) pairwise rotation / translation error of these transferred poses, and
-  groups above ``hard.group_max_re_deg`` (4) or ``hard.group_max_te_mm`` (40) are selected
-  (:func:`select_inconsistent_groups`; ``hard.group_criterion=error`` uses each member's error
-  against its GT instead). A group slot takes a random member of a random selected group; when no
-  group is selected, of a random evaluated group (the thesis' early-training behaviour); data
-  without pose groups fill the slots with ordinary samples (logged).
-
-Training runs in :mod:`trainers.loop` (:class:`CurriculumMethod` expresses the chapters through its
-hooks). Output in ``out`` (default ``runs/curriculum``): ``checkpoints/`` (``last.pt`` + recent epochs;
-re-running the same command resumes, chapter included), ``log.csv`` (epoch, chapter,
-chapter_epoch, lr, lr_end, loss, held-out median re/te and ADD(-S) every ``val_every`` epochs, mined
-groups, steps, seconds), ``train.log``, and after the
-last epoch the evaluation on the held-out shard(s) of every root (``common.split_frames``, the last
-``holdout`` shards plus every frame of a pose group that reaches into them), with crops found without GT by
-default (``eval.crops=detected``: the segmentation head of the checkpoint ``detector=PATH`` (aspect_keypoints, or
-direct_pose trained with a segmentation head; :func:`trainers.inference.load_detector`) on the
-full image, :mod:`trainers.inference`; ``eval.crops=gt_oracle`` crops at the GT ``bbox_obj``, a perfect detector):
-``curriculum-CROPS_DATASET-SPLIT.csv`` (BOP results format), ``summary.json`` (with ``crops``) (ADD(-S) at 0.05/0.1/0.15 d, 2D projection < 5 px in
-the original image, 5cm5deg, median errors, per object) and one summary line on stdout.
+    python -m synthgen.trainers.curriculum data=DIR [data_ch2=DIR] [curriculum=chapters|mixed]
+    python -m synthgen.trainers.curriculum eval data=DIR checkpoint=PATH detector=PATH
 """
 
 from __future__ import annotations
@@ -114,9 +47,6 @@ __all__ = [
 
 ROLES = ("mask", "saliency", "plain", "group")
 METHOD = "curriculum"
-
-
-# ============================================================================================ config
 
 
 @dataclass
@@ -268,14 +198,8 @@ class CurriculumConfig(TrainerConfig):
 CONFIG = CurriculumConfig
 
 
-# ============================================================================================ model
-
-
 class KeypointRegressor(nn.Module):
     """MobileNetV2 + global average pooling + a linear head: (B, N, 2) normalised keypoint coordinates.
-
-    ``obj_ids`` lists the objects the head has an output block for; :meth:`slots` maps a tensor of
-    obj_ids to block indices and :meth:`forward` picks each sample's block (all zeros = the first).
 
     Example::
 
@@ -321,11 +245,6 @@ def keypoint_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor
                   l1_weight: float = 1.0, l2_weight: float = 1.0) -> torch.Tensor:
     """Combined L1 + L2 loss on (B, N, 2) keypoint coordinates, optionally weighted per keypoint (B, N).
 
-    ``loss = sum_{b,k,c} w_bk (l1 |d_bkc| + l2 d_bkc^2) / (2 sum_{b,k} w_bk)`` with ``d = pred - target``
-    (a plain mean over coordinates when ``weight`` is None); 0 when every weight is 0. A ``target``
-    of (B, S, N, 2) gives S candidates per sample (the keypoints under each symmetric copy of the
-    GT pose, :func:`trainers.data.symmetric_keypoints_2d`): each sample counts with its closest one.
-
     Example: ``keypoint_loss(torch.tensor([[[1., 0.]]]), torch.zeros(1, 1, 2))  # (1 + 1) / 2 = 1.0``.
     """
     if target.dim() == pred.dim():
@@ -337,16 +256,9 @@ def keypoint_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor
     return per_sample.sum() / (w.sum() * per.shape[-1]).clamp_min(1e-12)
 
 
-# ========================================================================================= schedule
-
-
 def chapter_lr(base_lr: float, epochs: float, position: float, warmup_epochs: float = 1.0,
                warmup_start: float = 0.1, end_factor: float = 0.5) -> float:
     """Learning rate at ``position`` (epochs since the chapter start, fractional) of a chapter of ``epochs``.
-
-    Warm-up: linear from ``warmup_start * base_lr`` at 0 to ``base_lr`` at ``warmup_epochs``; then
-    exponential decay ``base_lr * end_factor ** ((position - warmup) / (epochs - warmup))``, reaching
-    ``end_factor * base_lr`` at the chapter's end (clamped there).
 
     Example: ``chapter_lr(0.001, 60, 0.0)  # 1e-4``; ``chapter_lr(0.001, 60, 60)  # 5e-4``.
     """
@@ -412,9 +324,6 @@ def locate_epoch(plan: list[Chapter], epoch: int) -> tuple[Chapter, int]:
     raise IndexError(f"epoch {epoch} is past the curriculum ({plan[-1].end} epochs)")
 
 
-# ================================================================================ batch composition
-
-
 def _apportion(total: int, weights) -> list[int]:
     """Split ``total`` into integers proportional to ``weights`` (largest remainder, ties to the first)."""
     w = np.clip(np.asarray(weights, float), 0.0, None)
@@ -432,10 +341,6 @@ def _apportion(total: int, weights) -> list[int]:
 @dataclass
 class BatchLayout:
     """Positional roles of one batch and how many non-group slots come from each source.
-
-    ``roles``: a list of ``"mask"``, ``"saliency"``, ``"plain"``, ``"group"`` (in that order);
-    ``n_ch1`` / ``n_ch2``: how many of the non-group positions are drawn from chapter-1 / chapter-2
-    data (randomly spread over those positions); ``n_group``: group positions.
 
     Example: ``lay = batch_layout(32, 0.5, 1/3, 1/3, 1/3); lay.count("group"), lay.n_ch1  # (10, 11)``.
     """
@@ -506,13 +411,6 @@ class _Cycler:
 class ChapterBatchSampler(Sampler):
     """Batches of indices into ``ConcatDataset([chapter-1 data, chapter-2 data])`` following a :class:`BatchLayout`.
 
-    Position ``i`` of every batch has role ``layout.roles[i]``. Non-group positions take exactly
-    ``n_ch1`` chapter-1 indices (``0 .. sizes[0]-1``) and ``n_ch2`` chapter-2 indices
-    (``sizes[0] + 0 .. sizes[1]-1``), spread randomly over those positions; each source is sampled
-    without replacement, one fresh permutation per pass. Group positions take a random member of a
-    random group of ``group_pool`` (lists of concatenated-dataset indices). ``n_batches`` 0 means
-    one pass over the source with the most batches at its share. Deterministic in ``(seed, epoch)``.
-
     Example::
 
         layout = batch_layout(32, ch1_fraction=0.5)
@@ -562,9 +460,6 @@ class ChapterBatchSampler(Sampler):
             yield batch
 
 
-# ====================================================================================== hard samples
-
-
 def _fill_colour(n: int, generator: torch.Generator | None, device, dtype) -> torch.Tensor:
     """``n`` random RGB colours, ImageNet-normalised: (n, 3, 1, 1)."""
     c = torch.rand(n, 3, generator=generator)
@@ -592,10 +487,6 @@ def _paint_rect(img: torch.Tensor, cx: float, cy: float, w: float, h: float, col
 def mask_keypoint_patches(images: torch.Tensor, kp_px: torch.Tensor, n_keypoints: int = 3,
                           size_frac: float = 0.15, generator: torch.Generator | None = None):
     """Cover ``n_keypoints`` random keypoints (inside the image when possible) of every sample with a square.
-
-    The square's side is ``size_frac * max(w, h)`` of the sample's keypoint 2D box (at least 2 px);
-    it is filled with a random colour. Returns ``(images_copy, chosen)`` with ``chosen[b]`` the
-    keypoint indices covered in sample ``b``.
 
     Example: ``img, kps = mask_keypoint_patches(batch_images, batch_kp_px, 3, 0.15, torch.Generator().manual_seed(0))``.
     """
@@ -636,16 +527,6 @@ def saliency_occlude(forward: Callable[[torch.Tensor], torch.Tensor], images: to
                      l1_weight: float = 1.0, l2_weight: float = 1.0, generator: torch.Generator | None = None):
     """Occlude each image where the loss is most sensitive to the input (saliency-guided hard samples).
 
-    For every sample the keypoint loss of ``n_keypoints`` random keypoints (0: all) is
-    back-propagated to the input; ``|grad|`` summed over channels and box-blurred with
-    ``blur_px`` gives a saliency map whose argmax is the occluder centre. The occluder is a
-    random-colour rectangle of ``size_frac`` times the sample's keypoint 2D box (``kp_px``, crop
-    pixels), clipped to the image. ``forward`` maps images (B, 3, H, W) to predictions (B, N, 2);
-    put the model in eval mode around the call if BatchNorm statistics must not move. Only the
-    input gets a gradient (``torch.autograd.grad``), so parameter ``.grad`` are untouched.
-
-    Returns ``(occluded_images, centres (B, 2) as (x, y) pixels, boxes [(x0, y0, x1, y1)])``.
-
     Example: ``img, centres, boxes = saliency_occlude(lambda x: net(x, slots), images, target, kp_px)``.
     """
     B, _, H, W = images.shape
@@ -679,12 +560,10 @@ def saliency_occlude(forward: Callable[[torch.Tensor], torch.Tensor], images: to
     return out, centres, boxes
 
 
-# ======================================================================================== pose groups
-
-
 def _relative_into_reference(R_est, t_est, R_gt, t_gt, R_ref, t_ref):
     """Move an estimate of a member into the reference member's frame via the GT relation:
-    ``T_est @ inv(T_gt) @ T_ref`` (equals ``T_ref`` when the estimate is exact)."""
+    ``T_est @ inv(T_gt) @ T_ref`` (equals ``T_ref`` when the estimate is exact).
+    """
     R_est, R_gt, R_ref = (np.asarray(m, float).reshape(3, 3) for m in (R_est, R_gt, R_ref))
     t_est, t_gt, t_ref = (np.asarray(v, float).reshape(3) for v in (t_est, t_gt, t_ref))
     M = R_est @ R_gt.T
@@ -693,12 +572,6 @@ def _relative_into_reference(R_est, t_est, R_gt, t_gt, R_ref, t_ref):
 
 def group_disagreement(members, reduce: str = "mean", criterion: str = "consistency") -> tuple[float, float]:
     """``(rotation deg, translation mm)`` disagreement of one pose group's estimates.
-
-    ``members``: dicts ``{R_est, t_est, R_gt, t_gt}`` (``R_est`` None = PnP failed → ``inf``).
-    ``criterion="consistency"``: every estimate is moved into the first member's frame through the
-    members' GT relation (see :func:`_relative_into_reference`) and the pairwise ``re``/``te`` of
-    these poses are reduced (``"mean"`` or ``"max"`` over pairs). ``criterion="error"``: each
-    member's ``re``/``te`` against its own GT, reduced over members.
 
     Example: ``group_disagreement([{"R_est": R, "t_est": t, "R_gt": R, "t_gt": t}] * 3)  # (0.0, 0.0)``.
     """
@@ -730,9 +603,6 @@ def select_inconsistent_groups(groups: dict, max_re_deg: float = 4.0, max_te_mm:
                                reduce: str = "mean", criterion: str = "consistency"):
     """Pose groups whose disagreement exceeds ``max_re_deg`` degrees or ``max_te_mm`` mm (strictly).
 
-    ``groups``: ``{group_id: [member dicts]}`` as for :func:`group_disagreement`. Returns
-    ``(sorted selected ids, {group_id: (re_deg, te_mm)})``.
-
     Example: ``selected, d = select_inconsistent_groups({0: members0, 1: members1})  # ([1], {...})``.
     """
     dis = {g: group_disagreement(m, reduce, criterion) for g, m in groups.items()}
@@ -744,14 +614,8 @@ def select_inconsistent_groups(groups: dict, max_re_deg: float = 4.0, max_te_mm:
     return sel, dis
 
 
-# ================================================================================================ PnP
-
-
 def poses_from_keypoints(kp_px, kp3d, K, pnp=None, seed: int = 0):
     """One pose per sample from (B, N, 2) crop-pixel keypoints, (B, N, 3) model keypoints (mm), (B, 3, 3) crop K.
-
-    ``pnp``: the ``pnp`` section (:class:`trainers.config.PnPSection`; its defaults when None). Returns a list of
-    ``(R (3, 3), t (3,))`` or ``None`` where the solver failed (:func:`trainers.geometry.solve_pose`).
 
     Example: ``poses = poses_from_keypoints(normalized_to_pixels(pred, 128, 128), batch["keypoints_3d"], batch["K"])``.
     """
@@ -761,12 +625,10 @@ def poses_from_keypoints(kp_px, kp3d, K, pnp=None, seed: int = 0):
     return [None if f is None else f[:2] for f in found]
 
 
-# ============================================================================================= data
-
-
 def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[ShardSet | None, dict]:
     """``which``: ``train`` or ``heldout`` shards, or ``chosen`` (those of ``eval.shards`` that each root has);
-    returns (source, {root: shards})."""
+    returns (source, {root: shards}).
+    """
     dss, used = [], {}
     for root in roots:
         tr, ho = heldout_split(root, int(cfg.holdout), shards=cfg.eval.shards if which == "chosen" else None)
@@ -796,9 +658,6 @@ def _ramp(ch: Chapter, chapter_epoch: int) -> float:
     return s0 + (s1 - s0) * chapter_epoch / max(1, ch.epochs - 1)
 
 
-# ============================================================================================ training
-
-
 def _to(batch: dict, device) -> dict:
     return {k: (v.to(device, non_blocking=True) if k in ("image", "keypoints_2d") else v) for k, v in batch.items()}
 
@@ -806,11 +665,6 @@ def _to(batch: dict, device) -> dict:
 def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, device, generator=None,
                symmetries: torch.Tensor | None = None) -> float:
     """One optimisation step on a collated batch whose positions have the given ``roles``.
-
-    ``mask`` positions get keypoint masking (``cfg.hard.mask_mode``), ``saliency`` positions a
-    saliency-guided occluder (model in eval mode for that pass); then the L1+L2 keypoint loss of
-    the whole batch is minimised (with ``symmetries`` (n_model_objects, S, 4, 4) and ``loss.symmetric``
-    each sample against the closest of its symmetric keypoint targets). Returns the loss value.
 
     Example: ``loss = train_step(net, opt, next(iter(loader)), ["plain"] * 16, cfg, torch.device("cpu"))``.
     """
@@ -977,8 +831,6 @@ class CurriculumMethod:
     """The thesis ch. 5 curriculum as a :class:`trainers.loop.TrainingMethod`: one loop epoch is one epoch of
     :func:`curriculum_plan`, whose chapter sets the batch layout, the sources, the occluder ramp and the
     per-step lr (:func:`chapter_lr`); pose groups are mined at the start of chapter-3 epochs.
-
-    :meth:`build` refuses a checkpoint of another model or curriculum and says where training continues.
 
     Example: ``run_training(CurriculumMethod(cfg, torch.device("cpu"), Path("runs/c")), LoopSettings.from_config(cfg, 3))``.
     """
@@ -1202,8 +1054,6 @@ def train(cfg) -> dict:
     """Run the curriculum of ``cfg`` (a :class:`CurriculumConfig` DictConfig) in :func:`trainers.loop.run_training`,
     resuming from ``out``.
 
-    Returns the final evaluation summary (empty without held-out shards).
-
     Example: ``train(cli.load_config(sys.modules[__name__], ["data=out/lm", "chapters.ch1.epochs=2"]))``.
     """
     return train_method(CurriculumMethod, cfg, curriculum_plan(cfg)[-1].end, METHOD)
@@ -1212,7 +1062,8 @@ def train(cfg) -> dict:
 def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, log, objects: dict | None = None,
                     keypoints: dict | None = None, image_sets: list | None = None) -> dict:
     """Final / eval-mode evaluation with ``cfg.eval.crops``: GT-box crops of ``sources`` (``gt_oracle``) or
-    crops found by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]``."""
+    crops found by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]``.
+    """
     t0 = time.perf_counter()
     crops = str(cfg.eval.crops)
     if crops == "detected":
@@ -1244,16 +1095,6 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
 
 def run_eval(cfg, state: dict, path: Path) -> dict:
     """``eval`` sub-mode: evaluate the checkpoint ``state`` (read from ``path``) on the held-out shards of ``data`` / ``data_ch2``.
-
-    ``eval.shards=[0, 1]`` evaluates those shards of every root instead (e.g. a separate test set); ``eval.split=test``
-    evaluates every image of that BOP split (with ``eval.targets``: the targets file's instances),
-    which needs no synthgen file (keypoints and object models come from the checkpoint). Crops:
-    ``eval.crops=detected`` (default: found by ``detector=PATH``, an aspect_keypoints checkpoint) or
-    ``gt_oracle`` (GT boxes, named as such in every output).
-
-    Model settings (objects, width, image size, crop, keypoint set) come from the checkpoint.
-    Writes the BOP results CSV (``curriculum-CROPS_DATASET-SPLIT.csv``), ``summary.json`` and ``eval.log`` into ``out`` (default: the checkpoint's
-    run folder) and returns the summary.
 
     Example: ``run_eval(cfg, read_checkpoint(path), path)`` (the same as ``python -m synthgen.trainers.curriculum eval data=out/lm checkpoint=runs/c/checkpoints/last.pt``).
     """

@@ -1,31 +1,11 @@
 """PyTorch dataset over synthgen/BOP shards: object crops, poses, keypoints, pose groups and augmentation.
 
-:class:`BopShards` reads one or several scenewise BOP datasets (``DIR/train_pbr/{shard:06d}``, read with
-:func:`synthgen.dataset.bop_reader.read_shard`; the format is bop_toolkit's
-https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md) and yields **one item
-per annotation**: the image cropped around the instance (or the whole image) resized to
-``image_size``, its visible mask, the intrinsics of that crop, the GT pose, and the keypoints of one
-of synthgen's sets (``labels/obj_XXXXXX/keypoints.json``) projected into the crop. Per-annotation aspect ids, keypoint visibility and pose groups come from
-synthgen's sidecar ``synthgen_labels.json`` when present.
-
-Crop geometry (OpenCV pixel convention: integer coordinates are pixel centres). The crop is the
-affine map ``A = S @ T`` from source pixels to crop pixels and the crop's intrinsics are
-``K' = A @ K``, so projecting any model point with ``(R, t, K')`` lands exactly where the point is
-in the crop image. ``crop="bbox"``: a square of side ``max(w, h) * bbox_pad`` centred on the
-instance's ``bbox_obj`` centre ``(x + w/2, y + h/2)``; ``T`` moves its left/top edge to 0 and
-``S = [[W/s, 0, -0.5], [0, H/s, -0.5], [0, 0, 1]]`` scales it onto the ``W x H`` output grid. Parts
-of the crop outside the source image are black (mask 0). ``crop="full"``: the whole image,
-``S = [[W/w, 0, (W/w - 1)/2], [0, H/h, (H/h - 1)/2], [0, 0, 1]]``. Images are warped bilinearly
-(Gaussian pre-blur when shrinking by more than 1.25x, against aliasing), masks with nearest
-neighbour.
-
-Augmentation (:class:`AugmentConfig`, thesis §3.4.3, §4.5.2, §5.3–5.4) is a pure function of
-``(seed, epoch, index)``: call :meth:`BopShards.set_epoch` before iterating the loader of each
-epoch (the epoch lives in shared memory, so persistent DataLoader workers see it). Order: new
-background behind the object (from ``rgba/``, voc recipe) → random geometric occluder → hue /
-saturation / exposure jitter → ImageNet normalisation. Occluders change the image only: ``mask``
-stays the rendered visible mask and ``keypoints_visible`` the sidecar flags; the occluded pixels
-are returned as ``occluder_mask`` for trainers that want to account for them.
+:class:`BopShards` yields one item per annotation: the image cropped around the instance (``crop="bbox"``:
+a square of side ``max(w, h) * bbox_pad``) or the whole image, resized to ``image_size``, with its visible
+mask, the crop's intrinsics ``K' = A @ K`` (``A`` the affine map from source to crop pixels, OpenCV pixel
+centres), the GT pose and projected keypoints. Augmentation (:class:`AugmentConfig`: background,
+occluder, colour jitter) is a pure function of ``(seed, epoch, index)``: call :meth:`BopShards.set_epoch`
+before each epoch. Occluders change the image only; their pixels come back as ``occluder_mask``.
 """
 
 from __future__ import annotations
@@ -80,31 +60,9 @@ _MEAN = np.asarray(IMAGENET_MEAN, np.float32)
 _STD = np.asarray(IMAGENET_STD, np.float32)
 
 
-# ------------------------------------------------------------------------------------- augmentation
-
-
 @dataclass
 class AugmentConfig:
     """Training-time augmentation; sizes are in pixels of the output (crop) image.
-
-    * ``background_prob``: probability of re-pasting the object (``rgba/{im_id:06d}.png``, straight
-      alpha, written by the voc recipe) over a new background: a random crop of a photo under
-      ``backgrounds_dir`` or, when ``""``, ``synthgen.generate.backgrounds.procedural_background``. Images
-      without an rgba file are left as rendered.
-    * ``occlusion_prob``: probability of one random occluder (rectangle with sides, circle with
-      radius, or triangle within radius, uniform in ``[occlusion_min_px, occlusion_max_px]``),
-      filled with a random uniform colour or, with ``occlusion_patch_prob``, with the background
-      patch at the same place (the new background when one was pasted, else a freshly drawn one).
-      It is centred on a random visible object pixel; with ``occlusion_around_keypoints``
-      (curriculum chapter 1) on a random keypoint (visible ones preferred) jittered by a quarter of
-      its size, with sizes multiplied by ``occlusion_keypoint_scale``. The GT ``mask`` is NOT
-      changed; the occluded pixels are returned as ``occluder_mask``.
-    * ``hue``: shift in fractions of the hue circle, uniform in ``[-hue, hue]``; ``saturation`` and
-      ``exposure``: factors uniform in ``[1 - x, 1 + x]`` on HSV saturation and value.
-    * ``box_shift`` / ``box_scale`` (``crop="bbox"`` only; 0 by default): the crop's box is moved by up to
-      ``box_shift`` of its width and height and its side scaled by a factor uniform in ``[1 - box_scale,
-      1 + box_scale]`` (:func:`jitter_box`; CDPN's "dynamic zoom-in"), so a network trained on GT boxes also
-      sees the off-centre, mis-sized crops a detector gives. The item's ``A`` and ``K`` are the jittered crop's.
 
     Example: ``BopShards("out/voc", augment=AugmentConfig(background_prob=0.5, occlusion_prob=0.2))``.
     """
@@ -164,10 +122,6 @@ class AugmentConfig:
     def from_section(cls, section, image_size: int) -> "AugmentConfig | None":
         """A trainer's ``augment`` section → AugmentConfig for ``image_size`` px inputs (None when not ``enabled``).
 
-        The section has AugmentConfig's fields, except that the occluder sizes are fractions of the
-        input side, ``occlusion_min_frac`` / ``occlusion_max_frac`` (:func:`occluder_sizes_px`), so
-        an occluder covers the same share of the object at every input size; plus ``enabled``.
-
         Example: ``AugmentConfig.from_section({"occlusion_min_frac": 0.05, "occlusion_max_frac": 0.2}, 64)``.
         """
         try:
@@ -189,27 +143,15 @@ THESIS_OCCLUDER_FRAC = (10.0 / 224.0, 40.0 / 224.0)
 def occluder_sizes_px(min_frac: float, max_frac: float, image_size) -> tuple[float, float]:
     """Occluder size range ``(min_px, max_px)`` for inputs of ``image_size`` px (an int or ``(H, W)``).
 
-    Sizes are fractions of the input side (the larger one for a non-square input), at least 1 px.
-
     Example: ``occluder_sizes_px(*THESIS_OCCLUDER_FRAC, 224)  # (10.0, 40.0); at 64 px (2.86, 11.4)``.
     """
     side = float(image_size if np.isscalar(image_size) else max(image_size))
     return max(1.0, float(min_frac) * side), max(1.0, float(max_frac) * side)
 
 
-# ---------------------------------------------------------------------------------------- geometry
-
-
 def symmetric_keypoints_2d(keypoints_3d: torch.Tensor, keypoints_2d: torch.Tensor, K: torch.Tensor, R: torch.Tensor,
                            t: torch.Tensor, symmetries: torch.Tensor) -> torch.Tensor:
     """Keypoint targets (B, S, N, 2) under each symmetric copy of the GT pose; candidate 0 is ``keypoints_2d``.
-
-    A symmetry ``(R_s, t_s)`` maps the model onto itself, so the image is also explained by the model
-    points ``R_s X + t_s`` under the GT pose ``(R, t)`` (the GT composed with the symmetry); PnP of
-    ``X`` against those 2D points returns that equivalent pose. ``keypoints_3d`` (B, N, 3) mm,
-    ``keypoints_2d`` (B, N, 2) their GT projection, ``K`` (B, 3, 3), ``R`` (B, 3, 3), ``t`` (B, 3),
-    ``symmetries`` (B, S, 4, 4) per sample, identity first (:meth:`BopShards.symmetry_tensor`
-    indexed by object).
 
     Example: ``uv = symmetric_keypoints_2d(b["keypoints_3d"], b["keypoints_2d"], b["K"], b["R"], b["t"], sym[oi])``.
     """
@@ -222,7 +164,6 @@ def symmetric_keypoints_2d(keypoints_3d: torch.Tensor, keypoints_2d: torch.Tenso
     Ps = P[:, None] @ sym[..., :3, :3].transpose(-1, -2) + sym[:, :, None, :3, 3]  # (B, S, N, 3)
     uv = project_points_torch(Ps.reshape(B, S * N, 3), K.to(Ps), R.to(Ps), t.to(Ps)).view(B, S, N, 2)
     return torch.cat([keypoints_2d[:, None], uv[:, 1:]], 1)  # the identity: the GT exactly
-
 
 
 def jitter_box(rng: np.random.Generator, bbox, shift: float, scale: float) -> list[float]:
@@ -250,9 +191,6 @@ def normalize_image(rgb: np.ndarray) -> torch.Tensor:
 def letterbox_affine(src_hw, side: int) -> np.ndarray:
     """3x3 affine from source pixels to a ``side x side`` letterbox (scale ``side / max(H, W)``, centred bars).
 
-    OpenCV pixel-centre convention, as :func:`crop_affine`: the source span
-    ``[-0.5, W - 0.5]`` maps onto ``[ox - 0.5, ox + s W - 0.5]`` with the bar ``ox = (side - s W) / 2``.
-
     Example: ``A = letterbox_affine((480, 640), 128); A @ [319.5, 239.5, 1]  # [63.5, 63.5, 1]``.
     """
     H, W = int(src_hw[0]), int(src_hw[1])
@@ -263,9 +201,6 @@ def letterbox_affine(src_hw, side: int) -> np.ndarray:
 
 def crop_affine(bbox, src_size, out_size, crop: str = "bbox", pad: float = 1.3) -> np.ndarray:
     """3x3 affine map from source pixels to output pixels (OpenCV pixel-centre convention).
-
-    ``bbox``: BOP ``[x, y, w, h]`` (used for ``crop="bbox"``); ``src_size`` ``(H, W)`` of the source
-    image; ``out_size`` ``(H, W)`` of the output. The crop's intrinsics are ``A @ K``.
 
     Example: ``A = crop_affine([40, 51, 80, 29], (120, 160), (128, 128)); K_crop = A @ K``.
     """
@@ -308,9 +243,6 @@ def denormalize(image: torch.Tensor) -> np.ndarray:
 def warp_image(img: np.ndarray, A: np.ndarray, out_size, nearest: bool = False) -> np.ndarray:
     """Warp ``img`` with the 3x3 affine ``A`` (source → output) onto ``out_size`` (H, W), black outside the source.
 
-    Bilinear with a Gaussian pre-blur when shrinking by more than 1.25x (against aliasing), or
-    nearest neighbour (masks).
-
     Example: ``crop = warp_image(rgb, crop_affine(bbox, None, (128, 128)), (128, 128))``.
     """
     Ho, Wo = int(out_size[0]), int(out_size[1])
@@ -348,40 +280,8 @@ def _warp_rgba(rgba: np.ndarray, A: np.ndarray, out_size) -> np.ndarray:
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
-# ------------------------------------------------------------------------------------------ dataset
-
-
 class BopShards(Dataset):
     """One item per annotation of one or several BOP datasets (see the module docstring for the geometry).
-
-    Arguments: ``roots`` a dataset folder or a list of them (mixed in order; obj_ids must mean the
-    same model in every root); ``split`` the split folder; ``shards`` ``None`` (all) or shard ids
-    used in every root (an id missing from every root is an error), or a mapping ``{shard_id: [im_id,
-    ...]}`` that also keeps only those frames (:func:`trainers.common.split_frames`); ``obj_ids`` ``None`` or the
-    objects to keep; ``image_size`` ``(H, W)`` or an int; ``crop`` ``"bbox"`` or ``"full"``;
-    ``bbox_pad`` side of the square crop relative to ``max(w, h)`` of ``bbox_obj``;
-    ``keypoint_set`` one of ``thesis`` (the 13 points of the instance's aspect), ``fps8`` (9),
-    ``random18`` (19), ``bbox8`` (8), or ``None`` (no keypoints: empty arrays);
-    ``augment`` ``None`` (no augmentation) or an :class:`AugmentConfig` (or a mapping of its
-    fields); ``seed`` of the augmentation; ``min_visib_fract`` drops annotations below it; ``context_size``
-    > 0 adds the whole image letterboxed to that side (:func:`letterbox_affine`), as a detector's full-image
-    pass sees it, with its visible mask: ``context_image`` float32 (3, S, S), ``context_mask`` float32 (S, S).
-    Annotations with nothing visible (``bbox_obj`` of ``-1``) are always dropped for ``crop="bbox"``.
-
-    Item (torch tensors): ``image`` float32 (3, H, W) ImageNet-normalised RGB; ``mask`` float32
-    (H, W) visible mask (0/1); ``occluder_mask`` float32 (H, W) pixels covered by the augmentation's
-    occluder; ``K`` float32 (3, 3) of the crop; ``R`` float32 (3, 3), ``t`` float32 (3,) mm
-    (model→camera); ``obj_id``, ``scene_id``, ``im_id``, ``gt_id``, ``aspect`` (-1 when absent),
-    ``pose_group`` (dataset-wide id, -1 when none), ``group_member`` (0 when none), ``index``: int64;
-    ``A`` float32 (3, 3) the source → item pixel affine (:func:`crop_affine`; ``K = A @ K_source``);
-    ``keypoints_2d`` float32 (N, 2) crop pixels, projected from ``keypoints_3d`` with ``R, t, K``;
-    ``keypoints_visible`` bool (N,) from the sidecar (inside the rendered ``mask_visib``; False when
-    absent); ``keypoints_3d`` float32 (N, 3) mm, model frame; ``diameter`` float32 (mm).
-
-    ``records[i]`` holds item i's metadata (paths, ids, ``bbox_obj``, ``visib_fract``, pose, sidecar
-    uv, ...). Pose groups: synthgen numbers groups per dataset (frame index // group size), so a
-    group is identified by ``(root, sidecar id)`` — it stays whole even when it straddles two
-    shards — and gets a compact dataset-wide id; :meth:`group_indices` maps it to item indices.
 
     Example::
 
@@ -561,10 +461,7 @@ class BopShards(Dataset):
         return len(self.records)
 
     def set_epoch(self, epoch: int) -> None:
-        """Set the epoch that, with ``seed`` and the index, determines the augmentation (shared with workers).
-
-        Call it before iterating the loader of that epoch. Example: ``ds.set_epoch(e); for b in loader: ...``.
-        """
+        """Set the epoch that, with ``seed`` and the index, determines the augmentation (shared with workers)."""
         self._epoch.fill_(int(epoch))
 
     @property
@@ -600,10 +497,6 @@ class BopShards(Dataset):
     def symmetries(self, obj_id: int, discrete_only: bool = False) -> list[dict]:
         """The object's symmetry transformations ``[{"R", "t"}, ...]`` (identity first), from models_info.
 
-        :func:`synthgen.pose.metrics.symmetry_transformations` (continuous symmetries discretised as for
-        MSSD); ``discrete_only`` leaves the continuous ones out. An object without symmetries (or
-        without models_info) gives the identity alone.
-
         Example: ``len(ds.symmetries(6))  # eggbox: 2 (identity, 180 deg about z)``.
         """
         from synthgen.pose.metrics import symmetry_transformations
@@ -615,10 +508,6 @@ class BopShards(Dataset):
 
     def symmetry_tensor(self, obj_ids) -> torch.Tensor:
         """Discrete symmetries of ``obj_ids`` as a float32 tensor (n_obj, S, 4, 4), for symmetry-aware losses.
-
-        Row ``i`` holds the 4x4 model-frame transformations of ``obj_ids[i]`` (:meth:`symmetries` with
-        ``discrete_only``), identity first, padded with identities to the largest count ``S``, so a
-        minimum over the ``S`` candidates is the minimum over that object's symmetries.
 
         Example: ``sym = ds.symmetry_tensor([1, 6]); sym.shape  # (2, 2, 4, 4): eggbox has 2``.
         """
@@ -636,10 +525,7 @@ class BopShards(Dataset):
         return torch.from_numpy(out.astype(np.float32))
 
     def keypoints_3d(self, obj_id: int, aspect: int = -1) -> np.ndarray:
-        """(N, 3) mm model keypoints of this dataset's ``keypoint_set`` for ``obj_id`` (``aspect`` for ``thesis``).
-
-        Read from the first root whose models hold the object. Example: ``ds.keypoints_3d(1).shape  # (19, 3)``.
-        """
+        """(N, 3) mm model keypoints of this dataset's ``keypoint_set`` for ``obj_id`` (``aspect`` for ``thesis``)."""
         return self._keypoints_3d(self._root_for(int(obj_id)), int(obj_id), int(aspect))
 
     def metric_model(self, obj_id: int, n: int = 1000) -> dict:
@@ -834,7 +720,8 @@ class BopShards(Dataset):
 
     def _context(self, rgb: np.ndarray, visible: np.ndarray) -> dict:
         """The whole image ``rgb`` and its visible mask ``visible`` (uint8, source pixels) letterboxed to
-        ``context_size`` (``{}`` when ``context_size`` is 0)."""
+        ``context_size`` (``{}`` when ``context_size`` is 0).
+        """
         if self.context_size <= 0:
             return {}
         side = self.context_size
@@ -844,14 +731,8 @@ class BopShards(Dataset):
                 "context_mask": torch.from_numpy(mask.astype(np.float32))}
 
 
-# ------------------------------------------------------------------------------------------- loader
-
-
 class ShardSet(Dataset):
     """One data source over several roots (e.g. curriculum's chapter-1 data): one :class:`BopShards` per root.
-
-    Indices are flat over the roots in order. :meth:`with_augment` gives a shallow copy (shared
-    records, another augmentation / seed); :meth:`without_augment` one for prediction.
 
     Example: ``src = ShardSet([BopShards("out/lm", shards=[0, 1])]); len(src), src.group_indices()``.
     """
@@ -942,10 +823,7 @@ class ShardSet(Dataset):
 
 
 def _worker_init(worker_id: int) -> None:
-    """Seed NumPy and ``random`` from torch's per-worker seed.
-
-    (OpenCV's thread pool is left alone: resizing it in a forked worker can deadlock.)
-    """
+    """Seed NumPy and ``random`` from torch's per-worker seed."""
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     import random
@@ -956,12 +834,6 @@ def _worker_init(worker_id: int) -> None:
 def make_loader(dataset, batch_size: int, shuffle: bool = True, num_workers: int | None = None, seed: int = 0,
                 drop_last: bool = False, **kwargs) -> DataLoader:
     """A DataLoader with a seeded shuffle, persistent workers and per-worker NumPy seeding.
-
-    ``num_workers`` defaults to ``min(2, os.cpu_count())``; workers persist across epochs (so call
-    ``dataset.set_epoch(e)`` before each epoch's iteration — the epoch is in shared memory), and seed
-    NumPy/``random`` from torch's per-worker seed. The shuffle order is drawn from a
-    ``torch.Generator`` seeded with ``seed`` (a new permutation per epoch, the same sequence for
-    the same seed). Extra keyword arguments go to ``DataLoader`` (e.g. ``sampler``, ``pin_memory``).
 
     Example: ``loader = make_loader(ds, batch_size=8, seed=cfg.seed)``.
     """

@@ -1,83 +1,9 @@
-"""Direct 6-DoF pose regression from the whole image or an object crop (thesis chapter 3, §3.2-§3.4).
+"""Direct 6-DoF pose regression from the whole image or an object crop (thesis chapter 3).
 
-A small CNN regresses the object pose ``theta = [t, q]`` (translation, quaternion) straight from an
-image, trained with the combined loss of Eq. 3.7::
-
-    J = alpha * L_t + beta * L_r + gamma * L_p + lambda * reg(q)
-
-* ``L_t = ||t_hat - t||`` (Eq. 3.2): Euclidean, in normalised units (the net predicts ``t / t_scale``,
-  ``t_scale`` = 1000 mm by default).
-* ``L_r = min(||q_hat - q||, ||q_hat + q||)`` (Eq. 3.3): the raw (unnormalised) prediction against
-  the GT unit quaternion; ``q`` and ``-q`` are the same rotation, so the closer one counts.
-* ``L_p`` (Eq. 3.4): mean reprojection error of ``n = 4`` random model points per sample, projected
-  with the (crop) intrinsics and the predicted pose (``q_hat`` normalised) against the GT pose,
-  in pixels divided by ``loss.pixel_scale`` (the image width by default).
-* ``reg(q)`` (Eq. 3.5/3.6): the unit-hypersphere constraint, :func:`quaternion_regularizer` with
-  ``loss.regularizer`` = ``none`` | ``quadratic`` ``(||q||^2 - 1)^2`` | ``exponential``
-  ``exp((||q||^2 - 1)^2)`` (the thesis' choice, Fig. 3.11).
-
-For an object with discrete symmetries in ``models_info.json`` (eggbox, glue) every symmetric
-copy of the GT pose ``(R R_s, R t_s + t)`` shows the same image, so each sample's ``alpha L_t +
-beta L_r + gamma L_p`` is the smallest over those copies (``loss.symmetric``, on by default;
-:func:`symmetric_targets`); continuous symmetries are not used in the loss. Evaluation errors are
-symmetry-aware too (:func:`synthgen.pose.metrics.re_te_sym`).
-
-Defaults ``alpha, beta, gamma, lambda = 3, 10, 20, 8`` (§3.4.2), Adam with lr 5e-4 halved every 40
-epochs (§3.4.1), 20 % random occluders (§3.4.3) of 10-40 px at the thesis' 224 px input, scaled
-with ``image_size`` (``augment.occlusion_min_frac`` / ``occlusion_max_frac``). The network (:class:`DirectPoseNet`, §3.2,
-Fig. 3.2): three 5x5 stride-2 convolutions with BatchNorm + ReLU; three blocks of three densely
-connected 3x3 convolutions with 1x1 bottlenecks (DenseNet-BC), each followed by 2x2 average pooling
-and BatchNorm; global average pooling; two fully connected layers of 1024; a 7-vector output
-(3 translation + 4 quaternion). With the default widths it has ~2.4 M parameters (Table 3.5).
-
-When a dataset holds several objects the output layer has one 7-vector per object
-(``model.per_object_head``) and the annotation's ``obj_id`` selects it (BOP's localisation task
-gives the identity of the target); with one object this is exactly the thesis' 7-output head.
-Every annotation is one sample: with ``crop=full`` (default, the thesis' setting: the whole image
-resized, 224 px in the thesis, 128 here for CPUs) the image shows one object in synthgen's linemod
-and voc recipes.
-
-**Crops** (``crop=bbox``, not in the thesis): the input is a square crop of side ``max(w, h) *
-bbox_pad`` around the object's box (:func:`trainers.data.crop_affine`), and the outputs are read
-relative to it, since a crop alone does not say where in the image it was or how much it was zoomed:
-
-* translation (:class:`PoseCoding` ``site``, CDPN / GDR-Net's scale-invariant translation,
-  :func:`trainers.geometry.site_encode` / ``site_decode``): ``(dx, dy, dz / t_scale)`` with ``dx = (u_c - box_cx) /
-  box_side``, ``dy = (v_c - box_cy) / box_side`` (``(u_c, v_c)`` the projection of the object origin,
-  the box being the crop window) and ``dz = t_z / r``, ``r`` = crop side in px / window side in
-  source px. Decoding back-projects the centre with the crop's ``K = A @ K_source``.
-* rotation (``rotation=auto`` → allocentric for crops): the quaternion relative to the ray to the
-  object, ``R = R_ray(t) R_allo`` (:func:`allocentric_to_egocentric`), as a crop shows the object
-  looking along that ray; the decode uses the decoded ``t``.
-
-L_t and L_r compare the outputs with the GT encoded the same way; L_p uses the decoded camera-frame
-pose. A light segmentation head on the stem's stride-8 features (``model.seg_head``, BCE on the
-crop's ``mask_visib`` weighted ``loss.seg_weight``, as thesis ch. 4's; with ``loss.seg_context`` also on the
-whole image letterboxed to that side, as the detection pass sees it) finds the crop at test time:
-the final evaluation and ``eval`` use ``eval.crops=detected`` (default: the head on the letterboxed full
-image, ``detect.size`` px, a crop at ``bbox_pad`` around the largest component, exactly as a training
-crop; :func:`trainers.inference.detect_crops`) or ``eval.crops=gt_oracle`` (GT boxes, a perfect
-detector); every reported number and the results CSV name say which. The per-epoch validation uses
-GT-oracle crops. With ``crop=full`` nothing of this applies: outputs, loss and evaluation are the thesis'.
-
-At inference ``q_hat`` is normalised (§3.4.4). The final evaluation, on the held-out shard(s) of
-:func:`trainers.common.split_frames` (whole pose groups held out), reports median translation / rotation errors, ADD(-S) at
-0.1 d and the silhouette-IoU table of Table 3.5 (``synthgen.pose.metrics``), and writes
-``out/directpose-CROPS_DATASET-SPLIT.csv`` (BOP results format; CROPS ``full``, ``detected`` or
-``gt-oracle``), ``out/summary.json`` and ``out/train.log``. Checkpoints hold what inference needs
-(image size, crop, bbox_pad, translation and rotation coding, seg head, network) and load with ``weights_only=True``.
-The epochs, resume, checkpoints and ``log.csv`` are :mod:`trainers.loop`'s (:class:`DirectPoseMethod`).
-
-Usage::
+Network, loss J, targets and decoding; the method is described in docs/trainers.md. Usage::
 
     python -m synthgen.trainers.direct_pose data=out/linemod out=runs/direct epochs=170
     python -m synthgen.trainers.direct_pose eval data=out/linemod checkpoint=runs/direct/checkpoints/last.pt
-    python -m synthgen.trainers.direct_pose data=out/linemod out=runs/crops crop=bbox image_size=96 detect.size=320
-    python -m synthgen.trainers.direct_pose --help
-
-Example:
-    >>> net = DirectPoseNet()
-    >>> out = net(torch.zeros(2, 3, 128, 128))   # (2, 7): t / t_scale (3), raw quaternion (4)
 """
 
 from __future__ import annotations
@@ -119,15 +45,8 @@ ROTATIONS = ("auto", "allocentric", "egocentric")
 METHOD = "direct_pose"
 
 
-# ============================================================================== quaternions
-
-
 def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.Tensor:
     """Unit-hypersphere regulariser of raw quaternion predictions (thesis Eq. 3.5/3.6), per sample (...,).
-
-    With ``x = |q|^2 - 1``: ``"none"`` → 0, ``"quadratic"`` → ``x^2``, ``"exponential"`` →
-    ``exp(x^2)`` (the thesis' Q-hat; its minimum is 1 at ``|q| = 1``, its gradient
-    ``exp(x^2) * 2x * 2q``).
 
     Example:
         >>> quaternion_regularizer(torch.tensor([1.0, 1.0, 0.0, 0.0]), "exponential")   # x = 1 → e
@@ -152,10 +71,6 @@ class PoseCoding:
     (:func:`trainers.geometry.site_encode` with ``dz / t_scale``, crops), quaternion egocentric or ``allocentric``
     (relative to the ray to ``t``).
 
-    :meth:`targets` turns a GT pose into the outputs' targets, :meth:`decode` the outputs into a camera-frame
-    pose; ``K`` (B, 3, 3) is the network input's intrinsics, ``zoom`` (B,) its crop scale (``A[:, 0, 0]``;
-    unused by ``camera``), ``size`` its side in px.
-
     Example: ``q, t = PoseCoding("site", True).decode(out, batch["K"], batch["A"][:, 0, 0], 128)``.
     """
 
@@ -165,10 +80,6 @@ class PoseCoding:
 
     def targets(self, t: torch.Tensor, q: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(t target, q target) of GT ``t`` (B, [S,] 3) mm and unit ``q`` (B, [S,] 4) (extra dims broadcast).
-
-        An allocentric target gets the sign with ``w >= 0``, as :func:`matrix_to_quaternion` gives the egocentric
-        one: targets of one hemisphere (``q`` and ``-q`` are the same rotation, but a network starting at
-        ``q = 0`` learns nothing when the batch's targets point both ways).
 
         Example: ``t_tg, q_tg = coding.targets(batch["t"], q_gt, batch["K"], zoom, 128)``.
         """
@@ -211,9 +122,6 @@ class PoseCoding:
         return (allocentric_to_egocentric(q, t) if self.allocentric else q), t
 
 
-# ============================================================================== network
-
-
 class _DenseLayer(nn.Module):
     """DenseNet-BC layer: BN-ReLU-1x1 conv (bottleneck) then BN-ReLU-3x3 conv; returns the new features."""
 
@@ -232,7 +140,8 @@ class _DenseLayer(nn.Module):
 
 class _DenseBlock(nn.Module):
     """``layers`` densely connected layers (each sees the concatenation of the input and all earlier
-    outputs), then 2x2 stride-2 average pooling and BatchNorm (the thesis' block, Fig. 3.2)."""
+    outputs), then 2x2 stride-2 average pooling and BatchNorm (the thesis' block, Fig. 3.2).
+    """
 
     def __init__(self, in_ch: int, layers: int, growth: int, bottleneck: int):
         super().__init__()
@@ -250,16 +159,6 @@ class _DenseBlock(nn.Module):
 
 class DirectPoseNet(nn.Module):
     """The thesis' direct pose regressor (§3.2, Fig. 3.2); output (B, 7) = ``t / t_scale`` (3) + raw ``q`` (4).
-
-    ``stem`` channels of the three 5x5 stride-2 Conv-BN-ReLU; ``blocks`` dense blocks of ``layers``
-    layers with growth rate ``growth`` and a 1x1 bottleneck of ``bottleneck * growth`` channels;
-    ``fc`` units of the two hidden fully connected layers (ReLU, ``dropout``); ``num_objects`` > 1
-    makes one 7-vector per object, selected by ``obj_index`` (B,) in :meth:`forward` (index into
-    the object list, not the obj_id). Defaults give 2.38 M parameters (one object).
-    ``seg_channels`` > 0 adds a light segmentation head on the stem's stride-8 features (1x1 conv to
-    ``seg_channels``, BN-ReLU, 3x3 conv, BN-ReLU, 1x1 conv to one logit, bilinear upsampling to the
-    input size): ``forward(..., seg=True)`` returns ``(pose, seg logits (B, 1, H, W))`` and
-    :meth:`segment` runs only the stem and that head (the full-image pass of ``eval.crops=detected``).
 
     Example:
         >>> net = DirectPoseNet(num_objects=3)
@@ -303,7 +202,8 @@ class DirectPoseNet(nn.Module):
 
     def init_output_bias(self, t_mean, q_mean=(1.0, 0.0, 0.0, 0.0), q_scale: float = 0.0) -> None:
         """Start every object's translation output at ``t_mean`` (normalised, (3,) or (num_objects, 3)) and q at
-        ``q_scale * q_mean``. Example: ``net.init_output_bias(mean_t_mm / 1000)``."""
+        ``q_scale * q_mean``. Example: ``net.init_output_bias(mean_t_mm / 1000)``.
+        """
         with torch.no_grad():
             b = self.head.bias.view(self.num_objects, 7)
             b[:, :3] = torch.as_tensor(np.asarray(t_mean, np.float32)).reshape(-1, 3).expand(self.num_objects, 3)
@@ -333,32 +233,12 @@ class DirectPoseNet(nn.Module):
         return (out, self._seg_logits(feats, x.shape[-2:])) if seg else out
 
 
-# ============================================================================== loss
-
-
-
 def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: float = 1000.0,
                      pixel_scale: float = 128.0, alpha: float = 3.0, beta: float = 10.0, gamma: float = 20.0,
                      lam: float = 8.0, regularizer: str = "exponential", min_depth_mm: float = 10.0,
                      coding: PoseCoding | None = None, zoom: torch.Tensor | None = None,
                      size: int = 0) -> dict:
     """The thesis loss J (Eq. 3.7) and its terms, each a scalar averaged over the batch.
-
-    ``t_pred`` (B, 3) normalised translation (``t / t_scale``); ``q_pred`` (B, 4) raw quaternion;
-    ``t_gt`` (B, 3) mm; ``q_gt`` (B, 4) unit quaternion of ``R_gt`` (B, 3, 3); ``K`` (B, 3, 3) of the
-    network's input image; ``points`` (B, n, 3) model points (mm) for the reprojection term.
-    Symmetric objects: ``t_gt`` (B, S, 3), ``q_gt`` (B, S, 4), ``R_gt`` (B, S, 3, 3) give S
-    equivalent GT poses per sample (the GT composed with each discrete symmetry,
-    :func:`symmetric_targets`); each sample's ``alpha L_t + beta L_r + gamma L_p`` is the smallest
-    over its candidates and the reported terms are those of that candidate.
-    Returns ``{"loss": J, "t": L_t, "r": L_r, "p": L_p, "q": mean reg(q)}`` with
-    ``L_t = |t_pred - t_gt / t_scale|``, ``L_r = min(|q_pred - q_gt|, |q_pred + q_gt|)``,
-    ``L_p`` = mean pixel distance between the points projected with ``(R(q_pred / |q_pred|),
-    t_pred * t_scale)`` and with the GT pose, divided by ``pixel_scale``.
-    ``coding`` (:class:`PoseCoding`; default ``camera``, egocentric, ``t_scale``: the thesis) says what
-    ``t_pred`` / ``q_pred`` are: with ``site`` / ``allocentric`` L_t and L_r compare them with the GT
-    encoded the same way (:meth:`PoseCoding.targets`, ``zoom`` (B,) the crops' scale, ``size`` their side in px) and L_p uses the
-    decoded camera-frame pose (:meth:`PoseCoding.decode`). ``t_gt``, ``q_gt``, ``R_gt`` are always camera-frame.
 
     Example: ``terms = direct_pose_loss(out[:, :3], out[:, 3:], t, q, R, K, pts); terms["loss"].backward()``.
     """
@@ -386,20 +266,12 @@ def direct_pose_loss(t_pred, q_pred, t_gt, q_gt, R_gt, K, points, *, t_scale: fl
 def symmetric_targets(R: torch.Tensor, t: torch.Tensor, symmetries: torch.Tensor) -> dict:
     """The GT pose composed with each discrete symmetry: ``{"R": (B, S, 3, 3), "t": (B, S, 3), "q": (B, S, 4)}``.
 
-    ``R`` (B, 3, 3), ``t`` (B, 3) mm, ``symmetries`` (B, S, 4, 4) model-frame transformations
-    ``(R_s, t_s)`` (identity first, :meth:`trainers.data.BopShards.symmetry_tensor` indexed by the
-    objects): ``(R R_s, R t_s + t)`` shows the same image as ``(R, t)``. ``q`` from
-    :func:`matrix_to_quaternion`.
-
     Example: ``tg = symmetric_targets(batch["R"], batch["t"], sym[obj_index]); direct_pose_loss(..., tg["t"], tg["q"], tg["R"], K, pts)``.
     """
     R_s = R[:, None].to(symmetries.dtype) @ symmetries[..., :3, :3]
     t_s = (R[:, None].to(symmetries.dtype) @ symmetries[..., :3, 3:4])[..., 0] + t[:, None].to(symmetries.dtype)
     q = torch.from_numpy(matrix_to_quaternion(R_s.detach().cpu().numpy())).to(R_s)
     return {"R": R_s, "t": t_s, "q": q}
-
-
-# ============================================================================== config
 
 
 @dataclass
@@ -497,9 +369,6 @@ def check_config(cfg) -> list[str]:
     return errors
 
 
-# ============================================================================== data helpers
-
-
 class PointPool:
     """Per-object model points (mm) from which the reprojection loss draws ``n`` random points per sample.
 
@@ -554,12 +423,6 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
     """One optimisation step on a BopShards batch; returns the loss terms as floats, plus ``q_norm`` and
     ``q_dev``: the batch mean of ``|q|`` and of ``||q| - 1|`` of the raw predicted quaternions (Fig. 3.11).
 
-    ``symmetries`` (n_obj, S, 4, 4) (:meth:`trainers.data.BopShards.symmetry_tensor` of the head's
-    objects): with ``loss.symmetric`` the loss takes the closest of the symmetric GT poses. ``coding``
-    (:class:`PoseCoding`, default: the thesis' camera-frame outputs) says what the outputs mean. A network
-    with a segmentation head adds ``loss.seg_weight`` times its BCE on the crops' ``mask`` (term ``seg``), and
-    plus its BCE on the whole letterboxed images when the batch has them (``loss.seg_context``).
-
     Example: ``terms = train_step(net, next(iter(loader)), pool, opt, cfg, lut, torch.device("cpu"))``.
     """
     model.train()
@@ -609,14 +472,8 @@ def make_estimator(model: DirectPoseNet, coding: PoseCoding, lut: dict, device):
     return estimate
 
 
-# ============================================================================== train / eval
-
-
 def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: bool):
-    """(train dataset or None, held-out dataset, train shards, held-out shards).
-
-    Held out: the last ``holdout`` shards plus every frame of a pose group that reaches into them
-    (:func:`trainers.common.split_frames`), unless ``eval.shards`` names the shards."""
+    """(train dataset or None, held-out dataset, train shards, held-out shards)."""
     common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
                   keypoint_set=None, seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
     train_shards, held = heldout_split(cfg.data, max(1, int(cfg.holdout)), cfg.split, cfg.eval.shards,
@@ -707,10 +564,7 @@ def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
 
 
 def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extra: dict, say=print) -> dict:
-    """Estimate on the held-out set, write the BOP results CSV and summary.json, say the one-line summary.
-
-    ``crop=full``: the whole images; ``crop=bbox``: crops per ``eval.crops`` (found by the segmentation head, or
-    the GT boxes), named in the summary (``crops``), its line and the CSV name."""
+    """Estimate on the held-out set, write the BOP results CSV and summary.json, say the one-line summary."""
     crops = str(cfg.eval.crops) if extra["crop"] == "bbox" else "full"
     estimate = make_estimator(model, coding, lut, device)
     if crops == "detected":
@@ -733,10 +587,6 @@ def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extr
 
 class DirectPoseMethod:
     """The thesis ch. 3 regressor as a :class:`trainers.loop.TrainingMethod`: datasets, network, loss J, Adam.
-
-    :meth:`build` holds out the last ``holdout`` shards (``eval.shards`` names them instead), starts the
-    translation output at each object's mean training translation and, on resume, takes image size,
-    crop and network from the checkpoint. The lr is halved every ``optim.lr_step`` epochs.
 
     Example: ``run_training(DirectPoseMethod(cfg, torch.device("cpu"), Path("runs/dp")), LoopSettings.from_config(cfg, cfg.epochs))``.
     """
@@ -807,7 +657,8 @@ class DirectPoseMethod:
 
     def _mean_translations(self, obj_list) -> np.ndarray:
         """(head objects, 3) mean training translation target (``t / t_scale``, or its SITE) of each object (the
-        overall mean for a shared head)."""
+        overall mean for a shared head).
+        """
         ds = self.train_ds
         records = ds.records
         t_all = torch.from_numpy(np.stack([r["t"] for r in records]))
@@ -893,24 +744,12 @@ def _setup_summary(setup: dict) -> dict:
 def train(cfg) -> dict:
     """Train (resuming from ``out/checkpoints`` when ``resume``) in :func:`trainers.loop.run_training`, then
     evaluate on the held-out shards.
-
-    Returns the summary dict (also in ``out/summary.json``; empty when ``final_eval=false``).
-    Example: ``train(load_config(["data=out/lm", "out=runs/dp", "epochs=2"]))``.
     """
     return train_method(DirectPoseMethod, cfg, int(cfg.epochs), METHOD)
 
 
 def run_eval(cfg, state: dict, path: Path) -> dict:
-    """Evaluate a checkpoint (``checkpoint=`` or ``out/checkpoints/last.pt``) on the held-out shards.
-
-    The held-out shards are the last ``holdout`` shards of ``data``, with the ``holdout`` the
-    checkpoint was trained with (``eval.shards=[...]`` picks other shards; a one-shard dataset is
-    evaluated whole). Image size, crop and the network come from the checkpoint.
-
-    ``crop=bbox`` checkpoints are evaluated on ``eval.crops`` (detected or GT-oracle crops). Writes the
-    BOP results CSV (``directpose-CROPS_DATASET-SPLIT.csv``) and ``out/summary.json``, prints the one-line summary, returns
-    the summary. Example: ``run_eval(load_config(["eval", "data=out/lm", "checkpoint=runs/dp/checkpoints/last.pt"]))``.
-    """
+    """Evaluate a checkpoint (``checkpoint=`` or ``out/checkpoints/last.pt``) on the held-out shards."""
     device = prepare_run(cfg)
     setup = state["setup"]
     obj_list = [int(o) for o in setup["obj_ids"]]

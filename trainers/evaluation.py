@@ -63,12 +63,6 @@ def dataset_estimates(dataset, estimate: Estimator, batch_size: int, workers: in
                       desc: str | None = None, show: bool = False, device=None, seed: int | None = None) -> list[dict]:
     """One record per item of ``dataset`` (``indices``: those only): the estimate and its GT, ready to score.
 
-    ``dataset`` yields :class:`trainers.data.BopShards` items and has ``record(i)``; each
-    batch gets ``seed``: the items' indices (``seed`` None) or ``seed`` for every item. A record holds the estimator's keys plus ``scene_id``,
-    ``im_id``, ``gt_id``, ``obj_id``, ``index``, ``R_est``, ``t_est``, ``score`` (1 unless the estimator
-    says), ``R_gt``, ``t_gt``, ``K`` (the source image's), ``aspect_gt`` and ``time``: the seconds of its
-    image (every estimate of an image carries the image's sum, as BOP wants).
-
     Example: ``recs = dataset_estimates(held_ds, estimate, 8, desc="eval", show=True)``.
     """
     record = dataset.record
@@ -104,7 +98,8 @@ def with_silhouettes(recs: list[dict], dataset, data_root, iou: bool = True) -> 
     ``data_root/models`` when ``iou``): :func:`evaluate_poses` then adds the silhouette IoU (thesis Table 3.5),
     on the rendered image.
 
-    Example: ``recs, models = with_silhouettes(recs, held_ds, "out/lm"); write_evaluation(..., recs, models)``."""
+    Example: ``recs, models = with_silhouettes(recs, held_ds, "out/lm"); write_evaluation(..., recs, models)``.
+    """
     from synthgen.models import load_models
 
     obj_ids = sorted({r["obj_id"] for r in recs})
@@ -140,11 +135,6 @@ def detected_estimates(image_sets, segment, estimate: Estimator, crop_size: int,
                        min_visib_fract: float = 0.0) -> tuple[list[dict], list[dict], list[dict]]:
     """``(estimates, records, images)`` of the crops found without GT in ``image_sets`` ``[(root, split, frames), ...]``.
 
-    Per image set :func:`trainers.inference.bop_images` (``frames`` ``{scene: [im_id]}`` or shard ids or None:
-    all; ``targets`` a BOP targets file), :func:`trainers.inference.infer_images` with ``segment`` and
-    ``estimate`` on one crop at a time (score: the estimator's, else the detection's), and
-    :func:`trainers.inference.match_estimates` (a missed GT instance is a record with ``R_est = None``).
-
     Example: ``ests, recs, ims = detected_estimates([("out/lm", "test", None)], seg, est, 128, 1.3, cfg.detect, [1])``.
     """
     def one(crop, obj_id, seed):
@@ -165,13 +155,6 @@ def detected_estimates(image_sets, segment, estimate: Estimator, crop_size: int,
 def write_evaluation(out, method: str, crops: str, root, split: str, estimates: list, records: list, models: dict,
                      extra: dict | None = None, note: str = "") -> tuple[dict, dict]:
     """Score ``records``, write the BOP results CSV and ``out/summary.json``; returns ``(summary, evaluation)``.
-
-    The summary (one schema for every method): ``method``, ``crops`` (``detected``, ``gt_oracle`` or ``full``),
-    ``split``, ``n`` (GT instances), ``n_detected`` (with an estimate), ``n_estimates`` (rows of the CSV), the
-    :data:`HEADLINE` numbers, ``overall`` / ``object_average`` / ``per_object`` (:func:`evaluate_poses`), the
-    silhouette IoU (``median_iou``, ``iou_counts``, ``iou_fractions``) when the models have meshes, ``results_csv``,
-    ``extra`` (the method's keys) and ``line`` (:func:`summary_line` plus ``note``). ``evaluation`` is
-    :func:`evaluate_poses`' result (``per_record`` for a per-instance table).
 
     Example: ``summary, ev = write_evaluation("runs/dp", "direct_pose", "full", "out/lm", "train_pbr", recs, recs, models)``.
     """

@@ -23,9 +23,6 @@ __all__ = ["quaternion_to_matrix", "matrix_to_quaternion", "quaternion_multiply"
 def quaternion_to_matrix(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Rotation matrices (..., 3, 3) from quaternions (..., 4) ``(w, x, y, z)``, scalar first; differentiable.
 
-    ``q`` is normalised first (``q / sqrt(max(|q|^2, eps))``), so any non-zero 4-vector gives a
-    proper rotation; ``q`` and ``-q`` give the same matrix.
-
     Example:
         >>> quaternion_to_matrix(torch.tensor([0.0, 0.0, 0.0, 1.0]))   # 180 deg about z
         tensor([[-1.,  0.,  0.],
@@ -58,12 +55,6 @@ def _nearest_rotation(R: np.ndarray) -> np.ndarray:
 def matrix_to_quaternion(R) -> np.ndarray:
     """Unit quaternions (..., 4) ``(w, x, y, z)`` with ``w >= 0`` from rotation matrices (..., 3, 3); numpy.
 
-    Robust: the input is first projected onto the nearest rotation (SVD, so slightly
-    non-orthonormal float32 matrices are fine), then Shepperd's method picks, per matrix, the
-    largest of ``|w|, |x|, |y|, |z|`` to divide by, which is accurate at every angle (180 deg
-    included). The sign is fixed so that ``w >= 0`` (for ``w == 0`` the first non-zero component
-    is positive).
-
     Example:
         >>> matrix_to_quaternion(np.diag([-1.0, -1.0, 1.0]))   # 180 deg about z
         array([0., 0., 0., 1.])
@@ -95,8 +86,6 @@ def matrix_to_quaternion(R) -> np.ndarray:
     return q.reshape(shape + (4,))
 
 
-
-
 def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product ``a ⊗ b`` of quaternions (..., 4) ``(w, x, y, z)`` (broadcast): the rotation ``R(a) @ R(b)``.
 
@@ -113,8 +102,6 @@ def quaternion_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def ray_quaternion(t: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Unit quaternion (..., 4) of the shortest rotation taking the optical axis ``(0, 0, 1)`` onto the ray to ``t`` (..., 3).
 
-    ``q = normalise(1 + z.d, z x d)`` with ``d = t / |t|`` (undefined only for ``t`` straight behind the camera).
-
     Example:
         >>> ray_quaternion(torch.tensor([0.0, 0.0, 700.0]))   # on the axis: the identity
         tensor([1., 0., 0., 0.])
@@ -126,10 +113,6 @@ def ray_quaternion(t: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
 
 def allocentric_to_egocentric(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Egocentric (camera-frame) quaternion ``q_ray(t) ⊗ q`` from the allocentric ``q`` (..., 4) of an object at ``t`` (..., 3).
-
-    Allocentric: the rotation as seen looking straight at the object (relative to the ray to ``t``),
-    which is what a crop centred on the object shows; ``R_ego = R_ray(t) @ R_allo``. ``|q|`` is kept
-    (``q_ray`` is unit), so a raw network output can be converted before the regulariser.
 
     Example: ``R = quaternion_to_matrix(allocentric_to_egocentric(q_allo, t))``.
     """
@@ -148,16 +131,11 @@ def egocentric_to_allocentric(q: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 
 def project_points_torch(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                          min_depth: float = 1e-6) -> torch.Tensor:
-    """Pinhole projection (B, N, 2) of model points (B, N, 3) with K (B, 3, 3), R (B, 3, 3), t (B, 3) (mm).
-
-    Camera depths are clamped to ``min_depth`` (so a prediction behind the camera gives a large,
-    finite error instead of a division by ~0). Example: ``uv = project_points_torch(P, K, R, t)``.
-    """
+    """Pinhole projection (B, N, 2) of model points (B, N, 3) with K (B, 3, 3), R (B, 3, 3), t (B, 3) (mm)."""
     cam = points @ R.transpose(1, 2) + t[:, None, :]
     z = cam[..., 2:3].clamp(min=min_depth)
     hom = (cam[..., :2] / z)
     return hom @ K[:, :2, :2].transpose(1, 2) + K[:, None, :2, 2]
-
 
 
 def solve_pose(points_3d, points_2d, K, pnp, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -181,13 +159,6 @@ def solve_pose(points_3d, points_2d, K, pnp, seed: int = 0) -> tuple[np.ndarray,
 def site_encode(t: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int) -> torch.Tensor:
     """Scale-invariant translation (SITE, CDPN / GDR-Net) (..., 3) of ``t`` (..., 3) mm in a square crop.
 
-    ``K`` (..., 3, 3) the crop's intrinsics (``A @ K_source``), ``zoom`` (...,) its scale ``r`` = crop
-    side in px / crop window side in source px (``A[0, 0]``), ``size`` the crop side in px. The box
-    is the crop window (a square of ``max(w, h) * bbox_pad`` source px around the box centre):
-    ``dx = (u_c - box_cx) / box_side``, ``dy = (v_c - box_cy) / box_side`` with ``(u_c, v_c)`` the
-    projection of the object origin, ``dz = t_z / r`` (mm), so every component can be read from the
-    crop alone. In crop pixels (OpenCV centres) the window spans ``[-0.5, size - 0.5]``.
-
     Example:
         >>> K = torch.tensor([[500.0, 0.0, 63.5], [0.0, 500.0, 63.5], [0.0, 0.0, 1.0]])
         >>> site_encode(torch.tensor([0.0, 0.0, 800.0]), K, torch.tensor(0.5), 128)   # centred, zoom 0.5
@@ -200,9 +171,6 @@ def site_encode(t: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int)
 
 def site_decode(d: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int) -> torch.Tensor:
     """Camera-frame translation (..., 3) mm from SITE ``d`` (..., 3) (:func:`site_encode`'s inverse; differentiable).
-
-    ``t_z = dz * r``, the centre ``(u, v) = ((dx, dy) + 0.5) * size - 0.5`` crop px, back-projected
-    with ``K`` (..., 3, 3): ``t = t_z K^-1 (u, v, 1)``.
 
     Example: ``t = site_decode(out[:, :3] * t_scale, K_crop, A[:, 0, 0], 128)``.
     """

@@ -1,37 +1,13 @@
-"""Detector-free inference and evaluation on any BOP split, shared by the keypoint trainers (thesis ch. 4 and ch. 5).
+"""Detector-free inference on any BOP split, shared by the trainers (see "Crops at test time" in docs/trainers.md).
 
-**Crops.** A network trained on object crops (``BopShards(crop="bbox")``: a square of side
-``max(w, h) * bbox_pad`` around the GT ``bbox_obj``) needs a crop at test time too. Taking it from
-the GT box is a perfect detector that gives away the object's position and scale, so it is only
-the explicitly named oracle, ``eval.crops=gt_oracle``. The default, ``eval.crops=detected``, finds
-the object without GT (:func:`detect_crops`):
-
-1. the whole image, letterboxed (aspect ratio kept, black bars) to ``detect.size`` pixels
-   (:func:`letterbox_affine`; 0 = the network's crop size), goes through a segmentation network once
-   (thesis ch. 4: its own segmentation head; ch. 5: the segmentation head of a ch. 4 checkpoint,
-   ``detector=PATH``);
-2. the object probability is thresholded (``detect.threshold``) and the largest connected
-   component(s) kept (as many as the target's ``inst_count``, each with at least
-   ``detect.min_pixels`` pixels; :func:`mask_regions`);
-3. each component's box, mapped back to the source image, is cropped like a training crop
-   (:func:`trainers.data.crop_affine` with the training ``bbox_pad``) and handed to the method's
-   estimator with the crop's intrinsics ``K_crop = A @ K``, so the pose is in the original camera.
-
-**BOP splits.** :func:`bop_images` indexes any scenewise BOP split (``test``, ``train_pbr``, ...)
-with no synthgen file: images, ``cam_K``, the targets (from a BOP targets file such as
-``test_targets_bop19.json``, ``[{"im_id", "inst_count", "obj_id", "scene_id"}]``, or else from
-``scene_gt.json``) and the GT poses when the split has them. :func:`match_estimates` pairs each GT
-instance with at most one estimate of its object (closest translation first) for the metrics; the
-estimates themselves all go to the BOP results CSV (:func:`synthgen.pose.metrics.write_bop_results_csv`),
-named by :func:`bop_results_name` so that bop_toolkit's scripts parse it and the name says which
-crops were used. Everything a network needs at test time (keypoints, aspects, object models with
-diameter, symmetries and metric points) is stored in its checkpoint (:func:`object_models`).
+:func:`detect_crops` finds each target in the letterboxed full image with a segmentation network and
+crops it like a training crop (``K_crop = A @ K``); :func:`bop_images` indexes any scenewise BOP split
+with no synthgen file; :func:`match_estimates` pairs GT instances with estimates for the metrics.
 
 Example::
 
     images = bop_images("/data/lm", "test", targets="/data/lm/test_targets_bop19.json", obj_ids=[1])
     res = infer_images(images, segment, estimate, crop_size=128, bbox_pad=1.3, detect=DetectConfig())
-    recs = match_estimates(images, res["estimates"])
 """
 
 from __future__ import annotations
@@ -75,7 +51,6 @@ __all__ = [
 CROPS = ("detected", "gt_oracle")
 
 
-
 @dataclass
 class DetectConfig:
     """The full-image segmentation pass of ``eval.crops=detected`` (see the module docstring).
@@ -98,15 +73,8 @@ def crops_note(crops: str) -> str:
     return "detected crops" if crops == "detected" else "GT-oracle crops"
 
 
-# ------------------------------------------------------------------------------------------ geometry
-
-
 def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1, min_pixels: int = 4) -> list[dict]:
     """The largest 8-connected components of ``prob > threshold``, largest first.
-
-    Returns up to ``max_regions`` dicts ``{"box": [x0, y0, x1, y1]`` (pixel extents, i.e. from
-    ``xmin - 0.5`` to ``xmax + 0.5``), ``"pixels"``, ``"score"`` (mean probability)``}``; components
-    smaller than ``min_pixels`` are dropped.
 
     Example: ``mask_regions(np.pad(np.ones((3, 4)), 2), 0.5)[0]["box"]  # [1.5, 1.5, 5.5, 4.5]``.
     """
@@ -129,10 +97,6 @@ def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1,
 def load_detector(path, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
     """``(segment, image_size)`` of a checkpoint with a segmentation head, for :func:`infer_images`.
 
-    The checkpoint's method (:func:`trainers.registry.read_checkpoint`) says whether it can detect
-    (``segmenter_from_state``): aspect_keypoints (thesis ch. 4) and direct_pose trained with a segmentation
-    head. ``image_size`` is the network's training input size (the default ``detect.size`` of its detection pass).
-
     Example: ``segment, size = load_detector("runs/ak/checkpoints/last.pt", "cpu")``.
     """
     from .registry import TrainerUsageError, checkpoint_method, method_module, read_checkpoint
@@ -149,10 +113,6 @@ def load_detector(path, device) -> tuple[Callable[[torch.Tensor, int], np.ndarra
 def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray], crop_size: int, bbox_pad: float,
                  detect: Optional[DetectConfig] = None, max_instances: int = 1) -> dict:
     """Find up to ``max_instances`` objects in the full image and cut a training-style crop around each.
-
-    ``segment`` maps a (1, 3, s, s) normalised letterboxed image to an (s, s) object probability.
-    Returns ``{"crops": [{"bbox": [x, y, w, h]`` (source pixels), ``"A"`` (source → crop affine),
-    ``"image"`` (3, S, S) tensor, ``"score"``, ``"pixels"``}], ``"seg_ms"``, ``"letterbox"`` (its A)}``.
 
     Example: ``found = detect_crops(rgb, lambda x: predict(net, x)["prob"][0], 128, 1.3)["crops"]``.
     """
@@ -173,9 +133,6 @@ def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray],
         crops.append({"bbox": bbox, "A": A, "image": normalize_image(warp_image(rgb, A, (crop_size, crop_size))),
                       "score": r["score"], "pixels": r["pixels"]})
     return {"crops": crops, "seg_ms": seg_ms, "letterbox": A_lb}
-
-
-# ------------------------------------------------------------------------------------------ BOP splits
 
 
 def _targets_by_image(path) -> dict:
@@ -222,18 +179,6 @@ def bop_images(root, split: str = "test", targets=None, frames=None, obj_ids=Non
                min_visib_fract: float = 0.0) -> list[dict]:
     """The images of a scenewise BOP split with their targets and (when the split has them) GT poses.
 
-    ``root`` a dataset folder (or one of its split folders, :func:`synthgen.dataset.bop_io.split_root`);
-    ``targets`` a BOP targets file (``test_targets_bop19.json``): only its images, with its
-    ``inst_count`` per object; without it every image with a ``scene_gt.json`` entry, one target per
-    GT instance whose ``visib_fract`` (``scene_gt_info.json``, when present) is above
-    ``min_visib_fract`` (or >= it when that is > 0). ``frames`` ``{scene_id: [im_id, ...]}`` keeps
-    only those frames (a list of scene ids: those scenes whole); ``obj_ids`` only those objects (the network's). No synthgen file is read,
-    except the aspect of each GT instance from ``synthgen_labels.json`` when a shard has one.
-    The split is read with :func:`synthgen.dataset.bop_reader.read_shard`; images without an RGB file are skipped.
-
-    Returns ``[{"scene_id", "im_id", "rgb" (path), "K" (3, 3), "targets" {obj_id: n}, "gt": [{"gt_id",
-    "obj_id", "R", "t", "visib_fract", "aspect"}]}]`` sorted by scene and image.
-
     Example: ``ims = bop_images("/data/lmo", "test", targets="/data/lmo/test_targets_bop19.json")``.
     """
     root, split = split_root(Path(root), split)
@@ -270,16 +215,6 @@ def infer_images(images: list[dict], segment: Callable[[torch.Tensor, int], np.n
                  detect: Optional[DetectConfig] = None, show_progress: bool = False) -> dict:
     """Detector-free estimates for every target of ``images`` (:func:`bop_images`).
 
-    Per image and target object: :func:`detect_crops` with ``segment(x, obj_id)`` (up to the
-    target's ``inst_count`` crops), then ``estimate(crop, obj_id, seed)`` on each crop, where
-    ``crop`` is :func:`detect_crops`'s crop dict plus ``"K"`` = ``A @ K``. ``estimate`` returns a
-    dict with ``R``, ``t`` (None: no pose) and ``score``, plus anything to keep (e.g. timings).
-    Returns ``{"estimates": [...], "images": [...]}``: one dict per estimate with ``scene_id``,
-    ``im_id``, ``obj_id``, ``R_est``, ``t_est``, ``score``, ``bbox``, ``det_score``, ``time`` (the
-    image's wall time in seconds, the same on all its estimates, as BOP wants) and the estimator's
-    keys; one per image with ``scene_id``, ``im_id``, ``seg_ms`` (its full-image passes), ``time``
-    and ``n_found``.
-
     Example: ``ests = infer_images(bop_images(d, "test"), seg, est, 128, 1.3)["estimates"]``.
     """
     from .common import progress
@@ -312,12 +247,6 @@ def infer_images(images: list[dict], segment: Callable[[torch.Tensor, int], np.n
 def match_estimates(images: list[dict], estimates: list[dict]) -> list[dict]:
     """One metrics record per GT target instance of ``images``, paired with at most one estimate.
 
-    Within an image and object, GT instances and estimates are paired greedily by translation
-    distance (closest first); a GT instance without an estimate gets ``R_est = t_est = None`` (a
-    miss for :func:`synthgen.pose.metrics.evaluate_poses`). Only GT instances that are targets count
-    (``bop_images``' visibility rule); estimates left over are not scored. Each record carries the
-    estimate's keys plus ``R_gt``, ``t_gt``, ``K``, ``gt_id``, ``aspect_gt`` and ``matched``.
-
     Example: ``ev = evaluate_poses(match_estimates(ims, ests), models)``.
     """
     by_key: dict = {}
@@ -346,9 +275,6 @@ def match_estimates(images: list[dict], estimates: list[dict]) -> list[dict]:
                             "R_gt": g["R"], "t_gt": g["t"], "K": im["K"], "gt_id": g["gt_id"],
                             "aspect_gt": g["aspect"], "matched": gi in match})
     return out
-
-
-# ------------------------------------------------------------------------------------ object models
 
 
 def object_models(dataset, obj_ids, n_points: int = 1000) -> dict:

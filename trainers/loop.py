@@ -60,9 +60,6 @@ class EpochBatches:
 class LoopSettings:
     """What :func:`run_training` needs besides the method: the run folder and the loop's config keys.
 
-    ``steps_per_epoch`` caps every epoch (0: the method's whole epoch); ``val_every`` runs
-    :meth:`TrainingMethod.validate` every N epochs and after the last one (0: never).
-
     Example: ``LoopSettings(out=Path("runs/dp"), epochs=2, progress=False)``.
     """
 
@@ -89,8 +86,6 @@ class LoopSettings:
 class TrainingMethod(Protocol):
     """What a method supplies to :func:`run_training` (the loop calls these in this order).
 
-    ``log_fields`` are the method's columns of ``log.csv``, between ``epoch`` and ``steps, seconds``.
-
     Example: ``class DirectPose: log_fields = ("loss", "lr"); def build(self, state): ...`` (see
     :class:`trainers.direct_pose.DirectPoseMethod`).
     """
@@ -99,18 +94,21 @@ class TrainingMethod(Protocol):
 
     def build(self, state: dict | None) -> None:
         """Make datasets, network and optimiser; restore ``state`` (a checkpoint) when not None, or raise
-        when it belongs to another network. Example: ``method.build(None)``."""
+        when it belongs to another network. Example: ``method.build(None)``.
+        """
 
     def epoch_batches(self, epoch: int) -> EpochBatches:
         """Seed the data for ``epoch`` and return its batches. Example: ``method.epoch_batches(0).steps``."""
 
     def step(self, batch) -> dict:
         """One optimisation step; float values to sum over the epoch, ``"loss"`` among them.
-        Example: ``method.step(batch)["loss"]``."""
+        Example: ``method.step(batch)["loss"]``.
+        """
 
     def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
         """The method's ``log.csv`` columns from the epoch's summed step values (lr schedules step here).
-        Example: ``method.end_epoch(0, {"loss": 4.2}, 2)  # {"loss": 2.1, ...}``."""
+        Example: ``method.end_epoch(0, {"loss": 4.2}, 2)  # {"loss": 2.1, ...}``.
+        """
 
     def validate(self) -> dict:
         """Held-out numbers for the log row (``{}`` when the method has none). Example: ``method.validate()``."""
@@ -120,11 +118,13 @@ class TrainingMethod(Protocol):
 
     def state(self) -> dict:
         """What a checkpoint stores (tensors, numbers, strings and lists / dicts of them).
-        Example: ``method.state()["model"]``."""
+        Example: ``method.state()["model"]``.
+        """
 
     def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
         """Evaluate after training (``checkpoint`` holds the last ``epoch``); returns the summary.
-        Example: ``method.final_eval(Path("runs/dp/checkpoints/last.pt"), 9)``."""
+        Example: ``method.final_eval(Path("runs/dp/checkpoints/last.pt"), 9)``.
+        """
 
 
 class Transcript:

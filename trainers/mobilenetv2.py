@@ -92,17 +92,6 @@ class InvertedResidual(nn.Module):
 class MobileNetV2(nn.Module):
     """MobileNetV2 with torchvision's parameter names, optional dilation and multi-scale features.
 
-    ``width_mult`` scales channels (torchvision rounding); ``output_stride`` is 32 (standard), 16 or
-    8 (later stages dilated instead of strided); ``num_classes`` adds torchvision's classifier
-    (``Dropout(0.2)``, ``Linear(last_channel, num_classes)``) and makes :meth:`forward` return
-    pooled logits, otherwise :meth:`forward` returns the final feature map (``features.18``).
-
-    :meth:`forward_features` returns ``{"s2", "s4", "s8", "s16", "out"}``: the maps after
-    ``features[1]`` (16 ch), ``[3]`` (24), ``[6]`` (32), ``[13]`` (96) and ``[18]`` (1280 at width
-    1.0); with ``output_stride=8`` both ``"s16"`` and ``"out"`` stay at stride 8, with 16 ``"out"``
-    stays at stride 16. ``out_channels`` maps the same keys to channel counts and ``strides`` to the
-    effective strides. Weights are never downloaded; see :func:`load_torchvision_weights`.
-
     Example::
 
         net = MobileNetV2(output_stride=8)
@@ -205,13 +194,6 @@ def _unwrap_state_dict(obj, path) -> dict:
 
 def load_torchvision_weights(model: MobileNetV2, path) -> tuple[list[str], list[str]]:
     """Load a torchvision MobileNetV2 state-dict file into ``model``; returns ``(missing, unexpected)`` keys.
-
-    The file is read with ``torch.load(path, map_location="cpu")``; nothing is ever downloaded. A
-    ``module.`` prefix (DataParallel) and a ``{"state_dict": ...}`` wrapper are accepted.
-    ``classifier.*`` entries are ignored (reported in neither list) when the model has no
-    classifier or their shapes differ (another ``num_classes``); the model's own classifier then
-    shows up in ``missing``. Any other shape mismatch (e.g. another ``width_mult``) raises
-    ``ValueError`` naming the key. A missing file raises ``FileNotFoundError``.
 
     Example: ``missing, unexpected = load_torchvision_weights(MobileNetV2(), "mobilenet_v2-b0353104.pth")``.
     """

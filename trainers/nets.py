@@ -19,10 +19,7 @@ __all__ = ["seg_head", "segmentation_loss", "seg_probability", "count_parameters
 
 
 def seg_head(in_ch: int, ch: int) -> nn.Sequential:
-    """A light segmentation decoder: 1x1 conv to ``ch``, BN-ReLU, 3x3 conv, BN-ReLU, 1x1 conv to one logit.
-
-    It keeps the features' stride (upsample its output to the input size). Example: ``seg_head(128, 32)``.
-    """
+    """A light segmentation decoder: 1x1 conv to ``ch``, BN-ReLU, 3x3 conv, BN-ReLU, 1x1 conv to one logit."""
     return nn.Sequential(nn.Conv2d(in_ch, ch, 1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True),
                          nn.Conv2d(ch, ch, 3, padding=1, bias=False), nn.BatchNorm2d(ch), nn.ReLU(inplace=True),
                          nn.Conv2d(ch, 1, 1))

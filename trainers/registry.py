@@ -61,9 +61,6 @@ def checkpoint_setup(state) -> dict | None:
 def read_checkpoint(path, key: str = "checkpoint", method: str | None = None) -> dict:
     """The state of the trainer checkpoint ``path`` (``method``: it must be that method's), read on the CPU.
 
-    A missing file, a file ``torch.load`` cannot read (a mesh, a truncated file), a state of no trainer or of
-    another method raises :class:`TrainerUsageError` naming ``key`` and the path.
-
     Example: ``state = read_checkpoint("runs/ak/checkpoints/last.pt", method="aspect_keypoints")``.
     """
     path = Path(path)
