@@ -7,6 +7,7 @@ Usage::
 
     python bench/trainer_equivalence.py render WORK          # two tiny rendered datasets in WORK (Blender)
     python bench/trainer_equivalence.py run WORK OUT.json [LABEL ...]  # train + eval each trainer (or those)
+    python bench/trainer_equivalence.py eval-old WORK CKPT_DIR REF.json   # eval CKPT_DIR/LABEL.last.pt, compare
     python bench/trainer_equivalence.py compare A.json B.json
 """
 
@@ -128,6 +129,28 @@ def run(work: Path, out_json: Path, only=()) -> None:
         out_json.write_text(json.dumps(result, indent=1, sort_keys=True))
 
 
+def eval_old(work: Path, checkpoints: Path, ref_json: Path) -> int:
+    """Evaluate the checkpoints ``checkpoints/LABEL.last.pt`` (written by another version) with this code, as
+    :func:`run` does, and compare each summary with ``ref_json``'s ``eval_summary``; 0 when all match."""
+    import importlib
+
+    ref, bad = json.loads(ref_json.read_text()), 0
+    for label, method, train_args, eval_args in runs(work):
+        ckpt = checkpoints / f"{label}.last.pt"
+        if label not in ref or not ckpt.is_file():
+            continue
+        ev = work / "runs" / f"{label}_oldeval"
+        shutil.rmtree(ev, ignore_errors=True)
+        data = next(a for a in train_args if a.startswith("data="))
+        main = importlib.import_module(f"synthgen.trainers.{method}").main
+        assert main(["eval", data, f"checkpoint={ckpt}", f"out={ev}", *COMMON, *eval_args]) == 0, label
+        diffs: list = []
+        _diff(ref[label]["eval_summary"], _clean(json.loads((ev / "summary.json").read_text())), label, 1e-6, diffs)
+        print(f"{label}: old checkpoint evaluates {'the same' if not diffs else 'differently'}", *diffs[:5], sep="\n  ")
+        bad += bool(diffs)
+    return bad
+
+
 def _diff(a, b, where: str, tol: float, out: list) -> None:
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
@@ -162,6 +185,8 @@ if __name__ == "__main__":
     cmd, *paths = sys.argv[1:]
     if cmd == "render":
         render(Path(paths[0]))
+    elif cmd == "eval-old":
+        raise SystemExit(eval_old(Path(paths[0]), Path(paths[1]), Path(paths[2])))
     elif cmd == "run":
         run(Path(paths[0]), Path(paths[1]), paths[2:])
     else:

@@ -35,7 +35,7 @@ from .geometry import coarse_pose, solve_pose
 from .evaluation import (dataset_estimates, detected_estimates, finite_median, fmt_number, runtime_per_image,
                          sync_device, write_evaluation, write_table)
 from .inference import metric_models, object_models
-from .loop import EpochBatches, eval_folder, prepare_run, train_method
+from .loop import EpochBatches, MethodBase, eval_folder, prepare_run, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
 from .registry import TrainerUsageError, checkpoint_method, checkpoint_setup
@@ -615,18 +615,19 @@ def _same_architecture(a: dict, b: dict) -> bool:
             and ta["n_aspects"] == tb["n_aspects"] and ta["n_keypoints"] == tb["n_keypoints"])
 
 
-class AspectKeypointsMethod:
+class AspectKeypointsMethod(MethodBase):
     """The thesis ch. 4 network as a :class:`trainers.loop.TrainingMethod`: bbox crops, the losses of
     :func:`aspect_keypoint_losses`, Adam, the batch size doubled at ``batch_double_at``.
 
     Example: ``run_training(AspectKeypointsMethod(cfg, torch.device("cpu"), Path("runs/ak")), LoopSettings.from_config(cfg, 2))``.
     """
 
+    METHOD = METHOD
     log_fields = ("batch_size", "lr", "loss", "loss_vec", "loss_seg", "loss_cls", "loss_conf", "train_aspect_acc",
                   "train_seg_iou")
 
     def __init__(self, cfg, device, out: Path, say=print):
-        self.cfg, self.device, self.out, self.say = cfg, device, Path(out), say
+        super().__init__(cfg, device, out, say)
         self.loader, self.loader_bs = None, None
 
     def build(self, state) -> None:
@@ -693,10 +694,6 @@ class AspectKeypointsMethod:
             row["train_aspect_acc"] = sums["aspect_correct"] / max(sums["aspect_n"], 1.0)
         return row
 
-    def validate(self) -> dict:
-        """No per-epoch validation (the final evaluation is the held-out one). Example: ``method.validate()  # {}``."""
-        return {}
-
     def epoch_line(self, row: dict) -> str:
         """Example: ``'epoch 0: loss 7.0978 (vec 0.2940 seg 0.5354 cls 2.7122 conf 3.5562) 0.412 s/step'``."""
         return (f"epoch {row['epoch']}: loss {row['loss']:.4f} (vec {row['loss_vec']:.4f} seg {row['loss_seg']:.4f} "
@@ -705,8 +702,7 @@ class AspectKeypointsMethod:
 
     def state(self) -> dict:
         """Network, optimiser, meta (tables, object models, architecture) and config. Example: ``method.state()["setup"]``."""
-        return {"method": METHOD, "model": self.model.state_dict(), "optim": self.optimizer.state_dict(), "setup": self.meta,
-                "config": OmegaConf.to_container(self.cfg, resolve=True)}
+        return self.checkpoint(model=self.model.state_dict(), optim=self.optimizer.state_dict(), setup=self.meta)
 
     def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
         """:func:`evaluate` on the held-out frames; ``{"epochs": n}`` with ``holdout=0``. Example: see :func:`train`."""

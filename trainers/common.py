@@ -24,20 +24,8 @@ from synthgen.dataset.bop_io import atomic_path, json_safe, shard_ids, split_roo
 from synthgen.dataset.bop_reader import read_shard
 from synthgen.dataset.sidecar import pose_group
 
-__all__ = [
-    "select_device",
-    "Checkpointer",
-    "checkpoint_safe",
-    "load_checkpoint",
-    "CsvLog",
-    "progress",
-    "write_summary",
-    "split_shards",
-    "split_frames",
-    "heldout_split",
-    "list_shards",
-    "seed_everything",
-]
+__all__ = ["select_device", "Checkpointer", "checkpoint_safe", "load_checkpoint", "CsvLog", "progress", "write_summary",
+           "split_shards", "split_frames", "heldout_split", "list_shards", "seed_everything"]
 
 
 def select_device(name: str = "auto") -> torch.device:

@@ -1,21 +1,10 @@
 """Trainer configs: one base of the keys every method shares, one Augment, Eval, Detect and PnP section each.
 
-A method's config is a dataclass that extends :class:`TrainerConfig` (its own keys and sections added, a
-section's defaults changed by extending the section). It loads as recipes do (``synthgen/generate/config.py``:
-the same YAML reader, ``extends:`` included, and the same one-line errors): the schema's defaults, then a
-method's ``defaults_yaml``, then ``config=PATH.yaml`` or ``config=NAME`` (a shipped config,
-:mod:`trainers.configs`), then dotted ``key=value`` overrides. A mistake prints one line and exits 2 before
-anything is read or written::
+A method's config is a dataclass extending :class:`TrainerConfig`. It loads as recipes do (the same YAML
+reader, ``extends:`` included, the same one-line errors): the schema's defaults, then ``config=PATH.yaml`` or
+``config=NAME`` (a shipped config, :mod:`trainers.configs`), then dotted ``key=value`` overrides.
 
-    $ python -m synthgen.trainers.direct_pose optim.lrr=0.1
-    error: unknown key 'optim.lrr' (did you mean 'optim.lr'?)
-
-Example::
-
-    @dataclass
-    class Train:
-        lr: float = 5e-4
-    cfg = load_train_config(Train, ["lr=0.001"])   # cfg.lr == 0.001
+Example: ``cfg = load_train_config(DirectPoseConfig, ["optim.lr=0.001"])  # cfg.optim.lr == 0.001``.
 """
 
 from __future__ import annotations

@@ -34,7 +34,7 @@ from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSe
 from .evaluation import dataset_estimates, detected_estimates, frames_of, write_evaluation
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
 from .inference import DetectConfig, load_detector, metric_models, object_models
-from .loop import EpochBatches, Transcript, eval_folder, prepare_run, train_method
+from .loop import EpochBatches, MethodBase, Transcript, eval_folder, prepare_run, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .registry import TrainerUsageError, checkpoint_setup
 
@@ -827,7 +827,7 @@ def check_paths(cfg) -> None:
         raise TrainerUsageError(f"detector not found: {cfg.detector}")
 
 
-class CurriculumMethod:
+class CurriculumMethod(MethodBase):
     """The thesis ch. 5 curriculum as a :class:`trainers.loop.TrainingMethod`: one loop epoch is one epoch of
     :func:`curriculum_plan`, whose chapter sets the batch layout, the sources, the occluder ramp and the
     per-step lr (:func:`chapter_lr`); pose groups are mined at the start of chapter-3 epochs.
@@ -835,11 +835,12 @@ class CurriculumMethod:
     Example: ``run_training(CurriculumMethod(cfg, torch.device("cpu"), Path("runs/c")), LoopSettings.from_config(cfg, 3))``.
     """
 
+    METHOD = METHOD
     log_fields = ("chapter", "chapter_epoch", "lr", "lr_end", "loss", "val_median_re_deg", "val_median_te_mm",
                   "val_add_s_0.10", "n_mined")
 
     def __init__(self, cfg, device, out: Path, say=print):
-        self.cfg, self.device, self.out, self.say = cfg, device, Path(out), say
+        super().__init__(cfg, device, out, say)
         self.plan = curriculum_plan(cfg)
         self.models_cache: dict = {}
         self.said: set = set()
@@ -1030,12 +1031,11 @@ class CurriculumMethod:
 
         Example: ``method.state()["chapter"]  # 'ch2'``.
         """
-        return {"method": METHOD, "model": self.model.state_dict(), "optim": self.optimizer.state_dict(),
-                "chapter": self.chapter.name,
-                "chapter_epoch": self.chapter_epoch, "curriculum": str(self.cfg.curriculum),
-                "setup": _model_meta(self.model, self.cfg),
-                "plan": [(p.name, p.start, p.epochs) for p in self.plan], "objects": self.objects,
-                "keypoints": self.keypoints, "config": OmegaConf.to_container(self.cfg, resolve=True)}
+        return self.checkpoint(model=self.model.state_dict(), optim=self.optimizer.state_dict(),
+                               chapter=self.chapter.name, chapter_epoch=self.chapter_epoch,
+                               curriculum=str(self.cfg.curriculum), setup=_model_meta(self.model, self.cfg),
+                               plan=[(p.name, p.start, p.epochs) for p in self.plan], objects=self.objects,
+                               keypoints=self.keypoints)
 
     def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
         """:func:`_evaluate_model` on the held-out shards of every root; ``{}`` without any. Example: see :func:`train`."""

@@ -32,25 +32,9 @@ from synthgen.labels.prepare import KEYPOINTS_FILE, dataset_labels_dir, object_l
 from synthgen.dataset.shards import sidecar_path
 from synthgen.dataset.sidecar import instance_aspect, keypoint_sets, pose_group
 
-__all__ = [
-    "IMAGENET_MEAN",
-    "IMAGENET_STD",
-    "KEYPOINT_SETS",
-    "AugmentConfig",
-    "THESIS_OCCLUDER_FRAC",
-    "occluder_sizes_px",
-    "BopShards",
-    "ShardSet",
-    "make_loader",
-    "symmetric_keypoints_2d",
-    "crop_affine",
-    "jitter_box",
-    "letterbox_affine",
-    "normalize_image",
-    "warp_image",
-    "project",
-    "denormalize",
-]
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "KEYPOINT_SETS", "AugmentConfig", "THESIS_OCCLUDER_FRAC",
+           "occluder_sizes_px", "BopShards", "ShardSet", "make_loader", "symmetric_keypoints_2d", "crop_affine",
+           "jitter_box", "letterbox_affine", "normalize_image", "warp_image", "project", "denormalize"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

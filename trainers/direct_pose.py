@@ -30,7 +30,7 @@ from .evaluation import (dataset_estimates, detected_estimates, frames_of, media
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
 from .inference import DetectConfig, crops_note
-from .loop import EpochBatches, prepare_run, train_method
+from .loop import EpochBatches, MethodBase, prepare_run, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, checkpoint_method
 
@@ -399,16 +399,9 @@ def _targets(batch: dict, lut: dict, device) -> dict:
     q = torch.from_numpy(matrix_to_quaternion(R.numpy()).astype(np.float32))
     obj_index = torch.tensor([lut[int(o)] for o in batch["obj_id"]], dtype=torch.int64)
     nb = device.type == "cuda"
-    return {
-        "image": batch["image"].to(device, non_blocking=nb),
-        "K": batch["K"].to(device, non_blocking=nb),
-        "R": R.to(device, non_blocking=nb),
-        "t": batch["t"].to(device, non_blocking=nb),
-        "q": q.to(device, non_blocking=nb),
-        "obj_index": obj_index.to(device),
-        "zoom": batch["A"][:, 0, 0].to(device, non_blocking=nb),
-        "mask": batch["mask"].to(device, non_blocking=nb),
-    }
+    moved = {k: batch[k].to(device, non_blocking=nb) for k in ("image", "K", "R", "t", "mask")}
+    return {**moved, "q": q.to(device, non_blocking=nb), "obj_index": obj_index.to(device),
+            "zoom": batch["A"][:, 0, 0].to(device, non_blocking=nb)}
 
 
 def _loss_kwargs(cfg, image_size: int) -> dict:
@@ -552,10 +545,15 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     setup = state["setup"]
     if not setup.get("seg_head", False):
         raise ValueError("this direct_pose checkpoint has no segmentation head (train it with crop=bbox)")
-    model = build_model(setup["model"], len(setup["obj_ids"]), True)
+    return _segmenter(_restore(state, device), device), int(setup["image_size"])
+
+
+def _restore(state: dict, device) -> DirectPoseNet:
+    """The network of a direct_pose checkpoint's state, on ``device``."""
+    setup = state["setup"]
+    model = build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
     model.load_state_dict(state["model"])
-    model.to(device).eval()
-    return _segmenter(model, device), int(setup["image_size"])
+    return model.to(device)
 
 
 def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
@@ -585,17 +583,15 @@ def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extr
     return summary
 
 
-class DirectPoseMethod:
+class DirectPoseMethod(MethodBase):
     """The thesis ch. 3 regressor as a :class:`trainers.loop.TrainingMethod`: datasets, network, loss J, Adam.
 
     Example: ``run_training(DirectPoseMethod(cfg, torch.device("cpu"), Path("runs/dp")), LoopSettings.from_config(cfg, cfg.epochs))``.
     """
 
+    METHOD = METHOD
     log_fields = ("loss", "loss_t", "loss_r", "loss_p", "loss_q", "loss_seg", "q_norm", "q_dev", "val_median_te_mm",
                   "val_median_re_deg", "lr")
-
-    def __init__(self, cfg, device, out: Path, say=print):
-        self.cfg, self.device, self.out, self.say = cfg, device, Path(out), say
 
     def _geometry(self, state) -> tuple[int, str, float, dict]:
         """(image_size, crop, bbox_pad, model section): the config's, or the checkpoint's on resume."""
@@ -721,8 +717,8 @@ class DirectPoseMethod:
 
     def state(self) -> dict:
         """Network, optimiser, schedule, setup and config. Example: ``method.state()["setup"]["obj_ids"]``."""
-        return {"method": METHOD, "model": self.model.state_dict(), "optim": self.opt.state_dict(),
-                "sched": self.sched.state_dict(), "setup": self.setup, "config": OmegaConf.to_container(self.cfg, resolve=True)}
+        return self.checkpoint(model=self.model.state_dict(), optim=self.opt.state_dict(),
+                               sched=self.sched.state_dict(), setup=self.setup)
 
     def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
         """The held-out evaluation (:func:`trainers.evaluation.write_evaluation`); ``{}`` with ``final_eval=false``. Example: see :func:`train`."""
@@ -758,9 +754,7 @@ def run_eval(cfg, state: dict, path: Path) -> dict:
         cfg.holdout = int(setup["holdout"])
     _, held_ds, _, held_shards = _datasets(cfg, int(setup["image_size"]), str(setup["crop"]), float(setup["bbox_pad"]),
                                            obj_ids, train=False)
-    model = build_model(setup["model"], len(obj_list), bool(setup.get("seg_head", False)))
-    model.load_state_dict(state["model"])
-    model.to(device)
+    model = _restore(state, device)
     n_params = count_parameters(model)
     print(f"params: {n_params / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
           f"{len(held_ds)} instances in shards {held_shards}", flush=True)

@@ -1,22 +1,12 @@
 """Evaluation every trainer shares: one GT-box (dataset) loop, one detected-crop loop, one results writer.
 
-A method supplies one estimator, ``estimate(batch) -> [dict, ...]``: for a batch of network inputs
-(``image`` (B, 3, S, S), ``K`` (B, 3, 3) the inputs' intrinsics, ``A`` (B, 3, 3) their crop transforms,
-``obj_id`` (B,), ``seed`` (B,)) one dict per item with ``R``, ``t`` (None: no pose), optionally ``score``
-and anything else to keep (timings, the predicted aspect...).
+A method supplies one estimator, ``estimate(batch) -> [dict, ...]``: for a batch of network inputs (``image``,
+``K`` their intrinsics, ``A`` their crop transforms, ``obj_id``, ``seed``) one dict per item with ``R``, ``t``
+(None: no pose), optionally ``score`` and anything else to keep. :func:`dataset_estimates` runs it on GT-box
+crops, :func:`detected_estimates` on crops found without GT, :func:`write_evaluation` scores the records and
+writes the BOP results CSV and ``summary.json`` in one schema for every method.
 
-* :func:`dataset_estimates` runs it over a :class:`trainers.data.BopShards`-like dataset (GT-box crops, or
-  whole images with ``crop=full``): one record per annotation, with the GT.
-* :func:`detected_estimates` finds the crops without GT (:func:`trainers.inference.infer_images`) in the images
-  of one or more BOP splits and pairs the estimates with the GT instances (:func:`trainers.inference.match_estimates`).
-* :func:`write_evaluation` scores the records (:func:`synthgen.pose.metrics.evaluate_poses`), writes the BOP
-  results CSV (:func:`trainers.inference.bop_results_name`) and ``summary.json`` in one schema for every method
-  (:func:`summary_line` is its one line).
-
-Example::
-
-    recs = dataset_estimates(held_ds, estimate, batch_size=8)
-    summary = write_evaluation(out, "direct_pose", "gt_oracle", "out/lm", "train_pbr", recs, recs, models)
+Example: ``summary, _ = write_evaluation(out, "direct_pose", "gt_oracle", "out/lm", "train_pbr", recs, recs, models)``.
 """
 
 from __future__ import annotations

@@ -30,22 +30,9 @@ from synthgen.dataset.sidecar import instance_aspect
 
 from .data import crop_affine, letterbox_affine, normalize_image, warp_image
 
-__all__ = [
-    "CROPS",
-    "DetectConfig",
-    "letterbox_affine",
-    "normalize_image",
-    "mask_regions",
-    "detect_crops",
-    "load_detector",
-    "bop_images",
-    "infer_images",
-    "match_estimates",
-    "object_models",
-    "metric_models",
-    "bop_results_name",
-    "crops_note",
-]
+__all__ = ["CROPS", "DetectConfig", "letterbox_affine", "normalize_image", "mask_regions", "detect_crops",
+           "load_detector", "bop_images", "infer_images", "match_estimates", "object_models", "metric_models",
+           "bop_results_name", "crops_note"]
 
 #: ``eval.crops`` choices: found without GT (default) or from the GT box (a perfect detector).
 CROPS = ("detected", "gt_oracle")

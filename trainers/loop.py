@@ -1,30 +1,11 @@
 """The training loop of every trainer: run folder, resume, epochs, steps, CSV log, checkpoints, evaluation.
 
-A method module (``direct_pose``, ``aspect_keypoints``, ``curriculum``) holds its network, loss,
-batch composition and inference in a class that follows :class:`TrainingMethod`; :func:`run_training`
-does the rest, the same way for all three:
+A method supplies a :class:`TrainingMethod` (its network, loss and batches); :func:`run_training` builds it
+(restored from ``out/checkpoints`` with ``resume``), runs each epoch's steps, validates every ``val_every``
+epochs, saves a checkpoint and a ``log.csv`` row per epoch, then returns :meth:`TrainingMethod.final_eval`.
+The run folder is described in docs/trainers.md.
 
-* ``out/checkpoints`` (:class:`trainers.common.Checkpointer`): with ``resume`` the latest checkpoint
-  is handed to :meth:`TrainingMethod.build` (which restores it, or refuses one of another network)
-  and training continues after its epoch; rows of ``out/log.csv`` logged after that epoch are
-  dropped (a fresh start drops them all).
-* each epoch: :meth:`TrainingMethod.epoch_batches` (the method's loader, seeded for that epoch, and
-  its number of steps, capped by ``steps_per_epoch``), one :meth:`TrainingMethod.step` per batch under
-  a progress bar showing the running mean loss (a non-finite loss stops the run with
-  ``FloatingPointError``), :meth:`TrainingMethod.end_epoch` (the method's log columns from the summed
-  step values), :meth:`TrainingMethod.validate` every ``val_every`` epochs and after the last one,
-  then a checkpoint (:meth:`TrainingMethod.state`), one row of ``log.csv`` (``epoch``, the method's
-  columns, ``steps``, ``seconds``) and one printed line (:meth:`TrainingMethod.epoch_line`).
-* after the last epoch :meth:`TrainingMethod.final_eval` (on the held-out data) gives the result.
-
-Every line is printed and appended to ``out/train.log`` (:class:`Transcript`). The loop's keys are
-the same in every trainer's config, at the top level: ``out``, ``resume``, ``keep_checkpoints``,
-``progress``, ``steps_per_epoch``, ``val_every`` (:meth:`LoopSettings.from_config`).
-
-Example::
-
-    settings = LoopSettings.from_config(cfg, epochs=int(cfg.epochs))
-    summary = run_training(MyMethod(cfg, device, Transcript(settings.out / "train.log")), settings)
+Example: ``summary = train_method(DirectPoseMethod, cfg, int(cfg.epochs), "direct_pose")``.
 """
 
 from __future__ import annotations
@@ -36,10 +17,11 @@ from pathlib import Path
 from typing import Iterable, Protocol
 
 import torch
+from omegaconf import OmegaConf
 
 from .common import Checkpointer, CsvLog, progress, seed_everything, select_device
 
-__all__ = ["EpochBatches", "LoopSettings", "TrainingMethod", "Transcript", "prepare_run", "eval_folder", "run_epoch",
+__all__ = ["EpochBatches", "LoopSettings", "MethodBase", "TrainingMethod", "Transcript", "prepare_run", "eval_folder", "run_epoch",
            "run_training"]
 
 
@@ -125,6 +107,27 @@ class TrainingMethod(Protocol):
         """Evaluate after training (``checkpoint`` holds the last ``epoch``); returns the summary.
         Example: ``method.final_eval(Path("runs/dp/checkpoints/last.pt"), 9)``.
         """
+
+
+class MethodBase:
+    """What every :class:`TrainingMethod` shares: ``cfg``, ``device``, the run folder ``out``, ``say`` (print and
+    log a line), no per-epoch validation, and the checkpoint's frame (method name and config around its parts).
+
+    Example: ``class DirectPoseMethod(MethodBase): METHOD = "direct_pose"; log_fields = ("loss",) ...``.
+    """
+
+    METHOD = ""
+
+    def __init__(self, cfg, device, out: Path, say=print):
+        self.cfg, self.device, self.out, self.say = cfg, device, Path(out), say
+
+    def validate(self) -> dict:
+        """No held-out numbers in the log row. Example: ``method.validate()  # {}``."""
+        return {}
+
+    def checkpoint(self, **parts) -> dict:
+        """A checkpoint's state: ``{"method", **parts, "config"}``. Example: ``self.checkpoint(model=sd, setup=meta)``."""
+        return {"method": self.METHOD, **parts, "config": OmegaConf.to_container(self.cfg, resolve=True)}
 
 
 class Transcript:

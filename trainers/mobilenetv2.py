@@ -1,16 +1,8 @@
-"""MobileNetV2 backbone (Sandler et al., 2018) with torchvision-compatible parameter names.
+"""MobileNetV2 backbone (Sandler et al., 2018) with torchvision's parameter names, so a torchvision state dict
+loads without torchvision (:func:`load_torchvision_weights`; weights are never downloaded).
 
-The module tree mirrors ``torchvision.models.mobilenet_v2`` exactly (``features.0.0.weight``,
-``features.1.conv.0.0.weight``, ..., ``features.18.0.weight``, ``classifier.1.weight``), so a
-torchvision state dict loads with ``model.load_state_dict(sd)`` — without torchvision being
-installed. Pretrained weights are **never downloaded**: pass a local file to
-:func:`load_torchvision_weights` (e.g. one saved elsewhere with
-``torch.save(torchvision.models.mobilenet_v2(weights="IMAGENET1K_V1").state_dict(), path)``).
-
-``output_stride`` 16 or 8 turns the later strided stages into dilated ones (DeepLab style): the
-stage that would bring the stride past ``output_stride`` keeps stride 1 and every later depthwise
-convolution uses a dilation rate multiplied by the skipped stride. Parameter shapes do not change,
-so the same weights load for every output stride.
+``output_stride`` 16 or 8 makes the later strided stages dilated (DeepLab style); parameter shapes do not
+change, so the same weights load for every output stride.
 """
 
 from __future__ import annotations

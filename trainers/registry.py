@@ -1,10 +1,8 @@
 """The trainer methods by name, and the method a checkpoint belongs to.
 
-The core (everything in ``trainers/`` but the method modules) imports no method: it asks this registry,
-which imports a method module by its name when a checkpoint or a command names it. A checkpoint stores
-its method's name (``"method"``) and what its network needs at test time under ``"setup"``; one written
-before that is known by its metadata key (``setup``: direct_pose, ``meta``: aspect_keypoints, ``model_meta``:
-curriculum), read by :func:`checkpoint_setup` alike.
+The core imports no method: it asks this registry. A checkpoint stores its method's name (``"method"``) and
+what its network needs at test time under ``"setup"``; an older one is known by its metadata key (``setup``:
+direct_pose, ``meta``: aspect_keypoints, ``model_meta``: curriculum), read by :func:`checkpoint_setup` alike.
 
 Example: ``module = method_module(checkpoint_method(read_checkpoint("runs/dp/checkpoints/last.pt")))``.
 """
