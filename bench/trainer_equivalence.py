@@ -145,7 +145,9 @@ def eval_old(work: Path, checkpoints: Path, ref_json: Path) -> int:
         main = importlib.import_module(f"synthgen.trainers.{method}").main
         assert main(["eval", data, f"checkpoint={ckpt}", f"out={ev}", *COMMON, *eval_args]) == 0, label
         diffs: list = []
-        _diff(ref[label]["eval_summary"], _clean(json.loads((ev / "summary.json").read_text())), label, 1e-6, diffs)
+        got = {k: v for k, v in _clean(json.loads((ev / "summary.json").read_text())).items() if k != "checkpoint"}
+        want = {k: v for k, v in ref[label]["eval_summary"].items() if k != "checkpoint"}  # its path differs
+        _diff(want, got, label, 1e-6, diffs)
         print(f"{label}: old checkpoint evaluates {'the same' if not diffs else 'differently'}", *diffs[:5], sep="\n  ")
         bad += bool(diffs)
     return bad
