@@ -247,9 +247,25 @@ def _brute_hull_visibility(V, F, HV, HF, D, dist, eps):
     return out
 
 
-@pytest.mark.parametrize("shape", ["torus", "bumpy", "open"])
+def _star_prism(arms=6, outer=40.0, inner=12.0, height=30.0) -> trimesh.Trimesh:
+    """Watertight prism over a star polygon: deep notches between the arms, so arms hide each other's tips."""
+    k = 2 * arms
+    ang = 2 * np.pi * np.arange(k) / k
+    rad = np.where(np.arange(k) % 2 == 0, outer, inner)
+    ring = np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1)
+    V = np.concatenate([np.column_stack([ring, np.full(k, -height / 2)]), np.column_stack([ring, np.full(k, height / 2)]), [[0, 0, -height / 2], [0, 0, height / 2]]])
+    i, j = np.arange(k), (np.arange(k) + 1) % k
+    F = np.concatenate(
+        [np.column_stack([np.full(k, 2 * k), j, i]), np.column_stack([np.full(k, 2 * k + 1), k + i, k + j]), np.column_stack([i, j, k + j]), np.column_stack([i, k + j, k + i])]
+    )
+    return trimesh.Trimesh(V, F, process=False)
+
+
+@pytest.mark.parametrize("shape", ["torus", "bumpy", "open", "star"])
 def test_hull_visibility_matches_brute_force(shape):
-    if shape == "torus":
+    if shape == "star":
+        m = _star_prism()
+    elif shape == "torus":
         m = trimesh.creation.torus(40.0, 15.0, major_sections=16, minor_sections=8)
     elif shape == "bumpy":
         m = trimesh.creation.icosphere(1, radius=30.0)
@@ -267,7 +283,7 @@ def test_hull_visibility_matches_brute_force(shape):
     assert np.array_equal(vis, ref)
 
 
-@pytest.mark.parametrize("shape", ["bumpy", "torus", "open"])
+@pytest.mark.parametrize("shape", ["bumpy", "torus", "open", "star"])
 def test_hull_visibility_and_aspects_match_reference(shape):
     """The bit-table + Embree implementation gives exactly the visibility sets and aspects of the
     first (grid-marching) implementation, kept in tests/hull_reference.py."""
@@ -278,6 +294,8 @@ def test_hull_visibility_and_aspects_match_reference(shape):
         m.vertices *= (1 + 0.03 * np.random.default_rng(5).random(len(m.vertices)))[:, None]
     elif shape == "torus":  # concave: rays through the hole
         m = trimesh.creation.torus(50.0, 18.0, major_sections=48, minor_sections=16)
+    elif shape == "star":  # arms occlude each other's tips: many segments cast, some blocked, some free
+        m = _star_prism(arms=7, outer=45.0, inner=10.0, height=40.0)
     else:  # open cup: not watertight, no solid shortcuts
         m = trimesh.creation.cylinder(20.0, 40.0, sections=24)
         m = trimesh.Trimesh(m.vertices, np.delete(m.faces, np.nonzero(np.all(m.vertices[m.faces][:, :, 2] > 19.0, axis=1))[0], axis=0))
@@ -294,6 +312,21 @@ def test_hull_visibility_and_aspects_match_reference(shape):
         assert np.array_equal(labels, A.group_aspects(ref, D, n_aspects=16))
         asp = A.compute_aspects(m.vertices, m.faces, n_aspects=16, n_views=600, polyhedron="hull")
     assert np.array_equal(asp.labels, labels)
+
+
+def test_hull_visibility_star_occlusion():
+    """On a non-convex solid occlusion decides visibility: segments are cast, and the result differs
+    from the hull's own (convex) visibility sets; the step split is reported."""
+    m = _star_prism(arms=7, outer=45.0, inner=10.0, height=40.0)
+    D = A.view_directions(200)
+    stages: dict = {}
+    vis, HV, HF = A.hull_visibility_sets(m.vertices, m.faces, D, return_hull=True, stages=stages)
+    assert set(stages) == {"hull", "front", "solid", "cast", "table", "rays"} and stages["rays"] > 0
+    assert all(stages[k] >= 0 for k in ("hull", "front", "solid", "cast", "table"))
+    convex = A.hull_visibility_sets(HV, HF, D)
+    assert (vis != convex).any()
+    r = np.max(np.linalg.norm(HV, axis=1))
+    assert np.array_equal(vis, _brute_hull_visibility(np.asarray(m.vertices), np.asarray(m.faces), HV, HF, D, 3.0 * r, 1e-4 * r))
 
 
 def test_bit_table_helpers_match_dense():

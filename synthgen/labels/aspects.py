@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import heapq
 import json
+import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -626,6 +627,21 @@ def _bits_to_table(bits: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return out
 
 
+class _StageClock:
+    """CPU seconds (``time.process_time``) between laps, added into ``stages`` when it is a dict."""
+
+    def __init__(self, stages: dict | None):
+        self.stages, self.t = stages, time.process_time()
+
+    def lap(self, name: str, **counts) -> None:
+        """Add the CPU seconds since the last lap under ``name`` (and ``counts`` as given)."""
+        if self.stages is not None:
+            t = time.process_time()
+            self.stages[name] = self.stages.get(name, 0.0) + t - self.t
+            self.stages.update(counts)
+            self.t = t
+
+
 def _unpack_pairs(bits: np.ndarray, n_views: int) -> tuple[np.ndarray, np.ndarray]:
     """(row, view) indices of the set bits of a bit-packed table."""
     rows = np.nonzero(bits.any(axis=1))[0]
@@ -698,7 +714,7 @@ def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None,
     )
 
 
-def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None, return_hull=False):
+def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None, return_hull=False, stages=None):
     """Thesis §4.8.1 visibility sets on the convex hull: a hull face is visible when >= 2 of its vertices are reachable.
 
     The delegate polyhedron is the convex hull of the mesh (trimesh/qhull). From viewpoint ``d`` (camera
@@ -724,16 +740,20 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     hit is confirmed with an exact float64 segment-triangle test (:class:`_Occluder`), so the result
     is that of the exact test on every segment. The shortcuts assume a watertight mesh has no
     self-intersections; grazing rays that re-enter the solid within ``eps`` of a flush vertex count
-    as blocked. Cost with 5000 viewpoints on one CPU core: a few seconds for a 100k-face torus or an
-    82k-face sphere, smooth or noisy; the hull itself (qhull) and the (views x faces) output table are
-    about a third of it, rays cast for grazing (view, vertex) pairs most of the rest on rough surfaces.
+    as blocked. Cost with 5000 viewpoints: about 5 CPU seconds for a 100k-face torus or an 82k-face
+    sphere (qhull about 1 s, the front-face test about 2 s, the (views x faces) output table 1-2 s) and
+    about 7 for the sphere with 2 % radial noise, where 1.5 M grazing segments are cast (Embree's
+    casts and their exact confirmation about 5 s).
 
     Returns a bool array (n_views, n_hull_faces), or ``(visibility, hull_vertices, hull_faces)`` when
-    ``return_hull`` is true.
+    ``return_hull`` is true. A dict passed as ``stages`` receives the CPU seconds of each step
+    (``hull``, ``front``, ``solid``, ``cast``, ``table``) and the number of segments cast (``rays``).
 
     Example: ``vis, HV, HF = hull_visibility_sets(mesh.vertices, mesh.faces, view_directions(2562), return_hull=True)``.
     """
+    clock = _StageClock(stages)
     p = hull_problem(mesh_vertices, mesh_faces, directions, distance, eps, center)
+    clock.lap("hull")
     V, F, HV, HF, c, eps, hv2mv, watertight, n_h, d_h = p.V, p.F, p.HV, p.HF, p.c, p.eps, p.hv2mv, p.watertight, p.n_h, p.d_h
     nH, nV = len(HV), len(p.D)
     perm = _byte_order(p.D)  # views reordered so that each byte of the bit tables holds 8 neighbours
@@ -745,6 +765,7 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     pad = np.full((1, (nV + 7) // 8), 0xFF, np.uint8)  # masks the real views (packbits pads the last byte)
     pad[0, -1] = (0xFF << (8 * pad.shape[1] - nV)) & 0xFF
     reach = _reduce_groups(np.bitwise_or, _above_bits(n_h, d_h, cams), vf_faces, ptr)  # vertices of front-facing faces
+    clock.lap("front")
     todo = np.zeros_like(reach)  # (vertex, view) pairs still to decide
     mixed = np.nonzero(~flush[HF].all(axis=1))[0]  # faces of flush vertices only are decided either way
     if len(mixed):
@@ -759,12 +780,15 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
         todo[rows] &= ~solid.behind_all(rows, cams)
         rows = rows[todo[rows].any(axis=1)]
         todo[rows] &= ~solid.through_ball(rows, cams)
+    clock.lap("solid")
     hi, vi = _unpack_pairs(todo, nV)
     if len(hi):
         occ = _Occluder(V, F, GROW * p.radius)
         free = ~occ.blocked(cams[vi], HV[hi], eps)
         np.bitwise_or.at(reach, (hi[free], vi[free] >> 3), (0x80 >> (vi[free] & 7)).astype(np.uint8))
+    clock.lap("cast", rays=len(hi))
     out = _bits_to_table(_two_of_three(reach, HF), perm)
+    clock.lap("table")
     if return_hull:
         return out, HV, HF
     return out
