@@ -714,7 +714,7 @@ def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None,
     )
 
 
-def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None, return_hull=False, stages=None):
+def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None, return_hull=False, stages: dict | None = None):
     """Thesis §4.8.1 visibility sets on the convex hull: a hull face is visible when >= 2 of its vertices are reachable.
 
     The delegate polyhedron is the convex hull of the mesh (trimesh/qhull). From viewpoint ``d`` (camera
@@ -747,7 +747,9 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
 
     Returns a bool array (n_views, n_hull_faces), or ``(visibility, hull_vertices, hull_faces)`` when
     ``return_hull`` is true. A dict passed as ``stages`` receives the CPU seconds of each step
-    (``hull``, ``front``, ``solid``, ``cast``, ``table``) and the number of segments cast (``rays``).
+    (``hull``: the merged mesh and its hull; ``front``: flush vertices and the front-face test;
+    ``solid``: decided faces and the solid shortcuts; ``cast``: the Embree casts and their exact
+    confirmation; ``table``: the output) and the number of segments cast (``rays``).
 
     Example: ``vis, HV, HF = hull_visibility_sets(mesh.vertices, mesh.faces, view_directions(2562), return_hull=True)``.
     """
