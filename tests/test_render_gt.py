@@ -210,3 +210,35 @@ def test_sidecar_labels_match_scene_gt(tiny_dataset):
         n += 1
     assert n == 6
     assert (tiny_dataset / "labels" / "obj_000001" / "aspects.png").is_file()
+
+
+def test_cropped_region_render_reads_back_as_the_uncropped_frame(tmp_path):
+    """A region render writes only its border to the EXR; read back, the frame's passes are the same arrays as
+    an uncropped render of the same frame (denoised, so OIDN's input is the border in both)."""
+    import bpy
+
+    from synthgen.blender.scene import BlenderScene, read_passes
+    from synthgen.generate.config import load_recipe
+    from synthgen.generate.render import hull_vertices, split_jobs
+    from synthgen.models import rescale_to_diameter
+
+    cfg = load_recipe("linemod", [*tiny_overrides(tmp_path / "ds"), "render.denoise=true", "labels.enabled=false"])
+    models = rescale_to_diameter(load_models(cfg.objects.source, unit=cfg.objects.unit), cfg.objects.diameter_mm)
+    planner = split_jobs(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models})[0].planner
+    scene = BlenderScene(cfg, models, threads=2)
+    try:
+        for index in (0, 1):
+            spec = planner.plan(index)
+            x0, y0, x1, y1 = spec.region
+            cropped = scene.render(spec)
+            # The EXR holds the border only.
+            assert read_passes(scene.exr_path, x1 - x0, y1 - y0)[0].shape == (y1 - y0, x1 - x0, 4)
+            scene.apply(spec)
+            scene.scene.render.use_crop_to_border = False
+            bpy.ops.render.render(write_still=True)
+            full = read_passes(scene.exr_path, spec.width, spec.height)
+            assert (x1 - x0, y1 - y0) != (spec.width, spec.height)
+            for a, b in zip(cropped, full):
+                np.testing.assert_array_equal(a, b)
+    finally:
+        scene.close()

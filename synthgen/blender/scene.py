@@ -36,6 +36,9 @@ from synthgen.blender.scene_builders import scene_builder
 MM = 0.001
 DEFAULT_LIGHT_RADIUS_M = 0.05
 GPU_BACKENDS = ("OPTIX", "CUDA", "HIP", "ONEAPI", "METAL")
+# What Blender's render result holds outside a render border (and so what an uncropped EXR has there):
+# transparent black, object index 0 and this depth (a miss inside the border is Cycles' 1e10).
+DEPTH_OUTSIDE_BORDER = np.float32(1e11)
 
 
 class RenderSetupError(SynthgenError, RuntimeError):
@@ -173,7 +176,7 @@ class BlenderScene:
         im.media_type = "MULTI_LAYER_IMAGE"
         im.file_format = "OPEN_EXR_MULTILAYER"
         im.color_depth = "32"
-        im.exr_codec = "ZIP"
+        im.exr_codec = "NONE"  # a scratch file read back at once: compressing it only costs time
         sc.render.filepath = str(self.exr_path)
 
     def _build_camera(self) -> None:
@@ -414,10 +417,11 @@ class BlenderScene:
     def _set_region(self, spec: FrameSpec) -> None:
         r = self.scene.render
         if spec.region is None:
-            r.use_border = False
+            r.use_border = r.use_crop_to_border = False
             return
         x0, y0, x1, y1 = spec.region
-        r.use_border = True
+        # Only the border is written to the EXR and read back; read_passes puts it into the frame.
+        r.use_border = r.use_crop_to_border = True
         r.border_min_x, r.border_max_x = x0 / spec.width, x1 / spec.width
         # Blender's border y runs bottom-up.
         r.border_min_y, r.border_max_y = 1.0 - y1 / spec.height, 1.0 - y0 / spec.height
@@ -431,7 +435,7 @@ class BlenderScene:
             self._settle_once(spec)
         self.apply(spec)
         bpy.ops.render.render(write_still=True)
-        return read_passes(self.exr_path, spec.width, spec.height)
+        return read_passes(self.exr_path, spec.width, spec.height, spec.region)
 
     def close(self) -> None:
         """Remove the temporary EXR folder. Example: ``scene.close()``."""
@@ -440,23 +444,38 @@ class BlenderScene:
         os.rmdir(self.exr_path.parent)
 
 
-def read_passes(path: Path, width: int, height: int):
+def read_passes(path: Path, width: int, height: int, region: list | None = None):
     """Read Combined RGBA, Depth and Object Index from Blender's multilayer EXR (one part per pass).
 
-    Example: ``rgba, z, idx = read_passes(Path("frame.exr"), 640, 480)``.
+    ``region`` ``[x0, y0, x1, y1)``: the EXR holds only that render border (cropped); it is placed into
+    a ``width`` x ``height`` frame filled as Blender fills an uncropped border render, so the arrays are
+    the same as without the crop.
+
+    Example: ``rgba, z, idx = read_passes(Path("frame.exr"), 640, 480, [40, 44, 117, 93])``.
     """
     channels = {}
     with OpenEXR.File(str(path), separate_channels=False) as f:
         for part in f.parts:
             for name, ch in part.channels.items():
                 channels[name] = ch.pixels
-    rgba = _find(channels, "Combined")
-    depth = _find(channels, "Depth")
-    index = _find(channels, "Object Index")
-    if rgba.shape[:2] != (height, width):
-        raise RuntimeError(f"EXR {path} has size {rgba.shape[1]}x{rgba.shape[0]}, expected {width}x{height}")
-    return np.asarray(rgba, np.float32), np.asarray(depth, np.float32).reshape(height, width), \
-        np.asarray(index, np.float32).reshape(height, width)
+    rgba = np.asarray(_find(channels, "Combined"), np.float32)
+    depth = np.asarray(_find(channels, "Depth"), np.float32)
+    index = np.asarray(_find(channels, "Object Index"), np.float32)
+    x0, y0, x1, y1 = region if region is not None else (0, 0, width, height)
+    if rgba.shape[:2] != (y1 - y0, x1 - x0):
+        raise RuntimeError(f"EXR {path} has size {rgba.shape[1]}x{rgba.shape[0]}, expected {x1 - x0}x{y1 - y0}")
+    depth, index = depth.reshape(y1 - y0, x1 - x0), index.reshape(y1 - y0, x1 - x0)
+    if region is None:
+        return rgba, depth, index
+    return (_embed(rgba, region, width, height, 0.0), _embed(depth, region, width, height, DEPTH_OUTSIDE_BORDER),
+            _embed(index, region, width, height, 0.0))
+
+
+def _embed(crop: np.ndarray, region: list, width: int, height: int, fill) -> np.ndarray:
+    x0, y0, x1, y1 = region
+    frame = np.full((height, width) + crop.shape[2:], fill, np.float32)
+    frame[y0:y1, x0:x1] = crop
+    return frame
 
 
 def _find(channels: dict, pass_name: str) -> np.ndarray:
