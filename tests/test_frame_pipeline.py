@@ -10,7 +10,8 @@ from omegaconf import OmegaConf
 
 from synthgen.dataset import bop_io
 from synthgen.generate.config import load_recipe
-from synthgen.generate.frame_pipeline import FrameSettings, RenderedPasses, frame_exposure, process_frame, write_frame
+from synthgen.generate.frame_pipeline import (FrameSettings, FrameWriter, RenderedPasses, frame_exposure, process_frame,
+                                             write_frame)
 from synthgen.models import ObjectModel
 from synthgen.raster import rasterize
 from synthgen.generate.sampling import FrameSpec, ObjectPlacement
@@ -145,6 +146,40 @@ def test_written_files_hold_the_scaled_depth_and_masks_and_the_fragment_comes_la
         np.testing.assert_array_equal(bop_io.load_mask(bop_io.mask_path(tmp_path, 0, gt_id)), ann.masks[gt_id])
         np.testing.assert_array_equal(bop_io.load_mask(bop_io.mask_visib_path(tmp_path, 0, gt_id)),
                                       ann.masks_visib[gt_id])
+
+
+def test_the_frame_writer_writes_the_same_files_in_order_and_reports_each_after_its_last_file(tmp_path):
+    models = {1: box(1, 60.0), 2: box(2, 30.0)}
+    specs = [dataclasses.replace(frame_of((1, (0.0, 0.0, 500.0 + 40 * i)), (2, (10.0, 5.0, 300.0))), index=i, im_id=i)
+             for i in range(3)]
+    for i, spec in enumerate(specs):
+        write_frame(tmp_path / "serial", i, process_frame(passes_of(models, spec), spec, SETTINGS, models), SETTINGS)
+    done = []
+
+    def report(index):
+        assert frame_done(tmp_path / "threaded", index)
+        done.append(index)
+
+    with FrameWriter(SETTINGS, models, None, None, done=report) as writer:
+        for spec in specs:
+            writer.submit(tmp_path / "threaded", spec, passes_of(models, spec))
+        writer.drain()
+    assert done == [0, 1, 2]
+    serial = sorted(p.relative_to(tmp_path / "serial") for p in (tmp_path / "serial").rglob("*") if p.is_file())
+    assert serial and serial == sorted(p.relative_to(tmp_path / "threaded")
+                                       for p in (tmp_path / "threaded").rglob("*") if p.is_file())
+    for rel in serial:
+        assert (tmp_path / "serial" / rel).read_bytes() == (tmp_path / "threaded" / rel).read_bytes(), rel
+
+
+def test_a_frame_writer_error_is_raised_in_the_caller(tmp_path):
+    models = {1: box(1, 60.0)}
+    spec = frame_of((1, (0.0, 0.0, 500.0)))
+    (tmp_path / "file").write_text("not a folder")
+    with FrameWriter(SETTINGS, models, None, None, done=lambda index: None) as writer:
+        writer.submit(tmp_path / "file", spec, passes_of(models, spec))
+        with pytest.raises(OSError):
+            writer.drain()
 
 
 def test_settings_from_a_recipe_keep_object_rgba_only_over_2d_backgrounds():

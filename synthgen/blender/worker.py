@@ -14,7 +14,7 @@ Protocol (one JSON object per line; the setup message is built by :func:`synthge
   :mod:`synthgen.blender.scene_builders`). ``render.recycle_after`` is read by the parent only
   (:class:`synthgen.generate.executor.WorkerProcess` restarts the worker after that many frames, 0: never).
 * in  ``{"type": "render", "shard_dir": PATH, "frames": [FrameSpec dicts]}``
-  -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (rendered here, turned into its files
+  -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (rendered here, turned into its files on a thread while the next frame renders,
   and JSON fragment under ``shard_dir`` by :mod:`synthgen.generate.frame_pipeline`; ``rss_mb``: this process's
   resident memory after it), then ``{"event": "done"}``
 * in  ``{"type": "exit"}``
@@ -58,7 +58,7 @@ def current_rss_mb() -> float:
 def serve(proto, stdin) -> int:
     """Answer protocol messages until ``exit`` or end of input. Example: ``serve(proto, sys.stdin)``."""
     from synthgen.generate.backgrounds import PhotoBackgrounds
-    from synthgen.generate.frame_pipeline import FrameSettings, RenderedPasses, process_frame, write_frame
+    from synthgen.generate.frame_pipeline import FrameSettings, FrameWriter, RenderedPasses
     from synthgen.labels.prepare import load_labels
     from synthgen.models import load_models
     from synthgen.generate.sampling import FrameSpec
@@ -86,12 +86,13 @@ def serve(proto, stdin) -> int:
             send(event="ready")
         elif msg["type"] == "render":
             shard_dir = Path(msg["shard_dir"])
-            for frame in msg["frames"]:
-                spec = FrameSpec.from_dict(frame)
-                passes = RenderedPasses(*scene.render(spec))
-                ann = process_frame(passes, spec, settings, models, photos, object_labels)
-                write_frame(shard_dir, spec.im_id, ann, settings)
-                send(event="frame", index=spec.index, rss_mb=current_rss_mb())
+            # Frame i's files are written while frame i + 1 renders; its event follows its last file.
+            with FrameWriter(settings, models, photos, object_labels,
+                             done=lambda index: send(event="frame", index=index, rss_mb=current_rss_mb())) as writer:
+                for frame in msg["frames"]:
+                    spec = FrameSpec.from_dict(frame)
+                    writer.submit(shard_dir, spec, RenderedPasses(*scene.render(spec)))
+                writer.drain()
             send(event="done")
         elif msg["type"] == "exit":
             break

@@ -10,8 +10,10 @@ synthetic passes.
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -129,3 +131,53 @@ def write_frame(shard_dir: Path, im_id: int, ann: FrameAnnotations, settings: Fr
         bop_io.save_mask(bop_io.mask_path(shard_dir, im_id, gt_id), mask)
         bop_io.save_mask(bop_io.mask_visib_path(shard_dir, im_id, gt_id), mask_visib)
     write_fragment(shard_dir, im_id, frame_fragment(ann))
+
+
+class FrameWriter:
+    """Turns rendered frames into their files on one background thread while the next frame renders.
+
+    Frames are processed and written one at a time, in the order they were submitted, each exactly as
+    :func:`process_frame` then :func:`write_frame` would in the caller's thread, so the files are the same;
+    ``done(index)`` is called in the caller's thread once a frame's files and fragment are all written.
+    An error of a frame is raised by the next :meth:`submit` or by :meth:`drain`.
+
+    Example::
+
+        with FrameWriter(settings, models, photos, labels, done=lambda i: print(i, "written")) as writer:
+            for spec in specs:
+                writer.submit(shard_dir, spec, RenderedPasses(*scene.render(spec)))
+            writer.drain()
+    """
+
+    def __init__(self, settings: FrameSettings, models_by_id: dict, photos: PhotoBackgrounds | None,
+                 object_labels: dict | None, done: Callable[[int], None]):
+        self.settings, self.models_by_id, self.photos, self.object_labels = settings, models_by_id, photos, object_labels
+        self.done = done
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="synthgen-frame-writer")
+        self.pending: tuple[Future, int] | None = None
+
+    def _write(self, shard_dir: Path, spec: FrameSpec, passes: RenderedPasses) -> None:
+        ann = process_frame(passes, spec, self.settings, self.models_by_id, self.photos, self.object_labels)
+        write_frame(shard_dir, spec.im_id, ann, self.settings)
+
+    def submit(self, shard_dir: Path, spec: FrameSpec, passes: RenderedPasses) -> None:
+        """Queue frame ``spec`` after waiting for the previous one (whose ``done`` is then called).
+
+        Example: ``writer.submit(shard_dir, spec, passes)``.
+        """
+        self.drain()
+        self.pending = (self.pool.submit(self._write, shard_dir, spec, passes), spec.index)
+
+    def drain(self) -> None:
+        """Wait until the queued frame is written and call its ``done``. Example: ``writer.drain()``."""
+        if self.pending is not None:
+            future, index = self.pending
+            self.pending = None
+            future.result()
+            self.done(index)
+
+    def __enter__(self) -> "FrameWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.pool.shutdown(wait=True)
