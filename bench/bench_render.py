@@ -1,16 +1,26 @@
 """Rendering throughput and worker memory of the ``linemod`` recipe at 640x480.
 
     python bench/bench_render.py [--frames 20] [--rss-frames 300] [--workers 1] [--samples 64]
+    python bench/bench_render.py --mesh PART.ply --peer BPROC_DIR [--frames 40] [--peer-frames 6] [--repeats 2] \
+        --skip-compare --rss-frames 0
 
 Prints images/s and s/image for full-frame vs region rendering (same frames, same settings), then
 the RSS of one worker over a long run (after frame 1, 10%, 50%, 100% and the peak). Process start
 and scene build are included in the wall time, as a user sees them.
+
+``--mesh`` renders that object (a PLY in mm) instead of the builtin ones; ``--peer`` (a BlenderProc 2.8
+folder set up by ``../shared/peers/blenderproc/recipe.sh``) then also runs BlenderProc's linemod-shaped scene
+(``bench_linemod.py``, same mesh, LINEMOD camera and pose range, 64 spp, its render time only) after each
+synthgen run, ``--repeats`` times interleaved, and prints the medians and the ratio of images/s.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -24,9 +34,39 @@ from synthgen.models import load_models  # noqa: E402
 from synthgen.generate.render import render_dataset  # noqa: E402
 
 
+PEER_SCRIPT = Path(__file__).resolve().parent.parent.parent / "shared" / "peers" / "blenderproc" / "bench_linemod.py"
+
+
 def run(out: Path, frames: int, extra: list[str]):
     cfg = load_recipe("linemod", [f"out={out}", f"num_images={frames}", "progress=false", *extra])
     return render_dataset(cfg)
+
+
+def run_peer(peer: Path, mesh: Path, out: Path, frames: int, samples: int) -> float:
+    """BlenderProc's linemod-shaped scene on ``mesh``: its printed render-only s/image.
+
+    Example: ``run_peer(Path("bproc"), Path("part.ply"), Path("/tmp/bp"), 6, 64)``.
+    """
+    cmd = [str(peer / "cli" / "bin" / "blenderproc"), "run", str(PEER_SCRIPT), str(mesh), str(out), str(frames),
+           str(samples), "--custom-blender-path", str(peer)]
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=out.parent)
+    found = re.search(r"BPBENCH .*s_per_image=([0-9.]+)", result.stdout)
+    if result.returncode != 0 or not found:
+        raise SystemExit(f"BlenderProc run failed (exit {result.returncode}): {result.stderr.strip()[-500:]}")
+    return float(found.group(1))
+
+
+def side_by_side(args, common: list[str], tmp: Path) -> None:
+    """``--peer``: synthgen's whole pipeline and BlenderProc's render, interleaved ``--repeats`` times."""
+    ours, theirs = [], []
+    for k in range(args.repeats):
+        s = run(tmp / f"ours{k}", args.frames, common + ["render.region=true"])
+        ours.append(s.seconds / s.images_rendered)
+        theirs.append(run_peer(args.peer, args.mesh, tmp / f"peer{k}", args.peer_frames, args.samples))
+        print(f"round {k + 1}: synthgen {ours[-1]:.3f} s/image (whole pipeline, {s.images_rendered} images), "
+              f"BlenderProc {theirs[-1]:.3f} s/image (render only, {args.peer_frames} images)")
+    a, b = statistics.median(ours), statistics.median(theirs)
+    print(f"median: synthgen {a:.3f} s/image, BlenderProc {b:.3f} s/image -> {b / a:.1f}x BlenderProc's images/s")
 
 
 def main() -> int:
@@ -40,10 +80,16 @@ def main() -> int:
     ap.add_argument("--labels", action="store_true", help="also time the one-time aspect/keypoint labels")
     ap.add_argument("--recycle-after", type=int, default=None, help="render.recycle_after for the long run")
     ap.add_argument("--skip-compare", action="store_true", help="only the long RSS run")
+    ap.add_argument("--mesh", type=Path, default=None, help="render this PLY (mm) instead of the builtin objects")
+    ap.add_argument("--peer", type=Path, default=None, help="BlenderProc 2.8 folder: also time its linemod scene")
+    ap.add_argument("--peer-frames", type=int, default=6, help="BlenderProc frames per run")
+    ap.add_argument("--repeats", type=int, default=2, help="interleaved synthgen/BlenderProc rounds (--peer)")
     args = ap.parse_args()
     # Labels are a one-time, cached cost per object: timed on their own below, off for throughput.
     common = [f"workers={args.workers}", f"render.samples={args.samples}", f"render.denoise={args.denoise}",
               "labels.enabled=false"]
+    if args.mesh is not None:
+        common += [f"objects.source={args.mesh.resolve()}", "objects.unit=mm"]
     with tempfile.TemporaryDirectory() as tmp:
         if args.labels:
             os.environ["SYNTHGEN_CACHE"] = str(Path(tmp) / "cache")
@@ -54,6 +100,10 @@ def main() -> int:
             print(f"labels (64 aspects + keypoint sets) for {len(models)} builtin objects: "
                   f"{time.perf_counter() - t0:.1f} s, once per object (cached)")
         print(f"linemod 640x480, {args.samples} spp, denoise={args.denoise}, workers={args.workers}")
+        if args.peer is not None:
+            if args.mesh is None:
+                raise SystemExit("--peer needs --mesh (the same object for both)")
+            side_by_side(args, common, Path(tmp))
         results = {}
         for name, region in (() if args.skip_compare else (("full-frame", "false"), ("region", "true"))):
             s = run(Path(tmp) / name, args.frames, common + [f"render.region={region}"])
