@@ -227,10 +227,13 @@ def test_cropped_region_render_reads_back_as_the_uncropped_frame(tmp_path):
     planner = split_jobs(cfg, models, {m.obj_id: hull_vertices(m.vertices) for m in models})[0].planner
     scene = BlenderScene(cfg, models, threads=2)
     try:
-        for index in (0, 1):
+        # At 120 rows a border ending at row 57 is one of those float32 truncates to another row.
+        for index, region in ((0, None), (1, None), (1, [0, 0, 160, 57])):
             spec = planner.plan(index)
-            x0, y0, x1, y1 = spec.region
+            spec.region = region or spec.region
             cropped = scene.render(spec)
+            x0, y0, x1, y1 = scene.border_pixels()
+            assert region is None or [x0, y0, x1, y1] != region  # a row off: the planned box would not fit
             # The EXR holds the border only.
             assert read_passes(scene.exr_path, x1 - x0, y1 - y0)[0].shape == (y1 - y0, x1 - x0, 4)
             scene.apply(spec)

@@ -426,6 +426,21 @@ class BlenderScene:
         # Blender's border y runs bottom-up.
         r.border_min_y, r.border_max_y = 1.0 - y1 / spec.height, 1.0 - y0 / spec.height
 
+    def border_pixels(self) -> list | None:
+        """The pixel box ``[x0, y0, x1, y1)`` (top-down) Blender renders for the current render border, None
+        without one: its border fractions (float32) times the image size, truncated, as Blender computes it, so
+        a box whose edge is not exactly representable may be a row larger or smaller than the planned region.
+
+        Example: ``scene.apply(spec); scene.border_pixels()  # e.g. [40, 44, 117, 93]``.
+        """
+        r = self.scene.render
+        if not r.use_border:
+            return None
+        W, H = np.float32(r.resolution_x), np.float32(r.resolution_y)
+        x0, x1 = (int(np.float32(b) * W) for b in (r.border_min_x, r.border_max_x))
+        ymin, ymax = (int(np.float32(b) * H) for b in (r.border_min_y, r.border_max_y))
+        return [x0, int(H) - ymax, x1, int(H) - ymin]
+
     def render(self, spec: FrameSpec):
         """Render ``spec``; returns ``(rgba (H,W,4) linear premultiplied, depth_m (H,W), index (H,W))``.
 
@@ -435,7 +450,7 @@ class BlenderScene:
             self._settle_once(spec)
         self.apply(spec)
         bpy.ops.render.render(write_still=True)
-        return read_passes(self.exr_path, spec.width, spec.height, spec.region)
+        return read_passes(self.exr_path, spec.width, spec.height, self.border_pixels())
 
     def close(self) -> None:
         """Remove the temporary EXR folder. Example: ``scene.close()``."""
