@@ -14,9 +14,10 @@ Protocol (one JSON object per line; the setup message is built by :func:`synthge
   :mod:`synthgen.blender.scene_builders`). ``render.recycle_after`` is read by the parent only
   (:class:`synthgen.generate.executor.WorkerProcess` restarts the worker after that many frames, 0: never).
 * in  ``{"type": "render", "shard_dir": PATH, "frames": [FrameSpec dicts]}``
-  -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (rendered here, turned into its files on a thread while the next frame renders,
-  and JSON fragment under ``shard_dir`` by :mod:`synthgen.generate.frame_pipeline`; ``rss_mb``: this process's
-  resident memory after it), then ``{"event": "done"}``
+  -> out ``{"event": "frame", "index": I, "rss_mb": MiB}`` per frame (rendered here, turned into its files
+  and JSON fragment under ``shard_dir`` by :mod:`synthgen.generate.frame_pipeline` on a thread while the next
+  frame renders, and sent once they are all written; ``rss_mb``: this process's resident memory after it),
+  then ``{"event": "done"}``
 * in  ``{"type": "exit"}``
 * on failure: out ``{"event": "error", "message": "..."}`` and exit code 1.
 
