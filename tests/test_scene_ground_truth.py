@@ -77,7 +77,7 @@ def _scene_args(tmp_path: Path, scene: str) -> list[str]:
     return [f"recipe={scene}", *SMALL_3D]
 
 
-@pytest.mark.parametrize("scene", ["clutter", "junkshop", "blend"])
+@pytest.mark.parametrize("scene", ["clutter", "blend"])  # junkshop: its own test below
 def test_scene_frames_are_identical_across_workers_and_resume(tmp_path, scene):
     args = [*_scene_args(tmp_path, scene), "num_images=6", "frames_per_shard=2"]
     one = tmp_path / "one"
@@ -89,11 +89,9 @@ def test_scene_frames_are_identical_across_workers_and_resume(tmp_path, scene):
     assert check_geometry(one).failures(MIN_PIXELS) == []
 
 
-# 3D scenes on several seeds: the same command twice, and two workers killed with -9 and resumed, give the bytes
-# of one worker (the junk shop shows another of its 3 layouts in consecutive frames, so a worker's frames follow
-# frames of other layouts).
-# (junkshop on seed 9 is the longer user-report test below; the older test above uses the default seed.)
-@pytest.mark.parametrize("scene, seed", [("junkshop", 1), ("blend", 9)])
+# The blend scene on another seed: the same command twice, and two workers killed with -9 and resumed, give the
+# bytes of one worker (junkshop on two seeds is the test at the end of this file).
+@pytest.mark.parametrize("scene, seed", [("blend", 9)])
 def test_same_command_twice_and_other_worker_counts_give_the_same_bytes(tmp_path, scene, seed):
     args = [*_scene_args(tmp_path, scene), "num_images=4", "frames_per_shard=2", f"seed={seed}"]
     digests = []
@@ -187,16 +185,17 @@ def test_views_per_scene_render_one_arrangement_per_bop_scene(tmp_path, recipe, 
         assert labels["0"]["props"] == labels["1"]["props"] == labels["2"]["props"]
 
 
-def test_junkshop_frames_after_other_layouts_do_not_depend_on_the_worker_count(tmp_path):
-    """A user's report, verbatim: 12 junk shop images in shards of 4, seed 9. With one worker, frames follow
-    frames of the other layouts; with two, other frames do. Both must give the same bytes."""
-    args = ["recipe=junkshop", "num_images=12", "frames_per_shard=4", "camera.width=160", "camera.height=120",
-            "camera.fx=143", "camera.fy=143", "camera.cx=79.5", "camera.cy=59.5", "render.samples=4", "seed=9",
-            "progress=false"]
-    digests = []
-    for workers in (1, 2):
-        out = tmp_path / f"workers{workers}"
-        result = run_cli("render", f"out={out}", *args, f"workers={workers}")
-        assert result.returncode == 0, result.stderr
-        digests.append(dataset_digest(out))
-    assert digests[1] == digests[0]
+@pytest.mark.parametrize("seed, num_images, frames_per_shard", [(9, 12, 4), (1, 4, 2)])
+def test_junkshop_frames_do_not_depend_on_the_worker_count_or_a_kill(tmp_path, seed, num_images, frames_per_shard):
+    """A user's report, verbatim for seed 9: 12 junk shop images in shards of 4. With one worker, frames follow
+    frames of the other layouts; with two, other frames do, and a kill -9 + resume restarts mid-layout. Both must
+    give the bytes of one worker; two independent runs agreeing also covers the same command run twice."""
+    args = ["recipe=junkshop", f"num_images={num_images}", f"frames_per_shard={frames_per_shard}",
+            "camera.width=160", "camera.height=120", "camera.fx=143", "camera.fy=143", "camera.cx=79.5",
+            "camera.cy=59.5", "render.samples=4", f"seed={seed}", "progress=false"]
+    one = tmp_path / "workers1"
+    result = run_cli("render", f"out={one}", *args, "workers=1")
+    assert result.returncode == 0, result.stderr
+    resumed = tmp_path / "workers2_killed_and_resumed"
+    _render_killed_then_resumed(resumed, args)
+    assert dataset_digest(resumed) == dataset_digest(one)
