@@ -1,7 +1,7 @@
 """Image quality at a recipe's render settings: PSNR on the object pixels against a high-sample reference.
 
     python bench/bench_quality.py [--recipes linemod,clutter,junkshop] [--frames 3] [--width 640]
-        [--ref-samples N] [--arm "NAME: key=value ..."] ...
+        [--ref-samples N] [--arm "NAME: key=value ..."] [--whole-frame] ...
     python bench/bench_quality.py --peer TEST_DIR REF_A_DIR REF_B_DIR     # a peer's PNGs, scored the same way
 
 For each recipe, the first ``--frames`` frames are planned as the renderer plans them. Each ``--arm``
@@ -13,7 +13,9 @@ adaptive sampling, generous light transport (8 bounces of every kind, caustics, 
 the targets' box (Cycles samples a pixel the same way inside a render border, so the reference costs the box,
 not the frame). PSNR is computed on the annotated targets' opaque pixels (object-index pass, alpha ~1),
 after the frame's exposure, in display sRGB in [0, 1] (BlenderProc's side,
-``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels).
+``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels). ``--whole-frame`` also renders a
+reference of the whole frame and prints a second line, the PSNR on every pixel (what ``render.targets_first``
+trades: the background at fewer samples).
 
 A reference is itself noisy, and its noise caps every PSNR measured against it (a 1024-spp junk-shop
 reference hid 1.7 dB of the default's PSNR on the frames it could judge). So it is rendered as two halves
@@ -97,8 +99,11 @@ def display(rgba: np.ndarray, exposure: float) -> np.ndarray:
     return linear_to_srgb(np.clip(rgba[..., :3] * exposure, 0.0, 1.0))
 
 
-def reference_region(index: np.ndarray, width: int, height: int) -> list[int]:
-    """The targets' pixel box plus a margin, as a render region ``[x0, y0, x1, y1]`` (x1, y1 exclusive)."""
+def reference_region(index: np.ndarray, width: int, height: int, whole_frame: bool = False) -> list[int]:
+    """The targets' pixel box plus a margin, as a render region ``[x0, y0, x1, y1]`` (x1, y1 exclusive); the
+    whole frame with ``whole_frame``. Example: ``reference_region(frame["index"], 320, 240)``."""
+    if whole_frame:
+        return [0, 0, width, height]
     ys, xs = np.nonzero(index > 0)
     m = REFERENCE_MARGIN_PX
     return [max(0, int(xs.min()) - m), max(0, int(ys.min()) - m), min(width, int(xs.max()) + 1 + m),
@@ -143,9 +148,11 @@ def half_samples(samples: int) -> int:
     return max(1, samples // 2)
 
 
-def references(recipe: str, frames: list[dict], width: int, samples: int, common: list[str]) -> list[tuple]:
-    """``(half_a, half_b, index)`` of each frame's reference over its targets' box: two renders of ``samples / 2``
-    spp with independent seeds (their mean is the reference), cached by plan and samples.
+def references(recipe: str, frames: list[dict], width: int, samples: int, common: list[str],
+               whole_frame: bool = False) -> list[tuple]:
+    """``(half_a, half_b, index)`` of each frame's reference over its targets' box (``whole_frame``: over the whole
+    frame): two renders of ``samples / 2`` spp with independent seeds (their mean is the reference), cached by
+    plan, region and samples.
 
     ``common``: the overrides the frames were planned with (scene kind, light count...).
 
@@ -155,7 +162,7 @@ def references(recipe: str, frames: list[dict], width: int, samples: int, common
                                     [*common, *REFERENCE_TRANSPORT, f"render.samples={half_samples(samples)}"])
     scene, out = None, []
     for frame in frames:
-        region = reference_region(frame["index"], frame["spec"].width, frame["spec"].height)
+        region = reference_region(frame["index"], frame["spec"].width, frame["spec"].height, whole_frame)
         halves = []
         # Seeds other than the frame's: with the frame's own seed the reference's first samples are the tested
         # render's, and their shared noise would read as quality. Each half starts from the planned frame:
@@ -187,10 +194,17 @@ def arm(text: str) -> tuple[str, list[str]]:
     return name.strip(), rest.split()
 
 
-def score_frame(frame: dict, half_a: np.ndarray, half_b: np.ndarray, ref_index: np.ndarray) -> tuple[float, float, float]:
+def score_frame(frame: dict, half_a: np.ndarray, half_b: np.ndarray, ref_index: np.ndarray,
+                whole_frame: bool = False) -> tuple[float, float, float]:
     """``(raw PSNR, corrected PSNR or nan when not judged, reference noise floor)`` of a rendered ``frame`` (from
-    :func:`render_arm`) against its reference halves. Example: ``score_frame(frames[0], *references(...)[0])``."""
-    mask = target_pixels(frame["rgba"], frame["index"]) & target_pixels(0.5 * (half_a + half_b), ref_index)
+    :func:`render_arm`) against its reference halves, on the targets' opaque pixels (the union of their visible
+    masks) or, with ``whole_frame`` (a whole-frame reference), on every pixel opaque in both.
+    Example: ``score_frame(frames[0], *references(...)[0])``."""
+    reference = 0.5 * (half_a + half_b)
+    if whole_frame:
+        mask = opaque(frame["rgba"]) & opaque(reference)
+    else:
+        mask = target_pixels(frame["rgba"], frame["index"]) & target_pixels(reference, ref_index)
     test, a, b = (display(x, frame["exposure"]) for x in (frame["rgba"], half_a, half_b))
     return score_display(test, a, b, mask)
 
@@ -254,6 +268,8 @@ def main() -> int:
     ap.add_argument("--ref-samples", type=int, default=None, help="reference spp (default: 1024; junkshop 4096)")
     ap.add_argument("--arm", action="append", default=[], help='"NAME: key=value ..." settings under test')
     ap.add_argument("--common", default="", help="overrides for every arm (e.g. a BOP-shaped scene)")
+    ap.add_argument("--whole-frame", action="store_true",
+                    help="also render a whole-frame reference and print the PSNR on every pixel")
     ap.add_argument("--peer", nargs=3, type=Path, metavar=("TEST", "REF_A", "REF_B"),
                     help="score a peer's PNG folders instead: its frames and its two reference halves (own seeds)")
     args = ap.parse_args()
@@ -265,10 +281,12 @@ def main() -> int:
         for name, overrides in arms:
             frames = render_arm(recipe, args.frames, args.width, args.common.split() + overrides)
             ref_samples = args.ref_samples or REFERENCE_SAMPLES.get(recipe, DEFAULT_REFERENCE_SAMPLES)
-            refs = references(recipe, frames, args.width, ref_samples, args.common.split())
-            scores = [score_frame(frame, *ref) for frame, ref in zip(frames, refs)]
-            report(f"{recipe} [{name}] {args.width}px", scores, 2 * half_samples(ref_samples),
-                   [f["seconds"] for f in frames])
+            seconds = [f["seconds"] for f in frames]
+            for whole in (False, True) if args.whole_frame else (False,):
+                refs = references(recipe, frames, args.width, ref_samples, args.common.split(), whole)
+                scores = [score_frame(frame, *ref, whole) for frame, ref in zip(frames, refs)]
+                report(f"{recipe} [{name}] {args.width}px, {'whole frame' if whole else 'target pixels'}", scores,
+                       2 * half_samples(ref_samples), seconds)
     return 0
 
 

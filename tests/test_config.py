@@ -44,11 +44,19 @@ def test_unknown_key_suggests_closest(override, key):
     ("output.jpeg_quality=101", "output.jpeg_quality"),
     ("render=3", "render"),
     ("objects.source=/no/such/models", "objects.source"),
+    ("render.background_samples=0", "render.background_samples"),
+    ("render.targets_first=maybe", "render.targets_first"),
 ])
 def test_bad_values_name_the_key(override, key):
     with pytest.raises(RecipeError) as err:
         load_recipe("linemod", [override])
     assert f"'{key}" in str(err.value) and "\n" not in str(err.value)
+
+
+def test_targets_first_needs_background_samples_at_most_the_samples():
+    with pytest.raises(RecipeError, match="^bad value for 'render.background_samples': must be <= render.samples = 8$"):
+        load_recipe("clutter", ["render.targets_first=true", "render.samples=8", "render.background_samples=16"])
+    assert load_recipe("clutter", ["render.samples=8", "render.background_samples=16"]).render.targets_first is False
 
 
 def test_recipe_extends_and_unknown_recipe(tmp_path, monkeypatch):

@@ -32,6 +32,7 @@ from synthgen.blender.pbr import HdriWorld
 from synthgen.blender.physics import settle
 from synthgen.blender.props import PropBuilder, object_scale
 from synthgen.blender.scene_builders import scene_builder
+from synthgen.blender.targets_first import render_targets_first
 
 MM = 0.001
 DEFAULT_LIGHT_RADIUS_M = 0.05
@@ -412,15 +413,22 @@ class BlenderScene:
         spec.props, spec.support = self._settled[2], self._settled[3]
 
     def _set_region(self, spec: FrameSpec) -> None:
-        r = self.scene.render
         if spec.region is None:
-            r.use_border = False
+            self.scene.render.use_border = False
             return
-        x0, y0, x1, y1 = spec.region
+        self.set_border(spec.region, spec.width, spec.height)
+
+    def set_border(self, region: list, width: int, height: int) -> None:
+        """Render only ``region`` ``[x0, y0, x1, y1]`` (px, x1/y1 exclusive) of the ``width`` x ``height`` frame.
+
+        Example: ``scene.set_border([40, 30, 100, 90], 160, 120)``.
+        """
+        r = self.scene.render
+        x0, y0, x1, y1 = region
         r.use_border = True
-        r.border_min_x, r.border_max_x = x0 / spec.width, x1 / spec.width
+        r.border_min_x, r.border_max_x = x0 / width, x1 / width
         # Blender's border y runs bottom-up.
-        r.border_min_y, r.border_max_y = 1.0 - y1 / spec.height, 1.0 - y0 / spec.height
+        r.border_min_y, r.border_max_y = 1.0 - y1 / height, 1.0 - y0 / height
 
     def render(self, spec: FrameSpec):
         """Render ``spec``; returns ``(rgba (H,W,4) linear premultiplied, depth_m (H,W), index (H,W))``.
@@ -430,6 +438,12 @@ class BlenderScene:
         if spec.physics:
             self._settle_once(spec)
         self.apply(spec)
+        if self.cfg.render.targets_first and spec.region is None:
+            return render_targets_first(self, spec, lambda: self.render_once(spec))
+        return self.render_once(spec)
+
+    def render_once(self, spec: FrameSpec):
+        """One Cycles render of the posed scene; returns :meth:`render`'s triple. Example: see :meth:`render`."""
         bpy.ops.render.render(write_still=True)
         return read_passes(self.exr_path, spec.width, spec.height)
 

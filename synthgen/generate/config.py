@@ -308,7 +308,11 @@ class RenderConfig:
     its own plan; 3D scenes are synced afresh every frame; ``adaptive_min_samples`` (0: Cycles' automatic choice) before
     adaptive sampling may stop a pixel; ``denoise_guides`` feeds OIDN the albedo and normal passes; ``path_guiding``: Cycles' learnt path
     guiding (CPU only), fewer samples for the same noise where indirect light dominates (interiors); ``clamp_indirect``: the
-    largest value an indirect sample may add (Cycles' default 10; lower removes fireflies at a small bias)."""
+    largest value an indirect sample may add (Cycles' default 10; lower removes fireflies at a small bias).
+    ``targets_first`` (opt-in, full-frame scenes): the frame is path-traced at ``background_samples`` and each
+    target region (the visible targets' boxes plus ``region_margin_px``, overlapping boxes merged into one) again at
+    ``samples``, blended in over a ramp of half the margin; depth, masks and the rest of the ground truth come
+    from the full-frame render and are the same as without it."""
 
     engine: str = documented("cycles", "render engine (cycles)")
     device: str = documented("cpu", "cpu, or gpu (OptiX/CUDA/HIP/oneAPI/Metal)")
@@ -319,6 +323,9 @@ class RenderConfig:
     denoise_prefilter: str = documented("fast", "OIDN guide prefilter: accurate, fast or none")
     region: bool = documented(True, "render only the object's projected bbox plus a margin when possible")
     region_margin_px: int = documented(16, "margin around the bbox of a region render (px)")
+    targets_first: bool = documented(False, "full frames: render.background_samples for the frame, render.samples "
+                                            "only in the targets' regions (opt-in)")
+    background_samples: int = documented(8, "samples per pixel of the full frame when render.targets_first is on")
     exposure: float = documented(1.0, "scale of the linear render")
     auto_exposure: bool = documented(False, "bring the 97th-percentile luminance to 0.8 (factor within [0.25, 4])")
     max_bounces: int = documented(4, "light bounces of any path")
@@ -627,7 +634,7 @@ def check_values(cfg: DictConfig) -> None:
         value = OmegaConf.select(cfg, key)
         require(value in choices, key, f"'{value}' is not one of {', '.join(choices)}")
     for key in ("num_images", "frames_per_shard", "workers", "camera.width", "camera.height", "pose_groups.size",
-                "render.samples", "views.max_tries", "lights.count_max", "labels.n_aspects"):
+                "render.samples", "render.background_samples", "views.max_tries", "lights.count_max", "labels.n_aspects"):
         require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
     for key in ("seed", "render.recycle_after", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
                 "render.max_bounces", "render.diffuse_bounces", "render.glossy_bounces", "render.transmission_bounces",
@@ -670,6 +677,8 @@ def check_values(cfg: DictConfig) -> None:
     require(cfg.labels.image_size >= 32, "labels.image_size", "must be >= 32")
     require(cfg.output.visib_delta_mm >= 0, "output.visib_delta_mm", "must be >= 0")
     require(cfg.render.exposure > 0, "render.exposure", "must be > 0")
+    require(not cfg.render.targets_first or cfg.render.background_samples <= cfg.render.samples,
+            "render.background_samples", f"must be <= render.samples = {cfg.render.samples}")
     require(cfg.render.adaptive_threshold < 1, "render.adaptive_threshold", "must be < 1 (0 disables)")
     if cfg.objects.obj_ids is not None:
         require(len(cfg.objects.obj_ids) > 0 and min(cfg.objects.obj_ids) >= 1, "objects.obj_ids",
