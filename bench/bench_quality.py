@@ -13,8 +13,8 @@ adaptive sampling, generous light transport (8 bounces of every kind, caustics, 
 the targets' box (Cycles samples a pixel the same way inside a render border, so the reference costs the box,
 not the frame). PSNR is computed on the annotated targets' opaque pixels (object-index pass, alpha ~1),
 after the frame's exposure, in display sRGB in [0, 1] (BlenderProc's side,
-``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels). ``--whole-frame`` also renders a
-reference of the whole frame and prints a second line, the PSNR on every pixel (what ``render.targets_first``
+``../shared/peers/blenderproc/bench_quality.py``, is scored on the same pixels). ``--whole-frame`` renders the
+reference over the whole frame instead and prints a second line, the PSNR on every pixel (what ``render.targets_first``
 trades: the background at fewer samples).
 
 A reference is itself noisy, and its noise caps every PSNR measured against it (a 1024-spp junk-shop
@@ -269,7 +269,7 @@ def main() -> int:
     ap.add_argument("--arm", action="append", default=[], help='"NAME: key=value ..." settings under test')
     ap.add_argument("--common", default="", help="overrides for every arm (e.g. a BOP-shaped scene)")
     ap.add_argument("--whole-frame", action="store_true",
-                    help="also render a whole-frame reference and print the PSNR on every pixel")
+                    help="reference the whole frame and also print the PSNR on every pixel")
     ap.add_argument("--peer", nargs=3, type=Path, metavar=("TEST", "REF_A", "REF_B"),
                     help="score a peer's PNG folders instead: its frames and its two reference halves (own seeds)")
     args = ap.parse_args()
@@ -282,8 +282,9 @@ def main() -> int:
             frames = render_arm(recipe, args.frames, args.width, args.common.split() + overrides)
             ref_samples = args.ref_samples or REFERENCE_SAMPLES.get(recipe, DEFAULT_REFERENCE_SAMPLES)
             seconds = [f["seconds"] for f in frames]
+            # A whole-frame reference also holds the targets' pixels: one reference scores both.
+            refs = references(recipe, frames, args.width, ref_samples, args.common.split(), args.whole_frame)
             for whole in (False, True) if args.whole_frame else (False,):
-                refs = references(recipe, frames, args.width, ref_samples, args.common.split(), whole)
                 scores = [score_frame(frame, *ref, whole) for frame, ref in zip(frames, refs)]
                 report(f"{recipe} [{name}] {args.width}px, {'whole frame' if whole else 'target pixels'}", scores,
                        2 * half_samples(ref_samples), seconds)

@@ -21,8 +21,8 @@ from .test_render_scenes import SMALL_3D
 pytestmark = pytest.mark.bpy
 
 ON = ["render.targets_first=true", "render.background_samples=2", "render.samples=8"]
-# What the ground truth is: everything but the RGB, its sidecar (auto-exposure reads the RGB) and the recipe.
-NOT_GT = ("rgb/", "synthgen_labels", "synthgen_recipe.yaml")
+# The ground truth: everything but the RGB, its sidecar (auto-exposure reads the RGB), the recipe and its fingerprint.
+NOT_GT = ("rgb/", "synthgen_labels", "synthgen_recipe.yaml", "synthgen_dataset.json")
 
 
 def _ground_truth(digest: dict) -> dict:
