@@ -32,6 +32,7 @@ from synthgen.blender.pbr import HdriWorld
 from synthgen.blender.physics import settle
 from synthgen.blender.props import PropBuilder, object_scale
 from synthgen.blender.scene_builders import scene_builder
+from synthgen.blender.targets_first import render_targets_first
 
 MM = 0.001
 DEFAULT_LIGHT_RADIUS_M = 0.05
@@ -415,16 +416,23 @@ class BlenderScene:
         spec.props, spec.support = self._settled[2], self._settled[3]
 
     def _set_region(self, spec: FrameSpec) -> None:
-        r = self.scene.render
         if spec.region is None:
-            r.use_border = r.use_crop_to_border = False
+            self.scene.render.use_border = self.scene.render.use_crop_to_border = False
             return
-        x0, y0, x1, y1 = spec.region
-        # Only the border is written to the EXR and read back; read_passes puts it into the frame.
+        self.set_border(spec.region, spec.width, spec.height)
+
+    def set_border(self, region: list, width: int, height: int) -> None:
+        """Render only ``region`` ``[x0, y0, x1, y1]`` (px, x1/y1 exclusive) of the ``width`` x ``height`` frame;
+        only the border is written to the EXR, and :func:`read_passes` puts it into the frame.
+
+        Example: ``scene.set_border([40, 30, 100, 90], 160, 120)``.
+        """
+        r = self.scene.render
+        x0, y0, x1, y1 = region
         r.use_border = r.use_crop_to_border = True
-        r.border_min_x, r.border_max_x = x0 / spec.width, x1 / spec.width
+        r.border_min_x, r.border_max_x = x0 / width, x1 / width
         # Blender's border y runs bottom-up.
-        r.border_min_y, r.border_max_y = 1.0 - y1 / spec.height, 1.0 - y0 / spec.height
+        r.border_min_y, r.border_max_y = 1.0 - y1 / height, 1.0 - y0 / height
 
     def border_pixels(self) -> list | None:
         """The pixel box ``[x0, y0, x1, y1)`` (top-down) Blender renders for the current render border, None
@@ -449,6 +457,12 @@ class BlenderScene:
         if spec.physics:
             self._settle_once(spec)
         self.apply(spec)
+        if self.cfg.render.targets_first and spec.region is None:
+            return render_targets_first(self, spec, lambda: self.render_once(spec))
+        return self.render_once(spec)
+
+    def render_once(self, spec: FrameSpec):
+        """One Cycles render of the posed scene; returns :meth:`render`'s triple. Example: see :meth:`render`."""
         bpy.ops.render.render(write_still=True)
         return read_passes(self.exr_path, spec.width, spec.height, self.border_pixels())
 
