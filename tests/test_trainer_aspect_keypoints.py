@@ -265,12 +265,13 @@ def test_low_confidence_keypoints_are_dropped():
     assert 3 not in est["used"] and 7 not in est["used"] and len(est["used"]) == 11
     assert add(est["R"], est["t"], R, t, pts) < 1.0
     # With the threshold off they are kept.
-    keep_all = estimate_pose(mask, field, K_CROP, kp3d, min_confidence=0.0)
+    keep_all = estimate_pose(mask, field, K_CROP, kp3d, VotingConfig(min_confidence=0.0))
     assert 3 in keep_all["used"] and 7 in keep_all["used"]
     # Too few confident keypoints: fall back to the most confident ones (or fail without the fallback).
-    strict = estimate_pose(mask, field, K_CROP, kp3d, min_confidence=1.01)
+    strict = estimate_pose(mask, field, K_CROP, kp3d, VotingConfig(min_confidence=1.01))
     assert len(strict["used"]) == 4 and 3 not in strict["used"] and strict["R"] is not None
-    none = estimate_pose(mask, field, K_CROP, kp3d, min_confidence=1.01, fallback_top=False)
+    none = estimate_pose(mask, field, K_CROP, kp3d, VotingConfig(min_confidence=1.01),
+                         PnPConfig(fallback_top=False))
     assert none["R"] is None and len(none["used"]) == 0
 
 
@@ -284,7 +285,7 @@ def test_default_confidence_rule_keeps_keypoints_of_a_noisy_field():
     assert np.linalg.norm(est["keypoints_2d"] - uv, axis=1).max() < 0.5
     assert len(est["used"]) >= 10 and len(est["inliers"]) >= 6
     assert add(est["R"], est["t"], R, t, pts) < 5.0
-    thesis = estimate_pose(mask, field, K_CROP, kp3d, confidence_rule="thesis")
+    thesis = estimate_pose(mask, field, K_CROP, kp3d, VotingConfig(confidence_rule="thesis"))
     assert np.count_nonzero(thesis["confidence"] >= 0.95) < 4 and len(thesis["used"]) == 4
     v = VotingConfig()
     assert v.confidence_rule == "distinct" and v.min_confidence == 0.95

@@ -480,33 +480,33 @@ def predict(model: AspectKeypointNet, images: torch.Tensor, obj_index: torch.Ten
     return res
 
 
-def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95, n_hypotheses: int = 128,
-                  inlier_cos: float = 0.99, max_pixels: int | None = None, merge_px: float = 2.0, weights=None,
-                  method: str = "epnp", ransac: bool = True, reprojection_error: float = 3.0, iterations: int = 500,
-                  fallback_top: bool = True, seed: int = 0, confidence_rule: str = "distinct") -> dict:
-    """Vote keypoints in ``mask`` from ``field``, drop the unconfident ones, solve PnP against ``keypoints_3d``.
+def estimate_pose(mask, field, K, keypoints_3d, voting=None, pnp=None, *, weights=None, seed: int = 0) -> dict:
+    """Vote keypoints in ``mask`` from ``field`` (``voting``: a :class:`VotingConfig`), drop the unconfident ones,
+    solve PnP against ``keypoints_3d`` (``pnp``: a :class:`PnPConfig`); ``weights``: per-pixel vote weights.
 
-    Example: ``est = estimate_pose(prob > 0.5, field, K_crop, kp3d[aspect]); est["R"], est["t"]``.
+    Example: ``est = estimate_pose(prob > 0.5, field, K_crop, kp3d[aspect], VotingConfig(min_confidence=0.9))``.
     """
+    v = voting if voting is not None else VotingConfig()
+    p = pnp if pnp is not None else PnPConfig()
     t0 = time.perf_counter()
-    kp, conf, votes = vote_keypoints(mask, field, n_hypotheses=n_hypotheses, inlier_cos=inlier_cos, seed=seed,
-                                     max_pixels=max_pixels, merge_px=merge_px, weights=weights,
-                                     confidence_rule=confidence_rule)
+    kp, conf, votes = vote_keypoints(mask, field, n_hypotheses=int(v.n_hypotheses), inlier_cos=float(v.inlier_cos),
+                                     seed=seed, max_pixels=int(v.max_pixels) or None, merge_px=float(v.merge_px),
+                                     weights=weights, confidence_rule=str(v.confidence_rule))
     t1 = time.perf_counter()
     P = np.asarray(keypoints_3d, np.float64).reshape(-1, 3)
     if len(P) != len(kp):
         raise ValueError(f"estimate_pose: {len(kp)} voted keypoints but {len(P)} 3D keypoints")
     finite = np.all(np.isfinite(kp), axis=1) & (votes > 0)
-    used = np.flatnonzero(finite & (conf >= float(min_confidence)))
-    n_min = PNP_METHODS[method]
-    if len(used) < n_min and fallback_top:
+    used = np.flatnonzero(finite & (conf >= float(v.min_confidence)))
+    n_min = PNP_METHODS[str(p.method)]
+    if len(used) < n_min and p.fallback_top:
         cand = np.flatnonzero(finite)
         order = cand[np.argsort(-conf[cand], kind="stable")]
         used = np.sort(order[:n_min])
     R = t = None
     inliers = np.zeros(0, np.int64)
     if len(used) >= n_min:
-        found = solve_pose(P[used], kp[used], K, PnPSection(method, ransac, reprojection_error, iterations), seed)
+        found = solve_pose(P[used], kp[used], K, p, seed)
         if found is not None:
             R, t, inl = found
             inliers = used[inl]
@@ -532,13 +532,8 @@ def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, 
         if aspect_conf is not None:
             aspect_score = float(np.asarray(aspect_conf)[aspect_pred])
     kp3d = _keypoints_3d(tables, obj_id, aspect_pred)
-    est = estimate_pose(prob > float(v.mask_threshold), field, K, kp3d, min_confidence=float(v.min_confidence),
-                        n_hypotheses=int(v.n_hypotheses), inlier_cos=float(v.inlier_cos),
-                        max_pixels=int(v.max_pixels) or None, merge_px=float(v.merge_px),
-                        weights=prob if v.weighted else None, method=str(p.method), ransac=bool(p.ransac),
-                        reprojection_error=float(p.reprojection_error), iterations=int(p.iterations),
-                        fallback_top=bool(p.fallback_top), seed=int(seed),
-                        confidence_rule=str(v.confidence_rule))
+    est = estimate_pose(prob > float(v.mask_threshold), field, K, kp3d, v, p, weights=prob if v.weighted else None,
+                        seed=int(seed))
     coarse = False
     score = float(np.mean(est["confidence"][est["used"]])) * aspect_score if est["R"] is not None else 0.0
     if est["R"] is None and p.coarse_fallback and diameter is not None:
