@@ -17,7 +17,6 @@ from typing import Callable, List
 import numpy as np
 import torch
 import torch.nn.functional as F
-from omegaconf import OmegaConf
 from torch import nn
 
 from synthgen.dataset.bop_io import split_root
@@ -32,9 +31,9 @@ from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, loader_workers
 from .data import AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
-from .evaluation import (dataset_estimates, detected_estimates, finite_median, fmt_number, runtime_per_image,
-                         sync_device, write_evaluation, write_table)
-from .inference import metric_models, object_models
+from .evaluation import (crop_estimates, eval_models, finite_median, fmt_number, runtime_per_image, sync_device,
+                         write_evaluation, write_table)
+from .inference import object_models
 from .loop import EpochBatches, MethodBase, eval_folder, prepare_run, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
@@ -816,24 +815,17 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
     with torch.no_grad():  # warm-up (lazy init, cuDNN autotune) outside the timed region
         model(torch.zeros(1, 3, S, S, device=device), torch.zeros(1, dtype=torch.long, device=device))
         sync_device(device)
-    estimate = make_estimator(model, meta, cfg, device)
-    if crops == "gt_oracle":
-        ds = BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S, crop="bbox",
-                       bbox_pad=meta["bbox_pad"], keypoint_set=None)
-        estimates = records = dataset_estimates(ds, estimate, int(cfg.eval.batch_size), loader_workers(cfg),
-                                                desc="eval", show=bool(cfg.progress), device=device)
-        images = [{"scene_id": k[0], "im_id": k[1], "seg_ms": 0.0} for k in {(r["scene_id"], r["im_id"]): 0
-                                                                             for r in records}]
-        models = (metric_models(meta["objects"]) if meta.get("objects") else
-                  {o: ds.metric_model(o, int(cfg.eval.model_points)) for o in {r["obj_id"] for r in records}})
-    else:
-        if not meta.get("objects"):
-            raise TrainerUsageError("this checkpoint has no object models (trained before detector-free eval); "
-                                    "use eval.crops=gt_oracle or retrain")
-        estimates, records, images = detected_estimates(
-            [(data, split, frames)], make_segmenter(model, tab, device), estimate, S, meta["bbox_pad"], cfg.detect,
-            tab["obj_ids"], bool(cfg.progress), targets=targets or None)
-        models = metric_models(meta["objects"])
+    if crops == "detected" and not meta.get("objects"):
+        raise TrainerUsageError("this checkpoint has no object models (trained before detector-free eval); "
+                                "use eval.crops=gt_oracle or retrain")
+    ds = None if crops == "detected" else BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S,
+                                                    crop="bbox", bbox_pad=meta["bbox_pad"], keypoint_set=None)
+    estimates, records, images = crop_estimates(
+        crops, make_estimator(model, meta, cfg, device), ds, [(data, split, frames)], int(cfg.eval.batch_size),
+        loader_workers(cfg), segment=make_segmenter(model, tab, device), crop_size=S, bbox_pad=meta["bbox_pad"],
+        detect=cfg.detect, obj_ids=tab["obj_ids"], show=bool(cfg.progress), device=device, targets=targets or None)
+    models = eval_models(records, meta.get("objects"),
+                         None if ds is None else lambda o: ds.metric_model(o, int(cfg.eval.model_points)))
     summary, ev = write_evaluation(out_dir, METHOD, crops, data, split, estimates, records, models)
     rows = _instance_rows(records, ev["per_record"], crops)
     write_table(Path(out_dir) / "eval_instances.csv", INSTANCE_FIELDS, rows)

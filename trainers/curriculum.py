@@ -31,9 +31,9 @@ from .common import heldout_split
 from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, loader_workers
 from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSet, make_loader, symmetric_keypoints_2d
-from .evaluation import dataset_estimates, detected_estimates, frames_of, write_evaluation
+from .evaluation import crop_estimates, dataset_estimates, eval_models, frames_of, write_evaluation
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
-from .inference import DetectConfig, load_detector, metric_models, object_models
+from .inference import DetectConfig, load_detector, object_models
 from .loop import EpochBatches, MethodBase, Transcript, eval_folder, prepare_run, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .registry import TrainerUsageError, checkpoint_setup
@@ -1065,7 +1065,7 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
     crops found by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]``.
     """
     t0 = time.perf_counter()
-    crops = str(cfg.eval.crops)
+    crops, segment, detect = str(cfg.eval.crops), None, None
     if crops == "detected":
         if not objects or not keypoints:
             raise TrainerUsageError("this checkpoint stores no object models / keypoints (trained before "
@@ -1073,20 +1073,17 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
         segment, det_size = load_detector(cfg.detector, device)
         detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
         detect.size = int(detect.size) or det_size  # the detector's own input size
-        estimates, recs, _ = detected_estimates(image_sets, segment, make_estimator(model, cfg.pnp, keypoints, device),
-                                                int(cfg.image_size), float(cfg.bbox_pad), detect, model.obj_ids,
-                                                bool(cfg.progress), targets=str(cfg.eval.targets) or None)
-        models, first = metric_models(objects), image_sets[0]
-    else:
-        src_all = ShardSet([d for s in sources for d in s.datasets])
-        estimates = recs = _predict(model, src_all, None, cfg, device, desc="eval")
-        unknown = sum(1 for p in recs if not p["known"])
-        if unknown:
-            log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
-        models = metric_models(objects) if objects else {}
-        for o in {r["obj_id"] for r in recs} - set(models):
-            models[o] = src_all.model_entry(o, n=1000)
-        first = (src_all.datasets[0].roots[0], src_all.datasets[0].splits[0], None)
+    src_all = ShardSet([d for s in sources for d in s.datasets])
+    estimates, recs, _ = crop_estimates(
+        crops, make_estimator(model, cfg.pnp, keypoints, device), src_all, image_sets, int(cfg.eval.batch_size),
+        loader_workers(cfg), segment=segment, crop_size=int(cfg.image_size), bbox_pad=float(cfg.bbox_pad),
+        detect=detect, obj_ids=model.obj_ids, show=bool(cfg.progress), device=device, seed=0,
+        targets=str(cfg.eval.targets) or None)
+    unknown = 0 if crops == "detected" else sum(1 for p in recs if not p["known"])
+    if unknown:
+        log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
+    models = eval_models(recs, objects, None if crops == "detected" else lambda o: src_all.model_entry(o, n=1000))
+    first = image_sets[0] if crops == "detected" else (src_all.datasets[0].roots[0], src_all.datasets[0].splits[0], None)
     summary, _ = write_evaluation(out, METHOD, crops, first[0], first[1], estimates, recs, models,
                                   {**info, "seconds": time.perf_counter() - t0})
     log(summary["line"])

@@ -25,8 +25,7 @@ from . import cli
 from .common import heldout_split
 from .config import TrainerConfig, loader_workers
 from .data import AugmentConfig, BopShards, make_loader
-from .evaluation import (dataset_estimates, detected_estimates, frames_of, median_errors, with_silhouettes,
-                         write_evaluation)
+from .evaluation import crop_estimates, dataset_estimates, frames_of, median_errors, with_silhouettes, write_evaluation
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
 from .inference import DetectConfig, crops_note
@@ -564,19 +563,17 @@ def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
 def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extra: dict, say=print) -> dict:
     """Estimate on the held-out set, write the BOP results CSV and summary.json, say the one-line summary."""
     crops = str(cfg.eval.crops) if extra["crop"] == "bbox" else "full"
-    estimate = make_estimator(model, coding, lut, device)
-    if crops == "detected":
-        if model.seg_head is None:
-            raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
+    if crops == "detected" and model.seg_head is None:
+        raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
+    estimates, recs, _ = crop_estimates(
+        crops, make_estimator(model, coding, lut, device), held_ds, [(cfg.data, cfg.split, frames_of(held_ds.records))],
+        int(cfg.batch_size), loader_workers(cfg), segment=_segmenter(model, device) if crops == "detected" else None,
+        crop_size=int(extra["image_size"]), bbox_pad=float(extra["bbox_pad"]), obj_ids=sorted(lut),
+        detect=DetectConfig(**OmegaConf.to_container(cfg.detect)), show=bool(cfg.progress), device=device,
+        min_visib_fract=float(cfg.min_visib_fract))
+    if crops == "detected":  # the held-out item of each matched GT instance (its source image, for the IoU)
         index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
-        estimates, recs, _ = detected_estimates(
-            [(cfg.data, cfg.split, frames_of(held_ds.records))], _segmenter(model, device), estimate,
-            int(extra["image_size"]), float(extra["bbox_pad"]), DetectConfig(**OmegaConf.to_container(cfg.detect)),
-            sorted(lut), bool(cfg.progress), min_visib_fract=float(cfg.min_visib_fract))
         recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
-    else:
-        estimates = recs = dataset_estimates(held_ds, estimate, int(cfg.batch_size), loader_workers(cfg), desc="eval",
-                                             show=bool(cfg.progress), device=device)
     recs, models = with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
     summary, _ = write_evaluation(out, METHOD, crops, cfg.data, cfg.split, estimates, recs, models, extra)
     say(summary["line"])

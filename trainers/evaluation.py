@@ -2,9 +2,9 @@
 
 A method supplies one estimator, ``estimate(batch) -> [dict, ...]``: for a batch of network inputs (``image``,
 ``K`` their intrinsics, ``A`` their crop transforms, ``obj_id``, ``seed``) one dict per item with ``R``, ``t``
-(None: no pose), optionally ``score`` and anything else to keep. :func:`dataset_estimates` runs it on GT-box
-crops, :func:`detected_estimates` on crops found without GT, :func:`write_evaluation` scores the records and
-writes the BOP results CSV and ``summary.json`` in one schema for every method.
+(None: no pose), optionally ``score`` and anything else to keep. :func:`crop_estimates` runs it on GT-box
+crops or on crops found without GT, :func:`write_evaluation` scores the records and writes the BOP results
+CSV and ``summary.json`` in one schema for every method.
 
 Example: ``summary, _ = write_evaluation(out, "direct_pose", "gt_oracle", "out/lm", "train_pbr", recs, recs, models)``.
 """
@@ -27,9 +27,9 @@ from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, re_te_sym, wri
 
 from .common import progress, write_summary
 from .data import make_loader
-from .inference import CROPS, bop_images, bop_results_name, crops_note, infer_images, match_estimates
+from .inference import CROPS, bop_images, bop_results_name, crops_note, infer_images, match_estimates, metric_models
 
-__all__ = ["HEADLINE", "dataset_estimates", "detected_estimates", "write_evaluation", "summary_line", "one_crop_batch",
+__all__ = ["HEADLINE", "dataset_estimates", "crop_estimates", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
            "with_silhouettes", "fmt_number", "sync_device", "frames_of", "median_errors", "finite_median",
            "runtime_per_image", "write_table"]
 
@@ -120,13 +120,22 @@ def one_crop_batch(crop: dict, obj_id: int, seed: int) -> dict:
             "obj_id": torch.tensor([int(obj_id)]), "seed": torch.tensor([int(seed)])}
 
 
-def detected_estimates(image_sets, segment, estimate: Estimator, crop_size: int, bbox_pad: float, detect,
-                       obj_ids, show: bool = False, targets: str | None = None,
-                       min_visib_fract: float = 0.0) -> tuple[list[dict], list[dict], list[dict]]:
-    """``(estimates, records, images)`` of the crops found without GT in ``image_sets`` ``[(root, split, frames), ...]``.
+def crop_estimates(crops: str, estimate: Estimator, dataset, image_sets, batch_size: int = 1, workers: int | None = 0, *,
+                   segment=None, crop_size: int = 0, bbox_pad: float = 1.3, detect=None, obj_ids=(), show: bool = False,
+                   device=None, seed: int | None = None, targets: str | None = None,
+                   min_visib_fract: float = 0.0) -> tuple[list[dict], list[dict], list[dict]]:
+    """``(estimates, records, images)`` of ``estimate`` on the crops ``crops`` names: those ``segment`` finds
+    without GT in ``image_sets`` ``[(root, split, frames), ...]`` (``detected``), else the GT-box crops of
+    ``dataset`` (:func:`dataset_estimates`; one image row per frame, without detection time).
 
-    Example: ``ests, recs, ims = detected_estimates([("out/lm", "test", None)], seg, est, 128, 1.3, cfg.detect, [1])``.
+    Example: ``ests, recs, ims = crop_estimates("detected", est, None, [("out/lm", "test", None)], segment=seg,
+    crop_size=128, detect=cfg.detect, obj_ids=[1])``.
     """
+    if crops != "detected":
+        recs = dataset_estimates(dataset, estimate, batch_size, workers, desc="eval", show=show, device=device, seed=seed)
+        frames = dict.fromkeys((r["scene_id"], r["im_id"]) for r in recs)
+        return recs, recs, [{"scene_id": s, "im_id": i, "seg_ms": 0.0} for s, i in frames]
+
     def one(crop, obj_id, seed):
         est = dict(estimate(one_crop_batch(crop, obj_id, seed))[0])
         est.setdefault("score", float(crop["score"]))
@@ -140,6 +149,17 @@ def detected_estimates(image_sets, segment, estimate: Estimator, crop_size: int,
         records += match_estimates(ims, res["estimates"])
         images += res["images"]
     return estimates, records, images
+
+
+def eval_models(recs: list[dict], objects: dict | None, entry: Callable[[int], dict] | None = None) -> dict:
+    """The metric models of ``recs``' objects: a checkpoint's ``objects`` (:func:`trainers.inference.metric_models`),
+    completed with ``entry(obj_id)`` (e.g. a dataset's ``metric_model``) for the objects they lack.
+
+    Example: ``models = eval_models(recs, state.get("objects"), lambda o: ds.metric_model(o, 1000))``.
+    """
+    models = metric_models(objects) if objects else {}
+    missing = sorted({r["obj_id"] for r in recs} - set(models)) if entry is not None else []
+    return {**models, **{o: entry(o) for o in missing}}
 
 
 def write_evaluation(out, method: str, crops: str, root, split: str, estimates: list, records: list, models: dict,
