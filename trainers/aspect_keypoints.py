@@ -34,7 +34,7 @@ from .geometry import coarse_pose, solve_pose
 from .evaluation import (crop_estimates, eval_models, finite_median, fmt_number, runtime_per_image, sync_device,
                          write_evaluation, write_table)
 from .inference import object_models
-from .loop import EpochBatches, MethodBase, eval_folder, prepare_run, train_method
+from .loop import EpochBatches, MethodBase, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
 from .registry import TrainerUsageError, checkpoint_method, checkpoint_setup
@@ -44,7 +44,7 @@ __all__ = [
     "object_tables", "vector_field_target", "vector_field_loss", "symmetric_vector_field_loss",
     "segmentation_loss", "aspect_classification_loss", "aspect_confidence_loss", "onehot_confidence_target",
     "view_confidence_target", "aspect_keypoint_losses", "predict", "estimate_pose", "infer_instance",
-    "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "run_eval", "main"
+    "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "restore", "run_eval", "main"
 ]
 
 METHOD = "aspect_keypoints"
@@ -747,10 +747,14 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     if checkpoint_method(state) != METHOD:
         return None
     meta = checkpoint_setup(state)
-    net = build_model(meta)
+    return make_segmenter(restore(state, device).eval(), meta["tables"], device), int(meta["image_size"])
+
+
+def restore(state: dict, device) -> AspectKeypointNet:
+    """The network of an aspect_keypoints checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
+    net = build_model(checkpoint_setup(state))
     net.load_state_dict(state["model"])
-    net.to(device).eval()
-    return make_segmenter(net, meta["tables"], device), int(meta["image_size"])
+    return net.to(device)
 
 
 def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
@@ -847,23 +851,19 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
     return summary
 
 
-def run_eval(cfg, state: dict, path: Path) -> dict:
-    """The ``eval`` sub-mode: evaluate the checkpoint ``state`` (read from ``path``) on ``eval.shards`` (default:
-    the held-out ones).
+def run_eval(cfg, state: dict, path: Path, model: AspectKeypointNet, device, out: Path) -> dict:
+    """The ``eval`` sub-mode: evaluate the network ``model`` of the checkpoint ``state`` (read from ``path``) on
+    ``eval.shards`` (default: the held-out ones), writing to ``out``.
 
-    Example: ``run_eval(cfg, read_checkpoint(path), path)`` (``python -m synthgen.trainers.aspect_keypoints eval ...``).
+    Example: ``run_eval(cfg, state, path, restore(state, dev), dev, Path("runs/ak"))`` (``python -m ... eval``).
     """
-    device = prepare_run(cfg)
     meta = checkpoint_setup(state)
-    model = build_model(meta)
-    model.load_state_dict(state["model"])
-    model.to(device)
     data = Path(cfg.data)
     split = str(cfg.eval.split) or "train_pbr"
     # A whole BOP split (e.g. test), or the held-out frames (eval.shards: those shards).
     frames = None if cfg.eval.split else heldout_split(data, max(1, int(cfg.holdout)), shards=cfg.eval.shards,
                                                        mode="eval")[1]
-    summary = evaluate(model, meta, cfg, device, eval_folder(cfg.out, path), data=data, split=split, frames=frames,
+    summary = evaluate(model, meta, cfg, device, out, data=data, split=split, frames=frames,
                        targets=str(cfg.eval.targets) or None)
     print(summary["line"])
     return summary

@@ -2,7 +2,8 @@
 
 A method module calls :func:`main` with itself. It supplies ``METHOD`` (its name), ``CONFIG`` (its
 :class:`trainers.config.TrainerConfig` dataclass), ``check_config(cfg) -> list[str]`` (its value mistakes),
-``train(cfg)``, ``run_eval(cfg, state, path)`` and, optionally, ``check_paths(cfg)`` (its files, raising
+``train(cfg)``, ``restore(state, device)`` (a checkpoint's network), ``run_eval(cfg, state, path, model, device,
+out)`` (``eval``: that network, seeded, written to ``out``) and, optionally, ``check_paths(cfg)`` (its files, raising
 :class:`trainers.registry.TrainerUsageError`). Every mistake is one line on stderr and exit code 2: a bad
 key or value (before anything is read), a data folder that does not exist, a checkpoint that is missing, not
 a checkpoint or another method's; a run folder that a refused run created is removed again.
@@ -23,7 +24,7 @@ from synthgen.errors import SynthgenError
 
 from .common import select_device
 from .config import check_shared, load_train_config
-from .loop import eval_folder
+from .loop import eval_folder, prepare_run
 from .registry import TrainerUsageError, read_checkpoint
 
 __all__ = ["main", "load_config", "value_errors", "data_roots", "checkpoint_path", "run_folder"]
@@ -100,6 +101,13 @@ def _check_paths(method: ModuleType, cfg) -> dict | None:
     return read_checkpoint(checkpoint_path(cfg), method=method.METHOD)
 
 
+def _evaluate(method: ModuleType, cfg, state: dict) -> dict:
+    """``eval``: the checkpoint's network restored on the seeded run's device, evaluated by the method."""
+    device = prepare_run(cfg)
+    model = method.restore(state, device)
+    return method.run_eval(cfg, state, checkpoint_path(cfg), model, device, run_folder(cfg, method.METHOD))
+
+
 def _remove_if_new(out: Path, existed: bool) -> None:
     """Remove ``out`` when this run created it and it holds no checkpoint (nothing of value is lost)."""
     if not existed and out.is_dir() and not any(out.glob("checkpoints/*.pt")):
@@ -122,7 +130,7 @@ def main(method: ModuleType, argv=None) -> int:
         out = run_folder(cfg, method.METHOD)
         existed = out.exists()
         if cfg.mode == "eval":
-            method.run_eval(cfg, state, checkpoint_path(cfg))
+            _evaluate(method, cfg, state)
         else:
             method.train(cfg)
     except (SynthgenError, ValueError, FileNotFoundError, KeyError) as exc:

@@ -34,7 +34,7 @@ from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSe
 from .evaluation import crop_estimates, dataset_estimates, eval_models, frames_of, write_evaluation
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
 from .inference import DetectConfig, load_detector, object_models
-from .loop import EpochBatches, MethodBase, Transcript, eval_folder, prepare_run, train_method
+from .loop import EpochBatches, MethodBase, Transcript, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .registry import TrainerUsageError, checkpoint_setup
 
@@ -42,7 +42,7 @@ __all__ = [
     "CurriculumConfig", "ChapterConfig", "KeypointRegressor", "BatchLayout", "ChapterBatchSampler",
     "batch_layout", "chapter_lr", "curriculum_plan", "locate_epoch", "keypoint_loss", "mask_keypoint_patches",
     "random_keypoint_weights", "saliency_occlude", "group_disagreement", "select_inconsistent_groups",
-    "poses_from_keypoints", "train_step", "check_config", "train", "run_eval", "make_estimator", "main"
+    "poses_from_keypoints", "train_step", "check_config", "train", "restore", "run_eval", "make_estimator", "main"
 ]
 
 ROLES = ("mask", "saliency", "plain", "group")
@@ -1090,21 +1090,25 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
     return summary
 
 
-def run_eval(cfg, state: dict, path: Path) -> dict:
-    """``eval`` sub-mode: evaluate the checkpoint ``state`` (read from ``path``) on the held-out shards of ``data`` / ``data_ch2``.
+def restore(state: dict, device) -> KeypointRegressor:
+    """The network of a curriculum checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
+    meta = checkpoint_setup(state)
+    model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
+    model.load_state_dict(state["model"])
+    return model.to(device)
 
-    Example: ``run_eval(cfg, read_checkpoint(path), path)`` (the same as ``python -m synthgen.trainers.curriculum eval data=out/lm checkpoint=runs/c/checkpoints/last.pt``).
+
+def run_eval(cfg, state: dict, path: Path, model: KeypointRegressor, device, out: Path) -> dict:
+    """``eval`` sub-mode: evaluate the network ``model`` of the checkpoint ``state`` (read from ``path``) on the
+    held-out shards of ``data`` / ``data_ch2``, writing to ``out``.
+
+    Example: ``run_eval(cfg, state, path, restore(state, dev), dev, Path("runs/c"))`` (``python -m ... eval``).
     """
     meta = checkpoint_setup(state)
-    out = eval_folder(cfg.out, path)
     out.mkdir(parents=True, exist_ok=True)
     log = Transcript(out / "eval.log")
     for key in ("image_size", "crop", "bbox_pad", "keypoint_set"):
         cfg[key] = meta[key]
-    device = prepare_run(cfg)
-    model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
-    model.load_state_dict(state["model"])
-    model.to(device)
     info = {"checkpoint": str(path), "epoch": state.get("epoch"), "chapter": state.get("chapter"),
             "curriculum": state.get("curriculum")}
     objects, keypoints = state.get("objects"), state.get("keypoints")

@@ -29,14 +29,14 @@ from .evaluation import crop_estimates, dataset_estimates, frames_of, median_err
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
 from .inference import DetectConfig, crops_note
-from .loop import EpochBatches, MethodBase, prepare_run, train_method
+from .loop import EpochBatches, MethodBase, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, checkpoint_method
 
 __all__ = [
     "REGULARIZERS", "ROTATIONS", "TRANSLATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
     "PoseCoding", "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
-    "PointPool", "train_step", "make_estimator", "train", "run_eval", "main"
+    "PointPool", "train_step", "make_estimator", "train", "restore", "run_eval", "main"
 ]
 
 REGULARIZERS = ("none", "quadratic", "exponential")
@@ -544,11 +544,11 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     setup = state["setup"]
     if not setup.get("seg_head", False):
         raise ValueError("this direct_pose checkpoint has no segmentation head (train it with crop=bbox)")
-    return _segmenter(_restore(state, device), device), int(setup["image_size"])
+    return _segmenter(restore(state, device), device), int(setup["image_size"])
 
 
-def _restore(state: dict, device) -> DirectPoseNet:
-    """The network of a direct_pose checkpoint's state, on ``device``."""
+def restore(state: dict, device) -> DirectPoseNet:
+    """The network of a direct_pose checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
     setup = state["setup"]
     model = build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
     model.load_state_dict(state["model"])
@@ -741,9 +741,11 @@ def train(cfg) -> dict:
     return train_method(DirectPoseMethod, cfg, int(cfg.epochs), METHOD)
 
 
-def run_eval(cfg, state: dict, path: Path) -> dict:
-    """Evaluate a checkpoint (``checkpoint=`` or ``out/checkpoints/last.pt``) on the held-out shards."""
-    device = prepare_run(cfg)
+def run_eval(cfg, state: dict, path: Path, model: DirectPoseNet, device, out: Path) -> dict:
+    """Evaluate the network ``model`` of the checkpoint ``state`` (read from ``path``) on the held-out shards.
+
+    Example: ``run_eval(cfg, state, path, restore(state, dev), dev, Path("runs/dp"))`` (``python -m ... eval``).
+    """
     setup = state["setup"]
     obj_list = [int(o) for o in setup["obj_ids"]]
     obj_ids = obj_list if cfg.obj_ids is None else sorted(set(obj_list) & {int(o) for o in cfg.obj_ids})
@@ -751,12 +753,11 @@ def run_eval(cfg, state: dict, path: Path) -> dict:
         cfg.holdout = int(setup["holdout"])
     _, held_ds, _, held_shards = _datasets(cfg, int(setup["image_size"]), str(setup["crop"]), float(setup["bbox_pad"]),
                                            obj_ids, train=False)
-    model = _restore(state, device)
     n_params = count_parameters(model)
     print(f"params: {n_params / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
           f"{len(held_ds)} instances in shards {held_shards}", flush=True)
     lut = {o: i for i, o in enumerate(obj_list)}
-    return _final(cfg, model, held_ds, lut, device, cli.run_folder(cfg, METHOD), _setup_coding(setup),
+    return _final(cfg, model, held_ds, lut, device, out, _setup_coding(setup),
                   {"checkpoint": str(path), "epoch": state.get("epoch"), "params": n_params, "shards": held_shards,
                    **_setup_summary(setup)})
 
