@@ -357,8 +357,6 @@ class BopShards(Dataset):
             if rec["pose_group"] >= 0:
                 self._groups.setdefault(rec["pose_group"], []).append(i)
 
-    # ------------------------------------------------------------------------------------ indexing
-
     def _keypoints(self, ri: int, obj_id: int) -> dict:
         key = (ri, obj_id)
         if key not in self._kp_cache:
@@ -438,8 +436,6 @@ class BopShards(Dataset):
             raise ValueError(f"BopShards: {sidecar_path(frame.shard_dir)} im {frame.im_id} gt {inst.gt_id}: "
                              f"{len(uv)} sidecar {self.keypoint_set} keypoints but {n} in labels/obj_{inst.obj_id:06d}")
         return uv, vis
-
-    # ------------------------------------------------------------------------------------ queries
 
     def __len__(self) -> int:
         return len(self.records)
@@ -539,8 +535,6 @@ class BopShards(Dataset):
             model = load_models(self.roots[self._root_for(obj_id)] / "models", obj_ids=[obj_id])[0]
             self._points_cache[key] = metric_points(model.vertices, model.faces, n, seed=obj_id)
         return self._points_cache[key].copy()
-
-    # -------------------------------------------------------------------------------------- items
 
     def _rngs(self, index: int):
         ss = np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, int(index)])
@@ -799,11 +793,6 @@ class ShardSet(Dataset):
     def without_augment(self) -> "ShardSet":
         """Shallow copy without augmentation (prediction). Example: ``src.without_augment()[0]``."""
         return self.with_augment(None)
-
-    def set_augment(self, augment) -> None:
-        """Replace the augmentation in place. Example: ``src.set_augment(None)``."""
-        for d in self.datasets:
-            d.augment = AugmentConfig.from_any(augment)
 
 
 def _worker_init(worker_id: int) -> None:
