@@ -37,7 +37,7 @@ from .inference import object_models
 from .loop import EpochBatches, MethodBase, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
-from .registry import TrainerUsageError, checkpoint_method, checkpoint_setup
+from .registry import TrainerUsageError, checkpoint_setup
 
 __all__ = [
     "AspectKeypointsConfig", "LossConfig", "VotingConfig", "PnPConfig", "AspectKeypointNet", "build_model",
@@ -738,14 +738,12 @@ def make_segmenter(model: AspectKeypointNet, tables: dict, device) -> Callable[[
     return segment
 
 
-def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int] | None:
-    """``(segment, image_size)`` of an aspect_keypoints checkpoint's state (:func:`make_segmenter`); None for
-    another method's. Used by :func:`trainers.inference.load_detector`.
+def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
+    """``(segment, image_size)`` of an aspect_keypoints checkpoint's state (:func:`make_segmenter`), for
+    :func:`trainers.inference.load_detector`, which picks the method of the checkpoint.
 
     Example: ``segment, size = segmenter_from_state(load_checkpoint(path), "cpu")``.
     """
-    if checkpoint_method(state) != METHOD:
-        return None
     meta = checkpoint_setup(state)
     return make_segmenter(restore(state, device).eval(), meta["tables"], device), int(meta["image_size"])
 

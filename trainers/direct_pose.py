@@ -31,7 +31,7 @@ from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, mat
 from .inference import DetectConfig, crops_note
 from .loop import EpochBatches, MethodBase, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
-from .registry import TrainerUsageError, checkpoint_method
+from .registry import TrainerUsageError
 
 __all__ = [
     "REGULARIZERS", "ROTATIONS", "TRANSLATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
@@ -532,15 +532,13 @@ def _segmenter(model: DirectPoseNet, device):
     return segment
 
 
-def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int] | None:
+def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
     """``(segment, image_size)`` of a direct_pose checkpoint's state (its segmentation head on any image, for
-    every object: the head has one channel); None for another method's. Used by
-    :func:`trainers.inference.load_detector` (e.g. as curriculum's ``detector=``).
+    every object: the head has one channel), for :func:`trainers.inference.load_detector` (e.g. as curriculum's
+    ``detector=``), which picks the method of the checkpoint.
 
     Example: ``segment, size = segmenter_from_state(load_checkpoint(path), "cpu")``.
     """
-    if checkpoint_method(state) != METHOD:
-        return None
     setup = state["setup"]
     if not setup.get("seg_head", False):
         raise ValueError("this direct_pose checkpoint has no segmentation head (train it with crop=bbox)")

@@ -90,11 +90,10 @@ def load_detector(path, device) -> tuple[Callable[[torch.Tensor, int], np.ndarra
 
     state = read_checkpoint(path, "detector")
     module = method_module(checkpoint_method(state))
-    found = module.segmenter_from_state(state, device) if hasattr(module, "segmenter_from_state") else None
-    if found is None:
+    if not hasattr(module, "segmenter_from_state"):
         raise TrainerUsageError(f"detector {path} is a {module.METHOD} checkpoint, which has no segmentation head "
                                 "(use an aspect_keypoints or direct_pose one)")
-    return found
+    return module.segmenter_from_state(state, device)
 
 
 def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray], crop_size: int, bbox_pad: float,
