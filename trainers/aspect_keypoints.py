@@ -28,7 +28,7 @@ from synthgen.pose.voting import CONFIDENCE_RULES, vote_keypoints
 from . import cli
 from .common import heldout_split, split_shards, write_summary
 from .config import AugmentSection as BaseAugment
-from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, loader_workers
+from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
 from .data import AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
 from .evaluation import (crop_estimates, eval_models, finite_median, fmt_number, runtime_per_image, sync_device,
@@ -140,12 +140,7 @@ CONFIG = AspectKeypointsConfig
 def check_config(cfg) -> list[str]:
     """Mistakes in aspect_keypoints' own keys (values only), one line each. Example: ``check_config(cfg)  # []``."""
     checks = [
-        (cfg.loss.segmentation in ("bce", "ce"), f"loss.segmentation must be bce or ce, got '{cfg.loss.segmentation}'"),
-        (cfg.loss.conf_target in ("onehot", "view"),
-         f"loss.conf_target must be onehot or view, got '{cfg.loss.conf_target}'"),
         (0.0 < cfg.voting.inlier_cos < 1.0, f"voting.inlier_cos must be in (0, 1), got {cfg.voting.inlier_cos}"),
-        (cfg.voting.confidence_rule in CONFIDENCE_RULES,
-         f"voting.confidence_rule must be one of {list(CONFIDENCE_RULES)}, got '{cfg.voting.confidence_rule}'"),
         (0.0 <= cfg.voting.min_confidence <= 1.0,
          f"voting.min_confidence must be in [0, 1], got {cfg.voting.min_confidence}"),
         (cfg.eval.batch_size >= 1, f"eval.batch_size must be >= 1, got {cfg.eval.batch_size}"),
@@ -153,11 +148,11 @@ def check_config(cfg) -> list[str]:
         (cfg.image_size >= 8, f"image_size must be >= 8, got {cfg.image_size}"),
         (len(cfg.decoder.channels) == 4 and min(cfg.decoder.channels) >= 1,
          f"decoder.channels needs 4 positive values (stride 8, 4, 2, 1), got {list(cfg.decoder.channels)}"),
-        (cfg.backbone.output_stride in (8, 16, 32),
-         f"backbone.output_stride must be 8, 16 or 32, got {cfg.backbone.output_stride}"),
         (isinstance(cfg.data, str), f"data must be one dataset folder, got {cfg.data}"),
     ]
-    return [msg for ok, msg in checks if not ok]
+    return choice_errors(cfg, {"loss.segmentation": ("bce", "ce"), "loss.conf_target": ("onehot", "view"),
+                               "voting.confidence_rule": CONFIDENCE_RULES, "backbone.output_stride": (8, 16, 32)}
+                         ) + [msg for ok, msg in checks if not ok]
 
 
 def check_paths(cfg) -> None:

@@ -118,31 +118,39 @@ def loader_workers(cfg) -> int | None:
 def check_shared(cfg) -> list[str]:
     """Mistakes in the shared keys and sections (values only; nothing is read), each a line naming its key.
 
-    Example: ``check_shared(cfg)  # ["eval.crops must be one of detected, gt_oracle, got 'gt'"]``.
+    Example: ``check_shared(cfg)  # ["eval.crops must be one of ['detected', 'gt_oracle'], got 'gt'"]``.
     """
-    errors = []
-    if cfg.mode not in ("train", "eval"):
-        errors.append(f"mode must be train or eval, got {cfg.mode!r}")
-    if cfg.eval.crops not in CROPS:
-        errors.append(f"eval.crops must be one of {list(CROPS)}, got {cfg.eval.crops!r}")
+    from synthgen.pose.pnp import PNP_METHODS
+
+    errors = choice_errors(cfg, {"mode": ("train", "eval"), "eval.crops": CROPS,
+                                 **({"pnp.method": sorted(PNP_METHODS)} if "pnp" in cfg else {})})
     if cfg.detect.size < 0 or not 0.0 < cfg.detect.threshold < 1.0:
         errors.append(f"detect.size must be >= 0 and detect.threshold in (0, 1), got {cfg.detect.size}, "
                       f"{cfg.detect.threshold}")
-    for key in ("image_size", "keep_checkpoints"):
-        if OmegaConf.select(cfg, key) < 1:
-            errors.append(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}")
-    if cfg.holdout < 0:
-        errors.append(f"holdout must be >= 0, got {cfg.holdout}")
-    if "pnp" in cfg:
-        from synthgen.pose.pnp import PNP_METHODS
-
-        if cfg.pnp.method not in PNP_METHODS:
-            errors.append(f"pnp.method must be one of {', '.join(sorted(PNP_METHODS))}, got {cfg.pnp.method!r}")
+    errors += minimum_errors(cfg, ("image_size", "keep_checkpoints"), 1) + minimum_errors(cfg, ("holdout",), 0)
     try:  # AugmentConfig checks its own bounds
         AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size))
     except ValueError as exc:
         errors.append(str(exc))
     return errors
+
+
+def choice_errors(cfg, choices: dict) -> list[str]:
+    """One line for each key of ``choices`` (``{dotted key: allowed values}``) whose value is not allowed.
+
+    Example: ``choice_errors(cfg, {"crop": ("bbox", "full")})  # ["crop must be one of ['bbox', 'full'], got 'box'"]``.
+    """
+    return [f"{key} must be one of {list(allowed)}, got {OmegaConf.select(cfg, key)!r}"
+            for key, allowed in choices.items() if OmegaConf.select(cfg, key) not in allowed]
+
+
+def minimum_errors(cfg, keys, least: float) -> list[str]:
+    """One line for each of the dotted ``keys`` whose value is below ``least``.
+
+    Example: ``minimum_errors(cfg, ("epochs", "batch_size"), 1)  # ["epochs must be >= 1, got 0"]``.
+    """
+    return [f"{key} must be >= {least}, got {OmegaConf.select(cfg, key)}" for key in keys
+            if OmegaConf.select(cfg, key) < least]
 
 
 def augment_fields(section) -> dict:

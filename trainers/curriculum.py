@@ -29,7 +29,7 @@ from . import cli
 from .cli import data_roots
 from .common import heldout_split
 from .config import AugmentSection as BaseAugment
-from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, loader_workers
+from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
 from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSet, make_loader, symmetric_keypoints_2d
 from .evaluation import crop_estimates, dataset_estimates, eval_models, frames_of, write_evaluation
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
@@ -792,10 +792,9 @@ def check_config(cfg) -> list[str]:
 
     Example: ``check_config(cli.load_config(curriculum, ["data=out/lm"]))  # []``.
     """
-    choices = {"curriculum": ("chapters", "mixed"), "crop": ("bbox", "full"), "hard.mask_mode": ("patch", "loss"),
-               "hard.group_reduce": ("mean", "max"), "hard.group_criterion": ("consistency", "error")}
-    errors = [f"{key} must be one of {list(allowed)}, got {OmegaConf.select(cfg, key)!r}"
-              for key, allowed in choices.items() if OmegaConf.select(cfg, key) not in allowed]
+    errors = choice_errors(cfg, {"curriculum": ("chapters", "mixed"), "crop": ("bbox", "full"),
+                                 "hard.mask_mode": ("patch", "loss"), "hard.group_reduce": ("mean", "max"),
+                                 "hard.group_criterion": ("consistency", "error")})
     if int(cfg.image_size) < 32:
         errors.append(f"image_size must be >= 32, got {cfg.image_size}")
     if cfg.eval.crops == "detected" and not cfg.detector:

@@ -23,7 +23,7 @@ from synthgen.schema_help import documented
 
 from . import cli
 from .common import heldout_split
-from .config import TrainerConfig, loader_workers
+from .config import TrainerConfig, choice_errors, loader_workers, minimum_errors
 from .data import AugmentConfig, BopShards, make_loader
 from .evaluation import crop_estimates, dataset_estimates, frames_of, median_errors, with_silhouettes, write_evaluation
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
@@ -351,18 +351,10 @@ def load_config(argv=None):
 
 def check_config(cfg) -> list[str]:
     """Mistakes in direct_pose's own keys, one line each. Example: ``check_config(cfg)  # []``."""
-    errors = []
-    if cfg.loss.regularizer not in REGULARIZERS:
-        errors.append(f"loss.regularizer must be one of {', '.join(REGULARIZERS)}, got {cfg.loss.regularizer!r}")
-    if cfg.crop not in ("full", "bbox"):
-        errors.append(f"crop must be full or bbox, got {cfg.crop!r}")
-    if cfg.rotation not in ROTATIONS:
-        errors.append(f"rotation must be one of {', '.join(ROTATIONS)}, got {cfg.rotation!r}")
+    errors = choice_errors(cfg, {"loss.regularizer": REGULARIZERS, "crop": ("full", "bbox"), "rotation": ROTATIONS})
     if isinstance(cfg.data, (list, tuple)) or OmegaConf.is_list(cfg.data):
         errors.append(f"data must be one dataset folder, got {list(cfg.data)}")
-    for key in ("epochs", "batch_size", "holdout", "loss.n_points", "loss.point_pool"):
-        if OmegaConf.select(cfg, key) < 1:
-            errors.append(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}")
+    errors += minimum_errors(cfg, ("epochs", "batch_size", "holdout", "loss.n_points", "loss.point_pool"), 1)
     if cfg.model.t_scale <= 0:
         errors.append(f"model.t_scale must be > 0, got {cfg.model.t_scale}")
     return errors
