@@ -29,7 +29,7 @@ from . import cli
 from .common import heldout_split, split_shards, write_summary
 from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
-from .data import AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
+from .data import AugmentConfig, BopShards, head_objects, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
 from .evaluation import (crop_estimates, eval_models, finite_median, fmt_number, runtime_per_image, sync_device,
                          write_evaluation, write_table)
@@ -632,9 +632,7 @@ class AspectKeypointsMethod(MethodBase):
                                  crop="bbox", bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
                                  augment=AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size)),
                                  seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
-        # Default: every object of the dataset (models_info), so objects only in held-out shards are covered too.
-        obj_ids = (sorted(set(ds.models_info) | {r["obj_id"] for r in ds.records}) if cfg.obj_ids is None
-                   else sorted(int(o) for o in cfg.obj_ids))
+        obj_ids = head_objects(cfg.obj_ids, [ds])
         self.meta = meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
         meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files
         self.model = build_model(meta).to(device)

@@ -33,8 +33,8 @@ from synthgen.dataset.shards import sidecar_path
 from synthgen.dataset.sidecar import instance_aspect, keypoint_sets, pose_group
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "KEYPOINT_SETS", "AugmentConfig", "THESIS_OCCLUDER_FRAC",
-           "occluder_sizes_px", "BopShards", "ShardSet", "make_loader", "symmetric_keypoints_2d", "crop_affine",
-           "jitter_box", "letterbox_affine", "normalize_image", "warp_image", "project", "denormalize"]
+           "occluder_sizes_px", "BopShards", "ShardSet", "head_objects", "make_loader", "symmetric_keypoints_2d",
+           "crop_affine", "jitter_box", "letterbox_affine", "normalize_image", "warp_image", "project", "denormalize"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -793,6 +793,18 @@ class ShardSet(Dataset):
     def without_augment(self) -> "ShardSet":
         """Shallow copy without augmentation (prediction). Example: ``src.without_augment()[0]``."""
         return self.with_augment(None)
+
+
+def head_objects(obj_ids, datasets) -> list[int]:
+    """The objects a network's head knows: ``obj_ids`` when given, else every object of the datasets'
+    models_info and annotations (so objects only in held-out shards are covered too).
+
+    Example: ``head_objects(None, [train_ds, held_ds])  # [1, 5]``.
+    """
+    if obj_ids is not None:
+        return sorted({int(o) for o in obj_ids})
+    return sorted({int(o) for ds in datasets if ds is not None
+                   for o in [*ds.models_info, *(r["obj_id"] for r in ds.records)]})
 
 
 def _worker_init(worker_id: int) -> None:

@@ -24,7 +24,7 @@ from synthgen.schema_help import documented
 from . import cli
 from .common import heldout_split
 from .config import TrainerConfig, choice_errors, loader_workers, minimum_errors
-from .data import AugmentConfig, BopShards, make_loader
+from .data import AugmentConfig, BopShards, head_objects, make_loader
 from .evaluation import crop_estimates, dataset_estimates, frames_of, median_errors, with_silhouettes, write_evaluation
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
@@ -473,18 +473,6 @@ def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: 
     return train_ds, held_ds, list(train_shards), list(held)
 
 
-def _object_list(cfg, datasets) -> list[int]:
-    """Objects the head knows: cfg.obj_ids, else every object of models_info / the annotations."""
-    if cfg.obj_ids is not None:
-        return sorted({int(o) for o in cfg.obj_ids})
-    ids = set()
-    for ds in datasets:
-        if ds is not None:
-            ids.update(int(o) for o in ds.models_info)
-            ids.update(int(r["obj_id"]) for r in ds.records)
-    return sorted(ids)
-
-
 def build_model(model_cfg: dict, num_objects: int, seg_head: bool = False) -> DirectPoseNet:
     """A DirectPoseNet from a ``model`` config section (dict or DictConfig); ``seg_head`` adds the segmentation
     head (``model.seg_channels`` wide).
@@ -602,7 +590,8 @@ class DirectPoseMethod(MethodBase):
         image_size, crop, bbox_pad, model_cfg = self._geometry(state)
         self.train_ds, self.held_ds, train_shards, self.held_shards = _datasets(cfg, image_size, crop, bbox_pad,
                                                                                 cfg.obj_ids, train=True)
-        obj_list = state["setup"]["obj_ids"] if state is not None else _object_list(cfg, [self.train_ds, self.held_ds])
+        obj_list = (state["setup"]["obj_ids"] if state is not None else
+                    head_objects(cfg.obj_ids, [self.train_ds, self.held_ds]))
         self.lut = {o: i for i, o in enumerate(obj_list)}
         self.t_scale = float(model_cfg["t_scale"])
         if state is not None:
