@@ -17,7 +17,6 @@ from typing import Callable, List
 import numpy as np
 import torch
 import torch.nn.functional as F
-from omegaconf import OmegaConf
 from torch import nn
 
 from synthgen.dataset.bop_io import split_root
@@ -29,23 +28,23 @@ from synthgen.pose.voting import CONFIDENCE_RULES, vote_keypoints
 from . import cli
 from .common import heldout_split, split_shards, write_summary
 from .config import AugmentSection as BaseAugment
-from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, loader_workers
-from .data import AugmentConfig, BopShards, make_loader, symmetric_keypoints_2d
+from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
+from .data import AugmentConfig, BopShards, head_objects, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
-from .evaluation import (dataset_estimates, detected_estimates, finite_median, fmt_number, runtime_per_image,
-                         sync_device, write_evaluation, write_table)
-from .inference import metric_models, object_models
-from .loop import EpochBatches, MethodBase, eval_folder, prepare_run, train_method
+from .evaluation import (crop_estimates, eval_models, finite_median, fmt_number, runtime_per_image, sync_device,
+                         write_evaluation, write_table)
+from .inference import object_models
+from .loop import EpochBatches, MethodBase, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
-from .registry import TrainerUsageError, checkpoint_method, checkpoint_setup
+from .registry import TrainerUsageError, checkpoint_setup
 
 __all__ = [
     "AspectKeypointsConfig", "LossConfig", "VotingConfig", "PnPConfig", "AspectKeypointNet", "build_model",
     "object_tables", "vector_field_target", "vector_field_loss", "symmetric_vector_field_loss",
     "segmentation_loss", "aspect_classification_loss", "aspect_confidence_loss", "onehot_confidence_target",
     "view_confidence_target", "aspect_keypoint_losses", "predict", "estimate_pose", "infer_instance",
-    "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "run_eval", "main"
+    "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "restore", "run_eval", "main"
 ]
 
 METHOD = "aspect_keypoints"
@@ -141,12 +140,7 @@ CONFIG = AspectKeypointsConfig
 def check_config(cfg) -> list[str]:
     """Mistakes in aspect_keypoints' own keys (values only), one line each. Example: ``check_config(cfg)  # []``."""
     checks = [
-        (cfg.loss.segmentation in ("bce", "ce"), f"loss.segmentation must be bce or ce, got '{cfg.loss.segmentation}'"),
-        (cfg.loss.conf_target in ("onehot", "view"),
-         f"loss.conf_target must be onehot or view, got '{cfg.loss.conf_target}'"),
         (0.0 < cfg.voting.inlier_cos < 1.0, f"voting.inlier_cos must be in (0, 1), got {cfg.voting.inlier_cos}"),
-        (cfg.voting.confidence_rule in CONFIDENCE_RULES,
-         f"voting.confidence_rule must be one of {list(CONFIDENCE_RULES)}, got '{cfg.voting.confidence_rule}'"),
         (0.0 <= cfg.voting.min_confidence <= 1.0,
          f"voting.min_confidence must be in [0, 1], got {cfg.voting.min_confidence}"),
         (cfg.eval.batch_size >= 1, f"eval.batch_size must be >= 1, got {cfg.eval.batch_size}"),
@@ -154,11 +148,11 @@ def check_config(cfg) -> list[str]:
         (cfg.image_size >= 8, f"image_size must be >= 8, got {cfg.image_size}"),
         (len(cfg.decoder.channels) == 4 and min(cfg.decoder.channels) >= 1,
          f"decoder.channels needs 4 positive values (stride 8, 4, 2, 1), got {list(cfg.decoder.channels)}"),
-        (cfg.backbone.output_stride in (8, 16, 32),
-         f"backbone.output_stride must be 8, 16 or 32, got {cfg.backbone.output_stride}"),
         (isinstance(cfg.data, str), f"data must be one dataset folder, got {cfg.data}"),
     ]
-    return [msg for ok, msg in checks if not ok]
+    return choice_errors(cfg, {"loss.segmentation": ("bce", "ce"), "loss.conf_target": ("onehot", "view"),
+                               "voting.confidence_rule": CONFIDENCE_RULES, "backbone.output_stride": (8, 16, 32)}
+                         ) + [msg for ok, msg in checks if not ok]
 
 
 def check_paths(cfg) -> None:
@@ -480,33 +474,33 @@ def predict(model: AspectKeypointNet, images: torch.Tensor, obj_index: torch.Ten
     return res
 
 
-def estimate_pose(mask, field, K, keypoints_3d, *, min_confidence: float = 0.95, n_hypotheses: int = 128,
-                  inlier_cos: float = 0.99, max_pixels: int | None = None, merge_px: float = 2.0, weights=None,
-                  method: str = "epnp", ransac: bool = True, reprojection_error: float = 3.0, iterations: int = 500,
-                  fallback_top: bool = True, seed: int = 0, confidence_rule: str = "distinct") -> dict:
-    """Vote keypoints in ``mask`` from ``field``, drop the unconfident ones, solve PnP against ``keypoints_3d``.
+def estimate_pose(mask, field, K, keypoints_3d, voting=None, pnp=None, *, weights=None, seed: int = 0) -> dict:
+    """Vote keypoints in ``mask`` from ``field`` (``voting``: a :class:`VotingConfig`), drop the unconfident ones,
+    solve PnP against ``keypoints_3d`` (``pnp``: a :class:`PnPConfig`); ``weights``: per-pixel vote weights.
 
-    Example: ``est = estimate_pose(prob > 0.5, field, K_crop, kp3d[aspect]); est["R"], est["t"]``.
+    Example: ``est = estimate_pose(prob > 0.5, field, K_crop, kp3d[aspect], VotingConfig(min_confidence=0.9))``.
     """
+    v = voting if voting is not None else VotingConfig()
+    p = pnp if pnp is not None else PnPConfig()
     t0 = time.perf_counter()
-    kp, conf, votes = vote_keypoints(mask, field, n_hypotheses=n_hypotheses, inlier_cos=inlier_cos, seed=seed,
-                                     max_pixels=max_pixels, merge_px=merge_px, weights=weights,
-                                     confidence_rule=confidence_rule)
+    kp, conf, votes = vote_keypoints(mask, field, n_hypotheses=int(v.n_hypotheses), inlier_cos=float(v.inlier_cos),
+                                     seed=seed, max_pixels=int(v.max_pixels) or None, merge_px=float(v.merge_px),
+                                     weights=weights, confidence_rule=str(v.confidence_rule))
     t1 = time.perf_counter()
     P = np.asarray(keypoints_3d, np.float64).reshape(-1, 3)
     if len(P) != len(kp):
         raise ValueError(f"estimate_pose: {len(kp)} voted keypoints but {len(P)} 3D keypoints")
     finite = np.all(np.isfinite(kp), axis=1) & (votes > 0)
-    used = np.flatnonzero(finite & (conf >= float(min_confidence)))
-    n_min = PNP_METHODS[method]
-    if len(used) < n_min and fallback_top:
+    used = np.flatnonzero(finite & (conf >= float(v.min_confidence)))
+    n_min = PNP_METHODS[str(p.method)]
+    if len(used) < n_min and p.fallback_top:
         cand = np.flatnonzero(finite)
         order = cand[np.argsort(-conf[cand], kind="stable")]
         used = np.sort(order[:n_min])
     R = t = None
     inliers = np.zeros(0, np.int64)
     if len(used) >= n_min:
-        found = solve_pose(P[used], kp[used], K, PnPSection(method, ransac, reprojection_error, iterations), seed)
+        found = solve_pose(P[used], kp[used], K, p, seed)
         if found is not None:
             R, t, inl = found
             inliers = used[inl]
@@ -532,13 +526,8 @@ def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, 
         if aspect_conf is not None:
             aspect_score = float(np.asarray(aspect_conf)[aspect_pred])
     kp3d = _keypoints_3d(tables, obj_id, aspect_pred)
-    est = estimate_pose(prob > float(v.mask_threshold), field, K, kp3d, min_confidence=float(v.min_confidence),
-                        n_hypotheses=int(v.n_hypotheses), inlier_cos=float(v.inlier_cos),
-                        max_pixels=int(v.max_pixels) or None, merge_px=float(v.merge_px),
-                        weights=prob if v.weighted else None, method=str(p.method), ransac=bool(p.ransac),
-                        reprojection_error=float(p.reprojection_error), iterations=int(p.iterations),
-                        fallback_top=bool(p.fallback_top), seed=int(seed),
-                        confidence_rule=str(v.confidence_rule))
+    est = estimate_pose(prob > float(v.mask_threshold), field, K, kp3d, v, p, weights=prob if v.weighted else None,
+                        seed=int(seed))
     coarse = False
     score = float(np.mean(est["confidence"][est["used"]])) * aspect_score if est["R"] is not None else 0.0
     if est["R"] is None and p.coarse_fallback and diameter is not None:
@@ -643,9 +632,7 @@ class AspectKeypointsMethod(MethodBase):
                                  crop="bbox", bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
                                  augment=AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size)),
                                  seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
-        # Default: every object of the dataset (models_info), so objects only in held-out shards are covered too.
-        obj_ids = (sorted(set(ds.models_info) | {r["obj_id"] for r in ds.records}) if cfg.obj_ids is None
-                   else sorted(int(o) for o in cfg.obj_ids))
+        obj_ids = head_objects(cfg.obj_ids, [ds])
         self.meta = meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
         meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files
         self.model = build_model(meta).to(device)
@@ -744,19 +731,21 @@ def make_segmenter(model: AspectKeypointNet, tables: dict, device) -> Callable[[
     return segment
 
 
-def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int] | None:
-    """``(segment, image_size)`` of an aspect_keypoints checkpoint's state (:func:`make_segmenter`); None for
-    another method's. Used by :func:`trainers.inference.load_detector`.
+def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
+    """``(segment, image_size)`` of an aspect_keypoints checkpoint's state (:func:`make_segmenter`), for
+    :func:`trainers.inference.load_detector`, which picks the method of the checkpoint.
 
     Example: ``segment, size = segmenter_from_state(load_checkpoint(path), "cpu")``.
     """
-    if checkpoint_method(state) != METHOD:
-        return None
     meta = checkpoint_setup(state)
-    net = build_model(meta)
+    return make_segmenter(restore(state, device).eval(), meta["tables"], device), int(meta["image_size"])
+
+
+def restore(state: dict, device) -> AspectKeypointNet:
+    """The network of an aspect_keypoints checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
+    net = build_model(checkpoint_setup(state))
     net.load_state_dict(state["model"])
-    net.to(device).eval()
-    return make_segmenter(net, meta["tables"], device), int(meta["image_size"])
+    return net.to(device)
 
 
 def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
@@ -821,24 +810,17 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
     with torch.no_grad():  # warm-up (lazy init, cuDNN autotune) outside the timed region
         model(torch.zeros(1, 3, S, S, device=device), torch.zeros(1, dtype=torch.long, device=device))
         sync_device(device)
-    estimate = make_estimator(model, meta, cfg, device)
-    if crops == "gt_oracle":
-        ds = BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S, crop="bbox",
-                       bbox_pad=meta["bbox_pad"], keypoint_set=None)
-        estimates = records = dataset_estimates(ds, estimate, int(cfg.eval.batch_size), loader_workers(cfg),
-                                                desc="eval", show=bool(cfg.progress), device=device)
-        images = [{"scene_id": k[0], "im_id": k[1], "seg_ms": 0.0} for k in {(r["scene_id"], r["im_id"]): 0
-                                                                             for r in records}]
-        models = (metric_models(meta["objects"]) if meta.get("objects") else
-                  {o: ds.metric_model(o, int(cfg.eval.model_points)) for o in {r["obj_id"] for r in records}})
-    else:
-        if not meta.get("objects"):
-            raise TrainerUsageError("this checkpoint has no object models (trained before detector-free eval); "
-                                    "use eval.crops=gt_oracle or retrain")
-        estimates, records, images = detected_estimates(
-            [(data, split, frames)], make_segmenter(model, tab, device), estimate, S, meta["bbox_pad"], cfg.detect,
-            tab["obj_ids"], bool(cfg.progress), targets=targets or None)
-        models = metric_models(meta["objects"])
+    if crops == "detected" and not meta.get("objects"):
+        raise TrainerUsageError("this checkpoint has no object models (trained before detector-free eval); "
+                                "use eval.crops=gt_oracle or retrain")
+    ds = None if crops == "detected" else BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S,
+                                                    crop="bbox", bbox_pad=meta["bbox_pad"], keypoint_set=None)
+    estimates, records, images = crop_estimates(
+        crops, make_estimator(model, meta, cfg, device), ds, [(data, split, frames)], int(cfg.eval.batch_size),
+        loader_workers(cfg), segment=make_segmenter(model, tab, device), crop_size=S, bbox_pad=meta["bbox_pad"],
+        detect=cfg.detect, obj_ids=tab["obj_ids"], show=bool(cfg.progress), device=device, targets=targets or None)
+    models = eval_models(records, meta.get("objects"),
+                         None if ds is None else lambda o: ds.metric_model(o, int(cfg.eval.model_points)))
     summary, ev = write_evaluation(out_dir, METHOD, crops, data, split, estimates, records, models)
     rows = _instance_rows(records, ev["per_record"], crops)
     write_table(Path(out_dir) / "eval_instances.csv", INSTANCE_FIELDS, rows)
@@ -860,23 +842,19 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
     return summary
 
 
-def run_eval(cfg, state: dict, path: Path) -> dict:
-    """The ``eval`` sub-mode: evaluate the checkpoint ``state`` (read from ``path``) on ``eval.shards`` (default:
-    the held-out ones).
+def run_eval(cfg, state: dict, path: Path, model: AspectKeypointNet, device, out: Path) -> dict:
+    """The ``eval`` sub-mode: evaluate the network ``model`` of the checkpoint ``state`` (read from ``path``) on
+    ``eval.shards`` (default: the held-out ones), writing to ``out``.
 
-    Example: ``run_eval(cfg, read_checkpoint(path), path)`` (``python -m synthgen.trainers.aspect_keypoints eval ...``).
+    Example: ``run_eval(cfg, state, path, restore(state, dev), dev, Path("runs/ak"))`` (``python -m ... eval``).
     """
-    device = prepare_run(cfg)
     meta = checkpoint_setup(state)
-    model = build_model(meta)
-    model.load_state_dict(state["model"])
-    model.to(device)
     data = Path(cfg.data)
     split = str(cfg.eval.split) or "train_pbr"
     # A whole BOP split (e.g. test), or the held-out frames (eval.shards: those shards).
     frames = None if cfg.eval.split else heldout_split(data, max(1, int(cfg.holdout)), shards=cfg.eval.shards,
                                                        mode="eval")[1]
-    summary = evaluate(model, meta, cfg, device, eval_folder(cfg.out, path), data=data, split=split, frames=frames,
+    summary = evaluate(model, meta, cfg, device, out, data=data, split=split, frames=frames,
                        targets=str(cfg.eval.targets) or None)
     print(summary["line"])
     return summary

@@ -29,12 +29,12 @@ from . import cli
 from .cli import data_roots
 from .common import heldout_split
 from .config import AugmentSection as BaseAugment
-from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, loader_workers
+from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
 from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSet, make_loader, symmetric_keypoints_2d
-from .evaluation import dataset_estimates, detected_estimates, frames_of, write_evaluation
+from .evaluation import crop_estimates, dataset_estimates, eval_models, frames_of, write_evaluation
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
-from .inference import DetectConfig, load_detector, metric_models, object_models
-from .loop import EpochBatches, MethodBase, Transcript, eval_folder, prepare_run, train_method
+from .inference import DetectConfig, load_detector, object_models
+from .loop import EpochBatches, MethodBase, Transcript, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .registry import TrainerUsageError, checkpoint_setup
 
@@ -42,7 +42,7 @@ __all__ = [
     "CurriculumConfig", "ChapterConfig", "KeypointRegressor", "BatchLayout", "ChapterBatchSampler",
     "batch_layout", "chapter_lr", "curriculum_plan", "locate_epoch", "keypoint_loss", "mask_keypoint_patches",
     "random_keypoint_weights", "saliency_occlude", "group_disagreement", "select_inconsistent_groups",
-    "poses_from_keypoints", "train_step", "check_config", "train", "run_eval", "make_estimator", "main"
+    "poses_from_keypoints", "train_step", "check_config", "train", "restore", "run_eval", "make_estimator", "main"
 ]
 
 ROLES = ("mask", "saliency", "plain", "group")
@@ -792,10 +792,9 @@ def check_config(cfg) -> list[str]:
 
     Example: ``check_config(cli.load_config(curriculum, ["data=out/lm"]))  # []``.
     """
-    choices = {"curriculum": ("chapters", "mixed"), "crop": ("bbox", "full"), "hard.mask_mode": ("patch", "loss"),
-               "hard.group_reduce": ("mean", "max"), "hard.group_criterion": ("consistency", "error")}
-    errors = [f"{key} must be one of {list(allowed)}, got {OmegaConf.select(cfg, key)!r}"
-              for key, allowed in choices.items() if OmegaConf.select(cfg, key) not in allowed]
+    errors = choice_errors(cfg, {"curriculum": ("chapters", "mixed"), "crop": ("bbox", "full"),
+                                 "hard.mask_mode": ("patch", "loss"), "hard.group_reduce": ("mean", "max"),
+                                 "hard.group_criterion": ("consistency", "error")})
     if int(cfg.image_size) < 32:
         errors.append(f"image_size must be >= 32, got {cfg.image_size}")
     if cfg.eval.crops == "detected" and not cfg.detector:
@@ -1065,7 +1064,7 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
     crops found by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]``.
     """
     t0 = time.perf_counter()
-    crops = str(cfg.eval.crops)
+    crops, segment, detect = str(cfg.eval.crops), None, None
     if crops == "detected":
         if not objects or not keypoints:
             raise TrainerUsageError("this checkpoint stores no object models / keypoints (trained before "
@@ -1073,41 +1072,42 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
         segment, det_size = load_detector(cfg.detector, device)
         detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
         detect.size = int(detect.size) or det_size  # the detector's own input size
-        estimates, recs, _ = detected_estimates(image_sets, segment, make_estimator(model, cfg.pnp, keypoints, device),
-                                                int(cfg.image_size), float(cfg.bbox_pad), detect, model.obj_ids,
-                                                bool(cfg.progress), targets=str(cfg.eval.targets) or None)
-        models, first = metric_models(objects), image_sets[0]
-    else:
-        src_all = ShardSet([d for s in sources for d in s.datasets])
-        estimates = recs = _predict(model, src_all, None, cfg, device, desc="eval")
-        unknown = sum(1 for p in recs if not p["known"])
-        if unknown:
-            log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
-        models = metric_models(objects) if objects else {}
-        for o in {r["obj_id"] for r in recs} - set(models):
-            models[o] = src_all.model_entry(o, n=1000)
-        first = (src_all.datasets[0].roots[0], src_all.datasets[0].splits[0], None)
+    src_all = ShardSet([d for s in sources for d in s.datasets])
+    estimates, recs, _ = crop_estimates(
+        crops, make_estimator(model, cfg.pnp, keypoints, device), src_all, image_sets, int(cfg.eval.batch_size),
+        loader_workers(cfg), segment=segment, crop_size=int(cfg.image_size), bbox_pad=float(cfg.bbox_pad),
+        detect=detect, obj_ids=model.obj_ids, show=bool(cfg.progress), device=device, seed=0,
+        targets=str(cfg.eval.targets) or None)
+    unknown = 0 if crops == "detected" else sum(1 for p in recs if not p["known"])
+    if unknown:
+        log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
+    models = eval_models(recs, objects, None if crops == "detected" else lambda o: src_all.model_entry(o, n=1000))
+    first = image_sets[0] if crops == "detected" else (src_all.datasets[0].roots[0], src_all.datasets[0].splits[0], None)
     summary, _ = write_evaluation(out, METHOD, crops, first[0], first[1], estimates, recs, models,
                                   {**info, "seconds": time.perf_counter() - t0})
     log(summary["line"])
     return summary
 
 
-def run_eval(cfg, state: dict, path: Path) -> dict:
-    """``eval`` sub-mode: evaluate the checkpoint ``state`` (read from ``path``) on the held-out shards of ``data`` / ``data_ch2``.
+def restore(state: dict, device) -> KeypointRegressor:
+    """The network of a curriculum checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
+    meta = checkpoint_setup(state)
+    model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
+    model.load_state_dict(state["model"])
+    return model.to(device)
 
-    Example: ``run_eval(cfg, read_checkpoint(path), path)`` (the same as ``python -m synthgen.trainers.curriculum eval data=out/lm checkpoint=runs/c/checkpoints/last.pt``).
+
+def run_eval(cfg, state: dict, path: Path, model: KeypointRegressor, device, out: Path) -> dict:
+    """``eval`` sub-mode: evaluate the network ``model`` of the checkpoint ``state`` (read from ``path``) on the
+    held-out shards of ``data`` / ``data_ch2``, writing to ``out``.
+
+    Example: ``run_eval(cfg, state, path, restore(state, dev), dev, Path("runs/c"))`` (``python -m ... eval``).
     """
     meta = checkpoint_setup(state)
-    out = eval_folder(cfg.out, path)
     out.mkdir(parents=True, exist_ok=True)
     log = Transcript(out / "eval.log")
     for key in ("image_size", "crop", "bbox_pad", "keypoint_set"):
         cfg[key] = meta[key]
-    device = prepare_run(cfg)
-    model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
-    model.load_state_dict(state["model"])
-    model.to(device)
     info = {"checkpoint": str(path), "epoch": state.get("epoch"), "chapter": state.get("chapter"),
             "curriculum": state.get("curriculum")}
     objects, keypoints = state.get("objects"), state.get("keypoints")

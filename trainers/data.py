@@ -33,8 +33,8 @@ from synthgen.dataset.shards import sidecar_path
 from synthgen.dataset.sidecar import instance_aspect, keypoint_sets, pose_group
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "KEYPOINT_SETS", "AugmentConfig", "THESIS_OCCLUDER_FRAC",
-           "occluder_sizes_px", "BopShards", "ShardSet", "make_loader", "symmetric_keypoints_2d", "crop_affine",
-           "jitter_box", "letterbox_affine", "normalize_image", "warp_image", "project", "denormalize"]
+           "occluder_sizes_px", "BopShards", "ShardSet", "head_objects", "make_loader", "symmetric_keypoints_2d",
+           "crop_affine", "jitter_box", "letterbox_affine", "normalize_image", "warp_image", "project", "denormalize"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -357,8 +357,6 @@ class BopShards(Dataset):
             if rec["pose_group"] >= 0:
                 self._groups.setdefault(rec["pose_group"], []).append(i)
 
-    # ------------------------------------------------------------------------------------ indexing
-
     def _keypoints(self, ri: int, obj_id: int) -> dict:
         key = (ri, obj_id)
         if key not in self._kp_cache:
@@ -438,8 +436,6 @@ class BopShards(Dataset):
             raise ValueError(f"BopShards: {sidecar_path(frame.shard_dir)} im {frame.im_id} gt {inst.gt_id}: "
                              f"{len(uv)} sidecar {self.keypoint_set} keypoints but {n} in labels/obj_{inst.obj_id:06d}")
         return uv, vis
-
-    # ------------------------------------------------------------------------------------ queries
 
     def __len__(self) -> int:
         return len(self.records)
@@ -539,8 +535,6 @@ class BopShards(Dataset):
             model = load_models(self.roots[self._root_for(obj_id)] / "models", obj_ids=[obj_id])[0]
             self._points_cache[key] = metric_points(model.vertices, model.faces, n, seed=obj_id)
         return self._points_cache[key].copy()
-
-    # -------------------------------------------------------------------------------------- items
 
     def _rngs(self, index: int):
         ss = np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, int(index)])
@@ -800,10 +794,17 @@ class ShardSet(Dataset):
         """Shallow copy without augmentation (prediction). Example: ``src.without_augment()[0]``."""
         return self.with_augment(None)
 
-    def set_augment(self, augment) -> None:
-        """Replace the augmentation in place. Example: ``src.set_augment(None)``."""
-        for d in self.datasets:
-            d.augment = AugmentConfig.from_any(augment)
+
+def head_objects(obj_ids, datasets) -> list[int]:
+    """The objects a network's head knows: ``obj_ids`` when given, else every object of the datasets'
+    models_info and annotations (so objects only in held-out shards are covered too).
+
+    Example: ``head_objects(None, [train_ds, held_ds])  # [1, 5]``.
+    """
+    if obj_ids is not None:
+        return sorted({int(o) for o in obj_ids})
+    return sorted({int(o) for ds in datasets if ds is not None
+                   for o in [*ds.models_info, *(r["obj_id"] for r in ds.records)]})
 
 
 def _worker_init(worker_id: int) -> None:

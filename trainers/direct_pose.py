@@ -23,21 +23,20 @@ from synthgen.schema_help import documented
 
 from . import cli
 from .common import heldout_split
-from .config import TrainerConfig, loader_workers
-from .data import AugmentConfig, BopShards, make_loader
-from .evaluation import (dataset_estimates, detected_estimates, frames_of, median_errors, with_silhouettes,
-                         write_evaluation)
+from .config import TrainerConfig, choice_errors, loader_workers, minimum_errors
+from .data import AugmentConfig, BopShards, head_objects, make_loader
+from .evaluation import crop_estimates, dataset_estimates, frames_of, median_errors, with_silhouettes, write_evaluation
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
 from .inference import DetectConfig, crops_note
-from .loop import EpochBatches, MethodBase, prepare_run, train_method
+from .loop import EpochBatches, MethodBase, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
-from .registry import TrainerUsageError, checkpoint_method
+from .registry import TrainerUsageError
 
 __all__ = [
     "REGULARIZERS", "ROTATIONS", "TRANSLATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
     "PoseCoding", "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
-    "PointPool", "train_step", "make_estimator", "train", "run_eval", "main"
+    "PointPool", "train_step", "make_estimator", "train", "restore", "run_eval", "main"
 ]
 
 REGULARIZERS = ("none", "quadratic", "exponential")
@@ -352,18 +351,10 @@ def load_config(argv=None):
 
 def check_config(cfg) -> list[str]:
     """Mistakes in direct_pose's own keys, one line each. Example: ``check_config(cfg)  # []``."""
-    errors = []
-    if cfg.loss.regularizer not in REGULARIZERS:
-        errors.append(f"loss.regularizer must be one of {', '.join(REGULARIZERS)}, got {cfg.loss.regularizer!r}")
-    if cfg.crop not in ("full", "bbox"):
-        errors.append(f"crop must be full or bbox, got {cfg.crop!r}")
-    if cfg.rotation not in ROTATIONS:
-        errors.append(f"rotation must be one of {', '.join(ROTATIONS)}, got {cfg.rotation!r}")
+    errors = choice_errors(cfg, {"loss.regularizer": REGULARIZERS, "crop": ("full", "bbox"), "rotation": ROTATIONS})
     if isinstance(cfg.data, (list, tuple)) or OmegaConf.is_list(cfg.data):
         errors.append(f"data must be one dataset folder, got {list(cfg.data)}")
-    for key in ("epochs", "batch_size", "holdout", "loss.n_points", "loss.point_pool"):
-        if OmegaConf.select(cfg, key) < 1:
-            errors.append(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}")
+    errors += minimum_errors(cfg, ("epochs", "batch_size", "holdout", "loss.n_points", "loss.point_pool"), 1)
     if cfg.model.t_scale <= 0:
         errors.append(f"model.t_scale must be > 0, got {cfg.model.t_scale}")
     return errors
@@ -482,18 +473,6 @@ def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: 
     return train_ds, held_ds, list(train_shards), list(held)
 
 
-def _object_list(cfg, datasets) -> list[int]:
-    """Objects the head knows: cfg.obj_ids, else every object of models_info / the annotations."""
-    if cfg.obj_ids is not None:
-        return sorted({int(o) for o in cfg.obj_ids})
-    ids = set()
-    for ds in datasets:
-        if ds is not None:
-            ids.update(int(o) for o in ds.models_info)
-            ids.update(int(r["obj_id"]) for r in ds.records)
-    return sorted(ids)
-
-
 def build_model(model_cfg: dict, num_objects: int, seg_head: bool = False) -> DirectPoseNet:
     """A DirectPoseNet from a ``model`` config section (dict or DictConfig); ``seg_head`` adds the segmentation
     head (``model.seg_channels`` wide).
@@ -533,23 +512,21 @@ def _segmenter(model: DirectPoseNet, device):
     return segment
 
 
-def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int] | None:
+def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
     """``(segment, image_size)`` of a direct_pose checkpoint's state (its segmentation head on any image, for
-    every object: the head has one channel); None for another method's. Used by
-    :func:`trainers.inference.load_detector` (e.g. as curriculum's ``detector=``).
+    every object: the head has one channel), for :func:`trainers.inference.load_detector` (e.g. as curriculum's
+    ``detector=``), which picks the method of the checkpoint.
 
     Example: ``segment, size = segmenter_from_state(load_checkpoint(path), "cpu")``.
     """
-    if checkpoint_method(state) != METHOD:
-        return None
     setup = state["setup"]
     if not setup.get("seg_head", False):
         raise ValueError("this direct_pose checkpoint has no segmentation head (train it with crop=bbox)")
-    return _segmenter(_restore(state, device), device), int(setup["image_size"])
+    return _segmenter(restore(state, device), device), int(setup["image_size"])
 
 
-def _restore(state: dict, device) -> DirectPoseNet:
-    """The network of a direct_pose checkpoint's state, on ``device``."""
+def restore(state: dict, device) -> DirectPoseNet:
+    """The network of a direct_pose checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
     setup = state["setup"]
     model = build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
     model.load_state_dict(state["model"])
@@ -564,19 +541,17 @@ def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
 def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extra: dict, say=print) -> dict:
     """Estimate on the held-out set, write the BOP results CSV and summary.json, say the one-line summary."""
     crops = str(cfg.eval.crops) if extra["crop"] == "bbox" else "full"
-    estimate = make_estimator(model, coding, lut, device)
-    if crops == "detected":
-        if model.seg_head is None:
-            raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
+    if crops == "detected" and model.seg_head is None:
+        raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
+    estimates, recs, _ = crop_estimates(
+        crops, make_estimator(model, coding, lut, device), held_ds, [(cfg.data, cfg.split, frames_of(held_ds.records))],
+        int(cfg.batch_size), loader_workers(cfg), segment=_segmenter(model, device) if crops == "detected" else None,
+        crop_size=int(extra["image_size"]), bbox_pad=float(extra["bbox_pad"]), obj_ids=sorted(lut),
+        detect=DetectConfig(**OmegaConf.to_container(cfg.detect)), show=bool(cfg.progress), device=device,
+        min_visib_fract=float(cfg.min_visib_fract))
+    if crops == "detected":  # the held-out item of each matched GT instance (its source image, for the IoU)
         index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
-        estimates, recs, _ = detected_estimates(
-            [(cfg.data, cfg.split, frames_of(held_ds.records))], _segmenter(model, device), estimate,
-            int(extra["image_size"]), float(extra["bbox_pad"]), DetectConfig(**OmegaConf.to_container(cfg.detect)),
-            sorted(lut), bool(cfg.progress), min_visib_fract=float(cfg.min_visib_fract))
         recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
-    else:
-        estimates = recs = dataset_estimates(held_ds, estimate, int(cfg.batch_size), loader_workers(cfg), desc="eval",
-                                             show=bool(cfg.progress), device=device)
     recs, models = with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
     summary, _ = write_evaluation(out, METHOD, crops, cfg.data, cfg.split, estimates, recs, models, extra)
     say(summary["line"])
@@ -615,7 +590,8 @@ class DirectPoseMethod(MethodBase):
         image_size, crop, bbox_pad, model_cfg = self._geometry(state)
         self.train_ds, self.held_ds, train_shards, self.held_shards = _datasets(cfg, image_size, crop, bbox_pad,
                                                                                 cfg.obj_ids, train=True)
-        obj_list = state["setup"]["obj_ids"] if state is not None else _object_list(cfg, [self.train_ds, self.held_ds])
+        obj_list = (state["setup"]["obj_ids"] if state is not None else
+                    head_objects(cfg.obj_ids, [self.train_ds, self.held_ds]))
         self.lut = {o: i for i, o in enumerate(obj_list)}
         self.t_scale = float(model_cfg["t_scale"])
         if state is not None:
@@ -744,9 +720,11 @@ def train(cfg) -> dict:
     return train_method(DirectPoseMethod, cfg, int(cfg.epochs), METHOD)
 
 
-def run_eval(cfg, state: dict, path: Path) -> dict:
-    """Evaluate a checkpoint (``checkpoint=`` or ``out/checkpoints/last.pt``) on the held-out shards."""
-    device = prepare_run(cfg)
+def run_eval(cfg, state: dict, path: Path, model: DirectPoseNet, device, out: Path) -> dict:
+    """Evaluate the network ``model`` of the checkpoint ``state`` (read from ``path``) on the held-out shards.
+
+    Example: ``run_eval(cfg, state, path, restore(state, dev), dev, Path("runs/dp"))`` (``python -m ... eval``).
+    """
     setup = state["setup"]
     obj_list = [int(o) for o in setup["obj_ids"]]
     obj_ids = obj_list if cfg.obj_ids is None else sorted(set(obj_list) & {int(o) for o in cfg.obj_ids})
@@ -754,12 +732,11 @@ def run_eval(cfg, state: dict, path: Path) -> dict:
         cfg.holdout = int(setup["holdout"])
     _, held_ds, _, held_shards = _datasets(cfg, int(setup["image_size"]), str(setup["crop"]), float(setup["bbox_pad"]),
                                            obj_ids, train=False)
-    model = _restore(state, device)
     n_params = count_parameters(model)
     print(f"params: {n_params / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
           f"{len(held_ds)} instances in shards {held_shards}", flush=True)
     lut = {o: i for i, o in enumerate(obj_list)}
-    return _final(cfg, model, held_ds, lut, device, cli.run_folder(cfg, METHOD), _setup_coding(setup),
+    return _final(cfg, model, held_ds, lut, device, out, _setup_coding(setup),
                   {"checkpoint": str(path), "epoch": state.get("epoch"), "params": n_params, "shards": held_shards,
                    **_setup_summary(setup)})
 
