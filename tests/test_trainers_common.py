@@ -684,6 +684,21 @@ def test_bad_augmentation_is_one_line_before_the_run_folder_exists(trainer, bad,
     assert not out.exists()
 
 
+@pytest.mark.parametrize("trainer", ["aspect_keypoints", "curriculum"])  # the trainers that solve PnP
+def test_lambdatwist_without_poselib_is_one_line_before_the_run_folder_exists(trainer, capsys, tmp_path, monkeypatch):
+    import importlib
+    import sys
+
+    monkeypatch.setitem(sys.modules, "poselib", None)  # makes "import poselib" fail
+    out = tmp_path / "run"
+    code = importlib.import_module(f"synthgen.trainers.{trainer}").main(
+        [f"data={tmp_path}", f"out={out}", "progress=false", "pnp.method=lambdatwist"])
+    assert code == 2
+    assert capsys.readouterr().err.strip() == \
+        "error: pnp.method=lambdatwist needs the optional poselib package (pip install poselib)"
+    assert not out.exists()
+
+
 # The extra keys each trainer needs to reach its path checks (curriculum's default crops need detector=PATH).
 TRAINER_ARGS = {"direct_pose": [], "aspect_keypoints": [], "curriculum": ["eval.crops=gt_oracle"]}
 

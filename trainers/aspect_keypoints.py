@@ -156,16 +156,11 @@ def check_config(cfg) -> list[str]:
 
 
 def check_paths(cfg) -> None:
-    """The files a run reads: poselib for lambdatwist, eval targets / split, backbone weights, shards and labels."""
+    """The files a run reads: eval targets / split, backbone weights, shards and labels."""
     def need(ok, msg):
         if not ok:
             raise TrainerUsageError(msg)
 
-    if cfg.pnp.method == "lambdatwist":
-        try:
-            import poselib  # noqa: F401
-        except ImportError:
-            raise TrainerUsageError("pnp.method=lambdatwist needs the optional poselib package (pip install poselib)") from None
     need(not cfg.eval.targets or Path(cfg.eval.targets).is_file(), f"eval.targets not found: {cfg.eval.targets}")
     if cfg.mode == "eval":
         if cfg.eval.split:

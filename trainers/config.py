@@ -128,11 +128,21 @@ def check_shared(cfg) -> list[str]:
         errors.append(f"detect.size must be >= 0 and detect.threshold in (0, 1), got {cfg.detect.size}, "
                       f"{cfg.detect.threshold}")
     errors += minimum_errors(cfg, ("image_size", "keep_checkpoints"), 1) + minimum_errors(cfg, ("holdout",), 0)
+    if "pnp" in cfg and cfg.pnp.method == "lambdatwist" and not _has_module("poselib"):
+        errors.append("pnp.method=lambdatwist needs the optional poselib package (pip install poselib)")
     try:  # AugmentConfig checks its own bounds
         AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size))
     except ValueError as exc:
         errors.append(str(exc))
     return errors
+
+
+def _has_module(name: str) -> bool:
+    try:
+        __import__(name)
+    except ImportError:
+        return False
+    return True
 
 
 def choice_errors(cfg, choices: dict) -> list[str]:
