@@ -69,6 +69,18 @@ def _render_killed_then_resumed(out: Path, recipe_args: list[str]) -> None:
     assert result.returncode == 0, result.stderr
 
 
+def _one_worker_equals_two_killed_and_resumed(tmp_path: Path, args: list[str]) -> Path:
+    """Render ``args`` with one worker, and with two killed with -9 and resumed; assert the same bytes and
+    return the one-worker dataset's folder."""
+    one = tmp_path / "workers1"
+    result = run_cli("render", f"out={one}", *args, "workers=1")
+    assert result.returncode == 0, result.stderr
+    resumed = tmp_path / "workers2_killed_and_resumed"
+    _render_killed_then_resumed(resumed, args)
+    assert dataset_digest(resumed) == dataset_digest(one)
+    return one
+
+
 def _scene_args(tmp_path: Path, scene: str) -> list[str]:
     """Recipe overrides of a small render of ``scene`` (``blend``: the junk shop recipe in a written room .blend)."""
     if scene == "blend":
@@ -80,12 +92,7 @@ def _scene_args(tmp_path: Path, scene: str) -> list[str]:
 @pytest.mark.parametrize("scene", ["clutter", "blend"])  # junkshop: its own test below
 def test_scene_frames_are_identical_across_workers_and_resume(tmp_path, scene):
     args = [*_scene_args(tmp_path, scene), "num_images=6", "frames_per_shard=2"]
-    one = tmp_path / "one"
-    result = run_cli("render", f"out={one}", *args, "workers=1")
-    assert result.returncode == 0, result.stderr
-    resumed = tmp_path / "resumed"
-    _render_killed_then_resumed(resumed, args)
-    assert dataset_digest(resumed) == dataset_digest(one)
+    one = _one_worker_equals_two_killed_and_resumed(tmp_path, args)
     assert check_geometry(one).failures(MIN_PIXELS) == []
 
 
@@ -193,9 +200,4 @@ def test_junkshop_frames_do_not_depend_on_the_worker_count_or_a_kill(tmp_path, s
     args = ["recipe=junkshop", f"num_images={num_images}", f"frames_per_shard={frames_per_shard}",
             "camera.width=160", "camera.height=120", "camera.fx=143", "camera.fy=143", "camera.cx=79.5",
             "camera.cy=59.5", "render.samples=4", f"seed={seed}", "progress=false"]
-    one = tmp_path / "workers1"
-    result = run_cli("render", f"out={one}", *args, "workers=1")
-    assert result.returncode == 0, result.stderr
-    resumed = tmp_path / "workers2_killed_and_resumed"
-    _render_killed_then_resumed(resumed, args)
-    assert dataset_digest(resumed) == dataset_digest(one)
+    _one_worker_equals_two_killed_and_resumed(tmp_path, args)
