@@ -24,23 +24,11 @@ def visible_boxes(index: np.ndarray) -> list[list[int]]:
 
     Example: ``visible_boxes(np.pad(np.ones((2, 3)), 1))  # [[1, 1, 4, 3]]``.
     """
+    from scipy.ndimage import find_objects
+
     ids = np.rint(index).astype(np.int64)
     ids[ids < 0] = 0
-    present = np.unique(ids[ids > 0])
-    if present.size == 0:
-        return []
-    height, width = ids.shape
-    # Per id, the first/last column and row holding it: one pass over the columns' and rows' maxima.
-    cols = np.zeros((int(present.max()) + 1, width), bool)
-    rows = np.zeros((int(present.max()) + 1, height), bool)
-    ys, xs = np.nonzero(ids)
-    cols[ids[ys, xs], xs] = True
-    rows[ids[ys, xs], ys] = True
-    boxes = []
-    for i in present:
-        cx, cy = np.flatnonzero(cols[i]), np.flatnonzero(rows[i])
-        boxes.append([int(cx[0]), int(cy[0]), int(cx[-1]) + 1, int(cy[-1]) + 1])
-    return boxes
+    return [[sx.start, sy.start, sx.stop, sy.stop] for sy, sx in filter(None, find_objects(ids))]
 
 
 def merge_boxes(boxes: list[list[int]]) -> list[list[int]]:
