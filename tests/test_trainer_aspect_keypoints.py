@@ -245,6 +245,22 @@ def test_perfect_prediction_recovers_exact_pose_through_aspect_selection():
         assert add(e["R"], e["t"], R, t, pts) < 1.0
 
 
+def test_aspect_candidates_recover_the_pose_when_the_likeliest_aspect_is_wrong():
+    kp3d, R, t, uv, mask, pts = _scene(0)
+    others = [np.random.default_rng(s).uniform(-50, 50, size=(13, 3)) for s in (9, 10)]
+    field, prob = keypoint_vector_field(uv, mask), mask.astype(np.float32)
+    tab = _tables([others[0], kp3d, others[1]])
+    aspect_prob = np.array([0.5, 0.3, 0.2])  # the field shows aspect 1, the classifier prefers aspect 0
+    conf = np.array([0.9, 0.6, 0.1])
+    first = infer_instance(prob, field, K_CROP, tab, 1, aspect_prob=aspect_prob, aspect_conf=conf)
+    assert first["aspect"] == 0
+    two = infer_instance(prob, field, K_CROP, tab, 1, aspect_prob=aspect_prob, aspect_conf=conf,
+                         voting=VotingConfig(aspect_candidates=2))
+    assert two["aspect"] == 1 and len(two["inliers"]) == 13 and add(two["R"], two["t"], R, t, pts) < 1.0
+    assert two["score"] == pytest.approx(0.6)  # the chosen aspect's confidence
+    assert len(two["inliers"]) > len(first["inliers"])
+
+
 def test_low_confidence_keypoints_are_dropped():
     kp3d, R, t, uv, mask, pts = _scene(1)
     field = keypoint_vector_field(uv, mask)
@@ -442,3 +458,25 @@ def test_cli_aspect_false_ablation_end_to_end(tiny_dataset, tmp_path, capsys):
     assert state["setup"]["tables"]["n_keypoints"] == 9
     assert not any(k.startswith("aspect") for k in state["model"])
     assert all(r["aspect_pred"] == "-1" for r in _rows(run / "eval_instances.csv"))
+
+
+def test_cosine_lr_runs_from_lr_to_its_end_factor():
+    from synthgen.trainers.loop import cosine_lr
+
+    lrs = [cosine_lr(1e-3, 11, e, 0.1) for e in range(11)]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-4) and lrs[5] == pytest.approx(5.5e-4)
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    assert cosine_lr(1e-3, 11, 7, 0.1, cosine=False) == 1e-3
+
+
+@pytest.mark.bpy
+@pytest.mark.parametrize("window", [32, 64])  # smaller than the crops: its own pass; their size: one pass
+def test_whole_image_windows_train_the_segmentation_head_too(tiny_dataset, tmp_path, window):
+    run = tmp_path / "run"
+    args = [f"data={tiny_dataset}", f"out={run}", "batch_size=2", "holdout=0", *SMALL, "epochs=1",
+            "loss.seg_context=96", f"loss.seg_context_window={window}", "loss.seg_context_samples=1",
+            "lr_schedule=cosine"]
+    assert main(args) == 0
+    (row,) = _rows(run / "log.csv")
+    assert float(row["loss"]) > float(row["loss_vec"]) + float(row["loss_seg"])  # the windows' term is in the total
+    assert main([*args[:-4], "loss.seg_context=-1"]) == 2

@@ -665,6 +665,28 @@ def test_context_items_are_the_letterboxed_image_and_its_mask(tiny_dataset):
     assert item["context_mask"].sum() > 0 and "context_image" not in BopShards(tiny_dataset, image_size=(48, 48))[0]
 
 
+@pytest.mark.bpy
+def test_context_windows_are_pieces_of_that_letterbox_that_move_with_the_epoch(tiny_dataset):
+    side, win = 64, 24
+    whole = BopShards(tiny_dataset, image_size=(48, 48), context_size=side)[0]
+    ds = BopShards(tiny_dataset, image_size=(48, 48), context_size=side, context_window=win)
+    places = set()
+    for epoch in range(6):
+        ds.set_epoch(epoch)
+        item = ds[0]
+        assert item["context_image"].shape == (3, win, win) and item["context_mask"].shape == (win, win)
+        img = item["context_image"].numpy()
+        # the window is the letterbox's pixels at one integer offset
+        hits = [(y, x) for y in range(side - win + 1) for x in range(side - win + 1)
+                if np.allclose(whole["context_image"].numpy()[:, y:y + win, x:x + win], img, atol=0.02)]
+        assert hits and np.array_equal(whole["context_mask"].numpy()[hits[0][0]:hits[0][0] + win,
+                                                                      hits[0][1]:hits[0][1] + win],
+                                       item["context_mask"].numpy())
+        assert np.array_equal(ds[0]["context_image"].numpy(), img)  # a pure function of (seed, epoch, index)
+        places.add(hits[0])
+    assert len(places) > 1
+
+
 @pytest.mark.parametrize("trainer, bad, line", [
     ("direct_pose", ["crop=bbox", "augment.box_scale=1.5"], "AugmentConfig.box_scale must be in [0, 1), got 1.5"),
     ("curriculum", ["eval.crops=gt_oracle", "augment.box_scale=1.5"], "AugmentConfig.box_scale must be in [0, 1), got 1.5"),

@@ -34,7 +34,7 @@ from .geometry import coarse_pose, solve_pose
 from .evaluation import (crop_estimates, eval_models, finite_median, fmt_number, runtime_per_image, sync_device,
                          write_evaluation, write_table)
 from .inference import object_models
-from .loop import EpochBatches, MethodBase, train_method
+from .loop import EpochBatches, MethodBase, cosine_lr, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
 from .registry import TrainerUsageError, checkpoint_setup
@@ -42,7 +42,8 @@ from .registry import TrainerUsageError, checkpoint_setup
 __all__ = [
     "AspectKeypointsConfig", "LossConfig", "VotingConfig", "PnPConfig", "AspectKeypointNet", "build_model",
     "object_tables", "vector_field_target", "vector_field_loss", "symmetric_vector_field_loss",
-    "segmentation_loss", "aspect_classification_loss", "aspect_confidence_loss", "onehot_confidence_target",
+    "segmentation_loss", "forward_with_context", "aspect_classification_loss", "aspect_confidence_loss",
+    "onehot_confidence_target",
     "view_confidence_target", "aspect_keypoint_losses", "predict", "estimate_pose", "infer_instance",
     "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "restore", "run_eval", "main"
 ]
@@ -76,6 +77,12 @@ class LossConfig:
     conf_sigma_deg: float = documented(20.0, "angular width of conf_target=view")
     occluder_as_background: bool = documented(True, "pixels under an augmentation occluder are not object pixels")
     symmetric: bool = documented(True, "vector loss: min over the object's discrete symmetries (models_info)")
+    seg_context: int = documented(
+        0, "also train the segmentation head on the whole image letterboxed to this side in px, as the detection "
+           "pass sees it (set it to detect.size; 0: crops only)")
+    seg_context_window: int = documented(
+        0, "seg_context: a random window of this side out of that letterbox instead of all of it (0: all of it)")
+    seg_context_samples: int = documented(0, "seg_context: whole images per batch (0: one per crop)")
 
 
 @dataclass
@@ -90,6 +97,8 @@ class VotingConfig:
     merge_px: float = documented(2.0, "confidence_rule=thesis: hypotheses this close (px) are one point")
     weighted: bool = documented(False, "weight votes by the segmentation probability")
     mask_threshold: float = 0.5
+    aspect_candidates: int = documented(1, "solve PnP with the keypoints of this many likeliest aspects and keep the "
+                                           "pose with the most RANSAC inliers (1: the likeliest only, as the thesis)")
 
 
 @dataclass
@@ -124,6 +133,8 @@ class AspectKeypointsConfig(TrainerConfig):
     batch_size: int = 8
     batch_double_at: List[int] = documented([40, 80], "epochs at which the batch size doubles")
     lr: float = 1e-3
+    lr_schedule: str = documented("constant", "constant, or cosine: lr decays to lr_end_factor x lr at the last epoch")
+    lr_end_factor: float = documented(0.05, "lr_schedule=cosine: the last epoch's lr relative to lr")
     weight_decay: float = 0.0
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
@@ -143,14 +154,19 @@ def check_config(cfg) -> list[str]:
         (0.0 < cfg.voting.inlier_cos < 1.0, f"voting.inlier_cos must be in (0, 1), got {cfg.voting.inlier_cos}"),
         (0.0 <= cfg.voting.min_confidence <= 1.0,
          f"voting.min_confidence must be in [0, 1], got {cfg.voting.min_confidence}"),
+        (cfg.voting.aspect_candidates >= 1, f"voting.aspect_candidates must be >= 1, got {cfg.voting.aspect_candidates}"),
         (cfg.eval.batch_size >= 1, f"eval.batch_size must be >= 1, got {cfg.eval.batch_size}"),
         (cfg.epochs >= 0 and cfg.batch_size >= 1 and cfg.lr > 0, "epochs must be >= 0, batch_size >= 1, lr > 0"),
         (cfg.image_size >= 8, f"image_size must be >= 8, got {cfg.image_size}"),
         (len(cfg.decoder.channels) == 4 and min(cfg.decoder.channels) >= 1,
          f"decoder.channels needs 4 positive values (stride 8, 4, 2, 1), got {list(cfg.decoder.channels)}"),
         (isinstance(cfg.data, str), f"data must be one dataset folder, got {cfg.data}"),
+        (min(cfg.loss.seg_context, cfg.loss.seg_context_window, cfg.loss.seg_context_samples) >= 0,
+         "loss.seg_context, loss.seg_context_window and loss.seg_context_samples must be >= 0"),
+        (0.0 < cfg.lr_end_factor <= 1.0, f"lr_end_factor must be in (0, 1], got {cfg.lr_end_factor}"),
     ]
     return choice_errors(cfg, {"loss.segmentation": ("bce", "ce"), "loss.conf_target": ("onehot", "view"),
+                               "lr_schedule": ("constant", "cosine"),
                                "voting.confidence_rule": CONFIDENCE_RULES, "backbone.output_stride": (8, 16, 32)}
                          ) + [msg for ok, msg in checks if not ok]
 
@@ -451,6 +467,27 @@ def aspect_keypoint_losses(out: dict, batch: dict, loss_cfg=None, aspect_tables:
     return parts
 
 
+def forward_with_context(model, batch: dict, loss_cfg) -> tuple[dict, torch.Tensor | None]:
+    """The network on the batch's crops, and the segmentation loss on its whole-image views (``context_image`` /
+    ``context_mask``, the first ``loss.seg_context_samples`` of them; ``None`` without them), which teach the head
+    the detection pass's scale and backgrounds. Views of the crops' size share the crops' forward pass, so batch
+    norm sees the same mix in training as its running statistics hold at test time.
+
+    Example: ``out, seg_context = forward_with_context(net, batch, cfg.loss)``.
+    """
+    x, oi = batch["image"], batch["obj_index"]
+    if "context_image" not in batch:
+        return model(x, oi), None
+    n = int(loss_cfg.seg_context_samples) or len(batch["context_image"])
+    views, B = batch["context_image"][:n], len(x)
+    if views.shape[-2:] != x.shape[-2:]:
+        out, context = model(x, oi), model(views, oi[:n])["seg"]
+    else:
+        joint = model(torch.cat([x, views]), torch.cat([oi, oi[:n]]))
+        out, context = {k: v[:B] for k, v in joint.items()}, joint["seg"][B:]
+    return out, segmentation_loss(context, batch["context_mask"][:n], loss_cfg.segmentation)
+
+
 @torch.no_grad()
 def predict(model: AspectKeypointNet, images: torch.Tensor, obj_index: torch.Tensor | None = None) -> dict:
     """Network outputs as numpy: ``prob`` (B, H, W) object probability, ``field`` (B, H, W, K, 2), and with the
@@ -475,13 +512,24 @@ def estimate_pose(mask, field, K, keypoints_3d, voting=None, pnp=None, *, weight
 
     Example: ``est = estimate_pose(prob > 0.5, field, K_crop, kp3d[aspect], VotingConfig(min_confidence=0.9))``.
     """
-    v = voting if voting is not None else VotingConfig()
-    p = pnp if pnp is not None else PnPConfig()
+    votes = _vote(mask, field, voting if voting is not None else VotingConfig(), weights, seed)
+    return _solve(votes, K, keypoints_3d, voting if voting is not None else VotingConfig(), pnp, seed)
+
+
+def _vote(mask, field, v, weights, seed: int) -> dict:
+    """The voted keypoints of :func:`estimate_pose` (``keypoints_2d``, ``confidence``, ``votes``, ``voting_ms``)."""
     t0 = time.perf_counter()
     kp, conf, votes = vote_keypoints(mask, field, n_hypotheses=int(v.n_hypotheses), inlier_cos=float(v.inlier_cos),
                                      seed=seed, max_pixels=int(v.max_pixels) or None, merge_px=float(v.merge_px),
                                      weights=weights, confidence_rule=str(v.confidence_rule))
+    return {"keypoints_2d": kp, "confidence": conf, "votes": votes, "voting_ms": (time.perf_counter() - t0) * 1e3}
+
+
+def _solve(voted: dict, K, keypoints_3d, v, pnp, seed: int) -> dict:
+    """PnP of :func:`estimate_pose` on the confident keypoints of ``voted`` (a :func:`_vote` result)."""
+    p = pnp if pnp is not None else PnPConfig()
     t1 = time.perf_counter()
+    kp, conf, votes = voted["keypoints_2d"], voted["confidence"], voted["votes"]
     P = np.asarray(keypoints_3d, np.float64).reshape(-1, 3)
     if len(P) != len(kp):
         raise ValueError(f"estimate_pose: {len(kp)} voted keypoints but {len(P)} 3D keypoints")
@@ -499,14 +547,14 @@ def estimate_pose(mask, field, K, keypoints_3d, voting=None, pnp=None, *, weight
         if found is not None:
             R, t, inl = found
             inliers = used[inl]
-    t2 = time.perf_counter()
-    return {"R": R, "t": t, "keypoints_2d": kp, "confidence": conf, "votes": votes, "used": used,
-            "inliers": inliers, "voting_ms": (t1 - t0) * 1e3, "pnp_ms": (t2 - t1) * 1e3}
+    return {**voted, "R": R, "t": t, "used": used, "inliers": inliers, "pnp_ms": (time.perf_counter() - t1) * 1e3}
 
 
 def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, aspect_conf=None, voting=None,
                    pnp=None, seed: int = 0, bbox_pad: float = 1.3, diameter: float | None = None) -> dict:
     """One instance from network outputs to a pose: mask, voting, aspect-selected 3D keypoints, PnP, fallback.
+    With ``voting.aspect_candidates`` = k > 1, PnP runs with the keypoints of each of the k likeliest aspects and
+    the pose with the most RANSAC inliers wins (ties: the likelier aspect).
 
     Example: ``est = infer_instance(p["prob"][0], p["field"][0], K_crop, tab, 1, p["aspect_prob"][0], p["aspect_conf"][0])``.
     """
@@ -514,15 +562,22 @@ def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, 
     p = pnp if pnp is not None else PnPConfig()
     prob = np.asarray(prob, np.float32)
     obj_id = int(obj_id)
-    aspect_pred, aspect_score = None, 1.0
+    candidates = [None]
     if tables["aspect"]:
         n_a = int(tables["n_aspects"][list(tables["obj_ids"]).index(obj_id)])
-        aspect_pred = int(np.argmax(np.asarray(aspect_prob)[:n_a]))
-        if aspect_conf is not None:
-            aspect_score = float(np.asarray(aspect_conf)[aspect_pred])
-    kp3d = _keypoints_3d(tables, obj_id, aspect_pred)
-    est = estimate_pose(prob > float(v.mask_threshold), field, K, kp3d, v, p, weights=prob if v.weighted else None,
-                        seed=int(seed))
+        ranked = np.argsort(-np.asarray(aspect_prob, np.float64)[:n_a], kind="stable")
+        candidates = [int(a) for a in ranked[:max(1, int(getattr(v, "aspect_candidates", 1)))]]
+    voted = _vote(prob > float(v.mask_threshold), field, v, prob if v.weighted else None, int(seed))
+    est, aspect_pred, pnp_ms = None, candidates[0], 0.0
+    for a in candidates:
+        trial = _solve(voted, K, _keypoints_3d(tables, obj_id, a), v, p, int(seed))
+        pnp_ms += trial["pnp_ms"]
+        if est is None or (trial["R"] is not None and len(trial["inliers"]) > len(est["inliers"])):
+            est, aspect_pred = trial, a
+    est["pnp_ms"] = pnp_ms
+    aspect_score = 1.0
+    if aspect_pred is not None and aspect_conf is not None:
+        aspect_score = float(np.asarray(aspect_conf)[aspect_pred])
     coarse = False
     score = float(np.mean(est["confidence"][est["used"]])) * aspect_score if est["R"] is not None else 0.0
     if est["R"] is None and p.coarse_fallback and diameter is not None:
@@ -547,7 +602,8 @@ def _aspect_tensors(tab: dict, device) -> dict | None:
 
 
 def _to_device(batch: dict, device, lut: torch.Tensor) -> dict:
-    keys = ("image", "mask", "occluder_mask", "keypoints_2d", "keypoints_3d", "K", "aspect", "R", "t", "obj_id")
+    keys = ("image", "mask", "occluder_mask", "keypoints_2d", "keypoints_3d", "K", "aspect", "R", "t", "obj_id",
+            "context_image", "context_mask")
     out = {k: batch[k].to(device, non_blocking=True) for k in keys if k in batch}
     oi = lut[batch["obj_id"].long().clamp(0, len(lut) - 1)]
     if bool((oi < 0).any()) or bool((batch["obj_id"] >= len(lut)).any()):
@@ -562,8 +618,11 @@ def train_step(model, optimizer, batch: dict, loss_cfg=None, aspect_tables=None,
     Example: ``parts = train_step(net, opt, batch, LossConfig())  # {"total": 1.9, "vec": ..., ...}``.
     """
     model.train()
-    out = model(batch["image"], batch["obj_index"])
+    out, seg_context = forward_with_context(model, batch, loss_cfg)
     parts = aspect_keypoint_losses(out, batch, loss_cfg, aspect_tables, symmetries)
+    if seg_context is not None:
+        parts["seg_context"] = seg_context
+        parts["total"] = parts["total"] + loss_cfg.seg_weight * seg_context
     optimizer.zero_grad(set_to_none=True)
     parts["total"].backward()
     optimizer.step()
@@ -626,7 +685,8 @@ class AspectKeypointsMethod(MethodBase):
         self.ds = ds = BopShards(data, shards=train_shards, obj_ids=cfg.obj_ids, image_size=int(cfg.image_size),
                                  crop="bbox", bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
                                  augment=AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size)),
-                                 seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
+                                 seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract),
+                                 context_size=int(cfg.loss.seg_context), context_window=int(cfg.loss.seg_context_window))
         obj_ids = head_objects(cfg.obj_ids, [ds])
         self.meta = meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
         meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files
@@ -656,6 +716,10 @@ class AspectKeypointsMethod(MethodBase):
                                       seed=int(self.cfg.seed) + 7919 * epoch)
             self.loader_bs = bs
         self.ds.set_epoch(epoch)
+        self.lr = cosine_lr(float(self.cfg.lr), int(self.cfg.epochs), epoch, float(self.cfg.lr_end_factor),
+                            str(self.cfg.lr_schedule) == "cosine")
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr
         return EpochBatches(self.loader, len(self.loader), f"epoch {epoch}")
 
     def step(self, batch) -> dict:
@@ -668,7 +732,7 @@ class AspectKeypointsMethod(MethodBase):
     def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
         """Mean losses, training segmentation IoU and aspect accuracy. Example: ``method.end_epoch(0, sums, 2)``."""
         mean = {k: v / max(steps, 1) for k, v in sums.items()}
-        row = {"batch_size": self.loader_bs, "lr": float(self.cfg.lr), "loss": mean.get("loss"),
+        row = {"batch_size": self.loader_bs, "lr": self.lr, "loss": mean.get("loss"),
                "loss_vec": mean.get("vec"), "loss_seg": mean.get("seg"), "loss_cls": mean.get("cls"),
                "loss_conf": mean.get("conf"),
                "train_seg_iou": sums.get("seg_inter", 0.0) / max(sums.get("seg_union", 0.0), 1.0)}

@@ -277,7 +277,7 @@ class BopShards(Dataset):
 
     def __init__(self, roots, split: str = "train_pbr", shards=None, obj_ids=None, image_size=(128, 128),
                  crop: str = "bbox", bbox_pad: float = 1.3, keypoint_set: str | None = "thesis", augment=None,
-                 seed: int = 0, min_visib_fract: float = 0.0, context_size: int = 0):
+                 seed: int = 0, min_visib_fract: float = 0.0, context_size: int = 0, context_window: int = 0):
         super().__init__()
         if isinstance(roots, (str, os.PathLike)):
             roots = [roots]
@@ -307,6 +307,7 @@ class BopShards(Dataset):
         self.seed = int(seed)
         self.min_visib_fract = float(min_visib_fract)
         self.context_size = int(context_size)
+        self.context_window = min(int(context_window), self.context_size)
         self.obj_ids = None if obj_ids is None else sorted({int(i) for i in obj_ids})
         self._epoch = torch.zeros(1, dtype=torch.int64).share_memory_()
         self._photos = None
@@ -693,17 +694,25 @@ class BopShards(Dataset):
             "group_member": torch.tensor(rec["group_member"], dtype=torch.int64),
             "diameter": torch.tensor(diameter, dtype=torch.float32),
             "index": torch.tensor(index, dtype=torch.int64),
-            **self._context(rgb, visible),
+            **self._context(rgb, visible, index),
         }
 
-    def _context(self, rgb: np.ndarray, visible: np.ndarray) -> dict:
+    def _context(self, rgb: np.ndarray, visible: np.ndarray, index: int) -> dict:
         """The whole image ``rgb`` and its visible mask ``visible`` (uint8, source pixels) letterboxed to
-        ``context_size`` (``{}`` when ``context_size`` is 0).
+        ``context_size`` (``{}`` when ``context_size`` is 0). With ``context_window``, only a window of that side
+        at a random place in the letterbox (its own stream of ``(seed, epoch, index)``): the object's scale and
+        the background of the detection pass, at the cost of a crop.
         """
         if self.context_size <= 0:
             return {}
         side = self.context_size
         A = letterbox_affine(rgb.shape[:2], side)
+        if self.context_window > 0:
+            rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF,
+                                                                int(index), 5]))
+            ox, oy = rng.integers(0, side - self.context_window + 1, 2)
+            A = np.array([[1.0, 0.0, -float(ox)], [0.0, 1.0, -float(oy)], [0.0, 0.0, 1.0]]) @ A
+            side = self.context_window
         mask = warp_image(visible, A, (side, side), nearest=True) > 0
         return {"context_image": normalize_image(warp_image(rgb, A, (side, side))),
                 "context_mask": torch.from_numpy(mask.astype(np.float32))}

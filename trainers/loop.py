@@ -22,7 +22,19 @@ from omegaconf import OmegaConf
 from .common import Checkpointer, CsvLog, progress, seed_everything, select_device
 
 __all__ = ["EpochBatches", "LoopSettings", "MethodBase", "TrainingMethod", "Transcript", "prepare_run", "eval_folder", "run_epoch",
-           "run_training"]
+           "run_training", "cosine_lr"]
+
+
+def cosine_lr(lr: float, epochs: int, epoch: int, end_factor: float, cosine: bool = True) -> float:
+    """The learning rate of ``epoch`` of ``epochs``: a half cosine from ``lr`` at epoch 0 to ``end_factor x lr`` at
+    the last one (``lr`` itself when not ``cosine``). A function of the epoch, so a resumed run gets the same.
+
+    Example: ``cosine_lr(1e-3, 11, 10, 0.1)  # 1e-4``.
+    """
+    if not cosine or epochs <= 1:
+        return float(lr)
+    frac = min(max(epoch / (epochs - 1), 0.0), 1.0)
+    return float(lr) * (end_factor + (1.0 - end_factor) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
 
 @dataclass
