@@ -512,8 +512,8 @@ def estimate_pose(mask, field, K, keypoints_3d, voting=None, pnp=None, *, weight
 
     Example: ``est = estimate_pose(prob > 0.5, field, K_crop, kp3d[aspect], VotingConfig(min_confidence=0.9))``.
     """
-    votes = _vote(mask, field, voting if voting is not None else VotingConfig(), weights, seed)
-    return _solve(votes, K, keypoints_3d, voting if voting is not None else VotingConfig(), pnp, seed)
+    v = voting if voting is not None else VotingConfig()
+    return _solve(_vote(mask, field, v, weights, seed), K, keypoints_3d, v, pnp, seed)
 
 
 def _vote(mask, field, v, weights, seed: int) -> dict:
@@ -566,7 +566,7 @@ def infer_instance(prob, field, K, tables: dict, obj_id: int, aspect_prob=None, 
     if tables["aspect"]:
         n_a = int(tables["n_aspects"][list(tables["obj_ids"]).index(obj_id)])
         ranked = np.argsort(-np.asarray(aspect_prob, np.float64)[:n_a], kind="stable")
-        candidates = [int(a) for a in ranked[:max(1, int(getattr(v, "aspect_candidates", 1)))]]
+        candidates = [int(a) for a in ranked[:max(1, int(v.aspect_candidates))]]
     voted = _vote(prob > float(v.mask_threshold), field, v, prob if v.weighted else None, int(seed))
     est, aspect_pred, pnp_ms = None, candidates[0], 0.0
     for a in candidates:

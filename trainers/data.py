@@ -541,10 +541,11 @@ class BopShards(Dataset):
         ss = np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, int(index)])
         return [np.random.default_rng(s) for s in ss.spawn(3)]
 
-    def _box_rng(self, index: int) -> np.random.Generator:
-        """The crop-box jitter's own stream (the other augmentations keep theirs, so datasets without it are unchanged)."""
+    def _stream_rng(self, index: int, stream: int) -> np.random.Generator:
+        """An augmentation's own stream of ``(seed, epoch, index)``: 4 the crop-box jitter, 5 the context window
+        (the other augmentations keep theirs, so datasets without these are unchanged)."""
         return np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF,
-                                                             int(index), 4]))
+                                                             int(index), int(stream)]))
 
     def _background(self, rng: np.random.Generator, W: int, H: int) -> np.ndarray:
         if self._photos is not None:
@@ -646,7 +647,7 @@ class BopShards(Dataset):
         else:
             box = rec["bbox_obj"]
             if aug is not None and (aug.box_shift or aug.box_scale):
-                box = jitter_box(self._box_rng(index), box, float(aug.box_shift), float(aug.box_scale))
+                box = jitter_box(self._stream_rng(index, 4), box, float(aug.box_shift), float(aug.box_scale))
             A = crop_affine(box, None, self.image_size, "bbox", self.bbox_pad)
         image = warp_image(rgb, A, self.image_size)
         visible = bop_io.load_mask(rec["mask_visib"]).astype(np.uint8)
@@ -708,9 +709,7 @@ class BopShards(Dataset):
         side = self.context_size
         A = letterbox_affine(rgb.shape[:2], side)
         if self.context_window > 0:
-            rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF,
-                                                                int(index), 5]))
-            ox, oy = rng.integers(0, side - self.context_window + 1, 2)
+            ox, oy = self._stream_rng(index, 5).integers(0, side - self.context_window + 1, 2)
             A = np.array([[1.0, 0.0, -float(ox)], [0.0, 1.0, -float(oy)], [0.0, 0.0, 1.0]]) @ A
             side = self.context_window
         mask = warp_image(visible, A, (side, side), nearest=True) > 0
