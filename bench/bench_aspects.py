@@ -11,7 +11,8 @@ Run: ``python bench/bench_aspects.py [--views 5000] [--mesh torus|bumpy|sphere] 
 Prints seconds per stage: visibility sets (the hull's includes building the hull), merging
 (group_aspects), and compute_aspects in total; the hull pass also as CPU seconds of this process,
 the steadier figure on a shared machine, split by step: the hull (qhull), the front-face test, the
-exact solid shortcuts, the segments cast with Embree and the (views x faces) output table.
+exact solid shortcuts, the segments cast with Embree and the bit-packed (views x faces) output table, as
+``compute_aspects`` uses it (``packed=True``).
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ def main(argv=None) -> int:
         for _ in range(a.repeat):
             stages: dict = {}
             t0, c0 = time.perf_counter(), time.process_time()
-            vis, HV, HF = A.hull_visibility_sets(V, F, D, return_hull=True, stages=stages)
+            vis, HV, HF = A.hull_visibility_sets(V, F, D, return_hull=True, stages=stages, packed=True)
             runs.append((time.process_time() - c0, time.perf_counter() - t0, stages))
         cpu, wall, stages = sorted(runs, key=lambda r: r[0])[len(runs) // 2]  # the run of median CPU time
         t1 = time.perf_counter()
@@ -75,7 +76,7 @@ def main(argv=None) -> int:
         split = "  ".join(f"{k} {stages[k]:.2f}" for k in ("hull", "front", "solid", "cast", "table"))
         print(
             f"  hull ({len(HF)} faces): visibility {wall:7.2f} s (cpu {cpu:.2f} s; median of {len(runs)})  merge {t2 - t1:6.2f} s"
-            f"  ({len(np.unique(vis, axis=0))} distinct sets)\n    cpu s by step: {split}; {stages['rays']} segments cast"
+            f"  ({len({row.tobytes() for row in vis.bits})} distinct sets)\n    cpu s by step: {split}; {stages['rays']} segments cast"
         )
 
         t0 = time.perf_counter()

@@ -306,10 +306,13 @@ def test_hull_visibility_and_aspects_match_reference(shape):
     assert vis.dtype == bool and vis.shape == (600, len(HF)) and vis.flags.c_contiguous
     assert np.array_equal(vis, ref)
     assert 0 < vis.mean() < 1
+    packed = A.hull_visibility_sets(m.vertices, m.faces, D, packed=True)
+    assert packed.n_faces == len(HF) and np.array_equal(packed.bits, np.packbits(ref, axis=1))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         labels = A.group_aspects(vis, D, n_aspects=16)
         assert np.array_equal(labels, A.group_aspects(ref, D, n_aspects=16))
+        assert np.array_equal(labels, A.group_aspects(packed, D, n_aspects=16))
         asp = A.compute_aspects(m.vertices, m.faces, n_aspects=16, n_views=600, polyhedron="hull")
     assert np.array_equal(asp.labels, labels)
 
@@ -331,14 +334,16 @@ def test_hull_visibility_star_occlusion():
 
 def test_bit_table_helpers_match_dense():
     rng = np.random.default_rng(6)
-    for rows, cols in [(1, 1), (5, 9), (300, 1000), (64 * 3 + 5, 77)]:
+    for rows, cols in [(1, 1), (5, 9), (300, 1000), (64 * 3 + 5, 77), (8 * 64 * 2 + 3, 16)]:
         n, o, p = rng.normal(size=(rows, 3)), rng.normal(size=rows) * 100, rng.normal(size=(cols, 3)) * 300
         p = p[A._byte_order(p)]
         dense = n @ p.T > o[:, None]
         assert np.array_equal(A._above_bits(n, o, p), np.packbits(dense, axis=1))
         perm = rng.permutation(cols)
-        table = A._bits_to_table(np.packbits(dense, axis=1), perm)
-        assert table.flags.c_contiguous and np.array_equal(table[perm], dense.T)
+        table = A._transpose_bits(np.packbits(dense, axis=1), cols, perm)
+        assert table.flags.c_contiguous and np.array_equal(table[perm], np.packbits(dense.T, axis=1))
+        bits = A.VisibilityBits(table, rows)
+        assert np.array_equal(bits.to_bool()[perm], dense.T) and np.array_equal(bits.rows(perm[:2]), dense.T[:2])
     assert sorted(A._byte_order(rng.normal(size=(101, 3)))) == list(range(101))
 
 

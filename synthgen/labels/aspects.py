@@ -46,6 +46,7 @@ __all__ = [
     "save_aspect_figure",
     "view_directions",
     "visibility_sets",
+    "VisibilityBits",
 ]
 
 #: Default camera distance as a multiple of the polyhedron's circumradius.
@@ -604,27 +605,39 @@ class _Solid:
         return out
 
 
-def _bits_to_table(bits: np.ndarray, cols: np.ndarray) -> np.ndarray:
-    """Bool (len(cols), rows) table ``out[cols[j], i]`` = bit j of row i of a bit-packed (rows, bytes) one.
+def _flip_anti_diagonal(x: np.ndarray) -> np.ndarray:
+    """Each uint64 as an 8x8 bit matrix (bit 8r + c: row r, column c) flipped about its anti-diagonal, (r, c) -> (7 - c, 7 - r)."""
+    t = x ^ (x << np.uint64(36))
+    x ^= np.uint64(0xF0F0F0F00F0F0F0F) & (t ^ (x >> np.uint64(36)))
+    t = np.uint64(0xCCCC0000CCCC0000) & (x ^ (x << np.uint64(18)))
+    x ^= t ^ (t >> np.uint64(18))
+    t = np.uint64(0xAA00AA00AA00AA00) & (x ^ (x << np.uint64(9)))
+    x ^= t ^ (t >> np.uint64(9))
+    return x
 
-    The bytes are transposed in cache-sized blocks; then one shift and mask of 64-bit words sets 8
-    bools (8 rows) at a time, written straight to their output rows.
+
+def _transpose_bits(bits: np.ndarray, n_cols: int, cols: np.ndarray) -> np.ndarray:
+    """The bit-packed transpose of a bit-packed (rows, bytes) table, its column j written to output row ``cols[j]``.
+
+    Output row ``cols[j]`` is ``np.packbits`` of bit j of every input row. Eight input rows and one byte
+    of columns make an 8x8 bit block, one uint64 whose anti-diagonal flip is the block of the output
+    (the bytes run along the rows, the bits from the most significant one, as np.packbits orders them);
+    blocks of 512 rows keep the strided reads in cache.
     """
     n_rows, n_bytes = bits.shape
-    r8 = -(-n_rows // 8) * 8
-    T = np.zeros((n_bytes, r8), np.uint8)
-    for s in range(0, n_rows, 256):
-        e = min(n_rows, s + 256)
-        T[:, s:e] = bits[s:e].T
-    words = T.view("<u8")  # 8 rows per word, row 8g + k in byte k
-    lane = np.empty_like(words)
-    out = np.empty((len(cols), n_rows), bool)
-    for j in range(8):  # column 8b + j is bit 7 - j of byte b (np.packbits order)
-        np.right_shift(words, np.uint64(7 - j), out=lane)
-        np.bitwise_and(lane, np.uint64(0x0101010101010101), out=lane)
-        dst = cols[j::8]
-        out[dst] = lane.view(bool)[: len(dst), :n_rows]
-    return out
+    groups = -(-n_rows // 8)
+    if groups * 8 != n_rows:
+        bits = np.concatenate([bits, np.zeros((groups * 8 - n_rows, n_bytes), np.uint8)])
+    by_group = bits.reshape(groups, 8, n_bytes)
+    out = np.empty((n_bytes * 8, groups), np.uint8)
+    for g0 in range(0, groups, 64):
+        g1 = min(groups, g0 + 64)
+        words = np.ascontiguousarray(by_group[g0:g1].transpose(0, 2, 1)).view("<u8")[..., 0]  # byte k: row 8g + k
+        flipped = _flip_anti_diagonal(words).view(np.uint8).reshape(g1 - g0, n_bytes, 8)  # byte j: column 8b + j
+        out[:, g0:g1] = flipped.transpose(1, 2, 0).reshape(n_bytes * 8, g1 - g0)
+    table = np.empty((n_cols, groups), np.uint8)
+    table[cols] = out[:n_cols]
+    return table
 
 
 class _StageClock:
@@ -714,7 +727,8 @@ def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None,
     )
 
 
-def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None, return_hull=False, stages: dict | None = None):
+def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None, return_hull=False,
+                         stages: dict | None = None, packed: bool = False):
     """Thesis §4.8.1 visibility sets on the convex hull: a hull face is visible when >= 2 of its vertices are reachable.
 
     The delegate polyhedron is the convex hull of the mesh (trimesh/qhull). From viewpoint ``d`` (camera
@@ -741,12 +755,13 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     is that of the exact test on every segment. The shortcuts assume a watertight mesh has no
     self-intersections; grazing rays that re-enter the solid within ``eps`` of a flush vertex count
     as blocked. Cost with 5000 viewpoints: about 5 CPU seconds for a 100k-face torus or an 82k-face
-    sphere (qhull about 1 s, the front-face test about 2 s, the (views x faces) output table 1-2 s) and
+    sphere (qhull about 1 s, the front-face test about 2 s, the bit-packed output table about 0.2 s) and
     about 7 for the sphere with 2 % radial noise, where 1.5 M grazing segments are cast (Embree's
     casts and their exact confirmation about 5 s).
 
-    Returns a bool array (n_views, n_hull_faces), or ``(visibility, hull_vertices, hull_faces)`` when
-    ``return_hull`` is true. A dict passed as ``stages`` receives the CPU seconds of each step
+    Returns a bool array (n_views, n_hull_faces), a :class:`VisibilityBits` of it when ``packed`` is true
+    (eight times smaller; what :func:`compute_aspects` uses), or ``(visibility, hull_vertices, hull_faces)``
+    when ``return_hull`` is true. A dict passed as ``stages`` receives the CPU seconds of each step
     (``hull``: the merged mesh and its hull; ``front``: flush vertices and the front-face test;
     ``solid``: decided faces and the solid shortcuts; ``cast``: the Embree casts and their exact
     confirmation; ``table``: the output) and the number of segments cast (``rays``).
@@ -789,7 +804,9 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
         free = ~occ.blocked(cams[vi], HV[hi], eps)
         np.bitwise_or.at(reach, (hi[free], vi[free] >> 3), (0x80 >> (vi[free] & 7)).astype(np.uint8))
     clock.lap("cast", rays=len(hi))
-    out = _bits_to_table(_two_of_three(reach, HF), perm)
+    out = VisibilityBits(_transpose_bits(_two_of_three(reach, HF), nV, perm), len(HF))
+    if not packed:
+        out = out.to_bool()
     clock.lap("table")
     if return_hull:
         return out, HV, HF
@@ -798,6 +815,35 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
 
 # --------------------------------------------------------------------------------------------------
 # Merging visibility sets into aspects.
+
+
+@dataclass(frozen=True)
+class VisibilityBits:
+    """A (viewpoints x faces) visibility table, bit-packed along the faces (``np.packbits(vis, axis=1)``).
+
+    Eight times smaller than the bool table; :func:`group_aspects` and :func:`build_aspects` take either.
+
+    Example: ``vb = VisibilityBits.of(vis); assert (vb.to_bool() == vis).all()``.
+    """
+
+    bits: np.ndarray  # (n_views, ceil(n_faces / 8)) uint8
+    n_faces: int
+
+    @classmethod
+    def of(cls, visibility) -> "VisibilityBits":
+        """``visibility`` itself when it is a VisibilityBits, else the packed bool table."""
+        if isinstance(visibility, cls):
+            return visibility
+        vis = np.asarray(visibility, dtype=bool)
+        return cls(np.packbits(vis, axis=1), vis.shape[1])
+
+    def rows(self, index) -> np.ndarray:
+        """Bool rows ``index`` (an int array) of the table, (len(index), n_faces)."""
+        return np.unpackbits(self.bits[index], axis=1, count=self.n_faces).view(bool)
+
+    def to_bool(self) -> np.ndarray:
+        """The whole bool table (n_views, n_faces)."""
+        return self.rows(np.arange(len(self.bits)))
 
 
 def neighbor_edges(directions, k: int = DEFAULT_NEIGHBORS) -> np.ndarray:
@@ -819,20 +865,23 @@ def neighbor_edges(directions, k: int = DEFAULT_NEIGHBORS) -> np.ndarray:
     return np.unique(e, axis=0)
 
 
-_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.int64)
+def _as_int(packed: np.ndarray) -> int:
+    """A bit-packed row as one Python int (``&`` and ``int.bit_count`` on it are C loops over machine words)."""
+    return int.from_bytes(packed.tobytes(), "big")
 
 
 class _Groups:
-    """Merge state: sizes, majority sets (bit-packed), member counts per face and adjacency of view groups."""
+    """Merge state: sizes, majority sets (Python-int bitsets), member counts per face and adjacency of view groups."""
 
-    def __init__(self, vis_rows: np.ndarray, row_of: np.ndarray, sizes: np.ndarray):
-        self.rows = vis_rows  # (U, F) bool unique visibility rows
-        self.packed_rows = np.packbits(vis_rows, axis=1)
-        self.row_sizes = vis_rows.sum(axis=1)
+    def __init__(self, packed_rows: np.ndarray, n_faces: int, row_of: np.ndarray, sizes: np.ndarray):
+        self.packed_rows = packed_rows  # (U, ceil(F / 8)) unique visibility rows, np.packbits order
+        self.n_faces = n_faces
+        self.row_sets = [_as_int(r) for r in packed_rows]
+        self.row_sizes = [x.bit_count() for x in self.row_sets]
         self.row_of = row_of  # group -> row (initial groups)
         self.size = sizes.astype(np.int64).copy()
         self.counts: dict[int, np.ndarray] = {}
-        self.maj: dict[int, tuple] = {}  # merged group -> (packed majority set, its size)
+        self.maj: dict[int, tuple] = {}  # merged group -> (majority set, its size)
         self.version = np.zeros(len(sizes), dtype=np.int64)
         self.alive = np.ones(len(sizes), dtype=bool)
         self.nb: list[set] = [set() for _ in range(len(sizes))]
@@ -842,16 +891,17 @@ class _Groups:
     def get_counts(self, g: int) -> np.ndarray:
         if g in self.counts:
             return self.counts[g]
-        return self.rows[self.row_of[g]].astype(self._dtype) * self._dtype(self.size[g])
+        row = np.unpackbits(self.packed_rows[self.row_of[g]], count=self.n_faces)
+        return row.astype(self._dtype) * self._dtype(self.size[g])
 
     def majority(self, g: int):
-        """(packed majority set, its size): faces visible from at least half of the members."""
+        """(majority set as an int bitset, its size): faces visible from at least half of the members."""
         if g not in self.counts:
             r = self.row_of[g]
-            return self.packed_rows[r], int(self.row_sizes[r])
+            return self.row_sets[r], self.row_sizes[r]
         if g not in self.maj:
-            m = 2 * self.counts[g].astype(np.int64) >= self.size[g]
-            self.maj[g] = (np.packbits(m), int(m.sum()))
+            m = _as_int(np.packbits(self.counts[g] >= (self.size[g] + 1) // 2))  # 2 * count >= size
+            self.maj[g] = (m, m.bit_count())
         return self.maj[g]
 
     def score(self, a: int, b: int, overlap: float):
@@ -859,7 +909,7 @@ class _Groups:
         m = min(na, nb)
         if m == 0:
             return 0.0, False
-        inter = int(_POPCOUNT[np.bitwise_and(A, B)].sum())
+        inter = (A & B).bit_count()
         return inter / m, inter >= overlap * m - 1e-9
 
     def merge(self, a: int, b: int) -> int:
@@ -882,6 +932,15 @@ class _Groups:
         self.nb[keep].discard(keep)
         self.nb[gone] = set()
         return keep
+
+
+def _unique_rows(bits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first row of each distinct row, distinct-row id of every row), ids in order of first appearance."""
+    ids: dict[bytes, int] = {}
+    row_id = np.array([ids.setdefault(r.tobytes(), len(ids)) for r in bits], dtype=np.int64)
+    first = np.full(len(ids), len(bits), dtype=np.int64)
+    np.minimum.at(first, row_id, np.arange(len(bits)))
+    return first, row_id
 
 
 def group_aspects(visibility, directions, n_aspects: int = 64, overlap: float = 0.8, k: int = DEFAULT_NEIGHBORS) -> np.ndarray:
@@ -913,15 +972,13 @@ def group_aspects(visibility, directions, n_aspects: int = 64, overlap: float = 
 
     Example: ``labels = group_aspects(vis, D, n_aspects=64)``.
     """
-    vis = np.asarray(visibility, dtype=bool)
+    vis = VisibilityBits.of(visibility)
     D = _unit(np.asarray(directions, np.float64).reshape(-1, 3))
-    n = len(vis)
+    n = len(vis.bits)
     if n_aspects < 1:
         raise ValueError("n_aspects must be >= 1")
     edges = neighbor_edges(D, k)
-    _, first_of_row, row_id = np.unique(np.packbits(vis, axis=1), axis=0, return_index=True, return_inverse=True)
-    row_id = row_id.ravel()
-    rows = vis[first_of_row]
+    first_of_row, row_id = _unique_rows(vis.bits)
     same = row_id[edges[:, 0]] == row_id[edges[:, 1]]
     e = edges[same]
     adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
@@ -936,7 +993,7 @@ def group_aspects(visibility, directions, n_aspects: int = 64, overlap: float = 
     sizes = np.bincount(comp, minlength=n_comp)
     row_of = np.zeros(n_comp, dtype=np.int64)
     row_of[comp] = row_id
-    G = _Groups(rows, row_of, sizes)
+    G = _Groups(vis.bits[first_of_row], vis.n_faces, row_of, sizes)
     ce = np.unique(np.sort(np.stack([comp[edges[:, 0]], comp[edges[:, 1]]], axis=1), axis=1), axis=0)
     ce = ce[ce[:, 0] != ce[:, 1]]
     for a, b in ce:
@@ -1181,7 +1238,7 @@ def build_aspects(visibility, directions, labels, polyhedron, poly_vertices, pol
 
     Example: ``asp = build_aspects(vis, D, group_aspects(vis, D), "icosahedron", P, PF, 0.2, 0.8, np.zeros(3), 300.0)``.
     """
-    vis = np.asarray(visibility, bool)
+    vis = VisibilityBits.of(visibility)
     D = _unit(np.asarray(directions, float))
     labels = np.asarray(labels, dtype=np.int64)
     center = np.asarray(center, float).reshape(3)
@@ -1191,7 +1248,7 @@ def build_aspects(visibility, directions, labels, polyhedron, poly_vertices, pol
         ci = _canonical_index(D, members)
         d = D[ci]
         R = look_at_rotation(center + d, center, up=(0.0, 0.0, 1.0))
-        maj = np.nonzero(2 * vis[members].sum(axis=0) >= len(members))[0]
+        maj = np.nonzero(2 * vis.rows(members).sum(axis=0) >= len(members))[0]
         out.append(Aspect(a, members, ci, d.copy(), R, maj))
     return Aspects(
         directions=D,
@@ -1241,7 +1298,7 @@ def compute_aspects(
         dist = _default_distance(P, c) if distance is None else float(distance)
         vis = visibility_sets(P, PF, D, theta=theta, distance=dist, center=c)
     elif polyhedron == "hull":
-        vis, P, PF = hull_visibility_sets(V, faces, D, distance=distance, center=c, return_hull=True)
+        vis, P, PF = hull_visibility_sets(V, faces, D, distance=distance, center=c, return_hull=True, packed=True)
         dist = _default_distance(P, c) if distance is None else float(distance)
     else:
         raise ValueError(f"unknown polyhedron {polyhedron!r} (icosahedron or hull)")
