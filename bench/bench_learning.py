@@ -1,7 +1,7 @@
 """Learning benchmark: do networks trained on synthgen data estimate poses on images they never saw?
 
     python bench/bench_learning.py [--data DIR] [--runs DIR] [--methods direct_pose,aspect_keypoints,curriculum]
-        [--seed 0] [--docs docs/learning]
+        [--seeds 0,1,2] [--docs docs/learning]
 
 1. Renders (once; a re-run finds the complete shards and skips them) one fixed dataset: builtin
    object 3 alone, LINEMOD camera and distances, elevation 20-70 deg, in-plane roll <= 15 deg,
@@ -15,11 +15,14 @@
    head finds the crop; curriculum's is direct_pose's, ``DETECTOR``) the final network on the held-out shard **and** on training shard 0, and a few
    intermediate checkpoints on the held-out shard for the learning curve. Every number also gets the
    BOP19 score (:func:`synthgen.pose.bop19.evaluate_bop19`: AR over VSD, MSSD, MSPD).
-5. Writes ``DOCS/README.md`` (table, commands, the machine in words), ``DOCS/METHOD.png`` (training loss and
-   held-out metrics against epochs) and ``DOCS/results.json``.
+5. Writes ``DOCS/README.md`` (a summary table of mean and standard deviation over the seeds, the table of
+   every run, commands, the machine in words), ``DOCS/METHOD.png`` (training loss and held-out metrics
+   against epochs, one line per seed) and ``DOCS/results.json`` (``METHOD -> seed -> run``).
 
-``--methods`` runs a subset (curriculum's detector is direct_pose's final checkpoint, so that one
-must have run first); the README is written from every ``results.json`` entry present.
+``--seeds`` trains and scores every method once per seed (runs ``RUNS/METHOD-seedS``). ``--methods``
+runs a subset (curriculum's detector is direct_pose's final checkpoint of the same seed, so that one
+must have run first); the README is written from every ``results.json`` entry present, so benches of
+other methods or seeds may run beside each other (with ``--threads 1``).
 """
 
 from __future__ import annotations
@@ -236,28 +239,44 @@ def _number(v: str):
         return v
 
 
-def plot(result: dict, baseline: dict, path: Path) -> None:
-    """Training loss and held-out metrics against epochs, the constant baseline dashed."""
+def method_runs(results: dict, method: str) -> list[dict]:
+    """The runs of ``method`` in ``results``, by seed (``METHOD -> seed -> run``; one flat run is seed ``run['seed']``)."""
+    entry = results.get(method) or {}
+    if "method" in entry:
+        entry = {str(entry["seed"]): entry}
+    return [entry[k] for k in sorted(entry, key=int)]
+
+
+def plot(runs: list[dict], baseline: dict, path: Path) -> None:
+    """Training loss and held-out metrics against epochs, one line style per seed, the constant baseline dashed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    log = result["log"]
-    axes[0].plot([r["epoch"] for r in log], [r["loss"] for r in log], "-o", ms=3)
+    styles = ("-o", "--s", ":^", "-.v")
+    for i, result in enumerate(runs):
+        style, first = styles[i % len(styles)], i == 0
+        log = result["log"]
+        axes[0].plot([r["epoch"] for r in log], [r["loss"] for r in log], style, ms=3, color="C0",
+                     label=f"seed {result['seed']}")
+        ep = [c["epoch"] for c in result["curve"]]
+        for j, (key, label) in enumerate((("median_re_deg", "median rotation error (deg)"),
+                                          ("median_te_mm", "median translation error (mm)"))):
+            axes[1].plot(ep, [c[key] for c in result["curve"]], style, ms=4, color=f"C{j}", label=label if first else None)
+        for j, (key, label) in enumerate((("add_s_0.10", "ADD(-S)@0.1d"), ("proj_5px", "2D proj < 5 px"), ("ar", "BOP19 AR"))):
+            axes[2].plot(ep, [c[key] for c in result["curve"]], style, ms=4, color=f"C{j + 2}", label=label if first else None)
+    for j, key in enumerate(("median_re_deg", "median_te_mm")):
+        axes[1].axhline(baseline[key], ls="--", lw=1, color=f"C{j}")
     axes[0].set(title="training loss", xlabel="epoch", yscale="log")
-    ep = [c["epoch"] for c in result["curve"]]
-    for key, label in (("median_re_deg", "median rotation error (deg)"), ("median_te_mm", "median translation error (mm)")):
-        axes[1].plot(ep, [c[key] for c in result["curve"]], "-o", ms=4, label=label)
-        axes[1].axhline(baseline[key], ls="--", lw=1, color=axes[1].lines[-1].get_color())
+    axes[0].legend(fontsize=7)
     axes[1].set(title="held-out errors (dashed: constant prediction)", xlabel="epoch", yscale="log")
     axes[1].legend(fontsize=7)
-    for key, label in (("add_s_0.10", "ADD(-S)@0.1d"), ("proj_5px", "2D proj < 5 px"), ("ar", "BOP19 AR")):
-        axes[2].plot(ep, [c[key] for c in result["curve"]], "-o", ms=4, label=label)
     axes[2].set(title="held-out accuracy", xlabel="epoch", ylim=(0, 1))
     axes[2].legend(fontsize=7)
-    fig.suptitle(f"{result['method']} (seed {result['seed']}, crops: {result['held_out']['crops']})")
+    seeds = ", ".join(str(r["seed"]) for r in runs)
+    fig.suptitle(f"{runs[0]['method']} (seeds {seeds}, crops: {runs[0]['held_out']['crops']})")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
@@ -289,27 +308,74 @@ def _cell(v, key: str = "") -> str:
     if v is None:
         return "-"
     if isinstance(v, float):
-        return f"{v:.1f}" if key.endswith(("_deg", "_mm")) or abs(v) >= 10 else f"{v:.3f}"
+        return f"{v:.1f}" if key.endswith(("_deg", "_mm", "_min")) or abs(v) >= 10 else f"{v:.3f}"
     return str(v)
 
 
 TABLE_KEYS = ("median_re_deg", "median_te_mm", "add_s_0.10", "proj_5px", "cm5_deg5", "ar", "ar_vsd", "ar_mssd", "ar_mspd")
 
 
-def table(results: dict) -> str:
-    """The markdown table: constant baseline, then each method on held-out and training images."""
-    head = "| method | images | crops | " + " | ".join(TABLE_KEYS) + " |"
-    lines = [head, "|" + "---|" * (3 + len(TABLE_KEYS))]
-    base = results["constant"]
-    lines.append("| constant prediction | held-out | - | " + " | ".join(_cell(base.get(k), k) for k in TABLE_KEYS) + " |")
+SUMMARY_KEYS = ("add_s_0.10", "median_re_deg", "median_te_mm", "ar")
+
+
+def _spread(values: list[float], key: str = "") -> str:
+    """``mean ± std`` (population std over the seeds) of ``values``, or the one value."""
+    if len(values) == 1:
+        return _cell(float(values[0]), key)
+    return f"{_cell(float(np.mean(values)), key)} ± {_cell(float(np.std(values)), key)}"
+
+
+def _table_start(labels: list[str], keys: tuple, constant: dict, constant_labels: list[str]) -> list[str]:
+    """A markdown table's header, rule and constant-prediction row (``constant_labels`` fill the label columns)."""
+    row = ["constant prediction", *constant_labels, *(_cell(constant.get(k), k) for k in keys)]
+    return ["| " + " | ".join([*labels, *keys]) + " |", "|" + "---|" * (len(labels) + len(keys)),
+            "| " + " | ".join(row) + " |"]
+
+
+def summary_table(results: dict) -> str:
+    """Held-out, detected crops: each method as mean ± std over its seeds, beside the constant prediction."""
+    lines = _table_start(["method", "seeds", "training min"], SUMMARY_KEYS, results["constant"], ["-", "-"])
     for method in PRESETS:
-        r = results.get(method)
-        if not r:
+        runs = method_runs(results, method)
+        if not runs:
             continue
-        for which, label in (("held_out", "held-out"), ("train_images", "training shard 0")):
-            row = r[which]
-            lines.append(f"| {method} | {label} | {row['crops']} | " + " | ".join(_cell(row.get(k), k) for k in TABLE_KEYS) + " |")
+        cells = [_spread([r["held_out"][k] for r in runs], k) for k in SUMMARY_KEYS]
+        minutes = _spread([train_minutes(r["log"]) for r in runs], "train_min")
+        lines.append(f"| {method} | {', '.join(str(r['seed']) for r in runs)} | {minutes} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def table(results: dict) -> str:
+    """The markdown table of every run: constant baseline, then each method and seed on held-out and training images."""
+    lines = _table_start(["method", "seed", "images", "crops"], TABLE_KEYS, results["constant"], ["-", "held-out", "-"])
+    for method in PRESETS:
+        for r in method_runs(results, method):
+            for which, label in (("held_out", "held-out"), ("train_images", "training shard 0")):
+                row = r[which]
+                lines.append(f"| {method} | {r['seed']} | {label} | {row['crops']} | "
+                             + " | ".join(_cell(row.get(k), k) for k in TABLE_KEYS) + " |")
+    return "\n".join(lines)
+
+
+def method_section(method: str, runs: list[dict]) -> list[str]:
+    """README lines of one method: its curves, the command of its first seed, and per seed time and targets."""
+    first = runs[0]
+    lines = [f"## {method}", "", f"![{method}]({method}.png)", "",
+             "Command (`DATA`: the dataset above; `RUNS`: the `--runs` folder; the other seeds change `seed=` only, and "
+             "curriculum's `detector=` to the direct_pose run of the same seed):", "",
+             "```bash",
+             f"python -m synthgen.trainers.{method} data=DATA seed={first['seed']} "
+             + " ".join(shown_args(COMMON + first["preset"], first["seed"])),
+             "```", ""]
+    for r in runs:
+        held = r["held_out"]
+        line = (f"- Seed {r['seed']}: training {train_minutes(r['log']):.1f} min ({len(r['log'])} epochs); evaluation "
+                f"of the final network on 200 held-out images {held['eval_seconds']:.0f} s; targets: "
+                f"{target_met(method, held)}")
+        if held.get("aspect_accuracy") is not None:
+            line += f"; aspect accuracy (held-out) {held['aspect_accuracy']:.3f}"
+        lines.append(line + ".")
+    return lines + [""]
 
 
 def write_readme(results: dict, docs: Path, data: Path) -> None:
@@ -329,26 +395,20 @@ def write_readme(results: dict, docs: Path, data: Path) -> None:
         "the BOP thresholds (`synthgen/pose/bop19.py`, as "
         "bop_toolkit's `eval_bop19_pose.py`). Fractions are in [0, 1].",
         "",
+        "Held-out images, detected crops, mean ± standard deviation over the seeds listed (training minutes: the "
+        "sum of the logged epochs):",
+        "",
+        summary_table(results),
+        "",
+        "Every run, on the held-out images and on training shard 0:",
+        "",
         table(results),
         "",
     ]
     for method in PRESETS:
-        r = results.get(method)
-        if not r:
-            continue
-        lines += [f"## {method}", "",
-                  f"![{method}]({method}.png)", "",
-                  "Command (`DATA`: the dataset above; `RUNS`: the `--runs` folder):", "",
-                  "```bash",
-                  f"python -m synthgen.trainers.{method} data=DATA seed={r['seed']} "
-                  + " ".join(shown_args(COMMON + r["preset"], r["seed"])),
-                  "```", "",
-                  f"- Training time: {train_minutes(r['log']):.1f} min (sum of the logged epochs; {len(r['log'])} "
-                  f"epochs); evaluation of the final network on 200 "
-                  f"held-out images: {r['held_out']['eval_seconds']:.0f} s.",
-                  f"- Targets on held-out images: {target_met(method, r['held_out'])}.", ""]
-        if r.get("aspect_accuracy") or r["held_out"].get("aspect_accuracy") is not None:
-            lines.insert(-1, f"- Aspect accuracy (held-out): {r['held_out']['aspect_accuracy']:.3f}.")
+        runs = method_runs(results, method)
+        if runs:
+            lines += method_section(method, runs)
     notes = docs / "NOTES.md"
     if notes.is_file():
         lines += [notes.read_text()]
@@ -360,7 +420,7 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=CACHE / "lm3", help="dataset folder (rendered there when incomplete)")
     ap.add_argument("--runs", type=Path, default=CACHE / "runs", help="training runs")
     ap.add_argument("--methods", default=",".join(PRESETS))
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", default="0", help="comma-separated training seeds, e.g. 0,1,2")
     ap.add_argument("--docs", type=Path, default=ROOT / "docs" / "learning")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per trainer (1 when running two benches at once)")
     ap.add_argument("--readme-only", action="store_true", help="rewrite README.md and the PNGs from results.json")
@@ -370,11 +430,15 @@ def main() -> int:
     unknown = sorted(set(methods) - set(PRESETS))
     if unknown:
         ap.error(f"unknown method(s) {unknown}; choose from {sorted(PRESETS)}")
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    except ValueError:
+        ap.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
     if args.readme_only:
         results = json.loads((args.docs / "results.json").read_text())
         for method in PRESETS:
-            if method in results:
-                plot(results[method], results["constant"], args.docs / f"{method}.png")
+            if method_runs(results, method):
+                plot(method_runs(results, method), results["constant"], args.docs / f"{method}.png")
         write_readme(results, args.docs, args.data)
         return 0
     render(args.data, args.runs / "render.log")
@@ -382,23 +446,33 @@ def main() -> int:
     THREADS = args.threads
     results = {"constant": constant_baseline(args.data, args.runs / "constant"), "machine": machine()}
     print(f"constant prediction (held-out): {results['constant']}", flush=True)
-    save(results, args.docs, args.data)
+    update_results(args.docs, args.data, lambda r: r.update(results))
     for method in methods:
-        detector = (args.runs / f"{DETECTOR}-seed{args.seed}" / "checkpoints" / "last.pt"
-                    if method == "curriculum" else None)
-        if detector is not None and not detector.is_file():
-            raise SystemExit(f"bench_learning: curriculum needs {DETECTOR}'s checkpoint as detector; run it first")
-        extra = [f"threads={THREADS}"] + ([f"detector={detector}"] if detector else [])
-        extra += [e.split(":", 1)[1] for e in args.extra if e.startswith(method + ":")]
-        results[method] = bench_method(method, args.data, args.runs, args.seed, detector, extra)
-        print(f"{method}: held-out {results[method]['held_out']}", flush=True)
-        plot(results[method], results["constant"], args.docs / f"{method}.png")
-        save({method: results[method]}, args.docs, args.data)
+        for seed in seeds:
+            detector = (args.runs / f"{DETECTOR}-seed{seed}" / "checkpoints" / "last.pt"
+                        if method == "curriculum" else None)
+            if detector is not None and not detector.is_file():
+                raise SystemExit(f"bench_learning: curriculum needs {DETECTOR}'s checkpoint of seed {seed} as detector; "
+                                 "run it first")
+            extra = [f"threads={THREADS}"] + ([f"detector={detector}"] if detector else [])
+            extra += [e.split(":", 1)[1] for e in args.extra if e.startswith(method + ":")]
+            result = bench_method(method, args.data, args.runs, seed, detector, extra)
+            print(f"{method} seed {seed}: held-out {result['held_out']}", flush=True)
+            merged = update_results(args.docs, args.data, lambda r: set_run(r, result))
+            plot(method_runs(merged, method), merged["constant"], args.docs / f"{method}.png")
     return 0
 
 
-def save(update: dict, docs: Path, data: Path) -> None:
-    """Merge ``update`` into ``docs/results.json`` (re-read first: benches of other methods may run beside) and rewrite the README."""
+def set_run(results: dict, run: dict) -> None:
+    """Put ``run`` into ``results`` as ``results[method][seed]`` (a flat run of the older layout keeps its seed)."""
+    entry = {str(r["seed"]): r for r in method_runs(results, run["method"])}
+    entry[str(run["seed"])] = run
+    results[run["method"]] = entry
+
+
+def update_results(docs: Path, data: Path, change) -> dict:
+    """Apply ``change(results)`` to ``docs/results.json`` under a lock (re-read first: benches of other methods or
+    seeds may run beside), rewrite the README, and return the merged results."""
     import fcntl
 
     docs.mkdir(parents=True, exist_ok=True)
@@ -406,11 +480,12 @@ def save(update: dict, docs: Path, data: Path) -> None:
     with open(docs / ".results.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         results = json.loads(path.read_text()) if path.is_file() else {}
-        results.update(update)
+        change(results)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(results, indent=1, default=float) + "\n")
         tmp.replace(path)
         write_readme(results, docs, data)
+    return results
 
 
 if __name__ == "__main__":
