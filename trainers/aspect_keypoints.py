@@ -37,15 +37,15 @@ from .inference import object_models
 from .loop import EpochBatches, MethodBase, cosine_lr, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
-from .registry import TrainerUsageError, checkpoint_setup
+from .registry import TrainerUsageError, checkpoint_setup, restore
 
 __all__ = [
-    "AspectKeypointsConfig", "LossConfig", "VotingConfig", "PnPConfig", "AspectKeypointNet", "build_model",
+    "AspectKeypointsConfig", "LossConfig", "VotingConfig", "PnPConfig", "AspectKeypointNet", "network",
     "object_tables", "vector_field_target", "vector_field_loss", "symmetric_vector_field_loss",
     "segmentation_loss", "forward_with_context", "aspect_classification_loss", "aspect_confidence_loss",
     "onehot_confidence_target",
     "view_confidence_target", "aspect_keypoint_losses", "predict", "estimate_pose", "infer_instance",
-    "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "restore", "run_eval", "main"
+    "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "run_eval", "main"
 ]
 
 METHOD = "aspect_keypoints"
@@ -171,19 +171,20 @@ def check_config(cfg) -> list[str]:
                          ) + [msg for ok, msg in checks if not ok]
 
 
+PATHS = {"backbone.weights": "file"}
+
+
 def check_paths(cfg) -> None:
-    """The files a run reads: eval targets / split, backbone weights, shards and labels."""
+    """The files a run reads besides :data:`PATHS`: the eval split, or the shards and labels."""
     def need(ok, msg):
         if not ok:
             raise TrainerUsageError(msg)
 
-    need(not cfg.eval.targets or Path(cfg.eval.targets).is_file(), f"eval.targets not found: {cfg.eval.targets}")
     if cfg.mode == "eval":
         if cfg.eval.split:
             root, split = split_root(cfg.data, cfg.eval.split)
             need((root / split).is_dir(), f"no split folder '{cfg.eval.split}' in {cfg.data}")
         return
-    need(not cfg.backbone.weights or Path(cfg.backbone.weights).is_file(), f"backbone.weights not found: {cfg.backbone.weights}")
     if cfg.holdout > 0:
         try:
             split_shards(cfg.data, int(cfg.holdout))
@@ -315,8 +316,8 @@ class AspectKeypointNet(nn.Module):
         return out
 
 
-def build_model(meta: dict) -> AspectKeypointNet:
-    """The network described by a checkpoint's setup (see :func:`train`). Example: ``net = build_model(state["setup"])``."""
+def network(meta: dict) -> AspectKeypointNet:
+    """The network described by a checkpoint's setup (see :func:`train`). Example: ``net = network(state["setup"])``."""
     return AspectKeypointNet(
         n_keypoints=meta["tables"]["n_keypoints"],
         n_aspects=meta["tables"]["n_aspects"] if meta["tables"]["aspect"] else None,
@@ -690,7 +691,7 @@ class AspectKeypointsMethod(MethodBase):
         obj_ids = head_objects(cfg.obj_ids, [ds])
         self.meta = meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
         meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files
-        self.model = build_model(meta).to(device)
+        self.model = network(meta).to(device)
         if cfg.backbone.weights:
             missing, unexpected = load_torchvision_weights(self.model.backbone, cfg.backbone.weights)
             self.say(f"backbone: loaded {cfg.backbone.weights} ({len(missing)} missing, {len(unexpected)} unexpected keys)")
@@ -798,13 +799,6 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     """
     meta = checkpoint_setup(state)
     return make_segmenter(restore(state, device).eval(), meta["tables"], device), int(meta["image_size"])
-
-
-def restore(state: dict, device) -> AspectKeypointNet:
-    """The network of an aspect_keypoints checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
-    net = build_model(checkpoint_setup(state))
-    net.load_state_dict(state["model"])
-    return net.to(device)
 
 
 def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):

@@ -2,8 +2,9 @@
 
 A method module calls :func:`main` with itself. It supplies ``METHOD`` (its name), ``CONFIG`` (its
 :class:`trainers.config.TrainerConfig` dataclass), ``check_config(cfg) -> list[str]`` (its value mistakes),
-``train(cfg)``, ``restore(state, device)`` (a checkpoint's network), ``run_eval(cfg, state, path, model, device,
-out)`` (``eval``: that network, seeded, written to ``out``) and, optionally, ``check_paths(cfg)`` (its files, raising
+``train(cfg)``, ``network(setup)`` (the network a checkpoint's setup describes), ``run_eval(cfg, state, path, model,
+device, out)`` (``eval``: that network, seeded, written to ``out``) and, optionally, ``PATHS`` (``{dotted key:
+"file" or "folder"}``, paths that must exist when set) and ``check_paths(cfg)`` (other file checks, raising
 :class:`trainers.registry.TrainerUsageError`). Every mistake is one line on stderr and exit code 2: a bad
 key or value (before anything is read), a data folder that does not exist, a checkpoint that is missing, not
 a checkpoint or another method's; a run folder that a refused run created is removed again.
@@ -18,14 +19,14 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from synthgen.errors import SynthgenError
 
 from .common import select_device
 from .config import check_shared, load_train_config
 from .loop import eval_folder, prepare_run
-from .registry import TrainerUsageError, read_checkpoint
+from .registry import TrainerUsageError, read_checkpoint, restore
 
 __all__ = ["main", "load_config", "value_errors", "data_roots", "checkpoint_path", "run_folder"]
 
@@ -87,9 +88,11 @@ def run_folder(cfg, method: str) -> Path:
 
 def _check_paths(method: ModuleType, cfg) -> dict | None:
     """The data folders and the device exist; ``eval``: the checkpoint's state (of this method)."""
-    for root in data_roots(cfg.data):
-        if not Path(root).is_dir():
-            raise TrainerUsageError(f"data folder not found: {root}")
+    paths = {"data": "folder", **({"eval.targets": "file"} if "targets" in cfg.eval else {}), **getattr(method, "PATHS", {})}
+    for key, kind in paths.items():
+        for value in data_roots(OmegaConf.select(cfg, key)):
+            if not (Path(value).is_dir() if kind == "folder" else Path(value).is_file()):
+                raise TrainerUsageError(f"{key}{' folder' if kind == 'folder' else ''} not found: {value}")
     try:
         select_device(cfg.device)
     except (RuntimeError, ValueError) as exc:
@@ -104,7 +107,7 @@ def _check_paths(method: ModuleType, cfg) -> dict | None:
 def _evaluate(method: ModuleType, cfg, state: dict) -> dict:
     """``eval``: the checkpoint's network restored on the seeded run's device, evaluated by the method."""
     device = prepare_run(cfg)
-    model = method.restore(state, device)
+    model = restore(state, device)
     return method.run_eval(cfg, state, checkpoint_path(cfg), model, device, run_folder(cfg, method.METHOD))
 
 

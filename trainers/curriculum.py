@@ -42,7 +42,7 @@ __all__ = [
     "CurriculumConfig", "ChapterConfig", "KeypointRegressor", "BatchLayout", "ChapterBatchSampler",
     "batch_layout", "chapter_lr", "curriculum_plan", "locate_epoch", "keypoint_loss", "mask_keypoint_patches",
     "random_keypoint_weights", "saliency_occlude", "group_disagreement", "select_inconsistent_groups",
-    "poses_from_keypoints", "train_step", "check_config", "train", "restore", "run_eval", "make_estimator", "main"
+    "poses_from_keypoints", "train_step", "check_config", "train", "network", "run_eval", "make_estimator", "main"
 ]
 
 ROLES = ("mask", "saliency", "plain", "group")
@@ -817,13 +817,7 @@ def check_config(cfg) -> list[str]:
     return errors
 
 
-def check_paths(cfg) -> None:
-    """``data_ch2`` and ``detector`` exist (raises :class:`trainers.registry.TrainerUsageError`). Example: ``check_paths(cfg)``."""
-    for root in data_roots(cfg.data_ch2):
-        if not Path(root).is_dir():
-            raise TrainerUsageError(f"data_ch2 folder not found: {root}")
-    if cfg.detector and not Path(cfg.detector).is_file():
-        raise TrainerUsageError(f"detector not found: {cfg.detector}")
+PATHS = {"data_ch2": "folder", "detector": "file"}
 
 
 class CurriculumMethod(MethodBase):
@@ -1089,12 +1083,9 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
     return summary
 
 
-def restore(state: dict, device) -> KeypointRegressor:
-    """The network of a curriculum checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
-    meta = checkpoint_setup(state)
-    model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
-    model.load_state_dict(state["model"])
-    return model.to(device)
+def network(meta: dict) -> KeypointRegressor:
+    """The network a curriculum checkpoint's setup describes. Example: ``net = network(state["setup"])``."""
+    return KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
 
 
 def run_eval(cfg, state: dict, path: Path, model: KeypointRegressor, device, out: Path) -> dict:

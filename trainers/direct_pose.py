@@ -31,12 +31,12 @@ from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, mat
 from .inference import DetectConfig, crops_note
 from .loop import EpochBatches, MethodBase, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
-from .registry import TrainerUsageError
+from .registry import TrainerUsageError, restore
 
 __all__ = [
     "REGULARIZERS", "ROTATIONS", "TRANSLATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
     "PoseCoding", "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
-    "PointPool", "train_step", "make_estimator", "train", "restore", "run_eval", "main"
+    "PointPool", "train_step", "make_estimator", "train", "network", "run_eval", "main"
 ]
 
 REGULARIZERS = ("none", "quadratic", "exponential")
@@ -525,12 +525,9 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     return _segmenter(restore(state, device), device), int(setup["image_size"])
 
 
-def restore(state: dict, device) -> DirectPoseNet:
-    """The network of a direct_pose checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
-    setup = state["setup"]
-    model = build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
-    model.load_state_dict(state["model"])
-    return model.to(device)
+def network(setup: dict) -> DirectPoseNet:
+    """The network a direct_pose checkpoint's setup describes. Example: ``net = network(state["setup"])``."""
+    return build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
 
 
 def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):

@@ -17,7 +17,8 @@ from synthgen.errors import SynthgenError
 
 from .common import load_checkpoint
 
-__all__ = ["METHODS", "TrainerUsageError", "method_module", "checkpoint_method", "checkpoint_setup", "read_checkpoint"]
+__all__ = ["METHODS", "TrainerUsageError", "method_module", "checkpoint_method", "checkpoint_setup", "read_checkpoint",
+           "restore"]
 
 METHODS = ("direct_pose", "aspect_keypoints", "curriculum")
 LEGACY_KEYS = {"setup": "direct_pose", "meta": "aspect_keypoints", "model_meta": "curriculum"}
@@ -74,3 +75,13 @@ def read_checkpoint(path, key: str = "checkpoint", method: str | None = None) ->
     if method is not None and found != method:
         raise TrainerUsageError(f"{key} {path} is a {found} checkpoint, not a {method} one")
     return state
+
+
+def restore(state: dict, device):
+    """The network of a trainer checkpoint's state on ``device``: its method's ``network(setup)``, weights loaded.
+
+    Example: ``net = restore(read_checkpoint("runs/dp/checkpoints/last.pt"), "cpu")``.
+    """
+    net = method_module(checkpoint_method(state)).network(checkpoint_setup(state))
+    net.load_state_dict(state["model"])
+    return net.to(device)
