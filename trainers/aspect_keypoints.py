@@ -31,8 +31,8 @@ from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
 from .data import AugmentConfig, BopShards, head_objects, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
-from .evaluation import (crop_estimates, eval_models, finite_median, fmt_number, runtime_per_image, sync_device,
-                         write_evaluation, write_table)
+from .evaluation import (eval_models, evaluate_crops, finite_median, fmt_number, runtime_per_image, sync_device,
+                         write_table)
 from .inference import object_models
 from .loop import EpochBatches, MethodBase, cosine_lr, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
@@ -852,8 +852,7 @@ def _instance_rows(records: list, per_record: list, crops: str) -> list[dict]:
     return rows
 
 
-def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None,
-             targets: str | None = None) -> dict:
+def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None) -> dict:
     """Estimate every target of ``data``/``split``; write the BOP results CSV, ``eval_instances.csv``, ``summary.json``.
 
     Example: ``s = evaluate(net, state["setup"], cfg, dev, "runs/x", data="/data/lm", split="test")``.
@@ -868,13 +867,11 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
                                 "use eval.crops=gt_oracle or retrain")
     ds = None if crops == "detected" else BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S,
                                                     crop="bbox", bbox_pad=meta["bbox_pad"], keypoint_set=None)
-    estimates, records, images = crop_estimates(
-        crops, make_estimator(model, meta, cfg, device), ds, [(data, split, frames)], int(cfg.eval.batch_size),
-        loader_workers(cfg), segment=make_segmenter(model, tab, device), crop_size=S, bbox_pad=meta["bbox_pad"],
-        detect=cfg.detect, obj_ids=tab["obj_ids"], show=bool(cfg.progress), device=device, targets=targets or None)
-    models = eval_models(records, meta.get("objects"),
-                         None if ds is None else lambda o: ds.metric_model(o, int(cfg.eval.model_points)))
-    summary, ev = write_evaluation(out_dir, METHOD, crops, data, split, estimates, records, models)
+    entry = None if ds is None else lambda o: ds.metric_model(o, int(cfg.eval.model_points))
+    summary, ev, estimates, records, images = evaluate_crops(
+        cfg, METHOD, out_dir, make_estimator(model, meta, cfg, device), ds, [(data, split, frames)], crop_size=S,
+        bbox_pad=meta["bbox_pad"], obj_ids=tab["obj_ids"], batch_size=int(cfg.eval.batch_size), device=device,
+        models=lambda recs: (recs, eval_models(recs, meta.get("objects"), entry)), segment=make_segmenter(model, tab, device))
     rows = _instance_rows(records, ev["per_record"], crops)
     write_table(Path(out_dir) / "eval_instances.csv", INSTANCE_FIELDS, rows)
     with_gt = [r for r in rows if r["aspect_gt"] >= 0 and r["detected"]]
@@ -907,8 +904,7 @@ def run_eval(cfg, state: dict, path: Path, model: AspectKeypointNet, device, out
     # A whole BOP split (e.g. test), or the held-out frames (eval.shards: those shards).
     frames = None if cfg.eval.split else heldout_split(data, max(1, int(cfg.holdout)), shards=cfg.eval.shards,
                                                        mode="eval")[1]
-    summary = evaluate(model, meta, cfg, device, out, data=data, split=split, frames=frames,
-                       targets=str(cfg.eval.targets) or None)
+    summary = evaluate(model, meta, cfg, device, out, data=data, split=split, frames=frames)
     print(summary["line"])
     return summary
 

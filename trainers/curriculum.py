@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -31,7 +30,7 @@ from .common import heldout_split
 from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
 from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSet, make_loader, symmetric_keypoints_2d
-from .evaluation import crop_estimates, dataset_estimates, eval_models, frames_of, write_evaluation
+from .evaluation import dataset_estimates, eval_models, evaluate_crops, frames_of
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
 from .inference import DetectConfig, load_detector, object_models
 from .loop import EpochBatches, MethodBase, Transcript, train_method
@@ -1057,7 +1056,6 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
     """Final / eval-mode evaluation with ``cfg.eval.crops``: GT-box crops of ``sources`` (``gt_oracle``) or
     crops found by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]``.
     """
-    t0 = time.perf_counter()
     crops, segment, detect = str(cfg.eval.crops), None, None
     if crops == "detected":
         if not objects or not keypoints:
@@ -1067,18 +1065,15 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
         detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
         detect.size = int(detect.size) or det_size  # the detector's own input size
     src_all = ShardSet([d for s in sources for d in s.datasets])
-    estimates, recs, _ = crop_estimates(
-        crops, make_estimator(model, cfg.pnp, keypoints, device), src_all, image_sets, int(cfg.eval.batch_size),
-        loader_workers(cfg), segment=segment, crop_size=int(cfg.image_size), bbox_pad=float(cfg.bbox_pad),
-        detect=detect, obj_ids=model.obj_ids, show=bool(cfg.progress), device=device, seed=0,
-        targets=str(cfg.eval.targets) or None)
+    entry = None if crops == "detected" else lambda o: src_all.model_entry(o, n=1000)
+    summary, _, _, recs, _ = evaluate_crops(
+        cfg, METHOD, out, make_estimator(model, cfg.pnp, keypoints, device), src_all, image_sets,
+        crop_size=cfg.image_size, bbox_pad=cfg.bbox_pad, obj_ids=model.obj_ids, batch_size=int(cfg.eval.batch_size),
+        models=lambda recs: (recs, eval_models(recs, objects, entry)), segment=segment, detect=detect, extra=info,
+        seed=0, device=device)
     unknown = 0 if crops == "detected" else sum(1 for p in recs if not p["known"])
     if unknown:
         log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
-    models = eval_models(recs, objects, None if crops == "detected" else lambda o: src_all.model_entry(o, n=1000))
-    first = image_sets[0] if crops == "detected" else (src_all.datasets[0].roots[0], src_all.datasets[0].splits[0], None)
-    summary, _ = write_evaluation(out, METHOD, crops, first[0], first[1], estimates, recs, models,
-                                  {**info, "seconds": time.perf_counter() - t0})
     log(summary["line"])
     return summary
 

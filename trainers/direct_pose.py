@@ -25,10 +25,10 @@ from . import cli
 from .common import heldout_split
 from .config import TrainerConfig, choice_errors, loader_workers, minimum_errors
 from .data import AugmentConfig, BopShards, head_objects, make_loader
-from .evaluation import crop_estimates, dataset_estimates, frames_of, median_errors, with_silhouettes, write_evaluation
+from .evaluation import dataset_estimates, evaluate_crops, frames_of, median_errors, with_silhouettes
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
-from .inference import DetectConfig, crops_note
+from .inference import crops_note
 from .loop import EpochBatches, MethodBase, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, restore
@@ -540,17 +540,18 @@ def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extr
     crops = str(cfg.eval.crops) if extra["crop"] == "bbox" else "full"
     if crops == "detected" and model.seg_head is None:
         raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
-    estimates, recs, _ = crop_estimates(
-        crops, make_estimator(model, coding, lut, device), held_ds, [(cfg.data, cfg.split, frames_of(held_ds.records))],
-        int(cfg.batch_size), loader_workers(cfg), segment=_segmenter(model, device) if crops == "detected" else None,
-        crop_size=int(extra["image_size"]), bbox_pad=float(extra["bbox_pad"]), obj_ids=sorted(lut),
-        detect=DetectConfig(**OmegaConf.to_container(cfg.detect)), show=bool(cfg.progress), device=device,
-        min_visib_fract=float(cfg.min_visib_fract))
-    if crops == "detected":  # the held-out item of each matched GT instance (its source image, for the IoU)
-        index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
-        recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
-    recs, models = with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
-    summary, _ = write_evaluation(out, METHOD, crops, cfg.data, cfg.split, estimates, recs, models, extra)
+
+    def models(recs):
+        if crops == "detected":  # the held-out item of each matched GT instance (its source image, for the IoU)
+            index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
+            recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
+        return with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
+
+    summary, *_ = evaluate_crops(
+        cfg, METHOD, out, make_estimator(model, coding, lut, device), held_ds,
+        [(cfg.data, cfg.split, frames_of(held_ds.records))], crop_size=extra["image_size"], bbox_pad=extra["bbox_pad"],
+        obj_ids=sorted(lut), batch_size=int(cfg.batch_size), models=models, crops=crops, extra=extra, device=device,
+        segment=_segmenter(model, device) if crops == "detected" else None, min_visib_fract=float(cfg.min_visib_fract))
     say(summary["line"])
     return summary
 

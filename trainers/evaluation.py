@@ -26,10 +26,11 @@ from synthgen.dataset.bop_io import split_root
 from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, re_te_sym, write_bop_results_csv
 
 from .common import progress, write_summary
+from .config import loader_workers
 from .data import make_loader
 from .inference import CROPS, bop_images, bop_results_name, crops_note, infer_images, match_estimates, metric_models
 
-__all__ = ["HEADLINE", "dataset_estimates", "crop_estimates", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
+__all__ = ["HEADLINE", "dataset_estimates", "crop_estimates", "evaluate_crops", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
            "with_silhouettes", "fmt_number", "sync_device", "frames_of", "median_errors", "finite_median",
            "runtime_per_image", "write_table"]
 
@@ -149,6 +150,31 @@ def crop_estimates(crops: str, estimate: Estimator, dataset, image_sets, batch_s
         records += match_estimates(ims, res["estimates"])
         images += res["images"]
     return estimates, records, images
+
+
+def evaluate_crops(cfg, method: str, out, estimate: Estimator, dataset, image_sets, *, crop_size: int, bbox_pad: float,
+                   obj_ids, batch_size: int, models: Callable, segment=None, detect=None, crops: str | None = None,
+                   extra: dict | None = None, seed: int | None = None, device=None,
+                   min_visib_fract: float = 0.0) -> tuple[dict, dict, list, list, list]:
+    """The evaluation of every method: :func:`crop_estimates` on the crops ``crops`` (default ``cfg.eval.crops``;
+    ``cfg.detect``, ``workers``, ``progress`` and, in ``eval`` mode, ``eval.targets`` from ``cfg``), the metric models of
+    ``models(records) -> (records, models)``, then :func:`write_evaluation` in ``out`` naming the first image set's root
+    and split, its ``seconds`` included. Returns ``(summary, evaluation, estimates, records, images)``.
+
+    Example: ``summary, *_ = evaluate_crops(cfg, "curriculum", "runs/c", est, held, [("out/lm", "train_pbr", None)],
+    crop_size=128, bbox_pad=1.3, obj_ids=[1], batch_size=32, models=lambda recs: (recs, eval_models(recs, objects)))``.
+    """
+    t0 = time.perf_counter()
+    crops = crops or str(cfg.eval.crops)
+    targets = (str(cfg.eval.get("targets", "")) or None) if cfg.mode == "eval" else None
+    estimates, records, images = crop_estimates(
+        crops, estimate, dataset, image_sets, batch_size, loader_workers(cfg), segment=segment, crop_size=int(crop_size),
+        bbox_pad=float(bbox_pad), detect=cfg.detect if detect is None else detect, obj_ids=obj_ids,
+        show=bool(cfg.progress), device=device, seed=seed, targets=targets, min_visib_fract=min_visib_fract)
+    records, metric = models(records)
+    summary, ev = write_evaluation(out, method, crops, image_sets[0][0], image_sets[0][1], estimates, records, metric,
+                                   {**(extra or {}), "seconds": time.perf_counter() - t0})
+    return summary, ev, estimates, records, images
 
 
 def eval_models(recs: list[dict], objects: dict | None, entry: Callable[[int], dict] | None = None) -> dict:
