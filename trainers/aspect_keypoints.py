@@ -28,8 +28,8 @@ from synthgen.pose.voting import CONFIDENCE_RULES, vote_keypoints
 from . import cli
 from .common import heldout_split, split_shards, write_summary
 from .config import AugmentSection as BaseAugment
-from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
-from .data import AugmentConfig, BopShards, head_objects, make_loader, symmetric_keypoints_2d
+from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, loader_workers
+from .data import AugmentConfig, BopShards, config_shards, head_objects, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
 from .evaluation import (eval_models, evaluate_crops, finite_median, fmt_number, runtime_per_image, sync_device,
                          write_table)
@@ -683,11 +683,9 @@ class AspectKeypointsMethod(MethodBase):
         data = Path(cfg.data)
         train_shards, self.test_shards = heldout_split(data, int(cfg.holdout))
         aspect = bool(cfg.aspect)
-        self.ds = ds = BopShards(data, shards=train_shards, obj_ids=cfg.obj_ids, image_size=int(cfg.image_size),
-                                 crop="bbox", bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
-                                 augment=AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size)),
-                                 seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract),
-                                 context_size=int(cfg.loss.seg_context), context_window=int(cfg.loss.seg_context_window))
+        self.ds = ds = config_shards(cfg, data, train_shards, keypoint_set=KEYPOINT_SET[aspect],
+                                    augment=AugmentConfig.from_section(cfg.augment, int(cfg.image_size)),
+                                    context_size=int(cfg.loss.seg_context), context_window=int(cfg.loss.seg_context_window))
         obj_ids = head_objects(cfg.obj_ids, [ds])
         self.meta = meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
         meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files

@@ -26,7 +26,7 @@ from .data import THESIS_OCCLUDER_FRAC, AugmentConfig
 from .inference import CROPS, DetectConfig
 
 __all__ = ["TrainerConfig", "AugmentSection", "EvalSection", "PnPSection", "DetectConfig", "load_train_config",
-           "SplitEvalSection", "config_keys", "find_config", "loader_workers", "check_shared", "augment_fields"]
+           "SplitEvalSection", "config_keys", "find_config", "loader_workers", "check_shared"]
 
 
 @dataclass
@@ -131,7 +131,7 @@ def check_shared(cfg) -> list[str]:
     if "pnp" in cfg and cfg.pnp.method == "lambdatwist" and not _has_module("poselib"):
         errors.append("pnp.method=lambdatwist needs the optional poselib package (pip install poselib)")
     try:  # AugmentConfig checks its own bounds
-        AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size))
+        AugmentConfig.from_section(cfg.augment, int(cfg.image_size))
     except ValueError as exc:
         errors.append(str(exc))
     return errors
@@ -161,15 +161,6 @@ def minimum_errors(cfg, keys, least: float) -> list[str]:
     """
     return [f"{key} must be >= {least}, got {OmegaConf.select(cfg, key)}" for key in keys
             if OmegaConf.select(cfg, key) < least]
-
-
-def augment_fields(section) -> dict:
-    """The :class:`AugmentSection` keys of an ``augment`` section (a method's own keys left out), as a dict.
-
-    Example: ``AugmentConfig.from_section(augment_fields(cfg.augment), 128)``.
-    """
-    d = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
-    return {k: d[k] for k in AugmentSection.__dataclass_fields__ if k in d}
 
 
 class _ConfigError(Exception):

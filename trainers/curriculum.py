@@ -28,8 +28,8 @@ from . import cli
 from .cli import data_roots
 from .common import heldout_split
 from .config import AugmentSection as BaseAugment
-from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
-from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSet, make_loader, symmetric_keypoints_2d
+from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, loader_workers
+from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, ShardSet, config_shards, make_loader, symmetric_keypoints_2d
 from .evaluation import dataset_estimates, eval_models, evaluate_crops, frames_of
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
 from .inference import DetectConfig, load_detector, object_models
@@ -66,35 +66,19 @@ class ChapterConfig:
     occlusion_scale_end: float = documented(1.0, "... at the last epoch (linear ramp)")
 
 
-def _ch1() -> ChapterConfig:
-    return ChapterConfig(epochs=60, lr=0.001, batch_size=16, occlusion_scale_start=0.5, occlusion_scale_end=1.5)
-
-
-def _ch2() -> ChapterConfig:
-    return ChapterConfig(epochs=80, lr=0.006, batch_size=32, ch1_fraction=0.5, occlusion_scale_start=1.5,
-                         occlusion_scale_end=1.5)
-
-
-def _ch3() -> ChapterConfig:
-    third = 1.0 / 3.0
-    return ChapterConfig(epochs=60, lr=0.001, batch_size=32, ch1_fraction=0.5, mask_fraction=third,
-                         saliency_fraction=third, group_fraction=third, occlusion_scale_start=1.5,
-                         occlusion_scale_end=1.5)
-
-
-def _mixed() -> ChapterConfig:
-    return ChapterConfig(epochs=0, lr=0.001, batch_size=32, ch1_fraction=0.5, mask_fraction=0.25,
-                         saliency_fraction=0.25, group_fraction=0.25, occlusion_scale_start=1.0,
-                         occlusion_scale_end=1.0)
+def _chapter(**kw):
+    return field(default_factory=lambda: ChapterConfig(**kw))
 
 
 @dataclass
 class ChaptersConfig:
     """The three chapters (thesis §5.4.1). Example: ``cfg.chapters.ch2.lr  # 0.006``."""
 
-    ch1: ChapterConfig = field(default_factory=_ch1)
-    ch2: ChapterConfig = field(default_factory=_ch2)
-    ch3: ChapterConfig = field(default_factory=_ch3)
+    ch1: ChapterConfig = _chapter(occlusion_scale_start=0.5, occlusion_scale_end=1.5)
+    ch2: ChapterConfig = _chapter(epochs=80, lr=0.006, batch_size=32, ch1_fraction=0.5, occlusion_scale_start=1.5,
+                                  occlusion_scale_end=1.5)
+    ch3: ChapterConfig = _chapter(batch_size=32, ch1_fraction=0.5, mask_fraction=1 / 3, saliency_fraction=1 / 3,
+                                  group_fraction=1 / 3, occlusion_scale_start=1.5, occlusion_scale_end=1.5)
 
 
 @dataclass
@@ -186,7 +170,8 @@ class CurriculumConfig(TrainerConfig):
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     augment: AugmentSection = field(default_factory=AugmentSection)
     chapters: ChaptersConfig = field(default_factory=ChaptersConfig)
-    mixed: ChapterConfig = field(default_factory=_mixed)
+    mixed: ChapterConfig = _chapter(epochs=0, batch_size=32, ch1_fraction=0.5, mask_fraction=0.25, saliency_fraction=0.25,
+                                    group_fraction=0.25)
     hard: HardConfig = field(default_factory=HardConfig)
     pnp: PnPSection = field(default_factory=PnPSection)
     detector: str = documented("", "eval.crops=detected: a checkpoint whose segmentation head finds the object "
@@ -393,18 +378,10 @@ def batch_layout(batch_size: int, ch1_fraction: float = 1.0, mask_fraction: floa
     return BatchLayout(roles, n1, n2)
 
 
-class _Cycler:
+def _cycle(rng: np.random.Generator, n: int):
     """Endless sampling without replacement from ``range(n)``: a new permutation after each pass."""
-
-    def __init__(self, rng: np.random.Generator, n: int):
-        self.rng, self.n, self.perm, self.pos = rng, int(n), None, 0
-
-    def next(self) -> int:
-        if self.perm is None or self.pos >= self.n:
-            self.perm, self.pos = self.rng.permutation(self.n), 0
-        v = int(self.perm[self.pos])
-        self.pos += 1
-        return v
+    while True:
+        yield from rng.permutation(n).tolist()
 
 
 class ChapterBatchSampler(Sampler):
@@ -441,7 +418,7 @@ class ChapterBatchSampler(Sampler):
 
     def __iter__(self):
         rng = np.random.default_rng([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, 0xC0FFEE])
-        streams = [_Cycler(rng, n) if n else None for n in self.sizes]
+        streams = [_cycle(rng, n) if n else None for n in self.sizes]
         offsets = (0, self.sizes[0])
         lay = self.layout
         for _ in range(self.n_batches):
@@ -455,7 +432,7 @@ class ChapterBatchSampler(Sampler):
                     batch.append(int(g[int(rng.integers(len(g)))]))
                 else:
                     s = next(it)
-                    batch.append(offsets[s] + streams[s].next())
+                    batch.append(offsets[s] + next(streams[s]))
             yield batch
 
 
@@ -635,16 +612,13 @@ def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[ShardSet |
         if not shards:
             continue
         used[str(root)] = sorted(int(s) for s in shards)
-        dss.append(BopShards(root, shards=shards, obj_ids=None if cfg.obj_ids is None else list(cfg.obj_ids),
-                             image_size=(int(cfg.image_size), int(cfg.image_size)), crop=str(cfg.crop),
-                             bbox_pad=float(cfg.bbox_pad), keypoint_set=str(cfg.keypoint_set), augment=augment,
-                             seed=seed, min_visib_fract=float(cfg.min_visib_fract)))
+        dss.append(config_shards(cfg, root, shards, keypoint_set=str(cfg.keypoint_set), augment=augment, seed=seed))
     return (ShardSet(dss) if dss else None), used
 
 
 def _augment_for(cfg, scale: float, around_keypoints: bool = True, prob: float | None = None) -> AugmentConfig | None:
     """The augmentation of a source: the ``augment`` section with the chapter's keypoint occluders (None: off)."""
-    d = {**augment_fields(cfg.augment), "occlusion_around_keypoints": bool(around_keypoints),
+    d = {**OmegaConf.to_container(cfg.augment, resolve=True), "occlusion_around_keypoints": bool(around_keypoints),
          "occlusion_keypoint_scale": float(scale)}
     if prob is not None:
         d["occlusion_prob"] = float(prob)

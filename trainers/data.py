@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from torch.utils.data import DataLoader, Dataset
 
 from synthgen.dataset import bop_io
@@ -33,7 +34,7 @@ from synthgen.dataset.shards import sidecar_path
 from synthgen.dataset.sidecar import instance_aspect, keypoint_sets, pose_group
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "KEYPOINT_SETS", "AugmentConfig", "THESIS_OCCLUDER_FRAC",
-           "occluder_sizes_px", "BopShards", "ShardSet", "head_objects", "make_loader", "symmetric_keypoints_2d",
+           "occluder_sizes_px", "BopShards", "ShardSet", "config_shards", "head_objects", "make_loader", "symmetric_keypoints_2d",
            "crop_affine", "jitter_box", "letterbox_affine", "normalize_image", "warp_image", "project", "denormalize"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -87,13 +88,8 @@ class AugmentConfig:
         """
         if value is None or isinstance(value, cls):
             return value
-        try:
-            from omegaconf import OmegaConf
-
-            if OmegaConf.is_config(value):
-                value = OmegaConf.to_container(value, resolve=True)
-        except ImportError:  # pragma: no cover
-            pass
+        if OmegaConf.is_config(value):
+            value = OmegaConf.to_container(value, resolve=True)
         if isinstance(value, dict):
             names = {f.name for f in dataclasses.fields(cls)}
             unknown = sorted(set(value) - names)
@@ -104,20 +100,17 @@ class AugmentConfig:
 
     @classmethod
     def from_section(cls, section, image_size: int) -> "AugmentConfig | None":
-        """A trainer's ``augment`` section → AugmentConfig for ``image_size`` px inputs (None when not ``enabled``).
+        """A trainer's ``augment`` section (a method's own keys left out) → AugmentConfig for ``image_size`` px inputs
+        (None when not ``enabled``).
 
         Example: ``AugmentConfig.from_section({"occlusion_min_frac": 0.05, "occlusion_max_frac": 0.2}, 64)``.
         """
-        try:
-            from omegaconf import OmegaConf
-
-            d = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
-        except ImportError:  # pragma: no cover
-            d = dict(section)
+        d = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
         if not d.pop("enabled", True):
             return None
         lo, hi = occluder_sizes_px(d.pop("occlusion_min_frac"), d.pop("occlusion_max_frac"), image_size)
-        return cls.from_any({**d, "occlusion_min_px": lo, "occlusion_max_px": hi})
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls.from_any({**{k: v for k, v in d.items() if k in names}, "occlusion_min_px": lo, "occlusion_max_px": hi})
 
 
 # Thesis §3.4.3: occluders of 10 to 40 px on the 224 px network input, as fractions of the input side.
@@ -801,6 +794,17 @@ class ShardSet(Dataset):
     def without_augment(self) -> "ShardSet":
         """Shallow copy without augmentation (prediction). Example: ``src.without_augment()[0]``."""
         return self.with_augment(None)
+
+
+def config_shards(cfg, root, shards, **kw) -> BopShards:
+    """:class:`BopShards` of ``root``'s ``shards`` with a trainer config's shared keys (``obj_ids``, ``image_size``,
+    ``crop`` (bbox when it has none), ``bbox_pad``, ``min_visib_fract``, ``seed``); ``kw`` overrides or adds others.
+
+    Example: ``held = config_shards(cfg, "out/lm", [3], keypoint_set=None, seed=0)``.
+    """
+    args = dict(obj_ids=cfg.obj_ids, image_size=int(cfg.image_size), crop=str(cfg.get("crop", "bbox")),
+                bbox_pad=float(cfg.bbox_pad), min_visib_fract=float(cfg.min_visib_fract), seed=int(cfg.seed))
+    return BopShards(root, shards=shards, **{**args, **kw})
 
 
 def head_objects(obj_ids, datasets) -> list[int]:
