@@ -822,7 +822,7 @@ class CurriculumMethod(MethodBase):
             torch.backends.cudnn.benchmark = True
         OmegaConf.save(cfg, self.out / "config.yaml")
         self._build_sources()
-        srcs = [s for s in (self.src1, self.src2, self.held1, self.held2) if s is not None]
+        srcs = [s for s in (self.src1, self.src2, self.val_source) if s is not None]
         obj_ids = sorted(int(o) for o in cfg.obj_ids) if cfg.obj_ids is not None else sorted(
             set().union(*(s.obj_ids() for s in srcs)))
         n_kp = int(self.src1[0]["keypoints_2d"].shape[0])
@@ -853,11 +853,7 @@ class CurriculumMethod(MethodBase):
             self.src2, used2 = _make_source(cfg, roots2, "train",
                                             _augment_for(cfg, 1.0, False, cfg.augment.ch2_occlusion_prob),
                                             int(cfg.seed) + 1)
-        self.held1, h1 = _make_source(cfg, roots1, "heldout", None, 0)
-        self.held2, h2 = _make_source(cfg, roots2, "heldout", None, 0) if roots2 else (None, {})
-        self.heldout_shards = dict(h1, **h2)
-        val_sources = [s for s in (self.held1, self.held2) if s is not None]
-        self.val_source = ShardSet([d for s in val_sources for d in s.datasets]) if val_sources else None
+        self.val_source, self.heldout_shards = _make_source(cfg, roots1 + roots2, "heldout", None, 0)
         self.say(f"curriculum={cfg.curriculum}: " + ", ".join(
             f"{c.name} epochs {c.start}-{c.end - 1} (lr {c.cfg.lr}, batch {c.cfg.batch_size})" for c in plan)
             + f"; device {self.device}")
@@ -1008,12 +1004,10 @@ class CurriculumMethod(MethodBase):
         if self.val_source is None:
             self.say("no held-out shards (holdout=0): skipping the final evaluation")
             return {}
-        held = [s for s in (self.held1, self.held2) if s is not None]
-        image_sets = [(d.roots[0], d.splits[0], frames_of(d.records)) for s in held for d in s.datasets]
         info = {"checkpoint": str(checkpoint), "epoch": self.plan[-1].end - 1, "curriculum": str(self.cfg.curriculum),
                 "heldout_shards": self.heldout_shards}
-        return _evaluate_model(self.model, self.cfg, self.device, self.out, held, info, self.say, self.objects,
-                               self.keypoints, image_sets)
+        return _evaluate_model(self.model, self.cfg, self.device, self.out, self.val_source, info, self.say,
+                               {"objects": self.objects, "keypoints": self.keypoints})
 
 
 def train(cfg) -> dict:
@@ -1025,11 +1019,13 @@ def train(cfg) -> dict:
     return train_method(CurriculumMethod, cfg, curriculum_plan(cfg)[-1].end, METHOD)
 
 
-def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, log, objects: dict | None = None,
-                    keypoints: dict | None = None, image_sets: list | None = None) -> dict:
-    """Final / eval-mode evaluation with ``cfg.eval.crops``: GT-box crops of ``sources`` (``gt_oracle``) or
-    crops found by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]``.
+def _evaluate_model(model, cfg, device, out: Path, source, info: dict, log, stored: dict, image_sets=None) -> dict:
+    """Final / eval-mode evaluation with ``cfg.eval.crops``: GT-box crops of ``source`` (``gt_oracle``) or crops found
+    by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]`` (default: ``source``'s
+    frames), with the object models and keypoints that a checkpoint ``stored``.
     """
+    objects, keypoints = stored.get("objects"), stored.get("keypoints")
+    image_sets = image_sets or [(d.roots[0], d.splits[0], frames_of(d.records)) for d in source.datasets]
     crops, segment, detect = str(cfg.eval.crops), None, None
     if crops == "detected":
         if not objects or not keypoints:
@@ -1038,10 +1034,9 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
         segment, det_size = load_detector(cfg.detector, device)
         detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
         detect.size = int(detect.size) or det_size  # the detector's own input size
-    src_all = ShardSet([d for s in sources for d in s.datasets])
-    entry = None if crops == "detected" else lambda o: src_all.model_entry(o, n=1000)
+    entry = None if crops == "detected" else lambda o: source.model_entry(o, n=1000)
     summary, _, _, recs, _ = evaluate_crops(
-        cfg, METHOD, out, make_estimator(model, cfg.pnp, keypoints, device), src_all, image_sets,
+        cfg, METHOD, out, make_estimator(model, cfg.pnp, keypoints, device), source, image_sets,
         crop_size=cfg.image_size, bbox_pad=cfg.bbox_pad, obj_ids=model.obj_ids, batch_size=int(cfg.eval.batch_size),
         models=lambda recs: (recs, eval_models(recs, objects, entry)), segment=segment, detect=detect, extra=info,
         seed=0, device=device)
@@ -1063,32 +1058,19 @@ def run_eval(cfg, state: dict, path: Path, model: KeypointRegressor, device, out
 
     Example: ``run_eval(cfg, state, path, restore(state, dev), dev, Path("runs/c"))`` (``python -m ... eval``).
     """
-    meta = checkpoint_setup(state)
-    out.mkdir(parents=True, exist_ok=True)
-    log = Transcript(out / "eval.log")
     for key in ("image_size", "crop", "bbox_pad", "keypoint_set"):
-        cfg[key] = meta[key]
+        cfg[key] = checkpoint_setup(state)[key]
     info = {"checkpoint": str(path), "epoch": state.get("epoch"), "chapter": state.get("chapter"),
             "curriculum": state.get("curriculum")}
-    objects, keypoints = state.get("objects"), state.get("keypoints")
+    roots, source, image_sets = data_roots(cfg.data) + data_roots(cfg.data_ch2), None, None
     if cfg.eval.split:  # a whole BOP split (e.g. test): no synthgen file is read in detected mode
-        image_sets = [(root, str(cfg.eval.split), None) for roots in (data_roots(cfg.data), data_roots(cfg.data_ch2))
-                      for root in roots]
-        return _evaluate_model(model, cfg, device, out, [], {**info, "split": str(cfg.eval.split)}, log, objects,
-                               keypoints, image_sets)
-    which = "heldout" if cfg.eval.shards is None else "chosen"
-    sources, shards = [], {}
-    for roots in (data_roots(cfg.data), data_roots(cfg.data_ch2)):
-        if roots:
-            s, used = _make_source(cfg, roots, which, None, 0)
-            if s is not None:
-                sources.append(s)
-                shards.update(used)
-    if not sources:
-        raise TrainerUsageError("no shards to evaluate (holdout=0? name them: eval.shards=[0,1])")
-    image_sets = [(d.roots[0], d.splits[0], frames_of(d.records)) for src in sources for d in src.datasets]
-    return _evaluate_model(model, cfg, device, out, sources, {**info, "shards": shards}, log, objects, keypoints,
-                           image_sets)
+        info["split"], image_sets = str(cfg.eval.split), [(root, str(cfg.eval.split), None) for root in roots]
+    else:
+        source, info["shards"] = _make_source(cfg, roots, "heldout" if cfg.eval.shards is None else "chosen", None, 0)
+        if source is None:
+            raise TrainerUsageError("no shards to evaluate (holdout=0? name them: eval.shards=[0,1])")
+    out.mkdir(parents=True, exist_ok=True)
+    return _evaluate_model(model, cfg, device, out, source, info, Transcript(out / "eval.log"), state, image_sets)
 
 
 def main(argv=None) -> int:
