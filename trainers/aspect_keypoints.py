@@ -779,13 +779,8 @@ def make_segmenter(model: AspectKeypointNet, tables: dict, device) -> Callable[[
     def segment(x: torch.Tensor, obj_id: int) -> np.ndarray:
         if int(obj_id) >= len(lut) or int(lut[int(obj_id)]) < 0:
             raise KeyError(f"obj_id {obj_id} is not one of the network's objects {tables['obj_ids']}")
-        oi = lut[torch.tensor([int(obj_id)])].to(device)
-        t0 = time.perf_counter()
-        prob = predict(model, x.to(device), oi)["prob"][0]
-        segment.network_ms += (time.perf_counter() - t0) * 1e3
-        return prob
+        return predict(model, x.to(device), lut[torch.tensor([int(obj_id)])].to(device))["prob"][0]
 
-    segment.network_ms = 0.0
     return segment
 
 

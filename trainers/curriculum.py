@@ -712,11 +712,10 @@ def make_estimator(model: KeypointRegressor, pnp, keypoints: dict | None = None,
     return estimate
 
 
-def _predict(model, dataset, indices, cfg, device, desc: str | None = None) -> list[dict]:
+def _predict(model, dataset, indices, cfg, device) -> list[dict]:
     """:func:`trainers.evaluation.dataset_estimates` of ``dataset[indices]`` (PnP seeded 0, as validation and mining)."""
-    return dataset_estimates(dataset, make_estimator(model, cfg.pnp, device=device), int(cfg.eval.batch_size),
-                             loader_workers(cfg) if desc else 0, indices=indices, desc=desc,
-                             show=bool(cfg.progress) and desc is not None, device=device, seed=0)
+    return dataset_estimates(dataset, make_estimator(model, cfg.pnp, device=device), int(cfg.eval.batch_size), 0,
+                             indices=indices, device=device, seed=0)
 
 
 def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Generator):
@@ -753,11 +752,6 @@ def _model_meta(model: KeypointRegressor, cfg) -> dict:
     return {"obj_ids": model.obj_ids, "n_keypoints": model.n_keypoints, "width_mult": model.width_mult,
             "dropout": float(cfg.model.dropout), "image_size": int(cfg.image_size), "crop": str(cfg.crop),
             "bbox_pad": float(cfg.bbox_pad), "keypoint_set": str(cfg.keypoint_set)}
-
-
-def _set_lr(optimizer, lr: float) -> None:
-    for g in optimizer.param_groups:
-        g["lr"] = lr
 
 
 def check_config(cfg) -> list[str]:
@@ -848,11 +842,8 @@ class CurriculumMethod(MethodBase):
         self.src1, used1 = _make_source(cfg, roots1, "train", _augment_for(cfg, 1.0), int(cfg.seed))
         if self.src1 is None:
             raise ValueError(f"no training shards in {roots1}")
-        self.src2, used2 = (None, {})
-        if roots2:
-            self.src2, used2 = _make_source(cfg, roots2, "train",
-                                            _augment_for(cfg, 1.0, False, cfg.augment.ch2_occlusion_prob),
-                                            int(cfg.seed) + 1)
+        self.src2, used2 = _make_source(cfg, roots2, "train", _augment_for(cfg, 1.0, False, cfg.augment.ch2_occlusion_prob),
+                                        int(cfg.seed) + 1)
         self.val_source, self.heldout_shards = _make_source(cfg, roots1 + roots2, "heldout", None, 0)
         self.say(f"curriculum={cfg.curriculum}: " + ", ".join(
             f"{c.name} epochs {c.start}-{c.end - 1} (lr {c.cfg.lr}, batch {c.cfg.batch_size})" for c in plan)
@@ -967,7 +958,8 @@ class CurriculumMethod(MethodBase):
         """:func:`train_step` at the step's lr (:func:`chapter_lr`). Example: ``method.step(batch)["loss"]``."""
         self.lr_now = self._lr(self.chapter_epoch + self.step_index / self.n_steps)
         self.step_index += 1
-        _set_lr(self.optimizer, self.lr_now)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr_now
         return {"loss": train_step(self.model, self.optimizer, batch, self.roles, self.cfg, self.device, self.gen,
                                    self.syms)}
 
