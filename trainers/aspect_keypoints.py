@@ -902,13 +902,7 @@ def run_eval(cfg, state: dict, path: Path, model: AspectKeypointNet, device, out
     return summary
 
 
-def main(argv=None) -> int:
-    """Command line: ``[train|eval] key=value ...`` (see the module docstring and ``--help``).
-
-    Example: ``main(["data=out/lm", "epochs=1", "out=runs/ak"])``.
-    """
-    return cli.main(sys.modules[__name__], argv)
-
+main = cli.entry(__name__)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,6 +1,6 @@
 """The one command line of every trainer: ``python -m synthgen.trainers.METHOD [train|eval] key=value ...``.
 
-A method module calls :func:`main` with itself. It supplies ``METHOD`` (its name), ``CONFIG`` (its
+A method module calls :func:`main` with itself (its ``main = entry(__name__)``). It supplies ``METHOD`` (its name), ``CONFIG`` (its
 :class:`trainers.config.TrainerConfig` dataclass), ``check_config(cfg) -> list[str]`` (its value mistakes),
 ``train(cfg)``, ``network(setup)`` (the network a checkpoint's setup describes), ``run_eval(cfg, state, path, model,
 device, out)`` (``eval``: that network, seeded, written to ``out``) and, optionally, ``PATHS`` (``{dotted key:
@@ -28,7 +28,7 @@ from .config import check_shared, load_train_config
 from .loop import eval_folder, prepare_run
 from .registry import TrainerUsageError, read_checkpoint, restore
 
-__all__ = ["main", "load_config", "value_errors", "data_roots", "checkpoint_path", "run_folder"]
+__all__ = ["main", "entry", "load_config", "value_errors", "data_roots", "checkpoint_path", "run_folder"]
 
 
 def _parse(method: ModuleType, argv) -> DictConfig:
@@ -142,3 +142,16 @@ def main(method: ModuleType, argv=None) -> int:
             _remove_if_new(out, existed)
         return 2
     return 0
+
+
+def entry(module_name: str):
+    """The ``main(argv=None) -> int`` of the method module named ``module_name``: :func:`main` with that module.
+
+    Example: ``main = entry(__name__)`` in a method module, then ``main(["data=out/lm", "out=runs/x", "epochs=1"])``.
+    """
+    def method_main(argv=None) -> int:
+        return main(sys.modules[module_name], argv)
+
+    method_main.__doc__ = (f"Command line ``python -m synthgen.trainers.{module_name.rsplit('.', 1)[-1]} [train|eval] "
+                           "key=value ...`` (see ``--help``); returns the exit code, 2 for a mistake.")
+    return method_main

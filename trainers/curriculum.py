@@ -1065,13 +1065,7 @@ def run_eval(cfg, state: dict, path: Path, model: KeypointRegressor, device, out
     return _evaluate_model(model, cfg, device, out, source, info, Transcript(out / "eval.log"), state, image_sets)
 
 
-def main(argv=None) -> int:
-    """CLI: ``[train|eval] key=value ...`` (see the module docstring); returns the exit code.
-
-    Example: ``main(["data=out/lm", "out=runs/c", "chapters.ch1.epochs=2"])``.
-    """
-    return cli.main(sys.modules[__name__], argv)
-
+main = cli.entry(__name__)
 
 if __name__ == "__main__":
     sys.exit(main())

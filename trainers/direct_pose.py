@@ -34,7 +34,7 @@ from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, restore
 
 __all__ = [
-    "REGULARIZERS", "ROTATIONS", "TRANSLATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
+    "REGULARIZERS", "ROTATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
     "PoseCoding", "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
     "PointPool", "train_step", "make_estimator", "train", "network", "run_eval", "main"
 ]
@@ -60,8 +60,6 @@ def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.
         return torch.exp(x * x)
     raise ValueError(f"quaternion_regularizer: kind must be one of {REGULARIZERS}, got {kind!r}")
 
-
-TRANSLATIONS = ("camera", "site")
 
 
 @dataclass(frozen=True)
@@ -530,11 +528,6 @@ def network(setup: dict) -> DirectPoseNet:
     return build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
 
 
-def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
-    return make_loader(ds, int(cfg.batch_size), shuffle=shuffle, num_workers=loader_workers(cfg), seed=int(cfg.seed),
-                       drop_last=drop_last, pin_memory=device.type == "cuda")
-
-
 def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extra: dict, say=print) -> dict:
     """Estimate on the held-out set, write the BOP results CSV and summary.json, say the one-line summary."""
     crops = str(cfg.eval.crops) if extra["crop"] == "bbox" else "full"
@@ -616,13 +609,13 @@ class DirectPoseMethod(MethodBase):
             self.sched.load_state_dict(state["sched"])
         self.pool = PointPool(self.train_ds, obj_list, int(cfg.loss.point_pool)).to(device)
         self.syms = self.train_ds.symmetry_tensor(obj_list).to(device)
-        drop_last = len(self.train_ds) > int(cfg.batch_size)  # a lone last sample would break BatchNorm
-        self.train_loader = _loader(self.train_ds, cfg, True, device, drop_last=drop_last)
+        self.train_loader = make_loader(self.train_ds, int(cfg.batch_size), num_workers=loader_workers(cfg),
+                                        seed=int(cfg.seed), pin_memory=device.type == "cuda",
+                                        drop_last=len(self.train_ds) > int(cfg.batch_size))  # a lone sample breaks BN
         self.setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg, "seg_head": seg,
-                      "translation": self.coding.translation,
-                      "rotation": self.coding.rotation,
-                      "obj_ids": obj_list, "t_scale": self.t_scale, "n_params": self.n_params,
-                      "holdout": int(cfg.holdout), "train_shards": train_shards, "heldout_shards": self.held_shards}
+                      "translation": self.coding.translation, "rotation": self.coding.rotation, "obj_ids": obj_list,
+                      "t_scale": self.t_scale, "n_params": self.n_params, "holdout": int(cfg.holdout),
+                      "train_shards": train_shards, "heldout_shards": self.held_shards}
         self.gen = torch.Generator()
 
     def _mean_translations(self, obj_list) -> np.ndarray:
@@ -739,13 +732,7 @@ def run_eval(cfg, state: dict, path: Path, model: DirectPoseNet, device, out: Pa
                    **_setup_summary(setup)})
 
 
-def main(argv=None) -> int:
-    """Command line entry: ``python -m synthgen.trainers.direct_pose [train|eval] data=DIR [key=value ...]``.
-
-    Example: ``main(["data=out/lm", "out=runs/dp", "epochs=1"])``.
-    """
-    return cli.main(sys.modules[__name__], argv)
-
+main = cli.entry(__name__)
 
 if __name__ == "__main__":
     raise SystemExit(main())
