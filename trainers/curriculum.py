@@ -44,7 +44,6 @@ __all__ = [
     "poses_from_keypoints", "train_step", "check_config", "train", "network", "run_eval", "make_estimator", "main"
 ]
 
-ROLES = ("mask", "saliency", "plain", "group")
 METHOD = "curriculum"
 
 
