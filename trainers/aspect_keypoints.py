@@ -160,7 +160,6 @@ def check_config(cfg) -> list[str]:
         (cfg.image_size >= 8, f"image_size must be >= 8, got {cfg.image_size}"),
         (len(cfg.decoder.channels) == 4 and min(cfg.decoder.channels) >= 1,
          f"decoder.channels needs 4 positive values (stride 8, 4, 2, 1), got {list(cfg.decoder.channels)}"),
-        (isinstance(cfg.data, str), f"data must be one dataset folder, got {cfg.data}"),
         (min(cfg.loss.seg_context, cfg.loss.seg_context_window, cfg.loss.seg_context_samples) >= 0,
          "loss.seg_context, loss.seg_context_window and loss.seg_context_samples must be >= 0"),
         (0.0 < cfg.lr_end_factor <= 1.0, f"lr_end_factor must be in (0, 1], got {cfg.lr_end_factor}"),

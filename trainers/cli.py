@@ -2,7 +2,7 @@
 
 A method module calls :func:`main` with itself (its ``main = entry(__name__)``). It supplies ``METHOD`` (its name), ``CONFIG`` (its
 :class:`trainers.config.TrainerConfig` dataclass), ``check_config(cfg) -> list[str]`` (its value mistakes),
-``train(cfg)``, ``network(setup)`` (the network a checkpoint's setup describes), ``run_eval(cfg, state, path, model,
+``MANY_ROOTS`` (optional: ``data`` may list several folders), ``train(cfg)``, ``network(setup)`` (the network a checkpoint's setup describes), ``run_eval(cfg, state, path, model,
 device, out)`` (``eval``: that network, seeded, written to ``out``) and, optionally, ``PATHS`` (``{dotted key:
 "file" or "folder"}``, paths that must exist when set) and ``check_paths(cfg)`` (other file checks, raising
 :class:`trainers.registry.TrainerUsageError`). Every mistake is one line on stderr and exit code 2: a bad
@@ -44,7 +44,9 @@ def value_errors(method: ModuleType, cfg) -> list[str]:
 
     Example: ``value_errors(direct_pose, cfg)  # ["crop must be full or bbox, got 'box'"]``.
     """
-    return check_shared(cfg) + list(method.check_config(cfg))
+    one_root = [] if getattr(method, "MANY_ROOTS", False) or isinstance(cfg.data, str) else [
+        f"data must be one dataset folder, got {OmegaConf.to_container(cfg.data) if OmegaConf.is_config(cfg.data) else cfg.data}"]
+    return check_shared(cfg) + one_root + list(method.check_config(cfg))
 
 
 def load_config(method: ModuleType, argv=None) -> DictConfig:

@@ -784,6 +784,7 @@ def check_config(cfg) -> list[str]:
 
 
 PATHS = {"data_ch2": "folder", "detector": "file"}
+MANY_ROOTS = True  # data and data_ch2 may each list several dataset folders
 
 
 class CurriculumMethod(MethodBase):

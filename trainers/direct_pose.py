@@ -350,8 +350,6 @@ def load_config(argv=None):
 def check_config(cfg) -> list[str]:
     """Mistakes in direct_pose's own keys, one line each. Example: ``check_config(cfg)  # []``."""
     errors = choice_errors(cfg, {"loss.regularizer": REGULARIZERS, "crop": ("full", "bbox"), "rotation": ROTATIONS})
-    if isinstance(cfg.data, (list, tuple)) or OmegaConf.is_list(cfg.data):
-        errors.append(f"data must be one dataset folder, got {list(cfg.data)}")
     errors += minimum_errors(cfg, ("epochs", "batch_size", "holdout", "loss.n_points", "loss.point_pool"), 1)
     if cfg.model.t_scale <= 0:
         errors.append(f"model.t_scale must be > 0, got {cfg.model.t_scale}")
