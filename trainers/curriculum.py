@@ -21,7 +21,7 @@ from omegaconf import MISSING, OmegaConf
 from torch import nn
 from torch.utils.data import ConcatDataset, Sampler
 
-from synthgen.pose.metrics import evaluate_poses, re as rot_error, te as trans_error
+from synthgen.pose.metrics import re as rot_error, te as trans_error
 from synthgen.schema_help import documented
 
 from . import cli
@@ -30,7 +30,7 @@ from .common import heldout_split
 from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, loader_workers
 from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, ShardSet, config_shards, make_loader, symmetric_keypoints_2d
-from .evaluation import dataset_estimates, eval_models, evaluate_crops, frames_of
+from .evaluation import dataset_estimates, eval_models, evaluate_crops, frames_of, validation_numbers
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
 from .inference import DetectConfig, load_detector, object_models
 from .loop import EpochBatches, MethodBase, Transcript, train_method
@@ -735,16 +735,10 @@ def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Gener
 def _validate(model, source: ShardSet | None, cfg, device, models_cache: dict) -> dict:
     if source is None or int(cfg.val_max_items) <= 0:
         return {}
-    n = len(source)
-    k = min(n, int(cfg.val_max_items))
-    idx = np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
-    recs = _predict(model, source, idx, cfg, device)
-    for o in {r["obj_id"] for r in recs}:
-        if o not in models_cache:
-            models_cache[o] = source.model_entry(o, n=1000)
-    summary = evaluate_poses(recs, models_cache)["overall"]
-    return {"val_median_re_deg": summary["median_re_deg"], "val_median_te_mm": summary["median_te_mm"],
-            "val_add_s_0.10": summary["add_s_0.10"]}
+    idx = np.unique(np.linspace(0, len(source) - 1, min(len(source), int(cfg.val_max_items))).round().astype(int))
+    return validation_numbers(source, make_estimator(model, cfg.pnp, device=device), int(cfg.eval.batch_size),
+                              indices=idx.tolist(), device=device, seed=0, models=models_cache,
+                              keys=("median_re_deg", "median_te_mm", "add_s_0.10"))
 
 
 def _model_meta(model: KeypointRegressor, cfg) -> dict:
@@ -1026,7 +1020,7 @@ def _evaluate_model(model, cfg, device, out: Path, source, info: dict, log, stor
         segment, det_size = load_detector(cfg.detector, device)
         detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
         detect.size = int(detect.size) or det_size  # the detector's own input size
-    entry = None if crops == "detected" else lambda o: source.model_entry(o, n=1000)
+    entry = None if crops == "detected" else lambda o: source.metric_model(o, 1000)
     summary, _, _, recs, _ = evaluate_crops(
         cfg, METHOD, out, make_estimator(model, cfg.pnp, keypoints, device), source, image_sets,
         crop_size=cfg.image_size, bbox_pad=cfg.bbox_pad, obj_ids=model.obj_ids, batch_size=int(cfg.eval.batch_size),

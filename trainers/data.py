@@ -762,11 +762,8 @@ class ShardSet(Dataset):
                 return d
         return self.datasets[0]
 
-    def model_entry(self, obj_id: int, n: int = 1000) -> dict:
-        """``{"pts", "diameter", "symmetric", "syms"}`` for :func:`synthgen.pose.metrics.evaluate_poses`.
-
-        Example: ``src.model_entry(1)["diameter"]``.
-        """
+    def metric_model(self, obj_id: int, n: int = 1000) -> dict:
+        """:meth:`BopShards.metric_model` of the first root that knows the object. Example: ``src.metric_model(1)``."""
         return self._first_with(obj_id).metric_model(obj_id, n)
 
     def symmetry_tensor(self, obj_ids) -> torch.Tensor:

@@ -25,7 +25,7 @@ from . import cli
 from .common import heldout_split
 from .config import TrainerConfig, choice_errors, loader_workers, minimum_errors
 from .data import AugmentConfig, BopShards, head_objects, make_loader
-from .evaluation import dataset_estimates, evaluate_crops, frames_of, median_errors, with_silhouettes
+from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silhouettes
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
 from .inference import crops_note
@@ -614,7 +614,7 @@ class DirectPoseMethod(MethodBase):
                       "translation": self.coding.translation, "rotation": self.coding.rotation, "obj_ids": obj_list,
                       "t_scale": self.t_scale, "n_params": self.n_params, "holdout": int(cfg.holdout),
                       "train_shards": train_shards, "heldout_shards": self.held_shards}
-        self.gen = torch.Generator()
+        self.gen, self.metric_models = torch.Generator(), {}
 
     def _mean_translations(self, obj_list) -> np.ndarray:
         """(head objects, 3) mean training translation target (``t / t_scale``, or its SITE) of each object (the
@@ -666,10 +666,9 @@ class DirectPoseMethod(MethodBase):
 
         Example: ``method.validate()["val_median_re_deg"]``.
         """
-        recs = dataset_estimates(self.held_ds, make_estimator(self.model, self.coding, self.lut, self.device),
-                                 int(self.cfg.batch_size), loader_workers(self.cfg), device=self.device)
-        te, re_deg = median_errors(recs, self.held_ds)
-        return {"val_median_te_mm": te, "val_median_re_deg": re_deg}
+        return validation_numbers(self.held_ds, make_estimator(self.model, self.coding, self.lut, self.device),
+                                  int(self.cfg.batch_size), loader_workers(self.cfg), device=self.device,
+                                  keys=("median_te_mm", "median_re_deg"), models=self.metric_models)
 
     def epoch_line(self, row: dict) -> str:
         """Example: ``'epoch 0: loss 37.1 (t 0.04 r 0.99 p 0.27 q 2.72) val te 60.3 mm re 134.7 deg lr 5.00e-04 1.2s'``."""

@@ -23,7 +23,7 @@ from torch.utils.data import Subset
 
 from synthgen.dataset import bop_io
 from synthgen.dataset.bop_io import split_root
-from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, re_te_sym, write_bop_results_csv
+from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_results_csv
 
 from .common import progress, write_summary
 from .config import loader_workers
@@ -31,7 +31,7 @@ from .data import make_loader
 from .inference import CROPS, bop_images, bop_results_name, crops_note, infer_images, match_estimates, metric_models
 
 __all__ = ["HEADLINE", "dataset_estimates", "crop_estimates", "evaluate_crops", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
-           "with_silhouettes", "fmt_number", "sync_device", "frames_of", "median_errors", "finite_median",
+           "with_silhouettes", "fmt_number", "sync_device", "frames_of", "validation_numbers", "finite_median",
            "runtime_per_image", "write_table"]
 
 # The numbers at the top level of every summary.json (the full ``overall`` block is nested beside them).
@@ -247,17 +247,19 @@ def frames_of(records) -> dict[int, list[int]]:
     return {k: sorted(v) for k, v in out.items()}
 
 
-def median_errors(recs: list[dict], dataset) -> tuple[float, float]:
-    """Median (te mm, re deg) of estimate records (:func:`dataset_estimates`), minimised over each object's
-    symmetries (``dataset.symmetries(obj_id)``); NaN for no record.
+def validation_numbers(dataset, estimate: Estimator, batch_size: int, workers: int | None = 0, *, keys, indices=None,
+                       device=None, seed: int | None = None, models: dict | None = None) -> dict:
+    """``{"val_KEY": value}`` of :func:`evaluate_poses`' overall ``keys`` for ``estimate`` on ``dataset`` (``indices``:
+    those items only): the validation columns of a ``log.csv`` row. ``models`` caches ``dataset.metric_model``'s.
 
-    Example: ``te, re_deg = median_errors(dataset_estimates(held_ds, estimate, 8), held_ds)``.
+    Example: ``validation_numbers(held_ds, estimate, 8, keys=("median_te_mm",))  # {"val_median_te_mm": 8.8}``.
     """
-    if not recs:
-        return float("nan"), float("nan")
-    syms = {o: dataset.symmetries(o) for o in {r["obj_id"] for r in recs}}
-    err = np.array([re_te_sym(r["R_est"], r["t_est"], r["R_gt"], r["t_gt"], syms[r["obj_id"]]) for r in recs])
-    return float(np.median(err[:, 1])), float(np.median(err[:, 0]))
+    recs = dataset_estimates(dataset, estimate, batch_size, workers, indices=indices, device=device, seed=seed)
+    models = {} if models is None else models
+    for o in sorted({r["obj_id"] for r in recs} - set(models)):
+        models[o] = dataset.metric_model(o, 1000)
+    overall = evaluate_poses(recs, models)["overall"]
+    return {f"val_{k}": overall[k] for k in keys}
 
 
 def finite_median(values) -> float | None:
