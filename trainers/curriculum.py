@@ -711,12 +711,6 @@ def make_estimator(model: KeypointRegressor, pnp, keypoints: dict | None = None,
     return estimate
 
 
-def _predict(model, dataset, indices, cfg, device) -> list[dict]:
-    """:func:`trainers.evaluation.dataset_estimates` of ``dataset[indices]`` (PnP seeded 0, as validation and mining)."""
-    return dataset_estimates(dataset, make_estimator(model, cfg.pnp, device=device), int(cfg.eval.batch_size), 0,
-                             indices=indices, device=device, seed=0)
-
-
 def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Generator):
     """Evaluate up to ``hard.mine_groups`` random groups; returns (selected lists, evaluated lists)."""
     hard = cfg.hard
@@ -724,9 +718,9 @@ def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Gener
     pick = sorted(rng.choice(len(group_lists), n, replace=False).tolist())
     chosen = [group_lists[i] for i in pick]
     flat = [i for g in chosen for i in g]
-    preds = {p["index"]: p for p in _predict(model, pred_data, flat, cfg, device)}
-    groups = {gi: [{k: preds[i][k] for k in ("R_est", "t_est", "R_gt", "t_gt")} for i in g]
-              for gi, g in enumerate(chosen)}
+    preds = {p["index"]: p for p in dataset_estimates(pred_data, make_estimator(model, cfg.pnp, device=device),
+                                                      int(cfg.eval.batch_size), 0, indices=flat, device=device, seed=0)}
+    groups = {gi: [preds[i] for i in g] for gi, g in enumerate(chosen)}
     sel, _ = select_inconsistent_groups(groups, float(hard.group_max_re_deg), float(hard.group_max_te_mm),
                                         str(hard.group_reduce), str(hard.group_criterion))
     return [chosen[i] for i in sel], chosen
