@@ -31,8 +31,7 @@ from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, loader_workers
 from .data import AugmentConfig, BopShards, config_shards, head_objects, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
-from .evaluation import (eval_models, evaluate_crops, finite_median, fmt_number, runtime_per_image, sync_device,
-                         write_table)
+from .evaluation import evaluate_crops, finite_median, fmt_number, runtime_per_image, sync_device, write_table
 from .inference import object_models
 from .loop import EpochBatches, MethodBase, cosine_lr, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
@@ -859,11 +858,10 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
                                 "use eval.crops=gt_oracle or retrain")
     ds = None if crops == "detected" else BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S,
                                                     crop="bbox", bbox_pad=meta["bbox_pad"], keypoint_set=None)
-    entry = None if ds is None else lambda o: ds.metric_model(o, int(cfg.eval.model_points))
     summary, ev, estimates, records, images = evaluate_crops(
         cfg, METHOD, out_dir, make_estimator(model, meta, cfg, device), ds, [(data, split, frames)], crop_size=S,
         bbox_pad=meta["bbox_pad"], obj_ids=tab["obj_ids"], batch_size=int(cfg.eval.batch_size), device=device,
-        models=lambda recs: (recs, eval_models(recs, meta.get("objects"), entry)), segment=make_segmenter(model, tab, device))
+        objects=meta.get("objects"), model_points=int(cfg.eval.model_points), segment=make_segmenter(model, tab, device))
     rows = _instance_rows(records, ev["per_record"], crops)
     write_table(Path(out_dir) / "eval_instances.csv", INSTANCE_FIELDS, rows)
     with_gt = [r for r in rows if r["aspect_gt"] >= 0 and r["detected"]]

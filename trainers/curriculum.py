@@ -30,7 +30,7 @@ from .common import heldout_split
 from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, loader_workers
 from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, ShardSet, config_shards, make_loader, symmetric_keypoints_2d
-from .evaluation import dataset_estimates, eval_models, evaluate_crops, frames_of, validation_numbers
+from .evaluation import dataset_estimates, evaluate_crops, frames_of, validation_numbers
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
 from .inference import DetectConfig, load_detector, object_models
 from .loop import EpochBatches, MethodBase, Transcript, train_method
@@ -1014,11 +1014,10 @@ def _evaluate_model(model, cfg, device, out: Path, source, info: dict, log, stor
         segment, det_size = load_detector(cfg.detector, device)
         detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
         detect.size = int(detect.size) or det_size  # the detector's own input size
-    entry = None if crops == "detected" else lambda o: source.metric_model(o, 1000)
     summary, _, _, recs, _ = evaluate_crops(
         cfg, METHOD, out, make_estimator(model, cfg.pnp, keypoints, device), source, image_sets,
         crop_size=cfg.image_size, bbox_pad=cfg.bbox_pad, obj_ids=model.obj_ids, batch_size=int(cfg.eval.batch_size),
-        models=lambda recs: (recs, eval_models(recs, objects, entry)), segment=segment, detect=detect, extra=info,
+        objects=objects, segment=segment, detect=detect, extra=info,
         seed=0, device=device)
     unknown = 0 if crops == "detected" else sum(1 for p in recs if not p["known"])
     if unknown:

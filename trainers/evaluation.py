@@ -2,8 +2,8 @@
 
 A method supplies one estimator, ``estimate(batch) -> [dict, ...]``: for a batch of network inputs (``image``,
 ``K`` their intrinsics, ``A`` their crop transforms, ``obj_id``, ``seed``) one dict per item with ``R``, ``t``
-(None: no pose), optionally ``score`` and anything else to keep. :func:`crop_estimates` runs it on GT-box
-crops or on crops found without GT, :func:`write_evaluation` scores the records and writes the BOP results
+(None: no pose), optionally ``score`` and anything else to keep. :func:`evaluate_crops` runs it on GT-box
+crops or on crops found without GT, then :func:`write_evaluation` scores the records and writes the BOP results
 CSV and ``summary.json`` in one schema for every method.
 
 Example: ``summary, _ = write_evaluation(out, "direct_pose", "gt_oracle", "out/lm", "train_pbr", recs, recs, models)``.
@@ -30,7 +30,7 @@ from .config import loader_workers
 from .data import make_loader
 from .inference import CROPS, bop_images, bop_results_name, crops_note, infer_images, match_estimates, metric_models
 
-__all__ = ["HEADLINE", "dataset_estimates", "crop_estimates", "evaluate_crops", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
+__all__ = ["HEADLINE", "dataset_estimates", "evaluate_crops", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
            "with_silhouettes", "fmt_number", "sync_device", "frames_of", "validation_numbers", "finite_median",
            "runtime_per_image", "write_table"]
 
@@ -121,57 +121,45 @@ def one_crop_batch(crop: dict, obj_id: int, seed: int) -> dict:
             "obj_id": torch.tensor([int(obj_id)]), "seed": torch.tensor([int(seed)])}
 
 
-def crop_estimates(crops: str, estimate: Estimator, dataset, image_sets, batch_size: int = 1, workers: int | None = 0, *,
-                   segment=None, crop_size: int = 0, bbox_pad: float = 1.3, detect=None, obj_ids=(), show: bool = False,
-                   device=None, seed: int | None = None, targets: str | None = None,
-                   min_visib_fract: float = 0.0) -> tuple[list[dict], list[dict], list[dict]]:
-    """``(estimates, records, images)`` of ``estimate`` on the crops ``crops`` names: those ``segment`` finds
-    without GT in ``image_sets`` ``[(root, split, frames), ...]`` (``detected``), else the GT-box crops of
-    ``dataset`` (:func:`dataset_estimates`; one image row per frame, without detection time).
-
-    Example: ``ests, recs, ims = crop_estimates("detected", est, None, [("out/lm", "test", None)], segment=seg,
-    crop_size=128, detect=cfg.detect, obj_ids=[1])``.
-    """
-    if crops != "detected":
-        recs = dataset_estimates(dataset, estimate, batch_size, workers, desc="eval", show=show, device=device, seed=seed)
-        frames = dict.fromkeys((r["scene_id"], r["im_id"]) for r in recs)
-        return recs, recs, [{"scene_id": s, "im_id": i, "seg_ms": 0.0} for s, i in frames]
-
-    def one(crop, obj_id, seed):
-        est = dict(estimate(one_crop_batch(crop, obj_id, seed))[0])
-        est.setdefault("score", float(crop["score"]))
-        return est
-
-    estimates, records, images = [], [], []
-    for root, split, frames in image_sets:
-        ims = bop_images(root, split, targets=targets, frames=frames, obj_ids=obj_ids, min_visib_fract=min_visib_fract)
-        res = infer_images(ims, segment, one, int(crop_size), float(bbox_pad), detect, show_progress=show)
-        estimates += res["estimates"]
-        records += match_estimates(ims, res["estimates"])
-        images += res["images"]
-    return estimates, records, images
-
-
 def evaluate_crops(cfg, method: str, out, estimate: Estimator, dataset, image_sets, *, crop_size: int, bbox_pad: float,
-                   obj_ids, batch_size: int, models: Callable, segment=None, detect=None, crops: str | None = None,
+                   obj_ids, batch_size: int, objects: dict | None = None, model_points: int = 1000,
+                   models: Callable | None = None, segment=None, detect=None, crops: str | None = None,
                    extra: dict | None = None, seed: int | None = None, device=None,
                    min_visib_fract: float = 0.0) -> tuple[dict, dict, list, list, list]:
-    """The evaluation of every method: :func:`crop_estimates` on the crops ``crops`` (default ``cfg.eval.crops``;
-    ``cfg.detect``, ``workers``, ``progress`` and, in ``eval`` mode, ``eval.targets`` from ``cfg``), the metric models of
-    ``models(records) -> (records, models)``, then :func:`write_evaluation` in ``out`` naming the first image set's root
-    and split, its ``seconds`` included. Returns ``(summary, evaluation, estimates, records, images)``.
+    """The evaluation of every method, on the crops ``crops`` (default ``cfg.eval.crops``): those ``segment`` finds
+    without GT in ``image_sets`` ``[(root, split, frames), ...]`` (``detected``; ``cfg.detect``, in ``eval`` mode
+    ``eval.targets``), else the GT-box crops of ``dataset`` (:func:`dataset_estimates`; one image row per frame, without
+    detection time). The metric models are ``models(records) -> (records, models)``, by default :func:`eval_models` of
+    ``objects`` (a checkpoint's) completed from ``dataset``. :func:`write_evaluation` then writes ``out``, naming the first
+    image set's root and split, its ``seconds`` included. Returns ``(summary, evaluation, estimates, records, images)``.
 
     Example: ``summary, *_ = evaluate_crops(cfg, "curriculum", "runs/c", est, held, [("out/lm", "train_pbr", None)],
-    crop_size=128, bbox_pad=1.3, obj_ids=[1], batch_size=32, models=lambda recs: (recs, eval_models(recs, objects)))``.
+    crop_size=128, bbox_pad=1.3, obj_ids=[1], batch_size=32, objects=state["objects"])``.
     """
     t0 = time.perf_counter()
-    crops = crops or str(cfg.eval.crops)
-    targets = (str(cfg.eval.get("targets", "")) or None) if cfg.mode == "eval" else None
-    estimates, records, images = crop_estimates(
-        crops, estimate, dataset, image_sets, batch_size, loader_workers(cfg), segment=segment, crop_size=int(crop_size),
-        bbox_pad=float(bbox_pad), detect=cfg.detect if detect is None else detect, obj_ids=obj_ids,
-        show=bool(cfg.progress), device=device, seed=seed, targets=targets, min_visib_fract=min_visib_fract)
-    records, metric = models(records)
+    crops, workers, show = crops or str(cfg.eval.crops), loader_workers(cfg), bool(cfg.progress)
+    if crops != "detected":
+        records = estimates = dataset_estimates(dataset, estimate, batch_size, workers, desc="eval", show=show,
+                                                device=device, seed=seed)
+        images = [{"scene_id": s, "im_id": i, "seg_ms": 0.0}
+                  for s, i in dict.fromkeys((r["scene_id"], r["im_id"]) for r in records)]
+    else:
+        def one(crop, obj_id, seed):
+            est = dict(estimate(one_crop_batch(crop, obj_id, seed))[0])
+            est.setdefault("score", float(crop["score"]))
+            return est
+
+        targets = (str(cfg.eval.get("targets", "")) or None) if cfg.mode == "eval" else None
+        estimates, records, images = [], [], []
+        for root, split, frames in image_sets:
+            ims = bop_images(root, split, targets=targets, frames=frames, obj_ids=obj_ids, min_visib_fract=min_visib_fract)
+            res = infer_images(ims, segment, one, int(crop_size), float(bbox_pad), cfg.detect if detect is None else detect,
+                               show_progress=show)
+            estimates += res["estimates"]
+            records += match_estimates(ims, res["estimates"])
+            images += res["images"]
+    entry = None if crops == "detected" else lambda o: dataset.metric_model(o, model_points)
+    records, metric = models(records) if models is not None else (records, eval_models(records, objects, entry))
     summary, ev = write_evaluation(out, method, crops, image_sets[0][0], image_sets[0][1], estimates, records, metric,
                                    {**(extra or {}), "seconds": time.perf_counter() - t0})
     return summary, ev, estimates, records, images
@@ -189,7 +177,7 @@ def eval_models(recs: list[dict], objects: dict | None, entry: Callable[[int], d
 
 
 def write_evaluation(out, method: str, crops: str, root, split: str, estimates: list, records: list, models: dict,
-                     extra: dict | None = None, note: str = "") -> tuple[dict, dict]:
+                     extra: dict | None = None) -> tuple[dict, dict]:
     """Score ``records``, write the BOP results CSV and ``out/summary.json``; returns ``(summary, evaluation)``.
 
     Example: ``summary, ev = write_evaluation("runs/dp", "direct_pose", "full", "out/lm", "train_pbr", recs, recs, models)``.
@@ -210,7 +198,7 @@ def write_evaluation(out, method: str, crops: str, root, split: str, estimates: 
     summary.update(overall=ov, object_average=ev["object_average"],
                    per_object={str(k): v for k, v in ev["per_object"].items()}, results_csv=str(csv_path),
                    **(extra or {}))
-    summary["line"] = summary_line(summary) + note
+    summary["line"] = summary_line(summary)
     write_summary(out / "summary.json", summary)
     return summary, ev
 
