@@ -581,12 +581,7 @@ def select_inconsistent_groups(groups: dict, max_re_deg: float = 4.0, max_te_mm:
     Example: ``selected, d = select_inconsistent_groups({0: members0, 1: members1})  # ([1], {...})``.
     """
     dis = {g: group_disagreement(m, reduce, criterion) for g, m in groups.items()}
-    sel = [g for g, (r, t) in dis.items() if r > max_re_deg or t > max_te_mm]
-    try:
-        sel = sorted(sel)
-    except TypeError:
-        sel = sorted(sel, key=str)
-    return sel, dis
+    return sorted(g for g, (r, t) in dis.items() if r > max_re_deg or t > max_te_mm), dis
 
 
 def poses_from_keypoints(kp_px, kp3d, K, pnp=None, seed: int = 0):
