@@ -795,12 +795,14 @@ class ShardSet(Dataset):
 
 def config_shards(cfg, root, shards, **kw) -> BopShards:
     """:class:`BopShards` of ``root``'s ``shards`` with a trainer config's shared keys (``obj_ids``, ``image_size``,
-    ``crop`` (bbox when it has none), ``bbox_pad``, ``min_visib_fract``, ``seed``); ``kw`` overrides or adds others.
+    ``crop`` (bbox when it has none), ``bbox_pad``, ``min_visib_fract``, ``seed``, ``split`` (train_pbr when it has none));
+    ``kw`` overrides or adds others.
 
     Example: ``held = config_shards(cfg, "out/lm", [3], keypoint_set=None, seed=0)``.
     """
     args = dict(obj_ids=cfg.obj_ids, image_size=int(cfg.image_size), crop=str(cfg.get("crop", "bbox")),
-                bbox_pad=float(cfg.bbox_pad), min_visib_fract=float(cfg.min_visib_fract), seed=int(cfg.seed))
+                bbox_pad=float(cfg.bbox_pad), min_visib_fract=float(cfg.min_visib_fract), seed=int(cfg.seed),
+                split=str(cfg.get("split", "train_pbr")))
     return BopShards(root, shards=shards, **{**args, **kw})
 
 

@@ -24,7 +24,7 @@ from synthgen.schema_help import documented
 from . import cli
 from .common import heldout_split
 from .config import TrainerConfig, choice_errors, loader_workers, minimum_errors
-from .data import AugmentConfig, BopShards, head_objects, make_loader
+from .data import AugmentConfig, config_shards, head_objects, make_loader
 from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silhouettes
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
@@ -454,19 +454,15 @@ def make_estimator(model: DirectPoseNet, coding: PoseCoding, lut: dict, device):
 
 def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: bool):
     """(train dataset or None, held-out dataset, train shards, held-out shards)."""
-    common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
-                  keypoint_set=None, seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
+    common = dict(obj_ids=obj_ids, image_size=image_size, crop=crop, bbox_pad=bbox_pad, keypoint_set=None)
     train_shards, held = heldout_split(cfg.data, max(1, int(cfg.holdout)), cfg.split, cfg.eval.shards,
                                        "train" if train else "eval")
-    train_ds = None
-    if train:
-        if not train_shards:
-            raise ValueError(f"{cfg.data}: no training shards left (eval.shards={list(held)})")
-        aug = AugmentConfig.from_section(cfg.augment, image_size)
-        context = int(cfg.loss.seg_context) if crop == "bbox" else 0
-        train_ds = BopShards(cfg.data, shards=train_shards, augment=aug, context_size=context, **common)
-    held_ds = BopShards(cfg.data, shards=held, augment=None, **common)
-    return train_ds, held_ds, list(train_shards), list(held)
+    if train and not train_shards:
+        raise ValueError(f"{cfg.data}: no training shards left (eval.shards={list(held)})")
+    train_ds = None if not train else config_shards(
+        cfg, cfg.data, train_shards, augment=AugmentConfig.from_section(cfg.augment, image_size),
+        context_size=int(cfg.loss.seg_context) if crop == "bbox" else 0, **common)
+    return train_ds, config_shards(cfg, cfg.data, held, **common), list(train_shards), list(held)
 
 
 def build_model(model_cfg: dict, num_objects: int, seg_head: bool = False) -> DirectPoseNet:
