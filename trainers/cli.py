@@ -1,10 +1,11 @@
 """The one command line of every trainer: ``python -m synthgen.trainers.METHOD [train|eval] key=value ...``.
 
-A method module calls :func:`main` with itself (its ``main = entry(__name__)``). It supplies ``METHOD`` (its name), ``CONFIG`` (its
-:class:`trainers.config.TrainerConfig` dataclass), ``check_config(cfg) -> list[str]`` (its value mistakes),
-``MANY_ROOTS`` (optional: ``data`` may list several folders), ``train(cfg)``, ``network(setup)`` (the network a checkpoint's setup describes), ``run_eval(cfg, state, path, model,
-device, out)`` (``eval``: that network, seeded, written to ``out``) and, optionally, ``PATHS`` (``{dotted key:
-"file" or "folder"}``, paths that must exist when set) and ``check_paths(cfg)`` (other file checks, raising
+A method module calls :func:`main` with itself (its ``main = entry(__name__)``). It supplies ``METHOD`` (its
+name), ``CONFIG`` (its :class:`trainers.config.TrainerConfig` dataclass), ``check_config(cfg) -> list[str]`` (its
+value mistakes), ``train(cfg)``, ``network(setup)`` (the network a checkpoint's setup describes), ``run_eval(cfg,
+state, path, model, device, out)`` (``eval``: that network, seeded, written to ``out``) and, optionally,
+``MANY_ROOTS`` (``data`` may list several folders), ``PATHS`` (``{dotted key: "file" or "folder"}``, paths that
+must exist when set) and ``check_paths(cfg)`` (other file checks, raising
 :class:`trainers.registry.TrainerUsageError`). Every mistake is one line on stderr and exit code 2: a bad
 key or value (before anything is read), a data folder that does not exist, a checkpoint that is missing, not
 a checkpoint or another method's; a run folder that a refused run created is removed again.
@@ -44,8 +45,9 @@ def value_errors(method: ModuleType, cfg) -> list[str]:
 
     Example: ``value_errors(direct_pose, cfg)  # ["crop must be full or bbox, got 'box'"]``.
     """
-    one_root = [] if getattr(method, "MANY_ROOTS", False) or isinstance(cfg.data, str) else [
-        f"data must be one dataset folder, got {OmegaConf.to_container(cfg.data) if OmegaConf.is_config(cfg.data) else cfg.data}"]
+    data = OmegaConf.to_container(cfg.data) if OmegaConf.is_config(cfg.data) else cfg.data
+    one_root = [] if getattr(method, "MANY_ROOTS", False) or isinstance(data, str) else [
+        f"data must be one dataset folder, got {data}"]
     return check_shared(cfg) + one_root + list(method.check_config(cfg))
 
 
@@ -90,7 +92,8 @@ def run_folder(cfg, method: str) -> Path:
 
 def _check_paths(method: ModuleType, cfg) -> dict | None:
     """The data folders and the device exist; ``eval``: the checkpoint's state (of this method)."""
-    paths = {"data": "folder", **({"eval.targets": "file"} if "targets" in cfg.eval else {}), **getattr(method, "PATHS", {})}
+    paths = {"data": "folder", **({"eval.targets": "file"} if "targets" in cfg.eval else {}),
+             **getattr(method, "PATHS", {})}
     for key, kind in paths.items():
         for value in data_roots(OmegaConf.select(cfg, key)):
             if not (Path(value).is_dir() if kind == "folder" else Path(value).is_file()):

@@ -34,7 +34,8 @@ from synthgen.dataset.shards import sidecar_path
 from synthgen.dataset.sidecar import instance_aspect, keypoint_sets, pose_group
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "KEYPOINT_SETS", "AugmentConfig", "THESIS_OCCLUDER_FRAC",
-           "occluder_sizes_px", "BopShards", "ShardSet", "config_shards", "head_objects", "make_loader", "symmetric_keypoints_2d",
+           "occluder_sizes_px", "BopShards", "ShardSet", "config_shards", "head_objects", "make_loader",
+           "symmetric_keypoints_2d",
            "crop_affine", "jitter_box", "letterbox_affine", "normalize_image", "warp_image", "project", "denormalize"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
