@@ -28,24 +28,23 @@ from synthgen.pose.voting import CONFIDENCE_RULES, vote_keypoints
 from . import cli
 from .common import heldout_split, split_shards, write_summary
 from .config import AugmentSection as BaseAugment
-from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
-from .data import AugmentConfig, BopShards, head_objects, make_loader, symmetric_keypoints_2d
+from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, loader_workers
+from .data import AugmentConfig, BopShards, config_shards, head_objects, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
-from .evaluation import (crop_estimates, eval_models, finite_median, fmt_number, runtime_per_image, sync_device,
-                         write_evaluation, write_table)
+from .evaluation import evaluate_crops, finite_median, fmt_number, runtime_per_image, sync_device, write_table
 from .inference import object_models
 from .loop import EpochBatches, MethodBase, cosine_lr, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
-from .registry import TrainerUsageError, checkpoint_setup
+from .registry import TrainerUsageError, checkpoint_setup, restore
 
 __all__ = [
-    "AspectKeypointsConfig", "LossConfig", "VotingConfig", "PnPConfig", "AspectKeypointNet", "build_model",
+    "AspectKeypointsConfig", "LossConfig", "VotingConfig", "PnPConfig", "AspectKeypointNet", "network",
     "object_tables", "vector_field_target", "vector_field_loss", "symmetric_vector_field_loss",
     "segmentation_loss", "forward_with_context", "aspect_classification_loss", "aspect_confidence_loss",
     "onehot_confidence_target",
     "view_confidence_target", "aspect_keypoint_losses", "predict", "estimate_pose", "infer_instance",
-    "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "restore", "run_eval", "main"
+    "make_segmenter", "make_estimator", "train_step", "train", "evaluate", "run_eval", "main"
 ]
 
 METHOD = "aspect_keypoints"
@@ -160,7 +159,6 @@ def check_config(cfg) -> list[str]:
         (cfg.image_size >= 8, f"image_size must be >= 8, got {cfg.image_size}"),
         (len(cfg.decoder.channels) == 4 and min(cfg.decoder.channels) >= 1,
          f"decoder.channels needs 4 positive values (stride 8, 4, 2, 1), got {list(cfg.decoder.channels)}"),
-        (isinstance(cfg.data, str), f"data must be one dataset folder, got {cfg.data}"),
         (min(cfg.loss.seg_context, cfg.loss.seg_context_window, cfg.loss.seg_context_samples) >= 0,
          "loss.seg_context, loss.seg_context_window and loss.seg_context_samples must be >= 0"),
         (0.0 < cfg.lr_end_factor <= 1.0, f"lr_end_factor must be in (0, 1], got {cfg.lr_end_factor}"),
@@ -171,19 +169,20 @@ def check_config(cfg) -> list[str]:
                          ) + [msg for ok, msg in checks if not ok]
 
 
+PATHS = {"backbone.weights": "file"}
+
+
 def check_paths(cfg) -> None:
-    """The files a run reads: eval targets / split, backbone weights, shards and labels."""
+    """The files a run reads besides :data:`PATHS`: the eval split, or the shards and labels."""
     def need(ok, msg):
         if not ok:
             raise TrainerUsageError(msg)
 
-    need(not cfg.eval.targets or Path(cfg.eval.targets).is_file(), f"eval.targets not found: {cfg.eval.targets}")
     if cfg.mode == "eval":
         if cfg.eval.split:
             root, split = split_root(cfg.data, cfg.eval.split)
             need((root / split).is_dir(), f"no split folder '{cfg.eval.split}' in {cfg.data}")
         return
-    need(not cfg.backbone.weights or Path(cfg.backbone.weights).is_file(), f"backbone.weights not found: {cfg.backbone.weights}")
     if cfg.holdout > 0:
         try:
             split_shards(cfg.data, int(cfg.holdout))
@@ -315,8 +314,8 @@ class AspectKeypointNet(nn.Module):
         return out
 
 
-def build_model(meta: dict) -> AspectKeypointNet:
-    """The network described by a checkpoint's setup (see :func:`train`). Example: ``net = build_model(state["setup"])``."""
+def network(meta: dict) -> AspectKeypointNet:
+    """The network described by a checkpoint's setup (see :func:`train`). Example: ``net = network(state["setup"])``."""
     return AspectKeypointNet(
         n_keypoints=meta["tables"]["n_keypoints"],
         n_aspects=meta["tables"]["n_aspects"] if meta["tables"]["aspect"] else None,
@@ -682,15 +681,13 @@ class AspectKeypointsMethod(MethodBase):
         data = Path(cfg.data)
         train_shards, self.test_shards = heldout_split(data, int(cfg.holdout))
         aspect = bool(cfg.aspect)
-        self.ds = ds = BopShards(data, shards=train_shards, obj_ids=cfg.obj_ids, image_size=int(cfg.image_size),
-                                 crop="bbox", bbox_pad=float(cfg.bbox_pad), keypoint_set=KEYPOINT_SET[aspect],
-                                 augment=AugmentConfig.from_section(augment_fields(cfg.augment), int(cfg.image_size)),
-                                 seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract),
-                                 context_size=int(cfg.loss.seg_context), context_window=int(cfg.loss.seg_context_window))
+        self.ds = ds = config_shards(cfg, data, train_shards, keypoint_set=KEYPOINT_SET[aspect],
+                                    augment=AugmentConfig.from_section(cfg.augment, int(cfg.image_size)),
+                                    context_size=int(cfg.loss.seg_context), context_window=int(cfg.loss.seg_context_window))
         obj_ids = head_objects(cfg.obj_ids, [ds])
         self.meta = meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
         meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files
-        self.model = build_model(meta).to(device)
+        self.model = network(meta).to(device)
         if cfg.backbone.weights:
             missing, unexpected = load_torchvision_weights(self.model.backbone, cfg.backbone.weights)
             self.say(f"backbone: loaded {cfg.backbone.weights} ({len(missing)} missing, {len(unexpected)} unexpected keys)")
@@ -780,13 +777,8 @@ def make_segmenter(model: AspectKeypointNet, tables: dict, device) -> Callable[[
     def segment(x: torch.Tensor, obj_id: int) -> np.ndarray:
         if int(obj_id) >= len(lut) or int(lut[int(obj_id)]) < 0:
             raise KeyError(f"obj_id {obj_id} is not one of the network's objects {tables['obj_ids']}")
-        oi = lut[torch.tensor([int(obj_id)])].to(device)
-        t0 = time.perf_counter()
-        prob = predict(model, x.to(device), oi)["prob"][0]
-        segment.network_ms += (time.perf_counter() - t0) * 1e3
-        return prob
+        return predict(model, x.to(device), lut[torch.tensor([int(obj_id)])].to(device))["prob"][0]
 
-    segment.network_ms = 0.0
     return segment
 
 
@@ -798,13 +790,6 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     """
     meta = checkpoint_setup(state)
     return make_segmenter(restore(state, device).eval(), meta["tables"], device), int(meta["image_size"])
-
-
-def restore(state: dict, device) -> AspectKeypointNet:
-    """The network of an aspect_keypoints checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
-    net = build_model(checkpoint_setup(state))
-    net.load_state_dict(state["model"])
-    return net.to(device)
 
 
 def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
@@ -858,8 +843,7 @@ def _instance_rows(records: list, per_record: list, crops: str) -> list[dict]:
     return rows
 
 
-def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None,
-             targets: str | None = None) -> dict:
+def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None) -> dict:
     """Estimate every target of ``data``/``split``; write the BOP results CSV, ``eval_instances.csv``, ``summary.json``.
 
     Example: ``s = evaluate(net, state["setup"], cfg, dev, "runs/x", data="/data/lm", split="test")``.
@@ -874,13 +858,10 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
                                 "use eval.crops=gt_oracle or retrain")
     ds = None if crops == "detected" else BopShards(data, split=split, shards=frames, obj_ids=tab["obj_ids"], image_size=S,
                                                     crop="bbox", bbox_pad=meta["bbox_pad"], keypoint_set=None)
-    estimates, records, images = crop_estimates(
-        crops, make_estimator(model, meta, cfg, device), ds, [(data, split, frames)], int(cfg.eval.batch_size),
-        loader_workers(cfg), segment=make_segmenter(model, tab, device), crop_size=S, bbox_pad=meta["bbox_pad"],
-        detect=cfg.detect, obj_ids=tab["obj_ids"], show=bool(cfg.progress), device=device, targets=targets or None)
-    models = eval_models(records, meta.get("objects"),
-                         None if ds is None else lambda o: ds.metric_model(o, int(cfg.eval.model_points)))
-    summary, ev = write_evaluation(out_dir, METHOD, crops, data, split, estimates, records, models)
+    summary, ev, estimates, records, images = evaluate_crops(
+        cfg, METHOD, out_dir, make_estimator(model, meta, cfg, device), ds, [(data, split, frames)], crop_size=S,
+        bbox_pad=meta["bbox_pad"], obj_ids=tab["obj_ids"], batch_size=int(cfg.eval.batch_size), device=device,
+        objects=meta.get("objects"), model_points=int(cfg.eval.model_points), segment=make_segmenter(model, tab, device))
     rows = _instance_rows(records, ev["per_record"], crops)
     write_table(Path(out_dir) / "eval_instances.csv", INSTANCE_FIELDS, rows)
     with_gt = [r for r in rows if r["aspect_gt"] >= 0 and r["detected"]]
@@ -913,19 +894,12 @@ def run_eval(cfg, state: dict, path: Path, model: AspectKeypointNet, device, out
     # A whole BOP split (e.g. test), or the held-out frames (eval.shards: those shards).
     frames = None if cfg.eval.split else heldout_split(data, max(1, int(cfg.holdout)), shards=cfg.eval.shards,
                                                        mode="eval")[1]
-    summary = evaluate(model, meta, cfg, device, out, data=data, split=split, frames=frames,
-                       targets=str(cfg.eval.targets) or None)
+    summary = evaluate(model, meta, cfg, device, out, data=data, split=split, frames=frames)
     print(summary["line"])
     return summary
 
 
-def main(argv=None) -> int:
-    """Command line: ``[train|eval] key=value ...`` (see the module docstring and ``--help``).
-
-    Example: ``main(["data=out/lm", "epochs=1", "out=runs/ak"])``.
-    """
-    return cli.main(sys.modules[__name__], argv)
-
+main = cli.entry(__name__)
 
 if __name__ == "__main__":
     sys.exit(main())

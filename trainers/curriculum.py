@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -22,16 +21,16 @@ from omegaconf import MISSING, OmegaConf
 from torch import nn
 from torch.utils.data import ConcatDataset, Sampler
 
-from synthgen.pose.metrics import evaluate_poses, re as rot_error, te as trans_error
+from synthgen.pose.metrics import re as rot_error, te as trans_error
 from synthgen.schema_help import documented
 
 from . import cli
 from .cli import data_roots
 from .common import heldout_split
 from .config import AugmentSection as BaseAugment
-from .config import PnPSection, SplitEvalSection, TrainerConfig, augment_fields, choice_errors, loader_workers
-from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, BopShards, ShardSet, make_loader, symmetric_keypoints_2d
-from .evaluation import crop_estimates, dataset_estimates, eval_models, frames_of, write_evaluation
+from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, loader_workers
+from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, ShardSet, config_shards, make_loader, symmetric_keypoints_2d
+from .evaluation import dataset_estimates, evaluate_crops, frames_of, validation_numbers
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
 from .inference import DetectConfig, load_detector, object_models
 from .loop import EpochBatches, MethodBase, Transcript, train_method
@@ -42,10 +41,9 @@ __all__ = [
     "CurriculumConfig", "ChapterConfig", "KeypointRegressor", "BatchLayout", "ChapterBatchSampler",
     "batch_layout", "chapter_lr", "curriculum_plan", "locate_epoch", "keypoint_loss", "mask_keypoint_patches",
     "random_keypoint_weights", "saliency_occlude", "group_disagreement", "select_inconsistent_groups",
-    "poses_from_keypoints", "train_step", "check_config", "train", "restore", "run_eval", "make_estimator", "main"
+    "poses_from_keypoints", "train_step", "check_config", "train", "network", "run_eval", "make_estimator", "main"
 ]
 
-ROLES = ("mask", "saliency", "plain", "group")
 METHOD = "curriculum"
 
 
@@ -67,35 +65,19 @@ class ChapterConfig:
     occlusion_scale_end: float = documented(1.0, "... at the last epoch (linear ramp)")
 
 
-def _ch1() -> ChapterConfig:
-    return ChapterConfig(epochs=60, lr=0.001, batch_size=16, occlusion_scale_start=0.5, occlusion_scale_end=1.5)
-
-
-def _ch2() -> ChapterConfig:
-    return ChapterConfig(epochs=80, lr=0.006, batch_size=32, ch1_fraction=0.5, occlusion_scale_start=1.5,
-                         occlusion_scale_end=1.5)
-
-
-def _ch3() -> ChapterConfig:
-    third = 1.0 / 3.0
-    return ChapterConfig(epochs=60, lr=0.001, batch_size=32, ch1_fraction=0.5, mask_fraction=third,
-                         saliency_fraction=third, group_fraction=third, occlusion_scale_start=1.5,
-                         occlusion_scale_end=1.5)
-
-
-def _mixed() -> ChapterConfig:
-    return ChapterConfig(epochs=0, lr=0.001, batch_size=32, ch1_fraction=0.5, mask_fraction=0.25,
-                         saliency_fraction=0.25, group_fraction=0.25, occlusion_scale_start=1.0,
-                         occlusion_scale_end=1.0)
+def _chapter(**kw):
+    return field(default_factory=lambda: ChapterConfig(**kw))
 
 
 @dataclass
 class ChaptersConfig:
     """The three chapters (thesis §5.4.1). Example: ``cfg.chapters.ch2.lr  # 0.006``."""
 
-    ch1: ChapterConfig = field(default_factory=_ch1)
-    ch2: ChapterConfig = field(default_factory=_ch2)
-    ch3: ChapterConfig = field(default_factory=_ch3)
+    ch1: ChapterConfig = _chapter(occlusion_scale_start=0.5, occlusion_scale_end=1.5)
+    ch2: ChapterConfig = _chapter(epochs=80, lr=0.006, batch_size=32, ch1_fraction=0.5, occlusion_scale_start=1.5,
+                                  occlusion_scale_end=1.5)
+    ch3: ChapterConfig = _chapter(batch_size=32, ch1_fraction=0.5, mask_fraction=1 / 3, saliency_fraction=1 / 3,
+                                  group_fraction=1 / 3, occlusion_scale_start=1.5, occlusion_scale_end=1.5)
 
 
 @dataclass
@@ -187,7 +169,8 @@ class CurriculumConfig(TrainerConfig):
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     augment: AugmentSection = field(default_factory=AugmentSection)
     chapters: ChaptersConfig = field(default_factory=ChaptersConfig)
-    mixed: ChapterConfig = field(default_factory=_mixed)
+    mixed: ChapterConfig = _chapter(epochs=0, batch_size=32, ch1_fraction=0.5, mask_fraction=0.25, saliency_fraction=0.25,
+                                    group_fraction=0.25)
     hard: HardConfig = field(default_factory=HardConfig)
     pnp: PnPSection = field(default_factory=PnPSection)
     detector: str = documented("", "eval.crops=detected: a checkpoint whose segmentation head finds the object "
@@ -394,18 +377,10 @@ def batch_layout(batch_size: int, ch1_fraction: float = 1.0, mask_fraction: floa
     return BatchLayout(roles, n1, n2)
 
 
-class _Cycler:
+def _cycle(rng: np.random.Generator, n: int):
     """Endless sampling without replacement from ``range(n)``: a new permutation after each pass."""
-
-    def __init__(self, rng: np.random.Generator, n: int):
-        self.rng, self.n, self.perm, self.pos = rng, int(n), None, 0
-
-    def next(self) -> int:
-        if self.perm is None or self.pos >= self.n:
-            self.perm, self.pos = self.rng.permutation(self.n), 0
-        v = int(self.perm[self.pos])
-        self.pos += 1
-        return v
+    while True:
+        yield from rng.permutation(n).tolist()
 
 
 class ChapterBatchSampler(Sampler):
@@ -442,7 +417,7 @@ class ChapterBatchSampler(Sampler):
 
     def __iter__(self):
         rng = np.random.default_rng([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, 0xC0FFEE])
-        streams = [_Cycler(rng, n) if n else None for n in self.sizes]
+        streams = [_cycle(rng, n) if n else None for n in self.sizes]
         offsets = (0, self.sizes[0])
         lay = self.layout
         for _ in range(self.n_batches):
@@ -456,7 +431,7 @@ class ChapterBatchSampler(Sampler):
                     batch.append(int(g[int(rng.integers(len(g)))]))
                 else:
                     s = next(it)
-                    batch.append(offsets[s] + streams[s].next())
+                    batch.append(offsets[s] + next(streams[s]))
             yield batch
 
 
@@ -606,12 +581,7 @@ def select_inconsistent_groups(groups: dict, max_re_deg: float = 4.0, max_te_mm:
     Example: ``selected, d = select_inconsistent_groups({0: members0, 1: members1})  # ([1], {...})``.
     """
     dis = {g: group_disagreement(m, reduce, criterion) for g, m in groups.items()}
-    sel = [g for g, (r, t) in dis.items() if r > max_re_deg or t > max_te_mm]
-    try:
-        sel = sorted(sel)
-    except TypeError:
-        sel = sorted(sel, key=str)
-    return sel, dis
+    return sorted(g for g, (r, t) in dis.items() if r > max_re_deg or t > max_te_mm), dis
 
 
 def poses_from_keypoints(kp_px, kp3d, K, pnp=None, seed: int = 0):
@@ -636,16 +606,13 @@ def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[ShardSet |
         if not shards:
             continue
         used[str(root)] = sorted(int(s) for s in shards)
-        dss.append(BopShards(root, shards=shards, obj_ids=None if cfg.obj_ids is None else list(cfg.obj_ids),
-                             image_size=(int(cfg.image_size), int(cfg.image_size)), crop=str(cfg.crop),
-                             bbox_pad=float(cfg.bbox_pad), keypoint_set=str(cfg.keypoint_set), augment=augment,
-                             seed=seed, min_visib_fract=float(cfg.min_visib_fract)))
+        dss.append(config_shards(cfg, root, shards, keypoint_set=str(cfg.keypoint_set), augment=augment, seed=seed))
     return (ShardSet(dss) if dss else None), used
 
 
 def _augment_for(cfg, scale: float, around_keypoints: bool = True, prob: float | None = None) -> AugmentConfig | None:
     """The augmentation of a source: the ``augment`` section with the chapter's keypoint occluders (None: off)."""
-    d = {**augment_fields(cfg.augment), "occlusion_around_keypoints": bool(around_keypoints),
+    d = {**OmegaConf.to_container(cfg.augment, resolve=True), "occlusion_around_keypoints": bool(around_keypoints),
          "occlusion_keypoint_scale": float(scale)}
     if prob is not None:
         d["occlusion_prob"] = float(prob)
@@ -739,13 +706,6 @@ def make_estimator(model: KeypointRegressor, pnp, keypoints: dict | None = None,
     return estimate
 
 
-def _predict(model, dataset, indices, cfg, device, desc: str | None = None) -> list[dict]:
-    """:func:`trainers.evaluation.dataset_estimates` of ``dataset[indices]`` (PnP seeded 0, as validation and mining)."""
-    return dataset_estimates(dataset, make_estimator(model, cfg.pnp, device=device), int(cfg.eval.batch_size),
-                             loader_workers(cfg) if desc else 0, indices=indices, desc=desc,
-                             show=bool(cfg.progress) and desc is not None, device=device, seed=0)
-
-
 def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Generator):
     """Evaluate up to ``hard.mine_groups`` random groups; returns (selected lists, evaluated lists)."""
     hard = cfg.hard
@@ -753,9 +713,9 @@ def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Gener
     pick = sorted(rng.choice(len(group_lists), n, replace=False).tolist())
     chosen = [group_lists[i] for i in pick]
     flat = [i for g in chosen for i in g]
-    preds = {p["index"]: p for p in _predict(model, pred_data, flat, cfg, device)}
-    groups = {gi: [{k: preds[i][k] for k in ("R_est", "t_est", "R_gt", "t_gt")} for i in g]
-              for gi, g in enumerate(chosen)}
+    preds = {p["index"]: p for p in dataset_estimates(pred_data, make_estimator(model, cfg.pnp, device=device),
+                                                      int(cfg.eval.batch_size), 0, indices=flat, device=device, seed=0)}
+    groups = {gi: [preds[i] for i in g] for gi, g in enumerate(chosen)}
     sel, _ = select_inconsistent_groups(groups, float(hard.group_max_re_deg), float(hard.group_max_te_mm),
                                         str(hard.group_reduce), str(hard.group_criterion))
     return [chosen[i] for i in sel], chosen
@@ -764,27 +724,16 @@ def _mine(model, pred_data, group_lists: list, cfg, device, rng: np.random.Gener
 def _validate(model, source: ShardSet | None, cfg, device, models_cache: dict) -> dict:
     if source is None or int(cfg.val_max_items) <= 0:
         return {}
-    n = len(source)
-    k = min(n, int(cfg.val_max_items))
-    idx = np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
-    recs = _predict(model, source, idx, cfg, device)
-    for o in {r["obj_id"] for r in recs}:
-        if o not in models_cache:
-            models_cache[o] = source.model_entry(o, n=1000)
-    summary = evaluate_poses(recs, models_cache)["overall"]
-    return {"val_median_re_deg": summary["median_re_deg"], "val_median_te_mm": summary["median_te_mm"],
-            "val_add_s_0.10": summary["add_s_0.10"]}
+    idx = np.unique(np.linspace(0, len(source) - 1, min(len(source), int(cfg.val_max_items))).round().astype(int))
+    return validation_numbers(source, make_estimator(model, cfg.pnp, device=device), int(cfg.eval.batch_size),
+                              indices=idx.tolist(), device=device, seed=0, models=models_cache,
+                              keys=("median_re_deg", "median_te_mm", "add_s_0.10"))
 
 
 def _model_meta(model: KeypointRegressor, cfg) -> dict:
     return {"obj_ids": model.obj_ids, "n_keypoints": model.n_keypoints, "width_mult": model.width_mult,
             "dropout": float(cfg.model.dropout), "image_size": int(cfg.image_size), "crop": str(cfg.crop),
             "bbox_pad": float(cfg.bbox_pad), "keypoint_set": str(cfg.keypoint_set)}
-
-
-def _set_lr(optimizer, lr: float) -> None:
-    for g in optimizer.param_groups:
-        g["lr"] = lr
 
 
 def check_config(cfg) -> list[str]:
@@ -817,13 +766,8 @@ def check_config(cfg) -> list[str]:
     return errors
 
 
-def check_paths(cfg) -> None:
-    """``data_ch2`` and ``detector`` exist (raises :class:`trainers.registry.TrainerUsageError`). Example: ``check_paths(cfg)``."""
-    for root in data_roots(cfg.data_ch2):
-        if not Path(root).is_dir():
-            raise TrainerUsageError(f"data_ch2 folder not found: {root}")
-    if cfg.detector and not Path(cfg.detector).is_file():
-        raise TrainerUsageError(f"detector not found: {cfg.detector}")
+PATHS = {"data_ch2": "folder", "detector": "file"}
+MANY_ROOTS = True  # data and data_ch2 may each list several dataset folders
 
 
 class CurriculumMethod(MethodBase):
@@ -855,7 +799,7 @@ class CurriculumMethod(MethodBase):
             torch.backends.cudnn.benchmark = True
         OmegaConf.save(cfg, self.out / "config.yaml")
         self._build_sources()
-        srcs = [s for s in (self.src1, self.src2, self.held1, self.held2) if s is not None]
+        srcs = [s for s in (self.src1, self.src2, self.val_source) if s is not None]
         obj_ids = sorted(int(o) for o in cfg.obj_ids) if cfg.obj_ids is not None else sorted(
             set().union(*(s.obj_ids() for s in srcs)))
         n_kp = int(self.src1[0]["keypoints_2d"].shape[0])
@@ -881,16 +825,9 @@ class CurriculumMethod(MethodBase):
         self.src1, used1 = _make_source(cfg, roots1, "train", _augment_for(cfg, 1.0), int(cfg.seed))
         if self.src1 is None:
             raise ValueError(f"no training shards in {roots1}")
-        self.src2, used2 = (None, {})
-        if roots2:
-            self.src2, used2 = _make_source(cfg, roots2, "train",
-                                            _augment_for(cfg, 1.0, False, cfg.augment.ch2_occlusion_prob),
-                                            int(cfg.seed) + 1)
-        self.held1, h1 = _make_source(cfg, roots1, "heldout", None, 0)
-        self.held2, h2 = _make_source(cfg, roots2, "heldout", None, 0) if roots2 else (None, {})
-        self.heldout_shards = dict(h1, **h2)
-        val_sources = [s for s in (self.held1, self.held2) if s is not None]
-        self.val_source = ShardSet([d for s in val_sources for d in s.datasets]) if val_sources else None
+        self.src2, used2 = _make_source(cfg, roots2, "train", _augment_for(cfg, 1.0, False, cfg.augment.ch2_occlusion_prob),
+                                        int(cfg.seed) + 1)
+        self.val_source, self.heldout_shards = _make_source(cfg, roots1 + roots2, "heldout", None, 0)
         self.say(f"curriculum={cfg.curriculum}: " + ", ".join(
             f"{c.name} epochs {c.start}-{c.end - 1} (lr {c.cfg.lr}, batch {c.cfg.batch_size})" for c in plan)
             + f"; device {self.device}")
@@ -1004,7 +941,8 @@ class CurriculumMethod(MethodBase):
         """:func:`train_step` at the step's lr (:func:`chapter_lr`). Example: ``method.step(batch)["loss"]``."""
         self.lr_now = self._lr(self.chapter_epoch + self.step_index / self.n_steps)
         self.step_index += 1
-        _set_lr(self.optimizer, self.lr_now)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.lr_now
         return {"loss": train_step(self.model, self.optimizer, batch, self.roles, self.cfg, self.device, self.gen,
                                    self.syms)}
 
@@ -1041,12 +979,10 @@ class CurriculumMethod(MethodBase):
         if self.val_source is None:
             self.say("no held-out shards (holdout=0): skipping the final evaluation")
             return {}
-        held = [s for s in (self.held1, self.held2) if s is not None]
-        image_sets = [(d.roots[0], d.splits[0], frames_of(d.records)) for s in held for d in s.datasets]
         info = {"checkpoint": str(checkpoint), "epoch": self.plan[-1].end - 1, "curriculum": str(self.cfg.curriculum),
                 "heldout_shards": self.heldout_shards}
-        return _evaluate_model(self.model, self.cfg, self.device, self.out, held, info, self.say, self.objects,
-                               self.keypoints, image_sets)
+        return _evaluate_model(self.model, self.cfg, self.device, self.out, self.val_source, info, self.say,
+                               {"objects": self.objects, "keypoints": self.keypoints})
 
 
 def train(cfg) -> dict:
@@ -1058,12 +994,13 @@ def train(cfg) -> dict:
     return train_method(CurriculumMethod, cfg, curriculum_plan(cfg)[-1].end, METHOD)
 
 
-def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, log, objects: dict | None = None,
-                    keypoints: dict | None = None, image_sets: list | None = None) -> dict:
-    """Final / eval-mode evaluation with ``cfg.eval.crops``: GT-box crops of ``sources`` (``gt_oracle``) or
-    crops found by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]``.
+def _evaluate_model(model, cfg, device, out: Path, source, info: dict, log, stored: dict, image_sets=None) -> dict:
+    """Final / eval-mode evaluation with ``cfg.eval.crops``: GT-box crops of ``source`` (``gt_oracle``) or crops found
+    by ``cfg.detector`` in the images of ``image_sets`` ``[(root, split, frames or None), ...]`` (default: ``source``'s
+    frames), with the object models and keypoints that a checkpoint ``stored``.
     """
-    t0 = time.perf_counter()
+    objects, keypoints = stored.get("objects"), stored.get("keypoints")
+    image_sets = image_sets or [(d.roots[0], d.splits[0], frames_of(d.records)) for d in source.datasets]
     crops, segment, detect = str(cfg.eval.crops), None, None
     if crops == "detected":
         if not objects or not keypoints:
@@ -1072,29 +1009,21 @@ def _evaluate_model(model, cfg, device, out: Path, sources: list, info: dict, lo
         segment, det_size = load_detector(cfg.detector, device)
         detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
         detect.size = int(detect.size) or det_size  # the detector's own input size
-    src_all = ShardSet([d for s in sources for d in s.datasets])
-    estimates, recs, _ = crop_estimates(
-        crops, make_estimator(model, cfg.pnp, keypoints, device), src_all, image_sets, int(cfg.eval.batch_size),
-        loader_workers(cfg), segment=segment, crop_size=int(cfg.image_size), bbox_pad=float(cfg.bbox_pad),
-        detect=detect, obj_ids=model.obj_ids, show=bool(cfg.progress), device=device, seed=0,
-        targets=str(cfg.eval.targets) or None)
+    summary, _, _, recs, _ = evaluate_crops(
+        cfg, METHOD, out, make_estimator(model, cfg.pnp, keypoints, device), source, image_sets,
+        crop_size=cfg.image_size, bbox_pad=cfg.bbox_pad, obj_ids=model.obj_ids, batch_size=int(cfg.eval.batch_size),
+        objects=objects, segment=segment, detect=detect, extra=info,
+        seed=0, device=device)
     unknown = 0 if crops == "detected" else sum(1 for p in recs if not p["known"])
     if unknown:
         log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")
-    models = eval_models(recs, objects, None if crops == "detected" else lambda o: src_all.model_entry(o, n=1000))
-    first = image_sets[0] if crops == "detected" else (src_all.datasets[0].roots[0], src_all.datasets[0].splits[0], None)
-    summary, _ = write_evaluation(out, METHOD, crops, first[0], first[1], estimates, recs, models,
-                                  {**info, "seconds": time.perf_counter() - t0})
     log(summary["line"])
     return summary
 
 
-def restore(state: dict, device) -> KeypointRegressor:
-    """The network of a curriculum checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
-    meta = checkpoint_setup(state)
-    model = KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
-    model.load_state_dict(state["model"])
-    return model.to(device)
+def network(meta: dict) -> KeypointRegressor:
+    """The network a curriculum checkpoint's setup describes. Example: ``net = network(state["setup"])``."""
+    return KeypointRegressor(meta["obj_ids"], meta["n_keypoints"], meta["width_mult"], meta.get("dropout", 0.0))
 
 
 def run_eval(cfg, state: dict, path: Path, model: KeypointRegressor, device, out: Path) -> dict:
@@ -1103,41 +1032,22 @@ def run_eval(cfg, state: dict, path: Path, model: KeypointRegressor, device, out
 
     Example: ``run_eval(cfg, state, path, restore(state, dev), dev, Path("runs/c"))`` (``python -m ... eval``).
     """
-    meta = checkpoint_setup(state)
-    out.mkdir(parents=True, exist_ok=True)
-    log = Transcript(out / "eval.log")
     for key in ("image_size", "crop", "bbox_pad", "keypoint_set"):
-        cfg[key] = meta[key]
+        cfg[key] = checkpoint_setup(state)[key]
     info = {"checkpoint": str(path), "epoch": state.get("epoch"), "chapter": state.get("chapter"),
             "curriculum": state.get("curriculum")}
-    objects, keypoints = state.get("objects"), state.get("keypoints")
+    roots, source, image_sets = data_roots(cfg.data) + data_roots(cfg.data_ch2), None, None
     if cfg.eval.split:  # a whole BOP split (e.g. test): no synthgen file is read in detected mode
-        image_sets = [(root, str(cfg.eval.split), None) for roots in (data_roots(cfg.data), data_roots(cfg.data_ch2))
-                      for root in roots]
-        return _evaluate_model(model, cfg, device, out, [], {**info, "split": str(cfg.eval.split)}, log, objects,
-                               keypoints, image_sets)
-    which = "heldout" if cfg.eval.shards is None else "chosen"
-    sources, shards = [], {}
-    for roots in (data_roots(cfg.data), data_roots(cfg.data_ch2)):
-        if roots:
-            s, used = _make_source(cfg, roots, which, None, 0)
-            if s is not None:
-                sources.append(s)
-                shards.update(used)
-    if not sources:
-        raise TrainerUsageError("no shards to evaluate (holdout=0? name them: eval.shards=[0,1])")
-    image_sets = [(d.roots[0], d.splits[0], frames_of(d.records)) for src in sources for d in src.datasets]
-    return _evaluate_model(model, cfg, device, out, sources, {**info, "shards": shards}, log, objects, keypoints,
-                           image_sets)
+        info["split"], image_sets = str(cfg.eval.split), [(root, str(cfg.eval.split), None) for root in roots]
+    else:
+        source, info["shards"] = _make_source(cfg, roots, "heldout" if cfg.eval.shards is None else "chosen", None, 0)
+        if source is None:
+            raise TrainerUsageError("no shards to evaluate (holdout=0? name them: eval.shards=[0,1])")
+    out.mkdir(parents=True, exist_ok=True)
+    return _evaluate_model(model, cfg, device, out, source, info, Transcript(out / "eval.log"), state, image_sets)
 
 
-def main(argv=None) -> int:
-    """CLI: ``[train|eval] key=value ...`` (see the module docstring); returns the exit code.
-
-    Example: ``main(["data=out/lm", "out=runs/c", "chapters.ch1.epochs=2"])``.
-    """
-    return cli.main(sys.modules[__name__], argv)
-
+main = cli.entry(__name__)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -24,19 +24,19 @@ from synthgen.schema_help import documented
 from . import cli
 from .common import heldout_split
 from .config import TrainerConfig, choice_errors, loader_workers, minimum_errors
-from .data import AugmentConfig, BopShards, head_objects, make_loader
-from .evaluation import crop_estimates, dataset_estimates, frames_of, median_errors, with_silhouettes, write_evaluation
+from .data import AugmentConfig, config_shards, head_objects, make_loader
+from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silhouettes
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
-from .inference import DetectConfig, crops_note
+from .inference import crops_note
 from .loop import EpochBatches, MethodBase, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
-from .registry import TrainerUsageError
+from .registry import TrainerUsageError, restore
 
 __all__ = [
-    "REGULARIZERS", "ROTATIONS", "TRANSLATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
+    "REGULARIZERS", "ROTATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
     "PoseCoding", "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
-    "PointPool", "train_step", "make_estimator", "train", "restore", "run_eval", "main"
+    "PointPool", "train_step", "make_estimator", "train", "network", "run_eval", "main"
 ]
 
 REGULARIZERS = ("none", "quadratic", "exponential")
@@ -60,8 +60,6 @@ def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.
         return torch.exp(x * x)
     raise ValueError(f"quaternion_regularizer: kind must be one of {REGULARIZERS}, got {kind!r}")
 
-
-TRANSLATIONS = ("camera", "site")
 
 
 @dataclass(frozen=True)
@@ -352,8 +350,6 @@ def load_config(argv=None):
 def check_config(cfg) -> list[str]:
     """Mistakes in direct_pose's own keys, one line each. Example: ``check_config(cfg)  # []``."""
     errors = choice_errors(cfg, {"loss.regularizer": REGULARIZERS, "crop": ("full", "bbox"), "rotation": ROTATIONS})
-    if isinstance(cfg.data, (list, tuple)) or OmegaConf.is_list(cfg.data):
-        errors.append(f"data must be one dataset folder, got {list(cfg.data)}")
     errors += minimum_errors(cfg, ("epochs", "batch_size", "holdout", "loss.n_points", "loss.point_pool"), 1)
     if cfg.model.t_scale <= 0:
         errors.append(f"model.t_scale must be > 0, got {cfg.model.t_scale}")
@@ -458,19 +454,15 @@ def make_estimator(model: DirectPoseNet, coding: PoseCoding, lut: dict, device):
 
 def _datasets(cfg, image_size: int, crop: str, bbox_pad: float, obj_ids, train: bool):
     """(train dataset or None, held-out dataset, train shards, held-out shards)."""
-    common = dict(split=cfg.split, obj_ids=obj_ids, image_size=(image_size, image_size), crop=crop, bbox_pad=bbox_pad,
-                  keypoint_set=None, seed=int(cfg.seed), min_visib_fract=float(cfg.min_visib_fract))
+    common = dict(obj_ids=obj_ids, image_size=image_size, crop=crop, bbox_pad=bbox_pad, keypoint_set=None)
     train_shards, held = heldout_split(cfg.data, max(1, int(cfg.holdout)), cfg.split, cfg.eval.shards,
                                        "train" if train else "eval")
-    train_ds = None
-    if train:
-        if not train_shards:
-            raise ValueError(f"{cfg.data}: no training shards left (eval.shards={list(held)})")
-        aug = AugmentConfig.from_section(cfg.augment, image_size)
-        context = int(cfg.loss.seg_context) if crop == "bbox" else 0
-        train_ds = BopShards(cfg.data, shards=train_shards, augment=aug, context_size=context, **common)
-    held_ds = BopShards(cfg.data, shards=held, augment=None, **common)
-    return train_ds, held_ds, list(train_shards), list(held)
+    if train and not train_shards:
+        raise ValueError(f"{cfg.data}: no training shards left (eval.shards={list(held)})")
+    train_ds = None if not train else config_shards(
+        cfg, cfg.data, train_shards, augment=AugmentConfig.from_section(cfg.augment, image_size),
+        context_size=int(cfg.loss.seg_context) if crop == "bbox" else 0, **common)
+    return train_ds, config_shards(cfg, cfg.data, held, **common), list(train_shards), list(held)
 
 
 def build_model(model_cfg: dict, num_objects: int, seg_head: bool = False) -> DirectPoseNet:
@@ -525,17 +517,9 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     return _segmenter(restore(state, device), device), int(setup["image_size"])
 
 
-def restore(state: dict, device) -> DirectPoseNet:
-    """The network of a direct_pose checkpoint's state, on ``device``. Example: ``net = restore(state, "cpu")``."""
-    setup = state["setup"]
-    model = build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
-    model.load_state_dict(state["model"])
-    return model.to(device)
-
-
-def _loader(ds, cfg, shuffle: bool, device, drop_last: bool = False):
-    return make_loader(ds, int(cfg.batch_size), shuffle=shuffle, num_workers=loader_workers(cfg), seed=int(cfg.seed),
-                       drop_last=drop_last, pin_memory=device.type == "cuda")
+def network(setup: dict) -> DirectPoseNet:
+    """The network a direct_pose checkpoint's setup describes. Example: ``net = network(state["setup"])``."""
+    return build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
 
 
 def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extra: dict, say=print) -> dict:
@@ -543,17 +527,18 @@ def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extr
     crops = str(cfg.eval.crops) if extra["crop"] == "bbox" else "full"
     if crops == "detected" and model.seg_head is None:
         raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
-    estimates, recs, _ = crop_estimates(
-        crops, make_estimator(model, coding, lut, device), held_ds, [(cfg.data, cfg.split, frames_of(held_ds.records))],
-        int(cfg.batch_size), loader_workers(cfg), segment=_segmenter(model, device) if crops == "detected" else None,
-        crop_size=int(extra["image_size"]), bbox_pad=float(extra["bbox_pad"]), obj_ids=sorted(lut),
-        detect=DetectConfig(**OmegaConf.to_container(cfg.detect)), show=bool(cfg.progress), device=device,
-        min_visib_fract=float(cfg.min_visib_fract))
-    if crops == "detected":  # the held-out item of each matched GT instance (its source image, for the IoU)
-        index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
-        recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
-    recs, models = with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
-    summary, _ = write_evaluation(out, METHOD, crops, cfg.data, cfg.split, estimates, recs, models, extra)
+
+    def models(recs):
+        if crops == "detected":  # the held-out item of each matched GT instance (its source image, for the IoU)
+            index = {(r["scene_id"], r["im_id"], r["gt_id"]): i for i, r in enumerate(held_ds.records)}
+            recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
+        return with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
+
+    summary, *_ = evaluate_crops(
+        cfg, METHOD, out, make_estimator(model, coding, lut, device), held_ds,
+        [(cfg.data, cfg.split, frames_of(held_ds.records))], crop_size=extra["image_size"], bbox_pad=extra["bbox_pad"],
+        obj_ids=sorted(lut), batch_size=int(cfg.batch_size), models=models, crops=crops, extra=extra, device=device,
+        segment=_segmenter(model, device) if crops == "detected" else None, min_visib_fract=float(cfg.min_visib_fract))
     say(summary["line"])
     return summary
 
@@ -618,14 +603,14 @@ class DirectPoseMethod(MethodBase):
             self.sched.load_state_dict(state["sched"])
         self.pool = PointPool(self.train_ds, obj_list, int(cfg.loss.point_pool)).to(device)
         self.syms = self.train_ds.symmetry_tensor(obj_list).to(device)
-        drop_last = len(self.train_ds) > int(cfg.batch_size)  # a lone last sample would break BatchNorm
-        self.train_loader = _loader(self.train_ds, cfg, True, device, drop_last=drop_last)
+        self.train_loader = make_loader(self.train_ds, int(cfg.batch_size), num_workers=loader_workers(cfg),
+                                        seed=int(cfg.seed), pin_memory=device.type == "cuda",
+                                        drop_last=len(self.train_ds) > int(cfg.batch_size))  # a lone sample breaks BN
         self.setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg, "seg_head": seg,
-                      "translation": self.coding.translation,
-                      "rotation": self.coding.rotation,
-                      "obj_ids": obj_list, "t_scale": self.t_scale, "n_params": self.n_params,
-                      "holdout": int(cfg.holdout), "train_shards": train_shards, "heldout_shards": self.held_shards}
-        self.gen = torch.Generator()
+                      "translation": self.coding.translation, "rotation": self.coding.rotation, "obj_ids": obj_list,
+                      "t_scale": self.t_scale, "n_params": self.n_params, "holdout": int(cfg.holdout),
+                      "train_shards": train_shards, "heldout_shards": self.held_shards}
+        self.gen, self.metric_models = torch.Generator(), {}
 
     def _mean_translations(self, obj_list) -> np.ndarray:
         """(head objects, 3) mean training translation target (``t / t_scale``, or its SITE) of each object (the
@@ -677,10 +662,9 @@ class DirectPoseMethod(MethodBase):
 
         Example: ``method.validate()["val_median_re_deg"]``.
         """
-        recs = dataset_estimates(self.held_ds, make_estimator(self.model, self.coding, self.lut, self.device),
-                                 int(self.cfg.batch_size), loader_workers(self.cfg), device=self.device)
-        te, re_deg = median_errors(recs, self.held_ds)
-        return {"val_median_te_mm": te, "val_median_re_deg": re_deg}
+        return validation_numbers(self.held_ds, make_estimator(self.model, self.coding, self.lut, self.device),
+                                  int(self.cfg.batch_size), loader_workers(self.cfg), device=self.device,
+                                  keys=("median_te_mm", "median_re_deg"), models=self.metric_models)
 
     def epoch_line(self, row: dict) -> str:
         """Example: ``'epoch 0: loss 37.1 (t 0.04 r 0.99 p 0.27 q 2.72) val te 60.3 mm re 134.7 deg lr 5.00e-04 1.2s'``."""
@@ -741,13 +725,7 @@ def run_eval(cfg, state: dict, path: Path, model: DirectPoseNet, device, out: Pa
                    **_setup_summary(setup)})
 
 
-def main(argv=None) -> int:
-    """Command line entry: ``python -m synthgen.trainers.direct_pose [train|eval] data=DIR [key=value ...]``.
-
-    Example: ``main(["data=out/lm", "out=runs/dp", "epochs=1"])``.
-    """
-    return cli.main(sys.modules[__name__], argv)
-
+main = cli.entry(__name__)
 
 if __name__ == "__main__":
     raise SystemExit(main())
