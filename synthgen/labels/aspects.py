@@ -755,7 +755,7 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     is that of the exact test on every segment. The shortcuts assume a watertight mesh has no
     self-intersections; grazing rays that re-enter the solid within ``eps`` of a flush vertex count
     as blocked. Cost with 5000 viewpoints: about 5 CPU seconds for a 100k-face torus or an 82k-face
-    sphere (qhull about 1 s, the front-face test about 2 s, the bit-packed output table about 0.2 s) and
+    sphere (qhull about 1 s, the front-face test 2-3 s, the bit-packed output table 0.5-0.8 s) and
     about 7 for the sphere with 2 % radial noise, where 1.5 M grazing segments are cast (Embree's
     casts and their exact confirmation about 5 s).
 
