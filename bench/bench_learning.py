@@ -396,7 +396,7 @@ def write_readme(results: dict, docs: Path, data: Path) -> None:
         "bop_toolkit's `eval_bop19_pose.py`). Fractions are in [0, 1].",
         "",
         "Held-out images, detected crops, mean ± standard deviation over the seeds listed (training minutes: the "
-        "wall time of the logged epochs; a run that shared the two cores with another run takes up to twice as long):",
+        "wall time of the logged epochs; runs that shared the two cores with other runs took up to three times as long for the same epochs):",
         "",
         summary_table(results),
         "",
