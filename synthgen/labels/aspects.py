@@ -1302,6 +1302,7 @@ def compute_aspects(
         dist = _default_distance(P, c) if distance is None else float(distance)
     else:
         raise ValueError(f"unknown polyhedron {polyhedron!r} (icosahedron or hull)")
+    vis = VisibilityBits.of(vis)  # packed once for both the merge and the majority sets
     labels = group_aspects(vis, D, n_aspects=n_aspects, overlap=overlap)
     return build_aspects(vis, D, labels, polyhedron, P, PF, theta, overlap, c, dist)
 
