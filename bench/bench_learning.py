@@ -50,6 +50,15 @@ from synthgen.models import load_models  # noqa: E402
 
 DATASET = ["recipe=linemod", "num_images=1200", "frames_per_shard=200", "objects.obj_ids=[3]",
            "views.elevation_min=20", "views.elevation_max=70", "views.inplane_rot_max=15", "seed=0"]
+# Objects the presets were not tuned on (--transfer): other shapes and sizes than object 3 (the driller, 302 mm),
+# a wider pose range, their own seeds; the same size and split as DATASET.
+_WIDE = ["views.elevation_min=10", "views.elevation_max=80", "views.inplane_rot_max=30"]
+TRANSFER = {
+    "lm1-wide": (["recipe=linemod", "num_images=1200", "frames_per_shard=200", "objects.obj_ids=[1]", *_WIDE, "seed=1"],
+                 "object 1 (duck, 134 mm, rounded)"),
+    "lm7-wide": (["recipe=linemod", "num_images=1200", "frames_per_shard=200", "objects.obj_ids=[7]", *_WIDE, "seed=7"],
+                 "object 7 (glue bottle, 186 mm, slender, symmetric under 180 deg about z)"),
+}
 HELD_OUT_SHARD = 5
 TRAIN_EVAL_SHARD = 0
 CURVE_POINTS = 6
@@ -70,7 +79,10 @@ DETECT = "detect.size=320"
 DETECTOR = "direct_pose"
 DETECTOR_SIZE = "detect.size=512"
 # CPU presets: what fits about 20 minutes of 2 cores per method (see docs/learning/README.md).
-COMMON = ["progress=false", "keep_checkpoints=1000", "resume=true"]
+# Every preset's budget is its epochs of at least 60 steps (min_steps_per_epoch): on the 1000 training images one
+# pass makes 62-63 steps, so nothing changes there, and a smaller training set is passed over again instead of
+# getting fewer steps.
+COMMON = ["progress=false", "keep_checkpoints=1000", "resume=true", "min_steps_per_epoch=60"]
 PRESETS = {
     # GT-box crops for training (SITE translation, allocentric rotation), its own seg head finds the crops at eval;
     # a narrow network (0.5 s per step of 16 at 96 px on one thread) gets 1500 steps; no quaternion regulariser
@@ -110,9 +122,10 @@ def trainer(method: str, *args: str) -> list[str]:
     return [sys.executable, "-m", f"synthgen.trainers.{method}", *args]
 
 
-def render(data: Path, log_path: Path) -> None:
-    """Render the benchmark dataset into ``data`` (complete shards are kept, so a second call is cheap)."""
-    run([sys.executable, "-m", "synthgen.cli", "render", *DATASET, f"out={data}", "workers=2", "progress=false"],
+def render(data: Path, log_path: Path, dataset: list[str] = DATASET) -> None:
+    """Render ``dataset`` (recipe arguments; default the benchmark's) into ``data`` (complete shards are kept, so a
+    second call is cheap)."""
+    run([sys.executable, "-m", "synthgen.cli", "render", *dataset, f"out={data}", "workers=2", "progress=false"],
         log_path)
 
 
@@ -136,7 +149,7 @@ def constant_baseline(data: Path, out: Path) -> dict:
     R, t = mean_pose([r["R_gt"] for r in train], [r["t_gt"] for r in train])
     held = [dict(r, R_est=R, t_est=t, score=1.0) for r in gt_records(data, [HELD_OUT_SHARD])]
     out.mkdir(parents=True, exist_ok=True)
-    csv_path = write_bop_results_csv(out / "constant_lm3-train_pbr.csv", held)
+    csv_path = write_bop_results_csv(out / f"constant_{data.name}-train_pbr.csv", held)
     return score(data, evaluate_poses(held, metric_models(data))["overall"], csv_path, HELD_OUT_SHARD)
 
 
@@ -178,6 +191,7 @@ def evaluate(method: str, data: Path, ckpt: Path, out: Path, shard: int, detecto
     overall, csv_path, summary = read_eval(out)
     row = score(data, overall, csv_path, shard)
     row.update(crops=summary.get("crops") or f"whole image (crop={summary.get('crop', 'full')})", eval_seconds=seconds)
+    row.update({k: summary[k] for k in ("box_iou_median", "box_iou_0.7") if k in summary})
     if "aspect_accuracy" in summary:
         row["aspect_accuracy"] = summary["aspect_accuracy"]
     return row
@@ -201,15 +215,18 @@ def curve_epochs(epochs: list[int], points: int = CURVE_POINTS) -> list[int]:
     return [epochs[i] for i in pick]
 
 
-def bench_method(method: str, data: Path, runs: Path, seed: int, detector: Path | None, extra: list[str]) -> dict:
-    """Train ``method``, evaluate it on held-out and training images, and its learning curve."""
+def bench_method(method: str, data: Path, runs: Path, seed: int, detector: Path | None, extra: list[str],
+                 full: bool = True) -> dict:
+    """Train ``method``, evaluate it on held-out images and (``full``) on training images and its learning curve."""
     run_dir = runs / f"{method}-seed{seed}"
     log = run_dir / "bench.log"
     t_train = run(train_argv(method, data, run_dir, seed, extra), log)
     last = run_dir / "checkpoints" / "last.pt"
     result = {"method": method, "seed": seed, "train_seconds": t_train, "preset": PRESETS[method] + extra,
-              "held_out": evaluate(method, data, last, run_dir / "eval_held", HELD_OUT_SHARD, detector, log),
-              "train_images": evaluate(method, data, last, run_dir / "eval_train", TRAIN_EVAL_SHARD, detector, log)}
+              "held_out": evaluate(method, data, last, run_dir / "eval_held", HELD_OUT_SHARD, detector, log)}
+    if not full:
+        return {**result, "log": read_log(run_dir / "log.csv")}
+    result["train_images"] = evaluate(method, data, last, run_dir / "eval_train", TRAIN_EVAL_SHARD, detector, log)
     curve = []
     for epoch in curve_epochs(checkpoint_epochs(run_dir)):
         ckpt = run_dir / "checkpoints" / f"epoch_{epoch:04d}.pt"
@@ -345,6 +362,42 @@ def summary_table(results: dict) -> str:
     return "\n".join(lines)
 
 
+TRANSFER_KEYS = ("add_s_0.10", "median_re_deg", "median_te_mm", "ar", "box_iou_0.7")
+
+
+def transfer_table(results: dict) -> str:
+    """Held-out, detected crops, on the objects of ``results["transfer"]``: each method and seed beside the dataset's
+    constant prediction, with its AR on the benchmark object (same seed) and the difference."""
+    lines = ["| dataset | method | seed | training min | steps | " + " | ".join(TRANSFER_KEYS)
+             + " | AR on object 3 | AR change |", "|" + "---|" * (len(TRANSFER_KEYS) + 7)]
+    for name, entry in (results.get("transfer") or {}).items():
+        lines.append(f"| {name} | constant prediction | - | - | - | "
+                     + " | ".join(_cell(entry["constant"].get(k), k) for k in TRANSFER_KEYS) + " | - | - |")
+        for method in PRESETS:
+            for r in method_runs(entry, method):
+                bench = {b["seed"]: b["held_out"]["ar"] for b in method_runs(results, method)}.get(r["seed"])
+                change = "-" if bench is None else f"{r['held_out']['ar'] - bench:+.3f}"
+                steps = int(sum(e.get("steps", 0) for e in r["log"]))
+                lines.append(f"| {name} | {method} | {r['seed']} | {train_minutes(r['log']):.1f} | {steps} | "
+                             + " | ".join(_cell(r["held_out"].get(k), k) for k in TRANSFER_KEYS)
+                             + f" | {_cell(bench)} | {change} |")
+    return "\n".join(lines)
+
+
+def transfer_section(results: dict) -> list[str]:
+    """README lines on the objects the presets were not tuned on (none when the bench has not run them)."""
+    if not results.get("transfer"):
+        return []
+    sets = "; ".join(f"`{name}`: {TRANSFER[name][1]}, `synthgen render {' '.join(TRANSFER[name][0])}`"
+                     for name in results["transfer"] if name in TRANSFER)
+    return ["## Objects the presets were not tuned on", "",
+            "The same presets, unchanged, on other builtin objects with a wider pose range (elevation 10-80 deg, "
+            f"in-plane roll up to 30 deg) and their own render seeds: {sets}. Each has 1200 images, the last 200 held "
+            "out. Held-out images, detected crops; `box_iou_0.7` is the fraction of held-out objects whose detected box "
+            "has IoU > 0.7 with the visible box (a missed object counts as 0).", "",
+            transfer_table(results), ""]
+
+
 def table(results: dict) -> str:
     """The markdown table of every run: constant baseline, then each method and seed on held-out and training images."""
     lines = _table_start(["method", "seed", "images", "crops"], TABLE_KEYS, results["constant"], ["-", "held-out", "-"])
@@ -400,6 +453,7 @@ def write_readme(results: dict, docs: Path, data: Path) -> None:
         "",
         summary_table(results),
         "",
+        *transfer_section(results),
         "Every run, on the held-out images and on training shard 0:",
         "",
         table(results),
@@ -421,6 +475,8 @@ def main() -> int:
     ap.add_argument("--runs", type=Path, default=CACHE / "runs", help="training runs")
     ap.add_argument("--methods", default=",".join(PRESETS))
     ap.add_argument("--seeds", default="0", help="comma-separated training seeds, e.g. 0,1,2")
+    ap.add_argument("--transfer", default="", help=f"instead of the benchmark object, these datasets ({', '.join(TRANSFER)}): "
+                                                    "held-out numbers of the unchanged presets on objects they were not tuned on")
     ap.add_argument("--docs", type=Path, default=ROOT / "docs" / "learning")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per trainer (1 when running two benches at once)")
     ap.add_argument("--readme-only", action="store_true", help="rewrite README.md and the PNGs from results.json")
@@ -430,6 +486,9 @@ def main() -> int:
     unknown = sorted(set(methods) - set(PRESETS))
     if unknown:
         ap.error(f"unknown method(s) {unknown}; choose from {sorted(PRESETS)}")
+    transfer = [t for t in args.transfer.split(",") if t]
+    if sorted(set(transfer) - set(TRANSFER)):
+        ap.error(f"unknown --transfer dataset(s) {sorted(set(transfer) - set(TRANSFER))}; choose from {sorted(TRANSFER)}")
     try:
         seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     except ValueError:
@@ -441,26 +500,42 @@ def main() -> int:
                 plot(method_runs(results, method), results["constant"], args.docs / f"{method}.png")
         write_readme(results, args.docs, args.data)
         return 0
-    render(args.data, args.runs / "render.log")
     global THREADS
     THREADS = args.threads
+    for name in transfer:
+        data, runs = args.data.parent / name, args.runs / name
+        render(data, runs / "render.log", TRANSFER[name][0])
+        constant = constant_baseline(data, runs / "constant")
+        update_results(args.docs, args.data, lambda r: r.setdefault("transfer", {}).setdefault(name, {}).update(
+            constant=constant))
+        for method, seed, result in bench_runs(methods, seeds, data, runs, args.extra, full=False):
+            update_results(args.docs, args.data, lambda r: set_run(r["transfer"][name], result))
+    if transfer:
+        return 0
+    render(args.data, args.runs / "render.log")
     results = {"constant": constant_baseline(args.data, args.runs / "constant"), "machine": machine()}
     print(f"constant prediction (held-out): {results['constant']}", flush=True)
     update_results(args.docs, args.data, lambda r: r.update(results))
+    for method, seed, result in bench_runs(methods, seeds, args.data, args.runs, args.extra, full=True):
+        merged = update_results(args.docs, args.data, lambda r: set_run(r, result))
+        plot(method_runs(merged, method), merged["constant"], args.docs / f"{method}.png")
+    return 0
+
+
+def bench_runs(methods: list[str], seeds: list[int], data: Path, runs: Path, extras: list[str], full: bool):
+    """Yield ``(method, seed, result)`` of :func:`bench_method` for every method and seed on ``data`` (curriculum's
+    detector: the direct_pose run of its seed in ``runs``)."""
     for method in methods:
         for seed in seeds:
-            detector = (args.runs / f"{DETECTOR}-seed{seed}" / "checkpoints" / "last.pt"
-                        if method == "curriculum" else None)
+            detector = runs / f"{DETECTOR}-seed{seed}" / "checkpoints" / "last.pt" if method == "curriculum" else None
             if detector is not None and not detector.is_file():
                 raise SystemExit(f"bench_learning: curriculum needs {DETECTOR}'s checkpoint of seed {seed} as detector; "
                                  "run it first")
             extra = [f"threads={THREADS}"] + ([f"detector={detector}"] if detector else [])
-            extra += [e.split(":", 1)[1] for e in args.extra if e.startswith(method + ":")]
-            result = bench_method(method, args.data, args.runs, seed, detector, extra)
-            print(f"{method} seed {seed}: held-out {result['held_out']}", flush=True)
-            merged = update_results(args.docs, args.data, lambda r: set_run(r, result))
-            plot(method_runs(merged, method), merged["constant"], args.docs / f"{method}.png")
-    return 0
+            extra += [e.split(":", 1)[1] for e in extras if e.startswith(method + ":")]
+            result = bench_method(method, data, runs, seed, detector, extra, full)
+            print(f"{method} seed {seed} on {data.name}: held-out {result['held_out']}", flush=True)
+            yield method, seed, result
 
 
 def set_run(results: dict, run: dict) -> None:

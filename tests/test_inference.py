@@ -13,12 +13,12 @@ import pytest
 import torch
 
 from synthgen.dataset import bop_io
-from synthgen.pose.metrics import BOP_RESULTS_HEADER, evaluate_poses, re as rot_error, read_bop_results_csv
+from synthgen.pose.metrics import BOP_RESULTS_HEADER, box_iou, evaluate_poses, re as rot_error, read_bop_results_csv
 from synthgen.pose.voting import keypoint_vector_field
 from synthgen.trainers.aspect_keypoints import infer_instance
 from synthgen.trainers.data import BopShards, project, warp_image
 from synthgen.trainers.inference import (DetectConfig, bop_images, bop_results_name, infer_images, letterbox_affine,
-                                          load_detector, mask_regions, match_estimates, metric_models, object_models)
+                                          detection_numbers, load_detector, mask_regions, match_estimates, metric_models, object_models)
 
 
 # ==================================================================================== pure geometry
@@ -109,6 +109,8 @@ def test_detector_free_inference_recovers_the_pose_of_perfect_fields(tiny_datase
         assert abs(max(bw, bh) - max(w, h)) < 0.3 * max(w, h)
     recs = match_estimates(images, estimates)
     assert len(recs) == 6 and all(r["matched"] for r in recs)
+    boxes = detection_numbers(recs)  # the found boxes against gt_info's visible boxes
+    assert boxes["box_n"] == 6 and boxes["box_iou_median"] > 0.7 and boxes["box_iou_0.7"] >= 5 / 6
     for r in recs:
         assert rot_error(r["R_est"], r["R_gt"]) < 0.5 and np.linalg.norm(r["t_est"] - r["t_gt"]) < 3.0
     models = metric_models(object_models(gt_ds, sorted(kp3d), 300))
@@ -233,3 +235,18 @@ def test_load_detector_names_what_a_checkpoint_lacks(tmp_path):
     text.write_text("not a checkpoint")
     with pytest.raises(ValueError, match="is not a trainer checkpoint"):
         load_detector(text, "cpu")
+
+
+def test_box_iou_and_detection_numbers_count_a_miss_as_zero():
+    assert box_iou([0, 0, 10, 10], [5, 0, 10, 10]) == pytest.approx(50 / 150)
+    assert box_iou([0, 0, 10, 10], [20, 20, 5, 5]) == 0.0 and box_iou([0, 0, 0, 0], [0, 0, 0, 0]) == 0.0
+    images = [{"scene_id": 0, "im_id": 0, "K": np.eye(3), "targets": {1: 1, 2: 1},
+               "gt": [{"gt_id": 0, "obj_id": 1, "visib_fract": 1.0, "R": np.eye(3), "t": np.zeros(3), "aspect": -1,
+                       "bbox_visib": [10, 10, 20, 20]},
+                      {"gt_id": 1, "obj_id": 2, "visib_fract": 1.0, "R": np.eye(3), "t": np.zeros(3), "aspect": -1,
+                       "bbox_visib": [50, 50, 10, 10]}]}]
+    found = [{"scene_id": 0, "im_id": 0, "obj_id": 1, "R_est": np.eye(3), "t_est": np.zeros(3), "score": 1.0,
+              "bbox": [10, 10, 20, 20]}]  # object 2 is missed
+    numbers = detection_numbers(match_estimates(images, found))
+    assert numbers == {"box_n": 2, "box_iou_median": 0.5, "box_iou_0.5": 0.5, "box_iou_0.7": 0.5}
+    assert detection_numbers([{"R_est": None}]) == {}

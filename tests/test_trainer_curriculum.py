@@ -199,6 +199,10 @@ def test_chapter2_batches_are_half_chapter1_half_chapter2():
     # Deterministic per (seed, epoch); another epoch reshuffles.
     assert list(ChapterBatchSampler(layout, (40, 50), seed=0, epoch=0)) == list(sampler)
     assert list(ChapterBatchSampler(layout, (40, 50), seed=0, epoch=1)) != list(sampler)
+    # min_steps_per_epoch: a small set gives at least that many batches (its streams cycle); a large one its pass.
+    assert len(ChapterBatchSampler(layout, (40, 50), seed=0, epoch=0, min_batches=9)) == 9
+    assert len(list(ChapterBatchSampler(layout, (40, 50), seed=0, epoch=0, min_batches=9))) == 9
+    assert len(ChapterBatchSampler(layout, (40, 50), seed=0, epoch=0, min_batches=2)) == len(sampler)
 
 
 def test_chapter3_batches_are_thirds():

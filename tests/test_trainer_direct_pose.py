@@ -327,11 +327,13 @@ def test_cli_train_resume_and_eval(tiny_dataset, tmp_path, capsys):
     for k in ("median_te_mm", "median_re_deg", "add_s_0.10", "median_iou"):
         assert summary[k] is not None
 
-    # Resume: one more epoch, continuing from the checkpoint's epoch.
-    assert main(base + ["epochs=3", "final_eval=false"]) == 0
+    # Resume: one more epoch, continuing from the checkpoint's epoch, that passes over the small set twice.
+    one_pass = int(log[0]["steps"])
+    assert main(base + ["epochs=3", "final_eval=false", f"min_steps_per_epoch={2 * one_pass}"]) == 0
     text = capsys.readouterr().out
     assert "(epoch 1)" in text and "epoch 2:" in text and "epoch 0:" not in text
-    assert [r["epoch"] for r in _rows(out / "log.csv")] == ["0", "1", "2"]
+    log = _rows(out / "log.csv")
+    assert [r["epoch"] for r in log] == ["0", "1", "2"] and int(log[2]["steps"]) == 2 * one_pass
     state = torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=True)
     assert state["epoch"] == 2
 

@@ -691,6 +691,8 @@ def test_context_windows_are_pieces_of_that_letterbox_that_move_with_the_epoch(t
     ("direct_pose", ["crop=bbox", "augment.box_scale=1.5"], "AugmentConfig.box_scale must be in [0, 1), got 1.5"),
     ("curriculum", ["eval.crops=gt_oracle", "augment.box_scale=1.5"], "AugmentConfig.box_scale must be in [0, 1), got 1.5"),
     ("aspect_keypoints", ["augment.hue=-1"], "AugmentConfig.hue must be >= 0, got -1.0"),
+    ("direct_pose", ["min_steps_per_epoch=-5"], "min_steps_per_epoch must be >= 0, got -5"),
+    ("curriculum", ["eval.crops=gt_oracle", "min_steps_per_epoch=-5"], "min_steps_per_epoch must be >= 0, got -5"),
 ])
 def test_bad_augmentation_is_one_line_before_the_run_folder_exists(trainer, bad, line, capsys, tmp_path):
     import importlib

@@ -14,7 +14,7 @@ import torch
 
 from synthgen.dataset.bop_io import json_safe
 from synthgen.schema_help import did_you_mean
-from synthgen.trainers.loop import EpochBatches, LoopSettings, eval_folder, run_training
+from synthgen.trainers.loop import EpochBatches, LoopSettings, augment_epoch, epoch_steps, eval_folder, run_training
 
 
 class Toy:
@@ -24,16 +24,18 @@ class Toy:
 
     def __init__(self, n_batches: int = 4, nan_at: int | None = None):
         self.n_batches, self.nan_at = n_batches, nan_at
-        self.built_from, self.validated, self.seen = "unset", [], []
+        self.built_from, self.validated, self.seen, self.repeats = "unset", [], [], []
 
     def build(self, state):
         self.built_from = None if state is None else int(state["epoch"])
         self.w = torch.zeros(1, requires_grad=True) if state is None else state["w"].clone().requires_grad_(True)
         self.opt = torch.optim.SGD([self.w], lr=0.1)
 
-    def epoch_batches(self, epoch):
+    def epoch_batches(self, epoch, repeat=0):
         self.epoch = epoch
-        return EpochBatches(range(self.n_batches), self.n_batches, f"epoch {epoch}")
+        self.repeats.append((epoch, repeat))
+        first = 100 * repeat  # a repeat pass's batches are told apart from the first pass's
+        return EpochBatches(range(first, first + self.n_batches), self.n_batches, f"epoch {epoch}")
 
     def step(self, batch):
         self.seen.append((self.epoch, batch))
@@ -93,6 +95,26 @@ def test_a_fresh_start_drops_the_old_log_and_the_cap_limits_steps(tmp_path):
     rows = _rows(out / "log.csv")
     assert toy.built_from is None and [r["epoch"] for r in rows] == ["0"] and rows[0]["steps"] == "2"
     assert [b for _, b in toy.seen] == [0, 1]
+
+
+def test_min_steps_per_epoch_passes_over_a_small_set_again_and_the_cap_still_wins(tmp_path):
+    toy = Toy(n_batches=4)
+    run_training(toy, LoopSettings(out=tmp_path / "a", epochs=2, progress=False, min_steps_per_epoch=10), print)
+    assert [r["steps"] for r in _rows(tmp_path / "a" / "log.csv")] == ["10", "10"]
+    assert toy.repeats == [(0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (1, 2)]
+    assert [b for e, b in toy.seen if e == 0] == [0, 1, 2, 3, 100, 101, 102, 103, 200, 201]
+    enough = Toy(n_batches=4)  # a set that fills the minimum: one pass, as without the key
+    run_training(enough, LoopSettings(out=tmp_path / "b", epochs=1, progress=False, min_steps_per_epoch=4), print)
+    assert enough.repeats == [(0, 0)] and [b for _, b in enough.seen] == [0, 1, 2, 3]
+    capped = Toy(n_batches=4)
+    run_training(capped, LoopSettings(out=tmp_path / "c", epochs=1, progress=False, min_steps_per_epoch=10,
+                                      steps_per_epoch=6), print)
+    assert [b for _, b in capped.seen] == [0, 1, 2, 3, 100, 101]
+
+
+def test_augment_epoch_and_epoch_steps():
+    assert augment_epoch(3) == 3 and augment_epoch(3, 1) == 3 + 65536 != augment_epoch(4, 1)
+    assert epoch_steps(38, 62) == 62 and epoch_steps(80, 62) == 80 and epoch_steps(80, 62, cap=40) == 40
 
 
 def test_non_finite_loss_stops_with_the_epoch_and_step(tmp_path):

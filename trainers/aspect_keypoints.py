@@ -33,7 +33,7 @@ from .data import AugmentConfig, BopShards, config_shards, head_objects, make_lo
 from .geometry import coarse_pose, solve_pose
 from .evaluation import evaluate_crops, finite_median, fmt_number, runtime_per_image, sync_device, write_table
 from .inference import object_models
-from .loop import EpochBatches, MethodBase, cosine_lr, train_method
+from .loop import EpochBatches, MethodBase, augment_epoch, cosine_lr, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
 from .registry import TrainerUsageError, checkpoint_setup, restore
@@ -702,8 +702,9 @@ class AspectKeypointsMethod(MethodBase):
         self.tabs = _aspect_tensors(meta["tables"], device)
         self.syms = ds.symmetry_tensor(obj_ids).to(device)
 
-    def epoch_batches(self, epoch: int) -> EpochBatches:
-        """The shuffled crops at this epoch's batch size (a new loader when it doubles).
+    def epoch_batches(self, epoch: int, repeat: int = 0) -> EpochBatches:
+        """The shuffled crops at this epoch's batch size (a new loader when it doubles); a ``repeat`` pass has its
+        own augmentation (:func:`augment_epoch`).
 
         Example: ``method.epoch_batches(40).batches.batch_size  # 16``.
         """
@@ -712,7 +713,7 @@ class AspectKeypointsMethod(MethodBase):
             self.loader = make_loader(self.ds, bs, shuffle=True, num_workers=loader_workers(self.cfg),
                                       seed=int(self.cfg.seed) + 7919 * epoch)
             self.loader_bs = bs
-        self.ds.set_epoch(epoch)
+        self.ds.set_epoch(augment_epoch(epoch, repeat))
         self.lr = cosine_lr(float(self.cfg.lr), int(self.cfg.epochs), epoch, float(self.cfg.lr_end_factor),
                             str(self.cfg.lr_schedule) == "cosine")
         for group in self.optimizer.param_groups:

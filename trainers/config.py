@@ -95,6 +95,9 @@ class TrainerConfig:
     min_visib_fract: float = 0.0
     holdout: int = documented(1, "last N shards held out for the final evaluation")
     steps_per_epoch: int = documented(0, "cap on steps per epoch (0: whole epoch)")
+    min_steps_per_epoch: int = documented(
+        0, "at least this many steps per epoch: a smaller training set is passed over again (fresh shuffle and "
+           "augmentation), so a budget in epochs does not shrink with the data (0: one pass)")
     workers: int = documented(-1, "DataLoader workers (-1: min(2, cpus))")
     device: str = documented("auto", "auto (CUDA when available), cpu, cuda or cuda:N")
     threads: int = documented(0, "torch CPU threads (0: torch's default; 1 is fastest on small shared CPUs)")
@@ -127,7 +130,8 @@ def check_shared(cfg) -> list[str]:
     if cfg.detect.size < 0 or not 0.0 < cfg.detect.threshold < 1.0:
         errors.append(f"detect.size must be >= 0 and detect.threshold in (0, 1), got {cfg.detect.size}, "
                       f"{cfg.detect.threshold}")
-    errors += minimum_errors(cfg, ("image_size", "keep_checkpoints"), 1) + minimum_errors(cfg, ("holdout",), 0)
+    errors += minimum_errors(cfg, ("image_size", "keep_checkpoints"), 1)
+    errors += minimum_errors(cfg, ("holdout", "steps_per_epoch", "min_steps_per_epoch"), 0)
     if "pnp" in cfg and cfg.pnp.method == "lambdatwist" and not _has_module("poselib"):
         errors.append("pnp.method=lambdatwist needs the optional poselib package (pip install poselib)")
     try:  # AugmentConfig checks its own bounds

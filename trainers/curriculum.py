@@ -394,7 +394,7 @@ class ChapterBatchSampler(Sampler):
     """
 
     def __init__(self, layout: BatchLayout, sizes, n_batches: int = 0, seed: int = 0, epoch: int = 0,
-                 group_pool=None):
+                 group_pool=None, min_batches: int = 0):
         self.layout = layout
         self.sizes = (int(sizes[0]), int(sizes[1]) if len(sizes) > 1 else 0)
         self.seed, self.epoch = int(seed), int(epoch)
@@ -410,6 +410,7 @@ class ChapterBatchSampler(Sampler):
             counts = [math.ceil(s / n) for s, n in zip(self.sizes, (layout.n_ch1, layout.n_ch2)) if n > 0]
             n_pool = sum(len(g) for g in self.group_pool)
             n_batches = max(counts) if counts else max(1, math.ceil(n_pool / max(1, layout.n_group)))
+            n_batches = max(n_batches, int(min_batches))
         self.n_batches = int(n_batches)
 
     def __len__(self) -> int:
@@ -907,8 +908,10 @@ class CurriculumMethod(MethodBase):
         return chapter_lr(float(self.chapter.cfg.lr), self.chapter.epochs, position, float(sc.warmup_epochs),
                           float(sc.warmup_start), float(sc.end_factor))
 
-    def epoch_batches(self, epoch: int) -> EpochBatches:
-        """This epoch's chapter: batch layout, sources, mined groups, and a :class:`ChapterBatchSampler` loader.
+    def epoch_batches(self, epoch: int, repeat: int = 0) -> EpochBatches:
+        """This epoch's chapter: batch layout, sources, mined groups, and a :class:`ChapterBatchSampler` loader. Its
+        streams cycle, so it makes ``min_steps_per_epoch`` batches itself and the loop asks for no ``repeat`` (an
+        image drawn twice in one epoch is augmented alike).
 
         Example: ``method.epoch_batches(0).label  # 'ch1 1/60'``.
         """
@@ -927,7 +930,8 @@ class CurriculumMethod(MethodBase):
         for src in sources:
             src.set_epoch(epoch)
         sizes = (len(s1), len(s2) if (s2 is not None and len(sources) > 1) else 0)
-        sampler = ChapterBatchSampler(layout, sizes, int(cfg.steps_per_epoch), int(cfg.seed), epoch, pool)
+        sampler = ChapterBatchSampler(layout, sizes, int(cfg.steps_per_epoch), int(cfg.seed), epoch, pool,
+                                      min_batches=int(cfg.min_steps_per_epoch))
         loader = make_loader(ConcatDataset(sources), batch_size=layout.batch_size, batch_sampler=sampler,
                              num_workers=loader_workers(cfg), seed=int(cfg.seed) + epoch, persistent_workers=False)
         self.gen = torch.Generator().manual_seed(int(cfg.seed) * 1000003 + epoch)

@@ -29,7 +29,7 @@ from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silh
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
 from .inference import crops_note
-from .loop import EpochBatches, MethodBase, train_method
+from .loop import EpochBatches, MethodBase, augment_epoch, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, restore
 
@@ -632,15 +632,17 @@ class DirectPoseMethod(MethodBase):
                     means[i] = t_all[ids == o].mean(0)
         return means
 
-    def epoch_batches(self, epoch: int) -> EpochBatches:
-        """The shuffled training loader, seeded for ``epoch`` (the same order after a resume).
+    def epoch_batches(self, epoch: int, repeat: int = 0) -> EpochBatches:
+        """The shuffled training loader, seeded for ``epoch`` (the same order after a resume); a ``repeat`` pass
+        continues the epoch's generators with its own augmentation (:func:`augment_epoch`).
 
         Example: ``method.epoch_batches(0).steps  # len(train_loader)``.
         """
         seed = int(self.cfg.seed)
-        self.train_ds.set_epoch(epoch)
-        self.train_loader.generator.manual_seed(seed * 1_000_003 + epoch)
-        self.gen.manual_seed(seed * 7_919 + epoch)
+        self.train_ds.set_epoch(augment_epoch(epoch, repeat))
+        if repeat == 0:
+            self.train_loader.generator.manual_seed(seed * 1_000_003 + epoch)
+            self.gen.manual_seed(seed * 7_919 + epoch)
         self.lr = self.opt.param_groups[0]["lr"]
         return EpochBatches(self.train_loader, len(self.train_loader), f"epoch {epoch + 1}/{self.cfg.epochs}")
 

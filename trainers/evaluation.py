@@ -28,7 +28,8 @@ from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_resu
 from .common import progress, write_summary
 from .config import loader_workers
 from .data import make_loader
-from .inference import CROPS, bop_images, bop_results_name, crops_note, infer_images, match_estimates, metric_models
+from .inference import (CROPS, bop_images, bop_results_name, crops_note, detection_numbers, infer_images,
+                        match_estimates, metric_models)
 
 __all__ = ["HEADLINE", "dataset_estimates", "evaluate_crops", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
            "with_silhouettes", "fmt_number", "sync_device", "frames_of", "validation_numbers", "finite_median",
@@ -191,6 +192,7 @@ def write_evaluation(out, method: str, crops: str, root, split: str, estimates: 
     summary = {"method": method, "crops": crops, "split": split, "n": len(records),
                "n_detected": int(sum(r.get("R_est") is not None for r in records)), "n_estimates": len(estimates),
                **{k: ov.get(k, float("nan")) for k in HEADLINE}}
+    summary.update(detection_numbers(records))
     if "iou_counts" in ov:
         n_iou = max(1, int(ov["iou_n"]))
         summary.update(median_iou=ov["median_iou"], iou_n=int(ov["iou_n"]), iou_counts=dict(ov["iou_counts"]),
@@ -221,6 +223,8 @@ def summary_line(summary: dict) -> str:
             f"ADD(-S)@0.05/0.10/0.15 {adds}, proj5px {fmt_number(summary['proj_5px'])}")
     if "iou_fractions" in summary:
         line += f", IoU>0.7 {summary['iou_fractions']['>0.7']:.2f}"
+    if "box_iou_0.7" in summary:
+        line += f", boxes IoU>0.7 {summary['box_iou_0.7']:.2f}"
     return line
 
 

@@ -27,11 +27,12 @@ from synthgen.dataset import bop_io
 from synthgen.dataset.bop_io import split_root
 from synthgen.dataset.bop_reader import Frame, load_targets, read_shard
 from synthgen.dataset.sidecar import instance_aspect
+from synthgen.pose.metrics import box_iou
 
 from .data import crop_affine, letterbox_affine, normalize_image, warp_image
 
 __all__ = ["CROPS", "DetectConfig", "letterbox_affine", "normalize_image", "mask_regions", "detect_crops",
-           "load_detector", "bop_images", "infer_images", "match_estimates", "object_models", "metric_models",
+           "load_detector", "bop_images", "infer_images", "match_estimates", "detection_numbers", "object_models", "metric_models",
            "bop_results_name", "crops_note"]
 
 #: ``eval.crops`` choices: found without GT (default) or from the GT box (a perfect detector).
@@ -147,7 +148,7 @@ def _selected_scenes(folder: Path, frames, wanted) -> tuple[list[int], dict | No
 def _gt_instances(frame: Frame, keep_objs) -> list[dict]:
     """The frame's GT instances as :func:`bop_images` gives them (``keep_objs`` only, when not None)."""
     return [{"gt_id": g.gt_id, "obj_id": g.obj_id, "visib_fract": g.visib_fract(), "R": g.R, "t": g.t,
-             "aspect": instance_aspect(g.labels)}
+             "aspect": instance_aspect(g.labels), "bbox_visib": (g.info or {}).get("bbox_visib")}
             for g in frame.instances() if keep_objs is None or g.obj_id in keep_objs]
 
 
@@ -230,6 +231,28 @@ def infer_images(images: list[dict], segment: Callable[[torch.Tensor, int], np.n
     return {"estimates": out, "images": per_image}
 
 
+def _box_match(est: dict, gt: dict) -> dict:
+    """``{"box_iou": ...}`` of a detected box against the GT visible box (0: nothing found); ``{}`` without a GT box."""
+    gt_box = gt.get("bbox_visib")
+    if gt_box is None or gt_box[2] <= 0 or gt_box[3] <= 0:
+        return {}
+    return {"box_iou": box_iou(est["bbox"], gt_box) if est.get("bbox") is not None else 0.0}
+
+
+def detection_numbers(records: list[dict]) -> dict:
+    """How well the detected boxes cover the targets (records of :func:`match_estimates` that have a GT box):
+    ``{"box_n", "box_iou_median", "box_iou_0.5", "box_iou_0.7"}`` (fractions of targets; a missed one counts 0);
+    ``{}`` when no record has a box IoU (GT-box crops).
+
+    Example: ``detection_numbers([{"box_iou": 0.8}, {"box_iou": 0.4}])["box_iou_0.7"]  # 0.5``.
+    """
+    ious = np.array([r["box_iou"] for r in records if "box_iou" in r], np.float64)
+    if not len(ious):
+        return {}
+    return {"box_n": int(len(ious)), "box_iou_median": float(np.median(ious)),
+            "box_iou_0.5": float(np.mean(ious > 0.5)), "box_iou_0.7": float(np.mean(ious > 0.7))}
+
+
 def match_estimates(images: list[dict], estimates: list[dict]) -> list[dict]:
     """One metrics record per GT target instance of ``images``, paired with at most one estimate.
 
@@ -259,7 +282,7 @@ def match_estimates(images: list[dict], estimates: list[dict]) -> list[dict]:
                 e = match.get(gi, {"R_est": None, "t_est": None, "score": 0.0, "time": None})
                 out.append({**e, "scene_id": im["scene_id"], "im_id": im["im_id"], "obj_id": obj_id,
                             "R_gt": g["R"], "t_gt": g["t"], "K": im["K"], "gt_id": g["gt_id"],
-                            "aspect_gt": g["aspect"], "matched": gi in match})
+                            "aspect_gt": g["aspect"], "matched": gi in match, **_box_match(e, g)})
     return out
 
 

@@ -22,7 +22,29 @@ from omegaconf import OmegaConf
 from .common import Checkpointer, CsvLog, progress, seed_everything, select_device
 
 __all__ = ["EpochBatches", "LoopSettings", "MethodBase", "TrainingMethod", "Transcript", "prepare_run", "eval_folder", "run_epoch",
-           "run_training", "cosine_lr"]
+           "run_training", "cosine_lr", "augment_epoch", "epoch_steps"]
+
+# Pass ``repeat`` of an epoch draws its augmentation as epoch ``epoch + repeat * REPEAT_EPOCH_STRIDE``: a fresh draw
+# that no real epoch of a run (< 65,536 epochs) shares; pass 0 is the epoch itself.
+REPEAT_EPOCH_STRIDE = 1 << 16
+
+
+def augment_epoch(epoch: int, repeat: int = 0) -> int:
+    """The augmentation epoch of pass ``repeat`` over the training set within ``epoch`` (see ``min_steps_per_epoch``).
+
+    Example: ``augment_epoch(3)  # 3``; ``augment_epoch(3, 1)  # 65539``.
+    """
+    return int(epoch) + int(repeat) * REPEAT_EPOCH_STRIDE
+
+
+def epoch_steps(pass_steps: int, min_steps: int = 0, cap: int = 0) -> int:
+    """Steps of one epoch whose pass over the training set makes ``pass_steps``: at least ``min_steps`` (passing over
+    the set again when it is smaller), at most ``cap`` (0: no cap).
+
+    Example: ``epoch_steps(38, min_steps=62)  # 62``; ``epoch_steps(62, cap=40)  # 40``.
+    """
+    n = max(int(pass_steps), int(min_steps))
+    return n if cap <= 0 else min(n, int(cap))
 
 
 def cosine_lr(lr: float, epochs: int, epoch: int, end_factor: float, cosine: bool = True) -> float:
@@ -63,6 +85,7 @@ class LoopSettings:
     keep_checkpoints: int = 3
     progress: bool = True
     steps_per_epoch: int = 0
+    min_steps_per_epoch: int = 0
     val_every: int = 0
 
     @classmethod
@@ -74,7 +97,8 @@ class LoopSettings:
         """
         return cls(out=Path(cfg.out or default_out), epochs=int(epochs), resume=bool(cfg.resume),
                    keep_checkpoints=int(cfg.keep_checkpoints), progress=bool(cfg.progress),
-                   steps_per_epoch=int(cfg.steps_per_epoch), val_every=int(cfg.get("val_every", 0)))
+                   steps_per_epoch=int(cfg.steps_per_epoch), min_steps_per_epoch=int(cfg.min_steps_per_epoch),
+                   val_every=int(cfg.get("val_every", 0)))
 
 
 class TrainingMethod(Protocol):
@@ -91,8 +115,11 @@ class TrainingMethod(Protocol):
         when it belongs to another network. Example: ``method.build(None)``.
         """
 
-    def epoch_batches(self, epoch: int) -> EpochBatches:
-        """Seed the data for ``epoch`` and return its batches. Example: ``method.epoch_batches(0).steps``."""
+    def epoch_batches(self, epoch: int, repeat: int = 0) -> EpochBatches:
+        """Seed the data for ``epoch`` and return its batches; ``repeat`` > 0: another pass within the epoch (when
+        ``min_steps_per_epoch`` exceeds one pass), augmented as :func:`augment_epoch` says and shuffled anew, the
+        epoch's schedule unchanged. Example: ``method.epoch_batches(0).steps``.
+        """
 
     def step(self, batch) -> dict:
         """One optimisation step; float values to sum over the epoch, ``"loss"`` among them.
@@ -185,18 +212,39 @@ def eval_folder(out: str, checkpoint) -> Path:
 
 
 def run_epoch(method: TrainingMethod, epoch: int, settings: LoopSettings) -> dict:
-    """Train ``method`` for one epoch and return its ``log.csv`` row (validation included when due).
+    """Train ``method`` for one epoch and return its ``log.csv`` row (validation included when due). The epoch makes
+    :func:`epoch_steps` steps: passes over the training set until ``settings.min_steps_per_epoch``, cut at
+    ``settings.steps_per_epoch``.
 
     Example: ``row = run_epoch(method, 0, LoopSettings(out=Path("runs/x"), epochs=1))``.
     """
     t0 = time.perf_counter()
     plan = method.epoch_batches(epoch)
-    n = plan.steps if settings.steps_per_epoch <= 0 else min(plan.steps, settings.steps_per_epoch)
+    n = epoch_steps(plan.steps, settings.min_steps_per_epoch, settings.steps_per_epoch)
     sums: dict = {}
-    steps = 0
-    # The bar wraps the loader itself and an uncapped epoch runs the loader to its end: both draw from the
+    steps = repeat = 0
+    while True:
+        before = steps
+        steps = _run_pass(method, plan, n, steps, sums, epoch, settings.progress)
+        if steps >= n or steps == before:
+            break
+        repeat += 1
+        plan = method.epoch_batches(epoch, repeat)
+    row = {"epoch": epoch, **method.end_epoch(epoch, sums, steps)}
+    if settings.val_every > 0 and ((epoch + 1) % settings.val_every == 0 or epoch + 1 == settings.epochs):
+        row.update(method.validate())
+    row.update(steps=steps, seconds=time.perf_counter() - t0)
+    return row
+
+
+def _run_pass(method: TrainingMethod, plan: EpochBatches, n: int, steps: int, sums: dict, epoch: int,
+              show: bool) -> int:
+    """One pass over ``plan``'s batches, stopping at ``n`` steps of the epoch; adds the step values to ``sums`` and
+    returns the epoch's steps so far."""
+    # The bar wraps the loader itself and a pass that is not cut runs the loader to its end: both draw from the
     # loader's generator, so the shuffle of later epochs depends on them.
-    bar = progress(plan.batches, plan.label, total=n, disable=not settings.progress, leave=False)
+    cut = n - steps < plan.steps
+    bar = progress(plan.batches, plan.label, total=min(plan.steps, n - steps), disable=not show, leave=False)
     for batch in bar:
         terms = method.step(batch)
         if not math.isfinite(terms["loss"]):
@@ -204,16 +252,12 @@ def run_epoch(method: TrainingMethod, epoch: int, settings: LoopSettings) -> dic
         for key, value in terms.items():
             sums[key] = sums.get(key, 0.0) + value
         steps += 1
-        if settings.progress:
+        if show:
             bar.set_postfix(loss=f"{sums['loss'] / steps:.4f}")
-        if steps >= n and n < plan.steps:
+        if steps >= n and cut:
             break
     bar.close()
-    row = {"epoch": epoch, **method.end_epoch(epoch, sums, steps)}
-    if settings.val_every > 0 and ((epoch + 1) % settings.val_every == 0 or epoch + 1 == settings.epochs):
-        row.update(method.validate())
-    row.update(steps=steps, seconds=time.perf_counter() - t0)
-    return row
+    return steps
 
 
 def run_training(method: TrainingMethod, settings: LoopSettings, say=print) -> dict:

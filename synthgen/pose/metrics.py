@@ -42,6 +42,7 @@ __all__ = [
     "IOU_BINS",
     "add",
     "adi",
+    "box_iou",
     "cm_deg_correct",
     "evaluate_poses",
     "mean_pose",
@@ -298,6 +299,19 @@ def metric_model(points, model_info: dict) -> dict:
     return {"pts": np.asarray(points), "diameter": float(model_info["diameter"]),
             "symmetric": bool(model_info.get("symmetries_discrete") or model_info.get("symmetries_continuous")),
             "syms": symmetry_transformations(model_info)}
+
+
+def box_iou(box_a, box_b) -> float:
+    """Intersection over union of two ``[x, y, w, h]`` boxes (BOP's ``bbox_visib`` layout); 0 when either is empty.
+
+    Example: ``box_iou([0, 0, 10, 10], [5, 0, 10, 10])  # 0.333...``.
+    """
+    ax, ay, aw, ah = (float(v) for v in box_a)
+    bx, by, bw, bh = (float(v) for v in box_b)
+    iw = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
+    ih = max(0.0, min(ay + ah, by + bh) - max(ay, by))
+    union = max(aw, 0.0) * max(ah, 0.0) + max(bw, 0.0) * max(bh, 0.0) - iw * ih
+    return iw * ih / union if union > 0 else 0.0
 
 
 def silhouette_iou(vertices, faces, K, R_est, t_est, R_gt, t_gt, width: int, height: int) -> float:
