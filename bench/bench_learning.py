@@ -1,7 +1,7 @@
 """Learning benchmark: do networks trained on synthgen data estimate poses on images they never saw?
 
     python bench/bench_learning.py [--data DIR] [--runs DIR] [--methods direct_pose,aspect_keypoints,curriculum]
-        [--seeds 0,1,2] [--docs docs/learning]
+        [--seeds 0,1,2] [--transfer NAME,...] [--docs docs/learning]
 
 1. Renders (once; a re-run finds the complete shards and skips them) one fixed dataset: builtin
    object 3 alone, LINEMOD camera and distances, elevation 20-70 deg, in-plane roll <= 15 deg,
@@ -18,6 +18,11 @@
 5. Writes ``DOCS/README.md`` (a summary table of mean and standard deviation over the seeds, the table of
    every run, commands, the machine in words), ``DOCS/METHOD.png`` (training loss and held-out metrics
    against epochs, one line per seed) and ``DOCS/results.json`` (``METHOD -> seed -> run``).
+
+``--transfer lm1-wide,lm7-wide,lm3-600`` runs the same presets, unchanged, on data they were not tuned on instead
+(``TRANSFER``: two other builtin objects with a wider pose range, rendered once into ``DATA/../NAME``, and the
+benchmark dataset with 600 training images; runs ``RUNS/NAME/METHOD-seedS``): held-out numbers only, beside each
+dataset's constant prediction and the method's AR on the benchmark object, in the README's own table.
 
 ``--seeds`` trains and scores every method once per seed (runs ``RUNS/METHOD-seedS``). ``--methods``
 runs a subset (curriculum's detector is direct_pose's final checkpoint of the same seed, so that one
@@ -50,14 +55,18 @@ from synthgen.models import load_models  # noqa: E402
 
 DATASET = ["recipe=linemod", "num_images=1200", "frames_per_shard=200", "objects.obj_ids=[3]",
            "views.elevation_min=20", "views.elevation_max=70", "views.inplane_rot_max=15", "seed=0"]
-# Objects the presets were not tuned on (--transfer): other shapes and sizes than object 3 (the driller, 302 mm),
-# a wider pose range, their own seeds; the same size and split as DATASET.
+# Datasets the presets were not tuned on (--transfer): other objects than object 3 (the driller, 302 mm) in other
+# shapes and sizes, with a wider pose range and their own seeds, the same size and split as DATASET; and DATASET
+# itself with fewer training images (a subset of its shards, the same held-out shard).
 _WIDE = ["views.elevation_min=10", "views.elevation_max=80", "views.inplane_rot_max=30"]
+_SIZE = ["recipe=linemod", "num_images=1200", "frames_per_shard=200"]
 TRANSFER = {
-    "lm1-wide": (["recipe=linemod", "num_images=1200", "frames_per_shard=200", "objects.obj_ids=[1]", *_WIDE, "seed=1"],
-                 "object 1 (duck, 134 mm, rounded)"),
-    "lm7-wide": (["recipe=linemod", "num_images=1200", "frames_per_shard=200", "objects.obj_ids=[7]", *_WIDE, "seed=7"],
-                 "object 7 (glue bottle, 186 mm, slender, symmetric under 180 deg about z)"),
+    "lm1-wide": {"render": [*_SIZE, "objects.obj_ids=[1]", *_WIDE, "seed=1"],
+                 "about": "object 1 (duck, 134 mm, rounded), wider pose range"},
+    "lm7-wide": {"render": [*_SIZE, "objects.obj_ids=[7]", *_WIDE, "seed=7"],
+                 "about": "object 7 (glue bottle, 186 mm, slender, symmetric under 180 deg about z), wider pose range"},
+    "lm3-600": {"subset": [0, 1, 2],
+                "about": "the benchmark dataset with 600 of its 1000 training images (shards 0-2)"},
 }
 HELD_OUT_SHARD = 5
 TRAIN_EVAL_SHARD = 0
@@ -127,6 +136,20 @@ def render(data: Path, log_path: Path, dataset: list[str] = DATASET) -> None:
     second call is cheap)."""
     run([sys.executable, "-m", "synthgen.cli", "render", *dataset, f"out={data}", "workers=2", "progress=false"],
         log_path)
+
+
+def shard_subset(data: Path, dest: Path, shards: list[int]) -> None:
+    """Make ``dest`` the dataset ``data`` with only ``shards`` (links to its files and shard folders, ids kept, so the
+    last one is the held-out one)."""
+    dest.mkdir(parents=True, exist_ok=True)
+    for entry in data.iterdir():
+        if entry.name != "train_pbr" and not (dest / entry.name).exists():
+            (dest / entry.name).symlink_to(entry.resolve())
+    for sid in shards:
+        link = bop_io.shard_dir(dest, "train_pbr", sid)
+        if not link.exists():
+            link.parent.mkdir(parents=True, exist_ok=True)
+            link.symlink_to(bop_io.shard_dir(data, "train_pbr", sid).resolve())
 
 
 def gt_records(data: Path, shards: list[int]) -> list[dict]:
@@ -388,14 +411,17 @@ def transfer_section(results: dict) -> list[str]:
     """README lines on the objects the presets were not tuned on (none when the bench has not run them)."""
     if not results.get("transfer"):
         return []
-    sets = "; ".join(f"`{name}`: {TRANSFER[name][1]}, `synthgen render {' '.join(TRANSFER[name][0])}`"
-                     for name in results["transfer"] if name in TRANSFER)
-    return ["## Objects the presets were not tuned on", "",
+    sets = [f"- `{name}`: {TRANSFER[name]['about']}"
+            + (f": `synthgen render {' '.join(TRANSFER[name]['render'])}`" if "render" in TRANSFER[name] else ".")
+            for name in results["transfer"] if name in TRANSFER]
+    return ["## Datasets the presets were not tuned on", "",
             "The same presets, unchanged, on other builtin objects with a wider pose range (elevation 10-80 deg, "
-            f"in-plane roll up to 30 deg) and their own render seeds: {sets}. Each has 1200 images, the last 200 held "
-            "out. Held-out images, detected crops; `box_iou_0.7` is the fraction of held-out objects whose detected box "
-            "has IoU > 0.7 with the visible box (a missed object counts as 0).", "",
-            transfer_table(results), ""]
+            "in-plane roll up to 30 deg) and their own render seeds, and on the benchmark dataset with fewer training "
+            "images. Each holds out its last 200 images.", "", *sets, "",
+            "Held-out images, detected crops. `steps`: optimisation steps in all (a preset's epochs have at least "
+            "60 steps, so a smaller training set is passed over more often, not trained less). `box_iou_0.7`: the "
+            "fraction of held-out objects whose detected box has IoU > 0.7 with the visible box (a missed object "
+            "counts as 0).", "", transfer_table(results), ""]
 
 
 def table(results: dict) -> str:
@@ -475,8 +501,8 @@ def main() -> int:
     ap.add_argument("--runs", type=Path, default=CACHE / "runs", help="training runs")
     ap.add_argument("--methods", default=",".join(PRESETS))
     ap.add_argument("--seeds", default="0", help="comma-separated training seeds, e.g. 0,1,2")
-    ap.add_argument("--transfer", default="", help=f"instead of the benchmark object, these datasets ({', '.join(TRANSFER)}): "
-                                                    "held-out numbers of the unchanged presets on objects they were not tuned on")
+    ap.add_argument("--transfer", default="", help=f"instead of the benchmark dataset, these ({', '.join(TRANSFER)}): "
+                                                    "held-out numbers of the unchanged presets on data they were not tuned on")
     ap.add_argument("--docs", type=Path, default=ROOT / "docs" / "learning")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per trainer (1 when running two benches at once)")
     ap.add_argument("--readme-only", action="store_true", help="rewrite README.md and the PNGs from results.json")
@@ -504,7 +530,11 @@ def main() -> int:
     THREADS = args.threads
     for name in transfer:
         data, runs = args.data.parent / name, args.runs / name
-        render(data, runs / "render.log", TRANSFER[name][0])
+        if "subset" in TRANSFER[name]:
+            render(args.data, args.runs / "render.log")
+            shard_subset(args.data, data, TRANSFER[name]["subset"] + [HELD_OUT_SHARD])
+        else:
+            render(data, runs / "render.log", TRANSFER[name]["render"])
         constant = constant_baseline(data, runs / "constant")
         update_results(args.docs, args.data, lambda r: r.setdefault("transfer", {}).setdefault(name, {}).update(
             constant=constant))
