@@ -250,3 +250,17 @@ def test_box_iou_and_detection_numbers_count_a_miss_as_zero():
     numbers = detection_numbers(match_estimates(images, found))
     assert numbers == {"box_n": 2, "box_iou_median": 0.5, "box_iou_0.5": 0.5, "box_iou_0.7": 0.5}
     assert detection_numbers([{"R_est": None}]) == {}
+
+
+def test_detect_side_native_and_the_direct_pose_default():
+    from synthgen.trainers.direct_pose import _seg_context, default_detect_size
+    from synthgen.trainers.inference import NATIVE_SIZE, detect_side
+
+    assert detect_side(NATIVE_SIZE, 96, (480, 640)) == 640 and detect_side(0, 96, (480, 640)) == 96
+    assert detect_side(512, 96, (480, 640)) == 512
+    # A head also trained on whole images detects at each image's resolution; one trained on crops at the crop size.
+    assert default_detect_size(256, 96) == NATIVE_SIZE and default_detect_size(0, 96) == 96
+    # The trained seg_context of a checkpoint: its setup's, else (older checkpoints) its config's.
+    assert _seg_context({"setup": {"seg_context": 256}}) == 256
+    assert _seg_context({"setup": {}, "config": {"loss": {"seg_context": 128}}}) == 128
+    assert _seg_context({"setup": {}}) == 0

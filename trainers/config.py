@@ -127,8 +127,8 @@ def check_shared(cfg) -> list[str]:
 
     errors = choice_errors(cfg, {"mode": ("train", "eval"), "eval.crops": CROPS,
                                  **({"pnp.method": sorted(PNP_METHODS)} if "pnp" in cfg else {})})
-    if cfg.detect.size < 0 or not 0.0 < cfg.detect.threshold < 1.0:
-        errors.append(f"detect.size must be >= 0 and detect.threshold in (0, 1), got {cfg.detect.size}, "
+    if cfg.detect.size < -1 or not 0.0 < cfg.detect.threshold < 1.0:
+        errors.append(f"detect.size must be >= -1 and detect.threshold in (0, 1), got {cfg.detect.size}, "
                       f"{cfg.detect.threshold}")
     errors += minimum_errors(cfg, ("image_size", "keep_checkpoints"), 1)
     errors += minimum_errors(cfg, ("holdout", "steps_per_epoch", "min_steps_per_epoch"), 0)

@@ -28,7 +28,7 @@ from .data import AugmentConfig, config_shards, head_objects, make_loader
 from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silhouettes
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
-from .inference import crops_note
+from .inference import NATIVE_SIZE, DetectConfig, crops_note
 from .loop import EpochBatches, MethodBase, augment_epoch, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, restore
@@ -505,7 +505,7 @@ def _segmenter(model: DirectPoseNet, device):
 
 
 def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
-    """``(segment, image_size)`` of a direct_pose checkpoint's state (its segmentation head on any image, for
+    """``(segment, detect size)`` of a direct_pose checkpoint's state (its segmentation head on any image, for
     every object: the head has one channel), for :func:`trainers.inference.load_detector` (e.g. as curriculum's
     ``detector=``), which picks the method of the checkpoint.
 
@@ -514,7 +514,25 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     setup = state["setup"]
     if not setup.get("seg_head", False):
         raise ValueError("this direct_pose checkpoint has no segmentation head (train it with crop=bbox)")
-    return _segmenter(restore(state, device), device), int(setup["image_size"])
+    return _segmenter(restore(state, device), device), default_detect_size(_seg_context(state), int(setup["image_size"]))
+
+
+def default_detect_size(seg_context: int, image_size: int) -> int:
+    """``detect.size=0`` of a direct_pose head: each image at its own resolution (:data:`NATIVE_SIZE`) when the head
+    was also trained on whole images (``loss.seg_context``), else the crop size. At the crop size (96 px) a
+    134 mm object in a 640x480 LINEMOD image is about 11 px and its boxes miss (IoU > 0.7 for 0-5 % of them); the
+    native pass found 93 % of them and 95 % of a 302 mm object's.
+
+    Example: ``default_detect_size(256, 96)  # -1``.
+    """
+    return NATIVE_SIZE if int(seg_context) > 0 else int(image_size)
+
+
+def _seg_context(state: dict) -> int:
+    """``loss.seg_context`` a checkpoint's head was trained with (its setup's, else its config's; 0 without either)."""
+    if "seg_context" in state.get("setup", {}):
+        return int(state["setup"]["seg_context"])
+    return int(((state.get("config") or {}).get("loss") or {}).get("seg_context", 0) or 0)
 
 
 def network(setup: dict) -> DirectPoseNet:
@@ -534,11 +552,16 @@ def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extr
             recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
         return with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
 
+    detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
+    detect.size = int(detect.size) or default_detect_size(extra.get("seg_context", 0), extra["image_size"])
+    if crops == "detected":
+        extra = {**extra, "detect_size": detect.size}
     summary, *_ = evaluate_crops(
         cfg, METHOD, out, make_estimator(model, coding, lut, device), held_ds,
         [(cfg.data, cfg.split, frames_of(held_ds.records))], crop_size=extra["image_size"], bbox_pad=extra["bbox_pad"],
         obj_ids=sorted(lut), batch_size=int(cfg.batch_size), models=models, crops=crops, extra=extra, device=device,
-        segment=_segmenter(model, device) if crops == "detected" else None, min_visib_fract=float(cfg.min_visib_fract))
+        segment=_segmenter(model, device) if crops == "detected" else None, detect=detect,
+        min_visib_fract=float(cfg.min_visib_fract))
     say(summary["line"])
     return summary
 
@@ -607,6 +630,8 @@ class DirectPoseMethod(MethodBase):
                                         seed=int(cfg.seed), pin_memory=device.type == "cuda",
                                         drop_last=len(self.train_ds) > int(cfg.batch_size))  # a lone sample breaks BN
         self.setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg, "seg_head": seg,
+                      "seg_context": _seg_context(state) if state is not None else
+                      (int(cfg.loss.seg_context) if seg and crop == "bbox" else 0),
                       "translation": self.coding.translation, "rotation": self.coding.rotation, "obj_ids": obj_list,
                       "t_scale": self.t_scale, "n_params": self.n_params, "holdout": int(cfg.holdout),
                       "train_shards": train_shards, "heldout_shards": self.held_shards}
@@ -696,7 +721,7 @@ def _setup_summary(setup: dict) -> dict:
     coding = _setup_coding(setup)
     return {"image_size": int(setup["image_size"]), "crop": str(setup["crop"]), "bbox_pad": float(setup["bbox_pad"]),
             "translation": coding.translation, "rotation": coding.rotation,
-            "seg_head": bool(setup.get("seg_head", False))}
+            "seg_head": bool(setup.get("seg_head", False)), "seg_context": int(setup.get("seg_context", 0))}
 
 
 def train(cfg) -> dict:
@@ -711,7 +736,7 @@ def run_eval(cfg, state: dict, path: Path, model: DirectPoseNet, device, out: Pa
 
     Example: ``run_eval(cfg, state, path, restore(state, dev), dev, Path("runs/dp"))`` (``python -m ... eval``).
     """
-    setup = state["setup"]
+    setup = {**state["setup"], "seg_context": _seg_context(state)}
     obj_list = [int(o) for o in setup["obj_ids"]]
     obj_ids = obj_list if cfg.obj_ids is None else sorted(set(obj_list) & {int(o) for o in cfg.obj_ids})
     if cfg.eval.shards is None and "holdout" in setup:  # the split the checkpoint was trained with

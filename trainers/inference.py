@@ -31,7 +31,7 @@ from synthgen.pose.metrics import box_iou
 
 from .data import crop_affine, letterbox_affine, normalize_image, warp_image
 
-__all__ = ["CROPS", "DetectConfig", "letterbox_affine", "normalize_image", "mask_regions", "detect_crops",
+__all__ = ["CROPS", "DetectConfig", "NATIVE_SIZE", "detect_side", "letterbox_affine", "normalize_image", "mask_regions", "detect_crops",
            "load_detector", "bop_images", "infer_images", "match_estimates", "detection_numbers", "object_models", "metric_models",
            "bop_results_name", "crops_note"]
 
@@ -46,7 +46,8 @@ class DetectConfig:
     Example: ``DetectConfig(size=160, threshold=0.5)``.
     """
 
-    size: int = field(default=0, metadata={"help": "side of the letterboxed full-image pass in px (0: the crop size)"})
+    size: int = field(default=0, metadata={"help": "side of the letterboxed full-image pass in px (0: the method's "
+                                                   "default; -1: each image's longer side, no resampling)"})
     threshold: float = field(default=0.5, metadata={"help": "object probability threshold of the full-image mask"})
     min_pixels: int = field(default=4, metadata={"help": "smallest component (pixels of the full-image pass) kept"})
 
@@ -83,7 +84,8 @@ def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1,
 
 
 def load_detector(path, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
-    """``(segment, image_size)`` of a checkpoint with a segmentation head, for :func:`infer_images`.
+    """``(segment, size)`` of a checkpoint with a segmentation head, for :func:`infer_images`: ``size`` is its
+    method's side of the full-image pass when ``detect.size`` is 0 (:func:`detect_side`).
 
     Example: ``segment, size = load_detector("runs/ak/checkpoints/last.pt", "cpu")``.
     """
@@ -97,6 +99,21 @@ def load_detector(path, device) -> tuple[Callable[[torch.Tensor, int], np.ndarra
     return module.segmenter_from_state(state, device)
 
 
+# detect.size of a pass at each image's own resolution (no resampling).
+NATIVE_SIZE = -1
+
+
+def detect_side(size: int, crop_size: int, image_hw) -> int:
+    """The letterbox side of the full-image pass: ``size`` px; :data:`NATIVE_SIZE`: the image's longer side; 0: the
+    crop size.
+
+    Example: ``detect_side(NATIVE_SIZE, 96, (480, 640))  # 640``.
+    """
+    if int(size) == NATIVE_SIZE:
+        return int(max(image_hw))
+    return int(size) or int(crop_size)
+
+
 def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray], crop_size: int, bbox_pad: float,
                  detect: Optional[DetectConfig] = None, max_instances: int = 1) -> dict:
     """Find up to ``max_instances`` objects in the full image and cut a training-style crop around each.
@@ -104,7 +121,7 @@ def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray],
     Example: ``found = detect_crops(rgb, lambda x: predict(net, x)["prob"][0], 128, 1.3)["crops"]``.
     """
     d = detect if detect is not None else DetectConfig()
-    side = int(d.size) or int(crop_size)
+    side = detect_side(int(d.size), int(crop_size), rgb.shape[:2])
     A_lb = letterbox_affine(rgb.shape[:2], side)
     x = normalize_image(warp_image(rgb, A_lb, (side, side)))[None]
     t0 = time.perf_counter()
