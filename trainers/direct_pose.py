@@ -520,8 +520,8 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
 def default_detect_size(seg_context: int, image_size: int) -> int:
     """``detect.size=0`` of a direct_pose head: each image at its own resolution (:data:`NATIVE_SIZE`) when the head
     was also trained on whole images (``loss.seg_context``), else the crop size. At the crop size (96 px) a
-    134 mm object in a 640x480 LINEMOD image is about 11 px and its boxes miss (IoU > 0.7 for 0-5 % of them); the
-    native pass found 93 % of them and 95 % of a 302 mm object's.
+    134 mm object in a 640x480 LINEMOD image is about 11 px and 1.5 % of its boxes fit (IoU > 0.7; a 302 mm
+    object's 23 %); the native pass fits 90 % and 92 % (docs/trainers.md, "Crops at test time").
 
     Example: ``default_detect_size(256, 96)  # -1``.
     """
