@@ -521,7 +521,7 @@ def default_detect_size(seg_context: int, image_size: int) -> int:
     """``detect.size=0`` of a direct_pose head: each image at its own resolution (:data:`NATIVE_SIZE`) when the head
     was also trained on whole images (``loss.seg_context``), else the crop size. At the crop size (96 px) a
     134 mm object in a 640x480 LINEMOD image is about 11 px and 1.5 % of its boxes fit (IoU > 0.7; a 302 mm
-    object's 23 %); the native pass fits 90 % and 92 % (docs/trainers.md, "Crops at test time").
+    object's 22.5 %); the native pass fits 90 % and 91.5 % (docs/trainers.md, "Crops at test time").
 
     Example: ``default_detect_size(256, 96)  # -1``.
     """
