@@ -393,7 +393,9 @@ def transfer_table(results: dict) -> str:
     constant prediction, with its AR on the benchmark object (same seed) and the difference."""
     lines = ["| dataset | method | seed | training min | steps | " + " | ".join(TRANSFER_KEYS)
              + " | AR on object 3 | AR change |", "|" + "---|" * (len(TRANSFER_KEYS) + 7)]
-    for name, entry in (results.get("transfer") or {}).items():
+    found = results.get("transfer") or {}
+    for name in sorted(found, key=lambda n: list(TRANSFER).index(n) if n in TRANSFER else len(TRANSFER)):
+        entry = found[name]
         lines.append(f"| {name} | constant prediction | - | - | - | "
                      + " | ".join(_cell(entry["constant"].get(k), k) for k in TRANSFER_KEYS) + " | - | - |")
         for method in PRESETS:
@@ -413,13 +415,15 @@ def transfer_section(results: dict) -> list[str]:
         return []
     sets = [f"- `{name}`: {TRANSFER[name]['about']}"
             + (f": `synthgen render {' '.join(TRANSFER[name]['render'])}`" if "render" in TRANSFER[name] else ".")
-            for name in results["transfer"] if name in TRANSFER]
+            for name in TRANSFER if name in results["transfer"]]
     return ["## Datasets the presets were not tuned on", "",
             "The same presets, unchanged, on other builtin objects with a wider pose range (elevation 10-80 deg, "
             "in-plane roll up to 30 deg) and their own render seeds, and on the benchmark dataset with fewer training "
             "images. Each holds out its last 200 images.", "", *sets, "",
-            "Held-out images, detected crops. `steps`: optimisation steps in all (a preset's epochs have at least "
-            "60 steps, so a smaller training set is passed over more often, not trained less). `box_iou_0.7`: the "
+            "Held-out images, detected crops. `training min`: wall time of the logged epochs (these runs shared the "
+            "two cores with renders and evaluations, which made some epochs up to three times as long). `steps`: "
+            "optimisation steps in all (a preset's epochs have at least 60 steps, so a smaller training set is "
+            "passed over more often, not trained less). `box_iou_0.7`: the "
             "fraction of held-out objects whose detected box has IoU > 0.7 with the visible box (a missed object "
             "counts as 0).", "", transfer_table(results), ""]
 
