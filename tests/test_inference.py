@@ -258,8 +258,8 @@ def test_detect_side_native_and_the_direct_pose_default():
 
     assert detect_side(NATIVE_SIZE, 96, (480, 640)) == 640 and detect_side(0, 96, (480, 640)) == 96
     assert detect_side(512, 96, (480, 640)) == 512
-    # A head also trained on whole images detects at each image's resolution; one trained on crops at the crop size.
-    assert default_detect_size(256, 96) == NATIVE_SIZE and default_detect_size(0, 96) == 96
+    # A head also trained on whole images detects at twice their letterbox side; one trained on crops at the crop size.
+    assert default_detect_size(256, 96) == 512 and default_detect_size(0, 96) == 96
     # The trained seg_context of a checkpoint: its setup's, else (older checkpoints) its config's.
     assert _seg_context({"setup": {"seg_context": 256}}) == 256
     assert _seg_context({"setup": {}, "config": {"loss": {"seg_context": 128}}}) == 128

@@ -28,7 +28,7 @@ from .data import AugmentConfig, config_shards, head_objects, make_loader
 from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silhouettes
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
-from .inference import NATIVE_SIZE, DetectConfig, crops_note
+from .inference import DetectConfig, crops_note
 from .loop import EpochBatches, MethodBase, augment_epoch, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, restore
@@ -518,14 +518,15 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
 
 
 def default_detect_size(seg_context: int, image_size: int) -> int:
-    """``detect.size=0`` of a direct_pose head: each image at its own resolution (:data:`NATIVE_SIZE`) when the head
-    was also trained on whole images (``loss.seg_context``), else the crop size. At the crop size (96 px) a
-    134 mm object in a 640x480 LINEMOD image is about 11 px and 1.5 % of its boxes fit (IoU > 0.7; a 302 mm
-    object's 22.5 %); the native pass fits 90 % and 91.5 % (docs/trainers.md, "Crops at test time").
+    """``detect.size=0`` of a direct_pose head: twice ``loss.seg_context`` when the head was also trained on whole
+    images letterboxed to that side, else the crop size. On 200 held-out 640x480 LINEMOD-style images of three
+    objects (134-302 mm) the boxes fit (IoU > 0.7) for 72-95 % of them at 512 px with ``seg_context=256``, for
+    51-92 % at the images' own 640 px, and for 1.5-22.5 % at the 96 px crop size, where a 134 mm object is about
+    11 px (docs/trainers.md, "Crops at test time").
 
-    Example: ``default_detect_size(256, 96)  # -1``.
+    Example: ``default_detect_size(256, 96)  # 512``.
     """
-    return NATIVE_SIZE if int(seg_context) > 0 else int(image_size)
+    return 2 * int(seg_context) if int(seg_context) > 0 else int(image_size)
 
 
 def _seg_context(state: dict) -> int:
