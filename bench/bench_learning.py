@@ -417,9 +417,9 @@ def transfer_section(results: dict) -> list[str]:
             + (f": `synthgen render {' '.join(TRANSFER[name]['render'])}`" if "render" in TRANSFER[name] else ".")
             for name in TRANSFER if name in results["transfer"]]
     return ["## Datasets the presets were not tuned on", "",
-            "The same presets, unchanged, on other builtin objects with a wider pose range (elevation 10-80 deg, "
-            "in-plane roll up to 30 deg) and their own render seeds, and on the benchmark dataset with fewer training "
-            "images. Each holds out its last 200 images.", "", *sets, "",
+            "The same presets, unchanged, on data they were not tuned on (a wider pose range is elevation 10-80 deg "
+            "and in-plane roll up to 30 deg; each dataset has its own render seed and holds out its last 200 "
+            "images):", "", *sets, "",
             "Held-out images, detected crops. `training min`: wall time of the logged epochs (these runs shared the "
             "two cores with renders and evaluations, which made some epochs up to three times as long). `steps`: "
             "optimisation steps in all (a preset's epochs have at least 60 steps, so a smaller training set is "

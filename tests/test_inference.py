@@ -242,11 +242,11 @@ def test_box_iou_and_detection_numbers_count_a_miss_as_zero():
     assert box_iou([0, 0, 10, 10], [20, 20, 5, 5]) == 0.0 and box_iou([0, 0, 0, 0], [0, 0, 0, 0]) == 0.0
     images = [{"scene_id": 0, "im_id": 0, "K": np.eye(3), "targets": {1: 1, 2: 1},
                "gt": [{"gt_id": 0, "obj_id": 1, "visib_fract": 1.0, "R": np.eye(3), "t": np.zeros(3), "aspect": -1,
-                       "bbox_visib": [10, 10, 20, 20]},
+                       "bbox_visib": [10, 10, 19, 19]},  # pixel centres 10..29: edges 9.5..29.5
                       {"gt_id": 1, "obj_id": 2, "visib_fract": 1.0, "R": np.eye(3), "t": np.zeros(3), "aspect": -1,
                        "bbox_visib": [50, 50, 10, 10]}]}]
     found = [{"scene_id": 0, "im_id": 0, "obj_id": 1, "R_est": np.eye(3), "t_est": np.zeros(3), "score": 1.0,
-              "bbox": [10, 10, 20, 20]}]  # object 2 is missed
+              "bbox": [9.5, 9.5, 20, 20]}]  # object 1's 20 px exactly; object 2 is missed
     numbers = detection_numbers(match_estimates(images, found))
     assert numbers == {"box_n": 2, "box_iou_median": 0.5, "box_iou_0.5": 0.5, "box_iou_0.7": 0.5}
     assert detection_numbers([{"R_est": None}]) == {}
@@ -262,5 +262,6 @@ def test_detect_side_native_and_the_direct_pose_default():
     assert default_detect_size(256, 96) == 512 and default_detect_size(0, 96) == 96
     # The trained seg_context of a checkpoint: its setup's, else (older checkpoints) its config's.
     assert _seg_context({"setup": {"seg_context": 256}}) == 256
-    assert _seg_context({"setup": {}, "config": {"loss": {"seg_context": 128}}}) == 128
+    assert _seg_context({"setup": {"seg_head": True, "crop": "bbox"}, "config": {"loss": {"seg_context": 128}}}) == 128
+    assert _seg_context({"setup": {"seg_head": False}, "config": {"loss": {"seg_context": 128}}}) == 0  # no head
     assert _seg_context({"setup": {}}) == 0

@@ -112,6 +112,17 @@ def test_min_steps_per_epoch_passes_over_a_small_set_again_and_the_cap_still_win
     assert [b for _, b in capped.seen] == [0, 1, 2, 3, 100, 101]
 
 
+def test_a_loader_shorter_than_its_steps_ends_the_epoch_without_a_minimum(tmp_path):
+    class Short(Toy):
+        def epoch_batches(self, epoch, repeat=0):
+            plan = super().epoch_batches(epoch, repeat)
+            return EpochBatches(plan.batches, plan.steps + 3, plan.label)  # promises 3 more than it yields
+
+    short = Short(n_batches=4)
+    run_training(short, LoopSettings(out=tmp_path / "s", epochs=1, progress=False), print)
+    assert short.repeats == [(0, 0)] and len(short.seen) == 4
+
+
 def test_augment_epoch_and_epoch_steps():
     assert augment_epoch(3) == 3 and augment_epoch(3, 1) == 3 + 65536 != augment_epoch(4, 1)
     assert epoch_steps(38, 62) == 62 and epoch_steps(80, 62) == 80 and epoch_steps(80, 62, cap=40) == 40

@@ -78,7 +78,7 @@ class LossConfig:
     symmetric: bool = documented(True, "vector loss: min over the object's discrete symmetries (models_info)")
     seg_context: int = documented(
         0, "also train the segmentation head on the whole image letterboxed to this side in px, as the detection "
-           "pass sees it (set it to detect.size; 0: crops only)")
+           "pass (detect.size) sees it (0: crops only)")
     seg_context_window: int = documented(
         0, "seg_context: a random window of this side out of that letterbox instead of all of it (0: all of it)")
     seg_context_samples: int = documented(0, "seg_context: whole images per batch (0: one per crop)")

@@ -1012,7 +1012,8 @@ def _evaluate_model(model, cfg, device, out: Path, source, info: dict, log, stor
                                     "detector-free eval): use eval.crops=gt_oracle or retrain")
         segment, det_size = load_detector(cfg.detector, device)
         detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
-        detect.size = int(detect.size) or det_size  # the detector's own input size
+        detect.size = int(detect.size) or det_size  # the detector method's default side
+        info = {**info, "detect_size": detect.size}
     summary, _, _, recs, _ = evaluate_crops(
         cfg, METHOD, out, make_estimator(model, cfg.pnp, keypoints, device), source, image_sets,
         crop_size=cfg.image_size, bbox_pad=cfg.bbox_pad, obj_ids=model.obj_ids, batch_size=int(cfg.eval.batch_size),

@@ -531,8 +531,11 @@ def default_detect_size(seg_context: int, image_size: int) -> int:
 
 def _seg_context(state: dict) -> int:
     """``loss.seg_context`` a checkpoint's head was trained with (its setup's, else its config's; 0 without either)."""
-    if "seg_context" in state.get("setup", {}):
-        return int(state["setup"]["seg_context"])
+    setup = state.get("setup", {})
+    if "seg_context" in setup:
+        return int(setup["seg_context"])
+    if not setup.get("seg_head", False) or setup.get("crop", "bbox") != "bbox":  # the rule training applies
+        return 0
     return int(((state.get("config") or {}).get("loss") or {}).get("seg_context", 0) or 0)
 
 

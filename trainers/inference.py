@@ -253,7 +253,10 @@ def _box_match(est: dict, gt: dict) -> dict:
     gt_box = gt.get("bbox_visib")
     if gt_box is None or gt_box[2] <= 0 or gt_box[3] <= 0:
         return {}
-    return {"box_iou": box_iou(est["bbox"], gt_box) if est.get("bbox") is not None else 0.0}
+    # bbox_visib spans first to last pixel centre (w = x_max - x_min); a found box spans pixel edges (w = pixels)
+    x, y, w, h = (float(v) for v in gt_box)
+    edges = [x - 0.5, y - 0.5, w + 1.0, h + 1.0]
+    return {"box_iou": box_iou(est["bbox"], edges) if est.get("bbox") is not None else 0.0}
 
 
 def detection_numbers(records: list[dict]) -> dict:

@@ -226,7 +226,7 @@ def run_epoch(method: TrainingMethod, epoch: int, settings: LoopSettings) -> dic
     while True:
         before = steps
         steps = _run_pass(method, plan, n, steps, sums, epoch, settings.progress)
-        if steps >= n or steps == before:
+        if steps >= n or steps == before or settings.min_steps_per_epoch <= 0:
             break
         repeat += 1
         plan = method.epoch_batches(epoch, repeat)
