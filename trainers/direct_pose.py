@@ -520,8 +520,8 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
 def default_detect_size(seg_context: int, image_size: int) -> int:
     """``detect.size=0`` of a direct_pose head: twice ``loss.seg_context`` when the head was also trained on whole
     images letterboxed to that side, else the crop size. On 200 held-out 640x480 LINEMOD-style images of three
-    objects (134-302 mm) the boxes fit (IoU > 0.7) for 72-95 % of them at 512 px with ``seg_context=256``, for
-    51-92 % at the images' own 640 px, and for 1.5-22.5 % at the 96 px crop size, where a 134 mm object is about
+    objects (134-302 mm) the boxes fit (IoU > 0.7) for 70-95 % of them at 512 px with ``seg_context=256``, for
+    50.5-92.5 % at the images' own 640 px, and for 1.5-23 % at the 96 px crop size, where a 134 mm object is about
     11 px (docs/trainers.md, "Crops at test time").
 
     Example: ``default_detect_size(256, 96)  # 512``.
