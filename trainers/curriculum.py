@@ -32,7 +32,7 @@ from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, 
 from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, ShardSet, config_shards, make_loader, symmetric_keypoints_2d
 from .evaluation import dataset_estimates, evaluate_crops, frames_of, validation_numbers
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
-from .inference import DetectConfig, load_detector, object_models
+from .inference import detect_settings, load_detector, object_models
 from .loop import EpochBatches, MethodBase, Transcript, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .registry import TrainerUsageError, checkpoint_setup
@@ -1011,8 +1011,7 @@ def _evaluate_model(model, cfg, device, out: Path, source, info: dict, log, stor
             raise TrainerUsageError("this checkpoint stores no object models / keypoints (trained before "
                                     "detector-free eval): use eval.crops=gt_oracle or retrain")
         segment, det_size = load_detector(cfg.detector, device)
-        detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
-        detect.size = int(detect.size) or det_size  # the detector method's default side
+        detect = detect_settings(cfg.detect, det_size)  # size 0: the detector method's default side
         info = {**info, "detect_size": detect.size}
     summary, _, _, recs, _ = evaluate_crops(
         cfg, METHOD, out, make_estimator(model, cfg.pnp, keypoints, device), source, image_sets,

@@ -28,7 +28,7 @@ from .data import AugmentConfig, config_shards, head_objects, make_loader
 from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silhouettes
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
-from .inference import DetectConfig, crops_note
+from .inference import crops_note, detect_settings
 from .loop import EpochBatches, MethodBase, augment_epoch, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, restore
@@ -534,9 +534,16 @@ def _seg_context(state: dict) -> int:
     setup = state.get("setup", {})
     if "seg_context" in setup:
         return int(setup["seg_context"])
-    if not setup.get("seg_head", False) or setup.get("crop", "bbox") != "bbox":  # the rule training applies
-        return 0
-    return int(((state.get("config") or {}).get("loss") or {}).get("seg_context", 0) or 0)
+    stored = ((state.get("config") or {}).get("loss") or {}).get("seg_context", 0) or 0
+    return trained_seg_context(bool(setup.get("seg_head", False)), str(setup.get("crop", "bbox")), int(stored))
+
+
+def trained_seg_context(seg_head: bool, crop: str, seg_context: int) -> int:
+    """The whole-image side a direct_pose head is trained at: ``loss.seg_context`` with a head on bbox crops, else 0.
+
+    Example: ``trained_seg_context(True, "full", 256)  # 0``.
+    """
+    return int(seg_context) if seg_head and crop == "bbox" else 0
 
 
 def network(setup: dict) -> DirectPoseNet:
@@ -556,8 +563,7 @@ def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extr
             recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
         return with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
 
-    detect = DetectConfig(**OmegaConf.to_container(cfg.detect, resolve=True))
-    detect.size = int(detect.size) or default_detect_size(extra.get("seg_context", 0), extra["image_size"])
+    detect = detect_settings(cfg.detect, default_detect_size(extra.get("seg_context", 0), extra["image_size"]))
     if crops == "detected":
         extra = {**extra, "detect_size": detect.size}
     summary, *_ = evaluate_crops(
@@ -635,7 +641,7 @@ class DirectPoseMethod(MethodBase):
                                         drop_last=len(self.train_ds) > int(cfg.batch_size))  # a lone sample breaks BN
         self.setup = {"image_size": image_size, "crop": crop, "bbox_pad": bbox_pad, "model": model_cfg, "seg_head": seg,
                       "seg_context": _seg_context(state) if state is not None else
-                      (int(cfg.loss.seg_context) if seg and crop == "bbox" else 0),
+                      trained_seg_context(seg, crop, int(cfg.loss.seg_context)),
                       "translation": self.coding.translation, "rotation": self.coding.rotation, "obj_ids": obj_list,
                       "t_scale": self.t_scale, "n_params": self.n_params, "holdout": int(cfg.holdout),
                       "train_shards": train_shards, "heldout_shards": self.held_shards}

@@ -22,6 +22,7 @@ from typing import Callable, Optional
 import cv2
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from synthgen.dataset import bop_io
 from synthgen.dataset.bop_io import split_root
@@ -31,7 +32,7 @@ from synthgen.pose.metrics import box_iou
 
 from .data import crop_affine, letterbox_affine, normalize_image, warp_image
 
-__all__ = ["CROPS", "DetectConfig", "NATIVE_SIZE", "detect_side", "letterbox_affine", "normalize_image", "mask_regions", "detect_crops",
+__all__ = ["CROPS", "DetectConfig", "NATIVE_SIZE", "detect_side", "detect_settings", "letterbox_affine", "normalize_image", "mask_regions", "detect_crops",
            "load_detector", "bop_images", "infer_images", "match_estimates", "detection_numbers", "object_models", "metric_models",
            "bop_results_name", "crops_note"]
 
@@ -112,6 +113,18 @@ def detect_side(size: int, crop_size: int, image_hw) -> int:
     if int(size) == NATIVE_SIZE:
         return int(max(image_hw))
     return int(size) or int(crop_size)
+
+
+def detect_settings(section, default_size: int) -> DetectConfig:
+    """The :class:`DetectConfig` of a config's ``detect`` section, ``size`` 0 replaced by ``default_size`` (the head's
+    method's choice, e.g. :func:`load_detector`'s size).
+
+    Example: ``detect_settings(cfg.detect, 512).size  # 512 when detect.size is 0``.
+    """
+    values = OmegaConf.to_container(section, resolve=True) if OmegaConf.is_config(section) else dict(section)
+    detect = DetectConfig(**values)
+    detect.size = int(detect.size) or int(default_size)
+    return detect
 
 
 def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray], crop_size: int, bbox_pad: float,
