@@ -21,19 +21,16 @@ from synthgen.trainers.curriculum import (
     batch_layout,
     chapter_lr,
     curriculum_plan,
-    group_disagreement,
     keypoint_loss,
     locate_epoch,
     main,
-    mask_keypoint_patches,
     poses_from_keypoints,
-    random_keypoint_weights,
-    saliency_occlude,
-    select_inconsistent_groups,
     train_step,
 )
 from synthgen.trainers.data import BopShards, project
 from synthgen.trainers.geometry import normalized_to_pixels, pixels_to_normalized
+from synthgen.trainers.hard_samples import (group_disagreement, mask_keypoint_patches, random_keypoint_weights,
+                                            saliency_occlude, select_inconsistent_groups)
 
 from .conftest import run_cli, tiny_overrides
 

@@ -9,7 +9,9 @@ Core (no method imported; :mod:`trainers.registry` picks a method by name, e.g. 
   and its loss); :mod:`trainers.geometry`: rotations, projection and the one PnP call;
 * :mod:`trainers.data` (datasets, crops, augmentation), :mod:`trainers.inference` (detection on full images, BOP
   splits), :mod:`trainers.evaluation` (the GT-box and detected-crop loops, one results writer and summary schema),
-  :mod:`trainers.loop` (the training loop), :mod:`trainers.common` (checkpoints, logs, held-out split, seeding).
+  :mod:`trainers.loop` (the training loop), :mod:`trainers.common` (checkpoints, logs, held-out split, seeding);
+* :mod:`trainers.hard_samples`: hard samples of a keypoint regressor (occluders on keypoints or on the loss's
+  saliency, keypoints left out of the loss, pose groups whose estimates disagree).
 
 Methods (each its network, losses, targets, batch composition and decoding): :mod:`trainers.direct_pose`
 (thesis ch. 3), :mod:`trainers.aspect_keypoints` (ch. 4), :mod:`trainers.curriculum` (ch. 5).

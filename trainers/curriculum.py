@@ -12,7 +12,7 @@ import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -21,7 +21,6 @@ from omegaconf import MISSING, OmegaConf
 from torch import nn
 from torch.utils.data import ConcatDataset, Sampler
 
-from synthgen.pose.metrics import re as rot_error, te as trans_error
 from synthgen.schema_help import documented
 
 from . import cli
@@ -29,9 +28,10 @@ from .cli import data_roots
 from .common import heldout_split
 from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, loader_workers
-from .data import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, ShardSet, config_shards, make_loader, symmetric_keypoints_2d
+from .data import AugmentConfig, ShardSet, config_shards, make_loader, symmetric_keypoints_2d
 from .evaluation import dataset_estimates, evaluate_crops, frames_of, validation_numbers
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
+from .hard_samples import mask_keypoint_patches, random_keypoint_weights, saliency_occlude, select_inconsistent_groups
 from .inference import detect_settings, load_detector, object_models
 from .loop import EpochBatches, MethodBase, Transcript, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
@@ -39,9 +39,8 @@ from .registry import TrainerUsageError, checkpoint_setup
 
 __all__ = [
     "CurriculumConfig", "ChapterConfig", "KeypointRegressor", "BatchLayout", "ChapterBatchSampler",
-    "batch_layout", "chapter_lr", "curriculum_plan", "locate_epoch", "keypoint_loss", "mask_keypoint_patches",
-    "random_keypoint_weights", "saliency_occlude", "group_disagreement", "select_inconsistent_groups",
-    "poses_from_keypoints", "train_step", "check_config", "train", "network", "run_eval", "make_estimator", "main"
+    "batch_layout", "chapter_lr", "curriculum_plan", "locate_epoch", "keypoint_loss", "poses_from_keypoints",
+    "train_step", "check_config", "train", "network", "run_eval", "make_estimator", "main"
 ]
 
 METHOD = "curriculum"
@@ -434,155 +433,6 @@ class ChapterBatchSampler(Sampler):
                     s = next(it)
                     batch.append(offsets[s] + next(streams[s]))
             yield batch
-
-
-def _fill_colour(n: int, generator: torch.Generator | None, device, dtype) -> torch.Tensor:
-    """``n`` random RGB colours, ImageNet-normalised: (n, 3, 1, 1)."""
-    c = torch.rand(n, 3, generator=generator)
-    c = (c - torch.tensor(IMAGENET_MEAN)) / torch.tensor(IMAGENET_STD)
-    return c.to(device=device, dtype=dtype).view(n, 3, 1, 1)
-
-
-def _kp_box_size(kp_px: torch.Tensor) -> torch.Tensor:
-    """(B, 2) width / height of each sample's keypoint 2D bounding box."""
-    return (kp_px.max(dim=1).values - kp_px.min(dim=1).values).clamp_min(1.0)
-
-
-def _paint_rect(img: torch.Tensor, cx: float, cy: float, w: float, h: float, colour: torch.Tensor):
-    """Fill the rectangle centred at ``(cx, cy)`` (pixels) of size ``w x h`` in ``img`` (3, H, W); returns the box."""
-    H, W = img.shape[-2:]
-    x0 = int(max(0, math.floor(cx - w / 2 + 0.5)))
-    x1 = int(min(W, math.floor(cx + w / 2 + 0.5)))
-    y0 = int(max(0, math.floor(cy - h / 2 + 0.5)))
-    y1 = int(min(H, math.floor(cy + h / 2 + 0.5)))
-    if x1 > x0 and y1 > y0:
-        img[:, y0:y1, x0:x1] = colour.view(3, 1, 1)
-    return (x0, y0, x1, y1)
-
-
-def mask_keypoint_patches(images: torch.Tensor, kp_px: torch.Tensor, n_keypoints: int = 3,
-                          size_frac: float = 0.15, generator: torch.Generator | None = None):
-    """Cover ``n_keypoints`` random keypoints (inside the image when possible) of every sample with a square.
-
-    Example: ``img, kps = mask_keypoint_patches(batch_images, batch_kp_px, 3, 0.15, torch.Generator().manual_seed(0))``.
-    """
-    out = images.clone()
-    B, _, H, W = images.shape
-    kp = kp_px.detach().float().cpu()
-    sizes = _kp_box_size(kp).max(dim=1).values * float(size_frac)
-    colours = _fill_colour(B * max(1, n_keypoints), generator, images.device, images.dtype)
-    chosen = []
-    for b in range(B):
-        inside = ((kp[b, :, 0] >= 0) & (kp[b, :, 0] <= W - 1) & (kp[b, :, 1] >= 0) & (kp[b, :, 1] <= H - 1))
-        pool = torch.nonzero(inside).flatten()
-        if len(pool) == 0:
-            pool = torch.arange(kp.shape[1])
-        pick = pool[torch.randperm(len(pool), generator=generator)[: int(n_keypoints)]]
-        side = max(2.0, float(sizes[b]))
-        for j, k in enumerate(pick.tolist()):
-            colour = colours[b * max(1, n_keypoints) + j]
-            _paint_rect(out[b], float(kp[b, k, 0]), float(kp[b, k, 1]), side, side, colour)
-        chosen.append(pick.tolist())
-    return out, chosen
-
-
-def random_keypoint_weights(batch: int, n: int, n_masked: int,
-                            generator: torch.Generator | None = None) -> torch.Tensor:
-    """(batch, n) loss weights: 1, with 0 at ``n_masked`` random keypoints per sample (``mask_mode=loss``).
-
-    Example: ``w = random_keypoint_weights(4, 19, 3); (w == 0).sum(1)  # [3, 3, 3, 3]``.
-    """
-    w = torch.ones(batch, n)
-    for b in range(batch):
-        w[b, torch.randperm(n, generator=generator)[: min(int(n_masked), n - 1)]] = 0.0
-    return w
-
-
-def saliency_occlude(forward: Callable[[torch.Tensor], torch.Tensor], images: torch.Tensor, target: torch.Tensor,
-                     kp_px: torch.Tensor, n_keypoints: int = 4, size_frac: float = 0.3, blur_px: int = 5,
-                     l1_weight: float = 1.0, l2_weight: float = 1.0, generator: torch.Generator | None = None):
-    """Occlude each image where the loss is most sensitive to the input (saliency-guided hard samples).
-
-    Example: ``img, centres, boxes = saliency_occlude(lambda x: net(x, slots), images, target, kp_px)``.
-    """
-    B, _, H, W = images.shape
-    x = images.detach().clone().requires_grad_(True)
-    N = target.shape[1]
-    weight = torch.ones(B, N, device=images.device)
-    if n_keypoints and n_keypoints < N:
-        weight = torch.zeros(B, N, device=images.device)
-        for b in range(B):
-            weight[b, torch.randperm(N, generator=generator)[: int(n_keypoints)].to(images.device)] = 1.0
-    with torch.enable_grad():
-        pred = forward(x)
-        d = pred - target.detach()
-        per = (l1_weight * d.abs() + l2_weight * d * d).sum(-1)  # (B, N)
-        loss = (per * weight).sum()
-        (grad,) = torch.autograd.grad(loss, x)
-    sal = grad.abs().sum(1, keepdim=True)
-    k = max(1, int(blur_px))
-    if k > 1:
-        k += 1 - k % 2  # odd kernel keeps the map centred
-        sal = F.avg_pool2d(sal, k, stride=1, padding=k // 2, count_include_pad=False)
-    flat = sal.view(B, -1).argmax(dim=1).cpu()
-    centres = torch.stack([flat % W, flat // W], dim=1).float()
-    sizes = _kp_box_size(kp_px.detach().float().cpu()) * float(size_frac)
-    colours = _fill_colour(B, generator, images.device, images.dtype)
-    out = images.detach().clone()
-    boxes = []
-    for b in range(B):
-        boxes.append(_paint_rect(out[b], float(centres[b, 0]), float(centres[b, 1]), max(1.0, float(sizes[b, 0])),
-                                 max(1.0, float(sizes[b, 1])), colours[b]))
-    return out, centres, boxes
-
-
-def _relative_into_reference(R_est, t_est, R_gt, t_gt, R_ref, t_ref):
-    """Move an estimate of a member into the reference member's frame via the GT relation:
-    ``T_est @ inv(T_gt) @ T_ref`` (equals ``T_ref`` when the estimate is exact).
-    """
-    R_est, R_gt, R_ref = (np.asarray(m, float).reshape(3, 3) for m in (R_est, R_gt, R_ref))
-    t_est, t_gt, t_ref = (np.asarray(v, float).reshape(3) for v in (t_est, t_gt, t_ref))
-    M = R_est @ R_gt.T
-    return M @ R_ref, M @ (t_ref - t_gt) + t_est
-
-
-def group_disagreement(members, reduce: str = "mean", criterion: str = "consistency") -> tuple[float, float]:
-    """``(rotation deg, translation mm)`` disagreement of one pose group's estimates.
-
-    Example: ``group_disagreement([{"R_est": R, "t_est": t, "R_gt": R, "t_gt": t}] * 3)  # (0.0, 0.0)``.
-    """
-    if reduce not in ("mean", "max"):
-        raise ValueError(f"reduce must be 'mean' or 'max', got {reduce!r}")
-    if any(m.get("R_est") is None or m.get("t_est") is None for m in members):
-        return math.inf, math.inf
-    red = np.mean if reduce == "mean" else np.max
-    if criterion == "error":
-        rs = [rot_error(m["R_est"], m["R_gt"]) for m in members]
-        ts = [trans_error(m["t_est"], m["t_gt"]) for m in members]
-        return float(red(rs)), float(red(ts))
-    if criterion != "consistency":
-        raise ValueError(f"criterion must be 'consistency' or 'error', got {criterion!r}")
-    if len(members) < 2:
-        return 0.0, 0.0
-    ref = members[0]
-    poses = [_relative_into_reference(m["R_est"], m["t_est"], m["R_gt"], m["t_gt"], ref["R_gt"], ref["t_gt"])
-             for m in members]
-    rs, ts = [], []
-    for i in range(len(poses)):
-        for j in range(i + 1, len(poses)):
-            rs.append(rot_error(poses[i][0], poses[j][0]))
-            ts.append(trans_error(poses[i][1], poses[j][1]))
-    return float(red(rs)), float(red(ts))
-
-
-def select_inconsistent_groups(groups: dict, max_re_deg: float = 4.0, max_te_mm: float = 40.0,
-                               reduce: str = "mean", criterion: str = "consistency"):
-    """Pose groups whose disagreement exceeds ``max_re_deg`` degrees or ``max_te_mm`` mm (strictly).
-
-    Example: ``selected, d = select_inconsistent_groups({0: members0, 1: members1})  # ([1], {...})``.
-    """
-    dis = {g: group_disagreement(m, reduce, criterion) for g, m in groups.items()}
-    return sorted(g for g, (r, t) in dis.items() if r > max_re_deg or t > max_te_mm), dis
 
 
 def poses_from_keypoints(kp_px, kp3d, K, pnp=None, seed: int = 0):
