@@ -483,14 +483,16 @@ def test_selection_shards_objects_and_model_queries(tiny_dataset):
     assert np.all(pts.min(0) >= np.array([info["min_x"], info["min_y"], info["min_z"]]) - 1e-3)
     assert np.array_equal(pts, all_ds.model_points(oid, n=500))
     for obj_id, entry in all_ds.models_info.items():
-        assert all_ds.symmetric(obj_id) == bool(entry.get("symmetries_discrete") or entry.get("symmetries_continuous"))
+        symmetric = bool(entry.get("symmetries_discrete") or entry.get("symmetries_continuous"))
+        assert all_ds.metric_model(obj_id, 50)["symmetric"] == symmetric
         n_disc = 1 + len(entry.get("symmetries_discrete") or [])
-        assert len(all_ds.symmetries(obj_id, discrete_only=True)) == n_disc
+        assert all_ds.symmetry_tensor([obj_id]).shape[1] == n_disc
         assert len(all_ds.metric_model(obj_id, 50)["syms"]) == (n_disc * 315 if entry.get("symmetries_continuous")
                                                                else n_disc)
     sym = all_ds.symmetry_tensor(sorted(all_ds.models_info))
     assert sym.shape[1] == 2 and torch.equal(sym[:, 0], torch.eye(4).expand(len(sym), 4, 4))
-    assert any(all_ds.symmetric(o) for o in all_ds.models_info) and not all(all_ds.symmetric(o) for o in all_ds.models_info)
+    flags = [all_ds.metric_model(o, 50)["symmetric"] for o in all_ds.models_info]
+    assert any(flags) and not all(flags)
 
 
 @pytest.mark.bpy

@@ -293,7 +293,6 @@ class BopShards(Dataset):
             raise ValueError(f"BopShards: image_size must be positive, got {image_size}")
         if bbox_pad <= 0:
             raise ValueError(f"BopShards: bbox_pad must be positive, got {bbox_pad}")
-        self.split = split
         self.crop = crop
         self.bbox_pad = float(bbox_pad)
         self.keypoint_set = keypoint_set
@@ -464,40 +463,24 @@ class BopShards(Dataset):
             raise KeyError(f"BopShards: obj_id {obj_id} not in models_info.json of {[str(r) for r in self.roots]}")
         return float(self.models_info[obj_id]["diameter"])
 
-    def symmetric(self, obj_id: int) -> bool:
-        """Whether models_info lists discrete or continuous symmetries (use ADD-S). Example: ``ds.symmetric(10)``."""
-        info = self.models_info.get(int(obj_id), {})
-        return bool(info.get("symmetries_discrete") or info.get("symmetries_continuous"))
-
-    def symmetries(self, obj_id: int, discrete_only: bool = False) -> list[dict]:
-        """The object's symmetry transformations ``[{"R", "t"}, ...]`` (identity first), from models_info.
-
-        Example: ``len(ds.symmetries(6))  # eggbox: 2 (identity, 180 deg about z)``.
-        """
-        from synthgen.pose.metrics import symmetry_transformations
-
-        info = dict(self.models_info.get(int(obj_id), {}))
-        if discrete_only:
-            info.pop("symmetries_continuous", None)
-        return symmetry_transformations(info)
-
     def symmetry_tensor(self, obj_ids) -> torch.Tensor:
-        """Discrete symmetries of ``obj_ids`` as a float32 tensor (n_obj, S, 4, 4), for symmetry-aware losses.
+        """Discrete symmetries of ``obj_ids`` (identity first, from models_info) as a float32 tensor (n_obj, S, 4, 4),
+        for symmetry-aware losses.
 
         Example: ``sym = ds.symmetry_tensor([1, 6]); sym.shape  # (2, 2, 4, 4): eggbox has 2``.
         """
+        from synthgen.pose.metrics import symmetry_transformations
+
         rows = []
         for o in obj_ids:
-            syms = self.symmetries(o, discrete_only=True)
+            info = dict(self.models_info.get(int(o), {}))
+            info.pop("symmetries_continuous", None)
+            syms = symmetry_transformations(info)
             M = np.tile(np.eye(4), (len(syms), 1, 1))
             M[:, :3, :3] = np.stack([s["R"] for s in syms])
             M[:, :3, 3] = np.stack([s["t"] for s in syms])
             rows.append(M)
-        n = max((len(r) for r in rows), default=1)
-        out = np.tile(np.eye(4), (len(rows), n, 1, 1))
-        for i, r in enumerate(rows):
-            out[i, :len(r)] = r
-        return torch.from_numpy(out.astype(np.float32))
+        return _padded_symmetries(rows)
 
     def keypoints_3d(self, obj_id: int, aspect: int = -1) -> np.ndarray:
         """(N, 3) mm model keypoints of this dataset's ``keypoint_set`` for ``obj_id`` (``aspect`` for ``thesis``)."""
@@ -711,6 +694,14 @@ class BopShards(Dataset):
                 "context_mask": torch.from_numpy(mask.astype(np.float32))}
 
 
+def _padded_symmetries(rows) -> torch.Tensor:
+    """(n_obj, S, 4, 4) float32 of each object's (S_i, 4, 4) symmetries, padded with the identity to the most S_i."""
+    out = torch.eye(4).repeat(len(rows), max((len(r) for r in rows), default=1), 1, 1)
+    for i, r in enumerate(rows):
+        out[i, :len(r)] = torch.as_tensor(r, dtype=torch.float32)
+    return out
+
+
 class ShardSet(Dataset):
     """One data source over several roots (e.g. curriculum's chapter-1 data): one :class:`BopShards` per root.
 
@@ -772,11 +763,7 @@ class ShardSet(Dataset):
 
         Example: ``src.symmetry_tensor(net.obj_ids).shape  # (n_obj, S, 4, 4)``.
         """
-        rows = [self._first_with(o).symmetry_tensor([o])[0] for o in obj_ids]
-        out = torch.eye(4).repeat(len(rows), max(len(r) for r in rows), 1, 1)
-        for i, r in enumerate(rows):
-            out[i, :len(r)] = r
-        return out
+        return _padded_symmetries([self._first_with(o).symmetry_tensor([o])[0] for o in obj_ids])
 
     def with_augment(self, augment, seed: int | None = None) -> "ShardSet":
         """Shallow copy with another augmentation (and seed). Example: ``src.with_augment(AugmentConfig(), seed=1)``."""
