@@ -31,7 +31,8 @@ from .config import AugmentSection as BaseAugment
 from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, loader_workers
 from .data import AugmentConfig, BopShards, config_shards, head_objects, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
-from .evaluation import evaluate_crops, finite_median, fmt_number, runtime_per_image, sync_device, write_table
+from .evaluation import (evaluate_crops, finite_median, fmt_number, instance_rows, runtime_note, runtime_per_image,
+                         sync_device, warm_up, write_table)
 from .inference import object_models
 from .loop import EpochBatches, MethodBase, augment_epoch, cosine_lr, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
@@ -833,27 +834,13 @@ INSTANCE_FIELDS = ("crops", "scene_id", "im_id", "gt_id", "obj_id", "detected", 
                    "voting_ms", "pnp_ms")
 
 
-def _instance_rows(records: list, per_record: list, crops: str) -> list[dict]:
-    """One ``eval_instances.csv`` row per GT target instance (a missed detection: ``detected`` 0, infinite errors)."""
-    rows = []
-    for r, err in zip(records, per_record):
-        row = {k: r.get(k, -1 if k in ("aspect_pred", "aspect_gt") else 0) for k in INSTANCE_FIELDS}
-        row.update(crops=crops, detected=int(r["R_est"] is not None), add_s_mm=err["add_s"], proj_px=err["proj"],
-                   re_deg=err["re"], te_mm=err["te"])
-        rows.append(row)
-    return rows
-
-
 def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None) -> dict:
     """Estimate every target of ``data``/``split``; write the BOP results CSV, ``eval_instances.csv``, ``summary.json``.
 
     Example: ``s = evaluate(net, state["setup"], cfg, dev, "runs/x", data="/data/lm", split="test")``.
     """
     tab, crops, S = meta["tables"], str(cfg.eval.crops), meta["image_size"]
-    model.eval()
-    with torch.no_grad():  # warm-up (lazy init, cuDNN autotune) outside the timed region
-        model(torch.zeros(1, 3, S, S, device=device), torch.zeros(1, dtype=torch.long, device=device))
-        sync_device(device)
+    warm_up(model, S, device)
     if crops == "detected" and not meta.get("objects"):
         raise TrainerUsageError("this checkpoint has no object models (trained before detector-free eval); "
                                 "use eval.crops=gt_oracle or retrain")
@@ -863,7 +850,7 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
         cfg, METHOD, out_dir, make_estimator(model, meta, cfg, device), ds, [(data, split, frames)], crop_size=S,
         bbox_pad=meta["bbox_pad"], obj_ids=tab["obj_ids"], batch_size=int(cfg.eval.batch_size), device=device,
         objects=meta.get("objects"), model_points=int(cfg.eval.model_points), segment=make_segmenter(model, tab, device))
-    rows = _instance_rows(records, ev["per_record"], crops)
+    rows = instance_rows(records, ev["per_record"], crops, INSTANCE_FIELDS)
     write_table(Path(out_dir) / "eval_instances.csv", INSTANCE_FIELDS, rows)
     with_gt = [r for r in rows if r["aspect_gt"] >= 0 and r["detected"]]
     runtime = runtime_per_image(estimates, images)
@@ -875,10 +862,8 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
         aspect_accuracy=(float(np.mean([r["aspect_pred"] == r["aspect_gt"] for r in with_gt]))
                          if tab["aspect"] and with_gt else None),
         runtime_ms=runtime, device=str(device), eval_batch_size=int(cfg.eval.batch_size))
-    summary["line"] += (f", aspect acc {fmt_number(summary['aspect_accuracy'])}, runtime detect "
-                        f"{fmt_number(runtime['detect'], '{:.1f}')} / network {fmt_number(runtime['network'], '{:.1f}')} / voting "
-                        f"{fmt_number(runtime['voting'], '{:.1f}')} / PnP {fmt_number(runtime['pnp'], '{:.1f}')} ms per image "
-                        f"({device}); {summary['results_csv']}")
+    summary["line"] += (f", aspect acc {fmt_number(summary['aspect_accuracy'])}, {runtime_note(runtime, device)}; "
+                        f"{summary['results_csv']}")
     write_summary(Path(out_dir) / "summary.json", summary)
     return summary
 

@@ -33,7 +33,7 @@ from .inference import (CROPS, bop_images, bop_results_name, crops_note, detecti
 
 __all__ = ["HEADLINE", "dataset_estimates", "evaluate_crops", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
            "with_silhouettes", "fmt_number", "sync_device", "frames_of", "validation_numbers", "finite_median",
-           "runtime_per_image", "write_table"]
+           "runtime_per_image", "runtime_note", "instance_rows", "write_table", "warm_up"]
 
 # The numbers at the top level of every summary.json (the full ``overall`` block is nested beside them).
 HEADLINE = ("median_re_deg", "median_te_mm", "add_s_0.05", "add_s_0.10", "add_s_0.15", "proj_5px", "cm5_deg5",
@@ -49,6 +49,18 @@ def sync_device(device) -> None:
     """
     if device is not None and torch.device(device).type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def warm_up(model, image_size: int, device) -> None:
+    """One forward pass of ``model`` (left in eval mode) on a zero image before any timed one: lazy initialisation and
+    cuDNN autotuning stay out of the timed region.
+
+    Example: ``warm_up(net, 128, torch.device("cuda")); recs = dataset_estimates(ds, estimate, 8, device="cuda")``.
+    """
+    model.eval()
+    with torch.no_grad():
+        model(torch.zeros(1, 3, image_size, image_size, device=device), torch.zeros(1, dtype=torch.long, device=device))
+        sync_device(device)
 
 
 def dataset_estimates(dataset, estimate: Estimator, batch_size: int, workers: int | None = 0, indices=None,
@@ -282,6 +294,32 @@ def runtime_per_image(estimates: list, images: list) -> dict:
             runtime[k] = float(np.mean([p[k] for p in per.values()]))
         runtime["total"] = sum(runtime[k] for k in RUNTIME_STAGES)
     return runtime
+
+
+def runtime_note(runtime: dict, device) -> str:
+    """:func:`runtime_per_image`'s numbers in words, for a summary line.
+
+    Example: ``runtime_note(runtime, "cpu")  # 'runtime detect 25.1 / network 26.4 / voting 170.0 / PnP 62.3 ms per image (cpu)'``.
+    """
+    ms = {k: fmt_number(runtime[k], "{:.1f}") for k in RUNTIME_STAGES}
+    return (f"runtime detect {ms['detect']} / network {ms['network']} / voting {ms['voting']} / PnP {ms['pnp']} ms "
+            f"per image ({device})")
+
+
+def instance_rows(records: list, per_record: list, crops: str, fields) -> list[dict]:
+    """One table row per GT target instance of ``records`` (:func:`write_evaluation`'s, ``per_record`` their errors):
+    the ``fields`` a record has (one it lacks: 0, or -1 for ``aspect_pred`` / ``aspect_gt``), with ``crops``,
+    ``detected`` (0: a missed detection, its errors infinite), ``add_s_mm``, ``proj_px``, ``re_deg`` and ``te_mm``.
+
+    Example: ``write_table(out / "eval_instances.csv", FIELDS, instance_rows(recs, ev["per_record"], "detected", FIELDS))``.
+    """
+    rows = []
+    for r, err in zip(records, per_record):
+        row = {k: r.get(k, -1 if k in ("aspect_pred", "aspect_gt") else 0) for k in fields}
+        row.update(crops=crops, detected=int(r["R_est"] is not None), add_s_mm=err["add_s"], proj_px=err["proj"],
+                   re_deg=err["re"], te_mm=err["te"])
+        rows.append(row)
+    return rows
 
 
 def write_table(path, fields, rows: list[dict]) -> Path:
