@@ -651,11 +651,11 @@ def _meta_from_cfg(cfg, tables: dict) -> dict:
             "image_size": int(cfg.image_size), "bbox_pad": float(cfg.bbox_pad)}
 
 
-def _same_architecture(a: dict, b: dict) -> bool:
+def _architecture(meta: dict) -> dict:
+    """What of a setup fixes the network: a checkpoint with other values is another network."""
     keys = ("width_mult", "decoder_channels", "aspect_hidden", "segmentation", "output_stride")
-    ta, tb = a["tables"], b["tables"]
-    return (all(a[k] == b[k] for k in keys) and ta["aspect"] == tb["aspect"] and ta["obj_ids"] == tb["obj_ids"]
-            and ta["n_aspects"] == tb["n_aspects"] and ta["n_keypoints"] == tb["n_keypoints"])
+    tables = ("aspect", "obj_ids", "n_aspects", "n_keypoints")
+    return {**{k: meta[k] for k in keys}, **{f"tables.{k}": meta["tables"][k] for k in tables}}
 
 
 class AspectKeypointsMethod(MethodBase):
@@ -694,11 +694,7 @@ class AspectKeypointsMethod(MethodBase):
             self.say(f"backbone: loaded {cfg.backbone.weights} ({len(missing)} missing, {len(unexpected)} unexpected keys)")
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=float(cfg.lr), weight_decay=float(cfg.weight_decay))
         if state is not None:
-            if not _same_architecture(checkpoint_setup(state), meta):
-                raise TrainerUsageError(f"{self.out / 'checkpoints'} holds a checkpoint of another network (aspect, "
-                                        "objects or architecture differ); use another out= or resume=false")
-            self.model.load_state_dict(state["model"])
-            self.optimizer.load_state_dict(state["optim"])
+            self.resume(state, _architecture(checkpoint_setup(state)), _architecture(meta))
         self.lut = object_index_lookup(obj_ids)
         self.tabs = _aspect_tensors(meta["tables"], device)
         self.syms = ds.symmetry_tensor(obj_ids).to(device)
@@ -747,7 +743,7 @@ class AspectKeypointsMethod(MethodBase):
 
     def state(self) -> dict:
         """Network, optimiser, meta (tables, object models, architecture) and config. Example: ``method.state()["setup"]``."""
-        return self.checkpoint(model=self.model.state_dict(), optim=self.optimizer.state_dict(), setup=self.meta)
+        return self.checkpoint(setup=self.meta)
 
     def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
         """:func:`evaluate` on the held-out frames; ``{"epochs": n}`` with ``holdout=0``. Example: see :func:`train`."""

@@ -689,15 +689,8 @@ class CurriculumMethod(MethodBase):
 
     def _restore(self, state: dict) -> None:
         """Load ``state`` after checking it is this model and curriculum; say where training continues."""
-        cfg, where = self.cfg, self.out / "checkpoints"
-        meta = _model_meta(self.model, cfg)
-        if checkpoint_setup(state) != meta:
-            raise ValueError(f"{where}: checkpoint model {checkpoint_setup(state)} differs from this "
-                             f"run's {meta}; use another out= or resume=false")
-        if state.get("curriculum") != str(cfg.curriculum):
-            raise ValueError(f"{where}: checkpoint of curriculum={state.get('curriculum')}, not {cfg.curriculum}")
-        self.model.load_state_dict(state["model"])
-        self.optimizer.load_state_dict(state["optim"])
+        self.resume(state, {**checkpoint_setup(state), "curriculum": state.get("curriculum")},
+                    {**_model_meta(self.model, self.cfg), "curriculum": str(self.cfg.curriculum)})
         done = f"resuming after epoch {state['epoch']} ({state.get('chapter')} epoch {state.get('chapter_epoch')})"
         start = int(state["epoch"]) + 1
         if start < self.plan[-1].end:
@@ -822,8 +815,7 @@ class CurriculumMethod(MethodBase):
 
         Example: ``method.state()["chapter"]  # 'ch2'``.
         """
-        return self.checkpoint(model=self.model.state_dict(), optim=self.optimizer.state_dict(),
-                               chapter=self.chapter.name, chapter_epoch=self.chapter_epoch,
+        return self.checkpoint(chapter=self.chapter.name, chapter_epoch=self.chapter_epoch,
                                curriculum=str(self.cfg.curriculum), setup=_model_meta(self.model, self.cfg),
                                plan=[(p.name, p.start, p.epochs) for p in self.plan], objects=self.objects,
                                keypoints=self.keypoints)

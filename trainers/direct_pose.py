@@ -627,13 +627,11 @@ class DirectPoseMethod(MethodBase):
         if state is None:
             model.init_output_bias(self._mean_translations(obj_list))
         model.to(device)
-        self.opt = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay))
-        self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=int(cfg.optim.lr_step),
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay))
+        self.sched = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=int(cfg.optim.lr_step),
                                                      gamma=float(cfg.optim.lr_gamma))
-        if state is not None:
-            model.load_state_dict(state["model"])
-            self.opt.load_state_dict(state["optim"])
-            self.sched.load_state_dict(state["sched"])
+        if state is not None:  # the checkpoint's geometry and network (see _geometry)
+            self.resume(state)
         self.pool = PointPool(self.train_ds, obj_list, int(cfg.loss.point_pool)).to(device)
         self.syms = self.train_ds.symmetry_tensor(obj_list).to(device)
         self.train_loader = make_loader(self.train_ds, int(cfg.batch_size), num_workers=loader_workers(cfg),
@@ -678,12 +676,12 @@ class DirectPoseMethod(MethodBase):
         if repeat == 0:
             self.train_loader.generator.manual_seed(seed * 1_000_003 + epoch)
             self.gen.manual_seed(seed * 7_919 + epoch)
-        self.lr = self.opt.param_groups[0]["lr"]
+        self.lr = self.optimizer.param_groups[0]["lr"]
         return EpochBatches(self.train_loader, len(self.train_loader), f"epoch {epoch + 1}/{self.cfg.epochs}")
 
     def step(self, batch) -> dict:
         """:func:`train_step` on ``batch``. Example: ``method.step(batch)["loss"]``."""
-        return train_step(self.model, batch, self.pool, self.opt, self.cfg, self.lut, self.device, self.gen, self.syms,
+        return train_step(self.model, batch, self.pool, self.optimizer, self.cfg, self.lut, self.device, self.gen, self.syms,
                           self.coding)
 
     def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
@@ -714,8 +712,7 @@ class DirectPoseMethod(MethodBase):
 
     def state(self) -> dict:
         """Network, optimiser, schedule, setup and config. Example: ``method.state()["setup"]["obj_ids"]``."""
-        return self.checkpoint(model=self.model.state_dict(), optim=self.opt.state_dict(),
-                               sched=self.sched.state_dict(), setup=self.setup)
+        return self.checkpoint(setup=self.setup)
 
     def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
         """The held-out evaluation (:func:`trainers.evaluation.write_evaluation`); ``{}`` with ``final_eval=false``. Example: see :func:`train`."""

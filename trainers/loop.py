@@ -20,6 +20,7 @@ import torch
 from omegaconf import OmegaConf
 
 from .common import Checkpointer, CsvLog, progress, seed_everything, select_device
+from .registry import TrainerUsageError
 
 __all__ = ["EpochBatches", "LoopSettings", "MethodBase", "TrainingMethod", "Transcript", "prepare_run", "eval_folder", "run_epoch",
            "run_training", "cosine_lr", "augment_epoch", "epoch_steps"]
@@ -150,12 +151,14 @@ class TrainingMethod(Protocol):
 
 class MethodBase:
     """What every :class:`TrainingMethod` shares: ``cfg``, ``device``, the run folder ``out``, ``say`` (print and
-    log a line), no per-epoch validation, and the checkpoint's frame (method name and config around its parts).
+    log a line), no per-epoch validation, and the checkpoint's frame: the method name, the training state of
+    ``model``, ``optimizer`` and (when the method has one) ``sched``, and the config around the method's parts.
 
     Example: ``class DirectPoseMethod(MethodBase): METHOD = "direct_pose"; log_fields = ("loss",) ...``.
     """
 
     METHOD = ""
+    sched = None
 
     def __init__(self, cfg, device, out: Path, say=print):
         self.cfg, self.device, self.out, self.say = cfg, device, Path(out), say
@@ -165,8 +168,32 @@ class MethodBase:
         return {}
 
     def checkpoint(self, **parts) -> dict:
-        """A checkpoint's state: ``{"method", **parts, "config"}``. Example: ``self.checkpoint(model=sd, setup=meta)``."""
-        return {"method": self.METHOD, **parts, "config": OmegaConf.to_container(self.cfg, resolve=True)}
+        """A checkpoint's state: ``{"method", "model", "optim"[, "sched"], **parts, "config"}``.
+
+        Example: ``self.checkpoint(setup=self.setup)``.
+        """
+        training = {"model": self.model.state_dict(), "optim": self.optimizer.state_dict(),
+                    **({} if self.sched is None else {"sched": self.sched.state_dict()})}
+        return {"method": self.METHOD, **training, **parts, "config": OmegaConf.to_container(self.cfg, resolve=True)}
+
+    def resume(self, state: dict, saved: dict | None = None, current: dict | None = None) -> None:
+        """Continue from the checkpoint ``state`` (:meth:`checkpoint`'s): load its network, optimiser and lr schedule,
+        after refusing in one line a checkpoint whose ``saved`` settings (those that fix the network and the run)
+        differ from this run's ``current`` ones.
+
+        Example: ``self.resume(state, checkpoint_setup(state), self.setup)``.
+        """
+        saved, current = saved or {}, current or {}
+        differ = sorted(k for k in set(saved) | set(current) if saved.get(k) != current.get(k))
+        if differ:
+            key = differ[0]
+            raise TrainerUsageError(f"{self.out / 'checkpoints'} holds a checkpoint of another network or run ({key} "
+                                    f"{saved.get(key)!r}, this run {current.get(key)!r}); use another out= or "
+                                    "resume=false")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optim"])
+        if self.sched is not None:
+            self.sched.load_state_dict(state["sched"])
 
 
 class Transcript:
