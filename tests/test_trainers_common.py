@@ -180,16 +180,15 @@ def _config_error(capsys, argv, **kw) -> str:
     return err[0]
 
 
-def test_config_defaults_yaml_and_overrides(tmp_path):
+def test_config_files_and_overrides(tmp_path):
     cfg = load_train_config(_Schema, [])
     assert cfg.lr == 5e-4 and cfg.data.shards == [0, 1]
-    (tmp_path / "defaults.yaml").write_text("epochs: 7\ndata: {root: a}\n")
-    (tmp_path / "run.yaml").write_text("epochs: 9\nlr: 0.01\n")
-    cfg = load_train_config(_Schema, [f"config={tmp_path / 'run.yaml'}", "lr=0.1", "data.shards=[3]", "--data.image_size=64"],
-                            defaults_yaml=tmp_path / "defaults.yaml")
+    (tmp_path / "base.yaml").write_text("epochs: 7\ndata: {root: a}\n")
+    (tmp_path / "run.yaml").write_text("extends: base.yaml\nepochs: 9\nlr: 0.01\n")
+    cfg = load_train_config(_Schema, [f"config={tmp_path / 'run.yaml'}", "lr=0.1", "data.shards=[3]", "--data.image_size=64"])
     assert (cfg.epochs, cfg.lr, cfg.data.root, cfg.data.shards, cfg.data.image_size) == (9, 0.1, "a", [3], 64)
-    cfg = load_train_config(_Schema, ["epochs=3"], defaults_yaml={"epochs": 5, "lr": 1.0})
-    assert (cfg.epochs, cfg.lr) == (3, 1.0)
+    cfg = load_train_config(_Schema, [f"config={tmp_path / 'base.yaml'}", "epochs=3"])
+    assert (cfg.epochs, cfg.lr) == (3, 5e-4)
 
 
 def test_config_errors_print_one_line_and_exit_2(capsys, tmp_path):

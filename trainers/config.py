@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, List, Optional
 
-import yaml
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -202,23 +201,6 @@ def _usage(schema, base, prog: str) -> str:
     return "\n".join(lines)
 
 
-def _defaults(source):
-    """A method's own defaults: a dict, a DictConfig, a YAML path or inline YAML text."""
-    if isinstance(source, (dict, DictConfig)):
-        return [("defaults", OmegaConf.create(source if isinstance(source, DictConfig) else dict(source)))]
-    path = Path(source)
-    if path.is_file():
-        return [(str(p), OmegaConf.create(d)) for p, d in read_yaml_chain(path, find_config, shipped_dir(), "config")]
-    if isinstance(source, str) and ("\n" in source or ":" in source) and not source.endswith((".yaml", ".yml")):
-        try:
-            data = yaml.safe_load(source) or {}
-        except yaml.YAMLError as exc:
-            raise _ConfigError(f"defaults: not valid YAML ({str(exc).splitlines()[0]})") from None
-        if isinstance(data, dict):
-            return [("defaults", OmegaConf.create(data))]
-    raise _ConfigError(f"defaults file not found: {source}")
-
-
 def _merge(cfg, other, known, where):
     try:
         return OmegaConf.merge(cfg, other)
@@ -234,8 +216,8 @@ def _check_key(key: str, leaves: set, sections: set, base) -> None:
         raise _ConfigError(f"unknown key '{key}'{did_you_mean(key, config_keys(base))}")
 
 
-def load_train_config(schema_dataclass, argv: Iterable[str] | None, defaults_yaml=None, prog: str | None = None) -> DictConfig:
-    """Typed trainer config: schema defaults, then ``defaults_yaml``, then ``config=PATH|NAME``, then ``key=value``.
+def load_train_config(schema_dataclass, argv: Iterable[str] | None, prog: str | None = None) -> DictConfig:
+    """Typed trainer config: schema defaults, then ``config=PATH|NAME`` (its ``extends:`` chain), then ``key=value``.
 
     Example: ``cfg = load_train_config(Train, ["lr=0.001"])   # cfg.lr == 0.001``.
     """
@@ -252,8 +234,6 @@ def load_train_config(schema_dataclass, argv: Iterable[str] | None, defaults_yam
     leaves = set(config_keys(base, leaves_only=True))
     try:
         cfg = base
-        for where, data in ([] if defaults_yaml is None else _defaults(defaults_yaml)):
-            cfg = _merge(cfg, data, known, where)
         overrides = []
         for item in argv:
             item = item[2:] if item.startswith("--") else item
