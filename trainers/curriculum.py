@@ -32,7 +32,7 @@ from .data import AugmentConfig, ShardSet, config_shards, make_loader, symmetric
 from .evaluation import dataset_estimates, evaluate_crops, frames_of, validation_numbers
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
 from .hard_samples import mask_keypoint_patches, random_keypoint_weights, saliency_occlude, select_inconsistent_groups
-from .inference import detect_settings, load_detector, object_models
+from .inference import load_detector, object_models
 from .loop import EpochBatches, MethodBase, Transcript, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .registry import TrainerUsageError, checkpoint_setup
@@ -847,19 +847,16 @@ def _evaluate_model(model, cfg, device, out: Path, source, info: dict, log, stor
     """
     objects, keypoints = stored.get("objects"), stored.get("keypoints")
     image_sets = image_sets or [(d.roots[0], d.splits[0], frames_of(d.records)) for d in source.datasets]
-    crops, segment, detect = str(cfg.eval.crops), None, None
+    crops, segment, det_size = str(cfg.eval.crops), None, None
     if crops == "detected":
         if not objects or not keypoints:
             raise TrainerUsageError("this checkpoint stores no object models / keypoints (trained before "
                                     "detector-free eval): use eval.crops=gt_oracle or retrain")
-        segment, det_size = load_detector(cfg.detector, device)
-        detect = detect_settings(cfg.detect, det_size)  # size 0: the detector method's default side
-        info = {**info, "detect_size": detect.size}
+        segment, det_size = load_detector(cfg.detector, device)  # det_size: detect.size=0, the detector method's side
     summary, _, _, recs, _ = evaluate_crops(
         cfg, METHOD, out, make_estimator(model, cfg.pnp, keypoints, device), source, image_sets,
         crop_size=cfg.image_size, bbox_pad=cfg.bbox_pad, obj_ids=model.obj_ids, batch_size=int(cfg.eval.batch_size),
-        objects=objects, segment=segment, detect=detect, extra=info,
-        seed=0, device=device)
+        objects=objects, segment=segment, detect_size=det_size, extra=info, seed=0, device=device)
     unknown = 0 if crops == "detected" else sum(1 for p in recs if not p["known"])
     if unknown:
         log(f"warning: {unknown} held-out instance(s) of objects without a model head count as misses")

@@ -28,7 +28,7 @@ from .data import AugmentConfig, config_shards, head_objects, make_loader
 from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silhouettes
 from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
                        project_points_torch, quaternion_to_matrix, site_decode, site_encode)
-from .inference import crops_note, detect_settings
+from .inference import crops_note
 from .loop import EpochBatches, MethodBase, augment_epoch, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, restore
@@ -563,14 +563,12 @@ def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extr
             recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
         return with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
 
-    detect = detect_settings(cfg.detect, default_detect_size(extra.get("seg_context", 0), extra["image_size"]))
-    if crops == "detected":
-        extra = {**extra, "detect_size": detect.size}
     summary, *_ = evaluate_crops(
         cfg, METHOD, out, make_estimator(model, coding, lut, device), held_ds,
         [(cfg.data, cfg.split, frames_of(held_ds.records))], crop_size=extra["image_size"], bbox_pad=extra["bbox_pad"],
         obj_ids=sorted(lut), batch_size=int(cfg.batch_size), models=models, crops=crops, extra=extra, device=device,
-        segment=_segmenter(model, device) if crops == "detected" else None, detect=detect,
+        segment=_segmenter(model, device) if crops == "detected" else None,
+        detect_size=default_detect_size(extra.get("seg_context", 0), extra["image_size"]),
         min_visib_fract=float(cfg.min_visib_fract))
     say(summary["line"])
     return summary

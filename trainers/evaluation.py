@@ -28,8 +28,8 @@ from synthgen.pose.metrics import ADD_THRESHOLDS, evaluate_poses, write_bop_resu
 from .common import progress, write_summary
 from .config import loader_workers
 from .data import make_loader
-from .inference import (CROPS, bop_images, bop_results_name, crops_note, detection_numbers, infer_images,
-                        match_estimates, metric_models)
+from .inference import (CROPS, bop_images, bop_results_name, crops_note, detect_settings, detection_numbers,
+                        infer_images, match_estimates, metric_models)
 
 __all__ = ["HEADLINE", "dataset_estimates", "evaluate_crops", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
            "with_silhouettes", "fmt_number", "sync_device", "frames_of", "validation_numbers", "finite_median",
@@ -136,12 +136,13 @@ def one_crop_batch(crop: dict, obj_id: int, seed: int) -> dict:
 
 def evaluate_crops(cfg, method: str, out, estimate: Estimator, dataset, image_sets, *, crop_size: int, bbox_pad: float,
                    obj_ids, batch_size: int, objects: dict | None = None, model_points: int = 1000,
-                   models: Callable | None = None, segment=None, detect=None, crops: str | None = None,
+                   models: Callable | None = None, segment=None, detect_size: int | None = None, crops: str | None = None,
                    extra: dict | None = None, seed: int | None = None, device=None,
                    min_visib_fract: float = 0.0) -> tuple[dict, dict, list, list, list]:
     """The evaluation of every method, on the crops ``crops`` (default ``cfg.eval.crops``): those ``segment`` finds
     without GT in ``image_sets`` ``[(root, split, frames), ...]`` (``detected``; ``cfg.detect``, in ``eval`` mode
-    ``eval.targets``), else the GT-box crops of ``dataset`` (:func:`dataset_estimates`; one image row per frame, without
+    ``eval.targets``; ``detect_size``: the side of ``detect.size=0``, the head's method's, said in the summary as
+    ``detect_size``), else the GT-box crops of ``dataset`` (:func:`dataset_estimates`; one image row per frame, without
     detection time). The metric models are ``models(records) -> (records, models)``, by default :func:`eval_models` of
     ``objects`` (a checkpoint's) completed from ``dataset``. :func:`write_evaluation` then writes ``out``, naming the first
     image set's root and split, its ``seconds`` included. Returns ``(summary, evaluation, estimates, records, images)``.
@@ -163,11 +164,13 @@ def evaluate_crops(cfg, method: str, out, estimate: Estimator, dataset, image_se
             return est
 
         targets = (str(cfg.eval.get("targets", "")) or None) if cfg.mode == "eval" else None
+        detect = cfg.detect if detect_size is None else detect_settings(cfg.detect, detect_size)
+        if detect_size is not None:
+            extra = {**(extra or {}), "detect_size": detect.size}
         estimates, records, images = [], [], []
         for root, split, frames in image_sets:
             ims = bop_images(root, split, targets=targets, frames=frames, obj_ids=obj_ids, min_visib_fract=min_visib_fract)
-            res = infer_images(ims, segment, one, int(crop_size), float(bbox_pad), cfg.detect if detect is None else detect,
-                               show_progress=show)
+            res = infer_images(ims, segment, one, int(crop_size), float(bbox_pad), detect, show_progress=show)
             estimates += res["estimates"]
             records += match_estimates(ims, res["estimates"])
             images += res["images"]
