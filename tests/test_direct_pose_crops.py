@@ -12,14 +12,13 @@ import torch
 from synthgen.trainers.data import crop_affine
 from synthgen.trainers.direct_pose import (
     DirectPoseNet,
-    PoseCoding,
     build_model,
     direct_pose_loss,
     main,
     pose_coding,
 )
-from synthgen.trainers.geometry import (allocentric_to_egocentric, egocentric_to_allocentric, quaternion_to_matrix,
-                                        ray_quaternion, site_decode, site_encode)
+from synthgen.trainers.geometry import (PoseCoding, allocentric_to_egocentric, egocentric_to_allocentric,
+                                        quaternion_to_matrix, ray_quaternion, site_decode, site_encode)
 from synthgen.trainers.nets import count_parameters
 from synthgen.trainers.inference import bop_results_name
 

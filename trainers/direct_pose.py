@@ -26,8 +26,7 @@ from .common import heldout_split
 from .config import TrainerConfig, choice_errors, loader_workers, minimum_errors
 from .data import AugmentConfig, config_shards, head_objects, make_loader
 from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silhouettes
-from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
-                       project_points_torch, quaternion_to_matrix, site_decode, site_encode)
+from .geometry import PoseCoding, matrix_to_quaternion, project_points_torch, quaternion_to_matrix
 from .inference import crops_note
 from .loop import EpochBatches, MethodBase, augment_epoch, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
@@ -35,7 +34,7 @@ from .registry import TrainerUsageError, restore
 
 __all__ = [
     "REGULARIZERS", "ROTATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
-    "PoseCoding", "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
+    "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
     "PointPool", "train_step", "make_estimator", "train", "network", "run_eval", "main"
 ]
 
@@ -59,64 +58,6 @@ def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.
     if kind == "exponential":
         return torch.exp(x * x)
     raise ValueError(f"quaternion_regularizer: kind must be one of {REGULARIZERS}, got {kind!r}")
-
-
-
-@dataclass(frozen=True)
-class PoseCoding:
-    """What the network's 7 outputs mean: ``translation`` ``camera`` (``t / t_scale``, the thesis) or ``site``
-    (:func:`trainers.geometry.site_encode` with ``dz / t_scale``, crops), quaternion egocentric or ``allocentric``
-    (relative to the ray to ``t``).
-
-    Example: ``q, t = PoseCoding("site", True).decode(out, batch["K"], batch["A"][:, 0, 0], 128)``.
-    """
-
-    translation: str = "camera"
-    allocentric: bool = False
-    t_scale: float = 1000.0
-
-    def targets(self, t: torch.Tensor, q: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(t target, q target) of GT ``t`` (B, [S,] 3) mm and unit ``q`` (B, [S,] 4) (extra dims broadcast).
-
-        Example: ``t_tg, q_tg = coding.targets(batch["t"], q_gt, batch["K"], zoom, 128)``.
-        """
-        t_tg = self.translation_targets(t, K, zoom, size)
-        if not self.allocentric:
-            return t_tg, q
-        q = egocentric_to_allocentric(q, t)
-        return t_tg, torch.where(q[..., :1] < 0, -q, q)
-
-    def translation_targets(self, t: torch.Tensor, K, zoom, size: int) -> torch.Tensor:
-        """The translation outputs' target (B, [S,] 3) of GT ``t`` (B, [S,] 3) mm (``K``, ``zoom``: ``site`` only).
-
-        Example: ``t_tg = PoseCoding("site").translation_targets(batch["t"], batch["K"], batch["A"][:, 0, 0], 96)``.
-        """
-        if self.translation != "site":
-            return t / self.t_scale
-        extra = t.dim() - 2
-        Kb, zb = K.reshape(K.shape[:1] + (1,) * extra + (3, 3)), zoom.reshape(zoom.shape[:1] + (1,) * extra)
-        return site_encode(t, Kb, zb, size) / self._units(t)
-
-    @property
-    def rotation(self) -> str:
-        """``"allocentric"`` or ``"egocentric"``, as configs, checkpoints and summaries spell it."""
-        return "allocentric" if self.allocentric else "egocentric"
-
-    def _units(self, like: torch.Tensor) -> torch.Tensor:
-        """Per-component unit of the translation outputs: ``t_scale`` (mm), SITE ``(1, 1, t_scale)`` (dz only in mm)."""
-        s = [1.0, 1.0, self.t_scale] if self.translation == "site" else [self.t_scale] * 3
-        return torch.tensor(s, dtype=like.dtype, device=like.device)
-
-    def decode(self, out: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(egocentric raw quaternion (B, 4), t (B, 3) mm) from network outputs (B, 7).
-
-        Example: ``q, t = coding.decode(net(x), K, zoom, 128); R = quaternion_to_matrix(q)``.
-        """
-        t = out[:, :3] * self._units(out)
-        if self.translation == "site":
-            t = site_decode(t, K, zoom, size)
-        q = out[:, 3:]
-        return (allocentric_to_egocentric(q, t) if self.allocentric else q), t
 
 
 class _DenseLayer(nn.Module):

@@ -1,5 +1,6 @@
 """Geometry every trainer shares: rotation conversions, quaternion frames, pinhole projection, one PnP call,
-crop coordinates (SITE translation, normalised keypoints) and a coarse pose from a crop alone.
+crop coordinates (SITE translation, normalised keypoints), a pose as 7 network outputs (:class:`PoseCoding`) and a
+coarse pose from a crop alone.
 
 Quaternions are ``(w, x, y, z)``, scalar first. :func:`solve_pose` is the one PnP call of the trainers
 (:func:`synthgen.pose.pnp.solve_pnp` with the :class:`trainers.config.PnPSection` settings), returning
@@ -11,6 +12,8 @@ Example:
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -18,7 +21,8 @@ from synthgen.pose.pnp import PNP_METHODS, solve_pnp
 
 __all__ = ["quaternion_to_matrix", "matrix_to_quaternion", "quaternion_multiply", "ray_quaternion",
            "allocentric_to_egocentric", "egocentric_to_allocentric", "project_points_torch", "solve_pose",
-           "PNP_METHODS", "site_encode", "site_decode", "coarse_pose", "pixels_to_normalized", "normalized_to_pixels"]
+           "PNP_METHODS", "site_encode", "site_decode", "PoseCoding", "coarse_pose", "pixels_to_normalized",
+           "normalized_to_pixels"]
 
 def quaternion_to_matrix(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Rotation matrices (..., 3, 3) from quaternions (..., 4) ``(w, x, y, z)``, scalar first; differentiable.
@@ -178,6 +182,63 @@ def site_decode(d: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int)
     uv1 = torch.cat([(d[..., :2] + 0.5) * size - 0.5, torch.ones_like(d[..., :1])], -1)
     ray = (torch.linalg.inv(K) @ uv1[..., None])[..., 0]
     return ray / ray[..., 2:3] * tz[..., None]
+
+
+@dataclass(frozen=True)
+class PoseCoding:
+    """What the network's 7 outputs mean: ``translation`` ``camera`` (``t / t_scale``, the thesis) or ``site``
+    (:func:`trainers.geometry.site_encode` with ``dz / t_scale``, crops), quaternion egocentric or ``allocentric``
+    (relative to the ray to ``t``).
+
+    Example: ``q, t = PoseCoding("site", True).decode(out, batch["K"], batch["A"][:, 0, 0], 128)``.
+    """
+
+    translation: str = "camera"
+    allocentric: bool = False
+    t_scale: float = 1000.0
+
+    def targets(self, t: torch.Tensor, q: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(t target, q target) of GT ``t`` (B, [S,] 3) mm and unit ``q`` (B, [S,] 4) (extra dims broadcast).
+
+        Example: ``t_tg, q_tg = coding.targets(batch["t"], q_gt, batch["K"], zoom, 128)``.
+        """
+        t_tg = self.translation_targets(t, K, zoom, size)
+        if not self.allocentric:
+            return t_tg, q
+        q = egocentric_to_allocentric(q, t)
+        return t_tg, torch.where(q[..., :1] < 0, -q, q)
+
+    def translation_targets(self, t: torch.Tensor, K, zoom, size: int) -> torch.Tensor:
+        """The translation outputs' target (B, [S,] 3) of GT ``t`` (B, [S,] 3) mm (``K``, ``zoom``: ``site`` only).
+
+        Example: ``t_tg = PoseCoding("site").translation_targets(batch["t"], batch["K"], batch["A"][:, 0, 0], 96)``.
+        """
+        if self.translation != "site":
+            return t / self.t_scale
+        extra = t.dim() - 2
+        Kb, zb = K.reshape(K.shape[:1] + (1,) * extra + (3, 3)), zoom.reshape(zoom.shape[:1] + (1,) * extra)
+        return site_encode(t, Kb, zb, size) / self._units(t)
+
+    @property
+    def rotation(self) -> str:
+        """``"allocentric"`` or ``"egocentric"``, as configs, checkpoints and summaries spell it."""
+        return "allocentric" if self.allocentric else "egocentric"
+
+    def _units(self, like: torch.Tensor) -> torch.Tensor:
+        """Per-component unit of the translation outputs: ``t_scale`` (mm), SITE ``(1, 1, t_scale)`` (dz only in mm)."""
+        s = [1.0, 1.0, self.t_scale] if self.translation == "site" else [self.t_scale] * 3
+        return torch.tensor(s, dtype=like.dtype, device=like.device)
+
+    def decode(self, out: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(egocentric raw quaternion (B, 4), t (B, 3) mm) from network outputs (B, 7).
+
+        Example: ``q, t = coding.decode(net(x), K, zoom, 128); R = quaternion_to_matrix(q)``.
+        """
+        t = out[:, :3] * self._units(out)
+        if self.translation == "site":
+            t = site_decode(t, K, zoom, size)
+        q = out[:, 3:]
+        return (allocentric_to_egocentric(q, t) if self.allocentric else q), t
 
 
 def coarse_pose(K, image_size, bbox_pad: float, diameter: float, R=None):
