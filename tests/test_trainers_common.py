@@ -368,9 +368,6 @@ def test_crop_affine_pixel_convention():
     F = crop_affine(None, (120, 160), (60, 80), "full")
     assert np.allclose((F @ [-0.5, -0.5, 1])[:2], [-0.5, -0.5])
     assert np.allclose((F @ [159.5, 119.5, 1])[:2], [79.5, 59.5])
-    assert AugmentConfig.from_any({"occlusion_prob": 0.5}).occlusion_prob == 0.5
-    with pytest.raises(ValueError, match="unknown"):
-        AugmentConfig.from_any({"occlusion": 0.5})
 
 
 # ======================================================================= BopShards on real renders

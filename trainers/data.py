@@ -82,24 +82,6 @@ class AugmentConfig:
             raise ValueError(f"AugmentConfig.box_scale must be in [0, 1), got {self.box_scale}")
 
     @classmethod
-    def from_any(cls, value) -> "AugmentConfig | None":
-        """``None``, an AugmentConfig, a dict or an OmegaConf node → AugmentConfig (or None).
-
-        Example: ``AugmentConfig.from_any(cfg.augment)``.
-        """
-        if value is None or isinstance(value, cls):
-            return value
-        if OmegaConf.is_config(value):
-            value = OmegaConf.to_container(value, resolve=True)
-        if isinstance(value, dict):
-            names = {f.name for f in dataclasses.fields(cls)}
-            unknown = sorted(set(value) - names)
-            if unknown:
-                raise ValueError(f"AugmentConfig: unknown key(s) {unknown}; known: {sorted(names)}")
-            return cls(**value)
-        raise TypeError(f"augment must be None, AugmentConfig or a mapping, got {type(value).__name__}")
-
-    @classmethod
     def from_section(cls, section, image_size: int) -> "AugmentConfig | None":
         """A trainer's ``augment`` section (a method's own keys left out) → AugmentConfig for ``image_size`` px inputs
         (None when not ``enabled``).
@@ -111,7 +93,7 @@ class AugmentConfig:
             return None
         lo, hi = occluder_sizes_px(d.pop("occlusion_min_frac"), d.pop("occlusion_max_frac"), image_size)
         names = {f.name for f in dataclasses.fields(cls)}
-        return cls.from_any({**{k: v for k, v in d.items() if k in names}, "occlusion_min_px": lo, "occlusion_max_px": hi})
+        return cls(**{k: v for k, v in d.items() if k in names}, occlusion_min_px=lo, occlusion_max_px=hi)
 
 
 # Thesis §3.4.3: occluders of 10 to 40 px on the 224 px network input, as fractions of the input side.
@@ -296,7 +278,7 @@ class BopShards(Dataset):
         self.crop = crop
         self.bbox_pad = float(bbox_pad)
         self.keypoint_set = keypoint_set
-        self.augment = AugmentConfig.from_any(augment)
+        self.augment = augment
         self.seed = int(seed)
         self.min_visib_fract = float(min_visib_fract)
         self.context_size = int(context_size)
@@ -514,15 +496,17 @@ class BopShards(Dataset):
             self._points_cache[key] = metric_points(model.vertices, model.faces, n, seed=obj_id)
         return self._points_cache[key].copy()
 
+    def _seeds(self, index: int, *stream: int) -> np.random.SeedSequence:
+        return np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, int(index), *stream])
+
     def _rngs(self, index: int):
-        ss = np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF, int(index)])
-        return [np.random.default_rng(s) for s in ss.spawn(3)]
+        """The background, occluder and colour streams of ``(seed, epoch, index)``."""
+        return [np.random.default_rng(s) for s in self._seeds(index).spawn(3)]
 
     def _stream_rng(self, index: int, stream: int) -> np.random.Generator:
         """An augmentation's own stream of ``(seed, epoch, index)``: 4 the crop-box jitter, 5 the context window
         (the other augmentations keep theirs, so datasets without these are unchanged)."""
-        return np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, self.epoch & 0xFFFFFFFF,
-                                                             int(index), int(stream)]))
+        return np.random.default_rng(self._seeds(index, int(stream)))
 
     def _background(self, rng: np.random.Generator, W: int, H: int) -> np.ndarray:
         if self._photos is not None:
@@ -587,16 +571,16 @@ class BopShards(Dataset):
         hsv[..., 2] = np.clip(hsv[..., 2] * fv, 0.0, 1.0)
         return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
 
-    def crop_transform(self, index: int) -> np.ndarray:
-        """3x3 affine from the source image's pixels to item ``index``'s image pixels (``K_item = A @ K``).
+    def crop_transform(self, index: int, box=None) -> np.ndarray:
+        """3x3 affine from the source image's pixels to item ``index``'s image pixels (``K_item = A @ K``); ``box``:
+        crop around that box instead of the object's (``crop="bbox"``).
 
         Example: ``uv_crop = (ds.crop_transform(i) @ np.r_[uv, 1])[:2]``.
         """
         rec = self.records[index]
         if self.crop == "full":
-            src = self._image_size(rec)
-            return crop_affine(None, src, self.image_size, "full")
-        return crop_affine(rec["bbox_obj"], None, self.image_size, "bbox", self.bbox_pad)
+            return crop_affine(None, self._image_size(rec), self.image_size, "full")
+        return crop_affine(rec["bbox_obj"] if box is None else box, None, self.image_size, "bbox", self.bbox_pad)
 
     def _image_size(self, rec) -> tuple[int, int]:
         if "image_hw" not in rec:
@@ -619,13 +603,10 @@ class BopShards(Dataset):
         rgb = bop_io.load_rgb(rec["rgb"])
         rec["image_hw"] = tuple(rgb.shape[:2])
         aug = self.augment
-        if self.crop == "full":
-            A = crop_affine(None, rgb.shape[:2], self.image_size, "full")
-        else:
-            box = rec["bbox_obj"]
-            if aug is not None and (aug.box_shift or aug.box_scale):
-                box = jitter_box(self._stream_rng(index, 4), box, float(aug.box_shift), float(aug.box_scale))
-            A = crop_affine(box, None, self.image_size, "bbox", self.bbox_pad)
+        box = None
+        if self.crop == "bbox" and aug is not None and (aug.box_shift or aug.box_scale):
+            box = jitter_box(self._stream_rng(index, 4), rec["bbox_obj"], float(aug.box_shift), float(aug.box_scale))
+        A = self.crop_transform(index, box)
         image = warp_image(rgb, A, self.image_size)
         visible = bop_io.load_mask(rec["mask_visib"]).astype(np.uint8)
         mask = warp_image(visible, A, self.image_size, nearest=True) > 0
@@ -770,7 +751,7 @@ class ShardSet(Dataset):
         dss = []
         for d in self.datasets:
             c = copy.copy(d)
-            c.augment = AugmentConfig.from_any(augment)
+            c.augment = augment
             if seed is not None:
                 c.seed = int(seed)
             dss.append(c)
