@@ -492,8 +492,15 @@ def network(setup: dict) -> DirectPoseNet:
     return build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
 
 
-def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extra: dict, say=print) -> dict:
-    """Estimate on the held-out set, write the BOP results CSV and summary.json, say the one-line summary."""
+def _final(cfg, model, held_ds, setup: dict, device, out: Path, run: dict, say=print) -> dict:
+    """Estimate on the held-out set with the network of ``setup`` (a checkpoint's), write the BOP results CSV and
+    summary.json (``run``'s checkpoint, epoch and shards, then the setup's input and outputs), say the one-line summary.
+    """
+    coding, lut = _setup_coding(setup), {o: i for i, o in enumerate(setup["obj_ids"])}
+    extra = {"checkpoint": run["checkpoint"], "epoch": run["epoch"], "params": count_parameters(model),
+             "shards": run["shards"], "image_size": int(setup["image_size"]), "crop": str(setup["crop"]),
+             "bbox_pad": float(setup["bbox_pad"]), "translation": coding.translation, "rotation": coding.rotation,
+             "seg_head": bool(setup.get("seg_head", False)), "seg_context": int(setup.get("seg_context", 0))}
     crops = str(cfg.eval.crops) if extra["crop"] == "bbox" else "full"
     if crops == "detected" and model.seg_head is None:
         raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
@@ -657,17 +664,8 @@ class DirectPoseMethod(MethodBase):
         """The held-out evaluation (:func:`trainers.evaluation.write_evaluation`); ``{}`` with ``final_eval=false``. Example: see :func:`train`."""
         if not self.cfg.final_eval:
             return {}
-        return _final(self.cfg, self.model, self.held_ds, self.lut, self.device, self.out, self.coding,
-                      {"checkpoint": str(checkpoint), "epoch": epoch, "params": self.n_params,
-                       "shards": self.held_shards, **_setup_summary(self.setup)}, self.say)
-
-
-def _setup_summary(setup: dict) -> dict:
-    """What summary.json says of a checkpoint's input and outputs (image size, crop, pad, coding, seg head)."""
-    coding = _setup_coding(setup)
-    return {"image_size": int(setup["image_size"]), "crop": str(setup["crop"]), "bbox_pad": float(setup["bbox_pad"]),
-            "translation": coding.translation, "rotation": coding.rotation,
-            "seg_head": bool(setup.get("seg_head", False)), "seg_context": int(setup.get("seg_context", 0))}
+        return _final(self.cfg, self.model, self.held_ds, self.setup, self.device, self.out,
+                      {"checkpoint": str(checkpoint), "epoch": epoch, "shards": self.held_shards}, self.say)
 
 
 def train(cfg) -> dict:
@@ -689,13 +687,10 @@ def run_eval(cfg, state: dict, path: Path, model: DirectPoseNet, device, out: Pa
         cfg.holdout = int(setup["holdout"])
     _, held_ds, _, held_shards = _datasets(cfg, int(setup["image_size"]), str(setup["crop"]), float(setup["bbox_pad"]),
                                            obj_ids, train=False)
-    n_params = count_parameters(model)
-    print(f"params: {n_params / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
+    print(f"params: {count_parameters(model) / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
           f"{len(held_ds)} instances in shards {held_shards}", flush=True)
-    lut = {o: i for i, o in enumerate(obj_list)}
-    return _final(cfg, model, held_ds, lut, device, out, _setup_coding(setup),
-                  {"checkpoint": str(path), "epoch": state.get("epoch"), "params": n_params, "shards": held_shards,
-                   **_setup_summary(setup)})
+    return _final(cfg, model, held_ds, {**setup, "obj_ids": obj_list}, device, out,
+                  {"checkpoint": str(path), "epoch": state.get("epoch"), "shards": held_shards})
 
 
 main = cli.entry(__name__)
