@@ -31,6 +31,7 @@ from synthgen.trainers.data import (
     IMAGENET_STD,
     AugmentConfig,
     BopShards,
+    ShardSet,
     crop_affine,
     denormalize,
     jitter_box,
@@ -550,9 +551,9 @@ def test_held_out_frames_keep_pose_groups_whole(tiny_dataset, tmp_path):
     voc = _make_voc_like_copy(tiny_dataset, tmp_path / "grouped")
     train, held = split_frames(voc)
     assert train == {0: [0, 1, 2]} and held == {0: [3], 1: [0, 1]}
-    groups = [{r["pose_group_raw"] for r in BopShards(voc, shards=s, keypoint_set=None).records} for s in (train, held)]
+    groups = [{r["pose_group"] for r in BopShards(voc, shards=s, keypoint_set=None).records} for s in (train, held)]
     assert groups == [{0}, {1}]
-    by_shard = [{r["pose_group_raw"] for r in BopShards(voc, shards=s, keypoint_set=None).records}
+    by_shard = [{r["pose_group"] for r in BopShards(voc, shards=s, keypoint_set=None).records}
                 for s in split_shards(voc)]
     assert by_shard[0] & by_shard[1] == {1}  # what the shard split did
 
@@ -580,10 +581,10 @@ def test_background_repaste_pose_groups_and_mixed_roots(tiny_dataset, tmp_path):
         assert members == [0, 1, 2] and all(int(pasted[i]["pose_group"]) == gid for i in idx)
     assert {pasted.records[i]["scene_id"] for i in groups[1]} == {0, 1}
 
-    mixed = BopShards([tiny_dataset, voc], keypoint_set="random18")
-    assert len(mixed) == 12 and mixed.records[6]["root"] == str(voc)
+    mixed = ShardSet([BopShards(tiny_dataset, keypoint_set="random18"), BopShards(voc, keypoint_set="random18")])
+    assert len(mixed) == 12 and mixed.record(6)["root"] == str(voc)
     g = mixed.group_indices()
-    assert sorted(g) == [0, 1] and sorted(i for v in g.values() for i in v) == list(range(6, 12))
+    assert sorted(g) == [(1, 0), (1, 1)] and sorted(i for v in g.values() for i in v) == list(range(6, 12))
     assert int(mixed[0]["pose_group"]) == -1
     assert torch.allclose(mixed[0]["keypoints_2d"], mixed[6]["keypoints_2d"])
 
@@ -616,7 +617,7 @@ def test_make_loader_workers_follow_set_epoch(tiny_dataset):
 def test_a_split_folder_is_accepted_as_a_dataset_root(tiny_dataset):
     whole = BopShards(tiny_dataset, keypoint_set="thesis")
     by_split = BopShards(tiny_dataset / "train_pbr", keypoint_set="thesis")
-    assert by_split.roots == [tiny_dataset] and by_split.splits == ["train_pbr"]
+    assert by_split.root == tiny_dataset and by_split.split == "train_pbr"
     assert [(r["scene_id"], r["im_id"], r["gt_id"]) for r in by_split.records] == \
         [(r["scene_id"], r["im_id"], r["gt_id"]) for r in whole.records]
     assert split_shards(tiny_dataset / "train_pbr") == split_shards(tiny_dataset)

@@ -846,7 +846,7 @@ def _evaluate_model(model, cfg, device, out: Path, source, info: dict, log, stor
     frames), with the object models and keypoints that a checkpoint ``stored``.
     """
     objects, keypoints = stored.get("objects"), stored.get("keypoints")
-    image_sets = image_sets or [(d.roots[0], d.splits[0], frames_of(d.records)) for d in source.datasets]
+    image_sets = image_sets or [(d.root, d.split, frames_of(d.records)) for d in source.datasets]
     crops, segment, det_size = str(cfg.eval.crops), None, None
     if crops == "detected":
         if not objects or not keypoints:

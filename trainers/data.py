@@ -241,7 +241,8 @@ def _warp_rgba(rgba: np.ndarray, A: np.ndarray, out_size) -> np.ndarray:
 
 
 class BopShards(Dataset):
-    """One item per annotation of one or several BOP datasets (see the module docstring for the geometry).
+    """One item per annotation of a BOP dataset's split (see the module docstring for the geometry); several
+    datasets are a :class:`ShardSet` of one each.
 
     Example::
 
@@ -251,19 +252,11 @@ class BopShards(Dataset):
         item = ds[0]; item["image"].shape  # (3, 128, 128)
     """
 
-    def __init__(self, roots, split: str = "train_pbr", shards=None, obj_ids=None, image_size=(128, 128),
+    def __init__(self, root, split: str = "train_pbr", shards=None, obj_ids=None, image_size=(128, 128),
                  crop: str = "bbox", bbox_pad: float = 1.3, keypoint_set: str | None = "thesis", augment=None,
                  seed: int = 0, min_visib_fract: float = 0.0, context_size: int = 0, context_window: int = 0):
         super().__init__()
-        if isinstance(roots, (str, os.PathLike)):
-            roots = [roots]
-        self.roots, self.splits = [], []
-        for r in roots:
-            root, root_split = split_root(Path(r), split)
-            self.roots.append(root)
-            self.splits.append(root_split)
-        if not self.roots:
-            raise ValueError("BopShards: no dataset roots given")
+        self.root, self.split = split_root(Path(root), split)  # a split folder (out/lm/train_pbr) works as a root
         if crop not in ("bbox", "full"):
             raise ValueError(f"BopShards: crop must be 'bbox' or 'full', got {crop!r}")
         if keypoint_set is not None and keypoint_set not in KEYPOINT_SETS:
@@ -289,90 +282,70 @@ class BopShards(Dataset):
         if self.augment is not None and self.augment.backgrounds_dir:
             self._photos = PhotoBackgrounds(self.augment.backgrounds_dir)
 
-        self._root_info: list[dict[int, dict]] = []
-        self.models_info: dict[int, dict] = {}
-        for root, root_split in zip(self.roots, self.splits):
-            if not (root / root_split).is_dir():
-                raise FileNotFoundError(f"BopShards: no '{root_split}' folder in {root}")
-            info_path = bop_io.models_info_path(root)
-            info = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
-            self._root_info.append(info)
-            for oid, entry in info.items():
-                if oid in self.models_info:
-                    d0, d1 = float(self.models_info[oid]["diameter"]), float(entry["diameter"])
-                    if abs(d0 - d1) > 1e-3 * max(d0, d1, 1.0):
-                        raise ValueError(f"BopShards: obj_id {oid} has diameter {d0:.3f} in {self.roots[0]} but "
-                                         f"{d1:.3f} in {root}; mixed datasets must use the same models")
-                else:
-                    self.models_info[oid] = entry
+        if not (self.root / self.split).is_dir():
+            raise FileNotFoundError(f"BopShards: no '{self.split}' folder in {self.root}")
+        info_path = bop_io.models_info_path(self.root)
+        self.models_info: dict[int, dict] = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
 
-        self._kp_cache: dict[tuple[int, int], dict] = {}
+        self._kp_cache: dict[int, dict] = {}
         self._points_cache: dict[tuple[int, int], np.ndarray] = {}
         self.records: list[dict] = []
         self._groups: dict[int, list[int]] = {}
-        group_ids: dict[tuple[int, int], int] = {}
         frames = None
         if isinstance(shards, Mapping):
             frames = {int(s): {int(i) for i in ims} for s, ims in shards.items()}
         wanted = None if shards is None else sorted({int(s) for s in shards})
-        found_any = set()
-        for ri, root in enumerate(self.roots):
-            available = shard_ids(root / self.splits[ri])
-            use = available if wanted is None else [s for s in wanted if s in available]
-            found_any.update(use)
-            for sid in use:
-                self._index_shard(ri, sid, group_ids, None if frames is None else frames.get(sid, set()))
-        if wanted is not None:
-            missing = [s for s in wanted if s not in found_any]
-            if missing:
-                raise FileNotFoundError(f"BopShards: shard(s) {missing} not found in {[str(r) for r in self.roots]}/{split}")
+        available = shard_ids(self.root / self.split)
+        missing = [s for s in wanted or [] if s not in available]
+        if missing:
+            raise FileNotFoundError(f"BopShards: shard(s) {missing} not found in {self.root / self.split}")
+        for sid in available if wanted is None else wanted:
+            self._index_shard(sid, None if frames is None else frames.get(sid, set()))
         if not self.records:
-            raise ValueError(f"BopShards: no annotations selected in {[str(r) for r in self.roots]} (split {split}, "
+            raise ValueError(f"BopShards: no annotations selected in {self.root} (split {self.split}, "
                              f"shards {wanted}, obj_ids {self.obj_ids}, min_visib_fract {self.min_visib_fract})")
         for i, rec in enumerate(self.records):
             if rec["pose_group"] >= 0:
                 self._groups.setdefault(rec["pose_group"], []).append(i)
 
-    def _keypoints(self, ri: int, obj_id: int) -> dict:
-        key = (ri, obj_id)
-        if key not in self._kp_cache:
-            path = object_labels_dir(dataset_labels_dir(self.roots[ri]), obj_id) / KEYPOINTS_FILE
+    def _keypoints(self, obj_id: int) -> dict:
+        if obj_id not in self._kp_cache:
+            path = object_labels_dir(dataset_labels_dir(self.root), obj_id) / KEYPOINTS_FILE
             if not path.is_file():
                 raise FileNotFoundError(f"BopShards: keypoint_set={self.keypoint_set!r} needs {path} (render with "
                                         "labels.enabled=true, or use keypoint_set=None)")
-            self._kp_cache[key] = load_keypoints(path)
-        return self._kp_cache[key]
+            self._kp_cache[obj_id] = load_keypoints(path)
+        return self._kp_cache[obj_id]
 
-    def _keypoints_3d(self, ri: int, obj_id: int, aspect: int) -> np.ndarray:
+    def _keypoints_3d(self, obj_id: int, aspect: int) -> np.ndarray:
         if self.keypoint_set is None:
             return np.zeros((0, 3), np.float32)
-        kps = self._keypoints(ri, obj_id)
+        kps = self._keypoints(obj_id)
         if self.keypoint_set not in kps:
             raise KeyError(f"BopShards: keypoint set {self.keypoint_set!r} missing for obj {obj_id} in "
-                           f"{self.roots[ri]}/labels (has {sorted(kps)})")
+                           f"{self.root}/labels (has {sorted(kps)})")
         pts = kps[self.keypoint_set]
         if self.keypoint_set == "thesis":
             if aspect not in pts:
-                raise KeyError(f"BopShards: obj {obj_id} in {self.roots[ri]} has no thesis keypoints for aspect "
+                raise KeyError(f"BopShards: obj {obj_id} in {self.root} has no thesis keypoints for aspect "
                                f"{aspect} (the sidecar must give every annotation an aspect)")
             pts = pts[aspect]
         return np.asarray(pts, np.float32).reshape(-1, 3)
 
-    def _index_shard(self, ri: int, sid: int, group_ids: dict, keep=None) -> None:
-        shard = bop_io.shard_dir(self.roots[ri], self.splits[ri], sid)
+    def _index_shard(self, sid: int, keep=None) -> None:
+        shard = bop_io.shard_dir(self.root, self.split, sid)
         for frame in read_shard(shard, require_gt_info=True):
             if keep is not None and frame.im_id not in keep:
                 continue
             if frame.rgb is None:
                 raise FileNotFoundError(f"BopShards: no rgb image for im_id {frame.im_id} in "
                                         f"{bop_io.image_folder(shard, 'rgb')}")
-            self._index_frame(ri, frame, group_ids)
+            self._index_frame(frame)
 
-    def _index_frame(self, ri: int, frame: Frame, group_ids: dict) -> None:
+    def _index_frame(self, frame: Frame) -> None:
         group = pose_group(frame.labels)
         if group is not None:
-            gid = group_ids.setdefault((ri, int(group["id"])), len(group_ids))
-            member, gsize = int(group.get("member", 0)), int(group.get("size", 1))
+            gid, member, gsize = int(group["id"]), int(group.get("member", 0)), int(group.get("size", 1))
         else:
             gid, member, gsize = -1, 0, 1
         K = frame.K
@@ -387,22 +360,22 @@ class BopShards(Dataset):
             if self.crop == "bbox" and (bbox[2] <= 0 or bbox[3] <= 0):
                 continue
             aspect = instance_aspect(inst.labels)
-            uv, vis = self._sidecar_keypoints(ri, frame, inst, aspect)
+            uv, vis = self._sidecar_keypoints(frame, inst, aspect)
             self.records.append({
-                "root": str(self.roots[ri]), "root_index": ri, "scene_id": frame.scene_id, "im_id": frame.im_id,
+                "root": str(self.root), "scene_id": frame.scene_id, "im_id": frame.im_id,
                 "gt_id": inst.gt_id, "obj_id": inst.obj_id, "visib_fract": visib, "bbox_obj": bbox,
                 "bbox_visib": [float(v) for v in info.get("bbox_visib", bbox)],
                 "K": K, "R": inst.R, "t": inst.t,
-                "aspect": aspect, "pose_group": gid, "pose_group_raw": int(group["id"]) if gid >= 0 else -1,
+                "aspect": aspect, "pose_group": gid,
                 "group_member": member, "group_size": gsize,
                 "keypoints_uv": uv, "keypoints_visible": vis,
                 "rgb": str(frame.rgb), "mask_visib": str(frame.mask_visib_path(inst.gt_id)),
                 "rgba": str(frame.rgba) if frame.rgba is not None else None,
             })
 
-    def _sidecar_keypoints(self, ri: int, frame: Frame, inst, aspect: int):
+    def _sidecar_keypoints(self, frame: Frame, inst, aspect: int):
         """``(uv (N, 2) or None, visible (N,))`` of the instance's sidecar keypoints of ``keypoint_set``."""
-        n = len(self._keypoints_3d(ri, inst.obj_id, aspect))
+        n = len(self._keypoints_3d(inst.obj_id, aspect))
         kp_lab = keypoint_sets(inst.labels).get(self.keypoint_set) if self.keypoint_set else None
         if not kp_lab:
             return None, np.zeros(n, bool)
@@ -426,23 +399,17 @@ class BopShards(Dataset):
         return int(self._epoch.item())
 
     def group_indices(self) -> dict[int, list[int]]:
-        """Pose group id → item indices (ascending), only for items in a pose group.
+        """Pose group id (the sidecar's) → item indices (ascending), only for items in a pose group.
 
         Example: ``for gid, idx in ds.group_indices().items(): batch = [ds[i] for i in idx]``.
         """
         return {g: list(v) for g, v in self._groups.items()}
 
-    def _root_for(self, obj_id: int) -> int:
-        for ri, info in enumerate(self._root_info):
-            if obj_id in info or bop_io.model_path(self.roots[ri], obj_id).is_file():
-                return ri
-        raise KeyError(f"BopShards: obj_id {obj_id} not in any root's models")
-
     def diameter(self, obj_id: int) -> float:
         """Model diameter in mm from ``models_info.json``. Example: ``ds.diameter(1)``."""
         obj_id = int(obj_id)
         if obj_id not in self.models_info:
-            raise KeyError(f"BopShards: obj_id {obj_id} not in models_info.json of {[str(r) for r in self.roots]}")
+            raise KeyError(f"BopShards: obj_id {obj_id} not in models_info.json of {self.root}")
         return float(self.models_info[obj_id]["diameter"])
 
     def symmetry_tensor(self, obj_ids) -> torch.Tensor:
@@ -466,7 +433,7 @@ class BopShards(Dataset):
 
     def keypoints_3d(self, obj_id: int, aspect: int = -1) -> np.ndarray:
         """(N, 3) mm model keypoints of this dataset's ``keypoint_set`` for ``obj_id`` (``aspect`` for ``thesis``)."""
-        return self._keypoints_3d(self._root_for(int(obj_id)), int(obj_id), int(aspect))
+        return self._keypoints_3d(int(obj_id), int(aspect))
 
     def metric_model(self, obj_id: int, n: int = 1000) -> dict:
         """``{"pts", "diameter", "symmetric", "syms"}`` of an object for :func:`synthgen.pose.metrics.evaluate_poses`.
@@ -492,7 +459,7 @@ class BopShards(Dataset):
             from synthgen.pose.metrics import metric_points
             from synthgen.models import load_models
 
-            model = load_models(self.roots[self._root_for(obj_id)] / "models", obj_ids=[obj_id])[0]
+            model = load_models(self.root / "models", obj_ids=[obj_id])[0]
             self._points_cache[key] = metric_points(model.vertices, model.faces, n, seed=obj_id)
         return self._points_cache[key].copy()
 
@@ -613,7 +580,7 @@ class BopShards(Dataset):
 
         K = A @ rec["K"]
         R, t = rec["R"], rec["t"]
-        kp3d = self._keypoints_3d(rec["root_index"], rec["obj_id"], rec["aspect"])
+        kp3d = self._keypoints_3d(rec["obj_id"], rec["aspect"])
         kp2d = project(kp3d, K, R, t) if len(kp3d) else np.zeros((0, 2))
         occluder = np.zeros((H, W), bool)
 
