@@ -573,7 +573,8 @@ class DirectPoseMethod(MethodBase):
         if state is None:
             model.init_output_bias(self._mean_translations(obj_list))
         model.to(device)
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay))
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr),
+                                          weight_decay=float(cfg.optim.weight_decay))
         self.sched = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=int(cfg.optim.lr_step),
                                                      gamma=float(cfg.optim.lr_gamma))
         if state is not None:  # the checkpoint's geometry and network (see _geometry)
@@ -627,8 +628,8 @@ class DirectPoseMethod(MethodBase):
 
     def step(self, batch) -> dict:
         """:func:`train_step` on ``batch``. Example: ``method.step(batch)["loss"]``."""
-        return train_step(self.model, batch, self.pool, self.optimizer, self.cfg, self.lut, self.device, self.gen, self.syms,
-                          self.coding)
+        return train_step(self.model, batch, self.pool, self.optimizer, self.cfg, self.lut, self.device, self.gen,
+                          self.syms, self.coding)
 
     def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
         """Mean loss terms and the epoch's lr; steps the lr schedule. Example: ``method.end_epoch(0, sums, 10)``."""

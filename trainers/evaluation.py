@@ -136,8 +136,8 @@ def one_crop_batch(crop: dict, obj_id: int, seed: int) -> dict:
 
 def evaluate_crops(cfg, method: str, out, estimate: Estimator, dataset, image_sets, *, crop_size: int, bbox_pad: float,
                    obj_ids, batch_size: int, objects: dict | None = None, model_points: int = 1000,
-                   models: Callable | None = None, segment=None, detect_size: int | None = None, crops: str | None = None,
-                   extra: dict | None = None, seed: int | None = None, device=None,
+                   models: Callable | None = None, segment=None, detect_size: int | None = None,
+                   crops: str | None = None, extra: dict | None = None, seed: int | None = None, device=None,
                    min_visib_fract: float = 0.0) -> tuple[dict, dict, list, list, list]:
     """The evaluation of every method, on the crops ``crops`` (default ``cfg.eval.crops``): those ``segment`` finds
     without GT in ``image_sets`` ``[(root, split, frames), ...]`` (``detected``; ``cfg.detect``, in ``eval`` mode
