@@ -31,7 +31,7 @@ from .config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors, 
 from .data import AugmentConfig, ShardSet, config_shards, make_loader, symmetric_keypoints_2d
 from .evaluation import dataset_estimates, evaluate_crops, frames_of, validation_numbers
 from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
-from .hard_samples import mask_keypoint_patches, random_keypoint_weights, saliency_occlude, select_inconsistent_groups
+from .hard_samples import hard_samples, select_inconsistent_groups
 from .inference import load_detector, object_models
 from .loop import EpochBatches, MethodBase, Transcript, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
@@ -493,30 +493,17 @@ def train_step(model: KeypointRegressor, optimizer, batch: dict, roles, cfg, dev
     target = pixels_to_normalized(kp_px, H, W)
     slots = model.slots(batch["obj_id"]).to(device)
     roles = list(roles)[:B] + ["plain"] * max(0, B - len(roles))
-    weight = torch.ones(B, target.shape[1], device=device)
-    hard, lc = cfg.hard, cfg.loss
-    sel_mask = [i for i, r in enumerate(roles) if r == "mask"]
-    sel_sal = [i for i, r in enumerate(roles) if r == "saliency"]
-    if sel_mask or sel_sal:
-        images = images.clone()
-    if sel_mask:
-        if str(hard.mask_mode) == "loss":
-            weight[sel_mask] = random_keypoint_weights(len(sel_mask), target.shape[1], int(hard.mask_keypoints),
-                                                       generator).to(device)
-        elif str(hard.mask_mode) == "patch":
-            images[sel_mask], _ = mask_keypoint_patches(images[sel_mask], kp_px[sel_mask], int(hard.mask_keypoints),
-                                                        float(hard.mask_size_frac), generator)
-        else:
-            raise ValueError(f"hard.mask_mode must be 'patch' or 'loss', got {hard.mask_mode!r}")
-    if sel_sal:
+    lc = cfg.loss
+
+    def frozen(x, positions):  # the saliency's forward pass: batch norm's running statistics, no dropout
         was = model.training
         model.eval()
-        s = torch.tensor(sel_sal, device=device)
-        images[sel_sal], _, _ = saliency_occlude(
-            lambda x: model(x, slots[s]), images[sel_sal], target[sel_sal], kp_px[sel_sal],
-            int(hard.saliency_keypoints), float(hard.saliency_size_frac), int(hard.saliency_blur_px),
-            float(lc.l1_weight), float(lc.l2_weight), generator)
+        pred = model(x, slots[torch.tensor(positions, device=device)])
         model.train(was)
+        return pred
+
+    images, weight = hard_samples(frozen, images, kp_px, target, roles, cfg.hard, float(lc.l1_weight),
+                                  float(lc.l2_weight), generator)
     pred = model(images, slots)
     if symmetries is not None and symmetries.shape[1] > 1 and bool(lc.symmetric):
         uv = symmetric_keypoints_2d(batch["keypoints_3d"], kp_px, batch["K"], batch["R"], batch["t"],

@@ -1,10 +1,10 @@
-"""Hard samples for a keypoint regressor (thesis §5.3): occluders where the keypoints are or where the loss is most
+"""Hard samples for a keypoint regressor (thesis §5.3.2): occluders where the keypoints are or where the loss is most
 sensitive to the input, keypoints left out of the loss, and pose groups whose members' estimates disagree.
 
 Images are ImageNet-normalised (B, 3, H, W) tensors with keypoints in crop pixels (B, N, 2); an estimate record has
 ``R_est``, ``t_est``, ``R_gt``, ``t_gt`` (:func:`trainers.evaluation.dataset_estimates`).
 
-Example: ``img, kps = mask_keypoint_patches(images, kp_px, 3, 0.15, torch.Generator().manual_seed(0))``.
+Example: ``images, weight = hard_samples(forward, images, kp_px, target, ["mask", "saliency", "plain"], cfg.hard)``.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from synthgen.pose.metrics import re as rot_error, te as trans_error
 
 from .data import IMAGENET_MEAN, IMAGENET_STD
 
-__all__ = ["mask_keypoint_patches", "random_keypoint_weights", "saliency_occlude", "group_disagreement",
-           "select_inconsistent_groups"]
+__all__ = ["hard_samples", "mask_keypoint_patches", "random_keypoint_weights", "saliency_occlude",
+           "group_disagreement", "select_inconsistent_groups"]
 
 
 def _fill_colour(n: int, generator: torch.Generator | None, device, dtype) -> torch.Tensor:
@@ -122,6 +122,37 @@ def saliency_occlude(forward: Callable[[torch.Tensor], torch.Tensor], images: to
         boxes.append(_paint_rect(out[b], float(centres[b, 0]), float(centres[b, 1]), max(1.0, float(sizes[b, 0])),
                                  max(1.0, float(sizes[b, 1])), colours[b]))
     return out, centres, boxes
+
+
+def hard_samples(forward: Callable, images: torch.Tensor, kp_px: torch.Tensor, target: torch.Tensor, roles, hard,
+                 l1_weight: float = 1.0, l2_weight: float = 1.0, generator: torch.Generator | None = None):
+    """The hard samples of a batch whose positions have ``roles``: ``mask`` ones get ``hard.mask_keypoints`` keypoints
+    covered (``hard.mask_mode=patch``) or left out of the loss (``loss``), ``saliency`` ones an occluder where the
+    loss of ``forward(images, positions)`` is most sensitive (:func:`saliency_occlude`); the others stay as they are.
+    Returns ``(images, per-keypoint loss weights (B, N))``.
+
+    Example: ``images, weight = hard_samples(lambda x, p: net(x, slots[p]), images, kp_px, target, roles, cfg.hard)``.
+    """
+    weight = torch.ones(target.shape[:2], device=images.device)
+    sel_mask = [i for i, r in enumerate(roles) if r == "mask"]
+    sel_sal = [i for i, r in enumerate(roles) if r == "saliency"]
+    if sel_mask or sel_sal:
+        images = images.clone()
+    if sel_mask:
+        if str(hard.mask_mode) == "loss":
+            weight[sel_mask] = random_keypoint_weights(len(sel_mask), target.shape[1], int(hard.mask_keypoints),
+                                                       generator).to(images.device)
+        elif str(hard.mask_mode) == "patch":
+            images[sel_mask], _ = mask_keypoint_patches(images[sel_mask], kp_px[sel_mask], int(hard.mask_keypoints),
+                                                        float(hard.mask_size_frac), generator)
+        else:
+            raise ValueError(f"hard.mask_mode must be 'patch' or 'loss', got {hard.mask_mode!r}")
+    if sel_sal:
+        images[sel_sal], _, _ = saliency_occlude(
+            lambda x: forward(x, sel_sal), images[sel_sal], target[sel_sal], kp_px[sel_sal],
+            int(hard.saliency_keypoints), float(hard.saliency_size_frac), int(hard.saliency_blur_px),
+            float(l1_weight), float(l2_weight), generator)
+    return images, weight
 
 
 def _relative_into_reference(R_est, t_est, R_gt, t_gt, R_ref, t_ref):
