@@ -31,6 +31,7 @@ from synthgen.trainers.data import (
     IMAGENET_STD,
     AugmentConfig,
     BopShards,
+    ShardSet,
     crop_affine,
     denormalize,
     jitter_box,
@@ -180,16 +181,15 @@ def _config_error(capsys, argv, **kw) -> str:
     return err[0]
 
 
-def test_config_defaults_yaml_and_overrides(tmp_path):
+def test_config_files_and_overrides(tmp_path):
     cfg = load_train_config(_Schema, [])
     assert cfg.lr == 5e-4 and cfg.data.shards == [0, 1]
-    (tmp_path / "defaults.yaml").write_text("epochs: 7\ndata: {root: a}\n")
-    (tmp_path / "run.yaml").write_text("epochs: 9\nlr: 0.01\n")
-    cfg = load_train_config(_Schema, [f"config={tmp_path / 'run.yaml'}", "lr=0.1", "data.shards=[3]", "--data.image_size=64"],
-                            defaults_yaml=tmp_path / "defaults.yaml")
+    (tmp_path / "base.yaml").write_text("epochs: 7\ndata: {root: a}\n")
+    (tmp_path / "run.yaml").write_text("extends: base.yaml\nepochs: 9\nlr: 0.01\n")
+    cfg = load_train_config(_Schema, [f"config={tmp_path / 'run.yaml'}", "lr=0.1", "data.shards=[3]", "--data.image_size=64"])
     assert (cfg.epochs, cfg.lr, cfg.data.root, cfg.data.shards, cfg.data.image_size) == (9, 0.1, "a", [3], 64)
-    cfg = load_train_config(_Schema, ["epochs=3"], defaults_yaml={"epochs": 5, "lr": 1.0})
-    assert (cfg.epochs, cfg.lr) == (3, 1.0)
+    cfg = load_train_config(_Schema, [f"config={tmp_path / 'base.yaml'}", "epochs=3"])
+    assert (cfg.epochs, cfg.lr) == (3, 5e-4)
 
 
 def test_config_errors_print_one_line_and_exit_2(capsys, tmp_path):
@@ -369,9 +369,6 @@ def test_crop_affine_pixel_convention():
     F = crop_affine(None, (120, 160), (60, 80), "full")
     assert np.allclose((F @ [-0.5, -0.5, 1])[:2], [-0.5, -0.5])
     assert np.allclose((F @ [159.5, 119.5, 1])[:2], [79.5, 59.5])
-    assert AugmentConfig.from_any({"occlusion_prob": 0.5}).occlusion_prob == 0.5
-    with pytest.raises(ValueError, match="unknown"):
-        AugmentConfig.from_any({"occlusion": 0.5})
 
 
 # ======================================================================= BopShards on real renders
@@ -483,14 +480,16 @@ def test_selection_shards_objects_and_model_queries(tiny_dataset):
     assert np.all(pts.min(0) >= np.array([info["min_x"], info["min_y"], info["min_z"]]) - 1e-3)
     assert np.array_equal(pts, all_ds.model_points(oid, n=500))
     for obj_id, entry in all_ds.models_info.items():
-        assert all_ds.symmetric(obj_id) == bool(entry.get("symmetries_discrete") or entry.get("symmetries_continuous"))
+        symmetric = bool(entry.get("symmetries_discrete") or entry.get("symmetries_continuous"))
+        assert all_ds.metric_model(obj_id, 50)["symmetric"] == symmetric
         n_disc = 1 + len(entry.get("symmetries_discrete") or [])
-        assert len(all_ds.symmetries(obj_id, discrete_only=True)) == n_disc
+        assert all_ds.symmetry_tensor([obj_id]).shape[1] == n_disc
         assert len(all_ds.metric_model(obj_id, 50)["syms"]) == (n_disc * 315 if entry.get("symmetries_continuous")
                                                                else n_disc)
     sym = all_ds.symmetry_tensor(sorted(all_ds.models_info))
     assert sym.shape[1] == 2 and torch.equal(sym[:, 0], torch.eye(4).expand(len(sym), 4, 4))
-    assert any(all_ds.symmetric(o) for o in all_ds.models_info) and not all(all_ds.symmetric(o) for o in all_ds.models_info)
+    flags = [all_ds.metric_model(o, 50)["symmetric"] for o in all_ds.models_info]
+    assert any(flags) and not all(flags)
 
 
 @pytest.mark.bpy
@@ -552,9 +551,9 @@ def test_held_out_frames_keep_pose_groups_whole(tiny_dataset, tmp_path):
     voc = _make_voc_like_copy(tiny_dataset, tmp_path / "grouped")
     train, held = split_frames(voc)
     assert train == {0: [0, 1, 2]} and held == {0: [3], 1: [0, 1]}
-    groups = [{r["pose_group_raw"] for r in BopShards(voc, shards=s, keypoint_set=None).records} for s in (train, held)]
+    groups = [{r["pose_group"] for r in BopShards(voc, shards=s, keypoint_set=None).records} for s in (train, held)]
     assert groups == [{0}, {1}]
-    by_shard = [{r["pose_group_raw"] for r in BopShards(voc, shards=s, keypoint_set=None).records}
+    by_shard = [{r["pose_group"] for r in BopShards(voc, shards=s, keypoint_set=None).records}
                 for s in split_shards(voc)]
     assert by_shard[0] & by_shard[1] == {1}  # what the shard split did
 
@@ -582,10 +581,10 @@ def test_background_repaste_pose_groups_and_mixed_roots(tiny_dataset, tmp_path):
         assert members == [0, 1, 2] and all(int(pasted[i]["pose_group"]) == gid for i in idx)
     assert {pasted.records[i]["scene_id"] for i in groups[1]} == {0, 1}
 
-    mixed = BopShards([tiny_dataset, voc], keypoint_set="random18")
-    assert len(mixed) == 12 and mixed.records[6]["root"] == str(voc)
+    mixed = ShardSet([BopShards(tiny_dataset, keypoint_set="random18"), BopShards(voc, keypoint_set="random18")])
+    assert len(mixed) == 12 and mixed.record(6)["root"] == str(voc)
     g = mixed.group_indices()
-    assert sorted(g) == [0, 1] and sorted(i for v in g.values() for i in v) == list(range(6, 12))
+    assert sorted(g) == [(1, 0), (1, 1)] and sorted(i for v in g.values() for i in v) == list(range(6, 12))
     assert int(mixed[0]["pose_group"]) == -1
     assert torch.allclose(mixed[0]["keypoints_2d"], mixed[6]["keypoints_2d"])
 
@@ -618,7 +617,7 @@ def test_make_loader_workers_follow_set_epoch(tiny_dataset):
 def test_a_split_folder_is_accepted_as_a_dataset_root(tiny_dataset):
     whole = BopShards(tiny_dataset, keypoint_set="thesis")
     by_split = BopShards(tiny_dataset / "train_pbr", keypoint_set="thesis")
-    assert by_split.roots == [tiny_dataset] and by_split.splits == ["train_pbr"]
+    assert by_split.root == tiny_dataset and by_split.split == "train_pbr"
     assert [(r["scene_id"], r["im_id"], r["gt_id"]) for r in by_split.records] == \
         [(r["scene_id"], r["im_id"], r["gt_id"]) for r in whole.records]
     assert split_shards(tiny_dataset / "train_pbr") == split_shards(tiny_dataset)

@@ -26,16 +26,15 @@ from .common import heldout_split
 from .config import TrainerConfig, choice_errors, loader_workers, minimum_errors
 from .data import AugmentConfig, config_shards, head_objects, make_loader
 from .evaluation import evaluate_crops, frames_of, validation_numbers, with_silhouettes
-from .geometry import (allocentric_to_egocentric, egocentric_to_allocentric, matrix_to_quaternion,
-                       project_points_torch, quaternion_to_matrix, site_decode, site_encode)
-from .inference import crops_note, detect_settings
+from .geometry import PoseCoding, matrix_to_quaternion, project_points_torch, quaternion_to_matrix
+from .inference import crops_note
 from .loop import EpochBatches, MethodBase, augment_epoch, train_method
 from .nets import count_parameters, seg_head, segmentation_loss
 from .registry import TrainerUsageError, restore
 
 __all__ = [
     "REGULARIZERS", "ROTATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
-    "PoseCoding", "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
+    "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
     "PointPool", "train_step", "make_estimator", "train", "network", "run_eval", "main"
 ]
 
@@ -59,64 +58,6 @@ def quaternion_regularizer(q: torch.Tensor, kind: str = "exponential") -> torch.
     if kind == "exponential":
         return torch.exp(x * x)
     raise ValueError(f"quaternion_regularizer: kind must be one of {REGULARIZERS}, got {kind!r}")
-
-
-
-@dataclass(frozen=True)
-class PoseCoding:
-    """What the network's 7 outputs mean: ``translation`` ``camera`` (``t / t_scale``, the thesis) or ``site``
-    (:func:`trainers.geometry.site_encode` with ``dz / t_scale``, crops), quaternion egocentric or ``allocentric``
-    (relative to the ray to ``t``).
-
-    Example: ``q, t = PoseCoding("site", True).decode(out, batch["K"], batch["A"][:, 0, 0], 128)``.
-    """
-
-    translation: str = "camera"
-    allocentric: bool = False
-    t_scale: float = 1000.0
-
-    def targets(self, t: torch.Tensor, q: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(t target, q target) of GT ``t`` (B, [S,] 3) mm and unit ``q`` (B, [S,] 4) (extra dims broadcast).
-
-        Example: ``t_tg, q_tg = coding.targets(batch["t"], q_gt, batch["K"], zoom, 128)``.
-        """
-        t_tg = self.translation_targets(t, K, zoom, size)
-        if not self.allocentric:
-            return t_tg, q
-        q = egocentric_to_allocentric(q, t)
-        return t_tg, torch.where(q[..., :1] < 0, -q, q)
-
-    def translation_targets(self, t: torch.Tensor, K, zoom, size: int) -> torch.Tensor:
-        """The translation outputs' target (B, [S,] 3) of GT ``t`` (B, [S,] 3) mm (``K``, ``zoom``: ``site`` only).
-
-        Example: ``t_tg = PoseCoding("site").translation_targets(batch["t"], batch["K"], batch["A"][:, 0, 0], 96)``.
-        """
-        if self.translation != "site":
-            return t / self.t_scale
-        extra = t.dim() - 2
-        Kb, zb = K.reshape(K.shape[:1] + (1,) * extra + (3, 3)), zoom.reshape(zoom.shape[:1] + (1,) * extra)
-        return site_encode(t, Kb, zb, size) / self._units(t)
-
-    @property
-    def rotation(self) -> str:
-        """``"allocentric"`` or ``"egocentric"``, as configs, checkpoints and summaries spell it."""
-        return "allocentric" if self.allocentric else "egocentric"
-
-    def _units(self, like: torch.Tensor) -> torch.Tensor:
-        """Per-component unit of the translation outputs: ``t_scale`` (mm), SITE ``(1, 1, t_scale)`` (dz only in mm)."""
-        s = [1.0, 1.0, self.t_scale] if self.translation == "site" else [self.t_scale] * 3
-        return torch.tensor(s, dtype=like.dtype, device=like.device)
-
-    def decode(self, out: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(egocentric raw quaternion (B, 4), t (B, 3) mm) from network outputs (B, 7).
-
-        Example: ``q, t = coding.decode(net(x), K, zoom, 128); R = quaternion_to_matrix(q)``.
-        """
-        t = out[:, :3] * self._units(out)
-        if self.translation == "site":
-            t = site_decode(t, K, zoom, size)
-        q = out[:, 3:]
-        return (allocentric_to_egocentric(q, t) if self.allocentric else q), t
 
 
 class _DenseLayer(nn.Module):
@@ -551,8 +492,15 @@ def network(setup: dict) -> DirectPoseNet:
     return build_model(setup["model"], len(setup["obj_ids"]), bool(setup.get("seg_head", False)))
 
 
-def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extra: dict, say=print) -> dict:
-    """Estimate on the held-out set, write the BOP results CSV and summary.json, say the one-line summary."""
+def _final(cfg, model, held_ds, setup: dict, device, out: Path, run: dict, say=print) -> dict:
+    """Estimate on the held-out set with the network of ``setup`` (a checkpoint's), write the BOP results CSV and
+    summary.json (``run``'s checkpoint, epoch and shards, then the setup's input and outputs), say the one-line summary.
+    """
+    coding, lut = _setup_coding(setup), {o: i for i, o in enumerate(setup["obj_ids"])}
+    extra = {"checkpoint": run["checkpoint"], "epoch": run["epoch"], "params": count_parameters(model),
+             "shards": run["shards"], "image_size": int(setup["image_size"]), "crop": str(setup["crop"]),
+             "bbox_pad": float(setup["bbox_pad"]), "translation": coding.translation, "rotation": coding.rotation,
+             "seg_head": bool(setup.get("seg_head", False)), "seg_context": int(setup.get("seg_context", 0))}
     crops = str(cfg.eval.crops) if extra["crop"] == "bbox" else "full"
     if crops == "detected" and model.seg_head is None:
         raise TrainerUsageError("this direct_pose network has no segmentation head: use eval.crops=gt_oracle")
@@ -563,14 +511,12 @@ def _final(cfg, model, held_ds, lut, device, out: Path, coding: PoseCoding, extr
             recs = [{**r, "index": index[k]} for r in recs if (k := (r["scene_id"], r["im_id"], r["gt_id"])) in index]
         return with_silhouettes(recs, held_ds, cfg.data, iou=bool(cfg.iou))
 
-    detect = detect_settings(cfg.detect, default_detect_size(extra.get("seg_context", 0), extra["image_size"]))
-    if crops == "detected":
-        extra = {**extra, "detect_size": detect.size}
     summary, *_ = evaluate_crops(
         cfg, METHOD, out, make_estimator(model, coding, lut, device), held_ds,
         [(cfg.data, cfg.split, frames_of(held_ds.records))], crop_size=extra["image_size"], bbox_pad=extra["bbox_pad"],
         obj_ids=sorted(lut), batch_size=int(cfg.batch_size), models=models, crops=crops, extra=extra, device=device,
-        segment=_segmenter(model, device) if crops == "detected" else None, detect=detect,
+        segment=_segmenter(model, device) if crops == "detected" else None,
+        detect_size=default_detect_size(extra.get("seg_context", 0), extra["image_size"]),
         min_visib_fract=float(cfg.min_visib_fract))
     say(summary["line"])
     return summary
@@ -627,13 +573,12 @@ class DirectPoseMethod(MethodBase):
         if state is None:
             model.init_output_bias(self._mean_translations(obj_list))
         model.to(device)
-        self.opt = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr), weight_decay=float(cfg.optim.weight_decay))
-        self.sched = torch.optim.lr_scheduler.StepLR(self.opt, step_size=int(cfg.optim.lr_step),
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=float(cfg.optim.lr),
+                                          weight_decay=float(cfg.optim.weight_decay))
+        self.sched = torch.optim.lr_scheduler.StepLR(self.optimizer, step_size=int(cfg.optim.lr_step),
                                                      gamma=float(cfg.optim.lr_gamma))
-        if state is not None:
-            model.load_state_dict(state["model"])
-            self.opt.load_state_dict(state["optim"])
-            self.sched.load_state_dict(state["sched"])
+        if state is not None:  # the checkpoint's geometry and network (see _geometry)
+            self.resume(state)
         self.pool = PointPool(self.train_ds, obj_list, int(cfg.loss.point_pool)).to(device)
         self.syms = self.train_ds.symmetry_tensor(obj_list).to(device)
         self.train_loader = make_loader(self.train_ds, int(cfg.batch_size), num_workers=loader_workers(cfg),
@@ -678,13 +623,13 @@ class DirectPoseMethod(MethodBase):
         if repeat == 0:
             self.train_loader.generator.manual_seed(seed * 1_000_003 + epoch)
             self.gen.manual_seed(seed * 7_919 + epoch)
-        self.lr = self.opt.param_groups[0]["lr"]
+        self.lr = self.optimizer.param_groups[0]["lr"]
         return EpochBatches(self.train_loader, len(self.train_loader), f"epoch {epoch + 1}/{self.cfg.epochs}")
 
     def step(self, batch) -> dict:
         """:func:`train_step` on ``batch``. Example: ``method.step(batch)["loss"]``."""
-        return train_step(self.model, batch, self.pool, self.opt, self.cfg, self.lut, self.device, self.gen, self.syms,
-                          self.coding)
+        return train_step(self.model, batch, self.pool, self.optimizer, self.cfg, self.lut, self.device, self.gen,
+                          self.syms, self.coding)
 
     def end_epoch(self, epoch: int, sums: dict, steps: int) -> dict:
         """Mean loss terms and the epoch's lr; steps the lr schedule. Example: ``method.end_epoch(0, sums, 10)``."""
@@ -714,24 +659,14 @@ class DirectPoseMethod(MethodBase):
 
     def state(self) -> dict:
         """Network, optimiser, schedule, setup and config. Example: ``method.state()["setup"]["obj_ids"]``."""
-        return self.checkpoint(model=self.model.state_dict(), optim=self.opt.state_dict(),
-                               sched=self.sched.state_dict(), setup=self.setup)
+        return self.checkpoint(setup=self.setup)
 
     def final_eval(self, checkpoint: Path, epoch: int | None) -> dict:
         """The held-out evaluation (:func:`trainers.evaluation.write_evaluation`); ``{}`` with ``final_eval=false``. Example: see :func:`train`."""
         if not self.cfg.final_eval:
             return {}
-        return _final(self.cfg, self.model, self.held_ds, self.lut, self.device, self.out, self.coding,
-                      {"checkpoint": str(checkpoint), "epoch": epoch, "params": self.n_params,
-                       "shards": self.held_shards, **_setup_summary(self.setup)}, self.say)
-
-
-def _setup_summary(setup: dict) -> dict:
-    """What summary.json says of a checkpoint's input and outputs (image size, crop, pad, coding, seg head)."""
-    coding = _setup_coding(setup)
-    return {"image_size": int(setup["image_size"]), "crop": str(setup["crop"]), "bbox_pad": float(setup["bbox_pad"]),
-            "translation": coding.translation, "rotation": coding.rotation,
-            "seg_head": bool(setup.get("seg_head", False)), "seg_context": int(setup.get("seg_context", 0))}
+        return _final(self.cfg, self.model, self.held_ds, self.setup, self.device, self.out,
+                      {"checkpoint": str(checkpoint), "epoch": epoch, "shards": self.held_shards}, self.say)
 
 
 def train(cfg) -> dict:
@@ -753,13 +688,10 @@ def run_eval(cfg, state: dict, path: Path, model: DirectPoseNet, device, out: Pa
         cfg.holdout = int(setup["holdout"])
     _, held_ds, _, held_shards = _datasets(cfg, int(setup["image_size"]), str(setup["crop"]), float(setup["bbox_pad"]),
                                            obj_ids, train=False)
-    n_params = count_parameters(model)
-    print(f"params: {n_params / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
+    print(f"params: {count_parameters(model) / 1e6:.2f}M; checkpoint {path} (epoch {state.get('epoch')}); "
           f"{len(held_ds)} instances in shards {held_shards}", flush=True)
-    lut = {o: i for i, o in enumerate(obj_list)}
-    return _final(cfg, model, held_ds, lut, device, out, _setup_coding(setup),
-                  {"checkpoint": str(path), "epoch": state.get("epoch"), "params": n_params, "shards": held_shards,
-                   **_setup_summary(setup)})
+    return _final(cfg, model, held_ds, {**setup, "obj_ids": obj_list}, device, out,
+                  {"checkpoint": str(path), "epoch": state.get("epoch"), "shards": held_shards})
 
 
 main = cli.entry(__name__)
