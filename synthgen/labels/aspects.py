@@ -20,8 +20,11 @@ from __future__ import annotations
 
 import heapq
 import json
+import os
+import threading
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -213,6 +216,8 @@ MAX_CASTS = 8
 FLOAT32_MARGIN = 3e-6
 _BLOCK = 1 << 18  # elements per block of the dense (rows x views) products
 ROW_BLOCK = 64  # rows per block of similar planes in _above_bits
+#: Most threads :func:`hull_visibility_sets` splits its views over by default.
+MAX_THREADS = 4
 
 
 def _groups(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -338,6 +343,11 @@ def _segment_hits(O: np.ndarray, D: np.ndarray, A: np.ndarray, E1: np.ndarray, E
     return hit & ((1.0 - t) * np.linalg.norm(D, axis=1) > eps)
 
 
+def _float32_slack(far: float, longest: float) -> float:
+    """A bound far above the float32 errors of rays starting up to ``far`` from the scene origin, ``longest`` long."""
+    return 1e-5 * (far + longest)
+
+
 class _Occluder:
     """Any-hit segment queries against a triangle mesh: float32 Embree finds, float64 decides.
 
@@ -402,8 +412,12 @@ class _Occluder:
             out[i] = self._exact(np.broadcast_to(S0[i], (len(allt), 3)), np.broadcast_to(D[i], (len(allt), 3)), allt, eps).any()
         return out
 
-    def blocked(self, starts: np.ndarray, ends: np.ndarray, eps: float) -> np.ndarray:
+    def blocked(self, starts: np.ndarray, ends: np.ndarray, eps: float, slack: float | None = None) -> np.ndarray:
         """Whether each segment ``start -> end`` hits a triangle farther than ``eps`` from ``end``.
+
+        ``slack`` bounds the float32 errors of the hits (default: :func:`_float32_slack` of these
+        segments); a larger one only sends more hits to the exact test. The result of a segment does
+        not depend on the others.
 
         Example: ``_Occluder(V, F, 0.01).blocked(cams, targets, 1e-2)``.
         """
@@ -411,7 +425,8 @@ class _Occluder:
         L = np.linalg.norm(D, axis=1)
         U = D / np.maximum(L, 1e-300)[:, None]
         t_end = L - eps + 0.1 * eps  # farthest distance from the start a hit can count at, plus float32 slack
-        slack = 1e-5 * float(np.abs(starts - self.origin).max() + L.max())  # far above float32 ray and hit errors
+        if slack is None:
+            slack = _float32_slack(float(np.abs(starts - self.origin).max()), float(L.max()))
         out = np.zeros(len(starts), dtype=bool)
         active = np.nonzero(t_end > 0)[0]
         t0 = np.zeros(len(starts))
@@ -641,18 +656,30 @@ def _transpose_bits(bits: np.ndarray, n_cols: int, cols: np.ndarray) -> np.ndarr
 
 
 class _StageClock:
-    """CPU seconds (``time.process_time``) between laps, added into ``stages`` when it is a dict."""
+    """CPU seconds (``clock``: ``time.process_time``, or ``time.thread_time`` in a worker thread) between laps, added into ``stages`` when it is a dict."""
 
-    def __init__(self, stages: dict | None):
-        self.stages, self.t = stages, time.process_time()
+    def __init__(self, stages: dict | None, clock=time.process_time):
+        self.stages, self.clock = stages, clock
+        self.t = clock()
 
     def lap(self, name: str, **counts) -> None:
         """Add the CPU seconds since the last lap under ``name`` (and ``counts`` as given)."""
         if self.stages is not None:
-            t = time.process_time()
+            t = self.clock()
             self.stages[name] = self.stages.get(name, 0.0) + t - self.t
             self.stages.update(counts)
             self.t = t
+
+    def skip(self) -> None:
+        """Start the next lap now, without counting the time since the last one (worker threads count theirs)."""
+        self.t = self.clock()
+
+    def add(self, others: list[dict]) -> None:
+        """Add the seconds of other clocks' ``stages`` dicts (worker threads) into ``stages``."""
+        if self.stages is not None:
+            for other in others:
+                for name, sec in other.items():
+                    self.stages[name] = self.stages.get(name, 0.0) + sec
 
 
 def _unpack_pairs(bits: np.ndarray, n_views: int) -> tuple[np.ndarray, np.ndarray]:
@@ -727,8 +754,110 @@ def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None,
     )
 
 
+def _view_parts(n_views: int, n_parts: int) -> list[tuple[int, int]]:
+    """Split views ``0..n_views`` into up to ``n_parts`` runs ``(start, stop)`` of whole bytes (8 views)."""
+    n_bytes = (n_views + 7) // 8
+    edges = np.unique(np.linspace(0, n_bytes, max(1, min(n_parts, n_bytes)) + 1).round().astype(int))
+    return [(8 * int(a), min(n_views, 8 * int(b))) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def _default_threads() -> int:
+    """Threads for :func:`hull_visibility_sets`: the CPUs this process may use, at most ``MAX_THREADS``."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(MAX_THREADS, n))
+
+
+class _HullViews:
+    """The view-independent parts of :func:`hull_visibility_sets` and its steps on a run of views.
+
+    Every step works on the views ``start..stop`` alone (whole bytes of the bit tables), so runs can
+    go to separate threads (numpy and Embree release the GIL) and give the same bits as one run.
+    """
+
+    def __init__(self, p: HullProblem):
+        self.p = p
+        self.perm = _byte_order(p.D)  # views reordered so that each byte of the bit tables holds 8 neighbours
+        self.cams = p.c + p.dist * p.D[self.perm]
+        nH = len(p.HV)
+        self.flush = _flush_vertices(p.V, p.F, p.HV, p.HF, p.hv2mv, p.n_h, p.d_h, p.tol) if p.watertight else np.zeros(nH, dtype=bool)
+        order, self.ptr = _groups(p.HF.ravel(), nH)
+        self.vf_faces = order // 3  # hull vertex -> incident hull faces
+        self.mixed = np.nonzero(~self.flush[p.HF].all(axis=1))[0]  # faces of flush vertices only are decided either way
+        self._solid, self._lock = None, threading.Lock()
+
+    @property
+    def solid(self) -> "_Solid | None":
+        """The solid shortcuts of a watertight, consistently wound mesh (None otherwise), built on first use."""
+        with self._lock:
+            if self._solid is None:
+                p = self.p
+                normals = _face_normals_outward(p.V, p.F) if p.watertight and p.mesh.is_winding_consistent else None
+                self._solid = False if normals is None else _Solid(p.V, p.F, normals, p.c, p.hv2mv, p.HV, p.eps, p.radius)
+            return self._solid or None
+
+    def decide(self, part: tuple[int, int], stages: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(reach, hi, vi)``: the bit table (hull vertices x views of ``part``) reachable by the shortcuts, and the (vertex, view) pairs still to cast."""
+        clock = _StageClock(stages, time.thread_time)
+        p, cams = self.p, self.cams[part[0] : part[1]]
+        nV = len(cams)
+        pad = np.full((1, (nV + 7) // 8), 0xFF, np.uint8)  # masks the real views (packbits pads the last byte)
+        pad[0, -1] = (0xFF << (8 * pad.shape[1] - nV)) & 0xFF
+        reach = _reduce_groups(np.bitwise_or, _above_bits(p.n_h, p.d_h, cams), self.vf_faces, self.ptr)  # vertices of front-facing faces
+        clock.lap("front")
+        todo = np.zeros_like(reach)  # (vertex, view) pairs still to decide
+        if len(self.mixed):
+            HF = p.HF[self.mixed]
+            blocked = ~reach & np.where(self.flush[:, None], pad, np.uint8(0))
+            open_f = np.zeros((len(p.HF), pad.shape[1]), np.uint8)
+            open_f[self.mixed] = ~_two_of_three(reach, HF) & ~_two_of_three(blocked, HF)
+            todo = _reduce_groups(np.bitwise_or, open_f, self.vf_faces, self.ptr) & ~reach & ~blocked & pad
+        solid = self.solid if todo.any() else None
+        if solid is not None:
+            rows = np.nonzero(todo.any(axis=1))[0]
+            todo[rows] &= ~solid.behind_all(rows, cams)
+            rows = rows[todo[rows].any(axis=1)]
+            todo[rows] &= ~solid.through_ball(rows, cams)
+        clock.lap("solid")
+        hi, vi = _unpack_pairs(todo, nV)
+        clock.lap("cast")
+        return reach, hi, vi
+
+    def finish(self, part: tuple[int, int], reach: np.ndarray, hi: np.ndarray, vi: np.ndarray, occ, slack: float, stages: dict) -> np.ndarray:
+        """The bit-packed visibility rows (views of ``part`` in ``perm`` order x hull faces) once the pairs ``(hi, vi)`` are cast."""
+        clock = _StageClock(stages, time.thread_time)
+        if len(hi):
+            cams = self.cams[part[0] : part[1]]
+            free = ~occ.blocked(cams[vi], self.p.HV[hi], self.p.eps, slack)
+            np.bitwise_or.at(reach, (hi[free], vi[free] >> 3), (0x80 >> (vi[free] & 7)).astype(np.uint8))
+        clock.lap("cast")
+        out = _transpose_bits(_two_of_three(reach, self.p.HF), part[1] - part[0], np.arange(part[1] - part[0]))
+        clock.lap("table")
+        return out
+
+    def cast_slack(self, parts, decided, origin: np.ndarray) -> float:
+        """The float32 slack of :meth:`_Occluder.blocked` over all segments to cast, as one call on all of them computes it."""
+        far, longest = 0.0, 0.0
+        for (a, b), (_, hi, vi) in zip(parts, decided):
+            if len(hi):
+                starts = self.cams[a:b][vi]
+                far = max(far, float(np.abs(starts - origin).max()))
+                longest = max(longest, float(np.linalg.norm(self.p.HV[hi] - starts, axis=1).max()))
+        return _float32_slack(far, longest)
+
+
+def _run_parts(fn, parts, threads: int) -> list:
+    """``[fn(part) for part in parts]``, on up to ``threads`` threads."""
+    if threads <= 1 or len(parts) <= 1:
+        return [fn(part) for part in parts]
+    with ThreadPoolExecutor(min(threads, len(parts))) as ex:
+        return list(ex.map(fn, parts))
+
+
 def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None, return_hull=False,
-                         stages: dict | None = None, packed: bool = False):
+                         stages: dict | None = None, packed: bool = False, threads: int | None = None):
     """Thesis §4.8.1 visibility sets on the convex hull: a hull face is visible when >= 2 of its vertices are reachable.
 
     The delegate polyhedron is the convex hull of the mesh (trimesh/qhull). From viewpoint ``d`` (camera
@@ -754,62 +883,44 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     hit is confirmed with an exact float64 segment-triangle test (:class:`_Occluder`), so the result
     is that of the exact test on every segment. The shortcuts assume a watertight mesh has no
     self-intersections; grazing rays that re-enter the solid within ``eps`` of a flush vertex count
-    as blocked. Cost with 5000 viewpoints: about 5 CPU seconds for a 100k-face torus or an 82k-face
-    sphere (qhull about 1 s, the front-face test 2-3 s, the bit-packed output table 0.5-0.8 s) and
-    about 7 for the sphere with 2 % radial noise, where 1.5 M grazing segments are cast (Embree's
-    casts and their exact confirmation about 5 s).
+    as blocked. The views are split into ``threads`` runs (default: the CPUs available, at most
+    ``MAX_THREADS``) worked on in parallel; the result does not depend on the split.
 
     Returns a bool array (n_views, n_hull_faces), a :class:`VisibilityBits` of it when ``packed`` is true
     (eight times smaller; what :func:`compute_aspects` uses), or ``(visibility, hull_vertices, hull_faces)``
-    when ``return_hull`` is true. A dict passed as ``stages`` receives the CPU seconds of each step
-    (``hull``: the merged mesh and its hull; ``front``: flush vertices and the front-face test;
-    ``solid``: decided faces and the solid shortcuts; ``cast``: the Embree casts and their exact
-    confirmation; ``table``: the output) and the number of segments cast (``rays``).
+    when ``return_hull`` is true. A dict passed as ``stages`` receives the CPU seconds of each step,
+    summed over the threads (``hull``: the merged mesh and its hull; ``front``: flush vertices and the
+    front-face test; ``solid``: decided faces and the solid shortcuts; ``cast``: the Embree casts and
+    their exact confirmation; ``table``: the output) and the number of segments cast (``rays``).
 
     Example: ``vis, HV, HF = hull_visibility_sets(mesh.vertices, mesh.faces, view_directions(2562), return_hull=True)``.
     """
     clock = _StageClock(stages)
     p = hull_problem(mesh_vertices, mesh_faces, directions, distance, eps, center)
     clock.lap("hull")
-    V, F, HV, HF, c, eps, hv2mv, watertight, n_h, d_h = p.V, p.F, p.HV, p.HF, p.c, p.eps, p.hv2mv, p.watertight, p.n_h, p.d_h
-    nH, nV = len(HV), len(p.D)
-    perm = _byte_order(p.D)  # views reordered so that each byte of the bit tables holds 8 neighbours
-    cams = c + p.dist * p.D[perm]
-    flush = _flush_vertices(V, F, HV, HF, hv2mv, n_h, d_h, p.tol) if watertight else np.zeros(nH, dtype=bool)
-    order, ptr = _groups(HF.ravel(), nH)
-    vf_faces = order // 3  # hull vertex -> incident hull faces
-
-    pad = np.full((1, (nV + 7) // 8), 0xFF, np.uint8)  # masks the real views (packbits pads the last byte)
-    pad[0, -1] = (0xFF << (8 * pad.shape[1] - nV)) & 0xFF
-    reach = _reduce_groups(np.bitwise_or, _above_bits(n_h, d_h, cams), vf_faces, ptr)  # vertices of front-facing faces
+    h = _HullViews(p)
     clock.lap("front")
-    todo = np.zeros_like(reach)  # (vertex, view) pairs still to decide
-    mixed = np.nonzero(~flush[HF].all(axis=1))[0]  # faces of flush vertices only are decided either way
-    if len(mixed):
-        blocked = ~reach & np.where(flush[:, None], pad, np.uint8(0))
-        open_f = np.zeros((len(HF), pad.shape[1]), np.uint8)
-        open_f[mixed] = ~_two_of_three(reach, HF[mixed]) & ~_two_of_three(blocked, HF[mixed])
-        todo = _reduce_groups(np.bitwise_or, open_f, vf_faces, ptr) & ~reach & ~blocked & pad
-    normals = _face_normals_outward(V, F) if watertight and p.mesh.is_winding_consistent else None
-    if normals is not None and todo.any():
-        solid = _Solid(V, F, normals, c, hv2mv, HV, eps, p.radius)
-        rows = np.nonzero(todo.any(axis=1))[0]
-        todo[rows] &= ~solid.behind_all(rows, cams)
-        rows = rows[todo[rows].any(axis=1)]
-        todo[rows] &= ~solid.through_ball(rows, cams)
-    clock.lap("solid")
-    hi, vi = _unpack_pairs(todo, nV)
-    if len(hi):
-        occ = _Occluder(V, F, GROW * p.radius)
-        free = ~occ.blocked(cams[vi], HV[hi], eps)
-        np.bitwise_or.at(reach, (hi[free], vi[free] >> 3), (0x80 >> (vi[free] & 7)).astype(np.uint8))
-    clock.lap("cast", rays=len(hi))
-    out = VisibilityBits(_transpose_bits(_two_of_three(reach, HF), nV, perm), len(HF))
+    threads = _default_threads() if threads is None else max(1, int(threads))
+    parts = _view_parts(len(p.D), threads)
+    part_stages: list[dict] = [{} for _ in parts]  # CPU seconds of the worker threads, per part
+    decided = _run_parts(lambda k: h.decide(parts[k], part_stages[k]), range(len(parts)), threads)
+    clock.skip()
+    occ, slack = None, 0.0
+    if any(len(hi) for _, hi, _ in decided):
+        occ = _Occluder(p.V, p.F, GROW * p.radius)
+        slack = h.cast_slack(parts, decided, occ.origin)
+    clock.lap("cast")
+    rows = _run_parts(lambda k: h.finish(parts[k], *decided[k], occ, slack, part_stages[k]), range(len(parts)), threads)
+    clock.skip()
+    table = np.empty((len(p.D), (len(p.HF) + 7) // 8), np.uint8)
+    table[h.perm] = np.concatenate(rows)
+    out = VisibilityBits(table, len(p.HF))
     if not packed:
         out = out.to_bool()
-    clock.lap("table")
+    clock.lap("table", rays=sum(len(hi) for _, hi, _ in decided))
+    clock.add(part_stages)
     if return_hull:
-        return out, HV, HF
+        return out, p.HV, p.HF
     return out
 
 
