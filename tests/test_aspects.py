@@ -308,6 +308,8 @@ def test_hull_visibility_and_aspects_match_reference(shape):
     assert 0 < vis.mean() < 1
     packed = A.hull_visibility_sets(m.vertices, m.faces, D, packed=True)
     assert packed.n_faces == len(HF) and np.array_equal(packed.bits, np.packbits(ref, axis=1))
+    for threads in (1, 3):  # the views split over threads: the same bits
+        assert np.array_equal(A.hull_visibility_sets(m.vertices, m.faces, D, packed=True, threads=threads).bits, packed.bits)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         labels = A.group_aspects(vis, D, n_aspects=16)
@@ -330,6 +332,27 @@ def test_hull_visibility_star_occlusion():
     assert (vis != convex).any()
     r = np.max(np.linalg.norm(HV, axis=1))
     assert np.array_equal(vis, _brute_hull_visibility(np.asarray(m.vertices), np.asarray(m.faces), HV, HF, D, 3.0 * r, 1e-4 * r))
+
+
+def test_convex_hull_matches_trimesh():
+    """The hull of hull_problem (qhull, oriented, no Trimesh built) is trimesh's convex_hull, vertex for vertex and face for face."""
+    bumpy = trimesh.creation.icosphere(3, radius=60.0)
+    bumpy.vertices *= (1 + 0.03 * np.random.default_rng(5).random(len(bumpy.vertices)))[:, None]
+    shapes = [bumpy, trimesh.creation.icosphere(4, radius=10.0), trimesh.creation.torus(50.0, 18.0, major_sections=48, minor_sections=16),
+              trimesh.creation.box((10, 20, 30)), trimesh.creation.cylinder(20.0, 40.0, sections=24), _star_prism(arms=7, outer=45.0, inner=10.0, height=40.0)]
+    for m in shapes:
+        mesh = trimesh.Trimesh(np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64), process=True)
+        HV, HF = A._convex_hull(mesh)
+        hull = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True).convex_hull
+        assert HV.dtype == np.float64 and HF.dtype == np.int64
+        assert np.array_equal(HV, hull.vertices) and np.array_equal(HF, hull.faces)
+
+
+def test_view_parts_cover_whole_bytes():
+    for n, k in [(1, 1), (5000, 2), (5000, 3), (17, 4), (8, 4), (600, 7)]:
+        parts = A._view_parts(n, k)
+        assert 1 <= len(parts) <= k and parts[0][0] == 0 and parts[-1][1] == n
+        assert all(a % 8 == 0 and a < b for a, b in parts) and all(b == c for (_, b), (c, _) in zip(parts, parts[1:]))
 
 
 def test_bit_table_helpers_match_dense():

@@ -379,12 +379,14 @@ class _Occluder:
         G = incenter[:, None] + scale[:, None, None] * (T - incenter[:, None])
         self.scene = rtcore_scene.EmbreeScene()
         TriangleMesh(self.scene, G.astype(np.float32))
+        self.scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), dists=np.zeros(1, np.float32))  # commits: threads may query it at once
         order, ptr = _groups(faces.ravel(), len(vertices))
         self.vf_faces, self.vf_ptr = order // 3, ptr  # mesh vertex -> incident faces
         self.step = 1e-2 * grow
         # Original barycentrics of a hit are (1 - scale) * incentre's + scale * grown triangle's.
         self.scale = scale
         self.mu = np.stack([la, lb, lc], axis=1) / np.maximum(per, 1e-300)[:, None]
+        self.mu_in = (1.0 - scale[:, None]) * self.mu  # the incentre's share
         self.h_min = area2 / np.maximum(np.max([la, lb, lc], axis=0), 1e-300)  # smallest altitude
         self.normal = np.cross(self.E1, self.E2) / np.maximum(area2, 1e-300)[:, None]
 
@@ -398,9 +400,10 @@ class _Occluder:
 
         The error of a float32 hit point grows as 1 / sin(angle between ray and triangle plane).
         """
-        lam = (1.0 - self.scale[tri, None]) * self.mu[tri] + self.scale[tri, None] * np.stack([1.0 - u - v, u, v], axis=1)
+        s, mu = self.scale[tri], self.mu_in[tri]
+        lam = np.minimum(np.minimum(mu[:, 0] + s * (1.0 - u - v), mu[:, 1] + s * u), mu[:, 2] + s * v)  # smallest barycentric
         m = slack / np.maximum(np.abs(np.einsum("ij,ij->i", self.normal[tri], U)), 1e-12)
-        return (lam.min(axis=1) * self.h_min[tri] >= m) & (t + m < t_max)
+        return (lam * self.h_min[tri] >= m) & (t + m < t_max)
 
     def _exact(self, S0: np.ndarray, D: np.ndarray, tri: np.ndarray, eps: float) -> np.ndarray:
         return _segment_hits(S0, D, self.A[tri], self.E1[tri], self.E2[tri], eps)
@@ -430,11 +433,16 @@ class _Occluder:
         out = np.zeros(len(starts), dtype=bool)
         active = np.nonzero(t_end > 0)[0]
         t0 = np.zeros(len(starts))
-        for _ in range(MAX_CASTS):
+        U32 = U.astype(np.float32)
+        for k in range(MAX_CASTS):
             if len(active) == 0:
                 return out
-            O = starts[active] + t0[active, None] * U[active] - self.origin
-            res = self.scene.run(O.astype(np.float32), U[active].astype(np.float32), dists=(t_end[active] - t0[active]).astype(np.float32), output=1)
+            if k == 0:  # t0 = 0: the same float32 rays, fewer copies
+                O, dists = (starts[active] - self.origin).astype(np.float32), t_end[active].astype(np.float32)
+            else:
+                O = (starts[active] + t0[active, None] * U[active] - self.origin).astype(np.float32)
+                dists = (t_end[active] - t0[active]).astype(np.float32)
+            res = self.scene.run(O, U32[active], dists=dists, output=1)
             prim = np.asarray(res["primID"])
             got = prim >= 0
             seg, tri = active[got], prim[got].astype(np.int64)
@@ -718,6 +726,53 @@ class HullProblem:
     d_h: np.ndarray
 
 
+def _convex_hull(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices, faces)`` of ``mesh.convex_hull`` (trimesh's qhull call and outward winding), without building its Trimesh.
+
+    trimesh orients qhull's triangles away from the area-weighted centre, then builds a processed
+    mesh and repairs its winding if needed; when the oriented triangles already form a closed,
+    consistently wound surface of positive volume (every directed edge once, its reverse present)
+    that mesh has the same vertices and faces, so it is skipped. Otherwise ``mesh.convex_hull`` is used.
+    """
+    from scipy.spatial import ConvexHull
+    from scipy.spatial._qhull import QhullError
+    from trimesh import convex, triangles, util
+    from trimesh.constants import tol
+
+    points = np.asarray(mesh.vertices)
+    try:
+        hull = ConvexHull(points, qhull_options=str(convex.QHULL_DEFAULT))
+    except QhullError:
+        return _trimesh_hull(mesh)
+    vid = np.sort(hull.vertices)
+    mask = np.zeros(len(hull.points), dtype=np.int64)
+    mask[vid] = np.arange(len(vid))
+    faces, vertices = mask[hull.simplices], hull.points[vid].copy()
+    crosses = triangles.cross(vertices[faces])
+    normals, valid = util.unitize(crosses, check_valid=True)
+    faces, crosses = faces[valid], crosses[valid]
+    centers = vertices[faces].mean(axis=1)
+    centroid = np.average(centers, weights=triangles.area(crosses=crosses), axis=0)
+    backwards = util.diagonal_dot(normals, centers - centroid) < 0.0
+    faces[backwards] = np.fliplr(faces[backwards])
+    n = len(vertices)
+    directed = (faces * n + np.roll(faces, -1, axis=1)).ravel()
+    reverse = (np.roll(faces, -1, axis=1) * n + faces).ravel()
+    closed = len(np.unique(directed)) == len(directed) and np.array_equal(np.sort(directed), np.sort(reverse))
+    volume = float(np.einsum("ij,ij->", vertices[faces[:, 0]], np.cross(vertices[faces[:, 1]], vertices[faces[:, 2]])))
+    rounded = np.round(vertices * 10 ** util.decimal_to_digits(tol.merge)).astype(np.int64)
+    distinct = len(np.unique(rounded, axis=0)) == n  # processing would merge nothing
+    if not (closed and volume > 0 and distinct):
+        return _trimesh_hull(mesh)
+    return vertices, faces.astype(np.int64)
+
+
+def _trimesh_hull(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices, faces)`` of ``mesh.convex_hull``."""
+    hull = mesh.convex_hull
+    return np.asarray(hull.vertices, np.float64), np.asarray(hull.faces, np.int64)
+
+
 def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None) -> HullProblem:
     """Set up :class:`HullProblem` (arguments as :func:`hull_visibility_sets`).
 
@@ -727,8 +782,7 @@ def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None,
 
     mesh = trimesh.Trimesh(np.asarray(mesh_vertices, np.float64), np.asarray(mesh_faces, np.int64), process=True)
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    hull = mesh.convex_hull
-    HV, HF = np.asarray(hull.vertices, np.float64), np.asarray(hull.faces, np.int64)
+    HV, HF = _convex_hull(mesh)
     c = np.zeros(3) if center is None else np.asarray(center, np.float64).reshape(3)
     radius = float(np.max(np.linalg.norm(HV - c, axis=1)))
     tol = 1e-7 * radius
