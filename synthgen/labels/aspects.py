@@ -258,7 +258,8 @@ def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray) ->
     """Bit-packed ``normals @ points.T > offsets[:, None]`` (rows x points), exactly as float64 decides it.
 
     Points go 8 to a byte (callers order them so that consecutive points are close) and rows in
-    blocks of similar normal and offset; a (block, byte) whose bounds decide it is filled at once,
+    blocks of ``ROW_BLOCK`` similar normals and offsets, bounded all at once and filled in a
+    block-major table (contiguous rows); a (block, byte) whose bounds decide it is filled at once,
     the others are computed (:func:`_dense_above_bits`; its float32 is trusted ``beta`` =
     ``FLOAT32_MARGIN`` times the largest term away from the threshold, far above its error).
     """
@@ -273,18 +274,20 @@ def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray) ->
     pm = np.linalg.norm(P, axis=2).max(axis=1)
     beta = FLOAT32_MARGIN * (float(np.abs(normals).sum(axis=1).max()) * float(pm.max()) + float(np.abs(offsets).max()))
     order = cKDTree(np.column_stack([normals, offsets / max(float(pm.max()), 1e-300)])).indices
-    for s in range(0, n_rows, ROW_BLOCK):
-        r = order[s : s + ROW_BLOCK]
-        n, o = normals[r], offsets[r]
-        nm = n.mean(axis=0)
-        c = pc @ nm  # n . p = nm . pc + nm . (p - pc) + (n - nm) . p
-        w = float(np.linalg.norm(nm)) * pr + float(np.linalg.norm(n - nm, axis=1).max()) * pm + beta
-        full = np.nonzero(c - w > o.max())[0]
-        mixed = np.nonzero((c - w <= o.max()) & (c + w >= o.min()))[0]
-        if len(full):
-            out[np.ix_(r, full)] = 0xFF
-        if len(mixed):
-            out[np.ix_(r, mixed)] = _dense_above_bits(n, o, P[mixed].reshape(-1, 3), beta)
+    n_blk = -(-n_rows // ROW_BLOCK)
+    rows = np.concatenate([order, np.repeat(order[-1:], n_blk * ROW_BLOCK - n_rows)]).reshape(n_blk, ROW_BLOCK)
+    N, O = normals[rows], offsets[rows]  # blocks of similar rows, (blocks, ROW_BLOCK, 3) and (blocks, ROW_BLOCK)
+    nm = N.mean(axis=1)  # n . p = nm . pc + nm . (p - pc) + (n - nm) . p
+    c = nm @ pc.T
+    w = np.linalg.norm(nm, axis=1)[:, None] * pr + np.linalg.norm(N - nm[:, None], axis=2).max(axis=1)[:, None] * pm + beta
+    full = c - w > O.max(axis=1)[:, None]
+    mixed = ~full & (c + w >= O.min(axis=1)[:, None])
+    by_block = np.repeat(np.where(full, np.uint8(0xFF), np.uint8(0))[:, None], ROW_BLOCK, axis=1)  # (blocks, ROW_BLOCK, bytes)
+    for b in np.nonzero(mixed.any(axis=1))[0]:
+        cols = np.nonzero(mixed[b])[0]
+        by_block[b][:, cols] = _dense_above_bits(N[b], O[b], P[cols].reshape(-1, 3), beta)
+    out = np.empty((n_rows, nb), np.uint8)
+    out[order] = by_block.reshape(n_blk * ROW_BLOCK, nb)[:n_rows]
     out[:, -1] &= (0xFF << (8 * nb - n_pts)) & 0xFF  # bits past the last point stay 0
     return out
 
