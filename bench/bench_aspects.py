@@ -1,6 +1,6 @@
 """Benchmark aspect construction on a ~100k-face mesh with 5k viewpoints, both delegate polyhedra.
 
-Run: ``python bench/bench_aspects.py [--views 5000] [--mesh torus|bumpy|sphere] [--repeat 3] [--keypoints]``.
+Run: ``python bench/bench_aspects.py [--views 5000] [--mesh torus|bumpy|sphere] [--repeat 3] [--threads N] [--keypoints]``.
 
 * ``torus``: 100,000 faces (500 x 100 sections), concave (the hull bridges the hole), watertight.
 * ``bumpy``: icosphere (81,920 faces) with 2 % radial vertex noise: the hard case for the hull
@@ -10,8 +10,9 @@ Run: ``python bench/bench_aspects.py [--views 5000] [--mesh torus|bumpy|sphere] 
 
 Prints seconds per stage: visibility sets (the hull's includes building the hull), merging
 (group_aspects), and compute_aspects in total; the hull pass also as CPU seconds of this process,
-the steadier figure on a shared machine, split by step: the hull (qhull), the front-face test, the
-exact solid shortcuts, the segments cast with Embree and the bit-packed (views x faces) output table, as
+the steadier figure on a shared machine, split by step (summed over the threads the views are split
+over, ``--threads``, default: the CPUs available): the hull (qhull), the front-face test, the exact
+solid shortcuts, the segments cast with Embree and the bit-packed (views x faces) output table, as
 ``compute_aspects`` uses it (``packed=True``).
 """
 
@@ -47,6 +48,7 @@ def main(argv=None) -> int:
     p.add_argument("--aspects", type=int, default=64)
     p.add_argument("--keypoints", action="store_true", help="also time thesis keypoints of all aspects (icosahedron)")
     p.add_argument("--repeat", type=int, default=1, help="hull passes per mesh; the one of median CPU time is printed")
+    p.add_argument("--threads", type=int, default=None, help="threads of the hull pass (default: the CPUs available, at most 4)")
     a = p.parse_args(argv)
     meshes = a.mesh or ["torus"]
     D = A.view_directions(a.views)
@@ -67,15 +69,16 @@ def main(argv=None) -> int:
         for _ in range(a.repeat):
             stages: dict = {}
             t0, c0 = time.perf_counter(), time.process_time()
-            vis, HV, HF = A.hull_visibility_sets(V, F, D, return_hull=True, stages=stages, packed=True)
+            vis, HV, HF = A.hull_visibility_sets(V, F, D, return_hull=True, stages=stages, packed=True, threads=a.threads)
             runs.append((time.process_time() - c0, time.perf_counter() - t0, stages))
         cpu, wall, stages = sorted(runs, key=lambda r: r[0])[len(runs) // 2]  # the run of median CPU time
+        threads = A._default_threads() if a.threads is None else a.threads
         t1 = time.perf_counter()
         A.group_aspects(vis, D, n_aspects=a.aspects)
         t2 = time.perf_counter()
         split = "  ".join(f"{k} {stages[k]:.2f}" for k in ("hull", "front", "solid", "cast", "table"))
         print(
-            f"  hull ({len(HF)} faces): visibility {wall:7.2f} s (cpu {cpu:.2f} s; median of {len(runs)})  merge {t2 - t1:6.2f} s"
+            f"  hull ({len(HF)} faces): visibility {wall:7.2f} s (cpu {cpu:.2f} s; median of {len(runs)}; {threads} threads)  merge {t2 - t1:6.2f} s"
             f"  ({len({row.tobytes() for row in vis.bits})} distinct sets)\n    cpu s by step: {split}; {stages['rays']} segments cast"
         )
 
