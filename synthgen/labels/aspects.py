@@ -394,9 +394,12 @@ class _Occluder:
         self.normal = np.cross(self.E1, self.E2) / np.maximum(area2, 1e-300)[:, None]
 
     def _near(self, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pairs (index into ``tri``, triangle sharing a vertex with ``tri[i]``)."""
+        """Pairs (index into ``tri``, other triangle sharing a vertex with ``tri[i]``), each pair once."""
         corner, near = _incident(self.vf_ptr, self.vf_faces, self.F[tri].ravel())
-        return corner // 3, near
+        key = np.unique((corner // 3) * len(self.F) + near)
+        owner, near = key // len(self.F), key % len(self.F)
+        keep = near != tri[owner]
+        return owner[keep], near[keep]
 
     def _sure(self, tri, u, v, t, U, t_max, slack) -> np.ndarray:
         """Hits that the exact test confirms for certain: inside the original triangle and before ``t_max`` by more than the float32 error.
@@ -642,8 +645,10 @@ def _flip_anti_diagonal(x: np.ndarray) -> np.ndarray:
     return x
 
 
-def _transpose_bits(bits: np.ndarray, n_cols: int, cols: np.ndarray) -> np.ndarray:
+def _transpose_bits(bits: np.ndarray, n_cols: int, cols: np.ndarray, table: np.ndarray | None = None) -> np.ndarray:
     """The bit-packed transpose of a bit-packed (rows, bytes) table, its column j written to output row ``cols[j]``.
+
+    The output is ``table`` when given (its other rows are left as they are), else a new (n_cols, ceil(rows / 8)) table.
 
     Output row ``cols[j]`` is ``np.packbits`` of bit j of every input row. Eight input rows and one byte
     of columns make an 8x8 bit block, one uint64 whose anti-diagonal flip is the block of the output
@@ -661,7 +666,8 @@ def _transpose_bits(bits: np.ndarray, n_cols: int, cols: np.ndarray) -> np.ndarr
         words = np.ascontiguousarray(by_group[g0:g1].transpose(0, 2, 1)).view("<u8")[..., 0]  # byte k: row 8g + k
         flipped = _flip_anti_diagonal(words).view(np.uint8).reshape(g1 - g0, n_bytes, 8)  # byte j: column 8b + j
         out[:, g0:g1] = flipped.transpose(1, 2, 0).reshape(n_bytes * 8, g1 - g0)
-    table = np.empty((n_cols, groups), np.uint8)
+    if table is None:
+        table = np.empty((n_cols, groups), np.uint8)
     table[cols] = out[:n_cols]
     return table
 
@@ -882,17 +888,17 @@ class _HullViews:
         clock.lap("cast")
         return reach, hi, vi
 
-    def finish(self, part: tuple[int, int], reach: np.ndarray, hi: np.ndarray, vi: np.ndarray, occ, slack: float, stages: dict) -> np.ndarray:
-        """The bit-packed visibility rows (views of ``part`` in ``perm`` order x hull faces) once the pairs ``(hi, vi)`` are cast."""
+    def finish(self, part: tuple[int, int], reach: np.ndarray, hi: np.ndarray, vi: np.ndarray, occ, slack: float, table: np.ndarray,
+               stages: dict) -> None:
+        """Write the bit-packed visibility rows of the views of ``part`` into ``table`` (views x hull faces) once the pairs ``(hi, vi)`` are cast."""
         clock = _StageClock(stages, time.thread_time)
         if len(hi):
             cams = self.cams[part[0] : part[1]]
             free = ~occ.blocked(cams[vi], self.p.HV[hi], self.p.eps, slack)
             np.bitwise_or.at(reach, (hi[free], vi[free] >> 3), (0x80 >> (vi[free] & 7)).astype(np.uint8))
         clock.lap("cast")
-        out = _transpose_bits(_two_of_three(reach, self.p.HF), part[1] - part[0], np.arange(part[1] - part[0]))
+        _transpose_bits(_two_of_three(reach, self.p.HF), part[1] - part[0], self.perm[part[0] : part[1]], table)
         clock.lap("table")
-        return out
 
     def cast_slack(self, parts, decided, origin: np.ndarray) -> float:
         """The float32 slack of :meth:`_Occluder.blocked` over all segments to cast, as one call on all of them computes it."""
@@ -967,10 +973,9 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
         occ = _Occluder(p.V, p.F, GROW * p.radius)
         slack = h.cast_slack(parts, decided, occ.origin)
     clock.lap("cast")
-    rows = _run_parts(lambda k: h.finish(parts[k], *decided[k], occ, slack, part_stages[k]), range(len(parts)), threads)
-    clock.skip()
     table = np.empty((len(p.D), (len(p.HF) + 7) // 8), np.uint8)
-    table[h.perm] = np.concatenate(rows)
+    _run_parts(lambda k: h.finish(parts[k], *decided[k], occ, slack, table, part_stages[k]), range(len(parts)), threads)  # disjoint rows
+    clock.skip()
     out = VisibilityBits(table, len(p.HF))
     if not packed:
         out = out.to_bool()
