@@ -739,14 +739,14 @@ def _convex_hull(mesh) -> tuple[np.ndarray, np.ndarray]:
     """``(vertices, faces)`` of ``mesh.convex_hull`` (trimesh's qhull call and outward winding), without building its Trimesh.
 
     trimesh orients qhull's triangles away from the area-weighted centre, then builds a processed
-    mesh and repairs its winding if needed; when the oriented triangles already form a closed,
-    consistently wound surface of positive volume (every directed edge once, its reverse present)
-    that mesh has the same vertices and faces, so it is skipped. Otherwise ``mesh.convex_hull`` is used.
+    mesh and repairs its winding if needed; when ``mesh`` is processed (its vertices merged, so the
+    hull's are too) and the oriented triangles already form a closed, consistently wound surface of
+    positive volume (every directed edge once, its reverse present), that mesh has the same vertices
+    and faces, so it is skipped. Otherwise ``mesh.convex_hull`` is used.
     """
     from scipy.spatial import ConvexHull
     from scipy.spatial._qhull import QhullError
     from trimesh import convex, triangles, util
-    from trimesh.constants import tol
 
     points = np.asarray(mesh.vertices)
     try:
@@ -769,8 +769,7 @@ def _convex_hull(mesh) -> tuple[np.ndarray, np.ndarray]:
     reverse = (np.roll(faces, -1, axis=1) * n + faces).ravel()
     closed = len(np.unique(directed)) == len(directed) and np.array_equal(np.sort(directed), np.sort(reverse))
     volume = float(np.einsum("ij,ij->", vertices[faces[:, 0]], np.cross(vertices[faces[:, 1]], vertices[faces[:, 2]])))
-    rounded = np.round(vertices * 10 ** util.decimal_to_digits(tol.merge)).astype(np.int64)
-    distinct = len(np.unique(rounded, axis=0)) == n  # processing would merge nothing
+    distinct = bool(mesh.metadata.get("processed"))  # vertices already merged: the hull's processing merges nothing
     if not (closed and volume > 0 and distinct):
         return _trimesh_hull(mesh)
     return vertices, faces.astype(np.int64)
