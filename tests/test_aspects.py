@@ -9,6 +9,7 @@ import pytest
 import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from synthgen.cli import aspects as aspects_cli
 from synthgen.labels import aspects as A
@@ -53,7 +54,6 @@ def test_view_directions_even_and_deterministic():
     assert D.shape == (1000, 3)
     assert np.allclose(np.linalg.norm(D, axis=1), 1)
     assert np.array_equal(D, A.view_directions(1000))
-    from scipy.spatial import cKDTree
 
     dist, _ = cKDTree(D).query(D, k=2)
     nn = dist[:, 1]
@@ -342,10 +342,11 @@ def test_convex_hull_matches_trimesh():
               trimesh.creation.box((10, 20, 30)), trimesh.creation.cylinder(20.0, 40.0, sections=24), _star_prism(arms=7, outer=45.0, inner=10.0, height=40.0)]
     for m in shapes:
         mesh = trimesh.Trimesh(np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64), process=True)
-        HV, HF = A._convex_hull(mesh)
+        HV, HF, index = A._convex_hull(mesh)
         hull = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True).convex_hull
         assert HV.dtype == np.float64 and HF.dtype == np.int64
         assert np.array_equal(HV, hull.vertices) and np.array_equal(HF, hull.faces)
+        assert np.array_equal(mesh.vertices[index], HV) and np.array_equal(index, cKDTree(mesh.vertices).query(HV)[1])
 
 
 def test_view_parts_cover_whole_bytes():

@@ -735,8 +735,10 @@ class HullProblem:
     d_h: np.ndarray
 
 
-def _convex_hull(mesh) -> tuple[np.ndarray, np.ndarray]:
-    """``(vertices, faces)`` of ``mesh.convex_hull`` (trimesh's qhull call and outward winding), without building its Trimesh.
+def _convex_hull(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(vertices, faces, index)`` of ``mesh.convex_hull`` (trimesh's qhull call and outward winding), without building its Trimesh.
+
+    ``index`` gives each hull vertex's position in ``mesh.vertices`` (None when trimesh built the hull).
 
     trimesh orients qhull's triangles away from the area-weighted centre, then builds a processed
     mesh and repairs its winding if needed; when ``mesh`` is processed (its vertices merged, so the
@@ -752,7 +754,7 @@ def _convex_hull(mesh) -> tuple[np.ndarray, np.ndarray]:
     try:
         hull = ConvexHull(points, qhull_options=str(convex.QHULL_DEFAULT))
     except QhullError:
-        return _trimesh_hull(mesh)
+        return (*_trimesh_hull(mesh), None)
     vid = np.sort(hull.vertices)
     mask = np.zeros(len(hull.points), dtype=np.int64)
     mask[vid] = np.arange(len(vid))
@@ -771,8 +773,8 @@ def _convex_hull(mesh) -> tuple[np.ndarray, np.ndarray]:
     volume = float(np.einsum("ij,ij->", vertices[faces[:, 0]], np.cross(vertices[faces[:, 1]], vertices[faces[:, 2]])))
     distinct = bool(mesh.metadata.get("processed"))  # vertices already merged: the hull's processing merges nothing
     if not (closed and volume > 0 and distinct):
-        return _trimesh_hull(mesh)
-    return vertices, faces.astype(np.int64)
+        return (*_trimesh_hull(mesh), None)
+    return vertices, faces.astype(np.int64), vid.astype(np.int64)
 
 
 def _trimesh_hull(mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -790,12 +792,12 @@ def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None,
 
     mesh = trimesh.Trimesh(np.asarray(mesh_vertices, np.float64), np.asarray(mesh_faces, np.int64), process=True)
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    HV, HF = _convex_hull(mesh)
+    HV, HF, index = _convex_hull(mesh)
     c = np.zeros(3) if center is None else np.asarray(center, np.float64).reshape(3)
     radius = float(np.max(np.linalg.norm(HV - c, axis=1)))
     tol = 1e-7 * radius
     # Hull vertex -> mesh vertex (qhull picks input points; merged mesh has unique positions).
-    dmin, hv2mv = cKDTree(V).query(HV)
+    dmin, hv2mv = (np.zeros(len(HV)), index) if index is not None else cKDTree(V).query(HV)
     n_h, d_h = _face_planes(HV, HF, _poly_center(HV))  # orient by an interior point
     return HullProblem(
         mesh=mesh,
