@@ -443,12 +443,14 @@ class _Occluder:
         for k in range(MAX_CASTS):
             if len(active) == 0:
                 return out
-            if k == 0:  # t0 = 0: the same float32 rays, fewer copies
-                O, dists = (starts[active] - self.origin).astype(np.float32), t_end[active].astype(np.float32)
+            if k == 0 and len(active) == len(starts):  # t0 = 0: the same float32 rays, fewer copies
+                O, dists, U_a = (starts - self.origin).astype(np.float32), t_end.astype(np.float32), U32
+            elif k == 0:
+                O, dists, U_a = (starts[active] - self.origin).astype(np.float32), t_end[active].astype(np.float32), U32[active]
             else:
                 O = (starts[active] + t0[active, None] * U[active] - self.origin).astype(np.float32)
-                dists = (t_end[active] - t0[active]).astype(np.float32)
-            res = self.scene.run(O, U32[active], dists=dists, output=1)
+                dists, U_a = (t_end[active] - t0[active]).astype(np.float32), U32[active]
+            res = self.scene.run(O, U_a, dists=dists, output=1)
             prim = np.asarray(res["primID"])
             got = prim >= 0
             seg, tri = active[got], prim[got].astype(np.int64)
@@ -700,10 +702,10 @@ class _StageClock:
 
 
 def _unpack_pairs(bits: np.ndarray, n_views: int) -> tuple[np.ndarray, np.ndarray]:
-    """(row, view) indices of the set bits of a bit-packed table."""
-    rows = np.nonzero(bits.any(axis=1))[0]
-    r, v = np.nonzero(np.unpackbits(bits[rows], axis=1, count=n_views))
-    return rows[r], v
+    """(row, view) indices of the set bits of a bit-packed table (views past ``n_views`` are padding, 0), by row then view."""
+    r, b = np.nonzero(bits)  # only the nonzero bytes are unpacked
+    c, k = np.nonzero(np.unpackbits(bits[r, b][:, None], axis=1))
+    return r[c], 8 * b[c] + k
 
 
 @dataclass
