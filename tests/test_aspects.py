@@ -363,6 +363,7 @@ def test_bit_table_helpers_match_dense():
         p = p[A._byte_order(p)]
         dense = n @ p.T > o[:, None]
         assert np.array_equal(A._above_bits(n, o, p), np.packbits(dense, axis=1))
+        assert np.array_equal(A._above_bits(n, o, p, rng.permutation(rows)), np.packbits(dense, axis=1))  # any row order: same bits
         perm = rng.permutation(cols)
         table = A._transpose_bits(np.packbits(dense, axis=1), cols, perm)
         assert table.flags.c_contiguous and np.array_equal(table[perm], np.packbits(dense.T, axis=1))

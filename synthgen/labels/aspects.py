@@ -254,7 +254,12 @@ def _dense_above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarr
     return out
 
 
-def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray) -> np.ndarray:
+def _row_order(normals: np.ndarray, offsets: np.ndarray, reach: float) -> np.ndarray:
+    """Rows in an order that keeps similar planes together (points up to ``reach`` from the origin): :func:`_above_bits`'s blocks."""
+    return cKDTree(np.column_stack([normals, offsets / max(reach, 1e-300)])).indices
+
+
+def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
     """Bit-packed ``normals @ points.T > offsets[:, None]`` (rows x points), exactly as float64 decides it.
 
     Points go 8 to a byte (callers order them so that consecutive points are close) and rows in
@@ -262,6 +267,7 @@ def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray) ->
     block-major table (contiguous rows); a (block, byte) whose bounds decide it is filled at once,
     the others are computed (:func:`_dense_above_bits`; its float32 is trusted ``beta`` =
     ``FLOAT32_MARGIN`` times the largest term away from the threshold, far above its error).
+    ``order`` (default :func:`_row_order`) is the order of the rows that makes the blocks.
     """
     n_rows, n_pts = len(normals), len(points)
     nb = (n_pts + 7) // 8
@@ -273,7 +279,8 @@ def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray) ->
     pr = np.linalg.norm(P - pc[:, None], axis=2).max(axis=1)
     pm = np.linalg.norm(P, axis=2).max(axis=1)
     beta = FLOAT32_MARGIN * (float(np.abs(normals).sum(axis=1).max()) * float(pm.max()) + float(np.abs(offsets).max()))
-    order = cKDTree(np.column_stack([normals, offsets / max(float(pm.max()), 1e-300)])).indices
+    if order is None:  # the blocks only decide how much is computed, never a bit
+        order = _row_order(normals, offsets, float(pm.max()))
     n_blk = -(-n_rows // ROW_BLOCK)
     rows = np.concatenate([order, np.repeat(order[-1:], n_blk * ROW_BLOCK - n_rows)]).reshape(n_blk, ROW_BLOCK)
     N, O = normals[rows], offsets[rows]  # blocks of similar rows, (blocks, ROW_BLOCK, 3) and (blocks, ROW_BLOCK)
@@ -703,9 +710,10 @@ class _StageClock:
 
 def _unpack_pairs(bits: np.ndarray, n_views: int) -> tuple[np.ndarray, np.ndarray]:
     """(row, view) indices of the set bits of a bit-packed table (views past ``n_views`` are padding, 0), by row then view."""
-    r, b = np.nonzero(bits)  # only the nonzero bytes are unpacked
-    c, k = np.nonzero(np.unpackbits(bits[r, b][:, None], axis=1))
-    return r[c], 8 * b[c] + k
+    rows = np.nonzero(bits.any(axis=1))[0]
+    r, b = np.nonzero(bits[rows])  # only the nonzero bytes are unpacked
+    c, k = np.nonzero(np.unpackbits(bits[rows[r], b][:, None], axis=1))
+    return rows[r[c]], 8 * b[c] + k
 
 
 @dataclass
@@ -852,6 +860,7 @@ class _HullViews:
         order, self.ptr = _groups(p.HF.ravel(), nH)
         self.vf_faces = order // 3  # hull vertex -> incident hull faces
         self.mixed = np.nonzero(~self.flush[p.HF].all(axis=1))[0]  # faces of flush vertices only are decided either way
+        self.face_order = _row_order(p.n_h, p.d_h, float(np.linalg.norm(self.cams, axis=1).max()))  # shared by all runs
         self._solid, self._lock = None, threading.Lock()
 
     @property
@@ -871,7 +880,7 @@ class _HullViews:
         nV = len(cams)
         pad = np.full((1, (nV + 7) // 8), 0xFF, np.uint8)  # masks the real views (packbits pads the last byte)
         pad[0, -1] = (0xFF << (8 * pad.shape[1] - nV)) & 0xFF
-        reach = _reduce_groups(np.bitwise_or, _above_bits(p.n_h, p.d_h, cams), self.vf_faces, self.ptr)  # vertices of front-facing faces
+        reach = _reduce_groups(np.bitwise_or, _above_bits(p.n_h, p.d_h, cams, self.face_order), self.vf_faces, self.ptr)  # vertices of front-facing faces
         clock.lap("front")
         todo = np.zeros_like(reach)  # (vertex, view) pairs still to decide
         if len(self.mixed):
