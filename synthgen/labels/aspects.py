@@ -959,7 +959,10 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     is that of the exact test on every segment. The shortcuts assume a watertight mesh has no
     self-intersections; grazing rays that re-enter the solid within ``eps`` of a flush vertex count
     as blocked. The views are split into ``threads`` runs (default: the CPUs available, at most
-    ``MAX_THREADS``) worked on in parallel; the result does not depend on the split.
+    ``MAX_THREADS``) worked on in parallel; the result does not depend on the split. Cost with 5000
+    viewpoints: about 2-3 CPU seconds for a 100k-face torus or an 82k-face sphere (qhull 0.5-0.8 s
+    of it) and 4-5 for the sphere with 2 % radial noise, where 1.5 M grazing segments are cast
+    (Embree's casts and their exact confirmation about 3 s).
 
     Returns a bool array (n_views, n_hull_faces), a :class:`VisibilityBits` of it when ``packed`` is true
     (eight times smaller; what :func:`compute_aspects` uses), or ``(visibility, hull_vertices, hull_faces)``
