@@ -9,6 +9,7 @@ import pytest
 import trimesh
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from synthgen.cli import aspects as aspects_cli
 from synthgen.labels import aspects as A
@@ -53,7 +54,6 @@ def test_view_directions_even_and_deterministic():
     assert D.shape == (1000, 3)
     assert np.allclose(np.linalg.norm(D, axis=1), 1)
     assert np.array_equal(D, A.view_directions(1000))
-    from scipy.spatial import cKDTree
 
     dist, _ = cKDTree(D).query(D, k=2)
     nn = dist[:, 1]
@@ -308,6 +308,8 @@ def test_hull_visibility_and_aspects_match_reference(shape):
     assert 0 < vis.mean() < 1
     packed = A.hull_visibility_sets(m.vertices, m.faces, D, packed=True)
     assert packed.n_faces == len(HF) and np.array_equal(packed.bits, np.packbits(ref, axis=1))
+    for threads in (1, 3):  # the views split over threads: the same bits
+        assert np.array_equal(A.hull_visibility_sets(m.vertices, m.faces, D, packed=True, threads=threads).bits, packed.bits)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         labels = A.group_aspects(vis, D, n_aspects=16)
@@ -332,6 +334,28 @@ def test_hull_visibility_star_occlusion():
     assert np.array_equal(vis, _brute_hull_visibility(np.asarray(m.vertices), np.asarray(m.faces), HV, HF, D, 3.0 * r, 1e-4 * r))
 
 
+def test_convex_hull_matches_trimesh():
+    """The hull of hull_problem (qhull, oriented, no Trimesh built) is trimesh's convex_hull, vertex for vertex and face for face."""
+    bumpy = trimesh.creation.icosphere(3, radius=60.0)
+    bumpy.vertices *= (1 + 0.03 * np.random.default_rng(5).random(len(bumpy.vertices)))[:, None]
+    shapes = [bumpy, trimesh.creation.icosphere(4, radius=10.0), trimesh.creation.torus(50.0, 18.0, major_sections=48, minor_sections=16),
+              trimesh.creation.box((10, 20, 30)), trimesh.creation.cylinder(20.0, 40.0, sections=24), _star_prism(arms=7, outer=45.0, inner=10.0, height=40.0)]
+    for m in shapes:
+        mesh = trimesh.Trimesh(np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64), process=True)
+        HV, HF, index = A._convex_hull(mesh)
+        hull = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True).convex_hull
+        assert HV.dtype == np.float64 and HF.dtype == np.int64
+        assert np.array_equal(HV, hull.vertices) and np.array_equal(HF, hull.faces)
+        assert np.array_equal(mesh.vertices[index], HV) and np.array_equal(index, cKDTree(mesh.vertices).query(HV)[1])
+
+
+def test_view_parts_cover_whole_bytes():
+    for n, k in [(1, 1), (5000, 2), (5000, 3), (17, 4), (8, 4), (600, 7)]:
+        parts = A._view_parts(n, k)
+        assert 1 <= len(parts) <= k and parts[0][0] == 0 and parts[-1][1] == n
+        assert all(a % 8 == 0 and a < b for a, b in parts) and all(b == c for (_, b), (c, _) in zip(parts, parts[1:]))
+
+
 def test_bit_table_helpers_match_dense():
     rng = np.random.default_rng(6)
     for rows, cols in [(1, 1), (5, 9), (300, 1000), (64 * 3 + 5, 77), (8 * 64 * 2 + 3, 16)]:
@@ -339,6 +363,7 @@ def test_bit_table_helpers_match_dense():
         p = p[A._byte_order(p)]
         dense = n @ p.T > o[:, None]
         assert np.array_equal(A._above_bits(n, o, p), np.packbits(dense, axis=1))
+        assert np.array_equal(A._above_bits(n, o, p, rng.permutation(rows)), np.packbits(dense, axis=1))  # any row order: same bits
         perm = rng.permutation(cols)
         table = A._transpose_bits(np.packbits(dense, axis=1), cols, perm)
         assert table.flags.c_contiguous and np.array_equal(table[perm], np.packbits(dense.T, axis=1))

@@ -20,8 +20,11 @@ from __future__ import annotations
 
 import heapq
 import json
+import os
+import threading
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -213,6 +216,8 @@ MAX_CASTS = 8
 FLOAT32_MARGIN = 3e-6
 _BLOCK = 1 << 18  # elements per block of the dense (rows x views) products
 ROW_BLOCK = 64  # rows per block of similar planes in _above_bits
+#: Most threads :func:`hull_visibility_sets` splits its views over by default.
+MAX_THREADS = 4
 
 
 def _groups(keys: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -249,13 +254,20 @@ def _dense_above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarr
     return out
 
 
-def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray) -> np.ndarray:
+def _row_order(normals: np.ndarray, offsets: np.ndarray, reach: float) -> np.ndarray:
+    """Rows in an order that keeps similar planes together (points up to ``reach`` from the origin): :func:`_above_bits`'s blocks."""
+    return cKDTree(np.column_stack([normals, offsets / max(reach, 1e-300)])).indices
+
+
+def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
     """Bit-packed ``normals @ points.T > offsets[:, None]`` (rows x points), exactly as float64 decides it.
 
     Points go 8 to a byte (callers order them so that consecutive points are close) and rows in
-    blocks of similar normal and offset; a (block, byte) whose bounds decide it is filled at once,
+    blocks of ``ROW_BLOCK`` similar normals and offsets, bounded all at once and filled in a
+    block-major table (contiguous rows); a (block, byte) whose bounds decide it is filled at once,
     the others are computed (:func:`_dense_above_bits`; its float32 is trusted ``beta`` =
     ``FLOAT32_MARGIN`` times the largest term away from the threshold, far above its error).
+    ``order`` (default :func:`_row_order`) is the order of the rows that makes the blocks.
     """
     n_rows, n_pts = len(normals), len(points)
     nb = (n_pts + 7) // 8
@@ -267,19 +279,22 @@ def _above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray) ->
     pr = np.linalg.norm(P - pc[:, None], axis=2).max(axis=1)
     pm = np.linalg.norm(P, axis=2).max(axis=1)
     beta = FLOAT32_MARGIN * (float(np.abs(normals).sum(axis=1).max()) * float(pm.max()) + float(np.abs(offsets).max()))
-    order = cKDTree(np.column_stack([normals, offsets / max(float(pm.max()), 1e-300)])).indices
-    for s in range(0, n_rows, ROW_BLOCK):
-        r = order[s : s + ROW_BLOCK]
-        n, o = normals[r], offsets[r]
-        nm = n.mean(axis=0)
-        c = pc @ nm  # n . p = nm . pc + nm . (p - pc) + (n - nm) . p
-        w = float(np.linalg.norm(nm)) * pr + float(np.linalg.norm(n - nm, axis=1).max()) * pm + beta
-        full = np.nonzero(c - w > o.max())[0]
-        mixed = np.nonzero((c - w <= o.max()) & (c + w >= o.min()))[0]
-        if len(full):
-            out[np.ix_(r, full)] = 0xFF
-        if len(mixed):
-            out[np.ix_(r, mixed)] = _dense_above_bits(n, o, P[mixed].reshape(-1, 3), beta)
+    if order is None:  # the blocks only decide how much is computed, never a bit
+        order = _row_order(normals, offsets, float(pm.max()))
+    n_blk = -(-n_rows // ROW_BLOCK)
+    rows = np.concatenate([order, np.repeat(order[-1:], n_blk * ROW_BLOCK - n_rows)]).reshape(n_blk, ROW_BLOCK)
+    N, O = normals[rows], offsets[rows]  # blocks of similar rows, (blocks, ROW_BLOCK, 3) and (blocks, ROW_BLOCK)
+    nm = N.mean(axis=1)  # n . p = nm . pc + nm . (p - pc) + (n - nm) . p
+    c = nm @ pc.T
+    w = np.linalg.norm(nm, axis=1)[:, None] * pr + np.linalg.norm(N - nm[:, None], axis=2).max(axis=1)[:, None] * pm + beta
+    full = c - w > O.max(axis=1)[:, None]
+    mixed = ~full & (c + w >= O.min(axis=1)[:, None])
+    by_block = np.repeat(np.where(full, np.uint8(0xFF), np.uint8(0))[:, None], ROW_BLOCK, axis=1)  # (blocks, ROW_BLOCK, bytes)
+    for b in np.nonzero(mixed.any(axis=1))[0]:
+        cols = np.nonzero(mixed[b])[0]
+        by_block[b][:, cols] = _dense_above_bits(N[b], O[b], P[cols].reshape(-1, 3), beta)
+    out = np.empty((n_rows, nb), np.uint8)
+    out[order] = by_block.reshape(n_blk * ROW_BLOCK, nb)[:n_rows]
     out[:, -1] &= (0xFF << (8 * nb - n_pts)) & 0xFF  # bits past the last point stay 0
     return out
 
@@ -338,6 +353,11 @@ def _segment_hits(O: np.ndarray, D: np.ndarray, A: np.ndarray, E1: np.ndarray, E
     return hit & ((1.0 - t) * np.linalg.norm(D, axis=1) > eps)
 
 
+def _float32_slack(far: float, longest: float) -> float:
+    """A bound far above the float32 errors of rays starting up to ``far`` from the scene origin, ``longest`` long."""
+    return 1e-5 * (far + longest)
+
+
 class _Occluder:
     """Any-hit segment queries against a triangle mesh: float32 Embree finds, float64 decides.
 
@@ -369,28 +389,34 @@ class _Occluder:
         G = incenter[:, None] + scale[:, None, None] * (T - incenter[:, None])
         self.scene = rtcore_scene.EmbreeScene()
         TriangleMesh(self.scene, G.astype(np.float32))
+        self.scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32), dists=np.zeros(1, np.float32))  # commits: threads may query it at once
         order, ptr = _groups(faces.ravel(), len(vertices))
         self.vf_faces, self.vf_ptr = order // 3, ptr  # mesh vertex -> incident faces
         self.step = 1e-2 * grow
         # Original barycentrics of a hit are (1 - scale) * incentre's + scale * grown triangle's.
         self.scale = scale
         self.mu = np.stack([la, lb, lc], axis=1) / np.maximum(per, 1e-300)[:, None]
+        self.mu_in = (1.0 - scale[:, None]) * self.mu  # the incentre's share
         self.h_min = area2 / np.maximum(np.max([la, lb, lc], axis=0), 1e-300)  # smallest altitude
         self.normal = np.cross(self.E1, self.E2) / np.maximum(area2, 1e-300)[:, None]
 
     def _near(self, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pairs (index into ``tri``, triangle sharing a vertex with ``tri[i]``)."""
+        """Pairs (index into ``tri``, other triangle sharing a vertex with ``tri[i]``), each pair once."""
         corner, near = _incident(self.vf_ptr, self.vf_faces, self.F[tri].ravel())
-        return corner // 3, near
+        key = np.unique((corner // 3) * len(self.F) + near)
+        owner, near = key // len(self.F), key % len(self.F)
+        keep = near != tri[owner]
+        return owner[keep], near[keep]
 
     def _sure(self, tri, u, v, t, U, t_max, slack) -> np.ndarray:
         """Hits that the exact test confirms for certain: inside the original triangle and before ``t_max`` by more than the float32 error.
 
         The error of a float32 hit point grows as 1 / sin(angle between ray and triangle plane).
         """
-        lam = (1.0 - self.scale[tri, None]) * self.mu[tri] + self.scale[tri, None] * np.stack([1.0 - u - v, u, v], axis=1)
+        s, mu = self.scale[tri], self.mu_in[tri]
+        lam = np.minimum(np.minimum(mu[:, 0] + s * (1.0 - u - v), mu[:, 1] + s * u), mu[:, 2] + s * v)  # smallest barycentric
         m = slack / np.maximum(np.abs(np.einsum("ij,ij->i", self.normal[tri], U)), 1e-12)
-        return (lam.min(axis=1) * self.h_min[tri] >= m) & (t + m < t_max)
+        return (lam * self.h_min[tri] >= m) & (t + m < t_max)
 
     def _exact(self, S0: np.ndarray, D: np.ndarray, tri: np.ndarray, eps: float) -> np.ndarray:
         return _segment_hits(S0, D, self.A[tri], self.E1[tri], self.E2[tri], eps)
@@ -402,8 +428,12 @@ class _Occluder:
             out[i] = self._exact(np.broadcast_to(S0[i], (len(allt), 3)), np.broadcast_to(D[i], (len(allt), 3)), allt, eps).any()
         return out
 
-    def blocked(self, starts: np.ndarray, ends: np.ndarray, eps: float) -> np.ndarray:
+    def blocked(self, starts: np.ndarray, ends: np.ndarray, eps: float, slack: float | None = None) -> np.ndarray:
         """Whether each segment ``start -> end`` hits a triangle farther than ``eps`` from ``end``.
+
+        ``slack`` bounds the float32 errors of the hits (default: :func:`_float32_slack` of these
+        segments); a larger one only sends more hits to the exact test. The result of a segment does
+        not depend on the others.
 
         Example: ``_Occluder(V, F, 0.01).blocked(cams, targets, 1e-2)``.
         """
@@ -411,15 +441,23 @@ class _Occluder:
         L = np.linalg.norm(D, axis=1)
         U = D / np.maximum(L, 1e-300)[:, None]
         t_end = L - eps + 0.1 * eps  # farthest distance from the start a hit can count at, plus float32 slack
-        slack = 1e-5 * float(np.abs(starts - self.origin).max() + L.max())  # far above float32 ray and hit errors
+        if slack is None:
+            slack = _float32_slack(float(np.abs(starts - self.origin).max()), float(L.max()))
         out = np.zeros(len(starts), dtype=bool)
         active = np.nonzero(t_end > 0)[0]
         t0 = np.zeros(len(starts))
-        for _ in range(MAX_CASTS):
+        U32 = U.astype(np.float32)
+        for k in range(MAX_CASTS):
             if len(active) == 0:
                 return out
-            O = starts[active] + t0[active, None] * U[active] - self.origin
-            res = self.scene.run(O.astype(np.float32), U[active].astype(np.float32), dists=(t_end[active] - t0[active]).astype(np.float32), output=1)
+            if k == 0 and len(active) == len(starts):  # t0 = 0: the same float32 rays, fewer copies
+                O, dists, U_a = (starts - self.origin).astype(np.float32), t_end.astype(np.float32), U32
+            elif k == 0:
+                O, dists, U_a = (starts[active] - self.origin).astype(np.float32), t_end[active].astype(np.float32), U32[active]
+            else:
+                O = (starts[active] + t0[active, None] * U[active] - self.origin).astype(np.float32)
+                dists, U_a = (t_end[active] - t0[active]).astype(np.float32), U32[active]
+            res = self.scene.run(O, U_a, dists=dists, output=1)
             prim = np.asarray(res["primID"])
             got = prim >= 0
             seg, tri = active[got], prim[got].astype(np.int64)
@@ -616,8 +654,10 @@ def _flip_anti_diagonal(x: np.ndarray) -> np.ndarray:
     return x
 
 
-def _transpose_bits(bits: np.ndarray, n_cols: int, cols: np.ndarray) -> np.ndarray:
+def _transpose_bits(bits: np.ndarray, n_cols: int, cols: np.ndarray, table: np.ndarray | None = None) -> np.ndarray:
     """The bit-packed transpose of a bit-packed (rows, bytes) table, its column j written to output row ``cols[j]``.
+
+    The output is ``table`` when given (its other rows are left as they are), else a new (n_cols, ceil(rows / 8)) table.
 
     Output row ``cols[j]`` is ``np.packbits`` of bit j of every input row. Eight input rows and one byte
     of columns make an 8x8 bit block, one uint64 whose anti-diagonal flip is the block of the output
@@ -635,31 +675,45 @@ def _transpose_bits(bits: np.ndarray, n_cols: int, cols: np.ndarray) -> np.ndarr
         words = np.ascontiguousarray(by_group[g0:g1].transpose(0, 2, 1)).view("<u8")[..., 0]  # byte k: row 8g + k
         flipped = _flip_anti_diagonal(words).view(np.uint8).reshape(g1 - g0, n_bytes, 8)  # byte j: column 8b + j
         out[:, g0:g1] = flipped.transpose(1, 2, 0).reshape(n_bytes * 8, g1 - g0)
-    table = np.empty((n_cols, groups), np.uint8)
+    if table is None:
+        table = np.empty((n_cols, groups), np.uint8)
     table[cols] = out[:n_cols]
     return table
 
 
 class _StageClock:
-    """CPU seconds (``time.process_time``) between laps, added into ``stages`` when it is a dict."""
+    """CPU seconds (``clock``: ``time.process_time``, or ``time.thread_time`` in a worker thread) between laps, added into ``stages`` when it is a dict."""
 
-    def __init__(self, stages: dict | None):
-        self.stages, self.t = stages, time.process_time()
+    def __init__(self, stages: dict | None, clock=time.process_time):
+        self.stages, self.clock = stages, clock
+        self.t = clock()
 
     def lap(self, name: str, **counts) -> None:
         """Add the CPU seconds since the last lap under ``name`` (and ``counts`` as given)."""
         if self.stages is not None:
-            t = time.process_time()
+            t = self.clock()
             self.stages[name] = self.stages.get(name, 0.0) + t - self.t
             self.stages.update(counts)
             self.t = t
 
+    def skip(self) -> None:
+        """Start the next lap now, without counting the time since the last one (worker threads count theirs)."""
+        self.t = self.clock()
+
+    def add(self, others: list[dict]) -> None:
+        """Add the seconds of other clocks' ``stages`` dicts (worker threads) into ``stages``."""
+        if self.stages is not None:
+            for other in others:
+                for name, sec in other.items():
+                    self.stages[name] = self.stages.get(name, 0.0) + sec
+
 
 def _unpack_pairs(bits: np.ndarray, n_views: int) -> tuple[np.ndarray, np.ndarray]:
-    """(row, view) indices of the set bits of a bit-packed table."""
+    """(row, view) indices of the set bits of a bit-packed table (views past ``n_views`` are padding, 0), by row then view."""
     rows = np.nonzero(bits.any(axis=1))[0]
-    r, v = np.nonzero(np.unpackbits(bits[rows], axis=1, count=n_views))
-    return rows[r], v
+    r, b = np.nonzero(bits[rows])  # only the nonzero bytes are unpacked
+    c, k = np.nonzero(np.unpackbits(bits[rows[r], b][:, None], axis=1))
+    return rows[r[c]], 8 * b[c] + k
 
 
 @dataclass
@@ -691,6 +745,54 @@ class HullProblem:
     d_h: np.ndarray
 
 
+def _convex_hull(mesh) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(vertices, faces, index)`` of ``mesh.convex_hull`` (trimesh's qhull call and outward winding), without building its Trimesh.
+
+    ``index`` gives each hull vertex's position in ``mesh.vertices`` (None when trimesh built the hull).
+
+    trimesh orients qhull's triangles away from the area-weighted centre, then builds a processed
+    mesh and repairs its winding if needed; when ``mesh`` is processed (its vertices merged, so the
+    hull's are too) and the oriented triangles already form a closed, consistently wound surface of
+    positive volume (every directed edge once, its reverse present), that mesh has the same vertices
+    and faces, so it is skipped. Otherwise ``mesh.convex_hull`` is used.
+    """
+    from scipy.spatial import ConvexHull
+    from scipy.spatial._qhull import QhullError
+    from trimesh import convex, triangles, util
+
+    points = np.asarray(mesh.vertices)
+    try:
+        hull = ConvexHull(points, qhull_options=str(convex.QHULL_DEFAULT))
+    except QhullError:
+        return (*_trimesh_hull(mesh), None)
+    vid = np.sort(hull.vertices)
+    mask = np.zeros(len(hull.points), dtype=np.int64)
+    mask[vid] = np.arange(len(vid))
+    faces, vertices = mask[hull.simplices], hull.points[vid].copy()
+    crosses = triangles.cross(vertices[faces])
+    normals, valid = util.unitize(crosses, check_valid=True)
+    faces, crosses = faces[valid], crosses[valid]
+    centers = vertices[faces].mean(axis=1)
+    centroid = np.average(centers, weights=triangles.area(crosses=crosses), axis=0)
+    backwards = util.diagonal_dot(normals, centers - centroid) < 0.0
+    faces[backwards] = np.fliplr(faces[backwards])
+    n = len(vertices)
+    directed = (faces * n + np.roll(faces, -1, axis=1)).ravel()
+    reverse = (np.roll(faces, -1, axis=1) * n + faces).ravel()
+    closed = len(np.unique(directed)) == len(directed) and np.array_equal(np.sort(directed), np.sort(reverse))
+    volume = float(np.einsum("ij,ij->", vertices[faces[:, 0]], np.cross(vertices[faces[:, 1]], vertices[faces[:, 2]])))
+    distinct = bool(mesh.metadata.get("processed"))  # vertices already merged: the hull's processing merges nothing
+    if not (closed and volume > 0 and distinct):
+        return (*_trimesh_hull(mesh), None)
+    return vertices, faces.astype(np.int64), vid.astype(np.int64)
+
+
+def _trimesh_hull(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices, faces)`` of ``mesh.convex_hull``."""
+    hull = mesh.convex_hull
+    return np.asarray(hull.vertices, np.float64), np.asarray(hull.faces, np.int64)
+
+
 def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None) -> HullProblem:
     """Set up :class:`HullProblem` (arguments as :func:`hull_visibility_sets`).
 
@@ -700,13 +802,12 @@ def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None,
 
     mesh = trimesh.Trimesh(np.asarray(mesh_vertices, np.float64), np.asarray(mesh_faces, np.int64), process=True)
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    hull = mesh.convex_hull
-    HV, HF = np.asarray(hull.vertices, np.float64), np.asarray(hull.faces, np.int64)
+    HV, HF, index = _convex_hull(mesh)
     c = np.zeros(3) if center is None else np.asarray(center, np.float64).reshape(3)
     radius = float(np.max(np.linalg.norm(HV - c, axis=1)))
     tol = 1e-7 * radius
     # Hull vertex -> mesh vertex (qhull picks input points; merged mesh has unique positions).
-    dmin, hv2mv = cKDTree(V).query(HV)
+    dmin, hv2mv = (np.zeros(len(HV)), index) if index is not None else cKDTree(V).query(HV)
     n_h, d_h = _face_planes(HV, HF, _poly_center(HV))  # orient by an interior point
     return HullProblem(
         mesh=mesh,
@@ -727,8 +828,111 @@ def hull_problem(mesh_vertices, mesh_faces, directions, distance=None, eps=None,
     )
 
 
+def _view_parts(n_views: int, n_parts: int) -> list[tuple[int, int]]:
+    """Split views ``0..n_views`` into up to ``n_parts`` runs ``(start, stop)`` of whole bytes (8 views)."""
+    n_bytes = (n_views + 7) // 8
+    edges = np.unique(np.linspace(0, n_bytes, max(1, min(n_parts, n_bytes)) + 1).round().astype(int))
+    return [(8 * int(a), min(n_views, 8 * int(b))) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def _default_threads() -> int:
+    """Threads for :func:`hull_visibility_sets`: the CPUs this process may use, at most ``MAX_THREADS``."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        n = os.cpu_count() or 1
+    return max(1, min(MAX_THREADS, n))
+
+
+class _HullViews:
+    """The view-independent parts of :func:`hull_visibility_sets` and its steps on a run of views.
+
+    Every step works on the views ``start..stop`` alone (whole bytes of the bit tables), so runs can
+    go to separate threads (numpy and Embree release the GIL) and give the same bits as one run.
+    """
+
+    def __init__(self, p: HullProblem):
+        self.p = p
+        self.perm = _byte_order(p.D)  # views reordered so that each byte of the bit tables holds 8 neighbours
+        self.cams = p.c + p.dist * p.D[self.perm]
+        nH = len(p.HV)
+        self.flush = _flush_vertices(p.V, p.F, p.HV, p.HF, p.hv2mv, p.n_h, p.d_h, p.tol) if p.watertight else np.zeros(nH, dtype=bool)
+        order, self.ptr = _groups(p.HF.ravel(), nH)
+        self.vf_faces = order // 3  # hull vertex -> incident hull faces
+        self.mixed = np.nonzero(~self.flush[p.HF].all(axis=1))[0]  # faces of flush vertices only are decided either way
+        self.face_order = _row_order(p.n_h, p.d_h, float(np.linalg.norm(self.cams, axis=1).max()))  # shared by all runs
+        self._solid, self._lock = None, threading.Lock()
+
+    @property
+    def solid(self) -> "_Solid | None":
+        """The solid shortcuts of a watertight, consistently wound mesh (None otherwise), built on first use."""
+        with self._lock:
+            if self._solid is None:
+                p = self.p
+                normals = _face_normals_outward(p.V, p.F) if p.watertight and p.mesh.is_winding_consistent else None
+                self._solid = False if normals is None else _Solid(p.V, p.F, normals, p.c, p.hv2mv, p.HV, p.eps, p.radius)
+            return self._solid or None
+
+    def decide(self, part: tuple[int, int], stages: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(reach, hi, vi)``: the bit table (hull vertices x views of ``part``) reachable by the shortcuts, and the (vertex, view) pairs still to cast."""
+        clock = _StageClock(stages, time.thread_time)
+        p, cams = self.p, self.cams[part[0] : part[1]]
+        nV = len(cams)
+        pad = np.full((1, (nV + 7) // 8), 0xFF, np.uint8)  # masks the real views (packbits pads the last byte)
+        pad[0, -1] = (0xFF << (8 * pad.shape[1] - nV)) & 0xFF
+        reach = _reduce_groups(np.bitwise_or, _above_bits(p.n_h, p.d_h, cams, self.face_order), self.vf_faces, self.ptr)  # vertices of front-facing faces
+        clock.lap("front")
+        todo = np.zeros_like(reach)  # (vertex, view) pairs still to decide
+        if len(self.mixed):
+            HF = p.HF[self.mixed]
+            blocked = ~reach & np.where(self.flush[:, None], pad, np.uint8(0))
+            open_f = np.zeros((len(p.HF), pad.shape[1]), np.uint8)
+            open_f[self.mixed] = ~_two_of_three(reach, HF) & ~_two_of_three(blocked, HF)
+            todo = _reduce_groups(np.bitwise_or, open_f, self.vf_faces, self.ptr) & ~reach & ~blocked & pad
+        solid = self.solid if todo.any() else None
+        if solid is not None:
+            rows = np.nonzero(todo.any(axis=1))[0]
+            todo[rows] &= ~solid.behind_all(rows, cams)
+            rows = rows[todo[rows].any(axis=1)]
+            todo[rows] &= ~solid.through_ball(rows, cams)
+        clock.lap("solid")
+        hi, vi = _unpack_pairs(todo, nV)
+        clock.lap("cast")
+        return reach, hi, vi
+
+    def finish(self, part: tuple[int, int], reach: np.ndarray, hi: np.ndarray, vi: np.ndarray, occ, slack: float, table: np.ndarray,
+               stages: dict) -> None:
+        """Write the bit-packed visibility rows of the views of ``part`` into ``table`` (views x hull faces) once the pairs ``(hi, vi)`` are cast."""
+        clock = _StageClock(stages, time.thread_time)
+        if len(hi):
+            cams = self.cams[part[0] : part[1]]
+            free = ~occ.blocked(cams[vi], self.p.HV[hi], self.p.eps, slack)
+            np.bitwise_or.at(reach, (hi[free], vi[free] >> 3), (0x80 >> (vi[free] & 7)).astype(np.uint8))
+        clock.lap("cast")
+        _transpose_bits(_two_of_three(reach, self.p.HF), part[1] - part[0], self.perm[part[0] : part[1]], table)
+        clock.lap("table")
+
+    def cast_slack(self, parts, decided, origin: np.ndarray) -> float:
+        """The float32 slack of :meth:`_Occluder.blocked` over all segments to cast, as one call on all of them computes it."""
+        far, longest = 0.0, 0.0
+        for (a, b), (_, hi, vi) in zip(parts, decided):
+            if len(hi):
+                starts = self.cams[a:b][vi]
+                far = max(far, float(np.abs(starts - origin).max()))
+                longest = max(longest, float(np.linalg.norm(self.p.HV[hi] - starts, axis=1).max()))
+        return _float32_slack(far, longest)
+
+
+def _run_parts(fn, parts, threads: int) -> list:
+    """``[fn(part) for part in parts]``, on up to ``threads`` threads."""
+    if threads <= 1 or len(parts) <= 1:
+        return [fn(part) for part in parts]
+    with ThreadPoolExecutor(min(threads, len(parts))) as ex:
+        return list(ex.map(fn, parts))
+
+
 def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, eps=None, center=None, return_hull=False,
-                         stages: dict | None = None, packed: bool = False):
+                         stages: dict | None = None, packed: bool = False, threads: int | None = None):
     """Thesis §4.8.1 visibility sets on the convex hull: a hull face is visible when >= 2 of its vertices are reachable.
 
     The delegate polyhedron is the convex hull of the mesh (trimesh/qhull). From viewpoint ``d`` (camera
@@ -754,62 +958,46 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     hit is confirmed with an exact float64 segment-triangle test (:class:`_Occluder`), so the result
     is that of the exact test on every segment. The shortcuts assume a watertight mesh has no
     self-intersections; grazing rays that re-enter the solid within ``eps`` of a flush vertex count
-    as blocked. Cost with 5000 viewpoints: about 5 CPU seconds for a 100k-face torus or an 82k-face
-    sphere (qhull about 1 s, the front-face test 2-3 s, the bit-packed output table 0.5-0.8 s) and
-    about 7 for the sphere with 2 % radial noise, where 1.5 M grazing segments are cast (Embree's
-    casts and their exact confirmation about 5 s).
+    as blocked. The views are split into ``threads`` runs (default: the CPUs available, at most
+    ``MAX_THREADS``) worked on in parallel; the result does not depend on the split. Cost with 5000
+    viewpoints: about 2-3 CPU seconds for a 100k-face torus or an 82k-face sphere (qhull 0.5-0.8 s
+    of it) and 4-5 for the sphere with 2 % radial noise, where 1.5 M grazing segments are cast
+    (Embree's casts and their exact confirmation about 3 s).
 
     Returns a bool array (n_views, n_hull_faces), a :class:`VisibilityBits` of it when ``packed`` is true
     (eight times smaller; what :func:`compute_aspects` uses), or ``(visibility, hull_vertices, hull_faces)``
-    when ``return_hull`` is true. A dict passed as ``stages`` receives the CPU seconds of each step
-    (``hull``: the merged mesh and its hull; ``front``: flush vertices and the front-face test;
-    ``solid``: decided faces and the solid shortcuts; ``cast``: the Embree casts and their exact
-    confirmation; ``table``: the output) and the number of segments cast (``rays``).
+    when ``return_hull`` is true. A dict passed as ``stages`` receives the CPU seconds of each step,
+    summed over the threads (``hull``: the merged mesh and its hull; ``front``: flush vertices and the
+    front-face test; ``solid``: decided faces and the solid shortcuts; ``cast``: the Embree casts and
+    their exact confirmation; ``table``: the output) and the number of segments cast (``rays``).
 
     Example: ``vis, HV, HF = hull_visibility_sets(mesh.vertices, mesh.faces, view_directions(2562), return_hull=True)``.
     """
     clock = _StageClock(stages)
     p = hull_problem(mesh_vertices, mesh_faces, directions, distance, eps, center)
     clock.lap("hull")
-    V, F, HV, HF, c, eps, hv2mv, watertight, n_h, d_h = p.V, p.F, p.HV, p.HF, p.c, p.eps, p.hv2mv, p.watertight, p.n_h, p.d_h
-    nH, nV = len(HV), len(p.D)
-    perm = _byte_order(p.D)  # views reordered so that each byte of the bit tables holds 8 neighbours
-    cams = c + p.dist * p.D[perm]
-    flush = _flush_vertices(V, F, HV, HF, hv2mv, n_h, d_h, p.tol) if watertight else np.zeros(nH, dtype=bool)
-    order, ptr = _groups(HF.ravel(), nH)
-    vf_faces = order // 3  # hull vertex -> incident hull faces
-
-    pad = np.full((1, (nV + 7) // 8), 0xFF, np.uint8)  # masks the real views (packbits pads the last byte)
-    pad[0, -1] = (0xFF << (8 * pad.shape[1] - nV)) & 0xFF
-    reach = _reduce_groups(np.bitwise_or, _above_bits(n_h, d_h, cams), vf_faces, ptr)  # vertices of front-facing faces
+    h = _HullViews(p)
     clock.lap("front")
-    todo = np.zeros_like(reach)  # (vertex, view) pairs still to decide
-    mixed = np.nonzero(~flush[HF].all(axis=1))[0]  # faces of flush vertices only are decided either way
-    if len(mixed):
-        blocked = ~reach & np.where(flush[:, None], pad, np.uint8(0))
-        open_f = np.zeros((len(HF), pad.shape[1]), np.uint8)
-        open_f[mixed] = ~_two_of_three(reach, HF[mixed]) & ~_two_of_three(blocked, HF[mixed])
-        todo = _reduce_groups(np.bitwise_or, open_f, vf_faces, ptr) & ~reach & ~blocked & pad
-    normals = _face_normals_outward(V, F) if watertight and p.mesh.is_winding_consistent else None
-    if normals is not None and todo.any():
-        solid = _Solid(V, F, normals, c, hv2mv, HV, eps, p.radius)
-        rows = np.nonzero(todo.any(axis=1))[0]
-        todo[rows] &= ~solid.behind_all(rows, cams)
-        rows = rows[todo[rows].any(axis=1)]
-        todo[rows] &= ~solid.through_ball(rows, cams)
-    clock.lap("solid")
-    hi, vi = _unpack_pairs(todo, nV)
-    if len(hi):
-        occ = _Occluder(V, F, GROW * p.radius)
-        free = ~occ.blocked(cams[vi], HV[hi], eps)
-        np.bitwise_or.at(reach, (hi[free], vi[free] >> 3), (0x80 >> (vi[free] & 7)).astype(np.uint8))
-    clock.lap("cast", rays=len(hi))
-    out = VisibilityBits(_transpose_bits(_two_of_three(reach, HF), nV, perm), len(HF))
+    threads = _default_threads() if threads is None else max(1, int(threads))
+    parts = _view_parts(len(p.D), threads)
+    part_stages: list[dict] = [{} for _ in parts]  # CPU seconds of the worker threads, per part
+    decided = _run_parts(lambda k: h.decide(parts[k], part_stages[k]), range(len(parts)), threads)
+    clock.skip()
+    occ, slack = None, 0.0
+    if any(len(hi) for _, hi, _ in decided):
+        occ = _Occluder(p.V, p.F, GROW * p.radius)
+        slack = h.cast_slack(parts, decided, occ.origin)
+    clock.lap("cast")
+    table = np.empty((len(p.D), (len(p.HF) + 7) // 8), np.uint8)
+    _run_parts(lambda k: h.finish(parts[k], *decided[k], occ, slack, table, part_stages[k]), range(len(parts)), threads)  # disjoint rows
+    clock.skip()
+    out = VisibilityBits(table, len(p.HF))
     if not packed:
         out = out.to_bool()
-    clock.lap("table")
+    clock.lap("table", rays=sum(len(hi) for _, hi, _ in decided))
+    clock.add(part_stages)
     if return_hull:
-        return out, HV, HF
+        return out, p.HV, p.HF
     return out
 
 
