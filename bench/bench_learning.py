@@ -421,7 +421,8 @@ def transfer_section(results: dict) -> list[str]:
             "and in-plane roll up to 30 deg; each dataset has its own render seed and holds out its last 200 "
             "images):", "", *sets, "",
             "Held-out images, detected crops. `training min`: wall time of the logged epochs (these runs shared the "
-            "two cores with renders and evaluations, which made some epochs up to three times as long). `steps`: "
+            "two cores with other trainings and evaluations, which made them two to seven times as long as the "
+            "same steps on an idle machine: compare `steps`, not minutes). `steps`: "
             "optimisation steps in all (a preset's epochs have at least 60 steps, so a smaller training set is "
             "passed over more often, not trained less). `box_iou_0.7`: the "
             "fraction of held-out objects whose detected box has IoU > 0.7 with the visible box (a missed object "
