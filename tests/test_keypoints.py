@@ -157,3 +157,36 @@ def test_keypoint_labels_on_constructed_mask():
     # Pose is applied: shifting the object by t moves the projections.
     uv2, vis2 = KP.keypoint_labels(X[:1] - [0, 0, 100.0], K, R, [0, 0, 100.0], mask)
     assert np.allclose(uv2, uv[:1]) and vis2[0]
+
+
+def test_matched_order_gives_each_channel_one_place_across_aspects():
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(13, 3)) * 50.0
+    base[0] = 0.0
+    sets, shuffles = [], []
+    for _ in range(12):  # each aspect: the same points, slightly moved, listed in another order after the centre
+        perm = np.concatenate([[0], 1 + rng.permutation(12)])
+        sets.append((base + rng.normal(size=base.shape))[perm])
+        shuffles.append(perm)
+    perms = KP.matched_keypoint_order(sets)
+    ordered = [s[p] for s, p in zip(sets, perms)]
+    for s, p in zip(sets, perms):
+        assert p[0] == 0 and sorted(p) == list(range(13))  # a permutation keeping the centre first
+    spread = np.max([np.linalg.norm(o - ordered[0], axis=1).max() for o in ordered])
+    assert spread < 10.0  # every channel is the same point (up to the 1 mm noise) in every aspect
+    stored = np.max([np.linalg.norm(s - sets[0], axis=1).max() for s in sets])
+    assert stored > 50.0
+    assert [list(p) for p in KP.matched_keypoint_order(sets)] == [list(p) for p in perms]  # deterministic
+
+
+def test_ordered_keypoints_reorders_only_the_thesis_sets():
+    rng = np.random.default_rng(1)
+    kps = {"fps8": rng.normal(size=(9, 3)), "thesis": {a: rng.normal(size=(13, 3)) for a in range(4)}}
+    same, none = KP.ordered_keypoints(kps, "stored")
+    assert same is kps and none == {}
+    out, perms = KP.ordered_keypoints(kps, "matched")
+    assert out["fps8"] is kps["fps8"] and sorted(perms) == [0, 1, 2, 3]
+    for a in range(4):
+        np.testing.assert_array_equal(out["thesis"][a], kps["thesis"][a][perms[a]])
+    with pytest.raises(ValueError, match="keypoint order"):
+        KP.ordered_keypoints(kps, "sorted")

@@ -396,6 +396,34 @@ def test_training_steps_reduce_the_loss_and_overfit_four_images(tiny_dataset):
     assert last["seg_inter"] / last["seg_union"] > 0.7
 
 
+@pytest.mark.bpy
+def test_matched_keypoint_order_reorders_targets_tables_and_visibility_alike(tiny_dataset):
+    from synthgen.trainers.aspect_keypoints import object_tables
+    from synthgen.trainers.data import BopShards, project
+
+    stored = BopShards(tiny_dataset, image_size=64, keypoint_set="thesis")
+    matched = BopShards(tiny_dataset, image_size=64, keypoint_set="thesis", keypoint_order="matched")
+    obj_ids = sorted(stored.models_info)
+    tab = object_tables(tiny_dataset, obj_ids, aspect=True, keypoint_order="matched")
+    assert tab["keypoint_order"] == "matched"
+    moved = 0
+    for i in range(len(stored)):
+        a, b = stored[i], matched[i]
+        rec = matched.record(i)
+        kp3d = np.asarray(tab["keypoints"][rec["obj_id"]][rec["aspect"]], np.float32)
+        np.testing.assert_allclose(b["keypoints_3d"].numpy(), kp3d, atol=1e-4)  # tables and targets agree
+        np.testing.assert_allclose(b["keypoints_2d"].numpy(), project(kp3d, b["K"].numpy(), rec["R"], rec["t"]),
+                                   atol=1e-3)
+        # the same points in another channel order, their visibility flags with them
+        perm = [int(np.argmin(np.linalg.norm(a["keypoints_3d"].numpy() - p, axis=1))) for p in kp3d]
+        assert sorted(perm) == list(range(len(kp3d))) and perm[0] == 0
+        np.testing.assert_array_equal(b["keypoints_visible"].numpy(), a["keypoints_visible"].numpy()[perm])
+        moved += perm != sorted(perm)
+    assert moved > 0
+    with pytest.raises(ValueError, match="keypoint_order"):
+        BopShards(tiny_dataset, keypoint_order="sorted")
+
+
 def _rows(path):
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from synthgen.dataset.bop_io import split_root
+from synthgen.labels.keypoints import KEYPOINT_ORDERS
 from synthgen.labels.prepare import KEYPOINTS_FILE, dataset_labels_dir, object_labels_dir
 from synthgen.pose.pnp import PNP_METHODS
 from synthgen.schema_help import documented
@@ -129,6 +130,9 @@ class AspectKeypointsConfig(TrainerConfig):
     """Train (default) or `eval` the aspect-keypoint pose network of thesis ch. 4: `[eval] data=DIR [checkpoint=PATH] key=value ...`."""
 
     aspect: bool = documented(True, "false: no aspect head, fixed fps8 keypoints (Table 4.4 ablation)")
+    keypoint_order: str = documented(
+        "stored", "aspect=true: stored (each aspect's keypoints as its labels list them) or matched (reordered so that "
+        "each vector-field channel is near the same 3D point in every aspect)")
     epochs: int = 100
     batch_size: int = 8
     batch_double_at: List[int] = documented([40, 80], "epochs at which the batch size doubles")
@@ -165,7 +169,7 @@ def check_config(cfg) -> list[str]:
         (0.0 < cfg.lr_end_factor <= 1.0, f"lr_end_factor must be in (0, 1], got {cfg.lr_end_factor}"),
     ]
     return choice_errors(cfg, {"loss.segmentation": ("bce", "ce"), "loss.conf_target": ("onehot", "view"),
-                               "lr_schedule": ("constant", "cosine"),
+                               "lr_schedule": ("constant", "cosine"), "keypoint_order": KEYPOINT_ORDERS,
                                "voting.confidence_rule": CONFIDENCE_RULES, "backbone.output_stride": (8, 16, 32)}
                          ) + [msg for ok, msg in checks if not ok]
 
@@ -193,25 +197,27 @@ def check_paths(cfg) -> None:
     need(labels.is_dir(), f"{labels} missing: render with labels.enabled=true")
 
 
-def object_tables(data, obj_ids, aspect: bool = True) -> dict:
-    """Per-object keypoints (and aspect data) from ``DATA/labels/obj_XXXXXX/``, as plain lists (stored in checkpoints).
+def object_tables(data, obj_ids, aspect: bool = True, keypoint_order: str = "stored") -> dict:
+    """Per-object keypoints (and aspect data) from ``DATA/labels/obj_XXXXXX/``, as plain lists (stored in checkpoints);
+    with ``aspect``, each aspect's keypoints in ``keypoint_order`` (:func:`~synthgen.labels.keypoints.ordered_keypoints`).
 
     Example: ``tab = object_tables("out/lm", [1, 5]); np.array(tab["keypoints"][1][0]).shape  # (13, 3)``.
     """
     from synthgen.labels.aspects import Aspects
-    from synthgen.labels.keypoints import load_keypoints
+    from synthgen.labels.keypoints import load_keypoints, ordered_keypoints
 
     data = split_root(data)[0]  # a split folder (out/cars/val) reads its dataset's labels
     obj_ids = sorted(int(o) for o in obj_ids)
     tab = {"aspect": bool(aspect), "keypoint_set": KEYPOINT_SET[bool(aspect)], "obj_ids": obj_ids,
-           "n_aspects": [] if aspect else None, "keypoints": {}, "aspect_dirs": {}, "aspect_R": {}, "centers": {}}
+           "n_aspects": [] if aspect else None, "keypoints": {}, "aspect_dirs": {}, "aspect_R": {}, "centers": {},
+           "keypoint_order": keypoint_order if aspect else "stored"}
     n_kp = None
     for oid in obj_ids:
         folder = object_labels_dir(dataset_labels_dir(data), oid)
         kp_path = folder / KEYPOINTS_FILE
         if not kp_path.is_file():
             raise FileNotFoundError(f"{kp_path} missing: render the dataset with labels.enabled=true")
-        kps = load_keypoints(kp_path)
+        kps = ordered_keypoints(load_keypoints(kp_path), keypoint_order)[0]
         if aspect:
             asp = Aspects.from_json(folder / "aspects.json")
             thesis = kps.get("thesis", {})
@@ -655,7 +661,8 @@ def _architecture(meta: dict) -> dict:
     """What of a setup fixes the network: a checkpoint with other values is another network."""
     keys = ("width_mult", "decoder_channels", "aspect_hidden", "segmentation", "output_stride")
     tables = ("aspect", "obj_ids", "n_aspects", "n_keypoints")
-    return {**{k: meta[k] for k in keys}, **{f"tables.{k}": meta["tables"][k] for k in tables}}
+    arch = {**{k: meta[k] for k in keys}, **{f"tables.{k}": meta["tables"][k] for k in tables}}
+    return {**arch, "tables.keypoint_order": meta["tables"].get("keypoint_order", "stored")}
 
 
 class AspectKeypointsMethod(MethodBase):
@@ -683,10 +690,11 @@ class AspectKeypointsMethod(MethodBase):
         train_shards, self.test_shards = heldout_split(data, int(cfg.holdout))
         aspect = bool(cfg.aspect)
         self.ds = ds = config_shards(cfg, data, train_shards, keypoint_set=KEYPOINT_SET[aspect],
+                                    keypoint_order=str(cfg.keypoint_order),
                                     augment=AugmentConfig.from_section(cfg.augment, int(cfg.image_size)),
                                     context_size=int(cfg.loss.seg_context), context_window=int(cfg.loss.seg_context_window))
         obj_ids = head_objects(cfg.obj_ids, [ds])
-        self.meta = meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect))
+        self.meta = meta = _meta_from_cfg(cfg, object_tables(data, obj_ids, aspect, str(cfg.keypoint_order)))
         meta["objects"] = object_models(ds, obj_ids, int(cfg.eval.model_points))  # eval needs no dataset files
         self.model = network(meta).to(device)
         if cfg.backbone.weights:

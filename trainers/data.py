@@ -28,7 +28,7 @@ from synthgen.dataset import bop_io
 from synthgen.dataset.bop_io import shard_ids, split_root
 from synthgen.generate.backgrounds import PhotoBackgrounds, paste_object, procedural_background
 from synthgen.dataset.bop_reader import Frame, read_shard
-from synthgen.labels.keypoints import load_keypoints
+from synthgen.labels.keypoints import KEYPOINT_ORDERS, load_keypoints, ordered_keypoints
 from synthgen.labels.prepare import KEYPOINTS_FILE, dataset_labels_dir, object_labels_dir
 from synthgen.dataset.shards import sidecar_path
 from synthgen.dataset.sidecar import instance_aspect, keypoint_sets, pose_group
@@ -254,13 +254,16 @@ class BopShards(Dataset):
 
     def __init__(self, root, split: str = "train_pbr", shards=None, obj_ids=None, image_size=(128, 128),
                  crop: str = "bbox", bbox_pad: float = 1.3, keypoint_set: str | None = "thesis", augment=None,
-                 seed: int = 0, min_visib_fract: float = 0.0, context_size: int = 0, context_window: int = 0):
+                 seed: int = 0, min_visib_fract: float = 0.0, context_size: int = 0, context_window: int = 0,
+                 keypoint_order: str = "stored"):
         super().__init__()
         self.root, self.split = split_root(Path(root), split)  # a split folder (out/lm/train_pbr) works as a root
         if crop not in ("bbox", "full"):
             raise ValueError(f"BopShards: crop must be 'bbox' or 'full', got {crop!r}")
         if keypoint_set is not None and keypoint_set not in KEYPOINT_SETS:
             raise ValueError(f"BopShards: keypoint_set must be one of {KEYPOINT_SETS} or None, got {keypoint_set!r}")
+        if keypoint_order not in KEYPOINT_ORDERS:
+            raise ValueError(f"BopShards: keypoint_order must be one of {KEYPOINT_ORDERS}, got {keypoint_order!r}")
         if isinstance(image_size, int):
             image_size = (image_size, image_size)
         self.image_size = (int(image_size[0]), int(image_size[1]))
@@ -271,6 +274,7 @@ class BopShards(Dataset):
         self.crop = crop
         self.bbox_pad = float(bbox_pad)
         self.keypoint_set = keypoint_set
+        self.keypoint_order = keypoint_order
         self.augment = augment
         self.seed = int(seed)
         self.min_visib_fract = float(min_visib_fract)
@@ -288,6 +292,7 @@ class BopShards(Dataset):
         self.models_info: dict[int, dict] = bop_io.load_json(info_path, keys_to_int=True) if info_path.is_file() else {}
 
         self._kp_cache: dict[int, dict] = {}
+        self._kp_perms: dict[int, dict] = {}  # per aspect: thesis channel k = stored point perm[k]
         self._points_cache: dict[tuple[int, int], np.ndarray] = {}
         self.records: list[dict] = []
         self._groups: dict[int, list[int]] = {}
@@ -314,7 +319,7 @@ class BopShards(Dataset):
             if not path.is_file():
                 raise FileNotFoundError(f"BopShards: keypoint_set={self.keypoint_set!r} needs {path} (render with "
                                         "labels.enabled=true, or use keypoint_set=None)")
-            self._kp_cache[obj_id] = load_keypoints(path)
+            self._kp_cache[obj_id], self._kp_perms[obj_id] = ordered_keypoints(load_keypoints(path), self.keypoint_order)
         return self._kp_cache[obj_id]
 
     def _keypoints_3d(self, obj_id: int, aspect: int) -> np.ndarray:
@@ -384,7 +389,8 @@ class BopShards(Dataset):
         if len(uv) != n or len(vis) != n:
             raise ValueError(f"BopShards: {sidecar_path(frame.shard_dir)} im {frame.im_id} gt {inst.gt_id}: "
                              f"{len(uv)} sidecar {self.keypoint_set} keypoints but {n} in labels/obj_{inst.obj_id:06d}")
-        return uv, vis
+        perm = self._kp_perms.get(inst.obj_id, {}).get(aspect) if self.keypoint_set == "thesis" else None
+        return (uv, vis) if perm is None else (uv[perm], vis[perm])
 
     def __len__(self) -> int:
         return len(self.records)

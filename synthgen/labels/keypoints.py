@@ -24,6 +24,8 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy.cluster.vq import kmeans2
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
 from synthgen.geometry import project_points
@@ -38,6 +40,9 @@ __all__ = [
     "farthest_point_keypoints",
     "keypoint_labels",
     "load_keypoints",
+    "KEYPOINT_ORDERS",
+    "matched_keypoint_order",
+    "ordered_keypoints",
     "random_vertex_keypoints",
     "ray_silhouette_keypoints",
     "save_keypoints",
@@ -411,6 +416,60 @@ def load_keypoints(path) -> dict:
         else:
             out[name] = np.asarray(val, float).reshape(-1, 3)
     return out
+
+
+#: Channel orders of the per-aspect ``thesis`` sets: as stored, or matched across aspects.
+KEYPOINT_ORDERS = ("stored", "matched")
+
+
+def matched_keypoint_order(keypoint_sets, fixed: int = 1, iterations: int = 3, seed: int = 0) -> list[np.ndarray]:
+    """Permutations that give equally long keypoint sets (one per aspect) one channel order: channel k of every
+    set is the point assigned to reference point k (Hungarian, by 3D distance). The references start as the
+    k-means centres of all sets' points and become the mean of their assigned points, ``iterations`` times. The
+    first ``fixed`` points (the thesis' centre) keep their place.
+
+    A network that predicts one vector field per channel then has a target that moves little where the aspect
+    changes; in the stored order channel k of neighbouring aspects can be any two points of the object.
+
+    Example: ``perms = matched_keypoint_order([kp[a] for a in range(n_aspects)]); kp[0][perms[0]]``.
+    """
+    sets = [np.asarray(k, np.float64).reshape(-1, 3) for k in keypoint_sets]
+    n = {len(k) for k in sets}
+    if len(n) != 1:
+        raise ValueError(f"matched_keypoint_order: sets of different sizes {sorted(n)}")
+    n = n.pop()
+    free = n - int(fixed)
+    if free <= 1 or len(sets) < 2:
+        return [np.arange(n) for _ in sets]
+    points = np.concatenate([k[fixed:] for k in sets])
+    reference, _ = kmeans2(points, free, seed=seed, minit="++")
+    perms = []
+    for _ in range(max(1, int(iterations))):
+        perms = []
+        for k in sets:
+            rows, cols = linear_sum_assignment(np.linalg.norm(k[fixed:, None] - reference[None], axis=2))
+            free_perm = np.empty(free, np.int64)
+            free_perm[cols] = rows
+            perms.append(np.concatenate([np.arange(fixed), fixed + free_perm]))
+        reference = np.mean([k[p][fixed:] for k, p in zip(sets, perms)], axis=0)
+    return perms
+
+
+def ordered_keypoints(keypoints: dict, order: str = "stored") -> tuple[dict, dict[int, np.ndarray]]:
+    """``keypoints`` (as :func:`load_keypoints` returns) with its per-aspect ``thesis`` sets in ``order`` (one of
+    :data:`KEYPOINT_ORDERS`), and each aspect's permutation (new channel k is stored point ``perm[k]``; empty for
+    ``stored`` or without thesis sets). Other sets are returned as they are.
+
+    Example: ``kp, perms = ordered_keypoints(load_keypoints(path), "matched"); kp["thesis"][3]``.
+    """
+    if order not in KEYPOINT_ORDERS:
+        raise ValueError(f"keypoint order must be one of {KEYPOINT_ORDERS}, got {order!r}")
+    thesis = keypoints.get("thesis")
+    if order == "stored" or not isinstance(thesis, dict) or not thesis:
+        return keypoints, {}
+    aspects = sorted(thesis)
+    perms = dict(zip(aspects, matched_keypoint_order([thesis[a] for a in aspects])))
+    return {**keypoints, "thesis": {a: np.asarray(thesis[a])[perms[a]] for a in aspects}}, perms
 
 
 def keypoint_labels(keypoints_3d, K, R, t, mask_visib):
