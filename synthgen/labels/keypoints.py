@@ -443,7 +443,6 @@ def matched_keypoint_order(keypoint_sets, fixed: int = 1, iterations: int = 3, s
         return [np.arange(n) for _ in sets]
     points = np.concatenate([k[fixed:] for k in sets])
     reference, _ = kmeans2(points, free, seed=seed, minit="++")
-    perms = []
     for _ in range(max(1, int(iterations))):
         perms = []
         for k in sets:
