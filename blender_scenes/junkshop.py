@@ -31,7 +31,7 @@ Example::
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -558,11 +558,10 @@ def _pose_item(parts: list, yaw: float, xyz) -> list:
     Example: ``_pose_item(parts, 0.3, [0, 0, 750])``.
     """
     Rz, out = _yaw(yaw), []
-    for p in parts:
-        q = Prop.from_dict(p.to_dict())
-        q.R = (Rz @ np.asarray(p.R)).tolist()
-        q.t = (Rz @ np.asarray(p.t, float) + np.asarray(xyz, float)).tolist()
-        out.append(q)
+    for p in parts:  # a copy whose lists are its own (asdict's deep copy was most of a layout's time)
+        out.append(replace(p, R=(Rz @ np.asarray(p.R)).tolist(),
+                           t=(Rz @ np.asarray(p.t, float) + np.asarray(xyz, float)).tolist(),
+                           scale=list(p.scale), color=list(p.color), color2=list(p.color2)))
     return out
 
 

@@ -14,7 +14,7 @@ from synthgen.blender_scenes import frame_planner
 from synthgen.blender_scenes.interior import SECONDARY_MIN_VISIB
 from synthgen.generate.planning import (CHECK_SCALE, Environment, _scaled_K, find_supports, quadrant_counts, quadrant_schedule,
                                visib_fractions)
-from synthgen.generate.props import Prop, SceneLayout, prop_mesh
+from synthgen.generate.props import Prop, SceneLayout, prop_mesh, props_mesh
 from synthgen.generate.render import hull_vertices
 from synthgen.generate.sampling import SamplingError
 
@@ -153,6 +153,26 @@ def test_ray_cast_supports_are_flat_tops_with_free_space():
     # Under the table top the floor has ~660 mm free height; elsewhere it is open.
     under = on_floor & (np.abs(pts[:, 0]) < 450) & (np.abs(pts[:, 1]) < 250)
     assert np.all(np.abs(clearance[under] - 660) < 2.0)
+
+
+def test_supports_from_the_first_hits_equal_those_from_every_hit(monkeypatch):
+    """The support rays stop after planning.TIE_HITS hits: a table with a block on it and a junk shop interior
+    give the supports of following every ray through the whole scene."""
+    from synthgen.blender_scenes.junkshop import junkshop_layout
+    from synthgen.generate import planning
+
+    layout = junkshop_layout(2)
+    mesh = props_mesh(layout.props)
+    scenes = [table_environment()[0], (np.asarray(mesh.vertices), np.asarray(mesh.faces))]
+    for scene in scenes:
+        V, F = (scene.vertices, scene.faces) if isinstance(scene, Environment) else scene
+        bounded = find_supports(V, F, np.random.default_rng(3), n=4000)
+        monkeypatch.setattr(planning, "TIE_HITS", 1000)
+        every = find_supports(V, F, np.random.default_rng(3), n=4000)
+        monkeypatch.undo()
+        assert len(bounded[0]) > 100
+        for a, b in zip(bounded, every):
+            np.testing.assert_array_equal(a, b)
 
 
 def test_interior_targets_rest_on_supports_and_pose_groups_stay_within_bounds(models):

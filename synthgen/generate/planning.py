@@ -44,6 +44,10 @@ VIEW_STREAM = 9
 DROP_STREAM = 10  # seed of a physics arrangement's re-drops (its targets left the support)
 NEAR_MM = 10.0  # Blender's clip_start (camera.clip_start = 0.01 m)
 CHECK_SCALE = 4  # visibility checks of 3D scenes run at 1/CHECK_SCALE resolution
+# Hits per support ray: the first, and the faces just behind it that tie with it (coplanar faces of a prop resting
+# on a table top). Farther hits cannot change the first distance or its facing, and following a downward ray
+# through every layer of a cluttered room took 20 casts.
+TIE_HITS = 3
 
 
 def quadrant_counts(weights, n: int) -> list[int]:
@@ -222,16 +226,18 @@ def find_supports(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Genera
     # A ray that leaves through a face's back is inside a solid: that point is covered, not a support.
     clearance = np.where(up_front, up_dist, 0.0)
     free_radius = np.zeros(n)
-    still = clearance > 0
+    still = np.flatnonzero(clearance > 0)
+    # Each ray's hits are independent of the other rays, so only points still flat at every probe so far are
+    # probed further: the result is that of probing all of them.
     for radius in ring_mm:
-        flat = np.ones(n, bool)
         for angle in np.linspace(0, 2 * np.pi, 8, endpoint=False):
-            probe = pts + [radius * np.cos(angle), radius * np.sin(angle), 0.0]
-            down, front = _first_hit(caster, normals, probe + [0, 0, 5.0], np.tile([0.0, 0.0, -1.0], (n, 1)))
+            if not len(still):
+                break
+            probe = pts[still] + [radius * np.cos(angle), radius * np.sin(angle), 5.0]
+            down, front = _first_hit(caster, normals, probe, np.tile([0.0, 0.0, -1.0], (len(still), 1)))
             # The probe must also be in free space: an upward ray from it must not leave a solid.
-            _, free = _first_hit(caster, normals, probe + [0, 0, 5.0], np.tile([0.0, 0.0, 1.0], (n, 1)))
-            flat &= front & free & (np.abs(down - 5.0) < 1.5)
-        still &= flat
+            _, free = _first_hit(caster, normals, probe, np.tile([0.0, 0.0, 1.0], (len(still), 1)))
+            still = still[front & free & (np.abs(down - 5.0) < 1.5)]
         free_radius[still] = radius
     keep = free_radius > 0
     return pts[keep], free_radius[keep], clearance[keep]
@@ -240,7 +246,8 @@ def find_supports(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Genera
 def _first_hit(caster, normals: np.ndarray, origins: np.ndarray, directions: np.ndarray):
     """Distance to the first hit along each ray (inf where it escapes) and whether that face was hit from
     its front (outside a closed solid); escaping rays count as front."""
-    locations, ray_ids, tri_ids = caster.intersects_location(origins, directions, multiple_hits=True)
+    tri_ids, ray_ids, locations = caster.intersects_id(origins, directions, multiple_hits=True, max_hits=TIE_HITS,
+                                                       return_locations=True)
     dist = np.full(len(origins), np.inf)
     front = np.ones(len(origins), bool)
     if len(ray_ids):
