@@ -23,6 +23,7 @@ from synthgen.trainers.aspect_keypoints import (
     aspect_classification_loss,
     aspect_confidence_loss,
     aspect_keypoint_losses,
+    errors_by_aspect,
     estimate_pose,
     infer_instance,
     main,
@@ -457,6 +458,9 @@ def test_cli_train_resume_and_eval_write_results(tiny_dataset, tmp_path, capsys)
     for key in ("add_s_0.05", "add_s_0.10", "add_s_0.15", "proj_5px", "median_re_deg", "median_te_mm"):
         assert key in summary["overall"]
     assert 0.0 <= summary["aspect_accuracy"] <= 1.0
+    parts = summary["by_aspect"]
+    assert parts["right"]["n"] + parts["wrong"]["n"] == sum(int(r["detected"]) for r in _rows(run / "eval_instances.csv"))
+    assert "(aspect right: " in line and "(aspect wrong: " in line
 
     # Resume: one more epoch, continuing from the last checkpoint.
     assert main([*args, "epochs=3"]) == 0
@@ -486,6 +490,18 @@ def test_cli_aspect_false_ablation_end_to_end(tiny_dataset, tmp_path, capsys):
     assert state["setup"]["tables"]["n_keypoints"] == 9
     assert not any(k.startswith("aspect") for k in state["model"])
     assert all(r["aspect_pred"] == "-1" for r in _rows(run / "eval_instances.csv"))
+
+
+def test_errors_split_by_whether_the_aspect_was_right():
+    rows = [{"obj_id": 3, "aspect_gt": 1, "aspect_pred": 1, "re_deg": 5.0, "te_mm": 10.0, "add_s_mm": 20.0},
+            {"obj_id": 3, "aspect_gt": 2, "aspect_pred": 2, "re_deg": 9.0, "te_mm": 30.0, "add_s_mm": 25.0},
+            {"obj_id": 3, "aspect_gt": 2, "aspect_pred": 5, "re_deg": 80.0, "te_mm": 300.0, "add_s_mm": 400.0}]
+    parts = errors_by_aspect(rows, {3: 300.0})
+    assert parts["right"] == {"n": 2, "median_re_deg": 7.0, "median_te_mm": 20.0, "add_s_0.10": 1.0}
+    assert parts["wrong"] == {"n": 1, "median_re_deg": 80.0, "median_te_mm": 300.0, "add_s_0.10": 0.0}
+    assert errors_by_aspect(rows, {})["right"]["add_s_0.10"] is None  # no diameter, no ADD
+    assert errors_by_aspect(rows[:2], {3: 300.0})["wrong"] == {"n": 0, "median_re_deg": None, "median_te_mm": None,
+                                                               "add_s_0.10": None}
 
 
 def test_cosine_lr_runs_from_lr_to_its_end_factor():

@@ -838,6 +838,25 @@ INSTANCE_FIELDS = ("crops", "scene_id", "im_id", "gt_id", "obj_id", "detected", 
                    "voting_ms", "pnp_ms")
 
 
+def errors_by_aspect(rows: list[dict], diameters: dict) -> dict:
+    """Errors split by whether the aspect head picked the true aspect: ``{"right" | "wrong": {n, median_re_deg,
+    median_te_mm, add_s_0.10}}`` over ``rows`` (:data:`INSTANCE_FIELDS` dicts with an aspect label, found by the
+    detector); ``add_s_0.10`` is None where ``diameters`` (``{obj_id: mm}``) lacks an object. It shows how much of
+    the pose error follows the aspect head's mistakes (the thesis' Table 4.4 asks whether aspects help).
+
+    Example: ``errors_by_aspect(rows, {3: 325.0})["wrong"]["median_re_deg"]``.
+    """
+    out = {}
+    for name, right in (("right", True), ("wrong", False)):
+        sel = [r for r in rows if (r["aspect_pred"] == r["aspect_gt"]) == right]
+        known = [r for r in sel if int(r["obj_id"]) in diameters]
+        add = (float(np.mean([r["add_s_mm"] < 0.1 * diameters[int(r["obj_id"])] for r in known]))
+               if known and len(known) == len(sel) else None)
+        out[name] = {"n": len(sel), "median_re_deg": finite_median(r["re_deg"] for r in sel),
+                     "median_te_mm": finite_median(r["te_mm"] for r in sel), "add_s_0.10": add}
+    return out
+
+
 def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None) -> dict:
     """Estimate every target of ``data``/``split``; write the BOP results CSV, ``eval_instances.csv``, ``summary.json``.
 
@@ -865,9 +884,14 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
         median_proj_px=finite_median(r["proj_px"] for r in rows), n_coarse=int(sum(r["coarse"] for r in rows)),
         aspect_accuracy=(float(np.mean([r["aspect_pred"] == r["aspect_gt"] for r in with_gt]))
                          if tab["aspect"] and with_gt else None),
+        by_aspect=(errors_by_aspect(with_gt, {int(o): float(e["diameter"]) for o, e in (meta.get("objects") or {}).items()})
+                   if tab["aspect"] and with_gt else None),
         runtime_ms=runtime, device=str(device), eval_batch_size=int(cfg.eval.batch_size))
-    summary["line"] += (f", aspect acc {fmt_number(summary['aspect_accuracy'])}, {runtime_note(runtime, device)}; "
-                        f"{summary['results_csv']}")
+    summary["line"] += f", aspect acc {fmt_number(summary['aspect_accuracy'])}"
+    for name, part in (summary["by_aspect"] or {}).items():
+        summary["line"] += (f" (aspect {name}: {part['n']}, median re {fmt_number(part['median_re_deg'], '{:.1f}')} deg, "
+                            f"te {fmt_number(part['median_te_mm'], '{:.1f}')} mm)")
+    summary["line"] += f", {runtime_note(runtime, device)}; {summary['results_csv']}"
     write_summary(Path(out_dir) / "summary.json", summary)
     return summary
 
