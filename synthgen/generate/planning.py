@@ -234,10 +234,12 @@ def find_supports(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Genera
             if not len(still):
                 break
             probe = pts[still] + [radius * np.cos(angle), radius * np.sin(angle), 5.0]
-            down, front = _first_hit(caster, normals, probe, np.tile([0.0, 0.0, -1.0], (len(still), 1)))
-            # The probe must also be in free space: an upward ray from it must not leave a solid.
-            _, free = _first_hit(caster, normals, probe, np.tile([0.0, 0.0, 1.0], (len(still), 1)))
-            still = still[front & free & (np.abs(down - 5.0) < 1.5)]
+            # A downward ray from the probe must land 5 mm below it, and an upward one must not leave a solid (the
+            # probe is in free space): both in one cast.
+            k = len(still)
+            dist, front = _first_hit(caster, normals, np.concatenate([probe, probe]),
+                                     np.repeat([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]], k, axis=0))
+            still = still[front[:k] & front[k:] & (np.abs(dist[:k] - 5.0) < 1.5)]
         free_radius[still] = radius
     keep = free_radius > 0
     return pts[keep], free_radius[keep], clearance[keep]
