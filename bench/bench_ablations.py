@@ -65,10 +65,13 @@ ABLATIONS = {
                    "note": "Scored on the held-out shards of both roots (200 uniform-background images of object 3 and "
                            "30 junk-shop images). 11 epochs of 40 steps at 64 px (440 steps; batch 16 in chapter 1, "
                            "32 after) is early training.",
-                   "learning_note": " The {epochs}-epoch, 96 px run of [the learning benchmark](README.md) reaches "
-                                    "{median_re_deg:.1f}° with detected crops."},
+                   "learning_note": " The {epochs}-epoch, 96 px runs of [the learning benchmark](README.md) reach "
+                                    "{median_re_deg:.1f}° with detected crops (mean of {seeds} seeds)."},
 }
 CHANCE_RE_DEG = 90.0  # median rotation errors above this are chance level on this pose range
+# An arm has converged when the value it is judged by (its held-out median rotation error where the log has one per
+# epoch, else its training loss), averaged over seeds, fell by less than this fraction over its last quarter of epochs.
+CONVERGED_DROP = 0.05
 DIRECTION = {  # what the thesis reports: (metric, the arm expected best, comparison), the first that differs decides
     "regularizer": [("median_re_deg", "exponential", "lowest")],
     "aspect": [("add_s_0.05", "true", "highest"), ("median_re_deg", "true", "lowest")],
@@ -132,6 +135,57 @@ def verdict(name: str, table: dict) -> str:
     return f"does not reproduce at this budget: `{pick}` has the {how} {metric}, not `{best}`"
 
 
+def last_quarter_drop(values: list[float]) -> tuple[float, int, int]:
+    """``(fraction fallen, first, last)``: how much ``values`` (one per epoch) fell from the start of their last
+    quarter (epoch ``first``) to their end (epoch ``last``). Example: ``last_quarter_drop([9, 6, 5, 4])  # (0.2, 2, 3)``."""
+    last = len(values) - 1
+    first = max(0, last - max(1, round(len(values) / 4)))
+    start = float(values[first])
+    return (start - float(values[last])) / abs(start) if start else 0.0, first, last
+
+
+def convergence(table: dict) -> dict:
+    """Per arm, ``(what, drop, first, last)``: the series it is judged by (see :data:`CONVERGED_DROP`), mean over
+    seeds, and :func:`last_quarter_drop` of it."""
+    out = {}
+    for arm, rows in table.items():
+        key = "val_median_re_deg" if all("val_median_re_deg" in e for r in rows for e in r["log"]) else "loss"
+        values = np.array([[e[key] for e in r["log"]] for r in rows], dtype=float).mean(0)
+        what = "held-out median rotation error" if key != "loss" else "training loss"
+        out[arm] = (what, *last_quarter_drop(list(values)))
+    return out
+
+
+def convergence_lines(name: str, table: dict, learning: dict) -> list[str]:
+    """Whether each arm converged, and how far the learning benchmark's preset for the method got by the same rule
+    (its held-out median rotation error at its last checkpoints): the budget a converged comparison would need."""
+    parts = [f"`{arm}` {what} fell {drop:.0%} over epochs {first}-{last} "
+             f"({'converged' if drop < CONVERGED_DROP else 'not converged'})"
+             for arm, (what, drop, first, last) in convergence(table).items()]
+    lines = [f"Convergence (an arm counts as converged when the value fell by less than {CONVERGED_DROP:.0%} over its "
+             "last quarter of epochs, mean over seeds): " + "; ".join(parts) + "."]
+    method = ABLATIONS[name]["method"]
+    runs = bl.method_runs(learning, method)
+    if runs and all(len(r.get("curve", [])) >= 2 for r in runs):
+        before = float(np.mean([r["curve"][-2]["median_re_deg"] for r in runs]))
+        after = float(np.mean([r["curve"][-1]["median_re_deg"] for r in runs]))
+        drop = (before - after) / before
+        steps = int(np.mean([sum(e.get("steps", 0) for e in r["log"]) for r in runs]))
+        epochs = (runs[0]["curve"][-2]["epoch"], runs[0]["curve"][-1]["epoch"])
+        state = "had converged" if drop < CONVERGED_DROP else "had not converged either"
+        lines.append(f"For scale, the [learning benchmark](README.md)'s `{method}` preset ({steps} steps, 96 px, "
+                     f"detected crops, {len(runs)} seed{'s' if len(runs) > 1 else ''}) {state} by that rule: its held-out "
+                     f"median rotation error went from {before:.1f}° to {after:.1f}° between epochs {epochs[0]} and "
+                     f"{epochs[1]}, so a converged comparison needs {'about' if drop < CONVERGED_DROP else 'more than'} "
+                     "that many steps per arm.")
+    return lines
+
+
+def converged(table: dict) -> bool:
+    """Whether every arm of ``table`` converged (:data:`CONVERGED_DROP`)."""
+    return all(drop < CONVERGED_DROP for _, drop, _, _ in convergence(table).values())
+
+
 def plot_regularizer(table: dict, path: Path) -> None:
     """Held-out median rotation error and mean ||q| - 1| against epochs, mean over seeds per arm."""
     import matplotlib
@@ -155,13 +209,14 @@ def plot_regularizer(table: dict, path: Path) -> None:
 
 def note(spec: dict, learning: dict) -> str:
     """An ablation's note, plus its ``learning_note`` with the learning benchmark's curriculum numbers
-    (``{epochs}``, ``{median_re_deg}``, read from ``docs/learning/results.json`` so the pages agree) when
+    (``{epochs}``, ``{median_re_deg}`` and ``{seeds}``, read from ``docs/learning/results.json`` so the pages agree) when
     that benchmark has a curriculum result."""
-    run = learning.get("curriculum")
-    if "learning_note" not in spec or not run:
+    runs = bl.method_runs(learning, "curriculum")
+    if "learning_note" not in spec or not runs:
         return spec["note"]
-    return spec["note"] + spec["learning_note"].format(epochs=len(run["log"]),
-                                                       median_re_deg=run["held_out"]["median_re_deg"])
+    return spec["note"] + spec["learning_note"].format(
+        epochs=len(runs[0]["log"]), median_re_deg=float(np.mean([r["held_out"]["median_re_deg"] for r in runs])),
+        seeds=len(runs))
 
 
 def section(name: str, table: dict, seeds: list[int], learning: dict) -> list[str]:
@@ -175,7 +230,9 @@ def section(name: str, table: dict, seeds: list[int], learning: dict) -> list[st
         cells = [f"{m:.3f} ± {s:.3f}" if abs(m) < 10 else f"{m:.1f} ± {s:.1f}"
                  for m, s in (mean_std(rows, k) for k in spec["metrics"])]
         lines.append(f"| {arm} | " + " | ".join(cells) + f" | {np.mean([bl.train_minutes(r['log']) for r in rows]):.1f} |")
-    lines += ["", note(spec, learning), "", "Verdict: " + verdict(name, table) + ".", ""]
+    lines += ["", note(spec, learning), "", *convergence_lines(name, table, learning), ""]
+    scope = "" if converged(table) else " (the arms have not converged: this is about early training)"
+    lines += [f"Verdict{scope}: " + verdict(name, table) + ".", ""]
     if name == "regularizer":
         lines += ["![regularizer](ablation_regularizer.png)", ""]
     return lines
