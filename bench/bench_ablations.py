@@ -140,8 +140,13 @@ def last_quarter_drop(values: list[float]) -> tuple[float, int, int]:
     quarter (epoch ``first``) to their end (epoch ``last``). Example: ``last_quarter_drop([9, 6, 5, 4])  # (0.2, 2, 3)``."""
     last = len(values) - 1
     first = max(0, last - max(1, round(len(values) / 4)))
-    start = float(values[first])
-    return (start - float(values[last])) / abs(start) if start else 0.0, first, last
+    return relative_drop(values[first], values[last]), first, last
+
+
+def relative_drop(start: float, end: float) -> float:
+    """The fraction by which a value fell from ``start`` to ``end`` (0 when ``start`` is 0).
+    Example: ``relative_drop(10, 8)  # 0.2``."""
+    return (float(start) - float(end)) / abs(float(start)) if start else 0.0
 
 
 def convergence(table: dict) -> dict:
@@ -156,12 +161,13 @@ def convergence(table: dict) -> dict:
     return out
 
 
-def convergence_lines(name: str, table: dict, learning: dict) -> list[str]:
-    """Whether each arm converged, and how far the learning benchmark's preset for the method got by the same rule
-    (its held-out median rotation error at its last checkpoints): the budget a converged comparison would need."""
+def convergence_lines(name: str, conv: dict, learning: dict) -> list[str]:
+    """Whether each arm converged (``conv``: :func:`convergence` of the arms), and how far the learning benchmark's
+    preset for the method got by the same rule (its held-out median rotation error at its last checkpoints): the
+    budget a converged comparison would need."""
     parts = [f"`{arm}` {what} fell {drop:.0%} over epochs {first}-{last} "
              f"({'converged' if drop < CONVERGED_DROP else 'not converged'})"
-             for arm, (what, drop, first, last) in convergence(table).items()]
+             for arm, (what, drop, first, last) in conv.items()]
     lines = [f"Convergence (an arm counts as converged when the value fell by less than {CONVERGED_DROP:.0%} over its "
              "last quarter of epochs, mean over seeds): " + "; ".join(parts) + "."]
     method = ABLATIONS[name]["method"]
@@ -169,7 +175,7 @@ def convergence_lines(name: str, table: dict, learning: dict) -> list[str]:
     if runs and all(len(r.get("curve", [])) >= 2 for r in runs):
         before = float(np.mean([r["curve"][-2]["median_re_deg"] for r in runs]))
         after = float(np.mean([r["curve"][-1]["median_re_deg"] for r in runs]))
-        drop = (before - after) / before
+        drop = relative_drop(before, after)
         steps = int(np.mean([sum(e.get("steps", 0) for e in r["log"]) for r in runs]))
         epochs = (runs[0]["curve"][-2]["epoch"], runs[0]["curve"][-1]["epoch"])
         state = "had converged" if drop < CONVERGED_DROP else "had not converged either"
@@ -181,9 +187,9 @@ def convergence_lines(name: str, table: dict, learning: dict) -> list[str]:
     return lines
 
 
-def converged(table: dict) -> bool:
-    """Whether every arm of ``table`` converged (:data:`CONVERGED_DROP`)."""
-    return all(drop < CONVERGED_DROP for _, drop, _, _ in convergence(table).values())
+def converged(conv: dict) -> bool:
+    """Whether every arm converged (``conv``: :func:`convergence` of the arms; :data:`CONVERGED_DROP`)."""
+    return all(drop < CONVERGED_DROP for _, drop, _, _ in conv.values())
 
 
 def plot_regularizer(table: dict, path: Path) -> None:
@@ -230,8 +236,9 @@ def section(name: str, table: dict, seeds: list[int], learning: dict) -> list[st
         cells = [f"{m:.3f} ± {s:.3f}" if abs(m) < 10 else f"{m:.1f} ± {s:.1f}"
                  for m, s in (mean_std(rows, k) for k in spec["metrics"])]
         lines.append(f"| {arm} | " + " | ".join(cells) + f" | {np.mean([bl.train_minutes(r['log']) for r in rows]):.1f} |")
-    lines += ["", note(spec, learning), "", *convergence_lines(name, table, learning), ""]
-    scope = "" if converged(table) else " (the arms have not converged: this is about early training)"
+    conv = convergence(table)
+    lines += ["", note(spec, learning), "", *convergence_lines(name, conv, learning), ""]
+    scope = "" if converged(conv) else " (the arms have not converged: this is about early training)"
     lines += [f"Verdict{scope}: " + verdict(name, table) + ".", ""]
     if name == "regularizer":
         lines += ["![regularizer](ablation_regularizer.png)", ""]

@@ -32,12 +32,12 @@ def test_last_quarter_drop(ablations):
 def test_an_arm_still_improving_has_not_converged_and_the_verdict_says_so(ablations):
     flat = _rows([80, 40, 30, 30, 30, 30, 30, 30], [80, 42, 31, 30, 30, 30, 30, 30])
     falling = _rows([80, 60, 50, 45, 40, 35, 30, 25], [80, 60, 50, 45, 40, 35, 30, 26])
-    assert ablations.converged({"a": flat})
-    assert not ablations.converged({"a": flat, "b": falling})
+    assert ablations.converged(ablations.convergence({"a": flat}))
+    assert not ablations.converged(ablations.convergence({"a": flat, "b": falling}))
     what, drop, first, last = ablations.convergence({"b": falling})["b"]
     assert what == "held-out median rotation error" and (first, last) == (5, 7) and drop == pytest.approx(10 / 35, abs=0.02)
     # Without a held-out value per epoch the training loss is the judge.
     assert ablations.convergence({"c": _rows([3.0, 2.0], key="other")})["c"][0] == "training loss"
-    lines = ablations.convergence_lines("regularizer", {"a": flat, "b": falling}, {})
+    lines = ablations.convergence_lines("regularizer", ablations.convergence({"a": flat, "b": falling}), {})
     assert "`a` held-out median rotation error fell 0% over epochs 5-7 (converged)" in lines[0]
     assert "(not converged)" in lines[0] and len(lines) == 1  # no learning benchmark results: no comparison line

@@ -161,11 +161,9 @@ def test_supports_from_the_first_hits_equal_those_from_every_hit(monkeypatch):
     from synthgen.blender_scenes.junkshop import junkshop_layout
     from synthgen.generate import planning
 
-    layout = junkshop_layout(2)
-    mesh = props_mesh(layout.props)
-    scenes = [table_environment()[0], (np.asarray(mesh.vertices), np.asarray(mesh.faces))]
-    for scene in scenes:
-        V, F = (scene.vertices, scene.faces) if isinstance(scene, Environment) else scene
+    table = table_environment()[0]
+    shop = props_mesh(junkshop_layout(2).props)
+    for V, F in ((table.vertices, table.faces), (np.asarray(shop.vertices), np.asarray(shop.faces))):
         bounded = find_supports(V, F, np.random.default_rng(3), n=4000)
         monkeypatch.setattr(planning, "TIE_HITS", 1000)
         every = find_supports(V, F, np.random.default_rng(3), n=4000)

@@ -798,6 +798,14 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     return make_segmenter(restore(state, device).eval(), meta["tables"], device), int(meta["image_size"])
 
 
+def object_diameters(meta: dict) -> dict[int, float]:
+    """``{obj_id: diameter mm}`` of the object models a checkpoint's setup holds (empty for one without them).
+
+    Example: ``object_diameters(checkpoint_setup(state))[3]``.
+    """
+    return {int(o): float(e["diameter"]) for o, e in (meta.get("objects") or {}).items()}
+
+
 def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
     """``estimate(batch)`` for :mod:`trainers.evaluation`: the network on the crops, then voting and PnP with each
     crop's ``K`` (:func:`infer_instance`, seeded with the batch's ``seed``).
@@ -806,7 +814,7 @@ def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
     """
     tab = meta["tables"]
     lut = object_index_lookup(tab["obj_ids"])
-    diam = {int(o): float(e["diameter"]) for o, e in (meta.get("objects") or {}).items()}
+    diam = object_diameters(meta)
 
     def estimate(batch: dict) -> list[dict]:
         images = batch["image"].to(device)
@@ -884,8 +892,7 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
         median_proj_px=finite_median(r["proj_px"] for r in rows), n_coarse=int(sum(r["coarse"] for r in rows)),
         aspect_accuracy=(float(np.mean([r["aspect_pred"] == r["aspect_gt"] for r in with_gt]))
                          if tab["aspect"] and with_gt else None),
-        by_aspect=(errors_by_aspect(with_gt, {int(o): float(e["diameter"]) for o, e in (meta.get("objects") or {}).items()})
-                   if tab["aspect"] and with_gt else None),
+        by_aspect=errors_by_aspect(with_gt, object_diameters(meta)) if tab["aspect"] and with_gt else None,
         runtime_ms=runtime, device=str(device), eval_batch_size=int(cfg.eval.batch_size))
     summary["line"] += f", aspect acc {fmt_number(summary['aspect_accuracy'])}"
     for name, part in (summary["by_aspect"] or {}).items():
