@@ -245,7 +245,8 @@ def bench_method(method: str, data: Path, runs: Path, seed: int, detector: Path 
     log = run_dir / "bench.log"
     t_train = run(train_argv(method, data, run_dir, seed, extra), log)
     last = run_dir / "checkpoints" / "last.pt"
-    result = {"method": method, "seed": seed, "train_seconds": t_train, "preset": PRESETS[method] + extra,
+    result = {"method": method, "seed": seed, "train_seconds": t_train,
+              "preset": shown_args(PRESETS[method] + extra, seed),
               "held_out": evaluate(method, data, last, run_dir / "eval_held", HELD_OUT_SHARD, detector, log)}
     if not full:
         return {**result, "log": read_log(run_dir / "log.csv")}

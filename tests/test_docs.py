@@ -348,6 +348,18 @@ def test_pages_hold_no_machine_paths_or_issue_numbers(page):
     assert not bad, "\n".join(bad)
 
 
+DATA_FILES = sorted(p for ext in ("json", "csv", "yaml") for p in (ROOT / "docs").rglob(f"*.{ext}"))
+
+
+@pytest.mark.parametrize("path", DATA_FILES, ids=lambda p: str(p.relative_to(ROOT)))
+def test_data_files_under_docs_hold_no_machine_paths(path):
+    """The benchmarks' results beside the pages (results.json, ...) are published too: no paths of the machine."""
+    text = path.read_text()
+    bad = [f"{path.relative_to(ROOT)}:{text.count(chr(10), 0, m.start()) + 1}: {m.group(0)}"
+           for m in MACHINE_PATH.finditer(text)]
+    assert not bad, "\n".join(bad)
+
+
 def test_configuration_keys_page_is_current():
     page = ROOT / keys_page.PAGE
     assert page.is_file() and page.read_text() == keys_page.page(), (
