@@ -43,6 +43,30 @@ def test_mask_regions_keeps_the_largest_components_with_pixel_extents():
     assert len(mask_regions(prob, 0.5, max_regions=1)) == 1 and mask_regions(prob * 0, 0.5) == []
 
 
+def test_mask_regions_joins_the_fragments_of_a_broken_mask_to_its_box():
+    prob = np.zeros((60, 80), np.float32)
+    prob[10:20, 10:40] = 0.9  # the largest piece: 30 px wide
+    prob[10:20, 48:56] = 0.8  # a fragment 8 px to its right: within 0.5 x 30
+    prob[50:55, 75:78] = 0.9  # far away: not joined
+    alone = mask_regions(prob, 0.5, max_regions=1, merge_gap=0.0)[0]
+    assert alone["box"] == [9.5, 9.5, 39.5, 19.5] and alone["pixels"] == 300
+    joined = mask_regions(prob, 0.5, max_regions=1, merge_gap=0.5)[0]
+    assert joined["box"] == [9.5, 9.5, 55.5, 19.5] and joined["pixels"] == 380
+    assert joined["score"] == pytest.approx((300 * 0.9 + 80 * 0.8) / 380)
+    prob[10:20, 68:70] = 0.9  # 28 px beyond the first piece, 12 beyond the fragment: joins once the box has grown
+    assert mask_regions(prob, 0.5, max_regions=1, merge_gap=0.3)[0]["box"] == [9.5, 9.5, 69.5, 19.5]
+    two = mask_regions(prob, 0.5, max_regions=2, merge_gap=0.5)  # the fragment is a seed of its own then
+    assert [r["box"] for r in two] == [[9.5, 9.5, 39.5, 19.5], [47.5, 9.5, 55.5, 19.5]]
+
+
+def test_the_detector_joins_fragments_by_default_and_refuses_a_negative_gap():
+    assert DetectConfig().merge_gap == 0.5
+    from synthgen.trainers import cli, direct_pose
+
+    with pytest.raises(SystemExit):
+        cli.load_config(direct_pose, ["data=x", "detect.merge_gap=-1"])
+
+
 # ============================================================================ rendered BOP fixtures
 
 

@@ -129,6 +129,8 @@ def check_shared(cfg) -> list[str]:
     if cfg.detect.size < -1 or not 0.0 < cfg.detect.threshold < 1.0:
         errors.append(f"detect.size must be >= -1 and detect.threshold in (0, 1), got {cfg.detect.size}, "
                       f"{cfg.detect.threshold}")
+    if cfg.detect.merge_gap < 0:
+        errors.append(f"detect.merge_gap must be >= 0, got {cfg.detect.merge_gap}")
     errors += minimum_errors(cfg, ("image_size", "keep_checkpoints"), 1)
     errors += minimum_errors(cfg, ("holdout", "steps_per_epoch", "min_steps_per_epoch"), 0)
     if "pnp" in cfg and cfg.pnp.method == "lambdatwist" and not _has_module("poselib"):

@@ -51,6 +51,9 @@ class DetectConfig:
                                                    "default; -1: each image's longer side, no resampling)"})
     threshold: float = field(default=0.5, metadata={"help": "object probability threshold of the full-image mask"})
     min_pixels: int = field(default=4, metadata={"help": "smallest component (pixels of the full-image pass) kept"})
+    merge_gap: float = field(default=0.5, metadata={
+        "help": "smaller components closer to a box than this fraction of its longer side join it, so that an object "
+                "whose mask breaks into pieces gets one box (0: the largest components alone)"})
 
 
 def crops_note(crops: str) -> str:
@@ -63,8 +66,12 @@ def crops_note(crops: str) -> str:
     return "detected crops" if crops == "detected" else "GT-oracle crops"
 
 
-def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1, min_pixels: int = 4) -> list[dict]:
-    """The largest 8-connected components of ``prob > threshold``, largest first.
+def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1, min_pixels: int = 4,
+                 merge_gap: float = 0.0) -> list[dict]:
+    """The ``max_regions`` largest 8-connected components of ``prob > threshold``, largest first, each grown by the
+    smaller components (its fragments) whose box lies within ``merge_gap`` x its box's longer side of its box. A
+    slender or self-occluding object's mask often breaks into pieces; the largest piece alone then gives a box too
+    small, and the crop's zoom a wrong depth.
 
     Example: ``mask_regions(np.pad(np.ones((3, 4)), 2), 0.5)[0]["box"]  # [1.5, 1.5, 5.5, 4.5]``.
     """
@@ -73,15 +80,37 @@ def mask_regions(prob: np.ndarray, threshold: float = 0.5, max_regions: int = 1,
     n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
     if n <= 1:
         return []
-    area = stats[1:, cv2.CC_STAT_AREA]
-    order = np.argsort(-area, kind="stable")
-    keep = order[area[order] >= int(min_pixels)][:max(0, int(max_regions))] + 1
+    order = np.argsort(-stats[1:, cv2.CC_STAT_AREA], kind="stable") + 1
+    order = order[stats[order, cv2.CC_STAT_AREA] >= int(min_pixels)]
+    k = max(0, int(max_regions))
+    boxes = np.column_stack([stats[:, 0], stats[:, 1], stats[:, 0] + stats[:, 2], stats[:, 1] + stats[:, 3]])
     sums = np.bincount(labels.ravel(), weights=prob.ravel(), minlength=n)
-    out = []
-    for c in keep:
-        x, y, w, h, a = (int(v) for v in stats[c])
-        out.append({"box": [x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], "pixels": a, "score": float(sums[c] / a)})
+    fragments, out = list(order[k:]), []
+    for seed in order[:k]:
+        members = [seed] + (_fragments_near(boxes, seed, fragments, float(merge_gap)) if merge_gap > 0 else [])
+        x0, y0 = boxes[members, :2].min(0)
+        x1, y1 = boxes[members, 2:].max(0)
+        pixels = int(stats[members, cv2.CC_STAT_AREA].sum())
+        out.append({"box": [x0 - 0.5, y0 - 0.5, x1 - 0.5, y1 - 0.5], "pixels": pixels,
+                    "score": float(sums[members].sum() / pixels)})
     return out
+
+
+def _fragments_near(boxes: np.ndarray, seed: int, fragments: list, gap: float) -> list:
+    """The components of ``fragments`` (removed from it) that join ``seed``'s box, repeatedly grown: each within
+    ``gap`` x the grown box's longer side of it (``boxes``: (n, 4) x0, y0, x1, y1 of every component)."""
+    box, joined = boxes[seed].astype(float), []
+    while fragments:
+        f = np.asarray(fragments)
+        dist = np.maximum.reduce([boxes[f, 0] - box[2], box[0] - boxes[f, 2], boxes[f, 1] - box[3],
+                                  box[1] - boxes[f, 3], np.zeros(len(f))])
+        near = dist <= gap * max(box[2] - box[0], box[3] - box[1])
+        if not near.any():
+            break
+        joined += f[near].tolist()
+        fragments[:] = f[~near].tolist()
+        box = np.concatenate([np.minimum(box[:2], boxes[f[near], :2].min(0)), np.maximum(box[2:], boxes[f[near], 2:].max(0))])
+    return joined
 
 
 def load_detector(path, device) -> tuple[Callable[[torch.Tensor, int], np.ndarray], int]:
@@ -142,7 +171,7 @@ def detect_crops(rgb: np.ndarray, segment: Callable[[torch.Tensor], np.ndarray],
     seg_ms = (time.perf_counter() - t0) * 1e3
     inv = np.linalg.inv(A_lb)
     crops = []
-    for r in mask_regions(prob, float(d.threshold), int(max_instances), int(d.min_pixels)):
+    for r in mask_regions(prob, float(d.threshold), int(max_instances), int(d.min_pixels), float(d.merge_gap)):
         x0, y0, x1, y1 = r["box"]
         (sx0, sy0, _), (sx1, sy1, _) = inv @ [x0, y0, 1.0], inv @ [x1, y1, 1.0]
         bbox = [sx0, sy0, sx1 - sx0, sy1 - sy0]
