@@ -193,24 +193,32 @@ def read_eval(out: Path) -> tuple[dict, Path, dict]:
     return summary.get("overall", summary), Path(summary["results_csv"]), summary
 
 
-def detect_args(method: str) -> list[str]:
-    """The ``detect.*`` settings of ``method``'s preset: its evaluations find their crops the same way."""
-    return [a for a in PRESETS[method] if a.startswith("detect.")]
+# The sections of a trainer's config that its evaluation reads: a run's settings of these reach its eval commands.
+TEST_TIME = ("detect.", "voting.", "pnp.")
 
 
-def eval_argv(method: str, data: Path, ckpt: Path, out: Path, shard: int, detector: Path | None) -> list[str]:
+def detect_args(method: str, extra: list[str] = ()) -> list[str]:
+    """The test-time settings (:data:`TEST_TIME`) of ``method``'s preset and then of ``extra`` (``--extra``): its
+    evaluations find their crops and poses as its training's final evaluation does."""
+    return [a for a in [*PRESETS[method], *extra] if a.startswith(TEST_TIME)]
+
+
+def eval_argv(method: str, data: Path, ckpt: Path, out: Path, shard: int, detector: Path | None,
+              extra: list[str] = ()) -> list[str]:
     """The eval command of ``method`` for one shard of the benchmark dataset, detector-free."""
     argv = ["eval", f"data={data}", f"checkpoint={ckpt}", f"out={out}", f"eval.shards=[{shard}]",
             f"threads={THREADS}", "progress=false"]
-    argv += ["eval.crops=detected", *detect_args(method)]
+    argv += ["eval.crops=detected", *detect_args(method, extra)]
     if method == "curriculum":
         argv.append(f"detector={detector}")
     return trainer(method, *argv)
 
 
-def evaluate(method: str, data: Path, ckpt: Path, out: Path, shard: int, detector: Path | None, log: Path) -> dict:
-    """Evaluate one checkpoint on one shard; returns :func:`score`'s row plus the method's extra numbers."""
-    seconds = run(eval_argv(method, data, ckpt, out, shard, detector), log)
+def evaluate(method: str, data: Path, ckpt: Path, out: Path, shard: int, detector: Path | None, log: Path,
+             extra: list[str] = ()) -> dict:
+    """Evaluate one checkpoint on one shard (``extra``: the run's own settings, see :func:`detect_args`); returns
+    :func:`score`'s row plus the method's extra numbers."""
+    seconds = run(eval_argv(method, data, ckpt, out, shard, detector, extra), log)
     overall, csv_path, summary = read_eval(out)
     row = score(data, overall, csv_path, shard)
     row.update(crops=summary.get("crops") or f"whole image (crop={summary.get('crop', 'full')})", eval_seconds=seconds)
@@ -247,15 +255,16 @@ def bench_method(method: str, data: Path, runs: Path, seed: int, detector: Path 
     last = run_dir / "checkpoints" / "last.pt"
     result = {"method": method, "seed": seed, "train_seconds": t_train,
               "preset": shown_args(PRESETS[method] + extra, seed),
-              "held_out": evaluate(method, data, last, run_dir / "eval_held", HELD_OUT_SHARD, detector, log)}
+              "held_out": evaluate(method, data, last, run_dir / "eval_held", HELD_OUT_SHARD, detector, log, extra)}
     if not full:
         return {**result, "log": read_log(run_dir / "log.csv")}
-    result["train_images"] = evaluate(method, data, last, run_dir / "eval_train", TRAIN_EVAL_SHARD, detector, log)
+    result["train_images"] = evaluate(method, data, last, run_dir / "eval_train", TRAIN_EVAL_SHARD, detector, log,
+                                      extra)
     curve = []
     for epoch in curve_epochs(checkpoint_epochs(run_dir)):
         ckpt = run_dir / "checkpoints" / f"epoch_{epoch:04d}.pt"
         curve.append({"epoch": epoch, **evaluate(method, data, ckpt, run_dir / f"eval_epoch{epoch}", HELD_OUT_SHARD,
-                                                  detector, log)})
+                                                  detector, log, extra)})
     result["curve"] = curve
     result["log"] = read_log(run_dir / "log.csv")
     return result
@@ -512,7 +521,8 @@ def main() -> int:
     ap.add_argument("--docs", type=Path, default=ROOT / "docs" / "learning")
     ap.add_argument("--threads", type=int, default=2, help="torch threads per trainer (1 when running two benches at once)")
     ap.add_argument("--readme-only", action="store_true", help="rewrite README.md and the PNGs from results.json")
-    ap.add_argument("--extra", action="append", default=[], help="METHOD:key=value added to that method's preset")
+    ap.add_argument("--extra", action="append", default=[], help="METHOD:key=value added to that method's preset (its detect., voting. and pnp. keys to "
+                         "its evaluations too)")
     args = ap.parse_args()
     methods = [m for m in args.methods.split(",") if m]
     unknown = sorted(set(methods) - set(PRESETS))

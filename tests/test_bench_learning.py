@@ -48,3 +48,12 @@ def test_transfer_table_sets_each_run_beside_the_benchmark_ar_of_its_seed(bench)
     assert rows[3] == "| lm1-wide | direct_pose | 0 | 2.0 | 120 | 0.300 | 12.0 | 30.0 | 0.380 | 0.900 | 0.500 | -0.120 |"
     assert "## Datasets the presets were not tuned on" in bench.transfer_section(results)
     assert bench.transfer_section({"direct_pose": {}}) == []
+
+
+def test_a_runs_test_time_settings_reach_its_evaluations(bench, tmp_path):
+    extra = ["threads=1", "detect.merge_gap=0", "voting.min_confidence=0.9", "epochs=3"]
+    argv = bench.eval_argv("curriculum", tmp_path / "d", tmp_path / "c.pt", tmp_path / "o", 5, tmp_path / "det.pt", extra)
+    assert "detect.merge_gap=0" in argv and "voting.min_confidence=0.9" in argv
+    assert "epochs=3" not in argv and "threads=1" not in argv  # training keys stay with training; the bench sets threads
+    assert argv.index("detect.merge_gap=0") > argv.index("detect.size=512")  # after the preset's: the run's wins
+    assert "detect.merge_gap=0" not in bench.eval_argv("curriculum", tmp_path, tmp_path, tmp_path, 5, tmp_path)
