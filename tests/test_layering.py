@@ -25,15 +25,16 @@ def test_no_module_outside_synthgen_blender_imports_bpy():
         and "synthgen.trainers.aspect_keypoints" in names
 
 
-def _relative_imports(path) -> set[str]:
+def _relative_imports(path, level: int = 1) -> set[str]:
     """The ``synthgen.trainers`` modules a trainers/ file imports (``from .x import``, ``from . import x``,
-    ``synthgen.trainers.x``), at any depth of the file (function-level imports too)."""
+    ``synthgen.trainers.x``), at any depth of the file (function-level imports too); ``level``: the dots that reach
+    ``synthgen.trainers`` from the file's package (2 in ``trainers/configs/``)."""
     import ast
 
     found = set()
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.ImportFrom):
-            if node.level == 1:
+            if node.level == level:
                 found |= {node.module.split(".")[0]} if node.module else {a.name for a in node.names}
             elif node.module and node.module.startswith("synthgen.trainers."):
                 found.add(node.module.split(".")[2])
@@ -55,3 +56,17 @@ def test_trainer_methods_are_leaves_of_one_core():
         imported = _relative_imports(path) & set(METHODS) - {name}
         role = "method" if name in METHODS else "core module"
         assert not imported, f"{role} {name} imports method(s) {sorted(imported)}"
+
+
+def test_method_config_schemas_import_no_method():
+    """A method's keys (``trainers/configs/METHOD.py``) are read by the core's config engine: they import no method."""
+    from pathlib import Path
+
+    from synthgen.trainers.registry import METHODS
+
+    folder = Path(synthgen.trainers.__path__[0]) / "configs"
+    schemas = {p.stem: p for p in folder.glob("*.py") if p.stem != "__init__"}
+    assert set(METHODS) <= set(schemas), sorted(schemas)
+    for name, path in schemas.items():
+        imported = _relative_imports(path, level=2) & set(METHODS)
+        assert not imported, f"configs/{name}.py imports method(s) {sorted(imported)}"

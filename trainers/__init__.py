@@ -3,7 +3,8 @@
 Core (no method imported; :mod:`trainers.registry` picks a method by name, e.g. the one a checkpoint names):
 
 * :mod:`trainers.config`: the trainer config (one base of the shared keys; Augment, Eval, Detect, PnP sections),
-  loaded by the recipe engine (``extends:`` included) with its one-line errors;
+  loaded by the recipe engine (``extends:`` included) with its one-line errors; each method's own keys and their
+  checks in :mod:`trainers.configs` (``configs/METHOD.py``, beside the shipped presets ``configs/NAME.yaml``);
 * :mod:`trainers.cli`: the one command line, ``python -m synthgen.trainers.METHOD [train|eval] key=value ...``;
 * :mod:`trainers.nets` and :mod:`trainers.mobilenetv2`: the networks' shared parts (backbone, segmentation head
   and its loss); :mod:`trainers.geometry`: rotations, projection and the one PnP call;

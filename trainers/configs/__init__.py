@@ -1,4 +1,5 @@
-"""Shipped trainer configs: YAML files installed as package data of ``synthgen.trainers.configs``.
+"""Trainer configs: each method's keys (``METHOD.py``, a :class:`trainers.config.TrainerConfig` dataclass and
+its checks) and the shipped presets (YAML files installed as package data of ``synthgen.trainers.configs``).
 
 ``config=NAME`` on a trainer's command line (``python -m synthgen.trainers.direct_pose config=direct_pose``)
 merges ``NAME.yaml`` from here; ``config=PATH.yaml`` merges a file of your own.
