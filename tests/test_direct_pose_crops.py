@@ -15,7 +15,6 @@ from synthgen.trainers.direct_pose import (
     build_model,
     direct_pose_loss,
     main,
-    pose_coding,
 )
 from synthgen.trainers.geometry import (PoseCoding, allocentric_to_egocentric, egocentric_to_allocentric,
                                         quaternion_to_matrix, ray_quaternion, site_decode, site_encode)
@@ -105,9 +104,9 @@ def test_encoded_gt_is_a_zero_loss_prediction_in_every_coding():
     # SITE: dx, dy in crop-window sides as they are, only dz in t_scale units.
     t_tg, _ = PoseCoding("site", t_scale=500.0).targets(t, q, K, zoom, size)
     assert torch.allclose(t_tg, site_encode(t, K, zoom, size) / torch.tensor([1.0, 1.0, 500.0], dtype=t.dtype))
-    assert pose_coding("full") == PoseCoding("camera", False)
-    assert pose_coding("bbox") == PoseCoding("site", True)
-    assert pose_coding("bbox", "egocentric") == PoseCoding("site", False)
+    assert PoseCoding.of_config("full") == PoseCoding("camera", False)
+    assert PoseCoding.of_config("bbox") == PoseCoding("site", True)
+    assert PoseCoding.of_config("bbox", "egocentric") == PoseCoding("site", False)
 
 
 def test_segmentation_head_shapes():

@@ -55,15 +55,15 @@ def _constant_median_re(root) -> float:
 
 
 def test_direct_pose_beats_the_constant_prediction_on_held_out_images(azimuth_dataset, tmp_path):
-    from synthgen.trainers.direct_pose import load_config, train
+    from synthgen.trainers import cli, direct_pose
 
     baseline = _constant_median_re(azimuth_dataset)
     assert baseline > 45.0  # the pose range is wide enough for the test to mean something
-    cfg = load_config([f"data={azimuth_dataset}", f"out={tmp_path / 'run'}", "crop=bbox", "image_size=64",
+    cfg = cli.load_config(direct_pose, [f"data={azimuth_dataset}", f"out={tmp_path / 'run'}", "crop=bbox", "image_size=64",
                        "epochs=30", "batch_size=8", "workers=0", "threads=1", "progress=false", "seed=0",
                        "val_every=0", "iou=false", "model.stem=[16,32,48]", "model.blocks=2", "model.layers=2",
                        "model.growth=16", "model.fc=128", "model.dropout=0.0", "optim.lr=2e-3", "optim.lr_step=20",
                        "augment.occlusion_prob=0", "loss.regularizer=none", "eval.crops=gt_oracle"])
-    summary = train(cfg)
+    summary = direct_pose.train(cfg)
     assert summary["n"] == PER_SHARD
     assert summary["median_re_deg"] < 0.6 * baseline, (summary["median_re_deg"], baseline)

@@ -203,7 +203,6 @@ def test_chapter2_batches_are_half_chapter1_half_chapter2():
 
 
 def test_chapter3_batches_are_thirds():
-    ds1, ds2 = _Fake(40, 1), _Fake(50, 2)
     layout = batch_layout(30, 0.5, 1 / 3, 1 / 3, 1 / 3)
     assert [layout.count(r) for r in ("mask", "saliency", "plain", "group")] == [10, 10, 0, 10]
     pool = [[60, 61, 62], [70, 71, 72]]

@@ -16,15 +16,20 @@ from synthgen.trainers.direct_pose import (
     PointPool,
     build_model,
     direct_pose_loss,
-    load_config,
     main,
     quaternion_regularizer,
     symmetric_targets,
     train_step,
 )
+from synthgen.trainers import cli, direct_pose
 from synthgen.trainers.geometry import matrix_to_quaternion, quaternion_to_matrix
 from synthgen.trainers.nets import count_parameters
 from synthgen.trainers.inference import bop_results_name
+
+
+def load_config(argv):
+    """direct_pose's config from a command line (the one trainer CLI's engine)."""
+    return cli.load_config(direct_pose, argv)
 
 
 # ================================================================================ quaternions

@@ -30,9 +30,9 @@ from .configs.aspect_keypoints import (CONFIG, PATHS, AspectKeypointsConfig, Los
                                        check_config, check_paths)
 from .data import AugmentConfig, BopShards, config_shards, head_objects, make_loader, symmetric_keypoints_2d
 from .geometry import coarse_pose, solve_pose
-from .evaluation import (evaluate_crops, finite_median, fmt_number, instance_rows, runtime_note, runtime_per_image,
+from .evaluation import (error_groups, evaluate_crops, finite_median, fmt_number, instance_rows, runtime_note, runtime_per_image,
                          sync_device, warm_up, write_table)
-from .inference import object_models
+from .inference import object_diameters, object_models
 from .loop import EpochBatches, MethodBase, augment_epoch, cosine_lr, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .nets import object_index_lookup, seg_probability, segmentation_loss
@@ -652,14 +652,6 @@ def segmenter_from_state(state, device) -> tuple[Callable[[torch.Tensor, int], n
     return make_segmenter(restore(state, device).eval(), meta["tables"], device), int(meta["image_size"])
 
 
-def object_diameters(meta: dict) -> dict[int, float]:
-    """``{obj_id: diameter mm}`` of the object models a checkpoint's setup holds (empty for one without them).
-
-    Example: ``object_diameters(checkpoint_setup(state))[3]``.
-    """
-    return {int(o): float(e["diameter"]) for o, e in (meta.get("objects") or {}).items()}
-
-
 def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
     """``estimate(batch)`` for :mod:`trainers.evaluation`: the network on the crops, then voting and PnP with each
     crop's ``K`` (:func:`infer_instance`, seeded with the batch's ``seed``).
@@ -668,7 +660,7 @@ def make_estimator(model: AspectKeypointNet, meta: dict, cfg, device):
     """
     tab = meta["tables"]
     lut = object_index_lookup(tab["obj_ids"])
-    diam = object_diameters(meta)
+    diam = object_diameters(meta.get("objects"))
 
     def estimate(batch: dict) -> list[dict]:
         images = batch["image"].to(device)
@@ -701,22 +693,14 @@ INSTANCE_FIELDS = ("crops", "scene_id", "im_id", "gt_id", "obj_id", "detected", 
 
 
 def errors_by_aspect(rows: list[dict], diameters: dict) -> dict:
-    """Errors split by whether the aspect head picked the true aspect: ``{"right" | "wrong": {n, median_re_deg,
-    median_te_mm, add_s_0.10}}`` over ``rows`` (:data:`INSTANCE_FIELDS` dicts with an aspect label, found by the
-    detector); ``add_s_0.10`` is None where ``diameters`` (``{obj_id: mm}``) lacks an object. It shows how much of
-    the pose error follows the aspect head's mistakes (the thesis' Table 4.4 asks whether aspects help).
+    """:func:`trainers.evaluation.error_groups` of ``rows`` (:data:`INSTANCE_FIELDS` dicts with an aspect label,
+    found by the detector) split by whether the aspect head picked the true aspect (``right`` / ``wrong``): how much
+    of the pose error follows the aspect head's mistakes (the thesis' Table 4.4 asks whether aspects help).
 
     Example: ``errors_by_aspect(rows, {3: 325.0})["wrong"]["median_re_deg"]``.
     """
-    out = {}
-    for name, right in (("right", True), ("wrong", False)):
-        sel = [r for r in rows if (r["aspect_pred"] == r["aspect_gt"]) == right]
-        known = [r for r in sel if int(r["obj_id"]) in diameters]
-        add = (float(np.mean([r["add_s_mm"] < 0.1 * diameters[int(r["obj_id"])] for r in known]))
-               if known and len(known) == len(sel) else None)
-        out[name] = {"n": len(sel), "median_re_deg": finite_median(r["re_deg"] for r in sel),
-                     "median_te_mm": finite_median(r["te_mm"] for r in sel), "add_s_0.10": add}
-    return out
+    right = [r["aspect_pred"] == r["aspect_gt"] for r in rows]
+    return error_groups(rows, diameters, {"right": right, "wrong": [not x for x in right]})
 
 
 def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "train_pbr", frames=None) -> dict:
@@ -746,7 +730,7 @@ def evaluate(model, meta: dict, cfg, device, out_dir, *, data, split: str = "tra
         median_proj_px=finite_median(r["proj_px"] for r in rows), n_coarse=int(sum(r["coarse"] for r in rows)),
         aspect_accuracy=(float(np.mean([r["aspect_pred"] == r["aspect_gt"] for r in with_gt]))
                          if tab["aspect"] and with_gt else None),
-        by_aspect=errors_by_aspect(with_gt, object_diameters(meta)) if tab["aspect"] and with_gt else None,
+        by_aspect=errors_by_aspect(with_gt, object_diameters(meta.get("objects"))) if tab["aspect"] and with_gt else None,
         runtime_ms=runtime, device=str(device), eval_batch_size=int(cfg.eval.batch_size))
     summary["line"] += f", aspect acc {fmt_number(summary['aspect_accuracy'])}"
     for name, part in (summary["by_aspect"] or {}).items():

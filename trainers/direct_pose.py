@@ -32,7 +32,7 @@ from .registry import TrainerUsageError, restore
 
 __all__ = [
     "CONFIG", "check_config", "REGULARIZERS", "ROTATIONS", "DirectPoseConfig", "DirectPoseNet", "quaternion_regularizer",
-    "pose_coding", "direct_pose_loss", "symmetric_targets", "load_config", "build_model",
+    "direct_pose_loss", "symmetric_targets", "build_model",
     "PointPool", "train_step", "make_estimator", "train", "network", "run_eval", "main"
 ]
 
@@ -208,14 +208,6 @@ def symmetric_targets(R: torch.Tensor, t: torch.Tensor, symmetries: torch.Tensor
     return {"R": R_s, "t": t_s, "q": q}
 
 
-def load_config(argv=None):
-    """Parse ``[train|eval] key=value ...`` into a DictConfig (exit 2 on a bad key or value, 0 after ``--help``).
-
-    Example: ``cfg = load_config(["eval", "data=out/lm", "checkpoint=runs/dp/checkpoints/last.pt"])``.
-    """
-    return cli.load_config(sys.modules[__name__], argv)
-
-
 class PointPool:
     """Per-object model points (mm) from which the reprojection loss draws ``n`` random points per sample.
 
@@ -297,7 +289,7 @@ def train_step(model, batch: dict, pool: PointPool, optimizer, cfg, lut: dict, d
 def make_estimator(model: DirectPoseNet, coding: PoseCoding, lut: dict, device):
     """``estimate(batch)`` for :mod:`trainers.evaluation`: the poses decoded from the network in each input's frame.
 
-    Example: ``ests = make_estimator(net, pose_coding("bbox"), {1: 0}, "cpu")(batch)  # [{"R", "t"}, ...]``.
+    Example: ``ests = make_estimator(net, PoseCoding.of_config("bbox"), {1: 0}, "cpu")(batch)  # [{"R", "t"}, ...]``.
     """
     @torch.no_grad()
     def estimate(batch: dict) -> list[dict]:
@@ -335,22 +327,6 @@ def build_model(model_cfg: dict, num_objects: int, seg_head: bool = False) -> Di
     n = num_objects if m.get("per_object_head", True) else 1
     kw = {k: m[k] for k in ("stem", "blocks", "layers", "growth", "bottleneck", "fc", "dropout") if k in m}
     return DirectPoseNet(num_objects=n, seg_channels=int(m.get("seg_channels", 32)) if seg_head else 0, **kw)
-
-
-def pose_coding(crop: str, rotation: str = "auto", t_scale: float = 1000.0) -> PoseCoding:
-    """The :class:`PoseCoding` of a config: SITE translation for ``crop=bbox`` (camera-frame for ``full``), allocentric
-    rotation for ``rotation=allocentric`` or ``auto`` with bbox crops.
-
-    Example: ``pose_coding("bbox")  # PoseCoding(translation='site', allocentric=True, t_scale=1000.0)``.
-    """
-    allo = rotation == "allocentric" or (rotation == "auto" and crop == "bbox")
-    return PoseCoding("site" if crop == "bbox" else "camera", allo, float(t_scale))
-
-
-def _setup_coding(setup: dict) -> PoseCoding:
-    """A checkpoint's :class:`PoseCoding` (checkpoints from before SITE: camera-frame, egocentric)."""
-    return PoseCoding(str(setup.get("translation", "camera")), setup.get("rotation", "egocentric") == "allocentric",
-                      float(setup["t_scale"]))
 
 
 def _segmenter(model: DirectPoseNet, device):
@@ -415,7 +391,7 @@ def _final(cfg, model, held_ds, setup: dict, device, out: Path, run: dict, say=p
     """Estimate on the held-out set with the network of ``setup`` (a checkpoint's), write the BOP results CSV and
     summary.json (``run``'s checkpoint, epoch and shards, then the setup's input and outputs), say the one-line summary.
     """
-    coding, lut = _setup_coding(setup), {o: i for i, o in enumerate(setup["obj_ids"])}
+    coding, lut = PoseCoding.of_setup(setup), {o: i for i, o in enumerate(setup["obj_ids"])}
     extra = {"checkpoint": run["checkpoint"], "epoch": run["epoch"], "params": count_parameters(model),
              "shards": run["shards"], "image_size": int(setup["image_size"]), "crop": str(setup["crop"]),
              "bbox_pad": float(setup["bbox_pad"]), "translation": coding.translation, "rotation": coding.rotation,
@@ -478,9 +454,9 @@ class DirectPoseMethod(MethodBase):
         self.lut = {o: i for i, o in enumerate(obj_list)}
         self.t_scale = float(model_cfg["t_scale"])
         if state is not None:
-            self.coding, seg = _setup_coding(state["setup"]), bool(state["setup"].get("seg_head", False))
+            self.coding, seg = PoseCoding.of_setup(state["setup"]), bool(state["setup"].get("seg_head", False))
         else:
-            self.coding = pose_coding(crop, str(cfg.rotation), self.t_scale)
+            self.coding = PoseCoding.of_config(crop, str(cfg.rotation), self.t_scale)
             seg = crop == "bbox" and bool(model_cfg.get("seg_head", False))
         self.model = model = build_model(model_cfg, len(obj_list), seg)
         self.n_params = count_parameters(model)

@@ -33,7 +33,7 @@ from .inference import (CROPS, bop_images, bop_results_name, crops_note, detect_
 
 __all__ = ["HEADLINE", "dataset_estimates", "evaluate_crops", "eval_models", "write_evaluation", "summary_line", "one_crop_batch",
            "with_silhouettes", "fmt_number", "sync_device", "frames_of", "validation_numbers", "finite_median",
-           "runtime_per_image", "runtime_note", "instance_rows", "write_table", "warm_up"]
+           "runtime_per_image", "runtime_note", "instance_rows", "write_table", "warm_up", "error_groups"]
 
 # The numbers at the top level of every summary.json (the full ``overall`` block is nested beside them).
 HEADLINE = ("median_re_deg", "median_te_mm", "add_s_0.05", "add_s_0.10", "add_s_0.15", "proj_5px", "cm5_deg5",
@@ -277,6 +277,24 @@ def finite_median(values) -> float | None:
 
 
 RUNTIME_STAGES = ("detect", "network", "voting", "pnp")
+
+
+def error_groups(rows: list[dict], diameters: dict, groups: dict[str, list[bool]]) -> dict:
+    """Errors of the rows each group selects: ``{name: {n, median_re_deg, median_te_mm, add_s_0.10}}`` over
+    ``rows`` (dicts with ``obj_id``, ``re_deg``, ``te_mm``, ``add_s_mm``) and ``groups`` (``{name: one bool per
+    row}``); ``add_s_0.10`` is None where ``diameters`` (``{obj_id: mm}``) lacks an object of the group.
+
+    Example: ``error_groups(rows, {3: 325.0}, {"near": [r["te_mm"] < 50 for r in rows]})["near"]["n"]``.
+    """
+    out = {}
+    for name, chosen in groups.items():
+        sel = [r for r, keep in zip(rows, chosen) if keep]
+        known = [r for r in sel if int(r["obj_id"]) in diameters]
+        add = (float(np.mean([r["add_s_mm"] < 0.1 * diameters[int(r["obj_id"])] for r in known]))
+               if known and len(known) == len(sel) else None)
+        out[name] = {"n": len(sel), "median_re_deg": finite_median(r["re_deg"] for r in sel),
+                     "median_te_mm": finite_median(r["te_mm"] for r in sel), "add_s_0.10": add}
+    return out
 
 
 def runtime_per_image(estimates: list, images: list) -> dict:

@@ -197,6 +197,25 @@ class PoseCoding:
     allocentric: bool = False
     t_scale: float = 1000.0
 
+    @classmethod
+    def of_config(cls, crop: str, rotation: str = "auto", t_scale: float = 1000.0) -> "PoseCoding":
+        """The coding of a direct_pose config: SITE translation for ``crop=bbox`` (camera-frame for ``full``),
+        allocentric rotation for ``rotation=allocentric`` or ``auto`` with bbox crops.
+
+        Example: ``PoseCoding.of_config("bbox")  # PoseCoding(translation='site', allocentric=True, t_scale=1000.0)``.
+        """
+        allo = rotation == "allocentric" or (rotation == "auto" and crop == "bbox")
+        return cls("site" if crop == "bbox" else "camera", allo, float(t_scale))
+
+    @classmethod
+    def of_setup(cls, setup: dict) -> "PoseCoding":
+        """The coding a checkpoint's setup stored (checkpoints from before SITE: camera-frame, egocentric).
+
+        Example: ``PoseCoding.of_setup({"t_scale": 1000.0})  # PoseCoding('camera', False, 1000.0)``.
+        """
+        return cls(str(setup.get("translation", "camera")), setup.get("rotation", "egocentric") == "allocentric",
+                   float(setup["t_scale"]))
+
     def targets(self, t: torch.Tensor, q: torch.Tensor, K, zoom, size: int) -> tuple[torch.Tensor, torch.Tensor]:
         """(t target, q target) of GT ``t`` (B, [S,] 3) mm and unit ``q`` (B, [S,] 4) (extra dims broadcast).
 

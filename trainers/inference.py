@@ -33,7 +33,7 @@ from synthgen.pose.metrics import box_iou
 from .data import crop_affine, letterbox_affine, normalize_image, warp_image
 
 __all__ = ["CROPS", "DetectConfig", "NATIVE_SIZE", "detect_side", "detect_settings", "letterbox_affine", "normalize_image", "mask_regions", "detect_crops",
-           "load_detector", "bop_images", "infer_images", "match_estimates", "detection_numbers", "object_models", "metric_models",
+           "load_detector", "bop_images", "infer_images", "match_estimates", "detection_numbers", "object_models", "object_diameters", "metric_models",
            "bop_results_name", "crops_note"]
 
 #: ``eval.crops`` choices: found without GT (default) or from the GT box (a perfect detector).
@@ -364,6 +364,14 @@ def object_models(dataset, obj_ids, n_points: int = 1000) -> dict:
                                                  for s in info.get("symmetries_continuous", [])],
                        "points": torch.from_numpy(np.asarray(dataset.model_points(int(o), int(n_points)), np.float32))}
     return out
+
+
+def object_diameters(objects: dict | None) -> dict[int, float]:
+    """``{obj_id: diameter mm}`` of :func:`object_models`' table as a checkpoint stores it (empty for None).
+
+    Example: ``object_diameters(checkpoint_setup(state).get("objects"))[3]``.
+    """
+    return {int(o): float(e["diameter"]) for o, e in (objects or {}).items()}
 
 
 def metric_models(objects: dict) -> dict:

@@ -168,7 +168,7 @@ def _check_scene_json(rep, shard, cams, gts, infos, obj_uses):
     # Identical key sets.
     for i in range(len(loaded)):
         for j in range(i + 1, len(loaded)):
-            (na, pa, da), (nb, _, db) = loaded[i], loaded[j]
+            (_, pa, da), (nb, _, db) = loaded[i], loaded[j]
             only_a, only_b = set(da) - set(db), set(db) - set(da)
             if only_a:
                 rep.add(pa, f"im_ids {_fmt_ids(only_a)} missing from {nb}")

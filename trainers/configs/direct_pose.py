@@ -1,6 +1,6 @@
 """The keys of ``python -m synthgen.trainers.direct_pose`` (thesis chapter 3) and their value checks.
 
-Example: ``cfg = direct_pose.load_config(["data=out/lm", "crop=bbox", "loss.seg_context=256"])``.
+Example: ``cfg = cli.load_config(direct_pose, ["data=out/lm", "crop=bbox", "loss.seg_context=256"])``.
 """
 
 from __future__ import annotations
