@@ -19,16 +19,15 @@ from synthgen.trainers.curriculum import (
     CurriculumConfig,
     KeypointRegressor,
     batch_layout,
-    chapter_lr,
     curriculum_plan,
     keypoint_loss,
     locate_epoch,
     main,
-    poses_from_keypoints,
     train_step,
 )
 from synthgen.trainers.data import BopShards, project
-from synthgen.trainers.geometry import normalized_to_pixels, pixels_to_normalized
+from synthgen.trainers.geometry import normalized_to_pixels, pixels_to_normalized, poses_from_keypoints
+from synthgen.trainers.loop import chapter_lr
 from synthgen.trainers.hard_samples import (group_disagreement, mask_keypoint_patches, random_keypoint_weights,
                                             saliency_occlude, select_inconsistent_groups)
 

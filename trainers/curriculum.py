@@ -25,20 +25,20 @@ from . import cli
 from .cli import data_roots
 from .common import heldout_split
 from .config import AugmentSection as BaseAugment
-from .config import PnPSection, choice_errors, loader_workers
+from .config import choice_errors, loader_workers
 from .configs.curriculum import CONFIG, MANY_ROOTS, PATHS, ChapterConfig, CurriculumConfig
 from .data import AugmentConfig, ShardSet, config_shards, make_loader, symmetric_keypoints_2d
 from .evaluation import dataset_estimates, evaluate_crops, frames_of, validation_numbers
-from .geometry import normalized_to_pixels, pixels_to_normalized, solve_pose
+from .geometry import normalized_to_pixels, pixels_to_normalized, poses_from_keypoints
 from .hard_samples import hard_samples, select_inconsistent_groups
 from .inference import load_detector, object_models
-from .loop import EpochBatches, MethodBase, Transcript, train_method
+from .loop import EpochBatches, MethodBase, Transcript, chapter_lr, train_method
 from .mobilenetv2 import MobileNetV2, load_torchvision_weights
 from .registry import TrainerUsageError, checkpoint_setup
 
 __all__ = [
     "CONFIG", "PATHS", "MANY_ROOTS", "CurriculumConfig", "ChapterConfig", "KeypointRegressor", "BatchLayout", "ChapterBatchSampler",
-    "batch_layout", "chapter_lr", "curriculum_plan", "locate_epoch", "keypoint_loss", "poses_from_keypoints",
+    "batch_layout", "curriculum_plan", "locate_epoch", "keypoint_loss",
     "train_step", "check_config", "train", "network", "run_eval", "make_estimator", "main"
 ]
 
@@ -101,22 +101,6 @@ def keypoint_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor
     w = torch.ones(pred.shape[:2], dtype=per.dtype, device=per.device) if weight is None else weight.to(per.dtype)
     per_sample = (per * w[:, None, :, None]).sum((2, 3)).min(1).values  # closest candidate of each sample
     return per_sample.sum() / (w.sum() * per.shape[-1]).clamp_min(1e-12)
-
-
-def chapter_lr(base_lr: float, epochs: float, position: float, warmup_epochs: float = 1.0,
-               warmup_start: float = 0.1, end_factor: float = 0.5) -> float:
-    """Learning rate at ``position`` (epochs since the chapter start, fractional) of a chapter of ``epochs``.
-
-    Example: ``chapter_lr(0.001, 60, 0.0)  # 1e-4``; ``chapter_lr(0.001, 60, 60)  # 5e-4``.
-    """
-    position = max(0.0, float(position))
-    if warmup_epochs > 0 and position < warmup_epochs:
-        return base_lr * (warmup_start + (1.0 - warmup_start) * position / warmup_epochs)
-    span = float(epochs) - float(warmup_epochs)
-    if span <= 0:
-        return base_lr
-    frac = min(1.0, (position - warmup_epochs) / span)
-    return base_lr * end_factor ** frac
 
 
 @dataclass
@@ -300,17 +284,6 @@ class ChapterBatchSampler(Sampler):
             yield batch
 
 
-def poses_from_keypoints(kp_px, kp3d, K, pnp=None, seed: int = 0):
-    """One pose per sample from (B, N, 2) crop-pixel keypoints, (B, N, 3) model keypoints (mm), (B, 3, 3) crop K.
-
-    Example: ``poses = poses_from_keypoints(normalized_to_pixels(pred, 128, 128), batch["keypoints_3d"], batch["K"])``.
-    """
-    pnp = PnPSection() if pnp is None else pnp
-    kp_px, kp3d, K = (np.asarray(torch.as_tensor(x).detach().cpu(), np.float64) for x in (kp_px, kp3d, K))
-    found = [solve_pose(kp3d[b], kp_px[b], K[b], pnp, seed) for b in range(len(kp_px))]
-    return [None if f is None else f[:2] for f in found]
-
-
 def _make_source(cfg, roots, which: str, augment, seed: int) -> tuple[ShardSet | None, dict]:
     """``which``: ``train`` or ``heldout`` shards, or ``chosen`` (those of ``eval.shards`` that each root has);
     returns (source, {root: shards}).
@@ -469,11 +442,10 @@ def check_config(cfg) -> list[str]:
     return errors
 
 
-
 class CurriculumMethod(MethodBase):
     """The thesis ch. 5 curriculum as a :class:`trainers.loop.TrainingMethod`: one loop epoch is one epoch of
     :func:`curriculum_plan`, whose chapter sets the batch layout, the sources, the occluder ramp and the
-    per-step lr (:func:`chapter_lr`); pose groups are mined at the start of chapter-3 epochs.
+    per-step lr (:func:`trainers.loop.chapter_lr`); pose groups are mined at the start of chapter-3 epochs.
 
     Example: ``run_training(CurriculumMethod(cfg, torch.device("cpu"), Path("runs/c")), LoopSettings.from_config(cfg, 3))``.
     """
@@ -595,7 +567,7 @@ class CurriculumMethod(MethodBase):
         return layout, self.pool_cache, n_mined
 
     def _lr(self, position: float) -> float:
-        """The lr at ``position`` (chapter epochs, fractional) of the current chapter (:func:`chapter_lr`)."""
+        """The lr at ``position`` (chapter epochs, fractional) of the current chapter (:func:`trainers.loop.chapter_lr`)."""
         sc = self.cfg.schedule
         return chapter_lr(float(self.chapter.cfg.lr), self.chapter.epochs, position, float(sc.warmup_epochs),
                           float(sc.warmup_start), float(sc.end_factor))
@@ -634,7 +606,7 @@ class CurriculumMethod(MethodBase):
         return EpochBatches(loader, len(sampler), f"{ch.name} {ce + 1}/{ch.epochs}")
 
     def step(self, batch) -> dict:
-        """:func:`train_step` at the step's lr (:func:`chapter_lr`). Example: ``method.step(batch)["loss"]``."""
+        """:func:`train_step` at the step's lr (:func:`trainers.loop.chapter_lr`). Example: ``method.step(batch)["loss"]``."""
         self.lr_now = self._lr(self.chapter_epoch + self.step_index / self.n_steps)
         self.step_index += 1
         for group in self.optimizer.param_groups:

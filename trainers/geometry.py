@@ -21,8 +21,9 @@ from synthgen.pose.pnp import PNP_METHODS, solve_pnp
 
 __all__ = ["quaternion_to_matrix", "matrix_to_quaternion", "quaternion_multiply", "ray_quaternion",
            "allocentric_to_egocentric", "egocentric_to_allocentric", "project_points_torch", "solve_pose",
-           "PNP_METHODS", "site_encode", "site_decode", "PoseCoding", "coarse_pose", "pixels_to_normalized",
+           "PNP_METHODS", "poses_from_keypoints", "site_encode", "site_decode", "PoseCoding", "coarse_pose", "pixels_to_normalized",
            "normalized_to_pixels"]
+
 
 def quaternion_to_matrix(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Rotation matrices (..., 3, 3) from quaternions (..., 4) ``(w, x, y, z)``, scalar first; differentiable.
@@ -158,6 +159,17 @@ def solve_pose(points_3d, points_2d, K, pnp, seed: int = 0) -> tuple[np.ndarray,
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t)) and t[2] > 0):
         return None
     return R, t, inliers
+
+
+def poses_from_keypoints(kp_px, kp3d, K, pnp, seed: int = 0) -> list:
+    """``(R, t)`` or None per sample of :func:`solve_pose` with the ``pnp`` section, from (B, N, 2) crop-pixel
+    keypoints, (B, N, 3) model keypoints (mm) and (B, 3, 3) crop intrinsics (tensors or arrays).
+
+    Example: ``poses = poses_from_keypoints(normalized_to_pixels(pred, 128, 128), batch["keypoints_3d"], batch["K"], cfg.pnp)``.
+    """
+    kp_px, kp3d, K = (np.asarray(torch.as_tensor(x).detach().cpu(), np.float64) for x in (kp_px, kp3d, K))
+    found = [solve_pose(kp3d[b], kp_px[b], K[b], pnp, seed) for b in range(len(kp_px))]
+    return [None if f is None else f[:2] for f in found]
 
 
 def site_encode(t: torch.Tensor, K: torch.Tensor, zoom: torch.Tensor, size: int) -> torch.Tensor:

@@ -23,7 +23,7 @@ from .common import Checkpointer, CsvLog, progress, seed_everything, select_devi
 from .registry import TrainerUsageError
 
 __all__ = ["EpochBatches", "LoopSettings", "MethodBase", "TrainingMethod", "Transcript", "prepare_run", "eval_folder", "run_epoch",
-           "run_training", "cosine_lr", "augment_epoch", "epoch_steps"]
+           "run_training", "cosine_lr", "chapter_lr", "augment_epoch", "epoch_steps"]
 
 # Pass ``repeat`` of an epoch draws its augmentation as epoch ``epoch + repeat * REPEAT_EPOCH_STRIDE``: a fresh draw
 # that no real epoch of a run (< 65,536 epochs) shares; pass 0 is the epoch itself.
@@ -58,6 +58,22 @@ def cosine_lr(lr: float, epochs: int, epoch: int, end_factor: float, cosine: boo
         return float(lr)
     frac = min(max(epoch / (epochs - 1), 0.0), 1.0)
     return float(lr) * (end_factor + (1.0 - end_factor) * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
+
+def chapter_lr(base_lr: float, epochs: float, position: float, warmup_epochs: float = 1.0,
+               warmup_start: float = 0.1, end_factor: float = 0.5) -> float:
+    """Learning rate at ``position`` (epochs since the chapter start, fractional) of a chapter of ``epochs``.
+
+    Example: ``chapter_lr(0.001, 60, 0.0)  # 1e-4``; ``chapter_lr(0.001, 60, 60)  # 5e-4``.
+    """
+    position = max(0.0, float(position))
+    if warmup_epochs > 0 and position < warmup_epochs:
+        return base_lr * (warmup_start + (1.0 - warmup_start) * position / warmup_epochs)
+    span = float(epochs) - float(warmup_epochs)
+    if span <= 0:
+        return base_lr
+    frac = min(1.0, (position - warmup_epochs) / span)
+    return base_lr * end_factor ** frac
 
 
 @dataclass

@@ -72,7 +72,7 @@ class LossConfig:
 
 @dataclass
 class ScheduleConfig:
-    """Per-chapter lr schedule of :func:`chapter_lr`. Example: ``schedule.end_factor=0.5``."""
+    """Per-chapter lr schedule of :func:`trainers.loop.chapter_lr`. Example: ``schedule.end_factor=0.5``."""
 
     warmup_epochs: float = 1.0
     warmup_start: float = documented(0.1, "warm-up starts at this fraction of the chapter lr")
