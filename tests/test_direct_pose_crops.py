@@ -107,6 +107,11 @@ def test_encoded_gt_is_a_zero_loss_prediction_in_every_coding():
     assert PoseCoding.of_config("full") == PoseCoding("camera", False)
     assert PoseCoding.of_config("bbox") == PoseCoding("site", True)
     assert PoseCoding.of_config("bbox", "egocentric") == PoseCoding("site", False)
+    # A checkpoint's setup gives back the coding it was trained with; one from before SITE is camera / egocentric.
+    for coding in (PoseCoding("site", True, 500.0), PoseCoding("camera", False)):
+        setup = {"translation": coding.translation, "rotation": coding.rotation, "t_scale": coding.t_scale}
+        assert PoseCoding.of_setup(setup) == coding
+    assert PoseCoding.of_setup({"t_scale": 250.0}) == PoseCoding("camera", False, 250.0)
 
 
 def test_segmentation_head_shapes():

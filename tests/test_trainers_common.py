@@ -784,3 +784,18 @@ def test_trainer_config_extends_errors_are_the_recipe_engines(capsys, tmp_path):
             load_train_config(DirectPoseConfig, [f"config={tmp_path / name}", "data=x"])
         assert exc.value.code == 2
         assert capsys.readouterr().err.strip().startswith(message)
+
+
+def test_error_groups_counts_each_row_in_every_group_that_selects_it():
+    from synthgen.trainers.evaluation import error_groups
+    from synthgen.trainers.inference import object_diameters
+
+    rows = [{"obj_id": 3, "re_deg": re, "te_mm": te, "add_s_mm": add}
+            for re, te, add in ((2.0, 10.0, 5.0), (4.0, 30.0, 40.0), (90.0, float("inf"), float("inf")))]
+    diameters = object_diameters({3: {"diameter": 100.0}})
+    parts = error_groups(rows, diameters, {"all": [True] * 3, "near": [True, True, False], "none": [False] * 3})
+    assert parts["all"]["n"] == 3 and parts["all"]["add_s_0.10"] == pytest.approx(1 / 3)
+    assert parts["all"]["median_te_mm"] == 20.0  # the non-finite error is left out of the median
+    assert parts["near"] == {"n": 2, "median_re_deg": 3.0, "median_te_mm": 20.0, "add_s_0.10": 0.5}
+    assert parts["none"] == {"n": 0, "median_re_deg": None, "median_te_mm": None, "add_s_0.10": None}
+    assert error_groups(rows, object_diameters(None), {"all": [True] * 3})["all"]["add_s_0.10"] is None
