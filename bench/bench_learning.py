@@ -197,7 +197,7 @@ def read_eval(out: Path) -> tuple[dict, Path, dict]:
 TEST_TIME = ("detect.", "voting.", "pnp.")
 
 
-def detect_args(method: str, extra: list[str] = ()) -> list[str]:
+def eval_settings(method: str, extra: list[str] = ()) -> list[str]:
     """The test-time settings (:data:`TEST_TIME`) of ``method``'s preset and then of ``extra`` (``--extra``): its
     evaluations find their crops and poses as its training's final evaluation does."""
     return [a for a in [*PRESETS[method], *extra] if a.startswith(TEST_TIME)]
@@ -208,7 +208,7 @@ def eval_argv(method: str, data: Path, ckpt: Path, out: Path, shard: int, detect
     """The eval command of ``method`` for one shard of the benchmark dataset, detector-free."""
     argv = ["eval", f"data={data}", f"checkpoint={ckpt}", f"out={out}", f"eval.shards=[{shard}]",
             f"threads={THREADS}", "progress=false"]
-    argv += ["eval.crops=detected", *detect_args(method, extra)]
+    argv += ["eval.crops=detected", *eval_settings(method, extra)]
     if method == "curriculum":
         argv.append(f"detector={detector}")
     return trainer(method, *argv)
@@ -216,7 +216,7 @@ def eval_argv(method: str, data: Path, ckpt: Path, out: Path, shard: int, detect
 
 def evaluate(method: str, data: Path, ckpt: Path, out: Path, shard: int, detector: Path | None, log: Path,
              extra: list[str] = ()) -> dict:
-    """Evaluate one checkpoint on one shard (``extra``: the run's own settings, see :func:`detect_args`); returns
+    """Evaluate one checkpoint on one shard (``extra``: the run's own settings, see :func:`eval_settings`); returns
     :func:`score`'s row plus the method's extra numbers."""
     seconds = run(eval_argv(method, data, ckpt, out, shard, detector, extra), log)
     overall, csv_path, summary = read_eval(out)

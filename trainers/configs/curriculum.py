@@ -63,7 +63,7 @@ class ModelConfig:
 
 @dataclass
 class LossConfig:
-    """Weights of the L1 and L2 terms of :func:`keypoint_loss`. Example: ``loss.l2_weight=0``."""
+    """Weights of the L1 and L2 terms of :func:`trainers.curriculum.keypoint_loss`. Example: ``loss.l2_weight=0``."""
 
     l1_weight: float = 1.0
     l2_weight: float = 1.0
