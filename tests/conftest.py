@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import pytest
@@ -32,6 +33,35 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subpro
     """Run ``synthgen`` in a subprocess and capture its output."""
     return subprocess.run([sys.executable, "-m", "synthgen.cli", *args], capture_output=True, text=True,
                           cwd=cwd or ROOT, timeout=timeout, env=dict(os.environ))
+
+
+def worker_pids(log_dir: Path) -> list[int]:
+    """Blender worker processes logging into ``log_dir``: this test's only, never another run's."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            if b"synthgen.blender.worker" not in (proc / "cmdline").read_bytes():
+                continue
+            env = dict(kv.split(b"=", 1) for kv in (proc / "environ").read_bytes().split(b"\0") if b"=" in kv)
+        except OSError:
+            continue
+        if env.get(b"SYNTHGEN_WORKER_LOG", b"").decode().startswith(str(log_dir) + os.sep):
+            pids.append(int(proc.name))
+    return pids
+
+
+def wait_dead(pid: int, timeout: float = 5.0) -> None:
+    """Until ``pid`` has exited (a zombie counts): then it writes nothing more."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        try:
+            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
+                return
+        except (OSError, IndexError):
+            return
+        time.sleep(0.005)
 
 
 def write_room_blend(path: Path) -> Path:

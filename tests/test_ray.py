@@ -21,7 +21,7 @@ from synthgen.generate.config import load_recipe
 from synthgen.generate.executor import Chunk, LocalExecutor, executor_for
 from synthgen.generate.ray_executor import ClusterTooSmall, RayExecutor, RayNotInstalled, check_task_fits, run_ray
 
-from .conftest import run_cli, tiny_overrides
+from .conftest import run_cli, tiny_overrides, wait_dead, worker_pids
 from .test_render_runs import SAME_AS_TINY, dataset_digest
 
 
@@ -44,35 +44,6 @@ def render_with_ray(monkeypatch, out: Path, *extra: str) -> tuple[render.RenderS
                         lambda cfg: RecordingRay(local_num_cpus=2, num_cpus_per_task=1, max_in_flight=cfg.workers))
     summary = render.render_dataset(load_recipe("linemod", tiny_overrides(out, *SAME_AS_TINY, *extra)))
     return summary, used
-
-
-def worker_pids(log_dir: Path) -> list[int]:
-    """Blender worker processes logging into ``log_dir``: this test's only, never another run's."""
-    pids = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            if b"synthgen.blender.worker" not in (proc / "cmdline").read_bytes():
-                continue
-            env = dict(kv.split(b"=", 1) for kv in (proc / "environ").read_bytes().split(b"\0") if b"=" in kv)
-        except OSError:
-            continue
-        if env.get(b"SYNTHGEN_WORKER_LOG", b"").decode().startswith(str(log_dir) + os.sep):
-            pids.append(int(proc.name))
-    return pids
-
-
-def wait_dead(pid: int, timeout: float = 5.0) -> None:
-    """Until ``pid`` has exited (a zombie counts): then it writes nothing more."""
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        try:
-            if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
-                return
-        except (OSError, IndexError):
-            return
-        time.sleep(0.005)
 
 
 @pytest.mark.bpy

@@ -18,7 +18,7 @@ from synthgen.generate.config import NON_CONTENT_KEYS
 from synthgen.dataset.shards import lock_path
 from synthgen.dataset.validate import validate_dataset
 
-from .conftest import ROOT, run_cli, tiny_overrides
+from .conftest import ROOT, run_cli, tiny_overrides, worker_pids
 
 pytestmark = pytest.mark.bpy
 
@@ -76,6 +76,42 @@ def test_kill_mid_run_then_resume_is_identical(tiny_dataset, tmp_path):
     assert validate_dataset(out) == []
     result = run_cli("render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY))
     assert result.returncode == 0, result.stderr
+    assert dataset_digest(out) == dataset_digest(tiny_dataset)
+
+
+def segfault_first_worker_after_its_first_frame(out: Path, proc: subprocess.Popen) -> list[int]:
+    """SIGSEGV, once, the Blender worker of ``out``'s run as soon as shard 0's first frame is written."""
+    first = out / ".synthgen_tmp" / "train_pbr" / "000000" / "frag" / "000000.json"
+    deadline = time.time() + 300
+    while not first.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.005)
+    pids = worker_pids((out / ".synthgen_tmp" / "logs").resolve())
+    for pid in pids:
+        os.kill(pid, signal.SIGSEGV)  # what a crash in Blender does
+    return pids
+
+
+@pytest.mark.parametrize("retries", [2, 0])
+def test_a_crashed_worker_is_restarted_or_the_run_stops_in_one_line_and_resumes(tiny_dataset, tmp_path, retries):
+    out = tmp_path / "crashed"
+    cmd = [sys.executable, "-m", "synthgen.cli", "render", "recipe=linemod",
+           *tiny_overrides(out, *SAME_AS_TINY, "workers=1", f"render.worker_retries={retries}")]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    killed = segfault_first_worker_after_its_first_frame(out, proc)
+    stdout, stderr = proc.communicate(timeout=600)
+    assert killed, "no Blender worker was found to crash"
+    if retries:
+        assert proc.returncode == 0, stderr
+        assert "synthgen: warning: render worker lost" in stderr and "SIGSEGV" in stderr, stderr
+    else:
+        lines = stderr.strip().splitlines()
+        assert proc.returncode == 1 and len(lines) == 1, stderr
+        assert lines[0].startswith("synthgen: error: render worker lost") and "SIGSEGV" in lines[0]
+        log = Path(lines[0].rsplit("(log: ", 1)[1].rstrip(")"))
+        assert "Fatal Python error: Segmentation fault" in log.read_text(errors="replace")  # each thread's stack
+        assert not (out / "train_pbr" / "000000").exists()  # the crashed shard is not visible
+        result = run_cli("render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY, "workers=1"))
+        assert result.returncode == 0, result.stderr
     assert dataset_digest(out) == dataset_digest(tiny_dataset)
 
 

@@ -19,7 +19,9 @@ Protocol (one JSON object per line; the setup message is built by :func:`synthge
   frame renders, and sent once they are all written; ``rss_mb``: this process's resident memory after it),
   then ``{"event": "done"}``
 * in  ``{"type": "exit"}``
-* on failure: out ``{"event": "error", "message": "..."}`` and exit code 1.
+* on failure: out ``{"event": "error", "message": "..."}`` and exit code 1. A crash (a signal) sends nothing;
+  the Python stack of each thread at that moment is in the log (:mod:`faulthandler`), and the parent restarts
+  the worker (``render.worker_retries``, :func:`synthgen.generate.executor.render_with_restarts`).
 
 Blender prints to the process's stdout from C; the protocol therefore uses a duplicate of the
 original stdout, and fd 1 is pointed at the log file named by ``SYNTHGEN_WORKER_LOG``.
@@ -27,6 +29,7 @@ original stdout, and fd 1 is pointed at the log file named by ``SYNTHGEN_WORKER_
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import os
 import sys
@@ -105,6 +108,7 @@ def serve(proto, stdin) -> int:
 def main() -> int:
     """Entry point of the worker process. Example: ``python -m synthgen.blender.worker``."""
     proto = _open_protocol_channel()
+    faulthandler.enable(all_threads=True)  # a crash inside Blender leaves every thread's Python stack in the log
     try:
         return serve(proto, sys.stdin)
     except Exception as exc:  # report any failure to the parent in one line, full trace in the log

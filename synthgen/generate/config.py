@@ -26,7 +26,7 @@ from synthgen.schema_help import config_error_message, config_keys, did_you_mean
 
 # Keys that change how a dataset is produced but not what it contains.
 NON_CONTENT_KEYS = ("out", "workers", "executor", "ray", "overwrite", "render.threads", "render.recycle_after",
-                    "progress")
+                    "render.worker_retries", "progress")
 
 
 class RecipeError(SynthgenError, ValueError):
@@ -299,6 +299,8 @@ class RenderConfig:
     rendered pixels' luminance to 0.8 (factor clamped to [0.25, 4], written to the sidecar), as a
     camera's auto-exposure would: for 3D scenes, whose lamps make some frames blown and others dim.
     ``recycle_after``: restart each Blender worker after this many frames (0: never) to keep memory flat.
+    ``worker_retries``: restarts of a local Blender worker killed by a signal (a crash, the OOM killer) while
+    rendering one chunk; its frames already written are kept (``ray.max_retries`` is Ray's own).
     Light transport: ``max_bounces`` caps every path, ``diffuse_bounces`` / ``glossy_bounces`` /
     ``transmission_bounces`` / ``transparent_bounces`` cap each kind (BlenderProc: diffuse 3, glossy 0,
     max 3); ``caustics`` keeps reflective/refractive caustics; ``filter_glossy`` blurs glossy paths after a
@@ -342,6 +344,7 @@ class RenderConfig:
     clamp_indirect: float = documented(10.0, "largest value an indirect sample may add (0: no clamp)")
     threads: int = documented(0, "render threads per worker (0: CPU cores / workers)")
     recycle_after: int = documented(500, "restart each Blender worker after this many frames (0: never)")
+    worker_retries: int = documented(2, "restarts of a worker killed by a signal (a crash) in one chunk")
 
 
 @dataclass
@@ -636,7 +639,7 @@ def check_values(cfg: DictConfig) -> None:
     for key in ("num_images", "frames_per_shard", "workers", "camera.width", "camera.height", "pose_groups.size",
                 "render.samples", "render.background_samples", "views.max_tries", "lights.count_max", "labels.n_aspects"):
         require(OmegaConf.select(cfg, key) >= 1, key, "must be >= 1")
-    for key in ("seed", "render.recycle_after", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
+    for key in ("seed", "render.recycle_after", "render.worker_retries", "views.margin_px", "pose_groups.max_rotation_deg", "pose_groups.max_translation_mm", "render.region_margin_px", "render.threads",
                 "render.max_bounces", "render.diffuse_bounces", "render.glossy_bounces", "render.transmission_bounces",
                 "render.transparent_bounces", "render.adaptive_min_samples", "render.filter_glossy", "render.clamp_indirect", "lights.count_min", "views.lookat_jitter_mm",
                 "lights.energy_min", "lights.ambient_min", "render.adaptive_threshold"):

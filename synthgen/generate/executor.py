@@ -18,13 +18,16 @@ from __future__ import annotations
 import json
 import os
 import queue
+import signal
 import subprocess
 import sys
 import threading
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Protocol
 
+from synthgen.dataset.shards import frame_done
 from synthgen.errors import SynthgenError
 from synthgen.generate.worker_setup import WorkerSetup
 
@@ -36,6 +39,11 @@ class WorkerError(SynthgenError, RuntimeError):
     """
 
     exit_code = 1
+
+
+class WorkerLost(WorkerError):
+    """The Blender worker was killed by a signal (a crash in Blender, the OOM killer, ``kill -9``, a lost node),
+    not stopped by an error it reported: the same frames are worth rendering again in a fresh worker."""
 
 
 @dataclass
@@ -160,7 +168,26 @@ class WorkerProcess:
             self._fail(f"protocol error: expected {name}, got {event}")
 
     def _fail(self, reason: str):
+        try:
+            code = self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:  # still running after a reported error: not a loss
+            code = None
+        if code is not None and code < 0:
+            raise WorkerLost(f"render worker lost: {reason} ({_signal_name(-code)}) (log: {self.log_path})")
         raise WorkerError(f"render worker failed: {reason} (log: {self.log_path})")
+
+    def restart(self) -> None:
+        """Replace the worker process with a fresh one (set up as before), killing the old one if it still runs.
+
+        Example: ``try: w.render(chunk, print) except WorkerLost: w.restart()``.
+        """
+        self.kill()
+        for pipe in (self.proc.stdin, self.proc.stdout):
+            try:
+                pipe.close()
+            except OSError:  # the dead worker's end of the pipe is gone already
+                pass
+        self._start()
 
     def render(self, chunk: Chunk, on_frame: Callable[[int], None]) -> None:
         """Render a chunk, calling ``on_frame(index)`` as each frame completes."""
@@ -193,14 +220,58 @@ class WorkerProcess:
             self.proc.wait()
 
 
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return f"signal {number}"
+
+
+def render_with_restarts(proc: WorkerProcess, chunk: Chunk, on_frame: Callable[[int], None], retries: int,
+                         stop: threading.Event | None = None) -> None:
+    """Render the planned ``chunk`` on ``proc``; when the worker is lost (:class:`WorkerLost`), warn, restart it
+    and render the frames it had not reported, at most ``retries`` times, then re-raise.
+
+    A frame whose fragment is on disk (its files complete) although its event was lost with the worker is
+    reported without rendering it again. Safe because a frame is a pure function of its plan and writes its
+    own files. No restart once ``stop`` is set (the run is being stopped). ``on_frame(index)`` runs once per frame.
+
+    Example: ``render_with_restarts(WorkerProcess(log, setup), planner(chunk), print, retries=2)``.
+    """
+    reported: set = set()
+
+    def report(index: int) -> None:
+        reported.add(index)
+        on_frame(index)
+
+    for attempt in range(retries + 1):
+        left = [f for f in chunk.frames if f["index"] not in reported]
+        for frame in left:
+            if attempt and frame_done(chunk.shard_dir, frame["im_id"]):
+                report(frame["index"])
+        left = [f for f in left if f["index"] not in reported]
+        if not left:
+            return
+        try:
+            proc.render(Chunk(chunk.shard, chunk.shard_dir, [f["index"] for f in left], left), report)
+            return
+        except WorkerLost as exc:
+            if attempt == retries or (stop is not None and stop.is_set()):
+                raise
+            warnings.warn(f"{exc}; restarting it ({attempt + 1} of render.worker_retries={retries}), "
+                          f"shard {chunk.shard:06d} goes on from its first unwritten frame")
+            proc.restart()
+
+
 def run_local(chunks: list[Chunk], workers: int, setup: WorkerSetup, log_dir: Path,
               on_frame: OnFrame, planner: Planner) -> list[list[float]]:
     """Render ``chunks`` on ``workers`` processes; ``on_frame(shard, index)`` runs under a lock.
 
     ``planner(chunk)`` returns the chunk with its frame plans; it is called as each chunk is taken.
 
-    Returns each worker's RSS (MiB) after every frame it rendered. The first failure stops every
-    worker and is re-raised; KeyboardInterrupt kills the workers.
+    Returns each worker's RSS (MiB) after every frame it rendered. A worker killed by a signal is restarted
+    (``render.worker_retries`` times per chunk, :func:`render_with_restarts`); any other failure, or a worker
+    lost once too often, stops every worker and is re-raised; KeyboardInterrupt kills the workers.
 
     Example: ``run_local(chunks, 2, setup, Path("out/.synthgen_tmp/logs"), on_frame, planner)``.
     """
@@ -228,7 +299,7 @@ def run_local(chunks: list[Chunk], workers: int, setup: WorkerSetup, log_dir: Pa
                     with lock:
                         on_frame(shard, index)
 
-                proc.render(planner(chunk), frame_done)
+                render_with_restarts(proc, planner(chunk), frame_done, setup.render.worker_retries, stop)
             proc.close()
         except BaseException as exc:  # collected and re-raised in the calling thread
             with lock:

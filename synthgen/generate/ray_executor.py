@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from synthgen.errors import SynthgenError
-from synthgen.generate.executor import Chunk, OnFrame, Planner, WorkerError, WorkerProcess
+from synthgen.generate.executor import Chunk, OnFrame, Planner, WorkerError, WorkerLost, WorkerProcess
 from synthgen.dataset.shards import frame_done
 from synthgen.generate.worker_setup import WorkerSetup
 
@@ -50,10 +50,6 @@ IDLE_CLOSE_S = 30.0  # a warm Blender worker with no chunk for this long is clos
 
 class RayNotInstalled(SynthgenError, ImportError):
     """``executor=ray`` was asked for but Ray cannot be imported."""
-
-
-class WorkerLost(WorkerError):
-    """The Blender worker was killed by a signal (OOM, lost node...): the chunk is worth retrying."""
 
 
 class ClusterTooSmall(SynthgenError, RuntimeError):
@@ -97,19 +93,6 @@ def import_ray():
     return ray
 
 
-class _TaskWorker(WorkerProcess):
-    """A :class:`WorkerProcess` whose failures say whether Blender was killed (retry) or reported an error."""
-
-    def _fail(self, reason: str):
-        try:
-            code = self.proc.wait(timeout=5)
-        except Exception:  # still running after a reported error: not a loss
-            code = None
-        if code is not None and code < 0:  # killed by a signal (OOM killer, kill -9, lost node)
-            raise WorkerLost(f"render worker lost: {reason} (log: {self.log_path})")
-        super()._fail(reason)
-
-
 class _WarmWorker:
     """The Blender worker kept alive between tasks in one Ray worker process.
 
@@ -119,12 +102,12 @@ class _WarmWorker:
     """
 
     lock = threading.Lock()
-    proc: _TaskWorker | None = None
+    proc: WorkerProcess | None = None
     key: tuple | None = None
     generation = 0
 
     @classmethod
-    def acquire(cls, setup: WorkerSetup, log_dir: str) -> _TaskWorker:
+    def acquire(cls, setup: WorkerSetup, log_dir: str) -> WorkerProcess:
         key = (json.dumps(setup.to_message(), sort_keys=True), str(log_dir), os.environ.get("CUDA_VISIBLE_DEVICES"))
         with cls.lock:
             cls.generation += 1  # disarms a pending idle close
@@ -133,7 +116,7 @@ class _WarmWorker:
                 cls.proc = None
             if cls.proc is None:
                 log = Path(log_dir) / f"ray-{socket.gethostname()}-{os.getpid()}.log"
-                cls.proc, cls.key = _TaskWorker(log, setup), key
+                cls.proc, cls.key = WorkerProcess(log, setup), key
             return cls.proc
 
     @classmethod
