@@ -15,7 +15,7 @@ import torch
 from synthgen.dataset import bop_io
 from synthgen.pose.metrics import BOP_RESULTS_HEADER, box_iou, evaluate_poses, re as rot_error, read_bop_results_csv
 from synthgen.pose.voting import keypoint_vector_field
-from synthgen.trainers.aspect_keypoints import infer_instance
+from synthgen.trainers.aspect_inference import infer_instance
 from synthgen.trainers.data import BopShards, project, warp_image
 from synthgen.trainers.inference import (DetectConfig, bop_images, bop_results_name, infer_images, letterbox_affine,
                                           detection_numbers, load_detector, mask_regions, match_estimates, metric_models, object_models)

@@ -24,11 +24,8 @@ from synthgen.trainers.aspect_keypoints import (
     aspect_confidence_loss,
     aspect_keypoint_losses,
     errors_by_aspect,
-    estimate_pose,
-    infer_instance,
     main,
     onehot_confidence_target,
-    predict,
     segmentation_loss,
     symmetric_vector_field_loss,
     train_step,
@@ -36,6 +33,7 @@ from synthgen.trainers.aspect_keypoints import (
     vector_field_target,
     view_confidence_target,
 )
+from synthgen.trainers.aspect_inference import estimate_pose, infer_instance, predict
 from synthgen.trainers.geometry import coarse_pose
 from tests.test_voting import angular_noise_field
 
@@ -370,7 +368,8 @@ SMALL = ["image_size=64", "backbone.width_mult=0.35", "decoder.channels=[32,16,1
 
 @pytest.mark.bpy
 def test_training_steps_reduce_the_loss_and_overfit_four_images(tiny_dataset):
-    from synthgen.trainers.aspect_keypoints import _aspect_tensors, _to_device, object_tables
+    from synthgen.trainers.aspect_inference import aspect_tensors, object_tables
+    from synthgen.trainers.aspect_keypoints import _to_device
     from synthgen.trainers.nets import object_index_lookup
     from synthgen.trainers.common import split_shards
     from synthgen.trainers.data import BopShards
@@ -387,7 +386,7 @@ def test_training_steps_reduce_the_loss_and_overfit_four_images(tiny_dataset):
     batch = _to_device(torch.utils.data.default_collate([ds[i] for i in range(4)]), torch.device("cpu"),
                        object_index_lookup(obj_ids))
     lc = LossConfig(conf_target="view")
-    tabs = _aspect_tensors(tab, "cpu")
+    tabs = aspect_tensors(tab, "cpu")
     hist = [train_step(net, opt, batch, lc, tabs) for _ in range(35)]
     first, few, last = hist[0], hist[4], hist[-1]
     assert few["total"] < first["total"]
@@ -399,7 +398,7 @@ def test_training_steps_reduce_the_loss_and_overfit_four_images(tiny_dataset):
 
 @pytest.mark.bpy
 def test_matched_keypoint_order_reorders_targets_tables_and_visibility_alike(tiny_dataset):
-    from synthgen.trainers.aspect_keypoints import object_tables
+    from synthgen.trainers.aspect_inference import object_tables
     from synthgen.trainers.data import BopShards, project
 
     stored = BopShards(tiny_dataset, image_size=64, keypoint_set="thesis")

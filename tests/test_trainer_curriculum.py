@@ -14,17 +14,8 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from synthgen.geometry import rotation_about_axis
 from synthgen.trainers.config import PnPSection, load_train_config
-from synthgen.trainers.curriculum import (
-    ChapterBatchSampler,
-    CurriculumConfig,
-    KeypointRegressor,
-    batch_layout,
-    curriculum_plan,
-    keypoint_loss,
-    locate_epoch,
-    main,
-    train_step,
-)
+from synthgen.trainers.curriculum import CurriculumConfig, KeypointRegressor, keypoint_loss, main, train_step
+from synthgen.trainers.curriculum_schedule import ChapterBatchSampler, batch_layout, curriculum_plan, locate_epoch
 from synthgen.trainers.data import BopShards, project
 from synthgen.trainers.geometry import normalized_to_pixels, pixels_to_normalized, poses_from_keypoints
 from synthgen.trainers.loop import chapter_lr

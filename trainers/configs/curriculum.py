@@ -13,10 +13,11 @@ from omegaconf import MISSING
 from synthgen.schema_help import documented
 
 from ..config import AugmentSection as BaseAugment
-from ..config import PnPSection, SplitEvalSection, TrainerConfig
+from ..config import PnPSection, SplitEvalSection, TrainerConfig, choice_errors
+from ..curriculum_schedule import batch_layout, curriculum_plan
 
 __all__ = ["CurriculumConfig", "ChapterConfig", "ChaptersConfig", "ModelConfig", "LossConfig", "ScheduleConfig",
-           "AugmentSection", "HardConfig", "EvalSection", "CONFIG", "PATHS", "MANY_ROOTS"]
+           "AugmentSection", "HardConfig", "EvalSection", "CONFIG", "PATHS", "MANY_ROOTS", "check_config"]
 
 
 @dataclass
@@ -155,3 +156,33 @@ CONFIG = CurriculumConfig
 
 PATHS = {"data_ch2": "folder", "detector": "file"}
 MANY_ROOTS = True  # data and data_ch2 may each list several dataset folders
+
+
+def check_config(cfg) -> list[str]:
+    """Impossible settings of curriculum's own keys (values only; nothing is read), one line each.
+
+    Example: ``check_config(cli.load_config(curriculum, ["data=out/lm"]))  # []``.
+    """
+    errors = choice_errors(cfg, {"curriculum": ("chapters", "mixed"), "crop": ("bbox", "full"),
+                                 "hard.mask_mode": ("patch", "loss"), "hard.group_reduce": ("mean", "max"),
+                                 "hard.group_criterion": ("consistency", "error")})
+    if int(cfg.image_size) < 32:
+        errors.append(f"image_size must be >= 32, got {cfg.image_size}")
+    if cfg.eval.crops == "detected" and not cfg.detector:
+        errors.append("eval.crops=detected needs detector=PATH (an aspect_keypoints or direct_pose checkpoint "
+                      "whose segmentation finds the object without GT), or name the oracle: eval.crops=gt_oracle")
+    if cfg.mode == "eval" and cfg.eval.split and cfg.eval.crops != "detected":
+        errors.append("eval.split reads BOP splits without synthgen labels: it needs eval.crops=detected")
+    for key in ("occlusion_around_keypoints", "occlusion_keypoint_scale"):
+        if cfg.augment[key] != BaseAugment.__dataclass_fields__[key].default:
+            errors.append(f"augment.{key} is set by the chapters (chapters.chN.occlusion_scale_start / _end)")
+    try:
+        for ch in curriculum_plan(cfg):
+            c = ch.cfg
+            batch_layout(int(c.batch_size), float(c.ch1_fraction), float(c.mask_fraction),
+                         float(c.saliency_fraction), float(c.group_fraction))
+            if float(c.lr) <= 0:
+                errors.append(f"{ch.name}: lr must be > 0, got {c.lr}")
+    except ValueError as exc:
+        errors.append(str(exc))
+    return errors
