@@ -295,11 +295,11 @@ def run_local(chunks: list[Chunk], workers: int, setup: WorkerSetup, log_dir: Pa
                 except queue.Empty:
                     break
 
-                def frame_done(index: int, shard=chunk.shard) -> None:
+                def report_frame(index: int, shard=chunk.shard) -> None:
                     with lock:
                         on_frame(shard, index)
 
-                render_with_restarts(proc, planner(chunk), frame_done, setup.render.worker_retries, stop)
+                render_with_restarts(proc, planner(chunk), report_frame, setup.render.worker_retries, stop)
             proc.close()
         except BaseException as exc:  # collected and re-raised in the calling thread
             with lock:
