@@ -913,14 +913,26 @@ class _HullViews:
         clock.lap("table")
 
     def cast_slack(self, parts, decided, origin: np.ndarray) -> float:
-        """The float32 slack of :meth:`_Occluder.blocked` over all segments to cast, as one call on all of them computes it."""
-        far, longest = 0.0, 0.0
+        """The float32 slack of :meth:`_Occluder.blocked` for all segments to cast: the used cameras' largest
+        distance from ``origin`` and, for the longest segment, its triangle-inequality bound (that distance plus
+        the used hull vertices' largest one). A larger slack only sends more hits to the exact test, so the
+        result does not depend on it; the bound needs no pass over the segments."""
+        far, hv_far = 0.0, 0.0
         for (a, b), (_, hi, vi) in zip(parts, decided):
             if len(hi):
-                starts = self.cams[a:b][vi]
-                far = max(far, float(np.abs(starts - origin).max()))
-                longest = max(longest, float(np.linalg.norm(self.p.HV[hi] - starts, axis=1).max()))
-        return _float32_slack(far, longest)
+                cams, verts = np.zeros(b - a, bool), np.zeros(len(self.p.HV), bool)
+                cams[vi], verts[hi] = True, True
+                far = max(far, float(np.abs(self.cams[a:b][cams] - origin).max()))
+                hv_far = max(hv_far, float(np.linalg.norm(self.p.HV[verts] - origin, axis=1).max()))
+        return _float32_slack(far, far * np.sqrt(3.0) + hv_far)
+
+
+def _build_occluder(p: HullProblem, stages: dict) -> "_Occluder":
+    """The :class:`_Occluder` of ``p``'s mesh, its thread's CPU seconds added to ``stages["cast"]``."""
+    clock = _StageClock(stages, time.thread_time)
+    occ = _Occluder(p.V, p.F, GROW * p.radius)
+    clock.lap("cast")
+    return occ
 
 
 def _run_parts(fn, parts, threads: int) -> list:
@@ -981,13 +993,19 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
     threads = _default_threads() if threads is None else max(1, int(threads))
     parts = _view_parts(len(p.D), threads)
     part_stages: list[dict] = [{} for _ in parts]  # CPU seconds of the worker threads, per part
-    decided = _run_parts(lambda k: h.decide(parts[k], part_stages[k]), range(len(parts)), threads)
+    build_stages: dict = {}
+    with ThreadPoolExecutor(1) as pool:
+        # Segments are cast only where a hull face is not decided by flush vertices: build the occluder meanwhile.
+        building = pool.submit(_build_occluder, p, build_stages) if len(h.mixed) else None
+        decided = _run_parts(lambda k: h.decide(parts[k], part_stages[k]), range(len(parts)), threads)
+        occ = building.result() if building is not None else None
     clock.skip()
-    occ, slack = None, 0.0
+    slack = 0.0
     if any(len(hi) for _, hi, _ in decided):
-        occ = _Occluder(p.V, p.F, GROW * p.radius)
+        occ = occ if occ is not None else _build_occluder(p, build_stages)
         slack = h.cast_slack(parts, decided, occ.origin)
     clock.lap("cast")
+    part_stages.append(build_stages)
     table = np.empty((len(p.D), (len(p.HF) + 7) // 8), np.uint8)
     _run_parts(lambda k: h.finish(parts[k], *decided[k], occ, slack, table, part_stages[k]), range(len(parts)), threads)  # disjoint rows
     clock.skip()
