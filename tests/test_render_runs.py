@@ -58,14 +58,19 @@ def test_rerun_of_complete_dataset_renders_nothing(tiny_dataset):
     assert dataset_digest(tiny_dataset) == before
 
 
+def wait_until_written(path: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
+    """Until ``path`` (a frame's fragment) exists, the run ``proc`` has ended, or ``timeout`` seconds passed."""
+    deadline = time.time() + timeout
+    while not path.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.005)
+
+
 def test_kill_mid_run_then_resume_is_identical(tiny_dataset, tmp_path):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "synthgen.cli", "render", "recipe=linemod", *tiny_overrides(out, *SAME_AS_TINY)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     partial = out / ".synthgen_tmp" / "train_pbr" / "000001" / "frag" / "000000.json"
-    deadline = time.time() + 300
-    while not partial.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.01)
+    wait_until_written(partial, proc)
     os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its Blender workers, mid-way through shard 1
     proc.wait()
     visible = sorted(p.name for p in (out / "train_pbr").iterdir())
@@ -81,10 +86,7 @@ def test_kill_mid_run_then_resume_is_identical(tiny_dataset, tmp_path):
 
 def segfault_first_worker_after_its_first_frame(out: Path, proc: subprocess.Popen) -> list[int]:
     """SIGSEGV, once, the Blender worker of ``out``'s run as soon as shard 0's first frame is written."""
-    first = out / ".synthgen_tmp" / "train_pbr" / "000000" / "frag" / "000000.json"
-    deadline = time.time() + 300
-    while not first.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.005)
+    wait_until_written(out / ".synthgen_tmp" / "train_pbr" / "000000" / "frag" / "000000.json", proc)
     pids = worker_pids((out / ".synthgen_tmp" / "logs").resolve())
     for pid in pids:
         os.kill(pid, signal.SIGSEGV)  # what a crash in Blender does

@@ -245,11 +245,11 @@ def render_with_restarts(proc: WorkerProcess, chunk: Chunk, on_frame: Callable[[
         on_frame(index)
 
     for attempt in range(retries + 1):
+        if attempt:  # after a restart: frames the lost worker wrote but could not report
+            for frame in chunk.frames:
+                if frame["index"] not in reported and frame_done(chunk.shard_dir, frame["im_id"]):
+                    report(frame["index"])
         left = [f for f in chunk.frames if f["index"] not in reported]
-        for frame in left:
-            if attempt and frame_done(chunk.shard_dir, frame["im_id"]):
-                report(frame["index"])
-        left = [f for f in left if f["index"] not in reported]
         if not left:
             return
         try:

@@ -1001,8 +1001,7 @@ def hull_visibility_sets(mesh_vertices, mesh_faces, directions, distance=None, e
         occ = building.result() if building is not None else None
     clock.skip()
     slack = 0.0
-    if any(len(hi) for _, hi, _ in decided):
-        occ = occ if occ is not None else _build_occluder(p, build_stages)
+    if any(len(hi) for _, hi, _ in decided):  # only pairs of faces in h.mixed are cast, so occ was built
         slack = h.cast_slack(parts, decided, occ.origin)
     clock.lap("cast")
     part_stages.append(build_stages)
