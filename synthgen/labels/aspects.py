@@ -246,9 +246,10 @@ def _byte_order(points: np.ndarray) -> np.ndarray:
 
 def _dense_above_bits(normals: np.ndarray, offsets: np.ndarray, points: np.ndarray, beta: float) -> np.ndarray:
     """Bit-packed ``normals @ points.T > offsets[:, None]``: float32, and float64 for rows with an entry within ``beta``."""
-    G = normals.astype(np.float32) @ points.T.astype(np.float32)
-    out = np.packbits(G > (offsets + beta).astype(np.float32)[:, None], axis=1)
-    unsure = np.nonzero((out != np.packbits(G > (offsets - beta).astype(np.float32)[:, None], axis=1)).any(axis=1))[0]
+    G = normals.astype(np.float32) @ np.ascontiguousarray(points.T, dtype=np.float32)  # C order: a fast BLAS call
+    G -= offsets.astype(np.float32)[:, None]
+    out = np.packbits(G > np.float32(beta), axis=1)
+    unsure = np.nonzero((np.abs(G) <= np.float32(beta)).any(axis=1))[0]
     if len(unsure):
         out[unsure] = np.packbits((normals[unsure] @ points.T) > offsets[unsure, None], axis=1)
     return out
@@ -629,13 +630,14 @@ class _Solid:
             return out
         H = (self.HV[rows] - self.c).astype(np.float32)
         Cr = (cams - self.c).astype(np.float32)
+        CrT = np.ascontiguousarray(Cr.T)  # C order: a fast BLAS call
         cc = np.einsum("ij,ij->i", Cr, Cr)[None]
         hh = np.einsum("ij,ij->i", H, H)[:, None]
         r2 = np.float32(self.ball**2 * (1 - 1e-4))
         slack = np.float32(self.eps + 1e-4 * float(np.sqrt(cc.max())))
         step = max(1, _BLOCK // max(1, len(cams)))
         for s in range(0, len(rows), step):
-            g = H[s : s + step] @ Cr.T  # h . C
+            g = H[s : s + step] @ CrT  # h . C
             dd = hh[s : s + step] - 2 * g + cc  # |h - C|^2
             t = np.clip((cc - g) / dd, 0, 1)  # closest point C + t (h - C) to the centre
             q2 = cc + 2 * t * (g - cc) + t * t * dd
