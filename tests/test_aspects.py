@@ -356,6 +356,17 @@ def test_view_parts_cover_whole_bytes():
         assert all(a % 8 == 0 and a < b for a, b in parts) and all(b == c for (_, b), (c, _) in zip(parts, parts[1:]))
 
 
+def test_dense_plane_tests_are_exact_next_to_the_plane():
+    """Entries within the float32 margin of their plane are decided in float64 (the unsure rows' path)."""
+    rng = np.random.default_rng(11)
+    n, p = rng.normal(size=(64, 3)), rng.normal(size=(200, 3)) * 300
+    exact = n @ p.T
+    o = exact[np.arange(64), rng.integers(0, 200, 64)] + rng.choice([-1e-9, 0.0, 1e-9], 64)  # on a point's plane
+    for points in (p, np.asfortranarray(p)):
+        bits = A._dense_above_bits(n, o, points, beta=1e-3)
+        assert np.array_equal(bits, np.packbits(exact > o[:, None], axis=1))
+
+
 def test_bit_table_helpers_match_dense():
     rng = np.random.default_rng(6)
     for rows, cols in [(1, 1), (5, 9), (300, 1000), (64 * 3 + 5, 77), (8 * 64 * 2 + 3, 16)]:
