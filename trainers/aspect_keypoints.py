@@ -53,13 +53,18 @@ def _cba(cin: int, cout: int, k: int = 3) -> nn.Sequential:
 class AspectKeypointNet(nn.Module):
     """MobileNetV2 (dilated, stride 8) + skip/upsampling decoder; heads: segmentation, vector field, aspects.
 
+    ``head_stride=2`` puts the segmentation and vector-field heads on the stride-2 block and upsamples their output
+    bilinearly to the input size: no full-resolution block (``decoder_channels[3]`` unused), about half the step time.
+
     Example: ``AspectKeypointNet(13, [16], width_mult=0.35)(torch.zeros(1, 3, 64, 64))["seg"].shape  # (1, 1, 64, 64)``.
     """
 
     def __init__(self, n_keypoints: int = 13, n_aspects=None, width_mult: float = 1.0,
                  decoder_channels=(128, 64, 32, 32), aspect_hidden: int = 256, seg_classes: int = 1,
-                 output_stride: int = 8):
+                 output_stride: int = 8, head_stride: int = 1):
         super().__init__()
+        if head_stride not in (1, 2):
+            raise ValueError(f"head_stride must be 1 or 2, got {head_stride}")
         if seg_classes not in (1, 2):
             raise ValueError(f"seg_classes must be 1 or 2, got {seg_classes}")
         self.n_keypoints = int(n_keypoints)
@@ -70,8 +75,10 @@ class AspectKeypointNet(nn.Module):
         self.block8 = nn.Sequential(_cba(ch["out"], c8, 1), _cba(c8, c8, 3))
         self.block4 = _cba(c8 + ch["s4"], c4)
         self.block2 = _cba(c4 + ch["s2"], c2)
-        self.block1 = _cba(c2 + 3, c1)
-        self.head = nn.Conv2d(c1, self.seg_classes + 2 * self.n_keypoints, 1)
+        self.head_stride = int(head_stride)
+        if self.head_stride == 1:
+            self.block1 = _cba(c2 + 3, c1)
+        self.head = nn.Conv2d(c1 if self.head_stride == 1 else c2, self.seg_classes + 2 * self.n_keypoints, 1)
         self.n_aspects = None if n_aspects is None else [int(n) for n in n_aspects]
         if self.n_aspects is not None:
             if not self.n_aspects or min(self.n_aspects) < 1:
@@ -97,8 +104,11 @@ class AspectKeypointNet(nn.Module):
         y = self.block4(torch.cat([y, f["s4"]], 1))
         y = F.interpolate(y, size=f["s2"].shape[-2:], mode="bilinear", align_corners=False)
         y = self.block2(torch.cat([y, f["s2"]], 1))
-        y = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
-        y = self.head(self.block1(torch.cat([y, x], 1)))
+        if self.head_stride == 1:
+            y = F.interpolate(y, size=x.shape[-2:], mode="bilinear", align_corners=False)
+            y = self.head(self.block1(torch.cat([y, x], 1)))
+        else:
+            y = F.interpolate(self.head(y), size=x.shape[-2:], mode="bilinear", align_corners=False)
         out = {"seg": y[:, :self.seg_classes], "vec": y[:, self.seg_classes:]}
         if self.has_aspect:
             B = x.shape[0]
@@ -124,7 +134,7 @@ def network(meta: dict) -> AspectKeypointNet:
         n_aspects=meta["tables"]["n_aspects"] if meta["tables"]["aspect"] else None,
         width_mult=meta["width_mult"], decoder_channels=meta["decoder_channels"],
         aspect_hidden=meta["aspect_hidden"], seg_classes=2 if meta["segmentation"] == "ce" else 1,
-        output_stride=meta["output_stride"])
+        output_stride=meta["output_stride"], head_stride=meta.get("head_stride", 1))
 
 
 def vector_field_target(keypoints_2d: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -337,6 +347,7 @@ def _meta_from_cfg(cfg, tables: dict) -> dict:
     return {"tables": tables, "width_mult": float(cfg.backbone.width_mult),
             "decoder_channels": [int(c) for c in cfg.decoder.channels], "aspect_hidden": int(cfg.decoder.aspect_hidden),
             "segmentation": str(cfg.loss.segmentation), "output_stride": int(cfg.backbone.output_stride),
+            "head_stride": int(cfg.decoder.head_stride),
             "image_size": int(cfg.image_size), "bbox_pad": float(cfg.bbox_pad)}
 
 
@@ -344,7 +355,8 @@ def _architecture(meta: dict) -> dict:
     """What of a setup fixes the network: a checkpoint with other values is another network."""
     keys = ("width_mult", "decoder_channels", "aspect_hidden", "segmentation", "output_stride")
     tables = ("aspect", "obj_ids", "n_aspects", "n_keypoints")
-    arch = {**{k: meta[k] for k in keys}, **{f"tables.{k}": meta["tables"][k] for k in tables}}
+    arch = {**{k: meta[k] for k in keys}, **{f"tables.{k}": meta["tables"][k] for k in tables},
+            "head_stride": meta.get("head_stride", 1)}
     return {**arch, "tables.keypoint_order": meta["tables"].get("keypoint_order", "stored")}
 
 

@@ -34,6 +34,8 @@ class BackboneConfig:
 class DecoderConfig:
     channels: List[int] = documented([128, 64, 32, 32], "channels of the decoder blocks at stride 8, 4, 2, 1")
     aspect_hidden: int = documented(256, "hidden units of the aspect stream")
+    head_stride: int = documented(1, "1: segmentation and vector field predicted at full resolution (thesis); 2: on the "
+                                     "stride-2 block, upsampled bilinearly (no full-resolution block: about half the step)")
 
 
 @dataclass
@@ -140,7 +142,8 @@ def check_config(cfg) -> list[str]:
     ]
     return choice_errors(cfg, {"loss.segmentation": ("bce", "ce"), "loss.conf_target": ("onehot", "view"),
                                "lr_schedule": ("constant", "cosine"), "keypoint_order": KEYPOINT_ORDERS,
-                               "voting.confidence_rule": CONFIDENCE_RULES, "backbone.output_stride": (8, 16, 32)}
+                               "voting.confidence_rule": CONFIDENCE_RULES, "backbone.output_stride": (8, 16, 32),
+                               "decoder.head_stride": (1, 2)}
                          ) + [msg for ok, msg in checks if not ok]
 
 
