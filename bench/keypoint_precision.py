@@ -10,7 +10,9 @@ For held-out crops cut around the ground-truth boxes (the method's own ``image_s
 2. **What PnP needs**: the same PnP on the true projections of the same keypoints with Gaussian noise of
    ``sigma`` px per coordinate, one row per ``--noise`` value.
 
-Together they say how far the vector field is from the precision a pose accuracy needs.
+Together they say how far the vector field is from the precision a pose accuracy needs. Voting and PnP use the
+trainer's default ``voting.`` and ``pnp.`` settings and a 0.5 mask threshold (what the learning benchmark evaluates
+with); a crop whose predicted mask is empty counts as a miss and is left out of the keypoint distances.
 
 Usage::
 
@@ -45,12 +47,13 @@ def field_angle_deg(field: np.ndarray, mask: np.ndarray, keypoints_2d: np.ndarra
     return float(np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))))
 
 
-def pose_row(found, item: dict, model: dict) -> dict:
-    """Rotation / translation error and ADD(-S)@0.1d of a PnP result ``(R, t, inliers)`` or None (a miss)."""
+def pose_row(found, R_gt: np.ndarray, t_gt: np.ndarray, model: dict) -> dict:
+    """Rotation / translation error and ADD(-S)@0.1d of a PnP result ``(R, t, ...)`` or None (a miss) against the
+    true pose; ``model`` is :func:`synthgen.pose.metrics.metric_model`'s (ADI for an object with any symmetry)."""
     if found is None:
         return {"re": np.inf, "te": np.inf, "add_ok": False}
-    R, t = found[0], np.asarray(found[1], float).reshape(3, 1)
-    R_gt, t_gt = item["R"].double().numpy(), item["t"].double().numpy().reshape(3, 1)
+    R, t = np.asarray(found[0], float), np.asarray(found[1], float).reshape(3, 1)
+    R_gt, t_gt = np.asarray(R_gt, float), np.asarray(t_gt, float).reshape(3, 1)
     err = (adi if model["symmetric"] else add)(R, t, R_gt, t_gt, model["pts"])
     return {"re": re(R, R_gt), "te": te(t, t_gt), "add_ok": err < 0.1 * model["diameter"]}
 
@@ -62,6 +65,32 @@ def summarise(rows: list[dict]) -> str:
     med = {k: float(np.median([r[k] for r in rows])) for k in ("re", "te")}
     return (f"{len(rows)} crops, median re {med['re']:.1f} deg, te {med['te']:.1f} mm, "
             f"ADD(-S)@0.1d {np.mean([r['add_ok'] for r in rows]):.2f}")
+
+
+def _true_pose(item: dict) -> tuple[np.ndarray, np.ndarray]:
+    return item["R"].double().numpy(), item["t"].double().numpy().reshape(3, 1)
+
+
+def network_row(net, lut, tab: dict, item: dict, model: dict, seed: int) -> dict:
+    """One crop through the network: field angle error, voted keypoints' distances (predicted and true mask), pose."""
+    obj, kp, K = int(item["obj_id"]), item["keypoints_2d"].numpy().astype(np.float64), item["K"].double().numpy()
+    out = predict(net, item["image"][None], lut[item["obj_id"].view(1)])
+    picked = int(np.argmax(out["aspect_prob"][0])) if tab["aspect"] else None
+    P, true_mask = aspect_keypoints_3d(tab, obj, picked), item["mask"].numpy() > 0.5
+    est = estimate_pose(out["prob"][0] > 0.5, out["field"][0], K, P, VotingConfig(), PnPConfig(), seed=seed)
+    on_true_mask = estimate_pose(true_mask, out["field"][0], K, P, VotingConfig(), PnPConfig(), seed=seed)
+    dist = np.linalg.norm(est["keypoints_2d"] - kp, axis=1)  # NaN where nothing voted (an empty predicted mask)
+    found = None if est["R"] is None else (est["R"], est["t"])
+    return {**pose_row(found, *_true_pose(item), model),
+            "aspect_right": tab["aspect"] and picked == int(item["aspect"]),
+            "angle": field_angle_deg(out["field"][0], true_mask, kp),
+            "kp_px": float(np.median(dist)) if np.isfinite(dist).all() else np.nan,
+            "within3": float(np.mean(dist <= 3.0)),
+            "kp_px_true_mask": float(np.median(np.linalg.norm(on_true_mask["keypoints_2d"] - kp, axis=1)))}
+
+
+def _median(rows: list[dict], key: str) -> float:
+    return float(np.nanmedian([r[key] for r in rows])) if rows else float("nan")
 
 
 def main(argv=None) -> int:
@@ -78,48 +107,33 @@ def main(argv=None) -> int:
     setup, net = checkpoint_setup(state), restore(state, "cpu").eval()
     tab = setup["tables"]
     ds = BopShards(a.data, shards=[a.shard], obj_ids=tab["obj_ids"], image_size=setup["image_size"], crop="bbox",
-                   bbox_pad=setup["bbox_pad"], keypoint_set=tab["keypoint_set"])
+                   bbox_pad=setup["bbox_pad"], keypoint_set=tab["keypoint_set"],
+                   keypoint_order=tab.get("keypoint_order", "stored"))  # the channel order the network was trained on
     items = [ds[int(i)] for i in np.random.default_rng(a.seed).choice(len(ds), min(a.crops, len(ds)), replace=False)]
-    models = {o: {"pts": ds.model_points(o), "diameter": ds.diameter(o), "symmetric": len(ds.symmetry_tensor([o])[0]) > 1}
-              for o in tab["obj_ids"]}
+    models = {o: ds.metric_model(o) for o in tab["obj_ids"]}
     lut = object_index_lookup(tab["obj_ids"])
-    net_rows = []
-    for item in items:
-        obj, kp = int(item["obj_id"]), item["keypoints_2d"].numpy().astype(np.float64)
-        out = predict(net, item["image"][None], lut[item["obj_id"].view(1)])
-        true_aspect = int(item["aspect"]) if tab["aspect"] else None
-        picked = int(np.argmax(out["aspect_prob"][0])) if tab["aspect"] else None
-        est = estimate_pose(out["prob"][0] > 0.5, out["field"][0], item["K"].double().numpy(),
-                            aspect_keypoints_3d(tab, obj, picked), VotingConfig(), PnPConfig(), seed=a.seed)
-        dist = np.linalg.norm(est["keypoints_2d"] - kp, axis=1)
-        on_true_mask = estimate_pose(item["mask"].numpy() > 0.5, out["field"][0], item["K"].double().numpy(),
-                                     aspect_keypoints_3d(tab, obj, picked), VotingConfig(), PnPConfig(), seed=a.seed)
-        found = None if est["R"] is None else (est["R"], est["t"])
-        net_rows.append({**pose_row(found, item, models[obj]), "aspect_right": picked == true_aspect,
-                         "angle": field_angle_deg(out["field"][0], item["mask"].numpy() > 0.5, kp),
-                         "kp_px": float(np.nanmedian(dist)), "within3": float(np.mean(dist <= 3.0)),
-                         "kp_px_true_mask": float(np.nanmedian(np.linalg.norm(on_true_mask["keypoints_2d"] - kp, axis=1)))})
+    rows = [network_row(net, lut, tab, item, models[int(item["obj_id"])], a.seed) for item in items]
+    empty = sum(1 for r in rows if not np.isfinite(r["kp_px"]))
     print(f"{a.checkpoint} on shard {a.shard} of {a.data}, ground-truth boxes, {len(items)} crops of "
           f"{setup['image_size']} px:")
-    print(f"- the network: field angle error {np.median([r['angle'] for r in net_rows]):.1f} deg, voted keypoints "
-          f"{np.median([r['kp_px'] for r in net_rows]):.2f} px from the true ones ({np.mean([r['within3'] for r in net_rows]):.0%} "
-          f"within 3 px; voted on the true mask {np.median([r['kp_px_true_mask'] for r in net_rows]):.2f} px); "
-          f"{summarise(net_rows)}")
+    print(f"- the network: field angle error {_median(rows, 'angle'):.1f} deg, voted keypoints {_median(rows, 'kp_px'):.2f} px "
+          f"from the true ones ({np.mean([r['within3'] for r in rows]):.0%} within 3 px; voted on the true mask "
+          f"{_median(rows, 'kp_px_true_mask'):.2f} px; {empty} crops with an empty predicted mask); {summarise(rows)}")
     if tab["aspect"]:
         for name, right in (("right", True), ("wrong", False)):
-            part = [r for r in net_rows if r["aspect_right"] == right]
-            print(f"  - aspect {name}: {summarise(part)}" + (f", voted keypoints {np.median([r['kp_px'] for r in part]):.2f} px"
-                                                               if part else ""))
+            part = [r for r in rows if r["aspect_right"] == right]
+            print(f"  - aspect {name}: {summarise(part)}, voted keypoints {_median(part, 'kp_px'):.2f} px")
     print("- PnP on the true keypoints with noise:")
     for sigma in (float(s) for s in a.noise.split(",")):
-        rows, dists = [], []
+        poses, dists = [], []
         for k, item in enumerate(items):
             obj, kp = int(item["obj_id"]), item["keypoints_2d"].numpy().astype(np.float64)
             uv = kp + np.random.default_rng([a.seed, k]).normal(0.0, sigma, kp.shape)
             P = aspect_keypoints_3d(tab, obj, int(item["aspect"]) if tab["aspect"] else None)
-            rows.append(pose_row(solve_pose(P, uv, item["K"].double().numpy(), PnPConfig(), a.seed), item, models[obj]))
+            poses.append(pose_row(solve_pose(P, uv, item["K"].double().numpy(), PnPConfig(), a.seed), *_true_pose(item),
+                                  models[obj]))
             dists.append(float(np.median(np.linalg.norm(uv - kp, axis=1))))
-        print(f"  - sigma {sigma:g} px (median keypoint error {np.median(dists):.2f} px): {summarise(rows)}")
+        print(f"  - sigma {sigma:g} px (median keypoint error {np.median(dists):.2f} px): {summarise(poses)}")
     return 0
 
 

@@ -365,6 +365,8 @@ def test_dense_plane_tests_are_exact_next_to_the_plane():
     for points in (p, np.asfortranarray(p)):
         bits = A._dense_above_bits(n, o, points, beta=1e-3)
         assert np.array_equal(bits, np.packbits(exact > o[:, None], axis=1))
+    q = p[A._byte_order(p)]  # the whole pass, with its own margin
+    assert np.array_equal(A._above_bits(n, o, q), np.packbits(n @ q.T > o[:, None], axis=1))
 
 
 def test_bit_table_helpers_match_dense():

@@ -1,4 +1,4 @@
-"""bench/keypoint_precision.py on a one-epoch aspect_keypoints network of the tiny dataset."""
+"""bench/keypoint_precision.py: its measures (field angle, pose row) and a run on a one-epoch network of the tiny dataset."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import importlib.util
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -18,6 +19,34 @@ def _bench():
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def test_field_angle_is_zero_for_the_true_field_and_180_for_its_opposite():
+    from synthgen.pose.voting import keypoint_vector_field
+
+    bench, mask = _bench(), np.zeros((20, 30), bool)
+    mask[5:15, 8:22] = True
+    kp = np.array([[3.0, 2.0], [25.5, 17.0]])
+    field = keypoint_vector_field(kp, mask)
+    assert bench.field_angle_deg(field, mask, kp) == pytest.approx(0.0, abs=1e-3)
+    assert bench.field_angle_deg(-field, mask, kp) == pytest.approx(180.0, abs=1e-3)
+    turned = np.stack([-field[..., 1], field[..., 0]], -1)  # every vector turned by 90 degrees
+    assert bench.field_angle_deg(turned, mask, kp) == pytest.approx(90.0, abs=1e-3)
+
+
+def test_pose_row_counts_add_within_a_tenth_of_the_diameter_and_adi_for_symmetric_objects():
+    bench = _bench()
+    square = np.array([[50.0, 0, 0], [-50, 0, 0], [0, 50, 0], [0, -50, 0]])  # symmetric under 90 deg about z
+    model = {"pts": square, "diameter": 100.0, "symmetric": False}
+    R, t = np.eye(3), np.array([0.0, 0.0, 500.0])
+    near, far = (R, t + [0, 0, 9.9]), (R, t + [0, 0, 10.1])
+    assert bench.pose_row(near, R, t, model)["add_ok"] and not bench.pose_row(far, R, t, model)["add_ok"]
+    assert bench.pose_row(far, R, t, model)["te"] == pytest.approx(10.1)
+    turned = (np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]), t)
+    assert not bench.pose_row(turned, R, t, model)["add_ok"]  # ADD: every point moved by 70 mm
+    assert bench.pose_row(turned, R, t, {**model, "symmetric": True})["add_ok"]  # ADI: the same point set
+    assert bench.pose_row(turned, R, t, model)["re"] == pytest.approx(90.0)
+    assert bench.pose_row(None, R, t, model) == {"re": np.inf, "te": np.inf, "add_ok": False}
 
 
 @pytest.mark.bpy
@@ -33,7 +62,7 @@ def test_keypoint_precision_reports_the_network_and_exact_pnp(tiny_dataset, tmp_
     angle = float(re.search(r"field angle error ([0-9.]+) deg", out).group(1))
     assert 0.0 <= angle <= 180.0
     assert "aspect right:" in out and "aspect wrong:" in out
-    # The true keypoints give PnP the exact pose; noise of 4 px moves them by about 4.7 px (the median of |N(0, 4)^2|).
+    # The true keypoints give PnP the exact pose; noise of 4 px per coordinate moves them by a median 4 * sqrt(2 ln 2) = 4.7 px.
     exact = re.search(r"sigma 0 px \(median keypoint error 0.00 px\): [23] crops, median re ([0-9.]+) deg, te ([0-9.]+) mm, "
                       r"ADD\(-S\)@0.1d 1.00", out)
     assert exact, out

@@ -526,19 +526,25 @@ def test_whole_image_windows_train_the_segmentation_head_too(tiny_dataset, tmp_p
 
 
 def test_head_stride_two_predicts_at_half_size_and_upsamples():
-    net = AspectKeypointNet(13, [16], width_mult=0.35, output_stride=16, head_stride=2).eval()
+    net = AspectKeypointNet(13, [16], width_mult=0.35, output_stride=16, decoder_channels=(32, 16, 12, 8),
+                            head_stride=2).eval()
     out = net(torch.zeros(2, 3, 64, 64))
     assert out["seg"].shape == (2, 1, 64, 64) and out["vec"].shape == (2, 26, 64, 64)
-    assert not hasattr(net, "block1") and net.head.in_channels == 32  # the stride-2 block's channels
+    assert not hasattr(net, "block1") and net.head.in_channels == 12  # the stride-2 block's channels
+    full = AspectKeypointNet(13, [16], width_mult=0.35, output_stride=16, decoder_channels=(32, 16, 12, 8))
+    assert full.head.in_channels == 8 and full.head_stride == 1
     with pytest.raises(ValueError, match="head_stride"):
         AspectKeypointNet(13, [16], head_stride=4)
 
 
 def test_checkpoints_without_head_stride_build_the_full_resolution_network():
+    from synthgen.trainers import aspect_keypoints
     from synthgen.trainers.aspect_keypoints import network
 
-    tables = {"n_keypoints": 9, "n_aspects": None, "aspect": False}
+    tables = {"n_keypoints": 9, "n_aspects": None, "aspect": False, "obj_ids": [3]}
     meta = {"tables": tables, "width_mult": 0.35, "decoder_channels": [32, 16, 16, 16], "aspect_hidden": 32,
             "segmentation": "bce", "output_stride": 16}
     assert network(meta).head_stride == 1 and hasattr(network(meta), "block1")
     assert network({**meta, "head_stride": 2}).head_stride == 2
+    arch = aspect_keypoints._architecture  # what a resumed run must match: a missing key is the full-resolution net
+    assert arch(meta) == arch({**meta, "head_stride": 1}) != arch({**meta, "head_stride": 2})

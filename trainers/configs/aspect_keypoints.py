@@ -32,7 +32,8 @@ class BackboneConfig:
 
 @dataclass
 class DecoderConfig:
-    channels: List[int] = documented([128, 64, 32, 32], "channels of the decoder blocks at stride 8, 4, 2, 1")
+    channels: List[int] = documented([128, 64, 32, 32], "channels of the decoder blocks at stride 8, 4, 2, 1 (the last "
+                                                        "unused with head_stride=2)")
     aspect_hidden: int = documented(256, "hidden units of the aspect stream")
     head_stride: int = documented(1, "1: segmentation and vector field predicted at full resolution (thesis); 2: on the "
                                      "stride-2 block, upsampled bilinearly (no full-resolution block: about half the step)")
