@@ -28,10 +28,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from synthgen.pose.metrics import add, adi, re, te
+from synthgen.pose.metrics import add, adi, re_te_sym
 from synthgen.trainers.aspect_inference import aspect_keypoints_3d, estimate_pose, predict
 from synthgen.trainers.configs.aspect_keypoints import PnPConfig, VotingConfig
-from synthgen.trainers.data import BopShards
+from synthgen.trainers.data import BopShards, symmetric_keypoints_2d
 from synthgen.trainers.geometry import solve_pose
 from synthgen.trainers.nets import object_index_lookup
 from synthgen.trainers.registry import checkpoint_setup, read_checkpoint, restore
@@ -55,7 +55,8 @@ def pose_row(found, R_gt: np.ndarray, t_gt: np.ndarray, model: dict) -> dict:
     R, t = np.asarray(found[0], float), np.asarray(found[1], float).reshape(3, 1)
     R_gt, t_gt = np.asarray(R_gt, float), np.asarray(t_gt, float).reshape(3, 1)
     err = (adi if model["symmetric"] else add)(R, t, R_gt, t_gt, model["pts"])
-    return {"re": re(R, R_gt), "te": te(t, t_gt), "add_ok": err < 0.1 * model["diameter"]}
+    rot, trans = re_te_sym(R, t, R_gt, t_gt, model.get("syms"))
+    return {"re": rot, "te": trans, "add_ok": err < 0.1 * model["diameter"]}
 
 
 def summarise(rows: list[dict]) -> str:
@@ -71,14 +72,24 @@ def _true_pose(item: dict) -> tuple[np.ndarray, np.ndarray]:
     return item["R"].double().numpy(), item["t"].double().numpy().reshape(3, 1)
 
 
-def network_row(net, lut, tab: dict, item: dict, model: dict, seed: int) -> dict:
-    """One crop through the network: field angle error, voted keypoints' distances (predicted and true mask), pose."""
-    obj, kp, K = int(item["obj_id"]), item["keypoints_2d"].numpy().astype(np.float64), item["K"].double().numpy()
+def symmetric_targets(item: dict, symmetries: torch.Tensor) -> np.ndarray:
+    """(S, N, 2) true keypoint projections under each of the object's discrete symmetries (the identity first)."""
+    b = {k: item[k][None] for k in ("keypoints_3d", "keypoints_2d", "K", "R", "t")}
+    return symmetric_keypoints_2d(b["keypoints_3d"], b["keypoints_2d"], b["K"], b["R"], b["t"], symmetries[None])[0].double().numpy()
+
+
+def network_row(net, lut, tab: dict, item: dict, model: dict, symmetries: torch.Tensor, seed: int) -> dict:
+    """One crop through the network: field angle error, voted keypoints' distances (predicted and true mask), pose.
+    For a symmetric object the keypoints are compared with the symmetric copy of the true ones they are closest to,
+    as the training loss does."""
+    obj, K = int(item["obj_id"]), item["K"].double().numpy()
     out = predict(net, item["image"][None], lut[item["obj_id"].view(1)])
     picked = int(np.argmax(out["aspect_prob"][0])) if tab["aspect"] else None
     P, true_mask = aspect_keypoints_3d(tab, obj, picked), item["mask"].numpy() > 0.5
     est = estimate_pose(out["prob"][0] > 0.5, out["field"][0], K, P, VotingConfig(), PnPConfig(), seed=seed)
     on_true_mask = estimate_pose(true_mask, out["field"][0], K, P, VotingConfig(), PnPConfig(), seed=seed)
+    targets = symmetric_targets(item, symmetries)
+    kp = targets[int(np.argmin([np.nanmedian(np.linalg.norm(on_true_mask["keypoints_2d"] - c, axis=1)) for c in targets]))]
     dist = np.linalg.norm(est["keypoints_2d"] - kp, axis=1)  # NaN where nothing voted (an empty predicted mask)
     found = None if est["R"] is None else (est["R"], est["t"])
     return {**pose_row(found, *_true_pose(item), model),
@@ -112,7 +123,9 @@ def main(argv=None) -> int:
     items = [ds[int(i)] for i in np.random.default_rng(a.seed).choice(len(ds), min(a.crops, len(ds)), replace=False)]
     models = {o: ds.metric_model(o) for o in tab["obj_ids"]}
     lut = object_index_lookup(tab["obj_ids"])
-    rows = [network_row(net, lut, tab, item, models[int(item["obj_id"])], a.seed) for item in items]
+    syms = ds.symmetry_tensor(tab["obj_ids"])
+    rows = [network_row(net, lut, tab, item, models[int(item["obj_id"])], syms[lut[int(item["obj_id"])]], a.seed)
+            for item in items]
     empty = sum(1 for r in rows if not np.isfinite(r["kp_px"]))
     print(f"{a.checkpoint} on shard {a.shard} of {a.data}, ground-truth boxes, {len(items)} crops of "
           f"{setup['image_size']} px:")
