@@ -190,3 +190,13 @@ def test_ordered_keypoints_reorders_only_the_thesis_sets():
         np.testing.assert_array_equal(out["thesis"][a], kps["thesis"][a][perms[a]])
     with pytest.raises(ValueError, match="keypoint order"):
         KP.ordered_keypoints(kps, "sorted")
+
+
+def test_silhouette_order_keeps_the_centre_and_ray_points_only():
+    rng = np.random.default_rng(2)
+    kps = {"fps8": rng.normal(size=(9, 3)), "thesis": {a: rng.normal(size=(13, 3)) for a in range(3)}}
+    out, perms = KP.ordered_keypoints(kps, "silhouette")
+    assert KP.SILHOUETTE_POINTS == 7 and out["fps8"] is kps["fps8"]
+    for a in range(3):
+        np.testing.assert_array_equal(perms[a], np.arange(7))
+        np.testing.assert_array_equal(out["thesis"][a], kps["thesis"][a][:7])  # centre + 6 rays, SIFT left out

@@ -424,6 +424,28 @@ def test_matched_keypoint_order_reorders_targets_tables_and_visibility_alike(tin
         BopShards(tiny_dataset, keypoint_order="sorted")
 
 
+@pytest.mark.bpy
+def test_silhouette_keypoints_train_a_seven_channel_field(tiny_dataset, tmp_path):
+    from synthgen.trainers.aspect_inference import object_tables
+    from synthgen.trainers.data import BopShards
+    from synthgen.trainers.registry import checkpoint_setup, read_checkpoint
+
+    stored = BopShards(tiny_dataset, image_size=64, keypoint_set="thesis")
+    kept = BopShards(tiny_dataset, image_size=64, keypoint_set="thesis", keypoint_order="silhouette")
+    tab = object_tables(tiny_dataset, sorted(stored.models_info), aspect=True, keypoint_order="silhouette")
+    for i in range(len(stored)):
+        a, b, rec = stored[i], kept[i], kept.record(i)
+        for key in ("keypoints_3d", "keypoints_2d", "keypoints_visible"):
+            np.testing.assert_array_equal(b[key].numpy(), a[key].numpy()[:7])  # the first 7 stored points
+        np.testing.assert_allclose(np.asarray(tab["keypoints"][rec["obj_id"]][rec["aspect"]]), a["keypoints_3d"].numpy()[:7],
+                                   atol=1e-4)
+    run = tmp_path / "run"
+    assert main([f"data={tiny_dataset}", f"out={run}", "batch_size=2", *SMALL, "epochs=1",
+                 "keypoint_order=silhouette"]) == 0
+    tables = checkpoint_setup(read_checkpoint(run / "checkpoints" / "last.pt", method="aspect_keypoints"))["tables"]
+    assert tables["n_keypoints"] == 7 and tables["keypoint_order"] == "silhouette"
+
+
 def _rows(path):
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))

@@ -386,11 +386,13 @@ class BopShards(Dataset):
             return None, np.zeros(n, bool)
         uv = np.asarray(kp_lab["uv"], np.float64).reshape(-1, 2)
         vis = np.asarray(kp_lab["visible"], bool).reshape(-1)
+        perm = self._kp_perms.get(inst.obj_id, {}).get(aspect) if self.keypoint_set == "thesis" else None
+        if perm is not None and len(uv) == len(vis) > int(np.max(perm)):
+            uv, vis = uv[perm], vis[perm]  # the channels of keypoint_order (all stored points, or some of them)
         if len(uv) != n or len(vis) != n:
             raise ValueError(f"BopShards: {sidecar_path(frame.shard_dir)} im {frame.im_id} gt {inst.gt_id}: "
                              f"{len(uv)} sidecar {self.keypoint_set} keypoints but {n} in labels/obj_{inst.obj_id:06d}")
-        perm = self._kp_perms.get(inst.obj_id, {}).get(aspect) if self.keypoint_set == "thesis" else None
-        return (uv, vis) if perm is None else (uv[perm], vis[perm])
+        return uv, vis
 
     def __len__(self) -> int:
         return len(self.records)

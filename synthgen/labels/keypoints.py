@@ -30,6 +30,9 @@ from scipy.spatial import cKDTree
 
 from synthgen.geometry import project_points
 
+#: Angle between the thesis set's silhouette rays (§4.4.1): 360 / 60 = 6 ray points per aspect.
+RAY_ALPHA_DEG = 60
+
 __all__ = [
     "bbox_center",
     "bbox_corners",
@@ -41,6 +44,7 @@ __all__ = [
     "keypoint_labels",
     "load_keypoints",
     "KEYPOINT_ORDERS",
+    "SILHOUETTE_POINTS",
     "matched_keypoint_order",
     "ordered_keypoints",
     "random_vertex_keypoints",
@@ -291,7 +295,7 @@ def sift_keypoints(vertices, faces, vertex_colors, R, t, K, width: int, height: 
     return cands[_farthest_from(cands, ex, n)]
 
 
-def thesis_keypoints(vertices, faces, vertex_colors, aspects, n_ray_alpha: float = 60, n_sift: int = 6, image_size: int = 512) -> dict:
+def thesis_keypoints(vertices, faces, vertex_colors, aspects, n_ray_alpha: float = RAY_ALPHA_DEG, n_sift: int = 6, image_size: int = 512) -> dict:
     """§4.4.1 keypoints of every aspect: ``{aspect_id: (1 + 360/alpha + n_sift, 3)}`` = [centre, rays, SIFT].
 
     Each aspect's canonical view (:func:`canonical_view` from its canonical direction and rotation) is
@@ -350,7 +354,7 @@ def random_vertex_keypoints(vertices, n: int = 18, seed: int = 0) -> np.ndarray:
     return np.concatenate([U[idx], bbox_center(V)[None]])
 
 
-def compute_keypoints(vertices, faces, vertex_colors=None, aspects=None, n_ray_alpha: float = 60, n_sift: int = 6,
+def compute_keypoints(vertices, faces, vertex_colors=None, aspects=None, n_ray_alpha: float = RAY_ALPHA_DEG, n_sift: int = 6,
                       seed: int = 0, image_size: int = 512) -> dict:
     """All named keypoint sets: ``{"thesis": {aspect_id: (13, 3)}, "fps8": (9, 3), "random18": (19, 3), "bbox8": (8, 3)}``.
 
@@ -418,8 +422,12 @@ def load_keypoints(path) -> dict:
     return out
 
 
-#: Channel orders of the per-aspect ``thesis`` sets: as stored, or matched across aspects.
-KEYPOINT_ORDERS = ("stored", "matched")
+#: Channels of the per-aspect ``thesis`` sets: all as stored, all matched across aspects, or only the centre and
+#: the silhouette-ray points (stored order, no SIFT points).
+KEYPOINT_ORDERS = ("stored", "matched", "silhouette")
+
+#: The thesis set's centre and silhouette-ray points: the first ``1 + 360 / alpha`` of each aspect.
+SILHOUETTE_POINTS = 1 + round(360 / RAY_ALPHA_DEG)
 
 
 def matched_keypoint_order(keypoint_sets, fixed: int = 1, iterations: int = 3, seed: int = 0) -> list[np.ndarray]:
@@ -457,7 +465,8 @@ def matched_keypoint_order(keypoint_sets, fixed: int = 1, iterations: int = 3, s
 def ordered_keypoints(keypoints: dict, order: str = "stored") -> tuple[dict, dict[int, np.ndarray]]:
     """``keypoints`` (as :func:`load_keypoints` returns) with its per-aspect ``thesis`` sets in ``order`` (one of
     :data:`KEYPOINT_ORDERS`), and each aspect's permutation (new channel k is stored point ``perm[k]``; empty for
-    ``stored`` or without thesis sets). Other sets are returned as they are.
+    ``stored`` or without thesis sets; ``silhouette`` keeps the first :data:`SILHOUETTE_POINTS`). Other sets are
+    returned as they are.
 
     Example: ``kp, perms = ordered_keypoints(load_keypoints(path), "matched"); kp["thesis"][3]``.
     """
@@ -467,7 +476,10 @@ def ordered_keypoints(keypoints: dict, order: str = "stored") -> tuple[dict, dic
     if order == "stored" or not isinstance(thesis, dict) or not thesis:
         return keypoints, {}
     aspects = sorted(thesis)
-    perms = dict(zip(aspects, matched_keypoint_order([thesis[a] for a in aspects])))
+    if order == "silhouette":
+        perms = {a: np.arange(SILHOUETTE_POINTS) for a in aspects}
+    else:
+        perms = dict(zip(aspects, matched_keypoint_order([thesis[a] for a in aspects])))
     return {**keypoints, "thesis": {a: np.asarray(thesis[a])[perms[a]] for a in aspects}}, perms
 
 

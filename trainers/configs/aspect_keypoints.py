@@ -104,8 +104,9 @@ class AspectKeypointsConfig(TrainerConfig):
 
     aspect: bool = documented(True, "false: no aspect head, fixed fps8 keypoints (Table 4.4 ablation)")
     keypoint_order: str = documented(
-        "stored", "aspect=true: stored (each aspect's keypoints as its labels list them) or matched (reordered so that "
-        "each vector-field channel is near the same 3D point in every aspect)")
+        "stored", "aspect=true: stored (each aspect's keypoints as its labels list them), matched (reordered so that "
+        "each vector-field channel is near the same 3D point in every aspect) or silhouette (the centre and the six "
+        "silhouette-ray points only, no SIFT points)")
     epochs: int = 100
     batch_size: int = 8
     batch_double_at: List[int] = documented([40, 80], "epochs at which the batch size doubles")
