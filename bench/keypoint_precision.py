@@ -2,7 +2,8 @@
 
 For held-out crops cut around the ground-truth boxes (the method's own ``image_size`` and ``bbox_pad``), prints:
 
-1. **The network**: the median angle between the predicted and the true vector field on the object's pixels,
+1. **The network**: the median angle between the predicted and the true vector field on the object's pixels (in
+   all and per keypoint channel: the thesis set lists the centre, six silhouette-ray points, then six SIFT points),
    the voted keypoints' median distance from the true projections (and the share within 3 px; and voted on the
    true mask instead of the predicted one, which tells the field's error from the segmentation's), and the pose
    that PnP gets from them (median rotation / translation error, ADD(-S)@0.1d), split by whether the aspect
@@ -37,14 +38,19 @@ from synthgen.trainers.nets import object_index_lookup
 from synthgen.trainers.registry import checkpoint_setup, read_checkpoint, restore
 
 
-def field_angle_deg(field: np.ndarray, mask: np.ndarray, keypoints_2d: np.ndarray) -> float:
-    """Median angle (deg) between a predicted field (H, W, K, 2) and the unit vectors to ``keypoints_2d`` (K, 2)
-    over the pixels of ``mask``."""
+def field_angles_deg(field: np.ndarray, mask: np.ndarray, keypoints_2d: np.ndarray) -> np.ndarray:
+    """Angles (P, K) in degrees between a predicted field (H, W, K, 2) and the unit vectors to ``keypoints_2d``
+    (K, 2) at the P pixels of ``mask``."""
     ys, xs = np.nonzero(mask)
     true = keypoints_2d[None] - np.stack([xs, ys], 1)[:, None].astype(np.float64)
     pred = field[ys, xs].astype(np.float64)
     cos = (true * pred).sum(2) / np.maximum(np.linalg.norm(true, axis=2) * np.linalg.norm(pred, axis=2), 1e-12)
-    return float(np.degrees(np.median(np.arccos(np.clip(cos, -1.0, 1.0)))))
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def field_angle_deg(field: np.ndarray, mask: np.ndarray, keypoints_2d: np.ndarray) -> float:
+    """Median of :func:`field_angles_deg` over pixels and keypoints."""
+    return float(np.median(field_angles_deg(field, mask, keypoints_2d)))
 
 
 def pose_row(found, R_gt: np.ndarray, t_gt: np.ndarray, model: dict) -> dict:
@@ -95,6 +101,7 @@ def network_row(net, lut, tab: dict, item: dict, model: dict, symmetries: torch.
     return {**pose_row(found, *_true_pose(item), model),
             "aspect_right": tab["aspect"] and picked == int(item["aspect"]),
             "angle": field_angle_deg(out["field"][0], true_mask, kp),
+            "channel_angles": np.median(field_angles_deg(out["field"][0], true_mask, kp), axis=0),
             "kp_px": float(np.median(dist)) if np.isfinite(dist).all() else np.nan,
             "within3": float(np.mean(dist <= 3.0)),
             "kp_px_true_mask": float(np.median(np.linalg.norm(on_true_mask["keypoints_2d"] - kp, axis=1)))}
@@ -132,6 +139,8 @@ def main(argv=None) -> int:
     print(f"- the network: field angle error {_median(rows, 'angle'):.1f} deg, voted keypoints {_median(rows, 'kp_px'):.2f} px "
           f"from the true ones ({np.mean([r['within3'] for r in rows]):.0%} within 3 px; voted on the true mask "
           f"{_median(rows, 'kp_px_true_mask'):.2f} px; {empty} crops with an empty predicted mask); {summarise(rows)}")
+    by_channel = np.median([r["channel_angles"] for r in rows], axis=0)
+    print(f"  - field angle error by keypoint channel (median over crops): {' '.join(f'{a:.1f}' for a in by_channel)} deg")
     if tab["aspect"]:
         for name, right in (("right", True), ("wrong", False)):
             part = [r for r in rows if r["aspect_right"] == right]

@@ -32,6 +32,10 @@ def test_field_angle_is_zero_for_the_true_field_and_180_for_its_opposite():
     assert bench.field_angle_deg(-field, mask, kp) == pytest.approx(180.0, abs=1e-3)
     turned = np.stack([-field[..., 1], field[..., 0]], -1)  # every vector turned by 90 degrees
     assert bench.field_angle_deg(turned, mask, kp) == pytest.approx(90.0, abs=1e-3)
+    mixed = field.copy()
+    mixed[..., 1, :] *= -1  # channel 1 reversed, channel 0 exact
+    per_channel = np.median(bench.field_angles_deg(mixed, mask, kp), axis=0)
+    np.testing.assert_allclose(per_channel, [0.0, 180.0], atol=1e-3)
 
 
 def test_pose_row_counts_add_within_a_tenth_of_the_diameter_and_adi_for_symmetric_objects():
