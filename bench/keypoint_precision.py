@@ -3,7 +3,8 @@
 For held-out crops cut around the ground-truth boxes (the method's own ``image_size`` and ``bbox_pad``), prints:
 
 1. **The network**: the median angle between the predicted and the true vector field on the object's pixels (in
-   all and per keypoint channel: the thesis set lists the centre, six silhouette-ray points, then six SIFT points),
+   all and per keypoint channel: in the stored order the thesis set lists the centre, six silhouette-ray points,
+   then six SIFT points; ``keypoint_order=silhouette`` keeps the first seven),
    the voted keypoints' median distance from the true projections (and the share within 3 px; and voted on the
    true mask instead of the predicted one, which tells the field's error from the segmentation's), and the pose
    that PnP gets from them (median rotation / translation error, ADD(-S)@0.1d), split by whether the aspect
@@ -139,8 +140,10 @@ def main(argv=None) -> int:
     print(f"- the network: field angle error {_median(rows, 'angle'):.1f} deg, voted keypoints {_median(rows, 'kp_px'):.2f} px "
           f"from the true ones ({np.mean([r['within3'] for r in rows]):.0%} within 3 px; voted on the true mask "
           f"{_median(rows, 'kp_px_true_mask'):.2f} px; {empty} crops with an empty predicted mask); {summarise(rows)}")
-    by_channel = np.median([r["channel_angles"] for r in rows], axis=0)
-    print(f"  - field angle error by keypoint channel (median over crops): {' '.join(f'{a:.1f}' for a in by_channel)} deg")
+    if rows:
+        by_channel = np.nanmedian([r["channel_angles"] for r in rows], axis=0)
+        print(f"  - field angle error by keypoint channel ({tab['keypoint_set']} set, {tab.get('keypoint_order', 'stored')} "
+              f"order; median over crops): {' '.join(f'{a:.1f}' for a in by_channel)} deg")
     if tab["aspect"]:
         for name, right in (("right", True), ("wrong", False)):
             part = [r for r in rows if r["aspect_right"] == right]

@@ -66,6 +66,10 @@ def test_keypoint_precision_reports_the_network_and_exact_pnp(tiny_dataset, tmp_
     angle = float(re.search(r"field angle error ([0-9.]+) deg", out).group(1))
     assert 0.0 <= angle <= 180.0
     assert "aspect right:" in out and "aspect wrong:" in out
+    channels = re.search(r"by keypoint channel \(thesis set, stored order; median over crops\): ([0-9. ]+) deg", out)
+    assert channels, out
+    per_channel = [float(a) for a in channels.group(1).split()]
+    assert len(per_channel) == 13 and all(0.0 <= a <= 180.0 for a in per_channel)
     # The true keypoints give PnP the exact pose; noise of 4 px per coordinate moves them by a median 4 * sqrt(2 ln 2) = 4.7 px.
     exact = re.search(r"sigma 0 px \(median keypoint error 0.00 px\): [23] crops, median re ([0-9.]+) deg, te ([0-9.]+) mm, "
                       r"ADD\(-S\)@0.1d 1.00", out)

@@ -200,3 +200,5 @@ def test_silhouette_order_keeps_the_centre_and_ray_points_only():
     for a in range(3):
         np.testing.assert_array_equal(perms[a], np.arange(7))
         np.testing.assert_array_equal(out["thesis"][a], kps["thesis"][a][:7])  # centre + 6 rays, SIFT left out
+    with pytest.raises(ValueError, match="silhouette"):
+        KP.ordered_keypoints({"thesis": {0: rng.normal(size=(7, 3))}}, "silhouette")  # no SIFT points to leave out

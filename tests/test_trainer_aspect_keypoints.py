@@ -446,6 +446,26 @@ def test_silhouette_keypoints_train_a_seven_channel_field(tiny_dataset, tmp_path
     assert tables["n_keypoints"] == 7 and tables["keypoint_order"] == "silhouette"
 
 
+@pytest.mark.bpy
+@pytest.mark.parametrize("order", ["stored", "matched", "silhouette"])
+@pytest.mark.parametrize("stored_points", [12, 14])
+def test_sidecar_keypoints_that_do_not_match_the_labels_are_refused(tiny_dataset, tmp_path, order, stored_points):
+    import shutil
+
+    from synthgen.labels.keypoints import load_keypoints, save_keypoints
+    from synthgen.trainers.data import BopShards
+
+    data = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, data)
+    for path in (data / "labels").glob("obj_*/keypoints.json"):  # stored thesis sets longer or shorter than the sidecars'
+        kps = load_keypoints(path)
+        kps["thesis"] = {a: np.vstack([p, p + 1.0])[:stored_points] for a, p in kps["thesis"].items()}
+        save_keypoints(path, kps)
+    with pytest.raises(ValueError, match=f"13 sidecar thesis keypoints but {stored_points}"):
+        ds = BopShards(data, image_size=64, keypoint_set="thesis", keypoint_order=order)
+        ds[0]
+
+
 def _rows(path):
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))

@@ -293,6 +293,7 @@ class BopShards(Dataset):
 
         self._kp_cache: dict[int, dict] = {}
         self._kp_perms: dict[int, dict] = {}  # per aspect: thesis channel k = stored point perm[k]
+        self._kp_stored_n: dict[int, dict] = {}  # per aspect: the number of stored thesis points
         self._points_cache: dict[tuple[int, int], np.ndarray] = {}
         self.records: list[dict] = []
         self._groups: dict[int, list[int]] = {}
@@ -319,7 +320,9 @@ class BopShards(Dataset):
             if not path.is_file():
                 raise FileNotFoundError(f"BopShards: keypoint_set={self.keypoint_set!r} needs {path} (render with "
                                         "labels.enabled=true, or use keypoint_set=None)")
-            self._kp_cache[obj_id], self._kp_perms[obj_id] = ordered_keypoints(load_keypoints(path), self.keypoint_order)
+            stored = load_keypoints(path)
+            self._kp_cache[obj_id], self._kp_perms[obj_id] = ordered_keypoints(stored, self.keypoint_order)
+            self._kp_stored_n[obj_id] = {a: len(v) for a, v in stored.get("thesis", {}).items()}
         return self._kp_cache[obj_id]
 
     def _keypoints_3d(self, obj_id: int, aspect: int) -> np.ndarray:
@@ -387,12 +390,11 @@ class BopShards(Dataset):
         uv = np.asarray(kp_lab["uv"], np.float64).reshape(-1, 2)
         vis = np.asarray(kp_lab["visible"], bool).reshape(-1)
         perm = self._kp_perms.get(inst.obj_id, {}).get(aspect) if self.keypoint_set == "thesis" else None
-        if perm is not None and len(uv) == len(vis) > int(np.max(perm)):
-            uv, vis = uv[perm], vis[perm]  # the channels of keypoint_order (all stored points, or some of them)
-        if len(uv) != n or len(vis) != n:
+        stored = n if perm is None else self._kp_stored_n[inst.obj_id][aspect]  # the sidecar lists all stored points
+        if len(uv) != stored or len(vis) != stored:
             raise ValueError(f"BopShards: {sidecar_path(frame.shard_dir)} im {frame.im_id} gt {inst.gt_id}: "
-                             f"{len(uv)} sidecar {self.keypoint_set} keypoints but {n} in labels/obj_{inst.obj_id:06d}")
-        return uv, vis
+                             f"{len(uv)} sidecar {self.keypoint_set} keypoints but {stored} in labels/obj_{inst.obj_id:06d}")
+        return (uv, vis) if perm is None else (uv[perm], vis[perm])  # keypoint_order's channels
 
     def __len__(self) -> int:
         return len(self.records)

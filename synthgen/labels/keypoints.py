@@ -477,6 +477,10 @@ def ordered_keypoints(keypoints: dict, order: str = "stored") -> tuple[dict, dic
         return keypoints, {}
     aspects = sorted(thesis)
     if order == "silhouette":
+        short = [a for a in aspects if len(thesis[a]) <= SILHOUETTE_POINTS]
+        if short:
+            raise ValueError(f"keypoint order 'silhouette' needs thesis sets of centre, {SILHOUETTE_POINTS - 1} ray and "
+                             f"some SIFT points; aspect(s) {short[:5]} have {len(thesis[short[0]])} points")
         perms = {a: np.arange(SILHOUETTE_POINTS) for a in aspects}
     else:
         perms = dict(zip(aspects, matched_keypoint_order([thesis[a] for a in aspects])))
