@@ -104,10 +104,12 @@ PRESETS = {
     # Its head also learns on 96 px windows of the 320 px detection letterbox, 6 per batch (loss.seg_context):
     # trained on crops alone it found the object (IoU > 0.7) for 1-74 % of held-out objects, by seed.
     # Its heads sit on the stride-2 block (decoder.head_stride=2): about half the step of the full-resolution
-    # decoder, and over three seeds at least as good per step (docs/learning/NOTES.md).
+    # decoder, and over three seeds at least as good per step. It votes the centre and the silhouette-ray points
+    # only (keypoint_order=silhouette): the SIFT points' fields are the least precise (docs/learning/NOTES.md).
     "aspect_keypoints": ["epochs=36", "image_size=96", "batch_size=16", "batch_double_at=[]", "workers=1",
                          "backbone.width_mult=0.35", "backbone.output_stride=16", "decoder.head_stride=2",
-                         "loss.seg_context=320", "loss.seg_context_window=96", "loss.seg_context_samples=6", DETECT],
+                         "keypoint_order=silhouette", "loss.seg_context=320", "loss.seg_context_window=96",
+                         "loss.seg_context_samples=6", DETECT],
     "curriculum": ["workers=1", "image_size=96", "model.width_mult=0.35", "chapters.ch1.epochs=8",
                    "chapters.ch2.epochs=8", "chapters.ch3.epochs=6", "hard.mine_groups=0", DETECTOR_SIZE],
 }
