@@ -590,3 +590,6 @@ def test_checkpoints_without_head_stride_build_the_full_resolution_network():
     assert network({**meta, "head_stride": 2}).head_stride == 2
     arch = aspect_keypoints._architecture  # what a resumed run must match: a missing key is the full-resolution net
     assert arch(meta) == arch({**meta, "head_stride": 1}) != arch({**meta, "head_stride": 2})
+    # the channels' meaning is part of it too: a missing order is the stored one
+    ordered = {order: arch({**meta, "tables": {**tables, "keypoint_order": order}}) for order in ("stored", "matched")}
+    assert ordered["stored"] == arch(meta) != ordered["matched"]
