@@ -99,10 +99,11 @@ def network_row(net, lut, tab: dict, item: dict, model: dict, symmetries: torch.
     kp = targets[int(np.argmin([np.nanmedian(np.linalg.norm(on_true_mask["keypoints_2d"] - c, axis=1)) for c in targets]))]
     dist = np.linalg.norm(est["keypoints_2d"] - kp, axis=1)  # NaN where nothing voted (an empty predicted mask)
     found = None if est["R"] is None else (est["R"], est["t"])
+    angles = field_angles_deg(out["field"][0], true_mask, kp)  # (pixels, keypoints)
     return {**pose_row(found, *_true_pose(item), model),
             "aspect_right": tab["aspect"] and picked == int(item["aspect"]),
-            "angle": field_angle_deg(out["field"][0], true_mask, kp),
-            "channel_angles": np.median(field_angles_deg(out["field"][0], true_mask, kp), axis=0),
+            "angle": float(np.median(angles)),
+            "channel_angles": np.median(angles, axis=0),
             "kp_px": float(np.median(dist)) if np.isfinite(dist).all() else np.nan,
             "within3": float(np.mean(dist <= 3.0)),
             "kp_px_true_mask": float(np.median(np.linalg.norm(on_true_mask["keypoints_2d"] - kp, axis=1)))}

@@ -44,6 +44,7 @@ __all__ = [
     "keypoint_labels",
     "load_keypoints",
     "KEYPOINT_ORDERS",
+    "RAY_ALPHA_DEG",
     "SILHOUETTE_POINTS",
     "matched_keypoint_order",
     "ordered_keypoints",
